@@ -1,0 +1,229 @@
+"""eval.py: staged metrics against the thesis's own tables (hand-built trial files), Wilson intervals against a
+hand computation, malformed input, and closed-loop rollouts with stand-in policies."""
+import json
+import os
+import subprocess
+import sys
+
+import pytest
+
+from conftest import ROOT
+import eval as ev
+
+
+# ---------------------------------------------------------------- hand-built trial files from the thesis's tables
+
+def cloth_trials(model, task, per_config, third):
+    """per_config: list of (target_id count, [grasp score per trial x4], third-stage scores x4 or count)."""
+    out = []
+    for c, (tid, grasps, thirds) in enumerate(per_config, 1):
+        if isinstance(thirds, int):
+            thirds = [int(i < thirds) for i in range(4)]
+        for i in range(4):
+            out.append({"model": model, "task": task, "config": c, "trial": i, "target_id": int(i < tid),
+                        "grasp": grasps[i], third: thirds[i]})
+    return out
+
+
+# Table 17: Explicit Selected Layers and Baseline on cloth-corner-box (per-config Target ID, Grasp, Placement).
+SEL_BOX = cloth_trials("Explicit Selected Layers", "cloth-corner-box",
+                       [(4, [1, 1, 0, 0], 4), (4, [1, 0, 0, 0], 1), (3, [1, 0.5, 0, 0], 2), (3, [1, 0, 0, 0], 4)],
+                       "placement")
+BASE_BOX = cloth_trials("Baseline", "cloth-corner-box",
+                        [(0, [0] * 4, 4), (4, [1, 0, 0, 0], 1), (0, [0] * 4, 4), (0, [0] * 4, 4)], "placement")
+# Table 19 baseline on cloth-corner-fold: grasp 3, 2, 2, 2.5; fold 3, 0, 0, 0; target ID 4, 4, 3, 4.
+BASE_FOLD = cloth_trials("Baseline", "cloth-corner-fold",
+                         [(4, [1, 1, 1, 0], [1, 1, 1, 0]), (4, [1, 1, 0, 0], [0] * 4), (3, [1, 1, 0, 0], [0] * 4),
+                          (4, [1, 1, 0.5, 0], [0] * 4)], "fold")
+# Table 3: acquisition 4, 3, 4, 1 and drop 3, 2, 4, 1 of 4 per position.
+ORANGE = [{"model": "Vanilla X-VLA", "task": "pickplace-orange", "config": c, "trial": i,
+           "acquisition": int(i < a), "drop": int(i < d)}
+          for c, (a, d) in enumerate([(4, 3), (3, 2), (4, 4), (1, 1)], 1) for i in range(4)]
+
+# Tables 13 / 14: per commanded/distractor pair, (approach L, approach R, grasp L, grasp R) of 4 each.
+PAIRS = [("orange", "blue"), ("blue", "orange"), ("orange", "red"), ("red", "orange"), ("red", "yellow"),
+         ("yellow", "red")]
+VANILLA_MC = [(4, 4, 4, 4), (4, 4, 2, 3), (4, 0, 3, 0), (4, 0, 1, 0), (4, 4, 3, 3), (4, 4, 4, 1)]
+IMPLICIT_MC = [(4, 4, 4, 1), (4, 4, 4, 3), (4, 2, 3, 0), (4, 1, 3, 1), (4, 4, 4, 0), (4, 4, 4, 2)]
+# Tables 15 / 16: the implicit model's 5 wrong-cube approaches are all right-side, 2 with a known commanded colour
+# (orange/red R: both non-approaches) and 3 unknown (red/orange R: all three non-approaches).
+
+
+def multicolor_trials(model, counts, wrong_on_right_failures=False):
+    out = []
+    for ci, ((cmd, dis), (al, ar, gl, gr)) in enumerate(zip(PAIRS, counts)):
+        for side, a, g in (("L", al, gl), ("R", ar, gr)):
+            for i in range(4):
+                wrong = int(wrong_on_right_failures and side == "R" and i >= a)
+                out.append({"model": model, "task": "pickplace-multicolor", "config": f"{cmd}/{dis}",
+                            "trial": i + (4 if side == "R" else 0), "commanded": cmd, "distractor": dis,
+                            "side": side, "approach": int(i < a), "grasp": int(i < g), "wrong_cube": wrong})
+    return out
+
+
+VAN_MC = multicolor_trials("Vanilla X-VLA", VANILLA_MC)
+IMP_MC = multicolor_trials("Implicit X-VLA", IMPLICIT_MC, wrong_on_right_failures=True)
+
+
+def write_jsonl(path, records, extra_lines=()):
+    with open(path, "w") as f:
+        for r in records:
+            f.write(json.dumps(r) + "\n")
+        for line in extra_lines:
+            f.write(line + "\n")
+
+
+# ---------------------------------------------------------------- definitions
+
+def test_cloth_box_conditional_metrics_table18():
+    s = ev.summarise(SEL_BOX + BASE_BOX)
+    sel, base = s["Explicit Selected Layers"]["cloth-corner-box"], s["Baseline"]["cloth-corner-box"]
+    assert sel["n"] == 16 and sel["totals"] == {"target_id": 14, "grasp": 5.5, "placement": 11}
+    assert sel["grasp_given_id"] == pytest.approx(5.5 / 14) and round(sel["grasp_given_id"], 3) == 0.393
+    assert sel["uncredited_placement"] == pytest.approx(5.5)          # 11 - 5.5
+    assert sel["rates"]["grasp"] == pytest.approx(0.34375)             # 34.4% in Table 17
+    assert base["grasp_given_id"] == pytest.approx(0.25) and base["uncredited_placement"] == pytest.approx(12)
+    assert sel["per_config"]["3"] == {"n": 4, "totals": {"target_id": 3, "grasp": 1.5, "placement": 2}}
+    assert "drop_given_acquisition" not in sel and "by_familiarity" not in sel
+
+
+def test_cloth_fold_grasp_given_id_table20():
+    f = ev.summarise(BASE_FOLD)["Baseline"]["cloth-corner-fold"]
+    assert f["totals"] == {"target_id": 15, "grasp": 9.5, "fold": 3}
+    assert round(f["grasp_given_id"], 3) == 0.633                      # 9.5 / 15 = 63.3%
+    assert "uncredited_placement" not in f
+
+
+def test_orange_drop_given_acquisition_table3():
+    o = ev.summarise(ORANGE)["Vanilla X-VLA"]["pickplace-orange"]
+    assert o["totals"] == {"acquisition": 12, "drop": 10}
+    assert round(o["drop_given_acquisition"], 3) == 0.833              # 10 / 12
+    assert o["rates"] == {"acquisition": 0.75, "drop": 0.625}
+    md = ev.render_markdown(ev.summarise(ORANGE))
+    # Table 3's per-position conditional column: 3/4 = 75.0%, 2/3 = 66.7%, 4/4, 1/1 = 100.0%
+    for row in ("| Position 1 | 4/4 | 3/4 | 75.0% |", "| Position 2 | 3/4 | 2/4 | 66.7% |",
+                "| Position 4 | 1/4 | 1/4 | 100.0% |", "| Total | 12/16 (75.0%) | 10/16 (62.5%) | 83.3% |"):
+        assert row in md
+
+
+def test_multicolor_groupings_tables15_16():
+    s = ev.summarise(VAN_MC + IMP_MC)
+    v, i = s["Vanilla X-VLA"]["pickplace-multicolor"], s["Implicit X-VLA"]["pickplace-multicolor"]
+    assert v["n"] == 48 and v["totals"] == {"approach": 40, "grasp": 28, "wrong_cube": 0}
+    # Table 15, vanilla: known 20/24 approach 16/24 grasp; unknown 20/24, 12/24
+    assert v["by_familiarity"] == {"known": {"n": 24, "totals": {"approach": 20, "grasp": 16, "wrong_cube": 0}},
+                                   "unknown": {"n": 24, "totals": {"approach": 20, "grasp": 12, "wrong_cube": 0}}}
+    # Table 16, vanilla: left 24/24, 17/24; right 16/24, 11/24
+    assert v["by_position"]["L"]["totals"] == {"approach": 24, "grasp": 17, "wrong_cube": 0}
+    assert v["by_position"]["R"]["totals"] == {"approach": 16, "grasp": 11, "wrong_cube": 0}
+    # Tables 15 / 16, implicit: known 22, 15, 2 wrong; unknown 21, 14, 3; left 24, 22, 0; right 19, 7, 5
+    assert i["by_familiarity"]["known"]["totals"] == {"approach": 22, "grasp": 15, "wrong_cube": 2}
+    assert i["by_familiarity"]["unknown"]["totals"] == {"approach": 21, "grasp": 14, "wrong_cube": 3}
+    assert i["by_position"]["L"]["totals"] == {"approach": 24, "grasp": 22, "wrong_cube": 0}
+    assert i["by_position"]["R"]["totals"] == {"approach": 19, "grasp": 7, "wrong_cube": 5}
+    assert i["rates"]["wrong_cube"] == pytest.approx(5 / 48)           # 10.4%
+    assert v["by_pair"]["orange/red"]["familiarity"] == "K/U" and v["by_pair"]["red/orange"]["familiarity"] == "U/K"
+    md = ev.render_markdown(s)
+    # Table 13 row for Orange / Red: vanilla 4/4 0/4 4/8, implicit 4/4 2/4 6/8
+    assert "| Orange / Red | K/U | 4/4 | 0/4 | 4/8 | 4/4 | 2/4 | 6/8 |" in md
+    assert "| Total |  | 24/24 (100.0%) | 16/24 (66.7%) | 40/48 (83.3%) | 24/24 (100.0%) | 19/24 (79.2%) | 43/48 (89.6%) |" in md
+
+
+def test_black_is_known_and_other_colours_unknown():
+    assert ev.familiarity("black") == "known" and ev.familiarity("blue") == "known"
+    assert ev.familiarity("red") == "unknown" and ev.familiarity("yellow") == "unknown"
+
+
+# ---------------------------------------------------------------- intervals
+
+def test_wilson_against_hand_computation():
+    # Wilson: (p + z^2/2n -/+ z sqrt(p(1-p)/n + z^2/4n^2)) / (1 + z^2/n), z = 1.959964, z^2 = 3.841459.
+    # 12/16: p = .75, denom = 1.240091, centre = (.75 + .120046)/1.240091 = .701598,
+    #        half = 1.959964 * sqrt(.01171875 + .00375143) / 1.240091 = .196585  ->  [.5050, .8982]
+    lo, hi = ev.wilson(12, 16)
+    assert lo == pytest.approx(0.5050, abs=2e-4) and hi == pytest.approx(0.8982, abs=2e-4)
+    # 0/16: centre = half = .120046/1.240091 = .096804 -> [0, .1936];  16/16 -> [.8064, 1]
+    assert ev.wilson(0, 16) == pytest.approx([0.0, 0.1936], abs=2e-4)
+    assert ev.wilson(16, 16) == pytest.approx([0.8064, 1.0], abs=2e-4)
+    # 10/12 (P(drop | acq) of Table 3): p = .833333, denom = 1.320122, centre = (.833333+.160061)/1.320122 = .752502,
+    #        half = 1.959964 * sqrt(.011574 + .006669) / 1.320122 = .200537  ->  [.5520, .9530]
+    assert ev.wilson(10, 12) == pytest.approx([0.5520, 0.9530], abs=2e-4)
+    # partial credit, fractional k = 5.5 of 16: p = .34375, centre = (.34375 + .120046)/1.240091 = .374002,
+    #        half = 1.959964 * sqrt(.014099 + .003751) / 1.240091 = .211163  ->  [.1628, .5852]
+    s = ev.summarise(SEL_BOX)["Explicit Selected Layers"]["cloth-corner-box"]
+    assert s["ci95"]["grasp"] == pytest.approx([0.1628, 0.5852], abs=2e-4)
+    assert s["ci95"]["target_id"] == pytest.approx(ev.wilson(14, 16))
+    assert ev.wilson(0, 0) is None
+
+
+# ---------------------------------------------------------------- side-by-side Markdown and bold best
+
+def test_markdown_side_by_side_marks_best_per_column():
+    md = ev.render_markdown(ev.summarise(SEL_BOX + BASE_BOX))
+    # Table 17 Total rows: selected layers best on Target ID and Grasp, baseline best on Placement
+    assert "| Total | **14/16 (87.5%)** | **5.5/16 (34.4%)** | 11/16 (68.8%) |" in md
+    assert "| Total | 4/16 (25.0%) | 1/16 (6.3%) | **13/16 (81.3%)** |" in md
+    # Table 18: lower uncredited placement is better -> 5.5/16 bold, 12/16 not
+    assert "| **5.5/16** |" in md and "| 12/16 |" in md
+    assert "Grasp \\| ID" in md  # pipe escaped so the table keeps its columns
+    for table in md.split("\n\n"):
+        rows = [r for r in table.splitlines() if r.startswith("|")]
+        if rows:
+            widths = {r.replace("\\|", "").count("|") for r in rows}
+            assert len(widths) == 1, table
+
+
+def test_single_model_has_no_bold():
+    assert "**" not in ev.render_markdown(ev.summarise(ORANGE))
+
+
+# ---------------------------------------------------------------- bad input and the CLI
+
+def test_malformed_lines_reported_with_numbers_rest_counted(tmp_path):
+    p = tmp_path / "trials.jsonl"
+    good = SEL_BOX[:3]
+    with open(p, "w") as f:
+        f.write(json.dumps(good[0]) + "\n")
+        f.write("{not json\n")                                                       # line 2
+        f.write(json.dumps(good[1]) + "\n")
+        f.write(json.dumps(dict(good[2], grasp=0.7)) + "\n")                         # line 4: not 0/0.5/1
+        f.write("\n")
+        f.write(json.dumps({k: v for k, v in good[2].items() if k != "placement"}) + "\n")  # line 6
+        f.write(json.dumps(dict(good[2], task="folding")) + "\n")                    # line 7
+        f.write(json.dumps(good[2]) + "\n")
+    trials, problems = ev.read_trials([str(p)])
+    assert len(trials) == 3
+    assert [q.split(":")[1] for q in problems] == ["2", "4", "6", "7"]
+    assert "0.7" in problems[1] and "placement" in problems[2] and "folding" in problems[3]
+    out_json = tmp_path / "summary.json"
+    r = subprocess.run([sys.executable, os.path.join(ROOT, "eval.py"), "report", str(p), "--json", str(out_json)],
+                       capture_output=True, text=True, timeout=60)
+    assert r.returncode == 0, r.stderr
+    assert f"{p}:2:" in r.stderr and f"{p}:7:" in r.stderr and "4 malformed" in r.stderr
+    summary = json.loads(out_json.read_text())
+    assert summary["Explicit Selected Layers"]["cloth-corner-box"]["n"] == 3
+    assert "## cloth-corner-box" in r.stdout
+
+
+def test_cli_several_files_and_errors(tmp_path):
+    a, b = tmp_path / "a.jsonl", tmp_path / "b.jsonl"
+    write_jsonl(a, VAN_MC + ORANGE)
+    write_jsonl(b, IMP_MC)
+    out_json = tmp_path / "s.json"
+    r = subprocess.run([sys.executable, os.path.join(ROOT, "eval.py"), "report", str(a), str(b), "--json",
+                        str(out_json)], capture_output=True, text=True, timeout=60)
+    assert r.returncode == 0, r.stderr
+    s = json.loads(out_json.read_text())
+    assert list(s) == ["Vanilla X-VLA", "Implicit X-VLA"] and set(s["Vanilla X-VLA"]) == {"pickplace-multicolor",
+                                                                                             "pickplace-orange"}
+    mc = s["Implicit X-VLA"]["pickplace-multicolor"]
+    assert set(mc) >= {"n", "totals", "rates", "ci95", "per_config", "by_familiarity", "by_position"}
+    assert mc["per_config"]["orange/red"] == {"n": 8, "totals": {"approach": 6, "grasp": 3, "wrong_cube": 2}}
+    missing = subprocess.run([sys.executable, os.path.join(ROOT, "eval.py"), "report", str(tmp_path / "nope.jsonl")],
+                             capture_output=True, text=True, timeout=60)
+    assert missing.returncode != 0 and "nope.jsonl" in missing.stderr and "Traceback" not in missing.stderr
+    junk = tmp_path / "junk.jsonl"
+    junk.write_text("hello\n[1, 2]\n")
+    r = subprocess.run([sys.executable, os.path.join(ROOT, "eval.py"), "report", str(junk)],
+                       capture_output=True, text=True, timeout=60)
+    assert r.returncode != 0 and ":1:" in r.stderr and ":2:" in r.stderr and "no valid trials" in r.stderr
