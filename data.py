@@ -1,0 +1,979 @@
+"""data.py -- datasets for the thesis's policies: toy-world episodes, local LeRobot folders, training batches.
+
+Three kinds of dataset folder, one reader interface (`open_dataset(dir)`):
+  * toy      -- written by `python data.py generate` from sim.py's scripted experts (index.json + one uint8 npz
+                per episode, images at the render size, per-frame teacher annotations).
+  * LeRobot  -- v2.1 (one parquet/mp4 per episode) and v3.0 (many episodes per file) folders as LeRobot writes
+                them (facts: ../shared/spec/ecosystem.md §1). pyarrow and av are optional extras, imported lazily.
+Then `TrainView` turns any of them into the thesis's training samples (§7: 7.5 Hz, 30-step chunks of absolute
+ee6d poses, proprio mean/std normalisation from training statistics) and `make_loaders` batches them.
+
+Run it:
+  python data.py info DIR [--json]                    # format, episodes, frames, fps, tasks, features
+  python data.py frame DIR INDEX [--json]             # one raw frame by global index (vectors, camera colours)
+  python data.py generate --task cloth-corner-box --preset tiny --out data_cache/ccb   # toy world, tiny CPU run
+  python data.py generate --task pickplace-orange --preset full --out data_cache/ppo   # Table 1 episode counts
+  python data.py show DIR                             # PNG contact sheet of a few episodes
+  python data.py batch DIR                            # one training batch, shapes printed
+  python data.py generate ... --write-lerobot DIR2    # also save it as a LeRobot v3.0 folder
+
+Dimension legend:
+  B batch, T frames of an episode, C chunk length (30), V camera slots (3: primary, wrist, empty), S model image
+  size, H W render/recorded image size, D=20 ee6d (xyz 0:3, rot6d 3:9, gripper 9, second arm 10:20 zeros),
+  L=50 instruction tokens, K annotated cloth corners.
+
+Batch dict (API.md): images (B,3,3,S,S) float ImageNet-normalised, image_mask (B,3) bool, input_ids (B,50) int64,
+domain_id (B,) int64, proprio (B,20) normalised, action (B,30,20) absolute ee6d, episode_index/frame_index (B,)
+int64, task (list of B strings); plus corners_px (B,K,2) float (NaN = no corner), target_px (B,2) and
+segmentation (B,H,W) int64 when the dataset has annotations.
+
+Departures (flagged where they happen): proprio std is floored at `std_floor` (1 cm / 0.01) instead of LeRobot's
++1e-8 so near-constant dimensions do not blow up; the gripper is binarised at the middle of its recorded range
+(LeRobot SO-101: 0 = closed, 100 = open; ee6d: 1 = closed); toy datasets are recorded directly at 7.5 Hz (the
+thesis's stored training rate) instead of 30 fps.
+"""
+import argparse
+import glob
+import io
+import json
+import os
+import sys
+from dataclasses import dataclass, asdict, field
+
+import numpy as np
+
+# ----------------------------------------------------------------------------------------------------------------
+# Section 1. Errors and optional extras
+# ----------------------------------------------------------------------------------------------------------------
+
+
+class DatasetError(ValueError):
+    """A dataset folder is missing a file or field, is corrupt, or disagrees with itself. One clear line."""
+
+
+class TimestampError(DatasetError):
+    """A video frame or a table timestamp is further than the tolerance from where it should be."""
+
+
+def _pyarrow():
+    try:
+        import pyarrow as pa
+        import pyarrow.parquet as pq
+    except ImportError:
+        raise ImportError("reading or writing LeRobot folders needs pyarrow: pip install pyarrow "
+                          "(or pip install -r requirements-extras.txt)") from None
+    return pa, pq
+
+
+def _av():
+    try:
+        import av
+    except ImportError:
+        raise ImportError("decoding or encoding LeRobot videos needs PyAV: pip install av "
+                          "(or pip install -r requirements-extras.txt)") from None
+    return av
+
+
+def _read_json(path, what):
+    if not os.path.exists(path):
+        raise DatasetError(f"{path} is missing: {what}")
+    try:
+        with open(path) as f:
+            return json.load(f)
+    except json.JSONDecodeError as e:
+        raise DatasetError(f"{path} is not valid JSON ({e}); the file is corrupt, re-download or re-write it") from None
+
+
+def _read_jsonl(path, what):
+    if not os.path.exists(path):
+        raise DatasetError(f"{path} is missing: {what}")
+    rows = []
+    with open(path) as f:
+        for n, line in enumerate(f, 1):
+            if line.strip():
+                try:
+                    rows.append(json.loads(line))
+                except json.JSONDecodeError as e:
+                    raise DatasetError(f"{path} line {n} is not valid JSON ({e}); the file is corrupt") from None
+    return rows
+
+
+def _read_parquet(path, columns=None):
+    _, pq = _pyarrow()
+    if not os.path.exists(path):
+        raise DatasetError(f"{path} is missing; the dataset folder is incomplete (was finalize() called?)")
+    try:
+        return pq.read_table(path, columns=columns)
+    except Exception as e:  # pyarrow raises ArrowInvalid / OSError for truncated or non-parquet files
+        raise DatasetError(f"cannot read parquet file {path} ({type(e).__name__}: {e}); the file is corrupt or "
+                           f"truncated (LeRobot writes footers only in finalize()), re-download or re-record it") from None
+
+
+def _need(d, key, where):
+    if key not in d:
+        raise DatasetError(f"{where} has no field '{key}'; it is required (see ../shared/spec/ecosystem.md §1)")
+    return d[key]
+
+
+# ----------------------------------------------------------------------------------------------------------------
+# Section 2. Video decoding (PyAV) -- nearest frame to a timestamp, with LeRobot's tolerance check (1e-4 s)
+# ----------------------------------------------------------------------------------------------------------------
+
+_OPEN_VIDEOS = {}  # path -> av container, per process (reopened after a DataLoader fork: key includes the pid)
+
+
+def _open_video(path):
+    av = _av()
+    key = (os.getpid(), path)
+    if key not in _OPEN_VIDEOS:
+        if not os.path.exists(path):
+            raise DatasetError(f"video {path} is missing; the dataset folder is incomplete")
+        try:
+            c = av.open(path)
+            if not c.streams.video:
+                raise DatasetError(f"{path} has no video stream")
+        except DatasetError:
+            raise
+        except Exception as e:
+            raise DatasetError(f"cannot open video {path} ({type(e).__name__}: {e}); the file is corrupt, "
+                               f"re-download or re-encode it") from None
+        if len(_OPEN_VIDEOS) > 16:  # keep a few decoders open (one av.open per item is slow, spec §1.6)
+            old = next(iter(_OPEN_VIDEOS))
+            _OPEN_VIDEOS.pop(old).close()
+        _OPEN_VIDEOS[key] = c
+    return _OPEN_VIDEOS[key]
+
+
+def decode_video_frames(path, timestamps, tolerance_s=1e-4):
+    """Frames of `path` nearest to each of `timestamps` (seconds in the file) -> uint8 (N, H, W, 3).
+
+    Seek to the key frame at or before the first timestamp, decode forward until past the last one, keep the
+    nearest decoded frame for each query (as LeRobot's pyav backend does, spec §1.4). A nearest frame further
+    than tolerance_s away raises TimestampError: the frame table and the video disagree.
+    """
+    ts = np.asarray(timestamps, dtype=np.float64)
+    order = np.argsort(ts)
+    c = _open_video(path)
+    s = c.streams.video[0]
+    tb = float(s.time_base)
+    best_dt = np.full(len(ts), np.inf)
+    best = [None] * len(ts)
+    try:
+        c.seek(max(0, int((ts[order[0]] - 1e-3) / tb)), stream=s, backward=True, any_frame=False)
+        for fr in c.decode(s):
+            if fr.pts is None:
+                continue
+            t = fr.pts * tb
+            dt = np.abs(ts - t)
+            better = dt < best_dt
+            if better.any():
+                img = fr.to_ndarray(format="rgb24")
+                for i in np.nonzero(better)[0]:
+                    best_dt[i], best[i] = dt[i], img
+            if t > ts[order[-1]] + tolerance_s:
+                break
+    except Exception as e:
+        _OPEN_VIDEOS.pop((os.getpid(), path), None)
+        raise DatasetError(f"cannot decode video {path} near t={ts[order[0]]:.4f}s ({type(e).__name__}: {e}); "
+                           f"the file is corrupt or truncated, re-download or re-encode it") from None
+    bad = np.nonzero(~(best_dt < tolerance_s))[0]
+    if len(bad):
+        i = bad[0]
+        near = "no frame at all" if best[i] is None else f"the nearest frame is {best_dt[i]:.4f}s away"
+        raise TimestampError(f"video {path}: no frame within {tolerance_s}s of t={ts[i]:.4f}s ({near}); the "
+                             f"video and the frame table disagree -- re-encode the video, or pass a larger "
+                             f"tolerance (--tolerance-s) if the timestamps are known to jitter")
+    return np.stack(best)
+
+
+def _decode_png(b, where):
+    from PIL import Image
+    try:
+        return np.asarray(Image.open(io.BytesIO(b)).convert("RGB"))
+    except Exception as e:
+        raise DatasetError(f"cannot decode the image stored at {where} ({type(e).__name__}: {e}); corrupt image bytes") from None
+
+
+# ----------------------------------------------------------------------------------------------------------------
+# Section 3. LeRobot folders, v2.1 and v3.0 (spec/ecosystem.md §1.2, §1.3)
+# ----------------------------------------------------------------------------------------------------------------
+
+DEFAULT_FEATURES = ("timestamp", "frame_index", "episode_index", "index", "task_index")  # spec §1.1
+
+
+class LeRobotFolder:
+    """A local LeRobot dataset folder. Frame table in RAM (numbers only), images decoded on demand.
+
+    Attributes: format ("lerobot-v2.1" | "lerobot-v3.0"), info, fps, features (name -> feature dict), tasks
+    (list, task_index order), episodes (list of dicts: episode_index, length, start, stop, tasks, per-camera
+    video file and from_timestamp), stats (dict or None), cameras (feature keys of dtype video/image),
+    num_frames, num_episodes.
+    """
+
+    def __init__(self, root, tolerance_s=1e-4):
+        self.root = os.path.abspath(root)
+        self.tolerance_s = tolerance_s
+        self.info = _read_json(os.path.join(self.root, "meta", "info.json"),
+                               "every LeRobot dataset has meta/info.json; is DIR the dataset root?")
+        where = os.path.join(root, "meta", "info.json")
+        version = str(_need(self.info, "codebase_version", where))
+        if version.startswith("v3"):
+            self.format = "lerobot-v3.0"
+        elif version.startswith("v2"):
+            self.format = "lerobot-v2.1"  # v2.0 has the same layout; it only lacks episodes_stats.jsonl
+        else:
+            raise DatasetError(f"{where}: codebase_version {version!r} is not supported; this reader reads v2.1 and "
+                               f"v3.0 (convert older folders with LeRobot's converters)")
+        self.fps = float(_need(self.info, "fps", where))
+        self.features = _need(self.info, "features", where)
+        for k, f in self.features.items():
+            _need(f, "dtype", f"{where} features['{k}']")
+            _need(f, "shape", f"{where} features['{k}']")
+        self.cameras = [k for k, f in self.features.items() if f["dtype"] in ("video", "image")]
+        self.vector_keys = [k for k, f in self.features.items()
+                            if f["dtype"] not in ("video", "image", "string") and k not in DEFAULT_FEATURES]
+        sp = os.path.join(self.root, "meta", "stats.json")
+        self.stats = _read_json(sp, "") if os.path.exists(sp) else None  # missing stats are tolerated (spec §1.8)
+        if self.format == "lerobot-v3.0":
+            self._read_meta_v3()
+        else:
+            self._read_meta_v2()
+        self._read_frames()
+
+    # -- metadata --------------------------------------------------------------------------------------------
+    def _read_meta_v3(self):
+        t = _read_parquet(os.path.join(self.root, "meta", "tasks.parquet"))
+        cols = t.column_names
+        if "task_index" not in cols:
+            raise DatasetError(f"{self.root}/meta/tasks.parquet has no column 'task_index'")
+        # The task string is the pandas index: 'task' (LeRobot 0.6) or '__index_level_0__' (0.4); spec §1.3.
+        tcol = next((c for c in ("task", "__index_level_0__") if c in cols), None)
+        if tcol is None:
+            meta = json.loads((t.schema.metadata or {}).get(b"pandas", b"{}"))
+            tcol = next((c for c in meta.get("index_columns", []) if isinstance(c, str) and c in cols), None)
+        if tcol is None:
+            raise DatasetError(f"{self.root}/meta/tasks.parquet has no task-string column ('task' or "
+                               f"'__index_level_0__'); columns are {cols}")
+        self.tasks = self._task_list(t["task_index"].to_pylist(), t[tcol].to_pylist())
+        files = sorted(glob.glob(os.path.join(self.root, "meta", "episodes", "*", "*.parquet")))
+        if not files:
+            raise DatasetError(f"{self.root}/meta/episodes/chunk-*/file-*.parquet is missing; a v3.0 folder lists "
+                               f"its episodes there")
+        rows = []
+        for p in files:
+            tab = _read_parquet(p)
+            tab = tab.select([c for c in tab.column_names if not c.startswith("stats/")])  # spec §1.3
+            rows += tab.to_pylist()
+        rows.sort(key=lambda r: _need(r, "episode_index", "meta/episodes row"))
+        vpath = self.info.get("video_path")
+        self.episodes = []
+        start = 0
+        for r in rows:
+            n = int(_need(r, "length", f"meta/episodes row of episode {r['episode_index']}"))
+            a = int(r.get("dataset_from_index", start))
+            ep = dict(episode_index=int(r["episode_index"]), length=n, start=a, stop=int(r.get("dataset_to_index", a + n)),
+                      tasks=list(r.get("tasks") or []), video={})
+            if ep["stop"] - ep["start"] != n:
+                raise DatasetError(f"episode {ep['episode_index']}: length {n} but index range [{ep['start']}, "
+                                   f"{ep['stop']}) in meta/episodes; the metadata is inconsistent")
+            for k in self.cameras:
+                if self.features[k]["dtype"] != "video":
+                    continue
+                w = f"meta/episodes row of episode {ep['episode_index']}"
+                if vpath is None:
+                    raise DatasetError(f"meta/info.json has no 'video_path' but feature {k} is a video")
+                p = vpath.format(video_key=k, chunk_index=int(_need(r, f"videos/{k}/chunk_index", w)),
+                                 file_index=int(_need(r, f"videos/{k}/file_index", w)))
+                ep["video"][k] = (os.path.join(self.root, p), float(_need(r, f"videos/{k}/from_timestamp", w)))
+            ep["data_file"] = (int(r.get("data/chunk_index", 0)), int(r.get("data/file_index", 0)))
+            self.episodes.append(ep)
+            start = ep["stop"]
+
+    def _read_meta_v2(self):
+        rows = _read_jsonl(os.path.join(self.root, "meta", "tasks.jsonl"), "a v2.1 folder lists its tasks there")
+        self.tasks = self._task_list([_need(r, "task_index", "meta/tasks.jsonl row") for r in rows],
+                                     [_need(r, "task", "meta/tasks.jsonl row") for r in rows])
+        rows = _read_jsonl(os.path.join(self.root, "meta", "episodes.jsonl"), "a v2.1 folder lists its episodes there")
+        rows.sort(key=lambda r: _need(r, "episode_index", "meta/episodes.jsonl row"))
+        chunks = int(self.info.get("chunks_size", 1000))
+        dpath = _need(self.info, "data_path", "meta/info.json")
+        vpath = self.info.get("video_path")
+        self.episodes, start = [], 0
+        for r in rows:
+            e = int(r["episode_index"])
+            n = int(_need(r, "length", f"meta/episodes.jsonl row of episode {e}"))
+            ep = dict(episode_index=e, length=n, start=start, stop=start + n, tasks=list(r.get("tasks") or []), video={})
+            ep["data_path"] = os.path.join(self.root, dpath.format(episode_chunk=e // chunks, episode_index=e))
+            for k in self.cameras:
+                if self.features[k]["dtype"] == "video":
+                    if vpath is None:
+                        raise DatasetError(f"meta/info.json has no 'video_path' but feature {k} is a video")
+                    p = vpath.format(episode_chunk=e // chunks, video_key=k, episode_index=e)
+                    ep["video"][k] = (os.path.join(self.root, p), 0.0)  # each v2.1 mp4 starts at t=0 (spec §1.2)
+            self.episodes.append(ep)
+            start += n
+
+    @staticmethod
+    def _task_list(idx, names):
+        tasks = [None] * (max(idx) + 1 if idx else 0)
+        for i, s in zip(idx, names):
+            tasks[int(i)] = s
+        return tasks
+
+    # -- frame table -----------------------------------------------------------------------------------------
+    def _data_files(self):
+        if self.format == "lerobot-v3.0":
+            tmpl = _need(self.info, "data_path", "meta/info.json")
+            seen = []
+            for ep in self.episodes:
+                p = os.path.join(self.root, tmpl.format(chunk_index=ep["data_file"][0], file_index=ep["data_file"][1]))
+                if p not in seen:
+                    seen.append(p)
+            return seen
+        return [ep["data_path"] for ep in self.episodes]
+
+    def _read_frames(self):
+        pa, _ = _pyarrow()
+        image_keys = [k for k in self.cameras if self.features[k]["dtype"] == "image"]
+        tables, self._image_src = [], []  # image columns: (file, row offset in file) per global row
+        for p in self._data_files():
+            t = _read_parquet(p)
+            missing = [k for k in ("episode_index", "frame_index", "timestamp") + tuple(self.vector_keys)
+                       if k not in t.column_names]
+            if missing:
+                raise DatasetError(f"{p} has no column {missing[0]!r} although meta/info.json declares it; "
+                                   f"the data file and the metadata disagree")
+            for k in image_keys:
+                if k not in t.column_names:
+                    raise DatasetError(f"{p} has no column {k!r} for the image feature declared in meta/info.json")
+            self._image_src += [(p, i) for i in range(t.num_rows)]
+            tables.append(t.select([c for c in t.column_names if c not in image_keys]))
+        t = pa.concat_tables(tables, promote_options="default") if len(tables) > 1 else tables[0]
+        self.columns = {}
+        for c in t.column_names:
+            col = t[c]
+            if pa.types.is_fixed_size_list(col.type) or pa.types.is_list(col.type):
+                self.columns[c] = np.asarray(col.to_pylist(), dtype=np.float32 if "float" in str(col.type) else None)
+            elif pa.types.is_integer(col.type) or pa.types.is_floating(col.type) or pa.types.is_boolean(col.type):
+                self.columns[c] = col.to_numpy()
+        self.num_frames = t.num_rows
+        self.num_episodes = len(self.episodes)
+        total = self.episodes[-1]["stop"] if self.episodes else 0
+        if total != self.num_frames:
+            raise DatasetError(f"{self.root}: the episodes list {total} frames but the data files hold "
+                               f"{self.num_frames}; the metadata and the data disagree")
+        # Rows are the episodes back to back; check that and the timestamps (timestamp = frame_index / fps).
+        epi, fi, ts = self.columns["episode_index"], self.columns["frame_index"], self.columns["timestamp"]
+        for ep in self.episodes:
+            a, b = ep["start"], ep["stop"]
+            if not (np.all(epi[a:b] == ep["episode_index"]) and np.array_equal(fi[a:b], np.arange(b - a))):
+                raise DatasetError(f"{self.root}: rows [{a}, {b}) are not frames 0..{b - a - 1} of episode "
+                                   f"{ep['episode_index']}; the data files are out of order or incomplete")
+        err = np.abs(ts.astype(np.float64) - fi / self.fps)
+        # float32 timestamps: allow their rounding (~1 ulp of a few seconds) on top of the tolerance.
+        tol = self.tolerance_s + 1e-6 * np.maximum(1.0, np.abs(ts))
+        if np.any(err > tol):
+            i = int(np.argmax(err - tol))
+            raise TimestampError(f"{self.root}: frame {i} (episode {int(epi[i])}, frame {int(fi[i])}) has timestamp "
+                                 f"{float(ts[i]):.6f}s but frame_index/fps = {fi[i] / self.fps:.6f}s, beyond the "
+                                 f"tolerance {self.tolerance_s}s; fix the timestamps or pass a larger --tolerance-s")
+
+    # -- access ----------------------------------------------------------------------------------------------
+    def locate(self, index):
+        """Global frame index -> (episode position in self.episodes, frame index within the episode)."""
+        if not 0 <= index < self.num_frames:
+            raise IndexError(f"frame index {index} is out of range: the dataset has {self.num_frames} frames (0.."
+                             f"{self.num_frames - 1})")
+        starts = np.array([ep["start"] for ep in self.episodes])
+        e = int(np.searchsorted(starts, index, side="right") - 1)
+        return e, index - self.episodes[e]["start"]
+
+    def task_of(self, index):
+        ti = self.columns.get("task_index")
+        if ti is not None and 0 <= int(ti[index]) < len(self.tasks) and self.tasks[int(ti[index])] is not None:
+            return self.tasks[int(ti[index])]
+        e, _ = self.locate(index)
+        return self.episodes[e]["tasks"][0] if self.episodes[e]["tasks"] else ""
+
+    def episode_arrays(self, e):
+        """All numeric columns of episode position e -> {name: (T, ...) array}."""
+        a, b = self.episodes[e]["start"], self.episodes[e]["stop"]
+        return {k: v[a:b] for k, v in self.columns.items()}
+
+    def images(self, key, e, frames):
+        """Camera `key`, episode position e, episode frame indices -> uint8 (N, H, W, 3)."""
+        ep = self.episodes[e]
+        frames = np.asarray(frames, dtype=np.int64)
+        if self.features[key]["dtype"] == "video":
+            path, t0 = ep["video"][key]
+            ts = self.columns["timestamp"][ep["start"] + frames].astype(np.float64)
+            return decode_video_frames(path, t0 + ts, self.tolerance_s)
+        _, pq = _pyarrow()
+        out = []
+        for f in frames:
+            p, row = self._image_src[ep["start"] + int(f)]
+            out.append(self._png(p, key, row))
+        return np.stack(out)
+
+    def _png(self, path, key, row):
+        cache = self.__dict__.setdefault("_rg_cache", {})
+        _, pq = _pyarrow()
+        if (path, key) not in cache or not (cache[(path, key)][0] <= row < cache[(path, key)][1]):
+            pf = pq.ParquetFile(path)
+            lo = 0
+            for g in range(pf.metadata.num_row_groups):  # read one row group at a time (PNG bytes can be large)
+                n = pf.metadata.row_group(g).num_rows
+                if lo <= row < lo + n:
+                    cache[(path, key)] = (lo, lo + n, pf.read_row_group(g, columns=[key])[key].to_pylist())
+                    break
+                lo += n
+        lo, _, vals = cache[(path, key)]
+        v = vals[row - lo]
+        b = v.get("bytes") if isinstance(v, dict) else v
+        if b is None and isinstance(v, dict) and v.get("path"):
+            with open(os.path.join(self.root, v["path"]), "rb") as f:
+                b = f.read()
+        if b is None:
+            raise DatasetError(f"{path} row {row}: image column {key!r} holds no bytes")
+        return _decode_png(b, f"{path} row {row} column {key!r}")
+
+    def frame(self, index):
+        """One raw frame: index, episode_index, frame_index, timestamp, task, vectors (as stored), cameras uint8."""
+        e, f = self.locate(index)
+        out = dict(index=int(index), episode_index=int(self.columns["episode_index"][index]), frame_index=int(f),
+                   timestamp=float(self.columns["timestamp"][index]), task=self.task_of(index), vectors={}, cameras={})
+        for k in self.vector_keys + [k for k in DEFAULT_FEATURES if k in self.columns and k != "timestamp"]:
+            if k in self.columns:
+                out["vectors"][k] = self.columns[k][index]
+        for k in self.cameras:
+            out["cameras"][k] = self.images(k, e, [f])[0]
+        return out
+
+    def describe(self):
+        return dict(format=self.format, episodes=self.num_episodes, frames=self.num_frames, fps=self.fps,
+                    tasks=[t for t in self.tasks if t is not None],
+                    features={k: list(f["shape"]) for k, f in self.features.items()},
+                    robot_type=self.info.get("robot_type"), cameras=self.cameras,
+                    episode_lengths=[ep["length"] for ep in self.episodes], has_stats=self.stats is not None)
+
+
+def open_dataset(root, tolerance_s=1e-4):
+    """Any dataset folder -> a reader (ToyFolder or LeRobotFolder) with the same access methods."""
+    if os.path.exists(os.path.join(root, "index.json")):
+        return ToyFolder(root)
+    if os.path.exists(os.path.join(root, "meta", "info.json")):
+        return LeRobotFolder(root, tolerance_s=tolerance_s)
+    if not os.path.isdir(root):
+        raise DatasetError(f"{root} does not exist; pass a dataset folder (toy world or LeRobot)")
+    raise DatasetError(f"{root} is neither a toy dataset (index.json) nor a LeRobot dataset (meta/info.json)")
+
+
+# ----------------------------------------------------------------------------------------------------------------
+# Section 4. Toy-world folders: index.json + one uint8 npz per episode (written by `generate`, Section 7)
+# ----------------------------------------------------------------------------------------------------------------
+
+TOY_CAMERAS = {"primary": "observation.images.front", "wrist": "observation.images.wrist"}
+
+
+class ToyFolder:
+    """A toy-world dataset folder. Same access methods as LeRobotFolder; episodes are loaded on first use and
+    kept in RAM (load them in the main process before a DataLoader forks, so workers share the pages)."""
+
+    format = "toy"
+
+    def __init__(self, root):
+        self.root = os.path.abspath(root)
+        where = os.path.join(root, "index.json")
+        self.info = _read_json(where, "a toy dataset folder starts with index.json (python data.py generate)")
+        if self.info.get("format") != "toy":
+            raise DatasetError(f"{where}: format is {self.info.get('format')!r}, expected 'toy'")
+        self.fps = float(_need(self.info, "fps", where))
+        self.features = _need(self.info, "features", where)
+        self.cameras = [k for k, f in self.features.items() if f["dtype"] in ("video", "image")]
+        self.vector_keys = [k for k, f in self.features.items()
+                            if f["dtype"] not in ("video", "image", "string") and k not in DEFAULT_FEATURES]
+        self.tasks = list(_need(self.info, "tasks", where))
+        self.stats = None
+        self.episodes, start = [], 0
+        for r in _need(self.info, "episodes", where):
+            n = int(_need(r, "length", f"{where} episode entry"))
+            self.episodes.append(dict(r, start=start, stop=start + n, tasks=[r["instruction"]]))
+            start += n
+        self.num_frames, self.num_episodes = start, len(self.episodes)
+        self._cache = {}
+
+    def _load(self, e):
+        if e not in self._cache:
+            p = os.path.join(self.root, self.episodes[e]["file"])
+            if not os.path.exists(p):
+                raise DatasetError(f"{p} is missing; the toy dataset is incomplete (re-run python data.py generate)")
+            try:
+                with np.load(p) as z:
+                    self._cache[e] = {k: z[k] for k in z.files}
+            except Exception as e2:
+                raise DatasetError(f"cannot read {p} ({type(e2).__name__}: {e2}); the file is corrupt, regenerate "
+                                   f"it with python data.py generate") from None
+            n = self.episodes[e]["length"]
+            for k, v in self._cache[e].items():
+                if len(v) != n:
+                    raise DatasetError(f"{p}: array {k!r} has {len(v)} frames, index.json says {n}")
+        return self._cache[e]
+
+    def load_all(self):
+        for e in range(self.num_episodes):
+            self._load(e)
+        return self
+
+    locate = LeRobotFolder.locate
+
+    def task_of(self, index):
+        return self.episodes[self.locate(index)[0]]["instruction"]
+
+    def episode_arrays(self, e):
+        z = self._load(e)
+        n = self.episodes[e]["length"]
+        out = {k: z[k] for k in self.vector_keys if k in z}
+        out.update(timestamp=np.arange(n, dtype=np.float32) / np.float32(self.fps), frame_index=np.arange(n),
+                   episode_index=np.full(n, self.episodes[e]["episode_index"]))
+        return out
+
+    def images(self, key, e, frames):
+        return self._load(e)[key][np.asarray(frames, dtype=np.int64)]
+
+    def annotations(self, e, frames):
+        z = self._load(e)
+        fr = np.asarray(frames, dtype=np.int64)
+        return {k[len("annotations."):]: z[k][fr] for k in z if k.startswith("annotations.")}
+
+    def frame(self, index):
+        e, f = self.locate(index)
+        arr = self.episode_arrays(e)
+        out = dict(index=int(index), episode_index=int(self.episodes[e]["episode_index"]), frame_index=int(f),
+                   timestamp=float(arr["timestamp"][f]), task=self.task_of(index),
+                   vectors={k: arr[k][f] for k in self.vector_keys if k in arr},
+                   cameras={k: self.images(k, e, [f])[0] for k in self.cameras})
+        return out
+
+    def describe(self):
+        return dict(format="toy", episodes=self.num_episodes, frames=self.num_frames, fps=self.fps, tasks=self.tasks,
+                    features={k: list(f["shape"]) for k, f in self.features.items()},
+                    robot_type=self.info.get("robot_type"), cameras=self.cameras,
+                    episode_lengths=[ep["length"] for ep in self.episodes], has_stats=False,
+                    annotations=self.info.get("annotations", []))
+
+
+def frame_summary(ds, index):
+    """The `data.py frame` contract (DESIGN.md): raw frame by global index with camera shapes and mean colours."""
+    fr = ds.frame(index)
+    out = {k: fr[k] for k in ("index", "episode_index", "frame_index", "timestamp", "task")}
+    for k, v in fr["vectors"].items():
+        v = np.asarray(v)
+        out[k] = v.tolist() if v.ndim else v.item()
+    out["cameras"] = {k: {"shape": list(img.shape), "mean_rgb": [round(float(m), 3) for m in
+                                                                 img.reshape(-1, img.shape[-1]).mean(0)]}
+                      for k, img in fr["cameras"].items()}
+    return out
+
+
+# ----------------------------------------------------------------------------------------------------------------
+# Section 5. Joints -> end-effector poses (robot.py FK) and the gripper
+# ----------------------------------------------------------------------------------------------------------------
+
+SO101_JOINTS = ("shoulder_pan", "shoulder_lift", "elbow_flex", "wrist_flex", "wrist_roll", "gripper")  # spec §1.7
+
+
+def _feature_names(feat):
+    names = feat.get("names")
+    if isinstance(names, dict):  # old ported datasets: {"motors": [...]}
+        names = next(iter(names.values()), None)
+    return list(names) if isinstance(names, (list, tuple)) else None
+
+
+def so101_joint_order(feat, key):
+    """Column order of the six SO-101 joints in a joint feature, from its names (`shoulder_pan.pos`, pre-0.3
+    `main_shoulder_pan`, ...); None names -> stored order assumed. Raises if the feature is not SO-101 joints."""
+    shape = list(feat["shape"])
+    if shape != [6]:
+        raise DatasetError(f"feature {key!r} has shape {shape}; joint datasets must store the six SO-101 joints "
+                           f"({', '.join(SO101_JOINTS)}) in degrees, gripper 0-100")
+    names = _feature_names(feat)
+    if names is None:
+        return list(range(6))
+    clean = [n.split(".")[0].replace("main_", "").replace("follower_", "") for n in names]
+    try:
+        return [clean.index(j) for j in SO101_JOINTS]
+    except ValueError:
+        raise DatasetError(f"feature {key!r} names {names} are not the SO-101 joints {list(SO101_JOINTS)}; "
+                           f"pass an ee6d dataset or rename the features") from None
+
+
+def joints_to_ee6d(joints_deg, gripper_closed):
+    """SO-101 joints as LeRobot >= 0.4 stores them -> ee6d (T, 20).
+
+    joints_deg (T, >=5) the five arm joints in degrees, calibration convention of spec/so101.md §2.5/§3:
+    q_urdf_rad = deg2rad(q_lerobot_deg), no sign or offset; gripper_closed (T,) 0/1. robot.fk gives
+    base_link -> gripper_frame_link; the second arm (10:20) is zeros (DESIGN.md "Actions").
+    """
+    from robot import fk, pose_to_ee6d
+    q = np.deg2rad(np.asarray(joints_deg, dtype=np.float64)[:, :5])      # (T, 5) rad
+    T = fk(q)                                                            # (T, 4, 4)
+    out = np.zeros((len(q), 20), dtype=np.float32)
+    out[:, :10] = pose_to_ee6d(T, np.asarray(gripper_closed, dtype=np.float64))  # (T, 10)
+    return out
+
+
+def binarise_gripper(g, threshold, closed_below=True):
+    """Gripper reading -> 1.0 closed / 0.0 open. LeRobot SO-101: 0 = closed, 100 = open (spec/so101.md §2.5), so
+    closed means below the threshold; ee6d values (1 = closed) use closed_below=False."""
+    g = np.asarray(g, dtype=np.float32)
+    return ((g < threshold) if closed_below else (g > threshold)).astype(np.float32)
+
+
+def episode_ee6d(ds, e, gripper_threshold):
+    """(proprio source, action source) ee6d (T, 20) float32 of episode position e, gripper binarised.
+
+    Toy folders and our LeRobot exports carry `observation.ee6d` / `action.ee6d` (20-D, gripper 1 = closed)
+    and are used as stored. Joint datasets (`observation.state`, `action`: six SO-101 joints) go through FK;
+    a 20-D `action` is taken as ee6d already.
+    """
+    arr = ds.episode_arrays(e)
+    if "observation.ee6d" in arr and "action.ee6d" in arr:
+        s, a = arr["observation.ee6d"].astype(np.float32).copy(), arr["action.ee6d"].astype(np.float32).copy()
+        for v in (s, a):
+            v[:, 9] = binarise_gripper(v[:, 9], 0.5, closed_below=False)
+            v[:, 19] = 0.0 if not np.any(v[:, 10:19]) else binarise_gripper(v[:, 19], 0.5, closed_below=False)
+        return s, a
+    for k in ("observation.state", "action"):
+        if k not in arr:
+            raise DatasetError(f"{ds.root}: feature {k!r} is missing; a training dataset needs the robot state "
+                               f"and the action (SO-101 joints or ee6d)")
+    if list(ds.features["action"]["shape"]) == [20] and list(ds.features["observation.state"]["shape"]) == [20]:
+        return arr["observation.state"].astype(np.float32), arr["action"].astype(np.float32)
+    out = []
+    for k in ("observation.state", "action"):
+        j = arr[k][:, so101_joint_order(ds.features[k], k)]           # (T, 6) degrees + gripper 0..100
+        out.append(joints_to_ee6d(j[:, :5], binarise_gripper(j[:, 5], gripper_threshold)))
+    return out[0], out[1]
+
+
+def gripper_middle(ds):
+    """Middle of the recorded gripper range (stats.json min/max when present, else the frame table)."""
+    if "observation.ee6d" in ds.features:
+        return 0.5
+    col = so101_joint_order(ds.features["observation.state"], "observation.state")[5] \
+        if list(ds.features.get("observation.state", {}).get("shape", [])) == [6] else None
+    if col is None:
+        return 0.5
+    st = (ds.stats or {}).get("observation.state", {})
+    if "min" in st and "max" in st:
+        return 0.5 * (float(np.asarray(st["min"])[col]) + float(np.asarray(st["max"])[col]))
+    v = ds.columns["observation.state"][:, col]
+    return 0.5 * (float(v.min()) + float(v.max()))
+
+
+# ----------------------------------------------------------------------------------------------------------------
+# Section 6. The training view: 7.5 Hz samples, 30-step chunks, normalised proprio, images, tokens, loaders
+# ----------------------------------------------------------------------------------------------------------------
+
+
+@dataclass
+class DataConfig:
+    fps: float = 7.5                 # thesis §7: datasets resampled and stored at 7.5 Hz
+    chunk: int = 30                  # 30 actions = 4 s at 7.5 Hz (X-VLA action horizon, thesis §7)
+    image_size: int = 224            # model input S (224 at the full preset, DESIGN.md "Views")
+    max_len: int = 50                # instruction tokens (API.md: input_ids (B, 50))
+    domain_id: int = 0               # X-VLA soft-prompt slot for this robot (spec/ecosystem.md §2.5)
+    val_fraction: float = 0.1        # held-out episodes (thesis §8.1 validates on held-out episodes)
+    seed: int = 0
+    batch_size: int = 64             # thesis §7.2 batch 64
+    num_workers: int = -1            # -1: cores - 1 (one core stays with the training loop), at most 4
+    std_floor: float = 1e-2          # DEPARTURE: floor on proprio std (LeRobot adds 1e-8), see module docstring
+    gripper_threshold: float = None  # in stored units; None = middle of the recorded range
+    primary_camera: str = None       # camera feature for slot 0; None = guessed (front/top/up/image/...)
+    wrist_camera: str = None         # camera feature for slot 1; None = guessed (wrist/hand/image2)
+    tolerance_s: float = 1e-4        # video timestamp tolerance (LeRobot's default, spec §1.4)
+
+    @staticmethod
+    def preset(name):
+        if name == "full":
+            return DataConfig()
+        if name == "tiny":  # CPU teaching scale; image size of the tiny model preset
+            return DataConfig(image_size=64, batch_size=8, num_workers=0)
+        raise ValueError(f"unknown data preset {name!r}; use 'full' or 'tiny'")
+
+
+PRIMARY_HINTS = ("front", "primary", "top", "up", "image", "high", "main", "side", "laptop", "phone")
+WRIST_HINTS = ("wrist", "hand", "gripper", "image2")
+
+
+def pick_cameras(cameras, primary=None, wrist=None):
+    """Camera feature keys -> (primary key, wrist key or None). Explicit names win; else by name hints."""
+    for k in (primary, wrist):
+        if k is not None and k not in cameras:
+            raise DatasetError(f"camera {k!r} is not in the dataset; its cameras are {cameras}")
+    short = {k: k.split(".")[-1].lower() for k in cameras}
+    if wrist is None:
+        match = lambda h, s: s == h if h == "image2" else h in s
+        wrist = next((k for h in WRIST_HINTS for k in cameras if k != primary and match(h, short[k])), None)
+    if primary is None:
+        rest = [k for k in cameras if k != wrist]
+        primary = next((k for h in PRIMARY_HINTS for k in rest if h in short[k]), rest[0] if rest else None)
+    if primary is None:
+        raise DatasetError(f"the dataset has no usable primary camera (cameras: {cameras}); pass --primary-camera")
+    return primary, wrist
+
+
+def resample_indices(n_frames, src_fps, dst_fps):
+    """Source frame of each dst_fps sample of an n_frames episode: round(k * src/dst) for every k that fits."""
+    r = src_fps / dst_fps
+    k = np.arange(int(np.floor((n_frames - 1) / r + 1e-9)) + 1)
+    return np.minimum(np.round(k * r).astype(np.int64), n_frames - 1)
+
+
+def chunk_indices(n_frames, src_fps, dst_fps, chunk):
+    """(N samples, chunk) source frames of the future poses of every sample, clamped to the last frame.
+
+    Step j of sample k is the pose j / dst_fps seconds later; past the episode end the index is clamped to the
+    last frame, so the chunk repeats the last pose (as LeRobot's delta_timestamps padding does, spec §1.5).
+    Returns (idx, is_pad)."""
+    r = src_fps / dst_fps
+    k = np.arange(len(resample_indices(n_frames, src_fps, dst_fps)))[:, None] + np.arange(chunk)[None]
+    raw = np.round(k * r).astype(np.int64)
+    return np.minimum(raw, n_frames - 1), raw > n_frames - 1
+
+
+def split_episodes(n, val_fraction, seed=0):
+    """Episode positions -> (train, val), a seeded shuffle by episode (never by frame)."""
+    perm = np.random.default_rng(seed).permutation(n)
+    n_val = 0 if n < 2 or val_fraction <= 0 else max(1, int(round(val_fraction * n)))
+    return sorted(perm[n_val:].tolist()), sorted(perm[:n_val].tolist())
+
+
+def proprio_stats(proprio, std_floor=1e-2):
+    """Training statistics (thesis §7.2: mean-based normalisation of the proprioceptive state) as a plain dict
+    that goes into the checkpoint's config.json."""
+    p = np.asarray(proprio, dtype=np.float64)
+    return {"proprio_mean": p.mean(0).tolist(), "proprio_std": np.maximum(p.std(0), std_floor).tolist()}
+
+
+def normalize_proprio(x, stats):
+    return (x - np.asarray(stats["proprio_mean"], dtype=np.float32)) / np.asarray(stats["proprio_std"], dtype=np.float32)
+
+
+def unnormalize_proprio(x, stats):
+    return x * np.asarray(stats["proprio_std"], dtype=np.float32) + np.asarray(stats["proprio_mean"], dtype=np.float32)
+
+
+def default_tokenizer():
+    from model import WordTokenizer
+    return WordTokenizer()
+
+
+def _preprocess(imgs, size):
+    from model import preprocess_images
+    import torch
+    out = preprocess_images(torch.as_tensor(np.ascontiguousarray(imgs)), size)   # (N, 3, S, S)
+    assert out.shape[-3:] == (3, size, size), out.shape
+    return out.float()
+
+
+class TrainView:
+    """Training samples of a dataset folder (a torch-style map dataset; items are dicts, see the batch dict).
+
+    ds: a reader (open_dataset) or a path; episodes: positions to use (None = all); stats: proprio statistics
+    (None = computed from these episodes, i.e. pass the training split's stats to the validation view);
+    tokenizer: anything with encode_batch(texts, max_len) (None = model.py's WordTokenizer).
+    """
+
+    def __init__(self, ds, cfg=None, episodes=None, stats=None, tokenizer=None):
+        self.ds = open_dataset(ds) if isinstance(ds, str) else ds
+        self.cfg = cfg = cfg or DataConfig()
+        self.episodes = list(range(self.ds.num_episodes)) if episodes is None else list(episodes)
+        if not self.episodes:
+            raise DatasetError(f"{self.ds.root}: no episodes selected (the split left none); use more episodes or "
+                               f"--val-fraction 0")
+        self.primary, self.wrist = pick_cameras(self.ds.cameras, cfg.primary_camera, cfg.wrist_camera)
+        self.gripper_threshold = cfg.gripper_threshold if cfg.gripper_threshold is not None else gripper_middle(self.ds)
+        self.tokenizer = tokenizer
+        self._tokens = {}
+        self.proprio, self.action, self.src, self.chunk_src, self.is_pad, index = {}, {}, {}, {}, {}, []
+        for e in self.episodes:
+            s, a = episode_ee6d(self.ds, e, self.gripper_threshold)               # (T, 20) each
+            n = len(s)
+            src = resample_indices(n, self.ds.fps, cfg.fps)                          # (N,)
+            cidx, pad = chunk_indices(n, self.ds.fps, cfg.fps, cfg.chunk)            # (N, C)
+            self.proprio[e], self.action[e], self.src[e], self.chunk_src[e], self.is_pad[e] = s[src], a, src, cidx, pad
+            index += [(e, k) for k in range(len(src))]
+        self.index = index
+        self.stats = stats if stats is not None else proprio_stats(
+            np.concatenate([self.proprio[e] for e in self.episodes]), cfg.std_floor)
+        self.has_annotations = hasattr(self.ds, "annotations")
+
+    def __len__(self):
+        return len(self.index)
+
+    def config_dict(self):
+        """Everything inference needs to reproduce this view; goes into the checkpoint's config.json."""
+        return dict(self.stats, fps=self.cfg.fps, chunk=self.cfg.chunk, image_size=self.cfg.image_size,
+                    max_len=self.cfg.max_len, domain_id=self.cfg.domain_id, gripper_threshold=self.gripper_threshold,
+                    primary_camera=self.primary, wrist_camera=self.wrist, source_fps=self.ds.fps,
+                    source_format=self.ds.format)
+
+    def _ids(self, text):
+        if text not in self._tokens:
+            if self.tokenizer is None:
+                self.tokenizer = default_tokenizer()
+            ids = self.tokenizer.encode_batch([text], max_len=self.cfg.max_len)[0]
+            assert ids.shape == (self.cfg.max_len,), ids.shape
+            self._tokens[text] = ids.long()
+        return self._tokens[text]
+
+    def __getitem__(self, i):
+        import torch
+        e, k = self.index[i]
+        f = int(self.src[e][k])                                            # source frame of this sample
+        S = self.cfg.image_size
+        images = torch.zeros(3, 3, S, S)                                   # (V, 3, S, S) slot 2 stays zeros
+        mask = torch.tensor([True, self.wrist is not None, False])
+        images[0] = _preprocess(self.ds.images(self.primary, e, [f]), S)[0]
+        if self.wrist is not None:
+            images[1] = _preprocess(self.ds.images(self.wrist, e, [f]), S)[0]
+        ep = self.ds.episodes[e]
+        item = {
+            "images": images, "image_mask": mask,
+            "input_ids": self._ids(self.ds.task_of(ep["start"] + f)),        # (L,)
+            "domain_id": torch.tensor(self.cfg.domain_id, dtype=torch.long),
+            "proprio": torch.from_numpy(normalize_proprio(self.proprio[e][k], self.stats)).float(),  # (20,)
+            "action": torch.from_numpy(self.action[e][self.chunk_src[e][k]]).float(),                # (C, 20)
+            "action_is_pad": torch.from_numpy(self.is_pad[e][k]),
+            "episode_index": torch.tensor(int(ep["episode_index"]), dtype=torch.long),
+            "frame_index": torch.tensor(f, dtype=torch.long),
+            "task": self.ds.task_of(ep["start"] + f),
+        }
+        if self.has_annotations:
+            for name, v in self.ds.annotations(e, [f]).items():
+                item[name] = torch.from_numpy(np.asarray(v[0]))
+                if name == "segmentation":
+                    item[name] = item[name].long()
+        return item
+
+
+def default_workers():
+    """DataLoader workers: one core stays with the training loop; at most 4 (decoding 2 views per item)."""
+    return max(0, min(4, (os.cpu_count() or 1) - 1))
+
+
+def _worker_init(_):
+    import torch
+    torch.set_num_threads(1)  # workers resize/normalise one item at a time; threads would fight the trainer
+
+
+def make_loaders(root, cfg=None, tokenizer=None, stats=None):
+    """Dataset folder -> (train DataLoader, val DataLoader or None, config dict for config.json).
+
+    Split by episode; proprio statistics from the training episodes (unless `stats` is given, e.g. from a
+    checkpoint being resumed or adapted)."""
+    import torch
+    cfg = cfg or DataConfig()
+    ds = open_dataset(root, tolerance_s=cfg.tolerance_s)
+    if hasattr(ds, "load_all"):
+        ds.load_all()  # toy folders: load once before the workers fork (pages shared copy-on-write)
+    tr_eps, va_eps = split_episodes(ds.num_episodes, cfg.val_fraction, cfg.seed)
+    train = TrainView(ds, cfg, tr_eps, stats=stats, tokenizer=tokenizer)
+    val = TrainView(ds, cfg, va_eps, stats=train.stats, tokenizer=train.tokenizer) if va_eps else None
+    nw = default_workers() if cfg.num_workers < 0 else cfg.num_workers
+    kw = dict(batch_size=cfg.batch_size, num_workers=nw, worker_init_fn=_worker_init if nw else None,
+              persistent_workers=nw > 0, prefetch_factor=4 if nw else None)
+    g = torch.Generator().manual_seed(cfg.seed)
+    tl = torch.utils.data.DataLoader(train, shuffle=True, drop_last=len(train) >= cfg.batch_size, generator=g, **kw)
+    vl = torch.utils.data.DataLoader(val, shuffle=False, **kw) if val is not None else None
+    conf = train.config_dict()
+    conf.update(train_episodes=[int(ds.episodes[e]["episode_index"]) for e in tr_eps],
+                val_episodes=[int(ds.episodes[e]["episode_index"]) for e in va_eps])
+    return tl, vl, conf
+
+
+# ----------------------------------------------------------------------------------------------------------------
+# Section 7. Toy-world datasets: generate, store, export to LeRobot v3.0, contact sheet
+# ----------------------------------------------------------------------------------------------------------------
+
+
+def _add_generate_args(sub):
+    pass
+
+
+def run_generate(a):
+    raise NotImplementedError
+
+
+def show(root, out=None, n_episodes=4, n_frames=8):
+    raise NotImplementedError
+
+
+# ----------------------------------------------------------------------------------------------------------------
+# Command line
+# ----------------------------------------------------------------------------------------------------------------
+
+
+def _print_info(d):
+    print(f"{d['format']}  episodes {d['episodes']}  frames {d['frames']}  fps {d['fps']:g}  robot {d.get('robot_type')}")
+    for i, t in enumerate(d["tasks"]):
+        print(f"  task {i}: {t}")
+    for k, s in d["features"].items():
+        print(f"  {k:32s} {s}")
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description="datasets: toy world, LeRobot v2.1/v3.0 folders, training batches")
+    sub = ap.add_subparsers(dest="cmd", required=True)
+    p = sub.add_parser("info", help="describe a dataset folder")
+    p.add_argument("dir")
+    p.add_argument("--json", action="store_true", help="machine-readable output (DESIGN.md contract)")
+    p.add_argument("--tolerance-s", type=float, default=1e-4, help="timestamp tolerance (LeRobot default 1e-4 s)")
+    p = sub.add_parser("frame", help="show one raw frame by its global index")
+    p.add_argument("dir")
+    p.add_argument("index", type=int)
+    p.add_argument("--json", action="store_true", help="machine-readable output (DESIGN.md contract)")
+    p.add_argument("--tolerance-s", type=float, default=1e-4, help="timestamp tolerance (LeRobot default 1e-4 s)")
+    p = sub.add_parser("batch", help="build one training batch and print its shapes")
+    p.add_argument("dir")
+    p.add_argument("--preset", default="tiny", choices=["tiny", "full"], help="data preset (image size, batch)")
+    p.add_argument("--batch-size", type=int, default=None, help="override the preset's batch size")
+    p.add_argument("--num-workers", type=int, default=0, help="DataLoader workers (0: main process)")
+    _add_generate_args(sub)
+    p = sub.add_parser("show", help="write a PNG contact sheet of a dataset")
+    p.add_argument("dir")
+    p.add_argument("--out", default=None, help="PNG path (default DIR/contact_sheet.png)")
+    p.add_argument("--episodes", type=int, default=4, help="how many episodes (rows)")
+    p.add_argument("--frames", type=int, default=8, help="frames per episode (columns)")
+    a = ap.parse_args(argv)
+    try:
+        if a.cmd == "info":
+            d = open_dataset(a.dir, tolerance_s=a.tolerance_s).describe()
+            print(json.dumps(d, indent=1)) if a.json else _print_info(d)
+        elif a.cmd == "frame":
+            d = frame_summary(open_dataset(a.dir, tolerance_s=a.tolerance_s), a.index)
+            print(json.dumps(d, indent=1) if a.json else "\n".join(f"{k}: {v}" for k, v in d.items()))
+        elif a.cmd == "batch":
+            cfg = DataConfig.preset(a.preset)
+            cfg.num_workers = a.num_workers
+            cfg.batch_size = a.batch_size or cfg.batch_size
+            tl, vl, conf = make_loaders(a.dir, cfg)
+            b = next(iter(tl))
+            for k, v in b.items():
+                print(f"{k:16s} {tuple(v.shape) if hasattr(v, 'shape') else type(v).__name__} "
+                      f"{getattr(v, 'dtype', '')}")
+            print(f"train samples {len(tl.dataset)}  val samples {len(vl.dataset) if vl else 0}  "
+                  f"proprio mean[:3] {np.round(conf['proprio_mean'][:3], 4).tolist()}")
+        elif a.cmd == "generate":
+            run_generate(a)
+        elif a.cmd == "show":
+            print(show(a.dir, a.out, a.episodes, a.frames))
+    except (DatasetError, ImportError, IndexError) as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,261 @@
+"""data.py: LeRobot v3.0 / v2.1 readers against independent references, errors, training view, toy datasets.
+
+References: ../shared/fixtures/lerobot_so101_v30 (written by LeRobot 0.4.4's own writer; every value is a
+closed-form function of (episode, frame) given in its README), v2.1 folders built here with pyarrow + PyAV
+directly (not with data.py's writer), and hand computations.
+"""
+import json
+import os
+import shutil
+import subprocess
+import sys
+from fractions import Fraction
+
+import numpy as np
+import pytest
+
+from conftest import ROOT, SHARED
+
+import data
+
+FIX = os.path.join(SHARED, "fixtures", "lerobot_so101_v30")
+EXPECTED = json.load(open(os.path.join(FIX, "expected.json")))
+TOL_RGB = EXPECTED["notes"]["suggested_tolerance_rgb"]  # 6.0 (fixture README)
+pa = pytest.importorskip("pyarrow")  # the extras are installed in CI (requirements-extras.txt)
+pq = pytest.importorskip("pyarrow.parquet")
+av = pytest.importorskip("av")
+
+
+# ---- the fixture's generating formulas (README "Generating formulas") -------------------------------------------
+def fixture_state(e, f, n):
+    return [-20 + 10 * e + 1.0 * f, -90 + 5 * e + 2.0 * f, 90 - 1.5 * f, 45 - 10 * e + 0.5 * f, -5 + 1 * e + 0.25 * f,
+            0.0 if f < n // 2 else 100.0]
+
+
+def fixture_rgb(e, f, cam):
+    return [7 * ((11 * f) % 36), 40 + 60 * e, 64 if cam.endswith("front") else 192]
+
+
+@pytest.fixture(scope="module")
+def fixture_ds():
+    return data.open_dataset(FIX)
+
+
+def test_fixture_metadata(fixture_ds):
+    d = fixture_ds.describe()
+    for k in ("format", "episodes", "frames", "fps", "tasks", "features", "robot_type", "episode_lengths"):
+        assert d[k] == EXPECTED[k], k
+    assert [(ep["start"], ep["stop"]) for ep in fixture_ds.episodes] == [(0, 24), (24, 54), (54, 90)]  # README
+    assert [fixture_ds.task_of(ep["start"]) for ep in fixture_ds.episodes] == EXPECTED["episode_tasks"]
+    assert {k: f["dtype"] for k, f in fixture_ds.features.items()} == EXPECTED["feature_dtypes"]
+    assert fixture_ds.stats is not None and "q99" in fixture_ds.stats["observation.state"]
+    # from_timestamp of each episode in the shared mp4 (README "Reading notes": 0, 0.8, 1.8)
+    assert [ep["video"]["observation.images.front"][1] for ep in fixture_ds.episodes] == pytest.approx([0, 0.8, 1.8])
+
+
+def test_fixture_checked_frames(fixture_ds):
+    for ref in EXPECTED["frames_checked"]:
+        fr = data.frame_summary(fixture_ds, ref["index"])
+        for k in ("episode_index", "frame_index", "task"):
+            assert fr[k] == ref[k], (ref["index"], k)
+        assert fr["timestamp"] == pytest.approx(ref["timestamp"], abs=1e-7)
+        assert fr["observation.state"] == ref["observation.state"]  # exact: multiples of 0.25 in float32
+        assert fr["action"] == ref["action"]
+        for cam, src in ref["source_rgb"].items():
+            got = np.array(fr["cameras"][cam]["mean_rgb"])
+            assert fr["cameras"][cam]["shape"] == [48, 64, 3]
+            assert np.all(np.abs(got - src) <= TOL_RGB), (ref["index"], cam, got, src)
+            assert np.all(np.abs(got - ref["mean_rgb"][cam]) <= 1.0), (ref["index"], cam, got)  # same dav1d decode
+
+
+def test_fixture_every_frame_matches_formulas(fixture_ds):
+    """All 90 frames x 2 cameras: state/action from the formulas, colour identifies the frame (off-by-one >= 77)."""
+    for e, ep in enumerate(fixture_ds.episodes):
+        n = ep["length"]
+        arr = fixture_ds.episode_arrays(e)
+        np.testing.assert_array_equal(arr["observation.state"], [fixture_state(e, f, n) for f in range(n)])
+        act = np.array([fixture_state(e, f + 1, n) for f in range(n)])
+        act[:, 5] = [0.0 if f + 1 < n // 2 else 100.0 for f in range(n)]  # gripper action steps one frame earlier
+        np.testing.assert_array_equal(arr["action"], act)
+        for cam in fixture_ds.cameras:
+            imgs = fixture_ds.images(cam, e, np.arange(n))                    # (n, 48, 64, 3)
+            mean = imgs.reshape(n, -1, 3).mean(1)
+            ref = np.array([fixture_rgb(e, f, cam) for f in range(n)])
+            assert np.abs(mean - ref).max() <= TOL_RGB, (e, cam, np.abs(mean - ref).max())
+
+
+def test_cli_info_and_frame_json():
+    run = lambda *a: subprocess.run([sys.executable, os.path.join(ROOT, "data.py"), *a], capture_output=True,
+                                    text=True, cwd=ROOT)
+    r = run("info", FIX, "--json")
+    assert r.returncode == 0, r.stderr
+    d = json.loads(r.stdout)
+    for k in ("format", "episodes", "frames", "fps", "tasks", "features"):
+        assert d[k] == EXPECTED[k], k
+    r = run("frame", FIX, "53", "--json")
+    assert r.returncode == 0, r.stderr
+    d = json.loads(r.stdout)
+    assert (d["episode_index"], d["frame_index"]) == (1, 29)
+    assert d["observation.state"] == [19, -27, 46.5, 49.5, 3.25, 100]   # README "last frame of episode 1"
+    assert d["action"] == [20, -25, 45, 50, 3.5, 100]
+    assert abs(d["cameras"]["observation.images.wrist"]["mean_rgb"][2] - 192) <= TOL_RGB
+    r = run("frame", FIX, "90")
+    assert r.returncode == 2 and "out of range" in r.stderr and r.stderr.count("\n") == 1
+
+
+# ---- v3.0 variations, made from a copy of the fixture ----------------------------------------------------------
+def _copy_fixture(tmp_path):
+    dst = tmp_path / "ds"
+    shutil.copytree(FIX, dst)
+    for p in dst.rglob("*"):
+        os.chmod(p, 0o755 if p.is_dir() else 0o644)
+    return dst
+
+
+def test_v30_variations_task_column_missing_stats_extra_keys(tmp_path):
+    dst = _copy_fixture(tmp_path)
+    os.remove(dst / "meta" / "stats.json")                                  # missing stats are tolerated
+    info = json.loads((dst / "meta" / "info.json").read_text())
+    info["tools"] = {"x": 1}                                                  # extra keys (LeRobot 0.6.1 adds some)
+    info["features"]["observation.state"]["fps"] = 30                         # converter adds fps per feature
+    (dst / "meta" / "info.json").write_text(json.dumps(info))
+    t = pq.read_table(dst / "meta" / "tasks.parquet")                         # 0.6.1 names the index column 'task'
+    pq.write_table(pa.table({"task_index": t["task_index"], "task": t["__index_level_0__"]}),
+                   dst / "meta" / "tasks.parquet")
+    ds = data.open_dataset(str(dst))
+    assert ds.stats is None and ds.tasks == EXPECTED["tasks"]
+    assert data.frame_summary(ds, 89)["action"] == [36, -8, 36, 43, 6, 100]
+
+
+def test_missing_field_and_corrupt_files_give_clear_errors(tmp_path):
+    dst = _copy_fixture(tmp_path)
+    info = json.loads((dst / "meta" / "info.json").read_text())
+    (dst / "meta" / "info.json").write_text(json.dumps({k: v for k, v in info.items() if k != "fps"}))
+    with pytest.raises(data.DatasetError, match="'fps'"):
+        data.open_dataset(str(dst))
+    (dst / "meta" / "info.json").write_text(json.dumps(info))
+    p = dst / "data" / "chunk-000" / "file-000.parquet"
+    raw = p.read_bytes()
+    p.write_bytes(raw[: len(raw) // 2])                                      # truncated: no parquet footer
+    with pytest.raises(data.DatasetError, match="corrupt"):
+        data.open_dataset(str(dst))
+    p.write_bytes(raw)
+    v = dst / "videos" / "observation.images.front" / "chunk-000" / "file-000.mp4"
+    v.write_bytes(b"\x00" * 64 + v.read_bytes()[64:200])
+    ds = data.open_dataset(str(dst))
+    with pytest.raises(data.DatasetError, match="corrupt"):
+        ds.frame(3)
+
+
+def test_video_timestamp_mismatch_beyond_tolerance(tmp_path):
+    """Episode 1's window shifted by 0.4 frame (13.3 ms): no decoded frame within 1e-4 s -> TimestampError;
+    a tolerance of 20 ms accepts it (the nearest frame is then still the right one)."""
+    dst = _copy_fixture(tmp_path)
+    p = dst / "meta" / "episodes" / "chunk-000" / "file-000.parquet"
+    t = pq.read_table(p)
+    col = "videos/observation.images.front/from_timestamp"
+    vals = t[col].to_pylist()
+    vals[1] += 0.4 / 30
+    t = t.set_column(t.column_names.index(col), col, pa.array(vals, pa.float64()))
+    pq.write_table(t, p)
+    with pytest.raises(data.TimestampError, match="tolerance"):
+        data.open_dataset(str(dst)).frame(30)
+    fr = data.frame_summary(data.open_dataset(str(dst), tolerance_s=0.02), 30)
+    assert abs(fr["cameras"]["observation.images.front"]["mean_rgb"][0] - fixture_rgb(1, 6, "front")[0]) <= TOL_RGB
+
+
+# ---- a v2.1 folder built here with pyarrow + PyAV (layout of spec/ecosystem.md §1.2) ----------------------------
+V21_TASKS = ["fold the cloth", "pick the cube"]
+
+
+def v21_colour(e, f):
+    return (7 * ((11 * f) % 36), 50 + 100 * e, 128)
+
+
+def build_v21(root, lengths=(12, 9), fps=30, shift=None):
+    """Two episodes; `observation.images.top` an h264 video, `observation.images.wrist` an image column (PNG).
+    The state is SO-101 joints in degrees (pre-0.3 names `main_*`), shuffled column order is avoided."""
+    from PIL import Image
+    root = str(root)
+    names = [f"main_{j}" for j in data.SO101_JOINTS]
+    info = dict(codebase_version="v2.1", robot_type="so100", total_episodes=len(lengths), total_frames=sum(lengths),
+                total_tasks=2, total_videos=len(lengths), total_chunks=1, chunks_size=1000, fps=fps,
+                splits={"train": f"0:{len(lengths)}"}, some_future_key=[1, 2],
+                data_path="data/chunk-{episode_chunk:03d}/episode_{episode_index:06d}.parquet",
+                video_path="videos/chunk-{episode_chunk:03d}/{video_key}/episode_{episode_index:06d}.mp4",
+                features={"observation.state": {"dtype": "float32", "shape": [6], "names": {"motors": names}},
+                          "action": {"dtype": "float32", "shape": [6], "names": {"motors": names}},
+                          "observation.images.top": {"dtype": "video", "shape": [48, 64, 3],
+                                                     "names": ["height", "width", "channel"]},
+                          "observation.images.wrist": {"dtype": "image", "shape": [48, 64, 3],
+                                                       "names": ["height", "width", "channel"]},
+                          **{k: {"dtype": "int64" if k != "timestamp" else "float32", "shape": [1], "names": None}
+                             for k in data.DEFAULT_FEATURES}})
+    os.makedirs(f"{root}/meta")
+    json.dump(info, open(f"{root}/meta/info.json", "w"))
+    with open(f"{root}/meta/tasks.jsonl", "w") as fh:
+        for i, t in enumerate(V21_TASKS):
+            fh.write(json.dumps({"task_index": i, "task": t}) + "\n")
+    g = 0
+    with open(f"{root}/meta/episodes.jsonl", "w") as fh:
+        for e, n in enumerate(lengths):
+            fh.write(json.dumps({"episode_index": e, "tasks": [V21_TASKS[e % 2]], "length": n}) + "\n")
+            state = np.array([[10 * e + f, -f, 2 * f, 0.5 * f, 0.0, 100.0 if f < n // 2 else 0.0]
+                              for f in range(n)], np.float32)
+            ts = np.arange(n, dtype=np.float32) / fps
+            if shift is not None and e == shift[0]:
+                ts[shift[1]] += shift[2]
+            pngs = []
+            for f in range(n):
+                b = __import__("io").BytesIO()
+                Image.fromarray(np.full((48, 64, 3), v21_colour(e, f), np.uint8)).save(b, format="PNG")
+                pngs.append({"bytes": b.getvalue(), "path": None})
+            vec = lambda a: pa.FixedSizeListArray.from_arrays(pa.array(a.reshape(-1)), 6)
+            t = pa.table({"observation.state": vec(state), "action": vec(state + 1),
+                          "observation.images.wrist": pa.array(pngs, pa.struct([("bytes", pa.binary()),
+                                                                                ("path", pa.string())])),
+                          "timestamp": pa.array(ts), "frame_index": pa.array(np.arange(n)),
+                          "episode_index": pa.array(np.full(n, e)), "index": pa.array(g + np.arange(n)),
+                          "task_index": pa.array(np.full(n, e % 2))})
+            os.makedirs(f"{root}/data/chunk-000", exist_ok=True)
+            pq.write_table(t, f"{root}/data/chunk-000/episode_{e:06d}.parquet")
+            vdir = f"{root}/videos/chunk-000/observation.images.top"
+            os.makedirs(vdir, exist_ok=True)
+            with av.open(f"{vdir}/episode_{e:06d}.mp4", "w") as c:
+                s = c.add_stream("libx264", rate=fps)
+                s.width, s.height, s.pix_fmt = 64, 48, "yuv420p"
+                s.options = {"g": "2", "crf": "18"}
+                for f in range(n):
+                    fr = av.VideoFrame.from_ndarray(np.full((48, 64, 3), v21_colour(e, f), np.uint8), format="rgb24")
+                    fr.pts, fr.time_base = f, Fraction(1, fps)
+                    for pkt in s.encode(fr):
+                        c.mux(pkt)
+                for pkt in s.encode():
+                    c.mux(pkt)
+            g += n
+    return root
+
+
+def test_v21_folder_is_read(tmp_path):
+    ds = data.open_dataset(build_v21(tmp_path / "v21"))
+    d = ds.describe()
+    assert (d["format"], d["episodes"], d["frames"], d["fps"]) == ("lerobot-v2.1", 2, 21, 30)
+    assert d["tasks"] == V21_TASKS and d["features"]["observation.images.wrist"] == [48, 64, 3]
+    assert ds.stats is None
+    fr = data.frame_summary(ds, 12 + 7)                                      # episode 1, frame 7
+    assert (fr["episode_index"], fr["frame_index"], fr["task"]) == (1, 7, "pick the cube")
+    assert fr["observation.state"] == [17, -7, 14, 3.5, 0, 0]
+    assert fr["cameras"]["observation.images.wrist"]["mean_rgb"] == list(map(float, v21_colour(1, 7)))  # PNG exact
+    assert np.all(np.abs(np.array(fr["cameras"]["observation.images.top"]["mean_rgb"]) - v21_colour(1, 7)) <= TOL_RGB)
+    top = ds.images("observation.images.top", 0, np.arange(12)).reshape(12, -1, 3).mean(1)
+    assert np.abs(top - [v21_colour(0, f) for f in range(12)]).max() <= TOL_RGB
+    # joints reordered by name and converted with robot.fk: frame 0 of episode 0 is (0, 0, 0, 0, 0) deg
+    from robot import fk
+    s, a = data.episode_ee6d(ds, 0, data.gripper_middle(ds))
+    np.testing.assert_allclose(s[0, :3], fk(np.zeros(5))[:3, 3], atol=1e-6)
+    assert s[0, 9] == 0.0 and s[-1, 9] == 1.0                                 # gripper 100 = open, 0 = closed
+
+
+def test_v21_table_timestamp_mismatch(tmp_path):
+    with pytest.raises(data.TimestampError, match=r"episode 1, frame 4.*tolerance"):
+        data.open_dataset(build_v21(tmp_path / "v21", shift=(1, 4, 0.01)))
