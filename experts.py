@@ -1,0 +1,503 @@
+"""Teachers for the visual-thought decoder: DINOv2 ViT-B/14, CeDiRNet-convention direction maps, toy-world oracle.
+
+  * DINOv2 ViT-B/14 (`dinov2_vitb14`, no registers) written out, loading the official
+    `dinov2_vitb14_pretrain.pth` strictly under its own key names (spec/experts.md §2). Its normalised patch tokens
+    are the Eq. 26 target. Without the weights file it stops and says how to get them: it never hands out random
+    features as "DINOv2".
+  * CeDiRNet: `cedirnet_targets` computes the analytic (sin, cos) direction field toward the nearest cloth corner
+    with the CeDiRNet repo's exact convention (spec §1.3/§1.6), `localize_corners` is the repo's hand-crafted
+    1-D-kernel localisation (spec §1.5a), `CeDiRNetMapFolder` reads maps a real CeDiRNet produced (one file per
+    frame). Any of these is the Eq. 27 target.
+  * Toy-world ORACLE teachers (not DINOv2, not CeDiRNet): per-patch class histograms of sim.py's segmentation
+    (optionally through a fixed random projection) stand in for DINOv2 patch features, and direction maps from the
+    simulator's exact corner annotations stand in for CeDiRNet's predictions.
+  * `TeacherCache`: a teacher's output is computed once per frame key and kept in memory and/or as .npy on disk.
+
+Run it:
+    python experts.py keys                          # DINOv2 ViT-B/14 state-dict names and shapes (official layout)
+    python experts.py dinov2 --weights PATH.pth --image IMG.png   # patch tokens of one image (needs real weights)
+    python experts.py cedirnet --height 48 --width 64 --corners 10,12 50,30   # direction field + localisation
+Get the DINOv2 weights (about 330 MB):
+    wget https://dl.fbaipublicfiles.com/dinov2/dinov2_vitb14/dinov2_vitb14_pretrain.pth
+
+Dimension legend:
+    B batch; H, W image / map rows and columns; P = 14 patch size; h, w = H/14, W/14 patch grid;
+    N = h*w patch tokens; D = 768 DINOv2 width; K corners; C classes of the toy segmentation.
+Coordinates: a point is (x, y) = (column, row), pixel indices, no +0.5 (the CeDiRNet convention, spec §1.3).
+"""
+import argparse
+import math
+import os
+import sys
+
+import numpy as np
+import torch
+import torch.nn as nn
+import torch.nn.functional as F
+
+
+# ----------------------------------------------------------------------------------------------------------
+# DINOv2 ViT-B/14 (spec/experts.md §2; facebookresearch/dinov2 hub builder `dinov2_vitb14`)
+# ----------------------------------------------------------------------------------------------------------
+
+DINOV2_URL = "https://dl.fbaipublicfiles.com/dinov2/dinov2_vitb14/dinov2_vitb14_pretrain.pth"
+IMAGENET_MEAN = (0.485, 0.456, 0.406)   # DINOv2 eval transform (spec §2.3)
+IMAGENET_STD = (0.229, 0.224, 0.225)
+
+
+class PatchEmbed(nn.Module):
+    def __init__(self, patch=14, dim=768):
+        super().__init__()
+        self.patch = patch
+        self.proj = nn.Conv2d(3, dim, kernel_size=patch, stride=patch)       # Conv2d(3, 768, 14, 14), bias
+
+    def forward(self, x):                                                     # (B, 3, H, W)
+        H, W = x.shape[-2:]
+        assert H % self.patch == 0 and W % self.patch == 0, \
+            f"image {H}x{W} is not a multiple of the patch size {self.patch}"
+        return self.proj(x).flatten(2).transpose(1, 2)                        # (B, N, D), row-major tokens
+
+
+class DinoAttention(nn.Module):
+    def __init__(self, dim=768, heads=12):
+        super().__init__()
+        self.heads = heads
+        self.qkv = nn.Linear(dim, 3 * dim)                                    # rows [q; k; v] (spec §2.4)
+        self.proj = nn.Linear(dim, dim)
+
+    def forward(self, x):                                                     # (B, T, D)
+        B, T, D = x.shape
+        qkv = self.qkv(x).view(B, T, 3, self.heads, D // self.heads).permute(2, 0, 3, 1, 4)  # (3, B, h, T, 64)
+        y = F.scaled_dot_product_attention(qkv[0], qkv[1], qkv[2])            # scale 64^-0.5 (default)
+        return self.proj(y.transpose(1, 2).reshape(B, T, D))
+
+
+class DinoMlp(nn.Module):
+    def __init__(self, dim=768, hidden=3072):
+        super().__init__()
+        self.fc1 = nn.Linear(dim, hidden)
+        self.fc2 = nn.Linear(hidden, dim)
+
+    def forward(self, x):
+        return self.fc2(F.gelu(self.fc1(x)))                                  # exact GELU (nn.GELU default)
+
+
+class LayerScale(nn.Module):
+    def __init__(self, dim=768, init=1.0):   # hub builds with init_values=1.0; the trained gamma is loaded
+        super().__init__()
+        self.gamma = nn.Parameter(torch.full((dim,), init))
+
+    def forward(self, x):
+        return x * self.gamma
+
+
+class DinoBlock(nn.Module):
+    def __init__(self, dim=768, heads=12, mlp_ratio=4):
+        super().__init__()
+        self.norm1 = nn.LayerNorm(dim, eps=1e-6)                              # eps 1e-6 (spec §2.1)
+        self.attn = DinoAttention(dim, heads)
+        self.ls1 = LayerScale(dim)
+        self.norm2 = nn.LayerNorm(dim, eps=1e-6)
+        self.mlp = DinoMlp(dim, mlp_ratio * dim)
+        self.ls2 = LayerScale(dim)
+
+    def forward(self, x):
+        x = x + self.ls1(self.attn(self.norm1(x)))                            # pre-norm + LayerScale
+        return x + self.ls2(self.mlp(self.norm2(x)))
+
+
+class DinoV2ViTB14(nn.Module):
+    """DINOv2 ViT-B/14 with the official state-dict names (175 tensors, 86,580,480 parameters)."""
+
+    def __init__(self, dim=768, depth=12, heads=12, patch=14, pos_grid=37, interpolate_offset=0.1):
+        super().__init__()
+        self.patch, self.pos_grid, self.interpolate_offset = patch, pos_grid, interpolate_offset
+        # parameters first, in this order: they lead the official state dict (fixtures/dinov2_vitb14_keys.txt)
+        self.cls_token = nn.Parameter(torch.zeros(1, 1, dim))
+        self.pos_embed = nn.Parameter(torch.zeros(1, 1 + pos_grid * pos_grid, dim))  # 518/14 = 37 -> 1369 + CLS
+        self.mask_token = nn.Parameter(torch.zeros(1, dim))                   # iBOT masking only; unused here
+        self.patch_embed = PatchEmbed(patch, dim)
+        self.blocks = nn.ModuleList(DinoBlock(dim, heads) for _ in range(depth))   # block_chunks=0 naming
+        self.norm = nn.LayerNorm(dim, eps=1e-6)
+
+    def interpolate_pos_encoding(self, H, W):
+        """Position embedding for an H x W image (spec §2.2): bicubic, antialias off, and the 0.1 offset passed
+        as a *scale factor* ((H/14 + 0.1)/37), which fixes the sampling grid src = (i + 0.5)/s - 0.5."""
+        return interpolate_pos_embed(self.pos_embed, H // self.patch, W // self.patch, self.interpolate_offset)
+
+    def forward_features(self, x):
+        """x (B, 3, H, W) ImageNet-normalised -> dict like DINOv2's forward_features (no registers, no masks)."""
+        B, _, H, W = x.shape
+        t = self.patch_embed(x)                                               # (B, N, D)
+        t = torch.cat([self.cls_token.expand(B, -1, -1), t], dim=1)           # (B, 1+N, D)
+        t = t + self.interpolate_pos_encoding(H, W).to(t.dtype)               # added before any register tokens
+        for blk in self.blocks:
+            t = blk(t)
+        t_norm = self.norm(t)                                                 # (B, 1+N, D)
+        return {"x_norm_clstoken": t_norm[:, 0], "x_norm_patchtokens": t_norm[:, 1:], "x_prenorm": t}
+
+    def forward(self, x):
+        """Normalised patch tokens E (B, N, D), the CLS token discarded (thesis §3.3, the Eq. 26 teacher)."""
+        return self.forward_features(x)["x_norm_patchtokens"]
+
+
+def interpolate_pos_embed(pos_embed, h, w, offset=0.1):
+    """pos_embed (1, 1+G*G, D) -> (1, 1+h*w, D). Same grid and square target: returned as is (as DINOv2 does)."""
+    n = pos_embed.shape[1] - 1
+    G = int(round(math.sqrt(n)))
+    assert G * G == n, f"pos_embed has {n} patch positions, not a square grid"
+    if h * w == n and h == w:
+        return pos_embed
+    cls_pos, patch_pos = pos_embed[:, :1], pos_embed[:, 1:]
+    D = pos_embed.shape[-1]
+    grid = patch_pos.float().reshape(1, G, G, D).permute(0, 3, 1, 2)          # (1, D, G, G), fp32 as DINOv2
+    out = F.interpolate(grid, scale_factor=((h + offset) / G, (w + offset) / G), mode="bicubic",
+                        align_corners=False, antialias=False)                 # (1, D, h, w)
+    assert out.shape[-2:] == (h, w), f"interpolated grid {tuple(out.shape[-2:])} != ({h}, {w})"
+    out = out.permute(0, 2, 3, 1).reshape(1, h * w, D).to(pos_embed.dtype)
+    return torch.cat([cls_pos, out], dim=1)                                   # (1, 1+h*w, D)
+
+
+def dinov2_missing_message(path):
+    return (f"DINOv2 weights not found at {path!r}: download the official ViT-B/14 checkpoint with "
+            f"`wget {DINOV2_URL}` and pass that file's path (distill.py --dino-weights, experts.py --weights); "
+            f"without it, use the toy-world oracle teacher instead (distill.py --teacher oracle-dino).")
+
+
+def load_dinov2(path, device="cpu", dtype=torch.float32):
+    """Build DinoV2ViTB14 and load `dinov2_vitb14_pretrain.pth` strictly (torch.load weights_only=True)."""
+    if path is None or not os.path.isfile(path):
+        raise FileNotFoundError(dinov2_missing_message(path))
+    sd = torch.load(path, map_location="cpu", weights_only=True)
+    if isinstance(sd, dict) and "model" in sd and "pos_embed" not in sd:
+        sd = sd["model"]                                                      # tolerate {"model": state_dict}
+    with torch.device("meta"):                  # no 86M-parameter random init: every tensor comes from the file
+        model = DinoV2ViTB14()
+    want = model.state_dict()
+    missing = [k for k in want if k not in sd]
+    extra = [k for k in sd if k not in want]
+    if missing or extra:
+        raise ValueError(f"{path!r} is not a plain dinov2_vitb14 state dict: missing {missing[:5]}"
+                         f"{'...' if len(missing) > 5 else ''}, unexpected {extra[:5]}{'...' if len(extra) > 5 else ''};"
+                         f" use the non-register checkpoint {DINOV2_URL}")
+    bad = [(k, tuple(sd[k].shape), tuple(v.shape)) for k, v in want.items() if tuple(sd[k].shape) != tuple(v.shape)]
+    if bad:
+        raise ValueError(f"{path!r}: tensor shapes differ from ViT-B/14, e.g. {bad[0][0]} is {bad[0][1]}, "
+                         f"expected {bad[0][2]}")
+    model.load_state_dict({k: sd[k].float() for k in want}, strict=True, assign=True)
+    return model.to(device=device, dtype=dtype).eval().requires_grad_(False)
+
+
+def dinov2_preprocess(images, size=224, mode="resize"):
+    """uint8 (..., H, W, 3) array/tensor -> float (..., 3, size, size), ImageNet-normalised (spec §2.3).
+
+    mode="resize" (default): the whole frame bicubic-resized to size x size, the same view X-VLA's primary camera
+    gets, so DINOv2 patch (r, c) covers the same image region as the policy's image token (r, c).
+    mode="center_crop": DINOv2's own eval transform, Resize(shorter side 256/224*size) then CenterCrop(size)."""
+    x = torch.as_tensor(np.asarray(images)) if not torch.is_tensor(images) else images
+    if x.dtype != torch.uint8 or x.shape[-1] != 3:
+        raise ValueError(f"images must be uint8 (..., H, W, 3), got {x.dtype} {tuple(x.shape)}")
+    if size % 14:
+        raise ValueError(f"size {size} is not a multiple of DINOv2's patch size 14")
+    lead = x.shape[:-3]
+    x = x.reshape(-1, *x.shape[-3:]).permute(0, 3, 1, 2).float() / 255.0     # (B, 3, H, W) in [0, 1]
+    if mode == "resize":
+        x = F.interpolate(x, size=(size, size), mode="bicubic", align_corners=False, antialias=True)
+    elif mode == "center_crop":
+        H, W = x.shape[-2:]
+        short = round(size * 256 / 224)
+        nh, nw = (short, max(short, round(W * short / H))) if H <= W else (max(short, round(H * short / W)), short)
+        x = F.interpolate(x, size=(nh, nw), mode="bicubic", align_corners=False, antialias=True)
+        top, left = (nh - size) // 2, (nw - size) // 2
+        x = x[..., top:top + size, left:left + size]
+    else:
+        raise ValueError(f"unknown preprocessing mode {mode!r}; use 'resize' or 'center_crop'")
+    x = x.clamp(0, 1)
+    mean = torch.tensor(IMAGENET_MEAN).view(1, 3, 1, 1)
+    std = torch.tensor(IMAGENET_STD).view(1, 3, 1, 1)
+    return ((x - mean) / std).reshape(*lead, 3, size, size)
+
+
+class DinoV2Teacher:
+    """Callable teacher: uint8 frames (B, H, W, 3) -> normalised patch tokens (B, (size/14)^2, 768) float32 numpy."""
+
+    def __init__(self, weights_path, device="cpu", size=224, mode="resize"):
+        self.model = load_dinov2(weights_path, device)
+        self.device, self.size, self.mode = device, size, mode
+
+    @torch.no_grad()
+    def __call__(self, frames):
+        x = dinov2_preprocess(frames, self.size, self.mode).to(self.device)
+        return self.model(x).float().cpu().numpy()
+
+
+def state_dict_lines(module):
+    return [f"{k} [{', '.join(str(d) for d in v.shape)}]" for k, v in module.state_dict().items()]
+
+
+# ----------------------------------------------------------------------------------------------------------
+# CeDiRNet direction targets and localisation (spec/experts.md §1.3, §1.5, §1.6)
+# ----------------------------------------------------------------------------------------------------------
+
+def _valid_corners(corners, height, width):
+    c = np.asarray(corners, dtype=np.float64).reshape(-1, 2) if corners is not None else np.zeros((0, 2))
+    keep = np.isfinite(c).all(1)
+    keep &= (c[:, 0] > 0) | (c[:, 1] > 0)              # the repo treats a center at exactly (0, 0) as "no center"
+    keep &= (c[:, 0] >= 0) & (c[:, 0] < width) & (c[:, 1] >= 0) & (c[:, 1] < height)   # out-of-image: removed
+    return c[keep]
+
+
+def cedirnet_targets(corners, height, width, ignore_px=3):
+    """Direction field toward the nearest corner in CeDiRNet's convention (spec §1.6).
+
+    corners: (K, 2) pixel positions (x = column, y = row; floats allowed) in THIS map's pixel frame.
+    Returns (target float32 (2, H, W) = (sin, cos), valid bool (H, W)):
+        sin = (cx - x)/R, cos = (cy - y)/R for the nearest corner (Voronoi), R = 0 -> (0, 1);
+        valid False inside each corner's ignore box |dx| < 3 and |dy| < 3 (5x5 pixels at integer corners).
+    No visible corner: target all (0, 0) and valid all True (the repo's "no direction" label)."""
+    c = _valid_corners(corners, height, width)
+    if height <= 0 or width <= 0:
+        raise ValueError(f"map size {height}x{width} must be positive")
+    if len(c) == 0:
+        return np.zeros((2, height, width), np.float32), np.ones((height, width), bool)
+    yy, xx = np.mgrid[0:height, 0:width].astype(np.float64)                  # integer pixel coords, no +0.5
+    d2 = (c[None, None, :, 0] - xx[..., None]) ** 2 + (c[None, None, :, 1] - yy[..., None]) ** 2   # (H, W, K)
+    k = d2.argmin(-1)                                                         # Voronoi: nearest corner
+    dx, dy = c[k, 0] - xx, c[k, 1] - yy                                       # (H, W)
+    R = np.hypot(dx, dy)
+    safe = np.maximum(R, 1e-12)
+    sin = np.where(R > 0, dx / safe, 0.0)
+    cos = np.where(R > 0, dy / safe, 1.0)                                     # atan2(0, 0) = 0 -> (0, 1)
+    # ignore box of every corner (the repo masks around each center, not only the assigned one)
+    valid = np.ones((height, width), bool)
+    for cx, cy in c:
+        valid &= ~((np.abs(cx - xx) < ignore_px) & (np.abs(cy - yy) < ignore_px))
+    return np.stack([sin, cos]).astype(np.float32), valid
+
+
+def scale_corners(corners, src_hw, dst_hw):
+    """Map corner pixel positions from an src_hw image to a dst_hw map (pixel-centre aligned resize)."""
+    c = np.asarray(corners, dtype=np.float64).reshape(-1, 2)
+    sy, sx = dst_hw[0] / src_hw[0], dst_hw[1] / src_hw[1]
+    return np.stack([(c[:, 0] + 0.5) * sx - 0.5, (c[:, 1] + 0.5) * sy - 0.5], 1)
+
+
+def localize_corners(field, widths=(3, 9, 15, 21, 31, 51, 65), threshold=0.1, min_distance=5,
+                     smooth_sigma=None, exclude_border_px=0):
+    """Hand-crafted CeDiRNet localisation (spec §1.5a). field (2, H, W) = (sin, cos), numpy or torch.
+
+    Per width w: k = [+1]*(w//2) + [0] + [-1]*(w//2), divided by w-1; response = rows-conv(cos, k) +
+    cols-conv(sin, k) (cross-correlation: pixels above/left weigh +1). Max over widths, ReLU, optional Gaussian
+    smoothing, local maxima in a (2*min_distance+1)^2 window above `threshold`. A perfect field scores 2.0 at a
+    corner. Returns (K, 3) float32 rows (x, y, score), highest score first."""
+    f = torch.as_tensor(np.asarray(field) if not torch.is_tensor(field) else field).float()
+    assert f.dim() == 3 and f.shape[0] >= 2, f"field must be (2, H, W), got {tuple(f.shape)}"
+    S, C = f[0][None, None], f[1][None, None]                                 # (1, 1, H, W)
+    H, W = f.shape[-2:]
+    resp = None
+    for w in widths:
+        half = w // 2
+        k = torch.cat([torch.ones(half), torch.zeros(1), -torch.ones(half)]) / (w - 1)   # (w,)
+        r = F.conv2d(C, k.view(1, 1, w, 1), padding=(half, 0)) + F.conv2d(S, k.view(1, 1, 1, w), padding=(0, half))
+        resp = r if resp is None else torch.maximum(resp, r)                  # merge scales by max
+    resp = F.relu(resp)
+    if smooth_sigma:
+        ks = 2 * math.ceil(3 * smooth_sigma) + 1
+        g = torch.exp(-0.5 * ((torch.arange(ks) - ks // 2) / smooth_sigma) ** 2)
+        g = g / g.sum()
+        resp = F.conv2d(F.conv2d(resp, g.view(1, 1, ks, 1), padding=(ks // 2, 0)), g.view(1, 1, 1, ks),
+                        padding=(0, ks // 2))
+    peak = (resp == F.max_pool2d(resp, 2 * min_distance + 1, stride=1, padding=min_distance)) & (resp > threshold)
+    if exclude_border_px:
+        b = exclude_border_px
+        inner = torch.zeros_like(peak)
+        inner[..., b:H - b, b:W - b] = True
+        peak &= inner
+    ys, xs = torch.nonzero(peak[0, 0], as_tuple=True)
+    scores = resp[0, 0, ys, xs]
+    order = torch.argsort(scores, descending=True)
+    return torch.stack([xs[order].float(), ys[order].float(), scores[order]], 1).numpy().astype(np.float32)
+
+
+class CeDiRNetMapFolder:
+    """Direction maps a real CeDiRNet produced, one file per frame: DIR/{episode:06d}_{frame:06d}.npy or .npz.
+
+    .npy: float array (C >= 2, H, W) with CeDiRNet's channel order, ch0 = sin, ch1 = cos (extra channels such as
+    log10(R+1) or orientation are ignored). .npz: arrays "sin" and "cos" (H, W), or one array "direction"/the first
+    array as in .npy. Returns float32 (2, H, W); no ignore mask (a real teacher's map is dense: Eq. 27 as written)."""
+
+    def __init__(self, folder):
+        if not os.path.isdir(folder):
+            raise FileNotFoundError(f"CeDiRNet map folder {folder!r} does not exist: run CeDiRNet over the dataset "
+                                    f"frames and save one {{episode:06d}}_{{frame:06d}}.npy (2, H, W) per frame there")
+        self.folder = folder
+
+    def path(self, episode_index, frame_index):
+        stem = os.path.join(self.folder, f"{int(episode_index):06d}_{int(frame_index):06d}")
+        for ext in (".npy", ".npz"):
+            if os.path.isfile(stem + ext):
+                return stem + ext
+        raise FileNotFoundError(f"no CeDiRNet map for episode {episode_index} frame {frame_index}: expected "
+                                f"{stem}.npy or .npz")
+
+    def __call__(self, episode_index, frame_index):
+        return load_cedirnet_map(self.path(episode_index, frame_index))
+
+
+def load_cedirnet_map(path):
+    if path.endswith(".npz"):
+        with np.load(path) as z:
+            if "sin" in z and "cos" in z:
+                arr = np.stack([z["sin"], z["cos"]])
+            else:
+                arr = z["direction"] if "direction" in z else z[z.files[0]]
+    else:
+        arr = np.load(path)
+    arr = np.asarray(arr, dtype=np.float32)
+    if arr.ndim != 3 or arr.shape[0] < 2:
+        raise ValueError(f"{path}: CeDiRNet map must be (C >= 2, H, W) with ch0 = sin, ch1 = cos; got {arr.shape}")
+    return np.ascontiguousarray(arr[:2])
+
+
+# ----------------------------------------------------------------------------------------------------------
+# Toy-world ORACLE teachers (ground truth from the simulator; honestly not DINOv2 / CeDiRNet)
+# ----------------------------------------------------------------------------------------------------------
+
+def oracle_semantic_patch_features(segmentation, grid, num_classes, dim=None, seed=0):
+    """Per-patch class histograms of a segmentation map: (H, W) int -> (h*w, num_classes) float32, row-major
+    patches, each row summing to 1. With dim: a fixed random projection (seeded, N(0, 1/num_classes) entries) to
+    (h*w, dim), a stand-in for D_DINO-wide features. An ORACLE for the Eq. 26 alignment in the toy world."""
+    seg = np.asarray(segmentation)
+    if seg.ndim != 2:
+        raise ValueError(f"segmentation must be (H, W) int, got shape {seg.shape}")
+    if seg.min() < 0 or seg.max() >= num_classes:
+        raise ValueError(f"segmentation labels span [{seg.min()}, {seg.max()}] but num_classes is {num_classes}")
+    gh, gw = (grid, grid) if np.isscalar(grid) else tuple(grid)
+    H, W = seg.shape
+    rows = (np.arange(H) * gh) // H                                           # patch row of each pixel row
+    cols = (np.arange(W) * gw) // W
+    cell = rows[:, None] * gw + cols[None, :]                                 # (H, W) patch index
+    hist = np.zeros((gh * gw, num_classes), np.float64)
+    np.add.at(hist, (cell.ravel(), seg.ravel().astype(np.int64)), 1.0)
+    hist /= hist.sum(1, keepdims=True)
+    if dim is None:
+        return hist.astype(np.float32)
+    P = np.random.default_rng(seed).standard_normal((num_classes, dim)) / math.sqrt(num_classes)
+    return (hist @ P).astype(np.float32)                                      # (h*w, dim)
+
+
+def oracle_direction_targets(corners, height, width, src_hw=None, ignore_px=3):
+    """ORACLE CeDiRNet-style target from the simulator's exact corner annotations (x, y pixels of an src_hw
+    image, default the map's own size): cedirnet_targets on the (height, width) map. Returns (target, valid)."""
+    c = np.asarray(corners, dtype=np.float64).reshape(-1, 2)
+    if src_hw is not None and tuple(src_hw) != (height, width):
+        c = scale_corners(c, src_hw, (height, width))
+    return cedirnet_targets(c, height, width, ignore_px)
+
+
+# ----------------------------------------------------------------------------------------------------------
+# Teacher cache: once per frame, not once per epoch
+# ----------------------------------------------------------------------------------------------------------
+
+class TeacherCache:
+    """Memoise a teacher by frame key. `get(key, fn, *args)` returns fn(*args) computed once; with cache_dir the
+    result also lives on disk as KEY.npy (one array) or KEY.npz (a tuple of arrays), written to a temporary name
+    and renamed, so a run that stops never leaves a half-written file. Keys: e.g. "ep000003_fr000120"."""
+
+    def __init__(self, cache_dir=None, memory=True):
+        self.cache_dir, self.memory, self._mem = cache_dir, memory, {}
+        self.hits = self.misses = 0
+        if cache_dir:
+            os.makedirs(cache_dir, exist_ok=True)
+
+    def _path(self, key, ext):
+        if not key or any(ch in str(key) for ch in "/\\") or str(key).startswith("."):
+            raise ValueError(f"cache key {key!r} must be a plain file name (no slashes), e.g. 'ep000003_fr000120'")
+        return os.path.join(self.cache_dir, f"{key}{ext}")
+
+    def get(self, key, fn, *args, **kwargs):
+        key = str(key)
+        if key in self._mem:
+            self.hits += 1
+            return self._mem[key]
+        value = self._load(key) if self.cache_dir else None
+        if value is None:
+            self.misses += 1
+            value = fn(*args, **kwargs)
+            value = tuple(np.asarray(v) for v in value) if isinstance(value, tuple) else np.asarray(value)
+            if self.cache_dir:
+                self._save(key, value)
+        else:
+            self.hits += 1
+        if self.memory:
+            self._mem[key] = value
+        return value
+
+    def _load(self, key):
+        p1, p2 = self._path(key, ".npy"), self._path(key, ".npz")
+        if os.path.isfile(p1):
+            return np.load(p1)
+        if os.path.isfile(p2):
+            with np.load(p2) as z:
+                return tuple(z[f"arr_{i}"] for i in range(len(z.files)))
+        return None
+
+    def _save(self, key, value):
+        ext = ".npz" if isinstance(value, tuple) else ".npy"
+        final = self._path(key, ext)
+        tmp = final + ".tmp" + ext
+        with open(tmp, "wb") as fh:
+            if isinstance(value, tuple):
+                np.savez(fh, *value)
+            else:
+                np.save(fh, value)
+        os.replace(tmp, final)
+
+    def __len__(self):
+        return len(self._mem)
+
+
+# ----------------------------------------------------------------------------------------------------------
+# CLI
+# ----------------------------------------------------------------------------------------------------------
+
+def _main(argv=None):
+    ap = argparse.ArgumentParser(description="Expert teachers: DINOv2 ViT-B/14 and CeDiRNet direction maps.")
+    sub = ap.add_subparsers(dest="cmd", required=True)
+    sub.add_parser("keys", help="print the DINOv2 ViT-B/14 state dict (official names), one 'key [shape]' a line")
+    d = sub.add_parser("dinov2", help="patch tokens of one image with the real weights")
+    d.add_argument("--weights", default="dinov2_vitb14_pretrain.pth", help=f"official checkpoint ({DINOV2_URL})")
+    d.add_argument("--image", required=True, help="an RGB image file")
+    d.add_argument("--size", type=int, default=224, help="input side; 224 gives the thesis's 16x16 = 256 tokens")
+    c = sub.add_parser("cedirnet", help="analytic direction field for given corners, then localise them back")
+    c.add_argument("--height", type=int, default=48)
+    c.add_argument("--width", type=int, default=64)
+    c.add_argument("--corners", nargs="+", default=["10,12", "50,30"], help="x,y pixel pairs")
+    args = ap.parse_args(argv)
+
+    if args.cmd == "keys":
+        with torch.device("meta"):                                            # no memory, no init cost
+            m = DinoV2ViTB14()
+        print("\n".join(state_dict_lines(m)))
+        n = sum(v.numel() for v in m.state_dict().values())
+        print(f"# {len(m.state_dict())} tensors, {n:,} parameters", file=sys.stderr)
+    elif args.cmd == "dinov2":
+        from PIL import Image
+        try:
+            teacher = DinoV2Teacher(args.weights, size=args.size)
+        except FileNotFoundError as e:
+            sys.exit(str(e))
+        img = np.asarray(Image.open(args.image).convert("RGB"))
+        E = teacher(img[None])                                                # (1, N, 768)
+        print(f"patch tokens {E.shape}, mean {E.mean():.4f}, std {E.std():.4f}")
+    elif args.cmd == "cedirnet":
+        corners = [tuple(float(v) for v in s.split(",")) for s in args.corners]
+        target, valid = cedirnet_targets(corners, args.height, args.width)
+        found = localize_corners(target)
+        print(f"target {target.shape} {target.dtype}, ignored pixels {(~valid).sum()}")
+        for x, y, s in found:
+            print(f"corner at x={x:.0f} y={y:.0f} score {s:.3f}")
+
+
+if __name__ == "__main__":
+    _main()
