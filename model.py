@@ -1,0 +1,1337 @@
+"""X-VLA-0.9B in plain PyTorch: same modules, same math, same state-dict names as `lerobot/xvla-base`.
+
+Thesis §2 (Eq. 1-16) on top of the facts in ../shared/spec/xvla.md (read from LeRobot 0.6.1 / 0.4.4 and the
+official 2toINF/X-VLA code). The numbers of the full preset are xvla-base's; `tiny` is the same network shrunk
+so it trains on a laptop CPU.
+
+Run it:
+    python model.py demo                          # tiny preset: forward + 10-step sample, shapes, parameter count
+    python model.py keys --preset full            # hub-layout state dict, one `key [d0, d1, ...]` per line
+    python model.py params --preset full          # parameter count (built on the meta device, no memory)
+    python model.py check PATH/TO/CHECKPOINT_DIR  # strict-load a folder (ours or a LeRobot/hub one) and sample once
+
+Dimension legend:
+    B batch, V camera views (3; slot 0 = primary), H x W pixels (image_size), h x w DaViT output grid,
+    N_img = 1 + h*w tokens per view (pooled token first), L text tokens (50), N = N_img + L VLM tokens,
+    D_vlm BART width (= projection_dim), C chunk length (30), A action dim (20, ee6d), P proprio dim (20),
+    D_h action-transformer width (`hidden`), M soft prompts, T transformer sequence length.
+
+Sections, in data-flow order:
+    config -> vision (DaViT) -> projector -> encoder (BART) -> action transformer -> flow matching ->
+    action space (ee6d) -> inputs (images, tokenizers) -> safetensors + checkpoints -> CLI
+
+Departures from the thesis text (the code follows X-VLA, which the thesis builds on):
+  * Flow time: X-VLA's t = 1 - lambda (t = 1 noise, t = 0 data) and the network predicts the clean chunk (x0) rather
+    than the velocity of Eq. 3; inference is X-VLA's re-noising loop, not the Euler step of Eq. 4. Both forms are
+    here (`flow_form="x0"|"velocity"`), and the relation is written out in the flow-matching section.
+  * Invalid camera slots are NOT run through DaViT (the thesis says the zero placeholder is "passed through the
+    visual encoder"); as in LeRobot/X-VLA their tokens are exact zeros.
+  * Image resize uses torch's antialiased bicubic, which is close to but not bit-equal with PIL's BICUBIC.
+  * The BPE pre-tokenizer regex uses Python `re` classes for GPT-2's \\p{L} / \\p{N} (same on ASCII/Latin text).
+"""
+import argparse
+import json
+import math
+import os
+import re
+import struct
+import sys
+import time
+from collections import OrderedDict
+from dataclasses import asdict, dataclass, field, fields
+
+import torch
+import torch.nn as nn
+import torch.nn.functional as F
+
+
+# =====================================================================================================
+# Config
+# =====================================================================================================
+
+@dataclass
+class XVLAConfig:
+    # ---- inputs / outputs ------------------------------------------------------------------------
+    image_size: int = 224          # official X-VLA resizes every view to 224x224 (spec §5)
+    num_views: int = 3             # xvla-base expects 3 view slots (spec §1.1)
+    chunk: int = 30                # actions per chunk (spec §1.1)
+    action_dim: int = 20           # ee6d, two arms x [xyz, rot6d, gripper] (spec §4)
+    proprio_dim: int = 20          # pinned by the parameter count (spec §0)
+    max_text_len: int = 50         # tokenizer max_length (official processor, spec §1.1)
+    num_denoising_steps: int = 10  # spec §3
+    flow_form: str = "x0"          # "x0" = X-VLA (spec §3); "velocity" = thesis Eq. 3-4
+    # ---- DaViT vision tower (spec §1.2; Florence-2-large) -----------------------------------------
+    dim_embed: tuple = (256, 512, 1024, 2048)
+    depths: tuple = (1, 1, 9, 1)
+    num_heads: tuple = (8, 16, 32, 64)
+    num_groups: tuple = (8, 16, 32, 64)
+    patch_size: tuple = (7, 3, 3, 3)
+    patch_stride: tuple = (4, 2, 2, 2)
+    patch_padding: tuple = (3, 1, 1, 1)
+    patch_prenorm: tuple = (False, True, True, True)
+    window_size: int = 12
+    vision_mlp_ratio: float = 4.0  # hard-coded 4 in the vendored code (spec Corrections)
+    qkv_bias: bool = True
+    drop_path_rate: float = 0.1
+    # ---- image projector (spec §1.4) ---------------------------------------------------------------
+    projection_dim: int = 1024     # must equal d_model: image tokens are concatenated with text embeddings
+    image_pos_embed_max: int = 50  # learned 2-D table: the final grid may be at most 50 x 50
+    max_temporal_embeddings: int = 100
+    # ---- BART-large encoder (spec §1.2, §1.5) ------------------------------------------------------
+    vocab_size: int = 51289
+    d_model: int = 1024
+    encoder_layers: int = 12
+    encoder_heads: int = 16
+    encoder_ffn_dim: int = 4096
+    max_position_embeddings: int = 4096   # pinned by the parameter count (spec §0)
+    text_dropout: float = 0.1
+    attention_dropout: float = 0.1
+    activation_dropout: float = 0.1
+    pad_token_id: int = 1
+    bos_token_id: int = 0
+    eos_token_id: int = 2
+    # ---- soft-prompted action transformer (spec §2) ------------------------------------------------
+    hidden: int = 1024
+    depth: int = 24
+    heads: int = 16
+    mlp_ratio: float = 4.0
+    num_domains: int = 30
+    len_soft_prompts: int = 32
+    dim_time: int = 32
+    max_len_seq: int = 512
+    head_dropout: float = 0.1      # attention and MLP dropout in the action transformer (training only)
+
+    @staticmethod
+    def preset(name):
+        if name == "full":      # exactly lerobot/xvla-base (spec §1.1-1.2)
+            return XVLAConfig()
+        if name == "tiny":
+            # CPU-trainable in a toy world (2 cores, minutes). 64 px with three stages of total stride 16 gives a
+            # 4x4 grid (17 tokens/view) instead of the 2x2 a four-stage tower would leave, so the spatial tokens a
+            # decoder reads still form a map. ~0.8 M parameters; num_domains stays 30 so the full preset's domain
+            # ids are valid here too; chunk/action/proprio/views/text length are the full preset's.
+            return XVLAConfig(
+                image_size=64, dim_embed=(16, 32, 64), depths=(1, 1, 1), num_heads=(1, 2, 4),
+                num_groups=(1, 2, 4), patch_size=(7, 3, 3), patch_stride=(4, 2, 2), patch_padding=(3, 1, 1),
+                patch_prenorm=(False, True, True), window_size=4, drop_path_rate=0.0,
+                projection_dim=64, image_pos_embed_max=8, max_temporal_embeddings=4,
+                vocab_size=64, d_model=64, encoder_layers=2, encoder_heads=4, encoder_ffn_dim=128,
+                max_position_embeddings=128, text_dropout=0.0, attention_dropout=0.0, activation_dropout=0.0,
+                hidden=64, depth=4, heads=4, num_domains=30, len_soft_prompts=8, dim_time=16,
+                max_len_seq=192, head_dropout=0.0)
+        raise ValueError(f"unknown preset {name!r}; use 'full' or 'tiny'")
+
+    # -- derived sizes ---------------------------------------------------------------------------------
+    def grid(self):
+        """DaViT output grid side for a square image: conv arithmetic floor((g + 2p - k)/s) + 1 per stage."""
+        g = self.image_size
+        for k, s, p in zip(self.patch_size, self.patch_stride, self.patch_padding):
+            g = (g + 2 * p - k) // s + 1
+        return g
+
+    def tokens_per_view(self):
+        return 1 + self.grid() ** 2            # pooled token + h*w grid (spec §1.4)
+
+    def seq_len(self):
+        """Action-transformer length before soft prompts: [actions; VLM; aux] (Eq. 14)."""
+        n = self.tokens_per_view()
+        return self.chunk + n + self.max_text_len + (self.num_views - 1) * n
+
+    def check(self):
+        assert self.projection_dim == self.d_model, "projection_dim must equal d_model (spec Corrections)"
+        n = len(self.dim_embed)
+        for name in ("depths", "num_heads", "num_groups", "patch_size", "patch_stride", "patch_padding",
+                     "patch_prenorm"):
+            assert len(getattr(self, name)) == n, f"{name} needs {n} entries, one per DaViT stage"
+        assert self.action_dim == 20, "the ee6d action space is 20-d (spec §4)"
+        assert self.flow_form in ("x0", "velocity"), f"flow_form {self.flow_form!r}: use 'x0' or 'velocity'"
+        return self
+
+    def to_dict(self):
+        return {k: (list(v) if isinstance(v, tuple) else v) for k, v in asdict(self).items()}
+
+    @staticmethod
+    def from_dict(d):
+        names = {f.name for f in fields(XVLAConfig)}
+        bad = sorted(set(d) - names)
+        if bad:
+            raise ValueError(f"unknown XVLAConfig field(s) {bad}; known fields: {sorted(names)}")
+        return XVLAConfig(**{k: (tuple(v) if isinstance(v, list) else v) for k, v in d.items()}).check()
+
+    @staticmethod
+    def from_fixture_json(d):
+        """Config from a reference fixture's config.json (format of ../shared/fixtures/xvla_tiny)."""
+        v, t, h, io = d["vision"], d["text"], d["head"], d["io"]
+        tc = d.get("florence_config_hub_format", {}).get("text_config", {})
+        return XVLAConfig(
+            image_size=io["image_size"], num_views=io["num_views"], chunk=h["chunk_size"],
+            action_dim=h["dim_action"], proprio_dim=h["dim_proprio"], max_text_len=io["text_len"],
+            num_denoising_steps=h.get("num_denoising_steps", 10),
+            dim_embed=tuple(v["dim_embed"]), depths=tuple(v["depths"]), num_heads=tuple(v["num_heads"]),
+            num_groups=tuple(v["num_groups"]), patch_size=tuple(v["patch_size"]),
+            patch_stride=tuple(v["patch_stride"]), patch_padding=tuple(v["patch_padding"]),
+            patch_prenorm=tuple(v["patch_prenorm"]), window_size=v["window_size"],
+            vision_mlp_ratio=v.get("mlp_ratio", 4.0), qkv_bias=v.get("qkv_bias", True),
+            drop_path_rate=v.get("drop_path_rate", 0.1), projection_dim=v["projection_dim"],
+            image_pos_embed_max=v["image_pos_embed_max"], max_temporal_embeddings=v["max_temporal_embeddings"],
+            vocab_size=t["vocab_size"], d_model=t["d_model"], encoder_layers=t["encoder_layers"],
+            encoder_heads=t["encoder_attention_heads"], encoder_ffn_dim=t["encoder_ffn_dim"],
+            max_position_embeddings=t["max_position_embeddings"],
+            # spec Corrections: dropouts a hub config omits default to 0.0
+            text_dropout=tc.get("dropout", 0.0), attention_dropout=tc.get("attention_dropout", 0.0),
+            activation_dropout=tc.get("activation_dropout", 0.0),
+            pad_token_id=t.get("pad_token_id", 1), bos_token_id=t.get("bos_token_id", 0),
+            eos_token_id=t.get("eos_token_id", 2),
+            hidden=h["hidden_size"], depth=h["depth"], heads=h["num_heads"], mlp_ratio=h["mlp_ratio"],
+            num_domains=h["num_domains"], len_soft_prompts=h["len_soft_prompts"], dim_time=h["dim_time"],
+            max_len_seq=h["max_len_seq"]).check()
+
+    @staticmethod
+    def from_lerobot_json(d):
+        """Config from a LeRobot `config.json` ("type": "xvla"): the full preset with the fields it overrides."""
+        cfg = XVLAConfig()
+        over = dict(chunk=d.get("chunk_size"), proprio_dim=d.get("max_state_dim"),
+                    action_dim=d.get("max_action_dim"), hidden=d.get("hidden_size"), depth=d.get("depth"),
+                    heads=d.get("num_heads"), mlp_ratio=d.get("mlp_ratio"), num_domains=d.get("num_domains"),
+                    len_soft_prompts=d.get("len_soft_prompts"), dim_time=d.get("dim_time"),
+                    max_len_seq=d.get("max_len_seq"), num_views=d.get("num_image_views"),
+                    num_denoising_steps=d.get("num_denoising_steps"))
+        fc = d.get("florence_config") or {}
+        vc, tc = fc.get("vision_config") or {}, fc.get("text_config") or {}
+        for ours, theirs in (("dim_embed", "dim_embed"), ("depths", "depths"), ("num_heads", "num_heads"),
+                             ("num_groups", "num_groups"), ("patch_size", "patch_size"),
+                             ("patch_stride", "patch_stride"), ("patch_padding", "patch_padding"),
+                             ("patch_prenorm", "patch_prenorm"), ("window_size", "window_size"),
+                             ("projection_dim", "projection_dim")):
+            if theirs in vc:
+                over[ours] = tuple(vc[theirs]) if isinstance(vc[theirs], list) else vc[theirs]
+        if "image_pos_embed" in vc:
+            over["image_pos_embed_max"] = vc["image_pos_embed"].get("max_pos_embeddings")
+        if "visual_temporal_embedding" in vc:
+            over["max_temporal_embeddings"] = vc["visual_temporal_embedding"].get("max_temporal_embeddings")
+        for ours, theirs in (("vocab_size", "vocab_size"), ("d_model", "d_model"),
+                             ("encoder_layers", "encoder_layers"), ("encoder_heads", "encoder_attention_heads"),
+                             ("encoder_ffn_dim", "encoder_ffn_dim"),
+                             ("max_position_embeddings", "max_position_embeddings")):
+            if theirs in tc:
+                over[ours] = tc[theirs]
+        if tc:
+            over.update(text_dropout=tc.get("dropout", 0.0), attention_dropout=tc.get("attention_dropout", 0.0),
+                        activation_dropout=tc.get("activation_dropout", 0.0))
+        if d.get("resize_imgs_with_padding"):
+            over["image_size"] = int(d["resize_imgs_with_padding"][0])
+        for k, val in over.items():
+            if val is not None:
+                setattr(cfg, k, val)
+        return cfg.check()
+
+
+# =====================================================================================================
+# Vision: DaViT (spec §1.3) -- E_v = E_vis(I_v), Eq. 7
+# =====================================================================================================
+
+class DropPath(nn.Module):
+    """Stochastic depth per sample (training only), rescaled by 1/keep like timm's."""
+
+    def __init__(self, p=0.0):
+        super().__init__()
+        self.p = float(p)
+
+    def forward(self, x):
+        if self.p == 0.0 or not self.training:
+            return x
+        keep = 1.0 - self.p
+        mask = x.new_empty((x.shape[0],) + (1,) * (x.dim() - 1)).bernoulli_(keep)
+        return x * mask / keep
+
+
+def tokens_to_map(x, hw):
+    N, L, C = x.shape
+    return x.transpose(1, 2).reshape(N, C, hw[0], hw[1])               # (N, C, H, W)
+
+
+class ConvEmbed(nn.Module):
+    """Patch embedding: Conv2d with a LayerNorm before it (pre-norm, stages >= 1) or after it (stage 0)."""
+
+    def __init__(self, c_in, c_out, k, s, p, pre_norm):
+        super().__init__()
+        self.proj = nn.Conv2d(c_in, c_out, k, s, p)
+        self.pre_norm = pre_norm
+        self.norm = nn.LayerNorm(c_in if pre_norm else c_out)        # eps 1e-5 everywhere (spec §1.3)
+
+    def forward(self, x, hw=None):
+        if x.dim() == 3:                                             # tokens (N, H*W, C_in) from the last stage
+            if self.pre_norm:
+                x = self.norm(x)
+            x = tokens_to_map(x, hw)
+        x = self.proj(x)                                             # (N, C_out, h, w)
+        hw = tuple(x.shape[-2:])
+        x = x.flatten(2).transpose(1, 2)                             # (N, h*w, C_out), row-major
+        if not self.pre_norm:
+            x = self.norm(x)
+        return x, hw
+
+
+class DepthwiseConv(nn.Module):
+    def __init__(self, dim):
+        super().__init__()
+        self.dw = nn.Conv2d(dim, dim, 3, 1, 1, groups=dim)
+
+    def forward(self, x, hw):
+        return self.dw(tokens_to_map(x, hw)).flatten(2).transpose(1, 2)   # (N, H*W, C)
+
+
+class Residual(nn.Module):
+    """x + drop_path(fn(norm(x))) -- the vendored `PreNorm` wrapper; conv residuals have no norm, no drop path."""
+
+    def __init__(self, fn, norm=None, drop_path=0.0):
+        super().__init__()
+        self.norm = norm                                             # registered first: `.norm.*` precedes `.fn.*`
+        self.fn = fn
+        self.drop_path = DropPath(drop_path)
+
+    def forward(self, x, hw):
+        y = self.norm(x) if self.norm is not None else x
+        return x + self.drop_path(self.fn(y, hw))
+
+
+class WindowAttention(nn.Module):
+    """Multi-head attention inside 12x12 windows of a zero-padded map; padded tokens are NOT masked (spec §1.3)."""
+
+    def __init__(self, dim, heads, window, qkv_bias=True):
+        super().__init__()
+        self.heads, self.window = heads, window
+        self.qkv = nn.Linear(dim, 3 * dim, bias=qkv_bias)
+        self.proj = nn.Linear(dim, dim)
+
+    def forward(self, x, hw):
+        N, L, C = x.shape
+        H, W = hw
+        ws = self.window
+        x = x.view(N, H, W, C)
+        ph, pw = (-H) % ws, (-W) % ws
+        x = F.pad(x, (0, 0, 0, pw, 0, ph))                           # zero-pad right and bottom, after LN1
+        Hp, Wp = H + ph, W + pw
+        nh, nw = Hp // ws, Wp // ws
+        win = x.view(N, nh, ws, nw, ws, C).permute(0, 1, 3, 2, 4, 5).reshape(N * nh * nw, ws * ws, C)
+        qkv = self.qkv(win).reshape(win.shape[0], ws * ws, 3, self.heads, C // self.heads).permute(2, 0, 3, 1, 4)
+        out = F.scaled_dot_product_attention(qkv[0], qkv[1], qkv[2])    # scale head_dim^-0.5 (32^-0.5 at full)
+        out = self.proj(out.transpose(1, 2).reshape(win.shape[0], ws * ws, C))
+        out = out.view(N, nh, nw, ws, ws, C).permute(0, 1, 3, 2, 4, 5).reshape(N, Hp, Wp, C)
+        return out[:, :H, :W].reshape(N, H * W, C)                   # crop the padding away
+
+
+class ChannelAttention(nn.Module):
+    """Group-wise attention over channels: A = softmax((q T^-1/2)^T k) is (c x c), T = number of tokens."""
+
+    def __init__(self, dim, groups, qkv_bias=True):
+        super().__init__()
+        self.groups = groups
+        self.qkv = nn.Linear(dim, 3 * dim, bias=qkv_bias)
+        self.proj = nn.Linear(dim, dim)
+
+    def forward(self, x, hw):
+        N, T, C = x.shape
+        G = self.groups
+        q, k, v = self.qkv(x).reshape(N, T, 3, G, C // G).permute(2, 0, 3, 1, 4)   # each (N, G, T, c)
+        q = q * T ** -0.5                                            # token-count scaling, not head dim
+        attn = (q.transpose(-1, -2) @ k).softmax(dim=-1)             # (N, G, c, c)
+        out = (attn @ v.transpose(-1, -2)).transpose(-1, -2)         # (N, G, T, c)
+        return self.proj(out.transpose(1, 2).reshape(N, T, C))
+
+
+class Mlp(nn.Module):
+    def __init__(self, dim, hidden):
+        super().__init__()
+        self.net = nn.Sequential(OrderedDict(fc1=nn.Linear(dim, hidden), act=nn.GELU(), fc2=nn.Linear(hidden, dim)))
+
+    def forward(self, x, hw=None):
+        return self.net(x)                                           # exact (erf) GELU
+
+
+class SpatialBlock(nn.Module):
+    def __init__(self, dim, heads, window, mlp_ratio, qkv_bias, drop_path):
+        super().__init__()
+        self.conv1 = Residual(DepthwiseConv(dim))
+        self.window_attn = Residual(WindowAttention(dim, heads, window, qkv_bias), nn.LayerNorm(dim), drop_path)
+        self.conv2 = Residual(DepthwiseConv(dim))
+        self.ffn = Residual(Mlp(dim, int(dim * mlp_ratio)), nn.LayerNorm(dim), drop_path)
+
+    def forward(self, x, hw):
+        return self.ffn(self.conv2(self.window_attn(self.conv1(x, hw), hw), hw), hw)
+
+
+class ChannelBlock(nn.Module):
+    def __init__(self, dim, groups, mlp_ratio, qkv_bias, drop_path):
+        super().__init__()
+        self.conv1 = Residual(DepthwiseConv(dim))
+        self.channel_attn = Residual(ChannelAttention(dim, groups, qkv_bias), nn.LayerNorm(dim), drop_path)
+        self.conv2 = Residual(DepthwiseConv(dim))
+        self.ffn = Residual(Mlp(dim, int(dim * mlp_ratio)), nn.LayerNorm(dim), drop_path)
+
+    def forward(self, x, hw):
+        return self.ffn(self.conv2(self.channel_attn(self.conv1(x, hw), hw), hw), hw)
+
+
+class DaViTBlock(nn.Module):
+    def __init__(self, spatial_block, channel_block):
+        super().__init__()
+        self.spatial_block, self.channel_block = spatial_block, channel_block
+
+    def forward(self, x, hw):
+        return self.channel_block(self.spatial_block(x, hw), hw)
+
+
+class DaViT(nn.Module):
+    """Four stages of ConvEmbed + (SpatialBlock, ChannelBlock) pairs; no final norm, no pooling (spec §1.3)."""
+
+    def __init__(self, cfg):
+        super().__init__()
+        n_blocks = 2 * sum(cfg.depths)
+        # drop path spread linearly over all 2*sum(depths) blocks: stage i, pair j -> dpr[off+2j], dpr[off+2j+1]
+        dpr = [cfg.drop_path_rate * i / max(n_blocks - 1, 1) for i in range(n_blocks)]
+        self.convs, self.blocks = nn.ModuleList(), nn.ModuleList()
+        c_in, off = 3, 0
+        for i, c in enumerate(cfg.dim_embed):
+            self.convs.append(ConvEmbed(c_in, c, cfg.patch_size[i], cfg.patch_stride[i], cfg.patch_padding[i],
+                                        cfg.patch_prenorm[i]))
+            self.blocks.append(nn.ModuleList([
+                DaViTBlock(SpatialBlock(c, cfg.num_heads[i], cfg.window_size, cfg.vision_mlp_ratio, cfg.qkv_bias,
+                                        dpr[off + 2 * j]),
+                           ChannelBlock(c, cfg.num_groups[i], cfg.vision_mlp_ratio, cfg.qkv_bias,
+                                        dpr[off + 2 * j + 1]))
+                for j in range(cfg.depths[i])]))
+            c_in, off = c, off + 2 * cfg.depths[i]
+
+    def forward(self, x):                                            # x: (N, 3, H, W) ImageNet-normalised
+        x = x.to(self.convs[0].proj.weight.dtype)
+        hw = None
+        for conv, stage in zip(self.convs, self.blocks):
+            x, hw = conv(x, hw)
+            for block in stage:
+                x = block(x, hw)
+        return x, hw                                                 # (N, h*w, C_last), row-major over (h, w)
+
+
+# =====================================================================================================
+# Projector: Florence-2 image tokens (spec §1.4)
+# =====================================================================================================
+
+class LearnedPos2D(nn.Module):
+    """Learned absolute 2-D position: [column table (C - C//2) ; row table (C//2)] added to every grid cell."""
+
+    def __init__(self, dim, num_pos):
+        super().__init__()
+        self.row_embeddings = nn.Embedding(num_pos, dim // 2)
+        self.column_embeddings = nn.Embedding(num_pos, dim - dim // 2)
+
+    def forward(self, h, w):
+        if h > self.row_embeddings.num_embeddings or w > self.column_embeddings.num_embeddings:
+            raise ValueError(f"DaViT grid {h}x{w} exceeds the {self.row_embeddings.num_embeddings}-entry position "
+                             f"table; use a smaller image_size")
+        dev = self.row_embeddings.weight.device
+        col = self.column_embeddings(torch.arange(w, device=dev))                    # (w, C - C//2)
+        row = self.row_embeddings(torch.arange(h, device=dev))                       # (h, C//2)
+        return torch.cat([col[None].expand(h, w, -1), row[:, None].expand(h, w, -1)], dim=-1)   # (h, w, C)
+
+
+def cosine_temporal_table(n, dim):
+    """pe[p, 2i] = sin(p 10000^(-2i/dim)), pe[p, 2i+1] = cos(...) (spec §1.4)."""
+    pos = torch.arange(n, dtype=torch.float32)[:, None]
+    inv = torch.exp(torch.arange(0, dim, 2, dtype=torch.float32) * (-math.log(10000.0) / dim))
+    pe = torch.zeros(n, dim)
+    pe[:, 0::2] = torch.sin(pos * inv)
+    pe[:, 1::2] = torch.cos(pos * inv)
+    return pe
+
+
+class CosineTemporal(nn.Module):
+    def __init__(self, dim, n):
+        super().__init__()
+        self.register_buffer("pos_idx_to_embed", cosine_temporal_table(n, dim))     # persistent: in the hub file
+
+
+# =====================================================================================================
+# Encoder: BART over [E_1; W] (spec §1.5) -- Eq. 8-11
+# =====================================================================================================
+
+class BartAttention(nn.Module):
+    def __init__(self, d, heads, dropout):
+        super().__init__()
+        self.heads, self.dropout = heads, dropout
+        self.k_proj, self.v_proj, self.q_proj = nn.Linear(d, d), nn.Linear(d, d), nn.Linear(d, d)   # hub key order
+        self.out_proj = nn.Linear(d, d)
+
+    def forward(self, x):
+        B, N, D = x.shape
+        q, k, v = (p(x).view(B, N, self.heads, D // self.heads).transpose(1, 2)
+                   for p in (self.q_proj, self.k_proj, self.v_proj))
+        out = F.scaled_dot_product_attention(q, k, v, dropout_p=self.dropout if self.training else 0.0)
+        return self.out_proj(out.transpose(1, 2).reshape(B, N, D))  # all-ones mask: pads are attended (spec §1.5)
+
+
+class BartEncoderLayer(nn.Module):
+    """Post-LN: X = LN(X + SelfAttn(X)); X = LN(X + fc2(GELU(fc1(X)))) -- Eq. 10."""
+
+    def __init__(self, cfg):
+        super().__init__()
+        d = cfg.d_model
+        self.self_attn = BartAttention(d, cfg.encoder_heads, cfg.attention_dropout)
+        self.self_attn_layer_norm = nn.LayerNorm(d)
+        self.fc1, self.fc2 = nn.Linear(d, cfg.encoder_ffn_dim), nn.Linear(cfg.encoder_ffn_dim, d)
+        self.final_layer_norm = nn.LayerNorm(d)
+        self.dropout, self.act_dropout = cfg.text_dropout, cfg.activation_dropout
+
+    def forward(self, x):
+        x = self.self_attn_layer_norm(x + F.dropout(self.self_attn(x), self.dropout, self.training))
+        y = F.dropout(F.gelu(self.fc1(x)), self.act_dropout, self.training)
+        return self.final_layer_norm(x + F.dropout(self.fc2(y), self.dropout, self.training))
+
+
+class BartEncoder(nn.Module):
+    def __init__(self, cfg):
+        super().__init__()
+        self.offset = 2                                              # BART's learned positions start at row 2
+        self.embed_tokens = nn.Embedding(cfg.vocab_size, cfg.d_model, padding_idx=cfg.pad_token_id)
+        self.embed_positions = nn.Embedding(cfg.max_position_embeddings + self.offset, cfg.d_model)
+        self.layers = nn.ModuleList([BartEncoderLayer(cfg) for _ in range(cfg.encoder_layers)])
+        self.layernorm_embedding = nn.LayerNorm(cfg.d_model)
+        self.dropout = cfg.text_dropout
+
+    def forward(self, inputs_embeds):                                # R^(0) = [E_1; W]  (B, N, D_vlm), Eq. 9
+        N = inputs_embeds.shape[1]
+        if N > self.embed_positions.num_embeddings - self.offset:
+            raise ValueError(f"VLM sequence of {N} tokens exceeds max_position_embeddings "
+                             f"{self.embed_positions.num_embeddings - self.offset}; shorten the text or image")
+        pos = self.embed_positions(torch.arange(N, device=inputs_embeds.device) + self.offset)
+        x = self.layernorm_embedding(inputs_embeds + pos)           # embed_scale 1.0 (scale_embedding False)
+        x = F.dropout(x, self.dropout, self.training)
+        for layer in self.layers:                                    # R^(l+1) = Phi^(l)(R^(l)), Eq. 10
+            x = layer(x)
+        return x                                                     # Z = R^(L), no final LN, Eq. 11
+
+
+class BartModel(nn.Module):
+    def __init__(self, cfg):
+        super().__init__()
+        self.encoder = BartEncoder(cfg)
+
+    @property
+    def shared(self):
+        # The tied token table: one module, so the hub layout (which stores it once, under encoder.embed_tokens)
+        # is this module's state dict without renaming, and parameters() counts it once.
+        return self.encoder.embed_tokens
+
+
+class BartLanguageModel(nn.Module):
+    """`vlm.language_model`: the BART encoder side (decoder and lm_head deleted, as in X-VLA)."""
+
+    def __init__(self, cfg):
+        super().__init__()
+        self.register_buffer("final_logits_bias", torch.zeros(1, cfg.vocab_size))  # generation-only, kept for the layout
+        self.model = BartModel(cfg)
+
+
+class FlorenceVLM(nn.Module):
+    """`vlm`: DaViT tower + image projector + BART encoder. Parameter/child order = hub key order."""
+
+    def __init__(self, cfg):
+        super().__init__()
+        c_last = cfg.dim_embed[-1]
+        self.image_projection = nn.Parameter(torch.empty(c_last, cfg.projection_dim))   # used as x @ P
+        self.vision_tower = DaViT(cfg)
+        self.image_proj_norm = nn.LayerNorm(cfg.projection_dim)
+        self.image_pos_embed = LearnedPos2D(c_last, cfg.image_pos_embed_max)
+        self.visual_temporal_embed = CosineTemporal(c_last, cfg.max_temporal_embeddings)
+        self.language_model = BartLanguageModel(cfg)
+
+    def image_pre_projection(self, tokens, hw):                      # tokens (N, h*w, C_last)
+        N, _, C = tokens.shape
+        h, w = hw
+        x = tokens.view(N, h, w, C) + self.image_pos_embed(h, w)      # 2-D learned position
+        x = x + self.visual_temporal_embed.pos_idx_to_embed[0]      # cosine temporal row 0 (one frame)
+        x = x.view(N, h * w, C)
+        return torch.cat([x.mean(dim=1, keepdim=True), x], dim=1)    # (N, 1 + h*w, C): spatial pool first
+
+    def encode_images(self, images):                                 # (N, 3, H, W) -> E (N, N_img, D_vlm), Eq. 7
+        tokens, hw = self.vision_tower(images)
+        x = self.image_pre_projection(tokens, hw) @ self.image_projection
+        return self.image_proj_norm(x)
+
+    def embed_text(self, input_ids):                                 # W = E_txt(q) (B, L, D_vlm), Eq. 8
+        return self.language_model.model.shared(input_ids)
+
+
+# =====================================================================================================
+# Action transformer: soft-prompted, domain-aware (spec §2) -- Eq. 13-16
+# =====================================================================================================
+
+def timestep_embedding(t, dim, max_period=100.0):
+    """[cos(t f_k), sin(t f_k)], f_k = exp(-ln(max_period) k / (dim/2)); max_period 100, t not scaled (spec §2)."""
+    half = dim // 2
+    freqs = torch.exp(-math.log(max_period) * torch.arange(half, dtype=torch.float32, device=t.device) / half)
+    args = t.float()[:, None] * freqs[None]
+    emb = torch.cat([torch.cos(args), torch.sin(args)], dim=-1)
+    if dim % 2:
+        emb = torch.cat([emb, torch.zeros_like(emb[:, :1])], dim=-1)
+    return emb                                                       # (B, dim) = tau_lambda
+
+
+class DomainAwareLinear(nn.Module):
+    """y = x @ W_d + b_d with W_d = fc[d].view(in, out) -- in-major, no transpose (spec §2)."""
+
+    def __init__(self, d_in, d_out, num_domains):
+        super().__init__()
+        self.d_in, self.d_out = d_in, d_out
+        self.fc = nn.Embedding(num_domains, d_in * d_out)
+        self.bias = nn.Embedding(num_domains, d_out)
+        nn.init.xavier_uniform_(self.fc.weight)
+        nn.init.zeros_(self.bias.weight)
+
+    def forward(self, x, domain_id):                                 # x (B, T, in), domain_id (B,)
+        B = x.shape[0]
+        W = self.fc(domain_id).view(B, self.d_in, self.d_out)
+        return x @ W + self.bias(domain_id)[:, None, :]              # (B, T, out)
+
+
+class Attention(nn.Module):
+    def __init__(self, dim, heads, dropout):
+        super().__init__()
+        self.heads, self.dropout = heads, dropout
+        self.qkv = nn.Linear(dim, 3 * dim)
+        self.proj = nn.Linear(dim, dim)
+
+    def forward(self, x):
+        B, T, D = x.shape
+        q, k, v = self.qkv(x).reshape(B, T, 3, self.heads, D // self.heads).permute(2, 0, 3, 1, 4)
+        out = F.scaled_dot_product_attention(q, k, v, dropout_p=self.dropout if self.training else 0.0)  # no mask
+        return self.proj(out.transpose(1, 2).reshape(B, T, D))
+
+
+class FeedForward(nn.Module):
+    def __init__(self, dim, hidden, dropout):
+        super().__init__()
+        self.fc1, self.fc2 = nn.Linear(dim, hidden), nn.Linear(hidden, dim)
+        self.dropout = dropout
+
+    def forward(self, x):
+        x = F.dropout(F.gelu(self.fc1(x), approximate="tanh"), self.dropout, self.training)
+        return F.dropout(self.fc2(x), self.dropout, self.training)
+
+
+class TransformerBlock(nn.Module):
+    """Pre-LN bidirectional self-attention block: x += Attn(LN1 x); x += MLP(LN2 x)."""
+
+    def __init__(self, dim, heads, mlp_ratio, dropout):
+        super().__init__()
+        self.norm1, self.norm2 = nn.LayerNorm(dim), nn.LayerNorm(dim)
+        self.attn = Attention(dim, heads, dropout)
+        self.mlp = FeedForward(dim, int(dim * mlp_ratio), dropout)
+
+    def forward(self, x):
+        x = x + self.attn(self.norm1(x))
+        return x + self.mlp(self.norm2(x))
+
+
+class SoftPromptedTransformer(nn.Module):
+    """v_theta(A^lambda | Z, U, s, lambda, S_d) of Eq. 16 -- in X-VLA's form it predicts the clean chunk."""
+
+    def __init__(self, cfg):
+        super().__init__()
+        Dh = cfg.hidden
+        self.cfg = cfg
+        self.pos_emb = nn.Parameter(torch.zeros(1, cfg.max_len_seq, Dh))          # E_pos
+        self.blocks = nn.ModuleList([TransformerBlock(Dh, cfg.heads, cfg.mlp_ratio, cfg.head_dropout)
+                                     for _ in range(cfg.depth)])
+        self.vlm_proj = nn.Linear(cfg.d_model, Dh)                   # shared (use_hetero_proj False)
+        self.aux_visual_proj = nn.Linear(cfg.d_model, Dh)
+        self.norm = nn.LayerNorm(Dh)
+        self.action_encoder = DomainAwareLinear(cfg.action_dim + cfg.proprio_dim + cfg.dim_time, Dh,
+                                                cfg.num_domains)    # P_d^ctrl
+        self.action_decoder = DomainAwareLinear(Dh, cfg.action_dim, cfg.num_domains)   # P_d^out
+        self.soft_prompt_hub = nn.Embedding(cfg.num_domains, cfg.len_soft_prompts * Dh)   # S_d
+        self.reset_parameters()
+
+    def reset_parameters(self):
+        # X-VLA `basic_init`: xavier_uniform Linear weights, zero biases; pos_emb and soft prompts N(0, 0.02)
+        for m in self.modules():
+            if isinstance(m, nn.Linear):
+                nn.init.xavier_uniform_(m.weight)
+                nn.init.zeros_(m.bias)
+        nn.init.normal_(self.pos_emb, std=0.02)
+        nn.init.normal_(self.soft_prompt_hub.weight, std=0.02)
+
+    def embed(self, domain_id, vlm_features, aux_visual_inputs, action_with_noise, proprio, t):
+        B, C, _ = action_with_noise.shape
+        t = t.reshape(-1).expand(B) if t.numel() == 1 else t.reshape(B)
+        tau = timestep_embedding(t, self.cfg.dim_time).to(action_with_noise.dtype)          # (B, dim_time)
+        ctrl = torch.cat([action_with_noise, proprio[:, None].expand(B, C, -1),
+                          tau[:, None].expand(B, C, -1)], dim=-1)   # [A^lambda; repeat(s); repeat(tau)] (B, C, A+P+dt)
+        C_tilde = self.action_encoder(ctrl, domain_id)               # Eq. 13  (B, C, D_h)
+        Z_tilde = self.vlm_proj(vlm_features)                        # (B, N, D_h)
+        U_tilde = self.aux_visual_proj(aux_visual_inputs)            # (B, N_aux, D_h)
+        x = torch.cat([C_tilde, Z_tilde, U_tilde], dim=1)
+        T = x.shape[1]
+        if T > self.pos_emb.shape[1]:
+            raise ValueError(f"action-transformer sequence of {T} tokens exceeds max_len_seq {self.pos_emb.shape[1]}; "
+                             f"use fewer views/tokens or a larger max_len_seq")
+        S_d = self.soft_prompt_hub(domain_id).view(B, self.cfg.len_soft_prompts, -1)       # (B, M, D_h)
+        x = torch.cat([x + self.pos_emb[:, :T], S_d], dim=1)        # Eq. 14: X^(0), soft prompts last, no E_pos
+        return x, C
+
+    def head(self, x, domain_id, n_act):
+        return self.action_decoder(self.norm(x[:, :n_act]), domain_id)          # Eq. 15 (B, C, A)
+
+    def forward(self, domain_id, vlm_features, aux_visual_inputs, action_with_noise, proprio, t):
+        x, n_act = self.embed(domain_id, vlm_features, aux_visual_inputs, action_with_noise, proprio, t)
+        for block in self.blocks:
+            x = block(x)
+        return self.head(x, domain_id, n_act)
+
+
+# =====================================================================================================
+# Flow matching (spec §3; thesis Eq. 2-4)
+# =====================================================================================================
+# X-VLA's time t is the thesis's 1 - lambda: x_t = t*eps + (1-t)*a  ==  A^lambda = (1-lambda)A^0 + lambda*A (Eq. 2)
+# with A^0 = eps. Two parametrisations of the same network output:
+#   x0 (X-VLA):        the net predicts a_hat, trained with the ee6d loss on a_hat - a.
+#   velocity (Eq. 3):  the net predicts v_hat ~ dA/dlambda = a - eps.
+# They are interchangeable: a_hat = x_t + t*v_hat  and  v_hat = (a_hat - x_t)/t, since x_t - a = -t*(a - eps);
+# hence a_hat - a = t*(v_hat - v), i.e. the x0 MSE is the velocity MSE weighted by t^2 (less weight near data).
+# X-VLA's sampler re-noises the latest a_hat with the SAME eps at t = 1, 0.9, ..., 0.1 and returns the last a_hat;
+# with a velocity net, Eq. 4 integrates A += v_hat * dlambda from lambda = 0 (eps) to 1 in K Euler steps.
+# Gripper channels are classifier logits in both forms (they are zeroed in the input, spec §4).
+
+def stratified_t(batch, u=None, device=None):
+    """t = (u + i/B) mod (1 - 1e-5), one u ~ U[0,1) per batch: evenly spaced, low-discrepancy (spec §3)."""
+    if u is None:
+        u = torch.rand(1, device=device)
+    return (u + torch.arange(batch, device=u.device) / batch) % (1 - 1e-5)
+
+
+def flow_matching_loss(denoise, action, t=None, eps=None, form="x0"):
+    """Loss of any denoiser `denoise(x_t, t) -> (B, C, A)`; draws u then eps (LeRobot's order) when not given."""
+    B = action.shape[0]
+    if t is None:
+        t = stratified_t(B, device=action.device)
+    if eps is None:
+        eps = torch.randn_like(action)
+    tt = t.to(action.dtype).view(B, 1, 1)
+    x_t = eps * tt + action * (1 - tt)                               # Eq. 2, lambda = 1 - t
+    pred = denoise(x_t, t)
+    if form == "x0":
+        losses = action_loss(pred, action)
+    elif form == "velocity":
+        losses = action_loss(pred, action - eps, gripper_target=action)          # Eq. 3 target A - A^0
+    else:
+        raise ValueError(f"flow form {form!r}: use 'x0' or 'velocity'")
+    losses.update(pred=pred, x_t=x_t, t=t, eps=eps)
+    return losses
+
+
+def sample_x0(denoise, eps, steps=10):
+    """X-VLA inference: a_hat = 0; for t = 1, (S-1)/S, ..., 1/S: a_hat = net(t*eps + (1-t)*a_hat, t). Raw output."""
+    B = eps.shape[0]
+    a_hat = torch.zeros_like(eps)
+    for i in range(steps, 0, -1):
+        t = torch.full((B,), i / steps, dtype=eps.dtype, device=eps.device)
+        tt = t.view(B, 1, 1)
+        a_hat = denoise(eps * tt + a_hat * (1 - tt), t)              # the same eps at every step
+    return a_hat
+
+
+def sample_euler(denoise, eps, steps=10, gripper_dims=None):
+    """Thesis Eq. 4: A^{lambda + 1/K} = A^lambda + v_hat / K from A^0 = eps; gripper dims = last step's logits."""
+    B = eps.shape[0]
+    A = eps.clone()
+    for k in range(steps):
+        t = torch.full((B,), 1.0 - k / steps, dtype=eps.dtype, device=eps.device)   # t = 1 - lambda
+        v = denoise(A, t)
+        A = A + v / steps
+    if gripper_dims is not None:
+        A[..., list(gripper_dims)] = v[..., list(gripper_dims)]
+    return A
+
+
+# =====================================================================================================
+# Action space: ee6d (spec §4; thesis Eq. 5)
+# =====================================================================================================
+# layout [L_xyz 0:3, L_rot6d 3:9, L_grip 9, R_xyz 10:13, R_rot6d 13:19, R_grip 19]; single arm -> zeros in 10:20.
+EE6D_XYZ = ((0, 3), (10, 13))
+EE6D_ROT = ((3, 9), (13, 19))
+EE6D_GRIPPER = (9, 19)
+XYZ_SCALE, ROT_SCALE, GRIPPER_SCALE = 500.0, 10.0, 1.0               # X-VLA loss scales (spec §4)
+
+
+def ee6d_preprocess(proprio, x_t):
+    """Zero the gripper channels of proprio and the noisy chunk: the gripper is a classifier, never an input."""
+    proprio, x_t = proprio.clone(), x_t.clone()
+    proprio[..., list(EE6D_GRIPPER)] = 0.0
+    x_t[..., list(EE6D_GRIPPER)] = 0.0
+    return proprio, x_t
+
+
+def ee6d_postprocess(pred):
+    out = pred.clone()
+    out[..., list(EE6D_GRIPPER)] = torch.sigmoid(pred[..., list(EE6D_GRIPPER)])   # logits -> P(closed)
+    return out
+
+
+def action_loss(pred, action, gripper_target=None):
+    """Eq. 5: L_act = 500 MSE(xyz) + 10 MSE(rot6d) + BCE(gripper); each MSE a mean, summed over the two arms."""
+    g = action if gripper_target is None else gripper_target
+    pos = XYZ_SCALE * sum(F.mse_loss(pred[..., a:b], action[..., a:b]) for a, b in EE6D_XYZ)
+    rot = ROT_SCALE * sum(F.mse_loss(pred[..., a:b], action[..., a:b]) for a, b in EE6D_ROT)
+    grip = GRIPPER_SCALE * sum(F.binary_cross_entropy_with_logits(pred[..., i], g[..., i])
+                               for i in EE6D_GRIPPER) / len(EE6D_GRIPPER)
+    return {"position_loss": pos, "rotate6D_loss": rot, "gripper_loss": grip, "total": pos + rot + grip}
+
+
+# =====================================================================================================
+# The policy: XVLA (thesis Eq. 1, Fig. 1)
+# =====================================================================================================
+
+class XVLA(nn.Module):
+    def __init__(self, cfg):
+        super().__init__()
+        self.cfg = cfg.check()
+        self.vlm = FlorenceVLM(cfg)
+        self.transformer = SoftPromptedTransformer(cfg)
+        self._init_vlm()
+
+    def _init_vlm(self):
+        # Fresh-start init for the Florence/BART side (pretrained runs overwrite it): truncated normal 0.02 for
+        # Linear weights and tables, zero biases, LayerNorm 1/0 -- the usual BART/DaViT recipe.
+        for m in self.vlm.modules():
+            if isinstance(m, nn.Linear):
+                nn.init.trunc_normal_(m.weight, std=0.02)
+                if m.bias is not None:
+                    nn.init.zeros_(m.bias)
+            elif isinstance(m, nn.Embedding):
+                nn.init.normal_(m.weight, std=0.02)
+                if m.padding_idx is not None:
+                    with torch.no_grad():
+                        m.weight[m.padding_idx].zero_()
+        nn.init.trunc_normal_(self.vlm.image_projection, std=0.02)
+
+    # ---- VLM: Z = Phi_VLM(I_1, q), U = [E_2; ...; E_V] ---------------------------------------------------
+    def forward_vlm(self, input_ids, images, image_mask):
+        B, V = images.shape[:2]
+        assert images.dim() == 5 and images.shape[2] == 3, f"images must be (B, V, 3, H, W), got {tuple(images.shape)}"
+        assert image_mask.shape == (B, V), f"image_mask must be (B, V) = {(B, V)}, got {tuple(image_mask.shape)}"
+        flat, valid = images.flatten(0, 1), image_mask.flatten().bool()
+        dtype = self.vlm.image_projection.dtype
+        E_valid = self.vlm.encode_images(flat[valid])                                   # (n_valid, N_img, D)
+        E = torch.zeros(B * V, E_valid.shape[1], E_valid.shape[2], dtype=dtype, device=images.device)
+        E = E.index_put((valid,), E_valid.to(dtype)).view(B, V, -1, E_valid.shape[2])   # (B, V, N_img, D)
+        W = self.vlm.embed_text(input_ids)                                              # (B, L, D), Eq. 8
+        R0 = torch.cat([E[:, 0], W], dim=1)                                             # Eq. 9 (B, N, D)
+        Z = self.vlm.language_model.model.encoder(R0)                                   # Eq. 10-11
+        U = E[:, 1:].flatten(1, 2)                                                      # Eq. 12 (B, (V-1)N_img, D)
+        return {"vlm_features": Z, "aux_visual_inputs": U, "image_tokens": E}
+
+    def _denoiser(self, vlm, domain_id, proprio, transformer=None):
+        tf = transformer if transformer is not None else self.transformer
+
+        def denoise(x_t, t):
+            p, x = ee6d_preprocess(proprio, x_t)
+            return tf(domain_id, vlm["vlm_features"], vlm["aux_visual_inputs"], x, p, t)
+        return denoise
+
+    # ---- training: loss dict (position_loss, rotate6D_loss, gripper_loss, total) + the VLM tokens --------
+    def forward(self, input_ids, images, image_mask, domain_id, proprio, action, t=None, eps=None,
+                transformer=None):
+        vlm = self.forward_vlm(input_ids, images, image_mask)
+        out = flow_matching_loss(self._denoiser(vlm, domain_id, proprio, transformer), action, t=t, eps=eps,
+                                 form=self.cfg.flow_form)
+        out.update(vlm)
+        return out
+
+    # ---- inference: (B, C, 20), sigmoid on the gripper dims -------------------------------------------
+    @torch.no_grad()
+    def generate_actions(self, input_ids, images, image_mask, domain_id, proprio, steps=None, eps=None,
+                         transformer=None):
+        steps = steps or self.cfg.num_denoising_steps
+        vlm = self.forward_vlm(input_ids, images, image_mask)                          # the VLM runs once
+        if eps is None:
+            eps = torch.randn(images.shape[0], self.cfg.chunk, self.cfg.action_dim,
+                              dtype=vlm["vlm_features"].dtype, device=images.device)
+        denoise = self._denoiser(vlm, domain_id, proprio, transformer)
+        if self.cfg.flow_form == "x0":
+            a = sample_x0(denoise, eps, steps)
+        else:
+            a = sample_euler(denoise, eps, steps, gripper_dims=EE6D_GRIPPER)
+        return ee6d_postprocess(a)
+
+    # ---- hub layout ----------------------------------------------------------------------------------
+    def hub_state_dict(self):
+        """Keys exactly as lerobot/xvla-base's model.safetensors: prefix `model.`, token table once."""
+        return OrderedDict(("model." + k, v) for k, v in self.state_dict().items())
+
+    def load_hub_state_dict(self, sd, strict=True, source="state dict"):
+        """Load `model.*` keys (other prefixes such as `decoder.` are left to their owners).
+
+        Accepts the tied token table under either alias (`...encoder.embed_tokens.weight` as in the hub file or
+        `...model.shared.weight` as in official HF saves). The two deterministic buffers (final_logits_bias,
+        pos_idx_to_embed) may be absent (spec §8: not confirmed for the hub file). Casts to the model's dtype.
+        """
+        own = self.state_dict()
+        sub = {k[len("model."):]: v for k, v in sd.items() if k.startswith("model.")}
+        if not sub:
+            raise KeyError(f"{source}: no key starts with 'model.' ({len(sd)} keys, e.g. {list(sd)[:3]}); "
+                           f"expected the lerobot/xvla-base hub layout")
+        alias, emb = "vlm.language_model.model.shared.weight", "vlm.language_model.model.encoder.embed_tokens.weight"
+        if alias in sub:
+            shared = sub.pop(alias)
+            sub.setdefault(emb, shared)
+        optional = {"vlm.language_model.final_logits_bias", "vlm.visual_temporal_embed.pos_idx_to_embed"}
+        missing = [k for k in own if k not in sub and k not in optional]
+        unexpected = [k for k in sub if k not in own]
+        wrong = [f"{k} (file {list(sub[k].shape)} vs model {list(own[k].shape)})"
+                 for k in sub if k in own and tuple(sub[k].shape) != tuple(own[k].shape)]
+        if strict and (missing or unexpected or wrong):
+            parts = []
+            if missing:
+                parts.append(f"{len(missing)} missing: " + ", ".join("model." + k for k in missing))
+            if unexpected:
+                parts.append(f"{len(unexpected)} unexpected: " + ", ".join("model." + k for k in unexpected))
+            if wrong:
+                parts.append(f"{len(wrong)} with wrong shape: " + ", ".join("model." + k for k in wrong))
+            raise KeyError(f"{source} does not match this XVLAConfig -- " + "; ".join(parts) +
+                           " -- build the model with the checkpoint's config (or preset) and load again")
+        with torch.no_grad():
+            for k, v in sub.items():
+                if k in own and tuple(v.shape) == tuple(own[k].shape):
+                    own[k].copy_(v.to(own[k].dtype))
+        return {"missing": missing, "unexpected": unexpected, "wrong_shape": wrong}
+
+    def num_parameters(self):
+        return sum(p.numel() for p in self.parameters())
+
+    @staticmethod
+    def from_pretrained(path, strict=True, device="cpu", dtype=torch.float32):
+        """A checkpoint folder (ours, or a LeRobot/hub `pretrained_model` folder) -> (model, config dict)."""
+        tensors, config, _ = load_checkpoint(path, with_train_state=False)
+        if "model" in config and isinstance(config["model"], dict):
+            cfg = XVLAConfig.from_dict(config["model"])
+        elif config.get("type") == "xvla":
+            cfg = XVLAConfig.from_lerobot_json(config)
+        elif "vision" in config and "head" in config:
+            cfg = XVLAConfig.from_fixture_json(config)
+        else:
+            raise ValueError(f"{path}/config.json has neither a 'model' section, a LeRobot 'type': 'xvla', nor a "
+                             f"fixture layout; cannot tell the architecture")
+        model = XVLA(cfg).to(device=device, dtype=dtype)
+        model.load_hub_state_dict(tensors, strict=strict, source=os.path.join(path, "model.safetensors"))
+        return model.eval(), config
+
+
+# =====================================================================================================
+# Inputs: images and text
+# =====================================================================================================
+IMAGENET_MEAN = (0.485, 0.456, 0.406)
+IMAGENET_STD = (0.229, 0.224, 0.225)
+
+
+def preprocess_images(images, size):
+    """uint8 (..., H, W, 3) (or float in [0, 1]) -> float32 (..., 3, size, size): bicubic resize, ImageNet norm."""
+    x = torch.as_tensor(images)
+    if x.shape[-1] != 3:
+        raise ValueError(f"images must be channels-last (..., H, W, 3), got shape {tuple(x.shape)}")
+    lead = x.shape[:-3]
+    x = x.reshape(-1, *x.shape[-3:]).permute(0, 3, 1, 2)             # (n, 3, H, W)
+    x = x.float() / 255.0 if x.dtype == torch.uint8 else x.float()
+    if tuple(x.shape[-2:]) != (size, size):                          # squash to size x size, no padding (official)
+        x = F.interpolate(x, size=(size, size), mode="bicubic", align_corners=False, antialias=True).clamp(0, 1)
+    mean = torch.tensor(IMAGENET_MEAN).view(1, 3, 1, 1)
+    std = torch.tensor(IMAGENET_STD).view(1, 3, 1, 1)
+    return ((x - mean) / std).reshape(*lead, 3, size, size)
+
+
+def _pad_batch(seqs, max_len, pad_id):
+    out = torch.full((len(seqs), max_len), pad_id, dtype=torch.long)
+    for i, s in enumerate(seqs):
+        out[i, :len(s)] = torch.tensor(s, dtype=torch.long)
+    return out                                                       # (B, max_len), right padding
+
+
+def _bytes_to_unicode():
+    """GPT-2 byte-level alphabet: printable bytes map to themselves, the rest to 256 + n, in byte order."""
+    keep = list(range(ord("!"), ord("~") + 1)) + list(range(ord("\u00a1"), ord("\u00ac") + 1)) + \
+        list(range(ord("\u00ae"), ord("\u00ff") + 1))
+    table, n = {}, 0
+    for b in range(256):
+        if b in keep:
+            table[b] = chr(b)
+        else:
+            table[b] = chr(256 + n)
+            n += 1
+    return table
+
+
+# GPT-2/BART pre-tokenizer; [^\W\d_] = letters, \d = digits (Python stand-ins for \p{L}, \p{N})
+_PRETOKENIZE = re.compile(r"""'s|'t|'re|'ve|'m|'ll|'d| ?[^\W\d_]+| ?\d+| ?(?:[^\s\w]|_)+|\s+(?!\S)|\s+""")
+
+
+class BartTokenizer:
+    """Byte-level BPE of BART/Florence-2 (facebook/bart-large ids): <s> text </s>, right-padded with <pad> (1)."""
+
+    def __init__(self, vocab, merges):
+        self.vocab = dict(vocab)
+        self.ranks = {tuple(m): i for i, m in enumerate(merges)}
+        self.byte_map = _bytes_to_unicode()
+        self.bos, self.pad = self.vocab.get("<s>", 0), self.vocab.get("<pad>", 1)
+        self.eos, self.unk = self.vocab.get("</s>", 2), self.vocab.get("<unk>", 3)
+        self.cache = {}
+
+    @staticmethod
+    def from_folder(path):
+        vj, mt, tj = (os.path.join(path, f) for f in ("vocab.json", "merges.txt", "tokenizer.json"))
+        if os.path.exists(vj) and os.path.exists(mt):
+            with open(vj, encoding="utf-8") as f:
+                vocab = json.load(f)
+            with open(mt, encoding="utf-8") as f:
+                merges = [ln.split() for ln in f.read().split("\n") if ln.strip() and not ln.startswith("#version")]
+            return BartTokenizer(vocab, merges)
+        if os.path.exists(tj):
+            with open(tj, encoding="utf-8") as f:
+                tok = json.load(f)
+            model = tok.get("model", {})
+            if model.get("type") != "BPE":
+                raise ValueError(f"{tj}: model type {model.get('type')!r} is not BPE; expected a BART tokenizer")
+            vocab = dict(model["vocab"])
+            for added in tok.get("added_tokens", []):
+                vocab.setdefault(added["content"], added["id"])
+            merges = [m.split(" ") if isinstance(m, str) else list(m) for m in model["merges"]]
+            return BartTokenizer(vocab, merges)
+        raise FileNotFoundError(f"{path}: no vocab.json + merges.txt and no tokenizer.json; point to the checkpoint's "
+                                f"tokenizer folder (e.g. a local copy of facebook/bart-large)")
+
+    def _bpe(self, word):
+        if word in self.cache:
+            return self.cache[word]
+        parts = list(word)
+        while len(parts) > 1:
+            pairs = [(self.ranks.get((a, b), math.inf), i) for i, (a, b) in enumerate(zip(parts, parts[1:]))]
+            rank, _ = min(pairs)
+            if rank == math.inf:
+                break
+            a, b = next((parts[i], parts[i + 1]) for r, i in pairs if r == rank)
+            merged, i = [], 0
+            while i < len(parts):                                    # merge every occurrence of the best pair
+                if i + 1 < len(parts) and parts[i] == a and parts[i + 1] == b:
+                    merged.append(a + b)
+                    i += 2
+                else:
+                    merged.append(parts[i])
+                    i += 1
+            parts = merged
+        self.cache[word] = parts
+        return parts
+
+    def tokenize(self, text):
+        out = []
+        for piece in _PRETOKENIZE.findall(text):
+            out += self._bpe("".join(self.byte_map[b] for b in piece.encode("utf-8")))
+        return out
+
+    def encode(self, text, max_len=50):
+        ids = [self.vocab.get(tok, self.unk) for tok in self.tokenize(text)]
+        return [self.bos] + ids[:max_len - 2] + [self.eos]          # truncation keeps <s> ... </s>
+
+    def encode_batch(self, texts, max_len=50):
+        return _pad_batch([self.encode(t, max_len) for t in texts], max_len, self.pad)
+
+
+# Built-in vocabulary of the tiny presets: the four instructions of thesis Table 1 plus the colour words of §7.1
+# (orange/blue/black are trained colours, red/yellow the unseen ones). Ids 0-3 are BART's specials; the list order
+# is part of every tiny checkpoint, so only append.
+TINY_WORDS = ("pick up orange cube and place inside white box the cloth by a visible corner drop into "
+              "of fold it over to opposite side blue black red yellow green left right").split()
+
+
+class WordTokenizer:
+    """Lower-cased words -> ids (unknown words -> <unk> 3), <s> ... </s>, right-padded with <pad> 1."""
+
+    def __init__(self, words=TINY_WORDS):
+        self.vocab = {"<s>": 0, "<pad>": 1, "</s>": 2, "<unk>": 3}
+        for w in words:
+            self.vocab.setdefault(w, len(self.vocab))
+        self.bos, self.pad, self.eos, self.unk = 0, 1, 2, 3
+
+    def __len__(self):
+        return len(self.vocab)
+
+    def tokenize(self, text):
+        return re.findall(r"[a-z0-9]+", text.lower())
+
+    def encode(self, text, max_len=50):
+        ids = [self.vocab.get(w, self.unk) for w in self.tokenize(text)]
+        return [self.bos] + ids[:max_len - 2] + [self.eos]
+
+    def encode_batch(self, texts, max_len=50):
+        return _pad_batch([self.encode(t, max_len) for t in texts], max_len, self.pad)
+
+
+# =====================================================================================================
+# safetensors (no `safetensors` package) and checkpoints (DESIGN.md "Checkpoints")
+# =====================================================================================================
+# File = [u64 little-endian N][N bytes JSON header, space-padded][byte buffer]. Header: name -> {"dtype", "shape",
+# "data_offsets": [begin, end]} relative to the buffer, plus optional "__metadata__" (str -> str). The buffer must be
+# covered exactly, without holes or overlaps (spec ecosystem.md §4).
+
+_ST_DTYPES = {"F64": torch.float64, "F32": torch.float32, "F16": torch.float16, "BF16": torch.bfloat16,
+              "I64": torch.int64, "I32": torch.int32, "I16": torch.int16, "I8": torch.int8, "U8": torch.uint8,
+              "BOOL": torch.bool}
+_ST_NAMES = {v: k for k, v in _ST_DTYPES.items()}
+_MAX_HEADER = 100_000_000                                            # the reference implementation's limit
+
+
+class SafetensorsError(ValueError):
+    pass
+
+
+def _parse_safetensors_header(path, size, raw_len, header_bytes):
+    if raw_len > _MAX_HEADER or 8 + raw_len > size:
+        raise SafetensorsError(f"{path}: header length {raw_len} does not fit the {size}-byte file; "
+                               f"the file is truncated or not safetensors")
+    try:
+        header = json.loads(header_bytes.decode("utf-8"))
+    except (UnicodeDecodeError, json.JSONDecodeError) as e:
+        raise SafetensorsError(f"{path}: header is not valid UTF-8 JSON ({e}); the file is corrupt") from None
+    if not isinstance(header, dict):
+        raise SafetensorsError(f"{path}: header is a JSON {type(header).__name__}, not an object; the file is corrupt")
+    meta = header.pop("__metadata__", None) or {}
+    if not isinstance(meta, dict) or not all(isinstance(k, str) and isinstance(v, str) for k, v in meta.items()):
+        raise SafetensorsError(f"{path}: __metadata__ must map strings to strings")
+    body = size - 8 - raw_len
+    spans = []
+    for name, info in header.items():
+        try:
+            dt, shape, (a, b) = info["dtype"], info["shape"], info["data_offsets"]
+        except (KeyError, TypeError, ValueError):
+            raise SafetensorsError(f"{path}: tensor {name!r} needs 'dtype', 'shape' and 'data_offsets' "
+                                   f"(got {info!r})") from None
+        if dt not in _ST_DTYPES:
+            raise SafetensorsError(f"{path}: tensor {name!r} has dtype {dt!r}, which this reader does not support "
+                                   f"(supported: {sorted(_ST_DTYPES)})")
+        if not (isinstance(shape, list) and all(isinstance(d, int) and d >= 0 for d in shape)):
+            raise SafetensorsError(f"{path}: tensor {name!r} has invalid shape {shape!r}")
+        if not (isinstance(a, int) and isinstance(b, int) and 0 <= a <= b):
+            raise SafetensorsError(f"{path}: tensor {name!r} has invalid data_offsets {[a, b]}")
+        if b > body:
+            raise SafetensorsError(f"{path}: tensor {name!r} ends at byte {b} but the data section has only {body} "
+                                   f"bytes; the file is truncated")
+        nbytes = math.prod(shape) * torch.empty(0, dtype=_ST_DTYPES[dt]).element_size()
+        if b - a != nbytes:
+            raise SafetensorsError(f"{path}: tensor {name!r} spans {b - a} bytes but {dt} {shape} needs {nbytes}")
+        spans.append((a, b, name))
+    pos = 0
+    for a, b, name in sorted(spans):
+        if a != pos:
+            raise SafetensorsError(f"{path}: tensor {name!r} starts at byte {a}, expected {pos} "
+                                   f"(holes or overlaps in the data section)")
+        pos = b
+    if pos != body:
+        raise SafetensorsError(f"{path}: tensors cover {pos} bytes of a {body}-byte data section; "
+                               f"trailing bytes or a truncated file")
+    return header, meta
+
+
+def load_safetensors(path, with_metadata=False):
+    """Read a .safetensors file into CPU tensors; tied aliases recorded in __metadata__ are restored."""
+    if not os.path.isfile(path):
+        raise FileNotFoundError(f"{path}: no such safetensors file")
+    size = os.path.getsize(path)
+    with open(path, "rb") as f:
+        head = f.read(8)
+        if len(head) < 8:
+            raise SafetensorsError(f"{path}: {size} bytes is too short for a safetensors file (needs an 8-byte header "
+                                   f"length)")
+        (n,) = struct.unpack("<Q", head)
+        header_bytes = f.read(min(n, _MAX_HEADER + 1))
+        header, meta = _parse_safetensors_header(path, size, n, header_bytes)
+        buf = bytearray(size - 8 - n)
+        f.readinto(buf)
+    out = {}
+    for name, info in header.items():
+        dt = _ST_DTYPES[info["dtype"]]
+        a, b = info["data_offsets"]
+        if b == a:
+            out[name] = torch.empty(info["shape"], dtype=dt)
+            continue
+        item = torch.empty(0, dtype=dt).element_size()
+        if a % item:                                                 # unaligned: copy to an aligned buffer
+            out[name] = torch.frombuffer(bytearray(buf[a:b]), dtype=dt).reshape(info["shape"])
+        else:
+            out[name] = torch.frombuffer(buf, dtype=dt, count=(b - a) // item, offset=a).reshape(info["shape"])
+    for removed, kept in meta.items():                               # safetensors save_model alias map
+        if removed not in out and kept in out:
+            out[removed] = out[kept]
+    return (out, meta) if with_metadata else out
+
+
+def save_safetensors(tensors, path, metadata=None):
+    """Write tensors in the safetensors format, the reference writer's way (alignment-then-name order, 8-byte pad).
+
+    Written to `path + '.tmp'` and renamed, so an existing file is never left half-written.
+    """
+    if sys.byteorder != "little":
+        raise RuntimeError("safetensors is little-endian; this writer only runs on little-endian machines")
+    if metadata is not None and not all(isinstance(k, str) and isinstance(v, str) for k, v in metadata.items()):
+        raise SafetensorsError(f"{path}: metadata must map strings to strings, got {metadata!r}")
+    items = []
+    for name, t in tensors.items():
+        if not isinstance(name, str) or name == "__metadata__":
+            raise SafetensorsError(f"{path}: invalid tensor name {name!r}")
+        if not isinstance(t, torch.Tensor):
+            raise SafetensorsError(f"{path}: {name!r} is a {type(t).__name__}, not a tensor")
+        if t.dtype not in _ST_NAMES:
+            raise SafetensorsError(f"{path}: tensor {name!r} has dtype {t.dtype}; supported: {sorted(_ST_DTYPES)}")
+        items.append((name, t.detach().to("cpu").contiguous()))
+    items.sort(key=lambda kv: (-kv[1].element_size(), kv[0]))
+    header, blobs, pos = {}, [], 0
+    if metadata:
+        header["__metadata__"] = dict(metadata)
+    for name, t in items:
+        raw = t.reshape(-1).view(torch.uint8).numpy().tobytes() if t.numel() else b""
+        header[name] = {"dtype": _ST_NAMES[t.dtype], "shape": list(t.shape), "data_offsets": [pos, pos + len(raw)]}
+        blobs.append(raw)
+        pos += len(raw)
+    hb = json.dumps(header, separators=(",", ":")).encode("utf-8")
+    hb += b" " * (-len(hb) % 8)                                      # 8 + N is a multiple of 8
+    tmp = path + ".tmp"
+    with open(tmp, "wb") as f:
+        f.write(struct.pack("<Q", len(hb)))
+        f.write(hb)
+        for raw in blobs:
+            f.write(raw)
+    os.replace(tmp, path)
+
+
+def _atomic_write_text(path, text):
+    tmp = path + ".tmp"
+    with open(tmp, "w", encoding="utf-8") as f:
+        f.write(text)
+    os.replace(tmp, path)
+
+
+def save_checkpoint(path, tensors, config, train_state=None):
+    """Folder: model.safetensors (hub layout + `decoder.`/`fusion.` prefixes), config.json, train_state.pt."""
+    os.makedirs(path, exist_ok=True)
+    save_safetensors(tensors, os.path.join(path, "model.safetensors"))
+    _atomic_write_text(os.path.join(path, "config.json"), json.dumps(config, indent=2, sort_keys=True))
+    if train_state is not None:
+        tmp = os.path.join(path, "train_state.pt.tmp")
+        torch.save(train_state, tmp)
+        os.replace(tmp, os.path.join(path, "train_state.pt"))
+
+
+def load_checkpoint(path, with_train_state=True):
+    """-> (tensors, config, train_state or None)."""
+    st, cj = os.path.join(path, "model.safetensors"), os.path.join(path, "config.json")
+    if not os.path.isfile(st):
+        raise FileNotFoundError(f"{path}: no model.safetensors here; pass a checkpoint folder written by "
+                                f"save_checkpoint or a LeRobot pretrained_model folder")
+    tensors = load_safetensors(st)
+    config = {}
+    if os.path.isfile(cj):
+        with open(cj, encoding="utf-8") as f:
+            try:
+                config = json.load(f)
+            except json.JSONDecodeError as e:
+                raise ValueError(f"{cj}: not valid JSON ({e})") from None
+    ts = os.path.join(path, "train_state.pt")
+    train_state = None
+    if with_train_state and os.path.isfile(ts):
+        train_state = torch.load(ts, map_location="cpu", weights_only=False)   # our own file: RNG states etc.
+    return tensors, config, train_state
+
+
+def save_xvla(path, model, extra_tensors=None, config_extra=None, train_state=None):
+    """The X-VLA weights in the hub layout (+ extra prefixed modules) and {"model": cfg, ...} in config.json."""
+    tensors = dict(model.hub_state_dict())
+    for k, v in (extra_tensors or {}).items():
+        if k.startswith("model."):
+            raise ValueError(f"extra tensor {k!r} uses the reserved prefix 'model.'; use e.g. 'decoder.'")
+        tensors[k] = v
+    config = {"model": model.cfg.to_dict(), **(config_extra or {})}
+    save_checkpoint(path, tensors, config, train_state)
+
+
+# =====================================================================================================
+# CLI
+# =====================================================================================================
+
+def build_meta(cfg):
+    with torch.device("meta"):
+        return XVLA(cfg)
+
+
+def _demo():
+    torch.manual_seed(0)
+    cfg = XVLAConfig.preset("tiny")
+    model = XVLA(cfg).eval()
+    tok = WordTokenizer()
+    B = 2
+    ids = tok.encode_batch(["Pick up orange cube and place inside white box",
+                            "Pick up a visible corner of the cloth and fold it over to the opposite side"],
+                           cfg.max_text_len)
+    frames = torch.randint(0, 256, (B, cfg.num_views, 96, 128, 3), dtype=torch.uint8)
+    images = preprocess_images(frames, cfg.image_size)
+    images[:, 2] = 0.0                                                # slot 3: invalid placeholder
+    mask = torch.tensor([[True, True, False]] * B)
+    domain, proprio = torch.zeros(B, dtype=torch.long), torch.randn(B, cfg.proprio_dim)
+    action = torch.randn(B, cfg.chunk, cfg.action_dim)
+    action[..., list(EE6D_GRIPPER)] = (action[..., list(EE6D_GRIPPER)] > 0).float()
+    vlm = model.forward_vlm(ids, images, mask)
+    out = model(ids, images, mask, domain, proprio, action)
+    t0 = time.time()
+    sample = model.generate_actions(ids, images, mask, domain, proprio, steps=cfg.num_denoising_steps)
+    dt = time.time() - t0
+    print(f"preset tiny: {model.num_parameters():,} parameters, grid {cfg.grid()}x{cfg.grid()}, "
+          f"{cfg.tokens_per_view()} tokens/view, transformer length {cfg.seq_len()} + {cfg.len_soft_prompts} prompts")
+    print(f"input_ids {tuple(ids.shape)}  images {tuple(images.shape)}  image_mask {tuple(mask.shape)}")
+    print(f"vlm_features Z {tuple(vlm['vlm_features'].shape)}  aux_visual_inputs U "
+          f"{tuple(vlm['aux_visual_inputs'].shape)}")
+    print("loss " + "  ".join(f"{k} {out[k].item():.4f}" for k in ("position_loss", "rotate6D_loss",
+                                                                    "gripper_loss", "total")))
+    print(f"sample {tuple(sample.shape)} in {dt * 1000:.0f} ms ({cfg.num_denoising_steps} steps); "
+          f"gripper P(closed) {sample[0, 0, 9].item():.3f}")
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description="X-VLA model: inspect presets, run a demo, check a checkpoint.")
+    sub = ap.add_subparsers(dest="cmd", required=True)
+    k = sub.add_parser("keys", help="print the hub-layout state dict, one `key [d0, d1, ...]` line per tensor")
+    k.add_argument("--preset", default="full", choices=["full", "tiny"], help="which architecture to enumerate")
+    p = sub.add_parser("params", help="print parameter and buffer counts (built on the meta device)")
+    p.add_argument("--preset", default="full", choices=["full", "tiny"], help="which architecture to count")
+    sub.add_parser("demo", help="tiny preset: one forward pass and one 10-step sample on random inputs")
+    c = sub.add_parser("check", help="strict-load a checkpoint folder and sample once on random inputs")
+    c.add_argument("path", help="folder with model.safetensors and config.json")
+    args = ap.parse_args(argv)
+    if args.cmd == "keys":
+        for name, t in build_meta(XVLAConfig.preset(args.preset)).hub_state_dict().items():
+            print(f"{name} [{', '.join(str(d) for d in t.shape)}]")
+    elif args.cmd == "params":
+        m = build_meta(XVLAConfig.preset(args.preset))
+        nb = sum(b.numel() for b in m.buffers())
+        print(f"{args.preset}: {m.num_parameters():,} parameters + {nb:,} buffer elements = "
+              f"{m.num_parameters() + nb:,} file elements")
+    elif args.cmd == "demo":
+        _demo()
+    elif args.cmd == "check":
+        model, _ = XVLA.from_pretrained(args.path)
+        cfg = model.cfg
+        B = 1
+        images = torch.randn(B, cfg.num_views, 3, cfg.image_size, cfg.image_size)
+        ids = torch.full((B, cfg.max_text_len), cfg.pad_token_id, dtype=torch.long)
+        ids[:, 0], ids[:, 1] = cfg.bos_token_id, cfg.eos_token_id
+        a = model.generate_actions(ids, images, torch.ones(B, cfg.num_views, dtype=torch.bool),
+                                   torch.zeros(B, dtype=torch.long), torch.zeros(B, cfg.proprio_dim))
+        print(f"{args.path}: loaded strictly, {model.num_parameters():,} parameters; sample {tuple(a.shape)}")
+
+
+if __name__ == "__main__":
+    main()
