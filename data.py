@@ -898,17 +898,237 @@ def make_loaders(root, cfg=None, tokenizer=None, stats=None):
 # ----------------------------------------------------------------------------------------------------------------
 
 
+JOINT_FEATURE_NAMES = [f"{j}.pos" for j in SO101_JOINTS]  # LeRobot SO-101 names (spec §1.7)
+
+
+def _scalar_feature(dtype):
+    return {"dtype": dtype, "shape": [1], "names": None}
+
+
+def toy_features(image_size):
+    """Feature table of a toy folder (and of its LeRobot export): LeRobot-style joints (degrees, gripper 0-100,
+    0 = closed) plus the exact ee6d poses the world used, so no FK round trip is needed to train on it."""
+    H, W = image_size
+    cam = lambda: {"dtype": "image", "shape": [H, W, 3], "names": ["height", "width", "channels"]}
+    f = {"observation.state": {"dtype": "float32", "shape": [6], "names": JOINT_FEATURE_NAMES},
+         "action": {"dtype": "float32", "shape": [6], "names": JOINT_FEATURE_NAMES},
+         "observation.ee6d": {"dtype": "float32", "shape": [20], "names": None},
+         "action.ee6d": {"dtype": "float32", "shape": [20], "names": None},
+         TOY_CAMERAS["primary"]: cam(), TOY_CAMERAS["wrist"]: cam()}
+    f.update({k: _scalar_feature("float32" if k == "timestamp" else "int64") for k in DEFAULT_FEATURES})
+    return f
+
+
+def _atomic_json(obj, path):
+    tmp = path + ".tmp"
+    with open(tmp, "w") as fh:
+        json.dump(obj, fh, indent=1)
+    os.replace(tmp, path)
+
+
+class ToyWriter:
+    """Writes a toy folder one episode at a time; index.json is rewritten (tmp + rename) after every episode, so
+    an interrupted run keeps every finished episode."""
+
+    def __init__(self, out, task, fps, image_size, meta=None):
+        self.out = out
+        os.makedirs(os.path.join(out, "episodes"), exist_ok=True)
+        self.index = dict(format="toy", version=1, task=task, tasks=[], fps=fps, image_size=list(image_size),
+                          robot_type="so101_toy", features=toy_features(image_size), annotations=[], episodes=[],
+                          generator=meta or {})
+
+    def add(self, arrays, instruction, **extra):
+        """arrays: feature name -> (T, ...) array (toy_features keys) and 'annotations.<name>' -> (T, ...)."""
+        e = len(self.index["episodes"])
+        n = len(arrays["observation.ee6d"])
+        for k, f in self.index["features"].items():
+            if k not in DEFAULT_FEATURES and k not in arrays:
+                raise ValueError(f"episode {e}: array {k!r} is missing")
+            if k in arrays and tuple(arrays[k].shape) != (n, *f["shape"]):
+                raise ValueError(f"episode {e}: {k!r} has shape {arrays[k].shape}, expected {(n, *f['shape'])}")
+        name = f"episodes/episode_{e:06d}.npz"
+        tmp = os.path.join(self.out, name + ".tmp.npz")
+        np.savez_compressed(tmp, **arrays)                  # uint8 images, float32 vectors, compressed
+        os.replace(tmp, os.path.join(self.out, name))
+        if instruction not in self.index["tasks"]:
+            self.index["tasks"].append(instruction)
+        self.index["annotations"] = sorted({k[len("annotations."):] for k in arrays if k.startswith("annotations.")})
+        self.index["episodes"].append(dict(episode_index=e, length=n, instruction=instruction, file=name, **extra))
+        _atomic_json(self.index, os.path.join(self.out, "index.json"))
+
+
+# -- LeRobot v3.0 export (layout: spec/ecosystem.md §1.3, §1.6) ------------------------------------------------
+
+
+def encode_video(path, frames, fps, codec=None):
+    """uint8 (N, H, W, 3) -> mp4 at `fps`, one continuous stream. LeRobot's encoder defaults (spec §1.4): AV1
+    (libsvtav1) yuv420p, g=2 (a key frame every 2 frames, cheap seeking), crf 30, preset 12; h264 as fallback."""
+    av = _av()
+    from fractions import Fraction
+    os.environ.setdefault("SVT_LOG", "1")  # SVT-AV1 prints its banner to stderr otherwise
+    rate = Fraction(fps).limit_denominator(1000)
+    N, H, W, _ = frames.shape
+    for name, opts in ((codec, {}), ("libsvtav1", {"crf": "30", "g": "2", "preset": "12"}),
+                       ("libx264", {"crf": "23", "g": "2"})):
+        if name is None or name not in av.codecs_available:
+            continue
+        try:
+            with av.open(path, "w") as c:
+                s = c.add_stream(name, rate=rate)
+                s.width, s.height, s.pix_fmt = W, H, "yuv420p"
+                s.options = opts
+                for i in range(N):
+                    fr = av.VideoFrame.from_ndarray(np.ascontiguousarray(frames[i]), format="rgb24")
+                    fr.pts, fr.time_base = i, 1 / rate
+                    for pkt in s.encode(fr):
+                        c.mux(pkt)
+                for pkt in s.encode():
+                    c.mux(pkt)
+            return {"libsvtav1": "av1", "libx264": "h264"}.get(name, name)
+        except Exception:  # e.g. a frame size the encoder refuses: try the next codec
+            continue
+    raise RuntimeError(f"no usable video encoder for {W}x{H} frames (tried {codec}, libsvtav1, libx264)")
+
+
+def _feature_stats(x):
+    x = np.asarray(x, dtype=np.float64)
+    q = {f"q{int(p * 100):02d}": np.quantile(x, p, axis=0).tolist() for p in (0.01, 0.10, 0.50, 0.90, 0.99)}
+    return dict(min=x.min(0).tolist(), max=x.max(0).tolist(), mean=x.mean(0).tolist(), std=x.std(0).tolist(),
+                count=[len(x)], **q)
+
+
+def write_lerobot(src, out, codec=None):
+    """Save a dataset (a toy folder or any reader) as a LeRobot v3.0 folder: one data parquet, one mp4 per camera
+    holding all episodes back to back, meta/{info.json, stats.json, tasks.parquet, episodes/...}. Written into
+    a temporary folder and renamed into place; refuses to overwrite an existing `out`."""
+    pa, pq = _pyarrow()
+    ds = open_dataset(src) if isinstance(src, str) else src
+    if os.path.exists(out):
+        raise DatasetError(f"{out} already exists; choose a new --write-lerobot folder (nothing was overwritten)")
+    tmp = out.rstrip("/") + ".tmp-write"
+    if os.path.exists(tmp):
+        import shutil
+        shutil.rmtree(tmp)
+    tasks = [t for t in ds.tasks if t is not None]
+    vec_keys = [k for k in ds.vector_keys]
+    cols = {k: [] for k in vec_keys + list(DEFAULT_FEATURES)}
+    ep_rows = []
+    for e, ep in enumerate(ds.episodes):
+        arr = ds.episode_arrays(e)
+        n = ep["length"]
+        for k in vec_keys:
+            cols[k].append(np.asarray(arr[k], dtype=np.float32).reshape(n, -1))
+        cols["timestamp"].append((np.arange(n) / ds.fps).astype(np.float32))
+        cols["frame_index"].append(np.arange(n, dtype=np.int64))
+        cols["episode_index"].append(np.full(n, e, dtype=np.int64))
+        cols["index"].append(ep["start"] + np.arange(n, dtype=np.int64))
+        cols["task_index"].append(np.array([tasks.index(ds.task_of(ep["start"] + f)) for f in range(n)], np.int64))
+        ep_rows.append({"episode_index": e, "tasks": sorted({ds.task_of(ep["start"] + f) for f in range(n)}),
+                        "length": n, "data/chunk_index": 0, "data/file_index": 0,
+                        "dataset_from_index": ep["start"], "dataset_to_index": ep["stop"]})
+    cols = {k: np.concatenate(v) for k, v in cols.items()}
+    table, hf = {}, {}
+    for k in vec_keys:
+        table[k] = pa.FixedSizeListArray.from_arrays(pa.array(cols[k].reshape(-1)), cols[k].shape[1])
+        hf[k] = {"feature": {"dtype": "float32", "_type": "Value"}, "length": cols[k].shape[1], "_type": "List"}
+    for k in DEFAULT_FEATURES:
+        table[k] = pa.array(cols[k])
+        hf[k] = {"dtype": str(cols[k].dtype), "_type": "Value"}
+    meta = {b"huggingface": json.dumps({"info": {"features": hf}}).encode()}  # what `datasets` writes (spec §1.1)
+    t = pa.table(table).replace_schema_metadata(meta)
+    os.makedirs(os.path.join(tmp, "data", "chunk-000"))
+    pq.write_table(t, os.path.join(tmp, "data", "chunk-000", "file-000.parquet"), compression="snappy")
+    features = {k: dict(ds.features[k]) for k in vec_keys}
+    stats = {k: _feature_stats(cols[k]) for k in vec_keys + list(DEFAULT_FEATURES)}
+    for k in DEFAULT_FEATURES:
+        features[k] = _scalar_feature("float32" if k == "timestamp" else "int64")
+    for k in ds.cameras:
+        frames = np.concatenate([ds.images(k, e, np.arange(ep["length"])) for e, ep in enumerate(ds.episodes)])
+        vdir = os.path.join(tmp, "videos", k, "chunk-000")
+        os.makedirs(vdir)
+        name = encode_video(os.path.join(vdir, "file-000.mp4"), frames, ds.fps, codec)
+        H, W = frames.shape[1:3]
+        features[k] = {"dtype": "video", "shape": [H, W, 3], "names": ["height", "width", "channels"],
+                       "info": {"video.height": H, "video.width": W, "video.codec": name, "video.pix_fmt": "yuv420p",
+                                "video.is_depth_map": False, "video.fps": ds.fps, "video.channels": 3,
+                                "has_audio": False}}
+        sub = frames[:: max(1, len(frames) // 100)].astype(np.float64) / 255.0   # camera stats in [0,1], (3,1,1)
+        per = sub.reshape(-1, 3)
+        stats[k] = {s: [[[float(v)]] for v in getattr(np, s)(per, 0)] for s in ("min", "max", "mean", "std")}
+        stats[k]["count"] = [len(sub)]
+        for row, ep in zip(ep_rows, ds.episodes):
+            row.update({f"videos/{k}/chunk_index": 0, f"videos/{k}/file_index": 0,
+                        f"videos/{k}/from_timestamp": ep["start"] / ds.fps, f"videos/{k}/to_timestamp": ep["stop"] / ds.fps})
+    for row in ep_rows:
+        row.update({"meta/episodes/chunk_index": 0, "meta/episodes/file_index": 0})
+    os.makedirs(os.path.join(tmp, "meta", "episodes", "chunk-000"))
+    pq.write_table(pa.Table.from_pylist(ep_rows), os.path.join(tmp, "meta", "episodes", "chunk-000", "file-000.parquet"))
+    pandas_meta = {"index_columns": ["task"], "column_indexes": [], "columns": [
+        {"name": "task_index", "field_name": "task_index", "pandas_type": "int64", "numpy_type": "int64", "metadata": None},
+        {"name": "task", "field_name": "task", "pandas_type": "unicode", "numpy_type": "object", "metadata": None}]}
+    tt = pa.table({"task_index": pa.array(np.arange(len(tasks), dtype=np.int64)), "task": pa.array(tasks, pa.string())})
+    pq.write_table(tt.replace_schema_metadata({b"pandas": json.dumps(pandas_meta).encode()}),
+                   os.path.join(tmp, "meta", "tasks.parquet"))
+    _atomic_json(stats, os.path.join(tmp, "meta", "stats.json"))
+    info = {"codebase_version": "v3.0", "robot_type": ds.info.get("robot_type") or "so101_follower",
+            "total_episodes": len(ds.episodes), "total_frames": ds.num_frames, "total_tasks": len(tasks),
+            "chunks_size": 1000, "data_files_size_in_mb": 100, "video_files_size_in_mb": 200, "fps": ds.fps,
+            "splits": {"train": f"0:{len(ds.episodes)}"},
+            "data_path": "data/chunk-{chunk_index:03d}/file-{file_index:03d}.parquet",
+            "video_path": "videos/{video_key}/chunk-{chunk_index:03d}/file-{file_index:03d}.mp4", "features": features}
+    _atomic_json(info, os.path.join(tmp, "meta", "info.json"))
+    os.replace(tmp, out)
+    return out
+
+
+# -- contact sheet ---------------------------------------------------------------------------------------------
+
+
+def show(root, out=None, n_episodes=4, n_frames=8):
+    """PNG contact sheet: one row per episode (evenly picked), n_frames evenly spaced columns, each cell the
+    primary view above the wrist view; annotated target corner as a red cross when the dataset has one."""
+    from PIL import Image, ImageDraw
+    ds = open_dataset(root)
+    primary, wrist = pick_cameras(ds.cameras)
+    eps = np.unique(np.linspace(0, ds.num_episodes - 1, min(n_episodes, ds.num_episodes)).round().astype(int))
+    cell = 128
+    sheet = Image.new("RGB", (n_frames * cell, len(eps) * (2 * cell + 14)), (255, 255, 255))
+    draw = ImageDraw.Draw(sheet)
+    for r, e in enumerate(eps):
+        n = ds.episodes[e]["length"]
+        fr = np.unique(np.linspace(0, n - 1, n_frames).round().astype(int))
+        y0 = r * (2 * cell + 14)
+        draw.text((2, y0), f"episode {ds.episodes[e]['episode_index']}: {ds.task_of(ds.episodes[e]['start'])}"[:120],
+                  fill=(0, 0, 0))
+        prim = ds.images(primary, e, fr)
+        wr = ds.images(wrist, e, fr) if wrist else None
+        ann = ds.annotations(e, fr) if hasattr(ds, "annotations") else {}
+        for c, f in enumerate(fr):
+            im = Image.fromarray(prim[c])
+            sx, sy = cell / im.width, cell / im.height
+            im = im.resize((cell, cell), Image.NEAREST)
+            if "target_px" in ann and np.all(np.isfinite(ann["target_px"][c])):
+                x, y = ann["target_px"][c] * (sx, sy)
+                d = ImageDraw.Draw(im)
+                d.line([(x - 4, y), (x + 4, y)], fill=(255, 0, 0))
+                d.line([(x, y - 4), (x, y + 4)], fill=(255, 0, 0))
+            sheet.paste(im, (c * cell, y0 + 14))
+            if wr is not None:
+                sheet.paste(Image.fromarray(wr[c]).resize((cell, cell), Image.NEAREST), (c * cell, y0 + 14 + cell))
+    out = out or os.path.join(root, "contact_sheet.png")
+    sheet.save(out)
+    return out
+
+
+# -- generation from sim.py's scripted experts (filled in below once sim.py's API is in) -----------------------
+
+
 def _add_generate_args(sub):
     pass
 
 
 def run_generate(a):
     raise NotImplementedError
-
-
-def show(root, out=None, n_episodes=4, n_frames=8):
-    raise NotImplementedError
-
 
 # ----------------------------------------------------------------------------------------------------------------
 # Command line

@@ -259,3 +259,89 @@ def test_v21_folder_is_read(tmp_path):
 def test_v21_table_timestamp_mismatch(tmp_path):
     with pytest.raises(data.TimestampError, match=r"episode 1, frame 4.*tolerance"):
         data.open_dataset(build_v21(tmp_path / "v21", shift=(1, 4, 0.01)))
+
+
+# ---- the training view: 7.5 Hz, chunks, normalisation, batches -----------------------------------------------
+def ee6d_by_hand(joints_deg, gripper_closed):
+    """robot.fk + DESIGN.md rot6d [r00, r01, r10, r11, r20, r21], written out independently of data.py."""
+    from robot import fk
+    T = fk(np.deg2rad(np.asarray(joints_deg[:5], dtype=np.float64)))
+    R = T[:3, :3]
+    return np.array([*T[:3, 3], R[0, 0], R[0, 1], R[1, 0], R[1, 1], R[2, 0], R[2, 1], gripper_closed] + [0.0] * 10)
+
+
+@pytest.fixture(scope="module")
+def view(fixture_ds):
+    from model import WordTokenizer
+    return data.TrainView(fixture_ds, data.DataConfig.preset("tiny"), tokenizer=WordTokenizer())
+
+
+def test_resampling_to_7p5hz_by_hand():
+    assert data.resample_indices(24, 30, 7.5).tolist() == [0, 4, 8, 12, 16, 20]
+    assert data.resample_indices(30, 30, 7.5).tolist() == [0, 4, 8, 12, 16, 20, 24, 28]
+    assert data.resample_indices(7, 10, 7.5).tolist() == [0, 1, 3, 4, 5]       # 0, 4/3, 8/3, 4, 16/3 rounded
+    assert data.resample_indices(5, 7.5, 7.5).tolist() == [0, 1, 2, 3, 4]
+
+
+def test_chunk_at_episode_end_repeats_last_pose(view, fixture_ds):
+    assert len(view) == 6 + 8 + 9                                          # 24, 30, 36 frames at 30 -> 7.5 Hz
+    item = view[5]                                                          # episode 0, frame 20: the last sample
+    assert (int(item["episode_index"]), int(item["frame_index"])) == (0, 20)
+    act = item["action"].numpy()                                            # (30, 20)
+    assert act.shape == (30, 20)
+    # action(e, f) = state(e, f+1) (README); gripper 100 = open -> 0, 0 -> closed 1
+    a = lambda e, f, n: ee6d_by_hand(fixture_state(e, f + 1, n), 0.0 if fixture_state(e, f + 1, n)[5] > 50 else 1.0)
+    np.testing.assert_allclose(act[0], a(0, 20, 24), atol=1e-5)
+    np.testing.assert_allclose(act[1:], np.repeat(a(0, 23, 24)[None], 29, 0), atol=1e-5)   # last frame repeated
+    assert item["action_is_pad"].tolist() == [False] + [True] * 29
+    item = view[6]                                                          # episode 1, frame 0
+    act = item["action"].numpy()
+    for j in range(8):                                                      # 0, 4, ..., 28 exist
+        np.testing.assert_allclose(act[j], a(1, 4 * j, 30), atol=1e-5)
+    np.testing.assert_allclose(act[8:], np.repeat(a(1, 29, 30)[None], 22, 0), atol=1e-5)
+    assert act[0, 9] == 1.0 and act[-1, 9] == 0.0                           # gripper closed early, open at the end
+    # proprio = current pose (state at frame 0 of episode 1), normalised
+    raw = data.unnormalize_proprio(item["proprio"].numpy(), view.stats)
+    np.testing.assert_allclose(raw, ee6d_by_hand(fixture_state(1, 0, 30), 1.0), atol=1e-5)
+
+
+def test_normalisation_round_trips_through_config_json(view):
+    stats = json.loads(json.dumps(view.config_dict()))                     # what config.json stores
+    x = np.concatenate([view.proprio[e] for e in view.episodes])            # (N, 20) raw proprio
+    z = data.normalize_proprio(x, stats)
+    np.testing.assert_allclose(data.unnormalize_proprio(z, stats), x, atol=1e-6)
+    spread = x.std(0) > view.cfg.std_floor
+    np.testing.assert_allclose(z.mean(0), 0, atol=1e-5)
+    np.testing.assert_allclose(z.std(0)[spread], 1, atol=1e-4)
+    assert spread[:2].all() and not spread[10:].any()                       # x, y vary; second arm is zeros
+    from model import WordTokenizer
+    again = data.TrainView(view.ds, view.cfg, stats=stats, tokenizer=WordTokenizer())
+    assert np.array_equal(again[9]["proprio"].numpy(), view[9]["proprio"].numpy())
+
+
+def test_loaders_split_by_episode_and_batch_format():
+    cfg = data.DataConfig.preset("tiny")
+    cfg.batch_size, cfg.val_fraction, cfg.num_workers = 4, 0.34, 0
+    tl, vl, conf = data.make_loaders(FIX, cfg)
+    assert sorted(conf["train_episodes"] + conf["val_episodes"]) == [0, 1, 2] and len(conf["val_episodes"]) == 1
+    b = next(iter(tl))
+    S = cfg.image_size
+    assert b["images"].shape == (4, 3, 3, S, S) and b["images"].dtype == torch_dtype("float32")
+    assert b["image_mask"].tolist() == [[True, True, False]] * 4
+    assert b["images"][:, 2].abs().sum() == 0
+    assert b["input_ids"].shape == (4, 50) and b["input_ids"].dtype == torch_dtype("int64")
+    assert b["proprio"].shape == (4, 20) and b["action"].shape == (4, 30, 20)
+    assert b["domain_id"].dtype == torch_dtype("int64") and b["episode_index"].shape == (4,)
+    assert set(b["episode_index"].tolist()) <= set(conf["train_episodes"])
+    vb = next(iter(vl))
+    assert set(vb["episode_index"].tolist()) == set(conf["val_episodes"])
+    # ImageNet normalisation of the flat front colour of (episode, frame) within the video tolerance
+    e, f = int(vb["episode_index"][0]), int(vb["frame_index"][0])
+    mean, std = np.array([0.485, 0.456, 0.406]), np.array([0.229, 0.224, 0.225])
+    got = vb["images"][0, 0].mean((1, 2)).numpy() * std + mean
+    assert np.abs(got * 255 - fixture_rgb(e, f, "front")).max() <= TOL_RGB
+
+
+def torch_dtype(name):
+    import torch
+    return getattr(torch, name)
