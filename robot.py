@@ -187,10 +187,11 @@ def _ik_solve(T_target, q0, rot_weight, pos_tol, rot_tol, max_iters, lo, hi):
     def residual(q):
         T, z, o = _fk_batch(q)
         p = T[:, :3, 3]
-        e = np.concatenate([p_t - p, rot_weight * _rotvec(R_t @ np.swapaxes(T[:, :3, :3], 1, 2))], 1)  # (N, 6)
-        return e, p, z, o
+        r = _rotvec(R_t @ np.swapaxes(T[:, :3, :3], 1, 2))                # (N, 3) rotation still to go
+        return np.concatenate([p_t - p, rot_weight * r], 1), p, z, o, r  # e (N, 6)
 
-    e, p, z, o = residual(q)
+    e, p, z, o, r = residual(q)
+
     E = 0.5 * np.sum(e * e, 1)                                      # (N,)
     lam = np.full(N, 1e-3)
     active = np.ones(N, bool)
@@ -198,7 +199,7 @@ def _ik_solve(T_target, q0, rot_weight, pos_tol, rot_tol, max_iters, lo, hi):
     eye = np.eye(5)
     for _ in range(max_iters):
         pe = np.linalg.norm(e[:, :3], axis=1)
-        re = np.linalg.norm(e[:, 3:], axis=1) / rot_weight
+        re = np.linalg.norm(r, axis=1)
         # converged well inside tolerance (so a slow last step does not stop us just at the edge)
         active &= ~((pe < 0.1 * pos_tol) & (re < 0.1 * rot_tol))
         if not active.any():
@@ -217,21 +218,19 @@ def _ik_solve(T_target, q0, rot_weight, pos_tol, rot_tol, max_iters, lo, hi):
         g = g * ~blocked
         dq = np.linalg.solve(H, g[..., None])[..., 0]
         q_new = np.clip(q[a] + dq, lo, hi)
-        e_new, p_new, z_new, o_new = residual(q_new)
+        e_new, p_new, z_new, o_new, r_new = residual(q_new)
         E_new = 0.5 * np.sum(e_new * e_new, 1)
         better = E_new < E[a]
         b = a[better]
-        q[b], e[b], p[b], z[b], o[b], E[b] = q_new[better], e_new[better], p_new[better], z_new[better], \
-            o_new[better], E_new[better]
+        q[b], e[b], p[b], z[b], o[b], r[b], E[b] = q_new[better], e_new[better], p_new[better], z_new[better], \
+            o_new[better], r_new[better], E_new[better]
         lam[b] = np.maximum(lam[b] * 0.3, 1e-9)
         lam[a[~better]] *= 5.0
         iters[a] += 1
         # stuck: no decrease possible any more (stationary point on a limit, or an unreachable target)
         stuck = (~better & (lam[a] > 1e6)) | (better & (np.abs(dq).max(1) < 1e-12))
         active[a[stuck]] = False
-    pe = np.linalg.norm(e[:, :3], axis=1)
-    re = np.linalg.norm(e[:, 3:], axis=1) / rot_weight
-    return q, pe, re, iters
+    return q, np.linalg.norm(e[:, :3], axis=1), np.linalg.norm(r, axis=1), iters
 
 
 # Fixed restart seeds (deterministic): REST_Q, zero, and a seeded uniform spread inside the limits.
@@ -252,7 +251,8 @@ def ik(T_target, q_seed=None, rot_weight=0.1, pos_tol=5e-4, rot_tol=1e-3, max_it
               (elbow-up/down or wrist-roll pi flips, spec §6); the local (seed-side) result is returned instead.
     limits    (5, 2) joint limits in rad (default JOINT_LIMITS_RAD; pass the calibrated range to be stricter).
     Returns (q (5,), info) with info: success, pos_err_m, rot_err_rad, iters, restarted, branch_flip.
-    success = pos_err_m < pos_tol and rot_err_rad * rot_weight < rot_tol (position-equivalent metres).
+    success = pos_err_m < pos_tol and rot_err_rad * rot_weight < rot_tol (position-equivalent metres);
+    rot_weight=0 solves for position only (rot_err_rad is still reported).
     Never raises on an unreachable target: success=False and the residual of the best least-squares fit."""
     T_target = np.asarray(T_target, dtype=np.float64)
     if T_target.shape != (4, 4) or not np.all(np.isfinite(T_target)):
@@ -260,7 +260,9 @@ def ik(T_target, q_seed=None, rot_weight=0.1, pos_tol=5e-4, rot_tol=1e-3, max_it
     q_seed = REST_Q if q_seed is None else np.asarray(q_seed, dtype=np.float64).reshape(5)
     lim = JOINT_LIMITS_RAD if limits is None else np.asarray(limits, dtype=np.float64)
     lo, hi = lim[:, 0], lim[:, 1]
-    rtol = rot_tol / rot_weight                                     # rot tolerance in radians
+    if rot_weight < 0:
+        raise ValueError(f"rot_weight must be >= 0 (0 = position only), got {rot_weight}")
+    rtol = rot_tol / rot_weight if rot_weight > 0 else np.inf      # rot tolerance in radians
     q, pe, re, it = _ik_solve(T_target, q_seed[None], rot_weight, pos_tol, rtol, max_iters, lo, hi)
     best, info = q[0], dict(success=bool(pe[0] < pos_tol and re[0] < rtol), pos_err_m=float(pe[0]),
                             rot_err_rad=float(re[0]), iters=int(it[0]), restarted=False, branch_flip=False)
@@ -285,3 +287,1197 @@ def ik(T_target, q_seed=None, rot_weight=0.1, pos_tol=5e-4, rot_tol=1e-3, max_it
                                                                    np.abs(qs[k] - q_seed).max() <= max_jump):
         return qs[k], dict(info, pos_err_m=float(pes[k]), rot_err_rad=float(res[k]))
     return best, info
+
+
+# ==================================================================================================
+# 2. Feetech STS3215 protocol (spec §1): control table, sign-magnitude values, packet codec, status parser
+# ==================================================================================================
+
+# name -> (addr, bytes, sign_bit or None, access, min, max, power-on default). Addresses/sizes: LeRobot names
+# (spec §1.7, LR tables.py); ranges/defaults: Feetech memory table V3.6 (FXL, shared/so101/sts3215_memory_table...).
+CONTROL_TABLE = {
+    "Firmware_Major_Version": (0, 1, None, "R", 0, 255, 3),
+    "Firmware_Minor_Version": (1, 1, None, "R", 0, 255, 6),
+    "Model_Number": (3, 2, None, "R", 0, 65535, 777),          # bytes 9, 3 (FXL rows 3/4)
+    "ID": (5, 1, None, "RW", 0, 253, 1),
+    "Baud_Rate": (6, 1, None, "RW", 0, 7, 0),                   # 0 = 1 Mbps
+    "Return_Delay_Time": (7, 1, None, "RW", 0, 254, 0),         # 2 us per unit
+    "Response_Status_Level": (8, 1, None, "RW", 0, 1, 1),       # 0: reply only to READ/PING
+    "Min_Position_Limit": (9, 2, None, "RW", 0, 4094, 0),
+    "Max_Position_Limit": (11, 2, None, "RW", 1, 4095, 4095),
+    "Max_Temperature_Limit": (13, 1, None, "RW", 0, 100, 70),   # deg C
+    "Max_Voltage_Limit": (14, 1, None, "RW", 0, 254, 80),       # 0.1 V
+    "Min_Voltage_Limit": (15, 1, None, "RW", 0, 254, 40),
+    "Max_Torque_Limit": (16, 2, None, "RW", 0, 1000, 1000),     # copied to Torque_Limit (48) at power-on
+    "Phase": (18, 1, None, "RW", 0, 254, 12),                   # bit 4 = multi-turn feedback (LR clears it)
+    "Unloading_Condition": (19, 1, None, "RW", 0, 254, 44),
+    "LED_Alarm_Condition": (20, 1, None, "RW", 0, 254, 47),
+    "P_Coefficient": (21, 1, None, "RW", 0, 254, 32),
+    "D_Coefficient": (22, 1, None, "RW", 0, 254, 32),
+    "I_Coefficient": (23, 1, None, "RW", 0, 254, 0),
+    "Minimum_Startup_Force": (24, 2, None, "RW", 0, 1000, 16),
+    "CW_Dead_Zone": (26, 1, None, "RW", 0, 32, 1),
+    "CCW_Dead_Zone": (27, 1, None, "RW", 0, 32, 1),
+    "Protection_Current": (28, 2, None, "RW", 0, 511, 500),     # 6.5 mA per unit
+    "Angular_Resolution": (30, 1, None, "RW", 1, 100, 1),
+    "Homing_Offset": (31, 2, 11, "RW", -2047, 2047, 0),         # sign bit 11; Present = Actual - Offset
+    "Operating_Mode": (33, 1, None, "RW", 0, 3, 0),             # 0 = position servo
+    "Protective_Torque": (34, 1, None, "RW", 0, 254, 20),
+    "Protection_Time": (35, 1, None, "RW", 0, 254, 200),
+    "Overload_Torque": (36, 1, None, "RW", 0, 254, 80),
+    "Velocity_closed_loop_P_proportional_coefficient": (37, 1, None, "RW", 0, 254, 10),
+    "Over_Current_Protection_Time": (38, 1, None, "RW", 0, 254, 200),
+    "Velocity_closed_loop_I_integral_coefficient": (39, 1, None, "RW", 0, 254, 10),
+    "Torque_Enable": (40, 1, None, "RW", 0, 128, 0),            # 128 = "current position becomes 2048"
+    "Acceleration": (41, 1, None, "RW", 0, 254, 0),             # 100 step/s^2 per unit, 0 = no ramp
+    "Goal_Position": (42, 2, 15, "RW", -32766, 32766, 0),
+    "Goal_Time": (44, 2, None, "RW", 0, 1000, 0),
+    "Goal_Velocity": (46, 2, 15, "RW", -32766, 32766, 0),       # step/s, 0 = maximum speed
+    "Torque_Limit": (48, 2, None, "RW", 0, 1000, 1000),
+    "Lock": (55, 1, None, "RW", 0, 1, 0),
+    "Present_Position": (56, 2, 15, "R", -32767, 32767, 0),
+    "Present_Velocity": (58, 2, 15, "R", -32767, 32767, 0),
+    "Present_Load": (60, 2, 10, "R", -1023, 1023, 0),
+    "Present_Voltage": (62, 1, None, "R", 0, 255, 0),           # 0.1 V
+    "Present_Temperature": (63, 1, None, "R", 0, 255, 0),
+    "Status": (65, 1, None, "R", 0, 255, 0),                    # same bits as the status packet's ERR
+    "Moving": (66, 1, None, "R", 0, 1, 0),
+    "Present_Current": (69, 2, 15, "R", -32767, 32767, 0),      # 6.5 mA per unit
+    "Maximum_Acceleration": (85, 1, None, "RW", 0, 254, 254),   # factory parameter; LR writes 254
+}
+INST = dict(PING=0x01, READ=0x02, WRITE=0x03, REG_WRITE=0x04, ACTION=0x05, SYNC_READ=0x82, SYNC_WRITE=0x83)
+BROADCAST_ID = 0xFE
+# Status/ERR bits (spec §1.2: SDK ERRBIT_* names, FXL addr 65).
+ERROR_BITS = {0x01: "input voltage error", 0x02: "angle sensor error", 0x04: "overheat", 0x08: "over-current",
+              0x10: "angle error (bit 4)", 0x20: "overload"}
+MODEL_STS3215 = 777
+
+
+def decode_error(err):
+    """ERR byte -> list of error names (empty when 0)."""
+    return [name for bit, name in ERROR_BITS.items() if err & bit] + (["unknown bits"] if err & 0xC0 else [])
+
+
+def encode_value(reg, value):
+    """Register value -> little-endian bytes, sign-magnitude where the register has a sign bit (spec §1.5)."""
+    addr, n, sign, _, lo, hi, _ = CONTROL_TABLE[reg]
+    v = int(value)
+    if not lo <= v <= hi:
+        raise ValueError(f"{reg}={v} is outside its range {lo}..{hi} (STS3215 memory table)")
+    if sign is not None:
+        if abs(v) > (1 << sign) - 1:
+            raise ValueError(f"{reg}={v}: magnitude exceeds {(1 << sign) - 1} (sign bit {sign})")
+        v = ((1 << sign) if v < 0 else 0) | abs(v)
+    return v.to_bytes(n, "little")
+
+
+def decode_value(reg, data):
+    """Little-endian bytes -> int, sign-magnitude decoded (spec §1.5: m = r & (2^b - 1); negative if bit b)."""
+    _, n, sign, _, _, _, _ = CONTROL_TABLE[reg]
+    r = int.from_bytes(bytes(data[:n]), "little")
+    if sign is None:
+        return r
+    m = r & ((1 << sign) - 1)
+    return -m if (r >> sign) & 1 else m
+
+
+def checksum(body):
+    """~(ID + LEN + INST/ERR + params) & 0xFF over the bytes after FF FF (spec §1.1)."""
+    return (~sum(body)) & 0xFF
+
+
+def instruction_packet(servo_id, inst, params=b""):
+    """FF FF ID LEN INST P1..PN CHK with LEN = N + 2 (spec §1.1)."""
+    if not 0 <= servo_id <= 0xFE:
+        raise ValueError(f"servo id {servo_id} is outside 0..254")
+    if len(params) + 6 > 250:
+        raise ValueError(f"packet of {len(params) + 6} bytes exceeds the 250-byte limit (spec §1.1)")
+    body = bytes([servo_id, len(params) + 2, inst]) + bytes(params)
+    return b"\xff\xff" + body + bytes([checksum(body)])
+
+
+def ping_packet(servo_id):
+    return instruction_packet(servo_id, INST["PING"])
+
+
+def read_packet(servo_id, addr, n):
+    return instruction_packet(servo_id, INST["READ"], bytes([addr, n]))
+
+
+def write_packet(servo_id, addr, data):
+    return instruction_packet(servo_id, INST["WRITE"], bytes([addr]) + bytes(data))
+
+
+def sync_read_packet(addr, n, ids):
+    return instruction_packet(BROADCAST_ID, INST["SYNC_READ"], bytes([addr, n]) + bytes(ids))
+
+
+def sync_write_packet(addr, n, data_by_id):
+    """One broadcast packet writing n bytes at addr on every listed servo: LEN = (n+1)*k + 4 (FPR §1.4.5)."""
+    params = bytearray([addr, n])
+    for i, d in data_by_id.items():
+        assert len(d) == n, f"sync_write data for id {i} has {len(d)} bytes, expected {n}"
+        params += bytes([i]) + bytes(d)
+    return instruction_packet(BROADCAST_ID, INST["SYNC_WRITE"], params)
+
+
+def action_packet():
+    return instruction_packet(BROADCAST_ID, INST["ACTION"])
+
+
+def scan_status(buf):
+    """Parse a byte stream of status packets FF FF ID LEN ERR P.. CHK with resync (spec §1.2, SDK rxPacket rules):
+    garbage before FF FF is skipped; ID > 0xFD, LEN > 250 or LEN < 2, ERR > 0x7F -> drop one byte and resync.
+    Returns a list of (kind, id, err, params): kind 'ok', 'checksum' (bad checksum) or 'truncated' (stream ends
+    inside a packet; only possible for the last one)."""
+    out, i, n = [], 0, len(buf)
+    while i + 1 < n:
+        if buf[i] != 0xFF or buf[i + 1] != 0xFF:
+            i += 1
+            continue
+        if i + 5 > n:                                               # header seen, not even ID LEN ERR yet
+            out.append(("truncated", buf[i + 2] if i + 2 < n else None, None, b""))
+            break
+        sid, ln, err = buf[i + 2], buf[i + 3], buf[i + 4]
+        if sid > 0xFD or ln > 250 or ln < 2 or err > 0x7F:
+            i += 1
+            continue
+        end = i + 4 + ln                                            # index one past CHK
+        if end > n:
+            out.append(("truncated", sid, err, b""))
+            break
+        if checksum(buf[i + 2:end - 1]) != buf[end - 1]:
+            out.append(("checksum", sid, err, b""))
+            i += 1                                                  # the "packet" may be garbage: resync
+            continue
+        out.append(("ok", sid, err, bytes(buf[i + 5:end - 1])))
+        i = end
+    return out
+
+
+# ==================================================================================================
+# 3. FeetechBus: one request/response at a time over a pyserial(-like) port (spec §1.6, §6, §7)
+# ==================================================================================================
+
+class BusError(RuntimeError):
+    """Communication failure (timeout, corrupt or truncated reply). .failures = {id: reason}, .values = partial."""
+
+    def __init__(self, msg, failures=None, values=None):
+        super().__init__(msg)
+        self.failures, self.values = failures or {}, values or {}
+
+
+class ServoError(BusError):
+    """A servo answered, but its status byte reports a fault (overload, input voltage, ...)."""
+
+
+class FeetechBus:
+    """Feetech STS bus. `port` is a device path (opened at 1,000,000 baud 8N1 with pyserial) or any object with
+    write(bytes) -> int, read(n) -> bytes (fewer on timeout) and reset_input_buffer() (DESIGN.md). If the port
+    has now() (the emulator's simulated clock), deadlines are measured with it instead of time.monotonic."""
+
+    def __init__(self, port, baudrate=1_000_000, timeout_ms=50.0, retries=2):
+        if isinstance(port, str):
+            import serial  # pyserial, imported here so the emulator works without it
+            try:
+                port = serial.Serial(port, baudrate, bytesize=8, parity="N", stopbits=1, timeout=0.001)
+            except serial.SerialException as e:
+                raise BusError(f"cannot open serial port {port!r} ({e}); check the USB cable and the device "
+                               f"name (ls /dev/ttyACM* /dev/ttyUSB*)") from e
+        for m in ("write", "read", "reset_input_buffer"):
+            if not callable(getattr(port, m, None)):
+                raise TypeError(f"port object {port!r} has no {m}(); pass a device path or a pyserial-like object")
+        self.port, self.retries = port, retries
+        self.byte_s = 10.0 / baudrate                                # 8N1 = 10 bits per byte (spec §1.6)
+        self.timeout_s = timeout_ms / 1000.0                         # LeRobot/FT LATENCY_TIMER = 50 ms
+        self.now = getattr(port, "now", time.monotonic)
+        self.lock = threading.RLock()
+        self.response_level = {}                                     # id -> Response_Status_Level (default 1)
+        self.errors = {}                                             # id -> last non-zero status byte
+        self.stats = dict(packets=0, missing=0, corrupt=0, retries=0)  # missing = timeout or garbled
+
+    # ---- one transaction --------------------------------------------------------------------------
+    def _transact(self, packet, reply_ids, n_data):
+        """Send one packet and collect one status packet per id in reply_ids carrying n_data bytes.
+        Returns ({id: (err, params)}, {id: reason}); every id is parsed separately (FT approach, spec §1.6)."""
+        with self.lock:
+            self.port.reset_input_buffer()                          # stale bytes would look like replies
+            self.port.write(packet)
+            self.stats["packets"] += 1
+            if not reply_ids:
+                return {}, {}
+            expect = (6 + n_data) * len(reply_ids)
+            deadline = self.now() + self.byte_s * (expect + 3) + self.timeout_s  # spec §1.6 LeRobot formula
+            buf, got, bad, trunc = bytearray(), {}, set(), set()
+            while True:
+                want = max(expect - len(buf), int(getattr(self.port, "in_waiting", 0) or 0), 1)
+                chunk = self.port.read(want)
+                if chunk:
+                    buf += chunk
+                    got, bad, trunc = {}, set(), set()
+                    for kind, sid, err, params in scan_status(buf):
+                        if sid not in reply_ids:
+                            continue                                 # other ids / garbage: discarded
+                        if kind == "ok" and len(params) == n_data:
+                            got.setdefault(sid, (err, params))
+                        elif kind == "ok":
+                            bad.add(sid)                             # wrong LEN for this request
+                        elif kind == "checksum":
+                            bad.add(sid)
+                        else:
+                            trunc.add(sid)
+                    if len(got) == len(reply_ids):
+                        break
+                if self.now() > deadline:
+                    break
+        fails = {}
+        for sid in reply_ids:
+            if sid in got:
+                continue
+            if sid in bad:
+                fails[sid] = "corrupt status packet (bad checksum or length)"
+                self.stats["corrupt"] += 1
+            elif sid in trunc:
+                fails[sid] = "truncated status packet"
+                self.stats["corrupt"] += 1
+            else:
+                fails[sid] = "no status packet (timeout)" if not buf else "no valid status packet (garbled or missing)"
+                self.stats["missing"] += 1
+        for sid, (err, _) in got.items():
+            if err:
+                self.errors[sid] = err
+            else:
+                self.errors.pop(sid, None)
+        return got, fails
+
+    def _unicast(self, sid, packet, n_data, what, retries=None):
+        tries = 1 + (self.retries if retries is None else retries)
+        for k in range(tries):
+            got, fails = self._transact(packet, [sid], n_data)
+            if sid in got:
+                return got[sid]
+            if k + 1 < tries:
+                self.stats["retries"] += 1
+        raise BusError(f"servo {sid}: {what}: {fails[sid]} after {tries} tries; check its cable, power and id",
+                       failures=fails)
+
+    # ---- public API -------------------------------------------------------------------------------
+    def ping(self, sid, retries=None):
+        """PING one id; returns its status byte (raises BusError when it does not answer)."""
+        return self._unicast(sid, ping_packet(sid), 0, "ping", retries)[0]
+
+    def read(self, sid, reg, retries=None):
+        """READ one register (by CONTROL_TABLE name) -> decoded int."""
+        addr, n = CONTROL_TABLE[reg][:2]
+        err, data = self._unicast(sid, read_packet(sid, addr, n), n, f"read {reg}", retries)
+        return decode_value(reg, data)
+
+    def write(self, sid, reg, value, retries=None):
+        """WRITE one register; waits for the status packet when the servo's Response_Status_Level is 1."""
+        addr, n, _, access = CONTROL_TABLE[reg][:4]
+        if access != "RW":
+            raise ValueError(f"{reg} is read-only (STS3215 memory table)")
+        pkt = write_packet(sid, addr, encode_value(reg, value))
+        if sid == BROADCAST_ID or self.response_level.get(sid, 1) == 0:
+            with self.lock:
+                self.port.reset_input_buffer()
+                self.port.write(pkt)
+            return 0
+        return self._unicast(sid, pkt, 0, f"write {reg}={value}", retries)[0]
+
+    def sync_read(self, reg, ids, retries=None):
+        """SYNC_READ one register from several ids -> {id: value}. Each reply is parsed on its own, only the ids
+        that failed are asked again; raises BusError (with .values for the ids that did answer) if any still fail."""
+        addr, n = CONTROL_TABLE[reg][:2]
+        values, pending, fails = {}, list(ids), {}
+        for k in range(1 + (self.retries if retries is None else retries)):
+            if k:
+                self.stats["retries"] += 1
+            got, fails = self._transact(sync_read_packet(addr, n, pending), pending, n)
+            for sid, (err, data) in got.items():
+                values[sid] = decode_value(reg, data)
+            pending = [i for i in pending if i not in got]
+            if not pending:
+                return values
+        detail = "; ".join(f"id {i}: {fails[i]}" for i in pending)
+        raise BusError(f"sync_read {reg} failed for ids {pending} ({detail})", failures=fails, values=values)
+
+    def sync_write(self, reg, values):
+        """SYNC_WRITE one register on several ids ({id: value}); broadcast, no reply (spec §1.3)."""
+        addr, n = CONTROL_TABLE[reg][:2]
+        pkt = sync_write_packet(addr, n, {i: encode_value(reg, v) for i, v in values.items()})
+        with self.lock:
+            self.port.reset_input_buffer()
+            self.port.write(pkt)
+            self.stats["packets"] += 1
+
+    def close(self):
+        if callable(getattr(self.port, "close", None)):
+            self.port.close()
+
+
+# ==================================================================================================
+# 4. The arm: motors, LeRobot-compatible calibration, normalisation, connect/configure/calibrate (spec §2)
+# ==================================================================================================
+
+MOTOR_NAMES = JOINT_NAMES + ["gripper"]                          # ids 1..6 as LeRobot so_follower.py
+MOTOR_IDS = {name: i + 1 for i, name in enumerate(MOTOR_NAMES)}
+STEPS = 4096                                                     # resolution, 0.087890625 deg/step (FXL)
+LEROBOT_DIVISOR = 4095                                           # LeRobot divides by resolution - 1 (spec §2.5)
+
+
+@dataclass
+class MotorCalibration:
+    """One motor of a LeRobot calibration JSON (spec §2.4): raw steps in the offset-corrected frame."""
+    id: int
+    drive_mode: int
+    homing_offset: int
+    range_min: int
+    range_max: int
+
+
+class CalibrationError(ValueError):
+    pass
+
+
+class SafetyStop(RuntimeError):
+    """The controller stopped the arm (repeated bus failures, voltage or overload fault)."""
+
+
+def _range_deg(lo, hi):
+    """Symmetric calibrated range (steps) around 2047 that stays inside +-limit (degrees) of the URDF."""
+    k = int(math.floor(min(-lo, hi) * LEROBOT_DIVISOR / 360.0))
+    return 2047 - k, 2047 + k
+
+
+# Default calibration used by the emulator and tests: homing offsets of the real LeRobot file in spec §2.4, ranges
+# derived from the URDF limits (so the calibrated range lies inside the URDF range); wrist_roll 0..4095 as LeRobot
+# forces it; gripper 1400..2650 (~110 deg, the URDF jaw range -10..100 deg).
+DEFAULT_CALIBRATION = {
+    name: MotorCalibration(MOTOR_IDS[name], 0, off, *rng) for name, off, rng in zip(
+        MOTOR_NAMES, (-2005, -2018, -898, -1176, -221, 1324),
+        [_range_deg(*np.degrees(JOINT_LIMITS_RAD[j])) for j in range(4)] + [(0, 4095), (1400, 2650)])}
+
+
+def check_calibration(cal):
+    """Validate a {name: MotorCalibration} dict; raises CalibrationError naming the bad value."""
+    for name in MOTOR_NAMES:
+        if name not in cal:
+            raise CalibrationError(f"calibration has no entry for motor '{name}'; expected {MOTOR_NAMES}")
+        c = cal[name]
+        if c.id != MOTOR_IDS[name]:
+            raise CalibrationError(f"calibration {name}.id = {c.id}, the SO-101 uses id {MOTOR_IDS[name]}")
+        if not -2047 <= c.homing_offset <= 2047:
+            raise CalibrationError(f"calibration {name}.homing_offset = {c.homing_offset} is outside -2047..2047")
+        if not 0 <= c.range_min < c.range_max <= 4095:
+            raise CalibrationError(f"calibration {name} range {c.range_min}..{c.range_max} must satisfy "
+                                   f"0 <= range_min < range_max <= 4095; recalibrate the joint")
+        if c.drive_mode not in (0, 1):
+            raise CalibrationError(f"calibration {name}.drive_mode = {c.drive_mode}, expected 0 or 1")
+    return cal
+
+
+def load_calibration(path):
+    """Read a LeRobot calibration JSON ({name: {id, drive_mode, homing_offset, range_min, range_max}})."""
+    try:
+        with open(path) as f:
+            d = json.load(f)
+    except (OSError, json.JSONDecodeError) as e:
+        raise CalibrationError(f"cannot read calibration file {path!r}: {e}") from e
+    cal = {}
+    for name, v in d.items():
+        keys = set(v) if isinstance(v, dict) else set()
+        need = {"id", "drive_mode", "homing_offset", "range_min", "range_max"}
+        if keys != need:
+            raise CalibrationError(f"{path}: motor '{name}' has fields {sorted(keys)}, expected {sorted(need)} "
+                                   f"(LeRobot calibration format)")
+        cal[name] = MotorCalibration(**{k: int(v[k]) for k in ("id", "drive_mode", "homing_offset",
+                                                               "range_min", "range_max")})
+    return check_calibration(cal)
+
+
+def save_calibration(cal, path):
+    """Write LeRobot's format (draccus dump, indent 4, motor order as given) via a temporary name + rename."""
+    check_calibration(cal)
+    d = {name: asdict(c) for name, c in cal.items()}
+    os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
+    tmp = path + ".tmp"
+    with open(tmp, "w") as f:
+        json.dump(d, f, indent=4)
+    os.replace(tmp, path)
+
+
+# ---- normalisation (spec §2.5, LeRobot motors_bus _normalize/_unnormalize) ---------------------------
+def raw_to_deg(raw, c):
+    """DEGREES mode: (raw - mid) * 360 / 4095. LeRobot quirk: the divisor is resolution - 1 = 4095, so one step
+    is 0.087912 deg instead of 0.087890625 deg; kept so joint values match LeRobot-recorded datasets."""
+    return (np.asarray(raw, dtype=np.float64) - (c.range_min + c.range_max) / 2.0) * 360.0 / LEROBOT_DIVISOR
+
+
+def deg_to_raw(deg, c):
+    """Inverse of raw_to_deg with LeRobot's int() truncation (not rounding)."""
+    return np.trunc(np.asarray(deg, dtype=np.float64) * LEROBOT_DIVISOR / 360.0
+                    + (c.range_min + c.range_max) / 2.0).astype(np.int64)
+
+
+def raw_to_range100(raw, c):
+    """RANGE_0_100 (gripper): 0 = fully closed (range_min), 100 = fully open; clamped; drive_mode inverts."""
+    v = (np.clip(raw, c.range_min, c.range_max) - c.range_min) / (c.range_max - c.range_min) * 100.0
+    return 100.0 - v if c.drive_mode else v
+
+
+def range100_to_raw(v, c):
+    v = np.clip(np.asarray(v, dtype=np.float64), 0.0, 100.0)
+    v = 100.0 - v if c.drive_mode else v
+    return np.trunc(v / 100.0 * (c.range_max - c.range_min) + c.range_min).astype(np.int64)
+
+
+def gripper_open_to_rad(open_frac):
+    """Gripper opening fraction (LeRobot 0..100 / 100) -> URDF jaw angle, assuming the calibrated range spans the
+    URDF jaw limits linearly (our assumption; the URDF jaw joint does not move gripper_frame_link)."""
+    lo, hi = GRIPPER_LIMITS_RAD
+    return lo + np.clip(open_frac, 0.0, 1.0) * (hi - lo)
+
+
+def raw_to_joints(raw, cal):
+    """raw (6,) Present_Position -> (q (5,) URDF rad, gripper opening in [0, 1]). q = deg2rad(LeRobot degrees)
+    per joint, no sign or offset (spec §3, LR model/kinematics.py)."""
+    q = np.radians([raw_to_deg(raw[j], cal[n]) for j, n in enumerate(JOINT_NAMES)])
+    return q, float(raw_to_range100(raw[5], cal["gripper"])) / 100.0
+
+
+def joints_to_raw(q, gripper_open, cal):
+    """(q (5,) rad, gripper opening 0..1) -> raw goals (6,), each clamped to its calibrated range."""
+    raw = [int(deg_to_raw(math.degrees(q[j]), cal[n])) for j, n in enumerate(JOINT_NAMES)]
+    raw.append(int(range100_to_raw(100.0 * gripper_open, cal["gripper"])))
+    return np.array([min(max(r, cal[n].range_min), cal[n].range_max) for r, n in zip(raw, MOTOR_NAMES)])
+
+
+def calibrated_limits_rad(cal):
+    """(5, 2) joint limits in rad: the calibrated range intersected with the URDF limits."""
+    lim = np.array([[math.radians(float(raw_to_deg(cal[n].range_min, cal[n]))),
+                     math.radians(float(raw_to_deg(cal[n].range_max, cal[n])))] for n in JOINT_NAMES])
+    return np.stack([np.maximum(lim[:, 0], JOINT_LIMITS_RAD[:, 0]), np.minimum(lim[:, 1], JOINT_LIMITS_RAD[:, 1])], 1)
+
+
+def half_turn_homing(raw_mid):
+    """Homing offset that makes the middle pose read 2047 (LeRobot _get_half_turn_homings: raw - 2047), wrapped
+    modulo 4096 into -2047..2047 so a joint parked near the 0/4095 seam cannot overflow (spec §6, #1296)."""
+    h = (int(raw_mid) - 2047 + 2048) % STEPS - 2048                 # -2048..2047
+    return 2047 if h == -2048 else h                                 # -2048 is not representable: 1 step off
+
+
+def sweep_range(samples, homing_offset):
+    """Range of motion from a sweep of Present_Position readings, unwrapping crossings of the 0/4095 seam
+    (LeRobot's plain min/max returns (~0, ~4095) then, spec §6 #3586). If the unwrapped travel leaves 0..4095 the
+    homing offset is shifted so the travel is centred on 2047. Returns (homing_offset, range_min, range_max)."""
+    s = np.asarray(samples, dtype=np.int64)
+    if s.size < 2:
+        raise CalibrationError("range sweep recorded fewer than 2 readings; move the joint through its range")
+    d = (np.diff(s) + STEPS // 2) % STEPS - STEPS // 2               # shortest step between readings
+    u = s[0] + np.concatenate([[0], np.cumsum(d)])                   # unwrapped trajectory
+    lo, hi = int(u.min()), int(u.max())
+    if hi - lo >= STEPS - 1:
+        raise CalibrationError(f"joint travelled {hi - lo} steps (a full turn or more); it must stay in one turn")
+    if lo < 0 or hi > STEPS - 1:
+        shift = (lo + hi) // 2 - 2047                                # Present = Actual - Offset: offset += shift
+        homing_offset = half_turn_homing(homing_offset + shift + 2047)
+        lo, hi = lo - shift, hi - shift
+    return homing_offset, lo, hi
+
+
+class SO101:
+    """The six-motor SO-101 follower on a FeetechBus. Use as a context manager: torque is switched off on exit,
+    on Ctrl-C and on an unhandled error (LeRobot disable_torque_on_disconnect)."""
+
+    def __init__(self, bus, calibration=None):
+        self.bus = bus if isinstance(bus, FeetechBus) else FeetechBus(bus)
+        self.cal = check_calibration(calibration) if calibration is not None else None
+        self.ids = [MOTOR_IDS[n] for n in MOTOR_NAMES]
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.disconnect()
+        return False
+
+    # ---- connect ------------------------------------------------------------------------------------
+    def handshake(self):
+        """Ping ids 1..6, require model 777 and one firmware version (LR _assert_motors_exist / _same_firmware),
+        read Response_Status_Level. Returns {name: dict(model, firmware, voltage_V, status)}."""
+        info = {}
+        for name, sid in MOTOR_IDS.items():
+            self.bus.ping(sid)
+            model = self.bus.read(sid, "Model_Number")
+            if model != MODEL_STS3215:
+                raise BusError(f"servo {sid} ({name}) reports model {model}, expected STS3215 ({MODEL_STS3215})")
+            fw = (self.bus.read(sid, "Firmware_Major_Version"), self.bus.read(sid, "Firmware_Minor_Version"))
+            self.bus.response_level[sid] = self.bus.read(sid, "Response_Status_Level")
+            info[name] = dict(id=sid, model=model, firmware=fw, voltage_V=self.bus.read(sid, "Present_Voltage") / 10,
+                              status=decode_error(self.bus.read(sid, "Status")))
+        fws = {v["firmware"] for v in info.values()}
+        if len(fws) > 1:
+            raise BusError(f"servos run different firmware versions {sorted(fws)}; update them to one version "
+                           f"(Feetech FD software), as LeRobot requires")
+        return info
+
+    def connect(self, configure=True, enable_torque=True):
+        """Handshake, write the calibration if the servos disagree with it, LeRobot's configuration, voltage check,
+        torque on (spec §2.2, §7)."""
+        if self.cal is None:
+            raise CalibrationError("no calibration loaded: run `python robot.py calibrate --port PORT "
+                                   "--calibration FILE` or pass a LeRobot calibration JSON")
+        info = self.handshake()
+        if not self.is_calibrated():
+            self.write_calibration()
+        if configure:
+            self.configure()
+        if enable_torque:
+            self.check_voltage()
+            self.torque(True)
+        return info
+
+    def is_calibrated(self):
+        """Servo registers 31/9/11 equal the calibration (LR is_calibrated)."""
+        for name, sid in MOTOR_IDS.items():
+            c = self.cal[name]
+            regs = (self.bus.read(sid, "Homing_Offset"), self.bus.read(sid, "Min_Position_Limit"),
+                    self.bus.read(sid, "Max_Position_Limit"))
+            if regs != (c.homing_offset, c.range_min, c.range_max):
+                return False
+        return True
+
+    def write_calibration(self):
+        """Homing_Offset, Min/Max_Position_Limit into EEPROM (torque off, Lock 0 first)."""
+        self.torque(False)
+        for name, sid in MOTOR_IDS.items():
+            c = self.cal[name]
+            self.bus.write(sid, "Homing_Offset", c.homing_offset)
+            self.bus.write(sid, "Min_Position_Limit", c.range_min)
+            self.bus.write(sid, "Max_Position_Limit", c.range_max)
+
+    def configure(self):
+        """LeRobot's SO-101 configuration (spec §2.2 step 5, LR so_follower.configure), torque left off."""
+        self.torque(False)
+        for name, sid in MOTOR_IDS.items():
+            self.bus.write(sid, "Return_Delay_Time", 0)
+            self.bus.write(sid, "Maximum_Acceleration", 254)
+            self.bus.write(sid, "Acceleration", 254)
+            phase = self.bus.read(sid, "Phase")
+            if phase & 0x10:                                         # multi-turn feedback breaks 0..4095 (PR #3373)
+                self.bus.write(sid, "Phase", phase & ~0x10)
+            self.bus.write(sid, "Operating_Mode", 0)
+            self.bus.write(sid, "P_Coefficient", 16)
+            self.bus.write(sid, "I_Coefficient", 0)
+            self.bus.write(sid, "D_Coefficient", 32)
+            if name == "gripper":                                    # LR PR #1809: protect the jaw from burnout
+                self.bus.write(sid, "Max_Torque_Limit", 500)
+                self.bus.write(sid, "Torque_Limit", 500)             # 16 only loads into 48 at power-on (FXL)
+                self.bus.write(sid, "Protection_Current", 250)
+                self.bus.write(sid, "Overload_Torque", 25)
+
+    def check_voltage(self):
+        """Refuse to enable torque when a servo's input voltage is outside its Min/Max_Voltage_Limit (spec §6)."""
+        for name, sid in MOTOR_IDS.items():
+            v = self.bus.read(sid, "Present_Voltage")
+            lo, hi = self.bus.read(sid, "Min_Voltage_Limit"), self.bus.read(sid, "Max_Voltage_Limit")
+            if not lo <= v <= hi:
+                raise SafetyStop(f"servo {sid} ({name}) input {v / 10:.1f} V is outside its {lo / 10:.1f}-"
+                                 f"{hi / 10:.1f} V limits; use the supply matching the servos (7.4 V servos: 5 V PSU)")
+
+    def torque(self, on):
+        """Torque on/off for all six. Before switching on, Goal_Position := Present_Position so that nothing jumps
+        (a goal left over from before a homing-offset change would otherwise be driven to at full speed)."""
+        if on:
+            self.bus.sync_write("Goal_Position", dict(zip(self.ids, [int(r) for r in self.read_raw(retries=5)])))
+        for sid in self.ids:
+            self.bus.write(sid, "Torque_Enable", 1 if on else 0)
+            self.bus.write(sid, "Lock", 1 if on else 0)              # LR: Lock 1 with torque on, 0 with it off
+
+    def disconnect(self):
+        """Torque off with retries; never raises (it runs on the way out of errors)."""
+        for sid in self.ids:
+            try:
+                self.bus.write(sid, "Torque_Enable", 0, retries=5)
+                self.bus.write(sid, "Lock", 0, retries=5)
+            except BusError as e:
+                print(f"warning: could not switch torque off on servo {sid}: {e}", file=sys.stderr)
+
+    # ---- runtime --------------------------------------------------------------------------------------
+    def read_raw(self, retries=None):
+        """Present_Position of ids 1..6 (one SYNC_READ) -> (6,) int."""
+        vals = self.bus.sync_read("Present_Position", self.ids, retries)
+        return np.array([vals[i] for i in self.ids])
+
+    def read_joints(self, retries=None):
+        """(q (5,) URDF rad, gripper opening 0..1 (1 = open))."""
+        return raw_to_joints(self.read_raw(retries), self.cal)
+
+    def write_goal_raw(self, raw):
+        """One SYNC_WRITE of Goal_Position for the six motors, each clamped to its calibrated range."""
+        raw = [min(max(int(r), self.cal[n].range_min), self.cal[n].range_max) for r, n in zip(raw, MOTOR_NAMES)]
+        self.bus.sync_write("Goal_Position", dict(zip(self.ids, raw)))
+        return np.array(raw)
+
+    def write_joints(self, q, gripper_open):
+        return self.write_goal_raw(joints_to_raw(q, gripper_open, self.cal))
+
+    def faults(self):
+        """{name: [error names]} of the latest non-zero status bytes seen on the bus."""
+        return {n: decode_error(self.bus.errors[i]) for n, i in MOTOR_IDS.items() if self.bus.errors.get(i)}
+
+    def calibrate(self, input_fn=input, sweep_done=None, period_s=0.02, print_fn=print):
+        """Interactive LeRobot calibration (spec §2.3) with the seam handled: middle pose -> homing offsets, then a
+        range sweep (all joints but wrist_roll, which gets 0..4095). sweep_done() -> True ends the sweep (default:
+        ENTER pressed). Stores and returns the new calibration (save it with save_calibration)."""
+        self.torque(False)
+        for sid in self.ids:
+            self.bus.write(sid, "Operating_Mode", 0)
+        input_fn("Move every joint of the arm to the middle of its range, then press ENTER...")
+        for sid in self.ids:                                         # reset: raw readings = actual positions
+            self.bus.write(sid, "Homing_Offset", 0)
+            self.bus.write(sid, "Min_Position_Limit", 0)
+            self.bus.write(sid, "Max_Position_Limit", 4095)
+        mid = self.read_raw(retries=5)
+        homing = [half_turn_homing(r) for r in mid]
+        for sid, h in zip(self.ids, homing):
+            self.bus.write(sid, "Homing_Offset", h)
+        if sweep_done is None:
+            ev = threading.Event()
+            threading.Thread(target=lambda: (input_fn("Move each joint (except wrist_roll) through its whole range, "
+                                                      "then press ENTER..."), ev.set()), daemon=True).start()
+            sweep_done = ev.is_set
+        samples = []
+        while True:
+            samples.append(self.read_raw(retries=5))
+            if sweep_done():
+                break
+            if not hasattr(self.bus.port, "now"):                    # a real port: LeRobot samples every 20 ms
+                time.sleep(period_s)
+        samples = np.array(samples)                                  # (S, 6)
+        cal = {}
+        for j, (name, sid) in enumerate(MOTOR_IDS.items()):
+            if name == "wrist_roll":
+                h, lo, hi = homing[j], 0, 4095
+            else:
+                h, lo, hi = sweep_range(samples[:, j], homing[j])
+                if hi - lo < 20:
+                    raise CalibrationError(f"{name} moved only {hi - lo} steps during the sweep; move it through "
+                                           f"its full range and calibrate again")
+            cal[name] = MotorCalibration(sid, 0, int(h), int(lo), int(hi))
+        self.cal = check_calibration(cal)
+        self.write_calibration()
+        print_fn("calibration: " + ", ".join(f"{n} off={c.homing_offset} {c.range_min}..{c.range_max}"
+                                             for n, c in cal.items()))
+        return cal
+
+
+# ==================================================================================================
+# 5. EmulatedSO101: six STS3215 servos behind a pyserial-like object, on a simulated clock
+# ==================================================================================================
+
+class EmulatedSO101:
+    """Answers the Feetech protocol like the six SO-101 servos: 256-byte control-table memory per servo with the
+    FXL power-on defaults, sign-magnitude registers, Homing_Offset (Present = Actual - Offset, mod 4096 unless
+    Phase bit 4), goal clamping to Min/Max_Position_Limit, torque enable (128 = "current position is 2048"),
+    Response_Status_Level, SYNC_READ/SYNC_WRITE, REG_WRITE/ACTION.
+
+    Motion on a SIMULATED clock: advance(dt) moves Present toward the clamped goal of every torque-enabled servo
+    with the STS3215 speed limit (Goal_Velocity step/s, 0 = no-load maximum 3400 step/s at 7.4 V, FXL header) and
+    the Acceleration ramp (100 step/s^2 per unit, 0 = none). No wall-clock sleeps unless realtime=True.
+    A read() that finds fewer bytes than asked stands for a pyserial timeout: the clock moves on by `timeout`
+    seconds (set timeouts_advance_clock=False to keep bus waits out of the motion clock).
+
+    Faults (per reply packet, seeded): drop (no reply), corrupt (one byte flipped), delay (the reply arrives after
+    the host stopped waiting), garbage (random bytes before the reply); error_bits {id: mask} sets the status
+    byte (e.g. {6: 0x20} overload), silent_ids never answer. voltage in volts (error bit 0 outside the limits).
+
+    calibration: registers written as if the arm had been calibrated with it (default DEFAULT_CALIBRATION; None
+    = factory registers). q, gripper_open: initial pose (URDF rad, opening 0..1), converted with `calibration`."""
+
+    MAX_SPEED = 3400.0                                                # step/s, FXL header (49.776 rpm at 7.4 V)
+
+    def __init__(self, calibration="default", q=None, gripper_open=1.0, seed=0, drop=0.0, corrupt=0.0, delay=0.0,
+                 garbage=0.0, error_bits=None, silent_ids=(), voltage=7.4, realtime=False, timeout=0.001,
+                 timeouts_advance_clock=True, actual=None):
+        self.cal = DEFAULT_CALIBRATION if calibration == "default" else calibration
+        self.ids = [MOTOR_IDS[n] for n in MOTOR_NAMES]
+        self.mem = {i: bytearray(256) for i in self.ids}
+        for i in self.ids:
+            for reg, (addr, n, sign, _, _, _, default) in CONTROL_TABLE.items():
+                if reg not in ("Goal_Position", "Present_Position"):
+                    self.mem[i][addr:addr + n] = encode_value(reg, default if reg != "ID" else i)
+        self.rng = np.random.default_rng(seed)
+        self.drop, self.corrupt, self.delay, self.garbage = drop, corrupt, delay, garbage
+        self.error_bits, self.silent_ids = dict(error_bits or {}), set(silent_ids)
+        self.voltage, self.realtime, self.timeout = voltage, realtime, timeout
+        self.timeouts_advance_clock = timeouts_advance_clock
+        self.t, self._wall = 0.0, time.monotonic()
+        self._in, self._out, self._late, self._reg = bytearray(), bytearray(), bytearray(), {}
+        self.vel = np.zeros(6)                                         # step/s
+        self.goal_log = []                                             # every goal actually received: (t, id, raw)
+        self.packets_in = 0
+        if actual is not None:                                         # mechanical positions (steps, unwrapped)
+            self.actual = np.asarray(actual, dtype=np.float64).copy()
+        else:
+            self.actual = np.full(6, 2048.0)
+        if self.cal is not None:
+            for name, i in MOTOR_IDS.items():
+                c = self.cal[name]
+                self._set(i, "Homing_Offset", c.homing_offset)
+                self._set(i, "Min_Position_Limit", c.range_min)
+                self._set(i, "Max_Position_Limit", c.range_max)
+            if actual is None:
+                q = REST_Q if q is None else np.asarray(q, dtype=np.float64)
+                raw = joints_to_raw(q, gripper_open, self.cal)
+                self.actual = np.array([raw[k] + self.cal[n].homing_offset for k, n in enumerate(MOTOR_NAMES)], float)
+        for k, i in enumerate(self.ids):                               # goal = present at power-on: no jump
+            self._set(i, "Goal_Position", int(round(self._present(k))))
+
+    # ---- memory helpers --------------------------------------------------------------------------------
+    def _get(self, i, reg):
+        addr, n = CONTROL_TABLE[reg][:2]
+        return decode_value(reg, self.mem[i][addr:addr + n])
+
+    def _set(self, i, reg, v):
+        addr, n = CONTROL_TABLE[reg][:2]
+        self.mem[i][addr:addr + n] = encode_value(reg, v)
+
+    def _present(self, k):
+        """Present_Position (float steps) of motor index k: actual - offset, wrapped to 0..4095 (Phase bit 4 = 0)."""
+        i = self.ids[k]
+        p = self.actual[k] - self._get(i, "Homing_Offset")
+        return p if self._get(i, "Phase") & 0x10 else p % STEPS
+
+    def _target(self, k):
+        """Goal clamped to [Min, Max]_Position_Limit (both 0 = multi-turn, no clamp; FXL rows 9/11)."""
+        i = self.ids[k]
+        g, lo, hi = self._get(i, "Goal_Position"), self._get(i, "Min_Position_Limit"), self._get(i, "Max_Position_Limit")
+        return float(g if lo == 0 and hi == 0 else min(max(g, lo), hi))
+
+    def _status_byte(self, i):
+        err = self.error_bits.get(i, 0)
+        v10 = int(round(self.voltage * 10))
+        if not self._get(i, "Min_Voltage_Limit") <= v10 <= self._get(i, "Max_Voltage_Limit"):
+            err |= 0x01
+        return err
+
+    def _refresh(self, i):
+        k = self.ids.index(i)
+        self._set(i, "Present_Position", int(round(self._present(k))))
+        v = int(round(self.vel[k]))
+        self._set(i, "Present_Velocity", max(-32767, min(32767, v)))
+        self._set(i, "Present_Voltage", int(round(self.voltage * 10)))
+        self._set(i, "Present_Temperature", 30)
+        self._set(i, "Status", self._status_byte(i))
+        self._set(i, "Moving", int(abs(self.vel[k]) > 0.5))
+        load = 1000 if self.error_bits.get(i, 0) & 0x20 else 0
+        self._set(i, "Present_Load", load)
+
+    # ---- simulated clock ---------------------------------------------------------------------------------
+    def now(self):
+        """Simulated time in seconds (the bus measures its deadlines with it)."""
+        self._sync_wall()
+        return self.t
+
+    def _sync_wall(self):
+        if self.realtime:
+            w = time.monotonic()
+            self._integrate(w - self._wall)
+            self._wall = w
+
+    def advance(self, dt):
+        """Move the simulated clock by dt seconds (deterministic). In realtime mode: sleep dt instead."""
+        if self.realtime:
+            time.sleep(max(dt, 0.0))
+            self._sync_wall()
+        else:
+            self._integrate(dt)
+
+    def _integrate(self, dt, h=0.002):
+        steps = max(1, int(math.ceil(dt / h)))
+        h = dt / steps
+        enabled = np.array([self._get(i, "Torque_Enable") == 1 for i in self.ids])
+        target = np.array([self._target(k) for k in range(6)])
+        vmax = np.array([abs(self._get(i, "Goal_Velocity")) or self.MAX_SPEED for i in self.ids], float)
+        acc = np.array([self._get(i, "Acceleration") * 100.0 for i in self.ids])
+        acc = np.where(acc > 0, acc, np.inf)
+        pres = np.array([self._present(k) for k in range(6)])
+        pos = pres.copy()
+        for _ in range(steps):
+            err = target - pos
+            # speed toward the goal, capped by vmax and by the braking distance sqrt(2 a |err|)
+            v_want = np.sign(err) * np.minimum(vmax, np.sqrt(2 * np.where(np.isinf(acc), 1e18, acc) * np.abs(err)))
+            dv = np.clip(v_want - self.vel, -acc * h, acc * h)
+            v = np.where(enabled, self.vel + dv, 0.0)
+            step = v * h
+            over = np.abs(step) >= np.abs(err)                         # would pass the goal: land on it
+            pos = np.where(enabled & over, target, pos + np.where(enabled, step, 0.0))
+            self.vel = np.where(enabled & over, 0.0, v)
+        self.actual += pos - pres                                      # move the mechanics by the same amount
+        self.t += dt
+
+    # ---- pyserial-like interface -------------------------------------------------------------------------
+    @property
+    def in_waiting(self):
+        return len(self._out)
+
+    def reset_input_buffer(self):
+        self._out.clear()
+
+    def write(self, data):
+        self._sync_wall()
+        self._in += bytes(data)
+        self._process()
+        return len(data)
+
+    def read(self, n=1):
+        self._sync_wall()
+        got = bytes(self._out[:n])
+        del self._out[:n]
+        if len(got) < n:                                               # a pyserial read that timed out
+            if self.realtime:
+                time.sleep(self.timeout)
+            elif self.timeouts_advance_clock:
+                self._integrate(self.timeout)
+            else:
+                self.t += self.timeout
+            self._out += self._late                                    # delayed replies turn up after the wait
+            self._late.clear()
+        return got
+
+    def flush(self):
+        pass
+
+    def close(self):
+        pass
+
+    # ---- protocol ----------------------------------------------------------------------------------------
+    def _reply(self, i, params=b""):
+        if i in self.silent_ids:
+            return
+        body = bytes([i, len(params) + 2, self._status_byte(i)]) + bytes(params)
+        pkt = bytearray(b"\xff\xff" + body + bytes([checksum(body)]))
+        u = self.rng.random()
+        if u < self.drop:
+            return
+        if u < self.drop + self.corrupt:
+            pkt[int(self.rng.integers(2, len(pkt)))] ^= int(self.rng.integers(1, 256))
+        if self.rng.random() < self.garbage:
+            self._out += bytes(self.rng.integers(0, 256, int(self.rng.integers(1, 8))).astype(np.uint8))
+        if self.rng.random() < self.delay:
+            self._late += pkt
+            return
+        self._out += pkt
+
+    def _write_mem(self, i, addr, data):
+        for a in range(addr, addr + len(data)):                        # read-only addresses are ignored
+            reg = next((r for r, v in CONTROL_TABLE.items() if v[0] <= a < v[0] + v[1]), None)
+            if reg is not None and CONTROL_TABLE[reg][3] != "RW":
+                return
+        self.mem[i][addr:addr + len(data)] = data
+        if addr <= 40 < addr + len(data) and self.mem[i][40] == 128:  # Torque_Enable 128: present := 2048
+            k = self.ids.index(i)
+            self._set(i, "Homing_Offset", half_turn_homing(self.actual[k] % STEPS - 1))  # actual - off = 2048
+            self.mem[i][40] = 0
+        if addr <= 16 < addr + len(data):
+            pass                                                       # Max_Torque_Limit loads into 48 at power-on
+        if addr <= 42 < addr + len(data):
+            self.goal_log.append((self.t, i, self._get(i, "Goal_Position")))
+
+    def _process(self):
+        buf = self._in
+        while True:
+            j = buf.find(b"\xff\xff")
+            if j < 0:
+                del buf[:max(len(buf) - 1, 0)]
+                return
+            del buf[:j]
+            if len(buf) < 4:
+                return
+            sid, ln = buf[2], buf[3]
+            if sid == 0xFF or ln < 2:
+                del buf[:1]
+                continue
+            if len(buf) < ln + 4:
+                return
+            pkt = bytes(buf[:ln + 4])
+            del buf[:ln + 4]
+            if checksum(pkt[2:-1]) != pkt[-1]:
+                continue                                               # a servo ignores a corrupt instruction
+            self.packets_in += 1
+            self._execute(sid, pkt[4], pkt[5:-1])
+
+    def _execute(self, sid, inst, p):
+        targets = self.ids if sid == BROADCAST_ID else ([sid] if sid in self.ids else [])
+        if inst == INST["PING"]:
+            for i in targets:
+                self._reply(i)
+        elif inst == INST["READ"] and sid != BROADCAST_ID:
+            for i in targets:
+                self._refresh(i)
+                self._reply(i, self.mem[i][p[0]:p[0] + p[1]])
+        elif inst in (INST["WRITE"], INST["REG_WRITE"]):
+            for i in targets:
+                if inst == INST["WRITE"]:
+                    self._write_mem(i, p[0], p[1:])
+                else:
+                    self._reg[i] = (p[0], p[1:])
+                if sid != BROADCAST_ID and self._get(i, "Response_Status_Level") == 1:
+                    self._reply(i)
+        elif inst == INST["ACTION"]:
+            for i, (a, d) in list(self._reg.items()):
+                self._write_mem(i, a, d)
+            self._reg.clear()
+        elif inst == INST["SYNC_READ"] and sid == BROADCAST_ID:
+            addr, n = p[0], p[1]
+            for i in p[2:]:
+                if i in self.ids:
+                    self._refresh(i)
+                    self._reply(i, self.mem[i][addr:addr + n])
+        elif inst == INST["SYNC_WRITE"] and sid == BROADCAST_ID:
+            addr, n = p[0], p[1]
+            for k in range(2, len(p) - n, n + 1):
+                if p[k] in self.ids:
+                    self._write_mem(p[k], addr, p[k + 1:k + 1 + n])
+        # RESET (0x06) would wipe ids/offsets on real servos; this driver never sends it and the emulator ignores it
+
+    def true_joints(self, calibration=None):
+        """Ground-truth (q (5,) rad, gripper opening) from the servos' present positions, no bus faults (for sim
+        rendering and tests)."""
+        cal = calibration or self.cal
+        return raw_to_joints(np.array([self._present(k) for k in range(6)]), cal)
+
+
+# ==================================================================================================
+# 6. Controller: ee6d chunk -> IK -> EMA (thesis §9) -> step limit -> calibrated clamp -> one SYNC_WRITE per tick
+# ==================================================================================================
+
+@dataclass
+class ControlConfig:
+    fps: float = 30.0             # command rate; LeRobot loops 30-60 fps (spec §2.2 step 6)
+    ema_alpha: float = 0.5        # EMA on commanded joints (thesis §9; its value is not given -> ours)
+    max_step_rad: float = 0.15    # per-tick cap on |goal - present| (LeRobot max_relative_target, spec §2.6)
+    rot_weight: float = 0.1       # IK orientation weight (m/rad); 5-DOF arm cannot follow every orientation
+    ik_pos_tol: float = 5e-4      # m
+    ik_rot_tol: float = 1e-3      # weighted (m) = rot_weight * rad
+    branch_jump_rad: float = 0.6  # IK solutions jumping more than this from the last one are refused (branch flip)
+    gripper_threshold: float = 0.5  # closed when P(closed) > threshold (ee6d gripper: 1 = closed)
+    gripper_is_logit: bool = False  # True when the policy's gripper output has not gone through a sigmoid
+    max_failures: int = 5         # consecutive failed bus cycles before SafetyStop
+    read_retries: int = 2         # SYNC_READ retries for the ids that failed (LeRobot num_retry=2)
+
+    @classmethod
+    def preset(cls, name):
+        return {"default": cls(), "smooth": cls(ema_alpha=0.3, max_step_rad=0.08),
+                "raw": cls(ema_alpha=1.0)}[name]
+
+
+class Controller:
+    """Turns ee6d poses into goals for an SO101. The caller owns time: tick() does one cycle (read present,
+    IK, filter, clamp, write) without sleeping; run_chunk() paces ticks at cfg.fps on the wall clock, or calls
+    advance(1/fps) after each tick when given one (the emulator's simulated clock)."""
+
+    def __init__(self, arm, cfg=None):
+        if arm.cal is None:
+            raise CalibrationError("the controller needs a calibrated arm (SO101(bus, calibration))")
+        self.arm, self.cfg = arm, cfg or ControlConfig()
+        self.limits = calibrated_limits_rad(arm.cal)                 # (5, 2) rad
+        self.reset()
+
+    def reset(self):
+        self.q_ik = None          # last IK solution (seed of the next, keeps IK consistent tick to tick)
+        self.q_ema = None         # EMA state
+        self.q_present = None
+        self.gripper_present = None
+        self.goal_raw = None      # last goal written
+        self.failures = 0
+        self.stats = dict(ticks=0, bus_failures=0, ik_failures=0, branch_flips=0, overload_relief=0)
+
+    def observe(self):
+        """Read the present state -> dict(q (5,) rad, gripper_open 0..1, ee6d (10,), raw (6,))."""
+        raw = self.arm.read_raw(self.cfg.read_retries)
+        q, g = raw_to_joints(raw, self.arm.cal)
+        self.q_present, self.gripper_present = q, g
+        return dict(q=q, gripper_open=g, ee6d=pose_to_ee6d(fk(q), 1.0 - g), raw=raw)
+
+    def tick(self, ee6d_action):
+        """One control cycle for one ee6d pose (10,) (or a two-arm (20,) action; the first arm is used).
+        Returns a dict: ok (bus cycle succeeded), q_target (IK), q_cmd, goal_raw, ik (info)."""
+        cfg = self.cfg
+        T, g = ee6d_to_pose(np.asarray(ee6d_action, dtype=np.float64))
+        self.stats["ticks"] += 1
+        try:
+            self.observe()
+        except BusError as e:                                        # hold the last goal (no write) and go on
+            self.failures += 1
+            self.stats["bus_failures"] += 1
+            if self.failures >= cfg.max_failures:
+                raise SafetyStop(f"{self.failures} consecutive failed bus cycles, arm stopped holding its last goal "
+                                 f"(last error: {e})") from e
+            return dict(ok=False, error=str(e), goal_raw=self.goal_raw)
+        self.failures = 0
+        faults = self.arm.faults()
+        for name, errs in faults.items():
+            if "input voltage error" in errs or (name != "gripper" and "overload" in errs):
+                raise SafetyStop(f"servo {MOTOR_IDS[name]} ({name}) reports {', '.join(errs)}; arm stopped")
+        seed = self.q_ik if self.q_ik is not None else self.q_present
+        q_t, info = ik(T, seed, rot_weight=cfg.rot_weight, pos_tol=cfg.ik_pos_tol, rot_tol=cfg.ik_rot_tol,
+                       max_jump=cfg.branch_jump_rad if self.q_ik is not None else None, limits=self.limits)
+        self.stats["ik_failures"] += not info["success"]
+        self.stats["branch_flips"] += info["branch_flip"]
+        self.q_ik = q_t
+        # EMA on the commanded joints (thesis §9): q_ema <- alpha q_ik + (1 - alpha) q_ema
+        a = cfg.ema_alpha
+        self.q_ema = q_t.copy() if self.q_ema is None else a * q_t + (1.0 - a) * self.q_ema
+        # step limit relative to the present joints, then the calibrated range
+        q_cmd = self.q_present + np.clip(self.q_ema - self.q_present, -cfg.max_step_rad, cfg.max_step_rad)
+        q_cmd = np.clip(q_cmd, self.limits[:, 0], self.limits[:, 1])
+        p_closed = 1.0 / (1.0 + math.exp(-float(g))) if cfg.gripper_is_logit else float(g)
+        grip_open = 0.0 if p_closed > cfg.gripper_threshold else 1.0
+        if "overload" in faults.get("gripper", []) and grip_open == 0.0:
+            grip_open = self.gripper_present                         # stop squeezing: hold where the jaw is
+            self.stats["overload_relief"] += 1
+        self.goal_raw = self.arm.write_goal_raw(joints_to_raw(q_cmd, grip_open, self.arm.cal))
+        return dict(ok=True, q_target=q_t, q_cmd=q_cmd, goal_raw=self.goal_raw, ik=info, gripper_open_cmd=grip_open)
+
+    def run_chunk(self, chunk, advance=None, realtime=None):
+        """Execute an action chunk (C, 10|20) at cfg.fps. advance(dt): simulated clock (e.g. EmulatedSO101.advance);
+        without it ticks are paced on the wall clock. Returns the list of tick results."""
+        dt = 1.0 / self.cfg.fps
+        out, t_next = [], time.monotonic()
+        for action in np.asarray(chunk, dtype=np.float64):
+            out.append(self.tick(action))
+            if advance is not None:
+                advance(dt)
+            else:
+                t_next += dt
+                time.sleep(max(0.0, t_next - time.monotonic()))
+        return out
+
+    def run(self, policy, seconds, advance=None):
+        """Closed loop for the real arm: policy(observation) -> chunk (C, 10|20); each chunk is executed in full
+        before the next observation (X-VLA executes its 30-step chunk, thesis §7)."""
+        t_end, results = time.monotonic() + seconds, []
+        n_sim, n_max = 0, int(seconds * self.cfg.fps)
+        while (time.monotonic() < t_end) if advance is None else (n_sim < n_max):
+            chunk = policy(self.observe())
+            r = self.run_chunk(chunk, advance)
+            results += r
+            n_sim += len(r)
+        return results
+
+
+# ==================================================================================================
+# 7. CLI
+# ==================================================================================================
+
+def _demo_chunk(n=60):
+    """A short reachable chunk: FK of a smooth joint path from REST_Q (gripper closes half way)."""
+    s = np.linspace(0.0, 1.0, n)[:, None]
+    q = REST_Q + np.sin(np.pi * s) * np.array([0.6, 0.3, -0.3, -0.2, 0.5])
+    return np.stack([pose_to_ee6d(fk(qi), float(si > 0.5)) for qi, si in zip(q, s[:, 0])])
+
+
+def demo(ticks=120, drop=0.05, seed=0, realtime=False, print_fn=print):
+    """Controller over the emulated bus with dropped/corrupted replies; returns the final tracking error (m)."""
+    emu = EmulatedSO101(seed=seed, drop=drop / 2, corrupt=drop / 2, realtime=realtime)
+    with SO101(FeetechBus(emu), DEFAULT_CALIBRATION) as arm:
+        arm.connect()
+        ctl = Controller(arm)
+        chunk = _demo_chunk(ticks)
+        res = ctl.run_chunk(chunk, advance=None if realtime else emu.advance)
+        for _ in range(30):                                          # settle on the last pose
+            ctl.tick(chunk[-1])
+            emu.advance(1.0 / ctl.cfg.fps)
+        q, g = emu.true_joints()
+        err = float(np.linalg.norm(fk(q)[:3, 3] - chunk[-1][:3]))
+        for k in range(0, ticks, max(1, ticks // 6)):
+            r = res[k]
+            if r["ok"]:
+                print_fn(f"tick {k:4d}  ik pos err {r['ik']['pos_err_m'] * 1e3:6.3f} mm  goal raw {[int(x) for x in r["goal_raw"]]}")
+            else:
+                print_fn(f"tick {k:4d}  bus cycle failed, holding last goal ({r['error'][:60]}...)")
+        print_fn(f"bus stats {arm.bus.stats}  controller stats {ctl.stats}")
+        print_fn(f"final tracking error {err * 1e3:.2f} mm (EE of the emulated servos vs the last target)")
+    return err
+
+
+def _open_arm(args, need_cal=True):
+    cal = load_calibration(args.calibration) if (need_cal and args.calibration) else None
+    return SO101(FeetechBus(args.port), cal)
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description="SO-101 driver, kinematics and emulated bus")
+    sub = ap.add_subparsers(dest="cmd", required=True)
+    for name in ("ping", "read", "calibrate", "torque-off"):
+        p = sub.add_parser(name)
+        p.add_argument("--port", required=True, help="serial device, e.g. /dev/ttyACM0 (Waveshare board)")
+        p.add_argument("--calibration", default=None, help="LeRobot calibration JSON (read: to show degrees/"
+                                                            "radians; calibrate: where to write it)")
+    p = sub.add_parser("fk")
+    p.add_argument("q", nargs=5, type=float, help="shoulder_pan shoulder_lift elbow_flex wrist_flex wrist_roll (rad)")
+    p = sub.add_parser("ik")
+    p.add_argument("xyz", nargs=3, type=float, help="target position in base_link (m)")
+    p.add_argument("--rot6d", nargs=6, type=float, default=None, help="target orientation; omitted = position only")
+    p.add_argument("--seed", nargs=5, type=float, default=None, help="warm-start joints (rad), default REST_Q")
+    p.add_argument("--rot-weight", type=float, default=0.1, help="m per rad; lower = position dominates")
+    p = sub.add_parser("demo")
+    p.add_argument("--emulated", action="store_true", help="required: run on the emulated bus (no hardware)")
+    p.add_argument("--ticks", type=int, default=120, help="length of the demo chunk")
+    p.add_argument("--drop", type=float, default=0.05, help="fraction of replies dropped or corrupted")
+    p.add_argument("--realtime", action="store_true", help="pace on the wall clock instead of the simulated one")
+    args = ap.parse_args(argv)
+    np.set_printoptions(precision=6, suppress=True)
+
+    if args.cmd == "fk":
+        T = fk(args.q)
+        print(T)
+        print("ee6d", pose_to_ee6d(T, 0.0)[:9])
+    elif args.cmd == "ik":
+        seed = np.array(args.seed) if args.seed else REST_Q
+        if args.rot6d is None:
+            T, w = make_pose(args.xyz, fk(seed)[:3, :3]), 0.0
+        else:
+            T, w = make_pose(args.xyz, rot6d_to_matrix(args.rot6d)), args.rot_weight
+        q, info = ik(T, seed, rot_weight=w)
+        print("q", q)
+        print({k: (round(v, 9) if isinstance(v, float) else v) for k, v in info.items()})
+    elif args.cmd == "demo":
+        if not args.emulated:
+            ap.error("demo needs --emulated (it never drives a real arm)")
+        demo(args.ticks, args.drop, realtime=args.realtime)
+    else:
+        arm = _open_arm(args, need_cal=args.cmd == "read")
+        if args.cmd == "ping":
+            for name, v in arm.handshake().items():
+                print(f"{name:14s} id {v['id']} model {v['model']} firmware {v['firmware']} "
+                      f"{v['voltage_V']:.1f} V status {v['status'] or 'ok'}")
+        elif args.cmd == "torque-off":
+            arm.disconnect()
+            print("torque off on ids 1..6")
+        elif args.cmd == "read":
+            raw = arm.read_raw()
+            print("raw", list(raw))
+            if arm.cal:
+                q, g = raw_to_joints(raw, arm.cal)
+                print("deg", np.degrees(q), "gripper", round(100 * g, 1))
+                print("rad", q)
+                print("ee6d", pose_to_ee6d(fk(q), 1.0 - g))
+        elif args.cmd == "calibrate":
+            if not args.calibration:
+                ap.error("calibrate needs --calibration FILE to write the result to")
+            with arm:
+                arm.handshake()
+                cal = arm.calibrate()
+                save_calibration(cal, args.calibration)
+                print(f"wrote {args.calibration}")
+
+
+if __name__ == "__main__":
+    try:
+        main()
+    except (BusError, CalibrationError, SafetyStop) as e:
+        sys.exit(f"error: {e}")
