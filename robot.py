@@ -4,7 +4,7 @@ EMA-filtered IK controller and an emulated servo bus (thesis Sec. 7 setup, Sec. 
 Run it:
     python robot.py demo --emulated                 # controller on a short chunk over the emulated bus (CPU, ~1 s)
     python robot.py fk 0 -1.2 1.2 0.6 0             # pose of gripper_frame_link in base_link
-    python robot.py ik 0.25 0 0.12 --rot6d 0 0 0 1 -1 0   # joints for a pose (rot6d optional)
+    python robot.py ik 0.25 0 0.12 --rot6d -1 0 0 1 0 0   # joints for a pose, jaw pointing down (rot6d optional)
     python robot.py ping --port /dev/ttyACM0        # real arm: ping ids 1..6 (model 777, firmware, voltage)
     python robot.py read --port /dev/ttyACM0 --calibration cal.json   # present joints (raw, deg, rad)
     python robot.py calibrate --port /dev/ttyACM0 --calibration cal.json   # interactive, LeRobot procedure
@@ -1396,7 +1396,7 @@ def demo(ticks=120, drop=0.05, seed=0, realtime=False, print_fn=print):
         for k in range(0, ticks, max(1, ticks // 6)):
             r = res[k]
             if r["ok"]:
-                print_fn(f"tick {k:4d}  ik pos err {r['ik']['pos_err_m'] * 1e3:6.3f} mm  goal raw {[int(x) for x in r["goal_raw"]]}")
+                print_fn(f"tick {k:4d}  ik pos err {r['ik']['pos_err_m'] * 1e3:6.3f} mm  goal raw {[int(x) for x in r['goal_raw']]}")
             else:
                 print_fn(f"tick {k:4d}  bus cycle failed, holding last goal ({r['error'][:60]}...)")
         print_fn(f"bus stats {arm.bus.stats}  controller stats {ctl.stats}")
