@@ -1,0 +1,241 @@
+"""Guided action transformer: visual-thought tokens fused into X-VLA's flow-matching transformer (thesis §5, Eq. 28-35).
+
+The native X-VLA action transformer runs on X^(0) = concat([C~; Z~; U~] + E_pos, S_d) (Eq. 14). The explicit
+regime (§4.2) adds the decoder's token grid G (M_g x D_g, §5.3), projected to the transformer width by P_g
+(Eq. 31), in one of four ways (Fig. 3):
+
+    concat          X_g^(0) = [C~; G~; Z~; U~; S_d]                           Eq. 32   (every block sees G~)
+    concat-gated    X_g^(0) = [C~; alpha G~; Z~; U~; S_d],
+                    alpha   = sigmoid(h_gate(Pool([Z~; U~]), Pool(G~)))       Eq. 33-34
+    selected        at each block l in I_sel: run the block on [C~^(l); G~; Z~^(l); U~^(l); S_d^(l)]
+                    and keep only the native tokens afterwards                 Eq. 35   (other blocks: native)
+    selected-gated  as `selected`, G~ scaled by a per-layer gate alpha^(l) computed from that layer's
+                    native visual tokens Z~^(l), U~^(l)                       Eq. 33-35
+    hidden          nothing is injected: the §8.3.2 hidden-guidance control (decoder trained, policy native)
+
+With `guidance=None` (or mode `hidden`) GuidedTransformer computes exactly the native model (same modules, same
+operations, same order; tests/test_fusion.py checks bitwise equality).
+
+Positions of the inserted tokens (our choice; the thesis does not say). The native table E_pos has 512 rows at
+the full preset and is added to [C~; Z~; U~] inside `transformer.embed` exactly as in X-VLA, so the native tokens
+keep the positions the pretrained transformer was trained on (C~ at 0..C-1, Z~ right after, then U~) even though
+G~ now sits between C~ and Z~ in the sequence. The guidance tokens do not take rows of E_pos (1024 CeDiRNet
+tokens would not even fit: 230 + 1024 > 512); they get their own learned table E_pos^g (M_g x D_h), initialised
+to zero so at the start they carry, like the soft prompts, no positional signal beyond what the decoder's
+per-query identity already encodes. E_pos^g is added once to G~ (before the gate).
+
+Other choices (thesis silent): P_g is one Linear(D_g, D_h) (Eq. 31); Pool is the token mean; h_gate is
+Linear(2 D_h, D_h) - GELU - Linear(D_h, 1) with the last layer zero-initialised, so alpha starts at 0.5 for every
+input; `selected` indices are 0-based positions in `transformer.blocks` (thesis: "layers 6, 12, 18 of the
+24-layer X-VLA action transformer", §8.3.2); the gated selected variant has one gate per selected layer.
+
+Run it:
+    python fusion.py                  # tiny demo: output shapes and sequence lengths per block for every mode (CPU, s)
+    python fusion.py --preset full    # the full transformer (24 blocks, 1024 wide) with the 32x32 CeDiRNet grid
+Training lives in train.py (--regime explicit --fusion ...).
+
+Dimension legend:
+    B    batch               C    action chunk (30 full)          H    transformer width D_h (1024 full)
+    M_g  guidance tokens (H_g*W_g; 32*32 full)                    D_g  decoder token width D_T
+    N_z  VLM tokens in Z     N_u  auxiliary-view tokens in U      P    soft prompts (32 full)
+    T    native sequence length = C + N_z + N_u + P
+"""
+import argparse
+from dataclasses import dataclass, asdict, field
+
+import torch
+import torch.nn as nn
+import torch.nn.functional as F
+
+MODES = ("concat", "concat-gated", "selected", "selected-gated", "hidden")
+
+
+# ----------------------------------------------------------------------------------------------------------
+# Config
+# ----------------------------------------------------------------------------------------------------------
+
+@dataclass
+class FusionConfig:
+    mode: str = "concat"        # one of MODES
+    d_guide: int = 256          # D_g: width of the decoder tokens G (decoder.py "cedirnet" preset: D_T = 256)
+    hidden: int = 1024          # D_h: action-transformer width (xvla.md §2)
+    n_guide: int = 1024         # M_g = H_g*W_g: 32x32 CeDiRNet grid (§7.2)
+    layers: tuple = (6, 12, 18)  # I_sel, 0-based block indices (§8.3.2: "layers 6, 12, 18 of the 24")
+
+    @staticmethod
+    def preset(name, mode="concat", **kw):
+        presets = {
+            "full": dict(d_guide=256, hidden=1024, n_guide=1024, layers=(6, 12, 18)),
+            # the tiny X-VLA has 4 blocks (fixtures/xvla_tiny); selecting 1 and 3 leaves blocks 0 and 2 native,
+            # so the tests can tell selected from unselected blocks.
+            "tiny": dict(d_guide=32, hidden=32, n_guide=64, layers=(1, 3)),
+        }
+        if name not in presets:
+            raise ValueError(f"unknown fusion preset {name!r}; choose one of {sorted(presets)}")
+        d = dict(presets[name], mode=mode)
+        d.update(kw)
+        return FusionConfig(**d)
+
+    def to_dict(self):
+        d = asdict(self)
+        d["layers"] = list(self.layers)
+        return d
+
+    @staticmethod
+    def from_dict(d):
+        d = dict(d)
+        d["layers"] = tuple(d["layers"])
+        return FusionConfig(**d)
+
+
+# ----------------------------------------------------------------------------------------------------------
+# P_g, the gate, and the fusion operators
+# ----------------------------------------------------------------------------------------------------------
+
+class Gate(nn.Module):
+    """h_gate of Eq. 33: a scalar relevance weight per sample from pooled native visual tokens and pooled G~."""
+
+    def __init__(self, hidden):
+        super().__init__()
+        self.fc1 = nn.Linear(2 * hidden, hidden)
+        self.fc2 = nn.Linear(hidden, 1)
+        nn.init.zeros_(self.fc2.weight)     # alpha = sigmoid(0) = 0.5 at init (our choice, see docstring)
+        nn.init.zeros_(self.fc2.bias)
+
+    def forward(self, vis, g):                                                # vis (B, N_z+N_u, H), g (B, M_g, H)
+        pooled = torch.cat([vis.mean(1), g.mean(1)], dim=-1)                  # (B, 2H)   Pool([Z~;U~]), Pool(G~)
+        return torch.sigmoid(self.fc2(F.gelu(self.fc1(pooled))))[:, :, None]  # (B, 1, 1) alpha_t, Eq. 33
+
+
+class GuidanceFusion(nn.Module):
+    """The trainable fusion parameters: P_g (Eq. 31), the guidance position table, and the gate(s) (Eq. 33)."""
+
+    def __init__(self, cfg: FusionConfig):
+        super().__init__()
+        if cfg.mode not in MODES:
+            raise ValueError(f"unknown fusion mode {cfg.mode!r}; choose one of {', '.join(MODES)}")
+        self.cfg = cfg
+        self.P_g = nn.Linear(cfg.d_guide, cfg.hidden)                         # Eq. 31
+        self.pos_g = nn.Parameter(torch.zeros(1, cfg.n_guide, cfg.hidden))    # E_pos^g (see module docstring)
+        self.gate = Gate(cfg.hidden) if cfg.mode == "concat-gated" else None
+        self.gates = (nn.ModuleList(Gate(cfg.hidden) for _ in cfg.layers)
+                      if cfg.mode == "selected-gated" else None)
+
+    def project(self, G):                                                     # G (B, M_g, D_g)
+        assert G.dim() == 3 and G.shape[1:] == (self.cfg.n_guide, self.cfg.d_guide), \
+            f"guidance must be (B, {self.cfg.n_guide}, {self.cfg.d_guide}), got {tuple(G.shape)}"
+        return self.P_g(G) + self.pos_g                                       # (B, M_g, H)  G~ = P_g(G), Eq. 31
+
+
+def insert_guidance(x, g, n_act):
+    """[C~; G~; rest] (Eq. 32 / 35): put the guidance tokens right after the n_act control tokens."""
+    return torch.cat([x[:, :n_act], g, x[:, n_act:]], dim=1)                  # (B, T + M_g, H)
+
+
+def remove_guidance(x, n_act, m):
+    """Drop the temporary guidance segment again (Eq. 35: only the native token streams continue)."""
+    return torch.cat([x[:, :n_act], x[:, n_act + m:]], dim=1)                 # (B, T, H)
+
+
+def guided_forward(transformer, fusion, domain_id, vlm_features, aux_visual_inputs, action_with_noise, proprio, t,
+                   guidance=None):
+    """The guided action transformer as a function of (native transformer, fusion params, native inputs, G).
+    guidance None, fusion None or mode `hidden`: exactly the native X-VLA computation (Eq. 14-15)."""
+    tr = transformer
+    x, n_act = tr.embed(domain_id, vlm_features, aux_visual_inputs, action_with_noise, proprio, t)  # (B, T, H)
+    mode = None if (guidance is None or fusion is None) else fusion.cfg.mode
+    if mode is None or mode == "hidden":                                      # native X-VLA, Eq. 14
+        for blk in tr.blocks:
+            x = blk(x)
+        return tr.head(x, domain_id, n_act)                                   # (B, C, 20)  Eq. 15
+
+    cfg = fusion.cfg
+    n_vis = vlm_features.shape[1] + aux_visual_inputs.shape[1]                # N_z + N_u native visual tokens
+    assert x.shape[1] > n_act + n_vis, "embed must return [C~; Z~; U~] + E_pos followed by the soft prompts"
+    g = fusion.project(guidance.to(x.dtype))                                  # (B, M_g, H)  Eq. 31
+    m = g.shape[1]
+    if mode in ("concat", "concat-gated"):
+        if mode == "concat-gated":
+            alpha = fusion.gate(x[:, n_act:n_act + n_vis], g)                 # (B, 1, 1)  Eq. 33
+            g = alpha * g                                                     # Eq. 34
+        x = insert_guidance(x, g, n_act)                                      # (B, T + M_g, H)  Eq. 32
+        for blk in tr.blocks:
+            x = blk(x)
+        return tr.head(x, domain_id, n_act)                                   # the head reads x[:, :C] = C~ only
+
+    # selected / selected-gated (Eq. 35)
+    sel = {l: i for i, l in enumerate(cfg.layers)}
+    if max(cfg.layers) >= len(tr.blocks) or min(cfg.layers) < 0:
+        raise ValueError(f"selected layers {list(cfg.layers)} out of range for {len(tr.blocks)} blocks "
+                         f"(0-based indices); pass --layers with values in 0..{len(tr.blocks) - 1}")
+    for l, blk in enumerate(tr.blocks):
+        if l not in sel:
+            x = blk(x)                                                        # (B, T, H) native block
+            continue
+        g_l = g
+        if mode == "selected-gated":
+            alpha = fusion.gates[sel[l]](x[:, n_act:n_act + n_vis], g)        # (B, 1, 1) from Z~^(l), U~^(l)
+            g_l = alpha * g                                                   # Eq. 34 at layer l
+        y = blk(insert_guidance(x, g_l, n_act))                               # (B, T + M_g, H)  Eq. 35
+        x = remove_guidance(y, n_act, m)                                      # (B, T, H)
+    return tr.head(x, domain_id, n_act)                                       # (B, C, 20)
+
+
+class GuidedTransformer(nn.Module):
+    """X-VLA's SoftPromptedTransformer with guidance. Same call as the native one plus `guidance=` (B, M_g, D_g);
+    pass it to XVLA.forward / generate_actions as `transformer=functools.partial(guided, guidance=G)`.
+
+    The native transformer is held as `self.transformer` (not copied: it is the XVLA's own module) and run piece by
+    piece through its `embed` / `blocks` / `head` split (model.py). Inside a bigger module that already owns the
+    XVLA (train.py's Policy), call `guided_forward` instead so the transformer is not registered twice."""
+
+    def __init__(self, transformer, fusion: GuidanceFusion = None):
+        super().__init__()
+        self.transformer = transformer
+        self.fusion = fusion
+
+    def forward(self, domain_id, vlm_features, aux_visual_inputs, action_with_noise, proprio, t, guidance=None):
+        return guided_forward(self.transformer, self.fusion, domain_id, vlm_features, aux_visual_inputs,
+                              action_with_noise, proprio, t, guidance=guidance)
+
+
+def count_params(module):
+    return sum(p.numel() for p in module.parameters())
+
+
+# ----------------------------------------------------------------------------------------------------------
+# Demo
+# ----------------------------------------------------------------------------------------------------------
+
+if __name__ == "__main__":
+    from model import XVLAConfig, XVLA
+
+    ap = argparse.ArgumentParser(description="Guided-transformer demo: shapes and per-block sequence lengths.")
+    ap.add_argument("--preset", default="tiny", choices=["tiny", "full"],
+                    help="X-VLA / fusion preset (full builds the 0.9B model: needs ~4 GB RAM)")
+    args = ap.parse_args()
+    torch.manual_seed(0)
+    mcfg = XVLAConfig.preset(args.preset)
+    model = XVLA(mcfg).eval()
+    tr = model.transformer
+    fcfg0 = FusionConfig.preset(args.preset, hidden=mcfg.hidden)
+    B, n_z, n_u = 2, 20, 10
+    Z = torch.randn(B, n_z, mcfg.d_model)                                     # (B, N_z, D_vlm)
+    U = torch.randn(B, n_u, mcfg.d_model)                                     # (B, N_u, D_vlm)
+    x_t = torch.randn(B, mcfg.chunk, mcfg.action_dim)                         # (B, C, 20)
+    s = torch.randn(B, mcfg.proprio_dim)                                      # (B, 20)
+    t = torch.rand(B)
+    dom = torch.zeros(B, dtype=torch.long)
+    G = torch.randn(B, fcfg0.n_guide, fcfg0.d_guide)                          # (B, M_g, D_g)
+    lens = []
+    hooks = [blk.register_forward_pre_hook(lambda m, a: lens.append(a[0].shape[1])) for blk in tr.blocks]
+    with torch.no_grad():
+        native = tr(dom, Z, U, x_t, s, t)
+        for mode in MODES:
+            fus = GuidanceFusion(FusionConfig.preset(args.preset, mode=mode, hidden=mcfg.hidden))
+            lens.clear()
+            out = GuidedTransformer(tr, fus)(dom, Z, U, x_t, s, t, guidance=G)
+            print(f"{mode:15s} out {tuple(out.shape)}  fusion params {count_params(fus):,}  "
+                  f"tokens per block {lens}  max|out-native| {(out - native).abs().max():.3g}")
+    for h in hooks:
+        h.remove()
