@@ -712,8 +712,10 @@ def stratified_t(batch, u=None, device=None):
 def flow_matching_loss(denoise, action, t=None, eps=None, form="x0"):
     """Loss of any denoiser `denoise(x_t, t) -> (B, C, A)`; draws u then eps (LeRobot's order) when not given."""
     B = action.shape[0]
+    u = None
     if t is None:
-        t = stratified_t(B, device=action.device)
+        u = torch.rand(1, device=action.device)
+        t = stratified_t(B, u=u)
     if eps is None:
         eps = torch.randn_like(action)
     tt = t.to(action.dtype).view(B, 1, 1)
@@ -725,7 +727,7 @@ def flow_matching_loss(denoise, action, t=None, eps=None, form="x0"):
         losses = action_loss(pred, action - eps, gripper_target=action)          # Eq. 3 target A - A^0
     else:
         raise ValueError(f"flow form {form!r}: use 'x0' or 'velocity'")
-    losses.update(pred=pred, x_t=x_t, t=t, eps=eps)
+    losses.update(pred=pred, x_t=x_t, t=t, eps=eps, u=u)
     return losses
 
 
@@ -854,14 +856,17 @@ class XVLA(nn.Module):
         steps = steps or self.cfg.num_denoising_steps
         vlm = self.forward_vlm(input_ids, images, image_mask)                          # the VLM runs once
         if eps is None:
-            eps = torch.randn(images.shape[0], self.cfg.chunk, self.cfg.action_dim,
-                              dtype=vlm["vlm_features"].dtype, device=images.device)
+            eps = self.sample_noise(images.shape[0], vlm["vlm_features"].dtype, images.device)
         denoise = self._denoiser(vlm, domain_id, proprio, transformer)
         if self.cfg.flow_form == "x0":
             a = sample_x0(denoise, eps, steps)
         else:
             a = sample_euler(denoise, eps, steps, gripper_dims=EE6D_GRIPPER)
         return ee6d_postprocess(a)
+
+    def sample_noise(self, batch, dtype=torch.float32, device="cpu"):
+        """eps ~ N(0, I) of shape (B, C, A): the draw generate_actions makes (LeRobot: randn(B, chunk, 20))."""
+        return torch.randn(batch, self.cfg.chunk, self.cfg.action_dim, dtype=dtype, device=device)
 
     # ---- hub layout ----------------------------------------------------------------------------------
     def hub_state_dict(self):
