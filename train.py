@@ -696,6 +696,12 @@ def run(args, data=None):
     try:
         device = torch.device(args.device if args.device else (f"cuda:{local}" if torch.cuda.is_available() else "cpu"))
         tcfg = resolve_train_config(args)
+        if args.resume and os.path.isfile(os.path.join(args.out, "train_state.pt")):
+            saved = torch.load(os.path.join(args.out, "train_state.pt"), map_location="cpu", weights_only=False)["train"]
+            saved["betas"] = tuple(saved["betas"])                           # the run's own numbers, so the resumed
+            keep = {k: getattr(args, k) for k in ("steps", "log_every", "val_every", "save_every", "val_batches")
+                    if getattr(args, k) is not None}                         # curve is exact; these may change
+            tcfg = replace(TrainConfig(**saved), **keep)
         torch.manual_seed(tcfg.seed + rank)                                  # per-rank seed offset (nanoGPT)
         np.random.seed(tcfg.seed + rank)
         random.seed(tcfg.seed + rank)
@@ -767,9 +773,11 @@ def run(args, data=None):
                   "norm_stats": {k: data_conf[k] for k in ("proprio_mean", "proprio_std") if k in data_conf},
                   "data": data_conf, "domain_id": domain_id, "train": tcfg.to_dict(),
                   "init": args.init if state is None else icfg.get("init"),
-                  "lineage": (icfg.get("lineage", []) + [icfg.get("regime_tag")] if icfg.get("regime_tag") else [])}
-        config["regime_tag"] = f"{args.regime}" + (f"/{args.stage}" if args.stage != "-" else "") + \
-                               (f"/{args.fusion}" if args.fusion else "")
+                  "run": f"{args.regime}" + (f"/{args.stage}" if args.stage != "-" else "") +
+                         (f"/{args.fusion}" if args.fusion else "")}
+        # lineage: the runs this checkpoint descends from (adaptation -> baseline -> ... -> this one)
+        config["lineage"] = (icfg.get("lineage", []) + [icfg["run"]]) if (state is None and "run" in icfg) \
+            else icfg.get("lineage", [])
         if master:
             os.makedirs(out_dir, exist_ok=True)
 
