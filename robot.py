@@ -4,7 +4,7 @@ EMA-filtered IK controller and an emulated servo bus (thesis Sec. 7 setup, Sec. 
 Run it:
     python robot.py demo --emulated                 # controller on a short chunk over the emulated bus (CPU, ~1 s)
     python robot.py fk 0 -1.2 1.2 0.6 0             # pose of gripper_frame_link in base_link
-    python robot.py ik 0.25 0 0.12 --rot6d -1 0 0 1 0 0   # joints for a pose, jaw pointing down (rot6d optional)
+    python robot.py ik 0.25 0 0.05 --rot6d -1 0 0 1 0 0   # joints for a pose, jaw pointing down (rot6d optional)
     python robot.py ping --port /dev/ttyACM0        # real arm: ping ids 1..6 (model 777, firmware, voltage)
     python robot.py read --port /dev/ttyACM0 --calibration cal.json   # present joints (raw, deg, rad)
     python robot.py calibrate --port /dev/ttyACM0 --calibration cal.json   # interactive, LeRobot procedure
@@ -1013,7 +1013,7 @@ class EmulatedSO101:
         self.error_bits, self.silent_ids = dict(error_bits or {}), set(silent_ids)
         self.voltage, self.realtime, self.timeout = voltage, realtime, timeout
         self.timeouts_advance_clock = timeouts_advance_clock
-        self.t, self._wall = 0.0, time.monotonic()
+        self.t, self._wall, self._pending = 0.0, time.monotonic(), 0.0
         self._in, self._out, self._late, self._reg = bytearray(), bytearray(), bytearray(), {}
         self.vel = np.zeros(6)                                         # step/s
         self.goal_log = []                                             # every goal actually received: (t, id, raw)
@@ -1084,8 +1084,20 @@ class EmulatedSO101:
     def _sync_wall(self):
         if self.realtime:
             w = time.monotonic()
-            self._integrate(w - self._wall)
+            self._elapse(w - self._wall)
             self._wall = w
+
+    def _elapse(self, dt, move=True):
+        """Let dt seconds pass. Motion is integrated lazily (at the next write, advance or state query), so a
+        bus wait made of many short timed-out reads costs one integration."""
+        self.t += dt
+        if move:
+            self._pending += dt
+
+    def _flush(self):
+        if self._pending > 0:
+            dt, self._pending = self._pending, 0.0
+            self._integrate(dt)
 
     def advance(self, dt):
         """Move the simulated clock by dt seconds (deterministic). In realtime mode: sleep dt instead."""
@@ -1093,17 +1105,21 @@ class EmulatedSO101:
             time.sleep(max(dt, 0.0))
             self._sync_wall()
         else:
-            self._integrate(dt)
+            self._elapse(dt)
+        self._flush()
 
-    def _integrate(self, dt, h=0.002):
-        steps = max(1, int(math.ceil(dt / h)))
-        h = dt / steps
+    def _integrate(self, dt, h=0.005):
         enabled = np.array([self._get(i, "Torque_Enable") == 1 for i in self.ids])
         target = np.array([self._target(k) for k in range(6)])
+        pres = np.array([self._present(k) for k in range(6)])
+        if not np.any(enabled & ((np.abs(target - pres) > 1e-9) | (self.vel != 0))):
+            self.vel[:] = 0.0
+            return                                                     # nothing moves (holding or torque off)
+        steps = max(1, int(math.ceil(dt / h)))                         # 5 ms sub-steps (17 steps at top speed)
+        h = dt / steps
         vmax = np.array([abs(self._get(i, "Goal_Velocity")) or self.MAX_SPEED for i in self.ids], float)
         acc = np.array([self._get(i, "Acceleration") * 100.0 for i in self.ids])
         acc = np.where(acc > 0, acc, np.inf)
-        pres = np.array([self._present(k) for k in range(6)])
         pos = pres.copy()
         for _ in range(steps):
             err = target - pos
@@ -1116,7 +1132,6 @@ class EmulatedSO101:
             pos = np.where(enabled & over, target, pos + np.where(enabled, step, 0.0))
             self.vel = np.where(enabled & over, 0.0, v)
         self.actual += pos - pres                                      # move the mechanics by the same amount
-        self.t += dt
 
     # ---- pyserial-like interface -------------------------------------------------------------------------
     @property
@@ -1128,6 +1143,7 @@ class EmulatedSO101:
 
     def write(self, data):
         self._sync_wall()
+        self._flush()
         self._in += bytes(data)
         self._process()
         return len(data)
@@ -1139,10 +1155,8 @@ class EmulatedSO101:
         if len(got) < n:                                               # a pyserial read that timed out
             if self.realtime:
                 time.sleep(self.timeout)
-            elif self.timeouts_advance_clock:
-                self._integrate(self.timeout)
             else:
-                self.t += self.timeout
+                self._elapse(self.timeout, move=self.timeouts_advance_clock)
             self._out += self._late                                    # delayed replies turn up after the wait
             self._late.clear()
         return got
@@ -1247,6 +1261,8 @@ class EmulatedSO101:
         """Ground-truth (q (5,) rad, gripper opening) from the servos' present positions, no bus faults (for sim
         rendering and tests)."""
         cal = calibration or self.cal
+        self._sync_wall()
+        self._flush()
         return raw_to_joints(np.array([self._present(k) for k in range(6)]), cal)
 
 

@@ -1,0 +1,533 @@
+"""Tests for robot.py against independent references: the protocol test vectors of spec §1.4 (several are
+Feetech's own examples), the URDF and Feetech's memory-table CSV in ../shared/so101, the FK fixture
+(numpy URDF FK cross-checked with ikpy/placo), the LeRobot calibration file format of spec §2.4, and hand
+computations (sign-magnitude, LeRobot normalisation, speed limits). Run: python -m pytest -q tests/test_robot.py"""
+import csv
+import json
+import math
+import os
+import xml.etree.ElementTree as ET
+
+import numpy as np
+import pytest
+
+import robot
+from robot import (BusError, CalibrationError, Controller, ControlConfig, DEFAULT_CALIBRATION, EmulatedSO101,
+                   FeetechBus, JOINT_LIMITS_RAD, JOINT_NAMES, MOTOR_IDS, MOTOR_NAMES, MotorCalibration, REST_Q,
+                   SO101, SafetyStop, fk, ik, pose_to_ee6d)
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+SHARED = os.path.join(ROOT, "..", "shared")
+H = bytes.fromhex
+
+
+# ---------------------------------------------------------------------------------------------------
+# protocol: spec §1.4 vectors, sign-magnitude, status parsing
+# ---------------------------------------------------------------------------------------------------
+
+def test_packet_vectors_spec_1_4():
+    enc = robot.encode_value
+    assert robot.ping_packet(1) == H("FFFF010201FB")
+    assert robot.read_packet(1, 56, 2) == H("FFFF0104023802BE")
+    assert robot.read_packet(1, 56, 15) == H("FFFF0104023 80FB1".replace(" ", ""))
+    assert robot.write_packet(1, 40, enc("Torque_Enable", 1)) == H("FFFF0104032801CE")
+    assert robot.write_packet(1, 55, enc("Lock", 0)) == H("FFFF0104033700C0")
+    assert robot.write_packet(0xFE, 55, enc("Lock", 0)) == H("FFFFFE04033700C3")
+    assert robot.write_packet(1, 42, enc("Goal_Position", 2048)) == H("FFFF010503 2A0008C4".replace(" ", ""))
+    assert robot.write_packet(1, 31, enc("Homing_Offset", -100)) == H("FFFF0105031F64086B")
+    blk = enc("Goal_Position", 2048) + enc("Goal_Time", 0) + enc("Goal_Velocity", 1000)
+    assert robot.write_packet(1, 0x2A, blk) == H("FFFF0109032A00080000E803D5")           # FPR ex. 4
+    blk = enc("Acceleration", 50) + enc("Goal_Position", 1000) + enc("Goal_Time", 0) + enc("Goal_Velocity", 1000)
+    assert robot.write_packet(1, 0x29, blk) == H("FFFF010A032932E8030000E803C0")         # FXL sheet 2
+    assert robot.sync_read_packet(56, 2, [1, 2, 3, 4, 5, 6]) == H("FFFFFE0A823802010203040506 26".replace(" ", ""))
+    goals = dict(zip(range(1, 7), (2048, 2100, 1900, 2048, 3000, 1500)))
+    pkt = robot.sync_write_packet(42, 2, {i: enc("Goal_Position", v) for i, v in goals.items()})
+    assert pkt == H("FFFFFE16832A02010008023408036C07040008" "05B80B06DC05C4")
+    blk = H("00080000E803")
+    pkt = robot.sync_write_packet(0x2A, 6, {i: blk for i in (1, 2, 3, 4)})            # FPR ex. 7 (ends given)
+    assert pkt[:14] == H("FFFFFE20832A06010008 0000E803".replace(" ", "")) and pkt[-8:] == H("04000800 00E80358".replace(" ", ""))
+    assert len(pkt) == 0x20 + 4
+    assert robot.action_packet() == H("FFFFFE0205FA")                                   # FPR ex. 6
+
+
+def test_status_replies_and_sign_magnitude():
+    (kind, sid, err, params), = robot.scan_status(H("FFFF01040018 05DD".replace(" ", "")))
+    assert (kind, sid, err) == ("ok", 1, 0) and robot.decode_value("Present_Position", params) == 1304
+    assert robot.scan_status(H("FFFF01020 0FC".replace(" ", ""))) == [("ok", 1, 0, b"")]
+    # sign-magnitude registers (spec §1.5 examples)
+    assert robot.decode_value("Present_Position", (0x8064).to_bytes(2, "little")) == -100
+    assert robot.decode_value("Present_Load", (0x0432).to_bytes(2, "little")) == -50
+    assert robot.encode_value("Homing_Offset", -2047) == (0x0FFF).to_bytes(2, "little")
+    assert robot.encode_value("Goal_Position", -5) == (0x8005).to_bytes(2, "little")
+    for reg, bad in (("Homing_Offset", 2048), ("Homing_Offset", -2048), ("Goal_Position", 40000), ("Lock", 2)):
+        with pytest.raises(ValueError, match=reg):
+            robot.encode_value(reg, bad)
+    assert robot.decode_error(0x21) == ["input voltage error", "overload"]
+
+
+def test_scan_status_resync_garbage_checksum_truncated():
+    good1, good2 = H("FFFF0104001805DD"), robot.instruction_packet(2, 0, b"\x10\x00")  # status of id 2
+    bad = bytearray(robot.instruction_packet(3, 0, b"\x20\x00"))
+    bad[-1] ^= 0x55
+    stream = H("00FF13FFFFFF") + good1 + bytes(bad) + H("FFFFFF") + good2 + good1[:5]
+    out = robot.scan_status(stream)
+    kinds = [(k, i) for k, i, _, _ in out]
+    assert ("ok", 1) in kinds and ("checksum", 3) in kinds and ("ok", 2) in kinds
+    assert kinds[-1] == ("truncated", 1)
+    assert [p for k, i, _, p in out if k == "ok" and i == 2] == [b"\x10\x00"]
+    # ERR > 0x7F and LEN > 250 are not status packets: skipped, then resync finds the real one
+    assert robot.scan_status(H("FFFF0104FF") + good1)[0][:2] == ("ok", 1)
+    assert robot.scan_status(H("FFFF01FB00") + good1)[0][:2] == ("ok", 1)
+
+
+def test_control_table_matches_feetech_csv():
+    rows = {}
+    with open(os.path.join(SHARED, "so101", "sts3215_memory_table_feetech_v3.6.csv")) as f:
+        f.readline()                                                   # provenance line
+        for r in csv.DictReader(f):
+            rows[int(r["addr_dec"])] = r
+    checked = 0
+    for name, (addr, n, sign, access, lo, hi, default) in robot.CONTROL_TABLE.items():
+        if name == "Model_Number":                                     # two 1-byte rows in Feetech's table
+            assert int(rows[3]["initial"]) + 256 * int(rows[4]["initial"]) == default == 777
+            continue
+        if addr not in rows:
+            continue
+        r = rows[addr]
+        assert int(r["bytes"]) == n, name
+        assert ("write" in r["access"]) == (access == "RW"), name
+        if r["initial"].strip().lstrip("-").isdigit() and name not in ("ID",):
+            assert int(r["initial"]) == default, name
+        checked += 1
+    assert checked >= 40
+
+
+# ---------------------------------------------------------------------------------------------------
+# a scripted port: replays canned replies, records what the driver sends
+# ---------------------------------------------------------------------------------------------------
+
+class ScriptedPort:
+    def __init__(self, replies):
+        self.replies, self.sent, self.buf, self.t = list(replies), [], bytearray(), 0.0
+
+    def now(self):
+        return self.t
+
+    def write(self, data):
+        self.sent.append(bytes(data))
+        self.buf += self.replies.pop(0) if self.replies else b""
+        return len(data)
+
+    def read(self, n):
+        out = bytes(self.buf[:n])
+        del self.buf[:n]
+        if len(out) < n:
+            self.t += 0.001
+        return out
+
+    def reset_input_buffer(self):
+        self.buf.clear()
+
+
+def _status(sid, data=b"", err=0):
+    body = bytes([sid, len(data) + 2, err]) + data
+    return b"\xff\xff" + body + bytes([robot.checksum(body)])
+
+
+def test_bus_read_with_garbage_retry_and_error_names():
+    port = ScriptedPort([H("0013FF") + _status(1, (1304).to_bytes(2, "little"))])
+    bus = FeetechBus(port)
+    assert bus.read(1, "Present_Position") == 1304
+    assert port.sent[0] == H("FFFF0104023802BE")
+    # corrupt reply, then a good one: one retry
+    bad = bytearray(_status(2, (77).to_bytes(2, "little")))
+    bad[5] ^= 1
+    port = ScriptedPort([bytes(bad), _status(2, (77).to_bytes(2, "little"))])
+    bus = FeetechBus(port)
+    assert bus.read(2, "Present_Position") == 77 and bus.stats["retries"] == 1 and bus.stats["corrupt"] == 1
+    # silent servo: error names the id, the register and the cause
+    bus = FeetechBus(ScriptedPort([]))
+    with pytest.raises(BusError, match=r"servo 4: read Present_Voltage: no status packet \(timeout\)"):
+        bus.read(4, "Present_Voltage")
+    # truncated reply
+    bus = FeetechBus(ScriptedPort([_status(5, b"\x01\x02")[:6]] * 3))
+    with pytest.raises(BusError, match="truncated"):
+        bus.read(5, "Present_Position")
+    # overload bit reported separately from communication
+    bus = FeetechBus(ScriptedPort([_status(6, b"\x00\x08", err=0x20)]))
+    assert bus.read(6, "Present_Position") == 2048 and robot.decode_error(bus.errors[6]) == ["overload"]
+
+
+def test_sync_read_parses_each_id_and_retries_only_failed():
+    def pos(sid, v):
+        return _status(sid, v.to_bytes(2, "little"))
+    bad3 = bytearray(pos(3, 300))
+    bad3[-1] ^= 0xFF
+    first = pos(1, 100) + pos(2, 200) + bytes(bad3) + pos(4, 400) + pos(6, 600)   # 3 corrupt, 5 missing
+    port = ScriptedPort([first, pos(3, 300) + pos(5, 500)])
+    bus = FeetechBus(port)
+    vals = bus.sync_read("Present_Position", [1, 2, 3, 4, 5, 6])
+    assert vals == {1: 100, 2: 200, 3: 300, 4: 400, 5: 500, 6: 600}
+    assert port.sent[1] == robot.sync_read_packet(56, 2, [3, 5])                  # only the failed ids again
+    port = ScriptedPort([first] + [b""] * 5)
+    with pytest.raises(BusError) as ei:
+        FeetechBus(port).sync_read("Present_Position", [1, 2, 3, 4, 5, 6])
+    assert set(ei.value.failures) == {3, 5} and ei.value.values[4] == 400 and "ids [3, 5]" in str(ei.value)
+
+
+# ---------------------------------------------------------------------------------------------------
+# kinematics
+# ---------------------------------------------------------------------------------------------------
+
+def test_joint_table_matches_urdf():
+    root = ET.parse(os.path.join(SHARED, "so101", "so101_new_calib_nomesh.urdf")).getroot()
+    joints = {j.get("name"): j for j in root.findall("joint")}
+    for name, xyz, rpy, lim in robot._URDF_JOINTS:
+        j = joints[name]
+        assert [float(v) for v in j.find("origin").get("xyz").split()] == list(xyz)
+        assert [float(v) for v in j.find("origin").get("rpy").split()] == list(rpy)
+        assert (float(j.find("limit").get("lower")), float(j.find("limit").get("upper"))) == lim
+        assert j.find("axis").get("xyz").split() == ["0", "0", "1"]
+    o = joints["gripper_frame_joint"].find("origin")
+    assert robot._URDF_EE == (tuple(float(v) for v in o.get("xyz").split()), tuple(float(v) for v in o.get("rpy").split()))
+    # chain order parent -> child
+    chain = [(joints[n].find("parent").get("link"), joints[n].find("child").get("link")) for n in JOINT_NAMES]
+    assert [c[1] for c in chain[:-1]] == [c[0] for c in chain[1:]] and chain[0][0] == "base_link"
+
+
+def test_fk_matches_every_fixture_sample():
+    d = json.load(open(os.path.join(SHARED, "fixtures", "so101_fk_public.json")))
+    assert d["joint_order"] == JOINT_NAMES
+    np.testing.assert_allclose(JOINT_LIMITS_RAD, [d["joint_limits_rad"][n] for n in JOINT_NAMES])
+    Q = np.array([s["joints_rad"] for s in d["samples"]])
+    Tb = fk(Q)                                                          # batched path
+    for s, T_b in zip(d["samples"], Tb):
+        T = fk(s["joints_rad"])
+        np.testing.assert_allclose(T[:3, 3], s["position_m"], atol=1e-8, rtol=0)
+        np.testing.assert_allclose(T[:3, :3], s["rotation"], atol=1e-8, rtol=0)
+        np.testing.assert_allclose(T_b, T, atol=1e-15)
+        np.testing.assert_allclose(T[:3, :3] @ T[:3, :3].T, np.eye(3), atol=1e-12)
+    with pytest.raises(ValueError, match="5 arm joint"):
+        fk([0, 0, 0])
+
+
+def test_rot6d_convention_and_gram_schmidt():
+    R = np.array([[0.0, -1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, 1.0]])          # Rz(90 deg)
+    np.testing.assert_array_equal(robot.matrix_to_rot6d(R), [0, -1, 1, 0, 0, 0])  # [r00 r01 r10 r11 r20 r21]
+    rng = np.random.default_rng(0)
+    Rs = fk(rng.uniform(JOINT_LIMITS_RAD[:, 0], JOINT_LIMITS_RAD[:, 1], (50, 5)))[:, :3, :3]
+    np.testing.assert_allclose(robot.rot6d_to_matrix(robot.matrix_to_rot6d(Rs)), Rs, atol=1e-12)
+    noisy = robot.matrix_to_rot6d(Rs) * 3.0 + rng.normal(0, 0.05, (50, 6))       # scaled + perturbed
+    Rn = robot.rot6d_to_matrix(noisy)
+    np.testing.assert_allclose(Rn @ np.swapaxes(Rn, 1, 2), np.broadcast_to(np.eye(3), (50, 3, 3)), atol=1e-12)
+    np.testing.assert_allclose(np.linalg.det(Rn), 1.0, atol=1e-12)
+    np.testing.assert_allclose(Rn[:, :, 0], noisy[:, 0::2] / np.linalg.norm(noisy[:, 0::2], axis=1, keepdims=True))
+    T = fk(REST_Q)
+    v = pose_to_ee6d(T, 1.0)
+    assert v.shape == (10,) and v[9] == 1.0
+    T2, g = robot.ee6d_to_pose(np.concatenate([v, np.zeros(10)]))
+    np.testing.assert_allclose(T2, T, atol=1e-12)
+    assert g == 1.0
+
+
+def _check_ik(q, T, pos_tol=5e-4, w=0.1, rtol=1e-3):
+    """Independent check of an IK answer from fk(), not from info."""
+    Tq = fk(q)
+    pe = np.linalg.norm(Tq[:3, 3] - T[:3, 3])
+    c = np.clip((np.trace(T[:3, :3] @ Tq[:3, :3].T) - 1) / 2, -1, 1)
+    return pe < pos_tol and w * math.acos(c) < rtol and np.all(q >= JOINT_LIMITS_RAD[:, 0] - 1e-12) \
+        and np.all(q <= JOINT_LIMITS_RAD[:, 1] + 1e-12)
+
+
+def test_ik_200_random_reachable_poses():
+    rng = np.random.default_rng(20240601)
+    Q = rng.uniform(JOINT_LIMITS_RAD[:, 0], JOINT_LIMITS_RAD[:, 1], (200, 5))
+    ok = 0
+    for k, q in enumerate(Q):
+        seed = REST_Q if k % 2 else q + rng.normal(0, 0.1, 5)           # far seed (restart) / current-joint seed
+        T = fk(q)
+        qs, info = ik(T, seed)
+        good = _check_ik(qs, T)
+        assert info["success"] == good                                   # info agrees with an fk() check
+        ok += good
+        assert set(info) >= {"success", "pos_err_m", "rot_err_rad", "iters"}
+    assert ok >= 198, f"{ok}/200 converged"
+
+
+def test_ik_unreachable_and_orientation_conflict():
+    T = robot.make_pose([0.9, 0.2, 0.3], fk(REST_Q)[:3, :3])           # 0.9 m: beyond the ~0.45 m reach
+    q, info = ik(T, REST_Q)
+    assert info["success"] is False
+    resid = np.linalg.norm(fk(q)[:3, 3] - T[:3, 3])
+    assert resid > 0.3 and abs(info["pos_err_m"] - resid) < 1e-9      # the residual of what it returns
+    # reachable position, orientation the 5-DOF arm cannot take (approach axis sideways, off the arm plane)
+    R = np.array([[0.0, 0.0, 0.0], [0.0, 0.0, 1.0], [0.0, 0.0, 0.0]])
+    R[:, 2] = [0, 1, 0]
+    R[:, 0] = [0, 0, 1]
+    R[:, 1] = np.cross(R[:, 2], R[:, 0])
+    q, info = ik(robot.make_pose([0.25, -0.15, 0.15], R), REST_Q)
+    assert info["success"] is False and info["rot_err_rad"] > 0.1 and np.isfinite(q).all()
+    with pytest.raises(ValueError, match="4, 4"):
+        ik(np.eye(3), REST_Q)
+
+
+def test_ik_branch_flip_rejected_and_warm_start_consistency():
+    rng = np.random.default_rng(7)
+    found = 0
+    for _ in range(300):
+        q = rng.uniform(JOINT_LIMITS_RAD[:, 0] * 0.9, JOINT_LIMITS_RAD[:, 1] * 0.9)
+        T = fk(q)
+        q_free, info = ik(T, REST_Q)
+        if not (info["success"] and info["restarted"]):
+            continue
+        jump = np.abs(q_free - REST_Q).max()
+        q_lim, info2 = ik(T, REST_Q, max_jump=0.5 * jump)
+        assert info2["branch_flip"] and not info2["success"]
+        assert not np.allclose(q_lim, q_free)                            # the far solution was not returned
+        found += 1
+        if found == 3:
+            break
+    assert found == 3
+    # consecutive nearby targets from the previous solution stay on the same branch (small joint changes)
+    q_prev = REST_Q.copy()
+    for s in np.linspace(0, 1, 40):
+        T = fk(REST_Q + s * np.array([0.5, 0.3, -0.4, 0.2, 0.8]))
+        q_new, info = ik(T, q_prev, max_jump=0.3)
+        assert info["success"] and np.abs(q_new - q_prev).max() < 0.1
+        q_prev = q_new
+
+
+# ---------------------------------------------------------------------------------------------------
+# calibration and normalisation
+# ---------------------------------------------------------------------------------------------------
+
+LEROBOT_FILE = {  # spec §2.4, a real LeRobot so_follower calibration
+    "shoulder_pan": {"id": 1, "drive_mode": 0, "homing_offset": -2005, "range_min": 778, "range_max": 3378},
+    "shoulder_lift": {"id": 2, "drive_mode": 0, "homing_offset": -2018, "range_min": 1022, "range_max": 3204},
+    "elbow_flex": {"id": 3, "drive_mode": 0, "homing_offset": -898, "range_min": 887, "range_max": 3122},
+    "wrist_flex": {"id": 4, "drive_mode": 0, "homing_offset": -1176, "range_min": 822, "range_max": 2894},
+    "wrist_roll": {"id": 5, "drive_mode": 0, "homing_offset": -221, "range_min": 1028, "range_max": 3050},
+    "gripper": {"id": 6, "drive_mode": 0, "homing_offset": 1324, "range_min": 1868, "range_max": 2625},
+}
+
+
+def test_calibration_json_lerobot_file_and_round_trip(tmp_path):
+    path = tmp_path / "so_follower" / "my_arm.json"
+    path.parent.mkdir()
+    text = json.dumps(LEROBOT_FILE, indent=4)                           # draccus dump(..., indent=4)
+    path.write_text(text)
+    cal = robot.load_calibration(str(path))
+    assert list(cal) == list(LEROBOT_FILE)
+    for name, v in LEROBOT_FILE.items():
+        assert cal[name] == MotorCalibration(**v)
+    out = tmp_path / "copy.json"
+    robot.save_calibration(cal, str(out))
+    assert json.loads(out.read_text()) == LEROBOT_FILE and out.read_text() == text
+    assert robot.load_calibration(str(out)) == cal
+    bad = dict(LEROBOT_FILE, elbow_flex=dict(LEROBOT_FILE["elbow_flex"], range_min=3500))
+    path.write_text(json.dumps(bad))
+    with pytest.raises(CalibrationError, match="elbow_flex range 3500..3122"):
+        robot.load_calibration(str(path))
+    path.write_text(json.dumps({"gripper": {"id": 6}}))
+    with pytest.raises(CalibrationError, match="gripper"):
+        robot.load_calibration(str(path))
+
+
+def test_lerobot_normalisation_hand_values():
+    c = MotorCalibration(1, 0, 0, 1000, 3000)                            # mid 2000
+    assert robot.raw_to_deg(2000 + 4095 / 4, c) == pytest.approx(90.0)  # divisor 4095 (LeRobot quirk)
+    assert robot.raw_to_deg(3000, c) == pytest.approx(1000 * 360 / 4095)
+    assert int(robot.deg_to_raw(90.0, c)) == 3023                        # 1023.75 + 2000 truncated
+    assert int(robot.deg_to_raw(-90.0, c)) == 976                        # -1023.75 + 2000 = 976.25 -> 976
+    g = MotorCalibration(6, 0, 0, 1868, 2625)
+    assert robot.raw_to_range100(1868, g) == 0 and robot.raw_to_range100(2625, g) == 100
+    assert robot.raw_to_range100(5000, g) == 100                         # clamped
+    assert int(robot.range100_to_raw(50, g)) == 2246                     # 1868 + 378.5 truncated
+    # URDF radians = deg2rad(LeRobot degrees)
+    cal = {n: MotorCalibration(**v) for n, v in LEROBOT_FILE.items()}
+    raw = np.array([2078, 2113, 2004, 1858, 2039, 2625])                 # mids (elbow mid is 2004.5), jaw open
+    q, g_open = robot.raw_to_joints(raw, cal)
+    np.testing.assert_allclose(q, [0, 0, math.radians(-0.5 * 360 / 4095), 0, 0], atol=1e-12)
+    assert g_open == 1.0
+    assert robot.half_turn_homing(4090) == 2043 and robot.half_turn_homing(10) == -2037
+    assert robot.half_turn_homing(2047) == 0 and -2047 <= robot.half_turn_homing(4095) <= 2047
+
+
+def test_sweep_range_across_the_seam():
+    # readings cross 4095 -> 0 during the sweep: unwrapped 4000..4196 (196 steps), not LeRobot's (10, 4090)
+    h, lo, hi = robot.sweep_range([4000, 4090, 10, 100, 4050], homing_offset=100)
+    assert hi - lo == 196 and 0 <= lo and hi <= 4095 and (lo + hi) // 2 == 2047
+    assert h == robot.half_turn_homing(100 + (4000 + 4196) // 2 - 2047 + 2047)
+    assert robot.sweep_range([1500, 2047, 2600], 5) == (5, 1500, 2600)
+    with pytest.raises(CalibrationError, match="full turn"):
+        robot.sweep_range(list(range(0, 4096 * 2, 1000)), 0)
+
+
+def test_interactive_calibration_on_emulator():
+    # factory registers, middle pose with shoulder_pan parked next to the 0/4095 seam
+    mid_actual = np.array([4090.0, 1000.0, 3000.0, 2048.0, 700.0, 2500.0])
+    emu = EmulatedSO101(calibration=None, actual=mid_actual.copy())
+    arm = SO101(FeetechBus(emu))
+    travel = np.array([900, 800, 700, 600, 0, 300])                      # +-steps swept around the middle
+    path = [np.sin(t) for t in np.linspace(0, 2 * np.pi, 41)]
+    it = iter(path)
+
+    def sweep_done():
+        try:
+            emu.actual[:] = mid_actual + next(it) * travel
+            return False
+        except StopIteration:
+            return True
+    cal = arm.calibrate(input_fn=lambda msg: "", sweep_done=sweep_done, print_fn=lambda s: None)
+    for k, name in enumerate(MOTOR_NAMES):
+        c = cal[name]
+        assert -2047 <= c.homing_offset <= 2047
+        if name == "wrist_roll":
+            assert (c.range_min, c.range_max) == (0, 4095)
+        else:
+            assert abs((c.range_max - c.range_min) - 2 * travel[k]) <= 2, name
+            assert abs((c.range_max + c.range_min) / 2 - 2047) <= 2, name
+    emu.actual[:] = mid_actual                                           # back to the middle: reads 2047
+    np.testing.assert_array_equal(arm.read_raw(), [2047] * 6)
+    assert arm.is_calibrated()
+
+
+# ---------------------------------------------------------------------------------------------------
+# emulator, arm, controller
+# ---------------------------------------------------------------------------------------------------
+
+def _connected(**kw):
+    emu = EmulatedSO101(**kw)
+    arm = SO101(FeetechBus(emu), DEFAULT_CALIBRATION)
+    arm.connect()
+    return emu, arm
+
+
+def test_connect_configures_like_lerobot_and_checks_voltage():
+    emu, arm = _connected()
+    bus = arm.bus
+    for name, sid in MOTOR_IDS.items():
+        assert bus.read(sid, "Model_Number") == 777 and bus.read(sid, "Torque_Enable") == 1
+        assert (bus.read(sid, "P_Coefficient"), bus.read(sid, "I_Coefficient"), bus.read(sid, "D_Coefficient")) \
+            == (16, 0, 32)
+        assert bus.read(sid, "Acceleration") == 254 and bus.read(sid, "Return_Delay_Time") == 0
+        assert bus.read(sid, "Homing_Offset") == DEFAULT_CALIBRATION[name].homing_offset
+    assert bus.read(6, "Max_Torque_Limit") == 500 and bus.read(6, "Overload_Torque") == 25
+    q, g = arm.read_joints()
+    np.testing.assert_allclose(q, REST_Q, atol=2e-3)                    # 1 step = 1.5 mrad
+    assert abs(g - 1.0) < 1e-9
+    arm.disconnect()
+    assert all(bus.read(i, "Torque_Enable") == 0 for i in arm.ids)
+    # 12 V on 7.4 V servos: voltage error bit set and torque is refused
+    emu = EmulatedSO101(voltage=12.0)
+    arm = SO101(FeetechBus(emu), DEFAULT_CALIBRATION)
+    with pytest.raises(SafetyStop, match="12.0 V is outside its 4.0-8.0 V"):
+        arm.connect()
+    assert all(arm.bus.read(i, "Torque_Enable") == 0 for i in arm.ids)
+    assert "input voltage error" in arm.faults()["shoulder_pan"]
+
+
+def test_emulator_speed_limit_acceleration_and_clamping():
+    emu, arm = _connected()
+    bus = arm.bus
+    p0 = bus.read(1, "Present_Position")
+    bus.write(1, "Goal_Position", p0 + 1000)
+    emu.advance(0.1)
+    moved = bus.read(1, "Present_Position") - p0
+    # Acceleration 254 -> 25,400 step/s^2 (100 step/s^2 per unit, FXL): 0.5 a t^2 = 127 steps in 0.1 s
+    assert abs(moved - 127) <= 8
+    emu.advance(0.2)                                                     # top speed 3400 step/s (FXL header)
+    moved2 = bus.read(1, "Present_Position") - p0
+    v_peak = 25400 * 0.134                                               # ramp to 3400 step/s takes 0.134 s
+    assert moved2 <= 127 + 3400 * 0.2 + 5 and moved2 > 127 + v_peak * 0.15
+    emu.advance(1.0)
+    assert bus.read(1, "Present_Position") == p0 + 1000
+    # goal beyond Max_Position_Limit is clamped by the servo
+    bus.write(2, "Goal_Position", 4000)
+    emu.advance(2.0)
+    assert bus.read(2, "Present_Position") == DEFAULT_CALIBRATION["shoulder_lift"].range_max
+    # torque off: no motion
+    bus.write(3, "Torque_Enable", 0)
+    p3 = bus.read(3, "Present_Position")
+    bus.write(3, "Goal_Position", p3 + 500)
+    emu.advance(1.0)
+    assert bus.read(3, "Present_Position") == p3
+
+
+def _trajectory(n):
+    s = np.arange(n)[:, None] / n
+    return REST_Q + np.concatenate([0.6 * np.sin(6 * np.pi * s), 0.3 * np.sin(4 * np.pi * s),
+                                    -0.3 * np.sin(4 * np.pi * s), 0.3 * np.sin(2 * np.pi * s),
+                                    0.5 * np.sin(10 * np.pi * s)], 1)
+
+
+def test_controller_1000_ticks_with_faulty_bus():
+    emu, arm = _connected(seed=3, drop=0.025, corrupt=0.025)
+    ctl = Controller(arm, ControlConfig())
+    Q = _trajectory(1000)
+    n_goals0 = len(emu.goal_log)
+    for k, q in enumerate(Q):
+        r = ctl.tick(pose_to_ee6d(fk(q), float((k // 150) % 2)))
+        emu.advance(1.0 / ctl.cfg.fps)
+    for _ in range(40):                                                  # hold the last pose
+        ctl.tick(pose_to_ee6d(fk(Q[-1]), 1.0))
+        emu.advance(1.0 / ctl.cfg.fps)
+    assert arm.bus.stats["missing"] + arm.bus.stats["corrupt"] > 50      # the faults really happened
+    goals = emu.goal_log[n_goals0:]
+    assert len(goals) >= 1000 - ctl.stats["bus_failures"]
+    for _, sid, g in goals:                                              # never outside the calibrated range
+        c = DEFAULT_CALIBRATION[MOTOR_NAMES[sid - 1]]
+        assert c.range_min <= g <= c.range_max
+    q_true, g_open = emu.true_joints()
+    err = np.linalg.norm(fk(q_true)[:3, 3] - fk(Q[-1])[:3, 3])
+    assert err < 2e-3, f"final tracking error {err * 1e3:.2f} mm"
+    assert g_open < 0.01                                                 # gripper 1 = closed
+    assert ctl.stats["branch_flips"] == 0 and ctl.stats["ticks"] == 1040
+
+
+def test_controller_ema_step_limit_and_gripper():
+    emu, arm = _connected()
+    ctl = Controller(arm, ControlConfig(ema_alpha=0.5, max_step_rad=0.05))
+    q_far = REST_Q + np.array([0.4, 0.0, 0.0, 0.0, 0.0])
+    r = ctl.tick(pose_to_ee6d(fk(q_far), 0.2))
+    assert r["ok"] and abs(r["q_cmd"][0] - (REST_Q[0] + 0.05)) < 2e-3  # capped at 0.05 rad from present
+    assert r["gripper_open_cmd"] == 1.0                                 # P(closed) 0.2 -> open
+    r2 = ctl.tick(pose_to_ee6d(fk(q_far), 0.9))
+    # EMA: q_ema = 0.5 q_ik + 0.5 q_ema_prev, with q_ema_prev = first IK solution (= q_far)
+    np.testing.assert_allclose(ctl.q_ema[0], q_far[0], atol=1e-3)
+    assert r2["gripper_open_cmd"] == 0.0 and r2["goal_raw"][5] == DEFAULT_CALIBRATION["gripper"].range_min
+    ctl2 = Controller(arm, ControlConfig(ema_alpha=0.25, max_step_rad=10.0))
+    ctl2.tick(pose_to_ee6d(fk(REST_Q), 0.0))
+    ctl2.tick(pose_to_ee6d(fk(q_far), 0.0))
+    assert abs(ctl2.q_ema[0] - (0.25 * q_far[0] + 0.75 * REST_Q[0])) < 2e-3   # Eq.: EMA of commands
+    # gripper overload: the jaw stops squeezing (goal = where it is), the arm goes on
+    emu.error_bits[6] = 0x20
+    r3 = ctl.tick(pose_to_ee6d(fk(q_far), 1.0))
+    assert r3["ok"] and r3["gripper_open_cmd"] > 0.5 and ctl.stats["overload_relief"] == 1
+    emu.error_bits[2] = 0x20                                            # arm joint overload: stop
+    with pytest.raises(SafetyStop, match="shoulder_lift"):
+        ctl.tick(pose_to_ee6d(fk(q_far), 1.0))
+
+
+def test_controller_holds_then_stops_on_repeated_failures():
+    emu, arm = _connected()
+    ctl = Controller(arm, ControlConfig(max_failures=3))
+    ctl.tick(pose_to_ee6d(fk(REST_Q), 0.0))
+    n = len(emu.goal_log)
+    emu.silent_ids = {3}                                                # elbow servo stops answering
+    for _ in range(2):
+        r = ctl.tick(pose_to_ee6d(fk(REST_Q + 0.1), 0.0))
+        assert not r["ok"] and "id 3" in r["error"]
+    assert len(emu.goal_log) == n                                       # held the last goal, nothing sent
+    with pytest.raises(SafetyStop, match="3 consecutive failed bus cycles"):
+        ctl.tick(pose_to_ee6d(fk(REST_Q + 0.1), 0.0))
+
+
+def test_cli_fk_ik_demo(capsys):
+    robot.main(["fk", "0", "-1.2", "1.2", "0.6", "0"])
+    out = capsys.readouterr().out
+    assert "0.236316" in out and "0.09226" in out                       # spec §4 selected value
+    robot.main(["ik", "0.25", "0", "0.05", "--rot6d", "-1", "0", "0", "1", "0", "0"])
+    assert "'success': True" in capsys.readouterr().out
+    err = robot.demo(ticks=40, drop=0.05, print_fn=lambda s: None)
+    assert err < 2e-3
