@@ -1120,15 +1120,175 @@ def show(root, out=None, n_episodes=4, n_frames=8):
     return out
 
 
-# -- generation from sim.py's scripted experts (filled in below once sim.py's API is in) -----------------------
+# -- generation from sim.py's scripted experts ----------------------------------------------------------------
+
+TABLE1_EPISODES = {"pickplace-orange": 196, "pickplace-multicolor": 184, "cloth-corner-box": 70,
+                   "cloth-corner-fold": 50}  # thesis Table 1, "Ep." column
+
+
+@dataclass
+class ToyConfig:
+    scale: float = 1.0          # fraction of Table 1's episode counts
+    image_size: int = 224       # render size = model input at the full preset (no resize needed)
+    seed: int = 0               # episode i of a run uses world seed seed * 100000 + i (recorded in index.json)
+    keep_failures: bool = False  # keep demonstrations the expert failed (a human demonstrator would redo them)
+
+    @staticmethod
+    def preset(name):
+        presets = {"tiny": ToyConfig(scale=0.04, image_size=64),   # 8/7/3/2 episodes, 64 px: CPU minutes
+                   "small": ToyConfig(scale=0.25, image_size=128),
+                   "full": ToyConfig(scale=1.0, image_size=224)}
+        if name not in presets:
+            raise ValueError(f"unknown toy preset {name!r}; use one of {list(presets)}")
+        return presets[name]
+
+
+def episodes_for(task, scale):
+    return max(1, int(round(TABLE1_EPISODES[task] * scale)))
+
+
+def expert_succeeded(rec):
+    """Every stage of the DESIGN.md trial record earned credit (and no wrong cube was approached)."""
+    stages = {k: v for k, v in rec.items() if k not in ("model", "task", "config", "trial", "commanded",
+                                                           "distractor", "side")}
+    return all((v == 0) if k == "wrong_cube" else (v > 0) for k, v in stages.items())
+
+
+def record_episode(world, expert):
+    """Run the scripted expert to the end of its plan; -> (arrays for ToyWriter.add, trial record).
+
+    Per frame: observation (images, ee6d state, joints) before the action, the action (ee6d as commanded),
+    and the teachers' annotations of the primary view. Joints in LeRobot units: degrees for the five arm joints
+    (q_lerobot_deg = rad2deg(q_urdf), spec/so101.md §3) and gripper 0-100 with 0 = closed (spec §2.5), from the
+    world's closed fraction. The joint `action` is the next frame's joint state (the leader arm leads the
+    follower by about one frame in LeRobot recordings; the fixture's README shows the same)."""
+    rec = {k: [] for k in ("state", "ee6d", "action", "primary", "wrist", "seg", "target", "corners", "cvis",
+                           "cxyz", "cubes", "tcp")}
+    while not expert.done and not world.done:
+        obs = world.observe()
+        a = np.asarray(expert.act(), dtype=np.float32)
+        ann = obs["annotations"]
+        q = np.asarray(obs["joints"], dtype=np.float64)
+        g_closed = float(obs["state_ee6d"][9])
+        rec["state"].append(np.r_[np.rad2deg(q[:5]), 100.0 * (1.0 - g_closed)])
+        rec["ee6d"].append(obs["state_ee6d"])
+        rec["action"].append(a)
+        rec["primary"].append(obs["primary"])
+        rec["wrist"].append(obs["wrist"])
+        rec["seg"].append(ann["segmentation"].astype(np.uint8))
+        rec["target"].append(np.asarray(ann.get("target_px", (np.nan, np.nan)), np.float32))
+        rec["tcp"].append(np.asarray(ann["objects"]["tcp"], np.float32))
+        if "corners_px_all" in ann:
+            c = np.array(ann["corners_px_all"], np.float32)
+            c[~np.asarray(ann["corners_visible"])] = np.nan
+            rec["corners"].append(c)
+            rec["cvis"].append(np.asarray(ann["corners_visible"], bool))
+            rec["cxyz"].append(np.asarray(ann["objects"]["cloth_corners"], np.float32))
+        if "cubes" in ann["objects"]:
+            rec["cubes"].append(np.array([c["pose"][:3, 3] for c in ann["objects"]["cubes"]], np.float32))
+        world.step(a)
+    if not rec["state"]:
+        raise RuntimeError(f"the {world.task} expert produced an empty episode")
+    state = np.array(rec["state"], np.float32)
+    arrays = {"observation.state": state, "action": np.concatenate([state[1:], state[-1:]]),
+              "observation.ee6d": np.array(rec["ee6d"], np.float32), "action.ee6d": np.array(rec["action"]),
+              TOY_CAMERAS["primary"]: np.array(rec["primary"], np.uint8),
+              TOY_CAMERAS["wrist"]: np.array(rec["wrist"], np.uint8),
+              "annotations.segmentation": np.array(rec["seg"]), "annotations.target_px": np.array(rec["target"]),
+              "annotations.tcp_xyz": np.array(rec["tcp"])}
+    if rec["corners"]:
+        arrays.update({"annotations.corners_px": np.array(rec["corners"]),
+                       "annotations.corners_visible": np.array(rec["cvis"]),
+                       "annotations.corners_xyz": np.array(rec["cxyz"])})
+    if rec["cubes"]:
+        arrays["annotations.cubes_xyz"] = np.array(rec["cubes"])
+    return arrays, world.score()
+
+
+def _json_safe(x):
+    if isinstance(x, dict):
+        return {str(k): _json_safe(v) for k, v in x.items()}
+    if isinstance(x, (list, tuple)):
+        return [_json_safe(v) for v in x]
+    if isinstance(x, np.generic):
+        return x.item()
+    if isinstance(x, np.ndarray):
+        return x.tolist()
+    return x
+
+
+def generate(task, out, episodes=None, cfg=None, progress=True, world_kwargs=None):
+    """Record `episodes` expert demonstrations of `task` into the toy folder `out` (resumes a partial folder
+    of the same task). Failed demonstrations are redone with the next seed unless cfg.keep_failures."""
+    import sim
+    from tqdm import tqdm
+    cfg = cfg or ToyConfig()
+    if task not in sim.TASKS:
+        raise DatasetError(f"unknown task {task!r}; expected one of {sim.TASKS}")
+    n_target = episodes if episodes is not None else episodes_for(task, cfg.scale)
+    world = sim.World(task, seed=cfg.seed, image_size=cfg.image_size, **(world_kwargs or {}))
+    meta = dict(asdict(cfg), task=task, world=dict(control_hz=world.control_hz, **(world_kwargs or {})))
+    w = ToyWriter(out, task, float(world.control_hz), (cfg.image_size, cfg.image_size), meta)
+    if os.path.exists(os.path.join(out, "index.json")):
+        old = _read_json(os.path.join(out, "index.json"), "")
+        if old.get("task") != task or old.get("image_size") != w.index["image_size"]:
+            raise DatasetError(f"{out} already holds a {old.get('task')} dataset at {old.get('image_size')} px; "
+                               f"choose another --out (nothing was changed)")
+        w.index = old
+    i = max([ep["seed"] - cfg.seed * 100000 + 1 for ep in w.index["episodes"]], default=0)
+    bar = tqdm(total=n_target, initial=len(w.index["episodes"]), desc=f"generate {task}", unit="ep",
+               disable=not progress)
+    failures = 0
+    while len(w.index["episodes"]) < n_target:
+        seed = cfg.seed * 100000 + i
+        i += 1
+        world.reset(seed=seed)
+        arrays, rec = record_episode(world, sim.Expert(world))
+        ok = expert_succeeded(rec)
+        if not ok and not cfg.keep_failures:
+            failures += 1
+            if failures > max(10, n_target):
+                raise RuntimeError(f"the {task} expert failed {failures} times; check sim.py")
+            continue
+        w.add(arrays, world.instruction, seed=seed, layout=_json_safe(world.layout), config=str(world.config),
+              score=_json_safe(rec), success=bool(ok))
+        bar.update(1)
+    bar.close()
+    w.index["generator"]["expert_failures_redone"] = w.index["generator"].get("expert_failures_redone", 0) + failures
+    w.index["seg_labels"] = _json_safe(getattr(sim, "SEG", {}))
+    _atomic_json(w.index, os.path.join(out, "index.json"))
+    return out
 
 
 def _add_generate_args(sub):
-    pass
+    p = sub.add_parser("generate", help="record toy-world expert demonstrations")
+    p.add_argument("--task", required=True, help="one of the four thesis tasks (sim.TASKS)")
+    p.add_argument("--out", required=True, help="output folder (a partial folder of the same task is resumed)")
+    p.add_argument("--preset", default="tiny", choices=["tiny", "small", "full"],
+                   help="episode scale and render size: tiny 4%% of Table 1 at 64 px, small 25%% at 128, full 100%% at 224")
+    p.add_argument("--episodes", type=int, default=None, help="exact episode count (overrides the preset's scale)")
+    p.add_argument("--scale", type=float, default=None, help="fraction of Table 1's episode count")
+    p.add_argument("--image-size", type=int, default=None, help="render size in pixels (square)")
+    p.add_argument("--seed", type=int, default=0, help="base seed; episode i uses seed*100000+i")
+    p.add_argument("--keep-failures", action="store_true", help="keep demonstrations the expert failed")
+    p.add_argument("--write-lerobot", default=None, metavar="DIR", help="also save as a LeRobot v3.0 folder")
+    p.add_argument("--no-progress", action="store_true", help="no tqdm bar")
 
 
 def run_generate(a):
-    raise NotImplementedError
+    cfg = ToyConfig.preset(a.preset)
+    if a.scale is not None:
+        cfg.scale = a.scale
+    if a.image_size is not None:
+        cfg.image_size = a.image_size
+    cfg.seed, cfg.keep_failures = a.seed, a.keep_failures
+    if a.write_lerobot and os.path.exists(a.write_lerobot):  # check before hours of generation, not after
+        raise DatasetError(f"{a.write_lerobot} already exists; choose a new --write-lerobot folder")
+    out = generate(a.task, a.out, a.episodes, cfg, progress=not a.no_progress)
+    d = open_dataset(out).describe()
+    print(f"{out}: {d['episodes']} episodes, {d['frames']} frames at {d['fps']:g} Hz")
+    if a.write_lerobot:
+        print(f"{write_lerobot(out, a.write_lerobot)}: LeRobot v3.0")
 
 # ----------------------------------------------------------------------------------------------------------------
 # Command line

@@ -345,3 +345,100 @@ def test_loaders_split_by_episode_and_batch_format():
 def torch_dtype(name):
     import torch
     return getattr(torch, name)
+
+
+# ---- toy folders and the LeRobot v3.0 export -------------------------------------------------------------------
+def _toy_arrays(n, H=64, W=64, seed=0):
+    rng = np.random.default_rng(seed)
+    col = lambda f, b: np.full((H, W, 3), (7 * ((11 * f) % 36), 90, b), np.uint8)
+    j = np.cumsum(rng.normal(0, 2, (n, 6)), 0).astype(np.float32)
+    j[:, 5] = np.where(np.arange(n) < n // 2, 80.0, 5.0)
+    ee = np.zeros((n, 20), np.float32)
+    ee[:, :9] = rng.normal(0, 0.1, (n, 9))
+    ee[:, 9] = (np.arange(n) >= n // 2)
+    return {"observation.state": j, "action": np.roll(j, -1, 0), "observation.ee6d": ee,
+            "action.ee6d": np.roll(ee, -1, 0),
+            "observation.images.front": np.stack([col(f, 64) for f in range(n)]),
+            "observation.images.wrist": np.stack([col(f, 192) for f in range(n)]),
+            "annotations.target_px": rng.uniform(0, 64, (n, 2)).astype(np.float32),
+            "annotations.segmentation": rng.integers(0, 5, (n, H, W)).astype(np.uint8)}
+
+
+def test_toy_folder_export_to_lerobot_v30_round_trip(tmp_path):
+    w = data.ToyWriter(str(tmp_path / "toy"), "pickplace-orange", 7.5, (64, 64))
+    arrs = _toy_arrays(12)
+    w.add(arrs, "Pick up orange cube and place inside white box", seed=3)
+    toy = data.open_dataset(str(tmp_path / "toy"))
+    assert toy.describe()["format"] == "toy" and toy.num_frames == 12
+    out = data.write_lerobot(toy, str(tmp_path / "lr"))
+    with pytest.raises(data.DatasetError, match="already exists"):
+        data.write_lerobot(toy, out)
+    lr = data.open_dataset(out)
+    d = lr.describe()
+    assert (d["format"], d["episodes"], d["frames"], d["fps"]) == ("lerobot-v3.0", 1, 12, 7.5)
+    assert d["tasks"] == ["Pick up orange cube and place inside white box"]
+    assert lr.features["observation.images.front"]["dtype"] == "video"
+    for k in ("observation.state", "action", "observation.ee6d", "action.ee6d"):
+        np.testing.assert_array_equal(lr.episode_arrays(0)[k], arrs[k])
+    for cam, b in (("observation.images.front", 64), ("observation.images.wrist", 192)):
+        m = lr.images(cam, 0, np.arange(12)).reshape(12, -1, 3).mean(1)
+        assert np.abs(m - [(7 * ((11 * f) % 36), 90, b) for f in range(12)]).max() <= TOL_RGB
+    # the tasks table has LeRobot's pandas index metadata (spec §1.3)
+    meta = json.loads(pq.read_table(os.path.join(out, "meta", "tasks.parquet")).schema.metadata[b"pandas"])
+    assert meta["index_columns"] == ["task"]
+    # both folders give the same training samples (annotations only from the toy one)
+    from model import WordTokenizer
+    cfg = data.DataConfig.preset("tiny")
+    a, b = (data.TrainView(x, cfg, tokenizer=WordTokenizer()) for x in (toy, lr))
+    ia, ib = a[len(a) - 1], b[len(b) - 1]
+    assert np.array_equal(ia["action"].numpy(), ib["action"].numpy())
+    assert ia["segmentation"].shape == (64, 64) and "segmentation" not in ib
+
+
+def test_generate_reload_show_and_lerobot_round_trip(tmp_path):
+    """One pickplace-orange demonstration through the CLI (generate + --write-lerobot), reloaded from disk."""
+    import sim
+    from robot import fk
+    out, lr = str(tmp_path / "toy"), str(tmp_path / "toy_lerobot")
+    r = subprocess.run([sys.executable, os.path.join(ROOT, "data.py"), "generate", "--task", "pickplace-orange",
+                        "--episodes", "1", "--preset", "tiny", "--out", out, "--write-lerobot", lr, "--no-progress"],
+                       capture_output=True, text=True, cwd=ROOT)
+    assert r.returncode == 0, r.stderr
+    toy = data.open_dataset(out)
+    d = toy.describe()
+    assert (d["format"], d["episodes"], d["fps"]) == ("toy", 1, 7.5)
+    assert d["tasks"] == [sim.INSTRUCTIONS["pickplace-orange"]]
+    assert d["features"]["observation.images.front"] == [64, 64, 3]
+    ep = toy.episodes[0]
+    assert ep["success"] and ep["score"]["acquisition"] == 1 and ep["score"]["drop"] == 1
+    arr = toy.episode_arrays(0)
+    n = ep["length"]
+    # joints are stored in LeRobot units and agree with the stored poses through robot.fk
+    T = fk(np.deg2rad(arr["observation.state"][:, :5].astype(np.float64)))
+    np.testing.assert_allclose(arr["observation.ee6d"][:, :3], T[:, :3, 3], atol=1e-5)
+    np.testing.assert_allclose(arr["observation.state"][:, 5], 100 * (1 - arr["observation.ee6d"][:, 9]), atol=1e-3)
+    # annotations per frame; the first frame is exactly what a fresh world with the recorded seed shows
+    ann = toy.annotations(0, np.arange(n))
+    assert ann["segmentation"].shape == (n, 64, 64) and ann["target_px"].shape == (n, 2)
+    w = sim.World("pickplace-orange", image_size=64)
+    w.reset(seed=ep["seed"])
+    o = w.observe()
+    assert np.array_equal(toy.images("observation.images.front", 0, [0])[0], o["primary"])
+    np.testing.assert_allclose(ann["target_px"][0], o["annotations"]["target_px"], atol=1e-4)
+    assert np.array_equal(ann["segmentation"][0], o["annotations"]["segmentation"])
+    # the commanded cube's label sits under its annotated pixel
+    x, y = ann["target_px"][0].astype(int)
+    assert ann["segmentation"][0][y, x] == sim.SEG["cube0"]
+    # LeRobot v3.0 export read back by our own reader
+    back = data.open_dataset(lr)
+    assert (back.format, back.num_frames, back.fps, back.tasks) == ("lerobot-v3.0", n, 7.5, d["tasks"])
+    for k in ("observation.state", "action", "observation.ee6d", "action.ee6d"):
+        np.testing.assert_array_equal(back.episode_arrays(0)[k], arr[k])
+    for cam in toy.cameras:
+        a = toy.images(cam, 0, np.arange(n)).astype(float)
+        b = back.images(cam, 0, np.arange(n)).astype(float)
+        assert np.abs(a - b).mean() < 6.0, cam                              # lossy AV1, right frames
+    # contact sheet
+    png = data.show(out)
+    from PIL import Image
+    assert Image.open(png).size == (8 * 128, 1 * (2 * 128 + 14))
