@@ -764,6 +764,15 @@ def unnormalize_proprio(x, stats):
     return x * np.asarray(stats["proprio_std"], dtype=np.float32) + np.asarray(stats["proprio_mean"], dtype=np.float32)
 
 
+def prepare_proprio(state_ee6d, stats):
+    """A live ee6d state (..., 20) (sim.World.observe()['state_ee6d'], or FK of a real arm's joints) -> the
+    normalised proprio the policy was trained on: gripper dims 9 and 19 binarised at 0.5 as in TrainView."""
+    x = np.array(state_ee6d, dtype=np.float32)
+    x[..., 9] = binarise_gripper(x[..., 9], 0.5, closed_below=False)
+    x[..., 19] = np.where(np.any(x[..., 10:19] != 0, axis=-1), binarise_gripper(x[..., 19], 0.5, closed_below=False), 0.0)
+    return normalize_proprio(x, stats)
+
+
 def default_tokenizer():
     from model import WordTokenizer
     return WordTokenizer()
@@ -1258,6 +1267,13 @@ def generate(task, out, episodes=None, cfg=None, progress=True, world_kwargs=Non
     w.index["seg_labels"] = _json_safe(getattr(sim, "SEG", {}))
     _atomic_json(w.index, os.path.join(out, "index.json"))
     return out
+
+
+def generate_toy(task, out, episodes=None, preset="tiny", seed=0, **world_kwargs):
+    """generate() with a named ToyConfig preset (bench.py's entry point)."""
+    cfg = ToyConfig.preset(preset)
+    cfg.seed = seed
+    return generate(task, out, episodes, cfg, progress=False, world_kwargs=world_kwargs or None)
 
 
 def _add_generate_args(sub):

@@ -438,7 +438,30 @@ def test_generate_reload_show_and_lerobot_round_trip(tmp_path):
         a = toy.images(cam, 0, np.arange(n)).astype(float)
         b = back.images(cam, 0, np.arange(n)).astype(float)
         assert np.abs(a - b).mean() < 6.0, cam                              # lossy AV1, right frames
+    # the live observation path (eval) gives the proprio the training view gives for the same frame
+    from model import WordTokenizer
+    v = data.TrainView(toy, data.DataConfig.preset("tiny"), tokenizer=WordTokenizer())
+    np.testing.assert_allclose(data.prepare_proprio(o["state_ee6d"], v.stats), v[0]["proprio"].numpy(), atol=1e-6)
+    # a second run into the same folder resumes: episode 0 is kept byte for byte, one episode is appended
+    before = open(os.path.join(out, toy.episodes[0]["file"]), "rb").read()
+    data.generate("pickplace-orange", out, episodes=2, cfg=data.ToyConfig.preset("tiny"), progress=False)
+    again = data.open_dataset(out)
+    assert again.num_episodes == 2 and again.episodes[1]["seed"] == ep["seed"] + 1
+    assert open(os.path.join(out, toy.episodes[0]["file"]), "rb").read() == before
+    with pytest.raises(data.DatasetError, match="already holds"):
+        data.generate("cloth-corner-box", out, episodes=3, cfg=data.ToyConfig.preset("tiny"), progress=False)
     # contact sheet
     png = data.show(out)
     from PIL import Image
-    assert Image.open(png).size == (8 * 128, 1 * (2 * 128 + 14))
+    assert Image.open(png).size == (8 * 128, 2 * (2 * 128 + 14))
+
+
+def test_camera_slots_from_names():
+    k = lambda *names: [f"observation.images.{n}" for n in names]
+    assert data.pick_cameras(k("front", "wrist")) == tuple(k("front", "wrist"))
+    assert data.pick_cameras(k("wrist", "top")) == tuple(k("top", "wrist"))
+    assert data.pick_cameras(k("image", "image2", "image3")) == tuple(k("image", "image2"))  # X-VLA hub names
+    assert data.pick_cameras(k("up", "side")) == (k("up")[0], None)        # no wrist camera: slot 1 masked
+    assert data.pick_cameras(k("up", "side"), wrist=k("side")[0]) == tuple(k("up", "side"))
+    with pytest.raises(data.DatasetError, match="laptop"):
+        data.pick_cameras(k("front", "wrist"), primary="observation.images.laptop")
