@@ -1,0 +1,606 @@
+"""bench.py -- speed and memory of the parts that matter, each figure a ratio against a baseline measured in the
+same process, plus the absolute numbers and the machine they came from.
+
+Run it:
+    python bench.py --quick                          # smallest settings, seconds (what tests/test_bench.py runs)
+    python bench.py --json runs/bench.json           # everything; the full-preset step needs ~20 GB free RAM
+    python bench.py --full-batch 0                   # skip the full preset (879 M parameters) entirely
+    python bench.py --only ik control render         # a subset of sections
+
+Sections (name: what is timed -- the baseline its ratio is against):
+    matmul    square fp32 matmul FLOP/s, the machine's reference rate for every "achieved FLOP/s" below
+    train     one optimizer step (forward + backward + grad clip + AdamW) at the tiny and the full preset
+              -- the same model's forward alone; achieved FLOP/s (torch.utils.flop_counter on the step) -- matmul
+              rate; peak resident memory (VmHWM, reset through /proc/self/clear_refs) above the model's own
+    infer     one action chunk (VLM once + 10 transformer passes, X-VLA's sampler) -- one VLM pass, one
+              transformer pass, and the 4 s a 30-action chunk lasts at 7.5 Hz (thesis §7.2)
+    ik        robot.ik per control tick warm-started from the last solution along a smooth path -- the same
+              targets from a cold REST_Q seed; convergence rate; random reachable poses; ikpy when importable
+    control   Controller.tick over EmulatedSO101 (SYNC_READ + IK + SYNC_WRITE) -- its parts timed alone, and the
+              33 ms a tick may take at 30 fps
+    render    sim.World.observe() frames/s at 128x128 and 224x224 -- 128x128
+    datagen   toy dataset generation (data.py generate) seconds per episode -- one expert rollout without writing
+
+Dimension legend: B batch, V views (3), S image size, C chunk (30), 20 ee6d action dims.
+Numbers depend on the load: the machine this repo is developed on has 2 cores shared with other jobs, so the
+load average is recorded before and after. Medians over repetitions; min is also kept in --json.
+Departure: the optimizer step is plain torch AdamW with train.py's betas (0.9, 0.99), one parameter group (the
+0.1x VLM learning-rate group of train.py changes nothing about cost); data loading is not part of the step.
+"""
+import argparse
+import json
+import os
+import platform
+import statistics
+import sys
+import tempfile
+import time
+from dataclasses import asdict, dataclass, field
+
+import numpy as np
+import torch
+
+SECTIONS = ("matmul", "train", "infer", "ik", "control", "render", "datagen")
+
+
+@dataclass
+class BenchConfig:
+    matmul_n: int = 2048          # 2n^3 = 17 GFLOP per product: long enough to reach the BLAS plateau
+    matmul_reps: int = 5
+    tiny_batch: int = 8           # train.py's tiny preset batch
+    tiny_reps: int = 10
+    full_batch: int = 1           # 0 = skip the full preset (train + infer)
+    full_reps: int = 2            # each full step is ~10-60 s on a 2-core CPU
+    full_optim: str = "adamw"     # "sgd" keeps no optimizer state (8 bytes/param less) when RAM is short
+    infer_reps: int = 3
+    ik_ticks: int = 300           # 10 s of 30 fps commands
+    ik_random: int = 100          # random reachable poses (cold start, convergence rate)
+    control_ticks: int = 120
+    render_frames: int = 20
+    render_sizes: tuple = (128, 224)
+    datagen_episodes: int = 2
+
+    @staticmethod
+    def preset(name):
+        if name == "default":
+            return BenchConfig()
+        if name == "quick":       # seconds: the smoke test; no full preset
+            return BenchConfig(matmul_n=256, matmul_reps=2, tiny_batch=2, tiny_reps=2, full_batch=0,
+                               infer_reps=1, ik_ticks=20, ik_random=5, control_ticks=10, render_frames=2,
+                               datagen_episodes=1)
+        raise ValueError(f"unknown bench preset {name!r}; use 'default' or 'quick'")
+
+
+# ----------------------------------------------------------------------------------------------------------
+# Measuring helpers
+# ----------------------------------------------------------------------------------------------------------
+
+def machine_info():
+    cpu = platform.processor() or "unknown"
+    try:
+        with open("/proc/cpuinfo") as f:
+            for line in f:
+                if line.startswith("model name"):
+                    cpu = line.split(":", 1)[1].strip()
+                    break
+    except OSError:
+        pass
+    mem = _meminfo()
+    return dict(cpu=cpu, cores=os.cpu_count(), torch_threads=torch.get_num_threads(), torch=torch.__version__,
+                numpy=np.__version__, python=platform.python_version(), platform=platform.platform(),
+                mem_total_gb=round(mem.get("MemTotal", 0) / 2**30, 1), loadavg_start=_loadavg(),
+                date_utc=time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()))
+
+
+def _loadavg():
+    try:
+        return [round(x, 2) for x in os.getloadavg()]
+    except OSError:
+        return None
+
+
+def _meminfo():
+    """/proc/meminfo in bytes (empty dict off Linux)."""
+    out = {}
+    try:
+        with open("/proc/meminfo") as f:
+            for line in f:
+                k, v = line.split(":", 1)
+                out[k] = int(v.split()[0]) * 1024
+    except OSError:
+        pass
+    return out
+
+
+def _status_bytes(key):
+    try:
+        with open("/proc/self/status") as f:
+            for line in f:
+                if line.startswith(key + ":"):
+                    return int(line.split()[1]) * 1024
+    except OSError:
+        pass
+    return None
+
+
+def reset_peak_rss():
+    """Reset VmHWM to the current RSS (Linux >= 4.0: write 5 to clear_refs). False where not possible."""
+    try:
+        with open("/proc/self/clear_refs", "w") as f:
+            f.write("5")
+        return True
+    except OSError:
+        return False
+
+
+def timed(fn, reps, warmup=1):
+    """Run fn warmup + reps times; per-rep wall seconds -> dict(median, min, reps)."""
+    for _ in range(warmup):
+        fn()
+    ts = []
+    for _ in range(reps):
+        t0 = time.perf_counter()
+        fn()
+        ts.append(time.perf_counter() - t0)
+    return dict(median=statistics.median(ts), min=min(ts), reps=reps)
+
+
+class Table:
+    """Rows of (section, what, value, unit, ratio, against); ratio = value / baseline value unless stated."""
+
+    def __init__(self):
+        self.rows = []
+
+    def add(self, section, what, value, unit, ratio=None, against="", note=""):
+        self.rows.append(dict(section=section, what=what, value=value, unit=unit, ratio=ratio, against=against,
+                              note=note))
+
+    def markdown(self):
+        lines = ["| section | measurement | value | unit | ratio | against |", "|---|---|---:|---|---:|---|"]
+        for r in self.rows:
+            v = r["value"]
+            vs = "–" if v is None else (f"{v:.4g}" if isinstance(v, float) else str(v))
+            rs = "" if r["ratio"] is None else f"{r['ratio']:.3g}"
+            what = r["what"] + (f" ({r['note']})" if r["note"] else "")
+            lines.append(f"| {r['section']} | {what} | {vs} | {r['unit']} | {rs} | {r['against']} |")
+        return "\n".join(lines)
+
+
+# ----------------------------------------------------------------------------------------------------------
+# matmul: the reference rate
+# ----------------------------------------------------------------------------------------------------------
+
+def bench_matmul(cfg, table, log):
+    n = cfg.matmul_n
+    a, b = torch.randn(n, n), torch.randn(n, n)
+    t = timed(lambda: torch.mm(a, b), cfg.matmul_reps)
+    rate = 2 * n ** 3 / t["median"]
+    table.add("matmul", f"fp32 {n}x{n} @ {n}x{n}", rate / 1e9, "GFLOP/s", note=f"{t['median'] * 1e3:.1f} ms")
+    log(f"matmul {n}: {rate / 1e9:.1f} GFLOP/s")
+    return dict(n=n, flops_per_s=rate, time=t)
+
+
+# ----------------------------------------------------------------------------------------------------------
+# train / infer: X-VLA at the tiny and full presets on a synthetic batch of the data.py batch format
+# ----------------------------------------------------------------------------------------------------------
+
+def synthetic_batch(mcfg, B, seed=0):
+    g = torch.Generator().manual_seed(seed)
+    S, V = mcfg.image_size, mcfg.num_views
+    images = torch.randn(B, V, 3, S, S, generator=g)                # (B, V, 3, S, S) ImageNet-normalised scale
+    images[:, 2] = 0.0                                              # slot 3: invalid placeholder (DESIGN.md)
+    mask = torch.tensor([[True, True, False]]).expand(B, V).clone()  # (B, V)
+    ids = torch.randint(3, mcfg.vocab_size, (B, mcfg.max_text_len), generator=g)  # (B, 50)
+    ids[:, 12:] = mcfg.pad_token_id                                 # a Table 1 instruction is ~12 tokens
+    action = torch.randn(B, mcfg.chunk, mcfg.action_dim, generator=g)  # (B, C, 20)
+    action[..., [9, 19]] = (action[..., [9, 19]] > 0).float()
+    return dict(input_ids=ids, images=images, image_mask=mask, domain_id=torch.full((B,), mcfg.num_domains - 1),
+                proprio=torch.randn(B, mcfg.proprio_dim, generator=g), action=action)
+
+
+def _params_bytes(model):
+    return sum(p.numel() * p.element_size() for p in model.parameters())
+
+
+def full_memory_estimate(mcfg, B, optim):
+    """Bytes a full-preset step needs: weights + grads (+ 2 AdamW moments) + an activation allowance measured on
+    this code base (~3 GB at B=1, 224 px, 2 valid views; scaled linearly in B)."""
+    from model import build_meta
+    n = build_meta(mcfg).num_parameters()
+    per = 4 * (2 + (2 if optim == "adamw" else 0))
+    return n * per + int(3e9) * B, n
+
+
+def bench_train(name, model, batch, reps, optim, matmul_rate, table, log):
+    from torch.utils.flop_counter import FlopCounterMode
+    model.train()
+    params = [p for p in model.parameters() if p.requires_grad]
+    if optim == "adamw":
+        opt = torch.optim.AdamW(params, lr=1e-4, betas=(0.9, 0.99), weight_decay=0.0, foreach=False)
+    else:
+        opt = torch.optim.SGD(params, lr=1e-4)
+
+    def step():
+        opt.zero_grad(set_to_none=True)
+        out = model(**batch)
+        out["total"].backward()
+        torch.nn.utils.clip_grad_norm_(params, 10.0)                # train.py grad clip (LeRobot XVLAAdamW)
+        opt.step()
+
+    def forward():
+        with torch.no_grad():
+            model(**batch)
+
+    rss0 = _status_bytes("VmRSS")
+    peak_ok = reset_peak_rss()
+    counter = FlopCounterMode(display=False)
+    t0 = time.perf_counter()
+    with counter:                                                   # first step: counts FLOPs, allocates state
+        step()
+    first = time.perf_counter() - t0
+    flops = counter.get_total_flops()
+    t_step = timed(step, reps, warmup=0)
+    peak = _status_bytes("VmHWM") if peak_ok else None
+    t_fwd = timed(forward, reps, warmup=0)
+    B = batch["images"].shape[0]
+    achieved = flops / t_step["median"]
+    table.add("train", f"{name} step, B={B}, {optim}", t_step["median"] * 1e3, "ms", t_step["median"] / t_fwd["median"],
+              "forward alone (no grad)")
+    table.add("train", f"{name} achieved", achieved / 1e9, "GFLOP/s", achieved / matmul_rate if matmul_rate else None,
+              "matmul rate", note=f"{flops / 1e9:.1f} GFLOP/step")
+    if peak is not None:
+        table.add("train", f"{name} peak RSS", peak / 2**30, "GiB", (peak - rss0) / _params_bytes(model),
+                  "weights (extra bytes during the step / weight bytes)")
+    log(f"train {name}: step {t_step['median']:.3f} s (first {first:.2f} s), fwd {t_fwd['median']:.3f} s, "
+        f"{flops / 1e9:.1f} GFLOP, peak RSS {None if peak is None else round(peak / 2**30, 2)} GiB")
+    opt.zero_grad(set_to_none=True)
+    del opt
+    return dict(batch=B, optim=optim, step=t_step, forward=t_fwd, first_step_s=first, flops=flops,
+                achieved_flops_per_s=achieved, peak_rss_bytes=peak, rss_before_bytes=rss0,
+                params=sum(p.numel() for p in params))
+
+
+def bench_infer(name, model, reps, table, log):
+    """generate_actions at B=1: the VLM once + cfg.num_denoising_steps transformer passes."""
+    model.eval()
+    mcfg = model.cfg
+    b = synthetic_batch(mcfg, 1, seed=1)
+    args = (b["input_ids"], b["images"], b["image_mask"])
+    with torch.no_grad():
+        vlm = model.forward_vlm(*args)
+        eps = model.sample_noise(1)
+        t = torch.full((1,), 0.5)
+        chunk = timed(lambda: model.generate_actions(*args, b["domain_id"], b["proprio"], eps=eps), reps)
+        t_vlm = timed(lambda: model.forward_vlm(*args), reps)
+        t_pass = timed(lambda: model.transformer(b["domain_id"], vlm["vlm_features"], vlm["aux_visual_inputs"],
+                                                 eps, b["proprio"], t), reps)
+    steps = mcfg.num_denoising_steps
+    budget = mcfg.chunk / 7.5                                       # 30 actions at 7.5 Hz = 4 s (thesis §7.2)
+    table.add("infer", f"{name} action chunk (VLM + {steps} passes), B=1", chunk["median"] * 1e3, "ms",
+              chunk["median"] / (t_vlm["median"] + steps * t_pass["median"]), f"VLM + {steps} x pass timed alone")
+    table.add("infer", f"{name} VLM pass", t_vlm["median"] * 1e3, "ms", t_vlm["median"] / chunk["median"], "chunk")
+    table.add("infer", f"{name} transformer pass", t_pass["median"] * 1e3, "ms", t_pass["median"] / chunk["median"],
+              "chunk")
+    table.add("infer", f"{name} chunk vs real time", chunk["median"], "s", chunk["median"] / budget,
+              f"{budget:g} s a chunk lasts at 7.5 Hz")
+    log(f"infer {name}: chunk {chunk['median']:.3f} s, vlm {t_vlm['median']:.3f} s, pass {t_pass['median']:.4f} s")
+    return dict(chunk=chunk, vlm=t_vlm, transformer_pass=t_pass, steps=steps, realtime_budget_s=budget)
+
+
+def bench_models(cfg, matmul_rate, table, log, do_train=True, do_infer=True):
+    from model import XVLA, XVLAConfig
+    res = {}
+    torch.manual_seed(0)
+    tiny = XVLA(XVLAConfig.preset("tiny"))
+    if do_infer:
+        res["infer_tiny"] = bench_infer("tiny", tiny, max(cfg.infer_reps, 3), table, log)
+    if do_train:
+        res["train_tiny"] = bench_train("tiny", tiny, synthetic_batch(tiny.cfg, cfg.tiny_batch), cfg.tiny_reps, "adamw",
+                                        matmul_rate, table, log)
+    del tiny
+    if cfg.full_batch <= 0:
+        table.add("train", "full preset", None, "", note="skipped (--full-batch 0)")
+        return res
+    mcfg = XVLAConfig.preset("full")
+    optim = cfg.full_optim
+    need, n = full_memory_estimate(mcfg, cfg.full_batch, optim)
+    avail = _meminfo().get("MemAvailable")
+    if do_train and avail is not None and need > avail and optim == "adamw":
+        need_sgd, _ = full_memory_estimate(mcfg, cfg.full_batch, "sgd")
+        log(f"full preset: AdamW needs ~{need / 2**30:.1f} GiB, {avail / 2**30:.1f} GiB available -> SGD step instead")
+        optim, need = "sgd", need_sgd
+    if avail is not None and need > avail:
+        msg = f"skipped: needs ~{need / 2**30:.1f} GiB, {avail / 2**30:.1f} GiB available"
+        table.add("train", "full preset", None, "", note=msg)
+        log("full preset " + msg)
+        return res
+    t0 = time.perf_counter()
+    torch.manual_seed(0)
+    full = XVLA(mcfg)
+    log(f"full preset built: {n:,} parameters in {time.perf_counter() - t0:.1f} s")
+    if do_infer:
+        res["infer_full"] = bench_infer("full", full, cfg.infer_reps, table, log)
+    if do_train:
+        res["train_full"] = bench_train("full", full, synthetic_batch(mcfg, cfg.full_batch), cfg.full_reps, optim,
+                                        matmul_rate, table, log)
+        tt, tf = res.get("train_tiny"), res["train_full"]
+        if tt:
+            table.add("train", "full / tiny step time", tf["step"]["median"] / tt["step"]["median"], "x",
+                      (tf["flops"] / tt["flops"]), "FLOP ratio full / tiny")
+    del full
+    return res
+
+
+# ----------------------------------------------------------------------------------------------------------
+# ik / control: robot.py
+# ----------------------------------------------------------------------------------------------------------
+
+def joint_path(n, fps=30.0):
+    """A smooth reachable joint path of n ticks (about 0.3 Hz sweeps of every joint around REST_Q)."""
+    import robot
+    s = np.arange(n)[:, None] / fps
+    amp = np.array([0.7, 0.35, 0.35, 0.3, 0.8])
+    freq = np.array([0.23, 0.31, 0.37, 0.29, 0.41])
+    return robot.REST_Q + amp * np.sin(2 * np.pi * freq * s)        # (n, 5) rad
+
+
+def bench_ik(cfg, table, log):
+    import robot
+    qs = joint_path(cfg.ik_ticks)
+    targets = robot.fk(qs)                                          # (n, 4, 4)
+
+    def run(warm):
+        q, out = robot.REST_Q.copy(), []
+        for T in targets:
+            t0 = time.perf_counter()
+            q_new, info = robot.ik(T, q if warm else robot.REST_Q)
+            out.append((time.perf_counter() - t0, info))
+            q = q_new
+        return out
+
+    warm, cold = run(True), run(False)
+    tw = statistics.median(t for t, _ in warm)
+    tc = statistics.median(t for t, _ in cold)
+    conv_w = float(np.mean([i["success"] for _, i in warm]))
+    conv_c = float(np.mean([i["success"] for _, i in cold]))
+    it_w = float(np.mean([i["iters"] for _, i in warm]))
+    it_c = float(np.mean([i["iters"] for _, i in cold]))
+    table.add("ik", f"warm-started tick ({len(targets)} poses, 30 fps path)", tw * 1e3, "ms", tw / tc,
+              "cold REST_Q seed, same poses", note=f"{it_w:.1f} vs {it_c:.1f} iterations")
+    table.add("ik", "warm convergence rate", conv_w, "fraction", conv_w / conv_c if conv_c else None,
+              "cold convergence rate")
+    rng = np.random.default_rng(0)
+    lo, hi = robot.JOINT_LIMITS_RAD[:, 0], robot.JOINT_LIMITS_RAD[:, 1]
+    qr = rng.uniform(0.8 * lo, 0.8 * hi, (cfg.ik_random, 5))
+    rand = []
+    for T in robot.fk(qr):
+        t0 = time.perf_counter()
+        _, info = robot.ik(T, robot.REST_Q)
+        rand.append((time.perf_counter() - t0, info))
+    tr = statistics.median(t for t, _ in rand)
+    conv_r = float(np.mean([i["success"] for _, i in rand]))
+    table.add("ik", f"random reachable pose, cold ({len(rand)} poses)", tr * 1e3, "ms", tr / tw, "warm tick",
+              note=f"converged {conv_r:.2f}")
+    log(f"ik: warm {tw * 1e3:.2f} ms ({conv_w:.3f}), cold {tc * 1e3:.2f} ms ({conv_c:.3f}), random {tr * 1e3:.2f} ms "
+        f"({conv_r:.3f})")
+    res = dict(warm_s=tw, cold_s=tc, warm_converged=conv_w, cold_converged=conv_c, warm_iters=it_w, cold_iters=it_c,
+               random_s=tr, random_converged=conv_r)
+    res["ikpy"] = bench_ikpy(targets, qs, tw, table, log)
+    return res
+
+
+def bench_ikpy(targets, qs, t_ours, table, log):
+    """ikpy (optional, pip install ikpy) on the same warm-started path. Not installed here -> one table row."""
+    try:
+        from ikpy.chain import Chain
+    except ImportError:
+        table.add("ik", "ikpy on the same path", None, "", note="ikpy not installed")
+        return None
+    import robot
+    urdf = os.path.join(os.path.dirname(os.path.abspath(__file__)), "..", "shared", "so101",
+                        "so101_new_calib_nomesh.urdf")
+    try:
+        chain = Chain.from_urdf_file(urdf, base_elements=["base_link"], last_link_vector=None)
+        active = [l.joint_type != "fixed" for l in chain.links]
+        n_links = len(chain.links)
+        q_full = np.zeros(n_links)
+        ts, ok = [], []
+        for T in targets:
+            t0 = time.perf_counter()
+            q_full = chain.inverse_kinematics(T[:3, 3], T[:3, :3], orientation_mode="all", initial_position=q_full)
+            ts.append(time.perf_counter() - t0)
+            ok.append(np.linalg.norm(chain.forward_kinematics(q_full)[:3, 3] - T[:3, 3]) < 5e-4)
+        t = statistics.median(ts)
+        table.add("ik", "ikpy warm-started tick", t * 1e3, "ms", t / t_ours, "robot.ik warm tick",
+                  note=f"pos converged {np.mean(ok):.2f}; {sum(active)} active links")
+        return dict(tick_s=t, converged=float(np.mean(ok)))
+    except Exception as e:                                          # ikpy's URDF parsing differs across versions
+        table.add("ik", "ikpy on the same path", None, "", note=f"ikpy failed: {type(e).__name__}: {e}"[:120])
+        return dict(error=str(e))
+
+
+def bench_control(cfg, table, log):
+    import robot
+    emu = robot.EmulatedSO101(seed=0)
+    arm = robot.SO101(robot.FeetechBus(emu), robot.DEFAULT_CALIBRATION)
+    arm.connect()
+    ctl = robot.Controller(arm)
+    T = robot.fk(joint_path(cfg.control_ticks))
+    actions = np.zeros((len(T), 20))
+    actions[:, :10] = robot.pose_to_ee6d(T, np.zeros(len(T)))
+    dt = 1.0 / ctl.cfg.fps
+    ticks, ok = [], 0
+    for a in actions:
+        t0 = time.perf_counter()
+        r = ctl.tick(a)
+        ticks.append(time.perf_counter() - t0)
+        ok += bool(r["ok"])
+        emu.advance(dt)                                             # simulated clock, outside the timer
+    # the parts alone, on the same bus: SYNC_READ of 6 servos, warm IK along the same path, SYNC_WRITE of 6 goals
+    reads, writes, iks = [], [], []
+    q = arm.read_joints()[0]
+    for Tk in T:
+        t0 = time.perf_counter()
+        raw = arm.read_raw()
+        reads.append(time.perf_counter() - t0)
+        t0 = time.perf_counter()
+        q, _ = robot.ik(Tk, q, rot_weight=ctl.cfg.rot_weight, limits=ctl.limits)
+        iks.append(time.perf_counter() - t0)
+        t0 = time.perf_counter()
+        arm.write_goal_raw(raw)
+        writes.append(time.perf_counter() - t0)
+        emu.advance(dt)
+    med = statistics.median
+    tick, rd, ik_t, wr = med(ticks), med(reads), med(iks), med(writes)
+    table.add("control", f"Controller.tick over the emulated bus ({len(ticks)} ticks)", tick * 1e3, "ms",
+              tick / (rd + ik_t + wr), "sync read + IK + sync write timed alone", note=f"{ok}/{len(ticks)} ok")
+    table.add("control", "sync read (6 servos)", rd * 1e3, "ms", rd / tick, "tick")
+    table.add("control", "IK (warm)", ik_t * 1e3, "ms", ik_t / tick, "tick")
+    table.add("control", "sync write (6 goals)", wr * 1e3, "ms", wr / tick, "tick")
+    table.add("control", "tick vs 30 fps budget", tick * 1e3, "ms", tick / dt, f"{dt * 1e3:.1f} ms")
+    log(f"control: tick {tick * 1e3:.2f} ms = read {rd * 1e3:.2f} + ik {ik_t * 1e3:.2f} + write {wr * 1e3:.2f}")
+    return dict(tick_s=tick, read_s=rd, ik_s=ik_t, write_s=wr, ok=ok, ticks=len(ticks))
+
+
+# ----------------------------------------------------------------------------------------------------------
+# render / datagen: sim.py and data.py
+# ----------------------------------------------------------------------------------------------------------
+
+def bench_render(cfg, table, log):
+    try:
+        import sim
+    except ImportError as e:
+        table.add("render", "toy world", None, "", note=f"sim.py not importable: {e}")
+        return None
+    res = {}
+    base = None
+    for task in ("pickplace-multicolor", "cloth-corner-fold"):
+        for size in cfg.render_sizes:
+            w = sim.World(task, seed=0, image_size=size)
+            w.reset()
+            t = timed(lambda: w.observe(annotations=False), cfg.render_frames)
+            ta = timed(lambda: w.observe(annotations=True), cfg.render_frames)
+            fps = 1.0 / t["median"]
+            if base is None or size == cfg.render_sizes[0]:
+                base = fps
+            table.add("render", f"{task} {size}x{size} (primary + wrist)", fps, "frames/s", fps / base,
+                      f"{cfg.render_sizes[0]}x{cfg.render_sizes[0]} same task",
+                      note=f"with annotations {1.0 / ta['median']:.1f} fps")
+            res[f"{task}@{size}"] = dict(fps=fps, fps_annotated=1.0 / ta["median"])
+    log("render: " + ", ".join(f"{k} {v['fps']:.1f} fps" for k, v in res.items()))
+    return res
+
+
+def bench_datagen(cfg, table, log):
+    """Seconds per recorded episode of data.generate_toy (tiny preset; failed expert demos are redone and count)
+    against one expert rollout with observe() at the same size, nothing written."""
+    try:
+        import sim
+        import data
+    except ImportError as e:
+        table.add("datagen", "toy dataset", None, "", note=f"not importable: {e}")
+        return None
+    gen = getattr(data, "generate_toy", None)
+    if gen is None:
+        table.add("datagen", "toy dataset", None, "", note="data.py has no generate_toy() yet")
+        return None
+    task, n = "pickplace-multicolor", cfg.datagen_episodes
+    size = data.ToyConfig.preset("tiny").image_size
+    w = sim.World(task, seed=0, image_size=size)
+    w.reset()
+    ex = sim.Expert(w)
+    t0 = time.perf_counter()
+    while not ex.done and not w.done:
+        w.observe()
+        w.step(ex.act())
+    roll = time.perf_counter() - t0
+    with tempfile.TemporaryDirectory() as tmp:
+        t0 = time.perf_counter()
+        gen(task=task, out=os.path.join(tmp, "ds"), episodes=n, preset="tiny", seed=0)
+        per = (time.perf_counter() - t0) / n
+    table.add("datagen", f"{task} episode (data.py generate_toy, tiny, {size} px)", per, "s", per / roll,
+              "one expert rollout with observe(), nothing written", note=f"{n} episodes")
+    log(f"datagen: {per:.2f} s/episode, rollout {roll:.2f} s")
+    return dict(task=task, episodes=n, per_episode_s=per, rollout_s=roll)
+
+
+# ----------------------------------------------------------------------------------------------------------
+# Run
+# ----------------------------------------------------------------------------------------------------------
+
+def run(cfg, only=SECTIONS, log=print):
+    table, res = Table(), {}
+    info = machine_info()
+    log(f"machine: {info['cpu']}, {info['cores']} cores, torch {info['torch']} ({info['torch_threads']} threads), "
+        f"load {info['loadavg_start']}")
+    rate = None
+    if "matmul" in only or "train" in only:
+        res["matmul"] = bench_matmul(cfg, table, log)
+        rate = res["matmul"]["flops_per_s"]
+    if "train" in only or "infer" in only:
+        res.update(bench_models(cfg, rate, table, log, do_train="train" in only, do_infer="infer" in only))
+    for name, fn in (("ik", bench_ik), ("control", bench_control), ("render", bench_render),
+                     ("datagen", bench_datagen)):
+        if name in only:
+            res[name] = fn(cfg, table, log)
+    info["loadavg_end"] = _loadavg()
+    return dict(machine=info, config=asdict(cfg), rows=table.rows, results=res), table
+
+
+def _jsonable(x):
+    if isinstance(x, dict):
+        return {str(k): _jsonable(v) for k, v in x.items()}
+    if isinstance(x, (list, tuple)):
+        return [_jsonable(v) for v in x]
+    if isinstance(x, (np.floating, np.integer, np.bool_)):
+        return x.item()
+    return x
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description="Speed and memory benchmarks as ratios against same-run baselines.")
+    ap.add_argument("--quick", action="store_true", help="smallest settings (seconds; the smoke test), no full preset")
+    ap.add_argument("--json", default=None, help="also write machine, config, table rows and raw numbers here")
+    ap.add_argument("--only", nargs="+", default=list(SECTIONS), choices=SECTIONS, help="run only these sections")
+    ap.add_argument("--full-batch", type=int, default=None,
+                    help="batch of the full-preset step (default 1; 0 skips the full preset: it needs ~20 GB RAM)")
+    ap.add_argument("--full-optim", default=None, choices=["adamw", "sgd"],
+                    help="optimizer of the full step; sgd saves the 7 GB of AdamW moments (auto when RAM is short)")
+    ap.add_argument("--reps", type=int, default=None, help="override the repetitions of the tiny train step")
+    ap.add_argument("--threads", type=int, default=1,
+                    help="torch threads (0 = torch's default). Default 1: on a shared 2-core machine two OpenMP threads "
+                         "spin at barriers while other jobs hold the cores; we measured tiny steps 30-60x slower")
+    a = ap.parse_args(argv)
+    if a.threads < 0:
+        ap.error(f"--threads {a.threads}: give a positive number of threads, or 0 for torch's default")
+    if a.threads > 0:
+        torch.set_num_threads(a.threads)
+    cfg = BenchConfig.preset("quick" if a.quick else "default")
+    if a.full_batch is not None:
+        if a.full_batch < 0:
+            ap.error(f"--full-batch {a.full_batch}: give 0 (skip) or a positive batch size")
+        cfg.full_batch = a.full_batch
+    if a.full_optim:
+        cfg.full_optim = a.full_optim
+    if a.reps is not None:
+        cfg.tiny_reps = max(1, a.reps)
+    torch.manual_seed(0)
+    report, table = run(cfg, only=tuple(a.only), log=lambda s: print(s, file=sys.stderr, flush=True))
+    print(table.markdown())
+    m = report["machine"]
+    print(f"\nmachine: {m['cpu']}, {m['cores']} cores, {m['mem_total_gb']} GiB, torch {m['torch']} "
+          f"({m['torch_threads']} threads), python {m['python']}; load {m['loadavg_start']} -> {m['loadavg_end']}; "
+          f"{m['date_utc']}")
+    if a.json:
+        d = os.path.dirname(os.path.abspath(a.json))
+        os.makedirs(d, exist_ok=True)
+        tmp = a.json + ".tmp"
+        with open(tmp, "w") as f:
+            json.dump(_jsonable(report), f, indent=1)
+        os.replace(tmp, a.json)
+        print(f"wrote {a.json}", file=sys.stderr)
+    return report
+
+
+if __name__ == "__main__":
+    main()
