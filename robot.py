@@ -79,21 +79,20 @@ _O_EE = _origin(*_URDF_EE)                                                 # (4,
 
 def _fk_batch(q):
     """q (N, 5) -> T_ee (N, 4, 4), joint axes z (N, 5, 3) and joint origins o (N, 5, 3), all in base_link.
-    Every joint rotates about its own z (URDF axis 0 0 1): T_child = T_parent . O_i . Rz(q_i)."""
+    Every joint rotates about its own z (URDF axis 0 0 1): T_child = T_parent . O_i . Rz(q_i); O_i . Rz(q) only
+    mixes O_i's first two columns, and leaves the z axis and origin of the joint frame unchanged."""
     N = q.shape[0]
-    T = np.broadcast_to(np.eye(4), (N, 4, 4))
-    z = np.empty((N, 5, 3))
-    o = np.empty((N, 5, 3))
-    c, s = np.cos(q), np.sin(q)                                     # (N, 5)
-    for i in range(5):
-        T = T @ _O[i]                                               # (N, 4, 4) joint frame before rotation
-        z[:, i] = T[:, :3, 2]
-        o[:, i] = T[:, :3, 3]
-        col0, col1 = T[:, :, 0], T[:, :, 1]                         # T . Rz(q) only mixes columns 0 and 1
-        T = T.copy()
-        T[:, :, 0] = c[:, i, None] * col0 + s[:, i, None] * col1
-        T[:, :, 1] = -s[:, i, None] * col0 + c[:, i, None] * col1
-    return T @ _O_EE, z, o
+    c, s = np.cos(q)[..., None], np.sin(q)[..., None]                # (N, 5, 1)
+    M = np.broadcast_to(_O, (N, 5, 4, 4)).copy()                      # (N, 5, 4, 4) = O_i . Rz(q_i)
+    M[..., 0] = c * _O[None, :, :, 0] + s * _O[None, :, :, 1]
+    M[..., 1] = c * _O[None, :, :, 1] - s * _O[None, :, :, 0]
+    T = M[:, 0]
+    frames = [T]
+    for i in range(1, 5):
+        T = T @ M[:, i]
+        frames.append(T)
+    F = np.stack(frames, 1)                                           # (N, 5, 4, 4) joint frames
+    return T @ _O_EE, F[:, :, :3, 2], F[:, :, :3, 3]
 
 
 def fk(q):
@@ -205,7 +204,9 @@ def _ik_solve(T_target, q0, rot_weight, pos_tol, rot_tol, max_iters, lo, hi):
         if not active.any():
             break
         a = np.nonzero(active)[0]
-        Jv = np.cross(z[a], p[a, None, :] - o[a])                  # (n, 5, 3)
+        za, d = z[a], p[a, None, :] - o[a]                          # (n, 5, 3) axes, lever arms
+        Jv = np.stack([za[..., 1] * d[..., 2] - za[..., 2] * d[..., 1], za[..., 2] * d[..., 0] - za[..., 0] * d[..., 2],
+                       za[..., 0] * d[..., 1] - za[..., 1] * d[..., 0]], -1)   # z_i x (p - o_i)
         J = np.concatenate([Jv, rot_weight * z[a]], 2).transpose(0, 2, 1)  # (n, 6, 5)
         # active set: a joint resting on a limit whose descent direction points outward is frozen (its column
         # zeroed) so the other joints can still move, instead of the whole step being distorted by clipping
@@ -220,15 +221,18 @@ def _ik_solve(T_target, q0, rot_weight, pos_tol, rot_tol, max_iters, lo, hi):
         q_new = np.clip(q[a] + dq, lo, hi)
         e_new, p_new, z_new, o_new, r_new = residual(q_new)
         E_new = 0.5 * np.sum(e_new * e_new, 1)
-        better = E_new < E[a]
+        E_old = E[a]
+        better = E_new < E_old
         b = a[better]
         q[b], e[b], p[b], z[b], o[b], r[b], E[b] = q_new[better], e_new[better], p_new[better], z_new[better], \
             o_new[better], r_new[better], E_new[better]
         lam[b] = np.maximum(lam[b] * 0.3, 1e-9)
         lam[a[~better]] *= 5.0
         iters[a] += 1
-        # stuck: no decrease possible any more (stationary point on a limit, or an unreachable target)
-        stuck = (~better & (lam[a] > 1e6)) | (better & (np.abs(dq).max(1) < 1e-12))
+        # stationary: no decrease possible any more (a limit, an infeasible orientation, an unreachable target);
+        # 1e-7 rad is far below one servo step (1.5e-3 rad), 1e-10 relative decrease is numerical noise
+        small = better & ((np.abs(dq).max(1) < 1e-7) | (E_new > (1.0 - 1e-10) * E_old))
+        stuck = (~better & (lam[a] > 1e6)) | small
         active[a[stuck]] = False
     return q, np.linalg.norm(e[:, :3], axis=1), np.linalg.norm(r, axis=1), iters
 
@@ -240,7 +244,7 @@ _RESTART_SEEDS = np.concatenate([REST_Q[None], np.zeros((1, 5)),
 
 
 def ik(T_target, q_seed=None, rot_weight=0.1, pos_tol=5e-4, rot_tol=1e-3, max_iters=100, restarts=True,
-       max_jump=None, limits=None):
+       max_jump=None, limits=None, restart_above_m=0.0):
     """Numeric IK for gripper_frame_link: damped least squares from the warm-start seed, then (if that does not
     converge) a batched restart from fixed seeds, keeping the converged solution closest to the seed.
 
@@ -250,6 +254,10 @@ def ik(T_target, q_seed=None, rot_weight=0.1, pos_tol=5e-4, rot_tol=1e-3, max_it
     max_jump  if set (rad), a solution whose largest joint change from q_seed exceeds it is refused as a branch flip
               (elbow-up/down or wrist-roll pi flips, spec §6); the local (seed-side) result is returned instead.
     limits    (5, 2) joint limits in rad (default JOINT_LIMITS_RAD; pass the calibrated range to be stricter).
+    restart_above_m  restarts run only when the local solve stalls farther than this from the target position
+              (or runs out of iterations). Default 0: restart whenever the pose is not reached. Per-tick callers
+              with policy poses (off the 5-D pose manifold, never exactly reachable) pass a few mm, as Controller
+              does, so that a least-squares projection near the seed is not followed by a ~20 ms restart.
     Returns (q (5,), info) with info: success, pos_err_m, rot_err_rad, iters, restarted, branch_flip.
     success = pos_err_m < pos_tol and rot_err_rad * rot_weight < rot_tol (position-equivalent metres);
     rot_weight=0 solves for position only (rot_err_rad is still reported).
@@ -266,7 +274,9 @@ def ik(T_target, q_seed=None, rot_weight=0.1, pos_tol=5e-4, rot_tol=1e-3, max_it
     q, pe, re, it = _ik_solve(T_target, q_seed[None], rot_weight, pos_tol, rtol, max_iters, lo, hi)
     best, info = q[0], dict(success=bool(pe[0] < pos_tol and re[0] < rtol), pos_err_m=float(pe[0]),
                             rot_err_rad=float(re[0]), iters=int(it[0]), restarted=False, branch_flip=False)
-    if info["success"] or not restarts:
+    if info["success"] or not restarts or (pe[0] < restart_above_m and it[0] < max_iters):
+        # (optionally) close in position but not within tolerance: the weighted least-squares projection of a pose
+        # off the arm's 5-D pose manifold; restarting would cost ~20 ms and only risk another branch
         return best, info
     seeds = np.clip(np.concatenate([_RESTART_SEEDS, q_seed[None] + 0.3 * np.sign(REST_Q - q_seed)]), lo, hi)
     qs, pes, res, its = _ik_solve(T_target, seeds, rot_weight, pos_tol, rtol, max_iters, lo, hi)
@@ -992,6 +1002,9 @@ class EmulatedSO101:
     Faults (per reply packet, seeded): drop (no reply), corrupt (one byte flipped), delay (the reply arrives after
     the host stopped waiting), garbage (random bytes before the reply); error_bits {id: mask} sets the status
     byte (e.g. {6: 0x20} overload), silent_ids never answer. voltage in volts (error bit 0 outside the limits).
+    A delayed reply turns up delay_s later (default 80 ms, past the bus's 50 ms deadline): if the host has sent a
+    new request meanwhile it sees a stale packet with a valid checksum -- the protocol has no sequence numbers, so
+    only the input-buffer reset before each request (FeetechBus) limits this hazard, as on real hardware.
 
     calibration: registers written as if the arm had been calibrated with it (default DEFAULT_CALIBRATION; None
     = factory registers). q, gripper_open: initial pose (URDF rad, opening 0..1), converted with `calibration`."""
@@ -1000,7 +1013,7 @@ class EmulatedSO101:
 
     def __init__(self, calibration="default", q=None, gripper_open=1.0, seed=0, drop=0.0, corrupt=0.0, delay=0.0,
                  garbage=0.0, error_bits=None, silent_ids=(), voltage=7.4, realtime=False, timeout=0.001,
-                 timeouts_advance_clock=True, actual=None):
+                 timeouts_advance_clock=True, actual=None, delay_s=0.08):
         self.cal = DEFAULT_CALIBRATION if calibration == "default" else calibration
         self.ids = [MOTOR_IDS[n] for n in MOTOR_NAMES]
         self.mem = {i: bytearray(256) for i in self.ids}
@@ -1009,12 +1022,12 @@ class EmulatedSO101:
                 if reg not in ("Goal_Position", "Present_Position"):
                     self.mem[i][addr:addr + n] = encode_value(reg, default if reg != "ID" else i)
         self.rng = np.random.default_rng(seed)
-        self.drop, self.corrupt, self.delay, self.garbage = drop, corrupt, delay, garbage
+        self.drop, self.corrupt, self.delay, self.garbage, self.delay_s = drop, corrupt, delay, garbage, delay_s
         self.error_bits, self.silent_ids = dict(error_bits or {}), set(silent_ids)
         self.voltage, self.realtime, self.timeout = voltage, realtime, timeout
         self.timeouts_advance_clock = timeouts_advance_clock
         self.t, self._wall, self._pending = 0.0, time.monotonic(), 0.0
-        self._in, self._out, self._late, self._reg = bytearray(), bytearray(), bytearray(), {}
+        self._in, self._out, self._late, self._reg = bytearray(), bytearray(), [], {}  # _late: (arrival t, bytes)
         self.vel = np.zeros(6)                                         # step/s
         self.goal_log = []                                             # every goal actually received: (t, id, raw)
         self.packets_in = 0
@@ -1157,8 +1170,8 @@ class EmulatedSO101:
                 time.sleep(self.timeout)
             else:
                 self._elapse(self.timeout, move=self.timeouts_advance_clock)
-            self._out += self._late                                    # delayed replies turn up after the wait
-            self._late.clear()
+        while self._late and self._late[0][0] <= self.t:              # delayed replies arrive when their time comes
+            self._out += self._late.pop(0)[1]
         return got
 
     def flush(self):
@@ -1180,8 +1193,8 @@ class EmulatedSO101:
             pkt[int(self.rng.integers(2, len(pkt)))] ^= int(self.rng.integers(1, 256))
         if self.rng.random() < self.garbage:
             self._out += bytes(self.rng.integers(0, 256, int(self.rng.integers(1, 8))).astype(np.uint8))
-        if self.rng.random() < self.delay:
-            self._late += pkt
+        if self.rng.random() < self.delay:                            # arrives delay_s later (after the deadline)
+            self._late.append((self.t + self.delay_s, bytes(pkt)))
             return
         self._out += pkt
 
@@ -1257,6 +1270,16 @@ class EmulatedSO101:
                     self._write_mem(p[k], addr, p[k + 1:k + 1 + n])
         # RESET (0x06) would wipe ids/offsets on real servos; this driver never sends it and the emulator ignores it
 
+    def set_joints(self, q, gripper_open=1.0):
+        """Teleport the servos to a pose (URDF rad, opening 0..1): present = goal = that pose, at rest. For
+        resetting a simulated episode; a real arm has no such call."""
+        raw = joints_to_raw(np.asarray(q, dtype=np.float64), gripper_open, self.cal)
+        self._flush()
+        for k, (i, n) in enumerate(zip(self.ids, MOTOR_NAMES)):
+            self.actual[k] = raw[k] + self._get(i, "Homing_Offset")
+            self._set(i, "Goal_Position", int(raw[k]))
+        self.vel[:] = 0.0
+
     def true_joints(self, calibration=None):
         """Ground-truth (q (5,) rad, gripper opening) from the servos' present positions, no bus faults (for sim
         rendering and tests)."""
@@ -1275,12 +1298,15 @@ class ControlConfig:
     fps: float = 30.0             # command rate; LeRobot loops 30-60 fps (spec §2.2 step 6)
     ema_alpha: float = 0.5        # EMA on commanded joints (thesis §9; its value is not given -> ours)
     max_step_rad: float = 0.15    # per-tick cap on |goal - present| (LeRobot max_relative_target, spec §2.6)
-    rot_weight: float = 0.1       # IK orientation weight (m/rad); 5-DOF arm cannot follow every orientation
+    rot_weight: float = 0.03      # IK orientation weight (m/rad): a 5-DOF arm cannot follow every orientation, so
+    #                               position dominates (LeRobot 0.01, spec §5); 0.1 would cost ~1 mm per 0.1 rad
     ik_pos_tol: float = 5e-4      # m
     ik_rot_tol: float = 1e-3      # weighted (m) = rot_weight * rad
     branch_jump_rad: float = 0.6  # IK solutions jumping more than this from the last one are refused (branch flip)
+    ik_restart_above_m: float = 5e-3  # IK restarts only when the warm-started solve stalls this far away
     gripper_threshold: float = 0.5  # closed when P(closed) > threshold (ee6d gripper: 1 = closed)
     gripper_is_logit: bool = False  # True when the policy's gripper output has not gone through a sigmoid
+    gripper_binary: bool = True   # False: opening = 1 - P(closed), continuous
     max_failures: int = 5         # consecutive failed bus cycles before SafetyStop
     read_retries: int = 2         # SYNC_READ retries for the ids that failed (LeRobot num_retry=2)
 
@@ -1340,7 +1366,8 @@ class Controller:
                 raise SafetyStop(f"servo {MOTOR_IDS[name]} ({name}) reports {', '.join(errs)}; arm stopped")
         seed = self.q_ik if self.q_ik is not None else self.q_present
         q_t, info = ik(T, seed, rot_weight=cfg.rot_weight, pos_tol=cfg.ik_pos_tol, rot_tol=cfg.ik_rot_tol,
-                       max_jump=cfg.branch_jump_rad if self.q_ik is not None else None, limits=self.limits)
+                       max_jump=cfg.branch_jump_rad if self.q_ik is not None else None, limits=self.limits,
+                       restart_above_m=cfg.ik_restart_above_m)
         self.stats["ik_failures"] += not info["success"]
         self.stats["branch_flips"] += info["branch_flip"]
         self.q_ik = q_t
@@ -1351,7 +1378,10 @@ class Controller:
         q_cmd = self.q_present + np.clip(self.q_ema - self.q_present, -cfg.max_step_rad, cfg.max_step_rad)
         q_cmd = np.clip(q_cmd, self.limits[:, 0], self.limits[:, 1])
         p_closed = 1.0 / (1.0 + math.exp(-float(g))) if cfg.gripper_is_logit else float(g)
-        grip_open = 0.0 if p_closed > cfg.gripper_threshold else 1.0
+        if cfg.gripper_binary:
+            grip_open = 0.0 if p_closed > cfg.gripper_threshold else 1.0
+        else:
+            grip_open = float(np.clip(1.0 - p_closed, 0.0, 1.0))
         if "overload" in faults.get("gripper", []) and grip_open == 0.0:
             grip_open = self.gripper_present                         # stop squeezing: hold where the jaw is
             self.stats["overload_relief"] += 1

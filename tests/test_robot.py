@@ -531,3 +531,23 @@ def test_cli_fk_ik_demo(capsys):
     assert "'success': True" in capsys.readouterr().out
     err = robot.demo(ticks=40, drop=0.05, print_fn=lambda s: None)
     assert err < 2e-3
+
+
+def test_bus_survives_garbage_and_delayed_replies():
+    emu, arm = _connected(seed=5, garbage=0.3, delay=0.1)
+    q_true, _ = emu.true_joints()
+    ok = 0
+    for _ in range(100):
+        try:
+            q, _ = arm.read_joints()
+        except BusError:
+            continue
+        ok += 1
+        np.testing.assert_allclose(q, q_true, atol=2e-3)                # at rest: stale == fresh values
+    assert ok >= 95 and arm.bus.stats["retries"] > 0
+    emu.set_joints(REST_Q + 0.2, 0.0)                                    # sim reset: teleport, at rest
+    q, g = emu.true_joints()
+    np.testing.assert_allclose(q, REST_Q + 0.2, atol=2e-3)
+    assert g == 0.0
+    emu.advance(1.0)
+    np.testing.assert_allclose(emu.true_joints()[0], q, atol=1e-12)     # goal = present: nothing moves
