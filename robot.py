@@ -31,7 +31,7 @@ import os
 import sys
 import threading
 import time
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass
 
 import numpy as np
 
@@ -1297,7 +1297,9 @@ class EmulatedSO101:
 class ControlConfig:
     fps: float = 30.0             # command rate; LeRobot loops 30-60 fps (spec §2.2 step 6)
     ema_alpha: float = 0.5        # EMA on commanded joints (thesis §9; its value is not given -> ours)
-    max_step_rad: float = 0.15    # per-tick cap on |goal - present| (LeRobot max_relative_target, spec §2.6)
+    max_speed_rad_s: float = 4.5  # cap on |goal - present| per tick = this / fps (LeRobot max_relative_target,
+    #                               spec §2.6); STS3215 no-load top speed 3400 step/s = 5.2 rad/s (FXL header)
+    max_step_rad: float = None    # explicit per-tick cap (rad), overrides max_speed_rad_s
     rot_weight: float = 0.03      # IK orientation weight (m/rad): a 5-DOF arm cannot follow every orientation, so
     #                               position dominates (LeRobot 0.01, spec §5); 0.1 would cost ~1 mm per 0.1 rad
     ik_pos_tol: float = 5e-4      # m
@@ -1312,7 +1314,7 @@ class ControlConfig:
 
     @classmethod
     def preset(cls, name):
-        return {"default": cls(), "smooth": cls(ema_alpha=0.3, max_step_rad=0.08),
+        return {"default": cls(), "smooth": cls(ema_alpha=0.3, max_speed_rad_s=2.5),
                 "raw": cls(ema_alpha=1.0)}[name]
 
 
@@ -1375,7 +1377,8 @@ class Controller:
         a = cfg.ema_alpha
         self.q_ema = q_t.copy() if self.q_ema is None else a * q_t + (1.0 - a) * self.q_ema
         # step limit relative to the present joints, then the calibrated range
-        q_cmd = self.q_present + np.clip(self.q_ema - self.q_present, -cfg.max_step_rad, cfg.max_step_rad)
+        cap = cfg.max_step_rad if cfg.max_step_rad is not None else cfg.max_speed_rad_s / cfg.fps
+        q_cmd = self.q_present + np.clip(self.q_ema - self.q_present, -cap, cap)
         q_cmd = np.clip(q_cmd, self.limits[:, 0], self.limits[:, 1])
         p_closed = 1.0 / (1.0 + math.exp(-float(g))) if cfg.gripper_is_logit else float(g)
         if cfg.gripper_binary:
