@@ -22,15 +22,23 @@ Dimension legend:
   size, H W render/recorded image size, D=20 ee6d (xyz 0:3, rot6d 3:9, gripper 9, second arm 10:20 zeros),
   L=50 instruction tokens, K annotated cloth corners.
 
-Batch dict (API.md): images (B,3,3,S,S) float ImageNet-normalised, image_mask (B,3) bool, input_ids (B,50) int64,
-domain_id (B,) int64, proprio (B,20) normalised, action (B,30,20) absolute ee6d, episode_index/frame_index (B,)
-int64, task (list of B strings); plus corners_px (B,K,2) float (NaN = no corner), target_px (B,2) and
-segmentation (B,H,W) int64 when the dataset has annotations.
+Batch dict (API.md): images (B,3,3,S,S) float ImageNet-normalised (slot 0 primary, 1 wrist, 2 zeros),
+image_mask (B,3) bool, input_ids (B,50) int64, domain_id (B,) int64, proprio (B,20) normalised current ee6d pose,
+action (B,30,20) absolute ee6d poses (the next 4 s at 7.5 Hz), action_is_pad (B,30) bool (steps past the episode
+end, which repeat the last pose), episode_index / frame_index (B,) int64 (frame_index at the source fps), task
+(list of B strings). Toy folders add their annotations at the render size: segmentation (B,H,W) int64 (sim.SEG
+labels), target_px (B,2), tcp_xyz (B,3), and for cloth corners_px (B,4,2) (NaN = corner not visible),
+corners_visible (B,4), corners_xyz (B,4,3); for cubes cubes_xyz (B,n,3). Pixels are x = column, y = row.
+
+Sources of the poses: `observation.ee6d` / `action.ee6d` when a folder has them (toy folders and their LeRobot
+export); otherwise SO-101 joints `observation.state` / `action` (the leader arm) through robot.fk, in LeRobot >= 0.4
+units (degrees, gripper 0..100, spec/so101.md §2.5). LeRobot 0.3.x recorded joints in [-100, 100] by default;
+such folders need converting to degrees with their calibration first (not done here).
 
 Departures (flagged where they happen): proprio std is floored at `std_floor` (1 cm / 0.01) instead of LeRobot's
 +1e-8 so near-constant dimensions do not blow up; the gripper is binarised at the middle of its recorded range
 (LeRobot SO-101: 0 = closed, 100 = open; ee6d: 1 = closed); toy datasets are recorded directly at 7.5 Hz (the
-thesis's stored training rate) instead of 30 fps.
+thesis's stored training rate) instead of 30 fps; images are squashed to S x S (model.preprocess_images, as X-VLA).
 """
 import argparse
 import glob
@@ -38,7 +46,7 @@ import io
 import json
 import os
 import sys
-from dataclasses import dataclass, asdict, field
+from dataclasses import dataclass, asdict
 
 import numpy as np
 
@@ -337,22 +345,31 @@ class LeRobotFolder:
         image_keys = [k for k in self.cameras if self.features[k]["dtype"] == "image"]
         tables, self._image_src = [], []  # image columns: (file, row offset in file) per global row
         for p in self._data_files():
-            t = _read_parquet(p)
+            _, pq = _pyarrow()
+            try:
+                names = pq.read_schema(p).names if os.path.exists(p) else None
+            except Exception:
+                names = None  # _read_parquet below gives the clear error
+            t = _read_parquet(p, columns=None if names is None else [c for c in names if c not in image_keys])
+            n_rows = t.num_rows
             missing = [k for k in ("episode_index", "frame_index", "timestamp") + tuple(self.vector_keys)
                        if k not in t.column_names]
             if missing:
                 raise DatasetError(f"{p} has no column {missing[0]!r} although meta/info.json declares it; "
                                    f"the data file and the metadata disagree")
             for k in image_keys:
-                if k not in t.column_names:
+                if k not in names:
                     raise DatasetError(f"{p} has no column {k!r} for the image feature declared in meta/info.json")
-            self._image_src += [(p, i) for i in range(t.num_rows)]
-            tables.append(t.select([c for c in t.column_names if c not in image_keys]))
+            self._image_src += [(p, i) for i in range(n_rows)]  # PNG bytes are read lazily, a row group at a time
+            tables.append(t)
         t = pa.concat_tables(tables, promote_options="default") if len(tables) > 1 else tables[0]
         self.columns = {}
         for c in t.column_names:
             col = t[c]
-            if pa.types.is_fixed_size_list(col.type) or pa.types.is_list(col.type):
+            if pa.types.is_fixed_size_list(col.type):
+                flat = col.combine_chunks().flatten().to_numpy(zero_copy_only=False)
+                self.columns[c] = flat.reshape(t.num_rows, col.type.list_size)
+            elif pa.types.is_list(col.type) or pa.types.is_large_list(col.type):  # variable lists also load (spec §1.1)
                 self.columns[c] = np.asarray(col.to_pylist(), dtype=np.float32 if "float" in str(col.type) else None)
             elif pa.types.is_integer(col.type) or pa.types.is_floating(col.type) or pa.types.is_boolean(col.type):
                 self.columns[c] = col.to_numpy()
@@ -384,8 +401,9 @@ class LeRobotFolder:
         if not 0 <= index < self.num_frames:
             raise IndexError(f"frame index {index} is out of range: the dataset has {self.num_frames} frames (0.."
                              f"{self.num_frames - 1})")
-        starts = np.array([ep["start"] for ep in self.episodes])
-        e = int(np.searchsorted(starts, index, side="right") - 1)
+        if getattr(self, "_starts", None) is None or len(self._starts) != len(self.episodes):
+            self._starts = np.array([ep["start"] for ep in self.episodes])
+        e = int(np.searchsorted(self._starts, index, side="right") - 1)
         return e, index - self.episodes[e]["start"]
 
     def task_of(self, index):
@@ -795,8 +813,8 @@ class TrainView:
     """
 
     def __init__(self, ds, cfg=None, episodes=None, stats=None, tokenizer=None):
-        self.ds = open_dataset(ds) if isinstance(ds, str) else ds
         self.cfg = cfg = cfg or DataConfig()
+        self.ds = open_dataset(ds, tolerance_s=cfg.tolerance_s) if isinstance(ds, str) else ds
         self.episodes = list(range(self.ds.num_episodes)) if episodes is None else list(episodes)
         if not self.episodes:
             raise DatasetError(f"{self.ds.root}: no episodes selected (the split left none); use more episodes or "
