@@ -845,8 +845,20 @@ class SO101:
             self.configure()
         if enable_torque:
             self.check_voltage()
+            self.check_health()
             self.torque(True)
         return info
+
+    def check_health(self):
+        """Raise ServoError if a servo's Status register (65) reports a fault other than input voltage (that one
+        has check_voltage's clearer message): overload, overheat, over-current, angle sensor."""
+        status = self.bus.sync_read("Status", self.ids, retries=2)
+        bad = {i: decode_error(v & ~0x01) for i, v in status.items() if v & ~0x01}
+        if bad:
+            names = {i: n for n, i in MOTOR_IDS.items()}
+            raise ServoError("; ".join(f"servo {i} ({names[i]}) reports {', '.join(e)}" for i, e in bad.items())
+                             + ": remove the load / let it cool, power-cycle the arm (an overloaded STS3215 stops "
+                               "answering until then, spec §6)", failures=bad)
 
     def is_calibrated(self):
         """Servo registers 31/9/11 equal the calibration (LR is_calibrated)."""

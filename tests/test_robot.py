@@ -425,6 +425,12 @@ def test_connect_configures_like_lerobot_and_checks_voltage():
         arm.connect()
     assert all(arm.bus.read(i, "Torque_Enable") == 0 for i in arm.ids)
     assert "input voltage error" in arm.faults()["shoulder_pan"]
+    # an overloaded gripper at connect: ServoError naming the servo and the fault, torque stays off
+    emu = EmulatedSO101(error_bits={6: 0x20})
+    arm = SO101(FeetechBus(emu), DEFAULT_CALIBRATION)
+    with pytest.raises(robot.ServoError, match=r"servo 6 \(gripper\) reports overload"):
+        arm.connect()
+    assert all(arm.bus.read(i, "Torque_Enable") == 0 for i in arm.ids)
 
 
 def test_emulator_speed_limit_acceleration_and_clamping():
