@@ -1397,13 +1397,13 @@ class Controller:
             grip_open = 0.0 if p_closed > cfg.gripper_threshold else 1.0
         else:
             grip_open = float(np.clip(1.0 - p_closed, 0.0, 1.0))
-        if "overload" in faults.get("gripper", []) and grip_open == 0.0:
+        if "overload" in faults.get("gripper", []) and grip_open < self.gripper_present:
             grip_open = self.gripper_present                         # stop squeezing: hold where the jaw is
             self.stats["overload_relief"] += 1
         self.goal_raw = self.arm.write_goal_raw(joints_to_raw(q_cmd, grip_open, self.arm.cal))
         return dict(ok=True, q_target=q_t, q_cmd=q_cmd, goal_raw=self.goal_raw, ik=info, gripper_open_cmd=grip_open)
 
-    def run_chunk(self, chunk, advance=None, realtime=None):
+    def run_chunk(self, chunk, advance=None):
         """Execute an action chunk (C, 10|20) at cfg.fps. advance(dt): simulated clock (e.g. EmulatedSO101.advance);
         without it ticks are paced on the wall clock. Returns the list of tick results."""
         dt = 1.0 / self.cfg.fps
@@ -1418,8 +1418,9 @@ class Controller:
         return out
 
     def run(self, policy, seconds, advance=None):
-        """Closed loop for the real arm: policy(observation) -> chunk (C, 10|20); each chunk is executed in full
-        before the next observation (X-VLA executes its 30-step chunk, thesis §7)."""
+        """Closed loop: policy(observe() dict) -> chunk (C, 10|20), each chunk executed in full before the next
+        observation (open-loop chunking; a caller that replans earlier returns a shorter chunk). With advance the
+        loop runs seconds * fps simulated ticks, without it it runs for `seconds` of wall time."""
         t_end, results = time.monotonic() + seconds, []
         n_sim, n_max = 0, int(seconds * self.cfg.fps)
         while (time.monotonic() < t_end) if advance is None else (n_sim < n_max):

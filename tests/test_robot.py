@@ -529,6 +529,20 @@ def test_controller_holds_then_stops_on_repeated_failures():
         ctl.tick(pose_to_ee6d(fk(REST_Q + 0.1), 0.0))
 
 
+def test_controller_run_closed_loop_on_simulated_clock():
+    emu, arm = _connected()
+    ctl = Controller(arm)
+    target = pose_to_ee6d(fk(REST_Q + np.array([0.3, 0.2, -0.2, 0.1, 0.4])), 0.0)
+    seen = []
+
+    def policy(obs):
+        seen.append(obs["ee6d"])
+        return np.repeat(target[None], 10, 0)                            # (10, 10) chunk
+    res = ctl.run(policy, seconds=2.0, advance=emu.advance)
+    assert len(res) == 60 and len(seen) == 6 and emu.t >= 2.0          # 2 s at 30 fps, 6 chunks of 10
+    np.testing.assert_allclose(seen[-1][:3], target[:3], atol=2e-3)     # observation = FK of present joints
+
+
 def test_cli_fk_ik_demo(capsys):
     robot.main(["fk", "0", "-1.2", "1.2", "0.6", "0"])
     out = capsys.readouterr().out
