@@ -1354,6 +1354,9 @@ def main(argv=None):
     p.add_argument("--preset", default="tiny", choices=["tiny", "full"], help="data preset (image size, batch)")
     p.add_argument("--batch-size", type=int, default=None, help="override the preset's batch size")
     p.add_argument("--num-workers", type=int, default=0, help="DataLoader workers (0: main process)")
+    p.add_argument("--primary-camera", default=None, help="camera feature for slot 0 (default: guessed from names)")
+    p.add_argument("--wrist-camera", default=None, help="camera feature for slot 1 (default: guessed from names)")
+    p.add_argument("--tolerance-s", type=float, default=1e-4, help="timestamp tolerance (LeRobot default 1e-4 s)")
     _add_generate_args(sub)
     p = sub.add_parser("show", help="write a PNG contact sheet of a dataset")
     p.add_argument("dir")
@@ -1372,6 +1375,7 @@ def main(argv=None):
             cfg = DataConfig.preset(a.preset)
             cfg.num_workers = a.num_workers
             cfg.batch_size = a.batch_size or cfg.batch_size
+            cfg.primary_camera, cfg.wrist_camera, cfg.tolerance_s = a.primary_camera, a.wrist_camera, a.tolerance_s
             tl, vl, conf = make_loaders(a.dir, cfg)
             b = next(iter(tl))
             for k, v in b.items():

@@ -333,6 +333,10 @@ def test_loaders_split_by_episode_and_batch_format():
     assert b["proprio"].shape == (4, 20) and b["action"].shape == (4, 30, 20)
     assert b["domain_id"].dtype == torch_dtype("int64") and b["episode_index"].shape == (4,)
     assert set(b["episode_index"].tolist()) <= set(conf["train_episodes"])
+    # proprio statistics come from the training episodes only (hand-computed FK poses at the 7.5 Hz frames)
+    poses = [ee6d_by_hand(fixture_state(e, f, n), 1.0 if fixture_state(e, f, n)[5] < 50 else 0.0)
+             for e, n in enumerate((24, 30, 36)) if e in conf["train_episodes"] for f in range(0, n, 4)]
+    np.testing.assert_allclose(conf["proprio_mean"], np.mean(poses, 0), atol=1e-5)
     vb = next(iter(vl))
     assert set(vb["episode_index"].tolist()) == set(conf["val_episodes"])
     # ImageNet normalisation of the flat front colour of (episode, frame) within the video tolerance
@@ -373,6 +377,11 @@ def test_toy_folder_export_to_lerobot_v30_round_trip(tmp_path):
     out = data.write_lerobot(toy, str(tmp_path / "lr"))
     with pytest.raises(data.DatasetError, match="already exists"):
         data.write_lerobot(toy, out)
+    r = subprocess.run([sys.executable, os.path.join(ROOT, "data.py"), "info", str(tmp_path / "toy"), "--json"],
+                       capture_output=True, text=True, cwd=ROOT)
+    d = json.loads(r.stdout)
+    assert (d["format"], d["episodes"], d["frames"], d["fps"]) == ("toy", 1, 12, 7.5)
+    assert d["features"]["observation.images.wrist"] == [64, 64, 3] and d["features"]["action.ee6d"] == [20]
     lr = data.open_dataset(out)
     d = lr.describe()
     assert (d["format"], d["episodes"], d["frames"], d["fps"]) == ("lerobot-v3.0", 1, 12, 7.5)
@@ -393,6 +402,11 @@ def test_toy_folder_export_to_lerobot_v30_round_trip(tmp_path):
     ia, ib = a[len(a) - 1], b[len(b) - 1]
     assert np.array_equal(ia["action"].numpy(), ib["action"].numpy())
     assert ia["segmentation"].shape == (64, 64) and "segmentation" not in ib
+    # a corrupt episode file gives one clear error naming it
+    f = tmp_path / "toy" / toy.episodes[0]["file"]
+    f.write_bytes(f.read_bytes()[:100])
+    with pytest.raises(data.DatasetError, match="episode_000000.npz.*corrupt"):
+        data.open_dataset(str(tmp_path / "toy")).frame(0)
 
 
 def test_generate_reload_show_and_lerobot_round_trip(tmp_path):
