@@ -1041,7 +1041,7 @@ class EmulatedSO101:
         self.t, self._wall, self._pending = 0.0, time.monotonic(), 0.0
         self._in, self._out, self._late, self._reg = bytearray(), bytearray(), [], {}  # _late: (arrival t, bytes)
         self.vel = np.zeros(6)                                         # step/s
-        self.goal_log = []                                             # every goal actually received: (t, id, raw)
+        self.goal_log = []                                             # goals received: (t, id, raw), latest 100k+
         self.packets_in = 0
         if actual is not None:                                         # mechanical positions (steps, unwrapped)
             self.actual = np.asarray(actual, dtype=np.float64).copy()
@@ -1224,6 +1224,8 @@ class EmulatedSO101:
             pass                                                       # Max_Torque_Limit loads into 48 at power-on
         if addr <= 42 < addr + len(data):
             self.goal_log.append((self.t, i, self._get(i, "Goal_Position")))
+            if len(self.goal_log) > 200_000:                           # long simulations: keep the latest half
+                del self.goal_log[:100_000]
 
     def _process(self):
         buf = self._in
@@ -1467,7 +1469,10 @@ def demo(ticks=120, drop=0.05, seed=0, realtime=False, print_fn=print):
 
 
 def _open_arm(args, need_cal=True):
+    """--port emulated: the emulated servos (already calibrated with DEFAULT_CALIBRATION) for a dry run."""
     cal = load_calibration(args.calibration) if (need_cal and args.calibration) else None
+    if args.port == "emulated":
+        return SO101(FeetechBus(EmulatedSO101()), cal or (DEFAULT_CALIBRATION if need_cal else None))
     return SO101(FeetechBus(args.port), cal)
 
 
@@ -1476,7 +1481,8 @@ def main(argv=None):
     sub = ap.add_subparsers(dest="cmd", required=True)
     for name in ("ping", "read", "calibrate", "torque-off"):
         p = sub.add_parser(name)
-        p.add_argument("--port", required=True, help="serial device, e.g. /dev/ttyACM0 (Waveshare board)")
+        p.add_argument("--port", required=True, help="serial device, e.g. /dev/ttyACM0 (Waveshare board), or "
+                                                     "'emulated' for the emulated servos")
         p.add_argument("--calibration", default=None, help="LeRobot calibration JSON (read: to show degrees/"
                                                             "radians; calibrate: where to write it)")
     p = sub.add_parser("fk")
@@ -1522,7 +1528,7 @@ def main(argv=None):
             print("torque off on ids 1..6")
         elif args.cmd == "read":
             raw = arm.read_raw()
-            print("raw", list(raw))
+            print("raw", [int(r) for r in raw])
             if arm.cal:
                 q, g = raw_to_joints(raw, arm.cal)
                 print("deg", np.degrees(q), "gripper", round(100 * g, 1))

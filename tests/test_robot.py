@@ -551,6 +551,13 @@ def test_cli_fk_ik_demo(capsys):
     assert "'success': True" in capsys.readouterr().out
     err = robot.demo(ticks=40, drop=0.05, print_fn=lambda s: None)
     assert err < 2e-3
+    robot.main(["ping", "--port", "emulated"])
+    out = capsys.readouterr().out
+    assert out.count("model 777") == 6 and "7.4 V" in out
+    robot.main(["read", "--port", "emulated"])
+    out = capsys.readouterr().out
+    q = np.array([float(v) for v in out.split("rad [")[1].split("]")[0].split()])
+    np.testing.assert_allclose(q, REST_Q, atol=2e-3)                    # emulator powers on at REST_Q
 
 
 def test_bus_survives_garbage_and_delayed_replies():
