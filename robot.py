@@ -484,7 +484,9 @@ class ServoError(BusError):
 class FeetechBus:
     """Feetech STS bus. `port` is a device path (opened at 1,000,000 baud 8N1 with pyserial) or any object with
     write(bytes) -> int, read(n) -> bytes (fewer on timeout) and reset_input_buffer() (DESIGN.md). If the port
-    has now() (the emulator's simulated clock), deadlines are measured with it instead of time.monotonic."""
+    has now() (the emulator's simulated clock), deadlines are measured with it instead of time.monotonic.
+    On Linux with an FTDI adapter (/dev/ttyUSB*) set /sys/bus/usb-serial/devices/ttyUSBx/latency_timer to 1, else
+    every reply waits for the 16 ms default latency timer (spec §7.1); Waveshare boards are /dev/ttyACM*."""
 
     def __init__(self, port, baudrate=1_000_000, timeout_ms=50.0, retries=2):
         if isinstance(port, str):
@@ -852,6 +854,10 @@ class SO101:
     def check_health(self):
         """Raise ServoError if a servo's Status register (65) reports a fault other than input voltage (that one
         has check_voltage's clearer message): overload, overheat, over-current, angle sensor."""
+        temps = self.bus.sync_read("Present_Temperature", self.ids, retries=2)
+        for i, t in temps.items():
+            if t >= 52:                                              # lerobot-monitor-temperature threshold (spec §6)
+                print(f"warning: servo {i} is at {t} deg C (>= 52); let the arm cool down", file=sys.stderr)
         status = self.bus.sync_read("Status", self.ids, retries=2)
         bad = {i: decode_error(v & ~0x01) for i, v in status.items() if v & ~0x01}
         if bad:
