@@ -1553,5 +1553,5 @@ def main(argv=None):
 if __name__ == "__main__":
     try:
         main()
-    except (BusError, CalibrationError, SafetyStop) as e:
+    except (BusError, CalibrationError, SafetyStop, ValueError) as e:
         sys.exit(f"error: {e}")
