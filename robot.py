@@ -2,7 +2,8 @@
 EMA-filtered IK controller and an emulated servo bus (thesis Sec. 7 setup, Sec. 9 EMA / IK consistency).
 
 Run it:
-    python robot.py demo --emulated                 # controller on a short chunk over the emulated bus (CPU, ~1 s)
+    python robot.py demo --emulated                 # controller on a short chunk over the emulated bus (CPU, ~1 s;
+                                                    #   also what a bare `python robot.py` runs)
     python robot.py fk 0 -1.2 1.2 0.6 0             # pose of gripper_frame_link in base_link
     python robot.py ik 0.25 0 0.05 --rot6d -1 0 0 1 0 0   # joints for a pose, jaw pointing down (rot6d optional)
     python robot.py ping --port /dev/ttyACM0        # real arm: ping ids 1..6 (model 777, firmware, voltage)
@@ -1503,7 +1504,8 @@ def main(argv=None):
     p.add_argument("--ticks", type=int, default=120, help="length of the demo chunk")
     p.add_argument("--drop", type=float, default=0.05, help="fraction of replies dropped or corrupted")
     p.add_argument("--realtime", action="store_true", help="pace on the wall clock instead of the simulated one")
-    args = ap.parse_args(argv)
+    argv = sys.argv[1:] if argv is None else argv
+    args = ap.parse_args(argv or ["demo", "--emulated"])             # bare `python robot.py`: the emulated demo
     np.set_printoptions(precision=6, suppress=True)
 
     if args.cmd == "fk":

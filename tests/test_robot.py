@@ -549,6 +549,10 @@ def test_cli_fk_ik_demo(capsys):
     assert "0.236316" in out and "0.09226" in out                       # spec §4 selected value
     robot.main(["ik", "0.25", "0", "0.05", "--rot6d", "-1", "0", "0", "1", "0", "0"])
     assert "'success': True" in capsys.readouterr().out
+    robot.main(["ik", "0.25", "0", "0.12"])                               # position only (rot_weight 0)
+    out = capsys.readouterr().out
+    q = np.array([float(v) for v in out.split("q [")[1].split("]")[0].split()])
+    assert "'success': True" in out and np.linalg.norm(fk(q)[:3, 3] - [0.25, 0, 0.12]) < 5e-4
     err = robot.demo(ticks=40, drop=0.05, print_fn=lambda s: None)
     assert err < 2e-3
     robot.main(["ping", "--port", "emulated"])
