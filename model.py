@@ -38,7 +38,7 @@ import struct
 import sys
 import time
 from collections import OrderedDict
-from dataclasses import asdict, dataclass, field, fields
+from dataclasses import asdict, dataclass, fields
 
 import torch
 import torch.nn as nn
@@ -108,7 +108,7 @@ class XVLAConfig:
         if name == "tiny":
             # CPU-trainable in a toy world (2 cores, minutes). 64 px with three stages of total stride 16 gives a
             # 4x4 grid (17 tokens/view) instead of the 2x2 a four-stage tower would leave, so the spatial tokens a
-            # decoder reads still form a map. ~0.8 M parameters; num_domains stays 30 so the full preset's domain
+            # decoder reads still form a map. 630,744 parameters; num_domains stays 30 so the full preset's domain
             # ids are valid here too; chunk/action/proprio/views/text length are the full preset's.
             return XVLAConfig(
                 image_size=64, dim_embed=(16, 32, 64), depths=(1, 1, 1), num_heads=(1, 2, 4),
@@ -793,6 +793,13 @@ def action_loss(pred, action, gripper_target=None):
 # The policy: XVLA (thesis Eq. 1, Fig. 1)
 # =====================================================================================================
 
+class CheckpointError(KeyError):
+    """A state dict that does not fit the model (missing / unexpected / mis-shaped keys); prints as plain text."""
+
+    def __str__(self):
+        return str(self.args[0]) if self.args else ""
+
+
 class XVLA(nn.Module):
     def __init__(self, cfg):
         super().__init__()
@@ -817,10 +824,20 @@ class XVLA(nn.Module):
         nn.init.trunc_normal_(self.vlm.image_projection, std=0.02)
 
     # ---- VLM: Z = Phi_VLM(I_1, q), U = [E_2; ...; E_V] ---------------------------------------------------
+    def check_inputs(self, input_ids, domain_id):
+        """Clear errors for ids the embedding tables would reject with an opaque IndexError."""
+        if input_ids.numel() and int(input_ids.max()) >= self.cfg.vocab_size:
+            raise ValueError(f"token id {int(input_ids.max())} >= vocab_size {self.cfg.vocab_size}: the tokenizer does "
+                             f"not match the model (WordTokenizer for tiny presets, BartTokenizer for full)")
+        if domain_id.numel() and not (0 <= int(domain_id.min()) and int(domain_id.max()) < self.cfg.num_domains):
+            raise ValueError(f"domain_id {domain_id.tolist()} outside [0, {self.cfg.num_domains}): the model has "
+                             f"{self.cfg.num_domains} soft-prompt rows")
+
     def forward_vlm(self, input_ids, images, image_mask):
-        B, V = images.shape[:2]
         assert images.dim() == 5 and images.shape[2] == 3, f"images must be (B, V, 3, H, W), got {tuple(images.shape)}"
+        B, V = images.shape[:2]
         assert image_mask.shape == (B, V), f"image_mask must be (B, V) = {(B, V)}, got {tuple(image_mask.shape)}"
+        assert input_ids.shape[0] == B, f"input_ids batch {input_ids.shape[0]} != images batch {B}"
         flat, valid = images.flatten(0, 1), image_mask.flatten().bool()
         dtype = self.vlm.image_projection.dtype
         E_valid = self.vlm.encode_images(flat[valid])                                   # (n_valid, N_img, D)
@@ -843,6 +860,7 @@ class XVLA(nn.Module):
     # ---- training: loss dict (position_loss, rotate6D_loss, gripper_loss, total) + the VLM tokens --------
     def forward(self, input_ids, images, image_mask, domain_id, proprio, action, t=None, eps=None,
                 transformer=None):
+        self.check_inputs(input_ids, domain_id)
         vlm = self.forward_vlm(input_ids, images, image_mask)
         out = flow_matching_loss(self._denoiser(vlm, domain_id, proprio, transformer), action, t=t, eps=eps,
                                  form=self.cfg.flow_form)
@@ -854,6 +872,7 @@ class XVLA(nn.Module):
     def generate_actions(self, input_ids, images, image_mask, domain_id, proprio, steps=None, eps=None,
                          transformer=None):
         steps = steps or self.cfg.num_denoising_steps
+        self.check_inputs(input_ids, domain_id)
         vlm = self.forward_vlm(input_ids, images, image_mask)                          # the VLM runs once
         if eps is None:
             eps = self.sample_noise(images.shape[0], vlm["vlm_features"].dtype, images.device)
@@ -883,7 +902,7 @@ class XVLA(nn.Module):
         own = self.state_dict()
         sub = {k[len("model."):]: v for k, v in sd.items() if k.startswith("model.")}
         if not sub:
-            raise KeyError(f"{source}: no key starts with 'model.' ({len(sd)} keys, e.g. {list(sd)[:3]}); "
+            raise CheckpointError(f"{source}: no key starts with 'model.' ({len(sd)} keys, e.g. {list(sd)[:3]}); "
                            f"expected the lerobot/xvla-base hub layout")
         alias, emb = "vlm.language_model.model.shared.weight", "vlm.language_model.model.encoder.embed_tokens.weight"
         if alias in sub:
@@ -902,7 +921,7 @@ class XVLA(nn.Module):
                 parts.append(f"{len(unexpected)} unexpected: " + ", ".join("model." + k for k in unexpected))
             if wrong:
                 parts.append(f"{len(wrong)} with wrong shape: " + ", ".join("model." + k for k in wrong))
-            raise KeyError(f"{source} does not match this XVLAConfig -- " + "; ".join(parts) +
+            raise CheckpointError(f"{source} does not match this XVLAConfig -- " + "; ".join(parts) +
                            " -- build the model with the checkpoint's config (or preset) and load again")
         with torch.no_grad():
             for k, v in sub.items():
@@ -912,6 +931,20 @@ class XVLA(nn.Module):
 
     def num_parameters(self):
         return sum(p.numel() for p in self.parameters())
+
+    @staticmethod
+    def empty(cfg, device="cpu", dtype=torch.float32):
+        """Allocate without initialising (built on meta, 30 s faster at the full preset); a strict load follows.
+
+        Only the two deterministic buffers are filled here, since a hub file may omit them."""
+        with torch.device("meta"):
+            model = XVLA(cfg)
+        model = model.to_empty(device=device).to(dtype)
+        with torch.no_grad():
+            vte = model.vlm.visual_temporal_embed
+            vte.pos_idx_to_embed.copy_(cosine_temporal_table(*vte.pos_idx_to_embed.shape))
+            model.vlm.language_model.final_logits_bias.zero_()
+        return model
 
     @staticmethod
     def from_pretrained(path, strict=True, device="cpu", dtype=torch.float32):
@@ -926,7 +959,7 @@ class XVLA(nn.Module):
         else:
             raise ValueError(f"{path}/config.json has neither a 'model' section, a LeRobot 'type': 'xvla', nor a "
                              f"fixture layout; cannot tell the architecture")
-        model = XVLA(cfg).to(device=device, dtype=dtype)
+        model = XVLA.empty(cfg, device, dtype) if strict else XVLA(cfg).to(device=device, dtype=dtype)
         model.load_hub_state_dict(tensors, strict=strict, source=os.path.join(path, "model.safetensors"))
         return model.eval(), config
 
@@ -1316,6 +1349,14 @@ def main(argv=None):
     c = sub.add_parser("check", help="strict-load a checkpoint folder and sample once on random inputs")
     c.add_argument("path", help="folder with model.safetensors and config.json")
     args = ap.parse_args(argv)
+    try:
+        _run(args)
+    except (FileNotFoundError, KeyError, ValueError) as e:               # a user's mistake: one line, no traceback
+        msg = e.args[0] if isinstance(e, KeyError) and e.args else e
+        sys.exit(f"model.py {args.cmd}: {msg}")
+
+
+def _run(args):
     if args.cmd == "keys":
         for name, t in build_meta(XVLAConfig.preset(args.preset)).hub_state_dict().items():
             print(f"{name} [{', '.join(str(d) for d in t.shape)}]")

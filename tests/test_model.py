@@ -11,7 +11,7 @@ import pytest
 import torch
 
 from conftest import ROOT, SHARED
-from model import (EE6D_GRIPPER, XVLA, BartTokenizer, DomainAwareLinear, SafetensorsError, WordTokenizer,
+from model import (EE6D_GRIPPER, XVLA, BartTokenizer, CheckpointError, DomainAwareLinear, SafetensorsError, WordTokenizer,
                    XVLAConfig, action_loss, build_meta, ee6d_preprocess, flow_matching_loss, load_checkpoint,
                    load_safetensors, preprocess_images, sample_euler, sample_x0, save_checkpoint, save_safetensors,
                    save_xvla, stratified_t, timestep_embedding)
@@ -169,6 +169,10 @@ def test_tiny_shapes_and_sampling(tiny):
         assert torch.allclose(tf.head(x, b["domain_id"], n_act), tf(*args))
     a = model.generate_actions(b["input_ids"], b["images"], b["image_mask"], b["domain_id"], b["proprio"])
     assert a.shape == (2, 30, 20)
+    with pytest.raises(ValueError, match="token id 64 >= vocab_size 64"):
+        model(**dict(b, input_ids=torch.full_like(b["input_ids"], 64)))
+    with pytest.raises(ValueError, match=r"domain_id \[0, 30\]"):
+        model(**dict(b, domain_id=torch.tensor([0, 30])))
     assert ((a[..., [9, 19]] > 0) & (a[..., [9, 19]] < 1)).all()
 
 
@@ -316,22 +320,22 @@ def test_hub_load_names_wrong_keys_and_shapes(tiny, tmp_path):
     wrong["model.transformer.extra.weight"] = torch.zeros(1)
     del wrong["model.transformer.norm.bias"]
     wrong["model.transformer.norm.weight"] = torch.zeros(3)
-    msg = _one_line_error(KeyError, lambda: XVLA(cfg).load_hub_state_dict(wrong, source="x.safetensors"),
+    msg = _one_line_error(CheckpointError, lambda: XVLA(cfg).load_hub_state_dict(wrong, source="x.safetensors"),
                           "model.transformer.extra.weight", "model.transformer.norm.bias",
                           "model.transformer.norm.weight (file [3] vs model [64])", "x.safetensors")
     assert "1 missing" in msg and "1 unexpected" in msg and "1 with wrong shape" in msg
-    _one_line_error(KeyError, lambda: XVLA(cfg).load_hub_state_dict({"w": torch.zeros(1)}), "model.")
+    _one_line_error(CheckpointError, lambda: XVLA(cfg).load_hub_state_dict({"w": torch.zeros(1)}), "model.")
     # the same through a checkpoint folder: the message names the file
     save_xvla(str(tmp_path / "bad"), model)
     path = str(tmp_path / "bad" / "model.safetensors")
     on_disk = load_safetensors(path)
     on_disk["model.transformer.pos_emb"] = torch.zeros(1, 3, 64)
     save_safetensors(on_disk, path)
-    _one_line_error(KeyError, lambda: XVLA.from_pretrained(str(tmp_path / "bad")), path, "model.transformer.pos_emb")
+    _one_line_error(CheckpointError, lambda: XVLA.from_pretrained(str(tmp_path / "bad")), path, "model.transformer.pos_emb")
     # a checkpoint of another architecture does not load silently
     other = XVLAConfig.preset("tiny")
     other.hidden = 32
-    _one_line_error(KeyError, lambda: XVLA(other).load_hub_state_dict(sd), "wrong shape", "pos_emb")
+    _one_line_error(CheckpointError, lambda: XVLA(other).load_hub_state_dict(sd), "wrong shape", "pos_emb")
 
 
 def test_hub_load_accepts_shared_alias(tiny):
