@@ -542,7 +542,12 @@ def run(cfg, only=SECTIONS, log=print):
     for name, fn in (("ik", bench_ik), ("control", bench_control), ("render", bench_render),
                      ("datagen", bench_datagen)):
         if name in only:
-            res[name] = fn(cfg, table, log)
+            try:
+                res[name] = fn(cfg, table, log)
+            except Exception as e:                                  # one broken section must not hide the others
+                table.add(name, "section failed", None, "", note=f"{type(e).__name__}: {e}"[:160])
+                res[name] = dict(error=f"{type(e).__name__}: {e}")
+                log(f"{name}: FAILED {type(e).__name__}: {e}")
     info["loadavg_end"] = _loadavg()
     return dict(machine=info, config=asdict(cfg), rows=table.rows, results=res), table
 

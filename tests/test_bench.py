@@ -1,5 +1,10 @@
 """bench.py at its smallest settings: the table and JSON it writes, FLOP counts and memory against hand
-computations, and its bad-input errors. No timing asserts (speed itself is what bench.py reports)."""
+computations, and its bad-input errors. No timing asserts (speed itself is what bench.py reports).
+
+reproduce.py's bookkeeping: the stage plan follows the thesis's lineage, done-markers make a rerun reuse
+finished stages, a failing stage stops with its name and log and keeps what was done, an interrupted training run
+resumes with --resume, and the learning check counts as a hand computation does. Those stages are tiny
+`python -c` children, so nothing is trained here."""
 import json
 import os
 import subprocess
@@ -9,6 +14,8 @@ import pytest
 import torch
 
 import bench
+import reproduce
+from reproduce import Stage, build_plan, ReproConfig
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
@@ -26,6 +33,7 @@ def test_quick_run_writes_machine_table_and_json(quick):
     m = js["machine"]
     assert m["cores"] == os.cpu_count() and m["torch"] == torch.__version__ and m["cpu"]
     assert m["torch_threads"] == 1                                  # --threads default
+    assert not [r for r in js["rows"] if r["what"] == "section failed"], "a bench section raised"
     sections = {r["section"] for r in js["rows"]}
     assert {"matmul", "train", "infer", "ik", "control", "render", "datagen"} <= sections
     md = bench.Table()
@@ -108,3 +116,129 @@ def test_bad_flags_name_the_value(capsys):
     assert "--full-batch -1" in capsys.readouterr().err
     with pytest.raises(ValueError, match="unknown bench preset 'huge'"):
         bench.BenchConfig.preset("huge")
+
+
+# ----------------------------------------------------------------------------------------------------------
+# reproduce.py
+# ----------------------------------------------------------------------------------------------------------
+
+def _arg(cmd, flag):
+    return cmd[cmd.index(flag) + 1]
+
+
+def test_plan_follows_the_thesis_lineage(tmp_path):
+    plan, models = build_plan(ReproConfig.preset("tiny"), str(tmp_path))
+    names = [s.name for s in plan]
+    pos = {n: i for i, n in enumerate(names)}
+    assert len(names) == len(set(names)) and len({s.out for s in plan}) == len(plan)   # no two stages share output
+    # datasets first, then adaptation, then task baselines, distillation, control/implicit, explicit
+    assert max(i for i, s in enumerate(plan) if s.kind == "data") < pos["adapt"]
+    for t in ("ppm", "ccb", "ccf"):
+        assert pos["adapt"] < pos[f"baseline/{t}"] < pos[f"distill/{t}"] < pos[f"implicit/{t}"]
+        assert pos[f"baseline/{t}"] < pos[f"control/{t}"]
+    for t in ("ccb", "ccf"):                                            # §8.3.2: cloth tasks only
+        for f in ("concat", "concat-gated", "selected", "selected-gated", "hidden"):
+            assert pos[f"implicit/{t}"] < pos[f"explicit-{f}/{t}"]
+    assert not any(n.startswith("explicit") and n.endswith("/ppm") for n in names)
+    by_out = {s.out: s for s in plan}
+    for s in plan:
+        if s.kind in ("train", "distill"):                              # every --init is an earlier stage's output
+            init = _arg(s.cmd, "--init")
+            if init != "scratch":
+                assert init in by_out and pos[by_out[init].name] < pos[s.name], s.name
+            data = _arg(s.cmd, "--data")
+            assert data in by_out and by_out[data].kind == "data" and pos[by_out[data].name] < pos[s.name]
+        if s.kind in ("eval", "check"):                                 # every evaluation is of an earlier model
+            ck = by_out[_arg(s.cmd, "--ckpt")]
+            assert ck.kind == "train" and pos[ck.name] < pos[s.name] and _arg(s.cmd, "--task") == ck.meta["task"]
+    trained = {s.out for s in plan if s.kind == "train"}
+    evaluated = {_arg(s.cmd, "--ckpt") for s in plan if s.kind == "eval"}
+    assert trained == evaluated                                         # every model is evaluated
+    # the adaptation stage runs on pickplace-orange even when only one other task is asked for
+    plan2, _ = build_plan(ReproConfig.preset("tiny"), str(tmp_path), tasks=("cloth-corner-fold",))
+    assert _arg(next(s for s in plan2 if s.name == "adapt").cmd, "--data").endswith(os.path.join("data", "ppo"))
+    with pytest.raises(ValueError, match="'cloth-folding' is not a thesis task"):
+        build_plan(ReproConfig.preset("tiny"), str(tmp_path), tasks=("cloth-folding",))
+
+
+def _stage(tmp_path, name, code, kind="data"):
+    out = str(tmp_path / "o" / name)
+    return Stage(name, kind, [sys.executable, "-c", code, out], out)
+
+
+def test_done_markers_reuse_and_failure_keeps_finished_stages(tmp_path):
+    out = str(tmp_path / "run")
+    count = str(tmp_path / "count.txt")
+    # each stage appends its name to count.txt and writes its output file; stage b fails while FAIL exists
+    code = ("import os, sys; open(%r, 'a').write(os.path.basename(sys.argv[1]) + '\\n');"
+            "os.makedirs(os.path.dirname(sys.argv[1]), exist_ok=True); open(sys.argv[1], 'w').write('x')") % count
+    fail = str(tmp_path / "FAIL")
+    code_b = ("import os, sys; open(%r, 'a').write('b\\n');"
+              "sys.exit('boom: b cannot run') if os.path.exists(%r) else open(sys.argv[1], 'w').write('x')") % (count, fail)
+    plan = [_stage(tmp_path, "a", code), _stage(tmp_path, "b", code_b), _stage(tmp_path, "c", code)]
+    open(fail, "w").close()
+    logs = []
+    with pytest.raises(reproduce.StageFailed) as e:
+        reproduce.run_pipeline(plan, out, log=logs.append)
+    msg = str(e.value)
+    assert "stage b failed (exit code 1)" in msg and "boom: b cannot run" in msg
+    assert os.path.join(out, "logs", "b.log") in msg
+    assert os.path.isfile(reproduce.marker_path(out, plan[0])) and not os.path.isfile(reproduce.marker_path(out, plan[1]))
+    assert open(count).read().split() == ["a", "b"]                    # c never started
+    os.remove(fail)
+    reproduce.run_pipeline(plan, out, log=logs.append)
+    assert open(count).read().split() == ["a", "b", "b", "c"]          # a reused, b retried, c run
+    reproduce.run_pipeline(plan, out, log=logs.append)
+    assert open(count).read().split() == ["a", "b", "b", "c"]          # everything reused
+    m = json.load(open(reproduce.marker_path(out, plan[2])))
+    assert m["cmd"] == plan[2].cmd and m["seconds"] >= 0
+    # a stage whose command changed is not reused
+    plan[2].cmd = plan[2].cmd + ["--changed"]
+    reproduce.run_pipeline(plan, out, log=logs.append)
+    assert open(count).read().split() == ["a", "b", "b", "c", "c"]
+
+
+def test_interrupted_runs_resume(tmp_path):
+    out = tmp_path / "ckpt"
+    st = Stage("implicit/ccb", "train", ["python", "train.py", "--out", str(out)], str(out), resume=["--resume"])
+    assert reproduce._prepare_retry(st) == st.cmd                       # nothing there: a fresh start
+    out.mkdir()
+    (out / "metrics.csv").write_text("step\n")
+    assert reproduce._prepare_retry(st) == st.cmd                       # only a log: the child starts afresh
+    (out / "model.safetensors").write_bytes(b"")
+    (out / "train_state.pt").write_bytes(b"")
+    assert reproduce._prepare_retry(st) == st.cmd + ["--resume"]
+    ev = tmp_path / "e.jsonl"
+    ev.write_text('{"trial": 0}\n')
+    es = Stage("eval/x/ccb", "eval", ["python", "eval.py", "sim"], str(ev))
+    assert reproduce._prepare_retry(es) == es.cmd
+    assert not ev.exists() and (tmp_path / "e.jsonl.partial").read_text() == '{"trial": 0}\n'   # nothing lost
+
+
+def test_learning_check_counts_and_intervals():
+    import eval as ev
+    recs = ([dict(commanded="orange", distractor="blue", approach=1, grasp=1, wrong_cube=0)] * 60 +
+            [dict(commanded="blue", distractor="orange", approach=1, grasp=0, wrong_cube=0)] * 30 +
+            [dict(commanded="orange", distractor="red", approach=0, grasp=0, wrong_cube=1)] * 10 +
+            [dict(commanded="red", distractor="yellow", approach=0, grasp=0, wrong_cube=0)] * 100)
+    c = reproduce.learning_check(recs)
+    k = c["known commanded colour"]
+    assert k["n"] == 100 and k["approach"] == pytest.approx(0.9) and k["grasp"] == pytest.approx(0.6)
+    assert c["known/known pair"]["n"] == 90 and c["all layouts"]["n"] == 200
+    assert k["approach_ci95"] == pytest.approx(ev.wilson(90, 100))     # eval.py's Wilson, written independently
+    assert not c["met"]                                                 # grasp 60% < 70%
+    recs[60:90] = [dict(commanded="blue", distractor="orange", approach=1, grasp=1, wrong_cube=0)] * 30
+    assert reproduce.learning_check(recs)["met"]
+    assert not reproduce.learning_check(recs[:60])["met"]              # fewer than 100 trials never meets it
+
+
+def test_cli_errors_name_the_bad_value(tmp_path, capsys):
+    with pytest.raises(SystemExit, match="--trials 0 must be at least 1"):
+        reproduce.main(["--out", str(tmp_path), "--trials", "0", "--dry-run"])
+    with pytest.raises(SystemExit, match="--xvla-base"):
+        reproduce.main(["--preset", "full", "--out", str(tmp_path), "--dry-run"])
+    with pytest.raises(SystemExit, match="--until 'nope' is not a stage"):
+        reproduce.main(["--out", str(tmp_path), "--until", "nope"])
+    plan = reproduce.main(["--out", str(tmp_path), "--dry-run", "--tasks", "pickplace-orange"])
+    assert [s.name for s in plan] == ["data/ppo", "adapt", "eval/adapt/ppo"]
+    assert not os.listdir(tmp_path)                                     # a dry run writes nothing

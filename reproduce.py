@@ -1,0 +1,540 @@
+"""reproduce.py -- the thesis's whole experimental lineage on the toy world, one command, resumable.
+
+Run it:
+    python reproduce.py --out runs/repro                              # tiny preset, all four tasks, 2-core CPU
+    python reproduce.py --out runs/repro --dry-run                    # print the stage plan and the commands only
+    python reproduce.py --out runs/repro --tasks pickplace-multicolor --trials 24
+    python reproduce.py --preset full --xvla-base DIR_OF_lerobot_xvla-base --tokenizer DIR --out runs/full
+Run it again with the same --out to resume: finished stages (a done-marker in OUT/stages/) are reused, an
+interrupted training run continues from its train_state.pt, a partial dataset folder is completed.
+
+Stages, in the thesis's order (§7.2, §8; each one a subprocess of the stage's own CLI, log in OUT/logs/):
+    data/T            python data.py generate           toy datasets (Table 1 tasks)
+    adapt             train.py --regime baseline --stage adapt   from scratch (tiny) or lerobot/xvla-base (full)
+                      on pickplace-orange (§7.2 "adaptation"), evaluated on pickplace-orange (Table 3)
+    baseline/T        train.py --regime baseline --stage task   from adapt, one per task (Tables 4-8, 2)
+    check             the learning target: the multicolour baseline over --check-trials trials (known colours)
+    distill/T         distill.py, frozen task baseline: oracle-dino on the cube task, oracle-cedirnet on the cloth
+                      tasks (§8.2, Tables 9-10, Figs. 8-9; the toy oracles stand in for DINOv2 / CeDiRNet)
+    control/T         train.py --regime control from the baseline: the compute-matched "+3K" (§8.3.1)
+    implicit/T        train.py --regime implicit --stage 2 from distill/T (Eq. 39, Table 11)
+    explicit-F/T      train.py --regime explicit --fusion F from implicit/T, cloth tasks only (§8.3.2, Table 12):
+                      F = concat, concat-gated, selected, selected-gated, and hidden (the hidden-guidance control)
+    control4k/T       train.py --regime control from implicit/T: Table 12's compute-matched "+4K" reference
+    eval/M/T          eval.py sim on every model M of task T (Tables 3-8, 13-20), JSONL trial records
+    report            OUT/results.md and OUT/results.json
+Outputs: OUT/data/T, OUT/ckpt/<stage>, OUT/eval/<model>__<task>.jsonl, OUT/film/*.png, OUT/logs/<stage>.log,
+OUT/stages/<stage>.json (done-markers with the command and its seconds), OUT/results.md, OUT/results.json.
+
+Dimension legend: T task, M model (a checkpoint folder), N trials per evaluation.
+Choices (flagged): toy oracles replace DINOv2/CeDiRNet (no downloads); the CeDiRNet decoder is distilled per
+cloth task from that task's baseline (the thesis distils one from the cloth-folding policy, §7.2); the tiny
+preset's dataset sizes and step counts are ours (ReproConfig below, with the reason for each); every child gets
+OMP_NUM_THREADS=1 (bench.py: two OpenMP threads on a shared 2-core box ran tiny steps 30-60x slower).
+"""
+import argparse
+import json
+import os
+import shlex
+import subprocess
+import sys
+import time
+from dataclasses import asdict, dataclass, field
+
+HERE = os.path.dirname(os.path.abspath(__file__))
+TASKS = ("pickplace-orange", "pickplace-multicolor", "cloth-corner-box", "cloth-corner-fold")
+CLOTH = ("cloth-corner-box", "cloth-corner-fold")
+FUSIONS = ("concat", "concat-gated", "selected", "selected-gated")
+SHORT = {"pickplace-orange": "ppo", "pickplace-multicolor": "ppm", "cloth-corner-box": "ccb",
+         "cloth-corner-fold": "ccf"}
+KNOWN = ("orange", "blue", "black")                                 # multicolour training colours (§7.1.2)
+
+
+@dataclass
+class ReproConfig:
+    data_preset: str = "tiny"         # data.py generate --preset (render size; tiny = 64 px = the tiny model's input)
+    train_preset: str = "tiny"        # train.py / distill.py --preset
+    episodes: dict = field(default_factory=dict)   # task -> episodes (empty: data.py's preset scale of Table 1)
+    steps: dict = field(default_factory=dict)      # stage kind -> optimizer steps (empty: train.py's preset)
+    batch: dict = field(default_factory=dict)      # stage kind -> batch size (empty: the preset's)
+    trials: int = 0                   # per evaluation; 0 = eval.py's default (4 per thesis layout)
+    check_trials: int = 200           # multicolour baseline check: half the layouts command a known colour
+    threads: int = 1
+
+    @staticmethod
+    def preset(name):
+        if name == "full":            # the thesis's scale: Table 1 episode counts, §7.2 steps (train.py thesis)
+            return ReproConfig(data_preset="full", train_preset="thesis", check_trials=200)
+        if name == "tiny":
+            # Our numbers for a 2-core CPU (the issue's budget: the whole lineage in <= 45 min). data.py's tiny
+            # scale (4% of Table 1: 8/7/3/2 episodes) is too few demonstrations for a random-init policy to learn
+            # which cube a colour word names, so the pipeline asks for more episodes of the two tasks it checks
+            # and gives the baselines more steps; the continuations keep train.py's tiny counts.
+            return ReproConfig(
+                episodes={"pickplace-orange": 24, "pickplace-multicolor": 60, "cloth-corner-box": 12,
+                          "cloth-corner-fold": 12},
+                steps={"adapt": 300, "baseline": 1500, "distill": 150, "control": 100, "implicit": 100,
+                       "explicit": 120, "control4k": 120},
+                batch={"baseline": 16})
+        raise ValueError(f"unknown preset {name!r}; use 'tiny' or 'full'")
+
+
+# ----------------------------------------------------------------------------------------------------------
+# The stage plan
+# ----------------------------------------------------------------------------------------------------------
+
+@dataclass
+class Stage:
+    name: str                         # unique, also the log / marker file name ('/' -> '__')
+    kind: str                         # data | train | distill | eval | check
+    cmd: list                         # argv of the child process
+    out: str                          # the folder or file the stage produces
+    resume: list = field(default_factory=list)    # extra argv when `out` holds an interrupted run
+    meta: dict = field(default_factory=dict)      # model / task / what it is (for the report)
+
+    @property
+    def key(self):
+        return self.name.replace("/", "__")
+
+
+def _py(script):
+    return [sys.executable, os.path.join(HERE, script)]
+
+
+def build_plan(cfg, out, tasks=TASKS, xvla_base=None, tokenizer=None, seed=0):
+    """The stages in the thesis's order for `tasks` (the adaptation stage always runs on pickplace-orange)."""
+    for t in tasks:
+        if t not in TASKS:
+            raise ValueError(f"--tasks {t!r} is not a thesis task; choose from {', '.join(TASKS)}")
+    D = lambda t: os.path.join(out, "data", SHORT[t])
+    C = lambda s: os.path.join(out, "ckpt", s)
+    plan, models = [], []                                      # models: (stage name, ckpt, task, kind)
+    extra_tok = ["--tokenizer", tokenizer] if tokenizer else []
+
+    def data(t):
+        cmd = _py("data.py") + ["generate", "--task", t, "--preset", cfg.data_preset, "--out", D(t),
+                                "--seed", str(seed), "--no-progress"]
+        if t in cfg.episodes:
+            cmd += ["--episodes", str(cfg.episodes[t])]
+        plan.append(Stage(f"data/{SHORT[t]}", "data", cmd, D(t), meta=dict(task=t)))
+
+    def train(name, kind, t, init, regime, extra=(), model_label=None):
+        cmd = _py("train.py") + ["--regime", regime, "--init", init, "--data", D(t), "--out", C(name),
+                                 "--preset", cfg.train_preset, "--seed", str(seed)] + list(extra) + extra_tok
+        if kind in cfg.steps:
+            cmd += ["--steps", str(cfg.steps[kind])]
+            if kind in ("adapt", "baseline"):                  # keep the schedule's shape at the shorter length
+                cmd += ["--decay-steps", str(cfg.steps[kind] * (2 if kind == "baseline" else 1))]
+        if kind in cfg.batch:
+            cmd += ["--batch-size", str(cfg.batch[kind])]
+        plan.append(Stage(name, "train", cmd, C(name), resume=["--resume"],
+                          meta=dict(task=t, regime=regime, model=model_label or name, init=init)))
+        models.append((name, C(name), t, kind))
+
+    def evaluate(name, t, trials=None, check=False):
+        label = name.replace("/", "-")
+        path = os.path.join(out, "eval", f"{label}__{SHORT[t]}{'__check' if check else ''}.jsonl")
+        n = trials if trials is not None else cfg.trials
+        cmd = _py("eval.py") + ["sim", "--ckpt", C(name), "--task", t, "--out", path, "--name", label,
+                                "--seed", str(seed + (1 if check else 0)), "--threads", str(cfg.threads)]
+        if not check:                                          # a filmstrip of the first trials of each model
+            cmd += ["--filmstrip", os.path.join(out, "film", f"{label}__{SHORT[t]}.png")]
+        if n:
+            cmd += ["--trials", str(n)]
+        stage = ("check/" if check else "eval/") + f"{label}/{SHORT[t]}"
+        plan.append(Stage(stage, "check" if check else "eval", cmd, path, meta=dict(task=t, model=label)))
+
+    for t in dict.fromkeys(("pickplace-orange",) + tuple(tasks)):
+        data(t)
+    init0 = xvla_base or "scratch"
+    train("adapt", "adapt", "pickplace-orange", init0, "baseline", ["--stage", "adapt"], "adaptation")
+    evaluate("adapt", "pickplace-orange")
+    for t in tasks:
+        if t == "pickplace-orange":
+            continue
+        b = f"baseline/{SHORT[t]}"
+        train(b, "baseline", t, C("adapt"), "baseline", ["--stage", "task"])
+        evaluate(b, t)
+        if t == "pickplace-multicolor" and cfg.check_trials:
+            evaluate(b, t, trials=cfg.check_trials, check=True)
+    for t in tasks:
+        if t == "pickplace-orange":
+            continue
+        teacher = "oracle-cedirnet" if t in CLOTH else "oracle-dino"
+        name = f"distill/{SHORT[t]}"
+        cmd = _py("distill.py") + ["--teacher", teacher, "--init", C(f"baseline/{SHORT[t]}"), "--data", D(t),
+                                   "--out", C(name), "--preset", cfg.train_preset, "--seed", str(seed),
+                                   "--no-tqdm"] + extra_tok
+        if "distill" in cfg.steps:
+            cmd += ["--steps", str(cfg.steps["distill"])]
+        plan.append(Stage(name, "distill", cmd, C(name), resume=["--resume"], meta=dict(task=t, teacher=teacher)))
+    for t in tasks:
+        if t == "pickplace-orange":
+            continue
+        s, guide = SHORT[t], ("cedirnet" if t in CLOTH else "dino")
+        train(f"control/{s}", "control", t, C(f"baseline/{s}"), "control")
+        evaluate(f"control/{s}", t)
+        train(f"implicit/{s}", "implicit", t, C(f"distill/{s}"), "implicit", ["--stage", "2", "--guide", guide])
+        evaluate(f"implicit/{s}", t)
+    for t in tasks:
+        if t not in CLOTH:
+            continue
+        s = SHORT[t]
+        for f in FUSIONS + ("hidden",):
+            name = f"explicit-{f}/{s}"
+            train(name, "explicit", t, C(f"implicit/{s}"), "explicit", ["--fusion", f, "--guide-source", "cedirnet"])
+            evaluate(name, t)
+        train(f"control4k/{s}", "control4k", t, C(f"implicit/{s}"), "control")
+        evaluate(f"control4k/{s}", t)
+    return plan, models
+
+
+# ----------------------------------------------------------------------------------------------------------
+# Running stages: done-markers, logs, resume, clear failure
+# ----------------------------------------------------------------------------------------------------------
+
+class StageFailed(RuntimeError):
+    pass
+
+
+def marker_path(out, stage):
+    return os.path.join(out, "stages", stage.key + ".json")
+
+
+def _write_json(obj, path):
+    os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
+    tmp = path + ".tmp"
+    with open(tmp, "w") as f:
+        json.dump(obj, f, indent=1)
+    os.replace(tmp, path)
+
+
+def _prepare_retry(stage):
+    """argv for a stage whose previous attempt was interrupted (no done-marker, output present)."""
+    if stage.kind in ("train", "distill"):
+        if os.path.isfile(os.path.join(stage.out, "train_state.pt")):
+            return stage.cmd + stage.resume                    # exact resume (train.py / distill.py --resume)
+        if os.path.isdir(stage.out) and not os.path.isfile(os.path.join(stage.out, "model.safetensors")):
+            return stage.cmd                                   # only logs so far: the child starts afresh
+        if os.path.isdir(stage.out):
+            return stage.cmd + stage.resume
+    if stage.kind in ("eval", "check") and os.path.exists(stage.out):
+        os.replace(stage.out, stage.out + ".partial")          # eval.py refuses to overwrite; keep the old lines
+    return stage.cmd                                           # data.py generate completes a partial folder itself
+
+
+def run_stage(stage, out, env=None, log=print):
+    """Run one stage unless its done-marker exists. Returns the marker dict. Raises StageFailed."""
+    mpath = marker_path(out, stage)
+    if os.path.isfile(mpath):
+        with open(mpath) as f:
+            done = json.load(f)
+        if done.get("cmd") == stage.cmd:
+            log(f"[done] {stage.name} ({done['seconds']:.0f} s earlier run)")
+            return dict(done, reused=True)
+        log(f"[redo] {stage.name}: its command changed since it was marked done")
+    cmd = _prepare_retry(stage)
+    os.makedirs(os.path.join(out, "logs"), exist_ok=True)
+    lpath = os.path.join(out, "logs", stage.key + ".log")
+    log(f"[run ] {stage.name}  (log {os.path.relpath(lpath, out)})")
+    t0 = time.time()
+    with open(lpath, "a") as lf:
+        lf.write(f"\n$ {' '.join(shlex.quote(c) for c in cmd)}\n")
+        lf.flush()
+        p = subprocess.run(cmd, stdout=lf, stderr=subprocess.STDOUT, cwd=HERE, env=env)
+    dt = time.time() - t0
+    if p.returncode != 0:
+        tail = ""
+        try:
+            with open(lpath) as f:
+                tail = "".join(f.readlines()[-8:])
+        except OSError:
+            pass
+        raise StageFailed(f"stage {stage.name} failed (exit code {p.returncode}) after {dt:.0f} s; its log is "
+                          f"{lpath}; the {len(os.listdir(os.path.join(out, 'stages'))) if os.path.isdir(os.path.join(out, 'stages')) else 0} "
+                          f"finished stage(s) are kept -- fix the cause and run the same command again to resume."
+                          f"\n--- last lines of the log ---\n{tail}")
+    done = dict(name=stage.name, cmd=stage.cmd, seconds=dt, finished=time.strftime("%Y-%m-%d %H:%M:%S UTC",
+                                                                                   time.gmtime()))
+    _write_json(done, mpath)
+    log(f"[ ok ] {stage.name}  {dt:.0f} s")
+    return done
+
+
+def child_env(threads):
+    env = dict(os.environ)
+    env.update(OMP_NUM_THREADS=str(threads), MKL_NUM_THREADS=str(threads), PYTHONUNBUFFERED="1")
+    return env
+
+
+def run_pipeline(plan, out, env=None, log=print, only=None):
+    """Run the plan in order; `only`: a predicate on stage names (others must already be done to be used)."""
+    os.makedirs(os.path.join(out, "stages"), exist_ok=True)
+    timings = {}
+    for st in plan:
+        if only is not None and not only(st.name):
+            continue
+        timings[st.name] = run_stage(st, out, env=env, log=log)
+    return timings
+
+
+# ----------------------------------------------------------------------------------------------------------
+# The report: results.md + results.json
+# ----------------------------------------------------------------------------------------------------------
+
+def _read_jsonl(path):
+    recs = []
+    if os.path.isfile(path):
+        with open(path) as f:
+            for line in f:
+                line = line.strip()
+                if line:
+                    recs.append(json.loads(line))
+    return recs
+
+
+def wilson(k, n, z=1.959963984540054):
+    """95% Wilson score interval of k successes in n (eval.py uses the same formula)."""
+    if n == 0:
+        return (None, None)
+    p = k / n
+    d = 1 + z * z / n
+    c = (p + z * z / (2 * n)) / d
+    h = z * ((p * (1 - p) / n + z * z / (4 * n * n)) ** 0.5) / d
+    return (max(0.0, c - h), min(1.0, c + h))
+
+
+def learning_check(records):
+    """Approach / grasp of the multicolour baseline, for known commanded colours and for known/known pairs."""
+    out = {}
+    groups = {"known commanded colour": [r for r in records if r.get("commanded") in KNOWN],
+              "known/known pair": [r for r in records if r.get("commanded") in KNOWN and r.get("distractor") in KNOWN],
+              "all layouts": records}
+    for g, rs in groups.items():
+        n = len(rs)
+        row = dict(n=n)
+        for s in ("approach", "grasp", "wrong_cube"):
+            k = sum(float(r.get(s, 0)) for r in rs)
+            row[s] = k / n if n else None
+            row[s + "_ci95"] = wilson(k, n)
+        out[g] = row
+    main = out["known commanded colour"]
+    out["target"] = dict(approach=0.9, grasp=0.7, min_trials=100)
+    out["met"] = bool(main["n"] >= 100 and (main["approach"] or 0) >= 0.9 and (main["grasp"] or 0) >= 0.7)
+    return out
+
+
+def _last_val(ckpt):
+    path = os.path.join(ckpt, "val.json")
+    if not os.path.isfile(path):
+        return None
+    with open(path) as f:
+        vals = json.load(f)
+    return vals[-1] if vals else None
+
+
+def _fmt(x, nd=4):
+    return "–" if x is None else (f"{x:.{nd}g}" if isinstance(x, float) else str(x))
+
+
+def write_report(plan, models, out, timings, cfg, argv, env=None):
+    """OUT/results.md and OUT/results.json from what the stages left behind (works on a partial run too)."""
+    res = dict(command="python reproduce.py " + " ".join(argv), date_utc=time.strftime("%Y-%m-%d %H:%M UTC",
+               time.gmtime()), config=asdict(cfg), stages={}, eval={}, val={}, check=None, distill={})
+    md = [f"# Toy-world reproduction results", "",
+          f"Command: `{res['command']}`  ", f"Date: {res['date_utc']}  ", _machine_line(), ""]
+    # stage timings: where the time goes
+    total = 0.0
+    rows = []
+    for st in plan:
+        mp = marker_path(out, st)
+        if os.path.isfile(mp):
+            with open(mp) as f:
+                m = json.load(f)
+            total += m["seconds"]
+            res["stages"][st.name] = dict(seconds=m["seconds"], finished=m["finished"], status="done")
+            rows.append((st.name, st.kind, m["seconds"]))
+        else:
+            res["stages"][st.name] = dict(status="not done")
+            rows.append((st.name, st.kind, None))
+    by_kind = {}
+    for _, k, s in rows:
+        if s is not None:
+            by_kind[k] = by_kind.get(k, 0.0) + s
+    res["seconds_total"], res["seconds_by_kind"] = total, by_kind
+    done_n = sum(s is not None for _, _, s in rows)
+    md += ["## Stages", "", f"{done_n} of {len(rows)} stages done; {total / 60:.1f} min of stage time in all "
+           f"(" + ", ".join(f"{k} {v / 60:.1f} min" for k, v in sorted(by_kind.items(), key=lambda kv: -kv[1])) + ").",
+           "", "| stage | kind | seconds |", "|---|---|---:|"]
+    md += [f"| {n} | {k} | {_fmt(s, 4) if s is not None else 'not done'} |" for n, k, s in rows]
+    md.append("")
+
+    # learning check
+    chk = [st for st in plan if st.kind == "check"]
+    if chk and os.path.isfile(chk[0].out) and os.path.isfile(marker_path(out, chk[0])):
+        c = learning_check(_read_jsonl(chk[0].out))
+        res["check"] = c
+        md += ["## Learning check: multicolour baseline", "",
+               "Target (issue): approach >= 90% and grasp >= 70% over >= 100 trials with a known commanded colour. "
+               f"**{'MET' if c['met'] else 'NOT MET'}.**", "",
+               "| trials | n | approach [95% CI] | grasp [95% CI] | wrong cube |", "|---|---:|---|---|---|"]
+        for g in ("known commanded colour", "known/known pair", "all layouts"):
+            r = c[g]
+            ci = lambda s: "–" if r[s] is None else f"{100 * r[s]:.1f}% [{100 * r[s + '_ci95'][0]:.0f}, {100 * r[s + '_ci95'][1]:.0f}]"
+            md.append(f"| {g} | {r['n']} | {ci('approach')} | {ci('grasp')} | {ci('wrong_cube')} |")
+        md.append("")
+
+    # thesis tables per task: eval.py report over every model's JSONL for that task
+    md += ["## Closed-loop evaluation (eval.py sim; thesis Tables 3-8, 13-20 layout)", ""]
+    for t in TASKS:
+        files = [st.out for st in plan if st.kind == "eval" and st.meta["task"] == t and os.path.isfile(st.out)
+                 and os.path.isfile(marker_path(out, st))]
+        if not files:
+            continue
+        jpath = os.path.join(out, "eval", f"summary__{SHORT[t]}.json")
+        p = subprocess.run(_py("eval.py") + ["report"] + files + ["--json", jpath], capture_output=True, text=True,
+                           cwd=HERE, env=env)
+        md += [f"### {t}", ""]
+        if p.returncode == 0:
+            md += [p.stdout.strip(), ""]
+            with open(jpath) as f:
+                res["eval"][t] = json.load(f)
+        else:
+            md += [f"(eval.py report failed: {p.stderr.strip().splitlines()[-1] if p.stderr.strip() else p.returncode})", ""]
+        films = [st for st in plan if st.kind == "eval" and st.meta["task"] == t]
+        for st in films:
+            fp = os.path.join(out, "film", os.path.basename(st.out).replace(".jsonl", ".png"))
+            if os.path.isfile(fp):
+                md.append(f"![{st.meta['model']} {t}]({os.path.relpath(fp, out)})")
+        md.append("")
+
+    # validation losses (Tables 2, 11, 12)
+    md += ["## Validation losses (last validation of each run; Tables 2, 11, 12)", ""]
+    keys = []
+    vrows = []
+    for name, ckpt, t, kind in models:
+        v = _last_val(ckpt)
+        if v is None:
+            continue
+        res["val"][name] = v
+        keys += [k for k in v if k not in keys and isinstance(v[k], (int, float)) and k not in ("samples",)]
+        vrows.append((name, t, v))
+    if vrows:
+        md += ["| run | task | " + " | ".join(keys) + " |", "|---|---|" + "---:|" * len(keys)]
+        md += [f"| {n} | {t} | " + " | ".join(_fmt(v.get(k)) for k in keys) + " |" for n, t, v in vrows]
+    md.append("")
+
+    # decoder distillation (Tables 9-10, Figs. 8-9): distill.py's own results.md and PNGs
+    md += ["## Decoder distillation (distill.py; Tables 9-10, Figs. 8-9)", ""]
+    for st in plan:
+        if st.kind != "distill" or not os.path.isfile(marker_path(out, st)):
+            continue
+        md += [f"### {st.name} ({st.meta['teacher']})", ""]
+        rp = os.path.join(st.out, "results.md")
+        if os.path.isfile(rp):
+            with open(rp) as f:
+                md += [f.read().strip(), ""]
+        jp = os.path.join(st.out, "results.json")
+        if os.path.isfile(jp):
+            with open(jp) as f:
+                res["distill"][st.name] = json.load(f)
+        for fig in ("fig8_dino.png", "fig9_cedirnet.png"):
+            if os.path.isfile(os.path.join(st.out, fig)):
+                md.append(f"![{st.name} {fig}]({os.path.relpath(os.path.join(st.out, fig), out)})")
+        md.append("")
+    _write_json(res, os.path.join(out, "results.json"))
+    with open(os.path.join(out, "results.md.tmp"), "w") as f:
+        f.write("\n".join(md) + "\n")
+    os.replace(os.path.join(out, "results.md.tmp"), os.path.join(out, "results.md"))
+    return res
+
+
+def _machine_line():
+    cpu = "unknown CPU"
+    try:
+        with open("/proc/cpuinfo") as f:
+            cpu = next(l.split(":", 1)[1].strip() for l in f if l.startswith("model name"))
+    except (OSError, StopIteration):
+        pass
+    import platform
+    return f"Machine: {cpu}, {os.cpu_count()} cores, Python {platform.python_version()}"
+
+
+# ----------------------------------------------------------------------------------------------------------
+# CLI
+# ----------------------------------------------------------------------------------------------------------
+
+def parse_args(argv=None):
+    ap = argparse.ArgumentParser(description="Run the thesis pipeline on the toy world (see the module docstring).")
+    ap.add_argument("--preset", default="tiny", choices=["tiny", "full"],
+                    help="tiny: CPU minutes on the toy world; full: X-VLA-0.9B, Table 1 dataset sizes, §7.2 steps")
+    ap.add_argument("--tasks", nargs="+", default=list(TASKS), help="thesis tasks to run (adaptation always runs)")
+    ap.add_argument("--trials", type=int, default=None, help="trials per evaluation (default: 4 per thesis layout)")
+    ap.add_argument("--check-trials", type=int, default=None,
+                    help="trials of the multicolour learning check (0 = skip; need >= 200 for 100 known-colour ones)")
+    ap.add_argument("--out", default="runs/repro", help="output folder; the same folder resumes a run")
+    ap.add_argument("--xvla-base", default=None, help="lerobot/xvla-base folder to adapt from (full preset)")
+    ap.add_argument("--tokenizer", default=None, help="BART tokenizer folder (full preset)")
+    ap.add_argument("--seed", type=int, default=0, help="seed of data generation, training and evaluation")
+    ap.add_argument("--threads", type=int, default=None, help="OMP threads per child (default 1, see docstring)")
+    ap.add_argument("--until", default=None, help="stop after the stage of this name (e.g. check/baseline-ppm/ppm)")
+    ap.add_argument("--dry-run", action="store_true", help="print the stages and their commands, run nothing")
+    ap.add_argument("--report-only", action="store_true", help="rewrite results.md/json from finished stages")
+    return ap.parse_args(argv)
+
+
+def main(argv=None):
+    argv = sys.argv[1:] if argv is None else argv
+    a = parse_args(argv)
+    cfg = ReproConfig.preset(a.preset)
+    if a.trials is not None:
+        if a.trials < 1:
+            sys.exit(f"reproduce.py: --trials {a.trials} must be at least 1")
+        cfg.trials = a.trials
+    if a.check_trials is not None:
+        if a.check_trials < 0:
+            sys.exit(f"reproduce.py: --check-trials {a.check_trials} must be 0 (skip) or more")
+        cfg.check_trials = a.check_trials
+    if a.threads is not None:
+        if a.threads < 1:
+            sys.exit(f"reproduce.py: --threads {a.threads} must be at least 1")
+        cfg.threads = a.threads
+    if a.preset == "full" and not a.xvla_base:
+        sys.exit("reproduce.py: --preset full adapts lerobot/xvla-base: pass --xvla-base DIR (and --tokenizer DIR)")
+    out = os.path.abspath(a.out)
+    try:
+        plan, models = build_plan(cfg, out, tuple(a.tasks), a.xvla_base, a.tokenizer, a.seed)
+    except ValueError as e:
+        sys.exit(f"reproduce.py: {e}")
+    if a.until is not None and a.until not in [s.name for s in plan]:
+        sys.exit(f"reproduce.py: --until {a.until!r} is not a stage; --dry-run lists them")
+    if a.dry_run:
+        for st in plan:
+            mark = "done" if os.path.isfile(marker_path(out, st)) else "todo"
+            print(f"[{mark}] {st.name:32s} {' '.join(shlex.quote(c) for c in st.cmd)}")
+        return plan
+    env = child_env(cfg.threads)
+    os.makedirs(out, exist_ok=True)
+    t0 = time.time()
+    timings, err = {}, None
+    if not a.report_only:
+        names = [s.name for s in plan]
+        stop = names.index(a.until) if a.until else len(names) - 1
+        keep = set(names[:stop + 1])
+        try:
+            timings = run_pipeline(plan, out, env=env, only=lambda n: n in keep)
+        except StageFailed as e:
+            err = e
+        except KeyboardInterrupt:
+            err = StageFailed("interrupted; run the same command again to resume")
+    res = write_report(plan, models, out, timings, cfg, argv, env=env)
+    print(f"reproduce.py: {os.path.join(out, 'results.md')} written ({time.time() - t0:.0f} s this call, "
+          f"{res['seconds_total'] / 60:.1f} min of stage time in all)")
+    if err is not None:
+        print(f"reproduce.py: {err}", file=sys.stderr)
+        sys.exit(1)
+    return res
+
+
+if __name__ == "__main__":
+    main()
