@@ -35,6 +35,7 @@ OMP_NUM_THREADS=1 (bench.py: two OpenMP threads on a shared 2-core box ran tiny 
 import argparse
 import json
 import os
+import resource
 import shlex
 import subprocess
 import sys
@@ -237,12 +238,14 @@ def run_stage(stage, out, env=None, log=print):
     os.makedirs(os.path.join(out, "logs"), exist_ok=True)
     lpath = os.path.join(out, "logs", stage.key + ".log")
     log(f"[run ] {stage.name}  (log {os.path.relpath(lpath, out)})")
-    t0 = time.time()
+    t0, r0 = time.time(), resource.getrusage(resource.RUSAGE_CHILDREN)
     with open(lpath, "a") as lf:
         lf.write(f"\n$ {' '.join(shlex.quote(c) for c in cmd)}\n")
         lf.flush()
         p = subprocess.run(cmd, stdout=lf, stderr=subprocess.STDOUT, cwd=HERE, env=env)
-    dt = time.time() - t0
+    dt, r1 = time.time() - t0, resource.getrusage(resource.RUSAGE_CHILDREN)
+    cpu = (r1.ru_utime - r0.ru_utime) + (r1.ru_stime - r0.ru_stime)   # the child's CPU seconds: what the stage
+    #                                      costs on an idle machine (1 thread per child), whatever else is running
     if p.returncode != 0:
         tail = ""
         try:
@@ -254,10 +257,10 @@ def run_stage(stage, out, env=None, log=print):
                           f"{lpath}; the {len(os.listdir(os.path.join(out, 'stages'))) if os.path.isdir(os.path.join(out, 'stages')) else 0} "
                           f"finished stage(s) are kept -- fix the cause and run the same command again to resume."
                           f"\n--- last lines of the log ---\n{tail}")
-    done = dict(name=stage.name, cmd=stage.cmd, seconds=dt, finished=time.strftime("%Y-%m-%d %H:%M:%S UTC",
+    done = dict(name=stage.name, cmd=stage.cmd, seconds=dt, cpu_seconds=cpu, finished=time.strftime("%Y-%m-%d %H:%M:%S UTC",
                                                                                    time.gmtime()))
     _write_json(done, mpath)
-    log(f"[ ok ] {stage.name}  {dt:.0f} s")
+    log(f"[ ok ] {stage.name}  {dt:.0f} s wall, {cpu:.0f} s CPU")
     return done
 
 
@@ -344,7 +347,7 @@ def write_report(plan, models, out, timings, cfg, argv, env=None):
     md = [f"# Toy-world reproduction results", "",
           f"Command: `{res['command']}`  ", f"Date: {res['date_utc']}  ", _machine_line(), ""]
     # stage timings: where the time goes
-    total = 0.0
+    total, cpu_total = 0.0, 0.0
     rows = []
     for st in plan:
         mp = marker_path(out, st)
@@ -352,21 +355,28 @@ def write_report(plan, models, out, timings, cfg, argv, env=None):
             with open(mp) as f:
                 m = json.load(f)
             total += m["seconds"]
-            res["stages"][st.name] = dict(seconds=m["seconds"], finished=m["finished"], status="done")
-            rows.append((st.name, st.kind, m["seconds"]))
+            cpu_total += m.get("cpu_seconds", 0.0)
+            res["stages"][st.name] = dict(seconds=m["seconds"], cpu_seconds=m.get("cpu_seconds"),
+                                          finished=m["finished"], status="done")
+            rows.append((st.name, st.kind, m["seconds"], m.get("cpu_seconds")))
         else:
             res["stages"][st.name] = dict(status="not done")
-            rows.append((st.name, st.kind, None))
+            rows.append((st.name, st.kind, None, None))
     by_kind = {}
-    for _, k, s in rows:
+    for _, k, s, c in rows:
         if s is not None:
-            by_kind[k] = by_kind.get(k, 0.0) + s
-    res["seconds_total"], res["seconds_by_kind"] = total, by_kind
-    done_n = sum(s is not None for _, _, s in rows)
-    md += ["## Stages", "", f"{done_n} of {len(rows)} stages done; {total / 60:.1f} min of stage time in all "
-           f"(" + ", ".join(f"{k} {v / 60:.1f} min" for k, v in sorted(by_kind.items(), key=lambda kv: -kv[1])) + ").",
-           "", "| stage | kind | seconds |", "|---|---|---:|"]
-    md += [f"| {n} | {k} | {_fmt(s, 4) if s is not None else 'not done'} |" for n, k, s in rows]
+            w, cp = by_kind.get(k, (0.0, 0.0))
+            by_kind[k] = (w + s, cp + (c or 0.0))
+    res["seconds_total"], res["cpu_seconds_total"] = total, cpu_total
+    res["seconds_by_kind"] = {k: dict(wall=w, cpu=c) for k, (w, c) in by_kind.items()}
+    done_n = sum(s is not None for _, _, s, _ in rows)
+    md += ["## Stages", "", f"{done_n} of {len(rows)} stages done: {total / 60:.1f} min wall, {cpu_total / 60:.1f} min "
+           f"CPU (each child runs one thread, so CPU time is what the stages cost on an idle machine; wall time also "
+           f"counts whatever else shared the cores). By kind (wall / CPU min): " +
+           ", ".join(f"{k} {w / 60:.1f} / {c / 60:.1f}" for k, (w, c) in sorted(by_kind.items(), key=lambda kv: -kv[1][1]))
+           + ".", "", "| stage | kind | wall s | CPU s |", "|---|---|---:|---:|"]
+    md += [f"| {n} | {k} | {'not done' if s is None else f'{s:.0f}'} | {'' if c is None else f'{c:.0f}'} |"
+           for n, k, s, c in rows]
     md.append("")
 
     # learning check
@@ -529,7 +539,7 @@ def main(argv=None):
             err = StageFailed("interrupted; run the same command again to resume")
     res = write_report(plan, models, out, timings, cfg, argv, env=env)
     print(f"reproduce.py: {os.path.join(out, 'results.md')} written ({time.time() - t0:.0f} s this call, "
-          f"{res['seconds_total'] / 60:.1f} min of stage time in all)")
+          f"{res['seconds_total'] / 60:.1f} min wall / {res['cpu_seconds_total'] / 60:.1f} min CPU of stage time in all)")
     if err is not None:
         print(f"reproduce.py: {err}", file=sys.stderr)
         sys.exit(1)

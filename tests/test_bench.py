@@ -242,3 +242,29 @@ def test_cli_errors_name_the_bad_value(tmp_path, capsys):
     plan = reproduce.main(["--out", str(tmp_path), "--dry-run", "--tasks", "pickplace-orange"])
     assert [s.name for s in plan] == ["data/ppo", "adapt", "eval/adapt/ppo"]
     assert not os.listdir(tmp_path)                                     # a dry run writes nothing
+
+
+def test_report_from_finished_stages(tmp_path):
+    """results.md / results.json from markers, a val.json and trial logs (eval.py report renders the tables)."""
+    out = str(tmp_path)
+    plan, models = build_plan(ReproConfig.preset("tiny"), out, tasks=("pickplace-orange",))
+    adapt, ev = plan[1], plan[2]
+    os.makedirs(adapt.out)
+    with open(os.path.join(adapt.out, "val.json"), "w") as f:
+        json.dump([dict(step=10, act=9.0), dict(step=20, act=2.5, position_loss=1.25)], f)
+    os.makedirs(os.path.dirname(ev.out))
+    with open(ev.out, "w") as f:                                        # 3 trials: 2 acquisitions, 1 drop
+        for i, (acq, drop) in enumerate([(1, 1), (1, 0), (0, 0)]):
+            f.write(json.dumps(dict(model="adapt", task="pickplace-orange", config=i, trial=0, acquisition=acq,
+                                    drop=drop)) + "\n")
+    for st, sec in ((plan[0], 60.0), (adapt, 120.0), (ev, 30.0)):
+        reproduce._write_json(dict(name=st.name, cmd=st.cmd, seconds=sec, cpu_seconds=sec / 2, finished="now"),
+                              reproduce.marker_path(out, st))
+    res = reproduce.write_report(plan, models, out, {}, ReproConfig.preset("tiny"), ["--out", out])
+    assert res["seconds_total"] == 210.0 and res["cpu_seconds_total"] == 105.0
+    assert res["val"]["adapt"]["act"] == 2.5                            # the LAST validation of the run
+    s = res["eval"]["pickplace-orange"]["adapt"]["pickplace-orange"]
+    assert s["n"] == 3 and s["totals"]["acquisition"] == 2 and s["drop_given_acquisition"] == pytest.approx(0.5)
+    md = open(os.path.join(out, "results.md")).read()
+    assert "3 of 3 stages done" in md and "| adapt | pickplace-orange | 20 | 2.5 | 1.25 |" in md
+    assert json.load(open(os.path.join(out, "results.json")))["stages"]["adapt"]["cpu_seconds"] == 60.0
