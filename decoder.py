@@ -88,8 +88,10 @@ class DecoderConfig:
         }
         if name not in presets:
             raise ValueError(f"unknown decoder preset {name!r}; choose one of {sorted(presets)}")
-        cfg = presets[name]
-        return replace(cfg, d_z=d_z) if d_z is not None else cfg
+        if d_z is None:                     # the VLM width of the matching X-VLA preset (model.py is the source)
+            from model import XVLAConfig
+            d_z = XVLAConfig.preset("tiny" if name.endswith("-tiny") else "full").d_model
+        return replace(presets[name], d_z=d_z)
 
     def to_dict(self):
         d = asdict(self)

@@ -275,6 +275,8 @@ def load_backbone(args, device):
     """A frozen X-VLA: --init checkpoint folder, or a tiny random-init one for toy runs."""
     if args.init:
         xvla, init_config = XVLA.from_pretrained(args.init, device=device)
+    elif args.resume and os.path.isfile(os.path.join(args.out, "model.safetensors")):
+        xvla, init_config = XVLA.from_pretrained(args.out, device=device)     # the run's own (frozen) backbone
     else:
         if args.preset != "tiny":
             raise SystemExit("--preset thesis distils from a trained X-VLA: pass --init CHECKPOINT_DIR "
@@ -400,6 +402,8 @@ def build_argparser():
     ap.add_argument("--batch-size", type=int, default=None, help="override the GLOBAL batch size")
     ap.add_argument("--lr", type=float, default=None, help="override the learning rate")
     ap.add_argument("--val-every", type=int, default=None, help="override the validation interval")
+    ap.add_argument("--log-every", type=int, default=None, help="override the train-log interval (steps)")
+    ap.add_argument("--val-batches", type=int, default=None, help="override the batches per validation")
     ap.add_argument("--seed", type=int, default=None, help="override the seed")
     ap.add_argument("--num-workers", type=int, default=0, help="DataLoader workers (0: in the main process)")
     ap.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
@@ -429,7 +433,8 @@ def main(argv=None):
 
     cfg = DistillConfig.preset(args.preset, teachers)
     over = {k: getattr(args, a) for k, a in (("steps", "steps"), ("batch_size", "batch_size"), ("lr", "lr"),
-                                              ("val_every", "val_every"), ("seed", "seed")) if getattr(args, a) is not None}
+                                              ("val_every", "val_every"), ("seed", "seed"),
+                                              ("val_batches", "val_batches"), ("log_every", "log_every")) if getattr(args, a) is not None}
     cfg = replace(cfg, **over)
     ddp, rank, world, device = setup_ddp(args.device)
     master = rank == 0
@@ -627,8 +632,9 @@ class _Null:
 
 @torch.no_grad()
 def make_figures(decoders, teachers, xvla, loader, targets, device, out, n_rows):
-    b = next(iter(loader))
-    b = {k: (v[:n_rows] if torch.is_tensor(v) or isinstance(v, list) else v) for k, v in b.items()}
+    ds = loader.dataset                                                       # frames spread over the split
+    idx = np.unique(np.linspace(0, len(ds) - 1, n_rows).round().astype(int))
+    b = torch.utils.data.default_collate([ds[int(i)] for i in idx])
     for _, run in decoders.values():
         run.eval()
     _, outs = batch_losses(decoders, teachers, xvla, b, targets, device)

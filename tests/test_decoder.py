@@ -16,6 +16,8 @@ def test_presets_follow_section_7_2():
     assert (dino.num_layers, dino.d_t, dino.ffn_ratio, dino.num_queries) == (4, 768, 8, 256)   # M = N_DINO @224
     assert (ced.num_layers, ced.grid, ced.num_queries) == (1, (32, 32), 1024)
     assert dino.d_z == ced.d_z == 1024                                        # X-VLA's BART d_model
+    from model import XVLAConfig
+    assert DecoderConfig.preset("cedirnet-tiny").d_z == XVLAConfig.preset("tiny").d_model
     assert DecoderConfig.preset("dino-tiny", d_z=48).d_z == 48
     assert DecoderConfig.from_dict(ced.to_dict()) == ced
     with pytest.raises(ValueError, match="unknown decoder preset"):
