@@ -39,6 +39,8 @@ import math
 import os
 import sys
 
+import numpy as np
+
 # ----------------------------------------------------------------------------------------------------------
 # Trial format (DESIGN.md "Trial logs")
 
@@ -237,6 +239,8 @@ def _bold_best(rows, cols, values):
         if len(vals) < 2:
             continue
         name = cols[c]
+        if max(v for _, v in vals) - min(v for _, v in vals) < 1e-12:
+            continue                                                           # all equal: nobody is best
         best = (min if name in LOWER_IS_BETTER else max)(v for _, v in vals)
         for r, v in vals:
             if abs(v - best) < 1e-12:
@@ -392,6 +396,521 @@ def write_json_atomic(obj, path):
 
 
 # ----------------------------------------------------------------------------------------------------------
+# Policies for closed-loop rollouts: act(worlds, observations) -> (B, C, 20) absolute ee6d chunks
+
+class ExpertPolicy:
+    """sim.py's scripted expert as a stand-in policy (privileged: reads the true object state, no images)."""
+    name, needs_obs = "expert", False
+
+    def __init__(self, chunk=30):
+        import sim
+        self.sim, self.chunk, self.experts = sim, chunk, {}
+
+    def act(self, worlds, observations):
+        out = []
+        for w in worlds:
+            if id(w) not in self.experts:
+                self.experts[id(w)] = self.sim.Expert(w)
+            out.append(self.experts[id(w)].chunk(self.chunk))
+        return np.stack(out)                                                   # (B, C, 20)
+
+    def finished(self, world):
+        """The expert's plan has ended back at rest: nothing more can change, end the episode early."""
+        e = self.experts.get(id(world))
+        return e is not None and e.done
+
+
+class RestPolicy:
+    """Holds the start/rest pose with the jaws open: the 'does nothing' floor every stage must beat."""
+    name, needs_obs = "rest", False
+
+    def __init__(self, chunk=30):
+        import robot
+        import sim
+        a = np.zeros(20)
+        a[:10] = robot.pose_to_ee6d(robot.fk(sim.SIM_REST_Q), 0.0)              # gripper 0 = open
+        self.chunk_ = np.repeat(a[None], chunk, 0)                             # (C, 20)
+
+    def act(self, worlds, observations):
+        return np.stack([self.chunk_] * len(worlds))
+
+    def finished(self, world):
+        return False
+
+
+class CheckpointPolicy:
+    """A train.py checkpoint folder: preprocessing exactly as data.TrainView builds training samples (primary in
+    slot 0, wrist in slot 1, slot 2 empty; proprio normalised with the checkpoint's statistics; the checkpoint's
+    domain id and tokenizer), then train.Policy.generate_actions (X-VLA's 10-step sampler, guided if the
+    checkpoint has a fusion module). One batched call for all worlds that re-plan at this step."""
+    needs_obs = True
+
+    def __init__(self, ckpt, device="cpu", seed=0):
+        import torch
+        from train import load_policy
+        from model import BartTokenizer, WordTokenizer
+        self.torch = torch
+        self.policy, self.config = load_policy(ckpt, device)
+        self.cfg = self.policy.xvla.cfg
+        self.device = torch.device(device)
+        data = self.config.get("data") or {}
+        self.stats = self.config.get("norm_stats") or {k: data[k] for k in ("proprio_mean", "proprio_std") if k in data}
+        if set(self.stats) != {"proprio_mean", "proprio_std"}:
+            raise ValueError(f"{ckpt}/config.json has no proprio statistics (norm_stats); it was not written by "
+                             f"train.py, so the policy's inputs cannot be normalised as in training")
+        self.domain_id = int(self.config.get("domain_id", data.get("domain_id", self.cfg.num_domains - 1)))
+        self.max_len = int(data.get("max_len", 50))
+        self.use_wrist = data.get("wrist_camera", "wrist") is not None
+        has_bart = any(os.path.exists(os.path.join(ckpt, f)) for f in ("tokenizer.json", "vocab.json"))
+        self.tokenizer = BartTokenizer.from_folder(ckpt) if has_bart else WordTokenizer()
+        self.name = os.path.basename(os.path.normpath(ckpt))
+        self.gen = torch.Generator().manual_seed(seed)                        # flow-matching noise, reproducible
+
+    def batch(self, observations):
+        from model import preprocess_images
+        from data import normalize_proprio
+        torch, S, B = self.torch, self.cfg.image_size, len(observations)
+        images = torch.zeros(B, 3, 3, S, S)                                   # (B, V, 3, S, S)
+        images[:, 0] = preprocess_images(np.stack([o["primary"] for o in observations]), S)
+        if self.use_wrist:
+            images[:, 1] = preprocess_images(np.stack([o["wrist"] for o in observations]), S)
+        mask = torch.tensor([[True, self.use_wrist, False]] * B)             # (B, V)
+        proprio = np.stack([normalize_proprio(np.asarray(o["state_ee6d"], np.float32), self.stats)
+                            for o in observations])
+        return {"images": images.to(self.device), "image_mask": mask.to(self.device),
+                "input_ids": self.tokenizer.encode_batch([o["instruction"] for o in observations],
+                                                         max_len=self.max_len).to(self.device),
+                "domain_id": torch.full((B,), self.domain_id, dtype=torch.long, device=self.device),
+                "proprio": torch.from_numpy(proprio).float().to(self.device)}
+
+    def act(self, worlds, observations):
+        torch = self.torch
+        eps = torch.randn(len(observations), self.cfg.chunk, self.cfg.action_dim, generator=self.gen)
+        a = self.policy.generate_actions(self.batch(observations), eps=eps.to(self.device))   # (B, C, 20)
+        return a.float().cpu().numpy()
+
+    def finished(self, world):
+        return False
+
+
+def make_policy(args):
+    if getattr(args, "threads", None):
+        import torch
+        torch.set_num_threads(args.threads)        # tiny models: 1 thread is ~20x faster than 2 on a busy 2-core box
+    if args.policy == "expert":
+        return ExpertPolicy()
+    if args.policy == "rest":
+        return RestPolicy()
+    if not args.ckpt:
+        sys.exit("eval.py: --ckpt DIR is required unless --policy expert or --policy rest is given.")
+    if not os.path.isdir(args.ckpt):
+        sys.exit(f"eval.py: --ckpt {args.ckpt!r} is not a checkpoint folder; train one with train.py first.")
+    return CheckpointPolicy(args.ckpt, args.device, args.seed)
+
+
+# ----------------------------------------------------------------------------------------------------------
+# Closed-loop rollouts in the toy world (sim.py; its World drives robot.py's Controller over EmulatedSO101)
+
+def trial_plan(task, trials=None):
+    """The thesis's layouts (sim.eval_layouts) cycled: [(config, layout kwargs, trial number within config)].
+    Default = 4 trials per layout (§7.1: 16 single-colour, 48 multicolour, 16 per cloth task)."""
+    import sim
+    layouts = sim.eval_layouts(task)
+    n = 4 * len(layouts) if trials is None else int(trials)
+    if n < 1:
+        raise ValueError(f"--trials {trials}: need at least one trial")
+    return [(layouts[i % len(layouts)][0], layouts[i % len(layouts)][1], i // len(layouts)) for i in range(n)]
+
+
+def rollout(task, policy, trials=None, seed=0, replan=30, image_size=64, light=1.0, cam_jitter=0.0,
+            time_limit=None, batch=16, model=None, on_record=None, film=0, film_every=12, progress=True):
+    """Run `trials` episodes of the evaluation layouts in lockstep groups of `batch` worlds; every `replan`
+    control steps each world gets a fresh chunk from one batched policy call and executes its first `replan`
+    actions (X-VLA/LeRobot default: the whole 30-step chunk, n_action_steps = 30). An episode ends at its time
+    limit (sim.EPISODE_SECONDS, Table 1 durations, or `time_limit` s), or early when the policy says it is done.
+    Returns (trial records, filmstrip frames {trial index: [(t, primary uint8)]} for the first `film` trials)."""
+    import sim
+    plan = trial_plan(task, trials)
+    model = model or policy.name
+    records, frames = [], {}
+    bar = None
+    if progress:
+        from tqdm import tqdm
+        bar = tqdm(total=len(plan), desc=f"{model} {task}", unit="trial", file=sys.stderr)
+    for g0 in range(0, len(plan), batch):
+        group = list(range(g0, min(g0 + batch, len(plan))))
+        worlds = []
+        for i in group:
+            w = sim.World(task, seed=seed * 100003 + i, image_size=image_size, camera_jitter=cam_jitter,
+                          light=sim.Light(brightness=light))
+            cfg, kw, _ = plan[i]
+            w.reset(config=cfg, seed=seed * 100003 + i)
+            if time_limit is not None:
+                w.max_steps = int(round(time_limit * w.control_hz))
+            worlds.append(w)
+        chunks, k_in = [None] * len(group), [0] * len(group)
+        active = list(range(len(group)))
+        while active:
+            need = [b for b in active if chunks[b] is None or k_in[b] >= replan]
+            if need:
+                obs = [worlds[b].observe(annotations=False) if policy.needs_obs else None for b in need]
+                out = policy.act([worlds[b] for b in need], obs)             # (len(need), C, 20)
+                assert out.ndim == 3 and out.shape[0] == len(need) and out.shape[2] == 20, out.shape
+                if out.shape[1] < replan:
+                    raise ValueError(f"the policy returns chunks of {out.shape[1]} actions; --replan {replan} "
+                                     f"must not exceed that")
+                for j, b in enumerate(need):
+                    chunks[b], k_in[b] = out[j], 0
+            for b in list(active):
+                if group[b] < film and worlds[b].t % film_every == 0:          # filmstrip: a frame every 1.6 s
+                    frames.setdefault(group[b], []).append((worlds[b].t, worlds[b].observe(False)["primary"]))
+                worlds[b].step(chunks[b][k_in[b]])                             # IK -> EMA -> bus, one control step
+                k_in[b] += 1
+                if worlds[b].done or policy.finished(worlds[b]):
+                    active.remove(b)
+        for b, i in enumerate(group):
+            w = worlds[b]
+            if i < film:
+                frames.setdefault(i, []).append((w.t, w.observe(annotations=False)["primary"]))
+            rec = w.score(model=model, trial=plan[i][2])
+            rec.update(seed=int(seed * 100003 + i), steps=int(w.t), seconds=round(w.t / w.control_hz, 3),
+                       replan=int(replan), light=float(light), cam_jitter=float(cam_jitter))
+            records.append(rec)
+            if on_record is not None:
+                on_record(rec)
+            if bar is not None:
+                bar.update(1)
+    if bar is not None:
+        bar.close()
+    return records, frames
+
+
+def filmstrip(frames, records, path, columns=8):
+    """PNG: one row per filmed trial, `columns` frames evenly spread over its episode, captioned with the
+    trial's configuration and stage scores."""
+    from PIL import Image, ImageDraw
+    rows = sorted(frames)
+    if not rows:
+        return None
+    h, w = frames[rows[0]][0][1].shape[:2]
+    cap = 12
+    columns = min(columns, max(len(frames[i]) for i in rows))
+    sheet = Image.new("RGB", (columns * w, len(rows) * (h + cap)), (255, 255, 255))
+    draw = ImageDraw.Draw(sheet)
+    for r, i in enumerate(rows):
+        fr = frames[i]
+        pick = np.unique(np.linspace(0, len(fr) - 1, min(columns, len(fr))).round().astype(int))
+        for c, k in enumerate(pick):
+            sheet.paste(Image.fromarray(fr[k][1]), (c * w, r * (h + cap) + cap))
+        rec = records[i]
+        stages = " ".join(f"{s}={num(rec[s])}" for s in STAGES[rec["task"]])
+        draw.text((2, r * (h + cap)), f"{rec['config']} #{rec['trial']}: {stages}", fill=(0, 0, 0))
+    os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
+    sheet.save(path)
+    return path
+
+
+def cmd_sim(args):
+    import sim
+    if args.task not in sim.TASKS:
+        sys.exit(f"eval.py sim: unknown --task {args.task!r}; choose one of {', '.join(sim.TASKS)}.")
+    if args.replan < 1:
+        sys.exit(f"eval.py sim: --replan {args.replan} must be at least 1 (actions executed per policy call).")
+    policy = make_policy(args)
+    base = args.name or policy.name
+    out = args.out or os.path.join("runs", "eval", f"{base}_{args.task}.jsonl")
+    if os.path.exists(out) and not args.append:
+        sys.exit(f"eval.py sim: {out} exists; pass --append to add to it or --out another file (nothing overwritten).")
+    image_size = args.image_size or getattr(getattr(policy, "cfg", None), "image_size", 64)
+    os.makedirs(os.path.dirname(os.path.abspath(out)), exist_ok=True)
+    sweep = [(l, j) for l in args.light for j in args.cam_jitter]
+    all_records = []
+    with open(out, "a", encoding="utf-8") as f:
+        def write(rec):                                                        # one line per finished trial
+            f.write(json.dumps(rec) + "\n")
+            f.flush()
+        for light, jit in sweep:
+            name = base if len(sweep) == 1 else f"{base} light={light:g} jitter={jit:g}"
+            recs, frames = rollout(args.task, policy, args.trials, args.seed, args.replan, image_size, light, jit,
+                                   args.time_limit, args.batch, name, write, film=args.film_trials if args.filmstrip else 0)
+            all_records += recs
+            if args.filmstrip:
+                p = args.filmstrip if len(sweep) == 1 else args.filmstrip.replace(".png", f"_l{light:g}_j{jit:g}.png")
+                filmstrip(frames, recs, p)
+                print(f"eval.py: filmstrip written to {p}", file=sys.stderr)
+    print(f"eval.py: {len(all_records)} trial(s) appended to {out}", file=sys.stderr)
+    trials, _ = read_trials([out])
+    names = {r["model"] for r in all_records}
+    summary = summarise([t for t in trials if t["model"] in names and t["task"] == args.task])
+    print(render_markdown(summary))
+    if args.json:
+        write_json_atomic(summary, args.json)
+    return summary, all_records
+
+
+# ----------------------------------------------------------------------------------------------------------
+# The real arm: cameras, the same loop through robot.py's Controller, operator scoring into the same JSONL
+
+class FakeCamera:
+    """Deterministic test pattern (moving gradient + frame counter bar) for --dry-run without cameras."""
+
+    def __init__(self, name, height=480, width=640):
+        self.name, self.h, self.w, self.k = name, height, width, 0
+
+    def read(self):
+        self.k += 1
+        y, x = np.mgrid[0:self.h, 0:self.w]
+        img = np.stack([(x + 7 * self.k) % 256, (y + 3 * self.k) % 256, np.full_like(x, 40 * len(self.name) % 256)], -1)
+        img[: self.h // 20, : (self.k * 13) % self.w] = 255
+        return img.astype(np.uint8)                                         # (H, W, 3)
+
+    def close(self):
+        pass
+
+
+class V4L2Camera:
+    """A V4L2 device through PyAV (optional extra). A thread keeps decoding so read() returns the newest frame,
+    not one that waited in the driver's queue while the arm moved."""
+
+    def __init__(self, device, width=640, height=480, fps=30):
+        import threading
+        try:
+            import av
+        except ImportError:
+            raise SystemExit("eval.py robot: camera capture needs PyAV: pip install av (requirements-extras.txt), "
+                             "or pass --cameras primary=fake wrist=fake for a dry run") from None
+        try:
+            self.container = av.open(device, format="v4l2",
+                                     options={"video_size": f"{width}x{height}", "framerate": str(fps)})
+        except Exception as e:  # av raises its own error classes per platform
+            raise SystemExit(f"eval.py robot: cannot open camera {device!r} ({e}); check `v4l2-ctl --list-devices`")
+        self.latest, self.stop, self.err = None, False, None
+        self.lock = threading.Lock()
+        self.thread = threading.Thread(target=self._loop, daemon=True)
+        self.thread.start()
+
+    def _loop(self):
+        try:
+            for frame in self.container.decode(video=0):
+                img = frame.to_ndarray(format="rgb24")
+                with self.lock:
+                    self.latest = img
+                if self.stop:
+                    break
+        except Exception as e:
+            self.err = e
+
+    def read(self, timeout_s=2.0):
+        import time
+        t0 = time.monotonic()
+        while True:
+            with self.lock:
+                if self.latest is not None:
+                    return self.latest.copy()
+            if self.err is not None or time.monotonic() - t0 > timeout_s:
+                raise RuntimeError(f"camera gave no frame in {timeout_s} s ({self.err})")
+            time.sleep(0.01)
+
+    def close(self):
+        self.stop = True
+        self.container.close()
+
+
+def open_cameras(specs):
+    """['primary=/dev/video0', 'wrist=/dev/video2' | 'wrist=fake'] -> {'primary': cam, 'wrist': cam}."""
+    cams = {}
+    for spec in specs:
+        name, _, src = spec.partition("=")
+        if name not in ("primary", "wrist") or not src:
+            raise SystemExit(f"eval.py robot: --cameras entry {spec!r} must be primary=DEVICE or wrist=DEVICE "
+                             f"(DEVICE a /dev/videoN path or 'fake')")
+        cams[name] = FakeCamera(name) if src == "fake" else V4L2Camera(src)
+    if "primary" not in cams:
+        raise SystemExit("eval.py robot: --cameras needs primary=DEVICE (the frontal view, slot 1 of X-VLA)")
+    cams.setdefault("wrist", FakeCamera("wrist-missing"))
+    return cams
+
+
+def upsample_chunk(chunk, factor):
+    """(C, 20) poses at the data rate -> (C*factor, 20) at the control rate: xyz and rot6d linear from the current
+    target to the next (ee6d_to_pose re-orthonormalises rot6d), gripper held. The thesis runs the arm smoothly with
+    an EMA (§9); ticking 4x per 7.5 Hz action keeps each servo step small."""
+    chunk = np.asarray(chunk, dtype=np.float64)
+    if factor <= 1:
+        return chunk
+    nxt = np.concatenate([chunk[1:], chunk[-1:]])
+    s = (np.arange(factor) / factor)[None, :, None]                           # (1, f, 1)
+    out = chunk[:, None] + s * (nxt - chunk)[:, None]                         # (C, f, 20)
+    out[..., 9] = chunk[:, None, 9]
+    out[..., 19] = chunk[:, None, 19]
+    return out.reshape(-1, chunk.shape[1])
+
+
+def ask(input_fn, prompt, allowed):
+    """Operator prompt until the answer is one of `allowed` (strings); 'q' quits (torque goes off)."""
+    while True:
+        a = input_fn(prompt).strip().lower()
+        if a in allowed:
+            return a
+        if a == "q":
+            raise KeyboardInterrupt
+        print(f"  please answer one of {', '.join(allowed)} (q quits)")
+
+
+def score_prompt(task, input_fn):
+    """One operator answer per stage (§7.1 criteria) -> {stage: value}."""
+    hints = {"grasp": "1 = within 2 cm of the target corner, 0.5 = 2-5 cm, 0 = elsewhere / no grasp",
+             "fold": "1 = corners within 2 cm, 0.5 = 2-5 cm, 0 = otherwise",
+             "wrong_cube": "1 = it approached the non-commanded cube"}
+    out = {}
+    for s in STAGES[task]:
+        allowed = ("0", "0.5", "1") if (task, s) in PARTIAL else ("0", "1")
+        a = ask(input_fn, f"  {LABEL[s]} [{'/'.join(allowed)}]{' (' + hints[s] + ')' if s in hints else ''}: ", allowed)
+        out[s] = float(a) if (task, s) in PARTIAL else int(a)
+    return out
+
+
+def cmd_robot(args, input_fn=input, print_fn=print):
+    """Trials on the arm: for each planned trial the operator sets the scene up, the policy runs closed loop for
+    the time limit (Ctrl-C ends a trial early), the arm returns to its start pose, the operator scores each stage
+    and the record is appended at once. Torque is switched off on every exit path (robot.SO101 context)."""
+    import robot
+    import sim
+    if args.task not in sim.TASKS:
+        sys.exit(f"eval.py robot: unknown --task {args.task!r}; choose one of {', '.join(sim.TASKS)}.")
+    policy = make_policy(args)
+    if policy.name == "expert":
+        sys.exit("eval.py robot: the scripted expert needs the toy world's true state; use --ckpt or --policy rest.")
+    emu = None
+    if args.port == "emulated":
+        emu = robot.EmulatedSO101()
+        port, cal = emu, robot.DEFAULT_CALIBRATION
+    else:
+        if not args.calibration:
+            sys.exit("eval.py robot: a real arm needs --calibration FILE (python robot.py calibrate writes one).")
+        port, cal = args.port, robot.load_calibration(args.calibration)
+    out = args.out or os.path.join("runs", "eval", f"{args.name or policy.name}_{args.task}_robot.jsonl")
+    os.makedirs(os.path.dirname(os.path.abspath(out)), exist_ok=True)
+    cams = open_cameras(args.cameras)
+    hz = float(args.control_hz)
+    factor = max(1, int(round(hz / 7.5)))                                      # data rate 7.5 Hz (§7.2)
+    limit = args.time_limit or sim.EPISODE_SECONDS[args.task]
+    written = 0
+    with robot.SO101(robot.FeetechBus(port), cal) as arm:                      # torque off on exit / Ctrl-C / error
+        arm.connect(enable_torque=not args.dry_run)
+        if args.dry_run:                                                       # compute everything, send no goal
+            def dry_write(raw, _cal=arm.cal):
+                raw = np.array([min(max(int(r), _cal[n].range_min), _cal[n].range_max)
+                                for r, n in zip(raw, robot.MOTOR_NAMES)])
+                print_fn(f"    dry-run goal raw {raw.tolist()} (ids 1-6: {', '.join(robot.MOTOR_NAMES)})")
+                return raw
+            arm.write_goal_raw = dry_write
+        ctl = robot.Controller(arm, robot.ControlConfig(fps=hz))
+        advance = emu.advance if emu is not None else None                     # emulator: simulated clock
+        with open(out, "a", encoding="utf-8") as f:
+            try:
+                for cfg, kw, k in trial_plan(args.task, args.trials):
+                    colour = kw.get("commanded", "orange")
+                    instruction = sim.INSTRUCTIONS[args.task].format(color=colour)
+                    where = (f"{kw['commanded']} cube on the {kw['side']} (image left = robot's right), "
+                             f"{kw['distractor']} cube on the other side" if "commanded" in kw else f"layout {cfg}")
+                    a = ask(input_fn, f"trial {k} of config {cfg}: set up {where}; ENTER = run, s = skip: ", ("", "s"))
+                    if a == "s":
+                        continue
+                    ctl.reset()
+                    start = ctl.observe()["ee6d"]
+                    t_run, steps = 0.0, 0
+                    try:
+                        while t_run < limit:
+                            state = np.zeros(20, np.float32)
+                            state[:10] = ctl.observe()["ee6d"]
+                            obs = dict(primary=cams["primary"].read(), wrist=cams["wrist"].read(), state_ee6d=state,
+                                       instruction=instruction)
+                            chunk = policy.act([None], [obs])[0][:args.replan]                     # (k, 20)
+                            ticks = upsample_chunk(chunk, factor)[:max(1, int(round((limit - t_run) * hz)))]
+                            res = ctl.run_chunk(ticks[:, :10], advance=advance)
+                            t_run += len(res) / hz
+                            steps += -(-len(res) // factor)
+                    except KeyboardInterrupt:
+                        print_fn("  trial stopped by the operator")
+                    home = np.repeat(start[None], max(1, int(args.home_seconds * hz)), 0)   # back to the start pose
+                    ctl.run_chunk(home, advance=advance)
+                    rec = dict(model=args.name or policy.name, task=args.task, config=cfg, trial=int(k))
+                    if "commanded" in kw:
+                        rec.update(commanded=kw["commanded"], distractor=kw["distractor"], side=kw["side"])
+                    rec.update(score_prompt(args.task, input_fn))
+                    rec.update(robot=True, dry_run=bool(args.dry_run), seconds=round(t_run, 2), steps=steps,
+                               replan=int(args.replan), controller=dict(ctl.stats))
+                    f.write(json.dumps(rec) + "\n")
+                    f.flush()
+                    written += 1
+            except KeyboardInterrupt:
+                print_fn("stopped by the operator; torque goes off, the trials scored so far are kept")
+            except EOFError:
+                print_fn("operator input ended; torque goes off, the trials scored so far are kept")
+    for c in cams.values():
+        c.close()
+    print_fn(f"{written} trial(s) appended to {out}")
+    return out, emu
+
+
+# ----------------------------------------------------------------------------------------------------------
+# Offline: validation losses on held-out episodes (Tables 2, 11, 12)
+
+def cmd_offline(args):
+    """Position / orientation / gripper (+ guidance, for checkpoints with decoders) losses of a checkpoint on
+    held-out episodes, with the checkpoint's own normalisation statistics and fixed flow-matching noise
+    (train.evaluate), so numbers are comparable between checkpoints."""
+    import types
+    import torch
+    from data import DataConfig, TrainView, open_dataset
+    from train import load_policy, evaluate, Teachers
+    from torch.utils.data import DataLoader
+    if not os.path.isdir(args.ckpt):
+        sys.exit(f"eval.py offline: --ckpt {args.ckpt!r} is not a checkpoint folder.")
+    if not os.path.isdir(args.data):
+        sys.exit(f"eval.py offline: --data {args.data!r} is not a dataset folder (toy or LeRobot).")
+    torch.set_num_threads(args.threads)
+    policy, config = load_policy(args.ckpt, args.device)
+    conf = config.get("data") or {}
+    ds = open_dataset(args.data)
+    if hasattr(ds, "load_all"):
+        ds.load_all()
+    index = {int(ds.episodes[e]["episode_index"]): e for e in range(ds.num_episodes)}
+    same = os.path.abspath(args.data) == conf.get("data")
+    if args.episodes == "val" and same and conf.get("val_episodes"):
+        episodes = [index[i] for i in conf["val_episodes"] if i in index]     # the run's own held-out split
+    else:
+        episodes = list(range(ds.num_episodes))                               # another dataset: all of it is held out
+    mcfg = policy.xvla.cfg
+    dcfg = DataConfig(image_size=mcfg.image_size, chunk=mcfg.chunk, max_len=int(conf.get("max_len", 50)),
+                      gripper_threshold=conf.get("gripper_threshold") if same else None,
+                      primary_camera=conf.get("primary_camera") if same else None,
+                      wrist_camera=conf.get("wrist_camera") if same else None)
+    stats = config.get("norm_stats") or {k: conf[k] for k in ("proprio_mean", "proprio_std")}
+    view = TrainView(ds, dcfg, episodes, stats=stats)
+    loader = DataLoader(view, batch_size=args.batch_size, shuffle=False, num_workers=0)
+    teachers = None
+    if len(policy.decoders):
+        import sim
+        teachers = Teachers(policy.decoders, args.dino_weights, args.cedirnet_maps, num_classes=len(sim.SEG),
+                            device=torch.device(args.device))
+    domain_id = int(config.get("domain_id", mcfg.num_domains - 1))
+    tcfg = types.SimpleNamespace(val_batches=args.max_batches or 10 ** 9, seed=int(config.get("train", {}).get("seed", 0)))
+    res = evaluate(policy, loader, teachers, tcfg, torch.device(args.device), domain_id, __import__("contextlib").nullcontext)
+    res.update(checkpoint=os.path.abspath(args.ckpt), data=os.path.abspath(args.data), episodes=len(episodes),
+               split="held-out (the run's val split)" if (args.episodes == "val" and same) else "all episodes")
+    cols = [("position_loss", "Pos."), ("rotate6D_loss", "Orient."), ("gripper_loss", "Grip.")] + \
+           [(k, k[len("guide_"):]) for k in sorted(res) if k.startswith("guide_")]
+    print(_table(["Checkpoint", "Episodes", "Samples"] + [c[1] for c in cols],
+                 [[os.path.basename(os.path.normpath(args.ckpt)), str(len(episodes)), str(res["samples"])] +
+                  [f"{res[k]:.3f}" for k, _ in cols]]))
+    if args.json:
+        write_json_atomic(res, args.json)
+    return res
+
+
+# ----------------------------------------------------------------------------------------------------------
 # CLI
 
 def cmd_report(args):
@@ -421,6 +940,72 @@ def build_parser():
     r.add_argument("trials", nargs="+", help="JSONL trial logs; several files/models are shown side by side")
     r.add_argument("--json", default=None, help="also write the {model: {task: summary}} JSON here (DESIGN.md)")
     r.set_defaults(func=cmd_report)
+
+    s = sub.add_parser("sim", help="closed-loop rollouts in the toy world under the thesis's evaluation layouts")
+    s.add_argument("--ckpt", default=None, help="train.py checkpoint folder (not needed with --policy expert|rest)")
+    s.add_argument("--policy", default="ckpt", choices=("ckpt", "expert", "rest"),
+                   help="expert / rest: stand-ins without a checkpoint (upper and lower reference)")
+    s.add_argument("--task", required=True, help="pickplace-orange | pickplace-multicolor | cloth-corner-box | "
+                                                 "cloth-corner-fold")
+    s.add_argument("--trials", type=int, default=None,
+                   help="total trials, cycled over the layouts (default 4 per layout, as the thesis: 16 / 48 / 16 / 16)")
+    s.add_argument("--seed", type=int, default=0, help="world jitter and flow-matching noise seed")
+    s.add_argument("--replan", type=int, default=30,
+                   help="actions executed per policy call (X-VLA/LeRobot n_action_steps = 30: the whole chunk)")
+    s.add_argument("--time-limit", type=float, default=None,
+                   help="seconds per episode (default sim.EPISODE_SECONDS, the Table 1 average durations)")
+    s.add_argument("--light", type=float, nargs="+", default=[1.0],
+                   help="lighting brightness level(s); several = a robustness sweep, one model row per level")
+    s.add_argument("--cam-jitter", type=float, nargs="+", default=[0.0],
+                   help="primary-camera pose jitter std in metres (eye and target); several = a sweep (§9)")
+    s.add_argument("--image-size", type=int, default=None, help="render size (default: the model's image size)")
+    s.add_argument("--batch", type=int, default=16, help="worlds stepped in lockstep; one policy call per re-plan")
+    s.add_argument("--name", default=None, help="model name in the records (default: checkpoint folder name)")
+    s.add_argument("--out", default=None, help="trial JSONL (default runs/eval/NAME_TASK.jsonl)")
+    s.add_argument("--append", action="store_true", help="add to an existing --out file instead of refusing")
+    s.add_argument("--json", default=None, help="also write the report's JSON summary here")
+    s.add_argument("--filmstrip", default=None, help="PNG of the first --film-trials rollouts")
+    s.add_argument("--film-trials", type=int, default=4, help="how many trials the filmstrip shows")
+    s.add_argument("--device", default="cpu", help="torch device for the policy (cpu, cuda)")
+    s.add_argument("--threads", type=int, default=1, help="torch CPU threads (tiny presets run best on 1; raise for full)")
+    s.set_defaults(func=cmd_sim)
+
+    r = sub.add_parser("robot", help="the same loop on a real SO-101, the operator scores each stage")
+    r.add_argument("--ckpt", default=None, help="train.py checkpoint folder")
+    r.add_argument("--policy", default="ckpt", choices=("ckpt", "rest"), help="rest: hold the start pose (checks)")
+    r.add_argument("--task", required=True, help="which thesis task (sets the instruction and the stages asked)")
+    r.add_argument("--port", required=True, help="serial device (e.g. /dev/ttyACM0), or 'emulated' (robot.EmulatedSO101)")
+    r.add_argument("--calibration", default=None, help="LeRobot calibration JSON of the arm (robot.py calibrate)")
+    r.add_argument("--cameras", nargs="+", default=["primary=fake", "wrist=fake"],
+                   help="primary=/dev/videoN wrist=/dev/videoM (PyAV v4l2), or =fake for a test pattern")
+    r.add_argument("--dry-run", action="store_true", help="torque stays off; goals are printed, never sent")
+    r.add_argument("--trials", type=int, default=None, help="trials over the layouts (default 4 per layout)")
+    r.add_argument("--replan", type=int, default=30, help="actions executed per policy call")
+    r.add_argument("--control-hz", type=float, default=30.0,
+                   help="controller rate; actions (7.5 Hz) are interpolated to it (30 Hz = LeRobot's loop)")
+    r.add_argument("--time-limit", type=float, default=None, help="seconds per trial (default: Table 1 durations)")
+    r.add_argument("--home-seconds", type=float, default=3.0,
+                   help="after each trial the arm is driven back to its start pose for this long")
+    r.add_argument("--seed", type=int, default=0, help="flow-matching noise seed")
+    r.add_argument("--name", default=None, help="model name in the records")
+    r.add_argument("--out", default=None, help="trial JSONL (appended; default runs/eval/NAME_TASK_robot.jsonl)")
+    r.add_argument("--device", default="cpu", help="torch device for the policy")
+    r.add_argument("--threads", type=int, default=1, help="torch CPU threads (tiny presets run best on 1; raise for full)")
+    r.set_defaults(func=cmd_robot)
+
+    o = sub.add_parser("offline", help="validation losses per component on held-out episodes (Tables 2, 11, 12)")
+    o.add_argument("--ckpt", required=True, help="train.py checkpoint folder")
+    o.add_argument("--data", required=True, help="dataset folder (toy or LeRobot)")
+    o.add_argument("--episodes", default="val", choices=("val", "all"),
+                   help="val: the run's held-out split when --data is its training data; all: every episode")
+    o.add_argument("--batch-size", type=int, default=16, help="evaluation batch")
+    o.add_argument("--max-batches", type=int, default=None, help="stop after this many batches (quick looks)")
+    o.add_argument("--dino-weights", default=None, help="DINOv2 ViT-B/14 weights for the dino guidance loss")
+    o.add_argument("--cedirnet-maps", default=None, help="precomputed CeDiRNet maps for the cedirnet guidance loss")
+    o.add_argument("--json", default=None, help="also write the numbers here")
+    o.add_argument("--device", default="cpu", help="torch device")
+    o.add_argument("--threads", type=int, default=1, help="torch CPU threads (tiny presets run best on 1; raise for full)")
+    o.set_defaults(func=cmd_offline)
     return ap
 
 

@@ -5,6 +5,7 @@ import os
 import subprocess
 import sys
 
+import numpy as np
 import pytest
 
 from conftest import ROOT
@@ -173,8 +174,10 @@ def test_markdown_side_by_side_marks_best_per_column():
             assert len(widths) == 1, table
 
 
-def test_single_model_has_no_bold():
+def test_single_model_or_ties_have_no_bold():
     assert "**" not in ev.render_markdown(ev.summarise(ORANGE))
+    twin = [dict(r, model="Copy") for r in ORANGE]
+    assert "**" not in ev.render_markdown(ev.summarise(ORANGE + twin))
 
 
 # ---------------------------------------------------------------- bad input and the CLI
@@ -227,3 +230,203 @@ def test_cli_several_files_and_errors(tmp_path):
     r = subprocess.run([sys.executable, os.path.join(ROOT, "eval.py"), "report", str(junk)],
                        capture_output=True, text=True, timeout=60)
     assert r.returncode != 0 and ":1:" in r.stderr and ":2:" in r.stderr and "no valid trials" in r.stderr
+
+
+# ---------------------------------------------------------------- closed loop in the toy world (sim.py)
+
+@pytest.fixture
+def one_thread():
+    """Tiny tensors: one intra-op thread, far faster when other processes share the cores."""
+    import torch
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(n)
+
+
+def stage_rates(records, task):
+    return {s: sum(r[s] for r in records) / len(records) for s in ev.STAGES[task]}
+
+
+@pytest.mark.parametrize("task", ["pickplace-orange", "pickplace-multicolor", "cloth-corner-box", "cloth-corner-fold"])
+def test_expert_scores_at_least_95_percent_on_every_stage(task):
+    import sim
+    n_layouts = len(sim.eval_layouts(task))
+    records, _ = ev.rollout(task, ev.ExpertPolicy(), trials=n_layouts, seed=0, progress=False)  # each layout once
+    assert sorted({str(r["config"]) for r in records}) == sorted(str(c) for c, _ in sim.eval_layouts(task))
+    rates = stage_rates(records, task)
+    for s, v in rates.items():
+        if s == "wrong_cube":
+            assert v <= 0.05, rates
+        else:
+            assert v >= 0.95, (s, rates, records)
+    trials, problems = [], []
+    for r in records:                                    # every record is a valid DESIGN.md trial line
+        trials.append(ev.validate_trial(json.loads(json.dumps(r))))
+    assert ev.summarise(trials)["expert"][task]["n"] == n_layouts
+
+
+@pytest.mark.parametrize("task", ["pickplace-orange", "pickplace-multicolor", "cloth-corner-box", "cloth-corner-fold"])
+def test_rest_pose_scores_zero_on_acquisition_and_target_stages(task):
+    records, _ = ev.rollout(task, ev.RestPolicy(), trials=2, seed=1, time_limit=4.0, progress=False)
+    first = {"pickplace-orange": ("acquisition", "drop"), "pickplace-multicolor": ("approach", "grasp", "wrong_cube"),
+             "cloth-corner-box": ("target_id", "grasp", "placement"), "cloth-corner-fold": ("target_id", "grasp", "fold")}
+    for r in records:
+        assert all(r[s] == 0 for s in first[task]), r
+        assert r["steps"] == 30                          # 4 s time limit at the 7.5 Hz control rate
+
+
+class CountingPolicy:
+    """Records every batched call; returns the rest pose so episodes are cheap."""
+    name, needs_obs = "counting", True
+
+    def __init__(self):
+        self.rest, self.calls = ev.RestPolicy(chunk=30), []
+
+    def act(self, worlds, observations):
+        self.calls.append((len(worlds), [w.t for w in worlds], [o["instruction"] for o in observations]))
+        return self.rest.act(worlds, observations)
+
+    def finished(self, world):
+        return False
+
+
+def test_replanning_batching_and_time_limit():
+    p = CountingPolicy()
+    records, frames = ev.rollout("pickplace-multicolor", p, trials=5, replan=7, time_limit=4.0, batch=3,
+                                 progress=False, film=2, film_every=10)
+    # 5 trials in lockstep groups of 3 and 2; 30 steps each, re-planned at t = 0, 7, 14, 21, 28 -> 5 calls per group
+    assert [c[0] for c in p.calls] == [3] * 5 + [2] * 5
+    assert [c[1][0] for c in p.calls[:5]] == [0, 7, 14, 21, 28]
+    assert all(r["steps"] == 30 and r["replan"] == 7 for r in records)
+    # trials cycle over the 12 multicolour layouts; the instruction names the commanded colour (Table 1)
+    assert [r["config"] for r in records] == ["orange/blue-L", "orange/blue-R", "blue/orange-L", "blue/orange-R",
+                                              "orange/red-L"]
+    assert p.calls[0][2][2] == "Pick up blue cube and place inside white box"
+    assert sorted(frames) == [0, 1] and [t for t, _ in frames[0]] == [0, 10, 20, 30]
+
+
+def tiny_checkpoint(path, **data_extra):
+    """A random tiny X-VLA saved the way train.py saves one (model config, proprio stats, domain id, data view)."""
+    import torch
+    from model import XVLA, XVLAConfig, save_xvla
+    torch.manual_seed(0)
+    cfg = XVLAConfig.preset("tiny")
+    save_xvla(str(path), XVLA(cfg), config_extra={
+        "norm_stats": {"proprio_mean": [0.0] * 20, "proprio_std": [1.0] * 20}, "domain_id": cfg.num_domains - 1,
+        "data": dict({"max_len": 50, "wrist_camera": "observation.images.wrist", "image_size": cfg.image_size},
+                     **data_extra)})
+    return str(path)
+
+
+def test_sim_cli_with_a_checkpoint_writes_jsonl_report_and_filmstrip(tmp_path, one_thread):
+    ck = tiny_checkpoint(tmp_path / "ck")
+    out, js, film = tmp_path / "t.jsonl", tmp_path / "s.json", tmp_path / "film.png"
+    args = ev.build_parser().parse_args(["sim", "--ckpt", ck, "--task", "cloth-corner-box", "--trials", "3",
+                                         "--time-limit", "2", "--out", str(out), "--json", str(js),
+                                         "--filmstrip", str(film), "--film-trials", "2", "--light", "0.6", "1.0"])
+    summary, records = ev.cmd_sim(args)
+    lines = out.read_text().splitlines()
+    assert len(lines) == 6 and len(records) == 6           # 3 trials x 2 lighting levels, one line each
+    assert set(summary) == {"ck light=0.6 jitter=0", "ck light=1 jitter=0"}
+    assert json.loads(js.read_text())["ck light=1 jitter=0"]["cloth-corner-box"]["n"] == 3
+    from PIL import Image
+    for light in ("0.6", "1"):
+        im = Image.open(str(tmp_path / f"film_l{light}_j0.png"))
+        assert im.size == (3 * 64, 2 * (64 + 12))   # frames at t = 0, 12 and the last (15) x 2 trials + captions
+    # refusing to overwrite: the file keeps its 6 lines
+    with pytest.raises(SystemExit, match="exists"):
+        ev.cmd_sim(args)
+    assert len(out.read_text().splitlines()) == 6
+    with pytest.raises(SystemExit, match="unknown --task"):
+        ev.cmd_sim(ev.build_parser().parse_args(["sim", "--policy", "expert", "--task", "folding"]))
+
+
+# ---------------------------------------------------------------- the real-arm loop against the emulated bus
+
+def test_robot_dry_run_on_the_emulated_bus(tmp_path, one_thread):
+    import robot
+    ck = tiny_checkpoint(tmp_path / "ck")
+    out = tmp_path / "robot.jsonl"
+    answers = iter(["", "1", "0", "1",          # trial 0 of orange/blue-L: run, approach 1, grasp 0, wrong 0... (1)
+                    "s",                        # skip the next trial
+                    "", "x", "0", "0", "0",     # a bad answer is asked again
+                    "q"])                       # quit: torque off, records kept
+    printed = []
+    args = ev.build_parser().parse_args(["robot", "--ckpt", ck, "--task", "pickplace-multicolor", "--port", "emulated",
+                                         "--dry-run", "--time-limit", "0.5", "--home-seconds", "0.5", "--out", str(out)])
+    path, emu = ev.cmd_robot(args, input_fn=lambda prompt: next(answers), print_fn=printed.append)
+    recs = [json.loads(l) for l in out.read_text().splitlines()]
+    assert [(r["config"], r["approach"], r["grasp"], r["wrong_cube"]) for r in recs] == [
+        ("orange/blue-L", 1, 0, 1), ("blue/orange-L", 0, 0, 0)]
+    assert recs[0]["commanded"] == "orange" and recs[0]["side"] == "L" and recs[0]["dry_run"] is True
+    assert [ev.validate_trial(r)["approach"] for r in recs] == [1, 0]
+    goals = [p for p in printed if "dry-run goal" in p]
+    assert len(goals) == 2 * (15 + 15)          # 0.5 s at 30 Hz + 0.5 s back home, per trial
+    assert emu.goal_log == []                   # nothing was sent: the arm never moved
+    ids = [robot.MOTOR_IDS[n] for n in robot.MOTOR_NAMES]
+    assert all(emu._get(i, "Torque_Enable") == 0 for i in ids)
+
+
+def test_robot_emulated_arm_moves_and_torque_is_off_after(tmp_path, one_thread):
+    import robot
+    answers = iter(["", "1", "1"])
+    args = ev.build_parser().parse_args(["robot", "--policy", "rest", "--task", "pickplace-orange", "--port",
+                                         "emulated", "--trials", "1", "--time-limit", "1", "--home-seconds", "1.5", "--out",
+                                         str(tmp_path / "r.jsonl")])
+    _, emu = ev.cmd_robot(args, input_fn=lambda prompt: next(answers), print_fn=lambda *a: None)
+    raws = np.array([g[2] for g in emu.goal_log])
+    assert len(raws) > 0 and np.ptp(raws) > 50   # goals went over the bus and changed (the arm moved)
+    q, _ = emu.true_joints()                     # the emulator powers on at robot.REST_Q; after the trial the
+    assert np.allclose(robot.fk(q)[:3, 3], robot.fk(robot.REST_Q)[:3, 3], atol=0.01)   # arm is driven back there
+    assert all(emu._get(robot.MOTOR_IDS[n], "Torque_Enable") == 0 for n in robot.MOTOR_NAMES)
+    rec = json.loads((tmp_path / "r.jsonl").read_text())
+    assert (rec["acquisition"], rec["drop"], rec["robot"]) == (1, 1, True)
+
+
+def test_upsample_chunk_interpolates_poses_and_holds_the_gripper():
+    c = np.zeros((2, 20))
+    c[0, :3], c[1, :3] = [0.1, 0.0, 0.1], [0.2, 0.0, 0.1]
+    c[:, 9] = [0.0, 1.0]
+    u = ev.upsample_chunk(c, 4)
+    assert u.shape == (8, 20)
+    assert np.allclose(u[:4, 0], [0.1, 0.125, 0.15, 0.175]) and np.allclose(u[4:, 0], 0.2)
+    assert list(u[:, 9]) == [0, 0, 0, 0, 1, 1, 1, 1]
+
+
+# ---------------------------------------------------------------- offline validation losses
+
+def test_offline_reproduces_train_py_validation(tmp_path, one_thread):
+    """eval.py offline rebuilds the held-out view from the checkpoint alone (split, stats, tokenizer, domain id) and
+    must give exactly the validation numbers train.py logged at the end of its run."""
+    import data
+    import train
+    rng = np.random.default_rng(0)
+    root = str(tmp_path / "toy")
+    w = data.ToyWriter(root, "pickplace-orange", 7.5, (64, 64))
+    for e in range(5):
+        n = 12
+        ee = np.zeros((n, 20), np.float32)
+        ee[:, :3] = np.linspace([0.2, -0.1, 0.05], [0.25, 0.1, 0.15], n) + rng.normal(0, 0.005, (n, 3))
+        ee[:, 3:9] = [1, 0, 0, 1, 0, 0]
+        ee[:, 9] = np.arange(n) >= n // 2
+        joints = np.cumsum(rng.normal(0, 2, (n, 6)), 0).astype(np.float32)
+        img = rng.integers(0, 256, (n, 64, 64, 3), dtype=np.uint8)
+        w.add({"observation.state": joints, "action": np.roll(joints, -1, 0), "observation.ee6d": ee,
+               "action.ee6d": np.roll(ee, -1, 0), "observation.images.front": img,
+               "observation.images.wrist": np.ascontiguousarray(img[:, ::-1])},
+              "Pick up orange cube and place inside white box", seed=e)
+    ck = str(tmp_path / "ck")
+    train.run(train.parse_args(["--regime", "baseline", "--init", "scratch", "--data", root, "--out", ck,
+                                "--steps", "1", "--batch-size", "4", "--val-every", "1", "--val-batches", "2",
+                                "--log-every", "1", "--save-every", "1"]))
+    logged = json.load(open(os.path.join(ck, "val.json")))[-1]
+    args = ev.build_parser().parse_args(["offline", "--ckpt", ck, "--data", root, "--batch-size", "4",
+                                         "--max-batches", "2", "--json", str(tmp_path / "off.json")])
+    res = ev.cmd_offline(args)
+    for k in ("position_loss", "rotate6D_loss", "gripper_loss"):
+        assert res[k] == pytest.approx(logged[k], rel=1e-6), k
+    assert res["samples"] == logged["samples"] and res["episodes"] == 1     # the one held-out episode of 5
+    assert json.load(open(tmp_path / "off.json"))["position_loss"] == pytest.approx(res["position_loss"])
+    every = ev.cmd_offline(ev.build_parser().parse_args(["offline", "--ckpt", ck, "--data", root, "--episodes", "all"]))
+    assert every["episodes"] == 5 and every["samples"] == 5 * 12
