@@ -1018,7 +1018,7 @@ def encode_video(path, frames, fps, codec=None):
 
 
 def _feature_stats(x):
-    x = np.asarray(x, dtype=np.float64)
+    x = np.asarray(x, dtype=np.float64).reshape(len(x), -1)  # [1] features -> lists of one number (spec §1.1)
     q = {f"q{int(p * 100):02d}": np.quantile(x, p, axis=0).tolist() for p in (0.01, 0.10, 0.50, 0.90, 0.99)}
     return dict(min=x.min(0).tolist(), max=x.max(0).tolist(), mean=x.mean(0).tolist(), std=x.std(0).tolist(),
                 count=[len(x)], **q)

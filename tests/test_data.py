@@ -122,9 +122,18 @@ def test_v30_variations_task_column_missing_stats_extra_keys(tmp_path):
     t = pq.read_table(dst / "meta" / "tasks.parquet")                         # 0.6.1 names the index column 'task'
     pq.write_table(pa.table({"task_index": t["task_index"], "task": t["__index_level_0__"]}),
                    dst / "meta" / "tasks.parquet")
+    # episode 2 moved to a second data file (LeRobot starts file-001 when file-000 reaches its size limit)
+    d = pq.read_table(dst / "data" / "chunk-000" / "file-000.parquet")
+    pq.write_table(d.slice(0, 54), dst / "data" / "chunk-000" / "file-000.parquet")
+    pq.write_table(d.slice(54), dst / "data" / "chunk-000" / "file-001.parquet")
+    p = dst / "meta" / "episodes" / "chunk-000" / "file-000.parquet"
+    e = pq.read_table(p)
+    i = e.column_names.index("data/file_index")
+    pq.write_table(e.set_column(i, "data/file_index", pa.array([0, 0, 1], pa.int64())), p)
     ds = data.open_dataset(str(dst))
-    assert ds.stats is None and ds.tasks == EXPECTED["tasks"]
+    assert ds.stats is None and ds.tasks == EXPECTED["tasks"] and ds.num_frames == 90
     assert data.frame_summary(ds, 89)["action"] == [36, -8, 36, 43, 6, 100]
+    assert data.frame_summary(ds, 54)["observation.state"] == fixture_state(2, 0, 36)
 
 
 def test_missing_field_and_corrupt_files_give_clear_errors(tmp_path):
