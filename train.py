@@ -328,6 +328,17 @@ class Teachers:
         return tuple(batch["images"].shape[-2:])
 
 
+def oracle_classes(config):
+    """Class count of the toy DINO oracle's random projection: the one the decoder was distilled with (train.py
+    stage 1 or distill.py's --num-classes), else sim.py's segmentation labels."""
+    if config.get("oracle_num_classes"):
+        return int(config["oracle_num_classes"])
+    if (config.get("distill") or {}).get("num_classes"):
+        return int(config["distill"]["num_classes"])
+    import sim
+    return len(sim.SEG)
+
+
 def to_uint8(images):
     """ImageNet-normalised (B, 3, S, S) -> uint8 (B, S, S, 3) (for the DINOv2 teacher's own preprocessing)."""
     mean = torch.tensor((0.485, 0.456, 0.406)).view(1, 3, 1, 1)
@@ -634,6 +645,14 @@ def make_tokenizer(args, mcfg):
     return WordTokenizer()
 
 
+def copy_tokenizer(args, out_dir):
+    import shutil
+    src = args.tokenizer or (args.init if args.init not in (None, "scratch") else None)
+    for f in ("tokenizer.json", "vocab.json", "merges.txt", "tokenizer_config.json"):
+        if src and os.path.isfile(os.path.join(src, f)) and os.path.abspath(src) != os.path.abspath(out_dir):
+            shutil.copyfile(os.path.join(src, f), os.path.join(out_dir, f))
+
+
 def build_data(args, mcfg, tokenizer):
     """Training and held-out views of --data (split by episode, data.py), proprio stats from the training split."""
     from data import DataConfig, TrainView, open_dataset, split_episodes
@@ -745,10 +764,9 @@ def run(args, data=None):
                              start_micro=start * tcfg.grad_accum)
         val_loader = (DataLoader(val_set, batch_size=micro, shuffle=False, num_workers=args.num_workers)
                       if val_set is not None and master else None)
-        teachers = None
+        teachers, num_classes = None, oracle_classes(icfg)
         if len(policy.decoders):
-            import sim
-            teachers = Teachers(policy.decoders, args.dino_weights, args.cedirnet_maps, num_classes=len(sim.SEG),
+            teachers = Teachers(policy.decoders, args.dino_weights, args.cedirnet_maps, num_classes=num_classes,
                                 device=device)
         guide_in_loss = args.regime in ("implicit", "explicit")
 
@@ -771,7 +789,7 @@ def run(args, data=None):
                   "decoders": {n: d.cfg.to_dict() for n, d in policy.decoders.items()},
                   "guide_source": policy.guide_source, "guide": args.guide if len(policy.decoders) else None,
                   "norm_stats": {k: data_conf[k] for k in ("proprio_mean", "proprio_std") if k in data_conf},
-                  "data": data_conf, "domain_id": domain_id, "train": tcfg.to_dict(),
+                  "data": data_conf, "domain_id": domain_id, "train": tcfg.to_dict(), "oracle_num_classes": num_classes,
                   "init": args.init if state is None else icfg.get("init"),
                   "run": f"{args.regime}" + (f"/{args.stage}" if args.stage != "-" else "") +
                          (f"/{args.fusion}" if args.fusion else "")}
@@ -780,6 +798,7 @@ def run(args, data=None):
             else icfg.get("lineage", [])
         if master:
             os.makedirs(out_dir, exist_ok=True)
+            copy_tokenizer(args, out_dir)                                     # so eval.py / the next stage find it
 
         model = policy
         if args.compile:
