@@ -138,10 +138,10 @@ class Camera:
         return uv, z
 
 
-PRIMARY_EYE, PRIMARY_TARGET, PRIMARY_FOV = (0.60, 0.0, 0.42), (0.17, 0.0, 0.0), 62.0
+PRIMARY_EYE, PRIMARY_TARGET, PRIMARY_FOV = (0.48, 0.0, 0.40), (0.14, 0.0, 0.03), 55.0
 # Wrist camera in gripper_frame_link coordinates: behind the fixed jaw, looking along the approach axis (+z),
 # aimed a little toward the moving jaw so the grasp point between the pads is near the image centre.
-WRIST_EYE_EE, WRIST_TARGET_EE, WRIST_FOV = (0.030, 0.0, -0.085), (-0.020, 0.0, 0.10), 80.0
+WRIST_EYE_EE, WRIST_TARGET_EE, WRIST_FOV = (0.020, 0.030, -0.080), (-0.025, 0.0, 0.08), 75.0
 
 
 # ==================================================================================================
@@ -254,7 +254,7 @@ def render(scene_arrays, cam, light, segmentation=False, near=0.01):
                 continue
             pts = np.stack([K[0, 0] * poly[:, 0] / poly[:, 2] + K[0, 2],
                             K[1, 1] * poly[:, 1] / poly[:, 2] + K[1, 2]], -1) - 0.5
-            pts = np.clip(pts, -4 * W, 5 * W).reshape(-1).tolist()
+            pts = pts.reshape(-1).tolist()
         elif inside[p]:
             pts = flat[p]
         else:
@@ -341,6 +341,7 @@ class Cloth:
             stiff.append(np.full(a.size, k))
         self.pairs = np.concatenate(pairs)                          # (E, 2)
         self.k = np.concatenate(stiff)                              # (E,)
+        self.stretch_only = self.k < 1.0                            # cloth buckles freely: only stretch resists
         self.rest = np.linalg.norm(self.x[self.pairs[:, 1]] - self.x[self.pairs[:, 0]], axis=1)
         a, b = self.pairs[:, 0], self.pairs[:, 1]
         self._ia3, self._ib3 = (a[:, None] * 3 + np.arange(3)).ravel(), (b[:, None] * 3 + np.arange(3)).ravel()
@@ -366,8 +367,8 @@ class Cloth:
         Nrm /= np.linalg.norm(Nrm, axis=1, keepdims=True) + 1e-12
         return V, Nrm
 
-    def step(self, dt, support, iters=10, damping=0.98, mu=0.8, static_slip=0.0015):
-        """One PBD substep. support(xy (N, 2)) -> surface height (N,)."""
+    def step(self, dt, support, iters=10, damping=0.98, mu=0.8, static_slip=0.045):
+        """One PBD substep. support(xy (N, 2)) -> surface height (N,). static_slip (m/s): slower creep sticks."""
         if self.asleep and self.pinned is None:
             return
         x, xp = self.x, self.x_prev
@@ -389,7 +390,9 @@ class Cloth:
         for it in range(iters):
             d = x[b] - x[a]                                             # (E, 3)
             L = np.sqrt(np.einsum("ec,ec->e", d, d)) + 1e-12
-            f = ((L - self.rest) / L)[:, None] * d                      # (E, 3) full correction along the edge
+            C = L - self.rest
+            C = np.where(self.stretch_only, np.maximum(C, 0.0), C)     # shear/bend edges resist stretch only
+            f = (C / L)[:, None] * d                                    # (E, 3) full correction along the edge
             dx = (np.bincount(self._ia3, (f * wa[:, None]).ravel(), 3 * N) -
                   np.bincount(self._ib3, (f * wb[:, None]).ravel(), 3 * N)).reshape(N, 3)
             x += 1.8 * dx * self._inv_cnt                               # over-relaxed Jacobi average
@@ -418,7 +421,7 @@ class Cloth:
             x[:, 2] = np.maximum(x[:, 2], h)
         # static friction: a particle resting on a support that would creep less than static_slip stays put
         slip = x[:, :2] - self.x_prev[:, :2]
-        stick = on & (w > 0) & (np.einsum("nc,nc->n", slip, slip) < static_slip ** 2)
+        stick = on & (w > 0) & (np.einsum("nc,nc->n", slip, slip) < (static_slip * dt) ** 2)
         x[stick, :2] = self.x_prev[stick, :2]
         if self.pinned is not None:
             x[self.pinned[0]] = self.pinned[1]
@@ -754,6 +757,7 @@ class World:
         # -- cloth: a grasp pins the particle nearest the pads; opening releases it
         if self.cloth is not None:
             cl = self.cloth
+            tcp = R @ tcp_local(0.0) + p                             # pinch point at the fixed jaw's pad
             if tr["low_xy"] is None and tcp[2] < 0.05:
                 tr["low_xy"] = tcp[:2].copy()
             if cl.pinned is None and closing and w_raw < 0.012 <= self._w_prev:
@@ -768,7 +772,8 @@ class World:
                         tr["cloth_grasp"] = dict(point=tcp.copy(), particle=i,
                                                  corners=cl.x[cl.corners].copy())
             elif cl.pinned is not None:
-                if w_raw > 0.015:
+                if w_raw > 0.015:                                    # let go: the cloth is left at rest
+                    cl.x_prev[cl.pinned[0]] = cl.x[cl.pinned[0]]
                     cl.pinned = None
                 else:
                     cl.pinned = (cl.pinned[0], tcp.copy())
@@ -891,6 +896,7 @@ class World:
             ann["target"] = f"cube{self.commanded}"
         if self.cloth is not None:
             cl = self.cloth
+            tcp = R @ tcp_local(0.0) + p                             # pinch point at the fixed jaw's pad
             P = cl.x[cl.corners]
             uv, _ = self.primary.project(P)
             vis = self._corner_visibility(seg)
@@ -1084,18 +1090,126 @@ class Expert:
             wp += [((g[0], g[1], u(0.13, 0.14)), yaw, 1.0, 1.4, 0.0, False),
                    ((tx, ty, 0.13), self._yaw_at((tx, ty)), 1.0, u(2.4, 2.8), 0.0, False),
                    ((tx, ty, 0.08), self._yaw_at((tx, ty)), 1.0, 1.0, 0.0, False),
-                   ((tx, ty, 0.08), self._yaw_at((tx, ty)), 0.0, 0.8, WOPEN, False)]
+                   ((tx, ty, 0.08), self._yaw_at((tx, ty)), 0.0, 0.8, 0.0, False)]
         else:
+            # fold along a half-circle about the midpoint of the diagonal (thesis Sec. 7.1.4: corner onto the
+            # opposite corner), low and flat so the lower half is never dragged; stop a little short of the
+            # opposite corner because the draped top layer spreads out as it settles
             d = F[:2] - C[:2]
-            # stop a little short of the opposite corner: the draped top layer spreads out as it settles
-            over = F[:2] - d / np.linalg.norm(d) * u(0.010, 0.016)
-            mid = (C[:2] + over) / 2
-            wp += [((g[0] + 0.2 * (mid[0] - g[0]), g[1] + 0.2 * (mid[1] - g[1]), 0.06), yaw, 1.0, 1.0, 0.0, False),
-                   ((mid[0], mid[1], u(0.085, 0.095)), self._yaw_at(mid), 1.0, u(1.4, 1.6), 0.0, False),
-                   ((over[0], over[1], 0.04), self._yaw_at(over), 1.0, u(1.2, 1.4), 0.0, False),
-                   ((over[0], over[1], 0.014), self._yaw_at(over), 1.0, 0.8, 0.0, True),
-                   ((over[0], over[1], 0.014), self._yaw_at(over), 0.0, 0.7, WOPEN, True),
-                   ((over[0], over[1], 0.06), self._yaw_at(over), 0.0, 0.8, WOPEN, False)]
+            end = F[:2] - d / np.linalg.norm(d) * u(0.004, 0.008)
+            M = (g + end) / 2
+            h = u(0.065, 0.075)
+            for a in np.linspace(0.0, math.pi, 7)[1:]:
+                xy = M + (g - M) * math.cos(a)
+                wp.append(((xy[0], xy[1], CLOTH_T + 0.012 + h * math.sin(a)), self._yaw_at(xy), 1.0,
+                           u(0.5, 0.6), 0.0, False))
+            wp += [((end[0], end[1], 0.014), self._yaw_at(end), 1.0, 0.6, 0.0, True),
+                   ((end[0], end[1], 0.014), self._yaw_at(end), 0.0, 0.7, 0.0, True),
+                   ((end[0], end[1], 0.06), self._yaw_at(end), 0.0, 0.8, 0.0, False)]
         wp += [(tuple(rest_tcp[:3, 3]), self._yaw_at(rest_tcp[:2, 3]), 0.0, u(2.0, 2.4), WOPEN, False),
                (tuple(rest_tcp[:3, 3]), self._yaw_at(rest_tcp[:2, 3]), 0.0, 0.6, WOPEN, False)]
         return wp
+
+
+# ==================================================================================================
+# 9. CLI: demo filmstrip, expert scoring, speed check
+# ==================================================================================================
+
+def run_expert_episode(world, config=None, record=False, every=1, **layout):
+    """Reset, run the scripted expert to its end, return (trial record, list of observations if record)."""
+    world.reset(config=config, **layout)
+    expert = Expert(world)
+    frames = []
+    while not expert.done and not world.done:
+        if record and world.t % every == 0:
+            frames.append(world.observe(annotations=False))
+        world.step(expert.act())
+    if record:
+        frames.append(world.observe(annotations=False))
+    return world.score(), frames
+
+
+def filmstrip(frames, path, n=8):
+    """Write a PNG: n evenly spaced frames, primary view on top, wrist view below."""
+    idx = np.linspace(0, len(frames) - 1, min(n, len(frames))).round().astype(int)
+    top = np.concatenate([frames[i]["primary"] for i in idx], 1)
+    bot = np.concatenate([frames[i]["wrist"] for i in idx], 1)
+    Image.fromarray(np.concatenate([top, bot], 0)).save(path)
+    return path
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description="Toy SO-101 world (thesis Sec. 7.1 tasks)")
+    sub = ap.add_subparsers(dest="cmd", required=True)
+    d = sub.add_parser("demo", help="run the scripted expert once and write a filmstrip PNG")
+    d.add_argument("--task", default="pickplace-multicolor", choices=TASKS)
+    d.add_argument("--out", default="runs/sim_demo", help="output folder (created)")
+    d.add_argument("--seed", type=int, default=0, help="episode seed (layout and expert randomisation)")
+    d.add_argument("--image-size", type=int, default=128, help="square image side in pixels (model: 64 tiny, 224 full)")
+    d.add_argument("--eval-config", default=None, help="index/name of an evaluation layout instead of a training one")
+    d.add_argument("--frames", type=int, default=8, help="frames in the filmstrip")
+    s = sub.add_parser("score", help="run the expert on N episodes and print success rates + JSONL records")
+    s.add_argument("--task", default="pickplace-orange", choices=TASKS)
+    s.add_argument("--episodes", type=int, default=20, help="number of seeded episodes")
+    s.add_argument("--eval", action="store_true", help="cycle through the evaluation layouts instead of training ones")
+    s.add_argument("--jsonl", default=None, help="append the trial records to this file")
+    b = sub.add_parser("bench", help="render and step speed on this CPU (one core)")
+    b.add_argument("--image-size", type=int, default=128)
+    args = ap.parse_args(argv)
+
+    if args.cmd == "demo":
+        os.makedirs(args.out, exist_ok=True)
+        w = World(args.task, seed=args.seed, image_size=args.image_size)
+        cfg = None
+        if args.eval_config is not None:
+            names = [c for c, _ in eval_layouts(args.task)]
+            cfg = names[int(args.eval_config)] if args.eval_config.isdigit() else args.eval_config
+        rec, frames = run_expert_episode(w, config=cfg, record=True)
+        path = filmstrip(frames, os.path.join(args.out, f"{args.task}_seed{args.seed}.png"), args.frames)
+        print(f"{args.task}: '{w.instruction}' {len(frames) - 1} steps ({(len(frames) - 1) / w.control_hz:.1f} s "
+              f"simulated) -> {path}")
+        print(json.dumps(rec))
+    elif args.cmd == "score":
+        w = World(args.task, seed=0)
+        layouts = eval_layouts(args.task)
+        recs = []
+        for ep in range(args.episodes):
+            w.reset(seed=ep)
+            cfg = layouts[ep % len(layouts)][0] if args.eval else None
+            rec, _ = run_expert_episode(w, config=cfg)
+            rec["trial"] = ep
+            recs.append(rec)
+        keys = [k for k, v in recs[0].items() if k not in ("model", "task", "config", "trial", "commanded",
+                                                            "distractor", "side")]
+        print(f"{args.task}: {args.episodes} expert episodes: " +
+              ", ".join(f"{k} {np.mean([r[k] for r in recs]):.3f}" for k in keys))
+        if args.jsonl:
+            with open(args.jsonl, "a") as f:
+                for r in recs:
+                    f.write(json.dumps(r) + "\n")
+    elif args.cmd == "bench":
+        w = World("cloth-corner-fold", seed=0, image_size=args.image_size)
+        e = Expert(w)
+        for _ in range(40):
+            w.step(e.act())
+        obs = w.observe(annotations=False)
+        V = w._merge(*w._scene_parts(w.ee_pose(), w._opening()))
+        n = 200
+        t = time.process_time()
+        for _ in range(n):
+            render(V, w.primary, w.light)
+        dt = (time.process_time() - t) / n
+        t = time.process_time()
+        for _ in range(20):
+            w.observe(annotations=True)
+        do = (time.process_time() - t) / 20
+        t = time.process_time()
+        for _ in range(40):
+            w.step(e.act())
+        ds = (time.process_time() - t) / 40
+        print(f"render {args.image_size}x{args.image_size} ({len(V[0])} quads): {1 / dt:.0f} frames/s; "
+              f"observe (2 views + annotations): {1 / do:.0f} /s; control step (cloth held): {ds * 1e3:.1f} ms")
+
+
+if __name__ == "__main__":
+    main()
