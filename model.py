@@ -9,6 +9,8 @@ Run it:
     python model.py keys --preset full            # hub-layout state dict, one `key [d0, d1, ...]` per line
     python model.py params --preset full          # parameter count (built on the meta device, no memory)
     python model.py check PATH/TO/CHECKPOINT_DIR  # strict-load a folder (ours or a LeRobot/hub one) and sample once
+    python model.py check PATH/TO/xvla-base       # full run: the real lerobot/xvla-base folder (model.safetensors +
+                                                  # config.json, downloaded beforehand), 879,482,456 parameters
 
 Dimension legend:
     B batch, V camera views (3; slot 0 = primary), H x W pixels (image_size), h x w DaViT output grid,
@@ -793,6 +795,44 @@ def action_loss(pred, action, gripper_target=None):
 # The policy: XVLA (thesis Eq. 1, Fig. 1)
 # =====================================================================================================
 
+_NATIVE_BLOCK = re.compile(r"^(vlm\.vision_tower\.blocks\.\d+\.\d+\.)(spatial_block|channel_block)\.(.*)$")
+
+
+def native_to_hub(sd):
+    """LeRobot 0.6.1 in-memory names (native transformers Florence2) -> hub names; inverse of spec §6.2.
+
+    Keys without the `model.` prefix pass through. The projection is stored transposed as a bias-free Linear."""
+    out = OrderedDict()
+    for key, v in sd.items():
+        if not key.startswith("model.vlm."):
+            out[key] = v
+            continue
+        k = key[len("model."):]
+        m = _NATIVE_BLOCK.match(k)
+        if m:
+            head, block, rest = m.groups()
+            attn = "window_attn" if block == "spatial_block" else "channel_attn"
+            for a, b in (("conv1.", "conv1.fn.dw."), ("conv2.", "conv2.fn.dw."), ("norm1.", attn + ".norm."),
+                         (attn + ".", attn + ".fn."), ("norm2.", "ffn.norm."), ("ffn.", "ffn.fn.net.")):
+                if rest.startswith(a):
+                    rest = b + rest[len(a):]
+                    break
+            k = f"{head}{block}.{rest}"
+        k = re.sub(r"^vlm\.vision_tower\.convs\.(\d+)\.conv\.", r"vlm.vision_tower.convs.\1.proj.", k)
+        if k == "vlm.multi_modal_projector.image_projection.weight":
+            k, v = "vlm.image_projection", v.t()
+        for a, b in (("vlm.multi_modal_projector.image_proj_norm.", "vlm.image_proj_norm."),
+                     ("vlm.multi_modal_projector.image_position_embed.", "vlm.image_pos_embed."),
+                     ("vlm.multi_modal_projector.visual_temporal_embed.", "vlm.visual_temporal_embed.")):
+            if k.startswith(a):
+                k = b + k[len(a):]
+        if k.startswith("vlm.language_model.") and not k.startswith("vlm.language_model.model.") \
+                and k != "vlm.language_model.final_logits_bias":
+            k = "vlm.language_model.model." + k[len("vlm.language_model."):]
+        out["model." + k] = v
+    return out
+
+
 class CheckpointError(KeyError):
     """A state dict that does not fit the model (missing / unexpected / mis-shaped keys); prints as plain text."""
 
@@ -895,11 +935,14 @@ class XVLA(nn.Module):
     def load_hub_state_dict(self, sd, strict=True, source="state dict"):
         """Load `model.*` keys (other prefixes such as `decoder.` are left to their owners).
 
-        Accepts the tied token table under either alias (`...encoder.embed_tokens.weight` as in the hub file or
+        Also accepts LeRobot 0.6's native-transformers names (spec §6.2, converted by native_to_hub) and the tied
+        token table under either alias (`...encoder.embed_tokens.weight` as in the hub file or
         `...model.shared.weight` as in official HF saves). The two deterministic buffers (final_logits_bias,
         pos_idx_to_embed) may be absent (spec §8: not confirmed for the hub file). Casts to the model's dtype.
         """
         own = self.state_dict()
+        if any(k.startswith("model.vlm.multi_modal_projector.") for k in sd):   # LeRobot >= 0.6 native names
+            sd = native_to_hub(sd)
         sub = {k[len("model."):]: v for k, v in sd.items() if k.startswith("model.")}
         if not sub:
             raise CheckpointError(f"{source}: no key starts with 'model.' ({len(sd)} keys, e.g. {list(sd)[:3]}); "
@@ -981,8 +1024,8 @@ def preprocess_images(images, size):
     x = x.float() / 255.0 if x.dtype == torch.uint8 else x.float()
     if tuple(x.shape[-2:]) != (size, size):                          # squash to size x size, no padding (official)
         x = F.interpolate(x, size=(size, size), mode="bicubic", align_corners=False, antialias=True).clamp(0, 1)
-    mean = torch.tensor(IMAGENET_MEAN).view(1, 3, 1, 1)
-    std = torch.tensor(IMAGENET_STD).view(1, 3, 1, 1)
+    mean = torch.tensor(IMAGENET_MEAN, device=x.device).view(1, 3, 1, 1)
+    std = torch.tensor(IMAGENET_STD, device=x.device).view(1, 3, 1, 1)
     return ((x - mean) / std).reshape(*lead, 3, size, size)
 
 

@@ -16,6 +16,22 @@ from model import (EE6D_GRIPPER, XVLA, BartTokenizer, CheckpointError, DomainAwa
                    load_safetensors, preprocess_images, sample_euler, sample_x0, save_checkpoint, save_safetensors,
                    save_xvla, stratified_t, timestep_embedding)
 
+# One intra-op thread: these tiny models gain nothing from two, and with other processes on the 2 cores a second
+# spinning thread makes each step 20-60x slower (measured: 10 training steps 26-68 s with 2 threads, 1.0 s with 1).
+@pytest.fixture(scope="module", autouse=True)
+def _one_thread_module():
+    prev = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(prev)
+
+
+@pytest.fixture(autouse=True)
+def _one_thread(_seed_and_threads):
+    torch.set_num_threads(1)
+    yield
+
+
 TABLE1 = ["Pick up orange cube and place inside white box",
           "Pick up blue cube and place inside white box",
           "Pick the cloth by a visible corner and drop the cloth into the box",
@@ -346,6 +362,33 @@ def test_hub_load_accepts_shared_alias(tiny):
     m2 = XVLA(cfg)
     m2.load_hub_state_dict(sd)
     assert torch.equal(m2.vlm.language_model.model.shared.weight, model.vlm.language_model.model.shared.weight)
+
+
+def test_hub_load_accepts_lerobot_native_names(tiny):
+    """The renames of spec §6.2 (vendored -> native), applied here by hand, are undone by the loader."""
+    cfg, model = tiny
+    native = {}
+    for k, v in model.hub_state_dict().items():
+        n = k.replace(".proj.weight", ".conv.weight").replace(".proj.bias", ".conv.bias") if ".convs." in k else k
+        for block, attn in (("spatial_block", "window_attn"), ("channel_block", "channel_attn")):
+            n = n.replace(f"{block}.conv1.fn.dw.", f"{block}.conv1.").replace(f"{block}.conv2.fn.dw.", f"{block}.conv2.")
+            n = n.replace(f"{block}.{attn}.norm.", f"{block}.norm1.").replace(f"{block}.{attn}.fn.", f"{block}.{attn}.")
+            n = n.replace(f"{block}.ffn.norm.", f"{block}.norm2.").replace(f"{block}.ffn.fn.net.", f"{block}.ffn.")
+        n = n.replace("vlm.image_proj_norm.", "vlm.multi_modal_projector.image_proj_norm.")
+        n = n.replace("vlm.image_pos_embed.", "vlm.multi_modal_projector.image_position_embed.")
+        n = n.replace("vlm.visual_temporal_embed.", "vlm.multi_modal_projector.visual_temporal_embed.")
+        n = n.replace("vlm.language_model.model.", "vlm.language_model.")
+        if n == "model.vlm.image_projection":
+            n, v = "model.vlm.multi_modal_projector.image_projection.weight", v.t()
+        if n == "model.vlm.language_model.final_logits_bias":
+            continue                                                        # LeRobot 0.6 drops it
+        native[n] = v
+    native["model.vlm.language_model.shared.weight"] = native["model.vlm.language_model.encoder.embed_tokens.weight"]
+    assert "model.vlm.vision_tower.blocks.0.0.spatial_block.norm1.weight" in native
+    m2 = XVLA(cfg)
+    m2.load_hub_state_dict(native)
+    for k, v in model.hub_state_dict().items():
+        assert torch.equal(m2.hub_state_dict()[k], v), k
 
 
 # ---------------------------------------------------------------------------------------------------
