@@ -278,12 +278,14 @@ class LeRobotFolder:
         start = 0
         for r in rows:
             n = int(_need(r, "length", f"meta/episodes row of episode {r['episode_index']}"))
-            a = int(r.get("dataset_from_index", start))
-            ep = dict(episode_index=int(r["episode_index"]), length=n, start=a, stop=int(r.get("dataset_to_index", a + n)),
+            # start/stop = row positions in the concatenated data files (= dataset_from/to_index in a complete
+            # folder; rows are checked against episode_index/frame_index in _read_frames)
+            ep = dict(episode_index=int(r["episode_index"]), length=n, start=start, stop=start + n,
                       tasks=list(r.get("tasks") or []), video={})
-            if ep["stop"] - ep["start"] != n:
-                raise DatasetError(f"episode {ep['episode_index']}: length {n} but index range [{ep['start']}, "
-                                   f"{ep['stop']}) in meta/episodes; the metadata is inconsistent")
+            a, b = r.get("dataset_from_index"), r.get("dataset_to_index")
+            if a is not None and b is not None and int(b) - int(a) != n:
+                raise DatasetError(f"episode {ep['episode_index']}: length {n} but index range [{a}, {b}) in "
+                                   f"meta/episodes; the metadata is inconsistent")
             for k in self.cameras:
                 if self.features[k]["dtype"] != "video":
                     continue
@@ -468,9 +470,12 @@ class LeRobotFolder:
         return out
 
     def describe(self):
+        def shape(k, f):  # cameras as [H, W, 3] even where an old port declared them channel-first
+            s = list(f["shape"])
+            return s[1:] + s[:1] if k in self.cameras and len(s) == 3 and s[0] == 3 and s[2] != 3 else s
         return dict(format=self.format, episodes=self.num_episodes, frames=self.num_frames, fps=self.fps,
                     tasks=[t for t in self.tasks if t is not None],
-                    features={k: list(f["shape"]) for k, f in self.features.items()},
+                    features={k: shape(k, f) for k, f in self.features.items()},
                     robot_type=self.info.get("robot_type"), cameras=self.cameras,
                     episode_lengths=[ep["length"] for ep in self.episodes], has_stats=self.stats is not None)
 
