@@ -9,7 +9,8 @@
                         the "+3K" control; from an implicit checkpoint: Table 12's "Baseline" row, "+4K").
     --regime explicit   VLM frozen; action transformer + fusion + decoder on L_act(guided) + lambda*L_guide
                         (Eq. 40) with --fusion concat|concat-gated|selected|selected-gated (fusion.py), or
-                        --fusion hidden: the §8.3.2 hidden-guidance control (decoder trained, nothing injected).
+                        --fusion hidden: the §8.3.2 hidden-guidance control (decoder trained, nothing injected;
+                        the VLM trains so L_guide keeps regularising it -- add --freeze-vlm for the other reading).
 
 Run the toy-world pipeline in the thesis's order (tiny preset, CPU, a few minutes each):
     python data.py generate --task pickplace-orange --preset tiny --out data_cache/ppo
@@ -156,8 +157,13 @@ def trainable_parts(regime, stage, fusion_mode):
         return {"vlm", "transformer"}                          # Eq. 37 (control: a decoder, if any, is only measured)
     if regime == "implicit":
         return {"decoder"} if stage == "1" else {"vlm", "transformer", "decoder"}     # Eq. 38 / Eq. 39
+    if regime == "explicit" and fusion_mode == "hidden":
+        # §8.3.2 hidden-guidance control: it "retains the auxiliary regularization of the implicit guidance
+        # strategy", which needs L_guide to reach the backbone, so the VLM trains as in Eq. 39 (with the VLM frozen
+        # the decoder could not affect the policy at all: --freeze-vlm gives that reading). Nothing is injected.
+        return {"vlm", "transformer", "decoder"}
     if regime == "explicit":                                   # Eq. 40: VLM frozen
-        return {"transformer", "decoder"} | ({"fusion"} if fusion_mode != "hidden" else set())
+        return {"transformer", "decoder", "fusion"}
     raise ValueError(f"unknown regime {regime!r}; choose one of {', '.join(REGIMES)}")
 
 
@@ -183,6 +189,15 @@ class Policy(nn.Module):
         for name, mod in self.part_modules().items():
             if mod is not None:
                 mod.requires_grad_(name in self.parts)
+
+    def train(self, mode=True):
+        """Frozen parts stay in eval mode (no dropout / drop-path on a frozen VLM, so its Z is deterministic as in
+        distillation); our choice, the thesis only says "frozen"."""
+        super().train(mode)
+        for name, mod in self.part_modules().items():
+            if mod is not None and name not in self.parts:
+                mod.eval()
+        return self
 
     def part_modules(self):
         return {"vlm": self.xvla.vlm, "transformer": self.xvla.transformer,
@@ -515,7 +530,7 @@ def build_policy(args, tcfg, init, device):
                                  f"start from the implicit checkpoint")
             load_prefixed(fusion, init[0], "fusion.", src)                    # continue an explicit run
 
-    parts = trainable_parts(regime, stage, mode)
+    parts = trainable_parts(regime, stage, mode) - ({"vlm"} if getattr(args, "freeze_vlm", False) else set())
     use_act = not (regime == "implicit" and stage == "1")
     policy = Policy(xvla, decoders, fusion, guide_source, parts=parts, use_act=use_act,
                     detach_guidance=args.detach_guidance)
@@ -740,9 +755,10 @@ def run(args, data=None):
                            weights_only=False) if args.resume else None
         if state is not None:
             prev = init[1]
-            for k in ("regime", "stage", "fusion_mode"):
-                mine = {"regime": args.regime, "stage": args.stage, "fusion_mode": args.fusion}[k]
-                if prev.get(k) != mine:
+            mine_all = {"regime": args.regime, "stage": args.stage, "fusion_mode": args.fusion,
+                        "freeze_vlm": args.freeze_vlm}
+            for k, mine in mine_all.items():
+                if prev.get(k, False if k == "freeze_vlm" else None) != mine:
                     raise ValueError(f"--resume: {out_dir} was a {k}={prev.get(k)!r} run, this command says {mine!r}")
         policy, mcfg = build_policy(args, tcfg, init, device)
         icfg = init[1] if init is not None else {}
@@ -785,6 +801,7 @@ def run(args, data=None):
         log(parameter_table(policy))
 
         config = {"model": mcfg.to_dict(), "regime": args.regime, "stage": args.stage, "fusion_mode": args.fusion,
+                  "freeze_vlm": args.freeze_vlm, "trainable": sorted(policy.parts),
                   "fusion": policy.fusion.cfg.to_dict() if policy.fusion is not None else None,
                   "decoders": {n: d.cfg.to_dict() for n, d in policy.decoders.items()},
                   "guide_source": policy.guide_source, "guide": args.guide if len(policy.decoders) else None,
@@ -933,6 +950,8 @@ def parse_args(argv=None):
                     help="selected-layer fusion: 0-based block indices (default 6 12 18 at depth 24, §8.3.2)")
     ap.add_argument("--detach-guidance", action="store_true",
                     help="explicit: stop L_act gradients at G, so the decoder learns from L_guide only")
+    ap.add_argument("--freeze-vlm", action="store_true",
+                    help="keep the VLM frozen whatever the regime (e.g. --fusion hidden with the explicit freezing)")
     ap.add_argument("--domain-id", type=int, default=None,
                     help="soft-prompt row for SO-101 (default: the --init checkpoint's, else num_domains-1 = 29)")
     ap.add_argument("--dino-weights", default=None, help="dinov2_vitb14_pretrain.pth for the real DINOv2 teacher")

@@ -175,18 +175,35 @@ def test_implicit_stage2_trains_everything_and_keeps_the_action_interface(chain,
 @pytest.mark.parametrize("mode", ["concat", "concat-gated", "selected", "selected-gated", "hidden"])
 def test_explicit_freezes_the_vlm_and_trains_action_module_fusion_decoder(chain, mode):
     imp, ex = weights(chain["implicit"]), weights(chain[mode])
-    assert identical(imp, ex, "model.vlm.")                                   # Eq. 40: VLM frozen, bit-identical
     assert changed(imp, ex, "model.transformer.") and changed(imp, ex, "decoder.cedirnet.")
     cfg = train.load_checkpoint(chain[mode], with_train_state=False)[1]
-    if mode == "hidden":
+    if mode == "hidden":                        # the implicit objective continued: L_guide still reaches the VLM
+        assert changed(imp, ex, "model.vlm.")
         assert not group(ex, "fusion.") and cfg["fusion"] is None and cfg["fusion_mode"] == "hidden"
         return
+    assert identical(imp, ex, "model.vlm.")                                   # Eq. 40: VLM frozen, bit-identical
     assert cfg["fusion"]["mode"] == mode and tuple(cfg["fusion"]["layers"]) == (1, 3)
     assert ex["fusion.pos_g"].abs().sum() > 0                                 # trained from its zero init
     if mode == "concat-gated":
         assert ex["fusion.gate.fc2.weight"].abs().sum() > 0                   # the gate's zero-init layer trained
     if mode == "selected-gated":
         assert all(ex[f"fusion.gates.{i}.fc2.weight"].abs().sum() > 0 for i in range(2))
+
+
+def test_frozen_parts_run_in_eval_mode():
+    policy = train.Policy(XVLA(XVLAConfig.preset("tiny")), parts={"transformer"}).train()
+    assert policy.training and policy.xvla.transformer.training and not policy.xvla.vlm.training
+    assert not any(p.requires_grad for p in policy.xvla.vlm.parameters())
+    assert all(p.requires_grad for p in policy.xvla.transformer.parameters())
+
+
+def test_hidden_with_freeze_vlm_keeps_the_vlm(chain, toy, tmp_path):
+    out = str(tmp_path / "hf")
+    run(["--regime", "explicit", "--fusion", "hidden", "--freeze-vlm", "--init", chain["implicit"], "--data", toy,
+         "--out", out, "--steps", "1", "--batch-size", "4"])
+    imp, ex = weights(chain["implicit"]), weights(out)
+    assert identical(imp, ex, "model.vlm.") and changed(imp, ex, "model.transformer.")
+    assert train.load_checkpoint(out, with_train_state=False)[1]["trainable"] == ["decoder", "transformer"]
 
 
 def test_parameter_table_shows_the_freezing(toy, tmp_path, capsys, chain):
