@@ -102,6 +102,11 @@ def _py(script):
     return [sys.executable, os.path.join(HERE, script)]
 
 
+def seg_classes():
+    import sim
+    return len(sim.SEG)
+
+
 def build_plan(cfg, out, tasks=TASKS, xvla_base=None, tokenizer=None, seed=0):
     """The stages in the thesis's order for `tasks` (the adaptation stage always runs on pickplace-orange)."""
     for t in tasks:
@@ -166,6 +171,10 @@ def build_plan(cfg, out, tasks=TASKS, xvla_base=None, tokenizer=None, seed=0):
         cmd = _py("distill.py") + ["--teacher", teacher, "--init", C(f"baseline/{SHORT[t]}"), "--data", D(t),
                                    "--out", C(name), "--preset", cfg.train_preset, "--seed", str(seed),
                                    "--no-tqdm"] + extra_tok
+        if teacher == "oracle-dino":
+            # the oracle's random projection depends on the class count: use train.py's (len(sim.SEG)) so the
+            # implicit stage aligns the decoder to the same targets it was distilled on (distill.py defaults to 8)
+            cmd += ["--num-classes", str(seg_classes())]
         if "distill" in cfg.steps:
             cmd += ["--steps", str(cfg.steps["distill"])]
         plan.append(Stage(name, "distill", cmd, C(name), resume=["--resume"], meta=dict(task=t, teacher=teacher)))
@@ -272,7 +281,8 @@ def child_env(threads):
 
 def run_pipeline(plan, out, env=None, log=print, only=None):
     """Run the plan in order; `only`: a predicate on stage names (others must already be done to be used)."""
-    os.makedirs(os.path.join(out, "stages"), exist_ok=True)
+    for d in ("stages", "film", "eval"):
+        os.makedirs(os.path.join(out, d), exist_ok=True)
     timings = {}
     for st in plan:
         if only is not None and not only(st.name):
