@@ -3,6 +3,21 @@
 Commands
     # thesis-style tables from trial logs (one JSON object per line, format in DESIGN.md "Trial logs")
     python eval.py report runs/baseline.jsonl runs/implicit.jsonl --json out/summary.json > out/tables.md
+    # closed loop in the toy world (tiny CPU run: stand-ins without a checkpoint, then a trained tiny policy)
+    python eval.py sim --policy expert --task pickplace-multicolor               # 48 trials, the Table 4 layout
+    python eval.py sim --ckpt runs/base --task cloth-corner-fold --trials 100 --filmstrip runs/base_film.png
+    python eval.py sim --ckpt runs/base --task cloth-corner-box --light 0.6 1.0 1.4 --cam-jitter 0 0.01  # sweeps
+    # full scale: the same commands with a full-preset checkpoint and --device cuda --threads 8
+    # real SO-101: operator sets each scene up, scores each stage; --dry-run sends nothing
+    python eval.py robot --ckpt runs/base --task pickplace-orange --port /dev/ttyACM0 --calibration cal.json \
+        --cameras primary=/dev/video0 wrist=/dev/video2
+    python eval.py robot --ckpt runs/base --task pickplace-orange --port emulated --dry-run   # no hardware at all
+    # validation losses on held-out episodes (Tables 2, 11, 12)
+    python eval.py offline --ckpt runs/base --data data_cache/ccf
+
+Dimension legend: B worlds stepped together (one batched policy call), C chunk (30 actions = 4 s at 7.5 Hz),
+20 ee6d (xyz, rot6d, gripper 1 = closed, second arm zeros), V = 3 camera slots (primary, wrist, empty),
+S model image size, H W render / camera size; k = --replan actions executed per policy call.
 
 Every trial is scored stage by stage, as the thesis does, because a single success rate hides where a policy
 fails (§9 "Identification and manipulation are dissociable"):
@@ -29,15 +44,24 @@ black, Table 1 / §7.1.2), "unknown" otherwise (red, yellow). Position (Tables 6
         (Departure: the thesis reports no intervals at all; with 16 trials per model they are wide.)
     The conditional ratios get the same interval with the conditioning count as n (shown in Markdown only).
 
+Rollouts (choices where the thesis is silent, flagged): trials cycle over sim.eval_layouts (4 per layout by default,
+the thesis's 16 / 48 / 16 / 16); each trial gets its own world seed (placement jitter); the policy's whole 30-action
+chunk is executed before re-planning (LeRobot's X-VLA n_action_steps = 30; --replan k for closed-loop variants);
+episode time limits are sim.EPISODE_SECONDS (Table 1 average durations; the thesis gives no number); scoring is
+sim.World.score() at the end of the episode. On the real arm the 7.5 Hz actions are linearly interpolated to the
+controller's 30 Hz, and the operator scores each stage after the arm has returned to its start pose.
+
 Layout legend: n = trials in a group; "k/n (p%)" = total k of n trials; partial-credit totals are sums of scores,
 so "5.5/16 (34.4%)" is a mean score of 0.344 (Table 17 caption). Bold marks the best model per column (lowest
 for wrong cube and uncredited placement), only when two or more models are compared.
 """
 import argparse
+import functools
 import json
 import math
 import os
 import sys
+from dataclasses import dataclass, replace
 
 import numpy as np
 
@@ -465,6 +489,14 @@ class CheckpointPolicy:
         self.tokenizer = BartTokenizer.from_folder(ckpt) if has_bart else WordTokenizer()
         self.name = os.path.basename(os.path.normpath(ckpt))
         self.gen = torch.Generator().manual_seed(seed)                        # flow-matching noise, reproducible
+        # render the toy world at the training data's size (then resized to S exactly as in training)
+        self.render_size, index = self.cfg.image_size, os.path.join(str(data.get("data", "")), "index.json")
+        if data.get("source_format") == "toy" and os.path.isfile(index):
+            with open(index, encoding="utf-8") as f:
+                self.render_size = int(json.load(f)["image_size"][0])
+
+    def reseed(self, seed):
+        self.gen.manual_seed(int(seed))
 
     def batch(self, observations):
         from model import preprocess_images
@@ -522,66 +554,121 @@ def trial_plan(task, trials=None):
     return [(layouts[i % len(layouts)][0], layouts[i % len(layouts)][1], i // len(layouts)) for i in range(n)]
 
 
-def rollout(task, policy, trials=None, seed=0, replan=30, image_size=64, light=1.0, cam_jitter=0.0,
-            time_limit=None, batch=16, model=None, on_record=None, film=0, film_every=12, progress=True):
-    """Run `trials` episodes of the evaluation layouts in lockstep groups of `batch` worlds; every `replan`
-    control steps each world gets a fresh chunk from one batched policy call and executes its first `replan`
-    actions (X-VLA/LeRobot default: the whole 30-step chunk, n_action_steps = 30). An episode ends at its time
-    limit (sim.EPISODE_SECONDS, Table 1 durations, or `time_limit` s), or early when the policy says it is done.
-    Returns (trial records, filmstrip frames {trial index: [(t, primary uint8)]} for the first `film` trials)."""
+@dataclass
+class RolloutConfig:
+    """Knobs of one closed-loop evaluation (flags of `eval.py sim`)."""
+    replan: int = 30             # actions executed per policy call (X-VLA/LeRobot n_action_steps = 30)
+    image_size: int = 64         # render size of both cameras (the training data's, see CheckpointPolicy)
+    light: float = 1.0           # brightness (sim.Light); robustness sweep knob
+    colour_temp: float = 6500.0  # K; 6500 = neutral (sim.Light)
+    cam_jitter: float = 0.0      # primary-camera pose jitter std (m)
+    time_limit: float = None     # s per episode; None = sim.EPISODE_SECONDS (Table 1 average durations)
+    batch: int = 16              # worlds stepped in lockstep, one batched policy call per re-plan
+    film: int = 0                # filmstrip frames are kept for the first `film` trials
+    film_every: int = 12         # control steps between filmstrip frames (1.6 s)
+
+
+def run_group(task, policy, plan, group, seed, rc, model):
+    """Episodes plan[i] for i in group, in lockstep: every rc.replan control steps the worlds that need a chunk get
+    one from a single batched policy call, then every world executes one action per control step (robot.py's
+    Controller over the emulated bus, inside sim.World.step). An episode ends at its time limit or when the
+    policy says it is done. Returns (records, {trial index: [(t, primary uint8)]})."""
     import sim
+    if hasattr(policy, "reseed"):
+        policy.reseed(seed * 100003 + group[0])              # noise per group: same results for any --workers
+    worlds = []
+    for i in group:
+        w = sim.World(task, seed=seed * 100003 + i, image_size=rc.image_size, camera_jitter=rc.cam_jitter,
+                      light=sim.Light(brightness=rc.light, colour_temp_k=rc.colour_temp))
+        w.reset(config=plan[i][0], seed=seed * 100003 + i)
+        if rc.time_limit is not None:
+            w.max_steps = int(round(rc.time_limit * w.control_hz))
+        worlds.append(w)
+    frames = {}
+    chunks, k_in = [None] * len(group), [0] * len(group)
+    active = list(range(len(group)))
+    while active:
+        need = [b for b in active if chunks[b] is None or k_in[b] >= rc.replan]
+        if need:
+            obs = [worlds[b].observe(annotations=False) if policy.needs_obs else None for b in need]
+            out = policy.act([worlds[b] for b in need], obs)                   # (len(need), C, 20)
+            assert out.ndim == 3 and out.shape[0] == len(need) and out.shape[2] == 20, out.shape
+            if out.shape[1] < rc.replan:
+                raise ValueError(f"the policy returns chunks of {out.shape[1]} actions; --replan {rc.replan} "
+                                 f"must not exceed that")
+            for j, b in enumerate(need):
+                chunks[b], k_in[b] = out[j], 0
+        for b in list(active):
+            if group[b] < rc.film and worlds[b].t % rc.film_every == 0:
+                frames.setdefault(group[b], []).append((worlds[b].t, worlds[b].observe(False)["primary"]))
+            worlds[b].step(chunks[b][k_in[b]])                                 # IK -> EMA -> bus, one control step
+            k_in[b] += 1
+            if worlds[b].done or policy.finished(worlds[b]):
+                active.remove(b)
+    records = []
+    for w, i in zip(worlds, group):
+        if i < rc.film:
+            frames.setdefault(i, []).append((w.t, w.observe(annotations=False)["primary"]))
+        rec = w.score(model=model, trial=plan[i][2])
+        ctl = getattr(getattr(w, "arm", None), "ctl", None)                    # sim.EmulatedArm's robot.Controller
+        rec.update(seed=int(seed * 100003 + i), steps=int(w.t), seconds=round(w.t / w.control_hz, 3),
+                   replan=int(rc.replan), light=float(rc.light), colour_temp=float(rc.colour_temp),
+                   cam_jitter=float(rc.cam_jitter))
+        if ctl is not None:
+            rec["ik_failures"] = int(ctl.stats["ik_failures"])
+        records.append(rec)
+    return records, frames
+
+
+_WORKER = {}
+
+
+def _worker_init(make, threads):
+    import torch
+    torch.set_num_threads(threads)
+    _WORKER["policy"] = make()
+
+
+def _worker_group(job):
+    return run_group(*job[:1], _WORKER["policy"], *job[1:])
+
+
+def rollout(task, policy, trials=None, seed=0, rc=None, model=None, on_record=None, progress=True, workers=1,
+            make_policy_fn=None, **overrides):
+    """`trials` episodes of the evaluation layouts (trial_plan), in lockstep groups of rc.batch worlds, in this
+    process or spread over `workers` processes (each builds its own policy with make_policy_fn). Keyword overrides
+    set RolloutConfig fields. Returns (records in trial order, filmstrip frames)."""
+    rc = replace(rc or RolloutConfig(), **overrides)
     plan = trial_plan(task, trials)
     model = model or policy.name
-    records, frames = [], {}
-    bar = None
+    groups = [list(range(g, min(g + rc.batch, len(plan)))) for g in range(0, len(plan), rc.batch)]
+    records, frames, bar = [], {}, None
     if progress:
         from tqdm import tqdm
         bar = tqdm(total=len(plan), desc=f"{model} {task}", unit="trial", file=sys.stderr)
-    for g0 in range(0, len(plan), batch):
-        group = list(range(g0, min(g0 + batch, len(plan))))
-        worlds = []
-        for i in group:
-            w = sim.World(task, seed=seed * 100003 + i, image_size=image_size, camera_jitter=cam_jitter,
-                          light=sim.Light(brightness=light))
-            cfg, kw, _ = plan[i]
-            w.reset(config=cfg, seed=seed * 100003 + i)
-            if time_limit is not None:
-                w.max_steps = int(round(time_limit * w.control_hz))
-            worlds.append(w)
-        chunks, k_in = [None] * len(group), [0] * len(group)
-        active = list(range(len(group)))
-        while active:
-            need = [b for b in active if chunks[b] is None or k_in[b] >= replan]
-            if need:
-                obs = [worlds[b].observe(annotations=False) if policy.needs_obs else None for b in need]
-                out = policy.act([worlds[b] for b in need], obs)             # (len(need), C, 20)
-                assert out.ndim == 3 and out.shape[0] == len(need) and out.shape[2] == 20, out.shape
-                if out.shape[1] < replan:
-                    raise ValueError(f"the policy returns chunks of {out.shape[1]} actions; --replan {replan} "
-                                     f"must not exceed that")
-                for j, b in enumerate(need):
-                    chunks[b], k_in[b] = out[j], 0
-            for b in list(active):
-                if group[b] < film and worlds[b].t % film_every == 0:          # filmstrip: a frame every 1.6 s
-                    frames.setdefault(group[b], []).append((worlds[b].t, worlds[b].observe(False)["primary"]))
-                worlds[b].step(chunks[b][k_in[b]])                             # IK -> EMA -> bus, one control step
-                k_in[b] += 1
-                if worlds[b].done or policy.finished(worlds[b]):
-                    active.remove(b)
-        for b, i in enumerate(group):
-            w = worlds[b]
-            if i < film:
-                frames.setdefault(i, []).append((w.t, w.observe(annotations=False)["primary"]))
-            rec = w.score(model=model, trial=plan[i][2])
-            rec.update(seed=int(seed * 100003 + i), steps=int(w.t), seconds=round(w.t / w.control_hz, 3),
-                       replan=int(replan), light=float(light), cam_jitter=float(cam_jitter))
-            records.append(rec)
-            if on_record is not None:
-                on_record(rec)
+    if workers > 1:
+        import multiprocessing as mp
+        import torch
+        ctx = mp.get_context("fork" if "fork" in mp.get_all_start_methods() else "spawn")
+        pool = ctx.Pool(workers, _worker_init, (make_policy_fn, torch.get_num_threads()))
+        results = pool.imap(_worker_group, [(task, plan, g, seed, rc, model) for g in groups])
+    else:
+        pool, results = None, (run_group(task, policy, plan, g, seed, rc, model) for g in groups)
+    try:
+        for recs, fr in results:                                               # groups finish in trial order
+            frames.update(fr)
+            for rec in recs:
+                records.append(rec)
+                if on_record is not None:
+                    on_record(rec)                                             # written as soon as its group ends
             if bar is not None:
-                bar.update(1)
-    if bar is not None:
-        bar.close()
+                bar.update(len(recs))
+    finally:
+        if pool is not None:
+            pool.close()
+            pool.join()
+        if bar is not None:
+            bar.close()
     return records, frames
 
 
@@ -621,21 +708,26 @@ def cmd_sim(args):
     out = args.out or os.path.join("runs", "eval", f"{base}_{args.task}.jsonl")
     if os.path.exists(out) and not args.append:
         sys.exit(f"eval.py sim: {out} exists; pass --append to add to it or --out another file (nothing overwritten).")
-    image_size = args.image_size or getattr(getattr(policy, "cfg", None), "image_size", 64)
+    image_size = args.image_size or getattr(policy, "render_size", 64)
     os.makedirs(os.path.dirname(os.path.abspath(out)), exist_ok=True)
     sweep = [(l, j) for l in args.light for j in args.cam_jitter]
     all_records = []
     with open(out, "a", encoding="utf-8") as f:
         def write(rec):                                                        # one line per finished trial
+            if args.ckpt and args.policy == "ckpt":
+                rec["ckpt"] = os.path.abspath(args.ckpt)
             f.write(json.dumps(rec) + "\n")
             f.flush()
         for light, jit in sweep:
             name = base if len(sweep) == 1 else f"{base} light={light:g} jitter={jit:g}"
-            recs, frames = rollout(args.task, policy, args.trials, args.seed, args.replan, image_size, light, jit,
-                                   args.time_limit, args.batch, name, write, film=args.film_trials if args.filmstrip else 0)
+            rc = RolloutConfig(replan=args.replan, image_size=image_size, light=light, colour_temp=args.colour_temp,
+                               cam_jitter=jit, time_limit=args.time_limit, batch=args.batch,
+                               film=args.film_trials if args.filmstrip else 0)
+            recs, frames = rollout(args.task, policy, args.trials, args.seed, rc, name, write, workers=args.workers,
+                                   make_policy_fn=functools.partial(make_policy, args))
             all_records += recs
             if args.filmstrip:
-                p = args.filmstrip if len(sweep) == 1 else args.filmstrip.replace(".png", f"_l{light:g}_j{jit:g}.png")
+                p = args.filmstrip if len(sweep) == 1 else "{0}_l{2:g}_j{3:g}{1}".format(*os.path.splitext(args.filmstrip), light, jit)
                 filmstrip(frames, recs, p)
                 print(f"eval.py: filmstrip written to {p}", file=sys.stderr)
     print(f"eval.py: {len(all_records)} trial(s) appended to {out}", file=sys.stderr)
@@ -958,7 +1050,11 @@ def build_parser():
                    help="lighting brightness level(s); several = a robustness sweep, one model row per level")
     s.add_argument("--cam-jitter", type=float, nargs="+", default=[0.0],
                    help="primary-camera pose jitter std in metres (eye and target); several = a sweep (§9)")
-    s.add_argument("--image-size", type=int, default=None, help="render size (default: the model's image size)")
+    s.add_argument("--colour-temp", type=float, default=6500.0, help="light colour temperature in K (6500 = neutral)")
+    s.add_argument("--image-size", type=int, default=None,
+                   help="render size (default: the checkpoint's toy training data's, else the model's input size)")
+    s.add_argument("--workers", type=int, default=1,
+                   help="processes, each stepping its own groups of --batch worlds (results do not depend on it)")
     s.add_argument("--batch", type=int, default=16, help="worlds stepped in lockstep; one policy call per re-plan")
     s.add_argument("--name", default=None, help="model name in the records (default: checkpoint folder name)")
     s.add_argument("--out", default=None, help="trial JSONL (default runs/eval/NAME_TASK.jsonl)")

@@ -306,6 +306,14 @@ def test_replanning_batching_and_time_limit():
     assert sorted(frames) == [0, 1] and [t for t, _ in frames[0]] == [0, 10, 20, 30]
 
 
+def test_worker_processes_give_the_same_records():
+    import functools
+    one, _ = ev.rollout("cloth-corner-fold", ev.ExpertPolicy(), trials=3, batch=2, progress=False, time_limit=6.0)
+    two, _ = ev.rollout("cloth-corner-fold", ev.ExpertPolicy(), trials=3, batch=2, progress=False, time_limit=6.0,
+                        workers=2, make_policy_fn=functools.partial(ev.ExpertPolicy))
+    assert one == two and [r["trial"] for r in two] == [0, 0, 0] and [r["config"] for r in two] == [0, 1, 2]
+
+
 def tiny_checkpoint(path, **data_extra):
     """A random tiny X-VLA saved the way train.py saves one (model config, proprio stats, domain id, data view)."""
     import torch
