@@ -1,17 +1,27 @@
 """sim.py -- a toy SO-101 tabletop world with the four thesis tasks (thesis Sec. 7.1, Table 1, Figs. 5-7):
 cameras, a numpy + pillow polygon renderer, rigid cubes, a position-based-dynamics cloth, scripted experts
-and automatic stage scoring that writes DESIGN.md trial records.
+and automatic stage scoring that writes DESIGN.md trial records. The arm is robot.py's: its joints are driven by
+robot.Controller over robot.EmulatedSO101 (the same packets as the real arm) on a simulated clock.
 
 Run it:
     python sim.py demo --task pickplace-multicolor --out runs/sim_demo      # expert episode -> filmstrip PNG (~2 s)
     python sim.py demo --task cloth-corner-fold --out runs/sim_demo --image-size 224 --eval-config 0
-    python sim.py score --task cloth-corner-box --episodes 20                 # expert success rates, JSONL records
+    python sim.py score --task cloth-corner-box --episodes 20 [--eval]        # expert stage rates (+ --jsonl FILE)
     python sim.py bench                                                       # render / step speed on this CPU
+
+Use it (data.py records demonstrations, eval.py runs policies closed loop):
+    w = World("pickplace-multicolor", seed=0, image_size=64); w.reset()          # or reset(config=..., **layout)
+    expert = Expert(w)
+    while not expert.done and not w.done:
+        obs = w.observe()          # primary, wrist (H,W,3) uint8, state_ee6d (20,), joints (6,), instruction,
+        w.step(expert.act())       #   annotations {target_px, corners_px, segmentation, objects, ...}
+    record = w.score(model="expert", trial=0)                                    # DESIGN.md trial record
+    for config, kwargs in eval_layouts("cloth-corner-box"): w.reset(config=config)
 
 Dimension legend:
     H, W        image height / width in pixels (square, World(image_size=...))
     P           number of polygons in a scene; every polygon is a quad (P, 4, 3) (triangles repeat a vertex)
-    N           cloth particles (n x n grid, row-major: index = i * n + j)
+    N           cloth particles (n x n grid, row-major: index = i * n + j); E distance constraints
     q (5,)      arm joints in URDF radians (robot.JOINT_NAMES); jaw angle separately in radians
     ee6d (20,)  [xyz, rot6d, gripper (1 = closed)] for the arm, then 10 zeros (DESIGN.md "Actions")
     uv (.., 2)  pixel coordinates x = column, y = row; pixel (c, r) covers [c, c+1) x [r, r+1)
@@ -20,15 +30,29 @@ World frame = robot base_link (metres, z up, the arm faces +x); the table top is
 "Left"/"right" ("L"/"R") are as seen in the primary (frontal) camera image: it faces the robot from +x, so the
 image's left is the robot's right (-y). The thesis does not say whose left it means; we fix the viewer's.
 
+Stage scoring (Sec. 7.1 success criteria; fields as DESIGN.md "Trial logs"):
+    approach / target_id   the first cube the gripper came down onto (within 3 cm, < 3 cm above its top), or the
+                           cloth corner nearest (<= 5 cm) to where the jaws first closed low over the cloth;
+                           cloth-corner-box needs the demonstrated corner (visible, closest to the primary camera),
+                           cloth-corner-fold any corner ("a visible cloth corner", Sec. 7.1.4)
+    wrong_cube             that first cube was the distractor
+    acquisition / grasp    cube: lifted >= 3 cm in the jaws; cloth: distance_score(grasp point -> target corner),
+                           only if the cloth was lifted (1 within 2 cm, 0.5 within 2-5 cm, else 0)
+    drop / placement       cube resting inside the box; >= 50 % of the cloth particles inside the box walls
+    fold                   distance_score(folded corner -> opposite corner), horizontal distance
+
 Departures from the thesis (real arm, real objects) and choices the thesis leaves open, flagged here:
-  - geometry (cube edge 4 cm, 13 cm cloth, box sizes, positions) is ours; Figs. 5-7 show layouts as photos only,
-    so the four evaluation positions/configurations below are our stand-ins with the same structure;
+  - geometry (cube edge 4 cm, 13 cm cloth, box sizes, positions) is ours; Figs. 5-7 are photographs without
+    coordinates, so the four evaluation positions/configurations below are stand-ins with the same structure;
   - arm links are drawn as boxes along the URDF joint chain (no meshes); the jaw opening is linear in the jaw
-    angle through two points of the spec (5 mm at 0 rad, 40 mm at 0.46 rad; spec so101.md Sec. 3);
+    angle through two points of the spec (5 mm at 0 rad, 40 mm at 0.46 rad; spec so101.md Sec. 3), capped at 10 cm;
   - physics is kinematic for the arm (no collisions between arm and objects), cubes attach when the jaws close
-    around them, the cloth is PBD (distance constraints, gravity, table/box contact, crude self-repulsion);
-  - control runs at 7.5 Hz simulated time (the thesis resamples its 30 fps recordings to 7.5 Hz, Sec. 7.2),
-    with 2 physics/servo substeps per control step and one controller tick per control step.
+    around them, the cloth is PBD (distance constraints with long-range attachments, gravity, table/box contact,
+    static + kinetic friction, a crude layering rule instead of true self-collision);
+  - control runs at 7.5 Hz simulated time (the thesis resamples its 30 fps recordings to 7.5 Hz, Sec. 7.2):
+    one controller tick per control step, 2 physics/servo substeps;
+  - the scripted experts know the true object state (a human demonstrator's eyes); episodes last ~12-15 s of
+    simulated time (Table 1's human demonstrations: 22-30 s).
 """
 import argparse
 import json
@@ -586,6 +610,7 @@ class World:
             self.seed, self.episode = int(seed), 0
         self.rng = np.random.default_rng([self.seed, self.episode])
         self.episode += 1
+        self.resets = getattr(self, "resets", 0) + 1                 # lets an Expert notice every new episode
         if config is not None and not layout:
             names = {c: kw for c, kw in eval_layouts(self.task)}
             if config not in names:
@@ -1009,8 +1034,8 @@ class Expert:
         return self.chunk(1)[0]
 
     def _ensure_plan(self):
-        if self._episode != (id(self.world.arm), self.world.episode):
-            self._episode = (id(self.world.arm), self.world.episode)
+        if self._episode != self.world.resets:
+            self._episode = self.world.resets
             self.plan = self._make_plan()
 
     # ---------------------------------------------------------------- planning
