@@ -204,7 +204,7 @@ class XVLAConfig:
                              ("num_groups", "num_groups"), ("patch_size", "patch_size"),
                              ("patch_stride", "patch_stride"), ("patch_padding", "patch_padding"),
                              ("patch_prenorm", "patch_prenorm"), ("window_size", "window_size"),
-                             ("projection_dim", "projection_dim")):
+                             ("projection_dim", "projection_dim"), ("drop_path_rate", "drop_path_rate")):
             if theirs in vc:
                 over[ours] = tuple(vc[theirs]) if isinstance(vc[theirs], list) else vc[theirs]
         if "image_pos_embed" in vc:

@@ -99,6 +99,20 @@ def test_drop_path_spread_over_blocks(full_meta):
     assert m.vlm.vision_tower.blocks[0][0].spatial_block.conv1.drop_path.p == 0.0  # conv residuals: none
 
 
+def test_lerobot_config_json():
+    # the LeRobot fields of the shared fixture (+ its hub-format florence_config) give the fixture's architecture
+    with open(os.path.join(SHARED, "fixtures", "xvla_tiny", "config.json")) as f:
+        fx = json.load(f)
+    lr = dict(fx["lerobot_XVLAConfig_fields"], type="xvla", max_action_dim=20,
+              florence_config=fx["florence_config_hub_format"])
+    cfg = XVLAConfig.from_lerobot_json(lr)
+    cfg.image_size, cfg.max_text_len = fx["io"]["image_size"], fx["io"]["text_len"]   # not LeRobot config fields
+    assert cfg == XVLAConfig.from_fixture_json(fx)
+    # LeRobot's bare defaults differ from the checkpoint only where spec §7.2 says (chunk 32, state 32)
+    base = XVLAConfig.from_lerobot_json({"type": "xvla", "chunk_size": 30, "max_state_dim": 20, "max_action_dim": 20})
+    assert base == XVLAConfig.preset("full")
+
+
 def test_config_roundtrip_and_bad_field():
     cfg = XVLAConfig.preset("tiny")
     assert XVLAConfig.from_dict(json.loads(json.dumps(cfg.to_dict()))) == cfg
