@@ -86,8 +86,8 @@ class DistillConfig:
             steps = 2500 if set(teachers) <= {"cedirnet", "oracle-cedirnet"} else 3000
             return DistillConfig(steps=steps)
         if name == "tiny":   # toy world on a 2-core CPU: a few dozen steps, larger lr for a fresh tiny decoder
-            return DistillConfig(steps=60, batch_size=8, lr=3e-3, log_every=10, val_every=30, save_every=30,
-                                 val_batches=4)
+            return DistillConfig(steps=300, batch_size=8, lr=3e-3, log_every=25, val_every=100, save_every=100,
+                                 val_batches=8)
         raise ValueError(f"unknown distill preset {name!r}; use 'tiny' or 'thesis'")
 
 
@@ -118,8 +118,10 @@ class Targets:
 
     def __init__(self, teachers, decoders, args):
         self.teachers, self.decoders, self.num_classes = teachers, decoders, args.num_classes
-        self.cache = experts.TeacherCache(args.teacher_cache)
-        self.dino = experts.DinoV2Teacher(args.dino_weights, device=args.teacher_device) if "dino" in teachers else None
+        # memory cache at toy scale; at the thesis's scale (DINOv2: 256 x 768 floats a frame) only on disk if asked
+        self.cache = experts.TeacherCache(args.teacher_cache, memory=args.preset == "tiny")
+        self.dino = experts.DinoV2Teacher(args.dino_weights, device=args.teacher_device or args.device) \
+            if "dino" in teachers else None
         self.maps = experts.CeDiRNetMapFolder(args.cedirnet_maps) if "cedirnet" in teachers else None
         if "cedirnet" in teachers and args.cedirnet_maps is None:
             raise SystemExit("--teacher cedirnet needs --cedirnet-maps DIR (one CeDiRNet map per frame); "
@@ -152,9 +154,13 @@ class Targets:
                     tuple(dec.grid), self.num_classes, dec.d_t)) for i, k in enumerate(keys)])  # (B, M, D_T)
                 V = None
             else:                                                                           # real DINOv2
-                frames = to_uint8(batch["images"][:, 0])                                    # primary view
-                Y = torch.stack([torch.from_numpy(self.cache.get(
-                    "dinov2_" + k, lambda f: self.dino(f[None])[0], frames[i].numpy())) for i, k in enumerate(keys)])
+                got = [self.cache.peek("dinov2_" + k) for k in keys]
+                todo = [i for i, v in enumerate(got) if v is None]
+                if todo:                                                                    # one batched forward
+                    frames = to_uint8(batch["images"][todo, 0])                             # primary view (n,S,S,3)
+                    for i, E in zip(todo, self.dino(frames)):
+                        got[i] = self.cache.put("dinov2_" + keys[i], E)
+                Y = torch.stack([torch.from_numpy(np.asarray(v)) for v in got])              # (B, N_DINO, 768)
                 V = None
             out[teacher] = (Y, V)
         return out
@@ -278,7 +284,7 @@ def load_backbone(args, device):
     elif args.resume and os.path.isfile(os.path.join(args.out, "model.safetensors")):
         xvla, init_config = XVLA.from_pretrained(args.out, device=device)     # the run's own (frozen) backbone
     else:
-        if args.preset != "tiny":
+        if args.preset != "tiny":                                             # a random 0.9B backbone is useless
             raise SystemExit("--preset thesis distils from a trained X-VLA: pass --init CHECKPOINT_DIR "
                              "(e.g. the task baseline written by train.py)")
         cfg = XVLAConfig.preset("tiny")
@@ -295,6 +301,16 @@ def make_tokenizer(args, cfg):
         return WordTokenizer()
     folder = args.tokenizer or args.init
     return BartTokenizer.from_folder(folder)
+
+
+def copy_tokenizer(src, out):
+    """Carry the BART tokenizer files along, so `train.py --init OUT` / eval.py find them next to the weights."""
+    import shutil
+    if not src or os.path.abspath(src) == os.path.abspath(out):
+        return
+    for f in ("tokenizer.json", "vocab.json", "merges.txt", "tokenizer_config.json"):
+        if os.path.isfile(os.path.join(src, f)) and not os.path.isfile(os.path.join(out, f)):
+            shutil.copyfile(os.path.join(src, f), os.path.join(out, f))
 
 
 def ensure_toy_dataset(args):
@@ -395,7 +411,7 @@ def build_argparser():
     ap.add_argument("--dino-weights", default=None, help="dinov2_vitb14_pretrain.pth for --teacher dino")
     ap.add_argument("--cedirnet-maps", default=None, help="folder of real CeDiRNet maps for --teacher cedirnet")
     ap.add_argument("--teacher-cache", default=None, help="folder to keep teacher outputs across runs (.npy)")
-    ap.add_argument("--teacher-device", default="cpu", help="device of the DINOv2 teacher")
+    ap.add_argument("--teacher-device", default=None, help="device of the DINOv2 teacher (default: --device)")
     ap.add_argument("--num-classes", type=int, default=8, help="oracle-dino: segmentation classes (sim.py uses 7)")
     ap.add_argument("--tokenizer", default=None, help="BART tokenizer folder (default: the --init folder)")
     ap.add_argument("--steps", type=int, default=None, help="override the preset's optimizer steps")
@@ -547,6 +563,7 @@ def main(argv=None):
                              "num_classes": args.num_classes, "step": s}
         ts = {"optimizer": opt.state_dict(), "step": s, "rng": {"torch": torch.get_rng_state()}}
         save_checkpoint(args.out, tensors, config, ts)
+        copy_tokenizer(args.tokenizer or args.init, args.out)
 
     # ---- training loop (Eq. 38: L_total = L_guide) ------------------------------------------------------
     if master:
@@ -577,7 +594,7 @@ def main(argv=None):
             run[k].append(losses[k].item())
         if bar is not None:
             bar.update(1)
-            bar.set_postfix(loss=f"{float(total):.4f}")
+            bar.set_postfix(loss=f"{total.item():.4f}")
         if step % cfg.log_every == 0 or step == cfg.steps:
             last_train = {k: float(np.mean(v)) for k, v in run.items()}
             run = {k: [] for k in names}

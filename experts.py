@@ -416,19 +416,31 @@ class TeacherCache:
         return os.path.join(self.cache_dir, f"{key}{ext}")
 
     def get(self, key, fn, *args, **kwargs):
+        value = self.peek(key)
+        if value is None:
+            value = self.put(key, fn(*args, **kwargs))
+        return value
+
+    def peek(self, key):
+        """The cached value (memory, then disk) or None; counts a hit when found."""
         key = str(key)
         if key in self._mem:
             self.hits += 1
             return self._mem[key]
         value = self._load(key) if self.cache_dir else None
-        if value is None:
-            self.misses += 1
-            value = fn(*args, **kwargs)
-            value = tuple(np.asarray(v) for v in value) if isinstance(value, tuple) else np.asarray(value)
-            if self.cache_dir:
-                self._save(key, value)
-        else:
+        if value is not None:
             self.hits += 1
+            if self.memory:
+                self._mem[key] = value
+        return value
+
+    def put(self, key, value):
+        """Store a freshly computed value (array or tuple of arrays); returns it as numpy."""
+        key = str(key)
+        self.misses += 1
+        value = tuple(np.asarray(v) for v in value) if isinstance(value, tuple) else np.asarray(value)
+        if self.cache_dir:
+            self._save(key, value)
         if self.memory:
             self._mem[key] = value
         return value
