@@ -1021,7 +1021,13 @@ def preprocess_images(images, size):
         raise ValueError(f"images must be channels-last (..., H, W, 3), got shape {tuple(x.shape)}")
     lead = x.shape[:-3]
     x = x.reshape(-1, *x.shape[-3:]).permute(0, 3, 1, 2)             # (n, 3, H, W)
-    x = x.float() / 255.0 if x.dtype == torch.uint8 else x.float()
+    if x.dtype == torch.uint8:
+        x = x.float() / 255.0
+    else:
+        x = x.float()
+        if x.numel() and (x.min() < 0 or x.max() > 1):
+            raise ValueError(f"float images must lie in [0, 1] (got {x.min().item():.3g}..{x.max().item():.3g}); "
+                             f"pass uint8 frames or divide by 255")
     if tuple(x.shape[-2:]) != (size, size):                          # squash to size x size, no padding (official)
         x = F.interpolate(x, size=(size, size), mode="bicubic", align_corners=False, antialias=True).clamp(0, 1)
     mean = torch.tensor(IMAGENET_MEAN, device=x.device).view(1, 3, 1, 1)
@@ -1176,8 +1182,14 @@ def _parse_safetensors_header(path, size, raw_len, header_bytes):
     if raw_len > _MAX_HEADER or 8 + raw_len > size:
         raise SafetensorsError(f"{path}: header length {raw_len} does not fit the {size}-byte file; "
                                f"the file is truncated or not safetensors")
+    def no_duplicates(pairs):
+        names = [k for k, _ in pairs]
+        dup = sorted({k for k in names if names.count(k) > 1})
+        if dup:
+            raise SafetensorsError(f"{path}: header names {dup} more than once; the file is corrupt")
+        return dict(pairs)
     try:
-        header = json.loads(header_bytes.decode("utf-8"))
+        header = json.loads(header_bytes.decode("utf-8"), object_pairs_hook=no_duplicates)
     except (UnicodeDecodeError, json.JSONDecodeError) as e:
         raise SafetensorsError(f"{path}: header is not valid UTF-8 JSON ({e}); the file is corrupt") from None
     if not isinstance(header, dict):
@@ -1394,9 +1406,8 @@ def main(argv=None):
     args = ap.parse_args(argv)
     try:
         _run(args)
-    except (FileNotFoundError, KeyError, ValueError) as e:               # a user's mistake: one line, no traceback
-        msg = e.args[0] if isinstance(e, KeyError) and e.args else e
-        sys.exit(f"model.py {args.cmd}: {msg}")
+    except (FileNotFoundError, CheckpointError, ValueError) as e:         # a user's mistake: one line, no traceback
+        sys.exit(f"model.py {args.cmd}: {e}")
 
 
 def _run(args):

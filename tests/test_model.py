@@ -339,6 +339,9 @@ def test_safetensors_bad_files(tmp_path):
     hdr = json.dumps({"w": {"dtype": "F32", "shape": [8, 8], "data_offsets": [0, 999]}}).encode()
     bad.write_bytes(struct.pack("<Q", len(hdr)) + hdr + data[8 + n:])       # offsets out of range
     _one_line_error(SafetensorsError, lambda: load_safetensors(str(bad)), "'w'", "999")
+    hdr = b'{"w":{"dtype":"F32","shape":[8,8],"data_offsets":[0,256]},"w":{"dtype":"F32","shape":[1],"data_offsets":[0,4]}}'
+    bad.write_bytes(struct.pack("<Q", len(hdr)) + hdr + data[8 + n:])       # a name twice
+    _one_line_error(SafetensorsError, lambda: load_safetensors(str(bad)), "['w'] more than once")
     bad.write_bytes(b"abc")
     _one_line_error(SafetensorsError, lambda: load_safetensors(str(bad)), "too short")
 
@@ -493,6 +496,9 @@ def test_preprocess_images():
     want = [(1.0 - 0.485) / 0.229, (128 / 255 - 0.456) / 0.224, (0.0 - 0.406) / 0.225]
     for c in range(3):
         assert torch.allclose(x[:, :, c], torch.full_like(x[:, :, c], want[c]), atol=1e-5)
+    assert torch.allclose(preprocess_images(img.float() / 255, 64), x, atol=1e-6)   # float in [0, 1] = uint8 path
+    with pytest.raises(ValueError, match="divide by 255"):
+        preprocess_images(img.float(), 64)
     with pytest.raises(ValueError, match="channels-last"):
         preprocess_images(torch.zeros(3, 8, 8), 8)
 
