@@ -14,5 +14,6 @@ import pytest  # noqa: E402
 def _seed_and_threads():
     import torch
     torch.manual_seed(0)
-    torch.set_num_threads(min(2, os.cpu_count() or 1))
+    # One intra-op thread: deterministic, and 2 threads were measured 20-60x slower on a busy 2-core box.
+    torch.set_num_threads(1)
     yield
