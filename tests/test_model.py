@@ -342,6 +342,11 @@ def test_safetensors_bad_files(tmp_path):
     hdr = b'{"w":{"dtype":"F32","shape":[8,8],"data_offsets":[0,256]},"w":{"dtype":"F32","shape":[1],"data_offsets":[0,4]}}'
     bad.write_bytes(struct.pack("<Q", len(hdr)) + hdr + data[8 + n:])       # a name twice
     _one_line_error(SafetensorsError, lambda: load_safetensors(str(bad)), "['w'] more than once")
+    # a failed write names the culprit and leaves the existing file untouched
+    _one_line_error(SafetensorsError, lambda: save_safetensors({"z": torch.zeros(2, dtype=torch.complex64)}, p),
+                    "'z'", "complex64")
+    _one_line_error(SafetensorsError, lambda: save_safetensors({"n": [1, 2]}, p), "'n'", "not a tensor")
+    assert open(p, "rb").read() == data and not os.path.exists(p + ".tmp")
     bad.write_bytes(b"abc")
     _one_line_error(SafetensorsError, lambda: load_safetensors(str(bad)), "too short")
 
