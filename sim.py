@@ -365,11 +365,14 @@ class Cloth:
             stiff.append(np.full(a.size, k))
         self.pairs = np.concatenate(pairs)                          # (E, 2)
         self.k = np.concatenate(stiff)                              # (E,)
-        self.stretch_only = self.k < 1.0                            # cloth buckles freely: only stretch resists
+        # cloth buckles freely: shear/bend edges resist stretch, and compression only below a floor (shear cells
+        # may not collapse in-plane below 60 % of their diagonal; bending is free down to the layering gap)
+        self.stretch_only = self.k < 1.0
         self.rest = np.linalg.norm(self.x[self.pairs[:, 1]] - self.x[self.pairs[:, 0]], axis=1)
         a, b = self.pairs[:, 0], self.pairs[:, 1]
         self._ia3, self._ib3 = (a[:, None] * 3 + np.arange(3)).ravel(), (b[:, None] * 3 + np.arange(3)).ravel()
         self._inv_cnt = 1.0 / np.maximum(np.bincount(a, minlength=n * n) + np.bincount(b, minlength=n * n), 1)[:, None]
+        self.min_len = np.where(np.isclose(self.k, 0.7), 0.6, 0.0) * self.rest
         self.rest_all = np.linalg.norm(self.x[:, None] - self.x[None], axis=-1)   # (N, N) flat rest distances
         gi = np.stack(np.divmod(np.arange(n * n), n), 1)
         self.far_pair = np.abs(gi[:, None] - gi[None]).max(-1) >= 2  # (N, N) grid-distance >= 2
@@ -415,7 +418,7 @@ class Cloth:
             d = x[b] - x[a]                                             # (E, 3)
             L = np.sqrt(np.einsum("ec,ec->e", d, d)) + 1e-12
             C = L - self.rest
-            C = np.where(self.stretch_only, np.maximum(C, 0.0), C)     # shear/bend edges resist stretch only
+            C = np.where(self.stretch_only, np.maximum(C, 0.0) + np.minimum(L - self.min_len, 0.0), C)
             f = (C / L)[:, None] * d                                    # (E, 3) full correction along the edge
             dx = (np.bincount(self._ia3, (f * wa[:, None]).ravel(), 3 * N) -
                   np.bincount(self._ib3, (f * wb[:, None]).ravel(), 3 * N)).reshape(N, 3)
@@ -462,7 +465,7 @@ JAW_CLOSED_RAD, JAW_OPEN_RAD = robot.GRIPPER_LIMITS_RAD   # calibrated opening 0
 
 def opening_to_jaw(opening):
     """robot.py's gripper opening (0 closed .. 1 open, LeRobot 0..100 range) -> jaw angle (rad), linear."""
-    return JAW_CLOSED_RAD + float(opening) * (JAW_OPEN_RAD - JAW_CLOSED_RAD)
+    return float(robot.gripper_open_to_rad(opening))
 
 
 class EmulatedArm:
