@@ -53,7 +53,7 @@ controller's 30 Hz, and the operator scores each stage after the arm has returne
 
 Layout legend: n = trials in a group; "k/n (p%)" = total k of n trials; partial-credit totals are sums of scores,
 so "5.5/16 (34.4%)" is a mean score of 0.344 (Table 17 caption). Bold marks the best model per column (lowest
-for wrong cube and uncredited placement), only when two or more models are compared.
+for wrong cube and uncredited placement), only when two or more models are compared and they differ.
 """
 import argparse
 import functools
@@ -430,13 +430,12 @@ class ExpertPolicy:
         import sim
         self.sim, self.chunk, self.experts = sim, chunk, {}
 
+    def start(self, worlds):
+        """A new group of episodes: one expert per world (the old ones, and their worlds, are released)."""
+        self.experts = {id(w): self.sim.Expert(w) for w in worlds}
+
     def act(self, worlds, observations):
-        out = []
-        for w in worlds:
-            if id(w) not in self.experts:
-                self.experts[id(w)] = self.sim.Expert(w)
-            out.append(self.experts[id(w)].chunk(self.chunk))
-        return np.stack(out)                                                   # (B, C, 20)
+        return np.stack([self.experts[id(w)].chunk(self.chunk) for w in worlds])   # (B, C, 20)
 
     def finished(self, world):
         """The expert's plan has ended back at rest: nothing more can change, end the episode early."""
@@ -584,6 +583,8 @@ def run_group(task, policy, plan, group, seed, rc, model):
         if rc.time_limit is not None:
             w.max_steps = int(round(rc.time_limit * w.control_hz))
         worlds.append(w)
+    if hasattr(policy, "start"):
+        policy.start(worlds)
     frames = {}
     chunks, k_in = [None] * len(group), [0] * len(group)
     active = list(range(len(group)))
@@ -889,7 +890,7 @@ def cmd_robot(args, input_fn=input, print_fn=print):
     limit = args.time_limit or sim.EPISODE_SECONDS[args.task]
     written = 0
     with robot.SO101(robot.FeetechBus(port), cal) as arm:                      # torque off on exit / Ctrl-C / error
-        arm.connect(enable_torque=not args.dry_run)
+        arm.connect(configure=not args.dry_run, enable_torque=not args.dry_run)   # dry run: registers untouched
         if args.dry_run:                                                       # compute everything, send no goal
             def dry_write(raw, _cal=arm.cal):
                 raw = np.array([min(max(int(r), _cal[n].range_min), _cal[n].range_max)

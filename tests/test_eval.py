@@ -133,6 +133,8 @@ def test_multicolor_groupings_tables15_16():
 def test_black_is_known_and_other_colours_unknown():
     assert ev.familiarity("black") == "known" and ev.familiarity("blue") == "known"
     assert ev.familiarity("red") == "unknown" and ev.familiarity("yellow") == "unknown"
+    import sim                                   # report keeps its own copies so it runs without the toy world
+    assert tuple(sim.TASKS) == ev.TASKS and set(sim.TRAIN_COLOURS) == set(ev.KNOWN_COLOURS)
 
 
 # ---------------------------------------------------------------- intervals
