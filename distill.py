@@ -12,7 +12,8 @@ Teachers (--teacher, comma-separated for Eq. 25):
                       to D_T (experts.oracle_semantic_patch_features) -- an ORACLE, not DINOv2
     oracle-cedirnet   toy world: exact (sin, cos) maps toward the annotated cloth corners (CeDiRNet convention)
     dino              DINOv2 ViT-B/14 with the official weights (--dino-weights dinov2_vitb14_pretrain.pth)
-    cedirnet          maps a real CeDiRNet produced, one file per frame (--cedirnet-maps DIR, experts.py format)
+    cedirnet          maps a real CeDiRNet produced, one file per frame (--cedirnet-maps DIR, experts.py format:
+                      DIR/{episode_index:06d}_{frame_index:06d}.npy, frame_index = the recorded frame's index)
 
 Run it:
     # fresh clone, toy world, tiny preset, CPU (about a minute): a tiny random-init X-VLA unless --init is given
@@ -490,7 +491,13 @@ def main(argv=None):
     params = [p for m in modules.values() for p in m.parameters()]
     opt = torch.optim.AdamW(params, lr=cfg.lr, betas=cfg.betas, weight_decay=cfg.weight_decay)
 
+    unknown = sorted(set(lambdas) - set(modules))
+    if unknown:
+        raise SystemExit(f"--lambdas names {unknown} are not decoders of this run; use {sorted(modules)}")
+
     # ---- resume ------------------------------------------------------------------------------------
+    if not args.resume and os.path.isfile(os.path.join(args.out, "train_state.pt")):
+        raise SystemExit(f"--out {args.out} already holds a run; pass --resume to continue it or choose a new --out")
     os.makedirs(args.out, exist_ok=True)
     step = 0
     if args.resume:

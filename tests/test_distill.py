@@ -81,6 +81,12 @@ def test_distill_end_to_end_both_teachers(toy, tmp_path):
 
 
 def test_bad_teacher_and_missing_teacher_inputs(toy, tmp_path):
+    # an existing run is never overwritten without --resume
+    os.makedirs(tmp_path / "done")
+    open(tmp_path / "done" / "train_state.pt", "wb").close()
+    with pytest.raises(SystemExit, match="already holds a run"):
+        distill.main(["--teacher", "oracle-cedirnet", "--data", toy, "--out", str(tmp_path / "done")])
+    assert os.path.getsize(tmp_path / "done" / "train_state.pt") == 0
     with pytest.raises(SystemExit, match="unknown"):
         distill.main(["--teacher", "dinov3", "--data", toy, "--out", str(tmp_path / "a")])
     with pytest.raises(FileNotFoundError, match="dinov2_vitb14_pretrain.pth"):
