@@ -58,9 +58,8 @@ import argparse
 import json
 import math
 import os
-import sys
 import time
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass
 
 import numpy as np
 from PIL import Image, ImageDraw
@@ -589,12 +588,24 @@ def tcp_local(w):
 
 class World:
     """One task's tabletop: reset() a layout, step() ee6d actions through the arm controller, observe() images,
-    state and expert annotations, score() a DESIGN.md trial record."""
+    state and expert annotations, score() a DESIGN.md trial record.
+
+    task           one of TASKS
+    seed           episode seeds: the k-th reset after World(seed=s) / reset(seed=s) draws from rng([s, k])
+    image_size     primary (and, unless wrist_size, wrist) image side in pixels
+    control_hz     control steps per simulated second (one ee6d action and one controller tick each)
+    substeps       physics / servo substeps per control step
+    light          Light(brightness, colour_temp_k) knob; default neutral
+    camera_jitter  std (m) of the primary camera's eye/target jitter drawn at every reset; default 0 (off)
+    driver         "emulated" (robot.Controller over robot.EmulatedSO101, default) or "kinematic" (ideal servos,
+                   no bus; only for quick physics tests)"""
 
     def __init__(self, task, seed=0, image_size=128, control_hz=7.5, substeps=2, light=None, camera_jitter=0.0,
                  driver="emulated", wrist_size=None):
         if task not in TASKS:
             raise ValueError(f"unknown task {task!r}; expected one of {TASKS}")
+        if int(image_size) < 16 or (wrist_size is not None and int(wrist_size) < 16):
+            raise ValueError(f"image_size must be at least 16 pixels, got {image_size} (wrist {wrist_size})")
         if driver not in ("emulated", "kinematic"):
             raise ValueError(f"driver must be 'emulated' or 'kinematic', got {driver!r}")
         self.task, self.image_size, self.control_hz, self.substeps = task, int(image_size), control_hz, substeps
@@ -607,8 +618,9 @@ class World:
 
     # ---------------------------------------------------------------- setup
     def reset(self, config=None, split="train", seed=None, **layout):
-        """New episode. config: an eval_layouts() name (its kwargs are used unless given) or None for a
-        training layout sampled from the task distribution. Layout kwargs override. Returns observe()."""
+        """New episode. config: an eval_layouts() name (its kwargs are used unless layout kwargs are given) or
+        None for a training layout sampled from the task distribution (split="eval": a random eval layout).
+        seed restarts the episode sequence. Returns None; call observe() for the first frame."""
         if seed is not None:
             self.seed, self.episode = int(seed), 0
         self.rng = np.random.default_rng([self.seed, self.episode])
@@ -778,8 +790,9 @@ class World:
                         c.vz = 0.0
         # -- stage tracking: first cube the gripper came down onto (target identification / wrong cube)
         if self.cubes and tr["commit"] is None and held is None:
+            centre = R @ tcp_local(CUBE) + p                         # where a cube sits when held
             for k, c in enumerate(self.cubes):
-                if np.linalg.norm(tcp[:2] - c.pos[:2]) < 0.03 and tcp[2] < CUBE + 0.03:
+                if np.linalg.norm(centre[:2] - c.pos[:2]) < 0.03 and centre[2] < CUBE + 0.03:
                     tr["commit"] = k
                     break
         # -- cloth: a grasp pins the particle nearest the pads; opening releases it

@@ -121,6 +121,20 @@ def test_cube_scoring_hand_built():
     assert w.score()["drop"] == 1 and w.score()["acquisition"] == 0   # in the box, but never lifted
 
 
+def test_going_for_the_distractor_is_scored_as_wrong_cube():
+    w = sim.World("pickplace-multicolor", seed=0)
+    w.reset(commanded="red", distractor="yellow", side="L", box_side="R")
+    w.commanded = 1                                  # the expert (a stand-in for a confused policy) takes the yellow
+    e = sim.Expert(w)
+    while not e.done:
+        w.step(e.act())
+    w.commanded = 0
+    rec = w.score()
+    assert (rec["commanded"], rec["side"]) == ("red", "L")
+    assert rec["approach"] == 0 and rec["wrong_cube"] == 1 and rec["grasp"] == 0
+    assert w.box.contains(w.cubes[1].pos[:2]) and not w.box.contains(w.cubes[0].pos[:2])
+
+
 def test_training_layouts_avoid_held_out_positions():
     rng = np.random.default_rng(0)
     xy = np.array([sim.sample_layout("pickplace-orange", rng)["cube_xy"] for _ in range(500)])
