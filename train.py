@@ -315,7 +315,7 @@ class Teachers:
                         V = np.ones(Y.shape[-2:], bool)
                     else:
                         if "corners_px" not in batch:
-                            raise KeyError("the CeDiRNet guide needs corner annotations (batch['corners_px']) or "
+                            raise ValueError("the CeDiRNet guide needs corner annotations (batch['corners_px']) or "
                                            "--cedirnet-maps DIR; this dataset has neither")
                         H, W = self._hw(batch)
                         Y, V = self.cache.get("ced_" + k, self.experts.oracle_direction_targets,
@@ -328,7 +328,7 @@ class Teachers:
                     Y = torch.as_tensor(self.dino(frames))
                 else:
                     if "segmentation" not in batch:
-                        raise KeyError("the DINOv2 guide needs --dino-weights PATH (real teacher) or a toy dataset "
+                        raise ValueError("the DINOv2 guide needs --dino-weights PATH (real teacher) or a toy dataset "
                                        "with segmentation annotations for the oracle")
                     Y = torch.stack([torch.as_tensor(self.cache.get(
                         "dino_" + k, self.experts.oracle_semantic_patch_features, batch["segmentation"][i].numpy(),
@@ -729,6 +729,8 @@ def run(args, data=None):
     log = print if master else (lambda *a, **k: None)
     try:
         device = torch.device(args.device if args.device else (f"cuda:{local}" if torch.cuda.is_available() else "cpu"))
+        if getattr(args, "threads", 0):
+            torch.set_num_threads(args.threads)
         tcfg = resolve_train_config(args)
         if args.resume and os.path.isfile(os.path.join(args.out, "train_state.pt")):
             saved = torch.load(os.path.join(args.out, "train_state.pt"), map_location="cpu", weights_only=False)["train"]
@@ -847,6 +849,13 @@ def run(args, data=None):
             write_json(vpath, vals + [dict(res, step=step)])
             log(f"val  step {step:6d} | " + " ".join(f"{k} {v:.4g}" for k, v in res.items() if k != "samples"))
 
+        wb = None
+        if master and getattr(args, "wandb", None):
+            try:
+                import wandb
+                wb = wandb.init(project=args.wandb, config=config, resume="allow")
+            except ImportError:
+                log("--wandb given but wandb is not installed: logging to metrics.csv only")
         policy.train()
         t0 = time.time()
         step = start
@@ -881,6 +890,8 @@ def run(args, data=None):
                 row = dict(zip(keys, vals.tolist()))
                 dt = time.time() - t0
                 append_metrics(out_dir, dict(row, step=step, split="train", lr=lr, seconds=dt)) if master else None
+                if wb is not None:
+                    wb.log({f"train/{k}": v for k, v in row.items()} | {"lr": lr}, step=step)
                 log(f"step {step:6d} | loss {row['total']:.4f} | " +
                     " ".join(f"{k} {row[k]:.4g}" for k in keys if k not in ("total",)) +
                     f" | gnorm {float(gnorm):.3g} | lr {lr:.3g} | {dt:.1f}s")
@@ -961,6 +972,9 @@ def parse_args(argv=None):
     ap.add_argument("--num-workers", type=int, default=0, help="DataLoader workers per rank")
     ap.add_argument("--device", default=None, help="default: cuda:LOCAL_RANK when available, else cpu")
     ap.add_argument("--compile", action="store_true", help="torch.compile the policy (GPU runs)")
+    ap.add_argument("--threads", type=int, default=0,
+                    help="intra-op CPU threads (0: torch's default); 1 is fastest for tiny runs on a shared box")
+    ap.add_argument("--wandb", default=None, help="also log to this Weights & Biases project (when installed)")
     g = ap.add_argument_group("overrides of the preset's TrainConfig")
     for name, typ, why in (("steps", int, "optimizer steps"), ("batch-size", int, "GLOBAL batch per step"),
                            ("grad-accum", int, "micro-steps per optimizer step"), ("lr", float, "peak lr"),
