@@ -99,7 +99,9 @@ class Stage:
 
 
 def _py(script):
-    return [sys.executable, os.path.join(HERE, script)]
+    # children run with cwd = this folder; the script is named relatively so a done-marker (which stores the
+    # command) stays valid when the checkout moves
+    return [sys.executable, script]
 
 
 def seg_classes():
