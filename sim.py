@@ -829,9 +829,10 @@ class World:
         world, body, jaws = Scene(), Scene(), Scene()
         world.add([[[-0.2, -0.6, 0], [0.8, -0.6, 0], [0.8, 0.6, 0], [-0.2, 0.6, 0]]], [[0, 0, 1]], TABLE_RGB,
                   SEG["table"], layer=0)
-        if self.box is not None:
+        if self.box is not None:                                     # floor under everything, walls depth-sorted
             V, N = self.box.quads()
-            world.add(V, N, BOX_RGB, SEG["box"], two_sided=True)
+            world.add(V[:1], N[:1], BOX_RGB, SEG["box"], two_sided=True, layer=1)
+            world.add(V[1:], N[1:], BOX_RGB, SEG["box"], two_sided=True)
         for k, c in enumerate(self.cubes):                           # cubes and their contact shadows
             V, N = box_quads(c.pose(), np.full(3, CUBE / 2))
             world.add(V, N, COLOURS[c.colour], SEG[f"cube{k}"])
@@ -937,7 +938,6 @@ class World:
             ann["target"] = f"cube{self.commanded}"
         if self.cloth is not None:
             cl = self.cloth
-            tcp = R @ tcp_local(0.0) + p                             # pinch point at the fixed jaw's pad
             P = cl.x[cl.corners]
             uv, _ = self.primary.project(P)
             vis = self._corner_visibility(seg)

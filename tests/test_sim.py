@@ -211,6 +211,32 @@ def test_commanded_cube_visible_in_primary_and_wrist_views():
     assert z > 0 and 0 <= uv[0] < 64 and 0 <= uv[1] < 64
 
 
+def test_cloth_annotations_corners_and_target():
+    w = sim.World("cloth-corner-box", seed=0, image_size=64)
+    w.reset(config=0)
+    obs = w.observe()
+    ann = obs["annotations"]
+    cl = w.cloth
+    P = cl.x[cl.corners]
+    # target = the corner closest to the primary camera (thesis 7.1.3), computed here independently
+    k = int(np.argmin(np.linalg.norm(P - np.array(sim.PRIMARY_EYE), axis=1)))
+    assert w.target_corner == k and ann["target"] == f"corner{k}"
+    uv, _ = w.primary.project(P)
+    assert np.allclose(ann["corners_px_all"], uv, atol=1e-4) and np.allclose(ann["target_px"], uv[k], atol=1e-4)
+    assert ann["corners_visible"].all() and ann["corners_px"].shape == (4, 2)      # flat cloth, arm at rest
+    seg = ann["segmentation"]
+    c, r = ann["target_px"].astype(int)
+    assert (seg[max(0, r - 1):r + 2, max(0, c - 1):c + 2] == sim.SEG["cloth"]).any()
+    assert _colour_match(obs["primary"][int(uv[:, 1].mean()), int(uv[:, 0].mean())], sim.CLOTH_RGB, 0.99)
+    assert (seg == sim.SEG["cloth"]).sum() > 40 and (seg == sim.SEG["box"]).sum() > 40
+    assert ann["objects"]["cloth_corners"].shape == (4, 3)
+    # a corner folded under another layer is no longer visible
+    ko = cl.corners[cl.opposite(k)]
+    cl.x[cl.corners[k]] = cl.x[ko] + np.array([0.003, 0.0, 2 * sim.CLOTH_T])
+    vis = w.observe()["annotations"]["corners_visible"]
+    assert vis[k] and not vis[cl.opposite(k)]
+
+
 def test_lighting_and_camera_jitter_knobs():
     base = sim.World("pickplace-orange", seed=0, image_size=48, driver="kinematic")
     img0 = base.observe(annotations=False)["primary"].astype(float)
