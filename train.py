@@ -279,9 +279,11 @@ def decoder_loss(dec, T, Y, valid):
 
 
 def total_loss(out, lambda_guide, use_act):
-    act = sum(out[k] for k in ("position_loss", "rotate6D_loss", "gripper_loss") if k in out) if use_act else 0.0
-    guide = sum(v for k, v in out.items() if k.startswith("guide_"))
-    return act, guide, act + lambda_guide * guide                              # Eq. 37 / 38 / 39 / 40
+    guide = sum(v for k, v in out.items() if k.startswith("guide_"))         # Eq. 25 with lambda_k = 1
+    if not use_act:
+        return 0.0, guide, guide                                               # Eq. 38 (stage 1): L_guide alone
+    act = sum(out[k] for k in ("position_loss", "rotate6D_loss", "gripper_loss"))
+    return act, guide, act + lambda_guide * guide                              # Eq. 37 (lambda 0) / 39 / 40
 
 
 # ----------------------------------------------------------------------------------------------------------
@@ -813,8 +815,8 @@ def run(args, data=None):
                   "run": f"{args.regime}" + (f"/{args.stage}" if args.stage != "-" else "") +
                          (f"/{args.fusion}" if args.fusion else "")}
         # lineage: the runs this checkpoint descends from (adaptation -> baseline -> ... -> this one)
-        config["lineage"] = (icfg.get("lineage", []) + [icfg["run"]]) if (state is None and "run" in icfg) \
-            else icfg.get("lineage", [])
+        config["lineage"] = icfg.get("lineage", []) if state is not None else (
+            icfg.get("lineage", []) + ([icfg["run"]] if "run" in icfg else []) + (["distill"] if "distill" in icfg else []))
         if master:
             os.makedirs(out_dir, exist_ok=True)
             copy_tokenizer(args, out_dir)                                     # so eval.py / the next stage find it
@@ -827,14 +829,22 @@ def run(args, data=None):
         autocast = ((lambda: torch.autocast("cuda", dtype=torch.bfloat16)) if device.type == "cuda"
                     else contextlib.nullcontext)                             # bf16 on GPU only, fp32 on CPU
         if state is not None:
-            restore_rng(state["rng"], device)
+            rng = state["rng"]
+            if len(rng) != world:
+                log(f"note: {out_dir} was saved by {len(rng)} rank(s), resuming on {world}: RNG streams restart "
+                    f"from rank 0's (the data order and flow-matching noise stay exact)")
+            restore_rng(rng[rank] if len(rng) == world else rng[0], device)
         trainable = [p for p in policy.parameters() if p.requires_grad]
 
         def save(step):
+            rng = [capture_rng(device)]
+            if ddp:                                                           # every rank's RNG, for an exact resume
+                rng = [None] * world
+                dist.all_gather_object(rng, capture_rng(device))
             if not master:
                 return
             ts = {"step": step, "optimizer": opt.state_dict(), "scheduler": sched.state_dict(),
-                  "rng": capture_rng(device), "train": tcfg.to_dict()}
+                  "rng": rng, "train": tcfg.to_dict()}
             save_checkpoint(out_dir, policy_tensors(policy), dict(config, step=step), ts)
 
         def validate(step):
