@@ -196,3 +196,30 @@ def test_full_preset_matches_thesis_numbers():
     fcfg = FusionConfig.preset("full", mode="selected")
     assert fcfg.layers == (6, 12, 18) and fcfg.n_guide == 32 * 32 and fcfg.hidden == 1024   # §7.2, §8.3.2
     assert FusionConfig.from_dict(fcfg.to_dict()) == fcfg
+
+
+def test_plugs_into_xvla_forward_and_generate():
+    """API.md: XVLA.forward / generate_actions take the guided transformer via `transformer=` (functools.partial)."""
+    import functools
+    torch.manual_seed(0)
+    cfg = XVLAConfig.preset("tiny")
+    model = XVLA(cfg).eval()
+    g = torch.Generator().manual_seed(2)
+    S = cfg.image_size
+    ids = torch.randint(3, cfg.vocab_size, (B, cfg.max_text_len), generator=g)
+    imgs = torch.randn(B, 3, 3, S, S, generator=g)
+    mask = torch.tensor([[True, True, False]] * B)
+    dom, prop = torch.tensor([29, 29]), torch.randn(B, 20, generator=g)
+    act = torch.randn(B, cfg.chunk, 20, generator=g)
+    t, eps = torch.tensor([0.2, 0.7]), torch.randn(B, cfg.chunk, 20, generator=g)
+    fus = GuidanceFusion(FusionConfig.preset("tiny", mode="selected-gated", hidden=cfg.hidden))
+    gt = GuidedTransformer(model.transformer, fus)
+    G = torch.randn(B, fus.cfg.n_guide, fus.cfg.d_guide, generator=g)
+    with torch.no_grad():
+        native = model(ids, imgs, mask, dom, prop, act, t=t, eps=eps)["total"]
+        off = model(ids, imgs, mask, dom, prop, act, t=t, eps=eps, transformer=gt)["total"]
+        on = model(ids, imgs, mask, dom, prop, act, t=t, eps=eps,
+                   transformer=functools.partial(gt, guidance=G))["total"]
+        a = model.generate_actions(ids, imgs, mask, dom, prop, eps=eps, transformer=functools.partial(gt, guidance=G))
+    assert torch.equal(native, off) and not torch.equal(native, on)
+    assert a.shape == (B, cfg.chunk, 20) and ((a[..., 9] >= 0) & (a[..., 9] <= 1)).all()   # sigmoid gripper
