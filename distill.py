@@ -38,6 +38,9 @@ Choices where the thesis is silent (flagged): AdamW with the X-VLA/LeRobot betas
 grad-norm clip 10 and a constant lr (§7.2 gives one number); lambda_k = 1; validation on held-out episodes (data.py
 split); the decoder cross-attends to all of Z, text padding included (as X-VLA's own action transformer does);
 the hand-crafted localiser's threshold for predicted maps is 1.0 (half the perfect-field score of 2.0).
+Under DDP the logged train loss is rank 0's share of the batch, and every rank runs the same validation batches
+(exact, not sharded); the data order after --resume is reseeded from the step (not bit-identical to an
+uninterrupted run).
 """
 import argparse
 import csv
@@ -388,8 +391,31 @@ def batch_losses(runners, teachers, xvla, batch, targets, device):
             losses[name] = dense_reconstruction_loss(Y_hat.float(), Y, V)     # Eq. 27 (masked where ignored)
         else:                                                                 # DINO tokens (B, M, D_T)
             losses[name] = feature_alignment_loss(T.float(), Y)               # Eq. 26
-        outs[name] = (T, Y_hat, Y)
+        outs[name] = (T, Y_hat, Y, V)
     return losses, outs
+
+
+class TargetPrior:
+    """Running mean of the training targets per decoder: the best input-independent prediction. Its validation
+    loss says how much of the decoder's fit is read from Z rather than from the dataset's average target."""
+
+    def __init__(self):
+        self.sum, self.n = {}, {}
+
+    def update(self, outs):
+        for name, (_, _, Y, _) in outs.items():
+            s = Y.detach().float().sum(0)
+            if name in self.sum and self.sum[name] is not None and self.sum[name].shape != s.shape:
+                self.sum[name] = None                                         # targets change size: no prior
+            elif self.sum.get(name, 0) is not None:
+                self.sum[name] = s if name not in self.sum else self.sum[name] + s
+                self.n[name] = self.n.get(name, 0) + Y.shape[0]
+
+    def loss(self, name, Y, V):
+        if self.sum.get(name) is None:
+            return float("nan")
+        P = (self.sum[name] / self.n[name]).expand_as(Y)
+        return float(dense_reconstruction_loss(P, Y, V) if Y.dim() == 4 else feature_alignment_loss(P, Y))
 
 
 # ----------------------------------------------------------------------------------------------------------
@@ -530,29 +556,30 @@ def main(argv=None):
             w = csv.writer(f)
             if new:
                 w.writerow(["step", "split", "total"] + names)
-            w.writerow([s, split, f"{total:.6f}"] + [f"{vals[n]:.6f}" for n in names])
+            w.writerow([s, split, f"{total:.6f}"] + [f"{vals[n]:.6f}" for n in names])       # decoder losses
 
     def validate():
         loader = val_loader if val_loader is not None else train_loader
-        sums, n = {k: 0.0 for k in names}, 0
+        sums, n = {k: 0.0 for k in names + [f"{k}_prior" for k in names]}, 0
         for m in modules.values():
             m.eval()
         with torch.no_grad(), amp:
             for i, b in enumerate(loader):
                 if i >= cfg.val_batches:
                     break
-                losses, _ = batch_losses(decoders, teachers, xvla, b, targets, device)
+                losses, outs = batch_losses(decoders, teachers, xvla, b, targets, device)
                 for k in names:
                     sums[k] += float(losses[k])
+                    sums[f"{k}_prior"] += prior.loss(k, outs[k][2], outs[k][3])
                 n += 1
         for m in modules.values():
             m.train()
         vals = {k: v / max(1, n) for k, v in sums.items()}
         if ddp:
-            t = torch.tensor([vals[k] for k in names], device=device)
+            t = torch.tensor([vals[k] for k in vals], device=device)
             dist.all_reduce(t)
-            vals = {k: float(v) / world for k, v in zip(names, t)}
-        return vals, float(guide_loss({k: torch.tensor(v) for k, v in vals.items()}, lambdas))
+            vals = {k: float(v) / world for k, v in zip(list(vals), t)}
+        return vals, float(guide_loss({k: torch.tensor(vals[k]) for k in names}, lambdas))
 
     def save(s, final=False):
         if not master:
@@ -584,14 +611,16 @@ def main(argv=None):
         bar = tqdm(total=cfg.steps, initial=step, desc="distill", dynamic_ncols=True)
     run = {k: [] for k in names}
     last_train, last_val = {}, None
+    prior = TargetPrior()
     t0 = time.time()
     for m in modules.values():
         m.train()
     while step < cfg.steps:
         b = next(it)
         with amp:
-            losses, _ = batch_losses(decoders, teachers, xvla, b, targets, device)
+            losses, outs = batch_losses(decoders, teachers, xvla, b, targets, device)
             total = guide_loss(losses, lambdas)                               # Eq. 25 / Eq. 38
+        prior.update(outs)
         opt.zero_grad(set_to_none=True)
         total.backward()
         torch.nn.utils.clip_grad_norm_(params, cfg.grad_clip)
@@ -615,7 +644,8 @@ def main(argv=None):
             last_val = vals
             log_row("val", step, vals, vtot)
             if master:
-                msg = f"step {step} val " + " ".join(f"{k} {v:.4f}" for k, v in vals.items())
+                msg = f"step {step} val " + " ".join(f"{k} {vals[k]:.4f} (mean-target {vals[k + '_prior']:.4f})"
+                                                     for k in names)
                 (bar.write(msg) if bar is not None else print(msg))
         if step % cfg.save_every == 0 or step == cfg.steps:
             save(step)
@@ -630,13 +660,15 @@ def main(argv=None):
     if master:
         dataset = os.path.basename(os.path.normpath(root))
         rows = [{"regime": f"{'DINO' if n == 'dino' else 'CeDiRNet'} Distillation", "teacher": t, "dataset": dataset,
-                 "bs": cfg.batch_size, "step": step, "train_loss": last_train[n], "val_loss": last_val[n]}
+                 "bs": cfg.batch_size, "step": step, "train_loss": last_train[n], "val_loss": last_val[n],
+                 "val_loss_mean_target": last_val.get(f"{n}_prior", float("nan"))}
                 for t, (n, _) in decoders.items()]
         with open(os.path.join(args.out, "results.json"), "w") as f:
             json.dump(rows, f, indent=2)
-        lines = ["| Regime | Teacher | Dataset | BS | Step | Train loss | Val loss |", "|---|---|---|---|---|---|---|"]
+        lines = ["| Regime | Teacher | Dataset | BS | Step | Train loss | Val loss | Val loss, mean target |",
+                 "|---|---|---|---|---|---|---|---|"]
         lines += [f"| {r['regime']} | {r['teacher']} | {r['dataset']} | {r['bs']} | {r['step']} | "
-                  f"{r['train_loss']:.3f} | {r['val_loss']:.3f} |" for r in rows]
+                  f"{r['train_loss']:.4f} | {r['val_loss']:.4f} | {r['val_loss_mean_target']:.4f} |" for r in rows]
         open(os.path.join(args.out, "results.md"), "w").write("\n".join(lines) + "\n")
         print("\n".join(lines))
         make_figures(decoders, teachers, xvla, val_loader if val_loader is not None else train_loader, targets,
@@ -666,7 +698,7 @@ def make_figures(decoders, teachers, xvla, loader, targets, device, out, n_rows)
     paths = []
     for t, (name, run) in decoders.items():
         dec = (run.module if isinstance(run, DDP) else run).dec
-        T, Y_hat, Y = outs[name]
+        T, Y_hat, Y, _ = outs[name]
         if dec.head is None:
             paths.append(os.path.join(out, "fig8_dino.png"))
             figure8(imgs, Y.float().cpu().numpy(), T.float().cpu().numpy(), dec.cfg.grid, paths[-1])

@@ -46,7 +46,7 @@ def test_distill_end_to_end_both_teachers(toy, tmp_path):
         assert im.size[0] > 3 * 128 and im.size[1] > 3 * 128                 # 3 rows of >= 3 panels
     # Table 9/10-style rows, and the logged losses fell from the first to the last train interval
     assert {r["teacher"] for r in rows} == {"oracle-dino", "oracle-cedirnet"}
-    assert all(np.isfinite(r["train_loss"]) and np.isfinite(r["val_loss"]) for r in rows)
+    assert all(np.isfinite([r["train_loss"], r["val_loss"], r["val_loss_mean_target"]]).all() for r in rows)
     assert json.load(open(os.path.join(out, "results.json"))) == rows
     with open(os.path.join(out, "metrics.csv")) as f:
         recs = list(csv.DictReader(f))
