@@ -702,8 +702,10 @@ def cmd_sim(args):
     import sim
     if args.task not in sim.TASKS:
         sys.exit(f"eval.py sim: unknown --task {args.task!r}; choose one of {', '.join(sim.TASKS)}.")
-    if args.replan < 1:
-        sys.exit(f"eval.py sim: --replan {args.replan} must be at least 1 (actions executed per policy call).")
+    for flag, v in (("--replan", args.replan), ("--batch", args.batch), ("--workers", args.workers),
+                    ("--trials", 1 if args.trials is None else args.trials)):
+        if v < 1:
+            sys.exit(f"eval.py sim: {flag} {v} must be at least 1.")
     policy = make_policy(args)
     base = args.name or policy.name
     out = args.out or os.path.join("runs", "eval", f"{base}_{args.task}.jsonl")

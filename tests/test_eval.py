@@ -350,6 +350,13 @@ def test_sim_cli_with_a_checkpoint_writes_jsonl_report_and_filmstrip(tmp_path, o
     assert len(out.read_text().splitlines()) == 6
     with pytest.raises(SystemExit, match="unknown --task"):
         ev.cmd_sim(ev.build_parser().parse_args(["sim", "--policy", "expert", "--task", "folding"]))
+    with pytest.raises(SystemExit, match="--trials 0 must be at least 1"):
+        ev.cmd_sim(ev.build_parser().parse_args(["sim", "--policy", "expert", "--task", "cloth-corner-box",
+                                                 "--trials", "0", "--out", str(tmp_path / "none.jsonl")]))
+    with pytest.raises(SystemExit, match="not a checkpoint folder"):
+        ev.cmd_sim(ev.build_parser().parse_args(["sim", "--ckpt", str(tmp_path / "nope"), "--task", "cloth-corner-box",
+                                                 "--out", str(tmp_path / "none.jsonl")]))
+    assert not (tmp_path / "none.jsonl").exists()
 
 
 # ---------------------------------------------------------------- the real-arm loop against the emulated bus
