@@ -208,34 +208,39 @@ def count_params(module):
 # ----------------------------------------------------------------------------------------------------------
 
 if __name__ == "__main__":
-    from model import XVLAConfig, XVLA
+    from model import XVLAConfig, SoftPromptedTransformer
 
     ap = argparse.ArgumentParser(description="Guided-transformer demo: shapes and per-block sequence lengths.")
     ap.add_argument("--preset", default="tiny", choices=["tiny", "full"],
-                    help="X-VLA / fusion preset (full builds the 0.9B model: needs ~4 GB RAM)")
+                    help="X-VLA / fusion preset (full: the 24-block, 1024-wide transformer, ~1.2 GB, about a minute)")
     args = ap.parse_args()
     torch.manual_seed(0)
     mcfg = XVLAConfig.preset(args.preset)
-    model = XVLA(mcfg).eval()
-    tr = model.transformer
+    tr = SoftPromptedTransformer(mcfg).eval()                                 # random weights: shapes only
     fcfg0 = FusionConfig.preset(args.preset, hidden=mcfg.hidden)
-    B, n_z, n_u = 2, 20, 10
-    Z = torch.randn(B, n_z, mcfg.d_model)                                     # (B, N_z, D_vlm)
-    U = torch.randn(B, n_u, mcfg.d_model)                                     # (B, N_u, D_vlm)
+    B, n_img = (1 if args.preset == "full" else 2), mcfg.tokens_per_view()
+    Z = torch.randn(B, n_img + mcfg.max_text_len, mcfg.d_model)               # (B, N_z, D_vlm) primary view + text
+    U = torch.randn(B, (mcfg.num_views - 1) * n_img, mcfg.d_model)            # (B, N_u, D_vlm) other view slots
     x_t = torch.randn(B, mcfg.chunk, mcfg.action_dim)                         # (B, C, 20)
     s = torch.randn(B, mcfg.proprio_dim)                                      # (B, 20)
     t = torch.rand(B)
-    dom = torch.zeros(B, dtype=torch.long)
+    dom = torch.full((B,), mcfg.num_domains - 1, dtype=torch.long)
     G = torch.randn(B, fcfg0.n_guide, fcfg0.d_guide)                          # (B, M_g, D_g)
     lens = []
     hooks = [blk.register_forward_pre_hook(lambda m, a: lens.append(a[0].shape[1])) for blk in tr.blocks]
     with torch.no_grad():
         native = tr(dom, Z, U, x_t, s, t)
+        T0 = lens[0]                                                          # native sequence length
+        print(f"native          out {tuple(native.shape)}  tokens per block {sorted(set(lens))} "
+              f"(C {mcfg.chunk} + N_z {Z.shape[1]} + N_u {U.shape[1]} + prompts {mcfg.len_soft_prompts}); "
+              f"G {tuple(G.shape)}")
         for mode in MODES:
             fus = GuidanceFusion(FusionConfig.preset(args.preset, mode=mode, hidden=mcfg.hidden))
             lens.clear()
             out = GuidedTransformer(tr, fus)(dom, Z, U, x_t, s, t, guidance=G)
-            print(f"{mode:15s} out {tuple(out.shape)}  fusion params {count_params(fus):,}  "
-                  f"tokens per block {lens}  max|out-native| {(out - native).abs().max():.3g}")
+            longer = [i for i, n in enumerate(lens) if n > T0]
+            print(f"{mode:15s} out {tuple(out.shape)}  fusion params {count_params(fus):,}  tokens per block "
+                  f"{sorted(set(lens))}  blocks with G {longer}  "
+                  f"max|out-native| {(out - native).abs().max():.3g}")
     for h in hooks:
         h.remove()
