@@ -49,7 +49,7 @@ the thesis's 16 / 48 / 16 / 16); each trial gets its own world seed (placement j
 chunk is executed before re-planning (LeRobot's X-VLA n_action_steps = 30; --replan k for closed-loop variants);
 episode time limits are sim.EPISODE_SECONDS (Table 1 average durations; the thesis gives no number); scoring is
 sim.World.score() at the end of the episode. On the real arm the 7.5 Hz actions are linearly interpolated to the
-controller's 30 Hz, and the operator scores each stage after the arm has returned to its start pose.
+controller's 30 Hz; the operator scores each stage while the arm holds the final scene, then it drives home.
 
 Layout legend: n = trials in a group; "k/n (p%)" = total k of n trials; partial-credit totals are sums of scores,
 so "5.5/16 (34.4%)" is a mean score of 0.344 (Table 17 caption). Bold marks the best model per column (lowest
@@ -867,8 +867,9 @@ def score_prompt(task, input_fn):
 
 def cmd_robot(args, input_fn=input, print_fn=print):
     """Trials on the arm: for each planned trial the operator sets the scene up, the policy runs closed loop for
-    the time limit (Ctrl-C ends a trial early), the arm returns to its start pose, the operator scores each stage
-    and the record is appended at once. Torque is switched off on every exit path (robot.SO101 context)."""
+    the time limit (Ctrl-C ends a trial early), the operator scores each stage on the scene as the policy left it
+    (the arm holds its pose), the arm drives back to its start pose and the record is appended at once. Torque is
+    switched off on every exit path (robot.SO101 context), after the arm is back at its start pose."""
     import robot
     import sim
     if args.task not in sim.TASKS:
@@ -928,12 +929,14 @@ def cmd_robot(args, input_fn=input, print_fn=print):
                             steps += -(-len(res) // factor)
                     except KeyboardInterrupt:
                         print_fn("  trial stopped by the operator")
-                    home = np.repeat(start[None], max(1, int(args.home_seconds * hz)), 0)   # back to the start pose
-                    ctl.run_chunk(home, advance=advance)
                     rec = dict(model=args.name or policy.name, task=args.task, config=cfg, trial=int(k))
                     if "commanded" in kw:
                         rec.update(commanded=kw["commanded"], distractor=kw["distractor"], side=kw["side"])
-                    rec.update(score_prompt(args.task, input_fn))
+                    try:                                          # the arm holds the final scene while it is scored
+                        rec.update(score_prompt(args.task, input_fn))
+                    finally:                                      # then (also on q) back to the start pose, torque on
+                        home = np.repeat(start[None], max(1, int(args.home_seconds * hz)), 0)
+                        ctl.run_chunk(home, advance=advance)
                     rec.update(robot=True, dry_run=bool(args.dry_run), seconds=round(t_run, 2), steps=steps,
                                replan=int(args.replan), controller=dict(ctl.stats))
                     f.write(json.dumps(rec) + "\n")

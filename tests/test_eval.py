@@ -399,6 +399,13 @@ def test_robot_emulated_arm_moves_and_torque_is_off_after(tmp_path, one_thread):
     assert all(emu._get(robot.MOTOR_IDS[n], "Torque_Enable") == 0 for n in robot.MOTOR_NAMES)
     rec = json.loads((tmp_path / "r.jsonl").read_text())
     assert (rec["acquisition"], rec["drop"], rec["robot"]) == (1, 1, True)
+    # quitting in the middle of scoring: nothing half-scored is written, the arm still drives home before torque off
+    answers = iter(["", "1", "q"])
+    _, emu = ev.cmd_robot(args, input_fn=lambda prompt: next(answers), print_fn=lambda *a: None)
+    assert len((tmp_path / "r.jsonl").read_text().splitlines()) == 1
+    q, _ = emu.true_joints()
+    assert np.allclose(robot.fk(q)[:3, 3], robot.fk(robot.REST_Q)[:3, 3], atol=0.01)
+    assert all(emu._get(robot.MOTOR_IDS[n], "Torque_Enable") == 0 for n in robot.MOTOR_NAMES)
 
 
 def test_upsample_chunk_interpolates_poses_and_holds_the_gripper():
