@@ -164,7 +164,7 @@ class Camera:
 PRIMARY_EYE, PRIMARY_TARGET, PRIMARY_FOV = (0.48, 0.0, 0.40), (0.14, 0.0, 0.03), 55.0
 # Wrist camera in gripper_frame_link coordinates: behind the fixed jaw, looking along the approach axis (+z),
 # aimed a little toward the moving jaw so the grasp point between the pads is near the image centre.
-WRIST_EYE_EE, WRIST_TARGET_EE, WRIST_FOV = (0.020, 0.030, -0.080), (-0.025, 0.0, 0.08), 75.0
+WRIST_EYE_EE, WRIST_TARGET_EE, WRIST_FOV = (0.030, 0.040, -0.110), (-0.025, 0.0, 0.06), 70.0
 
 
 # ==================================================================================================
