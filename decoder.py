@@ -39,8 +39,7 @@ Departures from the thesis (it leaves these open; each is flagged where it is ma
     * Eq. 21 has no LayerNorm on the cross-attention input; we follow the equation literally.
 """
 import argparse
-import math
-from dataclasses import dataclass, field, asdict, replace
+from dataclasses import dataclass, asdict, replace
 
 import torch
 import torch.nn as nn

@@ -43,9 +43,9 @@ Under DDP the logged train loss is rank 0's share of the batch, and every rank r
 uninterrupted run).
 """
 import argparse
+from contextlib import nullcontext
 import csv
 import json
-import math
 import os
 import sys
 import time
@@ -89,7 +89,7 @@ class DistillConfig:
         if name == "thesis":
             steps = 2500 if set(teachers) <= {"cedirnet", "oracle-cedirnet"} else 3000
             return DistillConfig(steps=steps)
-        if name == "tiny":   # toy world on a 2-core CPU: a few dozen steps, larger lr for a fresh tiny decoder
+        if name == "tiny":   # toy world on one CPU core in ~20 s; larger lr for a small fresh decoder (our choice)
             return DistillConfig(steps=300, batch_size=8, lr=3e-3, log_every=25, val_every=100, save_every=100,
                                  val_batches=8)
         raise ValueError(f"unknown distill preset {name!r}; use 'tiny' or 'thesis'")
@@ -126,10 +126,10 @@ class Targets:
         self.cache = experts.TeacherCache(args.teacher_cache, memory=args.preset == "tiny")
         self.dino = experts.DinoV2Teacher(args.dino_weights, device=args.teacher_device or args.device) \
             if "dino" in teachers else None
-        self.maps = experts.CeDiRNetMapFolder(args.cedirnet_maps) if "cedirnet" in teachers else None
         if "cedirnet" in teachers and args.cedirnet_maps is None:
             raise SystemExit("--teacher cedirnet needs --cedirnet-maps DIR (one CeDiRNet map per frame); "
                              "use --teacher oracle-cedirnet for the toy world's exact corner annotations")
+        self.maps = experts.CeDiRNetMapFolder(args.cedirnet_maps) if "cedirnet" in teachers else None
 
     def __call__(self, batch):
         ep, fr = batch["episode_index"].tolist(), batch["frame_index"].tolist()
@@ -544,7 +544,7 @@ def main(argv=None):
         decoders = {t: (n, DDP(d, device_ids=[device.index] if device.type == "cuda" else None))
                     for t, (n, d) in decoders.items()}
 
-    amp = torch.autocast("cuda", dtype=torch.bfloat16) if args.amp and device.type == "cuda" else _Null()
+    amp = torch.autocast("cuda", dtype=torch.bfloat16) if args.amp and device.type == "cuda" else nullcontext()
     metrics_path = os.path.join(args.out, "metrics.csv")
     names = [n for n, _ in decoders.values()]
 
@@ -676,14 +676,6 @@ def main(argv=None):
     if ddp:
         dist.destroy_process_group()
     return rows if master else None
-
-
-class _Null:
-    def __enter__(self):
-        return self
-
-    def __exit__(self, *a):
-        return False
 
 
 @torch.no_grad()

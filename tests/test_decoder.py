@@ -1,13 +1,10 @@
 """decoder.py: shapes through f_psi and both heads, the losses of Eq. 25-27, invariants, and overfitting."""
-import math
-
-import numpy as np
 import pytest
 import torch
 import torch.nn.functional as F
 
 from decoder import (DecoderConfig, VisualThoughtDecoder, CeDiRNetHead, feature_alignment_loss,
-                     dense_reconstruction_loss, guide_loss, num_params)
+                     dense_reconstruction_loss, guide_loss)
 from experts import cedirnet_targets
 
 
