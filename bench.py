@@ -325,8 +325,9 @@ def bench_models(cfg, matmul_rate, table, log, do_train=True, do_infer=True):
                                         matmul_rate, table, log)
         tt, tf = res.get("train_tiny"), res["train_full"]
         if tt:
-            table.add("train", "full / tiny step time", tf["step"]["median"] / tt["step"]["median"], "x",
-                      (tf["flops"] / tt["flops"]), "FLOP ratio full / tiny")
+            rt, rf = tf["step"]["median"] / tt["step"]["median"], tf["flops"] / tt["flops"]
+            table.add("train", "full / tiny step time", rt, "x", rt / rf, f"FLOP ratio full / tiny ({rf:.0f}x)",
+                      note=f"tiny B={tt['batch']}, full B={tf['batch']}")
     del full
     return res
 
