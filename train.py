@@ -12,15 +12,23 @@
                         --fusion hidden: the §8.3.2 hidden-guidance control (decoder trained, nothing injected;
                         the VLM trains so L_guide keeps regularising it -- add --freeze-vlm for the other reading).
 
-Run the toy-world pipeline in the thesis's order (tiny preset, CPU, a few minutes each):
+Run the toy-world pipeline in the thesis's order (tiny preset, CPU; each run well under a few minutes, --threads 1
+is fastest on a shared box):
     python data.py generate --task pickplace-orange --preset tiny --out data_cache/ppo
     python data.py generate --task cloth-corner-fold --preset tiny --out data_cache/ccf
-    python train.py --regime baseline --stage adapt --init scratch   --data data_cache/ppo --out runs/adapt
+    python train.py --regime baseline --stage adapt --init scratch    --data data_cache/ppo --out runs/adapt
     python train.py --regime baseline --stage task  --init runs/adapt --data data_cache/ccf --out runs/base
     python train.py --regime implicit --stage 1 --guide cedirnet --init runs/base --data data_cache/ccf --out runs/dist
+        (or: python distill.py --teacher oracle-cedirnet --init runs/base --data data_cache/ccf --out runs/dist)
     python train.py --regime control            --init runs/base --data data_cache/ccf --out runs/control
     python train.py --regime implicit --stage 2 --init runs/dist --data data_cache/ccf --out runs/implicit
+    python train.py --regime explicit --fusion concat         --init runs/implicit --data data_cache/ccf --out runs/concat
+    python train.py --regime explicit --fusion concat-gated   --init runs/implicit --data data_cache/ccf --out runs/concat-g
+    python train.py --regime explicit --fusion selected       --init runs/implicit --data data_cache/ccf --out runs/sel
     python train.py --regime explicit --fusion selected-gated --init runs/implicit --data data_cache/ccf --out runs/sel-g
+    python train.py --regime explicit --fusion hidden         --init runs/implicit --data data_cache/ccf --out runs/hidden
+    python train.py --regime control --steps 120 --init runs/implicit --data data_cache/ccf --out runs/control4k
+        (Table 12's "Baseline" row: the implicit checkpoint continued as long as the explicit runs, no guidance)
 Full scale: add --preset thesis (X-VLA-0.9B, §7.2 numbers), --init DIR_OF_lerobot/xvla-base for the adaptation run,
 a LeRobot folder as --data, and --dino-weights / --cedirnet-maps for the real teachers. Multi-GPU:
     torchrun --standalone --nproc_per_node=8 train.py --preset thesis ...   (--batch-size stays the GLOBAL batch)
@@ -481,6 +489,8 @@ def model_config(init, preset):
         return XVLAConfig.from_dict(config["model"])
     if config.get("type") == "xvla":
         return XVLAConfig.from_lerobot_json(config)
+    if "vision" in config and "head" in config:                              # a parity-fixture folder (xvla_tiny)
+        return XVLAConfig.from_fixture_json(config)
     return XVLAConfig.preset("full")        # a bare hub folder without a usable config: lerobot/xvla-base numbers
 
 

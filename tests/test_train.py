@@ -215,6 +215,21 @@ def test_parameter_table_shows_the_freezing(toy, tmp_path, capsys, chain):
     assert lines["fusion"][0] == lines["fusion"][1] != "0" and lines["decoder.cedirnet"][0] != "0"
 
 
+def test_adaptation_starts_from_an_xvla_hub_checkpoint(toy, tmp_path):
+    """--init a hub-layout folder written by LeRobot's own X-VLA (the parity fixture): its config and weights are
+    used, so after one small step every weight is still within a few lr of the fixture's."""
+    fixture = os.path.join(ROOT, "..", "shared", "fixtures", "xvla_tiny")
+    out = str(tmp_path / "adapt")
+    run(["--regime", "baseline", "--stage", "adapt", "--init", fixture, "--data", toy, "--out", out,
+         "--steps", "1", "--batch-size", "4"])
+    ref, got = load_safetensors(os.path.join(fixture, "model.safetensors")), weights(out)
+    assert set(ref) == set(got)
+    diff = max(float((ref[k].float() - got[k].float()).abs().max()) for k in ref)
+    assert 0 < diff < 1e-3                                    # warmup lr 1e-3/20 = 5e-5: Adam moves ~lr per step
+    cfg = train.load_checkpoint(out, with_train_state=False)[1]
+    assert cfg["model"]["chunk"] == 6 and cfg["model"]["num_domains"] == 3 and cfg["domain_id"] == 2
+
+
 def test_resume_is_exact(toy, tmp_path):
     common = ["--regime", "baseline", "--stage", "adapt", "--init", "scratch", "--data", toy, "--batch-size", "4",
               "--grad-accum", "2", "--log-every", "1", "--val-every", "2", "--save-every", "100", "--val-batches", "1"]
