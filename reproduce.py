@@ -35,7 +35,6 @@ OMP_NUM_THREADS=1 (bench.py: two OpenMP threads on a shared 2-core box ran tiny 
 import argparse
 import json
 import os
-import resource
 import shlex
 import subprocess
 import sys
@@ -235,8 +234,8 @@ def _prepare_retry(stage):
     return stage.cmd                                           # data.py generate completes a partial folder itself
 
 
-def run_stage(stage, out, env=None, log=print):
-    """Run one stage unless its done-marker exists. Returns the marker dict. Raises StageFailed."""
+def _reused(stage, out, log):
+    """The done-marker of a stage if it was finished with the same command, else None."""
     mpath = marker_path(out, stage)
     if os.path.isfile(mpath):
         with open(mpath) as f:
@@ -245,34 +244,55 @@ def run_stage(stage, out, env=None, log=print):
             log(f"[done] {stage.name} ({done['seconds']:.0f} s earlier run)")
             return dict(done, reused=True)
         log(f"[redo] {stage.name}: its command changed since it was marked done")
+    return None
+
+
+def _start(stage, out, env, log):
     cmd = _prepare_retry(stage)
     os.makedirs(os.path.join(out, "logs"), exist_ok=True)
     lpath = os.path.join(out, "logs", stage.key + ".log")
     log(f"[run ] {stage.name}  (log {os.path.relpath(lpath, out)})")
-    t0, r0 = time.time(), resource.getrusage(resource.RUSAGE_CHILDREN)
-    with open(lpath, "a") as lf:
-        lf.write(f"\n$ {' '.join(shlex.quote(c) for c in cmd)}\n")
-        lf.flush()
-        p = subprocess.run(cmd, stdout=lf, stderr=subprocess.STDOUT, cwd=HERE, env=env)
-    dt, r1 = time.time() - t0, resource.getrusage(resource.RUSAGE_CHILDREN)
-    cpu = (r1.ru_utime - r0.ru_utime) + (r1.ru_stime - r0.ru_stime)   # the child's CPU seconds: what the stage
-    #                                      costs on an idle machine (1 thread per child), whatever else is running
-    if p.returncode != 0:
+    lf = open(lpath, "a")
+    lf.write(f"\n$ {' '.join(shlex.quote(c) for c in cmd)}\n")
+    lf.flush()
+    p = subprocess.Popen(cmd, stdout=lf, stderr=subprocess.STDOUT, cwd=HERE, env=env)
+    return dict(stage=stage, proc=p, log=lf, lpath=lpath, t0=time.time())
+
+
+def _finish(job, status, ru, out, log):
+    """A child has exited (os.wait4 gave its status and OWN rusage): write the marker or raise StageFailed."""
+    stage, lpath = job["stage"], job["lpath"]
+    job["log"].close()
+    code = os.waitstatus_to_exitcode(status)
+    job["proc"].returncode = code                                   # reaped by os.wait4, tell Popen
+    dt = time.time() - job["t0"]
+    cpu = ru.ru_utime + ru.ru_stime     # the child's CPU seconds: what the stage costs on an idle machine (one
+    #                                     thread per child), whatever else shares the cores
+    if code != 0:
         tail = ""
         try:
             with open(lpath) as f:
                 tail = "".join(f.readlines()[-8:])
         except OSError:
             pass
-        raise StageFailed(f"stage {stage.name} failed (exit code {p.returncode}) after {dt:.0f} s; its log is "
-                          f"{lpath}; the {len(os.listdir(os.path.join(out, 'stages'))) if os.path.isdir(os.path.join(out, 'stages')) else 0} "
-                          f"finished stage(s) are kept -- fix the cause and run the same command again to resume."
-                          f"\n--- last lines of the log ---\n{tail}")
-    done = dict(name=stage.name, cmd=stage.cmd, seconds=dt, cpu_seconds=cpu, finished=time.strftime("%Y-%m-%d %H:%M:%S UTC",
-                                                                                   time.gmtime()))
-    _write_json(done, mpath)
+        n_done = len([f for f in os.listdir(os.path.join(out, "stages")) if f.endswith(".json")])
+        raise StageFailed(f"stage {stage.name} failed (exit code {code}) after {dt:.0f} s; its log is {lpath}; "
+                          f"the {n_done} finished stage(s) are kept -- fix the cause and run the same command again "
+                          f"to resume.\n--- last lines of the log ---\n{tail}")
+    done = dict(name=stage.name, cmd=stage.cmd, seconds=dt, cpu_seconds=cpu,
+                finished=time.strftime("%Y-%m-%d %H:%M:%S UTC", time.gmtime()))
+    _write_json(done, marker_path(out, stage))
     log(f"[ ok ] {stage.name}  {dt:.0f} s wall, {cpu:.0f} s CPU")
     return done
+
+
+def dependencies(plan):
+    """stage name -> names of the earlier stages whose output its command reads (--init, --data, --ckpt)."""
+    by_out, deps = {}, {}
+    for st in plan:
+        deps[st.name] = [by_out[c] for c in st.cmd if c in by_out]
+        by_out.setdefault(st.out, st.name)
+    return deps
 
 
 def child_env(threads):
@@ -281,15 +301,52 @@ def child_env(threads):
     return env
 
 
-def run_pipeline(plan, out, env=None, log=print, only=None):
-    """Run the plan in order; `only`: a predicate on stage names (others must already be done to be used)."""
+def run_pipeline(plan, out, env=None, log=print, only=None, jobs=1):
+    """Run the plan: stages start in plan order as soon as the stages they read are done, at most `jobs` at a
+    time. `only`: a predicate on stage names (the others are not run; stages that need them must find them done).
+    A failure lets the running stages finish (their work is kept), then raises StageFailed."""
     for d in ("stages", "film", "eval"):
         os.makedirs(os.path.join(out, d), exist_ok=True)
-    timings = {}
+    deps = dependencies(plan)
+    timings, todo, running, failure = {}, [], {}, None
     for st in plan:
         if only is not None and not only(st.name):
             continue
-        timings[st.name] = run_stage(st, out, env=env, log=log)
+        done = _reused(st, out, log)
+        if done is not None:
+            timings[st.name] = done
+        else:
+            todo.append(st)
+    finished = lambda n: n in timings or os.path.isfile(marker_path(out, next(s for s in plan if s.name == n)))
+    while todo or running:
+        if failure is None:
+            for st in list(todo):
+                if len(running) >= jobs:
+                    break
+                if all(finished(d) for d in deps[st.name]):
+                    todo.remove(st)
+                    job = _start(st, out, env, log)
+                    running[job["proc"].pid] = job
+                elif jobs == 1:
+                    break                                          # strictly in order when sequential
+        else:
+            todo = []
+        if not running:
+            if todo:                                               # nothing can start: a needed stage is missing
+                st = todo[0]
+                miss = [d for d in deps[st.name] if not finished(d)]
+                raise StageFailed(f"stage {st.name} needs {', '.join(miss)}, which is not done and not selected")
+            break
+        pid, status, ru = os.wait4(-1, 0)
+        job = running.pop(pid, None)
+        if job is None:
+            continue                                               # not one of ours (e.g. a report subprocess)
+        try:
+            timings[job["stage"].name] = _finish(job, status, ru, out, log)
+        except StageFailed as e:
+            failure = failure or e
+    if failure is not None:
+        raise failure
     return timings
 
 
@@ -499,6 +556,8 @@ def parse_args(argv=None):
     ap.add_argument("--tokenizer", default=None, help="BART tokenizer folder (full preset)")
     ap.add_argument("--seed", type=int, default=0, help="seed of data generation, training and evaluation")
     ap.add_argument("--threads", type=int, default=None, help="OMP threads per child (default 1, see docstring)")
+    ap.add_argument("--jobs", type=int, default=1,
+                    help="stages run at once when independent (2 on a 2-core box: each child uses one thread)")
     ap.add_argument("--until", default=None, help="stop after the stage of this name (e.g. check/baseline-ppm/ppm)")
     ap.add_argument("--dry-run", action="store_true", help="print the stages and their commands, run nothing")
     ap.add_argument("--report-only", action="store_true", help="rewrite results.md/json from finished stages")
@@ -521,6 +580,8 @@ def main(argv=None):
         if a.threads < 1:
             sys.exit(f"reproduce.py: --threads {a.threads} must be at least 1")
         cfg.threads = a.threads
+    if a.jobs < 1:
+        sys.exit(f"reproduce.py: --jobs {a.jobs} must be at least 1")
     if a.preset == "full" and not a.xvla_base:
         sys.exit("reproduce.py: --preset full adapts lerobot/xvla-base: pass --xvla-base DIR (and --tokenizer DIR)")
     out = os.path.abspath(a.out)
@@ -544,7 +605,7 @@ def main(argv=None):
         stop = names.index(a.until) if a.until else len(names) - 1
         keep = set(names[:stop + 1])
         try:
-            timings = run_pipeline(plan, out, env=env, only=lambda n: n in keep)
+            timings = run_pipeline(plan, out, env=env, only=lambda n: n in keep, jobs=a.jobs)
         except StageFailed as e:
             err = e
         except KeyboardInterrupt:

@@ -268,3 +268,24 @@ def test_report_from_finished_stages(tmp_path):
     md = open(os.path.join(out, "results.md")).read()
     assert "3 of 3 stages done" in md and "| adapt | pickplace-orange | 20 | 2.5 | 1.25 |" in md
     assert json.load(open(os.path.join(out, "results.json")))["stages"]["adapt"]["cpu_seconds"] == 60.0
+
+
+def test_parallel_jobs_respect_dependencies(tmp_path):
+    """--jobs 2: a stage starts only after the stages whose output it reads; a failure lets the others finish."""
+    out = str(tmp_path / "run")
+    a_out = str(tmp_path / "o" / "a")
+    slow = "import sys, time, os; time.sleep(1.0); os.makedirs(os.path.dirname(sys.argv[1]), exist_ok=True); open(sys.argv[1], 'w').write('x')"
+    need_a = "import sys, os; assert os.path.exists(%r), 'a not done'; open(sys.argv[1], 'w').write('x')" % a_out
+    a = Stage("a", "data", [sys.executable, "-c", slow, a_out], a_out)
+    b = Stage("b", "data", [sys.executable, "-c", "import sys; sys.exit('b broke')", str(tmp_path / "o" / "b")],
+              str(tmp_path / "o" / "b"))
+    c = Stage("c", "train", [sys.executable, "-c", need_a, str(tmp_path / "o" / "c"), "--init", a_out],
+              str(tmp_path / "o" / "c"))
+    assert reproduce.dependencies([a, b, c]) == {"a": [], "b": [], "c": ["a"]}
+    with pytest.raises(reproduce.StageFailed, match="stage b failed"):
+        reproduce.run_pipeline([a, b, c], out, log=lambda s: None, jobs=2)
+    assert os.path.isfile(reproduce.marker_path(out, a))                # a was running when b failed: kept
+    assert not os.path.isfile(reproduce.marker_path(out, c))            # c was not started after the failure
+    b.cmd = [sys.executable, "-c", "import sys; open(sys.argv[1], 'w').write('x')", b.out]
+    reproduce.run_pipeline([a, b, c], out, log=lambda s: None, jobs=2)
+    assert all(os.path.isfile(reproduce.marker_path(out, s)) for s in (a, b, c))
