@@ -36,7 +36,9 @@ Departures from the thesis (it leaves these open; each is flagged where it is ma
     * CeDiRNet decoder width D_T = 256, FFN ratio 4, D_H = 64 (CeDiRNet's own head width, spec/experts.md §1.2)
       and the dense head Conv3x3-GELU-Conv3x3: the thesis names only "a linear projection" and "a single dense
       multi-channel head".
-    * Eq. 21 has no LayerNorm on the cross-attention input; we follow the equation literally.
+    * Eq. 21 has no LayerNorm on the cross-attention input and T gets no final LayerNorm; we follow the equations
+      literally. No dropout. Z~ gets no extra position encoding (Z already carries X-VLA's), so the decoder treats
+      Z as a set; the learned queries Q^(0) are what fix each output token's place on the grid.
 """
 import argparse
 from dataclasses import dataclass, asdict, replace
