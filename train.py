@@ -321,15 +321,16 @@ class Teachers:
                 Ys, Vs = [], []
                 for i, k in enumerate(keys):
                     if self.maps is not None:
-                        Y = self.cache.get("ced_" + k, self.maps, ep[i], fr[i])
+                        Y = self.maps(ep[i], fr[i])                          # read per step (full-size maps)
                         V = np.ones(Y.shape[-2:], bool)
                     else:
                         if "corners_px" not in batch:
                             raise ValueError("the CeDiRNet guide needs corner annotations (batch['corners_px']) or "
-                                           "--cedirnet-maps DIR; this dataset has neither")
+                                             "--cedirnet-maps DIR; this dataset has neither")
                         H, W = self._hw(batch)
-                        Y, V = self.cache.get("ced_" + k, self.experts.oracle_direction_targets,
-                                              batch["corners_px"][i].numpy(), H, W)
+                        fn, a = self.experts.oracle_direction_targets, (batch["corners_px"][i].numpy(), H, W)
+                        # memoise small (toy) maps only: a full-size map per frame would not fit in memory
+                        Y, V = self.cache.get("ced_" + k, fn, *a) if H * W <= 128 * 128 else fn(*a)
                     Ys.append(torch.as_tensor(Y)), Vs.append(torch.as_tensor(V))
                 out[name] = (torch.stack(Ys).to(device), torch.stack(Vs).to(device))
             else:                                                             # DINOv2 alignment (Eq. 26)
@@ -339,7 +340,7 @@ class Teachers:
                 else:
                     if "segmentation" not in batch:
                         raise ValueError("the DINOv2 guide needs --dino-weights PATH (real teacher) or a toy dataset "
-                                       "with segmentation annotations for the oracle")
+                                         "with segmentation annotations for the oracle")
                     Y = torch.stack([torch.as_tensor(self.cache.get(
                         "dino_" + k, self.experts.oracle_semantic_patch_features, batch["segmentation"][i].numpy(),
                         tuple(dec.cfg.grid), self.num_classes, dec.cfg.d_t)) for i, k in enumerate(keys)])
