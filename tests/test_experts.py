@@ -45,6 +45,14 @@ def test_keys_equal_official_fixture():
     assert len(m.state_dict()) == 175
 
 
+def test_keys_cli_prints_the_fixture():
+    import subprocess, sys
+    root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+    out = subprocess.run([sys.executable, "experts.py", "keys"], cwd=root, capture_output=True, text=True, check=True)
+    assert out.stdout == open(KEYS_FIXTURE).read().rstrip("\n") + "\n"                 # DESIGN.md contract
+    assert "86,580,480 parameters" in out.stderr
+
+
 def _reference_forward(sd, x):
     """Independent functional ViT-B/14 forward from the raw state dict (explicit softmax attention)."""
     B, _, H, W = x.shape
