@@ -478,6 +478,8 @@ def main(argv=None):
     over = {k: getattr(args, a) for k, a in (("steps", "steps"), ("batch_size", "batch_size"), ("lr", "lr"),
                                               ("val_every", "val_every"), ("seed", "seed"),
                                               ("val_batches", "val_batches"), ("log_every", "log_every")) if getattr(args, a) is not None}
+    if args.preset == "tiny" and "dino" in teachers and "lr" not in over:
+        over["lr"] = 1e-3           # the real DINOv2 teacher needs the §7.2-size decoder: use its §7.2 lr
     cfg = replace(cfg, **over)
     ddp, rank, world, device = setup_ddp(args.device)
     master = rank == 0
