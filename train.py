@@ -744,12 +744,21 @@ def run(args, data=None):
         device = torch.device(args.device if args.device else (f"cuda:{local}" if torch.cuda.is_available() else "cpu"))
         if getattr(args, "threads", 0):
             torch.set_num_threads(args.threads)
+        out_dir = args.out
+        state = None
+        if args.resume:
+            if not os.path.isfile(os.path.join(out_dir, "train_state.pt")):
+                raise FileNotFoundError(f"--resume: {out_dir}/train_state.pt does not exist; start the run without "
+                                        f"--resume")
+            state = torch.load(os.path.join(out_dir, "train_state.pt"), map_location="cpu", weights_only=False)
+        elif os.path.isfile(os.path.join(out_dir, "model.safetensors")):
+            raise FileExistsError(f"--out {out_dir} already holds a checkpoint; pass --resume to continue it or "
+                                  f"choose another --out (nothing was overwritten)")
         tcfg = resolve_train_config(args)
-        if args.resume and os.path.isfile(os.path.join(args.out, "train_state.pt")):
-            saved = torch.load(os.path.join(args.out, "train_state.pt"), map_location="cpu", weights_only=False)["train"]
-            saved["betas"] = tuple(saved["betas"])                           # the run's own numbers, so the resumed
+        if state is not None:                           # the run's own numbers, so the resumed curve is exact;
+            saved = dict(state["train"], betas=tuple(state["train"]["betas"]))        # only these may change:
             keep = {k: getattr(args, k) for k in ("steps", "log_every", "val_every", "save_every", "val_batches")
-                    if getattr(args, k) is not None}                         # curve is exact; these may change
+                    if getattr(args, k) is not None}
             tcfg = replace(TrainConfig(**saved), **keep)
         torch.manual_seed(tcfg.seed + rank)                                  # per-rank seed offset (nanoGPT)
         np.random.seed(tcfg.seed + rank)
@@ -757,17 +766,7 @@ def run(args, data=None):
         if device.type == "cuda":
             torch.backends.cuda.matmul.allow_tf32 = True
             torch.backends.cudnn.allow_tf32 = True
-        out_dir = args.out
-        has_ckpt = os.path.isfile(os.path.join(out_dir, "model.safetensors"))
-        if args.resume and not os.path.isfile(os.path.join(out_dir, "train_state.pt")):
-            raise FileNotFoundError(f"--resume: {out_dir}/train_state.pt does not exist; start the run without --resume")
-        if has_ckpt and not args.resume:
-            raise FileExistsError(f"--out {out_dir} already holds a checkpoint; pass --resume to continue it or "
-                                  f"choose another --out (nothing was overwritten)")
-
         init = read_init(out_dir if args.resume else args.init)
-        state = torch.load(os.path.join(out_dir, "train_state.pt"), map_location="cpu",
-                           weights_only=False) if args.resume else None
         if state is not None:
             prev = init[1]
             mine_all = {"regime": args.regime, "stage": args.stage, "fusion_mode": args.fusion,

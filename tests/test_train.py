@@ -265,6 +265,9 @@ def test_bad_input_is_refused_without_touching_outputs(chain, toy, tmp_path):
     with pytest.raises(FileExistsError, match="--resume"):
         run(["--regime", "baseline", "--init", chain["adapt"], "--data", toy, "--out", chain["base"]])
     assert os.stat(st).st_mtime_ns == before
+    with pytest.raises(ValueError, match="was a regime='baseline' run"):
+        run(["--regime", "control", "--resume", "--data", toy, "--out", chain["base"]])
+    assert os.stat(st).st_mtime_ns == before
     with pytest.raises(ValueError, match="no visual-thought decoder"):
         run(["--regime", "implicit", "--init", chain["base"], "--data", toy, "--out", str(tmp_path / "x")])
     with pytest.raises(ValueError, match="only applies to --regime explicit"):
