@@ -30,8 +30,8 @@ input; `selected` indices are 0-based positions in `transformer.blocks` (thesis:
 24-layer X-VLA action transformer", §8.3.2); the gated selected variant has one gate per selected layer.
 
 Run it:
-    python fusion.py                  # tiny demo: output shapes and sequence lengths per block for every mode (CPU, s)
-    python fusion.py --preset full    # the full transformer (24 blocks, 1024 wide) with the 32x32 CeDiRNet grid
+    python fusion.py                  # tiny demo: output shapes and sequence lengths per block for every mode (CPU, ~1 s)
+    python fusion.py --preset full    # the full transformer (24 blocks, 1024 wide), 32x32 CeDiRNet grid (~2 min)
 Training lives in train.py (--regime explicit --fusion ...).
 
 Dimension legend:
@@ -41,7 +41,7 @@ Dimension legend:
     T    native sequence length = C + N_z + N_u + P
 """
 import argparse
-from dataclasses import dataclass, asdict, field
+from dataclasses import dataclass, asdict
 
 import torch
 import torch.nn as nn
@@ -212,7 +212,7 @@ if __name__ == "__main__":
 
     ap = argparse.ArgumentParser(description="Guided-transformer demo: shapes and per-block sequence lengths.")
     ap.add_argument("--preset", default="tiny", choices=["tiny", "full"],
-                    help="X-VLA / fusion preset (full: the 24-block, 1024-wide transformer, ~1.2 GB, about a minute)")
+                    help="X-VLA / fusion preset (full: the 24-block, 1024-wide transformer, ~1.2 GB, a few minutes on 2 cores)")
     args = ap.parse_args()
     torch.manual_seed(0)
     mcfg = XVLAConfig.preset(args.preset)
