@@ -140,6 +140,8 @@ def _open_video(path):
             c = av.open(path)
             if not c.streams.video:
                 raise DatasetError(f"{path} has no video stream")
+            c.streams.video[0].thread_type = "NONE"          # parallelism comes from the DataLoader workers
+            c.streams.video[0].codec_context.thread_count = 1
         except DatasetError:
             raise
         except Exception as e:
@@ -175,7 +177,9 @@ def decode_video_frames(path, timestamps, tolerance_s=1e-4):
             dt = np.abs(ts - t)
             better = dt < best_dt
             if better.any():
-                img = fr.to_ndarray(format="rgb24")
+                # threads=1: swscale's thread pool survives in a cached context; a DataLoader worker forked
+                # after the parent converted a frame deadlocks on it (seen with PyAV 18.1 / FFmpeg 8.1)
+                img = fr.to_ndarray(format="rgb24", threads=1)
                 for i in np.nonzero(better)[0]:
                     best_dt[i], best[i] = dt[i], img
             if t > ts[order[-1]] + tolerance_s:
@@ -1011,6 +1015,7 @@ def encode_video(path, frames, fps, codec=None):
                 s.options = opts
                 for i in range(N):
                     fr = av.VideoFrame.from_ndarray(np.ascontiguousarray(frames[i]), format="rgb24")
+                    fr = fr.reformat(format="yuv420p", threads=1)  # no swscale pool left behind (see decode)
                     fr.pts, fr.time_base = i, 1 / rate
                     for pkt in s.encode(fr):
                         c.mux(pkt)

@@ -488,3 +488,15 @@ def test_camera_slots_from_names():
     assert data.pick_cameras(k("up", "side"), wrist=k("side")[0]) == tuple(k("up", "side"))
     with pytest.raises(data.DatasetError, match="laptop"):
         data.pick_cameras(k("front", "wrist"), primary="observation.images.laptop")
+
+
+def test_worker_forked_after_the_parent_decoded_a_video(fixture_ds):
+    """Regression: swscale's cached thread pool made DataLoader workers forked after a decode in the parent
+    hang forever. DataLoader(timeout=...) turns a hang into an error instead of a stuck suite."""
+    import torch
+    from model import WordTokenizer
+    view = data.TrainView(fixture_ds, data.DataConfig.preset("tiny"), [1], tokenizer=WordTokenizer())
+    first = view[0]                                                          # decode in the parent first
+    loader = torch.utils.data.DataLoader(view, batch_size=8, num_workers=1, timeout=30)
+    b = next(iter(loader))
+    assert torch.equal(b["images"][0], first["images"])
