@@ -325,8 +325,10 @@ def ensure_toy_dataset(args):
     out = os.path.join("data_cache", f"distill_{args.task}_tiny")
     if not os.path.isfile(os.path.join(out, "index.json")):
         print(f"generating a tiny toy dataset for {args.task} in {out} (once)")
-        data.main(["generate", "--task", args.task, "--preset", "tiny", "--out", out,
-                   "--episodes", str(args.toy_episodes)])
+        rc = data.main(["generate", "--task", args.task, "--preset", "tiny", "--out", out,
+                        "--episodes", str(args.toy_episodes)])
+        if rc:
+            sys.exit(f"distill.py: generating the toy dataset in {out} failed (data.py exit code {rc}); see above")
     return out
 
 

@@ -990,8 +990,8 @@ def cmd_offline(args):
     loader = DataLoader(view, batch_size=args.batch_size, shuffle=False, num_workers=0)
     teachers = None
     if len(policy.decoders):
-        import sim
-        teachers = Teachers(policy.decoders, args.dino_weights, args.cedirnet_maps, num_classes=len(sim.SEG),
+        from train import oracle_classes                                     # the class count the decoder was distilled with
+        teachers = Teachers(policy.decoders, args.dino_weights, args.cedirnet_maps, num_classes=oracle_classes(config),
                             device=torch.device(args.device))
     domain_id = int(config.get("domain_id", mcfg.num_domains - 1))
     tcfg = types.SimpleNamespace(val_batches=args.max_batches or 10 ** 9, seed=int(config.get("train", {}).get("seed", 0)))
