@@ -1,4 +1,9 @@
-"""Shared pytest setup: make the flat top-level modules importable and keep tests on CPU, float32, seeded."""
+"""Shared pytest setup: make the flat top-level modules importable and keep tests on CPU, float32, seeded.
+
+One intra-op thread for the whole session, set at import so module-scope fixtures get it too: the test models are
+tiny, and on a busy 2-core machine a second spinning OpenMP thread made training steps 20-60x slower (measured:
+10 tiny training steps took 26-68 s with 2 threads, about 1 s with 1).
+"""
 import os
 import sys
 
@@ -8,12 +13,13 @@ if ROOT not in sys.path:
 SHARED = os.path.join(os.path.dirname(ROOT), "shared")
 
 import pytest  # noqa: E402
+import torch  # noqa: E402
+
+torch.set_num_threads(1)
 
 
 @pytest.fixture(autouse=True)
 def _seed_and_threads():
-    import torch
     torch.manual_seed(0)
-    # One intra-op thread: deterministic, and 2 threads were measured 20-60x slower on a busy 2-core box.
-    torch.set_num_threads(1)
+    torch.set_num_threads(1)          # a test that changed it does not leak into the next one
     yield

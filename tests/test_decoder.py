@@ -8,16 +8,6 @@ from decoder import (DecoderConfig, VisualThoughtDecoder, CeDiRNetHead, feature_
 from experts import cedirnet_targets
 
 
-@pytest.fixture(autouse=True)
-def _one_thread():
-    """Small tensors: one intra-op thread is as fast, and much faster when other processes share the cores
-    (OpenMP threads spin-wait under oversubscription). Runs after conftest's per-test thread setting."""
-    old = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(old)
-
-
 def test_presets_follow_section_7_2():
     dino, ced = DecoderConfig.preset("dino"), DecoderConfig.preset("cedirnet")
     assert (dino.num_layers, dino.d_t, dino.ffn_ratio, dino.num_queries) == (4, 768, 8, 256)   # M = N_DINO @224

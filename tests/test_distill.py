@@ -14,16 +14,6 @@ from model import load_checkpoint, XVLA
 from decoder import DecoderConfig, VisualThoughtDecoder
 
 
-@pytest.fixture(autouse=True)
-def _one_thread():
-    """Small tensors: one intra-op thread is as fast, and much faster when other processes share the cores
-    (OpenMP threads spin-wait under oversubscription). Runs after conftest's per-test thread setting."""
-    old = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(old)
-
-
 @pytest.fixture(scope="module")
 def toy(tmp_path_factory):
     root = str(tmp_path_factory.mktemp("toy") / "ccf")

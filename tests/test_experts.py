@@ -17,16 +17,6 @@ from experts import (DinoV2ViTB14, cedirnet_targets, localize_corners, interpola
 KEYS_FIXTURE = os.path.join(SHARED, "fixtures", "dinov2_vitb14_keys.txt")
 
 
-@pytest.fixture(autouse=True)
-def _one_thread():
-    """Small tensors: one intra-op thread is as fast, and much faster when other processes share the cores
-    (OpenMP threads spin-wait under oversubscription). Runs after conftest's per-test thread setting."""
-    old = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(old)
-
-
 def fixture_shapes():
     out = {}
     for line in open(KEYS_FIXTURE).read().splitlines():

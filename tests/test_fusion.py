@@ -11,27 +11,6 @@ import torch
 from model import XVLA, XVLAConfig
 from fusion import MODES, FusionConfig, GuidanceFusion, GuidedTransformer, guided_forward
 
-def _threads(n):
-    old = torch.get_num_threads()
-    torch.set_num_threads(n)
-    return old
-
-
-@pytest.fixture(autouse=True, scope="module")
-def _one_thread_module():
-    """Tiny tensors: one intra-op thread is as fast, and far faster when other processes share the 2 cores
-    (OpenMP threads spin-wait under oversubscription). Module scope so module fixtures run with it too."""
-    old = _threads(1)
-    yield
-    _threads(old)
-
-
-@pytest.fixture(autouse=True)
-def _one_thread():
-    old = _threads(1)          # after conftest's per-test setting
-    yield
-    _threads(old)
-
 
 B, N_Z, N_U = 2, 11, 7
 

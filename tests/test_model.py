@@ -16,21 +16,6 @@ from model import (EE6D_GRIPPER, XVLA, BartTokenizer, CheckpointError, DomainAwa
                    load_safetensors, preprocess_images, sample_euler, sample_x0, save_checkpoint, save_safetensors,
                    save_xvla, stratified_t, timestep_embedding)
 
-# One intra-op thread: these tiny models gain nothing from two, and with other processes on the 2 cores a second
-# spinning thread makes each step 20-60x slower (measured: 10 training steps 26-68 s with 2 threads, 1.0 s with 1).
-@pytest.fixture(scope="module", autouse=True)
-def _one_thread_module():
-    prev = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(prev)
-
-
-@pytest.fixture(autouse=True)
-def _one_thread(_seed_and_threads):
-    torch.set_num_threads(1)
-    yield
-
 
 TABLE1 = ["Pick up orange cube and place inside white box",
           "Pick up blue cube and place inside white box",

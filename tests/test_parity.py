@@ -20,22 +20,6 @@ FIXTURE = os.environ.get("XVLA_FIXTURE_DIR", os.path.join(ROOT, "..", "shared", 
 ATOL, RTOL, LOSS_RTOL = 1e-4, 1e-4, 1e-5
 
 
-# One intra-op thread: these tiny models gain nothing from two, and with other processes on the 2 cores a second
-# spinning thread makes each step 20-60x slower (measured: 10 training steps 26-68 s with 2 threads, 1.0 s with 1).
-@pytest.fixture(scope="module", autouse=True)
-def _one_thread_module():
-    prev = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(prev)
-
-
-@pytest.fixture(autouse=True)
-def _one_thread(_seed_and_threads):
-    torch.set_num_threads(1)
-    yield
-
-
 class Recorder(torch.nn.Module):
     """Stands in for the action transformer (same call signature) and records what it is given and returns."""
 

@@ -20,26 +20,6 @@ import train
 from model import XVLA, XVLAConfig, load_safetensors
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-def _threads(n):
-    old = torch.get_num_threads()
-    torch.set_num_threads(n)
-    return old
-
-
-@pytest.fixture(autouse=True, scope="module")
-def _one_thread_module():
-    """Tiny tensors: one intra-op thread is as fast, and far faster when other processes share the 2 cores
-    (OpenMP threads spin-wait under oversubscription). Module scope so module fixtures run with it too."""
-    old = _threads(1)
-    yield
-    _threads(old)
-
-
-@pytest.fixture(autouse=True)
-def _one_thread():
-    old = _threads(1)          # after conftest's per-test setting
-    yield
-    _threads(old)
 
 
 INSTRUCTION = "Pick up a visible corner of the cloth and fold it over to the opposite side"
