@@ -78,7 +78,7 @@ _O = np.stack([_origin(xyz, rpy) for _, xyz, rpy, _ in _URDF_JOINTS])  # (5, 4, 
 _O_EE = _origin(*_URDF_EE)                                                 # (4, 4)
 
 
-def _fk_batch(q):
+def fk_chain(q):
     """q (N, 5) -> T_ee (N, 4, 4), joint axes z (N, 5, 3) and joint origins o (N, 5, 3), all in base_link.
     Every joint rotates about its own z (URDF axis 0 0 1): T_child = T_parent . O_i . Rz(q_i); O_i . Rz(q) only
     mixes O_i's first two columns, and leaves the z axis and origin of the joint frame unchanged."""
@@ -101,7 +101,7 @@ def fk(q):
     q = np.asarray(q, dtype=np.float64)
     if q.shape[-1] != 5:
         raise ValueError(f"fk expects 5 arm joint angles in radians ({', '.join(JOINT_NAMES)}), got shape {q.shape}")
-    T, _, _ = _fk_batch(q.reshape(-1, 5))
+    T, _, _ = fk_chain(q.reshape(-1, 5))
     return T.reshape(q.shape[:-1] + (4, 4))
 
 
@@ -185,7 +185,7 @@ def _ik_solve(T_target, q0, rot_weight, pos_tol, rot_tol, max_iters, lo, hi):
     q = np.clip(q0.astype(np.float64), lo, hi)
 
     def residual(q):
-        T, z, o = _fk_batch(q)
+        T, z, o = fk_chain(q)
         p = T[:, :3, 3]
         r = _rotvec(R_t @ np.swapaxes(T[:, :3, :3], 1, 2))                # (N, 3) rotation still to go
         return np.concatenate([p_t - p, rot_weight * r], 1), p, z, o, r  # e (N, 6)

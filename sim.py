@@ -844,9 +844,9 @@ class World:
         if self.cloth is not None:
             V, N = self.cloth.quads()
             world.add(V, N, CLOTH_RGB, SEG["cloth"], two_sided=True)
-        # arm: boxes along the joint chain (robot._fk_batch gives the joint origins and axes in base_link)
+        # arm: boxes along the joint chain (robot.fk_chain gives the joint origins and axes in base_link)
         q = self.arm.read()[0]
-        _, zax, org = robot._fk_batch(q[None])
+        _, zax, org = robot.fk_chain(q[None])
         zax, org = zax[0], org[0]
         V, N = box_quads(np.eye(4), (0.05, 0.045, 0.03), lo=(-0.012, -0.045, 0.0))
         body.add(V, N, ARM_RGB, SEG["arm"])
