@@ -21,9 +21,14 @@ import data
 FIX = os.path.join(SHARED, "fixtures", "lerobot_so101_v30")
 EXPECTED = json.load(open(os.path.join(FIX, "expected.json")))
 TOL_RGB = EXPECTED["notes"]["suggested_tolerance_rgb"]  # 6.0 (fixture README)
-pa = pytest.importorskip("pyarrow")  # the extras are installed in CI (requirements-extras.txt)
-pq = pytest.importorskip("pyarrow.parquet")
-av = pytest.importorskip("av")
+# The LeRobot tests need the optional extras; the README's test command installs them, so a missing one is an
+# error here, never a silent skip.
+try:
+    import av
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+except ImportError as e:  # pragma: no cover
+    raise ImportError(f"tests/test_data.py needs the optional extras: pip install -r requirements-extras.txt ({e})")
 
 
 # ---- the fixture's generating formulas (README "Generating formulas") -------------------------------------------
