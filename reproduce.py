@@ -66,12 +66,14 @@ class ReproConfig:
         if name == "full":            # the thesis's scale: Table 1 episode counts, §7.2 steps (train.py thesis)
             return ReproConfig(data_preset="full", train_preset="thesis", check_trials=200)
         if name == "tiny":
-            # Our numbers for a 2-core CPU (the budget: the whole lineage in <= 45 min). data.py's tiny
-            # scale (4% of Table 1: 8/7/3/2 episodes) is too few demonstrations for a random-init policy to learn
-            # which cube a colour word names, so the pipeline asks for more episodes of the two tasks it checks
-            # and gives the baselines more steps; the continuations keep train.py's tiny counts.
+            # Our numbers for a 2-core CPU (the budget: the whole lineage in <= 45 min of CPU). data.py's
+            # tiny scale (4% of Table 1: 8/7/3/2 episodes) is too few demonstrations, so the pipeline asks for more
+            # and gives the baselines 1500 steps (batch 16); the continuations keep train.py's tiny counts.
+            # Measured (README "Results"): with 60 multicolour episodes x 1500 steps the baseline grasps the cube
+            # it goes to about half the time; with 200 x 4000 it grasps every one, but in both it goes to the
+            # same side whatever colour is named (approach 50%): the learning check is NOT met at this scale.
             return ReproConfig(
-                episodes={"pickplace-orange": 24, "pickplace-multicolor": 60, "cloth-corner-box": 12,
+                episodes={"pickplace-orange": 24, "pickplace-multicolor": 200, "cloth-corner-box": 12,
                           "cloth-corner-fold": 12},
                 steps={"adapt": 300, "baseline": 1500, "distill": 150, "control": 100, "implicit": 100,
                        "explicit": 120, "control4k": 120},
