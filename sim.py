@@ -52,7 +52,9 @@ Departures from the thesis (real arm, real objects) and choices the thesis leave
   - control runs at 7.5 Hz simulated time (the thesis resamples its 30 fps recordings to 7.5 Hz, Sec. 7.2):
     one controller tick per control step, 2 physics/servo substeps;
   - the scripted experts know the true object state (a human demonstrator's eyes); episodes last ~12-15 s of
-    simulated time (Table 1's human demonstrations: 22-30 s).
+    simulated time (Table 1's human demonstrations: 22-30 s);
+  - the multicolour expert first moves to a ready pose above the middle of the two cubes, then to the commanded
+    one (Expert._waypoints says why: it makes the colour word matter in ~2.5 s of every demonstration).
 """
 import argparse
 import json
@@ -101,6 +103,7 @@ CLOTH_T = 0.003                # cloth thickness: contact offset above supports 
 PAD_X = -0.006
 JAW_W0, JAW_DWDQ = 0.005, (0.040 - 0.005) / 0.46     # opening w(q_jaw) = w0 + dw/dq * q_jaw, clipped >= 0
 JAW_LEN = 0.05                                        # pad length back from the tip along -z (m)
+READY_Z = 0.11                 # multicolour expert's ready pose height above the table (m), between the cubes
 
 # Start/rest pose of every episode ("the robot starts from a resting position", Sec. 7.1): arm folded up
 # and back, jaw pointing down-forward, so the workspace is unoccluded in the primary view (chosen with fk()).
@@ -1103,7 +1106,17 @@ class Expert:
             byaw = self._yaw_at((bx, by))
             lift = u(0.105, 0.115)
             wc = CUBE
-            return [((cx, cy, hover), yaw, 0.0, u(2.2, 2.6), wc, True),
+            first = [((cx, cy, hover), yaw, 0.0, u(2.2, 2.6), wc, True)]
+            if len(w.cubes) > 1:
+                # Multicolour: first to a ready pose above the middle of the two cubes (nothing in the arm's pose
+                # says which cube yet), then over the commanded one. Our choice (the thesis shows no trajectory):
+                # a direct rest -> cube move reveals the chosen side in the arm's pose within ~0.5 s, so only a
+                # few frames per episode need the colour word and a tiny policy never learned it (it picked a
+                # side at random); with this shared first leg ~2.5 s of every demonstration need it.
+                mx, my = np.mean([k.pos[:2] for k in w.cubes], axis=0)
+                first = [((mx, my, READY_Z), self._yaw_at((mx, my)), 0.0, u(2.2, 2.6), wc, True),
+                         ((cx, cy, hover), yaw, 0.0, u(1.4, 1.6), wc, True)]
+            return first + [
                     ((cx, cy, CUBE / 2 + 0.012), yaw, 0.0, u(1.0, 1.2), wc, True),
                     ((cx, cy, CUBE / 2 + 0.002), yaw, 0.0, 0.6, wc, True),
                     ((cx, cy, CUBE / 2 + 0.002), yaw, 1.0, 1.0, wc, True),
