@@ -475,13 +475,12 @@ def write_report(plan, models, out, timings, cfg, argv, env=None):
         jpath = os.path.join(out, "eval", f"summary__{SHORT[t]}.json")
         p = subprocess.run(_py("eval.py") + ["report"] + files + ["--json", jpath], capture_output=True, text=True,
                            cwd=HERE, env=env)
-        md += [f"### {t}", ""]
-        if p.returncode == 0:
+        if p.returncode == 0:                                  # eval.py's Markdown opens with "## <task>"
             md += [p.stdout.strip(), ""]
             with open(jpath) as f:
                 res["eval"][t] = json.load(f)
         else:
-            md += [f"(eval.py report failed: {p.stderr.strip().splitlines()[-1] if p.stderr.strip() else p.returncode})", ""]
+            md += [f"## {t}", "", f"(eval.py report failed: {p.stderr.strip().splitlines()[-1] if p.stderr.strip() else p.returncode})", ""]
         films = [st for st in plan if st.kind == "eval" and st.meta["task"] == t]
         for st in films:
             fp = os.path.join(out, "film", os.path.basename(st.out).replace(".jsonl", ".png"))
