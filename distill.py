@@ -441,7 +441,9 @@ def build_argparser():
     ap.add_argument("--cedirnet-maps", default=None, help="folder of real CeDiRNet maps for --teacher cedirnet")
     ap.add_argument("--teacher-cache", default=None, help="folder to keep teacher outputs across runs (.npy)")
     ap.add_argument("--teacher-device", default=None, help="device of the DINOv2 teacher (default: --device)")
-    ap.add_argument("--num-classes", type=int, default=8, help="oracle-dino: segmentation classes (sim.py uses 7)")
+    ap.add_argument("--num-classes", type=int, default=None,
+                    help="oracle-dino: segmentation classes of the random projection (default: sim.py's label count, "
+                         "the same as train.py's oracle, so implicit training aligns to the distilled targets)")
     ap.add_argument("--tokenizer", default=None, help="BART tokenizer folder (default: the --init folder)")
     ap.add_argument("--steps", type=int, default=None, help="override the preset's optimizer steps")
     ap.add_argument("--batch-size", type=int, default=None, help="override the GLOBAL batch size")
@@ -462,6 +464,9 @@ def build_argparser():
 
 def main(argv=None):
     args = build_argparser().parse_args(argv)
+    if args.num_classes is None:
+        import sim
+        args.num_classes = len(sim.SEG)                                       # = train.oracle_classes' fallback
     teachers = [t.strip() for t in args.teacher.split(",") if t.strip()]
     bad = [t for t in teachers if t not in TEACHERS]
     if bad or not teachers:
