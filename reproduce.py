@@ -55,7 +55,8 @@ class ReproConfig:
     data_preset: str = "tiny"         # data.py generate --preset (render size; tiny = 64 px = the tiny model's input)
     train_preset: str = "tiny"        # train.py / distill.py --preset
     episodes: dict = field(default_factory=dict)   # task -> episodes (empty: data.py's preset scale of Table 1)
-    steps: dict = field(default_factory=dict)      # stage kind -> optimizer steps (empty: train.py's preset)
+    steps: dict = field(default_factory=dict)      # stage kind (or "kind/task") -> optimizer steps (empty: preset)
+    decay: dict = field(default_factory=dict)      # "kind/task" -> cosine horizon (default: 2x steps for baselines)
     batch: dict = field(default_factory=dict)      # stage kind -> batch size (empty: the preset's)
     trials: int = 0                   # per evaluation; 0 = eval.py's default (4 per thesis layout)
     check_trials: int = 200           # multicolour baseline check: half the layouts command a known colour
@@ -69,15 +70,16 @@ class ReproConfig:
             # Our numbers for a 2-core CPU (the budget: the whole lineage in <= 45 min of CPU). data.py's
             # tiny scale (4% of Table 1: 8/7/3/2 episodes) is too few demonstrations, so the pipeline asks for more
             # and gives the baselines 1500 steps (batch 16); the continuations keep train.py's tiny counts.
-            # Measured (README "Results"): with 60 multicolour episodes x 1500 steps the baseline grasps the cube
-            # it goes to about half the time; with 200 x 4000 it grasps every one, but in both it goes to the
-            # same side whatever colour is named (approach 50%): the learning check is NOT met at this scale.
+            # Measured: with the expert's direct approach the multicolour baseline went to one side whatever
+            # colour was named (approach 50%). With the expert's ready pose above both cubes (sim.py), 120
+            # episodes, 4000 steps (lr 1e-3 cosine to 1e-4 over 5000) and the tiny VLM at the full lr it
+            # reached 89/102 approach and 94/102 grasp on known colours (learning-check layouts, one run).
             return ReproConfig(
-                episodes={"pickplace-orange": 24, "pickplace-multicolor": 200, "cloth-corner-box": 12,
+                episodes={"pickplace-orange": 24, "pickplace-multicolor": 120, "cloth-corner-box": 12,
                           "cloth-corner-fold": 12},
-                steps={"adapt": 300, "baseline": 1500, "distill": 150, "control": 100, "implicit": 100,
-                       "explicit": 120, "control4k": 120},
-                batch={"baseline": 16})
+                steps={"adapt": 300, "baseline": 1500, "baseline/pickplace-multicolor": 4000, "distill": 150,
+                       "control": 100, "implicit": 100, "explicit": 120, "control4k": 120},
+                decay={"baseline/pickplace-multicolor": 5000}, batch={"baseline": 16})
         raise ValueError(f"unknown preset {name!r}; use 'tiny' or 'full'")
 
 
@@ -130,10 +132,12 @@ def build_plan(cfg, out, tasks=TASKS, xvla_base=None, tokenizer=None, seed=0):
     def train(name, kind, t, init, regime, extra=(), model_label=None):
         cmd = _py("train.py") + ["--regime", regime, "--init", init, "--data", D(t), "--out", C(name),
                                  "--preset", cfg.train_preset, "--seed", str(seed)] + list(extra) + extra_tok
-        if kind in cfg.steps:
-            cmd += ["--steps", str(cfg.steps[kind])]
+        steps = cfg.steps.get(f"{kind}/{t}", cfg.steps.get(kind))  # a per-task count overrides the kind's
+        if steps:
+            cmd += ["--steps", str(steps)]
             if kind in ("adapt", "baseline"):                  # keep the schedule's shape at the shorter length
-                cmd += ["--decay-steps", str(cfg.steps[kind] * (2 if kind == "baseline" else 1))]
+                decay = cfg.decay.get(f"{kind}/{t}", steps * (2 if kind == "baseline" else 1))
+                cmd += ["--decay-steps", str(decay)]
         if kind in cfg.batch:
             cmd += ["--batch-size", str(cfg.batch[kind])]
         plan.append(Stage(name, "train", cmd, C(name), resume=["--resume"],

@@ -133,7 +133,9 @@ def train_preset(preset, regime, stage, guide="cedirnet"):
             return TrainConfig(steps=4000, batch_size=16, lr=5e-5, lr_min=5e-5, warmup=0, decay_steps=4000,
                                val_every=500, save_every=500)
     if preset == "tiny":    # same shapes of schedule, 10x lr (small random-init model), a few hundred steps
-        common = dict(batch_size=8, log_every=10, val_every=50, save_every=50, val_batches=8)
+        # vlm_lr_mult 1: the tiny VLM starts from scratch, there is no pretrained representation for X-VLA's 0.1x
+        # to protect (measured: the multicolour baseline only grounded the colour word with the full lr).
+        common = dict(batch_size=8, log_every=10, val_every=50, save_every=50, val_batches=8, vlm_lr_mult=1.0)
         if regime == "baseline" and stage == "adapt":
             return TrainConfig(steps=300, lr=1e-3, lr_min=1e-3, warmup=20, decay_steps=300, **common)
         if regime == "baseline":
