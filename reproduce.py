@@ -371,19 +371,9 @@ def _read_jsonl(path):
     return recs
 
 
-def wilson(k, n, z=1.959963984540054):
-    """95% Wilson score interval of k successes in n (eval.py uses the same formula)."""
-    if n == 0:
-        return (None, None)
-    p = k / n
-    d = 1 + z * z / n
-    c = (p + z * z / (2 * n)) / d
-    h = z * ((p * (1 - p) / n + z * z / (4 * n * n)) ** 0.5) / d
-    return (max(0.0, c - h), min(1.0, c + h))
-
-
 def learning_check(records):
     """Approach / grasp of the multicolour baseline, for known commanded colours and for known/known pairs."""
+    from eval import wilson                                                 # the report's own interval
     out = {}
     groups = {"known commanded colour": [r for r in records if r.get("commanded") in KNOWN],
               "known/known pair": [r for r in records if r.get("commanded") in KNOWN and r.get("distractor") in KNOWN],
