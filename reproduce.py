@@ -58,6 +58,7 @@ class ReproConfig:
     steps: dict = field(default_factory=dict)      # stage kind (or "kind/task") -> optimizer steps (empty: preset)
     decay: dict = field(default_factory=dict)      # "kind/task" -> cosine horizon (default: 2x steps for baselines)
     batch: dict = field(default_factory=dict)      # stage kind -> batch size (empty: the preset's)
+    task_args: dict = field(default_factory=dict)  # task -> extra train.py argv for every training run on it
     trials: int = 0                   # per evaluation; 0 = eval.py's default (4 per thesis layout)
     check_trials: int = 200           # multicolour baseline check: half the layouts command a known colour
     threads: int = 1
@@ -79,7 +80,11 @@ class ReproConfig:
                           "cloth-corner-fold": 12},
                 steps={"adapt": 300, "baseline": 1500, "baseline/pickplace-multicolor": 4000, "distill": 150,
                        "control": 100, "implicit": 100, "explicit": 120, "control4k": 120},
-                decay={"baseline/pickplace-multicolor": 5000}, batch={"baseline": 16})
+                decay={"baseline/pickplace-multicolor": 5000}, batch={"baseline": 16},
+                # Measured (2 seeds, 120 trials over all 12 training-colour layouts): with the plain frame mix the
+                # baseline still went to the same side for orange vs black (approach 83% / 80%); drawing the first
+                # 20 frames (the chunks that start before the arm leaves the ready pose) 4x as often: 94% / 97%.
+                task_args={"pickplace-multicolor": ["--early-frames", "20", "--early-repeat", "4"]})
         raise ValueError(f"unknown preset {name!r}; use 'tiny' or 'full'")
 
 
@@ -140,6 +145,7 @@ def build_plan(cfg, out, tasks=TASKS, xvla_base=None, tokenizer=None, seed=0):
                 cmd += ["--decay-steps", str(decay)]
         if kind in cfg.batch:
             cmd += ["--batch-size", str(cfg.batch[kind])]
+        cmd += list(cfg.task_args.get(t, ()))
         plan.append(Stage(name, "train", cmd, C(name), resume=["--resume"],
                           meta=dict(task=t, regime=regime, model=model_label or name, init=init)))
         models.append((name, C(name), t, kind))

@@ -700,6 +700,9 @@ def build_data(args, mcfg, tokenizer):
     tr_eps, va_eps = split_episodes(ds.num_episodes, dcfg.val_fraction, dcfg.seed)
     train = TrainView(ds, dcfg, tr_eps, tokenizer=tokenizer)
     val = TrainView(ds, dcfg, va_eps, stats=train.stats, tokenizer=tokenizer) if va_eps else None
+    early_frames, early_repeat = getattr(args, "early_frames", 0), getattr(args, "early_repeat", 1)
+    if early_frames != 0 or early_repeat != 1:                  # training split only: validation stays the plain mix
+        train.oversample_start(early_frames, early_repeat)
     conf = train.config_dict()
     conf.update(data=os.path.abspath(args.data), train_episodes=[int(ds.episodes[e]["episode_index"]) for e in tr_eps],
                 val_episodes=[int(ds.episodes[e]["episode_index"]) for e in va_eps])
@@ -994,6 +997,11 @@ def parse_args(argv=None):
     ap.add_argument("--cedirnet-maps", default=None, help="folder of real CeDiRNet maps (experts.CeDiRNetMapFolder)")
     ap.add_argument("--tokenizer", default=None, help="folder with the BART tokenizer files (full preset)")
     ap.add_argument("--val-fraction", type=float, default=0.1, help="held-out episodes (thesis §8.1)")
+    ap.add_argument("--early-frames", type=int, default=0,
+                    help="oversample the first N frames (7.5 Hz) of every training episode (0 = off): on the "
+                         "multicolour task only those chunks depend on the colour word (our addition)")
+    ap.add_argument("--early-repeat", type=int, default=1,
+                    help="how many times as often those first frames are drawn (with --early-frames)")
     ap.add_argument("--num-workers", type=int, default=0, help="DataLoader workers per rank")
     ap.add_argument("--device", default=None, help="default: cuda:LOCAL_RANK when available, else cpu")
     ap.add_argument("--compile", action="store_true", help="torch.compile the policy (GPU runs)")

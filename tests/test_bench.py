@@ -151,6 +151,9 @@ def test_plan_follows_the_thesis_lineage(tmp_path):
         if s.kind in ("eval", "check"):                                 # every evaluation is of an earlier model
             ck = by_out[_arg(s.cmd, "--ckpt")]
             assert ck.kind == "train" and pos[ck.name] < pos[s.name] and _arg(s.cmd, "--task") == ck.meta["task"]
+    for s in plan:                          # the multicolour decision frames are oversampled in every run on that task
+        if s.kind == "train":
+            assert ("--early-frames" in s.cmd) == (s.meta["task"] == "pickplace-multicolor"), s.name
     trained = {s.out for s in plan if s.kind == "train"}
     evaluated = {_arg(s.cmd, "--ckpt") for s in plan if s.kind == "eval"}
     assert trained == evaluated                                         # every model is evaluated

@@ -505,3 +505,17 @@ def test_worker_forked_after_the_parent_decoded_a_video(fixture_ds):
     loader = torch.utils.data.DataLoader(view, batch_size=8, num_workers=1, timeout=30)
     b = next(iter(loader))
     assert torch.equal(b["images"][0], first["images"])
+
+
+def test_oversample_start_repeats_only_the_first_frames(fixture_ds):
+    """TrainView.oversample_start: the fixture's 3 episodes (24/30/36 frames at 30 fps -> 6/8/9 at 7.5 Hz)."""
+    from collections import Counter
+    v = data.TrainView(fixture_ds, data.DataConfig.preset("tiny"))
+    assert len(v) == 6 + 8 + 9
+    assert v.oversample_start(2, 3) == 3 * 2                                 # 2 early frames in each episode
+    assert len(v) == 23 + 2 * 6
+    c = Counter(v.index)
+    assert all(c[(e, k)] == (3 if k < 2 else 1) for (e, k) in c) and len(c) == 23
+    assert v.oversample_start(0, 5) == 0 and len(v) == 35                   # nothing early: nothing added
+    with pytest.raises(ValueError, match="repeat >= 1"):
+        v.oversample_start(2, 0)

@@ -281,3 +281,18 @@ def test_flow_noise_is_keyed_by_global_position():
     assert torch.equal(t1, t[1::2]) and torch.equal(e1, eps[1::2])
     gaps = torch.sort(t).values.diff()
     assert torch.allclose(gaps, torch.full_like(gaps, 1 / 8), atol=1e-5)     # stratified: evenly spaced (xvla.md §3)
+
+
+def test_early_frame_oversampling_reaches_only_the_training_split(toy, tmp_path):
+    """--early-frames/--early-repeat (the multicolour decision frames): 5 episodes of 12 frames at 7.5 Hz, one held
+    out; the first 3 frames of each training episode are drawn twice as often, validation is untouched."""
+    from model import XVLAConfig
+    argv = ["--regime", "baseline", "--init", "scratch", "--data", toy, "--out", str(tmp_path / "o")]
+    a = train.parse_args(argv + ["--early-frames", "3", "--early-repeat", "2"])
+    tr, va, _ = train.build_data(a, XVLAConfig.preset("tiny"), train.make_tokenizer(a, XVLAConfig.preset("tiny")))
+    assert (len(tr), len(va)) == (4 * 12 + 4 * 3, 12)
+    plain, _, _ = train.build_data(train.parse_args(argv), XVLAConfig.preset("tiny"), None)
+    assert len(plain) == 4 * 12
+    with pytest.raises(ValueError, match="repeat >= 1"):
+        run(argv + ["--early-frames", "3", "--early-repeat", "0"] + FAST)
+    assert not os.path.exists(str(tmp_path / "o" / "model.safetensors"))
