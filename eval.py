@@ -542,11 +542,12 @@ def make_policy(args):
 # ----------------------------------------------------------------------------------------------------------
 # Closed-loop rollouts in the toy world (sim.py; its World drives robot.py's Controller over EmulatedSO101)
 
-def trial_plan(task, trials=None):
+def trial_plan(task, trials=None, layouts="thesis"):
     """The thesis's layouts (sim.eval_layouts) cycled: [(config, layout kwargs, trial number within config)].
-    Default = 4 trials per layout (§7.1: 16 single-colour, 48 multicolour, 16 per cloth task)."""
+    Default = 4 trials per layout (§7.1: 16 single-colour, 48 multicolour, 16 per cloth task).
+    layouts="train-colours": every training-colour pair instead (multicolour; reproduce.py's learning check)."""
     import sim
-    layouts = sim.eval_layouts(task)
+    layouts = sim.eval_layouts(task, layouts)
     n = 4 * len(layouts) if trials is None else int(trials)
     if n < 1:
         raise ValueError(f"--trials {trials}: need at least one trial")
@@ -565,6 +566,7 @@ class RolloutConfig:
     batch: int = 16              # worlds stepped in lockstep, one batched policy call per re-plan
     film: int = 0                # filmstrip frames are kept for the first `film` trials
     film_every: int = 12         # control steps between filmstrip frames (1.6 s)
+    layouts: str = "thesis"      # sim.eval_layouts family: thesis | train-colours (multicolour learning check)
 
 
 def run_group(task, policy, plan, group, seed, rc, model):
@@ -579,7 +581,7 @@ def run_group(task, policy, plan, group, seed, rc, model):
     for i in group:
         w = sim.World(task, seed=seed * 100003 + i, image_size=rc.image_size, camera_jitter=rc.cam_jitter,
                       light=sim.Light(brightness=rc.light, colour_temp_k=rc.colour_temp))
-        w.reset(config=plan[i][0], seed=seed * 100003 + i)
+        w.reset(config=plan[i][0], seed=seed * 100003 + i, **plan[i][1])
         if rc.time_limit is not None:
             w.max_steps = int(round(rc.time_limit * w.control_hz))
         worlds.append(w)
@@ -640,7 +642,7 @@ def rollout(task, policy, trials=None, seed=0, rc=None, model=None, on_record=No
     process or spread over `workers` processes (each builds its own policy with make_policy_fn). Keyword overrides
     set RolloutConfig fields. Returns (records in trial order, filmstrip frames)."""
     rc = replace(rc or RolloutConfig(), **overrides)
-    plan = trial_plan(task, trials)
+    plan = trial_plan(task, trials, rc.layouts)
     model = model or policy.name
     groups = [list(range(g, min(g + rc.batch, len(plan)))) for g in range(0, len(plan), rc.batch)]
     records, frames, bar = [], {}, None
@@ -702,6 +704,8 @@ def cmd_sim(args):
     import sim
     if args.task not in sim.TASKS:
         sys.exit(f"eval.py sim: unknown --task {args.task!r}; choose one of {', '.join(sim.TASKS)}.")
+    if args.layouts != "thesis" and args.task != "pickplace-multicolor":
+        sys.exit(f"eval.py sim: --layouts {args.layouts} is for pickplace-multicolor, not {args.task}.")
     for flag, v in (("--replan", args.replan), ("--batch", args.batch), ("--workers", args.workers),
                     ("--trials", 1 if args.trials is None else args.trials)):
         if v < 1:
@@ -725,7 +729,7 @@ def cmd_sim(args):
             name = base if len(sweep) == 1 else f"{base} light={light:g} jitter={jit:g}"
             rc = RolloutConfig(replan=args.replan, image_size=image_size, light=light, colour_temp=args.colour_temp,
                                cam_jitter=jit, time_limit=args.time_limit, batch=args.batch,
-                               film=args.film_trials if args.filmstrip else 0)
+                               film=args.film_trials if args.filmstrip else 0, layouts=args.layouts)
             recs, frames = rollout(args.task, policy, args.trials, args.seed, rc, name, write, workers=args.workers,
                                    make_policy_fn=functools.partial(make_policy, args))
             all_records += recs
@@ -1048,6 +1052,9 @@ def build_parser():
     s.add_argument("--trials", type=int, default=None,
                    help="total trials, cycled over the layouts (default 4 per layout, as the thesis: 16 / 48 / 16 / 16)")
     s.add_argument("--seed", type=int, default=0, help="world jitter and flow-matching noise seed")
+    s.add_argument("--layouts", default="thesis", choices=("thesis", "train-colours"),
+                   help="thesis: §7.1's layouts; train-colours: every pair of the multicolour training colours on "
+                        "both sides (the thesis's pairs never command black)")
     s.add_argument("--replan", type=int, default=30,
                    help="actions executed per policy call (X-VLA/LeRobot n_action_steps = 30: the whole chunk)")
     s.add_argument("--time-limit", type=float, default=None,

@@ -13,7 +13,9 @@ Stages, in the thesis's order (§7.2, §8; each one a subprocess of the stage's 
     adapt             train.py --regime baseline --stage adapt   from scratch (tiny) or lerobot/xvla-base (full)
                       on pickplace-orange (§7.2 "adaptation"), evaluated on pickplace-orange (Table 3)
     baseline/T        train.py --regime baseline --stage task   from adapt, one per task (Tables 4-8, 2)
-    check             the learning target: the multicolour baseline over --check-trials trials (known colours)
+    check-colours     the learning target: the multicolour baseline over every training-colour pair and side
+                      (--colour-check-trials, eval.py --layouts train-colours)
+    check             the same baseline over --check-trials trials of the thesis layouts (familiarity view)
     distill/T         distill.py, frozen task baseline: oracle-dino on the cube task, oracle-cedirnet on the cloth
                       tasks (§8.2, Tables 9-10, Figs. 8-9; the toy oracles stand in for DINOv2 / CeDiRNet)
     control/T         train.py --regime control from the baseline: the compute-matched "+3K" (§8.3.1)
@@ -60,13 +62,14 @@ class ReproConfig:
     batch: dict = field(default_factory=dict)      # stage kind -> batch size (empty: the preset's)
     task_args: dict = field(default_factory=dict)  # task -> extra train.py argv for every training run on it
     trials: int = 0                   # per evaluation; 0 = eval.py's default (4 per thesis layout)
-    check_trials: int = 200           # multicolour baseline check: half the layouts command a known colour
+    check_trials: int = 200           # multicolour baseline on the thesis layouts (half command a known colour)
+    colour_check_trials: int = 120    # ... on every training-colour pair (the learning target; 10 per layout)
     threads: int = 1
 
     @staticmethod
     def preset(name):
         if name == "full":            # the thesis's scale: Table 1 episode counts, §7.2 steps (train.py thesis)
-            return ReproConfig(data_preset="full", train_preset="thesis", check_trials=200)
+            return ReproConfig(data_preset="full", train_preset="thesis", check_trials=200, colour_check_trials=120)
         if name == "tiny":
             # Our numbers for a 2-core CPU (the issue's budget: the whole lineage in <= 45 min of CPU). data.py's
             # tiny scale (4% of Table 1: 8/7/3/2 episodes) is too few demonstrations, so the pipeline asks for more
@@ -150,9 +153,10 @@ def build_plan(cfg, out, tasks=TASKS, xvla_base=None, tokenizer=None, seed=0):
                           meta=dict(task=t, regime=regime, model=model_label or name, init=init)))
         models.append((name, C(name), t, kind))
 
-    def evaluate(name, t, trials=None, check=False):
+    def evaluate(name, t, trials=None, check=False, layouts="thesis"):
         label = name.replace("/", "-")
-        path = os.path.join(out, "eval", f"{label}__{SHORT[t]}{'__check' if check else ''}.jsonl")
+        suffix = ("__check" if check else "") + ("_colours" if layouts != "thesis" else "")
+        path = os.path.join(out, "eval", f"{label}__{SHORT[t]}{suffix}.jsonl")
         n = trials if trials is not None else cfg.trials
         cmd = _py("eval.py") + ["sim", "--ckpt", C(name), "--task", t, "--out", path, "--name", label,
                                 "--seed", str(seed + (1 if check else 0)), "--threads", str(cfg.threads)]
@@ -160,8 +164,11 @@ def build_plan(cfg, out, tasks=TASKS, xvla_base=None, tokenizer=None, seed=0):
             cmd += ["--filmstrip", os.path.join(out, "film", f"{label}__{SHORT[t]}.png")]
         if n:
             cmd += ["--trials", str(n)]
-        stage = ("check/" if check else "eval/") + f"{label}/{SHORT[t]}"
-        plan.append(Stage(stage, "check" if check else "eval", cmd, path, meta=dict(task=t, model=label)))
+        if layouts != "thesis":
+            cmd += ["--layouts", layouts]
+        stage = ("check" + ("-colours" if layouts != "thesis" else "") + "/" if check else "eval/") + f"{label}/{SHORT[t]}"
+        plan.append(Stage(stage, "check" if check else "eval", cmd, path, meta=dict(task=t, model=label,
+                                                                                 layouts=layouts)))
 
     for t in dict.fromkeys(("pickplace-orange",) + tuple(tasks)):
         data(t)
@@ -174,6 +181,8 @@ def build_plan(cfg, out, tasks=TASKS, xvla_base=None, tokenizer=None, seed=0):
         b = f"baseline/{SHORT[t]}"
         train(b, "baseline", t, C("adapt"), "baseline", ["--stage", "task"])
         evaluate(b, t)
+        if t == "pickplace-multicolor" and cfg.colour_check_trials:
+            evaluate(b, t, trials=cfg.colour_check_trials, check=True, layouts="train-colours")
         if t == "pickplace-multicolor" and cfg.check_trials:
             evaluate(b, t, trials=cfg.check_trials, check=True)
     for t in tasks:
@@ -377,13 +386,18 @@ def _read_jsonl(path):
     return recs
 
 
-def learning_check(records):
-    """Approach / grasp of the multicolour baseline, for known commanded colours and for known/known pairs."""
+def learning_check(records, colour_records=()):
+    """Approach / grasp of the multicolour baseline. The target (the issue: "with known colours ... over >= 100
+    trials") is read on `colour_records`, every pair of the training colours (eval.py --layouts train-colours);
+    `records` (the thesis layouts) add the thesis's familiarity view, where a known commanded colour also meets
+    the unseen red (orange/red), a generalisation test rather than the task that was trained."""
     from eval import wilson                                                 # the report's own interval
     out = {}
-    groups = {"known commanded colour": [r for r in records if r.get("commanded") in KNOWN],
-              "known/known pair": [r for r in records if r.get("commanded") in KNOWN and r.get("distractor") in KNOWN],
-              "all layouts": records}
+    groups = {"training colours, every pair and side": list(colour_records),
+              "thesis layouts, known commanded colour": [r for r in records if r.get("commanded") in KNOWN],
+              "thesis layouts, known/known pair": [r for r in records if r.get("commanded") in KNOWN
+                                                   and r.get("distractor") in KNOWN],
+              "thesis layouts, all": list(records)}
     for g, rs in groups.items():
         n = len(rs)
         row = dict(n=n)
@@ -392,7 +406,7 @@ def learning_check(records):
             row[s] = k / n if n else None
             row[s + "_ci95"] = wilson(k, n)
         out[g] = row
-    main = out["known commanded colour"]
+    main = out["training colours, every pair and side"]
     out["target"] = dict(approach=0.9, grasp=0.7, min_trials=100)
     out["met"] = bool(main["n"] >= 100 and (main["approach"] or 0) >= 0.9 and (main["grasp"] or 0) >= 0.7)
     return out
@@ -451,15 +465,19 @@ def write_report(plan, models, out, timings, cfg, argv, env=None):
     md.append("")
 
     # learning check
-    chk = [st for st in plan if st.kind == "check"]
-    if chk and os.path.isfile(chk[0].out) and os.path.isfile(marker_path(out, chk[0])):
-        c = learning_check(_read_jsonl(chk[0].out))
+    done = lambda st: os.path.isfile(st.out) and os.path.isfile(marker_path(out, st))
+    chk = {st.meta.get("layouts", "thesis"): st for st in plan if st.kind == "check" and done(st)}
+    if chk:
+        c = learning_check(_read_jsonl(chk["thesis"].out) if "thesis" in chk else [],
+                           _read_jsonl(chk["train-colours"].out) if "train-colours" in chk else [])
         res["check"] = c
         md += ["## Learning check: multicolour baseline", "",
-               "Target (issue): approach >= 90% and grasp >= 70% over >= 100 trials with a known commanded colour. "
-               f"**{'MET' if c['met'] else 'NOT MET'}.**", "",
+               "Target (issue): approach >= 90% and grasp >= 70% over >= 100 trials with known colours, read on "
+               "every pair of the training colours (orange, blue, black) on both sides. "
+               f"**{'MET' if c['met'] else 'NOT MET'}.** The thesis layouts follow (familiarity of the commanded "
+               "colour; orange/red pits a known colour against an unseen one).", "",
                "| trials | n | approach [95% CI] | grasp [95% CI] | wrong cube |", "|---|---:|---|---|---|"]
-        for g in ("known commanded colour", "known/known pair", "all layouts"):
+        for g in [k for k in c if isinstance(c[k], dict) and "n" in c[k]]:
             r = c[g]
             ci = lambda s: "–" if r[s] is None else f"{100 * r[s]:.1f}% [{100 * r[s + '_ci95'][0]:.0f}, {100 * r[s + '_ci95'][1]:.0f}]"
             md.append(f"| {g} | {r['n']} | {ci('approach')} | {ci('grasp')} | {ci('wrong_cube')} |")
@@ -551,7 +569,10 @@ def parse_args(argv=None):
     ap.add_argument("--tasks", nargs="+", default=list(TASKS), help="thesis tasks to run (adaptation always runs)")
     ap.add_argument("--trials", type=int, default=None, help="trials per evaluation (default: 4 per thesis layout)")
     ap.add_argument("--check-trials", type=int, default=None,
-                    help="trials of the multicolour learning check (0 = skip; need >= 200 for 100 known-colour ones)")
+                    help="multicolour baseline trials on the thesis layouts (0 = skip; 200 gives 102 with a known "
+                         "commanded colour)")
+    ap.add_argument("--colour-check-trials", type=int, default=None,
+                    help="learning-check trials over every training-colour pair (0 = skip; >= 100 for the target)")
     ap.add_argument("--out", default="runs/repro", help="output folder; the same folder resumes a run")
     ap.add_argument("--xvla-base", default=None, help="lerobot/xvla-base folder to adapt from (full preset)")
     ap.add_argument("--tokenizer", default=None, help="BART tokenizer folder (full preset)")
@@ -577,6 +598,10 @@ def main(argv=None):
         if a.check_trials < 0:
             sys.exit(f"reproduce.py: --check-trials {a.check_trials} must be 0 (skip) or more")
         cfg.check_trials = a.check_trials
+    if a.colour_check_trials is not None:
+        if a.colour_check_trials < 0:
+            sys.exit(f"reproduce.py: --colour-check-trials {a.colour_check_trials} must be 0 (skip) or more")
+        cfg.colour_check_trials = a.colour_check_trials
     if a.threads is not None:
         if a.threads < 1:
             sys.exit(f"reproduce.py: --threads {a.threads} must be at least 1")

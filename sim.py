@@ -540,9 +540,19 @@ EVAL_CLOTH = {"cloth-corner-box": [((0.190, 0.030), 45.0), ((0.180, 0.045), 25.0
                                     ((0.180, -0.005), 52.0)]}
 
 
-def eval_layouts(task):
+def eval_layouts(task, family="thesis"):
     """The thesis's evaluation layouts as a list of (config, kwargs); World.reset(config=config, **kwargs)
-    sets one up (each is attempted several times: 4 trials per position/configuration in the thesis)."""
+    sets one up (each is attempted several times: 4 trials per position/configuration in the thesis).
+    family="train-colours" (multicolour only, our addition): every ordered pair of TRAIN_COLOURS on both sides,
+    12 layouts; the thesis's pairs never command black, so they cannot show that all three training colours
+    were learned."""
+    if family not in ("thesis", "train-colours"):
+        raise ValueError(f"unknown layout family {family!r}; expected 'thesis' or 'train-colours'")
+    if family == "train-colours":
+        if task != "pickplace-multicolor":
+            raise ValueError(f"the train-colours layouts are multicolour layouts, not {task} ones")
+        pairs = [(c, d) for c in TRAIN_COLOURS for d in TRAIN_COLOURS if c != d]
+        return [(f"{c}/{d}-{s}", dict(commanded=c, distractor=d, side=s, box_side="L")) for c, d in pairs for s in "LR"]
     if task == "pickplace-orange":
         return [(i, dict(cube_xy=xy, box_side="L")) for i, xy in enumerate(EVAL_ORANGE_XY)]
     if task == "pickplace-multicolor":                              # Table 4: 6 pairs x 2 sides (x 4 trials)

@@ -219,20 +219,25 @@ def test_interrupted_runs_resume(tmp_path):
 
 
 def test_learning_check_counts_and_intervals():
+    """The target is read on the training-colour records; the thesis layouts only add the familiarity groups."""
     import eval as ev
-    recs = ([dict(commanded="orange", distractor="blue", approach=1, grasp=1, wrong_cube=0)] * 60 +
-            [dict(commanded="blue", distractor="orange", approach=1, grasp=0, wrong_cube=0)] * 30 +
-            [dict(commanded="orange", distractor="red", approach=0, grasp=0, wrong_cube=1)] * 10 +
-            [dict(commanded="red", distractor="yellow", approach=0, grasp=0, wrong_cube=0)] * 100)
-    c = reproduce.learning_check(recs)
-    k = c["known commanded colour"]
+    thesis = ([dict(commanded="orange", distractor="blue", approach=1, grasp=1, wrong_cube=0)] * 60 +
+              [dict(commanded="blue", distractor="orange", approach=1, grasp=0, wrong_cube=0)] * 30 +
+              [dict(commanded="orange", distractor="red", approach=0, grasp=0, wrong_cube=1)] * 10 +
+              [dict(commanded="red", distractor="yellow", approach=0, grasp=0, wrong_cube=0)] * 100)
+    colours = ([dict(commanded="black", distractor="orange", approach=1, grasp=1, wrong_cube=0)] * 90 +
+               [dict(commanded="orange", distractor="black", approach=0, grasp=1, wrong_cube=1)] * 10)
+    c = reproduce.learning_check(thesis, colours)
+    k = c["thesis layouts, known commanded colour"]
     assert k["n"] == 100 and k["approach"] == pytest.approx(0.9) and k["grasp"] == pytest.approx(0.6)
-    assert c["known/known pair"]["n"] == 90 and c["all layouts"]["n"] == 200
+    assert c["thesis layouts, known/known pair"]["n"] == 90 and c["thesis layouts, all"]["n"] == 200
     assert k["approach_ci95"] == pytest.approx(ev.wilson(90, 100))     # eval.py's Wilson, written independently
-    assert not c["met"]                                                 # grasp 60% < 70%
-    recs[60:90] = [dict(commanded="blue", distractor="orange", approach=1, grasp=1, wrong_cube=0)] * 30
-    assert reproduce.learning_check(recs)["met"]
-    assert not reproduce.learning_check(recs[:60])["met"]              # fewer than 100 trials never meets it
+    g = c["training colours, every pair and side"]
+    assert (g["n"], g["approach"], g["grasp"], g["wrong_cube"]) == (100, pytest.approx(0.9), 1.0, pytest.approx(0.1))
+    assert c["met"]                                                     # 90% approach, 100% grasp over 100 trials
+    assert not reproduce.learning_check(thesis * 5, colours[:99])["met"]   # fewer than 100 training-colour trials
+    assert not reproduce.learning_check(thesis, colours[5:] + colours[-5:])["met"]   # approach 85%
+    assert not reproduce.learning_check(thesis)["met"]                  # no training-colour check: not met
 
 
 def test_cli_errors_name_the_bad_value(tmp_path, capsys):

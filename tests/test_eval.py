@@ -268,6 +268,23 @@ def test_expert_scores_at_least_95_percent_on_every_stage(task):
     assert ev.summarise(trials)["expert"][task]["n"] == n_layouts
 
 
+def test_train_colour_layouts_command_every_training_colour_on_both_sides():
+    """--layouts train-colours (the learning check): the 12 ordered pairs of orange/blue/black x L/R, each set up
+    as named (the commanded cube on that side) and solved by the expert."""
+    import sim
+    plan = ev.trial_plan("pickplace-multicolor", 12, "train-colours")
+    assert {(kw["commanded"], kw["distractor"], kw["side"]) for _, kw, _ in plan} == {
+        (c, d, s) for c in ("orange", "blue", "black") for d in ("orange", "blue", "black") if c != d for s in "LR"}
+    records, _ = ev.rollout("pickplace-multicolor", ev.ExpertPolicy(), trials=12, seed=0, progress=False,
+                            layouts="train-colours")
+    for r, (name, kw, _) in zip(records, plan):
+        assert r["config"] == name and (r["commanded"], r["distractor"], r["side"]) == (kw["commanded"],
+                                                                                        kw["distractor"], kw["side"])
+    assert sum(r["approach"] for r in records) == 12 and sum(r["wrong_cube"] for r in records) == 0
+    with pytest.raises(ValueError, match="multicolour layouts"):
+        ev.trial_plan("cloth-corner-box", 4, "train-colours")
+
+
 @pytest.mark.parametrize("task", ["pickplace-orange", "pickplace-multicolor", "cloth-corner-box", "cloth-corner-fold"])
 def test_rest_pose_scores_zero_on_acquisition_and_target_stages(task):
     records, _ = ev.rollout(task, ev.RestPolicy(), trials=2, seed=1, time_limit=4.0, progress=False)
@@ -350,6 +367,9 @@ def test_sim_cli_with_a_checkpoint_writes_jsonl_report_and_filmstrip(tmp_path, o
     assert len(out.read_text().splitlines()) == 6
     with pytest.raises(SystemExit, match="unknown --task"):
         ev.cmd_sim(ev.build_parser().parse_args(["sim", "--policy", "expert", "--task", "folding"]))
+    with pytest.raises(SystemExit, match="--layouts train-colours is for pickplace-multicolor"):
+        ev.cmd_sim(ev.build_parser().parse_args(["sim", "--policy", "expert", "--task", "cloth-corner-box",
+                                                 "--layouts", "train-colours", "--out", str(tmp_path / "none.jsonl")]))
     with pytest.raises(SystemExit, match="--trials 0 must be at least 1"):
         ev.cmd_sim(ev.build_parser().parse_args(["sim", "--policy", "expert", "--task", "cloth-corner-box",
                                                  "--trials", "0", "--out", str(tmp_path / "none.jsonl")]))
