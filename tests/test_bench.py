@@ -297,3 +297,26 @@ def test_parallel_jobs_respect_dependencies(tmp_path):
     b.cmd = [sys.executable, "-c", "import sys; open(sys.argv[1], 'w').write('x')", b.out]
     reproduce.run_pipeline([a, b, c], out, log=lambda s: None, jobs=2)
     assert all(os.path.isfile(reproduce.marker_path(out, s)) for s in (a, b, c))
+
+
+def test_report_renders_the_learning_check_from_both_check_stages(tmp_path):
+    """results.md/json: the target is read on the check-colours stage's trials, the thesis layouts add rows."""
+    out = str(tmp_path)
+    plan, models = build_plan(ReproConfig.preset("tiny"), out, tasks=("pickplace-multicolor",))
+    chk = {s.meta["layouts"]: s for s in plan if s.kind == "check"}
+    assert set(chk) == {"thesis", "train-colours"} and "--layouts" in chk["train-colours"].cmd
+    rows = {"train-colours": [dict(commanded="black", distractor="blue", approach=1, grasp=1, wrong_cube=0)] * 95 +
+                             [dict(commanded="orange", distractor="black", approach=0, grasp=0, wrong_cube=1)] * 5,
+            "thesis": [dict(commanded="orange", distractor="red", approach=0, grasp=1, wrong_cube=1)] * 4}
+    for lay, st in chk.items():
+        os.makedirs(os.path.dirname(st.out), exist_ok=True)
+        with open(st.out, "w") as f:
+            f.writelines(json.dumps(r) + "\n" for r in rows[lay])
+        reproduce._write_json(dict(name=st.name, cmd=st.cmd, seconds=1.0, cpu_seconds=1.0, finished="now"),
+                              reproduce.marker_path(out, st))
+    res = reproduce.write_report(plan, models, out, {}, ReproConfig.preset("tiny"), ["--out", out])
+    assert res["check"]["met"] and res["check"]["training colours, every pair and side"]["n"] == 100
+    md = open(os.path.join(out, "results.md")).read()
+    assert "**MET.**" in md
+    assert "| training colours, every pair and side | 100 | 95.0% [89, 98] | 95.0% [89, 98] | 5.0% [2, 11] |" in md
+    assert "| thesis layouts, known commanded colour | 4 | 0.0% [0, 49] | 100.0% [51, 100] | 100.0% [51, 100] |" in md
