@@ -7,6 +7,7 @@ Commands
     python eval.py sim --policy expert --task pickplace-multicolor               # 48 trials, the Table 4 layout
     python eval.py sim --ckpt runs/base --task cloth-corner-fold --trials 100 --filmstrip runs/base_film.png
     python eval.py sim --ckpt runs/base --task cloth-corner-box --light 0.6 1.0 1.4 --cam-jitter 0 0.01  # sweeps
+    python eval.py sim --ckpt runs/base-ppm --task pickplace-multicolor --layouts train-colours --trials 120
     # full scale: the same commands with a full-preset checkpoint and --device cuda --threads 8
     # real SO-101: operator sets each scene up, scores each stage; --dry-run sends nothing
     python eval.py robot --ckpt runs/base --task pickplace-orange --port /dev/ttyACM0 --calibration cal.json \
