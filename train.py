@@ -29,9 +29,9 @@ is fastest on a shared box):
     python train.py --regime explicit --fusion hidden         --init runs/implicit --data data_cache/ccf --out runs/hidden
     python train.py --regime control --steps 120 --init runs/implicit --data data_cache/ccf --out runs/control4k
         (Table 12's "Baseline" row: the implicit checkpoint continued as long as the explicit runs, no guidance)
-    python train.py --regime baseline --stage task --init runs/adapt --data data_cache/ppm --out runs/base-ppm \
-        --steps 4000 --decay-steps 5000 --batch-size 16 --early-frames 20 --early-repeat 4
-        (the multicolour baseline as reproduce.py trains it: the colour-decision frames drawn 4x as often)
+    python train.py --regime baseline --stage task --init runs/adapt --data data_cache/ppm --out runs/base-ppm
+        --steps 4000 --decay-steps 5000 --batch-size 16 --early-frames 20 --early-repeat 4   (one command line:
+        the multicolour baseline as reproduce.py trains it, the colour-decision frames drawn 4x as often)
 Full scale: add --preset thesis (X-VLA-0.9B, §7.2 numbers), --init DIR_OF_lerobot/xvla-base for the adaptation run,
 a LeRobot folder as --data, and --dino-weights / --cedirnet-maps for the real teachers. Multi-GPU:
     torchrun --standalone --nproc_per_node=8 train.py --preset thesis ...   (--batch-size stays the GLOBAL batch)
