@@ -84,9 +84,10 @@ class ReproConfig:
                 steps={"adapt": 300, "baseline": 1500, "baseline/pickplace-multicolor": 4000, "distill": 150,
                        "control": 100, "implicit": 100, "explicit": 120, "control4k": 120},
                 decay={"baseline/pickplace-multicolor": 5000}, batch={"baseline": 16},
-                # Measured (2 seeds, 120 trials over all 12 training-colour layouts): with the plain frame mix the
-                # baseline still went to the same side for orange vs black (approach 83% / 80%); drawing the first
-                # 20 frames (the chunks that start before the arm leaves the ready pose) 4x as often: 94% / 97%.
+                # Measured (120 trials over all 12 training-colour layouts): with the plain frame mix the baseline
+                # went to the same side for orange vs black (approach 83% / 80%, 2 seeds); drawing the first 20
+                # frames (the chunks that start before the arm leaves the ready pose) 4x as often: 94% / 97% /
+                # 84% / 79% (seeds 0-3; orange vs black is still the pair that fails).
                 task_args={"pickplace-multicolor": ["--early-frames", "20", "--early-repeat", "4"]})
         raise ValueError(f"unknown preset {name!r}; use 'tiny' or 'full'")
 
