@@ -850,10 +850,11 @@ class TrainView:
         Our addition for the multicolour task (the thesis does not do it): only chunks that start before the arm
         leaves the shared ready pose depend on the colour word (~20 of ~100 frames per demonstration), and a tiny
         policy trained on the plain mix bound the word for some colour pairs and not others."""
-        if int(frames) < 0 or int(repeat) < 1:
+        frames, repeat = int(frames), int(repeat)
+        if frames < 0 or repeat < 1:
             raise ValueError(f"oversampling needs frames >= 0 and repeat >= 1, got {frames} and {repeat}")
-        early = [(e, k) for (e, k) in self.index if k < int(frames)]
-        self.index = self.index + early * (int(repeat) - 1)
+        early = [(e, k) for (e, k) in self.index if k < frames]
+        self.index = self.index + early * (repeat - 1)
         return len(early)
 
     def __len__(self):

@@ -543,12 +543,12 @@ def make_policy(args):
 # ----------------------------------------------------------------------------------------------------------
 # Closed-loop rollouts in the toy world (sim.py; its World drives robot.py's Controller over EmulatedSO101)
 
-def trial_plan(task, trials=None, layouts="thesis"):
+def trial_plan(task, trials=None, family="thesis"):
     """The thesis's layouts (sim.eval_layouts) cycled: [(config, layout kwargs, trial number within config)].
     Default = 4 trials per layout (§7.1: 16 single-colour, 48 multicolour, 16 per cloth task).
-    layouts="train-colours": every training-colour pair instead (multicolour; reproduce.py's learning check)."""
+    family="train-colours": every training-colour pair instead (multicolour; reproduce.py's learning check)."""
     import sim
-    layouts = sim.eval_layouts(task, layouts)
+    layouts = sim.eval_layouts(task, family)
     n = 4 * len(layouts) if trials is None else int(trials)
     if n < 1:
         raise ValueError(f"--trials {trials}: need at least one trial")

@@ -156,7 +156,8 @@ def build_plan(cfg, out, tasks=TASKS, xvla_base=None, tokenizer=None, seed=0):
 
     def evaluate(name, t, trials=None, check=False, layouts="thesis"):
         label = name.replace("/", "-")
-        suffix = ("__check" if check else "") + ("_colours" if layouts != "thesis" else "")
+        colours = layouts != "thesis"
+        suffix = ("__check" if check else "") + ("_colours" if colours else "")
         path = os.path.join(out, "eval", f"{label}__{SHORT[t]}{suffix}.jsonl")
         n = trials if trials is not None else cfg.trials
         cmd = _py("eval.py") + ["sim", "--ckpt", C(name), "--task", t, "--out", path, "--name", label,
@@ -165,9 +166,9 @@ def build_plan(cfg, out, tasks=TASKS, xvla_base=None, tokenizer=None, seed=0):
             cmd += ["--filmstrip", os.path.join(out, "film", f"{label}__{SHORT[t]}.png")]
         if n:
             cmd += ["--trials", str(n)]
-        if layouts != "thesis":
+        if colours:
             cmd += ["--layouts", layouts]
-        stage = ("check" + ("-colours" if layouts != "thesis" else "") + "/" if check else "eval/") + f"{label}/{SHORT[t]}"
+        stage = (("check-colours/" if colours else "check/") if check else "eval/") + f"{label}/{SHORT[t]}"
         plan.append(Stage(stage, "check" if check else "eval", cmd, path, meta=dict(task=t, model=label,
                                                                                  layouts=layouts)))
 
@@ -339,7 +340,8 @@ def run_pipeline(plan, out, env=None, log=print, only=None, jobs=1):
             timings[st.name] = done
         else:
             todo.append(st)
-    finished = lambda n: n in timings or os.path.isfile(marker_path(out, next(s for s in plan if s.name == n)))
+    by_name = {s.name: s for s in plan}
+    finished = lambda n: n in timings or os.path.isfile(marker_path(out, by_name[n]))
     while todo or running:
         if failure is None:
             for st in list(todo):
@@ -595,14 +597,12 @@ def main(argv=None):
         if a.trials < 1:
             sys.exit(f"reproduce.py: --trials {a.trials} must be at least 1")
         cfg.trials = a.trials
-    if a.check_trials is not None:
-        if a.check_trials < 0:
-            sys.exit(f"reproduce.py: --check-trials {a.check_trials} must be 0 (skip) or more")
-        cfg.check_trials = a.check_trials
-    if a.colour_check_trials is not None:
-        if a.colour_check_trials < 0:
-            sys.exit(f"reproduce.py: --colour-check-trials {a.colour_check_trials} must be 0 (skip) or more")
-        cfg.colour_check_trials = a.colour_check_trials
+    for field_name in ("check_trials", "colour_check_trials"):
+        v = getattr(a, field_name)
+        if v is not None:
+            if v < 0:
+                sys.exit(f"reproduce.py: --{field_name.replace('_', '-')} {v} must be 0 (skip) or more")
+            setattr(cfg, field_name, v)
     if a.threads is not None:
         if a.threads < 1:
             sys.exit(f"reproduce.py: --threads {a.threads} must be at least 1")

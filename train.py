@@ -703,9 +703,7 @@ def build_data(args, mcfg, tokenizer):
     tr_eps, va_eps = split_episodes(ds.num_episodes, dcfg.val_fraction, dcfg.seed)
     train = TrainView(ds, dcfg, tr_eps, tokenizer=tokenizer)
     val = TrainView(ds, dcfg, va_eps, stats=train.stats, tokenizer=tokenizer) if va_eps else None
-    early_frames, early_repeat = getattr(args, "early_frames", 0), getattr(args, "early_repeat", 1)
-    if early_frames != 0 or early_repeat != 1:                  # training split only: validation stays the plain mix
-        train.oversample_start(early_frames, early_repeat)
+    train.oversample_start(args.early_frames, args.early_repeat)   # training split only (default 0, 1: no change)
     conf = train.config_dict()
     conf.update(data=os.path.abspath(args.data), train_episodes=[int(ds.episodes[e]["episode_index"]) for e in tr_eps],
                 val_episodes=[int(ds.episodes[e]["episode_index"]) for e in va_eps])
