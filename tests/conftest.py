@@ -10,7 +10,9 @@ import sys
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 if ROOT not in sys.path:
     sys.path.insert(0, ROOT)
-SHARED = os.path.join(os.path.dirname(ROOT), "shared")
+# Reference data vendored into the repository (each folder/file has its provenance in tests/fixtures/README.md).
+FIXTURES = os.path.join(ROOT, "tests", "fixtures")
+ASSETS = os.path.join(ROOT, "assets")
 
 import pytest  # noqa: E402
 import torch  # noqa: E402
