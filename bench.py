@@ -188,7 +188,7 @@ def synthetic_batch(mcfg, B, seed=0):
     g = torch.Generator().manual_seed(seed)
     S, V = mcfg.image_size, mcfg.num_views
     images = torch.randn(B, V, 3, S, S, generator=g)                # (B, V, 3, S, S) ImageNet-normalised scale
-    images[:, 2] = 0.0                                              # slot 3: invalid placeholder (DESIGN.md)
+    images[:, 2] = 0.0                                              # invalid slot 3 (docs/conventions.md "Views")
     mask = torch.tensor([[True, True, False]]).expand(B, V).clone()  # (B, V)
     ids = torch.randint(3, mcfg.vocab_size, (B, mcfg.max_text_len), generator=g)  # (B, 50)
     ids[:, 12:] = mcfg.pad_token_id                                 # a Table 1 instruction is ~12 tokens
@@ -398,7 +398,7 @@ def bench_ikpy(targets, qs, t_ours, table, log):
         table.add("ik", "ikpy on the same path", None, "", note="ikpy not installed")
         return None
     import robot
-    urdf = os.path.join(os.path.dirname(os.path.abspath(__file__)), "..", "shared", "so101",
+    urdf = os.path.join(os.path.dirname(os.path.abspath(__file__)), "assets", "so101",
                         "so101_new_calib_nomesh.urdf")
     try:
         chain = Chain.from_urdf_file(urdf, base_elements=["base_link"], last_link_vector=None)

@@ -4,9 +4,9 @@ Three kinds of dataset folder, one reader interface (`open_dataset(dir)`):
   * toy      -- written by `python data.py generate` from sim.py's scripted experts (index.json + one uint8 npz
                 per episode, images at the render size, per-frame teacher annotations).
   * LeRobot  -- v2.1 (one parquet/mp4 per episode) and v3.0 (many episodes per file) folders as LeRobot writes
-                them (facts: ../shared/spec/ecosystem.md §1). pyarrow and av are optional extras, imported lazily.
-Then `TrainView` turns any of them into the thesis's training samples (§7: 7.5 Hz, 30-step chunks of absolute
-ee6d poses, proprio mean/std normalisation from training statistics) and `make_loaders` batches them.
+                them (facts L1.1-L1.8). pyarrow and av are optional extras, imported lazily.
+Then `TrainView` turns any of them into the thesis's training samples (thesis §7: 7.5 Hz, 30-step chunks of
+absolute ee6d poses, proprio mean/std normalisation from training statistics) and `make_loaders` batches them.
 
 Run it:
   python data.py info DIR [--json]                    # format, episodes, frames, fps, tasks, features
@@ -22,7 +22,7 @@ Dimension legend:
   size, H W render/recorded image size, D=20 ee6d (xyz 0:3, rot6d 3:9, gripper 9, second arm 10:20 zeros),
   L=50 instruction tokens, K annotated cloth corners.
 
-Batch dict (API.md): images (B,3,3,S,S) float ImageNet-normalised (slot 0 primary, 1 wrist, 2 zeros),
+Batch dict: images (B,3,3,S,S) float ImageNet-normalised (slot 0 primary, 1 wrist, 2 zeros),
 image_mask (B,3) bool, input_ids (B,50) int64, domain_id (B,) int64, proprio (B,20) normalised current ee6d pose,
 action (B,30,20) absolute ee6d poses (the next 4 s at 7.5 Hz), action_is_pad (B,30) bool (steps past the episode
 end, which repeat the last pose), episode_index / frame_index (B,) int64 (frame_index at the source fps), task
@@ -32,13 +32,15 @@ corners_visible (B,4), corners_xyz (B,4,3); for cubes cubes_xyz (B,n,3). Pixels 
 
 Sources of the poses: `observation.ee6d` / `action.ee6d` when a folder has them (toy folders and their LeRobot
 export); otherwise SO-101 joints `observation.state` / `action` (the leader arm) through robot.fk, in LeRobot >= 0.4
-units (degrees, gripper 0..100, spec/so101.md §2.5). LeRobot 0.3.x recorded joints in [-100, 100] by default;
+units (degrees, gripper 0..100, facts S2.5). LeRobot 0.3.x recorded joints in [-100, 100] by default;
 such folders need converting to degrees with their calibration first (not done here).
 
 Departures (flagged where they happen): proprio std is floored at `std_floor` (1 cm / 0.01) instead of LeRobot's
 +1e-8 so near-constant dimensions do not blow up; the gripper is binarised at the middle of its recorded range
 (LeRobot SO-101: 0 = closed, 100 = open; ee6d: 1 = closed); toy datasets are recorded directly at 7.5 Hz (the
 thesis's stored training rate) instead of 30 fps; images are squashed to S x S (model.preprocess_images, as X-VLA).
+
+Citations: "facts L1.3" (or S2.5) means that section of docs/facts.md; "thesis §7" a section of the thesis.
 """
 import argparse
 import glob
@@ -119,7 +121,7 @@ def _read_parquet(path, columns=None):
 
 def _need(d, key, where):
     if key not in d:
-        raise DatasetError(f"{where} has no field '{key}'; it is required (see ../shared/spec/ecosystem.md §1)")
+        raise DatasetError(f"{where} has no field '{key}'; it is required (see docs/facts.md L1.1-L1.3)")
     return d[key]
 
 
@@ -147,7 +149,7 @@ def _open_video(path):
         except Exception as e:
             raise DatasetError(f"cannot open video {path} ({type(e).__name__}: {e}); the file is corrupt, "
                                f"re-download or re-encode it") from None
-        if len(_OPEN_VIDEOS) > 16:  # keep a few decoders open (one av.open per item is slow, spec §1.6)
+        if len(_OPEN_VIDEOS) > 16:  # keep a few decoders open (one av.open per item is slow, facts L1.6)
             old = next(iter(_OPEN_VIDEOS))
             _OPEN_VIDEOS.pop(old).close()
         _OPEN_VIDEOS[key] = c
@@ -158,7 +160,7 @@ def decode_video_frames(path, timestamps, tolerance_s=1e-4):
     """Frames of `path` nearest to each of `timestamps` (seconds in the file) -> uint8 (N, H, W, 3).
 
     Seek to the key frame at or before the first timestamp, decode forward until past the last one, keep the
-    nearest decoded frame for each query (as LeRobot's pyav backend does, spec §1.4). A nearest frame further
+    nearest decoded frame for each query (as LeRobot's pyav backend does, facts L1.4). A nearest frame further
     than tolerance_s away raises TimestampError: the frame table and the video disagree.
     """
     ts = np.asarray(timestamps, dtype=np.float64)
@@ -207,10 +209,10 @@ def _decode_png(b, where):
 
 
 # ----------------------------------------------------------------------------------------------------------------
-# Section 3. LeRobot folders, v2.1 and v3.0 (spec/ecosystem.md §1.2, §1.3)
+# Section 3. LeRobot folders, v2.1 and v3.0 (facts L1.2, L1.3)
 # ----------------------------------------------------------------------------------------------------------------
 
-DEFAULT_FEATURES = ("timestamp", "frame_index", "episode_index", "index", "task_index")  # spec §1.1
+DEFAULT_FEATURES = ("timestamp", "frame_index", "episode_index", "index", "task_index")  # facts L1.1
 
 
 class LeRobotFolder:
@@ -245,7 +247,7 @@ class LeRobotFolder:
         self.vector_keys = [k for k, f in self.features.items()
                             if f["dtype"] not in ("video", "image", "string") and k not in DEFAULT_FEATURES]
         sp = os.path.join(self.root, "meta", "stats.json")
-        self.stats = _read_json(sp, "") if os.path.exists(sp) else None  # missing stats are tolerated (spec §1.8)
+        self.stats = _read_json(sp, "") if os.path.exists(sp) else None  # missing stats are tolerated (facts L1.8)
         if self.format == "lerobot-v3.0":
             self._read_meta_v3()
         else:
@@ -258,7 +260,7 @@ class LeRobotFolder:
         cols = t.column_names
         if "task_index" not in cols:
             raise DatasetError(f"{self.root}/meta/tasks.parquet has no column 'task_index'")
-        # The task string is the pandas index: 'task' (LeRobot 0.6) or '__index_level_0__' (0.4); spec §1.3.
+        # The task string is the pandas index: 'task' (LeRobot 0.6) or '__index_level_0__' (0.4); facts L1.3.
         tcol = next((c for c in ("task", "__index_level_0__") if c in cols), None)
         if tcol is None:
             meta = json.loads((t.schema.metadata or {}).get(b"pandas", b"{}"))
@@ -274,7 +276,7 @@ class LeRobotFolder:
         rows = []
         for p in files:
             tab = _read_parquet(p)
-            tab = tab.select([c for c in tab.column_names if not c.startswith("stats/")])  # spec §1.3
+            tab = tab.select([c for c in tab.column_names if not c.startswith("stats/")])  # facts L1.3
             rows += tab.to_pylist()
         rows.sort(key=lambda r: _need(r, "episode_index", "meta/episodes row"))
         vpath = self.info.get("video_path")
@@ -323,7 +325,7 @@ class LeRobotFolder:
                     if vpath is None:
                         raise DatasetError(f"meta/info.json has no 'video_path' but feature {k} is a video")
                     p = vpath.format(episode_chunk=e // chunks, video_key=k, episode_index=e)
-                    ep["video"][k] = (os.path.join(self.root, p), 0.0)  # each v2.1 mp4 starts at t=0 (spec §1.2)
+                    ep["video"][k] = (os.path.join(self.root, p), 0.0)  # each v2.1 mp4 starts at t=0 (facts L1.2)
             self.episodes.append(ep)
             start += n
 
@@ -375,7 +377,7 @@ class LeRobotFolder:
             if pa.types.is_fixed_size_list(col.type):
                 flat = col.combine_chunks().flatten().to_numpy(zero_copy_only=False)
                 self.columns[c] = flat.reshape(t.num_rows, col.type.list_size)
-            elif pa.types.is_list(col.type) or pa.types.is_large_list(col.type):  # variable lists also load (spec §1.1)
+            elif pa.types.is_list(col.type) or pa.types.is_large_list(col.type):  # variable lists load too (facts L1.1)
                 self.columns[c] = np.asarray(col.to_pylist(), dtype=np.float32 if "float" in str(col.type) else None)
             elif pa.types.is_integer(col.type) or pa.types.is_floating(col.type) or pa.types.is_boolean(col.type):
                 self.columns[c] = col.to_numpy()
@@ -590,7 +592,8 @@ class ToyFolder:
 
 
 def frame_summary(ds, index):
-    """The `data.py frame` contract (DESIGN.md): raw frame by global index with camera shapes and mean colours."""
+    """The `data.py frame` contract (docs/conventions.md "Command-line contracts"): raw frame by global index with
+    camera shapes and mean colours."""
     fr = ds.frame(index)
     out = {k: fr[k] for k in ("index", "episode_index", "frame_index", "timestamp", "task")}
     for k, v in fr["vectors"].items():
@@ -606,7 +609,7 @@ def frame_summary(ds, index):
 # Section 5. Joints -> end-effector poses (robot.py FK) and the gripper
 # ----------------------------------------------------------------------------------------------------------------
 
-SO101_JOINTS = ("shoulder_pan", "shoulder_lift", "elbow_flex", "wrist_flex", "wrist_roll", "gripper")  # spec §1.7
+SO101_JOINTS = ("shoulder_pan", "shoulder_lift", "elbow_flex", "wrist_flex", "wrist_roll", "gripper")  # facts L1.7
 
 
 def _feature_names(feat):
@@ -637,9 +640,9 @@ def so101_joint_order(feat, key):
 def joints_to_ee6d(joints_deg, gripper_closed):
     """SO-101 joints as LeRobot >= 0.4 stores them -> ee6d (T, 20).
 
-    joints_deg (T, >=5) the five arm joints in degrees, calibration convention of spec/so101.md §2.5/§3:
+    joints_deg (T, >=5) the five arm joints in degrees, calibration convention of facts S2.5/S3:
     q_urdf_rad = deg2rad(q_lerobot_deg), no sign or offset; gripper_closed (T,) 0/1. robot.fk gives
-    base_link -> gripper_frame_link; the second arm (10:20) is zeros (DESIGN.md "Actions").
+    base_link -> gripper_frame_link; the second arm (10:20) is zeros (docs/conventions.md "Actions").
     """
     from robot import fk, pose_to_ee6d
     q = np.deg2rad(np.asarray(joints_deg, dtype=np.float64)[:, :5])      # (T, 5) rad
@@ -650,7 +653,7 @@ def joints_to_ee6d(joints_deg, gripper_closed):
 
 
 def binarise_gripper(g, threshold, closed_below=True):
-    """Gripper reading -> 1.0 closed / 0.0 open. LeRobot SO-101: 0 = closed, 100 = open (spec/so101.md §2.5), so
+    """Gripper reading -> 1.0 closed / 0.0 open. LeRobot SO-101: 0 = closed, 100 = open (facts S2.5), so
     closed means below the threshold; ee6d values (1 = closed) use closed_below=False."""
     g = np.asarray(g, dtype=np.float32)
     return ((g < threshold) if closed_below else (g > threshold)).astype(np.float32)
@@ -707,9 +710,9 @@ def gripper_middle(ds):
 class DataConfig:
     fps: float = 7.5                 # thesis §7: datasets resampled and stored at 7.5 Hz
     chunk: int = 30                  # 30 actions = 4 s at 7.5 Hz (X-VLA action horizon, thesis §7)
-    image_size: int = 224            # model input S (224 at the full preset, DESIGN.md "Views")
-    max_len: int = 50                # instruction tokens (API.md: input_ids (B, 50))
-    domain_id: int = 0               # X-VLA soft-prompt slot for this robot (spec/ecosystem.md §2.5)
+    image_size: int = 224            # model input S (224 at the full preset, docs/conventions.md "Views")
+    max_len: int = 50                # instruction tokens (input_ids (B, 50), batch dict above)
+    domain_id: int = 0               # X-VLA soft-prompt slot for this robot (facts L2.5)
     val_fraction: float = 0.1        # held-out episodes (thesis §8.1 validates on held-out episodes)
     seed: int = 0
     batch_size: int = 64             # thesis §7.2 batch 64
@@ -718,7 +721,7 @@ class DataConfig:
     gripper_threshold: float = None  # in stored units; None = middle of the recorded range
     primary_camera: str = None       # camera feature for slot 0; None = guessed (front/top/up/image/...)
     wrist_camera: str = None         # camera feature for slot 1; None = guessed (wrist/hand/image2)
-    tolerance_s: float = 1e-4        # video timestamp tolerance (LeRobot's default, spec §1.4)
+    tolerance_s: float = 1e-4        # video timestamp tolerance (LeRobot's default, facts L1.4)
 
     @staticmethod
     def preset(name):
@@ -761,7 +764,7 @@ def chunk_indices(n_frames, src_fps, dst_fps, chunk):
     """(N samples, chunk) source frames of the future poses of every sample, clamped to the last frame.
 
     Step j of sample k is the pose j / dst_fps seconds later; past the episode end the index is clamped to the
-    last frame, so the chunk repeats the last pose (as LeRobot's delta_timestamps padding does, spec §1.5).
+    last frame, so the chunk repeats the last pose (as LeRobot's delta_timestamps padding does, facts L1.5).
     Returns (idx, is_pad)."""
     r = src_fps / dst_fps
     k = np.arange(len(resample_indices(n_frames, src_fps, dst_fps)))[:, None] + np.arange(chunk)[None]
@@ -946,7 +949,7 @@ def make_loaders(root, cfg=None, tokenizer=None, stats=None):
 # ----------------------------------------------------------------------------------------------------------------
 
 
-JOINT_FEATURE_NAMES = [f"{j}.pos" for j in SO101_JOINTS]  # LeRobot SO-101 names (spec §1.7)
+JOINT_FEATURE_NAMES = [f"{j}.pos" for j in SO101_JOINTS]  # LeRobot SO-101 names (facts L1.7)
 
 
 def _scalar_feature(dtype):
@@ -1005,11 +1008,11 @@ class ToyWriter:
         _atomic_json(self.index, os.path.join(self.out, "index.json"))
 
 
-# -- LeRobot v3.0 export (layout: spec/ecosystem.md §1.3, §1.6) ------------------------------------------------
+# -- LeRobot v3.0 export (layout: facts L1.3, L1.6) -------------------------------------------------------------
 
 
 def encode_video(path, frames, fps, codec=None):
-    """uint8 (N, H, W, 3) -> mp4 at `fps`, one continuous stream. LeRobot's encoder defaults (spec §1.4): AV1
+    """uint8 (N, H, W, 3) -> mp4 at `fps`, one continuous stream. LeRobot's encoder defaults (facts L1.4): AV1
     (libsvtav1) yuv420p, g=2 (a key frame every 2 frames, cheap seeking), crf 30, preset 12; h264 as fallback."""
     av = _av()
     from fractions import Fraction
@@ -1040,7 +1043,7 @@ def encode_video(path, frames, fps, codec=None):
 
 
 def _feature_stats(x):
-    x = np.asarray(x, dtype=np.float64).reshape(len(x), -1)  # [1] features -> lists of one number (spec §1.1)
+    x = np.asarray(x, dtype=np.float64).reshape(len(x), -1)  # [1] features -> lists of one number (facts L1.1)
     q = {f"q{int(p * 100):02d}": np.quantile(x, p, axis=0).tolist() for p in (0.01, 0.10, 0.50, 0.90, 0.99)}
     return dict(min=x.min(0).tolist(), max=x.max(0).tolist(), mean=x.mean(0).tolist(), std=x.std(0).tolist(),
                 count=[len(x)], **q)
@@ -1083,7 +1086,7 @@ def write_lerobot(src, out, codec=None):
     for k in DEFAULT_FEATURES:
         table[k] = pa.array(cols[k])
         hf[k] = {"dtype": str(cols[k].dtype), "_type": "Value"}
-    meta = {b"huggingface": json.dumps({"info": {"features": hf}}).encode()}  # what `datasets` writes (spec §1.1)
+    meta = {b"huggingface": json.dumps({"info": {"features": hf}}).encode()}  # what `datasets` writes (facts L1.1)
     t = pa.table(table).replace_schema_metadata(meta)
     os.makedirs(os.path.join(tmp, "data", "chunk-000"))
     pq.write_table(t, os.path.join(tmp, "data", "chunk-000", "file-000.parquet"), compression="snappy")
@@ -1197,7 +1200,8 @@ def episodes_for(task, scale):
 
 
 def expert_succeeded(rec):
-    """Every stage of the DESIGN.md trial record earned credit (and no wrong cube was approached)."""
+    """Every stage of the trial record (docs/conventions.md "Trial logs") earned credit (and no wrong cube was
+    approached)."""
     stages = {k: v for k, v in rec.items() if k not in ("model", "task", "config", "trial", "commanded",
                                                            "distractor", "side")}
     return all((v == 0) if k == "wrong_cube" else (v > 0) for k, v in stages.items())
@@ -1208,7 +1212,7 @@ def record_episode(world, expert):
 
     Per frame: observation (images, ee6d state, joints) before the action, the action (ee6d as commanded),
     and the teachers' annotations of the primary view. Joints in LeRobot units: degrees for the five arm joints
-    (q_lerobot_deg = rad2deg(q_urdf), spec/so101.md §3) and gripper 0-100 with 0 = closed (spec §2.5), from the
+    (q_lerobot_deg = rad2deg(q_urdf), facts S3.3) and gripper 0-100 with 0 = closed (facts S2.5), from the
     world's closed fraction. The joint `action` is the next frame's joint state (the leader arm leads the
     follower by about one frame in LeRobot recordings; the fixture's README shows the same)."""
     rec = {k: [] for k in ("state", "ee6d", "action", "primary", "wrist", "seg", "target", "corners", "cvis",
@@ -1364,12 +1368,12 @@ def main(argv=None):
     sub = ap.add_subparsers(dest="cmd", required=True)
     p = sub.add_parser("info", help="describe a dataset folder")
     p.add_argument("dir")
-    p.add_argument("--json", action="store_true", help="machine-readable output (DESIGN.md contract)")
+    p.add_argument("--json", action="store_true", help="machine-readable output (contract: docs/conventions.md)")
     p.add_argument("--tolerance-s", type=float, default=1e-4, help="timestamp tolerance (LeRobot default 1e-4 s)")
     p = sub.add_parser("frame", help="show one raw frame by its global index")
     p.add_argument("dir")
     p.add_argument("index", type=int)
-    p.add_argument("--json", action="store_true", help="machine-readable output (DESIGN.md contract)")
+    p.add_argument("--json", action="store_true", help="machine-readable output (contract: docs/conventions.md)")
     p.add_argument("--tolerance-s", type=float, default=1e-4, help="timestamp tolerance (LeRobot default 1e-4 s)")
     p = sub.add_parser("batch", help="build one training batch and print its shapes")
     p.add_argument("dir")

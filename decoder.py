@@ -16,6 +16,8 @@ Run it:
     python decoder.py --preset dino        # the §7.2 DINOv2 decoder (4 layers, D_T 768, FFN 8x): shapes + params
     python decoder.py --preset cedirnet    # the §7.2 CeDiRNet decoder (1 layer, 32x32 grid)
 Training lives in distill.py (frozen backbone, Eq. 38) and train.py (implicit / explicit regimes, Eq. 39-40).
+Bare "§x.y" and "Eq. n" are the thesis's; "facts X1.2" / "facts E1.2" are sections of docs/facts.md (upstream
+X-VLA / CeDiRNet facts, each with its source).
 
 Dimension legend:
     B    batch
@@ -33,7 +35,7 @@ Departures from the thesis (it leaves these open; each is flagged where it is ma
       Z~ = W_s Z + W_2 GELU(W_1 Z).
     * attention heads: 12 for D_T = 768 (head width 64, as DINOv2 ViT-B), 8 for the CeDiRNet decoder;
       the thesis does not give them.
-    * CeDiRNet decoder width D_T = 256, FFN ratio 4, D_H = 64 (CeDiRNet's own head width, spec/experts.md §1.2)
+    * CeDiRNet decoder width D_T = 256, FFN ratio 4, D_H = 64 (CeDiRNet's own head width, facts E1.2)
       and the dense head Conv3x3-GELU-Conv3x3: the thesis names only "a linear projection" and "a single dense
       multi-channel head".
     * Eq. 21 has no LayerNorm on the cross-attention input and T gets no final LayerNorm; we follow the equations
@@ -54,7 +56,7 @@ import torch.nn.functional as F
 
 @dataclass
 class DecoderConfig:
-    d_z: int = 1024            # D_z: X-VLA's BART d_model (xvla.md; fixtures/xvla_full_keys.txt)
+    d_z: int = 1024            # D_z: X-VLA's BART d_model (facts X1.2; tests/fixtures/xvla_full_keys.txt)
     d_t: int = 768             # D_T: = D_DINO for the DINOv2 decoder (§3.3, §7.2)
     grid: tuple = (16, 16)     # (H_g, W_g): M = H_g*W_g queries; 16x16 = N_DINO at 224 px / patch 14
     num_layers: int = 4        # L (§7.2: 4 for DINOv2, 1 for CeDiRNet)
@@ -174,7 +176,7 @@ class CeDiRNetHead(nn.Module):
         self.grid = tuple(cfg.grid)
         self.proj = nn.Linear(cfg.d_t, cfg.d_h)                               # "linearly projected" (§3.3)
         # g_omega: "a single dense multi-channel head" (§3.3); shape after CeDiRNet's own head (Conv3x3 -> act ->
-        # Conv3x3 to n outputs, spec/experts.md §1.2), without its upsampling, which is done bilinearly below.
+        # Conv3x3 to n outputs, facts E1.2), without its upsampling, which is done bilinearly below.
         self.dense = nn.Sequential(nn.Conv2d(cfg.d_h, cfg.d_h, 3, padding=1), nn.GELU(),
                                    nn.Conv2d(cfg.d_h, cfg.out_channels, 3, padding=1))
 
@@ -244,7 +246,7 @@ def feature_alignment_loss(E_hat, E):
 
 def dense_reconstruction_loss(Y_hat, Y, valid=None):
     """Eq. 27: MSE over C x H x W. With `valid` (B, H, W) bool, pixels the teacher marks as ignored (CeDiRNet's
-    5x5 box around a corner, spec/experts.md §1.3) are left out and the mean is over the remaining ones; with all
+    5x5 box around a corner, facts E1.3) are left out and the mean is over the remaining ones; with all
     pixels valid this equals Eq. 27 exactly."""
     assert Y_hat.shape == Y.shape, f"prediction {tuple(Y_hat.shape)} vs teacher map {tuple(Y.shape)}"
     sq = (Y_hat - Y) ** 2                                                     # (B, C, H, W)
@@ -284,7 +286,7 @@ if __name__ == "__main__":
     for name in names:
         cfg = DecoderConfig.preset(name, d_z=args.d_z)
         dec = VisualThoughtDecoder(cfg).eval()
-        # full X-VLA: 1 pooled + 16x16 image tokens of the primary view + 50 text tokens (xvla.md)
+        # full width: 1 pooled + 16x16 image tokens (a 512 px view; 7x7 at 224 px, facts X1.4) + 50 text tokens
         n_z = args.n_z or (1 + 16 * 16 + 50 if cfg.d_z >= 512 else 1 + 4 * 4 + 50)
         Z = torch.randn(2, n_z, cfg.d_z)                                      # (B, N_z, D_z)
         with torch.no_grad():

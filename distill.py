@@ -41,6 +41,8 @@ the hand-crafted localiser's threshold for predicted maps is 1.0 (half the perfe
 Under DDP the logged train loss is rank 0's share of the batch, and every rank runs the same validation batches
 (exact, not sharded); the data order after --resume is reseeded from the step (not bit-identical to an
 uninterrupted run).
+
+Citations: bare "§7.2", "Eq. 25", "Table 9" are the thesis's; "facts E1.5" is that section of docs/facts.md.
 """
 import argparse
 from contextlib import nullcontext
@@ -249,11 +251,11 @@ def _mark(im, pts, src_hw, colour):
 
 def figure9(images_u8, Y, Y_hat, path, size=128, threshold=1.0):
     """Figure 9 style: input | target sin | target cos | predicted sin | predicted cos, with corners localised by
-    the hand-crafted CeDiRNet localiser (spec §1.5a): target's in green, prediction's in yellow."""
+    the hand-crafted CeDiRNet localiser (facts E1.5): target's in green, prediction's in yellow."""
     rows = []
     for i in range(len(Y)):
         hw = Y[i].shape[-2:]
-        widths = tuple(w for w in (3, 9, 15, 21, 31, 51, 65) if w <= max(hw))  # spec §1.6: kernels <= map size
+        widths = tuple(w for w in (3, 9, 15, 21, 31, 51, 65) if w <= max(hw))  # facts E1.6: kernels <= map size
         c_t = experts.localize_corners(Y[i], widths=widths, threshold=threshold)
         c_p = experts.localize_corners(Y_hat[i], widths=widths, threshold=threshold)
         inp = _mark(_mark(_panel(images_u8[i], size), c_t, hw, (0, 200, 0)), c_p, hw, (255, 210, 0))

@@ -1,7 +1,7 @@
 """eval.py — the thesis's staged evaluation as a program (§7.1, §8.1.2, §8.4, §9; Tables 3–8, 13–20).
 
 Commands
-    # thesis-style tables from trial logs (one JSON object per line, format in DESIGN.md "Trial logs")
+    # thesis-style tables from trial logs (one JSON object per line, format in docs/conventions.md "Trial logs")
     python eval.py report runs/baseline.jsonl runs/implicit.jsonl --json out/summary.json > out/tables.md
     # closed loop in the toy world (tiny CPU run: stand-ins without a checkpoint, then a trained tiny policy)
     python eval.py sim --policy expert --task pickplace-multicolor               # 48 trials, the Table 4 layout
@@ -29,7 +29,7 @@ fails (§9 "Identification and manipulation are dissociable"):
     cloth-corner-box      target_id, grasp (0/0.5/1), placement            Grasp | ID, uncredited place. Tables 7, 17, 18
     cloth-corner-fold     target_id, grasp (0/0.5/1), fold (0/0.5/1)       Grasp | ID                    Tables 8, 19, 20
 
-Definitions (DESIGN.md, thesis Table 3/18/20 captions), all over totals of the trials in a group:
+Definitions (docs/conventions.md "Trial logs", thesis Table 3/18/20 captions), all over totals of the trials in a group:
     P(drop | acquisition) = sum(drop) / sum(acquisition)          Table 3: 10 / 12 = 83.3%
     Grasp | ID            = sum(grasp) / sum(target_id)           Table 18: 5.5 / 14 = 39.3%
     uncredited placement  = sum(placement) - sum(grasp)           Table 18: 11 - 5.5 = 5.5 (a count, not clipped at 0)
@@ -67,7 +67,7 @@ from dataclasses import dataclass, replace
 import numpy as np
 
 # ----------------------------------------------------------------------------------------------------------
-# Trial format (DESIGN.md "Trial logs")
+# Trial format (docs/conventions.md "Trial logs")
 
 TASKS = ("pickplace-orange", "pickplace-multicolor", "cloth-corner-box", "cloth-corner-fold")
 STAGES = {  # task -> stage fields, in the thesis's column order
@@ -183,7 +183,8 @@ def familiarity(colour):
 
 
 def summarise_task(task, trials):
-    """One {task: summary} entry of the DESIGN.md JSON for the trials of one model on one task."""
+    """One {task: summary} entry of the report JSON (docs/conventions.md "Trial logs") for the trials of one model
+    on one task."""
     stages = STAGES[task]
     n = len(trials)
     totals = _totals(trials, stages)
@@ -211,7 +212,7 @@ def summarise_task(task, trials):
             return out
         summ["by_familiarity"] = groups(lambda t: familiarity(t["commanded"]), ("known", "unknown"))  # Table 5
         summ["by_position"] = groups(lambda t: t["side"], ("L", "R"))                                 # Table 6
-        # Extra (not in DESIGN.md's list): Table 4's rows, commanded/distractor pair x side.
+        # Extra (not in docs/conventions.md's list): Table 4's rows, commanded/distractor pair x side.
         pairs = []
         for t in trials:
             if (t["commanded"], t["distractor"]) not in pairs:
@@ -229,7 +230,7 @@ def summarise_task(task, trials):
 
 
 def summarise(trials):
-    """{model: {task: summary}} with models in order of first appearance (DESIGN.md JSON)."""
+    """{model: {task: summary}} with models in order of first appearance (docs/conventions.md "Trial logs")."""
     out = {}
     for t in trials:
         out.setdefault(t["model"], {}).setdefault(t["task"], None)
@@ -1041,7 +1042,7 @@ def build_parser():
     sub = ap.add_subparsers(dest="cmd", required=True)
     r = sub.add_parser("report", help="thesis-style tables from trial JSONL files")
     r.add_argument("trials", nargs="+", help="JSONL trial logs; several files/models are shown side by side")
-    r.add_argument("--json", default=None, help="also write the {model: {task: summary}} JSON here (DESIGN.md)")
+    r.add_argument("--json", default=None, help="also write the {model: {task: summary}} JSON (docs/conventions.md)")
     r.set_defaults(func=cmd_report)
 
     s = sub.add_parser("sim", help="closed-loop rollouts in the toy world under the thesis's evaluation layouts")

@@ -1,12 +1,12 @@
 """Teachers for the visual-thought decoder: DINOv2 ViT-B/14, CeDiRNet-convention direction maps, toy-world oracle.
 
   * DINOv2 ViT-B/14 (`dinov2_vitb14`, no registers) written out, loading the official
-    `dinov2_vitb14_pretrain.pth` strictly under its own key names (spec/experts.md §2). Its normalised patch tokens
+    `dinov2_vitb14_pretrain.pth` strictly under its own key names (facts E2.1-E2.4). Its normalised patch tokens
     are the Eq. 26 target. Without the weights file it stops and says how to get them: it never hands out random
     features as "DINOv2".
   * CeDiRNet: `cedirnet_targets` computes the analytic (sin, cos) direction field toward the nearest cloth corner
-    with the CeDiRNet repo's exact convention (spec §1.3/§1.6), `localize_corners` is the repo's hand-crafted
-    1-D-kernel localisation (spec §1.5a), `CeDiRNetMapFolder` reads maps a real CeDiRNet produced (one file per
+    with the CeDiRNet repo's exact convention (facts E1.3/E1.6), `localize_corners` is the repo's hand-crafted
+    1-D-kernel localisation (facts E1.5), `CeDiRNetMapFolder` reads maps a real CeDiRNet produced (one file per
     frame). Any of these is the Eq. 27 target.
   * Toy-world ORACLE teachers (not DINOv2, not CeDiRNet): per-patch class histograms of sim.py's segmentation
     (optionally through a fixed random projection) stand in for DINOv2 patch features, and direction maps from the
@@ -23,7 +23,8 @@ Get the DINOv2 weights (about 330 MB):
 Dimension legend:
     B batch; H, W image / map rows and columns; P = 14 patch size; h, w = H/14, W/14 patch grid;
     N = h*w patch tokens; D = 768 DINOv2 width; K corners; C classes of the toy segmentation.
-Coordinates: a point is (x, y) = (column, row), pixel indices, no +0.5 (the CeDiRNet convention, spec §1.3).
+Coordinates: a point is (x, y) = (column, row), pixel indices, no +0.5 (the CeDiRNet convention, facts E1.3).
+Citations: "facts E1.3" means that section of docs/facts.md; "thesis §3.3", "Eq. 26" are the thesis's.
 """
 import argparse
 import math
@@ -37,11 +38,11 @@ import torch.nn.functional as F
 
 
 # ----------------------------------------------------------------------------------------------------------
-# DINOv2 ViT-B/14 (spec/experts.md §2; facebookresearch/dinov2 hub builder `dinov2_vitb14`)
+# DINOv2 ViT-B/14 (facts E2.1-E2.4; facebookresearch/dinov2 hub builder `dinov2_vitb14`)
 # ----------------------------------------------------------------------------------------------------------
 
 DINOV2_URL = "https://dl.fbaipublicfiles.com/dinov2/dinov2_vitb14/dinov2_vitb14_pretrain.pth"
-IMAGENET_MEAN = (0.485, 0.456, 0.406)   # DINOv2 eval transform (spec §2.3)
+IMAGENET_MEAN = (0.485, 0.456, 0.406)   # DINOv2 eval transform (facts E2.3)
 IMAGENET_STD = (0.229, 0.224, 0.225)
 
 
@@ -62,7 +63,7 @@ class DinoAttention(nn.Module):
     def __init__(self, dim=768, heads=12):
         super().__init__()
         self.heads = heads
-        self.qkv = nn.Linear(dim, 3 * dim)                                    # rows [q; k; v] (spec §2.4)
+        self.qkv = nn.Linear(dim, 3 * dim)                                    # rows [q; k; v] (facts E2.4)
         self.proj = nn.Linear(dim, dim)
 
     def forward(self, x):                                                     # (B, T, D)
@@ -94,7 +95,7 @@ class LayerScale(nn.Module):
 class DinoBlock(nn.Module):
     def __init__(self, dim=768, heads=12, mlp_ratio=4):
         super().__init__()
-        self.norm1 = nn.LayerNorm(dim, eps=1e-6)                              # eps 1e-6 (spec §2.1)
+        self.norm1 = nn.LayerNorm(dim, eps=1e-6)                              # eps 1e-6 (facts E2.1)
         self.attn = DinoAttention(dim, heads)
         self.ls1 = LayerScale(dim)
         self.norm2 = nn.LayerNorm(dim, eps=1e-6)
@@ -121,7 +122,7 @@ class DinoV2ViTB14(nn.Module):
         self.norm = nn.LayerNorm(dim, eps=1e-6)
 
     def interpolate_pos_encoding(self, H, W):
-        """Position embedding for an H x W image (spec §2.2): bicubic, antialias off, and the 0.1 offset passed
+        """Position embedding for an H x W image (facts E2.2): bicubic, antialias off, and the 0.1 offset passed
         as a *scale factor* ((H/14 + 0.1)/37), which fixes the sampling grid src = (i + 0.5)/s - 0.5."""
         return interpolate_pos_embed(self.pos_embed, H // self.patch, W // self.patch, self.interpolate_offset)
 
@@ -189,7 +190,7 @@ def load_dinov2(path, device="cpu", dtype=torch.float32):
 
 
 def dinov2_preprocess(images, size=224, mode="resize"):
-    """uint8 (..., H, W, 3) array/tensor -> float (..., 3, size, size), ImageNet-normalised (spec §2.3).
+    """uint8 (..., H, W, 3) array/tensor -> float (..., 3, size, size), ImageNet-normalised (facts E2.3).
 
     mode="resize" (default): the whole frame bicubic-resized to size x size, the same view X-VLA's primary camera
     gets, so DINOv2 patch (r, c) covers the same image region as the policy's image token (r, c).
@@ -236,7 +237,7 @@ def state_dict_lines(module):
 
 
 # ----------------------------------------------------------------------------------------------------------
-# CeDiRNet direction targets and localisation (spec/experts.md §1.3, §1.5, §1.6)
+# CeDiRNet direction targets and localisation (facts E1.3, E1.5, E1.6)
 # ----------------------------------------------------------------------------------------------------------
 
 def _valid_corners(corners, height, width):
@@ -248,7 +249,7 @@ def _valid_corners(corners, height, width):
 
 
 def cedirnet_targets(corners, height, width, ignore_px=3):
-    """Direction field toward the nearest corner in CeDiRNet's convention (spec §1.6).
+    """Direction field toward the nearest corner in CeDiRNet's convention (facts E1.6).
 
     corners: (K, 2) pixel positions (x = column, y = row; floats allowed) in THIS map's pixel frame.
     Returns (target float32 (2, H, W) = (sin, cos), valid bool (H, W)):
@@ -284,7 +285,7 @@ def scale_corners(corners, src_hw, dst_hw):
 
 def localize_corners(field, widths=(3, 9, 15, 21, 31, 51, 65), threshold=0.1, min_distance=5,
                      smooth_sigma=None, exclude_border_px=0):
-    """Hand-crafted CeDiRNet localisation (spec §1.5a). field (2, H, W) = (sin, cos), numpy or torch.
+    """Hand-crafted CeDiRNet localisation (facts E1.5). field (2, H, W) = (sin, cos), numpy or torch.
 
     Per width w: k = [+1]*(w//2) + [0] + [-1]*(w//2), divided by w-1; response = rows-conv(cos, k) +
     cols-conv(sin, k) (cross-correlation: pixels above/left weigh +1). Max over widths, ReLU, optional Gaussian

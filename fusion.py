@@ -32,7 +32,8 @@ input; `selected` indices are 0-based positions in `transformer.blocks` (thesis:
 Run it:
     python fusion.py                  # tiny demo: output shapes and sequence lengths per block for every mode (CPU, ~1 s)
     python fusion.py --preset full    # the full transformer (24 blocks, 1024 wide), 32x32 CeDiRNet grid (~2 min)
-Training lives in train.py (--regime explicit --fusion ...).
+Training lives in train.py (--regime explicit --fusion ...). Bare "§x.y" and "Eq. n" are the thesis's; "facts X2"
+is a section of docs/facts.md (upstream X-VLA facts, each with its source).
 
 Dimension legend:
     B    batch               C    action chunk (30 full)          H    transformer width D_h (1024 full)
@@ -58,7 +59,7 @@ MODES = ("concat", "concat-gated", "selected", "selected-gated", "hidden")
 class FusionConfig:
     mode: str = "concat"        # one of MODES
     d_guide: int = 256          # D_g: width of the decoder tokens G (decoder.py "cedirnet" preset: D_T = 256)
-    hidden: int = 1024          # D_h: action-transformer width (xvla.md §2)
+    hidden: int = 1024          # D_h: action-transformer width (facts X2)
     n_guide: int = 1024         # M_g = H_g*W_g: 32x32 CeDiRNet grid (§7.2)
     layers: tuple = (6, 12, 18)  # I_sel, 0-based block indices (§8.3.2: "layers 6, 12, 18 of the 24")
 
@@ -66,7 +67,7 @@ class FusionConfig:
     def preset(name, mode="concat", **kw):
         presets = {
             "full": dict(d_guide=256, hidden=1024, n_guide=1024, layers=(6, 12, 18)),
-            # the tiny X-VLA has 4 blocks (fixtures/xvla_tiny); selecting 1 and 3 leaves blocks 0 and 2 native,
+            # the tiny X-VLA has 4 blocks (tests/fixtures/xvla_tiny); selecting 1 and 3 leaves blocks 0 and 2 native,
             # so the tests can tell selected from unselected blocks.
             "tiny": dict(d_guide=32, hidden=32, n_guide=64, layers=(1, 3)),
         }

@@ -15,15 +15,20 @@ Dimension legend:
     q      (5,)  arm joints, URDF radians, order JOINT_NAMES (shoulder_pan, shoulder_lift, elbow_flex,
                  wrist_flex, wrist_roll); zero = middle of each calibrated range
     T      (4,4) homogeneous pose of gripper_frame_link in base_link (metres)
-    rot6d  (6,)  first two columns of R written row by row [r00, r01, r10, r11, r20, r21] (DESIGN.md)
-    ee6d   (10,) [x, y, z, rot6d(6), gripper] per arm; gripper 1 = closed (DESIGN.md); 20 = two arms
+    rot6d  (6,)  first two columns of R written row by row [r00, r01, r10, r11, r20, r21]
+                 (docs/conventions.md "Actions")
+    ee6d   (10,) [x, y, z, rot6d(6), gripper] per arm; gripper 1 = closed (docs/conventions.md "Actions");
+                 20 = two arms
     raw    (6,)  servo steps in the offset-corrected frame (Present_Position), order MOTOR_NAMES
     N            batch of joint vectors / IK seeds
 
-Facts come from ../shared/spec/so101.md (cited as "spec §x"), the URDF
-../shared/so101/so101_new_calib_nomesh.urdf and Feetech's STS3215 memory table V3.6 (spec "FXL").
+Sources: "facts Sn.n" means a section of docs/facts.md (part S, the SO-101 arm). The URDF is
+assets/so101/so101_new_calib_nomesh.urdf (TheRobotStudio SO-ARM100 @ fda892c, meshes removed); "memory table" is
+Feetech's STS3215 memory table V3.6 (tests/fixtures/so101/sts3215_memory_table_feetech_v3.6.csv); "protocol manual"
+is Feetech's Serial Bus Smart Control Servo Communication Protocol Manual V1.01; "LeRobot <file>" is a source file of
+LeRobot 0.6.1 (PyPI), path relative to its lerobot/ package.
 Departures from the thesis (which used LeRobot + placo): own multi-iteration damped-least-squares IK instead of
-placo's single QP step per call (spec §5); the EMA constant is not given in the thesis (ours: alpha = 0.5).
+placo's single QP step per call (facts S5.1); the EMA constant is not given in the thesis (ours: alpha = 0.5).
 """
 import argparse
 import json
@@ -37,11 +42,11 @@ from dataclasses import asdict, dataclass
 import numpy as np
 
 # ==================================================================================================
-# 1. Kinematics (spec §3): URDF joint table, FK, damped-least-squares IK, rot6d / ee6d helpers
+# 1. Kinematics (facts S3.1-S3.3): URDF joint table, FK, damped-least-squares IK, rot6d / ee6d helpers
 # ==================================================================================================
 
 # Joint table copied from so101_new_calib_nomesh.urdf (TheRobotStudio SO-ARM100 @ fda892c), values exactly as
-# written there (3.14159 and 1.5708 literally, spec §3 "Quirks"). (name, origin xyz, origin rpy, limits).
+# written there (3.14159 and 1.5708 literally, facts S3.1). (name, origin xyz, origin rpy, limits).
 # Chain base_link -> shoulder_link -> upper_arm_link -> lower_arm_link -> wrist_link -> gripper_link.
 _URDF_JOINTS = [
     ("shoulder_pan", (0.0388353, -8.97657e-09, 0.0624), (3.14159, 4.18253e-17, -3.14159), (-1.91986, 1.91986)),
@@ -52,7 +57,7 @@ _URDF_JOINTS = [
 ]
 # gripper_link -> gripper_frame_link (fixed joint "gripper_frame_joint"): the EE frame LeRobot's IK targets.
 _URDF_EE = ((-0.0079, -0.000218121, -0.0981274), (0.0, 3.14159, 0.0))
-# The jaw joint "gripper" (gripper_link -> moving_jaw_so101_v1_link): closed at the lower limit (spec §3 table).
+# The jaw joint "gripper" (gripper_link -> moving_jaw_so101_v1_link): closed at the lower limit (facts S3.1).
 GRIPPER_LIMITS_RAD = (-0.174533, 1.74533)
 
 JOINT_NAMES = [j[0] for j in _URDF_JOINTS]                       # the 5 arm joints, FK order
@@ -63,7 +68,7 @@ REST_Q = np.array([0.0, -0.5, 0.5, 1.2, 0.0])
 
 
 def _origin(xyz, rpy):
-    """URDF <origin>: Trans(xyz) . Rz(yaw) . Ry(pitch) . Rx(roll) (URDF spec, spec §3)."""
+    """URDF <origin>: Trans(xyz) . Rz(yaw) . Ry(pitch) . Rx(roll) (ROS URDF convention, facts S3.1)."""
     r, p, y = rpy
     cr, sr, cp, sp, cy, sy = math.cos(r), math.sin(r), math.cos(p), math.sin(p), math.cos(y), math.sin(y)
     T = np.eye(4)
@@ -125,7 +130,8 @@ def _rotvec(R):
 
 
 def rot6d_to_matrix(v):
-    """(..., 6) [r00, r01, r10, r11, r20, r21] -> (..., 3, 3) by Gram-Schmidt on the two columns (DESIGN.md)."""
+    """(..., 6) [r00, r01, r10, r11, r20, r21] -> (..., 3, 3) by Gram-Schmidt on the two columns (docs/conventions.md
+    "Actions")."""
     v = np.asarray(v, dtype=np.float64)
     a1, a2 = v[..., 0::2], v[..., 1::2]                              # (..., 3) first and second column
     n1 = np.linalg.norm(a1, axis=-1, keepdims=True)
@@ -142,7 +148,7 @@ def rot6d_to_matrix(v):
 
 
 def matrix_to_rot6d(R):
-    """(..., 3, 3) -> (..., 6): first two columns written row by row (DESIGN.md convention)."""
+    """(..., 3, 3) -> (..., 6): first two columns written row by row (docs/conventions.md "Actions")."""
     R = np.asarray(R, dtype=np.float64)
     return R[..., :, :2].reshape(R.shape[:-2] + (6,))
 
@@ -250,10 +256,10 @@ def ik(T_target, q_seed=None, rot_weight=0.1, pos_tol=5e-4, rot_tol=1e-3, max_it
     converge) a batched restart from fixed seeds, keeping the converged solution closest to the seed.
 
     T_target  (4, 4) desired pose in base_link. A 5-DOF arm cannot reach every orientation: the rotation residual
-              is weighted by rot_weight (metres per radian; LeRobot uses 0.01, spec §5; 0.1 as in spec §4's check).
+              is weighted by rot_weight (metres per radian; LeRobot uses 0.01, facts S5.1; 0.1 as in facts S4.1).
     q_seed    (5,) current joints (warm start); default REST_Q.
     max_jump  if set (rad), a solution whose largest joint change from q_seed exceeds it is refused as a branch flip
-              (elbow-up/down or wrist-roll pi flips, spec §6); the local (seed-side) result is returned instead.
+              (elbow-up/down or wrist-roll pi flips, facts S6.3); the local (seed-side) result is returned instead.
     limits    (5, 2) joint limits in rad (default JOINT_LIMITS_RAD; pass the calibrated range to be stricter).
     restart_above_m  restarts run only when the local solve stalls farther than this from the target position
               (or runs out of iterations). Default 0: restart whenever the pose is not reached. Per-tick callers
@@ -301,15 +307,16 @@ def ik(T_target, q_seed=None, rot_weight=0.1, pos_tol=5e-4, rot_tol=1e-3, max_it
 
 
 # ==================================================================================================
-# 2. Feetech STS3215 protocol (spec §1): control table, sign-magnitude values, packet codec, status parser
+# 2. Feetech STS3215 protocol (facts S1.1-S1.7): control table, sign-magnitude values, packet codec, status parser
 # ==================================================================================================
 
 # name -> (addr, bytes, sign_bit or None, access, min, max, power-on default). Addresses/sizes: LeRobot names
-# (spec §1.7, LR tables.py); ranges/defaults: Feetech memory table V3.6 (FXL, shared/so101/sts3215_memory_table...).
+# (facts S1.7, LeRobot motors/feetech/tables.py); ranges/defaults: Feetech memory table V3.6
+# (tests/fixtures/so101/sts3215_memory_table_feetech_v3.6.csv).
 CONTROL_TABLE = {
     "Firmware_Major_Version": (0, 1, None, "R", 0, 255, 3),
     "Firmware_Minor_Version": (1, 1, None, "R", 0, 255, 6),
-    "Model_Number": (3, 2, None, "R", 0, 65535, 777),          # bytes 9, 3 (FXL rows 3/4)
+    "Model_Number": (3, 2, None, "R", 0, 65535, 777),          # bytes 9, 3 (memory table rows 3/4)
     "ID": (5, 1, None, "RW", 0, 253, 1),
     "Baud_Rate": (6, 1, None, "RW", 0, 7, 0),                   # 0 = 1 Mbps
     "Return_Delay_Time": (7, 1, None, "RW", 0, 254, 0),         # 2 us per unit
@@ -320,7 +327,7 @@ CONTROL_TABLE = {
     "Max_Voltage_Limit": (14, 1, None, "RW", 0, 254, 80),       # 0.1 V
     "Min_Voltage_Limit": (15, 1, None, "RW", 0, 254, 40),
     "Max_Torque_Limit": (16, 2, None, "RW", 0, 1000, 1000),     # copied to Torque_Limit (48) at power-on
-    "Phase": (18, 1, None, "RW", 0, 254, 12),                   # bit 4 = multi-turn feedback (LR clears it)
+    "Phase": (18, 1, None, "RW", 0, 254, 12),                   # bit 4 = multi-turn feedback (LeRobot clears it)
     "Unloading_Condition": (19, 1, None, "RW", 0, 254, 44),
     "LED_Alarm_Condition": (20, 1, None, "RW", 0, 254, 47),
     "P_Coefficient": (21, 1, None, "RW", 0, 254, 32),
@@ -354,11 +361,11 @@ CONTROL_TABLE = {
     "Status": (65, 1, None, "R", 0, 255, 0),                    # same bits as the status packet's ERR
     "Moving": (66, 1, None, "R", 0, 1, 0),
     "Present_Current": (69, 2, 15, "R", -32767, 32767, 0),      # 6.5 mA per unit
-    "Maximum_Acceleration": (85, 1, None, "RW", 0, 254, 254),   # factory parameter; LR writes 254
+    "Maximum_Acceleration": (85, 1, None, "RW", 0, 254, 254),   # factory parameter; LeRobot writes 254
 }
 INST = dict(PING=0x01, READ=0x02, WRITE=0x03, REG_WRITE=0x04, ACTION=0x05, SYNC_READ=0x82, SYNC_WRITE=0x83)
 BROADCAST_ID = 0xFE
-# Status/ERR bits (spec §1.2: SDK ERRBIT_* names, FXL addr 65).
+# Status/ERR bits (facts S1.2: feetech-servo-sdk ERRBIT_* names, memory table addr 65).
 ERROR_BITS = {0x01: "input voltage error", 0x02: "angle sensor error", 0x04: "overheat", 0x08: "over-current",
               0x10: "angle error (bit 4)", 0x20: "overload"}
 MODEL_STS3215 = 777
@@ -370,7 +377,7 @@ def decode_error(err):
 
 
 def encode_value(reg, value):
-    """Register value -> little-endian bytes, sign-magnitude where the register has a sign bit (spec §1.5)."""
+    """Register value -> little-endian bytes, sign-magnitude where the register has a sign bit (facts S1.5)."""
     addr, n, sign, _, lo, hi, _ = CONTROL_TABLE[reg]
     v = int(value)
     if not lo <= v <= hi:
@@ -383,7 +390,7 @@ def encode_value(reg, value):
 
 
 def decode_value(reg, data):
-    """Little-endian bytes -> int, sign-magnitude decoded (spec §1.5: m = r & (2^b - 1); negative if bit b)."""
+    """Little-endian bytes -> int, sign-magnitude decoded (facts S1.5: m = r & (2^b - 1); negative if bit b)."""
     _, n, sign, _, _, _, _ = CONTROL_TABLE[reg]
     r = int.from_bytes(bytes(data[:n]), "little")
     if sign is None:
@@ -393,16 +400,16 @@ def decode_value(reg, data):
 
 
 def checksum(body):
-    """~(ID + LEN + INST/ERR + params) & 0xFF over the bytes after FF FF (spec §1.1)."""
+    """~(ID + LEN + INST/ERR + params) & 0xFF over the bytes after FF FF (facts S1.1)."""
     return (~sum(body)) & 0xFF
 
 
 def instruction_packet(servo_id, inst, params=b""):
-    """FF FF ID LEN INST P1..PN CHK with LEN = N + 2 (spec §1.1)."""
+    """FF FF ID LEN INST P1..PN CHK with LEN = N + 2 (facts S1.1)."""
     if not 0 <= servo_id <= 0xFE:
         raise ValueError(f"servo id {servo_id} is outside 0..254")
     if len(params) + 6 > 250:
-        raise ValueError(f"packet of {len(params) + 6} bytes exceeds the 250-byte limit (spec §1.1)")
+        raise ValueError(f"packet of {len(params) + 6} bytes exceeds the 250-byte limit (facts S1.1)")
     body = bytes([servo_id, len(params) + 2, inst]) + bytes(params)
     return b"\xff\xff" + body + bytes([checksum(body)])
 
@@ -424,7 +431,8 @@ def sync_read_packet(addr, n, ids):
 
 
 def sync_write_packet(addr, n, data_by_id):
-    """One broadcast packet writing n bytes at addr on every listed servo: LEN = (n+1)*k + 4 (FPR §1.4.5)."""
+    """One broadcast packet writing n bytes at addr on every listed servo: LEN = (n+1)*k + 4 (facts S1.3;
+    Feetech protocol manual V1.01 §1.4.5)."""
     params = bytearray([addr, n])
     for i, d in data_by_id.items():
         assert len(d) == n, f"sync_write data for id {i} has {len(d)} bytes, expected {n}"
@@ -437,7 +445,7 @@ def action_packet():
 
 
 def scan_status(buf):
-    """Parse a byte stream of status packets FF FF ID LEN ERR P.. CHK with resync (spec §1.2, SDK rxPacket rules):
+    """Parse a byte stream of status packets FF FF ID LEN ERR P.. CHK with resync (facts S1.2, SDK rxPacket rules):
     garbage before FF FF is skipped; ID > 0xFD, LEN > 250 or LEN < 2, ERR > 0x7F -> drop one byte and resync.
     Returns a list of (kind, id, err, params): kind 'ok', 'checksum' (bad checksum) or 'truncated' (stream ends
     inside a packet; only possible for the last one)."""
@@ -467,7 +475,7 @@ def scan_status(buf):
 
 
 # ==================================================================================================
-# 3. FeetechBus: one request/response at a time over a pyserial(-like) port (spec §1.6, §6, §7)
+# 3. FeetechBus: one request/response at a time over a pyserial(-like) port (facts S1.6, S6.2, S7.1)
 # ==================================================================================================
 
 class BusError(RuntimeError):
@@ -484,10 +492,11 @@ class ServoError(BusError):
 
 class FeetechBus:
     """Feetech STS bus. `port` is a device path (opened at 1,000,000 baud 8N1 with pyserial) or any object with
-    write(bytes) -> int, read(n) -> bytes (fewer on timeout) and reset_input_buffer() (DESIGN.md). If the port
-    has now() (the emulator's simulated clock), deadlines are measured with it instead of time.monotonic.
+    write(bytes) -> int, read(n) -> bytes (fewer on timeout) and reset_input_buffer() (docs/conventions.md
+    "Command-line contracts"). If the port has now() (the emulator's simulated clock), deadlines are measured with
+    it instead of time.monotonic.
     On Linux with an FTDI adapter (/dev/ttyUSB*) set /sys/bus/usb-serial/devices/ttyUSBx/latency_timer to 1, else
-    every reply waits for the 16 ms default latency timer (spec §7.1); Waveshare boards are /dev/ttyACM*."""
+    every reply waits for the 16 ms default latency timer (facts S7.1); Waveshare boards are /dev/ttyACM*."""
 
     def __init__(self, port, baudrate=1_000_000, timeout_ms=50.0, retries=2):
         if isinstance(port, str):
@@ -501,8 +510,8 @@ class FeetechBus:
             if not callable(getattr(port, m, None)):
                 raise TypeError(f"port object {port!r} has no {m}(); pass a device path or a pyserial-like object")
         self.port, self.retries = port, retries
-        self.byte_s = 10.0 / baudrate                                # 8N1 = 10 bits per byte (spec §1.6)
-        self.timeout_s = timeout_ms / 1000.0                         # LeRobot/FT LATENCY_TIMER = 50 ms
+        self.byte_s = 10.0 / baudrate                                # 8N1 = 10 bits per byte (facts S1.6)
+        self.timeout_s = timeout_ms / 1000.0                         # LeRobot / Feetech SDK LATENCY_TIMER = 50 ms
         self.now = getattr(port, "now", time.monotonic)
         self.lock = threading.RLock()
         self.response_level = {}                                     # id -> Response_Status_Level (default 1)
@@ -512,7 +521,7 @@ class FeetechBus:
     # ---- one transaction --------------------------------------------------------------------------
     def _transact(self, packet, reply_ids, n_data):
         """Send one packet and collect one status packet per id in reply_ids carrying n_data bytes.
-        Returns ({id: (err, params)}, {id: reason}); every id is parsed separately (FT approach, spec §1.6)."""
+        Returns ({id: (err, params)}, {id: reason}); every id is parsed separately (Feetech SDK way, facts S1.6)."""
         with self.lock:
             self.port.reset_input_buffer()                          # stale bytes would look like replies
             self.port.write(packet)
@@ -520,7 +529,7 @@ class FeetechBus:
             if not reply_ids:
                 return {}, {}
             expect = (6 + n_data) * len(reply_ids)
-            deadline = self.now() + self.byte_s * (expect + 3) + self.timeout_s  # spec §1.6 LeRobot formula
+            deadline = self.now() + self.byte_s * (expect + 3) + self.timeout_s  # facts S1.6 LeRobot formula
             buf, got, bad, trunc = bytearray(), {}, set(), set()
             while True:
                 want = max(expect - len(buf), int(getattr(self.port, "in_waiting", 0) or 0), 1)
@@ -616,7 +625,7 @@ class FeetechBus:
         raise BusError(f"sync_read {reg} failed for ids {pending} ({detail})", failures=fails, values=values)
 
     def sync_write(self, reg, values):
-        """SYNC_WRITE one register on several ids ({id: value}); broadcast, no reply (spec §1.3)."""
+        """SYNC_WRITE one register on several ids ({id: value}); broadcast, no reply (facts S1.3)."""
         addr, n = CONTROL_TABLE[reg][:2]
         pkt = sync_write_packet(addr, n, {i: encode_value(reg, v) for i, v in values.items()})
         with self.lock:
@@ -630,18 +639,18 @@ class FeetechBus:
 
 
 # ==================================================================================================
-# 4. The arm: motors, LeRobot-compatible calibration, normalisation, connect/configure/calibrate (spec §2)
+# 4. The arm: motors, LeRobot-compatible calibration, normalisation, connect/configure/calibrate (facts S2.2-S2.6)
 # ==================================================================================================
 
 MOTOR_NAMES = JOINT_NAMES + ["gripper"]                          # ids 1..6 as LeRobot so_follower.py
 MOTOR_IDS = {name: i + 1 for i, name in enumerate(MOTOR_NAMES)}
-STEPS = 4096                                                     # resolution, 0.087890625 deg/step (FXL)
-LEROBOT_DIVISOR = 4095                                           # LeRobot divides by resolution - 1 (spec §2.5)
+STEPS = 4096                                                     # resolution, 0.087890625 deg/step (facts S1.7)
+LEROBOT_DIVISOR = 4095                                           # LeRobot divides by resolution - 1 (facts S2.5)
 
 
 @dataclass
 class MotorCalibration:
-    """One motor of a LeRobot calibration JSON (spec §2.4): raw steps in the offset-corrected frame."""
+    """One motor of a LeRobot calibration JSON (facts S2.4): raw steps in the offset-corrected frame."""
     id: int
     drive_mode: int
     homing_offset: int
@@ -663,7 +672,7 @@ def _range_deg(lo, hi):
     return 2047 - k, 2047 + k
 
 
-# Default calibration used by the emulator and tests: homing offsets of the real LeRobot file in spec §2.4, ranges
+# Default calibration used by the emulator and tests: homing offsets of the real LeRobot file in facts S2.4, ranges
 # derived from the URDF limits (so the calibrated range lies inside the URDF range); wrist_roll 0..4095 as LeRobot
 # forces it; gripper 1400..2650 (~110 deg, the URDF jaw range -10..100 deg).
 DEFAULT_CALIBRATION = {
@@ -720,7 +729,7 @@ def save_calibration(cal, path):
     os.replace(tmp, path)
 
 
-# ---- normalisation (spec §2.5, LeRobot motors_bus _normalize/_unnormalize) ---------------------------
+# ---- normalisation (facts S2.5, LeRobot motors/motors_bus.py _normalize/_unnormalize) -----------------
 def raw_to_deg(raw, c):
     """DEGREES mode: (raw - mid) * 360 / 4095. LeRobot quirk: the divisor is resolution - 1 = 4095, so one step
     is 0.087912 deg instead of 0.087890625 deg; kept so joint values match LeRobot-recorded datasets."""
@@ -754,7 +763,7 @@ def gripper_open_to_rad(open_frac):
 
 def raw_to_joints(raw, cal):
     """raw (6,) Present_Position -> (q (5,) URDF rad, gripper opening in [0, 1]). q = deg2rad(LeRobot degrees)
-    per joint, no sign or offset (spec §3, LR model/kinematics.py)."""
+    per joint, no sign or offset (facts S3.3, LeRobot model/kinematics.py)."""
     q = np.radians([raw_to_deg(raw[j], cal[n]) for j, n in enumerate(JOINT_NAMES)])
     return q, float(raw_to_range100(raw[5], cal["gripper"])) / 100.0
 
@@ -775,14 +784,14 @@ def calibrated_limits_rad(cal):
 
 def half_turn_homing(raw_mid):
     """Homing offset that makes the middle pose read 2047 (LeRobot _get_half_turn_homings: raw - 2047), wrapped
-    modulo 4096 into -2047..2047 so a joint parked near the 0/4095 seam cannot overflow (spec §6, #1296)."""
+    modulo 4096 into -2047..2047 so a joint parked near the 0/4095 seam cannot overflow (facts S6.1, LeRobot #1296)."""
     h = (int(raw_mid) - 2047 + 2048) % STEPS - 2048                 # -2048..2047
     return 2047 if h == -2048 else h                                 # -2048 is not representable: 1 step off
 
 
 def sweep_range(samples, homing_offset):
     """Range of motion from a sweep of Present_Position readings, unwrapping crossings of the 0/4095 seam
-    (LeRobot's plain min/max returns (~0, ~4095) then, spec §6 #3586). If the unwrapped travel leaves 0..4095 the
+    (LeRobot's plain min/max returns (~0, ~4095) then, facts S6.1). If the unwrapped travel leaves 0..4095 the
     homing offset is shifted so the travel is centred on 2047. Returns (homing_offset, range_min, range_max)."""
     s = np.asarray(samples, dtype=np.int64)
     if s.size < 2:
@@ -817,7 +826,7 @@ class SO101:
 
     # ---- connect ------------------------------------------------------------------------------------
     def handshake(self):
-        """Ping ids 1..6, require model 777 and one firmware version (LR _assert_motors_exist / _same_firmware),
+        """Ping ids 1..6, require model 777 and one firmware version (LeRobot _assert_motors_exist / _same_firmware),
         read Response_Status_Level. Returns {name: dict(model, firmware, voltage_V, status)}."""
         info = {}
         for name, sid in MOTOR_IDS.items():
@@ -837,7 +846,7 @@ class SO101:
 
     def connect(self, configure=True, enable_torque=True):
         """Handshake, write the calibration if the servos disagree with it, LeRobot's configuration, voltage check,
-        torque on (spec §2.2, §7)."""
+        torque on (facts S2.2)."""
         if self.cal is None:
             raise CalibrationError("no calibration loaded: run `python robot.py calibrate --port PORT "
                                    "--calibration FILE` or pass a LeRobot calibration JSON")
@@ -857,7 +866,7 @@ class SO101:
         has check_voltage's clearer message): overload, overheat, over-current, angle sensor."""
         temps = self.bus.sync_read("Present_Temperature", self.ids, retries=2)
         for i, t in temps.items():
-            if t >= 52:                                              # lerobot-monitor-temperature threshold (spec §6)
+            if t >= 52:                                              # LeRobot monitor warning threshold (facts S6.2)
                 print(f"warning: servo {i} is at {t} deg C (>= 52); let the arm cool down", file=sys.stderr)
         status = self.bus.sync_read("Status", self.ids, retries=2)
         bad = {i: decode_error(v & ~0x01) for i, v in status.items() if v & ~0x01}
@@ -865,10 +874,10 @@ class SO101:
             names = {i: n for n, i in MOTOR_IDS.items()}
             raise ServoError("; ".join(f"servo {i} ({names[i]}) reports {', '.join(e)}" for i, e in bad.items())
                              + ": remove the load / let it cool, power-cycle the arm (an overloaded STS3215 stops "
-                               "answering until then, spec §6)", failures=bad)
+                               "answering until then, facts S6.2)", failures=bad)
 
     def is_calibrated(self):
-        """Servo registers 31/9/11 equal the calibration (LR is_calibrated)."""
+        """Servo registers 31/9/11 equal the calibration (LeRobot is_calibrated)."""
         for name, sid in MOTOR_IDS.items():
             c = self.cal[name]
             regs = (self.bus.read(sid, "Homing_Offset"), self.bus.read(sid, "Min_Position_Limit"),
@@ -887,7 +896,7 @@ class SO101:
             self.bus.write(sid, "Max_Position_Limit", c.range_max)
 
     def configure(self):
-        """LeRobot's SO-101 configuration (spec §2.2 step 5, LR so_follower.configure), torque left off."""
+        """LeRobot's SO-101 configuration (facts S2.2, LeRobot so_follower.configure), torque left off."""
         self.torque(False)
         for name, sid in MOTOR_IDS.items():
             self.bus.write(sid, "Return_Delay_Time", 0)
@@ -900,14 +909,14 @@ class SO101:
             self.bus.write(sid, "P_Coefficient", 16)
             self.bus.write(sid, "I_Coefficient", 0)
             self.bus.write(sid, "D_Coefficient", 32)
-            if name == "gripper":                                    # LR PR #1809: protect the jaw from burnout
+            if name == "gripper":                                    # LeRobot PR #1809: protect the jaw from burnout
                 self.bus.write(sid, "Max_Torque_Limit", 500)
-                self.bus.write(sid, "Torque_Limit", 500)             # 16 only loads into 48 at power-on (FXL)
+                self.bus.write(sid, "Torque_Limit", 500)             # 16 only loads into 48 at power-on (facts S1.7)
                 self.bus.write(sid, "Protection_Current", 250)
                 self.bus.write(sid, "Overload_Torque", 25)
 
     def check_voltage(self):
-        """Refuse to enable torque when a servo's input voltage is outside its Min/Max_Voltage_Limit (spec §6)."""
+        """Refuse to enable torque when a servo's input voltage is outside its Min/Max_Voltage_Limit (facts S6.2)."""
         for name, sid in MOTOR_IDS.items():
             v = self.bus.read(sid, "Present_Voltage")
             lo, hi = self.bus.read(sid, "Min_Voltage_Limit"), self.bus.read(sid, "Max_Voltage_Limit")
@@ -922,7 +931,7 @@ class SO101:
             self.bus.sync_write("Goal_Position", dict(zip(self.ids, [int(r) for r in self.read_raw(retries=5)])))
         for sid in self.ids:
             self.bus.write(sid, "Torque_Enable", 1 if on else 0)
-            self.bus.write(sid, "Lock", 1 if on else 0)              # LR: Lock 1 with torque on, 0 with it off
+            self.bus.write(sid, "Lock", 1 if on else 0)              # LeRobot: Lock 1 with torque on, 0 with it off
 
     def disconnect(self):
         """Torque off with retries; never raises (it runs on the way out of errors)."""
@@ -957,7 +966,7 @@ class SO101:
         return {n: decode_error(self.bus.errors[i]) for n, i in MOTOR_IDS.items() if self.bus.errors.get(i)}
 
     def calibrate(self, input_fn=input, sweep_done=None, period_s=0.02, print_fn=print):
-        """Interactive LeRobot calibration (spec §2.3) with the seam handled: middle pose -> homing offsets, then a
+        """Interactive LeRobot calibration (facts S2.3) with the seam handled: middle pose -> homing offsets, then a
         range sweep (all joints but wrist_roll, which gets 0..4095). sweep_done() -> True ends the sweep (default:
         ENTER pressed). Stores and returns the new calibration (save it with save_calibration)."""
         self.torque(False)
@@ -1008,12 +1017,12 @@ class SO101:
 
 class EmulatedSO101:
     """Answers the Feetech protocol like the six SO-101 servos: 256-byte control-table memory per servo with the
-    FXL power-on defaults, sign-magnitude registers, Homing_Offset (Present = Actual - Offset, mod 4096 unless
+    memory-table power-on defaults, sign-magnitude registers, Homing_Offset (Present = Actual - Offset, mod 4096 unless
     Phase bit 4), goal clamping to Min/Max_Position_Limit, torque enable (128 = "current position is 2048"),
     Response_Status_Level, SYNC_READ/SYNC_WRITE, REG_WRITE/ACTION.
 
     Motion on a SIMULATED clock: advance(dt) moves Present toward the clamped goal of every torque-enabled servo
-    with the STS3215 speed limit (Goal_Velocity step/s, 0 = no-load maximum 3400 step/s at 7.4 V, FXL header) and
+    with the STS3215 speed limit (Goal_Velocity step/s, 0 = no-load maximum 3400 step/s at 7.4 V, facts S1.7) and
     the Acceleration ramp (100 step/s^2 per unit, 0 = none). No wall-clock sleeps unless realtime=True.
     A read() that finds fewer bytes than asked stands for a pyserial timeout: the clock moves on by `timeout`
     seconds (set timeouts_advance_clock=False to keep bus waits out of the motion clock).
@@ -1028,7 +1037,7 @@ class EmulatedSO101:
     calibration: registers written as if the arm had been calibrated with it (default DEFAULT_CALIBRATION; None
     = factory registers). q, gripper_open: initial pose (URDF rad, opening 0..1), converted with `calibration`."""
 
-    MAX_SPEED = 3400.0                                                # step/s, FXL header (49.776 rpm at 7.4 V)
+    MAX_SPEED = 3400.0                                                # step/s, memory-table header (49.776 rpm, 7.4 V)
 
     def __init__(self, calibration="default", q=None, gripper_open=1.0, seed=0, drop=0.0, corrupt=0.0, delay=0.0,
                  garbage=0.0, error_bits=None, silent_ids=(), voltage=7.4, realtime=False, timeout=0.001,
@@ -1083,7 +1092,7 @@ class EmulatedSO101:
         return p if self._get(i, "Phase") & 0x10 else p % STEPS
 
     def _target(self, k):
-        """Goal clamped to [Min, Max]_Position_Limit (both 0 = multi-turn, no clamp; FXL rows 9/11)."""
+        """Goal clamped to [Min, Max]_Position_Limit (both 0 = multi-turn, no clamp; memory table rows 9/11)."""
         i = self.ids[k]
         g, lo, hi = self._get(i, "Goal_Position"), self._get(i, "Min_Position_Limit"), self._get(i, "Max_Position_Limit")
         return float(g if lo == 0 and hi == 0 else min(max(g, lo), hi))
@@ -1316,13 +1325,13 @@ class EmulatedSO101:
 
 @dataclass
 class ControlConfig:
-    fps: float = 30.0             # command rate; LeRobot loops 30-60 fps (spec §2.2 step 6)
+    fps: float = 30.0             # command rate; LeRobot loops 30-60 fps (facts S2.2)
     ema_alpha: float = 0.5        # EMA on commanded joints (thesis §9; its value is not given -> ours)
     max_speed_rad_s: float = 4.5  # cap on |goal - present| per tick = this / fps (LeRobot max_relative_target,
-    #                               spec §2.6); STS3215 no-load top speed 3400 step/s = 5.2 rad/s (FXL header)
+    #                               facts S2.6); STS3215 no-load top speed 3400 step/s = 5.2 rad/s (facts S1.7)
     max_step_rad: float = None    # explicit per-tick cap (rad), overrides max_speed_rad_s
     rot_weight: float = 0.03      # IK orientation weight (m/rad): a 5-DOF arm cannot follow every orientation, so
-    #                               position dominates (LeRobot 0.01, spec §5); 0.1 would cost ~1 mm per 0.1 rad
+    #                               position dominates (LeRobot 0.01, facts S5.1); 0.1 would cost ~1 mm per 0.1 rad
     ik_pos_tol: float = 5e-4      # m
     ik_rot_tol: float = 1e-3      # weighted (m) = rot_weight * rad
     branch_jump_rad: float = 0.6  # IK solutions jumping more than this from the last one are refused (branch flip)

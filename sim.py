@@ -1,7 +1,8 @@
 """sim.py -- a toy SO-101 tabletop world with the four thesis tasks (thesis Sec. 7.1, Table 1, Figs. 5-7):
 cameras, a numpy + pillow polygon renderer, rigid cubes, a position-based-dynamics cloth, scripted experts
-and automatic stage scoring that writes DESIGN.md trial records. The arm is robot.py's: its joints are driven by
-robot.Controller over robot.EmulatedSO101 (the same packets as the real arm) on a simulated clock.
+and automatic stage scoring that writes trial records (docs/conventions.md "Trial logs"). The arm is robot.py's:
+its joints are driven by robot.Controller over robot.EmulatedSO101 (the same packets as the real arm) on a
+simulated clock. "facts Sn.n" means a section of docs/facts.md.
 
 Run it:
     python sim.py demo --task pickplace-multicolor --out runs/sim_demo      # expert episode -> filmstrip PNG (~2 s)
@@ -15,7 +16,7 @@ Use it (data.py records demonstrations, eval.py runs policies closed loop):
     while not expert.done and not w.done:
         obs = w.observe()          # primary, wrist (H,W,3) uint8, state_ee6d (20,), joints (6,), instruction,
         w.step(expert.act())       #   annotations {target_px, corners_px, segmentation, objects, ...}
-    record = w.score(model="expert", trial=0)                                    # DESIGN.md trial record
+    record = w.score(model="expert", trial=0)                # trial record (docs/conventions.md "Trial logs")
     for config, kwargs in eval_layouts("cloth-corner-box"): w.reset(config=config)
 
 Dimension legend:
@@ -23,14 +24,14 @@ Dimension legend:
     P           number of polygons in a scene; every polygon is a quad (P, 4, 3) (triangles repeat a vertex)
     N           cloth particles (n x n grid, row-major: index = i * n + j); E distance constraints
     q (5,)      arm joints in URDF radians (robot.JOINT_NAMES); jaw angle separately in radians
-    ee6d (20,)  [xyz, rot6d, gripper (1 = closed)] for the arm, then 10 zeros (DESIGN.md "Actions")
+    ee6d (20,)  [xyz, rot6d, gripper (1 = closed)] for the arm, then 10 zeros (docs/conventions.md "Actions")
     uv (.., 2)  pixel coordinates x = column, y = row; pixel (c, r) covers [c, c+1) x [r, r+1)
 
 World frame = robot base_link (metres, z up, the arm faces +x); the table top is the plane z = 0.
 "Left"/"right" ("L"/"R") are as seen in the primary (frontal) camera image: it faces the robot from +x, so the
 image's left is the robot's right (-y). The thesis does not say whose left it means; we fix the viewer's.
 
-Stage scoring (Sec. 7.1 success criteria; fields as DESIGN.md "Trial logs"):
+Stage scoring (thesis Sec. 7.1 success criteria; fields as docs/conventions.md "Trial logs"):
     approach / target_id   the first cube the gripper came down onto (within 3 cm, < 3 cm above its top), or the
                            cloth corner nearest (<= 5 cm) to where the jaws first closed low over the cloth;
                            cloth-corner-box needs the demonstrated corner (visible, closest to the primary camera),
@@ -45,7 +46,7 @@ Departures from the thesis (real arm, real objects) and choices the thesis leave
   - geometry (cube edge 4 cm, 13 cm cloth, box sizes, positions) is ours; Figs. 5-7 are photographs without
     coordinates, so the four evaluation positions/configurations below are stand-ins with the same structure;
   - arm links are drawn as boxes along the URDF joint chain (no meshes); the jaw opening is linear in the jaw
-    angle through two points of the spec (5 mm at 0 rad, 40 mm at 0.46 rad; spec so101.md Sec. 3), capped at 10 cm;
+    angle through two points (5 mm at 0 rad, 40 mm at 0.46 rad; facts S3.2), capped at 10 cm;
   - physics is kinematic for the arm (no collisions between arm and objects), cubes attach when the jaws close
     around them, the cloth is PBD (distance constraints with long-range attachments, gravity, table/box contact,
     static + kinetic friction, a crude layering rule instead of true self-collision);
@@ -98,7 +99,7 @@ BOX_CENTRE = {"L": (0.13, -0.20), "R": (0.13, 0.20)}   # box centre xy for side 
 CLOTH_SIDE, CLOTH_N = 0.13, 9  # square grey cloth, 9x9 particles (1.6 cm spacing)
 CLOTH_T = 0.003                # cloth thickness: contact offset above supports and between layers (m)
 
-# Jaw model in gripper_frame_link coordinates (spec so101.md Sec. 3): z = approach, -x = toward the moving jaw;
+# Jaw model in gripper_frame_link coordinates (facts S3.2): z = approach, -x = toward the moving jaw;
 # the fixed jaw's inner pad face lies at x = -6 mm; pads 5 mm apart at jaw 0 rad and 40 mm at 0.46 rad.
 PAD_X = -0.006
 JAW_W0, JAW_DWDQ = 0.005, (0.040 - 0.005) / 0.46     # opening w(q_jaw) = w0 + dw/dq * q_jaw, clipped >= 0
@@ -111,7 +112,7 @@ SIM_REST_Q = np.array([0.0, -1.4, 0.5, 1.5, 0.0])
 
 
 def jaw_opening(q_jaw):
-    """Pad separation (m) for a jaw angle (rad), linear through the spec's two points, clipped to 0..10 cm."""
+    """Pad separation (m) for a jaw angle (rad), linear through the two points of facts S3.2, clipped to 0..10 cm."""
     return min(0.10, max(0.0, JAW_W0 + JAW_DWDQ * float(q_jaw)))
 
 
@@ -601,7 +602,7 @@ def tcp_local(w):
 
 class World:
     """One task's tabletop: reset() a layout, step() ee6d actions through the arm controller, observe() images,
-    state and expert annotations, score() a DESIGN.md trial record.
+    state and expert annotations, score() a trial record (docs/conventions.md "Trial logs").
 
     task           one of TASKS
     seed           episode seeds: the k-th reset after World(seed=s) / reset(seed=s) draws from rng([s, k])
@@ -966,7 +967,7 @@ class World:
 
     # ---------------------------------------------------------------- scoring (thesis Sec. 7.1 criteria)
     def score(self, model="expert", trial=0):
-        """Stage scores of the episode so far as a DESIGN.md trial record (one JSON line)."""
+        """Stage scores of the episode so far as a trial record (docs/conventions.md "Trial logs"; one JSON line)."""
         rec = dict(model=str(model), task=self.task, config=self.config, trial=int(trial))
         tr = self._track
         if self.task == "pickplace-orange":

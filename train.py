@@ -37,29 +37,33 @@ a LeRobot folder as --data, and --dino-weights / --cedirnet-maps for the real te
     torchrun --standalone --nproc_per_node=8 train.py --preset thesis ...   (--batch-size stays the GLOBAL batch)
 Resume an interrupted run exactly: the same command plus --resume (reads OUT/train_state.pt).
 
-Outputs in --out (DESIGN.md "Checkpoints"): model.safetensors (X-VLA under `model.` in the hub layout, decoders
-under `decoder.<name>.`, fusion under `fusion.`), config.json (model/decoder/fusion configs, regime, train config,
-proprio statistics, domain id), train_state.pt (optimizer, scheduler, step, RNG), metrics.csv (train and val rows)
-and val.json (every validation: position / orientation / gripper / guidance losses, Tables 2, 11, 12).
+Outputs in --out (docs/conventions.md "Checkpoints"): model.safetensors (X-VLA under `model.` in the hub layout,
+decoders under `decoder.<name>.`, fusion under `fusion.`), config.json (model/decoder/fusion configs, regime, train
+config, proprio statistics, domain id), train_state.pt (optimizer, scheduler, step, RNG), metrics.csv (train and
+val rows) and val.json (every validation: position / orientation / gripper / guidance losses, Tables 2, 11, 12).
 
-Optimisation (X-VLA's recipe as LeRobot's XVLAAdamW implements it, spec/xvla.md §7.6 -- the thesis trained with
+Optimisation (X-VLA's recipe as LeRobot's XVLAAdamW implements it, facts X7.6 -- the thesis trained with
 LeRobot, §7.2): AdamW betas (0.9, 0.99), weight decay 0, grad-norm clip 10, VLM learning rate x0.1, linear warmup
 then cosine. DEPARTURE: the 0.1 multiplier goes to the `vlm.` module only; LeRobot's substring match on "vlm" also
 slows `transformer.vlm_proj`.
 
-Domain id (--domain-id): X-VLA has no soft-prompt row for SO-101 (spec/xvla.md §5, §7.7: ids 0-18 are assigned,
+Domain id (--domain-id): X-VLA has no soft-prompt row for SO-101 (facts X5, X7.7: ids 0-18 are assigned,
 20-27 are commented out upstream, 19-29 unassigned). Default: the last row, num_domains - 1 (29 at full): never
 assigned upstream, not in the commented-out block, and not 19, the next id upstream would hand out. The id is
 written to config.json and an --init checkpoint's id is kept unless --domain-id is given.
 
 Dimension legend: B batch (per rank, per micro-step), C chunk (30), 20 ee6d, S image size, M_g guidance tokens,
-D_g decoder width. Flow-matching time follows X-VLA (x_t = t*eps + (1-t)*a, t = 1 is noise; DESIGN.md).
+D_g decoder width. Flow-matching time follows X-VLA (x_t = t*eps + (1-t)*a, t = 1 is noise; docs/conventions.md
+"Flow-matching time").
 
 Departures / choices where the thesis is silent (flagged again where made): lambda_guide = 1; warmup 1000 steps
 (LeRobot's X-VLA default) for adaptation/baseline and none for the short continuations (implicit, control,
 explicit, stage 1); one constant lr where §7.2 gives one number; L_act gradients reach the decoder through G in
 the explicit regime unless --detach-guidance; noise (t, eps) is drawn per global batch position from a per-step
 seed so DDP and single-process runs see the same noise and --resume is exact.
+
+Bare "§x.y", "Eq. n" and "Table n" are the thesis's; "facts Xn.n" is a section of docs/facts.md (upstream X-VLA /
+LeRobot facts, each with its source).
 """
 import argparse
 import contextlib
@@ -88,7 +92,7 @@ REGIMES = ("baseline", "control", "implicit", "explicit")
 
 
 # ----------------------------------------------------------------------------------------------------------
-# Config and presets (thesis §7.2 / DESIGN.md table; tiny = CPU teaching scale)
+# Config and presets (thesis §7.2 / docs/conventions.md "Configs"; tiny = CPU teaching scale)
 # ----------------------------------------------------------------------------------------------------------
 
 @dataclass
@@ -98,10 +102,10 @@ class TrainConfig:
     grad_accum: int = 1           # micro-steps per optimizer step
     lr: float = 1e-4
     lr_min: float = 1e-5          # cosine end value
-    warmup: int = 1000            # linear warmup steps (LeRobot X-VLA default, spec/xvla.md §7.6)
+    warmup: int = 1000            # linear warmup steps (LeRobot X-VLA default, facts X7.6)
     decay_steps: int = 0          # cosine horizon; 0 = steps (the task baseline decays over 30K, stops at 15K, §7.2)
-    vlm_lr_mult: float = 0.1      # X-VLA / LeRobot: VLM at 0.1x lr (spec/xvla.md §7.6)
-    betas: tuple = (0.9, 0.99)    # LeRobot XVLAAdamW (spec/xvla.md §7.6); official X-VLA uses (0.9, 0.95)
+    vlm_lr_mult: float = 0.1      # X-VLA / LeRobot: VLM at 0.1x lr (facts X7.6)
+    betas: tuple = (0.9, 0.99)    # LeRobot XVLAAdamW (facts X7.6); official X-VLA uses (0.9, 0.95)
     weight_decay: float = 0.0     # LeRobot XVLAAdamW
     grad_clip: float = 10.0       # LeRobot XVLAAdamW (official X-VLA: 1.0)
     lambda_guide: float = 1.0     # Eq. 39-40; the thesis gives no value (our choice)
@@ -270,7 +274,7 @@ class Policy(nn.Module):
 
     def denoiser(self, Z, U, batch, G=None):
         """denoise(x_t, t) -> (B, C, 20) for model.py's flow-matching functions; the gripper channels of x_t and
-        proprio are zeroed first (ee6d preprocess, xvla.md §3)."""
+        proprio are zeroed first (ee6d preprocess, facts X3)."""
         fn = self.transformer_fn(G)
 
         def denoise(x_t, t):
@@ -280,7 +284,7 @@ class Policy(nn.Module):
 
 
 def act_losses(policy, Z, U, batch, t, eps, G=None):
-    """L_act (Eq. 5 / xvla.md §3-4) through model.py's flow_matching_loss: x_t = t*eps + (1-t)*a, ee6d losses."""
+    """L_act (Eq. 5 / facts X3-X4) through model.py's flow_matching_loss: x_t = t*eps + (1-t)*a, ee6d losses."""
     out = flow_matching_loss(policy.denoiser(Z, U, batch, G), batch["action"], t=t, eps=eps,
                              form=policy.xvla.cfg.flow_form)
     return {k: out[k] for k in ("position_loss", "rotate6D_loss", "gripper_loss")}
@@ -388,7 +392,7 @@ def to_uint8(images):
 def flow_noise(seed, step, micro, positions, global_batch, chunk, dim, device):
     """(t, eps) for the samples at `positions` of one global micro-batch. Everything is drawn for the whole global
     micro-batch from a generator seeded by (seed, step, micro), so every rank / a resumed run sees the same noise
-    for the same sample position. t is X-VLA's stratified draw over the global batch (xvla.md §3)."""
+    for the same sample position. t is X-VLA's stratified draw over the global batch (facts X3)."""
     g = torch.Generator().manual_seed(int(seed) * 1_000_003 + int(step) * 1009 + int(micro))
     u = torch.rand(1, generator=g)
     t = (u + torch.arange(global_batch) / global_batch) % (1 - 1e-5)          # (B_global,)
@@ -459,7 +463,7 @@ def setup_ddp():
 
 
 # ----------------------------------------------------------------------------------------------------------
-# Checkpoints (DESIGN.md "Checkpoints") and building the policy for a regime
+# Checkpoints (docs/conventions.md "Checkpoints") and building the policy for a regime
 # ----------------------------------------------------------------------------------------------------------
 
 def policy_tensors(policy):
@@ -576,7 +580,7 @@ def parameter_table(policy):
 
 
 def make_optimizer(policy, tcfg):
-    """AdamW, two groups: the VLM at vlm_lr_mult x lr, everything else at lr (spec/xvla.md §7.6)."""
+    """AdamW, two groups: the VLM at vlm_lr_mult x lr, everything else at lr (facts X7.6)."""
     vlm, rest = [], []
     for n, p in policy.named_parameters():
         if p.requires_grad:
@@ -979,7 +983,8 @@ def parse_args(argv=None):
     ap.add_argument("--init", default="scratch",
                     help="checkpoint folder to start from (ours, or a lerobot/xvla-base folder) or 'scratch'")
     ap.add_argument("--data", default=None, help="dataset folder (toy world from data.py generate, or LeRobot)")
-    ap.add_argument("--out", required=True, help="checkpoint folder to write (DESIGN.md layout + metrics.csv/val.json)")
+    ap.add_argument("--out", required=True,
+                    help="checkpoint folder to write (docs/conventions.md \"Checkpoints\" + metrics.csv, val.json)")
     ap.add_argument("--resume", action="store_true", help="continue the run in --out exactly where it stopped")
     ap.add_argument("--preset", default="tiny", choices=["tiny", "thesis"],
                     help="tiny: CPU toy-world scale; thesis: X-VLA-0.9B and the §7.2 numbers")

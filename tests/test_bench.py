@@ -104,7 +104,7 @@ def test_peak_memory_sees_adamw_state():
 def test_full_preset_memory_estimate_uses_the_hub_parameter_count():
     from model import XVLAConfig
     need, n = bench.full_memory_estimate(XVLAConfig.preset("full"), 1, "adamw")
-    assert n == 879_482_456                                         # lerobot/xvla-base (fixtures/xvla_full_keys.txt)
+    assert n == 879_482_456                                         # xvla-base (tests/fixtures/xvla_full_keys.txt)
     assert need == n * 16 + 3_000_000_000
     need_sgd, _ = bench.full_memory_estimate(XVLAConfig.preset("full"), 2, "sgd")
     assert need_sgd == n * 8 + 6_000_000_000

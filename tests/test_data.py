@@ -1,8 +1,8 @@
 """data.py: LeRobot v3.0 / v2.1 readers against independent references, errors, training view, toy datasets.
 
-References: ../shared/fixtures/lerobot_so101_v30 (written by LeRobot 0.4.4's own writer; every value is a
+References: tests/fixtures/lerobot_so101_v30 (written by LeRobot 0.4.4's own writer; every value is a
 closed-form function of (episode, frame) given in its README), v2.1 folders built here with pyarrow + PyAV
-directly (not with data.py's writer), and hand computations.
+directly (not with data.py's writer), and hand computations. "facts L1.2" is that section of docs/facts.md.
 """
 import json
 import os
@@ -14,11 +14,11 @@ from fractions import Fraction
 import numpy as np
 import pytest
 
-from conftest import ROOT, SHARED
+from conftest import FIXTURES, ROOT
 
 import data
 
-FIX = os.path.join(SHARED, "fixtures", "lerobot_so101_v30")
+FIX = os.path.join(FIXTURES, "lerobot_so101_v30")
 EXPECTED = json.load(open(os.path.join(FIX, "expected.json")))
 TOL_RGB = EXPECTED["notes"]["suggested_tolerance_rgb"]  # 6.0 (fixture README)
 # The LeRobot tests need the optional extras; the README's test command installs them, so a missing one is an
@@ -178,7 +178,7 @@ def test_video_timestamp_mismatch_beyond_tolerance(tmp_path):
     assert abs(fr["cameras"]["observation.images.front"]["mean_rgb"][0] - fixture_rgb(1, 6, "front")[0]) <= TOL_RGB
 
 
-# ---- a v2.1 folder built here with pyarrow + PyAV (layout of spec/ecosystem.md §1.2) ----------------------------
+# ---- a v2.1 folder built here with pyarrow + PyAV (layout of facts L1.2) ----------------------------------------
 V21_TASKS = ["fold the cloth", "pick the cube"]
 
 
@@ -277,7 +277,7 @@ def test_v21_table_timestamp_mismatch(tmp_path):
 
 # ---- the training view: 7.5 Hz, chunks, normalisation, batches -----------------------------------------------
 def ee6d_by_hand(joints_deg, gripper_closed):
-    """robot.fk + DESIGN.md rot6d [r00, r01, r10, r11, r20, r21], written out independently of data.py."""
+    """robot.fk + rot6d [r00, r01, r10, r11, r20, r21] (docs/conventions.md "Actions"), independently of data.py."""
     from robot import fk
     T = fk(np.deg2rad(np.asarray(joints_deg[:5], dtype=np.float64)))
     R = T[:3, :3]
@@ -406,7 +406,7 @@ def test_toy_folder_export_to_lerobot_v30_round_trip(tmp_path):
     for cam, b in (("observation.images.front", 64), ("observation.images.wrist", 192)):
         m = lr.images(cam, 0, np.arange(12)).reshape(12, -1, 3).mean(1)
         assert np.abs(m - [(7 * ((11 * f) % 36), 90, b) for f in range(12)]).max() <= TOL_RGB
-    # the tasks table has LeRobot's pandas index metadata (spec §1.3)
+    # the tasks table has LeRobot's pandas index metadata (facts L1.3)
     meta = json.loads(pq.read_table(os.path.join(out, "meta", "tasks.parquet")).schema.metadata[b"pandas"])
     assert meta["index_columns"] == ["task"]
     # both folders give the same training samples (annotations only from the toy one)

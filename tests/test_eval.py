@@ -263,7 +263,7 @@ def test_expert_scores_at_least_95_percent_on_every_stage(task):
         else:
             assert v >= 0.95, (s, rates, records)
     trials, problems = [], []
-    for r in records:                                    # every record is a valid DESIGN.md trial line
+    for r in records:                                    # a valid trial line (docs/conventions.md "Trial logs")
         trials.append(ev.validate_trial(json.loads(json.dumps(r))))
     assert ev.summarise(trials)["expert"][task]["n"] == n_layouts
 

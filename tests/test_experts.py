@@ -1,5 +1,6 @@
 """experts.py: DINOv2 ViT-B/14 layout, strict loading and pos-embed rule; CeDiRNet targets and localisation;
-toy-world oracle features; precomputed-map loading; the teacher cache."""
+toy-world oracle features; precomputed-map loading; the teacher cache. "facts E2.4" is that section of
+docs/facts.md."""
 import math
 import os
 
@@ -8,13 +9,13 @@ import pytest
 import torch
 import torch.nn.functional as F
 
-from conftest import SHARED
+from conftest import FIXTURES
 import experts
 from experts import (DinoV2ViTB14, cedirnet_targets, localize_corners, interpolate_pos_embed, load_dinov2,
                      oracle_semantic_patch_features, oracle_direction_targets, TeacherCache, CeDiRNetMapFolder,
                      dinov2_preprocess, state_dict_lines)
 
-KEYS_FIXTURE = os.path.join(SHARED, "fixtures", "dinov2_vitb14_keys.txt")
+KEYS_FIXTURE = os.path.join(FIXTURES, "dinov2_vitb14_keys.txt")
 
 
 def fixture_shapes():
@@ -31,7 +32,7 @@ def test_keys_equal_official_fixture():
     with torch.device("meta"):
         m = DinoV2ViTB14()
     assert state_dict_lines(m) == open(KEYS_FIXTURE).read().splitlines()
-    assert sum(v.numel() for v in m.state_dict().values()) == 86_580_480      # spec §2.4 / DESIGN.md
+    assert sum(v.numel() for v in m.state_dict().values()) == 86_580_480      # facts E2.4
     assert len(m.state_dict()) == 175
 
 
@@ -39,7 +40,7 @@ def test_keys_cli_prints_the_fixture():
     import subprocess, sys
     root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
     out = subprocess.run([sys.executable, "experts.py", "keys"], cwd=root, capture_output=True, text=True, check=True)
-    assert out.stdout == open(KEYS_FIXTURE).read().rstrip("\n") + "\n"                 # DESIGN.md contract
+    assert out.stdout == open(KEYS_FIXTURE).read().rstrip("\n") + "\n"            # docs/conventions.md contract
     assert "86,580,480 parameters" in out.stderr
 
 
@@ -122,7 +123,7 @@ def test_pos_embed_interpolation_uses_scale_factor_rule():
     g = torch.Generator().manual_seed(1)
     D = 6
     pos = torch.randn(1, 1 + 37 * 37, D, generator=g)
-    out = interpolate_pos_embed(pos, 16, 16)                                  # 224 px -> 16x16 (spec §2.2)
+    out = interpolate_pos_embed(pos, 16, 16)                                  # 224 px -> 16x16 (facts E2.2)
     assert out.shape == (1, 1 + 256, D)
     assert torch.equal(out[:, 0], pos[:, 0])                                  # CLS position untouched
     grid = pos[:, 1:].reshape(1, 37, 37, D).permute(0, 3, 1, 2)
@@ -154,7 +155,7 @@ def test_preprocess_normalises_and_resizes():
 
 def test_cedirnet_targets_hand_checked_5x5():
     # corners A = (x 1, y 0) and B = (x 4, y 4) on a 5x5 map; every entry below worked out by hand from
-    # sin = dx/R, cos = dy/R toward the nearest corner (spec §1.6), R = 0 -> (0, 1)
+    # sin = dx/R, cos = dy/R toward the nearest corner (facts E1.6), R = 0 -> (0, 1)
     r2, r5, r10 = math.sqrt(2), math.sqrt(5), math.sqrt(10)
     sin = [[1, 0, -1, -1, -1],
            [1 / r2, 0, -1 / r2, -2 / r5, 0],
@@ -195,7 +196,7 @@ def test_localisation_recovers_corners_from_perfect_field():
     found = localize_corners(target)
     assert len(found) == len(corners)
     assert {(int(x), int(y)) for x, y, _ in found} == set(corners)
-    assert np.allclose(found[:, 2], 2.0, atol=1e-5)                           # spec §1.5: 2.0 at a corner
+    assert np.allclose(found[:, 2], 2.0, atol=1e-5)                           # facts E1.5: 2.0 at a corner
     assert len(localize_corners(np.zeros((2, 20, 20), np.float32))) == 0
 
 

@@ -178,7 +178,7 @@ def test_full_preset_matches_thesis_numbers():
 
 
 def test_plugs_into_xvla_forward_and_generate():
-    """API.md: XVLA.forward / generate_actions take the guided transformer via `transformer=` (functools.partial)."""
+    """XVLA.forward / generate_actions take the guided transformer via `transformer=` (functools.partial)."""
     import functools
     torch.manual_seed(0)
     cfg = XVLAConfig.preset("tiny")

@@ -1,6 +1,6 @@
-"""Parity with LeRobot 0.6.1's X-VLA on a reference fixture (format: ../shared/fixtures/xvla_tiny/README.md).
+"""Parity with LeRobot 0.6.1's X-VLA on a reference fixture (format: tests/fixtures/xvla_tiny/README.md).
 
-The fixture folder comes from XVLA_FIXTURE_DIR (default ../shared/fixtures/xvla_tiny); the architecture is built
+The fixture folder comes from XVLA_FIXTURE_DIR (default tests/fixtures/xvla_tiny, vendored); the architecture is built
 ONLY from its config.json, so any fixture in that format (other dims, views, seeds) runs unchanged. Every `out.*`
 tensor of io.safetensors is compared (test_every_reference_tensor_is_checked makes sure none is skipped).
 """
@@ -11,11 +11,11 @@ import re
 import pytest
 import torch
 
-from conftest import ROOT
+from conftest import FIXTURES
 from model import (XVLA, XVLAConfig, cosine_temporal_table, ee6d_preprocess, load_safetensors, stratified_t,
                    timestep_embedding, tokens_to_map)
 
-FIXTURE = os.environ.get("XVLA_FIXTURE_DIR", os.path.join(ROOT, "..", "shared", "fixtures", "xvla_tiny"))
+FIXTURE = os.environ.get("XVLA_FIXTURE_DIR", os.path.join(FIXTURES, "xvla_tiny"))
 # README "Tolerances": about atol 1e-4 / rtol 1e-4 on features and actions, rtol 1e-5 on the loss terms
 ATOL, RTOL, LOSS_RTOL = 1e-4, 1e-4, 1e-5
 

@@ -1,7 +1,10 @@
-"""Tests for robot.py against independent references: the protocol test vectors of spec §1.4 (several are
-Feetech's own examples), the URDF and Feetech's memory-table CSV in ../shared/so101, the FK fixture
-(numpy URDF FK cross-checked with ikpy/placo), the LeRobot calibration file format of spec §2.4, and hand
-computations (sign-magnitude, LeRobot normalisation, speed limits). Run: python -m pytest -q tests/test_robot.py"""
+"""Tests for robot.py against independent references: the protocol test vectors of facts S1.4 (several are
+Feetech's own examples), the URDF assets/so101/so101_new_calib_nomesh.urdf, Feetech's STS3215 memory table V3.6
+(tests/fixtures/so101/sts3215_memory_table_feetech_v3.6.csv), the FK fixture tests/fixtures/so101_fk_public.json
+(numpy URDF FK cross-checked with ikpy/placo, facts S4.1), the LeRobot calibration file format of facts S2.4, and
+hand computations (sign-magnitude, LeRobot normalisation, speed limits). "facts Sn.n" means a section of
+docs/facts.md; "protocol manual" is Feetech's Serial Bus Smart Control Servo Communication Protocol Manual V1.01.
+Run: python -m pytest -q tests/test_robot.py"""
 import csv
 import json
 import math
@@ -17,15 +20,15 @@ from robot import (BusError, CalibrationError, Controller, ControlConfig, DEFAUL
                    SO101, SafetyStop, fk, ik, pose_to_ee6d)
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-SHARED = os.path.join(ROOT, "..", "shared")
+from conftest import ASSETS, FIXTURES  # noqa: E402
 H = bytes.fromhex
 
 
 # ---------------------------------------------------------------------------------------------------
-# protocol: spec §1.4 vectors, sign-magnitude, status parsing
+# protocol: facts S1.4 vectors, sign-magnitude, status parsing
 # ---------------------------------------------------------------------------------------------------
 
-def test_packet_vectors_spec_1_4():
+def test_packet_vectors_of_the_protocol_manual():
     enc = robot.encode_value
     assert robot.ping_packet(1) == H("FFFF010201FB")
     assert robot.read_packet(1, 56, 2) == H("FFFF0104023802BE")
@@ -36,25 +39,25 @@ def test_packet_vectors_spec_1_4():
     assert robot.write_packet(1, 42, enc("Goal_Position", 2048)) == H("FFFF010503 2A0008C4".replace(" ", ""))
     assert robot.write_packet(1, 31, enc("Homing_Offset", -100)) == H("FFFF0105031F64086B")
     blk = enc("Goal_Position", 2048) + enc("Goal_Time", 0) + enc("Goal_Velocity", 1000)
-    assert robot.write_packet(1, 0x2A, blk) == H("FFFF0109032A00080000E803D5")           # FPR ex. 4
+    assert robot.write_packet(1, 0x2A, blk) == H("FFFF0109032A00080000E803D5")           # manual ex. 4
     blk = enc("Acceleration", 50) + enc("Goal_Position", 1000) + enc("Goal_Time", 0) + enc("Goal_Velocity", 1000)
-    assert robot.write_packet(1, 0x29, blk) == H("FFFF010A032932E8030000E803C0")         # FXL sheet 2
+    assert robot.write_packet(1, 0x29, blk) == H("FFFF010A032932E8030000E803C0")         # memory table sheet 2
     assert robot.sync_read_packet(56, 2, [1, 2, 3, 4, 5, 6]) == H("FFFFFE0A823802010203040506 26".replace(" ", ""))
     goals = dict(zip(range(1, 7), (2048, 2100, 1900, 2048, 3000, 1500)))
     pkt = robot.sync_write_packet(42, 2, {i: enc("Goal_Position", v) for i, v in goals.items()})
     assert pkt == H("FFFFFE16832A02010008023408036C07040008" "05B80B06DC05C4")
     blk = H("00080000E803")
-    pkt = robot.sync_write_packet(0x2A, 6, {i: blk for i in (1, 2, 3, 4)})            # FPR ex. 7 (ends given)
+    pkt = robot.sync_write_packet(0x2A, 6, {i: blk for i in (1, 2, 3, 4)})            # manual ex. 7 (ends given)
     assert pkt[:14] == H("FFFFFE20832A06010008 0000E803".replace(" ", "")) and pkt[-8:] == H("04000800 00E80358".replace(" ", ""))
     assert len(pkt) == 0x20 + 4
-    assert robot.action_packet() == H("FFFFFE0205FA")                                   # FPR ex. 6
+    assert robot.action_packet() == H("FFFFFE0205FA")                                   # manual ex. 6
 
 
 def test_status_replies_and_sign_magnitude():
     (kind, sid, err, params), = robot.scan_status(H("FFFF01040018 05DD".replace(" ", "")))
     assert (kind, sid, err) == ("ok", 1, 0) and robot.decode_value("Present_Position", params) == 1304
     assert robot.scan_status(H("FFFF01020 0FC".replace(" ", ""))) == [("ok", 1, 0, b"")]
-    # sign-magnitude registers (spec §1.5 examples)
+    # sign-magnitude registers (facts S1.5 examples)
     assert robot.decode_value("Present_Position", (0x8064).to_bytes(2, "little")) == -100
     assert robot.decode_value("Present_Load", (0x0432).to_bytes(2, "little")) == -50
     assert robot.encode_value("Homing_Offset", -2047) == (0x0FFF).to_bytes(2, "little")
@@ -82,7 +85,7 @@ def test_scan_status_resync_garbage_checksum_truncated():
 
 def test_control_table_matches_feetech_csv():
     rows = {}
-    with open(os.path.join(SHARED, "so101", "sts3215_memory_table_feetech_v3.6.csv")) as f:
+    with open(os.path.join(FIXTURES, "so101", "sts3215_memory_table_feetech_v3.6.csv")) as f:
         f.readline()                                                   # provenance line
         for r in csv.DictReader(f):
             rows[int(r["addr_dec"])] = r
@@ -180,7 +183,7 @@ def test_sync_read_parses_each_id_and_retries_only_failed():
 # ---------------------------------------------------------------------------------------------------
 
 def test_joint_table_matches_urdf():
-    root = ET.parse(os.path.join(SHARED, "so101", "so101_new_calib_nomesh.urdf")).getroot()
+    root = ET.parse(os.path.join(ASSETS, "so101", "so101_new_calib_nomesh.urdf")).getroot()
     joints = {j.get("name"): j for j in root.findall("joint")}
     for name, xyz, rpy, lim in robot._URDF_JOINTS:
         j = joints[name]
@@ -196,7 +199,7 @@ def test_joint_table_matches_urdf():
 
 
 def test_fk_matches_every_fixture_sample():
-    d = json.load(open(os.path.join(SHARED, "fixtures", "so101_fk_public.json")))
+    d = json.load(open(os.path.join(FIXTURES, "so101_fk_public.json")))
     assert d["joint_order"] == JOINT_NAMES
     np.testing.assert_allclose(JOINT_LIMITS_RAD, [d["joint_limits_rad"][n] for n in JOINT_NAMES])
     Q = np.array([s["joints_rad"] for s in d["samples"]])
@@ -301,7 +304,7 @@ def test_ik_branch_flip_rejected_and_warm_start_consistency():
 # calibration and normalisation
 # ---------------------------------------------------------------------------------------------------
 
-LEROBOT_FILE = {  # spec §2.4, a real LeRobot so_follower calibration
+LEROBOT_FILE = {  # facts S2.4, a real LeRobot so_follower calibration
     "shoulder_pan": {"id": 1, "drive_mode": 0, "homing_offset": -2005, "range_min": 778, "range_max": 3378},
     "shoulder_lift": {"id": 2, "drive_mode": 0, "homing_offset": -2018, "range_min": 1022, "range_max": 3204},
     "elbow_flex": {"id": 3, "drive_mode": 0, "homing_offset": -898, "range_min": 887, "range_max": 3122},
@@ -440,9 +443,9 @@ def test_emulator_speed_limit_acceleration_and_clamping():
     bus.write(1, "Goal_Position", p0 + 1000)
     emu.advance(0.1)
     moved = bus.read(1, "Present_Position") - p0
-    # Acceleration 254 -> 25,400 step/s^2 (100 step/s^2 per unit, FXL): 0.5 a t^2 = 127 steps in 0.1 s
+    # Acceleration 254 -> 25,400 step/s^2 (100 step/s^2 per unit, facts S1.7): 0.5 a t^2 = 127 steps in 0.1 s
     assert abs(moved - 127) <= 8
-    emu.advance(0.2)                                                     # top speed 3400 step/s (FXL header)
+    emu.advance(0.2)                                                     # top speed 3400 step/s (facts S1.7)
     moved2 = bus.read(1, "Present_Position") - p0
     v_peak = 25400 * 0.134                                               # ramp to 3400 step/s takes 0.134 s
     assert moved2 <= 127 + 3400 * 0.2 + 5 and moved2 > 127 + v_peak * 0.15
@@ -546,7 +549,7 @@ def test_controller_run_closed_loop_on_simulated_clock():
 def test_cli_fk_ik_demo(capsys):
     robot.main(["fk", "0", "-1.2", "1.2", "0.6", "0"])
     out = capsys.readouterr().out
-    assert "0.236316" in out and "0.09226" in out                       # spec §4 selected value
+    assert "0.236316" in out and "0.09226" in out                       # facts S4.1 reference value
     robot.main(["ik", "0.25", "0", "0.05", "--rot6d", "-1", "0", "0", "1", "0", "0"])
     assert "'success': True" in capsys.readouterr().out
     robot.main(["ik", "0.25", "0", "0.12"])                               # position only (rot_weight 0)

@@ -4,7 +4,8 @@ and segmentation annotations), read back through data.py's TrainView like any to
 
 References: the checkpoints before and after each run (a frozen part must be bit-identical, a trained part must
 differ), an uninterrupted run (for resume), a single-process run on the same global batch (for DDP), the plain
-model.py XVLA loaded from an implicit checkpoint (the action interface), and the §7.2 numbers.
+model.py XVLA loaded from an implicit checkpoint (the action interface), and the §7.2 numbers. Bare "§x.y" are
+thesis sections; "facts X3" is a section of docs/facts.md (upstream X-VLA facts, each with its source).
 """
 import math
 import os
@@ -29,7 +30,7 @@ def _episode(n, seed, H=64, W=64):
     rng = np.random.default_rng(seed)
     ee = np.zeros((n, 20), np.float32)
     ee[:, :3] = np.linspace([0.2, -0.1, 0.05], [0.25, 0.1, 0.15], n) + rng.normal(0, 0.005, (n, 3))
-    ee[:, 3:9] = [1, 0, 0, 1, 0, 0]                       # identity rotation in the DESIGN.md rot6d layout
+    ee[:, 3:9] = [1, 0, 0, 1, 0, 0]                       # identity rotation (rot6d: docs/conventions.md "Actions")
     ee[:, 9] = np.arange(n) >= n // 2                     # gripper closes half-way
     joints = np.cumsum(rng.normal(0, 2, (n, 6)), 0).astype(np.float32)
     img = rng.integers(0, 256, (n, H, W, 3), dtype=np.uint8)
@@ -198,7 +199,7 @@ def test_parameter_table_shows_the_freezing(toy, tmp_path, capsys, chain):
 def test_adaptation_starts_from_an_xvla_hub_checkpoint(toy, tmp_path):
     """--init a hub-layout folder written by LeRobot's own X-VLA (the parity fixture): its config and weights are
     used, so after one small step every weight is still within a few lr of the fixture's."""
-    fixture = os.path.join(ROOT, "..", "shared", "fixtures", "xvla_tiny")
+    fixture = os.path.join(ROOT, "tests", "fixtures", "xvla_tiny")
     out = str(tmp_path / "adapt")
     run(["--regime", "baseline", "--stage", "adapt", "--init", fixture, "--data", toy, "--out", out,
          "--steps", "1", "--batch-size", "4"])
@@ -280,7 +281,7 @@ def test_flow_noise_is_keyed_by_global_position():
     t1, e1 = train.flow_noise(1, 5, 0, torch.tensor([1, 3, 5, 7]), 8, 30, 20, "cpu")   # rank 1 of 2
     assert torch.equal(t1, t[1::2]) and torch.equal(e1, eps[1::2])
     gaps = torch.sort(t).values.diff()
-    assert torch.allclose(gaps, torch.full_like(gaps, 1 / 8), atol=1e-5)     # stratified: evenly spaced (xvla.md §3)
+    assert torch.allclose(gaps, torch.full_like(gaps, 1 / 8), atol=1e-5)     # stratified: evenly spaced (facts X3)
 
 
 def test_early_frame_oversampling_reaches_only_the_training_split(toy, tmp_path):
