@@ -1,8 +1,8 @@
 """X-VLA-0.9B in plain PyTorch: same modules, same math, same state-dict names as `lerobot/xvla-base`.
 
-Thesis §2 (Eq. 1-16) on top of the facts in ../shared/spec/xvla.md (read from LeRobot 0.6.1 / 0.4.4 and the
-official 2toINF/X-VLA code). The numbers of the full preset are xvla-base's; `tiny` is the same network shrunk
-so it trains on a laptop CPU.
+Thesis §2 (Eq. 1-16) on top of upstream facts read from LeRobot 0.6.1 / 0.4.4 and the official 2toINF/X-VLA code;
+"facts Xn.n" (and "facts L4") means a section of docs/facts.md, which names each fact's source. The numbers of the
+full preset are xvla-base's; `tiny` is the same network shrunk so it trains on a laptop CPU.
 
 Run it:
     python model.py demo                          # tiny preset: forward + 10-step sample, shapes, parameter count
@@ -54,15 +54,15 @@ import torch.nn.functional as F
 @dataclass
 class XVLAConfig:
     # ---- inputs / outputs ------------------------------------------------------------------------
-    image_size: int = 224          # official X-VLA resizes every view to 224x224 (spec §5)
-    num_views: int = 3             # xvla-base expects 3 view slots (spec §1.1)
-    chunk: int = 30                # actions per chunk (spec §1.1)
-    action_dim: int = 20           # ee6d, two arms x [xyz, rot6d, gripper] (spec §4)
-    proprio_dim: int = 20          # pinned by the parameter count (spec §0)
-    max_text_len: int = 50         # tokenizer max_length (official processor, spec §1.1)
-    num_denoising_steps: int = 10  # spec §3
-    flow_form: str = "x0"          # "x0" = X-VLA (spec §3); "velocity" = thesis Eq. 3-4
-    # ---- DaViT vision tower (spec §1.2; Florence-2-large) -----------------------------------------
+    image_size: int = 224          # official X-VLA resizes every view to 224x224 (facts X5)
+    num_views: int = 3             # xvla-base expects 3 view slots (facts X1.1)
+    chunk: int = 30                # actions per chunk (facts X1.1)
+    action_dim: int = 20           # ee6d, two arms x [xyz, rot6d, gripper] (facts X4)
+    proprio_dim: int = 20          # pinned by the parameter count (facts X0)
+    max_text_len: int = 50         # tokenizer max_length (official processor, facts X1.1)
+    num_denoising_steps: int = 10  # facts X3
+    flow_form: str = "x0"          # "x0" = X-VLA (facts X3); "velocity" = thesis Eq. 3-4
+    # ---- DaViT vision tower (facts X1.2; Florence-2-large) ----------------------------------------
     dim_embed: tuple = (256, 512, 1024, 2048)
     depths: tuple = (1, 1, 9, 1)
     num_heads: tuple = (8, 16, 32, 64)
@@ -72,27 +72,27 @@ class XVLAConfig:
     patch_padding: tuple = (3, 1, 1, 1)
     patch_prenorm: tuple = (False, True, True, True)
     window_size: int = 12
-    vision_mlp_ratio: float = 4.0  # hard-coded 4 in the vendored code (spec Corrections)
+    vision_mlp_ratio: float = 4.0  # hard-coded 4 in the vendored code (facts X1.2)
     qkv_bias: bool = True
     drop_path_rate: float = 0.1
-    # ---- image projector (spec §1.4) ---------------------------------------------------------------
+    # ---- image projector (facts X1.4) --------------------------------------------------------------
     projection_dim: int = 1024     # must equal d_model: image tokens are concatenated with text embeddings
     image_pos_embed_max: int = 50  # learned 2-D table: the final grid may be at most 50 x 50
     max_temporal_embeddings: int = 100
-    # ---- BART-large encoder (spec §1.2, §1.5) ------------------------------------------------------
+    # ---- BART-large encoder (facts X1.2, X1.5) -----------------------------------------------------
     vocab_size: int = 51289
     d_model: int = 1024
     encoder_layers: int = 12
     encoder_heads: int = 16
     encoder_ffn_dim: int = 4096
-    max_position_embeddings: int = 4096   # pinned by the parameter count (spec §0)
+    max_position_embeddings: int = 4096   # pinned by the parameter count (facts X0)
     text_dropout: float = 0.1
     attention_dropout: float = 0.1
     activation_dropout: float = 0.1
     pad_token_id: int = 1
     bos_token_id: int = 0
     eos_token_id: int = 2
-    # ---- soft-prompted action transformer (spec §2) ------------------------------------------------
+    # ---- soft-prompted action transformer (facts X2) -----------------------------------------------
     hidden: int = 1024
     depth: int = 24
     heads: int = 16
@@ -105,7 +105,7 @@ class XVLAConfig:
 
     @staticmethod
     def preset(name):
-        if name == "full":      # exactly lerobot/xvla-base (spec §1.1-1.2)
+        if name == "full":      # exactly lerobot/xvla-base (facts X1.1-1.2)
             return XVLAConfig()
         if name == "tiny":
             # CPU-trainable in a toy world (2 cores, minutes). 64 px with three stages of total stride 16 gives a
@@ -132,7 +132,7 @@ class XVLAConfig:
         return g
 
     def tokens_per_view(self):
-        return 1 + self.grid() ** 2            # pooled token + h*w grid (spec §1.4)
+        return 1 + self.grid() ** 2            # pooled token + h*w grid (facts X1.4)
 
     def seq_len(self):
         """Action-transformer length before soft prompts: [actions; VLM; aux] (Eq. 14)."""
@@ -140,12 +140,12 @@ class XVLAConfig:
         return self.chunk + n + self.max_text_len + (self.num_views - 1) * n
 
     def check(self):
-        assert self.projection_dim == self.d_model, "projection_dim must equal d_model (spec Corrections)"
+        assert self.projection_dim == self.d_model, "projection_dim must equal d_model (facts X1.4)"
         n = len(self.dim_embed)
         for name in ("depths", "num_heads", "num_groups", "patch_size", "patch_stride", "patch_padding",
                      "patch_prenorm"):
             assert len(getattr(self, name)) == n, f"{name} needs {n} entries, one per DaViT stage"
-        assert self.action_dim == 20, "the ee6d action space is 20-d (spec §4)"
+        assert self.action_dim == 20, "the ee6d action space is 20-d (facts X4)"
         assert self.flow_form in ("x0", "velocity"), f"flow_form {self.flow_form!r}: use 'x0' or 'velocity'"
         return self
 
@@ -162,7 +162,7 @@ class XVLAConfig:
 
     @staticmethod
     def from_fixture_json(d):
-        """Config from a reference fixture's config.json (format of ../shared/fixtures/xvla_tiny)."""
+        """Config from a reference fixture's config.json (format of tests/fixtures/xvla_tiny)."""
         v, t, h, io = d["vision"], d["text"], d["head"], d["io"]
         tc = d.get("florence_config_hub_format", {}).get("text_config", {})
         return XVLAConfig(
@@ -179,7 +179,7 @@ class XVLAConfig:
             vocab_size=t["vocab_size"], d_model=t["d_model"], encoder_layers=t["encoder_layers"],
             encoder_heads=t["encoder_attention_heads"], encoder_ffn_dim=t["encoder_ffn_dim"],
             max_position_embeddings=t["max_position_embeddings"],
-            # spec Corrections: dropouts a hub config omits default to 0.0
+            # dropouts a hub config omits default to 0.0 (facts X1.2)
             text_dropout=tc.get("dropout", 0.0), attention_dropout=tc.get("attention_dropout", 0.0),
             activation_dropout=tc.get("activation_dropout", 0.0),
             pad_token_id=t.get("pad_token_id", 1), bos_token_id=t.get("bos_token_id", 0),
@@ -200,17 +200,26 @@ class XVLAConfig:
                     num_denoising_steps=d.get("num_denoising_steps"))
         fc = d.get("florence_config") or {}
         vc, tc = fc.get("vision_config") or {}, fc.get("text_config") or {}
-        for ours, theirs in (("dim_embed", "dim_embed"), ("depths", "depths"), ("num_heads", "num_heads"),
-                             ("num_groups", "num_groups"), ("patch_size", "patch_size"),
-                             ("patch_stride", "patch_stride"), ("patch_padding", "patch_padding"),
-                             ("patch_prenorm", "patch_prenorm"), ("window_size", "window_size"),
-                             ("projection_dim", "projection_dim"), ("drop_path_rate", "drop_path_rate")):
-            if theirs in vc:
-                over[ours] = tuple(vc[theirs]) if isinstance(vc[theirs], list) else vc[theirs]
-        if "image_pos_embed" in vc:
-            over["image_pos_embed_max"] = vc["image_pos_embed"].get("max_pos_embeddings")
-        if "visual_temporal_embedding" in vc:
-            over["max_temporal_embeddings"] = vc["visual_temporal_embedding"].get("max_temporal_embeddings")
+        # Vision keys come in two spellings (facts X1.2): the hub's vendored Florence-2 format (`dim_embed`, nested
+        # `image_pos_embed` / `visual_temporal_embedding`) and the native transformers format that LeRobot 0.6.1's
+        # save_pretrained writes (`embed_dim`, flat `max_position_embeddings` / `max_temporal_embeddings`, plus
+        # `mlp_ratio` and `qkv_bias`, which the vendored code hard-codes). Either loads; both must agree.
+        hub_pos, hub_tmp = vc.get("image_pos_embed") or {}, vc.get("visual_temporal_embedding") or {}
+        spellings = {"dim_embed": (vc.get("dim_embed"), vc.get("embed_dim")),
+                     "image_pos_embed_max": (hub_pos.get("max_pos_embeddings"), vc.get("max_position_embeddings")),
+                     "max_temporal_embeddings": (hub_tmp.get("max_temporal_embeddings"),
+                                                 vc.get("max_temporal_embeddings")),
+                     "vision_mlp_ratio": (None, vc.get("mlp_ratio")), "qkv_bias": (None, vc.get("qkv_bias"))}
+        for ours in ("depths", "num_heads", "num_groups", "patch_size", "patch_stride", "patch_padding",
+                     "patch_prenorm", "window_size", "projection_dim", "drop_path_rate"):
+            spellings[ours] = (vc.get(ours), None)
+        for ours, (hub, native) in spellings.items():
+            hub, native = (tuple(v) if isinstance(v, list) else v for v in (hub, native))
+            if hub is not None and native is not None and hub != native:
+                raise ValueError(f"florence_config.vision_config gives {ours} twice with different values "
+                                 f"({hub!r} in the hub spelling, {native!r} in the native one); keep one")
+            if hub is not None or native is not None:
+                over[ours] = hub if hub is not None else native
         for ours, theirs in (("vocab_size", "vocab_size"), ("d_model", "d_model"),
                              ("encoder_layers", "encoder_layers"), ("encoder_heads", "encoder_attention_heads"),
                              ("encoder_ffn_dim", "encoder_ffn_dim"),
@@ -229,7 +238,7 @@ class XVLAConfig:
 
 
 # =====================================================================================================
-# Vision: DaViT (spec §1.3) -- E_v = E_vis(I_v), Eq. 7
+# Vision: DaViT (facts X1.3) -- E_v = E_vis(I_v), Eq. 7
 # =====================================================================================================
 
 class DropPath(nn.Module):
@@ -259,7 +268,7 @@ class ConvEmbed(nn.Module):
         super().__init__()
         self.proj = nn.Conv2d(c_in, c_out, k, s, p)
         self.pre_norm = pre_norm
-        self.norm = nn.LayerNorm(c_in if pre_norm else c_out)        # eps 1e-5 everywhere (spec §1.3)
+        self.norm = nn.LayerNorm(c_in if pre_norm else c_out)        # eps 1e-5 everywhere (facts X1.3)
 
     def forward(self, x, hw=None):
         if x.dim() == 3:                                             # tokens (N, H*W, C_in) from the last stage
@@ -298,7 +307,7 @@ class Residual(nn.Module):
 
 
 class WindowAttention(nn.Module):
-    """Multi-head attention inside 12x12 windows of a zero-padded map; padded tokens are NOT masked (spec §1.3)."""
+    """Multi-head attention inside 12x12 windows of a zero-padded map; padded tokens are NOT masked (facts X1.3)."""
 
     def __init__(self, dim, heads, window, qkv_bias=True):
         super().__init__()
@@ -385,7 +394,7 @@ class DaViTBlock(nn.Module):
 
 
 class DaViT(nn.Module):
-    """Four stages of ConvEmbed + (SpatialBlock, ChannelBlock) pairs; no final norm, no pooling (spec §1.3)."""
+    """Four stages of ConvEmbed + (SpatialBlock, ChannelBlock) pairs; no final norm, no pooling (facts X1.3)."""
 
     def __init__(self, cfg):
         super().__init__()
@@ -416,7 +425,7 @@ class DaViT(nn.Module):
 
 
 # =====================================================================================================
-# Projector: Florence-2 image tokens (spec §1.4)
+# Projector: Florence-2 image tokens (facts X1.4)
 # =====================================================================================================
 
 class LearnedPos2D(nn.Module):
@@ -438,7 +447,7 @@ class LearnedPos2D(nn.Module):
 
 
 def cosine_temporal_table(n, dim):
-    """pe[p, 2i] = sin(p 10000^(-2i/dim)), pe[p, 2i+1] = cos(...) (spec §1.4)."""
+    """pe[p, 2i] = sin(p 10000^(-2i/dim)), pe[p, 2i+1] = cos(...) (facts X1.4)."""
     pos = torch.arange(n, dtype=torch.float32)[:, None]
     inv = torch.exp(torch.arange(0, dim, 2, dtype=torch.float32) * (-math.log(10000.0) / dim))
     pe = torch.zeros(n, dim)
@@ -454,7 +463,7 @@ class CosineTemporal(nn.Module):
 
 
 # =====================================================================================================
-# Encoder: BART over [E_1; W] (spec §1.5) -- Eq. 8-11
+# Encoder: BART over [E_1; W] (facts X1.5) -- Eq. 8-11
 # =====================================================================================================
 
 class BartAttention(nn.Module):
@@ -469,7 +478,7 @@ class BartAttention(nn.Module):
         q, k, v = (p(x).view(B, N, self.heads, D // self.heads).transpose(1, 2)
                    for p in (self.q_proj, self.k_proj, self.v_proj))
         out = F.scaled_dot_product_attention(q, k, v, dropout_p=self.dropout if self.training else 0.0)
-        return self.out_proj(out.transpose(1, 2).reshape(B, N, D))  # all-ones mask: pads are attended (spec §1.5)
+        return self.out_proj(out.transpose(1, 2).reshape(B, N, D))  # all-ones mask: pads are attended (facts X1.5)
 
 
 class BartEncoderLayer(nn.Module):
@@ -565,11 +574,11 @@ class FlorenceVLM(nn.Module):
 
 
 # =====================================================================================================
-# Action transformer: soft-prompted, domain-aware (spec §2) -- Eq. 13-16
+# Action transformer: soft-prompted, domain-aware (facts X2) -- Eq. 13-16
 # =====================================================================================================
 
 def timestep_embedding(t, dim, max_period=100.0):
-    """[cos(t f_k), sin(t f_k)], f_k = exp(-ln(max_period) k / (dim/2)); max_period 100, t not scaled (spec §2)."""
+    """[cos(t f_k), sin(t f_k)], f_k = exp(-ln(max_period) k / (dim/2)); max_period 100, t not scaled (facts X2)."""
     half = dim // 2
     freqs = torch.exp(-math.log(max_period) * torch.arange(half, dtype=torch.float32, device=t.device) / half)
     args = t.float()[:, None] * freqs[None]
@@ -580,7 +589,7 @@ def timestep_embedding(t, dim, max_period=100.0):
 
 
 class DomainAwareLinear(nn.Module):
-    """y = x @ W_d + b_d with W_d = fc[d].view(in, out) -- in-major, no transpose (spec §2)."""
+    """y = x @ W_d + b_d with W_d = fc[d].view(in, out) -- in-major, no transpose (facts X2)."""
 
     def __init__(self, d_in, d_out, num_domains):
         super().__init__()
@@ -692,7 +701,7 @@ class SoftPromptedTransformer(nn.Module):
 
 
 # =====================================================================================================
-# Flow matching (spec §3; thesis Eq. 2-4)
+# Flow matching (facts X3; thesis Eq. 2-4)
 # =====================================================================================================
 # X-VLA's time t is the thesis's 1 - lambda: x_t = t*eps + (1-t)*a  ==  A^lambda = (1-lambda)A^0 + lambda*A (Eq. 2)
 # with A^0 = eps. Two parametrisations of the same network output:
@@ -702,10 +711,10 @@ class SoftPromptedTransformer(nn.Module):
 # hence a_hat - a = t*(v_hat - v), i.e. the x0 MSE is the velocity MSE weighted by t^2 (less weight near data).
 # X-VLA's sampler re-noises the latest a_hat with the SAME eps at t = 1, 0.9, ..., 0.1 and returns the last a_hat;
 # with a velocity net, Eq. 4 integrates A += v_hat * dlambda from lambda = 0 (eps) to 1 in K Euler steps.
-# Gripper channels are classifier logits in both forms (they are zeroed in the input, spec §4).
+# Gripper channels are classifier logits in both forms (they are zeroed in the input, facts X4).
 
 def stratified_t(batch, u=None, device=None):
-    """t = (u + i/B) mod (1 - 1e-5), one u ~ U[0,1) per batch: evenly spaced, low-discrepancy (spec §3)."""
+    """t = (u + i/B) mod (1 - 1e-5), one u ~ U[0,1) per batch: evenly spaced, low-discrepancy (facts X3)."""
     if u is None:
         u = torch.rand(1, device=device)
     return (u + torch.arange(batch, device=u.device) / batch) % (1 - 1e-5)
@@ -758,13 +767,13 @@ def sample_euler(denoise, eps, steps=10, gripper_dims=None):
 
 
 # =====================================================================================================
-# Action space: ee6d (spec §4; thesis Eq. 5)
+# Action space: ee6d (facts X4; thesis Eq. 5)
 # =====================================================================================================
 # layout [L_xyz 0:3, L_rot6d 3:9, L_grip 9, R_xyz 10:13, R_rot6d 13:19, R_grip 19]; single arm -> zeros in 10:20.
 EE6D_XYZ = ((0, 3), (10, 13))
 EE6D_ROT = ((3, 9), (13, 19))
 EE6D_GRIPPER = (9, 19)
-XYZ_SCALE, ROT_SCALE, GRIPPER_SCALE = 500.0, 10.0, 1.0               # X-VLA loss scales (spec §4)
+XYZ_SCALE, ROT_SCALE, GRIPPER_SCALE = 500.0, 10.0, 1.0               # X-VLA loss scales (facts X4)
 
 
 def ee6d_preprocess(proprio, x_t):
@@ -799,7 +808,7 @@ _NATIVE_BLOCK = re.compile(r"^(vlm\.vision_tower\.blocks\.\d+\.\d+\.)(spatial_bl
 
 
 def native_to_hub(sd):
-    """LeRobot 0.6.1 in-memory names (native transformers Florence2) -> hub names; inverse of spec §6.2.
+    """LeRobot 0.6.1 in-memory names (native transformers Florence2) -> hub names; inverse of facts X6.2.
 
     Keys without the `model.` prefix pass through. The projection is stored transposed as a bias-free Linear."""
     out = OrderedDict()
@@ -935,10 +944,10 @@ class XVLA(nn.Module):
     def load_hub_state_dict(self, sd, strict=True, source="state dict"):
         """Load `model.*` keys (other prefixes such as `decoder.` are left to their owners).
 
-        Also accepts LeRobot 0.6's native-transformers names (spec §6.2, converted by native_to_hub) and the tied
+        Also accepts LeRobot 0.6's native-transformers names (facts X6.2, converted by native_to_hub) and the tied
         token table under either alias (`...encoder.embed_tokens.weight` as in the hub file or
         `...model.shared.weight` as in official HF saves). The two deterministic buffers (final_logits_bias,
-        pos_idx_to_embed) may be absent (spec §8: not confirmed for the hub file). Casts to the model's dtype.
+        pos_idx_to_embed) may be absent (facts X8: not confirmed for the hub file). Casts to the model's dtype.
         """
         own = self.state_dict()
         if any(k.startswith("model.vlm.multi_modal_projector.") for k in sd):   # LeRobot >= 0.6 native names
@@ -1161,11 +1170,11 @@ class WordTokenizer:
 
 
 # =====================================================================================================
-# safetensors (no `safetensors` package) and checkpoints (DESIGN.md "Checkpoints")
+# safetensors (no `safetensors` package) and checkpoints (docs/conventions.md "Checkpoints")
 # =====================================================================================================
 # File = [u64 little-endian N][N bytes JSON header, space-padded][byte buffer]. Header: name -> {"dtype", "shape",
 # "data_offsets": [begin, end]} relative to the buffer, plus optional "__metadata__" (str -> str). The buffer must be
-# covered exactly, without holes or overlaps (spec ecosystem.md §4).
+# covered exactly, without holes or overlaps (facts L4; the safetensors README "Format").
 
 _ST_DTYPES = {"F64": torch.float64, "F32": torch.float32, "F16": torch.float16, "BF16": torch.bfloat16,
               "I64": torch.int64, "I32": torch.int32, "I16": torch.int16, "I8": torch.int8, "U8": torch.uint8,

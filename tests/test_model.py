@@ -1,8 +1,10 @@
 """model.py: hub layout and size, module math against hand computations, flow matching, safetensors,
-checkpoints, tokenizers, image preprocessing, and a tiny overfit run. CPU, float32, seconds."""
+checkpoints, tokenizers, image preprocessing, and a tiny overfit run. CPU, float32, seconds.
+"facts Xn.n" is a section of docs/facts.md (upstream X-VLA / LeRobot facts, each with its source)."""
 import json
 import math
 import os
+import shutil
 import struct
 import subprocess
 import sys
@@ -10,7 +12,7 @@ import sys
 import pytest
 import torch
 
-from conftest import ROOT, SHARED
+from conftest import FIXTURES, ROOT
 from model import (EE6D_GRIPPER, XVLA, BartTokenizer, CheckpointError, DomainAwareLinear, SafetensorsError, WordTokenizer,
                    XVLAConfig, action_loss, build_meta, ee6d_preprocess, flow_matching_loss, load_checkpoint,
                    load_safetensors, preprocess_images, sample_euler, sample_x0, save_checkpoint, save_safetensors,
@@ -55,7 +57,7 @@ def tiny():
 def test_keys_cli_matches_hub_key_list():
     out = subprocess.run([sys.executable, os.path.join(ROOT, "model.py"), "keys", "--preset", "full"],
                          capture_output=True, text=True, check=True, cwd=ROOT).stdout.splitlines()
-    with open(os.path.join(SHARED, "fixtures", "xvla_full_keys.txt")) as f:
+    with open(os.path.join(FIXTURES, "xvla_full_keys.txt")) as f:
         want = f.read().splitlines()
     assert len(out) == len(want) == 903
     for i, (a, b) in enumerate(zip(out, want)):
@@ -66,17 +68,17 @@ def test_full_preset_counts_on_meta(full_meta):
     m = full_meta
     assert m.num_parameters() == 879_482_456
     assert sum(b.numel() for b in m.buffers()) == 256_089
-    # component counts of spec/xvla.md §6.3 (the third-party header read of the hub file)
+    # component counts of facts X6.3 (the third-party header read of the hub file, facts X0)
     count = lambda mod: sum(p.numel() for p in mod.parameters())
     assert count(m.vlm.vision_tower) == 360_632_320
     assert count(m.vlm.language_model) == 207_873_024
     assert count(m.transformer.blocks) == 302_309_376
-    assert m.cfg.tokens_per_view() == 50 and m.cfg.seq_len() == 230        # 224 px, V = 3 (spec §2)
+    assert m.cfg.tokens_per_view() == 50 and m.cfg.seq_len() == 230        # 224 px, V = 3 (facts X2)
 
 
 def test_drop_path_spread_over_blocks(full_meta):
     m = full_meta
-    dpr = torch.linspace(0, 0.1, 24)                                        # spec §1.2
+    dpr = torch.linspace(0, 0.1, 24)                                        # facts X1.2
     stage2 = m.vlm.vision_tower.blocks[2]
     assert stage2[0].spatial_block.window_attn.drop_path.p == pytest.approx(dpr[4].item())
     assert stage2[3].channel_block.channel_attn.drop_path.p == pytest.approx(dpr[11].item())
@@ -85,17 +87,54 @@ def test_drop_path_spread_over_blocks(full_meta):
 
 
 def test_lerobot_config_json():
-    # the LeRobot fields of the shared fixture (+ its hub-format florence_config) give the fixture's architecture
-    with open(os.path.join(SHARED, "fixtures", "xvla_tiny", "config.json")) as f:
+    # the LeRobot fields of the vendored fixture (+ its hub-format florence_config) give the fixture's architecture
+    with open(os.path.join(FIXTURES, "xvla_tiny", "config.json")) as f:
         fx = json.load(f)
     lr = dict(fx["lerobot_XVLAConfig_fields"], type="xvla", max_action_dim=20,
               florence_config=fx["florence_config_hub_format"])
     cfg = XVLAConfig.from_lerobot_json(lr)
     cfg.image_size, cfg.max_text_len = fx["io"]["image_size"], fx["io"]["text_len"]   # not LeRobot config fields
     assert cfg == XVLAConfig.from_fixture_json(fx)
-    # LeRobot's bare defaults differ from the checkpoint only where spec §7.2 says (chunk 32, state 32)
+    # LeRobot's bare defaults differ from the checkpoint only where facts X7.2 says (chunk 32, state 32)
     base = XVLAConfig.from_lerobot_json({"type": "xvla", "chunk_size": 30, "max_state_dim": 20, "max_action_dim": 20})
     assert base == XVLAConfig.preset("full")
+
+
+def native_florence_config(hub):
+    """The fixture's hub-format florence_config rewritten as LeRobot 0.6.1's save_pretrained writes it (transformers'
+    native Florence2Config: facts X1.2), translated by hand from the transformers 5.23 config field names."""
+    v = {k: val for k, val in hub["vision_config"].items()
+         if k not in ("dim_embed", "image_pos_embed", "visual_temporal_embedding", "model_type")}
+    v.update(model_type="florence_vision", embed_dim=hub["vision_config"]["dim_embed"], mlp_ratio=4.0,
+             qkv_bias=True, max_position_embeddings=hub["vision_config"]["image_pos_embed"]["max_pos_embeddings"],
+             max_temporal_embeddings=hub["vision_config"]["visual_temporal_embedding"]["max_temporal_embeddings"])
+    return {"model_type": "florence2", "vision_config": v, "text_config": dict(hub["text_config"], model_type="bart")}
+
+
+def test_lerobot_native_florence_config_loads_strictly(tmp_path):
+    """A folder as LeRobot's save_pretrained writes it (native-format florence_config) loads strictly."""
+    with open(os.path.join(FIXTURES, "xvla_tiny", "config.json")) as f:
+        fx = json.load(f)
+    native = native_florence_config(fx["florence_config_hub_format"])
+    assert "dim_embed" not in native["vision_config"] and "image_pos_embed" not in native["vision_config"]
+    d = tmp_path / "lerobot_native"
+    d.mkdir()
+    lr = dict(fx["lerobot_XVLAConfig_fields"], type="xvla", max_action_dim=20, florence_config=native,
+              resize_imgs_with_padding=[fx["io"]["image_size"], fx["io"]["image_size"]])
+    (d / "config.json").write_text(json.dumps(lr))
+    shutil.copy(os.path.join(FIXTURES, "xvla_tiny", "model.safetensors"), d / "model.safetensors")
+    m, _ = XVLA.from_pretrained(str(d), strict=True)
+    want = XVLAConfig.from_fixture_json(fx)
+    want.max_text_len = m.cfg.max_text_len                       # the text length is a tokenizer setting, not config
+    assert m.cfg == want
+    ref = load_safetensors(os.path.join(FIXTURES, "xvla_tiny", "model.safetensors"))
+    got = m.hub_state_dict()
+    assert sorted(got) == sorted(ref) and all(torch.equal(got[k], ref[k]) for k in ref)
+    # the two spellings may both be present, but must agree
+    clash = native_florence_config(fx["florence_config_hub_format"])
+    clash["vision_config"]["dim_embed"] = [8, 16, 24, 32]
+    with pytest.raises(ValueError, match="dim_embed twice"):
+        XVLAConfig.from_lerobot_json(dict(lr, florence_config=clash))
 
 
 def test_config_roundtrip_and_bad_field():
@@ -372,7 +411,7 @@ def test_hub_load_accepts_shared_alias(tiny):
 
 
 def test_hub_load_accepts_lerobot_native_names(tiny):
-    """The renames of spec §6.2 (vendored -> native), applied here by hand, are undone by the loader."""
+    """The renames of facts X6.2 (vendored -> native), applied here by hand, are undone by the loader."""
     cfg, model = tiny
     native = {}
     for k, v in model.hub_state_dict().items():
