@@ -898,7 +898,10 @@ class XVLA(nn.Module):
         U = E[:, 1:].flatten(1, 2)                                                      # Eq. 12 (B, (V-1)N_img, D)
         return {"vlm_features": Z, "aux_visual_inputs": U, "image_tokens": E}
 
-    def _denoiser(self, vlm, domain_id, proprio, transformer=None):
+    def denoiser(self, vlm, domain_id, proprio, transformer=None):
+        """denoise(x_t, t) -> (B, C, 20) for the flow-matching functions below: the gripper channels of x_t and
+        proprio are zeroed (ee6d preprocess), then the action transformer (or a guided one with its signature,
+        fusion.py) runs on the VLM outputs `vlm` of forward_vlm."""
         tf = transformer if transformer is not None else self.transformer
 
         def denoise(x_t, t):
@@ -911,7 +914,7 @@ class XVLA(nn.Module):
                 transformer=None):
         self.check_inputs(input_ids, domain_id)
         vlm = self.forward_vlm(input_ids, images, image_mask)
-        out = flow_matching_loss(self._denoiser(vlm, domain_id, proprio, transformer), action, t=t, eps=eps,
+        out = flow_matching_loss(self.denoiser(vlm, domain_id, proprio, transformer), action, t=t, eps=eps,
                                  form=self.cfg.flow_form)
         out.update(vlm)
         return out
@@ -920,12 +923,18 @@ class XVLA(nn.Module):
     @torch.no_grad()
     def generate_actions(self, input_ids, images, image_mask, domain_id, proprio, steps=None, eps=None,
                          transformer=None):
-        steps = steps or self.cfg.num_denoising_steps
         self.check_inputs(input_ids, domain_id)
         vlm = self.forward_vlm(input_ids, images, image_mask)                          # the VLM runs once
+        return self.sample_actions(vlm, domain_id, proprio, steps=steps, eps=eps, transformer=transformer)
+
+    @torch.no_grad()
+    def sample_actions(self, vlm, domain_id, proprio, steps=None, eps=None, transformer=None):
+        """The one sampler: X-VLA's loop (x0 form) or Euler (velocity form) over denoiser(...) -> (B, C, 20)."""
+        steps = steps or self.cfg.num_denoising_steps
+        Z = vlm["vlm_features"]
         if eps is None:
-            eps = self.sample_noise(images.shape[0], vlm["vlm_features"].dtype, images.device)
-        denoise = self._denoiser(vlm, domain_id, proprio, transformer)
+            eps = self.sample_noise(Z.shape[0], Z.dtype, Z.device)
+        denoise = self.denoiser(vlm, domain_id, proprio, transformer)
         if self.cfg.flow_form == "x0":
             a = sample_x0(denoise, eps, steps)
         else:
@@ -1311,18 +1320,43 @@ def save_safetensors(tensors, path, metadata=None):
     os.replace(tmp, path)
 
 
-def _atomic_write_text(path, text):
-    tmp = path + ".tmp"
-    with open(tmp, "w", encoding="utf-8") as f:
-        f.write(text)
-    os.replace(tmp, path)
+def write_atomic(path, data):
+    """The project's one file writer: `data` (str or bytes) goes to a temporary sibling, is fsynced, then renamed
+    over `path` (and the folder fsynced), so a reader sees the old file or the new one, never a part of either."""
+    data = data.encode("utf-8") if isinstance(data, str) else data
+    folder = os.path.dirname(os.path.abspath(path))
+    tmp = os.path.join(folder, f".{os.path.basename(path)}.tmp-{os.getpid()}")
+    try:
+        with open(tmp, "wb") as f:
+            f.write(data)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    finally:
+        if os.path.exists(tmp):
+            os.remove(tmp)
+    _fsync_dir(folder)
+
+
+def _fsync_dir(folder):
+    """Make a rename inside `folder` durable (no-op where directories cannot be opened, e.g. Windows)."""
+    try:
+        fd = os.open(folder, os.O_RDONLY)
+    except OSError:
+        return
+    try:
+        os.fsync(fd)
+    except OSError:
+        pass
+    finally:
+        os.close(fd)
 
 
 def save_checkpoint(path, tensors, config, train_state=None):
     """Folder: model.safetensors (hub layout + `decoder.`/`fusion.` prefixes), config.json, train_state.pt."""
     os.makedirs(path, exist_ok=True)
     save_safetensors(tensors, os.path.join(path, "model.safetensors"))
-    _atomic_write_text(os.path.join(path, "config.json"), json.dumps(config, indent=2, sort_keys=True))
+    write_atomic(os.path.join(path, "config.json"), json.dumps(config, indent=2, sort_keys=True))
     if train_state is not None:
         tmp = os.path.join(path, "train_state.pt.tmp")
         torch.save(train_state, tmp)
