@@ -1,66 +1,52 @@
 """eval.py — the thesis's staged evaluation as a program (§7.1, §8.1.2, §8.4, §9; Tables 3–8, 13–20).
 
-Commands
-    # thesis-style tables from trial logs (one JSON object per line, format in docs/conventions.md "Trial logs")
+Commands (tiny CPU runs; at full scale the same with a full-preset checkpoint and --device cuda --threads 8)
     python eval.py report runs/baseline.jsonl runs/implicit.jsonl --json out/summary.json > out/tables.md
-    # closed loop in the toy world (tiny CPU run: stand-ins without a checkpoint, then a trained tiny policy)
     python eval.py sim --policy expert --task pickplace-multicolor               # 48 trials, the Table 4 layout
     python eval.py sim --ckpt runs/base --task cloth-corner-fold --trials 100 --filmstrip runs/base_film.png
     python eval.py sim --ckpt runs/base --task cloth-corner-box --light 0.6 1.0 1.4 --cam-jitter 0 0.01  # sweeps
     python eval.py sim --ckpt runs/base-ppm --task pickplace-multicolor --layouts train-colours --trials 120
-    # full scale: the same commands with a full-preset checkpoint and --device cuda --threads 8
-    # real SO-101: operator sets each scene up, scores each stage; --dry-run sends nothing
     python eval.py robot --ckpt runs/base --task pickplace-orange --port /dev/ttyACM0 --calibration cal.json \
-        --cameras primary=/dev/video0 wrist=/dev/video2
+        --cameras primary=/dev/video0 wrist=/dev/video2         # real SO-101; the operator scores each stage
     python eval.py robot --ckpt runs/base --task pickplace-orange --port emulated --dry-run   # no hardware at all
-    # validation losses on held-out episodes (Tables 2, 11, 12)
-    python eval.py offline --ckpt runs/base --data data_cache/ccf
+    python eval.py offline --ckpt runs/base --data data_cache/ccf     # held-out validation losses (Tables 2, 11, 12)
 
-Dimension legend: B worlds stepped together (one batched policy call), C chunk (30 actions = 4 s at 7.5 Hz),
-20 ee6d (xyz, rot6d, gripper 1 = closed, second arm zeros), V = 3 camera slots (primary, wrist, empty),
-S model image size, H W render / camera size; k = --replan actions executed per policy call.
+The file follows a trial record: its format (docs/conventions.md "Trial logs"), the statistics and thesis tables
+`report` makes of it, then what produces records: the policies and rollouts of `sim`, the real arm, `offline`.
+Legend: B worlds stepped together (one batched policy call), C chunk (30 actions = 4 s at 7.5 Hz), 20 ee6d (xyz,
+rot6d, gripper 1 = closed, second arm zeros), S model image size, k = --replan actions executed per policy call.
 
-Every trial is scored stage by stage, as the thesis does, because a single success rate hides where a policy
-fails (§9 "Identification and manipulation are dissociable"):
+Each trial is scored stage by stage, as the thesis does: one success rate hides where a policy fails (§9
+"Identification and manipulation are dissociable"). Derived metrics are ratios of totals over a group of trials:
+    pickplace-orange      acquisition, drop                    P(drop | acq.) = Σdrop / Σacq.  Table 3: 10/12 = 83.3%
+    pickplace-multicolor  approach, grasp, wrong_cube          by familiarity, by position     Tables 4-6, 13-16
+    cloth-corner-box      target_id, grasp (0/.5/1), placement Grasp | ID = Σgrasp / Σtarget_id  Table 18: 5.5/14;
+                          uncredited placement = Σplacement − Σgrasp (a count, not clipped)   Table 18: 11 − 5.5
+    cloth-corner-fold     target_id, grasp (0/.5/1), fold (0/.5/1)    Grasp | ID             Tables 8, 19, 20
+A ratio over 0 is null / "–". A commanded colour is "known" if the multicolour training data has it (orange, blue,
+black; Table 1, §7.1.2); position is the side "L"/"R" of the commanded cube. A configuration is its text: `config`
+1 and "1" are one configuration (JSON keys are text); integer-like keys sort first, numerically.
+95% intervals (departure: the thesis gives none): Wilson, z = 1.959964; for partial-credit stages with the
+fractional count k = Σscore, conservative since a score in [0, 1] with mean p has variance <= p(1-p); conditional
+ratios take the conditioning count as n. Over training seeds: bootstrap_vs_control (issue 16).
 
-    task                  stages (0/1 unless marked)                       derived metrics
-    pickplace-orange      acquisition, drop                                P(drop | acquisition)        Table 3
-    pickplace-multicolor  approach, grasp, wrong_cube                      by familiarity / position     Tables 4-6, 13-16
-    cloth-corner-box      target_id, grasp (0/0.5/1), placement            Grasp | ID, uncredited place. Tables 7, 17, 18
-    cloth-corner-fold     target_id, grasp (0/0.5/1), fold (0/0.5/1)       Grasp | ID                    Tables 8, 19, 20
-
-Definitions (docs/conventions.md "Trial logs", thesis Table 3/18/20 captions), all over totals of the trials in a group:
-    P(drop | acquisition) = sum(drop) / sum(acquisition)          Table 3: 10 / 12 = 83.3%
-    Grasp | ID            = sum(grasp) / sum(target_id)           Table 18: 5.5 / 14 = 39.3%
-    uncredited placement  = sum(placement) - sum(grasp)           Table 18: 11 - 5.5 = 5.5 (a count, not clipped at 0)
-A ratio whose denominator is 0 is reported as null / "–".
-Familiarity (Tables 5, 15): a commanded colour is "known" if it is in the multicolour training data (orange, blue,
-black, Table 1 / §7.1.2), "unknown" otherwise (red, yellow). Position (Tables 6, 16): side "L"/"R" of the commanded cube.
-
-95% intervals
-    0/1 stages: Wilson score interval, z = 1.959964 (the 97.5% normal quantile).
-    partial-credit stages (grasp, fold in {0, 0.5, 1}): the same Wilson formula with the fractional success
-        count k = sum(score). This is conservative: a score bounded in [0, 1] with mean p has variance
-        <= p(1-p), the Bernoulli variance Wilson assumes, so the interval is at least as wide as needed.
-        (Departure: the thesis reports no intervals at all; with 16 trials per model they are wide.)
-    The conditional ratios get the same interval with the conditioning count as n (shown in Markdown only).
-
-Rollouts (choices where the thesis is silent, flagged): trials cycle over sim.eval_layouts (4 per layout by default,
-the thesis's 16 / 48 / 16 / 16); each trial gets its own world seed (placement jitter); the policy's whole 30-action
-chunk is executed before re-planning (LeRobot's X-VLA n_action_steps = 30; --replan k for closed-loop variants);
-episode time limits are sim.EPISODE_SECONDS (Table 1 average durations; the thesis gives no number); scoring is
-sim.World.score() at the end of the episode. On the real arm the 7.5 Hz actions are linearly interpolated to the
-controller's 30 Hz; the operator scores each stage while the arm holds the final scene, then it drives home.
-
-Layout legend: n = trials in a group; "k/n (p%)" = total k of n trials; partial-credit totals are sums of scores,
-so "5.5/16 (34.4%)" is a mean score of 0.344 (Table 17 caption). Bold marks the best model per column (lowest
-for wrong cube and uncredited placement), only when two or more models are compared and they differ.
+Rollouts (choices where the thesis is silent, flagged): trials cycle over sim.eval_layouts (default 4 per layout:
+the thesis's 16 / 48 / 16 / 16), each with its own world seed; the whole 30-action chunk runs before re-planning
+(LeRobot's X-VLA n_action_steps = 30; --replan k otherwise); episodes last sim.EPISODE_SECONDS (Table 1 average
+durations), scored by sim.World.score(). On the real arm the 7.5 Hz actions are interpolated to 30 Hz; the operator
+scores each stage while the arm holds the scene, then it drives home. Tables: "k/n (p%)" is a total k of n trials
+(partial credit sums scores: "5.5/16 (34.4%)" is a mean of 0.344, Table 17); bold marks the best model per column
+(lowest wrong cube / uncredited placement) when models differ. Every file goes through model.write_atomic; an
+out-of-range flag, or an output path that is an input, a folder or another kind of file (unless --force), is
+refused before any work: one line, exit code 2, nothing written.
 """
 import argparse
 import functools
+import io
 import json
 import math
 import os
+import re
 import sys
 from dataclasses import dataclass, replace
 
@@ -90,15 +76,15 @@ def validate_trial(rec):
     """Check one decoded JSON line against the trial format. Returns the cleaned record; raises ValueError."""
     if not isinstance(rec, dict):
         raise ValueError(f"expected a JSON object, got {type(rec).__name__}")
+    json.dumps(rec, ensure_ascii=False).encode("utf-8")     # a lone surrogate (\ud800) could not be printed later
     for key in ("model", "task", "config", "trial"):
         if key not in rec:
             raise ValueError(f"missing field '{key}'")
     if not isinstance(rec["model"], str) or not rec["model"]:
         raise ValueError(f"'model' must be a non-empty string, got {rec['model']!r}")
-    task = rec["task"]
+    task, cfg = rec["task"], rec["config"]
     if task not in STAGES:
         raise ValueError(f"unknown task {task!r}; expected one of {', '.join(TASKS)}")
-    cfg = rec["config"]
     if isinstance(cfg, bool) or not isinstance(cfg, (str, int)):
         raise ValueError(f"'config' must be a string or an integer, got {cfg!r}")
     if isinstance(rec["trial"], bool) or not isinstance(rec["trial"], int):
@@ -107,10 +93,8 @@ def validate_trial(rec):
     for s in STAGES[task]:
         if s not in rec:
             raise ValueError(f"task {task} needs stage field '{s}'")
-        v = rec[s]
-        allowed = (0, 0.5, 1) if (task, s) in PARTIAL else (0, 1)
-        if isinstance(v, bool):
-            v = int(v)
+        v, allowed = rec[s], ((0, 0.5, 1) if (task, s) in PARTIAL else (0, 1))
+        v = int(v) if isinstance(v, bool) else v
         if not isinstance(v, (int, float)) or v not in allowed:
             raise ValueError(f"stage '{s}' = {rec[s]!r}; expected one of {', '.join(map(str, allowed))}")
         out[s] = float(v) if (task, s) in PARTIAL else int(v)
@@ -125,42 +109,48 @@ def validate_trial(rec):
 
 
 def read_trials(paths, warn=None):
-    """Read JSONL trial files. Bad lines are reported as 'FILE:LINE: reason' through warn() and skipped, so one
-    broken line never loses the rest. Returns (trials in file order, list of problem strings)."""
+    """Read JSONL trial files. A bad line (not UTF-8, not JSON, nested too deeply, not a trial) is reported as
+    'FILE:LINE: reason' through warn() and skipped, so one broken line never loses the rest.
+    Returns (trials in file order, list of problem strings)."""
     trials, problems, seen = [], [], set()
     for path in paths:
-        with open(path, encoding="utf-8") as f:
-            for lineno, line in enumerate(f, 1):
-                if not line.strip():
-                    continue
+        with open(path, "rb") as f:
+            for lineno, raw in enumerate(f, 1):
                 try:
+                    line = raw.decode("utf-8")
+                    if not line.strip():
+                        continue
                     rec = validate_trial(json.loads(line))
-                except json.JSONDecodeError as e:
-                    problems.append(f"{path}:{lineno}: not valid JSON ({e.msg} at column {e.colno}); line skipped")
+                except (ValueError, RecursionError) as e:    # UnicodeDecodeError, JSONDecodeError are ValueErrors
+                    why = (f"not UTF-8 text (byte {raw[e.start]:#04x} at column {e.start + 1})"
+                           if isinstance(e, UnicodeDecodeError) else
+                           f"not valid JSON ({e.msg} at column {e.colno})" if isinstance(e, json.JSONDecodeError) else
+                           "JSON nested too deeply for a trial record" if isinstance(e, RecursionError) else str(e))
+                    problems.append(f"{path}:{lineno}: {why}; line skipped")
                     continue
-                except ValueError as e:
-                    problems.append(f"{path}:{lineno}: {e}; line skipped")
-                    continue
-                key = (rec["model"], rec["task"], str(rec["config"]), rec["trial"])
+                key = (rec["model"], rec["task"], config_id(rec), rec["trial"])
                 if key in seen:  # counted, but a file given twice is a common slip worth a word
                     problems.append(f"{path}:{lineno}: duplicate trial (model, task, config, trial) = {key}; counted again")
                 seen.add(key)
                 trials.append(rec)
-    if warn is not None:
-        for p in problems:
-            warn(p)
+    for p in problems if warn is not None else ():
+        warn(p)
     return trials, problems
+
+
+def config_id(trial):
+    """A configuration's key: its text, so config 1 and "1" are one configuration (see the docstring)."""
+    return str(trial["config"])
 
 
 # ----------------------------------------------------------------------------------------------------------
 # Statistics
 
 def wilson(k, n, z=Z95):
-    """Wilson score interval for k successes in n trials (k may be fractional, see docstring). (low, high)."""
+    """Wilson score interval for k successes in n trials (k may be fractional, see docstring). [low, high]."""
     if n <= 0:
         return None
-    p = k / n
-    denom = 1.0 + z * z / n
+    p, denom = k / n, 1.0 + z * z / n
     centre = (p + z * z / (2 * n)) / denom
     half = z * math.sqrt(max(p * (1 - p), 0.0) / n + z * z / (4 * n * n)) / denom
     return [max(0.0, centre - half), min(1.0, centre + half)]
@@ -174,8 +164,12 @@ def _totals(trials, stages):
     return {s: sum(t[s] for t in trials) for s in stages}
 
 
-def _config_key(c):
-    return (0, c, "") if isinstance(c, int) else (1, 0, str(c))
+def _groups(trials, stages, key, order=None):
+    """{group: {n, totals}} for key(trial), in `order` (only groups present) or in order of first appearance."""
+    by = {}
+    for t in trials:
+        by.setdefault(key(t), []).append(t)
+    return {g: {"n": len(by[g]), "totals": _totals(by[g], stages)} for g in (order or by) if g in by}
 
 
 def familiarity(colour):
@@ -185,48 +179,28 @@ def familiarity(colour):
 def summarise_task(task, trials):
     """One {task: summary} entry of the report JSON (docs/conventions.md "Trial logs") for the trials of one model
     on one task."""
-    stages = STAGES[task]
-    n = len(trials)
-    totals = _totals(trials, stages)
-    summ = {"n": n, "totals": totals,
-            "rates": {s: totals[s] / n for s in stages},
-            "ci95": {s: wilson(totals[s], n) for s in stages}}
-    configs = sorted({t["config"] for t in trials}, key=_config_key)
-    summ["per_config"] = {}
-    for c in configs:
-        sub = [t for t in trials if t["config"] == c]
-        summ["per_config"][str(c)] = {"n": len(sub), "totals": _totals(sub, stages)}
+    stages, n = STAGES[task], len(trials)
+    tot = _totals(trials, stages)
+    configs = sorted({config_id(t) for t in trials},
+                     key=lambda c: (0, int(c), "") if re.fullmatch(r"-?\d+", c) else (1, 0, c))
+    s = {"n": n, "totals": tot, "rates": {k: tot[k] / n for k in stages}, "ci95": {k: wilson(tot[k], n) for k in stages},
+         "per_config": _groups(trials, stages, config_id, configs)}
     if task == "pickplace-orange":
-        summ["drop_given_acquisition"] = ratio(totals["drop"], totals["acquisition"])      # Table 3
+        s["drop_given_acquisition"] = ratio(tot["drop"], tot["acquisition"])                # Table 3
     if task in ("cloth-corner-box", "cloth-corner-fold"):
-        summ["grasp_given_id"] = ratio(totals["grasp"], totals["target_id"])               # Tables 18, 20
+        s["grasp_given_id"] = ratio(tot["grasp"], tot["target_id"])                        # Tables 18, 20
     if task == "cloth-corner-box":
-        summ["uncredited_placement"] = totals["placement"] - totals["grasp"]               # Table 18
+        s["uncredited_placement"] = tot["placement"] - tot["grasp"]                        # Table 18
     if task == "pickplace-multicolor":
-        def groups(keyfn, order):
-            out = {}
-            for g in order:
-                sub = [t for t in trials if keyfn(t) == g]
-                if sub:
-                    out[g] = {"n": len(sub), "totals": _totals(sub, stages)}
-            return out
-        summ["by_familiarity"] = groups(lambda t: familiarity(t["commanded"]), ("known", "unknown"))  # Table 5
-        summ["by_position"] = groups(lambda t: t["side"], ("L", "R"))                                 # Table 6
-        # Extra (not in docs/conventions.md's list): Table 4's rows, commanded/distractor pair x side.
-        pairs = []
-        for t in trials:
-            if (t["commanded"], t["distractor"]) not in pairs:
-                pairs.append((t["commanded"], t["distractor"]))
-        summ["by_pair"] = {}
-        for cmd, dis in pairs:
-            sub = [t for t in trials if (t["commanded"], t["distractor"]) == (cmd, dis)]
-            entry = {"n": len(sub), "totals": _totals(sub, stages),
-                     "familiarity": familiarity(cmd)[0].upper() + "/" + familiarity(dis)[0].upper()}
-            for side in ("L", "R"):
-                ss = [t for t in sub if t["side"] == side]
-                entry[side] = {"n": len(ss), "totals": _totals(ss, stages)}
-            summ["by_pair"][f"{cmd}/{dis}"] = entry
-    return summ
+        pair = lambda t: f"{t['commanded']}/{t['distractor']}"
+        s["by_familiarity"] = _groups(trials, stages, lambda t: familiarity(t["commanded"]), ("known", "unknown"))  # T5
+        s["by_position"] = _groups(trials, stages, lambda t: t["side"], ("L", "R"))                                 # T6
+        s["by_pair"] = _groups(trials, stages, pair)       # extra (not in docs/conventions.md): Table 4's rows
+        for p, e in s["by_pair"].items():
+            e["familiarity"] = "/".join(familiarity(c)[0].upper() for c in p.split("/"))
+            sides = _groups([t for t in trials if pair(t) == p], stages, lambda t: t["side"])
+            e.update({g: sides.get(g, {"n": 0, "totals": _totals([], stages)}) for g in ("L", "R")})
+    return s
 
 
 def summarise(trials):
@@ -234,9 +208,57 @@ def summarise(trials):
     out = {}
     for t in trials:
         out.setdefault(t["model"], {}).setdefault(t["task"], None)
-    for model in out:
-        for task in out[model]:
-            out[model][task] = summarise_task(task, [t for t in trials if t["model"] == model and t["task"] == task])
+    return {m: {task: summarise_task(task, [t for t in trials if t["model"] == m and t["task"] == task])
+                for task in tasks} for m, tasks in out.items()}
+
+
+ID_STAGE = {"pickplace-orange": "acquisition", "pickplace-multicolor": "approach", "cloth-corner-box": "target_id",
+            "cloth-corner-fold": "target_id"}   # the identification stage (multicolour: approaching the named cube)
+FINAL_STAGE = {"pickplace-orange": "drop", "pickplace-multicolor": "grasp", "cloth-corner-box": "placement",
+               "cloth-corner-fold": "fold"}
+
+
+def bootstrap_vs_control(trials, control, seed_key="train_seed", reps=2000, rng_seed=0):
+    """Issue 16: each variant's difference from `control` in Target ID, grasp, Grasp | ID and the final stage, with
+    a 95% percentile interval from a hierarchical bootstrap: per replicate and per variant, draw its training
+    seeds with replacement, then the trials of each drawn seed with replacement, pool them and recompute the
+    metric as the report does (ratios of totals). `trials`: validated records of ONE task; `model` names the
+    variant, `seed_key` the training seed. A variant with one seed gets a trial-only interval (`seeds` says so).
+    Returns {variant: {"seeds": k, "trials": n, metric: {"diff", "ci95", "excludes_0"}}}."""
+    task = trials[0]["task"]
+    cols = (ID_STAGE[task], "grasp", FINAL_STAGE[task])
+    if any(t["task"] != task for t in trials):
+        raise ValueError("bootstrap_vs_control compares one task at a time")
+    data = {}                                                   # variant -> [(n_s, 3) scores of each seed]
+    for t in trials:
+        data.setdefault(t["model"], {}).setdefault(t.get(seed_key), []).append([t[c] for c in cols])
+    if control not in data:
+        raise ValueError(f"control {control!r} has no trials; variants are {', '.join(data)}")
+    data = {v: [np.asarray(x, float) for x in seeds.values()] for v, seeds in data.items()}
+
+    def metrics(scores):                                        # (n, 3) -> Target ID, grasp, Grasp | ID, final
+        tot = scores.sum(0)
+        return np.array([tot[0], tot[1], tot[1] / tot[0] if tot[0] else np.nan, tot[2]]) / \
+            np.array([len(scores), len(scores), 1.0, len(scores)])
+
+    rng = np.random.default_rng(rng_seed)
+
+    def replicate(seeds):
+        drawn = [seeds[i] for i in rng.integers(0, len(seeds), len(seeds))]            # seeds, with replacement
+        return metrics(np.concatenate([s[rng.integers(0, len(s), len(s))] for s in drawn]))  # trials within each
+
+    boot = {v: np.array([replicate(s) for _ in range(reps)]) for v, s in data.items()}  # (reps, 4) per variant
+    point = {v: metrics(np.concatenate(s)) for v, s in data.items()}
+    names = ("target_id", "grasp", "grasp_given_id", "final_" + cols[2])
+    out = {}
+    for v in data:
+        if v == control:
+            continue
+        d = boot[v] - boot[control]                                                     # (reps, 4)
+        lo, hi = np.nanpercentile(d, 2.5, axis=0), np.nanpercentile(d, 97.5, axis=0)
+        out[v] = dict(seeds=len(data[v]), trials=sum(map(len, data[v])), **{
+            m: dict(diff=float(point[v][j] - point[control][j]), ci95=[float(lo[j]), float(hi[j])],
+                    excludes_0=bool(lo[j] > 0 or hi[j] < 0)) for j, m in enumerate(names)})
     return out
 
 
@@ -257,15 +279,19 @@ def ci_text(ci):
     return "" if ci is None else f" [{pct(ci[0])[:-1]}, {pct(ci[1])}]"
 
 
+def frac(g, stage, rate=False):
+    """'k/n', or 'k/n (p%)' with rate=True, for a {n, totals} group; '–' for an empty one."""
+    if not g or not g["n"]:
+        return "–"
+    return f"{num(g['totals'][stage])}/{g['n']}" + (f" ({pct(g['totals'][stage] / g['n'])})" if rate else "")
+
+
 def _bold_best(rows, cols, values):
-    """rows: list of cell lists; values[r][c] the number compared for column c (None = not comparable).
-    Bolds the best per column when at least two rows have a value."""
-    for c in cols:
+    """rows: list of cell lists; cols {column: metric name}; values[r][c] the number compared (None = not
+    comparable). Bolds the best per column when at least two rows have a value and they differ."""
+    for c, name in cols.items():
         vals = [(r, values[r][c]) for r in range(len(rows)) if values[r][c] is not None]
-        if len(vals) < 2:
-            continue
-        name = cols[c]
-        if max(v for _, v in vals) - min(v for _, v in vals) < 1e-12:
+        if len(vals) < 2 or max(v for _, v in vals) - min(v for _, v in vals) < 1e-12:
             continue                                                           # all equal: nobody is best
         best = (min if name in LOWER_IS_BETTER else max)(v for _, v in vals)
         for r, v in vals:
@@ -282,35 +308,22 @@ def _table(header, rows):
 def config_table(task, models, summary):
     """Tables 3, 7, 8, 17, 19: per-configuration rows stacked per model, then a Total row."""
     stages = STAGES[task]
-    cond = "drop_given_acquisition" if task == "pickplace-orange" else None
+    cond = ["drop_given_acquisition"] if task == "pickplace-orange" else []
     cname = "Position" if task == "pickplace-orange" else "Config."
     header = ["Model", cname] + [LABEL[s] + (" Score" if (task, s) in PARTIAL and s == "grasp" else "")
-                                 for s in stages] + ([LABEL[cond]] if cond else [])
-    rows, total_rows, total_vals = [], [], []
+                                 for s in stages] + [LABEL[c] for c in cond]
+    rows, totals, vals = [], [], []
     for m in models:
         s = summary[m][task]
         for i, (c, pc) in enumerate(s["per_config"].items()):
-            label = f"{cname.rstrip('.')} {c}" if c.lstrip("-").isdigit() else c
-            row = [m if i == 0 else "", label] + [f"{num(pc['totals'][st])}/{pc['n']}" for st in stages]
-            if cond:
-                row.append(pct(ratio(pc["totals"]["drop"], pc["totals"]["acquisition"])))
-            rows.append(row)
-        row = ["" if s["per_config"] else m, "Total"] + [
-            f"{num(s['totals'][st])}/{s['n']} ({pct(s['rates'][st])})" for st in stages]
-        vals = {2 + j: s["rates"][st] for j, st in enumerate(stages)}
-        if cond:
-            row.append(pct(s[cond]))
-            vals[2 + len(stages)] = s[cond]
-        rows.append(row)
-        total_rows.append(len(rows) - 1)
-        total_vals.append(vals)
-    cols = {2 + j: st for j, st in enumerate(stages)}
-    if cond:
-        cols[2 + len(stages)] = cond
-    sub = [rows[i] for i in total_rows]
-    _bold_best(sub, cols, [[v.get(c) for c in range(len(header))] for v in total_vals])
-    for i, r in zip(total_rows, sub):
-        rows[i] = r
+            label = f"{cname.rstrip('.')} {c}" if re.fullmatch(r"-?\d+", c) else c
+            rows.append([m if i == 0 else "", label] + [frac(pc, st) for st in stages] +
+                        ([pct(ratio(pc["totals"]["drop"], pc["totals"]["acquisition"]))] if cond else []))
+        totals.append(["" if s["per_config"] else m, "Total"] + [frac(s, st, True) for st in stages] +
+                      [pct(s[c]) for c in cond])
+        vals.append([None, None] + [s["rates"][st] for st in stages] + [s[c] for c in cond])
+        rows.append(totals[-1])                                  # the same list: bolding below shows in `rows`
+    _bold_best(totals, {2 + j: name for j, name in enumerate(list(stages) + cond)}, vals)
     return _table(header, rows)
 
 
@@ -323,71 +336,45 @@ def summary_table(task, models, summary):
     rows, vals = [], []
     for m in models:
         s = summary[m][task]
-        row = [m, str(s["n"])] + [f"{num(s['totals'][st])}/{s['n']} ({pct(s['rates'][st])}){ci_text(s['ci95'][st])}"
-                                  for st in stages]
-        v = [None, None] + [s["rates"][st] for st in stages]
+        rows.append([m, str(s["n"])] + [frac(s, st, True) + ci_text(s["ci95"][st]) for st in stages])
+        vals.append([None, None] + [s["rates"][st] for st in stages])
         for e in extra:
             if e == "uncredited_placement":
-                row.append(f"{num(s[e])}/{s['n']}")
-                v.append(s[e] / s["n"])
+                rows[-1].append(f"{num(s[e])}/{s['n']}")
+                vals[-1].append(s[e] / s["n"])
             else:
-                den = s["totals"]["acquisition" if e == "drop_given_acquisition" else "target_id"]
-                numer = s["totals"]["drop" if e == "drop_given_acquisition" else "grasp"]
-                row.append(f"{pct(s[e])} ({num(numer)}/{num(den)}){ci_text(wilson(numer, den))}")
-                v.append(s[e])
-        rows.append(row)
-        vals.append(v)
-    cols = {2 + j: st for j, st in enumerate(list(stages) + extra)}
-    _bold_best(rows, cols, vals)
+                numer, den = (s["totals"][k] for k in (("drop", "acquisition") if e == "drop_given_acquisition"
+                                                       else ("grasp", "target_id")))
+                rows[-1].append(f"{pct(s[e])} ({num(numer)}/{num(den)}){ci_text(wilson(numer, den))}")
+                vals[-1].append(s[e])
+    _bold_best(rows, {2 + j: st for j, st in enumerate(list(stages) + extra)}, vals)
     return _table(header, rows)
 
 
 def pair_table(stage, models, summary):
     """Tables 4, 13, 14: one row per commanded/distractor pair, L / R / Tot. per model, side by side."""
-    task = "pickplace-multicolor"
-    pairs = []
-    for m in models:
-        for p in summary[m][task]["by_pair"]:
-            if p not in pairs:
-                pairs.append(p)
+    ss = [summary[m]["pickplace-multicolor"] for m in models]
+    pairs = list(dict.fromkeys(p for s in ss for p in s["by_pair"]))
     header = ["Commanded / distractor", "Fam."] + [f"{m} {c}" for m in models for c in ("L", "R", "Tot.")]
     rows = []
     for p in pairs:
-        fam = next(summary[m][task]["by_pair"][p]["familiarity"] for m in models if p in summary[m][task]["by_pair"])
-        row = [" / ".join(w.capitalize() for w in p.split("/")), fam]
-        for m in models:
-            e = summary[m][task]["by_pair"].get(p)
-            for g in (e["L"], e["R"], e) if e else ({"n": 0},) * 3:
-                row.append(f"{num(g['totals'][stage])}/{g['n']}" if g["n"] else "–")
-        rows.append(row)
-    row = ["Total", ""]
-    for m in models:
-        s = summary[m][task]
-        for g in (s["by_position"].get("L"), s["by_position"].get("R"), s):
-            row.append("–" if not g else
-                       f"{num(g['totals'][stage])}/{g['n']} ({pct(g['totals'][stage] / g['n'])})")
-    rows.append(row)
+        fam = next(s["by_pair"][p]["familiarity"] for s in ss if p in s["by_pair"])
+        e = [s["by_pair"].get(p) for s in ss]
+        rows.append([" / ".join(w.capitalize() for w in p.split("/")), fam] +
+                    [frac(g, stage) for x in e for g in ((x["L"], x["R"], x) if x else (None,) * 3)])
+    rows.append(["Total", ""] + [frac(g, stage, True) for s in ss
+                                 for g in (s["by_position"].get("L"), s["by_position"].get("R"), s)])
     return _table(header, rows)
 
 
 def group_table(kind, models, summary):
     """Tables 5, 6, 15, 16: approach / grasp / wrong cube by familiarity or by position, models side by side."""
-    task, stages = "pickplace-multicolor", STAGES["pickplace-multicolor"]
+    stages, ss = STAGES["pickplace-multicolor"], [summary[m]["pickplace-multicolor"] for m in models]
     names = {"by_familiarity": {"known": "Known", "unknown": "Unknown"}, "by_position": {"L": "Left", "R": "Right"}}[kind]
-    first = "Cmd. color" if kind == "by_familiarity" else "Cmd. position"
-    header = [first] + [f"{m} {LABEL[s]}" for m in models for s in stages]
-    rows = []
-    for g, gname in names.items():
-        row = [gname]
-        for m in models:
-            e = summary[m][task][kind].get(g)
-            row += [f"{num(e['totals'][s])}/{e['n']}" if e else "–" for s in stages]
-        rows.append(row)
-    row = ["Total"]
-    for m in models:
-        s = summary[m][task]
-        row += [f"{num(s['totals'][st])}/{s['n']} ({pct(s['rates'][st])})" for st in stages]
-    rows.append(row)
+    header = ["Cmd. color" if kind == "by_familiarity" else "Cmd. position"] + \
+             [f"{m} {LABEL[s]}" for m in models for s in stages]
+    rows = [[gname] + [frac(s[kind].get(g), st) for s in ss for st in stages] for g, gname in names.items()]
+    rows.append(["Total"] + [frac(s, st, True) for s in ss for st in stages])
     return _table(header, rows)
 
 
@@ -411,14 +398,66 @@ def render_markdown(summary):
     return "\n".join(out)
 
 
+# ----------------------------------------------------------------------------------------------------------
+# Writing outputs and refusing bad input (issue 14): one line on stderr, exit code 2, nothing written
+
+def refuse(msg):
+    print(msg, file=sys.stderr)
+    raise SystemExit(2)
+
+
+class OneLineParser(argparse.ArgumentParser):
+    def error(self, message):      # argparse prints its usage too; a refusal is one line (exit code 2 either way)
+        refuse(f"{self.prog}: {message} (--help lists the flags)")
+
+
 def write_json_atomic(obj, path):
-    d = os.path.dirname(os.path.abspath(path))
-    os.makedirs(d, exist_ok=True)
-    tmp = path + ".tmp"
-    with open(tmp, "w", encoding="utf-8") as f:
-        json.dump(obj, f, indent=2)
-        f.write("\n")
-    os.replace(tmp, path)
+    """JSON through model.write_atomic, the project's one file writer (imported here: `report` needs no torch
+    until it writes)."""
+    from model import write_atomic
+    os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
+    write_atomic(path, json.dumps(obj, indent=2) + "\n")
+
+
+def read_json(path):
+    """The decoded JSON file, or None when it is not UTF-8 JSON."""
+    try:
+        with open(path, "rb") as f:
+            return json.loads(f.read().decode("utf-8"))
+    except (OSError, ValueError, RecursionError):
+        return None
+
+
+def is_summary(path):                # `report --json`: {model: {task: {n, totals, ...}}}
+    d = read_json(path)
+    return isinstance(d, dict) and bool(d) and all(
+        isinstance(v, dict) and v and all(k in STAGES and isinstance(s, dict) and "totals" in s for k, s in v.items())
+        for v in d.values())
+
+
+def is_trial_log(path):              # a trial JSONL: empty, or more valid trial lines than bad ones
+    trials, problems = read_trials([path])
+    return os.path.getsize(path) == 0 or len(trials) > sum(p.endswith("skipped") for p in problems)
+
+
+def is_png(path):
+    with open(path, "rb") as f:
+        return f.read(8) == b"\x89PNG\r\n\x1a\n"
+
+
+def check_output(prog, flag, path, what, own, force=False, inputs=(), folder=False):
+    """Refuse to write `path` when it is one of `inputs` (even with --force: an input is never overwritten), of the
+    wrong type (a folder for a file, or the reverse), or already holds something `own(path)` does not recognise
+    as `what` (unless --force)."""
+    if path is None:
+        return
+    if any(os.path.realpath(path) == os.path.realpath(i) for i in inputs if i):
+        refuse(f"{prog}: {flag} {path} is also an input of this command; write the output to another path")
+    if os.path.exists(path) and os.path.isdir(path) != folder:
+        refuse(f"{prog}: {flag} {path} is a {'file' if folder else 'folder'}; give a {'folder' if folder else 'file'} path")
+    if os.path.exists(path) and not force and not own(path):
+        refuse(f"{prog}: {flag} {path} already holds something other than {what}; pass --force to replace it, "
+               f"or choose another path (nothing was written)")
 
 
 # ----------------------------------------------------------------------------------------------------------
@@ -589,18 +628,14 @@ def run_group(task, policy, plan, group, seed, rc, model):
         worlds.append(w)
     if hasattr(policy, "start"):
         policy.start(worlds)
-    frames = {}
-    chunks, k_in = [None] * len(group), [0] * len(group)
-    active = list(range(len(group)))
+    frames, chunks, k_in, active = {}, [None] * len(group), [0] * len(group), list(range(len(group)))
     while active:
         need = [b for b in active if chunks[b] is None or k_in[b] >= rc.replan]
         if need:
             obs = [worlds[b].observe(annotations=False) if policy.needs_obs else None for b in need]
             out = policy.act([worlds[b] for b in need], obs)                   # (len(need), C, 20)
             assert out.ndim == 3 and out.shape[0] == len(need) and out.shape[2] == 20, out.shape
-            if out.shape[1] < rc.replan:
-                raise ValueError(f"the policy returns chunks of {out.shape[1]} actions; --replan {rc.replan} "
-                                 f"must not exceed that")
+            assert out.shape[1] >= rc.replan, "cmd_sim checks --replan against the policy's chunk"
             for j, b in enumerate(need):
                 chunks[b], k_in[b] = out[j], 0
         for b in list(active):
@@ -647,7 +682,7 @@ def rollout(task, policy, trials=None, seed=0, rc=None, model=None, on_record=No
     plan = trial_plan(task, trials, rc.layouts)
     model = model or policy.name
     groups = [list(range(g, min(g + rc.batch, len(plan)))) for g in range(0, len(plan), rc.batch)]
-    records, frames, bar = [], {}, None
+    records, frames, bar, pool = [], {}, None, None
     if progress:
         from tqdm import tqdm
         bar = tqdm(total=len(plan), desc=f"{model} {task}", unit="trial", file=sys.stderr)
@@ -658,14 +693,13 @@ def rollout(task, policy, trials=None, seed=0, rc=None, model=None, on_record=No
         pool = ctx.Pool(workers, _worker_init, (make_policy_fn, torch.get_num_threads()))
         results = pool.imap(_worker_group, [(task, plan, g, seed, rc, model) for g in groups])
     else:
-        pool, results = None, (run_group(task, policy, plan, g, seed, rc, model) for g in groups)
+        results = (run_group(task, policy, plan, g, seed, rc, model) for g in groups)
     try:
         for recs, fr in results:                                               # groups finish in trial order
             frames.update(fr)
-            for rec in recs:
-                records.append(rec)
-                if on_record is not None:
-                    on_record(rec)                                             # written as soon as its group ends
+            records += recs
+            for rec in recs if on_record is not None else ():
+                on_record(rec)                                                 # written as soon as its group ends
             if bar is not None:
                 bar.update(len(recs))
     finally:
@@ -681,12 +715,12 @@ def filmstrip(frames, records, path, columns=8):
     """PNG: one row per filmed trial, `columns` frames evenly spread over its episode, captioned with the
     trial's configuration and stage scores."""
     from PIL import Image, ImageDraw
+    from model import write_atomic
     rows = sorted(frames)
     if not rows:
         return None
     h, w = frames[rows[0]][0][1].shape[:2]
-    cap = 12
-    columns = min(columns, max(len(frames[i]) for i in rows))
+    cap, columns = 12, min(columns, max(len(frames[i]) for i in rows))
     sheet = Image.new("RGB", (columns * w, len(rows) * (h + cap)), (255, 255, 255))
     draw = ImageDraw.Draw(sheet)
     for r, i in enumerate(rows):
@@ -697,52 +731,56 @@ def filmstrip(frames, records, path, columns=8):
         rec = records[i]
         stages = " ".join(f"{s}={num(rec[s])}" for s in STAGES[rec["task"]])
         draw.text((2, r * (h + cap)), f"{rec['config']} #{rec['trial']}: {stages}", fill=(0, 0, 0))
+    buf = io.BytesIO()
+    sheet.save(buf, format="PNG")
     os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
-    sheet.save(path)
+    write_atomic(path, buf.getvalue())
     return path
 
 
+def sweep_points(args, base):
+    """[(light, jitter, model name, filmstrip path)] of `eval.py sim`: one model row per sweep point."""
+    pts = [(l, j) for l in args.light for j in args.cam_jitter]
+    root, ext = os.path.splitext(args.filmstrip or "")
+    return [(l, j, base if len(pts) == 1 else f"{base} light={l:g} jitter={j:g}",
+             args.filmstrip and (args.filmstrip if len(pts) == 1 else f"{root}_l{l:g}_j{j:g}{ext}")) for l, j in pts]
+
+
 def cmd_sim(args):
-    import sim
-    if args.task not in sim.TASKS:
-        sys.exit(f"eval.py sim: unknown --task {args.task!r}; choose one of {', '.join(sim.TASKS)}.")
-    if args.layouts != "thesis" and args.task != "pickplace-multicolor":
-        sys.exit(f"eval.py sim: --layouts {args.layouts} is for pickplace-multicolor, not {args.task}.")
-    for flag, v in (("--replan", args.replan), ("--batch", args.batch), ("--workers", args.workers),
-                    ("--trials", 1 if args.trials is None else args.trials)):
-        if v < 1:
-            sys.exit(f"eval.py sim: {flag} {v} must be at least 1.")
+    """Closed-loop trials; each finished trial is written at once (the whole --out file rewritten atomically, so
+    an interrupted run keeps every finished trial and never leaves a torn line)."""
+    check_args(args)                                          # every flag and output path, before any work
     policy = make_policy(args)
-    base = args.name or policy.name
-    out = args.out or os.path.join("runs", "eval", f"{base}_{args.task}.jsonl")
-    if os.path.exists(out) and not args.append:
-        sys.exit(f"eval.py sim: {out} exists; pass --append to add to it or --out another file (nothing overwritten).")
-    image_size = args.image_size or getattr(policy, "render_size", 64)
-    os.makedirs(os.path.dirname(os.path.abspath(out)), exist_ok=True)
-    sweep = [(l, j) for l in args.light for j in args.cam_jitter]
-    all_records = []
-    with open(out, "a", encoding="utf-8") as f:
-        def write(rec):                                                        # one line per finished trial
-            if args.ckpt and args.policy == "ckpt":
-                rec["ckpt"] = os.path.abspath(args.ckpt)
-            f.write(json.dumps(rec) + "\n")
-            f.flush()
-        for light, jit in sweep:
-            name = base if len(sweep) == 1 else f"{base} light={light:g} jitter={jit:g}"
-            rc = RolloutConfig(replan=args.replan, image_size=image_size, light=light, colour_temp=args.colour_temp,
-                               cam_jitter=jit, time_limit=args.time_limit, batch=args.batch,
-                               film=args.film_trials if args.filmstrip else 0, layouts=args.layouts)
-            recs, frames = rollout(args.task, policy, args.trials, args.seed, rc, name, write, workers=args.workers,
-                                   make_policy_fn=functools.partial(make_policy, args))
-            all_records += recs
-            if args.filmstrip:
-                p = args.filmstrip if len(sweep) == 1 else "{0}_l{2:g}_j{3:g}{1}".format(*os.path.splitext(args.filmstrip), light, jit)
-                filmstrip(frames, recs, p)
-                print(f"eval.py: filmstrip written to {p}", file=sys.stderr)
-    print(f"eval.py: {len(all_records)} trial(s) appended to {out}", file=sys.stderr)
-    trials, _ = read_trials([out])
+    chunk = policy.cfg.chunk if hasattr(policy, "cfg") else 30                 # the stand-ins plan 30 actions
+    if args.replan > chunk:
+        refuse(f"eval.py sim: --replan {args.replan} exceeds the policy's chunk of {chunk} actions")
+    from model import write_atomic
+    old = b""
+    if args.append and os.path.exists(args.out):
+        with open(args.out, "rb") as f:
+            old = f.read()
+        old += b"\n" if old and not old.endswith(b"\n") else b""               # a torn last line stays on its own
+    lines, all_records = [], []
+
+    def write(rec):                                                            # one line per finished trial
+        if args.ckpt and args.policy == "ckpt":
+            rec["ckpt"] = os.path.abspath(args.ckpt)
+        lines.append(json.dumps(rec) + "\n")
+        write_atomic(args.out, old + "".join(lines).encode("utf-8"))
+    os.makedirs(os.path.dirname(os.path.abspath(args.out)), exist_ok=True)
+    for light, jit, name, film in sweep_points(args, args.name or policy.name):
+        rc = RolloutConfig(replan=args.replan, image_size=args.image_size or getattr(policy, "render_size", 64),
+                           light=light, colour_temp=args.colour_temp, cam_jitter=jit, time_limit=args.time_limit,
+                           batch=args.batch, film=args.film_trials if film else 0, layouts=args.layouts)
+        recs, frames = rollout(args.task, policy, args.trials, args.seed, rc, name, write, workers=args.workers,
+                               make_policy_fn=functools.partial(make_policy, args))
+        all_records += recs
+        if film:
+            filmstrip(frames, recs, film)
+            print(f"eval.py: filmstrip written to {film}", file=sys.stderr)
+    print(f"eval.py: {len(all_records)} trial(s) {'appended to' if old else 'written to'} {args.out}", file=sys.stderr)
     names = {r["model"] for r in all_records}
-    summary = summarise([t for t in trials if t["model"] in names and t["task"] == args.task])
+    summary = summarise([t for t in read_trials([args.out])[0] if t["model"] in names and t["task"] == args.task])
     print(render_markdown(summary))
     if args.json:
         write_json_atomic(summary, args.json)
@@ -778,17 +816,15 @@ class V4L2Camera:
         try:
             import av
         except ImportError:
-            raise SystemExit("eval.py robot: camera capture needs PyAV: pip install av (requirements-extras.txt), "
-                             "or pass --cameras primary=fake wrist=fake for a dry run") from None
+            refuse("eval.py robot: camera capture needs PyAV: pip install av (requirements-extras.txt), "
+                   "or pass --cameras primary=fake wrist=fake for a dry run")
         try:
             self.container = av.open(device, format="v4l2",
                                      options={"video_size": f"{width}x{height}", "framerate": str(fps)})
         except Exception as e:  # av raises its own error classes per platform
-            raise SystemExit(f"eval.py robot: cannot open camera {device!r} ({e}); check `v4l2-ctl --list-devices`")
-        self.latest, self.stop, self.err = None, False, None
-        self.lock = threading.Lock()
-        self.thread = threading.Thread(target=self._loop, daemon=True)
-        self.thread.start()
+            refuse(f"eval.py robot: cannot open camera {device!r} ({e}); check `v4l2-ctl --list-devices`")
+        self.latest, self.stop, self.err, self.lock = None, False, None, threading.Lock()
+        threading.Thread(target=self._loop, daemon=True).start()
 
     def _loop(self):
         try:
@@ -798,36 +834,37 @@ class V4L2Camera:
                     self.latest = img
                 if self.stop:
                     break
-        except Exception as e:
+        except Exception as e:                  # reported by read(): a camera lost mid-trial must not hang it
             self.err = e
 
     def read(self, timeout_s=2.0):
         import time
         t0 = time.monotonic()
-        while True:
-            with self.lock:
-                if self.latest is not None:
-                    return self.latest.copy()
+        while self.latest is None:
             if self.err is not None or time.monotonic() - t0 > timeout_s:
                 raise RuntimeError(f"camera gave no frame in {timeout_s} s ({self.err})")
             time.sleep(0.01)
+        with self.lock:
+            return self.latest.copy()
 
     def close(self):
         self.stop = True
         self.container.close()
 
 
+def camera_specs(specs):
+    """['primary=/dev/video0', 'wrist=fake'] -> {'primary': '/dev/video0', 'wrist': 'fake'}; refuses bad entries."""
+    out = dict(s.partition("=")[::2] for s in specs)
+    bad = [s for s in specs if s.partition("=")[0] not in ("primary", "wrist") or not s.partition("=")[2]]
+    if bad or "primary" not in out:
+        refuse(f"eval.py robot: --cameras {' '.join(specs)}: give primary=DEVICE (the frontal view, slot 1 of X-VLA) "
+               f"and optionally wrist=DEVICE, DEVICE a /dev/videoN path or 'fake'")
+    return out
+
+
 def open_cameras(specs):
     """['primary=/dev/video0', 'wrist=/dev/video2' | 'wrist=fake'] -> {'primary': cam, 'wrist': cam}."""
-    cams = {}
-    for spec in specs:
-        name, _, src = spec.partition("=")
-        if name not in ("primary", "wrist") or not src:
-            raise SystemExit(f"eval.py robot: --cameras entry {spec!r} must be primary=DEVICE or wrist=DEVICE "
-                             f"(DEVICE a /dev/videoN path or 'fake')")
-        cams[name] = FakeCamera(name) if src == "fake" else V4L2Camera(src)
-    if "primary" not in cams:
-        raise SystemExit("eval.py robot: --cameras needs primary=DEVICE (the frontal view, slot 1 of X-VLA)")
+    cams = {n: FakeCamera(n) if src == "fake" else V4L2Camera(src) for n, src in camera_specs(specs).items()}
     cams.setdefault("wrist", FakeCamera("wrist-missing"))
     return cams
 
@@ -842,8 +879,7 @@ def upsample_chunk(chunk, factor):
     nxt = np.concatenate([chunk[1:], chunk[-1:]])
     s = (np.arange(factor) / factor)[None, :, None]                           # (1, f, 1)
     out = chunk[:, None] + s * (nxt - chunk)[:, None]                         # (C, f, 20)
-    out[..., 9] = chunk[:, None, 9]
-    out[..., 19] = chunk[:, None, 19]
+    out[..., [9, 19]] = chunk[:, None, [9, 19]]                               # grippers held, not interpolated
     return out.reshape(-1, chunk.shape[1])
 
 
@@ -1018,17 +1054,14 @@ def cmd_offline(args):
 # CLI
 
 def cmd_report(args):
-    def warn(msg):
-        print(f"eval.py: {msg}", file=sys.stderr)
-    for p in args.trials:
-        if not os.path.isfile(p):
-            sys.exit(f"eval.py report: trial file {p!r} does not exist; pass the JSONL written by 'eval.py sim' or 'robot'.")
+    check_args(args)
+    warn = lambda msg: print(f"eval.py: {msg}", file=sys.stderr)
     trials, problems = read_trials(args.trials, warn=warn)
     bad = sum(1 for p in problems if p.endswith("line skipped"))
     if bad:
         warn(f"{bad} malformed line(s) skipped; {len(trials)} trial(s) counted")
     if not trials:
-        sys.exit(f"eval.py report: no valid trials in {', '.join(args.trials)}; see the line numbers above.")
+        refuse(f"eval.py report: no valid trials in {', '.join(args.trials)}; see the line numbers above.")
     summary = summarise(trials)
     print(render_markdown(summary))
     if args.json:
@@ -1037,30 +1070,105 @@ def cmd_report(args):
     return summary
 
 
+RANGES = {  # flag -> (lowest, highest) accepted; NaN fails both comparisons
+    "trials": (1, math.inf), "replan": (1, math.inf), "batch": (1, math.inf), "workers": (1, 256),
+    "film_trials": (1, math.inf), "threads": (1, 1024), "batch_size": (1, math.inf), "max_batches": (1, math.inf),
+    "image_size": (16, 2048),                                       # sim.World renders at least 16 px
+    "seed": (0, 2 ** 32 - 1),                                       # world seeds are seed * 100003 + trial >= 0
+    "time_limit": (0.1, 3600.0), "home_seconds": (0.0, 600.0), "control_hz": (7.5, 1000.0),   # >= the data rate
+    "light": (0.01, 100.0), "cam_jitter": (0.0, 0.5), "colour_temp": (1000.0, 40000.0)}
+
+
+def check_args(args):
+    """Every value-taking flag of every subcommand, before any work (issue 14): one line and exit code 2 on a bad
+    one. Also fills in the default --out of sim/robot, so the output checks see the path that will be written."""
+    p = f"eval.py {args.cmd}"
+    for k, (lo, hi) in RANGES.items() if args.cmd != "report" else ():
+        v = getattr(args, k, None)
+        for x in (v if isinstance(v, list) else [] if v is None else [v]):
+            if not lo <= x <= hi:
+                refuse(f"{p}: --{k.replace('_', '-')} {x:g} is out of range; give a number "
+                       + (f"of at least {lo:g}" if hi == math.inf else f"from {lo:g} to {hi:g}"))
+    for flag in ("ckpt", "data"):
+        path = getattr(args, flag, None)
+        if path is not None and not os.path.isdir(path):
+            refuse(f"{p}: --{flag} {path} is not a folder; pass a {'train.py checkpoint' if flag == 'ckpt' else 'dataset'} folder")
+    for flag in ("calibration", "dino_weights", "cedirnet_maps"):
+        path = getattr(args, flag, None)
+        if path is not None and not os.path.exists(path):
+            refuse(f"{p}: --{flag.replace('_', '-')} {path} does not exist")
+    if getattr(args, "policy", "ckpt") == "ckpt" and args.cmd in ("sim", "robot") and not args.ckpt:
+        refuse(f"{p}: --ckpt DIR is required unless --policy {'expert or ' if args.cmd == 'sim' else ''}rest is given")
+    if getattr(args, "name", None) == "":
+        refuse(f"{p}: --name must not be empty")
+    if getattr(args, "device", "cpu") != "cpu":
+        import torch
+        try:
+            dev = torch.device(args.device)
+        except (RuntimeError, ValueError):
+            refuse(f"{p}: --device {args.device!r} is not a torch device; use cpu, cuda or cuda:N")
+        if dev.type == "cuda" and not torch.cuda.is_available():
+            refuse(f"{p}: --device {args.device} asked for, but torch sees no CUDA device; use --device cpu")
+    force = getattr(args, "force", False)
+    if args.cmd == "report":
+        for t in args.trials:
+            if not os.path.isfile(t):
+                refuse(f"{p}: trial file {t!r} does not exist; pass the JSONL written by 'eval.py sim' or 'robot'")
+        check_output(p, "--json", args.json, "an eval.py summary", is_summary, force, args.trials)
+    if args.cmd in ("sim", "robot"):
+        if args.cmd == "sim" and args.layouts != "thesis" and args.task != "pickplace-multicolor":
+            refuse(f"{p}: --layouts {args.layouts} is for pickplace-multicolor, not {args.task}")
+        if args.cmd == "robot":
+            camera_specs(args.cameras)
+            if args.port != "emulated" and args.port.startswith("/dev/") and not os.path.exists(args.port):
+                refuse(f"{p}: --port {args.port} does not exist; is the arm plugged in (ls /dev/ttyACM* /dev/ttyUSB*)?")
+        name = args.name or (args.policy if args.policy != "ckpt" else os.path.basename(os.path.normpath(args.ckpt)))
+        args.out = args.out or os.path.join("runs", "eval", f"{name}_{args.task}{'_robot' * (args.cmd == 'robot')}.jsonl")
+        check_output(p, "--out", args.out, "a trial log", is_trial_log, force, [args.ckpt])
+        if args.cmd == "sim" and os.path.exists(args.out) and not (args.append or force):
+            refuse(f"{p}: {args.out} exists; pass --append to add to it, --force to replace it, or --out another file")
+    if args.cmd == "sim":
+        check_output(p, "--json", args.json, "an eval.py summary", is_summary, force, [args.ckpt, args.out])
+        for *_, film in sweep_points(args, "x"):
+            check_output(p, "--filmstrip", film, "a PNG image", is_png, force, [args.ckpt, args.out, args.json])
+    if args.cmd == "offline":
+        check_output(p, "--json", args.json, "eval.py offline numbers", lambda q: "position_loss" in (read_json(q) or {}),
+                     force, [args.ckpt, args.data])
+
+
 def build_parser():
-    ap = argparse.ArgumentParser(description="Staged evaluation of VLA policies (thesis §7.1, §8).")
-    sub = ap.add_subparsers(dest="cmd", required=True)
+    ap = OneLineParser(prog="eval.py", description="Staged evaluation of VLA policies (thesis §7.1, §8).")
+    sub = ap.add_subparsers(dest="cmd", required=True, parser_class=OneLineParser)
     r = sub.add_parser("report", help="thesis-style tables from trial JSONL files")
     r.add_argument("trials", nargs="+", help="JSONL trial logs; several files/models are shown side by side")
     r.add_argument("--json", default=None, help="also write the {model: {task: summary}} JSON (docs/conventions.md)")
+    r.add_argument("--force", action="store_true", help="replace a --json file that is not an eval.py summary")
     r.set_defaults(func=cmd_report)
 
     s = sub.add_parser("sim", help="closed-loop rollouts in the toy world under the thesis's evaluation layouts")
-    s.add_argument("--ckpt", default=None, help="train.py checkpoint folder (not needed with --policy expert|rest)")
+    r = sub.add_parser("robot", help="the same loop on a real SO-101, the operator scores each stage")
+    o = sub.add_parser("offline", help="validation losses per component on held-out episodes (Tables 2, 11, 12)")
+    for p, cmd in ((s, "sim"), (r, "robot")):
+        p.add_argument("--ckpt", default=None, help="train.py checkpoint folder (not needed with --policy expert|rest)")
+        p.add_argument("--task", required=True, choices=TASKS, help="which thesis task (instruction, layouts, stages)")
+        p.add_argument("--trials", type=int, default=None,
+                       help="total trials, cycled over the layouts (default 4 per layout, as the thesis: 16 / 48 / 16 / 16)")
+        p.add_argument("--replan", type=int, default=30,
+                       help="actions executed per policy call (X-VLA/LeRobot n_action_steps = 30: the whole chunk)")
+        p.add_argument("--time-limit", type=float, default=None,
+                       help="seconds per episode (default sim.EPISODE_SECONDS, the Table 1 average durations)")
+        p.add_argument("--seed", type=int, default=0, help="world jitter and flow-matching noise seed")
+        p.add_argument("--name", default=None, help="model name in the records (default: checkpoint folder name)")
+        p.add_argument("--force", action="store_true", help="write --out (and --json, --filmstrip) even over a file "
+                                                            "of another kind; sim: replace an existing --out")
+    for p in (s, r, o):
+        p.add_argument("--device", default="cpu", help="torch device for the policy (cpu, cuda)")
+        p.add_argument("--threads", type=int, default=1, help="torch CPU threads (tiny presets run best on 1; raise for full)")
     s.add_argument("--policy", default="ckpt", choices=("ckpt", "expert", "rest"),
                    help="expert / rest: stand-ins without a checkpoint (upper and lower reference)")
-    s.add_argument("--task", required=True, help="pickplace-orange | pickplace-multicolor | cloth-corner-box | "
-                                                 "cloth-corner-fold")
-    s.add_argument("--trials", type=int, default=None,
-                   help="total trials, cycled over the layouts (default 4 per layout, as the thesis: 16 / 48 / 16 / 16)")
-    s.add_argument("--seed", type=int, default=0, help="world jitter and flow-matching noise seed")
     s.add_argument("--layouts", default="thesis", choices=("thesis", "train-colours"),
                    help="thesis: §7.1's layouts; train-colours: every pair of the multicolour training colours on "
                         "both sides (the thesis's pairs never command black)")
-    s.add_argument("--replan", type=int, default=30,
-                   help="actions executed per policy call (X-VLA/LeRobot n_action_steps = 30: the whole chunk)")
-    s.add_argument("--time-limit", type=float, default=None,
-                   help="seconds per episode (default sim.EPISODE_SECONDS, the Table 1 average durations)")
     s.add_argument("--light", type=float, nargs="+", default=[1.0],
                    help="lighting brightness level(s); several = a robustness sweep, one model row per level")
     s.add_argument("--cam-jitter", type=float, nargs="+", default=[0.0],
@@ -1071,40 +1179,26 @@ def build_parser():
     s.add_argument("--workers", type=int, default=1,
                    help="processes, each stepping its own groups of --batch worlds (results do not depend on it)")
     s.add_argument("--batch", type=int, default=16, help="worlds stepped in lockstep; one policy call per re-plan")
-    s.add_argument("--name", default=None, help="model name in the records (default: checkpoint folder name)")
     s.add_argument("--out", default=None, help="trial JSONL (default runs/eval/NAME_TASK.jsonl)")
-    s.add_argument("--append", action="store_true", help="add to an existing --out file instead of refusing")
+    s.add_argument("--append", action="store_true", help="add to an existing --out trial log instead of refusing")
     s.add_argument("--json", default=None, help="also write the report's JSON summary here")
     s.add_argument("--filmstrip", default=None, help="PNG of the first --film-trials rollouts")
     s.add_argument("--film-trials", type=int, default=4, help="how many trials the filmstrip shows")
-    s.add_argument("--device", default="cpu", help="torch device for the policy (cpu, cuda)")
-    s.add_argument("--threads", type=int, default=1, help="torch CPU threads (tiny presets run best on 1; raise for full)")
     s.set_defaults(func=cmd_sim)
 
-    r = sub.add_parser("robot", help="the same loop on a real SO-101, the operator scores each stage")
-    r.add_argument("--ckpt", default=None, help="train.py checkpoint folder")
     r.add_argument("--policy", default="ckpt", choices=("ckpt", "rest"), help="rest: hold the start pose (checks)")
-    r.add_argument("--task", required=True, help="which thesis task (sets the instruction and the stages asked)")
     r.add_argument("--port", required=True, help="serial device (e.g. /dev/ttyACM0), or 'emulated' (robot.EmulatedSO101)")
     r.add_argument("--calibration", default=None, help="LeRobot calibration JSON of the arm (robot.py calibrate)")
     r.add_argument("--cameras", nargs="+", default=["primary=fake", "wrist=fake"],
                    help="primary=/dev/videoN wrist=/dev/videoM (PyAV v4l2), or =fake for a test pattern")
     r.add_argument("--dry-run", action="store_true", help="torque stays off; goals are printed, never sent")
-    r.add_argument("--trials", type=int, default=None, help="trials over the layouts (default 4 per layout)")
-    r.add_argument("--replan", type=int, default=30, help="actions executed per policy call")
     r.add_argument("--control-hz", type=float, default=30.0,
                    help="controller rate; actions (7.5 Hz) are interpolated to it (30 Hz = LeRobot's loop)")
-    r.add_argument("--time-limit", type=float, default=None, help="seconds per trial (default: Table 1 durations)")
     r.add_argument("--home-seconds", type=float, default=3.0,
                    help="after each trial the arm is driven back to its start pose for this long")
-    r.add_argument("--seed", type=int, default=0, help="flow-matching noise seed")
-    r.add_argument("--name", default=None, help="model name in the records")
     r.add_argument("--out", default=None, help="trial JSONL (appended; default runs/eval/NAME_TASK_robot.jsonl)")
-    r.add_argument("--device", default="cpu", help="torch device for the policy")
-    r.add_argument("--threads", type=int, default=1, help="torch CPU threads (tiny presets run best on 1; raise for full)")
     r.set_defaults(func=cmd_robot)
 
-    o = sub.add_parser("offline", help="validation losses per component on held-out episodes (Tables 2, 11, 12)")
     o.add_argument("--ckpt", required=True, help="train.py checkpoint folder")
     o.add_argument("--data", required=True, help="dataset folder (toy or LeRobot)")
     o.add_argument("--episodes", default="val", choices=("val", "all"),
@@ -1114,12 +1208,16 @@ def build_parser():
     o.add_argument("--dino-weights", default=None, help="DINOv2 ViT-B/14 weights for the dino guidance loss")
     o.add_argument("--cedirnet-maps", default=None, help="precomputed CeDiRNet maps for the cedirnet guidance loss")
     o.add_argument("--json", default=None, help="also write the numbers here")
-    o.add_argument("--device", default="cpu", help="torch device")
-    o.add_argument("--threads", type=int, default=1, help="torch CPU threads (tiny presets run best on 1; raise for full)")
+    o.add_argument("--force", action="store_true", help="replace a --json file that eval.py offline did not write")
     o.set_defaults(func=cmd_offline)
     return ap
 
 
+def main(argv=None):
+    args = build_parser().parse_args(argv)
+    check_args(args)
+    return args.func(args)
+
+
 if __name__ == "__main__":
-    a = build_parser().parse_args()
-    a.func(a)
+    main()

@@ -74,6 +74,16 @@ def write_jsonl(path, records, extra_lines=()):
             f.write(line + "\n")
 
 
+def refused(capsys, fn, *args):
+    """fn(*args) must refuse as the CLI does (issue 14): exit code 2 and ONE line on stderr, which is returned."""
+    capsys.readouterr()
+    with pytest.raises(SystemExit) as e:
+        fn(*args)
+    err = capsys.readouterr().err.strip()
+    assert e.value.code == 2 and len(err.splitlines()) == 1 and "Traceback" not in err, (e.value.code, err)
+    return err
+
+
 # ---------------------------------------------------------------- definitions
 
 def test_cloth_box_conditional_metrics_table18():
@@ -184,7 +194,7 @@ def test_single_model_or_ties_have_no_bold():
 
 # ---------------------------------------------------------------- bad input and the CLI
 
-def test_malformed_lines_reported_with_numbers_rest_counted(tmp_path):
+def test_malformed_lines_reported_with_numbers_rest_counted(tmp_path, capsys):
     p = tmp_path / "trials.jsonl"
     good = SEL_BOX[:3]
     with open(p, "w") as f:
@@ -201,37 +211,178 @@ def test_malformed_lines_reported_with_numbers_rest_counted(tmp_path):
     assert [q.split(":")[1] for q in problems] == ["2", "4", "6", "7"]
     assert "0.7" in problems[1] and "placement" in problems[2] and "folding" in problems[3]
     out_json = tmp_path / "summary.json"
-    r = subprocess.run([sys.executable, os.path.join(ROOT, "eval.py"), "report", str(p), "--json", str(out_json)],
-                       capture_output=True, text=True, timeout=60)
-    assert r.returncode == 0, r.stderr
-    assert f"{p}:2:" in r.stderr and f"{p}:7:" in r.stderr and "4 malformed" in r.stderr
+    ev.main(["report", str(p), "--json", str(out_json)])
+    r = capsys.readouterr()
+    assert f"{p}:2:" in r.err and f"{p}:7:" in r.err and "4 malformed" in r.err
     summary = json.loads(out_json.read_text())
     assert summary["Explicit Selected Layers"]["cloth-corner-box"]["n"] == 3
-    assert "## cloth-corner-box" in r.stdout
+    assert "## cloth-corner-box" in r.out
 
 
-def test_cli_several_files_and_errors(tmp_path):
+def test_cli_several_files_and_errors(tmp_path, capsys):
     a, b = tmp_path / "a.jsonl", tmp_path / "b.jsonl"
     write_jsonl(a, VAN_MC + ORANGE)
     write_jsonl(b, IMP_MC)
     out_json = tmp_path / "s.json"
-    r = subprocess.run([sys.executable, os.path.join(ROOT, "eval.py"), "report", str(a), str(b), "--json",
-                        str(out_json)], capture_output=True, text=True, timeout=60)
-    assert r.returncode == 0, r.stderr
+    ev.main(["report", str(a), str(b), "--json", str(out_json)])
     s = json.loads(out_json.read_text())
     assert list(s) == ["Vanilla X-VLA", "Implicit X-VLA"] and set(s["Vanilla X-VLA"]) == {"pickplace-multicolor",
                                                                                              "pickplace-orange"}
     mc = s["Implicit X-VLA"]["pickplace-multicolor"]
     assert set(mc) >= {"n", "totals", "rates", "ci95", "per_config", "by_familiarity", "by_position"}
     assert mc["per_config"]["orange/red"] == {"n": 8, "totals": {"approach": 6, "grasp": 3, "wrong_cube": 2}}
-    missing = subprocess.run([sys.executable, os.path.join(ROOT, "eval.py"), "report", str(tmp_path / "nope.jsonl")],
-                             capture_output=True, text=True, timeout=60)
-    assert missing.returncode != 0 and "nope.jsonl" in missing.stderr and "Traceback" not in missing.stderr
+    assert "nope.jsonl" in refused(capsys, ev.main, ["report", str(tmp_path / "nope.jsonl")])
     junk = tmp_path / "junk.jsonl"
     junk.write_text("hello\n[1, 2]\n")
-    r = subprocess.run([sys.executable, os.path.join(ROOT, "eval.py"), "report", str(junk)],
+    with pytest.raises(SystemExit) as e:
+        ev.main(["report", str(junk)])
+    err = capsys.readouterr().err
+    assert e.value.code == 2 and ":1:" in err and ":2:" in err and "no valid trials" in err
+
+
+def test_non_utf8_deeply_nested_and_unprintable_lines_are_skipped_with_file_line(tmp_path, capsys):
+    """Issue 14.7: one such line used to raise a traceback (UnicodeDecodeError / RecursionError) and lose the report."""
+    p = tmp_path / "t.jsonl"
+    good = [json.dumps(r).encode() for r in SEL_BOX[:2]]
+    p.write_bytes(b"\n".join([good[0], b'{"model": "caf\xe9"}', b"[" * 100000 + b"]" * 100000,
+                              json.dumps(dict(SEL_BOX[2], model="\ud800")).encode(), good[1]]) + b"\n")
+    trials, problems = ev.read_trials([str(p)])
+    assert len(trials) == 2 and [q.split(":")[1] for q in problems] == ["2", "3", "4"]
+    assert "not UTF-8 text (byte 0xe9 at column 15)" in problems[0] and "nested too deeply" in problems[1]
+    summary = ev.cmd_report(ev.build_parser().parse_args(["report", str(p)]))
+    assert summary["Explicit Selected Layers"]["cloth-corner-box"]["n"] == 2
+    assert f"{p}:3:" in capsys.readouterr().err
+
+
+def test_config_1_and_string_1_are_one_configuration():
+    """Issue 14.7: per_config keys are text, so 1 and "1" used to overwrite each other (a trial vanished)."""
+    recs = [dict(SEL_BOX[0], config=1, trial=0), dict(SEL_BOX[1], config="1", trial=1), dict(SEL_BOX[4], config=2)]
+    s = ev.summarise([ev.validate_trial(r) for r in recs])["Explicit Selected Layers"]["cloth-corner-box"]
+    # SEL_BOX[0], [1]: target_id 1, 1; grasp 1, 1; placement 1, 1.  SEL_BOX[4]: 1, 1, 1 (config 2's first trial)
+    assert s["per_config"] == {"1": {"n": 2, "totals": {"target_id": 2, "grasp": 2.0, "placement": 2}},
+                               "2": {"n": 1, "totals": {"target_id": 1, "grasp": 1.0, "placement": 1}}}
+    assert sum(c["n"] for c in s["per_config"].values()) == s["n"] == 3
+    assert list(ev.summarise([dict(r, config=c) for r, c in zip(SEL_BOX, [10, 9, "b", "a"])])[
+        "Explicit Selected Layers"]["cloth-corner-box"]["per_config"]) == ["9", "10", "a", "b"]
+
+
+def test_report_refuses_its_own_input_and_foreign_files(tmp_path, capsys):
+    """Issue 14.6: `report X --json X` overwrote its own input; --json over another kind of file needs --force."""
+    x, foreign, summ = tmp_path / "x.jsonl", tmp_path / "config.json", tmp_path / "s.json"
+    write_jsonl(x, ORANGE)
+    foreign.write_text('{"hidden": 64}\n')
+    before = x.read_bytes()
+    assert "is also an input" in refused(capsys, ev.main, ["report", str(x), "--json", str(x)])
+    assert "is also an input" in refused(capsys, ev.main, ["report", str(x), "--json", str(x), "--force"])
+    assert "other than an eval.py summary" in refused(capsys, ev.main, ["report", str(x), "--json", str(foreign)])
+    assert "is a folder" in refused(capsys, ev.main, ["report", str(x), "--json", str(tmp_path)])
+    assert x.read_bytes() == before and foreign.read_text() == '{"hidden": 64}\n'
+    ev.main(["report", str(x), "--json", str(summ)])
+    ev.main(["report", str(x), "--json", str(summ)])                    # its own kind: replaced without --force
+    ev.main(["report", str(x), "--json", str(foreign), "--force"])
+    assert json.loads(foreign.read_text())["Vanilla X-VLA"]["pickplace-orange"]["n"] == 16
+    assert sorted(os.listdir(tmp_path)) == ["config.json", "s.json", "x.jsonl"]     # no temporary files left
+
+
+def test_sim_writers_refuse_what_is_not_theirs(tmp_path, capsys):
+    """Issue 14.6: --out / --json / --filmstrip of `eval.py sim` refuse an input, a folder or a file of another kind
+    (unless --force), before any trial is run; nothing already there changes."""
+    notes, log = tmp_path / "notes.txt", tmp_path / "t.jsonl"
+    notes.write_text("my notes\n")
+    base = ["sim", "--policy", "expert", "--task", "cloth-corner-box", "--trials", "1", "--time-limit", "1"]
+    run = lambda *extra: ev.main(base + list(extra))
+    assert "other than a trial log" in refused(capsys, run, "--out", str(notes), "--append")
+    assert "is a folder" in refused(capsys, run, "--out", str(tmp_path))
+    assert "is also an input" in refused(capsys, run, "--out", str(log), "--json", str(log))
+    assert "other than a PNG image" in refused(capsys, run, "--out", str(log), "--filmstrip", str(notes))
+    assert "other than an eval.py summary" in refused(capsys, run, "--out", str(log), "--json", str(notes))
+    assert notes.read_text() == "my notes\n" and not log.exists()
+    run("--out", str(log))
+    assert "exists; pass --append" in refused(capsys, run, "--out", str(log))
+    run("--out", str(log), "--append")                                  # its own kind: added to
+    assert len(log.read_text().splitlines()) == 2
+    run("--out", str(notes), "--force")                                 # replaced on request
+    assert [ev.validate_trial(json.loads(l))["model"] for l in notes.read_text().splitlines()] == ["expert"]
+
+
+SIM = ["sim", "--policy", "expert", "--task", "cloth-corner-box"]
+ROBOT = ["robot", "--policy", "rest", "--task", "pickplace-orange", "--port", "emulated"]
+OFFLINE = ["offline", "--ckpt", ROOT, "--data", ROOT]
+
+
+@pytest.mark.parametrize("argv, says", [
+    (SIM + ["--trials", "0"], "--trials 0"), (SIM + ["--trials", "abc"], "'abc'"), (SIM + ["--replan", "0"], "--replan 0"),
+    (SIM + ["--replan", "31"], "--replan 31 exceeds the policy's chunk of 30"), (SIM + ["--batch", "0"], "--batch 0"),
+    (SIM + ["--workers", "-2"], "--workers -2"), (SIM + ["--seed", "-1"], "--seed -1"),
+    (SIM + ["--time-limit", "0"], "--time-limit 0"), (SIM + ["--time-limit", "nan"], "--time-limit nan"),
+    (SIM + ["--light", "1", "inf"], "--light inf"), (SIM + ["--cam-jitter", "-0.1"], "--cam-jitter -0.1"),
+    (SIM + ["--colour-temp", "0"], "--colour-temp 0"), (SIM + ["--image-size", "8"], "--image-size 8"),
+    (SIM + ["--film-trials", "0"], "--film-trials 0"), (SIM + ["--threads", "0"], "--threads 0"),
+    (SIM + ["--device", "gpu"], "--device 'gpu'"), (SIM + ["--name", ""], "--name must not be empty"),
+    (["sim", "--policy", "expert", "--task", "folding"], "'folding'"),
+    (SIM + ["--layouts", "train-colours"], "--layouts train-colours is for pickplace-multicolor"),
+    (["sim", "--task", "cloth-corner-box"], "--ckpt DIR is required"),
+    (["sim", "--task", "cloth-corner-box", "--ckpt", "/nonexistent/ck"], "--ckpt /nonexistent/ck is not a folder"),
+    (ROBOT + ["--control-hz", "0"], "--control-hz 0"), (ROBOT + ["--home-seconds", "-1"], "--home-seconds -1"),
+    (ROBOT + ["--cameras", "wrist=fake"], "--cameras wrist=fake"), (ROBOT + ["--cameras", "left=/dev/video0"], "left="),
+    (ROBOT + ["--calibration", "/nonexistent/cal.json"], "--calibration /nonexistent/cal.json does not exist"),
+    (ROBOT[:-1] + ["/dev/ttyNOPE9"], "--port /dev/ttyNOPE9 does not exist"), (ROBOT + ["--replan", "0"], "--replan 0"),
+    (OFFLINE + ["--batch-size", "0"], "--batch-size 0"), (OFFLINE + ["--max-batches", "0"], "--max-batches 0"),
+    (["offline", "--ckpt", ROOT, "--data", "/nonexistent/ds"], "--data /nonexistent/ds is not a folder"),
+    (OFFLINE + ["--dino-weights", "/nonexistent/w.pth"], "--dino-weights /nonexistent/w.pth does not exist"),
+    (["report", "/nonexistent/t.jsonl"], "/nonexistent/t.jsonl' does not exist")])
+def test_every_value_flag_is_checked_before_any_work(argv, says, capsys, tmp_path, monkeypatch):
+    """Issue 14.9: each bad value is refused in one line naming it, exit code 2, before anything runs or is written."""
+    monkeypatch.chdir(tmp_path)                                         # a default --out would land here
+    assert says in refused(capsys, ev.main, argv)
+    assert os.listdir(tmp_path) == []
+
+
+def test_cli_refusal_is_one_line_and_exit_code_2():
+    r = subprocess.run([sys.executable, os.path.join(ROOT, "eval.py")] + SIM + ["--trials", "-3"],
                        capture_output=True, text=True, timeout=60)
-    assert r.returncode != 0 and ":1:" in r.stderr and ":2:" in r.stderr and "no valid trials" in r.stderr
+    assert r.returncode == 2 and r.stderr.strip().splitlines() == [
+        "eval.py sim: --trials -3 is out of range; give a number of at least 1"], r.stderr
+
+
+# ---------------------------------------------------------------- hierarchical bootstrap over training seeds (issue 16)
+
+def seeded(model, seed, target_ids, grasps):
+    return [{"model": model, "task": "cloth-corner-box", "config": i % 4, "trial": i, "train_seed": seed,
+             "target_id": t, "grasp": g, "placement": t} for i, (t, g) in enumerate(zip(target_ids, grasps))]
+
+
+def test_bootstrap_identical_variants_straddle_zero():
+    ctrl = [r for s in range(3) for r in seeded("control", s, [1, 0, 1, 0] * 10, [1, 0, 0.5, 0] * 10)]
+    same = [dict(r, model="same") for r in ctrl]
+    b = ev.bootstrap_vs_control(ctrl + same, "control")["same"]
+    assert (b["seeds"], b["trials"]) == (3, 120)
+    for m in ("target_id", "grasp", "grasp_given_id", "final_placement"):
+        assert b[m]["diff"] == 0.0 and b[m]["ci95"][0] < 0 < b[m]["ci95"][1] and not b[m]["excludes_0"], (m, b[m])
+    assert ev.bootstrap_vs_control(ctrl + same, "control")["same"] == b   # fixed RNG seed: reproducible
+
+
+def test_bootstrap_large_difference_excludes_zero_and_seed_spread_widens_it():
+    ctrl = [r for s in range(3) for r in seeded("control", s, [1, 0, 0, 0] * 25, [0] * 100)]      # ID 25%, grasp 0
+    good = [r for s in range(3) for r in seeded("good", s, [1, 1, 1, 0] * 25, [1, 1, 0, 0] * 25)]  # ID 75%, grasp 50%
+    b = ev.bootstrap_vs_control(ctrl + good, "control")["good"]
+    assert b["target_id"]["diff"] == pytest.approx(0.5) and b["target_id"]["excludes_0"]
+    assert b["grasp"]["diff"] == pytest.approx(0.5) and b["grasp_given_id"]["diff"] == pytest.approx(2 / 3)
+    lo, hi = b["target_id"]["ci95"]
+    # trials alone: sd of a difference of two 300-trial proportions = sqrt(.75*.25/300 * 2) = 0.035 -> about +/-0.07
+    assert 0.40 < lo < 0.46 and 0.54 < hi < 0.60
+    # the same trials, but seed 0 of "good" never identifies: seeds now disagree and the interval must widen
+    spread = [dict(r, target_id=0) if r["train_seed"] == 0 else r for r in good]
+    w = ev.bootstrap_vs_control(ctrl + spread, "control")["good"]["target_id"]
+    assert w["ci95"][1] - w["ci95"][0] > 2 * (hi - lo)
+
+
+def test_bootstrap_single_seed_is_a_trial_bootstrap():
+    one = seeded("control", 0, [1] * 10, [1] * 10) + seeded("v", 0, [1] * 10, [0] * 10)  # no spread within a seed
+    b = ev.bootstrap_vs_control(one, "control")["v"]
+    assert b["seeds"] == 1 and b["target_id"]["ci95"] == [0.0, 0.0] and b["grasp"]["ci95"] == [-1.0, -1.0]
+    with pytest.raises(ValueError, match="control 'nope' has no trials"):
+        ev.bootstrap_vs_control(one, "nope")
 
 
 # ---------------------------------------------------------------- closed loop in the toy world (sim.py)
@@ -346,7 +497,7 @@ def tiny_checkpoint(path, **data_extra):
     return str(path)
 
 
-def test_sim_cli_with_a_checkpoint_writes_jsonl_report_and_filmstrip(tmp_path, one_thread):
+def test_sim_cli_with_a_checkpoint_writes_jsonl_report_and_filmstrip(tmp_path, one_thread, capsys):
     ck = tiny_checkpoint(tmp_path / "ck")
     out, js, film = tmp_path / "t.jsonl", tmp_path / "s.json", tmp_path / "film.png"
     args = ev.build_parser().parse_args(["sim", "--ckpt", ck, "--task", "cloth-corner-box", "--trials", "3",
@@ -362,21 +513,8 @@ def test_sim_cli_with_a_checkpoint_writes_jsonl_report_and_filmstrip(tmp_path, o
         im = Image.open(str(tmp_path / f"film_l{light}_j0.png"))
         assert im.size == (3 * 64, 2 * (64 + 12))   # frames at t = 0, 12 and the last (15) x 2 trials + captions
     # refusing to overwrite: the file keeps its 6 lines
-    with pytest.raises(SystemExit, match="exists"):
-        ev.cmd_sim(args)
+    assert "exists; pass --append" in refused(capsys, ev.cmd_sim, args)
     assert len(out.read_text().splitlines()) == 6
-    with pytest.raises(SystemExit, match="unknown --task"):
-        ev.cmd_sim(ev.build_parser().parse_args(["sim", "--policy", "expert", "--task", "folding"]))
-    with pytest.raises(SystemExit, match="--layouts train-colours is for pickplace-multicolor"):
-        ev.cmd_sim(ev.build_parser().parse_args(["sim", "--policy", "expert", "--task", "cloth-corner-box",
-                                                 "--layouts", "train-colours", "--out", str(tmp_path / "none.jsonl")]))
-    with pytest.raises(SystemExit, match="--trials 0 must be at least 1"):
-        ev.cmd_sim(ev.build_parser().parse_args(["sim", "--policy", "expert", "--task", "cloth-corner-box",
-                                                 "--trials", "0", "--out", str(tmp_path / "none.jsonl")]))
-    with pytest.raises(SystemExit, match="not a checkpoint folder"):
-        ev.cmd_sim(ev.build_parser().parse_args(["sim", "--ckpt", str(tmp_path / "nope"), "--task", "cloth-corner-box",
-                                                 "--out", str(tmp_path / "none.jsonl")]))
-    assert not (tmp_path / "none.jsonl").exists()
 
 
 # ---------------------------------------------------------------- the real-arm loop against the emulated bus
