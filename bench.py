@@ -8,37 +8,38 @@ Run it:
     python bench.py --only ik control render         # a subset of sections
 
 Sections (name: what is timed -- the baseline its ratio is against):
-    matmul    square fp32 matmul FLOP/s, the machine's reference rate for every "achieved FLOP/s" below
-    train     one optimizer step (forward + backward + grad clip + AdamW) at the tiny and the full preset
-              -- the same model's forward alone; achieved FLOP/s (torch.utils.flop_counter on the step) -- matmul
-              rate; peak resident memory (VmHWM, reset through /proc/self/clear_refs) above the model's own
-    infer     one action chunk (VLM once + 10 transformer passes, X-VLA's sampler) -- one VLM pass, one
-              transformer pass, and the 4 s a 30-action chunk lasts at 7.5 Hz (thesis §7.2)
-    ik        robot.ik per control tick warm-started from the last solution along a smooth path -- the same
-              targets from a cold REST_Q seed; convergence rate; random reachable poses; ikpy when importable
-    control   Controller.tick over EmulatedSO101 (SYNC_READ + IK + SYNC_WRITE) -- its parts timed alone, and the
-              33 ms a tick may take at 30 fps
+    matmul    square fp32 matmul FLOP/s: the machine's reference rate for every "achieved FLOP/s" below
+    train     one optimizer step (forward + backward + grad clip + AdamW), tiny preset at B = 8 and 32 and the
+              full preset -- the forward alone; achieved FLOP/s (torch.utils.flop_counter) -- the matmul rate;
+              peak resident memory (VmHWM, reset through /proc/self/clear_refs) -- the weights' own bytes
+    infer     one action chunk, B = 1 (VLM once + 10 transformer passes, X-VLA's sampler) -- one VLM pass and one
+              transformer pass timed alone, and the 4 s a 30-action chunk lasts at 7.5 Hz (thesis §7.2)
+    ik        robot.ik per control tick warm-started along a smooth path -- the same targets from a cold seed
+    control   Controller.tick over EmulatedSO101 (SYNC_READ + IK + SYNC_WRITE) -- its parts alone; the 30 fps budget
     render    sim.World.observe() frames/s at 128x128 and 224x224 -- 128x128
-    datagen   toy dataset generation (data.py generate) seconds per episode -- one expert rollout without writing
-
-Dimension legend: B batch, V views (3), S image size, C chunk (30), 20 ee6d action dims.
-Numbers depend on the load: the machine this repo is developed on has 2 cores shared with other jobs, so the
-load average is recorded before and after. Medians over repetitions; min is also kept in --json.
-Departure: the optimizer step is plain torch AdamW with train.py's betas (0.9, 0.99), one parameter group (the
-0.1x VLM learning-rate group of train.py changes nothing about cost); data loading is not part of the step.
+    datagen   toy dataset generation (data.py generate) seconds per episode -- one expert rollout, nothing written
+The "figures" table at the end repeats the ones the README's performance table tracks (issue 17), with the
+machine line. Legend: B batch, V views (3), S image size, C chunk (30), 20 ee6d action dims.
+Numbers depend on the load (the development machine has 2 cores shared with other jobs), so the load average is
+recorded before and after. Medians over repetitions; min is also kept in --json. Departure: the optimizer step is
+plain torch AdamW with train.py's betas (0.9, 0.99) and one parameter group (train.py's 0.1x VLM group changes
+nothing about cost); data loading is not part of the step.
 """
 import argparse
 import json
+import math
 import os
 import platform
 import statistics
 import sys
 import tempfile
 import time
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass
 
 import numpy as np
 import torch
+
+from eval import OneLineParser, check_output, read_json, refuse
 
 SECTIONS = ("matmul", "train", "infer", "ik", "control", "render", "datagen")
 
@@ -47,7 +48,7 @@ SECTIONS = ("matmul", "train", "infer", "ik", "control", "render", "datagen")
 class BenchConfig:
     matmul_n: int = 2048          # 2n^3 = 17 GFLOP per product: long enough to reach the BLAS plateau
     matmul_reps: int = 5
-    tiny_batch: int = 8           # train.py's tiny preset batch
+    tiny_batches: tuple = (8, 32)  # train.py's tiny preset batch, and the larger one issue 17 tracks
     tiny_reps: int = 10
     full_batch: int = 1           # 0 = skip the full preset (train + infer)
     full_reps: int = 2            # each full step is ~10-60 s on a 2-core CPU
@@ -65,7 +66,7 @@ class BenchConfig:
         if name == "default":
             return BenchConfig()
         if name == "quick":       # seconds: the smoke test; no full preset
-            return BenchConfig(matmul_n=256, matmul_reps=2, tiny_batch=2, tiny_reps=2, full_batch=0,
+            return BenchConfig(matmul_n=256, matmul_reps=2, tiny_batches=(2, 4), tiny_reps=2, full_batch=0,
                                infer_reps=1, ik_ticks=20, ik_random=5, control_ticks=10, render_frames=2,
                                datagen_episodes=1)
         raise ValueError(f"unknown bench preset {name!r}; use 'default' or 'quick'")
@@ -75,52 +76,13 @@ class BenchConfig:
 # Measuring helpers
 # ----------------------------------------------------------------------------------------------------------
 
-def machine_info():
-    cpu = platform.processor() or "unknown"
+def _kib(path, key):
+    """A "Key: N kB" line of /proc/meminfo or /proc/self/status in bytes (None off Linux)."""
     try:
-        with open("/proc/cpuinfo") as f:
-            for line in f:
-                if line.startswith("model name"):
-                    cpu = line.split(":", 1)[1].strip()
-                    break
-    except OSError:
-        pass
-    mem = _meminfo()
-    return dict(cpu=cpu, cores=os.cpu_count(), torch_threads=torch.get_num_threads(), torch=torch.__version__,
-                numpy=np.__version__, python=platform.python_version(), platform=platform.platform(),
-                mem_total_gb=round(mem.get("MemTotal", 0) / 2**30, 1), loadavg_start=_loadavg(),
-                date_utc=time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()))
-
-
-def _loadavg():
-    try:
-        return [round(x, 2) for x in os.getloadavg()]
-    except OSError:
+        with open(path) as f:
+            return next(int(l.split()[1]) * 1024 for l in f if l.startswith(key + ":"))
+    except (OSError, StopIteration):
         return None
-
-
-def _meminfo():
-    """/proc/meminfo in bytes (empty dict off Linux)."""
-    out = {}
-    try:
-        with open("/proc/meminfo") as f:
-            for line in f:
-                k, v = line.split(":", 1)
-                out[k] = int(v.split()[0]) * 1024
-    except OSError:
-        pass
-    return out
-
-
-def _status_bytes(key):
-    try:
-        with open("/proc/self/status") as f:
-            for line in f:
-                if line.startswith(key + ":"):
-                    return int(line.split()[1]) * 1024
-    except OSError:
-        pass
-    return None
 
 
 def reset_peak_rss():
@@ -131,6 +93,32 @@ def reset_peak_rss():
         return True
     except OSError:
         return False
+
+
+def _loadavg():
+    return [round(x, 2) for x in os.getloadavg()] if hasattr(os, "getloadavg") else None
+
+
+def machine_info():
+    return dict(cpu=_cpu_name(), cores=os.cpu_count(), torch_threads=torch.get_num_threads(), torch=torch.__version__,
+                numpy=np.__version__, python=platform.python_version(), platform=platform.platform(),
+                mem_total_gb=round((_kib("/proc/meminfo", "MemTotal") or 0) / 2**30, 1), loadavg_start=_loadavg(),
+                date_utc=time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()))
+
+
+def _cpu_name():
+    try:
+        with open("/proc/cpuinfo") as f:
+            return next(l.split(":", 1)[1].strip() for l in f if l.startswith("model name"))
+    except (OSError, StopIteration):
+        return platform.processor() or "unknown CPU"
+
+
+def machine_line(m):
+    """One line naming the machine a measurement came from (also reproduce.py's results.md)."""
+    return (f"machine: {m['cpu']}, {m['cores']} cores, {m['mem_total_gb']} GiB, torch {m['torch']} "
+            f"({m['torch_threads']} threads), python {m['python']}; load {m['loadavg_start']} -> "
+            f"{m.get('loadavg_end', _loadavg())}; {m['date_utc']}")
 
 
 def timed(fn, reps, warmup=1):
@@ -198,17 +186,20 @@ def synthetic_batch(mcfg, B, seed=0):
                 proprio=torch.randn(B, mcfg.proprio_dim, generator=g), action=action)
 
 
-def _params_bytes(model):
-    return sum(p.numel() * p.element_size() for p in model.parameters())
-
-
 def full_memory_estimate(mcfg, B, optim):
     """Bytes a full-preset step needs: weights + grads (+ 2 AdamW moments) + an activation allowance measured on
     this code base (~3 GB at B=1, 224 px, 2 valid views; scaled linearly in B)."""
     from model import build_meta
     n = build_meta(mcfg).num_parameters()
-    per = 4 * (2 + (2 if optim == "adamw" else 0))
-    return n * per + int(3e9) * B, n
+    return n * 4 * (2 + (2 if optim == "adamw" else 0)) + int(3e9) * B, n
+
+
+def _peak_row(table, section, name, peak, rss0, model):
+    """Peak resident memory (VmHWM since reset_peak_rss()) against the weights' bytes, where /proc tells it."""
+    if peak is not None and rss0 is not None:
+        w = sum(p.numel() * p.element_size() for p in model.parameters())
+        table.add(section, f"{name} peak RSS", peak / 2**30, "GiB", (peak - rss0) / w,
+                  "weights (extra bytes during the call / weight bytes)")
 
 
 def bench_train(name, model, batch, reps, optim, matmul_rate, table, log):
@@ -222,8 +213,7 @@ def bench_train(name, model, batch, reps, optim, matmul_rate, table, log):
 
     def step():
         opt.zero_grad(set_to_none=True)
-        out = model(**batch)
-        out["total"].backward()
+        model(**batch)["total"].backward()
         torch.nn.utils.clip_grad_norm_(params, 10.0)                # train.py grad clip (LeRobot XVLAAdamW)
         opt.step()
 
@@ -231,31 +221,26 @@ def bench_train(name, model, batch, reps, optim, matmul_rate, table, log):
         with torch.no_grad():
             model(**batch)
 
-    rss0 = _status_bytes("VmRSS")
-    peak_ok = reset_peak_rss()
+    rss0 = _kib("/proc/self/status", "VmRSS") if reset_peak_rss() else None
     counter = FlopCounterMode(display=False)
     t0 = time.perf_counter()
     with counter:                                                   # first step: counts FLOPs, allocates state
         step()
-    first = time.perf_counter() - t0
-    flops = counter.get_total_flops()
+    first, flops = time.perf_counter() - t0, counter.get_total_flops()
     t_step = timed(step, reps, warmup=0)
-    peak = _status_bytes("VmHWM") if peak_ok else None
+    peak = _kib("/proc/self/status", "VmHWM") if rss0 is not None else None
     t_fwd = timed(forward, reps, warmup=0)
-    B = batch["images"].shape[0]
-    achieved = flops / t_step["median"]
-    table.add("train", f"{name} step, B={B}, {optim}", t_step["median"] * 1e3, "ms", t_step["median"] / t_fwd["median"],
-              "forward alone (no grad)")
-    table.add("train", f"{name} achieved", achieved / 1e9, "GFLOP/s", achieved / matmul_rate if matmul_rate else None,
-              "matmul rate", note=f"{flops / 1e9:.1f} GFLOP/step")
-    if peak is not None:
-        table.add("train", f"{name} peak RSS", peak / 2**30, "GiB", (peak - rss0) / _params_bytes(model),
-                  "weights (extra bytes during the step / weight bytes)")
-    log(f"train {name}: step {t_step['median']:.3f} s (first {first:.2f} s), fwd {t_fwd['median']:.3f} s, "
+    B, achieved = batch["images"].shape[0], flops / t_step["median"]
+    table.add("train", f"{name} step, B={B}, {optim}", t_step["median"] * 1e3, "ms",
+              t_step["median"] / t_fwd["median"], "forward alone (no grad)")
+    table.add("train", f"{name} B={B} achieved", achieved / 1e9, "GFLOP/s",
+              achieved / matmul_rate if matmul_rate else None, "matmul rate", note=f"{flops / 1e9:.1f} GFLOP/step")
+    _peak_row(table, "train", f"{name} B={B}", peak, rss0, model)
+    log(f"train {name} B={B}: step {t_step['median']:.3f} s (first {first:.2f} s), fwd {t_fwd['median']:.3f} s, "
         f"{flops / 1e9:.1f} GFLOP, peak RSS {None if peak is None else round(peak / 2**30, 2)} GiB")
     opt.zero_grad(set_to_none=True)
     del opt
-    return dict(batch=B, optim=optim, step=t_step, forward=t_fwd, first_step_s=first, flops=flops,
+    return dict(name=name, batch=B, optim=optim, step=t_step, forward=t_fwd, first_step_s=first, flops=flops,
                 achieved_flops_per_s=achieved, peak_rss_bytes=peak, rss_before_bytes=rss0,
                 params=sum(p.numel() for p in params))
 
@@ -263,19 +248,18 @@ def bench_train(name, model, batch, reps, optim, matmul_rate, table, log):
 def bench_infer(name, model, reps, table, log):
     """generate_actions at B=1: the VLM once + cfg.num_denoising_steps transformer passes."""
     model.eval()
-    mcfg = model.cfg
-    b = synthetic_batch(mcfg, 1, seed=1)
+    mcfg, b = model.cfg, synthetic_batch(model.cfg, 1, seed=1)
     args = (b["input_ids"], b["images"], b["image_mask"])
+    rss0 = _kib("/proc/self/status", "VmRSS") if reset_peak_rss() else None
     with torch.no_grad():
-        vlm = model.forward_vlm(*args)
-        eps = model.sample_noise(1)
-        t = torch.full((1,), 0.5)
+        eps, t = model.sample_noise(1), torch.full((1,), 0.5)
         chunk = timed(lambda: model.generate_actions(*args, b["domain_id"], b["proprio"], eps=eps), reps)
+        peak = _kib("/proc/self/status", "VmHWM") if rss0 is not None else None
+        vlm = model.forward_vlm(*args)
         t_vlm = timed(lambda: model.forward_vlm(*args), reps)
         t_pass = timed(lambda: model.transformer(b["domain_id"], vlm["vlm_features"], vlm["aux_visual_inputs"],
                                                  eps, b["proprio"], t), reps)
-    steps = mcfg.num_denoising_steps
-    budget = mcfg.chunk / 7.5                                       # 30 actions at 7.5 Hz = 4 s (thesis §7.2)
+    steps, budget = mcfg.num_denoising_steps, mcfg.chunk / 7.5     # 30 actions at 7.5 Hz = 4 s (thesis §7.2)
     table.add("infer", f"{name} action chunk (VLM + {steps} passes), B=1", chunk["median"] * 1e3, "ms",
               chunk["median"] / (t_vlm["median"] + steps * t_pass["median"]), f"VLM + {steps} x pass timed alone")
     table.add("infer", f"{name} VLM pass", t_vlm["median"] * 1e3, "ms", t_vlm["median"] / chunk["median"], "chunk")
@@ -283,8 +267,10 @@ def bench_infer(name, model, reps, table, log):
               "chunk")
     table.add("infer", f"{name} chunk vs real time", chunk["median"], "s", chunk["median"] / budget,
               f"{budget:g} s a chunk lasts at 7.5 Hz")
+    _peak_row(table, "infer", f"{name} chunk", peak, rss0, model)
     log(f"infer {name}: chunk {chunk['median']:.3f} s, vlm {t_vlm['median']:.3f} s, pass {t_pass['median']:.4f} s")
-    return dict(chunk=chunk, vlm=t_vlm, transformer_pass=t_pass, steps=steps, realtime_budget_s=budget)
+    return dict(name=name, chunk=chunk, vlm=t_vlm, transformer_pass=t_pass, steps=steps, realtime_budget_s=budget,
+                peak_rss_bytes=peak)
 
 
 def bench_models(cfg, matmul_rate, table, log, do_train=True, do_infer=True):
@@ -294,21 +280,19 @@ def bench_models(cfg, matmul_rate, table, log, do_train=True, do_infer=True):
     tiny = XVLA(XVLAConfig.preset("tiny"))
     if do_infer:
         res["infer_tiny"] = bench_infer("tiny", tiny, max(cfg.infer_reps, 3), table, log)
-    if do_train:
-        res["train_tiny"] = bench_train("tiny", tiny, synthetic_batch(tiny.cfg, cfg.tiny_batch), cfg.tiny_reps, "adamw",
-                                        matmul_rate, table, log)
+    for B in cfg.tiny_batches if do_train else ():
+        res[f"train_tiny_b{B}"] = bench_train("tiny", tiny, synthetic_batch(tiny.cfg, B), cfg.tiny_reps, "adamw",
+                                              matmul_rate, table, log)
     del tiny
     if cfg.full_batch <= 0:
         table.add("train", "full preset", None, "", note="skipped (--full-batch 0)")
         return res
-    mcfg = XVLAConfig.preset("full")
-    optim = cfg.full_optim
+    mcfg, optim = XVLAConfig.preset("full"), cfg.full_optim
     need, n = full_memory_estimate(mcfg, cfg.full_batch, optim)
-    avail = _meminfo().get("MemAvailable")
+    avail = _kib("/proc/meminfo", "MemAvailable")
     if do_train and avail is not None and need > avail and optim == "adamw":
-        need_sgd, _ = full_memory_estimate(mcfg, cfg.full_batch, "sgd")
         log(f"full preset: AdamW needs ~{need / 2**30:.1f} GiB, {avail / 2**30:.1f} GiB available -> SGD step instead")
-        optim, need = "sgd", need_sgd
+        optim, need = "sgd", full_memory_estimate(mcfg, cfg.full_batch, "sgd")[0]
     if avail is not None and need > avail:
         msg = f"skipped: needs ~{need / 2**30:.1f} GiB, {avail / 2**30:.1f} GiB available"
         table.add("train", "full preset", None, "", note=msg)
@@ -321,9 +305,9 @@ def bench_models(cfg, matmul_rate, table, log, do_train=True, do_infer=True):
     if do_infer:
         res["infer_full"] = bench_infer("full", full, cfg.infer_reps, table, log)
     if do_train:
-        res["train_full"] = bench_train("full", full, synthetic_batch(mcfg, cfg.full_batch), cfg.full_reps, optim,
-                                        matmul_rate, table, log)
-        tt, tf = res.get("train_tiny"), res["train_full"]
+        tf = res["train_full"] = bench_train("full", full, synthetic_batch(mcfg, cfg.full_batch), cfg.full_reps,
+                                             optim, matmul_rate, table, log)
+        tt = res.get(f"train_tiny_b{cfg.tiny_batches[0]}") if cfg.tiny_batches else None
         if tt:
             rt, rf = tf["step"]["median"] / tt["step"]["median"], tf["flops"] / tt["flops"]
             table.add("train", "full / tiny step time", rt, "x", rt / rf, f"FLOP ratio full / tiny ({rf:.0f}x)",
@@ -468,22 +452,17 @@ def bench_control(cfg, table, log):
 # ----------------------------------------------------------------------------------------------------------
 
 def bench_render(cfg, table, log):
-    try:
-        import sim
-    except ImportError as e:
-        table.add("render", "toy world", None, "", note=f"sim.py not importable: {e}")
-        return None
+    import sim
     res = {}
-    base = None
     for task in ("pickplace-multicolor", "cloth-corner-fold"):
+        base = None
         for size in cfg.render_sizes:
             w = sim.World(task, seed=0, image_size=size)
             w.reset()
             t = timed(lambda: w.observe(annotations=False), cfg.render_frames)
             ta = timed(lambda: w.observe(annotations=True), cfg.render_frames)
             fps = 1.0 / t["median"]
-            if base is None or size == cfg.render_sizes[0]:
-                base = fps
+            base = base or fps                                      # the first (smallest) size of this task
             table.add("render", f"{task} {size}x{size} (primary + wrist)", fps, "frames/s", fps / base,
                       f"{cfg.render_sizes[0]}x{cfg.render_sizes[0]} same task",
                       note=f"with annotations {1.0 / ta['median']:.1f} fps")
@@ -495,18 +474,9 @@ def bench_render(cfg, table, log):
 def bench_datagen(cfg, table, log):
     """Seconds per recorded episode of data.generate_toy (tiny preset; failed expert demos are redone and count)
     against one expert rollout with observe() at the same size, nothing written."""
-    try:
-        import sim
-        import data
-    except ImportError as e:
-        table.add("datagen", "toy dataset", None, "", note=f"not importable: {e}")
-        return None
-    gen = getattr(data, "generate_toy", None)
-    if gen is None:
-        table.add("datagen", "toy dataset", None, "", note="data.py has no generate_toy() yet")
-        return None
-    task, n = "pickplace-multicolor", cfg.datagen_episodes
-    size = data.ToyConfig.preset("tiny").image_size
+    import data
+    import sim
+    task, n, size = "pickplace-multicolor", cfg.datagen_episodes, data.ToyConfig.preset("tiny").image_size
     w = sim.World(task, seed=0, image_size=size)
     w.reset()
     ex = sim.Expert(w)
@@ -517,7 +487,7 @@ def bench_datagen(cfg, table, log):
     roll = time.perf_counter() - t0
     with tempfile.TemporaryDirectory() as tmp:
         t0 = time.perf_counter()
-        gen(task=task, out=os.path.join(tmp, "ds"), episodes=n, preset="tiny", seed=0)
+        data.generate_toy(task=task, out=os.path.join(tmp, "ds"), episodes=n, preset="tiny", seed=0)
         per = (time.perf_counter() - t0) / n
     table.add("datagen", f"{task} episode (data.py generate_toy, tiny, {size} px)", per, "s", per / roll,
               "one expert rollout with observe(), nothing written", note=f"{n} episodes")
@@ -529,11 +499,27 @@ def bench_datagen(cfg, table, log):
 # Run
 # ----------------------------------------------------------------------------------------------------------
 
+def headline(res):
+    """The figures the README's performance table tracks (issue 17), picked from this run: [(figure, value, detail)].
+    Each one's same-run baseline ratios are in the main table."""
+    gib = lambda b: "" if b is None else f"peak RSS {b / 2**30:.1f} GiB"
+    out = [(f"{v['name']} train step B={v['batch']} ({v['optim']})", f"{v['step']['median'] * 1e3:.0f} ms",
+            gib(v["peak_rss_bytes"])) for k, v in res.items() if k.startswith("train_")]
+    out += [(f"{v['name']} action chunk B=1 (VLM + {v['steps']} passes)", f"{v['chunk']['median'] * 1e3:.0f} ms",
+             gib(v["peak_rss_bytes"])) for k, v in res.items() if k.startswith("infer_")]
+    ik, ctl = res.get("ik") or {}, res.get("control") or {}
+    if "warm_s" in ik:
+        out.append(("IK per target (warm-started 30 fps path)", f"{ik['warm_s'] * 1e3:.2f} ms",
+                    f"converged {ik['warm_converged']:.0%}, {ik['warm_iters']:.1f} iterations"))
+    if "tick_s" in ctl:
+        out.append(("control tick over the emulated bus", f"{1 / ctl['tick_s']:.0f} ticks/s",
+                    f"median tick {ctl['tick_s'] * 1e3:.2f} ms, {ctl['ok']}/{ctl['ticks']} ok"))
+    return out
+
+
 def run(cfg, only=SECTIONS, log=print):
-    table, res = Table(), {}
-    info = machine_info()
-    log(f"machine: {info['cpu']}, {info['cores']} cores, torch {info['torch']} ({info['torch_threads']} threads), "
-        f"load {info['loadavg_start']}")
+    table, res, info = Table(), {}, machine_info()
+    log(machine_line(info))
     rate = None
     if "matmul" in only or "train" in only:
         res["matmul"] = bench_matmul(cfg, table, log)
@@ -550,23 +536,24 @@ def run(cfg, only=SECTIONS, log=print):
                 res[name] = dict(error=f"{type(e).__name__}: {e}")
                 log(f"{name}: FAILED {type(e).__name__}: {e}")
     info["loadavg_end"] = _loadavg()
-    return dict(machine=info, config=asdict(cfg), rows=table.rows, results=res), table
+    return dict(machine=info, config=asdict(cfg), rows=table.rows, results=res, headline=headline(res)), table
 
 
 def _jsonable(x):
+    """Plain JSON: numpy scalars unwrapped, tuples as lists, non-finite floats as null (NaN is not JSON)."""
     if isinstance(x, dict):
         return {str(k): _jsonable(v) for k, v in x.items()}
     if isinstance(x, (list, tuple)):
         return [_jsonable(v) for v in x]
-    if isinstance(x, (np.floating, np.integer, np.bool_)):
-        return x.item()
-    return x
+    x = x.item() if isinstance(x, (np.floating, np.integer, np.bool_)) else x
+    return None if isinstance(x, float) and not math.isfinite(x) else x
 
 
 def main(argv=None):
-    ap = argparse.ArgumentParser(description="Speed and memory benchmarks as ratios against same-run baselines.")
+    ap = OneLineParser(prog="bench.py", description="Speed and memory benchmarks as ratios against same-run baselines.")
     ap.add_argument("--quick", action="store_true", help="smallest settings (seconds; the smoke test), no full preset")
     ap.add_argument("--json", default=None, help="also write machine, config, table rows and raw numbers here")
+    ap.add_argument("--force", action="store_true", help="replace a --json file that bench.py did not write")
     ap.add_argument("--only", nargs="+", default=list(SECTIONS), choices=SECTIONS, help="run only these sections")
     ap.add_argument("--full-batch", type=int, default=None,
                     help="batch of the full-preset step (default 1; 0 skips the full preset: it needs ~20 GB RAM)")
@@ -577,33 +564,28 @@ def main(argv=None):
                     help="torch threads (0 = torch's default). Default 1: on a shared 2-core machine two OpenMP threads "
                          "spin at barriers while other jobs hold the cores; we measured tiny steps 30-60x slower")
     a = ap.parse_args(argv)
-    if a.threads < 0:
-        ap.error(f"--threads {a.threads}: give a positive number of threads, or 0 for torch's default")
+    for flag, v, lo in (("--threads", a.threads, 0), ("--full-batch", a.full_batch, 0), ("--reps", a.reps, 1)):
+        if v is not None and v < lo:
+            refuse(f"bench.py: {flag} {v} must be at least {lo}" + (" (0 = torch's default)" if flag == "--threads"
+                                                                    else " (0 skips the full preset)" if lo == 0 else ""))
+    check_output("bench.py", "--json", a.json, "a bench.py report",
+                 lambda p: isinstance(read_json(p), dict) and {"machine", "rows"} <= set(read_json(p)), a.force)
     if a.threads > 0:
         torch.set_num_threads(a.threads)
     cfg = BenchConfig.preset("quick" if a.quick else "default")
-    if a.full_batch is not None:
-        if a.full_batch < 0:
-            ap.error(f"--full-batch {a.full_batch}: give 0 (skip) or a positive batch size")
-        cfg.full_batch = a.full_batch
-    if a.full_optim:
-        cfg.full_optim = a.full_optim
-    if a.reps is not None:
-        cfg.tiny_reps = max(1, a.reps)
+    cfg.full_batch = cfg.full_batch if a.full_batch is None else a.full_batch
+    cfg.full_optim = a.full_optim or cfg.full_optim
+    cfg.tiny_reps = cfg.tiny_reps if a.reps is None else a.reps
     torch.manual_seed(0)
     report, table = run(cfg, only=tuple(a.only), log=lambda s: print(s, file=sys.stderr, flush=True))
     print(table.markdown())
-    m = report["machine"]
-    print(f"\nmachine: {m['cpu']}, {m['cores']} cores, {m['mem_total_gb']} GiB, torch {m['torch']} "
-          f"({m['torch_threads']} threads), python {m['python']}; load {m['loadavg_start']} -> {m['loadavg_end']}; "
-          f"{m['date_utc']}")
+    print("\nFigures the README's performance table tracks (issue 17):\n\n| figure | value | detail |\n|---|---:|---|")
+    print("\n".join(f"| {f} | {v} | {d} |" for f, v, d in report["headline"]))
+    print("\n" + machine_line(report["machine"]))
     if a.json:
-        d = os.path.dirname(os.path.abspath(a.json))
-        os.makedirs(d, exist_ok=True)
-        tmp = a.json + ".tmp"
-        with open(tmp, "w") as f:
-            json.dump(_jsonable(report), f, indent=1)
-        os.replace(tmp, a.json)
+        from model import write_atomic
+        os.makedirs(os.path.dirname(os.path.abspath(a.json)), exist_ok=True)
+        write_atomic(a.json, json.dumps(_jsonable(report), indent=1, allow_nan=False))
         print(f"wrote {a.json}", file=sys.stderr)
     return report
 

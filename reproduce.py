@@ -6,7 +6,9 @@ Run it:
     python reproduce.py --out runs/repro --tasks pickplace-multicolor --trials 24
     python reproduce.py --preset full --xvla-base DIR_OF_lerobot_xvla-base --tokenizer DIR --out runs/full
 Run it again with the same --out to resume: finished stages (a done-marker in OUT/stages/) are reused, an
-interrupted training run continues from its train_state.pt, a partial dataset folder is completed.
+interrupted training run continues from its train state, a partial dataset folder is completed. --out must be
+absent, empty or an earlier run of this script (it has OUT/stages/); anything else is refused unless --force.
+Every flag is checked before any work: a bad value is one line on stderr and exit code 2.
 
 Stages, in the thesis's order (§7.2, §8; each one a subprocess of the stage's own CLI, log in OUT/logs/):
     data/T            python data.py generate           toy datasets (Table 1 tasks)
@@ -34,7 +36,6 @@ cloth task from that task's baseline (the thesis distils one from the cloth-fold
 preset's dataset sizes and step counts are ours (ReproConfig below, with the reason for each); every child gets
 OMP_NUM_THREADS=1 (bench.py: two OpenMP threads on a shared 2-core box ran tiny steps 30-60x slower).
 """
-import argparse
 import json
 import os
 import shlex
@@ -42,6 +43,8 @@ import subprocess
 import sys
 import time
 from dataclasses import asdict, dataclass, field
+
+from eval import OneLineParser, check_output, read_trials, refuse, wilson, write_json_atomic
 
 HERE = os.path.dirname(os.path.abspath(__file__))
 TASKS = ("pickplace-orange", "pickplace-multicolor", "cloth-corner-box", "cloth-corner-fold")
@@ -235,26 +238,18 @@ def marker_path(out, stage):
     return os.path.join(out, "stages", stage.key + ".json")
 
 
-def _write_json(obj, path):
-    os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
-    tmp = path + ".tmp"
-    with open(tmp, "w") as f:
-        json.dump(obj, f, indent=1)
-    os.replace(tmp, path)
-
-
 def _prepare_retry(stage):
     """argv for a stage whose previous attempt was interrupted (no done-marker, output present)."""
-    if stage.kind in ("train", "distill"):
-        if os.path.isfile(os.path.join(stage.out, "train_state.pt")):
-            return stage.cmd + stage.resume                    # exact resume (train.py / distill.py --resume)
-        if os.path.isdir(stage.out) and not os.path.isfile(os.path.join(stage.out, "model.safetensors")):
-            return stage.cmd                                   # only logs so far: the child starts afresh
-        if os.path.isdir(stage.out):
-            return stage.cmd + stage.resume
+    files = os.listdir(stage.out) if os.path.isdir(stage.out) else []
+    if stage.kind in ("train", "distill") and (any(f.startswith("train_state") for f in files)
+                                               or "model.safetensors" in files):
+        return stage.cmd + stage.resume                        # exact resume (train.py / distill.py --resume)
     if stage.kind in ("eval", "check") and os.path.exists(stage.out):
-        os.replace(stage.out, stage.out + ".partial")          # eval.py refuses to overwrite; keep the old lines
-    return stage.cmd                                           # data.py generate completes a partial folder itself
+        keep, i = stage.out + ".partial", 1                    # eval.py refuses to overwrite: keep the old lines
+        while os.path.exists(keep):                            # ... and those of any earlier interruption
+            keep, i = f"{stage.out}.partial{i}", i + 1
+        os.replace(stage.out, keep)
+    return stage.cmd          # nothing, or only logs: a fresh start; data.py generate completes a partial folder
 
 
 def _reused(stage, out, log):
@@ -304,7 +299,7 @@ def _finish(job, status, ru, out, log):
                           f"to resume.\n--- last lines of the log ---\n{tail}")
     done = dict(name=stage.name, cmd=stage.cmd, seconds=dt, cpu_seconds=cpu,
                 finished=time.strftime("%Y-%m-%d %H:%M:%S UTC", time.gmtime()))
-    _write_json(done, marker_path(out, stage))
+    write_json_atomic(done, marker_path(out, stage))
     log(f"[ ok ] {stage.name}  {dt:.0f} s wall, {cpu:.0f} s CPU")
     return done
 
@@ -378,23 +373,11 @@ def run_pipeline(plan, out, env=None, log=print, only=None, jobs=1):
 # The report: results.md + results.json
 # ----------------------------------------------------------------------------------------------------------
 
-def _read_jsonl(path):
-    recs = []
-    if os.path.isfile(path):
-        with open(path) as f:
-            for line in f:
-                line = line.strip()
-                if line:
-                    recs.append(json.loads(line))
-    return recs
-
-
 def learning_check(records, colour_records=()):
     """Approach / grasp of the multicolour baseline. The target (the issue: "with known colours ... over >= 100
     trials") is read on `colour_records`, every pair of the training colours (eval.py --layouts train-colours);
     `records` (the thesis layouts) add the thesis's familiarity view, where a known commanded colour also meets
     the unseen red (orange/red), a generalisation test rather than the task that was trained."""
-    from eval import wilson                                                 # the report's own interval
     out = {}
     groups = {"training colours, every pair and side": list(colour_records),
               "thesis layouts, known commanded colour": [r for r in records if r.get("commanded") in KNOWN],
@@ -415,12 +398,14 @@ def learning_check(records, colour_records=()):
     return out
 
 
+def _load(path):
+    with open(path, encoding="utf-8") as f:
+        return json.load(f)
+
+
 def _last_val(ckpt):
     path = os.path.join(ckpt, "val.json")
-    if not os.path.isfile(path):
-        return None
-    with open(path) as f:
-        vals = json.load(f)
+    vals = _load(path) if os.path.isfile(path) else None
     return vals[-1] if vals else None
 
 
@@ -430,67 +415,60 @@ def _fmt(x, nd=4):
 
 def write_report(plan, models, out, timings, cfg, argv, env=None):
     """OUT/results.md and OUT/results.json from what the stages left behind (works on a partial run too)."""
+    import bench                                                # the machine line of every measurement here
+    from model import write_atomic
     res = dict(command="python reproduce.py " + " ".join(argv), date_utc=time.strftime("%Y-%m-%d %H:%M UTC",
-               time.gmtime()), config=asdict(cfg), stages={}, eval={}, val={}, check=None, distill={})
-    md = [f"# Toy-world reproduction results", "",
-          f"Command: `{res['command']}`  ", f"Date: {res['date_utc']}  ", _machine_line(), ""]
+               time.gmtime()), machine=bench.machine_info(), config=asdict(cfg), stages={}, eval={}, val={},
+               check=None, distill={})
+    res["machine"]["torch_threads"] = cfg.threads               # what each child runs with (OMP_NUM_THREADS)
+    md = ["# Toy-world reproduction results", "", f"Command: `{res['command']}`  ", f"Date: {res['date_utc']}  ",
+          "M" + bench.machine_line(res["machine"])[1:], ""]
     # stage timings: where the time goes
-    total, cpu_total = 0.0, 0.0
-    rows = []
+    marks = {st.name: _load(marker_path(out, st)) for st in plan if os.path.isfile(marker_path(out, st))}
+    by_kind, rows = {}, []
     for st in plan:
-        mp = marker_path(out, st)
-        if os.path.isfile(mp):
-            with open(mp) as f:
-                m = json.load(f)
-            total += m["seconds"]
-            cpu_total += m.get("cpu_seconds", 0.0)
-            res["stages"][st.name] = dict(seconds=m["seconds"], cpu_seconds=m.get("cpu_seconds"),
-                                          finished=m["finished"], status="done")
-            rows.append((st.name, st.kind, m["seconds"], m.get("cpu_seconds")))
-        else:
+        m = marks.get(st.name)
+        if m is None:
             res["stages"][st.name] = dict(status="not done")
-            rows.append((st.name, st.kind, None, None))
-    by_kind = {}
-    for _, k, s, c in rows:
-        if s is not None:
-            w, cp = by_kind.get(k, (0.0, 0.0))
-            by_kind[k] = (w + s, cp + (c or 0.0))
-    res["seconds_total"], res["cpu_seconds_total"] = total, cpu_total
+            rows.append(f"| {st.name} | {st.kind} | not done |  |")
+            continue
+        res["stages"][st.name] = dict(seconds=m["seconds"], cpu_seconds=m.get("cpu_seconds"), finished=m["finished"],
+                                      status="done")
+        w, c = by_kind.get(st.kind, (0.0, 0.0))
+        by_kind[st.kind] = (w + m["seconds"], c + m.get("cpu_seconds", 0.0))
+        cpu = m.get("cpu_seconds")
+        rows.append(f"| {st.name} | {st.kind} | {m['seconds']:.0f} | {'' if cpu is None else f'{cpu:.0f}'} |")
+    res["seconds_total"] = total = sum(w for w, _ in by_kind.values())
+    res["cpu_seconds_total"] = cpu_total = sum(c for _, c in by_kind.values())
     res["seconds_by_kind"] = {k: dict(wall=w, cpu=c) for k, (w, c) in by_kind.items()}
-    done_n = sum(s is not None for _, _, s, _ in rows)
-    md += ["## Stages", "", f"{done_n} of {len(rows)} stages done: {total / 60:.1f} min wall, {cpu_total / 60:.1f} min "
-           f"CPU (each child runs one thread, so CPU time is what the stages cost on an idle machine; wall time also "
-           f"counts whatever else shared the cores). By kind (wall / CPU min): " +
+    md += ["## Stages", "", f"{len(marks)} of {len(plan)} stages done: {total / 60:.1f} min wall, {cpu_total / 60:.1f} "
+           f"min CPU (each child runs one thread, so CPU time is what the stages cost on an idle machine; wall time "
+           f"also counts whatever else shared the cores). By kind (wall / CPU min): " +
            ", ".join(f"{k} {w / 60:.1f} / {c / 60:.1f}" for k, (w, c) in sorted(by_kind.items(), key=lambda kv: -kv[1][1]))
-           + ".", "", "| stage | kind | wall s | CPU s |", "|---|---|---:|---:|"]
-    md += [f"| {n} | {k} | {'not done' if s is None else f'{s:.0f}'} | {'' if c is None else f'{c:.0f}'} |"
-           for n, k, s, c in rows]
-    md.append("")
+           + ".", "", "| stage | kind | wall s | CPU s |", "|---|---|---:|---:|"] + rows + [""]
 
     # learning check
-    done = lambda st: os.path.isfile(st.out) and os.path.isfile(marker_path(out, st))
-    chk = {st.meta.get("layouts", "thesis"): st for st in plan if st.kind == "check" and done(st)}
+    done = lambda st: os.path.isfile(st.out) and st.name in marks
+    chk = {st.meta.get("layouts", "thesis"): read_trials([st.out])[0] for st in plan if st.kind == "check" and done(st)}
     if chk:
-        c = learning_check(_read_jsonl(chk["thesis"].out) if "thesis" in chk else [],
-                           _read_jsonl(chk["train-colours"].out) if "train-colours" in chk else [])
-        res["check"] = c
+        c = res["check"] = learning_check(chk.get("thesis", []), chk.get("train-colours", []))
         md += ["## Learning check: multicolour baseline", "",
                "Target (issue): approach >= 90% and grasp >= 70% over >= 100 trials with known colours, read on "
                "every pair of the training colours (orange, blue, black) on both sides. "
                f"**{'MET' if c['met'] else 'NOT MET'}.** The thesis layouts follow (familiarity of the commanded "
                "colour; orange/red pits a known colour against an unseen one).", "",
                "| trials | n | approach [95% CI] | grasp [95% CI] | wrong cube |", "|---|---:|---|---|---|"]
-        for g in [k for k in c if isinstance(c[k], dict) and "n" in c[k]]:
-            r = c[g]
-            ci = lambda s: "–" if r[s] is None else f"{100 * r[s]:.1f}% [{100 * r[s + '_ci95'][0]:.0f}, {100 * r[s + '_ci95'][1]:.0f}]"
+        for g, r in ((k, v) for k, v in c.items() if isinstance(v, dict) and "n" in v):
+            ci = lambda s: "–" if r[s] is None else \
+                f"{100 * r[s]:.1f}% [{100 * r[s + '_ci95'][0]:.0f}, {100 * r[s + '_ci95'][1]:.0f}]"
             md.append(f"| {g} | {r['n']} | {ci('approach')} | {ci('grasp')} | {ci('wrong_cube')} |")
         md.append("")
 
     # thesis tables per task: eval.py report over every model's JSONL for that task
     md += ["## Closed-loop evaluation (eval.py sim; thesis Tables 3-8, 13-20 layout)", ""]
     for t in TASKS:
-        files = [st.out for st in plan if st.kind == "eval" and st.meta["task"] == t and os.path.isfile(st.out)
-                 and os.path.isfile(marker_path(out, st))]
+        evals = [st for st in plan if st.kind == "eval" and st.meta["task"] == t]
+        files = [st.out for st in evals if done(st)]
         if not files:
             continue
         jpath = os.path.join(out, "eval", f"summary__{SHORT[t]}.json")
@@ -498,12 +476,10 @@ def write_report(plan, models, out, timings, cfg, argv, env=None):
                            cwd=HERE, env=env)
         if p.returncode == 0:                                  # eval.py's Markdown opens with "## <task>"
             md += [p.stdout.strip(), ""]
-            with open(jpath) as f:
-                res["eval"][t] = json.load(f)
+            res["eval"][t] = _load(jpath)
         else:
-            md += [f"## {t}", "", f"(eval.py report failed: {p.stderr.strip().splitlines()[-1] if p.stderr.strip() else p.returncode})", ""]
-        films = [st for st in plan if st.kind == "eval" and st.meta["task"] == t]
-        for st in films:
+            md += [f"## {t}", "", f"(eval.py report failed: {(p.stderr.strip().splitlines() or [p.returncode])[-1]})", ""]
+        for st in evals:
             fp = os.path.join(out, "film", os.path.basename(st.out).replace(".jsonl", ".png"))
             if os.path.isfile(fp):
                 md.append(f"![{st.meta['model']} {t}]({os.path.relpath(fp, out)})")
@@ -511,15 +487,13 @@ def write_report(plan, models, out, timings, cfg, argv, env=None):
 
     # validation losses (Tables 2, 11, 12)
     md += ["## Validation losses (last validation of each run; Tables 2, 11, 12)", ""]
-    keys = []
-    vrows = []
+    keys, vrows = [], []
     for name, ckpt, t, kind in models:
         v = _last_val(ckpt)
-        if v is None:
-            continue
-        res["val"][name] = v
-        keys += [k for k in v if k not in keys and isinstance(v[k], (int, float)) and k not in ("samples",)]
-        vrows.append((name, t, v))
+        if v is not None:
+            res["val"][name] = v
+            keys += [k for k in v if k not in keys and isinstance(v[k], (int, float)) and k != "samples"]
+            vrows.append((name, t, v))
     if vrows:
         md += ["| run | task | " + " | ".join(keys) + " |", "|---|---|" + "---:|" * len(keys)]
         md += [f"| {n} | {t} | " + " | ".join(_fmt(v.get(k)) for k in keys) + " |" for n, t, v in vrows]
@@ -527,38 +501,19 @@ def write_report(plan, models, out, timings, cfg, argv, env=None):
 
     # decoder distillation (Tables 9-10, Figs. 8-9): distill.py's own results.md and PNGs
     md += ["## Decoder distillation (distill.py; Tables 9-10, Figs. 8-9)", ""]
-    for st in plan:
-        if st.kind != "distill" or not os.path.isfile(marker_path(out, st)):
-            continue
+    for st in (st for st in plan if st.kind == "distill" and st.name in marks):
         md += [f"### {st.name} ({st.meta['teacher']})", ""]
-        rp = os.path.join(st.out, "results.md")
+        rp, jp = os.path.join(st.out, "results.md"), os.path.join(st.out, "results.json")
         if os.path.isfile(rp):
-            with open(rp) as f:
+            with open(rp, encoding="utf-8") as f:
                 md += [f.read().strip(), ""]
-        jp = os.path.join(st.out, "results.json")
         if os.path.isfile(jp):
-            with open(jp) as f:
-                res["distill"][st.name] = json.load(f)
-        for fig in ("fig8_dino.png", "fig9_cedirnet.png"):
-            if os.path.isfile(os.path.join(st.out, fig)):
-                md.append(f"![{st.name} {fig}]({os.path.relpath(os.path.join(st.out, fig), out)})")
-        md.append("")
-    _write_json(res, os.path.join(out, "results.json"))
-    with open(os.path.join(out, "results.md.tmp"), "w") as f:
-        f.write("\n".join(md) + "\n")
-    os.replace(os.path.join(out, "results.md.tmp"), os.path.join(out, "results.md"))
+            res["distill"][st.name] = _load(jp)
+        md += [f"![{st.name} {fig}]({os.path.relpath(os.path.join(st.out, fig), out)})"
+               for fig in ("fig8_dino.png", "fig9_cedirnet.png") if os.path.isfile(os.path.join(st.out, fig))] + [""]
+    write_json_atomic(res, os.path.join(out, "results.json"))
+    write_atomic(os.path.join(out, "results.md"), "\n".join(md) + "\n")
     return res
-
-
-def _machine_line():
-    cpu = "unknown CPU"
-    try:
-        with open("/proc/cpuinfo") as f:
-            cpu = next(l.split(":", 1)[1].strip() for l in f if l.startswith("model name"))
-    except (OSError, StopIteration):
-        pass
-    import platform
-    return f"Machine: {cpu}, {os.cpu_count()} cores, Python {platform.python_version()}"
 
 
 # ----------------------------------------------------------------------------------------------------------
@@ -566,10 +521,11 @@ def _machine_line():
 # ----------------------------------------------------------------------------------------------------------
 
 def parse_args(argv=None):
-    ap = argparse.ArgumentParser(description="Run the thesis pipeline on the toy world (see the module docstring).")
+    ap = OneLineParser(prog="reproduce.py", description="Run the thesis pipeline on the toy world (see the docstring).")
     ap.add_argument("--preset", default="tiny", choices=["tiny", "full"],
                     help="tiny: CPU minutes on the toy world; full: X-VLA-0.9B, Table 1 dataset sizes, §7.2 steps")
-    ap.add_argument("--tasks", nargs="+", default=list(TASKS), help="thesis tasks to run (adaptation always runs)")
+    ap.add_argument("--tasks", nargs="+", default=list(TASKS), choices=TASKS,
+                    help="thesis tasks to run (adaptation always runs)")
     ap.add_argument("--trials", type=int, default=None, help="trials per evaluation (default: 4 per thesis layout)")
     ap.add_argument("--check-trials", type=int, default=None,
                     help="multicolour baseline trials on the thesis layouts (0 = skip; 200 gives 102 with a known "
@@ -577,6 +533,8 @@ def parse_args(argv=None):
     ap.add_argument("--colour-check-trials", type=int, default=None,
                     help="learning-check trials over every training-colour pair (0 = skip; >= 100 for the target)")
     ap.add_argument("--out", default="runs/repro", help="output folder; the same folder resumes a run")
+    ap.add_argument("--force", action="store_true",
+                    help="use an --out folder that is neither empty nor an earlier reproduce.py run")
     ap.add_argument("--xvla-base", default=None, help="lerobot/xvla-base folder to adapt from (full preset)")
     ap.add_argument("--tokenizer", default=None, help="BART tokenizer folder (full preset)")
     ap.add_argument("--seed", type=int, default=0, help="seed of data generation, training and evaluation")
@@ -589,35 +547,37 @@ def parse_args(argv=None):
     return ap.parse_args(argv)
 
 
+def check_args(a):
+    """Every flag before any work (issue 14): a bad one is refused in one line with exit code 2."""
+    for flag, v, lo in (("--trials", a.trials, 1), ("--check-trials", a.check_trials, 0), ("--seed", a.seed, 0),
+                        ("--colour-check-trials", a.colour_check_trials, 0), ("--threads", a.threads, 1),
+                        ("--jobs", a.jobs, 1)):
+        if v is not None and v < lo:
+            refuse(f"reproduce.py: {flag} {v} must be at least {lo}" + (" (0 skips it)" if "check" in flag else ""))
+    if len(set(a.tasks)) < len(a.tasks):
+        refuse(f"reproduce.py: --tasks {' '.join(a.tasks)} names a task twice")
+    for flag, path in (("--xvla-base", a.xvla_base), ("--tokenizer", a.tokenizer)):
+        if path is not None and not os.path.isdir(path):
+            refuse(f"reproduce.py: {flag} {path} is not a folder")
+    if a.preset == "full" and not a.xvla_base:
+        refuse("reproduce.py: --preset full adapts lerobot/xvla-base: pass --xvla-base DIR (and --tokenizer DIR)")
+    check_output("reproduce.py", "--out", a.out, "an earlier reproduce.py run (OUT/stages/)",
+                 lambda p: not os.listdir(p) or os.path.isdir(os.path.join(p, "stages")), a.force,
+                 [HERE, a.xvla_base, a.tokenizer], folder=True)
+
+
 def main(argv=None):
     argv = sys.argv[1:] if argv is None else argv
     a = parse_args(argv)
+    check_args(a)
     cfg = ReproConfig.preset(a.preset)
-    if a.trials is not None:
-        if a.trials < 1:
-            sys.exit(f"reproduce.py: --trials {a.trials} must be at least 1")
-        cfg.trials = a.trials
-    for field_name in ("check_trials", "colour_check_trials"):
-        v = getattr(a, field_name)
-        if v is not None:
-            if v < 0:
-                sys.exit(f"reproduce.py: --{field_name.replace('_', '-')} {v} must be 0 (skip) or more")
-            setattr(cfg, field_name, v)
-    if a.threads is not None:
-        if a.threads < 1:
-            sys.exit(f"reproduce.py: --threads {a.threads} must be at least 1")
-        cfg.threads = a.threads
-    if a.jobs < 1:
-        sys.exit(f"reproduce.py: --jobs {a.jobs} must be at least 1")
-    if a.preset == "full" and not a.xvla_base:
-        sys.exit("reproduce.py: --preset full adapts lerobot/xvla-base: pass --xvla-base DIR (and --tokenizer DIR)")
+    for name in ("trials", "check_trials", "colour_check_trials", "threads"):
+        if getattr(a, name) is not None:
+            setattr(cfg, name, getattr(a, name))
     out = os.path.abspath(a.out)
-    try:
-        plan, models = build_plan(cfg, out, tuple(a.tasks), a.xvla_base, a.tokenizer, a.seed)
-    except ValueError as e:
-        sys.exit(f"reproduce.py: {e}")
+    plan, models = build_plan(cfg, out, tuple(a.tasks), a.xvla_base, a.tokenizer, a.seed)
     if a.until is not None and a.until not in [s.name for s in plan]:
-        sys.exit(f"reproduce.py: --until {a.until!r} is not a stage; --dry-run lists them")
+        refuse(f"reproduce.py: --until {a.until!r} is not a stage; --dry-run lists them")
     if a.dry_run:
         for st in plan:
             mark = "done" if os.path.isfile(marker_path(out, st)) else "todo"
@@ -629,8 +589,7 @@ def main(argv=None):
     timings, err = {}, None
     if not a.report_only:
         names = [s.name for s in plan]
-        stop = names.index(a.until) if a.until else len(names) - 1
-        keep = set(names[:stop + 1])
+        keep = set(names[:names.index(a.until) + 1 if a.until else len(names)])
         try:
             timings = run_pipeline(plan, out, env=env, only=lambda n: n in keep, jobs=a.jobs)
         except StageFailed as e:

@@ -20,6 +20,16 @@ from reproduce import Stage, build_plan, ReproConfig
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
 
+def refused(capsys, fn, *args):
+    """fn(*args) must refuse as the CLIs do (issue 14): exit code 2 and ONE line on stderr, which is returned."""
+    capsys.readouterr()
+    with pytest.raises(SystemExit) as e:
+        fn(*args)
+    err = capsys.readouterr().err.strip()
+    assert e.value.code == 2 and len(err.splitlines()) == 1 and "Traceback" not in err, (e.value.code, err)
+    return err
+
+
 @pytest.fixture(scope="module")
 def quick(tmp_path_factory):
     path = str(tmp_path_factory.mktemp("bench") / "bench.json")
@@ -55,8 +65,10 @@ def test_ratios_are_value_over_same_run_baseline(quick):
     tick = next(r for w, r in rows.items() if w.startswith("Controller.tick"))
     assert tick["ratio"] == pytest.approx(c["tick_s"] / (c["read_s"] + c["ik_s"] + c["write_s"]))
     assert c["ok"] == c["ticks"]                                    # fault-free emulated bus: every cycle succeeds
-    t = res["train_tiny"]
+    t = res["train_tiny_b2"]
     assert t["achieved_flops_per_s"] == pytest.approx(t["flops"] / t["step"]["median"])
+    # the two quick-preset batches (issue 17 tracks B = 8 and 32): twice the samples, about twice the FLOPs
+    assert res["train_tiny_b4"]["flops"] / t["flops"] == pytest.approx(2.0, rel=0.05)
     inf = res["infer_tiny"]
     assert inf["steps"] == 10 and inf["realtime_budget_s"] == pytest.approx(4.0)   # 30 actions at 7.5 Hz
     d = res["datagen"]
@@ -110,12 +122,38 @@ def test_full_preset_memory_estimate_uses_the_hub_parameter_count():
     assert need_sgd == n * 8 + 6_000_000_000
 
 
-def test_bad_flags_name_the_value(capsys):
-    with pytest.raises(SystemExit):
-        bench.main(["--full-batch", "-1"])
-    assert "--full-batch -1" in capsys.readouterr().err
+def test_headline_lists_the_issue_17_figures_with_the_machine(quick, capsys):
+    report, js = quick
+    figures = [f for f, _, _ in js["headline"]]
+    assert figures == ["tiny train step B=2 (adamw)", "tiny train step B=4 (adamw)",
+                       "tiny action chunk B=1 (VLM + 10 passes)", "IK per target (warm-started 30 fps path)",
+                       "control tick over the emulated bus"]
+    ticks = float(js["headline"][-1][1].split()[0])                  # ticks/s = 1 / median tick
+    assert ticks == pytest.approx(1 / js["results"]["control"]["tick_s"], rel=0.01)
+    assert bench.machine_line(js["machine"]).startswith(f"machine: {js['machine']['cpu']}, {os.cpu_count()} cores")
+
+
+@pytest.mark.parametrize("argv, says", [
+    (["--full-batch", "-1"], "--full-batch -1"), (["--reps", "0"], "--reps 0"), (["--threads", "-1"], "--threads -1"),
+    (["--only", "gpu"], "'gpu'"), (["--reps", "x"], "'x'")])
+def test_bad_flags_name_the_value(argv, says, capsys):
+    """Issue 14.9: one line, exit code 2, before anything is measured (--reps 0 used to become 1 silently)."""
+    assert says in refused(capsys, bench.main, argv)
     with pytest.raises(ValueError, match="unknown bench preset 'huge'"):
         bench.BenchConfig.preset("huge")
+
+
+def test_json_refuses_a_file_bench_did_not_write(tmp_path, capsys):
+    """Issue 14.6: --json over another kind of file (or a folder) is refused unless --force; nothing changes."""
+    notes = tmp_path / "notes.json"
+    notes.write_text('{"mine": 1}')
+    assert "other than a bench.py report" in refused(capsys, bench.main, ["--quick", "--only", "render", "--json",
+                                                                          str(notes)])
+    assert "is a folder" in refused(capsys, bench.main, ["--quick", "--only", "render", "--json", str(tmp_path)])
+    assert notes.read_text() == '{"mine": 1}'
+    bench.main(["--quick", "--only", "render", "--json", str(notes), "--force"])
+    bench.main(["--quick", "--only", "render", "--json", str(notes)])        # its own kind now: replaced freely
+    assert {"machine", "rows", "headline"} <= set(json.loads(notes.read_text()))
 
 
 # ----------------------------------------------------------------------------------------------------------
@@ -216,6 +254,15 @@ def test_interrupted_runs_resume(tmp_path):
     es = Stage("eval/x/ccb", "eval", ["python", "eval.py", "sim"], str(ev))
     assert reproduce._prepare_retry(es) == es.cmd
     assert not ev.exists() and (tmp_path / "e.jsonl.partial").read_text() == '{"trial": 0}\n'   # nothing lost
+    ev.write_text('{"trial": 1}\n')                                     # a second interruption keeps both
+    reproduce._prepare_retry(es)
+    assert (tmp_path / "e.jsonl.partial").read_text() == '{"trial": 0}\n'
+    assert (tmp_path / "e.jsonl.partial1").read_text() == '{"trial": 1}\n'
+    # the pickle-free train state (safetensors + JSON) is recognised as a train state too
+    os.remove(out / "train_state.pt")
+    os.remove(out / "model.safetensors")
+    (out / "train_state.json").write_text("{}")
+    assert reproduce._prepare_retry(st) == st.cmd + ["--resume"]
 
 
 def test_learning_check_counts_and_intervals():
@@ -240,16 +287,39 @@ def test_learning_check_counts_and_intervals():
     assert not reproduce.learning_check(thesis)["met"]                  # no training-colour check: not met
 
 
-def test_cli_errors_name_the_bad_value(tmp_path, capsys):
-    with pytest.raises(SystemExit, match="--trials 0 must be at least 1"):
-        reproduce.main(["--out", str(tmp_path), "--trials", "0", "--dry-run"])
-    with pytest.raises(SystemExit, match="--xvla-base"):
-        reproduce.main(["--preset", "full", "--out", str(tmp_path), "--dry-run"])
-    with pytest.raises(SystemExit, match="--until 'nope' is not a stage"):
-        reproduce.main(["--out", str(tmp_path), "--until", "nope"])
-    plan = reproduce.main(["--out", str(tmp_path), "--dry-run", "--tasks", "pickplace-orange"])
-    assert [s.name for s in plan] == ["data/ppo", "adapt", "eval/adapt/ppo"]
-    assert not os.listdir(tmp_path)                                     # a dry run writes nothing
+@pytest.mark.parametrize("argv, says", [
+    (["--trials", "0"], "--trials 0 must be at least 1"), (["--check-trials", "-1"], "--check-trials -1"),
+    (["--colour-check-trials", "-5"], "--colour-check-trials -5"), (["--threads", "0"], "--threads 0"),
+    (["--jobs", "0"], "--jobs 0"), (["--seed", "-1"], "--seed -1"), (["--jobs", "two"], "'two'"),
+    (["--tasks", "cloth-folding"], "'cloth-folding'"), (["--tasks", "cloth-corner-box", "cloth-corner-box"], "twice"),
+    (["--preset", "full"], "--xvla-base"), (["--xvla-base", "/nonexistent/xb"], "--xvla-base /nonexistent/xb"),
+    (["--tokenizer", "/nonexistent/tok"], "--tokenizer /nonexistent/tok"), (["--preset", "huge"], "'huge'"),
+    (["--until", "nope"], "--until 'nope' is not a stage")])
+def test_cli_errors_name_the_bad_value(argv, says, tmp_path, capsys):
+    """Issue 14.9: every flag checked before any work; one line, exit code 2, nothing written."""
+    assert says in refused(capsys, reproduce.main, ["--out", str(tmp_path / "run")] + argv)
+    assert not os.listdir(tmp_path)
+
+
+def test_out_refuses_a_folder_that_is_not_a_run(tmp_path, capsys):
+    """Issue 14.6: --out on an unrelated non-empty folder, a file or the checkout itself is refused (unless --force
+    for the first); an empty folder and an earlier run (OUT/stages/) are accepted."""
+    mine = tmp_path / "mine"
+    mine.mkdir()
+    (mine / "thesis.tex").write_text("my thesis")
+    for out, says in ((mine, "other than an earlier reproduce.py run"), (mine / "thesis.tex", "is a file"),
+                      (ROOT, "is also an input")):
+        assert says in refused(capsys, reproduce.main, ["--out", str(out), "--tasks", "pickplace-orange",
+                                                        "--report-only"])
+    assert os.listdir(mine) == ["thesis.tex"] and (mine / "thesis.tex").read_text() == "my thesis"
+    run = tmp_path / "run"
+    (run / "stages").mkdir(parents=True)
+    for out in (run, tmp_path / "new"):
+        assert [s.name for s in reproduce.main(["--out", str(out), "--tasks", "pickplace-orange", "--dry-run"])] == [
+            "data/ppo", "adapt", "eval/adapt/ppo"]
+    reproduce.main(["--out", str(mine), "--tasks", "pickplace-orange", "--report-only", "--force"])
+    assert (mine / "results.md").is_file() and (mine / "thesis.tex").read_text() == "my thesis"
+    assert not (tmp_path / "new").exists() and os.listdir(run) == ["stages"]   # a dry run writes nothing
 
 
 def test_report_from_finished_stages(tmp_path):
@@ -266,7 +336,7 @@ def test_report_from_finished_stages(tmp_path):
             f.write(json.dumps(dict(model="adapt", task="pickplace-orange", config=i, trial=0, acquisition=acq,
                                     drop=drop)) + "\n")
     for st, sec in ((plan[0], 60.0), (adapt, 120.0), (ev, 30.0)):
-        reproduce._write_json(dict(name=st.name, cmd=st.cmd, seconds=sec, cpu_seconds=sec / 2, finished="now"),
+        reproduce.write_json_atomic(dict(name=st.name, cmd=st.cmd, seconds=sec, cpu_seconds=sec / 2, finished="now"),
                               reproduce.marker_path(out, st))
     res = reproduce.write_report(plan, models, out, {}, ReproConfig.preset("tiny"), ["--out", out])
     assert res["seconds_total"] == 210.0 and res["cpu_seconds_total"] == 105.0
@@ -310,9 +380,11 @@ def test_report_renders_the_learning_check_from_both_check_stages(tmp_path):
             "thesis": [dict(commanded="orange", distractor="red", approach=0, grasp=1, wrong_cube=1)] * 4}
     for lay, st in chk.items():
         os.makedirs(os.path.dirname(st.out), exist_ok=True)
-        with open(st.out, "w") as f:
-            f.writelines(json.dumps(r) + "\n" for r in rows[lay])
-        reproduce._write_json(dict(name=st.name, cmd=st.cmd, seconds=1.0, cpu_seconds=1.0, finished="now"),
+        with open(st.out, "w") as f:                                  # trial records (docs/conventions.md)
+            f.writelines(json.dumps(dict(r, model="b", task="pickplace-multicolor", config="c", trial=i, side="L"))
+                         + "\n" for i, r in enumerate(rows[lay]))
+            f.write("{torn line\n")                                     # skipped, as eval.py report skips it
+        reproduce.write_json_atomic(dict(name=st.name, cmd=st.cmd, seconds=1.0, cpu_seconds=1.0, finished="now"),
                               reproduce.marker_path(out, st))
     res = reproduce.write_report(plan, models, out, {}, ReproConfig.preset("tiny"), ["--out", out])
     assert res["check"]["met"] and res["check"]["training colours, every pair and side"]["n"] == 100
