@@ -7,23 +7,22 @@ Run it:
     python bench.py --full-batch 0                   # skip the full preset (879 M parameters) entirely
     python bench.py --only ik control render         # a subset of sections
 
-Sections (name: what is timed -- the baseline its ratio is against):
+Sections (name: what is timed -- the same-run baseline its ratio is against):
     matmul    square fp32 matmul FLOP/s: the machine's reference rate for every "achieved FLOP/s" below
-    train     one optimizer step (forward + backward + grad clip + AdamW), tiny preset at B = 8 and 32 and the
-              full preset -- the forward alone; achieved FLOP/s (torch.utils.flop_counter) -- the matmul rate;
-              peak resident memory (VmHWM, reset through /proc/self/clear_refs) -- the weights' own bytes
-    infer     one action chunk, B = 1 (VLM once + 10 transformer passes, X-VLA's sampler) -- one VLM pass and one
-              transformer pass timed alone, and the 4 s a 30-action chunk lasts at 7.5 Hz (thesis §7.2)
+    train     one optimizer step (forward + backward + grad clip + AdamW), tiny preset at B = 8 and 32, full preset
+              -- the forward alone; achieved FLOP/s (torch.utils.flop_counter) -- the matmul rate; peak resident
+              memory (VmHWM, reset through /proc/self/clear_refs) -- the weights' own bytes
+    infer     one action chunk, B = 1 (VLM once + 10 transformer passes) -- a VLM pass and a transformer pass timed
+              alone; the 4 s a 30-action chunk lasts at 7.5 Hz (thesis §7.2); peak resident memory as above
     ik        robot.ik per control tick warm-started along a smooth path -- the same targets from a cold seed
     control   Controller.tick over EmulatedSO101 (SYNC_READ + IK + SYNC_WRITE) -- its parts alone; the 30 fps budget
     render    sim.World.observe() frames/s at 128x128 and 224x224 -- 128x128
     datagen   toy dataset generation (data.py generate) seconds per episode -- one expert rollout, nothing written
-The "figures" table at the end repeats the ones the README's performance table tracks (issue 17), with the
-machine line. Legend: B batch, V views (3), S image size, C chunk (30), 20 ee6d action dims.
-Numbers depend on the load (the development machine has 2 cores shared with other jobs), so the load average is
-recorded before and after. Medians over repetitions; min is also kept in --json. Departure: the optimizer step is
-plain torch AdamW with train.py's betas (0.9, 0.99) and one parameter group (train.py's 0.1x VLM group changes
-nothing about cost); data loading is not part of the step.
+A closing "figures" table repeats those the README's performance table tracks (issue 17), then the machine line
+(the load average before and after: the development machine's 2 cores are shared). Medians over repetitions (min
+kept in --json). Legend: B batch, V views (3), S image size, C chunk (30), 20 ee6d action dims. Departure: the step
+is plain torch AdamW with train.py's betas (0.9, 0.99) and one parameter group (train.py's 0.1x VLM group changes
+nothing about cost); data loading is not part of it.
 """
 import argparse
 import json
@@ -73,8 +72,7 @@ class BenchConfig:
 
 
 # ----------------------------------------------------------------------------------------------------------
-# Measuring helpers
-# ----------------------------------------------------------------------------------------------------------
+# Measuring helpers, and matmul: the reference rate
 
 def _kib(path, key):
     """A "Key: N kB" line of /proc/meminfo or /proc/self/status in bytes (None off Linux)."""
@@ -89,8 +87,7 @@ def reset_peak_rss():
     """Reset VmHWM to the current RSS (Linux >= 4.0: write 5 to clear_refs). False where not possible."""
     try:
         with open("/proc/self/clear_refs", "w") as f:
-            f.write("5")
-        return True
+            return f.write("5") == 1
     except OSError:
         return False
 
@@ -100,18 +97,15 @@ def _loadavg():
 
 
 def machine_info():
-    return dict(cpu=_cpu_name(), cores=os.cpu_count(), torch_threads=torch.get_num_threads(), torch=torch.__version__,
+    try:
+        with open("/proc/cpuinfo") as f:
+            cpu = next(l.split(":", 1)[1].strip() for l in f if l.startswith("model name"))
+    except (OSError, StopIteration):
+        cpu = platform.processor() or "unknown CPU"
+    return dict(cpu=cpu, cores=os.cpu_count(), torch_threads=torch.get_num_threads(), torch=torch.__version__,
                 numpy=np.__version__, python=platform.python_version(), platform=platform.platform(),
                 mem_total_gb=round((_kib("/proc/meminfo", "MemTotal") or 0) / 2**30, 1), loadavg_start=_loadavg(),
                 date_utc=time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()))
-
-
-def _cpu_name():
-    try:
-        with open("/proc/cpuinfo") as f:
-            return next(l.split(":", 1)[1].strip() for l in f if l.startswith("model name"))
-    except (OSError, StopIteration):
-        return platform.processor() or "unknown CPU"
 
 
 def machine_line(m):
@@ -123,14 +117,12 @@ def machine_line(m):
 
 def timed(fn, reps, warmup=1):
     """Run fn warmup + reps times; per-rep wall seconds -> dict(median, min, reps)."""
-    for _ in range(warmup):
-        fn()
     ts = []
-    for _ in range(reps):
+    for _ in range(warmup + reps):
         t0 = time.perf_counter()
         fn()
         ts.append(time.perf_counter() - t0)
-    return dict(median=statistics.median(ts), min=min(ts), reps=reps)
+    return dict(median=statistics.median(ts[warmup:]), min=min(ts[warmup:]), reps=reps)
 
 
 class Table:
@@ -146,17 +138,12 @@ class Table:
     def markdown(self):
         lines = ["| section | measurement | value | unit | ratio | against |", "|---|---|---:|---|---:|---|"]
         for r in self.rows:
-            v = r["value"]
+            v, what = r["value"], r["what"] + (f" ({r['note']})" if r["note"] else "")
             vs = "–" if v is None else (f"{v:.4g}" if isinstance(v, float) else str(v))
             rs = "" if r["ratio"] is None else f"{r['ratio']:.3g}"
-            what = r["what"] + (f" ({r['note']})" if r["note"] else "")
             lines.append(f"| {r['section']} | {what} | {vs} | {r['unit']} | {rs} | {r['against']} |")
         return "\n".join(lines)
 
-
-# ----------------------------------------------------------------------------------------------------------
-# matmul: the reference rate
-# ----------------------------------------------------------------------------------------------------------
 
 def bench_matmul(cfg, table, log):
     n = cfg.matmul_n
@@ -170,7 +157,6 @@ def bench_matmul(cfg, table, log):
 
 # ----------------------------------------------------------------------------------------------------------
 # train / infer: X-VLA at the tiny and full presets on a synthetic batch of the data.py batch format
-# ----------------------------------------------------------------------------------------------------------
 
 def synthetic_batch(mcfg, B, seed=0):
     g = torch.Generator().manual_seed(seed)
@@ -206,10 +192,8 @@ def bench_train(name, model, batch, reps, optim, matmul_rate, table, log):
     from torch.utils.flop_counter import FlopCounterMode
     model.train()
     params = [p for p in model.parameters() if p.requires_grad]
-    if optim == "adamw":
-        opt = torch.optim.AdamW(params, lr=1e-4, betas=(0.9, 0.99), weight_decay=0.0, foreach=False)
-    else:
-        opt = torch.optim.SGD(params, lr=1e-4)
+    opt = torch.optim.AdamW(params, lr=1e-4, betas=(0.9, 0.99), weight_decay=0.0, foreach=False) \
+        if optim == "adamw" else torch.optim.SGD(params, lr=1e-4)
 
     def step():
         opt.zero_grad(set_to_none=True)
@@ -221,8 +205,7 @@ def bench_train(name, model, batch, reps, optim, matmul_rate, table, log):
         with torch.no_grad():
             model(**batch)
 
-    rss0 = _kib("/proc/self/status", "VmRSS") if reset_peak_rss() else None
-    counter = FlopCounterMode(display=False)
+    rss0, counter = _kib("/proc/self/status", "VmRSS") if reset_peak_rss() else None, FlopCounterMode(display=False)
     t0 = time.perf_counter()
     with counter:                                                   # first step: counts FLOPs, allocates state
         step()
@@ -238,8 +221,7 @@ def bench_train(name, model, batch, reps, optim, matmul_rate, table, log):
     _peak_row(table, "train", f"{name} B={B}", peak, rss0, model)
     log(f"train {name} B={B}: step {t_step['median']:.3f} s (first {first:.2f} s), fwd {t_fwd['median']:.3f} s, "
         f"{flops / 1e9:.1f} GFLOP, peak RSS {None if peak is None else round(peak / 2**30, 2)} GiB")
-    opt.zero_grad(set_to_none=True)
-    del opt
+    opt.zero_grad(set_to_none=True)                                 # free the grads before the next model
     return dict(name=name, batch=B, optim=optim, step=t_step, forward=t_fwd, first_step_s=first, flops=flops,
                 achieved_flops_per_s=achieved, peak_rss_bytes=peak, rss_before_bytes=rss0,
                 params=sum(p.numel() for p in params))
@@ -284,19 +266,16 @@ def bench_models(cfg, matmul_rate, table, log, do_train=True, do_infer=True):
         res[f"train_tiny_b{B}"] = bench_train("tiny", tiny, synthetic_batch(tiny.cfg, B), cfg.tiny_reps, "adamw",
                                               matmul_rate, table, log)
     del tiny
-    if cfg.full_batch <= 0:
-        table.add("train", "full preset", None, "", note="skipped (--full-batch 0)")
-        return res
-    mcfg, optim = XVLAConfig.preset("full"), cfg.full_optim
-    need, n = full_memory_estimate(mcfg, cfg.full_batch, optim)
-    avail = _kib("/proc/meminfo", "MemAvailable")
+    mcfg, optim, avail = XVLAConfig.preset("full"), cfg.full_optim, _kib("/proc/meminfo", "MemAvailable")
+    need, n = full_memory_estimate(mcfg, cfg.full_batch, optim) if cfg.full_batch > 0 else (0, 0)
     if do_train and avail is not None and need > avail and optim == "adamw":
         log(f"full preset: AdamW needs ~{need / 2**30:.1f} GiB, {avail / 2**30:.1f} GiB available -> SGD step instead")
         optim, need = "sgd", full_memory_estimate(mcfg, cfg.full_batch, "sgd")[0]
-    if avail is not None and need > avail:
-        msg = f"skipped: needs ~{need / 2**30:.1f} GiB, {avail / 2**30:.1f} GiB available"
-        table.add("train", "full preset", None, "", note=msg)
-        log("full preset " + msg)
+    skip = "skipped (--full-batch 0)" if cfg.full_batch <= 0 else None if avail is None or need <= avail else \
+        f"skipped: needs ~{need / 2**30:.1f} GiB, {avail / 2**30:.1f} GiB available"
+    if skip:
+        table.add("train", "full preset", None, "", note=skip)
+        log("full preset " + skip)
         return res
     t0 = time.perf_counter()
     torch.manual_seed(0)
@@ -479,8 +458,7 @@ def bench_datagen(cfg, table, log):
     task, n, size = "pickplace-multicolor", cfg.datagen_episodes, data.ToyConfig.preset("tiny").image_size
     w = sim.World(task, seed=0, image_size=size)
     w.reset()
-    ex = sim.Expert(w)
-    t0 = time.perf_counter()
+    ex, t0 = sim.Expert(w), time.perf_counter()
     while not ex.done and not w.done:
         w.observe()
         w.step(ex.act())
@@ -488,7 +466,7 @@ def bench_datagen(cfg, table, log):
     with tempfile.TemporaryDirectory() as tmp:
         t0 = time.perf_counter()
         data.generate_toy(task=task, out=os.path.join(tmp, "ds"), episodes=n, preset="tiny", seed=0)
-        per = (time.perf_counter() - t0) / n
+    per = (time.perf_counter() - t0) / n
     table.add("datagen", f"{task} episode (data.py generate_toy, tiny, {size} px)", per, "s", per / roll,
               "one expert rollout with observe(), nothing written", note=f"{n} episodes")
     log(f"datagen: {per:.2f} s/episode, rollout {roll:.2f} s")
@@ -497,7 +475,6 @@ def bench_datagen(cfg, table, log):
 
 # ----------------------------------------------------------------------------------------------------------
 # Run
-# ----------------------------------------------------------------------------------------------------------
 
 def headline(res):
     """The figures the README's performance table tracks (issue 17), picked from this run: [(figure, value, detail)].
@@ -520,10 +497,9 @@ def headline(res):
 def run(cfg, only=SECTIONS, log=print):
     table, res, info = Table(), {}, machine_info()
     log(machine_line(info))
-    rate = None
     if "matmul" in only or "train" in only:
         res["matmul"] = bench_matmul(cfg, table, log)
-        rate = res["matmul"]["flops_per_s"]
+    rate = res.get("matmul", {}).get("flops_per_s")
     if "train" in only or "infer" in only:
         res.update(bench_models(cfg, rate, table, log, do_train="train" in only, do_infer="infer" in only))
     for name, fn in (("ik", bench_ik), ("control", bench_control), ("render", bench_render),
@@ -564,18 +540,17 @@ def main(argv=None):
                     help="torch threads (0 = torch's default). Default 1: on a shared 2-core machine two OpenMP threads "
                          "spin at barriers while other jobs hold the cores; we measured tiny steps 30-60x slower")
     a = ap.parse_args(argv)
-    for flag, v, lo in (("--threads", a.threads, 0), ("--full-batch", a.full_batch, 0), ("--reps", a.reps, 1)):
+    for flag, v, lo, why in (("--threads", a.threads, 0, " (0 = torch's default)"), ("--reps", a.reps, 1, ""),
+                             ("--full-batch", a.full_batch, 0, " (0 skips the full preset)")):
         if v is not None and v < lo:
-            refuse(f"bench.py: {flag} {v} must be at least {lo}" + (" (0 = torch's default)" if flag == "--threads"
-                                                                    else " (0 skips the full preset)" if lo == 0 else ""))
+            refuse(f"bench.py: {flag} {v} must be at least {lo}{why}")
     check_output("bench.py", "--json", a.json, "a bench.py report",
                  lambda p: isinstance(read_json(p), dict) and {"machine", "rows"} <= set(read_json(p)), a.force)
     if a.threads > 0:
         torch.set_num_threads(a.threads)
     cfg = BenchConfig.preset("quick" if a.quick else "default")
-    cfg.full_batch = cfg.full_batch if a.full_batch is None else a.full_batch
-    cfg.full_optim = a.full_optim or cfg.full_optim
-    cfg.tiny_reps = cfg.tiny_reps if a.reps is None else a.reps
+    for k, v in (("full_batch", a.full_batch), ("full_optim", a.full_optim), ("tiny_reps", a.reps)):
+        setattr(cfg, k, getattr(cfg, k) if v is None else v)
     torch.manual_seed(0)
     report, table = run(cfg, only=tuple(a.only), log=lambda s: print(s, file=sys.stderr, flush=True))
     print(table.markdown())

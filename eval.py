@@ -673,11 +673,12 @@ def _worker_group(job):
     return run_group(*job[:1], _WORKER["policy"], *job[1:])
 
 
-def rollout(task, policy, trials=None, seed=0, rc=None, model=None, on_record=None, progress=True, workers=1,
+def rollout(task, policy, trials=None, seed=0, rc=None, model=None, on_group=None, progress=True, workers=1,
             make_policy_fn=None, **overrides):
     """`trials` episodes of the evaluation layouts (trial_plan), in lockstep groups of rc.batch worlds, in this
     process or spread over `workers` processes (each builds its own policy with make_policy_fn). Keyword overrides
-    set RolloutConfig fields. Returns (records in trial order, filmstrip frames)."""
+    set RolloutConfig fields; on_group(records) is called as each group ends. Returns (records in trial order,
+    filmstrip frames)."""
     rc = replace(rc or RolloutConfig(), **overrides)
     plan = trial_plan(task, trials, rc.layouts)
     model = model or policy.name
@@ -698,8 +699,8 @@ def rollout(task, policy, trials=None, seed=0, rc=None, model=None, on_record=No
         for recs, fr in results:                                               # groups finish in trial order
             frames.update(fr)
             records += recs
-            for rec in recs if on_record is not None else ():
-                on_record(rec)                                                 # written as soon as its group ends
+            if on_group is not None:
+                on_group(recs)                                                 # written as soon as its group ends
             if bar is not None:
                 bar.update(len(recs))
     finally:
@@ -747,8 +748,8 @@ def sweep_points(args, base):
 
 
 def cmd_sim(args):
-    """Closed-loop trials; each finished trial is written at once (the whole --out file rewritten atomically, so
-    an interrupted run keeps every finished trial and never leaves a torn line)."""
+    """Closed-loop trials, written as each lockstep group ends (the whole --out file rewritten atomically, so an
+    interrupted run keeps every finished group and never leaves a torn line)."""
     check_args(args)                                          # every flag and output path, before any work
     policy = make_policy(args)
     chunk = policy.cfg.chunk if hasattr(policy, "cfg") else 30                 # the stand-ins plan 30 actions
@@ -762,10 +763,11 @@ def cmd_sim(args):
         old += b"\n" if old and not old.endswith(b"\n") else b""               # a torn last line stays on its own
     lines, all_records = [], []
 
-    def write(rec):                                                            # one line per finished trial
-        if args.ckpt and args.policy == "ckpt":
-            rec["ckpt"] = os.path.abspath(args.ckpt)
-        lines.append(json.dumps(rec) + "\n")
+    def write(recs):                                                           # one line per finished trial
+        for rec in recs:
+            if args.ckpt and args.policy == "ckpt":
+                rec["ckpt"] = os.path.abspath(args.ckpt)
+            lines.append(json.dumps(rec) + "\n")
         write_atomic(args.out, old + "".join(lines).encode("utf-8"))
     os.makedirs(os.path.dirname(os.path.abspath(args.out)), exist_ok=True)
     for light, jit, name, film in sweep_points(args, args.name or policy.name):

@@ -119,11 +119,6 @@ def _py(script):
     return [sys.executable, script]
 
 
-def seg_classes():
-    import sim
-    return len(sim.SEG)
-
-
 def build_plan(cfg, out, tasks=TASKS, xvla_base=None, tokenizer=None, seed=0):
     """The stages in the thesis's order for `tasks` (the adaptation stage always runs on pickplace-orange)."""
     for t in tasks:
@@ -180,9 +175,8 @@ def build_plan(cfg, out, tasks=TASKS, xvla_base=None, tokenizer=None, seed=0):
     init0 = xvla_base or "scratch"
     train("adapt", "adapt", "pickplace-orange", init0, "baseline", ["--stage", "adapt"], "adaptation")
     evaluate("adapt", "pickplace-orange")
-    for t in tasks:
-        if t == "pickplace-orange":
-            continue
+    others = [t for t in tasks if t != "pickplace-orange"]         # the adaptation task has no later stages
+    for t in others:
         b = f"baseline/{SHORT[t]}"
         train(b, "baseline", t, C("adapt"), "baseline", ["--stage", "task"])
         evaluate(b, t)
@@ -190,9 +184,7 @@ def build_plan(cfg, out, tasks=TASKS, xvla_base=None, tokenizer=None, seed=0):
             evaluate(b, t, trials=cfg.colour_check_trials, check=True, layouts="train-colours")
         if t == "pickplace-multicolor" and cfg.check_trials:
             evaluate(b, t, trials=cfg.check_trials, check=True)
-    for t in tasks:
-        if t == "pickplace-orange":
-            continue
+    for t in others:
         teacher = "oracle-cedirnet" if t in CLOTH else "oracle-dino"
         name = f"distill/{SHORT[t]}"
         cmd = _py("distill.py") + ["--teacher", teacher, "--init", C(f"baseline/{SHORT[t]}"), "--data", D(t),
@@ -201,13 +193,12 @@ def build_plan(cfg, out, tasks=TASKS, xvla_base=None, tokenizer=None, seed=0):
         if teacher == "oracle-dino":
             # the oracle's random projection depends on the class count: use train.py's (len(sim.SEG)) so the
             # implicit stage aligns the decoder to the same targets it was distilled on (distill.py defaults to 8)
-            cmd += ["--num-classes", str(seg_classes())]
+            import sim
+            cmd += ["--num-classes", str(len(sim.SEG))]
         if "distill" in cfg.steps:
             cmd += ["--steps", str(cfg.steps["distill"])]
         plan.append(Stage(name, "distill", cmd, C(name), resume=["--resume"], meta=dict(task=t, teacher=teacher)))
-    for t in tasks:
-        if t == "pickplace-orange":
-            continue
+    for t in others:
         s, guide = SHORT[t], ("cedirnet" if t in CLOTH else "dino")
         train(f"control/{s}", "control", t, C(f"baseline/{s}"), "control")
         evaluate(f"control/{s}", t)
@@ -385,13 +376,10 @@ def learning_check(records, colour_records=()):
                                                    and r.get("distractor") in KNOWN],
               "thesis layouts, all": list(records)}
     for g, rs in groups.items():
-        n = len(rs)
-        row = dict(n=n)
+        out[g] = dict(n=len(rs))
         for s in ("approach", "grasp", "wrong_cube"):
             k = sum(float(r.get(s, 0)) for r in rs)
-            row[s] = k / n if n else None
-            row[s + "_ci95"] = wilson(k, n)
-        out[g] = row
+            out[g].update({s: k / len(rs) if rs else None, s + "_ci95": wilson(k, len(rs))})
     main = out["training colours, every pair and side"]
     out["target"] = dict(approach=0.9, grasp=0.7, min_trials=100)
     out["met"] = bool(main["n"] >= 100 and (main["approach"] or 0) >= 0.9 and (main["grasp"] or 0) >= 0.7)
