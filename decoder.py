@@ -15,20 +15,12 @@ Run it:
     python decoder.py                      # tiny demo: shapes through both heads on random Z (CPU, < 1 s)
     python decoder.py --preset dino        # the §7.2 DINOv2 decoder (4 layers, D_T 768, FFN 8x): shapes + params
     python decoder.py --preset cedirnet    # the §7.2 CeDiRNet decoder (1 layer, 32x32 grid)
-Training lives in distill.py (frozen backbone, Eq. 38) and train.py (implicit / explicit regimes, Eq. 39-40).
-Bare "§x.y" and "Eq. n" are the thesis's; "facts X1.2" / "facts E1.2" are sections of docs/facts.md (upstream
-X-VLA / CeDiRNet facts, each with its source).
+Training lives in train.py (implicit stage 1, Eq. 38, with distill.py's figures; implicit / explicit, Eq. 39-40).
+Bare "§x.y" and "Eq. n" are the thesis's; "facts X1.2" / "facts E1.2" are sections of docs/facts.md.
 
-Dimension legend:
-    B    batch
-    N_z  number of VLM tokens in Z (primary-view image tokens + instruction tokens)
-    D_z  VLM width (1024 = BART d_model at the full preset; the model's tiny d_model at the tiny preset)
-    M    number of visual-thought queries/tokens (= H_g*W_g)
-    D_T  visual-thought token width
-    H_g, W_g   the query grid (row-major: token m sits at row m // W_g, column m % W_g)
-    D_H  channels of the CeDiRNet latent map
-    C    teacher channels (2: sin, cos)
-    H, W teacher map resolution
+Dimension legend: B batch; N_z VLM tokens in Z (primary-view image + instruction tokens); D_z VLM width (1024 =
+BART d_model at full); M visual-thought queries/tokens = H_g*W_g (row-major grid: token m at row m // W_g, column
+m % W_g); D_T token width; D_H CeDiRNet latent channels; C teacher channels (2: sin, cos); H, W teacher map size.
 
 Departures from the thesis (it leaves these open; each is flagged where it is made):
     * p_rho (Eq. 18) is "a residual two-layer MLP"; D_z != D_T, so the residual path is a linear map:
@@ -77,16 +69,13 @@ class DecoderConfig:
         presets = {
             # §7.2 "For the DINOv2 target, each task-specific decoder consists of 4 layers ... hidden dimension of
             # the tokens matches that of the expert (768) and the FFN layer has a 8 to 1 ratio".
-            "dino": DecoderConfig(d_z=1024, d_t=768, grid=(16, 16), num_layers=4, num_heads=12, ffn_ratio=8,
-                                  head="dino"),
+            "dino": DecoderConfig(d_t=768, grid=(16, 16), num_layers=4, num_heads=12, ffn_ratio=8, head="dino"),
             # §7.2 "The decoder is single layer and has ... 32x32 tokens, which represent a 32x32 grid from which
             # the predictions are up-sampled to match the expert's dense maps size".
-            "cedirnet": DecoderConfig(d_z=1024, d_t=256, grid=(32, 32), num_layers=1, num_heads=8, ffn_ratio=4,
-                                      head="cedirnet", d_h=64),
-            # tiny presets for CPU teaching runs and tests (d_z must match the tiny X-VLA's d_model)
-            "dino-tiny": DecoderConfig(d_z=64, d_t=32, grid=(4, 4), num_layers=2, num_heads=4, ffn_ratio=4,
-                                       head="dino"),
-            "cedirnet-tiny": DecoderConfig(d_z=64, d_t=32, grid=(8, 8), num_layers=1, num_heads=4, ffn_ratio=4,
+            "cedirnet": DecoderConfig(d_t=256, grid=(32, 32), num_layers=1, num_heads=8, ffn_ratio=4, head="cedirnet"),
+            # tiny presets for CPU teaching runs and tests (d_z: the tiny X-VLA's d_model, set below)
+            "dino-tiny": DecoderConfig(d_t=32, grid=(4, 4), num_layers=2, num_heads=4, ffn_ratio=4, head="dino"),
+            "cedirnet-tiny": DecoderConfig(d_t=32, grid=(8, 8), num_layers=1, num_heads=4, ffn_ratio=4,
                                            head="cedirnet", d_h=16),
         }
         if name not in presets:
@@ -119,10 +108,7 @@ class Attention(nn.Module):
         super().__init__()
         assert d % num_heads == 0, f"width {d} not divisible by {num_heads} heads"
         self.h = num_heads
-        self.q = nn.Linear(d, d)
-        self.k = nn.Linear(d, d)
-        self.v = nn.Linear(d, d)
-        self.o = nn.Linear(d, d)
+        self.q, self.k, self.v, self.o = (nn.Linear(d, d) for _ in range(4))
 
     def forward(self, x, ctx, ctx_mask=None):
         B, M, D = x.shape                                                     # (B, M, D)
@@ -130,9 +116,7 @@ class Attention(nn.Module):
         q = self.q(x).view(B, M, self.h, D // self.h).transpose(1, 2)         # (B, h, M, D/h)
         k = self.k(ctx).view(B, N, self.h, D // self.h).transpose(1, 2)       # (B, h, N, D/h)
         v = self.v(ctx).view(B, N, self.h, D // self.h).transpose(1, 2)       # (B, h, N, D/h)
-        attn_mask = None
-        if ctx_mask is not None:                                              # (B, N) True = attend
-            attn_mask = ctx_mask[:, None, None, :]                            # (B, 1, 1, N)
+        attn_mask = None if ctx_mask is None else ctx_mask[:, None, None, :]  # (B, 1, 1, N) True = attend
         y = F.scaled_dot_product_attention(q, k, v, attn_mask=attn_mask)      # (B, h, M, D/h)
         return self.o(y.transpose(1, 2).reshape(B, M, D))                     # (B, M, D)
 
@@ -197,7 +181,7 @@ class CeDiRNetHead(nn.Module):
 
 class VisualThoughtDecoder(nn.Module):
     """T = f_psi(Z) (Eq. 17). `forward` returns the visual-thought tokens T (B, M, D_T); `predict` applies the
-    head g (identity for DINOv2, Eq. 26; the dense CeDiRNet head for Eq. 27); `loss` gives the guidance loss."""
+    head g (identity for DINOv2, Eq. 26; the dense CeDiRNet head for Eq. 27); `target_loss` gives D_k (Eq. 24)."""
 
     def __init__(self, cfg: DecoderConfig):
         super().__init__()
@@ -212,8 +196,7 @@ class VisualThoughtDecoder(nn.Module):
 
     def forward(self, Z, z_mask=None):
         """Z (B, N_z, D_z) float, z_mask (B, N_z) bool (True = real token, e.g. not text padding) -> T (B, M, D_T)."""
-        assert Z.dim() == 3 and Z.shape[-1] == self.cfg.d_z, \
-            f"Z must be (B, N_z, {self.cfg.d_z}), got {tuple(Z.shape)}"
+        assert Z.dim() == 3 and Z.shape[-1] == self.cfg.d_z, f"Z must be (B, N_z, {self.cfg.d_z}), got {tuple(Z.shape)}"
         Z_t = self.proj(Z)                                                    # (B, N_z, D_T)  Eq. 18
         Q = self.queries.unsqueeze(0).expand(Z.shape[0], -1, -1)              # (B, M, D_T)    Eq. 19
         for layer in self.layers:
@@ -224,14 +207,12 @@ class VisualThoughtDecoder(nn.Module):
         """Y_hat = g(T) (Eq. 23): T itself for DINOv2 (E_hat = T), (B, 2, H, W) for CeDiRNet."""
         return T if self.head is None else self.head(T, out_hw)
 
-    def loss(self, Z, target, valid=None, z_mask=None):
-        """Guidance loss of one expert. DINOv2: target (B, M, D_T) -> Eq. 26. CeDiRNet: target (B, 2, H, W),
-        valid (B, H, W) bool or None -> Eq. 27 (masked mean when valid is given). Returns (loss, T, Y_hat)."""
-        T = self(Z, z_mask)
-        if self.head is None:
-            return feature_alignment_loss(T, target), T, T
-        Y_hat = self.predict(T, out_hw=target.shape[-2:])
-        return dense_reconstruction_loss(Y_hat, target, valid), T, Y_hat
+    def target_loss(self, T, target, valid=None):
+        """D_k of Eq. 24 from the tokens T (B, M, D_T): the head's prediction against the teacher's target (Eq. 26
+        for DINOv2 tokens (B, M, D_T), Eq. 27 for a CeDiRNet map (B, 2, H, W) with optional valid (B, H, W) bool).
+        The one decoder-loss dispatch of the project (train.py, distill.py, eval.py). Returns (loss, Y_hat)."""
+        Y_hat = self.predict(T, out_hw=target.shape[-2:] if self.head is not None else None)
+        return prediction_loss(Y_hat, target, valid), Y_hat
 
 
 # ----------------------------------------------------------------------------------------------------------
@@ -257,6 +238,13 @@ def dense_reconstruction_loss(Y_hat, Y, valid=None):
     return (sq * w).sum() / (w.sum() * Y.shape[1]).clamp_min(1.0)
 
 
+def prediction_loss(Y_hat, Y, valid=None):
+    """Eq. 26 for token targets (B, M, D_T), Eq. 27 for dense maps (B, C, H, W); float32 whatever Y_hat's dtype."""
+    if Y.dim() == 3:
+        return feature_alignment_loss(Y_hat.float(), Y)
+    return dense_reconstruction_loss(Y_hat.float(), Y, valid)
+
+
 def guide_loss(losses, weights=None):
     """Eq. 25: L_guide = sum_k lambda_k D_k. losses: {name: scalar}, weights: {name: lambda_k} (default 1)."""
     weights = weights or {}
@@ -264,10 +252,6 @@ def guide_loss(losses, weights=None):
     if unknown:
         raise ValueError(f"weights given for {sorted(unknown)} but no such loss; losses are {sorted(losses)}")
     return sum(weights.get(k, 1.0) * v for k, v in losses.items())
-
-
-def num_params(module):
-    return sum(p.numel() for p in module.parameters())
 
 
 # ----------------------------------------------------------------------------------------------------------
@@ -291,6 +275,6 @@ if __name__ == "__main__":
         Z = torch.randn(2, n_z, cfg.d_z)                                      # (B, N_z, D_z)
         with torch.no_grad():
             T = dec(Z)                                                        # (B, M, D_T)
-            out_hw = (224, 224) if cfg.d_z >= 512 else (32, 32)
-            Y = dec.predict(T, out_hw)
-        print(f"[{name}] params {num_params(dec):,}  Z {tuple(Z.shape)} -> T {tuple(T.shape)} -> Y_hat {tuple(Y.shape)}")
+            Y = dec.predict(T, (224, 224) if cfg.d_z >= 512 else (32, 32))
+        print(f"[{name}] params {sum(p.numel() for p in dec.parameters()):,}  Z {tuple(Z.shape)} -> T {tuple(T.shape)}"
+              f" -> Y_hat {tuple(Y.shape)}")

@@ -75,6 +75,14 @@ def test_losses_match_equations_by_hand():
     assert dense_reconstruction_loss(Y_hat, Y, valid).item() == pytest.approx((1 + 9 + 16 + 4) / 6)
     assert dense_reconstruction_loss(Y_hat, Y, torch.ones(1, 2, 2, dtype=torch.bool)).item() == \
         pytest.approx((1 + 4 + 9 + 16 + 4) / 8)
+    # the dispatch: token targets (B, M, D) -> Eq. 26; maps (B, C, H, W) -> Eq. 27 through the head, upsampled
+    dino, ced = (VisualThoughtDecoder(DecoderConfig.preset(p)) for p in ("dino-tiny", "cedirnet-tiny"))
+    T = torch.randn(1, 16, 32)
+    assert dino.target_loss(T, torch.zeros(1, 16, 32))[0].item() == pytest.approx((T ** 2).mean().item())
+    T = torch.randn(1, 64, 32)
+    loss, Y_hat = ced.target_loss(T, Y)
+    assert Y_hat.shape == (1, 2, 2, 2) and torch.allclose(Y_hat, ced.predict(T, (2, 2)))
+    assert loss.item() == pytest.approx(((Y_hat - Y) ** 2).mean().item())
     l = guide_loss({"feat": torch.tensor(2.0), "ced": torch.tensor(3.0)}, {"ced": 0.5})            # Eq. 25
     assert l.item() == pytest.approx(2.0 + 1.5)
     with pytest.raises(ValueError, match="weights given"):
@@ -85,12 +93,12 @@ def _overfit(dec, Z, target, valid=None, steps=150, lr=3e-3):
     opt = torch.optim.Adam(dec.parameters(), lr=lr)
     first = None
     for _ in range(steps):
-        loss, _, _ = dec.loss(Z, target, valid)
+        loss, _ = dec.target_loss(dec(Z), target, valid)                       # the one loss dispatch (Eq. 26 / 27)
         first = loss.item() if first is None else first
         opt.zero_grad()
         loss.backward()
         opt.step()
-    return first, dec.loss(Z, target, valid)[0].item()
+    return first, dec.target_loss(dec(Z), target, valid)[0].item()
 
 
 def test_dino_decoder_overfits_fixed_pair():
