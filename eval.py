@@ -466,14 +466,13 @@ class RestPolicy:
 class CheckpointPolicy:
     """A train.py checkpoint folder: preprocessing exactly as data.TrainView builds training samples (primary in
     slot 0, wrist in slot 1, slot 2 empty; proprio normalised with the checkpoint's statistics; the checkpoint's
-    domain id and tokenizer), then train.Policy.generate_actions (X-VLA's 10-step sampler, guided if the
-    checkpoint has a fusion module). One batched call for all worlds that re-plan at this step."""
+    domain id and tokenizer), then policy.Policy.generate_actions (model.py's one sampler, X-VLA's 10 steps,
+    guided if the checkpoint has a fusion module). One batched call for all worlds that re-plan at this step."""
     needs_obs = True
 
     def __init__(self, ckpt, device="cpu", seed=0):
         import torch
-        from train import load_policy
-        from model import BartTokenizer, WordTokenizer
+        from policy import load_policy, make_tokenizer
         self.torch = torch
         self.policy, self.config = load_policy(ckpt, device)
         self.cfg = self.policy.xvla.cfg
@@ -486,8 +485,7 @@ class CheckpointPolicy:
         self.domain_id = int(self.config.get("domain_id", data.get("domain_id", self.cfg.num_domains - 1)))
         self.max_len = int(data.get("max_len", 50))
         self.use_wrist = data.get("wrist_camera", "wrist") is not None
-        has_bart = any(os.path.exists(os.path.join(ckpt, f)) for f in ("tokenizer.json", "vocab.json"))
-        self.tokenizer = BartTokenizer.from_folder(ckpt) if has_bart else WordTokenizer()
+        self.tokenizer = make_tokenizer(self.cfg, ckpt)
         self.name = os.path.basename(os.path.normpath(ckpt))
         self.gen = torch.Generator().manual_seed(seed)                        # flow-matching noise, reproducible
         # render the toy world at the training data's size (then resized to S exactly as in training)
@@ -964,11 +962,10 @@ def cmd_robot(args, input_fn=input, print_fn=print):
 def cmd_offline(args):
     """Position / orientation / gripper (+ guidance, for checkpoints with decoders) losses of a checkpoint on
     held-out episodes, with the checkpoint's own normalisation statistics and fixed flow-matching noise
-    (train.evaluate), so numbers are comparable between checkpoints."""
-    import types
+    (policy.evaluate, as train.py validates), so numbers are comparable between checkpoints."""
     import torch
     from data import DataConfig, TrainView, open_dataset
-    from train import load_policy, evaluate, Teachers
+    from policy import load_policy, evaluate, Teachers, oracle_classes
     from torch.utils.data import DataLoader
     if not os.path.isdir(args.ckpt):
         sys.exit(f"eval.py offline: --ckpt {args.ckpt!r} is not a checkpoint folder.")
@@ -995,13 +992,12 @@ def cmd_offline(args):
     view = TrainView(ds, dcfg, episodes, stats=stats)
     loader = DataLoader(view, batch_size=args.batch_size, shuffle=False, num_workers=0)
     teachers = None
-    if len(policy.decoders):
-        from train import oracle_classes                                     # the class count the decoder was distilled with
+    if len(policy.decoders):                             # oracle_classes: the class count the decoder was distilled with
         teachers = Teachers(policy.decoders, args.dino_weights, args.cedirnet_maps, num_classes=oracle_classes(config),
                             device=torch.device(args.device))
     domain_id = int(config.get("domain_id", mcfg.num_domains - 1))
-    tcfg = types.SimpleNamespace(val_batches=args.max_batches or 10 ** 9, seed=int(config.get("train", {}).get("seed", 0)))
-    res = evaluate(policy, loader, teachers, tcfg, torch.device(args.device), domain_id, __import__("contextlib").nullcontext)
+    res = evaluate(policy, loader, teachers, torch.device(args.device), domain_id, args.max_batches or 10 ** 9,
+                   int(config.get("train", {}).get("seed", 0)))
     res.update(checkpoint=os.path.abspath(args.ckpt), data=os.path.abspath(args.data), episodes=len(episodes),
                split="held-out (the run's val split)" if (args.episodes == "val" and same) else "all episodes")
     cols = [("position_loss", "Pos."), ("rotate6D_loss", "Orient."), ("gripper_loss", "Grip.")] + \
