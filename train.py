@@ -24,8 +24,8 @@ except --steps and the log / val / save intervals). --out must be new, empty or 
 --force writes into another folder. A non-finite batch, weight or loss stops the run before anything is saved.
 
 Outputs in --out (docs/conventions.md "Checkpoints"): model.safetensors, config.json (configs, regime row, flags,
-proprio statistics, domain id), the train state (optimizer, step, RNG; read without unpickling), metrics.csv (train
-and val rows), val.json (every validation: position / orientation / gripper / guidance losses, Tables 2, 11, 12).
+norm stats, domain id), the train state (optimizer, step, RNG; no pickle), metrics.csv, val.json (each validation's
+position / orientation / gripper / guidance losses, Tables 2, 11, 12).
 
 Optimisation: X-VLA's recipe as LeRobot's XVLAAdamW implements it (facts X7.6; the thesis trained with LeRobot,
 §7.2): AdamW betas (0.9, 0.99), weight decay 0, grad-norm clip 10, VLM lr x0.1, linear warmup then cosine.
@@ -38,8 +38,7 @@ Choices where the thesis is silent (flagged where made): lambda_guide = 1; warmu
 and baseline, none for the §7.2 continuations; one constant lr where §7.2 gives one number; L_act reaches the
 decoder through G unless --detach-guidance; the explicit-stage controls train what the fusion runs train (VLM
 frozen; --train-vlm: the other reading); noise (t, eps) per global batch position from a per-step seed (DDP = one
-process, --resume exact). B: batch per rank and micro-step. "§x.y", "Eq. n", "Table n": the thesis; "facts Xn.n":
-docs/facts.md.
+process, --resume exact). "§x.y", "Eq. n", "Table n": the thesis; "facts Xn.n": docs/facts.md. B: batch per rank.
 """
 import argparse
 import contextlib
@@ -179,13 +178,14 @@ def total_loss(out, row, lambda_guide, lambdas=None):
 
 def make_optimizer(policy, tcfg):
     """AdamW, two groups: the VLM at vlm_lr_mult x lr, everything else at lr (facts X7.6)."""
-    vlm, rest = [], []
-    for n, p in policy.named_parameters():
-        if p.requires_grad:
-            (vlm if n.startswith("xvla.vlm.") else rest).append(p)
-    groups = [dict(params=ps, base_lr=tcfg.lr * m, lr=tcfg.lr * m) for ps, m in ((rest, 1.0), (vlm, tcfg.vlm_lr_mult))
-              if ps]
-    return torch.optim.AdamW(groups, lr=tcfg.lr, betas=tuple(tcfg.betas), weight_decay=tcfg.weight_decay)
+    named = [(n.startswith("xvla.vlm."), p) for n, p in policy.named_parameters() if p.requires_grad]
+    groups = [dict(params=ps, base_lr=tcfg.lr * m, lr=tcfg.lr * m) for ps, m in
+              (([p for vlm, p in named if not vlm], 1.0), ([p for vlm, p in named if vlm], tcfg.vlm_lr_mult)) if ps]
+    kw = dict(lr=tcfg.lr, betas=tuple(tcfg.betas), weight_decay=tcfg.weight_decay)
+    try:                            # one fused kernel per group; torch < 2.4 has it on CUDA only: then the foreach form
+        return torch.optim.AdamW(groups, fused=True, **kw)
+    except RuntimeError:
+        return torch.optim.AdamW(groups, foreach=True, **kw)
 
 
 # ---- Data order and DDP ----
