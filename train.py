@@ -16,9 +16,9 @@ fastest on a shared box; README.md lists the data commands and the multicolour b
         (likewise --fusion concat-gated | selected | selected-gated | hidden, the hidden-guidance control)
     python train.py --regime control --stage explicit --init runs/implicit --data data_cache/ccf --out runs/control4k
         (Table 12's "Baseline" row: the implicit checkpoint continued as long as the explicit runs, no guidance)
-Full scale: --preset thesis (X-VLA-0.9B, §7.2 numbers), --init DIR_OF_lerobot/xvla-base for the adaptation, a LeRobot
-folder as --data, --dino-weights / --cedirnet-maps for the real teachers; multi-GPU (--batch-size is GLOBAL):
-    torchrun --standalone --nproc_per_node=8 train.py --preset thesis ...
+Full scale: --preset thesis (X-VLA-0.9B, §7.2), --init DIR_OF_lerobot/xvla-base, a LeRobot folder as --data,
+--dino-weights / --cedirnet-maps for the real teachers; multi-GPU: torchrun --standalone --nproc_per_node=8
+train.py --preset thesis ... (--batch-size stays the GLOBAL batch).
 Resume exactly: the same command plus --resume (a flag left out keeps the saved value; a different one is refused,
 except --steps and the log / val / save intervals). --out must be new, empty or (with --resume) this run's own;
 --force writes into another folder. A non-finite batch, weight or loss stops the run before anything is saved.
@@ -27,12 +27,11 @@ Outputs in --out (docs/conventions.md "Checkpoints"): model.safetensors, config.
 norm stats, domain id), the train state (optimizer, step, RNG; no pickle), metrics.csv, val.json (each validation's
 position / orientation / gripper / guidance losses, Tables 2, 11, 12).
 
-Optimisation: X-VLA's recipe as LeRobot's XVLAAdamW implements it (facts X7.6; the thesis trained with LeRobot,
-§7.2): AdamW betas (0.9, 0.99), weight decay 0, grad-norm clip 10, VLM lr x0.1, linear warmup then cosine.
-DEPARTURE: the 0.1 multiplier goes to the `vlm.` module only (LeRobot's substring match also slows
-`transformer.vlm_proj`). Domain id: X-VLA has no soft-prompt row for SO-101 (facts X5, X7.7: ids 0-18 assigned,
-20-27 commented out upstream); default num_domains - 1 (29 at full), never assigned upstream and not 19, the
-next id upstream would hand out; an --init checkpoint's id is kept unless --domain-id is given.
+Optimisation: X-VLA's recipe as LeRobot's XVLAAdamW implements it (facts X7.6; the thesis used LeRobot, §7.2):
+AdamW (0.9, 0.99), no weight decay, grad-norm clip 10, VLM lr x0.1, warmup then cosine. DEPARTURE: the 0.1 goes to
+`vlm.` only (LeRobot's substring match also slows `transformer.vlm_proj`). Domain id: X-VLA has no SO-101 row
+(facts X5, X7.7: 0-18 assigned, 20-27 commented out upstream); default num_domains - 1 (29), never assigned and not
+19, the next id upstream would hand out; an --init checkpoint's id is kept unless --domain-id is given.
 
 Choices where the thesis is silent (flagged where made): lambda_guide = 1; warmup 1000 (LeRobot's) for adaptation
 and baseline, none for the §7.2 continuations; one constant lr where §7.2 gives one number; L_act reaches the
@@ -191,9 +190,8 @@ def make_optimizer(policy, tcfg):
 # ---- Data order and DDP ----
 
 class BatchStream:
-    """Endless micro-batches in torch's DistributedSampler order (a seeded shuffle per epoch, the tail that does not
-    divide by the ranks dropped, rank r taking every world-th sample); the position is the global micro-step, so a
-    resumed run starts mid-epoch on exactly the batch the uninterrupted run would have drawn."""
+    """Endless micro-batches in DistributedSampler's order (seeded shuffle per epoch, the tail the ranks do not divide
+    dropped, rank r takes every world-th); keyed by the global micro-step, so --resume continues mid-epoch exactly."""
 
     def __init__(self, dataset, micro_batch, rank, world, seed, num_workers, start_micro=0):
         self.per_epoch = len(dataset) // world // micro_batch
@@ -261,6 +259,7 @@ def make_teachers(args, policy, config, device):
 
 # ---- The run folder: what may be written where, metrics, checkpoints, RNG ----
 
+TOKENIZER_FILES = ("tokenizer.json", "vocab.json", "merges.txt", "tokenizer_config.json")
 METRIC_COLUMNS = ["step", "split", "lr", "total", "act", "position_loss", "rotate6D_loss", "gripper_loss",
                   "guide_cedirnet", "guide_dino", "samples", "seconds"]
 # flags that define a run: --resume refuses a different value (None = not given: the saved value is used)
@@ -290,7 +289,10 @@ def check_out(args):
     ours = isinstance(conf, dict) and {"regime", "train", "args"} <= set(conf)
     if args.resume and not ours:
         raise FileNotFoundError(f"--resume: {out} holds no train.py checkpoint; start the run without --resume")
-    if args.resume or not entries or args.force:
+    logs = {"metrics.csv", "val.json", *TOKENIZER_FILES}                   # a run stopped before its first checkpoint:
+    ours_early = "metrics.csv" in entries and set(entries) <= logs | {e for e in entries if e.startswith(".")} and \
+        Path(out, "metrics.csv").read_text().splitlines()[:1] == [",".join(METRIC_COLUMNS)]      # it starts afresh
+    if args.resume or not entries or args.force or ours_early:
         return
     raise FileExistsError(f"--out {out} already holds a train.py run (step {conf.get('step')}); pass --resume to "
                           f"continue it, --force to start over in it, or choose another --out (nothing was changed)"
@@ -344,7 +346,7 @@ def read_metrics(out_dir, split="train"):
 def copy_tokenizer(args, out_dir):
     """Carry the BART tokenizer files along, so eval.py / the next stage find them next to the weights."""
     src = args.tokenizer or (args.init if args.init not in (None, "scratch") else None)
-    for f in ("tokenizer.json", "vocab.json", "merges.txt", "tokenizer_config.json"):
+    for f in TOKENIZER_FILES:
         if src and os.path.isfile(os.path.join(src, f)) and os.path.abspath(src) != os.path.abspath(out_dir):
             with open(os.path.join(src, f), "rb") as fh:
                 write_atomic(os.path.join(out_dir, f), fh.read())
@@ -397,15 +399,13 @@ def setup(args, key, data, config_extra, ddp, rank, local, world):
     r = types.SimpleNamespace(args=args, key=key, ddp=ddp, rank=rank, world=world, t0=time.time(),
                               log=print if rank == 0 else (lambda *a, **k: None))
     r.device = device = torch.device(args.device or (f"cuda:{local}" if torch.cuda.is_available() else "cpu"))
-    if args.threads:
-        torch.set_num_threads(args.threads)
+    torch.set_num_threads(args.threads or torch.get_num_threads())
     check_out(args)
     row = r.row = REGIMES[key]
     state, init, tcfg = start_point(args, key, world)
     r.tcfg, icfg = tcfg, init[1] if init is not None else {}
-    torch.manual_seed(tcfg.seed + rank)                                      # per-rank seed offset (nanoGPT)
-    np.random.seed(tcfg.seed + rank)
-    random.seed(tcfg.seed + rank)
+    for seed_all in (torch.manual_seed, np.random.seed, random.seed):
+        seed_all(tcfg.seed + rank)                                            # per-rank seed offset (nanoGPT)
     if device.type == "cuda":
         torch.backends.cuda.matmul.allow_tf32 = torch.backends.cudnn.allow_tf32 = True
     parts = set(row["trains"].split()) - ({"vlm"} if args.freeze_vlm else set())      # the row's parts, and the

@@ -401,6 +401,19 @@ def test_out_must_be_new_empty_or_this_run(toy, tmp_path):
     run(argv + ["--force"])
     assert config(str(out))["regime"] == "baseline"
     assert [r["step"] for r in train.read_metrics(str(out), None)] == [1, 1]  # the user's row is not appended to
+    # a train.py run that stopped before its first checkpoint left only its own logs: it starts afresh
+    early = tmp_path / "early"
+    early.mkdir()
+    shutil.copy(out / "metrics.csv", early / "metrics.csv")
+    (early / ".val.json.tmp-123").write_text("")                            # a write cut short
+    run(argv[:7] + [str(early)] + argv[8:])
+    assert config(str(early))["step"] == 1
+    alone = tmp_path / "alone"                                                # ... but a user's own metrics.csv
+    alone.mkdir()
+    (alone / "metrics.csv").write_text("step,mine\n1,2\n")
+    with pytest.raises(FileExistsError, match="not a train.py run folder"):
+        run(argv[:7] + [str(alone)] + argv[8:])
+    assert (alone / "metrics.csv").read_text() == "step,mine\n1,2\n"
 
 
 # ---------------------------------------------------------------- non-finite data, weights and losses
