@@ -7,10 +7,6 @@ oracle functions called directly, the tensors saved before loading, and the sour
 """
 import functools
 import os
-import re
-import subprocess
-import sys
-
 import numpy as np
 import pytest
 import torch
@@ -179,18 +175,21 @@ def test_make_tokenizer_and_to_uint8():
 
 
 def test_eval_and_bench_run_policies_without_the_trainer(tmp_path):
-    for f in ("eval.py", "bench.py"):
-        src = open(os.path.join(ROOT, f)).read()
-        assert not re.search(r"^\s*(from train import|import train)", src, re.M), f
+    """No module a policy runs through imports train.py (checked on the source, every import statement), and
+    eval.py's CheckpointPolicy acts from a checkpoint folder through policy.py."""
+    import ast
+    import eval as ev
+    for f in ("eval.py", "bench.py", "policy.py", "model.py", "decoder.py", "fusion.py", "data.py", "sim.py",
+              "robot.py", "experts.py"):
+        tree = ast.parse(open(os.path.join(ROOT, f)).read())
+        names = {a.name for n in ast.walk(tree) if isinstance(n, ast.Import) for a in n.names} | \
+                {n.module for n in ast.walk(tree) if isinstance(n, ast.ImportFrom)}
+        assert "train" not in names and "distill" not in names, f
     p = tiny_policy(None, parts=())
     save_checkpoint(str(tmp_path), p.checkpoint_tensors(), {
         "model": p.xvla.cfg.to_dict(), "norm_stats": {"proprio_mean": [0.0] * 20, "proprio_std": [1.0] * 20},
         "decoders": {"cedirnet": p.decoders["cedirnet"].cfg.to_dict()}})
-    code = ("import sys, numpy as np, eval as ev; p = ev.CheckpointPolicy(sys.argv[1]); S = 64; "
-            "o = dict(primary=np.zeros((S, S, 3), np.uint8), wrist=np.zeros((S, S, 3), np.uint8), "
-            "state_ee6d=np.zeros(20, np.float32), instruction='pick up the cloth'); "
-            "print(p.act([None], [o]).shape, 'train' in sys.modules)")
-    r = subprocess.run([sys.executable, "-c", code, str(tmp_path)], cwd=ROOT, capture_output=True, text=True,
-                       env=dict(os.environ, OMP_NUM_THREADS="1"), timeout=120)
-    assert r.returncode == 0, r.stderr[-2000:]
-    assert r.stdout.split("\n")[-2].endswith("False")                         # train.py never imported
+    cp, S = ev.CheckpointPolicy(str(tmp_path)), 64
+    obs = dict(primary=np.zeros((S, S, 3), np.uint8), wrist=np.zeros((S, S, 3), np.uint8),
+               state_ee6d=np.zeros(20, np.float32), instruction="pick up the cloth")
+    assert isinstance(cp.policy, pol.Policy) and cp.act([None], [obs]).shape == (1, p.xvla.cfg.chunk, 20)
