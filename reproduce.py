@@ -24,7 +24,8 @@ Stages, in the thesis's order (§7.2, §8; each one a subprocess of the stage's 
     implicit/T        train.py --regime implicit --stage 2 from distill/T (Eq. 39, Table 11)
     explicit-F/T      train.py --regime explicit --fusion F from implicit/T, cloth tasks only (§8.3.2, Table 12):
                       F = concat, concat-gated, selected, selected-gated, and hidden (the hidden-guidance control)
-    control4k/T       train.py --regime control from implicit/T: Table 12's compute-matched "+4K" reference
+    control4k/T       train.py --regime control --stage explicit from implicit/T: Table 12's "+4K" reference,
+                      training what the fusion runs train (VLM frozen)
     eval/M/T          eval.py sim on every model M of task T (Tables 3-8, 13-20), JSONL trial records
     report            OUT/results.md and OUT/results.json
 Outputs: OUT/data/T, OUT/ckpt/<stage>, OUT/eval/<model>__<task>.jsonl, OUT/film/*.png, OUT/logs/<stage>.log,
@@ -188,8 +189,7 @@ def build_plan(cfg, out, tasks=TASKS, xvla_base=None, tokenizer=None, seed=0):
         teacher = "oracle-cedirnet" if t in CLOTH else "oracle-dino"
         name = f"distill/{SHORT[t]}"
         cmd = _py("distill.py") + ["--teacher", teacher, "--init", C(f"baseline/{SHORT[t]}"), "--data", D(t),
-                                   "--out", C(name), "--preset", cfg.train_preset, "--seed", str(seed),
-                                   "--no-tqdm"] + extra_tok
+                                   "--out", C(name), "--preset", cfg.train_preset, "--seed", str(seed)] + extra_tok
         if teacher == "oracle-dino":
             # the oracle's random projection depends on the class count: use train.py's (len(sim.SEG)) so the
             # implicit stage aligns the decoder to the same targets it was distilled on (distill.py defaults to 8)
@@ -212,7 +212,7 @@ def build_plan(cfg, out, tasks=TASKS, xvla_base=None, tokenizer=None, seed=0):
             name = f"explicit-{f}/{s}"
             train(name, "explicit", t, C(f"implicit/{s}"), "explicit", ["--fusion", f, "--guide-source", "cedirnet"])
             evaluate(name, t)
-        train(f"control4k/{s}", "control4k", t, C(f"implicit/{s}"), "control")
+        train(f"control4k/{s}", "control4k", t, C(f"implicit/{s}"), "control", ["--stage", "explicit"])
         evaluate(f"control4k/{s}", t)
     return plan, models
 
