@@ -143,12 +143,10 @@ def guided_forward(transformer, fusion, domain_id, vlm_features, aux_visual_inpu
     """The guided action transformer as a function of (native transformer, fusion params, native inputs, G).
     guidance None, fusion None or mode `hidden`: exactly the native X-VLA computation (Eq. 14-15)."""
     tr = transformer
-    x, n_act = tr.embed(domain_id, vlm_features, aux_visual_inputs, action_with_noise, proprio, t)  # (B, T, H)
     mode = None if (guidance is None or fusion is None) else fusion.cfg.mode
-    if mode is None or mode == "hidden":                                      # native X-VLA, Eq. 14
-        for blk in tr.blocks:
-            x = blk(x)
-        return tr.head(x, domain_id, n_act)                                   # (B, C, 20)  Eq. 15
+    if mode is None or mode == "hidden":                                      # native X-VLA, Eq. 14-15
+        return tr(domain_id, vlm_features, aux_visual_inputs, action_with_noise, proprio, t)   # (B, C, 20)
+    x, n_act = tr.embed(domain_id, vlm_features, aux_visual_inputs, action_with_noise, proprio, t)  # (B, T, H)
 
     cfg = fusion.cfg
     n_vis = vlm_features.shape[1] + aux_visual_inputs.shape[1]                # N_z + N_u native visual tokens

@@ -106,8 +106,9 @@ def run_all(model, cfg, config, i, ref):
     hooks.append(tf.action_encoder.register_forward_pre_hook(lambda m, a: put("transformer.action_encoder.in", a[0])))
     hooks.append(tf.action_encoder.register_forward_hook(lambda m, a, out: put("transformer.action_encoder.out", out)))
     hooks.append(tf.blocks[0].register_forward_pre_hook(lambda m, a: put("transformer.blocks_in", a[0])))
-    for b, blk in enumerate(tf.blocks):
-        hooks.append(blk.register_forward_hook(lambda m, a, out, b=b: put(f"transformer.blocks.{b}.out", out)))
+    for b, blk in enumerate(tf.blocks):   # the last block computes only the head's rows: redo all rows to compare
+        hooks.append(blk.register_forward_hook(lambda m, a, out, b=b: put(
+            f"transformer.blocks.{b}.out", out if out.shape == a[0].shape else m.forward(a[0]))))
     args = (i["domain_id"], vlm["vlm_features"], vlm["aux_visual_inputs"])
     with torch.no_grad():
         got["transformer_out"] = tf(*args, i["transformer_x_t"], i["proprio"], i["transformer_t"])
