@@ -1,41 +1,39 @@
 """X-VLA-0.9B in plain PyTorch: same modules, same math, same state-dict names as `lerobot/xvla-base`.
 
-Thesis §2 (Eq. 1-16) on top of upstream facts read from LeRobot 0.6.1 / 0.4.4 and the official 2toINF/X-VLA code;
-"facts Xn.n" (and "facts L4") means a section of docs/facts.md, which names each fact's source. The numbers of the
-full preset are xvla-base's; `tiny` is the same network shrunk so it trains on a laptop CPU.
+Thesis §2 (Eq. 1-16) on upstream facts read from LeRobot 0.6.1 / 0.4.4 and the official 2toINF/X-VLA code; "facts
+Xn.n" (and "facts L4") is a section of docs/facts.md, which names each fact's source. The full preset is xvla-base's
+numbers; `tiny` is the same network shrunk so it trains on a laptop CPU.
 
 Run it:
     python model.py demo                          # tiny preset: forward + 10-step sample, shapes, parameter count
     python model.py keys --preset full            # hub-layout state dict, one `key [d0, d1, ...]` per line
     python model.py params --preset full          # parameter count (built on the meta device, no memory)
-    python model.py check PATH/TO/CHECKPOINT_DIR  # strict-load a folder (ours or a LeRobot/hub one) and sample once
-    python model.py check PATH/TO/xvla-base       # full run: the real lerobot/xvla-base folder (model.safetensors +
-                                                  # config.json, downloaded beforehand), 879,482,456 parameters
+    python model.py check PATH/TO/CHECKPOINT_DIR  # strict-load a folder (ours, LeRobot's, or the real xvla-base
+                                                  # downloaded beforehand: 879,482,456 parameters) and sample once
 
-Dimension legend:
-    B batch, V camera views (3; slot 0 = primary), H x W pixels (image_size), h x w DaViT output grid,
-    N_img = 1 + h*w tokens per view (pooled token first), L text tokens (50), N = N_img + L VLM tokens,
-    D_vlm BART width (= projection_dim), C chunk length (30), A action dim (20, ee6d), P proprio dim (20),
-    D_h action-transformer width (`hidden`), M soft prompts, T transformer sequence length.
+Sections, in data-flow order: config -> vision (DaViT) -> projector -> encoder (BART) -> action transformer ->
+flow matching -> action space (ee6d) -> the policy (XVLA) -> inputs (images, tokenizers) -> checkpoints and hub
+compatibility (foreign configs, key renaming, safetensors, atomic checkpoint sets) -> CLI.
 
-Sections, in data-flow order:
-    config -> vision (DaViT) -> projector -> encoder (BART) -> action transformer -> flow matching ->
-    action space (ee6d) -> inputs (images, tokenizers) -> safetensors + checkpoints -> CLI
+Dimensions: B batch, V camera views (3; slot 0 = primary), H x W pixels, h x w DaViT output grid, N_img = 1 + h*w
+tokens per view (pooled token first), L text tokens (50), N = N_img + L VLM tokens, D_vlm BART width, C chunk (30),
+A action dim (20, ee6d), P proprio dim (20), D_h action-transformer width, M soft prompts, T sequence length.
 
 Departures from the thesis text (the code follows X-VLA, which the thesis builds on):
-  * Flow time: X-VLA's t = 1 - lambda (t = 1 noise, t = 0 data) and the network predicts the clean chunk (x0) rather
-    than the velocity of Eq. 3; inference is X-VLA's re-noising loop, not the Euler step of Eq. 4. Both forms are
-    here (`flow_form="x0"|"velocity"`), and the relation is written out in the flow-matching section.
-  * Invalid camera slots are NOT run through DaViT (the thesis says the zero placeholder is "passed through the
-    visual encoder"); as in LeRobot/X-VLA their tokens are exact zeros.
-  * Image resize uses torch's antialiased bicubic, which is close to but not bit-equal with PIL's BICUBIC.
-  * The BPE pre-tokenizer regex uses Python `re` classes for GPT-2's \\p{L} / \\p{N} (same on ASCII/Latin text).
+  * Flow time: X-VLA's t = 1 - lambda (t = 1 noise, t = 0 data) and the network predicts the clean chunk (x0), not
+    the velocity of Eq. 3; inference is X-VLA's re-noising loop, not Eq. 4's Euler step. Both forms are here
+    (`flow_form="x0"|"velocity"`); the flow-matching section writes out how they relate.
+  * Invalid camera slots are NOT run through DaViT (the thesis: the zero placeholder is "passed through the visual
+    encoder"); as in LeRobot/X-VLA their tokens are exact zeros.
+  * Image resize is torch's antialiased bicubic: close to, but not bit-equal with, PIL's BICUBIC.
+  * The BPE pre-tokenizer uses Python `re` classes for GPT-2's \\p{L} / \\p{N} (the same on ASCII/Latin text).
 """
 import argparse
 import json
 import math
 import os
 import re
+import shutil
 import struct
 import sys
 import time
@@ -51,9 +49,24 @@ import torch.nn.functional as F
 # Config
 # =====================================================================================================
 
+PRESETS = {
+    "full": {},   # exactly lerobot/xvla-base (facts X1.1-X1.2): the XVLAConfig defaults below
+    # CPU-trainable in the toy world (2 cores, minutes). 64 px through three stages of total stride 16 leaves a 4x4
+    # grid (17 tokens/view), so the spatial tokens a decoder reads still form a map; 630,744 parameters. num_domains
+    # stays 30 so the full preset's domain ids are valid; chunk, action, proprio, views and text length are full's.
+    "tiny": dict(image_size=64, dim_embed=(16, 32, 64), depths=(1, 1, 1), num_heads=(1, 2, 4), num_groups=(1, 2, 4),
+                 patch_size=(7, 3, 3), patch_stride=(4, 2, 2), patch_padding=(3, 1, 1),
+                 patch_prenorm=(False, True, True), window_size=4, drop_path_rate=0.0, projection_dim=64,
+                 image_pos_embed_max=8, max_temporal_embeddings=4, vocab_size=64, d_model=64, encoder_layers=2,
+                 encoder_heads=4, encoder_ffn_dim=128, max_position_embeddings=128, text_dropout=0.0,
+                 attention_dropout=0.0, activation_dropout=0.0, hidden=64, depth=4, heads=4, len_soft_prompts=8,
+                 dim_time=16, max_len_seq=192, head_dropout=0.0),
+}
+
+
 @dataclass
 class XVLAConfig:
-    # ---- inputs / outputs ------------------------------------------------------------------------
+    # ---- inputs / outputs ----------------------------------------------------------------------------
     image_size: int = 224          # official X-VLA resizes every view to 224x224 (facts X5)
     num_views: int = 3             # xvla-base expects 3 view slots (facts X1.1)
     chunk: int = 30                # actions per chunk (facts X1.1)
@@ -62,7 +75,7 @@ class XVLAConfig:
     max_text_len: int = 50         # tokenizer max_length (official processor, facts X1.1)
     num_denoising_steps: int = 10  # facts X3
     flow_form: str = "x0"          # "x0" = X-VLA (facts X3); "velocity" = thesis Eq. 3-4
-    # ---- DaViT vision tower (facts X1.2; Florence-2-large) ----------------------------------------
+    # ---- DaViT vision tower (facts X1.2; Florence-2-large), one entry per stage -----------------------
     dim_embed: tuple = (256, 512, 1024, 2048)
     depths: tuple = (1, 1, 9, 1)
     num_heads: tuple = (8, 16, 32, 64)
@@ -75,11 +88,11 @@ class XVLAConfig:
     vision_mlp_ratio: float = 4.0  # hard-coded 4 in the vendored code (facts X1.2)
     qkv_bias: bool = True
     drop_path_rate: float = 0.1
-    # ---- image projector (facts X1.4) --------------------------------------------------------------
+    # ---- image projector (facts X1.4) ------------------------------------------------------------------
     projection_dim: int = 1024     # must equal d_model: image tokens are concatenated with text embeddings
     image_pos_embed_max: int = 50  # learned 2-D table: the final grid may be at most 50 x 50
     max_temporal_embeddings: int = 100
-    # ---- BART-large encoder (facts X1.2, X1.5) -----------------------------------------------------
+    # ---- BART-large encoder (facts X1.2, X1.5) ---------------------------------------------------------
     vocab_size: int = 51289
     d_model: int = 1024
     encoder_layers: int = 12
@@ -92,7 +105,7 @@ class XVLAConfig:
     pad_token_id: int = 1
     bos_token_id: int = 0
     eos_token_id: int = 2
-    # ---- soft-prompted action transformer (facts X2) -----------------------------------------------
+    # ---- soft-prompted action transformer (facts X2) ---------------------------------------------------
     hidden: int = 1024
     depth: int = 24
     heads: int = 16
@@ -105,25 +118,10 @@ class XVLAConfig:
 
     @staticmethod
     def preset(name):
-        if name == "full":      # exactly lerobot/xvla-base (facts X1.1-1.2)
-            return XVLAConfig()
-        if name == "tiny":
-            # CPU-trainable in a toy world (2 cores, minutes). 64 px with three stages of total stride 16 gives a
-            # 4x4 grid (17 tokens/view) instead of the 2x2 a four-stage tower would leave, so the spatial tokens a
-            # decoder reads still form a map. 630,744 parameters; num_domains stays 30 so the full preset's domain
-            # ids are valid here too; chunk/action/proprio/views/text length are the full preset's.
-            return XVLAConfig(
-                image_size=64, dim_embed=(16, 32, 64), depths=(1, 1, 1), num_heads=(1, 2, 4),
-                num_groups=(1, 2, 4), patch_size=(7, 3, 3), patch_stride=(4, 2, 2), patch_padding=(3, 1, 1),
-                patch_prenorm=(False, True, True), window_size=4, drop_path_rate=0.0,
-                projection_dim=64, image_pos_embed_max=8, max_temporal_embeddings=4,
-                vocab_size=64, d_model=64, encoder_layers=2, encoder_heads=4, encoder_ffn_dim=128,
-                max_position_embeddings=128, text_dropout=0.0, attention_dropout=0.0, activation_dropout=0.0,
-                hidden=64, depth=4, heads=4, num_domains=30, len_soft_prompts=8, dim_time=16,
-                max_len_seq=192, head_dropout=0.0)
-        raise ValueError(f"unknown preset {name!r}; use 'full' or 'tiny'")
+        if name not in PRESETS:
+            raise ValueError(f"unknown preset {name!r}; use one of {sorted(PRESETS)}")
+        return XVLAConfig(**PRESETS[name])
 
-    # -- derived sizes ---------------------------------------------------------------------------------
     def grid(self):
         """DaViT output grid side for a square image: conv arithmetic floor((g + 2p - k)/s) + 1 per stage."""
         g = self.image_size
@@ -140,103 +138,25 @@ class XVLAConfig:
         return self.chunk + n + self.max_text_len + (self.num_views - 1) * n
 
     def check(self):
-        assert self.projection_dim == self.d_model, "projection_dim must equal d_model (facts X1.4)"
-        n = len(self.dim_embed)
-        for name in ("depths", "num_heads", "num_groups", "patch_size", "patch_stride", "patch_padding",
-                     "patch_prenorm"):
-            assert len(getattr(self, name)) == n, f"{name} needs {n} entries, one per DaViT stage"
-        assert self.action_dim == 20, "the ee6d action space is 20-d (facts X4)"
-        assert self.flow_form in ("x0", "velocity"), f"flow_form {self.flow_form!r}: use 'x0' or 'velocity'"
-        return self
+        """Field types and sizes, then the rules tying fields together: one ValueError naming the field, raised before
+        any module is built (the rules are in the checkpoints section, beside the foreign readers)."""
+        return check_config(self)
 
     def to_dict(self):
         return {k: (list(v) if isinstance(v, tuple) else v) for k, v in asdict(self).items()}
 
     @staticmethod
-    def from_dict(d):
-        names = {f.name for f in fields(XVLAConfig)}
-        bad = sorted(set(d) - names)
-        if bad:
-            raise ValueError(f"unknown XVLAConfig field(s) {bad}; known fields: {sorted(names)}")
-        return XVLAConfig(**{k: (tuple(v) if isinstance(v, list) else v) for k, v in d.items()}).check()
+    def from_dict(d):                          # ours: {"field": value, ...}, lists for the per-stage tuples
+        return config_from_json({"model": d})
 
     @staticmethod
-    def from_fixture_json(d):
-        """Config from a reference fixture's config.json (format of tests/fixtures/xvla_tiny)."""
-        v, t, h, io = d["vision"], d["text"], d["head"], d["io"]
-        tc = d.get("florence_config_hub_format", {}).get("text_config", {})
-        return XVLAConfig(
-            image_size=io["image_size"], num_views=io["num_views"], chunk=h["chunk_size"],
-            action_dim=h["dim_action"], proprio_dim=h["dim_proprio"], max_text_len=io["text_len"],
-            num_denoising_steps=h.get("num_denoising_steps", 10),
-            dim_embed=tuple(v["dim_embed"]), depths=tuple(v["depths"]), num_heads=tuple(v["num_heads"]),
-            num_groups=tuple(v["num_groups"]), patch_size=tuple(v["patch_size"]),
-            patch_stride=tuple(v["patch_stride"]), patch_padding=tuple(v["patch_padding"]),
-            patch_prenorm=tuple(v["patch_prenorm"]), window_size=v["window_size"],
-            vision_mlp_ratio=v.get("mlp_ratio", 4.0), qkv_bias=v.get("qkv_bias", True),
-            drop_path_rate=v.get("drop_path_rate", 0.1), projection_dim=v["projection_dim"],
-            image_pos_embed_max=v["image_pos_embed_max"], max_temporal_embeddings=v["max_temporal_embeddings"],
-            vocab_size=t["vocab_size"], d_model=t["d_model"], encoder_layers=t["encoder_layers"],
-            encoder_heads=t["encoder_attention_heads"], encoder_ffn_dim=t["encoder_ffn_dim"],
-            max_position_embeddings=t["max_position_embeddings"],
-            # dropouts a hub config omits default to 0.0 (facts X1.2)
-            text_dropout=tc.get("dropout", 0.0), attention_dropout=tc.get("attention_dropout", 0.0),
-            activation_dropout=tc.get("activation_dropout", 0.0),
-            pad_token_id=t.get("pad_token_id", 1), bos_token_id=t.get("bos_token_id", 0),
-            eos_token_id=t.get("eos_token_id", 2),
-            hidden=h["hidden_size"], depth=h["depth"], heads=h["num_heads"], mlp_ratio=h["mlp_ratio"],
-            num_domains=h["num_domains"], len_soft_prompts=h["len_soft_prompts"], dim_time=h["dim_time"],
-            max_len_seq=h["max_len_seq"]).check()
+    def from_json(d):
+        """The one config dispatch: a parsed config.json in any of its three layouts -> XVLAConfig (see config_from_json
+        in the checkpoints section)."""
+        return config_from_json(d)
 
-    @staticmethod
-    def from_lerobot_json(d):
-        """Config from a LeRobot `config.json` ("type": "xvla"): the full preset with the fields it overrides."""
-        cfg = XVLAConfig()
-        over = dict(chunk=d.get("chunk_size"), proprio_dim=d.get("max_state_dim"),
-                    action_dim=d.get("max_action_dim"), hidden=d.get("hidden_size"), depth=d.get("depth"),
-                    heads=d.get("num_heads"), mlp_ratio=d.get("mlp_ratio"), num_domains=d.get("num_domains"),
-                    len_soft_prompts=d.get("len_soft_prompts"), dim_time=d.get("dim_time"),
-                    max_len_seq=d.get("max_len_seq"), num_views=d.get("num_image_views"),
-                    num_denoising_steps=d.get("num_denoising_steps"))
-        fc = d.get("florence_config") or {}
-        vc, tc = fc.get("vision_config") or {}, fc.get("text_config") or {}
-        # Vision keys come in two spellings (facts X1.2): the hub's vendored Florence-2 format (`dim_embed`, nested
-        # `image_pos_embed` / `visual_temporal_embedding`) and the native transformers format that LeRobot 0.6.1's
-        # save_pretrained writes (`embed_dim`, flat `max_position_embeddings` / `max_temporal_embeddings`, plus
-        # `mlp_ratio` and `qkv_bias`, which the vendored code hard-codes). Either loads; both must agree.
-        hub_pos, hub_tmp = vc.get("image_pos_embed") or {}, vc.get("visual_temporal_embedding") or {}
-        spellings = {"dim_embed": (vc.get("dim_embed"), vc.get("embed_dim")),
-                     "image_pos_embed_max": (hub_pos.get("max_pos_embeddings"), vc.get("max_position_embeddings")),
-                     "max_temporal_embeddings": (hub_tmp.get("max_temporal_embeddings"),
-                                                 vc.get("max_temporal_embeddings")),
-                     "vision_mlp_ratio": (None, vc.get("mlp_ratio")), "qkv_bias": (None, vc.get("qkv_bias"))}
-        for ours in ("depths", "num_heads", "num_groups", "patch_size", "patch_stride", "patch_padding",
-                     "patch_prenorm", "window_size", "projection_dim", "drop_path_rate"):
-            spellings[ours] = (vc.get(ours), None)
-        for ours, (hub, native) in spellings.items():
-            hub, native = (tuple(v) if isinstance(v, list) else v for v in (hub, native))
-            if hub is not None and native is not None and hub != native:
-                raise ValueError(f"florence_config.vision_config gives {ours} twice with different values "
-                                 f"({hub!r} in the hub spelling, {native!r} in the native one); keep one")
-            if hub is not None or native is not None:
-                over[ours] = hub if hub is not None else native
-        for ours, theirs in (("vocab_size", "vocab_size"), ("d_model", "d_model"),
-                             ("encoder_layers", "encoder_layers"), ("encoder_heads", "encoder_attention_heads"),
-                             ("encoder_ffn_dim", "encoder_ffn_dim"),
-                             ("max_position_embeddings", "max_position_embeddings")):
-            if theirs in tc:
-                over[ours] = tc[theirs]
-        if tc:
-            over.update(text_dropout=tc.get("dropout", 0.0), attention_dropout=tc.get("attention_dropout", 0.0),
-                        activation_dropout=tc.get("activation_dropout", 0.0))
-        if d.get("resize_imgs_with_padding"):
-            over["image_size"] = int(d["resize_imgs_with_padding"][0])
-        for k, val in over.items():
-            if val is not None:
-                setattr(cfg, k, val)
-        return cfg.check()
-
-
+    from_lerobot_json = staticmethod(lambda d: config_from_lerobot(d))      # the two foreign readers, by their
+    from_fixture_json = staticmethod(lambda d: config_from_fixture(d))      # older names
 # =====================================================================================================
 # Vision: DaViT (facts X1.3) -- E_v = E_vis(I_v), Eq. 7
 # =====================================================================================================
@@ -615,12 +535,13 @@ class Attention(nn.Module):
         self.qkv = nn.Linear(dim, 3 * dim)
         self.proj = nn.Linear(dim, dim)
 
-    def forward(self, x, n_q=None):
-        """n_q: queries only for the first n_q tokens (keys and values still from all T)."""
+    def forward(self, x, n_q=None, bias=None):
+        """n_q: queries for the first n_q tokens only (keys/values from all T). bias: None (X-VLA: no mask) or a float
+        (B, 1, 1, T) added to the attention logits -- fusion.py's attention gate."""
         B, T, D = x.shape
         q, k, v = self.qkv(x).reshape(B, T, 3, self.heads, D // self.heads).permute(2, 0, 3, 1, 4)
         q = q if n_q is None else q[:, :, :n_q]                      # (B, heads, T or n_q, D/heads)
-        out = F.scaled_dot_product_attention(q, k, v, dropout_p=self.dropout if self.training else 0.0)  # no mask
+        out = F.scaled_dot_product_attention(q, k, v, attn_mask=bias, dropout_p=self.dropout if self.training else 0.0)
         return self.proj(out.transpose(1, 2).reshape(B, q.shape[2], D))
 
 
@@ -653,10 +574,10 @@ class TransformerBlock(nn.Module):
         self.attn = Attention(dim, heads, dropout)
         self.mlp = FeedForward(dim, int(dim * mlp_ratio), dropout)
 
-    def forward(self, x, n_out=None):
+    def forward(self, x, n_out=None, attn_bias=None):
         """n_out: compute only the first n_out output tokens -- for the last block, whose other outputs no one reads
         (the head sees the action tokens only): same values, 40-60% less work in that block."""
-        x = (x if n_out is None else x[:, :n_out]) + self.attn(self.norm1(x), n_q=n_out)
+        x = (x if n_out is None else x[:, :n_out]) + self.attn(self.norm1(x), n_q=n_out, bias=attn_bias)
         return x + self.mlp(self.norm2(x))
 
 
@@ -820,51 +741,6 @@ def action_loss(pred, action, gripper_target=None):
 # The policy: XVLA (thesis Eq. 1, Fig. 1)
 # =====================================================================================================
 
-_NATIVE_BLOCK = re.compile(r"^(vlm\.vision_tower\.blocks\.\d+\.\d+\.)(spatial_block|channel_block)\.(.*)$")
-
-
-def native_to_hub(sd):
-    """LeRobot 0.6.1 in-memory names (native transformers Florence2) -> hub names; inverse of facts X6.2.
-
-    Keys without the `model.` prefix pass through. The projection is stored transposed as a bias-free Linear."""
-    out = OrderedDict()
-    for key, v in sd.items():
-        if not key.startswith("model.vlm."):
-            out[key] = v
-            continue
-        k = key[len("model."):]
-        m = _NATIVE_BLOCK.match(k)
-        if m:
-            head, block, rest = m.groups()
-            attn = "window_attn" if block == "spatial_block" else "channel_attn"
-            for a, b in (("conv1.", "conv1.fn.dw."), ("conv2.", "conv2.fn.dw."), ("norm1.", attn + ".norm."),
-                         (attn + ".", attn + ".fn."), ("norm2.", "ffn.norm."), ("ffn.", "ffn.fn.net.")):
-                if rest.startswith(a):
-                    rest = b + rest[len(a):]
-                    break
-            k = f"{head}{block}.{rest}"
-        k = re.sub(r"^vlm\.vision_tower\.convs\.(\d+)\.conv\.", r"vlm.vision_tower.convs.\1.proj.", k)
-        if k == "vlm.multi_modal_projector.image_projection.weight":
-            k, v = "vlm.image_projection", v.t()
-        for a, b in (("vlm.multi_modal_projector.image_proj_norm.", "vlm.image_proj_norm."),
-                     ("vlm.multi_modal_projector.image_position_embed.", "vlm.image_pos_embed."),
-                     ("vlm.multi_modal_projector.visual_temporal_embed.", "vlm.visual_temporal_embed.")):
-            if k.startswith(a):
-                k = b + k[len(a):]
-        if k.startswith("vlm.language_model.") and not k.startswith("vlm.language_model.model.") \
-                and k != "vlm.language_model.final_logits_bias":
-            k = "vlm.language_model.model." + k[len("vlm.language_model."):]
-        out["model." + k] = v
-    return out
-
-
-class CheckpointError(KeyError):
-    """A state dict that does not fit the model (missing / unexpected / mis-shaped keys); prints as plain text."""
-
-    def __str__(self):
-        return str(self.args[0]) if self.args else ""
-
-
 class XVLA(nn.Module):
     def __init__(self, cfg):
         super().__init__()
@@ -1027,15 +903,10 @@ class XVLA(nn.Module):
     def from_pretrained(path, strict=True, device="cpu", dtype=torch.float32):
         """A checkpoint folder (ours, or a LeRobot/hub `pretrained_model` folder) -> (model, config dict)."""
         tensors, config, _ = load_checkpoint(path, with_train_state=False)
-        if "model" in config and isinstance(config["model"], dict):
-            cfg = XVLAConfig.from_dict(config["model"])
-        elif config.get("type") == "xvla":
-            cfg = XVLAConfig.from_lerobot_json(config)
-        elif "vision" in config and "head" in config:
-            cfg = XVLAConfig.from_fixture_json(config)
-        else:
-            raise ValueError(f"{path}/config.json has neither a 'model' section, a LeRobot 'type': 'xvla', nor a "
-                             f"fixture layout; cannot tell the architecture")
+        try:
+            cfg = XVLAConfig.from_json(config)
+        except ValueError as e:
+            raise ValueError(f"{os.path.join(path, 'config.json')}: {e}") from None
         model = XVLA.empty(cfg, device, dtype) if strict else XVLA(cfg).to(device=device, dtype=dtype)
         model.load_hub_state_dict(tensors, strict=strict, source=os.path.join(path, "model.safetensors"))
         return model.eval(), config
@@ -1195,12 +1066,171 @@ class WordTokenizer:
 
 
 # =====================================================================================================
-# safetensors (no `safetensors` package) and checkpoints (docs/conventions.md "Checkpoints")
+# Checkpoints and hub compatibility: config readers, key renaming, safetensors, atomic checkpoint sets
 # =====================================================================================================
+
+def check_config(cfg):
+    """XVLAConfig.check: every field's type and size, then the rules tying fields together."""
+    stages = len(cfg.dim_embed) if isinstance(cfg.dim_embed, tuple) else 0
+    for f in fields(cfg):
+        v, low = getattr(cfg, f.name), (0 if f.name.endswith("_token_id") or f.name == "patch_padding" else 1)
+        if f.type is tuple:
+            kind, what = (bool, "true/false") if f.name == "patch_prenorm" else (int, f"ints >= {low}")
+            ok = isinstance(v, tuple) and len(v) == stages > 0 and all(type(e) is kind and (kind is bool or e >= low)
+                                                                        for e in v)
+            want = f"a list of {stages or 'one or more'} {what}, one per DaViT stage"
+        elif f.type is int:
+            ok, want = type(v) is int and v >= low, f"an int >= {low}"
+        elif f.type is float:
+            drop = "drop" in f.name
+            ok = type(v) in (int, float) and math.isfinite(v) and (0 <= v < 1 if drop else v > 0)
+            want = "a number in [0, 1)" if drop else "a positive number"
+        elif f.type is bool:
+            ok, want = type(v) is bool, "true or false"
+        else:
+            ok, want = v in ("x0", "velocity"), "'x0' or 'velocity'"
+        if not ok:
+            raise ValueError(f"XVLAConfig.{f.name} = {v!r}: must be {want}")
+    rules = [(cfg.projection_dim == cfg.d_model, "projection_dim must equal d_model (facts X1.4)"),
+             (cfg.action_dim == 20, "action_dim must be 20, the ee6d action space (facts X4)"),
+             (cfg.hidden % cfg.heads == 0, f"hidden {cfg.hidden} must be a multiple of heads {cfg.heads}"),
+             (cfg.d_model % cfg.encoder_heads == 0, f"d_model {cfg.d_model} must be a multiple of encoder_heads "
+                                                        f"{cfg.encoder_heads}")]
+    rules += [(c % h == 0 and c % g == 0, f"dim_embed[{i}] = {c} must be a multiple of num_heads[{i}] and num_groups[{i}]")
+              for i, (c, h, g) in enumerate(zip(cfg.dim_embed, cfg.num_heads, cfg.num_groups))]
+    for ok, msg in rules:
+        if not ok:
+            raise ValueError(f"XVLAConfig: {msg}")
+    return cfg
+
+
+def config_from_json(d):
+    """XVLAConfig.from_json: ours ({"model": {...}}), LeRobot's ("type": "xvla") or a reference fixture's layout."""
+    if isinstance(d, dict) and "model" in d:
+        m, names = d["model"], {f.name for f in fields(XVLAConfig)}
+        if not isinstance(m, dict):
+            raise ValueError(f"config 'model' must be a JSON object of XVLAConfig fields, not {type(m).__name__}")
+        if set(m) - names:
+            raise ValueError(f"unknown XVLAConfig field(s) {sorted(set(m) - names)}; known fields: {sorted(names)}")
+        return XVLAConfig(**{k: (tuple(v) if isinstance(v, list) else v) for k, v in m.items()}).check()
+    if isinstance(d, dict) and d.get("type") == "xvla":
+        return config_from_lerobot(d)
+    if isinstance(d, dict) and "vision" in d and "head" in d:
+        return config_from_fixture(d)
+    raise ValueError("config.json has neither a 'model' section, a LeRobot 'type': 'xvla', nor a fixture layout; "
+                     "cannot tell the architecture")
+
+
+def config_from_fixture(d):
+    """A reference fixture's config.json (format of tests/fixtures/xvla_tiny) -> XVLAConfig."""
+    v, t, h, io = d["vision"], d["text"], d["head"], d["io"]
+    tc = d.get("florence_config_hub_format", {}).get("text_config", {})
+    listed = {k: tuple(v[k]) for k in ("dim_embed", "depths", "num_heads", "num_groups", "patch_size", "patch_stride",
+                                       "patch_padding", "patch_prenorm")}
+    return XVLAConfig(
+        image_size=io["image_size"], num_views=io["num_views"], chunk=h["chunk_size"], action_dim=h["dim_action"],
+        proprio_dim=h["dim_proprio"], max_text_len=io["text_len"], num_denoising_steps=h.get("num_denoising_steps", 10),
+        **listed, window_size=v["window_size"], vision_mlp_ratio=v.get("mlp_ratio", 4.0),
+        qkv_bias=v.get("qkv_bias", True), drop_path_rate=v.get("drop_path_rate", 0.1),
+        projection_dim=v["projection_dim"], image_pos_embed_max=v["image_pos_embed_max"],
+        max_temporal_embeddings=v["max_temporal_embeddings"], vocab_size=t["vocab_size"], d_model=t["d_model"],
+        encoder_layers=t["encoder_layers"], encoder_heads=t["encoder_attention_heads"],
+        encoder_ffn_dim=t["encoder_ffn_dim"], max_position_embeddings=t["max_position_embeddings"],
+        text_dropout=tc.get("dropout", 0.0), attention_dropout=tc.get("attention_dropout", 0.0),   # absent: 0.0
+        activation_dropout=tc.get("activation_dropout", 0.0),                                     # (facts X1.2)
+        pad_token_id=t.get("pad_token_id", 1), bos_token_id=t.get("bos_token_id", 0),
+        eos_token_id=t.get("eos_token_id", 2), hidden=h["hidden_size"], depth=h["depth"], heads=h["num_heads"],
+        mlp_ratio=h["mlp_ratio"], num_domains=h["num_domains"], len_soft_prompts=h["len_soft_prompts"],
+        dim_time=h["dim_time"], max_len_seq=h["max_len_seq"]).check()
+
+
+def config_from_lerobot(d):
+    """LeRobot's config.json ("type": "xvla") -> the full preset with the fields it overrides."""
+    over = dict(chunk=d.get("chunk_size"), proprio_dim=d.get("max_state_dim"), action_dim=d.get("max_action_dim"),
+                hidden=d.get("hidden_size"), depth=d.get("depth"), heads=d.get("num_heads"),
+                mlp_ratio=d.get("mlp_ratio"), num_domains=d.get("num_domains"),
+                len_soft_prompts=d.get("len_soft_prompts"), dim_time=d.get("dim_time"),
+                max_len_seq=d.get("max_len_seq"), num_views=d.get("num_image_views"),
+                num_denoising_steps=d.get("num_denoising_steps"))
+    fc = d.get("florence_config") or {}
+    vc, tc = fc.get("vision_config") or {}, fc.get("text_config") or {}
+    # Vision keys come in two spellings (facts X1.2): the hub's vendored Florence-2 format (`dim_embed`, nested
+    # `image_pos_embed` / `visual_temporal_embedding`) and the native transformers format LeRobot 0.6.1's
+    # save_pretrained writes (`embed_dim`, flat `max_position_embeddings` / `max_temporal_embeddings`, and `mlp_ratio`
+    # / `qkv_bias`, which the vendored code hard-codes). Either loads; where both are given they must agree.
+    pos, tmp = vc.get("image_pos_embed") or {}, vc.get("visual_temporal_embedding") or {}
+    spellings = {"dim_embed": (vc.get("dim_embed"), vc.get("embed_dim")),
+                 "image_pos_embed_max": (pos.get("max_pos_embeddings"), vc.get("max_position_embeddings")),
+                 "max_temporal_embeddings": (tmp.get("max_temporal_embeddings"), vc.get("max_temporal_embeddings")),
+                 "vision_mlp_ratio": (None, vc.get("mlp_ratio")), "qkv_bias": (None, vc.get("qkv_bias"))}
+    for ours in ("depths", "num_heads", "num_groups", "patch_size", "patch_stride", "patch_padding", "patch_prenorm",
+                 "window_size", "projection_dim", "drop_path_rate"):
+        spellings[ours] = (vc.get(ours), None)
+    for ours, (hub, native) in spellings.items():
+        hub, native = (tuple(v) if isinstance(v, list) else v for v in (hub, native))
+        if hub is not None and native is not None and hub != native:
+            raise ValueError(f"florence_config.vision_config gives {ours} twice with different values ({hub!r} in the "
+                             f"hub spelling, {native!r} in the native one); keep one")
+        over[ours] = hub if hub is not None else native
+    for ours, theirs in (("vocab_size", "vocab_size"), ("d_model", "d_model"), ("encoder_layers", "encoder_layers"),
+                         ("encoder_heads", "encoder_attention_heads"), ("encoder_ffn_dim", "encoder_ffn_dim"),
+                         ("max_position_embeddings", "max_position_embeddings")):
+        over[ours] = tc.get(theirs)
+    if tc:                                                           # dropouts a hub config omits are 0.0 (facts X1.2)
+        over.update(text_dropout=tc.get("dropout", 0.0), attention_dropout=tc.get("attention_dropout", 0.0),
+                    activation_dropout=tc.get("activation_dropout", 0.0))
+    if d.get("resize_imgs_with_padding"):
+        over["image_size"] = d["resize_imgs_with_padding"][0]
+    return XVLAConfig(**{k: v for k, v in asdict(XVLAConfig()).items() if over.get(k) is None},
+                      **{k: v for k, v in over.items() if v is not None}).check()
+
+
+_NATIVE_BLOCK = re.compile(r"^(vlm\.vision_tower\.blocks\.\d+\.\d+\.)(spatial_block|channel_block)\.(.*)$")
+
+
+def native_to_hub(sd):
+    """LeRobot 0.6.1 in-memory names (native transformers Florence2) -> hub names; inverse of facts X6.2.
+
+    Keys without the `model.vlm.` prefix pass through. The projection is stored transposed as a bias-free Linear."""
+    out = OrderedDict()
+    for key, v in sd.items():
+        if not key.startswith("model.vlm."):
+            out[key] = v
+            continue
+        k = key[len("model."):]
+        m = _NATIVE_BLOCK.match(k)
+        if m:
+            head, block, rest = m.groups()
+            attn = "window_attn" if block == "spatial_block" else "channel_attn"
+            for a, b in (("conv1.", "conv1.fn.dw."), ("conv2.", "conv2.fn.dw."), ("norm1.", attn + ".norm."),
+                         (attn + ".", attn + ".fn."), ("norm2.", "ffn.norm."), ("ffn.", "ffn.fn.net.")):
+                if rest.startswith(a):
+                    rest = b + rest[len(a):]
+                    break
+            k = f"{head}{block}.{rest}"
+        k = re.sub(r"^vlm\.vision_tower\.convs\.(\d+)\.conv\.", r"vlm.vision_tower.convs.\1.proj.", k)
+        if k == "vlm.multi_modal_projector.image_projection.weight":
+            k, v = "vlm.image_projection", v.t()
+        k = re.sub(r"^vlm\.multi_modal_projector\.(image_proj_norm|visual_temporal_embed)\.", r"vlm.\1.", k)
+        k = k.replace("vlm.multi_modal_projector.image_position_embed.", "vlm.image_pos_embed.")
+        if re.match(r"vlm\.language_model\.(?!model\.|final_logits_bias$)", k):
+            k = "vlm.language_model.model." + k[len("vlm.language_model."):]
+        out["model." + k] = v
+    return out
+
+
+class CheckpointError(KeyError):
+    """A checkpoint that does not fit the model or cannot be trusted (missing / unexpected / mis-shaped keys,
+    non-finite weights, an old pickled train state); prints as plain text."""
+
+    def __str__(self):
+        return str(self.args[0]) if self.args else ""
+
+
+# ---- safetensors, without the `safetensors` package ------------------------------------------------------
 # File = [u64 little-endian N][N bytes JSON header, space-padded][byte buffer]. Header: name -> {"dtype", "shape",
 # "data_offsets": [begin, end]} relative to the buffer, plus optional "__metadata__" (str -> str). The buffer must be
 # covered exactly, without holes or overlaps (facts L4; the safetensors README "Format").
-
 _ST_DTYPES = {"F64": torch.float64, "F32": torch.float32, "F16": torch.float16, "BF16": torch.bfloat16,
               "I64": torch.int64, "I32": torch.int32, "I16": torch.int16, "I8": torch.int8, "U8": torch.uint8,
               "BOOL": torch.bool}
@@ -1216,23 +1246,25 @@ def _parse_safetensors_header(path, size, raw_len, header_bytes):
     if raw_len > _MAX_HEADER or 8 + raw_len > size:
         raise SafetensorsError(f"{path}: header length {raw_len} does not fit the {size}-byte file; "
                                f"the file is truncated or not safetensors")
+
     def no_duplicates(pairs):
-        names = [k for k, _ in pairs]
-        dup = sorted({k for k in names if names.count(k) > 1})
+        seen, dup = set(), set()
+        for k, _ in pairs:
+            (dup if k in seen else seen).add(k)
         if dup:
-            raise SafetensorsError(f"{path}: header names {dup} more than once; the file is corrupt")
+            raise SafetensorsError(f"{path}: header names {sorted(dup)} more than once; the file is corrupt")
         return dict(pairs)
     try:
         header = json.loads(header_bytes.decode("utf-8"), object_pairs_hook=no_duplicates)
-    except (UnicodeDecodeError, json.JSONDecodeError) as e:
-        raise SafetensorsError(f"{path}: header is not valid UTF-8 JSON ({e}); the file is corrupt") from None
+    except (UnicodeDecodeError, json.JSONDecodeError, RecursionError) as e:   # RecursionError: nested 200k deep
+        why = "nested too deeply" if isinstance(e, RecursionError) else str(e)
+        raise SafetensorsError(f"{path}: header is not valid UTF-8 JSON ({why}); the file is corrupt") from None
     if not isinstance(header, dict):
         raise SafetensorsError(f"{path}: header is a JSON {type(header).__name__}, not an object; the file is corrupt")
     meta = header.pop("__metadata__", None) or {}
     if not isinstance(meta, dict) or not all(isinstance(k, str) and isinstance(v, str) for k, v in meta.items()):
         raise SafetensorsError(f"{path}: __metadata__ must map strings to strings")
-    body = size - 8 - raw_len
-    spans = []
+    body, spans = size - 8 - raw_len, []
     for name, info in header.items():
         try:
             dt, shape, (a, b) = info["dtype"], info["shape"], info["data_offsets"]
@@ -1242,14 +1274,14 @@ def _parse_safetensors_header(path, size, raw_len, header_bytes):
         if dt not in _ST_DTYPES:
             raise SafetensorsError(f"{path}: tensor {name!r} has dtype {dt!r}, which this reader does not support "
                                    f"(supported: {sorted(_ST_DTYPES)})")
-        if not (isinstance(shape, list) and all(isinstance(d, int) and d >= 0 for d in shape)):
+        if not (isinstance(shape, list) and all(type(d) is int and d >= 0 for d in shape)):
             raise SafetensorsError(f"{path}: tensor {name!r} has invalid shape {shape!r}")
-        if not (isinstance(a, int) and isinstance(b, int) and 0 <= a <= b):
+        if not (type(a) is int and type(b) is int and 0 <= a <= b):
             raise SafetensorsError(f"{path}: tensor {name!r} has invalid data_offsets {[a, b]}")
         if b > body:
             raise SafetensorsError(f"{path}: tensor {name!r} ends at byte {b} but the data section has only {body} "
                                    f"bytes; the file is truncated")
-        nbytes = math.prod(shape) * torch.empty(0, dtype=_ST_DTYPES[dt]).element_size()
+        nbytes = math.prod(shape) * _ST_DTYPES[dt].itemsize
         if b - a != nbytes:
             raise SafetensorsError(f"{path}: tensor {name!r} spans {b - a} bytes but {dt} {shape} needs {nbytes}")
         spans.append((a, b, name))
@@ -1276,22 +1308,18 @@ def load_safetensors(path, with_metadata=False):
             raise SafetensorsError(f"{path}: {size} bytes is too short for a safetensors file (needs an 8-byte header "
                                    f"length)")
         (n,) = struct.unpack("<Q", head)
-        header_bytes = f.read(min(n, _MAX_HEADER + 1))
-        header, meta = _parse_safetensors_header(path, size, n, header_bytes)
+        header, meta = _parse_safetensors_header(path, size, n, f.read(min(n, _MAX_HEADER + 1)))
         buf = bytearray(size - 8 - n)
         f.readinto(buf)
     out = {}
     for name, info in header.items():
-        dt = _ST_DTYPES[info["dtype"]]
-        a, b = info["data_offsets"]
+        dt, (a, b) = _ST_DTYPES[info["dtype"]], info["data_offsets"]
         if b == a:
             out[name] = torch.empty(info["shape"], dtype=dt)
-            continue
-        item = torch.empty(0, dtype=dt).element_size()
-        if a % item:                                                 # unaligned: copy to an aligned buffer
+        elif a % dt.itemsize:                                        # unaligned: copy to an aligned buffer
             out[name] = torch.frombuffer(bytearray(buf[a:b]), dtype=dt).reshape(info["shape"])
         else:
-            out[name] = torch.frombuffer(buf, dtype=dt, count=(b - a) // item, offset=a).reshape(info["shape"])
+            out[name] = torch.frombuffer(buf, dtype=dt, count=(b - a) // dt.itemsize, offset=a).reshape(info["shape"])
     for removed, kept in meta.items():                               # safetensors save_model alias map
         if removed not in out and kept in out:
             out[removed] = out[kept]
@@ -1299,10 +1327,8 @@ def load_safetensors(path, with_metadata=False):
 
 
 def save_safetensors(tensors, path, metadata=None):
-    """Write tensors in the safetensors format, the reference writer's way (alignment-then-name order, 8-byte pad).
-
-    Written to `path + '.tmp'` and renamed, so an existing file is never left half-written.
-    """
+    """Write tensors in the safetensors format the reference writer's way (alignment-then-name order, 8-byte pad),
+    through write_atomic: an existing file is never left half-written."""
     if sys.byteorder != "little":
         raise RuntimeError("safetensors is little-endian; this writer only runs on little-endian machines")
     if metadata is not None and not all(isinstance(k, str) and isinstance(v, str) for k, v in metadata.items()):
@@ -1317,34 +1343,30 @@ def save_safetensors(tensors, path, metadata=None):
             raise SafetensorsError(f"{path}: tensor {name!r} has dtype {t.dtype}; supported: {sorted(_ST_DTYPES)}")
         items.append((name, t.detach().to("cpu").contiguous()))
     items.sort(key=lambda kv: (-kv[1].element_size(), kv[0]))
-    header, blobs, pos = {}, [], 0
-    if metadata:
-        header["__metadata__"] = dict(metadata)
+    header, blobs, pos = ({"__metadata__": dict(metadata)} if metadata else {}), [], 0
     for name, t in items:
-        raw = t.reshape(-1).view(torch.uint8).numpy().tobytes() if t.numel() else b""
+        raw = t.reshape(-1).view(torch.uint8).numpy() if t.numel() else b""            # a view: no copy
         header[name] = {"dtype": _ST_NAMES[t.dtype], "shape": list(t.shape), "data_offsets": [pos, pos + len(raw)]}
         blobs.append(raw)
         pos += len(raw)
     hb = json.dumps(header, separators=(",", ":")).encode("utf-8")
     hb += b" " * (-len(hb) % 8)                                      # 8 + N is a multiple of 8
-    tmp = path + ".tmp"
-    with open(tmp, "wb") as f:
-        f.write(struct.pack("<Q", len(hb)))
-        f.write(hb)
-        for raw in blobs:
-            f.write(raw)
-    os.replace(tmp, path)
+    write_atomic(path, [struct.pack("<Q", len(hb)), hb] + blobs)
 
+
+# ---- files and checkpoint sets (docs/conventions.md "Checkpoints") ----------------------------------------
 
 def write_atomic(path, data):
-    """The project's one file writer: `data` (str or bytes) goes to a temporary sibling, is fsynced, then renamed
-    over `path` (and the folder fsynced), so a reader sees the old file or the new one, never a part of either."""
+    """The project's one file writer: `data` (str, bytes, or a list of bytes-like chunks written in order, so a big
+    file is never joined in memory) goes to a temporary sibling, is fsynced, then renamed over `path` (and the
+    folder fsynced), so a reader sees the old file or the new one, never a part of either."""
     data = data.encode("utf-8") if isinstance(data, str) else data
     folder = os.path.dirname(os.path.abspath(path))
     tmp = os.path.join(folder, f".{os.path.basename(path)}.tmp-{os.getpid()}")
     try:
         with open(tmp, "wb") as f:
-            f.write(data)
+            for chunk in ([data] if isinstance(data, (bytes, bytearray)) else data):
+                f.write(chunk)
             f.flush()
             os.fsync(f.fileno())
         os.replace(tmp, path)
@@ -1368,35 +1390,170 @@ def _fsync_dir(folder):
         os.close(fd)
 
 
+# The train state (optimizer moments, scheduler, step, RNG states) is stored without pickle: its tensors in
+# train_state.safetensors, its nested structure as JSON in that file's metadata, each tensor replaced by its name.
+# Containers keep their kind: a tuple is {"tuple": [...]}, a dict with non-string keys (optimizer.state_dict()'s
+# parameter ids) {"items": [[key, value], ...]}, a numpy array (numpy's RNG state) its raw bytes + dtype.
+CHECKPOINT_FILES = ("model.safetensors", "config.json", "train_state.safetensors")
+LEGACY_TRAIN_STATE = "train_state.pt"                                # pickled; never read (issue: loading runs code)
+
+
+def _pack(obj, tensors, name):
+    if obj is None or isinstance(obj, (bool, int, float, str)):
+        return obj
+    while name in tensors:                                           # (a key holding "/" could collide)
+        name += "+"
+    if isinstance(obj, torch.Tensor):
+        tensors[name] = obj.detach().cpu()
+        return {"tensor": name}
+    if type(obj).__module__ == "numpy" and hasattr(obj, "tobytes"):
+        if obj.dtype.hasobject:
+            raise TypeError(f"train state {name}: a numpy array of Python objects cannot be stored without pickle")
+        tensors[name] = torch.frombuffer(bytearray(obj.tobytes()), dtype=torch.uint8)
+        return {"ndarray": name, "dtype": obj.dtype.str, "shape": list(obj.shape)}
+    if isinstance(obj, (list, tuple)):
+        items = [_pack(v, tensors, f"{name}/{i}") for i, v in enumerate(obj)]
+        return {"tuple": items} if isinstance(obj, tuple) else items
+    if isinstance(obj, dict):
+        if all(isinstance(k, str) for k in obj):
+            return {"dict": {k: _pack(v, tensors, f"{name}/{k}") for k, v in obj.items()}}
+        return {"items": [[_pack(k, tensors, f"{name}/key{i}"), _pack(v, tensors, f"{name}/{i}")]
+                          for i, (k, v) in enumerate(obj.items())]}
+    raise TypeError(f"train state {name}: a {type(obj).__name__} cannot be stored without pickle; use tensors, "
+                    f"numbers, strings, lists, tuples and dicts")
+
+
+def _unpack(node, tensors):
+    if isinstance(node, list):
+        return [_unpack(v, tensors) for v in node]
+    if not isinstance(node, dict):
+        return node
+    if "tensor" in node:
+        return tensors[node["tensor"]]
+    if "ndarray" in node:
+        import numpy as np
+        return np.frombuffer(tensors[node["ndarray"]].numpy().tobytes(), dtype=node["dtype"]).reshape(node["shape"])
+    if "tuple" in node:
+        return tuple(_unpack(v, tensors) for v in node["tuple"])
+    if "dict" in node:
+        return {k: _unpack(v, tensors) for k, v in node["dict"].items()}
+    return {_unpack(k, tensors): _unpack(v, tensors) for k, v in node["items"]}
+
+
+def _read_json(path):
+    """A JSON object from `path`, or one ValueError line (not JSON, nested too deeply, not an object)."""
+    try:
+        with open(path, encoding="utf-8") as f:
+            d = json.load(f)
+    except (UnicodeDecodeError, json.JSONDecodeError, RecursionError) as e:
+        raise ValueError(f"{path}: not valid JSON ({'nested too deeply' if isinstance(e, RecursionError) else e})") \
+            from None
+    if not isinstance(d, dict):
+        raise ValueError(f"{path}: holds a JSON {type(d).__name__}, expected an object")
+    return d
+
+
+def _swap_names(path):
+    parent, name = os.path.split(os.path.abspath(path))
+    return os.path.join(parent, f".{name}.ckpt-new"), os.path.join(parent, f".{name}.ckpt-old")
+
+
+def _settle(path):
+    """Finish a save that was cut between its two renames: `path` is gone, the old set moved aside. The new set is
+    complete by then (it is renamed only after it is fsynced), so it goes into place; the old one is removed."""
+    new, old = _swap_names(path)
+    if not os.path.isdir(path) and os.path.isdir(old):
+        try:
+            os.rename(new if os.path.isdir(new) else old, path)
+        except FileNotFoundError:                                    # another process finished it meanwhile
+            pass
+    if os.path.isdir(path) and os.path.isdir(old):
+        shutil.rmtree(old, ignore_errors=True)
+
+
+def _link_others(src, dst, top=True):
+    """Hard-link (copy where links fail) every file of `src` that is not part of the checkpoint set into `dst`."""
+    for e in os.scandir(src):
+        if top and (e.name in CHECKPOINT_FILES or e.name == LEGACY_TRAIN_STATE):
+            continue
+        target = os.path.join(dst, e.name)
+        if e.is_dir(follow_symlinks=False):
+            os.mkdir(target)
+            _link_others(e.path, target, top=False)
+        elif e.is_symlink():
+            os.symlink(os.readlink(e.path), target)
+        else:
+            try:
+                os.link(e.path, target)
+            except OSError:
+                shutil.copy2(e.path, target)
+
+
 def save_checkpoint(path, tensors, config, train_state=None):
-    """Folder: model.safetensors (hub layout + `decoder.`/`fusion.` prefixes), config.json, train_state.pt."""
-    os.makedirs(path, exist_ok=True)
-    save_safetensors(tensors, os.path.join(path, "model.safetensors"))
-    write_atomic(os.path.join(path, "config.json"), json.dumps(config, indent=2, sort_keys=True))
+    """Folder `path`: model.safetensors (hub layout + `decoder.`/`fusion.` prefixes), config.json, and (if given)
+    train_state.safetensors -- written as ONE set. The set goes into the sibling `.NAME.ckpt-new` (every other file of
+    the folder, e.g. metrics.csv, PNGs, tokenizer files, hard-linked in beside it), is fsynced, then swapped in:
+    `path` -> `.NAME.ckpt-old`, `.NAME.ckpt-new` -> `path`, old removed. A crash at any moment leaves the last set or
+    the new one, never a mix; a crash between the two renames is finished by the next load or save (_settle)."""
+    path = os.path.abspath(path)
+    if os.getcwd() == path or os.getcwd().startswith(path + os.sep):
+        raise ValueError(f"{path}: the checkpoint folder is the current directory, which a save swaps away; "
+                         f"run from outside it")
+    new, old = _swap_names(path)
+    _settle(path)
+    shutil.rmtree(new, ignore_errors=True)                           # a save cut before its first rename
+    os.makedirs(new)
+    if os.path.isdir(path):
+        _link_others(path, new)
+    save_safetensors(tensors, os.path.join(new, "model.safetensors"))
+    write_atomic(os.path.join(new, "config.json"), json.dumps(config, indent=2, sort_keys=True))
     if train_state is not None:
-        tmp = os.path.join(path, "train_state.pt.tmp")
-        torch.save(train_state, tmp)
-        os.replace(tmp, os.path.join(path, "train_state.pt"))
+        ts_tensors = {}
+        tree = _pack(train_state, ts_tensors, "state")
+        save_safetensors(ts_tensors, os.path.join(new, "train_state.safetensors"),
+                         metadata={"format": "textile-vla train state 1", "tree": json.dumps(tree)})
+    _fsync_dir(new)
+    if os.path.isdir(path):
+        os.rename(path, old)
+    try:
+        os.rename(new, path)
+    except FileNotFoundError:                                        # a concurrent load finished the swap
+        pass
+    _fsync_dir(os.path.dirname(path))
+    shutil.rmtree(old, ignore_errors=True)
 
 
 def load_checkpoint(path, with_train_state=True):
-    """-> (tensors, config, train_state or None)."""
+    """-> (tensors, config, train_state or None). Never unpickles: an old train_state.pt is refused, not read.
+    A model config in config.json is checked before the weights are read; the weights must be finite."""
+    _settle(path)
     st, cj = os.path.join(path, "model.safetensors"), os.path.join(path, "config.json")
     if not os.path.isfile(st):
         raise FileNotFoundError(f"{path}: no model.safetensors here; pass a checkpoint folder written by "
                                 f"save_checkpoint or a LeRobot pretrained_model folder")
+    config = _read_json(cj) if os.path.isfile(cj) else {}
+    if "model" in config or config.get("type") == "xvla":           # one line naming a bad field, before the weights
+        try:
+            XVLAConfig.from_json(config)
+        except ValueError as e:
+            raise ValueError(f"{cj}: {e}") from None
     tensors = load_safetensors(st)
-    config = {}
-    if os.path.isfile(cj):
-        with open(cj, encoding="utf-8") as f:
-            try:
-                config = json.load(f)
-            except json.JSONDecodeError as e:
-                raise ValueError(f"{cj}: not valid JSON ({e})") from None
-    ts = os.path.join(path, "train_state.pt")
+    for name, t in tensors.items():
+        if t.is_floating_point() and not bool(torch.isfinite(t).all()):
+            raise CheckpointError(f"{st}: tensor {name!r} holds NaN or infinite values; the run that wrote it "
+                                  f"diverged or the file is damaged -- use an earlier checkpoint")
+    ts, legacy = os.path.join(path, "train_state.safetensors"), os.path.join(path, LEGACY_TRAIN_STATE)
     train_state = None
     if with_train_state and os.path.isfile(ts):
-        train_state = torch.load(ts, map_location="cpu", weights_only=False)   # our own file: RNG states etc.
+        ts_tensors, meta = load_safetensors(ts, with_metadata=True)
+        try:
+            train_state = _unpack(json.loads(meta["tree"]), ts_tensors)
+        except (KeyError, TypeError, ValueError, AttributeError, RecursionError):
+            raise CheckpointError(f"{ts}: not a train state written by save_checkpoint (its 'tree' metadata is "
+                                  f"missing or damaged); start the run again without --resume") from None
+    elif with_train_state and os.path.isfile(legacy):
+        raise CheckpointError(f"{legacy}: the train-state format changed (it is no longer a pickle, which could run "
+                              f"code when read); this run cannot be resumed -- start it again, or use its weights")
     return tensors, config, train_state
 
 
@@ -1407,8 +1564,7 @@ def save_xvla(path, model, extra_tensors=None, config_extra=None, train_state=No
         if k.startswith("model."):
             raise ValueError(f"extra tensor {k!r} uses the reserved prefix 'model.'; use e.g. 'decoder.'")
         tensors[k] = v
-    config = {"model": model.cfg.to_dict(), **(config_extra or {})}
-    save_checkpoint(path, tensors, config, train_state)
+    save_checkpoint(path, tensors, {"model": model.cfg.to_dict(), **(config_extra or {})}, train_state)
 
 
 # =====================================================================================================
@@ -1423,20 +1579,17 @@ def build_meta(cfg):
 def _demo():
     torch.manual_seed(0)
     cfg = XVLAConfig.preset("tiny")
-    model = XVLA(cfg).eval()
-    tok = WordTokenizer()
-    B = 2
+    model, tok, B = XVLA(cfg).eval(), WordTokenizer(), 2
     ids = tok.encode_batch(["Pick up orange cube and place inside white box",
                             "Pick up a visible corner of the cloth and fold it over to the opposite side"],
                            cfg.max_text_len)
-    frames = torch.randint(0, 256, (B, cfg.num_views, 96, 128, 3), dtype=torch.uint8)
-    images = preprocess_images(frames, cfg.image_size)
+    images = preprocess_images(torch.randint(0, 256, (B, cfg.num_views, 96, 128, 3), dtype=torch.uint8),
+                               cfg.image_size)
     images[:, 2] = 0.0                                                # slot 3: invalid placeholder
     mask = torch.tensor([[True, True, False]] * B)
     domain, proprio = torch.zeros(B, dtype=torch.long), torch.randn(B, cfg.proprio_dim)
     action = torch.randn(B, cfg.chunk, cfg.action_dim)
     action[..., list(EE6D_GRIPPER)] = (action[..., list(EE6D_GRIPPER)] > 0).float()
-    vlm = model.forward_vlm(ids, images, mask)
     out = model(ids, images, mask, domain, proprio, action)
     t0 = time.time()
     sample = model.generate_actions(ids, images, mask, domain, proprio, steps=cfg.num_denoising_steps)
@@ -1444,52 +1597,53 @@ def _demo():
     print(f"preset tiny: {model.num_parameters():,} parameters, grid {cfg.grid()}x{cfg.grid()}, "
           f"{cfg.tokens_per_view()} tokens/view, transformer length {cfg.seq_len()} + {cfg.len_soft_prompts} prompts")
     print(f"input_ids {tuple(ids.shape)}  images {tuple(images.shape)}  image_mask {tuple(mask.shape)}")
-    print(f"vlm_features Z {tuple(vlm['vlm_features'].shape)}  aux_visual_inputs U "
-          f"{tuple(vlm['aux_visual_inputs'].shape)}")
-    print("loss " + "  ".join(f"{k} {out[k].item():.4f}" for k in ("position_loss", "rotate6D_loss",
-                                                                    "gripper_loss", "total")))
+    print(f"vlm_features Z {tuple(out['vlm_features'].shape)}  aux_visual_inputs U "
+          f"{tuple(out['aux_visual_inputs'].shape)}")
+    print("loss " + "  ".join(f"{k} {out[k].item():.4f}" for k in ("position_loss", "rotate6D_loss", "gripper_loss",
+                                                                    "total")))
     print(f"sample {tuple(sample.shape)} in {dt * 1000:.0f} ms ({cfg.num_denoising_steps} steps); "
           f"gripper P(closed) {sample[0, 0, 9].item():.3f}")
+
+
+def _run(args):
+    if args.cmd in ("keys", "params"):
+        m = build_meta(XVLAConfig.preset(args.preset))
+        if args.cmd == "keys":
+            for name, t in m.hub_state_dict().items():
+                print(f"{name} [{', '.join(str(d) for d in t.shape)}]")
+        else:
+            nb = sum(b.numel() for b in m.buffers())
+            print(f"{args.preset}: {m.num_parameters():,} parameters + {nb:,} buffer elements = "
+                  f"{m.num_parameters() + nb:,} file elements")
+    elif args.cmd == "demo":
+        _demo()
+    else:
+        model, _ = XVLA.from_pretrained(args.path)
+        cfg, B = model.cfg, 1
+        ids = torch.full((B, cfg.max_text_len), cfg.pad_token_id, dtype=torch.long)
+        ids[:, 0], ids[:, 1] = cfg.bos_token_id, cfg.eos_token_id
+        a = model.generate_actions(ids, torch.randn(B, cfg.num_views, 3, cfg.image_size, cfg.image_size),
+                                   torch.ones(B, cfg.num_views, dtype=torch.bool), torch.zeros(B, dtype=torch.long),
+                                   torch.zeros(B, cfg.proprio_dim))
+        print(f"{args.path}: loaded strictly, {model.num_parameters():,} parameters; sample {tuple(a.shape)}")
 
 
 def main(argv=None):
     ap = argparse.ArgumentParser(description="X-VLA model: inspect presets, run a demo, check a checkpoint.")
     sub = ap.add_subparsers(dest="cmd", required=True)
     k = sub.add_parser("keys", help="print the hub-layout state dict, one `key [d0, d1, ...]` line per tensor")
-    k.add_argument("--preset", default="full", choices=["full", "tiny"], help="which architecture to enumerate")
+    k.add_argument("--preset", default="full", choices=sorted(PRESETS), help="which architecture to enumerate")
     p = sub.add_parser("params", help="print parameter and buffer counts (built on the meta device)")
-    p.add_argument("--preset", default="full", choices=["full", "tiny"], help="which architecture to count")
+    p.add_argument("--preset", default="full", choices=sorted(PRESETS), help="which architecture to count")
     sub.add_parser("demo", help="tiny preset: one forward pass and one 10-step sample on random inputs")
     c = sub.add_parser("check", help="strict-load a checkpoint folder and sample once on random inputs")
     c.add_argument("path", help="folder with model.safetensors and config.json")
     args = ap.parse_args(argv)
     try:
         _run(args)
-    except (FileNotFoundError, CheckpointError, ValueError) as e:         # a user's mistake: one line, no traceback
-        sys.exit(f"model.py {args.cmd}: {e}")
-
-
-def _run(args):
-    if args.cmd == "keys":
-        for name, t in build_meta(XVLAConfig.preset(args.preset)).hub_state_dict().items():
-            print(f"{name} [{', '.join(str(d) for d in t.shape)}]")
-    elif args.cmd == "params":
-        m = build_meta(XVLAConfig.preset(args.preset))
-        nb = sum(b.numel() for b in m.buffers())
-        print(f"{args.preset}: {m.num_parameters():,} parameters + {nb:,} buffer elements = "
-              f"{m.num_parameters() + nb:,} file elements")
-    elif args.cmd == "demo":
-        _demo()
-    elif args.cmd == "check":
-        model, _ = XVLA.from_pretrained(args.path)
-        cfg = model.cfg
-        B = 1
-        images = torch.randn(B, cfg.num_views, 3, cfg.image_size, cfg.image_size)
-        ids = torch.full((B, cfg.max_text_len), cfg.pad_token_id, dtype=torch.long)
-        ids[:, 0], ids[:, 1] = cfg.bos_token_id, cfg.eos_token_id
-        a = model.generate_actions(ids, images, torch.ones(B, cfg.num_views, dtype=torch.bool),
-                                   torch.zeros(B, dtype=torch.long), torch.zeros(B, cfg.proprio_dim))
-        print(f"{args.path}: loaded strictly, {model.num_parameters():,} parameters; sample {tuple(a.shape)}")
+    except (FileNotFoundError, CheckpointError, ValueError) as e:         # a user's mistake: one line, exit code 2
+        print(f"model.py {args.cmd}: {e}", file=sys.stderr)
+        sys.exit(2)
 
 
 if __name__ == "__main__":

@@ -8,6 +8,7 @@ import shutil
 import struct
 import subprocess
 import sys
+import time
 
 import pytest
 import torch
@@ -449,7 +450,8 @@ def test_checkpoint_roundtrip_identical_outputs(tiny, tmp_path):
     state = {"step": 7, "rng": torch.get_rng_state()}
     d = str(tmp_path / "ckpt")
     save_xvla(d, model, extra_tensors=extra, config_extra={"domain_id": 19}, train_state=state)
-    assert sorted(os.listdir(d)) == ["config.json", "model.safetensors", "train_state.pt"]   # no .tmp left
+    assert sorted(os.listdir(tmp_path)) == ["ckpt"]                         # no staging folder left beside it
+    assert sorted(os.listdir(d)) == ["config.json", "model.safetensors", "train_state.safetensors"]   # no .tmp
     tensors, config, ts = load_checkpoint(d)
     assert torch.equal(tensors["decoder.proj.weight"], extra["decoder.proj.weight"])
     assert config["domain_id"] == 19 and ts["step"] == 7 and torch.equal(ts["rng"], state["rng"])
@@ -459,9 +461,181 @@ def test_checkpoint_roundtrip_identical_outputs(tiny, tmp_path):
     a1 = model.generate_actions(b["input_ids"], b["images"], b["image_mask"], b["domain_id"], b["proprio"], eps=eps)
     a2 = m2.generate_actions(b["input_ids"], b["images"], b["image_mask"], b["domain_id"], b["proprio"], eps=eps)
     assert torch.equal(a1, a2)
-    save_checkpoint(d, tensors, config)                                     # overwrite in place keeps working
-    assert load_checkpoint(d)[2]["step"] == 7
+    save_checkpoint(d, tensors, config)             # a set without a train state replaces the whole set
+    assert load_checkpoint(d)[2] is None and sorted(os.listdir(d)) == ["config.json", "model.safetensors"]
     _one_line_error(FileNotFoundError, lambda: load_checkpoint(str(tmp_path / "nope")), "model.safetensors")
+
+
+def test_train_state_roundtrip_is_exact_without_pickle(tmp_path):
+    """optimizer.state_dict() (int keys, tuples, 0-d step tensors), the scheduler and the torch / numpy / python RNG
+    states come back exactly: the resumed optimizer and RNGs continue bit for bit like the uninterrupted ones."""
+    import random
+    import numpy as np
+    torch.manual_seed(0)
+    net = torch.nn.Sequential(torch.nn.Linear(4, 8), torch.nn.GELU(), torch.nn.Linear(8, 2))
+    opt = torch.optim.AdamW(net.parameters(), lr=1e-2, betas=(0.9, 0.99))
+    sched = torch.optim.lr_scheduler.LambdaLR(opt, lambda s: 1.0 / (1 + s))
+    x = torch.randn(16, 4)
+
+    def step(n, o, s):
+        loss = n(x).square().mean()
+        o.zero_grad()
+        loss.backward()
+        o.step()
+        s.step()
+    for _ in range(3):
+        step(net, opt, sched)
+    rng = {"torch": torch.get_rng_state(), "numpy": np.random.get_state(), "python": random.getstate()}
+    ahead = [torch.rand(3), np.random.rand(3), random.random()]      # what the saved RNGs draw next
+    state = {"step": 3, "optimizer": opt.state_dict(), "scheduler": sched.state_dict(), "rng": [rng], "lr": 1e-2,
+             "note": None, "flags": (True, False)}
+    save_checkpoint(str(tmp_path / "c"), dict(net.state_dict()), {"step": 3}, state)
+    with open(tmp_path / "c" / "train_state.safetensors", "rb") as f:
+        assert b"pickle" not in f.read(1 << 16) and not os.path.exists(tmp_path / "c" / "train_state.pt")
+    tensors, _, back = load_checkpoint(str(tmp_path / "c"))
+    assert back["step"] == 3 and back["note"] is None and back["flags"] == (True, False)
+    assert back["optimizer"]["param_groups"][0]["betas"] == (0.9, 0.99) and list(back["optimizer"]["state"]) == [0, 1, 2, 3]
+    net2 = torch.nn.Sequential(torch.nn.Linear(4, 8), torch.nn.GELU(), torch.nn.Linear(8, 2))
+    net2.load_state_dict(tensors)
+    opt2 = torch.optim.AdamW(net2.parameters(), lr=1e-2, betas=(0.9, 0.99))
+    sched2 = torch.optim.lr_scheduler.LambdaLR(opt2, lambda s: 1.0 / (1 + s))
+    opt2.load_state_dict(back["optimizer"])
+    sched2.load_state_dict(back["scheduler"])
+    r = back["rng"][0]
+    torch.set_rng_state(r["torch"])
+    np.random.set_state(r["numpy"])
+    random.setstate(r["python"])
+    assert torch.equal(torch.rand(3), ahead[0]) and (np.random.rand(3) == ahead[1]).all() and random.random() == ahead[2]
+    for _ in range(3):
+        step(net, opt, sched)
+        step(net2, opt2, sched2)
+    for (k, a), b in zip(net.state_dict().items(), net2.state_dict().values()):
+        assert torch.equal(a, b), k
+    with pytest.raises(TypeError, match="without pickle"):
+        save_checkpoint(str(tmp_path / "d"), {}, {}, {"bad": object()})
+
+
+def _saved_step(path):
+    """The step every file of a checkpoint set says it is (weights, config.json, train state)."""
+    tensors, config, ts = load_checkpoint(path)
+    w = tensors["w"]
+    assert (w == w.flatten()[0]).all()
+    return int(w.flatten()[0]), int(config["step"]), int(ts["step"]), int(ts["m"].flatten()[0])
+
+
+def test_checkpoint_set_is_atomic_under_sigkill(tmp_path):
+    """A process saving in a loop is SIGKILLed at several moments: every load then sees one whole set -- the same step
+    in the weights, config.json and the train state -- and the folder's other files survive every swap. (Before the
+    set was swapped in whole, 5 of 10 such kills left weights at step N+1 beside a train state at step N.)"""
+    import signal
+    path = str(tmp_path / "run")
+    os.makedirs(os.path.join(path, "figs"))
+    (tmp_path / "run" / "metrics.csv").write_text("step,loss\n")
+    (tmp_path / "run" / "figs" / "fig8.png").write_bytes(b"png")
+    sets = [({"w": torch.full((256, 1024), float(s))}, {"step": s}, {"step": s, "m": torch.full((128, 512), float(s))})
+            for s in range(4)]                                      # 1 MB + 0.25 MB: a save takes milliseconds
+    save_checkpoint(path, *sets[0])
+    seen = set()
+    for i, delay in enumerate((0.001, 0.003, 0.006, 0.01, 0.015, 0.02, 0.03, 0.045, 0.06, 0.08)):
+        pid = os.fork()
+        if pid == 0:                                                 # child: save sets 1, 2, 3, 0, 1, ... forever
+            try:
+                s = 0
+                while True:
+                    s += 1
+                    save_checkpoint(path, *sets[s % 4])
+            finally:
+                os._exit(1)
+        time.sleep(delay)
+        os.kill(pid, signal.SIGKILL)
+        os.waitpid(pid, 0)
+        steps = _saved_step(path)
+        assert len(set(steps)) == 1, f"kill {i} after {delay * 1000:.0f} ms left a mixed set {steps}"
+        seen.add(steps[0])
+        assert (tmp_path / "run" / "metrics.csv").read_text() == "step,loss\n"
+        assert (tmp_path / "run" / "figs" / "fig8.png").read_bytes() == b"png"
+    assert len(seen) > 1                                             # the kills did land at different saves
+    assert not os.path.exists(tmp_path / ".run.ckpt-old")
+
+
+def test_crash_between_the_two_renames_is_finished_by_load(tmp_path, monkeypatch):
+    path = str(tmp_path / "run")
+    save_checkpoint(path, {"w": torch.zeros(2)}, {"step": 1}, {"step": 1, "m": torch.zeros(1)})
+    (tmp_path / "run" / "metrics.csv").write_text("1\n")
+    real, calls = os.rename, []
+
+    def dies_at_second_rename(a, b):
+        calls.append(a)
+        if len(calls) == 2:
+            raise KeyboardInterrupt("the process dies here")
+        real(a, b)
+    monkeypatch.setattr(os, "rename", dies_at_second_rename)
+    with pytest.raises(KeyboardInterrupt):
+        save_checkpoint(path, {"w": torch.full((2,), 2.0)}, {"step": 2}, {"step": 2, "m": torch.full((1,), 2.0)})
+    monkeypatch.undo()
+    assert not os.path.exists(path)                                  # cut mid-swap: the old set is moved aside
+    tensors, config, ts = load_checkpoint(path)                      # ...and the load finishes the swap
+    assert config["step"] == 2 and ts["step"] == 2 and tensors["w"].tolist() == [2.0, 2.0]
+    assert (tmp_path / "run" / "metrics.csv").read_text() == "1\n"
+    assert sorted(os.listdir(tmp_path)) == ["run"]
+
+
+def test_a_pickle_in_a_run_folder_is_never_executed(tiny, tmp_path):
+    import pickle
+    marker = tmp_path / "pwned"
+
+    class Payload:
+        def __reduce__(self):
+            return (open, (str(marker), "w"))                        # would create a file when unpickled
+    cfg, model = tiny
+    d = tmp_path / "run"
+    save_xvla(str(d), model)
+    torch.save({"step": Payload()}, str(d / "train_state.pt"))      # an old-format / crafted train state
+    _one_line_error(CheckpointError, lambda: load_checkpoint(str(d)), "train_state.pt", "format changed")
+    assert load_checkpoint(str(d), with_train_state=False)[2] is None        # the weights still load
+    (d / "train_state.safetensors").write_bytes(pickle.dumps(Payload()))
+    _one_line_error(SafetensorsError, lambda: load_checkpoint(str(d)), "train_state.safetensors")
+    XVLA.from_pretrained(str(d))
+    assert not marker.exists()
+
+
+def test_non_finite_weights_are_refused(tiny, tmp_path):
+    cfg, model = tiny
+    sd = dict(model.hub_state_dict())
+    sd["model.transformer.norm.weight"] = sd["model.transformer.norm.weight"].clone()
+    sd["model.transformer.norm.weight"][3] = float("nan")
+    save_checkpoint(str(tmp_path / "nan"), sd, {"model": cfg.to_dict()})
+    _one_line_error(CheckpointError, lambda: XVLA.from_pretrained(str(tmp_path / "nan")), "model.transformer.norm.weight",
+                    "NaN")
+
+
+def test_deeply_nested_files_give_one_line(tiny, tmp_path):
+    deep = b"[" * 200_000 + b"]" * 200_000
+    p = tmp_path / "deep.safetensors"
+    p.write_bytes(struct.pack("<Q", len(deep)) + deep)
+    _one_line_error(SafetensorsError, lambda: load_safetensors(str(p)), "nested too deeply")
+    save_xvla(str(tmp_path / "c"), tiny[1])
+    (tmp_path / "c" / "config.json").write_bytes(deep)
+    _one_line_error(ValueError, lambda: load_checkpoint(str(tmp_path / "c")), "config.json", "nested too deeply")
+
+
+@pytest.mark.parametrize("field,value,words", [("hidden", "64", ["hidden", "'64'", "int"]), ("depth", 0, ["depth"]),
+                                               ("heads", True, ["heads"]), ("heads", 7, ["heads 7"]),
+                                               ("patch_size", [7, 3], ["patch_size"]),
+                                               ("drop_path_rate", 1.5, ["drop_path_rate"]),
+                                               ("flow_form", "v", ["flow_form"])])
+def test_bad_config_values_are_refused_before_building(tmp_path, monkeypatch, capsys, field, value, words):
+    d = XVLAConfig.preset("full").to_dict()
+    d[field] = value
+    _one_line_error(ValueError, lambda: XVLAConfig.from_dict(d), *words)
+    folder = tmp_path / "bad"
+    save_checkpoint(str(folder), {"model.w": torch.zeros(1)}, {"model": d})
+    import model as model_py
+    monkeypatch.setattr(model_py.FlorenceVLM, "__init__", lambda *a: pytest.fail("a module was built"))
+    _one_line_error(ValueError, lambda: XVLA.from_pretrained(str(folder)), "config.json", *words)
+    with pytest.raises(SystemExit) as e:
+        model_py.main(["check", str(folder)])
+    assert e.value.code == 2 and field in capsys.readouterr().err
 
 
 # ---------------------------------------------------------------------------------------------------
