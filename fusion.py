@@ -9,12 +9,25 @@ regime (§4.2) adds the decoder's token grid G (M_g x D_g, §5.3), projected to 
                     alpha   = sigmoid(h_gate(Pool([Z~; U~]), Pool(G~)))       Eq. 33-34
     selected        at each block l in I_sel: run the block on [C~^(l); G~; Z~^(l); U~^(l); S_d^(l)]
                     and keep only the native tokens afterwards                 Eq. 35   (other blocks: native)
-    selected-gated  as `selected`, G~ scaled by a per-layer gate alpha^(l) computed from that layer's
-                    native visual tokens Z~^(l), U~^(l)                       Eq. 33-35
-    hidden          nothing is injected: the §8.3.2 hidden-guidance control (decoder trained, policy native)
+    selected-gated  as `selected`, with a per-layer gate alpha^(l) computed from that layer's native visual
+                    tokens Z~^(l), U~^(l) (Eq. 33), applied where it survives the block (below)
 
-With `guidance=None` (or mode `hidden`) GuidedTransformer computes exactly the native model (same modules, same
-operations, same order; tests/test_fusion.py checks bitwise equality).
+The §8.3.2 hidden-guidance control is a training regime (train.py), not a fusion: nothing is injected. With
+`guidance=None` (or no fusion module) guided_forward is exactly the native model (tests/test_fusion.py checks
+bitwise equality).
+
+A finding about Eq. 34 in selected layers, and the gate used instead. The action transformer's blocks are pre-LN
+(x + Attn(LN1 x), then + MLP(LN2 x)) and selected-layer guidance tokens live for one block only. Scaling them by
+alpha is then undone by LN1 (LN(alpha g) = LN(g) up to LayerNorm's eps), the only path by which they reach the
+native tokens, and the scaled residual alpha g is dropped with the tokens after the block. Measured with random
+weights (the transformer of model.py, B = 2 tiny / 1 full): moving alpha from 1 to 0.5 moves the actions by 5e-5
+(tiny) and 7e-6 (full preset) of guidance's whole effect, |a(alpha=1) - a(alpha=0.5)| / |a(alpha=1) - a(no G)|,
+against 0.26 / 0.33 for concat-gated, whose scaled tokens stay in the residual stream of every block. So
+`selected-gated` applies alpha to the attention the native tokens pay to the guidance keys instead (a departure from
+the thesis text, which gives only Eq. 34): log alpha is added to those keys' logits (gate_form "attention", the
+default), so alpha -> 0 is the native block, alpha = 1 is ungated `selected`, and alpha weighs the guidance keys
+against the native ones in between (the same 1 -> 0.5 move: 0.40 tiny, 0.16 full). gate_form "scale" keeps Eq. 34
+literally, for comparison.
 
 Positions of the inserted tokens (our choice; the thesis does not say). The native table E_pos has 512 rows at
 the full preset and is added to [C~; Z~; U~] inside `transformer.embed` exactly as in X-VLA, so the native tokens
@@ -27,7 +40,8 @@ per-query identity already encodes. E_pos^g is added once to G~ (before the gate
 Other choices (thesis silent): P_g is one Linear(D_g, D_h) (Eq. 31); Pool is the token mean; h_gate is
 Linear(2 D_h, D_h) - GELU - Linear(D_h, 1) with the last layer zero-initialised, so alpha starts at 0.5 for every
 input; `selected` indices are 0-based positions in `transformer.blocks` (thesis: "layers 6, 12, 18 of the
-24-layer X-VLA action transformer", §8.3.2); the gated selected variant has one gate per selected layer.
+24-layer X-VLA action transformer", §8.3.2); the gated selected variant has one gate per selected layer; the last
+block computes only the C action rows the head reads (model.py TransformerBlock n_out).
 
 Run it:
     python fusion.py                  # tiny demo: output shapes and sequence lengths per block for every mode (CPU, ~1 s)
@@ -48,7 +62,8 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
-MODES = ("concat", "concat-gated", "selected", "selected-gated", "hidden")
+MODES = ("concat", "concat-gated", "selected", "selected-gated")
+GATE_FORMS = ("attention", "scale")          # how selected-gated applies alpha (module docstring)
 
 
 # ----------------------------------------------------------------------------------------------------------
@@ -62,6 +77,7 @@ class FusionConfig:
     hidden: int = 1024          # D_h: action-transformer width (facts X2)
     n_guide: int = 1024         # M_g = H_g*W_g: 32x32 CeDiRNet grid (§7.2)
     layers: tuple = (6, 12, 18)  # I_sel, 0-based block indices (§8.3.2: "layers 6, 12, 18 of the 24")
+    gate_form: str = "attention"  # selected-gated only: "attention" (log alpha on G~'s logits) or "scale" (Eq. 34)
 
     @staticmethod
     def preset(name, mode="concat", **kw):
@@ -103,9 +119,12 @@ class Gate(nn.Module):
         nn.init.zeros_(self.fc2.weight)     # alpha = sigmoid(0) = 0.5 at init (our choice, see docstring)
         nn.init.zeros_(self.fc2.bias)
 
-    def forward(self, vis, g):                                                # vis (B, N_z+N_u, H), g (B, M_g, H)
+    def logit(self, vis, g):                                                  # vis (B, N_z+N_u, H), g (B, M_g, H)
         pooled = torch.cat([vis.mean(1), g.mean(1)], dim=-1)                  # (B, 2H)   Pool([Z~;U~]), Pool(G~)
-        return torch.sigmoid(self.fc2(F.gelu(self.fc1(pooled))))[:, :, None]  # (B, 1, 1) alpha_t, Eq. 33
+        return self.fc2(F.gelu(self.fc1(pooled)))[:, :, None]                 # (B, 1, 1) h_gate(...)
+
+    def forward(self, vis, g):
+        return torch.sigmoid(self.logit(vis, g))                              # (B, 1, 1) alpha_t, Eq. 33
 
 
 class GuidanceFusion(nn.Module):
@@ -114,7 +133,10 @@ class GuidanceFusion(nn.Module):
     def __init__(self, cfg: FusionConfig):
         super().__init__()
         if cfg.mode not in MODES:
-            raise ValueError(f"unknown fusion mode {cfg.mode!r}; choose one of {', '.join(MODES)}")
+            raise ValueError(f"unknown fusion mode {cfg.mode!r}; choose one of {', '.join(MODES)} (the hidden-guidance "
+                             f"control is a training regime, not a fusion)")
+        if cfg.gate_form not in GATE_FORMS:
+            raise ValueError(f"unknown gate_form {cfg.gate_form!r}; choose one of {', '.join(GATE_FORMS)}")
         self.cfg = cfg
         self.P_g = nn.Linear(cfg.d_guide, cfg.hidden)                         # Eq. 31
         self.pos_g = nn.Parameter(torch.zeros(1, cfg.n_guide, cfg.hidden))    # E_pos^g (see module docstring)
@@ -138,46 +160,50 @@ def remove_guidance(x, n_act, m):
     return torch.cat([x[:, :n_act], x[:, n_act + m:]], dim=1)                 # (B, T, H)
 
 
+def guidance_key_bias(log_alpha, n_act, m, T):
+    """(B, 1, 1, T + m) attention-logit bias for [C~; G~; rest]: log alpha on the m guidance keys, 0 elsewhere, so
+    every query's attention weight on a guidance key is multiplied by alpha before the softmax renormalises."""
+    B = log_alpha.shape[0]
+    return torch.cat([log_alpha.new_zeros(B, 1, 1, n_act), log_alpha.view(B, 1, 1, 1).expand(B, 1, 1, m),
+                      log_alpha.new_zeros(B, 1, 1, T - n_act)], dim=-1)
+
+
 def guided_forward(transformer, fusion, domain_id, vlm_features, aux_visual_inputs, action_with_noise, proprio, t,
                    guidance=None):
     """The guided action transformer as a function of (native transformer, fusion params, native inputs, G).
-    guidance None, fusion None or mode `hidden`: exactly the native X-VLA computation (Eq. 14-15)."""
+    guidance None or fusion None: exactly the native X-VLA computation (Eq. 14-15)."""
     tr = transformer
-    mode = None if (guidance is None or fusion is None) else fusion.cfg.mode
-    if mode is None or mode == "hidden":                                      # native X-VLA, Eq. 14-15
+    if guidance is None or fusion is None:                                    # native X-VLA, Eq. 14-15
         return tr(domain_id, vlm_features, aux_visual_inputs, action_with_noise, proprio, t)   # (B, C, 20)
     x, n_act = tr.embed(domain_id, vlm_features, aux_visual_inputs, action_with_noise, proprio, t)  # (B, T, H)
-
-    cfg = fusion.cfg
+    cfg, mode = fusion.cfg, fusion.cfg.mode
     n_vis = vlm_features.shape[1] + aux_visual_inputs.shape[1]                # N_z + N_u native visual tokens
     assert x.shape[1] > n_act + n_vis, "embed must return [C~; Z~; U~] + E_pos followed by the soft prompts"
     g = fusion.project(guidance.to(x.dtype))                                  # (B, M_g, H)  Eq. 31
-    m = g.shape[1]
-    if mode in ("concat", "concat-gated"):
-        if mode == "concat-gated":
-            alpha = fusion.gate(x[:, n_act:n_act + n_vis], g)                 # (B, 1, 1)  Eq. 33
-            g = alpha * g                                                     # Eq. 34
+    m, last = g.shape[1], len(tr.blocks) - 1
+    if mode == "concat-gated":
+        g = fusion.gate(x[:, n_act:n_act + n_vis], g) * g                     # Eq. 33-34: alpha (B, 1, 1) scales G~
+    if mode.startswith("concat"):
         x = insert_guidance(x, g, n_act)                                      # (B, T + M_g, H)  Eq. 32
-        for blk in tr.blocks:
-            x = blk(x)
-        return tr.head(x, domain_id, n_act)                                   # the head reads x[:, :C] = C~ only
-
-    # selected / selected-gated (Eq. 35)
-    sel = {l: i for i, l in enumerate(cfg.layers)}
-    if max(cfg.layers) >= len(tr.blocks) or min(cfg.layers) < 0:
+    sel = {l: i for i, l in enumerate(cfg.layers)} if mode.startswith("selected") else {}
+    if sel and (max(cfg.layers) > last or min(cfg.layers) < 0):
         raise ValueError(f"selected layers {list(cfg.layers)} out of range for {len(tr.blocks)} blocks "
-                         f"(0-based indices); pass --layers with values in 0..{len(tr.blocks) - 1}")
+                         f"(0-based indices); pass --layers with values in 0..{last}")
     for l, blk in enumerate(tr.blocks):
+        n_out = n_act if l == last else None                                  # the head reads the C action rows only
         if l not in sel:
-            x = blk(x)                                                        # (B, T, H) native block
+            x = blk(x, n_out=n_out)                                           # native block (or a concat one)
             continue
-        g_l = g
+        g_l, bias = g, None
         if mode == "selected-gated":
-            alpha = fusion.gates[sel[l]](x[:, n_act:n_act + n_vis], g)        # (B, 1, 1) from Z~^(l), U~^(l)
-            g_l = alpha * g                                                   # Eq. 34 at layer l
-        y = blk(insert_guidance(x, g_l, n_act))                               # (B, T + M_g, H)  Eq. 35
-        x = remove_guidance(y, n_act, m)                                      # (B, T, H)
-    return tr.head(x, domain_id, n_act)                                       # (B, C, 20)
+            logit = fusion.gates[sel[l]].logit(x[:, n_act:n_act + n_vis], g)  # (B, 1, 1) from Z~^(l), U~^(l), Eq. 33
+            if cfg.gate_form == "scale":
+                g_l = torch.sigmoid(logit) * g                                # Eq. 34 literally: LN1 cancels it
+            else:
+                bias = guidance_key_bias(F.logsigmoid(logit), n_act, m, x.shape[1])   # log alpha on G~'s keys
+        y = blk(insert_guidance(x, g_l, n_act), n_out=n_out, attn_bias=bias)  # (B, T + M_g, H)  Eq. 35
+        x = y if l == last else remove_guidance(y, n_act, m)                  # (B, T, H)
+    return tr.head(x, domain_id, n_act)                                       # (B, C, 20)  Eq. 15
 
 
 class GuidedTransformer(nn.Module):

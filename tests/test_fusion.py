@@ -3,7 +3,8 @@
 References used: the native transformer itself (guidance off must equal it bit for bit), the block inputs of a
 native run recorded with hooks, the sequence layout of Eq. 32/35 written out by hand from embed()'s output, and
 two invariances (no positions on G at init -> permuting G's tokens changes nothing; the zero-initialised gate
-gives alpha = 0.5, so gated concat equals plain concat of G/2 when P_g has no bias).
+gives alpha = 0.5, so gated concat equals plain concat of G/2 when P_g has no bias), and the limits of the
+selected-layer gate (alpha -> 0: the native block; alpha = 1: ungated `selected`).
 """
 import pytest
 import torch
@@ -30,9 +31,9 @@ def setup():
     return cfg, tr, inputs, G, T
 
 
-def fusion(cfg, mode, seed=0):
+def fusion(cfg, mode, seed=0, **kw):
     torch.manual_seed(seed)
-    return GuidanceFusion(FusionConfig.preset("tiny", mode=mode, hidden=cfg.hidden))
+    return GuidanceFusion(FusionConfig.preset("tiny", mode=mode, hidden=cfg.hidden, **kw))
 
 
 def block_inputs(tr, fn):
@@ -56,11 +57,9 @@ def test_shapes_and_block_sequence_lengths(setup, mode):
     lengths = [x.shape[1] for x in seen]
     if mode.startswith("concat"):
         assert lengths == [T + M] * cfg.depth                  # Eq. 32: G~ in every block
-    elif mode.startswith("selected"):
+    else:
         assert lengths == [T + M if l in fus.cfg.layers else T for l in range(cfg.depth)]   # Eq. 35
         assert 0 not in fus.cfg.layers and 2 not in fus.cfg.layers   # so both kinds of block are present
-    else:
-        assert lengths == [T] * cfg.depth                      # hidden: nothing injected
 
 
 @pytest.mark.parametrize("mode", MODES)
@@ -70,10 +69,7 @@ def test_guidance_off_is_native_bitwise(setup, mode):
     gt = GuidedTransformer(tr, fusion(cfg, mode))
     assert torch.equal(gt(*inputs), native)                    # guidance=None
     assert torch.equal(guided_forward(tr, None, *inputs, guidance=G), native)   # no fusion module
-    if mode == "hidden":
-        assert torch.equal(gt(*inputs, guidance=G), native)    # hidden control: G given, nothing injected
-    else:
-        assert not torch.allclose(gt(*inputs, guidance=G), native, atol=1e-4)   # and guidance does act
+    assert not torch.allclose(gt(*inputs, guidance=G), native, atol=1e-4)   # and guidance does act
 
 
 def test_concat_sequence_layout_keeps_native_positions(setup):
@@ -121,8 +117,9 @@ def test_selected_layers_match_native_stream_until_first_injection(setup):
 
 def test_gradients_reach_P_g_pos_and_gates(setup):
     cfg, tr, inputs, G, T = setup
-    for mode in ("concat", "concat-gated", "selected", "selected-gated"):
-        fus = fusion(cfg, mode)
+    for mode, form in (("concat", "attention"), ("concat-gated", "scale"), ("selected", "attention"),
+                       ("selected-gated", "attention"), ("selected-gated", "scale")):
+        fus = fusion(cfg, mode, gate_form=form)
         GuidedTransformer(tr, fus)(*inputs, guidance=G).square().mean().backward()
         assert fus.P_g.weight.grad is not None and fus.P_g.weight.grad.abs().sum() > 0
         assert fus.pos_g.grad.abs().sum() > 0
@@ -131,6 +128,47 @@ def test_gradients_reach_P_g_pos_and_gates(setup):
         for gate in gates:                                      # fc2 is zero at init, so its own grad is the signal
             assert gate.fc2.weight.grad.abs().sum() > 0 and gate.fc2.bias.grad.abs().sum() > 0
         tr.zero_grad(set_to_none=True)
+
+
+def _with_gate_bias(fus, bias):
+    for gate in ([fus.gate] if fus.gate is not None else list(fus.gates)):
+        torch.nn.init.constant_(gate.fc2.bias, bias)                 # fc2.weight is zero: alpha = sigmoid(bias)
+    return fus
+
+
+def test_selected_gate_limits_native_and_ungated(setup):
+    """gate_form "attention": log alpha on the guidance keys' logits. alpha -> 0 (logit -1e4) is the native block
+    (guidance keys get no attention), alpha = 1 (logit +1e4, log alpha = 0) is ungated `selected`, alpha = 0.5 lies
+    strictly between."""
+    cfg, tr, inputs, G, T = setup
+    plain = fusion(cfg, "selected")
+    with torch.no_grad():
+        native, ungated = tr(*inputs), GuidedTransformer(tr, plain)(*inputs, guidance=G)
+        out = {}
+        for name, bias in (("off", -1e4), ("on", 1e4), ("half", 0.0)):
+            gated = _with_gate_bias(fusion(cfg, "selected-gated"), bias)
+            gated.P_g.load_state_dict(plain.P_g.state_dict())
+            out[name] = GuidedTransformer(tr, gated)(*inputs, guidance=G)
+    torch.testing.assert_close(out["off"], native, rtol=1e-5, atol=1e-6)
+    torch.testing.assert_close(out["on"], ungated, rtol=1e-5, atol=1e-6)
+    effect = (ungated - native).norm()
+    assert (out["half"] - native).norm() > 0.05 * effect and (out["half"] - ungated).norm() > 0.05 * effect
+
+
+def test_literal_eq34_gate_is_cancelled_in_selected_layers(setup):
+    """The measured finding (fusion.py docstring): scaling one-block guidance tokens by alpha (Eq. 34 read literally)
+    is undone by the pre-LN block, so alpha 1 -> 0.5 moves a selected-layer action by < 1e-3 of guidance's effect,
+    while concat-gated (tokens kept in the residual stream) and the attention gate move it by > 5%."""
+    cfg, tr, inputs, G, T = setup
+    with torch.no_grad():
+        native = tr(*inputs)
+        for mode, form, lo, hi in (("selected-gated", "scale", 0, 1e-3), ("selected-gated", "attention", 0.05, 10),
+                                   ("concat-gated", "scale", 0.05, 10)):
+            fus = fusion(cfg, mode, gate_form=form)
+            a1 = GuidedTransformer(tr, _with_gate_bias(fus, 30.0))(*inputs, guidance=G)     # alpha = 1
+            a05 = GuidedTransformer(tr, _with_gate_bias(fus, 0.0))(*inputs, guidance=G)     # alpha = 0.5
+            ratio = ((a1 - a05).norm() / (a1 - native).norm()).item()
+            assert lo <= ratio < hi, (mode, form, ratio)
 
 
 def test_gate_at_init_halves_guidance(setup):
@@ -164,6 +202,10 @@ def test_bad_inputs_fail_with_clear_messages(setup):
     cfg, tr, inputs, G, T = setup
     with pytest.raises(ValueError, match="unknown fusion mode"):
         GuidanceFusion(FusionConfig.preset("tiny", mode="film", hidden=cfg.hidden))
+    with pytest.raises(ValueError, match="regime"):
+        GuidanceFusion(FusionConfig.preset("tiny", mode="hidden", hidden=cfg.hidden))
+    with pytest.raises(ValueError, match="gate_form"):
+        GuidanceFusion(FusionConfig.preset("tiny", mode="selected-gated", hidden=cfg.hidden, gate_form="film"))
     with pytest.raises(AssertionError, match="guidance must be"):
         GuidedTransformer(tr, fusion(cfg, "concat"))(*inputs, guidance=G[:, :5])
     bad = GuidanceFusion(FusionConfig.preset("tiny", mode="selected", hidden=cfg.hidden, layers=(1, cfg.depth)))
