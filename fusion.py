@@ -102,6 +102,7 @@ class FusionConfig:
     def from_dict(d):
         d = dict(d)
         d["layers"] = tuple(d["layers"])
+        d.setdefault("gate_form", "scale")      # saved before gate_form existed: that run used Eq. 34 literally
         return FusionConfig(**d)
 
 

@@ -859,23 +859,17 @@ class XVLA(nn.Module):
                            f"expected the lerobot/xvla-base hub layout")
         alias, emb = "vlm.language_model.model.shared.weight", "vlm.language_model.model.encoder.embed_tokens.weight"
         if alias in sub:
-            shared = sub.pop(alias)
-            sub.setdefault(emb, shared)
+            sub.setdefault(emb, sub.pop(alias))
         optional = {"vlm.language_model.final_logits_bias", "vlm.visual_temporal_embed.pos_idx_to_embed"}
         missing = [k for k in own if k not in sub and k not in optional]
         unexpected = [k for k in sub if k not in own]
         wrong = [f"{k} (file {list(sub[k].shape)} vs model {list(own[k].shape)})"
                  for k in sub if k in own and tuple(sub[k].shape) != tuple(own[k].shape)]
         if strict and (missing or unexpected or wrong):
-            parts = []
-            if missing:
-                parts.append(f"{len(missing)} missing: " + ", ".join("model." + k for k in missing))
-            if unexpected:
-                parts.append(f"{len(unexpected)} unexpected: " + ", ".join("model." + k for k in unexpected))
-            if wrong:
-                parts.append(f"{len(wrong)} with wrong shape: " + ", ".join("model." + k for k in wrong))
+            parts = [f"{len(ks)} {what}: " + ", ".join("model." + k for k in ks)
+                     for what, ks in (("missing", missing), ("unexpected", unexpected), ("with wrong shape", wrong)) if ks]
             raise CheckpointError(f"{source} does not match this XVLAConfig -- " + "; ".join(parts) +
-                           " -- build the model with the checkpoint's config (or preset) and load again")
+                                  " -- build the model with the checkpoint's config (or preset) and load again")
         with torch.no_grad():
             for k, v in sub.items():
                 if k in own and tuple(v.shape) == tuple(own[k].shape):
@@ -949,16 +943,9 @@ def _pad_batch(seqs, max_len, pad_id):
 
 def _bytes_to_unicode():
     """GPT-2 byte-level alphabet: printable bytes map to themselves, the rest to 256 + n, in byte order."""
-    keep = list(range(ord("!"), ord("~") + 1)) + list(range(ord("\u00a1"), ord("\u00ac") + 1)) + \
-        list(range(ord("\u00ae"), ord("\u00ff") + 1))
-    table, n = {}, 0
-    for b in range(256):
-        if b in keep:
-            table[b] = chr(b)
-        else:
-            table[b] = chr(256 + n)
-            n += 1
-    return table
+    keep = set(range(ord("!"), ord("~") + 1)) | set(range(0xA1, 0xAD)) | set(range(0xAE, 0x100))
+    others = iter(range(256, 512))
+    return {b: chr(b) if b in keep else chr(next(others)) for b in range(256)}
 
 
 # GPT-2/BART pre-tokenizer; [^\W\d_] = letters, \d = digits (Python stand-ins for \p{L}, \p{N})

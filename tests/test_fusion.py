@@ -217,6 +217,8 @@ def test_full_preset_matches_thesis_numbers():
     fcfg = FusionConfig.preset("full", mode="selected")
     assert fcfg.layers == (6, 12, 18) and fcfg.n_guide == 32 * 32 and fcfg.hidden == 1024   # §7.2, §8.3.2
     assert FusionConfig.from_dict(fcfg.to_dict()) == fcfg
+    old = {k: v for k, v in fcfg.to_dict().items() if k != "gate_form"}     # a config saved before gate_form
+    assert FusionConfig.from_dict(old).gate_form == "scale" and fcfg.gate_form == "attention"
 
 
 def test_plugs_into_xvla_forward_and_generate():
