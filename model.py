@@ -1441,18 +1441,19 @@ def _read_json(path):
 
 
 def _swap_names(path):
-    parent, name = os.path.split(os.path.abspath(path))
+    parent, name = os.path.split(os.path.realpath(path))
     return os.path.join(parent, f".{name}.ckpt-new"), os.path.join(parent, f".{name}.ckpt-old")
 
 
 def _settle(path):
     """Finish a save that was cut between its two renames: `path` is gone, the old set moved aside. The new set is
     complete by then (it is renamed only after it is fsynced), so it goes into place; the old one is removed."""
+    path = os.path.realpath(path)
     new, old = _swap_names(path)
     if not os.path.isdir(path) and os.path.isdir(old):
         try:
             os.rename(new if os.path.isdir(new) else old, path)
-        except FileNotFoundError:                                    # another process finished it meanwhile
+        except OSError:                                              # another process finished it meanwhile
             pass
     if os.path.isdir(path) and os.path.isdir(old):
         shutil.rmtree(old, ignore_errors=True)
@@ -1482,7 +1483,7 @@ def save_checkpoint(path, tensors, config, train_state=None):
     the folder, e.g. metrics.csv, PNGs, tokenizer files, hard-linked in beside it), is fsynced, then swapped in:
     `path` -> `.NAME.ckpt-old`, `.NAME.ckpt-new` -> `path`, old removed. A crash at any moment leaves the last set or
     the new one, never a mix; a crash between the two renames is finished by the next load or save (_settle)."""
-    path = os.path.abspath(path)
+    path = os.path.realpath(path)                                    # a symlinked run folder is swapped at its target
     if os.getcwd() == path or os.getcwd().startswith(path + os.sep):
         raise ValueError(f"{path}: the checkpoint folder is the current directory, which a save swaps away; "
                          f"run from outside it")

@@ -580,6 +580,15 @@ def test_crash_between_the_two_renames_is_finished_by_load(tmp_path, monkeypatch
     assert sorted(os.listdir(tmp_path)) == ["run"]
 
 
+def test_a_symlinked_run_folder_is_swapped_at_its_target(tmp_path):
+    os.makedirs(tmp_path / "disk" / "run")
+    os.symlink(tmp_path / "disk" / "run", tmp_path / "run")
+    for step in (1, 2):
+        save_checkpoint(str(tmp_path / "run"), {"w": torch.full((2,), float(step))}, {"step": step})
+    assert os.path.islink(tmp_path / "run") and load_checkpoint(str(tmp_path / "run"))[1]["step"] == 2
+    assert sorted(os.listdir(tmp_path / "disk")) == ["run"]
+
+
 def test_a_pickle_in_a_run_folder_is_never_executed(tiny, tmp_path):
     import pickle
     marker = tmp_path / "pwned"
