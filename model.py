@@ -155,8 +155,7 @@ class XVLAConfig:
         in the checkpoints section)."""
         return config_from_json(d)
 
-    from_lerobot_json = staticmethod(lambda d: config_from_lerobot(d))      # the two foreign readers, by their
-    from_fixture_json = staticmethod(lambda d: config_from_fixture(d))      # older names
+
 # =====================================================================================================
 # Vision: DaViT (facts X1.3) -- E_v = E_vis(I_v), Eq. 7
 # =====================================================================================================

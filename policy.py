@@ -113,17 +113,14 @@ class Policy(nn.Module):
 # ---- Building and loading ----
 
 def model_config(config, preset="tiny"):
-    """config.json dict (ours, LeRobot's, the parity fixture's; anything else: lerobot/xvla-base's numbers) ->
-    XVLAConfig; None (scratch) -> the preset's. MERGE NOTE: model.XVLAConfig.from_json(config) replaces the readers."""
+    """config.json dict -> XVLAConfig through model's one dispatch (XVLAConfig.from_json: ours, LeRobot's, the
+    parity fixture's); None (scratch) -> the preset's; a folder whose config names no architecture (e.g. a bare hub
+    download) -> lerobot/xvla-base's numbers."""
     if config is None:
         return XVLAConfig.preset("full" if preset == "thesis" else "tiny")
-    if isinstance(config.get("model"), dict):
-        return XVLAConfig.from_dict(config["model"])
-    if config.get("type") == "xvla":
-        return XVLAConfig.from_lerobot_json(config)
-    if "vision" in config and "head" in config:
-        return XVLAConfig.from_fixture_json(config)
-    return XVLAConfig.preset("full")
+    if not isinstance(config, dict) or not ({"model", "type", "vision"} & set(config)):
+        return XVLAConfig.preset("full")
+    return XVLAConfig.from_json(config)
 
 
 def load_prefixed(module, tensors, prefix, source):

@@ -93,11 +93,11 @@ def test_lerobot_config_json():
         fx = json.load(f)
     lr = dict(fx["lerobot_XVLAConfig_fields"], type="xvla", max_action_dim=20,
               florence_config=fx["florence_config_hub_format"])
-    cfg = XVLAConfig.from_lerobot_json(lr)
+    cfg = XVLAConfig.from_json(lr)
     cfg.image_size, cfg.max_text_len = fx["io"]["image_size"], fx["io"]["text_len"]   # not LeRobot config fields
-    assert cfg == XVLAConfig.from_fixture_json(fx)
+    assert cfg == XVLAConfig.from_json(fx)
     # LeRobot's bare defaults differ from the checkpoint only where facts X7.2 says (chunk 32, state 32)
-    base = XVLAConfig.from_lerobot_json({"type": "xvla", "chunk_size": 30, "max_state_dim": 20, "max_action_dim": 20})
+    base = XVLAConfig.from_json({"type": "xvla", "chunk_size": 30, "max_state_dim": 20, "max_action_dim": 20})
     assert base == XVLAConfig.preset("full")
 
 
@@ -125,7 +125,7 @@ def test_lerobot_native_florence_config_loads_strictly(tmp_path):
     (d / "config.json").write_text(json.dumps(lr))
     shutil.copy(os.path.join(FIXTURES, "xvla_tiny", "model.safetensors"), d / "model.safetensors")
     m, _ = XVLA.from_pretrained(str(d), strict=True)
-    want = XVLAConfig.from_fixture_json(fx)
+    want = XVLAConfig.from_json(fx)
     want.max_text_len = m.cfg.max_text_len                       # the text length is a tokenizer setting, not config
     assert m.cfg == want
     ref = load_safetensors(os.path.join(FIXTURES, "xvla_tiny", "model.safetensors"))
@@ -135,7 +135,7 @@ def test_lerobot_native_florence_config_loads_strictly(tmp_path):
     clash = native_florence_config(fx["florence_config_hub_format"])
     clash["vision_config"]["dim_embed"] = [8, 16, 24, 32]
     with pytest.raises(ValueError, match="dim_embed twice"):
-        XVLAConfig.from_lerobot_json(dict(lr, florence_config=clash))
+        XVLAConfig.from_json(dict(lr, florence_config=clash))
 
 
 def test_config_roundtrip_and_bad_field():

@@ -41,7 +41,7 @@ def fx():
         pytest.fail(f"fixture folder {FIXTURE} not found; set XVLA_FIXTURE_DIR to a folder in the xvla_tiny format")
     with open(os.path.join(FIXTURE, "config.json")) as f:
         config = json.load(f)
-    cfg = XVLAConfig.from_fixture_json(config)
+    cfg = XVLAConfig.from_json(config)
     model = XVLA(cfg).eval()
     weights = load_safetensors(os.path.join(FIXTURE, "model.safetensors"))
     model.load_hub_state_dict(weights, strict=True, source=FIXTURE)
