@@ -667,6 +667,7 @@ def episode_ee6d(ds, e, gripper_threshold):
     a 20-D `action` is taken as ee6d already.
     """
     arr = ds.episode_arrays(e)
+    check_finite(ds, e, arr)
     if "observation.ee6d" in arr and "action.ee6d" in arr:
         s, a = arr["observation.ee6d"].astype(np.float32).copy(), arr["action.ee6d"].astype(np.float32).copy()
         for v in (s, a):
@@ -684,6 +685,19 @@ def episode_ee6d(ds, e, gripper_threshold):
         j = arr[k][:, so101_joint_order(ds.features[k], k)]           # (T, 6) degrees + gripper 0..100
         out.append(joints_to_ee6d(j[:, :5], binarise_gripper(j[:, 5], gripper_threshold)))
     return out[0], out[1]
+
+
+def check_finite(ds, e, arr, keys=("observation.state", "action", "observation.ee6d", "action.ee6d")):
+    """Refuse NaN / inf where data enters training, naming the field and the frame (one NaN in a state once gave
+    NaN statistics, a NaN loss from step 1 and an all-NaN checkpoint)."""
+    for k in (k for k in keys if k in arr):
+        v = np.asarray(arr[k], dtype=np.float64).reshape(len(arr[k]), -1)
+        bad = np.nonzero(~np.isfinite(v).all(1))[0]
+        if len(bad):
+            f = int(bad[0])
+            raise DatasetError(f"{ds.root}: {k!r} holds a non-finite value ({v[f][~np.isfinite(v[f])][0]}) at episode "
+                               f"{ds.episodes[e]['episode_index']}, frame {f}; repair or drop that episode "
+                               f"(training refuses NaN/inf data)")
 
 
 def gripper_middle(ds):
@@ -783,7 +797,16 @@ def proprio_stats(proprio, std_floor=1e-2):
     """Training statistics (thesis §7.2: mean-based normalisation of the proprioceptive state) as a plain dict
     that goes into the checkpoint's config.json."""
     p = np.asarray(proprio, dtype=np.float64)
-    return {"proprio_mean": p.mean(0).tolist(), "proprio_std": np.maximum(p.std(0), std_floor).tolist()}
+    return check_stats({"proprio_mean": p.mean(0).tolist(), "proprio_std": np.maximum(p.std(0), std_floor).tolist()})
+
+
+def check_stats(stats, where="the training episodes"):
+    """Normalisation statistics must be finite, with std > 0 (else every normalised proprio is NaN/inf)."""
+    m, sd = (np.asarray(stats[k], dtype=np.float64) for k in ("proprio_mean", "proprio_std"))
+    if not (np.isfinite(m).all() and np.isfinite(sd).all() and (sd > 0).all()):
+        raise DatasetError(f"proprio statistics from {where} are not finite and positive (mean {m.tolist()}, std "
+                           f"{sd.tolist()}); the data or the checkpoint's config.json is corrupt")
+    return stats
 
 
 def normalize_proprio(x, stats):
@@ -844,7 +867,7 @@ class TrainView:
             self.proprio[e], self.action[e], self.src[e], self.chunk_src[e], self.is_pad[e] = s[src], a, src, cidx, pad
             index += [(e, k) for k in range(len(src))]
         self.index = index
-        self.stats = stats if stats is not None else proprio_stats(
+        self.stats = check_stats(stats, "the given config") if stats is not None else proprio_stats(
             np.concatenate([self.proprio[e] for e in self.episodes]), cfg.std_floor)
         self.has_annotations = hasattr(self.ds, "annotations")
 
@@ -1263,11 +1286,11 @@ def _json_safe(x):
         return {str(k): _json_safe(v) for k, v in x.items()}
     if isinstance(x, (list, tuple)):
         return [_json_safe(v) for v in x]
-    if isinstance(x, np.generic):
-        return x.item()
     if isinstance(x, np.ndarray):
-        return x.tolist()
-    return x
+        return _json_safe(x.tolist())
+    if isinstance(x, np.generic):
+        x = x.item()
+    return None if isinstance(x, float) and not np.isfinite(x) else x
 
 
 def generate(task, out, episodes=None, cfg=None, progress=True, world_kwargs=None):
@@ -1396,7 +1419,9 @@ def main(argv=None):
             print(json.dumps(d, indent=1)) if a.json else _print_info(d)
         elif a.cmd == "frame":
             d = frame_summary(open_dataset(a.dir, tolerance_s=a.tolerance_s), a.index)
-            print(json.dumps(d, indent=1) if a.json else "\n".join(f"{k}: {v}" for k, v in d.items()))
+            # NaN is not JSON: a non-finite stored value prints as null
+            print(json.dumps(_json_safe(d), indent=1, allow_nan=False) if a.json else
+                  "\n".join(f"{k}: {v}" for k, v in d.items()))
         elif a.cmd == "batch":
             cfg = DataConfig.preset(a.preset)
             cfg.num_workers = a.num_workers

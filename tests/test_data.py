@@ -141,6 +141,43 @@ def test_v30_variations_task_column_missing_stats_extra_keys(tmp_path):
     assert data.frame_summary(ds, 54)["observation.state"] == fixture_state(2, 0, 36)
 
 
+def _poison(dst, key, row, value):
+    """Set one number of a vector column of the fixture copy's data file (row = global frame index)."""
+    p = dst / "data" / "chunk-000" / "file-000.parquet"
+    t = pq.read_table(p)
+    col = np.asarray(t[key].to_pylist(), np.float32)
+    col[row, 1] = value
+    arr = pa.FixedSizeListArray.from_arrays(pa.array(col.reshape(-1)), col.shape[1])
+    pq.write_table(t.set_column(t.column_names.index(key), key, arr), p)
+
+
+def test_non_finite_state_or_action_is_refused_before_statistics(tmp_path):
+    # issue 14 item 2: one NaN in observation.state gave NaN statistics and NaN training, exit code 0
+    dst = _copy_fixture(tmp_path)
+    _poison(dst, "observation.state", 24 + 7, np.nan)                          # episode 1 (24 frames before), frame 7
+    with pytest.raises(data.DatasetError, match=r"'observation.state' .*nan.* episode 1, frame 7"):
+        data.TrainView(str(dst), data.DataConfig.preset("tiny"))
+    r = subprocess.run([sys.executable, os.path.join(ROOT, "data.py"), "batch", str(dst)], capture_output=True,
+                       text=True, cwd=ROOT)
+    assert r.returncode == 2 and "episode 1, frame 7" in r.stderr and r.stderr.count("\n") == 1
+    # frame --json still shows the stored frame, as valid JSON: NaN becomes null (issue 14 item 9)
+    r = subprocess.run([sys.executable, os.path.join(ROOT, "data.py"), "frame", str(dst), "31", "--json"],
+                       capture_output=True, text=True, cwd=ROOT)
+    assert r.returncode == 0, r.stderr
+    d = json.loads(r.stdout, parse_constant=lambda c: pytest.fail(f"bare {c} in data.py frame --json"))
+    assert d["observation.state"][1] is None and d["observation.state"][0] == fixture_state(1, 7, 30)[0]
+    _poison(dst, "observation.state", 31, 0.0)
+    _poison(dst, "action", 54 + 3, -np.inf)                                   # inf in the action: episode 2, frame 3
+    with pytest.raises(data.DatasetError, match=r"'action' .*-inf.* episode 2, frame 3"):
+        data.TrainView(str(dst), data.DataConfig.preset("tiny"))
+    # statistics are checked too (e.g. ones read back from a corrupt config.json)
+    with pytest.raises(data.DatasetError, match="not finite"), np.errstate(all="ignore"):
+        data.proprio_stats(np.array([[np.inf] * 20, [0.0] * 20]))
+    with pytest.raises(data.DatasetError, match="not finite"):
+        data.TrainView(FIX, data.DataConfig.preset("tiny"), stats={"proprio_mean": [0.0] * 20,
+                                                                 "proprio_std": [float("nan")] * 20})
+
+
 def test_missing_field_and_corrupt_files_give_clear_errors(tmp_path):
     dst = _copy_fixture(tmp_path)
     info = json.loads((dst / "meta" / "info.json").read_text())
