@@ -89,8 +89,9 @@ COLOURS = {"orange": (255, 115, 10), "blue": (25, 75, 230), "black": (20, 20, 24
            "yellow": (245, 215, 10)}
 TABLE_RGB, BOX_RGB, CLOTH_RGB = (196, 184, 166), (246, 246, 242), (112, 114, 124)
 ARM_RGB, JAW_RGB, BACKGROUND_RGB = (232, 232, 224), (96, 98, 108), (60, 64, 72)
-# Semantic segmentation labels of the primary view (annotations["segmentation"]).
-SEG = {"background": 0, "table": 1, "box": 2, "arm": 3, "cloth": 4, "cube0": 5, "cube1": 6}
+# Semantic segmentation labels of the primary view (annotations["segmentation"]), by what a camera sees: object
+# kind and, for cubes, colour, never the cube's role in the instruction (the DINOv2 stand-in is built on these).
+SEG = {"background": 0, "table": 1, "box": 2, "arm": 3, "cloth": 4, **{f"cube_{c}": 5 + i for i, c in enumerate(COLOURS)}}
 
 CUBE = 0.04                    # cube edge (m); large enough to span ~5 px at 64x64 in the primary view
 BOX_WALL_H = 0.045             # box wall height (m)
@@ -690,10 +691,11 @@ class World:
                 if s not in ("L", "R"):
                     raise ValueError(f"side must be 'L' or 'R', got {s!r}")
                 jj = max(j, float(L.get("jitter_xy", 0.0)))
-                other = "R" if s == "L" else "L"
-                for name, sd in ((c, s), (d, other)):
-                    xy = np.array(CUBE_SIDE_XY[sd]) + rng.uniform(-jj, jj, 2)
-                    self.cubes.append(Cube(name, np.array([xy[0], xy[1], CUBE / 2]), rng.uniform(-0.2, 0.2)))
+                # placement drawn per side, L then R, whatever is commanded: the same scene under another instruction
+                place = {sd: (np.array(CUBE_SIDE_XY[sd]) + rng.uniform(-jj, jj, 2), rng.uniform(-0.2, 0.2)) for sd in "LR"}
+                for name, sd in ((c, s), (d, "R" if s == "L" else "L")):
+                    (x, y), yaw = place[sd]
+                    self.cubes.append(Cube(name, np.array([x, y, CUBE / 2]), yaw))
                 self.commanded, self.distractor, self.side = 0, 1, s
                 self.instruction = INSTRUCTIONS[self.task].format(color=c)
         else:
@@ -849,7 +851,7 @@ class World:
             world.add(V[1:], N[1:], BOX_RGB, SEG["box"], two_sided=True)
         for k, c in enumerate(self.cubes):                           # cubes and their contact shadows
             V, N = box_quads(c.pose(), np.full(3, CUBE / 2))
-            world.add(V, N, COLOURS[c.colour], SEG[f"cube{k}"])
+            world.add(V, N, COLOURS[c.colour], SEG[f"cube_{c.colour}"])
             s = CUBE * 0.62
             x, y = c.pos[:2]
             if float(self.support(c.pos[:2])) == 0.0:

@@ -491,9 +491,9 @@ def test_generate_reload_show_and_lerobot_round_trip(tmp_path):
     assert np.array_equal(toy.images("observation.images.front", 0, [0])[0], o["primary"])
     np.testing.assert_allclose(ann["target_px"][0], o["annotations"]["target_px"], atol=1e-4)
     assert np.array_equal(ann["segmentation"][0], o["annotations"]["segmentation"])
-    # the commanded cube's label sits under its annotated pixel
+    # the orange cube's label (by colour) sits under its annotated pixel
     x, y = ann["target_px"][0].astype(int)
-    assert ann["segmentation"][0][y, x] == sim.SEG["cube0"]
+    assert ann["segmentation"][0][y, x] == sim.SEG["cube_orange"]
     # LeRobot v3.0 export read back by our own reader
     back = data.open_dataset(lr)
     assert (back.format, back.num_frames, back.fps, back.tasks) == ("lerobot-v3.0", n, 7.5, d["tasks"])

@@ -260,3 +260,34 @@ def test_teacher_cache_computes_once(tmp_path):
     assert not [f for f in os.listdir(tmp_path) if ".tmp" in f]
     with pytest.raises(ValueError, match="plain file name"):
         c.get("../evil", teacher, 1.0)
+
+
+def test_oracle_targets_do_not_depend_on_the_instruction():
+    # Issue 15 item 1: a real DINOv2 / CeDiRNet sees the image, never the instruction. Same scene (orange cube on
+    # the left, blue on the right), the other colour commanded: images, segmentation and both oracle targets match.
+    import sim
+    obs = []
+    for commanded, distractor, side in (("orange", "blue", "L"), ("blue", "orange", "R")):
+        w = sim.World("pickplace-multicolor", seed=3, image_size=64, driver="kinematic")
+        w.reset(commanded=commanded, distractor=distractor, side=side, box_side="L")
+        obs.append(w.observe())
+    a, b = obs
+    assert a["instruction"] != b["instruction"]
+    assert np.array_equal(a["primary"], b["primary"]) and np.array_equal(a["wrist"], b["wrist"])
+    sa, sb = a["annotations"]["segmentation"], b["annotations"]["segmentation"]
+    assert np.array_equal(sa, sb)
+    # labels name what is seen: the cube on the image's left (side L) is the orange one in both scenes
+    left, right = sa[:, :32], sa[:, 32:]
+    assert (left == sim.SEG["cube_orange"]).sum() >= 12 and not (right == sim.SEG["cube_orange"]).any()
+    assert (right == sim.SEG["cube_blue"]).sum() >= 12 and not (left == sim.SEG["cube_blue"]).any()
+    fa, fb = (oracle_semantic_patch_features(s, 4, len(sim.SEG), dim=32) for s in (sa, sb))
+    assert np.array_equal(fa, fb)
+    # the CeDiRNet stand-in: every visible corner, whichever one the expert demonstrates
+    w = sim.World("cloth-corner-box", seed=0, image_size=64, driver="kinematic")
+    w.reset(config=0)
+    ann = w.observe()["annotations"]
+    t0, _ = oracle_direction_targets(ann["corners_px"], 64, 64)
+    assert len(ann["corners_px"]) == 4
+    w.target_corner = (w.target_corner + 1) % 4
+    t1, _ = oracle_direction_targets(w.observe()["annotations"]["corners_px"], 64, 64)
+    assert np.array_equal(t0, t1)

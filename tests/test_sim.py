@@ -185,12 +185,12 @@ def test_commanded_cube_visible_in_primary_and_wrist_views():
     assert obs["primary"].shape == (64, 64, 3) and obs["wrist"].shape == (64, 64, 3)
     assert obs["primary"].dtype == np.uint8 and obs["state_ee6d"].shape == (20,)
     assert np.all(obs["state_ee6d"][10:] == 0)
-    # commanded cube: its centre pixel has the cube's colour and is labelled cube0; it covers >= 12 pixels at 64 px
+    # commanded cube: its centre pixel has the cube's colour and is labelled by that colour; >= 12 pixels at 64 px
     c, r = ann["target_px"].astype(int)
     assert c < 32                                                        # side L: left half of the frontal image
-    assert _colour_match(obs["primary"][r, c], sim.COLOURS["orange"]) and ann["segmentation"][r, c] == sim.SEG["cube0"]
-    assert (ann["segmentation"] == sim.SEG["cube0"]).sum() >= 12
-    assert (ann["segmentation"] == sim.SEG["cube1"]).sum() >= 12
+    assert _colour_match(obs["primary"][r, c], sim.COLOURS["orange"]) and ann["segmentation"][r, c] == sim.SEG["cube_orange"]
+    assert (ann["segmentation"] == sim.SEG["cube_orange"]).sum() >= 12
+    assert (ann["segmentation"] == sim.SEG["cube_blue"]).sum() >= 12
     # state_ee6d is the FK of the present joints (robot.py conventions)
     T = robot.fk(obs["joints"][:5])
     assert np.allclose(obs["state_ee6d"][:3], T[:3, 3], atol=1e-5)
