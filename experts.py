@@ -1,32 +1,30 @@
-"""Teachers for the visual-thought decoder: DINOv2 ViT-B/14, CeDiRNet-convention direction maps, toy-world oracle.
+"""Teachers for the visual-thought decoder: DINOv2 ViT-B/14, CeDiRNet-convention direction maps, toy-world oracles.
 
-  * DINOv2 ViT-B/14 (`dinov2_vitb14`, no registers) written out, loading the official
-    `dinov2_vitb14_pretrain.pth` strictly under its own key names (facts E2.1-E2.4). Its normalised patch tokens
-    are the Eq. 26 target. Without the weights file it stops and says how to get them: it never hands out random
-    features as "DINOv2".
-  * CeDiRNet: `cedirnet_targets` computes the analytic (sin, cos) direction field toward the nearest cloth corner
-    with the CeDiRNet repo's exact convention (facts E1.3/E1.6), `localize_corners` is the repo's hand-crafted
-    1-D-kernel localisation (facts E1.5), `CeDiRNetMapFolder` reads maps a real CeDiRNet produced (one file per
-    frame). Any of these is the Eq. 27 target.
-  * Toy-world ORACLE teachers (not DINOv2, not CeDiRNet): per-patch class histograms of sim.py's segmentation
-    (optionally through a fixed random projection) stand in for DINOv2 patch features, and direction maps from the
-    simulator's exact corner annotations stand in for CeDiRNet's predictions.
-  * `TeacherCache`: a teacher's output is computed once per frame key and kept in memory and/or as .npy on disk.
+  * DINOv2 ViT-B/14 (`dinov2_vitb14`, no registers), loading the official `dinov2_vitb14_pretrain.pth` strictly
+    under its own key names (facts E2.1-E2.4); its normalised patch tokens are the Eq. 26 target. Without the
+    weights it stops and says how to get them: it never hands out random features as "DINOv2".
+  * CeDiRNet (the Eq. 27 target): `cedirnet_targets`, the analytic (sin, cos) field toward the nearest corner in
+    the repo's convention (facts E1.3/E1.6); `localize_corners`, its 1-D-kernel localisation (facts E1.5);
+    `CeDiRNetMapFolder`, maps a real CeDiRNet produced (one file per frame).
+  * Toy-world ORACLES (not DINOv2, not CeDiRNet), computed only from what those experts would see in the primary
+    image: per-patch histograms of sim.py's appearance labels (object kind and cube colour, never which cube the
+    instruction names) stand in for DINOv2 features; direction maps to every corner visible in the image (in the
+    frame, not under another cloth layer, not hidden by the arm; never told which one the expert demonstrates)
+    stand in for CeDiRNet's predictions.
+  * `TeacherCache`: a teacher's output computed once per frame key, in memory and/or as .npy on disk.
 
 Run it:
     python experts.py keys                          # DINOv2 ViT-B/14 state-dict names and shapes (official layout)
     python experts.py dinov2 --weights PATH.pth --image IMG.png   # patch tokens of one image (needs real weights)
     python experts.py cedirnet --height 48 --width 64 --corners 10,12 50,30   # direction field + localisation
-Get the DINOv2 weights (about 330 MB):
-    wget https://dl.fbaipublicfiles.com/dinov2/dinov2_vitb14/dinov2_vitb14_pretrain.pth
+Get the DINOv2 weights (about 330 MB): wget https://dl.fbaipublicfiles.com/dinov2/dinov2_vitb14/dinov2_vitb14_pretrain.pth
 
-Dimension legend:
-    B batch; H, W image / map rows and columns; P = 14 patch size; h, w = H/14, W/14 patch grid;
-    N = h*w patch tokens; D = 768 DINOv2 width; K corners; C classes of the toy segmentation.
-Coordinates: a point is (x, y) = (column, row), pixel indices, no +0.5 (the CeDiRNet convention, facts E1.3).
-Citations: "facts E1.3" means that section of docs/facts.md; "thesis §3.3", "Eq. 26" are the thesis's.
+Dimensions: B batch; H, W image / map rows and columns; P = 14 patch; h, w = H/14, W/14 patch grid; N = h*w
+tokens; D = 768 DINOv2 width; K corners; C toy segmentation classes. A point is (x, y) = (column, row) in pixel
+indices, no +0.5 (CeDiRNet's convention, facts E1.3). "facts E1.3" is that section of docs/facts.md.
 """
 import argparse
+import io
 import math
 import os
 import sys
@@ -36,27 +34,10 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
+from model import IMAGENET_MEAN, IMAGENET_STD, write_atomic      # the DINOv2 eval normalisation (facts E2.3)
 
-# ----------------------------------------------------------------------------------------------------------
-# DINOv2 ViT-B/14 (facts E2.1-E2.4; facebookresearch/dinov2 hub builder `dinov2_vitb14`)
-# ----------------------------------------------------------------------------------------------------------
-
+# ------------------------------------------- DINOv2 ViT-B/14 (facts E2.1-E2.4; hub builder `dinov2_vitb14`)
 DINOV2_URL = "https://dl.fbaipublicfiles.com/dinov2/dinov2_vitb14/dinov2_vitb14_pretrain.pth"
-IMAGENET_MEAN = (0.485, 0.456, 0.406)   # DINOv2 eval transform (facts E2.3)
-IMAGENET_STD = (0.229, 0.224, 0.225)
-
-
-class PatchEmbed(nn.Module):
-    def __init__(self, patch=14, dim=768):
-        super().__init__()
-        self.patch = patch
-        self.proj = nn.Conv2d(3, dim, kernel_size=patch, stride=patch)       # Conv2d(3, 768, 14, 14), bias
-
-    def forward(self, x):                                                     # (B, 3, H, W)
-        H, W = x.shape[-2:]
-        assert H % self.patch == 0 and W % self.patch == 0, \
-            f"image {H}x{W} is not a multiple of the patch size {self.patch}"
-        return self.proj(x).flatten(2).transpose(1, 2)                        # (B, N, D), row-major tokens
 
 
 class DinoAttention(nn.Module):
@@ -73,38 +54,22 @@ class DinoAttention(nn.Module):
         return self.proj(y.transpose(1, 2).reshape(B, T, D))
 
 
-class DinoMlp(nn.Module):
-    def __init__(self, dim=768, hidden=3072):
-        super().__init__()
-        self.fc1 = nn.Linear(dim, hidden)
-        self.fc2 = nn.Linear(hidden, dim)
-
-    def forward(self, x):
-        return self.fc2(F.gelu(self.fc1(x)))                                  # exact GELU (nn.GELU default)
-
-
-class LayerScale(nn.Module):
-    def __init__(self, dim=768, init=1.0):   # hub builds with init_values=1.0; the trained gamma is loaded
-        super().__init__()
-        self.gamma = nn.Parameter(torch.full((dim,), init))
-
-    def forward(self, x):
-        return x * self.gamma
-
-
 class DinoBlock(nn.Module):
+    """Pre-norm block with LayerScale. ModuleDict / ParameterDict give the official names (mlp.fc1, ls1.gamma)
+    without a class each; the trained gammas are loaded."""
+
     def __init__(self, dim=768, heads=12, mlp_ratio=4):
         super().__init__()
         self.norm1 = nn.LayerNorm(dim, eps=1e-6)                              # eps 1e-6 (facts E2.1)
         self.attn = DinoAttention(dim, heads)
-        self.ls1 = LayerScale(dim)
+        self.ls1 = nn.ParameterDict({"gamma": nn.Parameter(torch.ones(dim))})
         self.norm2 = nn.LayerNorm(dim, eps=1e-6)
-        self.mlp = DinoMlp(dim, mlp_ratio * dim)
-        self.ls2 = LayerScale(dim)
+        self.mlp = nn.ModuleDict({"fc1": nn.Linear(dim, mlp_ratio * dim), "fc2": nn.Linear(mlp_ratio * dim, dim)})
+        self.ls2 = nn.ParameterDict({"gamma": nn.Parameter(torch.ones(dim))})
 
     def forward(self, x):
-        x = x + self.ls1(self.attn(self.norm1(x)))                            # pre-norm + LayerScale
-        return x + self.ls2(self.mlp(self.norm2(x)))
+        x = x + self.ls1.gamma * self.attn(self.norm1(x))
+        return x + self.ls2.gamma * self.mlp.fc2(F.gelu(self.mlp.fc1(self.norm2(x))))   # exact GELU (nn.GELU)
 
 
 class DinoV2ViTB14(nn.Module):
@@ -117,7 +82,7 @@ class DinoV2ViTB14(nn.Module):
         self.cls_token = nn.Parameter(torch.zeros(1, 1, dim))
         self.pos_embed = nn.Parameter(torch.zeros(1, 1 + pos_grid * pos_grid, dim))  # 518/14 = 37 -> 1369 + CLS
         self.mask_token = nn.Parameter(torch.zeros(1, dim))                   # iBOT masking only; unused here
-        self.patch_embed = PatchEmbed(patch, dim)
+        self.patch_embed = nn.ModuleDict({"proj": nn.Conv2d(3, dim, kernel_size=patch, stride=patch)})  # 14x14, bias
         self.blocks = nn.ModuleList(DinoBlock(dim, heads) for _ in range(depth))   # block_chunks=0 naming
         self.norm = nn.LayerNorm(dim, eps=1e-6)
 
@@ -129,7 +94,8 @@ class DinoV2ViTB14(nn.Module):
     def forward_features(self, x):
         """x (B, 3, H, W) ImageNet-normalised -> dict like DINOv2's forward_features (no registers, no masks)."""
         B, _, H, W = x.shape
-        t = self.patch_embed(x)                                               # (B, N, D)
+        assert H % self.patch == 0 and W % self.patch == 0, f"image {H}x{W} is not a multiple of {self.patch}"
+        t = self.patch_embed.proj(x).flatten(2).transpose(1, 2)               # (B, N, D), row-major tokens
         t = torch.cat([self.cls_token.expand(B, -1, -1), t], dim=1)           # (B, 1+N, D)
         t = t + self.interpolate_pos_encoding(H, W).to(t.dtype)               # added before any register tokens
         for blk in self.blocks:
@@ -149,42 +115,34 @@ def interpolate_pos_embed(pos_embed, h, w, offset=0.1):
     assert G * G == n, f"pos_embed has {n} patch positions, not a square grid"
     if h * w == n and h == w:
         return pos_embed
-    cls_pos, patch_pos = pos_embed[:, :1], pos_embed[:, 1:]
     D = pos_embed.shape[-1]
-    grid = patch_pos.float().reshape(1, G, G, D).permute(0, 3, 1, 2)          # (1, D, G, G), fp32 as DINOv2
+    grid = pos_embed[:, 1:].float().reshape(1, G, G, D).permute(0, 3, 1, 2)   # (1, D, G, G), fp32 as DINOv2
     out = F.interpolate(grid, scale_factor=((h + offset) / G, (w + offset) / G), mode="bicubic",
                         align_corners=False, antialias=False)                 # (1, D, h, w)
     assert out.shape[-2:] == (h, w), f"interpolated grid {tuple(out.shape[-2:])} != ({h}, {w})"
     out = out.permute(0, 2, 3, 1).reshape(1, h * w, D).to(pos_embed.dtype)
-    return torch.cat([cls_pos, out], dim=1)                                   # (1, 1+h*w, D)
-
-
-def dinov2_missing_message(path):
-    return (f"DINOv2 weights not found at {path!r}: download the official ViT-B/14 checkpoint with "
-            f"`wget {DINOV2_URL}` and pass that file's path (distill.py --dino-weights, experts.py --weights); "
-            f"without it, use the toy-world oracle teacher instead (distill.py --teacher oracle-dino).")
+    return torch.cat([pos_embed[:, :1], out], dim=1)                          # (1, 1+h*w, D)
 
 
 def load_dinov2(path, device="cpu", dtype=torch.float32):
     """Build DinoV2ViTB14 and load `dinov2_vitb14_pretrain.pth` strictly (torch.load weights_only=True)."""
     if path is None or not os.path.isfile(path):
-        raise FileNotFoundError(dinov2_missing_message(path))
+        raise FileNotFoundError(f"DINOv2 weights not found at {path!r}: download the official ViT-B/14 checkpoint "
+                                f"with `wget {DINOV2_URL}` and pass its path (distill.py --dino-weights, experts.py "
+                                f"--weights); without it, use the toy-world oracle (distill.py --teacher oracle-dino).")
     sd = torch.load(path, map_location="cpu", weights_only=True)
     if isinstance(sd, dict) and "model" in sd and "pos_embed" not in sd:
         sd = sd["model"]                                                      # tolerate {"model": state_dict}
     with torch.device("meta"):                  # no 86M-parameter random init: every tensor comes from the file
         model = DinoV2ViTB14()
     want = model.state_dict()
-    missing = [k for k in want if k not in sd]
-    extra = [k for k in sd if k not in want]
+    missing, extra = [k for k in want if k not in sd], [k for k in sd if k not in want]
     if missing or extra:
-        raise ValueError(f"{path!r} is not a plain dinov2_vitb14 state dict: missing {missing[:5]}"
-                         f"{'...' if len(missing) > 5 else ''}, unexpected {extra[:5]}{'...' if len(extra) > 5 else ''};"
-                         f" use the non-register checkpoint {DINOV2_URL}")
-    bad = [(k, tuple(sd[k].shape), tuple(v.shape)) for k, v in want.items() if tuple(sd[k].shape) != tuple(v.shape)]
-    if bad:
-        raise ValueError(f"{path!r}: tensor shapes differ from ViT-B/14, e.g. {bad[0][0]} is {bad[0][1]}, "
-                         f"expected {bad[0][2]}")
+        raise ValueError(f"{path!r} is not a plain dinov2_vitb14 state dict: missing {missing[:5]}, unexpected "
+                         f"{extra[:5]}; use the non-register checkpoint {DINOV2_URL}")
+    if bad := [k for k, v in want.items() if tuple(sd[k].shape) != tuple(v.shape)]:
+        raise ValueError(f"{path!r}: tensor shapes differ from ViT-B/14, e.g. {bad[0]} is {tuple(sd[bad[0]].shape)}, "
+                         f"expected {tuple(want[bad[0]].shape)}")
     model.load_state_dict({k: sd[k].float() for k in want}, strict=True, assign=True)
     return model.to(device=device, dtype=dtype).eval().requires_grad_(False)
 
@@ -209,14 +167,11 @@ def dinov2_preprocess(images, size=224, mode="resize"):
         short = round(size * 256 / 224)
         nh, nw = (short, max(short, round(W * short / H))) if H <= W else (max(short, round(H * short / W)), short)
         x = F.interpolate(x, size=(nh, nw), mode="bicubic", align_corners=False, antialias=True)
-        top, left = (nh - size) // 2, (nw - size) // 2
-        x = x[..., top:top + size, left:left + size]
+        x = x[..., (nh - size) // 2:(nh - size) // 2 + size, (nw - size) // 2:(nw - size) // 2 + size]
     else:
         raise ValueError(f"unknown preprocessing mode {mode!r}; use 'resize' or 'center_crop'")
-    x = x.clamp(0, 1)
-    mean = torch.tensor(IMAGENET_MEAN).view(1, 3, 1, 1)
-    std = torch.tensor(IMAGENET_STD).view(1, 3, 1, 1)
-    return ((x - mean) / std).reshape(*lead, 3, size, size)
+    x = (x.clamp(0, 1) - torch.tensor(IMAGENET_MEAN).view(1, 3, 1, 1)) / torch.tensor(IMAGENET_STD).view(1, 3, 1, 1)
+    return x.reshape(*lead, 3, size, size)
 
 
 class DinoV2Teacher:
@@ -236,9 +191,7 @@ def state_dict_lines(module):
     return [f"{k} [{', '.join(str(d) for d in v.shape)}]" for k, v in module.state_dict().items()]
 
 
-# ----------------------------------------------------------------------------------------------------------
-# CeDiRNet direction targets and localisation (facts E1.3, E1.5, E1.6)
-# ----------------------------------------------------------------------------------------------------------
+# ------------------------------------------- CeDiRNet direction targets and localisation (facts E1.3, E1.5, E1.6)
 
 def _valid_corners(corners, height, width):
     c = np.asarray(corners, dtype=np.float64).reshape(-1, 2) if corners is not None else np.zeros((0, 2))
@@ -266,9 +219,8 @@ def cedirnet_targets(corners, height, width, ignore_px=3):
     k = d2.argmin(-1)                                                         # Voronoi: nearest corner
     dx, dy = c[k, 0] - xx, c[k, 1] - yy                                       # (H, W)
     R = np.hypot(dx, dy)
-    safe = np.maximum(R, 1e-12)
-    sin = np.where(R > 0, dx / safe, 0.0)
-    cos = np.where(R > 0, dy / safe, 1.0)                                     # atan2(0, 0) = 0 -> (0, 1)
+    sin, cos = np.where(R > 0, dx / np.maximum(R, 1e-12), 0.0), np.where(R > 0, dy / np.maximum(R, 1e-12), 1.0)
+    # R = 0: atan2(0, 0) = 0 -> (sin, cos) = (0, 1)
     # ignore box of every corner (the repo masks around each center, not only the assigned one)
     valid = np.ones((height, width), bool)
     for cx, cy in c:
@@ -310,8 +262,7 @@ def localize_corners(field, widths=(3, 9, 15, 21, 31, 51, 65), threshold=0.1, mi
                         padding=(0, ks // 2))
     peak = (resp == F.max_pool2d(resp, 2 * min_distance + 1, stride=1, padding=min_distance)) & (resp > threshold)
     if exclude_border_px:
-        b = exclude_border_px
-        inner = torch.zeros_like(peak)
+        b, inner = exclude_border_px, torch.zeros_like(peak)
         inner[..., b:H - b, b:W - b] = True
         peak &= inner
     ys, xs = torch.nonzero(peak[0, 0], as_tuple=True)
@@ -323,9 +274,9 @@ def localize_corners(field, widths=(3, 9, 15, 21, 31, 51, 65), threshold=0.1, mi
 class CeDiRNetMapFolder:
     """Direction maps a real CeDiRNet produced, one file per frame: DIR/{episode:06d}_{frame:06d}.npy or .npz.
 
-    .npy: float array (C >= 2, H, W) with CeDiRNet's channel order, ch0 = sin, ch1 = cos (extra channels such as
-    log10(R+1) or orientation are ignored). .npz: arrays "sin" and "cos" (H, W), or one array "direction"/the first
-    array as in .npy. Returns float32 (2, H, W); no ignore mask (a real teacher's map is dense: Eq. 27 as written)."""
+    .npy: (C >= 2, H, W) in CeDiRNet's channel order, ch0 = sin, ch1 = cos (extra channels ignored); .npz: "sin" and
+    "cos" (H, W), or "direction" / the first array as in .npy. Returns float32 (2, H, W), no ignore mask (a real
+    teacher's map is dense: Eq. 27 as written)."""
 
     def __init__(self, folder):
         if not os.path.isdir(folder):
@@ -348,10 +299,7 @@ class CeDiRNetMapFolder:
 def load_cedirnet_map(path):
     if path.endswith(".npz"):
         with np.load(path) as z:
-            if "sin" in z and "cos" in z:
-                arr = np.stack([z["sin"], z["cos"]])
-            else:
-                arr = z["direction"] if "direction" in z else z[z.files[0]]
+            arr = np.stack([z["sin"], z["cos"]]) if "sin" in z and "cos" in z else z.get("direction", z[z.files[0]])
     else:
         arr = np.load(path)
     arr = np.asarray(arr, dtype=np.float32)
@@ -360,9 +308,7 @@ def load_cedirnet_map(path):
     return np.ascontiguousarray(arr[:2])
 
 
-# ----------------------------------------------------------------------------------------------------------
-# Toy-world ORACLE teachers (ground truth from the simulator; honestly not DINOv2 / CeDiRNet)
-# ----------------------------------------------------------------------------------------------------------
+# ------------------------------------------- Toy-world ORACLES (what the primary image shows; not DINOv2 / CeDiRNet)
 
 def oracle_semantic_patch_features(segmentation, grid, num_classes, dim=None, seed=0):
     """Per-patch class histograms of a segmentation map: (H, W) int -> (h*w, num_classes) float32, row-major
@@ -396,14 +342,11 @@ def oracle_direction_targets(corners, height, width, src_hw=None, ignore_px=3):
     return cedirnet_targets(c, height, width, ignore_px)
 
 
-# ----------------------------------------------------------------------------------------------------------
-# Teacher cache: once per frame, not once per epoch
-# ----------------------------------------------------------------------------------------------------------
+# ------------------------------------------- Teacher cache: once per frame, not once per epoch
 
 class TeacherCache:
-    """Memoise a teacher by frame key. `get(key, fn, *args)` returns fn(*args) computed once; with cache_dir the
-    result also lives on disk as KEY.npy (one array) or KEY.npz (a tuple of arrays), written to a temporary name
-    and renamed, so a run that stops never leaves a half-written file. Keys: e.g. "ep000003_fr000120"."""
+    """Memoise a teacher by frame key (e.g. "ep000003_fr000120"): `get(key, fn, *args)` returns fn(*args) computed
+    once; with cache_dir it also lives on disk as KEY.npy (one array) or KEY.npz (a tuple), written atomically."""
 
     def __init__(self, cache_dir=None, memory=True):
         self.cache_dir, self.memory, self._mem = cache_dir, memory, {}
@@ -425,14 +368,12 @@ class TeacherCache:
     def peek(self, key):
         """The cached value (memory, then disk) or None; counts a hit when found."""
         key = str(key)
-        if key in self._mem:
-            self.hits += 1
-            return self._mem[key]
-        value = self._load(key) if self.cache_dir else None
-        if value is not None:
-            self.hits += 1
-            if self.memory:
+        value = self._mem.get(key)
+        if value is None and self.cache_dir:
+            value = self._load(key)
+            if value is not None and self.memory:
                 self._mem[key] = value
+        self.hits += value is not None
         return value
 
     def put(self, key, value):
@@ -447,32 +388,22 @@ class TeacherCache:
         return value
 
     def _load(self, key):
-        p1, p2 = self._path(key, ".npy"), self._path(key, ".npz")
-        if os.path.isfile(p1):
-            return np.load(p1)
-        if os.path.isfile(p2):
-            with np.load(p2) as z:
+        if os.path.isfile(self._path(key, ".npy")):
+            return np.load(self._path(key, ".npy"))
+        if os.path.isfile(self._path(key, ".npz")):
+            with np.load(self._path(key, ".npz")) as z:
                 return tuple(z[f"arr_{i}"] for i in range(len(z.files)))
-        return None
 
     def _save(self, key, value):
-        ext = ".npz" if isinstance(value, tuple) else ".npy"
-        final = self._path(key, ext)
-        tmp = final + ".tmp" + ext
-        with open(tmp, "wb") as fh:
-            if isinstance(value, tuple):
-                np.savez(fh, *value)
-            else:
-                np.save(fh, value)
-        os.replace(tmp, final)
+        buf = io.BytesIO()
+        np.savez(buf, *value) if isinstance(value, tuple) else np.save(buf, value)
+        write_atomic(self._path(key, ".npz" if isinstance(value, tuple) else ".npy"), buf.getvalue())
 
     def __len__(self):
         return len(self._mem)
 
 
-# ----------------------------------------------------------------------------------------------------------
-# CLI
-# ----------------------------------------------------------------------------------------------------------
+# ------------------------------------------- CLI
 
 def _main(argv=None):
     ap = argparse.ArgumentParser(description="Expert teachers: DINOv2 ViT-B/14 and CeDiRNet direction maps.")
@@ -487,30 +418,33 @@ def _main(argv=None):
     c.add_argument("--width", type=int, default=64)
     c.add_argument("--corners", nargs="+", default=["10,12", "50,30"], help="x,y pixel pairs")
     args = ap.parse_args(argv)
-
-    if args.cmd == "keys":
-        with torch.device("meta"):                                            # no memory, no init cost
-            m = DinoV2ViTB14()
-        print("\n".join(state_dict_lines(m)))
-        n = sum(v.numel() for v in m.state_dict().values())
-        print(f"# {len(m.state_dict())} tensors, {n:,} parameters", file=sys.stderr)
-    elif args.cmd == "dinov2":
-        from PIL import Image
-        try:
+    try:
+        if args.cmd == "keys":
+            with torch.device("meta"):                                        # no memory, no init cost
+                m = DinoV2ViTB14()
+            print("\n".join(state_dict_lines(m)))
+            n = sum(v.numel() for v in m.state_dict().values())
+            print(f"# {len(m.state_dict())} tensors, {n:,} parameters", file=sys.stderr)
+        elif args.cmd == "dinov2":
+            from PIL import Image
             teacher = DinoV2Teacher(args.weights, size=args.size)
-        except FileNotFoundError as e:
-            sys.exit(str(e))
-        img = np.asarray(Image.open(args.image).convert("RGB"))
-        E = teacher(img[None])                                                # (1, N, 768)
-        print(f"patch tokens {E.shape}, mean {E.mean():.4f}, std {E.std():.4f}")
-    elif args.cmd == "cedirnet":
-        corners = [tuple(float(v) for v in s.split(",")) for s in args.corners]
-        target, valid = cedirnet_targets(corners, args.height, args.width)
-        found = localize_corners(target)
-        print(f"target {target.shape} {target.dtype}, ignored pixels {(~valid).sum()}")
-        for x, y, s in found:
-            print(f"corner at x={x:.0f} y={y:.0f} score {s:.3f}")
+            E = teacher(np.asarray(Image.open(args.image).convert("RGB"))[None])   # (1, N, 768)
+            print(f"patch tokens {E.shape}, mean {E.mean():.4f}, std {E.std():.4f}")
+        elif args.cmd == "cedirnet":
+            try:
+                corners = [tuple(float(v) for v in c.split(",", 1)) for c in args.corners]
+                assert all(len(c) == 2 for c in corners)
+            except (ValueError, AssertionError):
+                raise ValueError(f"--corners {' '.join(args.corners)!r}: give x,y pixel pairs such as 10,12 50,30")
+            target, valid = cedirnet_targets(corners, args.height, args.width)
+            print(f"target {target.shape} {target.dtype}, ignored pixels {(~valid).sum()}")
+            for x, y, sc in localize_corners(target):
+                print(f"corner at x={x:.0f} y={y:.0f} score {sc:.3f}")
+    except (OSError, ValueError) as e:                       # missing weights / image, bad values: one line, exit 2
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    return 0
 
 
 if __name__ == "__main__":
-    _main()
+    sys.exit(_main())

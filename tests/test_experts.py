@@ -3,13 +3,15 @@ toy-world oracle features; precomputed-map loading; the teacher cache. "facts E2
 docs/facts.md."""
 import math
 import os
+import subprocess
+import sys
 
 import numpy as np
 import pytest
 import torch
 import torch.nn.functional as F
 
-from conftest import FIXTURES
+from conftest import FIXTURES, ROOT
 import experts
 from experts import (DinoV2ViTB14, cedirnet_targets, localize_corners, interpolate_pos_embed, load_dinov2,
                      oracle_semantic_patch_features, oracle_direction_targets, TeacherCache, CeDiRNetMapFolder,
@@ -100,6 +102,11 @@ def test_official_state_dict_loads_strictly_and_forward_matches_reference(tmp_pa
 def test_missing_weights_say_how_to_get_them(tmp_path):
     with pytest.raises(FileNotFoundError, match="dl.fbaipublicfiles.com/dinov2/dinov2_vitb14"):
         load_dinov2(str(tmp_path / "nope.pth"))
+    # the CLI refuses with one line and exit code 2: missing weights, malformed --corners (was a traceback)
+    for argv in (["dinov2", "--weights", str(tmp_path / "nope.pth"), "--image", "x.png"],
+                 ["cedirnet", "--corners", "10,12", "5"]):
+        r = subprocess.run([sys.executable, os.path.join(ROOT, "experts.py"), *argv], capture_output=True, text=True)
+        assert r.returncode == 2 and r.stderr.count("\n") == 1 and "Traceback" not in r.stderr, r.stderr
 
 
 def _bicubic_1d_weights(src, n, A=-0.75):
@@ -144,7 +151,7 @@ def test_preprocess_normalises_and_resizes():
     img = np.full((2, 48, 64, 3), 124, np.uint8)
     x = dinov2_preprocess(img, size=28)
     assert x.shape == (2, 3, 28, 28) and x.dtype == torch.float32
-    expect = (124 / 255 - np.array(experts.IMAGENET_MEAN)) / np.array(experts.IMAGENET_STD)
+    expect = (124 / 255 - np.array([0.485, 0.456, 0.406])) / np.array([0.229, 0.224, 0.225])   # DINOv2 eval transform
     assert np.allclose(x[0, :, 5, 7].numpy(), expect, atol=1e-5)
     assert dinov2_preprocess(img, size=28, mode="center_crop").shape == (2, 3, 28, 28)
     with pytest.raises(ValueError, match="multiple of"):
