@@ -1,60 +1,53 @@
 """data.py -- datasets for the thesis's policies: toy-world episodes, local LeRobot folders, training batches.
 
-Three kinds of dataset folder, one reader interface (`open_dataset(dir)`):
-  * toy      -- written by `python data.py generate` from sim.py's scripted experts (index.json + one uint8 npz
-                per episode, images at the render size, per-frame teacher annotations).
-  * LeRobot  -- v2.1 (one parquet/mp4 per episode) and v3.0 (many episodes per file) folders as LeRobot writes
-                them (facts L1.1-L1.8). pyarrow and av are optional extras, imported lazily.
-Then `TrainView` turns any of them into the thesis's training samples (thesis §7: 7.5 Hz, 30-step chunks of
-absolute ee6d poses, proprio mean/std normalisation from training statistics) and `make_loaders` batches them.
+In the order data flows: sim.py's scripted experts -> a toy folder (`generate`: index.json + one uint8 npz per episode
+with per-frame teacher annotations) or a LeRobot folder (v2.1: a parquet/mp4 per episode; v3.0: many episodes per
+file; facts L1.1-L1.8; pyarrow and av are optional extras) -> one reader interface (`open_dataset(dir)`) -> joints to
+ee6d poses -> `TrainView`, the thesis's training samples (thesis §7: 7.5 Hz, 30-step chunks of absolute ee6d poses,
+proprio mean/std normalisation from training statistics) -> `make_loaders`. Side branches: LeRobot v3.0 export, a
+PNG contact sheet.
 
 Run it:
-  python data.py info DIR [--json]                    # format, episodes, frames, fps, tasks, features
-  python data.py frame DIR INDEX [--json]             # one raw frame by global index (vectors, camera colours)
   python data.py generate --task cloth-corner-box --preset tiny --out data_cache/ccb   # toy world, tiny CPU run
   python data.py generate --task pickplace-orange --preset full --out data_cache/ppo   # Table 1 episode counts
+  python data.py generate ... --write-lerobot DIR2    # also save it as a LeRobot v3.0 folder
+  python data.py info DIR [--json]                    # format, episodes, frames, fps, tasks, features
+  python data.py frame DIR INDEX [--json]             # one raw frame by global index (vectors, camera colours)
   python data.py show DIR                             # PNG contact sheet of a few episodes
   python data.py batch DIR                            # one training batch, shapes printed
-  python data.py generate ... --write-lerobot DIR2    # also save it as a LeRobot v3.0 folder
 
-Dimension legend:
-  B batch, T frames of an episode, C chunk length (30), V camera slots (3: primary, wrist, empty), S model image
-  size, H W render/recorded image size, D=20 ee6d (xyz 0:3, rot6d 3:9, gripper 9, second arm 10:20 zeros),
-  L=50 instruction tokens, K annotated cloth corners.
+Batch dict (B batch, S model image size, H W render size): images (B,3,3,S,S) float ImageNet-normalised (slot 0
+primary, 1 wrist, 2 zeros), image_mask (B,3) bool, input_ids (B,50) int64, domain_id (B,) int64, proprio (B,20) the
+normalised current ee6d pose (xyz 0:3, rot6d 3:9, gripper 9, second arm 10:20 zeros), action (B,30,20) absolute ee6d
+poses (the next 4 s at 7.5 Hz), action_is_pad (B,30) bool (past the episode end, the last pose repeats),
+episode_index / frame_index (B,) int64 (at the source fps), task (B strings). Toy folders add annotations at the render
+size: segmentation (B,H,W) int64 (sim.SEG appearance labels), target_px (B,2) (the demonstrated cube / corner, drawn
+by `show`; no teacher reads it), tcp_xyz (B,3), and for cloth corners_px (B,4,2) (NaN = not visible), corners_visible
+(B,4), corners_xyz (B,4,3); for cubes cubes_xyz (B,n,3). Pixels are x = column, y = row.
 
-Batch dict: images (B,3,3,S,S) float ImageNet-normalised (slot 0 primary, 1 wrist, 2 zeros),
-image_mask (B,3) bool, input_ids (B,50) int64, domain_id (B,) int64, proprio (B,20) normalised current ee6d pose,
-action (B,30,20) absolute ee6d poses (the next 4 s at 7.5 Hz), action_is_pad (B,30) bool (steps past the episode
-end, which repeat the last pose), episode_index / frame_index (B,) int64 (frame_index at the source fps), task
-(list of B strings). Toy folders add their annotations at the render size: segmentation (B,H,W) int64 (sim.SEG
-labels), target_px (B,2), tcp_xyz (B,3), and for cloth corners_px (B,4,2) (NaN = corner not visible),
-corners_visible (B,4), corners_xyz (B,4,3); for cubes cubes_xyz (B,n,3). Pixels are x = column, y = row.
+Poses: `observation.ee6d` / `action.ee6d` where a folder has them (toy folders and their export); else SO-101 joints
+`observation.state` / `action` (the leader arm) through robot.fk, in LeRobot >= 0.4 units (degrees, gripper 0..100,
+facts S2.5; 0.3.x folders recorded [-100, 100] and need converting with their calibration first, not done here).
+NaN / inf there is refused, naming the field and the frame, before any statistics are computed.
 
-Sources of the poses: `observation.ee6d` / `action.ee6d` when a folder has them (toy folders and their LeRobot
-export); otherwise SO-101 joints `observation.state` / `action` (the leader arm) through robot.fk, in LeRobot >= 0.4
-units (degrees, gripper 0..100, facts S2.5). LeRobot 0.3.x recorded joints in [-100, 100] by default;
-such folders need converting to degrees with their calibration first (not done here).
-
-Departures (flagged where they happen): proprio std is floored at `std_floor` (1 cm / 0.01) instead of LeRobot's
-+1e-8 so near-constant dimensions do not blow up; the gripper is binarised at the middle of its recorded range
-(LeRobot SO-101: 0 = closed, 100 = open; ee6d: 1 = closed); toy datasets are recorded directly at 7.5 Hz (the
-thesis's stored training rate) instead of 30 fps; images are squashed to S x S (model.preprocess_images, as X-VLA).
-
-Citations: "facts L1.3" (or S2.5) means that section of docs/facts.md; "thesis §7" a section of the thesis.
+Departures (flagged where they happen): proprio std is floored at `std_floor` (1 cm / 0.01) instead of LeRobot's +1e-8
+so near-constant dimensions do not blow up; the gripper is binarised at the middle of its recorded range (LeRobot
+SO-101: 0 = closed, 100 = open; ee6d: 1 = closed); toy datasets are recorded directly at 7.5 Hz (the thesis's stored
+training rate) instead of 30 fps; images are squashed to S x S (model.preprocess_images, as X-VLA). "facts L1.3" is
+that section of docs/facts.md; "thesis §7" a section of the thesis.
 """
 import argparse
 import glob
 import io
 import json
 import os
+import shutil
 import sys
 from dataclasses import dataclass, asdict
 
 import numpy as np
 
-# ----------------------------------------------------------------------------------------------------------------
-# Section 1. Errors and optional extras
-# ----------------------------------------------------------------------------------------------------------------
+# === 1. Errors, optional extras, small readers =======================================================================
 
 
 class DatasetError(ValueError):
@@ -69,43 +62,35 @@ def _pyarrow():
     try:
         import pyarrow as pa
         import pyarrow.parquet as pq
+        return pa, pq
     except ImportError:
-        raise ImportError("reading or writing LeRobot folders needs pyarrow: pip install pyarrow "
-                          "(or pip install -r requirements-extras.txt)") from None
-    return pa, pq
+        raise ImportError("reading or writing LeRobot folders needs pyarrow: pip install pyarrow (or pip install -r "
+                          "requirements-extras.txt)") from None
 
 
 def _av():
     try:
         import av
+        return av
     except ImportError:
-        raise ImportError("decoding or encoding LeRobot videos needs PyAV: pip install av "
-                          "(or pip install -r requirements-extras.txt)") from None
-    return av
+        raise ImportError("decoding or encoding LeRobot videos needs PyAV: pip install av (or pip install -r "
+                          "requirements-extras.txt)") from None
 
 
-def _read_json(path, what):
+def _read_json(path, what, lines=False):
+    """A JSON file (or, lines=True, a JSON-lines file as a list of rows); missing or corrupt: one clear line."""
     if not os.path.exists(path):
         raise DatasetError(f"{path} is missing: {what}")
-    try:
-        with open(path) as f:
-            return json.load(f)
-    except json.JSONDecodeError as e:
-        raise DatasetError(f"{path} is not valid JSON ({e}); the file is corrupt, re-download or re-write it") from None
-
-
-def _read_jsonl(path, what):
-    if not os.path.exists(path):
-        raise DatasetError(f"{path} is missing: {what}")
-    rows = []
     with open(path) as f:
-        for n, line in enumerate(f, 1):
-            if line.strip():
-                try:
-                    rows.append(json.loads(line))
-                except json.JSONDecodeError as e:
-                    raise DatasetError(f"{path} line {n} is not valid JSON ({e}); the file is corrupt") from None
-    return rows
+        texts = [(n, t) for n, t in enumerate(f, 1) if t.strip()] if lines else [(None, f.read())]
+    rows = []
+    for n, t in texts:
+        try:
+            rows.append(json.loads(t))
+        except json.JSONDecodeError as e:
+            raise DatasetError(f"{path}{'' if n is None else f' line {n}'} is not valid JSON ({e}); the file is "
+                               f"corrupt, re-download or re-write it") from None
+    return rows if lines else rows[0]
 
 
 def _read_parquet(path, columns=None):
@@ -125,11 +110,298 @@ def _need(d, key, where):
     return d[key]
 
 
-# ----------------------------------------------------------------------------------------------------------------
-# Section 2. Video decoding (PyAV) -- nearest frame to a timestamp, with LeRobot's tolerance check (1e-4 s)
-# ----------------------------------------------------------------------------------------------------------------
+def _json_safe(x):
+    """numpy values -> JSON values; NaN / inf -> None (NaN is not JSON)."""
+    if isinstance(x, dict):
+        return {str(k): _json_safe(v) for k, v in x.items()}
+    if isinstance(x, (list, tuple)):
+        return [_json_safe(v) for v in x]
+    if isinstance(x, np.ndarray):
+        return _json_safe(x.tolist())
+    if isinstance(x, np.generic):
+        x = x.item()
+    return None if isinstance(x, float) and not np.isfinite(x) else x
 
-_OPEN_VIDEOS = {}  # path -> av container, per process (reopened after a DataLoader fork: key includes the pid)
+
+def _write_json(obj, path):
+    from model import write_atomic                      # the project's one writer (lazy: no torch at import)
+    write_atomic(path, json.dumps(_json_safe(obj), indent=1, allow_nan=False))
+
+
+def _locate(ds, index):
+    """Global frame index -> (episode position in ds.episodes, frame index within the episode)."""
+    if not 0 <= index < ds.num_frames:
+        raise IndexError(f"frame index {index} is out of range: the dataset has {ds.num_frames} frames (0.."
+                         f"{ds.num_frames - 1})")
+    e = int(np.searchsorted([ep["start"] for ep in ds.episodes], index, side="right") - 1)
+    return e, index - ds.episodes[e]["start"]
+
+
+# === 2. Toy-world folders: sim.py's scripted experts -> index.json + one uint8 npz per episode =======================
+
+TABLE1_EPISODES = {"pickplace-orange": 196, "pickplace-multicolor": 184, "cloth-corner-box": 70,
+                   "cloth-corner-fold": 50}  # thesis Table 1, "Ep." column
+TOY_CAMERAS = {"primary": "observation.images.front", "wrist": "observation.images.wrist"}
+DEFAULT_FEATURES = ("timestamp", "frame_index", "episode_index", "index", "task_index")  # facts L1.1
+SO101_JOINTS = ("shoulder_pan", "shoulder_lift", "elbow_flex", "wrist_flex", "wrist_roll", "gripper")  # facts L1.7
+JOINT_FEATURE_NAMES = [f"{j}.pos" for j in SO101_JOINTS]  # LeRobot SO-101 names (facts L1.7)
+
+
+@dataclass
+class ToyConfig:
+    scale: float = 1.0          # fraction of Table 1's episode counts
+    image_size: int = 224       # render size = model input at the full preset (no resize needed)
+    seed: int = 0               # episode i of a run uses world seed seed * 100000 + i (recorded in index.json)
+    keep_failures: bool = False  # keep demonstrations the expert failed (a human demonstrator would redo them)
+
+    @staticmethod
+    def preset(name):
+        presets = {"tiny": ToyConfig(scale=0.04, image_size=64),   # 8/7/3/2 episodes, 64 px: CPU minutes
+                   "small": ToyConfig(scale=0.25, image_size=128),
+                   "full": ToyConfig(scale=1.0, image_size=224)}
+        if name not in presets:
+            raise ValueError(f"unknown toy preset {name!r}; use one of {list(presets)}")
+        return presets[name]
+
+
+def expert_succeeded(rec):
+    """Every stage of the trial record (docs/conventions.md "Trial logs") earned credit, and no wrong cube."""
+    return all((v == 0) if k == "wrong_cube" else (v > 0) for k, v in rec.items()
+               if k not in ("model", "task", "config", "trial", "commanded", "distractor", "side"))
+
+
+def record_episode(world, expert):
+    """Run the scripted expert to the end of its plan; -> (arrays for ToyWriter.add, trial record).
+
+    Per frame: observation (images, ee6d state, joints) before the action, the action (ee6d as commanded), and the
+    teachers' annotations of the primary view. Joints in LeRobot units: degrees for the five arm joints
+    (q_lerobot_deg = rad2deg(q_urdf), facts S3.3) and gripper 0-100 with 0 = closed (facts S2.5), from the world's
+    closed fraction. The joint `action` is the next frame's joint state (the leader arm leads the follower by about
+    one frame in LeRobot recordings; the fixture's README shows the same)."""
+    rec = {}
+    add = lambda k, v: rec.setdefault(k, []).append(v)
+    while not expert.done and not world.done:
+        obs = world.observe()
+        a = np.asarray(expert.act(), dtype=np.float32)
+        ann, q = obs["annotations"], np.asarray(obs["joints"], dtype=np.float64)
+        add("observation.state", np.r_[np.rad2deg(q[:5]), 100.0 * (1.0 - float(obs["state_ee6d"][9]))])
+        add("observation.ee6d", obs["state_ee6d"])
+        add("action.ee6d", a)
+        add(TOY_CAMERAS["primary"], obs["primary"])
+        add(TOY_CAMERAS["wrist"], obs["wrist"])
+        add("annotations.segmentation", ann["segmentation"].astype(np.uint8))
+        add("annotations.target_px", np.asarray(ann.get("target_px", (np.nan, np.nan)), np.float32))
+        add("annotations.tcp_xyz", np.asarray(ann["objects"]["tcp"], np.float32))
+        if "corners_px_all" in ann:
+            vis = np.asarray(ann["corners_visible"], bool)
+            add("annotations.corners_px", np.where(vis[:, None], ann["corners_px_all"], np.nan).astype(np.float32))
+            add("annotations.corners_visible", vis)
+            add("annotations.corners_xyz", np.asarray(ann["objects"]["cloth_corners"], np.float32))
+        if "cubes" in ann["objects"]:
+            add("annotations.cubes_xyz", np.array([c["pose"][:3, 3] for c in ann["objects"]["cubes"]], np.float32))
+        world.step(a)
+    if not rec:
+        raise RuntimeError(f"the {world.task} expert produced an empty episode")
+    arrays = {k: np.array(v, np.float32 if k in ("observation.state", "observation.ee6d") else None)
+              for k, v in rec.items()}
+    s = arrays["observation.state"]
+    arrays["action"] = np.concatenate([s[1:], s[-1:]])
+    return arrays, world.score()
+
+
+def toy_features(image_size):
+    """Feature table of a toy folder (and of its LeRobot export): LeRobot-style joints (degrees, gripper 0-100,
+    0 = closed) plus the exact ee6d poses the world used, so no FK round trip is needed to train on it."""
+    H, W = image_size
+    cam = {"dtype": "image", "shape": [H, W, 3], "names": ["height", "width", "channels"]}
+    vec = lambda n, names=None: {"dtype": "float32", "shape": [n], "names": names}
+    f = {"observation.state": vec(6, JOINT_FEATURE_NAMES), "action": vec(6, JOINT_FEATURE_NAMES),
+         "observation.ee6d": vec(20), "action.ee6d": vec(20), TOY_CAMERAS["primary"]: cam, TOY_CAMERAS["wrist"]: dict(cam)}
+    f.update({k: _scalar_feature("float32" if k == "timestamp" else "int64") for k in DEFAULT_FEATURES})
+    return f
+
+
+def _scalar_feature(dtype):
+    return {"dtype": dtype, "shape": [1], "names": None}
+
+
+class ToyWriter:
+    """Writes a toy folder one episode at a time; index.json is rewritten atomically after every episode, so an
+    interrupted run keeps every finished episode."""
+
+    def __init__(self, out, task, fps, image_size, meta=None):
+        self.out = out
+        os.makedirs(os.path.join(out, "episodes"), exist_ok=True)
+        self.index = dict(format="toy", version=1, task=task, tasks=[], fps=fps, image_size=list(image_size),
+                          robot_type="so101_toy", features=toy_features(image_size), annotations=[], episodes=[],
+                          generator=meta or {})
+
+    def add(self, arrays, instruction, **extra):
+        """arrays: feature name -> (T, ...) array (toy_features keys) and 'annotations.<name>' -> (T, ...)."""
+        from model import write_atomic
+        e, n = len(self.index["episodes"]), len(arrays["observation.ee6d"])
+        for k, f in self.index["features"].items():
+            if k not in DEFAULT_FEATURES and k not in arrays:
+                raise ValueError(f"episode {e}: array {k!r} is missing")
+            if k in arrays and tuple(arrays[k].shape) != (n, *f["shape"]):
+                raise ValueError(f"episode {e}: {k!r} has shape {arrays[k].shape}, expected {(n, *f['shape'])}")
+        name, buf = f"episodes/episode_{e:06d}.npz", io.BytesIO()
+        np.savez_compressed(buf, **arrays)                  # uint8 images, float32 vectors, compressed
+        write_atomic(os.path.join(self.out, name), buf.getvalue())
+        if instruction not in self.index["tasks"]:
+            self.index["tasks"].append(instruction)
+        self.index["annotations"] = sorted({k[len("annotations."):] for k in arrays if k.startswith("annotations.")})
+        self.index["episodes"].append(dict(episode_index=e, length=n, instruction=instruction, file=name, **extra))
+        _write_json(self.index, os.path.join(self.out, "index.json"))
+
+
+def generate(task, out, episodes=None, cfg=None, progress=True, world_kwargs=None):
+    """Record `episodes` expert demonstrations of `task` into the toy folder `out` (resumes a partial folder of the
+    same task). Failed demonstrations are redone with the next seed unless cfg.keep_failures."""
+    import sim
+    from tqdm import tqdm
+    cfg = cfg or ToyConfig()
+    if task not in sim.TASKS:
+        raise DatasetError(f"unknown task {task!r}; expected one of {sim.TASKS}")
+    n_target = episodes if episodes is not None else max(1, int(round(TABLE1_EPISODES[task] * cfg.scale)))
+    world = sim.World(task, seed=cfg.seed, image_size=cfg.image_size, **(world_kwargs or {}))
+    meta = dict(asdict(cfg), task=task, world=dict(control_hz=world.control_hz, **(world_kwargs or {})))
+    w = ToyWriter(out, task, float(world.control_hz), (cfg.image_size, cfg.image_size), meta)
+    if os.path.exists(os.path.join(out, "index.json")):
+        old = _read_json(os.path.join(out, "index.json"), "")
+        if old.get("task") != task or old.get("image_size") != w.index["image_size"]:
+            raise DatasetError(f"{out} already holds a {old.get('task')} dataset at {old.get('image_size')} px; "
+                               f"choose another --out (nothing was changed)")
+        w.index = old
+    seed = max([ep["seed"] for ep in w.index["episodes"]], default=cfg.seed * 100000 - 1)   # resume after the last
+    bar = tqdm(total=n_target, initial=len(w.index["episodes"]), desc=f"generate {task}", unit="ep",
+               disable=not progress)
+    failures = 0
+    while len(w.index["episodes"]) < n_target:
+        seed += 1
+        world.reset(seed=seed)
+        arrays, rec = record_episode(world, sim.Expert(world))
+        ok = expert_succeeded(rec)
+        if not ok and not cfg.keep_failures:
+            failures += 1
+            if failures > max(10, n_target):
+                raise RuntimeError(f"the {task} expert failed {failures} times; check sim.py")
+            continue
+        w.add(arrays, world.instruction, seed=seed, layout=_json_safe(world.layout), config=str(world.config),
+              score=_json_safe(rec), success=bool(ok))
+        bar.update(1)
+    bar.close()
+    w.index["generator"]["expert_failures_redone"] = w.index["generator"].get("expert_failures_redone", 0) + failures
+    w.index["seg_labels"] = dict(sim.SEG)
+    _write_json(w.index, os.path.join(out, "index.json"))
+    return out
+
+
+def generate_toy(task, out, episodes=None, preset="tiny", seed=0, **world_kwargs):
+    """generate() with a named ToyConfig preset (bench.py's entry point)."""
+    cfg = ToyConfig.preset(preset)
+    cfg.seed = seed
+    return generate(task, out, episodes, cfg, progress=False, world_kwargs=world_kwargs or None)
+
+
+class ToyFolder:
+    """A toy-world dataset folder, with LeRobotFolder's access methods; episodes are loaded on first use and kept in
+    RAM (load them in the main process before a DataLoader forks, so workers share the pages)."""
+
+    format = "toy"
+    stats = None
+    locate = _locate
+
+    def __init__(self, root):
+        self.root = os.path.abspath(root)
+        where = os.path.join(root, "index.json")
+        self.info = _read_json(where, "a toy dataset folder starts with index.json (python data.py generate)")
+        if self.info.get("format") != "toy":
+            raise DatasetError(f"{where}: format is {self.info.get('format')!r}, expected 'toy'")
+        self.fps = float(_need(self.info, "fps", where))
+        self.features = _need(self.info, "features", where)
+        _split_features(self)
+        self.tasks, self.episodes, self._cache = list(_need(self.info, "tasks", where)), [], {}
+        for r in _need(self.info, "episodes", where):
+            start = self.episodes[-1]["stop"] if self.episodes else 0
+            self.episodes.append(dict(r, start=start, stop=start + int(_need(r, "length", f"{where} episode entry")),
+                                      tasks=[r["instruction"]]))
+        self.num_frames, self.num_episodes = self.episodes[-1]["stop"] if self.episodes else 0, len(self.episodes)
+
+    def _load(self, e):
+        if e not in self._cache:
+            p = os.path.join(self.root, self.episodes[e]["file"])
+            if not os.path.exists(p):
+                raise DatasetError(f"{p} is missing; the toy dataset is incomplete (re-run python data.py generate)")
+            try:
+                with np.load(p) as z:
+                    self._cache[e] = {k: z[k] for k in z.files}
+            except Exception as err:
+                raise DatasetError(f"cannot read {p} ({type(err).__name__}: {err}); the file is corrupt, regenerate "
+                                   f"it with python data.py generate") from None
+            for k, v in self._cache[e].items():
+                if len(v) != self.episodes[e]["length"]:
+                    raise DatasetError(f"{p}: array {k!r} has {len(v)} frames, index.json says "
+                                       f"{self.episodes[e]['length']}")
+        return self._cache[e]
+
+    def load_all(self):
+        for e in range(self.num_episodes):
+            self._load(e)
+        return self
+
+    def task_of(self, index):
+        return self.episodes[self.locate(index)[0]]["instruction"]
+
+    def episode_arrays(self, e):
+        z, n = self._load(e), self.episodes[e]["length"]
+        out = {k: z[k] for k in self.vector_keys if k in z}
+        out.update(timestamp=np.arange(n, dtype=np.float32) / np.float32(self.fps), frame_index=np.arange(n),
+                   episode_index=np.full(n, self.episodes[e]["episode_index"]))
+        return out
+
+    def images(self, key, e, frames):
+        return self._load(e)[key][np.asarray(frames, dtype=np.int64)]
+
+    def annotations(self, e, frames):
+        z, fr = self._load(e), np.asarray(frames, dtype=np.int64)
+        return {k[len("annotations."):]: z[k][fr] for k in z if k.startswith("annotations.")}
+
+    def frame(self, index):
+        return _frame(self, index)
+
+    def describe(self):
+        return dict(_describe(self, {k: list(f["shape"]) for k, f in self.features.items()}),
+                    annotations=self.info.get("annotations", []))
+
+
+def _split_features(ds):
+    ds.cameras = [k for k, f in ds.features.items() if f["dtype"] in ("video", "image")]
+    ds.vector_keys = [k for k, f in ds.features.items()
+                      if f["dtype"] not in ("video", "image", "string") and k not in DEFAULT_FEATURES]
+
+
+def _frame(ds, index):
+    """One raw frame: index, episode_index, frame_index, timestamp, task, vectors (as stored), cameras uint8."""
+    e, f = ds.locate(index)
+    arr = ds.episode_arrays(e)
+    return dict(index=int(index), episode_index=int(ds.episodes[e]["episode_index"]), frame_index=int(f),
+                timestamp=float(arr["timestamp"][f]), task=ds.task_of(index),
+                vectors={k: arr[k][f] for k in ds.vector_keys + ["frame_index", "episode_index", "index", "task_index"]
+                         if k in arr},
+                cameras={k: ds.images(k, e, [f])[0] for k in ds.cameras})
+
+
+def _describe(ds, features):
+    return dict(format=ds.format, episodes=ds.num_episodes, frames=ds.num_frames, fps=ds.fps,
+                tasks=[t for t in ds.tasks if t is not None], features=features,
+                robot_type=ds.info.get("robot_type"), cameras=ds.cameras,
+                episode_lengths=[ep["length"] for ep in ds.episodes], has_stats=ds.stats is not None)
+
+
+# === 3. LeRobot folders, v2.1 and v3.0 (facts L1.2, L1.3); videos decoded with PyAV, LeRobot's tolerance (1e-4 s) ====
+
+_OPEN_VIDEOS = {}  # (pid, path) -> av container: reopened after a DataLoader fork
 
 
 def _open_video(path):
@@ -150,8 +422,7 @@ def _open_video(path):
             raise DatasetError(f"cannot open video {path} ({type(e).__name__}: {e}); the file is corrupt, "
                                f"re-download or re-encode it") from None
         if len(_OPEN_VIDEOS) > 16:  # keep a few decoders open (one av.open per item is slow, facts L1.6)
-            old = next(iter(_OPEN_VIDEOS))
-            _OPEN_VIDEOS.pop(old).close()
+            _OPEN_VIDEOS.pop(next(iter(_OPEN_VIDEOS))).close()
         _OPEN_VIDEOS[key] = c
     return _OPEN_VIDEOS[key]
 
@@ -159,102 +430,72 @@ def _open_video(path):
 def decode_video_frames(path, timestamps, tolerance_s=1e-4):
     """Frames of `path` nearest to each of `timestamps` (seconds in the file) -> uint8 (N, H, W, 3).
 
-    Seek to the key frame at or before the first timestamp, decode forward until past the last one, keep the
-    nearest decoded frame for each query (as LeRobot's pyav backend does, facts L1.4). A nearest frame further
-    than tolerance_s away raises TimestampError: the frame table and the video disagree.
-    """
+    Seek to the key frame at or before the first timestamp, decode forward until past the last one, keep the nearest
+    decoded frame for each query (as LeRobot's pyav backend does, facts L1.4). A nearest frame further than
+    tolerance_s away raises TimestampError: the frame table and the video disagree."""
     ts = np.asarray(timestamps, dtype=np.float64)
-    order = np.argsort(ts)
     c = _open_video(path)
     s = c.streams.video[0]
     tb = float(s.time_base)
-    best_dt = np.full(len(ts), np.inf)
-    best = [None] * len(ts)
+    best_dt, best = np.full(len(ts), np.inf), [None] * len(ts)
     try:
-        c.seek(max(0, int((ts[order[0]] - 1e-3) / tb)), stream=s, backward=True, any_frame=False)
+        c.seek(max(0, int((ts.min() - 1e-3) / tb)), stream=s, backward=True, any_frame=False)
         for fr in c.decode(s):
             if fr.pts is None:
                 continue
-            t = fr.pts * tb
-            dt = np.abs(ts - t)
-            better = dt < best_dt
-            if better.any():
-                # threads=1: swscale's thread pool survives in a cached context; a DataLoader worker forked
-                # after the parent converted a frame deadlocks on it (seen with PyAV 18.1 / FFmpeg 8.1)
+            dt = np.abs(ts - fr.pts * tb)
+            if (dt < best_dt).any():
+                # threads=1: swscale's thread pool survives in a cached context; a DataLoader worker forked after
+                # the parent converted a frame deadlocks on it (seen with PyAV 18.1 / FFmpeg 8.1)
                 img = fr.to_ndarray(format="rgb24", threads=1)
-                for i in np.nonzero(better)[0]:
+                for i in np.nonzero(dt < best_dt)[0]:
                     best_dt[i], best[i] = dt[i], img
-            if t > ts[order[-1]] + tolerance_s:
+            if fr.pts * tb > ts.max() + tolerance_s:
                 break
     except Exception as e:
         _OPEN_VIDEOS.pop((os.getpid(), path), None)
-        raise DatasetError(f"cannot decode video {path} near t={ts[order[0]]:.4f}s ({type(e).__name__}: {e}); "
+        raise DatasetError(f"cannot decode video {path} near t={ts.min():.4f}s ({type(e).__name__}: {e}); "
                            f"the file is corrupt or truncated, re-download or re-encode it") from None
     bad = np.nonzero(~(best_dt < tolerance_s))[0]
     if len(bad):
         i = bad[0]
         near = "no frame at all" if best[i] is None else f"the nearest frame is {best_dt[i]:.4f}s away"
-        raise TimestampError(f"video {path}: no frame within {tolerance_s}s of t={ts[i]:.4f}s ({near}); the "
-                             f"video and the frame table disagree -- re-encode the video, or pass a larger "
-                             f"tolerance (--tolerance-s) if the timestamps are known to jitter")
+        raise TimestampError(f"video {path}: no frame within {tolerance_s}s of t={ts[i]:.4f}s ({near}); the video "
+                             f"and the frame table disagree -- re-encode the video, or pass a larger tolerance "
+                             f"(--tolerance-s) if the timestamps are known to jitter")
     return np.stack(best)
-
-
-def _decode_png(b, where):
-    from PIL import Image
-    try:
-        return np.asarray(Image.open(io.BytesIO(b)).convert("RGB"))
-    except Exception as e:
-        raise DatasetError(f"cannot decode the image stored at {where} ({type(e).__name__}: {e}); corrupt image bytes") from None
-
-
-# ----------------------------------------------------------------------------------------------------------------
-# Section 3. LeRobot folders, v2.1 and v3.0 (facts L1.2, L1.3)
-# ----------------------------------------------------------------------------------------------------------------
-
-DEFAULT_FEATURES = ("timestamp", "frame_index", "episode_index", "index", "task_index")  # facts L1.1
 
 
 class LeRobotFolder:
     """A local LeRobot dataset folder. Frame table in RAM (numbers only), images decoded on demand.
 
-    Attributes: format ("lerobot-v2.1" | "lerobot-v3.0"), info, fps, features (name -> feature dict), tasks
-    (list, task_index order), episodes (list of dicts: episode_index, length, start, stop, tasks, per-camera
-    video file and from_timestamp), stats (dict or None), cameras (feature keys of dtype video/image),
-    num_frames, num_episodes.
-    """
+    Attributes: format ("lerobot-v2.1" | "lerobot-v3.0"), info, fps, features (name -> feature dict), tasks (list,
+    task_index order), episodes (dicts: episode_index, length, start, stop, tasks, per-camera video file and
+    from_timestamp), stats (dict or None), cameras (features of dtype video/image), num_frames, num_episodes."""
+
+    locate = _locate
 
     def __init__(self, root, tolerance_s=1e-4):
-        self.root = os.path.abspath(root)
-        self.tolerance_s = tolerance_s
-        self.info = _read_json(os.path.join(self.root, "meta", "info.json"),
-                               "every LeRobot dataset has meta/info.json; is DIR the dataset root?")
+        self.root, self.tolerance_s = os.path.abspath(root), tolerance_s
         where = os.path.join(root, "meta", "info.json")
+        self.info = _read_json(where, "every LeRobot dataset has meta/info.json; is DIR the dataset root?")
         version = str(_need(self.info, "codebase_version", where))
-        if version.startswith("v3"):
-            self.format = "lerobot-v3.0"
-        elif version.startswith("v2"):
-            self.format = "lerobot-v2.1"  # v2.0 has the same layout; it only lacks episodes_stats.jsonl
-        else:
+        if not version.startswith(("v2", "v3")):
             raise DatasetError(f"{where}: codebase_version {version!r} is not supported; this reader reads v2.1 and "
                                f"v3.0 (convert older folders with LeRobot's converters)")
+        self.format = "lerobot-v3.0" if version.startswith("v3") else "lerobot-v2.1"  # v2.0: v2.1 minus episode stats
         self.fps = float(_need(self.info, "fps", where))
         self.features = _need(self.info, "features", where)
         for k, f in self.features.items():
             _need(f, "dtype", f"{where} features['{k}']")
             _need(f, "shape", f"{where} features['{k}']")
-        self.cameras = [k for k, f in self.features.items() if f["dtype"] in ("video", "image")]
-        self.vector_keys = [k for k, f in self.features.items()
-                            if f["dtype"] not in ("video", "image", "string") and k not in DEFAULT_FEATURES]
+        _split_features(self)
         sp = os.path.join(self.root, "meta", "stats.json")
         self.stats = _read_json(sp, "") if os.path.exists(sp) else None  # missing stats are tolerated (facts L1.8)
-        if self.format == "lerobot-v3.0":
-            self._read_meta_v3()
-        else:
-            self._read_meta_v2()
+        self._read_meta_v3() if self.format == "lerobot-v3.0" else self._read_meta_v2()
         self._read_frames()
 
-    # -- metadata --------------------------------------------------------------------------------------------
+    # -- metadata ----------------------------------------------------------------------------------------------
     def _read_meta_v3(self):
         t = _read_parquet(os.path.join(self.root, "meta", "tasks.parquet"))
         cols = t.column_names
@@ -276,58 +517,52 @@ class LeRobotFolder:
         rows = []
         for p in files:
             tab = _read_parquet(p)
-            tab = tab.select([c for c in tab.column_names if not c.startswith("stats/")])  # facts L1.3
-            rows += tab.to_pylist()
+            rows += tab.select([c for c in tab.column_names if not c.startswith("stats/")]).to_pylist()  # facts L1.3
         rows.sort(key=lambda r: _need(r, "episode_index", "meta/episodes row"))
-        vpath = self.info.get("video_path")
-        self.episodes = []
-        start = 0
+        self.episodes, start = [], 0
         for r in rows:
-            n = int(_need(r, "length", f"meta/episodes row of episode {r['episode_index']}"))
+            e, w = int(r["episode_index"]), f"meta/episodes row of episode {r['episode_index']}"
+            n = int(_need(r, "length", w))
             # start/stop = row positions in the concatenated data files (= dataset_from/to_index in a complete
             # folder; rows are checked against episode_index/frame_index in _read_frames)
-            ep = dict(episode_index=int(r["episode_index"]), length=n, start=start, stop=start + n,
-                      tasks=list(r.get("tasks") or []), video={})
             a, b = r.get("dataset_from_index"), r.get("dataset_to_index")
             if a is not None and b is not None and int(b) - int(a) != n:
-                raise DatasetError(f"episode {ep['episode_index']}: length {n} but index range [{a}, {b}) in "
-                                   f"meta/episodes; the metadata is inconsistent")
-            for k in self.cameras:
-                if self.features[k]["dtype"] != "video":
-                    continue
-                w = f"meta/episodes row of episode {ep['episode_index']}"
-                if vpath is None:
-                    raise DatasetError(f"meta/info.json has no 'video_path' but feature {k} is a video")
-                p = vpath.format(video_key=k, chunk_index=int(_need(r, f"videos/{k}/chunk_index", w)),
-                                 file_index=int(_need(r, f"videos/{k}/file_index", w)))
-                ep["video"][k] = (os.path.join(self.root, p), float(_need(r, f"videos/{k}/from_timestamp", w)))
-            ep["data_file"] = (int(r.get("data/chunk_index", 0)), int(r.get("data/file_index", 0)))
-            self.episodes.append(ep)
-            start = ep["stop"]
+                raise DatasetError(f"episode {e}: length {n} but index range [{a}, {b}) in meta/episodes; the "
+                                   f"metadata is inconsistent")
+            video = {k: (self._video_path(chunk_index=int(_need(r, f"videos/{k}/chunk_index", w)),
+                                          file_index=int(_need(r, f"videos/{k}/file_index", w)), video_key=k),
+                         float(_need(r, f"videos/{k}/from_timestamp", w))) for k in self._video_keys()}
+            self.episodes.append(dict(episode_index=e, length=n, start=start, stop=start + n, video=video,
+                                      tasks=list(r.get("tasks") or []),
+                                      data_file=(int(r.get("data/chunk_index", 0)), int(r.get("data/file_index", 0)))))
+            start += n
 
     def _read_meta_v2(self):
-        rows = _read_jsonl(os.path.join(self.root, "meta", "tasks.jsonl"), "a v2.1 folder lists its tasks there")
+        rows = _read_json(os.path.join(self.root, "meta", "tasks.jsonl"), "a v2.1 folder lists its tasks there", True)
         self.tasks = self._task_list([_need(r, "task_index", "meta/tasks.jsonl row") for r in rows],
                                      [_need(r, "task", "meta/tasks.jsonl row") for r in rows])
-        rows = _read_jsonl(os.path.join(self.root, "meta", "episodes.jsonl"), "a v2.1 folder lists its episodes there")
+        rows = _read_json(os.path.join(self.root, "meta", "episodes.jsonl"), "a v2.1 folder lists its episodes there",
+                          True)
         rows.sort(key=lambda r: _need(r, "episode_index", "meta/episodes.jsonl row"))
-        chunks = int(self.info.get("chunks_size", 1000))
-        dpath = _need(self.info, "data_path", "meta/info.json")
-        vpath = self.info.get("video_path")
+        chunks, dpath = int(self.info.get("chunks_size", 1000)), _need(self.info, "data_path", "meta/info.json")
         self.episodes, start = [], 0
         for r in rows:
             e = int(r["episode_index"])
             n = int(_need(r, "length", f"meta/episodes.jsonl row of episode {e}"))
-            ep = dict(episode_index=e, length=n, start=start, stop=start + n, tasks=list(r.get("tasks") or []), video={})
-            ep["data_path"] = os.path.join(self.root, dpath.format(episode_chunk=e // chunks, episode_index=e))
-            for k in self.cameras:
-                if self.features[k]["dtype"] == "video":
-                    if vpath is None:
-                        raise DatasetError(f"meta/info.json has no 'video_path' but feature {k} is a video")
-                    p = vpath.format(episode_chunk=e // chunks, video_key=k, episode_index=e)
-                    ep["video"][k] = (os.path.join(self.root, p), 0.0)  # each v2.1 mp4 starts at t=0 (facts L1.2)
-            self.episodes.append(ep)
+            video = {k: (self._video_path(episode_chunk=e // chunks, video_key=k, episode_index=e), 0.0)
+                     for k in self._video_keys()}                  # each v2.1 mp4 starts at t=0 (facts L1.2)
+            self.episodes.append(dict(episode_index=e, length=n, start=start, stop=start + n, video=video,
+                                      tasks=list(r.get("tasks") or []), data_path=os.path.join(
+                                          self.root, dpath.format(episode_chunk=e // chunks, episode_index=e))))
             start += n
+
+    def _video_keys(self):
+        return [k for k in self.cameras if self.features[k]["dtype"] == "video"]
+
+    def _video_path(self, **fields):
+        if self.info.get("video_path") is None:
+            raise DatasetError(f"meta/info.json has no 'video_path' but feature {fields['video_key']} is a video")
+        return os.path.join(self.root, self.info["video_path"].format(**fields))
 
     @staticmethod
     def _task_list(idx, names):
@@ -336,39 +571,31 @@ class LeRobotFolder:
             tasks[int(i)] = s
         return tasks
 
-    # -- frame table -----------------------------------------------------------------------------------------
+    # -- frame table -------------------------------------------------------------------------------------------
     def _data_files(self):
-        if self.format == "lerobot-v3.0":
-            tmpl = _need(self.info, "data_path", "meta/info.json")
-            seen = []
-            for ep in self.episodes:
-                p = os.path.join(self.root, tmpl.format(chunk_index=ep["data_file"][0], file_index=ep["data_file"][1]))
-                if p not in seen:
-                    seen.append(p)
-            return seen
-        return [ep["data_path"] for ep in self.episodes]
+        if self.format == "lerobot-v2.1":
+            return [ep["data_path"] for ep in self.episodes]
+        tmpl = _need(self.info, "data_path", "meta/info.json")
+        paths = [os.path.join(self.root, tmpl.format(chunk_index=ep["data_file"][0], file_index=ep["data_file"][1]))
+                 for ep in self.episodes]
+        return list(dict.fromkeys(paths))                                 # in order, each file once
 
     def _read_frames(self):
-        pa, _ = _pyarrow()
+        pa, pq = _pyarrow()
         image_keys = [k for k in self.cameras if self.features[k]["dtype"] == "image"]
         tables, self._image_src = [], []  # image columns: (file, row offset in file) per global row
         for p in self._data_files():
-            _, pq = _pyarrow()
             try:
                 names = pq.read_schema(p).names if os.path.exists(p) else None
             except Exception:
                 names = None  # _read_parquet below gives the clear error
             t = _read_parquet(p, columns=None if names is None else [c for c in names if c not in image_keys])
-            n_rows = t.num_rows
-            missing = [k for k in ("episode_index", "frame_index", "timestamp") + tuple(self.vector_keys)
-                       if k not in t.column_names]
+            missing = [k for k in ("episode_index", "frame_index", "timestamp", *self.vector_keys, *image_keys)
+                       if k not in (names or t.column_names)]
             if missing:
                 raise DatasetError(f"{p} has no column {missing[0]!r} although meta/info.json declares it; "
                                    f"the data file and the metadata disagree")
-            for k in image_keys:
-                if k not in names:
-                    raise DatasetError(f"{p} has no column {k!r} for the image feature declared in meta/info.json")
-            self._image_src += [(p, i) for i in range(n_rows)]  # PNG bytes are read lazily, a row group at a time
+            self._image_src += [(p, i) for i in range(t.num_rows)]  # PNG bytes are read lazily, a row group at a time
             tables.append(t)
         t = pa.concat_tables(tables, promote_options="default") if len(tables) > 1 else tables[0]
         self.columns = {}
@@ -381,8 +608,7 @@ class LeRobotFolder:
                 self.columns[c] = np.asarray(col.to_pylist(), dtype=np.float32 if "float" in str(col.type) else None)
             elif pa.types.is_integer(col.type) or pa.types.is_floating(col.type) or pa.types.is_boolean(col.type):
                 self.columns[c] = col.to_numpy()
-        self.num_frames = t.num_rows
-        self.num_episodes = len(self.episodes)
+        self.num_frames, self.num_episodes = t.num_rows, len(self.episodes)
         total = self.episodes[-1]["stop"] if self.episodes else 0
         if total != self.num_frames:
             raise DatasetError(f"{self.root}: the episodes list {total} frames but the data files hold "
@@ -395,31 +621,20 @@ class LeRobotFolder:
                 raise DatasetError(f"{self.root}: rows [{a}, {b}) are not frames 0..{b - a - 1} of episode "
                                    f"{ep['episode_index']}; the data files are out of order or incomplete")
         err = np.abs(ts.astype(np.float64) - fi / self.fps)
-        # float32 timestamps: allow their rounding (~1 ulp of a few seconds) on top of the tolerance.
-        tol = self.tolerance_s + 1e-6 * np.maximum(1.0, np.abs(ts))
+        tol = self.tolerance_s + 1e-6 * np.maximum(1.0, np.abs(ts))   # float32 timestamps: allow their rounding
         if np.any(err > tol):
             i = int(np.argmax(err - tol))
             raise TimestampError(f"{self.root}: frame {i} (episode {int(epi[i])}, frame {int(fi[i])}) has timestamp "
                                  f"{float(ts[i]):.6f}s but frame_index/fps = {fi[i] / self.fps:.6f}s, beyond the "
                                  f"tolerance {self.tolerance_s}s; fix the timestamps or pass a larger --tolerance-s")
 
-    # -- access ----------------------------------------------------------------------------------------------
-    def locate(self, index):
-        """Global frame index -> (episode position in self.episodes, frame index within the episode)."""
-        if not 0 <= index < self.num_frames:
-            raise IndexError(f"frame index {index} is out of range: the dataset has {self.num_frames} frames (0.."
-                             f"{self.num_frames - 1})")
-        if getattr(self, "_starts", None) is None or len(self._starts) != len(self.episodes):
-            self._starts = np.array([ep["start"] for ep in self.episodes])
-        e = int(np.searchsorted(self._starts, index, side="right") - 1)
-        return e, index - self.episodes[e]["start"]
-
+    # -- access ------------------------------------------------------------------------------------------------
     def task_of(self, index):
         ti = self.columns.get("task_index")
         if ti is not None and 0 <= int(ti[index]) < len(self.tasks) and self.tasks[int(ti[index])] is not None:
             return self.tasks[int(ti[index])]
-        e, _ = self.locate(index)
-        return self.episodes[e]["tasks"][0] if self.episodes[e]["tasks"] else ""
+        ep = self.episodes[self.locate(index)[0]]
+        return ep["tasks"][0] if ep["tasks"] else ""
 
     def episode_arrays(self, e):
         """All numeric columns of episode position e -> {name: (T, ...) array}."""
@@ -428,62 +643,49 @@ class LeRobotFolder:
 
     def images(self, key, e, frames):
         """Camera `key`, episode position e, episode frame indices -> uint8 (N, H, W, 3)."""
-        ep = self.episodes[e]
-        frames = np.asarray(frames, dtype=np.int64)
+        ep, frames = self.episodes[e], np.asarray(frames, dtype=np.int64)
         if self.features[key]["dtype"] == "video":
             path, t0 = ep["video"][key]
-            ts = self.columns["timestamp"][ep["start"] + frames].astype(np.float64)
-            return decode_video_frames(path, t0 + ts, self.tolerance_s)
-        _, pq = _pyarrow()
-        out = []
-        for f in frames:
-            p, row = self._image_src[ep["start"] + int(f)]
-            out.append(self._png(p, key, row))
-        return np.stack(out)
+            return decode_video_frames(path, t0 + self.columns["timestamp"][ep["start"] + frames].astype(np.float64),
+                                       self.tolerance_s)
+        return np.stack([self._png(*self._image_src[ep["start"] + int(f)], key) for f in frames])
 
-    def _png(self, path, key, row):
-        cache = self.__dict__.setdefault("_rg_cache", {})
+    def _png(self, path, row, key):
+        from PIL import Image
         _, pq = _pyarrow()
-        if (path, key) not in cache or not (cache[(path, key)][0] <= row < cache[(path, key)][1]):
-            pf = pq.ParquetFile(path)
-            lo = 0
-            for g in range(pf.metadata.num_row_groups):  # read one row group at a time (PNG bytes can be large)
-                n = pf.metadata.row_group(g).num_rows
-                if lo <= row < lo + n:
-                    cache[(path, key)] = (lo, lo + n, pf.read_row_group(g, columns=[key])[key].to_pylist())
+        cache = self.__dict__.setdefault("_rg_cache", {})
+        lo, hi, vals = cache.get((path, key), (0, 0, None))
+        if not lo <= row < hi:                          # read one row group at a time (PNG bytes can be large)
+            pf, lo = pq.ParquetFile(path), 0
+            for g in range(pf.metadata.num_row_groups):
+                hi = lo + pf.metadata.row_group(g).num_rows
+                if row < hi:
+                    vals = pf.read_row_group(g, columns=[key])[key].to_pylist()
+                    cache[(path, key)] = (lo, hi, vals)
                     break
-                lo += n
-        lo, _, vals = cache[(path, key)]
+                lo = hi
         v = vals[row - lo]
         b = v.get("bytes") if isinstance(v, dict) else v
         if b is None and isinstance(v, dict) and v.get("path"):
             with open(os.path.join(self.root, v["path"]), "rb") as f:
                 b = f.read()
+        where = f"{path} row {row} column {key!r}"
         if b is None:
-            raise DatasetError(f"{path} row {row}: image column {key!r} holds no bytes")
-        return _decode_png(b, f"{path} row {row} column {key!r}")
+            raise DatasetError(f"{where} holds no image bytes")
+        try:
+            return np.asarray(Image.open(io.BytesIO(b)).convert("RGB"))
+        except Exception as e:
+            raise DatasetError(f"cannot decode the image stored at {where} ({type(e).__name__}: {e}); corrupt image "
+                               f"bytes") from None
 
     def frame(self, index):
-        """One raw frame: index, episode_index, frame_index, timestamp, task, vectors (as stored), cameras uint8."""
-        e, f = self.locate(index)
-        out = dict(index=int(index), episode_index=int(self.columns["episode_index"][index]), frame_index=int(f),
-                   timestamp=float(self.columns["timestamp"][index]), task=self.task_of(index), vectors={}, cameras={})
-        for k in self.vector_keys + [k for k in DEFAULT_FEATURES if k in self.columns and k != "timestamp"]:
-            if k in self.columns:
-                out["vectors"][k] = self.columns[k][index]
-        for k in self.cameras:
-            out["cameras"][k] = self.images(k, e, [f])[0]
-        return out
+        return _frame(self, index)
 
     def describe(self):
         def shape(k, f):  # cameras as [H, W, 3] even where an old port declared them channel-first
             s = list(f["shape"])
             return s[1:] + s[:1] if k in self.cameras and len(s) == 3 and s[0] == 3 and s[2] != 3 else s
-        return dict(format=self.format, episodes=self.num_episodes, frames=self.num_frames, fps=self.fps,
-                    tasks=[t for t in self.tasks if t is not None],
-                    features={k: shape(k, f) for k, f in self.features.items()},
-                    robot_type=self.info.get("robot_type"), cameras=self.cameras,
-                    episode_lengths=[ep["length"] for ep in self.episodes], has_stats=self.stats is not None)
+        return _describe(self, {k: shape(k, f) for k, f in self.features.items()})
 
 
 def open_dataset(root, tolerance_s=1e-4):
@@ -497,175 +699,78 @@ def open_dataset(root, tolerance_s=1e-4):
     raise DatasetError(f"{root} is neither a toy dataset (index.json) nor a LeRobot dataset (meta/info.json)")
 
 
-# ----------------------------------------------------------------------------------------------------------------
-# Section 4. Toy-world folders: index.json + one uint8 npz per episode (written by `generate`, Section 7)
-# ----------------------------------------------------------------------------------------------------------------
-
-TOY_CAMERAS = {"primary": "observation.images.front", "wrist": "observation.images.wrist"}
-
-
-class ToyFolder:
-    """A toy-world dataset folder. Same access methods as LeRobotFolder; episodes are loaded on first use and
-    kept in RAM (load them in the main process before a DataLoader forks, so workers share the pages)."""
-
-    format = "toy"
-
-    def __init__(self, root):
-        self.root = os.path.abspath(root)
-        where = os.path.join(root, "index.json")
-        self.info = _read_json(where, "a toy dataset folder starts with index.json (python data.py generate)")
-        if self.info.get("format") != "toy":
-            raise DatasetError(f"{where}: format is {self.info.get('format')!r}, expected 'toy'")
-        self.fps = float(_need(self.info, "fps", where))
-        self.features = _need(self.info, "features", where)
-        self.cameras = [k for k, f in self.features.items() if f["dtype"] in ("video", "image")]
-        self.vector_keys = [k for k, f in self.features.items()
-                            if f["dtype"] not in ("video", "image", "string") and k not in DEFAULT_FEATURES]
-        self.tasks = list(_need(self.info, "tasks", where))
-        self.stats = None
-        self.episodes, start = [], 0
-        for r in _need(self.info, "episodes", where):
-            n = int(_need(r, "length", f"{where} episode entry"))
-            self.episodes.append(dict(r, start=start, stop=start + n, tasks=[r["instruction"]]))
-            start += n
-        self.num_frames, self.num_episodes = start, len(self.episodes)
-        self._cache = {}
-
-    def _load(self, e):
-        if e not in self._cache:
-            p = os.path.join(self.root, self.episodes[e]["file"])
-            if not os.path.exists(p):
-                raise DatasetError(f"{p} is missing; the toy dataset is incomplete (re-run python data.py generate)")
-            try:
-                with np.load(p) as z:
-                    self._cache[e] = {k: z[k] for k in z.files}
-            except Exception as e2:
-                raise DatasetError(f"cannot read {p} ({type(e2).__name__}: {e2}); the file is corrupt, regenerate "
-                                   f"it with python data.py generate") from None
-            n = self.episodes[e]["length"]
-            for k, v in self._cache[e].items():
-                if len(v) != n:
-                    raise DatasetError(f"{p}: array {k!r} has {len(v)} frames, index.json says {n}")
-        return self._cache[e]
-
-    def load_all(self):
-        for e in range(self.num_episodes):
-            self._load(e)
-        return self
-
-    locate = LeRobotFolder.locate
-
-    def task_of(self, index):
-        return self.episodes[self.locate(index)[0]]["instruction"]
-
-    def episode_arrays(self, e):
-        z = self._load(e)
-        n = self.episodes[e]["length"]
-        out = {k: z[k] for k in self.vector_keys if k in z}
-        out.update(timestamp=np.arange(n, dtype=np.float32) / np.float32(self.fps), frame_index=np.arange(n),
-                   episode_index=np.full(n, self.episodes[e]["episode_index"]))
-        return out
-
-    def images(self, key, e, frames):
-        return self._load(e)[key][np.asarray(frames, dtype=np.int64)]
-
-    def annotations(self, e, frames):
-        z = self._load(e)
-        fr = np.asarray(frames, dtype=np.int64)
-        return {k[len("annotations."):]: z[k][fr] for k in z if k.startswith("annotations.")}
-
-    def frame(self, index):
-        e, f = self.locate(index)
-        arr = self.episode_arrays(e)
-        out = dict(index=int(index), episode_index=int(self.episodes[e]["episode_index"]), frame_index=int(f),
-                   timestamp=float(arr["timestamp"][f]), task=self.task_of(index),
-                   vectors={k: arr[k][f] for k in self.vector_keys if k in arr},
-                   cameras={k: self.images(k, e, [f])[0] for k in self.cameras})
-        return out
-
-    def describe(self):
-        return dict(format="toy", episodes=self.num_episodes, frames=self.num_frames, fps=self.fps, tasks=self.tasks,
-                    features={k: list(f["shape"]) for k, f in self.features.items()},
-                    robot_type=self.info.get("robot_type"), cameras=self.cameras,
-                    episode_lengths=[ep["length"] for ep in self.episodes], has_stats=False,
-                    annotations=self.info.get("annotations", []))
-
-
 def frame_summary(ds, index):
-    """The `data.py frame` contract (docs/conventions.md "Command-line contracts"): raw frame by global index with
+    """The `data.py frame` contract (docs/conventions.md "Command-line contracts"): a raw frame by global index with
     camera shapes and mean colours."""
     fr = ds.frame(index)
     out = {k: fr[k] for k in ("index", "episode_index", "frame_index", "timestamp", "task")}
-    for k, v in fr["vectors"].items():
-        v = np.asarray(v)
-        out[k] = v.tolist() if v.ndim else v.item()
+    out.update({k: np.asarray(v).tolist() for k, v in fr["vectors"].items()})
     out["cameras"] = {k: {"shape": list(img.shape), "mean_rgb": [round(float(m), 3) for m in
                                                                  img.reshape(-1, img.shape[-1]).mean(0)]}
                       for k, img in fr["cameras"].items()}
     return out
 
 
-# ----------------------------------------------------------------------------------------------------------------
-# Section 5. Joints -> end-effector poses (robot.py FK) and the gripper
-# ----------------------------------------------------------------------------------------------------------------
-
-SO101_JOINTS = ("shoulder_pan", "shoulder_lift", "elbow_flex", "wrist_flex", "wrist_roll", "gripper")  # facts L1.7
-
-
-def _feature_names(feat):
-    names = feat.get("names")
-    if isinstance(names, dict):  # old ported datasets: {"motors": [...]}
-        names = next(iter(names.values()), None)
-    return list(names) if isinstance(names, (list, tuple)) else None
-
+# === 4. Joints -> end-effector poses (robot.py FK), the gripper, finite values =======================================
 
 def so101_joint_order(feat, key):
     """Column order of the six SO-101 joints in a joint feature, from its names (`shoulder_pan.pos`, pre-0.3
     `main_shoulder_pan`, ...); None names -> stored order assumed. Raises if the feature is not SO-101 joints."""
-    shape = list(feat["shape"])
-    if shape != [6]:
-        raise DatasetError(f"feature {key!r} has shape {shape}; joint datasets must store the six SO-101 joints "
-                           f"({', '.join(SO101_JOINTS)}) in degrees, gripper 0-100")
-    names = _feature_names(feat)
-    if names is None:
+    if list(feat["shape"]) != [6]:
+        raise DatasetError(f"feature {key!r} has shape {list(feat['shape'])}; joint datasets must store the six SO-101 "
+                           f"joints ({', '.join(SO101_JOINTS)}) in degrees, gripper 0-100")
+    names = feat.get("names")
+    if isinstance(names, dict):  # old ported datasets: {"motors": [...]}
+        names = next(iter(names.values()), None)
+    if not isinstance(names, (list, tuple)):
         return list(range(6))
     clean = [n.split(".")[0].replace("main_", "").replace("follower_", "") for n in names]
     try:
         return [clean.index(j) for j in SO101_JOINTS]
     except ValueError:
-        raise DatasetError(f"feature {key!r} names {names} are not the SO-101 joints {list(SO101_JOINTS)}; "
+        raise DatasetError(f"feature {key!r} names {list(names)} are not the SO-101 joints {list(SO101_JOINTS)}; "
                            f"pass an ee6d dataset or rename the features") from None
 
 
 def joints_to_ee6d(joints_deg, gripper_closed):
     """SO-101 joints as LeRobot >= 0.4 stores them -> ee6d (T, 20).
 
-    joints_deg (T, >=5) the five arm joints in degrees, calibration convention of facts S2.5/S3:
-    q_urdf_rad = deg2rad(q_lerobot_deg), no sign or offset; gripper_closed (T,) 0/1. robot.fk gives
-    base_link -> gripper_frame_link; the second arm (10:20) is zeros (docs/conventions.md "Actions").
-    """
+    joints_deg (T, >=5) the five arm joints in degrees, calibration convention of facts S2.5/S3: q_urdf_rad =
+    deg2rad(q_lerobot_deg), no sign or offset; gripper_closed (T,) 0/1. robot.fk gives base_link ->
+    gripper_frame_link; the second arm (10:20) is zeros (docs/conventions.md "Actions")."""
     from robot import fk, pose_to_ee6d
     q = np.deg2rad(np.asarray(joints_deg, dtype=np.float64)[:, :5])      # (T, 5) rad
-    T = fk(q)                                                            # (T, 4, 4)
     out = np.zeros((len(q), 20), dtype=np.float32)
-    out[:, :10] = pose_to_ee6d(T, np.asarray(gripper_closed, dtype=np.float64))  # (T, 10)
+    out[:, :10] = pose_to_ee6d(fk(q), np.asarray(gripper_closed, dtype=np.float64))  # (T, 10)
     return out
 
 
 def binarise_gripper(g, threshold, closed_below=True):
-    """Gripper reading -> 1.0 closed / 0.0 open. LeRobot SO-101: 0 = closed, 100 = open (facts S2.5), so
-    closed means below the threshold; ee6d values (1 = closed) use closed_below=False."""
+    """Gripper reading -> 1.0 closed / 0.0 open. LeRobot SO-101: 0 = closed, 100 = open (facts S2.5), so closed
+    means below the threshold; ee6d values (1 = closed) use closed_below=False."""
     g = np.asarray(g, dtype=np.float32)
     return ((g < threshold) if closed_below else (g > threshold)).astype(np.float32)
+
+
+def check_finite(ds, e, arr, keys=("observation.state", "action", "observation.ee6d", "action.ee6d")):
+    """Refuse NaN / inf where data enters training, naming the field and the frame (one NaN in a state once gave
+    NaN statistics, a NaN loss from step 1 and an all-NaN checkpoint)."""
+    for k in (k for k in keys if k in arr):
+        v = np.asarray(arr[k], dtype=np.float64).reshape(len(arr[k]), -1)
+        bad = np.nonzero(~np.isfinite(v).all(1))[0]
+        if len(bad):
+            f = int(bad[0])
+            raise DatasetError(f"{ds.root}: {k!r} holds a non-finite value ({v[f][~np.isfinite(v[f])][0]}) at episode "
+                               f"{ds.episodes[e]['episode_index']}, frame {f}; repair or drop that episode "
+                               f"(training refuses NaN/inf data)")
 
 
 def episode_ee6d(ds, e, gripper_threshold):
     """(proprio source, action source) ee6d (T, 20) float32 of episode position e, gripper binarised.
 
-    Toy folders and our LeRobot exports carry `observation.ee6d` / `action.ee6d` (20-D, gripper 1 = closed)
-    and are used as stored. Joint datasets (`observation.state`, `action`: six SO-101 joints) go through FK;
-    a 20-D `action` is taken as ee6d already.
-    """
+    Toy folders and our LeRobot exports carry `observation.ee6d` / `action.ee6d` (20-D, gripper 1 = closed), used as
+    stored. Joint datasets (`observation.state`, `action`: six SO-101 joints) go through FK; a 20-D `action` is taken
+    as ee6d already."""
     arr = ds.episode_arrays(e)
     check_finite(ds, e, arr)
     if "observation.ee6d" in arr and "action.ee6d" in arr:
@@ -687,27 +792,11 @@ def episode_ee6d(ds, e, gripper_threshold):
     return out[0], out[1]
 
 
-def check_finite(ds, e, arr, keys=("observation.state", "action", "observation.ee6d", "action.ee6d")):
-    """Refuse NaN / inf where data enters training, naming the field and the frame (one NaN in a state once gave
-    NaN statistics, a NaN loss from step 1 and an all-NaN checkpoint)."""
-    for k in (k for k in keys if k in arr):
-        v = np.asarray(arr[k], dtype=np.float64).reshape(len(arr[k]), -1)
-        bad = np.nonzero(~np.isfinite(v).all(1))[0]
-        if len(bad):
-            f = int(bad[0])
-            raise DatasetError(f"{ds.root}: {k!r} holds a non-finite value ({v[f][~np.isfinite(v[f])][0]}) at episode "
-                               f"{ds.episodes[e]['episode_index']}, frame {f}; repair or drop that episode "
-                               f"(training refuses NaN/inf data)")
-
-
 def gripper_middle(ds):
     """Middle of the recorded gripper range (stats.json min/max when present, else the frame table)."""
-    if "observation.ee6d" in ds.features:
+    if "observation.ee6d" in ds.features or list(ds.features.get("observation.state", {}).get("shape", [])) != [6]:
         return 0.5
-    col = so101_joint_order(ds.features["observation.state"], "observation.state")[5] \
-        if list(ds.features.get("observation.state", {}).get("shape", [])) == [6] else None
-    if col is None:
-        return 0.5
+    col = so101_joint_order(ds.features["observation.state"], "observation.state")[5]
     st = (ds.stats or {}).get("observation.state", {})
     if "min" in st and "max" in st:
         return 0.5 * (float(np.asarray(st["min"])[col]) + float(np.asarray(st["max"])[col]))
@@ -715,10 +804,7 @@ def gripper_middle(ds):
     return 0.5 * (float(v.min()) + float(v.max()))
 
 
-# ----------------------------------------------------------------------------------------------------------------
-# Section 6. The training view: 7.5 Hz samples, 30-step chunks, normalised proprio, images, tokens, loaders
-# ----------------------------------------------------------------------------------------------------------------
-
+# === 5. The training view: 7.5 Hz samples, 30-step chunks, normalised proprio, images, tokens, loaders ===============
 
 @dataclass
 class DataConfig:
@@ -777,12 +863,11 @@ def resample_indices(n_frames, src_fps, dst_fps):
 def chunk_indices(n_frames, src_fps, dst_fps, chunk):
     """(N samples, chunk) source frames of the future poses of every sample, clamped to the last frame.
 
-    Step j of sample k is the pose j / dst_fps seconds later; past the episode end the index is clamped to the
-    last frame, so the chunk repeats the last pose (as LeRobot's delta_timestamps padding does, facts L1.5).
+    Step j of sample k is the pose j / dst_fps seconds later; past the episode end the index is clamped to the last
+    frame, so the chunk repeats the last pose (as LeRobot's delta_timestamps padding does, facts L1.5).
     Returns (idx, is_pad)."""
-    r = src_fps / dst_fps
     k = np.arange(len(resample_indices(n_frames, src_fps, dst_fps)))[:, None] + np.arange(chunk)[None]
-    raw = np.round(k * r).astype(np.int64)
+    raw = np.round(k * src_fps / dst_fps).astype(np.int64)
     return np.minimum(raw, n_frames - 1), raw > n_frames - 1
 
 
@@ -794,8 +879,8 @@ def split_episodes(n, val_fraction, seed=0):
 
 
 def proprio_stats(proprio, std_floor=1e-2):
-    """Training statistics (thesis §7.2: mean-based normalisation of the proprioceptive state) as a plain dict
-    that goes into the checkpoint's config.json."""
+    """Training statistics (thesis §7.2: mean-based normalisation of the proprioceptive state) as a plain dict that
+    goes into the checkpoint's config.json."""
     p = np.asarray(proprio, dtype=np.float64)
     return check_stats({"proprio_mean": p.mean(0).tolist(), "proprio_std": np.maximum(p.std(0), std_floor).tolist()})
 
@@ -826,26 +911,12 @@ def prepare_proprio(state_ee6d, stats):
     return normalize_proprio(x, stats)
 
 
-def default_tokenizer():
-    from model import WordTokenizer
-    return WordTokenizer()
-
-
-def _preprocess(imgs, size):
-    from model import preprocess_images
-    import torch
-    out = preprocess_images(torch.as_tensor(np.ascontiguousarray(imgs)), size)   # (N, 3, S, S)
-    assert out.shape[-3:] == (3, size, size), out.shape
-    return out.float()
-
-
 class TrainView:
     """Training samples of a dataset folder (a torch-style map dataset; items are dicts, see the batch dict).
 
-    ds: a reader (open_dataset) or a path; episodes: positions to use (None = all); stats: proprio statistics
-    (None = computed from these episodes, i.e. pass the training split's stats to the validation view);
-    tokenizer: anything with encode_batch(texts, max_len) (None = model.py's WordTokenizer).
-    """
+    ds: a reader (open_dataset) or a path; episodes: positions to use (None = all); stats: proprio statistics (None =
+    computed from these episodes, i.e. pass the training split's stats to the validation view); tokenizer: anything
+    with encode_batch(texts, max_len) (None = model.py's WordTokenizer)."""
 
     def __init__(self, ds, cfg=None, episodes=None, stats=None, tokenizer=None):
         self.cfg = cfg = cfg or DataConfig()
@@ -856,26 +927,23 @@ class TrainView:
                                f"--val-fraction 0")
         self.primary, self.wrist = pick_cameras(self.ds.cameras, cfg.primary_camera, cfg.wrist_camera)
         self.gripper_threshold = cfg.gripper_threshold if cfg.gripper_threshold is not None else gripper_middle(self.ds)
-        self.tokenizer = tokenizer
-        self._tokens = {}
-        self.proprio, self.action, self.src, self.chunk_src, self.is_pad, index = {}, {}, {}, {}, {}, []
+        self.tokenizer, self._tokens = tokenizer, {}
+        self.proprio, self.action, self.src, self.chunk_src, self.is_pad, self.index = {}, {}, {}, {}, {}, []
         for e in self.episodes:
             s, a = episode_ee6d(self.ds, e, self.gripper_threshold)               # (T, 20) each
-            n = len(s)
-            src = resample_indices(n, self.ds.fps, cfg.fps)                          # (N,)
-            cidx, pad = chunk_indices(n, self.ds.fps, cfg.fps, cfg.chunk)            # (N, C)
-            self.proprio[e], self.action[e], self.src[e], self.chunk_src[e], self.is_pad[e] = s[src], a, src, cidx, pad
-            index += [(e, k) for k in range(len(src))]
-        self.index = index
+            src = resample_indices(len(s), self.ds.fps, cfg.fps)                     # (N,)
+            self.chunk_src[e], self.is_pad[e] = chunk_indices(len(s), self.ds.fps, cfg.fps, cfg.chunk)   # (N, C)
+            self.proprio[e], self.action[e], self.src[e] = s[src], a, src
+            self.index += [(e, k) for k in range(len(src))]
         self.stats = check_stats(stats, "the given config") if stats is not None else proprio_stats(
             np.concatenate([self.proprio[e] for e in self.episodes]), cfg.std_floor)
         self.has_annotations = hasattr(self.ds, "annotations")
 
     def oversample_start(self, frames, repeat):
-        """Draw the samples of the first `frames` frames (cfg.fps) of every episode `repeat` times as often.
-        Our addition for the multicolour task (the thesis does not do it): only chunks that start before the arm
-        leaves the shared ready pose depend on the colour word (~20 of ~100 frames per demonstration), and a tiny
-        policy trained on the plain mix bound the word for some colour pairs and not others."""
+        """Draw the samples of the first `frames` frames (cfg.fps) of every episode `repeat` times as often. Our
+        addition for the multicolour task (the thesis does not do it): only chunks that start before the arm leaves
+        the shared ready pose depend on the colour word (~20 of ~100 frames per demonstration), and a tiny policy
+        trained on the plain mix bound the word for some colour pairs and not others."""
         frames, repeat = int(frames), int(repeat)
         if frames < 0 or repeat < 1:
             raise ValueError(f"oversampling needs frames >= 0 and repeat >= 1, got {frames} and {repeat}")
@@ -896,7 +964,8 @@ class TrainView:
     def _ids(self, text):
         if text not in self._tokens:
             if self.tokenizer is None:
-                self.tokenizer = default_tokenizer()
+                from model import WordTokenizer
+                self.tokenizer = WordTokenizer()
             ids = self.tokenizer.encode_batch([text], max_len=self.cfg.max_len)[0]
             assert ids.shape == (self.cfg.max_len,), ids.shape
             self._tokens[text] = ids.long()
@@ -904,31 +973,28 @@ class TrainView:
 
     def __getitem__(self, i):
         import torch
+        from model import preprocess_images
         e, k = self.index[i]
-        f = int(self.src[e][k])                                            # source frame of this sample
-        S = self.cfg.image_size
+        f, S, ep = int(self.src[e][k]), self.cfg.image_size, self.ds.episodes[e]   # f: source frame of this sample
         images = torch.zeros(3, 3, S, S)                                   # (V, 3, S, S) slot 2 stays zeros
-        mask = torch.tensor([True, self.wrist is not None, False])
-        images[0] = _preprocess(self.ds.images(self.primary, e, [f]), S)[0]
-        if self.wrist is not None:
-            images[1] = _preprocess(self.ds.images(self.wrist, e, [f]), S)[0]
-        ep = self.ds.episodes[e]
+        for v, cam in enumerate((self.primary, self.wrist)):
+            if cam is not None:
+                images[v] = preprocess_images(torch.as_tensor(np.ascontiguousarray(self.ds.images(cam, e, [f]))), S)[0]
+        task = self.ds.task_of(ep["start"] + f)
         item = {
-            "images": images, "image_mask": mask,
-            "input_ids": self._ids(self.ds.task_of(ep["start"] + f)),        # (L,)
+            "images": images, "image_mask": torch.tensor([True, self.wrist is not None, False]),
+            "input_ids": self._ids(task),                                  # (L,)
             "domain_id": torch.tensor(self.cfg.domain_id, dtype=torch.long),
             "proprio": torch.from_numpy(normalize_proprio(self.proprio[e][k], self.stats)).float(),  # (20,)
             "action": torch.from_numpy(self.action[e][self.chunk_src[e][k]]).float(),                # (C, 20)
             "action_is_pad": torch.from_numpy(self.is_pad[e][k]),
             "episode_index": torch.tensor(int(ep["episode_index"]), dtype=torch.long),
-            "frame_index": torch.tensor(f, dtype=torch.long),
-            "task": self.ds.task_of(ep["start"] + f),
-        }
+            "frame_index": torch.tensor(f, dtype=torch.long), "task": task}
         if self.has_annotations:
             for name, v in self.ds.annotations(e, [f]).items():
                 item[name] = torch.from_numpy(np.asarray(v[0]))
-                if name == "segmentation":
-                    item[name] = item[name].long()
+            if "segmentation" in item:
+                item["segmentation"] = item["segmentation"].long()
         return item
 
 
@@ -945,8 +1011,8 @@ def _worker_init(_):
 def make_loaders(root, cfg=None, tokenizer=None, stats=None):
     """Dataset folder -> (train DataLoader, val DataLoader or None, config dict for config.json).
 
-    Split by episode; proprio statistics from the training episodes (unless `stats` is given, e.g. from a
-    checkpoint being resumed or adapted)."""
+    Split by episode; proprio statistics from the training episodes (unless `stats` is given, e.g. from a checkpoint
+    being resumed or adapted)."""
     import torch
     cfg = cfg or DataConfig()
     ds = open_dataset(root, tolerance_s=cfg.tolerance_s)
@@ -967,72 +1033,7 @@ def make_loaders(root, cfg=None, tokenizer=None, stats=None):
     return tl, vl, conf
 
 
-# ----------------------------------------------------------------------------------------------------------------
-# Section 7. Toy-world datasets: generate, store, export to LeRobot v3.0, contact sheet
-# ----------------------------------------------------------------------------------------------------------------
-
-
-JOINT_FEATURE_NAMES = [f"{j}.pos" for j in SO101_JOINTS]  # LeRobot SO-101 names (facts L1.7)
-
-
-def _scalar_feature(dtype):
-    return {"dtype": dtype, "shape": [1], "names": None}
-
-
-def toy_features(image_size):
-    """Feature table of a toy folder (and of its LeRobot export): LeRobot-style joints (degrees, gripper 0-100,
-    0 = closed) plus the exact ee6d poses the world used, so no FK round trip is needed to train on it."""
-    H, W = image_size
-    cam = lambda: {"dtype": "image", "shape": [H, W, 3], "names": ["height", "width", "channels"]}
-    f = {"observation.state": {"dtype": "float32", "shape": [6], "names": JOINT_FEATURE_NAMES},
-         "action": {"dtype": "float32", "shape": [6], "names": JOINT_FEATURE_NAMES},
-         "observation.ee6d": {"dtype": "float32", "shape": [20], "names": None},
-         "action.ee6d": {"dtype": "float32", "shape": [20], "names": None},
-         TOY_CAMERAS["primary"]: cam(), TOY_CAMERAS["wrist"]: cam()}
-    f.update({k: _scalar_feature("float32" if k == "timestamp" else "int64") for k in DEFAULT_FEATURES})
-    return f
-
-
-def _atomic_json(obj, path):
-    tmp = path + ".tmp"
-    with open(tmp, "w") as fh:
-        json.dump(obj, fh, indent=1)
-    os.replace(tmp, path)
-
-
-class ToyWriter:
-    """Writes a toy folder one episode at a time; index.json is rewritten (tmp + rename) after every episode, so
-    an interrupted run keeps every finished episode."""
-
-    def __init__(self, out, task, fps, image_size, meta=None):
-        self.out = out
-        os.makedirs(os.path.join(out, "episodes"), exist_ok=True)
-        self.index = dict(format="toy", version=1, task=task, tasks=[], fps=fps, image_size=list(image_size),
-                          robot_type="so101_toy", features=toy_features(image_size), annotations=[], episodes=[],
-                          generator=meta or {})
-
-    def add(self, arrays, instruction, **extra):
-        """arrays: feature name -> (T, ...) array (toy_features keys) and 'annotations.<name>' -> (T, ...)."""
-        e = len(self.index["episodes"])
-        n = len(arrays["observation.ee6d"])
-        for k, f in self.index["features"].items():
-            if k not in DEFAULT_FEATURES and k not in arrays:
-                raise ValueError(f"episode {e}: array {k!r} is missing")
-            if k in arrays and tuple(arrays[k].shape) != (n, *f["shape"]):
-                raise ValueError(f"episode {e}: {k!r} has shape {arrays[k].shape}, expected {(n, *f['shape'])}")
-        name = f"episodes/episode_{e:06d}.npz"
-        tmp = os.path.join(self.out, name + ".tmp.npz")
-        np.savez_compressed(tmp, **arrays)                  # uint8 images, float32 vectors, compressed
-        os.replace(tmp, os.path.join(self.out, name))
-        if instruction not in self.index["tasks"]:
-            self.index["tasks"].append(instruction)
-        self.index["annotations"] = sorted({k[len("annotations."):] for k in arrays if k.startswith("annotations.")})
-        self.index["episodes"].append(dict(episode_index=e, length=n, instruction=instruction, file=name, **extra))
-        _atomic_json(self.index, os.path.join(self.out, "index.json"))
-
-
-# -- LeRobot v3.0 export (layout: facts L1.3, L1.6) -------------------------------------------------------------
-
+# === 6. Side branches: LeRobot v3.0 export (layout: facts L1.3, L1.6), contact sheet =================================
 
 def encode_video(path, frames, fps, codec=None):
     """uint8 (N, H, W, 3) -> mp4 at `fps`, one continuous stream. LeRobot's encoder defaults (facts L1.4): AV1
@@ -1049,8 +1050,7 @@ def encode_video(path, frames, fps, codec=None):
         try:
             with av.open(path, "w") as c:
                 s = c.add_stream(name, rate=rate)
-                s.width, s.height, s.pix_fmt = W, H, "yuv420p"
-                s.options = opts
+                s.width, s.height, s.pix_fmt, s.options = W, H, "yuv420p", opts
                 for i in range(N):
                     fr = av.VideoFrame.from_ndarray(np.ascontiguousarray(frames[i]), format="rgb24")
                     fr = fr.reformat(format="yuv420p", threads=1)  # no swscale pool left behind (see decode)
@@ -1074,68 +1074,57 @@ def _feature_stats(x):
 
 def write_lerobot(src, out, codec=None):
     """Save a dataset (a toy folder or any reader) as a LeRobot v3.0 folder: one data parquet, one mp4 per camera
-    holding all episodes back to back, meta/{info.json, stats.json, tasks.parquet, episodes/...}. Written into
-    a temporary folder and renamed into place; refuses to overwrite an existing `out`."""
+    holding all episodes back to back, meta/{info.json, stats.json, tasks.parquet, episodes/...}. Written into a
+    temporary folder and renamed into place; refuses to overwrite an existing `out`."""
     pa, pq = _pyarrow()
     ds = open_dataset(src) if isinstance(src, str) else src
     if os.path.exists(out):
         raise DatasetError(f"{out} already exists; choose a new --write-lerobot folder (nothing was overwritten)")
     tmp = out.rstrip("/") + ".tmp-write"
-    if os.path.exists(tmp):
-        import shutil
-        shutil.rmtree(tmp)
+    shutil.rmtree(tmp, ignore_errors=True)
     tasks = [t for t in ds.tasks if t is not None]
-    vec_keys = [k for k in ds.vector_keys]
-    cols = {k: [] for k in vec_keys + list(DEFAULT_FEATURES)}
+    cols = {k: [] for k in ds.vector_keys + list(DEFAULT_FEATURES)}
     ep_rows = []
     for e, ep in enumerate(ds.episodes):
-        arr = ds.episode_arrays(e)
-        n = ep["length"]
-        for k in vec_keys:
+        arr, n, f = ds.episode_arrays(e), ep["length"], np.arange(ep["length"])
+        for k in ds.vector_keys:
             cols[k].append(np.asarray(arr[k], dtype=np.float32).reshape(n, -1))
-        cols["timestamp"].append((np.arange(n) / ds.fps).astype(np.float32))
-        cols["frame_index"].append(np.arange(n, dtype=np.int64))
-        cols["episode_index"].append(np.full(n, e, dtype=np.int64))
-        cols["index"].append(ep["start"] + np.arange(n, dtype=np.int64))
-        cols["task_index"].append(np.array([tasks.index(ds.task_of(ep["start"] + f)) for f in range(n)], np.int64))
-        ep_rows.append({"episode_index": e, "tasks": sorted({ds.task_of(ep["start"] + f) for f in range(n)}),
-                        "length": n, "data/chunk_index": 0, "data/file_index": 0,
-                        "dataset_from_index": ep["start"], "dataset_to_index": ep["stop"]})
+        task_of = [ds.task_of(ep["start"] + i) for i in f]
+        for k, v in (("timestamp", (f / ds.fps).astype(np.float32)), ("frame_index", f), ("episode_index", np.full(n, e)),
+                     ("index", ep["start"] + f), ("task_index", np.array([tasks.index(t) for t in task_of]))):
+            cols[k].append(v if k == "timestamp" else v.astype(np.int64))
+        ep_rows.append({"episode_index": e, "tasks": sorted(set(task_of)), "length": n, "data/chunk_index": 0,
+                        "data/file_index": 0, "dataset_from_index": ep["start"], "dataset_to_index": ep["stop"],
+                        "meta/episodes/chunk_index": 0, "meta/episodes/file_index": 0})
     cols = {k: np.concatenate(v) for k, v in cols.items()}
-    table, hf = {}, {}
-    for k in vec_keys:
-        table[k] = pa.FixedSizeListArray.from_arrays(pa.array(cols[k].reshape(-1)), cols[k].shape[1])
-        hf[k] = {"feature": {"dtype": "float32", "_type": "Value"}, "length": cols[k].shape[1], "_type": "List"}
-    for k in DEFAULT_FEATURES:
-        table[k] = pa.array(cols[k])
-        hf[k] = {"dtype": str(cols[k].dtype), "_type": "Value"}
+    table = {k: pa.FixedSizeListArray.from_arrays(pa.array(cols[k].reshape(-1)), cols[k].shape[1])
+             for k in ds.vector_keys}
+    hf = {k: {"feature": {"dtype": "float32", "_type": "Value"}, "length": cols[k].shape[1], "_type": "List"}
+          for k in ds.vector_keys}
+    table.update({k: pa.array(cols[k]) for k in DEFAULT_FEATURES})
+    hf.update({k: {"dtype": str(cols[k].dtype), "_type": "Value"} for k in DEFAULT_FEATURES})
     meta = {b"huggingface": json.dumps({"info": {"features": hf}}).encode()}  # what `datasets` writes (facts L1.1)
-    t = pa.table(table).replace_schema_metadata(meta)
     os.makedirs(os.path.join(tmp, "data", "chunk-000"))
-    pq.write_table(t, os.path.join(tmp, "data", "chunk-000", "file-000.parquet"), compression="snappy")
-    features = {k: dict(ds.features[k]) for k in vec_keys}
-    stats = {k: _feature_stats(cols[k]) for k in vec_keys + list(DEFAULT_FEATURES)}
-    for k in DEFAULT_FEATURES:
-        features[k] = _scalar_feature("float32" if k == "timestamp" else "int64")
+    pq.write_table(pa.table(table).replace_schema_metadata(meta), os.path.join(tmp, "data", "chunk-000",
+                                                                               "file-000.parquet"), compression="snappy")
+    features = {k: dict(ds.features[k]) for k in ds.vector_keys}
+    features.update({k: _scalar_feature("float32" if k == "timestamp" else "int64") for k in DEFAULT_FEATURES})
+    stats = {k: _feature_stats(cols[k]) for k in ds.vector_keys + list(DEFAULT_FEATURES)}
     for k in ds.cameras:
         frames = np.concatenate([ds.images(k, e, np.arange(ep["length"])) for e, ep in enumerate(ds.episodes)])
-        vdir = os.path.join(tmp, "videos", k, "chunk-000")
-        os.makedirs(vdir)
-        name = encode_video(os.path.join(vdir, "file-000.mp4"), frames, ds.fps, codec)
+        os.makedirs(os.path.join(tmp, "videos", k, "chunk-000"))
+        name = encode_video(os.path.join(tmp, "videos", k, "chunk-000", "file-000.mp4"), frames, ds.fps, codec)
         H, W = frames.shape[1:3]
         features[k] = {"dtype": "video", "shape": [H, W, 3], "names": ["height", "width", "channels"],
                        "info": {"video.height": H, "video.width": W, "video.codec": name, "video.pix_fmt": "yuv420p",
                                 "video.is_depth_map": False, "video.fps": ds.fps, "video.channels": 3,
                                 "has_audio": False}}
         sub = frames[:: max(1, len(frames) // 100)].astype(np.float64) / 255.0   # camera stats in [0,1], (3,1,1)
-        per = sub.reshape(-1, 3)
-        stats[k] = {s: [[[float(v)]] for v in getattr(np, s)(per, 0)] for s in ("min", "max", "mean", "std")}
+        stats[k] = {s: [[[float(v)]] for v in getattr(np, s)(sub.reshape(-1, 3), 0)] for s in ("min", "max", "mean", "std")}
         stats[k]["count"] = [len(sub)]
         for row, ep in zip(ep_rows, ds.episodes):
             row.update({f"videos/{k}/chunk_index": 0, f"videos/{k}/file_index": 0,
                         f"videos/{k}/from_timestamp": ep["start"] / ds.fps, f"videos/{k}/to_timestamp": ep["stop"] / ds.fps})
-    for row in ep_rows:
-        row.update({"meta/episodes/chunk_index": 0, "meta/episodes/file_index": 0})
     os.makedirs(os.path.join(tmp, "meta", "episodes", "chunk-000"))
     pq.write_table(pa.Table.from_pylist(ep_rows), os.path.join(tmp, "meta", "episodes", "chunk-000", "file-000.parquet"))
     pandas_meta = {"index_columns": ["task"], "column_indexes": [], "columns": [
@@ -1144,301 +1133,147 @@ def write_lerobot(src, out, codec=None):
     tt = pa.table({"task_index": pa.array(np.arange(len(tasks), dtype=np.int64)), "task": pa.array(tasks, pa.string())})
     pq.write_table(tt.replace_schema_metadata({b"pandas": json.dumps(pandas_meta).encode()}),
                    os.path.join(tmp, "meta", "tasks.parquet"))
-    _atomic_json(stats, os.path.join(tmp, "meta", "stats.json"))
-    info = {"codebase_version": "v3.0", "robot_type": ds.info.get("robot_type") or "so101_follower",
-            "total_episodes": len(ds.episodes), "total_frames": ds.num_frames, "total_tasks": len(tasks),
-            "chunks_size": 1000, "data_files_size_in_mb": 100, "video_files_size_in_mb": 200, "fps": ds.fps,
-            "splits": {"train": f"0:{len(ds.episodes)}"},
-            "data_path": "data/chunk-{chunk_index:03d}/file-{file_index:03d}.parquet",
-            "video_path": "videos/{video_key}/chunk-{chunk_index:03d}/file-{file_index:03d}.mp4", "features": features}
-    _atomic_json(info, os.path.join(tmp, "meta", "info.json"))
+    _write_json(stats, os.path.join(tmp, "meta", "stats.json"))
+    _write_json({"codebase_version": "v3.0", "robot_type": ds.info.get("robot_type") or "so101_follower",
+                 "total_episodes": len(ds.episodes), "total_frames": ds.num_frames, "total_tasks": len(tasks),
+                 "chunks_size": 1000, "data_files_size_in_mb": 100, "video_files_size_in_mb": 200, "fps": ds.fps,
+                 "splits": {"train": f"0:{len(ds.episodes)}"},
+                 "data_path": "data/chunk-{chunk_index:03d}/file-{file_index:03d}.parquet",
+                 "video_path": "videos/{video_key}/chunk-{chunk_index:03d}/file-{file_index:03d}.mp4",
+                 "features": features}, os.path.join(tmp, "meta", "info.json"))
     os.replace(tmp, out)
     return out
 
 
-# -- contact sheet ---------------------------------------------------------------------------------------------
-
-
 def show(root, out=None, n_episodes=4, n_frames=8):
-    """PNG contact sheet: one row per episode (evenly picked), n_frames evenly spaced columns, each cell the
-    primary view above the wrist view; annotated target corner as a red cross when the dataset has one."""
+    """PNG contact sheet: one row per episode (evenly picked), n_frames evenly spaced columns, each cell the primary
+    view above the wrist view; the annotated target (cube / corner) as a red cross when the dataset has one."""
     from PIL import Image, ImageDraw
+    from model import write_atomic
     ds = open_dataset(root)
     primary, wrist = pick_cameras(ds.cameras)
     eps = np.unique(np.linspace(0, ds.num_episodes - 1, min(n_episodes, ds.num_episodes)).round().astype(int))
-    cell = 128
-    sheet = Image.new("RGB", (n_frames * cell, len(eps) * (2 * cell + 14)), (255, 255, 255))
-    draw = ImageDraw.Draw(sheet)
+    cell, row_h = 128, 2 * 128 + 14
+    sheet = Image.new("RGB", (n_frames * cell, len(eps) * row_h), (255, 255, 255))
     for r, e in enumerate(eps):
-        n = ds.episodes[e]["length"]
-        fr = np.unique(np.linspace(0, n - 1, n_frames).round().astype(int))
-        y0 = r * (2 * cell + 14)
-        draw.text((2, y0), f"episode {ds.episodes[e]['episode_index']}: {ds.task_of(ds.episodes[e]['start'])}"[:120],
-                  fill=(0, 0, 0))
-        prim = ds.images(primary, e, fr)
-        wr = ds.images(wrist, e, fr) if wrist else None
+        ep = ds.episodes[e]
+        fr = np.unique(np.linspace(0, ep["length"] - 1, n_frames).round().astype(int))
+        ImageDraw.Draw(sheet).text((2, r * row_h), f"episode {ep['episode_index']}: {ds.task_of(ep['start'])}"[:120],
+                                   fill=(0, 0, 0))
         ann = ds.annotations(e, fr) if hasattr(ds, "annotations") else {}
-        for c, f in enumerate(fr):
-            im = Image.fromarray(prim[c])
-            sx, sy = cell / im.width, cell / im.height
-            im = im.resize((cell, cell), Image.NEAREST)
+        for c, (img, f) in enumerate(zip(ds.images(primary, e, fr), fr)):
+            im = Image.fromarray(img).resize((cell, cell), Image.NEAREST)
             if "target_px" in ann and np.all(np.isfinite(ann["target_px"][c])):
-                x, y = ann["target_px"][c] * (sx, sy)
-                d = ImageDraw.Draw(im)
-                d.line([(x - 4, y), (x + 4, y)], fill=(255, 0, 0))
-                d.line([(x, y - 4), (x, y + 4)], fill=(255, 0, 0))
-            sheet.paste(im, (c * cell, y0 + 14))
-            if wr is not None:
-                sheet.paste(Image.fromarray(wr[c]).resize((cell, cell), Image.NEAREST), (c * cell, y0 + 14 + cell))
-    out = out or os.path.join(root, "contact_sheet.png")
-    sheet.save(out)
+                x, y = ann["target_px"][c] * (cell / img.shape[1], cell / img.shape[0])
+                ImageDraw.Draw(im).line([(x - 4, y), (x + 4, y)], fill=(255, 0, 0))
+                ImageDraw.Draw(im).line([(x, y - 4), (x, y + 4)], fill=(255, 0, 0))
+            sheet.paste(im, (c * cell, r * row_h + 14))
+            if wrist:
+                sheet.paste(Image.fromarray(ds.images(wrist, e, [f])[0]).resize((cell, cell), Image.NEAREST),
+                            (c * cell, r * row_h + 14 + cell))
+    out, buf = out or os.path.join(root, "contact_sheet.png"), io.BytesIO()
+    sheet.save(buf, format="PNG")
+    write_atomic(out, buf.getvalue())
     return out
 
 
-# -- generation from sim.py's scripted experts ----------------------------------------------------------------
+# === Command line ====================================================================================================
 
-TABLE1_EPISODES = {"pickplace-orange": 196, "pickplace-multicolor": 184, "cloth-corner-box": 70,
-                   "cloth-corner-fold": 50}  # thesis Table 1, "Ep." column
-
-
-@dataclass
-class ToyConfig:
-    scale: float = 1.0          # fraction of Table 1's episode counts
-    image_size: int = 224       # render size = model input at the full preset (no resize needed)
-    seed: int = 0               # episode i of a run uses world seed seed * 100000 + i (recorded in index.json)
-    keep_failures: bool = False  # keep demonstrations the expert failed (a human demonstrator would redo them)
-
-    @staticmethod
-    def preset(name):
-        presets = {"tiny": ToyConfig(scale=0.04, image_size=64),   # 8/7/3/2 episodes, 64 px: CPU minutes
-                   "small": ToyConfig(scale=0.25, image_size=128),
-                   "full": ToyConfig(scale=1.0, image_size=224)}
-        if name not in presets:
-            raise ValueError(f"unknown toy preset {name!r}; use one of {list(presets)}")
-        return presets[name]
-
-
-def episodes_for(task, scale):
-    return max(1, int(round(TABLE1_EPISODES[task] * scale)))
-
-
-def expert_succeeded(rec):
-    """Every stage of the trial record (docs/conventions.md "Trial logs") earned credit (and no wrong cube was
-    approached)."""
-    stages = {k: v for k, v in rec.items() if k not in ("model", "task", "config", "trial", "commanded",
-                                                           "distractor", "side")}
-    return all((v == 0) if k == "wrong_cube" else (v > 0) for k, v in stages.items())
-
-
-def record_episode(world, expert):
-    """Run the scripted expert to the end of its plan; -> (arrays for ToyWriter.add, trial record).
-
-    Per frame: observation (images, ee6d state, joints) before the action, the action (ee6d as commanded),
-    and the teachers' annotations of the primary view. Joints in LeRobot units: degrees for the five arm joints
-    (q_lerobot_deg = rad2deg(q_urdf), facts S3.3) and gripper 0-100 with 0 = closed (facts S2.5), from the
-    world's closed fraction. The joint `action` is the next frame's joint state (the leader arm leads the
-    follower by about one frame in LeRobot recordings; the fixture's README shows the same)."""
-    rec = {k: [] for k in ("state", "ee6d", "action", "primary", "wrist", "seg", "target", "corners", "cvis",
-                           "cxyz", "cubes", "tcp")}
-    while not expert.done and not world.done:
-        obs = world.observe()
-        a = np.asarray(expert.act(), dtype=np.float32)
-        ann = obs["annotations"]
-        q = np.asarray(obs["joints"], dtype=np.float64)
-        g_closed = float(obs["state_ee6d"][9])
-        rec["state"].append(np.r_[np.rad2deg(q[:5]), 100.0 * (1.0 - g_closed)])
-        rec["ee6d"].append(obs["state_ee6d"])
-        rec["action"].append(a)
-        rec["primary"].append(obs["primary"])
-        rec["wrist"].append(obs["wrist"])
-        rec["seg"].append(ann["segmentation"].astype(np.uint8))
-        rec["target"].append(np.asarray(ann.get("target_px", (np.nan, np.nan)), np.float32))
-        rec["tcp"].append(np.asarray(ann["objects"]["tcp"], np.float32))
-        if "corners_px_all" in ann:
-            c = np.array(ann["corners_px_all"], np.float32)
-            c[~np.asarray(ann["corners_visible"])] = np.nan
-            rec["corners"].append(c)
-            rec["cvis"].append(np.asarray(ann["corners_visible"], bool))
-            rec["cxyz"].append(np.asarray(ann["objects"]["cloth_corners"], np.float32))
-        if "cubes" in ann["objects"]:
-            rec["cubes"].append(np.array([c["pose"][:3, 3] for c in ann["objects"]["cubes"]], np.float32))
-        world.step(a)
-    if not rec["state"]:
-        raise RuntimeError(f"the {world.task} expert produced an empty episode")
-    state = np.array(rec["state"], np.float32)
-    arrays = {"observation.state": state, "action": np.concatenate([state[1:], state[-1:]]),
-              "observation.ee6d": np.array(rec["ee6d"], np.float32), "action.ee6d": np.array(rec["action"]),
-              TOY_CAMERAS["primary"]: np.array(rec["primary"], np.uint8),
-              TOY_CAMERAS["wrist"]: np.array(rec["wrist"], np.uint8),
-              "annotations.segmentation": np.array(rec["seg"]), "annotations.target_px": np.array(rec["target"]),
-              "annotations.tcp_xyz": np.array(rec["tcp"])}
-    if rec["corners"]:
-        arrays.update({"annotations.corners_px": np.array(rec["corners"]),
-                       "annotations.corners_visible": np.array(rec["cvis"]),
-                       "annotations.corners_xyz": np.array(rec["cxyz"])})
-    if rec["cubes"]:
-        arrays["annotations.cubes_xyz"] = np.array(rec["cubes"])
-    return arrays, world.score()
-
-
-def _json_safe(x):
-    if isinstance(x, dict):
-        return {str(k): _json_safe(v) for k, v in x.items()}
-    if isinstance(x, (list, tuple)):
-        return [_json_safe(v) for v in x]
-    if isinstance(x, np.ndarray):
-        return _json_safe(x.tolist())
-    if isinstance(x, np.generic):
-        x = x.item()
-    return None if isinstance(x, float) and not np.isfinite(x) else x
-
-
-def generate(task, out, episodes=None, cfg=None, progress=True, world_kwargs=None):
-    """Record `episodes` expert demonstrations of `task` into the toy folder `out` (resumes a partial folder
-    of the same task). Failed demonstrations are redone with the next seed unless cfg.keep_failures."""
-    import sim
-    from tqdm import tqdm
-    cfg = cfg or ToyConfig()
-    if task not in sim.TASKS:
-        raise DatasetError(f"unknown task {task!r}; expected one of {sim.TASKS}")
-    n_target = episodes if episodes is not None else episodes_for(task, cfg.scale)
-    world = sim.World(task, seed=cfg.seed, image_size=cfg.image_size, **(world_kwargs or {}))
-    meta = dict(asdict(cfg), task=task, world=dict(control_hz=world.control_hz, **(world_kwargs or {})))
-    w = ToyWriter(out, task, float(world.control_hz), (cfg.image_size, cfg.image_size), meta)
-    if os.path.exists(os.path.join(out, "index.json")):
-        old = _read_json(os.path.join(out, "index.json"), "")
-        if old.get("task") != task or old.get("image_size") != w.index["image_size"]:
-            raise DatasetError(f"{out} already holds a {old.get('task')} dataset at {old.get('image_size')} px; "
-                               f"choose another --out (nothing was changed)")
-        w.index = old
-    i = max([ep["seed"] - cfg.seed * 100000 + 1 for ep in w.index["episodes"]], default=0)
-    bar = tqdm(total=n_target, initial=len(w.index["episodes"]), desc=f"generate {task}", unit="ep",
-               disable=not progress)
-    failures = 0
-    while len(w.index["episodes"]) < n_target:
-        seed = cfg.seed * 100000 + i
-        i += 1
-        world.reset(seed=seed)
-        arrays, rec = record_episode(world, sim.Expert(world))
-        ok = expert_succeeded(rec)
-        if not ok and not cfg.keep_failures:
-            failures += 1
-            if failures > max(10, n_target):
-                raise RuntimeError(f"the {task} expert failed {failures} times; check sim.py")
-            continue
-        w.add(arrays, world.instruction, seed=seed, layout=_json_safe(world.layout), config=str(world.config),
-              score=_json_safe(rec), success=bool(ok))
-        bar.update(1)
-    bar.close()
-    w.index["generator"]["expert_failures_redone"] = w.index["generator"].get("expert_failures_redone", 0) + failures
-    w.index["seg_labels"] = _json_safe(getattr(sim, "SEG", {}))
-    _atomic_json(w.index, os.path.join(out, "index.json"))
-    return out
-
-
-def generate_toy(task, out, episodes=None, preset="tiny", seed=0, **world_kwargs):
-    """generate() with a named ToyConfig preset (bench.py's entry point)."""
-    cfg = ToyConfig.preset(preset)
-    cfg.seed = seed
-    return generate(task, out, episodes, cfg, progress=False, world_kwargs=world_kwargs or None)
-
-
-def _add_generate_args(sub):
-    p = sub.add_parser("generate", help="record toy-world expert demonstrations")
-    p.add_argument("--task", required=True, help="one of the four thesis tasks (sim.TASKS)")
-    p.add_argument("--out", required=True, help="output folder (a partial folder of the same task is resumed)")
-    p.add_argument("--preset", default="tiny", choices=["tiny", "small", "full"],
-                   help="episode scale and render size: tiny 4%% of Table 1 at 64 px, small 25%% at 128, full 100%% at 224")
-    p.add_argument("--episodes", type=int, default=None, help="exact episode count (overrides the preset's scale)")
-    p.add_argument("--scale", type=float, default=None, help="fraction of Table 1's episode count")
-    p.add_argument("--image-size", type=int, default=None, help="render size in pixels (square)")
-    p.add_argument("--seed", type=int, default=0, help="base seed; episode i uses seed*100000+i")
-    p.add_argument("--keep-failures", action="store_true", help="keep demonstrations the expert failed")
-    p.add_argument("--write-lerobot", default=None, metavar="DIR", help="also save as a LeRobot v3.0 folder")
-    p.add_argument("--no-progress", action="store_true", help="no tqdm bar")
+def _positive(kind, lo):
+    def parse(text):
+        try:
+            v = kind(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"{text!r} is not a number")
+        if not v >= lo:
+            raise argparse.ArgumentTypeError(f"{text} is below the minimum {lo}")
+        return v
+    return parse
 
 
 def run_generate(a):
     cfg = ToyConfig.preset(a.preset)
-    if a.scale is not None:
-        cfg.scale = a.scale
-    if a.image_size is not None:
-        cfg.image_size = a.image_size
+    cfg.scale = cfg.scale if a.scale is None else a.scale
+    cfg.image_size = cfg.image_size if a.image_size is None else a.image_size
     cfg.seed, cfg.keep_failures = a.seed, a.keep_failures
     if a.write_lerobot and os.path.exists(a.write_lerobot):  # check before hours of generation, not after
         raise DatasetError(f"{a.write_lerobot} already exists; choose a new --write-lerobot folder")
+    if os.path.isdir(a.out) and os.listdir(a.out) and not os.path.exists(os.path.join(a.out, "index.json")):
+        raise DatasetError(f"{a.out} is a non-empty folder that is not a toy dataset; choose a new or empty --out "
+                           f"(nothing was changed)")
     out = generate(a.task, a.out, a.episodes, cfg, progress=not a.no_progress)
     d = open_dataset(out).describe()
     print(f"{out}: {d['episodes']} episodes, {d['frames']} frames at {d['fps']:g} Hz")
     if a.write_lerobot:
         print(f"{write_lerobot(out, a.write_lerobot)}: LeRobot v3.0")
 
-# ----------------------------------------------------------------------------------------------------------------
-# Command line
-# ----------------------------------------------------------------------------------------------------------------
-
-
-def _print_info(d):
-    print(f"{d['format']}  episodes {d['episodes']}  frames {d['frames']}  fps {d['fps']:g}  robot {d.get('robot_type')}")
-    for i, t in enumerate(d["tasks"]):
-        print(f"  task {i}: {t}")
-    for k, s in d["features"].items():
-        print(f"  {k:32s} {s}")
-
 
 def main(argv=None):
     ap = argparse.ArgumentParser(description="datasets: toy world, LeRobot v2.1/v3.0 folders, training batches")
     sub = ap.add_subparsers(dest="cmd", required=True)
-    p = sub.add_parser("info", help="describe a dataset folder")
-    p.add_argument("dir")
-    p.add_argument("--json", action="store_true", help="machine-readable output (contract: docs/conventions.md)")
-    p.add_argument("--tolerance-s", type=float, default=1e-4, help="timestamp tolerance (LeRobot default 1e-4 s)")
-    p = sub.add_parser("frame", help="show one raw frame by its global index")
-    p.add_argument("dir")
-    p.add_argument("index", type=int)
-    p.add_argument("--json", action="store_true", help="machine-readable output (contract: docs/conventions.md)")
-    p.add_argument("--tolerance-s", type=float, default=1e-4, help="timestamp tolerance (LeRobot default 1e-4 s)")
-    p = sub.add_parser("batch", help="build one training batch and print its shapes")
-    p.add_argument("dir")
-    p.add_argument("--preset", default="tiny", choices=["tiny", "full"], help="data preset (image size, batch)")
-    p.add_argument("--batch-size", type=int, default=None, help="override the preset's batch size")
-    p.add_argument("--num-workers", type=int, default=0, help="DataLoader workers (0: main process)")
-    p.add_argument("--primary-camera", default=None, help="camera feature for slot 0 (default: guessed from names)")
-    p.add_argument("--wrist-camera", default=None, help="camera feature for slot 1 (default: guessed from names)")
-    p.add_argument("--tolerance-s", type=float, default=1e-4, help="timestamp tolerance (LeRobot default 1e-4 s)")
-    _add_generate_args(sub)
+    tol = dict(type=_positive(float, 1e-9), default=1e-4, help="timestamp tolerance (LeRobot default 1e-4 s)")
+    p = sub.add_parser("generate", help="record toy-world expert demonstrations")
+    p.add_argument("--task", required=True, help="one of the four thesis tasks (sim.TASKS)")
+    p.add_argument("--out", required=True, help="output folder (a partial folder of the same task is resumed)")
+    p.add_argument("--preset", default="tiny", choices=["tiny", "small", "full"],
+                   help="episode scale and render size: tiny 4%% of Table 1 at 64 px, small 25%% at 128, full 100%% at 224")
+    p.add_argument("--episodes", type=_positive(int, 1), default=None, help="exact episode count (overrides --scale)")
+    p.add_argument("--scale", type=_positive(float, 1e-6), default=None, help="fraction of Table 1's episode count")
+    p.add_argument("--image-size", type=_positive(int, 16), default=None, help="render size in pixels (square)")
+    p.add_argument("--seed", type=_positive(int, 0), default=0, help="base seed; episode i uses seed*100000+i")
+    p.add_argument("--keep-failures", action="store_true", help="keep demonstrations the expert failed")
+    p.add_argument("--write-lerobot", default=None, metavar="DIR", help="also save as a LeRobot v3.0 folder")
+    p.add_argument("--no-progress", action="store_true", help="no tqdm bar")
+    for name, what in (("info", "describe a dataset folder"), ("frame", "show one raw frame by its global index")):
+        p = sub.add_parser(name, help=what)
+        p.add_argument("dir")
+        if name == "frame":
+            p.add_argument("index", type=int)
+        p.add_argument("--json", action="store_true", help="machine-readable output (contract: docs/conventions.md)")
+        p.add_argument("--tolerance-s", **tol)
     p = sub.add_parser("show", help="write a PNG contact sheet of a dataset")
     p.add_argument("dir")
     p.add_argument("--out", default=None, help="PNG path (default DIR/contact_sheet.png)")
-    p.add_argument("--episodes", type=int, default=4, help="how many episodes (rows)")
-    p.add_argument("--frames", type=int, default=8, help="frames per episode (columns)")
+    p.add_argument("--episodes", type=_positive(int, 1), default=4, help="how many episodes (rows)")
+    p.add_argument("--frames", type=_positive(int, 1), default=8, help="frames per episode (columns)")
+    p = sub.add_parser("batch", help="build one training batch and print its shapes")
+    p.add_argument("dir")
+    p.add_argument("--preset", default="tiny", choices=["tiny", "full"], help="data preset (image size, batch)")
+    p.add_argument("--batch-size", type=_positive(int, 1), default=None, help="override the preset's batch size")
+    p.add_argument("--num-workers", type=_positive(int, 0), default=0, help="DataLoader workers (0: main process)")
+    p.add_argument("--primary-camera", default=None, help="camera feature for slot 0 (default: guessed from names)")
+    p.add_argument("--wrist-camera", default=None, help="camera feature for slot 1 (default: guessed from names)")
+    p.add_argument("--tolerance-s", **tol)
     a = ap.parse_args(argv)
     try:
-        if a.cmd == "info":
+        if a.cmd == "generate":
+            run_generate(a)
+        elif a.cmd == "info":
             d = open_dataset(a.dir, tolerance_s=a.tolerance_s).describe()
-            print(json.dumps(d, indent=1)) if a.json else _print_info(d)
+            if a.json:
+                print(json.dumps(d, indent=1))
+            else:
+                print(f"{d['format']}  episodes {d['episodes']}  frames {d['frames']}  fps {d['fps']:g}  "
+                      f"robot {d.get('robot_type')}")
+                print("\n".join([f"  task {i}: {t}" for i, t in enumerate(d["tasks"])] +
+                                [f"  {k:32s} {s}" for k, s in d["features"].items()]))
         elif a.cmd == "frame":
             d = frame_summary(open_dataset(a.dir, tolerance_s=a.tolerance_s), a.index)
             # NaN is not JSON: a non-finite stored value prints as null
             print(json.dumps(_json_safe(d), indent=1, allow_nan=False) if a.json else
                   "\n".join(f"{k}: {v}" for k, v in d.items()))
-        elif a.cmd == "batch":
-            cfg = DataConfig.preset(a.preset)
-            cfg.num_workers = a.num_workers
-            cfg.batch_size = a.batch_size or cfg.batch_size
-            cfg.primary_camera, cfg.wrist_camera, cfg.tolerance_s = a.primary_camera, a.wrist_camera, a.tolerance_s
-            tl, vl, conf = make_loaders(a.dir, cfg)
-            b = next(iter(tl))
-            for k, v in b.items():
-                print(f"{k:16s} {tuple(v.shape) if hasattr(v, 'shape') else type(v).__name__} "
-                      f"{getattr(v, 'dtype', '')}")
-            print(f"train samples {len(tl.dataset)}  val samples {len(vl.dataset) if vl else 0}  "
-                  f"proprio mean[:3] {np.round(conf['proprio_mean'][:3], 4).tolist()}")
-        elif a.cmd == "generate":
-            run_generate(a)
         elif a.cmd == "show":
             print(show(a.dir, a.out, a.episodes, a.frames))
-    except (DatasetError, ImportError, IndexError) as e:
+        elif a.cmd == "batch":
+            cfg = DataConfig.preset(a.preset)
+            cfg.num_workers, cfg.batch_size = a.num_workers, a.batch_size or cfg.batch_size
+            cfg.primary_camera, cfg.wrist_camera, cfg.tolerance_s = a.primary_camera, a.wrist_camera, a.tolerance_s
+            tl, vl, conf = make_loaders(a.dir, cfg)
+            for k, v in next(iter(tl)).items():
+                print(f"{k:16s} {tuple(v.shape) if hasattr(v, 'shape') else type(v).__name__} {getattr(v, 'dtype', '')}")
+            print(f"train samples {len(tl.dataset)}  val samples {len(vl.dataset) if vl else 0}  "
+                  f"proprio mean[:3] {np.round(conf['proprio_mean'][:3], 4).tolist()}")
+    except (DatasetError, ImportError, IndexError, ValueError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
     return 0

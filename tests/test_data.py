@@ -556,3 +556,17 @@ def test_oversample_start_repeats_only_the_first_frames(fixture_ds):
     assert v.oversample_start(0, 5) == 0 and len(v) == 35                   # nothing early: nothing added
     with pytest.raises(ValueError, match="repeat >= 1"):
         v.oversample_start(2, 0)
+
+
+def test_generate_refuses_a_foreign_folder_and_bad_values(tmp_path, capsys):
+    # a non-empty folder that is not a toy dataset is not ours to write into: refused, nothing in it changes
+    busy = tmp_path / "notes"
+    busy.mkdir()
+    (busy / "notes.txt").write_text("mine")
+    assert data.main(["generate", "--task", "pickplace-orange", "--out", str(busy), "--no-progress"]) == 2
+    assert sorted(os.listdir(busy)) == ["notes.txt"] and (busy / "notes.txt").read_text() == "mine"
+    assert "not a toy dataset" in capsys.readouterr().err
+    for argv in (["--episodes", "0"], ["--scale", "-1"], ["--image-size", "8"]):   # refused before any work
+        with pytest.raises(SystemExit) as e:
+            data.main(["generate", "--task", "pickplace-orange", "--out", str(tmp_path / "new"), *argv])
+        assert e.value.code == 2 and not (tmp_path / "new").exists()
