@@ -1,8 +1,7 @@
-"""sim.py -- a toy SO-101 tabletop world with the four thesis tasks (thesis Sec. 7.1, Table 1, Figs. 5-7):
-cameras, a numpy + pillow polygon renderer, rigid cubes, a position-based-dynamics cloth, scripted experts
-and automatic stage scoring that writes trial records (docs/conventions.md "Trial logs"). The arm is robot.py's:
-its joints are driven by robot.Controller over robot.EmulatedSO101 (the same packets as the real arm) on a
-simulated clock. "facts Sn.n" means a section of docs/facts.md.
+"""sim.py -- a toy SO-101 tabletop world with the four thesis tasks (thesis Sec. 7.1, Table 1, Figs. 5-7): cameras,
+a numpy + pillow polygon renderer, rigid cubes, a position-based-dynamics cloth, scripted experts and automatic
+stage scoring into trial records (docs/conventions.md "Trial logs"). The arm is robot.py's: robot.Controller over
+robot.EmulatedSO101 (the real arm's packets) on a simulated clock. "facts Sn.n" is a section of docs/facts.md.
 
 Run it:
     python sim.py demo --task pickplace-multicolor --out runs/sim_demo      # expert episode -> filmstrip PNG (~2 s)
@@ -11,25 +10,20 @@ Run it:
     python sim.py bench                                                       # render / step speed on this CPU
 
 Use it (data.py records demonstrations, eval.py runs policies closed loop):
-    w = World("pickplace-multicolor", seed=0, image_size=64); w.reset()          # or reset(config=..., **layout)
+    w = World("pickplace-multicolor", seed=0, image_size=64); w.reset()   # or reset(config=c), eval_layouts(task)
     expert = Expert(w)
     while not expert.done and not w.done:
-        obs = w.observe()          # primary, wrist (H,W,3) uint8, state_ee6d (20,), joints (6,), instruction,
-        w.step(expert.act())       #   annotations {target_px, corners_px, segmentation, objects, ...}
+        obs = w.observe()          # primary, wrist (H,W,3) uint8, state_ee6d (20,), joints (6,), instruction, ...
+        w.step(expert.act())
     record = w.score(model="expert", trial=0)                # trial record (docs/conventions.md "Trial logs")
-    for config, kwargs in eval_layouts("cloth-corner-box"): w.reset(config=config)
 
-Dimension legend:
-    H, W        image height / width in pixels (square, World(image_size=...))
-    P           number of polygons in a scene; every polygon is a quad (P, 4, 3) (triangles repeat a vertex)
-    N           cloth particles (n x n grid, row-major: index = i * n + j); E distance constraints
-    q (5,)      arm joints in URDF radians (robot.JOINT_NAMES); jaw angle separately in radians
-    ee6d (20,)  [xyz, rot6d, gripper (1 = closed)] for the arm, then 10 zeros (docs/conventions.md "Actions")
-    uv (.., 2)  pixel coordinates x = column, y = row; pixel (c, r) covers [c, c+1) x [r, r+1)
-
-World frame = robot base_link (metres, z up, the arm faces +x); the table top is the plane z = 0.
-"Left"/"right" ("L"/"R") are as seen in the primary (frontal) camera image: it faces the robot from +x, so the
-image's left is the robot's right (-y). The thesis does not say whose left it means; we fix the viewer's.
+Dimensions: H, W image side (square); P quads in a scene, (P, 4, 3) (triangles repeat a vertex); N cloth particles
+(n x n grid, row-major, index = i * n + j), E distance constraints; q (5,) arm joints in URDF radians
+(robot.JOINT_NAMES), the jaw angle apart; ee6d (20,) [xyz, rot6d, gripper (1 = closed)], then 10 zeros
+(docs/conventions.md "Actions"); uv (.., 2) pixels, x = column, y = row, pixel (c, r) covers [c, c+1) x [r, r+1).
+World frame = robot base_link (metres, z up, the arm faces +x), table top z = 0. "Left"/"right" ("L"/"R") are as
+seen in the primary (frontal) camera, which faces the robot from +x: the image's left is the robot's right (-y).
+The thesis does not say whose left it means; we fix the viewer's.
 
 Stage scoring (thesis Sec. 7.1 success criteria; fields as docs/conventions.md "Trial logs"):
     approach / target_id   the first cube the gripper came down onto (within 3 cm, < 3 cm above its top), or the
@@ -42,25 +36,31 @@ Stage scoring (thesis Sec. 7.1 success criteria; fields as docs/conventions.md "
     drop / placement       cube resting inside the box; >= 50 % of the cloth particles inside the box walls
     fold                   distance_score(folded corner -> opposite corner), horizontal distance
 
-Departures from the thesis (real arm, real objects) and choices the thesis leaves open, flagged here:
-  - geometry (cube edge 4 cm, 13 cm cloth, box sizes, positions) is ours; Figs. 5-7 are photographs without
-    coordinates, so the four evaluation positions/configurations below are stand-ins with the same structure;
-  - arm links are drawn as boxes along the URDF joint chain (no meshes); the jaw opening is linear in the jaw
-    angle through two points (5 mm at 0 rad, 40 mm at 0.46 rad; facts S3.2), capped at 10 cm;
-  - physics is kinematic for the arm (no collisions between arm and objects), cubes attach when the jaws close
-    around them, the cloth is PBD (distance constraints with long-range attachments, gravity, table/box contact,
-    static + kinetic friction, a crude layering rule instead of true self-collision);
-  - control runs at 7.5 Hz simulated time (the thesis resamples its 30 fps recordings to 7.5 Hz, Sec. 7.2):
-    one controller tick per control step, 2 physics/servo substeps;
+What the teachers' annotations know (experts.py builds the toy oracles from them): the segmentation labels what a
+camera sees (object kind, cube colour), never which cube the instruction names; corners_px holds every cloth corner
+visible in the primary image, never which one the expert demonstrates. target_px (the demonstrated cube / corner)
+is for contact sheets only.
+
+Departures from the thesis (real arm, real objects) and choices it leaves open:
+  - geometry (4 cm cubes, 13 cm cloth, boxes, positions) is ours; Figs. 5-7 are photographs without coordinates,
+    so the evaluation layouts are stand-ins with their structure; the cloth ones include folded cloth and a
+    demonstrated corner that competes with other visible corners (finding it can fail, as in the thesis);
+  - arm links are boxes along the URDF joint chain (no meshes); the jaw opening is linear in the jaw angle through
+    5 mm at 0 rad and 40 mm at 0.46 rad (facts S3.2), capped at 10 cm;
+  - the arm is kinematic (no arm-object collisions), cubes attach when the jaws close around them, the cloth is PBD
+    (distance constraints, long-range attachments, gravity, table/box contact, static + kinetic friction, a crude
+    layering rule instead of true self-collision);
+  - control at 7.5 Hz simulated time (the thesis resamples its 30 fps recordings to 7.5 Hz, Sec. 7.2): one
+    controller tick per control step, 2 physics/servo substeps;
   - the scripted experts know the true object state (a human demonstrator's eyes); episodes last ~12-15 s of
-    simulated time (Table 1's human demonstrations: 22-30 s);
-  - the multicolour expert first moves to a ready pose above the middle of the two cubes, then to the commanded
-    one (Expert._waypoints says why: it makes the colour word matter in ~2.5 s of every demonstration).
+    simulated time (Table 1's human demonstrations: 22-30 s); the multicolour expert first moves to a ready pose
+    above the middle of the two cubes (Expert._waypoints says why).
 """
 import argparse
 import json
 import math
 import os
+import sys
 import time
 from dataclasses import dataclass
 
@@ -69,29 +69,26 @@ from PIL import Image, ImageDraw
 
 import robot
 
-# ==================================================================================================
-# 1. Tasks (thesis Table 1) and scene constants
-# ==================================================================================================
+# === 1. Tasks (thesis Table 1) and scene constants ===============================================================
 
 TASKS = ["pickplace-orange", "pickplace-multicolor", "cloth-corner-box", "cloth-corner-fold"]
-# Instruction strings exactly as Table 1 (no trailing period); {color} filled per episode for multicolor.
-INSTRUCTIONS = {
+INSTRUCTIONS = {                       # exactly as Table 1 (no trailing period); {color} filled per episode
     "pickplace-orange": "Pick up orange cube and place inside white box",
     "pickplace-multicolor": "Pick up {color} cube and place inside white box",
     "cloth-corner-box": "Pick the cloth by a visible corner and drop the cloth into the box",
-    "cloth-corner-fold": "Pick up a visible corner of the cloth and fold it over to the opposite side",
-}
+    "cloth-corner-fold": "Pick up a visible corner of the cloth and fold it over to the opposite side"}
 TRAIN_COLOURS = ["orange", "blue", "black"]            # Sec. 7.1 "blue, orange, and black cubes"
 # Table 4's six commanded/distractor pairs: K/K, K/U, U/U families, both colours commanded.
-EVAL_PAIRS = [("orange", "blue"), ("blue", "orange"), ("orange", "red"), ("red", "orange"),
-              ("red", "yellow"), ("yellow", "red")]
+EVAL_PAIRS = [("orange", "blue"), ("blue", "orange"), ("orange", "red"), ("red", "orange"), ("red", "yellow"),
+              ("yellow", "red")]
 COLOURS = {"orange": (255, 115, 10), "blue": (25, 75, 230), "black": (20, 20, 24), "red": (215, 15, 30),
            "yellow": (245, 215, 10)}
 TABLE_RGB, BOX_RGB, CLOTH_RGB = (196, 184, 166), (246, 246, 242), (112, 114, 124)
 ARM_RGB, JAW_RGB, BACKGROUND_RGB = (232, 232, 224), (96, 98, 108), (60, 64, 72)
 # Semantic segmentation labels of the primary view (annotations["segmentation"]), by what a camera sees: object
 # kind and, for cubes, colour, never the cube's role in the instruction (the DINOv2 stand-in is built on these).
-SEG = {"background": 0, "table": 1, "box": 2, "arm": 3, "cloth": 4, **{f"cube_{c}": 5 + i for i, c in enumerate(COLOURS)}}
+SEG = {"background": 0, "table": 1, "box": 2, "arm": 3, "cloth": 4,
+       **{f"cube_{c}": 5 + i for i, c in enumerate(COLOURS)}}                 # cube_orange = 5 ... cube_yellow = 9
 
 CUBE = 0.04                    # cube edge (m); large enough to span ~5 px at 64x64 in the primary view
 BOX_WALL_H = 0.045             # box wall height (m)
@@ -99,17 +96,16 @@ BOX_INNER = {"cube": 0.10, "cloth": 0.15}      # inner side of the square box (m
 BOX_CENTRE = {"L": (0.13, -0.20), "R": (0.13, 0.20)}   # box centre xy for side L (-y) / R (+y)
 CLOTH_SIDE, CLOTH_N = 0.13, 9  # square grey cloth, 9x9 particles (1.6 cm spacing)
 CLOTH_T = 0.003                # cloth thickness: contact offset above supports and between layers (m)
-
-# Jaw model in gripper_frame_link coordinates (facts S3.2): z = approach, -x = toward the moving jaw;
-# the fixed jaw's inner pad face lies at x = -6 mm; pads 5 mm apart at jaw 0 rad and 40 mm at 0.46 rad.
+# Jaw model in gripper_frame_link coordinates (facts S3.2): z = approach, -x = toward the moving jaw; the fixed
+# jaw's inner pad face lies at x = -6 mm; pads 5 mm apart at jaw 0 rad and 40 mm at 0.46 rad.
 PAD_X = -0.006
 JAW_W0, JAW_DWDQ = 0.005, (0.040 - 0.005) / 0.46     # opening w(q_jaw) = w0 + dw/dq * q_jaw, clipped >= 0
 JAW_LEN = 0.05                                        # pad length back from the tip along -z (m)
 READY_Z = 0.11                 # multicolour expert's ready pose height above the table (m), between the cubes
-
-# Start/rest pose of every episode ("the robot starts from a resting position", Sec. 7.1): arm folded up
-# and back, jaw pointing down-forward, so the workspace is unoccluded in the primary view (chosen with fk()).
+# Start/rest pose of every episode ("the robot starts from a resting position", Sec. 7.1): arm folded up and
+# back, jaw pointing down-forward, so the workspace is unoccluded in the primary view (chosen with fk()).
 SIM_REST_Q = np.array([0.0, -1.4, 0.5, 1.5, 0.0])
+JAW_CLOSED_RAD, JAW_OPEN_RAD = robot.GRIPPER_LIMITS_RAD   # calibrated opening 0 -> lower limit, 1 -> upper
 
 
 def jaw_opening(q_jaw):
@@ -117,23 +113,27 @@ def jaw_opening(q_jaw):
     return min(0.10, max(0.0, JAW_W0 + JAW_DWDQ * float(q_jaw)))
 
 
-# ==================================================================================================
-# 2. Cameras: pinhole, OpenCV axes (x right, y down, z forward)
-# ==================================================================================================
+def tcp_local(w):
+    """Grasp point between the pads in gripper_frame_link coordinates for opening w (m)."""
+    return np.array([PAD_X - w / 2, 0.0, -0.012])
+
+
+def _rot_z(a):
+    c, s = math.cos(a), math.sin(a)
+    return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+
+
+# === 2. Cameras: pinhole, OpenCV axes (x right, y down, z forward) ===============================================
 
 def look_at(eye, target, up=(0.0, 0.0, 1.0)):
     """Camera-to-world (4, 4) for a camera at eye looking at target (OpenCV axes: z forward, y down)."""
     eye, target, up = (np.asarray(a, dtype=np.float64) for a in (eye, target, up))
-    z = target - eye
-    z /= np.linalg.norm(z)
+    z = (target - eye) / np.linalg.norm(target - eye)
     x = np.cross(z, up)
-    if np.linalg.norm(x) < 1e-9:                                   # looking straight along up: pick any x
-        x = np.cross(z, (1.0, 0.0, 0.0))
+    x = x if np.linalg.norm(x) > 1e-9 else np.cross(z, (1.0, 0.0, 0.0))  # looking straight along up: any x
     x /= np.linalg.norm(x)
-    y = np.cross(z, x)
     T = np.eye(4)
-    T[:3, :3] = np.stack([x, y, z], 1)
-    T[:3, 3] = eye
+    T[:3, :3], T[:3, 3] = np.stack([x, np.cross(z, x), z], 1), eye
     return T
 
 
@@ -151,30 +151,25 @@ class Camera:
         return np.array([[f, 0.0, self.width / 2], [0.0, f, self.height / 2], [0.0, 0.0, 1.0]])
 
     def to_camera(self, P):
-        """World points (..., 3) -> camera coordinates (..., 3)."""
-        R, t = self.T_wc[:3, :3], self.T_wc[:3, 3]
-        return (np.asarray(P, dtype=np.float64) - t) @ R                 # R^T (P - t), row-vector form
+        """World points (..., 3) -> camera coordinates (..., 3): R^T (P - t), row-vector form."""
+        return (np.asarray(P, dtype=np.float64) - self.T_wc[:3, 3]) @ self.T_wc[:3, :3]
 
     def project(self, P):
         """World points (..., 3) -> (uv (..., 2), depth (...)); points behind the camera get nan uv."""
-        Pc = self.to_camera(P)
-        K = self.K
-        z = Pc[..., 2]
+        Pc, K = self.to_camera(P), self.K
         with np.errstate(divide="ignore", invalid="ignore"):
-            zs = np.where(z > 1e-6, z, np.nan)
+            zs = np.where(Pc[..., 2] > 1e-6, Pc[..., 2], np.nan)
             uv = np.stack([K[0, 0] * Pc[..., 0] / zs + K[0, 2], K[1, 1] * Pc[..., 1] / zs + K[1, 2]], -1)
-        return uv, z
+        return uv, Pc[..., 2]
 
 
 PRIMARY_EYE, PRIMARY_TARGET, PRIMARY_FOV = (0.48, 0.0, 0.40), (0.14, 0.0, 0.03), 55.0
-# Wrist camera in gripper_frame_link coordinates: behind the fixed jaw, looking along the approach axis (+z),
-# aimed a little toward the moving jaw so the grasp point between the pads is near the image centre.
+# Wrist camera in gripper_frame_link coordinates: behind the fixed jaw, looking along the approach axis (+z), aimed
+# a little toward the moving jaw so the grasp point between the pads is near the image centre.
 WRIST_EYE_EE, WRIST_TARGET_EE, WRIST_FOV = (0.030, 0.040, -0.110), (-0.025, 0.0, 0.06), 70.0
 
 
-# ==================================================================================================
-# 3. Renderer: depth-sorted, flat-shaded quads drawn with pillow (no per-pixel Python)
-# ==================================================================================================
+# === 3. Renderer: depth-sorted, flat-shaded quads drawn with pillow (no per-pixel Python) ========================
 
 @dataclass
 class Light:
@@ -191,24 +186,23 @@ class Light:
 
 
 class Scene:
-    """A bag of quads: vertices (P, 4, 3), outward normals (P, 3), base colours (P, 3), labels (P,),
-    two_sided (P,) and layer (P,) (layer 0 is drawn first regardless of depth: the table)."""
+    """A bag of quads: vertices (P, 4, 3), outward normals (P, 3), base colours (P, 3), labels (P,), two_sided (P,)
+    and layer (P,) (layer 0 is drawn first regardless of depth: the table). Scenes add up with +."""
 
-    def __init__(self):
-        self.V, self.N, self.C, self.L, self.two, self.layer = [], [], [], [], [], []
+    def __init__(self, parts=None):
+        self.parts = list(parts or [])
 
     def add(self, V, N, rgb, label, two_sided=False, layer=1):
         V = np.asarray(V, dtype=np.float64).reshape(-1, 4, 3)
-        n = V.shape[0]
-        self.V.append(V)
-        self.N.append(np.asarray(N, dtype=np.float64).reshape(n, 3))
-        self.C.append(np.broadcast_to(np.asarray(rgb, dtype=np.float64), (n, 3)))
-        self.L.append(np.full(n, label, np.uint8))
-        self.two.append(np.full(n, two_sided, bool))
-        self.layer.append(np.full(n, layer, np.int8))
+        n = len(V)
+        self.parts.append((V, np.asarray(N, dtype=np.float64).reshape(n, 3), np.broadcast_to(np.asarray(
+            rgb, dtype=np.float64), (n, 3)), np.full(n, label, np.uint8), np.full(n, two_sided), np.full(n, layer)))
+
+    def __add__(self, other):
+        return Scene(self.parts + other.parts)
 
     def arrays(self):
-        return tuple(np.concatenate(a) for a in (self.V, self.N, self.C, self.L, self.two, self.layer))
+        return tuple(np.concatenate(a) for a in zip(*self.parts))
 
 
 # Unit cube corners and its 6 faces (vertex order counter-clockwise seen from outside) with outward axes.
@@ -221,22 +215,23 @@ def box_quads(T, half, lo=None):
     """Faces of an oriented box: pose T (4, 4), half extents (3,) (or explicit lo/hi corners in T's frame).
     Returns V (6, 4, 3), N (6, 3) in the parent frame."""
     half = np.asarray(half, dtype=np.float64)
-    centre = np.zeros(3) if lo is None else np.asarray(lo, dtype=np.float64) + half
-    local = centre + _CUBE_CORNERS * half                             # (8, 3)
-    world = local @ T[:3, :3].T + T[:3, 3]
-    return world[_CUBE_FACES], _CUBE_NORMALS @ T[:3, :3].T
+    local = (0.0 if lo is None else np.asarray(lo, dtype=np.float64) + half) + _CUBE_CORNERS * half   # (8, 3)
+    return (local @ T[:3, :3].T + T[:3, 3])[_CUBE_FACES], _CUBE_NORMALS @ T[:3, :3].T
+
+
+def _flat_quad(x, y, r, z, rgb, label, scene):
+    """A horizontal square of half side r at height z (shadows), drawn just above the table."""
+    scene.add([[[x - r, y - r, z], [x + r, y - r, z], [x + r, y + r, z], [x - r, y + r, z]]], [[0, 0, 1]], rgb, label)
 
 
 def _clip_near(poly, near):
     """Sutherland-Hodgman clip of one camera-space polygon (k, 3) against z >= near (rare, Python is fine)."""
     out = []
     for a, b in zip(poly, np.roll(poly, -1, 0)):
-        ina, inb = a[2] >= near, b[2] >= near
-        if ina:
+        if a[2] >= near:
             out.append(a)
-        if ina != inb:
-            t = (near - a[2]) / (b[2] - a[2])
-            out.append(a + t * (b - a))
+        if (a[2] >= near) != (b[2] >= near):
+            out.append(a + (near - a[2]) / (b[2] - a[2]) * (b - a))
     return np.array(out)
 
 
@@ -244,45 +239,34 @@ def render(scene_arrays, cam, light, segmentation=False, near=0.01):
     """Draw a scene from a camera. Returns (rgb uint8 (H, W, 3), seg uint8 (H, W) or None).
     Painter's algorithm: quads sorted far to near by mean depth (layer 0 first), flat Lambert shading."""
     V, N, C, L, two, layer = scene_arrays
-    W, H = cam.width, cam.height
-    K = cam.K
-    R, t = cam.T_wc[:3, :3], cam.T_wc[:3, 3]
-    Vc = (V - t) @ R                                                   # (P, 4, 3) camera coordinates
-    centre_c = Vc.mean(1)                                              # (P, 3)
-    Nc = N @ R                                                         # (P, 3) normals in camera axes
-    facing = np.einsum("pk,pk->p", Nc, centre_c)                       # < 0: front face toward the camera
-    keep = (facing < 0) | two
-    z = Vc[..., 2]
-    keep &= z.max(1) > near
+    W, H, K = cam.width, cam.height, cam.K
+    R = cam.T_wc[:3, :3]
+    Vc = (V - cam.T_wc[:3, 3]) @ R                                     # (P, 4, 3) camera coordinates
+    centre_c, z = Vc.mean(1), Vc[..., 2]                               # (P, 3), (P, 4)
+    facing = np.einsum("pk,pk->p", N @ R, centre_c)                    # < 0: front face toward the camera
+    keep = ((facing < 0) | two) & (z.max(1) > near)
     # shading: Lambert with |n.l| for two-sided quads (flipped toward the viewer), ambient floor
-    ldir = np.asarray(light.direction, dtype=np.float64)
-    ldir = ldir / np.linalg.norm(ldir)
-    Nv = np.where((two & (facing > 0))[:, None], -N, N)
-    lam = np.clip(Nv @ ldir, 0.0, 1.0)
+    ldir = np.asarray(light.direction, dtype=np.float64) / np.linalg.norm(light.direction)
+    lam = np.clip(np.where((two & (facing > 0))[:, None], -N, N) @ ldir, 0.0, 1.0)
     shade = light.ambient + (1.0 - light.ambient) * lam                # (P,)
-    rgb = np.clip(C * shade[:, None] * light.gain()[None], 0, 255).astype(np.uint8)
+    cols = np.clip(C * shade[:, None] * light.gain()[None], 0, 255).astype(np.uint8).tolist()
     idx = np.nonzero(keep)[0]
     order = idx[np.lexsort((-centre_c[idx, 2], layer[idx]))]           # layer first, then far -> near
-    zc = np.maximum(z, near)
-    uv = np.stack([K[0, 0] * Vc[..., 0] / zc + K[0, 2], K[1, 1] * Vc[..., 1] / zc + K[1, 2]], -1) - 0.5
     # pillow treats integer coordinates as pixel centres; our continuous convention puts centres at +0.5
-    mixed = (z.min(1) < near)
-    inside = ~((uv[..., 0].max(1) < -1) | (uv[..., 0].min(1) > W + 1) |
-               (uv[..., 1].max(1) < -1) | (uv[..., 1].min(1) > H + 1))
+    to_px = lambda P, Z: np.stack([K[0, 0] * P[..., 0] / Z + K[0, 2], K[1, 1] * P[..., 1] / Z + K[1, 2]], -1) - 0.5
+    uv = to_px(Vc, np.maximum(z, near))
+    inside = ~((uv[..., 0].max(1) < -1) | (uv[..., 0].min(1) > W + 1) | (uv[..., 1].max(1) < -1) |
+               (uv[..., 1].min(1) > H + 1))
     flat = uv.reshape(-1, 8).tolist()
-    cols = rgb.tolist()
     img = Image.new("RGB", (W, H), tuple(int(c * g) for c, g in zip(BACKGROUND_RGB, light.gain().clip(0, 1.5))))
-    draw = ImageDraw.Draw(img)
     seg = Image.new("L", (W, H), 0) if segmentation else None
-    sdraw = ImageDraw.Draw(seg) if segmentation else None
+    draw, sdraw = ImageDraw.Draw(img), ImageDraw.Draw(seg) if segmentation else None
     for p in order.tolist():
-        if mixed[p]:                                                   # straddles the near plane: clip it
+        if z[p].min() < near:                                          # straddles the near plane: clip it
             poly = _clip_near(Vc[p], near)
             if len(poly) < 3:
                 continue
-            pts = np.stack([K[0, 0] * poly[:, 0] / poly[:, 2] + K[0, 2],
-                            K[1, 1] * poly[:, 1] / poly[:, 2] + K[1, 2]], -1) - 0.5
-            pts = pts.reshape(-1).tolist()
+            pts = to_px(poly, poly[:, 2]).reshape(-1).tolist()
         elif inside[p]:
             pts = flat[p]
         else:
@@ -290,13 +274,10 @@ def render(scene_arrays, cam, light, segmentation=False, near=0.01):
         draw.polygon(pts, fill=tuple(cols[p]))
         if segmentation:
             sdraw.polygon(pts, fill=int(L[p]))
-    out = np.asarray(img)
-    return out, (np.asarray(seg) if segmentation else None)
+    return np.asarray(img), (np.asarray(seg) if segmentation else None)
 
 
-# ==================================================================================================
-# 4. Objects: rigid cubes, the box, a position-based-dynamics cloth
-# ==================================================================================================
+# === 4. Objects: rigid cubes, the box, a position-based-dynamics cloth ==========================================
 
 @dataclass
 class Cube:
@@ -308,10 +289,8 @@ class Cube:
     vz: float = 0.0                    # falling speed after a release (m/s)
 
     def pose(self):
-        c, s = math.cos(self.yaw), math.sin(self.yaw)
         T = np.eye(4)
-        T[:3, :3] = [[c, -s, 0], [s, c, 0], [0, 0, 1]]
-        T[:3, 3] = self.pos
+        T[:3, :3], T[:3, 3] = _rot_z(self.yaw), self.pos
         return T
 
 
@@ -324,32 +303,26 @@ class Box:
 
     def contains(self, xy, margin=0.0):
         """True where xy (..., 2) lies inside the inner footprint shrunk by margin."""
-        d = np.abs(np.asarray(xy, dtype=np.float64) - np.asarray(self.centre))
-        return np.all(d <= self.inner / 2 - margin, axis=-1)
+        return np.all(np.abs(np.asarray(xy, dtype=np.float64) - self.centre) <= self.inner / 2 - margin, axis=-1)
 
     def quads(self):
-        cx, cy = self.centre
-        h, a, z = self.inner / 2, self.wall_h, 0.002
-        floor = [[cx - h, cy - h, z], [cx + h, cy - h, z], [cx + h, cy + h, z], [cx - h, cy + h, z]]
-        walls = [[[cx - h, cy - h, 0], [cx + h, cy - h, 0], [cx + h, cy - h, a], [cx - h, cy - h, a]],
-                 [[cx + h, cy - h, 0], [cx + h, cy + h, 0], [cx + h, cy + h, a], [cx + h, cy - h, a]],
-                 [[cx + h, cy + h, 0], [cx - h, cy + h, 0], [cx - h, cy + h, a], [cx + h, cy + h, a]],
-                 [[cx - h, cy + h, 0], [cx - h, cy - h, 0], [cx - h, cy - h, a], [cx - h, cy + h, a]]]
-        normals = [[0, 0, 1], [0, -1, 0], [1, 0, 0], [0, 1, 0], [-1, 0, 0]]
-        return np.array([floor] + walls), np.array(normals, dtype=np.float64)
+        (cx, cy), h, a = self.centre, self.inner / 2, self.wall_h
+        ring = [(cx - h, cy - h), (cx + h, cy - h), (cx + h, cy + h), (cx - h, cy + h)]   # counter-clockwise
+        floor = [[x, y, 0.002] for x, y in ring]
+        walls = [[[*p, 0], [*q, 0], [*q, a], [*p, a]] for p, q in zip(ring, ring[1:] + ring[:1])]
+        return np.array([floor] + walls), np.array([[0, 0, 1], [0, -1, 0], [1, 0, 0], [0, 1, 0], [-1, 0, 0]], float)
 
     def support(self, xy):
         """Height of the support surface under xy (..., 2): box floor inside, wall top on the walls, else 0."""
-        xy = np.asarray(xy, dtype=np.float64)
-        d = np.abs(xy - np.asarray(self.centre)).max(-1)
+        d = np.abs(np.asarray(xy, dtype=np.float64) - self.centre).max(-1)
         return np.where(d <= self.inner / 2 - 0.004, 0.002, np.where(d <= self.inner / 2 + 0.004, self.wall_h, 0.0))
 
 
 class Cloth:
-    """Square cloth as an n x n particle grid with position-based dynamics (Mueller et al. 2007 style):
-    Verlet prediction under gravity, then Jacobi-averaged distance-constraint projection (structural, shear,
-    bending), support contact with friction, and a crude self-repulsion so folded layers stack.
-    A grasp pins one particle to the gripper (inverse mass 0)."""
+    """Square cloth as an n x n particle grid with position-based dynamics (Mueller et al. 2007 style): Verlet
+    prediction under gravity, then Jacobi-averaged distance-constraint projection (structural, shear, bending),
+    support contact with friction, and a crude self-repulsion so folded layers stack. A grasp pins one particle to
+    the gripper (inverse mass 0)."""
 
     def __init__(self, centre, yaw, side=CLOTH_SIDE, n=CLOTH_N):
         self.n, self.side, self.spacing = n, side, side / (n - 1)
@@ -359,16 +332,14 @@ class Cloth:
         x = np.stack([centre[0] + c * u - s * v, centre[1] + s * u + c * v, np.full_like(u, CLOTH_T)], -1)
         self.x = x.reshape(-1, 3)                                   # (N, 3)
         self.x_prev = self.x.copy()
-        ij = np.arange(n * n).reshape(n, n)
-        pairs, stiff = [], []
-        for (di, dj), k in (((0, 1), 1.0), ((1, 0), 1.0), ((1, 1), 0.7), ((1, -1), 0.7),
-                            ((0, 2), 0.25), ((2, 0), 0.25)):
+        ij, pairs, stiff = np.arange(n * n).reshape(n, n), [], []
+        for (di, dj), k in (((0, 1), 1.0), ((1, 0), 1.0), ((1, 1), 0.7), ((1, -1), 0.7), ((0, 2), 0.25),
+                            ((2, 0), 0.25)):
             a = ij[max(0, -di):n - max(0, di), max(0, -dj):n - max(0, dj)]
             b = ij[max(0, -di) + di:n - max(0, di) + di, max(0, -dj) + dj:n - max(0, dj) + dj]
             pairs.append(np.stack([a.ravel(), b.ravel()], 1))
             stiff.append(np.full(a.size, k))
-        self.pairs = np.concatenate(pairs)                          # (E, 2)
-        self.k = np.concatenate(stiff)                              # (E,)
+        self.pairs, self.k = np.concatenate(pairs), np.concatenate(stiff)   # (E, 2), (E,)
         # cloth buckles freely: shear/bend edges resist stretch, and compression only below a floor (shear cells
         # may not collapse in-plane below 60 % of their diagonal; bending is free down to the layering gap)
         self.stretch_only = self.k < 1.0
@@ -382,41 +353,58 @@ class Cloth:
         self.far_pair = np.abs(gi[:, None] - gi[None]).max(-1) >= 2  # (N, N) grid-distance >= 2
         self.corners = np.array([0, n - 1, n * n - 1, n * (n - 1)])  # grid corners, going around the square
         self.pinned = None                                          # (index, target xyz) or None
-        self._self_contact = np.zeros(n * n, bool)
-        self.asleep = False
+        self._self_contact, self.asleep = np.zeros(n * n, bool), False
 
     def opposite(self, k):
         """Index into self.corners of the corner diagonally opposite corner k (0..3)."""
         return (k + 2) % 4
 
+    def inward(self, k):
+        """Unit xy direction from corner k along the cloth's own material (toward its diagonal grid neighbour):
+        'just inside the corner' also for a corner lying folded on top of the cloth."""
+        a, b = divmod(int(self.corners[k]), self.n)
+        d = self.x[(a + (1 if a == 0 else -1)) * self.n + b + (1 if b == 0 else -1), :2] - self.x[self.corners[k], :2]
+        return d / (np.linalg.norm(d) + 1e-12)
+
+    def fold(self, k, frac, support, dt=1 / 15, steps=30, settle=40):
+        """Fold corner k over toward the opposite corner by frac of the diagonal with the cloth's own physics
+        (pinned corner carried along a low arc, released, left to settle): the folded / crumpled evaluation
+        cloths of thesis Figs. 6-7 (frac ~0.5: a flap on top; ~1: a triangle, the opposite corner covered)."""
+        i = self.corners[k]
+        C = self.x[i].copy()
+        end = C + frac * (self.x[self.corners[self.opposite(k)]] - C)
+        M, R = (C + end) / 2, np.linalg.norm(C[:2] - end[:2]) / 2
+        for s in range(1, steps + 1):
+            p = M + (C - M) * math.cos(math.pi * s / steps)
+            p[2] = CLOTH_T + 0.008 + 0.6 * R * math.sin(math.pi * s / steps)
+            self.pinned, self.asleep = (i, p), False
+            self.step(dt, support)
+        self.pinned = None
+        for _ in range(settle):
+            self.step(dt, support)
+
     def quads(self):
         """Cloth cells as two-sided quads (V (n-1)^2 x 4 x 3, normals)."""
-        n = self.n
-        X = self.x.reshape(n, n, 3)
+        X = self.x.reshape(self.n, self.n, 3)
         V = np.stack([X[:-1, :-1], X[1:, :-1], X[1:, 1:], X[:-1, 1:]], 2).reshape(-1, 4, 3)
         Nrm = np.cross(V[:, 2] - V[:, 0], V[:, 3] - V[:, 1])
-        Nrm /= np.linalg.norm(Nrm, axis=1, keepdims=True) + 1e-12
-        return V, Nrm
+        return V, Nrm / (np.linalg.norm(Nrm, axis=1, keepdims=True) + 1e-12)
 
     def step(self, dt, support, iters=10, damping=0.98, mu=0.8, static_slip=0.045):
         """One PBD substep. support(xy (N, 2)) -> surface height (N,). static_slip (m/s): slower creep sticks."""
         if self.asleep and self.pinned is None:
             return
-        x, xp = self.x, self.x_prev
-        v = (x - xp) * damping
-        on = x[:, 2] <= support(x[:, :2]) + CLOTH_T + 1e-4               # resting on a support last step
-        on |= self._self_contact                                        # or on another cloth layer
+        x, N = self.x, len(self.x)
+        v = (x - self.x_prev) * damping
+        on = (x[:, 2] <= support(x[:, :2]) + CLOTH_T + 1e-4) | self._self_contact   # on a support or a layer
         v[on, :2] *= (1.0 - mu)                                         # kinetic friction: tangential damping
         self.x_prev = x.copy()
         x = x + v
         x[:, 2] -= 9.81 * dt * dt                                       # gravity
-        w = np.ones(len(x))
+        w = np.ones(N)
         if self.pinned is not None:
-            i, p = self.pinned
-            w[i] = 0.0
-            x[i] = p
+            w[self.pinned[0]], x[self.pinned[0]] = 0.0, self.pinned[1]
         a, b = self.pairs[:, 0], self.pairs[:, 1]
-        N = len(x)
         wa, wb = (self.k * w[a] / (w[a] + w[b] + 1e-12)), (self.k * w[b] / (w[a] + w[b] + 1e-12))
         for it in range(iters):
             d = x[b] - x[a]                                             # (E, 3)
@@ -428,28 +416,24 @@ class Cloth:
                   np.bincount(self._ib3, (f * wb[:, None]).ravel(), 3 * N)).reshape(N, 3)
             x += 1.8 * dx * self._inv_cnt                               # over-relaxed Jacobi average
             if self.pinned is not None:
-                # long-range attachment (Kim et al. 2012): no particle farther from the pinned one than its
-                # rest distance, so a lifted cloth drags along instead of stretching (Jacobi alone is slow)
+                # long-range attachment (Kim et al. 2012): no particle farther from the pinned one than its rest
+                # distance, so a lifted cloth drags along instead of stretching (Jacobi alone is slow)
                 i = self.pinned[0]
                 d = x - x[i]
-                L = np.linalg.norm(d, axis=1) + 1e-12
-                r = self.rest_all[i] * 1.02
+                L, r = np.linalg.norm(d, axis=1) + 1e-12, self.rest_all[i] * 1.02
                 over = L > r
                 x[over] = x[i] + d[over] * (r[over] / L[over])[:, None]
             if it == iters // 2:                                        # layering, once per substep
-                # a particle over another layer (within the grid spacing horizontally, not a grid neighbour)
-                # is kept 2 thicknesses above it: the upper one is the one that was higher last step
+                # a particle over another layer (within the grid spacing horizontally, not a grid neighbour) is
+                # kept 2 thicknesses above it: the upper one is the one that was higher last step
                 dxy = x[:, None, :2] - x[None, :, :2]                    # (N, N, 2)
                 near = (np.einsum("ijc,ijc->ij", dxy, dxy) < (0.75 * self.spacing) ** 2) & self.far_pair
                 dz = x[:, None, 2] - x[None, :, 2]                       # z_i - z_j
-                upper = self.x_prev[:, None, 2] >= self.x_prev[None, :, 2]
-                need = near & upper & (dz < 2 * CLOTH_T)
+                need = near & (self.x_prev[:, None, 2] >= self.x_prev[None, :, 2]) & (dz < 2 * CLOTH_T)
                 self._self_contact = need.any(1)
                 if self._self_contact.any():
-                    lift = np.where(need, 2 * CLOTH_T - dz, 0.0).max(1)
-                    x[:, 2] += lift * w
-            h = support(x[:, :2]) + CLOTH_T                            # support contact (z only)
-            x[:, 2] = np.maximum(x[:, 2], h)
+                    x[:, 2] += np.where(need, 2 * CLOTH_T - dz, 0.0).max(1) * w
+            x[:, 2] = np.maximum(x[:, 2], support(x[:, :2]) + CLOTH_T)  # support contact (z only)
         # static friction: a particle resting on a support that would creep less than static_slip stays put
         slip = x[:, :2] - self.x_prev[:, :2]
         stick = on & (w > 0) & (np.einsum("nc,nc->n", slip, slip) < (static_slip * dt) ** 2)
@@ -460,22 +444,12 @@ class Cloth:
         self.asleep = self.pinned is None and float(np.abs(x - self.x_prev).max()) < 2e-5
 
 
-# ==================================================================================================
-# 5. The arm: joints driven through robot.py's controller over the emulated servo bus
-# ==================================================================================================
-
-JAW_CLOSED_RAD, JAW_OPEN_RAD = robot.GRIPPER_LIMITS_RAD   # calibrated opening 0 -> lower limit, 1 -> upper
-
-
-def opening_to_jaw(opening):
-    """robot.py's gripper opening (0 closed .. 1 open, LeRobot 0..100 range) -> jaw angle (rad), linear."""
-    return float(robot.gripper_open_to_rad(opening))
-
+# === 5. The arm: joints driven through robot.py's controller over the emulated servo bus =========================
 
 class EmulatedArm:
     """The real driver path on a simulated clock: robot.Controller (IK, EMA, step limit, calibrated clamp) ->
-    robot.SO101 -> robot.FeetechBus -> packets -> robot.EmulatedSO101 (six emulated STS3215 servos).
-    One controller tick per control step; advance(dt) moves the simulated servos."""
+    robot.SO101 -> robot.FeetechBus -> packets -> robot.EmulatedSO101 (six emulated STS3215 servos). One controller
+    tick per control step; advance(dt) moves the simulated servos."""
 
     def __init__(self, q0, control_hz):
         self.emu = robot.EmulatedSO101(q=np.asarray(q0, dtype=np.float64), gripper_open=1.0)
@@ -495,20 +469,19 @@ class EmulatedArm:
     def read(self):
         """Ground-truth (q (5,), jaw angle rad, gripper state 0..1 (1 = closed)) from the emulated servos."""
         if self._cache is None:
-            q, opening = self.emu.true_joints()
-            self._cache = (q, opening_to_jaw(opening), float(np.clip(1.0 - opening, 0.0, 1.0)))
+            q, opening = self.emu.true_joints()        # opening: 0 closed .. 1 open (LeRobot's 0..100 range)
+            self._cache = (q, float(robot.gripper_open_to_rad(opening)), float(np.clip(1.0 - opening, 0.0, 1.0)))
         q, jaw, g = self._cache
         return q.copy(), jaw, g
 
 
 class KinematicArm:
-    """Ideal servos without the bus: IK on each command, joints slew toward the goal at a fixed speed.
-    Only a fallback (driver="kinematic") for speed tests; the default is EmulatedArm."""
+    """Ideal servos without the bus: IK on each command, joints slew toward the goal at a fixed speed. Only a
+    fallback (driver="kinematic") for speed tests; the default is EmulatedArm."""
     SPEED = 3.0                                                     # rad/s, every joint (STS3215 ~ 4.7 rad/s)
 
     def __init__(self, q0):
-        self.q = np.array(q0, dtype=np.float64)
-        self.jaw = JAW_OPEN_RAD
+        self.q, self.jaw = np.array(q0, dtype=np.float64), JAW_OPEN_RAD
         self.goal, self.jaw_goal = self.q.copy(), self.jaw
 
     def command(self, ee6d):
@@ -517,9 +490,8 @@ class KinematicArm:
         self.jaw_goal = JAW_OPEN_RAD + (JAW_CLOSED_RAD - JAW_OPEN_RAD) * float(np.clip(g, 0, 1))
 
     def advance(self, dt):
-        step = self.SPEED * dt
-        self.q += np.clip(self.goal - self.q, -step, step)
-        self.jaw += float(np.clip(self.jaw_goal - self.jaw, -2 * step, 2 * step))
+        self.q += np.clip(self.goal - self.q, -self.SPEED * dt, self.SPEED * dt)
+        self.jaw += float(np.clip(self.jaw_goal - self.jaw, -2 * self.SPEED * dt, 2 * self.SPEED * dt))
 
     def read(self):
         """(q (5,), jaw angle rad, gripper state 0..1 (1 = closed))."""
@@ -527,41 +499,46 @@ class KinematicArm:
         return self.q.copy(), self.jaw, float(np.clip(g, 0, 1))
 
 
-# ==================================================================================================
-# 6. Layouts: training distributions and the thesis's evaluation layouts (Figs. 5-7)
-# ==================================================================================================
+# === 6. Layouts: training distributions and the thesis's evaluation layouts (Figs. 5-7) =========================
 
 # Fig. 5a: four held-out orange-cube positions, never sampled for training (exclusion radius below).
 EVAL_ORANGE_XY = [(0.170, -0.060), (0.245, -0.035), (0.175, 0.065), (0.240, 0.060)]
 HELD_OUT_RADIUS = 0.03
 CUBE_SIDE_XY = {"L": (0.21, -0.07), "R": (0.21, 0.07)}           # Fig. 5b: one cube left, one right
-# Figs. 6 and 7: four cloth configurations each (centre xy, yaw); yaw 45 deg = one corner toward the camera.
-EVAL_CLOTH = {"cloth-corner-box": [((0.190, 0.030), 45.0), ((0.180, 0.045), 25.0), ((0.200, 0.020), 65.0),
-                                   ((0.185, 0.010), 35.0)],
-              "cloth-corner-fold": [((0.190, 0.000), 45.0), ((0.185, 0.020), 28.0), ((0.195, -0.020), 62.0),
-                                    ((0.180, -0.005), 52.0)]}
+# Figs. 6 and 7: four cloth configurations each (layout kwargs; yaw 45 deg = a corner toward the camera). Ours, in
+# their spirit (Sec. 7.1.3-7.1.4): 0 flat, a corner toward the camera; then cases where finding the demonstrated
+# corner (the visible one closest to the camera) is hard: 1 edge-on and off-centre, two near corners compete;
+# 2 the nearest corner folded back, two side corners compete; 3 a side corner folded across, one corner covered.
+# fold_rank r folds the flat cloth's r-th corner nearest the camera (0 = nearest) by fold_frac of the diagonal.
+EVAL_CLOTH = {"cloth-corner-box": [dict(cloth_xy=(0.190, 0.030), cloth_yaw_deg=45.0),
+                                   dict(cloth_xy=(0.200, 0.060), cloth_yaw_deg=3.0),
+                                   dict(cloth_xy=(0.185, 0.045), cloth_yaw_deg=50.0, fold_rank=0, fold_frac=0.6),
+                                   dict(cloth_xy=(0.195, 0.050), cloth_yaw_deg=30.0, fold_rank=1, fold_frac=0.9)],
+              "cloth-corner-fold": [dict(cloth_xy=(0.190, 0.000), cloth_yaw_deg=45.0),
+                                    dict(cloth_xy=(0.195, -0.030), cloth_yaw_deg=82.0),
+                                    dict(cloth_xy=(0.185, 0.010), cloth_yaw_deg=50.0, fold_rank=0, fold_frac=0.55),
+                                    dict(cloth_xy=(0.190, -0.015), cloth_yaw_deg=20.0, fold_rank=3, fold_frac=0.6)]}
+# training cloths: centre y range (m) and fold fractions (a deep flap on the fold task left the expert's fold short)
+CLOTH_Y = {"cloth-corner-box": (-0.01, 0.07), "cloth-corner-fold": (-0.04, 0.04)}
+FOLD_FRAC = {"cloth-corner-box": (0.4, 0.9), "cloth-corner-fold": (0.4, 0.65)}
 
 
 def eval_layouts(task, family="thesis"):
-    """The thesis's evaluation layouts as a list of (config, kwargs); World.reset(config=config, **kwargs)
-    sets one up (each is attempted several times: 4 trials per position/configuration in the thesis).
-    family="train-colours" (multicolour only, our addition): every ordered pair of TRAIN_COLOURS on both sides,
-    12 layouts; the thesis's pairs never command black, so they cannot show that all three training colours
-    were learned."""
+    """The thesis's evaluation layouts as a list of (config, kwargs); World.reset(config=config, **kwargs) sets one
+    up (4 trials per position/configuration in the thesis). family="train-colours" (multicolour only, our
+    addition): every ordered pair of TRAIN_COLOURS on both sides, 12 layouts; the thesis's pairs never command
+    black, so they cannot show that all three training colours were learned."""
     if family not in ("thesis", "train-colours"):
         raise ValueError(f"unknown layout family {family!r}; expected 'thesis' or 'train-colours'")
-    if family == "train-colours":
-        if task != "pickplace-multicolor":
-            raise ValueError(f"the train-colours layouts are multicolour layouts, not {task} ones")
-        pairs = [(c, d) for c in TRAIN_COLOURS for d in TRAIN_COLOURS if c != d]
-        return [(f"{c}/{d}-{s}", dict(commanded=c, distractor=d, side=s, box_side="L")) for c, d in pairs for s in "LR"]
+    if family == "train-colours" and task != "pickplace-multicolor":
+        raise ValueError(f"the train-colours layouts are multicolour layouts, not {task} ones")
     if task == "pickplace-orange":
         return [(i, dict(cube_xy=xy, box_side="L")) for i, xy in enumerate(EVAL_ORANGE_XY)]
     if task == "pickplace-multicolor":                              # Table 4: 6 pairs x 2 sides (x 4 trials)
-        return [(f"{c}/{d}-{s}", dict(commanded=c, distractor=d, side=s, box_side="L"))
-                for c, d in EVAL_PAIRS for s in "LR"]
+        pairs = EVAL_PAIRS if family == "thesis" else [(c, d) for c in TRAIN_COLOURS for d in TRAIN_COLOURS if c != d]
+        return [(f"{c}/{d}-{s}", dict(commanded=c, distractor=d, side=s, box_side="L")) for c, d in pairs for s in "LR"]
     if task in EVAL_CLOTH:
-        return [(i, dict(cloth_xy=xy, cloth_yaw_deg=yaw)) for i, (xy, yaw) in enumerate(EVAL_CLOTH[task])]
+        return [(i, dict(kw)) for i, kw in enumerate(EVAL_CLOTH[task])]
     raise ValueError(f"unknown task {task!r}; expected one of {TASKS}")
 
 
@@ -576,44 +553,29 @@ def sample_layout(task, rng):
         c, d = rng.choice(TRAIN_COLOURS, 2, replace=False)
         return dict(commanded=str(c), distractor=str(d), side=str(rng.choice(["L", "R"])),
                     box_side=str(rng.choice(["L", "R"])), jitter_xy=0.015)
-    if task == "cloth-corner-box":
-        return dict(cloth_xy=(rng.uniform(0.175, 0.2), rng.uniform(0.0, 0.045)), cloth_yaw_deg=rng.uniform(22, 68))
-    if task == "cloth-corner-fold":
-        return dict(cloth_xy=(rng.uniform(0.175, 0.2), rng.uniform(-0.025, 0.025)), cloth_yaw_deg=rng.uniform(22, 68))
+    if task in CLOTH_Y:      # the demonstrations cover the hard cases: every orientation, ~55 % of the cloths folded
+        L = dict(cloth_xy=(rng.uniform(0.175, 0.205), rng.uniform(*CLOTH_Y[task])), cloth_yaw_deg=rng.uniform(0, 90))
+        r = rng.uniform()
+        if r < 0.55:                                                # ~30 % the nearest corner, ~25 % another one
+            L.update(fold_rank=0 if r < 0.3 else int(rng.integers(1, 4)), fold_frac=rng.uniform(*FOLD_FRAC[task]))
+        return L
     raise ValueError(f"unknown task {task!r}; expected one of {TASKS}")
 
 
-# ==================================================================================================
-# 7. The world
-# ==================================================================================================
+# === 7. The world ================================================================================================
 
 EPISODE_SECONDS = {"pickplace-orange": 22.0, "pickplace-multicolor": 22.0, "cloth-corner-box": 26.0,
                    "cloth-corner-fold": 26.0}                       # time limits (Table 1 average durations)
 
 
-def _rot_z(a):
-    c, s = math.cos(a), math.sin(a)
-    return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
-
-
-def tcp_local(w):
-    """Grasp point between the pads in gripper_frame_link coordinates for opening w (m)."""
-    return np.array([PAD_X - w / 2, 0.0, -0.012])
-
-
 class World:
     """One task's tabletop: reset() a layout, step() ee6d actions through the arm controller, observe() images,
-    state and expert annotations, score() a trial record (docs/conventions.md "Trial logs").
-
-    task           one of TASKS
-    seed           episode seeds: the k-th reset after World(seed=s) / reset(seed=s) draws from rng([s, k])
-    image_size     primary (and, unless wrist_size, wrist) image side in pixels
-    control_hz     control steps per simulated second (one ee6d action and one controller tick each)
-    substeps       physics / servo substeps per control step
-    light          Light(brightness, colour_temp_k) knob; default neutral
-    camera_jitter  std (m) of the primary camera's eye/target jitter drawn at every reset; default 0 (off)
-    driver         "emulated" (robot.Controller over robot.EmulatedSO101, default) or "kinematic" (ideal servos,
-                   no bus; only for quick physics tests)"""
+    state and expert annotations, score() a trial record (docs/conventions.md "Trial logs"). seed: the k-th reset
+    after World(seed=s) / reset(seed=s) draws from rng([s, k]); image_size: primary (and, unless wrist_size, wrist)
+    side in pixels; control_hz: control steps (one ee6d action, one controller tick) per simulated second; substeps:
+    physics / servo substeps per control step; light: Light knobs; camera_jitter: std (m) of the primary camera's
+    eye/target jitter drawn at every reset (0 = off); driver: "emulated" (robot.Controller over robot.EmulatedSO101)
+    or "kinematic" (ideal servos, no bus; only for quick physics tests)."""
 
     def __init__(self, task, seed=0, image_size=128, control_hz=7.5, substeps=2, light=None, camera_jitter=0.0,
                  driver="emulated", wrist_size=None):
@@ -624,58 +586,48 @@ class World:
         if driver not in ("emulated", "kinematic"):
             raise ValueError(f"driver must be 'emulated' or 'kinematic', got {driver!r}")
         self.task, self.image_size, self.control_hz, self.substeps = task, int(image_size), control_hz, substeps
-        self.light = light or Light()
-        self.camera_jitter, self.driver = float(camera_jitter), driver
-        self.wrist_size = int(wrist_size or image_size)
-        self.seed, self.episode = int(seed), 0
+        self.light, self.camera_jitter, self.driver = light or Light(), float(camera_jitter), driver
+        self.wrist_size, self.seed, self.episode, self.resets = int(wrist_size or image_size), int(seed), 0, 0
         self.max_steps = int(EPISODE_SECONDS[task] * control_hz)
+        self._wrist_T_ee = look_at(WRIST_EYE_EE, WRIST_TARGET_EE, up=(1.0, 0.0, 0.0))
         self.reset()
 
     # ---------------------------------------------------------------- setup
     def reset(self, config=None, split="train", seed=None, **layout):
-        """New episode. config: an eval_layouts() name (its kwargs are used unless layout kwargs are given) or
-        None for a training layout sampled from the task distribution (split="eval": a random eval layout).
-        seed restarts the episode sequence. Returns None; call observe() for the first frame."""
+        """New episode. config: an eval_layouts() name (its kwargs are used unless layout kwargs are given) or None
+        for a training layout sampled from the task distribution (split="eval": a random eval layout). seed restarts
+        the episode sequence. Returns None; call observe() for the first frame."""
         if seed is not None:
             self.seed, self.episode = int(seed), 0
         self.rng = np.random.default_rng([self.seed, self.episode])
-        self.episode += 1
-        self.resets = getattr(self, "resets", 0) + 1                 # lets an Expert notice every new episode
+        self.episode, self.resets = self.episode + 1, self.resets + 1   # resets: an Expert notices a new episode
+        names = dict(eval_layouts(self.task))
         if config is not None and not layout:
-            names = {c: kw for c, kw in eval_layouts(self.task)}
             if config not in names:
-                raise ValueError(f"config {config!r} is not an evaluation layout of {self.task}; "
-                                 f"expected one of {list(names)}")
+                raise ValueError(f"config {config!r} is not an evaluation layout of {self.task}; expected one of "
+                                 f"{list(names)}")
             layout = names[config]
-        if not layout:
-            if split == "eval":
-                configs = eval_layouts(self.task)
-                config, layout = configs[int(self.rng.integers(len(configs)))]
-            else:
-                layout = sample_layout(self.task, self.rng)
-        self.config = "train" if config is None else config
-        self.layout = dict(layout)
+        if not layout and split == "eval":
+            config = list(names)[int(self.rng.integers(len(names)))]
+            layout = names[config]
+        self.config, self.layout = "train" if config is None else config, dict(layout or sample_layout(self.task,
+                                                                                                        self.rng))
         self._build(self.layout)
-        # cameras (optional pose jitter: a robustness knob the thesis leaves open)
         eye, tgt = np.array(PRIMARY_EYE), np.array(PRIMARY_TARGET)
-        if self.camera_jitter > 0:
-            eye = eye + self.rng.normal(0, self.camera_jitter, 3)
-            tgt = tgt + self.rng.normal(0, self.camera_jitter, 3)
+        if self.camera_jitter > 0:                     # camera pose jitter: a robustness knob the thesis leaves open
+            eye, tgt = eye + self.rng.normal(0, self.camera_jitter, 3), tgt + self.rng.normal(0, self.camera_jitter, 3)
         self.primary = Camera(look_at(eye, tgt), self.image_size, self.image_size, PRIMARY_FOV)
-        self._wrist_T_ee = look_at(WRIST_EYE_EE, WRIST_TARGET_EE, up=(1.0, 0.0, 0.0))
-        # arm at rest, jaws open
-        self.arm = self._make_arm()
-        self.t = 0
-        self._w_prev = self._opening()
-        self._track = dict(commit=None, lifted=set(), attempt=None, cloth_grasp=None, cloth_lifted=False,
-                           low_xy=None)
-        self._init_target()
-        return None
+        self.arm = KinematicArm(SIM_REST_Q) if self.driver == "kinematic" else EmulatedArm(SIM_REST_Q, self.control_hz)
+        self.t, self._w_prev = 0, self._opening()                    # arm at rest, jaws open
+        self._track = dict(commit=None, lifted=set(), attempt=None, cloth_grasp=None, cloth_lifted=False, low_xy=None)
+        self.target_corner = None
+        if self.cloth is not None:    # the visible corner closest to the primary camera (Secs. 7.1.3-7.1.4)
+            d = np.linalg.norm(self.cloth.x[self.cloth.corners] - self.primary.T_wc[:3, 3], axis=1)
+            self.target_corner = int(np.argmin(np.where(self._corner_visibility(None), d, np.inf)))
 
     def _build(self, L):
         rng = self.rng
-        self.cubes, self.box, self.cloth = [], None, None
-        self.commanded = self.distractor = self.side = None
+        self.cubes, self.box, self.cloth, self.commanded, self.distractor, self.side = [], None, None, None, None, None
         if self.task.startswith("pickplace"):
             self.box = Box(BOX_CENTRE[L.get("box_side", "L")], BOX_INNER["cube"])
             j = float(L.get("jitter", 0.003))                       # small placement noise, eval trials too
@@ -683,43 +635,30 @@ class World:
                 xy = np.array(L["cube_xy"]) + rng.uniform(-j, j, 2)
                 self.cubes = [Cube("orange", np.array([xy[0], xy[1], CUBE / 2]), rng.uniform(-0.2, 0.2))]
                 self.commanded, self.instruction = 0, INSTRUCTIONS[self.task]
-            else:
-                c, d, s = L["commanded"], L["distractor"], L["side"]
-                for name in (c, d):
-                    if name not in COLOURS:
-                        raise ValueError(f"unknown cube colour {name!r}; expected one of {list(COLOURS)}")
-                if s not in ("L", "R"):
-                    raise ValueError(f"side must be 'L' or 'R', got {s!r}")
-                jj = max(j, float(L.get("jitter_xy", 0.0)))
-                # placement drawn per side, L then R, whatever is commanded: the same scene under another instruction
-                place = {sd: (np.array(CUBE_SIDE_XY[sd]) + rng.uniform(-jj, jj, 2), rng.uniform(-0.2, 0.2)) for sd in "LR"}
-                for name, sd in ((c, s), (d, "R" if s == "L" else "L")):
-                    (x, y), yaw = place[sd]
-                    self.cubes.append(Cube(name, np.array([x, y, CUBE / 2]), yaw))
-                self.commanded, self.distractor, self.side = 0, 1, s
-                self.instruction = INSTRUCTIONS[self.task].format(color=c)
-        else:
-            if self.task == "cloth-corner-box":
-                self.box = Box(BOX_CENTRE["L"], BOX_INNER["cloth"])       # Sec. 7.1.3: box on the left
-            xy = np.array(L["cloth_xy"]) + rng.uniform(-0.003, 0.003, 2)
-            yaw = math.radians(float(L["cloth_yaw_deg"]) + rng.uniform(-2, 2))
-            self.cloth = Cloth(xy, yaw)
-            self.instruction = INSTRUCTIONS[self.task]
-
-    def _make_arm(self):
-        if self.driver == "kinematic":
-            return KinematicArm(SIM_REST_Q)
-        return EmulatedArm(SIM_REST_Q, self.control_hz)
-
-    def _init_target(self):
-        """Cloth tasks: the target is the visible corner closest to the primary camera (Secs. 7.1.3-7.1.4)."""
-        self.target_corner = None
-        if self.cloth is not None:
-            P = self.cloth.x[self.cloth.corners]
-            d = np.linalg.norm(P - self.primary.T_wc[:3, 3], axis=1)
-            vis = self._corner_visibility(None)
-            d[~vis] = np.inf
-            self.target_corner = int(np.argmin(d))
+                return
+            c, d, s = L["commanded"], L["distractor"], L["side"]
+            for name in (n for n in (c, d) if n not in COLOURS):
+                raise ValueError(f"unknown cube colour {name!r}; expected one of {list(COLOURS)}")
+            if s not in ("L", "R"):
+                raise ValueError(f"side must be 'L' or 'R', got {s!r}")
+            jj = max(j, float(L.get("jitter_xy", 0.0)))
+            # placement drawn per side, L then R, whatever is commanded: the same scene under another instruction
+            place = {sd: (np.array(CUBE_SIDE_XY[sd]) + rng.uniform(-jj, jj, 2), rng.uniform(-0.2, 0.2)) for sd in "LR"}
+            for name, sd in ((c, s), (d, "R" if s == "L" else "L")):
+                (x, y), yaw = place[sd]
+                self.cubes.append(Cube(name, np.array([x, y, CUBE / 2]), yaw))
+            self.commanded, self.distractor, self.side = 0, 1, s
+            self.instruction = INSTRUCTIONS[self.task].format(color=c)
+            return
+        if self.task == "cloth-corner-box":
+            self.box = Box(BOX_CENTRE["L"], BOX_INNER["cloth"])       # Sec. 7.1.3: box on the left
+        xy = np.array(L["cloth_xy"]) + rng.uniform(-0.003, 0.003, 2)
+        self.cloth = Cloth(xy, math.radians(float(L["cloth_yaw_deg"]) + rng.uniform(-2, 2)))
+        if L.get("fold_rank") is not None:           # fold the flat cloth's rank-th corner nearest the camera
+            d = np.linalg.norm(self.cloth.x[self.cloth.corners] - np.array(PRIMARY_EYE), axis=1)
+            self.cloth.fold(int(np.argsort(d)[int(L["fold_rank"])]), float(L["fold_frac"]) + rng.uniform(-0.03, 0.03),
+                            self.support)
+        self.instruction = INSTRUCTIONS[self.task]
 
     # ---------------------------------------------------------------- arm helpers
     def joints(self):
@@ -731,8 +670,7 @@ class World:
 
     def _opening(self):
         w = jaw_opening(self.arm.read()[1])
-        held = [c for c in self.cubes if c.held]
-        return max(w, CUBE) if held else w
+        return max(w, CUBE) if any(c.held for c in self.cubes) else w
 
     def tcp(self):
         T = self.ee_pose()
@@ -751,8 +689,7 @@ class World:
     def step(self, action):
         """Apply one ee6d action (20,) or a chunk (K, 20) (executed in order, one per control step)."""
         a = np.asarray(action, dtype=np.float64)
-        if a.ndim == 1:
-            a = a[None]
+        a = a[None] if a.ndim == 1 else a
         if a.ndim != 2 or a.shape[1] not in (10, 20) or not np.all(np.isfinite(a)):
             raise ValueError(f"action must be a finite ee6d vector (20,) or chunk (K, 20), got shape {a.shape}")
         dt = 1.0 / (self.control_hz * self.substeps)
@@ -767,23 +704,17 @@ class World:
         T = self.ee_pose()
         R, p = T[:3, :3], T[:3, 3]
         w_raw = jaw_opening(self.arm.read()[1])
-        closing = w_raw < self._w_prev - 1e-6
+        closing, tr = w_raw < self._w_prev - 1e-6, self._track
         held = next((c for c in self.cubes if c.held), None)
-        tcp = R @ tcp_local(max(w_raw, CUBE) if held else w_raw) + p
-        tr = self._track
         # -- cubes: grasp when the closing jaws pass the cube's width with the cube between the pads
         for k, c in enumerate(self.cubes):
             if c.held:
+                Tc = T @ c.T_rel
+                c.pos = Tc[:3, 3].copy()
                 if w_raw > CUBE + 0.006:                            # released: fall from here
-                    c.held, c.vz = False, 0.0
-                    Tc = T @ c.T_rel
-                    c.pos = Tc[:3, 3].copy()
-                    c.yaw = math.atan2(Tc[1, 0], Tc[0, 0])
-                else:
-                    Tc = T @ c.T_rel
-                    c.pos = Tc[:3, 3].copy()
-                    if c.pos[2] - CUBE / 2 > 0.03:
-                        tr["lifted"].add(k)
+                    c.held, c.vz, c.yaw = False, 0.0, math.atan2(Tc[1, 0], Tc[0, 0])
+                elif c.pos[2] - CUBE / 2 > 0.03:
+                    tr["lifted"].add(k)
                 continue
             if held is None and closing and w_raw <= CUBE + 0.002 < self._w_prev:
                 ce = R.T @ (c.pos - p)                               # cube centre in the EE frame
@@ -794,54 +725,46 @@ class World:
                     Tc = c.pose()
                     Tc[:3, 3] = R @ np.array([PAD_X - CUBE / 2, ce[1], ce[2]]) + p   # pushed against the pads
                     yaw_ee = math.atan2(R[1, 0], R[0, 0])
-                    dyaw = (c.yaw - yaw_ee + math.pi / 4) % (math.pi / 2) - math.pi / 4
-                    Tc[:3, :3] = _rot_z(yaw_ee + dyaw)
+                    Tc[:3, :3] = _rot_z(yaw_ee + (c.yaw - yaw_ee + math.pi / 4) % (math.pi / 2) - math.pi / 4)
                     c.T_rel = np.linalg.inv(T) @ Tc
             if not c.held:                                           # fall onto the table or the box floor
                 floor = float(self.support(c.pos[:2])) + CUBE / 2
                 if c.pos[2] > floor + 1e-6 or c.vz != 0.0:
                     c.vz -= 9.81 * dt
                     c.pos[2] = max(floor, c.pos[2] + c.vz * dt)
-                    if c.pos[2] <= floor:
-                        c.vz = 0.0
+                    c.vz = 0.0 if c.pos[2] <= floor else c.vz
         # -- stage tracking: first cube the gripper came down onto (target identification / wrong cube)
         if self.cubes and tr["commit"] is None and held is None:
             centre = R @ tcp_local(CUBE) + p                         # where a cube sits when held
-            for k, c in enumerate(self.cubes):
-                if np.linalg.norm(centre[:2] - c.pos[:2]) < 0.03 and centre[2] < CUBE + 0.03:
-                    tr["commit"] = k
-                    break
+            tr["commit"] = next((k for k, c in enumerate(self.cubes) if np.linalg.norm(centre[:2] - c.pos[:2]) < 0.03
+                                 and centre[2] < CUBE + 0.03), None)
         # -- cloth: a grasp pins the particle nearest the pads; opening releases it
         if self.cloth is not None:
-            cl = self.cloth
-            tcp = R @ tcp_local(0.0) + p                             # pinch point at the fixed jaw's pad
+            cl, tcp = self.cloth, R @ tcp_local(0.0) + p             # pinch point at the fixed jaw's pad
             if tr["low_xy"] is None and tcp[2] < 0.05:
                 tr["low_xy"] = tcp[:2].copy()
             if cl.pinned is None and closing and w_raw < 0.012 <= self._w_prev:
                 if tr["attempt"] is None and tcp[2] < 0.05:
                     tr["attempt"] = tcp[:2].copy()
                 d = np.linalg.norm(cl.x - tcp, axis=1)
-                i = int(np.argmin(d))
-                if d[i] < 0.02:
-                    cl.pinned = (i, tcp.copy())
-                    cl.asleep = False
+                if d.min() < 0.02:
+                    i = int(np.argmin(d))
+                    cl.pinned, cl.asleep = (i, tcp.copy()), False
                     if tr["cloth_grasp"] is None:
-                        tr["cloth_grasp"] = dict(point=tcp.copy(), particle=i,
-                                                 corners=cl.x[cl.corners].copy())
+                        tr["cloth_grasp"] = dict(point=tcp.copy(), particle=i, corners=cl.x[cl.corners].copy())
             elif cl.pinned is not None:
                 if w_raw > 0.015:                                    # let go: the cloth is left at rest
                     cl.x_prev[cl.pinned[0]] = cl.x[cl.pinned[0]]
                     cl.pinned = None
                 else:
                     cl.pinned = (cl.pinned[0], tcp.copy())
-                    if tcp[2] > 0.03:
-                        tr["cloth_lifted"] = True
+                    tr["cloth_lifted"] |= bool(tcp[2] > 0.03)
             cl.step(dt, self.support)
         self._w_prev = w_raw
 
     # ---------------------------------------------------------------- drawing
     def _scene_parts(self, T, w):
-        """Quads of the static scene + objects (for both views) and of the arm body / jaws."""
+        """Scenes of the table + objects (both views), the arm body (primary view only) and the jaws."""
         world, body, jaws = Scene(), Scene(), Scene()
         world.add([[[-0.2, -0.6, 0], [0.8, -0.6, 0], [0.8, 0.6, 0], [-0.2, 0.6, 0]]], [[0, 0, 1]], TABLE_RGB,
                   SEG["table"], layer=0)
@@ -849,81 +772,51 @@ class World:
             V, N = self.box.quads()
             world.add(V[:1], N[:1], BOX_RGB, SEG["box"], two_sided=True, layer=1)
             world.add(V[1:], N[1:], BOX_RGB, SEG["box"], two_sided=True)
-        for k, c in enumerate(self.cubes):                           # cubes and their contact shadows
-            V, N = box_quads(c.pose(), np.full(3, CUBE / 2))
-            world.add(V, N, COLOURS[c.colour], SEG[f"cube_{c.colour}"])
-            s = CUBE * 0.62
-            x, y = c.pos[:2]
+        for c in self.cubes:                                         # cubes and their contact shadows
+            world.add(*box_quads(c.pose(), np.full(3, CUBE / 2)), COLOURS[c.colour], SEG[f"cube_{c.colour}"])
             if float(self.support(c.pos[:2])) == 0.0:
-                world.add([[[x - s, y - s, 5e-4], [x + s, y - s, 5e-4], [x + s, y + s, 5e-4], [x - s, y + s, 5e-4]]],
-                          [[0, 0, 1]], (90, 84, 76), SEG["table"], layer=1)
+                _flat_quad(c.pos[0], c.pos[1], CUBE * 0.62, 5e-4, (90, 84, 76), SEG["table"], world)
         if self.cloth is not None:
-            V, N = self.cloth.quads()
-            world.add(V, N, CLOTH_RGB, SEG["cloth"], two_sided=True)
+            world.add(*self.cloth.quads(), CLOTH_RGB, SEG["cloth"], two_sided=True)
         # arm: boxes along the joint chain (robot.fk_chain gives the joint origins and axes in base_link)
-        q = self.arm.read()[0]
-        _, zax, org = robot.fk_chain(q[None])
-        zax, org = zax[0], org[0]
-        V, N = box_quads(np.eye(4), (0.05, 0.045, 0.03), lo=(-0.012, -0.045, 0.0))
-        body.add(V, N, ARM_RGB, SEG["arm"])
-        pts = list(org) + [T[:3, :3] @ np.array([0.0, 0.0, -0.07]) + T[:3, 3]]
+        _, zax, org = robot.fk_chain(self.arm.read()[0][None])
+        body.add(*box_quads(np.eye(4), (0.05, 0.045, 0.03), lo=(-0.012, -0.045, 0.0)), ARM_RGB, SEG["arm"])
+        pts = list(org[0]) + [T[:3, :3] @ np.array([0.0, 0.0, -0.07]) + T[:3, 3]]
         for i in range(5):
-            a, b = pts[i], pts[i + 1]
-            d = b - a
+            d = pts[i + 1] - pts[i]
             L = np.linalg.norm(d)
             if L < 1e-4:
                 continue
             d = d / L
-            u = zax[i] - np.dot(zax[i], d) * d
-            if np.linalg.norm(u) < 1e-6:
-                u = np.cross(d, (0.0, 0.0, 1.0))
+            u = zax[0][i] - np.dot(zax[0][i], d) * d
+            u = u if np.linalg.norm(u) > 1e-6 else np.cross(d, (0.0, 0.0, 1.0))
             u /= np.linalg.norm(u)
             Tl = np.eye(4)
-            Tl[:3, :3] = np.stack([d, u, np.cross(d, u)], 1)
-            Tl[:3, 3] = (a + b) / 2
-            V, N = box_quads(Tl, (L / 2 + 0.012, 0.022, 0.018))
-            body.add(V, N, ARM_RGB, SEG["arm"])
-        V, N = box_quads(T, (0.026, 0.018, 0.026), lo=(-0.040, -0.018, -0.098))   # gripper body
-        body.add(V, N, ARM_RGB, SEG["arm"])
-        V, N = box_quads(T, (0.005, 0.009, JAW_LEN / 2), lo=(PAD_X, -0.009, -JAW_LEN))   # fixed jaw
-        jaws.add(V, N, JAW_RGB, SEG["arm"])
-        V, N = box_quads(T, (0.005, 0.009, JAW_LEN / 2 - 0.002), lo=(PAD_X - w - 0.010, -0.009, -JAW_LEN))
-        jaws.add(V, N, JAW_RGB, SEG["arm"])                         # moving jaw (translated, not rotated)
-        tip = T[:3, 3]                                               # gripper shadow on the table
-        sx, sy = tip[:2]
-        r = 0.022
-        world.add([[[sx - r, sy - r, 4e-4], [sx + r, sy - r, 4e-4], [sx + r, sy + r, 4e-4], [sx - r, sy + r, 4e-4]]],
-                  [[0, 0, 1]], (140, 132, 120), SEG["table"], layer=1)
+            Tl[:3, :3], Tl[:3, 3] = np.stack([d, u, np.cross(d, u)], 1), (pts[i] + pts[i + 1]) / 2
+            body.add(*box_quads(Tl, (L / 2 + 0.012, 0.022, 0.018)), ARM_RGB, SEG["arm"])
+        body.add(*box_quads(T, (0.026, 0.018, 0.026), lo=(-0.040, -0.018, -0.098)), ARM_RGB, SEG["arm"])  # gripper
+        jaws.add(*box_quads(T, (0.005, 0.009, JAW_LEN / 2), lo=(PAD_X, -0.009, -JAW_LEN)), JAW_RGB, SEG["arm"])  # fixed
+        jaws.add(*box_quads(T, (0.005, 0.009, JAW_LEN / 2 - 0.002), lo=(PAD_X - w - 0.010, -0.009, -JAW_LEN)), JAW_RGB,
+                 SEG["arm"])                                         # moving jaw (translated, not rotated)
+        _flat_quad(T[0, 3], T[1, 3], 0.022, 4e-4, (140, 132, 120), SEG["table"], world)   # gripper shadow
         return world, body, jaws
-
-    @staticmethod
-    def _merge(*scenes):
-        s = Scene()
-        for sc in scenes:
-            for attr in ("V", "N", "C", "L", "two", "layer"):
-                getattr(s, attr).extend(getattr(sc, attr))
-        return s.arrays()
 
     def wrist_camera(self, T=None):
         T = self.ee_pose() if T is None else T
         return Camera(T @ self._wrist_T_ee, self.wrist_size, self.wrist_size, WRIST_FOV)
 
     def _corner_visibility(self, seg):
-        """Which of the 4 cloth corners are visible in the primary view: inside the image, not under another
-        cloth layer, and (when a segmentation is given) showing cloth at their pixel (not hidden by the arm)."""
-        cl = self.cloth
+        """Which of the 4 cloth corners are visible in the primary view: inside the image, not under another cloth
+        layer, and (when a segmentation is given) showing cloth at their pixel (not hidden by the arm)."""
+        cl, S = self.cloth, self.image_size
         P = cl.x[cl.corners]                                          # (4, 3)
-        uv, z = self.primary.project(P)
-        S = self.image_size
+        uv, _ = self.primary.project(P)
         vis = np.isfinite(uv).all(1) & (uv >= 0).all(1) & (uv < S).all(1)
         dxy = np.linalg.norm(cl.x[None, :, :2] - P[:, None, :2], axis=-1)   # (4, N)
-        above = (dxy < 0.012) & (cl.x[None, :, 2] > P[:, None, 2] + 0.002)
-        vis &= ~above.any(1)
-        if seg is not None:
-            for k in np.nonzero(vis)[0]:
-                c, r = int(uv[k, 0]), int(uv[k, 1])
-                patch = seg[max(0, r - 1):r + 2, max(0, c - 1):c + 2]
-                vis[k] = bool((patch == SEG["cloth"]).any())
+        vis &= ~((dxy < 0.012) & (cl.x[None, :, 2] > P[:, None, 2] + 0.002)).any(1)
+        for k in np.nonzero(vis)[0] if seg is not None else []:
+            c, r = int(uv[k, 0]), int(uv[k, 1])
+            vis[k] = bool((seg[max(0, r - 1):r + 2, max(0, c - 1):c + 2] == SEG["cloth"]).any())
         return vis
 
     def observe(self, annotations=True):
@@ -933,32 +826,29 @@ class World:
         state = np.zeros(20, np.float32)
         state[:10] = robot.pose_to_ee6d(T, g)
         world, body, jaws = self._scene_parts(T, self._opening())
-        primary, seg = render(self._merge(world, body, jaws), self.primary, self.light, segmentation=annotations)
-        wrist, _ = render(self._merge(world, jaws), self.wrist_camera(T), self.light)
-        obs = dict(primary=primary, wrist=wrist, state_ee6d=state,
-                   joints=np.concatenate([q, [jaw]]).astype(np.float32), instruction=self.instruction,
-                   t=self.t, time_s=self.t / self.control_hz)
+        primary, seg = render((world + body + jaws).arrays(), self.primary, self.light, segmentation=annotations)
+        wrist, _ = render((world + jaws).arrays(), self.wrist_camera(T), self.light)
+        obs = dict(primary=primary, wrist=wrist, state_ee6d=state, joints=np.concatenate([q, [jaw]]).astype(np.float32),
+                   instruction=self.instruction, t=self.t, time_s=self.t / self.control_hz)
         if annotations:
             obs["annotations"] = self.annotations(seg)
         return obs
 
     def annotations(self, seg):
-        """Expert annotations for the teachers (experts.py): target and visible cloth corners in primary-view
-        pixels (x = column, y = row), semantic segmentation (SEG labels), object poses."""
+        """Expert annotations for the teachers (experts.py), primary-view pixels (x = column, y = row): the
+        appearance segmentation (SEG labels), every visible cloth corner, object poses; target_px / target name the
+        demonstrated cube or corner (contact sheets and tests; no teacher reads them)."""
         ann = dict(segmentation=seg, seg_labels=dict(SEG))
         objects = dict(ee_pose=self.ee_pose(), tcp=self.tcp())
         if self.cubes:
             objects["cubes"] = [dict(colour=c.colour, pose=c.pose(), held=c.held) for c in self.cubes]
-            uv, _ = self.primary.project(self.cubes[self.commanded].pos)
-            ann["target_px"] = uv.astype(np.float32)
-            ann["target"] = f"cube{self.commanded}"
+            ann.update(target_px=self.primary.project(self.cubes[self.commanded].pos)[0].astype(np.float32),
+                       target=f"cube{self.commanded}")
         if self.cloth is not None:
             cl = self.cloth
             P = cl.x[cl.corners]
-            uv, _ = self.primary.project(P)
-            vis = self._corner_visibility(seg)
-            ann.update(corners_px_all=uv.astype(np.float32), corners_visible=vis,
-                       corners_px=uv[vis].astype(np.float32),
+            uv, vis = self.primary.project(P)[0], self._corner_visibility(seg)
+            ann.update(corners_px_all=uv.astype(np.float32), corners_visible=vis, corners_px=uv[vis].astype(np.float32),
                        target_px=uv[self.target_corner].astype(np.float32), target=f"corner{self.target_corner}",
                        target_visible=bool(vis[self.target_corner]))
             objects.update(cloth_particles=cl.x.copy(), cloth_corners=P.copy())
@@ -970,43 +860,32 @@ class World:
     # ---------------------------------------------------------------- scoring (thesis Sec. 7.1 criteria)
     def score(self, model="expert", trial=0):
         """Stage scores of the episode so far as a trial record (docs/conventions.md "Trial logs"; one JSON line)."""
-        rec = dict(model=str(model), task=self.task, config=self.config, trial=int(trial))
-        tr = self._track
+        rec, tr = dict(model=str(model), task=self.task, config=self.config, trial=int(trial)), self._track
         if self.task == "pickplace-orange":
             c = self.cubes[0]
-            rec.update(acquisition=int(0 in tr["lifted"]), drop=int(self._in_box(c)))
+            rec.update(acquisition=int(0 in tr["lifted"]), drop=int(not c.held and c.pos[2] < BOX_WALL_H and bool(
+                self.box.contains(c.pos[:2], margin=CUBE / 2 - 0.005))))
         elif self.task == "pickplace-multicolor":
             rec.update(commanded=self.cubes[0].colour, distractor=self.cubes[1].colour, side=self.side,
-                       approach=int(tr["commit"] == 0), grasp=int(0 in tr["lifted"]),
-                       wrong_cube=int(tr["commit"] == 1))
+                       approach=int(tr["commit"] == 0), grasp=int(0 in tr["lifted"]), wrong_cube=int(tr["commit"] == 1))
         else:
-            cl = self.cloth
-            g = tr["cloth_grasp"]
-            point = tr["attempt"] if tr["attempt"] is not None else tr["low_xy"]
+            cl, g = self.cloth, tr["cloth_grasp"]
             corners0 = g["corners"] if g is not None else cl.x[cl.corners]
-            committed = committed_corner(point, corners0[:, :2])
+            committed = committed_corner(tr["attempt"] if tr["attempt"] is not None else tr["low_xy"], corners0[:, :2])
             if self.task == "cloth-corner-box":                        # "the correct visible cloth corner"
-                target = self.target_corner
-                rec["target_id"] = int(committed == target)
+                target, rec["target_id"] = self.target_corner, int(committed == self.target_corner)
             else:                                                    # "a visible cloth corner" (Sec. 7.1.4)
                 target = committed if committed is not None else self.target_corner
                 rec["target_id"] = int(committed is not None)
-            grasp = 0.0
-            if g is not None and tr["cloth_lifted"]:
-                grasp = distance_score(np.linalg.norm(g["point"][:2] - corners0[target, :2]))
-            rec["grasp"] = grasp
+            rec["grasp"] = distance_score(np.linalg.norm(g["point"][:2] - corners0[target, :2])) \
+                if g is not None and tr["cloth_lifted"] else 0.0
             if self.task == "cloth-corner-box":
                 inside = self.box.contains(cl.x[:, :2]) & (cl.x[:, 2] < BOX_WALL_H + 0.02)
                 rec["placement"] = int(cl.pinned is None and inside.mean() >= 0.5)
             else:
-                k = cl.corners
-                d = np.linalg.norm(cl.x[k[target], :2] - cl.x[k[cl.opposite(target)], :2])
+                d = np.linalg.norm(cl.x[cl.corners[target], :2] - cl.x[cl.corners[cl.opposite(target)], :2])
                 rec["fold"] = distance_score(d) if cl.pinned is None else 0.0
         return rec
-
-    def _in_box(self, c):
-        return (not c.held and bool(self.box.contains(c.pos[:2], margin=CUBE / 2 - 0.005))
-                and c.pos[2] < BOX_WALL_H)
 
 
 def distance_score(d):
@@ -1015,26 +894,22 @@ def distance_score(d):
 
 
 def committed_corner(point_xy, corners_xy, radius=0.05):
-    """Index of the cloth corner the gripper committed to: the nearest corner to where it first came down /
-    closed, if within radius (m); None if it never came down near a corner."""
+    """Index of the cloth corner the gripper committed to: the nearest corner to where it first came down / closed,
+    if within radius (m); None if it never came down near a corner."""
     if point_xy is None:
         return None
     d = np.linalg.norm(np.asarray(corners_xy) - np.asarray(point_xy)[None], axis=1)
-    k = int(np.argmin(d))
-    return k if d[k] <= radius else None
+    return int(np.argmin(d)) if d.min() <= radius else None
 
 
-# ==================================================================================================
-# 8. Scripted experts: end-effector waypoints -> IK -> smooth joint-space interpolation -> FK poses
-# ==================================================================================================
+# === 8. Scripted experts: end-effector waypoints -> IK -> smooth joint-space interpolation -> FK poses ==========
 
 PAN_AXIS_XY = np.array([0.0388353, 0.0])          # shoulder_pan axis position in base_link (URDF)
 
 
 def down_rotation(yaw):
     """EE orientation with the approach axis (z) pointing down and the EE x axis at world yaw."""
-    x = np.array([math.cos(yaw), math.sin(yaw), 0.0])
-    z = np.array([0.0, 0.0, -1.0])
+    x, z = np.array([math.cos(yaw), math.sin(yaw), 0.0]), np.array([0.0, 0.0, -1.0])
     return np.stack([x, np.cross(z, x), z], 1)
 
 
@@ -1042,167 +917,145 @@ class Expert:
     """Scripted demonstrator (Sec. 7.1: rest -> vertical approach -> grasp -> transport -> release -> rest).
     Waypoints are planned in end-effector space from the true object state at reset, solved with robot.ik
     (warm-started along the path), interpolated smoothly in joint space at the control rate, and returned as
-    absolute ee6d poses fk(q) so every action is exactly reachable. Small randomisation (timing, heights,
-    drop point) makes demonstrations differ."""
+    absolute ee6d poses fk(q) so every action is exactly reachable. Small randomisation (timing, heights, drop
+    point) makes demonstrations differ."""
 
     def __init__(self, world, seed=None):
-        self.world = world
-        self.seed = seed
-        self._episode = None
-        self.plan = None
+        self.world, self.seed, self._episode, self.plan = world, seed, None, None
 
     @property
     def done(self):
-        self._ensure_plan()
-        return self.world.t >= len(self.plan)
+        return self.world.t >= len(self._ensure_plan())
 
     def chunk(self, n=30):
         """The next n ee6d actions (n, 20) from the world's current step (the last pose repeats at the end)."""
-        self._ensure_plan()
-        idx = np.minimum(np.arange(self.world.t, self.world.t + n), len(self.plan) - 1)
-        return self.plan[idx].copy()
+        plan = self._ensure_plan()
+        return plan[np.minimum(np.arange(self.world.t, self.world.t + n), len(plan) - 1)].copy()
 
     def act(self):
         return self.chunk(1)[0]
 
     def _ensure_plan(self):
         if self._episode != self.world.resets:
-            self._episode = self.world.resets
-            self.plan = self._make_plan()
+            self._episode, self.plan = self.world.resets, self._make_plan()
+        return self.plan
 
-    # ---------------------------------------------------------------- planning
     def _make_plan(self):
         w = self.world
         rng = np.random.default_rng([w.seed, w.episode, 7] if self.seed is None else [self.seed, w.episode])
         q0, _, g0 = w.arm.read()
-        hz = w.control_hz
-        self._rng = rng
-        waypoints = self._waypoints(rng)                           # list of (tcp xyz, yaw, gripper, seconds, w)
-        qs, gs = [q0], [float(g0)]
-        q = q0.copy()
-        for pos, yaw, g, secs, wopen, vertical in waypoints:
+        qs, gs, q = [q0], [float(g0)], q0.copy()
+        for pos, yaw, g, secs, wopen, vertical in self._waypoints(rng):   # tcp xyz, yaw, gripper, s, opening, down
             R = down_rotation(yaw)
-            p = np.asarray(pos) - R @ tcp_local(wopen)
-            q_new, info = robot.ik(robot.make_pose(p, R), q, rot_weight=0.1 if vertical else 0.02,
-                                   max_iters=60, restarts=False)
-            n = max(1, int(round(secs * hz * rng.uniform(0.92, 1.08))))
+            q_new, _ = robot.ik(robot.make_pose(np.asarray(pos) - R @ tcp_local(wopen), R), q,
+                                rot_weight=0.1 if vertical else 0.02, max_iters=60, restarts=False)
+            n = max(1, int(round(secs * w.control_hz * rng.uniform(0.92, 1.08))))
             s = 0.5 - 0.5 * np.cos(np.pi * np.arange(1, n + 1) / n)  # cosine ease in/out
             qs.extend(q + s[:, None] * (q_new - q))
             gs.extend([g] * n)
             q = q_new
-        qs = np.array(qs)
-        T = robot.fk(qs)
         plan = np.zeros((len(qs), 20))
-        plan[:, :10] = robot.pose_to_ee6d(T, np.array(gs))
+        plan[:, :10] = robot.pose_to_ee6d(robot.fk(np.array(qs)), np.array(gs))
         return plan[1:]
 
-    def _yaw_at(self, xy, face_yaw=None):
-        """Natural EE yaw for a vertical grasp at xy (wrist roll near 0), optionally turned by at most 45 deg
-        so the jaws close on a pair of faces of an object whose face normal is at face_yaw."""
-        phi = math.atan2(xy[1] - PAN_AXIS_XY[1], xy[0] - PAN_AXIS_XY[0])
-        a = phi + math.pi
-        if face_yaw is not None:
-            a += (face_yaw - a + math.pi / 4) % (math.pi / 2) - math.pi / 4
-        return a
+    @staticmethod
+    def _yaw_at(xy, face_yaw=None):
+        """Natural EE yaw for a vertical grasp at xy (wrist roll near 0), optionally turned by at most 45 deg so the
+        jaws close on a pair of faces of an object whose face normal is at face_yaw."""
+        a = math.atan2(xy[1] - PAN_AXIS_XY[1], xy[0] - PAN_AXIS_XY[0]) + math.pi
+        return a if face_yaw is None else a + (face_yaw - a + math.pi / 4) % (math.pi / 2) - math.pi / 4
 
     def _waypoints(self, rng):
-        w = self.world
-        u = lambda lo, hi: float(rng.uniform(lo, hi))
-        rest_tcp = robot.fk(SIM_REST_Q)
-        WOPEN = jaw_opening(JAW_OPEN_RAD)
+        """(tcp xyz, yaw, gripper, seconds, jaw opening planned for, vertical?) for the task at hand."""
+        w, u = self.world, lambda lo, hi: float(rng.uniform(lo, hi))
+        rest, wopen = robot.fk(SIM_REST_Q)[:3, 3], jaw_opening(JAW_OPEN_RAD)
+        home = lambda: [(tuple(rest), self._yaw_at(rest[:2]), 0.0, u(2.0, 2.4), wopen, False),   # drawn last
+                        (tuple(rest), self._yaw_at(rest[:2]), 0.0, 0.6, wopen, False)]
         if w.cubes:
             c = w.cubes[w.commanded]
-            yaw = self._yaw_at(c.pos[:2], c.yaw)
-            cx, cy = c.pos[:2]
+            (cx, cy), yaw, wc = c.pos[:2], self._yaw_at(c.pos[:2], c.yaw), CUBE
             hover = CUBE + u(0.035, 0.045)
             bx, by = np.array(w.box.centre) + rng.uniform(-0.012, 0.012, 2)
-            byaw = self._yaw_at((bx, by))
-            lift = u(0.105, 0.115)
-            wc = CUBE
+            byaw, lift = self._yaw_at((bx, by)), u(0.105, 0.115)
             first = [((cx, cy, hover), yaw, 0.0, u(2.2, 2.6), wc, True)]
             if len(w.cubes) > 1:
                 # Multicolour: first to a ready pose above the middle of the two cubes (nothing in the arm's pose
-                # says which cube yet), then over the commanded one. Our choice (the thesis shows no trajectory):
-                # a direct rest -> cube move reveals the chosen side in the arm's pose within ~0.5 s, so only a
-                # few frames per episode need the colour word and a tiny policy never learned it (it picked a
-                # side at random); with this shared first leg ~2.5 s of every demonstration need it.
+                # says which cube yet), then over the commanded one. Our choice (the thesis shows no trajectory): a
+                # direct rest -> cube move reveals the chosen side in the arm's pose within ~0.5 s, so only a few
+                # frames per episode need the colour word and a tiny policy never learned it (it picked a side at
+                # random); with this shared first leg ~2.5 s of every demonstration need it.
                 mx, my = np.mean([k.pos[:2] for k in w.cubes], axis=0)
                 first = [((mx, my, READY_Z), self._yaw_at((mx, my)), 0.0, u(2.2, 2.6), wc, True),
                          ((cx, cy, hover), yaw, 0.0, u(1.4, 1.6), wc, True)]
-            return first + [
-                    ((cx, cy, CUBE / 2 + 0.012), yaw, 0.0, u(1.0, 1.2), wc, True),
-                    ((cx, cy, CUBE / 2 + 0.002), yaw, 0.0, 0.6, wc, True),
-                    ((cx, cy, CUBE / 2 + 0.002), yaw, 1.0, 1.0, wc, True),
-                    ((cx, cy, lift), yaw, 1.0, 1.2, wc, False),
-                    ((bx, by, lift + 0.005), byaw, 1.0, u(2.0, 2.4), wc, False),
-                    ((bx, by, lift), byaw, 0.0, 0.8, wc, False),
-                    (tuple(rest_tcp[:3, 3]), self._yaw_at(rest_tcp[:2, 3]), 0.0, u(2.0, 2.4), WOPEN, False),
-                    (tuple(rest_tcp[:3, 3]), self._yaw_at(rest_tcp[:2, 3]), 0.0, 0.6, WOPEN, False)]
-        cl = w.cloth
-        C = cl.x[cl.corners[w.target_corner]]
-        F = cl.x[cl.corners[cl.opposite(w.target_corner)]]
-        centre = cl.x.mean(0)
-        inward = (centre[:2] - C[:2]) / np.linalg.norm(centre[:2] - C[:2])
-        g = C[:2] + inward * u(0.004, 0.008)                       # pinch just inside the corner
-        yaw = self._yaw_at(g)
-        pinch = (g[0], g[1], CLOTH_T + 0.010)
+            return first + [((cx, cy, CUBE / 2 + 0.012), yaw, 0.0, u(1.0, 1.2), wc, True),
+                            ((cx, cy, CUBE / 2 + 0.002), yaw, 0.0, 0.6, wc, True),
+                            ((cx, cy, CUBE / 2 + 0.002), yaw, 1.0, 1.0, wc, True),
+                            ((cx, cy, lift), yaw, 1.0, 1.2, wc, False),
+                            ((bx, by, lift + 0.005), byaw, 1.0, u(2.0, 2.4), wc, False),
+                            ((bx, by, lift), byaw, 0.0, 0.8, wc, False)] + home()
+        cl, k = w.cloth, w.target_corner
+        C, F = cl.x[cl.corners[k]], cl.x[cl.corners[cl.opposite(k)]]
+        g = C[:2] + cl.inward(k) * u(0.004, 0.008)                  # pinch just inside the corner
+        yaw, pinch = self._yaw_at(g), (g[0], g[1], C[2] + 0.010)    # a folded corner lies a layer higher
         # the fixed jaw stays where it is and the moving jaw closes onto it: plan the closed-jaw grasp point
         wp = [((g[0], g[1], 0.07), yaw, 0.0, u(2.2, 2.6), 0.0, True),
               ((g[0], g[1], 0.025), yaw, 0.0, u(1.0, 1.2), 0.0, True),
-              (pinch, yaw, 0.0, 0.5, 0.0, True),
-              (pinch, yaw, 1.0, 0.9, 0.0, True)]
+              (pinch, yaw, 0.0, 0.5, 0.0, True), (pinch, yaw, 1.0, 0.9, 0.0, True)]
         if w.task == "cloth-corner-box":
             bx, by = np.array(w.box.centre)
             tx, ty = bx + u(-0.01, 0.01), by - u(0.02, 0.035)
+            ty_yaw = self._yaw_at((tx, ty))
             wp += [((g[0], g[1], u(0.13, 0.14)), yaw, 1.0, 1.4, 0.0, False),
-                   ((tx, ty, 0.13), self._yaw_at((tx, ty)), 1.0, u(2.4, 2.8), 0.0, False),
-                   ((tx, ty, 0.08), self._yaw_at((tx, ty)), 1.0, 1.0, 0.0, False),
-                   ((tx, ty, 0.08), self._yaw_at((tx, ty)), 0.0, 0.8, 0.0, False)]
-        else:
-            # fold along a half-circle about the midpoint of the diagonal (thesis Sec. 7.1.4: corner onto the
-            # opposite corner), low and flat so the lower half is never dragged; stop a little short of the
-            # opposite corner because the draped top layer spreads out as it settles
-            d = F[:2] - C[:2]
-            end = F[:2] - d / np.linalg.norm(d) * u(0.004, 0.008)
-            M = (g + end) / 2
-            h = u(0.065, 0.075)
-            for a in np.linspace(0.0, math.pi, 7)[1:]:
-                xy = M + (g - M) * math.cos(a)
-                wp.append(((xy[0], xy[1], CLOTH_T + 0.012 + h * math.sin(a)), self._yaw_at(xy), 1.0,
-                           u(0.5, 0.6), 0.0, False))
-            wp += [((end[0], end[1], 0.014), self._yaw_at(end), 1.0, 0.6, 0.0, True),
-                   ((end[0], end[1], 0.014), self._yaw_at(end), 0.0, 0.7, 0.0, True),
-                   ((end[0], end[1], 0.06), self._yaw_at(end), 0.0, 0.8, 0.0, False)]
-        wp += [(tuple(rest_tcp[:3, 3]), self._yaw_at(rest_tcp[:2, 3]), 0.0, u(2.0, 2.4), WOPEN, False),
-               (tuple(rest_tcp[:3, 3]), self._yaw_at(rest_tcp[:2, 3]), 0.0, 0.6, WOPEN, False)]
-        return wp
+                   ((tx, ty, 0.13), ty_yaw, 1.0, u(2.4, 2.8), 0.0, False),
+                   ((tx, ty, 0.08), ty_yaw, 1.0, 1.0, 0.0, False), ((tx, ty, 0.08), ty_yaw, 0.0, 0.8, 0.0, False)]
+            return wp + home()
+        # fold along a half-circle about the midpoint of the diagonal (Sec. 7.1.4: corner onto the opposite corner),
+        # low and flat so the lower half is never dragged; stop a little short of the opposite corner because the
+        # draped top layer spreads out as it settles
+        d = F[:2] - C[:2]
+        end = F[:2] - d / np.linalg.norm(d) * u(0.004, 0.008)
+        M, h = (g + end) / 2, u(0.065, 0.075)
+        for a in np.linspace(0.0, math.pi, 7)[1:]:
+            xy = M + (g - M) * math.cos(a)
+            wp.append(((xy[0], xy[1], CLOTH_T + 0.012 + h * math.sin(a)), self._yaw_at(xy), 1.0, u(0.5, 0.6), 0.0,
+                       False))
+        ey = self._yaw_at(end)
+        return wp + [((end[0], end[1], 0.014), ey, 1.0, 0.6, 0.0, True),
+                     ((end[0], end[1], 0.014), ey, 0.0, 0.7, 0.0, True),
+                     ((end[0], end[1], 0.06), ey, 0.0, 0.8, 0.0, False)] + home()
 
 
-# ==================================================================================================
-# 9. CLI: demo filmstrip, expert scoring, speed check
-# ==================================================================================================
+# === 9. CLI: demo filmstrip, expert scoring, speed check =========================================================
 
 def run_expert_episode(world, config=None, record=False, every=1, **layout):
     """Reset, run the scripted expert to its end, return (trial record, list of observations if record)."""
     world.reset(config=config, **layout)
-    expert = Expert(world)
-    frames = []
+    expert, frames = Expert(world), []
     while not expert.done and not world.done:
         if record and world.t % every == 0:
             frames.append(world.observe(annotations=False))
         world.step(expert.act())
-    if record:
-        frames.append(world.observe(annotations=False))
-    return world.score(), frames
+    return world.score(), frames + ([world.observe(annotations=False)] if record else [])
 
 
 def filmstrip(frames, path, n=8):
     """Write a PNG: n evenly spaced frames, primary view on top, wrist view below."""
+    import io
+    from model import write_atomic                      # the project's one file writer (lazy: no torch at import)
     idx = np.linspace(0, len(frames) - 1, min(n, len(frames))).round().astype(int)
-    top = np.concatenate([frames[i]["primary"] for i in idx], 1)
-    bot = np.concatenate([frames[i]["wrist"] for i in idx], 1)
-    Image.fromarray(np.concatenate([top, bot], 0)).save(path)
+    buf = io.BytesIO()
+    Image.fromarray(np.concatenate([np.concatenate([frames[i][v] for i in idx], 1) for v in ("primary", "wrist")],
+                                   0)).save(buf, format="PNG")
+    write_atomic(path, buf.getvalue())
     return path
+
+
+def _at_least(lo):
+    def parse(text):
+        if not text.lstrip("-").isdigit() or int(text) < lo:
+            raise argparse.ArgumentTypeError(f"{text!r} is not a whole number >= {lo}")
+        return int(text)
+    return parse
 
 
 def main(argv=None):
@@ -1211,72 +1064,68 @@ def main(argv=None):
     d = sub.add_parser("demo", help="run the scripted expert once and write a filmstrip PNG")
     d.add_argument("--task", default="pickplace-multicolor", choices=TASKS)
     d.add_argument("--out", default="runs/sim_demo", help="output folder (created)")
-    d.add_argument("--seed", type=int, default=0, help="episode seed (layout and expert randomisation)")
-    d.add_argument("--image-size", type=int, default=128, help="square image side in pixels (model: 64 tiny, 224 full)")
+    d.add_argument("--seed", type=_at_least(0), default=0, help="episode seed (layout and expert randomisation)")
+    d.add_argument("--image-size", type=_at_least(16), default=128,
+                   help="square image side in pixels (model: 64 tiny, 224 full)")
     d.add_argument("--eval-config", default=None, help="index/name of an evaluation layout instead of a training one")
-    d.add_argument("--frames", type=int, default=8, help="frames in the filmstrip")
+    d.add_argument("--frames", type=_at_least(1), default=8, help="frames in the filmstrip")
     s = sub.add_parser("score", help="run the expert on N episodes and print success rates + JSONL records")
     s.add_argument("--task", default="pickplace-orange", choices=TASKS)
-    s.add_argument("--episodes", type=int, default=20, help="number of seeded episodes")
+    s.add_argument("--episodes", type=_at_least(1), default=20, help="number of seeded episodes")
     s.add_argument("--eval", action="store_true", help="cycle through the evaluation layouts instead of training ones")
     s.add_argument("--jsonl", default=None, help="append the trial records to this file")
     b = sub.add_parser("bench", help="render and step speed on this CPU (one core)")
-    b.add_argument("--image-size", type=int, default=128)
+    b.add_argument("--image-size", type=_at_least(16), default=128)
     args = ap.parse_args(argv)
-
-    if args.cmd == "demo":
-        os.makedirs(args.out, exist_ok=True)
-        w = World(args.task, seed=args.seed, image_size=args.image_size)
-        cfg = None
-        if args.eval_config is not None:
-            names = [c for c, _ in eval_layouts(args.task)]
-            cfg = names[int(args.eval_config)] if args.eval_config.isdigit() else args.eval_config
-        rec, frames = run_expert_episode(w, config=cfg, record=True)
-        path = filmstrip(frames, os.path.join(args.out, f"{args.task}_seed{args.seed}.png"), args.frames)
-        print(f"{args.task}: '{w.instruction}' {len(frames) - 1} steps ({(len(frames) - 1) / w.control_hz:.1f} s "
-              f"simulated) -> {path}")
-        print(json.dumps(rec))
-    elif args.cmd == "score":
-        w = World(args.task, seed=0)
-        layouts = eval_layouts(args.task)
-        recs = []
-        for ep in range(args.episodes):
-            w.reset(seed=ep)
-            cfg = layouts[ep % len(layouts)][0] if args.eval else None
-            rec, _ = run_expert_episode(w, config=cfg)
-            rec["trial"] = ep
-            recs.append(rec)
-        keys = [k for k, v in recs[0].items() if k not in ("model", "task", "config", "trial", "commanded",
-                                                            "distractor", "side")]
-        print(f"{args.task}: {args.episodes} expert episodes: " +
-              ", ".join(f"{k} {np.mean([r[k] for r in recs]):.3f}" for k in keys))
-        if args.jsonl:
-            with open(args.jsonl, "a") as f:
-                for r in recs:
-                    f.write(json.dumps(r) + "\n")
-    elif args.cmd == "bench":
-        w = World("cloth-corner-fold", seed=0, image_size=args.image_size)
-        e = Expert(w)
-        for _ in range(40):
-            w.step(e.act())
-        obs = w.observe(annotations=False)
-        V = w._merge(*w._scene_parts(w.ee_pose(), w._opening()))
-        n = 200
-        t = time.process_time()
-        for _ in range(n):
-            render(V, w.primary, w.light)
-        dt = (time.process_time() - t) / n
-        t = time.process_time()
-        for _ in range(20):
-            w.observe(annotations=True)
-        do = (time.process_time() - t) / 20
-        t = time.process_time()
-        for _ in range(40):
-            w.step(e.act())
-        ds = (time.process_time() - t) / 40
-        print(f"render {args.image_size}x{args.image_size} ({len(V[0])} quads): {1 / dt:.0f} frames/s; "
-              f"observe (2 views + annotations): {1 / do:.0f} /s; control step (cloth held): {ds * 1e3:.1f} ms")
+    try:
+        if args.cmd == "demo":
+            w, cfg = World(args.task, seed=args.seed, image_size=args.image_size), args.eval_config
+            if cfg is not None:
+                names = [c for c, _ in eval_layouts(args.task)]
+                cfg = names[int(cfg)] if cfg.isdigit() and int(cfg) < len(names) else cfg
+            rec, frames = run_expert_episode(w, config=cfg, record=True)
+            os.makedirs(args.out, exist_ok=True)
+            path = filmstrip(frames, os.path.join(args.out, f"{args.task}_seed{args.seed}.png"), args.frames)
+            print(f"{args.task}: '{w.instruction}' {len(frames) - 1} steps ({(len(frames) - 1) / w.control_hz:.1f} s "
+                  f"simulated) -> {path}")
+            print(json.dumps(rec))
+        elif args.cmd == "score":
+            w, layouts, recs = World(args.task, seed=0), eval_layouts(args.task), []
+            for ep in range(args.episodes):
+                w.reset(seed=ep)
+                rec, _ = run_expert_episode(w, config=layouts[ep % len(layouts)][0] if args.eval else None)
+                recs.append(dict(rec, trial=ep))
+            keys = [k for k in recs[0] if k not in ("model", "task", "config", "trial", "commanded", "distractor",
+                                                    "side")]
+            print(f"{args.task}: {args.episodes} expert episodes: " +
+                  ", ".join(f"{k} {np.mean([r[k] for r in recs]):.3f}" for k in keys))
+            if args.jsonl:                               # appended: the old lines and the new ones, written atomically
+                from model import write_atomic
+                old = open(args.jsonl).read() if os.path.exists(args.jsonl) else ""
+                write_atomic(args.jsonl, old + "".join(json.dumps(r) + "\n" for r in recs))
+        elif args.cmd == "bench":
+            w = World("cloth-corner-fold", seed=0, image_size=args.image_size)
+            e = Expert(w)
+            for _ in range(40):
+                w.step(e.act())
+            V = sum(w._scene_parts(w.ee_pose(), w._opening()), Scene()).arrays()
+            t = time.process_time()
+            for _ in range(200):
+                render(V, w.primary, w.light)
+            dt, t = (time.process_time() - t) / 200, time.process_time()
+            for _ in range(20):
+                w.observe(annotations=True)
+            do, t = (time.process_time() - t) / 20, time.process_time()
+            for _ in range(40):
+                w.step(e.act())
+            ds = (time.process_time() - t) / 40
+            print(f"render {args.image_size}x{args.image_size} ({len(V[0])} quads): {1 / dt:.0f} frames/s; "
+                  f"observe (2 views + annotations): {1 / do:.0f} /s; control step (cloth held): {ds * 1e3:.1f} ms")
+    except (ValueError, OSError) as e:                  # a bad layout name, an unwritable --out: one line, exit 2
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    return 0
 
 
 if __name__ == "__main__":
-    main()
+    sys.exit(main())

@@ -237,6 +237,38 @@ def test_cloth_annotations_corners_and_target():
     assert vis[k] and not vis[cl.opposite(k)]
 
 
+def test_cloth_eval_layouts_make_finding_the_corner_hard():
+    # issue 15 item 4 (thesis Figs. 6-7): besides a flat cloth with a corner toward the camera, the evaluation
+    # cloths are folded, hide a corner, or offer a second visible corner nearly as close to the camera as the
+    # demonstrated one; the demonstrations cover such cloths. Camera distances are computed here independently.
+    eye = np.array(sim.PRIMARY_EYE)
+    w = sim.World("cloth-corner-box", seed=0, image_size=64, driver="kinematic")
+    margins, hidden = [], []
+    for cfg, kw in sim.eval_layouts("cloth-corner-box"):
+        w.reset(config=cfg)
+        P = w.cloth.x[w.cloth.corners]
+        vis = w.observe()["annotations"]["corners_visible"]
+        d = np.where(vis, np.linalg.norm(P - eye, axis=1), np.inf)
+        assert w.target_corner == int(np.argmin(d)) and vis[w.target_corner]
+        margins.append(np.sort(d)[1] - np.sort(d)[0])                   # runner-up visible corner: how much farther
+        hidden.append(not vis.all())
+    assert margins[0] > 0.04 and not hidden[0]                           # config 0: the easy, flat reference
+    assert sum(m < 0.03 for m in margins) >= 2                           # a competing corner within 3 cm
+    assert any(hidden)                                                   # a corner covered by a fold
+    assert sum("fold_rank" in kw for _, kw in sim.eval_layouts("cloth-corner-box")) >= 2
+    # folded cloth: the corner nearest the camera before folding is no longer the demonstrated one
+    w.reset(config=2)
+    fresh = sim.Cloth(np.array(sim.EVAL_CLOTH["cloth-corner-box"][2]["cloth_xy"]),
+                      math.radians(sim.EVAL_CLOTH["cloth-corner-box"][2]["cloth_yaw_deg"]))
+    nearest_flat = int(np.argmin(np.linalg.norm(fresh.x[fresh.corners] - eye, axis=1)))
+    assert w.target_corner != nearest_flat and w.cloth.x[w.cloth.corners[nearest_flat], 2] > 2 * sim.CLOTH_T
+    # training layouts cover every orientation and fold about half of the cloths
+    rng = np.random.default_rng(0)
+    lays = [sim.sample_layout("cloth-corner-box", rng) for _ in range(400)]
+    yaw = np.array([L["cloth_yaw_deg"] for L in lays])
+    assert yaw.min() < 5 and yaw.max() > 85 and 0.4 < np.mean(["fold_rank" in L for L in lays]) < 0.7
+
+
 def test_lighting_and_camera_jitter_knobs():
     base = sim.World("pickplace-orange", seed=0, image_size=48, driver="kinematic")
     img0 = base.observe(annotations=False)["primary"].astype(float)
