@@ -216,7 +216,8 @@ def toy_features(image_size):
     cam = {"dtype": "image", "shape": [H, W, 3], "names": ["height", "width", "channels"]}
     vec = lambda n, names=None: {"dtype": "float32", "shape": [n], "names": names}
     f = {"observation.state": vec(6, JOINT_FEATURE_NAMES), "action": vec(6, JOINT_FEATURE_NAMES),
-         "observation.ee6d": vec(20), "action.ee6d": vec(20), TOY_CAMERAS["primary"]: cam, TOY_CAMERAS["wrist"]: dict(cam)}
+         "observation.ee6d": vec(20), "action.ee6d": vec(20), TOY_CAMERAS["primary"]: cam,
+         TOY_CAMERAS["wrist"]: dict(cam)}
     f.update({k: _scalar_feature("float32" if k == "timestamp" else "int64") for k in DEFAULT_FEATURES})
     return f
 
@@ -895,11 +896,11 @@ def check_stats(stats, where="the training episodes"):
 
 
 def normalize_proprio(x, stats):
-    return (x - np.asarray(stats["proprio_mean"], dtype=np.float32)) / np.asarray(stats["proprio_std"], dtype=np.float32)
+    return (x - np.float32(stats["proprio_mean"])) / np.float32(stats["proprio_std"])
 
 
 def unnormalize_proprio(x, stats):
-    return x * np.asarray(stats["proprio_std"], dtype=np.float32) + np.asarray(stats["proprio_mean"], dtype=np.float32)
+    return x * np.float32(stats["proprio_std"]) + np.float32(stats["proprio_mean"])
 
 
 def prepare_proprio(state_ee6d, stats):
@@ -907,7 +908,7 @@ def prepare_proprio(state_ee6d, stats):
     normalised proprio the policy was trained on: gripper dims 9 and 19 binarised at 0.5 as in TrainView."""
     x = np.array(state_ee6d, dtype=np.float32)
     x[..., 9] = binarise_gripper(x[..., 9], 0.5, closed_below=False)
-    x[..., 19] = np.where(np.any(x[..., 10:19] != 0, axis=-1), binarise_gripper(x[..., 19], 0.5, closed_below=False), 0.0)
+    x[..., 19] = np.where(np.any(x[..., 10:19] != 0, axis=-1), binarise_gripper(x[..., 19], 0.5, False), 0.0)
     return normalize_proprio(x, stats)
 
 
@@ -1090,8 +1091,9 @@ def write_lerobot(src, out, codec=None):
         for k in ds.vector_keys:
             cols[k].append(np.asarray(arr[k], dtype=np.float32).reshape(n, -1))
         task_of = [ds.task_of(ep["start"] + i) for i in f]
-        for k, v in (("timestamp", (f / ds.fps).astype(np.float32)), ("frame_index", f), ("episode_index", np.full(n, e)),
-                     ("index", ep["start"] + f), ("task_index", np.array([tasks.index(t) for t in task_of]))):
+        for k, v in (("timestamp", (f / ds.fps).astype(np.float32)), ("frame_index", f),
+                     ("episode_index", np.full(n, e)), ("index", ep["start"] + f),
+                     ("task_index", np.array([tasks.index(t) for t in task_of]))):
             cols[k].append(v if k == "timestamp" else v.astype(np.int64))
         ep_rows.append({"episode_index": e, "tasks": sorted(set(task_of)), "length": n, "data/chunk_index": 0,
                         "data/file_index": 0, "dataset_from_index": ep["start"], "dataset_to_index": ep["stop"],
@@ -1105,8 +1107,8 @@ def write_lerobot(src, out, codec=None):
     hf.update({k: {"dtype": str(cols[k].dtype), "_type": "Value"} for k in DEFAULT_FEATURES})
     meta = {b"huggingface": json.dumps({"info": {"features": hf}}).encode()}  # what `datasets` writes (facts L1.1)
     os.makedirs(os.path.join(tmp, "data", "chunk-000"))
-    pq.write_table(pa.table(table).replace_schema_metadata(meta), os.path.join(tmp, "data", "chunk-000",
-                                                                               "file-000.parquet"), compression="snappy")
+    pq.write_table(pa.table(table).replace_schema_metadata(meta),
+                   os.path.join(tmp, "data", "chunk-000", "file-000.parquet"), compression="snappy")
     features = {k: dict(ds.features[k]) for k in ds.vector_keys}
     features.update({k: _scalar_feature("float32" if k == "timestamp" else "int64") for k in DEFAULT_FEATURES})
     stats = {k: _feature_stats(cols[k]) for k in ds.vector_keys + list(DEFAULT_FEATURES)}
@@ -1120,7 +1122,8 @@ def write_lerobot(src, out, codec=None):
                                 "video.is_depth_map": False, "video.fps": ds.fps, "video.channels": 3,
                                 "has_audio": False}}
         sub = frames[:: max(1, len(frames) // 100)].astype(np.float64) / 255.0   # camera stats in [0,1], (3,1,1)
-        stats[k] = {s: [[[float(v)]] for v in getattr(np, s)(sub.reshape(-1, 3), 0)] for s in ("min", "max", "mean", "std")}
+        stats[k] = {s: [[[float(v)]] for v in getattr(np, s)(sub.reshape(-1, 3), 0)]
+                    for s in ("min", "max", "mean", "std")}
         stats[k]["count"] = [len(sub)]
         for row, ep in zip(ep_rows, ds.episodes):
             row.update({f"videos/{k}/chunk_index": 0, f"videos/{k}/file_index": 0,
@@ -1270,7 +1273,8 @@ def main(argv=None):
             cfg.primary_camera, cfg.wrist_camera, cfg.tolerance_s = a.primary_camera, a.wrist_camera, a.tolerance_s
             tl, vl, conf = make_loaders(a.dir, cfg)
             for k, v in next(iter(tl)).items():
-                print(f"{k:16s} {tuple(v.shape) if hasattr(v, 'shape') else type(v).__name__} {getattr(v, 'dtype', '')}")
+                shape = tuple(v.shape) if hasattr(v, "shape") else type(v).__name__
+                print(f"{k:16s} {shape} {getattr(v, 'dtype', '')}")
             print(f"train samples {len(tl.dataset)}  val samples {len(vl.dataset) if vl else 0}  "
                   f"proprio mean[:3] {np.round(conf['proprio_mean'][:3], 4).tolist()}")
     except (DatasetError, ImportError, IndexError, ValueError) as e:
