@@ -151,20 +151,18 @@ def _poison(dst, key, row, value):
     pq.write_table(t.set_column(t.column_names.index(key), key, arr), p)
 
 
-def test_non_finite_state_or_action_is_refused_before_statistics(tmp_path):
+def test_non_finite_state_or_action_is_refused_before_statistics(tmp_path, capsys):
     # issue 14 item 2: one NaN in observation.state gave NaN statistics and NaN training, exit code 0
     dst = _copy_fixture(tmp_path)
     _poison(dst, "observation.state", 24 + 7, np.nan)                          # episode 1 (24 frames before), frame 7
     with pytest.raises(data.DatasetError, match=r"'observation.state' .*nan.* episode 1, frame 7"):
         data.TrainView(str(dst), data.DataConfig.preset("tiny"))
-    r = subprocess.run([sys.executable, os.path.join(ROOT, "data.py"), "batch", str(dst)], capture_output=True,
-                       text=True, cwd=ROOT)
-    assert r.returncode == 2 and "episode 1, frame 7" in r.stderr and r.stderr.count("\n") == 1
+    assert data.main(["batch", str(dst)]) == 2
+    err = capsys.readouterr().err
+    assert "episode 1, frame 7" in err and err.count("\n") == 1
     # frame --json still shows the stored frame, as valid JSON: NaN becomes null (issue 14 item 9)
-    r = subprocess.run([sys.executable, os.path.join(ROOT, "data.py"), "frame", str(dst), "31", "--json"],
-                       capture_output=True, text=True, cwd=ROOT)
-    assert r.returncode == 0, r.stderr
-    d = json.loads(r.stdout, parse_constant=lambda c: pytest.fail(f"bare {c} in data.py frame --json"))
+    assert data.main(["frame", str(dst), "31", "--json"]) == 0
+    d = json.loads(capsys.readouterr().out, parse_constant=lambda c: pytest.fail(f"bare {c} in frame --json"))
     assert d["observation.state"][1] is None and d["observation.state"][0] == fixture_state(1, 7, 30)[0]
     _poison(dst, "observation.state", 31, 0.0)
     _poison(dst, "action", 54 + 3, -np.inf)                                   # inf in the action: episode 2, frame 3

@@ -3,15 +3,13 @@ toy-world oracle features; precomputed-map loading; the teacher cache. "facts E2
 docs/facts.md."""
 import math
 import os
-import subprocess
-import sys
 
 import numpy as np
 import pytest
 import torch
 import torch.nn.functional as F
 
-from conftest import FIXTURES, ROOT
+from conftest import FIXTURES
 import experts
 from experts import (DinoV2ViTB14, cedirnet_targets, localize_corners, interpolate_pos_embed, load_dinov2,
                      oracle_semantic_patch_features, oracle_direction_targets, TeacherCache, CeDiRNetMapFolder,
@@ -99,14 +97,15 @@ def test_official_state_dict_loads_strictly_and_forward_matches_reference(tmp_pa
         load_dinov2(str(bad))
 
 
-def test_missing_weights_say_how_to_get_them(tmp_path):
+def test_missing_weights_say_how_to_get_them(tmp_path, capsys):
     with pytest.raises(FileNotFoundError, match="dl.fbaipublicfiles.com/dinov2/dinov2_vitb14"):
         load_dinov2(str(tmp_path / "nope.pth"))
-    # the CLI refuses with one line and exit code 2: missing weights, malformed --corners (was a traceback)
+    # the CLI refuses with one line and exit code 2: missing weights (was exit 1), malformed --corners (a traceback)
     for argv in (["dinov2", "--weights", str(tmp_path / "nope.pth"), "--image", "x.png"],
                  ["cedirnet", "--corners", "10,12", "5"]):
-        r = subprocess.run([sys.executable, os.path.join(ROOT, "experts.py"), *argv], capture_output=True, text=True)
-        assert r.returncode == 2 and r.stderr.count("\n") == 1 and "Traceback" not in r.stderr, r.stderr
+        assert experts._main(argv) == 2
+        err = capsys.readouterr().err
+        assert err.count("\n") == 1 and err.startswith("error: "), err
 
 
 def _bicubic_1d_weights(src, n, A=-0.75):
