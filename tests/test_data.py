@@ -141,6 +141,41 @@ def test_v30_variations_task_column_missing_stats_extra_keys(tmp_path):
     assert data.frame_summary(ds, 54)["observation.state"] == fixture_state(2, 0, 36)
 
 
+def _poison(dst, key, row, value):
+    """Set one number of a vector column of the fixture copy's data file (row = global frame index)."""
+    p = dst / "data" / "chunk-000" / "file-000.parquet"
+    t = pq.read_table(p)
+    col = np.asarray(t[key].to_pylist(), np.float32)
+    col[row, 1] = value
+    arr = pa.FixedSizeListArray.from_arrays(pa.array(col.reshape(-1)), col.shape[1])
+    pq.write_table(t.set_column(t.column_names.index(key), key, arr), p)
+
+
+def test_non_finite_state_or_action_is_refused_before_statistics(tmp_path, capsys):
+    # issue 14 item 2: one NaN in observation.state gave NaN statistics and NaN training, exit code 0
+    dst = _copy_fixture(tmp_path)
+    _poison(dst, "observation.state", 24 + 7, np.nan)                          # episode 1 (24 frames before), frame 7
+    with pytest.raises(data.DatasetError, match=r"'observation.state' .*nan.* episode 1, frame 7"):
+        data.TrainView(str(dst), data.DataConfig.preset("tiny"))
+    assert data.main(["batch", str(dst)]) == 2
+    err = capsys.readouterr().err
+    assert "episode 1, frame 7" in err and err.count("\n") == 1
+    # frame --json still shows the stored frame, as valid JSON: NaN becomes null (issue 14 item 9)
+    assert data.main(["frame", str(dst), "31", "--json"]) == 0
+    d = json.loads(capsys.readouterr().out, parse_constant=lambda c: pytest.fail(f"bare {c} in frame --json"))
+    assert d["observation.state"][1] is None and d["observation.state"][0] == fixture_state(1, 7, 30)[0]
+    _poison(dst, "observation.state", 31, 0.0)
+    _poison(dst, "action", 54 + 3, -np.inf)                                   # inf in the action: episode 2, frame 3
+    with pytest.raises(data.DatasetError, match=r"'action' .*-inf.* episode 2, frame 3"):
+        data.TrainView(str(dst), data.DataConfig.preset("tiny"))
+    # statistics are checked too (e.g. ones read back from a corrupt config.json)
+    with pytest.raises(data.DatasetError, match="not finite"), np.errstate(all="ignore"):
+        data.proprio_stats(np.array([[np.inf] * 20, [0.0] * 20]))
+    with pytest.raises(data.DatasetError, match="not finite"):
+        data.TrainView(FIX, data.DataConfig.preset("tiny"), stats={"proprio_mean": [0.0] * 20,
+                                                                 "proprio_std": [float("nan")] * 20})
+
+
 def test_missing_field_and_corrupt_files_give_clear_errors(tmp_path):
     dst = _copy_fixture(tmp_path)
     info = json.loads((dst / "meta" / "info.json").read_text())
@@ -454,9 +489,9 @@ def test_generate_reload_show_and_lerobot_round_trip(tmp_path):
     assert np.array_equal(toy.images("observation.images.front", 0, [0])[0], o["primary"])
     np.testing.assert_allclose(ann["target_px"][0], o["annotations"]["target_px"], atol=1e-4)
     assert np.array_equal(ann["segmentation"][0], o["annotations"]["segmentation"])
-    # the commanded cube's label sits under its annotated pixel
+    # the orange cube's label (by colour) sits under its annotated pixel
     x, y = ann["target_px"][0].astype(int)
-    assert ann["segmentation"][0][y, x] == sim.SEG["cube0"]
+    assert ann["segmentation"][0][y, x] == sim.SEG["cube_orange"]
     # LeRobot v3.0 export read back by our own reader
     back = data.open_dataset(lr)
     assert (back.format, back.num_frames, back.fps, back.tasks) == ("lerobot-v3.0", n, 7.5, d["tasks"])
@@ -519,3 +554,17 @@ def test_oversample_start_repeats_only_the_first_frames(fixture_ds):
     assert v.oversample_start(0, 5) == 0 and len(v) == 35                   # nothing early: nothing added
     with pytest.raises(ValueError, match="repeat >= 1"):
         v.oversample_start(2, 0)
+
+
+def test_generate_refuses_a_foreign_folder_and_bad_values(tmp_path, capsys):
+    # a non-empty folder that is not a toy dataset is not ours to write into: refused, nothing in it changes
+    busy = tmp_path / "notes"
+    busy.mkdir()
+    (busy / "notes.txt").write_text("mine")
+    assert data.main(["generate", "--task", "pickplace-orange", "--out", str(busy), "--no-progress"]) == 2
+    assert sorted(os.listdir(busy)) == ["notes.txt"] and (busy / "notes.txt").read_text() == "mine"
+    assert "not a toy dataset" in capsys.readouterr().err
+    for argv in (["--episodes", "0"], ["--scale", "-1"], ["--image-size", "8"]):   # refused before any work
+        with pytest.raises(SystemExit) as e:
+            data.main(["generate", "--task", "pickplace-orange", "--out", str(tmp_path / "new"), *argv])
+        assert e.value.code == 2 and not (tmp_path / "new").exists()

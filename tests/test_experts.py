@@ -97,9 +97,15 @@ def test_official_state_dict_loads_strictly_and_forward_matches_reference(tmp_pa
         load_dinov2(str(bad))
 
 
-def test_missing_weights_say_how_to_get_them(tmp_path):
+def test_missing_weights_say_how_to_get_them(tmp_path, capsys):
     with pytest.raises(FileNotFoundError, match="dl.fbaipublicfiles.com/dinov2/dinov2_vitb14"):
         load_dinov2(str(tmp_path / "nope.pth"))
+    # the CLI refuses with one line and exit code 2: missing weights (was exit 1), malformed --corners (a traceback)
+    for argv in (["dinov2", "--weights", str(tmp_path / "nope.pth"), "--image", "x.png"],
+                 ["cedirnet", "--corners", "10,12", "5"]):
+        assert experts._main(argv) == 2
+        err = capsys.readouterr().err
+        assert err.count("\n") == 1 and err.startswith("error: "), err
 
 
 def _bicubic_1d_weights(src, n, A=-0.75):
@@ -144,7 +150,7 @@ def test_preprocess_normalises_and_resizes():
     img = np.full((2, 48, 64, 3), 124, np.uint8)
     x = dinov2_preprocess(img, size=28)
     assert x.shape == (2, 3, 28, 28) and x.dtype == torch.float32
-    expect = (124 / 255 - np.array(experts.IMAGENET_MEAN)) / np.array(experts.IMAGENET_STD)
+    expect = (124 / 255 - np.array([0.485, 0.456, 0.406])) / np.array([0.229, 0.224, 0.225])   # DINOv2 eval transform
     assert np.allclose(x[0, :, 5, 7].numpy(), expect, atol=1e-5)
     assert dinov2_preprocess(img, size=28, mode="center_crop").shape == (2, 3, 28, 28)
     with pytest.raises(ValueError, match="multiple of"):
@@ -260,3 +266,34 @@ def test_teacher_cache_computes_once(tmp_path):
     assert not [f for f in os.listdir(tmp_path) if ".tmp" in f]
     with pytest.raises(ValueError, match="plain file name"):
         c.get("../evil", teacher, 1.0)
+
+
+def test_oracle_targets_do_not_depend_on_the_instruction():
+    # Issue 15 item 1: a real DINOv2 / CeDiRNet sees the image, never the instruction. Same scene (orange cube on
+    # the left, blue on the right), the other colour commanded: images, segmentation and both oracle targets match.
+    import sim
+    obs = []
+    for commanded, distractor, side in (("orange", "blue", "L"), ("blue", "orange", "R")):
+        w = sim.World("pickplace-multicolor", seed=3, image_size=64, driver="kinematic")
+        w.reset(commanded=commanded, distractor=distractor, side=side, box_side="L")
+        obs.append(w.observe())
+    a, b = obs
+    assert a["instruction"] != b["instruction"]
+    assert np.array_equal(a["primary"], b["primary"]) and np.array_equal(a["wrist"], b["wrist"])
+    sa, sb = a["annotations"]["segmentation"], b["annotations"]["segmentation"]
+    assert np.array_equal(sa, sb)
+    # labels name what is seen: the cube on the image's left (side L) is the orange one in both scenes
+    left, right = sa[:, :32], sa[:, 32:]
+    assert (left == sim.SEG["cube_orange"]).sum() >= 12 and not (right == sim.SEG["cube_orange"]).any()
+    assert (right == sim.SEG["cube_blue"]).sum() >= 12 and not (left == sim.SEG["cube_blue"]).any()
+    fa, fb = (oracle_semantic_patch_features(s, 4, len(sim.SEG), dim=32) for s in (sa, sb))
+    assert np.array_equal(fa, fb)
+    # the CeDiRNet stand-in: every visible corner, whichever one the expert demonstrates
+    w = sim.World("cloth-corner-box", seed=0, image_size=64, driver="kinematic")
+    w.reset(config=0)
+    ann = w.observe()["annotations"]
+    t0, _ = oracle_direction_targets(ann["corners_px"], 64, 64)
+    assert len(ann["corners_px"]) == 4
+    w.target_corner = (w.target_corner + 1) % 4
+    t1, _ = oracle_direction_targets(w.observe()["annotations"]["corners_px"], 64, 64)
+    assert np.array_equal(t0, t1)
