@@ -210,8 +210,11 @@ class Teachers:
     cedirnet: CeDiRNet maps (cedirnet_maps, dense), else the toy ORACLE's direction field toward the annotated
     corners; dino: DINOv2 ViT-B/14 (dino_weights), else the toy ORACLE (segmentation class histograms, projected)."""
 
-    def __init__(self, decoders, dino_weights=None, cedirnet_maps=None, num_classes=8, device="cpu",
+    def __init__(self, decoders, dino_weights=None, cedirnet_maps=None, num_classes=None, device="cpu",
                  cache_dir=None, memory=True):
+        if num_classes is None:                  # the oracle's classes default to the toy world's appearance labels
+            import sim
+            num_classes = len(sim.SEG)
         self.decoders, self.num_classes = decoders, num_classes
         self.dino = experts.DinoV2Teacher(dino_weights, device=device) if dino_weights and "dino" in decoders else None
         self.maps = experts.CeDiRNetMapFolder(cedirnet_maps) if cedirnet_maps else None
