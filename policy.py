@@ -135,10 +135,7 @@ def build_policy(init, device="cpu", *, preset="tiny", decoders="kept", guide=("
                  detach_guidance=False, cache_z=False, source="--init"):
     """init: None (scratch) or (tensors, config). decoders: "none" | "new" (one per `guide` name, or the saved one of
     that name) | "need" (the checkpoint's, required) | "kept" (the checkpoint's, if any). fusion_mode: P_g, gates."""
-    tensors, icfg = init if init is not None else ({}, None)
-    for k, v in tensors.items():                                              # refuse a diverged run's weights
-        if v.is_floating_point() and not bool(torch.isfinite(v).all()):
-            raise ValueError(f"{source}: tensor {k} holds NaN/inf; use a checkpoint from before the run diverged")
+    tensors, icfg = init if init is not None else ({}, None)   # non-finite weights: refused by load_checkpoint
     mcfg = model_config(icfg, preset)
     xvla = XVLA(mcfg)
     if init is not None:

@@ -21,7 +21,7 @@ import torch
 import data
 import policy as pol
 import train
-from model import XVLA, XVLAConfig, load_checkpoint, load_safetensors, save_safetensors
+from model import XVLA, CheckpointError, XVLAConfig, load_checkpoint, load_safetensors, save_safetensors
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 INSTRUCTION = "Pick up a visible corner of the cloth and fold it over to the opposite side"
@@ -469,7 +469,7 @@ def test_init_from_non_finite_weights_is_refused(chain, toy, tmp_path):
     key = sorted(k for k in w if k.startswith("model.transformer."))[0]
     w[key] = w[key].clone().fill_(float("inf"))
     save_safetensors(w, str(bad / "model.safetensors"))
-    with pytest.raises(ValueError, match=f"tensor {key} holds NaN/inf"):
+    with pytest.raises(CheckpointError, match=f"tensor '{key}' holds NaN or infinite values"):
         run(["--regime", "control", "--init", str(bad), "--data", toy, "--out", str(tmp_path / "o")] + FAST)
     assert not (tmp_path / "o").exists()
 
