@@ -875,7 +875,10 @@ def cmd_robot(args, input_fn=input, print_fn=print):
     """Trials on the arm: for each planned trial the operator sets the scene up, the policy runs closed loop for
     the time limit (Ctrl-C ends a trial early), the operator scores each stage on the scene as the policy left it
     (the arm holds its pose), the arm drives back to its start pose and the record is appended at once. Torque is
-    switched off on every exit path (robot.SO101 context), after the arm is back at its start pose."""
+    switched off on every exit path (robot.SO101 context), after the arm is back at its start pose.
+    --dry-run opens the bus read-only (robot.SO101 dry_run): it reads, compares the servos' registers with the
+    calibration and reports what a real run would write, computes every goal and prints it -- and sends nothing
+    that changes a servo (no EEPROM write, no Goal_Position, no torque change)."""
     import robot
     import sim
     if args.task not in sim.TASKS:
@@ -898,12 +901,17 @@ def cmd_robot(args, input_fn=input, print_fn=print):
     factor = max(1, int(round(hz / 7.5)))                                      # data rate 7.5 Hz (§7.2)
     limit = args.time_limit or sim.EPISODE_SECONDS[args.task]
     written = 0
-    with robot.SO101(robot.FeetechBus(port), cal) as arm:                      # torque off on exit / Ctrl-C / error
-        arm.connect(configure=not args.dry_run, enable_torque=not args.dry_run)   # dry run: registers untouched
-        if args.dry_run:                                                       # compute everything, send no goal
-            def dry_write(raw, _cal=arm.cal):
-                raw = np.array([min(max(int(r), _cal[n].range_min), _cal[n].range_max)
-                                for r, n in zip(raw, robot.MOTOR_NAMES)])
+    with robot.SO101(robot.FeetechBus(port), cal, dry_run=args.dry_run) as arm:   # torque off on exit / Ctrl-C
+        writes = arm.connect()
+        if args.dry_run:                                                       # report; the bus is read-only
+            for sid, name, reg, now, want in writes:
+                print_fn(f"  dry run: a real run would write servo {sid} ({name}) {reg} {now} -> {want}")
+            print_fn(f"  dry run: {len(writes)} register write(s) differ" if writes else
+                     "  dry run: the servos' registers already match the calibration and configuration")
+            send = arm.write_goal_raw                                          # clamps only, sends nothing
+
+            def dry_write(raw):
+                raw = send(raw)
                 print_fn(f"    dry-run goal raw {raw.tolist()} (ids 1-6: {', '.join(robot.MOTOR_NAMES)})")
                 return raw
             arm.write_goal_raw = dry_write
@@ -1089,7 +1097,9 @@ def build_parser():
     r.add_argument("--calibration", default=None, help="LeRobot calibration JSON of the arm (robot.py calibrate)")
     r.add_argument("--cameras", nargs="+", default=["primary=fake", "wrist=fake"],
                    help="primary=/dev/videoN wrist=/dev/videoM (PyAV v4l2), or =fake for a test pattern")
-    r.add_argument("--dry-run", action="store_true", help="torque stays off; goals are printed, never sent")
+    r.add_argument("--dry-run", action="store_true",
+                   help="read-only: reports the register writes a real run would make and prints every goal; sends "
+                        "nothing that changes a servo (no EEPROM write, no goal, no torque change)")
     r.add_argument("--trials", type=int, default=None, help="trials over the layouts (default 4 per layout)")
     r.add_argument("--replan", type=int, default=30, help="actions executed per policy call")
     r.add_argument("--control-hz", type=float, default=30.0,

@@ -1,5 +1,7 @@
-"""robot.py -- the SO-101 (SO-ARM101) arm: kinematics, Feetech STS3215 bus over pyserial, calibration,
-EMA-filtered IK controller and an emulated servo bus (thesis Sec. 7 setup, Sec. 9 EMA / IK consistency).
+"""robot.py -- the SO-101 (SO-ARM101) arm (thesis §7 setup, §9 EMA / IK consistency), in the order data flows:
+Feetech STS3215 protocol -> bus over pyserial -> LeRobot-compatible calibration -> the arm -> URDF kinematics and
+damped-least-squares IK -> the EMA-filtered controller; last, an emulated servo bus on a simulated clock (tests and
+the toy world, sim.py) and the command line.
 
 Run it:
     python robot.py demo --emulated                 # controller on a short chunk over the emulated bus (CPU, ~1 s;
@@ -9,25 +11,29 @@ Run it:
     python robot.py ping --port /dev/ttyACM0        # real arm: ping ids 1..6 (model 777, firmware, voltage)
     python robot.py read --port /dev/ttyACM0 --calibration cal.json   # present joints (raw, deg, rad)
     python robot.py calibrate --port /dev/ttyACM0 --calibration cal.json   # interactive, LeRobot procedure
-    python robot.py torque-off --port /dev/ttyACM0
+    python robot.py torque-off --port /dev/ttyACM0  # (--port emulated: the same on the emulated servos)
 
-Dimension legend:
-    q      (5,)  arm joints, URDF radians, order JOINT_NAMES (shoulder_pan, shoulder_lift, elbow_flex,
-                 wrist_flex, wrist_roll); zero = middle of each calibrated range
-    T      (4,4) homogeneous pose of gripper_frame_link in base_link (metres)
-    rot6d  (6,)  first two columns of R written row by row [r00, r01, r10, r11, r20, r21]
-                 (docs/conventions.md "Actions")
-    ee6d   (10,) [x, y, z, rot6d(6), gripper] per arm; gripper 1 = closed (docs/conventions.md "Actions");
-                 20 = two arms
-    raw    (6,)  servo steps in the offset-corrected frame (Present_Position), order MOTOR_NAMES
-    N            batch of joint vectors / IK seeds
+Dimensions and units (metres, radians; degrees only at the LeRobot calibration boundary):
+    q      (5,)  arm joints, URDF rad, order JOINT_NAMES; zero = middle of each calibrated range
+    T      (4,4) homogeneous pose of gripper_frame_link in base_link
+    rot6d  (6,)  first two columns of R written row by row [r00, r01, r10, r11, r20, r21] (docs/conventions.md
+                 "Actions")
+    ee6d   (10,) [x, y, z, rot6d, gripper] per arm, gripper 1 = closed; 20 = two arms (the first is driven)
+    raw    (6,)  servo steps (4096 per turn) in the offset-corrected frame (Present_Position), order MOTOR_NAMES;
+                 gripper opening 0 = closed .. 1 = open
+    J      (6,5) IK Jacobian: position rows (m/rad), then rot_weight x orientation rows
+    N            a batch (of joint vectors, poses, IK seeds)
 
-Sources: "facts Sn.n" means a section of docs/facts.md (part S, the SO-101 arm). The URDF is
+On a real arm: a dry run (SO101(..., dry_run=True)) sends no write at all; torque goes on with every goal
+inside the calibrated range, and every goal written is clamped into it; a non-finite or malformed action is
+refused before anything is sent; disconnect switches torque off on every servo even if interrupted once.
+
+Sources: "facts Sn.n" is a section of docs/facts.md (part S, the SO-101 arm). The URDF is
 assets/so101/so101_new_calib_nomesh.urdf (TheRobotStudio SO-ARM100 @ fda892c, meshes removed); "memory table" is
 Feetech's STS3215 memory table V3.6 (tests/fixtures/so101/sts3215_memory_table_feetech_v3.6.csv); "protocol manual"
-is Feetech's Serial Bus Smart Control Servo Communication Protocol Manual V1.01; "LeRobot <file>" is a source file of
-LeRobot 0.6.1 (PyPI), path relative to its lerobot/ package.
-Departures from the thesis (which used LeRobot + placo): own multi-iteration damped-least-squares IK instead of
+is Feetech's Serial Bus Smart Control Servo Communication Protocol Manual V1.01; "LeRobot <file>" is a source file
+of LeRobot 0.6.1 (PyPI), path relative to its lerobot/ package.
+Departures from the thesis (which used LeRobot + placo): our own multi-iteration Levenberg-Marquardt IK instead of
 placo's single QP step per call (facts S5.1); the EMA constant is not given in the thesis (ours: alpha = 0.5).
 """
 import argparse
@@ -37,17 +43,17 @@ import os
 import sys
 import threading
 import time
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, fields
 
 import numpy as np
 
 # ==================================================================================================
-# 1. Kinematics (facts S3.1-S3.3): URDF joint table, FK, damped-least-squares IK, rot6d / ee6d helpers
+# 0. The arm at a glance: URDF joints (facts S3.1) and motor ids (LeRobot robots/so_follower)
 # ==================================================================================================
 
-# Joint table copied from so101_new_calib_nomesh.urdf (TheRobotStudio SO-ARM100 @ fda892c), values exactly as
-# written there (3.14159 and 1.5708 literally, facts S3.1). (name, origin xyz, origin rpy, limits).
-# Chain base_link -> shoulder_link -> upper_arm_link -> lower_arm_link -> wrist_link -> gripper_link.
+# Copied from so101_new_calib_nomesh.urdf, values exactly as written there (3.14159 and 1.5708 literally):
+# (name, origin xyz, origin rpy, limits). Every joint turns about its own z axis. Chain base_link ->
+# shoulder_link -> upper_arm_link -> lower_arm_link -> wrist_link -> gripper_link.
 _URDF_JOINTS = [
     ("shoulder_pan", (0.0388353, -8.97657e-09, 0.0624), (3.14159, 4.18253e-17, -3.14159), (-1.91986, 1.91986)),
     ("shoulder_lift", (-0.0303992, -0.0182778, -0.0542), (-1.5708, -1.5708, 0.0), (-1.74533, 1.74533)),
@@ -55,264 +61,22 @@ _URDF_JOINTS = [
     ("wrist_flex", (-0.1349, 0.0052, 3.62355e-17), (4.02456e-15, 8.67362e-16, -1.5708), (-1.65806, 1.65806)),
     ("wrist_roll", (5.55112e-17, -0.0611, 0.0181), (1.5708, 0.0486795, 3.14159), (-2.74385, 2.84121)),
 ]
-# gripper_link -> gripper_frame_link (fixed joint "gripper_frame_joint"): the EE frame LeRobot's IK targets.
-_URDF_EE = ((-0.0079, -0.000218121, -0.0981274), (0.0, 3.14159, 0.0))
-# The jaw joint "gripper" (gripper_link -> moving_jaw_so101_v1_link): closed at the lower limit (facts S3.1).
-GRIPPER_LIMITS_RAD = (-0.174533, 1.74533)
-
+_URDF_EE = ((-0.0079, -0.000218121, -0.0981274), (0.0, 3.14159, 0.0))   # gripper_link -> gripper_frame_link
+GRIPPER_LIMITS_RAD = (-0.174533, 1.74533)                        # jaw joint "gripper": closed at the lower limit
 JOINT_NAMES = [j[0] for j in _URDF_JOINTS]                       # the 5 arm joints, FK order
 JOINT_LIMITS_RAD = np.array([j[3] for j in _URDF_JOINTS])       # (5, 2) [lower, upper]
-# Ready pose used as IK fallback seed and as the emulator's power-on pose: jaw pointing down and forward,
-# EE about 0.21 m in front of the base, 0.11 m up, every joint well inside its limits (chosen with fk()).
+# Ready pose (IK fallback seed, the emulator's power-on pose): jaw down and forward, EE ~0.21 m in front of the
+# base and 0.11 m up, every joint well inside its limits (chosen with fk()).
 REST_Q = np.array([0.0, -0.5, 0.5, 1.2, 0.0])
-
-
-def _origin(xyz, rpy):
-    """URDF <origin>: Trans(xyz) . Rz(yaw) . Ry(pitch) . Rx(roll) (ROS URDF convention, facts S3.1)."""
-    r, p, y = rpy
-    cr, sr, cp, sp, cy, sy = math.cos(r), math.sin(r), math.cos(p), math.sin(p), math.cos(y), math.sin(y)
-    T = np.eye(4)
-    T[:3, :3] = [[cy * cp, cy * sp * sr - sy * cr, cy * sp * cr + sy * sr],
-                 [sy * cp, sy * sp * sr + cy * cr, sy * sp * cr - cy * sr],
-                 [-sp, cp * sr, cp * cr]]
-    T[:3, 3] = xyz
-    return T
-
-
-_O = np.stack([_origin(xyz, rpy) for _, xyz, rpy, _ in _URDF_JOINTS])  # (5, 4, 4) fixed joint origins
-_O_EE = _origin(*_URDF_EE)                                                 # (4, 4)
-
-
-def fk_chain(q):
-    """q (N, 5) -> T_ee (N, 4, 4), joint axes z (N, 5, 3) and joint origins o (N, 5, 3), all in base_link.
-    Every joint rotates about its own z (URDF axis 0 0 1): T_child = T_parent . O_i . Rz(q_i); O_i . Rz(q) only
-    mixes O_i's first two columns, and leaves the z axis and origin of the joint frame unchanged."""
-    N = q.shape[0]
-    c, s = np.cos(q)[..., None], np.sin(q)[..., None]                # (N, 5, 1)
-    M = np.broadcast_to(_O, (N, 5, 4, 4)).copy()                      # (N, 5, 4, 4) = O_i . Rz(q_i)
-    M[..., 0] = c * _O[None, :, :, 0] + s * _O[None, :, :, 1]
-    M[..., 1] = c * _O[None, :, :, 1] - s * _O[None, :, :, 0]
-    T = M[:, 0]
-    frames = [T]
-    for i in range(1, 5):
-        T = T @ M[:, i]
-        frames.append(T)
-    F = np.stack(frames, 1)                                           # (N, 5, 4, 4) joint frames
-    return T @ _O_EE, F[:, :, :3, 2], F[:, :, :3, 3]
-
-
-def fk(q):
-    """Forward kinematics base_link -> gripper_frame_link. q (5,) rad -> (4, 4); q (N, 5) -> (N, 4, 4)."""
-    q = np.asarray(q, dtype=np.float64)
-    if q.shape[-1] != 5:
-        raise ValueError(f"fk expects 5 arm joint angles in radians ({', '.join(JOINT_NAMES)}), got shape {q.shape}")
-    T, _, _ = fk_chain(q.reshape(-1, 5))
-    return T.reshape(q.shape[:-1] + (4, 4))
-
-
-def _rotvec(R):
-    """Rotation matrices (N, 3, 3) -> rotation vectors (N, 3) (log map), robust near 0 and near pi."""
-    tr = R[:, 0, 0] + R[:, 1, 1] + R[:, 2, 2]
-    ang = np.arccos(np.clip((tr - 1.0) / 2.0, -1.0, 1.0))              # (N,)
-    v = np.stack([R[:, 2, 1] - R[:, 1, 2], R[:, 0, 2] - R[:, 2, 0], R[:, 1, 0] - R[:, 0, 1]], -1)  # 2 sin(a) axis
-    s = np.sin(ang)
-    small = s < 1e-7
-    fac = np.where(small, 0.5 + ang ** 2 / 12.0, ang / (2.0 * np.where(small, 1.0, s)))
-    out = v * fac[:, None]
-    near_pi = small & (ang > 3.0)
-    if near_pi.any():                                               # axis from the symmetric part R = 2aa^T - I
-        for k in np.nonzero(near_pi)[0]:
-            B = (R[k] + np.eye(3)) / 2.0
-            i = int(np.argmax(np.diag(B)))
-            a = B[:, i] / math.sqrt(max(B[i, i], 1e-300))
-            out[k] = ang[k] * a
-    return out
-
-
-def rot6d_to_matrix(v):
-    """(..., 6) [r00, r01, r10, r11, r20, r21] -> (..., 3, 3) by Gram-Schmidt on the two columns (docs/conventions.md
-    "Actions")."""
-    v = np.asarray(v, dtype=np.float64)
-    a1, a2 = v[..., 0::2], v[..., 1::2]                              # (..., 3) first and second column
-    n1 = np.linalg.norm(a1, axis=-1, keepdims=True)
-    if np.any(n1 < 1e-9):
-        raise ValueError("rot6d has a zero first column; expected [r00, r01, r10, r11, r20, r21] of a rotation")
-    b1 = a1 / n1
-    a2 = a2 - np.sum(b1 * a2, -1, keepdims=True) * b1
-    n2 = np.linalg.norm(a2, axis=-1, keepdims=True)
-    if np.any(n2 < 1e-9):
-        raise ValueError("rot6d columns are parallel; expected two independent columns of a rotation matrix")
-    b2 = a2 / n2
-    b3 = np.cross(b1, b2)
-    return np.stack([b1, b2, b3], axis=-1)                          # columns b1 b2 b3
-
-
-def matrix_to_rot6d(R):
-    """(..., 3, 3) -> (..., 6): first two columns written row by row (docs/conventions.md "Actions")."""
-    R = np.asarray(R, dtype=np.float64)
-    return R[..., :, :2].reshape(R.shape[:-2] + (6,))
-
-
-def pose_to_ee6d(T, gripper=0.0):
-    """(..., 4, 4) pose + gripper (1 = closed) -> (..., 10) [xyz, rot6d, gripper]."""
-    T = np.asarray(T, dtype=np.float64)
-    g = np.broadcast_to(np.asarray(gripper, dtype=np.float64), T.shape[:-2])[..., None]
-    return np.concatenate([T[..., :3, 3], matrix_to_rot6d(T[..., :3, :3]), g], -1)
-
-
-def ee6d_to_pose(v):
-    """(..., 10) (or the first arm of a (..., 20) action) -> ((..., 4, 4) pose, (...) gripper)."""
-    v = np.asarray(v, dtype=np.float64)
-    if v.shape[-1] not in (10, 20):
-        raise ValueError(f"ee6d vector must have 10 (one arm) or 20 (two arms) numbers, got shape {v.shape}")
-    T = np.zeros(v.shape[:-1] + (4, 4))
-    T[..., :3, :3] = rot6d_to_matrix(v[..., 3:9])
-    T[..., :3, 3] = v[..., 0:3]
-    T[..., 3, 3] = 1.0
-    return T, v[..., 9]
-
-
-def make_pose(xyz, R=None):
-    """Build a (4, 4) pose from a position and an optional rotation (default identity)."""
-    T = np.eye(4)
-    T[:3, 3] = xyz
-    if R is not None:
-        T[:3, :3] = R
-    return T
-
-
-def _ik_solve(T_target, q0, rot_weight, pos_tol, rot_tol, max_iters, lo, hi):
-    """Batched Levenberg-Marquardt from N seeds q0 (N, 5) toward one target. Returns q (N, 5), pos_err (N,),
-    rot_err (N,), iters (N,). Residual e = [p* - p ; w . log(R* R^T)] (6,), geometric Jacobian
-    J = [z_i x (p - o_i) ; w . z_i] (6, 5); step (J^T J + lam I) dq = J^T e, clipped to the joint limits;
-    a step that does not lower 0.5|e|^2 is rejected and lam grows (classic LM, damping = DLS)."""
-    N = q0.shape[0]
-    p_t, R_t = T_target[:3, 3], T_target[:3, :3]
-    q = np.clip(q0.astype(np.float64), lo, hi)
-
-    def residual(q):
-        T, z, o = fk_chain(q)
-        p = T[:, :3, 3]
-        r = _rotvec(R_t @ np.swapaxes(T[:, :3, :3], 1, 2))                # (N, 3) rotation still to go
-        return np.concatenate([p_t - p, rot_weight * r], 1), p, z, o, r  # e (N, 6)
-
-    e, p, z, o, r = residual(q)
-
-    E = 0.5 * np.sum(e * e, 1)                                      # (N,)
-    lam = np.full(N, 1e-3)
-    active = np.ones(N, bool)
-    iters = np.zeros(N, int)
-    eye = np.eye(5)
-    for _ in range(max_iters):
-        pe = np.linalg.norm(e[:, :3], axis=1)
-        re = np.linalg.norm(r, axis=1)
-        # converged well inside tolerance (so a slow last step does not stop us just at the edge)
-        active &= ~((pe < 0.1 * pos_tol) & (re < 0.1 * rot_tol))
-        if not active.any():
-            break
-        a = np.nonzero(active)[0]
-        za, d = z[a], p[a, None, :] - o[a]                          # (n, 5, 3) axes, lever arms
-        Jv = np.stack([za[..., 1] * d[..., 2] - za[..., 2] * d[..., 1], za[..., 2] * d[..., 0] - za[..., 0] * d[..., 2],
-                       za[..., 0] * d[..., 1] - za[..., 1] * d[..., 0]], -1)   # z_i x (p - o_i)
-        J = np.concatenate([Jv, rot_weight * z[a]], 2).transpose(0, 2, 1)  # (n, 6, 5)
-        # active set: a joint resting on a limit whose descent direction points outward is frozen (its column
-        # zeroed) so the other joints can still move, instead of the whole step being distorted by clipping
-        g = (e[a, None, :] @ J)[:, 0]                                # (n, 5) = J^T e
-        qa = q[a]
-        blocked = ((qa <= lo + 1e-12) & (g < 0)) | ((qa >= hi - 1e-12) & (g > 0))
-        J = J * ~blocked[:, None, :]
-        JT = J.transpose(0, 2, 1)
-        H = JT @ J + lam[a, None, None] * eye                       # (n, 5, 5)
-        g = g * ~blocked
-        dq = np.linalg.solve(H, g[..., None])[..., 0]
-        q_new = np.clip(q[a] + dq, lo, hi)
-        e_new, p_new, z_new, o_new, r_new = residual(q_new)
-        E_new = 0.5 * np.sum(e_new * e_new, 1)
-        E_old = E[a]
-        better = E_new < E_old
-        b = a[better]
-        q[b], e[b], p[b], z[b], o[b], r[b], E[b] = q_new[better], e_new[better], p_new[better], z_new[better], \
-            o_new[better], r_new[better], E_new[better]
-        lam[b] = np.maximum(lam[b] * 0.3, 1e-9)
-        lam[a[~better]] *= 5.0
-        iters[a] += 1
-        # stationary: no decrease possible any more (a limit, an infeasible orientation, an unreachable target);
-        # 1e-7 rad is far below one servo step (1.5e-3 rad), 1e-10 relative decrease is numerical noise
-        small = better & ((np.abs(dq).max(1) < 1e-7) | (E_new > (1.0 - 1e-10) * E_old))
-        stuck = (~better & (lam[a] > 1e6)) | small
-        active[a[stuck]] = False
-    return q, np.linalg.norm(e[:, :3], axis=1), np.linalg.norm(r, axis=1), iters
-
-
-# Fixed restart seeds (deterministic): REST_Q, zero, and a seeded uniform spread inside the limits.
-_RESTART_SEEDS = np.concatenate([REST_Q[None], np.zeros((1, 5)),
-                                 np.random.default_rng(0).uniform(JOINT_LIMITS_RAD[:, 0] * 0.9,
-                                                                  JOINT_LIMITS_RAD[:, 1] * 0.9, (22, 5))])
-
-
-def ik(T_target, q_seed=None, rot_weight=0.1, pos_tol=5e-4, rot_tol=1e-3, max_iters=100, restarts=True,
-       max_jump=None, limits=None, restart_above_m=0.0):
-    """Numeric IK for gripper_frame_link: damped least squares from the warm-start seed, then (if that does not
-    converge) a batched restart from fixed seeds, keeping the converged solution closest to the seed.
-
-    T_target  (4, 4) desired pose in base_link. A 5-DOF arm cannot reach every orientation: the rotation residual
-              is weighted by rot_weight (metres per radian; LeRobot uses 0.01, facts S5.1; 0.1 as in facts S4.1).
-    q_seed    (5,) current joints (warm start); default REST_Q.
-    max_jump  if set (rad), a solution whose largest joint change from q_seed exceeds it is refused as a branch flip
-              (elbow-up/down or wrist-roll pi flips, facts S6.3); the local (seed-side) result is returned instead.
-    limits    (5, 2) joint limits in rad (default JOINT_LIMITS_RAD; pass the calibrated range to be stricter).
-    restart_above_m  restarts run only when the local solve stalls farther than this from the target position
-              (or runs out of iterations). Default 0: restart whenever the pose is not reached. Per-tick callers
-              with policy poses (off the 5-D pose manifold, never exactly reachable) pass a few mm, as Controller
-              does, so that a least-squares projection near the seed is not followed by a ~20 ms restart.
-    Returns (q (5,), info) with info: success, pos_err_m, rot_err_rad, iters, restarted, branch_flip.
-    success = pos_err_m < pos_tol and rot_err_rad * rot_weight < rot_tol (position-equivalent metres);
-    rot_weight=0 solves for position only (rot_err_rad is still reported).
-    Never raises on an unreachable target: success=False and the residual of the best least-squares fit."""
-    T_target = np.asarray(T_target, dtype=np.float64)
-    if T_target.shape != (4, 4) or not np.all(np.isfinite(T_target)):
-        raise ValueError(f"ik expects a finite (4, 4) pose, got shape {T_target.shape}")
-    q_seed = REST_Q if q_seed is None else np.asarray(q_seed, dtype=np.float64).reshape(5)
-    lim = JOINT_LIMITS_RAD if limits is None else np.asarray(limits, dtype=np.float64)
-    lo, hi = lim[:, 0], lim[:, 1]
-    if rot_weight < 0:
-        raise ValueError(f"rot_weight must be >= 0 (0 = position only), got {rot_weight}")
-    rtol = rot_tol / rot_weight if rot_weight > 0 else np.inf      # rot tolerance in radians
-    q, pe, re, it = _ik_solve(T_target, q_seed[None], rot_weight, pos_tol, rtol, max_iters, lo, hi)
-    best, info = q[0], dict(success=bool(pe[0] < pos_tol and re[0] < rtol), pos_err_m=float(pe[0]),
-                            rot_err_rad=float(re[0]), iters=int(it[0]), restarted=False, branch_flip=False)
-    if info["success"] or not restarts or (pe[0] < restart_above_m and it[0] < max_iters):
-        # (optionally) close in position but not within tolerance: the weighted least-squares projection of a pose
-        # off the arm's 5-D pose manifold; restarting would cost ~20 ms and only risk another branch
-        return best, info
-    seeds = np.clip(np.concatenate([_RESTART_SEEDS, q_seed[None] + 0.3 * np.sign(REST_Q - q_seed)]), lo, hi)
-    qs, pes, res, its = _ik_solve(T_target, seeds, rot_weight, pos_tol, rtol, max_iters, lo, hi)
-    ok = (pes < pos_tol) & (res < rtol)
-    info["iters"] += int(its.max())
-    info["restarted"] = True
-    if ok.any():
-        jump = np.abs(qs - q_seed).max(1)
-        k = np.nonzero(ok)[0][np.argmin(jump[ok])]
-        if max_jump is not None and jump[k] > max_jump:
-            info["branch_flip"] = True                              # refuse; keep the seed-side local result
-            return best, info
-        return qs[k], dict(info, success=True, pos_err_m=float(pes[k]), rot_err_rad=float(res[k]))
-    # nothing converged: best weighted least-squares fit (local result unless a restart did clearly better)
-    w = pes ** 2 + (rot_weight * res) ** 2
-    k = int(np.argmin(w))
-    if w[k] < 0.5 * (pe[0] ** 2 + (rot_weight * re[0]) ** 2) and (max_jump is None or
-                                                                   np.abs(qs[k] - q_seed).max() <= max_jump):
-        return qs[k], dict(info, pos_err_m=float(pes[k]), rot_err_rad=float(res[k]))
-    return best, info
-
+MOTOR_NAMES = JOINT_NAMES + ["gripper"]                          # ids 1..6 as LeRobot so_follower.py
+MOTOR_IDS = {name: i + 1 for i, name in enumerate(MOTOR_NAMES)}
 
 # ==================================================================================================
-# 2. Feetech STS3215 protocol (facts S1.1-S1.7): control table, sign-magnitude values, packet codec, status parser
+# 1. Feetech STS3215 protocol (facts S1.1-S1.7): control table, sign-magnitude values, packets, status parser
 # ==================================================================================================
 
 # name -> (addr, bytes, sign_bit or None, access, min, max, power-on default). Addresses/sizes: LeRobot names
-# (facts S1.7, LeRobot motors/feetech/tables.py); ranges/defaults: Feetech memory table V3.6
-# (tests/fixtures/so101/sts3215_memory_table_feetech_v3.6.csv).
+# (facts S1.7, LeRobot motors/feetech/tables.py); ranges/defaults: the memory table. Below 40: EEPROM.
 CONTROL_TABLE = {
     "Firmware_Major_Version": (0, 1, None, "R", 0, 255, 3),
     "Firmware_Minor_Version": (1, 1, None, "R", 0, 255, 6),
@@ -364,6 +128,7 @@ CONTROL_TABLE = {
     "Maximum_Acceleration": (85, 1, None, "RW", 0, 254, 254),   # factory parameter; LeRobot writes 254
 }
 INST = dict(PING=0x01, READ=0x02, WRITE=0x03, REG_WRITE=0x04, ACTION=0x05, SYNC_READ=0x82, SYNC_WRITE=0x83)
+CHANGES_A_SERVO = {INST["WRITE"], INST["REG_WRITE"], INST["ACTION"], INST["SYNC_WRITE"], 0x06}  # 0x06 = RESET
 BROADCAST_ID = 0xFE
 # Status/ERR bits (facts S1.2: feetech-servo-sdk ERRBIT_* names, memory table addr 65).
 ERROR_BITS = {0x01: "input voltage error", 0x02: "angle sensor error", 0x04: "overheat", 0x08: "over-current",
@@ -414,34 +179,22 @@ def instruction_packet(servo_id, inst, params=b""):
     return b"\xff\xff" + body + bytes([checksum(body)])
 
 
-def ping_packet(servo_id):
-    return instruction_packet(servo_id, INST["PING"])
-
-
-def read_packet(servo_id, addr, n):
-    return instruction_packet(servo_id, INST["READ"], bytes([addr, n]))
-
-
-def write_packet(servo_id, addr, data):
-    return instruction_packet(servo_id, INST["WRITE"], bytes([addr]) + bytes(data))
-
-
-def sync_read_packet(addr, n, ids):
-    return instruction_packet(BROADCAST_ID, INST["SYNC_READ"], bytes([addr, n]) + bytes(ids))
+# The instructions this driver sends (facts S1.3); SYNC_* and ACTION go to the broadcast id.
+def ping_packet(servo_id): return instruction_packet(servo_id, INST["PING"])
+def read_packet(servo_id, addr, n): return instruction_packet(servo_id, INST["READ"], bytes([addr, n]))
+def write_packet(servo_id, addr, data): return instruction_packet(servo_id, INST["WRITE"], bytes([addr]) + bytes(data))
+def sync_read_packet(addr, n, ids): return instruction_packet(BROADCAST_ID, INST["SYNC_READ"], bytes([addr, n, *ids]))
+def action_packet(): return instruction_packet(BROADCAST_ID, INST["ACTION"])
 
 
 def sync_write_packet(addr, n, data_by_id):
     """One broadcast packet writing n bytes at addr on every listed servo: LEN = (n+1)*k + 4 (facts S1.3;
-    Feetech protocol manual V1.01 §1.4.5)."""
+    protocol manual §1.4.5)."""
     params = bytearray([addr, n])
     for i, d in data_by_id.items():
         assert len(d) == n, f"sync_write data for id {i} has {len(d)} bytes, expected {n}"
         params += bytes([i]) + bytes(d)
     return instruction_packet(BROADCAST_ID, INST["SYNC_WRITE"], params)
-
-
-def action_packet():
-    return instruction_packet(BROADCAST_ID, INST["ACTION"])
 
 
 def scan_status(buf):
@@ -475,11 +228,12 @@ def scan_status(buf):
 
 
 # ==================================================================================================
-# 3. FeetechBus: one request/response at a time over a pyserial(-like) port (facts S1.6, S6.2, S7.1)
+# 2. FeetechBus: one request/response at a time over a pyserial(-like) port (facts S1.6, S6.2, S7.1)
 # ==================================================================================================
 
 class BusError(RuntimeError):
-    """Communication failure (timeout, corrupt or truncated reply). .failures = {id: reason}, .values = partial."""
+    """Communication failure (timeout, corrupt or truncated reply, serial port error). .failures = {id: reason},
+    .values = what did arrive."""
 
     def __init__(self, msg, failures=None, values=None):
         super().__init__(msg)
@@ -493,12 +247,13 @@ class ServoError(BusError):
 class FeetechBus:
     """Feetech STS bus. `port` is a device path (opened at 1,000,000 baud 8N1 with pyserial) or any object with
     write(bytes) -> int, read(n) -> bytes (fewer on timeout) and reset_input_buffer() (docs/conventions.md
-    "Command-line contracts"). If the port has now() (the emulator's simulated clock), deadlines are measured with
-    it instead of time.monotonic.
+    "Command-line contracts"); if it has now() (the emulator's simulated clock), deadlines use it.
+    read_only=True refuses every instruction that changes a servo (a dry run's guarantee). An adapter that echoes
+    what it sends is detected: a copy of our own request is never taken for a servo's reply.
     On Linux with an FTDI adapter (/dev/ttyUSB*) set /sys/bus/usb-serial/devices/ttyUSBx/latency_timer to 1, else
     every reply waits for the 16 ms default latency timer (facts S7.1); Waveshare boards are /dev/ttyACM*."""
 
-    def __init__(self, port, baudrate=1_000_000, timeout_ms=50.0, retries=2):
+    def __init__(self, port, baudrate=1_000_000, timeout_ms=50.0, retries=2, read_only=False):
         if isinstance(port, str):
             import serial  # pyserial, imported here so the emulator works without it
             try:
@@ -509,61 +264,89 @@ class FeetechBus:
         for m in ("write", "read", "reset_input_buffer"):
             if not callable(getattr(port, m, None)):
                 raise TypeError(f"port object {port!r} has no {m}(); pass a device path or a pyserial-like object")
-        self.port, self.retries = port, retries
+        self.port, self.retries, self.read_only = port, retries, read_only
         self.byte_s = 10.0 / baudrate                                # 8N1 = 10 bits per byte (facts S1.6)
         self.timeout_s = timeout_ms / 1000.0                         # LeRobot / Feetech SDK LATENCY_TIMER = 50 ms
         self.now = getattr(port, "now", time.monotonic)
         self.lock = threading.RLock()
+        self.echo = None                                             # does the adapter echo? None = not known yet
         self.response_level = {}                                     # id -> Response_Status_Level (default 1)
         self.errors = {}                                             # id -> last non-zero status byte
         self.stats = dict(packets=0, missing=0, corrupt=0, retries=0)  # missing = timeout or garbled
 
     # ---- one transaction --------------------------------------------------------------------------
+    def _port(self, method, *args):
+        try:
+            return getattr(self.port, method)(*args)
+        except OSError as e:                                         # serial.SerialException is an OSError
+            raise BusError(f"serial port error ({e}); check the USB cable") from e
+
+    def _send(self, packet):
+        """Drop stale input (it would look like replies), then send one packet."""
+        if self.read_only and packet[4] in CHANGES_A_SERVO:
+            raise BusError(f"read-only bus (dry run): refusing instruction 0x{packet[4]:02X} to id {packet[2]}")
+        self._port("reset_input_buffer")
+        self._port("write", packet)
+        self.stats["packets"] += 1
+
+    @staticmethod
+    def _parse(buf, reply_ids, n_data):
+        """-> ({id: (err, params)}, {id: 'corrupt' | 'truncated'}) for the ids asked, each parsed on its own (the
+        Feetech SDK way, facts S1.6); other ids and garbage are discarded."""
+        got, bad = {}, {}
+        for kind, sid, err, params in scan_status(buf):
+            if sid in reply_ids and kind == "ok" and len(params) == n_data:
+                got.setdefault(sid, (err, params))
+            elif sid in reply_ids:                                   # bad checksum, wrong LEN or cut short
+                bad[sid] = "truncated" if kind == "truncated" else "corrupt"
+        return got, bad
+
+    def _collect(self, packet, reply_ids, n_data):
+        """Read until a status packet per id (n_data bytes each) arrived or the deadline passed -> (bytes, got,
+        bad). A leading copy of `packet` is skipped unless the adapter is known not to echo."""
+        expect = (6 + n_data) * len(reply_ids) + (len(packet) if self.echo else 0)
+        deadline = self.now() + self.byte_s * (expect + 3) + self.timeout_s  # facts S1.6 LeRobot formula
+        buf, got, bad = bytearray(), {}, {}
+        while True:
+            chunk = self._port("read", max(expect - len(buf), int(getattr(self.port, "in_waiting", 0) or 0), 1))
+            if chunk:
+                buf += chunk
+                skip = len(packet) if self.echo is not False and buf.startswith(packet) else 0
+                got, bad = self._parse(buf[skip:], reply_ids, n_data)
+                if len(got) == len(reply_ids):
+                    break
+            if self.now() > deadline:
+                break
+        return buf, got, bad
+
     def _transact(self, packet, reply_ids, n_data):
-        """Send one packet and collect one status packet per id in reply_ids carrying n_data bytes.
-        Returns ({id: (err, params)}, {id: reason}); every id is parsed separately (Feetech SDK way, facts S1.6)."""
+        """Send one packet and collect the replies -> ({id: (err, params)}, {id: reason})."""
         with self.lock:
-            self.port.reset_input_buffer()                          # stale bytes would look like replies
-            self.port.write(packet)
-            self.stats["packets"] += 1
+            self._send(packet)
             if not reply_ids:
                 return {}, {}
-            expect = (6 + n_data) * len(reply_ids)
-            deadline = self.now() + self.byte_s * (expect + 3) + self.timeout_s  # facts S1.6 LeRobot formula
-            buf, got, bad, trunc = bytearray(), {}, set(), set()
-            while True:
-                want = max(expect - len(buf), int(getattr(self.port, "in_waiting", 0) or 0), 1)
-                chunk = self.port.read(want)
-                if chunk:
-                    buf += chunk
-                    got, bad, trunc = {}, set(), set()
-                    for kind, sid, err, params in scan_status(buf):
-                        if sid not in reply_ids:
-                            continue                                 # other ids / garbage: discarded
-                        if kind == "ok" and len(params) == n_data:
-                            got.setdefault(sid, (err, params))
-                        elif kind == "ok":
-                            bad.add(sid)                             # wrong LEN for this request
-                        elif kind == "checksum":
-                            bad.add(sid)
-                        else:
-                            trunc.add(sid)
-                    if len(got) == len(reply_ids):
-                        break
-                if self.now() > deadline:
-                    break
+            buf, got, bad = self._collect(packet, reply_ids, n_data)
+            if self.echo is None and buf:                            # the first bytes back: learn about the echo
+                self.echo = buf.startswith(packet)
+                if bytes(buf) == packet:
+                    # only a copy came back: an echo, or a servo whose reply equals the request byte for byte (a
+                    # ping answered with ERR 0x01). A 1-byte READ of ID tells them apart: its echo has LEN 4,
+                    # a reply LEN 3.
+                    probe = read_packet(reply_ids[0], CONTROL_TABLE["ID"][0], 1)
+                    self._send(probe)
+                    self.echo = self._collect(probe, reply_ids[:1], 1)[0].startswith(probe)
+                    if not self.echo:
+                        got, bad = self._parse(buf, reply_ids, n_data)
         fails = {}
         for sid in reply_ids:
             if sid in got:
                 continue
             if sid in bad:
-                fails[sid] = "corrupt status packet (bad checksum or length)"
-                self.stats["corrupt"] += 1
-            elif sid in trunc:
-                fails[sid] = "truncated status packet"
+                fails[sid] = f"{bad[sid]} status packet" + (" (bad checksum or length)" if bad[sid] == "corrupt" else "")
                 self.stats["corrupt"] += 1
             else:
-                fails[sid] = "no status packet (timeout)" if not buf else "no valid status packet (garbled or missing)"
+                fails[sid] = ("no status packet (timeout)" if not buf else "only the adapter's echo of the request "
+                              "came back" if bytes(buf) == packet else "no valid status packet (garbled or missing)")
                 self.stats["missing"] += 1
         for sid, (err, _) in got.items():
             if err:
@@ -591,8 +374,7 @@ class FeetechBus:
     def read(self, sid, reg, retries=None):
         """READ one register (by CONTROL_TABLE name) -> decoded int."""
         addr, n = CONTROL_TABLE[reg][:2]
-        err, data = self._unicast(sid, read_packet(sid, addr, n), n, f"read {reg}", retries)
-        return decode_value(reg, data)
+        return decode_value(reg, self._unicast(sid, read_packet(sid, addr, n), n, f"read {reg}", retries)[1])
 
     def write(self, sid, reg, value, retries=None):
         """WRITE one register; waits for the status packet when the servo's Response_Status_Level is 1."""
@@ -602,22 +384,20 @@ class FeetechBus:
         pkt = write_packet(sid, addr, encode_value(reg, value))
         if sid == BROADCAST_ID or self.response_level.get(sid, 1) == 0:
             with self.lock:
-                self.port.reset_input_buffer()
-                self.port.write(pkt)
+                self._send(pkt)
             return 0
         return self._unicast(sid, pkt, 0, f"write {reg}={value}", retries)[0]
 
     def sync_read(self, reg, ids, retries=None):
-        """SYNC_READ one register from several ids -> {id: value}. Each reply is parsed on its own, only the ids
-        that failed are asked again; raises BusError (with .values for the ids that did answer) if any still fail."""
+        """SYNC_READ one register from several ids -> {id: value}. Only the ids that failed are asked again; raises
+        BusError (with .values for the ids that did answer) if any still fail."""
         addr, n = CONTROL_TABLE[reg][:2]
         values, pending, fails = {}, list(ids), {}
         for k in range(1 + (self.retries if retries is None else retries)):
             if k:
                 self.stats["retries"] += 1
             got, fails = self._transact(sync_read_packet(addr, n, pending), pending, n)
-            for sid, (err, data) in got.items():
-                values[sid] = decode_value(reg, data)
+            values.update({sid: decode_value(reg, data) for sid, (err, data) in got.items()})
             pending = [i for i in pending if i not in got]
             if not pending:
                 return values
@@ -627,11 +407,8 @@ class FeetechBus:
     def sync_write(self, reg, values):
         """SYNC_WRITE one register on several ids ({id: value}); broadcast, no reply (facts S1.3)."""
         addr, n = CONTROL_TABLE[reg][:2]
-        pkt = sync_write_packet(addr, n, {i: encode_value(reg, v) for i, v in values.items()})
         with self.lock:
-            self.port.reset_input_buffer()
-            self.port.write(pkt)
-            self.stats["packets"] += 1
+            self._send(sync_write_packet(addr, n, {i: encode_value(reg, v) for i, v in values.items()}))
 
     def close(self):
         if callable(getattr(self.port, "close", None)):
@@ -639,11 +416,9 @@ class FeetechBus:
 
 
 # ==================================================================================================
-# 4. The arm: motors, LeRobot-compatible calibration, normalisation, connect/configure/calibrate (facts S2.2-S2.6)
+# 3. Calibration: LeRobot's JSON file, raw steps <-> degrees / radians (facts S2.3-S2.5, S6.1)
 # ==================================================================================================
 
-MOTOR_NAMES = JOINT_NAMES + ["gripper"]                          # ids 1..6 as LeRobot so_follower.py
-MOTOR_IDS = {name: i + 1 for i, name in enumerate(MOTOR_NAMES)}
 STEPS = 4096                                                     # resolution, 0.087890625 deg/step (facts S1.7)
 LEROBOT_DIVISOR = 4095                                           # LeRobot divides by resolution - 1 (facts S2.5)
 
@@ -662,17 +437,13 @@ class CalibrationError(ValueError):
     pass
 
 
-class SafetyStop(RuntimeError):
-    """The controller stopped the arm (repeated bus failures, voltage or overload fault)."""
-
-
 def _range_deg(lo, hi):
     """Symmetric calibrated range (steps) around 2047 that stays inside +-limit (degrees) of the URDF."""
     k = int(math.floor(min(-lo, hi) * LEROBOT_DIVISOR / 360.0))
     return 2047 - k, 2047 + k
 
 
-# Default calibration used by the emulator and tests: homing offsets of the real LeRobot file in facts S2.4, ranges
+# Default calibration of the emulator and tests: homing offsets of the real LeRobot file in facts S2.4, ranges
 # derived from the URDF limits (so the calibrated range lies inside the URDF range); wrist_roll 0..4095 as LeRobot
 # forces it; gripper 1400..2650 (~110 deg, the URDF jaw range -10..100 deg).
 DEFAULT_CALIBRATION = {
@@ -683,10 +454,15 @@ DEFAULT_CALIBRATION = {
 
 def check_calibration(cal):
     """Validate a {name: MotorCalibration} dict; raises CalibrationError naming the bad value."""
+    if set(cal) != set(MOTOR_NAMES):
+        raise CalibrationError(f"calibration motors {sorted(cal)} must be exactly {MOTOR_NAMES}")
     for name in MOTOR_NAMES:
-        if name not in cal:
-            raise CalibrationError(f"calibration has no entry for motor '{name}'; expected {MOTOR_NAMES}")
         c = cal[name]
+        for f in fields(MotorCalibration):                          # JSON integers only: no null, NaN, 1.5, "12"
+            v = getattr(c, f.name)
+            if type(v) is not int:
+                raise CalibrationError(f"calibration {name}.{f.name} = {v!r} ({type(v).__name__}); expected an "
+                                       f"integer (LeRobot calibration format): fix the file or recalibrate")
         if c.id != MOTOR_IDS[name]:
             raise CalibrationError(f"calibration {name}.id = {c.id}, the SO-101 uses id {MOTOR_IDS[name]}")
         if not -2047 <= c.homing_offset <= 2047:
@@ -702,34 +478,31 @@ def check_calibration(cal):
 def load_calibration(path):
     """Read a LeRobot calibration JSON ({name: {id, drive_mode, homing_offset, range_min, range_max}})."""
     try:
-        with open(path) as f:
+        with open(path, encoding="utf-8") as f:
             d = json.load(f)
-    except (OSError, json.JSONDecodeError) as e:
+    except (OSError, ValueError) as e:                              # also bad UTF-8 / JSON
         raise CalibrationError(f"cannot read calibration file {path!r}: {e}") from e
-    cal = {}
-    for name, v in d.items():
-        keys = set(v) if isinstance(v, dict) else set()
-        need = {"id", "drive_mode", "homing_offset", "range_min", "range_max"}
-        if keys != need:
-            raise CalibrationError(f"{path}: motor '{name}' has fields {sorted(keys)}, expected {sorted(need)} "
+    need = sorted(f.name for f in fields(MotorCalibration))
+    for name, v in (d.items() if isinstance(d, dict) else [("(top level)", d)]):
+        if not isinstance(v, dict) or sorted(v) != need:
+            raise CalibrationError(f"{path}: {name} is {json.dumps(v)[:60]}, expected an object with fields {need} "
                                    f"(LeRobot calibration format)")
-        cal[name] = MotorCalibration(**{k: int(v[k]) for k in ("id", "drive_mode", "homing_offset",
-                                                               "range_min", "range_max")})
-    return check_calibration(cal)
+    try:
+        return check_calibration({name: MotorCalibration(**v) for name, v in d.items()})
+    except CalibrationError as e:
+        raise CalibrationError(f"{path}: {e}") from None
 
 
 def save_calibration(cal, path):
-    """Write LeRobot's format (draccus dump, indent 4, motor order as given) via a temporary name + rename."""
+    """Write LeRobot's format (draccus dump, indent 4, motor order as given) atomically."""
+    from model import write_atomic  # the project's one file writer (imported here: robot.py runs without torch)
     check_calibration(cal)
-    d = {name: asdict(c) for name, c in cal.items()}
     os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
-    tmp = path + ".tmp"
-    with open(tmp, "w") as f:
-        json.dump(d, f, indent=4)
-    os.replace(tmp, path)
+    write_atomic(path, json.dumps({name: asdict(c) for name, c in cal.items()}, indent=4))
 
 
 # ---- normalisation (facts S2.5, LeRobot motors/motors_bus.py _normalize/_unnormalize) -----------------
+# c is one MotorCalibration, or stack_calibration()'s (6,) arrays: then all motors convert at once.
 def raw_to_deg(raw, c):
     """DEGREES mode: (raw - mid) * 360 / 4095. LeRobot quirk: the divisor is resolution - 1 = 4095, so one step
     is 0.087912 deg instead of 0.087890625 deg; kept so joint values match LeRobot-recorded datasets."""
@@ -745,12 +518,12 @@ def deg_to_raw(deg, c):
 def raw_to_range100(raw, c):
     """RANGE_0_100 (gripper): 0 = fully closed (range_min), 100 = fully open; clamped; drive_mode inverts."""
     v = (np.clip(raw, c.range_min, c.range_max) - c.range_min) / (c.range_max - c.range_min) * 100.0
-    return 100.0 - v if c.drive_mode else v
+    return np.where(c.drive_mode, 100.0 - v, v)
 
 
 def range100_to_raw(v, c):
     v = np.clip(np.asarray(v, dtype=np.float64), 0.0, 100.0)
-    v = 100.0 - v if c.drive_mode else v
+    v = np.where(c.drive_mode, 100.0 - v, v)
     return np.trunc(v / 100.0 * (c.range_max - c.range_min) + c.range_min).astype(np.int64)
 
 
@@ -761,24 +534,33 @@ def gripper_open_to_rad(open_frac):
     return lo + np.clip(open_frac, 0.0, 1.0) * (hi - lo)
 
 
+def stack_calibration(cal):
+    """{name: MotorCalibration} -> one MotorCalibration of (6,) arrays in MOTOR_NAMES order (a stacked one is
+    returned as it is)."""
+    if isinstance(cal, MotorCalibration):
+        return cal
+    return MotorCalibration(*(np.array([getattr(cal[n], f.name) for n in MOTOR_NAMES]) for f in fields(MotorCalibration)))
+
+
 def raw_to_joints(raw, cal):
     """raw (6,) Present_Position -> (q (5,) URDF rad, gripper opening in [0, 1]). q = deg2rad(LeRobot degrees)
-    per joint, no sign or offset (facts S3.3, LeRobot model/kinematics.py)."""
-    q = np.radians([raw_to_deg(raw[j], cal[n]) for j, n in enumerate(JOINT_NAMES)])
-    return q, float(raw_to_range100(raw[5], cal["gripper"])) / 100.0
+    per joint, no sign or offset (facts S3.3, LeRobot model/kinematics.py). cal: dict or stacked."""
+    c = stack_calibration(cal)
+    return np.radians(raw_to_deg(raw, c)[:5]), float(raw_to_range100(raw, c)[5]) / 100.0
 
 
 def joints_to_raw(q, gripper_open, cal):
     """(q (5,) rad, gripper opening 0..1) -> raw goals (6,), each clamped to its calibrated range."""
-    raw = [int(deg_to_raw(math.degrees(q[j]), cal[n])) for j, n in enumerate(JOINT_NAMES)]
-    raw.append(int(range100_to_raw(100.0 * gripper_open, cal["gripper"])))
-    return np.array([min(max(r, cal[n].range_min), cal[n].range_max) for r, n in zip(raw, MOTOR_NAMES)])
+    c = stack_calibration(cal)
+    raw = deg_to_raw(np.degrees(np.append(q, 0.0)), c)              # (6,): the five joints, then ...
+    raw[5] = range100_to_raw(100.0 * gripper_open, c)[5]            # ... the gripper in RANGE_0_100
+    return np.minimum(np.maximum(raw, c.range_min), c.range_max)
 
 
 def calibrated_limits_rad(cal):
     """(5, 2) joint limits in rad: the calibrated range intersected with the URDF limits."""
-    lim = np.array([[math.radians(float(raw_to_deg(cal[n].range_min, cal[n]))),
-                     math.radians(float(raw_to_deg(cal[n].range_max, cal[n])))] for n in JOINT_NAMES])
+    c = stack_calibration(cal)
+    lim = np.radians(np.stack([raw_to_deg(c.range_min, c), raw_to_deg(c.range_max, c)], 1)[:5])
     return np.stack([np.maximum(lim[:, 0], JOINT_LIMITS_RAD[:, 0]), np.minimum(lim[:, 1], JOINT_LIMITS_RAD[:, 1])], 1)
 
 
@@ -808,14 +590,42 @@ def sweep_range(samples, homing_offset):
     return homing_offset, lo, hi
 
 
+# ==================================================================================================
+# 4. The arm: connect, configure, calibrate, torque, goals (facts S2.2-S2.6, S6.2)
+# ==================================================================================================
+
+class SafetyStop(RuntimeError):
+    """The arm was stopped or an action refused (repeated bus failures, voltage or overload fault, bad action)."""
+
+
+# LeRobot's SO-101 configuration (facts S2.2, LeRobot so_follower.configure), then the gripper's protection
+# (LeRobot PR #1809: a jaw squeezing an object must not burn out; Max_Torque_Limit loads into 48 only at power-on).
+CONFIGURATION = dict(Return_Delay_Time=0, Maximum_Acceleration=254, Acceleration=254, Operating_Mode=0,
+                     P_Coefficient=16, I_Coefficient=0, D_Coefficient=32)
+GRIPPER_CONFIGURATION = dict(Max_Torque_Limit=500, Torque_Limit=500, Protection_Current=250, Overload_Torque=25)
+
+
 class SO101:
     """The six-motor SO-101 follower on a FeetechBus. Use as a context manager: torque is switched off on exit,
-    on Ctrl-C and on an unhandled error (LeRobot disable_torque_on_disconnect)."""
+    on Ctrl-C and on an unhandled error (LeRobot disable_torque_on_disconnect).
+    dry_run=True opens the bus read-only: nothing that changes a servo is ever sent (no EEPROM write, no goal, no
+    torque change); connect() returns what a real run would write, write_goal_raw() only clamps."""
 
-    def __init__(self, bus, calibration=None):
+    def __init__(self, bus, calibration=None, dry_run=False):
         self.bus = bus if isinstance(bus, FeetechBus) else FeetechBus(bus)
-        self.cal = check_calibration(calibration) if calibration is not None else None
+        self.dry_run = self.bus.read_only = bool(dry_run) or self.bus.read_only
+        self.cal = calibration
         self.ids = [MOTOR_IDS[n] for n in MOTOR_NAMES]
+
+    @property
+    def cal(self):
+        """{name: MotorCalibration} (LeRobot's file) or None; .cal6 holds the same stacked into (6,) arrays."""
+        return self._cal
+
+    @cal.setter
+    def cal(self, calibration):
+        self._cal = None if calibration is None else check_calibration(calibration)
+        self.cal6 = None if calibration is None else stack_calibration(calibration)
 
     def __enter__(self):
         return self
@@ -828,92 +638,84 @@ class SO101:
     def handshake(self):
         """Ping ids 1..6, require model 777 and one firmware version (LeRobot _assert_motors_exist / _same_firmware),
         read Response_Status_Level. Returns {name: dict(model, firmware, voltage_V, status)}."""
-        info = {}
+        info, read = {}, self.bus.read
         for name, sid in MOTOR_IDS.items():
             self.bus.ping(sid)
-            model = self.bus.read(sid, "Model_Number")
+            model = read(sid, "Model_Number")
             if model != MODEL_STS3215:
                 raise BusError(f"servo {sid} ({name}) reports model {model}, expected STS3215 ({MODEL_STS3215})")
-            fw = (self.bus.read(sid, "Firmware_Major_Version"), self.bus.read(sid, "Firmware_Minor_Version"))
-            self.bus.response_level[sid] = self.bus.read(sid, "Response_Status_Level")
-            info[name] = dict(id=sid, model=model, firmware=fw, voltage_V=self.bus.read(sid, "Present_Voltage") / 10,
-                              status=decode_error(self.bus.read(sid, "Status")))
+            fw = (read(sid, "Firmware_Major_Version"), read(sid, "Firmware_Minor_Version"))
+            self.bus.response_level[sid] = read(sid, "Response_Status_Level")
+            info[name] = dict(id=sid, model=model, firmware=fw, voltage_V=read(sid, "Present_Voltage") / 10,
+                              status=decode_error(read(sid, "Status")))
         fws = {v["firmware"] for v in info.values()}
         if len(fws) > 1:
             raise BusError(f"servos run different firmware versions {sorted(fws)}; update them to one version "
                            f"(Feetech FD software), as LeRobot requires")
         return info
 
+    def planned_writes(self, configure=True):
+        """Read and compare -> [(id, motor, register, present, wanted)]: the calibration (EEPROM: Homing_Offset,
+        Min/Max_Position_Limit) where the servos disagree with it, then where LeRobot's configuration differs
+        (Phase: clear the multi-turn bit 4, LeRobot PR #3373)."""
+        out = []
+        for name, sid in MOTOR_IDS.items():
+            c = self.cal[name]
+            want = dict(Homing_Offset=c.homing_offset, Min_Position_Limit=c.range_min, Max_Position_Limit=c.range_max)
+            if configure:
+                want.update(CONFIGURATION, Phase=None, **(GRIPPER_CONFIGURATION if name == "gripper" else {}))
+            for reg, v in want.items():
+                now = self.bus.read(sid, reg)
+                v = now & ~0x10 if reg == "Phase" else v
+                if now != v:
+                    out.append((sid, name, reg, now, v))
+        return out
+
     def connect(self, configure=True, enable_torque=True):
-        """Handshake, write the calibration if the servos disagree with it, LeRobot's configuration, voltage check,
-        torque on (facts S2.2)."""
+        """Handshake; write the calibration where the servos disagree with it and LeRobot's configuration (torque
+        off first: EEPROM takes writes only then); voltage and health checks; torque on (facts S2.2). Returns
+        planned_writes(): what was written -- in a dry run what a real run would write, and nothing is sent."""
         if self.cal is None:
             raise CalibrationError("no calibration loaded: run `python robot.py calibrate --port PORT "
                                    "--calibration FILE` or pass a LeRobot calibration JSON")
-        info = self.handshake()
-        if not self.is_calibrated():
-            self.write_calibration()
-        if configure:
-            self.configure()
+        self.handshake()
+        writes = self.planned_writes(configure)
+        if writes and not self.dry_run:
+            self.torque(False)
+            for sid, _, reg, _, v in writes:
+                self.bus.write(sid, reg, v)
         if enable_torque:
             self.check_voltage()
             self.check_health()
-            self.torque(True)
-        return info
+            if not self.dry_run:
+                self.torque(True)
+        return writes
 
     def check_health(self):
         """Raise ServoError if a servo's Status register (65) reports a fault other than input voltage (that one
         has check_voltage's clearer message): overload, overheat, over-current, angle sensor."""
-        temps = self.bus.sync_read("Present_Temperature", self.ids, retries=2)
-        for i, t in temps.items():
+        for i, t in self.bus.sync_read("Present_Temperature", self.ids, retries=2).items():
             if t >= 52:                                              # LeRobot monitor warning threshold (facts S6.2)
                 print(f"warning: servo {i} is at {t} deg C (>= 52); let the arm cool down", file=sys.stderr)
         status = self.bus.sync_read("Status", self.ids, retries=2)
         bad = {i: decode_error(v & ~0x01) for i, v in status.items() if v & ~0x01}
         if bad:
-            names = {i: n for n, i in MOTOR_IDS.items()}
-            raise ServoError("; ".join(f"servo {i} ({names[i]}) reports {', '.join(e)}" for i, e in bad.items())
+            raise ServoError("; ".join(f"servo {i} ({MOTOR_NAMES[i - 1]}) reports {', '.join(e)}" for i, e in bad.items())
                              + ": remove the load / let it cool, power-cycle the arm (an overloaded STS3215 stops "
                                "answering until then, facts S6.2)", failures=bad)
 
     def is_calibrated(self):
         """Servo registers 31/9/11 equal the calibration (LeRobot is_calibrated)."""
-        for name, sid in MOTOR_IDS.items():
-            c = self.cal[name]
-            regs = (self.bus.read(sid, "Homing_Offset"), self.bus.read(sid, "Min_Position_Limit"),
-                    self.bus.read(sid, "Max_Position_Limit"))
-            if regs != (c.homing_offset, c.range_min, c.range_max):
-                return False
-        return True
+        return not self.planned_writes(configure=False)
 
     def write_calibration(self):
         """Homing_Offset, Min/Max_Position_Limit into EEPROM (torque off, Lock 0 first)."""
         self.torque(False)
         for name, sid in MOTOR_IDS.items():
             c = self.cal[name]
-            self.bus.write(sid, "Homing_Offset", c.homing_offset)
-            self.bus.write(sid, "Min_Position_Limit", c.range_min)
-            self.bus.write(sid, "Max_Position_Limit", c.range_max)
-
-    def configure(self):
-        """LeRobot's SO-101 configuration (facts S2.2, LeRobot so_follower.configure), torque left off."""
-        self.torque(False)
-        for name, sid in MOTOR_IDS.items():
-            self.bus.write(sid, "Return_Delay_Time", 0)
-            self.bus.write(sid, "Maximum_Acceleration", 254)
-            self.bus.write(sid, "Acceleration", 254)
-            phase = self.bus.read(sid, "Phase")
-            if phase & 0x10:                                         # multi-turn feedback breaks 0..4095 (PR #3373)
-                self.bus.write(sid, "Phase", phase & ~0x10)
-            self.bus.write(sid, "Operating_Mode", 0)
-            self.bus.write(sid, "P_Coefficient", 16)
-            self.bus.write(sid, "I_Coefficient", 0)
-            self.bus.write(sid, "D_Coefficient", 32)
-            if name == "gripper":                                    # LeRobot PR #1809: protect the jaw from burnout
-                self.bus.write(sid, "Max_Torque_Limit", 500)
-                self.bus.write(sid, "Torque_Limit", 500)             # 16 only loads into 48 at power-on (facts S1.7)
-                self.bus.write(sid, "Protection_Current", 250)
-                self.bus.write(sid, "Overload_Torque", 25)
+            for reg, v in (("Homing_Offset", c.homing_offset), ("Min_Position_Limit", c.range_min),
+                           ("Max_Position_Limit", c.range_max)):
+                self.bus.write(sid, reg, v)
 
     def check_voltage(self):
         """Refuse to enable torque when a servo's input voltage is outside its Min/Max_Voltage_Limit (facts S6.2)."""
@@ -925,22 +727,40 @@ class SO101:
                                  f"{hi / 10:.1f} V limits; use the supply matching the servos (7.4 V servos: 5 V PSU)")
 
     def torque(self, on):
-        """Torque on/off for all six. Before switching on, Goal_Position := Present_Position so that nothing jumps
-        (a goal left over from before a homing-offset change would otherwise be driven to at full speed)."""
+        """Torque on/off for all six. Before switching on, Goal_Position := Present_Position clamped into the
+        calibrated range: nothing jumps (a goal left from before a homing-offset change would be driven to at full
+        speed), and a joint resting outside its range is held just inside it, not beyond."""
         if on:
-            self.bus.sync_write("Goal_Position", dict(zip(self.ids, [int(r) for r in self.read_raw(retries=5)])))
+            raw = self.read_raw(retries=5)
+            if self.cal is not None:
+                raw = np.minimum(np.maximum(raw, self.cal6.range_min), self.cal6.range_max)
+            self.bus.sync_write("Goal_Position", dict(zip(self.ids, raw.tolist())))
         for sid in self.ids:
             self.bus.write(sid, "Torque_Enable", 1 if on else 0)
             self.bus.write(sid, "Lock", 1 if on else 0)              # LeRobot: Lock 1 with torque on, 0 with it off
 
     def disconnect(self):
-        """Torque off with retries; never raises (it runs on the way out of errors)."""
-        for sid in self.ids:
-            try:
-                self.bus.write(sid, "Torque_Enable", 0, retries=5)
-                self.bus.write(sid, "Lock", 0, retries=5)
-            except BusError as e:
-                print(f"warning: could not switch torque off on servo {sid}: {e}", file=sys.stderr)
+        """Torque off on every servo (a dry run sends nothing). A Ctrl-C or a bus / USB error on one servo does not
+        skip the others: each failed servo is tried again after the rest; then a Ctrl-C is re-raised, and so is
+        the first error if a servo still could not be switched off (a warning names it)."""
+        if self.dry_run:
+            return
+        pending, interrupt, error = list(self.ids), None, None
+        for _ in range(2):
+            for sid in list(pending):
+                try:
+                    self.bus.write(sid, "Torque_Enable", 0, retries=5)
+                    self.bus.write(sid, "Lock", 0, retries=5)
+                    pending.remove(sid)
+                except KeyboardInterrupt as e:                       # finish the job first, then stop
+                    interrupt = interrupt or e
+                except BusError as e:                                # a USB error is one too (FeetechBus._port)
+                    error = error or e
+        if pending:
+            print(f"warning: torque may still be on for servo(s) {pending} ({error}); switch the arm's power off",
+                  file=sys.stderr)
+        if interrupt is not None or pending:
+            raise interrupt or error
 
     # ---- runtime --------------------------------------------------------------------------------------
     def read_raw(self, retries=None):
@@ -950,16 +770,18 @@ class SO101:
 
     def read_joints(self, retries=None):
         """(q (5,) URDF rad, gripper opening 0..1 (1 = open))."""
-        return raw_to_joints(self.read_raw(retries), self.cal)
+        return raw_to_joints(self.read_raw(retries), self.cal6)
 
     def write_goal_raw(self, raw):
-        """One SYNC_WRITE of Goal_Position for the six motors, each clamped to its calibrated range."""
-        raw = [min(max(int(r), self.cal[n].range_min), self.cal[n].range_max) for r, n in zip(raw, MOTOR_NAMES)]
-        self.bus.sync_write("Goal_Position", dict(zip(self.ids, raw)))
-        return np.array(raw)
+        """One SYNC_WRITE of Goal_Position for the six motors, each clamped to its calibrated range (a dry run only
+        clamps). Returns the goals (6,)."""
+        raw = np.minimum(np.maximum(np.asarray(raw, dtype=np.int64), self.cal6.range_min), self.cal6.range_max)
+        if not self.dry_run:
+            self.bus.sync_write("Goal_Position", dict(zip(self.ids, raw.tolist())))
+        return raw
 
     def write_joints(self, q, gripper_open):
-        return self.write_goal_raw(joints_to_raw(q, gripper_open, self.cal))
+        return self.write_goal_raw(joints_to_raw(q, gripper_open, self.cal6))
 
     def faults(self):
         """{name: [error names]} of the latest non-zero status bytes seen on the bus."""
@@ -977,8 +799,7 @@ class SO101:
             self.bus.write(sid, "Homing_Offset", 0)
             self.bus.write(sid, "Min_Position_Limit", 0)
             self.bus.write(sid, "Max_Position_Limit", 4095)
-        mid = self.read_raw(retries=5)
-        homing = [half_turn_homing(r) for r in mid]
+        homing = [half_turn_homing(r) for r in self.read_raw(retries=5)]
         for sid, h in zip(self.ids, homing):
             self.bus.write(sid, "Homing_Offset", h)
         if sweep_done is None:
@@ -986,25 +807,19 @@ class SO101:
             threading.Thread(target=lambda: (input_fn("Move each joint (except wrist_roll) through its whole range, "
                                                       "then press ENTER..."), ev.set()), daemon=True).start()
             sweep_done = ev.is_set
-        samples = []
-        while True:
-            samples.append(self.read_raw(retries=5))
-            if sweep_done():
-                break
+        samples = [self.read_raw(retries=5)]
+        while not sweep_done():
             if not hasattr(self.bus.port, "now"):                    # a real port: LeRobot samples every 20 ms
                 time.sleep(period_s)
-        samples = np.array(samples)                                  # (S, 6)
-        cal = {}
+            samples.append(self.read_raw(retries=5))
+        samples, cal = np.array(samples), {}                         # (S, 6)
         for j, (name, sid) in enumerate(MOTOR_IDS.items()):
-            if name == "wrist_roll":
-                h, lo, hi = homing[j], 0, 4095
-            else:
-                h, lo, hi = sweep_range(samples[:, j], homing[j])
-                if hi - lo < 20:
-                    raise CalibrationError(f"{name} moved only {hi - lo} steps during the sweep; move it through "
-                                           f"its full range and calibrate again")
+            h, lo, hi = (homing[j], 0, 4095) if name == "wrist_roll" else sweep_range(samples[:, j], homing[j])
+            if hi - lo < 20:
+                raise CalibrationError(f"{name} moved only {hi - lo} steps during the sweep; move it through "
+                                       f"its full range and calibrate again")
             cal[name] = MotorCalibration(sid, 0, int(h), int(lo), int(hi))
-        self.cal = check_calibration(cal)
+        self.cal = cal
         self.write_calibration()
         print_fn("calibration: " + ", ".join(f"{n} off={c.homing_offset} {c.range_min}..{c.range_max}"
                                              for n, c in cal.items()))
@@ -1012,30 +827,408 @@ class SO101:
 
 
 # ==================================================================================================
-# 5. EmulatedSO101: six STS3215 servos behind a pyserial-like object, on a simulated clock
+# 5. Kinematics (facts S3.1-S3.3): FK of the URDF chain, rot6d / ee6d helpers, damped-least-squares IK
 # ==================================================================================================
 
+def _origin(xyz, rpy):
+    """URDF <origin>: Trans(xyz) . Rz(yaw) . Ry(pitch) . Rx(roll) (ROS URDF convention, facts S3.1)."""
+    r, p, y = rpy
+    cr, sr, cp, sp, cy, sy = math.cos(r), math.sin(r), math.cos(p), math.sin(p), math.cos(y), math.sin(y)
+    T = np.eye(4)
+    T[:3, :3] = [[cy * cp, cy * sp * sr - sy * cr, cy * sp * cr + sy * sr],
+                 [sy * cp, sy * sp * sr + cy * cr, sy * sp * cr - cy * sr],
+                 [-sp, cp * sr, cp * cr]]
+    T[:3, 3] = xyz
+    return T
+
+
+_O = np.stack([_origin(xyz, rpy) for _, xyz, rpy, _ in _URDF_JOINTS])  # (5, 4, 4) fixed joint origins
+_O_EE = _origin(*_URDF_EE)                                                 # (4, 4)
+# O_i . Rz(q) = cos(q) A_i + sin(q) B_i + C_i: Rz only mixes the first two columns of O_i
+# (column 0 -> c col0 + s col1, column 1 -> c col1 - s col0) and leaves the z axis and the origin alone.
+_A, _B, _C = np.zeros((3, 5, 4, 4))
+_A[..., :2] = _O[..., :2]
+_B[..., 0], _B[..., 1] = _O[..., 1], -_O[..., 0]
+_C[..., 2:] = _O[..., 2:]
+
+
+def fk_chain(q):
+    """q (N, 5) -> T_ee (N, 4, 4), joint axes z (N, 5, 3) and joint origins o (N, 5, 3), all in base_link.
+    Joint frame F_i = F_{i-1} . O_i . Rz(q_i): every URDF joint turns about its own z (axis 0 0 1)."""
+    c, s = np.cos(q)[..., None, None], np.sin(q)[..., None, None]    # (N, 5, 1, 1)
+    M = c * _A + s * _B + _C                                          # (N, 5, 4, 4) = O_i . Rz(q_i)
+    F = np.empty_like(M)                                              # (N, 5, 4, 4) joint frames
+    F[:, 0] = M[:, 0]
+    for i in range(1, 5):
+        F[:, i] = F[:, i - 1] @ M[:, i]
+    return F[:, 4] @ _O_EE, F[:, :, :3, 2], F[:, :, :3, 3]
+
+
+def fk(q):
+    """Forward kinematics base_link -> gripper_frame_link. q (5,) rad -> (4, 4); q (N, 5) -> (N, 4, 4)."""
+    q = np.asarray(q, dtype=np.float64)
+    if q.shape[-1] != 5:
+        raise ValueError(f"fk expects 5 arm joint angles in radians ({', '.join(JOINT_NAMES)}), got shape {q.shape}")
+    return fk_chain(q.reshape(-1, 5))[0].reshape(q.shape[:-1] + (4, 4))
+
+
+def rot6d_to_matrix(v):
+    """(..., 6) [r00, r01, r10, r11, r20, r21] -> (..., 3, 3) by Gram-Schmidt on the two columns (docs/conventions.md
+    "Actions")."""
+    v = np.asarray(v, dtype=np.float64)
+    a1, a2 = v[..., 0::2], v[..., 1::2]                              # (..., 3) first and second column
+    n1 = np.linalg.norm(a1, axis=-1, keepdims=True)
+    if np.any(n1 < 1e-9):
+        raise ValueError("rot6d has a zero first column; expected [r00, r01, r10, r11, r20, r21] of a rotation")
+    b1 = a1 / n1
+    a2 = a2 - np.sum(b1 * a2, -1, keepdims=True) * b1
+    n2 = np.linalg.norm(a2, axis=-1, keepdims=True)
+    if np.any(n2 < 1e-9):
+        raise ValueError("rot6d columns are parallel; expected two independent columns of a rotation matrix")
+    b2 = a2 / n2
+    return np.stack([b1, b2, np.cross(b1, b2)], axis=-1)            # columns b1 b2 b3
+
+
+def matrix_to_rot6d(R):
+    """(..., 3, 3) -> (..., 6): first two columns written row by row (docs/conventions.md "Actions")."""
+    R = np.asarray(R, dtype=np.float64)
+    return R[..., :, :2].reshape(R.shape[:-2] + (6,))
+
+
+def pose_to_ee6d(T, gripper=0.0):
+    """(..., 4, 4) pose + gripper (1 = closed) -> (..., 10) [xyz, rot6d, gripper]."""
+    T = np.asarray(T, dtype=np.float64)
+    g = np.broadcast_to(np.asarray(gripper, dtype=np.float64), T.shape[:-2])[..., None]
+    return np.concatenate([T[..., :3, 3], matrix_to_rot6d(T[..., :3, :3]), g], -1)
+
+
+def ee6d_to_pose(v):
+    """(..., 10) (or the first arm of a (..., 20) action) -> ((..., 4, 4) pose, (...) gripper)."""
+    v = np.asarray(v, dtype=np.float64)
+    if v.shape[-1] not in (10, 20):
+        raise ValueError(f"ee6d vector must have 10 (one arm) or 20 (two arms) numbers, got shape {v.shape}")
+    T = np.zeros(v.shape[:-1] + (4, 4))
+    T[..., :3, :3] = rot6d_to_matrix(v[..., 3:9])
+    T[..., :3, 3] = v[..., 0:3]
+    T[..., 3, 3] = 1.0
+    return T, v[..., 9]
+
+
+def make_pose(xyz, R=None):
+    """Build a (4, 4) pose from a position and an optional rotation (default identity)."""
+    T = np.eye(4)
+    T[:3, 3] = xyz
+    if R is not None:
+        T[:3, :3] = R
+    return T
+
+
+def _log_so3(R):
+    """Rotation matrix (3, 3) -> (rotation vector (3,), angle in rad): the log map, robust near 0 and near pi."""
+    (a, b, c), (d, e, f), (g, h, i) = R.tolist()
+    ang = math.acos(max(-1.0, min(1.0, (a + e + i - 1.0) / 2.0)))
+    s = math.sin(ang)
+    if s > 1e-7:
+        k = ang / (2.0 * s)                                          # the skew part is 2 sin(ang) axis
+    elif ang < 1.0:
+        k = 0.5 + ang * ang / 12.0                                   # ang / (2 sin ang) for small angles
+    else:                                                            # near pi: (R + I) / 2 = axis axis^T
+        B = (R + np.eye(3)) / 2.0
+        j = int(np.argmax(np.diag(B)))
+        return ang * B[:, j] / math.sqrt(max(B[j, j], 1e-300)), ang
+    return np.array([(h - f) * k, (c - g) * k, (d - b) * k]), ang
+
+
+_LEVI_CIVITA = np.zeros((3, 3, 3))                                   # (a x b)_i = eps_ijk a_j b_k
+_LEVI_CIVITA[[0, 1, 2], [1, 2, 0], [2, 0, 1]] = 1.0                  # even permutations of (0, 1, 2)
+_LEVI_CIVITA[[0, 2, 1], [2, 1, 0], [1, 0, 2]] = -1.0                 # odd ones
+_EYE5 = np.eye(5)
+
+
+def _lm(q, p_t, R_t, w, pos_tol, rot_tol, max_iters, lo, hi):
+    """Levenberg-Marquardt from one seed q (5,) toward the pose (p_t, R_t) -> (q, pos_err_m, rot_err_rad, iters).
+    Residual e = [p* - p ; w log(R* R^T)] (6,); analytic geometric Jacobian J (6, 5) from the joint axes z_n and
+    origins o_n: J_p = z_n x (p - o_n), J_w = w z_n; step (J^T J + lam I) dq = J^T e, clipped to the joint limits;
+    a step that does not lower |e|^2 is rejected and lam grows (classic LM; the damping makes it DLS). Stops well
+    inside the tolerance (a tenth of it: the answer does not sit at its edge, and LM's quadratic convergence makes
+    that about one step more), or when no decrease is possible (a limit, an infeasible orientation, an unreachable
+    target)."""
+    J = np.empty((6, 5))                                             # preallocated, refilled every iteration
+
+    def residual(q):
+        T, z, o = fk_chain(q[None])
+        p = T[0, :3, 3]
+        r, ang = _log_so3(R_t @ T[0, :3, :3].T)                     # rotation still to go
+        return np.concatenate([p_t - p, w * r]), ang, z[0], p - o[0]  # e (6,), angle, axes (5, 3), levers (5, 3)
+
+    q = np.minimum(np.maximum(q, lo), hi)
+    e, ang, z, d = residual(q)
+    E, lam, it = float(e @ e), 1e-3, 0
+    while (float(e[:3] @ e[:3]) >= (0.1 * pos_tol) ** 2 or ang >= 0.1 * rot_tol) and it < max_iters:
+        it += 1
+        J[:3] = np.einsum("ijk,nj,nk->in", _LEVI_CIVITA, z, d)       # column n: z_n x (p - o_n)
+        J[3:] = w * z.T                                              # column n: w z_n
+        g = e @ J                                                    # J^T e (5,)
+        # a joint resting on a limit whose descent direction points outward is frozen (its column zeroed), so the
+        # others can still move instead of the whole step being distorted by clipping
+        free = ~(((q <= lo) & (g < 0)) | ((q >= hi) & (g > 0)))
+        Jf = J * free
+        dq = np.linalg.solve(Jf.T @ Jf + lam * _EYE5, g * free)     # (5,)
+        q_new = np.minimum(np.maximum(q + dq, lo), hi)
+        e_new, ang_new, z_new, d_new = residual(q_new)
+        E_new = float(e_new @ e_new)
+        if E_new < E:
+            # no real decrease left: 1e-7 rad is far below one servo step (1.5e-3 rad), 1e-10 relative is noise
+            stalled = E_new > (1.0 - 1e-10) * E or float(np.abs(dq).max()) < 1e-7
+            q, e, ang, z, d, E, lam = q_new, e_new, ang_new, z_new, d_new, E_new, max(lam * 0.3, 1e-9)
+            if stalled:
+                break
+        else:
+            lam *= 5.0
+            if lam > 1e6:
+                break
+    return q, math.sqrt(float(e[:3] @ e[:3])), ang, it
+
+
+# Fixed restart seeds (deterministic): REST_Q, zero, and a seeded uniform spread inside the limits.
+_RESTART_SEEDS = np.concatenate([REST_Q[None], np.zeros((1, 5)),
+                                 np.random.default_rng(0).uniform(JOINT_LIMITS_RAD[:, 0] * 0.9,
+                                                                  JOINT_LIMITS_RAD[:, 1] * 0.9, (22, 5))])
+
+
+def ik(T_target, q_seed=None, rot_weight=0.1, pos_tol=5e-4, rot_tol=1e-3, max_iters=100, restarts=True,
+       max_jump=None, limits=None, restart_above_m=0.0):
+    """IK for gripper_frame_link: Levenberg-Marquardt from the warm-start seed, then (if that does not converge)
+    restarts from fixed seeds, keeping the converged solution closest to the seed.
+
+    T_target  (4, 4) desired pose in base_link. A 5-DOF arm cannot reach every orientation: the rotation residual
+              is weighted by rot_weight (metres per radian; LeRobot uses 0.01, facts S5.1; 0.1 as in facts S4.1).
+    q_seed    (5,) current joints (warm start); default REST_Q.
+    max_jump  if set (rad), a restart solution whose largest joint change from q_seed exceeds it is refused as a
+              branch flip (elbow-up/down or wrist-roll pi flips, facts S6.3); the seed-side result is returned.
+    limits    (5, 2) joint limits in rad (default JOINT_LIMITS_RAD; pass the calibrated range to be stricter).
+    restart_above_m  restarts run only when the local solve stalls farther than this from the target position
+              (or runs out of iterations). Default 0: restart whenever the pose is not reached. Per-tick callers
+              with policy poses (off the 5-D pose manifold, never exactly reachable) pass a few mm, as Controller
+              does, so that a least-squares projection near the seed is not followed by ~25 restarts.
+    Returns (q (5,), info) with info: success, pos_err_m, rot_err_rad, iters (all solves), restarted, branch_flip.
+    success = pos_err_m < pos_tol and rot_err_rad * rot_weight < rot_tol (position-equivalent metres);
+    rot_weight=0 solves for position only (rot_err_rad is still reported).
+    Never raises on an unreachable target: success=False and the residual of the best least-squares fit."""
+    T_target = np.asarray(T_target, dtype=np.float64)
+    if T_target.shape != (4, 4) or not np.isfinite(T_target).all():
+        raise ValueError(f"ik expects a finite (4, 4) pose, got shape {T_target.shape}")
+    if rot_weight < 0:
+        raise ValueError(f"rot_weight must be >= 0 (0 = position only), got {rot_weight}")
+    q_seed = REST_Q if q_seed is None else np.asarray(q_seed, dtype=np.float64).reshape(5)
+    lo, hi = (JOINT_LIMITS_RAD if limits is None else np.asarray(limits, dtype=np.float64)).T
+    rtol = rot_tol / rot_weight if rot_weight > 0 else math.inf     # rotation tolerance in radians
+
+    def solve(q0):
+        return _lm(q0, T_target[:3, 3], T_target[:3, :3], rot_weight, pos_tol, rtol, max_iters, lo, hi)
+
+    def cost(r):                                                     # weighted least-squares residual
+        return r[1] ** 2 + (rot_weight * r[2]) ** 2
+
+    local = solve(q_seed)
+    best, pe, re, it = local
+    info = dict(success=pe < pos_tol and re < rtol, pos_err_m=pe, rot_err_rad=re, iters=it, restarted=False,
+                branch_flip=False)
+    if info["success"] or not restarts or (pe < restart_above_m and it < max_iters):
+        return best, info                                            # reached, or a least-squares projection nearby
+    seeds = np.concatenate([_RESTART_SEEDS, (q_seed + 0.3 * np.sign(REST_Q - q_seed))[None]])
+    runs = [solve(s) for s in seeds]
+    info.update(restarted=True, iters=it + sum(r[3] for r in runs))
+    ok = [r for r in runs if r[1] < pos_tol and r[2] < rtol]
+    if ok:
+        q, pe_k, re_k, _ = min(ok, key=lambda r: np.abs(r[0] - q_seed).max())
+        if max_jump is not None and np.abs(q - q_seed).max() > max_jump:
+            return best, dict(info, branch_flip=True)                # refuse; keep the seed-side local result
+        return q, dict(info, success=True, pos_err_m=pe_k, rot_err_rad=re_k)
+    # nothing converged: the best weighted least-squares fit (the local one unless a restart did clearly better)
+    r = min(runs, key=cost)
+    if cost(r) < 0.5 * cost(local) and (max_jump is None or np.abs(r[0] - q_seed).max() <= max_jump):
+        return r[0], dict(info, pos_err_m=r[1], rot_err_rad=r[2])
+    return best, info
+
+
+# ==================================================================================================
+# 6. Controller: ee6d chunk -> IK -> EMA (thesis §9) -> step limit -> calibrated clamp -> one SYNC_WRITE per tick
+# ==================================================================================================
+
+@dataclass
+class ControlConfig:
+    fps: float = 30.0             # command rate; LeRobot loops 30-60 fps (facts S2.2)
+    ema_alpha: float = 0.5        # EMA on commanded joints (thesis §9; its value is not given -> ours)
+    max_speed_rad_s: float = 4.5  # cap on |goal - present| per tick = this / fps (LeRobot max_relative_target,
+    #                               facts S2.6); STS3215 no-load top speed 3400 step/s = 5.2 rad/s (facts S1.7)
+    max_step_rad: float = None    # explicit per-tick cap (rad), overrides max_speed_rad_s
+    rot_weight: float = 0.03      # IK orientation weight (m/rad): a 5-DOF arm cannot follow every orientation, so
+    #                               position dominates (LeRobot 0.01, facts S5.1); 0.1 would cost ~1 mm per 0.1 rad
+    ik_pos_tol: float = 5e-4      # m
+    ik_rot_tol: float = 1e-3      # weighted (m) = rot_weight * rad
+    branch_jump_rad: float = 0.6  # IK solutions jumping more than this from the seed are refused (branch flip); a
+    #                               last solution farther than this from the measured joints is not used as seed
+    ik_restart_above_m: float = 5e-3  # IK restarts only when the warm-started solve stalls this far away
+    gripper_threshold: float = 0.5  # closed when P(closed) > threshold (ee6d gripper: 1 = closed)
+    gripper_is_logit: bool = False  # True when the policy's gripper output has not gone through a sigmoid
+    gripper_binary: bool = True   # False: opening = 1 - P(closed), continuous
+    max_failures: int = 5         # consecutive failed bus cycles before SafetyStop
+    read_retries: int = 2         # SYNC_READ retries for the ids that failed (LeRobot num_retry=2)
+
+    @classmethod
+    def preset(cls, name):
+        return {"default": cls(), "smooth": cls(ema_alpha=0.3, max_speed_rad_s=2.5),
+                "raw": cls(ema_alpha=1.0)}[name]
+
+
+def _action_poses(actions):
+    """ee6d actions (..., 10|20) -> (poses (..., 4, 4), gripper (...)) of the first arm; anything non-finite or
+    without a usable rot6d is refused with SafetyStop before a single byte is sent."""
+    a = np.asarray(actions, dtype=np.float64)
+    if a.ndim == 0 or a.shape[-1] not in (10, 20) or not np.isfinite(a).all():
+        where = "" if a.ndim == 0 or a.shape[-1] not in (10, 20) else \
+            f", first non-finite at index {np.argwhere(~np.isfinite(a))[0].tolist()}"
+        raise SafetyStop(f"refusing ee6d action(s) of shape {a.shape}{where}: expected finite (..., 10|20) "
+                         f"[xyz, rot6d, gripper]; nothing was sent, the arm holds its last goal")
+    try:
+        return ee6d_to_pose(a)
+    except ValueError as e:
+        raise SafetyStop(f"refusing ee6d action(s): {e}; nothing was sent, the arm holds its last goal") from None
+
+
+class Controller:
+    """Turns ee6d poses into goals for an SO101. The caller owns time: tick() does one cycle (read present,
+    IK, filter, clamp, write) without sleeping; run_chunk() paces ticks at cfg.fps on the wall clock, or calls
+    advance(1/fps) after each tick when given one (the emulator's simulated clock)."""
+
+    def __init__(self, arm, cfg=None):
+        if arm.cal is None:
+            raise CalibrationError("the controller needs a calibrated arm (SO101(bus, calibration))")
+        self.arm, self.cfg = arm, cfg or ControlConfig()
+        self.limits = calibrated_limits_rad(arm.cal)                 # (5, 2) rad
+        self.reset()
+
+    def reset(self):
+        self.q_ik, self.ik_ok = None, False  # last IK solution and whether it reached its target
+        self.q_ema = None         # EMA state
+        self.q_present = None
+        self.gripper_present = None
+        self.goal_raw = None      # last goal written
+        self.failures = 0
+        self.stats = dict(ticks=0, bus_failures=0, ik_failures=0, branch_flips=0, overload_relief=0, reseeds=0)
+
+    def observe(self):
+        """Read the present state -> dict(q (5,) rad, gripper_open 0..1, ee6d (10,), raw (6,))."""
+        raw = self.arm.read_raw(self.cfg.read_retries)
+        q, g = raw_to_joints(raw, self.arm.cal6)
+        self.q_present, self.gripper_present = q, g
+        return dict(q=q, gripper_open=g, ee6d=pose_to_ee6d(fk(q), 1.0 - g), raw=raw)
+
+    def tick(self, ee6d_action):
+        """One control cycle for one ee6d pose (10,) (or a two-arm (20,) action; the first arm is used).
+        Returns a dict: ok (bus cycle succeeded), q_target (IK), q_cmd, goal_raw, ik (info)."""
+        cfg = self.cfg
+        T, g = _action_poses(ee6d_action)
+        self.stats["ticks"] += 1
+        try:
+            self.observe()
+        except BusError as e:                                        # hold the last goal (no write) and go on
+            self.failures += 1
+            self.stats["bus_failures"] += 1
+            if self.failures >= cfg.max_failures:
+                raise SafetyStop(f"{self.failures} consecutive failed bus cycles, arm stopped holding its last goal "
+                                 f"(last error: {e})") from e
+            return dict(ok=False, error=str(e), goal_raw=self.goal_raw)
+        self.failures = 0
+        faults = self.arm.faults()
+        for name, errs in faults.items():
+            if "input voltage error" in errs or (name != "gripper" and "overload" in errs):
+                raise SafetyStop(f"servo {MOTOR_IDS[name]} ({name}) reports {', '.join(errs)}; arm stopped")
+        # IK seed: the last solution keeps IK consistent tick to tick; the measured joints when it failed or has
+        # drifted from them (facts S6.3), so a single unreachable target cannot leave IK on a wrong branch
+        warm = self.ik_ok and np.abs(self.q_ik - self.q_present).max() <= cfg.branch_jump_rad
+        self.stats["reseeds"] += self.q_ik is not None and not warm
+        q_t, info = ik(T, self.q_ik if warm else self.q_present, rot_weight=cfg.rot_weight, pos_tol=cfg.ik_pos_tol,
+                       rot_tol=cfg.ik_rot_tol, max_jump=cfg.branch_jump_rad if self.q_ik is not None else None,
+                       limits=self.limits, restart_above_m=cfg.ik_restart_above_m)
+        self.stats["ik_failures"] += not info["success"]
+        self.stats["branch_flips"] += info["branch_flip"]
+        self.q_ik, self.ik_ok = q_t, info["success"]
+        # EMA on the commanded joints (thesis §9): q_ema <- alpha q_ik + (1 - alpha) q_ema
+        a = cfg.ema_alpha
+        self.q_ema = q_t.copy() if self.q_ema is None else a * q_t + (1.0 - a) * self.q_ema
+        # step limit relative to the present joints, then the calibrated range
+        cap = cfg.max_step_rad if cfg.max_step_rad is not None else cfg.max_speed_rad_s / cfg.fps
+        q_cmd = self.q_present + np.clip(self.q_ema - self.q_present, -cap, cap)
+        q_cmd = np.clip(q_cmd, self.limits[:, 0], self.limits[:, 1])
+        p_closed = 1.0 / (1.0 + math.exp(-float(g))) if cfg.gripper_is_logit else float(g)
+        if cfg.gripper_binary:
+            grip_open = 0.0 if p_closed > cfg.gripper_threshold else 1.0
+        else:
+            grip_open = float(np.clip(1.0 - p_closed, 0.0, 1.0))
+        if "overload" in faults.get("gripper", []) and grip_open < self.gripper_present:
+            grip_open = self.gripper_present                         # stop squeezing: hold where the jaw is
+            self.stats["overload_relief"] += 1
+        self.goal_raw = self.arm.write_joints(q_cmd, grip_open)
+        return dict(ok=True, q_target=q_t, q_cmd=q_cmd, goal_raw=self.goal_raw, ik=info, gripper_open_cmd=grip_open)
+
+    def run_chunk(self, chunk, advance=None):
+        """Execute an action chunk (C, 10|20) at cfg.fps; the whole chunk is checked before its first tick.
+        advance(dt): simulated clock (e.g. EmulatedSO101.advance); without it ticks are paced on the wall clock.
+        Returns the list of tick results."""
+        chunk = np.asarray(chunk, dtype=np.float64)
+        _action_poses(chunk)
+        dt = 1.0 / self.cfg.fps
+        out, t_next = [], time.monotonic()
+        for action in chunk:
+            out.append(self.tick(action))
+            if advance is not None:
+                advance(dt)
+            else:
+                t_next += dt
+                time.sleep(max(0.0, t_next - time.monotonic()))
+        return out
+
+    def run(self, policy, seconds, advance=None):
+        """Closed loop: policy(observe() dict) -> chunk (C, 10|20), each chunk executed in full before the next
+        observation (open-loop chunking; a caller that replans earlier returns a shorter chunk). With advance the
+        loop runs seconds * fps simulated ticks, without it it runs for `seconds` of wall time."""
+        t_end, results = time.monotonic() + seconds, []
+        n_sim, n_max = 0, int(seconds * self.cfg.fps)
+        while (time.monotonic() < t_end) if advance is None else (n_sim < n_max):
+            chunk = policy(self.observe())
+            r = self.run_chunk(chunk, advance)
+            results += r
+            n_sim += len(r)
+        return results
+
+
+# ==================================================================================================
+# 7. EmulatedSO101: six STS3215 servos behind a pyserial-like object, on a simulated clock
+# ==================================================================================================
+
+_READ_ONLY = bytearray(256)                                            # 1 where the control table is read-only
+for _addr, _n, _, _access, *_ in CONTROL_TABLE.values():
+    _READ_ONLY[_addr:_addr + _n] = bytes([_access == "R"]) * _n
+
+
 class EmulatedSO101:
-    """Answers the Feetech protocol like the six SO-101 servos: 256-byte control-table memory per servo with the
-    memory-table power-on defaults, sign-magnitude registers, Homing_Offset (Present = Actual - Offset, mod 4096 unless
-    Phase bit 4), goal clamping to Min/Max_Position_Limit, torque enable (128 = "current position is 2048"),
-    Response_Status_Level, SYNC_READ/SYNC_WRITE, REG_WRITE/ACTION.
-
-    Motion on a SIMULATED clock: advance(dt) moves Present toward the clamped goal of every torque-enabled servo
-    with the STS3215 speed limit (Goal_Velocity step/s, 0 = no-load maximum 3400 step/s at 7.4 V, facts S1.7) and
-    the Acceleration ramp (100 step/s^2 per unit, 0 = none). No wall-clock sleeps unless realtime=True.
-    A read() that finds fewer bytes than asked stands for a pyserial timeout: the clock moves on by `timeout`
-    seconds (set timeouts_advance_clock=False to keep bus waits out of the motion clock).
-
-    Faults (per reply packet, seeded): drop (no reply), corrupt (one byte flipped), delay (the reply arrives after
-    the host stopped waiting), garbage (random bytes before the reply); error_bits {id: mask} sets the status
-    byte (e.g. {6: 0x20} overload), silent_ids never answer. voltage in volts (error bit 0 outside the limits).
-    A delayed reply turns up delay_s later (default 80 ms, past the bus's 50 ms deadline): if the host has sent a
-    new request meanwhile it sees a stale packet with a valid checksum -- the protocol has no sequence numbers, so
-    only the input-buffer reset before each request (FeetechBus) limits this hazard, as on real hardware.
-
-    calibration: registers written as if the arm had been calibrated with it (default DEFAULT_CALIBRATION; None
-    = factory registers). q, gripper_open: initial pose (URDF rad, opening 0..1), converted with `calibration`."""
+    """Answers the Feetech protocol like the six SO-101 servos: a 256-byte control table per servo with the memory
+    table's power-on defaults, sign-magnitude registers, Homing_Offset (Present = Actual - Offset, mod 4096 unless
+    Phase bit 4), goals clamped to Min/Max_Position_Limit, Torque_Enable 128 ("current position is 2048"),
+    Response_Status_Level, PING, READ, WRITE, REG_WRITE/ACTION, SYNC_READ, SYNC_WRITE (RESET is ignored).
+    Motion on a SIMULATED clock: advance(dt) moves every torque-enabled servo toward its clamped goal at the STS3215
+    speed limit (Goal_Velocity step/s, 0 = the no-load 3400 step/s at 7.4 V, facts S1.7) with the Acceleration
+    ramp (100 step/s^2 per unit, 0 = none); realtime=True follows the wall clock instead. A read() that finds fewer
+    bytes than asked is a pyserial timeout: the clock moves on by `timeout` s (the servos too, unless
+    timeouts_advance_clock=False).
+    Faults per reply packet (seeded): drop, corrupt (one byte flipped), garbage (random bytes before it), delay
+    (it arrives delay_s later, past the bus's 50 ms deadline: a stale reply with a valid checksum, which only the
+    bus's input-buffer reset before each request keeps out -- the protocol has no sequence numbers); error_bits
+    {id: mask} sets the status byte (e.g. {6: 0x20} overload), silent_ids never answer; voltage in volts.
+    calibration: the registers as if calibrated with it (default DEFAULT_CALIBRATION, None = factory); q,
+    gripper_open: the power-on pose (URDF rad, opening 0..1); actual: mechanical positions (steps) instead."""
 
     MAX_SPEED = 3400.0                                                # step/s, memory-table header (49.776 rpm, 7.4 V)
 
@@ -1047,8 +1240,7 @@ class EmulatedSO101:
         self.mem = {i: bytearray(256) for i in self.ids}
         for i in self.ids:
             for reg, (addr, n, sign, _, _, _, default) in CONTROL_TABLE.items():
-                if reg not in ("Goal_Position", "Present_Position"):
-                    self.mem[i][addr:addr + n] = encode_value(reg, default if reg != "ID" else i)
+                self.mem[i][addr:addr + n] = encode_value(reg, i if reg == "ID" else default)
         self.rng = np.random.default_rng(seed)
         self.drop, self.corrupt, self.delay, self.garbage, self.delay_s = drop, corrupt, delay, garbage, delay_s
         self.error_bits, self.silent_ids = dict(error_bits or {}), set(silent_ids)
@@ -1059,24 +1251,20 @@ class EmulatedSO101:
         self.vel = np.zeros(6)                                         # step/s
         self.goal_log = []                                             # goals received: (t, id, raw), latest 100k+
         self.packets_in = 0
-        if actual is not None:                                         # mechanical positions (steps, unwrapped)
-            self.actual = np.asarray(actual, dtype=np.float64).copy()
-        else:
-            self.actual = np.full(6, 2048.0)
+        self.actual = np.full(6, 2048.0) if actual is None else np.array(actual, dtype=np.float64)  # steps, unwrapped
         if self.cal is not None:
             for name, i in MOTOR_IDS.items():
                 c = self.cal[name]
-                self._set(i, "Homing_Offset", c.homing_offset)
-                self._set(i, "Min_Position_Limit", c.range_min)
-                self._set(i, "Max_Position_Limit", c.range_max)
+                for reg, v in (("Homing_Offset", c.homing_offset), ("Min_Position_Limit", c.range_min),
+                               ("Max_Position_Limit", c.range_max)):
+                    self._set(i, reg, v)
             if actual is None:
-                q = REST_Q if q is None else np.asarray(q, dtype=np.float64)
-                raw = joints_to_raw(q, gripper_open, self.cal)
-                self.actual = np.array([raw[k] + self.cal[n].homing_offset for k, n in enumerate(MOTOR_NAMES)], float)
-        for k, i in enumerate(self.ids):                               # goal = present at power-on: no jump
-            self._set(i, "Goal_Position", int(round(self._present(k))))
+                raw = joints_to_raw(REST_Q if q is None else np.asarray(q, dtype=np.float64), gripper_open, self.cal)
+                self.actual = raw + self._all("Homing_Offset").astype(np.float64)
+        for i, p in zip(self.ids, np.rint(self._present())):          # goal = present at power-on: no jump
+            self._set(i, "Goal_Position", int(p))
 
-    # ---- memory helpers --------------------------------------------------------------------------------
+    # ---- memory --------------------------------------------------------------------------------------
     def _get(self, i, reg):
         addr, n = CONTROL_TABLE[reg][:2]
         return decode_value(reg, self.mem[i][addr:addr + n])
@@ -1085,38 +1273,30 @@ class EmulatedSO101:
         addr, n = CONTROL_TABLE[reg][:2]
         self.mem[i][addr:addr + n] = encode_value(reg, v)
 
-    def _present(self, k):
-        """Present_Position (float steps) of motor index k: actual - offset, wrapped to 0..4095 (Phase bit 4 = 0)."""
-        i = self.ids[k]
-        p = self.actual[k] - self._get(i, "Homing_Offset")
-        return p if self._get(i, "Phase") & 0x10 else p % STEPS
+    def _all(self, reg):
+        """One register of the six servos -> (6,) int."""
+        return np.array([self._get(i, reg) for i in self.ids])
 
-    def _target(self, k):
-        """Goal clamped to [Min, Max]_Position_Limit (both 0 = multi-turn, no clamp; memory table rows 9/11)."""
-        i = self.ids[k]
-        g, lo, hi = self._get(i, "Goal_Position"), self._get(i, "Min_Position_Limit"), self._get(i, "Max_Position_Limit")
-        return float(g if lo == 0 and hi == 0 else min(max(g, lo), hi))
+    def _present(self):
+        """Present_Position (6,) float steps: actual - offset, wrapped to 0..4095 unless Phase bit 4 (multi-turn)."""
+        p = self.actual - self._all("Homing_Offset")
+        return np.where(self._all("Phase") & 0x10, p, p % STEPS)
 
     def _status_byte(self, i):
-        err = self.error_bits.get(i, 0)
-        v10 = int(round(self.voltage * 10))
-        if not self._get(i, "Min_Voltage_Limit") <= v10 <= self._get(i, "Max_Voltage_Limit"):
-            err |= 0x01
-        return err
+        v10, err = int(round(self.voltage * 10)), self.error_bits.get(i, 0)
+        return err | (not self._get(i, "Min_Voltage_Limit") <= v10 <= self._get(i, "Max_Voltage_Limit"))
 
-    def _refresh(self, i):
-        k = self.ids.index(i)
-        self._set(i, "Present_Position", int(round(self._present(k))))
-        v = int(round(self.vel[k]))
-        self._set(i, "Present_Velocity", max(-32767, min(32767, v)))
-        self._set(i, "Present_Voltage", int(round(self.voltage * 10)))
-        self._set(i, "Present_Temperature", 30)
-        self._set(i, "Status", self._status_byte(i))
-        self._set(i, "Moving", int(abs(self.vel[k]) > 0.5))
-        load = 1000 if self.error_bits.get(i, 0) & 0x20 else 0
-        self._set(i, "Present_Load", load)
+    def _refresh(self):
+        """The read-only registers of all six from the simulated state (before a READ / SYNC_READ answers)."""
+        pres, vel = np.rint(self._present()).astype(int), np.clip(np.rint(self.vel), -32767, 32767).astype(int)
+        for k, i in enumerate(self.ids):
+            for reg, v in (("Present_Position", pres[k]), ("Present_Velocity", vel[k]), ("Present_Temperature", 30),
+                           ("Present_Voltage", int(round(self.voltage * 10))), ("Status", self._status_byte(i)),
+                           ("Moving", int(abs(self.vel[k]) > 0.5)),
+                           ("Present_Load", 1000 if self.error_bits.get(i, 0) & 0x20 else 0)):
+                self._set(i, reg, v)
 
-    # ---- simulated clock ---------------------------------------------------------------------------------
+    # ---- simulated clock -------------------------------------------------------------------------------
     def now(self):
         """Simulated time in seconds (the bus measures its deadlines with it)."""
         self._sync_wall()
@@ -1129,11 +1309,10 @@ class EmulatedSO101:
             self._wall = w
 
     def _elapse(self, dt, move=True):
-        """Let dt seconds pass. Motion is integrated lazily (at the next write, advance or state query), so a
-        bus wait made of many short timed-out reads costs one integration."""
+        """Let dt seconds pass. Motion is integrated lazily (at the next write, advance or state query), so a bus
+        wait made of many short timed-out reads costs one integration."""
         self.t += dt
-        if move:
-            self._pending += dt
+        self._pending += dt if move else 0.0
 
     def _flush(self):
         if self._pending > 0:
@@ -1150,27 +1329,27 @@ class EmulatedSO101:
         self._flush()
 
     def _integrate(self, dt, h=0.005):
-        enabled = np.array([self._get(i, "Torque_Enable") == 1 for i in self.ids])
-        target = np.array([self._target(k) for k in range(6)])
-        pres = np.array([self._present(k) for k in range(6)])
+        enabled = self._all("Torque_Enable") == 1
+        g, lo, hi = self._all("Goal_Position"), self._all("Min_Position_Limit"), self._all("Max_Position_Limit")
+        target = np.where((lo == 0) & (hi == 0), g, np.clip(g, lo, hi)).astype(float)  # both 0 = multi-turn
+        pres = self._present()
         if not np.any(enabled & ((np.abs(target - pres) > 1e-9) | (self.vel != 0))):
             self.vel[:] = 0.0
             return                                                     # nothing moves (holding or torque off)
         steps = max(1, int(math.ceil(dt / h)))                         # 5 ms sub-steps (17 steps at top speed)
         h = dt / steps
-        vmax = np.array([abs(self._get(i, "Goal_Velocity")) or self.MAX_SPEED for i in self.ids], float)
-        acc = np.array([self._get(i, "Acceleration") * 100.0 for i in self.ids])
+        vmax = np.abs(self._all("Goal_Velocity")).astype(float)
+        vmax[vmax == 0] = self.MAX_SPEED
+        acc = self._all("Acceleration") * 100.0
         acc = np.where(acc > 0, acc, np.inf)
         pos = pres.copy()
         for _ in range(steps):
             err = target - pos
             # speed toward the goal, capped by vmax and by the braking distance sqrt(2 a |err|)
             v_want = np.sign(err) * np.minimum(vmax, np.sqrt(2 * np.where(np.isinf(acc), 1e18, acc) * np.abs(err)))
-            dv = np.clip(v_want - self.vel, -acc * h, acc * h)
-            v = np.where(enabled, self.vel + dv, 0.0)
-            step = v * h
-            over = np.abs(step) >= np.abs(err)                         # would pass the goal: land on it
-            pos = np.where(enabled & over, target, pos + np.where(enabled, step, 0.0))
+            v = np.where(enabled, self.vel + np.clip(v_want - self.vel, -acc * h, acc * h), 0.0)
+            over = np.abs(v * h) >= np.abs(err)                        # would pass the goal: land on it
+            pos = np.where(enabled & over, target, pos + np.where(enabled, v * h, 0.0))
             self.vel = np.where(enabled & over, 0.0, v)
         self.actual += pos - pres                                      # move the mechanics by the same amount
 
@@ -1223,22 +1402,18 @@ class EmulatedSO101:
             self._out += bytes(self.rng.integers(0, 256, int(self.rng.integers(1, 8))).astype(np.uint8))
         if self.rng.random() < self.delay:                            # arrives delay_s later (after the deadline)
             self._late.append((self.t + self.delay_s, bytes(pkt)))
-            return
-        self._out += pkt
+        else:
+            self._out += pkt
 
     def _write_mem(self, i, addr, data):
-        for a in range(addr, addr + len(data)):                        # read-only addresses are ignored
-            reg = next((r for r, v in CONTROL_TABLE.items() if v[0] <= a < v[0] + v[1]), None)
-            if reg is not None and CONTROL_TABLE[reg][3] != "RW":
-                return
+        if any(_READ_ONLY[addr:addr + len(data)]):                     # a write touching read-only bytes is ignored
+            return
         self.mem[i][addr:addr + len(data)] = data
         if addr <= 40 < addr + len(data) and self.mem[i][40] == 128:  # Torque_Enable 128: present := 2048
             k = self.ids.index(i)
             self._set(i, "Homing_Offset", half_turn_homing(self.actual[k] % STEPS - 1))  # actual - off = 2048
             self.mem[i][40] = 0
-        if addr <= 16 < addr + len(data):
-            pass                                                       # Max_Torque_Limit loads into 48 at power-on
-        if addr <= 42 < addr + len(data):
+        if addr <= 42 < addr + len(data):                              # (Max_Torque_Limit only loads at power-on)
             self.goal_log.append((self.t, i, self._get(i, "Goal_Position")))
             if len(self.goal_log) > 200_000:                           # long simulations: keep the latest half
                 del self.goal_log[:100_000]
@@ -1261,10 +1436,9 @@ class EmulatedSO101:
                 return
             pkt = bytes(buf[:ln + 4])
             del buf[:ln + 4]
-            if checksum(pkt[2:-1]) != pkt[-1]:
-                continue                                               # a servo ignores a corrupt instruction
-            self.packets_in += 1
-            self._execute(sid, pkt[4], pkt[5:-1])
+            if checksum(pkt[2:-1]) == pkt[-1]:                         # a servo ignores a corrupt instruction
+                self.packets_in += 1
+                self._execute(sid, pkt[4], pkt[5:-1])
 
     def _execute(self, sid, inst, p):
         targets = self.ids if sid == BROADCAST_ID else ([sid] if sid in self.ids else [])
@@ -1272,8 +1446,8 @@ class EmulatedSO101:
             for i in targets:
                 self._reply(i)
         elif inst == INST["READ"] and sid != BROADCAST_ID:
+            self._refresh()
             for i in targets:
-                self._refresh(i)
                 self._reply(i, self.mem[i][p[0]:p[0] + p[1]])
         elif inst in (INST["WRITE"], INST["REG_WRITE"]):
             for i in targets:
@@ -1288,176 +1462,42 @@ class EmulatedSO101:
                 self._write_mem(i, a, d)
             self._reg.clear()
         elif inst == INST["SYNC_READ"] and sid == BROADCAST_ID:
-            addr, n = p[0], p[1]
+            self._refresh()
             for i in p[2:]:
                 if i in self.ids:
-                    self._refresh(i)
-                    self._reply(i, self.mem[i][addr:addr + n])
+                    self._reply(i, self.mem[i][p[0]:p[0] + p[1]])
         elif inst == INST["SYNC_WRITE"] and sid == BROADCAST_ID:
             addr, n = p[0], p[1]
             for k in range(2, len(p) - n, n + 1):
                 if p[k] in self.ids:
                     self._write_mem(p[k], addr, p[k + 1:k + 1 + n])
-        # RESET (0x06) would wipe ids/offsets on real servos; this driver never sends it and the emulator ignores it
 
     def set_joints(self, q, gripper_open=1.0):
         """Teleport the servos to a pose (URDF rad, opening 0..1): present = goal = that pose, at rest. For
         resetting a simulated episode; a real arm has no such call."""
         raw = joints_to_raw(np.asarray(q, dtype=np.float64), gripper_open, self.cal)
         self._flush()
-        for k, (i, n) in enumerate(zip(self.ids, MOTOR_NAMES)):
-            self.actual[k] = raw[k] + self._get(i, "Homing_Offset")
-            self._set(i, "Goal_Position", int(raw[k]))
+        self.actual = raw + self._all("Homing_Offset").astype(np.float64)
+        for i, r in zip(self.ids, raw.tolist()):
+            self._set(i, "Goal_Position", r)
         self.vel[:] = 0.0
 
     def true_joints(self, calibration=None):
         """Ground-truth (q (5,) rad, gripper opening) from the servos' present positions, no bus faults (for sim
         rendering and tests)."""
-        cal = calibration or self.cal
         self._sync_wall()
         self._flush()
-        return raw_to_joints(np.array([self._present(k) for k in range(6)]), cal)
+        return raw_to_joints(self._present(), calibration or self.cal)
 
 
 # ==================================================================================================
-# 6. Controller: ee6d chunk -> IK -> EMA (thesis §9) -> step limit -> calibrated clamp -> one SYNC_WRITE per tick
-# ==================================================================================================
-
-@dataclass
-class ControlConfig:
-    fps: float = 30.0             # command rate; LeRobot loops 30-60 fps (facts S2.2)
-    ema_alpha: float = 0.5        # EMA on commanded joints (thesis §9; its value is not given -> ours)
-    max_speed_rad_s: float = 4.5  # cap on |goal - present| per tick = this / fps (LeRobot max_relative_target,
-    #                               facts S2.6); STS3215 no-load top speed 3400 step/s = 5.2 rad/s (facts S1.7)
-    max_step_rad: float = None    # explicit per-tick cap (rad), overrides max_speed_rad_s
-    rot_weight: float = 0.03      # IK orientation weight (m/rad): a 5-DOF arm cannot follow every orientation, so
-    #                               position dominates (LeRobot 0.01, facts S5.1); 0.1 would cost ~1 mm per 0.1 rad
-    ik_pos_tol: float = 5e-4      # m
-    ik_rot_tol: float = 1e-3      # weighted (m) = rot_weight * rad
-    branch_jump_rad: float = 0.6  # IK solutions jumping more than this from the last one are refused (branch flip)
-    ik_restart_above_m: float = 5e-3  # IK restarts only when the warm-started solve stalls this far away
-    gripper_threshold: float = 0.5  # closed when P(closed) > threshold (ee6d gripper: 1 = closed)
-    gripper_is_logit: bool = False  # True when the policy's gripper output has not gone through a sigmoid
-    gripper_binary: bool = True   # False: opening = 1 - P(closed), continuous
-    max_failures: int = 5         # consecutive failed bus cycles before SafetyStop
-    read_retries: int = 2         # SYNC_READ retries for the ids that failed (LeRobot num_retry=2)
-
-    @classmethod
-    def preset(cls, name):
-        return {"default": cls(), "smooth": cls(ema_alpha=0.3, max_speed_rad_s=2.5),
-                "raw": cls(ema_alpha=1.0)}[name]
-
-
-class Controller:
-    """Turns ee6d poses into goals for an SO101. The caller owns time: tick() does one cycle (read present,
-    IK, filter, clamp, write) without sleeping; run_chunk() paces ticks at cfg.fps on the wall clock, or calls
-    advance(1/fps) after each tick when given one (the emulator's simulated clock)."""
-
-    def __init__(self, arm, cfg=None):
-        if arm.cal is None:
-            raise CalibrationError("the controller needs a calibrated arm (SO101(bus, calibration))")
-        self.arm, self.cfg = arm, cfg or ControlConfig()
-        self.limits = calibrated_limits_rad(arm.cal)                 # (5, 2) rad
-        self.reset()
-
-    def reset(self):
-        self.q_ik = None          # last IK solution (seed of the next, keeps IK consistent tick to tick)
-        self.q_ema = None         # EMA state
-        self.q_present = None
-        self.gripper_present = None
-        self.goal_raw = None      # last goal written
-        self.failures = 0
-        self.stats = dict(ticks=0, bus_failures=0, ik_failures=0, branch_flips=0, overload_relief=0)
-
-    def observe(self):
-        """Read the present state -> dict(q (5,) rad, gripper_open 0..1, ee6d (10,), raw (6,))."""
-        raw = self.arm.read_raw(self.cfg.read_retries)
-        q, g = raw_to_joints(raw, self.arm.cal)
-        self.q_present, self.gripper_present = q, g
-        return dict(q=q, gripper_open=g, ee6d=pose_to_ee6d(fk(q), 1.0 - g), raw=raw)
-
-    def tick(self, ee6d_action):
-        """One control cycle for one ee6d pose (10,) (or a two-arm (20,) action; the first arm is used).
-        Returns a dict: ok (bus cycle succeeded), q_target (IK), q_cmd, goal_raw, ik (info)."""
-        cfg = self.cfg
-        T, g = ee6d_to_pose(np.asarray(ee6d_action, dtype=np.float64))
-        self.stats["ticks"] += 1
-        try:
-            self.observe()
-        except BusError as e:                                        # hold the last goal (no write) and go on
-            self.failures += 1
-            self.stats["bus_failures"] += 1
-            if self.failures >= cfg.max_failures:
-                raise SafetyStop(f"{self.failures} consecutive failed bus cycles, arm stopped holding its last goal "
-                                 f"(last error: {e})") from e
-            return dict(ok=False, error=str(e), goal_raw=self.goal_raw)
-        self.failures = 0
-        faults = self.arm.faults()
-        for name, errs in faults.items():
-            if "input voltage error" in errs or (name != "gripper" and "overload" in errs):
-                raise SafetyStop(f"servo {MOTOR_IDS[name]} ({name}) reports {', '.join(errs)}; arm stopped")
-        seed = self.q_ik if self.q_ik is not None else self.q_present
-        q_t, info = ik(T, seed, rot_weight=cfg.rot_weight, pos_tol=cfg.ik_pos_tol, rot_tol=cfg.ik_rot_tol,
-                       max_jump=cfg.branch_jump_rad if self.q_ik is not None else None, limits=self.limits,
-                       restart_above_m=cfg.ik_restart_above_m)
-        self.stats["ik_failures"] += not info["success"]
-        self.stats["branch_flips"] += info["branch_flip"]
-        self.q_ik = q_t
-        # EMA on the commanded joints (thesis §9): q_ema <- alpha q_ik + (1 - alpha) q_ema
-        a = cfg.ema_alpha
-        self.q_ema = q_t.copy() if self.q_ema is None else a * q_t + (1.0 - a) * self.q_ema
-        # step limit relative to the present joints, then the calibrated range
-        cap = cfg.max_step_rad if cfg.max_step_rad is not None else cfg.max_speed_rad_s / cfg.fps
-        q_cmd = self.q_present + np.clip(self.q_ema - self.q_present, -cap, cap)
-        q_cmd = np.clip(q_cmd, self.limits[:, 0], self.limits[:, 1])
-        p_closed = 1.0 / (1.0 + math.exp(-float(g))) if cfg.gripper_is_logit else float(g)
-        if cfg.gripper_binary:
-            grip_open = 0.0 if p_closed > cfg.gripper_threshold else 1.0
-        else:
-            grip_open = float(np.clip(1.0 - p_closed, 0.0, 1.0))
-        if "overload" in faults.get("gripper", []) and grip_open < self.gripper_present:
-            grip_open = self.gripper_present                         # stop squeezing: hold where the jaw is
-            self.stats["overload_relief"] += 1
-        self.goal_raw = self.arm.write_goal_raw(joints_to_raw(q_cmd, grip_open, self.arm.cal))
-        return dict(ok=True, q_target=q_t, q_cmd=q_cmd, goal_raw=self.goal_raw, ik=info, gripper_open_cmd=grip_open)
-
-    def run_chunk(self, chunk, advance=None):
-        """Execute an action chunk (C, 10|20) at cfg.fps. advance(dt): simulated clock (e.g. EmulatedSO101.advance);
-        without it ticks are paced on the wall clock. Returns the list of tick results."""
-        dt = 1.0 / self.cfg.fps
-        out, t_next = [], time.monotonic()
-        for action in np.asarray(chunk, dtype=np.float64):
-            out.append(self.tick(action))
-            if advance is not None:
-                advance(dt)
-            else:
-                t_next += dt
-                time.sleep(max(0.0, t_next - time.monotonic()))
-        return out
-
-    def run(self, policy, seconds, advance=None):
-        """Closed loop: policy(observe() dict) -> chunk (C, 10|20), each chunk executed in full before the next
-        observation (open-loop chunking; a caller that replans earlier returns a shorter chunk). With advance the
-        loop runs seconds * fps simulated ticks, without it it runs for `seconds` of wall time."""
-        t_end, results = time.monotonic() + seconds, []
-        n_sim, n_max = 0, int(seconds * self.cfg.fps)
-        while (time.monotonic() < t_end) if advance is None else (n_sim < n_max):
-            chunk = policy(self.observe())
-            r = self.run_chunk(chunk, advance)
-            results += r
-            n_sim += len(r)
-        return results
-
-
-# ==================================================================================================
-# 7. CLI
+# 8. Command line
 # ==================================================================================================
 
 def _demo_chunk(n=60):
     """A short reachable chunk: FK of a smooth joint path from REST_Q (gripper closes half way)."""
     s = np.linspace(0.0, 1.0, n)[:, None]
-    q = REST_Q + np.sin(np.pi * s) * np.array([0.6, 0.3, -0.3, -0.2, 0.5])
-    return np.stack([pose_to_ee6d(fk(qi), float(si > 0.5)) for qi, si in zip(q, s[:, 0])])
+    return pose_to_ee6d(fk(REST_Q + np.sin(np.pi * s) * np.array([0.6, 0.3, -0.3, -0.2, 0.5])), (s[:, 0] > 0.5) * 1.0)
 
 
 def demo(ticks=120, drop=0.05, seed=0, realtime=False, print_fn=print):
@@ -1468,28 +1508,15 @@ def demo(ticks=120, drop=0.05, seed=0, realtime=False, print_fn=print):
         ctl = Controller(arm)
         chunk = _demo_chunk(ticks)
         res = ctl.run_chunk(chunk, advance=None if realtime else emu.advance)
-        for _ in range(30):                                          # settle on the last pose
-            ctl.tick(chunk[-1])
-            emu.advance(1.0 / ctl.cfg.fps)
-        q, g = emu.true_joints()
-        err = float(np.linalg.norm(fk(q)[:3, 3] - chunk[-1][:3]))
+        ctl.run_chunk(np.repeat(chunk[-1:], 30, 0), advance=None if realtime else emu.advance)  # settle there
+        err = float(np.linalg.norm(fk(emu.true_joints()[0])[:3, 3] - chunk[-1][:3]))
         for k in range(0, ticks, max(1, ticks // 6)):
             r = res[k]
-            if r["ok"]:
-                print_fn(f"tick {k:4d}  ik pos err {r['ik']['pos_err_m'] * 1e3:6.3f} mm  goal raw {[int(x) for x in r['goal_raw']]}")
-            else:
-                print_fn(f"tick {k:4d}  bus cycle failed, holding last goal ({r['error'][:60]}...)")
+            print_fn(f"tick {k:4d}  ik pos err {r['ik']['pos_err_m'] * 1e3:6.3f} mm  goal raw {r['goal_raw'].tolist()}"
+                     if r["ok"] else f"tick {k:4d}  bus cycle failed, holding last goal ({r['error'][:60]}...)")
         print_fn(f"bus stats {arm.bus.stats}  controller stats {ctl.stats}")
         print_fn(f"final tracking error {err * 1e3:.2f} mm (EE of the emulated servos vs the last target)")
     return err
-
-
-def _open_arm(args, need_cal=True):
-    """--port emulated: the emulated servos (already calibrated with DEFAULT_CALIBRATION) for a dry run."""
-    cal = load_calibration(args.calibration) if (need_cal and args.calibration) else None
-    if args.port == "emulated":
-        return SO101(FeetechBus(EmulatedSO101()), cal or (DEFAULT_CALIBRATION if need_cal else None))
-    return SO101(FeetechBus(args.port), cal)
 
 
 def main(argv=None):
@@ -1510,32 +1537,32 @@ def main(argv=None):
     p.add_argument("--rot-weight", type=float, default=0.1, help="m per rad; lower = position dominates")
     p = sub.add_parser("demo")
     p.add_argument("--emulated", action="store_true", help="required: run on the emulated bus (no hardware)")
-    p.add_argument("--ticks", type=int, default=120, help="length of the demo chunk")
-    p.add_argument("--drop", type=float, default=0.05, help="fraction of replies dropped or corrupted")
+    p.add_argument("--ticks", type=int, default=120, help="length of the demo chunk (>= 1)")
+    p.add_argument("--drop", type=float, default=0.05, help="fraction of replies dropped or corrupted (0..1)")
     p.add_argument("--realtime", action="store_true", help="pace on the wall clock instead of the simulated one")
-    argv = sys.argv[1:] if argv is None else argv
-    args = ap.parse_args(argv or ["demo", "--emulated"])             # bare `python robot.py`: the emulated demo
+    args = ap.parse_args((sys.argv[1:] if argv is None else argv) or ["demo", "--emulated"])  # bare: the demo
     np.set_printoptions(precision=6, suppress=True)
-
     if args.cmd == "fk":
         T = fk(args.q)
         print(T)
         print("ee6d", pose_to_ee6d(T, 0.0)[:9])
     elif args.cmd == "ik":
         seed = np.array(args.seed) if args.seed else REST_Q
-        if args.rot6d is None:
-            T, w = make_pose(args.xyz, fk(seed)[:3, :3]), 0.0
-        else:
-            T, w = make_pose(args.xyz, rot6d_to_matrix(args.rot6d)), args.rot_weight
-        q, info = ik(T, seed, rot_weight=w)
+        R, w = (fk(seed)[:3, :3], 0.0) if args.rot6d is None else (rot6d_to_matrix(args.rot6d), args.rot_weight)
+        q, info = ik(make_pose(args.xyz, R), seed, rot_weight=w)
         print("q", q)
         print({k: (round(v, 9) if isinstance(v, float) else v) for k, v in info.items()})
     elif args.cmd == "demo":
-        if not args.emulated:
-            ap.error("demo needs --emulated (it never drives a real arm)")
+        if not args.emulated or args.ticks < 1 or not 0.0 <= args.drop <= 1.0:
+            ap.error(f"demo needs --emulated (it never drives a real arm), --ticks >= 1 and --drop in 0..1 "
+                     f"(got --ticks {args.ticks} --drop {args.drop})")
         demo(args.ticks, args.drop, realtime=args.realtime)
     else:
-        arm = _open_arm(args, need_cal=args.cmd == "read")
+        cal = load_calibration(args.calibration) if args.cmd == "read" and args.calibration else None
+        if args.port == "emulated":                                  # emulated servos, calibrated with the default
+            arm = SO101(FeetechBus(EmulatedSO101()), cal or (DEFAULT_CALIBRATION if args.cmd == "read" else None))
+        else:
+            arm = SO101(FeetechBus(args.port), cal)
         if args.cmd == "ping":
             for name, v in arm.handshake().items():
                 print(f"{name:14s} id {v['id']} model {v['model']} firmware {v['firmware']} "
@@ -1545,7 +1572,7 @@ def main(argv=None):
             print("torque off on ids 1..6")
         elif args.cmd == "read":
             raw = arm.read_raw()
-            print("raw", [int(r) for r in raw])
+            print("raw", raw.tolist())
             if arm.cal:
                 q, g = raw_to_joints(raw, arm.cal)
                 print("deg", np.degrees(q), "gripper", round(100 * g, 1))
@@ -1556,13 +1583,13 @@ def main(argv=None):
                 ap.error("calibrate needs --calibration FILE to write the result to")
             with arm:
                 arm.handshake()
-                cal = arm.calibrate()
-                save_calibration(cal, args.calibration)
+                save_calibration(arm.calibrate(), args.calibration)
                 print(f"wrote {args.calibration}")
 
 
 if __name__ == "__main__":
     try:
         main()
-    except (BusError, CalibrationError, SafetyStop, ValueError) as e:
-        sys.exit(f"error: {e}")
+    except (BusError, CalibrationError, SafetyStop, ValueError) as e:   # one line, exit code 2, like every refusal
+        print(f"error: {e}", file=sys.stderr)
+        sys.exit(2)

@@ -471,20 +471,20 @@ def _trajectory(n):
 
 
 def test_controller_1000_ticks_with_faulty_bus():
-    emu, arm = _connected(seed=3, drop=0.025, corrupt=0.025)
+    """Issue 14's bar: 5 % dropped + 5 % corrupted replies (seeded) for 1,000 ticks, and every goal the servos ever
+    received -- from connect on -- lies inside the calibrated range."""
+    emu, arm = _connected(seed=3, drop=0.05, corrupt=0.05)
     ctl = Controller(arm, ControlConfig())
     Q = _trajectory(1000)
-    n_goals0 = len(emu.goal_log)
     for k, q in enumerate(Q):
-        r = ctl.tick(pose_to_ee6d(fk(q), float((k // 150) % 2)))
+        ctl.tick(pose_to_ee6d(fk(q), float((k // 150) % 2)))
         emu.advance(1.0 / ctl.cfg.fps)
     for _ in range(40):                                                  # hold the last pose
         ctl.tick(pose_to_ee6d(fk(Q[-1]), 1.0))
         emu.advance(1.0 / ctl.cfg.fps)
-    assert arm.bus.stats["missing"] + arm.bus.stats["corrupt"] > 50      # the faults really happened
-    goals = emu.goal_log[n_goals0:]
-    assert len(goals) >= 1000 - ctl.stats["bus_failures"]
-    for _, sid, g in goals:                                              # never outside the calibrated range
+    assert arm.bus.stats["missing"] > 100 and arm.bus.stats["corrupt"] > 100   # the faults really happened
+    assert len(emu.goal_log) >= 1000 - ctl.stats["bus_failures"]
+    for _, sid, g in emu.goal_log:                                       # never outside the calibrated range
         c = DEFAULT_CALIBRATION[MOTOR_NAMES[sid - 1]]
         assert c.range_min <= g <= c.range_max
     q_true, g_open = emu.true_joints()
@@ -585,3 +585,263 @@ def test_bus_survives_garbage_and_delayed_replies():
     assert g == 0.0
     emu.advance(1.0)
     np.testing.assert_allclose(emu.true_joints()[0], q, atol=1e-12)     # goal = present: nothing moves
+
+
+# ---------------------------------------------------------------------------------------------------
+# faults and bad input (issue 14): dry run, outlier targets, interrupted disconnect, torque-on clamp, bad
+# calibration files, echoing adapters, non-finite actions
+# ---------------------------------------------------------------------------------------------------
+
+CHANGING = {0x03: "WRITE", 0x04: "REG_WRITE", 0x05: "ACTION", 0x06: "RESET", 0x83: "SYNC_WRITE"}  # facts S1.3
+
+
+def _instructions(packets):
+    """Independent parse of what the host sent: [(id, instruction, params)] from FF FF ID LEN INST P.. CHK
+    (facts S1.1), each packet's checksum verified."""
+    out = []
+    for pkt in packets:
+        assert pkt[:2] == b"\xff\xff" and len(pkt) == pkt[3] + 4 and (~sum(pkt[2:-1])) & 0xFF == pkt[-1]
+        out.append((pkt[2], pkt[4], bytes(pkt[5:-1])))
+    return out
+
+
+class RecordingPort:
+    """Sits between the driver and the emulated servos and keeps every packet the driver sent."""
+
+    def __init__(self, emu):
+        self.emu, self.sent = emu, []
+
+    def write(self, data):
+        self.sent.append(bytes(data))
+        return self.emu.write(data)
+
+    def __getattr__(self, name):                                        # read, now, advance, goal_log, ...
+        return getattr(self.emu, name)
+
+    @property
+    def in_waiting(self):
+        return self.emu.in_waiting
+
+
+def _other_calibration():
+    """DEFAULT_CALIBRATION with every homing offset moved by 40 steps and narrower ranges: a wrong file."""
+    import dataclasses
+    return {n: dataclasses.replace(c, homing_offset=c.homing_offset + 40, range_min=c.range_min + 10,
+                                   range_max=c.range_max - 10) for n, c in DEFAULT_CALIBRATION.items()}
+
+
+def test_dry_run_connect_sends_nothing_that_changes_a_servo():
+    port = RecordingPort(EmulatedSO101())                                 # registers = DEFAULT_CALIBRATION
+    with SO101(FeetechBus(port), _other_calibration(), dry_run=True) as arm:
+        writes = arm.connect()
+        arm.write_goal_raw([2047] * 6)                                   # only clamped, never sent
+    sent = _instructions(port.sent)
+    assert sent and not [(i, CHANGING[inst]) for i, inst, _ in sent if inst in CHANGING]
+    assert port.emu.goal_log == []
+    regs = {(sid, reg) for sid, _, reg, _, _ in writes}                  # what a real run would write
+    assert {(sid, r) for sid in range(1, 7) for r in ("Homing_Offset", "Min_Position_Limit",
+                                                       "Max_Position_Limit")} <= regs
+    assert (1, "P_Coefficient") in regs and (6, "Overload_Torque") in regs   # factory 32 / 80 vs LeRobot 16 / 25
+    wanted = {(sid, reg): v for sid, _, reg, _, v in writes}
+    assert wanted[(3, "Homing_Offset")] == DEFAULT_CALIBRATION["elbow_flex"].homing_offset + 40
+    with pytest.raises(BusError, match="read-only"):                     # the bus itself refuses writes
+        arm.bus.write(1, "Torque_Enable", 1)
+
+
+def test_eval_robot_dry_run_reports_and_never_writes(tmp_path, monkeypatch, capsys):
+    """`eval.py robot --dry-run` on an arm whose registers differ from the calibration it is given: the bytes
+    the servos receive hold no write instruction at all (old code: 18 EEPROM writes via write_calibration)."""
+    import eval as ev
+    ports = []
+
+    def emulated_arm_with_other_registers():
+        ports.append(RecordingPort(EmulatedSO101(calibration=_other_calibration())))
+        return ports[-1]
+    monkeypatch.setattr(robot, "EmulatedSO101", emulated_arm_with_other_registers)
+    answers = iter(["", "1", "1"])
+    printed = []
+    args = ev.build_parser().parse_args(["robot", "--policy", "rest", "--task", "pickplace-orange", "--port",
+                                         "emulated", "--dry-run", "--trials", "1", "--time-limit", "0.2",
+                                         "--home-seconds", "0.2", "--out", str(tmp_path / "r.jsonl")])
+    ev.cmd_robot(args, input_fn=lambda prompt: next(answers), print_fn=printed.append)
+    sent = _instructions(ports[0].sent)
+    assert len(sent) > 50                                               # it did read: handshake, compare, ticks
+    assert not [(i, CHANGING[inst], p[:1]) for i, inst, p in sent if inst in CHANGING]
+    assert ports[0].emu.goal_log == []
+    report = [s for s in printed if "would write" in s]
+    assert any("Homing_Offset" in s and "servo 1" in s for s in report) and len(report) >= 18
+    assert sum("dry-run goal raw" in s for s in printed) > 0
+
+
+def _hold_with_outlier(q_hold, bad_xyz, n=220, k_bad=100):
+    emu, arm = _connected()
+    ctl = Controller(arm)
+    target = pose_to_ee6d(fk(q_hold), 0.0)
+    err = []
+    for k in range(n):
+        a = target.copy()
+        if k == k_bad:
+            a[[i for i, v in enumerate(bad_xyz) if v is not None]] = [v for v in bad_xyz if v is not None]
+        ctl.tick(a)
+        emu.advance(1.0 / ctl.cfg.fps)
+        err.append(np.linalg.norm(fk(emu.true_joints()[0])[:3, 3] - target[:3]))
+    return np.array(err), ctl
+
+
+def test_controller_recovers_from_one_unreachable_target():
+    """One target 3 m away at tick 100 of a hold: IK re-seeds from the measured joints and the arm is back within
+    2 mm in a few ticks (old code: stuck on a wrong branch, 17-170 mm for every remaining tick)."""
+    for q_hold, bad in ((REST_Q + np.array([0.5, 0.3, -0.3, 0.2, 0.4]), (None, 3.0, None)),
+                        (REST_Q, (0.0, 3.0, 0.0))):
+        err, ctl = _hold_with_outlier(q_hold, bad)
+        assert err[60:100].max() < 2e-3                                 # settled before the outlier
+        assert err[115:].max() < 2e-3, f"{err[115:].max() * 1e3:.1f} mm after the outlier"
+        assert ctl.stats["ik_failures"] == 1 and ctl.stats["reseeds"] >= 1
+
+
+class FlakyPort(RecordingPort):
+    """Once armed, raises `exc` once, when the driver sends its `nth` Torque_Enable=0 write (Ctrl-C or a USB error
+    in the middle of disconnect)."""
+
+    def __init__(self, emu, exc, nth):
+        super().__init__(emu)
+        self.exc, self.nth, self.seen, self.armed = exc, nth, 0, False
+
+    def write(self, data):
+        if self.armed and data[4] == 0x03 and data[5] == 40 and data[6] == 0:
+            self.seen += 1
+            if self.seen == self.nth:
+                raise self.exc
+        return super().write(data)
+
+
+def _torque(emu):
+    return [emu._get(i, "Torque_Enable") for i in range(1, 7)]
+
+
+def test_disconnect_switches_every_servo_off_despite_ctrl_c_or_usb_error(capsys):
+    for exc, raised in ((KeyboardInterrupt(), KeyboardInterrupt), (OSError(5, "Input/output error"), None)):
+        port = FlakyPort(EmulatedSO101(), exc, nth=2)
+        arm = SO101(FeetechBus(port), DEFAULT_CALIBRATION)
+        arm.connect()
+        assert _torque(port.emu) == [1] * 6
+        port.armed = True
+        if raised:
+            with pytest.raises(raised):                                   # re-raised after the job is done
+                arm.disconnect()
+        else:
+            arm.disconnect()                                              # the retry worked: nothing to report
+        assert _torque(port.emu) == [0] * 6, type(exc).__name__
+    # a servo that stays silent: every other one is off, then the error naming it is raised, with a warning
+    emu, arm = _connected()
+    emu.silent_ids = {4}
+    with pytest.raises(BusError, match="servo 4"):
+        arm.disconnect()
+    assert [t for i, t in enumerate(_torque(emu), 1) if i != 4] == [0] * 5
+    assert "torque may still be on for servo(s) [4]" in capsys.readouterr().err
+
+
+def test_torque_on_clamps_the_held_goal_into_the_calibrated_range():
+    cal = {n: MotorCalibration(**v) for n, v in LEROBOT_FILE.items()}   # wrist_flex range 822..2894
+    mid = np.array([(c.range_min + c.range_max) // 2 + c.homing_offset for c in cal.values()], float)
+    mid[3] = 3100 + cal["wrist_flex"].homing_offset                     # the wrist rests at raw 3100
+    emu = EmulatedSO101(calibration=cal, actual=mid)
+    arm = SO101(FeetechBus(emu), cal)
+    assert arm.read_raw()[3] == 3100
+    arm.torque(True)
+    assert emu._get(4, "Goal_Position") == 2894                          # not 3100
+    assert [g for _, i, g in emu.goal_log if i == 4] == [2894]
+
+
+@pytest.mark.parametrize("value", [None, float("nan"), 1.5, "12", True, [1]])
+def test_calibration_file_with_a_bad_value_is_one_clear_error(tmp_path, value):
+    bad = json.loads(json.dumps(LEROBOT_FILE))
+    bad["wrist_flex"]["homing_offset"] = value
+    path = tmp_path / "cal.json"
+    path.write_text(json.dumps(bad))                                     # NaN is written as the token NaN
+    with pytest.raises(CalibrationError) as ei:
+        robot.load_calibration(str(path))
+    msg = str(ei.value)
+    assert "wrist_flex.homing_offset" in msg and "integer" in msg and str(path) in msg and "\n" not in msg
+
+
+def test_calibration_file_refusals_on_the_command_line(tmp_path):
+    import subprocess
+    import sys
+    cases = {"list.json": "[1, 2]", "nested.json": json.dumps(dict(LEROBOT_FILE, gripper=[6])),
+             "null.json": json.dumps(dict(LEROBOT_FILE, gripper=dict(LEROBOT_FILE["gripper"], range_max=None))),
+             "extra.json": json.dumps(dict(LEROBOT_FILE, elbow=LEROBOT_FILE["elbow_flex"]))}
+    for name, text in cases.items():
+        (tmp_path / name).write_text(text)
+        r = subprocess.run([sys.executable, os.path.join(ROOT, "robot.py"), "read", "--port", "emulated",
+                            "--calibration", str(tmp_path / name)], capture_output=True, text=True, timeout=60)
+        assert r.returncode == 2 and r.stdout == "", (name, r.stdout, r.stderr)
+        assert len(r.stderr.strip().splitlines()) == 1 and "Traceback" not in r.stderr, r.stderr
+        assert name in r.stderr
+
+
+class EchoPort:
+    """A USB-TTL adapter that hears its own transmissions: every request comes back first, then the replies."""
+
+    def __init__(self, emu):
+        self.emu, self.buf = emu, bytearray()
+
+    def write(self, data):
+        self.buf += data
+        return self.emu.write(data)
+
+    def read(self, n):
+        out = bytes(self.buf[:n])
+        del self.buf[:n]
+        return out + (self.emu.read(n - len(out)) if len(out) < n else b"")
+
+    def reset_input_buffer(self):
+        self.buf.clear()
+        self.emu.reset_input_buffer()
+
+    def now(self):
+        return self.emu.now()
+
+    @property
+    def in_waiting(self):
+        return len(self.buf) + self.emu.in_waiting
+
+
+def test_echoing_adapter_is_not_mistaken_for_a_servo():
+    # nobody on the bus: the echoed PING (FF FF 01 02 01 FB parses as "id 1, status 0x01") is not an answer
+    bus = FeetechBus(EchoPort(EmulatedSO101(silent_ids=range(1, 7))))
+    with pytest.raises(BusError, match="echo"):
+        bus.ping(1)
+    with pytest.raises(BusError):                                        # nor an echoed 2-byte READ (value 568)
+        bus.read(2, "Present_Position")
+    # servos behind an echoing adapter: everything reads right
+    emu = EmulatedSO101()
+    arm = SO101(FeetechBus(EchoPort(emu)), DEFAULT_CALIBRATION)
+    arm.connect()
+    assert arm.bus.echo is True and arm.bus.ping(3) == 0
+    np.testing.assert_allclose(arm.read_joints()[0], REST_Q, atol=2e-3)
+    assert arm.bus.read(5, "Model_Number") == 777
+    # no echo, and a servo whose ping reply equals the request byte for byte (input voltage bit): still a reply
+    bus = FeetechBus(EmulatedSO101(voltage=12.0))
+    assert bus.ping(1) == 0x01 and bus.echo is False
+
+
+def test_non_finite_or_degenerate_actions_are_refused_before_anything_is_sent():
+    emu, arm = _connected()
+    ctl = Controller(arm)
+    chunk = np.repeat(pose_to_ee6d(fk(REST_Q + 0.1), 0.0)[None], 10, 0)
+    chunk[5, 1] = np.nan
+    n_goals, n_packets = len(emu.goal_log), emu.packets_in
+    with pytest.raises(SafetyStop, match=r"non-finite at index \[5, 1\]"):
+        ctl.run_chunk(chunk, advance=emu.advance)
+    bad = pose_to_ee6d(fk(REST_Q), 0.0)
+    for k, v in ((0, np.inf), (9, np.nan)):
+        a = bad.copy()
+        a[k] = v
+        with pytest.raises(SafetyStop, match="nothing was sent"):
+            ctl.tick(a)
+    a = bad.copy()
+    a[3:9] = 0.0                                                         # rot6d with a zero column
+    with pytest.raises(SafetyStop, match="zero first column"):
+        ctl.tick(a)
+    assert (len(emu.goal_log), emu.packets_in) == (n_goals, n_packets)  # not even a read went out
