@@ -459,6 +459,8 @@ def bench_control(cfg, table, log):
     table.add("control", "IK (warm)", ik_t * 1e3, "ms", ik_t / tick, "tick")
     table.add("control", "sync write (6 goals)", wr * 1e3, "ms", wr / tick, "tick")
     table.add("control", "tick vs 30 fps budget", tick * 1e3, "ms", tick / dt, f"{dt * 1e3:.1f} ms")
+    table.add("control", "ticks per second (1 / median tick)", 1.0 / tick, "1/s", 1.0 / tick / 1000.0,
+              "1,000 ticks/s (the speed target for a 30-60 fps loop with room to spare)")
     log(f"control: tick {tick * 1e3:.2f} ms = read {rd * 1e3:.2f} + ik {ik_t * 1e3:.2f} + write {wr * 1e3:.2f}")
     return dict(tick_s=tick, read_s=rd, ik_s=ik_t, write_s=wr, ok=ok, ticks=len(ticks))
 

@@ -1,11 +1,9 @@
-"""robot.py -- the SO-101 (SO-ARM101) arm (thesis §7 setup, §9 EMA / IK consistency), in the order data flows:
-Feetech STS3215 protocol -> bus over pyserial -> LeRobot-compatible calibration -> the arm -> URDF kinematics and
-damped-least-squares IK -> the EMA-filtered controller; last, an emulated servo bus on a simulated clock (tests and
-the toy world, sim.py) and the command line.
+"""robot.py -- the SO-101 (SO-ARM101) arm of the thesis (§7 setup, §9 EMA / IK consistency), in the order data
+flows: Feetech STS3215 protocol -> bus over pyserial -> LeRobot-compatible calibration -> the arm -> URDF kinematics
+and IK -> the EMA-filtered controller; then an emulated servo bus on a simulated clock (tests, sim.py) and the CLI.
 
 Run it:
-    python robot.py demo --emulated                 # controller on a short chunk over the emulated bus (CPU, ~1 s;
-                                                    #   also what a bare `python robot.py` runs)
+    python robot.py demo --emulated                 # controller over the emulated bus, ~1 s (= bare `python robot.py`)
     python robot.py fk 0 -1.2 1.2 0.6 0             # pose of gripper_frame_link in base_link
     python robot.py ik 0.25 0 0.05 --rot6d -1 0 0 1 0 0   # joints for a pose, jaw pointing down (rot6d optional)
     python robot.py ping --port /dev/ttyACM0        # real arm: ping ids 1..6 (model 777, firmware, voltage)
@@ -13,27 +11,25 @@ Run it:
     python robot.py calibrate --port /dev/ttyACM0 --calibration cal.json   # interactive, LeRobot procedure
     python robot.py torque-off --port /dev/ttyACM0  # (--port emulated: the same on the emulated servos)
 
-Dimensions and units (metres, radians; degrees only at the LeRobot calibration boundary):
+Dimensions and units (metres and radians; degrees only at the LeRobot calibration boundary):
     q      (5,)  arm joints, URDF rad, order JOINT_NAMES; zero = middle of each calibrated range
     T      (4,4) homogeneous pose of gripper_frame_link in base_link
-    rot6d  (6,)  first two columns of R written row by row [r00, r01, r10, r11, r20, r21] (docs/conventions.md
-                 "Actions")
-    ee6d   (10,) [x, y, z, rot6d, gripper] per arm, gripper 1 = closed; 20 = two arms (the first is driven)
-    raw    (6,)  servo steps (4096 per turn) in the offset-corrected frame (Present_Position), order MOTOR_NAMES;
+    rot6d  (6,)  first two columns of R row by row [r00, r01, r10, r11, r20, r21] (docs/conventions.md "Actions")
+    ee6d   (10,) [x, y, z, rot6d, gripper] per arm, gripper 1 = closed; (20,) = two arms, the first is driven
+    raw    (6,)  servo steps (4096 per turn) after the homing offset (Present_Position), order MOTOR_NAMES;
                  gripper opening 0 = closed .. 1 = open
-    J      (6,5) IK Jacobian: position rows (m/rad), then rot_weight x orientation rows
-    N            a batch (of joint vectors, poses, IK seeds)
+    J      (6,5) IK Jacobian: position rows, then rot_weight x orientation rows (m/rad)
+    N            a batch (joint vectors, poses)
 
-On a real arm: a dry run (SO101(..., dry_run=True)) sends no write at all; torque goes on with every goal
-inside the calibrated range, and every goal written is clamped into it; a non-finite or malformed action is
-refused before anything is sent; disconnect switches torque off on every servo even if interrupted once.
+On a real arm: a dry run (SO101(..., dry_run=True)) sends no write at all; torque goes on with the held goals
+inside the calibrated range and every goal written is clamped into it; a non-finite or malformed action is refused
+before anything is sent; disconnect switches torque off on every servo even if interrupted once.
 
-Sources: "facts Sn.n" is a section of docs/facts.md (part S, the SO-101 arm). The URDF is
-assets/so101/so101_new_calib_nomesh.urdf (TheRobotStudio SO-ARM100 @ fda892c, meshes removed); "memory table" is
-Feetech's STS3215 memory table V3.6 (tests/fixtures/so101/sts3215_memory_table_feetech_v3.6.csv); "protocol manual"
-is Feetech's Serial Bus Smart Control Servo Communication Protocol Manual V1.01; "LeRobot <file>" is a source file
-of LeRobot 0.6.1 (PyPI), path relative to its lerobot/ package.
-Departures from the thesis (which used LeRobot + placo): our own multi-iteration Levenberg-Marquardt IK instead of
+Sources: "facts Sn.n" is a section of docs/facts.md (part S). The URDF is assets/so101/so101_new_calib_nomesh.urdf
+(TheRobotStudio SO-ARM100 @ fda892c, meshes removed); "memory table" is Feetech's STS3215 memory table V3.6
+(tests/fixtures/so101/sts3215_memory_table_feetech_v3.6.csv); "protocol manual" is Feetech's Serial Bus Smart
+Control Servo Communication Protocol Manual V1.01; "LeRobot <file>" is a file of LeRobot 0.6.1 (PyPI lerobot/).
+Departures from the thesis (LeRobot + placo): our own Levenberg-Marquardt IK iterated to convergence instead of
 placo's single QP step per call (facts S5.1); the EMA constant is not given in the thesis (ours: alpha = 0.5).
 """
 import argparse
@@ -128,11 +124,10 @@ CONTROL_TABLE = {
     "Maximum_Acceleration": (85, 1, None, "RW", 0, 254, 254),   # factory parameter; LeRobot writes 254
 }
 INST = dict(PING=0x01, READ=0x02, WRITE=0x03, REG_WRITE=0x04, ACTION=0x05, SYNC_READ=0x82, SYNC_WRITE=0x83)
-CHANGES_A_SERVO = {INST["WRITE"], INST["REG_WRITE"], INST["ACTION"], INST["SYNC_WRITE"], 0x06}  # 0x06 = RESET
+CHANGES_A_SERVO = {0x03, 0x04, 0x05, 0x06, 0x83}                 # WRITE, REG_WRITE, ACTION, RESET, SYNC_WRITE
 BROADCAST_ID = 0xFE
-# Status/ERR bits (facts S1.2: feetech-servo-sdk ERRBIT_* names, memory table addr 65).
 ERROR_BITS = {0x01: "input voltage error", 0x02: "angle sensor error", 0x04: "overheat", 0x08: "over-current",
-              0x10: "angle error (bit 4)", 0x20: "overload"}
+              0x10: "angle error (bit 4)", 0x20: "overload"}     # facts S1.2 (SDK ERRBIT_*), memory table addr 65
 MODEL_STS3215 = 777
 
 
@@ -142,15 +137,14 @@ def decode_error(err):
 
 
 def encode_value(reg, value):
-    """Register value -> little-endian bytes, sign-magnitude where the register has a sign bit (facts S1.5)."""
+    """Register value -> little-endian bytes, sign-magnitude where the register has a sign bit (facts S1.5; each
+    signed range fits its magnitude bits)."""
     addr, n, sign, _, lo, hi, _ = CONTROL_TABLE[reg]
     v = int(value)
     if not lo <= v <= hi:
         raise ValueError(f"{reg}={v} is outside its range {lo}..{hi} (STS3215 memory table)")
-    if sign is not None:
-        if abs(v) > (1 << sign) - 1:
-            raise ValueError(f"{reg}={v}: magnitude exceeds {(1 << sign) - 1} (sign bit {sign})")
-        v = ((1 << sign) if v < 0 else 0) | abs(v)
+    if sign is not None and v < 0:
+        v = (1 << sign) | -v                                         # sign bit set, magnitude below it
     return v.to_bytes(n, "little")
 
 
@@ -188,13 +182,10 @@ def action_packet(): return instruction_packet(BROADCAST_ID, INST["ACTION"])
 
 
 def sync_write_packet(addr, n, data_by_id):
-    """One broadcast packet writing n bytes at addr on every listed servo: LEN = (n+1)*k + 4 (facts S1.3;
-    protocol manual §1.4.5)."""
-    params = bytearray([addr, n])
-    for i, d in data_by_id.items():
-        assert len(d) == n, f"sync_write data for id {i} has {len(d)} bytes, expected {n}"
-        params += bytes([i]) + bytes(d)
-    return instruction_packet(BROADCAST_ID, INST["SYNC_WRITE"], params)
+    """n bytes at addr on every listed servo in one packet: LEN = (n+1)*k + 4 (facts S1.3; protocol manual §1.4.5)."""
+    assert all(len(d) == n for d in data_by_id.values()), f"sync_write data must be {n} bytes per id"
+    return instruction_packet(BROADCAST_ID, INST["SYNC_WRITE"], bytes([addr, n]) + b"".join(
+        bytes([i]) + bytes(d) for i, d in data_by_id.items()))
 
 
 def scan_status(buf):
@@ -248,10 +239,10 @@ class FeetechBus:
     """Feetech STS bus. `port` is a device path (opened at 1,000,000 baud 8N1 with pyserial) or any object with
     write(bytes) -> int, read(n) -> bytes (fewer on timeout) and reset_input_buffer() (docs/conventions.md
     "Command-line contracts"); if it has now() (the emulator's simulated clock), deadlines use it.
-    read_only=True refuses every instruction that changes a servo (a dry run's guarantee). An adapter that echoes
-    what it sends is detected: a copy of our own request is never taken for a servo's reply.
-    On Linux with an FTDI adapter (/dev/ttyUSB*) set /sys/bus/usb-serial/devices/ttyUSBx/latency_timer to 1, else
-    every reply waits for the 16 ms default latency timer (facts S7.1); Waveshare boards are /dev/ttyACM*."""
+    read_only=True refuses every instruction that changes a servo (a dry run). An adapter that echoes what it sends
+    is detected: a copy of our own request is never taken for a servo's reply.
+    FTDI adapters (/dev/ttyUSB*) on Linux: set /sys/bus/usb-serial/devices/ttyUSBx/latency_timer to 1, else every
+    reply waits for the 16 ms default latency timer (facts S7.1); Waveshare boards are /dev/ttyACM*."""
 
     def __init__(self, port, baudrate=1_000_000, timeout_ms=50.0, retries=2, read_only=False):
         if isinstance(port, str):
@@ -302,21 +293,17 @@ class FeetechBus:
         return got, bad
 
     def _collect(self, packet, reply_ids, n_data):
-        """Read until a status packet per id (n_data bytes each) arrived or the deadline passed -> (bytes, got,
-        bad). A leading copy of `packet` is skipped unless the adapter is known not to echo."""
+        """Read until a status packet per id arrived or the deadline passed -> (bytes, got, bad). A leading copy
+        of `packet` is skipped unless the adapter is known not to echo."""
         expect = (6 + n_data) * len(reply_ids) + (len(packet) if self.echo else 0)
         deadline = self.now() + self.byte_s * (expect + 3) + self.timeout_s  # facts S1.6 LeRobot formula
         buf, got, bad = bytearray(), {}, {}
-        while True:
+        while len(got) < len(reply_ids) and self.now() <= deadline:
             chunk = self._port("read", max(expect - len(buf), int(getattr(self.port, "in_waiting", 0) or 0), 1))
             if chunk:
                 buf += chunk
                 skip = len(packet) if self.echo is not False and buf.startswith(packet) else 0
                 got, bad = self._parse(buf[skip:], reply_ids, n_data)
-                if len(got) == len(reply_ids):
-                    break
-            if self.now() > deadline:
-                break
         return buf, got, bad
 
     def _transact(self, packet, reply_ids, n_data):
@@ -329,25 +316,18 @@ class FeetechBus:
             if self.echo is None and buf:                            # the first bytes back: learn about the echo
                 self.echo = buf.startswith(packet)
                 if bytes(buf) == packet:
-                    # only a copy came back: an echo, or a servo whose reply equals the request byte for byte (a
-                    # ping answered with ERR 0x01). A 1-byte READ of ID tells them apart: its echo has LEN 4,
-                    # a reply LEN 3.
+                    # only a copy came back: an echo, or a reply equal to the request byte for byte (a ping
+                    # answered with ERR 0x01). A 1-byte READ of ID tells: its echo has LEN 4, a reply LEN 3.
                     probe = read_packet(reply_ids[0], CONTROL_TABLE["ID"][0], 1)
                     self._send(probe)
                     self.echo = self._collect(probe, reply_ids[:1], 1)[0].startswith(probe)
                     if not self.echo:
                         got, bad = self._parse(buf, reply_ids, n_data)
-        fails = {}
-        for sid in reply_ids:
-            if sid in got:
-                continue
-            if sid in bad:
-                fails[sid] = f"{bad[sid]} status packet" + (" (bad checksum or length)" if bad[sid] == "corrupt" else "")
-                self.stats["corrupt"] += 1
-            else:
-                fails[sid] = ("no status packet (timeout)" if not buf else "only the adapter's echo of the request "
-                              "came back" if bytes(buf) == packet else "no valid status packet (garbled or missing)")
-                self.stats["missing"] += 1
+        fails = {sid: (f"{bad[sid]} status packet" if sid in bad else "no status packet (timeout)" if not buf else
+                       "only the adapter's echo of the request came back" if bytes(buf) == packet else
+                       "no valid status packet (garbled or missing)") for sid in reply_ids if sid not in got}
+        for sid in fails:
+            self.stats["corrupt" if sid in bad else "missing"] += 1
         for sid, (err, _) in got.items():
             if err:
                 self.errors[sid] = err
@@ -361,8 +341,7 @@ class FeetechBus:
             got, fails = self._transact(packet, [sid], n_data)
             if sid in got:
                 return got[sid]
-            if k + 1 < tries:
-                self.stats["retries"] += 1
+            self.stats["retries"] += k + 1 < tries
         raise BusError(f"servo {sid}: {what}: {fails[sid]} after {tries} tries; check its cable, power and id",
                        failures=fails)
 
@@ -394,8 +373,7 @@ class FeetechBus:
         addr, n = CONTROL_TABLE[reg][:2]
         values, pending, fails = {}, list(ids), {}
         for k in range(1 + (self.retries if retries is None else retries)):
-            if k:
-                self.stats["retries"] += 1
+            self.stats["retries"] += k > 0
             got, fails = self._transact(sync_read_packet(addr, n, pending), pending, n)
             values.update({sid: decode_value(reg, data) for sid, (err, data) in got.items()})
             pending = [i for i in pending if i not in got]
@@ -443,9 +421,8 @@ def _range_deg(lo, hi):
     return 2047 - k, 2047 + k
 
 
-# Default calibration of the emulator and tests: homing offsets of the real LeRobot file in facts S2.4, ranges
-# derived from the URDF limits (so the calibrated range lies inside the URDF range); wrist_roll 0..4095 as LeRobot
-# forces it; gripper 1400..2650 (~110 deg, the URDF jaw range -10..100 deg).
+# The emulator's and the tests' calibration: homing offsets of the real LeRobot file in facts S2.4, ranges inside
+# the URDF limits; wrist_roll 0..4095 as LeRobot forces it; gripper 1400..2650 (~110 deg, the URDF jaw -10..100 deg).
 DEFAULT_CALIBRATION = {
     name: MotorCalibration(MOTOR_IDS[name], 0, off, *rng) for name, off, rng in zip(
         MOTOR_NAMES, (-2005, -2018, -898, -1176, -221, 1324),
@@ -456,22 +433,20 @@ def check_calibration(cal):
     """Validate a {name: MotorCalibration} dict; raises CalibrationError naming the bad value."""
     if set(cal) != set(MOTOR_NAMES):
         raise CalibrationError(f"calibration motors {sorted(cal)} must be exactly {MOTOR_NAMES}")
-    for name in MOTOR_NAMES:
-        c = cal[name]
+    for name, c in cal.items():
         for f in fields(MotorCalibration):                          # JSON integers only: no null, NaN, 1.5, "12"
-            v = getattr(c, f.name)
-            if type(v) is not int:
+            if type(getattr(c, f.name)) is not int:
+                v = getattr(c, f.name)
                 raise CalibrationError(f"calibration {name}.{f.name} = {v!r} ({type(v).__name__}); expected an "
                                        f"integer (LeRobot calibration format): fix the file or recalibrate")
-        if c.id != MOTOR_IDS[name]:
-            raise CalibrationError(f"calibration {name}.id = {c.id}, the SO-101 uses id {MOTOR_IDS[name]}")
-        if not -2047 <= c.homing_offset <= 2047:
-            raise CalibrationError(f"calibration {name}.homing_offset = {c.homing_offset} is outside -2047..2047")
-        if not 0 <= c.range_min < c.range_max <= 4095:
-            raise CalibrationError(f"calibration {name} range {c.range_min}..{c.range_max} must satisfy "
-                                   f"0 <= range_min < range_max <= 4095; recalibrate the joint")
-        if c.drive_mode not in (0, 1):
-            raise CalibrationError(f"calibration {name}.drive_mode = {c.drive_mode}, expected 0 or 1")
+        for bad, what in ((c.id != MOTOR_IDS[name], f".id = {c.id}, the SO-101 uses id {MOTOR_IDS[name]}"),
+                          (not -2047 <= c.homing_offset <= 2047, f".homing_offset = {c.homing_offset} is outside "
+                                                                 f"-2047..2047"),
+                          (not 0 <= c.range_min < c.range_max <= 4095, f" range {c.range_min}..{c.range_max} must "
+                           f"satisfy 0 <= range_min < range_max <= 4095; recalibrate the joint"),
+                          (c.drive_mode not in (0, 1), f".drive_mode = {c.drive_mode}, expected 0 or 1")):
+            if bad:
+                raise CalibrationError(f"calibration {name}{what}")
     return cal
 
 
@@ -483,7 +458,7 @@ def load_calibration(path):
     except (OSError, ValueError) as e:                              # also bad UTF-8 / JSON
         raise CalibrationError(f"cannot read calibration file {path!r}: {e}") from e
     need = sorted(f.name for f in fields(MotorCalibration))
-    for name, v in (d.items() if isinstance(d, dict) else [("(top level)", d)]):
+    for name, v in (d.items() if isinstance(d, dict) else [("the top level", d)]):
         if not isinstance(v, dict) or sorted(v) != need:
             raise CalibrationError(f"{path}: {name} is {json.dumps(v)[:60]}, expected an object with fields {need} "
                                    f"(LeRobot calibration format)")
@@ -502,7 +477,7 @@ def save_calibration(cal, path):
 
 
 # ---- normalisation (facts S2.5, LeRobot motors/motors_bus.py _normalize/_unnormalize) -----------------
-# c is one MotorCalibration, or stack_calibration()'s (6,) arrays: then all motors convert at once.
+# c: one MotorCalibration, or stack_calibration()'s (6,) arrays -- then every motor converts at once.
 def raw_to_deg(raw, c):
     """DEGREES mode: (raw - mid) * 360 / 4095. LeRobot quirk: the divisor is resolution - 1 = 4095, so one step
     is 0.087912 deg instead of 0.087890625 deg; kept so joint values match LeRobot-recorded datasets."""
@@ -535,8 +510,7 @@ def gripper_open_to_rad(open_frac):
 
 
 def stack_calibration(cal):
-    """{name: MotorCalibration} -> one MotorCalibration of (6,) arrays in MOTOR_NAMES order (a stacked one is
-    returned as it is)."""
+    """{name: MotorCalibration} -> one MotorCalibration of (6,) arrays in MOTOR_NAMES order (or cal, if stacked)."""
     if isinstance(cal, MotorCalibration):
         return cal
     return MotorCalibration(*(np.array([getattr(cal[n], f.name) for n in MOTOR_NAMES]) for f in fields(MotorCalibration)))
@@ -544,7 +518,7 @@ def stack_calibration(cal):
 
 def raw_to_joints(raw, cal):
     """raw (6,) Present_Position -> (q (5,) URDF rad, gripper opening in [0, 1]). q = deg2rad(LeRobot degrees)
-    per joint, no sign or offset (facts S3.3, LeRobot model/kinematics.py). cal: dict or stacked."""
+    per joint, no sign or offset (facts S3.3, LeRobot model/kinematics.py)."""
     c = stack_calibration(cal)
     return np.radians(raw_to_deg(raw, c)[:5]), float(raw_to_range100(raw, c)[5]) / 100.0
 
@@ -578,8 +552,7 @@ def sweep_range(samples, homing_offset):
     s = np.asarray(samples, dtype=np.int64)
     if s.size < 2:
         raise CalibrationError("range sweep recorded fewer than 2 readings; move the joint through its range")
-    d = (np.diff(s) + STEPS // 2) % STEPS - STEPS // 2               # shortest step between readings
-    u = s[0] + np.concatenate([[0], np.cumsum(d)])                   # unwrapped trajectory
+    u = s[0] + np.concatenate([[0], np.cumsum((np.diff(s) + STEPS // 2) % STEPS - STEPS // 2)])  # unwrapped
     lo, hi = int(u.min()), int(u.max())
     if hi - lo >= STEPS - 1:
         raise CalibrationError(f"joint travelled {hi - lo} steps (a full turn or more); it must stay in one turn")
@@ -632,7 +605,6 @@ class SO101:
 
     def __exit__(self, *exc):
         self.disconnect()
-        return False
 
     # ---- connect ------------------------------------------------------------------------------------
     def handshake(self):
@@ -648,15 +620,14 @@ class SO101:
             self.bus.response_level[sid] = read(sid, "Response_Status_Level")
             info[name] = dict(id=sid, model=model, firmware=fw, voltage_V=read(sid, "Present_Voltage") / 10,
                               status=decode_error(read(sid, "Status")))
-        fws = {v["firmware"] for v in info.values()}
-        if len(fws) > 1:
-            raise BusError(f"servos run different firmware versions {sorted(fws)}; update them to one version "
-                           f"(Feetech FD software), as LeRobot requires")
+        if len({v["firmware"] for v in info.values()}) > 1:
+            raise BusError(f"servos run different firmware versions {sorted({v['firmware'] for v in info.values()})}; "
+                           f"update them to one version (Feetech FD software), as LeRobot requires")
         return info
 
     def planned_writes(self, configure=True):
         """Read and compare -> [(id, motor, register, present, wanted)]: the calibration (EEPROM: Homing_Offset,
-        Min/Max_Position_Limit) where the servos disagree with it, then where LeRobot's configuration differs
+        Min/Max_Position_Limit) where the servos disagree with it, then LeRobot's configuration where it differs
         (Phase: clear the multi-turn bit 4, LeRobot PR #3373)."""
         out = []
         for name, sid in MOTOR_IDS.items():
@@ -697,8 +668,8 @@ class SO101:
         for i, t in self.bus.sync_read("Present_Temperature", self.ids, retries=2).items():
             if t >= 52:                                              # LeRobot monitor warning threshold (facts S6.2)
                 print(f"warning: servo {i} is at {t} deg C (>= 52); let the arm cool down", file=sys.stderr)
-        status = self.bus.sync_read("Status", self.ids, retries=2)
-        bad = {i: decode_error(v & ~0x01) for i, v in status.items() if v & ~0x01}
+        bad = {i: decode_error(v & ~0x01) for i, v in self.bus.sync_read("Status", self.ids, retries=2).items()
+               if v & ~0x01}
         if bad:
             raise ServoError("; ".join(f"servo {i} ({MOTOR_NAMES[i - 1]}) reports {', '.join(e)}" for i, e in bad.items())
                              + ": remove the load / let it cool, power-cycle the arm (an overloaded STS3215 stops "
@@ -713,15 +684,14 @@ class SO101:
         self.torque(False)
         for name, sid in MOTOR_IDS.items():
             c = self.cal[name]
-            for reg, v in (("Homing_Offset", c.homing_offset), ("Min_Position_Limit", c.range_min),
-                           ("Max_Position_Limit", c.range_max)):
+            for reg, v in zip(("Homing_Offset", "Min_Position_Limit", "Max_Position_Limit"),
+                              (c.homing_offset, c.range_min, c.range_max)):
                 self.bus.write(sid, reg, v)
 
     def check_voltage(self):
         """Refuse to enable torque when a servo's input voltage is outside its Min/Max_Voltage_Limit (facts S6.2)."""
         for name, sid in MOTOR_IDS.items():
-            v = self.bus.read(sid, "Present_Voltage")
-            lo, hi = self.bus.read(sid, "Min_Voltage_Limit"), self.bus.read(sid, "Max_Voltage_Limit")
+            v, lo, hi = (self.bus.read(sid, r) for r in ("Present_Voltage", "Min_Voltage_Limit", "Max_Voltage_Limit"))
             if not lo <= v <= hi:
                 raise SafetyStop(f"servo {sid} ({name}) input {v / 10:.1f} V is outside its {lo / 10:.1f}-"
                                  f"{hi / 10:.1f} V limits; use the supply matching the servos (7.4 V servos: 5 V PSU)")
@@ -736,8 +706,8 @@ class SO101:
                 raw = np.minimum(np.maximum(raw, self.cal6.range_min), self.cal6.range_max)
             self.bus.sync_write("Goal_Position", dict(zip(self.ids, raw.tolist())))
         for sid in self.ids:
-            self.bus.write(sid, "Torque_Enable", 1 if on else 0)
-            self.bus.write(sid, "Lock", 1 if on else 0)              # LeRobot: Lock 1 with torque on, 0 with it off
+            self.bus.write(sid, "Torque_Enable", int(on))
+            self.bus.write(sid, "Lock", int(on))                     # LeRobot: Lock 1 with torque on, 0 with it off
 
     def disconnect(self):
         """Torque off on every servo (a dry run sends nothing). A Ctrl-C or a bus / USB error on one servo does not
@@ -796,9 +766,8 @@ class SO101:
             self.bus.write(sid, "Operating_Mode", 0)
         input_fn("Move every joint of the arm to the middle of its range, then press ENTER...")
         for sid in self.ids:                                         # reset: raw readings = actual positions
-            self.bus.write(sid, "Homing_Offset", 0)
-            self.bus.write(sid, "Min_Position_Limit", 0)
-            self.bus.write(sid, "Max_Position_Limit", 4095)
+            for reg, v in (("Homing_Offset", 0), ("Min_Position_Limit", 0), ("Max_Position_Limit", 4095)):
+                self.bus.write(sid, reg, v)
         homing = [half_turn_homing(r) for r in self.read_raw(retries=5)]
         for sid, h in zip(self.ids, homing):
             self.bus.write(sid, "Homing_Offset", h)
@@ -827,7 +796,7 @@ class SO101:
 
 
 # ==================================================================================================
-# 5. Kinematics (facts S3.1-S3.3): FK of the URDF chain, rot6d / ee6d helpers, damped-least-squares IK
+# 5. Kinematics (facts S3.1-S3.3): FK of the URDF chain, rot6d / ee6d helpers, Levenberg-Marquardt IK
 # ==================================================================================================
 
 def _origin(xyz, rpy):
@@ -844,12 +813,16 @@ def _origin(xyz, rpy):
 
 _O = np.stack([_origin(xyz, rpy) for _, xyz, rpy, _ in _URDF_JOINTS])  # (5, 4, 4) fixed joint origins
 _O_EE = _origin(*_URDF_EE)                                                 # (4, 4)
-# O_i . Rz(q) = cos(q) A_i + sin(q) B_i + C_i: Rz only mixes the first two columns of O_i
-# (column 0 -> c col0 + s col1, column 1 -> c col1 - s col0) and leaves the z axis and the origin alone.
+# O_i . Rz(q) = cos(q) A_i + sin(q) B_i + C_i: Rz mixes only the first two columns of O_i (column 0 ->
+# c col0 + s col1, column 1 -> c col1 - s col0), so the joint's z axis and origin stay where O_i puts them.
 _A, _B, _C = np.zeros((3, 5, 4, 4))
 _A[..., :2] = _O[..., :2]
 _B[..., 0], _B[..., 1] = _O[..., 1], -_O[..., 0]
 _C[..., 2:] = _O[..., 2:]
+_LEVI_CIVITA = np.zeros((3, 3, 3))                                   # (a x b)_i = eps_ijk a_j b_k
+_LEVI_CIVITA[[0, 1, 2], [1, 2, 0], [2, 0, 1]] = 1.0                  # even permutations of (0, 1, 2)
+_LEVI_CIVITA[[0, 2, 1], [2, 1, 0], [1, 0, 2]] = -1.0                 # odd ones
+_EYE5 = np.eye(5)
 
 
 def fk_chain(q):
@@ -877,16 +850,16 @@ def rot6d_to_matrix(v):
     "Actions")."""
     v = np.asarray(v, dtype=np.float64)
     a1, a2 = v[..., 0::2], v[..., 1::2]                              # (..., 3) first and second column
-    n1 = np.linalg.norm(a1, axis=-1, keepdims=True)
+    n1 = np.sqrt((a1 * a1).sum(-1, keepdims=True))
     if np.any(n1 < 1e-9):
         raise ValueError("rot6d has a zero first column; expected [r00, r01, r10, r11, r20, r21] of a rotation")
     b1 = a1 / n1
-    a2 = a2 - np.sum(b1 * a2, -1, keepdims=True) * b1
-    n2 = np.linalg.norm(a2, axis=-1, keepdims=True)
+    a2 = a2 - (b1 * a2).sum(-1, keepdims=True) * b1
+    n2 = np.sqrt((a2 * a2).sum(-1, keepdims=True))
     if np.any(n2 < 1e-9):
         raise ValueError("rot6d columns are parallel; expected two independent columns of a rotation matrix")
     b2 = a2 / n2
-    return np.stack([b1, b2, np.cross(b1, b2)], axis=-1)            # columns b1 b2 b3
+    return np.stack([b1, b2, np.einsum("ijk,...j,...k->...i", _LEVI_CIVITA, b1, b2)], axis=-1)  # b1 b2 b1xb2
 
 
 def matrix_to_rot6d(R):
@@ -908,9 +881,7 @@ def ee6d_to_pose(v):
     if v.shape[-1] not in (10, 20):
         raise ValueError(f"ee6d vector must have 10 (one arm) or 20 (two arms) numbers, got shape {v.shape}")
     T = np.zeros(v.shape[:-1] + (4, 4))
-    T[..., :3, :3] = rot6d_to_matrix(v[..., 3:9])
-    T[..., :3, 3] = v[..., 0:3]
-    T[..., 3, 3] = 1.0
+    T[..., :3, :3], T[..., :3, 3], T[..., 3, 3] = rot6d_to_matrix(v[..., 3:9]), v[..., 0:3], 1.0
     return T, v[..., 9]
 
 
@@ -918,8 +889,7 @@ def make_pose(xyz, R=None):
     """Build a (4, 4) pose from a position and an optional rotation (default identity)."""
     T = np.eye(4)
     T[:3, 3] = xyz
-    if R is not None:
-        T[:3, :3] = R
+    T[:3, :3] = np.eye(3) if R is None else R
     return T
 
 
@@ -939,20 +909,13 @@ def _log_so3(R):
     return np.array([(h - f) * k, (c - g) * k, (d - b) * k]), ang
 
 
-_LEVI_CIVITA = np.zeros((3, 3, 3))                                   # (a x b)_i = eps_ijk a_j b_k
-_LEVI_CIVITA[[0, 1, 2], [1, 2, 0], [2, 0, 1]] = 1.0                  # even permutations of (0, 1, 2)
-_LEVI_CIVITA[[0, 2, 1], [2, 1, 0], [1, 0, 2]] = -1.0                 # odd ones
-_EYE5 = np.eye(5)
-
-
 def _lm(q, p_t, R_t, w, pos_tol, rot_tol, max_iters, lo, hi):
     """Levenberg-Marquardt from one seed q (5,) toward the pose (p_t, R_t) -> (q, pos_err_m, rot_err_rad, iters).
-    Residual e = [p* - p ; w log(R* R^T)] (6,); analytic geometric Jacobian J (6, 5) from the joint axes z_n and
-    origins o_n: J_p = z_n x (p - o_n), J_w = w z_n; step (J^T J + lam I) dq = J^T e, clipped to the joint limits;
-    a step that does not lower |e|^2 is rejected and lam grows (classic LM; the damping makes it DLS). Stops well
-    inside the tolerance (a tenth of it: the answer does not sit at its edge, and LM's quadratic convergence makes
-    that about one step more), or when no decrease is possible (a limit, an infeasible orientation, an unreachable
-    target)."""
+    Residual e = [p* - p ; w log(R* R^T)] (6,); analytic geometric Jacobian from the joint axes z_n and origins
+    o_n: column n = [z_n x (p - o_n) ; w z_n]; step (J^T J + lam I) dq = J^T e, clipped to the joint limits; a step
+    that does not lower |e|^2 is rejected and lam grows (classic LM; the damping makes it DLS). Stops well inside
+    the tolerance (a tenth: the answer does not sit at its edge; quadratic convergence makes that about one step
+    more), or when no decrease is possible (a limit, an infeasible orientation, an unreachable target)."""
     J = np.empty((6, 5))                                             # preallocated, refilled every iteration
 
     def residual(q):
@@ -970,7 +933,7 @@ def _lm(q, p_t, R_t, w, pos_tol, rot_tol, max_iters, lo, hi):
         J[3:] = w * z.T                                              # column n: w z_n
         g = e @ J                                                    # J^T e (5,)
         # a joint resting on a limit whose descent direction points outward is frozen (its column zeroed), so the
-        # others can still move instead of the whole step being distorted by clipping
+        # others still move instead of the whole step being distorted by clipping
         free = ~(((q <= lo) & (g < 0)) | ((q >= hi) & (g > 0)))
         Jf = J * free
         dq = np.linalg.solve(Jf.T @ Jf + lam * _EYE5, g * free)     # (5,)
@@ -990,31 +953,31 @@ def _lm(q, p_t, R_t, w, pos_tol, rot_tol, max_iters, lo, hi):
     return q, math.sqrt(float(e[:3] @ e[:3])), ang, it
 
 
+# No pose lies farther from the shoulder_pan origin than the links' lengths added up (URDF origins, EE offset).
+_REACH_M = float(sum(np.linalg.norm(xyz) for _, xyz, _, _ in _URDF_JOINTS[1:]) + np.linalg.norm(_URDF_EE[0]))
 # Fixed restart seeds (deterministic): REST_Q, zero, and a seeded uniform spread inside the limits.
-_RESTART_SEEDS = np.concatenate([REST_Q[None], np.zeros((1, 5)),
-                                 np.random.default_rng(0).uniform(JOINT_LIMITS_RAD[:, 0] * 0.9,
-                                                                  JOINT_LIMITS_RAD[:, 1] * 0.9, (22, 5))])
+_RESTART_SEEDS = np.concatenate([REST_Q[None], np.zeros((1, 5)), np.random.default_rng(0).uniform(
+    JOINT_LIMITS_RAD[:, 0] * 0.9, JOINT_LIMITS_RAD[:, 1] * 0.9, (22, 5))])
 
 
 def ik(T_target, q_seed=None, rot_weight=0.1, pos_tol=5e-4, rot_tol=1e-3, max_iters=100, restarts=True,
        max_jump=None, limits=None, restart_above_m=0.0):
-    """IK for gripper_frame_link: Levenberg-Marquardt from the warm-start seed, then (if that does not converge)
-    restarts from fixed seeds, keeping the converged solution closest to the seed.
-
-    T_target  (4, 4) desired pose in base_link. A 5-DOF arm cannot reach every orientation: the rotation residual
-              is weighted by rot_weight (metres per radian; LeRobot uses 0.01, facts S5.1; 0.1 as in facts S4.1).
+    """IK for gripper_frame_link: Levenberg-Marquardt from the seed, then (if that does not converge and the target
+    is within reach) from fixed restart seeds, keeping the converged solution closest to the seed.
+    T_target  (4, 4) pose in base_link. A 5-DOF arm cannot reach every orientation: the rotation residual is
+              weighted by rot_weight (m per rad; LeRobot uses 0.01, facts S5.1; 0.1 as in facts S4.1; 0 = position
+              only, rot_err_rad still reported).
     q_seed    (5,) current joints (warm start); default REST_Q.
-    max_jump  if set (rad), a restart solution whose largest joint change from q_seed exceeds it is refused as a
-              branch flip (elbow-up/down or wrist-roll pi flips, facts S6.3); the seed-side result is returned.
+    max_jump  if set (rad), a restart solution farther than this from q_seed (largest joint change) is refused as a
+              branch flip (elbow-up/down or wrist-roll pi flips, facts S6.3): the seed-side result is returned.
     limits    (5, 2) joint limits in rad (default JOINT_LIMITS_RAD; pass the calibrated range to be stricter).
-    restart_above_m  restarts run only when the local solve stalls farther than this from the target position
-              (or runs out of iterations). Default 0: restart whenever the pose is not reached. Per-tick callers
-              with policy poses (off the 5-D pose manifold, never exactly reachable) pass a few mm, as Controller
-              does, so that a least-squares projection near the seed is not followed by ~25 restarts.
-    Returns (q (5,), info) with info: success, pos_err_m, rot_err_rad, iters (all solves), restarted, branch_flip.
-    success = pos_err_m < pos_tol and rot_err_rad * rot_weight < rot_tol (position-equivalent metres);
-    rot_weight=0 solves for position only (rot_err_rad is still reported).
-    Never raises on an unreachable target: success=False and the residual of the best least-squares fit."""
+    restart_above_m  restart only when the local solve stalls farther than this from the target position (or runs
+              out of iterations); default 0 = whenever the pose is not reached. Per-tick callers with policy poses
+              (off the arm's 5-D pose manifold) pass a few mm, as Controller does: a least-squares projection near
+              the seed is then not followed by 25 restarts.
+    Returns (q (5,), info): success (pos_err_m < pos_tol and rot_weight * rot_err_rad < rot_tol), pos_err_m,
+    rot_err_rad, iters (all solves), restarted, branch_flip. An unreachable target gives success=False and the
+    best least-squares fit, never an exception."""
     T_target = np.asarray(T_target, dtype=np.float64)
     if T_target.shape != (4, 4) or not np.isfinite(T_target).all():
         raise ValueError(f"ik expects a finite (4, 4) pose, got shape {T_target.shape}")
@@ -1024,20 +987,20 @@ def ik(T_target, q_seed=None, rot_weight=0.1, pos_tol=5e-4, rot_tol=1e-3, max_it
     lo, hi = (JOINT_LIMITS_RAD if limits is None else np.asarray(limits, dtype=np.float64)).T
     rtol = rot_tol / rot_weight if rot_weight > 0 else math.inf     # rotation tolerance in radians
 
-    def solve(q0):
-        return _lm(q0, T_target[:3, 3], T_target[:3, :3], rot_weight, pos_tol, rtol, max_iters, lo, hi)
+    def solve(q0, iters=max_iters):
+        return _lm(q0, T_target[:3, 3], T_target[:3, :3], rot_weight, pos_tol, rtol, iters, lo, hi)
 
     def cost(r):                                                     # weighted least-squares residual
         return r[1] ** 2 + (rot_weight * r[2]) ** 2
 
-    local = solve(q_seed)
-    best, pe, re, it = local
+    local = best, pe, re, it = solve(q_seed)
     info = dict(success=pe < pos_tol and re < rtol, pos_err_m=pe, rot_err_rad=re, iters=it, restarted=False,
                 branch_flip=False)
-    if info["success"] or not restarts or (pe < restart_above_m and it < max_iters):
-        return best, info                                            # reached, or a least-squares projection nearby
+    if (info["success"] or not restarts or (pe < restart_above_m and it < max_iters)
+            or np.linalg.norm(T_target[:3, 3] - _O[0, :3, 3]) > _REACH_M):
+        return best, info                       # reached, a least-squares projection nearby, or out of reach anyway
     seeds = np.concatenate([_RESTART_SEEDS, (q_seed + 0.3 * np.sign(REST_Q - q_seed))[None]])
-    runs = [solve(s) for s in seeds]
+    runs = [solve(s, min(max_iters, 30)) for s in seeds]            # converging restarts take ~5-20 iterations
     info.update(restarted=True, iters=it + sum(r[3] for r in runs))
     ok = [r for r in runs if r[1] < pos_tol and r[2] < rtol]
     if ok:
@@ -1045,8 +1008,7 @@ def ik(T_target, q_seed=None, rot_weight=0.1, pos_tol=5e-4, rot_tol=1e-3, max_it
         if max_jump is not None and np.abs(q - q_seed).max() > max_jump:
             return best, dict(info, branch_flip=True)                # refuse; keep the seed-side local result
         return q, dict(info, success=True, pos_err_m=pe_k, rot_err_rad=re_k)
-    # nothing converged: the best weighted least-squares fit (the local one unless a restart did clearly better)
-    r = min(runs, key=cost)
+    r = min(runs, key=cost)          # nothing converged: the local fit unless a restart fits clearly better nearby
     if cost(r) < 0.5 * cost(local) and (max_jump is None or np.abs(r[0] - q_seed).max() <= max_jump):
         return r[0], dict(info, pos_err_m=r[1], rot_err_rad=r[2])
     return best, info
@@ -1067,8 +1029,8 @@ class ControlConfig:
     #                               position dominates (LeRobot 0.01, facts S5.1); 0.1 would cost ~1 mm per 0.1 rad
     ik_pos_tol: float = 5e-4      # m
     ik_rot_tol: float = 1e-3      # weighted (m) = rot_weight * rad
-    branch_jump_rad: float = 0.6  # IK solutions jumping more than this from the seed are refused (branch flip); a
-    #                               last solution farther than this from the measured joints is not used as seed
+    branch_jump_rad: float = 0.6  # IK solutions jumping more than this from the seed are refused (branch flip), and
+    #                               a last solution this far from the measured joints is no seed
     ik_restart_above_m: float = 5e-3  # IK restarts only when the warm-started solve stalls this far away
     gripper_threshold: float = 0.5  # closed when P(closed) > threshold (ee6d gripper: 1 = closed)
     gripper_is_logit: bool = False  # True when the policy's gripper output has not gone through a sigmoid
@@ -1078,17 +1040,16 @@ class ControlConfig:
 
     @classmethod
     def preset(cls, name):
-        return {"default": cls(), "smooth": cls(ema_alpha=0.3, max_speed_rad_s=2.5),
-                "raw": cls(ema_alpha=1.0)}[name]
+        return {"default": cls(), "smooth": cls(ema_alpha=0.3, max_speed_rad_s=2.5), "raw": cls(ema_alpha=1.0)}[name]
 
 
 def _action_poses(actions):
-    """ee6d actions (..., 10|20) -> (poses (..., 4, 4), gripper (...)) of the first arm; anything non-finite or
-    without a usable rot6d is refused with SafetyStop before a single byte is sent."""
+    """ee6d actions (..., 10|20) -> (poses (..., 4, 4), gripper (...)) of the first arm. Anything non-finite or
+    without a usable rot6d is refused with SafetyStop, before a single byte is sent."""
     a = np.asarray(actions, dtype=np.float64)
-    if a.ndim == 0 or a.shape[-1] not in (10, 20) or not np.isfinite(a).all():
-        where = "" if a.ndim == 0 or a.shape[-1] not in (10, 20) else \
-            f", first non-finite at index {np.argwhere(~np.isfinite(a))[0].tolist()}"
+    bad = np.argwhere(~np.isfinite(a))
+    if a.ndim == 0 or a.shape[-1] not in (10, 20) or len(bad):
+        where = f", first non-finite at index {bad[0].tolist()}" if len(bad) else ""
         raise SafetyStop(f"refusing ee6d action(s) of shape {a.shape}{where}: expected finite (..., 10|20) "
                          f"[xyz, rot6d, gripper]; nothing was sent, the arm holds its last goal")
     try:
@@ -1098,8 +1059,8 @@ def _action_poses(actions):
 
 
 class Controller:
-    """Turns ee6d poses into goals for an SO101. The caller owns time: tick() does one cycle (read present,
-    IK, filter, clamp, write) without sleeping; run_chunk() paces ticks at cfg.fps on the wall clock, or calls
+    """Turns ee6d poses into goals for an SO101. The caller owns time: tick() does one cycle (read present, IK,
+    filter, clamp, write) without sleeping; run_chunk() paces ticks at cfg.fps on the wall clock, or calls
     advance(1/fps) after each tick when given one (the emulator's simulated clock)."""
 
     def __init__(self, arm, cfg=None):
@@ -1110,19 +1071,19 @@ class Controller:
         self.reset()
 
     def reset(self):
-        self.q_ik, self.ik_ok = None, False  # last IK solution and whether it reached its target
-        self.q_ema = None         # EMA state
-        self.q_present = None
-        self.gripper_present = None
-        self.goal_raw = None      # last goal written
-        self.failures = 0
+        self.q_ik, self.ik_ok = None, False   # last IK solution, and whether it reached its target
+        self.q_ema = self.q_present = self.gripper_present = None    # EMA state, last reading
+        self.goal_raw, self.failures = None, 0                       # last goal written, failed cycles in a row
         self.stats = dict(ticks=0, bus_failures=0, ik_failures=0, branch_flips=0, overload_relief=0, reseeds=0)
+
+    def _read(self):
+        raw = self.arm.read_raw(self.cfg.read_retries)
+        self.q_present, self.gripper_present = raw_to_joints(raw, self.arm.cal6)
+        return raw
 
     def observe(self):
         """Read the present state -> dict(q (5,) rad, gripper_open 0..1, ee6d (10,), raw (6,))."""
-        raw = self.arm.read_raw(self.cfg.read_retries)
-        q, g = raw_to_joints(raw, self.arm.cal6)
-        self.q_present, self.gripper_present = q, g
+        raw, q, g = self._read(), self.q_present, self.gripper_present
         return dict(q=q, gripper_open=g, ee6d=pose_to_ee6d(fk(q), 1.0 - g), raw=raw)
 
     def tick(self, ee6d_action):
@@ -1132,7 +1093,7 @@ class Controller:
         T, g = _action_poses(ee6d_action)
         self.stats["ticks"] += 1
         try:
-            self.observe()
+            self._read()
         except BusError as e:                                        # hold the last goal (no write) and go on
             self.failures += 1
             self.stats["bus_failures"] += 1
@@ -1146,7 +1107,7 @@ class Controller:
             if "input voltage error" in errs or (name != "gripper" and "overload" in errs):
                 raise SafetyStop(f"servo {MOTOR_IDS[name]} ({name}) reports {', '.join(errs)}; arm stopped")
         # IK seed: the last solution keeps IK consistent tick to tick; the measured joints when it failed or has
-        # drifted from them (facts S6.3), so a single unreachable target cannot leave IK on a wrong branch
+        # drifted from them (facts S6.3), so that one unreachable target cannot leave IK on a wrong branch
         warm = self.ik_ok and np.abs(self.q_ik - self.q_present).max() <= cfg.branch_jump_rad
         self.stats["reseeds"] += self.q_ik is not None and not warm
         q_t, info = ik(T, self.q_ik if warm else self.q_present, rot_weight=cfg.rot_weight, pos_tol=cfg.ik_pos_tol,
@@ -1155,18 +1116,13 @@ class Controller:
         self.stats["ik_failures"] += not info["success"]
         self.stats["branch_flips"] += info["branch_flip"]
         self.q_ik, self.ik_ok = q_t, info["success"]
-        # EMA on the commanded joints (thesis §9): q_ema <- alpha q_ik + (1 - alpha) q_ema
-        a = cfg.ema_alpha
+        a = cfg.ema_alpha                                            # thesis §9: q_ema <- a q_ik + (1 - a) q_ema
         self.q_ema = q_t.copy() if self.q_ema is None else a * q_t + (1.0 - a) * self.q_ema
-        # step limit relative to the present joints, then the calibrated range
         cap = cfg.max_step_rad if cfg.max_step_rad is not None else cfg.max_speed_rad_s / cfg.fps
-        q_cmd = self.q_present + np.clip(self.q_ema - self.q_present, -cap, cap)
-        q_cmd = np.clip(q_cmd, self.limits[:, 0], self.limits[:, 1])
+        q_cmd = self.q_present + np.clip(self.q_ema - self.q_present, -cap, cap)   # step limit from the present
+        q_cmd = np.clip(q_cmd, self.limits[:, 0], self.limits[:, 1])                # then the calibrated range
         p_closed = 1.0 / (1.0 + math.exp(-float(g))) if cfg.gripper_is_logit else float(g)
-        if cfg.gripper_binary:
-            grip_open = 0.0 if p_closed > cfg.gripper_threshold else 1.0
-        else:
-            grip_open = float(np.clip(1.0 - p_closed, 0.0, 1.0))
+        grip_open = float(p_closed <= cfg.gripper_threshold) if cfg.gripper_binary else min(max(1.0 - p_closed, 0.0), 1.0)
         if "overload" in faults.get("gripper", []) and grip_open < self.gripper_present:
             grip_open = self.gripper_present                         # stop squeezing: hold where the jaw is
             self.stats["overload_relief"] += 1
@@ -1174,13 +1130,12 @@ class Controller:
         return dict(ok=True, q_target=q_t, q_cmd=q_cmd, goal_raw=self.goal_raw, ik=info, gripper_open_cmd=grip_open)
 
     def run_chunk(self, chunk, advance=None):
-        """Execute an action chunk (C, 10|20) at cfg.fps; the whole chunk is checked before its first tick.
+        """Execute an action chunk (C, 10|20) at cfg.fps, the whole chunk checked before its first tick.
         advance(dt): simulated clock (e.g. EmulatedSO101.advance); without it ticks are paced on the wall clock.
         Returns the list of tick results."""
         chunk = np.asarray(chunk, dtype=np.float64)
         _action_poses(chunk)
-        dt = 1.0 / self.cfg.fps
-        out, t_next = [], time.monotonic()
+        dt, out, t_next = 1.0 / self.cfg.fps, [], time.monotonic()
         for action in chunk:
             out.append(self.tick(action))
             if advance is not None:
@@ -1195,12 +1150,8 @@ class Controller:
         observation (open-loop chunking; a caller that replans earlier returns a shorter chunk). With advance the
         loop runs seconds * fps simulated ticks, without it it runs for `seconds` of wall time."""
         t_end, results = time.monotonic() + seconds, []
-        n_sim, n_max = 0, int(seconds * self.cfg.fps)
-        while (time.monotonic() < t_end) if advance is None else (n_sim < n_max):
-            chunk = policy(self.observe())
-            r = self.run_chunk(chunk, advance)
-            results += r
-            n_sim += len(r)
+        while (time.monotonic() < t_end) if advance is None else (len(results) < int(seconds * self.cfg.fps)):
+            results += self.run_chunk(policy(self.observe()), advance)
         return results
 
 
@@ -1208,27 +1159,26 @@ class Controller:
 # 7. EmulatedSO101: six STS3215 servos behind a pyserial-like object, on a simulated clock
 # ==================================================================================================
 
+_LIVE = ("Present_Position", "Present_Velocity", "Present_Load", "Present_Voltage", "Present_Temperature", "Status",
+         "Moving")                                                     # what the emulator's servos measure
 _READ_ONLY = bytearray(256)                                            # 1 where the control table is read-only
 for _addr, _n, _, _access, *_ in CONTROL_TABLE.values():
     _READ_ONLY[_addr:_addr + _n] = bytes([_access == "R"]) * _n
 
 
 class EmulatedSO101:
-    """Answers the Feetech protocol like the six SO-101 servos: a 256-byte control table per servo with the memory
-    table's power-on defaults, sign-magnitude registers, Homing_Offset (Present = Actual - Offset, mod 4096 unless
-    Phase bit 4), goals clamped to Min/Max_Position_Limit, Torque_Enable 128 ("current position is 2048"),
-    Response_Status_Level, PING, READ, WRITE, REG_WRITE/ACTION, SYNC_READ, SYNC_WRITE (RESET is ignored).
-    Motion on a SIMULATED clock: advance(dt) moves every torque-enabled servo toward its clamped goal at the STS3215
-    speed limit (Goal_Velocity step/s, 0 = the no-load 3400 step/s at 7.4 V, facts S1.7) with the Acceleration
-    ramp (100 step/s^2 per unit, 0 = none); realtime=True follows the wall clock instead. A read() that finds fewer
-    bytes than asked is a pyserial timeout: the clock moves on by `timeout` s (the servos too, unless
-    timeouts_advance_clock=False).
-    Faults per reply packet (seeded): drop, corrupt (one byte flipped), garbage (random bytes before it), delay
-    (it arrives delay_s later, past the bus's 50 ms deadline: a stale reply with a valid checksum, which only the
-    bus's input-buffer reset before each request keeps out -- the protocol has no sequence numbers); error_bits
-    {id: mask} sets the status byte (e.g. {6: 0x20} overload), silent_ids never answer; voltage in volts.
-    calibration: the registers as if calibrated with it (default DEFAULT_CALIBRATION, None = factory); q,
-    gripper_open: the power-on pose (URDF rad, opening 0..1); actual: mechanical positions (steps) instead."""
+    """The six servos behind a pyserial-like port: a 256-byte control table each (memory-table defaults,
+    sign-magnitude values), Present = Actual - Homing_Offset (mod 4096 unless Phase bit 4), goals clamped to
+    Min/Max_Position_Limit, Torque_Enable 128 (present := 2048), Response_Status_Level; PING, READ, WRITE,
+    REG_WRITE/ACTION, SYNC_READ, SYNC_WRITE (RESET is ignored).
+    Simulated clock: advance(dt) moves the torqued servos toward their goals at Goal_Velocity (0 = the no-load 3400
+    step/s at 7.4 V, facts S1.7) with the Acceleration ramp (100 step/s^2 per unit); realtime=True follows the wall
+    clock. A read() short of bytes is a pyserial timeout: `timeout` s pass (and move the servos unless
+    timeouts_advance_clock=False). Faults per reply (seeded): drop, corrupt (a byte flipped), garbage (random bytes
+    before it), delay (it arrives delay_s later, after the bus stopped waiting: a stale reply with a valid checksum
+    that only the bus's input-buffer reset keeps out -- the protocol has no sequence numbers); error_bits {id:
+    mask} (e.g. {6: 0x20} overload), silent_ids, voltage (V). calibration: the registers as if calibrated with it
+    (default DEFAULT_CALIBRATION, None = factory); q, gripper_open: power-on pose; actual: raw mechanical steps."""
 
     MAX_SPEED = 3400.0                                                # step/s, memory-table header (49.776 rpm, 7.4 V)
 
@@ -1248,20 +1198,17 @@ class EmulatedSO101:
         self.timeouts_advance_clock = timeouts_advance_clock
         self.t, self._wall, self._pending = 0.0, time.monotonic(), 0.0
         self._in, self._out, self._late, self._reg = bytearray(), bytearray(), [], {}  # _late: (arrival t, bytes)
-        self.vel = np.zeros(6)                                         # step/s
-        self.goal_log = []                                             # goals received: (t, id, raw), latest 100k+
-        self.packets_in = 0
-        self.actual = np.full(6, 2048.0) if actual is None else np.array(actual, dtype=np.float64)  # steps, unwrapped
+        self.vel, self.goal_log, self.packets_in = np.zeros(6), [], 0  # step/s; goals received (t, id, raw)
+        self.actual = np.full(6, 2048.0) if actual is None else np.array(actual, dtype=np.float64)
         if self.cal is not None:
             for name, i in MOTOR_IDS.items():
                 c = self.cal[name]
-                for reg, v in (("Homing_Offset", c.homing_offset), ("Min_Position_Limit", c.range_min),
-                               ("Max_Position_Limit", c.range_max)):
+                for reg, v in zip(("Homing_Offset", "Min_Position_Limit", "Max_Position_Limit"),
+                                  (c.homing_offset, c.range_min, c.range_max)):
                     self._set(i, reg, v)
             if actual is None:
-                raw = joints_to_raw(REST_Q if q is None else np.asarray(q, dtype=np.float64), gripper_open, self.cal)
-                self.actual = raw + self._all("Homing_Offset").astype(np.float64)
-        for i, p in zip(self.ids, np.rint(self._present())):          # goal = present at power-on: no jump
+                self.set_joints(REST_Q if q is None else q, gripper_open)
+        for i, p in zip(self.ids, np.rint(self._present()).tolist()):   # goal = present at power-on: no jump
             self._set(i, "Goal_Position", int(p))
 
     # ---- memory --------------------------------------------------------------------------------------
@@ -1283,18 +1230,20 @@ class EmulatedSO101:
         return np.where(self._all("Phase") & 0x10, p, p % STEPS)
 
     def _status_byte(self, i):
-        v10, err = int(round(self.voltage * 10)), self.error_bits.get(i, 0)
-        return err | (not self._get(i, "Min_Voltage_Limit") <= v10 <= self._get(i, "Max_Voltage_Limit"))
+        v10 = int(round(self.voltage * 10))
+        return self.error_bits.get(i, 0) | (not self._get(i, "Min_Voltage_Limit") <= v10 <= self._get(i, "Max_Voltage_Limit"))
 
-    def _refresh(self):
-        """The read-only registers of all six from the simulated state (before a READ / SYNC_READ answers)."""
-        pres, vel = np.rint(self._present()).astype(int), np.clip(np.rint(self.vel), -32767, 32767).astype(int)
+    def _refresh(self, addr, n):
+        """Bring the read-only registers that a READ / SYNC_READ of [addr, addr + n) covers up to date (all six)."""
+        live = [r for r in _LIVE if addr < CONTROL_TABLE[r][0] + CONTROL_TABLE[r][1] and CONTROL_TABLE[r][0] < addr + n]
+        pres = np.rint(self._present()).astype(int)
         for k, i in enumerate(self.ids):
-            for reg, v in (("Present_Position", pres[k]), ("Present_Velocity", vel[k]), ("Present_Temperature", 30),
-                           ("Present_Voltage", int(round(self.voltage * 10))), ("Status", self._status_byte(i)),
-                           ("Moving", int(abs(self.vel[k]) > 0.5)),
-                           ("Present_Load", 1000 if self.error_bits.get(i, 0) & 0x20 else 0)):
-                self._set(i, reg, v)
+            now = dict(Present_Position=pres[k], Present_Velocity=int(np.clip(np.rint(self.vel[k]), -32767, 32767)),
+                       Present_Load=1000 if self.error_bits.get(i, 0) & 0x20 else 0, Present_Temperature=30,
+                       Present_Voltage=int(round(self.voltage * 10)), Status=self._status_byte(i),
+                       Moving=int(abs(self.vel[k]) > 0.5))
+            for reg in live:
+                self._set(i, reg, now[reg])
 
     # ---- simulated clock -------------------------------------------------------------------------------
     def now(self):
@@ -1309,8 +1258,8 @@ class EmulatedSO101:
             self._wall = w
 
     def _elapse(self, dt, move=True):
-        """Let dt seconds pass. Motion is integrated lazily (at the next write, advance or state query), so a bus
-        wait made of many short timed-out reads costs one integration."""
+        """Let dt s pass. Motion is integrated lazily (at the next write, advance or state query): a bus wait made
+        of many short timed-out reads costs one integration."""
         self.t += dt
         self._pending += dt if move else 0.0
 
@@ -1381,11 +1330,8 @@ class EmulatedSO101:
             self._out += self._late.pop(0)[1]
         return got
 
-    def flush(self):
-        pass
-
-    def close(self):
-        pass
+    def flush(self): pass
+    def close(self): pass
 
     # ---- protocol ----------------------------------------------------------------------------------------
     def _reply(self, i, params=b""):
@@ -1410,8 +1356,7 @@ class EmulatedSO101:
             return
         self.mem[i][addr:addr + len(data)] = data
         if addr <= 40 < addr + len(data) and self.mem[i][40] == 128:  # Torque_Enable 128: present := 2048
-            k = self.ids.index(i)
-            self._set(i, "Homing_Offset", half_turn_homing(self.actual[k] % STEPS - 1))  # actual - off = 2048
+            self._set(i, "Homing_Offset", half_turn_homing(self.actual[self.ids.index(i)] % STEPS - 1))
             self.mem[i][40] = 0
         if addr <= 42 < addr + len(data):                              # (Max_Torque_Limit only loads at power-on)
             self.goal_log.append((self.t, i, self._get(i, "Goal_Position")))
@@ -1419,15 +1364,10 @@ class EmulatedSO101:
                 del self.goal_log[:100_000]
 
     def _process(self):
+        """Execute the complete instruction packets in the input buffer (a corrupt one is ignored, as by a servo)."""
         buf = self._in
-        while True:
-            j = buf.find(b"\xff\xff")
-            if j < 0:
-                del buf[:max(len(buf) - 1, 0)]
-                return
+        while (j := buf.find(b"\xff\xff")) >= 0 and len(buf) >= j + 4:
             del buf[:j]
-            if len(buf) < 4:
-                return
             sid, ln = buf[2], buf[3]
             if sid == 0xFF or ln < 2:
                 del buf[:1]
@@ -1436,19 +1376,19 @@ class EmulatedSO101:
                 return
             pkt = bytes(buf[:ln + 4])
             del buf[:ln + 4]
-            if checksum(pkt[2:-1]) == pkt[-1]:                         # a servo ignores a corrupt instruction
+            if checksum(pkt[2:-1]) == pkt[-1]:
                 self.packets_in += 1
                 self._execute(sid, pkt[4], pkt[5:-1])
+        if j < 0:
+            del buf[:max(len(buf) - 1, 0)]
 
     def _execute(self, sid, inst, p):
         targets = self.ids if sid == BROADCAST_ID else ([sid] if sid in self.ids else [])
-        if inst == INST["PING"]:
+        if inst in (INST["READ"], INST["SYNC_READ"]):
+            self._refresh(p[0], p[1])
+        if inst == INST["PING"] or (inst == INST["READ"] and sid != BROADCAST_ID):
             for i in targets:
-                self._reply(i)
-        elif inst == INST["READ"] and sid != BROADCAST_ID:
-            self._refresh()
-            for i in targets:
-                self._reply(i, self.mem[i][p[0]:p[0] + p[1]])
+                self._reply(i, self.mem[i][p[0]:p[0] + p[1]] if inst == INST["READ"] else b"")
         elif inst in (INST["WRITE"], INST["REG_WRITE"]):
             for i in targets:
                 if inst == INST["WRITE"]:
@@ -1458,19 +1398,16 @@ class EmulatedSO101:
                 if sid != BROADCAST_ID and self._get(i, "Response_Status_Level") == 1:
                     self._reply(i)
         elif inst == INST["ACTION"]:
-            for i, (a, d) in list(self._reg.items()):
+            for i, (a, d) in self._reg.items():
                 self._write_mem(i, a, d)
             self._reg.clear()
         elif inst == INST["SYNC_READ"] and sid == BROADCAST_ID:
-            self._refresh()
-            for i in p[2:]:
-                if i in self.ids:
-                    self._reply(i, self.mem[i][p[0]:p[0] + p[1]])
+            for i in (i for i in p[2:] if i in self.ids):
+                self._reply(i, self.mem[i][p[0]:p[0] + p[1]])
         elif inst == INST["SYNC_WRITE"] and sid == BROADCAST_ID:
-            addr, n = p[0], p[1]
-            for k in range(2, len(p) - n, n + 1):
+            for k in range(2, len(p) - p[1], p[1] + 1):               # p = addr, n, then (id, n bytes) per servo
                 if p[k] in self.ids:
-                    self._write_mem(p[k], addr, p[k + 1:k + 1 + n])
+                    self._write_mem(p[k], p[0], p[k + 1:k + 1 + p[1]])
 
     def set_joints(self, q, gripper_open=1.0):
         """Teleport the servos to a pose (URDF rad, opening 0..1): present = goal = that pose, at rest. For
@@ -1483,8 +1420,7 @@ class EmulatedSO101:
         self.vel[:] = 0.0
 
     def true_joints(self, calibration=None):
-        """Ground-truth (q (5,) rad, gripper opening) from the servos' present positions, no bus faults (for sim
-        rendering and tests)."""
+        """Ground-truth (q (5,) rad, gripper opening) from the present positions, without bus faults (sim, tests)."""
         self._sync_wall()
         self._flush()
         return raw_to_joints(self._present(), calibration or self.cal)
