@@ -883,6 +883,14 @@ def cmd_robot(args, input_fn=input, print_fn=print):
     import sim
     if args.task not in sim.TASKS:
         sys.exit(f"eval.py robot: unknown --task {args.task!r}; choose one of {', '.join(sim.TASKS)}.")
+    for flag, v, ok in (("--replan", args.replan, args.replan >= 1),
+                        ("--control-hz", args.control_hz, args.control_hz > 0),
+                        ("--trials", args.trials, args.trials is None or args.trials >= 1),
+                        ("--time-limit", args.time_limit, args.time_limit is None or args.time_limit > 0),
+                        ("--home-seconds", args.home_seconds, args.home_seconds >= 0)):
+        if not ok:
+            sys.exit(f"eval.py robot: {flag} {v} is out of range (--replan, --trials >= 1; --control-hz, --time-limit "
+                     f"> 0; --home-seconds >= 0).")
     policy = make_policy(args)
     if policy.name == "expert":
         sys.exit("eval.py robot: the scripted expert needs the toy world's true state; use --ckpt or --policy rest.")
@@ -893,7 +901,10 @@ def cmd_robot(args, input_fn=input, print_fn=print):
     else:
         if not args.calibration:
             sys.exit("eval.py robot: a real arm needs --calibration FILE (python robot.py calibrate writes one).")
-        port, cal = args.port, robot.load_calibration(args.calibration)
+        try:
+            port, cal = args.port, robot.load_calibration(args.calibration)
+        except robot.CalibrationError as e:
+            sys.exit(f"eval.py robot: {e}")
     out = args.out or os.path.join("runs", "eval", f"{args.name or policy.name}_{args.task}_robot.jsonl")
     os.makedirs(os.path.dirname(os.path.abspath(out)), exist_ok=True)
     cams = open_cameras(args.cameras)
@@ -901,65 +912,71 @@ def cmd_robot(args, input_fn=input, print_fn=print):
     factor = max(1, int(round(hz / 7.5)))                                      # data rate 7.5 Hz (§7.2)
     limit = args.time_limit or sim.EPISODE_SECONDS[args.task]
     written = 0
-    with robot.SO101(robot.FeetechBus(port), cal, dry_run=args.dry_run) as arm:   # torque off on exit / Ctrl-C
-        writes = arm.connect()
-        if args.dry_run:                                                       # report; the bus is read-only
-            for sid, name, reg, now, want in writes:
-                print_fn(f"  dry run: a real run would write servo {sid} ({name}) {reg} {now} -> {want}")
-            print_fn(f"  dry run: {len(writes)} register write(s) differ" if writes else
-                     "  dry run: the servos' registers already match the calibration and configuration")
-            send = arm.write_goal_raw                                          # clamps only, sends nothing
+    try:                                      # the arm session; SO101's exit switches torque off on any path
+        with robot.SO101(robot.FeetechBus(port), cal, dry_run=args.dry_run) as arm:
+            writes = arm.connect()
+            if args.dry_run:                                                       # report; the bus is read-only
+                for sid, name, reg, now, want in writes:
+                    print_fn(f"  dry run: a real run would write servo {sid} ({name}) {reg} {now} -> {want}")
+                print_fn(f"  dry run: {len(writes)} register write(s) differ" if writes else
+                         "  dry run: the servos' registers already match the calibration and configuration")
+                send = arm.write_goal_raw                                          # clamps only, sends nothing
 
-            def dry_write(raw):
-                raw = send(raw)
-                print_fn(f"    dry-run goal raw {raw.tolist()} (ids 1-6: {', '.join(robot.MOTOR_NAMES)})")
-                return raw
-            arm.write_goal_raw = dry_write
-        ctl = robot.Controller(arm, robot.ControlConfig(fps=hz))
-        advance = emu.advance if emu is not None else None                     # emulator: simulated clock
-        with open(out, "a", encoding="utf-8") as f:
-            try:
-                for cfg, kw, k in trial_plan(args.task, args.trials):
-                    colour = kw.get("commanded", "orange")
-                    instruction = sim.INSTRUCTIONS[args.task].format(color=colour)
-                    where = (f"{kw['commanded']} cube on the {kw['side']} (image left = robot's right), "
-                             f"{kw['distractor']} cube on the other side" if "commanded" in kw else f"layout {cfg}")
-                    a = ask(input_fn, f"trial {k} of config {cfg}: set up {where}; ENTER = run, s = skip: ", ("", "s"))
-                    if a == "s":
-                        continue
-                    ctl.reset()
-                    start = ctl.observe()["ee6d"]
-                    t_run, steps = 0.0, 0
-                    try:
-                        while t_run < limit:
-                            state = np.zeros(20, np.float32)
-                            state[:10] = ctl.observe()["ee6d"]
-                            obs = dict(primary=cams["primary"].read(), wrist=cams["wrist"].read(), state_ee6d=state,
-                                       instruction=instruction)
-                            chunk = policy.act([None], [obs])[0][:args.replan]                     # (k, 20)
-                            ticks = upsample_chunk(chunk, factor)[:max(1, int(round((limit - t_run) * hz)))]
-                            res = ctl.run_chunk(ticks[:, :10], advance=advance)
-                            t_run += len(res) / hz
-                            steps += -(-len(res) // factor)
-                    except KeyboardInterrupt:
-                        print_fn("  trial stopped by the operator")
-                    rec = dict(model=args.name or policy.name, task=args.task, config=cfg, trial=int(k))
-                    if "commanded" in kw:
-                        rec.update(commanded=kw["commanded"], distractor=kw["distractor"], side=kw["side"])
-                    try:                                          # the arm holds the final scene while it is scored
-                        rec.update(score_prompt(args.task, input_fn))
-                    finally:                                      # then (also on q) back to the start pose, torque on
-                        home = np.repeat(start[None], max(1, int(args.home_seconds * hz)), 0)
-                        ctl.run_chunk(home, advance=advance)
-                    rec.update(robot=True, dry_run=bool(args.dry_run), seconds=round(t_run, 2), steps=steps,
-                               replan=int(args.replan), controller=dict(ctl.stats))
-                    f.write(json.dumps(rec) + "\n")
-                    f.flush()
-                    written += 1
-            except KeyboardInterrupt:
-                print_fn("stopped by the operator; torque goes off, the trials scored so far are kept")
-            except EOFError:
-                print_fn("operator input ended; torque goes off, the trials scored so far are kept")
+                def dry_write(raw):
+                    raw = send(raw)
+                    print_fn(f"    dry-run goal raw {raw.tolist()} (ids 1-6: {', '.join(robot.MOTOR_NAMES)})")
+                    return raw
+                arm.write_goal_raw = dry_write
+            ctl = robot.Controller(arm, robot.ControlConfig(fps=hz))
+            advance = emu.advance if emu is not None else None                     # emulator: simulated clock
+            with open(out, "a", encoding="utf-8") as f:
+                try:
+                    for cfg, kw, k in trial_plan(args.task, args.trials):
+                        colour = kw.get("commanded", "orange")
+                        instruction = sim.INSTRUCTIONS[args.task].format(color=colour)
+                        where = (f"{kw['commanded']} cube on the {kw['side']} (image left = robot's right), "
+                                 f"{kw['distractor']} cube on the other side" if "commanded" in kw else f"layout {cfg}")
+                        a = ask(input_fn, f"trial {k} of config {cfg}: set up {where}; ENTER = run, s = skip: ",
+                                ("", "s"))
+                        if a == "s":
+                            continue
+                        ctl.reset()
+                        start = ctl.observe()["ee6d"]
+                        t_run, steps = 0.0, 0
+                        try:
+                            while t_run < limit:
+                                state = np.zeros(20, np.float32)
+                                state[:10] = ctl.observe()["ee6d"]
+                                obs = dict(primary=cams["primary"].read(), wrist=cams["wrist"].read(), state_ee6d=state,
+                                           instruction=instruction)
+                                chunk = policy.act([None], [obs])[0][:args.replan]                     # (k, 20)
+                                ticks = upsample_chunk(chunk, factor)[:max(1, int(round((limit - t_run) * hz)))]
+                                res = ctl.run_chunk(ticks[:, :10], advance=advance)
+                                t_run += len(res) / hz
+                                steps += -(-len(res) // factor)
+                        except KeyboardInterrupt:
+                            print_fn("  trial stopped by the operator")
+                        rec = dict(model=args.name or policy.name, task=args.task, config=cfg, trial=int(k))
+                        if "commanded" in kw:
+                            rec.update(commanded=kw["commanded"], distractor=kw["distractor"], side=kw["side"])
+                        try:                                          # the arm holds the final scene while it is scored
+                            rec.update(score_prompt(args.task, input_fn))
+                        finally:                                  # then (also on q) back to the start pose, torque on
+                            home = np.repeat(start[None], max(1, int(args.home_seconds * hz)), 0)
+                            ctl.run_chunk(home, advance=advance)
+                        rec.update(robot=True, dry_run=bool(args.dry_run), seconds=round(t_run, 2), steps=steps,
+                                   replan=int(args.replan), controller=dict(ctl.stats))
+                        f.write(json.dumps(rec) + "\n")
+                        f.flush()
+                        written += 1
+                except KeyboardInterrupt:
+                    print_fn("stopped by the operator; torque goes off, the trials scored so far are kept")
+                except EOFError:
+                    print_fn("operator input ended; torque goes off, the trials scored so far are kept")
+    except (robot.BusError, robot.SafetyStop) as e:                           # one line, not a traceback
+        for c in cams.values():
+            c.close()
+        sys.exit(f"eval.py robot: the arm stopped ({e}); {written} trial(s) appended to {out}")
     for c in cams.values():
         c.close()
     print_fn(f"{written} trial(s) appended to {out}")

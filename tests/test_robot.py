@@ -845,3 +845,27 @@ def test_non_finite_or_degenerate_actions_are_refused_before_anything_is_sent():
     with pytest.raises(SafetyStop, match="zero first column"):
         ctl.tick(a)
     assert (len(emu.goal_log), emu.packets_in) == (n_goals, n_packets)  # not even a read went out
+
+
+def test_eval_robot_refusals_are_one_line(tmp_path, monkeypatch):
+    """Bad flags and a bad calibration file stop `eval.py robot` before the arm is touched, with one line; an arm
+    that stops mid-session (SafetyStop) ends it with one line too, torque off, records kept."""
+    import eval as ev
+    (tmp_path / "cal.json").write_text(json.dumps(dict(LEROBOT_FILE, gripper=dict(LEROBOT_FILE["gripper"], id=None))))
+    base = ["robot", "--policy", "rest", "--task", "pickplace-orange", "--out", str(tmp_path / "r.jsonl")]
+    for extra, msg in ((["--port", "emulated", "--replan", "0"], "--replan 0"),
+                       (["--port", "emulated", "--control-hz", "-30"], "--control-hz -30.0"),
+                       (["--port", "/dev/null", "--calibration", str(tmp_path / "cal.json")], "gripper.id = None")):
+        with pytest.raises(SystemExit) as ei:
+            ev.cmd_robot(ev.build_parser().parse_args(base + extra), input_fn=lambda p: "")
+        assert msg in str(ei.value) and "\n" not in str(ei.value)
+    assert not (tmp_path / "r.jsonl").exists() or (tmp_path / "r.jsonl").read_text() == ""
+    # a policy that emits NaN: the controller refuses the chunk, the session ends with one line, torque is off
+    ports = []
+    monkeypatch.setattr(robot, "EmulatedSO101", lambda: ports.append(RecordingPort(EmulatedSO101())) or ports[-1])
+    monkeypatch.setattr(ev.RestPolicy, "act", lambda self, worlds, obs: np.full((1, 30, 20), np.nan))
+    with pytest.raises(SystemExit) as ei:
+        ev.cmd_robot(ev.build_parser().parse_args(base + ["--port", "emulated"]), input_fn=lambda p: "",
+                     print_fn=lambda *a: None)
+    assert "the arm stopped" in str(ei.value) and "non-finite" in str(ei.value) and "\n" not in str(ei.value)
+    assert _torque(ports[0].emu) == [0] * 6
