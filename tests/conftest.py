@@ -25,3 +25,13 @@ def _seed_and_threads():
     torch.manual_seed(0)
     torch.set_num_threads(1)          # a test that changed it does not leak into the next one
     yield
+
+
+def refused(capsys, fn, *args):
+    """fn(*args) must refuse as the CLIs do (issue 14): exit code 2 and ONE line on stderr, which is returned."""
+    capsys.readouterr()
+    with pytest.raises(SystemExit) as e:
+        fn(*args)
+    err = capsys.readouterr().err.strip()
+    assert e.value.code == 2 and len(err.splitlines()) == 1 and "Traceback" not in err, (e.value.code, err)
+    return err

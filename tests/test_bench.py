@@ -15,19 +15,10 @@ import torch
 
 import bench
 import reproduce
+from conftest import refused
 from reproduce import Stage, build_plan, ReproConfig
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-
-
-def refused(capsys, fn, *args):
-    """fn(*args) must refuse as the CLIs do (issue 14): exit code 2 and ONE line on stderr, which is returned."""
-    capsys.readouterr()
-    with pytest.raises(SystemExit) as e:
-        fn(*args)
-    err = capsys.readouterr().err.strip()
-    assert e.value.code == 2 and len(err.splitlines()) == 1 and "Traceback" not in err, (e.value.code, err)
-    return err
 
 
 @pytest.fixture(scope="module")

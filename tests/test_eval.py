@@ -8,7 +8,7 @@ import sys
 import numpy as np
 import pytest
 
-from conftest import ROOT
+from conftest import ROOT, refused
 import eval as ev
 
 
@@ -72,16 +72,6 @@ def write_jsonl(path, records, extra_lines=()):
             f.write(json.dumps(r) + "\n")
         for line in extra_lines:
             f.write(line + "\n")
-
-
-def refused(capsys, fn, *args):
-    """fn(*args) must refuse as the CLI does (issue 14): exit code 2 and ONE line on stderr, which is returned."""
-    capsys.readouterr()
-    with pytest.raises(SystemExit) as e:
-        fn(*args)
-    err = capsys.readouterr().err.strip()
-    assert e.value.code == 2 and len(err.splitlines()) == 1 and "Traceback" not in err, (e.value.code, err)
-    return err
 
 
 # ---------------------------------------------------------------- definitions
