@@ -26,7 +26,6 @@ nothing about cost); data loading is not part of it.
 """
 import argparse
 import json
-import math
 import os
 import platform
 import statistics
@@ -517,16 +516,6 @@ def run(cfg, only=SECTIONS, log=print):
     return dict(machine=info, config=asdict(cfg), rows=table.rows, results=res, headline=headline(res)), table
 
 
-def _jsonable(x):
-    """Plain JSON: numpy scalars unwrapped, tuples as lists, non-finite floats as null (NaN is not JSON)."""
-    if isinstance(x, dict):
-        return {str(k): _jsonable(v) for k, v in x.items()}
-    if isinstance(x, (list, tuple)):
-        return [_jsonable(v) for v in x]
-    x = x.item() if isinstance(x, (np.floating, np.integer, np.bool_)) else x
-    return None if isinstance(x, float) and not math.isfinite(x) else x
-
-
 def main(argv=None):
     ap = OneLineParser(prog="bench.py", description="Speed and memory benchmarks as ratios against same-run baselines.")
     ap.add_argument("--quick", action="store_true", help="smallest settings (seconds; the smoke test), no full preset")
@@ -560,9 +549,10 @@ def main(argv=None):
     print("\n".join(f"| {f} | {v} | {d} |" for f, v, d in report["headline"]))
     print("\n" + machine_line(report["machine"]))
     if a.json:
+        from data import json_safe
         from model import write_atomic
         os.makedirs(os.path.dirname(os.path.abspath(a.json)), exist_ok=True)
-        write_atomic(a.json, json.dumps(_jsonable(report), indent=1, allow_nan=False))
+        write_atomic(a.json, json.dumps(json_safe(report), indent=1, allow_nan=False))
         print(f"wrote {a.json}", file=sys.stderr)
     return report
 

@@ -110,14 +110,14 @@ def _need(d, key, where):
     return d[key]
 
 
-def _json_safe(x):
+def json_safe(x):
     """numpy values -> JSON values; NaN / inf -> None (NaN is not JSON)."""
     if isinstance(x, dict):
-        return {str(k): _json_safe(v) for k, v in x.items()}
+        return {str(k): json_safe(v) for k, v in x.items()}
     if isinstance(x, (list, tuple)):
-        return [_json_safe(v) for v in x]
+        return [json_safe(v) for v in x]
     if isinstance(x, np.ndarray):
-        return _json_safe(x.tolist())
+        return json_safe(x.tolist())
     if isinstance(x, np.generic):
         x = x.item()
     return None if isinstance(x, float) and not np.isfinite(x) else x
@@ -125,7 +125,7 @@ def _json_safe(x):
 
 def _write_json(obj, path):
     from model import write_atomic                      # the project's one writer (lazy: no torch at import)
-    write_atomic(path, json.dumps(_json_safe(obj), indent=1, allow_nan=False))
+    write_atomic(path, json.dumps(json_safe(obj), indent=1, allow_nan=False))
 
 
 def _locate(ds, index):
@@ -288,8 +288,8 @@ def generate(task, out, episodes=None, cfg=None, progress=True, world_kwargs=Non
             if failures > max(10, n_target):
                 raise RuntimeError(f"the {task} expert failed {failures} times; check sim.py")
             continue
-        w.add(arrays, world.instruction, seed=seed, layout=_json_safe(world.layout), config=str(world.config),
-              score=_json_safe(rec), success=bool(ok))
+        w.add(arrays, world.instruction, seed=seed, layout=json_safe(world.layout), config=str(world.config),
+              score=json_safe(rec), success=bool(ok))
         bar.update(1)
     bar.close()
     w.index["generator"]["expert_failures_redone"] = w.index["generator"].get("expert_failures_redone", 0) + failures
@@ -1263,7 +1263,7 @@ def main(argv=None):
         elif a.cmd == "frame":
             d = frame_summary(open_dataset(a.dir, tolerance_s=a.tolerance_s), a.index)
             # NaN is not JSON: a non-finite stored value prints as null
-            print(json.dumps(_json_safe(d), indent=1, allow_nan=False) if a.json else
+            print(json.dumps(json_safe(d), indent=1, allow_nan=False) if a.json else
                   "\n".join(f"{k}: {v}" for k, v in d.items()))
         elif a.cmd == "show":
             print(show(a.dir, a.out, a.episodes, a.frames))
