@@ -236,11 +236,10 @@ class ServoError(BusError):
 
 
 class FeetechBus:
-    """Feetech STS bus. `port` is a device path (opened at 1,000,000 baud 8N1 with pyserial) or any object with
-    write(bytes) -> int, read(n) -> bytes (fewer on timeout) and reset_input_buffer() (docs/conventions.md
-    "Command-line contracts"); if it has now() (the emulator's simulated clock), deadlines use it.
-    read_only=True refuses every instruction that changes a servo (a dry run). An adapter that echoes what it sends
-    is detected: a copy of our own request is never taken for a servo's reply.
+    """Feetech STS bus on `port`: a device path (opened with pyserial at 1,000,000 baud 8N1) or any object with
+    write(bytes) -> int, read(n) -> bytes (fewer on timeout) and reset_input_buffer(); its now(), if it has one
+    (the emulator's simulated clock), times the deadlines. read_only=True refuses every instruction that changes a
+    servo (a dry run). An adapter that echoes what it sends is detected: an echo is never taken for a reply.
     FTDI adapters (/dev/ttyUSB*) on Linux: set /sys/bus/usb-serial/devices/ttyUSBx/latency_timer to 1, else every
     reply waits for the 16 ms default latency timer (facts S7.1); Waveshare boards are /dev/ttyACM*."""
 
@@ -362,8 +361,7 @@ class FeetechBus:
             raise ValueError(f"{reg} is read-only (STS3215 memory table)")
         pkt = write_packet(sid, addr, encode_value(reg, value))
         if sid == BROADCAST_ID or self.response_level.get(sid, 1) == 0:
-            with self.lock:
-                self._send(pkt)
+            self._transact(pkt, [], 0)                               # no status packet comes back
             return 0
         return self._unicast(sid, pkt, 0, f"write {reg}={value}", retries)[0]
 
@@ -385,8 +383,7 @@ class FeetechBus:
     def sync_write(self, reg, values):
         """SYNC_WRITE one register on several ids ({id: value}); broadcast, no reply (facts S1.3)."""
         addr, n = CONTROL_TABLE[reg][:2]
-        with self.lock:
-            self._send(sync_write_packet(addr, n, {i: encode_value(reg, v) for i, v in values.items()}))
+        self._transact(sync_write_packet(addr, n, {i: encode_value(reg, v) for i, v in values.items()}), [], 0)
 
     def close(self):
         if callable(getattr(self.port, "close", None)):
@@ -434,14 +431,12 @@ def check_calibration(cal):
     if set(cal) != set(MOTOR_NAMES):
         raise CalibrationError(f"calibration motors {sorted(cal)} must be exactly {MOTOR_NAMES}")
     for name, c in cal.items():
-        for f in fields(MotorCalibration):                          # JSON integers only: no null, NaN, 1.5, "12"
-            if type(getattr(c, f.name)) is not int:
-                v = getattr(c, f.name)
-                raise CalibrationError(f"calibration {name}.{f.name} = {v!r} ({type(v).__name__}); expected an "
-                                       f"integer (LeRobot calibration format): fix the file or recalibrate")
+        for f, v in asdict(c).items():                              # JSON integers only: no null, NaN, 1.5, "12"
+            if type(v) is not int:
+                raise CalibrationError(f"calibration {name}.{f} = {v!r} ({type(v).__name__}); expected an integer "
+                                       f"(LeRobot calibration format): fix the file or recalibrate")
         for bad, what in ((c.id != MOTOR_IDS[name], f".id = {c.id}, the SO-101 uses id {MOTOR_IDS[name]}"),
-                          (not -2047 <= c.homing_offset <= 2047, f".homing_offset = {c.homing_offset} is outside "
-                                                                 f"-2047..2047"),
+                          (abs(c.homing_offset) > 2047, f".homing_offset = {c.homing_offset} is outside -2047..2047"),
                           (not 0 <= c.range_min < c.range_max <= 4095, f" range {c.range_min}..{c.range_max} must "
                            f"satisfy 0 <= range_min < range_max <= 4095; recalibrate the joint"),
                           (c.drive_mode not in (0, 1), f".drive_mode = {c.drive_mode}, expected 0 or 1")):
@@ -587,18 +582,13 @@ class SO101:
     def __init__(self, bus, calibration=None, dry_run=False):
         self.bus = bus if isinstance(bus, FeetechBus) else FeetechBus(bus)
         self.dry_run = self.bus.read_only = bool(dry_run) or self.bus.read_only
-        self.cal = calibration
         self.ids = [MOTOR_IDS[n] for n in MOTOR_NAMES]
+        self.use_calibration(calibration)
 
-    @property
-    def cal(self):
-        """{name: MotorCalibration} (LeRobot's file) or None; .cal6 holds the same stacked into (6,) arrays."""
-        return self._cal
-
-    @cal.setter
-    def cal(self, calibration):
-        self._cal = None if calibration is None else check_calibration(calibration)
-        self.cal6 = None if calibration is None else stack_calibration(calibration)
+    def use_calibration(self, cal):
+        """.cal = {name: MotorCalibration} (LeRobot's file, validated) or None; .cal6 = the same stacked (6,)."""
+        self.cal = None if cal is None else check_calibration(cal)
+        self.cal6 = None if cal is None else stack_calibration(cal)
 
     def __enter__(self):
         return self
@@ -656,15 +646,20 @@ class SO101:
             for sid, _, reg, _, v in writes:
                 self.bus.write(sid, reg, v)
         if enable_torque:
-            self.check_voltage()
             self.check_health()
             if not self.dry_run:
                 self.torque(True)
         return writes
 
     def check_health(self):
-        """Raise ServoError if a servo's Status register (65) reports a fault other than input voltage (that one
-        has check_voltage's clearer message): overload, overheat, over-current, angle sensor."""
+        """Before torque goes on: SafetyStop when a servo's input voltage is outside its Min/Max_Voltage_Limit
+        (facts S6.2), then ServoError when its Status register (65) reports another fault: overload, overheat,
+        over-current, angle sensor."""
+        for name, sid in MOTOR_IDS.items():
+            v, lo, hi = (self.bus.read(sid, r) for r in ("Present_Voltage", "Min_Voltage_Limit", "Max_Voltage_Limit"))
+            if not lo <= v <= hi:
+                raise SafetyStop(f"servo {sid} ({name}) input {v / 10:.1f} V is outside its {lo / 10:.1f}-"
+                                 f"{hi / 10:.1f} V limits; use the supply matching the servos (7.4 V servos: 5 V PSU)")
         for i, t in self.bus.sync_read("Present_Temperature", self.ids, retries=2).items():
             if t >= 52:                                              # LeRobot monitor warning threshold (facts S6.2)
                 print(f"warning: servo {i} is at {t} deg C (>= 52); let the arm cool down", file=sys.stderr)
@@ -678,23 +673,6 @@ class SO101:
     def is_calibrated(self):
         """Servo registers 31/9/11 equal the calibration (LeRobot is_calibrated)."""
         return not self.planned_writes(configure=False)
-
-    def write_calibration(self):
-        """Homing_Offset, Min/Max_Position_Limit into EEPROM (torque off, Lock 0 first)."""
-        self.torque(False)
-        for name, sid in MOTOR_IDS.items():
-            c = self.cal[name]
-            for reg, v in zip(("Homing_Offset", "Min_Position_Limit", "Max_Position_Limit"),
-                              (c.homing_offset, c.range_min, c.range_max)):
-                self.bus.write(sid, reg, v)
-
-    def check_voltage(self):
-        """Refuse to enable torque when a servo's input voltage is outside its Min/Max_Voltage_Limit (facts S6.2)."""
-        for name, sid in MOTOR_IDS.items():
-            v, lo, hi = (self.bus.read(sid, r) for r in ("Present_Voltage", "Min_Voltage_Limit", "Max_Voltage_Limit"))
-            if not lo <= v <= hi:
-                raise SafetyStop(f"servo {sid} ({name}) input {v / 10:.1f} V is outside its {lo / 10:.1f}-"
-                                 f"{hi / 10:.1f} V limits; use the supply matching the servos (7.4 V servos: 5 V PSU)")
 
     def torque(self, on):
         """Torque on/off for all six. Before switching on, Goal_Position := Present_Position clamped into the
@@ -788,8 +766,9 @@ class SO101:
                 raise CalibrationError(f"{name} moved only {hi - lo} steps during the sweep; move it through "
                                        f"its full range and calibrate again")
             cal[name] = MotorCalibration(sid, 0, int(h), int(lo), int(hi))
-        self.cal = cal
-        self.write_calibration()
+        self.use_calibration(cal)
+        for sid, _, reg, _, v in self.planned_writes(configure=False):   # into EEPROM (torque is off)
+            self.bus.write(sid, reg, v)
         print_fn("calibration: " + ", ".join(f"{n} off={c.homing_offset} {c.range_min}..{c.range_max}"
                                              for n, c in cal.items()))
         return cal
@@ -1033,14 +1012,8 @@ class ControlConfig:
     #                               a last solution this far from the measured joints is no seed
     ik_restart_above_m: float = 5e-3  # IK restarts only when the warm-started solve stalls this far away
     gripper_threshold: float = 0.5  # closed when P(closed) > threshold (ee6d gripper: 1 = closed)
-    gripper_is_logit: bool = False  # True when the policy's gripper output has not gone through a sigmoid
-    gripper_binary: bool = True   # False: opening = 1 - P(closed), continuous
     max_failures: int = 5         # consecutive failed bus cycles before SafetyStop
     read_retries: int = 2         # SYNC_READ retries for the ids that failed (LeRobot num_retry=2)
-
-    @classmethod
-    def preset(cls, name):
-        return {"default": cls(), "smooth": cls(ema_alpha=0.3, max_speed_rad_s=2.5), "raw": cls(ema_alpha=1.0)}[name]
 
 
 def _action_poses(actions):
@@ -1121,8 +1094,7 @@ class Controller:
         cap = cfg.max_step_rad if cfg.max_step_rad is not None else cfg.max_speed_rad_s / cfg.fps
         q_cmd = self.q_present + np.clip(self.q_ema - self.q_present, -cap, cap)   # step limit from the present
         q_cmd = np.clip(q_cmd, self.limits[:, 0], self.limits[:, 1])                # then the calibrated range
-        p_closed = 1.0 / (1.0 + math.exp(-float(g))) if cfg.gripper_is_logit else float(g)
-        grip_open = float(p_closed <= cfg.gripper_threshold) if cfg.gripper_binary else min(max(1.0 - p_closed, 0.0), 1.0)
+        grip_open = float(float(g) <= cfg.gripper_threshold)         # binary: fully open or closed
         if "overload" in faults.get("gripper", []) and grip_open < self.gripper_present:
             grip_open = self.gripper_present                         # stop squeezing: hold where the jaw is
             self.stats["overload_relief"] += 1
