@@ -1145,18 +1145,17 @@ class EmulatedSO101:
     REG_WRITE/ACTION, SYNC_READ, SYNC_WRITE (RESET is ignored).
     Simulated clock: advance(dt) moves the torqued servos toward their goals at Goal_Velocity (0 = the no-load 3400
     step/s at 7.4 V, facts S1.7) with the Acceleration ramp (100 step/s^2 per unit); realtime=True follows the wall
-    clock. A read() short of bytes is a pyserial timeout: `timeout` s pass (and move the servos unless
-    timeouts_advance_clock=False). Faults per reply (seeded): drop, corrupt (a byte flipped), garbage (random bytes
-    before it), delay (it arrives delay_s later, after the bus stopped waiting: a stale reply with a valid checksum
-    that only the bus's input-buffer reset keeps out -- the protocol has no sequence numbers); error_bits {id:
-    mask} (e.g. {6: 0x20} overload), silent_ids, voltage (V). calibration: the registers as if calibrated with it
-    (default DEFAULT_CALIBRATION, None = factory); q, gripper_open: power-on pose; actual: raw mechanical steps."""
+    clock. A read() short of bytes is a pyserial timeout: 1 ms passes (FeetechBus's timeout). Faults per reply
+    (seeded): drop, corrupt (a byte flipped), garbage (random bytes before it), delay (it arrives 80 ms later, after
+    the bus stopped waiting: a stale reply with a valid checksum that only the bus's input-buffer reset keeps out --
+    the protocol has no sequence numbers); error_bits {id: mask} (e.g. {6: 0x20} overload), silent_ids, voltage
+    (V). calibration: the registers as if calibrated with it (default DEFAULT_CALIBRATION, None = factory); q,
+    gripper_open: power-on pose; actual: raw mechanical steps."""
 
     MAX_SPEED = 3400.0                                                # step/s, memory-table header (49.776 rpm, 7.4 V)
 
     def __init__(self, calibration="default", q=None, gripper_open=1.0, seed=0, drop=0.0, corrupt=0.0, delay=0.0,
-                 garbage=0.0, error_bits=None, silent_ids=(), voltage=7.4, realtime=False, timeout=0.001,
-                 timeouts_advance_clock=True, actual=None, delay_s=0.08):
+                 garbage=0.0, error_bits=None, silent_ids=(), voltage=7.4, realtime=False, actual=None):
         self.cal = DEFAULT_CALIBRATION if calibration == "default" else calibration
         self.ids = [MOTOR_IDS[n] for n in MOTOR_NAMES]
         self.mem = {i: bytearray(256) for i in self.ids}
@@ -1164,10 +1163,9 @@ class EmulatedSO101:
             for reg, (addr, n, sign, _, _, _, default) in CONTROL_TABLE.items():
                 self.mem[i][addr:addr + n] = encode_value(reg, i if reg == "ID" else default)
         self.rng = np.random.default_rng(seed)
-        self.drop, self.corrupt, self.delay, self.garbage, self.delay_s = drop, corrupt, delay, garbage, delay_s
+        self.drop, self.corrupt, self.delay, self.garbage = drop, corrupt, delay, garbage
         self.error_bits, self.silent_ids = dict(error_bits or {}), set(silent_ids)
-        self.voltage, self.realtime, self.timeout = voltage, realtime, timeout
-        self.timeouts_advance_clock = timeouts_advance_clock
+        self.voltage, self.realtime = voltage, realtime
         self.t, self._wall, self._pending = 0.0, time.monotonic(), 0.0
         self._in, self._out, self._late, self._reg = bytearray(), bytearray(), [], {}  # _late: (arrival t, bytes)
         self.vel, self.goal_log, self.packets_in = np.zeros(6), [], 0  # step/s; goals received (t, id, raw)
@@ -1220,23 +1218,22 @@ class EmulatedSO101:
     # ---- simulated clock -------------------------------------------------------------------------------
     def now(self):
         """Simulated time in seconds (the bus measures its deadlines with it)."""
-        self._sync_wall()
+        self._sync()
         return self.t
 
-    def _sync_wall(self):
+    def _elapse(self, dt):
+        """Let dt s pass. Motion is integrated lazily (at the next write, advance or state query): a bus wait made
+        of many short timed-out reads costs one integration."""
+        self.t += dt
+        self._pending += dt
+
+    def _sync(self, move=False):
+        """Catch up with the wall clock (realtime mode); move=True: integrate the motion of the time passed."""
         if self.realtime:
             w = time.monotonic()
             self._elapse(w - self._wall)
             self._wall = w
-
-    def _elapse(self, dt, move=True):
-        """Let dt s pass. Motion is integrated lazily (at the next write, advance or state query): a bus wait made
-        of many short timed-out reads costs one integration."""
-        self.t += dt
-        self._pending += dt if move else 0.0
-
-    def _flush(self):
-        if self._pending > 0:
+        if move and self._pending > 0:
             dt, self._pending = self._pending, 0.0
             self._integrate(dt)
 
@@ -1244,10 +1241,9 @@ class EmulatedSO101:
         """Move the simulated clock by dt seconds (deterministic). In realtime mode: sleep dt instead."""
         if self.realtime:
             time.sleep(max(dt, 0.0))
-            self._sync_wall()
         else:
             self._elapse(dt)
-        self._flush()
+        self._sync(move=True)
 
     def _integrate(self, dt, h=0.005):
         enabled = self._all("Torque_Enable") == 1
@@ -1262,12 +1258,12 @@ class EmulatedSO101:
         vmax = np.abs(self._all("Goal_Velocity")).astype(float)
         vmax[vmax == 0] = self.MAX_SPEED
         acc = self._all("Acceleration") * 100.0
-        acc = np.where(acc > 0, acc, np.inf)
+        acc[acc == 0] = 1e18                                           # 0 = no ramp
         pos = pres.copy()
         for _ in range(steps):
             err = target - pos
             # speed toward the goal, capped by vmax and by the braking distance sqrt(2 a |err|)
-            v_want = np.sign(err) * np.minimum(vmax, np.sqrt(2 * np.where(np.isinf(acc), 1e18, acc) * np.abs(err)))
+            v_want = np.sign(err) * np.minimum(vmax, np.sqrt(2 * acc * np.abs(err)))
             v = np.where(enabled, self.vel + np.clip(v_want - self.vel, -acc * h, acc * h), 0.0)
             over = np.abs(v * h) >= np.abs(err)                        # would pass the goal: land on it
             pos = np.where(enabled & over, target, pos + np.where(enabled, v * h, 0.0))
@@ -1283,27 +1279,23 @@ class EmulatedSO101:
         self._out.clear()
 
     def write(self, data):
-        self._sync_wall()
-        self._flush()
+        self._sync(move=True)
         self._in += bytes(data)
         self._process()
         return len(data)
 
     def read(self, n=1):
-        self._sync_wall()
+        self._sync()
         got = bytes(self._out[:n])
         del self._out[:n]
-        if len(got) < n:                                               # a pyserial read that timed out
+        if len(got) < n:                                               # a pyserial read that timed out (1 ms)
             if self.realtime:
-                time.sleep(self.timeout)
+                time.sleep(0.001)
             else:
-                self._elapse(self.timeout, move=self.timeouts_advance_clock)
+                self._elapse(0.001)
         while self._late and self._late[0][0] <= self.t:              # delayed replies arrive when their time comes
             self._out += self._late.pop(0)[1]
         return got
-
-    def flush(self): pass
-    def close(self): pass
 
     # ---- protocol ----------------------------------------------------------------------------------------
     def _reply(self, i, params=b""):
@@ -1318,8 +1310,8 @@ class EmulatedSO101:
             pkt[int(self.rng.integers(2, len(pkt)))] ^= int(self.rng.integers(1, 256))
         if self.rng.random() < self.garbage:
             self._out += bytes(self.rng.integers(0, 256, int(self.rng.integers(1, 8))).astype(np.uint8))
-        if self.rng.random() < self.delay:                            # arrives delay_s later (after the deadline)
-            self._late.append((self.t + self.delay_s, bytes(pkt)))
+        if self.rng.random() < self.delay:                            # arrives 80 ms later (after the deadline)
+            self._late.append((self.t + 0.08, bytes(pkt)))
         else:
             self._out += pkt
 
@@ -1385,7 +1377,7 @@ class EmulatedSO101:
         """Teleport the servos to a pose (URDF rad, opening 0..1): present = goal = that pose, at rest. For
         resetting a simulated episode; a real arm has no such call."""
         raw = joints_to_raw(np.asarray(q, dtype=np.float64), gripper_open, self.cal)
-        self._flush()
+        self._sync(move=True)
         self.actual = raw + self._all("Homing_Offset").astype(np.float64)
         for i, r in zip(self.ids, raw.tolist()):
             self._set(i, "Goal_Position", r)
@@ -1393,8 +1385,7 @@ class EmulatedSO101:
 
     def true_joints(self, calibration=None):
         """Ground-truth (q (5,) rad, gripper opening) from the present positions, without bus faults (sim, tests)."""
-        self._sync_wall()
-        self._flush()
+        self._sync(move=True)
         return raw_to_joints(self._present(), calibration or self.cal)
 
 
