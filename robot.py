@@ -39,13 +39,11 @@ import os
 import sys
 import threading
 import time
-from dataclasses import asdict, dataclass, fields
+from dataclasses import asdict, astuple, dataclass, fields
 
 import numpy as np
 
-# ==================================================================================================
-# 0. The arm at a glance: URDF joints (facts S3.1) and motor ids (LeRobot robots/so_follower)
-# ==================================================================================================
+# === 0. The arm at a glance: URDF joints (facts S3.1) and motor ids (LeRobot robots/so_follower) ======================
 
 # Copied from so101_new_calib_nomesh.urdf, values exactly as written there (3.14159 and 1.5708 literally):
 # (name, origin xyz, origin rpy, limits). Every joint turns about its own z axis. Chain base_link ->
@@ -67,9 +65,7 @@ REST_Q = np.array([0.0, -0.5, 0.5, 1.2, 0.0])
 MOTOR_NAMES = JOINT_NAMES + ["gripper"]                          # ids 1..6 as LeRobot so_follower.py
 MOTOR_IDS = {name: i + 1 for i, name in enumerate(MOTOR_NAMES)}
 
-# ==================================================================================================
-# 1. Feetech STS3215 protocol (facts S1.1-S1.7): control table, sign-magnitude values, packets, status parser
-# ==================================================================================================
+# === 1. Feetech STS3215 protocol (facts S1.1-S1.7): control table, sign-magnitude values, packets, status parser ======
 
 # name -> (addr, bytes, sign_bit or None, access, min, max, power-on default). Addresses/sizes: LeRobot names
 # (facts S1.7, LeRobot motors/feetech/tables.py); ranges/defaults: the memory table. Below 40: EEPROM.
@@ -218,9 +214,7 @@ def scan_status(buf):
     return out
 
 
-# ==================================================================================================
-# 2. FeetechBus: one request/response at a time over a pyserial(-like) port (facts S1.6, S6.2, S7.1)
-# ==================================================================================================
+# === 2. FeetechBus: one request/response at a time over a pyserial(-like) port (facts S1.6, S6.2, S7.1) ===============
 
 class BusError(RuntimeError):
     """Communication failure (timeout, corrupt or truncated reply, serial port error). .failures = {id: reason},
@@ -261,7 +255,7 @@ class FeetechBus:
         self.lock = threading.RLock()
         self.echo = None                                             # does the adapter echo? None = not known yet
         self.response_level = {}                                     # id -> Response_Status_Level (default 1)
-        self.errors = {}                                             # id -> last non-zero status byte
+        self.errors = {}                                             # id -> its last status byte (0 = no fault)
         self.stats = dict(packets=0, missing=0, corrupt=0, retries=0)  # missing = timeout or garbled
 
     # ---- one transaction --------------------------------------------------------------------------
@@ -327,11 +321,7 @@ class FeetechBus:
                        "no valid status packet (garbled or missing)") for sid in reply_ids if sid not in got}
         for sid in fails:
             self.stats["corrupt" if sid in bad else "missing"] += 1
-        for sid, (err, _) in got.items():
-            if err:
-                self.errors[sid] = err
-            else:
-                self.errors.pop(sid, None)
+        self.errors.update({sid: err for sid, (err, _) in got.items()})
         return got, fails
 
     def _unicast(self, sid, packet, n_data, what, retries=None):
@@ -385,14 +375,8 @@ class FeetechBus:
         addr, n = CONTROL_TABLE[reg][:2]
         self._transact(sync_write_packet(addr, n, {i: encode_value(reg, v) for i, v in values.items()}), [], 0)
 
-    def close(self):
-        if callable(getattr(self.port, "close", None)):
-            self.port.close()
 
-
-# ==================================================================================================
-# 3. Calibration: LeRobot's JSON file, raw steps <-> degrees / radians (facts S2.3-S2.5, S6.1)
-# ==================================================================================================
+# === 3. Calibration: LeRobot's JSON file, raw steps <-> degrees / radians (facts S2.3-S2.5, S6.1) =====================
 
 STEPS = 4096                                                     # resolution, 0.087890625 deg/step (facts S1.7)
 LEROBOT_DIVISOR = 4095                                           # LeRobot divides by resolution - 1 (facts S2.5)
@@ -508,7 +492,7 @@ def stack_calibration(cal):
     """{name: MotorCalibration} -> one MotorCalibration of (6,) arrays in MOTOR_NAMES order (or cal, if stacked)."""
     if isinstance(cal, MotorCalibration):
         return cal
-    return MotorCalibration(*(np.array([getattr(cal[n], f.name) for n in MOTOR_NAMES]) for f in fields(MotorCalibration)))
+    return MotorCalibration(*np.array([astuple(cal[n]) for n in MOTOR_NAMES]).T)   # (6, 5) -> five (6,) columns
 
 
 def raw_to_joints(raw, cal):
@@ -523,7 +507,7 @@ def joints_to_raw(q, gripper_open, cal):
     c = stack_calibration(cal)
     raw = deg_to_raw(np.degrees(np.append(q, 0.0)), c)              # (6,): the five joints, then ...
     raw[5] = range100_to_raw(100.0 * gripper_open, c)[5]            # ... the gripper in RANGE_0_100
-    return np.minimum(np.maximum(raw, c.range_min), c.range_max)
+    return np.clip(raw, c.range_min, c.range_max)
 
 
 def calibrated_limits_rad(cal):
@@ -558,9 +542,7 @@ def sweep_range(samples, homing_offset):
     return homing_offset, lo, hi
 
 
-# ==================================================================================================
-# 4. The arm: connect, configure, calibrate, torque, goals (facts S2.2-S2.6, S6.2)
-# ==================================================================================================
+# === 4. The arm: connect, configure, calibrate, torque, goals (facts S2.2-S2.6, S6.2) =================================
 
 class SafetyStop(RuntimeError):
     """The arm was stopped or an action refused (repeated bus failures, voltage or overload fault, bad action)."""
@@ -666,9 +648,9 @@ class SO101:
         bad = {i: decode_error(v & ~0x01) for i, v in self.bus.sync_read("Status", self.ids, retries=2).items()
                if v & ~0x01}
         if bad:
-            raise ServoError("; ".join(f"servo {i} ({MOTOR_NAMES[i - 1]}) reports {', '.join(e)}" for i, e in bad.items())
-                             + ": remove the load / let it cool, power-cycle the arm (an overloaded STS3215 stops "
-                               "answering until then, facts S6.2)", failures=bad)
+            raise ServoError("; ".join(f"servo {i} ({MOTOR_NAMES[i - 1]}) reports {', '.join(e)}" for i, e in
+                                       bad.items()) + ": remove the load / let it cool, power-cycle the arm (an "
+                             "overloaded STS3215 stops answering until then, facts S6.2)", failures=bad)
 
     def is_calibrated(self):
         """Servo registers 31/9/11 equal the calibration (LeRobot is_calibrated)."""
@@ -681,7 +663,7 @@ class SO101:
         if on:
             raw = self.read_raw(retries=5)
             if self.cal is not None:
-                raw = np.minimum(np.maximum(raw, self.cal6.range_min), self.cal6.range_max)
+                raw = np.clip(raw, self.cal6.range_min, self.cal6.range_max)
             self.bus.sync_write("Goal_Position", dict(zip(self.ids, raw.tolist())))
         for sid in self.ids:
             self.bus.write(sid, "Torque_Enable", int(on))
@@ -723,16 +705,13 @@ class SO101:
     def write_goal_raw(self, raw):
         """One SYNC_WRITE of Goal_Position for the six motors, each clamped to its calibrated range (a dry run only
         clamps). Returns the goals (6,)."""
-        raw = np.minimum(np.maximum(np.asarray(raw, dtype=np.int64), self.cal6.range_min), self.cal6.range_max)
+        raw = np.clip(np.asarray(raw, dtype=np.int64), self.cal6.range_min, self.cal6.range_max)
         if not self.dry_run:
             self.bus.sync_write("Goal_Position", dict(zip(self.ids, raw.tolist())))
         return raw
 
-    def write_joints(self, q, gripper_open):
-        return self.write_goal_raw(joints_to_raw(q, gripper_open, self.cal6))
-
     def faults(self):
-        """{name: [error names]} of the latest non-zero status bytes seen on the bus."""
+        """{name: [error names]} of the servos whose latest status byte on the bus reports a fault."""
         return {n: decode_error(self.bus.errors[i]) for n, i in MOTOR_IDS.items() if self.bus.errors.get(i)}
 
     def calibrate(self, input_fn=input, sweep_done=None, period_s=0.02, print_fn=print):
@@ -1098,7 +1077,7 @@ class Controller:
         if "overload" in faults.get("gripper", []) and grip_open < self.gripper_present:
             grip_open = self.gripper_present                         # stop squeezing: hold where the jaw is
             self.stats["overload_relief"] += 1
-        self.goal_raw = self.arm.write_joints(q_cmd, grip_open)
+        self.goal_raw = self.arm.write_goal_raw(joints_to_raw(q_cmd, grip_open, self.arm.cal6))
         return dict(ok=True, q_target=q_t, q_cmd=q_cmd, goal_raw=self.goal_raw, ik=info, gripper_open_cmd=grip_open)
 
     def run_chunk(self, chunk, advance=None):
@@ -1127,9 +1106,7 @@ class Controller:
         return results
 
 
-# ==================================================================================================
-# 7. EmulatedSO101: six STS3215 servos behind a pyserial-like object, on a simulated clock
-# ==================================================================================================
+# === 7. EmulatedSO101: six STS3215 servos behind a pyserial-like object, on a simulated clock =========================
 
 _LIVE = ("Present_Position", "Present_Velocity", "Present_Load", "Present_Voltage", "Present_Temperature", "Status",
          "Moving")                                                     # what the emulator's servos measure
@@ -1200,8 +1177,8 @@ class EmulatedSO101:
         return np.where(self._all("Phase") & 0x10, p, p % STEPS)
 
     def _status_byte(self, i):
-        v10 = int(round(self.voltage * 10))
-        return self.error_bits.get(i, 0) | (not self._get(i, "Min_Voltage_Limit") <= v10 <= self._get(i, "Max_Voltage_Limit"))
+        v10, lo, hi = round(self.voltage * 10), self._get(i, "Min_Voltage_Limit"), self._get(i, "Max_Voltage_Limit")
+        return self.error_bits.get(i, 0) | (not lo <= v10 <= hi)     # bit 0: input voltage error
 
     def _refresh(self, addr, n):
         """Bring the read-only registers that a READ / SYNC_READ of [addr, addr + n) covers up to date (all six)."""
@@ -1389,25 +1366,19 @@ class EmulatedSO101:
         return raw_to_joints(self._present(), calibration or self.cal)
 
 
-# ==================================================================================================
-# 8. Command line
-# ==================================================================================================
-
-def _demo_chunk(n=60):
-    """A short reachable chunk: FK of a smooth joint path from REST_Q (gripper closes half way)."""
-    s = np.linspace(0.0, 1.0, n)[:, None]
-    return pose_to_ee6d(fk(REST_Q + np.sin(np.pi * s) * np.array([0.6, 0.3, -0.3, -0.2, 0.5])), (s[:, 0] > 0.5) * 1.0)
-
+# === 8. Command line ==================================================================================================
 
 def demo(ticks=120, drop=0.05, seed=0, realtime=False, print_fn=print):
     """Controller over the emulated bus with dropped/corrupted replies; returns the final tracking error (m)."""
     emu = EmulatedSO101(seed=seed, drop=drop / 2, corrupt=drop / 2, realtime=realtime)
+    advance = None if realtime else emu.advance
+    s = np.linspace(0.0, 1.0, ticks)[:, None]             # the chunk: FK of a smooth path from REST_Q, gripper closing
+    chunk = pose_to_ee6d(fk(REST_Q + np.sin(np.pi * s) * [0.6, 0.3, -0.3, -0.2, 0.5]), (s[:, 0] > 0.5) * 1.0)
     with SO101(FeetechBus(emu), DEFAULT_CALIBRATION) as arm:
         arm.connect()
         ctl = Controller(arm)
-        chunk = _demo_chunk(ticks)
-        res = ctl.run_chunk(chunk, advance=None if realtime else emu.advance)
-        ctl.run_chunk(np.repeat(chunk[-1:], 30, 0), advance=None if realtime else emu.advance)  # settle there
+        res = ctl.run_chunk(chunk, advance)
+        ctl.run_chunk(np.repeat(chunk[-1:], 30, 0), advance)                  # settle there
         err = float(np.linalg.norm(fk(emu.true_joints()[0])[:3, 3] - chunk[-1][:3]))
         for k in range(0, ticks, max(1, ticks // 6)):
             r = res[k]
