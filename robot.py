@@ -185,10 +185,9 @@ def sync_write_packet(addr, n, data_by_id):
 
 
 def scan_status(buf):
-    """Parse a byte stream of status packets FF FF ID LEN ERR P.. CHK with resync (facts S1.2, SDK rxPacket rules):
-    garbage before FF FF is skipped; ID > 0xFD, LEN > 250 or LEN < 2, ERR > 0x7F -> drop one byte and resync.
-    Returns a list of (kind, id, err, params): kind 'ok', 'checksum' (bad checksum) or 'truncated' (stream ends
-    inside a packet; only possible for the last one)."""
+    """Parse a byte stream of status packets FF FF ID LEN ERR P.. CHK (facts S1.2, SDK rxPacket rules): garbage
+    before FF FF is skipped; ID > 0xFD, LEN > 250 or < 2, ERR > 0x7F -> drop one byte and resync. Returns a list of
+    (kind, id, err, params), kind 'ok', 'checksum' (bad checksum) or 'truncated' (the stream ends inside the last)."""
     out, i, n = [], 0, len(buf)
     while i + 1 < n:
         if buf[i] != 0xFF or buf[i + 1] != 0xFF:
@@ -1012,8 +1011,7 @@ def _action_poses(actions):
 
 class Controller:
     """Turns ee6d poses into goals for an SO101. The caller owns time: tick() does one cycle (read present, IK,
-    filter, clamp, write) without sleeping; run_chunk() paces ticks at cfg.fps on the wall clock, or calls
-    advance(1/fps) after each tick when given one (the emulator's simulated clock)."""
+    filter, clamp, write) without sleeping; run_chunk() and run() pace the ticks."""
 
     def __init__(self, arm, cfg=None):
         if arm.cal is None:
@@ -1081,9 +1079,8 @@ class Controller:
         return dict(ok=True, q_target=q_t, q_cmd=q_cmd, goal_raw=self.goal_raw, ik=info, gripper_open_cmd=grip_open)
 
     def run_chunk(self, chunk, advance=None):
-        """Execute an action chunk (C, 10|20) at cfg.fps, the whole chunk checked before its first tick.
-        advance(dt): simulated clock (e.g. EmulatedSO101.advance); without it ticks are paced on the wall clock.
-        Returns the list of tick results."""
+        """Execute an action chunk (C, 10|20) at cfg.fps, all of it checked before its first tick -> tick results.
+        advance(dt) (e.g. EmulatedSO101.advance) steps a simulated clock; without it ticks follow the wall clock."""
         chunk = np.asarray(chunk, dtype=np.float64)
         _action_poses(chunk)
         dt, out, t_next = 1.0 / self.cfg.fps, [], time.monotonic()
@@ -1097,9 +1094,8 @@ class Controller:
         return out
 
     def run(self, policy, seconds, advance=None):
-        """Closed loop: policy(observe() dict) -> chunk (C, 10|20), each chunk executed in full before the next
-        observation (open-loop chunking; a caller that replans earlier returns a shorter chunk). With advance the
-        loop runs seconds * fps simulated ticks, without it it runs for `seconds` of wall time."""
+        """Closed loop: policy(observe() dict) -> chunk (C, 10|20), each executed in full before the next observation
+        (a policy that replans earlier returns a shorter chunk), for `seconds` of simulated (advance) or wall time."""
         t_end, results = time.monotonic() + seconds, []
         while (time.monotonic() < t_end) if advance is None else (len(results) < int(seconds * self.cfg.fps)):
             results += self.run_chunk(policy(self.observe()), advance)
@@ -1122,12 +1118,11 @@ class EmulatedSO101:
     REG_WRITE/ACTION, SYNC_READ, SYNC_WRITE (RESET is ignored).
     Simulated clock: advance(dt) moves the torqued servos toward their goals at Goal_Velocity (0 = the no-load 3400
     step/s at 7.4 V, facts S1.7) with the Acceleration ramp (100 step/s^2 per unit); realtime=True follows the wall
-    clock. A read() short of bytes is a pyserial timeout: 1 ms passes (FeetechBus's timeout). Faults per reply
-    (seeded): drop, corrupt (a byte flipped), garbage (random bytes before it), delay (it arrives 80 ms later, after
-    the bus stopped waiting: a stale reply with a valid checksum that only the bus's input-buffer reset keeps out --
-    the protocol has no sequence numbers); error_bits {id: mask} (e.g. {6: 0x20} overload), silent_ids, voltage
-    (V). calibration: the registers as if calibrated with it (default DEFAULT_CALIBRATION, None = factory); q,
-    gripper_open: power-on pose; actual: raw mechanical steps."""
+    clock; a read() short of bytes is a pyserial timeout of 1 ms. Faults per reply (seeded): drop, corrupt (a byte
+    flipped), garbage (random bytes before it), delay (it arrives 80 ms late, after the bus stopped waiting: a stale
+    reply with a valid checksum that only the bus's input-buffer reset keeps out -- the protocol has no sequence
+    numbers); error_bits {id: mask} (e.g. {6: 0x20} overload), silent_ids, voltage (V). calibration: registers as
+    if calibrated with it (None = factory); q, gripper_open: power-on pose; actual: raw mechanical steps."""
 
     MAX_SPEED = 3400.0                                                # step/s, memory-table header (49.776 rpm, 7.4 V)
 
@@ -1325,11 +1320,13 @@ class EmulatedSO101:
 
     def _execute(self, sid, inst, p):
         targets = self.ids if sid == BROADCAST_ID else ([sid] if sid in self.ids else [])
-        if inst in (INST["READ"], INST["SYNC_READ"]):
-            self._refresh(p[0], p[1])
-        if inst == INST["PING"] or (inst == INST["READ"] and sid != BROADCAST_ID):
+        if inst == INST["PING"]:
             for i in targets:
-                self._reply(i, self.mem[i][p[0]:p[0] + p[1]] if inst == INST["READ"] else b"")
+                self._reply(i)
+        elif (inst == INST["READ"] and sid != BROADCAST_ID) or (inst == INST["SYNC_READ"] and sid == BROADCAST_ID):
+            self._refresh(p[0], p[1])
+            for i in (targets if inst == INST["READ"] else [i for i in p[2:] if i in self.ids]):
+                self._reply(i, self.mem[i][p[0]:p[0] + p[1]])
         elif inst in (INST["WRITE"], INST["REG_WRITE"]):
             for i in targets:
                 if inst == INST["WRITE"]:
@@ -1342,9 +1339,6 @@ class EmulatedSO101:
             for i, (a, d) in self._reg.items():
                 self._write_mem(i, a, d)
             self._reg.clear()
-        elif inst == INST["SYNC_READ"] and sid == BROADCAST_ID:
-            for i in (i for i in p[2:] if i in self.ids):
-                self._reply(i, self.mem[i][p[0]:p[0] + p[1]])
         elif inst == INST["SYNC_WRITE"] and sid == BROADCAST_ID:
             for k in range(2, len(p) - p[1], p[1] + 1):               # p = addr, n, then (id, n bytes) per servo
                 if p[k] in self.ids:
