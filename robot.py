@@ -1122,7 +1122,8 @@ class EmulatedSO101:
     flipped), garbage (random bytes before it), delay (it arrives 80 ms late, after the bus stopped waiting: a stale
     reply with a valid checksum that only the bus's input-buffer reset keeps out -- the protocol has no sequence
     numbers); error_bits {id: mask} (e.g. {6: 0x20} overload), silent_ids, voltage (V). calibration: registers as
-    if calibrated with it (None = factory); q, gripper_open: power-on pose; actual: raw mechanical steps."""
+    if calibrated with it ("default" = DEFAULT_CALIBRATION, None = factory); q, gripper_open: power-on pose; actual:
+    raw mechanical steps."""
 
     MAX_SPEED = 3400.0                                                # step/s, memory-table header (49.776 rpm, 7.4 V)
 
