@@ -39,13 +39,11 @@ import os
 import sys
 import threading
 import time
-from dataclasses import asdict, dataclass, fields
+from dataclasses import asdict, astuple, dataclass, fields
 
 import numpy as np
 
-# ==================================================================================================
-# 0. The arm at a glance: URDF joints (facts S3.1) and motor ids (LeRobot robots/so_follower)
-# ==================================================================================================
+# === 0. The arm at a glance: URDF joints (facts S3.1) and motor ids (LeRobot robots/so_follower) ======================
 
 # Copied from so101_new_calib_nomesh.urdf, values exactly as written there (3.14159 and 1.5708 literally):
 # (name, origin xyz, origin rpy, limits). Every joint turns about its own z axis. Chain base_link ->
@@ -67,9 +65,7 @@ REST_Q = np.array([0.0, -0.5, 0.5, 1.2, 0.0])
 MOTOR_NAMES = JOINT_NAMES + ["gripper"]                          # ids 1..6 as LeRobot so_follower.py
 MOTOR_IDS = {name: i + 1 for i, name in enumerate(MOTOR_NAMES)}
 
-# ==================================================================================================
-# 1. Feetech STS3215 protocol (facts S1.1-S1.7): control table, sign-magnitude values, packets, status parser
-# ==================================================================================================
+# === 1. Feetech STS3215 protocol (facts S1.1-S1.7): control table, sign-magnitude values, packets, status parser ======
 
 # name -> (addr, bytes, sign_bit or None, access, min, max, power-on default). Addresses/sizes: LeRobot names
 # (facts S1.7, LeRobot motors/feetech/tables.py); ranges/defaults: the memory table. Below 40: EEPROM.
@@ -189,10 +185,9 @@ def sync_write_packet(addr, n, data_by_id):
 
 
 def scan_status(buf):
-    """Parse a byte stream of status packets FF FF ID LEN ERR P.. CHK with resync (facts S1.2, SDK rxPacket rules):
-    garbage before FF FF is skipped; ID > 0xFD, LEN > 250 or LEN < 2, ERR > 0x7F -> drop one byte and resync.
-    Returns a list of (kind, id, err, params): kind 'ok', 'checksum' (bad checksum) or 'truncated' (stream ends
-    inside a packet; only possible for the last one)."""
+    """Parse a byte stream of status packets FF FF ID LEN ERR P.. CHK (facts S1.2, SDK rxPacket rules): garbage
+    before FF FF is skipped; ID > 0xFD, LEN > 250 or < 2, ERR > 0x7F -> drop one byte and resync. Returns a list of
+    (kind, id, err, params), kind 'ok', 'checksum' (bad checksum) or 'truncated' (the stream ends inside the last)."""
     out, i, n = [], 0, len(buf)
     while i + 1 < n:
         if buf[i] != 0xFF or buf[i + 1] != 0xFF:
@@ -218,9 +213,7 @@ def scan_status(buf):
     return out
 
 
-# ==================================================================================================
-# 2. FeetechBus: one request/response at a time over a pyserial(-like) port (facts S1.6, S6.2, S7.1)
-# ==================================================================================================
+# === 2. FeetechBus: one request/response at a time over a pyserial(-like) port (facts S1.6, S6.2, S7.1) ===============
 
 class BusError(RuntimeError):
     """Communication failure (timeout, corrupt or truncated reply, serial port error). .failures = {id: reason},
@@ -236,11 +229,10 @@ class ServoError(BusError):
 
 
 class FeetechBus:
-    """Feetech STS bus. `port` is a device path (opened at 1,000,000 baud 8N1 with pyserial) or any object with
-    write(bytes) -> int, read(n) -> bytes (fewer on timeout) and reset_input_buffer() (docs/conventions.md
-    "Command-line contracts"); if it has now() (the emulator's simulated clock), deadlines use it.
-    read_only=True refuses every instruction that changes a servo (a dry run). An adapter that echoes what it sends
-    is detected: a copy of our own request is never taken for a servo's reply.
+    """Feetech STS bus on `port`: a device path (opened with pyserial at 1,000,000 baud 8N1) or any object with
+    write(bytes) -> int, read(n) -> bytes (fewer on timeout) and reset_input_buffer(); its now(), if it has one
+    (the emulator's simulated clock), times the deadlines. read_only=True refuses every instruction that changes a
+    servo (a dry run). An adapter that echoes what it sends is detected: an echo is never taken for a reply.
     FTDI adapters (/dev/ttyUSB*) on Linux: set /sys/bus/usb-serial/devices/ttyUSBx/latency_timer to 1, else every
     reply waits for the 16 ms default latency timer (facts S7.1); Waveshare boards are /dev/ttyACM*."""
 
@@ -262,7 +254,7 @@ class FeetechBus:
         self.lock = threading.RLock()
         self.echo = None                                             # does the adapter echo? None = not known yet
         self.response_level = {}                                     # id -> Response_Status_Level (default 1)
-        self.errors = {}                                             # id -> last non-zero status byte
+        self.errors = {}                                             # id -> its last status byte (0 = no fault)
         self.stats = dict(packets=0, missing=0, corrupt=0, retries=0)  # missing = timeout or garbled
 
     # ---- one transaction --------------------------------------------------------------------------
@@ -328,11 +320,7 @@ class FeetechBus:
                        "no valid status packet (garbled or missing)") for sid in reply_ids if sid not in got}
         for sid in fails:
             self.stats["corrupt" if sid in bad else "missing"] += 1
-        for sid, (err, _) in got.items():
-            if err:
-                self.errors[sid] = err
-            else:
-                self.errors.pop(sid, None)
+        self.errors.update({sid: err for sid, (err, _) in got.items()})
         return got, fails
 
     def _unicast(self, sid, packet, n_data, what, retries=None):
@@ -362,8 +350,7 @@ class FeetechBus:
             raise ValueError(f"{reg} is read-only (STS3215 memory table)")
         pkt = write_packet(sid, addr, encode_value(reg, value))
         if sid == BROADCAST_ID or self.response_level.get(sid, 1) == 0:
-            with self.lock:
-                self._send(pkt)
+            self._transact(pkt, [], 0)                               # no status packet comes back
             return 0
         return self._unicast(sid, pkt, 0, f"write {reg}={value}", retries)[0]
 
@@ -385,17 +372,10 @@ class FeetechBus:
     def sync_write(self, reg, values):
         """SYNC_WRITE one register on several ids ({id: value}); broadcast, no reply (facts S1.3)."""
         addr, n = CONTROL_TABLE[reg][:2]
-        with self.lock:
-            self._send(sync_write_packet(addr, n, {i: encode_value(reg, v) for i, v in values.items()}))
-
-    def close(self):
-        if callable(getattr(self.port, "close", None)):
-            self.port.close()
+        self._transact(sync_write_packet(addr, n, {i: encode_value(reg, v) for i, v in values.items()}), [], 0)
 
 
-# ==================================================================================================
-# 3. Calibration: LeRobot's JSON file, raw steps <-> degrees / radians (facts S2.3-S2.5, S6.1)
-# ==================================================================================================
+# === 3. Calibration: LeRobot's JSON file, raw steps <-> degrees / radians (facts S2.3-S2.5, S6.1) =====================
 
 STEPS = 4096                                                     # resolution, 0.087890625 deg/step (facts S1.7)
 LEROBOT_DIVISOR = 4095                                           # LeRobot divides by resolution - 1 (facts S2.5)
@@ -434,14 +414,12 @@ def check_calibration(cal):
     if set(cal) != set(MOTOR_NAMES):
         raise CalibrationError(f"calibration motors {sorted(cal)} must be exactly {MOTOR_NAMES}")
     for name, c in cal.items():
-        for f in fields(MotorCalibration):                          # JSON integers only: no null, NaN, 1.5, "12"
-            if type(getattr(c, f.name)) is not int:
-                v = getattr(c, f.name)
-                raise CalibrationError(f"calibration {name}.{f.name} = {v!r} ({type(v).__name__}); expected an "
-                                       f"integer (LeRobot calibration format): fix the file or recalibrate")
+        for f, v in asdict(c).items():                              # JSON integers only: no null, NaN, 1.5, "12"
+            if type(v) is not int:
+                raise CalibrationError(f"calibration {name}.{f} = {v!r} ({type(v).__name__}); expected an integer "
+                                       f"(LeRobot calibration format): fix the file or recalibrate")
         for bad, what in ((c.id != MOTOR_IDS[name], f".id = {c.id}, the SO-101 uses id {MOTOR_IDS[name]}"),
-                          (not -2047 <= c.homing_offset <= 2047, f".homing_offset = {c.homing_offset} is outside "
-                                                                 f"-2047..2047"),
+                          (abs(c.homing_offset) > 2047, f".homing_offset = {c.homing_offset} is outside -2047..2047"),
                           (not 0 <= c.range_min < c.range_max <= 4095, f" range {c.range_min}..{c.range_max} must "
                            f"satisfy 0 <= range_min < range_max <= 4095; recalibrate the joint"),
                           (c.drive_mode not in (0, 1), f".drive_mode = {c.drive_mode}, expected 0 or 1")):
@@ -513,7 +491,7 @@ def stack_calibration(cal):
     """{name: MotorCalibration} -> one MotorCalibration of (6,) arrays in MOTOR_NAMES order (or cal, if stacked)."""
     if isinstance(cal, MotorCalibration):
         return cal
-    return MotorCalibration(*(np.array([getattr(cal[n], f.name) for n in MOTOR_NAMES]) for f in fields(MotorCalibration)))
+    return MotorCalibration(*np.array([astuple(cal[n]) for n in MOTOR_NAMES]).T)   # (6, 5) -> five (6,) columns
 
 
 def raw_to_joints(raw, cal):
@@ -528,7 +506,7 @@ def joints_to_raw(q, gripper_open, cal):
     c = stack_calibration(cal)
     raw = deg_to_raw(np.degrees(np.append(q, 0.0)), c)              # (6,): the five joints, then ...
     raw[5] = range100_to_raw(100.0 * gripper_open, c)[5]            # ... the gripper in RANGE_0_100
-    return np.minimum(np.maximum(raw, c.range_min), c.range_max)
+    return np.clip(raw, c.range_min, c.range_max)
 
 
 def calibrated_limits_rad(cal):
@@ -563,9 +541,7 @@ def sweep_range(samples, homing_offset):
     return homing_offset, lo, hi
 
 
-# ==================================================================================================
-# 4. The arm: connect, configure, calibrate, torque, goals (facts S2.2-S2.6, S6.2)
-# ==================================================================================================
+# === 4. The arm: connect, configure, calibrate, torque, goals (facts S2.2-S2.6, S6.2) =================================
 
 class SafetyStop(RuntimeError):
     """The arm was stopped or an action refused (repeated bus failures, voltage or overload fault, bad action)."""
@@ -587,18 +563,13 @@ class SO101:
     def __init__(self, bus, calibration=None, dry_run=False):
         self.bus = bus if isinstance(bus, FeetechBus) else FeetechBus(bus)
         self.dry_run = self.bus.read_only = bool(dry_run) or self.bus.read_only
-        self.cal = calibration
         self.ids = [MOTOR_IDS[n] for n in MOTOR_NAMES]
+        self.use_calibration(calibration)
 
-    @property
-    def cal(self):
-        """{name: MotorCalibration} (LeRobot's file) or None; .cal6 holds the same stacked into (6,) arrays."""
-        return self._cal
-
-    @cal.setter
-    def cal(self, calibration):
-        self._cal = None if calibration is None else check_calibration(calibration)
-        self.cal6 = None if calibration is None else stack_calibration(calibration)
+    def use_calibration(self, cal):
+        """.cal = {name: MotorCalibration} (LeRobot's file, validated) or None; .cal6 = the same stacked (6,)."""
+        self.cal = None if cal is None else check_calibration(cal)
+        self.cal6 = None if cal is None else stack_calibration(cal)
 
     def __enter__(self):
         return self
@@ -656,45 +627,33 @@ class SO101:
             for sid, _, reg, _, v in writes:
                 self.bus.write(sid, reg, v)
         if enable_torque:
-            self.check_voltage()
             self.check_health()
             if not self.dry_run:
                 self.torque(True)
         return writes
 
     def check_health(self):
-        """Raise ServoError if a servo's Status register (65) reports a fault other than input voltage (that one
-        has check_voltage's clearer message): overload, overheat, over-current, angle sensor."""
+        """Before torque goes on: SafetyStop when a servo's input voltage is outside its Min/Max_Voltage_Limit
+        (facts S6.2), then ServoError when its Status register (65) reports another fault: overload, overheat,
+        over-current, angle sensor."""
+        for name, sid in MOTOR_IDS.items():
+            v, lo, hi = (self.bus.read(sid, r) for r in ("Present_Voltage", "Min_Voltage_Limit", "Max_Voltage_Limit"))
+            if not lo <= v <= hi:
+                raise SafetyStop(f"servo {sid} ({name}) input {v / 10:.1f} V is outside its {lo / 10:.1f}-"
+                                 f"{hi / 10:.1f} V limits; use the supply matching the servos (7.4 V servos: 5 V PSU)")
         for i, t in self.bus.sync_read("Present_Temperature", self.ids, retries=2).items():
             if t >= 52:                                              # LeRobot monitor warning threshold (facts S6.2)
                 print(f"warning: servo {i} is at {t} deg C (>= 52); let the arm cool down", file=sys.stderr)
         bad = {i: decode_error(v & ~0x01) for i, v in self.bus.sync_read("Status", self.ids, retries=2).items()
                if v & ~0x01}
         if bad:
-            raise ServoError("; ".join(f"servo {i} ({MOTOR_NAMES[i - 1]}) reports {', '.join(e)}" for i, e in bad.items())
-                             + ": remove the load / let it cool, power-cycle the arm (an overloaded STS3215 stops "
-                               "answering until then, facts S6.2)", failures=bad)
+            raise ServoError("; ".join(f"servo {i} ({MOTOR_NAMES[i - 1]}) reports {', '.join(e)}" for i, e in
+                                       bad.items()) + ": remove the load / let it cool, power-cycle the arm (an "
+                             "overloaded STS3215 stops answering until then, facts S6.2)", failures=bad)
 
     def is_calibrated(self):
         """Servo registers 31/9/11 equal the calibration (LeRobot is_calibrated)."""
         return not self.planned_writes(configure=False)
-
-    def write_calibration(self):
-        """Homing_Offset, Min/Max_Position_Limit into EEPROM (torque off, Lock 0 first)."""
-        self.torque(False)
-        for name, sid in MOTOR_IDS.items():
-            c = self.cal[name]
-            for reg, v in zip(("Homing_Offset", "Min_Position_Limit", "Max_Position_Limit"),
-                              (c.homing_offset, c.range_min, c.range_max)):
-                self.bus.write(sid, reg, v)
-
-    def check_voltage(self):
-        """Refuse to enable torque when a servo's input voltage is outside its Min/Max_Voltage_Limit (facts S6.2)."""
-        for name, sid in MOTOR_IDS.items():
-            v, lo, hi = (self.bus.read(sid, r) for r in ("Present_Voltage", "Min_Voltage_Limit", "Max_Voltage_Limit"))
-            if not lo <= v <= hi:
-                raise SafetyStop(f"servo {sid} ({name}) input {v / 10:.1f} V is outside its {lo / 10:.1f}-"
-                                 f"{hi / 10:.1f} V limits; use the supply matching the servos (7.4 V servos: 5 V PSU)")
 
     def torque(self, on):
         """Torque on/off for all six. Before switching on, Goal_Position := Present_Position clamped into the
@@ -703,7 +662,7 @@ class SO101:
         if on:
             raw = self.read_raw(retries=5)
             if self.cal is not None:
-                raw = np.minimum(np.maximum(raw, self.cal6.range_min), self.cal6.range_max)
+                raw = np.clip(raw, self.cal6.range_min, self.cal6.range_max)
             self.bus.sync_write("Goal_Position", dict(zip(self.ids, raw.tolist())))
         for sid in self.ids:
             self.bus.write(sid, "Torque_Enable", int(on))
@@ -745,16 +704,13 @@ class SO101:
     def write_goal_raw(self, raw):
         """One SYNC_WRITE of Goal_Position for the six motors, each clamped to its calibrated range (a dry run only
         clamps). Returns the goals (6,)."""
-        raw = np.minimum(np.maximum(np.asarray(raw, dtype=np.int64), self.cal6.range_min), self.cal6.range_max)
+        raw = np.clip(np.asarray(raw, dtype=np.int64), self.cal6.range_min, self.cal6.range_max)
         if not self.dry_run:
             self.bus.sync_write("Goal_Position", dict(zip(self.ids, raw.tolist())))
         return raw
 
-    def write_joints(self, q, gripper_open):
-        return self.write_goal_raw(joints_to_raw(q, gripper_open, self.cal6))
-
     def faults(self):
-        """{name: [error names]} of the latest non-zero status bytes seen on the bus."""
+        """{name: [error names]} of the servos whose latest status byte on the bus reports a fault."""
         return {n: decode_error(self.bus.errors[i]) for n, i in MOTOR_IDS.items() if self.bus.errors.get(i)}
 
     def calibrate(self, input_fn=input, sweep_done=None, period_s=0.02, print_fn=print):
@@ -788,8 +744,9 @@ class SO101:
                 raise CalibrationError(f"{name} moved only {hi - lo} steps during the sweep; move it through "
                                        f"its full range and calibrate again")
             cal[name] = MotorCalibration(sid, 0, int(h), int(lo), int(hi))
-        self.cal = cal
-        self.write_calibration()
+        self.use_calibration(cal)
+        for sid, _, reg, _, v in self.planned_writes(configure=False):   # into EEPROM (torque is off)
+            self.bus.write(sid, reg, v)
         print_fn("calibration: " + ", ".join(f"{n} off={c.homing_offset} {c.range_min}..{c.range_max}"
                                              for n, c in cal.items()))
         return cal
@@ -1033,14 +990,8 @@ class ControlConfig:
     #                               a last solution this far from the measured joints is no seed
     ik_restart_above_m: float = 5e-3  # IK restarts only when the warm-started solve stalls this far away
     gripper_threshold: float = 0.5  # closed when P(closed) > threshold (ee6d gripper: 1 = closed)
-    gripper_is_logit: bool = False  # True when the policy's gripper output has not gone through a sigmoid
-    gripper_binary: bool = True   # False: opening = 1 - P(closed), continuous
     max_failures: int = 5         # consecutive failed bus cycles before SafetyStop
     read_retries: int = 2         # SYNC_READ retries for the ids that failed (LeRobot num_retry=2)
-
-    @classmethod
-    def preset(cls, name):
-        return {"default": cls(), "smooth": cls(ema_alpha=0.3, max_speed_rad_s=2.5), "raw": cls(ema_alpha=1.0)}[name]
 
 
 def _action_poses(actions):
@@ -1060,8 +1011,7 @@ def _action_poses(actions):
 
 class Controller:
     """Turns ee6d poses into goals for an SO101. The caller owns time: tick() does one cycle (read present, IK,
-    filter, clamp, write) without sleeping; run_chunk() paces ticks at cfg.fps on the wall clock, or calls
-    advance(1/fps) after each tick when given one (the emulator's simulated clock)."""
+    filter, clamp, write) without sleeping; run_chunk() and run() pace the ticks."""
 
     def __init__(self, arm, cfg=None):
         if arm.cal is None:
@@ -1121,18 +1071,16 @@ class Controller:
         cap = cfg.max_step_rad if cfg.max_step_rad is not None else cfg.max_speed_rad_s / cfg.fps
         q_cmd = self.q_present + np.clip(self.q_ema - self.q_present, -cap, cap)   # step limit from the present
         q_cmd = np.clip(q_cmd, self.limits[:, 0], self.limits[:, 1])                # then the calibrated range
-        p_closed = 1.0 / (1.0 + math.exp(-float(g))) if cfg.gripper_is_logit else float(g)
-        grip_open = float(p_closed <= cfg.gripper_threshold) if cfg.gripper_binary else min(max(1.0 - p_closed, 0.0), 1.0)
+        grip_open = float(float(g) <= cfg.gripper_threshold)         # binary: fully open or closed
         if "overload" in faults.get("gripper", []) and grip_open < self.gripper_present:
             grip_open = self.gripper_present                         # stop squeezing: hold where the jaw is
             self.stats["overload_relief"] += 1
-        self.goal_raw = self.arm.write_joints(q_cmd, grip_open)
+        self.goal_raw = self.arm.write_goal_raw(joints_to_raw(q_cmd, grip_open, self.arm.cal6))
         return dict(ok=True, q_target=q_t, q_cmd=q_cmd, goal_raw=self.goal_raw, ik=info, gripper_open_cmd=grip_open)
 
     def run_chunk(self, chunk, advance=None):
-        """Execute an action chunk (C, 10|20) at cfg.fps, the whole chunk checked before its first tick.
-        advance(dt): simulated clock (e.g. EmulatedSO101.advance); without it ticks are paced on the wall clock.
-        Returns the list of tick results."""
+        """Execute an action chunk (C, 10|20) at cfg.fps, all of it checked before its first tick -> tick results.
+        advance(dt) (e.g. EmulatedSO101.advance) steps a simulated clock; without it ticks follow the wall clock."""
         chunk = np.asarray(chunk, dtype=np.float64)
         _action_poses(chunk)
         dt, out, t_next = 1.0 / self.cfg.fps, [], time.monotonic()
@@ -1146,18 +1094,15 @@ class Controller:
         return out
 
     def run(self, policy, seconds, advance=None):
-        """Closed loop: policy(observe() dict) -> chunk (C, 10|20), each chunk executed in full before the next
-        observation (open-loop chunking; a caller that replans earlier returns a shorter chunk). With advance the
-        loop runs seconds * fps simulated ticks, without it it runs for `seconds` of wall time."""
+        """Closed loop: policy(observe() dict) -> chunk (C, 10|20), each executed in full before the next observation
+        (a policy that replans earlier returns a shorter chunk), for `seconds` of simulated (advance) or wall time."""
         t_end, results = time.monotonic() + seconds, []
         while (time.monotonic() < t_end) if advance is None else (len(results) < int(seconds * self.cfg.fps)):
             results += self.run_chunk(policy(self.observe()), advance)
         return results
 
 
-# ==================================================================================================
-# 7. EmulatedSO101: six STS3215 servos behind a pyserial-like object, on a simulated clock
-# ==================================================================================================
+# === 7. EmulatedSO101: six STS3215 servos behind a pyserial-like object, on a simulated clock =========================
 
 _LIVE = ("Present_Position", "Present_Velocity", "Present_Load", "Present_Voltage", "Present_Temperature", "Status",
          "Moving")                                                     # what the emulator's servos measure
@@ -1173,18 +1118,17 @@ class EmulatedSO101:
     REG_WRITE/ACTION, SYNC_READ, SYNC_WRITE (RESET is ignored).
     Simulated clock: advance(dt) moves the torqued servos toward their goals at Goal_Velocity (0 = the no-load 3400
     step/s at 7.4 V, facts S1.7) with the Acceleration ramp (100 step/s^2 per unit); realtime=True follows the wall
-    clock. A read() short of bytes is a pyserial timeout: `timeout` s pass (and move the servos unless
-    timeouts_advance_clock=False). Faults per reply (seeded): drop, corrupt (a byte flipped), garbage (random bytes
-    before it), delay (it arrives delay_s later, after the bus stopped waiting: a stale reply with a valid checksum
-    that only the bus's input-buffer reset keeps out -- the protocol has no sequence numbers); error_bits {id:
-    mask} (e.g. {6: 0x20} overload), silent_ids, voltage (V). calibration: the registers as if calibrated with it
-    (default DEFAULT_CALIBRATION, None = factory); q, gripper_open: power-on pose; actual: raw mechanical steps."""
+    clock; a read() short of bytes is a pyserial timeout of 1 ms. Faults per reply (seeded): drop, corrupt (a byte
+    flipped), garbage (random bytes before it), delay (it arrives 80 ms late, after the bus stopped waiting: a stale
+    reply with a valid checksum that only the bus's input-buffer reset keeps out -- the protocol has no sequence
+    numbers); error_bits {id: mask} (e.g. {6: 0x20} overload), silent_ids, voltage (V). calibration: registers as
+    if calibrated with it ("default" = DEFAULT_CALIBRATION, None = factory); q, gripper_open: power-on pose; actual:
+    raw mechanical steps."""
 
     MAX_SPEED = 3400.0                                                # step/s, memory-table header (49.776 rpm, 7.4 V)
 
     def __init__(self, calibration="default", q=None, gripper_open=1.0, seed=0, drop=0.0, corrupt=0.0, delay=0.0,
-                 garbage=0.0, error_bits=None, silent_ids=(), voltage=7.4, realtime=False, timeout=0.001,
-                 timeouts_advance_clock=True, actual=None, delay_s=0.08):
+                 garbage=0.0, error_bits=None, silent_ids=(), voltage=7.4, realtime=False, actual=None):
         self.cal = DEFAULT_CALIBRATION if calibration == "default" else calibration
         self.ids = [MOTOR_IDS[n] for n in MOTOR_NAMES]
         self.mem = {i: bytearray(256) for i in self.ids}
@@ -1192,10 +1136,9 @@ class EmulatedSO101:
             for reg, (addr, n, sign, _, _, _, default) in CONTROL_TABLE.items():
                 self.mem[i][addr:addr + n] = encode_value(reg, i if reg == "ID" else default)
         self.rng = np.random.default_rng(seed)
-        self.drop, self.corrupt, self.delay, self.garbage, self.delay_s = drop, corrupt, delay, garbage, delay_s
+        self.drop, self.corrupt, self.delay, self.garbage = drop, corrupt, delay, garbage
         self.error_bits, self.silent_ids = dict(error_bits or {}), set(silent_ids)
-        self.voltage, self.realtime, self.timeout = voltage, realtime, timeout
-        self.timeouts_advance_clock = timeouts_advance_clock
+        self.voltage, self.realtime = voltage, realtime
         self.t, self._wall, self._pending = 0.0, time.monotonic(), 0.0
         self._in, self._out, self._late, self._reg = bytearray(), bytearray(), [], {}  # _late: (arrival t, bytes)
         self.vel, self.goal_log, self.packets_in = np.zeros(6), [], 0  # step/s; goals received (t, id, raw)
@@ -1230,8 +1173,8 @@ class EmulatedSO101:
         return np.where(self._all("Phase") & 0x10, p, p % STEPS)
 
     def _status_byte(self, i):
-        v10 = int(round(self.voltage * 10))
-        return self.error_bits.get(i, 0) | (not self._get(i, "Min_Voltage_Limit") <= v10 <= self._get(i, "Max_Voltage_Limit"))
+        v10, lo, hi = round(self.voltage * 10), self._get(i, "Min_Voltage_Limit"), self._get(i, "Max_Voltage_Limit")
+        return self.error_bits.get(i, 0) | (not lo <= v10 <= hi)     # bit 0: input voltage error
 
     def _refresh(self, addr, n):
         """Bring the read-only registers that a READ / SYNC_READ of [addr, addr + n) covers up to date (all six)."""
@@ -1248,23 +1191,22 @@ class EmulatedSO101:
     # ---- simulated clock -------------------------------------------------------------------------------
     def now(self):
         """Simulated time in seconds (the bus measures its deadlines with it)."""
-        self._sync_wall()
+        self._sync()
         return self.t
 
-    def _sync_wall(self):
+    def _elapse(self, dt):
+        """Let dt s pass. Motion is integrated lazily (at the next write, advance or state query): a bus wait made
+        of many short timed-out reads costs one integration."""
+        self.t += dt
+        self._pending += dt
+
+    def _sync(self, move=False):
+        """Catch up with the wall clock (realtime mode); move=True: integrate the motion of the time passed."""
         if self.realtime:
             w = time.monotonic()
             self._elapse(w - self._wall)
             self._wall = w
-
-    def _elapse(self, dt, move=True):
-        """Let dt s pass. Motion is integrated lazily (at the next write, advance or state query): a bus wait made
-        of many short timed-out reads costs one integration."""
-        self.t += dt
-        self._pending += dt if move else 0.0
-
-    def _flush(self):
-        if self._pending > 0:
+        if move and self._pending > 0:
             dt, self._pending = self._pending, 0.0
             self._integrate(dt)
 
@@ -1272,10 +1214,9 @@ class EmulatedSO101:
         """Move the simulated clock by dt seconds (deterministic). In realtime mode: sleep dt instead."""
         if self.realtime:
             time.sleep(max(dt, 0.0))
-            self._sync_wall()
         else:
             self._elapse(dt)
-        self._flush()
+        self._sync(move=True)
 
     def _integrate(self, dt, h=0.005):
         enabled = self._all("Torque_Enable") == 1
@@ -1290,12 +1231,12 @@ class EmulatedSO101:
         vmax = np.abs(self._all("Goal_Velocity")).astype(float)
         vmax[vmax == 0] = self.MAX_SPEED
         acc = self._all("Acceleration") * 100.0
-        acc = np.where(acc > 0, acc, np.inf)
+        acc[acc == 0] = 1e18                                           # 0 = no ramp
         pos = pres.copy()
         for _ in range(steps):
             err = target - pos
             # speed toward the goal, capped by vmax and by the braking distance sqrt(2 a |err|)
-            v_want = np.sign(err) * np.minimum(vmax, np.sqrt(2 * np.where(np.isinf(acc), 1e18, acc) * np.abs(err)))
+            v_want = np.sign(err) * np.minimum(vmax, np.sqrt(2 * acc * np.abs(err)))
             v = np.where(enabled, self.vel + np.clip(v_want - self.vel, -acc * h, acc * h), 0.0)
             over = np.abs(v * h) >= np.abs(err)                        # would pass the goal: land on it
             pos = np.where(enabled & over, target, pos + np.where(enabled, v * h, 0.0))
@@ -1311,27 +1252,23 @@ class EmulatedSO101:
         self._out.clear()
 
     def write(self, data):
-        self._sync_wall()
-        self._flush()
+        self._sync(move=True)
         self._in += bytes(data)
         self._process()
         return len(data)
 
     def read(self, n=1):
-        self._sync_wall()
+        self._sync()
         got = bytes(self._out[:n])
         del self._out[:n]
-        if len(got) < n:                                               # a pyserial read that timed out
+        if len(got) < n:                                               # a pyserial read that timed out (1 ms)
             if self.realtime:
-                time.sleep(self.timeout)
+                time.sleep(0.001)
             else:
-                self._elapse(self.timeout, move=self.timeouts_advance_clock)
+                self._elapse(0.001)
         while self._late and self._late[0][0] <= self.t:              # delayed replies arrive when their time comes
             self._out += self._late.pop(0)[1]
         return got
-
-    def flush(self): pass
-    def close(self): pass
 
     # ---- protocol ----------------------------------------------------------------------------------------
     def _reply(self, i, params=b""):
@@ -1346,8 +1283,8 @@ class EmulatedSO101:
             pkt[int(self.rng.integers(2, len(pkt)))] ^= int(self.rng.integers(1, 256))
         if self.rng.random() < self.garbage:
             self._out += bytes(self.rng.integers(0, 256, int(self.rng.integers(1, 8))).astype(np.uint8))
-        if self.rng.random() < self.delay:                            # arrives delay_s later (after the deadline)
-            self._late.append((self.t + self.delay_s, bytes(pkt)))
+        if self.rng.random() < self.delay:                            # arrives 80 ms later (after the deadline)
+            self._late.append((self.t + 0.08, bytes(pkt)))
         else:
             self._out += pkt
 
@@ -1384,11 +1321,13 @@ class EmulatedSO101:
 
     def _execute(self, sid, inst, p):
         targets = self.ids if sid == BROADCAST_ID else ([sid] if sid in self.ids else [])
-        if inst in (INST["READ"], INST["SYNC_READ"]):
-            self._refresh(p[0], p[1])
-        if inst == INST["PING"] or (inst == INST["READ"] and sid != BROADCAST_ID):
+        if inst == INST["PING"]:
             for i in targets:
-                self._reply(i, self.mem[i][p[0]:p[0] + p[1]] if inst == INST["READ"] else b"")
+                self._reply(i)
+        elif (inst == INST["READ"] and sid != BROADCAST_ID) or (inst == INST["SYNC_READ"] and sid == BROADCAST_ID):
+            self._refresh(p[0], p[1])
+            for i in (targets if inst == INST["READ"] else [i for i in p[2:] if i in self.ids]):
+                self._reply(i, self.mem[i][p[0]:p[0] + p[1]])
         elif inst in (INST["WRITE"], INST["REG_WRITE"]):
             for i in targets:
                 if inst == INST["WRITE"]:
@@ -1401,9 +1340,6 @@ class EmulatedSO101:
             for i, (a, d) in self._reg.items():
                 self._write_mem(i, a, d)
             self._reg.clear()
-        elif inst == INST["SYNC_READ"] and sid == BROADCAST_ID:
-            for i in (i for i in p[2:] if i in self.ids):
-                self._reply(i, self.mem[i][p[0]:p[0] + p[1]])
         elif inst == INST["SYNC_WRITE"] and sid == BROADCAST_ID:
             for k in range(2, len(p) - p[1], p[1] + 1):               # p = addr, n, then (id, n bytes) per servo
                 if p[k] in self.ids:
@@ -1413,7 +1349,7 @@ class EmulatedSO101:
         """Teleport the servos to a pose (URDF rad, opening 0..1): present = goal = that pose, at rest. For
         resetting a simulated episode; a real arm has no such call."""
         raw = joints_to_raw(np.asarray(q, dtype=np.float64), gripper_open, self.cal)
-        self._flush()
+        self._sync(move=True)
         self.actual = raw + self._all("Homing_Offset").astype(np.float64)
         for i, r in zip(self.ids, raw.tolist()):
             self._set(i, "Goal_Position", r)
@@ -1421,30 +1357,23 @@ class EmulatedSO101:
 
     def true_joints(self, calibration=None):
         """Ground-truth (q (5,) rad, gripper opening) from the present positions, without bus faults (sim, tests)."""
-        self._sync_wall()
-        self._flush()
+        self._sync(move=True)
         return raw_to_joints(self._present(), calibration or self.cal)
 
 
-# ==================================================================================================
-# 8. Command line
-# ==================================================================================================
-
-def _demo_chunk(n=60):
-    """A short reachable chunk: FK of a smooth joint path from REST_Q (gripper closes half way)."""
-    s = np.linspace(0.0, 1.0, n)[:, None]
-    return pose_to_ee6d(fk(REST_Q + np.sin(np.pi * s) * np.array([0.6, 0.3, -0.3, -0.2, 0.5])), (s[:, 0] > 0.5) * 1.0)
-
+# === 8. Command line ==================================================================================================
 
 def demo(ticks=120, drop=0.05, seed=0, realtime=False, print_fn=print):
     """Controller over the emulated bus with dropped/corrupted replies; returns the final tracking error (m)."""
     emu = EmulatedSO101(seed=seed, drop=drop / 2, corrupt=drop / 2, realtime=realtime)
+    advance = None if realtime else emu.advance
+    s = np.linspace(0.0, 1.0, ticks)[:, None]             # the chunk: FK of a smooth path from REST_Q, gripper closing
+    chunk = pose_to_ee6d(fk(REST_Q + np.sin(np.pi * s) * [0.6, 0.3, -0.3, -0.2, 0.5]), (s[:, 0] > 0.5) * 1.0)
     with SO101(FeetechBus(emu), DEFAULT_CALIBRATION) as arm:
         arm.connect()
         ctl = Controller(arm)
-        chunk = _demo_chunk(ticks)
-        res = ctl.run_chunk(chunk, advance=None if realtime else emu.advance)
-        ctl.run_chunk(np.repeat(chunk[-1:], 30, 0), advance=None if realtime else emu.advance)  # settle there
+        res = ctl.run_chunk(chunk, advance)
+        ctl.run_chunk(np.repeat(chunk[-1:], 30, 0), advance)                  # settle there
         err = float(np.linalg.norm(fk(emu.true_joints()[0])[:3, 3] - chunk[-1][:3]))
         for k in range(0, ticks, max(1, ticks // 6)):
             r = res[k]
