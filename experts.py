@@ -77,7 +77,7 @@ class DinoV2ViTB14(nn.Module):
 
     def __init__(self, dim=768, depth=12, heads=12, patch=14, pos_grid=37, interpolate_offset=0.1):
         super().__init__()
-        self.patch, self.pos_grid, self.interpolate_offset = patch, pos_grid, interpolate_offset
+        self.patch, self.interpolate_offset = patch, interpolate_offset
         # parameters first, in this order: they lead the official state dict (fixtures/dinov2_vitb14_keys.txt)
         self.cls_token = nn.Parameter(torch.zeros(1, 1, dim))
         self.pos_embed = nn.Parameter(torch.zeros(1, 1 + pos_grid * pos_grid, dim))  # 518/14 = 37 -> 1369 + CLS
@@ -86,30 +86,24 @@ class DinoV2ViTB14(nn.Module):
         self.blocks = nn.ModuleList(DinoBlock(dim, heads) for _ in range(depth))   # block_chunks=0 naming
         self.norm = nn.LayerNorm(dim, eps=1e-6)
 
-    def interpolate_pos_encoding(self, H, W):
-        """Position embedding for an H x W image (facts E2.2): bicubic, antialias off, and the 0.1 offset passed
-        as a *scale factor* ((H/14 + 0.1)/37), which fixes the sampling grid src = (i + 0.5)/s - 0.5."""
-        return interpolate_pos_embed(self.pos_embed, H // self.patch, W // self.patch, self.interpolate_offset)
-
-    def forward_features(self, x):
-        """x (B, 3, H, W) ImageNet-normalised -> dict like DINOv2's forward_features (no registers, no masks)."""
+    def forward(self, x):
+        """x (B, 3, H, W) ImageNet-normalised -> normalised patch tokens E (B, N, D), the CLS token discarded:
+        DINOv2's forward_features(x)["x_norm_patchtokens"] (thesis §3.3, the Eq. 26 teacher; no registers)."""
         B, _, H, W = x.shape
         assert H % self.patch == 0 and W % self.patch == 0, f"image {H}x{W} is not a multiple of {self.patch}"
         t = self.patch_embed.proj(x).flatten(2).transpose(1, 2)               # (B, N, D), row-major tokens
         t = torch.cat([self.cls_token.expand(B, -1, -1), t], dim=1)           # (B, 1+N, D)
-        t = t + self.interpolate_pos_encoding(H, W).to(t.dtype)               # added before any register tokens
+        pos = interpolate_pos_embed(self.pos_embed, H // self.patch, W // self.patch, self.interpolate_offset)
+        t = t + pos.to(t.dtype)                                               # added before any register tokens
         for blk in self.blocks:
             t = blk(t)
-        t_norm = self.norm(t)                                                 # (B, 1+N, D)
-        return {"x_norm_clstoken": t_norm[:, 0], "x_norm_patchtokens": t_norm[:, 1:], "x_prenorm": t}
-
-    def forward(self, x):
-        """Normalised patch tokens E (B, N, D), the CLS token discarded (thesis §3.3, the Eq. 26 teacher)."""
-        return self.forward_features(x)["x_norm_patchtokens"]
+        return self.norm(t)[:, 1:]                                            # (B, N, D)
 
 
 def interpolate_pos_embed(pos_embed, h, w, offset=0.1):
-    """pos_embed (1, 1+G*G, D) -> (1, 1+h*w, D). Same grid and square target: returned as is (as DINOv2 does)."""
+    """pos_embed (1, 1+G*G, D) -> (1, 1+h*w, D), DINOv2's interpolate_pos_encoding (facts E2.2): bicubic, antialias
+    off, and the 0.1 offset passed as a *scale factor* ((h + 0.1)/37), which fixes the sampling grid
+    src = (i + 0.5)/s - 0.5. Same grid and square target: returned as is (as DINOv2 does)."""
     n = pos_embed.shape[1] - 1
     G = int(round(math.sqrt(n)))
     assert G * G == n, f"pos_embed has {n} patch positions, not a square grid"
@@ -193,14 +187,6 @@ def state_dict_lines(module):
 
 # ------------------------------------------- CeDiRNet direction targets and localisation (facts E1.3, E1.5, E1.6)
 
-def _valid_corners(corners, height, width):
-    c = np.asarray(corners, dtype=np.float64).reshape(-1, 2) if corners is not None else np.zeros((0, 2))
-    keep = np.isfinite(c).all(1)
-    keep &= (c[:, 0] > 0) | (c[:, 1] > 0)              # the repo treats a center at exactly (0, 0) as "no center"
-    keep &= (c[:, 0] >= 0) & (c[:, 0] < width) & (c[:, 1] >= 0) & (c[:, 1] < height)   # out-of-image: removed
-    return c[keep]
-
-
 def cedirnet_targets(corners, height, width, ignore_px=3):
     """Direction field toward the nearest corner in CeDiRNet's convention (facts E1.6).
 
@@ -209,9 +195,11 @@ def cedirnet_targets(corners, height, width, ignore_px=3):
         sin = (cx - x)/R, cos = (cy - y)/R for the nearest corner (Voronoi), R = 0 -> (0, 1);
         valid False inside each corner's ignore box |dx| < 3 and |dy| < 3 (5x5 pixels at integer corners).
     No visible corner: target all (0, 0) and valid all True (the repo's "no direction" label)."""
-    c = _valid_corners(corners, height, width)
     if height <= 0 or width <= 0:
         raise ValueError(f"map size {height}x{width} must be positive")
+    c = np.asarray(corners, dtype=np.float64).reshape(-1, 2) if corners is not None else np.zeros((0, 2))
+    x, y = c[:, 0], c[:, 1]          # off-image (NaN fails every test) removed; the repo's (0, 0) means "no center"
+    c = c[(x >= 0) & (x < width) & (y >= 0) & (y < height) & (x + y > 0)]
     if len(c) == 0:
         return np.zeros((2, height, width), np.float32), np.ones((height, width), bool)
     yy, xx = np.mgrid[0:height, 0:width].astype(np.float64)                  # integer pixel coords, no +0.5
@@ -219,41 +207,28 @@ def cedirnet_targets(corners, height, width, ignore_px=3):
     k = d2.argmin(-1)                                                         # Voronoi: nearest corner
     dx, dy = c[k, 0] - xx, c[k, 1] - yy                                       # (H, W)
     R = np.hypot(dx, dy)
-    sin, cos = np.where(R > 0, dx / np.maximum(R, 1e-12), 0.0), np.where(R > 0, dy / np.maximum(R, 1e-12), 1.0)
-    # R = 0: atan2(0, 0) = 0 -> (sin, cos) = (0, 1)
+    sin, cos = dx / np.maximum(R, 1e-12), np.where(R > 0, dy / np.maximum(R, 1e-12), 1.0)  # R = 0: atan2 0 -> (0, 1)
     # ignore box of every corner (the repo masks around each center, not only the assigned one)
-    valid = np.ones((height, width), bool)
-    for cx, cy in c:
-        valid &= ~((np.abs(cx - xx) < ignore_px) & (np.abs(cy - yy) < ignore_px))
-    return np.stack([sin, cos]).astype(np.float32), valid
+    near = (np.abs(c[:, 0] - xx[..., None]) < ignore_px) & (np.abs(c[:, 1] - yy[..., None]) < ignore_px)  # (H, W, K)
+    return np.stack([sin, cos]).astype(np.float32), ~near.any(-1)
 
 
-def scale_corners(corners, src_hw, dst_hw):
-    """Map corner pixel positions from an src_hw image to a dst_hw map (pixel-centre aligned resize)."""
-    c = np.asarray(corners, dtype=np.float64).reshape(-1, 2)
-    sy, sx = dst_hw[0] / src_hw[0], dst_hw[1] / src_hw[1]
-    return np.stack([(c[:, 0] + 0.5) * sx - 0.5, (c[:, 1] + 0.5) * sy - 0.5], 1)
-
-
-def localize_corners(field, widths=(3, 9, 15, 21, 31, 51, 65), threshold=0.1, min_distance=5,
-                     smooth_sigma=None, exclude_border_px=0):
+def localize_corners(field, widths=(3, 9, 15, 21, 31, 51, 65), threshold=0.1, min_distance=5, smooth_sigma=None):
     """Hand-crafted CeDiRNet localisation (facts E1.5). field (2, H, W) = (sin, cos), numpy or torch.
 
     Per width w: k = [+1]*(w//2) + [0] + [-1]*(w//2), divided by w-1; response = rows-conv(cos, k) +
     cols-conv(sin, k) (cross-correlation: pixels above/left weigh +1). Max over widths, ReLU, optional Gaussian
     smoothing, local maxima in a (2*min_distance+1)^2 window above `threshold`. A perfect field scores 2.0 at a
     corner. Returns (K, 3) float32 rows (x, y, score), highest score first."""
-    f = torch.as_tensor(np.asarray(field) if not torch.is_tensor(field) else field).float()
+    f = torch.as_tensor(field).float()
     assert f.dim() == 3 and f.shape[0] >= 2, f"field must be (2, H, W), got {tuple(f.shape)}"
     S, C = f[0][None, None], f[1][None, None]                                 # (1, 1, H, W)
-    H, W = f.shape[-2:]
-    resp = None
+    resp = torch.zeros_like(C)                             # the max over widths starts at 0: that is the ReLU
     for w in widths:
         half = w // 2
         k = torch.cat([torch.ones(half), torch.zeros(1), -torch.ones(half)]) / (w - 1)   # (w,)
         r = F.conv2d(C, k.view(1, 1, w, 1), padding=(half, 0)) + F.conv2d(S, k.view(1, 1, 1, w), padding=(0, half))
-        resp = r if resp is None else torch.maximum(resp, r)                  # merge scales by max
-    resp = F.relu(resp)
+        resp = torch.maximum(resp, r)                                         # merge scales by max
     if smooth_sigma:
         ks = 2 * math.ceil(3 * smooth_sigma) + 1
         g = torch.exp(-0.5 * ((torch.arange(ks) - ks // 2) / smooth_sigma) ** 2)
@@ -261,10 +236,6 @@ def localize_corners(field, widths=(3, 9, 15, 21, 31, 51, 65), threshold=0.1, mi
         resp = F.conv2d(F.conv2d(resp, g.view(1, 1, ks, 1), padding=(ks // 2, 0)), g.view(1, 1, 1, ks),
                         padding=(0, ks // 2))
     peak = (resp == F.max_pool2d(resp, 2 * min_distance + 1, stride=1, padding=min_distance)) & (resp > threshold)
-    if exclude_border_px:
-        b, inner = exclude_border_px, torch.zeros_like(peak)
-        inner[..., b:H - b, b:W - b] = True
-        peak &= inner
     ys, xs = torch.nonzero(peak[0, 0], as_tuple=True)
     scores = resp[0, 0, ys, xs]
     order = torch.argsort(scores, descending=True)
@@ -284,28 +255,21 @@ class CeDiRNetMapFolder:
                                     f"frames and save one {{episode:06d}}_{{frame:06d}}.npy (2, H, W) per frame there")
         self.folder = folder
 
-    def path(self, episode_index, frame_index):
-        stem = os.path.join(self.folder, f"{int(episode_index):06d}_{int(frame_index):06d}")
-        for ext in (".npy", ".npz"):
-            if os.path.isfile(stem + ext):
-                return stem + ext
-        raise FileNotFoundError(f"no CeDiRNet map for episode {episode_index} frame {frame_index}: expected "
-                                f"{stem}.npy or .npz")
-
     def __call__(self, episode_index, frame_index):
-        return load_cedirnet_map(self.path(episode_index, frame_index))
-
-
-def load_cedirnet_map(path):
-    if path.endswith(".npz"):
-        with np.load(path) as z:
-            arr = np.stack([z["sin"], z["cos"]]) if "sin" in z and "cos" in z else z.get("direction", z[z.files[0]])
-    else:
-        arr = np.load(path)
-    arr = np.asarray(arr, dtype=np.float32)
-    if arr.ndim != 3 or arr.shape[0] < 2:
-        raise ValueError(f"{path}: CeDiRNet map must be (C >= 2, H, W) with ch0 = sin, ch1 = cos; got {arr.shape}")
-    return np.ascontiguousarray(arr[:2])
+        stem = os.path.join(self.folder, f"{int(episode_index):06d}_{int(frame_index):06d}")
+        path = next((stem + ext for ext in (".npy", ".npz") if os.path.isfile(stem + ext)), None)
+        if path is None:
+            raise FileNotFoundError(f"no CeDiRNet map for episode {episode_index} frame {frame_index}: expected "
+                                    f"{stem}.npy or .npz")
+        if path.endswith(".npz"):
+            with np.load(path) as z:
+                arr = np.stack([z["sin"], z["cos"]]) if "sin" in z and "cos" in z else z.get("direction", z[z.files[0]])
+        else:
+            arr = np.load(path)
+        arr = np.asarray(arr, dtype=np.float32)
+        if arr.ndim != 3 or arr.shape[0] < 2:
+            raise ValueError(f"{path}: CeDiRNet map must be (C >= 2, H, W) with ch0 = sin, ch1 = cos; got {arr.shape}")
+        return np.ascontiguousarray(arr[:2])
 
 
 # ------------------------------------------- Toy-world ORACLES (what the primary image shows; not DINOv2 / CeDiRNet)
@@ -321,8 +285,7 @@ def oracle_semantic_patch_features(segmentation, grid, num_classes, dim=None, se
         raise ValueError(f"segmentation labels span [{seg.min()}, {seg.max()}] but num_classes is {num_classes}")
     gh, gw = (grid, grid) if np.isscalar(grid) else tuple(grid)
     H, W = seg.shape
-    rows = (np.arange(H) * gh) // H                                           # patch row of each pixel row
-    cols = (np.arange(W) * gw) // W
+    rows, cols = (np.arange(H) * gh) // H, (np.arange(W) * gw) // W           # patch row / column of each pixel
     cell = rows[:, None] * gw + cols[None, :]                                 # (H, W) patch index
     hist = np.zeros((gh * gw, num_classes), np.float64)
     np.add.at(hist, (cell.ravel(), seg.ravel().astype(np.int64)), 1.0)
@@ -337,8 +300,8 @@ def oracle_direction_targets(corners, height, width, src_hw=None, ignore_px=3):
     """ORACLE CeDiRNet-style target from the simulator's exact corner annotations (x, y pixels of an src_hw
     image, default the map's own size): cedirnet_targets on the (height, width) map. Returns (target, valid)."""
     c = np.asarray(corners, dtype=np.float64).reshape(-1, 2)
-    if src_hw is not None and tuple(src_hw) != (height, width):
-        c = scale_corners(c, src_hw, (height, width))
+    if src_hw is not None and tuple(src_hw) != (height, width):               # pixel-centre aligned resize
+        c = (c + 0.5) * np.array([width / src_hw[1], height / src_hw[0]]) - 0.5
     return cedirnet_targets(c, height, width, ignore_px)
 
 
@@ -361,16 +324,18 @@ class TeacherCache:
 
     def get(self, key, fn, *args, **kwargs):
         value = self.peek(key)
-        if value is None:
-            value = self.put(key, fn(*args, **kwargs))
-        return value
+        return self.put(key, fn(*args, **kwargs)) if value is None else value
 
     def peek(self, key):
         """The cached value (memory, then disk) or None; counts a hit when found."""
         key = str(key)
         value = self._mem.get(key)
         if value is None and self.cache_dir:
-            value = self._load(key)
+            if os.path.isfile(self._path(key, ".npy")):
+                value = np.load(self._path(key, ".npy"))
+            elif os.path.isfile(self._path(key, ".npz")):
+                with np.load(self._path(key, ".npz")) as z:
+                    value = tuple(z[f"arr_{i}"] for i in range(len(z.files)))
             if value is not None and self.memory:
                 self._mem[key] = value
         self.hits += value is not None
@@ -378,29 +343,16 @@ class TeacherCache:
 
     def put(self, key, value):
         """Store a freshly computed value (array or tuple of arrays); returns it as numpy."""
-        key = str(key)
+        key, pair = str(key), isinstance(value, tuple)
         self.misses += 1
-        value = tuple(np.asarray(v) for v in value) if isinstance(value, tuple) else np.asarray(value)
+        value = tuple(np.asarray(v) for v in value) if pair else np.asarray(value)
         if self.cache_dir:
-            self._save(key, value)
+            buf = io.BytesIO()
+            np.savez(buf, *value) if pair else np.save(buf, value)
+            write_atomic(self._path(key, ".npz" if pair else ".npy"), buf.getvalue())
         if self.memory:
             self._mem[key] = value
         return value
-
-    def _load(self, key):
-        if os.path.isfile(self._path(key, ".npy")):
-            return np.load(self._path(key, ".npy"))
-        if os.path.isfile(self._path(key, ".npz")):
-            with np.load(self._path(key, ".npz")) as z:
-                return tuple(z[f"arr_{i}"] for i in range(len(z.files)))
-
-    def _save(self, key, value):
-        buf = io.BytesIO()
-        np.savez(buf, *value) if isinstance(value, tuple) else np.save(buf, value)
-        write_atomic(self._path(key, ".npz" if isinstance(value, tuple) else ".npy"), buf.getvalue())
-
-    def __len__(self):
-        return len(self._mem)
 
 
 # ------------------------------------------- CLI
@@ -423,18 +375,16 @@ def _main(argv=None):
             with torch.device("meta"):                                        # no memory, no init cost
                 m = DinoV2ViTB14()
             print("\n".join(state_dict_lines(m)))
-            n = sum(v.numel() for v in m.state_dict().values())
-            print(f"# {len(m.state_dict())} tensors, {n:,} parameters", file=sys.stderr)
+            sd = m.state_dict()
+            print(f"# {len(sd)} tensors, {sum(v.numel() for v in sd.values()):,} parameters", file=sys.stderr)
         elif args.cmd == "dinov2":
             from PIL import Image
-            teacher = DinoV2Teacher(args.weights, size=args.size)
-            E = teacher(np.asarray(Image.open(args.image).convert("RGB"))[None])   # (1, N, 768)
+            E = DinoV2Teacher(args.weights, size=args.size)(np.asarray(Image.open(args.image).convert("RGB"))[None])
             print(f"patch tokens {E.shape}, mean {E.mean():.4f}, std {E.std():.4f}")
         elif args.cmd == "cedirnet":
             try:
-                corners = [tuple(float(v) for v in c.split(",", 1)) for c in args.corners]
-                assert all(len(c) == 2 for c in corners)
-            except (ValueError, AssertionError):
+                corners = [(float(x), float(y)) for x, y in (c.split(",") for c in args.corners)]
+            except ValueError:
                 raise ValueError(f"--corners {' '.join(args.corners)!r}: give x,y pixel pairs such as 10,12 50,30")
             target, valid = cedirnet_targets(corners, args.height, args.width)
             print(f"target {target.shape} {target.dtype}, ignored pixels {(~valid).sum()}")
