@@ -24,7 +24,6 @@ kept in --json). Legend: B batch, V views (3), S image size, C chunk (30), 20 ee
 is plain torch AdamW with train.py's betas (0.9, 0.99) and one parameter group (train.py's 0.1x VLM group changes
 nothing about cost); data loading is not part of it.
 """
-import argparse
 import json
 import os
 import platform
@@ -70,8 +69,7 @@ class BenchConfig:
         raise ValueError(f"unknown bench preset {name!r}; use 'default' or 'quick'")
 
 
-# ----------------------------------------------------------------------------------------------------------
-# Measuring helpers, and matmul: the reference rate
+# ---------- Measuring helpers, and matmul: the reference rate
 
 def _kib(path, key):
     """A "Key: N kB" line of /proc/meminfo or /proc/self/status in bytes (None off Linux)."""
@@ -154,8 +152,7 @@ def bench_matmul(cfg, table, log):
     return dict(n=n, flops_per_s=rate, time=t)
 
 
-# ----------------------------------------------------------------------------------------------------------
-# train / infer: X-VLA at the tiny and full presets on a synthetic batch of the data.py batch format
+# ---------- train / infer: X-VLA at the tiny and full presets on a synthetic batch of the data.py batch format
 
 def synthetic_batch(mcfg, B, seed=0):
     g = torch.Generator().manual_seed(seed)
@@ -200,10 +197,6 @@ def bench_train(name, model, batch, reps, optim, matmul_rate, table, log):
         torch.nn.utils.clip_grad_norm_(params, 10.0)                # train.py grad clip (LeRobot XVLAAdamW)
         opt.step()
 
-    def forward():
-        with torch.no_grad():
-            model(**batch)
-
     rss0, counter = _kib("/proc/self/status", "VmRSS") if reset_peak_rss() else None, FlopCounterMode(display=False)
     t0 = time.perf_counter()
     with counter:                                                   # first step: counts FLOPs, allocates state
@@ -211,7 +204,8 @@ def bench_train(name, model, batch, reps, optim, matmul_rate, table, log):
     first, flops = time.perf_counter() - t0, counter.get_total_flops()
     t_step = timed(step, reps, warmup=0)
     peak = _kib("/proc/self/status", "VmHWM") if rss0 is not None else None
-    t_fwd = timed(forward, reps, warmup=0)
+    with torch.no_grad():
+        t_fwd = timed(lambda: model(**batch), reps, warmup=0)
     B, achieved = batch["images"].shape[0], flops / t_step["median"]
     table.add("train", f"{name} step, B={B}, {optim}", t_step["median"] * 1e3, "ms",
               t_step["median"] / t_fwd["median"], "forward alone (no grad)")
@@ -227,7 +221,6 @@ def bench_train(name, model, batch, reps, optim, matmul_rate, table, log):
 
 
 def bench_infer(name, model, reps, table, log):
-    """generate_actions at B=1: the VLM once + cfg.num_denoising_steps transformer passes."""
     model.eval()
     mcfg, b = model.cfg, synthetic_batch(model.cfg, 1, seed=1)
     args = (b["input_ids"], b["images"], b["image_mask"])
@@ -241,15 +234,14 @@ def bench_infer(name, model, reps, table, log):
         t_pass = timed(lambda: model.transformer(b["domain_id"], vlm["vlm_features"], vlm["aux_visual_inputs"],
                                                  eps, b["proprio"], t), reps)
     steps, budget = mcfg.num_denoising_steps, mcfg.chunk / 7.5     # 30 actions at 7.5 Hz = 4 s (thesis §7.2)
-    table.add("infer", f"{name} action chunk (VLM + {steps} passes), B=1", chunk["median"] * 1e3, "ms",
-              chunk["median"] / (t_vlm["median"] + steps * t_pass["median"]), f"VLM + {steps} x pass timed alone")
-    table.add("infer", f"{name} VLM pass", t_vlm["median"] * 1e3, "ms", t_vlm["median"] / chunk["median"], "chunk")
-    table.add("infer", f"{name} transformer pass", t_pass["median"] * 1e3, "ms", t_pass["median"] / chunk["median"],
-              "chunk")
-    table.add("infer", f"{name} chunk vs real time", chunk["median"], "s", chunk["median"] / budget,
-              f"{budget:g} s a chunk lasts at 7.5 Hz")
+    c, v, p = chunk["median"], t_vlm["median"], t_pass["median"]
+    table.add("infer", f"{name} action chunk (VLM + {steps} passes), B=1", c * 1e3, "ms", c / (v + steps * p),
+              f"VLM + {steps} x pass timed alone")
+    for what, t in (("VLM pass", v), ("transformer pass", p)):
+        table.add("infer", f"{name} {what}", t * 1e3, "ms", t / c, "chunk")
+    table.add("infer", f"{name} chunk vs real time", c, "s", c / budget, f"{budget:g} s a chunk lasts at 7.5 Hz")
     _peak_row(table, "infer", f"{name} chunk", peak, rss0, model)
-    log(f"infer {name}: chunk {chunk['median']:.3f} s, vlm {t_vlm['median']:.3f} s, pass {t_pass['median']:.4f} s")
+    log(f"infer {name}: chunk {c:.3f} s, vlm {v:.3f} s, pass {p:.4f} s")
     return dict(name=name, chunk=chunk, vlm=t_vlm, transformer_pass=t_pass, steps=steps, realtime_budget_s=budget,
                 peak_rss_bytes=peak)
 
@@ -285,89 +277,67 @@ def bench_models(cfg, matmul_rate, table, log, do_train=True, do_infer=True):
     if do_train:
         tf = res["train_full"] = bench_train("full", full, synthetic_batch(mcfg, cfg.full_batch), cfg.full_reps,
                                              optim, matmul_rate, table, log)
-        tt = res.get(f"train_tiny_b{cfg.tiny_batches[0]}") if cfg.tiny_batches else None
-        if tt:
+        if tt := res.get(f"train_tiny_b{cfg.tiny_batches[0]}"):
             rt, rf = tf["step"]["median"] / tt["step"]["median"], tf["flops"] / tt["flops"]
             table.add("train", "full / tiny step time", rt, "x", rt / rf, f"FLOP ratio full / tiny ({rf:.0f}x)",
                       note=f"tiny B={tt['batch']}, full B={tf['batch']}")
-    del full
     return res
 
 
-# ----------------------------------------------------------------------------------------------------------
-# ik / control: robot.py
-# ----------------------------------------------------------------------------------------------------------
+# ---------- ik / control: robot.py
 
 def joint_path(n, fps=30.0):
     """A smooth reachable joint path of n ticks (about 0.3 Hz sweeps of every joint around REST_Q)."""
     import robot
     s = np.arange(n)[:, None] / fps
-    amp = np.array([0.7, 0.35, 0.35, 0.3, 0.8])
-    freq = np.array([0.23, 0.31, 0.37, 0.29, 0.41])
+    amp, freq = np.array([0.7, 0.35, 0.35, 0.3, 0.8]), np.array([0.23, 0.31, 0.37, 0.29, 0.41])
     return robot.REST_Q + amp * np.sin(2 * np.pi * freq * s)        # (n, 5) rad
+
+
+def solve_ik(targets, warm):
+    """robot.ik on each target, seeded by the last solution (warm) or REST_Q -> (median s, converged, iterations)."""
+    import robot
+    q, ts, infos = robot.REST_Q.copy(), [], []
+    for T in targets:
+        t0 = time.perf_counter()
+        q_new, info = robot.ik(T, q if warm else robot.REST_Q)
+        ts.append(time.perf_counter() - t0)
+        infos.append(info)
+        q = q_new
+    success, iters = np.mean([(i["success"], i["iters"]) for i in infos], axis=0)
+    return statistics.median(ts), float(success), float(iters)
 
 
 def bench_ik(cfg, table, log):
     import robot
-    qs = joint_path(cfg.ik_ticks)
-    targets = robot.fk(qs)                                          # (n, 4, 4)
-
-    def run(warm):
-        q, out = robot.REST_Q.copy(), []
-        for T in targets:
-            t0 = time.perf_counter()
-            q_new, info = robot.ik(T, q if warm else robot.REST_Q)
-            out.append((time.perf_counter() - t0, info))
-            q = q_new
-        return out
-
-    warm, cold = run(True), run(False)
-    tw = statistics.median(t for t, _ in warm)
-    tc = statistics.median(t for t, _ in cold)
-    conv_w = float(np.mean([i["success"] for _, i in warm]))
-    conv_c = float(np.mean([i["success"] for _, i in cold]))
-    it_w = float(np.mean([i["iters"] for _, i in warm]))
-    it_c = float(np.mean([i["iters"] for _, i in cold]))
+    targets = robot.fk(joint_path(cfg.ik_ticks))                    # (n, 4, 4)
+    (tw, conv_w, it_w), (tc, conv_c, it_c) = solve_ik(targets, True), solve_ik(targets, False)
     table.add("ik", f"warm-started tick ({len(targets)} poses, 30 fps path)", tw * 1e3, "ms", tw / tc,
               "cold REST_Q seed, same poses", note=f"{it_w:.1f} vs {it_c:.1f} iterations")
     table.add("ik", "warm convergence rate", conv_w, "fraction", conv_w / conv_c if conv_c else None,
               "cold convergence rate")
-    rng = np.random.default_rng(0)
-    lo, hi = robot.JOINT_LIMITS_RAD[:, 0], robot.JOINT_LIMITS_RAD[:, 1]
-    qr = rng.uniform(0.8 * lo, 0.8 * hi, (cfg.ik_random, 5))
-    rand = []
-    for T in robot.fk(qr):
-        t0 = time.perf_counter()
-        _, info = robot.ik(T, robot.REST_Q)
-        rand.append((time.perf_counter() - t0, info))
-    tr = statistics.median(t for t, _ in rand)
-    conv_r = float(np.mean([i["success"] for _, i in rand]))
-    table.add("ik", f"random reachable pose, cold ({len(rand)} poses)", tr * 1e3, "ms", tr / tw, "warm tick",
+    lo, hi = 0.8 * robot.JOINT_LIMITS_RAD.T                         # (5,) each: well inside the limits
+    tr, conv_r, _ = solve_ik(robot.fk(np.random.default_rng(0).uniform(lo, hi, (cfg.ik_random, 5))), False)
+    table.add("ik", f"random reachable pose, cold ({cfg.ik_random} poses)", tr * 1e3, "ms", tr / tw, "warm tick",
               note=f"converged {conv_r:.2f}")
     log(f"ik: warm {tw * 1e3:.2f} ms ({conv_w:.3f}), cold {tc * 1e3:.2f} ms ({conv_c:.3f}), random {tr * 1e3:.2f} ms "
         f"({conv_r:.3f})")
-    res = dict(warm_s=tw, cold_s=tc, warm_converged=conv_w, cold_converged=conv_c, warm_iters=it_w, cold_iters=it_c,
-               random_s=tr, random_converged=conv_r)
-    res["ikpy"] = bench_ikpy(targets, qs, tw, table, log)
-    return res
+    return dict(warm_s=tw, cold_s=tc, warm_converged=conv_w, cold_converged=conv_c, warm_iters=it_w, cold_iters=it_c,
+                random_s=tr, random_converged=conv_r, ikpy=bench_ikpy(targets, tw, table))
 
 
-def bench_ikpy(targets, qs, t_ours, table, log):
+def bench_ikpy(targets, t_ours, table):
     """ikpy (optional, pip install ikpy) on the same warm-started path. Not installed here -> one table row."""
     try:
         from ikpy.chain import Chain
     except ImportError:
         table.add("ik", "ikpy on the same path", None, "", note="ikpy not installed")
         return None
-    import robot
-    urdf = os.path.join(os.path.dirname(os.path.abspath(__file__)), "assets", "so101",
-                        "so101_new_calib_nomesh.urdf")
+    urdf = os.path.join(os.path.dirname(os.path.abspath(__file__)), "assets", "so101", "so101_new_calib_nomesh.urdf")
     try:
         chain = Chain.from_urdf_file(urdf, base_elements=["base_link"], last_link_vector=None)
-        active = [l.joint_type != "fixed" for l in chain.links]
-        n_links = len(chain.links)
-        q_full = np.zeros(n_links)
-        ts, ok = [], []
+        active = sum(l.joint_type != "fixed" for l in chain.links)
+        q_full, ts, ok = np.zeros(len(chain.links)), [], []
         for T in targets:
             t0 = time.perf_counter()
             q_full = chain.inverse_kinematics(T[:3, 3], T[:3, :3], orientation_mode="all", initial_position=q_full)
@@ -375,7 +345,7 @@ def bench_ikpy(targets, qs, t_ours, table, log):
             ok.append(np.linalg.norm(chain.forward_kinematics(q_full)[:3, 3] - T[:3, 3]) < 5e-4)
         t = statistics.median(ts)
         table.add("ik", "ikpy warm-started tick", t * 1e3, "ms", t / t_ours, "robot.ik warm tick",
-                  note=f"pos converged {np.mean(ok):.2f}; {sum(active)} active links")
+                  note=f"pos converged {np.mean(ok):.2f}; {active} active links")
         return dict(tick_s=t, converged=float(np.mean(ok)))
     except Exception as e:                                          # ikpy's URDF parsing differs across versions
         table.add("ik", "ikpy on the same path", None, "", note=f"ikpy failed: {type(e).__name__}: {e}"[:120])
@@ -389,8 +359,7 @@ def bench_control(cfg, table, log):
     arm.connect()
     ctl = robot.Controller(arm)
     T = robot.fk(joint_path(cfg.control_ticks))
-    actions = np.zeros((len(T), 20))
-    actions[:, :10] = robot.pose_to_ee6d(T, np.zeros(len(T)))
+    actions = np.pad(robot.pose_to_ee6d(T, np.zeros(len(T))), ((0, 0), (0, 10)))   # (n, 20): no second arm
     dt = 1.0 / ctl.cfg.fps
     ticks, ok = [], 0
     for a in actions:
@@ -400,26 +369,22 @@ def bench_control(cfg, table, log):
         ok += bool(r["ok"])
         emu.advance(dt)                                             # simulated clock, outside the timer
     # the parts alone, on the same bus: SYNC_READ of 6 servos, warm IK along the same path, SYNC_WRITE of 6 goals
-    reads, writes, iks = [], [], []
-    q = arm.read_joints()[0]
+    laps, q = [], arm.read_joints()[0]
     for Tk in T:
         t0 = time.perf_counter()
         raw = arm.read_raw()
-        reads.append(time.perf_counter() - t0)
-        t0 = time.perf_counter()
+        t1 = time.perf_counter()
         q, _ = robot.ik(Tk, q, rot_weight=ctl.cfg.rot_weight, limits=ctl.limits)
-        iks.append(time.perf_counter() - t0)
-        t0 = time.perf_counter()
+        t2 = time.perf_counter()
         arm.write_goal_raw(raw)
-        writes.append(time.perf_counter() - t0)
+        laps.append((t1 - t0, t2 - t1, time.perf_counter() - t2))
         emu.advance(dt)
-    med = statistics.median
-    tick, rd, ik_t, wr = med(ticks), med(reads), med(iks), med(writes)
+    tick = statistics.median(ticks)
+    rd, ik_t, wr = (statistics.median(t) for t in zip(*laps))                 # the parts' medians
     table.add("control", f"Controller.tick over the emulated bus ({len(ticks)} ticks)", tick * 1e3, "ms",
               tick / (rd + ik_t + wr), "sync read + IK + sync write timed alone", note=f"{ok}/{len(ticks)} ok")
-    table.add("control", "sync read (6 servos)", rd * 1e3, "ms", rd / tick, "tick")
-    table.add("control", "IK (warm)", ik_t * 1e3, "ms", ik_t / tick, "tick")
-    table.add("control", "sync write (6 goals)", wr * 1e3, "ms", wr / tick, "tick")
+    for what, t in (("sync read (6 servos)", rd), ("IK (warm)", ik_t), ("sync write (6 goals)", wr)):
+        table.add("control", what, t * 1e3, "ms", t / tick, "tick")
     table.add("control", "tick vs 30 fps budget", tick * 1e3, "ms", tick / dt, f"{dt * 1e3:.1f} ms")
     table.add("control", "ticks per second (1 / median tick)", 1.0 / tick, "1/s", 1.0 / tick / 1000.0,
               "1,000 ticks/s (the speed target for a 30-60 fps loop with room to spare)")
@@ -427,9 +392,7 @@ def bench_control(cfg, table, log):
     return dict(tick_s=tick, read_s=rd, ik_s=ik_t, write_s=wr, ok=ok, ticks=len(ticks))
 
 
-# ----------------------------------------------------------------------------------------------------------
-# render / datagen: sim.py and data.py
-# ----------------------------------------------------------------------------------------------------------
+# ---------- render / datagen: sim.py and data.py
 
 def bench_render(cfg, table, log):
     import sim
@@ -439,21 +402,19 @@ def bench_render(cfg, table, log):
         for size in cfg.render_sizes:
             w = sim.World(task, seed=0, image_size=size)
             w.reset()
-            t = timed(lambda: w.observe(annotations=False), cfg.render_frames)
-            ta = timed(lambda: w.observe(annotations=True), cfg.render_frames)
-            fps = 1.0 / t["median"]
+            fps, fps_ann = (1.0 / timed(lambda: w.observe(annotations=ann), cfg.render_frames)["median"]
+                            for ann in (False, True))
             base = base or fps                                      # the first (smallest) size of this task
             table.add("render", f"{task} {size}x{size} (primary + wrist)", fps, "frames/s", fps / base,
                       f"{cfg.render_sizes[0]}x{cfg.render_sizes[0]} same task",
-                      note=f"with annotations {1.0 / ta['median']:.1f} fps")
-            res[f"{task}@{size}"] = dict(fps=fps, fps_annotated=1.0 / ta["median"])
+                      note=f"with annotations {fps_ann:.1f} fps")
+            res[f"{task}@{size}"] = dict(fps=fps, fps_annotated=fps_ann)
     log("render: " + ", ".join(f"{k} {v['fps']:.1f} fps" for k, v in res.items()))
     return res
 
 
 def bench_datagen(cfg, table, log):
-    """Seconds per recorded episode of data.generate_toy (tiny preset; failed expert demos are redone and count)
-    against one expert rollout with observe() at the same size, nothing written."""
+    """Seconds per episode of data.generate_toy (tiny preset; failed expert demos are redone and count)."""
     import data
     import sim
     task, n, size = "pickplace-multicolor", cfg.datagen_episodes, data.ToyConfig.preset("tiny").image_size
@@ -474,12 +435,10 @@ def bench_datagen(cfg, table, log):
     return dict(task=task, episodes=n, per_episode_s=per, rollout_s=roll)
 
 
-# ----------------------------------------------------------------------------------------------------------
-# Run
+# ---------- Run
 
 def headline(res):
-    """The figures the README's performance table tracks (issue 17), picked from this run: [(figure, value, detail)].
-    Each one's same-run baseline ratios are in the main table."""
+    """The figures the README's performance table tracks (issue 17), picked from this run: [(figure, value, detail)]."""
     gib = lambda b: "" if b is None else f"peak RSS {b / 2**30:.1f} GiB"
     out = [(f"{v['name']} train step B={v['batch']} ({v['optim']})", f"{v['step']['median'] * 1e3:.0f} ms",
             gib(v["peak_rss_bytes"])) for k, v in res.items() if k.startswith("train_")]
@@ -503,8 +462,7 @@ def run(cfg, only=SECTIONS, log=print):
     rate = res.get("matmul", {}).get("flops_per_s")
     if "train" in only or "infer" in only:
         res.update(bench_models(cfg, rate, table, log, do_train="train" in only, do_infer="infer" in only))
-    for name, fn in (("ik", bench_ik), ("control", bench_control), ("render", bench_render),
-                     ("datagen", bench_datagen)):
+    for name, fn in dict(ik=bench_ik, control=bench_control, render=bench_render, datagen=bench_datagen).items():
         if name in only:
             try:
                 res[name] = fn(cfg, table, log)

@@ -17,7 +17,7 @@ Run it:
     python experts.py keys                          # DINOv2 ViT-B/14 state-dict names and shapes (official layout)
     python experts.py dinov2 --weights PATH.pth --image IMG.png   # patch tokens of one image (needs real weights)
     python experts.py cedirnet --height 48 --width 64 --corners 10,12 50,30   # direction field + localisation
-Get the DINOv2 weights (about 330 MB): wget https://dl.fbaipublicfiles.com/dinov2/dinov2_vitb14/dinov2_vitb14_pretrain.pth
+Get the DINOv2 weights (~330 MB): wget https://dl.fbaipublicfiles.com/dinov2/dinov2_vitb14/dinov2_vitb14_pretrain.pth
 
 Dimensions: B batch; H, W image / map rows and columns; P = 14 patch; h, w = H/14, W/14 patch grid; N = h*w
 tokens; D = 768 DINOv2 width; K corners; C toy segmentation classes. A point is (x, y) = (column, row) in pixel
