@@ -31,12 +31,17 @@ import statistics
 import sys
 import tempfile
 import time
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, field
 
 import numpy as np
 import torch
+from torch.utils.flop_counter import FlopCounterMode
 
+import data
+import robot
+import sim
 from eval import OneLineParser, check_output, read_json, refuse
+from model import XVLA, XVLAConfig, build_meta, write_atomic
 
 SECTIONS = ("matmul", "train", "infer", "ik", "control", "render", "datagen")
 
@@ -122,11 +127,10 @@ def timed(fn, reps, warmup=1):
     return dict(median=statistics.median(ts[warmup:]), min=min(ts[warmup:]), reps=reps)
 
 
+@dataclass
 class Table:
     """Rows of (section, what, value, unit, ratio, against); ratio = value / baseline value unless stated."""
-
-    def __init__(self):
-        self.rows = []
+    rows: list = field(default_factory=list)
 
     def add(self, section, what, value, unit, ratio=None, against="", note=""):
         self.rows.append(dict(section=section, what=what, value=value, unit=unit, ratio=ratio, against=against,
@@ -171,13 +175,11 @@ def synthetic_batch(mcfg, B, seed=0):
 def full_memory_estimate(mcfg, B, optim):
     """Bytes a full-preset step needs: weights + grads (+ 2 AdamW moments) + an activation allowance measured on
     this code base (~3 GB at B=1, 224 px, 2 valid views; scaled linearly in B)."""
-    from model import build_meta
     n = build_meta(mcfg).num_parameters()
     return n * 4 * (2 + (2 if optim == "adamw" else 0)) + int(3e9) * B, n
 
 
 def _peak_row(table, section, name, peak, rss0, model):
-    """Peak resident memory (VmHWM since reset_peak_rss()) against the weights' bytes, where /proc tells it."""
     if peak is not None and rss0 is not None:
         w = sum(p.numel() * p.element_size() for p in model.parameters())
         table.add(section, f"{name} peak RSS", peak / 2**30, "GiB", (peak - rss0) / w,
@@ -185,7 +187,6 @@ def _peak_row(table, section, name, peak, rss0, model):
 
 
 def bench_train(name, model, batch, reps, optim, matmul_rate, table, log):
-    from torch.utils.flop_counter import FlopCounterMode
     model.train()
     params = [p for p in model.parameters() if p.requires_grad]
     opt = torch.optim.AdamW(params, lr=1e-4, betas=(0.9, 0.99), weight_decay=0.0, foreach=False) \
@@ -198,10 +199,9 @@ def bench_train(name, model, batch, reps, optim, matmul_rate, table, log):
         opt.step()
 
     rss0, counter = _kib("/proc/self/status", "VmRSS") if reset_peak_rss() else None, FlopCounterMode(display=False)
-    t0 = time.perf_counter()
     with counter:                                                   # first step: counts FLOPs, allocates state
-        step()
-    first, flops = time.perf_counter() - t0, counter.get_total_flops()
+        first = timed(step, 1, warmup=0)["median"]
+    flops = counter.get_total_flops()
     t_step = timed(step, reps, warmup=0)
     peak = _kib("/proc/self/status", "VmHWM") if rss0 is not None else None
     with torch.no_grad():
@@ -247,12 +247,9 @@ def bench_infer(name, model, reps, table, log):
 
 
 def bench_models(cfg, matmul_rate, table, log, do_train=True, do_infer=True):
-    from model import XVLA, XVLAConfig
-    res = {}
     torch.manual_seed(0)
     tiny = XVLA(XVLAConfig.preset("tiny"))
-    if do_infer:
-        res["infer_tiny"] = bench_infer("tiny", tiny, max(cfg.infer_reps, 3), table, log)
+    res = {"infer_tiny": bench_infer("tiny", tiny, max(cfg.infer_reps, 3), table, log)} if do_infer else {}
     for B in cfg.tiny_batches if do_train else ():
         res[f"train_tiny_b{B}"] = bench_train("tiny", tiny, synthetic_batch(tiny.cfg, B), cfg.tiny_reps, "adamw",
                                               matmul_rate, table, log)
@@ -288,7 +285,6 @@ def bench_models(cfg, matmul_rate, table, log, do_train=True, do_infer=True):
 
 def joint_path(n, fps=30.0):
     """A smooth reachable joint path of n ticks (about 0.3 Hz sweeps of every joint around REST_Q)."""
-    import robot
     s = np.arange(n)[:, None] / fps
     amp, freq = np.array([0.7, 0.35, 0.35, 0.3, 0.8]), np.array([0.23, 0.31, 0.37, 0.29, 0.41])
     return robot.REST_Q + amp * np.sin(2 * np.pi * freq * s)        # (n, 5) rad
@@ -296,20 +292,17 @@ def joint_path(n, fps=30.0):
 
 def solve_ik(targets, warm):
     """robot.ik on each target, seeded by the last solution (warm) or REST_Q -> (median s, converged, iterations)."""
-    import robot
     q, ts, infos = robot.REST_Q.copy(), [], []
     for T in targets:
         t0 = time.perf_counter()
-        q_new, info = robot.ik(T, q if warm else robot.REST_Q)
+        q, info = robot.ik(T, q if warm else robot.REST_Q)
         ts.append(time.perf_counter() - t0)
         infos.append(info)
-        q = q_new
     success, iters = np.mean([(i["success"], i["iters"]) for i in infos], axis=0)
     return statistics.median(ts), float(success), float(iters)
 
 
 def bench_ik(cfg, table, log):
-    import robot
     targets = robot.fk(joint_path(cfg.ik_ticks))                    # (n, 4, 4)
     (tw, conv_w, it_w), (tc, conv_c, it_c) = solve_ik(targets, True), solve_ik(targets, False)
     table.add("ik", f"warm-started tick ({len(targets)} poses, 30 fps path)", tw * 1e3, "ms", tw / tc,
@@ -328,13 +321,9 @@ def bench_ik(cfg, table, log):
 
 def bench_ikpy(targets, t_ours, table):
     """ikpy (optional, pip install ikpy) on the same warm-started path. Not installed here -> one table row."""
-    try:
-        from ikpy.chain import Chain
-    except ImportError:
-        table.add("ik", "ikpy on the same path", None, "", note="ikpy not installed")
-        return None
     urdf = os.path.join(os.path.dirname(os.path.abspath(__file__)), "assets", "so101", "so101_new_calib_nomesh.urdf")
     try:
+        from ikpy.chain import Chain
         chain = Chain.from_urdf_file(urdf, base_elements=["base_link"], last_link_vector=None)
         active = sum(l.joint_type != "fixed" for l in chain.links)
         q_full, ts, ok = np.zeros(len(chain.links)), [], []
@@ -347,13 +336,14 @@ def bench_ikpy(targets, t_ours, table):
         table.add("ik", "ikpy warm-started tick", t * 1e3, "ms", t / t_ours, "robot.ik warm tick",
                   note=f"pos converged {np.mean(ok):.2f}; {active} active links")
         return dict(tick_s=t, converged=float(np.mean(ok)))
-    except Exception as e:                                          # ikpy's URDF parsing differs across versions
-        table.add("ik", "ikpy on the same path", None, "", note=f"ikpy failed: {type(e).__name__}: {e}"[:120])
-        return dict(error=str(e))
+    except Exception as e:                          # not installed, or ikpy's URDF parsing differs across versions
+        missing = isinstance(e, ImportError)
+        table.add("ik", "ikpy on the same path", None, "",
+                  note="ikpy not installed" if missing else f"ikpy failed: {type(e).__name__}: {e}"[:120])
+        return None if missing else dict(error=str(e))
 
 
 def bench_control(cfg, table, log):
-    import robot
     emu = robot.EmulatedSO101(seed=0)
     arm = robot.SO101(robot.FeetechBus(emu), robot.DEFAULT_CALIBRATION)
     arm.connect()
@@ -364,9 +354,8 @@ def bench_control(cfg, table, log):
     ticks, ok = [], 0
     for a in actions:
         t0 = time.perf_counter()
-        r = ctl.tick(a)
+        ok += bool(ctl.tick(a)["ok"])
         ticks.append(time.perf_counter() - t0)
-        ok += bool(r["ok"])
         emu.advance(dt)                                             # simulated clock, outside the timer
     # the parts alone, on the same bus: SYNC_READ of 6 servos, warm IK along the same path, SYNC_WRITE of 6 goals
     laps, q = [], arm.read_joints()[0]
@@ -379,8 +368,7 @@ def bench_control(cfg, table, log):
         arm.write_goal_raw(raw)
         laps.append((t1 - t0, t2 - t1, time.perf_counter() - t2))
         emu.advance(dt)
-    tick = statistics.median(ticks)
-    rd, ik_t, wr = (statistics.median(t) for t in zip(*laps))                 # the parts' medians
+    tick, rd, ik_t, wr = (statistics.median(t) for t in (ticks, *zip(*laps)))  # medians: tick, then its parts
     table.add("control", f"Controller.tick over the emulated bus ({len(ticks)} ticks)", tick * 1e3, "ms",
               tick / (rd + ik_t + wr), "sync read + IK + sync write timed alone", note=f"{ok}/{len(ticks)} ok")
     for what, t in (("sync read (6 servos)", rd), ("IK (warm)", ik_t), ("sync write (6 goals)", wr)):
@@ -395,28 +383,24 @@ def bench_control(cfg, table, log):
 # ---------- render / datagen: sim.py and data.py
 
 def bench_render(cfg, table, log):
-    import sim
     res = {}
     for task in ("pickplace-multicolor", "cloth-corner-fold"):
-        base = None
         for size in cfg.render_sizes:
             w = sim.World(task, seed=0, image_size=size)
             w.reset()
             fps, fps_ann = (1.0 / timed(lambda: w.observe(annotations=ann), cfg.render_frames)["median"]
                             for ann in (False, True))
-            base = base or fps                                      # the first (smallest) size of this task
+            res[f"{task}@{size}"] = dict(fps=fps, fps_annotated=fps_ann)
+            base = res[f"{task}@{cfg.render_sizes[0]}"]["fps"]     # the first (smallest) size of this task
             table.add("render", f"{task} {size}x{size} (primary + wrist)", fps, "frames/s", fps / base,
                       f"{cfg.render_sizes[0]}x{cfg.render_sizes[0]} same task",
                       note=f"with annotations {fps_ann:.1f} fps")
-            res[f"{task}@{size}"] = dict(fps=fps, fps_annotated=fps_ann)
     log("render: " + ", ".join(f"{k} {v['fps']:.1f} fps" for k, v in res.items()))
     return res
 
 
 def bench_datagen(cfg, table, log):
     """Seconds per episode of data.generate_toy (tiny preset; failed expert demos are redone and count)."""
-    import data
-    import sim
     task, n, size = "pickplace-multicolor", cfg.datagen_episodes, data.ToyConfig.preset("tiny").image_size
     w = sim.World(task, seed=0, image_size=size)
     w.reset()
@@ -475,7 +459,7 @@ def run(cfg, only=SECTIONS, log=print):
 
 
 def main(argv=None):
-    ap = OneLineParser(prog="bench.py", description="Speed and memory benchmarks as ratios against same-run baselines.")
+    ap = OneLineParser(prog="bench.py", description="Speed and memory as ratios against same-run baselines.")
     ap.add_argument("--quick", action="store_true", help="smallest settings (seconds; the smoke test), no full preset")
     ap.add_argument("--json", default=None, help="also write machine, config, table rows and raw numbers here")
     ap.add_argument("--force", action="store_true", help="replace a --json file that bench.py did not write")
@@ -485,9 +469,8 @@ def main(argv=None):
     ap.add_argument("--full-optim", default=None, choices=["adamw", "sgd"],
                     help="optimizer of the full step; sgd saves the 7 GB of AdamW moments (auto when RAM is short)")
     ap.add_argument("--reps", type=int, default=None, help="override the repetitions of the tiny train step")
-    ap.add_argument("--threads", type=int, default=1,
-                    help="torch threads (0 = torch's default). Default 1: on a shared 2-core machine two OpenMP threads "
-                         "spin at barriers while other jobs hold the cores; we measured tiny steps 30-60x slower")
+    ap.add_argument("--threads", type=int, default=1, help="torch threads (0 = torch's default). Default 1: on a "
+                    "shared 2-core machine two OpenMP threads spin while other jobs hold the cores (30-60x slower)")
     a = ap.parse_args(argv)
     for flag, v, lo, why in (("--threads", a.threads, 0, " (0 = torch's default)"), ("--reps", a.reps, 1, ""),
                              ("--full-batch", a.full_batch, 0, " (0 skips the full preset)")):
@@ -507,10 +490,8 @@ def main(argv=None):
     print("\n".join(f"| {f} | {v} | {d} |" for f, v, d in report["headline"]))
     print("\n" + machine_line(report["machine"]))
     if a.json:
-        from data import json_safe
-        from model import write_atomic
         os.makedirs(os.path.dirname(os.path.abspath(a.json)), exist_ok=True)
-        write_atomic(a.json, json.dumps(json_safe(report), indent=1, allow_nan=False))
+        write_atomic(a.json, json.dumps(data.json_safe(report), indent=1, allow_nan=False))
         print(f"wrote {a.json}", file=sys.stderr)
     return report
 
