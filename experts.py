@@ -199,7 +199,7 @@ def cedirnet_targets(corners, height, width, ignore_px=3):
         raise ValueError(f"map size {height}x{width} must be positive")
     c = np.asarray(corners, dtype=np.float64).reshape(-1, 2) if corners is not None else np.zeros((0, 2))
     x, y = c[:, 0], c[:, 1]          # off-image (NaN fails every test) removed; the repo's (0, 0) means "no center"
-    c = c[(x >= 0) & (x < width) & (y >= 0) & (y < height) & (x + y > 0)]
+    c = c[(x >= 0) & (x < width) & (y >= 0) & (y < height) & ((x > 0) | (y > 0))]
     if len(c) == 0:
         return np.zeros((2, height, width), np.float32), np.ones((height, width), bool)
     yy, xx = np.mgrid[0:height, 0:width].astype(np.float64)                  # integer pixel coords, no +0.5
