@@ -38,6 +38,7 @@ that section of docs/facts.md; "thesis §7" a section of the thesis.
 """
 import argparse
 import glob
+import importlib
 import io
 import json
 import os
@@ -58,23 +59,16 @@ class TimestampError(DatasetError):
     """A video frame or a table timestamp is further than the tolerance from where it should be."""
 
 
-def _pyarrow():
-    try:
-        import pyarrow as pa
-        import pyarrow.parquet as pq
-        return pa, pq
-    except ImportError:
-        raise ImportError("reading or writing LeRobot folders needs pyarrow: pip install pyarrow (or pip install -r "
-                          "requirements-extras.txt)") from None
+_EXTRAS = {"pyarrow": "reading or writing LeRobot folders needs pyarrow: pip install pyarrow",
+           "av": "decoding or encoding LeRobot videos needs PyAV: pip install av"}
 
 
-def _av():
+def _extra(module):
+    """An optional extra (pyarrow, pyarrow.parquet, av), imported where it is first needed."""
     try:
-        import av
-        return av
+        return importlib.import_module(module)
     except ImportError:
-        raise ImportError("decoding or encoding LeRobot videos needs PyAV: pip install av (or pip install -r "
-                          "requirements-extras.txt)") from None
+        raise ImportError(f"{_EXTRAS[module.split('.')[0]]} (or pip install -r requirements-extras.txt)") from None
 
 
 def _read_json(path, what, lines=False):
@@ -93,12 +87,13 @@ def _read_json(path, what, lines=False):
     return rows if lines else rows[0]
 
 
-def _read_parquet(path, columns=None):
-    _, pq = _pyarrow()
+def _read_parquet(path, columns=None, schema=False):
+    """A parquet table (or, schema=True, only its schema); missing or corrupt: one clear line."""
+    pq = _extra("pyarrow.parquet")
     if not os.path.exists(path):
         raise DatasetError(f"{path} is missing; the dataset folder is incomplete (was finalize() called?)")
     try:
-        return pq.read_table(path, columns=columns)
+        return pq.read_schema(path) if schema else pq.read_table(path, columns=columns)
     except Exception as e:  # pyarrow raises ArrowInvalid / OSError for truncated or non-parquet files
         raise DatasetError(f"cannot read parquet file {path} ({type(e).__name__}: {e}); the file is corrupt or "
                            f"truncated (LeRobot writes footers only in finalize()), re-download or re-record it") from None
@@ -137,6 +132,34 @@ def _locate(ds, index):
     return e, index - ds.episodes[e]["start"]
 
 
+def _split_features(ds):
+    ds.cameras = [k for k, f in ds.features.items() if f["dtype"] in ("video", "image")]
+    ds.vector_keys = [k for k, f in ds.features.items()
+                      if f["dtype"] not in ("video", "image", "string") and k not in DEFAULT_FEATURES]
+
+
+def _frame(ds, index):
+    """One raw frame: index, episode_index, frame_index, timestamp, task, vectors (as stored), cameras uint8."""
+    e, f = ds.locate(index)
+    arr = ds.episode_arrays(e)
+    return dict(index=int(index), episode_index=int(ds.episodes[e]["episode_index"]), frame_index=int(f),
+                timestamp=float(arr["timestamp"][f]), task=ds.task_of(index),
+                vectors={k: arr[k][f] for k in ds.vector_keys + ["frame_index", "episode_index", "index", "task_index"]
+                         if k in arr},
+                cameras={k: ds.images(k, e, [f])[0] for k in ds.cameras})
+
+
+def _describe(ds):
+    """The `data.py info` contract: format, counts, fps, tasks, feature shapes (cameras as [H, W, 3] even where an
+    old port declared them channel-first), cameras, episode lengths."""
+    shape = lambda k, s: s[1:] + s[:1] if k in ds.cameras and len(s) == 3 and s[0] == 3 and s[2] != 3 else s
+    return dict(format=ds.format, episodes=ds.num_episodes, frames=ds.num_frames, fps=ds.fps,
+                tasks=[t for t in ds.tasks if t is not None],
+                features={k: shape(k, list(f["shape"])) for k, f in ds.features.items()},
+                robot_type=ds.info.get("robot_type"), cameras=ds.cameras,
+                episode_lengths=[ep["length"] for ep in ds.episodes], has_stats=ds.stats is not None)
+
+
 # === 2. Toy-world folders: sim.py's scripted experts -> index.json + one uint8 npz per episode =======================
 
 TABLE1_EPISODES = {"pickplace-orange": 196, "pickplace-multicolor": 184, "cloth-corner-box": 70,
@@ -144,7 +167,6 @@ TABLE1_EPISODES = {"pickplace-orange": 196, "pickplace-multicolor": 184, "cloth-
 TOY_CAMERAS = {"primary": "observation.images.front", "wrist": "observation.images.wrist"}
 DEFAULT_FEATURES = ("timestamp", "frame_index", "episode_index", "index", "task_index")  # facts L1.1
 SO101_JOINTS = ("shoulder_pan", "shoulder_lift", "elbow_flex", "wrist_flex", "wrist_roll", "gripper")  # facts L1.7
-JOINT_FEATURE_NAMES = [f"{j}.pos" for j in SO101_JOINTS]  # LeRobot SO-101 names (facts L1.7)
 
 
 @dataclass
@@ -212,18 +234,17 @@ def record_episode(world, expert):
 def toy_features(image_size):
     """Feature table of a toy folder (and of its LeRobot export): LeRobot-style joints (degrees, gripper 0-100,
     0 = closed) plus the exact ee6d poses the world used, so no FK round trip is needed to train on it."""
-    H, W = image_size
-    cam = {"dtype": "image", "shape": [H, W, 3], "names": ["height", "width", "channels"]}
+    cam = {"dtype": "image", "shape": [*image_size, 3], "names": ["height", "width", "channels"]}
     vec = lambda n, names=None: {"dtype": "float32", "shape": [n], "names": names}
-    f = {"observation.state": vec(6, JOINT_FEATURE_NAMES), "action": vec(6, JOINT_FEATURE_NAMES),
-         "observation.ee6d": vec(20), "action.ee6d": vec(20), TOY_CAMERAS["primary"]: cam,
-         TOY_CAMERAS["wrist"]: dict(cam)}
-    f.update({k: _scalar_feature("float32" if k == "timestamp" else "int64") for k in DEFAULT_FEATURES})
-    return f
+    joints = vec(6, [f"{j}.pos" for j in SO101_JOINTS])                  # LeRobot SO-101 names (facts L1.7)
+    return {"observation.state": joints, "action": dict(joints), "observation.ee6d": vec(20), "action.ee6d": vec(20),
+            TOY_CAMERAS["primary"]: cam, TOY_CAMERAS["wrist"]: dict(cam), **_index_features()}
 
 
-def _scalar_feature(dtype):
-    return {"dtype": dtype, "shape": [1], "names": None}
+def _index_features():
+    """The five bookkeeping columns every LeRobot frame has (facts L1.1), as feature dicts."""
+    return {k: {"dtype": "float32" if k == "timestamp" else "int64", "shape": [1], "names": None}
+            for k in DEFAULT_FEATURES}
 
 
 class ToyWriter:
@@ -311,7 +332,7 @@ class ToyFolder:
 
     format = "toy"
     stats = None
-    locate = _locate
+    locate, frame = _locate, _frame
 
     def __init__(self, root):
         self.root = os.path.abspath(root)
@@ -368,36 +389,8 @@ class ToyFolder:
         z, fr = self._load(e), np.asarray(frames, dtype=np.int64)
         return {k[len("annotations."):]: z[k][fr] for k in z if k.startswith("annotations.")}
 
-    def frame(self, index):
-        return _frame(self, index)
-
     def describe(self):
-        return dict(_describe(self, {k: list(f["shape"]) for k, f in self.features.items()}),
-                    annotations=self.info.get("annotations", []))
-
-
-def _split_features(ds):
-    ds.cameras = [k for k, f in ds.features.items() if f["dtype"] in ("video", "image")]
-    ds.vector_keys = [k for k, f in ds.features.items()
-                      if f["dtype"] not in ("video", "image", "string") and k not in DEFAULT_FEATURES]
-
-
-def _frame(ds, index):
-    """One raw frame: index, episode_index, frame_index, timestamp, task, vectors (as stored), cameras uint8."""
-    e, f = ds.locate(index)
-    arr = ds.episode_arrays(e)
-    return dict(index=int(index), episode_index=int(ds.episodes[e]["episode_index"]), frame_index=int(f),
-                timestamp=float(arr["timestamp"][f]), task=ds.task_of(index),
-                vectors={k: arr[k][f] for k in ds.vector_keys + ["frame_index", "episode_index", "index", "task_index"]
-                         if k in arr},
-                cameras={k: ds.images(k, e, [f])[0] for k in ds.cameras})
-
-
-def _describe(ds, features):
-    return dict(format=ds.format, episodes=ds.num_episodes, frames=ds.num_frames, fps=ds.fps,
-                tasks=[t for t in ds.tasks if t is not None], features=features,
-                robot_type=ds.info.get("robot_type"), cameras=ds.cameras,
-                episode_lengths=[ep["length"] for ep in ds.episodes], has_stats=ds.stats is not None)
+        return dict(_describe(self), annotations=self.info.get("annotations", []))
 
 
 # === 3. LeRobot folders, v2.1 and v3.0 (facts L1.2, L1.3); videos decoded with PyAV, LeRobot's tolerance (1e-4 s) ====
@@ -406,7 +399,7 @@ _OPEN_VIDEOS = {}  # (pid, path) -> av container: reopened after a DataLoader fo
 
 
 def _open_video(path):
-    av = _av()
+    av = _extra("av")
     key = (os.getpid(), path)
     if key not in _OPEN_VIDEOS:
         if not os.path.exists(path):
@@ -474,7 +467,7 @@ class LeRobotFolder:
     task_index order), episodes (dicts: episode_index, length, start, stop, tasks, per-camera video file and
     from_timestamp), stats (dict or None), cameras (features of dtype video/image), num_frames, num_episodes."""
 
-    locate = _locate
+    locate, frame, describe = _locate, _frame, _describe
 
     def __init__(self, root, tolerance_s=1e-4):
         self.root, self.tolerance_s = os.path.abspath(root), tolerance_s
@@ -582,7 +575,7 @@ class LeRobotFolder:
         return list(dict.fromkeys(paths))                                 # in order, each file once
 
     def _read_frames(self):
-        pa, pq = _pyarrow()
+        pa, pq = _extra("pyarrow"), _extra("pyarrow.parquet")
         image_keys = [k for k in self.cameras if self.features[k]["dtype"] == "image"]
         tables, self._image_src = [], []  # image columns: (file, row offset in file) per global row
         for p in self._data_files():
@@ -653,7 +646,7 @@ class LeRobotFolder:
 
     def _png(self, path, row, key):
         from PIL import Image
-        _, pq = _pyarrow()
+        pq = _extra("pyarrow.parquet")
         cache = self.__dict__.setdefault("_rg_cache", {})
         lo, hi, vals = cache.get((path, key), (0, 0, None))
         if not lo <= row < hi:                          # read one row group at a time (PNG bytes can be large)
@@ -678,16 +671,6 @@ class LeRobotFolder:
         except Exception as e:
             raise DatasetError(f"cannot decode the image stored at {where} ({type(e).__name__}: {e}); corrupt image "
                                f"bytes") from None
-
-    def frame(self, index):
-        return _frame(self, index)
-
-    def describe(self):
-        def shape(k, f):  # cameras as [H, W, 3] even where an old port declared them channel-first
-            s = list(f["shape"])
-            return s[1:] + s[:1] if k in self.cameras and len(s) == 3 and s[0] == 3 and s[2] != 3 else s
-        return _describe(self, {k: shape(k, f) for k, f in self.features.items()})
-
 
 def open_dataset(root, tolerance_s=1e-4):
     """Any dataset folder -> a reader (ToyFolder or LeRobotFolder) with the same access methods."""
@@ -1039,7 +1022,7 @@ def make_loaders(root, cfg=None, tokenizer=None, stats=None):
 def encode_video(path, frames, fps, codec=None):
     """uint8 (N, H, W, 3) -> mp4 at `fps`, one continuous stream. LeRobot's encoder defaults (facts L1.4): AV1
     (libsvtav1) yuv420p, g=2 (a key frame every 2 frames, cheap seeking), crf 30, preset 12; h264 as fallback."""
-    av = _av()
+    av = _extra("av")
     from fractions import Fraction
     os.environ.setdefault("SVT_LOG", "1")  # SVT-AV1 prints its banner to stderr otherwise
     rate = Fraction(fps).limit_denominator(1000)
@@ -1077,7 +1060,7 @@ def write_lerobot(src, out, codec=None):
     """Save a dataset (a toy folder or any reader) as a LeRobot v3.0 folder: one data parquet, one mp4 per camera
     holding all episodes back to back, meta/{info.json, stats.json, tasks.parquet, episodes/...}. Written into a
     temporary folder and renamed into place; refuses to overwrite an existing `out`."""
-    pa, pq = _pyarrow()
+    pa, pq = _extra("pyarrow"), _extra("pyarrow.parquet")
     ds = open_dataset(src) if isinstance(src, str) else src
     if os.path.exists(out):
         raise DatasetError(f"{out} already exists; choose a new --write-lerobot folder (nothing was overwritten)")
@@ -1110,7 +1093,7 @@ def write_lerobot(src, out, codec=None):
     pq.write_table(pa.table(table).replace_schema_metadata(meta),
                    os.path.join(tmp, "data", "chunk-000", "file-000.parquet"), compression="snappy")
     features = {k: dict(ds.features[k]) for k in ds.vector_keys}
-    features.update({k: _scalar_feature("float32" if k == "timestamp" else "int64") for k in DEFAULT_FEATURES})
+    features.update(_index_features())
     stats = {k: _feature_stats(cols[k]) for k in ds.vector_keys + list(DEFAULT_FEATURES)}
     for k in ds.cameras:
         frames = np.concatenate([ds.images(k, e, np.arange(ep["length"])) for e, ep in enumerate(ds.episodes)])
