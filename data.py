@@ -406,15 +406,13 @@ def _open_video(path):
             raise DatasetError(f"video {path} is missing; the dataset folder is incomplete")
         try:
             c = av.open(path)
-            if not c.streams.video:
-                raise DatasetError(f"{path} has no video stream")
-            c.streams.video[0].thread_type = "NONE"          # parallelism comes from the DataLoader workers
-            c.streams.video[0].codec_context.thread_count = 1
-        except DatasetError:
-            raise
         except Exception as e:
             raise DatasetError(f"cannot open video {path} ({type(e).__name__}: {e}); the file is corrupt, "
                                f"re-download or re-encode it") from None
+        if not c.streams.video:
+            raise DatasetError(f"{path} has no video stream")
+        c.streams.video[0].thread_type = "NONE"          # parallelism comes from the DataLoader workers
+        c.streams.video[0].codec_context.thread_count = 1
         if len(_OPEN_VIDEOS) > 16:  # keep a few decoders open (one av.open per item is slow, facts L1.6)
             _OPEN_VIDEOS.pop(next(iter(_OPEN_VIDEOS))).close()
         _OPEN_VIDEOS[key] = c
@@ -464,8 +462,8 @@ class LeRobotFolder:
     """A local LeRobot dataset folder. Frame table in RAM (numbers only), images decoded on demand.
 
     Attributes: format ("lerobot-v2.1" | "lerobot-v3.0"), info, fps, features (name -> feature dict), tasks (list,
-    task_index order), episodes (dicts: episode_index, length, start, stop, tasks, per-camera video file and
-    from_timestamp), stats (dict or None), cameras (features of dtype video/image), num_frames, num_episodes."""
+    task_index order), episodes (dicts: episode_index, length, start, stop, tasks, data_path, per-camera video file
+    and from_timestamp), stats (dict or None), cameras (features of dtype video/image), num_frames, num_episodes."""
 
     locate, frame, describe = _locate, _frame, _describe
 
@@ -486,25 +484,23 @@ class LeRobotFolder:
         _split_features(self)
         sp = os.path.join(self.root, "meta", "stats.json")
         self.stats = _read_json(sp, "") if os.path.exists(sp) else None  # missing stats are tolerated (facts L1.8)
-        self._read_meta_v3() if self.format == "lerobot-v3.0" else self._read_meta_v2()
+        self._read_episodes(*(self._meta_v3() if self.format == "lerobot-v3.0" else self._meta_v2()))
         self._read_frames()
 
-    # -- metadata ----------------------------------------------------------------------------------------------
-    def _read_meta_v3(self):
-        t = _read_parquet(os.path.join(self.root, "meta", "tasks.parquet"))
+    # -- metadata: (task_index, task) pairs and episode rows, then one episode list for both versions ----------
+    def _meta_v3(self):
+        meta = os.path.join(self.root, "meta")
+        t = _read_parquet(os.path.join(meta, "tasks.parquet"))
         cols = t.column_names
         if "task_index" not in cols:
             raise DatasetError(f"{self.root}/meta/tasks.parquet has no column 'task_index'")
         # The task string is the pandas index: 'task' (LeRobot 0.6) or '__index_level_0__' (0.4); facts L1.3.
-        tcol = next((c for c in ("task", "__index_level_0__") if c in cols), None)
-        if tcol is None:
-            meta = json.loads((t.schema.metadata or {}).get(b"pandas", b"{}"))
-            tcol = next((c for c in meta.get("index_columns", []) if isinstance(c, str) and c in cols), None)
+        index = json.loads((t.schema.metadata or {}).get(b"pandas", b"{}")).get("index_columns", [])
+        tcol = next((c for c in ["task", "__index_level_0__", *index] if isinstance(c, str) and c in cols), None)
         if tcol is None:
             raise DatasetError(f"{self.root}/meta/tasks.parquet has no task-string column ('task' or "
                                f"'__index_level_0__'); columns are {cols}")
-        self.tasks = self._task_list(t["task_index"].to_pylist(), t[tcol].to_pylist())
-        files = sorted(glob.glob(os.path.join(self.root, "meta", "episodes", "*", "*.parquet")))
+        files = sorted(glob.glob(os.path.join(meta, "episodes", "*", "*.parquet")))
         if not files:
             raise DatasetError(f"{self.root}/meta/episodes/chunk-*/file-*.parquet is missing; a v3.0 folder lists "
                                f"its episodes there")
@@ -512,42 +508,43 @@ class LeRobotFolder:
         for p in files:
             tab = _read_parquet(p)
             rows += tab.select([c for c in tab.column_names if not c.startswith("stats/")]).to_pylist()  # facts L1.3
-        rows.sort(key=lambda r: _need(r, "episode_index", "meta/episodes row"))
-        self.episodes, start = [], 0
-        for r in rows:
-            e, w = int(r["episode_index"]), f"meta/episodes row of episode {r['episode_index']}"
-            n = int(_need(r, "length", w))
-            # start/stop = row positions in the concatenated data files (= dataset_from/to_index in a complete
-            # folder; rows are checked against episode_index/frame_index in _read_frames)
-            a, b = r.get("dataset_from_index"), r.get("dataset_to_index")
-            if a is not None and b is not None and int(b) - int(a) != n:
-                raise DatasetError(f"episode {e}: length {n} but index range [{a}, {b}) in meta/episodes; the "
-                                   f"metadata is inconsistent")
-            video = {k: (self._video_path(chunk_index=int(_need(r, f"videos/{k}/chunk_index", w)),
-                                          file_index=int(_need(r, f"videos/{k}/file_index", w)), video_key=k),
-                         float(_need(r, f"videos/{k}/from_timestamp", w))) for k in self._video_keys()}
-            self.episodes.append(dict(episode_index=e, length=n, start=start, stop=start + n, video=video,
-                                      tasks=list(r.get("tasks") or []),
-                                      data_file=(int(r.get("data/chunk_index", 0)), int(r.get("data/file_index", 0)))))
-            start += n
+        return zip(t["task_index"].to_pylist(), t[tcol].to_pylist()), rows, "meta/episodes"
 
-    def _read_meta_v2(self):
-        rows = _read_json(os.path.join(self.root, "meta", "tasks.jsonl"), "a v2.1 folder lists its tasks there", True)
-        self.tasks = self._task_list([_need(r, "task_index", "meta/tasks.jsonl row") for r in rows],
-                                     [_need(r, "task", "meta/tasks.jsonl row") for r in rows])
+    def _meta_v2(self):
+        tasks = _read_json(os.path.join(self.root, "meta", "tasks.jsonl"), "a v2.1 folder lists its tasks there", True)
         rows = _read_json(os.path.join(self.root, "meta", "episodes.jsonl"), "a v2.1 folder lists its episodes there",
                           True)
-        rows.sort(key=lambda r: _need(r, "episode_index", "meta/episodes.jsonl row"))
-        chunks, dpath = int(self.info.get("chunks_size", 1000)), _need(self.info, "data_path", "meta/info.json")
+        return ([(_need(r, "task_index", "meta/tasks.jsonl row"), _need(r, "task", "meta/tasks.jsonl row"))
+                 for r in tasks], rows, "meta/episodes.jsonl")
+
+    def _read_episodes(self, tasks, rows, where):
+        tasks = {int(i): s for i, s in tasks}
+        self.tasks = [tasks.get(i) for i in range(max(tasks, default=-1) + 1)]        # task_index order, gaps None
+        v3, chunks = self.format == "lerobot-v3.0", int(self.info.get("chunks_size", 1000))
+        dpath = _need(self.info, "data_path", "meta/info.json")
+        rows.sort(key=lambda r: _need(r, "episode_index", f"{where} row"))
         self.episodes, start = [], 0
         for r in rows:
-            e = int(r["episode_index"])
-            n = int(_need(r, "length", f"meta/episodes.jsonl row of episode {e}"))
-            video = {k: (self._video_path(episode_chunk=e // chunks, video_key=k, episode_index=e), 0.0)
-                     for k in self._video_keys()}                  # each v2.1 mp4 starts at t=0 (facts L1.2)
+            e, w = int(r["episode_index"]), f"{where} row of episode {r['episode_index']}"
+            n = int(_need(r, "length", w))
+            if v3:  # episodes share files: a chunk/file index each, and a window of the camera's mp4
+                a, b = r.get("dataset_from_index"), r.get("dataset_to_index")
+                if a is not None and b is not None and int(b) - int(a) != n:
+                    raise DatasetError(f"episode {e}: length {n} but index range [{a}, {b}) in meta/episodes; the "
+                                       f"metadata is inconsistent")
+                data = dpath.format(chunk_index=int(r.get("data/chunk_index", 0)),
+                                    file_index=int(r.get("data/file_index", 0)))
+                video = {k: (self._video_path(chunk_index=int(_need(r, f"videos/{k}/chunk_index", w)),
+                                              file_index=int(_need(r, f"videos/{k}/file_index", w)), video_key=k),
+                             float(_need(r, f"videos/{k}/from_timestamp", w))) for k in self._video_keys()}
+            else:   # one parquet and one mp4 per episode; each v2.1 mp4 starts at t=0 (facts L1.2)
+                data = dpath.format(episode_chunk=e // chunks, episode_index=e)
+                video = {k: (self._video_path(episode_chunk=e // chunks, video_key=k, episode_index=e), 0.0)
+                         for k in self._video_keys()}
+            # start/stop = row positions in the concatenated data files (= dataset_from/to_index in a complete
+            # folder; rows are checked against episode_index/frame_index in _read_frames)
             self.episodes.append(dict(episode_index=e, length=n, start=start, stop=start + n, video=video,
-                                      tasks=list(r.get("tasks") or []), data_path=os.path.join(
-                                          self.root, dpath.format(episode_chunk=e // chunks, episode_index=e))))
+                                      tasks=list(r.get("tasks") or []), data_path=os.path.join(self.root, data)))
             start += n
 
     def _video_keys(self):
@@ -558,37 +555,19 @@ class LeRobotFolder:
             raise DatasetError(f"meta/info.json has no 'video_path' but feature {fields['video_key']} is a video")
         return os.path.join(self.root, self.info["video_path"].format(**fields))
 
-    @staticmethod
-    def _task_list(idx, names):
-        tasks = [None] * (max(idx) + 1 if idx else 0)
-        for i, s in zip(idx, names):
-            tasks[int(i)] = s
-        return tasks
-
     # -- frame table -------------------------------------------------------------------------------------------
-    def _data_files(self):
-        if self.format == "lerobot-v2.1":
-            return [ep["data_path"] for ep in self.episodes]
-        tmpl = _need(self.info, "data_path", "meta/info.json")
-        paths = [os.path.join(self.root, tmpl.format(chunk_index=ep["data_file"][0], file_index=ep["data_file"][1]))
-                 for ep in self.episodes]
-        return list(dict.fromkeys(paths))                                 # in order, each file once
-
     def _read_frames(self):
-        pa, pq = _extra("pyarrow"), _extra("pyarrow.parquet")
+        pa = _extra("pyarrow")
         image_keys = [k for k in self.cameras if self.features[k]["dtype"] == "image"]
         tables, self._image_src = [], []  # image columns: (file, row offset in file) per global row
-        for p in self._data_files():
-            try:
-                names = pq.read_schema(p).names if os.path.exists(p) else None
-            except Exception:
-                names = None  # _read_parquet below gives the clear error
-            t = _read_parquet(p, columns=None if names is None else [c for c in names if c not in image_keys])
+        for p in dict.fromkeys(ep["data_path"] for ep in self.episodes):  # in order, each file once
+            names = _read_parquet(p, schema=True).names
             missing = [k for k in ("episode_index", "frame_index", "timestamp", *self.vector_keys, *image_keys)
-                       if k not in (names or t.column_names)]
+                       if k not in names]
             if missing:
                 raise DatasetError(f"{p} has no column {missing[0]!r} although meta/info.json declares it; "
                                    f"the data file and the metadata disagree")
+            t = _read_parquet(p, columns=[c for c in names if c not in image_keys])
             self._image_src += [(p, i) for i in range(t.num_rows)]  # PNG bytes are read lazily, a row group at a time
             tables.append(t)
         t = pa.concat_tables(tables, promote_options="default") if len(tables) > 1 else tables[0]
@@ -650,14 +629,12 @@ class LeRobotFolder:
         cache = self.__dict__.setdefault("_rg_cache", {})
         lo, hi, vals = cache.get((path, key), (0, 0, None))
         if not lo <= row < hi:                          # read one row group at a time (PNG bytes can be large)
-            pf, lo = pq.ParquetFile(path), 0
-            for g in range(pf.metadata.num_row_groups):
-                hi = lo + pf.metadata.row_group(g).num_rows
-                if row < hi:
-                    vals = pf.read_row_group(g, columns=[key])[key].to_pylist()
-                    cache[(path, key)] = (lo, hi, vals)
-                    break
-                lo = hi
+            pf = pq.ParquetFile(path)
+            ends = np.cumsum([pf.metadata.row_group(g).num_rows for g in range(pf.metadata.num_row_groups)])
+            g = int(np.searchsorted(ends, row, side="right"))   # the row group holding `row`
+            lo, hi = (int(ends[g - 1]) if g else 0), int(ends[g])
+            vals = pf.read_row_group(g, columns=[key])[key].to_pylist()
+            cache[(path, key)] = (lo, hi, vals)
         v = vals[row - lo]
         b = v.get("bytes") if isinstance(v, dict) else v
         if b is None and isinstance(v, dict) and v.get("path"):
@@ -671,6 +648,7 @@ class LeRobotFolder:
         except Exception as e:
             raise DatasetError(f"cannot decode the image stored at {where} ({type(e).__name__}: {e}); corrupt image "
                                f"bytes") from None
+
 
 def open_dataset(root, tolerance_s=1e-4):
     """Any dataset folder -> a reader (ToyFolder or LeRobotFolder) with the same access methods."""
