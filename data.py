@@ -707,17 +707,24 @@ def joints_to_ee6d(joints_deg, gripper_closed):
     return out
 
 
-def binarise_gripper(g, threshold, closed_below=True):
-    """Gripper reading -> 1.0 closed / 0.0 open. LeRobot SO-101: 0 = closed, 100 = open (facts S2.5), so closed
-    means below the threshold; ee6d values (1 = closed) use closed_below=False."""
-    g = np.asarray(g, dtype=np.float32)
-    return ((g < threshold) if closed_below else (g > threshold)).astype(np.float32)
+def binarise_gripper(g, threshold):
+    """LeRobot SO-101 gripper reading (0 = closed, 100 = open, facts S2.5) -> 1.0 closed / 0.0 open."""
+    return (np.asarray(g, dtype=np.float32) < threshold).astype(np.float32)
 
 
-def check_finite(ds, e, arr, keys=("observation.state", "action", "observation.ee6d", "action.ee6d")):
+def binarise_ee6d(x):
+    """ee6d (..., 20) -> a float32 copy with the grippers (dims 9 and 19, 1 = closed) binarised at 0.5; dim 19 stays
+    0 where the second arm is absent (10:19 zeros)."""
+    x = np.array(x, dtype=np.float32)
+    x[..., 9] = x[..., 9] > 0.5
+    x[..., 19] = (x[..., 19] > 0.5) & np.any(x[..., 10:19] != 0, axis=-1)
+    return x
+
+
+def check_finite(ds, e, arr):
     """Refuse NaN / inf where data enters training, naming the field and the frame (one NaN in a state once gave
     NaN statistics, a NaN loss from step 1 and an all-NaN checkpoint)."""
-    for k in (k for k in keys if k in arr):
+    for k in (k for k in ("observation.state", "action", "observation.ee6d", "action.ee6d") if k in arr):
         v = np.asarray(arr[k], dtype=np.float64).reshape(len(arr[k]), -1)
         bad = np.nonzero(~np.isfinite(v).all(1))[0]
         if len(bad):
@@ -736,22 +743,16 @@ def episode_ee6d(ds, e, gripper_threshold):
     arr = ds.episode_arrays(e)
     check_finite(ds, e, arr)
     if "observation.ee6d" in arr and "action.ee6d" in arr:
-        s, a = arr["observation.ee6d"].astype(np.float32).copy(), arr["action.ee6d"].astype(np.float32).copy()
-        for v in (s, a):
-            v[:, 9] = binarise_gripper(v[:, 9], 0.5, closed_below=False)
-            v[:, 19] = 0.0 if not np.any(v[:, 10:19]) else binarise_gripper(v[:, 19], 0.5, closed_below=False)
-        return s, a
-    for k in ("observation.state", "action"):
+        return binarise_ee6d(arr["observation.ee6d"]), binarise_ee6d(arr["action.ee6d"])
+    keys = ("observation.state", "action")
+    for k in keys:
         if k not in arr:
             raise DatasetError(f"{ds.root}: feature {k!r} is missing; a training dataset needs the robot state "
                                f"and the action (SO-101 joints or ee6d)")
-    if list(ds.features["action"]["shape"]) == [20] and list(ds.features["observation.state"]["shape"]) == [20]:
-        return arr["observation.state"].astype(np.float32), arr["action"].astype(np.float32)
-    out = []
-    for k in ("observation.state", "action"):
-        j = arr[k][:, so101_joint_order(ds.features[k], k)]           # (T, 6) degrees + gripper 0..100
-        out.append(joints_to_ee6d(j[:, :5], binarise_gripper(j[:, 5], gripper_threshold)))
-    return out[0], out[1]
+    if all(list(ds.features[k]["shape"]) == [20] for k in keys):
+        return tuple(arr[k].astype(np.float32) for k in keys)
+    joints = [arr[k][:, so101_joint_order(ds.features[k], k)] for k in keys]    # (T, 6) degrees + gripper 0..100
+    return tuple(joints_to_ee6d(j[:, :5], binarise_gripper(j[:, 5], gripper_threshold)) for j in joints)
 
 
 def gripper_middle(ds):
@@ -866,11 +867,8 @@ def unnormalize_proprio(x, stats):
 
 def prepare_proprio(state_ee6d, stats):
     """A live ee6d state (..., 20) (sim.World.observe()['state_ee6d'], or FK of a real arm's joints) -> the
-    normalised proprio the policy was trained on: gripper dims 9 and 19 binarised at 0.5 as in TrainView."""
-    x = np.array(state_ee6d, dtype=np.float32)
-    x[..., 9] = binarise_gripper(x[..., 9], 0.5, closed_below=False)
-    x[..., 19] = np.where(np.any(x[..., 10:19] != 0, axis=-1), binarise_gripper(x[..., 19], 0.5, False), 0.0)
-    return normalize_proprio(x, stats)
+    normalised proprio the policy was trained on (grippers binarised as in TrainView)."""
+    return normalize_proprio(binarise_ee6d(state_ee6d), stats)
 
 
 class TrainView:
@@ -1003,8 +1001,7 @@ def encode_video(path, frames, fps, codec=None):
     av = _extra("av")
     from fractions import Fraction
     os.environ.setdefault("SVT_LOG", "1")  # SVT-AV1 prints its banner to stderr otherwise
-    rate = Fraction(fps).limit_denominator(1000)
-    N, H, W, _ = frames.shape
+    rate, (H, W) = Fraction(fps).limit_denominator(1000), frames.shape[1:3]
     for name, opts in ((codec, {}), ("libsvtav1", {"crf": "30", "g": "2", "preset": "12"}),
                        ("libx264", {"crf": "23", "g": "2"})):
         if name is None or name not in av.codecs_available:
@@ -1013,14 +1010,12 @@ def encode_video(path, frames, fps, codec=None):
             with av.open(path, "w") as c:
                 s = c.add_stream(name, rate=rate)
                 s.width, s.height, s.pix_fmt, s.options = W, H, "yuv420p", opts
-                for i in range(N):
-                    fr = av.VideoFrame.from_ndarray(np.ascontiguousarray(frames[i]), format="rgb24")
+                for i, img in enumerate(frames):
+                    fr = av.VideoFrame.from_ndarray(np.ascontiguousarray(img), format="rgb24")
                     fr = fr.reformat(format="yuv420p", threads=1)  # no swscale pool left behind (see decode)
                     fr.pts, fr.time_base = i, 1 / rate
-                    for pkt in s.encode(fr):
-                        c.mux(pkt)
-                for pkt in s.encode():
-                    c.mux(pkt)
+                    c.mux(s.encode(fr))
+                c.mux(s.encode())                                   # flush the encoder
             return {"libsvtav1": "av1", "libx264": "h264"}.get(name, name)
         except Exception:  # e.g. a frame size the encoder refuses: try the next codec
             continue
@@ -1044,67 +1039,66 @@ def write_lerobot(src, out, codec=None):
         raise DatasetError(f"{out} already exists; choose a new --write-lerobot folder (nothing was overwritten)")
     tmp = out.rstrip("/") + ".tmp-write"
     shutil.rmtree(tmp, ignore_errors=True)
-    tasks = [t for t in ds.tasks if t is not None]
-    cols = {k: [] for k in ds.vector_keys + list(DEFAULT_FEATURES)}
-    ep_rows = []
+
+    def path(*parts):                                       # a file in the temporary folder, its folder made
+        os.makedirs(os.path.join(tmp, *parts[:-1]), exist_ok=True)
+        return os.path.join(tmp, *parts)
+
+    tasks, vec = [t for t in ds.tasks if t is not None], ds.vector_keys
+    cols, ep_rows = {k: [] for k in vec + list(DEFAULT_FEATURES)}, []
     for e, ep in enumerate(ds.episodes):
         arr, n, f = ds.episode_arrays(e), ep["length"], np.arange(ep["length"])
-        for k in ds.vector_keys:
+        for k in vec:
             cols[k].append(np.asarray(arr[k], dtype=np.float32).reshape(n, -1))
         task_of = [ds.task_of(ep["start"] + i) for i in f]
         for k, v in (("timestamp", (f / ds.fps).astype(np.float32)), ("frame_index", f),
                      ("episode_index", np.full(n, e)), ("index", ep["start"] + f),
                      ("task_index", np.array([tasks.index(t) for t in task_of]))):
             cols[k].append(v if k == "timestamp" else v.astype(np.int64))
+        video = {f"videos/{k}/{c}": v for k in ds.cameras for c, v in (
+            ("chunk_index", 0), ("file_index", 0), ("from_timestamp", ep["start"] / ds.fps),
+            ("to_timestamp", ep["stop"] / ds.fps))}                # all episodes back to back in one mp4
         ep_rows.append({"episode_index": e, "tasks": sorted(set(task_of)), "length": n, "data/chunk_index": 0,
                         "data/file_index": 0, "dataset_from_index": ep["start"], "dataset_to_index": ep["stop"],
-                        "meta/episodes/chunk_index": 0, "meta/episodes/file_index": 0})
+                        "meta/episodes/chunk_index": 0, "meta/episodes/file_index": 0, **video})
     cols = {k: np.concatenate(v) for k, v in cols.items()}
-    table = {k: pa.FixedSizeListArray.from_arrays(pa.array(cols[k].reshape(-1)), cols[k].shape[1])
-             for k in ds.vector_keys}
+    table = {k: pa.FixedSizeListArray.from_arrays(pa.array(cols[k].reshape(-1)), cols[k].shape[1]) for k in vec}
     hf = {k: {"feature": {"dtype": "float32", "_type": "Value"}, "length": cols[k].shape[1], "_type": "List"}
-          for k in ds.vector_keys}
+          for k in vec}
     table.update({k: pa.array(cols[k]) for k in DEFAULT_FEATURES})
     hf.update({k: {"dtype": str(cols[k].dtype), "_type": "Value"} for k in DEFAULT_FEATURES})
     meta = {b"huggingface": json.dumps({"info": {"features": hf}}).encode()}  # what `datasets` writes (facts L1.1)
-    os.makedirs(os.path.join(tmp, "data", "chunk-000"))
-    pq.write_table(pa.table(table).replace_schema_metadata(meta),
-                   os.path.join(tmp, "data", "chunk-000", "file-000.parquet"), compression="snappy")
-    features = {k: dict(ds.features[k]) for k in ds.vector_keys}
-    features.update(_index_features())
-    stats = {k: _feature_stats(cols[k]) for k in ds.vector_keys + list(DEFAULT_FEATURES)}
+    pq.write_table(pa.table(table).replace_schema_metadata(meta), path("data", "chunk-000", "file-000.parquet"),
+                   compression="snappy")
+    features = {**{k: dict(ds.features[k]) for k in vec}, **_index_features()}
+    stats = {k: _feature_stats(v) for k, v in cols.items()}
     for k in ds.cameras:
         frames = np.concatenate([ds.images(k, e, np.arange(ep["length"])) for e, ep in enumerate(ds.episodes)])
-        os.makedirs(os.path.join(tmp, "videos", k, "chunk-000"))
-        name = encode_video(os.path.join(tmp, "videos", k, "chunk-000", "file-000.mp4"), frames, ds.fps, codec)
+        name = encode_video(path("videos", k, "chunk-000", "file-000.mp4"), frames, ds.fps, codec)
         H, W = frames.shape[1:3]
         features[k] = {"dtype": "video", "shape": [H, W, 3], "names": ["height", "width", "channels"],
                        "info": {"video.height": H, "video.width": W, "video.codec": name, "video.pix_fmt": "yuv420p",
                                 "video.is_depth_map": False, "video.fps": ds.fps, "video.channels": 3,
                                 "has_audio": False}}
-        sub = frames[:: max(1, len(frames) // 100)].astype(np.float64) / 255.0   # camera stats in [0,1], (3,1,1)
-        stats[k] = {s: [[[float(v)]] for v in getattr(np, s)(sub.reshape(-1, 3), 0)]
-                    for s in ("min", "max", "mean", "std")}
-        stats[k]["count"] = [len(sub)]
-        for row, ep in zip(ep_rows, ds.episodes):
-            row.update({f"videos/{k}/chunk_index": 0, f"videos/{k}/file_index": 0,
-                        f"videos/{k}/from_timestamp": ep["start"] / ds.fps, f"videos/{k}/to_timestamp": ep["stop"] / ds.fps})
-    os.makedirs(os.path.join(tmp, "meta", "episodes", "chunk-000"))
-    pq.write_table(pa.Table.from_pylist(ep_rows), os.path.join(tmp, "meta", "episodes", "chunk-000", "file-000.parquet"))
-    pandas_meta = {"index_columns": ["task"], "column_indexes": [], "columns": [
-        {"name": "task_index", "field_name": "task_index", "pandas_type": "int64", "numpy_type": "int64", "metadata": None},
-        {"name": "task", "field_name": "task", "pandas_type": "unicode", "numpy_type": "object", "metadata": None}]}
+        sub = frames[:: max(1, len(frames) // 100)]                # camera stats in [0,1], shape (3,1,1)
+        rgb = sub.reshape(-1, 3).astype(np.float64) / 255.0
+        stats[k] = dict({s: [[[float(v)]] for v in getattr(np, s)(rgb, 0)] for s in ("min", "max", "mean", "std")},
+                        count=[len(sub)])
+    pq.write_table(pa.Table.from_pylist(ep_rows), path("meta", "episodes", "chunk-000", "file-000.parquet"))
+    pandas_meta = {"index_columns": ["task"], "column_indexes": [], "columns": [  # LeRobot's task index (facts L1.3)
+        {"name": c, "field_name": c, "pandas_type": p, "numpy_type": t, "metadata": None}
+        for c, p, t in (("task_index", "int64", "int64"), ("task", "unicode", "object"))]}
     tt = pa.table({"task_index": pa.array(np.arange(len(tasks), dtype=np.int64)), "task": pa.array(tasks, pa.string())})
     pq.write_table(tt.replace_schema_metadata({b"pandas": json.dumps(pandas_meta).encode()}),
-                   os.path.join(tmp, "meta", "tasks.parquet"))
-    _write_json(stats, os.path.join(tmp, "meta", "stats.json"))
+                   path("meta", "tasks.parquet"))
+    _write_json(stats, path("meta", "stats.json"))
     _write_json({"codebase_version": "v3.0", "robot_type": ds.info.get("robot_type") or "so101_follower",
                  "total_episodes": len(ds.episodes), "total_frames": ds.num_frames, "total_tasks": len(tasks),
                  "chunks_size": 1000, "data_files_size_in_mb": 100, "video_files_size_in_mb": 200, "fps": ds.fps,
                  "splits": {"train": f"0:{len(ds.episodes)}"},
                  "data_path": "data/chunk-{chunk_index:03d}/file-{file_index:03d}.parquet",
                  "video_path": "videos/{video_key}/chunk-{chunk_index:03d}/file-{file_index:03d}.mp4",
-                 "features": features}, os.path.join(tmp, "meta", "info.json"))
+                 "features": features}, path("meta", "info.json"))
     os.replace(tmp, out)
     return out
 
