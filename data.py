@@ -96,7 +96,8 @@ def _read_parquet(path, columns=None, schema=False):
         return pq.read_schema(path) if schema else pq.read_table(path, columns=columns)
     except Exception as e:  # pyarrow raises ArrowInvalid / OSError for truncated or non-parquet files
         raise DatasetError(f"cannot read parquet file {path} ({type(e).__name__}: {e}); the file is corrupt or "
-                           f"truncated (LeRobot writes footers only in finalize()), re-download or re-record it") from None
+                           f"truncated (LeRobot writes footers only in finalize()), re-download or re-record "
+                           f"it") from None
 
 
 def _need(d, key, where):
@@ -136,17 +137,6 @@ def _split_features(ds):
     ds.cameras = [k for k, f in ds.features.items() if f["dtype"] in ("video", "image")]
     ds.vector_keys = [k for k, f in ds.features.items()
                       if f["dtype"] not in ("video", "image", "string") and k not in DEFAULT_FEATURES]
-
-
-def _frame(ds, index):
-    """One raw frame: index, episode_index, frame_index, timestamp, task, vectors (as stored), cameras uint8."""
-    e, f = ds.locate(index)
-    arr = ds.episode_arrays(e)
-    return dict(index=int(index), episode_index=int(ds.episodes[e]["episode_index"]), frame_index=int(f),
-                timestamp=float(arr["timestamp"][f]), task=ds.task_of(index),
-                vectors={k: arr[k][f] for k in ds.vector_keys + ["frame_index", "episode_index", "index", "task_index"]
-                         if k in arr},
-                cameras={k: ds.images(k, e, [f])[0] for k in ds.cameras})
 
 
 def _describe(ds):
@@ -332,7 +322,7 @@ class ToyFolder:
 
     format = "toy"
     stats = None
-    locate, frame = _locate, _frame
+    locate = _locate
 
     def __init__(self, root):
         self.root = os.path.abspath(root)
@@ -465,7 +455,7 @@ class LeRobotFolder:
     task_index order), episodes (dicts: episode_index, length, start, stop, tasks, data_path, per-camera video file
     and from_timestamp), stats (dict or None), cameras (features of dtype video/image), num_frames, num_episodes."""
 
-    locate, frame, describe = _locate, _frame, _describe
+    locate, describe = _locate, _describe
 
     def __init__(self, root, tolerance_s=1e-4):
         self.root, self.tolerance_s = os.path.abspath(root), tolerance_s
@@ -662,14 +652,17 @@ def open_dataset(root, tolerance_s=1e-4):
 
 
 def frame_summary(ds, index):
-    """The `data.py frame` contract (docs/conventions.md "Command-line contracts"): a raw frame by global index with
-    camera shapes and mean colours."""
-    fr = ds.frame(index)
-    out = {k: fr[k] for k in ("index", "episode_index", "frame_index", "timestamp", "task")}
-    out.update({k: np.asarray(v).tolist() for k, v in fr["vectors"].items()})
-    out["cameras"] = {k: {"shape": list(img.shape), "mean_rgb": [round(float(m), 3) for m in
-                                                                 img.reshape(-1, img.shape[-1]).mean(0)]}
-                      for k, img in fr["cameras"].items()}
+    """The `data.py frame` contract (docs/conventions.md "Command-line contracts"): one raw frame by global index,
+    its vectors as stored, its cameras as shapes and mean colours."""
+    e, f = ds.locate(index)
+    arr = ds.episode_arrays(e)
+    out = dict(index=int(index), episode_index=int(ds.episodes[e]["episode_index"]), frame_index=int(f),
+               timestamp=float(arr["timestamp"][f]), task=ds.task_of(index))
+    out.update({k: arr[k][f].tolist() for k in ds.vector_keys + ["frame_index", "episode_index", "index", "task_index"]
+                if k in arr})
+    images = {k: ds.images(k, e, [f])[0] for k in ds.cameras}                     # uint8 (H, W, 3) each
+    out["cameras"] = {k: {"shape": list(v.shape), "mean_rgb": [round(float(m), 3) for m in v.reshape(-1, 3).mean(0)]}
+                      for k, v in images.items()}
     return out
 
 
@@ -1174,7 +1167,8 @@ def main(argv=None):
     p.add_argument("--task", required=True, help="one of the four thesis tasks (sim.TASKS)")
     p.add_argument("--out", required=True, help="output folder (a partial folder of the same task is resumed)")
     p.add_argument("--preset", default="tiny", choices=["tiny", "small", "full"],
-                   help="episode scale and render size: tiny 4%% of Table 1 at 64 px, small 25%% at 128, full 100%% at 224")
+                   help="episode scale and render size: tiny 4%% of Table 1 at 64 px, small 25%% at 128, full 100%% "
+                        "at 224")
     p.add_argument("--episodes", type=_positive(int, 1), default=None, help="exact episode count (overrides --scale)")
     p.add_argument("--scale", type=_positive(float, 1e-6), default=None, help="fraction of Table 1's episode count")
     p.add_argument("--image-size", type=_positive(int, 16), default=None, help="render size in pixels (square)")

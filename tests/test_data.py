@@ -193,7 +193,7 @@ def test_missing_field_and_corrupt_files_give_clear_errors(tmp_path):
     v.write_bytes(b"\x00" * 64 + v.read_bytes()[64:200])
     ds = data.open_dataset(str(dst))
     with pytest.raises(data.DatasetError, match="corrupt"):
-        ds.frame(3)
+        data.frame_summary(ds, 3)
 
 
 def test_video_timestamp_mismatch_beyond_tolerance(tmp_path):
@@ -208,7 +208,7 @@ def test_video_timestamp_mismatch_beyond_tolerance(tmp_path):
     t = t.set_column(t.column_names.index(col), col, pa.array(vals, pa.float64()))
     pq.write_table(t, p)
     with pytest.raises(data.TimestampError, match="tolerance"):
-        data.open_dataset(str(dst)).frame(30)
+        data.frame_summary(data.open_dataset(str(dst)), 30)
     fr = data.frame_summary(data.open_dataset(str(dst), tolerance_s=0.02), 30)
     assert abs(fr["cameras"]["observation.images.front"]["mean_rgb"][0] - fixture_rgb(1, 6, "front")[0]) <= TOL_RGB
 
@@ -455,7 +455,7 @@ def test_toy_folder_export_to_lerobot_v30_round_trip(tmp_path):
     f = tmp_path / "toy" / toy.episodes[0]["file"]
     f.write_bytes(f.read_bytes()[:100])
     with pytest.raises(data.DatasetError, match="episode_000000.npz.*corrupt"):
-        data.open_dataset(str(tmp_path / "toy")).frame(0)
+        data.frame_summary(data.open_dataset(str(tmp_path / "toy")), 0)
 
 
 def test_generate_reload_show_and_lerobot_round_trip(tmp_path):
