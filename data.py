@@ -44,7 +44,7 @@ import json
 import os
 import shutil
 import sys
-from dataclasses import dataclass, asdict
+from dataclasses import dataclass, asdict, replace
 
 import numpy as np
 
@@ -311,9 +311,8 @@ def generate(task, out, episodes=None, cfg=None, progress=True, world_kwargs=Non
 
 def generate_toy(task, out, episodes=None, preset="tiny", seed=0, **world_kwargs):
     """generate() with a named ToyConfig preset (bench.py's entry point)."""
-    cfg = ToyConfig.preset(preset)
-    cfg.seed = seed
-    return generate(task, out, episodes, cfg, progress=False, world_kwargs=world_kwargs or None)
+    return generate(task, out, episodes, replace(ToyConfig.preset(preset), seed=seed), progress=False,
+                    world_kwargs=world_kwargs or None)
 
 
 class ToyFolder:
@@ -360,7 +359,6 @@ class ToyFolder:
     def load_all(self):
         for e in range(self.num_episodes):
             self._load(e)
-        return self
 
     def task_of(self, index):
         return self.episodes[self.locate(index)[0]]["instruction"]
@@ -512,6 +510,10 @@ class LeRobotFolder:
         self.tasks = [tasks.get(i) for i in range(max(tasks, default=-1) + 1)]        # task_index order, gaps None
         v3, chunks = self.format == "lerobot-v3.0", int(self.info.get("chunks_size", 1000))
         dpath = _need(self.info, "data_path", "meta/info.json")
+        videos = [k for k in self.cameras if self.features[k]["dtype"] == "video"]
+        if videos and self.info.get("video_path") is None:
+            raise DatasetError(f"meta/info.json has no 'video_path' but feature {videos[0]} is a video")
+        video_file = lambda **fields: os.path.join(self.root, self.info["video_path"].format(**fields))
         rows.sort(key=lambda r: _need(r, "episode_index", f"{where} row"))
         self.episodes, start = [], 0
         for r in rows:
@@ -524,26 +526,18 @@ class LeRobotFolder:
                                        f"metadata is inconsistent")
                 data = dpath.format(chunk_index=int(r.get("data/chunk_index", 0)),
                                     file_index=int(r.get("data/file_index", 0)))
-                video = {k: (self._video_path(chunk_index=int(_need(r, f"videos/{k}/chunk_index", w)),
-                                              file_index=int(_need(r, f"videos/{k}/file_index", w)), video_key=k),
-                             float(_need(r, f"videos/{k}/from_timestamp", w))) for k in self._video_keys()}
+                video = {k: (video_file(chunk_index=int(_need(r, f"videos/{k}/chunk_index", w)),
+                                        file_index=int(_need(r, f"videos/{k}/file_index", w)), video_key=k),
+                             float(_need(r, f"videos/{k}/from_timestamp", w))) for k in videos}
             else:   # one parquet and one mp4 per episode; each v2.1 mp4 starts at t=0 (facts L1.2)
                 data = dpath.format(episode_chunk=e // chunks, episode_index=e)
-                video = {k: (self._video_path(episode_chunk=e // chunks, video_key=k, episode_index=e), 0.0)
-                         for k in self._video_keys()}
+                video = {k: (video_file(episode_chunk=e // chunks, video_key=k, episode_index=e), 0.0)
+                         for k in videos}
             # start/stop = row positions in the concatenated data files (= dataset_from/to_index in a complete
             # folder; rows are checked against episode_index/frame_index in _read_frames)
             self.episodes.append(dict(episode_index=e, length=n, start=start, stop=start + n, video=video,
                                       tasks=list(r.get("tasks") or []), data_path=os.path.join(self.root, data)))
             start += n
-
-    def _video_keys(self):
-        return [k for k in self.cameras if self.features[k]["dtype"] == "video"]
-
-    def _video_path(self, **fields):
-        if self.info.get("video_path") is None:
-            raise DatasetError(f"meta/info.json has no 'video_path' but feature {fields['video_key']} is a video")
-        return os.path.join(self.root, self.info["video_path"].format(**fields))
 
     # -- frame table -------------------------------------------------------------------------------------------
     def _read_frames(self):
@@ -565,7 +559,7 @@ class LeRobotFolder:
         for c in t.column_names:
             col = t[c]
             if pa.types.is_fixed_size_list(col.type):
-                flat = col.combine_chunks().flatten().to_numpy(zero_copy_only=False)
+                flat = col.combine_chunks().flatten().to_numpy(zero_copy_only=False)      # (rows * size,)
                 self.columns[c] = flat.reshape(t.num_rows, col.type.list_size)
             elif pa.types.is_list(col.type) or pa.types.is_large_list(col.type):  # variable lists load too (facts L1.1)
                 self.columns[c] = np.asarray(col.to_pylist(), dtype=np.float32 if "float" in str(col.type) else None)
@@ -781,11 +775,11 @@ class DataConfig:
 
     @staticmethod
     def preset(name):
-        if name == "full":
-            return DataConfig()
-        if name == "tiny":  # CPU teaching scale; image size of the tiny model preset
-            return DataConfig(image_size=64, batch_size=8, num_workers=0)
-        raise ValueError(f"unknown data preset {name!r}; use 'full' or 'tiny'")
+        presets = {"full": DataConfig(),      # tiny: CPU teaching scale, image size of the tiny model preset
+                   "tiny": DataConfig(image_size=64, batch_size=8, num_workers=0)}
+        if name not in presets:
+            raise ValueError(f"unknown data preset {name!r}; use 'full' or 'tiny'")
+        return presets[name]
 
 
 PRIMARY_HINTS = ("front", "primary", "top", "up", "image", "high", "main", "side", "laptop", "phone")
@@ -890,7 +884,6 @@ class TrainView:
             self.index += [(e, k) for k in range(len(src))]
         self.stats = check_stats(stats, "the given config") if stats is not None else proprio_stats(
             np.concatenate([self.proprio[e] for e in self.episodes]), cfg.std_floor)
-        self.has_annotations = hasattr(self.ds, "annotations")
 
     def oversample_start(self, frames, repeat):
         """Draw the samples of the first `frames` frames (cfg.fps) of every episode `repeat` times as often. Our
@@ -943,17 +936,12 @@ class TrainView:
             "action_is_pad": torch.from_numpy(self.is_pad[e][k]),
             "episode_index": torch.tensor(int(ep["episode_index"]), dtype=torch.long),
             "frame_index": torch.tensor(f, dtype=torch.long), "task": task}
-        if self.has_annotations:
+        if hasattr(self.ds, "annotations"):
             for name, v in self.ds.annotations(e, [f]).items():
                 item[name] = torch.from_numpy(np.asarray(v[0]))
             if "segmentation" in item:
                 item["segmentation"] = item["segmentation"].long()
         return item
-
-
-def default_workers():
-    """DataLoader workers: one core stays with the training loop; at most 4 (decoding 2 views per item)."""
-    return max(0, min(4, (os.cpu_count() or 1) - 1))
 
 
 def _worker_init(_):
@@ -974,7 +962,7 @@ def make_loaders(root, cfg=None, tokenizer=None, stats=None):
     tr_eps, va_eps = split_episodes(ds.num_episodes, cfg.val_fraction, cfg.seed)
     train = TrainView(ds, cfg, tr_eps, stats=stats, tokenizer=tokenizer)
     val = TrainView(ds, cfg, va_eps, stats=train.stats, tokenizer=train.tokenizer) if va_eps else None
-    nw = default_workers() if cfg.num_workers < 0 else cfg.num_workers
+    nw = max(0, min(4, (os.cpu_count() or 1) - 1)) if cfg.num_workers < 0 else cfg.num_workers  # 4: 2 views/item
     kw = dict(batch_size=cfg.batch_size, num_workers=nw, worker_init_fn=_worker_init if nw else None,
               persistent_workers=nw > 0, prefetch_factor=4 if nw else None)
     g = torch.Generator().manual_seed(cfg.seed)
@@ -1143,10 +1131,8 @@ def _positive(kind, lo):
 
 
 def run_generate(a):
-    cfg = ToyConfig.preset(a.preset)
-    cfg.scale = cfg.scale if a.scale is None else a.scale
-    cfg.image_size = cfg.image_size if a.image_size is None else a.image_size
-    cfg.seed, cfg.keep_failures = a.seed, a.keep_failures
+    cfg = replace(ToyConfig.preset(a.preset), seed=a.seed, keep_failures=a.keep_failures)
+    cfg.scale, cfg.image_size = a.scale or cfg.scale, a.image_size or cfg.image_size   # both > 0 when given
     if a.write_lerobot and os.path.exists(a.write_lerobot):  # check before hours of generation, not after
         raise DatasetError(f"{a.write_lerobot} already exists; choose a new --write-lerobot folder")
     if os.path.isdir(a.out) and os.listdir(a.out) and not os.path.exists(os.path.join(a.out, "index.json")):
