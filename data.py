@@ -279,16 +279,16 @@ def generate(task, out, episodes=None, cfg=None, progress=True, world_kwargs=Non
     world = sim.World(task, seed=cfg.seed, image_size=cfg.image_size, **(world_kwargs or {}))
     meta = dict(asdict(cfg), task=task, world=dict(control_hz=world.control_hz, **(world_kwargs or {})))
     w = ToyWriter(out, task, float(world.control_hz), (cfg.image_size, cfg.image_size), meta)
-    if os.path.exists(os.path.join(out, "index.json")):
-        old = _read_json(os.path.join(out, "index.json"), "")
+    index = os.path.join(out, "index.json")
+    if os.path.exists(index):
+        old = _read_json(index, "")
         if old.get("task") != task or old.get("image_size") != w.index["image_size"]:
             raise DatasetError(f"{out} already holds a {old.get('task')} dataset at {old.get('image_size')} px; "
                                f"choose another --out (nothing was changed)")
         w.index = old
     seed = max([ep["seed"] for ep in w.index["episodes"]], default=cfg.seed * 100000 - 1)   # resume after the last
-    bar = tqdm(total=n_target, initial=len(w.index["episodes"]), desc=f"generate {task}", unit="ep",
-               disable=not progress)
-    failures = 0
+    failures, bar = 0, tqdm(total=n_target, initial=len(w.index["episodes"]), desc=f"generate {task}", unit="ep",
+                            disable=not progress)
     while len(w.index["episodes"]) < n_target:
         seed += 1
         world.reset(seed=seed)
@@ -305,7 +305,7 @@ def generate(task, out, episodes=None, cfg=None, progress=True, world_kwargs=Non
     bar.close()
     w.index["generator"]["expert_failures_redone"] = w.index["generator"].get("expert_failures_redone", 0) + failures
     w.index["seg_labels"] = dict(sim.SEG)
-    _write_json(w.index, os.path.join(out, "index.json"))
+    _write_json(w.index, index)
     return out
 
 
@@ -936,11 +936,8 @@ class TrainView:
             "action_is_pad": torch.from_numpy(self.is_pad[e][k]),
             "episode_index": torch.tensor(int(ep["episode_index"]), dtype=torch.long),
             "frame_index": torch.tensor(f, dtype=torch.long), "task": task}
-        if hasattr(self.ds, "annotations"):
-            for name, v in self.ds.annotations(e, [f]).items():
-                item[name] = torch.from_numpy(np.asarray(v[0]))
-            if "segmentation" in item:
-                item["segmentation"] = item["segmentation"].long()
+        for name, v in (self.ds.annotations(e, [f]) if hasattr(self.ds, "annotations") else {}).items():
+            item[name] = torch.from_numpy(np.asarray(v[0], np.int64 if name == "segmentation" else None))
         return item
 
 
@@ -968,10 +965,8 @@ def make_loaders(root, cfg=None, tokenizer=None, stats=None):
     g = torch.Generator().manual_seed(cfg.seed)
     tl = torch.utils.data.DataLoader(train, shuffle=True, drop_last=len(train) >= cfg.batch_size, generator=g, **kw)
     vl = torch.utils.data.DataLoader(val, shuffle=False, **kw) if val is not None else None
-    conf = train.config_dict()
-    conf.update(train_episodes=[int(ds.episodes[e]["episode_index"]) for e in tr_eps],
-                val_episodes=[int(ds.episodes[e]["episode_index"]) for e in va_eps])
-    return tl, vl, conf
+    return tl, vl, dict(train.config_dict(), train_episodes=[int(ds.episodes[e]["episode_index"]) for e in tr_eps],
+                        val_episodes=[int(ds.episodes[e]["episode_index"]) for e in va_eps])
 
 
 # === 6. Side branches: LeRobot v3.0 export (layout: facts L1.3, L1.6), contact sheet =================================
