@@ -59,16 +59,14 @@ class TimestampError(DatasetError):
     """A video frame or a table timestamp is further than the tolerance from where it should be."""
 
 
-_EXTRAS = {"pyarrow": "reading or writing LeRobot folders needs pyarrow: pip install pyarrow",
-           "av": "decoding or encoding LeRobot videos needs PyAV: pip install av"}
-
-
 def _extra(module):
     """An optional extra (pyarrow, pyarrow.parquet, av), imported where it is first needed."""
     try:
         return importlib.import_module(module)
     except ImportError:
-        raise ImportError(f"{_EXTRAS[module.split('.')[0]]} (or pip install -r requirements-extras.txt)") from None
+        need = {"pyarrow": "reading or writing LeRobot folders needs pyarrow: pip install pyarrow",
+                "av": "decoding or encoding LeRobot videos needs PyAV: pip install av"}[module.split(".")[0]]
+        raise ImportError(f"{need} (or pip install -r requirements-extras.txt)") from None
 
 
 def _read_json(path, what, lines=False):
@@ -156,6 +154,8 @@ TABLE1_EPISODES = {"pickplace-orange": 196, "pickplace-multicolor": 184, "cloth-
                    "cloth-corner-fold": 50}  # thesis Table 1, "Ep." column
 TOY_CAMERAS = {"primary": "observation.images.front", "wrist": "observation.images.wrist"}
 DEFAULT_FEATURES = ("timestamp", "frame_index", "episode_index", "index", "task_index")  # facts L1.1
+INDEX_FEATURES = {k: {"dtype": "float32" if k == "timestamp" else "int64", "shape": [1], "names": None}
+                  for k in DEFAULT_FEATURES}                          # their feature dicts (read-only, shared)
 SO101_JOINTS = ("shoulder_pan", "shoulder_lift", "elbow_flex", "wrist_flex", "wrist_roll", "gripper")  # facts L1.7
 
 
@@ -228,13 +228,7 @@ def toy_features(image_size):
     vec = lambda n, names=None: {"dtype": "float32", "shape": [n], "names": names}
     joints = vec(6, [f"{j}.pos" for j in SO101_JOINTS])                  # LeRobot SO-101 names (facts L1.7)
     return {"observation.state": joints, "action": dict(joints), "observation.ee6d": vec(20), "action.ee6d": vec(20),
-            TOY_CAMERAS["primary"]: cam, TOY_CAMERAS["wrist"]: dict(cam), **_index_features()}
-
-
-def _index_features():
-    """The five bookkeeping columns every LeRobot frame has (facts L1.1), as feature dicts."""
-    return {k: {"dtype": "float32" if k == "timestamp" else "int64", "shape": [1], "names": None}
-            for k in DEFAULT_FEATURES}
+            TOY_CAMERAS["primary"]: cam, TOY_CAMERAS["wrist"]: dict(cam), **INDEX_FEATURES}
 
 
 class ToyWriter:
@@ -332,12 +326,12 @@ class ToyFolder:
         self.fps = float(_need(self.info, "fps", where))
         self.features = _need(self.info, "features", where)
         _split_features(self)
-        self.tasks, self.episodes, self._cache = list(_need(self.info, "tasks", where)), [], {}
+        self.tasks, self.episodes, self._cache, start = list(_need(self.info, "tasks", where)), [], {}, 0
         for r in _need(self.info, "episodes", where):
-            start = self.episodes[-1]["stop"] if self.episodes else 0
-            self.episodes.append(dict(r, start=start, stop=start + int(_need(r, "length", f"{where} episode entry")),
-                                      tasks=[r["instruction"]]))
-        self.num_frames, self.num_episodes = self.episodes[-1]["stop"] if self.episodes else 0, len(self.episodes)
+            n = int(_need(r, "length", f"{where} episode entry"))
+            self.episodes.append(dict(r, start=start, stop=start + n, tasks=[r["instruction"]]))
+            start += n
+        self.num_frames, self.num_episodes = start, len(self.episodes)
 
     def _load(self, e):
         if e not in self._cache:
@@ -436,9 +430,8 @@ def decode_video_frames(path, timestamps, tolerance_s=1e-4):
         _OPEN_VIDEOS.pop((os.getpid(), path), None)
         raise DatasetError(f"cannot decode video {path} near t={ts.min():.4f}s ({type(e).__name__}: {e}); "
                            f"the file is corrupt or truncated, re-download or re-encode it") from None
-    bad = np.nonzero(~(best_dt < tolerance_s))[0]
-    if len(bad):
-        i = bad[0]
+    if not np.all(best_dt < tolerance_s):
+        i = int(np.argmin(best_dt < tolerance_s))                    # the first timestamp without a frame
         near = "no frame at all" if best[i] is None else f"the nearest frame is {best_dt[i]:.4f}s away"
         raise TimestampError(f"video {path}: no frame within {tolerance_s}s of t={ts[i]:.4f}s ({near}); the video "
                              f"and the frame table disagree -- re-encode the video, or pass a larger tolerance "
@@ -694,11 +687,6 @@ def joints_to_ee6d(joints_deg, gripper_closed):
     return out
 
 
-def binarise_gripper(g, threshold):
-    """LeRobot SO-101 gripper reading (0 = closed, 100 = open, facts S2.5) -> 1.0 closed / 0.0 open."""
-    return (np.asarray(g, dtype=np.float32) < threshold).astype(np.float32)
-
-
 def binarise_ee6d(x):
     """ee6d (..., 20) -> a float32 copy with the grippers (dims 9 and 19, 1 = closed) binarised at 0.5; dim 19 stays
     0 where the second arm is absent (10:19 zeros)."""
@@ -739,7 +727,8 @@ def episode_ee6d(ds, e, gripper_threshold):
     if all(list(ds.features[k]["shape"]) == [20] for k in keys):
         return tuple(arr[k].astype(np.float32) for k in keys)
     joints = [arr[k][:, so101_joint_order(ds.features[k], k)] for k in keys]    # (T, 6) degrees + gripper 0..100
-    return tuple(joints_to_ee6d(j[:, :5], binarise_gripper(j[:, 5], gripper_threshold)) for j in joints)
+    # LeRobot SO-101 gripper: 0 = closed, 100 = open (facts S2.5), so closed is below the threshold
+    return tuple(joints_to_ee6d(j[:, :5], (j[:, 5] < gripper_threshold).astype(np.float32)) for j in joints)
 
 
 def gripper_middle(ds):
@@ -1046,7 +1035,7 @@ def write_lerobot(src, out, codec=None):
     meta = {b"huggingface": json.dumps({"info": {"features": hf}}).encode()}  # what `datasets` writes (facts L1.1)
     pq.write_table(pa.table(table).replace_schema_metadata(meta), path("data", "chunk-000", "file-000.parquet"),
                    compression="snappy")
-    features = {**{k: dict(ds.features[k]) for k in vec}, **_index_features()}
+    features = {**{k: dict(ds.features[k]) for k in vec}, **INDEX_FEATURES}
     stats = {k: _feature_stats(v) for k, v in cols.items()}
     for k in ds.cameras:
         frames = np.concatenate([ds.images(k, e, np.arange(ep["length"])) for e, ep in enumerate(ds.episodes)])
