@@ -183,13 +183,12 @@ def expert_succeeded(rec):
 
 
 def record_episode(world, expert):
-    """Run the scripted expert to the end of its plan; -> (arrays for ToyWriter.add, trial record).
-
-    Per frame: observation (images, ee6d state, joints) before the action, the action (ee6d as commanded), and the
-    teachers' annotations of the primary view. Joints in LeRobot units: degrees for the five arm joints
-    (q_lerobot_deg = rad2deg(q_urdf), facts S3.3) and gripper 0-100 with 0 = closed (facts S2.5), from the world's
-    closed fraction. The joint `action` is the next frame's joint state (the leader arm leads the follower by about
-    one frame in LeRobot recordings; the fixture's README shows the same)."""
+    """Run the scripted expert to the end of its plan -> (arrays for ToyWriter.add, trial record). Per frame:
+    observation (images, ee6d state, joints) before the action, the action (ee6d as commanded), and the teachers'
+    annotations of the primary view. Joints in LeRobot units: degrees for the five arm joints (q_lerobot_deg =
+    rad2deg(q_urdf), facts S3.3) and gripper 0-100 with 0 = closed (facts S2.5), from the world's closed fraction.
+    The joint `action` is the next frame's joint state (the leader arm leads the follower by about one frame in
+    LeRobot recordings; the fixture's README shows the same)."""
     rec = {}
     add = lambda k, v: rec.setdefault(k, []).append(v)
     while not expert.done and not world.done:
@@ -267,10 +266,8 @@ def generate(task, out, episodes=None, cfg=None, progress=True, world_kwargs=Non
     import sim
     from tqdm import tqdm
     cfg = cfg or ToyConfig()
-    if task not in sim.TASKS:
-        raise DatasetError(f"unknown task {task!r}; expected one of {sim.TASKS}")
+    world = sim.World(task, seed=cfg.seed, image_size=cfg.image_size, **(world_kwargs or {}))  # refuses unknown tasks
     n_target = episodes if episodes is not None else max(1, int(round(TABLE1_EPISODES[task] * cfg.scale)))
-    world = sim.World(task, seed=cfg.seed, image_size=cfg.image_size, **(world_kwargs or {}))
     meta = dict(asdict(cfg), task=task, world=dict(control_hz=world.control_hz, **(world_kwargs or {})))
     w = ToyWriter(out, task, float(world.control_hz), (cfg.image_size, cfg.image_size), meta)
     index = os.path.join(out, "index.json")
@@ -701,9 +698,8 @@ def check_finite(ds, e, arr):
     NaN statistics, a NaN loss from step 1 and an all-NaN checkpoint)."""
     for k in (k for k in ("observation.state", "action", "observation.ee6d", "action.ee6d") if k in arr):
         v = np.asarray(arr[k], dtype=np.float64).reshape(len(arr[k]), -1)
-        bad = np.nonzero(~np.isfinite(v).all(1))[0]
-        if len(bad):
-            f = int(bad[0])
+        if not np.isfinite(v).all():
+            f = int(np.argmin(np.isfinite(v).all(1)))                      # the first frame with one
             raise DatasetError(f"{ds.root}: {k!r} holds a non-finite value ({v[f][~np.isfinite(v[f])][0]}) at episode "
                                f"{ds.episodes[e]['episode_index']}, frame {f}; repair or drop that episode "
                                f"(training refuses NaN/inf data)")
@@ -800,11 +796,9 @@ def resample_indices(n_frames, src_fps, dst_fps):
 
 
 def chunk_indices(n_frames, src_fps, dst_fps, chunk):
-    """(N samples, chunk) source frames of the future poses of every sample, clamped to the last frame.
-
-    Step j of sample k is the pose j / dst_fps seconds later; past the episode end the index is clamped to the last
-    frame, so the chunk repeats the last pose (as LeRobot's delta_timestamps padding does, facts L1.5).
-    Returns (idx, is_pad)."""
+    """-> (idx, is_pad), both (N samples, chunk): the source frames of every sample's future poses. Step j of sample k
+    is the pose j / dst_fps seconds later; past the episode end the index is clamped to the last frame, so the chunk
+    repeats the last pose (as LeRobot's delta_timestamps padding does, facts L1.5)."""
     k = np.arange(len(resample_indices(n_frames, src_fps, dst_fps)))[:, None] + np.arange(chunk)[None]
     raw = np.round(k * src_fps / dst_fps).astype(np.int64)
     return np.minimum(raw, n_frames - 1), raw > n_frames - 1
@@ -936,10 +930,8 @@ def _worker_init(_):
 
 
 def make_loaders(root, cfg=None, tokenizer=None, stats=None):
-    """Dataset folder -> (train DataLoader, val DataLoader or None, config dict for config.json).
-
-    Split by episode; proprio statistics from the training episodes (unless `stats` is given, e.g. from a checkpoint
-    being resumed or adapted)."""
+    """Dataset folder -> (train DataLoader, val DataLoader or None, config dict for config.json), split by episode;
+    proprio statistics from the training episodes unless `stats` is given (a checkpoint being resumed or adapted)."""
     import torch
     cfg = cfg or DataConfig()
     ds = open_dataset(root, tolerance_s=cfg.tolerance_s)
