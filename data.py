@@ -1,11 +1,10 @@
 """data.py -- datasets for the thesis's policies: toy-world episodes, local LeRobot folders, training batches.
 
-In the order data flows: sim.py's scripted experts -> a toy folder (`generate`: index.json + one uint8 npz per episode
-with per-frame teacher annotations) or a LeRobot folder (v2.1: a parquet/mp4 per episode; v3.0: many episodes per
-file; facts L1.1-L1.8; pyarrow and av are optional extras) -> one reader interface (`open_dataset(dir)`) -> joints to
-ee6d poses -> `TrainView`, the thesis's training samples (thesis §7: 7.5 Hz, 30-step chunks of absolute ee6d poses,
-proprio mean/std normalisation from training statistics) -> `make_loaders`. Side branches: LeRobot v3.0 export, a
-PNG contact sheet.
+Data flow: sim.py's scripted experts -> a toy folder (`generate`: index.json + one uint8 npz per episode with
+per-frame teacher annotations) or a LeRobot folder (v2.1: a parquet/mp4 per episode; v3.0: many episodes per file;
+facts L1.1-L1.8; pyarrow and av are optional extras) -> one reader interface (`open_dataset(dir)`) -> ee6d poses ->
+`TrainView`, the thesis's training samples (thesis §7: 7.5 Hz, 30-step chunks of absolute ee6d poses, proprio
+mean/std normalisation from training statistics) -> `make_loaders`. Side branches: LeRobot v3.0 export, PNG sheet.
 
 Run it:
   python data.py generate --task cloth-corner-box --preset tiny --out data_cache/ccb   # toy world, tiny CPU run
@@ -671,19 +670,6 @@ def so101_joint_order(feat, key):
                            f"pass an ee6d dataset or rename the features") from None
 
 
-def joints_to_ee6d(joints_deg, gripper_closed):
-    """SO-101 joints as LeRobot >= 0.4 stores them -> ee6d (T, 20).
-
-    joints_deg (T, >=5) the five arm joints in degrees, calibration convention of facts S2.5/S3: q_urdf_rad =
-    deg2rad(q_lerobot_deg), no sign or offset; gripper_closed (T,) 0/1. robot.fk gives base_link ->
-    gripper_frame_link; the second arm (10:20) is zeros (docs/conventions.md "Actions")."""
-    from robot import fk, pose_to_ee6d
-    q = np.deg2rad(np.asarray(joints_deg, dtype=np.float64)[:, :5])      # (T, 5) rad
-    out = np.zeros((len(q), 20), dtype=np.float32)
-    out[:, :10] = pose_to_ee6d(fk(q), np.asarray(gripper_closed, dtype=np.float64))  # (T, 10)
-    return out
-
-
 def binarise_ee6d(x):
     """ee6d (..., 20) -> a float32 copy with the grippers (dims 9 and 19, 1 = closed) binarised at 0.5; dim 19 stays
     0 where the second arm is absent (10:19 zeros)."""
@@ -709,8 +695,10 @@ def episode_ee6d(ds, e, gripper_threshold):
     """(proprio source, action source) ee6d (T, 20) float32 of episode position e, gripper binarised.
 
     Toy folders and our LeRobot exports carry `observation.ee6d` / `action.ee6d` (20-D, gripper 1 = closed), used as
-    stored. Joint datasets (`observation.state`, `action`: six SO-101 joints) go through FK; a 20-D `action` is taken
-    as ee6d already."""
+    stored. Joint datasets (`observation.state`, `action`: six SO-101 joints as LeRobot >= 0.4 stores them) go
+    through robot.fk (base_link -> gripper_frame_link) with the calibration convention of facts S2.5/S3: q_urdf_rad =
+    deg2rad(q_lerobot_deg), no sign or offset; the second arm (10:20) is zeros (docs/conventions.md "Actions"). A
+    20-D `action` is taken as ee6d already."""
     arr = ds.episode_arrays(e)
     check_finite(ds, e, arr)
     if "observation.ee6d" in arr and "action.ee6d" in arr:
@@ -722,9 +710,13 @@ def episode_ee6d(ds, e, gripper_threshold):
                                f"and the action (SO-101 joints or ee6d)")
     if all(list(ds.features[k]["shape"]) == [20] for k in keys):
         return tuple(arr[k].astype(np.float32) for k in keys)
-    joints = [arr[k][:, so101_joint_order(ds.features[k], k)] for k in keys]    # (T, 6) degrees + gripper 0..100
-    # LeRobot SO-101 gripper: 0 = closed, 100 = open (facts S2.5), so closed is below the threshold
-    return tuple(joints_to_ee6d(j[:, :5], (j[:, 5] < gripper_threshold).astype(np.float32)) for j in joints)
+    from robot import fk, pose_to_ee6d
+    out = np.zeros((2, len(arr["action"]), 20), dtype=np.float32)              # (state, action), T, 20
+    for i, k in enumerate(keys):
+        j = arr[k][:, so101_joint_order(ds.features[k], k)].astype(np.float64)  # (T, 6) degrees + gripper 0..100
+        # LeRobot SO-101 gripper: 0 = closed, 100 = open (facts S2.5), so closed is below the threshold
+        out[i, :, :10] = pose_to_ee6d(fk(np.deg2rad(j[:, :5])), (j[:, 5] < gripper_threshold).astype(np.float64))
+    return out[0], out[1]
 
 
 def gripper_middle(ds):
