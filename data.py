@@ -3,8 +3,8 @@
 Data flow: sim.py's scripted experts -> a toy folder (`generate`: index.json + one uint8 npz per episode with
 per-frame teacher annotations) or a LeRobot folder (v2.1: a parquet/mp4 per episode; v3.0: many episodes per file;
 facts L1.1-L1.8; pyarrow and av are optional extras) -> one reader interface (`open_dataset(dir)`) -> ee6d poses ->
-`TrainView`, the thesis's training samples (thesis §7: 7.5 Hz, 30-step chunks of absolute ee6d poses, proprio
-mean/std normalisation from training statistics) -> `make_loaders`. Side branches: LeRobot v3.0 export, PNG sheet.
+`TrainView`, the thesis's training samples (thesis §7: 7.5 Hz, 30-step chunks of absolute ee6d poses, proprio mean/std
+normalisation from training statistics) -> `make_loaders`. Side branches: LeRobot v3.0 export, a PNG contact sheet.
 
 Run it:
   python data.py generate --task cloth-corner-box --preset tiny --out data_cache/ccb   # toy world, tiny CPU run
