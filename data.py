@@ -277,22 +277,22 @@ def generate(task, out, episodes=None, cfg=None, progress=True, world_kwargs=Non
                                f"choose another --out (nothing was changed)")
         w.index = old
     seed = max([ep["seed"] for ep in w.index["episodes"]], default=cfg.seed * 100000 - 1)   # resume after the last
-    failures, bar = 0, tqdm(total=n_target, initial=len(w.index["episodes"]), desc=f"generate {task}", unit="ep",
-                            disable=not progress)
-    while len(w.index["episodes"]) < n_target:
-        seed += 1
-        world.reset(seed=seed)
-        arrays, rec = record_episode(world, sim.Expert(world))
-        ok = expert_succeeded(rec)
-        if not ok and not cfg.keep_failures:
-            failures += 1
-            if failures > max(10, n_target):
-                raise RuntimeError(f"the {task} expert failed {failures} times; check sim.py")
-            continue
-        w.add(arrays, world.instruction, seed=seed, layout=json_safe(world.layout), config=str(world.config),
-              score=json_safe(rec), success=bool(ok))
-        bar.update(1)
-    bar.close()
+    failures = 0
+    with tqdm(total=n_target, initial=len(w.index["episodes"]), desc=f"generate {task}", unit="ep",
+              disable=not progress) as bar:
+        while len(w.index["episodes"]) < n_target:
+            seed += 1
+            world.reset(seed=seed)
+            arrays, rec = record_episode(world, sim.Expert(world))
+            ok = expert_succeeded(rec)
+            if not ok and not cfg.keep_failures:
+                failures += 1
+                if failures > max(10, n_target):
+                    raise RuntimeError(f"the {task} expert failed {failures} times; check sim.py")
+                continue
+            w.add(arrays, world.instruction, seed=seed, layout=json_safe(world.layout), config=str(world.config),
+                  score=json_safe(rec), success=bool(ok))
+            bar.update(1)
     w.index["generator"]["expert_failures_redone"] = w.index["generator"].get("expert_failures_redone", 0) + failures
     w.index["seg_labels"] = dict(sim.SEG)
     _write_json(w.index, index)
