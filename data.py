@@ -932,7 +932,7 @@ def make_loaders(root, cfg=None, tokenizer=None, stats=None):
     tr_eps, va_eps = split_episodes(ds.num_episodes, cfg.val_fraction, cfg.seed)
     train = TrainView(ds, cfg, tr_eps, stats=stats, tokenizer=tokenizer)
     val = TrainView(ds, cfg, va_eps, stats=train.stats, tokenizer=train.tokenizer) if va_eps else None
-    nw = max(0, min(4, (os.cpu_count() or 1) - 1)) if cfg.num_workers < 0 else cfg.num_workers  # 4: 2 views/item
+    nw = max(0, min(4, (os.cpu_count() or 1) - 1)) if cfg.num_workers < 0 else cfg.num_workers  # DataConfig
     kw = dict(batch_size=cfg.batch_size, num_workers=nw, worker_init_fn=_worker_init if nw else None,
               persistent_workers=nw > 0, prefetch_factor=4 if nw else None)
     g = torch.Generator().manual_seed(cfg.seed)
