@@ -1,11 +1,10 @@
 """data.py -- datasets for the thesis's policies: toy-world episodes, local LeRobot folders, training batches.
 
-In the order data flows: sim.py's scripted experts -> a toy folder (`generate`: index.json + one uint8 npz per episode
-with per-frame teacher annotations) or a LeRobot folder (v2.1: a parquet/mp4 per episode; v3.0: many episodes per
-file; facts L1.1-L1.8; pyarrow and av are optional extras) -> one reader interface (`open_dataset(dir)`) -> joints to
-ee6d poses -> `TrainView`, the thesis's training samples (thesis §7: 7.5 Hz, 30-step chunks of absolute ee6d poses,
-proprio mean/std normalisation from training statistics) -> `make_loaders`. Side branches: LeRobot v3.0 export, a
-PNG contact sheet.
+Data flow: sim.py's scripted experts -> a toy folder (`generate`: index.json + one uint8 npz per episode with
+per-frame teacher annotations) or a LeRobot folder (v2.1: a parquet/mp4 per episode; v3.0: many episodes per file;
+facts L1.1-L1.8; pyarrow and av are optional extras) -> one reader interface (`open_dataset(dir)`) -> ee6d poses ->
+`TrainView`, the thesis's training samples (thesis §7: 7.5 Hz, 30-step chunks of absolute ee6d poses, proprio mean/std
+normalisation from training statistics) -> `make_loaders`. Side branches: LeRobot v3.0 export, a PNG contact sheet.
 
 Run it:
   python data.py generate --task cloth-corner-box --preset tiny --out data_cache/ccb   # toy world, tiny CPU run
@@ -38,12 +37,13 @@ that section of docs/facts.md; "thesis §7" a section of the thesis.
 """
 import argparse
 import glob
+import importlib
 import io
 import json
 import os
 import shutil
 import sys
-from dataclasses import dataclass, asdict
+from dataclasses import dataclass, asdict, replace
 
 import numpy as np
 
@@ -58,23 +58,14 @@ class TimestampError(DatasetError):
     """A video frame or a table timestamp is further than the tolerance from where it should be."""
 
 
-def _pyarrow():
+def _extra(module):
+    """An optional extra (pyarrow, pyarrow.parquet, av), imported where it is first needed."""
     try:
-        import pyarrow as pa
-        import pyarrow.parquet as pq
-        return pa, pq
+        return importlib.import_module(module)
     except ImportError:
-        raise ImportError("reading or writing LeRobot folders needs pyarrow: pip install pyarrow (or pip install -r "
-                          "requirements-extras.txt)") from None
-
-
-def _av():
-    try:
-        import av
-        return av
-    except ImportError:
-        raise ImportError("decoding or encoding LeRobot videos needs PyAV: pip install av (or pip install -r "
-                          "requirements-extras.txt)") from None
+        need = {"pyarrow": "reading or writing LeRobot folders needs pyarrow: pip install pyarrow",
+                "av": "decoding or encoding LeRobot videos needs PyAV: pip install av"}[module.split(".")[0]]
+        raise ImportError(f"{need} (or pip install -r requirements-extras.txt)") from None
 
 
 def _read_json(path, what, lines=False):
@@ -93,15 +84,17 @@ def _read_json(path, what, lines=False):
     return rows if lines else rows[0]
 
 
-def _read_parquet(path, columns=None):
-    _, pq = _pyarrow()
+def _read_parquet(path, columns=None, schema=False):
+    """A parquet table (or, schema=True, only its schema); missing or corrupt: one clear line."""
+    pq = _extra("pyarrow.parquet")
     if not os.path.exists(path):
         raise DatasetError(f"{path} is missing; the dataset folder is incomplete (was finalize() called?)")
     try:
-        return pq.read_table(path, columns=columns)
+        return pq.read_schema(path) if schema else pq.read_table(path, columns=columns)
     except Exception as e:  # pyarrow raises ArrowInvalid / OSError for truncated or non-parquet files
         raise DatasetError(f"cannot read parquet file {path} ({type(e).__name__}: {e}); the file is corrupt or "
-                           f"truncated (LeRobot writes footers only in finalize()), re-download or re-record it") from None
+                           f"truncated (LeRobot writes footers only in finalize()), re-download or re-record "
+                           f"it") from None
 
 
 def _need(d, key, where):
@@ -137,14 +130,32 @@ def _locate(ds, index):
     return e, index - ds.episodes[e]["start"]
 
 
+def _split_features(ds):
+    ds.cameras = [k for k, f in ds.features.items() if f["dtype"] in ("video", "image")]
+    ds.vector_keys = [k for k, f in ds.features.items()
+                      if f["dtype"] not in ("video", "image", "string") and k not in DEFAULT_FEATURES]
+
+
+def _describe(ds):
+    """The `data.py info` contract: format, counts, fps, tasks, feature shapes (cameras as [H, W, 3] even where an
+    old port declared them channel-first), cameras, episode lengths."""
+    shape = lambda k, s: s[1:] + s[:1] if k in ds.cameras and len(s) == 3 and s[0] == 3 and s[2] != 3 else s
+    return dict(format=ds.format, episodes=ds.num_episodes, frames=ds.num_frames, fps=ds.fps,
+                tasks=[t for t in ds.tasks if t is not None],
+                features={k: shape(k, list(f["shape"])) for k, f in ds.features.items()},
+                robot_type=ds.info.get("robot_type"), cameras=ds.cameras,
+                episode_lengths=[ep["length"] for ep in ds.episodes], has_stats=ds.stats is not None)
+
+
 # === 2. Toy-world folders: sim.py's scripted experts -> index.json + one uint8 npz per episode =======================
 
 TABLE1_EPISODES = {"pickplace-orange": 196, "pickplace-multicolor": 184, "cloth-corner-box": 70,
                    "cloth-corner-fold": 50}  # thesis Table 1, "Ep." column
 TOY_CAMERAS = {"primary": "observation.images.front", "wrist": "observation.images.wrist"}
 DEFAULT_FEATURES = ("timestamp", "frame_index", "episode_index", "index", "task_index")  # facts L1.1
+INDEX_FEATURES = {k: {"dtype": "float32" if k == "timestamp" else "int64", "shape": [1], "names": None}
+                  for k in DEFAULT_FEATURES}                          # their feature dicts (read-only, shared)
 SO101_JOINTS = ("shoulder_pan", "shoulder_lift", "elbow_flex", "wrist_flex", "wrist_roll", "gripper")  # facts L1.7
-JOINT_FEATURE_NAMES = [f"{j}.pos" for j in SO101_JOINTS]  # LeRobot SO-101 names (facts L1.7)
 
 
 @dataclass
@@ -171,13 +182,12 @@ def expert_succeeded(rec):
 
 
 def record_episode(world, expert):
-    """Run the scripted expert to the end of its plan; -> (arrays for ToyWriter.add, trial record).
-
-    Per frame: observation (images, ee6d state, joints) before the action, the action (ee6d as commanded), and the
-    teachers' annotations of the primary view. Joints in LeRobot units: degrees for the five arm joints
-    (q_lerobot_deg = rad2deg(q_urdf), facts S3.3) and gripper 0-100 with 0 = closed (facts S2.5), from the world's
-    closed fraction. The joint `action` is the next frame's joint state (the leader arm leads the follower by about
-    one frame in LeRobot recordings; the fixture's README shows the same)."""
+    """Run the scripted expert to the end of its plan -> (arrays for ToyWriter.add, trial record). Per frame:
+    observation (images, ee6d state, joints) before the action, the action (ee6d as commanded), and the teachers'
+    annotations of the primary view. Joints in LeRobot units: degrees for the five arm joints (q_lerobot_deg =
+    rad2deg(q_urdf), facts S3.3) and gripper 0-100 with 0 = closed (facts S2.5), from the world's closed fraction.
+    The joint `action` is the next frame's joint state (the leader arm leads the follower by about one frame in
+    LeRobot recordings; the fixture's README shows the same)."""
     rec = {}
     add = lambda k, v: rec.setdefault(k, []).append(v)
     while not expert.done and not world.done:
@@ -212,18 +222,11 @@ def record_episode(world, expert):
 def toy_features(image_size):
     """Feature table of a toy folder (and of its LeRobot export): LeRobot-style joints (degrees, gripper 0-100,
     0 = closed) plus the exact ee6d poses the world used, so no FK round trip is needed to train on it."""
-    H, W = image_size
-    cam = {"dtype": "image", "shape": [H, W, 3], "names": ["height", "width", "channels"]}
+    cam = {"dtype": "image", "shape": [*image_size, 3], "names": ["height", "width", "channels"]}
     vec = lambda n, names=None: {"dtype": "float32", "shape": [n], "names": names}
-    f = {"observation.state": vec(6, JOINT_FEATURE_NAMES), "action": vec(6, JOINT_FEATURE_NAMES),
-         "observation.ee6d": vec(20), "action.ee6d": vec(20), TOY_CAMERAS["primary"]: cam,
-         TOY_CAMERAS["wrist"]: dict(cam)}
-    f.update({k: _scalar_feature("float32" if k == "timestamp" else "int64") for k in DEFAULT_FEATURES})
-    return f
-
-
-def _scalar_feature(dtype):
-    return {"dtype": dtype, "shape": [1], "names": None}
+    joints = vec(6, [f"{j}.pos" for j in SO101_JOINTS])                  # LeRobot SO-101 names (facts L1.7)
+    return {"observation.state": joints, "action": dict(joints), "observation.ee6d": vec(20), "action.ee6d": vec(20),
+            TOY_CAMERAS["primary"]: cam, TOY_CAMERAS["wrist"]: dict(cam), **INDEX_FEATURES}
 
 
 class ToyWriter:
@@ -262,47 +265,44 @@ def generate(task, out, episodes=None, cfg=None, progress=True, world_kwargs=Non
     import sim
     from tqdm import tqdm
     cfg = cfg or ToyConfig()
-    if task not in sim.TASKS:
-        raise DatasetError(f"unknown task {task!r}; expected one of {sim.TASKS}")
+    world = sim.World(task, seed=cfg.seed, image_size=cfg.image_size, **(world_kwargs or {}))  # refuses unknown tasks
     n_target = episodes if episodes is not None else max(1, int(round(TABLE1_EPISODES[task] * cfg.scale)))
-    world = sim.World(task, seed=cfg.seed, image_size=cfg.image_size, **(world_kwargs or {}))
     meta = dict(asdict(cfg), task=task, world=dict(control_hz=world.control_hz, **(world_kwargs or {})))
     w = ToyWriter(out, task, float(world.control_hz), (cfg.image_size, cfg.image_size), meta)
-    if os.path.exists(os.path.join(out, "index.json")):
-        old = _read_json(os.path.join(out, "index.json"), "")
+    index = os.path.join(out, "index.json")
+    if os.path.exists(index):
+        old = _read_json(index, "")
         if old.get("task") != task or old.get("image_size") != w.index["image_size"]:
             raise DatasetError(f"{out} already holds a {old.get('task')} dataset at {old.get('image_size')} px; "
                                f"choose another --out (nothing was changed)")
         w.index = old
     seed = max([ep["seed"] for ep in w.index["episodes"]], default=cfg.seed * 100000 - 1)   # resume after the last
-    bar = tqdm(total=n_target, initial=len(w.index["episodes"]), desc=f"generate {task}", unit="ep",
-               disable=not progress)
     failures = 0
-    while len(w.index["episodes"]) < n_target:
-        seed += 1
-        world.reset(seed=seed)
-        arrays, rec = record_episode(world, sim.Expert(world))
-        ok = expert_succeeded(rec)
-        if not ok and not cfg.keep_failures:
-            failures += 1
-            if failures > max(10, n_target):
-                raise RuntimeError(f"the {task} expert failed {failures} times; check sim.py")
-            continue
-        w.add(arrays, world.instruction, seed=seed, layout=json_safe(world.layout), config=str(world.config),
-              score=json_safe(rec), success=bool(ok))
-        bar.update(1)
-    bar.close()
+    with tqdm(total=n_target, initial=len(w.index["episodes"]), desc=f"generate {task}", unit="ep",
+              disable=not progress) as bar:
+        while len(w.index["episodes"]) < n_target:
+            seed += 1
+            world.reset(seed=seed)
+            arrays, rec = record_episode(world, sim.Expert(world))
+            ok = expert_succeeded(rec)
+            if not ok and not cfg.keep_failures:
+                failures += 1
+                if failures > max(10, n_target):
+                    raise RuntimeError(f"the {task} expert failed {failures} times; check sim.py")
+                continue
+            w.add(arrays, world.instruction, seed=seed, layout=json_safe(world.layout), config=str(world.config),
+                  score=json_safe(rec), success=bool(ok))
+            bar.update(1)
     w.index["generator"]["expert_failures_redone"] = w.index["generator"].get("expert_failures_redone", 0) + failures
     w.index["seg_labels"] = dict(sim.SEG)
-    _write_json(w.index, os.path.join(out, "index.json"))
+    _write_json(w.index, index)
     return out
 
 
 def generate_toy(task, out, episodes=None, preset="tiny", seed=0, **world_kwargs):
     """generate() with a named ToyConfig preset (bench.py's entry point)."""
-    cfg = ToyConfig.preset(preset)
-    cfg.seed = seed
-    return generate(task, out, episodes, cfg, progress=False, world_kwargs=world_kwargs or None)
+    return generate(task, out, episodes, replace(ToyConfig.preset(preset), seed=seed), progress=False,
+                    world_kwargs=world_kwargs or None)
 
 
 class ToyFolder:
@@ -322,12 +322,12 @@ class ToyFolder:
         self.fps = float(_need(self.info, "fps", where))
         self.features = _need(self.info, "features", where)
         _split_features(self)
-        self.tasks, self.episodes, self._cache = list(_need(self.info, "tasks", where)), [], {}
+        self.tasks, self.episodes, self._cache, start = list(_need(self.info, "tasks", where)), [], {}, 0
         for r in _need(self.info, "episodes", where):
-            start = self.episodes[-1]["stop"] if self.episodes else 0
-            self.episodes.append(dict(r, start=start, stop=start + int(_need(r, "length", f"{where} episode entry")),
-                                      tasks=[r["instruction"]]))
-        self.num_frames, self.num_episodes = self.episodes[-1]["stop"] if self.episodes else 0, len(self.episodes)
+            n = int(_need(r, "length", f"{where} episode entry"))
+            self.episodes.append(dict(r, start=start, stop=start + n, tasks=[r["instruction"]]))
+            start += n
+        self.num_frames, self.num_episodes = start, len(self.episodes)
 
     def _load(self, e):
         if e not in self._cache:
@@ -349,7 +349,6 @@ class ToyFolder:
     def load_all(self):
         for e in range(self.num_episodes):
             self._load(e)
-        return self
 
     def task_of(self, index):
         return self.episodes[self.locate(index)[0]]["instruction"]
@@ -368,36 +367,8 @@ class ToyFolder:
         z, fr = self._load(e), np.asarray(frames, dtype=np.int64)
         return {k[len("annotations."):]: z[k][fr] for k in z if k.startswith("annotations.")}
 
-    def frame(self, index):
-        return _frame(self, index)
-
     def describe(self):
-        return dict(_describe(self, {k: list(f["shape"]) for k, f in self.features.items()}),
-                    annotations=self.info.get("annotations", []))
-
-
-def _split_features(ds):
-    ds.cameras = [k for k, f in ds.features.items() if f["dtype"] in ("video", "image")]
-    ds.vector_keys = [k for k, f in ds.features.items()
-                      if f["dtype"] not in ("video", "image", "string") and k not in DEFAULT_FEATURES]
-
-
-def _frame(ds, index):
-    """One raw frame: index, episode_index, frame_index, timestamp, task, vectors (as stored), cameras uint8."""
-    e, f = ds.locate(index)
-    arr = ds.episode_arrays(e)
-    return dict(index=int(index), episode_index=int(ds.episodes[e]["episode_index"]), frame_index=int(f),
-                timestamp=float(arr["timestamp"][f]), task=ds.task_of(index),
-                vectors={k: arr[k][f] for k in ds.vector_keys + ["frame_index", "episode_index", "index", "task_index"]
-                         if k in arr},
-                cameras={k: ds.images(k, e, [f])[0] for k in ds.cameras})
-
-
-def _describe(ds, features):
-    return dict(format=ds.format, episodes=ds.num_episodes, frames=ds.num_frames, fps=ds.fps,
-                tasks=[t for t in ds.tasks if t is not None], features=features,
-                robot_type=ds.info.get("robot_type"), cameras=ds.cameras,
-                episode_lengths=[ep["length"] for ep in ds.episodes], has_stats=ds.stats is not None)
+        return dict(_describe(self), annotations=self.info.get("annotations", []))
 
 
 # === 3. LeRobot folders, v2.1 and v3.0 (facts L1.2, L1.3); videos decoded with PyAV, LeRobot's tolerance (1e-4 s) ====
@@ -406,22 +377,20 @@ _OPEN_VIDEOS = {}  # (pid, path) -> av container: reopened after a DataLoader fo
 
 
 def _open_video(path):
-    av = _av()
+    av = _extra("av")
     key = (os.getpid(), path)
     if key not in _OPEN_VIDEOS:
         if not os.path.exists(path):
             raise DatasetError(f"video {path} is missing; the dataset folder is incomplete")
         try:
             c = av.open(path)
-            if not c.streams.video:
-                raise DatasetError(f"{path} has no video stream")
-            c.streams.video[0].thread_type = "NONE"          # parallelism comes from the DataLoader workers
-            c.streams.video[0].codec_context.thread_count = 1
-        except DatasetError:
-            raise
         except Exception as e:
             raise DatasetError(f"cannot open video {path} ({type(e).__name__}: {e}); the file is corrupt, "
                                f"re-download or re-encode it") from None
+        if not c.streams.video:
+            raise DatasetError(f"{path} has no video stream")
+        c.streams.video[0].thread_type = "NONE"          # parallelism comes from the DataLoader workers
+        c.streams.video[0].codec_context.thread_count = 1
         if len(_OPEN_VIDEOS) > 16:  # keep a few decoders open (one av.open per item is slow, facts L1.6)
             _OPEN_VIDEOS.pop(next(iter(_OPEN_VIDEOS))).close()
         _OPEN_VIDEOS[key] = c
@@ -457,9 +426,8 @@ def decode_video_frames(path, timestamps, tolerance_s=1e-4):
         _OPEN_VIDEOS.pop((os.getpid(), path), None)
         raise DatasetError(f"cannot decode video {path} near t={ts.min():.4f}s ({type(e).__name__}: {e}); "
                            f"the file is corrupt or truncated, re-download or re-encode it") from None
-    bad = np.nonzero(~(best_dt < tolerance_s))[0]
-    if len(bad):
-        i = bad[0]
+    if not np.all(best_dt < tolerance_s):
+        i = int(np.argmin(best_dt < tolerance_s))                    # the first timestamp without a frame
         near = "no frame at all" if best[i] is None else f"the nearest frame is {best_dt[i]:.4f}s away"
         raise TimestampError(f"video {path}: no frame within {tolerance_s}s of t={ts[i]:.4f}s ({near}); the video "
                              f"and the frame table disagree -- re-encode the video, or pass a larger tolerance "
@@ -471,10 +439,10 @@ class LeRobotFolder:
     """A local LeRobot dataset folder. Frame table in RAM (numbers only), images decoded on demand.
 
     Attributes: format ("lerobot-v2.1" | "lerobot-v3.0"), info, fps, features (name -> feature dict), tasks (list,
-    task_index order), episodes (dicts: episode_index, length, start, stop, tasks, per-camera video file and
-    from_timestamp), stats (dict or None), cameras (features of dtype video/image), num_frames, num_episodes."""
+    task_index order), episodes (dicts: episode_index, length, start, stop, tasks, data_path, per-camera video file
+    and from_timestamp), stats (dict or None), cameras (features of dtype video/image), num_frames, num_episodes."""
 
-    locate = _locate
+    locate, describe = _locate, _describe
 
     def __init__(self, root, tolerance_s=1e-4):
         self.root, self.tolerance_s = os.path.abspath(root), tolerance_s
@@ -493,25 +461,23 @@ class LeRobotFolder:
         _split_features(self)
         sp = os.path.join(self.root, "meta", "stats.json")
         self.stats = _read_json(sp, "") if os.path.exists(sp) else None  # missing stats are tolerated (facts L1.8)
-        self._read_meta_v3() if self.format == "lerobot-v3.0" else self._read_meta_v2()
+        self._read_episodes(*(self._meta_v3() if self.format == "lerobot-v3.0" else self._meta_v2()))
         self._read_frames()
 
-    # -- metadata ----------------------------------------------------------------------------------------------
-    def _read_meta_v3(self):
-        t = _read_parquet(os.path.join(self.root, "meta", "tasks.parquet"))
+    # -- metadata: (task_index, task) pairs and episode rows, then one episode list for both versions ----------
+    def _meta_v3(self):
+        meta = os.path.join(self.root, "meta")
+        t = _read_parquet(os.path.join(meta, "tasks.parquet"))
         cols = t.column_names
         if "task_index" not in cols:
             raise DatasetError(f"{self.root}/meta/tasks.parquet has no column 'task_index'")
         # The task string is the pandas index: 'task' (LeRobot 0.6) or '__index_level_0__' (0.4); facts L1.3.
-        tcol = next((c for c in ("task", "__index_level_0__") if c in cols), None)
-        if tcol is None:
-            meta = json.loads((t.schema.metadata or {}).get(b"pandas", b"{}"))
-            tcol = next((c for c in meta.get("index_columns", []) if isinstance(c, str) and c in cols), None)
+        index = json.loads((t.schema.metadata or {}).get(b"pandas", b"{}")).get("index_columns", [])
+        tcol = next((c for c in ["task", "__index_level_0__", *index] if isinstance(c, str) and c in cols), None)
         if tcol is None:
             raise DatasetError(f"{self.root}/meta/tasks.parquet has no task-string column ('task' or "
                                f"'__index_level_0__'); columns are {cols}")
-        self.tasks = self._task_list(t["task_index"].to_pylist(), t[tcol].to_pylist())
-        files = sorted(glob.glob(os.path.join(self.root, "meta", "episodes", "*", "*.parquet")))
+        files = sorted(glob.glob(os.path.join(meta, "episodes", "*", "*.parquet")))
         if not files:
             raise DatasetError(f"{self.root}/meta/episodes/chunk-*/file-*.parquet is missing; a v3.0 folder lists "
                                f"its episodes there")
@@ -519,83 +485,62 @@ class LeRobotFolder:
         for p in files:
             tab = _read_parquet(p)
             rows += tab.select([c for c in tab.column_names if not c.startswith("stats/")]).to_pylist()  # facts L1.3
-        rows.sort(key=lambda r: _need(r, "episode_index", "meta/episodes row"))
-        self.episodes, start = [], 0
-        for r in rows:
-            e, w = int(r["episode_index"]), f"meta/episodes row of episode {r['episode_index']}"
-            n = int(_need(r, "length", w))
-            # start/stop = row positions in the concatenated data files (= dataset_from/to_index in a complete
-            # folder; rows are checked against episode_index/frame_index in _read_frames)
-            a, b = r.get("dataset_from_index"), r.get("dataset_to_index")
-            if a is not None and b is not None and int(b) - int(a) != n:
-                raise DatasetError(f"episode {e}: length {n} but index range [{a}, {b}) in meta/episodes; the "
-                                   f"metadata is inconsistent")
-            video = {k: (self._video_path(chunk_index=int(_need(r, f"videos/{k}/chunk_index", w)),
-                                          file_index=int(_need(r, f"videos/{k}/file_index", w)), video_key=k),
-                         float(_need(r, f"videos/{k}/from_timestamp", w))) for k in self._video_keys()}
-            self.episodes.append(dict(episode_index=e, length=n, start=start, stop=start + n, video=video,
-                                      tasks=list(r.get("tasks") or []),
-                                      data_file=(int(r.get("data/chunk_index", 0)), int(r.get("data/file_index", 0)))))
-            start += n
+        return zip(t["task_index"].to_pylist(), t[tcol].to_pylist()), rows, "meta/episodes"
 
-    def _read_meta_v2(self):
-        rows = _read_json(os.path.join(self.root, "meta", "tasks.jsonl"), "a v2.1 folder lists its tasks there", True)
-        self.tasks = self._task_list([_need(r, "task_index", "meta/tasks.jsonl row") for r in rows],
-                                     [_need(r, "task", "meta/tasks.jsonl row") for r in rows])
+    def _meta_v2(self):
+        tasks = _read_json(os.path.join(self.root, "meta", "tasks.jsonl"), "a v2.1 folder lists its tasks there", True)
         rows = _read_json(os.path.join(self.root, "meta", "episodes.jsonl"), "a v2.1 folder lists its episodes there",
                           True)
-        rows.sort(key=lambda r: _need(r, "episode_index", "meta/episodes.jsonl row"))
-        chunks, dpath = int(self.info.get("chunks_size", 1000)), _need(self.info, "data_path", "meta/info.json")
+        return ([(_need(r, "task_index", "meta/tasks.jsonl row"), _need(r, "task", "meta/tasks.jsonl row"))
+                 for r in tasks], rows, "meta/episodes.jsonl")
+
+    def _read_episodes(self, tasks, rows, where):
+        tasks = {int(i): s for i, s in tasks}
+        self.tasks = [tasks.get(i) for i in range(max(tasks, default=-1) + 1)]        # task_index order, gaps None
+        v3, chunks = self.format == "lerobot-v3.0", int(self.info.get("chunks_size", 1000))
+        dpath = _need(self.info, "data_path", "meta/info.json")
+        videos = [k for k in self.cameras if self.features[k]["dtype"] == "video"]
+        if videos and self.info.get("video_path") is None:
+            raise DatasetError(f"meta/info.json has no 'video_path' but feature {videos[0]} is a video")
+        video_file = lambda **fields: os.path.join(self.root, self.info["video_path"].format(**fields))
+        rows.sort(key=lambda r: _need(r, "episode_index", f"{where} row"))
         self.episodes, start = [], 0
         for r in rows:
-            e = int(r["episode_index"])
-            n = int(_need(r, "length", f"meta/episodes.jsonl row of episode {e}"))
-            video = {k: (self._video_path(episode_chunk=e // chunks, video_key=k, episode_index=e), 0.0)
-                     for k in self._video_keys()}                  # each v2.1 mp4 starts at t=0 (facts L1.2)
+            e, w = int(r["episode_index"]), f"{where} row of episode {r['episode_index']}"
+            n = int(_need(r, "length", w))
+            if v3:  # episodes share files: a chunk/file index each, and a window of the camera's mp4
+                a, b = r.get("dataset_from_index"), r.get("dataset_to_index")
+                if a is not None and b is not None and int(b) - int(a) != n:
+                    raise DatasetError(f"episode {e}: length {n} but index range [{a}, {b}) in meta/episodes; the "
+                                       f"metadata is inconsistent")
+                data = dpath.format(chunk_index=int(r.get("data/chunk_index", 0)),
+                                    file_index=int(r.get("data/file_index", 0)))
+                video = {k: (video_file(chunk_index=int(_need(r, f"videos/{k}/chunk_index", w)),
+                                        file_index=int(_need(r, f"videos/{k}/file_index", w)), video_key=k),
+                             float(_need(r, f"videos/{k}/from_timestamp", w))) for k in videos}
+            else:   # one parquet and one mp4 per episode; each v2.1 mp4 starts at t=0 (facts L1.2)
+                data = dpath.format(episode_chunk=e // chunks, episode_index=e)
+                video = {k: (video_file(episode_chunk=e // chunks, video_key=k, episode_index=e), 0.0)
+                         for k in videos}
+            # start/stop = row positions in the concatenated data files (= dataset_from/to_index in a complete
+            # folder; rows are checked against episode_index/frame_index in _read_frames)
             self.episodes.append(dict(episode_index=e, length=n, start=start, stop=start + n, video=video,
-                                      tasks=list(r.get("tasks") or []), data_path=os.path.join(
-                                          self.root, dpath.format(episode_chunk=e // chunks, episode_index=e))))
+                                      tasks=list(r.get("tasks") or []), data_path=os.path.join(self.root, data)))
             start += n
 
-    def _video_keys(self):
-        return [k for k in self.cameras if self.features[k]["dtype"] == "video"]
-
-    def _video_path(self, **fields):
-        if self.info.get("video_path") is None:
-            raise DatasetError(f"meta/info.json has no 'video_path' but feature {fields['video_key']} is a video")
-        return os.path.join(self.root, self.info["video_path"].format(**fields))
-
-    @staticmethod
-    def _task_list(idx, names):
-        tasks = [None] * (max(idx) + 1 if idx else 0)
-        for i, s in zip(idx, names):
-            tasks[int(i)] = s
-        return tasks
-
     # -- frame table -------------------------------------------------------------------------------------------
-    def _data_files(self):
-        if self.format == "lerobot-v2.1":
-            return [ep["data_path"] for ep in self.episodes]
-        tmpl = _need(self.info, "data_path", "meta/info.json")
-        paths = [os.path.join(self.root, tmpl.format(chunk_index=ep["data_file"][0], file_index=ep["data_file"][1]))
-                 for ep in self.episodes]
-        return list(dict.fromkeys(paths))                                 # in order, each file once
-
     def _read_frames(self):
-        pa, pq = _pyarrow()
+        pa = _extra("pyarrow")
         image_keys = [k for k in self.cameras if self.features[k]["dtype"] == "image"]
         tables, self._image_src = [], []  # image columns: (file, row offset in file) per global row
-        for p in self._data_files():
-            try:
-                names = pq.read_schema(p).names if os.path.exists(p) else None
-            except Exception:
-                names = None  # _read_parquet below gives the clear error
-            t = _read_parquet(p, columns=None if names is None else [c for c in names if c not in image_keys])
+        for p in dict.fromkeys(ep["data_path"] for ep in self.episodes):  # in order, each file once
+            names = _read_parquet(p, schema=True).names
             missing = [k for k in ("episode_index", "frame_index", "timestamp", *self.vector_keys, *image_keys)
-                       if k not in (names or t.column_names)]
+                       if k not in names]
             if missing:
                 raise DatasetError(f"{p} has no column {missing[0]!r} although meta/info.json declares it; "
                                    f"the data file and the metadata disagree")
+            t = _read_parquet(p, columns=[c for c in names if c not in image_keys])
             self._image_src += [(p, i) for i in range(t.num_rows)]  # PNG bytes are read lazily, a row group at a time
             tables.append(t)
         t = pa.concat_tables(tables, promote_options="default") if len(tables) > 1 else tables[0]
@@ -603,7 +548,7 @@ class LeRobotFolder:
         for c in t.column_names:
             col = t[c]
             if pa.types.is_fixed_size_list(col.type):
-                flat = col.combine_chunks().flatten().to_numpy(zero_copy_only=False)
+                flat = col.combine_chunks().flatten().to_numpy(zero_copy_only=False)      # (rows * size,)
                 self.columns[c] = flat.reshape(t.num_rows, col.type.list_size)
             elif pa.types.is_list(col.type) or pa.types.is_large_list(col.type):  # variable lists load too (facts L1.1)
                 self.columns[c] = np.asarray(col.to_pylist(), dtype=np.float32 if "float" in str(col.type) else None)
@@ -653,18 +598,16 @@ class LeRobotFolder:
 
     def _png(self, path, row, key):
         from PIL import Image
-        _, pq = _pyarrow()
+        pq = _extra("pyarrow.parquet")
         cache = self.__dict__.setdefault("_rg_cache", {})
         lo, hi, vals = cache.get((path, key), (0, 0, None))
         if not lo <= row < hi:                          # read one row group at a time (PNG bytes can be large)
-            pf, lo = pq.ParquetFile(path), 0
-            for g in range(pf.metadata.num_row_groups):
-                hi = lo + pf.metadata.row_group(g).num_rows
-                if row < hi:
-                    vals = pf.read_row_group(g, columns=[key])[key].to_pylist()
-                    cache[(path, key)] = (lo, hi, vals)
-                    break
-                lo = hi
+            pf = pq.ParquetFile(path)
+            ends = np.cumsum([pf.metadata.row_group(g).num_rows for g in range(pf.metadata.num_row_groups)])
+            g = int(np.searchsorted(ends, row, side="right"))   # the row group holding `row`
+            lo, hi = (int(ends[g - 1]) if g else 0), int(ends[g])
+            vals = pf.read_row_group(g, columns=[key])[key].to_pylist()
+            cache[(path, key)] = (lo, hi, vals)
         v = vals[row - lo]
         b = v.get("bytes") if isinstance(v, dict) else v
         if b is None and isinstance(v, dict) and v.get("path"):
@@ -679,15 +622,6 @@ class LeRobotFolder:
             raise DatasetError(f"cannot decode the image stored at {where} ({type(e).__name__}: {e}); corrupt image "
                                f"bytes") from None
 
-    def frame(self, index):
-        return _frame(self, index)
-
-    def describe(self):
-        def shape(k, f):  # cameras as [H, W, 3] even where an old port declared them channel-first
-            s = list(f["shape"])
-            return s[1:] + s[:1] if k in self.cameras and len(s) == 3 and s[0] == 3 and s[2] != 3 else s
-        return _describe(self, {k: shape(k, f) for k, f in self.features.items()})
-
 
 def open_dataset(root, tolerance_s=1e-4):
     """Any dataset folder -> a reader (ToyFolder or LeRobotFolder) with the same access methods."""
@@ -701,14 +635,17 @@ def open_dataset(root, tolerance_s=1e-4):
 
 
 def frame_summary(ds, index):
-    """The `data.py frame` contract (docs/conventions.md "Command-line contracts"): a raw frame by global index with
-    camera shapes and mean colours."""
-    fr = ds.frame(index)
-    out = {k: fr[k] for k in ("index", "episode_index", "frame_index", "timestamp", "task")}
-    out.update({k: np.asarray(v).tolist() for k, v in fr["vectors"].items()})
-    out["cameras"] = {k: {"shape": list(img.shape), "mean_rgb": [round(float(m), 3) for m in
-                                                                 img.reshape(-1, img.shape[-1]).mean(0)]}
-                      for k, img in fr["cameras"].items()}
+    """The `data.py frame` contract (docs/conventions.md "Command-line contracts"): one raw frame by global index,
+    its vectors as stored, its cameras as shapes and mean colours."""
+    e, f = ds.locate(index)
+    arr = ds.episode_arrays(e)
+    out = dict(index=int(index), episode_index=int(ds.episodes[e]["episode_index"]), frame_index=int(f),
+               timestamp=float(arr["timestamp"][f]), task=ds.task_of(index))
+    out.update({k: arr[k][f].tolist() for k in ds.vector_keys + ["frame_index", "episode_index", "index", "task_index"]
+                if k in arr})
+    images = {k: ds.images(k, e, [f])[0] for k in ds.cameras}                     # uint8 (H, W, 3) each
+    out["cameras"] = {k: {"shape": list(v.shape), "mean_rgb": [round(float(m), 3) for m in v.reshape(-1, 3).mean(0)]}
+                      for k, v in images.items()}
     return out
 
 
@@ -733,34 +670,22 @@ def so101_joint_order(feat, key):
                            f"pass an ee6d dataset or rename the features") from None
 
 
-def joints_to_ee6d(joints_deg, gripper_closed):
-    """SO-101 joints as LeRobot >= 0.4 stores them -> ee6d (T, 20).
-
-    joints_deg (T, >=5) the five arm joints in degrees, calibration convention of facts S2.5/S3: q_urdf_rad =
-    deg2rad(q_lerobot_deg), no sign or offset; gripper_closed (T,) 0/1. robot.fk gives base_link ->
-    gripper_frame_link; the second arm (10:20) is zeros (docs/conventions.md "Actions")."""
-    from robot import fk, pose_to_ee6d
-    q = np.deg2rad(np.asarray(joints_deg, dtype=np.float64)[:, :5])      # (T, 5) rad
-    out = np.zeros((len(q), 20), dtype=np.float32)
-    out[:, :10] = pose_to_ee6d(fk(q), np.asarray(gripper_closed, dtype=np.float64))  # (T, 10)
-    return out
+def binarise_ee6d(x):
+    """ee6d (..., 20) -> a float32 copy with the grippers (dims 9 and 19, 1 = closed) binarised at 0.5; dim 19 stays
+    0 where the second arm is absent (10:19 zeros)."""
+    x = np.array(x, dtype=np.float32)
+    x[..., 9] = x[..., 9] > 0.5
+    x[..., 19] = (x[..., 19] > 0.5) & np.any(x[..., 10:19] != 0, axis=-1)
+    return x
 
 
-def binarise_gripper(g, threshold, closed_below=True):
-    """Gripper reading -> 1.0 closed / 0.0 open. LeRobot SO-101: 0 = closed, 100 = open (facts S2.5), so closed
-    means below the threshold; ee6d values (1 = closed) use closed_below=False."""
-    g = np.asarray(g, dtype=np.float32)
-    return ((g < threshold) if closed_below else (g > threshold)).astype(np.float32)
-
-
-def check_finite(ds, e, arr, keys=("observation.state", "action", "observation.ee6d", "action.ee6d")):
+def check_finite(ds, e, arr):
     """Refuse NaN / inf where data enters training, naming the field and the frame (one NaN in a state once gave
     NaN statistics, a NaN loss from step 1 and an all-NaN checkpoint)."""
-    for k in (k for k in keys if k in arr):
+    for k in (k for k in ("observation.state", "action", "observation.ee6d", "action.ee6d") if k in arr):
         v = np.asarray(arr[k], dtype=np.float64).reshape(len(arr[k]), -1)
-        bad = np.nonzero(~np.isfinite(v).all(1))[0]
-        if len(bad):
-            f = int(bad[0])
+        if not np.isfinite(v).all():
+            f = int(np.argmin(np.isfinite(v).all(1)))                      # the first frame with one
             raise DatasetError(f"{ds.root}: {k!r} holds a non-finite value ({v[f][~np.isfinite(v[f])][0]}) at episode "
                                f"{ds.episodes[e]['episode_index']}, frame {f}; repair or drop that episode "
                                f"(training refuses NaN/inf data)")
@@ -770,26 +695,27 @@ def episode_ee6d(ds, e, gripper_threshold):
     """(proprio source, action source) ee6d (T, 20) float32 of episode position e, gripper binarised.
 
     Toy folders and our LeRobot exports carry `observation.ee6d` / `action.ee6d` (20-D, gripper 1 = closed), used as
-    stored. Joint datasets (`observation.state`, `action`: six SO-101 joints) go through FK; a 20-D `action` is taken
-    as ee6d already."""
+    stored. Joint datasets (`observation.state`, `action`: six SO-101 joints as LeRobot >= 0.4 stores them) go
+    through robot.fk (base_link -> gripper_frame_link) with the calibration convention of facts S2.5/S3: q_urdf_rad =
+    deg2rad(q_lerobot_deg), no sign or offset; the second arm (10:20) is zeros (docs/conventions.md "Actions"). A
+    20-D `action` is taken as ee6d already."""
     arr = ds.episode_arrays(e)
     check_finite(ds, e, arr)
     if "observation.ee6d" in arr and "action.ee6d" in arr:
-        s, a = arr["observation.ee6d"].astype(np.float32).copy(), arr["action.ee6d"].astype(np.float32).copy()
-        for v in (s, a):
-            v[:, 9] = binarise_gripper(v[:, 9], 0.5, closed_below=False)
-            v[:, 19] = 0.0 if not np.any(v[:, 10:19]) else binarise_gripper(v[:, 19], 0.5, closed_below=False)
-        return s, a
-    for k in ("observation.state", "action"):
+        return binarise_ee6d(arr["observation.ee6d"]), binarise_ee6d(arr["action.ee6d"])
+    keys = ("observation.state", "action")
+    for k in keys:
         if k not in arr:
             raise DatasetError(f"{ds.root}: feature {k!r} is missing; a training dataset needs the robot state "
                                f"and the action (SO-101 joints or ee6d)")
-    if list(ds.features["action"]["shape"]) == [20] and list(ds.features["observation.state"]["shape"]) == [20]:
-        return arr["observation.state"].astype(np.float32), arr["action"].astype(np.float32)
-    out = []
-    for k in ("observation.state", "action"):
-        j = arr[k][:, so101_joint_order(ds.features[k], k)]           # (T, 6) degrees + gripper 0..100
-        out.append(joints_to_ee6d(j[:, :5], binarise_gripper(j[:, 5], gripper_threshold)))
+    if all(list(ds.features[k]["shape"]) == [20] for k in keys):
+        return tuple(arr[k].astype(np.float32) for k in keys)
+    from robot import fk, pose_to_ee6d
+    out = np.zeros((2, len(arr["action"]), 20), dtype=np.float32)              # (state, action), T, 20
+    for i, k in enumerate(keys):
+        j = arr[k][:, so101_joint_order(ds.features[k], k)].astype(np.float64)  # (T, 6) degrees + gripper 0..100
+        # LeRobot SO-101 gripper: 0 = closed, 100 = open (facts S2.5), so closed is below the threshold
+        out[i, :, :10] = pose_to_ee6d(fk(np.deg2rad(j[:, :5])), (j[:, 5] < gripper_threshold).astype(np.float64))
     return out[0], out[1]
 
 
@@ -826,11 +752,11 @@ class DataConfig:
 
     @staticmethod
     def preset(name):
-        if name == "full":
-            return DataConfig()
-        if name == "tiny":  # CPU teaching scale; image size of the tiny model preset
-            return DataConfig(image_size=64, batch_size=8, num_workers=0)
-        raise ValueError(f"unknown data preset {name!r}; use 'full' or 'tiny'")
+        presets = {"full": DataConfig(),      # tiny: CPU teaching scale, image size of the tiny model preset
+                   "tiny": DataConfig(image_size=64, batch_size=8, num_workers=0)}
+        if name not in presets:
+            raise ValueError(f"unknown data preset {name!r}; use 'full' or 'tiny'")
+        return presets[name]
 
 
 PRIMARY_HINTS = ("front", "primary", "top", "up", "image", "high", "main", "side", "laptop", "phone")
@@ -862,11 +788,9 @@ def resample_indices(n_frames, src_fps, dst_fps):
 
 
 def chunk_indices(n_frames, src_fps, dst_fps, chunk):
-    """(N samples, chunk) source frames of the future poses of every sample, clamped to the last frame.
-
-    Step j of sample k is the pose j / dst_fps seconds later; past the episode end the index is clamped to the last
-    frame, so the chunk repeats the last pose (as LeRobot's delta_timestamps padding does, facts L1.5).
-    Returns (idx, is_pad)."""
+    """-> (idx, is_pad), both (N samples, chunk): the source frames of every sample's future poses. Step j of sample k
+    is the pose j / dst_fps seconds later; past the episode end the index is clamped to the last frame, so the chunk
+    repeats the last pose (as LeRobot's delta_timestamps padding does, facts L1.5)."""
     k = np.arange(len(resample_indices(n_frames, src_fps, dst_fps)))[:, None] + np.arange(chunk)[None]
     raw = np.round(k * src_fps / dst_fps).astype(np.int64)
     return np.minimum(raw, n_frames - 1), raw > n_frames - 1
@@ -905,11 +829,8 @@ def unnormalize_proprio(x, stats):
 
 def prepare_proprio(state_ee6d, stats):
     """A live ee6d state (..., 20) (sim.World.observe()['state_ee6d'], or FK of a real arm's joints) -> the
-    normalised proprio the policy was trained on: gripper dims 9 and 19 binarised at 0.5 as in TrainView."""
-    x = np.array(state_ee6d, dtype=np.float32)
-    x[..., 9] = binarise_gripper(x[..., 9], 0.5, closed_below=False)
-    x[..., 19] = np.where(np.any(x[..., 10:19] != 0, axis=-1), binarise_gripper(x[..., 19], 0.5, False), 0.0)
-    return normalize_proprio(x, stats)
+    normalised proprio the policy was trained on (grippers binarised as in TrainView)."""
+    return normalize_proprio(binarise_ee6d(state_ee6d), stats)
 
 
 class TrainView:
@@ -938,7 +859,6 @@ class TrainView:
             self.index += [(e, k) for k in range(len(src))]
         self.stats = check_stats(stats, "the given config") if stats is not None else proprio_stats(
             np.concatenate([self.proprio[e] for e in self.episodes]), cfg.std_floor)
-        self.has_annotations = hasattr(self.ds, "annotations")
 
     def oversample_start(self, frames, repeat):
         """Draw the samples of the first `frames` frames (cfg.fps) of every episode `repeat` times as often. Our
@@ -991,17 +911,9 @@ class TrainView:
             "action_is_pad": torch.from_numpy(self.is_pad[e][k]),
             "episode_index": torch.tensor(int(ep["episode_index"]), dtype=torch.long),
             "frame_index": torch.tensor(f, dtype=torch.long), "task": task}
-        if self.has_annotations:
-            for name, v in self.ds.annotations(e, [f]).items():
-                item[name] = torch.from_numpy(np.asarray(v[0]))
-            if "segmentation" in item:
-                item["segmentation"] = item["segmentation"].long()
+        for name, v in (self.ds.annotations(e, [f]) if hasattr(self.ds, "annotations") else {}).items():
+            item[name] = torch.from_numpy(np.asarray(v[0], np.int64 if name == "segmentation" else None))
         return item
-
-
-def default_workers():
-    """DataLoader workers: one core stays with the training loop; at most 4 (decoding 2 views per item)."""
-    return max(0, min(4, (os.cpu_count() or 1) - 1))
 
 
 def _worker_init(_):
@@ -1010,10 +922,8 @@ def _worker_init(_):
 
 
 def make_loaders(root, cfg=None, tokenizer=None, stats=None):
-    """Dataset folder -> (train DataLoader, val DataLoader or None, config dict for config.json).
-
-    Split by episode; proprio statistics from the training episodes (unless `stats` is given, e.g. from a checkpoint
-    being resumed or adapted)."""
+    """Dataset folder -> (train DataLoader, val DataLoader or None, config dict for config.json), split by episode;
+    proprio statistics from the training episodes unless `stats` is given (a checkpoint being resumed or adapted)."""
     import torch
     cfg = cfg or DataConfig()
     ds = open_dataset(root, tolerance_s=cfg.tolerance_s)
@@ -1022,16 +932,14 @@ def make_loaders(root, cfg=None, tokenizer=None, stats=None):
     tr_eps, va_eps = split_episodes(ds.num_episodes, cfg.val_fraction, cfg.seed)
     train = TrainView(ds, cfg, tr_eps, stats=stats, tokenizer=tokenizer)
     val = TrainView(ds, cfg, va_eps, stats=train.stats, tokenizer=train.tokenizer) if va_eps else None
-    nw = default_workers() if cfg.num_workers < 0 else cfg.num_workers
+    nw = max(0, min(4, (os.cpu_count() or 1) - 1)) if cfg.num_workers < 0 else cfg.num_workers  # DataConfig
     kw = dict(batch_size=cfg.batch_size, num_workers=nw, worker_init_fn=_worker_init if nw else None,
               persistent_workers=nw > 0, prefetch_factor=4 if nw else None)
     g = torch.Generator().manual_seed(cfg.seed)
     tl = torch.utils.data.DataLoader(train, shuffle=True, drop_last=len(train) >= cfg.batch_size, generator=g, **kw)
     vl = torch.utils.data.DataLoader(val, shuffle=False, **kw) if val is not None else None
-    conf = train.config_dict()
-    conf.update(train_episodes=[int(ds.episodes[e]["episode_index"]) for e in tr_eps],
-                val_episodes=[int(ds.episodes[e]["episode_index"]) for e in va_eps])
-    return tl, vl, conf
+    return tl, vl, dict(train.config_dict(), train_episodes=[int(ds.episodes[e]["episode_index"]) for e in tr_eps],
+                        val_episodes=[int(ds.episodes[e]["episode_index"]) for e in va_eps])
 
 
 # === 6. Side branches: LeRobot v3.0 export (layout: facts L1.3, L1.6), contact sheet =================================
@@ -1039,11 +947,10 @@ def make_loaders(root, cfg=None, tokenizer=None, stats=None):
 def encode_video(path, frames, fps, codec=None):
     """uint8 (N, H, W, 3) -> mp4 at `fps`, one continuous stream. LeRobot's encoder defaults (facts L1.4): AV1
     (libsvtav1) yuv420p, g=2 (a key frame every 2 frames, cheap seeking), crf 30, preset 12; h264 as fallback."""
-    av = _av()
+    av = _extra("av")
     from fractions import Fraction
     os.environ.setdefault("SVT_LOG", "1")  # SVT-AV1 prints its banner to stderr otherwise
-    rate = Fraction(fps).limit_denominator(1000)
-    N, H, W, _ = frames.shape
+    rate, (H, W) = Fraction(fps).limit_denominator(1000), frames.shape[1:3]
     for name, opts in ((codec, {}), ("libsvtav1", {"crf": "30", "g": "2", "preset": "12"}),
                        ("libx264", {"crf": "23", "g": "2"})):
         if name is None or name not in av.codecs_available:
@@ -1052,14 +959,12 @@ def encode_video(path, frames, fps, codec=None):
             with av.open(path, "w") as c:
                 s = c.add_stream(name, rate=rate)
                 s.width, s.height, s.pix_fmt, s.options = W, H, "yuv420p", opts
-                for i in range(N):
-                    fr = av.VideoFrame.from_ndarray(np.ascontiguousarray(frames[i]), format="rgb24")
+                for i, img in enumerate(frames):
+                    fr = av.VideoFrame.from_ndarray(np.ascontiguousarray(img), format="rgb24")
                     fr = fr.reformat(format="yuv420p", threads=1)  # no swscale pool left behind (see decode)
                     fr.pts, fr.time_base = i, 1 / rate
-                    for pkt in s.encode(fr):
-                        c.mux(pkt)
-                for pkt in s.encode():
-                    c.mux(pkt)
+                    c.mux(s.encode(fr))
+                c.mux(s.encode())                                   # flush the encoder
             return {"libsvtav1": "av1", "libx264": "h264"}.get(name, name)
         except Exception:  # e.g. a frame size the encoder refuses: try the next codec
             continue
@@ -1077,73 +982,72 @@ def write_lerobot(src, out, codec=None):
     """Save a dataset (a toy folder or any reader) as a LeRobot v3.0 folder: one data parquet, one mp4 per camera
     holding all episodes back to back, meta/{info.json, stats.json, tasks.parquet, episodes/...}. Written into a
     temporary folder and renamed into place; refuses to overwrite an existing `out`."""
-    pa, pq = _pyarrow()
+    pa, pq = _extra("pyarrow"), _extra("pyarrow.parquet")
     ds = open_dataset(src) if isinstance(src, str) else src
     if os.path.exists(out):
         raise DatasetError(f"{out} already exists; choose a new --write-lerobot folder (nothing was overwritten)")
     tmp = out.rstrip("/") + ".tmp-write"
     shutil.rmtree(tmp, ignore_errors=True)
-    tasks = [t for t in ds.tasks if t is not None]
-    cols = {k: [] for k in ds.vector_keys + list(DEFAULT_FEATURES)}
-    ep_rows = []
+
+    def path(*parts):                                       # a file in the temporary folder, its folder made
+        os.makedirs(os.path.join(tmp, *parts[:-1]), exist_ok=True)
+        return os.path.join(tmp, *parts)
+
+    tasks, vec = [t for t in ds.tasks if t is not None], ds.vector_keys
+    cols, ep_rows = {k: [] for k in vec + list(DEFAULT_FEATURES)}, []
     for e, ep in enumerate(ds.episodes):
         arr, n, f = ds.episode_arrays(e), ep["length"], np.arange(ep["length"])
-        for k in ds.vector_keys:
+        for k in vec:
             cols[k].append(np.asarray(arr[k], dtype=np.float32).reshape(n, -1))
         task_of = [ds.task_of(ep["start"] + i) for i in f]
         for k, v in (("timestamp", (f / ds.fps).astype(np.float32)), ("frame_index", f),
                      ("episode_index", np.full(n, e)), ("index", ep["start"] + f),
                      ("task_index", np.array([tasks.index(t) for t in task_of]))):
             cols[k].append(v if k == "timestamp" else v.astype(np.int64))
+        video = {f"videos/{k}/{c}": v for k in ds.cameras for c, v in (
+            ("chunk_index", 0), ("file_index", 0), ("from_timestamp", ep["start"] / ds.fps),
+            ("to_timestamp", ep["stop"] / ds.fps))}                # all episodes back to back in one mp4
         ep_rows.append({"episode_index": e, "tasks": sorted(set(task_of)), "length": n, "data/chunk_index": 0,
                         "data/file_index": 0, "dataset_from_index": ep["start"], "dataset_to_index": ep["stop"],
-                        "meta/episodes/chunk_index": 0, "meta/episodes/file_index": 0})
+                        "meta/episodes/chunk_index": 0, "meta/episodes/file_index": 0, **video})
     cols = {k: np.concatenate(v) for k, v in cols.items()}
-    table = {k: pa.FixedSizeListArray.from_arrays(pa.array(cols[k].reshape(-1)), cols[k].shape[1])
-             for k in ds.vector_keys}
+    table = {k: pa.FixedSizeListArray.from_arrays(pa.array(cols[k].reshape(-1)), cols[k].shape[1]) for k in vec}
     hf = {k: {"feature": {"dtype": "float32", "_type": "Value"}, "length": cols[k].shape[1], "_type": "List"}
-          for k in ds.vector_keys}
+          for k in vec}
     table.update({k: pa.array(cols[k]) for k in DEFAULT_FEATURES})
     hf.update({k: {"dtype": str(cols[k].dtype), "_type": "Value"} for k in DEFAULT_FEATURES})
     meta = {b"huggingface": json.dumps({"info": {"features": hf}}).encode()}  # what `datasets` writes (facts L1.1)
-    os.makedirs(os.path.join(tmp, "data", "chunk-000"))
-    pq.write_table(pa.table(table).replace_schema_metadata(meta),
-                   os.path.join(tmp, "data", "chunk-000", "file-000.parquet"), compression="snappy")
-    features = {k: dict(ds.features[k]) for k in ds.vector_keys}
-    features.update({k: _scalar_feature("float32" if k == "timestamp" else "int64") for k in DEFAULT_FEATURES})
-    stats = {k: _feature_stats(cols[k]) for k in ds.vector_keys + list(DEFAULT_FEATURES)}
+    pq.write_table(pa.table(table).replace_schema_metadata(meta), path("data", "chunk-000", "file-000.parquet"),
+                   compression="snappy")
+    features = {**{k: dict(ds.features[k]) for k in vec}, **INDEX_FEATURES}
+    stats = {k: _feature_stats(v) for k, v in cols.items()}
     for k in ds.cameras:
         frames = np.concatenate([ds.images(k, e, np.arange(ep["length"])) for e, ep in enumerate(ds.episodes)])
-        os.makedirs(os.path.join(tmp, "videos", k, "chunk-000"))
-        name = encode_video(os.path.join(tmp, "videos", k, "chunk-000", "file-000.mp4"), frames, ds.fps, codec)
+        name = encode_video(path("videos", k, "chunk-000", "file-000.mp4"), frames, ds.fps, codec)
         H, W = frames.shape[1:3]
         features[k] = {"dtype": "video", "shape": [H, W, 3], "names": ["height", "width", "channels"],
                        "info": {"video.height": H, "video.width": W, "video.codec": name, "video.pix_fmt": "yuv420p",
                                 "video.is_depth_map": False, "video.fps": ds.fps, "video.channels": 3,
                                 "has_audio": False}}
-        sub = frames[:: max(1, len(frames) // 100)].astype(np.float64) / 255.0   # camera stats in [0,1], (3,1,1)
-        stats[k] = {s: [[[float(v)]] for v in getattr(np, s)(sub.reshape(-1, 3), 0)]
-                    for s in ("min", "max", "mean", "std")}
-        stats[k]["count"] = [len(sub)]
-        for row, ep in zip(ep_rows, ds.episodes):
-            row.update({f"videos/{k}/chunk_index": 0, f"videos/{k}/file_index": 0,
-                        f"videos/{k}/from_timestamp": ep["start"] / ds.fps, f"videos/{k}/to_timestamp": ep["stop"] / ds.fps})
-    os.makedirs(os.path.join(tmp, "meta", "episodes", "chunk-000"))
-    pq.write_table(pa.Table.from_pylist(ep_rows), os.path.join(tmp, "meta", "episodes", "chunk-000", "file-000.parquet"))
-    pandas_meta = {"index_columns": ["task"], "column_indexes": [], "columns": [
-        {"name": "task_index", "field_name": "task_index", "pandas_type": "int64", "numpy_type": "int64", "metadata": None},
-        {"name": "task", "field_name": "task", "pandas_type": "unicode", "numpy_type": "object", "metadata": None}]}
+        sub = frames[:: max(1, len(frames) // 100)]                # camera stats in [0,1], shape (3,1,1)
+        rgb = sub.reshape(-1, 3).astype(np.float64) / 255.0
+        stats[k] = dict({s: [[[float(v)]] for v in getattr(np, s)(rgb, 0)] for s in ("min", "max", "mean", "std")},
+                        count=[len(sub)])
+    pq.write_table(pa.Table.from_pylist(ep_rows), path("meta", "episodes", "chunk-000", "file-000.parquet"))
+    pandas_meta = {"index_columns": ["task"], "column_indexes": [], "columns": [  # LeRobot's task index (facts L1.3)
+        {"name": c, "field_name": c, "pandas_type": p, "numpy_type": t, "metadata": None}
+        for c, p, t in (("task_index", "int64", "int64"), ("task", "unicode", "object"))]}
     tt = pa.table({"task_index": pa.array(np.arange(len(tasks), dtype=np.int64)), "task": pa.array(tasks, pa.string())})
     pq.write_table(tt.replace_schema_metadata({b"pandas": json.dumps(pandas_meta).encode()}),
-                   os.path.join(tmp, "meta", "tasks.parquet"))
-    _write_json(stats, os.path.join(tmp, "meta", "stats.json"))
+                   path("meta", "tasks.parquet"))
+    _write_json(stats, path("meta", "stats.json"))
     _write_json({"codebase_version": "v3.0", "robot_type": ds.info.get("robot_type") or "so101_follower",
                  "total_episodes": len(ds.episodes), "total_frames": ds.num_frames, "total_tasks": len(tasks),
                  "chunks_size": 1000, "data_files_size_in_mb": 100, "video_files_size_in_mb": 200, "fps": ds.fps,
                  "splits": {"train": f"0:{len(ds.episodes)}"},
                  "data_path": "data/chunk-{chunk_index:03d}/file-{file_index:03d}.parquet",
                  "video_path": "videos/{video_key}/chunk-{chunk_index:03d}/file-{file_index:03d}.mp4",
-                 "features": features}, os.path.join(tmp, "meta", "info.json"))
+                 "features": features}, path("meta", "info.json"))
     os.replace(tmp, out)
     return out
 
@@ -1195,10 +1099,8 @@ def _positive(kind, lo):
 
 
 def run_generate(a):
-    cfg = ToyConfig.preset(a.preset)
-    cfg.scale = cfg.scale if a.scale is None else a.scale
-    cfg.image_size = cfg.image_size if a.image_size is None else a.image_size
-    cfg.seed, cfg.keep_failures = a.seed, a.keep_failures
+    cfg = replace(ToyConfig.preset(a.preset), seed=a.seed, keep_failures=a.keep_failures)
+    cfg.scale, cfg.image_size = a.scale or cfg.scale, a.image_size or cfg.image_size   # both > 0 when given
     if a.write_lerobot and os.path.exists(a.write_lerobot):  # check before hours of generation, not after
         raise DatasetError(f"{a.write_lerobot} already exists; choose a new --write-lerobot folder")
     if os.path.isdir(a.out) and os.listdir(a.out) and not os.path.exists(os.path.join(a.out, "index.json")):
@@ -1219,7 +1121,8 @@ def main(argv=None):
     p.add_argument("--task", required=True, help="one of the four thesis tasks (sim.TASKS)")
     p.add_argument("--out", required=True, help="output folder (a partial folder of the same task is resumed)")
     p.add_argument("--preset", default="tiny", choices=["tiny", "small", "full"],
-                   help="episode scale and render size: tiny 4%% of Table 1 at 64 px, small 25%% at 128, full 100%% at 224")
+                   help="episode scale and render size: tiny 4%% of Table 1 at 64 px, small 25%% at 128, full 100%% "
+                        "at 224")
     p.add_argument("--episodes", type=_positive(int, 1), default=None, help="exact episode count (overrides --scale)")
     p.add_argument("--scale", type=_positive(float, 1e-6), default=None, help="fraction of Table 1's episode count")
     p.add_argument("--image-size", type=_positive(int, 16), default=None, help="render size in pixels (square)")
