@@ -150,13 +150,9 @@ class Camera:
         f = 0.5 * self.width / math.tan(math.radians(self.fov_deg) / 2)   # horizontal FOV, square pixels
         return np.array([[f, 0.0, self.width / 2], [0.0, f, self.height / 2], [0.0, 0.0, 1.0]])
 
-    def to_camera(self, P):
-        """World points (..., 3) -> camera coordinates (..., 3): R^T (P - t), row-vector form."""
-        return (np.asarray(P, dtype=np.float64) - self.T_wc[:3, 3]) @ self.T_wc[:3, :3]
-
     def project(self, P):
         """World points (..., 3) -> (uv (..., 2), depth (...)); points behind the camera get nan uv."""
-        Pc, K = self.to_camera(P), self.K
+        Pc, K = (np.asarray(P, dtype=np.float64) - self.T_wc[:3, 3]) @ self.T_wc[:3, :3], self.K   # R^T (P - t)
         with np.errstate(divide="ignore", invalid="ignore"):
             zs = np.where(Pc[..., 2] > 1e-6, Pc[..., 2], np.nan)
             uv = np.stack([K[0, 0] * Pc[..., 0] / zs + K[0, 2], K[1, 1] * Pc[..., 1] / zs + K[1, 2]], -1)
@@ -255,8 +251,7 @@ def render(scene_arrays, cam, light, segmentation=False, near=0.01):
     # pillow treats integer coordinates as pixel centres; our continuous convention puts centres at +0.5
     to_px = lambda P, Z: np.stack([K[0, 0] * P[..., 0] / Z + K[0, 2], K[1, 1] * P[..., 1] / Z + K[1, 2]], -1) - 0.5
     uv = to_px(Vc, np.maximum(z, near))
-    inside = ~((uv[..., 0].max(1) < -1) | (uv[..., 0].min(1) > W + 1) | (uv[..., 1].max(1) < -1) |
-               (uv[..., 1].min(1) > H + 1))
+    inside = (uv.max(1) >= -1).all(-1) & (uv.min(1) <= (W + 1, H + 1)).all(-1)   # (P,) not wholly off the image
     flat = uv.reshape(-1, 8).tolist()
     img = Image.new("RGB", (W, H), tuple(int(c * g) for c, g in zip(BACKGROUND_RGB, light.gain().clip(0, 1.5))))
     seg = Image.new("L", (W, H), 0) if segmentation else None
@@ -325,21 +320,19 @@ class Cloth:
     the gripper (inverse mass 0)."""
 
     def __init__(self, centre, yaw, side=CLOTH_SIDE, n=CLOTH_N):
-        self.n, self.side, self.spacing = n, side, side / (n - 1)
+        self.n, self.spacing = n, side / (n - 1)
         g = (np.arange(n) / (n - 1) - 0.5) * side
         u, v = np.meshgrid(g, g, indexing="ij")                    # (n, n) local coords, row-major
         c, s = math.cos(yaw), math.sin(yaw)
         x = np.stack([centre[0] + c * u - s * v, centre[1] + s * u + c * v, np.full_like(u, CLOTH_T)], -1)
         self.x = x.reshape(-1, 3)                                   # (N, 3)
         self.x_prev = self.x.copy()
-        ij, pairs, stiff = np.arange(n * n).reshape(n, n), [], []
-        for (di, dj), k in (((0, 1), 1.0), ((1, 0), 1.0), ((1, 1), 0.7), ((1, -1), 0.7), ((0, 2), 0.25),
-                            ((2, 0), 0.25)):
-            a = ij[max(0, -di):n - max(0, di), max(0, -dj):n - max(0, dj)]
-            b = ij[max(0, -di) + di:n - max(0, di) + di, max(0, -dj) + dj:n - max(0, dj) + dj]
-            pairs.append(np.stack([a.ravel(), b.ravel()], 1))
-            stiff.append(np.full(a.size, k))
-        self.pairs, self.k = np.concatenate(pairs), np.concatenate(stiff)   # (E, 2), (E,)
+        gi = np.stack(np.divmod(np.arange(n * n), n), 1)              # (N, 2) grid row, column
+        # edges to the grid neighbour at each offset, with stiffness: structural 1, shear 0.7, bending 0.25
+        offsets = {(0, 1): 1.0, (1, 0): 1.0, (1, 1): 0.7, (1, -1): 0.7, (0, 2): 0.25, (2, 0): 0.25}
+        a = [np.nonzero(((gi + d >= 0) & (gi + d < n)).all(1))[0] for d in offsets]
+        self.pairs = np.concatenate([np.stack([i, i + d[0] * n + d[1]], 1) for i, d in zip(a, offsets)])   # (E, 2)
+        self.k = np.concatenate([np.full(len(i), k) for i, k in zip(a, offsets.values())])                 # (E,)
         # cloth buckles freely: shear/bend edges resist stretch, and compression only below a floor (shear cells
         # may not collapse in-plane below 60 % of their diagonal; bending is free down to the layering gap)
         self.stretch_only = self.k < 1.0
@@ -349,7 +342,6 @@ class Cloth:
         self._inv_cnt = 1.0 / np.maximum(np.bincount(a, minlength=n * n) + np.bincount(b, minlength=n * n), 1)[:, None]
         self.min_len = np.where(np.isclose(self.k, 0.7), 0.6, 0.0) * self.rest
         self.rest_all = np.linalg.norm(self.x[:, None] - self.x[None], axis=-1)   # (N, N) flat rest distances
-        gi = np.stack(np.divmod(np.arange(n * n), n), 1)
         self.far_pair = np.abs(gi[:, None] - gi[None]).max(-1) >= 2  # (N, N) grid-distance >= 2
         self.corners = np.array([0, n - 1, n * n - 1, n * (n - 1)])  # grid corners, going around the square
         self.pinned = None                                          # (index, target xyz) or None
@@ -571,32 +563,32 @@ EPISODE_SECONDS = {"pickplace-orange": 22.0, "pickplace-multicolor": 22.0, "clot
 class World:
     """One task's tabletop: reset() a layout, step() ee6d actions through the arm controller, observe() images,
     state and expert annotations, score() a trial record (docs/conventions.md "Trial logs"). seed: the k-th reset
-    after World(seed=s) / reset(seed=s) draws from rng([s, k]); image_size: primary (and, unless wrist_size, wrist)
-    side in pixels; control_hz: control steps (one ee6d action, one controller tick) per simulated second; substeps:
-    physics / servo substeps per control step; light: Light knobs; camera_jitter: std (m) of the primary camera's
-    eye/target jitter drawn at every reset (0 = off); driver: "emulated" (robot.Controller over robot.EmulatedSO101)
-    or "kinematic" (ideal servos, no bus; only for quick physics tests)."""
+    after World(seed=s) / reset(seed=s) draws from rng([s, k]); image_size: side of both views in pixels;
+    control_hz: control steps (one ee6d action, one controller tick) per simulated second; substeps: physics /
+    servo substeps per control step; light: Light knobs; camera_jitter: std (m) of the primary camera's eye/target
+    jitter drawn at every reset (0 = off); driver: "emulated" (robot.Controller over robot.EmulatedSO101) or
+    "kinematic" (ideal servos, no bus; only for quick physics tests)."""
 
     def __init__(self, task, seed=0, image_size=128, control_hz=7.5, substeps=2, light=None, camera_jitter=0.0,
-                 driver="emulated", wrist_size=None):
+                 driver="emulated"):
         if task not in TASKS:
             raise ValueError(f"unknown task {task!r}; expected one of {TASKS}")
-        if int(image_size) < 16 or (wrist_size is not None and int(wrist_size) < 16):
-            raise ValueError(f"image_size must be at least 16 pixels, got {image_size} (wrist {wrist_size})")
+        if int(image_size) < 16:
+            raise ValueError(f"image_size must be at least 16 pixels, got {image_size}")
         if driver not in ("emulated", "kinematic"):
             raise ValueError(f"driver must be 'emulated' or 'kinematic', got {driver!r}")
         self.task, self.image_size, self.control_hz, self.substeps = task, int(image_size), control_hz, substeps
         self.light, self.camera_jitter, self.driver = light or Light(), float(camera_jitter), driver
-        self.wrist_size, self.seed, self.episode, self.resets = int(wrist_size or image_size), int(seed), 0, 0
+        self.seed, self.episode, self.resets = int(seed), 0, 0
         self.max_steps = int(EPISODE_SECONDS[task] * control_hz)
         self._wrist_T_ee = look_at(WRIST_EYE_EE, WRIST_TARGET_EE, up=(1.0, 0.0, 0.0))
         self.reset()
 
     # ---------------------------------------------------------------- setup
-    def reset(self, config=None, split="train", seed=None, **layout):
+    def reset(self, config=None, seed=None, **layout):
         """New episode. config: an eval_layouts() name (its kwargs are used unless layout kwargs are given) or None
-        for a training layout sampled from the task distribution (split="eval": a random eval layout). seed restarts
-        the episode sequence. Returns None; call observe() for the first frame."""
+        for a training layout sampled from the task distribution. seed restarts the episode sequence. Returns None;
+        call observe() for the first frame."""
         if seed is not None:
             self.seed, self.episode = int(seed), 0
         self.rng = np.random.default_rng([self.seed, self.episode])
@@ -606,9 +598,6 @@ class World:
             if config not in names:
                 raise ValueError(f"config {config!r} is not an evaluation layout of {self.task}; expected one of "
                                  f"{list(names)}")
-            layout = names[config]
-        if not layout and split == "eval":
-            config = list(names)[int(self.rng.integers(len(names)))]
             layout = names[config]
         self.config, self.layout = "train" if config is None else config, dict(layout or sample_layout(self.task,
                                                                                                         self.rng))
@@ -626,45 +615,37 @@ class World:
             self.target_corner = int(np.argmin(np.where(self._corner_visibility(None), d, np.inf)))
 
     def _build(self, L):
-        rng = self.rng
-        self.cubes, self.box, self.cloth, self.commanded, self.distractor, self.side = [], None, None, None, None, None
-        if self.task.startswith("pickplace"):
+        rng, self.instruction = self.rng, INSTRUCTIONS[self.task]
+        self.cubes, self.box, self.cloth, self.commanded, self.side = [], None, None, 0, None
+        if self.task == "pickplace-orange":
             self.box = Box(BOX_CENTRE[L.get("box_side", "L")], BOX_INNER["cube"])
-            j = float(L.get("jitter", 0.003))                       # small placement noise, eval trials too
-            if self.task == "pickplace-orange":
-                xy = np.array(L["cube_xy"]) + rng.uniform(-j, j, 2)
-                self.cubes = [Cube("orange", np.array([xy[0], xy[1], CUBE / 2]), rng.uniform(-0.2, 0.2))]
-                self.commanded, self.instruction = 0, INSTRUCTIONS[self.task]
-                return
+            xy = np.array(L["cube_xy"]) + rng.uniform(-0.003, 0.003, 2)    # small placement noise, eval trials too
+            self.cubes = [Cube("orange", np.array([*xy, CUBE / 2]), rng.uniform(-0.2, 0.2))]
+        elif self.task == "pickplace-multicolor":
             c, d, s = L["commanded"], L["distractor"], L["side"]
             for name in (n for n in (c, d) if n not in COLOURS):
                 raise ValueError(f"unknown cube colour {name!r}; expected one of {list(COLOURS)}")
             if s not in ("L", "R"):
                 raise ValueError(f"side must be 'L' or 'R', got {s!r}")
-            jj = max(j, float(L.get("jitter_xy", 0.0)))
+            self.box = Box(BOX_CENTRE[L.get("box_side", "L")], BOX_INNER["cube"])
+            j = max(0.003, float(L.get("jitter_xy", 0.0)))
             # placement drawn per side, L then R, whatever is commanded: the same scene under another instruction
-            place = {sd: (np.array(CUBE_SIDE_XY[sd]) + rng.uniform(-jj, jj, 2), rng.uniform(-0.2, 0.2)) for sd in "LR"}
-            for name, sd in ((c, s), (d, "R" if s == "L" else "L")):
-                (x, y), yaw = place[sd]
-                self.cubes.append(Cube(name, np.array([x, y, CUBE / 2]), yaw))
-            self.commanded, self.distractor, self.side = 0, 1, s
-            self.instruction = INSTRUCTIONS[self.task].format(color=c)
-            return
-        if self.task == "cloth-corner-box":
-            self.box = Box(BOX_CENTRE["L"], BOX_INNER["cloth"])       # Sec. 7.1.3: box on the left
-        xy = np.array(L["cloth_xy"]) + rng.uniform(-0.003, 0.003, 2)
-        self.cloth = Cloth(xy, math.radians(float(L["cloth_yaw_deg"]) + rng.uniform(-2, 2)))
-        if L.get("fold_rank") is not None:           # fold the flat cloth's rank-th corner nearest the camera
-            d = np.linalg.norm(self.cloth.x[self.cloth.corners] - np.array(PRIMARY_EYE), axis=1)
-            self.cloth.fold(int(np.argsort(d)[int(L["fold_rank"])]), float(L["fold_frac"]) + rng.uniform(-0.03, 0.03),
-                            self.support)
-        self.instruction = INSTRUCTIONS[self.task]
+            place = {sd: (np.array(CUBE_SIDE_XY[sd]) + rng.uniform(-j, j, 2), rng.uniform(-0.2, 0.2)) for sd in "LR"}
+            self.cubes = [Cube(name, np.array([*place[sd][0], CUBE / 2]), place[sd][1])
+                          for name, sd in ((c, s), (d, "R" if s == "L" else "L"))]     # commanded = cubes[0]
+            self.side, self.instruction = s, self.instruction.format(color=c)
+        else:
+            self.commanded = None
+            if self.task == "cloth-corner-box":
+                self.box = Box(BOX_CENTRE["L"], BOX_INNER["cloth"])   # Sec. 7.1.3: box on the left
+            xy = np.array(L["cloth_xy"]) + rng.uniform(-0.003, 0.003, 2)
+            self.cloth = Cloth(xy, math.radians(float(L["cloth_yaw_deg"]) + rng.uniform(-2, 2)))
+            if L.get("fold_rank") is not None:       # fold the flat cloth's rank-th corner nearest the camera
+                d = np.linalg.norm(self.cloth.x[self.cloth.corners] - np.array(PRIMARY_EYE), axis=1)
+                self.cloth.fold(int(np.argsort(d)[int(L["fold_rank"])]),
+                                float(L["fold_frac"]) + rng.uniform(-0.03, 0.03), self.support)
 
     # ---------------------------------------------------------------- arm helpers
-    def joints(self):
-        """(q (5,), jaw angle rad, gripper state 0..1)."""
-        return self.arm.read()
-
     def ee_pose(self):
         return robot.fk(self.arm.read()[0])
 
@@ -803,7 +784,7 @@ class World:
 
     def wrist_camera(self, T=None):
         T = self.ee_pose() if T is None else T
-        return Camera(T @ self._wrist_T_ee, self.wrist_size, self.wrist_size, WRIST_FOV)
+        return Camera(T @ self._wrist_T_ee, self.image_size, self.image_size, WRIST_FOV)
 
     def _corner_visibility(self, seg):
         """Which of the 4 cloth corners are visible in the primary view: inside the image, not under another cloth
@@ -871,7 +852,10 @@ class World:
         else:
             cl, g = self.cloth, tr["cloth_grasp"]
             corners0 = g["corners"] if g is not None else cl.x[cl.corners]
-            committed = committed_corner(tr["attempt"] if tr["attempt"] is not None else tr["low_xy"], corners0[:, :2])
+            # the corner committed to: nearest (<= 5 cm) to where the jaws first closed low, else first came down
+            low = tr["attempt"] if tr["attempt"] is not None else tr["low_xy"]
+            d = np.full(4, np.inf) if low is None else np.linalg.norm(corners0[:, :2] - low, axis=1)
+            committed = int(np.argmin(d)) if d.min() <= 0.05 else None
             if self.task == "cloth-corner-box":                        # "the correct visible cloth corner"
                 target, rec["target_id"] = self.target_corner, int(committed == self.target_corner)
             else:                                                    # "a visible cloth corner" (Sec. 7.1.4)
@@ -893,15 +877,6 @@ def distance_score(d):
     return 1.0 if d <= 0.02 else 0.5 if d <= 0.05 else 0.0
 
 
-def committed_corner(point_xy, corners_xy, radius=0.05):
-    """Index of the cloth corner the gripper committed to: the nearest corner to where it first came down / closed,
-    if within radius (m); None if it never came down near a corner."""
-    if point_xy is None:
-        return None
-    d = np.linalg.norm(np.asarray(corners_xy) - np.asarray(point_xy)[None], axis=1)
-    return int(np.argmin(d)) if d.min() <= radius else None
-
-
 # === 8. Scripted experts: end-effector waypoints -> IK -> smooth joint-space interpolation -> FK poses ==========
 
 PAN_AXIS_XY = np.array([0.0388353, 0.0])          # shoulder_pan axis position in base_link (URDF)
@@ -920,8 +895,8 @@ class Expert:
     absolute ee6d poses fk(q) so every action is exactly reachable. Small randomisation (timing, heights, drop
     point) makes demonstrations differ."""
 
-    def __init__(self, world, seed=None):
-        self.world, self.seed, self._episode, self.plan = world, seed, None, None
+    def __init__(self, world):
+        self.world, self._episode, self.plan = world, None, None
 
     @property
     def done(self):
@@ -942,7 +917,7 @@ class Expert:
 
     def _make_plan(self):
         w = self.world
-        rng = np.random.default_rng([w.seed, w.episode, 7] if self.seed is None else [self.seed, w.episode])
+        rng = np.random.default_rng([w.seed, w.episode, 7])
         q0, _, g0 = w.arm.read()
         qs, gs, q = [q0], [float(g0)], q0.copy()
         for pos, yaw, g, secs, wopen, vertical in self._waypoints(rng):   # tcp xyz, yaw, gripper, s, opening, down
@@ -1027,12 +1002,12 @@ class Expert:
 
 # === 9. CLI: demo filmstrip, expert scoring, speed check =========================================================
 
-def run_expert_episode(world, config=None, record=False, every=1, **layout):
+def run_expert_episode(world, config=None, record=False):
     """Reset, run the scripted expert to its end, return (trial record, list of observations if record)."""
-    world.reset(config=config, **layout)
+    world.reset(config=config)
     expert, frames = Expert(world), []
     while not expert.done and not world.done:
-        if record and world.t % every == 0:
+        if record:
             frames.append(world.observe(annotations=False))
         world.step(expert.act())
     return world.score(), frames + ([world.observe(annotations=False)] if record else [])
