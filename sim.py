@@ -132,9 +132,7 @@ def look_at(eye, target, up=(0.0, 0.0, 1.0)):
     x = np.cross(z, up)
     x = x if np.linalg.norm(x) > 1e-9 else np.cross(z, (1.0, 0.0, 0.0))  # looking straight along up: any x
     x /= np.linalg.norm(x)
-    T = np.eye(4)
-    T[:3, :3], T[:3, 3] = np.stack([x, np.cross(z, x), z], 1), eye
-    return T
+    return robot.make_pose(eye, np.stack([x, np.cross(z, x), z], 1))
 
 
 @dataclass
@@ -284,24 +282,21 @@ class Cube:
     vz: float = 0.0                    # falling speed after a release (m/s)
 
     def pose(self):
-        T = np.eye(4)
-        T[:3, :3], T[:3, 3] = _rot_z(self.yaw), self.pos
-        return T
+        return robot.make_pose(self.pos, _rot_z(self.yaw))
 
 
 @dataclass
 class Box:
-    """Open white box on the table: a floor and four walls (drawn two-sided)."""
+    """Open white box on the table: a floor and four walls BOX_WALL_H high (drawn two-sided)."""
     centre: tuple
     inner: float
-    wall_h: float = BOX_WALL_H
 
     def contains(self, xy, margin=0.0):
         """True where xy (..., 2) lies inside the inner footprint shrunk by margin."""
         return np.all(np.abs(np.asarray(xy, dtype=np.float64) - self.centre) <= self.inner / 2 - margin, axis=-1)
 
     def quads(self):
-        (cx, cy), h, a = self.centre, self.inner / 2, self.wall_h
+        (cx, cy), h, a = self.centre, self.inner / 2, BOX_WALL_H
         ring = [(cx - h, cy - h), (cx + h, cy - h), (cx + h, cy + h), (cx - h, cy + h)]   # counter-clockwise
         floor = [[x, y, 0.002] for x, y in ring]
         walls = [[[*p, 0], [*q, 0], [*q, a], [*p, a]] for p, q in zip(ring, ring[1:] + ring[:1])]
@@ -310,7 +305,7 @@ class Box:
     def support(self, xy):
         """Height of the support surface under xy (..., 2): box floor inside, wall top on the walls, else 0."""
         d = np.abs(np.asarray(xy, dtype=np.float64) - self.centre).max(-1)
-        return np.where(d <= self.inner / 2 - 0.004, 0.002, np.where(d <= self.inner / 2 + 0.004, self.wall_h, 0.0))
+        return np.where(d <= self.inner / 2 - 0.004, 0.002, np.where(d <= self.inner / 2 + 0.004, BOX_WALL_H, 0.0))
 
 
 class Cloth:
@@ -545,13 +540,12 @@ def sample_layout(task, rng):
         c, d = rng.choice(TRAIN_COLOURS, 2, replace=False)
         return dict(commanded=str(c), distractor=str(d), side=str(rng.choice(["L", "R"])),
                     box_side=str(rng.choice(["L", "R"])), jitter_xy=0.015)
-    if task in CLOTH_Y:      # the demonstrations cover the hard cases: every orientation, ~55 % of the cloths folded
-        L = dict(cloth_xy=(rng.uniform(0.175, 0.205), rng.uniform(*CLOTH_Y[task])), cloth_yaw_deg=rng.uniform(0, 90))
-        r = rng.uniform()
-        if r < 0.55:                                                # ~30 % the nearest corner, ~25 % another one
-            L.update(fold_rank=0 if r < 0.3 else int(rng.integers(1, 4)), fold_frac=rng.uniform(*FOLD_FRAC[task]))
-        return L
-    raise ValueError(f"unknown task {task!r}; expected one of {TASKS}")
+    # cloth: the demonstrations cover the hard cases: every orientation, ~55 % of the cloths folded
+    L = dict(cloth_xy=(rng.uniform(0.175, 0.205), rng.uniform(*CLOTH_Y[task])), cloth_yaw_deg=rng.uniform(0, 90))
+    r = rng.uniform()
+    if r < 0.55:                                                    # ~30 % the nearest corner, ~25 % another one
+        L.update(fold_rank=0 if r < 0.3 else int(rng.integers(1, 4)), fold_frac=rng.uniform(*FOLD_FRAC[task]))
+    return L
 
 
 # === 7. The world ================================================================================================
@@ -579,7 +573,7 @@ class World:
             raise ValueError(f"driver must be 'emulated' or 'kinematic', got {driver!r}")
         self.task, self.image_size, self.control_hz, self.substeps = task, int(image_size), control_hz, substeps
         self.light, self.camera_jitter, self.driver = light or Light(), float(camera_jitter), driver
-        self.seed, self.episode, self.resets = int(seed), 0, 0
+        self.seed, self.episode = int(seed), 0
         self.max_steps = int(EPISODE_SECONDS[task] * control_hz)
         self._wrist_T_ee = look_at(WRIST_EYE_EE, WRIST_TARGET_EE, up=(1.0, 0.0, 0.0))
         self.reset()
@@ -592,7 +586,7 @@ class World:
         if seed is not None:
             self.seed, self.episode = int(seed), 0
         self.rng = np.random.default_rng([self.seed, self.episode])
-        self.episode, self.resets = self.episode + 1, self.resets + 1   # resets: an Expert notices a new episode
+        self.episode += 1
         names = dict(eval_layouts(self.task))
         if config is not None and not layout:
             if config not in names:
@@ -659,8 +653,7 @@ class World:
 
     def support(self, xy):
         """Support height under xy (..., 2): table 0, or the box floor/walls."""
-        xy = np.asarray(xy, dtype=np.float64)
-        return self.box.support(xy) if self.box is not None else np.zeros(xy.shape[:-1])
+        return self.box.support(xy) if self.box is not None else np.zeros(np.shape(xy)[:-1])
 
     # ---------------------------------------------------------------- stepping
     @property
@@ -699,14 +692,12 @@ class World:
                 continue
             if held is None and closing and w_raw <= CUBE + 0.002 < self._w_prev:
                 ce = R.T @ (c.pos - p)                               # cube centre in the EE frame
-                gap_lo, gap_hi = PAD_X - self._w_prev - 0.008, PAD_X + 0.008
                 if (abs(ce[1]) < 0.02 and -JAW_LEN < ce[2] < CUBE / 2 - 0.006
-                        and ce[0] - CUBE / 2 > gap_lo and ce[0] + CUBE / 2 < gap_hi):
+                        and PAD_X - self._w_prev - 0.008 < ce[0] - CUBE / 2 and ce[0] + CUBE / 2 < PAD_X + 0.008):
                     c.held, held = True, c
-                    Tc = c.pose()
-                    Tc[:3, 3] = R @ np.array([PAD_X - CUBE / 2, ce[1], ce[2]]) + p   # pushed against the pads
                     yaw_ee = math.atan2(R[1, 0], R[0, 0])
-                    Tc[:3, :3] = _rot_z(yaw_ee + (c.yaw - yaw_ee + math.pi / 4) % (math.pi / 2) - math.pi / 4)
+                    Tc = robot.make_pose(R @ np.array([PAD_X - CUBE / 2, ce[1], ce[2]]) + p,   # pushed against the pads
+                                         _rot_z(yaw_ee + (c.yaw - yaw_ee + math.pi / 4) % (math.pi / 2) - math.pi / 4))
                     c.T_rel = np.linalg.inv(T) @ Tc
             if not c.held:                                           # fall onto the table or the box floor
                 floor = float(self.support(c.pos[:2])) + CUBE / 2
@@ -772,8 +763,7 @@ class World:
             u = zax[0][i] - np.dot(zax[0][i], d) * d
             u = u if np.linalg.norm(u) > 1e-6 else np.cross(d, (0.0, 0.0, 1.0))
             u /= np.linalg.norm(u)
-            Tl = np.eye(4)
-            Tl[:3, :3], Tl[:3, 3] = np.stack([d, u, np.cross(d, u)], 1), (pts[i] + pts[i + 1]) / 2
+            Tl = robot.make_pose((pts[i] + pts[i + 1]) / 2, np.stack([d, u, np.cross(d, u)], 1))
             body.add(*box_quads(Tl, (L / 2 + 0.012, 0.022, 0.018)), ARM_RGB, SEG["arm"])
         body.add(*box_quads(T, (0.026, 0.018, 0.026), lo=(-0.040, -0.018, -0.098)), ARM_RGB, SEG["arm"])  # gripper
         jaws.add(*box_quads(T, (0.005, 0.009, JAW_LEN / 2), lo=(PAD_X, -0.009, -JAW_LEN)), JAW_RGB, SEG["arm"])  # fixed
@@ -804,8 +794,7 @@ class World:
         """Images, robot state and (optionally) expert annotations of the current frame."""
         q, jaw, g = self.arm.read()
         T = robot.fk(q)
-        state = np.zeros(20, np.float32)
-        state[:10] = robot.pose_to_ee6d(T, g)
+        state = np.pad(robot.pose_to_ee6d(T, g), (0, 10)).astype(np.float32)     # ee6d (20,), one arm
         world, body, jaws = self._scene_parts(T, self._opening())
         primary, seg = render((world + body + jaws).arrays(), self.primary, self.light, segmentation=annotations)
         wrist, _ = render((world + jaws).arrays(), self.wrist_camera(T), self.light)
@@ -896,24 +885,19 @@ class Expert:
     point) makes demonstrations differ."""
 
     def __init__(self, world):
-        self.world, self._episode, self.plan = world, None, None
+        self.world = world                           # just reset: one Expert per episode
+        self.plan = self._make_plan()                # (T, 20) ee6d actions
 
     @property
     def done(self):
-        return self.world.t >= len(self._ensure_plan())
+        return self.world.t >= len(self.plan)
 
     def chunk(self, n=30):
         """The next n ee6d actions (n, 20) from the world's current step (the last pose repeats at the end)."""
-        plan = self._ensure_plan()
-        return plan[np.minimum(np.arange(self.world.t, self.world.t + n), len(plan) - 1)].copy()
+        return self.plan[np.minimum(np.arange(self.world.t, self.world.t + n), len(self.plan) - 1)].copy()
 
     def act(self):
         return self.chunk(1)[0]
-
-    def _ensure_plan(self):
-        if self._episode != self.world.resets:
-            self._episode, self.plan = self.world.resets, self._make_plan()
-        return self.plan
 
     def _make_plan(self):
         w = self.world
@@ -929,9 +913,8 @@ class Expert:
             qs.extend(q + s[:, None] * (q_new - q))
             gs.extend([g] * n)
             q = q_new
-        plan = np.zeros((len(qs), 20))
-        plan[:, :10] = robot.pose_to_ee6d(robot.fk(np.array(qs)), np.array(gs))
-        return plan[1:]
+        ee6d = robot.pose_to_ee6d(robot.fk(np.array(qs)), np.array(gs))     # (T + 1, 10), from the start pose
+        return np.pad(ee6d, ((0, 0), (0, 10)))[1:]                          # + 10 zeros (one arm), start dropped
 
     @staticmethod
     def _yaw_at(xy, face_yaw=None):
@@ -1081,8 +1064,7 @@ def main(argv=None):
         elif args.cmd == "bench":
             w = World("cloth-corner-fold", seed=0, image_size=args.image_size)
             e = Expert(w)
-            for _ in range(40):
-                w.step(e.act())
+            w.step(e.chunk(40))
             V = sum(w._scene_parts(w.ee_pose(), w._opening()), Scene()).arrays()
             t = time.process_time()
             for _ in range(200):
@@ -1091,8 +1073,7 @@ def main(argv=None):
             for _ in range(20):
                 w.observe(annotations=True)
             do, t = (time.process_time() - t) / 20, time.process_time()
-            for _ in range(40):
-                w.step(e.act())
+            w.step(e.chunk(40))
             ds = (time.process_time() - t) / 40
             print(f"render {args.image_size}x{args.image_size} ({len(V[0])} quads): {1 / dt:.0f} frames/s; "
                   f"observe (2 views + annotations): {1 / do:.0f} /s; control step (cloth held): {ds * 1e3:.1f} ms")
