@@ -10,8 +10,8 @@ Run it:
     python sim.py bench                                                       # render / step speed on this CPU
 
 Use it (data.py records demonstrations, eval.py runs policies closed loop):
-    w = World("pickplace-multicolor", seed=0, image_size=64); w.reset()   # or reset(config=c), eval_layouts(task)
-    expert = Expert(w)
+    w = World("pickplace-multicolor", seed=0, image_size=64)   # already reset; next: w.reset() or reset(config=c)
+    expert = Expert(w)                                         # plans this episode: one Expert per reset
     while not expert.done and not w.done:
         obs = w.observe()          # primary, wrist (H,W,3) uint8, state_ee6d (20,), joints (6,), instruction, ...
         w.step(expert.act())
@@ -36,10 +36,9 @@ Stage scoring (thesis Sec. 7.1 success criteria; fields as docs/conventions.md "
     drop / placement       cube resting inside the box; >= 50 % of the cloth particles inside the box walls
     fold                   distance_score(folded corner -> opposite corner), horizontal distance
 
-What the teachers' annotations know (experts.py builds the toy oracles from them): the segmentation labels what a
-camera sees (object kind, cube colour), never which cube the instruction names; corners_px holds every cloth corner
-visible in the primary image, never which one the expert demonstrates. target_px (the demonstrated cube / corner)
-is for contact sheets only.
+What the teachers' annotations know (experts.py builds the toy oracles from them): SEG labels what a camera sees
+(object kind, cube colour), never which cube the instruction names; corners_px holds every visible cloth corner,
+never which one the expert demonstrates. target_px (the demonstrated cube / corner) is for contact sheets only.
 
 Departures from the thesis (real arm, real objects) and choices it leaves open:
   - geometry (4 cm cubes, 13 cm cloth, boxes, positions) is ours; Figs. 5-7 are photographs without coordinates,
@@ -96,10 +95,9 @@ BOX_INNER = {"cube": 0.10, "cloth": 0.15}      # inner side of the square box (m
 BOX_CENTRE = {"L": (0.13, -0.20), "R": (0.13, 0.20)}   # box centre xy for side L (-y) / R (+y)
 CLOTH_SIDE, CLOTH_N = 0.13, 9  # square grey cloth, 9x9 particles (1.6 cm spacing)
 CLOTH_T = 0.003                # cloth thickness: contact offset above supports and between layers (m)
-# Jaw model in gripper_frame_link coordinates (facts S3.2): z = approach, -x = toward the moving jaw; the fixed
-# jaw's inner pad face lies at x = -6 mm; pads 5 mm apart at jaw 0 rad and 40 mm at 0.46 rad.
-PAD_X = -0.006
-JAW_W0, JAW_DWDQ = 0.005, (0.040 - 0.005) / 0.46     # opening w(q_jaw) = w0 + dw/dq * q_jaw, clipped >= 0
+# Jaw model in gripper_frame_link coordinates (facts S3.2): z = approach, -x = toward the moving jaw.
+PAD_X = -0.006                                        # the fixed jaw's inner pad face (m)
+JAW_W0, JAW_DWDQ = 0.005, (0.040 - 0.005) / 0.46     # pads 5 mm apart at jaw 0 rad, 40 mm at 0.46 rad (linear)
 JAW_LEN = 0.05                                        # pad length back from the tip along -z (m)
 READY_Z = 0.11                 # multicolour expert's ready pose height above the table (m), between the cubes
 # Start/rest pose of every episode ("the robot starts from a resting position", Sec. 7.1): arm folded up and
@@ -233,8 +231,7 @@ def render(scene_arrays, cam, light, segmentation=False, near=0.01):
     """Draw a scene from a camera. Returns (rgb uint8 (H, W, 3), seg uint8 (H, W) or None).
     Painter's algorithm: quads sorted far to near by mean depth (layer 0 first), flat Lambert shading."""
     V, N, C, L, two, layer = scene_arrays
-    W, H, K = cam.width, cam.height, cam.K
-    R = cam.T_wc[:3, :3]
+    W, H, K, R = cam.width, cam.height, cam.K, cam.T_wc[:3, :3]
     Vc = (V - cam.T_wc[:3, 3]) @ R                                     # (P, 4, 3) camera coordinates
     centre_c, z = Vc.mean(1), Vc[..., 2]                               # (P, 3), (P, 4)
     facing = np.einsum("pk,pk->p", N @ R, centre_c)                    # < 0: front face toward the camera
@@ -332,9 +329,8 @@ class Cloth:
         # may not collapse in-plane below 60 % of their diagonal; bending is free down to the layering gap)
         self.stretch_only = self.k < 1.0
         self.rest = np.linalg.norm(self.x[self.pairs[:, 1]] - self.x[self.pairs[:, 0]], axis=1)
-        a, b = self.pairs[:, 0], self.pairs[:, 1]
-        self._ia3, self._ib3 = (a[:, None] * 3 + np.arange(3)).ravel(), (b[:, None] * 3 + np.arange(3)).ravel()
-        self._inv_cnt = 1.0 / np.maximum(np.bincount(a, minlength=n * n) + np.bincount(b, minlength=n * n), 1)[:, None]
+        self._ia3, self._ib3 = (self.pairs.T[:, :, None] * 3 + np.arange(3)).reshape(2, -1)   # flat xyz indices
+        self._inv_cnt = 1.0 / np.maximum(np.bincount(self.pairs.ravel(), minlength=n * n), 1)[:, None]  # 1 / degree
         self.min_len = np.where(np.isclose(self.k, 0.7), 0.6, 0.0) * self.rest
         self.rest_all = np.linalg.norm(self.x[:, None] - self.x[None], axis=-1)   # (N, N) flat rest distances
         self.far_pair = np.abs(gi[:, None] - gi[None]).max(-1) >= 2  # (N, N) grid-distance >= 2
@@ -805,9 +801,8 @@ class World:
         return obs
 
     def annotations(self, seg):
-        """Expert annotations for the teachers (experts.py), primary-view pixels (x = column, y = row): the
-        appearance segmentation (SEG labels), every visible cloth corner, object poses; target_px / target name the
-        demonstrated cube or corner (contact sheets and tests; no teacher reads them)."""
+        """Annotations for the teachers (module docstring), primary-view pixels (x = column, y = row): segmentation,
+        cloth corners, object poses; target_px / target name the demonstrated cube or corner (no teacher reads them)."""
         ann = dict(segmentation=seg, seg_labels=dict(SEG))
         objects = dict(ee_pose=self.ee_pose(), tcp=self.tcp())
         if self.cubes:
