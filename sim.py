@@ -606,7 +606,8 @@ class World:
 
     def _build(self, L):
         rng, self.instruction = self.rng, INSTRUCTIONS[self.task]
-        self.cubes, self.box, self.cloth, self.commanded, self.side = [], None, None, 0, None
+        self.cubes, self.box, self.cloth, self.side = [], None, None, None
+        self.commanded = 0 if self.task.startswith("pickplace") else None     # the named cube: cubes[0]
         if self.task == "pickplace-orange":
             self.box = Box(BOX_CENTRE[L.get("box_side", "L")], BOX_INNER["cube"])
             xy = np.array(L["cube_xy"]) + rng.uniform(-0.003, 0.003, 2)    # small placement noise, eval trials too
@@ -622,10 +623,9 @@ class World:
             # placement drawn per side, L then R, whatever is commanded: the same scene under another instruction
             place = {sd: (np.array(CUBE_SIDE_XY[sd]) + rng.uniform(-j, j, 2), rng.uniform(-0.2, 0.2)) for sd in "LR"}
             self.cubes = [Cube(name, np.array([*place[sd][0], CUBE / 2]), place[sd][1])
-                          for name, sd in ((c, s), (d, "R" if s == "L" else "L"))]     # commanded = cubes[0]
+                          for name, sd in ((c, s), (d, "R" if s == "L" else "L"))]
             self.side, self.instruction = s, self.instruction.format(color=c)
         else:
-            self.commanded = None
             if self.task == "cloth-corner-box":
                 self.box = Box(BOX_CENTRE["L"], BOX_INNER["cloth"])   # Sec. 7.1.3: box on the left
             xy = np.array(L["cloth_xy"]) + rng.uniform(-0.003, 0.003, 2)
