@@ -608,8 +608,11 @@ class World:
         rng, self.instruction = self.rng, INSTRUCTIONS[self.task]
         self.cubes, self.box, self.cloth, self.side = [], None, None, None
         self.commanded = 0 if self.task.startswith("pickplace") else None     # the named cube: cubes[0]
-        if self.task == "pickplace-orange":
+        if self.task.startswith("pickplace"):
             self.box = Box(BOX_CENTRE[L.get("box_side", "L")], BOX_INNER["cube"])
+        elif self.task == "cloth-corner-box":
+            self.box = Box(BOX_CENTRE["L"], BOX_INNER["cloth"])       # Sec. 7.1.3: box on the left
+        if self.task == "pickplace-orange":
             xy = np.array(L["cube_xy"]) + rng.uniform(-0.003, 0.003, 2)    # small placement noise, eval trials too
             self.cubes = [Cube("orange", np.array([*xy, CUBE / 2]), rng.uniform(-0.2, 0.2))]
         elif self.task == "pickplace-multicolor":
@@ -618,7 +621,6 @@ class World:
                 raise ValueError(f"unknown cube colour {name!r}; expected one of {list(COLOURS)}")
             if s not in ("L", "R"):
                 raise ValueError(f"side must be 'L' or 'R', got {s!r}")
-            self.box = Box(BOX_CENTRE[L.get("box_side", "L")], BOX_INNER["cube"])
             j = max(0.003, float(L.get("jitter_xy", 0.0)))
             # placement drawn per side, L then R, whatever is commanded: the same scene under another instruction
             place = {sd: (np.array(CUBE_SIDE_XY[sd]) + rng.uniform(-j, j, 2), rng.uniform(-0.2, 0.2)) for sd in "LR"}
@@ -626,8 +628,6 @@ class World:
                           for name, sd in ((c, s), (d, "R" if s == "L" else "L"))]
             self.side, self.instruction = s, self.instruction.format(color=c)
         else:
-            if self.task == "cloth-corner-box":
-                self.box = Box(BOX_CENTRE["L"], BOX_INNER["cloth"])   # Sec. 7.1.3: box on the left
             xy = np.array(L["cloth_xy"]) + rng.uniform(-0.003, 0.003, 2)
             self.cloth = Cloth(xy, math.radians(float(L["cloth_yaw_deg"]) + rng.uniform(-2, 2)))
             if L.get("fold_rank") is not None:       # fold the flat cloth's rank-th corner nearest the camera
