@@ -949,16 +949,15 @@ class Expert:
         cl, k = w.cloth, w.target_corner
         C, F = cl.x[cl.corners[k]], cl.x[cl.corners[cl.opposite(k)]]
         g = C[:2] + cl.inward(k) * u(0.004, 0.008)                  # pinch just inside the corner
-        yaw, pinch = self._yaw_at(g), (g[0], g[1], C[2] + 0.010)    # a folded corner lies a layer higher
+        yaw, pinch = self._yaw_at(g), (*g, C[2] + 0.010)             # a folded corner lies a layer higher
         # the fixed jaw stays where it is and the moving jaw closes onto it: plan the closed-jaw grasp point
-        wp = [((g[0], g[1], 0.07), yaw, 0.0, u(2.2, 2.6), 0.0, True),
-              ((g[0], g[1], 0.025), yaw, 0.0, u(1.0, 1.2), 0.0, True),
+        wp = [((*g, 0.07), yaw, 0.0, u(2.2, 2.6), 0.0, True), ((*g, 0.025), yaw, 0.0, u(1.0, 1.2), 0.0, True),
               (pinch, yaw, 0.0, 0.5, 0.0, True), (pinch, yaw, 1.0, 0.9, 0.0, True)]
         if w.task == "cloth-corner-box":
             bx, by = np.array(w.box.centre)
             tx, ty = bx + u(-0.01, 0.01), by - u(0.02, 0.035)
             ty_yaw = self._yaw_at((tx, ty))
-            wp += [((g[0], g[1], u(0.13, 0.14)), yaw, 1.0, 1.4, 0.0, False),
+            wp += [((*g, u(0.13, 0.14)), yaw, 1.0, 1.4, 0.0, False),
                    ((tx, ty, 0.13), ty_yaw, 1.0, u(2.4, 2.8), 0.0, False),
                    ((tx, ty, 0.08), ty_yaw, 1.0, 1.0, 0.0, False), ((tx, ty, 0.08), ty_yaw, 0.0, 0.8, 0.0, False)]
             return wp + home()
@@ -970,12 +969,10 @@ class Expert:
         M, h = (g + end) / 2, u(0.065, 0.075)
         for a in np.linspace(0.0, math.pi, 7)[1:]:
             xy = M + (g - M) * math.cos(a)
-            wp.append(((xy[0], xy[1], CLOTH_T + 0.012 + h * math.sin(a)), self._yaw_at(xy), 1.0, u(0.5, 0.6), 0.0,
-                       False))
+            wp.append(((*xy, CLOTH_T + 0.012 + h * math.sin(a)), self._yaw_at(xy), 1.0, u(0.5, 0.6), 0.0, False))
         ey = self._yaw_at(end)
-        return wp + [((end[0], end[1], 0.014), ey, 1.0, 0.6, 0.0, True),
-                     ((end[0], end[1], 0.014), ey, 0.0, 0.7, 0.0, True),
-                     ((end[0], end[1], 0.06), ey, 0.0, 0.8, 0.0, False)] + home()
+        return wp + [((*end, 0.014), ey, 1.0, 0.6, 0.0, True), ((*end, 0.014), ey, 0.0, 0.7, 0.0, True),
+                     ((*end, 0.06), ey, 0.0, 0.8, 0.0, False)] + home()
 
 
 # === 9. CLI: demo filmstrip, expert scoring, speed check =========================================================
