@@ -477,7 +477,6 @@ class KinematicArm:
         self.jaw += float(np.clip(self.jaw_goal - self.jaw, -2 * self.SPEED * dt, 2 * self.SPEED * dt))
 
     def read(self):
-        """(q (5,), jaw angle rad, gripper state 0..1 (1 = closed))."""
         g = (self.jaw - JAW_OPEN_RAD) / (JAW_CLOSED_RAD - JAW_OPEN_RAD)
         return self.q.copy(), self.jaw, float(np.clip(g, 0, 1))
 
