@@ -10,8 +10,8 @@ Run it:
     python sim.py bench                                                       # render / step speed on this CPU
 
 Use it (data.py records demonstrations, eval.py runs policies closed loop):
-    w = World("pickplace-multicolor", seed=0, image_size=64); w.reset()   # or reset(config=c), eval_layouts(task)
-    expert = Expert(w)
+    w = World("pickplace-multicolor", seed=0, image_size=64)   # already reset; next: w.reset() or reset(config=c)
+    expert = Expert(w)                                         # plans this episode: one Expert per reset
     while not expert.done and not w.done:
         obs = w.observe()          # primary, wrist (H,W,3) uint8, state_ee6d (20,), joints (6,), instruction, ...
         w.step(expert.act())
@@ -36,10 +36,9 @@ Stage scoring (thesis Sec. 7.1 success criteria; fields as docs/conventions.md "
     drop / placement       cube resting inside the box; >= 50 % of the cloth particles inside the box walls
     fold                   distance_score(folded corner -> opposite corner), horizontal distance
 
-What the teachers' annotations know (experts.py builds the toy oracles from them): the segmentation labels what a
-camera sees (object kind, cube colour), never which cube the instruction names; corners_px holds every cloth corner
-visible in the primary image, never which one the expert demonstrates. target_px (the demonstrated cube / corner)
-is for contact sheets only.
+What the teachers' annotations know (experts.py builds the toy oracles from them): SEG labels what a camera sees
+(object kind, cube colour), never which cube the instruction names; corners_px holds every visible cloth corner,
+never which one the expert demonstrates. target_px (the demonstrated cube / corner) is for contact sheets only.
 
 Departures from the thesis (real arm, real objects) and choices it leaves open:
   - geometry (4 cm cubes, 13 cm cloth, boxes, positions) is ours; Figs. 5-7 are photographs without coordinates,
@@ -96,10 +95,9 @@ BOX_INNER = {"cube": 0.10, "cloth": 0.15}      # inner side of the square box (m
 BOX_CENTRE = {"L": (0.13, -0.20), "R": (0.13, 0.20)}   # box centre xy for side L (-y) / R (+y)
 CLOTH_SIDE, CLOTH_N = 0.13, 9  # square grey cloth, 9x9 particles (1.6 cm spacing)
 CLOTH_T = 0.003                # cloth thickness: contact offset above supports and between layers (m)
-# Jaw model in gripper_frame_link coordinates (facts S3.2): z = approach, -x = toward the moving jaw; the fixed
-# jaw's inner pad face lies at x = -6 mm; pads 5 mm apart at jaw 0 rad and 40 mm at 0.46 rad.
-PAD_X = -0.006
-JAW_W0, JAW_DWDQ = 0.005, (0.040 - 0.005) / 0.46     # opening w(q_jaw) = w0 + dw/dq * q_jaw, clipped >= 0
+# Jaw model in gripper_frame_link coordinates (facts S3.2): z = approach, -x = toward the moving jaw.
+PAD_X = -0.006                                        # the fixed jaw's inner pad face (m)
+JAW_W0, JAW_DWDQ = 0.005, (0.040 - 0.005) / 0.46     # pads 5 mm apart at jaw 0 rad, 40 mm at 0.46 rad (linear)
 JAW_LEN = 0.05                                        # pad length back from the tip along -z (m)
 READY_Z = 0.11                 # multicolour expert's ready pose height above the table (m), between the cubes
 # Start/rest pose of every episode ("the robot starts from a resting position", Sec. 7.1): arm folded up and
@@ -132,9 +130,7 @@ def look_at(eye, target, up=(0.0, 0.0, 1.0)):
     x = np.cross(z, up)
     x = x if np.linalg.norm(x) > 1e-9 else np.cross(z, (1.0, 0.0, 0.0))  # looking straight along up: any x
     x /= np.linalg.norm(x)
-    T = np.eye(4)
-    T[:3, :3], T[:3, 3] = np.stack([x, np.cross(z, x), z], 1), eye
-    return T
+    return robot.make_pose(eye, np.stack([x, np.cross(z, x), z], 1))
 
 
 @dataclass
@@ -150,13 +146,9 @@ class Camera:
         f = 0.5 * self.width / math.tan(math.radians(self.fov_deg) / 2)   # horizontal FOV, square pixels
         return np.array([[f, 0.0, self.width / 2], [0.0, f, self.height / 2], [0.0, 0.0, 1.0]])
 
-    def to_camera(self, P):
-        """World points (..., 3) -> camera coordinates (..., 3): R^T (P - t), row-vector form."""
-        return (np.asarray(P, dtype=np.float64) - self.T_wc[:3, 3]) @ self.T_wc[:3, :3]
-
     def project(self, P):
         """World points (..., 3) -> (uv (..., 2), depth (...)); points behind the camera get nan uv."""
-        Pc, K = self.to_camera(P), self.K
+        Pc, K = (np.asarray(P, dtype=np.float64) - self.T_wc[:3, 3]) @ self.T_wc[:3, :3], self.K   # R^T (P - t)
         with np.errstate(divide="ignore", invalid="ignore"):
             zs = np.where(Pc[..., 2] > 1e-6, Pc[..., 2], np.nan)
             uv = np.stack([K[0, 0] * Pc[..., 0] / zs + K[0, 2], K[1, 1] * Pc[..., 1] / zs + K[1, 2]], -1)
@@ -239,8 +231,7 @@ def render(scene_arrays, cam, light, segmentation=False, near=0.01):
     """Draw a scene from a camera. Returns (rgb uint8 (H, W, 3), seg uint8 (H, W) or None).
     Painter's algorithm: quads sorted far to near by mean depth (layer 0 first), flat Lambert shading."""
     V, N, C, L, two, layer = scene_arrays
-    W, H, K = cam.width, cam.height, cam.K
-    R = cam.T_wc[:3, :3]
+    W, H, K, R = cam.width, cam.height, cam.K, cam.T_wc[:3, :3]
     Vc = (V - cam.T_wc[:3, 3]) @ R                                     # (P, 4, 3) camera coordinates
     centre_c, z = Vc.mean(1), Vc[..., 2]                               # (P, 3), (P, 4)
     facing = np.einsum("pk,pk->p", N @ R, centre_c)                    # < 0: front face toward the camera
@@ -255,8 +246,7 @@ def render(scene_arrays, cam, light, segmentation=False, near=0.01):
     # pillow treats integer coordinates as pixel centres; our continuous convention puts centres at +0.5
     to_px = lambda P, Z: np.stack([K[0, 0] * P[..., 0] / Z + K[0, 2], K[1, 1] * P[..., 1] / Z + K[1, 2]], -1) - 0.5
     uv = to_px(Vc, np.maximum(z, near))
-    inside = ~((uv[..., 0].max(1) < -1) | (uv[..., 0].min(1) > W + 1) | (uv[..., 1].max(1) < -1) |
-               (uv[..., 1].min(1) > H + 1))
+    inside = (uv.max(1) >= -1).all(-1) & (uv.min(1) <= (W + 1, H + 1)).all(-1)   # (P,) not wholly off the image
     flat = uv.reshape(-1, 8).tolist()
     img = Image.new("RGB", (W, H), tuple(int(c * g) for c, g in zip(BACKGROUND_RGB, light.gain().clip(0, 1.5))))
     seg = Image.new("L", (W, H), 0) if segmentation else None
@@ -289,24 +279,21 @@ class Cube:
     vz: float = 0.0                    # falling speed after a release (m/s)
 
     def pose(self):
-        T = np.eye(4)
-        T[:3, :3], T[:3, 3] = _rot_z(self.yaw), self.pos
-        return T
+        return robot.make_pose(self.pos, _rot_z(self.yaw))
 
 
 @dataclass
 class Box:
-    """Open white box on the table: a floor and four walls (drawn two-sided)."""
+    """Open white box on the table: a floor and four walls BOX_WALL_H high (drawn two-sided)."""
     centre: tuple
     inner: float
-    wall_h: float = BOX_WALL_H
 
     def contains(self, xy, margin=0.0):
         """True where xy (..., 2) lies inside the inner footprint shrunk by margin."""
         return np.all(np.abs(np.asarray(xy, dtype=np.float64) - self.centre) <= self.inner / 2 - margin, axis=-1)
 
     def quads(self):
-        (cx, cy), h, a = self.centre, self.inner / 2, self.wall_h
+        (cx, cy), h, a = self.centre, self.inner / 2, BOX_WALL_H
         ring = [(cx - h, cy - h), (cx + h, cy - h), (cx + h, cy + h), (cx - h, cy + h)]   # counter-clockwise
         floor = [[x, y, 0.002] for x, y in ring]
         walls = [[[*p, 0], [*q, 0], [*q, a], [*p, a]] for p, q in zip(ring, ring[1:] + ring[:1])]
@@ -315,7 +302,7 @@ class Box:
     def support(self, xy):
         """Height of the support surface under xy (..., 2): box floor inside, wall top on the walls, else 0."""
         d = np.abs(np.asarray(xy, dtype=np.float64) - self.centre).max(-1)
-        return np.where(d <= self.inner / 2 - 0.004, 0.002, np.where(d <= self.inner / 2 + 0.004, self.wall_h, 0.0))
+        return np.where(d <= self.inner / 2 - 0.004, 0.002, np.where(d <= self.inner / 2 + 0.004, BOX_WALL_H, 0.0))
 
 
 class Cloth:
@@ -325,31 +312,27 @@ class Cloth:
     the gripper (inverse mass 0)."""
 
     def __init__(self, centre, yaw, side=CLOTH_SIDE, n=CLOTH_N):
-        self.n, self.side, self.spacing = n, side, side / (n - 1)
+        self.n, self.spacing = n, side / (n - 1)
         g = (np.arange(n) / (n - 1) - 0.5) * side
         u, v = np.meshgrid(g, g, indexing="ij")                    # (n, n) local coords, row-major
         c, s = math.cos(yaw), math.sin(yaw)
         x = np.stack([centre[0] + c * u - s * v, centre[1] + s * u + c * v, np.full_like(u, CLOTH_T)], -1)
         self.x = x.reshape(-1, 3)                                   # (N, 3)
         self.x_prev = self.x.copy()
-        ij, pairs, stiff = np.arange(n * n).reshape(n, n), [], []
-        for (di, dj), k in (((0, 1), 1.0), ((1, 0), 1.0), ((1, 1), 0.7), ((1, -1), 0.7), ((0, 2), 0.25),
-                            ((2, 0), 0.25)):
-            a = ij[max(0, -di):n - max(0, di), max(0, -dj):n - max(0, dj)]
-            b = ij[max(0, -di) + di:n - max(0, di) + di, max(0, -dj) + dj:n - max(0, dj) + dj]
-            pairs.append(np.stack([a.ravel(), b.ravel()], 1))
-            stiff.append(np.full(a.size, k))
-        self.pairs, self.k = np.concatenate(pairs), np.concatenate(stiff)   # (E, 2), (E,)
+        gi = np.stack(np.divmod(np.arange(n * n), n), 1)              # (N, 2) grid row, column
+        # edges to the grid neighbour at each offset, with stiffness: structural 1, shear 0.7, bending 0.25
+        offsets = {(0, 1): 1.0, (1, 0): 1.0, (1, 1): 0.7, (1, -1): 0.7, (0, 2): 0.25, (2, 0): 0.25}
+        a = [np.nonzero(((gi + d >= 0) & (gi + d < n)).all(1))[0] for d in offsets]
+        self.pairs = np.concatenate([np.stack([i, i + d[0] * n + d[1]], 1) for i, d in zip(a, offsets)])   # (E, 2)
+        self.k = np.concatenate([np.full(len(i), k) for i, k in zip(a, offsets.values())])                 # (E,)
         # cloth buckles freely: shear/bend edges resist stretch, and compression only below a floor (shear cells
         # may not collapse in-plane below 60 % of their diagonal; bending is free down to the layering gap)
         self.stretch_only = self.k < 1.0
         self.rest = np.linalg.norm(self.x[self.pairs[:, 1]] - self.x[self.pairs[:, 0]], axis=1)
-        a, b = self.pairs[:, 0], self.pairs[:, 1]
-        self._ia3, self._ib3 = (a[:, None] * 3 + np.arange(3)).ravel(), (b[:, None] * 3 + np.arange(3)).ravel()
-        self._inv_cnt = 1.0 / np.maximum(np.bincount(a, minlength=n * n) + np.bincount(b, minlength=n * n), 1)[:, None]
+        self._ia3, self._ib3 = (self.pairs.T[:, :, None] * 3 + np.arange(3)).reshape(2, -1)   # flat xyz indices
+        self._inv_cnt = 1.0 / np.maximum(np.bincount(self.pairs.ravel(), minlength=n * n), 1)[:, None]  # 1 / degree
         self.min_len = np.where(np.isclose(self.k, 0.7), 0.6, 0.0) * self.rest
         self.rest_all = np.linalg.norm(self.x[:, None] - self.x[None], axis=-1)   # (N, N) flat rest distances
-        gi = np.stack(np.divmod(np.arange(n * n), n), 1)
         self.far_pair = np.abs(gi[:, None] - gi[None]).max(-1) >= 2  # (N, N) grid-distance >= 2
         self.corners = np.array([0, n - 1, n * n - 1, n * (n - 1)])  # grid corners, going around the square
         self.pinned = None                                          # (index, target xyz) or None
@@ -494,7 +477,6 @@ class KinematicArm:
         self.jaw += float(np.clip(self.jaw_goal - self.jaw, -2 * self.SPEED * dt, 2 * self.SPEED * dt))
 
     def read(self):
-        """(q (5,), jaw angle rad, gripper state 0..1 (1 = closed))."""
         g = (self.jaw - JAW_OPEN_RAD) / (JAW_CLOSED_RAD - JAW_OPEN_RAD)
         return self.q.copy(), self.jaw, float(np.clip(g, 0, 1))
 
@@ -553,13 +535,12 @@ def sample_layout(task, rng):
         c, d = rng.choice(TRAIN_COLOURS, 2, replace=False)
         return dict(commanded=str(c), distractor=str(d), side=str(rng.choice(["L", "R"])),
                     box_side=str(rng.choice(["L", "R"])), jitter_xy=0.015)
-    if task in CLOTH_Y:      # the demonstrations cover the hard cases: every orientation, ~55 % of the cloths folded
-        L = dict(cloth_xy=(rng.uniform(0.175, 0.205), rng.uniform(*CLOTH_Y[task])), cloth_yaw_deg=rng.uniform(0, 90))
-        r = rng.uniform()
-        if r < 0.55:                                                # ~30 % the nearest corner, ~25 % another one
-            L.update(fold_rank=0 if r < 0.3 else int(rng.integers(1, 4)), fold_frac=rng.uniform(*FOLD_FRAC[task]))
-        return L
-    raise ValueError(f"unknown task {task!r}; expected one of {TASKS}")
+    # cloth: the demonstrations cover the hard cases: every orientation, ~55 % of the cloths folded
+    L = dict(cloth_xy=(rng.uniform(0.175, 0.205), rng.uniform(*CLOTH_Y[task])), cloth_yaw_deg=rng.uniform(0, 90))
+    r = rng.uniform()
+    if r < 0.55:                                                    # ~30 % the nearest corner, ~25 % another one
+        L.update(fold_rank=0 if r < 0.3 else int(rng.integers(1, 4)), fold_frac=rng.uniform(*FOLD_FRAC[task]))
+    return L
 
 
 # === 7. The world ================================================================================================
@@ -571,44 +552,41 @@ EPISODE_SECONDS = {"pickplace-orange": 22.0, "pickplace-multicolor": 22.0, "clot
 class World:
     """One task's tabletop: reset() a layout, step() ee6d actions through the arm controller, observe() images,
     state and expert annotations, score() a trial record (docs/conventions.md "Trial logs"). seed: the k-th reset
-    after World(seed=s) / reset(seed=s) draws from rng([s, k]); image_size: primary (and, unless wrist_size, wrist)
-    side in pixels; control_hz: control steps (one ee6d action, one controller tick) per simulated second; substeps:
-    physics / servo substeps per control step; light: Light knobs; camera_jitter: std (m) of the primary camera's
-    eye/target jitter drawn at every reset (0 = off); driver: "emulated" (robot.Controller over robot.EmulatedSO101)
-    or "kinematic" (ideal servos, no bus; only for quick physics tests)."""
+    after World(seed=s) / reset(seed=s) draws from rng([s, k]); image_size: side of both views in pixels;
+    control_hz: control steps (one ee6d action, one controller tick) per simulated second; substeps: physics /
+    servo substeps per control step; light: Light knobs; camera_jitter: std (m) of the primary camera's eye/target
+    jitter drawn at every reset (0 = off); driver: "emulated" (robot.Controller over robot.EmulatedSO101) or
+    "kinematic" (ideal servos, no bus; only for quick physics tests)."""
 
     def __init__(self, task, seed=0, image_size=128, control_hz=7.5, substeps=2, light=None, camera_jitter=0.0,
-                 driver="emulated", wrist_size=None):
+                 driver="emulated"):
         if task not in TASKS:
             raise ValueError(f"unknown task {task!r}; expected one of {TASKS}")
-        if int(image_size) < 16 or (wrist_size is not None and int(wrist_size) < 16):
-            raise ValueError(f"image_size must be at least 16 pixels, got {image_size} (wrist {wrist_size})")
+        if int(image_size) < 16:
+            raise ValueError(f"image_size must be at least 16 pixels, got {image_size}")
         if driver not in ("emulated", "kinematic"):
             raise ValueError(f"driver must be 'emulated' or 'kinematic', got {driver!r}")
         self.task, self.image_size, self.control_hz, self.substeps = task, int(image_size), control_hz, substeps
         self.light, self.camera_jitter, self.driver = light or Light(), float(camera_jitter), driver
-        self.wrist_size, self.seed, self.episode, self.resets = int(wrist_size or image_size), int(seed), 0, 0
+        self.seed, self.episode = int(seed), 0
         self.max_steps = int(EPISODE_SECONDS[task] * control_hz)
         self._wrist_T_ee = look_at(WRIST_EYE_EE, WRIST_TARGET_EE, up=(1.0, 0.0, 0.0))
         self.reset()
 
     # ---------------------------------------------------------------- setup
-    def reset(self, config=None, split="train", seed=None, **layout):
+    def reset(self, config=None, seed=None, **layout):
         """New episode. config: an eval_layouts() name (its kwargs are used unless layout kwargs are given) or None
-        for a training layout sampled from the task distribution (split="eval": a random eval layout). seed restarts
-        the episode sequence. Returns None; call observe() for the first frame."""
+        for a training layout sampled from the task distribution. seed restarts the episode sequence. Returns None;
+        call observe() for the first frame."""
         if seed is not None:
             self.seed, self.episode = int(seed), 0
         self.rng = np.random.default_rng([self.seed, self.episode])
-        self.episode, self.resets = self.episode + 1, self.resets + 1   # resets: an Expert notices a new episode
+        self.episode += 1
         names = dict(eval_layouts(self.task))
         if config is not None and not layout:
             if config not in names:
                 raise ValueError(f"config {config!r} is not an evaluation layout of {self.task}; expected one of "
                                  f"{list(names)}")
-            layout = names[config]
-        if not layout and split == "eval":
-            config = list(names)[int(self.rng.integers(len(names)))]
             layout = names[config]
         self.config, self.layout = "train" if config is None else config, dict(layout or sample_layout(self.task,
                                                                                                         self.rng))
@@ -626,45 +604,37 @@ class World:
             self.target_corner = int(np.argmin(np.where(self._corner_visibility(None), d, np.inf)))
 
     def _build(self, L):
-        rng = self.rng
-        self.cubes, self.box, self.cloth, self.commanded, self.distractor, self.side = [], None, None, None, None, None
+        rng, self.instruction = self.rng, INSTRUCTIONS[self.task]
+        self.cubes, self.box, self.cloth, self.side = [], None, None, None
+        self.commanded = 0 if self.task.startswith("pickplace") else None     # the named cube: cubes[0]
         if self.task.startswith("pickplace"):
             self.box = Box(BOX_CENTRE[L.get("box_side", "L")], BOX_INNER["cube"])
-            j = float(L.get("jitter", 0.003))                       # small placement noise, eval trials too
-            if self.task == "pickplace-orange":
-                xy = np.array(L["cube_xy"]) + rng.uniform(-j, j, 2)
-                self.cubes = [Cube("orange", np.array([xy[0], xy[1], CUBE / 2]), rng.uniform(-0.2, 0.2))]
-                self.commanded, self.instruction = 0, INSTRUCTIONS[self.task]
-                return
+        elif self.task == "cloth-corner-box":
+            self.box = Box(BOX_CENTRE["L"], BOX_INNER["cloth"])       # Sec. 7.1.3: box on the left
+        if self.task == "pickplace-orange":
+            xy = np.array(L["cube_xy"]) + rng.uniform(-0.003, 0.003, 2)    # small placement noise, eval trials too
+            self.cubes = [Cube("orange", np.array([*xy, CUBE / 2]), rng.uniform(-0.2, 0.2))]
+        elif self.task == "pickplace-multicolor":
             c, d, s = L["commanded"], L["distractor"], L["side"]
             for name in (n for n in (c, d) if n not in COLOURS):
                 raise ValueError(f"unknown cube colour {name!r}; expected one of {list(COLOURS)}")
             if s not in ("L", "R"):
                 raise ValueError(f"side must be 'L' or 'R', got {s!r}")
-            jj = max(j, float(L.get("jitter_xy", 0.0)))
+            j = max(0.003, float(L.get("jitter_xy", 0.0)))
             # placement drawn per side, L then R, whatever is commanded: the same scene under another instruction
-            place = {sd: (np.array(CUBE_SIDE_XY[sd]) + rng.uniform(-jj, jj, 2), rng.uniform(-0.2, 0.2)) for sd in "LR"}
-            for name, sd in ((c, s), (d, "R" if s == "L" else "L")):
-                (x, y), yaw = place[sd]
-                self.cubes.append(Cube(name, np.array([x, y, CUBE / 2]), yaw))
-            self.commanded, self.distractor, self.side = 0, 1, s
-            self.instruction = INSTRUCTIONS[self.task].format(color=c)
-            return
-        if self.task == "cloth-corner-box":
-            self.box = Box(BOX_CENTRE["L"], BOX_INNER["cloth"])       # Sec. 7.1.3: box on the left
-        xy = np.array(L["cloth_xy"]) + rng.uniform(-0.003, 0.003, 2)
-        self.cloth = Cloth(xy, math.radians(float(L["cloth_yaw_deg"]) + rng.uniform(-2, 2)))
-        if L.get("fold_rank") is not None:           # fold the flat cloth's rank-th corner nearest the camera
-            d = np.linalg.norm(self.cloth.x[self.cloth.corners] - np.array(PRIMARY_EYE), axis=1)
-            self.cloth.fold(int(np.argsort(d)[int(L["fold_rank"])]), float(L["fold_frac"]) + rng.uniform(-0.03, 0.03),
-                            self.support)
-        self.instruction = INSTRUCTIONS[self.task]
+            place = {sd: (np.array(CUBE_SIDE_XY[sd]) + rng.uniform(-j, j, 2), rng.uniform(-0.2, 0.2)) for sd in "LR"}
+            self.cubes = [Cube(name, np.array([*place[sd][0], CUBE / 2]), place[sd][1])
+                          for name, sd in ((c, s), (d, "R" if s == "L" else "L"))]
+            self.side, self.instruction = s, self.instruction.format(color=c)
+        else:
+            xy = np.array(L["cloth_xy"]) + rng.uniform(-0.003, 0.003, 2)
+            self.cloth = Cloth(xy, math.radians(float(L["cloth_yaw_deg"]) + rng.uniform(-2, 2)))
+            if L.get("fold_rank") is not None:       # fold the flat cloth's rank-th corner nearest the camera
+                d = np.linalg.norm(self.cloth.x[self.cloth.corners] - np.array(PRIMARY_EYE), axis=1)
+                self.cloth.fold(int(np.argsort(d)[int(L["fold_rank"])]),
+                                float(L["fold_frac"]) + rng.uniform(-0.03, 0.03), self.support)
 
     # ---------------------------------------------------------------- arm helpers
-    def joints(self):
-        """(q (5,), jaw angle rad, gripper state 0..1)."""
-        return self.arm.read()
-
     def ee_pose(self):
         return robot.fk(self.arm.read()[0])
 
@@ -678,8 +648,7 @@ class World:
 
     def support(self, xy):
         """Support height under xy (..., 2): table 0, or the box floor/walls."""
-        xy = np.asarray(xy, dtype=np.float64)
-        return self.box.support(xy) if self.box is not None else np.zeros(xy.shape[:-1])
+        return self.box.support(xy) if self.box is not None else np.zeros(np.shape(xy)[:-1])
 
     # ---------------------------------------------------------------- stepping
     @property
@@ -718,14 +687,12 @@ class World:
                 continue
             if held is None and closing and w_raw <= CUBE + 0.002 < self._w_prev:
                 ce = R.T @ (c.pos - p)                               # cube centre in the EE frame
-                gap_lo, gap_hi = PAD_X - self._w_prev - 0.008, PAD_X + 0.008
                 if (abs(ce[1]) < 0.02 and -JAW_LEN < ce[2] < CUBE / 2 - 0.006
-                        and ce[0] - CUBE / 2 > gap_lo and ce[0] + CUBE / 2 < gap_hi):
+                        and PAD_X - self._w_prev - 0.008 < ce[0] - CUBE / 2 and ce[0] + CUBE / 2 < PAD_X + 0.008):
                     c.held, held = True, c
-                    Tc = c.pose()
-                    Tc[:3, 3] = R @ np.array([PAD_X - CUBE / 2, ce[1], ce[2]]) + p   # pushed against the pads
                     yaw_ee = math.atan2(R[1, 0], R[0, 0])
-                    Tc[:3, :3] = _rot_z(yaw_ee + (c.yaw - yaw_ee + math.pi / 4) % (math.pi / 2) - math.pi / 4)
+                    Tc = robot.make_pose(R @ np.array([PAD_X - CUBE / 2, ce[1], ce[2]]) + p,   # pushed against the pads
+                                         _rot_z(yaw_ee + (c.yaw - yaw_ee + math.pi / 4) % (math.pi / 2) - math.pi / 4))
                     c.T_rel = np.linalg.inv(T) @ Tc
             if not c.held:                                           # fall onto the table or the box floor
                 floor = float(self.support(c.pos[:2])) + CUBE / 2
@@ -791,8 +758,7 @@ class World:
             u = zax[0][i] - np.dot(zax[0][i], d) * d
             u = u if np.linalg.norm(u) > 1e-6 else np.cross(d, (0.0, 0.0, 1.0))
             u /= np.linalg.norm(u)
-            Tl = np.eye(4)
-            Tl[:3, :3], Tl[:3, 3] = np.stack([d, u, np.cross(d, u)], 1), (pts[i] + pts[i + 1]) / 2
+            Tl = robot.make_pose((pts[i] + pts[i + 1]) / 2, np.stack([d, u, np.cross(d, u)], 1))
             body.add(*box_quads(Tl, (L / 2 + 0.012, 0.022, 0.018)), ARM_RGB, SEG["arm"])
         body.add(*box_quads(T, (0.026, 0.018, 0.026), lo=(-0.040, -0.018, -0.098)), ARM_RGB, SEG["arm"])  # gripper
         jaws.add(*box_quads(T, (0.005, 0.009, JAW_LEN / 2), lo=(PAD_X, -0.009, -JAW_LEN)), JAW_RGB, SEG["arm"])  # fixed
@@ -803,7 +769,7 @@ class World:
 
     def wrist_camera(self, T=None):
         T = self.ee_pose() if T is None else T
-        return Camera(T @ self._wrist_T_ee, self.wrist_size, self.wrist_size, WRIST_FOV)
+        return Camera(T @ self._wrist_T_ee, self.image_size, self.image_size, WRIST_FOV)
 
     def _corner_visibility(self, seg):
         """Which of the 4 cloth corners are visible in the primary view: inside the image, not under another cloth
@@ -823,8 +789,7 @@ class World:
         """Images, robot state and (optionally) expert annotations of the current frame."""
         q, jaw, g = self.arm.read()
         T = robot.fk(q)
-        state = np.zeros(20, np.float32)
-        state[:10] = robot.pose_to_ee6d(T, g)
+        state = np.pad(robot.pose_to_ee6d(T, g), (0, 10)).astype(np.float32)     # ee6d (20,), one arm
         world, body, jaws = self._scene_parts(T, self._opening())
         primary, seg = render((world + body + jaws).arrays(), self.primary, self.light, segmentation=annotations)
         wrist, _ = render((world + jaws).arrays(), self.wrist_camera(T), self.light)
@@ -835,9 +800,8 @@ class World:
         return obs
 
     def annotations(self, seg):
-        """Expert annotations for the teachers (experts.py), primary-view pixels (x = column, y = row): the
-        appearance segmentation (SEG labels), every visible cloth corner, object poses; target_px / target name the
-        demonstrated cube or corner (contact sheets and tests; no teacher reads them)."""
+        """Annotations for the teachers (module docstring), primary-view pixels (x = column, y = row): segmentation,
+        cloth corners, object poses; target_px / target name the demonstrated cube or corner (no teacher reads them)."""
         ann = dict(segmentation=seg, seg_labels=dict(SEG))
         objects = dict(ee_pose=self.ee_pose(), tcp=self.tcp())
         if self.cubes:
@@ -871,7 +835,10 @@ class World:
         else:
             cl, g = self.cloth, tr["cloth_grasp"]
             corners0 = g["corners"] if g is not None else cl.x[cl.corners]
-            committed = committed_corner(tr["attempt"] if tr["attempt"] is not None else tr["low_xy"], corners0[:, :2])
+            # the corner committed to: nearest (<= 5 cm) to where the jaws first closed low, else first came down
+            low = tr["attempt"] if tr["attempt"] is not None else tr["low_xy"]
+            d = np.full(4, np.inf) if low is None else np.linalg.norm(corners0[:, :2] - low, axis=1)
+            committed = int(np.argmin(d)) if d.min() <= 0.05 else None
             if self.task == "cloth-corner-box":                        # "the correct visible cloth corner"
                 target, rec["target_id"] = self.target_corner, int(committed == self.target_corner)
             else:                                                    # "a visible cloth corner" (Sec. 7.1.4)
@@ -893,15 +860,6 @@ def distance_score(d):
     return 1.0 if d <= 0.02 else 0.5 if d <= 0.05 else 0.0
 
 
-def committed_corner(point_xy, corners_xy, radius=0.05):
-    """Index of the cloth corner the gripper committed to: the nearest corner to where it first came down / closed,
-    if within radius (m); None if it never came down near a corner."""
-    if point_xy is None:
-        return None
-    d = np.linalg.norm(np.asarray(corners_xy) - np.asarray(point_xy)[None], axis=1)
-    return int(np.argmin(d)) if d.min() <= radius else None
-
-
 # === 8. Scripted experts: end-effector waypoints -> IK -> smooth joint-space interpolation -> FK poses ==========
 
 PAN_AXIS_XY = np.array([0.0388353, 0.0])          # shoulder_pan axis position in base_link (URDF)
@@ -920,29 +878,24 @@ class Expert:
     absolute ee6d poses fk(q) so every action is exactly reachable. Small randomisation (timing, heights, drop
     point) makes demonstrations differ."""
 
-    def __init__(self, world, seed=None):
-        self.world, self.seed, self._episode, self.plan = world, seed, None, None
+    def __init__(self, world):
+        self.world = world                           # just reset: one Expert per episode
+        self.plan = self._make_plan()                # (T, 20) ee6d actions
 
     @property
     def done(self):
-        return self.world.t >= len(self._ensure_plan())
+        return self.world.t >= len(self.plan)
 
     def chunk(self, n=30):
         """The next n ee6d actions (n, 20) from the world's current step (the last pose repeats at the end)."""
-        plan = self._ensure_plan()
-        return plan[np.minimum(np.arange(self.world.t, self.world.t + n), len(plan) - 1)].copy()
+        return self.plan[np.minimum(np.arange(self.world.t, self.world.t + n), len(self.plan) - 1)].copy()
 
     def act(self):
         return self.chunk(1)[0]
 
-    def _ensure_plan(self):
-        if self._episode != self.world.resets:
-            self._episode, self.plan = self.world.resets, self._make_plan()
-        return self.plan
-
     def _make_plan(self):
         w = self.world
-        rng = np.random.default_rng([w.seed, w.episode, 7] if self.seed is None else [self.seed, w.episode])
+        rng = np.random.default_rng([w.seed, w.episode, 7])
         q0, _, g0 = w.arm.read()
         qs, gs, q = [q0], [float(g0)], q0.copy()
         for pos, yaw, g, secs, wopen, vertical in self._waypoints(rng):   # tcp xyz, yaw, gripper, s, opening, down
@@ -954,9 +907,8 @@ class Expert:
             qs.extend(q + s[:, None] * (q_new - q))
             gs.extend([g] * n)
             q = q_new
-        plan = np.zeros((len(qs), 20))
-        plan[:, :10] = robot.pose_to_ee6d(robot.fk(np.array(qs)), np.array(gs))
-        return plan[1:]
+        ee6d = robot.pose_to_ee6d(robot.fk(np.array(qs)), np.array(gs))     # (T + 1, 10), from the start pose
+        return np.pad(ee6d, ((0, 0), (0, 10)))[1:]                          # + 10 zeros (one arm), start dropped
 
     @staticmethod
     def _yaw_at(xy, face_yaw=None):
@@ -996,16 +948,15 @@ class Expert:
         cl, k = w.cloth, w.target_corner
         C, F = cl.x[cl.corners[k]], cl.x[cl.corners[cl.opposite(k)]]
         g = C[:2] + cl.inward(k) * u(0.004, 0.008)                  # pinch just inside the corner
-        yaw, pinch = self._yaw_at(g), (g[0], g[1], C[2] + 0.010)    # a folded corner lies a layer higher
+        yaw, pinch = self._yaw_at(g), (*g, C[2] + 0.010)             # a folded corner lies a layer higher
         # the fixed jaw stays where it is and the moving jaw closes onto it: plan the closed-jaw grasp point
-        wp = [((g[0], g[1], 0.07), yaw, 0.0, u(2.2, 2.6), 0.0, True),
-              ((g[0], g[1], 0.025), yaw, 0.0, u(1.0, 1.2), 0.0, True),
+        wp = [((*g, 0.07), yaw, 0.0, u(2.2, 2.6), 0.0, True), ((*g, 0.025), yaw, 0.0, u(1.0, 1.2), 0.0, True),
               (pinch, yaw, 0.0, 0.5, 0.0, True), (pinch, yaw, 1.0, 0.9, 0.0, True)]
         if w.task == "cloth-corner-box":
             bx, by = np.array(w.box.centre)
             tx, ty = bx + u(-0.01, 0.01), by - u(0.02, 0.035)
             ty_yaw = self._yaw_at((tx, ty))
-            wp += [((g[0], g[1], u(0.13, 0.14)), yaw, 1.0, 1.4, 0.0, False),
+            wp += [((*g, u(0.13, 0.14)), yaw, 1.0, 1.4, 0.0, False),
                    ((tx, ty, 0.13), ty_yaw, 1.0, u(2.4, 2.8), 0.0, False),
                    ((tx, ty, 0.08), ty_yaw, 1.0, 1.0, 0.0, False), ((tx, ty, 0.08), ty_yaw, 0.0, 0.8, 0.0, False)]
             return wp + home()
@@ -1017,22 +968,20 @@ class Expert:
         M, h = (g + end) / 2, u(0.065, 0.075)
         for a in np.linspace(0.0, math.pi, 7)[1:]:
             xy = M + (g - M) * math.cos(a)
-            wp.append(((xy[0], xy[1], CLOTH_T + 0.012 + h * math.sin(a)), self._yaw_at(xy), 1.0, u(0.5, 0.6), 0.0,
-                       False))
+            wp.append(((*xy, CLOTH_T + 0.012 + h * math.sin(a)), self._yaw_at(xy), 1.0, u(0.5, 0.6), 0.0, False))
         ey = self._yaw_at(end)
-        return wp + [((end[0], end[1], 0.014), ey, 1.0, 0.6, 0.0, True),
-                     ((end[0], end[1], 0.014), ey, 0.0, 0.7, 0.0, True),
-                     ((end[0], end[1], 0.06), ey, 0.0, 0.8, 0.0, False)] + home()
+        return wp + [((*end, 0.014), ey, 1.0, 0.6, 0.0, True), ((*end, 0.014), ey, 0.0, 0.7, 0.0, True),
+                     ((*end, 0.06), ey, 0.0, 0.8, 0.0, False)] + home()
 
 
 # === 9. CLI: demo filmstrip, expert scoring, speed check =========================================================
 
-def run_expert_episode(world, config=None, record=False, every=1, **layout):
+def run_expert_episode(world, config=None, record=False):
     """Reset, run the scripted expert to its end, return (trial record, list of observations if record)."""
-    world.reset(config=config, **layout)
+    world.reset(config=config)
     expert, frames = Expert(world), []
     while not expert.done and not world.done:
-        if record and world.t % every == 0:
+        if record:
             frames.append(world.observe(annotations=False))
         world.step(expert.act())
     return world.score(), frames + ([world.observe(annotations=False)] if record else [])
@@ -1106,8 +1055,7 @@ def main(argv=None):
         elif args.cmd == "bench":
             w = World("cloth-corner-fold", seed=0, image_size=args.image_size)
             e = Expert(w)
-            for _ in range(40):
-                w.step(e.act())
+            w.step(e.chunk(40))
             V = sum(w._scene_parts(w.ee_pose(), w._opening()), Scene()).arrays()
             t = time.process_time()
             for _ in range(200):
@@ -1116,8 +1064,7 @@ def main(argv=None):
             for _ in range(20):
                 w.observe(annotations=True)
             do, t = (time.process_time() - t) / 20, time.process_time()
-            for _ in range(40):
-                w.step(e.act())
+            w.step(e.chunk(40))
             ds = (time.process_time() - t) / 40
             print(f"render {args.image_size}x{args.image_size} ({len(V[0])} quads): {1 / dt:.0f} frames/s; "
                   f"observe (2 views + annotations): {1 / do:.0f} /s; control step (cloth held): {ds * 1e3:.1f} ms")
