@@ -12,8 +12,7 @@ Run it:
                                                   # downloaded beforehand: 879,482,456 parameters) and sample once
 
 Sections, in data-flow order: config -> vision (DaViT) -> projector -> encoder (BART) -> action transformer ->
-flow matching -> action space (ee6d) -> the policy (XVLA) -> inputs (images, tokenizers) -> checkpoints and hub
-compatibility (foreign configs, key renaming, safetensors, atomic checkpoint sets) -> CLI.
+flow matching -> ee6d -> the policy (XVLA) -> inputs (images, tokenizers) -> checkpoints and hub compatibility -> CLI.
 
 Dimensions: B batch, V camera views (3; slot 0 = primary), H x W pixels, h x w DaViT output grid, N_img = 1 + h*w
 tokens per view (pooled token first), L text tokens (50), N = N_img + L VLM tokens, D_vlm BART width, C chunk (30),
@@ -29,6 +28,7 @@ Departures from the thesis text (the code follows X-VLA, which the thesis builds
   * The BPE pre-tokenizer uses Python `re` classes for GPT-2's \\p{L} / \\p{N} (the same on ASCII/Latin text).
 """
 import argparse
+import contextlib
 import json
 import math
 import os
@@ -37,17 +37,15 @@ import shutil
 import struct
 import sys
 import time
-from collections import OrderedDict
-from dataclasses import asdict, dataclass, fields
+from collections import Counter, OrderedDict
+from dataclasses import asdict, dataclass, fields, replace
 
 import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
 
-# =====================================================================================================
-# Config
-# =====================================================================================================
+# ==== Config =========================================================================================================
 
 PRESETS = {
     "full": {},   # exactly lerobot/xvla-base (facts X1.1-X1.2): the XVLAConfig defaults below
@@ -133,14 +131,8 @@ class XVLAConfig:
         return 1 + self.grid() ** 2            # pooled token + h*w grid (facts X1.4)
 
     def seq_len(self):
-        """Action-transformer length before soft prompts: [actions; VLM; aux] (Eq. 14)."""
-        n = self.tokens_per_view()
-        return self.chunk + n + self.max_text_len + (self.num_views - 1) * n
-
-    def check(self):
-        """Field types and sizes, then the rules tying fields together: one ValueError naming the field, raised before
-        any module is built (the rules are in the checkpoints section, beside the foreign readers)."""
-        return check_config(self)
+        """Action-transformer length before soft prompts: [actions; VLM (view 1 + text); aux (views 2..V)], Eq. 14."""
+        return self.chunk + self.max_text_len + self.num_views * self.tokens_per_view()
 
     def to_dict(self):
         return {k: (list(v) if isinstance(v, tuple) else v) for k, v in asdict(self).items()}
@@ -150,15 +142,11 @@ class XVLAConfig:
         return config_from_json({"model": d})
 
     @staticmethod
-    def from_json(d):
-        """The one config dispatch: a parsed config.json in any of its three layouts -> XVLAConfig (see config_from_json
-        in the checkpoints section)."""
+    def from_json(d):                          # a parsed config.json, any of its three layouts (config_from_json)
         return config_from_json(d)
 
 
-# =====================================================================================================
-# Vision: DaViT (facts X1.3) -- E_v = E_vis(I_v), Eq. 7
-# =====================================================================================================
+# ==== Vision: DaViT (facts X1.3) -- E_v = E_vis(I_v), Eq. 7 ==========================================================
 
 class DropPath(nn.Module):
     """Stochastic depth per sample (training only), rescaled by 1/keep like timm's."""
@@ -171,16 +159,14 @@ class DropPath(nn.Module):
         if self.p == 0.0 or not self.training:
             return x
         keep = 1.0 - self.p
-        mask = x.new_empty((x.shape[0],) + (1,) * (x.dim() - 1)).bernoulli_(keep)
-        return x * mask / keep
+        return x * x.new_empty((x.shape[0],) + (1,) * (x.dim() - 1)).bernoulli_(keep) / keep
 
 
 def tokens_to_map(x, hw):
     """(N, H*W, C) tokens -> the same memory seen as an (N, C, H, W) map in channels-last layout: no copy, and the
     convolutions below keep that layout, so their output reads back as tokens without a copy either (measured:
     the depthwise convs 5-35% faster, bit-identical outputs)."""
-    N, L, C = x.shape
-    return x.reshape(N, hw[0], hw[1], C).permute(0, 3, 1, 2)            # (N, C, H, W), channels-last strides
+    return x.reshape(x.shape[0], hw[0], hw[1], x.shape[2]).permute(0, 3, 1, 2)   # (N, C, H, W), channels-last strides
 
 
 class ConvEmbed(nn.Module):
@@ -194,15 +180,11 @@ class ConvEmbed(nn.Module):
 
     def forward(self, x, hw=None):
         if x.dim() == 3:                                             # tokens (N, H*W, C_in) from the last stage
-            if self.pre_norm:
-                x = self.norm(x)
-            x = tokens_to_map(x, hw)
+            x = tokens_to_map(self.norm(x) if self.pre_norm else x, hw)
         x = self.proj(x)                                             # (N, C_out, h, w)
         hw = tuple(x.shape[-2:])
         x = x.flatten(2).transpose(1, 2)                             # (N, h*w, C_out), row-major
-        if not self.pre_norm:
-            x = self.norm(x)
-        return x, hw
+        return (x if self.pre_norm else self.norm(x)), hw
 
 
 class DepthwiseConv(nn.Module):
@@ -224,8 +206,7 @@ class Residual(nn.Module):
         self.drop_path = DropPath(drop_path)
 
     def forward(self, x, hw):
-        y = self.norm(x) if self.norm is not None else x
-        return x + self.drop_path(self.fn(y, hw))
+        return x + self.drop_path(self.fn(x if self.norm is None else self.norm(x), hw))
 
 
 class WindowAttention(nn.Module):
@@ -238,19 +219,15 @@ class WindowAttention(nn.Module):
         self.proj = nn.Linear(dim, dim)
 
     def forward(self, x, hw):
-        N, L, C = x.shape
-        H, W = hw
-        ws = self.window
-        x = x.view(N, H, W, C)
+        (N, _, C), (H, W), ws = x.shape, hw, self.window
         ph, pw = (-H) % ws, (-W) % ws
-        x = F.pad(x, (0, 0, 0, pw, 0, ph))                           # zero-pad right and bottom, after LN1
-        Hp, Wp = H + ph, W + pw
-        nh, nw = Hp // ws, Wp // ws
+        x = F.pad(x.view(N, H, W, C), (0, 0, 0, pw, 0, ph))          # zero-pad right and bottom, after LN1
+        nh, nw = (H + ph) // ws, (W + pw) // ws
         win = x.view(N, nh, ws, nw, ws, C).permute(0, 1, 3, 2, 4, 5).reshape(N * nh * nw, ws * ws, C)
         qkv = self.qkv(win).reshape(win.shape[0], ws * ws, 3, self.heads, C // self.heads).permute(2, 0, 3, 1, 4)
         out = F.scaled_dot_product_attention(qkv[0], qkv[1], qkv[2])    # scale head_dim^-0.5 (32^-0.5 at full)
-        out = self.proj(out.transpose(1, 2).reshape(win.shape[0], ws * ws, C))
-        out = out.view(N, nh, nw, ws, ws, C).permute(0, 1, 3, 2, 4, 5).reshape(N, Hp, Wp, C)
+        out = self.proj(out.transpose(1, 2).reshape(win.shape))
+        out = out.view(N, nh, nw, ws, ws, C).permute(0, 1, 3, 2, 4, 5).reshape(N, nh * ws, nw * ws, C)
         return out[:, :H, :W].reshape(N, H * W, C)                   # crop the padding away
 
 
@@ -265,10 +242,8 @@ class ChannelAttention(nn.Module):
 
     def forward(self, x, hw):
         N, T, C = x.shape
-        G = self.groups
-        q, k, v = self.qkv(x).reshape(N, T, 3, G, C // G).permute(2, 0, 3, 1, 4)   # each (N, G, T, c)
-        q = q * T ** -0.5                                            # token-count scaling, not head dim
-        attn = (q.transpose(-1, -2) @ k).softmax(dim=-1)             # (N, G, c, c)
+        q, k, v = self.qkv(x).reshape(N, T, 3, self.groups, C // self.groups).permute(2, 0, 3, 1, 4)   # (N, G, T, c)
+        attn = ((q * T ** -0.5).transpose(-1, -2) @ k).softmax(dim=-1)   # (N, G, c, c): token-count scaling
         out = (attn @ v.transpose(-1, -2)).transpose(-1, -2)         # (N, G, T, c)
         return self.proj(out.transpose(1, 2).reshape(N, T, C))
 
@@ -282,63 +257,46 @@ class Mlp(nn.Module):
         return self.net(x)                                           # exact (erf) GELU
 
 
-class SpatialBlock(nn.Module):
-    def __init__(self, dim, heads, window, mlp_ratio, qkv_bias, drop_path):
+class Chain(nn.Module):
+    """Named sub-modules applied in order, each as m(x, hw); the names are the hub keys. A DaViT block is
+    Chain(spatial_block, channel_block), each half Chain(conv1, window_attn | channel_attn, conv2, ffn)."""
+
+    def __init__(self, **named):
         super().__init__()
-        self.conv1 = Residual(DepthwiseConv(dim))
-        self.window_attn = Residual(WindowAttention(dim, heads, window, qkv_bias), nn.LayerNorm(dim), drop_path)
-        self.conv2 = Residual(DepthwiseConv(dim))
-        self.ffn = Residual(Mlp(dim, int(dim * mlp_ratio)), nn.LayerNorm(dim), drop_path)
+        for name, m in named.items():
+            self.add_module(name, m)
 
     def forward(self, x, hw):
-        return self.ffn(self.conv2(self.window_attn(self.conv1(x, hw), hw), hw), hw)
-
-
-class ChannelBlock(nn.Module):
-    def __init__(self, dim, groups, mlp_ratio, qkv_bias, drop_path):
-        super().__init__()
-        self.conv1 = Residual(DepthwiseConv(dim))
-        self.channel_attn = Residual(ChannelAttention(dim, groups, qkv_bias), nn.LayerNorm(dim), drop_path)
-        self.conv2 = Residual(DepthwiseConv(dim))
-        self.ffn = Residual(Mlp(dim, int(dim * mlp_ratio)), nn.LayerNorm(dim), drop_path)
-
-    def forward(self, x, hw):
-        return self.ffn(self.conv2(self.channel_attn(self.conv1(x, hw), hw), hw), hw)
-
-
-class DaViTBlock(nn.Module):
-    def __init__(self, spatial_block, channel_block):
-        super().__init__()
-        self.spatial_block, self.channel_block = spatial_block, channel_block
-
-    def forward(self, x, hw):
-        return self.channel_block(self.spatial_block(x, hw), hw)
+        for m in self.children():
+            x = m(x, hw)
+        return x
 
 
 class DaViT(nn.Module):
-    """Four stages of ConvEmbed + (SpatialBlock, ChannelBlock) pairs; no final norm, no pooling (facts X1.3)."""
+    """Four stages of ConvEmbed + (spatial, channel) block pairs; no final norm, no pooling (facts X1.3)."""
 
     def __init__(self, cfg):
         super().__init__()
-        n_blocks = 2 * sum(cfg.depths)
-        # drop path spread linearly over all 2*sum(depths) blocks: stage i, pair j -> dpr[off+2j], dpr[off+2j+1]
-        dpr = [cfg.drop_path_rate * i / max(n_blocks - 1, 1) for i in range(n_blocks)]
-        self.convs, self.blocks = nn.ModuleList(), nn.ModuleList()
-        c_in, off = 3, 0
+        n = 2 * sum(cfg.depths)             # drop path spread linearly over all 2*sum(depths) halves, in order
+        dpr = iter([cfg.drop_path_rate * i / max(n - 1, 1) for i in range(n)])
+
+        def half(c, attn_name, attention, dp):                       # `attention` is built after conv1, as upstream
+            return Chain(conv1=Residual(DepthwiseConv(c)), **{attn_name: Residual(attention(), nn.LayerNorm(c), dp)},
+                         conv2=Residual(DepthwiseConv(c)),
+                         ffn=Residual(Mlp(c, int(c * cfg.vision_mlp_ratio)), nn.LayerNorm(c), dp))
+        self.convs, self.blocks, c_in = nn.ModuleList(), nn.ModuleList(), 3
         for i, c in enumerate(cfg.dim_embed):
             self.convs.append(ConvEmbed(c_in, c, cfg.patch_size[i], cfg.patch_stride[i], cfg.patch_padding[i],
                                         cfg.patch_prenorm[i]))
-            self.blocks.append(nn.ModuleList([
-                DaViTBlock(SpatialBlock(c, cfg.num_heads[i], cfg.window_size, cfg.vision_mlp_ratio, cfg.qkv_bias,
-                                        dpr[off + 2 * j]),
-                           ChannelBlock(c, cfg.num_groups[i], cfg.vision_mlp_ratio, cfg.qkv_bias,
-                                        dpr[off + 2 * j + 1]))
-                for j in range(cfg.depths[i])]))
-            c_in, off = c, off + 2 * cfg.depths[i]
+            self.blocks.append(nn.ModuleList(Chain(
+                spatial_block=half(c, "window_attn", lambda: WindowAttention(c, cfg.num_heads[i], cfg.window_size,
+                                                                             cfg.qkv_bias), next(dpr)),
+                channel_block=half(c, "channel_attn", lambda: ChannelAttention(c, cfg.num_groups[i], cfg.qkv_bias),
+                                   next(dpr))) for _ in range(cfg.depths[i])))
+            c_in = c
 
     def forward(self, x):                                            # x: (N, 3, H, W) ImageNet-normalised
-        x = x.to(self.convs[0].proj.weight.dtype)
-        hw = None
+        x, hw = x.to(self.convs[0].proj.weight.dtype), None
         for conv, stage in zip(self.convs, self.blocks):
             x, hw = conv(x, hw)
             for block in stage:
@@ -346,9 +304,7 @@ class DaViT(nn.Module):
         return x, hw                                                 # (N, h*w, C_last), row-major over (h, w)
 
 
-# =====================================================================================================
-# Projector: Florence-2 image tokens (facts X1.4)
-# =====================================================================================================
+# ==== Projector: Florence-2 image tokens (facts X1.4) ================================================================
 
 class LearnedPos2D(nn.Module):
     """Learned absolute 2-D position: [column table (C - C//2) ; row table (C//2)] added to every grid cell."""
@@ -359,9 +315,9 @@ class LearnedPos2D(nn.Module):
         self.column_embeddings = nn.Embedding(num_pos, dim - dim // 2)
 
     def forward(self, h, w):
-        if h > self.row_embeddings.num_embeddings or w > self.column_embeddings.num_embeddings:
-            raise ValueError(f"DaViT grid {h}x{w} exceeds the {self.row_embeddings.num_embeddings}-entry position "
-                             f"table; use a smaller image_size")
+        n = self.row_embeddings.num_embeddings
+        if max(h, w) > n:
+            raise ValueError(f"DaViT grid {h}x{w} exceeds the {n}-entry position table; use a smaller image_size")
         dev = self.row_embeddings.weight.device
         col = self.column_embeddings(torch.arange(w, device=dev))                    # (w, C - C//2)
         row = self.row_embeddings(torch.arange(h, device=dev))                       # (h, C//2)
@@ -384,9 +340,7 @@ class CosineTemporal(nn.Module):
         self.register_buffer("pos_idx_to_embed", cosine_temporal_table(n, dim))     # persistent: in the hub file
 
 
-# =====================================================================================================
-# Encoder: BART over [E_1; W] (facts X1.5) -- Eq. 8-11
-# =====================================================================================================
+# ==== Encoder: BART over [E_1; W] (facts X1.5) -- Eq. 8-11 ===========================================================
 
 class BartAttention(nn.Module):
     def __init__(self, d, heads, dropout):
@@ -424,19 +378,19 @@ class BartEncoderLayer(nn.Module):
 class BartEncoder(nn.Module):
     def __init__(self, cfg):
         super().__init__()
-        self.offset = 2                                              # BART's learned positions start at row 2
+        self.max_len = cfg.max_position_embeddings
         self.embed_tokens = nn.Embedding(cfg.vocab_size, cfg.d_model, padding_idx=cfg.pad_token_id)
-        self.embed_positions = nn.Embedding(cfg.max_position_embeddings + self.offset, cfg.d_model)
+        self.embed_positions = nn.Embedding(self.max_len + 2, cfg.d_model)   # BART's learned positions start at row 2
         self.layers = nn.ModuleList([BartEncoderLayer(cfg) for _ in range(cfg.encoder_layers)])
         self.layernorm_embedding = nn.LayerNorm(cfg.d_model)
         self.dropout = cfg.text_dropout
 
     def forward(self, inputs_embeds):                                # R^(0) = [E_1; W]  (B, N, D_vlm), Eq. 9
         N = inputs_embeds.shape[1]
-        if N > self.embed_positions.num_embeddings - self.offset:
-            raise ValueError(f"VLM sequence of {N} tokens exceeds max_position_embeddings "
-                             f"{self.embed_positions.num_embeddings - self.offset}; shorten the text or image")
-        pos = self.embed_positions(torch.arange(N, device=inputs_embeds.device) + self.offset)
+        if N > self.max_len:
+            raise ValueError(f"VLM sequence of {N} tokens exceeds max_position_embeddings {self.max_len}; "
+                             f"shorten the text or image")
+        pos = self.embed_positions(torch.arange(N, device=inputs_embeds.device) + 2)
         x = self.layernorm_embedding(inputs_embeds + pos)           # embed_scale 1.0 (scale_embedding False)
         x = F.dropout(x, self.dropout, self.training)
         for layer in self.layers:                                    # R^(l+1) = Phi^(l)(R^(l)), Eq. 10
@@ -479,34 +433,27 @@ class FlorenceVLM(nn.Module):
         self.language_model = BartLanguageModel(cfg)
 
     def image_pre_projection(self, tokens, hw):                      # tokens (N, h*w, C_last)
-        N, _, C = tokens.shape
-        h, w = hw
+        (N, _, C), (h, w) = tokens.shape, hw
         x = tokens.view(N, h, w, C) + self.image_pos_embed(h, w)      # 2-D learned position
-        x = x + self.visual_temporal_embed.pos_idx_to_embed[0]      # cosine temporal row 0 (one frame)
-        x = x.view(N, h * w, C)
+        x = (x + self.visual_temporal_embed.pos_idx_to_embed[0]).view(N, h * w, C)   # cosine temporal row 0 (1 frame)
         return torch.cat([x.mean(dim=1, keepdim=True), x], dim=1)    # (N, 1 + h*w, C): spatial pool first
 
     def encode_images(self, images):                                 # (N, 3, H, W) -> E (N, N_img, D_vlm), Eq. 7
         tokens, hw = self.vision_tower(images)
-        x = self.image_pre_projection(tokens, hw) @ self.image_projection
-        return self.image_proj_norm(x)
+        return self.image_proj_norm(self.image_pre_projection(tokens, hw) @ self.image_projection)
 
     def embed_text(self, input_ids):                                 # W = E_txt(q) (B, L, D_vlm), Eq. 8
         return self.language_model.model.shared(input_ids)
 
 
-# =====================================================================================================
-# Action transformer: soft-prompted, domain-aware (facts X2) -- Eq. 13-16
-# =====================================================================================================
+# ==== Action transformer: soft-prompted, domain-aware (facts X2) -- Eq. 13-16 ========================================
 
 def timestep_embedding(t, dim, max_period=100.0):
     """[cos(t f_k), sin(t f_k)], f_k = exp(-ln(max_period) k / (dim/2)); max_period 100, t not scaled (facts X2)."""
     half = dim // 2
     freqs = torch.exp(-math.log(max_period) * torch.arange(half, dtype=torch.float32, device=t.device) / half)
     args = t.float()[:, None] * freqs[None]
-    emb = torch.cat([torch.cos(args), torch.sin(args)], dim=-1)
-    if dim % 2:
-        emb = torch.cat([emb, torch.zeros_like(emb[:, :1])], dim=-1)
+    emb = torch.cat([torch.cos(args), torch.sin(args)] + [torch.zeros_like(args[:, :1])] * (dim % 2), dim=-1)
     return emb                                                       # (B, dim) = tau_lambda
 
 
@@ -522,8 +469,7 @@ class DomainAwareLinear(nn.Module):
         nn.init.zeros_(self.bias.weight)
 
     def forward(self, x, domain_id):                                 # x (B, T, in), domain_id (B,)
-        B = x.shape[0]
-        W = self.fc(domain_id).view(B, self.d_in, self.d_out)
+        W = self.fc(domain_id).view(x.shape[0], self.d_in, self.d_out)
         return x @ W + self.bias(domain_id)[:, None, :]              # (B, T, out)
 
 
@@ -597,9 +543,6 @@ class SoftPromptedTransformer(nn.Module):
                                                 cfg.num_domains)    # P_d^ctrl
         self.action_decoder = DomainAwareLinear(Dh, cfg.action_dim, cfg.num_domains)   # P_d^out
         self.soft_prompt_hub = nn.Embedding(cfg.num_domains, cfg.len_soft_prompts * Dh)   # S_d
-        self.reset_parameters()
-
-    def reset_parameters(self):
         # X-VLA `basic_init`: xavier_uniform Linear weights, zero biases; pos_emb and soft prompts N(0, 0.02)
         for m in self.modules():
             if isinstance(m, nn.Linear):
@@ -610,8 +553,7 @@ class SoftPromptedTransformer(nn.Module):
 
     def embed(self, domain_id, vlm_features, aux_visual_inputs, action_with_noise, proprio, t):
         B, C, _ = action_with_noise.shape
-        t = t.reshape(-1).expand(B) if t.numel() == 1 else t.reshape(B)
-        tau = timestep_embedding(t, self.cfg.dim_time).to(action_with_noise.dtype)          # (B, dim_time)
+        tau = timestep_embedding(t.reshape(-1).expand(B), self.cfg.dim_time).to(action_with_noise.dtype)  # (B, dt)
         ctrl = torch.cat([action_with_noise, proprio[:, None].expand(B, C, -1),
                           tau[:, None].expand(B, C, -1)], dim=-1)   # [A^lambda; repeat(s); repeat(tau)] (B, C, A+P+dt)
         C_tilde = self.action_encoder(ctrl, domain_id)               # Eq. 13  (B, C, D_h)
@@ -623,8 +565,7 @@ class SoftPromptedTransformer(nn.Module):
             raise ValueError(f"action-transformer sequence of {T} tokens exceeds max_len_seq {self.pos_emb.shape[1]}; "
                              f"use fewer views/tokens or a larger max_len_seq")
         S_d = self.soft_prompt_hub(domain_id).view(B, self.cfg.len_soft_prompts, -1)       # (B, M, D_h)
-        x = torch.cat([x + self.pos_emb[:, :T], S_d], dim=1)        # Eq. 14: X^(0), soft prompts last, no E_pos
-        return x, C
+        return torch.cat([x + self.pos_emb[:, :T], S_d], dim=1), C  # Eq. 14: X^(0), soft prompts last, no E_pos
 
     def head(self, x, domain_id, n_act):
         return self.action_decoder(self.norm(x[:, :n_act]), domain_id)          # Eq. 15 (B, C, A)
@@ -636,9 +577,7 @@ class SoftPromptedTransformer(nn.Module):
         return self.head(self.blocks[-1](x, n_out=n_act), domain_id, n_act)
 
 
-# =====================================================================================================
-# Flow matching (facts X3; thesis Eq. 2-4)
-# =====================================================================================================
+# ==== Flow matching (facts X3; thesis Eq. 2-4) =======================================================================
 # X-VLA's time t is the thesis's 1 - lambda: x_t = t*eps + (1-t)*a  ==  A^lambda = (1-lambda)A^0 + lambda*A (Eq. 2)
 # with A^0 = eps. Two parametrisations of the same network output:
 #   x0 (X-VLA):        the net predicts a_hat, trained with the ee6d loss on a_hat - a.
@@ -651,60 +590,49 @@ class SoftPromptedTransformer(nn.Module):
 
 def stratified_t(batch, u=None, device=None):
     """t = (u + i/B) mod (1 - 1e-5), one u ~ U[0,1) per batch: evenly spaced, low-discrepancy (facts X3)."""
-    if u is None:
-        u = torch.rand(1, device=device)
+    u = torch.rand(1, device=device) if u is None else u
     return (u + torch.arange(batch, device=u.device) / batch) % (1 - 1e-5)
 
 
 def flow_matching_loss(denoise, action, t=None, eps=None, form="x0"):
-    """Loss of any denoiser `denoise(x_t, t) -> (B, C, A)`; draws u then eps (LeRobot's order) when not given."""
-    B = action.shape[0]
-    u = None
+    """Loss of any denoiser `denoise(x_t, t) -> (B, C, A)`; draws u then eps (LeRobot's order) when not given.
+    `form` is checked by the config ("x0" or "velocity")."""
+    B, u = action.shape[0], None
     if t is None:
         u = torch.rand(1, device=action.device)
         t = stratified_t(B, u=u)
-    if eps is None:
-        eps = torch.randn_like(action)
+    eps = torch.randn_like(action) if eps is None else eps
     tt = t.to(action.dtype).view(B, 1, 1)
     x_t = eps * tt + action * (1 - tt)                               # Eq. 2, lambda = 1 - t
     pred = denoise(x_t, t)
     if form == "x0":
         losses = action_loss(pred, action)
-    elif form == "velocity":
-        losses = action_loss(pred, action - eps, gripper_target=action)          # Eq. 3 target A - A^0
     else:
-        raise ValueError(f"flow form {form!r}: use 'x0' or 'velocity'")
-    losses.update(pred=pred, x_t=x_t, t=t, eps=eps, u=u)
-    return losses
+        losses = action_loss(pred, action - eps, gripper_target=action)          # Eq. 3 target A - A^0
+    return dict(losses, pred=pred, x_t=x_t, t=t, eps=eps, u=u)
 
 
 def sample_x0(denoise, eps, steps=10):
     """X-VLA inference: a_hat = 0; for t = 1, (S-1)/S, ..., 1/S: a_hat = net(t*eps + (1-t)*a_hat, t). Raw output."""
-    B = eps.shape[0]
     a_hat = torch.zeros_like(eps)
     for i in range(steps, 0, -1):
-        t = torch.full((B,), i / steps, dtype=eps.dtype, device=eps.device)
-        tt = t.view(B, 1, 1)
-        a_hat = denoise(eps * tt + a_hat * (1 - tt), t)              # the same eps at every step
+        t = torch.full((eps.shape[0],), i / steps, dtype=eps.dtype, device=eps.device)
+        a_hat = denoise(eps * t.view(-1, 1, 1) + a_hat * (1 - t.view(-1, 1, 1)), t)   # the same eps at every step
     return a_hat
 
 
 def sample_euler(denoise, eps, steps=10, gripper_dims=None):
     """Thesis Eq. 4: A^{lambda + 1/K} = A^lambda + v_hat / K from A^0 = eps; gripper dims = last step's logits."""
-    B = eps.shape[0]
     A = eps.clone()
     for k in range(steps):
-        t = torch.full((B,), 1.0 - k / steps, dtype=eps.dtype, device=eps.device)   # t = 1 - lambda
-        v = denoise(A, t)
+        v = denoise(A, torch.full((eps.shape[0],), 1.0 - k / steps, dtype=eps.dtype, device=eps.device))   # t = 1 - lambda
         A = A + v / steps
     if gripper_dims is not None:
         A[..., list(gripper_dims)] = v[..., list(gripper_dims)]
     return A
 
 
-# =====================================================================================================
-# Action space: ee6d (facts X4; thesis Eq. 5)
-# =====================================================================================================
+# ==== Action space: ee6d (facts X4; thesis Eq. 5) ====================================================================
 # layout [L_xyz 0:3, L_rot6d 3:9, L_grip 9, R_xyz 10:13, R_rot6d 13:19, R_grip 19]; single arm -> zeros in 10:20.
 EE6D_XYZ = ((0, 3), (10, 13))
 EE6D_ROT = ((3, 9), (13, 19))
@@ -736,19 +664,14 @@ def action_loss(pred, action, gripper_target=None):
     return {"position_loss": pos, "rotate6D_loss": rot, "gripper_loss": grip, "total": pos + rot + grip}
 
 
-# =====================================================================================================
-# The policy: XVLA (thesis Eq. 1, Fig. 1)
-# =====================================================================================================
+# ==== The policy: XVLA (thesis Eq. 1, Fig. 1) ========================================================================
 
 class XVLA(nn.Module):
     def __init__(self, cfg):
         super().__init__()
-        self.cfg = cfg.check()
+        self.cfg = check_config(cfg)
         self.vlm = FlorenceVLM(cfg)
         self.transformer = SoftPromptedTransformer(cfg)
-        self._init_vlm()
-
-    def _init_vlm(self):
         # Fresh-start init for the Florence/BART side (pretrained runs overwrite it): truncated normal 0.02 for
         # Linear weights and tables, zero biases, LayerNorm 1/0 -- the usual BART/DaViT recipe.
         for m in self.vlm.modules():
@@ -759,8 +682,7 @@ class XVLA(nn.Module):
             elif isinstance(m, nn.Embedding):
                 nn.init.normal_(m.weight, std=0.02)
                 if m.padding_idx is not None:
-                    with torch.no_grad():
-                        m.weight[m.padding_idx].zero_()
+                    nn.init.zeros_(m.weight[m.padding_idx])
         nn.init.trunc_normal_(self.vlm.image_projection, std=0.02)
 
     # ---- VLM: Z = Phi_VLM(I_1, q), U = [E_2; ...; E_V] ---------------------------------------------------
@@ -790,9 +712,8 @@ class XVLA(nn.Module):
         return {"vlm_features": Z, "aux_visual_inputs": U, "image_tokens": E}
 
     def denoiser(self, vlm, domain_id, proprio, transformer=None):
-        """denoise(x_t, t) -> (B, C, 20) for the flow-matching functions below: the gripper channels of x_t and
-        proprio are zeroed (ee6d preprocess), then the action transformer (or a guided one with its signature,
-        fusion.py) runs on the VLM outputs `vlm` of forward_vlm."""
+        """denoise(x_t, t) -> (B, C, 20) for the flow-matching functions: the ee6d-preprocessed inputs through the
+        action transformer (or a guided one with its signature, fusion.py) on forward_vlm's outputs `vlm`."""
         tf = transformer if transformer is not None else self.transformer
 
         def denoise(x_t, t):
@@ -805,10 +726,8 @@ class XVLA(nn.Module):
                 transformer=None):
         self.check_inputs(input_ids, domain_id)
         vlm = self.forward_vlm(input_ids, images, image_mask)
-        out = flow_matching_loss(self.denoiser(vlm, domain_id, proprio, transformer), action, t=t, eps=eps,
-                                 form=self.cfg.flow_form)
-        out.update(vlm)
-        return out
+        denoise = self.denoiser(vlm, domain_id, proprio, transformer)
+        return dict(flow_matching_loss(denoise, action, t=t, eps=eps, form=self.cfg.flow_form), **vlm)
 
     # ---- inference: (B, C, 20), sigmoid on the gripper dims -------------------------------------------
     @torch.no_grad()
@@ -821,20 +740,19 @@ class XVLA(nn.Module):
     @torch.no_grad()
     def sample_actions(self, vlm, domain_id, proprio, steps=None, eps=None, transformer=None):
         """The one sampler: X-VLA's loop (x0 form) or Euler (velocity form) over denoiser(...) -> (B, C, 20)."""
-        steps = steps or self.cfg.num_denoising_steps
-        Z = vlm["vlm_features"]
-        if eps is None:
-            eps = self.sample_noise(Z.shape[0], Z.dtype, Z.device)
+        steps, Z = steps or self.cfg.num_denoising_steps, vlm["vlm_features"]
+        eps = self.sample_noise(Z.shape[0], Z.dtype, Z.device) if eps is None else eps
         denoise = self.denoiser(vlm, domain_id, proprio, transformer)
         if self.cfg.flow_form == "x0":
-            a = sample_x0(denoise, eps, steps)
-        else:
-            a = sample_euler(denoise, eps, steps, gripper_dims=EE6D_GRIPPER)
-        return ee6d_postprocess(a)
+            return ee6d_postprocess(sample_x0(denoise, eps, steps))
+        return ee6d_postprocess(sample_euler(denoise, eps, steps, gripper_dims=EE6D_GRIPPER))
 
     def sample_noise(self, batch, dtype=torch.float32, device="cpu"):
         """eps ~ N(0, I) of shape (B, C, A): the draw generate_actions makes (LeRobot: randn(B, chunk, 20))."""
         return torch.randn(batch, self.cfg.chunk, self.cfg.action_dim, dtype=dtype, device=device)
+
+    def num_parameters(self):
+        return sum(p.numel() for p in self.parameters())
 
     # ---- hub layout ----------------------------------------------------------------------------------
     def hub_state_dict(self):
@@ -842,28 +760,28 @@ class XVLA(nn.Module):
         return OrderedDict(("model." + k, v) for k, v in self.state_dict().items())
 
     def load_hub_state_dict(self, sd, strict=True, source="state dict"):
-        """Load `model.*` keys (other prefixes such as `decoder.` are left to their owners).
+        """Load `model.*` keys (other prefixes such as `decoder.` are left to their owners), cast to the model's dtype.
 
         Also accepts LeRobot 0.6's native-transformers names (facts X6.2, converted by native_to_hub) and the tied
-        token table under either alias (`...encoder.embed_tokens.weight` as in the hub file or
-        `...model.shared.weight` as in official HF saves). The two deterministic buffers (final_logits_bias,
-        pos_idx_to_embed) may be absent (facts X8: not confirmed for the hub file). Casts to the model's dtype.
-        """
-        own = self.state_dict()
+        token table under either alias (`...encoder.embed_tokens.weight` as in the hub file or `...model.shared.weight`
+        as in official HF saves). The two deterministic buffers may be absent (facts X8: not confirmed for the hub
+        file): they are then computed."""
+        own, cfg = self.state_dict(), self.cfg
         if any(k.startswith("model.vlm.multi_modal_projector.") for k in sd):   # LeRobot >= 0.6 native names
             sd = native_to_hub(sd)
         sub = {k[len("model."):]: v for k, v in sd.items() if k.startswith("model.")}
         if not sub:
             raise CheckpointError(f"{source}: no key starts with 'model.' ({len(sd)} keys, e.g. {list(sd)[:3]}); "
-                           f"expected the lerobot/xvla-base hub layout")
+                                  f"expected the lerobot/xvla-base hub layout")
         alias, emb = "vlm.language_model.model.shared.weight", "vlm.language_model.model.encoder.embed_tokens.weight"
         if alias in sub:
             sub.setdefault(emb, sub.pop(alias))
-        optional = {"vlm.language_model.final_logits_bias", "vlm.visual_temporal_embed.pos_idx_to_embed"}
-        missing = [k for k in own if k not in sub and k not in optional]
-        unexpected = [k for k in sub if k not in own]
+        sub.setdefault("vlm.language_model.final_logits_bias", torch.zeros(1, cfg.vocab_size))
+        sub.setdefault("vlm.visual_temporal_embed.pos_idx_to_embed",
+                       cosine_temporal_table(cfg.max_temporal_embeddings, cfg.dim_embed[-1]))
+        missing, unexpected = [k for k in own if k not in sub], [k for k in sub if k not in own]
         wrong = [f"{k} (file {list(sub[k].shape)} vs model {list(own[k].shape)})"
-                 for k in sub if k in own and tuple(sub[k].shape) != tuple(own[k].shape)]
+                 for k in sub if k in own and sub[k].shape != own[k].shape]
         if strict and (missing or unexpected or wrong):
             parts = [f"{len(ks)} {what}: " + ", ".join("model." + k for k in ks)
                      for what, ks in (("missing", missing), ("unexpected", unexpected), ("with wrong shape", wrong)) if ks]
@@ -871,43 +789,29 @@ class XVLA(nn.Module):
                                   " -- build the model with the checkpoint's config (or preset) and load again")
         with torch.no_grad():
             for k, v in sub.items():
-                if k in own and tuple(v.shape) == tuple(own[k].shape):
+                if k in own and v.shape == own[k].shape:
                     own[k].copy_(v.to(own[k].dtype))
         return {"missing": missing, "unexpected": unexpected, "wrong_shape": wrong}
 
-    def num_parameters(self):
-        return sum(p.numel() for p in self.parameters())
-
     @staticmethod
-    def empty(cfg, device="cpu", dtype=torch.float32):
-        """Allocate without initialising (built on meta, 30 s faster at the full preset); a strict load follows.
-
-        Only the two deterministic buffers are filled here, since a hub file may omit them."""
-        with torch.device("meta"):
-            model = XVLA(cfg)
-        model = model.to_empty(device=device).to(dtype)
-        with torch.no_grad():
-            vte = model.vlm.visual_temporal_embed
-            vte.pos_idx_to_embed.copy_(cosine_temporal_table(*vte.pos_idx_to_embed.shape))
-            model.vlm.language_model.final_logits_bias.zero_()
-        return model
-
-    @staticmethod
-    def from_pretrained(path, strict=True, device="cpu", dtype=torch.float32):
+    def from_pretrained(path, strict=True):
         """A checkpoint folder (ours, or a LeRobot/hub `pretrained_model` folder) -> (model, config dict)."""
         tensors, config, _ = load_checkpoint(path, with_train_state=False)
         try:
             cfg = XVLAConfig.from_json(config)
         except ValueError as e:
             raise ValueError(f"{os.path.join(path, 'config.json')}: {e}") from None
-        model = XVLA.empty(cfg, device, dtype) if strict else XVLA(cfg).to(device=device, dtype=dtype)
+        if strict:                         # built on meta, not initialised (30 s faster at full): the load fills it
+            with torch.device("meta"):
+                model = XVLA(cfg)
+            model = model.to_empty(device="cpu")
+        else:
+            model = XVLA(cfg)
         model.load_hub_state_dict(tensors, strict=strict, source=os.path.join(path, "model.safetensors"))
         return model.eval(), config
 
 
-# =====================================================================================================
-# Inputs: images and text
-# =====================================================================================================
+# ==== Inputs: images and text ========================================================================================
 IMAGENET_MEAN = (0.485, 0.456, 0.406)
 IMAGENET_STD = (0.229, 0.224, 0.225)
 
@@ -919,13 +823,10 @@ def preprocess_images(images, size):
         raise ValueError(f"images must be channels-last (..., H, W, 3), got shape {tuple(x.shape)}")
     lead = x.shape[:-3]
     x = x.reshape(-1, *x.shape[-3:]).permute(0, 3, 1, 2)             # (n, 3, H, W)
-    if x.dtype == torch.uint8:
-        x = x.float() / 255.0
-    else:
-        x = x.float()
-        if x.numel() and (x.min() < 0 or x.max() > 1):
-            raise ValueError(f"float images must lie in [0, 1] (got {x.min().item():.3g}..{x.max().item():.3g}); "
-                             f"pass uint8 frames or divide by 255")
+    x = x.float() / 255.0 if x.dtype == torch.uint8 else x.float()
+    if x.numel() and (x.min() < 0 or x.max() > 1):
+        raise ValueError(f"float images must lie in [0, 1] (got {x.min().item():.3g}..{x.max().item():.3g}); "
+                         f"pass uint8 frames or divide by 255")
     if tuple(x.shape[-2:]) != (size, size):                          # squash to size x size, no padding (official)
         x = F.interpolate(x, size=(size, size), mode="bicubic", align_corners=False, antialias=True).clamp(0, 1)
     mean = torch.tensor(IMAGENET_MEAN, device=x.device).view(1, 3, 1, 1)
@@ -971,47 +872,39 @@ class BartTokenizer:
             with open(mt, encoding="utf-8") as f:
                 merges = [ln.split() for ln in f.read().split("\n") if ln.strip() and not ln.startswith("#version")]
             return BartTokenizer(vocab, merges)
-        if os.path.exists(tj):
-            with open(tj, encoding="utf-8") as f:
-                tok = json.load(f)
-            model = tok.get("model", {})
-            if model.get("type") != "BPE":
-                raise ValueError(f"{tj}: model type {model.get('type')!r} is not BPE; expected a BART tokenizer")
-            vocab = dict(model["vocab"])
-            for added in tok.get("added_tokens", []):
-                vocab.setdefault(added["content"], added["id"])
-            merges = [m.split(" ") if isinstance(m, str) else list(m) for m in model["merges"]]
-            return BartTokenizer(vocab, merges)
-        raise FileNotFoundError(f"{path}: no vocab.json + merges.txt and no tokenizer.json; point to the checkpoint's "
-                                f"tokenizer folder (e.g. a local copy of facebook/bart-large)")
+        if not os.path.exists(tj):
+            raise FileNotFoundError(f"{path}: no vocab.json + merges.txt and no tokenizer.json; point to the "
+                                    f"checkpoint's tokenizer folder (e.g. a local copy of facebook/bart-large)")
+        with open(tj, encoding="utf-8") as f:
+            tok = json.load(f)
+        model = tok.get("model", {})
+        if model.get("type") != "BPE":
+            raise ValueError(f"{tj}: model type {model.get('type')!r} is not BPE; expected a BART tokenizer")
+        vocab = dict(model["vocab"])
+        for added in tok.get("added_tokens", []):
+            vocab.setdefault(added["content"], added["id"])
+        return BartTokenizer(vocab, [m.split(" ") if isinstance(m, str) else m for m in model["merges"]])
 
     def _bpe(self, word):
-        if word in self.cache:
-            return self.cache[word]
-        parts = list(word)
-        while len(parts) > 1:
-            pairs = [(self.ranks.get((a, b), math.inf), i) for i, (a, b) in enumerate(zip(parts, parts[1:]))]
-            rank, _ = min(pairs)
-            if rank == math.inf:
-                break
-            a, b = next((parts[i], parts[i + 1]) for r, i in pairs if r == rank)
-            merged, i = [], 0
-            while i < len(parts):                                    # merge every occurrence of the best pair
-                if i + 1 < len(parts) and parts[i] == a and parts[i + 1] == b:
-                    merged.append(a + b)
-                    i += 2
-                else:
-                    merged.append(parts[i])
-                    i += 1
-            parts = merged
-        self.cache[word] = parts
-        return parts
+        if word not in self.cache:
+            parts = list(word)
+            while len(parts) > 1:                # merge every occurrence of the best-ranked pair, until none ranks
+                rank, i = min((self.ranks.get(pair, math.inf), i) for i, pair in enumerate(zip(parts, parts[1:])))
+                if rank == math.inf:
+                    break
+                a, b = parts[i], parts[i + 1]
+                merged, i = [], 0
+                while i < len(parts):
+                    pair = i + 1 < len(parts) and parts[i] == a and parts[i + 1] == b
+                    merged.append(a + b if pair else parts[i])
+                    i += 2 if pair else 1
+                parts = merged
+            self.cache[word] = parts
+        return self.cache[word]
 
     def tokenize(self, text):
-        out = []
-        for piece in _PRETOKENIZE.findall(text):
-            out += self._bpe("".join(self.byte_map[b] for b in piece.encode("utf-8")))
-        return out
+        return [t for piece in _PRETOKENIZE.findall(text)
+                for t in self._bpe("".join(self.byte_map[b] for b in piece.encode("utf-8")))]
 
     def encode(self, text, max_len=50):
         ids = [self.vocab.get(tok, self.unk) for tok in self.tokenize(text)]
@@ -1051,26 +944,26 @@ class WordTokenizer:
         return _pad_batch([self.encode(t, max_len) for t in texts], max_len, self.pad)
 
 
-# =====================================================================================================
-# Checkpoints and hub compatibility: config readers, key renaming, safetensors, atomic checkpoint sets
-# =====================================================================================================
+# ==== Checkpoints and hub compatibility: config readers, key renaming, safetensors, atomic checkpoint sets ===========
 
 def check_config(cfg):
-    """XVLAConfig.check: every field's type and size, then the rules tying fields together."""
+    """Every field's type and size, then the rules tying fields together: one ValueError naming the field, raised
+    before any module is built. Returns cfg."""
     stages = len(cfg.dim_embed) if isinstance(cfg.dim_embed, tuple) else 0
     for f in fields(cfg):
         v, low = getattr(cfg, f.name), (0 if f.name.endswith("_token_id") or f.name == "patch_padding" else 1)
+        number = type(v) in (int, float) and math.isfinite(v)
         if f.type is tuple:
             kind, what = (bool, "true/false") if f.name == "patch_prenorm" else (int, f"ints >= {low}")
-            ok = isinstance(v, tuple) and len(v) == stages > 0 and all(type(e) is kind and (kind is bool or e >= low)
+            ok = isinstance(v, tuple) and len(v) == stages > 0 and all(type(e) is kind and e >= low * (kind is int)
                                                                         for e in v)
             want = f"a list of {stages or 'one or more'} {what}, one per DaViT stage"
         elif f.type is int:
             ok, want = type(v) is int and v >= low, f"an int >= {low}"
+        elif f.type is float and "drop" in f.name:
+            ok, want = number and 0 <= v < 1, "a number in [0, 1)"
         elif f.type is float:
-            drop = "drop" in f.name
-            ok = type(v) in (int, float) and math.isfinite(v) and (0 <= v < 1 if drop else v > 0)
-            want = "a number in [0, 1)" if drop else "a positive number"
+            ok, want = number and v > 0, "a positive number"
         elif f.type is bool:
             ok, want = type(v) is bool, "true or false"
         else:
@@ -1080,10 +973,11 @@ def check_config(cfg):
     rules = [(cfg.projection_dim == cfg.d_model, "projection_dim must equal d_model (facts X1.4)"),
              (cfg.action_dim == 20, "action_dim must be 20, the ee6d action space (facts X4)"),
              (cfg.hidden % cfg.heads == 0, f"hidden {cfg.hidden} must be a multiple of heads {cfg.heads}"),
-             (cfg.d_model % cfg.encoder_heads == 0, f"d_model {cfg.d_model} must be a multiple of encoder_heads "
-                                                        f"{cfg.encoder_heads}")]
-    rules += [(c % h == 0 and c % g == 0, f"dim_embed[{i}] = {c} must be a multiple of num_heads[{i}] and num_groups[{i}]")
-              for i, (c, h, g) in enumerate(zip(cfg.dim_embed, cfg.num_heads, cfg.num_groups))]
+             (cfg.d_model % cfg.encoder_heads == 0,
+              f"d_model {cfg.d_model} must be a multiple of encoder_heads {cfg.encoder_heads}")]
+    rules += [(c % h == 0 and c % g == 0, f"dim_embed[{i}] = {c} must be a multiple of num_heads[{i}] and "
+                                          f"num_groups[{i}]") for i, (c, h, g) in
+              enumerate(zip(cfg.dim_embed, cfg.num_heads, cfg.num_groups))]
     for ok, msg in rules:
         if not ok:
             raise ValueError(f"XVLAConfig: {msg}")
@@ -1092,122 +986,110 @@ def check_config(cfg):
 
 def config_from_json(d):
     """XVLAConfig.from_json: ours ({"model": {...}}), LeRobot's ("type": "xvla") or a reference fixture's layout."""
-    if isinstance(d, dict) and "model" in d:
+    d = d if isinstance(d, dict) else {}
+    if "model" in d:
         m, names = d["model"], {f.name for f in fields(XVLAConfig)}
         if not isinstance(m, dict):
             raise ValueError(f"config 'model' must be a JSON object of XVLAConfig fields, not {type(m).__name__}")
         if set(m) - names:
             raise ValueError(f"unknown XVLAConfig field(s) {sorted(set(m) - names)}; known fields: {sorted(names)}")
-        return XVLAConfig(**{k: (tuple(v) if isinstance(v, list) else v) for k, v in m.items()}).check()
-    if isinstance(d, dict) and d.get("type") == "xvla":
+        return check_config(XVLAConfig(**_pick(m, {k: k for k in m})))
+    if d.get("type") == "xvla":
         return config_from_lerobot(d)
-    if isinstance(d, dict) and "vision" in d and "head" in d:
+    if "vision" in d and "head" in d:
         return config_from_fixture(d)
     raise ValueError("config.json has neither a 'model' section, a LeRobot 'type': 'xvla', nor a fixture layout; "
                      "cannot tell the architecture")
 
 
+def _pick(src, names):
+    """{our field: src[their key]} for each key `src` gives (not null); JSON lists become the per-stage tuples."""
+    got = {ours: src[theirs] for ours, theirs in names.items() if src.get(theirs) is not None}
+    return {k: (tuple(v) if isinstance(v, list) else v) for k, v in got.items()}
+
+
+# XVLAConfig field -> its key in a foreign config.json (facts X1.1-X1.2, X7; tests/fixtures/xvla_tiny/README.md)
+_HEAD_KEYS = dict(chunk="chunk_size", hidden="hidden_size", depth="depth", heads="num_heads", mlp_ratio="mlp_ratio",
+                  num_domains="num_domains", len_soft_prompts="len_soft_prompts", dim_time="dim_time",
+                  max_len_seq="max_len_seq", num_denoising_steps="num_denoising_steps")
+_TEXT_KEYS = dict(vocab_size="vocab_size", d_model="d_model", encoder_layers="encoder_layers",
+                  encoder_heads="encoder_attention_heads", encoder_ffn_dim="encoder_ffn_dim",
+                  max_position_embeddings="max_position_embeddings")
+_DROPOUT_KEYS = dict(text_dropout="dropout", attention_dropout="attention_dropout",
+                     activation_dropout="activation_dropout")
+_VISION_KEYS = {k: k for k in ("dim_embed", "depths", "num_heads", "num_groups", "patch_size", "patch_stride",
+                               "patch_padding", "patch_prenorm", "window_size", "projection_dim", "drop_path_rate")}
+
+
 def config_from_fixture(d):
-    """A reference fixture's config.json (format of tests/fixtures/xvla_tiny) -> XVLAConfig."""
-    v, t, h, io = d["vision"], d["text"], d["head"], d["io"]
+    """A reference fixture's config.json (tests/fixtures/xvla_tiny/README.md) -> XVLAConfig; an absent field keeps
+    the full preset's value, absent dropouts are 0.0 (facts X1.2)."""
     tc = d.get("florence_config_hub_format", {}).get("text_config", {})
-    listed = {k: tuple(v[k]) for k in ("dim_embed", "depths", "num_heads", "num_groups", "patch_size", "patch_stride",
-                                       "patch_padding", "patch_prenorm")}
-    return XVLAConfig(
-        image_size=io["image_size"], num_views=io["num_views"], chunk=h["chunk_size"], action_dim=h["dim_action"],
-        proprio_dim=h["dim_proprio"], max_text_len=io["text_len"], num_denoising_steps=h.get("num_denoising_steps", 10),
-        **listed, window_size=v["window_size"], vision_mlp_ratio=v.get("mlp_ratio", 4.0),
-        qkv_bias=v.get("qkv_bias", True), drop_path_rate=v.get("drop_path_rate", 0.1),
-        projection_dim=v["projection_dim"], image_pos_embed_max=v["image_pos_embed_max"],
-        max_temporal_embeddings=v["max_temporal_embeddings"], vocab_size=t["vocab_size"], d_model=t["d_model"],
-        encoder_layers=t["encoder_layers"], encoder_heads=t["encoder_attention_heads"],
-        encoder_ffn_dim=t["encoder_ffn_dim"], max_position_embeddings=t["max_position_embeddings"],
-        text_dropout=tc.get("dropout", 0.0), attention_dropout=tc.get("attention_dropout", 0.0),   # absent: 0.0
-        activation_dropout=tc.get("activation_dropout", 0.0),                                     # (facts X1.2)
-        pad_token_id=t.get("pad_token_id", 1), bos_token_id=t.get("bos_token_id", 0),
-        eos_token_id=t.get("eos_token_id", 2), hidden=h["hidden_size"], depth=h["depth"], heads=h["num_heads"],
-        mlp_ratio=h["mlp_ratio"], num_domains=h["num_domains"], len_soft_prompts=h["len_soft_prompts"],
-        dim_time=h["dim_time"], max_len_seq=h["max_len_seq"]).check()
+    return check_config(replace(
+        XVLAConfig(), **_pick(d["io"], dict(image_size="image_size", num_views="num_views", max_text_len="text_len")),
+        **_pick(d["head"], dict(_HEAD_KEYS, action_dim="dim_action", proprio_dim="dim_proprio")),
+        **_pick(d["vision"], dict(_VISION_KEYS, vision_mlp_ratio="mlp_ratio", qkv_bias="qkv_bias",
+                                  image_pos_embed_max="image_pos_embed_max",
+                                  max_temporal_embeddings="max_temporal_embeddings")),
+        **_pick(d["text"], dict(_TEXT_KEYS, pad_token_id="pad_token_id", bos_token_id="bos_token_id",
+                                eos_token_id="eos_token_id")),
+        **{ours: tc.get(theirs, 0.0) for ours, theirs in _DROPOUT_KEYS.items()}))
 
 
 def config_from_lerobot(d):
     """LeRobot's config.json ("type": "xvla") -> the full preset with the fields it overrides."""
-    over = dict(chunk=d.get("chunk_size"), proprio_dim=d.get("max_state_dim"), action_dim=d.get("max_action_dim"),
-                hidden=d.get("hidden_size"), depth=d.get("depth"), heads=d.get("num_heads"),
-                mlp_ratio=d.get("mlp_ratio"), num_domains=d.get("num_domains"),
-                len_soft_prompts=d.get("len_soft_prompts"), dim_time=d.get("dim_time"),
-                max_len_seq=d.get("max_len_seq"), num_views=d.get("num_image_views"),
-                num_denoising_steps=d.get("num_denoising_steps"))
     fc = d.get("florence_config") or {}
     vc, tc = fc.get("vision_config") or {}, fc.get("text_config") or {}
+    over = dict(_pick(d, dict(_HEAD_KEYS, proprio_dim="max_state_dim", action_dim="max_action_dim",
+                              num_views="num_image_views")), **_pick(tc, _TEXT_KEYS))
+    if tc:                                                           # dropouts a hub config omits are 0.0 (facts X1.2)
+        over.update({ours: tc.get(theirs, 0.0) for ours, theirs in _DROPOUT_KEYS.items()})
     # Vision keys come in two spellings (facts X1.2): the hub's vendored Florence-2 format (`dim_embed`, nested
     # `image_pos_embed` / `visual_temporal_embedding`) and the native transformers format LeRobot 0.6.1's
     # save_pretrained writes (`embed_dim`, flat `max_position_embeddings` / `max_temporal_embeddings`, and `mlp_ratio`
     # / `qkv_bias`, which the vendored code hard-codes). Either loads; where both are given they must agree.
-    pos, tmp = vc.get("image_pos_embed") or {}, vc.get("visual_temporal_embedding") or {}
-    spellings = {"dim_embed": (vc.get("dim_embed"), vc.get("embed_dim")),
-                 "image_pos_embed_max": (pos.get("max_pos_embeddings"), vc.get("max_position_embeddings")),
-                 "max_temporal_embeddings": (tmp.get("max_temporal_embeddings"), vc.get("max_temporal_embeddings")),
-                 "vision_mlp_ratio": (None, vc.get("mlp_ratio")), "qkv_bias": (None, vc.get("qkv_bias"))}
-    for ours in ("depths", "num_heads", "num_groups", "patch_size", "patch_stride", "patch_padding", "patch_prenorm",
-                 "window_size", "projection_dim", "drop_path_rate"):
-        spellings[ours] = (vc.get(ours), None)
-    for ours, (hub, native) in spellings.items():
-        hub, native = (tuple(v) if isinstance(v, list) else v for v in (hub, native))
-        if hub is not None and native is not None and hub != native:
-            raise ValueError(f"florence_config.vision_config gives {ours} twice with different values ({hub!r} in the "
-                             f"hub spelling, {native!r} in the native one); keep one")
-        over[ours] = hub if hub is not None else native
-    for ours, theirs in (("vocab_size", "vocab_size"), ("d_model", "d_model"), ("encoder_layers", "encoder_layers"),
-                         ("encoder_heads", "encoder_attention_heads"), ("encoder_ffn_dim", "encoder_ffn_dim"),
-                         ("max_position_embeddings", "max_position_embeddings")):
-        over[ours] = tc.get(theirs)
-    if tc:                                                           # dropouts a hub config omits are 0.0 (facts X1.2)
-        over.update(text_dropout=tc.get("dropout", 0.0), attention_dropout=tc.get("attention_dropout", 0.0),
-                    activation_dropout=tc.get("activation_dropout", 0.0))
+    hub = dict(_pick(vc, _VISION_KEYS),
+               **_pick(vc.get("image_pos_embed") or {}, dict(image_pos_embed_max="max_pos_embeddings")),
+               **_pick(vc.get("visual_temporal_embedding") or {}, dict(max_temporal_embeddings="max_temporal_embeddings")))
+    native = _pick(vc, dict(dim_embed="embed_dim", image_pos_embed_max="max_position_embeddings", qkv_bias="qkv_bias",
+                            max_temporal_embeddings="max_temporal_embeddings", vision_mlp_ratio="mlp_ratio"))
+    for k in native:
+        if k in hub and hub[k] != native[k]:
+            raise ValueError(f"florence_config.vision_config gives {k} twice with different values ({hub[k]!r} in the "
+                             f"hub spelling, {native[k]!r} in the native one); keep one")
+    over.update(native, **hub)
     if d.get("resize_imgs_with_padding"):
         over["image_size"] = d["resize_imgs_with_padding"][0]
-    return XVLAConfig(**{k: v for k, v in asdict(XVLAConfig()).items() if over.get(k) is None},
-                      **{k: v for k, v in over.items() if v is not None}).check()
+    return check_config(replace(XVLAConfig(), **over))
 
 
-_NATIVE_BLOCK = re.compile(r"^(vlm\.vision_tower\.blocks\.\d+\.\d+\.)(spatial_block|channel_block)\.(.*)$")
+# LeRobot >= 0.6's in-memory names (native transformers Florence2) -> hub names: facts X6.2's renames, undone in order
+_NATIVE_TO_HUB = [(r"_block\.conv([12])\.", r"_block.conv\1.fn.dw."), (r"_block\.(window|channel)_attn\.", r"_block.\1_attn.fn."),
+                  (r"spatial_block\.norm1\.", "spatial_block.window_attn.norm."),
+                  (r"channel_block\.norm1\.", "channel_block.channel_attn.norm."),
+                  (r"_block\.ffn\.", "_block.ffn.fn.net."), (r"_block\.norm2\.", "_block.ffn.norm."),
+                  (r"(vision_tower\.convs\.\d+)\.conv\.", r"\1.proj."),
+                  (r"multi_modal_projector\.(image_proj_norm|visual_temporal_embed)\.", r"\1."),
+                  (r"multi_modal_projector\.image_position_embed\.", "image_pos_embed."),
+                  (r"^model\.vlm\.language_model\.(?!model\.|final_logits_bias$)", "model.vlm.language_model.model.")]
 
 
 def native_to_hub(sd):
-    """LeRobot 0.6.1 in-memory names (native transformers Florence2) -> hub names; inverse of facts X6.2.
-
-    Keys without the `model.vlm.` prefix pass through. The projection is stored transposed as a bias-free Linear."""
+    """Keys outside `model.vlm.` pass through; the projection, a bias-free Linear there, is stored transposed."""
     out = OrderedDict()
-    for key, v in sd.items():
-        if not key.startswith("model.vlm."):
-            out[key] = v
-            continue
-        k = key[len("model."):]
-        m = _NATIVE_BLOCK.match(k)
-        if m:
-            head, block, rest = m.groups()
-            attn = "window_attn" if block == "spatial_block" else "channel_attn"
-            for a, b in (("conv1.", "conv1.fn.dw."), ("conv2.", "conv2.fn.dw."), ("norm1.", attn + ".norm."),
-                         (attn + ".", attn + ".fn."), ("norm2.", "ffn.norm."), ("ffn.", "ffn.fn.net.")):
-                if rest.startswith(a):
-                    rest = b + rest[len(a):]
-                    break
-            k = f"{head}{block}.{rest}"
-        k = re.sub(r"^vlm\.vision_tower\.convs\.(\d+)\.conv\.", r"vlm.vision_tower.convs.\1.proj.", k)
-        if k == "vlm.multi_modal_projector.image_projection.weight":
-            k, v = "vlm.image_projection", v.t()
-        k = re.sub(r"^vlm\.multi_modal_projector\.(image_proj_norm|visual_temporal_embed)\.", r"vlm.\1.", k)
-        k = k.replace("vlm.multi_modal_projector.image_position_embed.", "vlm.image_pos_embed.")
-        if re.match(r"vlm\.language_model\.(?!model\.|final_logits_bias$)", k):
-            k = "vlm.language_model.model." + k[len("vlm.language_model."):]
-        out["model." + k] = v
+    for k, v in sd.items():
+        if k == "model.vlm.multi_modal_projector.image_projection.weight":
+            k, v = "model.vlm.image_projection", v.t()
+        elif k.startswith("model.vlm."):
+            for pattern, repl in _NATIVE_TO_HUB:
+                k = re.sub(pattern, repl, k)
+        out[k] = v
     return out
 
 
 class CheckpointError(KeyError):
     """A checkpoint that does not fit the model or cannot be trusted (missing / unexpected / mis-shaped keys,
-    non-finite weights, an old pickled train state); prints as plain text."""
+    non-finite weights, an old pickled train state); prints as plain text, not as a KeyError's repr."""
 
     def __str__(self):
         return str(self.args[0]) if self.args else ""
@@ -1228,74 +1110,74 @@ class SafetensorsError(ValueError):
     pass
 
 
-def _parse_safetensors_header(path, size, raw_len, header_bytes):
-    if raw_len > _MAX_HEADER or 8 + raw_len > size:
-        raise SafetensorsError(f"{path}: header length {raw_len} does not fit the {size}-byte file; "
-                               f"the file is truncated or not safetensors")
+def _str_map(d):
+    return isinstance(d, dict) and all(isinstance(k, str) and isinstance(v, str) for k, v in d.items())
 
-    def no_duplicates(pairs):
-        seen, dup = set(), set()
-        for k, _ in pairs:
-            (dup if k in seen else seen).add(k)
-        if dup:
-            raise SafetensorsError(f"{path}: header names {sorted(dup)} more than once; the file is corrupt")
-        return dict(pairs)
+
+def _parse_json(raw, path, what, error=ValueError, hook=None):
+    """UTF-8 JSON bytes -> an object, or one `error` line naming `path` (not JSON, or nested too deeply to parse)."""
     try:
-        header = json.loads(header_bytes.decode("utf-8"), object_pairs_hook=no_duplicates)
+        return json.loads(raw.decode("utf-8"), object_pairs_hook=hook)
     except (UnicodeDecodeError, json.JSONDecodeError, RecursionError) as e:   # RecursionError: nested 200k deep
         why = "nested too deeply" if isinstance(e, RecursionError) else str(e)
-        raise SafetensorsError(f"{path}: header is not valid UTF-8 JSON ({why}); the file is corrupt") from None
-    if not isinstance(header, dict):
-        raise SafetensorsError(f"{path}: header is a JSON {type(header).__name__}, not an object; the file is corrupt")
-    meta = header.pop("__metadata__", None) or {}
-    if not isinstance(meta, dict) or not all(isinstance(k, str) and isinstance(v, str) for k, v in meta.items()):
-        raise SafetensorsError(f"{path}: __metadata__ must map strings to strings")
-    body, spans = size - 8 - raw_len, []
-    for name, info in header.items():
-        try:
-            dt, shape, (a, b) = info["dtype"], info["shape"], info["data_offsets"]
-        except (KeyError, TypeError, ValueError):
-            raise SafetensorsError(f"{path}: tensor {name!r} needs 'dtype', 'shape' and 'data_offsets' "
-                                   f"(got {info!r})") from None
-        if dt not in _ST_DTYPES:
-            raise SafetensorsError(f"{path}: tensor {name!r} has dtype {dt!r}, which this reader does not support "
-                                   f"(supported: {sorted(_ST_DTYPES)})")
-        if not (isinstance(shape, list) and all(type(d) is int and d >= 0 for d in shape)):
-            raise SafetensorsError(f"{path}: tensor {name!r} has invalid shape {shape!r}")
-        if not (type(a) is int and type(b) is int and 0 <= a <= b):
-            raise SafetensorsError(f"{path}: tensor {name!r} has invalid data_offsets {[a, b]}")
-        if b > body:
-            raise SafetensorsError(f"{path}: tensor {name!r} ends at byte {b} but the data section has only {body} "
-                                   f"bytes; the file is truncated")
-        nbytes = math.prod(shape) * _ST_DTYPES[dt].itemsize
-        if b - a != nbytes:
-            raise SafetensorsError(f"{path}: tensor {name!r} spans {b - a} bytes but {dt} {shape} needs {nbytes}")
-        spans.append((a, b, name))
-    pos = 0
-    for a, b, name in sorted(spans):
-        if a != pos:
-            raise SafetensorsError(f"{path}: tensor {name!r} starts at byte {a}, expected {pos} "
-                                   f"(holes or overlaps in the data section)")
-        pos = b
-    if pos != body:
-        raise SafetensorsError(f"{path}: tensors cover {pos} bytes of a {body}-byte data section; "
-                               f"trailing bytes or a truncated file")
-    return header, meta
+        raise error(f"{path}: {what} is not valid UTF-8 JSON ({why})") from None
 
 
 def load_safetensors(path, with_metadata=False):
-    """Read a .safetensors file into CPU tensors; tied aliases recorded in __metadata__ are restored."""
+    """Read a .safetensors file into CPU tensors, its header checked against the file first (one SafetensorsError
+    line naming the fault); tied aliases recorded in __metadata__ (safetensors' save_model) are restored."""
     if not os.path.isfile(path):
         raise FileNotFoundError(f"{path}: no such safetensors file")
     size = os.path.getsize(path)
+
+    def unique(pairs):                                               # a name given twice: the file is corrupt
+        dup = sorted(k for k, n in Counter(k for k, _ in pairs).items() if n > 1)
+        if dup:
+            raise SafetensorsError(f"{path}: header names {dup} more than once; the file is corrupt")
+        return dict(pairs)
     with open(path, "rb") as f:
         head = f.read(8)
         if len(head) < 8:
             raise SafetensorsError(f"{path}: {size} bytes is too short for a safetensors file (needs an 8-byte header "
                                    f"length)")
         (n,) = struct.unpack("<Q", head)
-        header, meta = _parse_safetensors_header(path, size, n, f.read(min(n, _MAX_HEADER + 1)))
-        buf = bytearray(size - 8 - n)
+        if n > _MAX_HEADER or 8 + n > size:
+            raise SafetensorsError(f"{path}: header length {n} does not fit the {size}-byte file; the file is "
+                                   f"truncated or not safetensors")
+        header = _parse_json(f.read(n), path, "the header", SafetensorsError, unique)
+        meta = header.pop("__metadata__", None) or {} if isinstance(header, dict) else None
+        if not _str_map(meta):
+            raise SafetensorsError(f"{path}: the header must be a JSON object, its __metadata__ mapping strings to "
+                                   f"strings; the file is corrupt")
+        body, spans = size - 8 - n, []
+        for name, info in header.items():
+            dt, shape, span = (info.get(k) if isinstance(info, dict) else None
+                               for k in ("dtype", "shape", "data_offsets"))
+            if not (isinstance(shape, list) and all(type(d) is int and d >= 0 for d in shape) and
+                    isinstance(span, list) and len(span) == 2 and all(type(o) is int for o in span) and
+                    0 <= span[0] <= span[1]):
+                raise SafetensorsError(f"{path}: tensor {name!r} needs 'dtype', 'shape' (sizes >= 0) and "
+                                       f"'data_offsets' [begin <= end] (got {info!r})")
+            if dt not in _ST_DTYPES:
+                raise SafetensorsError(f"{path}: tensor {name!r} has dtype {dt!r}, which this reader does not "
+                                       f"support (supported: {sorted(_ST_DTYPES)})")
+            (a, b), nbytes = span, math.prod(shape) * _ST_DTYPES[dt].itemsize
+            if b > body:
+                raise SafetensorsError(f"{path}: tensor {name!r} ends at byte {b} but the data section has only "
+                                       f"{body} bytes; the file is truncated")
+            if b - a != nbytes:
+                raise SafetensorsError(f"{path}: tensor {name!r} spans {b - a} bytes but {dt} {shape} needs {nbytes}")
+            spans.append((a, b, name))
+        pos = 0
+        for a, b, name in sorted(spans):
+            if a != pos:
+                raise SafetensorsError(f"{path}: tensor {name!r} starts at byte {a}, expected {pos} (holes or "
+                                       f"overlaps in the data section)")
+            pos = b
+        if pos != body:
+            raise SafetensorsError(f"{path}: tensors cover {pos} bytes of a {body}-byte data section; trailing bytes "
+                                   f"or a truncated file")
+        buf = bytearray(body)
         f.readinto(buf)
     out = {}
     for name, info in header.items():
@@ -1317,9 +1199,8 @@ def save_safetensors(tensors, path, metadata=None):
     through write_atomic: an existing file is never left half-written."""
     if sys.byteorder != "little":
         raise RuntimeError("safetensors is little-endian; this writer only runs on little-endian machines")
-    if metadata is not None and not all(isinstance(k, str) and isinstance(v, str) for k, v in metadata.items()):
+    if metadata is not None and not _str_map(metadata):
         raise SafetensorsError(f"{path}: metadata must map strings to strings, got {metadata!r}")
-    items = []
     for name, t in tensors.items():
         if not isinstance(name, str) or name == "__metadata__":
             raise SafetensorsError(f"{path}: invalid tensor name {name!r}")
@@ -1327,8 +1208,8 @@ def save_safetensors(tensors, path, metadata=None):
             raise SafetensorsError(f"{path}: {name!r} is a {type(t).__name__}, not a tensor")
         if t.dtype not in _ST_NAMES:
             raise SafetensorsError(f"{path}: tensor {name!r} has dtype {t.dtype}; supported: {sorted(_ST_DTYPES)}")
-        items.append((name, t.detach().to("cpu").contiguous()))
-    items.sort(key=lambda kv: (-kv[1].element_size(), kv[0]))
+    items = sorted(((k, t.detach().to("cpu").contiguous()) for k, t in tensors.items()),
+                   key=lambda kv: (-kv[1].element_size(), kv[0]))
     header, blobs, pos = ({"__metadata__": dict(metadata)} if metadata else {}), [], 0
     for name, t in items:
         raw = t.reshape(-1).view(torch.uint8).numpy() if t.numel() else b""            # a view: no copy
@@ -1363,17 +1244,13 @@ def write_atomic(path, data):
 
 
 def _fsync_dir(folder):
-    """Make a rename inside `folder` durable (no-op where directories cannot be opened, e.g. Windows)."""
-    try:
+    """Make a rename inside `folder` durable (skipped where directories cannot be opened, e.g. Windows)."""
+    with contextlib.suppress(OSError):
         fd = os.open(folder, os.O_RDONLY)
-    except OSError:
-        return
-    try:
-        os.fsync(fd)
-    except OSError:
-        pass
-    finally:
-        os.close(fd)
+        try:
+            os.fsync(fd)
+        finally:
+            os.close(fd)
 
 
 # The train state (optimizer moments, scheduler, step, RNG states) is stored without pickle: its tensors in
@@ -1392,21 +1269,19 @@ def _pack(obj, tensors, name):
     if isinstance(obj, torch.Tensor):
         tensors[name] = obj.detach().cpu()
         return {"tensor": name}
-    if type(obj).__module__ == "numpy" and hasattr(obj, "tobytes"):
-        if obj.dtype.hasobject:
-            raise TypeError(f"train state {name}: a numpy array of Python objects cannot be stored without pickle")
+    if type(obj).__module__ == "numpy" and hasattr(obj, "tobytes") and not obj.dtype.hasobject:
         tensors[name] = torch.frombuffer(bytearray(obj.tobytes()), dtype=torch.uint8)
         return {"ndarray": name, "dtype": obj.dtype.str, "shape": list(obj.shape)}
     if isinstance(obj, (list, tuple)):
         items = [_pack(v, tensors, f"{name}/{i}") for i, v in enumerate(obj)]
         return {"tuple": items} if isinstance(obj, tuple) else items
+    if isinstance(obj, dict) and all(isinstance(k, str) for k in obj):
+        return {"dict": {k: _pack(v, tensors, f"{name}/{k}") for k, v in obj.items()}}
     if isinstance(obj, dict):
-        if all(isinstance(k, str) for k in obj):
-            return {"dict": {k: _pack(v, tensors, f"{name}/{k}") for k, v in obj.items()}}
         return {"items": [[_pack(k, tensors, f"{name}/key{i}"), _pack(v, tensors, f"{name}/{i}")]
                           for i, (k, v) in enumerate(obj.items())]}
     raise TypeError(f"train state {name}: a {type(obj).__name__} cannot be stored without pickle; use tensors, "
-                    f"numbers, strings, lists, tuples and dicts")
+                    f"numbers, strings, lists, tuples, dicts and numpy arrays of numbers")
 
 
 def _unpack(node, tensors):
@@ -1426,19 +1301,6 @@ def _unpack(node, tensors):
     return {_unpack(k, tensors): _unpack(v, tensors) for k, v in node["items"]}
 
 
-def _read_json(path):
-    """A JSON object from `path`, or one ValueError line (not JSON, nested too deeply, not an object)."""
-    try:
-        with open(path, encoding="utf-8") as f:
-            d = json.load(f)
-    except (UnicodeDecodeError, json.JSONDecodeError, RecursionError) as e:
-        raise ValueError(f"{path}: not valid JSON ({'nested too deeply' if isinstance(e, RecursionError) else e})") \
-            from None
-    if not isinstance(d, dict):
-        raise ValueError(f"{path}: holds a JSON {type(d).__name__}, expected an object")
-    return d
-
-
 def _swap_names(path):
     parent, name = os.path.split(os.path.realpath(path))
     return os.path.join(parent, f".{name}.ckpt-new"), os.path.join(parent, f".{name}.ckpt-old")
@@ -1450,10 +1312,8 @@ def _settle(path):
     path = os.path.realpath(path)
     new, old = _swap_names(path)
     if not os.path.isdir(path) and os.path.isdir(old):
-        try:
+        with contextlib.suppress(OSError):                           # another process finished it meanwhile
             os.rename(new if os.path.isdir(new) else old, path)
-        except OSError:                                              # another process finished it meanwhile
-            pass
     if os.path.isdir(path) and os.path.isdir(old):
         shutil.rmtree(old, ignore_errors=True)
 
@@ -1461,9 +1321,9 @@ def _settle(path):
 def _link_others(src, dst, top=True):
     """Hard-link (copy where links fail) every file of `src` that is not part of the checkpoint set into `dst`."""
     for e in os.scandir(src):
-        if top and (e.name in CHECKPOINT_FILES or e.name == LEGACY_TRAIN_STATE):
-            continue
         target = os.path.join(dst, e.name)
+        if top and e.name in CHECKPOINT_FILES + (LEGACY_TRAIN_STATE,):
+            continue
         if e.is_dir(follow_symlinks=False):
             os.mkdir(target)
             _link_others(e.path, target, top=False)
@@ -1477,11 +1337,9 @@ def _link_others(src, dst, top=True):
 
 
 def save_checkpoint(path, tensors, config, train_state=None):
-    """Folder `path`: model.safetensors (hub layout + `decoder.`/`fusion.` prefixes), config.json, and (if given)
-    train_state.safetensors -- written as ONE set. The set goes into the sibling `.NAME.ckpt-new` (every other file of
-    the folder, e.g. metrics.csv, PNGs, tokenizer files, hard-linked in beside it), is fsynced, then swapped in:
-    `path` -> `.NAME.ckpt-old`, `.NAME.ckpt-new` -> `path`, old removed. A crash at any moment leaves the last set or
-    the new one, never a mix; a crash between the two renames is finished by the next load or save (_settle)."""
+    """Folder `path`: model.safetensors, config.json and (if given) train_state.safetensors, written as ONE set
+    (docs/conventions.md "Checkpoints"): into the sibling `.NAME.ckpt-new` beside hard links to the folder's other
+    files (metrics.csv, PNGs, ...), fsynced, then swapped in by `path` -> `.NAME.ckpt-old`, new -> `path`."""
     path = os.path.realpath(path)                                    # a symlinked run folder is swapped at its target
     if os.getcwd() == path or os.getcwd().startswith(path + os.sep):
         raise ValueError(f"{path}: the checkpoint folder is the current directory, which a save swaps away; "
@@ -1502,10 +1360,8 @@ def save_checkpoint(path, tensors, config, train_state=None):
     _fsync_dir(new)
     if os.path.isdir(path):
         os.rename(path, old)
-    try:
+    with contextlib.suppress(FileNotFoundError):                     # a concurrent load finished the swap
         os.rename(new, path)
-    except FileNotFoundError:                                        # a concurrent load finished the swap
-        pass
     _fsync_dir(os.path.dirname(path))
     shutil.rmtree(old, ignore_errors=True)
 
@@ -1515,10 +1371,16 @@ def load_checkpoint(path, with_train_state=True):
     A model config in config.json is checked before the weights are read; the weights must be finite."""
     _settle(path)
     st, cj = os.path.join(path, "model.safetensors"), os.path.join(path, "config.json")
+    ts, legacy = os.path.join(path, "train_state.safetensors"), os.path.join(path, LEGACY_TRAIN_STATE)
     if not os.path.isfile(st):
         raise FileNotFoundError(f"{path}: no model.safetensors here; pass a checkpoint folder written by "
                                 f"save_checkpoint or a LeRobot pretrained_model folder")
-    config = _read_json(cj) if os.path.isfile(cj) else {}
+    config = {}
+    if os.path.isfile(cj):
+        with open(cj, "rb") as f:
+            config = _parse_json(f.read(), cj, "the file")
+        if not isinstance(config, dict):
+            raise ValueError(f"{cj}: holds a JSON {type(config).__name__}, expected an object")
     if "model" in config or config.get("type") == "xvla":           # one line naming a bad field, before the weights
         try:
             XVLAConfig.from_json(config)
@@ -1529,34 +1391,32 @@ def load_checkpoint(path, with_train_state=True):
         if t.is_floating_point() and not bool(torch.isfinite(t).all()):
             raise CheckpointError(f"{st}: tensor {name!r} holds NaN or infinite values; the run that wrote it "
                                   f"diverged or the file is damaged -- use an earlier checkpoint")
-    ts, legacy = os.path.join(path, "train_state.safetensors"), os.path.join(path, LEGACY_TRAIN_STATE)
-    train_state = None
-    if with_train_state and os.path.isfile(ts):
+    if not with_train_state:
+        return tensors, config, None
+    if os.path.isfile(ts):
         ts_tensors, meta = load_safetensors(ts, with_metadata=True)
         try:
-            train_state = _unpack(json.loads(meta["tree"]), ts_tensors)
+            return tensors, config, _unpack(json.loads(meta["tree"]), ts_tensors)
         except (KeyError, TypeError, ValueError, AttributeError, RecursionError):
             raise CheckpointError(f"{ts}: not a train state written by save_checkpoint (its 'tree' metadata is "
                                   f"missing or damaged); start the run again without --resume") from None
-    elif with_train_state and os.path.isfile(legacy):
+    if os.path.isfile(legacy):
         raise CheckpointError(f"{legacy}: the train-state format changed (it is no longer a pickle, which could run "
                               f"code when read); this run cannot be resumed -- start it again, or use its weights")
-    return tensors, config, train_state
+    return tensors, config, None
 
 
 def save_xvla(path, model, extra_tensors=None, config_extra=None, train_state=None):
     """The X-VLA weights in the hub layout (+ extra prefixed modules) and {"model": cfg, ...} in config.json."""
-    tensors = dict(model.hub_state_dict())
-    for k, v in (extra_tensors or {}).items():
-        if k.startswith("model."):
-            raise ValueError(f"extra tensor {k!r} uses the reserved prefix 'model.'; use e.g. 'decoder.'")
-        tensors[k] = v
-    save_checkpoint(path, tensors, {"model": model.cfg.to_dict(), **(config_extra or {})}, train_state)
+    extra = extra_tensors or {}
+    if any(k.startswith("model.") for k in extra):
+        raise ValueError(f"extra tensors {[k for k in extra if k.startswith('model.')]} use the reserved prefix "
+                         f"'model.'; use e.g. 'decoder.'")
+    save_checkpoint(path, {**model.hub_state_dict(), **extra}, {"model": model.cfg.to_dict(), **(config_extra or {})},
+                    train_state)
 
 
-# =====================================================================================================
-# CLI
-# =====================================================================================================
+# ==== CLI ============================================================================================================
 
 def build_meta(cfg):
     with torch.device("meta"):
@@ -1593,15 +1453,13 @@ def _demo():
 
 
 def _run(args):
-    if args.cmd in ("keys", "params"):
+    if args.cmd == "keys":
+        for name, t in build_meta(XVLAConfig.preset(args.preset)).hub_state_dict().items():
+            print(f"{name} [{', '.join(str(d) for d in t.shape)}]")
+    elif args.cmd == "params":
         m = build_meta(XVLAConfig.preset(args.preset))
-        if args.cmd == "keys":
-            for name, t in m.hub_state_dict().items():
-                print(f"{name} [{', '.join(str(d) for d in t.shape)}]")
-        else:
-            nb = sum(b.numel() for b in m.buffers())
-            print(f"{args.preset}: {m.num_parameters():,} parameters + {nb:,} buffer elements = "
-                  f"{m.num_parameters() + nb:,} file elements")
+        n, nb = m.num_parameters(), sum(b.numel() for b in m.buffers())
+        print(f"{args.preset}: {n:,} parameters + {nb:,} buffer elements = {n + nb:,} file elements")
     elif args.cmd == "demo":
         _demo()
     else:
