@@ -11,9 +11,6 @@ Run it:
     python model.py check PATH/TO/CHECKPOINT_DIR  # strict-load a folder (ours, LeRobot's, or the real xvla-base
                                                   # downloaded beforehand: 879,482,456 parameters) and sample once
 
-Sections, in data-flow order: config -> vision (DaViT) -> projector -> encoder (BART) -> action transformer ->
-flow matching -> ee6d -> the policy (XVLA) -> inputs (images, tokenizers) -> checkpoints and hub compatibility -> CLI.
-
 Dimensions: B batch, V camera views (3; slot 0 = primary), H x W pixels, h x w DaViT output grid, N_img = 1 + h*w
 tokens per view (pooled token first), L text tokens (50), N = N_img + L VLM tokens, D_vlm BART width, C chunk (30),
 A action dim (20, ee6d), P proprio dim (20), D_h action-transformer width, M soft prompts, T sequence length.
@@ -32,6 +29,7 @@ import contextlib
 import json
 import math
 import os
+import pathlib
 import re
 import shutil
 import struct
@@ -116,8 +114,6 @@ class XVLAConfig:
 
     @staticmethod
     def preset(name):
-        if name not in PRESETS:
-            raise ValueError(f"unknown preset {name!r}; use one of {sorted(PRESETS)}")
         return XVLAConfig(**PRESETS[name])
 
     def grid(self):
@@ -130,8 +126,7 @@ class XVLAConfig:
     def tokens_per_view(self):
         return 1 + self.grid() ** 2            # pooled token + h*w grid (facts X1.4)
 
-    def seq_len(self):
-        """Action-transformer length before soft prompts: [actions; VLM (view 1 + text); aux (views 2..V)], Eq. 14."""
+    def seq_len(self):                         # before soft prompts: [actions; VLM (view 1 + text); views 2..V], Eq. 14
         return self.chunk + self.max_text_len + self.num_views * self.tokens_per_view()
 
     def to_dict(self):
@@ -415,7 +410,7 @@ class BartLanguageModel(nn.Module):
 
     def __init__(self, cfg):
         super().__init__()
-        self.register_buffer("final_logits_bias", torch.zeros(1, cfg.vocab_size))  # generation-only, kept for the layout
+        self.register_buffer("final_logits_bias", torch.zeros(1, cfg.vocab_size))   # generation-only: for the layout
         self.model = BartModel(cfg)
 
 
@@ -595,8 +590,7 @@ def stratified_t(batch, u=None, device=None):
 
 
 def flow_matching_loss(denoise, action, t=None, eps=None, form="x0"):
-    """Loss of any denoiser `denoise(x_t, t) -> (B, C, A)`; draws u then eps (LeRobot's order) when not given.
-    `form` is checked by the config ("x0" or "velocity")."""
+    """Loss of any denoiser `denoise(x_t, t) -> (B, C, A)`; draws u then eps (LeRobot's order) when not given."""
     B, u = action.shape[0], None
     if t is None:
         u = torch.rand(1, device=action.device)
@@ -607,8 +601,9 @@ def flow_matching_loss(denoise, action, t=None, eps=None, form="x0"):
     pred = denoise(x_t, t)
     if form == "x0":
         losses = action_loss(pred, action)
-    else:
+    else:                                                            # "velocity" (the config checks the name)
         losses = action_loss(pred, action - eps, gripper_target=action)          # Eq. 3 target A - A^0
+
     return dict(losses, pred=pred, x_t=x_t, t=t, eps=eps, u=u)
 
 
@@ -625,7 +620,8 @@ def sample_euler(denoise, eps, steps=10, gripper_dims=None):
     """Thesis Eq. 4: A^{lambda + 1/K} = A^lambda + v_hat / K from A^0 = eps; gripper dims = last step's logits."""
     A = eps.clone()
     for k in range(steps):
-        v = denoise(A, torch.full((eps.shape[0],), 1.0 - k / steps, dtype=eps.dtype, device=eps.device))   # t = 1 - lambda
+        t = torch.full((eps.shape[0],), 1.0 - k / steps, dtype=eps.dtype, device=eps.device)   # t = 1 - lambda
+        v = denoise(A, t)
         A = A + v / steps
     if gripper_dims is not None:
         A[..., list(gripper_dims)] = v[..., list(gripper_dims)]
@@ -700,11 +696,9 @@ class XVLA(nn.Module):
         B, V = images.shape[:2]
         assert image_mask.shape == (B, V), f"image_mask must be (B, V) = {(B, V)}, got {tuple(image_mask.shape)}"
         assert input_ids.shape[0] == B, f"input_ids batch {input_ids.shape[0]} != images batch {B}"
-        flat, valid = images.flatten(0, 1), image_mask.flatten().bool()
-        dtype = self.vlm.image_projection.dtype
-        E_valid = self.vlm.encode_images(flat[valid])                                   # (n_valid, N_img, D)
-        E = torch.zeros(B * V, E_valid.shape[1], E_valid.shape[2], dtype=dtype, device=images.device)
-        E = E.index_put((valid,), E_valid.to(dtype)).view(B, V, -1, E_valid.shape[2])   # (B, V, N_img, D)
+        valid = image_mask.flatten().bool()
+        E_valid = self.vlm.encode_images(images.flatten(0, 1)[valid])                   # (n_valid, N_img, D)
+        E = E_valid.new_zeros(B * V, *E_valid.shape[1:]).index_put((valid,), E_valid).view(B, V, *E_valid.shape[1:])
         W = self.vlm.embed_text(input_ids)                                              # (B, L, D), Eq. 8
         R0 = torch.cat([E[:, 0], W], dim=1)                                             # Eq. 9 (B, N, D)
         Z = self.vlm.language_model.model.encoder(R0)                                   # Eq. 10-11
@@ -760,12 +754,9 @@ class XVLA(nn.Module):
         return OrderedDict(("model." + k, v) for k, v in self.state_dict().items())
 
     def load_hub_state_dict(self, sd, strict=True, source="state dict"):
-        """Load `model.*` keys (other prefixes such as `decoder.` are left to their owners), cast to the model's dtype.
-
-        Also accepts LeRobot 0.6's native-transformers names (facts X6.2, converted by native_to_hub) and the tied
-        token table under either alias (`...encoder.embed_tokens.weight` as in the hub file or `...model.shared.weight`
-        as in official HF saves). The two deterministic buffers may be absent (facts X8: not confirmed for the hub
-        file): they are then computed."""
+        """Load the `model.*` keys (other prefixes, e.g. `decoder.`, are their owners'), cast to the model's dtype;
+        also LeRobot 0.6's native names (facts X6.2) and the token table as `...encoder.embed_tokens` (hub file) or
+        `...model.shared` (HF saves). The two deterministic buffers may be absent (facts X8): they are computed."""
         own, cfg = self.state_dict(), self.cfg
         if any(k.startswith("model.vlm.multi_modal_projector.") for k in sd):   # LeRobot >= 0.6 native names
             sd = native_to_hub(sd)
@@ -783,8 +774,8 @@ class XVLA(nn.Module):
         wrong = [f"{k} (file {list(sub[k].shape)} vs model {list(own[k].shape)})"
                  for k in sub if k in own and sub[k].shape != own[k].shape]
         if strict and (missing or unexpected or wrong):
-            parts = [f"{len(ks)} {what}: " + ", ".join("model." + k for k in ks)
-                     for what, ks in (("missing", missing), ("unexpected", unexpected), ("with wrong shape", wrong)) if ks]
+            parts = [f"{len(ks)} {what}: " + ", ".join("model." + k for k in ks) for what, ks in
+                     (("missing", missing), ("unexpected", unexpected), ("with wrong shape", wrong)) if ks]
             raise CheckpointError(f"{source} does not match this XVLAConfig -- " + "; ".join(parts) +
                                   " -- build the model with the checkpoint's config (or preset) and load again")
         with torch.no_grad():
@@ -801,12 +792,9 @@ class XVLA(nn.Module):
             cfg = XVLAConfig.from_json(config)
         except ValueError as e:
             raise ValueError(f"{os.path.join(path, 'config.json')}: {e}") from None
-        if strict:                         # built on meta, not initialised (30 s faster at full): the load fills it
-            with torch.device("meta"):
-                model = XVLA(cfg)
-            model = model.to_empty(device="cpu")
-        else:
+        with torch.device("meta" if strict else "cpu"):     # meta: no init (30 s faster at full); the load fills it
             model = XVLA(cfg)
+        model = model.to_empty(device="cpu") if strict else model
         model.load_hub_state_dict(tensors, strict=strict, source=os.path.join(path, "model.safetensors"))
         return model.eval(), config
 
@@ -1048,9 +1036,10 @@ def config_from_lerobot(d):
     # `image_pos_embed` / `visual_temporal_embedding`) and the native transformers format LeRobot 0.6.1's
     # save_pretrained writes (`embed_dim`, flat `max_position_embeddings` / `max_temporal_embeddings`, and `mlp_ratio`
     # / `qkv_bias`, which the vendored code hard-codes). Either loads; where both are given they must agree.
-    hub = dict(_pick(vc, _VISION_KEYS),
-               **_pick(vc.get("image_pos_embed") or {}, dict(image_pos_embed_max="max_pos_embeddings")),
-               **_pick(vc.get("visual_temporal_embedding") or {}, dict(max_temporal_embeddings="max_temporal_embeddings")))
+    pos, tmp = vc.get("image_pos_embed") or {}, vc.get("visual_temporal_embedding") or {}
+    hub = dict(_pick(vc, _VISION_KEYS), **_pick(pos, {"image_pos_embed_max": "max_pos_embeddings"}),
+               **_pick(tmp, {"max_temporal_embeddings": "max_temporal_embeddings"}))
+
     native = _pick(vc, dict(dim_embed="embed_dim", image_pos_embed_max="max_position_embeddings", qkv_bias="qkv_bias",
                             max_temporal_embeddings="max_temporal_embeddings", vision_mlp_ratio="mlp_ratio"))
     for k in native:
@@ -1064,7 +1053,8 @@ def config_from_lerobot(d):
 
 
 # LeRobot >= 0.6's in-memory names (native transformers Florence2) -> hub names: facts X6.2's renames, undone in order
-_NATIVE_TO_HUB = [(r"_block\.conv([12])\.", r"_block.conv\1.fn.dw."), (r"_block\.(window|channel)_attn\.", r"_block.\1_attn.fn."),
+_NATIVE_TO_HUB = [(r"_block\.conv([12])\.", r"_block.conv\1.fn.dw."),
+                  (r"_block\.(window|channel)_attn\.", r"_block.\1_attn.fn."),
                   (r"spatial_block\.norm1\.", "spatial_block.window_attn.norm."),
                   (r"channel_block\.norm1\.", "channel_block.channel_attn.norm."),
                   (r"_block\.ffn\.", "_block.ffn.fn.net."), (r"_block\.norm2\.", "_block.ffn.norm."),
@@ -1115,12 +1105,15 @@ def _str_map(d):
 
 
 def _parse_json(raw, path, what, error=ValueError, hook=None):
-    """UTF-8 JSON bytes -> an object, or one `error` line naming `path` (not JSON, or nested too deeply to parse)."""
+    """UTF-8 JSON bytes -> a dict, or one `error` line naming `path` (not JSON, nested too deeply, not an object)."""
     try:
-        return json.loads(raw.decode("utf-8"), object_pairs_hook=hook)
+        d = json.loads(raw.decode("utf-8"), object_pairs_hook=hook)
     except (UnicodeDecodeError, json.JSONDecodeError, RecursionError) as e:   # RecursionError: nested 200k deep
         why = "nested too deeply" if isinstance(e, RecursionError) else str(e)
         raise error(f"{path}: {what} is not valid UTF-8 JSON ({why})") from None
+    if not isinstance(d, dict):
+        raise error(f"{path}: {what} holds a JSON {type(d).__name__}, expected an object")
+    return d
 
 
 def load_safetensors(path, with_metadata=False):
@@ -1145,38 +1138,27 @@ def load_safetensors(path, with_metadata=False):
             raise SafetensorsError(f"{path}: header length {n} does not fit the {size}-byte file; the file is "
                                    f"truncated or not safetensors")
         header = _parse_json(f.read(n), path, "the header", SafetensorsError, unique)
-        meta = header.pop("__metadata__", None) or {} if isinstance(header, dict) else None
+        meta = header.pop("__metadata__", None) or {}
         if not _str_map(meta):
-            raise SafetensorsError(f"{path}: the header must be a JSON object, its __metadata__ mapping strings to "
-                                   f"strings; the file is corrupt")
+            raise SafetensorsError(f"{path}: __metadata__ must map strings to strings; the file is corrupt")
         body, spans = size - 8 - n, []
         for name, info in header.items():
             dt, shape, span = (info.get(k) if isinstance(info, dict) else None
                                for k in ("dtype", "shape", "data_offsets"))
-            if not (isinstance(shape, list) and all(type(d) is int and d >= 0 for d in shape) and
-                    isinstance(span, list) and len(span) == 2 and all(type(o) is int for o in span) and
-                    0 <= span[0] <= span[1]):
-                raise SafetensorsError(f"{path}: tensor {name!r} needs 'dtype', 'shape' (sizes >= 0) and "
-                                       f"'data_offsets' [begin <= end] (got {info!r})")
-            if dt not in _ST_DTYPES:
-                raise SafetensorsError(f"{path}: tensor {name!r} has dtype {dt!r}, which this reader does not "
-                                       f"support (supported: {sorted(_ST_DTYPES)})")
-            (a, b), nbytes = span, math.prod(shape) * _ST_DTYPES[dt].itemsize
-            if b > body:
-                raise SafetensorsError(f"{path}: tensor {name!r} ends at byte {b} but the data section has only "
-                                       f"{body} bytes; the file is truncated")
-            if b - a != nbytes:
-                raise SafetensorsError(f"{path}: tensor {name!r} spans {b - a} bytes but {dt} {shape} needs {nbytes}")
-            spans.append((a, b, name))
-        pos = 0
-        for a, b, name in sorted(spans):
-            if a != pos:
-                raise SafetensorsError(f"{path}: tensor {name!r} starts at byte {a}, expected {pos} (holes or "
-                                       f"overlaps in the data section)")
+            if not (isinstance(dt, str) and dt in _ST_DTYPES and isinstance(shape, list) and isinstance(span, list)
+                    and all(type(d) is int and d >= 0 for d in shape + span) and len(span) == 2):
+                raise SafetensorsError(f"{path}: tensor {name!r} needs a 'dtype' this reader supports "
+                                       f"({', '.join(_ST_DTYPES)}), a 'shape' and 'data_offsets' (got {info!r})")
+            spans.append((*span, name, math.prod(shape) * _ST_DTYPES[dt].itemsize))
+        pos = 0                                  # the tensors, ordered by offset, must tile the data section exactly
+        for a, b, name, nbytes in sorted(spans) + [(body, body, None, 0)]:
+            if name is None and a != pos:
+                raise SafetensorsError(f"{path}: the tensors cover {pos} bytes of a {body}-byte data section; the "
+                                       f"file has trailing bytes")
+            if a != pos or b - a != nbytes or b > body:
+                raise SafetensorsError(f"{path}: tensor {name!r} spans bytes {a}..{b} of a {body}-byte data "
+                                       f"section, expected {pos}..{pos + nbytes}; the file is truncated or corrupt")
             pos = b
-        if pos != body:
-            raise SafetensorsError(f"{path}: tensors cover {pos} bytes of a {body}-byte data section; trailing bytes "
-                                   f"or a truncated file")
         buf = bytearray(body)
         f.readinto(buf)
     out = {}
@@ -1301,21 +1283,18 @@ def _unpack(node, tensors):
     return {_unpack(k, tensors): _unpack(v, tensors) for k, v in node["items"]}
 
 
-def _swap_names(path):
-    parent, name = os.path.split(os.path.realpath(path))
-    return os.path.join(parent, f".{name}.ckpt-new"), os.path.join(parent, f".{name}.ckpt-old")
-
-
 def _settle(path):
-    """Finish a save that was cut between its two renames: `path` is gone, the old set moved aside. The new set is
-    complete by then (it is renamed only after it is fsynced), so it goes into place; the old one is removed."""
+    """Finish a save that was cut between its two renames (`path` gone, the old set moved aside): the new set is
+    complete by then (it is renamed only after it is fsynced), so it goes into place; the old one is removed.
+    Returns the set's two staging folders, `.NAME.ckpt-new` and `.NAME.ckpt-old`."""
     path = os.path.realpath(path)
-    new, old = _swap_names(path)
+    new, old = (os.path.join(os.path.dirname(path), f".{os.path.basename(path)}.ckpt-{s}") for s in ("new", "old"))
     if not os.path.isdir(path) and os.path.isdir(old):
         with contextlib.suppress(OSError):                           # another process finished it meanwhile
             os.rename(new if os.path.isdir(new) else old, path)
     if os.path.isdir(path) and os.path.isdir(old):
         shutil.rmtree(old, ignore_errors=True)
+    return new, old
 
 
 def _link_others(src, dst, top=True):
@@ -1344,8 +1323,7 @@ def save_checkpoint(path, tensors, config, train_state=None):
     if os.getcwd() == path or os.getcwd().startswith(path + os.sep):
         raise ValueError(f"{path}: the checkpoint folder is the current directory, which a save swaps away; "
                          f"run from outside it")
-    new, old = _swap_names(path)
-    _settle(path)
+    new, old = _settle(path)
     shutil.rmtree(new, ignore_errors=True)                           # a save cut before its first rename
     os.makedirs(new)
     if os.path.isdir(path):
@@ -1375,12 +1353,7 @@ def load_checkpoint(path, with_train_state=True):
     if not os.path.isfile(st):
         raise FileNotFoundError(f"{path}: no model.safetensors here; pass a checkpoint folder written by "
                                 f"save_checkpoint or a LeRobot pretrained_model folder")
-    config = {}
-    if os.path.isfile(cj):
-        with open(cj, "rb") as f:
-            config = _parse_json(f.read(), cj, "the file")
-        if not isinstance(config, dict):
-            raise ValueError(f"{cj}: holds a JSON {type(config).__name__}, expected an object")
+    config = _parse_json(pathlib.Path(cj).read_bytes(), cj, "the file") if os.path.isfile(cj) else {}
     if "model" in config or config.get("type") == "xvla":           # one line naming a bad field, before the weights
         try:
             XVLAConfig.from_json(config)
