@@ -275,19 +275,20 @@ class DaViT(nn.Module):
         n = 2 * sum(cfg.depths)             # drop path spread linearly over all 2*sum(depths) halves, in order
         dpr = iter([cfg.drop_path_rate * i / max(n - 1, 1) for i in range(n)])
 
-        def half(c, attn_name, attention, dp):                       # `attention` is built after conv1, as upstream
-            return Chain(conv1=Residual(DepthwiseConv(c)), **{attn_name: Residual(attention(), nn.LayerNorm(c), dp)},
+        def half(i, c, spatial, dp):           # conv residual, attention, conv residual, MLP, built in upstream's order
+            conv1 = Residual(DepthwiseConv(c))
+            attn = Residual(WindowAttention(c, cfg.num_heads[i], cfg.window_size, cfg.qkv_bias) if spatial else
+                            ChannelAttention(c, cfg.num_groups[i], cfg.qkv_bias), nn.LayerNorm(c), dp)
+            return Chain(conv1=conv1, **{"window_attn" if spatial else "channel_attn": attn},
                          conv2=Residual(DepthwiseConv(c)),
                          ffn=Residual(Mlp(c, int(c * cfg.vision_mlp_ratio)), nn.LayerNorm(c), dp))
         self.convs, self.blocks, c_in = nn.ModuleList(), nn.ModuleList(), 3
         for i, c in enumerate(cfg.dim_embed):
             self.convs.append(ConvEmbed(c_in, c, cfg.patch_size[i], cfg.patch_stride[i], cfg.patch_padding[i],
                                         cfg.patch_prenorm[i]))
-            self.blocks.append(nn.ModuleList(Chain(
-                spatial_block=half(c, "window_attn", lambda: WindowAttention(c, cfg.num_heads[i], cfg.window_size,
-                                                                             cfg.qkv_bias), next(dpr)),
-                channel_block=half(c, "channel_attn", lambda: ChannelAttention(c, cfg.num_groups[i], cfg.qkv_bias),
-                                   next(dpr))) for _ in range(cfg.depths[i])))
+            self.blocks.append(nn.ModuleList(Chain(spatial_block=half(i, c, True, next(dpr)),
+                                                   channel_block=half(i, c, False, next(dpr)))
+                                             for _ in range(cfg.depths[i])))
             c_in = c
 
     def forward(self, x):                                            # x: (N, 3, H, W) ImageNet-normalised
@@ -322,11 +323,8 @@ class LearnedPos2D(nn.Module):
 def cosine_temporal_table(n, dim):
     """pe[p, 2i] = sin(p 10000^(-2i/dim)), pe[p, 2i+1] = cos(...) (facts X1.4)."""
     pos = torch.arange(n, dtype=torch.float32)[:, None]
-    inv = torch.exp(torch.arange(0, dim, 2, dtype=torch.float32) * (-math.log(10000.0) / dim))
-    pe = torch.zeros(n, dim)
-    pe[:, 0::2] = torch.sin(pos * inv)
-    pe[:, 1::2] = torch.cos(pos * inv)
-    return pe
+    args = pos * torch.exp(torch.arange(0, dim, 2, dtype=torch.float32) * (-math.log(10000.0) / dim))   # (n, dim/2)
+    return torch.stack([torch.sin(args), torch.cos(args)], dim=-1).flatten(1)                         # (n, dim)
 
 
 class CosineTemporal(nn.Module):
@@ -448,8 +446,7 @@ def timestep_embedding(t, dim, max_period=100.0):
     half = dim // 2
     freqs = torch.exp(-math.log(max_period) * torch.arange(half, dtype=torch.float32, device=t.device) / half)
     args = t.float()[:, None] * freqs[None]
-    emb = torch.cat([torch.cos(args), torch.sin(args)] + [torch.zeros_like(args[:, :1])] * (dim % 2), dim=-1)
-    return emb                                                       # (B, dim) = tau_lambda
+    return F.pad(torch.cat([torch.cos(args), torch.sin(args)], dim=-1), (0, dim % 2))   # (B, dim) = tau; odd: 0 last
 
 
 class DomainAwareLinear(nn.Module):
@@ -1297,22 +1294,11 @@ def _settle(path):
     return new, old
 
 
-def _link_others(src, dst, top=True):
-    """Hard-link (copy where links fail) every file of `src` that is not part of the checkpoint set into `dst`."""
-    for e in os.scandir(src):
-        target = os.path.join(dst, e.name)
-        if top and e.name in CHECKPOINT_FILES + (LEGACY_TRAIN_STATE,):
-            continue
-        if e.is_dir(follow_symlinks=False):
-            os.mkdir(target)
-            _link_others(e.path, target, top=False)
-        elif e.is_symlink():
-            os.symlink(os.readlink(e.path), target)
-        else:
-            try:
-                os.link(e.path, target)
-            except OSError:
-                shutil.copy2(e.path, target)
+def _link(src, dst):                                                 # copytree's copy_function: a hard link, if it can
+    try:
+        os.link(src, dst)
+    except OSError:
+        shutil.copy2(src, dst)
 
 
 def save_checkpoint(path, tensors, config, train_state=None):
@@ -1326,8 +1312,9 @@ def save_checkpoint(path, tensors, config, train_state=None):
     new, old = _settle(path)
     shutil.rmtree(new, ignore_errors=True)                           # a save cut before its first rename
     os.makedirs(new)
-    if os.path.isdir(path):
-        _link_others(path, new)
+    if os.path.isdir(path):                                          # the folder's other files, links kept as links
+        shutil.copytree(path, new, symlinks=True, copy_function=_link, dirs_exist_ok=True,
+                        ignore=lambda d, names: CHECKPOINT_FILES + (LEGACY_TRAIN_STATE,) if d == path else ())
     save_safetensors(tensors, os.path.join(new, "model.safetensors"))
     write_atomic(os.path.join(new, "config.json"), json.dumps(config, indent=2, sort_keys=True))
     if train_state is not None:
