@@ -600,7 +600,6 @@ def flow_matching_loss(denoise, action, t=None, eps=None, form="x0"):
         losses = action_loss(pred, action)
     else:                                                            # "velocity" (the config checks the name)
         losses = action_loss(pred, action - eps, gripper_target=action)          # Eq. 3 target A - A^0
-
     return dict(losses, pred=pred, x_t=x_t, t=t, eps=eps, u=u)
 
 
@@ -635,10 +634,7 @@ XYZ_SCALE, ROT_SCALE, GRIPPER_SCALE = 500.0, 10.0, 1.0               # X-VLA los
 
 def ee6d_preprocess(proprio, x_t):
     """Zero the gripper channels of proprio and the noisy chunk: the gripper is a classifier, never an input."""
-    proprio, x_t = proprio.clone(), x_t.clone()
-    proprio[..., list(EE6D_GRIPPER)] = 0.0
-    x_t[..., list(EE6D_GRIPPER)] = 0.0
-    return proprio, x_t
+    return tuple(x.index_fill(-1, torch.tensor(EE6D_GRIPPER, device=x.device), 0.0) for x in (proprio, x_t))
 
 
 def ee6d_postprocess(pred):
@@ -1036,7 +1032,6 @@ def config_from_lerobot(d):
     pos, tmp = vc.get("image_pos_embed") or {}, vc.get("visual_temporal_embedding") or {}
     hub = dict(_pick(vc, _VISION_KEYS), **_pick(pos, {"image_pos_embed_max": "max_pos_embeddings"}),
                **_pick(tmp, {"max_temporal_embeddings": "max_temporal_embeddings"}))
-
     native = _pick(vc, dict(dim_embed="embed_dim", image_pos_embed_max="max_position_embeddings", qkv_bias="qkv_bias",
                             max_temporal_embeddings="max_temporal_embeddings", vision_mlp_ratio="mlp_ratio"))
     for k in native:
