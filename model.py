@@ -974,7 +974,7 @@ def config_from_json(d):
             raise ValueError(f"config 'model' must be a JSON object of XVLAConfig fields, not {type(m).__name__}")
         if set(m) - names:
             raise ValueError(f"unknown XVLAConfig field(s) {sorted(set(m) - names)}; known fields: {sorted(names)}")
-        return check_config(XVLAConfig(**_pick(m, {k: k for k in m})))
+        return check_config(XVLAConfig(**{k: (tuple(v) if isinstance(v, list) else v) for k, v in m.items()}))
     if d.get("type") == "xvla":
         return config_from_lerobot(d)
     if "vision" in d and "head" in d:
@@ -1070,8 +1070,8 @@ def native_to_hub(sd):
 
 
 class CheckpointError(KeyError):
-    """A checkpoint that does not fit the model or cannot be trusted (missing / unexpected / mis-shaped keys,
-    non-finite weights, an old pickled train state); prints as plain text, not as a KeyError's repr."""
+    """A checkpoint that does not fit the model or cannot be trusted (wrong keys, NaNs, a pickled train state);
+    prints as plain text, not as a KeyError's repr."""
 
     def __str__(self):
         return str(self.args[0]) if self.args else ""
@@ -1420,8 +1420,7 @@ def _run(args):
     else:
         model, _ = XVLA.from_pretrained(args.path)
         cfg, B = model.cfg, 1
-        ids = torch.full((B, cfg.max_text_len), cfg.pad_token_id, dtype=torch.long)
-        ids[:, 0], ids[:, 1] = cfg.bos_token_id, cfg.eos_token_id
+        ids = _pad_batch([[cfg.bos_token_id, cfg.eos_token_id]], cfg.max_text_len, cfg.pad_token_id)   # empty text
         a = model.generate_actions(ids, torch.randn(B, cfg.num_views, 3, cfg.image_size, cfg.image_size),
                                    torch.ones(B, cfg.num_views, dtype=torch.bool), torch.zeros(B, dtype=torch.long),
                                    torch.zeros(B, cfg.proprio_dim))
