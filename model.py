@@ -810,8 +810,7 @@ def preprocess_images(images, size):
                          f"pass uint8 frames or divide by 255")
     if tuple(x.shape[-2:]) != (size, size):                          # squash to size x size, no padding (official)
         x = F.interpolate(x, size=(size, size), mode="bicubic", align_corners=False, antialias=True).clamp(0, 1)
-    mean = torch.tensor(IMAGENET_MEAN, device=x.device).view(1, 3, 1, 1)
-    std = torch.tensor(IMAGENET_STD, device=x.device).view(1, 3, 1, 1)
+    mean, std = (torch.tensor(v, device=x.device).view(1, 3, 1, 1) for v in (IMAGENET_MEAN, IMAGENET_STD))
     return ((x - mean) / std).reshape(*lead, 3, size, size)
 
 
@@ -848,16 +847,13 @@ class BartTokenizer:
     def from_folder(path):
         vj, mt, tj = (os.path.join(path, f) for f in ("vocab.json", "merges.txt", "tokenizer.json"))
         if os.path.exists(vj) and os.path.exists(mt):
-            with open(vj, encoding="utf-8") as f:
-                vocab = json.load(f)
-            with open(mt, encoding="utf-8") as f:
-                merges = [ln.split() for ln in f.read().split("\n") if ln.strip() and not ln.startswith("#version")]
-            return BartTokenizer(vocab, merges)
+            merges = pathlib.Path(mt).read_text(encoding="utf-8").split("\n")
+            return BartTokenizer(json.loads(pathlib.Path(vj).read_text(encoding="utf-8")),
+                                 [ln.split() for ln in merges if ln.strip() and not ln.startswith("#version")])
         if not os.path.exists(tj):
             raise FileNotFoundError(f"{path}: no vocab.json + merges.txt and no tokenizer.json; point to the "
                                     f"checkpoint's tokenizer folder (e.g. a local copy of facebook/bart-large)")
-        with open(tj, encoding="utf-8") as f:
-            tok = json.load(f)
+        tok = json.loads(pathlib.Path(tj).read_text(encoding="utf-8"))
         model = tok.get("model", {})
         if model.get("type") != "BPE":
             raise ValueError(f"{tj}: model type {model.get('type')!r} is not BPE; expected a BART tokenizer")
@@ -1143,14 +1139,14 @@ def load_safetensors(path, with_metadata=False):
                                        f"({', '.join(_ST_DTYPES)}), a 'shape' and 'data_offsets' (got {info!r})")
             spans.append((*span, name, math.prod(shape) * _ST_DTYPES[dt].itemsize))
         pos = 0                                  # the tensors, ordered by offset, must tile the data section exactly
-        for a, b, name, nbytes in sorted(spans) + [(body, body, None, 0)]:
-            if name is None and a != pos:
-                raise SafetensorsError(f"{path}: the tensors cover {pos} bytes of a {body}-byte data section; the "
-                                       f"file has trailing bytes")
+        for a, b, name, nbytes in sorted(spans):
             if a != pos or b - a != nbytes or b > body:
                 raise SafetensorsError(f"{path}: tensor {name!r} spans bytes {a}..{b} of a {body}-byte data "
                                        f"section, expected {pos}..{pos + nbytes}; the file is truncated or corrupt")
             pos = b
+        if pos != body:
+            raise SafetensorsError(f"{path}: the tensors cover {pos} bytes of a {body}-byte data section; the file "
+                                   f"has trailing bytes")
         buf = bytearray(body)
         f.readinto(buf)
     out = {}
