@@ -913,12 +913,7 @@ class WordTokenizer:
     def tokenize(self, text):
         return re.findall(r"[a-z0-9]+", text.lower())
 
-    def encode(self, text, max_len=50):
-        ids = [self.vocab.get(w, self.unk) for w in self.tokenize(text)]
-        return [self.bos] + ids[:max_len - 2] + [self.eos]
-
-    def encode_batch(self, texts, max_len=50):
-        return _pad_batch([self.encode(t, max_len) for t in texts], max_len, self.pad)
+    encode, encode_batch = BartTokenizer.encode, BartTokenizer.encode_batch   # the same <s> ... </s> framing, padding
 
 
 # ==== Checkpoints and hub compatibility: config readers, key renaming, safetensors, atomic checkpoint sets ===========
