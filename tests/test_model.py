@@ -536,21 +536,32 @@ def test_checkpoint_set_is_atomic_under_sigkill(tmp_path):
             for s in range(4)]                                      # 1 MB + 0.25 MB: a save takes milliseconds
     save_checkpoint(path, *sets[0])
     seen = set()
-    for i, delay in enumerate((0.001, 0.003, 0.006, 0.01, 0.015, 0.02, 0.03, 0.045, 0.06, 0.08)):
+    for i in range(10):
+        # The kill is timed from the child's own progress, not the wall clock (a fixed delay on a busy machine
+        # could land before the first save finished): wait for 1-3 finished saves, then kill a tenth, two
+        # tenths, ... of one save's duration into the next.
+        r, w = os.pipe()
         pid = os.fork()
         if pid == 0:                                                 # child: save sets 1, 2, 3, 0, 1, ... forever
             try:
+                os.close(r)
                 s = 0
                 while True:
                     s += 1
                     save_checkpoint(path, *sets[s % 4])
+                    os.write(w, b".")
             finally:
                 os._exit(1)
-        time.sleep(delay)
+        os.close(w)
+        t0, done = time.perf_counter(), 1 + i % 3
+        for _ in range(done):
+            assert os.read(r, 1) == b"."
+        time.sleep((time.perf_counter() - t0) / done * i / 10)
         os.kill(pid, signal.SIGKILL)
         os.waitpid(pid, 0)
+        os.close(r)
         steps = _saved_step(path)
-        assert len(set(steps)) == 1, f"kill {i} after {delay * 1000:.0f} ms left a mixed set {steps}"
+        assert len(set(steps)) == 1, f"kill {i} ({i / 10:.1f} of a save after save {done}) left a mixed set {steps}"
         seen.add(steps[0])
         assert (tmp_path / "run" / "metrics.csv").read_text() == "step,loss\n"
         assert (tmp_path / "run" / "figs" / "fig8.png").read_bytes() == b"png"
