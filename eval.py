@@ -23,9 +23,7 @@ Each trial is scored stage by stage, as the thesis does: one success rate hides 
     cloth-corner-box      target_id, grasp (0/.5/1), placement Grasp | ID = Σgrasp / Σtarget_id  Table 18: 5.5/14;
                           uncredited placement = Σplacement − Σgrasp (a count, not clipped)   Table 18: 11 − 5.5
     cloth-corner-fold     target_id, grasp (0/.5/1), fold (0/.5/1)    Grasp | ID             Tables 8, 19, 20
-A ratio over 0 is null / "–". A commanded colour is "known" if the multicolour training data has it (orange, blue,
-black; Table 1, §7.1.2); position is the side "L"/"R" of the commanded cube. A configuration is its text: `config`
-1 and "1" are one configuration (JSON keys are text); integer-like keys sort first, numerically.
+A ratio over 0 is null / "–"; known colours, positions and config keys: docs/conventions.md "Trial logs".
 95% intervals (departure: the thesis gives none): Wilson, z = 1.959964; for partial-credit stages with the
 fractional count k = Σscore, conservative since a score in [0, 1] with mean p has variance <= p(1-p); conditional
 ratios take the conditioning count as n. Over training seeds: bootstrap_vs_control (issue 16).
@@ -36,9 +34,8 @@ the thesis's 16 / 48 / 16 / 16), each with its own world seed; the whole 30-acti
 durations), scored by sim.World.score(). On the real arm the 7.5 Hz actions are interpolated to 30 Hz; the operator
 scores each stage while the arm holds the scene, then it drives home. Tables: "k/n (p%)" is a total k of n trials
 (partial credit sums scores: "5.5/16 (34.4%)" is a mean of 0.344, Table 17); bold marks the best model per column
-(lowest wrong cube / uncredited placement) when models differ. Every file goes through model.write_atomic; an
-out-of-range flag, or an output path that is an input, a folder or another kind of file (unless --force), is
-refused before any work: one line, exit code 2, nothing written.
+(lowest wrong cube / uncredited placement) when models differ. Every file goes through model.write_atomic; a bad
+flag or output path is refused before any work (docs/conventions.md "Errors"): one line, exit code 2.
 """
 import argparse
 import functools
@@ -68,6 +65,8 @@ LABEL = {"acquisition": "Acquisition", "drop": "Drop", "approach": "Approach", "
          "wrong_cube": "Wrong cube", "target_id": "Target ID", "placement": "Placement", "fold": "Fold",
          "drop_given_acquisition": "P(Drop | Acq.)", "grasp_given_id": "Grasp | ID",
          "uncredited_placement": "Uncredited placement"}
+GIVEN = {"drop_given_acquisition": ("drop", "acquisition"),    # conditional ratio -> (numerator, condition)
+         "grasp_given_id": ("grasp", "target_id")}            # Table 3; Tables 18, 20
 KNOWN_COLOURS = ("orange", "blue", "black")  # multicolour training colours (Table 1, §7.1.2)
 Z95 = 1.959963984540054  # Phi^-1(0.975)
 
@@ -108,10 +107,9 @@ def validate_trial(rec):
     return out
 
 
-def read_trials(paths, warn=None):
-    """Read JSONL trial files. A bad line (not UTF-8, not JSON, nested too deeply, not a trial) is reported as
-    'FILE:LINE: reason' through warn() and skipped, so one broken line never loses the rest.
-    Returns (trials in file order, list of problem strings)."""
+def read_trials(paths):
+    """Read JSONL trial files. A bad line (not UTF-8, not JSON, nested too deeply, not a trial) is skipped with a
+    problem 'FILE:LINE: reason', so one broken line never loses the rest. Returns (trials in file order, problems)."""
     trials, problems, seen = [], [], set()
     for path in paths:
         with open(path, "rb") as f:
@@ -133,8 +131,6 @@ def read_trials(paths, warn=None):
                     problems.append(f"{path}:{lineno}: duplicate trial (model, task, config, trial) = {key}; counted again")
                 seen.add(key)
                 trials.append(rec)
-    for p in problems if warn is not None else ():
-        warn(p)
     return trials, problems
 
 
@@ -185,10 +181,7 @@ def summarise_task(task, trials):
                      key=lambda c: (0, int(c), "") if re.fullmatch(r"-?\d+", c) else (1, 0, c))
     s = {"n": n, "totals": tot, "rates": {k: tot[k] / n for k in stages}, "ci95": {k: wilson(tot[k], n) for k in stages},
          "per_config": _groups(trials, stages, config_id, configs)}
-    if task == "pickplace-orange":
-        s["drop_given_acquisition"] = ratio(tot["drop"], tot["acquisition"])                # Table 3
-    if task in ("cloth-corner-box", "cloth-corner-fold"):
-        s["grasp_given_id"] = ratio(tot["grasp"], tot["target_id"])                        # Tables 18, 20
+    s.update({g: ratio(tot[a], tot[b]) for g, (a, b) in GIVEN.items() if b in stages})
     if task == "cloth-corner-box":
         s["uncredited_placement"] = tot["placement"] - tot["grasp"]                        # Table 18
     if task == "pickplace-multicolor":
@@ -207,9 +200,8 @@ def summarise(trials):
     """{model: {task: summary}} with models in order of first appearance (docs/conventions.md "Trial logs")."""
     out = {}
     for t in trials:
-        out.setdefault(t["model"], {}).setdefault(t["task"], None)
-    return {m: {task: summarise_task(task, [t for t in trials if t["model"] == m and t["task"] == task])
-                for task in tasks} for m, tasks in out.items()}
+        out.setdefault(t["model"], {}).setdefault(t["task"], []).append(t)
+    return {m: {task: summarise_task(task, ts) for task, ts in tasks.items()} for m, tasks in out.items()}
 
 
 ID_STAGE = {"pickplace-orange": "acquisition", "pickplace-multicolor": "approach", "cloth-corner-box": "target_id",
@@ -301,8 +293,7 @@ def _bold_best(rows, cols, values):
 
 def _table(header, rows):
     esc = lambda cells: "| " + " | ".join(c.replace("|", "\\|") for c in cells) + " |"  # "Grasp | ID"
-    lines = [esc(header), "|" + "---|" * len(header)] + [esc(r) for r in rows]
-    return "\n".join(lines)
+    return "\n".join([esc(header), "|" + "---|" * len(header)] + [esc(r) for r in rows])
 
 
 def config_table(task, models, summary):
@@ -1079,7 +1070,9 @@ def cmd_offline(args):
 def cmd_report(args):
     check_args(args)
     warn = lambda msg: print(f"eval.py: {msg}", file=sys.stderr)
-    trials, problems = read_trials(args.trials, warn=warn)
+    trials, problems = read_trials(args.trials)
+    for p in problems:
+        warn(p)
     bad = sum(1 for p in problems if p.endswith("line skipped"))
     if bad:
         warn(f"{bad} malformed line(s) skipped; {len(trials)} trial(s) counted")
