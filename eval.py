@@ -299,7 +299,7 @@ def _table(header, rows):
 def config_table(task, models, summary):
     """Tables 3, 7, 8, 17, 19: per-configuration rows stacked per model, then a Total row."""
     stages = STAGES[task]
-    cond = ["drop_given_acquisition"] if task == "pickplace-orange" else []
+    cond = ["drop_given_acquisition"] if task == "pickplace-orange" else []     # Table 3's last column
     cname = "Position" if task == "pickplace-orange" else "Config."
     header = ["Model", cname] + [LABEL[s] + (" Score" if (task, s) in PARTIAL and s == "grasp" else "")
                                  for s in stages] + [LABEL[c] for c in cond]
@@ -309,7 +309,7 @@ def config_table(task, models, summary):
         for i, (c, pc) in enumerate(s["per_config"].items()):
             label = f"{cname.rstrip('.')} {c}" if re.fullmatch(r"-?\d+", c) else c
             rows.append([m if i == 0 else "", label] + [frac(pc, st) for st in stages] +
-                        ([pct(ratio(pc["totals"]["drop"], pc["totals"]["acquisition"]))] if cond else []))
+                        [pct(ratio(*(pc["totals"][k] for k in GIVEN[c]))) for c in cond])
         totals.append(["" if s["per_config"] else m, "Total"] + [frac(s, st, True) for st in stages] +
                       [pct(s[c]) for c in cond])
         vals.append([None, None] + [s["rates"][st] for st in stages] + [s[c] for c in cond])
@@ -321,8 +321,7 @@ def config_table(task, models, summary):
 def summary_table(task, models, summary):
     """Tables 18 and 20 layout (one row per model), with 95% intervals and the conditional metrics."""
     stages = STAGES[task]
-    extra = {"pickplace-orange": ["drop_given_acquisition"], "cloth-corner-box": ["grasp_given_id", "uncredited_placement"],
-             "cloth-corner-fold": ["grasp_given_id"], "pickplace-multicolor": []}[task]
+    extra = [e for e in list(GIVEN) + ["uncredited_placement"] if e in summary[models[0]][task]]
     header = ["Model", "n"] + [f"{LABEL[s]} (95% CI)" for s in stages] + [LABEL[e] for e in extra]
     rows, vals = [], []
     for m in models:
@@ -334,8 +333,7 @@ def summary_table(task, models, summary):
                 rows[-1].append(f"{num(s[e])}/{s['n']}")
                 vals[-1].append(s[e] / s["n"])
             else:
-                numer, den = (s["totals"][k] for k in (("drop", "acquisition") if e == "drop_given_acquisition"
-                                                       else ("grasp", "target_id")))
+                numer, den = (s["totals"][k] for k in GIVEN[e])
                 rows[-1].append(f"{pct(s[e])} ({num(numer)}/{num(den)}){ci_text(wilson(numer, den))}")
                 vals[-1].append(s[e])
     _bold_best(rows, {2 + j: st for j, st in enumerate(list(stages) + extra)}, vals)
@@ -462,15 +460,13 @@ class ExpertPolicy:
         import sim
         self.sim, self.chunk, self.experts = sim, chunk, {}
 
-    def start(self, worlds):
-        """A new group of episodes: one expert per world (the old ones, and their worlds, are released)."""
+    def start(self, worlds):                   # a new group of episodes: one expert per world (old ones released)
         self.experts = {id(w): self.sim.Expert(w) for w in worlds}
 
     def act(self, worlds, observations):
         return np.stack([self.experts[id(w)].chunk(self.chunk) for w in worlds])   # (B, C, 20)
 
-    def finished(self, world):
-        """The expert's plan has ended back at rest: nothing more can change, end the episode early."""
+    def finished(self, world):                 # the plan has ended back at rest: nothing more can change
         e = self.experts.get(id(world))
         return e is not None and e.done
 
@@ -503,10 +499,9 @@ class CheckpointPolicy:
     def __init__(self, ckpt, device="cpu", seed=0):
         import torch
         from policy import load_policy, make_tokenizer
-        self.torch = torch
+        self.torch, self.device = torch, torch.device(device)
         self.policy, self.config = load_policy(ckpt, device)
         self.cfg = self.policy.xvla.cfg
-        self.device = torch.device(device)
         data = self.config.get("data") or {}
         self.stats = self.config.get("norm_stats") or {k: data[k] for k in ("proprio_mean", "proprio_std") if k in data}
         if set(self.stats) != {"proprio_mean", "proprio_std"}:
@@ -521,8 +516,7 @@ class CheckpointPolicy:
         # render the toy world at the training data's size (then resized to S exactly as in training)
         self.render_size, index = self.cfg.image_size, os.path.join(str(data.get("data", "")), "index.json")
         if data.get("source_format") == "toy" and os.path.isfile(index):
-            with open(index, encoding="utf-8") as f:
-                self.render_size = int(json.load(f)["image_size"][0])
+            self.render_size = int(read_json(index)["image_size"][0])
 
     def reseed(self, seed):
         self.gen.manual_seed(int(seed))
@@ -535,18 +529,16 @@ class CheckpointPolicy:
         images[:, 0] = preprocess_images(np.stack([o["primary"] for o in observations]), S)
         if self.use_wrist:
             images[:, 1] = preprocess_images(np.stack([o["wrist"] for o in observations]), S)
-        mask = torch.tensor([[True, self.use_wrist, False]] * B)             # (B, V)
         proprio = np.stack([normalize_proprio(np.asarray(o["state_ee6d"], np.float32), self.stats)
                             for o in observations])
-        return {"images": images.to(self.device), "image_mask": mask.to(self.device),
-                "input_ids": self.tokenizer.encode_batch([o["instruction"] for o in observations],
-                                                         max_len=self.max_len).to(self.device),
-                "domain_id": torch.full((B,), self.domain_id, dtype=torch.long, device=self.device),
-                "proprio": torch.from_numpy(proprio).float().to(self.device)}
+        ids = self.tokenizer.encode_batch([o["instruction"] for o in observations], max_len=self.max_len)
+        batch = {"images": images, "image_mask": torch.tensor([[True, self.use_wrist, False]] * B),  # (B, V)
+                 "input_ids": ids, "domain_id": torch.full((B,), self.domain_id, dtype=torch.long),
+                 "proprio": torch.from_numpy(proprio).float()}
+        return {k: v.to(self.device) for k, v in batch.items()}
 
     def act(self, worlds, observations):
-        torch = self.torch
-        eps = torch.randn(len(observations), self.cfg.chunk, self.cfg.action_dim, generator=self.gen)
+        eps = self.torch.randn(len(observations), self.cfg.chunk, self.cfg.action_dim, generator=self.gen)
         a = self.policy.generate_actions(self.batch(observations), eps=eps.to(self.device))   # (B, C, 20)
         return a.float().cpu().numpy()
 
@@ -562,10 +554,6 @@ def make_policy(args):
         return ExpertPolicy()
     if args.policy == "rest":
         return RestPolicy()
-    if not args.ckpt:
-        refuse("eval.py: --ckpt DIR is required unless --policy expert or --policy rest is given.")
-    if not os.path.isdir(args.ckpt):
-        refuse(f"eval.py: --ckpt {args.ckpt!r} is not a checkpoint folder; train one with train.py first.")
     return CheckpointPolicy(args.ckpt, args.device, args.seed)
 
 
@@ -579,8 +567,6 @@ def trial_plan(task, trials=None, family="thesis"):
     import sim
     layouts = sim.eval_layouts(task, family)
     n = 4 * len(layouts) if trials is None else int(trials)
-    if n < 1:
-        raise ValueError(f"--trials {trials}: need at least one trial")
     return [(layouts[i % len(layouts)][0], layouts[i % len(layouts)][1], i // len(layouts)) for i in range(n)]
 
 
@@ -605,13 +591,14 @@ def run_group(task, policy, plan, group, seed, rc, model):
     Controller over the emulated bus, inside sim.World.step). An episode ends at its time limit or when the
     policy says it is done. Returns (records, {trial index: [(t, primary uint8)]})."""
     import sim
-    if hasattr(policy, "reseed"):
-        policy.reseed(seed * 100003 + group[0])              # noise per group: same results for any --workers
+    seeds = [seed * 100003 + i for i in group]                # world seeds; the noise seed is per group, so
+    if hasattr(policy, "reseed"):                             # results are the same for any --workers
+        policy.reseed(seeds[0])
     worlds = []
-    for i in group:
-        w = sim.World(task, seed=seed * 100003 + i, image_size=rc.image_size, camera_jitter=rc.cam_jitter,
+    for i, s in zip(group, seeds):
+        w = sim.World(task, seed=s, image_size=rc.image_size, camera_jitter=rc.cam_jitter,
                       light=sim.Light(brightness=rc.light, colour_temp_k=rc.colour_temp))
-        w.reset(config=plan[i][0], seed=seed * 100003 + i, **plan[i][1])
+        w.reset(config=plan[i][0], seed=s, **plan[i][1])
         if rc.time_limit is not None:
             w.max_steps = int(round(rc.time_limit * w.control_hz))
         worlds.append(w)
@@ -623,10 +610,9 @@ def run_group(task, policy, plan, group, seed, rc, model):
         if need:
             obs = [worlds[b].observe(annotations=False) if policy.needs_obs else None for b in need]
             out = policy.act([worlds[b] for b in need], obs)                   # (len(need), C, 20)
-            assert out.ndim == 3 and out.shape[0] == len(need) and out.shape[2] == 20, out.shape
-            assert out.shape[1] >= rc.replan, "cmd_sim checks --replan against the policy's chunk"
-            for j, b in enumerate(need):
-                chunks[b], k_in[b] = out[j], 0
+            assert out.shape[0] == len(need) and out.shape[1] >= rc.replan and out.shape[2] == 20, out.shape
+            for b, a in zip(need, out):
+                chunks[b], k_in[b] = a, 0
         for b in list(active):
             if group[b] < rc.film and worlds[b].t % rc.film_every == 0:
                 frames.setdefault(group[b], []).append((worlds[b].t, worlds[b].observe(False)["primary"]))
@@ -635,14 +621,13 @@ def run_group(task, policy, plan, group, seed, rc, model):
             if worlds[b].done or policy.finished(worlds[b]):
                 active.remove(b)
     records = []
-    for w, i in zip(worlds, group):
+    for w, i, s in zip(worlds, group, seeds):
         if i < rc.film:
             frames.setdefault(i, []).append((w.t, w.observe(annotations=False)["primary"]))
         rec = w.score(model=model, trial=plan[i][2])
-        ctl = getattr(getattr(w, "arm", None), "ctl", None)                    # sim.EmulatedArm's robot.Controller
-        rec.update(seed=int(seed * 100003 + i), steps=int(w.t), seconds=round(w.t / w.control_hz, 3),
-                   replan=int(rc.replan), light=float(rc.light), colour_temp=float(rc.colour_temp),
-                   cam_jitter=float(rc.cam_jitter))
+        rec.update(seed=int(s), steps=int(w.t), seconds=round(w.t / w.control_hz, 3), replan=int(rc.replan),
+                   light=float(rc.light), colour_temp=float(rc.colour_temp), cam_jitter=float(rc.cam_jitter))
+        ctl = getattr(w.arm, "ctl", None)                                      # sim.EmulatedArm's robot.Controller
         if ctl is not None:
             rec["ik_failures"] = int(ctl.stats["ik_failures"])
         records.append(rec)
@@ -668,14 +653,12 @@ def rollout(task, policy, trials=None, seed=0, rc=None, model=None, on_group=Non
     process or spread over `workers` processes (each builds its own policy with make_policy_fn). Keyword overrides
     set RolloutConfig fields; on_group(records) is called as each group ends. Returns (records in trial order,
     filmstrip frames)."""
+    from tqdm import tqdm
     rc = replace(rc or RolloutConfig(), **overrides)
     plan = trial_plan(task, trials, rc.layouts)
     model = model or policy.name
     groups = [list(range(g, min(g + rc.batch, len(plan)))) for g in range(0, len(plan), rc.batch)]
-    records, frames, bar, pool = [], {}, None, None
-    if progress:
-        from tqdm import tqdm
-        bar = tqdm(total=len(plan), desc=f"{model} {task}", unit="trial", file=sys.stderr)
+    records, frames, pool = [], {}, None
     if workers > 1:
         import multiprocessing as mp
         import torch
@@ -685,19 +668,17 @@ def rollout(task, policy, trials=None, seed=0, rc=None, model=None, on_group=Non
     else:
         results = (run_group(task, policy, plan, g, seed, rc, model) for g in groups)
     try:
-        for recs, fr in results:                                               # groups finish in trial order
-            frames.update(fr)
-            records += recs
-            if on_group is not None:
-                on_group(recs)                                                 # written as soon as its group ends
-            if bar is not None:
+        with tqdm(total=len(plan), desc=f"{model} {task}", unit="trial", file=sys.stderr, disable=not progress) as bar:
+            for recs, fr in results:                                           # groups finish in trial order
+                frames.update(fr)
+                records += recs
+                if on_group is not None:
+                    on_group(recs)                                             # written as soon as its group ends
                 bar.update(len(recs))
     finally:
         if pool is not None:
             pool.close()
             pool.join()
-        if bar is not None:
-            bar.close()
     return records, frames
 
 
@@ -908,19 +889,8 @@ def cmd_robot(args, input_fn=input, print_fn=print):
     that changes a servo (no EEPROM write, no Goal_Position, no torque change)."""
     import robot
     import sim
-    if args.task not in sim.TASKS:
-        refuse(f"eval.py robot: unknown --task {args.task!r}; choose one of {', '.join(sim.TASKS)}.")
-    for flag, v, ok in (("--replan", args.replan, args.replan >= 1),
-                        ("--control-hz", args.control_hz, args.control_hz > 0),
-                        ("--trials", args.trials, args.trials is None or args.trials >= 1),
-                        ("--time-limit", args.time_limit, args.time_limit is None or args.time_limit > 0),
-                        ("--home-seconds", args.home_seconds, args.home_seconds >= 0)):
-        if not ok:
-            refuse(f"eval.py robot: {flag} {v} is out of range (--replan, --trials >= 1; --control-hz, --time-limit "
-                     f"> 0; --home-seconds >= 0).")
+    check_args(args)
     policy = make_policy(args)
-    if policy.name == "expert":
-        refuse("eval.py robot: the scripted expert needs the toy world's true state; use --ckpt or --policy rest.")
     emu = None
     if args.port == "emulated":
         emu = robot.EmulatedSO101()
@@ -932,7 +902,7 @@ def cmd_robot(args, input_fn=input, print_fn=print):
             port, cal = args.port, robot.load_calibration(args.calibration)
         except robot.CalibrationError as e:
             refuse(f"eval.py robot: {e}")
-    out = args.out or os.path.join("runs", "eval", f"{args.name or policy.name}_{args.task}_robot.jsonl")
+    out = args.out
     os.makedirs(os.path.dirname(os.path.abspath(out)), exist_ok=True)
     cams = open_cameras(args.cameras)
     hz = float(args.control_hz)
@@ -1021,10 +991,7 @@ def cmd_offline(args):
     from data import DataConfig, TrainView, open_dataset
     from policy import load_policy, evaluate, Teachers, oracle_classes
     from torch.utils.data import DataLoader
-    if not os.path.isdir(args.ckpt):
-        refuse(f"eval.py offline: --ckpt {args.ckpt!r} is not a checkpoint folder.")
-    if not os.path.isdir(args.data):
-        refuse(f"eval.py offline: --data {args.data!r} is not a dataset folder (toy or LeRobot).")
+    check_args(args)
     torch.set_num_threads(args.threads)
     policy, config = load_policy(args.ckpt, args.device)
     conf = config.get("data") or {}
@@ -1103,7 +1070,7 @@ def check_args(args):
         v = getattr(args, k, None)
         for x in (v if isinstance(v, list) else [] if v is None else [v]):
             if not lo <= x <= hi:
-                refuse(f"{p}: --{k.replace('_', '-')} {x:g} is out of range; give a number "
+                refuse(f"{p}: --{k.replace('_', '-')} {x} is out of range; give a number "
                        + (f"of at least {lo:g}" if hi == math.inf else f"from {lo:g} to {hi:g}"))
     for flag in ("ckpt", "data"):
         path = getattr(args, flag, None)
@@ -1233,8 +1200,7 @@ def build_parser():
 
 def main(argv=None):
     args = build_parser().parse_args(argv)
-    check_args(args)
-    return args.func(args)
+    return args.func(args)                                  # each command first runs check_args
 
 
 if __name__ == "__main__":
