@@ -891,26 +891,20 @@ def cmd_robot(args, input_fn=input, print_fn=print):
     import sim
     check_args(args)
     policy = make_policy(args)
-    emu = None
-    if args.port == "emulated":
-        emu = robot.EmulatedSO101()
-        port, cal = emu, robot.DEFAULT_CALIBRATION
-    else:
-        if not args.calibration:
-            refuse("eval.py robot: a real arm needs --calibration FILE (python robot.py calibrate writes one).")
-        try:
-            port, cal = args.port, robot.load_calibration(args.calibration)
-        except robot.CalibrationError as e:
-            refuse(f"eval.py robot: {e}")
-    out = args.out
-    os.makedirs(os.path.dirname(os.path.abspath(out)), exist_ok=True)
+    emu = robot.EmulatedSO101() if args.port == "emulated" else None
+    try:
+        cal = robot.DEFAULT_CALIBRATION if emu is not None else robot.load_calibration(args.calibration)
+    except robot.CalibrationError as e:
+        refuse(f"eval.py robot: {e}")
+    os.makedirs(os.path.dirname(os.path.abspath(args.out)), exist_ok=True)
     cams = open_cameras(args.cameras)
     hz = float(args.control_hz)
     factor = max(1, int(round(hz / 7.5)))                                      # data rate 7.5 Hz (§7.2)
     limit = args.time_limit or sim.EPISODE_SECONDS[args.task]
+    advance = emu.advance if emu is not None else None                         # emulator: simulated clock
     written = 0
     try:                                      # the arm session; SO101's exit switches torque off on any path
-        with robot.SO101(robot.FeetechBus(port), cal, dry_run=args.dry_run) as arm:
+        with robot.SO101(robot.FeetechBus(args.port if emu is None else emu), cal, dry_run=args.dry_run) as arm:
             writes = arm.connect()
             if args.dry_run:                                                       # report; the bus is read-only
                 for sid, name, reg, now, want in writes:
@@ -925,25 +919,21 @@ def cmd_robot(args, input_fn=input, print_fn=print):
                     return raw
                 arm.write_goal_raw = dry_write
             ctl = robot.Controller(arm, robot.ControlConfig(fps=hz))
-            advance = emu.advance if emu is not None else None                     # emulator: simulated clock
-            with open(out, "a", encoding="utf-8") as f:
+            with open(args.out, "a", encoding="utf-8") as f:
                 try:
                     for cfg, kw, k in trial_plan(args.task, args.trials):
-                        colour = kw.get("commanded", "orange")
-                        instruction = sim.INSTRUCTIONS[args.task].format(color=colour)
+                        instruction = sim.INSTRUCTIONS[args.task].format(color=kw.get("commanded", "orange"))
                         where = (f"{kw['commanded']} cube on the {kw['side']} (image left = robot's right), "
                                  f"{kw['distractor']} cube on the other side" if "commanded" in kw else f"layout {cfg}")
-                        a = ask(input_fn, f"trial {k} of config {cfg}: set up {where}; ENTER = run, s = skip: ",
-                                ("", "s"))
-                        if a == "s":
+                        if ask(input_fn, f"trial {k} of config {cfg}: set up {where}; ENTER = run, s = skip: ",
+                               ("", "s")) == "s":
                             continue
                         ctl.reset()
                         start = ctl.observe()["ee6d"]
                         t_run, steps = 0.0, 0
                         try:
                             while t_run < limit:
-                                state = np.zeros(20, np.float32)
-                                state[:10] = ctl.observe()["ee6d"]
+                                state = np.concatenate([ctl.observe()["ee6d"], np.zeros(10)]).astype(np.float32)
                                 obs = dict(primary=cams["primary"].read(), wrist=cams["wrist"].read(), state_ee6d=state,
                                            instruction=instruction)
                                 chunk = policy.act([None], [obs])[0][:args.replan]                     # (k, 20)
@@ -953,9 +943,8 @@ def cmd_robot(args, input_fn=input, print_fn=print):
                                 steps += -(-len(res) // factor)
                         except KeyboardInterrupt:
                             print_fn("  trial stopped by the operator")
-                        rec = dict(model=args.name or policy.name, task=args.task, config=cfg, trial=int(k))
-                        if "commanded" in kw:
-                            rec.update(commanded=kw["commanded"], distractor=kw["distractor"], side=kw["side"])
+                        rec = dict(model=args.name or policy.name, task=args.task, config=cfg, trial=int(k),
+                                   **{key: kw[key] for key in ("commanded", "distractor", "side") if key in kw})
                         try:                                          # the arm holds the final scene while it is scored
                             rec.update(score_prompt(args.task, input_fn))
                         finally:                                  # then (also on q) back to the start pose, torque on
@@ -966,20 +955,16 @@ def cmd_robot(args, input_fn=input, print_fn=print):
                         f.write(json.dumps(rec) + "\n")
                         f.flush()
                         written += 1
-                except KeyboardInterrupt:
-                    print_fn("stopped by the operator; torque goes off, the trials scored so far are kept")
-                except EOFError:
-                    print_fn("operator input ended; torque goes off, the trials scored so far are kept")
+                except (KeyboardInterrupt, EOFError) as e:
+                    print_fn(("operator input ended" if isinstance(e, EOFError) else "stopped by the operator") +
+                             "; torque goes off, the trials scored so far are kept")
     except (robot.BusError, robot.SafetyStop) as e:                           # one line, not a traceback
+        refuse(f"eval.py robot: the arm stopped ({e}); {written} trial(s) appended to {args.out}")
+    finally:
         for c in cams.values():
             c.close()
-        refuse(f"eval.py robot: the arm stopped ({e}); {written} trial(s) appended to {out}")
-    for c in cams.values():
-        c.close()
-    print_fn(f"{written} trial(s) appended to {out}")
-    return out, emu
-
-
+    print_fn(f"{written} trial(s) appended to {args.out}")
+    return args.out, emu
 # ----------------------------------------------------------------------------------------------------------
 # Offline: validation losses on held-out episodes (Tables 2, 11, 12)
 
@@ -1105,6 +1090,8 @@ def check_args(args):
             camera_specs(args.cameras)
             if args.port != "emulated" and args.port.startswith("/dev/") and not os.path.exists(args.port):
                 refuse(f"{p}: --port {args.port} does not exist; is the arm plugged in (ls /dev/ttyACM* /dev/ttyUSB*)?")
+            if args.port != "emulated" and not args.calibration:
+                refuse(f"{p}: a real arm needs --calibration FILE (python robot.py calibrate writes one).")
         name = args.name or (args.policy if args.policy != "ckpt" else os.path.basename(os.path.normpath(args.ckpt)))
         args.out = args.out or os.path.join("runs", "eval", f"{name}_{args.task}{'_robot' * (args.cmd == 'robot')}.jsonl")
         check_output(p, "--out", args.out, "a trial log", is_trial_log, force, [args.ckpt])
