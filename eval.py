@@ -989,20 +989,15 @@ def cmd_offline(args):
         episodes = [index[i] for i in conf["val_episodes"] if i in index]     # the run's own held-out split
     else:
         episodes = list(range(ds.num_episodes))                               # another dataset: all of it is held out
-    mcfg = policy.xvla.cfg
-    dcfg = DataConfig(image_size=mcfg.image_size, chunk=mcfg.chunk, max_len=int(conf.get("max_len", 50)),
-                      gripper_threshold=conf.get("gripper_threshold") if same else None,
-                      primary_camera=conf.get("primary_camera") if same else None,
-                      wrist_camera=conf.get("wrist_camera") if same else None)
+    mcfg, dev = policy.xvla.cfg, torch.device(args.device)
+    own = {k: conf.get(k) if same else None for k in ("gripper_threshold", "primary_camera", "wrist_camera")}
+    dcfg = DataConfig(image_size=mcfg.image_size, chunk=mcfg.chunk, max_len=int(conf.get("max_len", 50)), **own)
     stats = config.get("norm_stats") or {k: conf[k] for k in ("proprio_mean", "proprio_std")}
-    view = TrainView(ds, dcfg, episodes, stats=stats)
-    loader = DataLoader(view, batch_size=args.batch_size, shuffle=False, num_workers=0)
-    teachers = None
-    if len(policy.decoders):                             # oracle_classes: the class count the decoder was distilled with
-        teachers = Teachers(policy.decoders, args.dino_weights, args.cedirnet_maps, num_classes=oracle_classes(config),
-                            device=torch.device(args.device))
+    loader = DataLoader(TrainView(ds, dcfg, episodes, stats=stats), batch_size=args.batch_size, shuffle=False)
+    teachers = (Teachers(policy.decoders, args.dino_weights, args.cedirnet_maps, num_classes=oracle_classes(config),
+                         device=dev) if len(policy.decoders) else None)   # the classes the decoder was distilled on
     domain_id = int(config.get("domain_id", mcfg.num_domains - 1))
-    res = evaluate(policy, loader, teachers, torch.device(args.device), domain_id, args.max_batches or 10 ** 9,
+    res = evaluate(policy, loader, teachers, dev, domain_id, args.max_batches or 10 ** 9,
                    int(config.get("train", {}).get("seed", 0)))
     res.update(checkpoint=os.path.abspath(args.ckpt), data=os.path.abspath(args.data), episodes=len(episodes),
                split="held-out (the run's val split)" if (args.episodes == "val" and same) else "all episodes")
@@ -1057,10 +1052,10 @@ def check_args(args):
             if not lo <= x <= hi:
                 refuse(f"{p}: --{k.replace('_', '-')} {x} is out of range; give a number "
                        + (f"of at least {lo:g}" if hi == math.inf else f"from {lo:g} to {hi:g}"))
-    for flag in ("ckpt", "data"):
+    for flag, what in (("ckpt", "train.py checkpoint"), ("data", "dataset")):
         path = getattr(args, flag, None)
         if path is not None and not os.path.isdir(path):
-            refuse(f"{p}: --{flag} {path} is not a folder; pass a {'train.py checkpoint' if flag == 'ckpt' else 'dataset'} folder")
+            refuse(f"{p}: --{flag} {path} is not a folder; pass a {what} folder")
     for flag in ("calibration", "dino_weights", "cedirnet_maps"):
         path = getattr(args, flag, None)
         if path is not None and not os.path.exists(path):
@@ -1093,7 +1088,8 @@ def check_args(args):
             if args.port != "emulated" and not args.calibration:
                 refuse(f"{p}: a real arm needs --calibration FILE (python robot.py calibrate writes one).")
         name = args.name or (args.policy if args.policy != "ckpt" else os.path.basename(os.path.normpath(args.ckpt)))
-        args.out = args.out or os.path.join("runs", "eval", f"{name}_{args.task}{'_robot' * (args.cmd == 'robot')}.jsonl")
+        suffix = "_robot" if args.cmd == "robot" else ""
+        args.out = args.out or os.path.join("runs", "eval", f"{name}_{args.task}{suffix}.jsonl")
         check_output(p, "--out", args.out, "a trial log", is_trial_log, force, [args.ckpt])
         if args.cmd == "sim" and os.path.exists(args.out) and not (args.append or force):
             refuse(f"{p}: {args.out} exists; pass --append to add to it, --force to replace it, or --out another file")
@@ -1102,8 +1098,8 @@ def check_args(args):
         for *_, film in sweep_points(args, "x"):
             check_output(p, "--filmstrip", film, "a PNG image", is_png, force, [args.ckpt, args.out, args.json])
     if args.cmd == "offline":
-        check_output(p, "--json", args.json, "eval.py offline numbers", lambda q: "position_loss" in (read_json(q) or {}),
-                     force, [args.ckpt, args.data])
+        check_output(p, "--json", args.json, "eval.py offline numbers",
+                     lambda q: "position_loss" in (read_json(q) or {}), force, [args.ckpt, args.data])
 
 
 def build_parser():
@@ -1111,7 +1107,7 @@ def build_parser():
     sub = ap.add_subparsers(dest="cmd", required=True, parser_class=OneLineParser)
     r = sub.add_parser("report", help="thesis-style tables from trial JSONL files")
     r.add_argument("trials", nargs="+", help="JSONL trial logs; several files/models are shown side by side")
-    r.add_argument("--json", default=None, help="also write the {model: {task: summary}} JSON (docs/conventions.md)")
+    r.add_argument("--json", help="also write the {model: {task: summary}} JSON (docs/conventions.md)")
     r.add_argument("--force", action="store_true", help="replace a --json file that is not an eval.py summary")
     r.set_defaults(func=cmd_report)
 
@@ -1119,21 +1115,22 @@ def build_parser():
     r = sub.add_parser("robot", help="the same loop on a real SO-101, the operator scores each stage")
     o = sub.add_parser("offline", help="validation losses per component on held-out episodes (Tables 2, 11, 12)")
     for p, cmd in ((s, "sim"), (r, "robot")):
-        p.add_argument("--ckpt", default=None, help="train.py checkpoint folder (not needed with --policy expert|rest)")
+        p.add_argument("--ckpt", help="train.py checkpoint folder (not needed with --policy expert|rest)")
         p.add_argument("--task", required=True, choices=TASKS, help="which thesis task (instruction, layouts, stages)")
         p.add_argument("--trials", type=int, default=None,
-                       help="total trials, cycled over the layouts (default 4 per layout, as the thesis: 16 / 48 / 16 / 16)")
+                       help="trials in all, cycled over the layouts (default 4 per layout: the thesis's 16/48/16/16)")
         p.add_argument("--replan", type=int, default=30,
                        help="actions executed per policy call (X-VLA/LeRobot n_action_steps = 30: the whole chunk)")
         p.add_argument("--time-limit", type=float, default=None,
                        help="seconds per episode (default sim.EPISODE_SECONDS, the Table 1 average durations)")
         p.add_argument("--seed", type=int, default=0, help="world jitter and flow-matching noise seed")
-        p.add_argument("--name", default=None, help="model name in the records (default: checkpoint folder name)")
+        p.add_argument("--name", help="model name in the records (default: checkpoint folder name)")
         p.add_argument("--force", action="store_true", help="write --out (and --json, --filmstrip) even over a file "
                                                             "of another kind; sim: replace an existing --out")
     for p in (s, r, o):
         p.add_argument("--device", default="cpu", help="torch device for the policy (cpu, cuda)")
-        p.add_argument("--threads", type=int, default=1, help="torch CPU threads (tiny presets run best on 1; raise for full)")
+        p.add_argument("--threads", type=int, default=1,
+                       help="torch CPU threads (tiny presets run best on 1; raise for full)")
     s.add_argument("--policy", default="ckpt", choices=("ckpt", "expert", "rest"),
                    help="expert / rest: stand-ins without a checkpoint (upper and lower reference)")
     s.add_argument("--layouts", default="thesis", choices=("thesis", "train-colours"),
@@ -1149,16 +1146,17 @@ def build_parser():
     s.add_argument("--workers", type=int, default=1,
                    help="processes, each stepping its own groups of --batch worlds (results do not depend on it)")
     s.add_argument("--batch", type=int, default=16, help="worlds stepped in lockstep; one policy call per re-plan")
-    s.add_argument("--out", default=None, help="trial JSONL (default runs/eval/NAME_TASK.jsonl)")
+    s.add_argument("--out", help="trial JSONL (default runs/eval/NAME_TASK.jsonl)")
     s.add_argument("--append", action="store_true", help="add to an existing --out trial log instead of refusing")
-    s.add_argument("--json", default=None, help="also write the report's JSON summary here")
-    s.add_argument("--filmstrip", default=None, help="PNG of the first --film-trials rollouts")
+    s.add_argument("--json", help="also write the report's JSON summary here")
+    s.add_argument("--filmstrip", help="PNG of the first --film-trials rollouts")
     s.add_argument("--film-trials", type=int, default=4, help="how many trials the filmstrip shows")
     s.set_defaults(func=cmd_sim)
 
     r.add_argument("--policy", default="ckpt", choices=("ckpt", "rest"), help="rest: hold the start pose (checks)")
-    r.add_argument("--port", required=True, help="serial device (e.g. /dev/ttyACM0), or 'emulated' (robot.EmulatedSO101)")
-    r.add_argument("--calibration", default=None, help="LeRobot calibration JSON of the arm (robot.py calibrate)")
+    r.add_argument("--port", required=True,
+                   help="serial device (e.g. /dev/ttyACM0), or 'emulated' (robot.EmulatedSO101)")
+    r.add_argument("--calibration", help="LeRobot calibration JSON of the arm (robot.py calibrate)")
     r.add_argument("--cameras", nargs="+", default=["primary=fake", "wrist=fake"],
                    help="primary=/dev/videoN wrist=/dev/videoM (PyAV v4l2), or =fake for a test pattern")
     r.add_argument("--dry-run", action="store_true",
@@ -1168,7 +1166,7 @@ def build_parser():
                    help="controller rate; actions (7.5 Hz) are interpolated to it (30 Hz = LeRobot's loop)")
     r.add_argument("--home-seconds", type=float, default=3.0,
                    help="after each trial the arm is driven back to its start pose for this long")
-    r.add_argument("--out", default=None, help="trial JSONL (appended; default runs/eval/NAME_TASK_robot.jsonl)")
+    r.add_argument("--out", help="trial JSONL (appended; default runs/eval/NAME_TASK_robot.jsonl)")
     r.set_defaults(func=cmd_robot)
 
     o.add_argument("--ckpt", required=True, help="train.py checkpoint folder")
@@ -1176,10 +1174,10 @@ def build_parser():
     o.add_argument("--episodes", default="val", choices=("val", "all"),
                    help="val: the run's held-out split when --data is its training data; all: every episode")
     o.add_argument("--batch-size", type=int, default=16, help="evaluation batch")
-    o.add_argument("--max-batches", type=int, default=None, help="stop after this many batches (quick looks)")
-    o.add_argument("--dino-weights", default=None, help="DINOv2 ViT-B/14 weights for the dino guidance loss")
-    o.add_argument("--cedirnet-maps", default=None, help="precomputed CeDiRNet maps for the cedirnet guidance loss")
-    o.add_argument("--json", default=None, help="also write the numbers here")
+    o.add_argument("--max-batches", type=int, help="stop after this many batches (quick looks)")
+    o.add_argument("--dino-weights", help="DINOv2 ViT-B/14 weights for the dino guidance loss")
+    o.add_argument("--cedirnet-maps", help="precomputed CeDiRNet maps for the cedirnet guidance loss")
+    o.add_argument("--json", help="also write the numbers here")
     o.add_argument("--force", action="store_true", help="replace a --json file that eval.py offline did not write")
     o.set_defaults(func=cmd_offline)
     return ap
