@@ -81,13 +81,12 @@ def validate_trial(rec):
             raise ValueError(f"missing field '{key}'")
     if not isinstance(rec["model"], str) or not rec["model"]:
         raise ValueError(f"'model' must be a non-empty string, got {rec['model']!r}")
-    task, cfg = rec["task"], rec["config"]
+    task = rec["task"]
     if task not in STAGES:
         raise ValueError(f"unknown task {task!r}; expected one of {', '.join(TASKS)}")
-    if isinstance(cfg, bool) or not isinstance(cfg, (str, int)):
-        raise ValueError(f"'config' must be a string or an integer, got {cfg!r}")
-    if isinstance(rec["trial"], bool) or not isinstance(rec["trial"], int):
-        raise ValueError(f"'trial' must be an integer, got {rec['trial']!r}")
+    for key, types, what in (("config", (str, int), "a string or an integer"), ("trial", int, "an integer")):
+        if isinstance(rec[key], bool) or not isinstance(rec[key], types):
+            raise ValueError(f"'{key}' must be {what}, got {rec[key]!r}")
     out = dict(rec)
     for s in STAGES[task]:
         if s not in rec:
@@ -229,9 +228,8 @@ def bootstrap_vs_control(trials, control, seed_key="train_seed", reps=2000, rng_
     data = {v: [np.asarray(x, float) for x in seeds.values()] for v, seeds in data.items()}
 
     def metrics(scores):                                        # (n, 3) -> Target ID, grasp, Grasp | ID, final
-        tot = scores.sum(0)
-        return np.array([tot[0], tot[1], tot[1] / tot[0] if tot[0] else np.nan, tot[2]]) / \
-            np.array([len(scores), len(scores), 1.0, len(scores)])
+        tot, n = scores.sum(0), len(scores)
+        return np.array([tot[0] / n, tot[1] / n, tot[1] / tot[0] if tot[0] else np.nan, tot[2] / n])
 
     rng = np.random.default_rng(rng_seed)
 
@@ -243,9 +241,7 @@ def bootstrap_vs_control(trials, control, seed_key="train_seed", reps=2000, rng_
     point = {v: metrics(np.concatenate(s)) for v, s in data.items()}
     names = ("target_id", "grasp", "grasp_given_id", "final_" + cols[2])
     out = {}
-    for v in data:
-        if v == control:
-            continue
+    for v in [v for v in data if v != control]:
         d = boot[v] - boot[control]                                                     # (reps, 4)
         lo, hi = np.nanpercentile(d, 2.5, axis=0), np.nanpercentile(d, 97.5, axis=0)
         out[v] = dict(seeds=len(data[v]), trials=sum(map(len, data[v])), **{
@@ -795,29 +791,24 @@ class V4L2Camera:
                                      options={"video_size": f"{width}x{height}", "framerate": str(fps)})
         except Exception as e:  # av raises its own error classes per platform
             refuse(f"eval.py robot: cannot open camera {device!r} ({e}); check `v4l2-ctl --list-devices`")
-        self.latest, self.stop, self.err, self.lock = None, False, None, threading.Lock()
+        self.latest, self.stop, self.err, self.ready = None, False, None, threading.Event()
         threading.Thread(target=self._loop, daemon=True).start()
 
     def _loop(self):
         try:
             for frame in self.container.decode(video=0):
-                img = frame.to_ndarray(format="rgb24")
-                with self.lock:
-                    self.latest = img
+                self.latest = frame.to_ndarray(format="rgb24")      # a new array per frame: swapped, never mutated
+                self.ready.set()
                 if self.stop:
                     break
         except Exception as e:                  # reported by read(): a camera lost mid-trial must not hang it
             self.err = e
+            self.ready.set()
 
     def read(self, timeout_s=2.0):
-        import time
-        t0 = time.monotonic()
-        while self.latest is None:
-            if self.err is not None or time.monotonic() - t0 > timeout_s:
-                raise RuntimeError(f"camera gave no frame in {timeout_s} s ({self.err})")
-            time.sleep(0.01)
-        with self.lock:
-            return self.latest.copy()
+        if not self.ready.wait(timeout_s) or self.latest is None:
+            raise RuntimeError(f"camera gave no frame in {timeout_s} s ({self.err})")
+        return self.latest.copy()
 
     def close(self):
         self.stop = True
@@ -846,8 +837,6 @@ def upsample_chunk(chunk, factor):
     target to the next (ee6d_to_pose re-orthonormalises rot6d), gripper held. The thesis runs the arm smoothly with
     an EMA (§9); ticking 4x per 7.5 Hz action keeps each servo step small."""
     chunk = np.asarray(chunk, dtype=np.float64)
-    if factor <= 1:
-        return chunk
     nxt = np.concatenate([chunk[1:], chunk[-1:]])
     s = (np.arange(factor) / factor)[None, :, None]                           # (1, f, 1)
     out = chunk[:, None] + s * (nxt - chunk)[:, None]                         # (C, f, 20)
