@@ -43,17 +43,15 @@ import shlex
 import subprocess
 import sys
 import time
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 
-from eval import OneLineParser, check_output, read_trials, refuse, wilson, write_json_atomic
+from eval import KNOWN_COLOURS, TASKS, OneLineParser, check_output, read_trials, refuse, wilson, write_json_atomic
 
 HERE = os.path.dirname(os.path.abspath(__file__))
-TASKS = ("pickplace-orange", "pickplace-multicolor", "cloth-corner-box", "cloth-corner-fold")
 CLOTH = ("cloth-corner-box", "cloth-corner-fold")
 FUSIONS = ("concat", "concat-gated", "selected", "selected-gated")
 SHORT = {"pickplace-orange": "ppo", "pickplace-multicolor": "ppm", "cloth-corner-box": "ccb",
          "cloth-corner-fold": "ccf"}
-KNOWN = ("orange", "blue", "black")                                 # multicolour training colours (§7.1.2)
 
 
 @dataclass
@@ -98,7 +96,6 @@ class ReproConfig:
 
 # ----------------------------------------------------------------------------------------------------------
 # The stage plan
-# ----------------------------------------------------------------------------------------------------------
 
 @dataclass
 class Stage:
@@ -163,18 +160,14 @@ def build_plan(cfg, out, tasks=TASKS, xvla_base=None, tokenizer=None, seed=0):
                                 "--seed", str(seed + (1 if check else 0)), "--threads", str(cfg.threads)]
         if not check:                                          # a filmstrip of the first trials of each model
             cmd += ["--filmstrip", os.path.join(out, "film", f"{label}__{SHORT[t]}.png")]
-        if n:
-            cmd += ["--trials", str(n)]
-        if colours:
-            cmd += ["--layouts", layouts]
+        cmd += (["--trials", str(n)] if n else []) + (["--layouts", layouts] if colours else [])
         stage = (("check-colours/" if colours else "check/") if check else "eval/") + f"{label}/{SHORT[t]}"
         plan.append(Stage(stage, "check" if check else "eval", cmd, path, meta=dict(task=t, model=label,
                                                                                  layouts=layouts)))
 
     for t in dict.fromkeys(("pickplace-orange",) + tuple(tasks)):
         data(t)
-    init0 = xvla_base or "scratch"
-    train("adapt", "adapt", "pickplace-orange", init0, "baseline", ["--stage", "adapt"], "adaptation")
+    train("adapt", "adapt", "pickplace-orange", xvla_base or "scratch", "baseline", ["--stage", "adapt"], "adaptation")
     evaluate("adapt", "pickplace-orange")
     others = [t for t in tasks if t != "pickplace-orange"]         # the adaptation task has no later stages
     for t in others:
@@ -204,9 +197,7 @@ def build_plan(cfg, out, tasks=TASKS, xvla_base=None, tokenizer=None, seed=0):
         evaluate(f"control/{s}", t)
         train(f"implicit/{s}", "implicit", t, C(f"distill/{s}"), "implicit", ["--stage", "2", "--guide", guide])
         evaluate(f"implicit/{s}", t)
-    for t in tasks:
-        if t not in CLOTH:
-            continue
+    for t in [t for t in tasks if t in CLOTH]:
         s = SHORT[t]
         for f in FUSIONS + ("hidden",):
             name = f"explicit-{f}/{s}"
@@ -219,7 +210,6 @@ def build_plan(cfg, out, tasks=TASKS, xvla_base=None, tokenizer=None, seed=0):
 
 # ----------------------------------------------------------------------------------------------------------
 # Running stages: done-markers, logs, resume, clear failure
-# ----------------------------------------------------------------------------------------------------------
 
 class StageFailed(RuntimeError):
     pass
@@ -304,12 +294,6 @@ def dependencies(plan):
     return deps
 
 
-def child_env(threads):
-    env = dict(os.environ)
-    env.update(OMP_NUM_THREADS=str(threads), MKL_NUM_THREADS=str(threads), PYTHONUNBUFFERED="1")
-    return env
-
-
 def run_pipeline(plan, out, env=None, log=print, only=None, jobs=1):
     """Run the plan: stages start in plan order as soon as the stages they read are done, at most `jobs` at a
     time. `only`: a predicate on stage names (the others are not run; stages that need them must find them done).
@@ -318,9 +302,7 @@ def run_pipeline(plan, out, env=None, log=print, only=None, jobs=1):
         os.makedirs(os.path.join(out, d), exist_ok=True)
     deps = dependencies(plan)
     timings, todo, running, failure = {}, [], {}, None
-    for st in plan:
-        if only is not None and not only(st.name):
-            continue
+    for st in (st for st in plan if only is None or only(st.name)):
         done = _reused(st, out, log)
         if done is not None:
             timings[st.name] = done
@@ -329,18 +311,15 @@ def run_pipeline(plan, out, env=None, log=print, only=None, jobs=1):
     by_name = {s.name: s for s in plan}
     finished = lambda n: n in timings or os.path.isfile(marker_path(out, by_name[n]))
     while todo or running:
-        if failure is None:
-            for st in list(todo):
-                if len(running) >= jobs:
-                    break
-                if all(finished(d) for d in deps[st.name]):
-                    todo.remove(st)
-                    job = _start(st, out, env, log)
-                    running[job["proc"].pid] = job
-                elif jobs == 1:
-                    break                                          # strictly in order when sequential
-        else:
-            todo = []
+        for st in list(todo):                                      # after a failure todo is empty: nothing new starts
+            if len(running) >= jobs:
+                break
+            if all(finished(d) for d in deps[st.name]):
+                todo.remove(st)
+                job = _start(st, out, env, log)
+                running[job["proc"].pid] = job
+            elif jobs == 1:
+                break                                              # strictly in order when sequential
         if not running:
             if todo:                                               # nothing can start: a needed stage is missing
                 st = todo[0]
@@ -354,7 +333,7 @@ def run_pipeline(plan, out, env=None, log=print, only=None, jobs=1):
         try:
             timings[job["stage"].name] = _finish(job, status, ru, out, log)
         except StageFailed as e:
-            failure = failure or e
+            failure, todo = failure or e, []
     if failure is not None:
         raise failure
     return timings
@@ -362,7 +341,6 @@ def run_pipeline(plan, out, env=None, log=print, only=None, jobs=1):
 
 # ----------------------------------------------------------------------------------------------------------
 # The report: results.md + results.json
-# ----------------------------------------------------------------------------------------------------------
 
 def learning_check(records, colour_records=()):
     """Approach / grasp of the multicolour baseline. The target (the issue: "with known colours ... over >= 100
@@ -371,9 +349,9 @@ def learning_check(records, colour_records=()):
     the unseen red (orange/red), a generalisation test rather than the task that was trained."""
     out = {}
     groups = {"training colours, every pair and side": list(colour_records),
-              "thesis layouts, known commanded colour": [r for r in records if r.get("commanded") in KNOWN],
-              "thesis layouts, known/known pair": [r for r in records if r.get("commanded") in KNOWN
-                                                   and r.get("distractor") in KNOWN],
+              "thesis layouts, known commanded colour": [r for r in records if r.get("commanded") in KNOWN_COLOURS],
+              "thesis layouts, known/known pair": [r for r in records if r.get("commanded") in KNOWN_COLOURS
+                                                   and r.get("distractor") in KNOWN_COLOURS],
               "thesis layouts, all": list(records)}
     for g, rs in groups.items():
         out[g] = dict(n=len(rs))
@@ -389,16 +367,6 @@ def learning_check(records, colour_records=()):
 def _load(path):
     with open(path, encoding="utf-8") as f:
         return json.load(f)
-
-
-def _last_val(ckpt):
-    path = os.path.join(ckpt, "val.json")
-    vals = _load(path) if os.path.isfile(path) else None
-    return vals[-1] if vals else None
-
-
-def _fmt(x, nd=4):
-    return "–" if x is None else (f"{x:.{nd}g}" if isinstance(x, float) else str(x))
 
 
 def write_report(plan, models, out, timings, cfg, argv, env=None):
@@ -420,11 +388,10 @@ def write_report(plan, models, out, timings, cfg, argv, env=None):
             res["stages"][st.name] = dict(status="not done")
             rows.append(f"| {st.name} | {st.kind} | not done |  |")
             continue
-        res["stages"][st.name] = dict(seconds=m["seconds"], cpu_seconds=m.get("cpu_seconds"), finished=m["finished"],
-                                      status="done")
-        w, c = by_kind.get(st.kind, (0.0, 0.0))
-        by_kind[st.kind] = (w + m["seconds"], c + m.get("cpu_seconds", 0.0))
         cpu = m.get("cpu_seconds")
+        res["stages"][st.name] = dict(seconds=m["seconds"], cpu_seconds=cpu, finished=m["finished"], status="done")
+        w, c = by_kind.get(st.kind, (0.0, 0.0))
+        by_kind[st.kind] = (w + m["seconds"], c + (cpu or 0.0))
         rows.append(f"| {st.name} | {st.kind} | {m['seconds']:.0f} | {'' if cpu is None else f'{cpu:.0f}'} |")
     res["seconds_total"] = total = sum(w for w, _ in by_kind.values())
     res["cpu_seconds_total"] = cpu_total = sum(c for _, c in by_kind.values())
@@ -477,14 +444,16 @@ def write_report(plan, models, out, timings, cfg, argv, env=None):
     md += ["## Validation losses (last validation of each run; Tables 2, 11, 12)", ""]
     keys, vrows = [], []
     for name, ckpt, t, kind in models:
-        v = _last_val(ckpt)
+        vpath = os.path.join(ckpt, "val.json")
+        v = (_load(vpath) or [None])[-1] if os.path.isfile(vpath) else None         # the run's last validation
         if v is not None:
             res["val"][name] = v
             keys += [k for k in v if k not in keys and isinstance(v[k], (int, float)) and k != "samples"]
             vrows.append((name, t, v))
     if vrows:
         md += ["| run | task | " + " | ".join(keys) + " |", "|---|---|" + "---:|" * len(keys)]
-        md += [f"| {n} | {t} | " + " | ".join(_fmt(v.get(k)) for k in keys) + " |" for n, t, v in vrows]
+        fmt = lambda x: "–" if x is None else (f"{x:.4g}" if isinstance(x, float) else str(x))
+        md += [f"| {n} | {t} | " + " | ".join(fmt(v.get(k)) for k in keys) + " |" for n, t, v in vrows]
     md.append("")
 
     # decoder distillation (Tables 9-10, Figs. 8-9): distill.py's own results.md and PNGs
@@ -506,7 +475,6 @@ def write_report(plan, models, out, timings, cfg, argv, env=None):
 
 # ----------------------------------------------------------------------------------------------------------
 # CLI
-# ----------------------------------------------------------------------------------------------------------
 
 def parse_args(argv=None):
     ap = OneLineParser(prog="reproduce.py", description="Run the thesis pipeline on the toy world (see the docstring).")
@@ -514,7 +482,7 @@ def parse_args(argv=None):
                     help="tiny: CPU minutes on the toy world; full: X-VLA-0.9B, Table 1 dataset sizes, §7.2 steps")
     ap.add_argument("--tasks", nargs="+", default=list(TASKS), choices=TASKS,
                     help="thesis tasks to run (adaptation always runs)")
-    ap.add_argument("--trials", type=int, default=None, help="trials per evaluation (default: 4 per thesis layout)")
+    ap.add_argument("--trials", type=int, help="trials per evaluation (default: 4 per thesis layout)")
     ap.add_argument("--check-trials", type=int, default=None,
                     help="multicolour baseline trials on the thesis layouts (0 = skip; 200 gives 102 with a known "
                          "commanded colour)")
@@ -523,13 +491,13 @@ def parse_args(argv=None):
     ap.add_argument("--out", default="runs/repro", help="output folder; the same folder resumes a run")
     ap.add_argument("--force", action="store_true",
                     help="use an --out folder that is neither empty nor an earlier reproduce.py run")
-    ap.add_argument("--xvla-base", default=None, help="lerobot/xvla-base folder to adapt from (full preset)")
-    ap.add_argument("--tokenizer", default=None, help="BART tokenizer folder (full preset)")
+    ap.add_argument("--xvla-base", help="lerobot/xvla-base folder to adapt from (full preset)")
+    ap.add_argument("--tokenizer", help="BART tokenizer folder (full preset)")
     ap.add_argument("--seed", type=int, default=0, help="seed of data generation, training and evaluation")
-    ap.add_argument("--threads", type=int, default=None, help="OMP threads per child (default 1, see docstring)")
+    ap.add_argument("--threads", type=int, help="OMP threads per child (default 1, see docstring)")
     ap.add_argument("--jobs", type=int, default=1,
                     help="stages run at once when independent (2 on a 2-core box: each child uses one thread)")
-    ap.add_argument("--until", default=None, help="stop after the stage of this name (e.g. check/baseline-ppm/ppm)")
+    ap.add_argument("--until", help="stop after the stage of this name (e.g. check/baseline-ppm/ppm)")
     ap.add_argument("--dry-run", action="store_true", help="print the stages and their commands, run nothing")
     ap.add_argument("--report-only", action="store_true", help="rewrite results.md/json from finished stages")
     return ap.parse_args(argv)
@@ -558,10 +526,8 @@ def main(argv=None):
     argv = sys.argv[1:] if argv is None else argv
     a = parse_args(argv)
     check_args(a)
-    cfg = ReproConfig.preset(a.preset)
-    for name in ("trials", "check_trials", "colour_check_trials", "threads"):
-        if getattr(a, name) is not None:
-            setattr(cfg, name, getattr(a, name))
+    given = {k: getattr(a, k) for k in ("trials", "check_trials", "colour_check_trials", "threads")}
+    cfg = replace(ReproConfig.preset(a.preset), **{k: v for k, v in given.items() if v is not None})
     out = os.path.abspath(a.out)
     plan, models = build_plan(cfg, out, tuple(a.tasks), a.xvla_base, a.tokenizer, a.seed)
     if a.until is not None and a.until not in [s.name for s in plan]:
@@ -571,7 +537,7 @@ def main(argv=None):
             mark = "done" if os.path.isfile(marker_path(out, st)) else "todo"
             print(f"[{mark}] {st.name:32s} {' '.join(shlex.quote(c) for c in st.cmd)}")
         return plan
-    env = child_env(cfg.threads)
+    env = dict(os.environ, OMP_NUM_THREADS=str(cfg.threads), MKL_NUM_THREADS=str(cfg.threads), PYTHONUNBUFFERED="1")
     os.makedirs(out, exist_ok=True)
     t0 = time.time()
     timings, err = {}, None
