@@ -1118,8 +1118,7 @@ def build_parser():
                                                             "of another kind; sim: replace an existing --out")
     for p in (s, r, o):
         p.add_argument("--device", default="cpu", help="torch device for the policy (cpu, cuda)")
-        p.add_argument("--threads", type=int, default=1,
-                       help="torch CPU threads (tiny presets run best on 1; raise for full)")
+        p.add_argument("--threads", type=int, default=1, help="torch CPU threads (tiny runs best on 1; raise for full)")
     s.add_argument("--policy", default="ckpt", choices=("ckpt", "expert", "rest"),
                    help="expert / rest: stand-ins without a checkpoint (upper and lower reference)")
     s.add_argument("--layouts", default="thesis", choices=("thesis", "train-colours"),
@@ -1143,8 +1142,7 @@ def build_parser():
     s.set_defaults(func=cmd_sim)
 
     r.add_argument("--policy", default="ckpt", choices=("ckpt", "rest"), help="rest: hold the start pose (checks)")
-    r.add_argument("--port", required=True,
-                   help="serial device (e.g. /dev/ttyACM0), or 'emulated' (robot.EmulatedSO101)")
+    r.add_argument("--port", required=True, help="serial device (/dev/ttyACM0, ...) or 'emulated' (robot.EmulatedSO101)")
     r.add_argument("--calibration", help="LeRobot calibration JSON of the arm (robot.py calibrate)")
     r.add_argument("--cameras", nargs="+", default=["primary=fake", "wrist=fake"],
                    help="primary=/dev/videoN wrist=/dev/videoM (PyAV v4l2), or =fake for a test pattern")

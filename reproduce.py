@@ -50,8 +50,7 @@ from eval import KNOWN_COLOURS, TASKS, OneLineParser, check_output, read_trials,
 HERE = os.path.dirname(os.path.abspath(__file__))
 CLOTH = ("cloth-corner-box", "cloth-corner-fold")
 FUSIONS = ("concat", "concat-gated", "selected", "selected-gated")
-SHORT = {"pickplace-orange": "ppo", "pickplace-multicolor": "ppm", "cloth-corner-box": "ccb",
-         "cloth-corner-fold": "ccf"}
+SHORT = dict(zip(TASKS, ("ppo", "ppm", "ccb", "ccf")))             # folder / stage-name suffix per task
 
 
 @dataclass
@@ -219,6 +218,11 @@ def marker_path(out, stage):
     return os.path.join(out, "stages", stage.key + ".json")
 
 
+def _load(path):
+    with open(path, encoding="utf-8") as f:
+        return json.load(f)
+
+
 def _prepare_retry(stage):
     """argv for a stage whose previous attempt was interrupted (no done-marker, output present)."""
     files = os.listdir(stage.out) if os.path.isdir(stage.out) else []
@@ -237,8 +241,7 @@ def _reused(stage, out, log):
     """The done-marker of a stage if it was finished with the same command, else None."""
     mpath = marker_path(out, stage)
     if os.path.isfile(mpath):
-        with open(mpath) as f:
-            done = json.load(f)
+        done = _load(mpath)
         if done.get("cmd") == stage.cmd:
             log(f"[done] {stage.name} ({done['seconds']:.0f} s earlier run)")
             return dict(done, reused=True)
@@ -364,11 +367,6 @@ def learning_check(records, colour_records=()):
     return out
 
 
-def _load(path):
-    with open(path, encoding="utf-8") as f:
-        return json.load(f)
-
-
 def write_report(plan, models, out, timings, cfg, argv, env=None):
     """OUT/results.md and OUT/results.json from what the stages left behind (works on a partial run too)."""
     import bench                                                # the machine line of every measurement here
@@ -489,8 +487,7 @@ def parse_args(argv=None):
     ap.add_argument("--colour-check-trials", type=int, default=None,
                     help="learning-check trials over every training-colour pair (0 = skip; >= 100 for the target)")
     ap.add_argument("--out", default="runs/repro", help="output folder; the same folder resumes a run")
-    ap.add_argument("--force", action="store_true",
-                    help="use an --out folder that is neither empty nor an earlier reproduce.py run")
+    ap.add_argument("--force", action="store_true", help="use an --out that is neither empty nor an earlier run")
     ap.add_argument("--xvla-base", help="lerobot/xvla-base folder to adapt from (full preset)")
     ap.add_argument("--tokenizer", help="BART tokenizer folder (full preset)")
     ap.add_argument("--seed", type=int, default=0, help="seed of data generation, training and evaluation")
