@@ -203,12 +203,6 @@ def summarise(trials):
     return {m: {task: summarise_task(task, ts) for task, ts in tasks.items()} for m, tasks in out.items()}
 
 
-ID_STAGE = {"pickplace-orange": "acquisition", "pickplace-multicolor": "approach", "cloth-corner-box": "target_id",
-            "cloth-corner-fold": "target_id"}   # the identification stage (multicolour: approaching the named cube)
-FINAL_STAGE = {"pickplace-orange": "drop", "pickplace-multicolor": "grasp", "cloth-corner-box": "placement",
-               "cloth-corner-fold": "fold"}
-
-
 def bootstrap_vs_control(trials, control, seed_key="train_seed", reps=2000, rng_seed=0):
     """Issue 16: each variant's difference from `control` in Target ID, grasp, Grasp | ID and the final stage, with
     a 95% percentile interval from a hierarchical bootstrap: per replicate and per variant, draw its training
@@ -217,7 +211,8 @@ def bootstrap_vs_control(trials, control, seed_key="train_seed", reps=2000, rng_
     variant, `seed_key` the training seed. A variant with one seed gets a trial-only interval (`seeds` says so).
     Returns {variant: {"seeds": k, "trials": n, metric: {"diff", "ci95", "excludes_0"}}}."""
     task = trials[0]["task"]
-    cols = (ID_STAGE[task], "grasp", FINAL_STAGE[task])
+    final = "grasp" if task == "pickplace-multicolor" else STAGES[task][-1]    # wrong cube is an error count
+    cols = (STAGES[task][0], "grasp", final)            # identification: each task's first stage (approach, ...)
     if any(t["task"] != task for t in trials):
         raise ValueError("bootstrap_vs_control compares one task at a time")
     data = {}                                                   # variant -> [(n_s, 3) scores of each seed]
@@ -481,9 +476,6 @@ class RestPolicy:
     def act(self, worlds, observations):
         return np.stack([self.chunk_] * len(worlds))
 
-    def finished(self, world):
-        return False
-
 
 class CheckpointPolicy:
     """A train.py checkpoint folder: preprocessing exactly as data.TrainView builds training samples (primary in
@@ -538,19 +530,13 @@ class CheckpointPolicy:
         a = self.policy.generate_actions(self.batch(observations), eps=eps.to(self.device))   # (B, C, 20)
         return a.float().cpu().numpy()
 
-    def finished(self, world):
-        return False
-
 
 def make_policy(args):
     if getattr(args, "threads", None):
         import torch
         torch.set_num_threads(args.threads)        # tiny models: 1 thread is ~20x faster than 2 on a busy 2-core box
-    if args.policy == "expert":
-        return ExpertPolicy()
-    if args.policy == "rest":
-        return RestPolicy()
-    return CheckpointPolicy(args.ckpt, args.device, args.seed)
+    stand_in = {"expert": ExpertPolicy, "rest": RestPolicy}.get(args.policy)
+    return stand_in() if stand_in else CheckpointPolicy(args.ckpt, args.device, args.seed)
 
 
 # ----------------------------------------------------------------------------------------------------------
@@ -563,7 +549,7 @@ def trial_plan(task, trials=None, family="thesis"):
     import sim
     layouts = sim.eval_layouts(task, family)
     n = 4 * len(layouts) if trials is None else int(trials)
-    return [(layouts[i % len(layouts)][0], layouts[i % len(layouts)][1], i // len(layouts)) for i in range(n)]
+    return [(*layouts[i % len(layouts)], i // len(layouts)) for i in range(n)]
 
 
 @dataclass
@@ -600,6 +586,7 @@ def run_group(task, policy, plan, group, seed, rc, model):
         worlds.append(w)
     if hasattr(policy, "start"):
         policy.start(worlds)
+    finished = getattr(policy, "finished", lambda world: False)        # optional: the expert can end early
     frames, chunks, k_in, active = {}, [None] * len(group), [0] * len(group), list(range(len(group)))
     while active:
         need = [b for b in active if chunks[b] is None or k_in[b] >= rc.replan]
@@ -614,7 +601,7 @@ def run_group(task, policy, plan, group, seed, rc, model):
                 frames.setdefault(group[b], []).append((worlds[b].t, worlds[b].observe(False)["primary"]))
             worlds[b].step(chunks[b][k_in[b]])                                 # IK -> EMA -> bus, one control step
             k_in[b] += 1
-            if worlds[b].done or policy.finished(worlds[b]):
+            if worlds[b].done or finished(worlds[b]):
                 active.remove(b)
     records = []
     for w, i, s in zip(worlds, group, seeds):
