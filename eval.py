@@ -127,7 +127,8 @@ def read_trials(paths):
                     continue
                 key = (rec["model"], rec["task"], config_id(rec), rec["trial"])
                 if key in seen:  # counted, but a file given twice is a common slip worth a word
-                    problems.append(f"{path}:{lineno}: duplicate trial (model, task, config, trial) = {key}; counted again")
+                    problems.append(f"{path}:{lineno}: duplicate trial (model, task, config, trial) = {key}; "
+                                    "counted again")
                 seen.add(key)
                 trials.append(rec)
     return trials, problems
@@ -172,14 +173,13 @@ def familiarity(colour):
 
 
 def summarise_task(task, trials):
-    """One {task: summary} entry of the report JSON (docs/conventions.md "Trial logs") for the trials of one model
-    on one task."""
+    """The {task: summary} entry of the report JSON (docs/conventions.md "Trial logs") of one model on one task."""
     stages, n = STAGES[task], len(trials)
     tot = _totals(trials, stages)
     configs = sorted({config_id(t) for t in trials},
                      key=lambda c: (0, int(c), "") if re.fullmatch(r"-?\d+", c) else (1, 0, c))
-    s = {"n": n, "totals": tot, "rates": {k: tot[k] / n for k in stages}, "ci95": {k: wilson(tot[k], n) for k in stages},
-         "per_config": _groups(trials, stages, config_id, configs)}
+    s = {"n": n, "totals": tot, "rates": {k: tot[k] / n for k in stages},
+         "ci95": {k: wilson(tot[k], n) for k in stages}, "per_config": _groups(trials, stages, config_id, configs)}
     s.update({g: ratio(tot[a], tot[b]) for g, (a, b) in GIVEN.items() if b in stages})
     if task == "cloth-corner-box":
         s["uncredited_placement"] = tot["placement"] - tot["grasp"]                        # Table 18
@@ -350,9 +350,9 @@ def pair_table(stage, models, summary):
 def group_table(kind, models, summary):
     """Tables 5, 6, 15, 16: approach / grasp / wrong cube by familiarity or by position, models side by side."""
     stages, ss = STAGES["pickplace-multicolor"], [summary[m]["pickplace-multicolor"] for m in models]
-    names = {"by_familiarity": {"known": "Known", "unknown": "Unknown"}, "by_position": {"L": "Left", "R": "Right"}}[kind]
-    header = ["Cmd. color" if kind == "by_familiarity" else "Cmd. position"] + \
-             [f"{m} {LABEL[s]}" for m in models for s in stages]
+    title, names = {"by_familiarity": ("Cmd. color", {"known": "Known", "unknown": "Unknown"}),
+                    "by_position": ("Cmd. position", {"L": "Left", "R": "Right"})}[kind]
+    header = [title] + [f"{m} {LABEL[s]}" for m in models for s in stages]
     rows = [[gname] + [frac(s[kind].get(g), st) for s in ss for st in stages] for g, gname in names.items()]
     rows.append(["Total"] + [frac(s, st, True) for s in ss for st in stages])
     return _table(header, rows)
@@ -366,11 +366,12 @@ def render_markdown(summary):
             continue
         out.append(f"## {task}\n")
         if task == "pickplace-multicolor":
-            out += ["Target identification (approach), Table 4/13 layout:\n", pair_table("approach", models, summary), "",
-                    "Target acquisition (grasp), Table 4/14 layout:\n", pair_table("grasp", models, summary), "",
-                    "By colour familiarity (Table 5/15; known = orange, blue, black):\n",
-                    group_table("by_familiarity", models, summary), "",
-                    "By commanded-cube position (Table 6/16):\n", group_table("by_position", models, summary), ""]
+            for title, table, arg in (("Target identification (approach), Table 4/13 layout", pair_table, "approach"),
+                                      ("Target acquisition (grasp), Table 4/14 layout", pair_table, "grasp"),
+                                      ("By colour familiarity (Table 5/15; known = orange, blue, black)", group_table,
+                                       "by_familiarity"),
+                                      ("By commanded-cube position (Table 6/16)", group_table, "by_position")):
+                out += [f"{title}:\n", table(arg, models, summary), ""]
         else:
             out += [config_table(task, models, summary), ""]
         out += ["Totals with 95% intervals (Wilson; fractional for partial-credit stages) and conditional metrics:\n",
@@ -392,8 +393,7 @@ class OneLineParser(argparse.ArgumentParser):
 
 
 def write_json_atomic(obj, path):
-    """JSON through model.write_atomic, the project's one file writer (imported here: `report` needs no torch
-    until it writes)."""
+    """JSON through model.write_atomic, the project's one file writer (imported late: `report` needs no torch)."""
     from model import write_atomic
     os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
     write_atomic(path, json.dumps(obj, indent=2) + "\n")
@@ -426,15 +426,15 @@ def is_png(path):
 
 
 def check_output(prog, flag, path, what, own, force=False, inputs=(), folder=False):
-    """Refuse to write `path` when it is one of `inputs` (even with --force: an input is never overwritten), of the
-    wrong type (a folder for a file, or the reverse), or already holds something `own(path)` does not recognise
-    as `what` (unless --force)."""
+    """Refuse to write `path` when it is one of `inputs` (even with --force), a folder where a file is wanted (or the
+    reverse), or holds something `own(path)` does not recognise as `what` (unless --force)."""
     if path is None:
         return
     if any(os.path.realpath(path) == os.path.realpath(i) for i in inputs if i):
         refuse(f"{prog}: {flag} {path} is also an input of this command; write the output to another path")
     if os.path.exists(path) and os.path.isdir(path) != folder:
-        refuse(f"{prog}: {flag} {path} is a {'file' if folder else 'folder'}; give a {'folder' if folder else 'file'} path")
+        kinds = ("file", "folder") if folder else ("folder", "file")
+        refuse(f"{prog}: {flag} {path} is a {kinds[0]}; give a {kinds[1]} path")
     if os.path.exists(path) and not force and not own(path):
         refuse(f"{prog}: {flag} {path} already holds something other than {what}; pass --force to replace it, "
                f"or choose another path (nothing was written)")
@@ -478,10 +478,9 @@ class RestPolicy:
 
 
 class CheckpointPolicy:
-    """A train.py checkpoint folder: preprocessing exactly as data.TrainView builds training samples (primary in
-    slot 0, wrist in slot 1, slot 2 empty; proprio normalised with the checkpoint's statistics; the checkpoint's
-    domain id and tokenizer), then policy.Policy.generate_actions (model.py's one sampler, X-VLA's 10 steps,
-    guided if the checkpoint has a fusion module). One batched call for all worlds that re-plan at this step."""
+    """A train.py checkpoint folder. Inputs are built as data.TrainView builds training samples (primary in slot 0,
+    wrist in slot 1, slot 2 empty; proprio normalised with the checkpoint's statistics; its domain id, tokenizer),
+    actions by policy.Policy.generate_actions (X-VLA's 10 steps, guided if the checkpoint has a fusion module)."""
     needs_obs = True
 
     def __init__(self, ckpt, device="cpu", seed=0):
@@ -543,9 +542,8 @@ def make_policy(args):
 # Closed-loop rollouts in the toy world (sim.py; its World drives robot.py's Controller over EmulatedSO101)
 
 def trial_plan(task, trials=None, family="thesis"):
-    """The thesis's layouts (sim.eval_layouts) cycled: [(config, layout kwargs, trial number within config)].
-    Default = 4 trials per layout (§7.1: 16 single-colour, 48 multicolour, 16 per cloth task).
-    family="train-colours": every training-colour pair instead (multicolour; reproduce.py's learning check)."""
+    """sim.eval_layouts(task, family) cycled, 4 per layout by default (§7.1): [(config, layout kwargs, trial number
+    within config)]. family="train-colours": every training-colour pair (reproduce.py's learning check)."""
     import sim
     layouts = sim.eval_layouts(task, family)
     n = 4 * len(layouts) if trials is None else int(trials)
@@ -568,10 +566,9 @@ class RolloutConfig:
 
 
 def run_group(task, policy, plan, group, seed, rc, model):
-    """Episodes plan[i] for i in group, in lockstep: every rc.replan control steps the worlds that need a chunk get
-    one from a single batched policy call, then every world executes one action per control step (robot.py's
-    Controller over the emulated bus, inside sim.World.step). An episode ends at its time limit or when the
-    policy says it is done. Returns (records, {trial index: [(t, primary uint8)]})."""
+    """Episodes plan[i] for i in group, in lockstep: the worlds that need a chunk get it from one batched policy
+    call, then each executes one action per control step (sim.World.step: robot.py's Controller over the emulated
+    bus) until its time limit or the policy's finished(). Returns (records, {trial index: [(t, primary uint8)]})."""
     import sim
     seeds = [seed * 100003 + i for i in group]                # world seeds; the noise seed is per group, so
     if hasattr(policy, "reseed"):                             # results are the same for any --workers
@@ -632,10 +629,9 @@ def _worker_group(job):
 
 def rollout(task, policy, trials=None, seed=0, rc=None, model=None, on_group=None, progress=True, workers=1,
             make_policy_fn=None, **overrides):
-    """`trials` episodes of the evaluation layouts (trial_plan), in lockstep groups of rc.batch worlds, in this
-    process or spread over `workers` processes (each builds its own policy with make_policy_fn). Keyword overrides
-    set RolloutConfig fields; on_group(records) is called as each group ends. Returns (records in trial order,
-    filmstrip frames)."""
+    """`trials` episodes (trial_plan) in lockstep groups of rc.batch worlds, here or over `workers` processes (each
+    builds its policy with make_policy_fn). Keyword overrides set RolloutConfig fields; on_group(records) runs as
+    each group ends. Returns (records in trial order, filmstrip frames)."""
     from tqdm import tqdm
     rc = replace(rc or RolloutConfig(), **overrides)
     plan = trial_plan(task, trials, rc.layouts)
@@ -856,13 +852,11 @@ def score_prompt(task, input_fn):
 
 
 def cmd_robot(args, input_fn=input, print_fn=print):
-    """Trials on the arm: for each planned trial the operator sets the scene up, the policy runs closed loop for
-    the time limit (Ctrl-C ends a trial early), the operator scores each stage on the scene as the policy left it
-    (the arm holds its pose), the arm drives back to its start pose and the record is appended at once. Torque is
-    switched off on every exit path (robot.SO101 context), after the arm is back at its start pose.
-    --dry-run opens the bus read-only (robot.SO101 dry_run): it reads, compares the servos' registers with the
-    calibration and reports what a real run would write, computes every goal and prints it -- and sends nothing
-    that changes a servo (no EEPROM write, no Goal_Position, no torque change)."""
+    """Trials on the arm: the operator sets each scene up, the policy runs closed loop for the time limit (Ctrl-C
+    ends a trial early), the operator scores each stage on the scene as it was left (the arm holds its pose), the
+    arm drives back to its start pose, the record is appended at once; torque goes off on every exit (robot.SO101).
+    --dry-run: the bus is read-only (robot.SO101 dry_run); it reports the register writes a real run would make,
+    prints every goal and sends nothing that changes a servo (no EEPROM write, no Goal_Position, no torque change)."""
     import robot
     import sim
     check_args(args)
@@ -945,9 +939,8 @@ def cmd_robot(args, input_fn=input, print_fn=print):
 # Offline: validation losses on held-out episodes (Tables 2, 11, 12)
 
 def cmd_offline(args):
-    """Position / orientation / gripper (+ guidance, for checkpoints with decoders) losses of a checkpoint on
-    held-out episodes, with the checkpoint's own normalisation statistics and fixed flow-matching noise
-    (policy.evaluate, as train.py validates), so numbers are comparable between checkpoints."""
+    """Position / orientation / gripper (+ guidance, with decoders) losses of a checkpoint on held-out episodes with
+    its own normalisation statistics and fixed flow-matching noise (policy.evaluate, as train.py validates)."""
     import torch
     from data import DataConfig, TrainView, open_dataset
     from policy import load_policy, evaluate, Teachers, oracle_classes
@@ -1129,7 +1122,7 @@ def build_parser():
     s.set_defaults(func=cmd_sim)
 
     r.add_argument("--policy", default="ckpt", choices=("ckpt", "rest"), help="rest: hold the start pose (checks)")
-    r.add_argument("--port", required=True, help="serial device (/dev/ttyACM0, ...) or 'emulated' (robot.EmulatedSO101)")
+    r.add_argument("--port", required=True, help="serial device (/dev/ttyACM0...) or 'emulated' (robot.EmulatedSO101)")
     r.add_argument("--calibration", help="LeRobot calibration JSON of the arm (robot.py calibrate)")
     r.add_argument("--cameras", nargs="+", default=["primary=fake", "wrist=fake"],
                    help="primary=/dev/videoN wrist=/dev/videoM (PyAV v4l2), or =fake for a test pattern")
