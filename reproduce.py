@@ -394,11 +394,12 @@ def write_report(plan, models, out, timings, cfg, argv, env=None):
     res["seconds_total"] = total = sum(w for w, _ in by_kind.values())
     res["cpu_seconds_total"] = cpu_total = sum(c for _, c in by_kind.values())
     res["seconds_by_kind"] = {k: dict(wall=w, cpu=c) for k, (w, c) in by_kind.items()}
+    order = sorted(by_kind.items(), key=lambda kv: -kv[1][1])                  # most CPU first
+    kinds = ", ".join(f"{k} {w / 60:.1f} / {c / 60:.1f}" for k, (w, c) in order)
     md += ["## Stages", "", f"{len(marks)} of {len(plan)} stages done: {total / 60:.1f} min wall, {cpu_total / 60:.1f} "
            f"min CPU (each child runs one thread, so CPU time is what the stages cost on an idle machine; wall time "
-           f"also counts whatever else shared the cores). By kind (wall / CPU min): " +
-           ", ".join(f"{k} {w / 60:.1f} / {c / 60:.1f}" for k, (w, c) in sorted(by_kind.items(), key=lambda kv: -kv[1][1]))
-           + ".", "", "| stage | kind | wall s | CPU s |", "|---|---|---:|---:|"] + rows + [""]
+           f"also counts whatever else shared the cores). By kind (wall / CPU min): {kinds}.", "",
+           "| stage | kind | wall s | CPU s |", "|---|---|---:|---:|"] + rows + [""]
 
     # learning check
     done = lambda st: os.path.isfile(st.out) and st.name in marks
@@ -431,7 +432,8 @@ def write_report(plan, models, out, timings, cfg, argv, env=None):
             md += [p.stdout.strip(), ""]
             res["eval"][t] = _load(jpath)
         else:
-            md += [f"## {t}", "", f"(eval.py report failed: {(p.stderr.strip().splitlines() or [p.returncode])[-1]})", ""]
+            why = (p.stderr.strip().splitlines() or [p.returncode])[-1]
+            md += [f"## {t}", "", f"(eval.py report failed: {why})", ""]
         for st in evals:
             fp = os.path.join(out, "film", os.path.basename(st.out).replace(".jsonl", ".png"))
             if os.path.isfile(fp):
@@ -527,7 +529,8 @@ def main(argv=None):
     cfg = replace(ReproConfig.preset(a.preset), **{k: v for k, v in given.items() if v is not None})
     out = os.path.abspath(a.out)
     plan, models = build_plan(cfg, out, tuple(a.tasks), a.xvla_base, a.tokenizer, a.seed)
-    if a.until is not None and a.until not in [s.name for s in plan]:
+    names = [s.name for s in plan]
+    if a.until is not None and a.until not in names:
         refuse(f"reproduce.py: --until {a.until!r} is not a stage; --dry-run lists them")
     if a.dry_run:
         for st in plan:
@@ -539,7 +542,6 @@ def main(argv=None):
     t0 = time.time()
     timings, err = {}, None
     if not a.report_only:
-        names = [s.name for s in plan]
         keep = set(names[:names.index(a.until) + 1 if a.until else len(names)])
         try:
             timings = run_pipeline(plan, out, env=env, only=lambda n: n in keep, jobs=a.jobs)
@@ -549,7 +551,8 @@ def main(argv=None):
             err = StageFailed("interrupted; run the same command again to resume")
     res = write_report(plan, models, out, timings, cfg, argv, env=env)
     print(f"reproduce.py: {os.path.join(out, 'results.md')} written ({time.time() - t0:.0f} s this call, "
-          f"{res['seconds_total'] / 60:.1f} min wall / {res['cpu_seconds_total'] / 60:.1f} min CPU of stage time in all)")
+          f"{res['seconds_total'] / 60:.1f} min wall / {res['cpu_seconds_total'] / 60:.1f} min CPU of stage time "
+          "in all)")
     if err is not None:
         print(f"reproduce.py: {err}", file=sys.stderr)
         sys.exit(1)
