@@ -668,7 +668,7 @@ def filmstrip(frames, records, path, columns=8):
     from model import write_atomic
     rows = sorted(frames)
     if not rows:
-        return None
+        return
     h, w = frames[rows[0]][0][1].shape[:2]
     cap, columns = 12, min(columns, max(len(frames[i]) for i in rows))
     sheet = Image.new("RGB", (columns * w, len(rows) * (h + cap)), (255, 255, 255))
@@ -685,7 +685,6 @@ def filmstrip(frames, records, path, columns=8):
     sheet.save(buf, format="PNG")
     os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
     write_atomic(path, buf.getvalue())
-    return path
 
 
 def sweep_points(args, base):
@@ -714,7 +713,7 @@ def cmd_sim(args):
 
     def write(recs):                                                           # one line per finished trial
         for rec in recs:
-            if args.ckpt and args.policy == "ckpt":
+            if args.policy == "ckpt":                                          # check_args: --ckpt is given
                 rec["ckpt"] = os.path.abspath(args.ckpt)
             lines.append(json.dumps(rec) + "\n")
         write_atomic(args.out, old + "".join(lines).encode("utf-8"))
