@@ -255,7 +255,7 @@ def _start(stage, out, env, log):
     lpath = os.path.join(out, "logs", stage.key + ".log")
     log(f"[run ] {stage.name}  (log {os.path.relpath(lpath, out)})")
     lf = open(lpath, "a")
-    lf.write(f"\n$ {' '.join(shlex.quote(c) for c in cmd)}\n")
+    lf.write(f"\n$ {shlex.join(cmd)}\n")
     lf.flush()
     p = subprocess.Popen(cmd, stdout=lf, stderr=subprocess.STDOUT, cwd=HERE, env=env)
     return dict(stage=stage, proc=p, log=lf, lpath=lpath, t0=time.time())
@@ -271,12 +271,11 @@ def _finish(job, status, ru, out, log):
     cpu = ru.ru_utime + ru.ru_stime     # the child's CPU seconds: what the stage costs on an idle machine (one
     #                                     thread per child), whatever else shares the cores
     if code != 0:
-        tail = ""
         try:
             with open(lpath) as f:
                 tail = "".join(f.readlines()[-8:])
-        except OSError:
-            pass
+        except OSError:                                             # the log went missing: report without it
+            tail = ""
         n_done = len([f for f in os.listdir(os.path.join(out, "stages")) if f.endswith(".json")])
         raise StageFailed(f"stage {stage.name} failed (exit code {code}) after {dt:.0f} s; its log is {lpath}; "
                           f"the {n_done} finished stage(s) are kept -- fix the cause and run the same command again "
@@ -535,7 +534,7 @@ def main(argv=None):
     if a.dry_run:
         for st in plan:
             mark = "done" if os.path.isfile(marker_path(out, st)) else "todo"
-            print(f"[{mark}] {st.name:32s} {' '.join(shlex.quote(c) for c in st.cmd)}")
+            print(f"[{mark}] {st.name:32s} {shlex.join(st.cmd)}")
         return plan
     env = dict(os.environ, OMP_NUM_THREADS=str(cfg.threads), MKL_NUM_THREADS=str(cfg.threads), PYTHONUNBUFFERED="1")
     os.makedirs(out, exist_ok=True)
