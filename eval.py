@@ -934,6 +934,8 @@ def cmd_robot(args, input_fn=input, print_fn=print):
             c.close()
     print_fn(f"{written} trial(s) appended to {args.out}")
     return args.out, emu
+
+
 # ----------------------------------------------------------------------------------------------------------
 # Offline: validation losses on held-out episodes (Tables 2, 11, 12)
 
