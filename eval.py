@@ -23,9 +23,7 @@ Each trial is scored stage by stage, as the thesis does: one success rate hides 
     cloth-corner-box      target_id, grasp (0/.5/1), placement Grasp | ID = Σgrasp / Σtarget_id  Table 18: 5.5/14;
                           uncredited placement = Σplacement − Σgrasp (a count, not clipped)   Table 18: 11 − 5.5
     cloth-corner-fold     target_id, grasp (0/.5/1), fold (0/.5/1)    Grasp | ID             Tables 8, 19, 20
-A ratio over 0 is null / "–". A commanded colour is "known" if the multicolour training data has it (orange, blue,
-black; Table 1, §7.1.2); position is the side "L"/"R" of the commanded cube. A configuration is its text: `config`
-1 and "1" are one configuration (JSON keys are text); integer-like keys sort first, numerically.
+A ratio over 0 is null / "–"; known colours, positions and config keys: docs/conventions.md "Trial logs".
 95% intervals (departure: the thesis gives none): Wilson, z = 1.959964; for partial-credit stages with the
 fractional count k = Σscore, conservative since a score in [0, 1] with mean p has variance <= p(1-p); conditional
 ratios take the conditioning count as n. Over training seeds: bootstrap_vs_control (issue 16).
@@ -36,9 +34,8 @@ the thesis's 16 / 48 / 16 / 16), each with its own world seed; the whole 30-acti
 durations), scored by sim.World.score(). On the real arm the 7.5 Hz actions are interpolated to 30 Hz; the operator
 scores each stage while the arm holds the scene, then it drives home. Tables: "k/n (p%)" is a total k of n trials
 (partial credit sums scores: "5.5/16 (34.4%)" is a mean of 0.344, Table 17); bold marks the best model per column
-(lowest wrong cube / uncredited placement) when models differ. Every file goes through model.write_atomic; an
-out-of-range flag, or an output path that is an input, a folder or another kind of file (unless --force), is
-refused before any work: one line, exit code 2, nothing written.
+(lowest wrong cube / uncredited placement) when models differ. Every file goes through model.write_atomic; a bad
+flag or output path is refused before any work (docs/conventions.md "Errors"): one line, exit code 2.
 """
 import argparse
 import functools
@@ -68,6 +65,8 @@ LABEL = {"acquisition": "Acquisition", "drop": "Drop", "approach": "Approach", "
          "wrong_cube": "Wrong cube", "target_id": "Target ID", "placement": "Placement", "fold": "Fold",
          "drop_given_acquisition": "P(Drop | Acq.)", "grasp_given_id": "Grasp | ID",
          "uncredited_placement": "Uncredited placement"}
+GIVEN = {"drop_given_acquisition": ("drop", "acquisition"),    # conditional ratio -> (numerator, condition)
+         "grasp_given_id": ("grasp", "target_id")}            # Table 3; Tables 18, 20
 KNOWN_COLOURS = ("orange", "blue", "black")  # multicolour training colours (Table 1, §7.1.2)
 Z95 = 1.959963984540054  # Phi^-1(0.975)
 
@@ -82,13 +81,12 @@ def validate_trial(rec):
             raise ValueError(f"missing field '{key}'")
     if not isinstance(rec["model"], str) or not rec["model"]:
         raise ValueError(f"'model' must be a non-empty string, got {rec['model']!r}")
-    task, cfg = rec["task"], rec["config"]
+    task = rec["task"]
     if task not in STAGES:
         raise ValueError(f"unknown task {task!r}; expected one of {', '.join(TASKS)}")
-    if isinstance(cfg, bool) or not isinstance(cfg, (str, int)):
-        raise ValueError(f"'config' must be a string or an integer, got {cfg!r}")
-    if isinstance(rec["trial"], bool) or not isinstance(rec["trial"], int):
-        raise ValueError(f"'trial' must be an integer, got {rec['trial']!r}")
+    for key, types, what in (("config", (str, int), "a string or an integer"), ("trial", int, "an integer")):
+        if isinstance(rec[key], bool) or not isinstance(rec[key], types):
+            raise ValueError(f"'{key}' must be {what}, got {rec[key]!r}")
     out = dict(rec)
     for s in STAGES[task]:
         if s not in rec:
@@ -108,10 +106,9 @@ def validate_trial(rec):
     return out
 
 
-def read_trials(paths, warn=None):
-    """Read JSONL trial files. A bad line (not UTF-8, not JSON, nested too deeply, not a trial) is reported as
-    'FILE:LINE: reason' through warn() and skipped, so one broken line never loses the rest.
-    Returns (trials in file order, list of problem strings)."""
+def read_trials(paths):
+    """Read JSONL trial files. A bad line (not UTF-8, not JSON, nested too deeply, not a trial) is skipped with a
+    problem 'FILE:LINE: reason', so one broken line never loses the rest. Returns (trials in file order, problems)."""
     trials, problems, seen = [], [], set()
     for path in paths:
         with open(path, "rb") as f:
@@ -130,11 +127,10 @@ def read_trials(paths, warn=None):
                     continue
                 key = (rec["model"], rec["task"], config_id(rec), rec["trial"])
                 if key in seen:  # counted, but a file given twice is a common slip worth a word
-                    problems.append(f"{path}:{lineno}: duplicate trial (model, task, config, trial) = {key}; counted again")
+                    problems.append(f"{path}:{lineno}: duplicate trial (model, task, config, trial) = {key}; "
+                                    "counted again")
                 seen.add(key)
                 trials.append(rec)
-    for p in problems if warn is not None else ():
-        warn(p)
     return trials, problems
 
 
@@ -177,18 +173,14 @@ def familiarity(colour):
 
 
 def summarise_task(task, trials):
-    """One {task: summary} entry of the report JSON (docs/conventions.md "Trial logs") for the trials of one model
-    on one task."""
+    """The {task: summary} entry of the report JSON (docs/conventions.md "Trial logs") of one model on one task."""
     stages, n = STAGES[task], len(trials)
     tot = _totals(trials, stages)
     configs = sorted({config_id(t) for t in trials},
                      key=lambda c: (0, int(c), "") if re.fullmatch(r"-?\d+", c) else (1, 0, c))
-    s = {"n": n, "totals": tot, "rates": {k: tot[k] / n for k in stages}, "ci95": {k: wilson(tot[k], n) for k in stages},
-         "per_config": _groups(trials, stages, config_id, configs)}
-    if task == "pickplace-orange":
-        s["drop_given_acquisition"] = ratio(tot["drop"], tot["acquisition"])                # Table 3
-    if task in ("cloth-corner-box", "cloth-corner-fold"):
-        s["grasp_given_id"] = ratio(tot["grasp"], tot["target_id"])                        # Tables 18, 20
+    s = {"n": n, "totals": tot, "rates": {k: tot[k] / n for k in stages},
+         "ci95": {k: wilson(tot[k], n) for k in stages}, "per_config": _groups(trials, stages, config_id, configs)}
+    s.update({g: ratio(tot[a], tot[b]) for g, (a, b) in GIVEN.items() if b in stages})
     if task == "cloth-corner-box":
         s["uncredited_placement"] = tot["placement"] - tot["grasp"]                        # Table 18
     if task == "pickplace-multicolor":
@@ -207,15 +199,8 @@ def summarise(trials):
     """{model: {task: summary}} with models in order of first appearance (docs/conventions.md "Trial logs")."""
     out = {}
     for t in trials:
-        out.setdefault(t["model"], {}).setdefault(t["task"], None)
-    return {m: {task: summarise_task(task, [t for t in trials if t["model"] == m and t["task"] == task])
-                for task in tasks} for m, tasks in out.items()}
-
-
-ID_STAGE = {"pickplace-orange": "acquisition", "pickplace-multicolor": "approach", "cloth-corner-box": "target_id",
-            "cloth-corner-fold": "target_id"}   # the identification stage (multicolour: approaching the named cube)
-FINAL_STAGE = {"pickplace-orange": "drop", "pickplace-multicolor": "grasp", "cloth-corner-box": "placement",
-               "cloth-corner-fold": "fold"}
+        out.setdefault(t["model"], {}).setdefault(t["task"], []).append(t)
+    return {m: {task: summarise_task(task, ts) for task, ts in tasks.items()} for m, tasks in out.items()}
 
 
 def bootstrap_vs_control(trials, control, seed_key="train_seed", reps=2000, rng_seed=0):
@@ -226,7 +211,8 @@ def bootstrap_vs_control(trials, control, seed_key="train_seed", reps=2000, rng_
     variant, `seed_key` the training seed. A variant with one seed gets a trial-only interval (`seeds` says so).
     Returns {variant: {"seeds": k, "trials": n, metric: {"diff", "ci95", "excludes_0"}}}."""
     task = trials[0]["task"]
-    cols = (ID_STAGE[task], "grasp", FINAL_STAGE[task])
+    final = "grasp" if task == "pickplace-multicolor" else STAGES[task][-1]    # wrong cube is an error count
+    cols = (STAGES[task][0], "grasp", final)            # identification: each task's first stage (approach, ...)
     if any(t["task"] != task for t in trials):
         raise ValueError("bootstrap_vs_control compares one task at a time")
     data = {}                                                   # variant -> [(n_s, 3) scores of each seed]
@@ -237,9 +223,8 @@ def bootstrap_vs_control(trials, control, seed_key="train_seed", reps=2000, rng_
     data = {v: [np.asarray(x, float) for x in seeds.values()] for v, seeds in data.items()}
 
     def metrics(scores):                                        # (n, 3) -> Target ID, grasp, Grasp | ID, final
-        tot = scores.sum(0)
-        return np.array([tot[0], tot[1], tot[1] / tot[0] if tot[0] else np.nan, tot[2]]) / \
-            np.array([len(scores), len(scores), 1.0, len(scores)])
+        tot, n = scores.sum(0), len(scores)
+        return np.array([tot[0] / n, tot[1] / n, tot[1] / tot[0] if tot[0] else np.nan, tot[2] / n])
 
     rng = np.random.default_rng(rng_seed)
 
@@ -251,9 +236,7 @@ def bootstrap_vs_control(trials, control, seed_key="train_seed", reps=2000, rng_
     point = {v: metrics(np.concatenate(s)) for v, s in data.items()}
     names = ("target_id", "grasp", "grasp_given_id", "final_" + cols[2])
     out = {}
-    for v in data:
-        if v == control:
-            continue
+    for v in [v for v in data if v != control]:
         d = boot[v] - boot[control]                                                     # (reps, 4)
         lo, hi = np.nanpercentile(d, 2.5, axis=0), np.nanpercentile(d, 97.5, axis=0)
         out[v] = dict(seeds=len(data[v]), trials=sum(map(len, data[v])), **{
@@ -301,14 +284,13 @@ def _bold_best(rows, cols, values):
 
 def _table(header, rows):
     esc = lambda cells: "| " + " | ".join(c.replace("|", "\\|") for c in cells) + " |"  # "Grasp | ID"
-    lines = [esc(header), "|" + "---|" * len(header)] + [esc(r) for r in rows]
-    return "\n".join(lines)
+    return "\n".join([esc(header), "|" + "---|" * len(header)] + [esc(r) for r in rows])
 
 
 def config_table(task, models, summary):
     """Tables 3, 7, 8, 17, 19: per-configuration rows stacked per model, then a Total row."""
     stages = STAGES[task]
-    cond = ["drop_given_acquisition"] if task == "pickplace-orange" else []
+    cond = ["drop_given_acquisition"] if task == "pickplace-orange" else []     # Table 3's last column
     cname = "Position" if task == "pickplace-orange" else "Config."
     header = ["Model", cname] + [LABEL[s] + (" Score" if (task, s) in PARTIAL and s == "grasp" else "")
                                  for s in stages] + [LABEL[c] for c in cond]
@@ -318,7 +300,7 @@ def config_table(task, models, summary):
         for i, (c, pc) in enumerate(s["per_config"].items()):
             label = f"{cname.rstrip('.')} {c}" if re.fullmatch(r"-?\d+", c) else c
             rows.append([m if i == 0 else "", label] + [frac(pc, st) for st in stages] +
-                        ([pct(ratio(pc["totals"]["drop"], pc["totals"]["acquisition"]))] if cond else []))
+                        [pct(ratio(*(pc["totals"][k] for k in GIVEN[c]))) for c in cond])
         totals.append(["" if s["per_config"] else m, "Total"] + [frac(s, st, True) for st in stages] +
                       [pct(s[c]) for c in cond])
         vals.append([None, None] + [s["rates"][st] for st in stages] + [s[c] for c in cond])
@@ -330,8 +312,7 @@ def config_table(task, models, summary):
 def summary_table(task, models, summary):
     """Tables 18 and 20 layout (one row per model), with 95% intervals and the conditional metrics."""
     stages = STAGES[task]
-    extra = {"pickplace-orange": ["drop_given_acquisition"], "cloth-corner-box": ["grasp_given_id", "uncredited_placement"],
-             "cloth-corner-fold": ["grasp_given_id"], "pickplace-multicolor": []}[task]
+    extra = [e for e in list(GIVEN) + ["uncredited_placement"] if e in summary[models[0]][task]]
     header = ["Model", "n"] + [f"{LABEL[s]} (95% CI)" for s in stages] + [LABEL[e] for e in extra]
     rows, vals = [], []
     for m in models:
@@ -343,8 +324,7 @@ def summary_table(task, models, summary):
                 rows[-1].append(f"{num(s[e])}/{s['n']}")
                 vals[-1].append(s[e] / s["n"])
             else:
-                numer, den = (s["totals"][k] for k in (("drop", "acquisition") if e == "drop_given_acquisition"
-                                                       else ("grasp", "target_id")))
+                numer, den = (s["totals"][k] for k in GIVEN[e])
                 rows[-1].append(f"{pct(s[e])} ({num(numer)}/{num(den)}){ci_text(wilson(numer, den))}")
                 vals[-1].append(s[e])
     _bold_best(rows, {2 + j: st for j, st in enumerate(list(stages) + extra)}, vals)
@@ -370,9 +350,9 @@ def pair_table(stage, models, summary):
 def group_table(kind, models, summary):
     """Tables 5, 6, 15, 16: approach / grasp / wrong cube by familiarity or by position, models side by side."""
     stages, ss = STAGES["pickplace-multicolor"], [summary[m]["pickplace-multicolor"] for m in models]
-    names = {"by_familiarity": {"known": "Known", "unknown": "Unknown"}, "by_position": {"L": "Left", "R": "Right"}}[kind]
-    header = ["Cmd. color" if kind == "by_familiarity" else "Cmd. position"] + \
-             [f"{m} {LABEL[s]}" for m in models for s in stages]
+    title, names = {"by_familiarity": ("Cmd. color", {"known": "Known", "unknown": "Unknown"}),
+                    "by_position": ("Cmd. position", {"L": "Left", "R": "Right"})}[kind]
+    header = [title] + [f"{m} {LABEL[s]}" for m in models for s in stages]
     rows = [[gname] + [frac(s[kind].get(g), st) for s in ss for st in stages] for g, gname in names.items()]
     rows.append(["Total"] + [frac(s, st, True) for s in ss for st in stages])
     return _table(header, rows)
@@ -386,11 +366,12 @@ def render_markdown(summary):
             continue
         out.append(f"## {task}\n")
         if task == "pickplace-multicolor":
-            out += ["Target identification (approach), Table 4/13 layout:\n", pair_table("approach", models, summary), "",
-                    "Target acquisition (grasp), Table 4/14 layout:\n", pair_table("grasp", models, summary), "",
-                    "By colour familiarity (Table 5/15; known = orange, blue, black):\n",
-                    group_table("by_familiarity", models, summary), "",
-                    "By commanded-cube position (Table 6/16):\n", group_table("by_position", models, summary), ""]
+            for title, table, arg in (("Target identification (approach), Table 4/13 layout", pair_table, "approach"),
+                                      ("Target acquisition (grasp), Table 4/14 layout", pair_table, "grasp"),
+                                      ("By colour familiarity (Table 5/15; known = orange, blue, black)", group_table,
+                                       "by_familiarity"),
+                                      ("By commanded-cube position (Table 6/16)", group_table, "by_position")):
+                out += [f"{title}:\n", table(arg, models, summary), ""]
         else:
             out += [config_table(task, models, summary), ""]
         out += ["Totals with 95% intervals (Wilson; fractional for partial-credit stages) and conditional metrics:\n",
@@ -412,8 +393,7 @@ class OneLineParser(argparse.ArgumentParser):
 
 
 def write_json_atomic(obj, path):
-    """JSON through model.write_atomic, the project's one file writer (imported here: `report` needs no torch
-    until it writes)."""
+    """JSON through model.write_atomic, the project's one file writer (imported late: `report` needs no torch)."""
     from model import write_atomic
     os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
     write_atomic(path, json.dumps(obj, indent=2) + "\n")
@@ -446,15 +426,15 @@ def is_png(path):
 
 
 def check_output(prog, flag, path, what, own, force=False, inputs=(), folder=False):
-    """Refuse to write `path` when it is one of `inputs` (even with --force: an input is never overwritten), of the
-    wrong type (a folder for a file, or the reverse), or already holds something `own(path)` does not recognise
-    as `what` (unless --force)."""
+    """Refuse to write `path` when it is one of `inputs` (even with --force), a folder where a file is wanted (or the
+    reverse), or holds something `own(path)` does not recognise as `what` (unless --force)."""
     if path is None:
         return
     if any(os.path.realpath(path) == os.path.realpath(i) for i in inputs if i):
         refuse(f"{prog}: {flag} {path} is also an input of this command; write the output to another path")
     if os.path.exists(path) and os.path.isdir(path) != folder:
-        refuse(f"{prog}: {flag} {path} is a {'file' if folder else 'folder'}; give a {'folder' if folder else 'file'} path")
+        kinds = ("file", "folder") if folder else ("folder", "file")
+        refuse(f"{prog}: {flag} {path} is a {kinds[0]}; give a {kinds[1]} path")
     if os.path.exists(path) and not force and not own(path):
         refuse(f"{prog}: {flag} {path} already holds something other than {what}; pass --force to replace it, "
                f"or choose another path (nothing was written)")
@@ -471,15 +451,13 @@ class ExpertPolicy:
         import sim
         self.sim, self.chunk, self.experts = sim, chunk, {}
 
-    def start(self, worlds):
-        """A new group of episodes: one expert per world (the old ones, and their worlds, are released)."""
+    def start(self, worlds):                   # a new group of episodes: one expert per world (old ones released)
         self.experts = {id(w): self.sim.Expert(w) for w in worlds}
 
     def act(self, worlds, observations):
         return np.stack([self.experts[id(w)].chunk(self.chunk) for w in worlds])   # (B, C, 20)
 
-    def finished(self, world):
-        """The expert's plan has ended back at rest: nothing more can change, end the episode early."""
+    def finished(self, world):                 # the plan has ended back at rest: nothing more can change
         e = self.experts.get(id(world))
         return e is not None and e.done
 
@@ -498,24 +476,19 @@ class RestPolicy:
     def act(self, worlds, observations):
         return np.stack([self.chunk_] * len(worlds))
 
-    def finished(self, world):
-        return False
-
 
 class CheckpointPolicy:
-    """A train.py checkpoint folder: preprocessing exactly as data.TrainView builds training samples (primary in
-    slot 0, wrist in slot 1, slot 2 empty; proprio normalised with the checkpoint's statistics; the checkpoint's
-    domain id and tokenizer), then policy.Policy.generate_actions (model.py's one sampler, X-VLA's 10 steps,
-    guided if the checkpoint has a fusion module). One batched call for all worlds that re-plan at this step."""
+    """A train.py checkpoint folder. Inputs are built as data.TrainView builds training samples (primary in slot 0,
+    wrist in slot 1, slot 2 empty; proprio normalised with the checkpoint's statistics; its domain id, tokenizer),
+    actions by policy.Policy.generate_actions (X-VLA's 10 steps, guided if the checkpoint has a fusion module)."""
     needs_obs = True
 
     def __init__(self, ckpt, device="cpu", seed=0):
         import torch
         from policy import load_policy, make_tokenizer
-        self.torch = torch
+        self.torch, self.device = torch, torch.device(device)
         self.policy, self.config = load_policy(ckpt, device)
         self.cfg = self.policy.xvla.cfg
-        self.device = torch.device(device)
         data = self.config.get("data") or {}
         self.stats = self.config.get("norm_stats") or {k: data[k] for k in ("proprio_mean", "proprio_std") if k in data}
         if set(self.stats) != {"proprio_mean", "proprio_std"}:
@@ -530,8 +503,7 @@ class CheckpointPolicy:
         # render the toy world at the training data's size (then resized to S exactly as in training)
         self.render_size, index = self.cfg.image_size, os.path.join(str(data.get("data", "")), "index.json")
         if data.get("source_format") == "toy" and os.path.isfile(index):
-            with open(index, encoding="utf-8") as f:
-                self.render_size = int(json.load(f)["image_size"][0])
+            self.render_size = int(read_json(index)["image_size"][0])
 
     def reseed(self, seed):
         self.gen.manual_seed(int(seed))
@@ -544,53 +516,38 @@ class CheckpointPolicy:
         images[:, 0] = preprocess_images(np.stack([o["primary"] for o in observations]), S)
         if self.use_wrist:
             images[:, 1] = preprocess_images(np.stack([o["wrist"] for o in observations]), S)
-        mask = torch.tensor([[True, self.use_wrist, False]] * B)             # (B, V)
         proprio = np.stack([normalize_proprio(np.asarray(o["state_ee6d"], np.float32), self.stats)
                             for o in observations])
-        return {"images": images.to(self.device), "image_mask": mask.to(self.device),
-                "input_ids": self.tokenizer.encode_batch([o["instruction"] for o in observations],
-                                                         max_len=self.max_len).to(self.device),
-                "domain_id": torch.full((B,), self.domain_id, dtype=torch.long, device=self.device),
-                "proprio": torch.from_numpy(proprio).float().to(self.device)}
+        ids = self.tokenizer.encode_batch([o["instruction"] for o in observations], max_len=self.max_len)
+        batch = {"images": images, "image_mask": torch.tensor([[True, self.use_wrist, False]] * B),  # (B, V)
+                 "input_ids": ids, "domain_id": torch.full((B,), self.domain_id, dtype=torch.long),
+                 "proprio": torch.from_numpy(proprio).float()}
+        return {k: v.to(self.device) for k, v in batch.items()}
 
     def act(self, worlds, observations):
-        torch = self.torch
-        eps = torch.randn(len(observations), self.cfg.chunk, self.cfg.action_dim, generator=self.gen)
+        eps = self.torch.randn(len(observations), self.cfg.chunk, self.cfg.action_dim, generator=self.gen)
         a = self.policy.generate_actions(self.batch(observations), eps=eps.to(self.device))   # (B, C, 20)
         return a.float().cpu().numpy()
-
-    def finished(self, world):
-        return False
 
 
 def make_policy(args):
     if getattr(args, "threads", None):
         import torch
         torch.set_num_threads(args.threads)        # tiny models: 1 thread is ~20x faster than 2 on a busy 2-core box
-    if args.policy == "expert":
-        return ExpertPolicy()
-    if args.policy == "rest":
-        return RestPolicy()
-    if not args.ckpt:
-        refuse("eval.py: --ckpt DIR is required unless --policy expert or --policy rest is given.")
-    if not os.path.isdir(args.ckpt):
-        refuse(f"eval.py: --ckpt {args.ckpt!r} is not a checkpoint folder; train one with train.py first.")
-    return CheckpointPolicy(args.ckpt, args.device, args.seed)
+    stand_in = {"expert": ExpertPolicy, "rest": RestPolicy}.get(args.policy)
+    return stand_in() if stand_in else CheckpointPolicy(args.ckpt, args.device, args.seed)
 
 
 # ----------------------------------------------------------------------------------------------------------
 # Closed-loop rollouts in the toy world (sim.py; its World drives robot.py's Controller over EmulatedSO101)
 
 def trial_plan(task, trials=None, family="thesis"):
-    """The thesis's layouts (sim.eval_layouts) cycled: [(config, layout kwargs, trial number within config)].
-    Default = 4 trials per layout (§7.1: 16 single-colour, 48 multicolour, 16 per cloth task).
-    family="train-colours": every training-colour pair instead (multicolour; reproduce.py's learning check)."""
+    """sim.eval_layouts(task, family) cycled, 4 per layout by default (§7.1): [(config, layout kwargs, trial number
+    within config)]. family="train-colours": every training-colour pair (reproduce.py's learning check)."""
     import sim
     layouts = sim.eval_layouts(task, family)
     n = 4 * len(layouts) if trials is None else int(trials)
-    if n < 1:
-        raise ValueError(f"--trials {trials}: need at least one trial")
-    return [(layouts[i % len(layouts)][0], layouts[i % len(layouts)][1], i // len(layouts)) for i in range(n)]
+    return [(*layouts[i % len(layouts)], i // len(layouts)) for i in range(n)]
 
 
 @dataclass
@@ -609,49 +566,48 @@ class RolloutConfig:
 
 
 def run_group(task, policy, plan, group, seed, rc, model):
-    """Episodes plan[i] for i in group, in lockstep: every rc.replan control steps the worlds that need a chunk get
-    one from a single batched policy call, then every world executes one action per control step (robot.py's
-    Controller over the emulated bus, inside sim.World.step). An episode ends at its time limit or when the
-    policy says it is done. Returns (records, {trial index: [(t, primary uint8)]})."""
+    """Episodes plan[i] for i in group, in lockstep: the worlds that need a chunk get it from one batched policy
+    call, then each executes one action per control step (sim.World.step: robot.py's Controller over the emulated
+    bus) until its time limit or the policy's finished(). Returns (records, {trial index: [(t, primary uint8)]})."""
     import sim
-    if hasattr(policy, "reseed"):
-        policy.reseed(seed * 100003 + group[0])              # noise per group: same results for any --workers
+    seeds = [seed * 100003 + i for i in group]                # world seeds; the noise seed is per group, so
+    if hasattr(policy, "reseed"):                             # results are the same for any --workers
+        policy.reseed(seeds[0])
     worlds = []
-    for i in group:
-        w = sim.World(task, seed=seed * 100003 + i, image_size=rc.image_size, camera_jitter=rc.cam_jitter,
+    for i, s in zip(group, seeds):
+        w = sim.World(task, seed=s, image_size=rc.image_size, camera_jitter=rc.cam_jitter,
                       light=sim.Light(brightness=rc.light, colour_temp_k=rc.colour_temp))
-        w.reset(config=plan[i][0], seed=seed * 100003 + i, **plan[i][1])
+        w.reset(config=plan[i][0], seed=s, **plan[i][1])
         if rc.time_limit is not None:
             w.max_steps = int(round(rc.time_limit * w.control_hz))
         worlds.append(w)
     if hasattr(policy, "start"):
         policy.start(worlds)
+    finished = getattr(policy, "finished", lambda world: False)        # optional: the expert can end early
     frames, chunks, k_in, active = {}, [None] * len(group), [0] * len(group), list(range(len(group)))
     while active:
         need = [b for b in active if chunks[b] is None or k_in[b] >= rc.replan]
         if need:
             obs = [worlds[b].observe(annotations=False) if policy.needs_obs else None for b in need]
             out = policy.act([worlds[b] for b in need], obs)                   # (len(need), C, 20)
-            assert out.ndim == 3 and out.shape[0] == len(need) and out.shape[2] == 20, out.shape
-            assert out.shape[1] >= rc.replan, "cmd_sim checks --replan against the policy's chunk"
-            for j, b in enumerate(need):
-                chunks[b], k_in[b] = out[j], 0
+            assert out.shape[0] == len(need) and out.shape[1] >= rc.replan and out.shape[2] == 20, out.shape
+            for b, a in zip(need, out):
+                chunks[b], k_in[b] = a, 0
         for b in list(active):
             if group[b] < rc.film and worlds[b].t % rc.film_every == 0:
                 frames.setdefault(group[b], []).append((worlds[b].t, worlds[b].observe(False)["primary"]))
             worlds[b].step(chunks[b][k_in[b]])                                 # IK -> EMA -> bus, one control step
             k_in[b] += 1
-            if worlds[b].done or policy.finished(worlds[b]):
+            if worlds[b].done or finished(worlds[b]):
                 active.remove(b)
     records = []
-    for w, i in zip(worlds, group):
+    for w, i, s in zip(worlds, group, seeds):
         if i < rc.film:
             frames.setdefault(i, []).append((w.t, w.observe(annotations=False)["primary"]))
         rec = w.score(model=model, trial=plan[i][2])
-        ctl = getattr(getattr(w, "arm", None), "ctl", None)                    # sim.EmulatedArm's robot.Controller
-        rec.update(seed=int(seed * 100003 + i), steps=int(w.t), seconds=round(w.t / w.control_hz, 3),
-                   replan=int(rc.replan), light=float(rc.light), colour_temp=float(rc.colour_temp),
-                   cam_jitter=float(rc.cam_jitter))
+        rec.update(seed=int(s), steps=int(w.t), seconds=round(w.t / w.control_hz, 3), replan=int(rc.replan),
+                   light=float(rc.light), colour_temp=float(rc.colour_temp), cam_jitter=float(rc.cam_jitter))
+        ctl = getattr(w.arm, "ctl", None)                                      # sim.EmulatedArm's robot.Controller
         if ctl is not None:
             rec["ik_failures"] = int(ctl.stats["ik_failures"])
         records.append(rec)
@@ -673,18 +629,15 @@ def _worker_group(job):
 
 def rollout(task, policy, trials=None, seed=0, rc=None, model=None, on_group=None, progress=True, workers=1,
             make_policy_fn=None, **overrides):
-    """`trials` episodes of the evaluation layouts (trial_plan), in lockstep groups of rc.batch worlds, in this
-    process or spread over `workers` processes (each builds its own policy with make_policy_fn). Keyword overrides
-    set RolloutConfig fields; on_group(records) is called as each group ends. Returns (records in trial order,
-    filmstrip frames)."""
+    """`trials` episodes (trial_plan) in lockstep groups of rc.batch worlds, here or over `workers` processes (each
+    builds its policy with make_policy_fn). Keyword overrides set RolloutConfig fields; on_group(records) runs as
+    each group ends. Returns (records in trial order, filmstrip frames)."""
+    from tqdm import tqdm
     rc = replace(rc or RolloutConfig(), **overrides)
     plan = trial_plan(task, trials, rc.layouts)
     model = model or policy.name
     groups = [list(range(g, min(g + rc.batch, len(plan)))) for g in range(0, len(plan), rc.batch)]
-    records, frames, bar, pool = [], {}, None, None
-    if progress:
-        from tqdm import tqdm
-        bar = tqdm(total=len(plan), desc=f"{model} {task}", unit="trial", file=sys.stderr)
+    records, frames, pool = [], {}, None
     if workers > 1:
         import multiprocessing as mp
         import torch
@@ -694,19 +647,17 @@ def rollout(task, policy, trials=None, seed=0, rc=None, model=None, on_group=Non
     else:
         results = (run_group(task, policy, plan, g, seed, rc, model) for g in groups)
     try:
-        for recs, fr in results:                                               # groups finish in trial order
-            frames.update(fr)
-            records += recs
-            if on_group is not None:
-                on_group(recs)                                                 # written as soon as its group ends
-            if bar is not None:
+        with tqdm(total=len(plan), desc=f"{model} {task}", unit="trial", file=sys.stderr, disable=not progress) as bar:
+            for recs, fr in results:                                           # groups finish in trial order
+                frames.update(fr)
+                records += recs
+                if on_group is not None:
+                    on_group(recs)                                             # written as soon as its group ends
                 bar.update(len(recs))
     finally:
         if pool is not None:
             pool.close()
             pool.join()
-        if bar is not None:
-            bar.close()
     return records, frames
 
 
@@ -717,7 +668,7 @@ def filmstrip(frames, records, path, columns=8):
     from model import write_atomic
     rows = sorted(frames)
     if not rows:
-        return None
+        return
     h, w = frames[rows[0]][0][1].shape[:2]
     cap, columns = 12, min(columns, max(len(frames[i]) for i in rows))
     sheet = Image.new("RGB", (columns * w, len(rows) * (h + cap)), (255, 255, 255))
@@ -734,7 +685,6 @@ def filmstrip(frames, records, path, columns=8):
     sheet.save(buf, format="PNG")
     os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
     write_atomic(path, buf.getvalue())
-    return path
 
 
 def sweep_points(args, base):
@@ -763,7 +713,7 @@ def cmd_sim(args):
 
     def write(recs):                                                           # one line per finished trial
         for rec in recs:
-            if args.ckpt and args.policy == "ckpt":
+            if args.policy == "ckpt":                                          # check_args: --ckpt is given
                 rec["ckpt"] = os.path.abspath(args.ckpt)
             lines.append(json.dumps(rec) + "\n")
         write_atomic(args.out, old + "".join(lines).encode("utf-8"))
@@ -823,29 +773,24 @@ class V4L2Camera:
                                      options={"video_size": f"{width}x{height}", "framerate": str(fps)})
         except Exception as e:  # av raises its own error classes per platform
             refuse(f"eval.py robot: cannot open camera {device!r} ({e}); check `v4l2-ctl --list-devices`")
-        self.latest, self.stop, self.err, self.lock = None, False, None, threading.Lock()
+        self.latest, self.stop, self.err, self.ready = None, False, None, threading.Event()
         threading.Thread(target=self._loop, daemon=True).start()
 
     def _loop(self):
         try:
             for frame in self.container.decode(video=0):
-                img = frame.to_ndarray(format="rgb24")
-                with self.lock:
-                    self.latest = img
+                self.latest = frame.to_ndarray(format="rgb24")      # a new array per frame: swapped, never mutated
+                self.ready.set()
                 if self.stop:
                     break
         except Exception as e:                  # reported by read(): a camera lost mid-trial must not hang it
             self.err = e
+            self.ready.set()
 
     def read(self, timeout_s=2.0):
-        import time
-        t0 = time.monotonic()
-        while self.latest is None:
-            if self.err is not None or time.monotonic() - t0 > timeout_s:
-                raise RuntimeError(f"camera gave no frame in {timeout_s} s ({self.err})")
-            time.sleep(0.01)
-        with self.lock:
-            return self.latest.copy()
+        if not self.ready.wait(timeout_s) or self.latest is None:
+            raise RuntimeError(f"camera gave no frame in {timeout_s} s ({self.err})")
+        return self.latest.copy()
 
     def close(self):
         self.stop = True
@@ -874,8 +819,6 @@ def upsample_chunk(chunk, factor):
     target to the next (ee6d_to_pose re-orthonormalises rot6d), gripper held. The thesis runs the arm smoothly with
     an EMA (§9); ticking 4x per 7.5 Hz action keeps each servo step small."""
     chunk = np.asarray(chunk, dtype=np.float64)
-    if factor <= 1:
-        return chunk
     nxt = np.concatenate([chunk[1:], chunk[-1:]])
     s = (np.arange(factor) / factor)[None, :, None]                           # (1, f, 1)
     out = chunk[:, None] + s * (nxt - chunk)[:, None]                         # (C, f, 20)
@@ -908,48 +851,29 @@ def score_prompt(task, input_fn):
 
 
 def cmd_robot(args, input_fn=input, print_fn=print):
-    """Trials on the arm: for each planned trial the operator sets the scene up, the policy runs closed loop for
-    the time limit (Ctrl-C ends a trial early), the operator scores each stage on the scene as the policy left it
-    (the arm holds its pose), the arm drives back to its start pose and the record is appended at once. Torque is
-    switched off on every exit path (robot.SO101 context), after the arm is back at its start pose.
-    --dry-run opens the bus read-only (robot.SO101 dry_run): it reads, compares the servos' registers with the
-    calibration and reports what a real run would write, computes every goal and prints it -- and sends nothing
-    that changes a servo (no EEPROM write, no Goal_Position, no torque change)."""
+    """Trials on the arm: the operator sets each scene up, the policy runs closed loop for the time limit (Ctrl-C
+    ends a trial early), the operator scores each stage on the scene as it was left (the arm holds its pose), the
+    arm drives back to its start pose, the record is appended at once; torque goes off on every exit (robot.SO101).
+    --dry-run: the bus is read-only (robot.SO101 dry_run); it reports the register writes a real run would make,
+    prints every goal and sends nothing that changes a servo (no EEPROM write, no Goal_Position, no torque change)."""
     import robot
     import sim
-    if args.task not in sim.TASKS:
-        refuse(f"eval.py robot: unknown --task {args.task!r}; choose one of {', '.join(sim.TASKS)}.")
-    for flag, v, ok in (("--replan", args.replan, args.replan >= 1),
-                        ("--control-hz", args.control_hz, args.control_hz > 0),
-                        ("--trials", args.trials, args.trials is None or args.trials >= 1),
-                        ("--time-limit", args.time_limit, args.time_limit is None or args.time_limit > 0),
-                        ("--home-seconds", args.home_seconds, args.home_seconds >= 0)):
-        if not ok:
-            refuse(f"eval.py robot: {flag} {v} is out of range (--replan, --trials >= 1; --control-hz, --time-limit "
-                     f"> 0; --home-seconds >= 0).")
+    check_args(args)
     policy = make_policy(args)
-    if policy.name == "expert":
-        refuse("eval.py robot: the scripted expert needs the toy world's true state; use --ckpt or --policy rest.")
-    emu = None
-    if args.port == "emulated":
-        emu = robot.EmulatedSO101()
-        port, cal = emu, robot.DEFAULT_CALIBRATION
-    else:
-        if not args.calibration:
-            refuse("eval.py robot: a real arm needs --calibration FILE (python robot.py calibrate writes one).")
-        try:
-            port, cal = args.port, robot.load_calibration(args.calibration)
-        except robot.CalibrationError as e:
-            refuse(f"eval.py robot: {e}")
-    out = args.out or os.path.join("runs", "eval", f"{args.name or policy.name}_{args.task}_robot.jsonl")
-    os.makedirs(os.path.dirname(os.path.abspath(out)), exist_ok=True)
+    emu = robot.EmulatedSO101() if args.port == "emulated" else None
+    try:
+        cal = robot.DEFAULT_CALIBRATION if emu is not None else robot.load_calibration(args.calibration)
+    except robot.CalibrationError as e:
+        refuse(f"eval.py robot: {e}")
+    os.makedirs(os.path.dirname(os.path.abspath(args.out)), exist_ok=True)
     cams = open_cameras(args.cameras)
     hz = float(args.control_hz)
     factor = max(1, int(round(hz / 7.5)))                                      # data rate 7.5 Hz (§7.2)
     limit = args.time_limit or sim.EPISODE_SECONDS[args.task]
+    advance = emu.advance if emu is not None else None                         # emulator: simulated clock
     written = 0
     try:                                      # the arm session; SO101's exit switches torque off on any path
-        with robot.SO101(robot.FeetechBus(port), cal, dry_run=args.dry_run) as arm:
+        with robot.SO101(robot.FeetechBus(args.port if emu is None else emu), cal, dry_run=args.dry_run) as arm:
             writes = arm.connect()
             if args.dry_run:                                                       # report; the bus is read-only
                 for sid, name, reg, now, want in writes:
@@ -964,25 +888,21 @@ def cmd_robot(args, input_fn=input, print_fn=print):
                     return raw
                 arm.write_goal_raw = dry_write
             ctl = robot.Controller(arm, robot.ControlConfig(fps=hz))
-            advance = emu.advance if emu is not None else None                     # emulator: simulated clock
-            with open(out, "a", encoding="utf-8") as f:
+            with open(args.out, "a", encoding="utf-8") as f:
                 try:
                     for cfg, kw, k in trial_plan(args.task, args.trials):
-                        colour = kw.get("commanded", "orange")
-                        instruction = sim.INSTRUCTIONS[args.task].format(color=colour)
+                        instruction = sim.INSTRUCTIONS[args.task].format(color=kw.get("commanded", "orange"))
                         where = (f"{kw['commanded']} cube on the {kw['side']} (image left = robot's right), "
                                  f"{kw['distractor']} cube on the other side" if "commanded" in kw else f"layout {cfg}")
-                        a = ask(input_fn, f"trial {k} of config {cfg}: set up {where}; ENTER = run, s = skip: ",
-                                ("", "s"))
-                        if a == "s":
+                        if ask(input_fn, f"trial {k} of config {cfg}: set up {where}; ENTER = run, s = skip: ",
+                               ("", "s")) == "s":
                             continue
                         ctl.reset()
                         start = ctl.observe()["ee6d"]
                         t_run, steps = 0.0, 0
                         try:
                             while t_run < limit:
-                                state = np.zeros(20, np.float32)
-                                state[:10] = ctl.observe()["ee6d"]
+                                state = np.concatenate([ctl.observe()["ee6d"], np.zeros(10)]).astype(np.float32)
                                 obs = dict(primary=cams["primary"].read(), wrist=cams["wrist"].read(), state_ee6d=state,
                                            instruction=instruction)
                                 chunk = policy.act([None], [obs])[0][:args.replan]                     # (k, 20)
@@ -992,9 +912,8 @@ def cmd_robot(args, input_fn=input, print_fn=print):
                                 steps += -(-len(res) // factor)
                         except KeyboardInterrupt:
                             print_fn("  trial stopped by the operator")
-                        rec = dict(model=args.name or policy.name, task=args.task, config=cfg, trial=int(k))
-                        if "commanded" in kw:
-                            rec.update(commanded=kw["commanded"], distractor=kw["distractor"], side=kw["side"])
+                        rec = dict(model=args.name or policy.name, task=args.task, config=cfg, trial=int(k),
+                                   **{key: kw[key] for key in ("commanded", "distractor", "side") if key in kw})
                         try:                                          # the arm holds the final scene while it is scored
                             rec.update(score_prompt(args.task, input_fn))
                         finally:                                  # then (also on q) back to the start pose, torque on
@@ -1005,35 +924,29 @@ def cmd_robot(args, input_fn=input, print_fn=print):
                         f.write(json.dumps(rec) + "\n")
                         f.flush()
                         written += 1
-                except KeyboardInterrupt:
-                    print_fn("stopped by the operator; torque goes off, the trials scored so far are kept")
-                except EOFError:
-                    print_fn("operator input ended; torque goes off, the trials scored so far are kept")
+                except (KeyboardInterrupt, EOFError) as e:
+                    print_fn(("operator input ended" if isinstance(e, EOFError) else "stopped by the operator") +
+                             "; torque goes off, the trials scored so far are kept")
     except (robot.BusError, robot.SafetyStop) as e:                           # one line, not a traceback
+        refuse(f"eval.py robot: the arm stopped ({e}); {written} trial(s) appended to {args.out}")
+    finally:
         for c in cams.values():
             c.close()
-        refuse(f"eval.py robot: the arm stopped ({e}); {written} trial(s) appended to {out}")
-    for c in cams.values():
-        c.close()
-    print_fn(f"{written} trial(s) appended to {out}")
-    return out, emu
+    print_fn(f"{written} trial(s) appended to {args.out}")
+    return args.out, emu
 
 
 # ----------------------------------------------------------------------------------------------------------
 # Offline: validation losses on held-out episodes (Tables 2, 11, 12)
 
 def cmd_offline(args):
-    """Position / orientation / gripper (+ guidance, for checkpoints with decoders) losses of a checkpoint on
-    held-out episodes, with the checkpoint's own normalisation statistics and fixed flow-matching noise
-    (policy.evaluate, as train.py validates), so numbers are comparable between checkpoints."""
+    """Position / orientation / gripper (+ guidance, with decoders) losses of a checkpoint on held-out episodes with
+    its own normalisation statistics and fixed flow-matching noise (policy.evaluate, as train.py validates)."""
     import torch
     from data import DataConfig, TrainView, open_dataset
     from policy import load_policy, evaluate, Teachers, oracle_classes
     from torch.utils.data import DataLoader
-    if not os.path.isdir(args.ckpt):
-        refuse(f"eval.py offline: --ckpt {args.ckpt!r} is not a checkpoint folder.")
-    if not os.path.isdir(args.data):
-        refuse(f"eval.py offline: --data {args.data!r} is not a dataset folder (toy or LeRobot).")
+    check_args(args)
     torch.set_num_threads(args.threads)
     policy, config = load_policy(args.ckpt, args.device)
     conf = config.get("data") or {}
@@ -1046,20 +959,15 @@ def cmd_offline(args):
         episodes = [index[i] for i in conf["val_episodes"] if i in index]     # the run's own held-out split
     else:
         episodes = list(range(ds.num_episodes))                               # another dataset: all of it is held out
-    mcfg = policy.xvla.cfg
-    dcfg = DataConfig(image_size=mcfg.image_size, chunk=mcfg.chunk, max_len=int(conf.get("max_len", 50)),
-                      gripper_threshold=conf.get("gripper_threshold") if same else None,
-                      primary_camera=conf.get("primary_camera") if same else None,
-                      wrist_camera=conf.get("wrist_camera") if same else None)
+    mcfg, dev = policy.xvla.cfg, torch.device(args.device)
+    own = {k: conf.get(k) if same else None for k in ("gripper_threshold", "primary_camera", "wrist_camera")}
+    dcfg = DataConfig(image_size=mcfg.image_size, chunk=mcfg.chunk, max_len=int(conf.get("max_len", 50)), **own)
     stats = config.get("norm_stats") or {k: conf[k] for k in ("proprio_mean", "proprio_std")}
-    view = TrainView(ds, dcfg, episodes, stats=stats)
-    loader = DataLoader(view, batch_size=args.batch_size, shuffle=False, num_workers=0)
-    teachers = None
-    if len(policy.decoders):                             # oracle_classes: the class count the decoder was distilled with
-        teachers = Teachers(policy.decoders, args.dino_weights, args.cedirnet_maps, num_classes=oracle_classes(config),
-                            device=torch.device(args.device))
+    loader = DataLoader(TrainView(ds, dcfg, episodes, stats=stats), batch_size=args.batch_size, shuffle=False)
+    teachers = (Teachers(policy.decoders, args.dino_weights, args.cedirnet_maps, num_classes=oracle_classes(config),
+                         device=dev) if len(policy.decoders) else None)   # the classes the decoder was distilled on
     domain_id = int(config.get("domain_id", mcfg.num_domains - 1))
-    res = evaluate(policy, loader, teachers, torch.device(args.device), domain_id, args.max_batches or 10 ** 9,
+    res = evaluate(policy, loader, teachers, dev, domain_id, args.max_batches or 10 ** 9,
                    int(config.get("train", {}).get("seed", 0)))
     res.update(checkpoint=os.path.abspath(args.ckpt), data=os.path.abspath(args.data), episodes=len(episodes),
                split="held-out (the run's val split)" if (args.episodes == "val" and same) else "all episodes")
@@ -1079,7 +987,9 @@ def cmd_offline(args):
 def cmd_report(args):
     check_args(args)
     warn = lambda msg: print(f"eval.py: {msg}", file=sys.stderr)
-    trials, problems = read_trials(args.trials, warn=warn)
+    trials, problems = read_trials(args.trials)
+    for p in problems:
+        warn(p)
     bad = sum(1 for p in problems if p.endswith("line skipped"))
     if bad:
         warn(f"{bad} malformed line(s) skipped; {len(trials)} trial(s) counted")
@@ -1110,12 +1020,12 @@ def check_args(args):
         v = getattr(args, k, None)
         for x in (v if isinstance(v, list) else [] if v is None else [v]):
             if not lo <= x <= hi:
-                refuse(f"{p}: --{k.replace('_', '-')} {x:g} is out of range; give a number "
+                refuse(f"{p}: --{k.replace('_', '-')} {x} is out of range; give a number "
                        + (f"of at least {lo:g}" if hi == math.inf else f"from {lo:g} to {hi:g}"))
-    for flag in ("ckpt", "data"):
+    for flag, what in (("ckpt", "train.py checkpoint"), ("data", "dataset")):
         path = getattr(args, flag, None)
         if path is not None and not os.path.isdir(path):
-            refuse(f"{p}: --{flag} {path} is not a folder; pass a {'train.py checkpoint' if flag == 'ckpt' else 'dataset'} folder")
+            refuse(f"{p}: --{flag} {path} is not a folder; pass a {what} folder")
     for flag in ("calibration", "dino_weights", "cedirnet_maps"):
         path = getattr(args, flag, None)
         if path is not None and not os.path.exists(path):
@@ -1145,8 +1055,11 @@ def check_args(args):
             camera_specs(args.cameras)
             if args.port != "emulated" and args.port.startswith("/dev/") and not os.path.exists(args.port):
                 refuse(f"{p}: --port {args.port} does not exist; is the arm plugged in (ls /dev/ttyACM* /dev/ttyUSB*)?")
+            if args.port != "emulated" and not args.calibration:
+                refuse(f"{p}: a real arm needs --calibration FILE (python robot.py calibrate writes one).")
         name = args.name or (args.policy if args.policy != "ckpt" else os.path.basename(os.path.normpath(args.ckpt)))
-        args.out = args.out or os.path.join("runs", "eval", f"{name}_{args.task}{'_robot' * (args.cmd == 'robot')}.jsonl")
+        suffix = "_robot" if args.cmd == "robot" else ""
+        args.out = args.out or os.path.join("runs", "eval", f"{name}_{args.task}{suffix}.jsonl")
         check_output(p, "--out", args.out, "a trial log", is_trial_log, force, [args.ckpt])
         if args.cmd == "sim" and os.path.exists(args.out) and not (args.append or force):
             refuse(f"{p}: {args.out} exists; pass --append to add to it, --force to replace it, or --out another file")
@@ -1155,8 +1068,8 @@ def check_args(args):
         for *_, film in sweep_points(args, "x"):
             check_output(p, "--filmstrip", film, "a PNG image", is_png, force, [args.ckpt, args.out, args.json])
     if args.cmd == "offline":
-        check_output(p, "--json", args.json, "eval.py offline numbers", lambda q: "position_loss" in (read_json(q) or {}),
-                     force, [args.ckpt, args.data])
+        check_output(p, "--json", args.json, "eval.py offline numbers",
+                     lambda q: "position_loss" in (read_json(q) or {}), force, [args.ckpt, args.data])
 
 
 def build_parser():
@@ -1164,7 +1077,7 @@ def build_parser():
     sub = ap.add_subparsers(dest="cmd", required=True, parser_class=OneLineParser)
     r = sub.add_parser("report", help="thesis-style tables from trial JSONL files")
     r.add_argument("trials", nargs="+", help="JSONL trial logs; several files/models are shown side by side")
-    r.add_argument("--json", default=None, help="also write the {model: {task: summary}} JSON (docs/conventions.md)")
+    r.add_argument("--json", help="also write the {model: {task: summary}} JSON (docs/conventions.md)")
     r.add_argument("--force", action="store_true", help="replace a --json file that is not an eval.py summary")
     r.set_defaults(func=cmd_report)
 
@@ -1172,21 +1085,21 @@ def build_parser():
     r = sub.add_parser("robot", help="the same loop on a real SO-101, the operator scores each stage")
     o = sub.add_parser("offline", help="validation losses per component on held-out episodes (Tables 2, 11, 12)")
     for p, cmd in ((s, "sim"), (r, "robot")):
-        p.add_argument("--ckpt", default=None, help="train.py checkpoint folder (not needed with --policy expert|rest)")
+        p.add_argument("--ckpt", help="train.py checkpoint folder (not needed with --policy expert|rest)")
         p.add_argument("--task", required=True, choices=TASKS, help="which thesis task (instruction, layouts, stages)")
         p.add_argument("--trials", type=int, default=None,
-                       help="total trials, cycled over the layouts (default 4 per layout, as the thesis: 16 / 48 / 16 / 16)")
+                       help="trials in all, cycled over the layouts (default 4 per layout: the thesis's 16/48/16/16)")
         p.add_argument("--replan", type=int, default=30,
                        help="actions executed per policy call (X-VLA/LeRobot n_action_steps = 30: the whole chunk)")
         p.add_argument("--time-limit", type=float, default=None,
                        help="seconds per episode (default sim.EPISODE_SECONDS, the Table 1 average durations)")
         p.add_argument("--seed", type=int, default=0, help="world jitter and flow-matching noise seed")
-        p.add_argument("--name", default=None, help="model name in the records (default: checkpoint folder name)")
+        p.add_argument("--name", help="model name in the records (default: checkpoint folder name)")
         p.add_argument("--force", action="store_true", help="write --out (and --json, --filmstrip) even over a file "
                                                             "of another kind; sim: replace an existing --out")
     for p in (s, r, o):
         p.add_argument("--device", default="cpu", help="torch device for the policy (cpu, cuda)")
-        p.add_argument("--threads", type=int, default=1, help="torch CPU threads (tiny presets run best on 1; raise for full)")
+        p.add_argument("--threads", type=int, default=1, help="torch CPU threads (tiny runs best on 1; raise for full)")
     s.add_argument("--policy", default="ckpt", choices=("ckpt", "expert", "rest"),
                    help="expert / rest: stand-ins without a checkpoint (upper and lower reference)")
     s.add_argument("--layouts", default="thesis", choices=("thesis", "train-colours"),
@@ -1202,16 +1115,16 @@ def build_parser():
     s.add_argument("--workers", type=int, default=1,
                    help="processes, each stepping its own groups of --batch worlds (results do not depend on it)")
     s.add_argument("--batch", type=int, default=16, help="worlds stepped in lockstep; one policy call per re-plan")
-    s.add_argument("--out", default=None, help="trial JSONL (default runs/eval/NAME_TASK.jsonl)")
+    s.add_argument("--out", help="trial JSONL (default runs/eval/NAME_TASK.jsonl)")
     s.add_argument("--append", action="store_true", help="add to an existing --out trial log instead of refusing")
-    s.add_argument("--json", default=None, help="also write the report's JSON summary here")
-    s.add_argument("--filmstrip", default=None, help="PNG of the first --film-trials rollouts")
+    s.add_argument("--json", help="also write the report's JSON summary here")
+    s.add_argument("--filmstrip", help="PNG of the first --film-trials rollouts")
     s.add_argument("--film-trials", type=int, default=4, help="how many trials the filmstrip shows")
     s.set_defaults(func=cmd_sim)
 
     r.add_argument("--policy", default="ckpt", choices=("ckpt", "rest"), help="rest: hold the start pose (checks)")
-    r.add_argument("--port", required=True, help="serial device (e.g. /dev/ttyACM0), or 'emulated' (robot.EmulatedSO101)")
-    r.add_argument("--calibration", default=None, help="LeRobot calibration JSON of the arm (robot.py calibrate)")
+    r.add_argument("--port", required=True, help="serial device (/dev/ttyACM0...) or 'emulated' (robot.EmulatedSO101)")
+    r.add_argument("--calibration", help="LeRobot calibration JSON of the arm (robot.py calibrate)")
     r.add_argument("--cameras", nargs="+", default=["primary=fake", "wrist=fake"],
                    help="primary=/dev/videoN wrist=/dev/videoM (PyAV v4l2), or =fake for a test pattern")
     r.add_argument("--dry-run", action="store_true",
@@ -1221,7 +1134,7 @@ def build_parser():
                    help="controller rate; actions (7.5 Hz) are interpolated to it (30 Hz = LeRobot's loop)")
     r.add_argument("--home-seconds", type=float, default=3.0,
                    help="after each trial the arm is driven back to its start pose for this long")
-    r.add_argument("--out", default=None, help="trial JSONL (appended; default runs/eval/NAME_TASK_robot.jsonl)")
+    r.add_argument("--out", help="trial JSONL (appended; default runs/eval/NAME_TASK_robot.jsonl)")
     r.set_defaults(func=cmd_robot)
 
     o.add_argument("--ckpt", required=True, help="train.py checkpoint folder")
@@ -1229,10 +1142,10 @@ def build_parser():
     o.add_argument("--episodes", default="val", choices=("val", "all"),
                    help="val: the run's held-out split when --data is its training data; all: every episode")
     o.add_argument("--batch-size", type=int, default=16, help="evaluation batch")
-    o.add_argument("--max-batches", type=int, default=None, help="stop after this many batches (quick looks)")
-    o.add_argument("--dino-weights", default=None, help="DINOv2 ViT-B/14 weights for the dino guidance loss")
-    o.add_argument("--cedirnet-maps", default=None, help="precomputed CeDiRNet maps for the cedirnet guidance loss")
-    o.add_argument("--json", default=None, help="also write the numbers here")
+    o.add_argument("--max-batches", type=int, help="stop after this many batches (quick looks)")
+    o.add_argument("--dino-weights", help="DINOv2 ViT-B/14 weights for the dino guidance loss")
+    o.add_argument("--cedirnet-maps", help="precomputed CeDiRNet maps for the cedirnet guidance loss")
+    o.add_argument("--json", help="also write the numbers here")
     o.add_argument("--force", action="store_true", help="replace a --json file that eval.py offline did not write")
     o.set_defaults(func=cmd_offline)
     return ap
@@ -1240,8 +1153,7 @@ def build_parser():
 
 def main(argv=None):
     args = build_parser().parse_args(argv)
-    check_args(args)
-    return args.func(args)
+    return args.func(args)                                  # each command first runs check_args
 
 
 if __name__ == "__main__":
