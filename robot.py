@@ -822,19 +822,16 @@ _C[..., 2:] = _O[..., 2:]
 _LEVI_CIVITA = np.zeros((3, 3, 3))                                   # (a x b)_i = eps_ijk a_j b_k
 _LEVI_CIVITA[[0, 1, 2], [1, 2, 0], [2, 0, 1]] = 1.0                  # even permutations of (0, 1, 2)
 _LEVI_CIVITA[[0, 2, 1], [2, 1, 0], [1, 0, 2]] = -1.0                 # odd ones
-_EYE5 = np.eye(5)
 
 
 def fk_chain(q):
-    """q (N, 5) -> T_ee (N, 4, 4), joint axes z (N, 5, 3) and joint origins o (N, 5, 3), all in base_link.
-    Joint frame F_i = F_{i-1} . O_i . Rz(q_i): every URDF joint turns about its own z (axis 0 0 1)."""
-    c, s = np.cos(q)[..., None, None], np.sin(q)[..., None, None]    # (N, 5, 1, 1)
-    M = c * _A + s * _B + _C                                          # (N, 5, 4, 4) = O_i . Rz(q_i)
-    F = np.empty_like(M)                                              # (N, 5, 4, 4) joint frames
-    F[:, 0] = M[:, 0]
-    for i in range(1, 5):
-        F[:, i] = F[:, i - 1] @ M[:, i]
-    return F[:, 4] @ _O_EE, F[:, :, :3, 2], F[:, :, :3, 3]
+    """q (N, 5) or (5,) -> T_ee (N, 4, 4), joint axes z (N, 5, 3), joint origins o (N, 5, 3) in base_link (no N for one
+    q). Joint frame F_i = F_{i-1} . O_i . Rz(q_i): every URDF joint turns about its own z (axis 0 0 1)."""
+    F = np.cos(q)[..., None, None] * _A + np.sin(q)[..., None, None] * _B + _C  # (..., 5, 4, 4) = O_i . Rz(q_i)
+    Fj = F if q.ndim == 1 else F.swapaxes(0, 1)                      # (5, N, 4, 4) view: joint axis first
+    for i in range(1, 5):                                             # in place, joint frames F_i
+        Fj[i] = Fj[i - 1] @ Fj[i]
+    return Fj[4] @ _O_EE, F[..., :3, 2], F[..., :3, 3]
 
 
 def fk(q):
@@ -842,7 +839,7 @@ def fk(q):
     q = np.asarray(q, dtype=np.float64)
     if q.shape[-1] != 5:
         raise ValueError(f"fk expects 5 arm joint angles in radians ({', '.join(JOINT_NAMES)}), got shape {q.shape}")
-    return fk_chain(q.reshape(-1, 5))[0].reshape(q.shape[:-1] + (4, 4))
+    return fk_chain(q.reshape(-1, 5) if q.ndim > 2 else q)[0].reshape(q.shape[:-1] + (4, 4))
 
 
 def rot6d_to_matrix(v):
@@ -905,8 +902,8 @@ def _log_so3(R):
     else:                                                            # near pi: (R + I) / 2 = axis axis^T
         B = (R + np.eye(3)) / 2.0
         j = int(np.argmax(np.diag(B)))
-        return ang * B[:, j] / math.sqrt(max(B[j, j], 1e-300)), ang
-    return np.array([(h - f) * k, (c - g) * k, (d - b) * k]), ang
+        return (ang * B[:, j] / math.sqrt(max(B[j, j], 1e-300))).tolist(), ang
+    return [(h - f) * k, (c - g) * k, (d - b) * k], ang
 
 
 def _lm(q, p_t, R_t, w, pos_tol, rot_tol, max_iters, lo, hi):
@@ -916,41 +913,44 @@ def _lm(q, p_t, R_t, w, pos_tol, rot_tol, max_iters, lo, hi):
     that does not lower |e|^2 is rejected and lam grows (classic LM; the damping makes it DLS). Stops well inside
     the tolerance (a tenth: the answer does not sit at its edge; quadratic convergence makes that about one step
     more), or when no decrease is possible (a limit, an infeasible orientation, an unreachable target)."""
-    J = np.empty((6, 5))                                             # preallocated, refilled every iteration
+    box = list(zip(lo.tolist(), hi.tolist()))                        # the limits as floats, for the check below
 
-    def residual(q):
-        T, z, o = fk_chain(q[None])
-        p = T[0, :3, 3]
-        r, ang = _log_so3(R_t @ T[0, :3, :3].T)                     # rotation still to go
-        return np.concatenate([p_t - p, w * r]), ang, z[0], p - o[0]  # e (6,), angle, axes (5, 3), levers (5, 3)
+    def residual(q):                                                 # -> e, |e|^2, |p* - p|, angle, axes, p - o_n
+        T, z, o = fk_chain(q)                                        # (4, 4), axes (5, 3), origins (5, 3)
+        r, ang = _log_so3(R_t.dot(T[:3, :3].T))                     # rotation still to go
+        ex, ey, ez = (p_t - T[:3, 3]).tolist()
+        e = np.array([ex, ey, ez, w * r[0], w * r[1], w * r[2]])    # (6,) [p* - p ; w log(R* R^T)], |w r| = w ang
+        return e, ex * ex + ey * ey + ez * ez + (w * ang) ** 2, math.hypot(ex, ey, ez), ang, z, T[:3, 3] - o
 
     q = np.minimum(np.maximum(q, lo), hi)
-    e, ang, z, d = residual(q)
-    E, lam, it = float(e @ e), 1e-3, 0
-    while (float(e[:3] @ e[:3]) >= (0.1 * pos_tol) ** 2 or ang >= 0.1 * rot_tol) and it < max_iters:
+    e, E, pe, ang, z, d = residual(q)
+    lam, it = 1e-4, 0
+    while (pe >= 0.1 * pos_tol or ang >= 0.1 * rot_tol) and it < max_iters:
         it += 1
-        J[:3] = np.einsum("ijk,nj,nk->in", _LEVI_CIVITA, z, d)       # column n: z_n x (p - o_n)
-        J[3:] = w * z.T                                              # column n: w z_n
-        g = e @ J                                                    # J^T e (5,)
+        J = np.concatenate([np.einsum("ijk,nj,nk->in", _LEVI_CIVITA, z, d), w * z.T])  # (6, 5) columns as above
+        g = e.dot(J)                                                 # J^T e (5,)
         # a joint resting on a limit whose descent direction points outward is frozen (its column zeroed), so the
         # others still move instead of the whole step being distorted by clipping
-        free = ~(((q <= lo) & (g < 0)) | ((q >= hi) & (g > 0)))
-        Jf = J * free
-        dq = np.linalg.solve(Jf.T @ Jf + lam * _EYE5, g * free)     # (5,)
+        if any(v <= a or v >= b for v, (a, b) in zip(q.tolist(), box)):     # (plain floats: cheaper here)
+            free = ~(((q <= lo) & (g < 0)) | ((q >= hi) & (g > 0)))
+            J *= free
+            g *= free
+        H = J.T.dot(J)
+        H.flat[::6] += lam                                           # J^T J + lam I
+        dq = np.linalg.solve(H, g)                                   # (5,)
         q_new = np.minimum(np.maximum(q + dq, lo), hi)
-        e_new, ang_new, z_new, d_new = residual(q_new)
-        E_new = float(e_new @ e_new)
+        e_new, E_new, pe_new, ang_new, z_new, d_new = residual(q_new)
         if E_new < E:
             # no real decrease left: 1e-7 rad is far below one servo step (1.5e-3 rad), 1e-10 relative is noise
-            stalled = E_new > (1.0 - 1e-10) * E or float(np.abs(dq).max()) < 1e-7
-            q, e, ang, z, d, E, lam = q_new, e_new, ang_new, z_new, d_new, E_new, max(lam * 0.3, 1e-9)
+            stalled = E_new > (1.0 - 1e-10) * E or max(map(abs, dq.tolist())) < 1e-7
+            q, e, E, pe, ang, z, d, lam = q_new, e_new, E_new, pe_new, ang_new, z_new, d_new, max(lam * 0.3, 1e-9)
             if stalled:
                 break
         else:
             lam *= 5.0
             if lam > 1e6:
                 break
-    return q, math.sqrt(float(e[:3] @ e[:3])), ang, it
+    return q, pe, ang, it
 
 
 # No pose lies farther from the shoulder_pan origin than the links' lengths added up (URDF origins, EE offset).
