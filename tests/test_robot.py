@@ -871,3 +871,12 @@ def test_eval_robot_refusals_are_one_line(tmp_path, monkeypatch, capsys):
     err = capsys.readouterr().err
     assert ei.value.code == 2 and "the arm stopped" in err and "non-finite" in err and len(err.strip().splitlines()) == 1
     assert _torque(ports[0].emu) == [0] * 6
+
+
+def test_fk_chain_one_q_matches_batched():
+    """The IK inner loop calls fk_chain with one q (5,): same frame, axes and origins as the batched (N, 5) path."""
+    Q = np.random.default_rng(3).uniform(JOINT_LIMITS_RAD[:, 0], JOINT_LIMITS_RAD[:, 1], (20, 5))
+    batched = robot.fk_chain(Q)
+    for k, q in enumerate(Q):
+        for one, many in zip(robot.fk_chain(q), batched):
+            np.testing.assert_allclose(one, many[k], atol=1e-15)
