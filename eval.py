@@ -203,23 +203,27 @@ def summarise(trials):
     return {m: {task: summarise_task(task, ts) for task, ts in tasks.items()} for m, tasks in out.items()}
 
 
-def bootstrap_vs_control(trials, control, seed_key="train_seed", reps=2000, rng_seed=0):
-    """Issue 16: each variant's difference from `control` in Target ID, grasp, Grasp | ID and the final stage, with
-    a 95% percentile interval from a hierarchical bootstrap: per replicate and per variant, draw its training
-    seeds with replacement, then the trials of each drawn seed with replacement, pool them and recompute the
-    metric as the report does (ratios of totals). `trials`: validated records of ONE task; `model` names the
-    variant, `seed_key` the training seed. A variant with one seed gets a trial-only interval (`seeds` says so).
-    Returns {variant: {"seeds": k, "trials": n, metric: {"diff", "ci95", "excludes_0"}}}."""
+def study_columns(task):
+    """The stages issue 16 compares: identification (each task's first stage: Target ID, approach, ...), grasp and
+    the final stage (the multicolour task's is its grasp: wrong cube is an error count)."""
+    if "grasp" not in STAGES[task]:
+        raise ValueError(f"{task} has no grasp stage (its stages: {', '.join(STAGES[task])}); the seed study "
+                         "compares Target ID, grasp, Grasp | ID and the final stage")
+    return STAGES[task][0], "grasp", "grasp" if task == "pickplace-multicolor" else STAGES[task][-1]
+
+
+def hierarchical_bootstrap(trials, seed_key="train_seed", reps=2000, rng_seed=0):
+    """Per replicate and per variant (`model`): draw its training seeds (`seed_key`) with replacement, then the
+    trials of each drawn seed with replacement, pool them and recompute Target ID, grasp, Grasp | ID and the final
+    stage as the report does (ratios of totals). `trials`: validated records of ONE task. Returns (metric names,
+    {variant: point values (4,)}, {variant: replicates (reps, 4)}, {variant: [trials per seed]})."""
     task = trials[0]["task"]
-    final = "grasp" if task == "pickplace-multicolor" else STAGES[task][-1]    # wrong cube is an error count
-    cols = (STAGES[task][0], "grasp", final)            # identification: each task's first stage (approach, ...)
     if any(t["task"] != task for t in trials):
         raise ValueError("bootstrap_vs_control compares one task at a time")
+    cols = study_columns(task)
     data = {}                                                   # variant -> [(n_s, 3) scores of each seed]
     for t in trials:
         data.setdefault(t["model"], {}).setdefault(t.get(seed_key), []).append([t[c] for c in cols])
-    if control not in data:
-        raise ValueError(f"control {control!r} has no trials; variants are {', '.join(data)}")
     data = {v: [np.asarray(x, float) for x in seeds.values()] for v, seeds in data.items()}
 
     def metrics(scores):                                        # (n, 3) -> Target ID, grasp, Grasp | ID, final
@@ -234,14 +238,35 @@ def bootstrap_vs_control(trials, control, seed_key="train_seed", reps=2000, rng_
 
     boot = {v: np.array([replicate(s) for _ in range(reps)]) for v, s in data.items()}  # (reps, 4) per variant
     point = {v: metrics(np.concatenate(s)) for v, s in data.items()}
-    names = ("target_id", "grasp", "grasp_given_id", "final_" + cols[2])
+    return ("target_id", "grasp", "grasp_given_id", "final_" + cols[2]), point, boot, \
+        {v: list(map(len, s)) for v, s in data.items()}
+
+
+def percentile_ci(x):
+    """95% percentile interval of bootstrap replicates (reps, k) per column; None where no replicate is defined
+    (Grasp | ID of a variant that never identified the target)."""
+    ok = ~np.isnan(x).all(0)
+    lo, hi = (np.nanpercentile(x[:, ok], q, axis=0) for q in (2.5, 97.5))
+    it = iter(zip(lo.tolist(), hi.tolist()))
+    return [list(next(it)) if o else None for o in ok]
+
+
+def bootstrap_vs_control(trials, control, seed_key="train_seed", reps=2000, rng_seed=0):
+    """Issue 16: each variant's difference from `control` in Target ID, grasp, Grasp | ID and the final stage, with
+    a 95% percentile interval from hierarchical_bootstrap (seeds, then trials within each seed). A variant with
+    one seed gets a trial-only interval (`seeds` says so); a difference that is undefined (Grasp | ID with no
+    identification) is None. Returns {variant: {"seeds": k, "trials": n, metric: {"diff", "ci95", "excludes_0"}}}."""
+    names, point, boot, sizes = hierarchical_bootstrap(trials, seed_key, reps, rng_seed)
+    if control not in point:
+        raise ValueError(f"control {control!r} has no trials; variants are {', '.join(point)}")
+    fin = lambda x: float(x) if np.isfinite(x) else None
     out = {}
-    for v in [v for v in data if v != control]:
-        d = boot[v] - boot[control]                                                     # (reps, 4)
-        lo, hi = np.nanpercentile(d, 2.5, axis=0), np.nanpercentile(d, 97.5, axis=0)
-        out[v] = dict(seeds=len(data[v]), trials=sum(map(len, data[v])), **{
-            m: dict(diff=float(point[v][j] - point[control][j]), ci95=[float(lo[j]), float(hi[j])],
-                    excludes_0=bool(lo[j] > 0 or hi[j] < 0)) for j, m in enumerate(names)})
+    for v in [v for v in point if v != control]:
+        cis = percentile_ci(boot[v] - boot[control])                                    # (reps, 4) differences
+        out[v] = dict(seeds=len(sizes[v]), trials=sum(sizes[v]), **{
+            m: dict(diff=fin(point[v][j] - point[control][j]), ci95=ci,
+                    excludes_0=bool(ci is not None and (ci[0] > 0 or ci[1] < 0))) for j, (m, ci) in
+            enumerate(zip(names, cis))})
     return out
 
 
@@ -377,6 +402,188 @@ def render_markdown(summary):
         out += ["Totals with 95% intervals (Wilson; fractional for partial-credit stages) and conditional metrics:\n",
                 summary_table(task, models, summary), ""]
     return "\n".join(out)
+
+
+# ----------------------------------------------------------------------------------------------------------
+# The seed-and-trial study (issue 16): study.json -> table, study.md, study.png (reproduce.py --study writes it)
+
+STUDY_MARK = "# Seed-and-trial study"
+STUDY_REFS = ("control", "control4k")     # +3K: implicit's compute-matched reference; +4K: the explicit stage's
+
+
+def study_records(study):
+    """{task: validated trial records} of a study.json: `model` is the variant, `train_seed` the training seed."""
+    out = {}
+    for e in study["trials"]:
+        rec = dict(model=e["variant"], task=e["task"], config=e["eval_config"], trial=e["trial"],
+                   train_seed=e["train_seed"], **{k: e[k] for k in STAGES[e["task"]] + ("commanded", "distractor",
+                                                                                          "side") if k in e})
+        out.setdefault(e["task"], []).append(validate_trial(rec))
+    return out
+
+
+def study_table(study, reps=2000):
+    """Every figure of study.md from study.json's trials alone: per task and variant the pooled metrics (Wilson,
+    trials only), per-seed values and their spread, each metric's 95% interval over seeds and trials (the
+    hierarchical bootstrap), and the differences vs control (every variant) and vs control4k (explicit ones)."""
+    table = {}
+    for task, recs in study_records(study).items():
+        cols = study_columns(task)
+        names, point, boot, _ = hierarchical_bootstrap(recs, reps=reps)
+        level = {v: percentile_ci(b) for v, b in boot.items()}
+        variants = {}
+        for v in point:
+            mine = [r for r in recs if r["model"] == v]
+            by_seed = {}
+            for r in mine:
+                by_seed.setdefault(r["train_seed"], []).append(r)
+            per_seed = {}
+            for s, rs in by_seed.items():
+                k, g, f = (sum(r[c] for r in rs) for c in cols)
+                per_seed[str(s)] = [k / len(rs), g / len(rs), ratio(g, k), f / len(rs)]
+            k, g, f = (sum(r[c] for r in mine) for c in cols)
+            n, metrics = len(mine), {}
+            for j, (m, x, den) in enumerate(zip(names, (k, g, g, f), (n, n, k, n))):
+                vals = [p[j] for p in per_seed.values() if p[j] is not None]
+                metrics[m] = dict(value=ratio(x, den), k=x, n=den, wilson95=wilson(x, den), ci95_seeds=level[v][j],
+                                  per_seed=[p[j] for p in per_seed.values()],
+                                  seed_min=min(vals, default=None), seed_max=max(vals, default=None),
+                                  seed_sd=float(np.std(vals, ddof=1)) if len(vals) > 1 else None)
+            variants[v] = dict(trials=n, seeds=list(per_seed), **metrics)
+        vs = {ref: {v: d for v, d in bootstrap_vs_control(recs, ref, reps=reps).items()
+                    if ref == "control" or v.startswith("explicit-")} for ref in STUDY_REFS if ref in point}
+        table[task] = dict(stages=list(cols), metrics=list(names), variants=variants, vs=vs)
+    return table
+
+
+def metric_label(task, m):
+    cols = study_columns(task)
+    return {"target_id": LABEL[cols[0]], "grasp": "Grasp", "grasp_given_id": "Grasp | ID"}.get(
+        m, f"Final ({LABEL[cols[2]]})")
+
+
+def pts(x, sign=False):
+    """0.1234 -> '12.3' (percentage points), '+12.3' with sign; None -> '–'."""
+    return "–" if x is None else f"{100 * x:+.1f}" if sign else f"{100 * x:.1f}"
+
+
+def verdict(v, ref, d, task, names):
+    """One plain sentence per comparison: which differences are significant at the 95% level, and which way."""
+    up = [metric_label(task, m) for m in names if d[m]["excludes_0"] and d[m]["diff"] > 0]
+    down = [metric_label(task, m) for m in names if d[m]["excludes_0"] and d[m]["diff"] < 0]
+    same = [metric_label(task, m) for m in names if not d[m]["excludes_0"]]
+    parts = ([f"significantly higher {', '.join(up)}"] if up else []) + \
+            ([f"significantly lower {', '.join(down)}"] if down else []) + \
+            ([f"no significant difference in {', '.join(same)}"] if same else [])
+    return f"- {v} vs {ref} ({task}, {d['seeds']} seeds, {d['trials']} trials): " + "; ".join(parts) + "."
+
+
+def study_markdown(study, table):
+    c = study.get("config", {})
+    md = [STUDY_MARK + " (issue 16)", "", f"Command: `{study.get('command')}`  ", f"Commit: {study.get('commit')}  ",
+          f"Date: {study.get('date')}  ", f"Machine: {study.get('machine_line') or study.get('machine')}", "",
+          f"Training seeds {c.get('seeds')}, each variant's whole lineage re-run per seed from data generation on; "
+          f"{c.get('trials')} evaluation trials per variant and seed, spread evenly over the evaluation "
+          f"configurations, the same trial plan (eval.py --seed {c.get('eval_seed')}) for every variant and seed. "
+          "Recompute every figure from study.json alone: `python eval.py report --study study.json`.", ""]
+    for task, t in table.items():
+        names = t["metrics"]
+        labels = [metric_label(task, m) for m in names]
+        md += [f"## {task}", "", "Pooled over seeds, with Wilson 95% intervals (trials only) and the hierarchical "
+               "bootstrap's 95% interval over seeds and trials (seeds, then trials within each seed; the plot's bars):",
+               ""]
+        cell = lambda e: f"{pts(e['value'])}% W[{pts((e['wilson95'] or [None])[0])}, " \
+                         f"{pts((e['wilson95'] or [None, None])[1])}] B[{pts((e['ci95_seeds'] or [None])[0])}, " \
+                         f"{pts((e['ci95_seeds'] or [None, None])[1])}]"
+        md += [_table(["Variant", "Seeds", "Trials"] + labels,
+                      [[v, str(len(e["seeds"])), str(e["trials"])] + [cell(e[m]) for m in names]
+                       for v, e in t["variants"].items()]), ""]
+        md += ["Seed to seed (each seed's value, %; then min–max and sd over seeds, percentage points):", ""]
+        spread = lambda e: " / ".join(map(pts, e["per_seed"])) + f"; {pts(e['seed_min'])}–{pts(e['seed_max'])}, " \
+                                                               f"sd {pts(e['seed_sd'])}"
+        md += [_table(["Variant", "Seeds"] + labels, [[v, " / ".join(e["seeds"])] + [spread(e[m]) for m in names]
+                                                      for v, e in t["variants"].items()]), ""]
+        verdicts = []
+        for ref, comp in t["vs"].items():
+            md += [f"Difference vs {ref} (percentage points, hierarchical bootstrap 95% interval; significant = the "
+                   "interval excludes 0):", ""]
+            dcell = lambda d: "–" if d["diff"] is None or d["ci95"] is None else \
+                f"{pts(d['diff'], True)} [{pts(d['ci95'][0], True)}, {pts(d['ci95'][1], True)}] " + \
+                ("significant" if d["excludes_0"] else "not significant")
+            md += [_table(["Variant", "Seeds", "Trials"] + labels,
+                          [[v, str(d["seeds"]), str(d["trials"])] + [dcell(d[m]) for m in names]
+                           for v, d in comp.items()]), ""]
+            verdicts += [verdict(v, ref, d, task, names) for v, d in comp.items()]
+        md += ["Verdict:", ""] + verdicts + [""]
+        md.append(f"![Target ID and Grasp | ID per variant]({study.get('plot', 'study.png')})")
+        md.append("")
+    st = study.get("stages") or {}
+    if st:
+        wall, cpu = sum(s["seconds"] for s in st.values()), sum(s.get("cpu_seconds") or 0 for s in st.values())
+        md += ["## Stage time", "", f"{len(st)} stages: {wall / 60:.1f} min wall (summed over stages), "
+               f"{cpu / 60:.1f} min CPU; the per-stage seconds are in study.json.", ""]
+    return "\n".join(md)
+
+
+PLOT = dict(width=860, label=170, title=26, row=22, axis=22, margin=12)   # px of study_plot's layout
+
+
+def study_plot_size(table):
+    p = PLOT
+    return p["width"], sum(p["title"] + p["axis"] + p["row"] * len(t["variants"]) + p["margin"] for t in table.values())
+
+
+def study_plot(table, path):
+    """PNG: per task and variant, Target ID and Grasp | ID (two panels, 0-100%): each seed's value (grey dots), the
+    pooled value (black) and its 95% interval over seeds and trials (the hierarchical bootstrap, a bar)."""
+    from PIL import Image, ImageDraw
+    from model import write_atomic
+    p = PLOT
+    img = Image.new("RGB", study_plot_size(table), (255, 255, 255))
+    draw = ImageDraw.Draw(img)
+    pw = (p["width"] - p["label"] - 3 * p["margin"]) // 2                     # one panel's width
+    y = 0
+    for task, t in table.items():
+        draw.text((4, y + 6), f"{task}: pooled (black) with its 95% interval over seeds and trials, seeds (grey)",
+                  fill=(0, 0, 0))
+        y += p["title"]
+        x0s = [p["label"] + p["margin"] + i * (pw + p["margin"]) for i in range(2)]
+        for x0, m in zip(x0s, ("target_id", "grasp_given_id")):
+            draw.text((x0, y + 4), metric_label(task, m) + "  (0 ... 100%)", fill=(0, 0, 0))
+            for q in range(0, 101, 25):                                       # grid every 25%
+                gx = x0 + q * pw // 100
+                draw.line([(gx, y + p["axis"]), (gx, y + p["axis"] + p["row"] * len(t["variants"]))],
+                          fill=(220, 220, 220))
+        y += p["axis"]
+        for v, e in t["variants"].items():
+            cy = y + p["row"] // 2
+            draw.text((4, cy - 6), v, fill=(0, 0, 0))
+            for x0, m in zip(x0s, ("target_id", "grasp_given_id")):
+                X = lambda f: x0 + int(round(min(max(f, 0.0), 1.0) * pw))
+                if e[m]["ci95_seeds"] is not None:
+                    lo, hi = e[m]["ci95_seeds"]
+                    draw.line([(X(lo), cy), (X(hi), cy)], fill=(40, 90, 200), width=3)
+                    for b in (lo, hi):
+                        draw.line([(X(b), cy - 5), (X(b), cy + 5)], fill=(40, 90, 200), width=2)
+                for s in e[m]["per_seed"]:
+                    if s is not None:
+                        draw.ellipse([X(s) - 3, cy - 8, X(s) + 3, cy - 2], fill=(150, 150, 150))
+                if e[m]["value"] is not None:
+                    draw.rectangle([X(e[m]["value"]) - 3, cy - 3, X(e[m]["value"]) + 3, cy + 3], fill=(0, 0, 0))
+            y += p["row"]
+        y += p["margin"]
+    buf = io.BytesIO()
+    img.save(buf, format="PNG")
+    write_atomic(path, buf.getvalue())
+
+
+def write_study(study, folder, reps=2000):
+    """study.md and study.png in `folder` from study["trials"]; returns the recomputed table."""
+    from model import write_atomic
+    table = study_table(study, reps)
+    write_atomic(os.path.join(folder, "study.md"), study_markdown(study, table) + "\n")
+    study_plot(table, os.path.join(folder, study.get("plot", "study.png")))
+    return table
 
 
 # ----------------------------------------------------------------------------------------------------------
@@ -986,6 +1193,15 @@ def cmd_offline(args):
 
 def cmd_report(args):
     check_args(args)
+    if args.study:                                  # issue 16: every figure again from study.json alone
+        study = read_json(args.study)
+        table = write_study(study, os.path.dirname(os.path.abspath(args.study)))
+        with open(os.path.join(os.path.dirname(os.path.abspath(args.study)), "study.md"), encoding="utf-8") as f:
+            print(f.read(), end="")
+        same = json.loads(json.dumps(table)) == study.get("table")
+        print(f"eval.py: study.md and {study.get('plot', 'study.png')} rebuilt beside {args.study}; the recomputed "
+              f"table {'equals' if same else 'DIFFERS FROM'} the one stored in it", file=sys.stderr)
+        return table
     warn = lambda msg: print(f"eval.py: {msg}", file=sys.stderr)
     trials, problems = read_trials(args.trials)
     for p in problems:
@@ -1044,6 +1260,16 @@ def check_args(args):
             refuse(f"{p}: --device {args.device} asked for, but torch sees no CUDA device; use --device cpu")
     force = getattr(args, "force", False)
     if args.cmd == "report":
+        if bool(args.trials) == bool(args.study):
+            refuse(f"{p}: give trial JSONL files or --study FILE (one of the two)")
+        if args.study:
+            d = read_json(args.study) if os.path.isfile(args.study) else None
+            if not (isinstance(d, dict) and isinstance(d.get("trials"), list)):
+                refuse(f"{p}: --study {args.study} is not a study.json (reproduce.py --study writes one)")
+            folder = os.path.dirname(os.path.abspath(args.study))
+            check_output(p, "--study", os.path.join(folder, "study.md"), "a study table",
+                         lambda q: open(q, encoding="utf-8", errors="replace").read(40).startswith(STUDY_MARK), force)
+            check_output(p, "--study", os.path.join(folder, d.get("plot", "study.png")), "a PNG image", is_png, force)
         for t in args.trials:
             if not os.path.isfile(t):
                 refuse(f"{p}: trial file {t!r} does not exist; pass the JSONL written by 'eval.py sim' or 'robot'")
@@ -1076,9 +1302,11 @@ def build_parser():
     ap = OneLineParser(prog="eval.py", description="Staged evaluation of VLA policies (thesis §7.1, §8).")
     sub = ap.add_subparsers(dest="cmd", required=True, parser_class=OneLineParser)
     r = sub.add_parser("report", help="thesis-style tables from trial JSONL files")
-    r.add_argument("trials", nargs="+", help="JSONL trial logs; several files/models are shown side by side")
+    r.add_argument("trials", nargs="*", help="JSONL trial logs; several files/models are shown side by side")
+    r.add_argument("--study", help="reproduce.py --study's study.json: rebuild study.md and its PNG from it alone")
     r.add_argument("--json", help="also write the {model: {task: summary}} JSON (docs/conventions.md)")
-    r.add_argument("--force", action="store_true", help="replace a --json file that is not an eval.py summary")
+    r.add_argument("--force", action="store_true",
+                   help="replace a --json file that is not an eval.py summary (--study: a study.md, PNG)")
     r.set_defaults(func=cmd_report)
 
     s = sub.add_parser("sim", help="closed-loop rollouts in the toy world under the thesis's evaluation layouts")

@@ -43,9 +43,11 @@ import shlex
 import subprocess
 import sys
 import time
+from collections import Counter
 from dataclasses import asdict, dataclass, field, replace
 
-from eval import KNOWN_COLOURS, TASKS, OneLineParser, check_output, read_trials, refuse, wilson, write_json_atomic
+from eval import (KNOWN_COLOURS, STAGES, TASKS, OneLineParser, check_output, read_trials, refuse, study_columns, wilson,
+                  write_json_atomic, write_study)
 
 HERE = os.path.dirname(os.path.abspath(__file__))
 CLOTH = ("cloth-corner-box", "cloth-corner-fold")
@@ -116,8 +118,9 @@ def _py(script):
     return [sys.executable, script]
 
 
-def build_plan(cfg, out, tasks=TASKS, xvla_base=None, tokenizer=None, seed=0):
-    """The stages in the thesis's order for `tasks` (the adaptation stage always runs on pickplace-orange)."""
+def build_plan(cfg, out, tasks=TASKS, xvla_base=None, tokenizer=None, seed=0, eval_seed=None):
+    """The stages in the thesis's order for `tasks` (the adaptation stage always runs on pickplace-orange).
+    `seed` seeds data generation and training, `eval_seed` (default: `seed`) the evaluations' trial plan."""
     for t in tasks:
         if t not in TASKS:
             raise ValueError(f"--tasks {t!r} is not a thesis task; choose from {', '.join(TASKS)}")
@@ -156,7 +159,8 @@ def build_plan(cfg, out, tasks=TASKS, xvla_base=None, tokenizer=None, seed=0):
         path = os.path.join(out, "eval", f"{label}__{SHORT[t]}{suffix}.jsonl")
         n = trials if trials is not None else cfg.trials
         cmd = _py("eval.py") + ["sim", "--ckpt", C(name), "--task", t, "--out", path, "--name", label,
-                                "--seed", str(seed + (1 if check else 0)), "--threads", str(cfg.threads)]
+                                "--seed", str((seed if eval_seed is None else eval_seed) + check),
+                                "--threads", str(cfg.threads)]
         if not check:                                          # a filmstrip of the first trials of each model
             cmd += ["--filmstrip", os.path.join(out, "film", f"{label}__{SHORT[t]}.png")]
         cmd += (["--trials", str(n)] if n else []) + (["--layouts", layouts] if colours else [])
@@ -473,6 +477,71 @@ def write_report(plan, models, out, timings, cfg, argv, env=None):
 
 
 # ----------------------------------------------------------------------------------------------------------
+# The seed-and-trial study (issue 16): the cloth-corner-box lineage re-run per training seed, every variant
+# evaluated on the same trial plan; study.json holds every trial, eval.py turns it into study.md / study.png
+
+STUDY_SEEDS, STUDY_TRIALS = (0, 1, 2), 100
+
+
+def build_study_plan(cfg, out, seeds=STUDY_SEEDS, multicolour=False, eval_seed=0, xvla_base=None, tokenizer=None):
+    """One sub-run OUT/seed-S per training seed S (build_plan from data generation on, stage names prefixed
+    "seed-S/"), its evaluations all with eval.py --seed `eval_seed`: the same trials for every variant and seed.
+    The adaptation stage's evaluation and the multicolour learning checks are left out (not compared)."""
+    tasks = ("cloth-corner-box",) + (("pickplace-multicolor",) if multicolour else ())
+    cfg = replace(cfg, check_trials=0, colour_check_trials=0)
+    plan, models = [], []
+    for s in seeds:
+        sub, m = build_plan(cfg, os.path.join(out, f"seed-{s}"), tasks, xvla_base, tokenizer, seed=s,
+                            eval_seed=eval_seed)
+        plan += [replace(st, name=f"seed-{s}/{st.name}", meta=dict(st.meta, train_seed=s)) for st in sub
+                 if not (st.kind == "eval" and st.meta["task"] == "pickplace-orange")]
+        models += [(f"seed-{s}/{name}", *rest) for name, *rest in m]
+    return plan, models
+
+
+def variant_of(stage):
+    """eval/control-ccb/ccb -> 'control' (the stage's model label without its task suffix)."""
+    return stage.meta["model"][:-len(SHORT[stage.meta["task"]]) - 1]
+
+
+def git_commit():
+    p = subprocess.run(["git", "rev-parse", "HEAD"], cwd=HERE, capture_output=True, text=True)
+    return p.stdout.strip() if p.returncode == 0 else None
+
+
+def collect_study(plan, out, cfg, argv, seeds, eval_seed):
+    """OUT/study.json (every trial of every finished evaluation, machine, commit, stage times) and, through
+    eval.write_study, OUT/study.md and OUT/study.png; works on a partial study too."""
+    import bench
+    marks = {st.name: _load(marker_path(out, st)) for st in plan if os.path.isfile(marker_path(out, st))}
+    trials, plans = [], {}
+    for st in (st for st in plan if st.kind == "eval" and st.name in marks and os.path.isfile(st.out)):
+        task, v, s = st.meta["task"], variant_of(st), st.meta["train_seed"]
+        ident, _, final = study_columns(task)
+        for r in read_trials([st.out])[0]:
+            trials.append(dict(variant=v, task=task, train_seed=s, eval_config=r["config"], trial=r["trial"],
+                               trial_seed=r.get("seed"), target_id=r[ident], grasp=r["grasp"], final=r[final],
+                               final_stage=final, **{k: r[k] for k in STAGES[task] + ("commanded", "distractor",
+                                                                                       "side") if k in r}))
+            plans.setdefault((task, v, s), []).append((str(r["config"]), r["trial"], r.get("seed")))
+    variants = [dict(task=st.meta["task"], variant=variant_of(st),
+                     compared_with=["control"] + (["control4k"] if variant_of(st).startswith("explicit-") else []))
+                for st in plan if st.kind == "eval" and st.meta["train_seed"] == seeds[0]]
+    machine = bench.machine_info()
+    study = dict(command="python reproduce.py " + shlex.join(argv), commit=git_commit(),
+                 date=time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()), machine=machine,
+                 machine_line=bench.machine_line(machine)[len("machine: "):],
+                 config=dict(seeds=list(seeds), trials=cfg.trials, eval_seed=eval_seed, repro=asdict(cfg)),
+                 variants=variants, same_trial_plan={t: len({tuple(p) for (t2, _, _), p in plans.items() if t2 == t})
+                                                     == 1 for t in {k[0] for k in plans}},
+                 stages={n: dict(seconds=m["seconds"], cpu_seconds=m.get("cpu_seconds")) for n, m in marks.items()},
+                 plot="study.png", trials=trials)
+    study["table"] = json.loads(json.dumps(write_study(study, out)))               # exactly what study.json will hold
+    write_json_atomic(study, os.path.join(out, "study.json"))
+    return study
+
+
+# ----------------------------------------------------------------------------------------------------------
 # CLI
 
 def parse_args(argv=None):
@@ -491,13 +560,22 @@ def parse_args(argv=None):
     ap.add_argument("--force", action="store_true", help="use an --out that is neither empty nor an earlier run")
     ap.add_argument("--xvla-base", help="lerobot/xvla-base folder to adapt from (full preset)")
     ap.add_argument("--tokenizer", help="BART tokenizer folder (full preset)")
-    ap.add_argument("--seed", type=int, default=0, help="seed of data generation, training and evaluation")
+    ap.add_argument("--seed", type=int, default=0,
+                    help="seed of data generation, training and evaluation (--study: of every evaluation)")
     ap.add_argument("--threads", type=int, help="OMP threads per child (default 1, see docstring)")
     ap.add_argument("--jobs", type=int, default=1,
                     help="stages run at once when independent (2 on a 2-core box: each child uses one thread)")
     ap.add_argument("--until", help="stop after the stage of this name (e.g. check/baseline-ppm/ppm)")
     ap.add_argument("--dry-run", action="store_true", help="print the stages and their commands, run nothing")
     ap.add_argument("--report-only", action="store_true", help="rewrite results.md/json from finished stages")
+    ap.add_argument("--study", action="store_true",
+                    help="issue 16's seed-and-trial study on cloth-corner-box: OUT/seed-S per training seed, then "
+                         "OUT/study.json, study.md, study.png (--seed is then every evaluation's seed)")
+    ap.add_argument("--study-seeds", type=int, nargs="+",
+                    help=f"training seeds (default {' '.join(map(str, STUDY_SEEDS))})")
+    ap.add_argument("--study-trials", type=int, help=f"trials per variant and seed (default {STUDY_TRIALS})")
+    ap.add_argument("--study-multicolour", action="store_true",
+                    help="add the multicolour implicit-vs-control pair (its 4,000-step baseline: ~20 min per seed)")
     return ap.parse_args(argv)
 
 
@@ -508,6 +586,16 @@ def check_args(a):
                         ("--jobs", a.jobs, 1)):
         if v is not None and v < lo:
             refuse(f"reproduce.py: {flag} {v} must be at least {lo}" + (" (0 skips it)" if "check" in flag else ""))
+    for flag, v in (("--study-seeds", a.study_seeds), ("--study-trials", a.study_trials),
+                    ("--study-multicolour", a.study_multicolour or None)):
+        if v is not None and not a.study:
+            refuse(f"reproduce.py: {flag} is a --study flag; add --study")
+    if a.study and (a.trials is not None or a.tasks != list(TASKS)):
+        refuse("reproduce.py: --study fixes its tasks and trials; use --study-trials N (and --study-multicolour)")
+    if a.study_trials is not None and a.study_trials < 1:
+        refuse(f"reproduce.py: --study-trials {a.study_trials} must be at least 1")
+    if a.study_seeds is not None and (min(a.study_seeds) < 0 or len(set(a.study_seeds)) < len(a.study_seeds)):
+        refuse(f"reproduce.py: --study-seeds {' '.join(map(str, a.study_seeds))} must be distinct and at least 0")
     if len(set(a.tasks)) < len(a.tasks):
         refuse(f"reproduce.py: --tasks {' '.join(a.tasks)} names a task twice")
     for flag, path in (("--xvla-base", a.xvla_base), ("--tokenizer", a.tokenizer)):
@@ -527,7 +615,12 @@ def main(argv=None):
     given = {k: getattr(a, k) for k in ("trials", "check_trials", "colour_check_trials", "threads")}
     cfg = replace(ReproConfig.preset(a.preset), **{k: v for k, v in given.items() if v is not None})
     out = os.path.abspath(a.out)
-    plan, models = build_plan(cfg, out, tuple(a.tasks), a.xvla_base, a.tokenizer, a.seed)
+    seeds = tuple(a.study_seeds or STUDY_SEEDS)
+    if a.study:
+        cfg = replace(cfg, trials=a.study_trials or STUDY_TRIALS)
+        plan, models = build_study_plan(cfg, out, seeds, a.study_multicolour, a.seed, a.xvla_base, a.tokenizer)
+    else:
+        plan, models = build_plan(cfg, out, tuple(a.tasks), a.xvla_base, a.tokenizer, a.seed)
     names = [s.name for s in plan]
     if a.until is not None and a.until not in names:
         refuse(f"reproduce.py: --until {a.until!r} is not a stage; --dry-run lists them")
@@ -535,6 +628,9 @@ def main(argv=None):
         for st in plan:
             mark = "done" if os.path.isfile(marker_path(out, st)) else "todo"
             print(f"[{mark}] {st.name:32s} {shlex.join(st.cmd)}")
+        kinds = ", ".join(f"{n} {k}" for k, n in Counter(st.kind for st in plan).items())
+        print(f"{len(plan)} stages ({kinds})" + (f": {len(plan) // len(seeds)} per training seed x {len(seeds)} "
+                                                   f"seeds" if a.study else ""))
         return plan
     env = dict(os.environ, OMP_NUM_THREADS=str(cfg.threads), MKL_NUM_THREADS=str(cfg.threads), PYTHONUNBUFFERED="1")
     os.makedirs(out, exist_ok=True)
@@ -548,10 +644,16 @@ def main(argv=None):
             err = e
         except KeyboardInterrupt:
             err = StageFailed("interrupted; run the same command again to resume")
-    res = write_report(plan, models, out, timings, cfg, argv, env=env)
-    print(f"reproduce.py: {os.path.join(out, 'results.md')} written ({time.time() - t0:.0f} s this call, "
-          f"{res['seconds_total'] / 60:.1f} min wall / {res['cpu_seconds_total'] / 60:.1f} min CPU of stage time "
-          "in all)")
+    if a.study:
+        res = collect_study(plan, out, cfg, argv, seeds, a.seed)
+        print(f"reproduce.py: {os.path.join(out, 'study.md')} written ({time.time() - t0:.0f} s this call; "
+              f"{len(res['trials'])} trials of {len(res['variants'])} variants, {len(res['stages'])} of {len(plan)} "
+              "stages done)")
+    else:
+        res = write_report(plan, models, out, timings, cfg, argv, env=env)
+        print(f"reproduce.py: {os.path.join(out, 'results.md')} written ({time.time() - t0:.0f} s this call, "
+              f"{res['seconds_total'] / 60:.1f} min wall / {res['cpu_seconds_total'] / 60:.1f} min CPU of stage "
+              "time in all)")
     if err is not None:
         print(f"reproduce.py: {err}", file=sys.stderr)
         sys.exit(1)
