@@ -519,10 +519,10 @@ def collect_study(plan, out, cfg, argv, seeds, eval_seed):
         task, v, s = st.meta["task"], variant_of(st), st.meta["train_seed"]
         ident, _, final = study_columns(task)
         for r in read_trials([st.out])[0]:
-            trials.append(dict(variant=v, task=task, train_seed=s, eval_config=r["config"], trial=r["trial"],
-                               trial_seed=r.get("seed"), target_id=r[ident], grasp=r["grasp"], final=r[final],
-                               final_stage=final, **{k: r[k] for k in STAGES[task] + ("commanded", "distractor",
-                                                                                       "side") if k in r}))
+            e = dict(variant=v, task=task, train_seed=s, eval_config=r["config"], trial=r["trial"],
+                     trial_seed=r.get("seed"))
+            e.update({k: r[k] for k in STAGES[task] + ("commanded", "distractor", "side") if k in r})
+            trials.append(dict(e, target_id=r[ident], final=r[final], final_stage=final))   # grasp: a stage field
             plans.setdefault((task, v, s), []).append((str(r["config"]), r["trial"], r.get("seed")))
     variants = [dict(task=st.meta["task"], variant=variant_of(st),
                      compared_with=["control"] + (["control4k"] if variant_of(st).startswith("explicit-") else []))

@@ -1,0 +1,217 @@
+"""reproduce.py --study (issue 16) without training: the plan of every training seed, study.json written from
+synthetic trial logs, every figure recomputed from study.json alone (eval.py report --study), significance
+statements that agree with their intervals, the PNG, resuming from done-markers, and the flags' refusals."""
+import json
+import os
+import shutil
+from dataclasses import replace
+
+import pytest
+from PIL import Image
+
+import eval as ev
+import reproduce
+from conftest import refused
+from reproduce import ReproConfig, build_study_plan
+
+VARIANTS = ["baseline", "control", "implicit", "explicit-concat", "explicit-concat-gated", "explicit-selected",
+            "explicit-selected-gated", "explicit-hidden", "control4k"]
+
+
+def _arg(cmd, flag):
+    return cmd[cmd.index(flag) + 1]
+
+
+def test_dry_run_plans_every_seed_from_data_generation_on(tmp_path, capsys):
+    out = str(tmp_path / "study")
+    plan = reproduce.main(["--study", "--dry-run", "--out", out])
+    printed = capsys.readouterr().out
+    assert "66 stages" in printed and "22 per training seed x 3 seeds" in printed
+    assert not os.path.exists(out)                                       # a dry run writes nothing
+    names, outs = [s.name for s in plan], [s.out for s in plan]
+    assert len(set(names)) == len(names) and len(set(outs)) == len(outs)
+    for s in (0, 1, 2):
+        mine = [st for st in plan if st.name.startswith(f"seed-{s}/")]
+        root = os.path.join(out, f"seed-{s}") + os.sep
+        assert [st.name for st in mine[:3]] == [f"seed-{s}/data/ppo", f"seed-{s}/data/ccb", f"seed-{s}/adapt"]
+        for st in mine:                                                  # the whole lineage inside OUT/seed-S
+            assert st.out.startswith(root) and all(not c.startswith(out) or c.startswith(root) for c in st.cmd)
+            if st.kind != "eval":
+                assert _arg(st.cmd, "--seed") == str(s), st.name       # data and training seeded by S
+        evals = [st for st in mine if st.kind == "eval"]
+        assert [reproduce.variant_of(st) for st in evals] == VARIANTS
+        for st in evals:                                                 # the same 100-trial plan everywhere
+            assert (_arg(st.cmd, "--trials"), _arg(st.cmd, "--seed"), _arg(st.cmd, "--task")) == (
+                "100", "0", "cloth-corner-box")
+    assert not [st for st in plan if st.kind == "check"]                 # no multicolour learning checks
+    more = reproduce.main(["--study", "--dry-run", "--out", out, "--study-seeds", "4", "7", "--study-trials", "40",
+                           "--study-multicolour", "--seed", "3"])
+    ppm = [st for st in more if st.kind == "eval" and st.meta["task"] == "pickplace-multicolor"]
+    assert [(st.meta["train_seed"], reproduce.variant_of(st)) for st in ppm] == [
+        (s, v) for s in (4, 7) for v in ("baseline", "control", "implicit")]
+    assert {(_arg(st.cmd, "--trials"), _arg(st.cmd, "--seed")) for st in more if st.kind == "eval"} == {("40", "3")}
+    assert not [st for st in more if st.kind == "check"]
+
+
+@pytest.mark.parametrize("argv, says", [
+    (["--study", "--study-trials", "0"], "--study-trials 0 must be at least 1"),
+    (["--study", "--study-seeds", "1", "1"], "--study-seeds 1 1 must be distinct"),
+    (["--study", "--study-seeds", "-1"], "--study-seeds -1"), (["--study-trials", "50"], "add --study"),
+    (["--study-multicolour"], "add --study"), (["--study", "--trials", "5"], "--study fixes"),
+    (["--study", "--tasks", "cloth-corner-fold"], "--study fixes")])
+def test_study_flags_are_refused_in_one_line(argv, says, tmp_path, capsys):
+    assert says in refused(capsys, reproduce.main, ["--out", str(tmp_path / "run")] + argv)
+    assert not os.listdir(tmp_path)
+
+
+def scores(variant, seed, i):
+    """Synthetic outcomes: control never identifies, implicit always places; baseline identifies every other trial,
+    grasps half of those; explicit ones 75% identification except that seed 2 of explicit-hidden never does."""
+    if variant == "control":
+        return 0, 0.0, 0
+    if variant == "implicit":
+        return 1, 1.0, 1
+    if variant == "baseline":
+        return (1, 1.0 if i % 4 == 0 else 0.0, 0) if i % 2 == 0 else (0, 0.0, 0)
+    if variant == "explicit-hidden" and seed == 2:
+        return 0, 0.0, 0
+    return (1, 0.5, 1) if i % 4 else (0, 0.0, 0)
+
+
+def fake_study(out, trials=20, seeds=(0, 1, 2), done=None):
+    """A study plan whose finished stages have done-markers and, for evaluations, eval.py-like trial logs."""
+    cfg = replace(ReproConfig.preset("tiny"), trials=trials)
+    plan, _ = build_study_plan(cfg, out, seeds)
+    for st in plan:
+        if done is not None and not done(st):
+            continue
+        if st.kind == "eval":
+            os.makedirs(os.path.dirname(st.out), exist_ok=True)
+            v, s = reproduce.variant_of(st), st.meta["train_seed"]
+            with open(st.out, "w") as f:
+                for i, (config, _, k) in enumerate(ev.trial_plan("cloth-corner-box", trials)):
+                    t, g, p = scores(v, s, i)
+                    f.write(json.dumps(dict(model=st.meta["model"], task="cloth-corner-box", config=config, trial=k,
+                                            target_id=t, grasp=g, placement=p, seed=i, steps=10)) + "\n")
+        reproduce.write_json_atomic(dict(name=st.name, cmd=st.cmd, seconds=60.0, cpu_seconds=30.0, finished="now"),
+                                    reproduce.marker_path(out, st))
+    return cfg, plan
+
+
+@pytest.fixture(scope="module")
+def study(tmp_path_factory):
+    out = str(tmp_path_factory.mktemp("study"))
+    cfg, plan = fake_study(out)
+    res = reproduce.collect_study(plan, out, cfg, ["--study", "--out", out], (0, 1, 2), 0)
+    return out, res
+
+
+def test_study_json_holds_every_trial_and_the_machine(study):
+    out, res = study
+    js = json.load(open(os.path.join(out, "study.json")))
+    assert js == json.loads(json.dumps(res))
+    assert js["command"] == f"python reproduce.py --study --out {out}" and js["date"]
+    assert js["commit"] is None or len(js["commit"]) == 40
+    assert {"cpu", "cores", "torch", "platform"} <= set(js["machine"])
+    assert js["config"]["seeds"] == [0, 1, 2] and js["config"]["trials"] == 20 and js["config"]["eval_seed"] == 0
+    assert [v["variant"] for v in js["variants"]] == VARIANTS
+    assert js["variants"][3]["compared_with"] == ["control", "control4k"] and \
+        js["variants"][2]["compared_with"] == ["control"]
+    assert len(js["trials"]) == 9 * 3 * 20 and js["same_trial_plan"] == {"cloth-corner-box": True}
+    for t in js["trials"]:
+        assert {"variant", "train_seed", "eval_config", "trial", "trial_seed", "target_id", "grasp", "final",
+                "final_stage"} <= set(t) and t["final_stage"] == "placement" and t["final"] == t["placement"]
+    assert len(js["stages"]) == 66 and js["stages"]["seed-1/adapt"] == dict(seconds=60.0, cpu_seconds=30.0)
+
+
+def test_table_matches_hand_computed_numbers(study):
+    _, res = study
+    t = res["table"]["cloth-corner-box"]
+    imp, base, hid = (t["variants"][v] for v in ("implicit", "baseline", "explicit-hidden"))
+    assert imp["target_id"]["value"] == 1.0 and imp["target_id"]["wilson95"] == pytest.approx(ev.wilson(60, 60))
+    assert imp["target_id"]["ci95_seeds"] == [1.0, 1.0] and imp["target_id"]["seed_sd"] == 0.0
+    assert base["target_id"]["value"] == 0.5 and base["grasp"]["value"] == 0.25          # 5 of 20 per seed
+    assert base["grasp_given_id"]["value"] == 0.5 and base["grasp_given_id"]["n"] == 30
+    assert hid["target_id"]["per_seed"] == [0.75, 0.75, 0.0] and hid["target_id"]["seed_min"] == 0.0
+    assert hid["target_id"]["seed_sd"] == pytest.approx(0.4330127)                      # sd of (.75, .75, 0)
+    assert hid["grasp_given_id"]["per_seed"] == [0.5, 0.5, None]                         # 7.5 / 15
+    d = t["vs"]["control"]["implicit"]                                                     # all 1 vs all 0
+    assert d["target_id"] == dict(diff=1.0, ci95=[1.0, 1.0], excludes_0=True)
+    assert d["final_placement"]["diff"] == 1.0 and d["grasp_given_id"]["diff"] is None     # control's 0/0
+    assert set(t["vs"]["control"]) == set(VARIANTS) - {"control"}
+    assert set(t["vs"]["control4k"]) == {v for v in VARIANTS if v.startswith("explicit-")}
+    w = t["vs"]["control4k"]["explicit-concat"]["target_id"]                              # identical trials
+    assert w["diff"] == 0.0 and w["ci95"][0] < 0 < w["ci95"][1] and not w["excludes_0"]
+    h = t["vs"]["control4k"]["explicit-hidden"]["target_id"]          # seed 2 never identifies: wide, not signif.
+    assert h["diff"] == pytest.approx(-0.25) and h["ci95"][0] < -0.5 and h["ci95"][1] >= 0 and not h["excludes_0"]
+
+
+def test_significance_statements_agree_with_the_intervals(study):
+    out, res = study
+    md = open(os.path.join(out, "study.md")).read()
+    t = res["table"]["cloth-corner-box"]
+    for ref, comp in t["vs"].items():
+        for v, d in comp.items():
+            for m in t["metrics"]:
+                ci = d[m]["ci95"]
+                assert d[m]["excludes_0"] == (ci is not None and (ci[0] > 0 or ci[1] < 0)), (ref, v, m)
+    lines = [l for l in md.splitlines() if l.startswith("- ")]
+    assert len(lines) == 8 + 5
+    assert "- implicit vs control (cloth-corner-box, 3 seeds, 60 trials): significantly higher Target ID, Grasp, " \
+           "Final (Placement); no significant difference in Grasp | ID." in lines
+    assert any(l.startswith("- explicit-concat vs control4k") and "no significant difference in Target ID, Grasp, "
+               "Grasp | ID, Final (Placement)." in l for l in lines)
+    assert "| implicit | 3 | 60 | +100.0 [+100.0, +100.0] significant |" in md
+
+
+def test_report_recomputes_everything_from_study_json_alone(study, tmp_path, capsys):
+    out, res = study
+    alone = tmp_path / "copy"
+    alone.mkdir()
+    shutil.copy(os.path.join(out, "study.json"), alone / "study.json")        # no JSONL, no checkpoints, no markers
+    capsys.readouterr()
+    table = ev.main(["report", "--study", str(alone / "study.json")])
+    cap = capsys.readouterr()
+    assert json.loads(json.dumps(table)) == res["table"] and "equals the one stored" in cap.err
+    assert (alone / "study.md").read_text() == open(os.path.join(out, "study.md")).read() == cap.out
+    img = Image.open(alone / "study.png")
+    img.verify()
+    assert Image.open(alone / "study.png").size == ev.study_plot_size(res["table"]) == (860, 26 + 22 + 22 * 9 + 12)
+    assert open(os.path.join(out, "study.png"), "rb").read() == (alone / "study.png").read_bytes()
+    # a study.json whose stored table was tampered with is reported, not trusted
+    js = json.load(open(alone / "study.json"))
+    js["table"]["cloth-corner-box"]["variants"]["implicit"]["target_id"]["value"] = 0.5
+    (alone / "study.json").write_text(json.dumps(js))
+    ev.main(["report", "--study", str(alone / "study.json")])
+    assert "DIFFERS FROM" in capsys.readouterr().err
+
+
+def test_report_study_refusals(tmp_path, capsys):
+    bad = tmp_path / "x.json"
+    bad.write_text("{}")
+    assert "is not a study.json" in refused(capsys, ev.main, ["report", "--study", str(bad)])
+    assert "one of the two" in refused(capsys, ev.main, ["report"])
+    (tmp_path / "study.json").write_text(json.dumps(dict(trials=[])))
+    (tmp_path / "study.md").write_text("my notes")
+    assert "other than a study table" in refused(capsys, ev.main, ["report", "--study", str(tmp_path / "study.json")])
+    assert (tmp_path / "study.md").read_text() == "my notes"
+
+
+def test_resume_reuses_finished_seed_stages(tmp_path, capsys):
+    """Seed 0 finished, seed 1 up to its baseline: the rerun lists those as done and run_pipeline reuses their
+    markers (starts nothing); a partial study already gives study.json with the finished evaluations."""
+    out = str(tmp_path / "study")
+    done = lambda st: st.name.startswith("seed-0/") or st.name in ("seed-1/data/ppo", "seed-1/data/ccb", "seed-1/adapt")
+    cfg, plan = fake_study(out, trials=100, done=done)
+    capsys.readouterr()
+    reproduce.main(["--study", "--dry-run", "--out", out])
+    rows = [l.split()[:2] for l in capsys.readouterr().out.splitlines() if l.startswith("[")]
+    assert [n for m, n in rows if m == "[done]"] == [st.name for st in plan if done(st)]
+    logs = []
+    timings = reproduce.run_pipeline(plan, out, log=logs.append, only=lambda n: done(next(
+        st for st in plan if st.name == n)))
+    assert len(timings) == 25 and all(t["reused"] for t in timings.values()) and all(l.startswith("[done]")
+                                                                                     for l in logs)
+    res = reproduce.collect_study(plan, out, cfg, ["--study"], (0, 1, 2), 0)
+    assert len(res["trials"]) == 9 * 100 and {t["train_seed"] for t in res["trials"]} == {0}
+    assert res["table"]["cloth-corner-box"]["variants"]["control"]["seeds"] == ["0"]
