@@ -2,6 +2,7 @@
 
 Commands (tiny CPU runs; at full scale the same with a full-preset checkpoint and --device cuda --threads 8)
     python eval.py report runs/baseline.jsonl runs/implicit.jsonl --json out/summary.json > out/tables.md
+    python eval.py report --study runs/study/study.json      # reproduce.py --study's table and PNG, from it alone
     python eval.py sim --policy expert --task pickplace-multicolor               # 48 trials, the Table 4 layout
     python eval.py sim --ckpt runs/base --task cloth-corner-fold --trials 100 --filmstrip runs/base_film.png
     python eval.py sim --ckpt runs/base --task cloth-corner-box --light 0.6 1.0 1.4 --cam-jitter 0 0.01  # sweeps
@@ -26,7 +27,8 @@ Each trial is scored stage by stage, as the thesis does: one success rate hides 
 A ratio over 0 is null / "–"; known colours, positions and config keys: docs/conventions.md "Trial logs".
 95% intervals (departure: the thesis gives none): Wilson, z = 1.959964; for partial-credit stages with the
 fractional count k = Σscore, conservative since a score in [0, 1] with mean p has variance <= p(1-p); conditional
-ratios take the conditioning count as n. Over training seeds: bootstrap_vs_control (issue 16).
+ratios take the conditioning count as n. Over training seeds (issue 16): hierarchical_bootstrap resamples seeds,
+then trials within each seed (percentile intervals), for bootstrap_vs_control and the study table (study_table).
 
 Rollouts (choices where the thesis is silent, flagged): trials cycle over sim.eval_layouts (default 4 per layout:
 the thesis's 16 / 48 / 16 / 16), each with its own world seed; the whole 30-action chunk runs before re-planning

@@ -5,6 +5,8 @@ Run it:
     python reproduce.py --out runs/repro --dry-run                    # print the stage plan and the commands only
     python reproduce.py --out runs/repro --tasks pickplace-multicolor --trials 24
     python reproduce.py --preset full --xvla-base DIR_OF_lerobot_xvla-base --tokenizer DIR --out runs/full
+    python reproduce.py --study --out runs/study --jobs 2         # issue 16: 3 training seeds x 9 variants x 100
+    python eval.py report --study runs/study/study.json          # study.md + study.png again from study.json alone
 Run it again with the same --out to resume: finished stages (a done-marker in OUT/stages/) are reused, an
 interrupted training run continues from its train state, a partial dataset folder is completed. --out must be
 absent, empty or an earlier run of this script (it has OUT/stages/); anything else is refused unless --force.
@@ -28,6 +30,13 @@ Stages, in the thesis's order (§7.2, §8; each one a subprocess of the stage's 
                       training what the fusion runs train (VLM frozen)
     eval/M/T          eval.py sim on every model M of task T (Tables 3-8, 13-20), JSONL trial records
     report            OUT/results.md and OUT/results.json
+The seed-and-trial study (--study, issue 16): the cloth-corner-box lineage once per training seed S (--study-seeds,
+default 0 1 2) in OUT/seed-S, from data generation on, stages named seed-S/<stage>; every variant (baseline, control
+"+3K", implicit, the four fusions, hidden, control4k "+4K"; --study-variants cuts it) evaluated on --study-trials
+(100) trials with the same eval.py --seed (--seed), so every variant and seed meets the same trials; the adaptation
+evaluation and learning checks are left out; --study-multicolour adds the multicolour baseline / control / implicit.
+Then OUT/study.json (every trial: variant, training seed, configuration, trial seed, stages; command, commit,
+machine, stage times), OUT/study.md and OUT/study.png (eval.py write_study: intervals over seeds and trials).
 Outputs: OUT/data/T, OUT/ckpt/<stage>, OUT/eval/<model>__<task>.jsonl, OUT/film/*.png, OUT/logs/<stage>.log,
 OUT/stages/<stage>.json (done-markers with the command and its seconds), OUT/results.md, OUT/results.json.
 
@@ -481,12 +490,16 @@ def write_report(plan, models, out, timings, cfg, argv, env=None):
 # evaluated on the same trial plan; study.json holds every trial, eval.py turns it into study.md / study.png
 
 STUDY_SEEDS, STUDY_TRIALS = (0, 1, 2), 100
+STUDY_VARIANTS = ("baseline", "control", "implicit") + tuple(f"explicit-{f}" for f in FUSIONS + ("hidden",)) + \
+    ("control4k",)
 
 
-def build_study_plan(cfg, out, seeds=STUDY_SEEDS, multicolour=False, eval_seed=0, xvla_base=None, tokenizer=None):
+def build_study_plan(cfg, out, seeds=STUDY_SEEDS, multicolour=False, eval_seed=0, xvla_base=None, tokenizer=None,
+                     variants=STUDY_VARIANTS):
     """One sub-run OUT/seed-S per training seed S (build_plan from data generation on, stage names prefixed
     "seed-S/"), its evaluations all with eval.py --seed `eval_seed`: the same trials for every variant and seed.
-    The adaptation stage's evaluation and the multicolour learning checks are left out (not compared)."""
+    The adaptation stage's evaluation and the multicolour learning checks are left out (not compared), and so is
+    every stage that the evaluations of `variants` do not need (a cut study: e.g. without explicit-hidden)."""
     tasks = ("cloth-corner-box",) + (("pickplace-multicolor",) if multicolour else ())
     cfg = replace(cfg, check_trials=0, colour_check_trials=0)
     plan, models = [], []
@@ -496,7 +509,12 @@ def build_study_plan(cfg, out, seeds=STUDY_SEEDS, multicolour=False, eval_seed=0
         plan += [replace(st, name=f"seed-{s}/{st.name}", meta=dict(st.meta, train_seed=s)) for st in sub
                  if not (st.kind == "eval" and st.meta["task"] == "pickplace-orange")]
         models += [(f"seed-{s}/{name}", *rest) for name, *rest in m]
-    return plan, models
+    deps, need = dependencies(plan), set()
+    for st in reversed(plan):                                 # keep the chosen evaluations and what they read
+        if st.name in need or st.kind == "eval" and variant_of(st) in variants:
+            need.update([st.name] + deps[st.name])
+    plan = [st for st in plan if st.name in need]
+    return plan, [m for m in models if m[0] in need]
 
 
 def variant_of(stage):
@@ -574,6 +592,8 @@ def parse_args(argv=None):
     ap.add_argument("--study-seeds", type=int, nargs="+",
                     help=f"training seeds (default {' '.join(map(str, STUDY_SEEDS))})")
     ap.add_argument("--study-trials", type=int, help=f"trials per variant and seed (default {STUDY_TRIALS})")
+    ap.add_argument("--study-variants", nargs="+", choices=STUDY_VARIANTS,
+                    help="evaluate only these (default all; control is every comparison's reference)")
     ap.add_argument("--study-multicolour", action="store_true",
                     help="add the multicolour implicit-vs-control pair (its 4,000-step baseline: ~20 min per seed)")
     return ap.parse_args(argv)
@@ -586,7 +606,10 @@ def check_args(a):
                         ("--jobs", a.jobs, 1)):
         if v is not None and v < lo:
             refuse(f"reproduce.py: {flag} {v} must be at least {lo}" + (" (0 skips it)" if "check" in flag else ""))
+    if a.study_variants is not None and "control" not in a.study_variants:
+        refuse("reproduce.py: --study-variants must include control (every comparison's reference)")
     for flag, v in (("--study-seeds", a.study_seeds), ("--study-trials", a.study_trials),
+                    ("--study-variants", a.study_variants),
                     ("--study-multicolour", a.study_multicolour or None)):
         if v is not None and not a.study:
             refuse(f"reproduce.py: {flag} is a --study flag; add --study")
@@ -618,7 +641,8 @@ def main(argv=None):
     seeds = tuple(a.study_seeds or STUDY_SEEDS)
     if a.study:
         cfg = replace(cfg, trials=a.study_trials or STUDY_TRIALS)
-        plan, models = build_study_plan(cfg, out, seeds, a.study_multicolour, a.seed, a.xvla_base, a.tokenizer)
+        plan, models = build_study_plan(cfg, out, seeds, a.study_multicolour, a.seed, a.xvla_base, a.tokenizer,
+                                        a.study_variants or STUDY_VARIANTS)
     else:
         plan, models = build_plan(cfg, out, tuple(a.tasks), a.xvla_base, a.tokenizer, a.seed)
     names = [s.name for s in plan]

@@ -375,6 +375,17 @@ def test_bootstrap_single_seed_is_a_trial_bootstrap():
         ev.bootstrap_vs_control(one, "nope")
 
 
+def test_bootstrap_refuses_a_task_without_grasp_and_leaves_undefined_ratios_none():
+    orange = [{"model": m, "task": "pickplace-orange", "config": 0, "trial": i, "acquisition": 1, "drop": 0}
+              for m in ("control", "v") for i in range(4)]
+    with pytest.raises(ValueError, match="pickplace-orange has no grasp stage .*acquisition, drop"):
+        ev.bootstrap_vs_control(orange, "control")
+    never = seeded("control", 0, [0] * 10, [0] * 10) + seeded("v", 0, [1] * 10, [1] * 10)   # control: 0/0 IDs
+    b = ev.bootstrap_vs_control(never, "control")["v"]
+    assert b["grasp_given_id"] == dict(diff=None, ci95=None, excludes_0=False)
+    assert b["target_id"] == dict(diff=1.0, ci95=[1.0, 1.0], excludes_0=True)
+
+
 # ---------------------------------------------------------------- closed loop in the toy world (sim.py)
 
 @pytest.fixture

@@ -51,6 +51,10 @@ def test_dry_run_plans_every_seed_from_data_generation_on(tmp_path, capsys):
         (s, v) for s in (4, 7) for v in ("baseline", "control", "implicit")]
     assert {(_arg(st.cmd, "--trials"), _arg(st.cmd, "--seed")) for st in more if st.kind == "eval"} == {("40", "3")}
     assert not [st for st in more if st.kind == "check"]
+    cut = reproduce.main(["--study", "--dry-run", "--out", out, "--study-variants", "control", "explicit-concat"])
+    assert [st.name for st in cut if st.name.startswith("seed-2/")] == [f"seed-2/{n}" for n in (
+        "data/ppo", "data/ccb", "adapt", "baseline/ccb", "distill/ccb", "control/ccb", "eval/control-ccb/ccb",
+        "implicit/ccb", "explicit-concat/ccb", "eval/explicit-concat-ccb/ccb")]     # only what the two need
 
 
 @pytest.mark.parametrize("argv, says", [
@@ -58,7 +62,9 @@ def test_dry_run_plans_every_seed_from_data_generation_on(tmp_path, capsys):
     (["--study", "--study-seeds", "1", "1"], "--study-seeds 1 1 must be distinct"),
     (["--study", "--study-seeds", "-1"], "--study-seeds -1"), (["--study-trials", "50"], "add --study"),
     (["--study-multicolour"], "add --study"), (["--study", "--trials", "5"], "--study fixes"),
-    (["--study", "--tasks", "cloth-corner-fold"], "--study fixes")])
+    (["--study", "--tasks", "cloth-corner-fold"], "--study fixes"),
+    (["--study", "--study-variants", "implicit"], "must include control"),
+    (["--study-variants", "control"], "add --study"), (["--study", "--study-variants", "dino"], "'dino'")])
 def test_study_flags_are_refused_in_one_line(argv, says, tmp_path, capsys):
     assert says in refused(capsys, reproduce.main, ["--out", str(tmp_path / "run")] + argv)
     assert not os.listdir(tmp_path)
