@@ -551,7 +551,7 @@ def study_plot(table, path):
         y += p["title"]
         x0s = [p["label"] + p["margin"] + i * (pw + p["margin"]) for i in range(2)]
         for x0, m in zip(x0s, ("target_id", "grasp_given_id")):
-            draw.text((x0, y + 4), metric_label(task, m) + "  (0 ... 100%)", fill=(0, 0, 0))
+            draw.text((x0, y + 4), metric_label(task, m) + "  (0-100%, grid every 25%)", fill=(0, 0, 0))
             for q in range(0, 101, 25):                                       # grid every 25%
                 gx = x0 + q * pw // 100
                 draw.line([(gx, y + p["axis"]), (gx, y + p["axis"] + p["row"] * len(t["variants"]))],

@@ -545,7 +545,7 @@ def collect_study(plan, out, cfg, argv, seeds, eval_seed):
     variants = [dict(task=st.meta["task"], variant=variant_of(st),
                      compared_with=["control"] + (["control4k"] if variant_of(st).startswith("explicit-") else []))
                 for st in plan if st.kind == "eval" and st.meta["train_seed"] == seeds[0]]
-    machine = bench.machine_info()
+    machine = dict(bench.machine_info(), torch_threads=cfg.threads)        # what each child runs with
     study = dict(command="python reproduce.py " + shlex.join(argv), commit=git_commit(),
                  date=time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()), machine=machine,
                  machine_line=bench.machine_line(machine)[len("machine: "):],
