@@ -719,13 +719,13 @@ class CheckpointPolicy:
 
     def batch(self, observations):
         from model import preprocess_images
-        from data import normalize_proprio
+        from data import prepare_proprio
         torch, S, B = self.torch, self.cfg.image_size, len(observations)
         images = torch.zeros(B, 3, 3, S, S)                                   # (B, V, 3, S, S)
         images[:, 0] = preprocess_images(np.stack([o["primary"] for o in observations]), S)
         if self.use_wrist:
             images[:, 1] = preprocess_images(np.stack([o["wrist"] for o in observations]), S)
-        proprio = np.stack([normalize_proprio(np.asarray(o["state_ee6d"], np.float32), self.stats)
+        proprio = np.stack([prepare_proprio(np.asarray(o["state_ee6d"], np.float32), self.stats)
                             for o in observations])
         ids = self.tokenizer.encode_batch([o["instruction"] for o in observations], max_len=self.max_len)
         batch = {"images": images, "image_mask": torch.tensor([[True, self.use_wrist, False]] * B),  # (B, V)

@@ -193,3 +193,11 @@ def test_eval_and_bench_run_policies_without_the_trainer(tmp_path):
     obs = dict(primary=np.zeros((S, S, 3), np.uint8), wrist=np.zeros((S, S, 3), np.uint8),
                state_ee6d=np.zeros(20, np.float32), instruction="pick up the cloth")
     assert isinstance(cp.policy, pol.Policy) and cp.act([None], [obs]).shape == (1, p.xvla.cfg.chunk, 20)
+    # the live proprio is built as TrainView builds training proprio: the gripper (dim 9) binarised at 0.5 before
+    # normalisation (a continuous 0.7 from the world's state becomes 1, as in every training sample)
+    state = np.zeros(20, np.float32)
+    state[:3], state[9] = (0.2, -0.1, 0.05), 0.7
+    got = cp.batch([dict(obs, state_ee6d=state)])["proprio"][0].numpy()
+    want = state.copy()
+    want[9] = 1.0
+    np.testing.assert_allclose(got, want, atol=1e-7)
