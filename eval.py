@@ -258,7 +258,13 @@ def bootstrap_vs_control(trials, control, seed_key="train_seed", reps=2000, rng_
     a 95% percentile interval from hierarchical_bootstrap (seeds, then trials within each seed). A variant with
     one seed gets a trial-only interval (`seeds` says so); a difference that is undefined (Grasp | ID with no
     identification) is None. Returns {variant: {"seeds": k, "trials": n, metric: {"diff", "ci95", "excludes_0"}}}."""
-    names, point, boot, sizes = hierarchical_bootstrap(trials, seed_key, reps, rng_seed)
+    return differences(hierarchical_bootstrap(trials, seed_key, reps, rng_seed), control)
+
+
+def differences(bootstrap, control):
+    """hierarchical_bootstrap's result -> bootstrap_vs_control's {variant: ...} against `control` (one bootstrap
+    serves every reference: the study compares with control and control4k from the same replicates)."""
+    names, point, boot, sizes = bootstrap
     if control not in point:
         raise ValueError(f"control {control!r} has no trials; variants are {', '.join(point)}")
     fin = lambda x: float(x) if np.isfinite(x) else None
@@ -431,7 +437,8 @@ def study_table(study, reps=2000):
     table = {}
     for task, recs in study_records(study).items():
         cols = study_columns(task)
-        names, point, boot, _ = hierarchical_bootstrap(recs, reps=reps)
+        boot_all = hierarchical_bootstrap(recs, reps=reps)
+        names, point, boot, _ = boot_all
         level = {v: percentile_ci(b) for v, b in boot.items()}
         variants = {}
         for v in point:
@@ -452,7 +459,7 @@ def study_table(study, reps=2000):
                                   seed_min=min(vals, default=None), seed_max=max(vals, default=None),
                                   seed_sd=float(np.std(vals, ddof=1)) if len(vals) > 1 else None)
             variants[v] = dict(trials=n, seeds=list(per_seed), **metrics)
-        vs = {ref: {v: d for v, d in bootstrap_vs_control(recs, ref, reps=reps).items()
+        vs = {ref: {v: d for v, d in differences(boot_all, ref).items()
                     if ref == "control" or v.startswith("explicit-")} for ref in STUDY_REFS if ref in point}
         table[task] = dict(stages=list(cols), metrics=list(names), variants=variants, vs=vs)
     return table
