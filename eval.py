@@ -28,7 +28,8 @@ A ratio over 0 is null / "–"; known colours, positions and config keys: docs/c
 95% intervals (departure: the thesis gives none): Wilson, z = 1.959964; for partial-credit stages with the
 fractional count k = Σscore, conservative since a score in [0, 1] with mean p has variance <= p(1-p); conditional
 ratios take the conditioning count as n. Over training seeds (issue 16): hierarchical_bootstrap resamples seeds,
-then trials within each seed (percentile intervals), for bootstrap_vs_control and the study table (study_table).
+then trials within each seed (percentile intervals; paired across variants when they share seeds and trials, as
+the study's do), for bootstrap_vs_control and the study table (study_table).
 
 Rollouts (choices where the thesis is silent, flagged): trials cycle over sim.eval_layouts (default 4 per layout:
 the thesis's 16 / 48 / 16 / 16), each with its own world seed; the whole 30-action chunk runs before re-planning
@@ -215,18 +216,32 @@ def study_columns(task):
 
 
 def hierarchical_bootstrap(trials, seed_key="train_seed", reps=2000, rng_seed=0):
-    """Per replicate and per variant (`model`): draw its training seeds (`seed_key`) with replacement, then the
-    trials of each drawn seed with replacement, pool them and recompute Target ID, grasp, Grasp | ID and the final
-    stage as the report does (ratios of totals). `trials`: validated records of ONE task. Returns (metric names,
-    {variant: point values (4,)}, {variant: replicates (reps, 4)}, {variant: [trials per seed]})."""
+    """Per replicate and per variant (`model`): draw training seeds (`seed_key`) with replacement, then the trials
+    of each drawn seed with replacement, pool them and recompute Target ID, grasp, Grasp | ID and the final stage
+    as the report does (ratios of totals). `trials`: validated records of ONE task.
+    Paired when the design allows it: if every variant has the same training seeds and, per seed, the same
+    trials (config and number; the study: one lineage per seed, one trial plan for all), one draw of seeds and
+    trials serves every variant, so a difference compares the same lineages on the same trials and the spread all
+    variants share cancels, as in a paired test; otherwise each variant is drawn on its own.
+    Returns (metric names, {variant: point values (4,)}, {variant: replicates (reps, 4)}, {variant: [trials per
+    seed]}, paired)."""
     task = trials[0]["task"]
     if any(t["task"] != task for t in trials):
         raise ValueError("bootstrap_vs_control compares one task at a time")
     cols = study_columns(task)
-    data = {}                                                   # variant -> [(n_s, 3) scores of each seed]
+    rows = {}                                                   # variant -> seed -> {trial: scores (3,)}
     for t in trials:
-        data.setdefault(t["model"], {}).setdefault(t.get(seed_key), []).append([t[c] for c in cols])
-    data = {v: [np.asarray(x, float) for x in seeds.values()] for v, seeds in data.items()}
+        key = (str(t.get("config")), str(t.get("trial")))      # a trial: its configuration and number within it
+        if key in rows.setdefault(t["model"], {}).setdefault(t.get(seed_key), {}):
+            raise ValueError(f"{t['model']}: trial {key[1]} of config {key[0]} appears twice for {seed_key} "
+                             f"{t.get(seed_key)}")
+        rows[t["model"]][t.get(seed_key)][key] = [t[c] for c in cols]
+    layout = lambda seeds: sorted((str(s), sorted(tr)) for s, tr in seeds.items())
+    paired = all(len(set(map(str, seeds))) == len(seeds) for seeds in rows.values()) and \
+        len({str(layout(seeds)) for seeds in rows.values()}) == 1   # same seeds, same trials in every variant
+    data = {v: [np.asarray([tr[k] for k in sorted(tr)], float)                           # (n_s, 3) per seed,
+                for _, tr in sorted(seeds.items(), key=lambda x: str(x[0]))]              # seeds and trials sorted
+            for v, seeds in rows.items()}
 
     def metrics(scores):                                        # (n, 3) -> Target ID, grasp, Grasp | ID, final
         tot, n = scores.sum(0), len(scores)
@@ -234,14 +249,20 @@ def hierarchical_bootstrap(trials, seed_key="train_seed", reps=2000, rng_seed=0)
 
     rng = np.random.default_rng(rng_seed)
 
-    def replicate(seeds):
-        drawn = [seeds[i] for i in rng.integers(0, len(seeds), len(seeds))]            # seeds, with replacement
-        return metrics(np.concatenate([s[rng.integers(0, len(s), len(s))] for s in drawn]))  # trials within each
+    def draw(seeds):                                            # [(n_s, 3)] -> [(seed index, trial indices)]
+        return [(i, rng.integers(0, len(seeds[i]), len(seeds[i]))) for i in rng.integers(0, len(seeds), len(seeds))]
 
-    boot = {v: np.array([replicate(s) for _ in range(reps)]) for v, s in data.items()}  # (reps, 4) per variant
+    def replicate(seeds, d):
+        return metrics(np.concatenate([seeds[i][j] for i, j in d]))
+
+    if paired:                                                  # one draw of seeds, then trials, for all variants
+        draws = [draw(next(iter(data.values()))) for _ in range(reps)]
+        boot = {v: np.array([replicate(s, d) for d in draws]) for v, s in data.items()}
+    else:
+        boot = {v: np.array([replicate(s, draw(s)) for _ in range(reps)]) for v, s in data.items()}  # (reps, 4)
     point = {v: metrics(np.concatenate(s)) for v, s in data.items()}
     return ("target_id", "grasp", "grasp_given_id", "final_" + cols[2]), point, boot, \
-        {v: list(map(len, s)) for v, s in data.items()}
+        {v: list(map(len, s)) for v, s in data.items()}, paired
 
 
 def percentile_ci(x):
@@ -264,14 +285,14 @@ def bootstrap_vs_control(trials, control, seed_key="train_seed", reps=2000, rng_
 def differences(bootstrap, control):
     """hierarchical_bootstrap's result -> bootstrap_vs_control's {variant: ...} against `control` (one bootstrap
     serves every reference: the study compares with control and control4k from the same replicates)."""
-    names, point, boot, sizes = bootstrap
+    names, point, boot, sizes, paired = bootstrap
     if control not in point:
         raise ValueError(f"control {control!r} has no trials; variants are {', '.join(point)}")
     fin = lambda x: float(x) if np.isfinite(x) else None
     out = {}
     for v in [v for v in point if v != control]:
         cis = percentile_ci(boot[v] - boot[control])                                    # (reps, 4) differences
-        out[v] = dict(seeds=len(sizes[v]), trials=sum(sizes[v]), **{
+        out[v] = dict(seeds=len(sizes[v]), trials=sum(sizes[v]), paired=paired, **{
             m: dict(diff=fin(point[v][j] - point[control][j]), ci95=ci,
                     excludes_0=bool(ci is not None and (ci[0] > 0 or ci[1] < 0))) for j, (m, ci) in
             enumerate(zip(names, cis))})
@@ -416,7 +437,8 @@ def render_markdown(summary):
 # The seed-and-trial study (issue 16): study.json -> table, study.md, study.png (reproduce.py --study writes it)
 
 STUDY_MARK = "# Seed-and-trial study"
-STUDY_REFS = ("control", "control4k")     # +3K: implicit's compute-matched reference; +4K: the explicit stage's
+STUDY_REFS = ("control", "control4k", "baseline")   # +3K: implicit's compute-matched reference; +4K: the explicit
+#   stage's; baseline: does a continuation move the policy at all (issue 15: by more than seed noise)?
 
 
 def study_records(study):
@@ -438,7 +460,7 @@ def study_table(study, reps=2000):
     for task, recs in study_records(study).items():
         cols = study_columns(task)
         boot_all = hierarchical_bootstrap(recs, reps=reps)
-        names, point, boot, _ = boot_all
+        names, point, boot = boot_all[:3]
         level = {v: percentile_ci(b) for v, b in boot.items()}
         variants = {}
         for v in point:
@@ -460,7 +482,7 @@ def study_table(study, reps=2000):
                                   seed_sd=float(np.std(vals, ddof=1)) if len(vals) > 1 else None)
             variants[v] = dict(trials=n, seeds=list(per_seed), **metrics)
         vs = {ref: {v: d for v, d in differences(boot_all, ref).items()
-                    if ref == "control" or v.startswith("explicit-")} for ref in STUDY_REFS if ref in point}
+                    if ref != "control4k" or v.startswith("explicit-")} for ref in STUDY_REFS if ref in point}
         table[task] = dict(stages=list(cols), metrics=list(names), variants=variants, vs=vs)
     return table
 
@@ -514,8 +536,10 @@ def study_markdown(study, table):
                                                       for v, e in t["variants"].items()]), ""]
         verdicts = []
         for ref, comp in t["vs"].items():
-            md += [f"Difference vs {ref} (percentage points, hierarchical bootstrap 95% interval; significant = the "
-                   "interval excludes 0):", ""]
+            paired = "paired: the same seeds' lineages on the same trials" if all(
+                d.get("paired") for d in comp.values()) else "unpaired"
+            md += [f"Difference vs {ref} (percentage points, hierarchical bootstrap 95% interval, {paired}; "
+                   "significant = the interval excludes 0):", ""]
             dcell = lambda d: "–" if d["diff"] is None or d["ci95"] is None else \
                 f"{pts(d['diff'], True)} [{pts(d['ci95'][0], True)}, {pts(d['ci95'][1], True)}] " + \
                 ("significant" if d["excludes_0"] else "not significant")

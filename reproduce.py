@@ -543,7 +543,8 @@ def collect_study(plan, out, cfg, argv, seeds, eval_seed):
             trials.append(dict(e, target_id=r[ident], final=r[final], final_stage=final))   # grasp: a stage field
             plans.setdefault((task, v, s), []).append((str(r["config"]), r["trial"], r.get("seed")))
     variants = [dict(task=st.meta["task"], variant=variant_of(st),
-                     compared_with=["control"] + (["control4k"] if variant_of(st).startswith("explicit-") else []))
+                     compared_with=["control"] + (["control4k"] if variant_of(st).startswith("explicit-") else [])
+                     + (["baseline"] if variant_of(st) != "baseline" else []))
                 for st in plan if st.kind == "eval" and st.meta["train_seed"] == seeds[0]]
     machine = dict(bench.machine_info(), torch_threads=cfg.threads)        # what each child runs with
     study = dict(command="python reproduce.py " + shlex.join(argv), commit=git_commit(),

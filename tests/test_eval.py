@@ -346,10 +346,33 @@ def test_bootstrap_identical_variants_straddle_zero():
     ctrl = [r for s in range(3) for r in seeded("control", s, [1, 0, 1, 0] * 10, [1, 0, 0.5, 0] * 10)]
     same = [dict(r, model="same") for r in ctrl]
     b = ev.bootstrap_vs_control(ctrl + same, "control")["same"]
-    assert (b["seeds"], b["trials"]) == (3, 120)
+    assert (b["seeds"], b["trials"], b["paired"]) == (3, 120, True)
+    for m in ("target_id", "grasp", "grasp_given_id", "final_placement"):    # paired: every replicate draws the
+        assert b[m] == dict(diff=0.0, ci95=[0.0, 0.0], excludes_0=False), (m, b[m])   # same trials of both
+    # the same scores under other trial numbers: no pairing, so the two are drawn apart and the interval opens
+    apart = [dict(r, trial=r["trial"] + 1000) for r in same]
+    u = ev.bootstrap_vs_control(ctrl + apart, "control")["same"]
+    assert u["paired"] is False
     for m in ("target_id", "grasp", "grasp_given_id", "final_placement"):
-        assert b[m]["diff"] == 0.0 and b[m]["ci95"][0] < 0 < b[m]["ci95"][1] and not b[m]["excludes_0"], (m, b[m])
-    assert ev.bootstrap_vs_control(ctrl + same, "control")["same"] == b   # fixed RNG seed: reproducible
+        assert u[m]["diff"] == 0.0 and u[m]["ci95"][0] < 0 < u[m]["ci95"][1] and not u[m]["excludes_0"], (m, u[m])
+    assert ev.bootstrap_vs_control(ctrl + apart, "control")["same"] == u   # fixed RNG seed: reproducible
+
+
+def test_paired_bootstrap_separates_a_small_shared_gain_that_seed_spread_hides():
+    # control's Target ID differs a lot between training seeds (20%, 50%, 80%); the variant identifies 3 more of
+    # each seed's 40 trials (+7.5 points on every seed). Paired (same lineages, same trials), the seed spread
+    # cancels: every replicate's difference is a mean of per-trial gains in {0, 1} -> [+2.5, +15] or so, > 0.
+    # Unpaired, the seed-to-seed sd of about 30 points swamps the gain and the interval straddles 0.
+    ctrl, var = [], []
+    for s, k in enumerate((8, 20, 32)):
+        ids = [1] * k + [0] * (40 - k)
+        ctrl += seeded("control", s, ids, ids)
+        var += seeded("v", s, [1] * (k + 3) + [0] * (37 - k), ids)
+    p = ev.bootstrap_vs_control(ctrl + var, "control")["v"]["target_id"]
+    assert p["diff"] == pytest.approx(0.075) and p["excludes_0"] and 0.0 < p["ci95"][0] < 0.075 < p["ci95"][1]
+    apart = [dict(r, trial=r["trial"] + 1000) for r in var]
+    u = ev.bootstrap_vs_control(ctrl + apart, "control")["v"]["target_id"]
+    assert u["diff"] == pytest.approx(0.075) and not u["excludes_0"] and u["ci95"][0] < -0.1
 
 
 def test_bootstrap_large_difference_excludes_zero_and_seed_spread_widens_it():

@@ -121,8 +121,9 @@ def test_study_json_holds_every_trial_and_the_machine(study):
     assert {"cpu", "cores", "torch", "platform"} <= set(js["machine"])
     assert js["config"]["seeds"] == [0, 1, 2] and js["config"]["trials"] == 20 and js["config"]["eval_seed"] == 0
     assert [v["variant"] for v in js["variants"]] == VARIANTS
-    assert js["variants"][3]["compared_with"] == ["control", "control4k"] and \
-        js["variants"][2]["compared_with"] == ["control"]
+    assert js["variants"][3]["compared_with"] == ["control", "control4k", "baseline"] and \
+        js["variants"][2]["compared_with"] == ["control", "baseline"] and js["variants"][0]["compared_with"] == \
+        ["control"]
     assert len(js["trials"]) == 9 * 3 * 20 and js["same_trial_plan"] == {"cloth-corner-box": True}
     for t in js["trials"]:
         assert {"variant", "train_seed", "eval_config", "trial", "trial_seed", "target_id", "grasp", "final",
@@ -144,10 +145,14 @@ def test_table_matches_hand_computed_numbers(study):
     d = t["vs"]["control"]["implicit"]                                                     # all 1 vs all 0
     assert d["target_id"] == dict(diff=1.0, ci95=[1.0, 1.0], excludes_0=True)
     assert d["final_placement"]["diff"] == 1.0 and d["grasp_given_id"]["diff"] is None     # control's 0/0
+    assert d["paired"] is True                       # same seeds, same trial numbers in every variant
     assert set(t["vs"]["control"]) == set(VARIANTS) - {"control"}
     assert set(t["vs"]["control4k"]) == {v for v in VARIANTS if v.startswith("explicit-")}
-    w = t["vs"]["control4k"]["explicit-concat"]["target_id"]                              # identical trials
-    assert w["diff"] == 0.0 and w["ci95"][0] < 0 < w["ci95"][1] and not w["excludes_0"]
+    assert set(t["vs"]["baseline"]) == set(VARIANTS) - {"baseline"}
+    w = t["vs"]["control4k"]["explicit-concat"]["target_id"]       # identical trials, drawn together: exactly 0
+    assert w == dict(diff=0.0, ci95=[0.0, 0.0], excludes_0=False)
+    b = t["vs"]["baseline"]["control"]["target_id"]                # 0.0 vs 0.5 on every seed, paired trials:
+    assert b["diff"] == -0.5 and b["excludes_0"] and b["ci95"][1] < -0.25   # sd of the paired mean ~0.065
     h = t["vs"]["control4k"]["explicit-hidden"]["target_id"]          # seed 2 never identifies: wide, not signif.
     assert h["diff"] == pytest.approx(-0.25) and h["ci95"][0] < -0.5 and h["ci95"][1] >= 0 and not h["excludes_0"]
 
@@ -162,7 +167,7 @@ def test_significance_statements_agree_with_the_intervals(study):
                 ci = d[m]["ci95"]
                 assert d[m]["excludes_0"] == (ci is not None and (ci[0] > 0 or ci[1] < 0)), (ref, v, m)
     lines = [l for l in md.splitlines() if l.startswith("- ")]
-    assert len(lines) == 8 + 5
+    assert len(lines) == 8 + 5 + 8
     assert "- implicit vs control (cloth-corner-box, 3 seeds, 60 trials): significantly higher Target ID, Grasp, " \
            "Final (Placement); no significant difference in Grasp | ID." in lines
     assert any(l.startswith("- explicit-concat vs control4k") and "no significant difference in Target ID, Grasp, "
