@@ -614,8 +614,12 @@ def write_study(study, folder, reps=2000):
     """study.md and study.png in `folder` from study["trials"]; returns the recomputed table."""
     from model import write_atomic
     table = study_table(study, reps)
-    write_atomic(os.path.join(folder, "study.md"), study_markdown(study, table) + "\n")
-    study_plot(table, os.path.join(folder, study.get("plot", "study.png")))
+    md = study_markdown(study, table)
+    if not table:                            # a study stopped (--until) before its first evaluation finished
+        md += "\nNo evaluation has finished yet: run the same command again to go on.\n"
+    write_atomic(os.path.join(folder, "study.md"), md + "\n")
+    if table:
+        study_plot(table, os.path.join(folder, study.get("plot", "study.png")))
     return table
 
 

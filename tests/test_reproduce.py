@@ -208,6 +208,16 @@ def test_report_study_refusals(tmp_path, capsys):
     assert (tmp_path / "study.md").read_text() == "my notes"
 
 
+def test_study_stopped_before_any_evaluation_writes_json_and_md_without_a_plot(tmp_path):
+    out = str(tmp_path / "study")                                       # e.g. --until seed-0/baseline/ccb
+    cfg, plan = fake_study(out, done=lambda st: st.kind != "eval" and st.name.startswith("seed-0/"))
+    res = reproduce.collect_study(plan, out, cfg, ["--study", "--out", out], (0, 1, 2), 0)
+    assert res["trials"] == [] and res["table"] == {} and len(res["stages"]) == 13   # 22 - 9 evaluations
+    assert "No evaluation has finished yet" in open(os.path.join(out, "study.md")).read()
+    assert json.load(open(os.path.join(out, "study.json")))["trials"] == []
+    assert not os.path.exists(os.path.join(out, "study.png"))
+
+
 def test_resume_reuses_finished_seed_stages(tmp_path, capsys):
     """Seed 0 finished, seed 1 up to its baseline: the rerun lists those as done and run_pipeline reuses their
     markers (starts nothing); a partial study already gives study.json with the finished evaluations."""
