@@ -484,7 +484,29 @@ def study_table(study, reps=2000):
         vs = {ref: {v: d for v, d in differences(boot_all, ref).items()
                     if ref != "control4k" or v.startswith("explicit-")} for ref in STUDY_REFS if ref in point}
         table[task] = dict(stages=list(cols), metrics=list(names), variants=variants, vs=vs)
+        if any(e["task"] == task for e in study.get("val", [])):
+            table[task]["val"] = val_table([e for e in study["val"] if e["task"] == task])
     return table
+
+
+def val_table(entries):
+    """Validation L_act (each checkpoint's last val.json entry: the seed's held-out episodes, fixed noise) per
+    variant and training seed, and each continuation's per-seed difference from its own baseline (same seed, same
+    validation batches). `moved`: every seed's difference has the same sign and their mean exceeds the baseline's
+    seed-to-seed sd (issue 15: a continuation must move the policy by more than seed noise)."""
+    by = {}
+    for e in entries:
+        by.setdefault(e["variant"], {})[str(e["train_seed"])] = float(e["val_act"])
+    sd = lambda x: float(np.std(x, ddof=1)) if len(x) > 1 else None
+    base = by.get("baseline", {})
+    out = dict(per_seed=by, baseline_seed_sd=sd(list(base.values())), vs_baseline={})
+    for v, seeds in by.items():
+        d = [seeds[s] - base[s] for s in seeds if v != "baseline" and s in base]
+        if d:
+            mean, noise = float(np.mean(d)), out["baseline_seed_sd"]
+            out["vs_baseline"][v] = dict(per_seed=d, mean=mean, min=min(d), max=max(d), moved=bool(
+                noise is not None and (all(x > 0 for x in d) or all(x < 0 for x in d)) and abs(mean) > noise))
+    return out
 
 
 def metric_label(task, m):
@@ -548,6 +570,22 @@ def study_markdown(study, table):
                            for v, d in comp.items()]), ""]
             verdicts += [verdict(v, ref, d, task, names) for v, d in comp.items()]
         md += ["Verdict:", ""] + verdicts + [""]
+        if "val" in t:
+            vt = t["val"]
+            seeds = sorted({s for x in vt["per_seed"].values() for s in x}, key=int)
+            f4 = lambda x: "–" if x is None else f"{x:.4f}"
+            md += ["Validation L_act (Eq. 5; each checkpoint's last validation on its seed's held-out episodes, the "
+                   "same batches and noise for every variant of a seed), and each continuation's difference from "
+                   "its own baseline. Moved = every seed's difference has the same sign and the mean exceeds the "
+                   f"baseline's seed-to-seed sd ({f4(vt['baseline_seed_sd'])}):", ""]
+            rows = []
+            for v, x in vt["per_seed"].items():
+                d = vt["vs_baseline"].get(v)
+                rows.append([v] + [f4(x.get(s)) for s in seeds] + (
+                    [f"{d['mean']:+.4f} [{d['min']:+.4f}, {d['max']:+.4f}]", "yes" if d["moved"] else "no"]
+                    if d else ["–", "–"]))
+            md += [_table(["Variant"] + [f"seed {s}" for s in seeds] + ["vs baseline: mean [min, max]", "moved"],
+                          rows), ""]
         md.append(f"![Target ID and Grasp | ID per variant]({study.get('plot', 'study.png')})")
         md.append("")
     st = study.get("stages") or {}

@@ -542,6 +542,13 @@ def collect_study(plan, out, cfg, argv, seeds, eval_seed):
             e.update({k: r[k] for k in STAGES[task] + ("commanded", "distractor", "side") if k in r})
             trials.append(dict(e, target_id=r[ident], final=r[final], final_stage=final))   # grasp: a stage field
             plans.setdefault((task, v, s), []).append((str(r["config"]), r["trial"], r.get("seed")))
+    val = []                     # each evaluated checkpoint's last validation L_act (train.py's val.json)
+    for st in (st for st in plan if st.kind == "eval" and st.name in marks):
+        path = os.path.join(st.cmd[st.cmd.index("--ckpt") + 1], "val.json")
+        last = (_load(path) or [None])[-1] if os.path.isfile(path) else None
+        if last and "act" in last:
+            val.append(dict(variant=variant_of(st), task=st.meta["task"], train_seed=st.meta["train_seed"],
+                            step=last.get("step"), val_act=last["act"]))
     variants = [dict(task=st.meta["task"], variant=variant_of(st),
                      compared_with=["control"] + (["control4k"] if variant_of(st).startswith("explicit-") else [])
                      + (["baseline"] if variant_of(st) != "baseline" else []))
@@ -554,7 +561,7 @@ def collect_study(plan, out, cfg, argv, seeds, eval_seed):
                  variants=variants, same_trial_plan={t: len({tuple(p) for (t2, _, _), p in plans.items() if t2 == t})
                                                      == 1 for t in {k[0] for k in plans}},
                  stages={n: dict(seconds=m["seconds"], cpu_seconds=m.get("cpu_seconds")) for n, m in marks.items()},
-                 plot="study.png", trials=trials)
+                 plot="study.png", trials=trials, val=val)
     study["table"] = json.loads(json.dumps(write_study(study, out)))               # exactly what study.json will hold
     write_json_atomic(study, os.path.join(out, "study.json"))
     return study

@@ -84,6 +84,12 @@ def scores(variant, seed, i):
     return (1, 0.5, 1) if i % 4 else (0, 0.0, 0)
 
 
+# Validation L_act per (training-stage name, seed): the baseline's seeds spread (sd 0.01); control is 0.05 below
+# its baseline on every seed (moved), implicit 0.002 above or below (not moved: signs differ, well inside the sd).
+VAL_ACT = {"baseline": lambda s: 0.10 + 0.01 * s, "control": lambda s: 0.05 + 0.01 * s,
+           "implicit": lambda s: 0.10 + 0.01 * s + (0.002 if s % 2 else -0.002)}
+
+
 def fake_study(out, trials=20, seeds=(0, 1, 2), done=None):
     """A study plan whose finished stages have done-markers and, for evaluations, eval.py-like trial logs."""
     cfg = replace(ReproConfig.preset("tiny"), trials=trials)
@@ -91,6 +97,12 @@ def fake_study(out, trials=20, seeds=(0, 1, 2), done=None):
     for st in plan:
         if done is not None and not done(st):
             continue
+        if st.kind == "train" and st.name.endswith("/ccb"):                # a val.json like train.py's
+            os.makedirs(st.out, exist_ok=True)
+            v, s = st.name.split("/")[1], st.meta["train_seed"]
+            act = VAL_ACT.get(v, lambda s: 0.1)(s)
+            with open(os.path.join(st.out, "val.json"), "w") as f:
+                json.dump([dict(act=0.5, step=50), dict(act=act, total=act + 0.1, step=100)], f)
         if st.kind == "eval":
             os.makedirs(os.path.dirname(st.out), exist_ok=True)
             v, s = reproduce.variant_of(st), st.meta["train_seed"]
@@ -155,6 +167,22 @@ def test_table_matches_hand_computed_numbers(study):
     assert b["diff"] == -0.5 and b["excludes_0"] and b["ci95"][1] < -0.25   # sd of the paired mean ~0.065
     h = t["vs"]["control4k"]["explicit-hidden"]["target_id"]          # seed 2 never identifies: wide, not signif.
     assert h["diff"] == pytest.approx(-0.25) and h["ci95"][0] < -0.5 and h["ci95"][1] >= 0 and not h["excludes_0"]
+
+
+def test_validation_losses_against_the_baseline_by_seed(study):
+    out, res = study
+    assert {(e["variant"], e["train_seed"]) for e in res["val"]} >= {("baseline", 0), ("control", 2)}
+    assert all(e["step"] == 100 for e in res["val"])                      # the last val.json entry, not the first
+    vt = res["table"]["cloth-corner-box"]["val"]
+    assert vt["per_seed"]["baseline"] == pytest.approx({"0": 0.10, "1": 0.11, "2": 0.12})
+    assert vt["baseline_seed_sd"] == pytest.approx(0.01)                  # sd of (.10, .11, .12), ddof 1
+    c, i = vt["vs_baseline"]["control"], vt["vs_baseline"]["implicit"]
+    assert c["per_seed"] == pytest.approx([-0.05] * 3) and c["mean"] == pytest.approx(-0.05) and c["moved"]
+    assert i["mean"] == pytest.approx(-0.002 / 3) and (i["min"], i["max"]) == pytest.approx((-0.002, 0.002))
+    assert not i["moved"] and "baseline" not in vt["vs_baseline"]
+    md = open(os.path.join(out, "study.md")).read()
+    assert "| control | 0.0500 | 0.0600 | 0.0700 | -0.0500 [-0.0500, -0.0500] | yes |" in md
+    assert "seed-to-seed sd (0.0100)" in md
 
 
 def test_significance_statements_agree_with_the_intervals(study):
