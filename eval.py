@@ -452,6 +452,11 @@ def study_records(study):
     return out
 
 
+def seed_sd(values):
+    """Sample sd (ddof 1) of per-seed values; None with fewer than two seeds."""
+    return float(np.std(values, ddof=1)) if len(values) > 1 else None
+
+
 def study_table(study, reps=2000):
     """Every figure of study.md from study.json's trials alone: per task and variant the pooled metrics (Wilson,
     trials only), per-seed values and their spread, each metric's 95% interval over seeds and trials (the
@@ -479,7 +484,7 @@ def study_table(study, reps=2000):
                 metrics[m] = dict(value=ratio(x, den), k=x, n=den, wilson95=wilson(x, den), ci95_seeds=level[v][j],
                                   per_seed=[p[j] for p in per_seed.values()],
                                   seed_min=min(vals, default=None), seed_max=max(vals, default=None),
-                                  seed_sd=float(np.std(vals, ddof=1)) if len(vals) > 1 else None)
+                                  seed_sd=seed_sd(vals))
             variants[v] = dict(trials=n, seeds=list(per_seed), **metrics)
         vs = {ref: {v: d for v, d in differences(boot_all, ref).items()
                     if ref != "control4k" or v.startswith("explicit-")} for ref in STUDY_REFS if ref in point}
@@ -497,9 +502,8 @@ def val_table(entries):
     by = {}
     for e in entries:
         by.setdefault(e["variant"], {})[str(e["train_seed"])] = float(e["val_act"])
-    sd = lambda x: float(np.std(x, ddof=1)) if len(x) > 1 else None
     base = by.get("baseline", {})
-    out = dict(per_seed=by, baseline_seed_sd=sd(list(base.values())), vs_baseline={})
+    out = dict(per_seed=by, baseline_seed_sd=seed_sd(list(base.values())), vs_baseline={})
     for v, seeds in by.items():
         d = [seeds[s] - base[s] for s in seeds if v != "baseline" and s in base]
         if d:
