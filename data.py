@@ -164,6 +164,7 @@ class ToyConfig:
     image_size: int = 224       # render size = model input at the full preset (no resize needed)
     seed: int = 0               # episode i of a run uses world seed seed * 100000 + i (recorded in index.json)
     keep_failures: bool = False  # keep demonstrations the expert failed (a human demonstrator would redo them)
+    counterparts: bool = False   # multicolour: record each scene twice, once per cube named (ours, not Table 1's)
 
     @staticmethod
     def preset(name):
@@ -265,6 +266,8 @@ def generate(task, out, episodes=None, cfg=None, progress=True, world_kwargs=Non
     import sim
     from tqdm import tqdm
     cfg = cfg or ToyConfig()
+    if cfg.counterparts and task != "pickplace-multicolor":         # before anything is written
+        raise ValueError(f"--counterparts needs two cubes to name (pickplace-multicolor), not {task}")
     world = sim.World(task, seed=cfg.seed, image_size=cfg.image_size, **(world_kwargs or {}))  # refuses unknown tasks
     n_target = episodes if episodes is not None else max(1, int(round(TABLE1_EPISODES[task] * cfg.scale)))
     meta = dict(asdict(cfg), task=task, world=dict(control_hz=world.control_hz, **(world_kwargs or {})))
@@ -275,23 +278,31 @@ def generate(task, out, episodes=None, cfg=None, progress=True, world_kwargs=Non
         if old.get("task") != task or old.get("image_size") != w.index["image_size"]:
             raise DatasetError(f"{out} already holds a {old.get('task')} dataset at {old.get('image_size')} px; "
                                f"choose another --out (nothing was changed)")
+        if old.get("generator", {}).get("counterparts", False) != cfg.counterparts:
+            raise DatasetError(f"{out} was generated with counterparts={not cfg.counterparts}; resume it with the same "
+                               f"setting or choose another --out (nothing was changed)")
         w.index = old
-    seed = max([ep["seed"] for ep in w.index["episodes"]], default=cfg.seed * 100000 - 1)   # resume after the last
+    episodes = w.index["episodes"]
+    seed = max([ep["seed"] for ep in episodes], default=cfg.seed * 100000 - 1)   # resume after the last
+    # counterparts: a scene's second episode names the other cube. Same images, the other side's trajectory: a
+    # policy that ignores the instruction cannot fit both, which a per-episode layout cue would let it do.
+    other = cfg.counterparts and bool(episodes) and not episodes[-1].get("counterpart")
     failures = 0
-    with tqdm(total=n_target, initial=len(w.index["episodes"]), desc=f"generate {task}", unit="ep",
+    with tqdm(total=n_target, initial=len(episodes), desc=f"generate {task}", unit="ep",
               disable=not progress) as bar:
-        while len(w.index["episodes"]) < n_target:
-            seed += 1
-            world.reset(seed=seed)
+        while len(episodes) < n_target:
+            seed += 0 if other else 1
+            world.reset(seed=seed, counterpart=other)
             arrays, rec = record_episode(world, sim.Expert(world))
             ok = expert_succeeded(rec)
             if not ok and not cfg.keep_failures:
-                failures += 1
+                failures, other = failures + 1, False    # redone from a new scene (a counterpart's one stays single)
                 if failures > max(10, n_target):
                     raise RuntimeError(f"the {task} expert failed {failures} times; check sim.py")
                 continue
             w.add(arrays, world.instruction, seed=seed, layout=json_safe(world.layout), config=str(world.config),
-                  score=json_safe(rec), success=bool(ok))
+                  score=json_safe(rec), success=bool(ok), **({"counterpart": True} if other else {}))
+            other = cfg.counterparts and not other
             bar.update(1)
     w.index["generator"]["expert_failures_redone"] = w.index["generator"].get("expert_failures_redone", 0) + failures
     w.index["seg_labels"] = dict(sim.SEG)
@@ -1099,7 +1110,7 @@ def _positive(kind, lo):
 
 
 def run_generate(a):
-    cfg = replace(ToyConfig.preset(a.preset), seed=a.seed, keep_failures=a.keep_failures)
+    cfg = replace(ToyConfig.preset(a.preset), seed=a.seed, keep_failures=a.keep_failures, counterparts=a.counterparts)
     cfg.scale, cfg.image_size = a.scale or cfg.scale, a.image_size or cfg.image_size   # both > 0 when given
     if a.write_lerobot and os.path.exists(a.write_lerobot):  # check before hours of generation, not after
         raise DatasetError(f"{a.write_lerobot} already exists; choose a new --write-lerobot folder")
@@ -1128,6 +1139,9 @@ def main(argv=None):
     p.add_argument("--image-size", type=_positive(int, 16), default=None, help="render size in pixels (square)")
     p.add_argument("--seed", type=_positive(int, 0), default=0, help="base seed; episode i uses seed*100000+i")
     p.add_argument("--keep-failures", action="store_true", help="keep demonstrations the expert failed")
+    p.add_argument("--counterparts", action="store_true",
+                   help="multicolour: record every scene twice, naming each cube once (identical images, other "
+                        "instruction), so the colour word is the only cue to the side")
     p.add_argument("--write-lerobot", default=None, metavar="DIR", help="also save as a LeRobot v3.0 folder")
     p.add_argument("--no-progress", action="store_true", help="no tqdm bar")
     for name, what in (("info", "describe a dataset folder"), ("frame", "show one raw frame by its global index")):

@@ -73,6 +73,7 @@ class ReproConfig:
     decay: dict = field(default_factory=dict)      # "kind/task" -> cosine horizon (default: 2x steps for baselines)
     batch: dict = field(default_factory=dict)      # stage kind -> batch size (empty: the preset's)
     task_args: dict = field(default_factory=dict)  # task -> extra train.py argv for every training run on it
+    data_args: dict = field(default_factory=dict)  # task -> extra data.py generate argv
     trials: int = 0                   # per evaluation; 0 = eval.py's default (4 per thesis layout)
     check_trials: int = 200           # multicolour baseline on the thesis layouts (half command a known colour)
     colour_check_trials: int = 120    # ... on every training-colour pair (the learning target; 10 per layout)
@@ -100,7 +101,12 @@ class ReproConfig:
                 # went to the same side for orange vs black (approach 83% / 80%, 2 seeds); drawing the first 20
                 # frames (the chunks that start before the arm leaves the ready pose) 4x as often: 94% / 97% /
                 # 84% / 79% (seeds 0-3; orange vs black is still the pair that fails).
-                task_args={"pickplace-multicolor": ["--early-frames", "20", "--early-repeat", "4"]})
+                task_args={"pickplace-multicolor": ["--early-frames", "20", "--early-repeat", "4"]},
+                # Measured: with independent scenes the baseline met the learning check on 1 of 5 training seeds, and
+                # the failing ones ignored the instruction (a fixed rule such as "the cube that is not orange",
+                # read off the scene); recording each scene twice, naming each cube once, took seeds 1 and 3 from
+                # 60% / 50% approach to the numbers in the README (same steps, same schedule).
+                data_args={"pickplace-multicolor": ["--counterparts"]})
         raise ValueError(f"unknown preset {name!r}; use 'tiny' or 'full'")
 
 
@@ -143,6 +149,7 @@ def build_plan(cfg, out, tasks=TASKS, xvla_base=None, tokenizer=None, seed=0, ev
                                 "--seed", str(seed), "--no-progress"]
         if t in cfg.episodes:
             cmd += ["--episodes", str(cfg.episodes[t])]
+        cmd += list(cfg.data_args.get(t, ()))
         plan.append(Stage(f"data/{SHORT[t]}", "data", cmd, D(t), meta=dict(task=t)))
 
     def train(name, kind, t, init, regime, extra=(), model_label=None):

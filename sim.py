@@ -574,10 +574,14 @@ class World:
         self.reset()
 
     # ---------------------------------------------------------------- setup
-    def reset(self, config=None, seed=None, **layout):
+    def reset(self, config=None, seed=None, counterpart=False, **layout):
         """New episode. config: an eval_layouts() name (its kwargs are used unless layout kwargs are given) or None
-        for a training layout sampled from the task distribution. seed restarts the episode sequence. Returns None;
-        call observe() for the first frame."""
+        for a training layout sampled from the task distribution. seed restarts the episode sequence. counterpart
+        (multicolour): the same scene with the instruction naming the other cube -- reset(seed=s) then
+        reset(seed=s, counterpart=True) render identical images under the two instructions. Returns None; call
+        observe() for the first frame."""
+        if counterpart and self.task != "pickplace-multicolor":
+            raise ValueError(f"counterpart scenes need two cubes to name (pickplace-multicolor), not {self.task}")
         if seed is not None:
             self.seed, self.episode = int(seed), 0
         self.rng = np.random.default_rng([self.seed, self.episode])
@@ -590,6 +594,9 @@ class World:
             layout = names[config]
         self.config, self.layout = "train" if config is None else config, dict(layout or sample_layout(self.task,
                                                                                                         self.rng))
+        if counterpart:                  # the other cube is named: same placement (drawn per side), same draws
+            L = self.layout
+            L.update(commanded=L["distractor"], distractor=L["commanded"], side="R" if L["side"] == "L" else "L")
         self._build(self.layout)
         eye, tgt = np.array(PRIMARY_EYE), np.array(PRIMARY_TARGET)
         if self.camera_jitter > 0:                     # camera pose jitter: a robustness knob the thesis leaves open

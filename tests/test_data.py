@@ -568,3 +568,33 @@ def test_generate_refuses_a_foreign_folder_and_bad_values(tmp_path, capsys):
         with pytest.raises(SystemExit) as e:
             data.main(["generate", "--task", "pickplace-orange", "--out", str(tmp_path / "new"), *argv])
         assert e.value.code == 2 and not (tmp_path / "new").exists()
+
+
+def test_counterpart_demonstrations_share_the_scene_and_name_the_other_cube(tmp_path, capsys):
+    """--counterparts (multicolour): each scene is recorded twice, naming each cube once. The pair's first frames
+    are the same images under the two instructions, and each demonstration grasps on its commanded cube's side
+    (image left = robot -y, sim.py). Resuming after the first episode of a pair records its counterpart."""
+    out = str(tmp_path / "ppm")
+    argv = ["generate", "--task", "pickplace-multicolor", "--out", out, "--no-progress", "--counterparts"]
+    assert data.main(argv + ["--episodes", "1"]) == 0
+    assert data.main(argv + ["--episodes", "3"]) == 0                   # resumed: episode 1 is episode 0's counterpart
+    toy = data.open_dataset(out)
+    e0, e1, e2 = toy.episodes
+    assert e0["seed"] == e1["seed"] != e2["seed"] and e1.get("counterpart") and not e0.get("counterpart")
+    assert (e1["layout"]["commanded"], e1["layout"]["distractor"]) == (e0["layout"]["distractor"],
+                                                                       e0["layout"]["commanded"])
+    assert {e0["layout"]["side"], e1["layout"]["side"]} == {"L", "R"}
+    assert e1["instruction"] == e0["instruction"].replace(e0["layout"]["commanded"], e1["layout"]["commanded"])
+    a0, a1 = toy.episode_arrays(0), toy.episode_arrays(1)
+    for cam in ("observation.images.front", "observation.images.wrist"):
+        np.testing.assert_array_equal(toy.images(cam, 0, [0]), toy.images(cam, 1, [0]))
+    for ep, arr in ((e0, a0), (e1, a1)):                                 # first jaw closing: over the commanded cube
+        close = int(np.argmax(arr["action.ee6d"][:, 9] > 0.5))
+        assert close > 0 and np.sign(arr["observation.ee6d"][close, 1]) == (-1 if ep["layout"]["side"] == "L" else 1)
+    # another setting cannot resume this folder; another task cannot have counterparts; nothing is written
+    assert data.main(["generate", "--task", "pickplace-multicolor", "--out", out, "--no-progress",
+                      "--episodes", "4"]) == 2
+    assert "counterparts" in capsys.readouterr().err and len(data.open_dataset(out).episodes) == 3
+    assert data.main(["generate", "--task", "pickplace-orange", "--out", str(tmp_path / "ppo"), "--no-progress",
+                      "--counterparts"]) == 2
+    assert "pickplace-multicolor" in capsys.readouterr().err and not (tmp_path / "ppo").exists()
