@@ -9,6 +9,8 @@ normalisation from training statistics) -> `make_loaders`. Side branches: LeRobo
 Run it:
   python data.py generate --task cloth-corner-box --preset tiny --out data_cache/ccb   # toy world, tiny CPU run
   python data.py generate --task pickplace-orange --preset full --out data_cache/ppo   # Table 1 episode counts
+  python data.py generate --task pickplace-multicolor --preset tiny --out data_cache/ppm --counterparts
+                                                      # each scene twice, naming each cube once (as reproduce.py)
   python data.py generate ... --write-lerobot DIR2    # also save it as a LeRobot v3.0 folder
   python data.py info DIR [--json]                    # format, episodes, frames, fps, tasks, features
   python data.py frame DIR INDEX [--json]             # one raw frame by global index (vectors, camera colours)
@@ -32,8 +34,10 @@ NaN / inf there is refused, naming the field and the frame, before any statistic
 Departures (flagged where they happen): proprio std is floored at `std_floor` (1 cm / 0.01) instead of LeRobot's +1e-8
 so near-constant dimensions do not blow up; the gripper is binarised at the middle of its recorded range (LeRobot
 SO-101: 0 = closed, 100 = open; ee6d: 1 = closed); toy datasets are recorded directly at 7.5 Hz (the thesis's stored
-training rate) instead of 30 fps; images are squashed to S x S (model.preprocess_images, as X-VLA). "facts L1.3" is
-that section of docs/facts.md; "thesis §7" a section of the thesis.
+training rate) instead of 30 fps; `--counterparts` (multicolour, ours) records every scene under both instructions, so
+a policy cannot pass by reading the side off the scene instead of the colour word; images are squashed to S x S
+(model.preprocess_images, as X-VLA). "facts L1.3" is that section of docs/facts.md; "thesis §7" a section of the
+thesis.
 """
 import argparse
 import glob

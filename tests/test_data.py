@@ -598,3 +598,6 @@ def test_counterpart_demonstrations_share_the_scene_and_name_the_other_cube(tmp_
     assert data.main(["generate", "--task", "pickplace-orange", "--out", str(tmp_path / "ppo"), "--no-progress",
                       "--counterparts"]) == 2
     assert "pickplace-multicolor" in capsys.readouterr().err and not (tmp_path / "ppo").exists()
+    import sim
+    with pytest.raises(ValueError, match="two cubes"):
+        sim.World("pickplace-orange", seed=0, image_size=32).reset(seed=1, counterpart=True)
