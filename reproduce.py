@@ -104,8 +104,8 @@ class ReproConfig:
                 task_args={"pickplace-multicolor": ["--early-frames", "20", "--early-repeat", "4"]},
                 # Measured: with independent scenes the baseline met the learning check on 1 of 5 training seeds, and
                 # the failing ones ignored the instruction (a fixed rule such as "the cube that is not orange",
-                # read off the scene); recording each scene twice, naming each cube once, took seeds 1 and 3 from
-                # 60% / 50% approach to the numbers in the README (same steps, same schedule).
+                # read off the scene); recording each scene twice, naming each cube once (same steps, same
+                # schedule): met on 4 of 5 seeds 0-4, 6 of 7 with 5-6, approach 95-100% on every seed (README).
                 data_args={"pickplace-multicolor": ["--counterparts"]})
         raise ValueError(f"unknown preset {name!r}; use 'tiny' or 'full'")
 
