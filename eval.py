@@ -441,6 +441,12 @@ STUDY_REFS = ("control", "control4k", "baseline")   # +3K: implicit's compute-ma
 #   stage's; baseline: does a continuation move the policy at all (issue 15: by more than seed noise)?
 
 
+def study_refs(variant):
+    """The references a study variant is compared with (study.json's `compared_with`, study.md's tables): control
+    for every variant, control4k for the explicit ones, baseline for every continuation; never itself."""
+    return [r for r in STUDY_REFS if r != variant and (r != "control4k" or variant.startswith("explicit-"))]
+
+
 def study_records(study):
     """{task: validated trial records} of a study.json: `model` is the variant, `train_seed` the training seed."""
     out = {}
@@ -486,8 +492,8 @@ def study_table(study, reps=2000):
                                   seed_min=min(vals, default=None), seed_max=max(vals, default=None),
                                   seed_sd=seed_sd(vals))
             variants[v] = dict(trials=n, seeds=list(per_seed), **metrics)
-        vs = {ref: {v: d for v, d in differences(boot_all, ref).items()
-                    if ref != "control4k" or v.startswith("explicit-")} for ref in STUDY_REFS if ref in point}
+        vs = {ref: {v: d for v, d in differences(boot_all, ref).items() if ref in study_refs(v)}
+              for ref in STUDY_REFS if ref in point}
         table[task] = dict(stages=list(cols), metrics=list(names), variants=variants, vs=vs)
         if any(e["task"] == task for e in study.get("val", [])):
             table[task]["val"] = val_table([e for e in study["val"] if e["task"] == task])

@@ -55,7 +55,7 @@ import time
 from collections import Counter
 from dataclasses import asdict, dataclass, field, replace
 
-from eval import (KNOWN_COLOURS, STAGES, TASKS, OneLineParser, check_output, read_trials, refuse, study_columns, wilson,
+from eval import (KNOWN_COLOURS, STAGES, TASKS, OneLineParser, check_output, read_trials, refuse, study_columns, study_refs, wilson,
                   write_json_atomic, write_study)
 
 HERE = os.path.dirname(os.path.abspath(__file__))
@@ -556,9 +556,7 @@ def collect_study(plan, out, cfg, argv, seeds, eval_seed):
         if last and "act" in last:
             val.append(dict(variant=variant_of(st), task=st.meta["task"], train_seed=st.meta["train_seed"],
                             step=last.get("step"), val_act=last["act"]))
-    variants = [dict(task=st.meta["task"], variant=variant_of(st),
-                     compared_with=["control"] + (["control4k"] if variant_of(st).startswith("explicit-") else [])
-                     + (["baseline"] if variant_of(st) != "baseline" else []))
+    variants = [dict(task=st.meta["task"], variant=variant_of(st), compared_with=study_refs(variant_of(st)))
                 for st in plan if st.kind == "eval" and st.meta["train_seed"] == seeds[0]]
     machine = dict(bench.machine_info(), torch_threads=cfg.threads)        # what each child runs with
     study = dict(command="python reproduce.py " + shlex.join(argv), commit=git_commit(),
