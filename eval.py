@@ -224,7 +224,7 @@ def hierarchical_bootstrap(trials, seed_key="train_seed", reps=2000, rng_seed=0)
     trials serves every variant, so a difference compares the same lineages on the same trials and the spread all
     variants share cancels, as in a paired test; otherwise each variant is drawn on its own.
     Returns (metric names, {variant: point values (4,)}, {variant: replicates (reps, 4)}, {variant: [trials per
-    seed]}, paired)."""
+    seed]}, paired, {variant: {seed: point values (4,)}})."""
     task = trials[0]["task"]
     if any(t["task"] != task for t in trials):
         raise ValueError("bootstrap_vs_control compares one task at a time")
@@ -239,9 +239,9 @@ def hierarchical_bootstrap(trials, seed_key="train_seed", reps=2000, rng_seed=0)
     layout = lambda seeds: sorted((str(s), sorted(tr)) for s, tr in seeds.items())
     paired = all(len(set(map(str, seeds))) == len(seeds) for seeds in rows.values()) and \
         len({str(layout(seeds)) for seeds in rows.values()}) == 1   # same seeds, same trials in every variant
-    data = {v: [np.asarray([tr[k] for k in sorted(tr)], float)                           # (n_s, 3) per seed,
-                for _, tr in sorted(seeds.items(), key=lambda x: str(x[0]))]              # seeds and trials sorted
-            for v, seeds in rows.items()}
+    order = {v: sorted(seeds, key=lambda k: (len(str(k)), str(k))) for v, seeds in rows.items()}   # 2 before 10
+    data = {v: [np.asarray([tr[k] for k in sorted(tr)], float) for tr in map(seeds.get, order[v])]  # (n_s, 3)
+            for v, seeds in rows.items()}                                          # per seed, trials sorted
 
     def metrics(scores):                                        # (n, 3) -> Target ID, grasp, Grasp | ID, final
         tot, n = scores.sum(0), len(scores)
@@ -261,8 +261,9 @@ def hierarchical_bootstrap(trials, seed_key="train_seed", reps=2000, rng_seed=0)
     else:
         boot = {v: np.array([replicate(s, draw(s)) for _ in range(reps)]) for v, s in data.items()}  # (reps, 4)
     point = {v: metrics(np.concatenate(s)) for v, s in data.items()}
+    per_seed = {v: {str(k): metrics(x) for k, x in zip(order[v], s)} for v, s in data.items()}
     return ("target_id", "grasp", "grasp_given_id", "final_" + cols[2]), point, boot, \
-        {v: list(map(len, s)) for v, s in data.items()}, paired
+        {v: list(map(len, s)) for v, s in data.items()}, paired, per_seed
 
 
 def percentile_ci(x):
@@ -285,7 +286,7 @@ def bootstrap_vs_control(trials, control, seed_key="train_seed", reps=2000, rng_
 def differences(bootstrap, control):
     """hierarchical_bootstrap's result -> bootstrap_vs_control's {variant: ...} against `control` (one bootstrap
     serves every reference: the study compares with control and control4k from the same replicates)."""
-    names, point, boot, sizes, paired = bootstrap
+    names, point, boot, sizes, paired, _ = bootstrap
     if control not in point:
         raise ValueError(f"control {control!r} has no trials; variants are {', '.join(point)}")
     fin = lambda x: float(x) if np.isfinite(x) else None
@@ -471,18 +472,12 @@ def study_table(study, reps=2000):
     for task, recs in study_records(study).items():
         cols = study_columns(task)
         boot_all = hierarchical_bootstrap(recs, reps=reps)
-        names, point, boot = boot_all[:3]
+        names, point, boot, per_seed_all = boot_all[0], boot_all[1], boot_all[2], boot_all[5]
         level = {v: percentile_ci(b) for v, b in boot.items()}
         variants = {}
         for v in point:
             mine = [r for r in recs if r["model"] == v]
-            by_seed = {}
-            for r in mine:
-                by_seed.setdefault(r["train_seed"], []).append(r)
-            per_seed = {}
-            for s, rs in by_seed.items():
-                k, g, f = (sum(r[c] for r in rs) for c in cols)
-                per_seed[str(s)] = [k / len(rs), g / len(rs), ratio(g, k), f / len(rs)]
+            per_seed = {s: [None if np.isnan(x) else float(x) for x in p] for s, p in per_seed_all[v].items()}
             k, g, f = (sum(r[c] for r in mine) for c in cols)
             n, metrics = len(mine), {}
             for j, (m, x, den) in enumerate(zip(names, (k, g, g, f), (n, n, k, n))):
