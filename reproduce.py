@@ -91,11 +91,19 @@ class ReproConfig:
             # colour was named (approach 50%). With the expert's ready pose above both cubes (sim.py), 120
             # episodes, 4000 steps (lr 1e-3 cosine to 1e-4 over 5000) and the tiny VLM at the full lr it
             # reached 89/102 approach and 94/102 grasp on known colours (learning-check layouts, one run).
+            # Cloth: Table 1's own counts (70 / 50 demonstrations) and continuations of 3K / 4K steps per 15K
+            # baseline steps (§7.2), i.e. 300 / 400 after the 1500-step baseline, at the thesis's 5e-5. Measured
+            # (control continuation, cloth-corner-box, seeds 0-2, 100 trials each): with 12 demonstrations every
+            # continuation (100 or 300 steps at 5e-5, 100 at 5e-4) ended *above* its baseline's validation L_act
+            # (12 episodes leave nothing to learn at a low lr); with 70, 300 steps at 5e-5 lowered it on every
+            # seed (-0.015 / -0.048 / -0.072 against a seed sd of 0.035) and changed 24-51% of the trials'
+            # outcomes (README). The multicolour continuations keep 100 steps (the main job's 45-min budget).
             return ReproConfig(
-                episodes={"pickplace-orange": 24, "pickplace-multicolor": 120, "cloth-corner-box": 12,
-                          "cloth-corner-fold": 12},
+                episodes={"pickplace-orange": 24, "pickplace-multicolor": 120, "cloth-corner-box": 70,
+                          "cloth-corner-fold": 50},
                 steps={"adapt": 300, "baseline": 1500, "baseline/pickplace-multicolor": 4000, "distill": 150,
-                       "control": 100, "implicit": 100, "explicit": 120, "control4k": 120},
+                       "control": 300, "implicit": 300, "explicit": 400, "control4k": 400,
+                       "control/pickplace-multicolor": 100, "implicit/pickplace-multicolor": 100},
                 decay={"baseline/pickplace-multicolor": 5000}, batch={"baseline": 16},
                 # Measured (120 trials over all 12 training-colour layouts): with the plain frame mix the baseline
                 # went to the same side for orange vs black (approach 83% / 80%, 2 seeds); drawing the first 20
