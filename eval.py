@@ -472,7 +472,7 @@ def study_table(study, reps=2000):
     for task, recs in study_records(study).items():
         cols = study_columns(task)
         boot_all = hierarchical_bootstrap(recs, reps=reps)
-        names, point, boot, per_seed_all = boot_all[0], boot_all[1], boot_all[2], boot_all[5]
+        names, point, boot, _, _, per_seed_all = boot_all
         level = {v: percentile_ci(b) for v, b in boot.items()}
         variants = {}
         for v in point:

@@ -55,8 +55,8 @@ import time
 from collections import Counter
 from dataclasses import asdict, dataclass, field, replace
 
-from eval import (KNOWN_COLOURS, STAGES, TASKS, OneLineParser, check_output, read_trials, refuse, study_columns, study_refs, wilson,
-                  write_json_atomic, write_study)
+from eval import (KNOWN_COLOURS, STAGES, TASKS, OneLineParser, check_output, read_trials, refuse, study_columns,
+                  study_refs, wilson, write_json_atomic, write_study)
 
 HERE = os.path.dirname(os.path.abspath(__file__))
 CLOTH = ("cloth-corner-box", "cloth-corner-fold")
@@ -96,7 +96,7 @@ class ReproConfig:
             # (control continuation, cloth-corner-box, seeds 0-2, 100 trials each): with 12 demonstrations every
             # continuation (100 or 300 steps at 5e-5, 100 at 5e-4) ended *above* its baseline's validation L_act
             # (12 episodes leave nothing to learn at a low lr); with 70, 300 steps at 5e-5 lowered it on every
-            # seed (-0.015 / -0.048 / -0.072 against a seed sd of 0.035) and changed 24-51% of the trials'
+            # seed (-0.015 / -0.048 / -0.072 against a seed sd of 0.035) and changed 24-93% of the trials'
             # outcomes (README). The multicolour continuations keep 100 steps (the main job's 45-min budget).
             return ReproConfig(
                 episodes={"pickplace-orange": 24, "pickplace-multicolor": 120, "cloth-corner-box": 70,

@@ -267,14 +267,16 @@ def test_resume_reuses_finished_seed_stages(tmp_path, capsys):
 
 
 def test_committed_study_is_powered_and_recomputes_from_its_trials():
-    """results/study/study.json (the README's study tables): every cloth-corner-box variant, >= 3 training seeds x
-    >= 100 trials for each variant, one trial plan for all, and its stored table equals the one recomputed from its trials alone."""
+    """results/study/study.json (the README's study tables): every cloth-corner-box variant and the multicolour
+    baseline / control / implicit, >= 3 training seeds x >= 100 trials for each, one trial plan per task, and its
+    stored table equals the one recomputed from its trials alone."""
     path = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "results", "study", "study.json")
     study = json.load(open(path))
     per = {}
     for t in study["trials"]:
         per.setdefault((t["task"], t["variant"]), {}).setdefault(t["train_seed"], []).append((t["eval_config"], t["trial"]))
-    assert {v for t, v in per if t == "cloth-corner-box"} == set(VARIANTS)   # every cloth variant (multicolour: optional)
+    assert set(per) == {("cloth-corner-box", v) for v in VARIANTS} | {
+        ("pickplace-multicolor", v) for v in ("baseline", "control", "implicit")}
     assert all(len(s) >= 3 and min(map(len, s.values())) >= 100 for s in per.values())
     plans = {task: {tuple(sorted(map(str, p))) for (t2, _), s in per.items() if t2 == task for p in s.values()}
              for task, _ in per}
