@@ -84,8 +84,8 @@ COLOURS = {"orange": (255, 115, 10), "blue": (25, 75, 230), "black": (20, 20, 24
            "yellow": (245, 215, 10)}
 TABLE_RGB, BOX_RGB, CLOTH_RGB = (196, 184, 166), (246, 246, 242), (112, 114, 124)
 ARM_RGB, JAW_RGB, BACKGROUND_RGB = (232, 232, 224), (96, 98, 108), (60, 64, 72)
-# Semantic segmentation labels of the primary view (annotations["segmentation"]), by what a camera sees: object
-# kind and, for cubes, colour, never the cube's role in the instruction (the DINOv2 stand-in is built on these).
+# Primary-view segmentation labels (annotations["segmentation"]; the DINOv2 stand-in is built on them): by what a
+# camera sees, object kind and cube colour, never the cube's role in the instruction.
 SEG = {"background": 0, "table": 1, "box": 2, "arm": 3, "cloth": 4,
        **{f"cube_{c}": 5 + i for i, c in enumerate(COLOURS)}}                 # cube_orange = 5 ... cube_yellow = 9
 
@@ -100,8 +100,8 @@ PAD_X = -0.006                                        # the fixed jaw's inner pa
 JAW_W0, JAW_DWDQ = 0.005, (0.040 - 0.005) / 0.46     # pads 5 mm apart at jaw 0 rad, 40 mm at 0.46 rad (linear)
 JAW_LEN = 0.05                                        # pad length back from the tip along -z (m)
 READY_Z = 0.11                 # multicolour expert's ready pose height above the table (m), between the cubes
-# Start/rest pose of every episode ("the robot starts from a resting position", Sec. 7.1): arm folded up and
-# back, jaw pointing down-forward, so the workspace is unoccluded in the primary view (chosen with fk()).
+# Rest pose ("the robot starts from a resting position", Sec. 7.1): folded up and back, jaw down-forward, leaving
+# the workspace unoccluded in the primary view (chosen with fk()).
 SIM_REST_Q = np.array([0.0, -1.4, 0.5, 1.5, 0.0])
 JAW_CLOSED_RAD, JAW_OPEN_RAD = robot.GRIPPER_LIMITS_RAD   # calibrated opening 0 -> lower limit, 1 -> upper
 
@@ -204,8 +204,7 @@ _CUBE_NORMALS = np.array([[-1, 0, 0], [1, 0, 0], [0, -1, 0], [0, 1, 0], [0, 0, -
 
 
 def box_quads(T, half, lo=None):
-    """Faces of an oriented box: pose T (4, 4), half extents (3,) (or explicit lo/hi corners in T's frame).
-    Returns V (6, 4, 3), N (6, 3) in the parent frame."""
+    """Faces V (6, 4, 3), N (6, 3) (parent frame) of a box: pose T (4, 4), half extents (3,), lo corner or centred."""
     half = np.asarray(half, dtype=np.float64)
     local = (0.0 if lo is None else np.asarray(lo, dtype=np.float64) + half) + _CUBE_CORNERS * half   # (8, 3)
     return (local @ T[:3, :3].T + T[:3, 3])[_CUBE_FACES], _CUBE_NORMALS @ T[:3, :3].T
@@ -306,10 +305,8 @@ class Box:
 
 
 class Cloth:
-    """Square cloth as an n x n particle grid with position-based dynamics (Mueller et al. 2007 style): Verlet
-    prediction under gravity, then Jacobi-averaged distance-constraint projection (structural, shear, bending),
-    support contact with friction, and a crude self-repulsion so folded layers stack. A grasp pins one particle to
-    the gripper (inverse mass 0)."""
+    """n x n particle cloth, position-based dynamics (Mueller et al. 2007 style; module docstring): Jacobi-averaged
+    structural/shear/bending constraints, a crude layering repulsion; a grasp pins one particle (inverse mass 0)."""
 
     def __init__(self, centre, yaw, side=CLOTH_SIDE, n=CLOTH_N):
         self.n, self.spacing = n, side / (n - 1)
@@ -343,8 +340,7 @@ class Cloth:
         return (k + 2) % 4
 
     def inward(self, k):
-        """Unit xy direction from corner k along the cloth's own material (toward its diagonal grid neighbour):
-        'just inside the corner' also for a corner lying folded on top of the cloth."""
+        """Unit xy direction from corner k to its diagonal grid neighbour ('just inside the corner', folded or not)."""
         a, b = divmod(int(self.corners[k]), self.n)
         d = self.x[(a + (1 if a == 0 else -1)) * self.n + b + (1 if b == 0 else -1), :2] - self.x[self.corners[k], :2]
         return d / (np.linalg.norm(d) + 1e-12)
@@ -430,9 +426,8 @@ class Cloth:
 # === 5. The arm: joints driven through robot.py's controller over the emulated servo bus =========================
 
 class EmulatedArm:
-    """The real driver path on a simulated clock: robot.Controller (IK, EMA, step limit, calibrated clamp) ->
-    robot.SO101 -> robot.FeetechBus -> packets -> robot.EmulatedSO101 (six emulated STS3215 servos). One controller
-    tick per control step; advance(dt) moves the simulated servos."""
+    """The real driver path, simulated clock: robot.Controller (IK, EMA, step limit, clamp) -> SO101 -> FeetechBus ->
+    packets -> EmulatedSO101 (six STS3215 servos); advance(dt) moves the simulated servos."""
 
     def __init__(self, q0, control_hz):
         self.emu = robot.EmulatedSO101(q=np.asarray(q0, dtype=np.float64), gripper_open=1.0)
@@ -487,11 +482,11 @@ class KinematicArm:
 EVAL_ORANGE_XY = [(0.170, -0.060), (0.245, -0.035), (0.175, 0.065), (0.240, 0.060)]
 HELD_OUT_RADIUS = 0.03
 CUBE_SIDE_XY = {"L": (0.21, -0.07), "R": (0.21, 0.07)}           # Fig. 5b: one cube left, one right
-# Figs. 6 and 7: four cloth configurations each (layout kwargs; yaw 45 deg = a corner toward the camera). Ours, in
-# their spirit (Sec. 7.1.3-7.1.4): 0 flat, a corner toward the camera; then cases where finding the demonstrated
-# corner (the visible one closest to the camera) is hard: 1 edge-on and off-centre, two near corners compete;
-# 2 the nearest corner folded back, two side corners compete; 3 a side corner folded across, one corner covered.
-# fold_rank r folds the flat cloth's r-th corner nearest the camera (0 = nearest) by fold_frac of the diagonal.
+# Figs. 6 and 7: four cloth configurations each (layout kwargs), ours in their spirit (Sec. 7.1.3-7.1.4): 0 flat,
+# a corner toward the camera (yaw 45 deg); then finding the demonstrated corner (the visible one closest to the
+# camera) is hard: 1 edge-on and off-centre, two near corners compete; 2 the nearest corner folded back, two side
+# corners compete; 3 a side corner folded across, one covered. fold_rank r folds the flat cloth's r-th corner
+# nearest the camera (0 = nearest) by fold_frac of the diagonal.
 EVAL_CLOTH = {"cloth-corner-box": [dict(cloth_xy=(0.190, 0.030), cloth_yaw_deg=45.0),
                                    dict(cloth_xy=(0.200, 0.060), cloth_yaw_deg=3.0),
                                    dict(cloth_xy=(0.185, 0.045), cloth_yaw_deg=50.0, fold_rank=0, fold_frac=0.6),
@@ -506,10 +501,9 @@ FOLD_FRAC = {"cloth-corner-box": (0.4, 0.9), "cloth-corner-fold": (0.4, 0.65)}
 
 
 def eval_layouts(task, family="thesis"):
-    """The thesis's evaluation layouts as a list of (config, kwargs); World.reset(config=config, **kwargs) sets one
-    up (4 trials per position/configuration in the thesis). family="train-colours" (multicolour only, our
-    addition): every ordered pair of TRAIN_COLOURS on both sides, 12 layouts; the thesis's pairs never command
-    black, so they cannot show that all three training colours were learned."""
+    """The thesis's evaluation layouts, a list of (config, kwargs) for World.reset(config=config) (4 trials each in
+    the thesis). family="train-colours" (multicolour, our addition): every ordered pair of TRAIN_COLOURS on both
+    sides, 12 layouts; the thesis's pairs never command black, so cannot show all three colours were learned."""
     if family not in ("thesis", "train-colours"):
         raise ValueError(f"unknown layout family {family!r}; expected 'thesis' or 'train-colours'")
     if family == "train-colours" and task != "pickplace-multicolor":
@@ -592,8 +586,8 @@ class World:
                 raise ValueError(f"config {config!r} is not an evaluation layout of {self.task}; expected one of "
                                  f"{list(names)}")
             layout = names[config]
-        self.config, self.layout = "train" if config is None else config, dict(layout or sample_layout(self.task,
-                                                                                                        self.rng))
+        self.config = "train" if config is None else config
+        self.layout = dict(layout or sample_layout(self.task, self.rng))
         if counterpart:                  # the other cube is named: same placement (drawn per side), same draws
             L = self.layout
             L.update(commanded=L["distractor"], distractor=L["commanded"], side="R" if L["side"] == "L" else "L")
@@ -742,10 +736,8 @@ class World:
         world, body, jaws = Scene(), Scene(), Scene()
         world.add([[[-0.2, -0.6, 0], [0.8, -0.6, 0], [0.8, 0.6, 0], [-0.2, 0.6, 0]]], [[0, 0, 1]], TABLE_RGB,
                   SEG["table"], layer=0)
-        if self.box is not None:                                     # floor under everything, walls depth-sorted
-            V, N = self.box.quads()
-            world.add(V[:1], N[:1], BOX_RGB, SEG["box"], two_sided=True, layer=1)
-            world.add(V[1:], N[1:], BOX_RGB, SEG["box"], two_sided=True)
+        if self.box is not None:                                     # floor and walls, all depth-sorted
+            world.add(*self.box.quads(), BOX_RGB, SEG["box"], two_sided=True)
         for c in self.cubes:                                         # cubes and their contact shadows
             world.add(*box_quads(c.pose(), np.full(3, CUBE / 2)), COLOURS[c.colour], SEG[f"cube_{c.colour}"])
             if float(self.support(c.pos[:2])) == 0.0:
@@ -879,11 +871,9 @@ def down_rotation(yaw):
 
 
 class Expert:
-    """Scripted demonstrator (Sec. 7.1: rest -> vertical approach -> grasp -> transport -> release -> rest).
-    Waypoints are planned in end-effector space from the true object state at reset, solved with robot.ik
-    (warm-started along the path), interpolated smoothly in joint space at the control rate, and returned as
-    absolute ee6d poses fk(q) so every action is exactly reachable. Small randomisation (timing, heights, drop
-    point) makes demonstrations differ."""
+    """Scripted demonstrator (Sec. 7.1: rest -> vertical approach -> grasp -> transport -> release -> rest): EE-space
+    waypoints from the true state at reset, solved with warm-started robot.ik, eased in joint space, returned as
+    absolute ee6d poses fk(q) (every action reachable); randomised timing, heights and drop point."""
 
     def __init__(self, world):
         self.world = world                           # just reset: one Expert per episode
@@ -919,8 +909,8 @@ class Expert:
 
     @staticmethod
     def _yaw_at(xy, face_yaw=None):
-        """Natural EE yaw for a vertical grasp at xy (wrist roll near 0), optionally turned by at most 45 deg so the
-        jaws close on a pair of faces of an object whose face normal is at face_yaw."""
+        """Natural EE yaw for a vertical grasp at xy (wrist roll near 0), turned by <= 45 deg so the jaws close on a
+        pair of faces of an object whose face normal is at face_yaw (if given)."""
         a = math.atan2(xy[1] - PAN_AXIS_XY[1], xy[0] - PAN_AXIS_XY[0]) + math.pi
         return a if face_yaw is None else a + (face_yaw - a + math.pi / 4) % (math.pi / 2) - math.pi / 4
 
@@ -938,17 +928,16 @@ class Expert:
             byaw, lift = self._yaw_at((bx, by)), u(0.105, 0.115)
             first = [((cx, cy, hover), yaw, 0.0, u(2.2, 2.6), wc, True)]
             if len(w.cubes) > 1:
-                # Multicolour: first to a ready pose above the middle of the two cubes (nothing in the arm's pose
-                # says which cube yet), then over the commanded one. Our choice (the thesis shows no trajectory): a
-                # direct rest -> cube move reveals the chosen side in the arm's pose within ~0.5 s, so only a few
-                # frames per episode need the colour word and a tiny policy never learned it (it picked a side at
-                # random); with this shared first leg ~2.5 s of every demonstration need it.
+                # Multicolour: first to a ready pose above the middle of the two cubes (the arm's pose does not tell
+                # which cube yet), then over the commanded one. Our choice (the thesis shows no trajectory): a direct
+                # rest -> cube move shows the side in the arm's pose within ~0.5 s, so few frames need the colour
+                # word and a tiny policy never learned it (it picked a side at random); now ~2.5 s of each do.
                 mx, my = np.mean([k.pos[:2] for k in w.cubes], axis=0)
                 first = [((mx, my, READY_Z), self._yaw_at((mx, my)), 0.0, u(2.2, 2.6), wc, True),
                          ((cx, cy, hover), yaw, 0.0, u(1.4, 1.6), wc, True)]
+            low = (cx, cy, CUBE / 2 + 0.002)
             return first + [((cx, cy, CUBE / 2 + 0.012), yaw, 0.0, u(1.0, 1.2), wc, True),
-                            ((cx, cy, CUBE / 2 + 0.002), yaw, 0.0, 0.6, wc, True),
-                            ((cx, cy, CUBE / 2 + 0.002), yaw, 1.0, 1.0, wc, True),
+                            (low, yaw, 0.0, 0.6, wc, True), (low, yaw, 1.0, 1.0, wc, True),     # down, close
                             ((cx, cy, lift), yaw, 1.0, 1.2, wc, False),
                             ((bx, by, lift + 0.005), byaw, 1.0, u(2.0, 2.4), wc, False),
                             ((bx, by, lift), byaw, 0.0, 0.8, wc, False)] + home()
@@ -967,9 +956,8 @@ class Expert:
                    ((tx, ty, 0.13), ty_yaw, 1.0, u(2.4, 2.8), 0.0, False),
                    ((tx, ty, 0.08), ty_yaw, 1.0, 1.0, 0.0, False), ((tx, ty, 0.08), ty_yaw, 0.0, 0.8, 0.0, False)]
             return wp + home()
-        # fold along a half-circle about the midpoint of the diagonal (Sec. 7.1.4: corner onto the opposite corner),
-        # low and flat so the lower half is never dragged; stop a little short of the opposite corner because the
-        # draped top layer spreads out as it settles
+        # fold along a low, flat half-circle about the diagonal's midpoint (Sec. 7.1.4: corner onto the opposite
+        # corner) so the lower half is never dragged; stop a little short: the draped top layer spreads as it settles
         d = F[:2] - C[:2]
         end = F[:2] - d / np.linalg.norm(d) * u(0.004, 0.008)
         M, h = (g + end) / 2, u(0.065, 0.075)
@@ -1021,8 +1009,7 @@ def main(argv=None):
     d.add_argument("--task", default="pickplace-multicolor", choices=TASKS)
     d.add_argument("--out", default="runs/sim_demo", help="output folder (created)")
     d.add_argument("--seed", type=_at_least(0), default=0, help="episode seed (layout and expert randomisation)")
-    d.add_argument("--image-size", type=_at_least(16), default=128,
-                   help="square image side in pixels (model: 64 tiny, 224 full)")
+    d.add_argument("--image-size", type=_at_least(16), default=128, help="image side in pixels (64 tiny, 224 full)")
     d.add_argument("--eval-config", default=None, help="index/name of an evaluation layout instead of a training one")
     d.add_argument("--frames", type=_at_least(1), default=8, help="frames in the filmstrip")
     s = sub.add_parser("score", help="run the expert on N episodes and print success rates + JSONL records")
@@ -1051,8 +1038,7 @@ def main(argv=None):
                 w.reset(seed=ep)
                 rec, _ = run_expert_episode(w, config=layouts[ep % len(layouts)][0] if args.eval else None)
                 recs.append(dict(rec, trial=ep))
-            keys = [k for k in recs[0] if k not in ("model", "task", "config", "trial", "commanded", "distractor",
-                                                    "side")]
+            keys = [k for k in recs[0] if k not in "model task config trial commanded distractor side".split()]
             print(f"{args.task}: {args.episodes} expert episodes: " +
                   ", ".join(f"{k} {np.mean([r[k] for r in recs]):.3f}" for k in keys))
             if args.jsonl:                               # appended: the old lines and the new ones, written atomically
