@@ -45,9 +45,8 @@ import numpy as np
 
 # === 0. The arm at a glance: URDF joints (facts S3.1) and motor ids (LeRobot robots/so_follower) ======================
 
-# Copied from so101_new_calib_nomesh.urdf, values exactly as written there (3.14159 and 1.5708 literally):
-# (name, origin xyz, origin rpy, limits). Every joint turns about its own z axis. Chain base_link ->
-# shoulder_link -> upper_arm_link -> lower_arm_link -> wrist_link -> gripper_link.
+# so101_new_calib_nomesh.urdf exactly as written (3.14159, 1.5708 literally): (name, origin xyz, origin rpy, limits),
+# each about its own z: base_link -> shoulder_link -> upper_arm_link -> lower_arm_link -> wrist_link -> gripper_link.
 _URDF_JOINTS = [
     ("shoulder_pan", (0.0388353, -8.97657e-09, 0.0624), (3.14159, 4.18253e-17, -3.14159), (-1.91986, 1.91986)),
     ("shoulder_lift", (-0.0303992, -0.0182778, -0.0542), (-1.5708, -1.5708, 0.0), (-1.74533, 1.74533)),
@@ -133,8 +132,7 @@ def decode_error(err):
 
 
 def encode_value(reg, value):
-    """Register value -> little-endian bytes, sign-magnitude where the register has a sign bit (facts S1.5; each
-    signed range fits its magnitude bits)."""
+    """Register value -> little-endian bytes, sign-magnitude if it has a sign bit (facts S1.5; ranges fit below it)."""
     addr, n, sign, _, lo, hi, _ = CONTROL_TABLE[reg]
     v = int(value)
     if not lo <= v <= hi:
@@ -216,8 +214,7 @@ def scan_status(buf):
 # === 2. FeetechBus: one request/response at a time over a pyserial(-like) port (facts S1.6, S6.2, S7.1) ===============
 
 class BusError(RuntimeError):
-    """Communication failure (timeout, corrupt or truncated reply, serial port error). .failures = {id: reason},
-    .values = what did arrive."""
+    """Communication failure (timeout, corrupt/truncated reply, serial port error); .failures {id: reason}, .values."""
 
     def __init__(self, msg, failures=None, values=None):
         super().__init__(msg)
@@ -702,8 +699,7 @@ class SO101:
         return raw_to_joints(self.read_raw(retries), self.cal6)
 
     def write_goal_raw(self, raw):
-        """One SYNC_WRITE of Goal_Position for the six motors, each clamped to its calibrated range (a dry run only
-        clamps). Returns the goals (6,)."""
+        """One SYNC_WRITE of Goal_Position, each clamped to its calibrated range (a dry run only clamps) -> (6,)."""
         raw = np.clip(np.asarray(raw, dtype=np.int64), self.cal6.range_min, self.cal6.range_max)
         if not self.dry_run:
             self.bus.sync_write("Goal_Position", dict(zip(self.ids, raw.tolist())))
@@ -752,14 +748,11 @@ class SO101:
         return cal
 
 
-# ==================================================================================================
-# 5. Kinematics (facts S3.1-S3.3): FK of the URDF chain, rot6d / ee6d helpers, Levenberg-Marquardt IK
-# ==================================================================================================
+# === 5. Kinematics (facts S3.1-S3.3): FK of the URDF chain, rot6d / ee6d helpers, Levenberg-Marquardt IK ============
 
 def _origin(xyz, rpy):
     """URDF <origin>: Trans(xyz) . Rz(yaw) . Ry(pitch) . Rx(roll) (ROS URDF convention, facts S3.1)."""
-    r, p, y = rpy
-    cr, sr, cp, sp, cy, sy = math.cos(r), math.sin(r), math.cos(p), math.sin(p), math.cos(y), math.sin(y)
+    (cr, cp, cy), (sr, sp, sy) = map(math.cos, rpy), map(math.sin, rpy)    # roll, pitch, yaw
     T = np.eye(4)
     T[:3, :3] = [[cy * cp, cy * sp * sr - sy * cr, cy * sp * cr + sy * sr],
                  [sy * cp, sy * sp * sr + cy * cr, sy * sp * cr - cy * sr],
@@ -800,8 +793,7 @@ def fk(q):
 
 
 def rot6d_to_matrix(v):
-    """(..., 6) [r00, r01, r10, r11, r20, r21] -> (..., 3, 3) by Gram-Schmidt on the two columns (docs/conventions.md
-    "Actions")."""
+    """(..., 6) rot6d -> (..., 3, 3) by Gram-Schmidt on its two columns (docs/conventions.md "Actions")."""
     v = np.asarray(v, dtype=np.float64)
     a1, a2 = v[..., 0::2], v[..., 1::2]                              # (..., 3) first and second column
     n1 = np.sqrt((a1 * a1).sum(-1, keepdims=True))
@@ -971,9 +963,7 @@ def ik(T_target, q_seed=None, rot_weight=0.1, pos_tol=5e-4, rot_tol=1e-3, max_it
     return best, info
 
 
-# ==================================================================================================
-# 6. Controller: ee6d chunk -> IK -> EMA (thesis §9) -> step limit -> calibrated clamp -> one SYNC_WRITE per tick
-# ==================================================================================================
+# === 6. Controller: ee6d chunk -> IK -> EMA (thesis §9) -> step limit -> calibrated clamp -> one SYNC_WRITE a tick ==
 
 @dataclass
 class ControlConfig:
@@ -1195,8 +1185,7 @@ class EmulatedSO101:
         return self.t
 
     def _elapse(self, dt):
-        """Let dt s pass. Motion is integrated lazily (at the next write, advance or state query): a bus wait made
-        of many short timed-out reads costs one integration."""
+        """Let dt s pass; motion is integrated lazily (next write, advance or query): a long bus wait costs one."""
         self.t += dt
         self._pending += dt
 
@@ -1389,10 +1378,9 @@ def main(argv=None):
     sub = ap.add_subparsers(dest="cmd", required=True)
     for name in ("ping", "read", "calibrate", "torque-off"):
         p = sub.add_parser(name)
-        p.add_argument("--port", required=True, help="serial device, e.g. /dev/ttyACM0 (Waveshare board), or "
-                                                     "'emulated' for the emulated servos")
-        p.add_argument("--calibration", default=None, help="LeRobot calibration JSON (read: to show degrees/"
-                                                            "radians; calibrate: where to write it)")
+        p.add_argument("--port", required=True, help="serial device (/dev/ttyACM0: Waveshare board) or 'emulated'")
+        p.add_argument("--calibration", default=None, help="LeRobot calibration JSON (read: show deg/rad; calibrate: "
+                       "write it)")
     p = sub.add_parser("fk")
     p.add_argument("q", nargs=5, type=float, help="shoulder_pan shoulder_lift elbow_flex wrist_flex wrist_roll (rad)")
     p = sub.add_parser("ik")
