@@ -464,11 +464,10 @@ def main(argv=None):
     ap.add_argument("--json", default=None, help="also write machine, config, table rows and raw numbers here")
     ap.add_argument("--force", action="store_true", help="replace a --json file that bench.py did not write")
     ap.add_argument("--only", nargs="+", default=list(SECTIONS), choices=SECTIONS, help="run only these sections")
-    ap.add_argument("--full-batch", type=int, default=None,
-                    help="batch of the full-preset step (default 1; 0 skips the full preset: it needs ~20 GB RAM)")
-    ap.add_argument("--full-optim", default=None, choices=["adamw", "sgd"],
+    ap.add_argument("--full-batch", type=int, help="batch of the full-preset step (default 1; 0 skips it: ~20 GB RAM)")
+    ap.add_argument("--full-optim", choices=["adamw", "sgd"],
                     help="optimizer of the full step; sgd saves the 7 GB of AdamW moments (auto when RAM is short)")
-    ap.add_argument("--reps", type=int, default=None, help="override the repetitions of the tiny train step")
+    ap.add_argument("--reps", type=int, help="override the repetitions of the tiny train step")
     ap.add_argument("--threads", type=int, default=1, help="torch threads (0 = torch's default). Default 1: on a "
                     "shared 2-core machine two OpenMP threads spin while other jobs hold the cores (30-60x slower)")
     a = ap.parse_args(argv)

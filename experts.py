@@ -237,9 +237,8 @@ def localize_corners(field, widths=(3, 9, 15, 21, 31, 51, 65), threshold=0.1, mi
                         padding=(0, ks // 2))
     peak = (resp == F.max_pool2d(resp, 2 * min_distance + 1, stride=1, padding=min_distance)) & (resp > threshold)
     ys, xs = torch.nonzero(peak[0, 0], as_tuple=True)
-    scores = resp[0, 0, ys, xs]
-    order = torch.argsort(scores, descending=True)
-    return torch.stack([xs[order].float(), ys[order].float(), scores[order]], 1).numpy().astype(np.float32)
+    rows = torch.stack([xs.float(), ys.float(), resp[0, 0, ys, xs]], 1)     # (K, 3)
+    return rows[torch.argsort(rows[:, 2], descending=True)].numpy().astype(np.float32)
 
 
 class CeDiRNetMapFolder:
@@ -261,11 +260,10 @@ class CeDiRNetMapFolder:
         if path is None:
             raise FileNotFoundError(f"no CeDiRNet map for episode {episode_index} frame {frame_index}: expected "
                                     f"{stem}.npy or .npz")
+        arr = np.load(path)
         if path.endswith(".npz"):
-            with np.load(path) as z:
+            with arr as z:
                 arr = np.stack([z["sin"], z["cos"]]) if "sin" in z and "cos" in z else z.get("direction", z[z.files[0]])
-        else:
-            arr = np.load(path)
         arr = np.asarray(arr, dtype=np.float32)
         if arr.ndim != 3 or arr.shape[0] < 2:
             raise ValueError(f"{path}: CeDiRNet map must be (C >= 2, H, W) with ch0 = sin, ch1 = cos; got {arr.shape}")

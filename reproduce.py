@@ -17,26 +17,21 @@ Stages, in the thesis's order (§7.2, §8; each one a subprocess of the stage's 
     adapt             train.py --regime baseline --stage adapt   from scratch (tiny) or lerobot/xvla-base (full)
                       on pickplace-orange (§7.2 "adaptation"), evaluated on pickplace-orange (Table 3)
     baseline/T        train.py --regime baseline --stage task   from adapt, one per task (Tables 4-8, 2)
-    check-colours     the learning target: the multicolour baseline over every training-colour pair and side
-                      (--colour-check-trials, eval.py --layouts train-colours)
+    check-colours     the learning target: the multicolour baseline on every training-colour pair and side
     check             the same baseline over --check-trials trials of the thesis layouts (familiarity view)
-    distill/T         distill.py, frozen task baseline: oracle-dino on the cube task, oracle-cedirnet on the cloth
-                      tasks (§8.2, Tables 9-10, Figs. 8-9; the toy oracles stand in for DINOv2 / CeDiRNet)
+    distill/T         distill.py from the frozen baseline: oracle-dino / oracle-cedirnet (§8.2, Tables 9-10, Figs. 8-9)
     control/T         train.py --regime control from the baseline: the compute-matched "+3K" (§8.3.1)
     implicit/T        train.py --regime implicit --stage 2 from distill/T (Eq. 39, Table 11)
     explicit-F/T      train.py --regime explicit --fusion F from implicit/T, cloth tasks only (§8.3.2, Table 12):
                       F = concat, concat-gated, selected, selected-gated, and hidden (the hidden-guidance control)
-    control4k/T       train.py --regime control --stage explicit from implicit/T: Table 12's "+4K" reference,
-                      training what the fusion runs train (VLM frozen)
-    eval/M/T          eval.py sim on every model M of task T (Tables 3-8, 13-20), JSONL trial records
-    report            OUT/results.md and OUT/results.json
-The seed-and-trial study (--study, issue 16): the cloth-corner-box lineage once per training seed S (--study-seeds,
-default 0 1 2) in OUT/seed-S, from data generation on, stages named seed-S/<stage>; every variant (baseline, control
-"+3K", implicit, the four fusions, hidden, control4k "+4K"; --study-variants cuts it) evaluated on --study-trials
-(100) trials with the same eval.py --seed (--seed), so every variant and seed meets the same trials; the adaptation
-evaluation and learning checks are left out; --study-multicolour adds the multicolour baseline / control / implicit.
-Then OUT/study.json (every trial: variant, training seed, configuration, trial seed, stages; command, commit,
-machine, stage times), OUT/study.md and OUT/study.png (eval.py write_study: intervals over seeds and trials).
+    control4k/T       train.py --regime control --stage explicit from implicit/T: Table 12's "+4K" (VLM frozen)
+    eval/M/T          eval.py sim on every model M of task T (Tables 3-8, 13-20), JSONL trial records; then the report
+The seed-and-trial study (--study, issue 16): the cloth-corner-box lineage from data generation on, once per
+training seed S (--study-seeds, default 0 1 2) in OUT/seed-S (stages seed-S/<stage>); every variant (baseline,
+control "+3K", implicit, the four fusions, hidden, control4k "+4K"; --study-variants cuts it) evaluated on the same
+--study-trials (100) trials (one eval.py --seed, --seed); no adaptation evaluation or learning checks;
+--study-multicolour adds the multicolour baseline / control / implicit. Then OUT/study.json (every trial, command,
+commit, machine, stage times), OUT/study.md and OUT/study.png (eval.py write_study: intervals over seeds and trials).
 Outputs: OUT/data/T, OUT/ckpt/<stage>, OUT/eval/<model>__<task>.jsonl, OUT/film/*.png, OUT/logs/<stage>.log,
 OUT/stages/<stage>.json (done-markers with the command and its seconds), OUT/results.md, OUT/results.json.
 
@@ -85,19 +80,17 @@ class ReproConfig:
             return ReproConfig(data_preset="full", train_preset="thesis", check_trials=200, colour_check_trials=120)
         if name == "tiny":
             # Our numbers for a 2-core CPU (the issue's budget: the whole lineage in <= 45 min of CPU). data.py's
-            # tiny scale (4% of Table 1: 8/7/3/2 episodes) is too few demonstrations, so the pipeline asks for more
-            # and gives the baselines 1500 steps (batch 16); the continuations keep train.py's tiny counts.
-            # Measured: with the expert's direct approach the multicolour baseline went to one side whatever
-            # colour was named (approach 50%). With the expert's ready pose above both cubes (sim.py), 120
-            # episodes, 4000 steps (lr 1e-3 cosine to 1e-4 over 5000) and the tiny VLM at the full lr it
-            # reached 89/102 approach and 94/102 grasp on known colours (learning-check layouts, one run).
-            # Cloth: Table 1's own counts (70 / 50 demonstrations) and continuations of 3K / 4K steps per 15K
-            # baseline steps (§7.2), i.e. 300 / 400 after the 1500-step baseline, at the thesis's 5e-5. Measured
-            # (control continuation, cloth-corner-box, seeds 0-2, 100 trials each): with 12 demonstrations every
-            # continuation (100 or 300 steps at 5e-5, 100 at 5e-4) ended *above* its baseline's validation L_act
-            # (12 episodes leave nothing to learn at a low lr); with 70, 300 steps at 5e-5 lowered it on every
-            # seed (-0.015 / -0.048 / -0.072 against a seed sd of 0.035) and changed 24-93% of the trials'
-            # outcomes (README). The multicolour continuations keep 100 steps (the main job's 45-min budget).
+            # tiny scale (4% of Table 1: 8/7/3/2 episodes) is too few demonstrations: more, and 1500 baseline steps
+            # (batch 16; the continuations keep train.py's tiny counts). Measured: with the expert's direct approach
+            # the multicolour baseline went to one side whatever colour was named (approach 50%); with its ready
+            # pose above both cubes (sim.py), 120 episodes, 4000 steps (lr 1e-3 cosine to 1e-4 over 5000) and the
+            # tiny VLM at the full lr: 89/102 approach, 94/102 grasp on known colours (learning-check layouts, one run).
+            # Cloth: Table 1's own counts (70 / 50 demonstrations); continuations of 3K / 4K per 15K baseline steps
+            # (§7.2): 300 / 400 after 1500, at the thesis's 5e-5. Measured (control continuation, cloth-corner-box,
+            # seeds 0-2, 100 trials each): with 12 demonstrations every continuation (100 or 300 steps at 5e-5, 100 at
+            # 5e-4) ended *above* its baseline's validation L_act (nothing to learn at a low lr); with 70, 300 steps at
+            # 5e-5 lowered it on every seed (-0.015 / -0.048 / -0.072, seed sd 0.035) and changed 24-93% of the trials'
+            # outcomes (README). Multicolour continuations keep 100 steps (the main job's 45-min budget).
             return ReproConfig(
                 episodes={"pickplace-orange": 24, "pickplace-multicolor": 120, "cloth-corner-box": 70,
                           "cloth-corner-fold": 50},
@@ -105,15 +98,13 @@ class ReproConfig:
                        "control": 300, "implicit": 300, "explicit": 400, "control4k": 400,
                        "control/pickplace-multicolor": 100, "implicit/pickplace-multicolor": 100},
                 decay={"baseline/pickplace-multicolor": 5000}, batch={"baseline": 16},
-                # Measured (120 trials over all 12 training-colour layouts): with the plain frame mix the baseline
-                # went to the same side for orange vs black (approach 83% / 80%, 2 seeds); drawing the first 20
-                # frames (the chunks that start before the arm leaves the ready pose) 4x as often: 94% / 97% /
-                # 84% / 79% (seeds 0-3; orange vs black is still the pair that fails).
+                # Measured (120 trials, 12 training-colour layouts): with the plain frame mix the baseline went to the
+                # same side for orange vs black (approach 83% / 80%, 2 seeds); the first 20 frames (chunks before the
+                # arm leaves the ready pose) drawn 4x as often: 94/97/84/79% (seeds 0-3; orange/black still fails).
                 task_args={"pickplace-multicolor": ["--early-frames", "20", "--early-repeat", "4"]},
-                # Measured: with independent scenes the baseline met the learning check on 1 of 5 training seeds, and
-                # the failing ones ignored the instruction (a fixed rule such as "the cube that is not orange",
-                # read off the scene); recording each scene twice, naming each cube once (same steps, same
-                # schedule): met on 4 of 5 seeds 0-4, 6 of 7 with 5-6, approach 95-100% on every seed (README).
+                # Measured: with independent scenes the baseline met the learning check on 1 of 5 seeds (the others
+                # ignored the instruction, e.g. "the cube that is not orange"); each scene twice, naming each cube once
+                # (same steps/schedule): met on 4 of 5 seeds 0-4, 6 of 7 with 5-6, approach 95-100% on all (README).
                 data_args={"pickplace-multicolor": ["--counterparts"]})
         raise ValueError(f"unknown preset {name!r}; use 'tiny' or 'full'")
 
@@ -201,10 +192,9 @@ def build_plan(cfg, out, tasks=TASKS, xvla_base=None, tokenizer=None, seed=0, ev
         b = f"baseline/{SHORT[t]}"
         train(b, "baseline", t, C("adapt"), "baseline", ["--stage", "task"])
         evaluate(b, t)
-        if t == "pickplace-multicolor" and cfg.colour_check_trials:
-            evaluate(b, t, trials=cfg.colour_check_trials, check=True, layouts="train-colours")
-        if t == "pickplace-multicolor" and cfg.check_trials:
-            evaluate(b, t, trials=cfg.check_trials, check=True)
+        for n, layouts in ((cfg.colour_check_trials, "train-colours"), (cfg.check_trials, "thesis")):
+            if t == "pickplace-multicolor" and n:                 # the learning check, then the familiarity view
+                evaluate(b, t, trials=n, check=True, layouts=layouts)
     for t in others:
         teacher = "oracle-cedirnet" if t in CLOTH else "oracle-dino"
         name = f"distill/{SHORT[t]}"
@@ -283,8 +273,7 @@ def _start(stage, out, env, log):
     lpath = os.path.join(out, "logs", stage.key + ".log")
     log(f"[run ] {stage.name}  (log {os.path.relpath(lpath, out)})")
     lf = open(lpath, "a")
-    lf.write(f"\n$ {shlex.join(cmd)}\n")
-    lf.flush()
+    print(f"\n$ {shlex.join(cmd)}", file=lf, flush=True)
     p = subprocess.Popen(cmd, stdout=lf, stderr=subprocess.STDOUT, cwd=HERE, env=env)
     return dict(stage=stage, proc=p, log=lf, lpath=lpath, t0=time.time())
 
@@ -373,10 +362,9 @@ def run_pipeline(plan, out, env=None, log=print, only=None, jobs=1):
 # The report: results.md + results.json
 
 def learning_check(records, colour_records=()):
-    """Approach / grasp of the multicolour baseline. The target (the issue: "with known colours ... over >= 100
-    trials") is read on `colour_records`, every pair of the training colours (eval.py --layouts train-colours);
-    `records` (the thesis layouts) add the thesis's familiarity view, where a known commanded colour also meets
-    the unseen red (orange/red), a generalisation test rather than the task that was trained."""
+    """Approach / grasp of the multicolour baseline. The target (issue: "with known colours ... over >= 100 trials")
+    is read on `colour_records` (eval.py --layouts train-colours); `records` (thesis layouts) add the familiarity
+    view, where a known commanded colour also meets the unseen red (a generalisation test, not the trained task)."""
     out = {}
     groups = {"training colours, every pair and side": list(colour_records),
               "thesis layouts, known commanded colour": [r for r in records if r.get("commanded") in KNOWN_COLOURS],
@@ -399,9 +387,8 @@ def write_report(plan, models, out, timings, cfg, argv, env=None):
     import bench                                                # the machine line of every measurement here
     from model import write_atomic
     res = dict(command="python reproduce.py " + " ".join(argv), date_utc=time.strftime("%Y-%m-%d %H:%M UTC",
-               time.gmtime()), machine=bench.machine_info(), config=asdict(cfg), stages={}, eval={}, val={},
-               check=None, distill={})
-    res["machine"]["torch_threads"] = cfg.threads               # what each child runs with (OMP_NUM_THREADS)
+               time.gmtime()), machine=dict(bench.machine_info(), torch_threads=cfg.threads),  # as each child runs
+               config=asdict(cfg), stages={}, eval={}, val={}, check=None, distill={})
     md = ["# Toy-world reproduction results", "", f"Command: `{res['command']}`  ", f"Date: {res['date_utc']}  ",
           "M" + bench.machine_line(res["machine"])[1:], ""]
     # stage timings: where the time goes
@@ -511,10 +498,9 @@ STUDY_VARIANTS = ("baseline", "control", "implicit") + tuple(f"explicit-{f}" for
 
 def build_study_plan(cfg, out, seeds=STUDY_SEEDS, multicolour=False, eval_seed=0, xvla_base=None, tokenizer=None,
                      variants=STUDY_VARIANTS):
-    """One sub-run OUT/seed-S per training seed S (build_plan from data generation on, stage names prefixed
-    "seed-S/"), its evaluations all with eval.py --seed `eval_seed`: the same trials for every variant and seed.
-    The adaptation stage's evaluation and the multicolour learning checks are left out (not compared), and so is
-    every stage that the evaluations of `variants` do not need (a cut study: e.g. without explicit-hidden)."""
+    """One sub-run OUT/seed-S per training seed S (build_plan, stages "seed-S/..."), every evaluation with eval.py
+    --seed `eval_seed`; without the adaptation evaluation, the learning checks and every stage that the evaluations
+    of `variants` do not need (a cut study: e.g. without explicit-hidden)."""
     tasks = ("cloth-corner-box",) + (("pickplace-multicolor",) if multicolour else ())
     cfg = replace(cfg, check_trials=0, colour_check_trials=0)
     plan, models = [], []
@@ -590,10 +576,9 @@ def parse_args(argv=None):
     ap.add_argument("--tasks", nargs="+", default=list(TASKS), choices=TASKS,
                     help="thesis tasks to run (adaptation always runs)")
     ap.add_argument("--trials", type=int, help="trials per evaluation (default: 4 per thesis layout)")
-    ap.add_argument("--check-trials", type=int, default=None,
-                    help="multicolour baseline trials on the thesis layouts (0 = skip; 200 gives 102 with a known "
-                         "commanded colour)")
-    ap.add_argument("--colour-check-trials", type=int, default=None,
+    ap.add_argument("--check-trials", type=int, help="multicolour baseline trials on the thesis layouts (0 = skip; "
+                    "200 gives 102 with a known commanded colour)")
+    ap.add_argument("--colour-check-trials", type=int,
                     help="learning-check trials over every training-colour pair (0 = skip; >= 100 for the target)")
     ap.add_argument("--out", default="runs/repro", help="output folder; the same folder resumes a run")
     ap.add_argument("--force", action="store_true", help="use an --out that is neither empty nor an earlier run")
@@ -607,9 +592,8 @@ def parse_args(argv=None):
     ap.add_argument("--until", help="stop after the stage of this name (e.g. check/baseline-ppm/ppm)")
     ap.add_argument("--dry-run", action="store_true", help="print the stages and their commands, run nothing")
     ap.add_argument("--report-only", action="store_true", help="rewrite results.md/json from finished stages")
-    ap.add_argument("--study", action="store_true",
-                    help="issue 16's seed-and-trial study on cloth-corner-box: OUT/seed-S per training seed, then "
-                         "OUT/study.json, study.md, study.png (--seed is then every evaluation's seed)")
+    ap.add_argument("--study", action="store_true", help="issue 16's seed-and-trial study on cloth-corner-box: "
+                    "OUT/seed-S per training seed, then OUT/study.json, study.md, study.png")
     ap.add_argument("--study-seeds", type=int, nargs="+",
                     help=f"training seeds (default {' '.join(map(str, STUDY_SEEDS))})")
     ap.add_argument("--study-trials", type=int, help=f"trials per variant and seed (default {STUDY_TRIALS})")
@@ -630,8 +614,7 @@ def check_args(a):
     if a.study_variants is not None and "control" not in a.study_variants:
         refuse("reproduce.py: --study-variants must include control (every comparison's reference)")
     for flag, v in (("--study-seeds", a.study_seeds), ("--study-trials", a.study_trials),
-                    ("--study-variants", a.study_variants),
-                    ("--study-multicolour", a.study_multicolour or None)):
+                    ("--study-variants", a.study_variants), ("--study-multicolour", a.study_multicolour or None)):
         if v is not None and not a.study:
             refuse(f"reproduce.py: {flag} is a --study flag; add --study")
     if a.study and (a.trials is not None or a.tasks != list(TASKS)):
