@@ -2,9 +2,9 @@
 
 Data flow: sim.py's scripted experts -> a toy folder (`generate`: index.json + one uint8 npz per episode with
 per-frame teacher annotations) or a LeRobot folder (v2.1: a parquet/mp4 per episode; v3.0: many episodes per file;
-facts L1.1-L1.8; pyarrow and av are optional extras) -> one reader interface (`open_dataset(dir)`) -> ee6d poses ->
-`TrainView`, the thesis's training samples (thesis §7: 7.5 Hz, 30-step chunks of absolute ee6d poses, proprio mean/std
-normalisation from training statistics) -> `make_loaders`. Side branches: LeRobot v3.0 export, a PNG contact sheet.
+facts L1.1-L1.8; pyarrow and av are optional extras) -> `open_dataset(dir)` -> ee6d poses -> `TrainView` (thesis §7:
+7.5 Hz, 30-step chunks of absolute ee6d poses, proprio mean/std normalisation from training statistics) ->
+`make_loaders`. Side branches: LeRobot v3.0 export, a PNG contact sheet.
 
 Run it:
   python data.py generate --task cloth-corner-box --preset tiny --out data_cache/ccb   # toy world, tiny CPU run
@@ -36,8 +36,7 @@ so near-constant dimensions do not blow up; the gripper is binarised at the midd
 SO-101: 0 = closed, 100 = open; ee6d: 1 = closed); toy datasets are recorded directly at 7.5 Hz (the thesis's stored
 training rate) instead of 30 fps; `--counterparts` (multicolour, ours) records every scene under both instructions, so
 a policy cannot pass by reading the side off the scene instead of the colour word; images are squashed to S x S
-(model.preprocess_images, as X-VLA). "facts L1.3" is that section of docs/facts.md; "thesis §7" a section of the
-thesis.
+(model.preprocess_images, as X-VLA). "facts L1.3" is that section of docs/facts.md; "thesis §7" of the thesis.
 """
 import argparse
 import glob
@@ -109,14 +108,12 @@ def _need(d, key, where):
 
 def json_safe(x):
     """numpy values -> JSON values; NaN / inf -> None (NaN is not JSON)."""
+    if isinstance(x, (np.ndarray, np.generic)):
+        x = x.tolist()                                  # nested lists or a Python scalar
     if isinstance(x, dict):
         return {str(k): json_safe(v) for k, v in x.items()}
     if isinstance(x, (list, tuple)):
         return [json_safe(v) for v in x]
-    if isinstance(x, np.ndarray):
-        return json_safe(x.tolist())
-    if isinstance(x, np.generic):
-        x = x.item()
     return None if isinstance(x, float) and not np.isfinite(x) else x
 
 
@@ -134,15 +131,19 @@ def _locate(ds, index):
     return e, index - ds.episodes[e]["start"]
 
 
-def _split_features(ds):
+def _read_features(ds, where):
+    """fps and features (each with a dtype and a shape) from ds.info; cameras and numeric vectors picked out."""
+    ds.fps, ds.features = float(_need(ds.info, "fps", where)), _need(ds.info, "features", where)
+    for k, f in ds.features.items():
+        _need(f, "dtype", f"{where} features['{k}']")
+        _need(f, "shape", f"{where} features['{k}']")
     ds.cameras = [k for k, f in ds.features.items() if f["dtype"] in ("video", "image")]
     ds.vector_keys = [k for k, f in ds.features.items()
                       if f["dtype"] not in ("video", "image", "string") and k not in DEFAULT_FEATURES]
 
 
 def _describe(ds):
-    """The `data.py info` contract: format, counts, fps, tasks, feature shapes (cameras as [H, W, 3] even where an
-    old port declared them channel-first), cameras, episode lengths."""
+    """The `data.py info` contract (camera shapes as [H, W, 3] even where an old port declared them channel-first)."""
     shape = lambda k, s: s[1:] + s[:1] if k in ds.cameras and len(s) == 3 and s[0] == 3 and s[2] != 3 else s
     return dict(format=ds.format, episodes=ds.num_episodes, frames=ds.num_frames, fps=ds.fps,
                 tasks=[t for t in ds.tasks if t is not None],
@@ -173,8 +174,7 @@ class ToyConfig:
     @staticmethod
     def preset(name):
         presets = {"tiny": ToyConfig(scale=0.04, image_size=64),   # 8/7/3/2 episodes, 64 px: CPU minutes
-                   "small": ToyConfig(scale=0.25, image_size=128),
-                   "full": ToyConfig(scale=1.0, image_size=224)}
+                   "small": ToyConfig(scale=0.25, image_size=128), "full": ToyConfig(scale=1.0, image_size=224)}
         if name not in presets:
             raise ValueError(f"unknown toy preset {name!r}; use one of {list(presets)}")
         return presets[name]
@@ -187,10 +187,9 @@ def expert_succeeded(rec):
 
 
 def record_episode(world, expert):
-    """Run the scripted expert to the end of its plan -> (arrays for ToyWriter.add, trial record). Per frame:
-    observation (images, ee6d state, joints) before the action, the action (ee6d as commanded), and the teachers'
-    annotations of the primary view. Joints in LeRobot units: degrees for the five arm joints (q_lerobot_deg =
-    rad2deg(q_urdf), facts S3.3) and gripper 0-100 with 0 = closed (facts S2.5), from the world's closed fraction.
+    """Run the scripted expert to the end of its plan -> (arrays for ToyWriter.add, trial record). Per frame: the
+    observation before the action (images, ee6d state, joints in LeRobot units: arm degrees = rad2deg(q_urdf), facts
+    S3.3; gripper 0-100, 0 = closed, facts S2.5), the commanded ee6d action, the teachers' primary-view annotations.
     The joint `action` is the next frame's joint state (the leader arm leads the follower by about one frame in
     LeRobot recordings; the fixture's README shows the same)."""
     rec = {}
@@ -225,8 +224,7 @@ def record_episode(world, expert):
 
 
 def toy_features(image_size):
-    """Feature table of a toy folder (and of its LeRobot export): LeRobot-style joints (degrees, gripper 0-100,
-    0 = closed) plus the exact ee6d poses the world used, so no FK round trip is needed to train on it."""
+    """Features of a toy folder and its export: LeRobot joints plus the world's exact ee6d poses (no FK round trip)."""
     cam = {"dtype": "image", "shape": [*image_size, 3], "names": ["height", "width", "channels"]}
     vec = lambda n, names=None: {"dtype": "float32", "shape": [n], "names": names}
     joints = vec(6, [f"{j}.pos" for j in SO101_JOINTS])                  # LeRobot SO-101 names (facts L1.7)
@@ -334,9 +332,7 @@ class ToyFolder:
         self.info = _read_json(where, "a toy dataset folder starts with index.json (python data.py generate)")
         if self.info.get("format") != "toy":
             raise DatasetError(f"{where}: format is {self.info.get('format')!r}, expected 'toy'")
-        self.fps = float(_need(self.info, "fps", where))
-        self.features = _need(self.info, "features", where)
-        _split_features(self)
+        _read_features(self, where)
         self.tasks, self.episodes, self._cache, start = list(_need(self.info, "tasks", where)), [], {}, 0
         for r in _need(self.info, "episodes", where):
             n = int(_need(r, "length", f"{where} episode entry"))
@@ -468,12 +464,7 @@ class LeRobotFolder:
             raise DatasetError(f"{where}: codebase_version {version!r} is not supported; this reader reads v2.1 and "
                                f"v3.0 (convert older folders with LeRobot's converters)")
         self.format = "lerobot-v3.0" if version.startswith("v3") else "lerobot-v2.1"  # v2.0: v2.1 minus episode stats
-        self.fps = float(_need(self.info, "fps", where))
-        self.features = _need(self.info, "features", where)
-        for k, f in self.features.items():
-            _need(f, "dtype", f"{where} features['{k}']")
-            _need(f, "shape", f"{where} features['{k}']")
-        _split_features(self)
+        _read_features(self, where)
         sp = os.path.join(self.root, "meta", "stats.json")
         self.stats = _read_json(sp, "") if os.path.exists(sp) else None  # missing stats are tolerated (facts L1.8)
         self._read_episodes(*(self._meta_v3() if self.format == "lerobot-v3.0" else self._meta_v2()))
@@ -503,9 +494,8 @@ class LeRobotFolder:
         return zip(t["task_index"].to_pylist(), t[tcol].to_pylist()), rows, "meta/episodes"
 
     def _meta_v2(self):
-        tasks = _read_json(os.path.join(self.root, "meta", "tasks.jsonl"), "a v2.1 folder lists its tasks there", True)
-        rows = _read_json(os.path.join(self.root, "meta", "episodes.jsonl"), "a v2.1 folder lists its episodes there",
-                          True)
+        tasks, rows = (_read_json(os.path.join(self.root, "meta", f"{n}.jsonl"), f"a v2.1 folder lists its {n} there",
+                                  True) for n in ("tasks", "episodes"))
         return ([(_need(r, "task_index", "meta/tasks.jsonl row"), _need(r, "task", "meta/tasks.jsonl row"))
                  for r in tasks], rows, "meta/episodes.jsonl")
 
@@ -535,8 +525,7 @@ class LeRobotFolder:
                              float(_need(r, f"videos/{k}/from_timestamp", w))) for k in videos}
             else:   # one parquet and one mp4 per episode; each v2.1 mp4 starts at t=0 (facts L1.2)
                 data = dpath.format(episode_chunk=e // chunks, episode_index=e)
-                video = {k: (video_file(episode_chunk=e // chunks, video_key=k, episode_index=e), 0.0)
-                         for k in videos}
+                video = {k: (video_file(episode_chunk=e // chunks, video_key=k, episode_index=e), 0.0) for k in videos}
             # start/stop = row positions in the concatenated data files (= dataset_from/to_index in a complete
             # folder; rows are checked against episode_index/frame_index in _read_frames)
             self.episodes.append(dict(episode_index=e, length=n, start=start, stop=start + n, video=video,
@@ -560,8 +549,7 @@ class LeRobotFolder:
             tables.append(t)
         t = pa.concat_tables(tables, promote_options="default") if len(tables) > 1 else tables[0]
         self.columns = {}
-        for c in t.column_names:
-            col = t[c]
+        for c, col in zip(t.column_names, t.columns):
             if pa.types.is_fixed_size_list(col.type):
                 flat = col.combine_chunks().flatten().to_numpy(zero_copy_only=False)      # (rows * size,)
                 self.columns[c] = flat.reshape(t.num_rows, col.type.list_size)
@@ -1136,16 +1124,14 @@ def main(argv=None):
     p.add_argument("--task", required=True, help="one of the four thesis tasks (sim.TASKS)")
     p.add_argument("--out", required=True, help="output folder (a partial folder of the same task is resumed)")
     p.add_argument("--preset", default="tiny", choices=["tiny", "small", "full"],
-                   help="episode scale and render size: tiny 4%% of Table 1 at 64 px, small 25%% at 128, full 100%% "
-                        "at 224")
+                   help="tiny: 4%% of Table 1's episodes at 64 px, small: 25%% at 128 px, full: 100%% at 224 px")
     p.add_argument("--episodes", type=_positive(int, 1), default=None, help="exact episode count (overrides --scale)")
     p.add_argument("--scale", type=_positive(float, 1e-6), default=None, help="fraction of Table 1's episode count")
     p.add_argument("--image-size", type=_positive(int, 16), default=None, help="render size in pixels (square)")
     p.add_argument("--seed", type=_positive(int, 0), default=0, help="base seed; episode i uses seed*100000+i")
     p.add_argument("--keep-failures", action="store_true", help="keep demonstrations the expert failed")
     p.add_argument("--counterparts", action="store_true",
-                   help="multicolour: record every scene twice, naming each cube once (identical images, other "
-                        "instruction), so the colour word is the only cue to the side")
+                   help="multicolour: each scene twice, naming each cube once; the colour word is the only side cue")
     p.add_argument("--write-lerobot", default=None, metavar="DIR", help="also save as a LeRobot v3.0 folder")
     p.add_argument("--no-progress", action="store_true", help="no tqdm bar")
     for name, what in (("info", "describe a dataset folder"), ("frame", "show one raw frame by its global index")):
