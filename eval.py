@@ -12,8 +12,7 @@ Commands (tiny CPU runs; at full scale the same with a full-preset checkpoint an
     python eval.py robot --ckpt runs/base --task pickplace-orange --port emulated --dry-run   # no hardware at all
     python eval.py offline --ckpt runs/base --data data_cache/ccf     # held-out validation losses (Tables 2, 11, 12)
 
-The file follows a trial record: its format (docs/conventions.md "Trial logs"), the statistics and thesis tables
-`report` makes of it, then what produces records: the policies and rollouts of `sim`, the real arm, `offline`.
+The file follows a trial record: its format, the statistics and tables of `report`, then `sim`, `robot`, `offline`.
 Legend: B worlds stepped together (one batched policy call), C chunk (30 actions = 4 s at 7.5 Hz), 20 ee6d (xyz,
 rot6d, gripper 1 = closed, second arm zeros), S model image size, k = --replan actions executed per policy call.
 
@@ -60,8 +59,7 @@ STAGES = {  # task -> stage fields, in the thesis's column order
     "pickplace-orange": ("acquisition", "drop"),                   # Table 3
     "pickplace-multicolor": ("approach", "grasp", "wrong_cube"),   # Tables 4-6
     "cloth-corner-box": ("target_id", "grasp", "placement"),       # Table 7
-    "cloth-corner-fold": ("target_id", "grasp", "fold"),           # Table 8
-}
+    "cloth-corner-fold": ("target_id", "grasp", "fold")}           # Table 8
 PARTIAL = {("cloth-corner-box", "grasp"), ("cloth-corner-fold", "grasp"), ("cloth-corner-fold", "fold")}
 LOWER_IS_BETTER = {"wrong_cube", "uncredited_placement"}
 LABEL = {"acquisition": "Acquisition", "drop": "Drop", "approach": "Approach", "grasp": "Grasp",
@@ -94,8 +92,7 @@ def validate_trial(rec):
     for s in STAGES[task]:
         if s not in rec:
             raise ValueError(f"task {task} needs stage field '{s}'")
-        v, allowed = rec[s], ((0, 0.5, 1) if (task, s) in PARTIAL else (0, 1))
-        v = int(v) if isinstance(v, bool) else v
+        v, allowed = rec[s], ((0, 0.5, 1) if (task, s) in PARTIAL else (0, 1))   # true/false count as 1/0
         if not isinstance(v, (int, float)) or v not in allowed:
             raise ValueError(f"stage '{s}' = {rec[s]!r}; expected one of {', '.join(map(str, allowed))}")
         out[s] = float(v) if (task, s) in PARTIAL else int(v)
@@ -218,17 +215,14 @@ def study_columns(task):
 def hierarchical_bootstrap(trials, seed_key="train_seed", reps=2000, rng_seed=0):
     """Per replicate and per variant (`model`): draw training seeds (`seed_key`) with replacement, then the trials
     of each drawn seed with replacement, pool them and recompute Target ID, grasp, Grasp | ID and the final stage
-    as the report does (ratios of totals). `trials`: validated records of ONE task.
-    Paired when the design allows it: if every variant has the same training seeds and, per seed, the same
-    trials (config and number; the study: one lineage per seed, one trial plan for all), one draw of seeds and
-    trials serves every variant, so a difference compares the same lineages on the same trials and the spread all
-    variants share cancels, as in a paired test; otherwise each variant is drawn on its own.
+    (ratios of totals). `trials`: validated records of ONE task. Paired when every variant has the same seeds and,
+    per seed, the same trials (config and number, as in the study): one draw serves every variant, so the spread
+    they share cancels in a difference, as in a paired test; otherwise each variant is drawn on its own.
     Returns (metric names, {variant: point values (4,)}, {variant: replicates (reps, 4)}, {variant: [trials per
     seed]}, paired, {variant: {seed: point values (4,)}})."""
-    task = trials[0]["task"]
-    if any(t["task"] != task for t in trials):
+    if len({t["task"] for t in trials}) > 1:
         raise ValueError("bootstrap_vs_control compares one task at a time")
-    cols = study_columns(task)
+    cols = study_columns(trials[0]["task"])
     rows = {}                                                   # variant -> seed -> {trial: scores (3,)}
     for t in trials:
         key = (str(t.get("config")), str(t.get("trial")))      # a trial: its configuration and number within it
@@ -277,9 +271,8 @@ def percentile_ci(x):
 
 def bootstrap_vs_control(trials, control, seed_key="train_seed", reps=2000, rng_seed=0):
     """Issue 16: each variant's difference from `control` in Target ID, grasp, Grasp | ID and the final stage, with
-    a 95% percentile interval from hierarchical_bootstrap (seeds, then trials within each seed). A variant with
-    one seed gets a trial-only interval (`seeds` says so); a difference that is undefined (Grasp | ID with no
-    identification) is None. Returns {variant: {"seeds": k, "trials": n, metric: {"diff", "ci95", "excludes_0"}}}."""
+    a 95% interval from hierarchical_bootstrap (trial-only for one seed: `seeds` says so; None where undefined).
+    Returns {variant: {"seeds": k, "trials": n, metric: {"diff", "ci95", "excludes_0"}}}."""
     return differences(hierarchical_bootstrap(trials, seed_key, reps, rng_seed), control)
 
 
@@ -375,13 +368,12 @@ def summary_table(task, models, summary):
         rows.append([m, str(s["n"])] + [frac(s, st, True) + ci_text(s["ci95"][st]) for st in stages])
         vals.append([None, None] + [s["rates"][st] for st in stages])
         for e in extra:
-            if e == "uncredited_placement":
-                rows[-1].append(f"{num(s[e])}/{s['n']}")
-                vals[-1].append(s[e] / s["n"])
-            else:
+            if e in GIVEN:
                 numer, den = (s["totals"][k] for k in GIVEN[e])
                 rows[-1].append(f"{pct(s[e])} ({num(numer)}/{num(den)}){ci_text(wilson(numer, den))}")
-                vals[-1].append(s[e])
+            else:                                                      # uncredited placement: a count
+                rows[-1].append(f"{num(s[e])}/{s['n']}")
+            vals[-1].append(s[e] if e in GIVEN else s[e] / s["n"])
     _bold_best(rows, {2 + j: st for j, st in enumerate(list(stages) + extra)}, vals)
     return _table(header, rows)
 
@@ -483,9 +475,8 @@ def study_table(study, reps=2000):
             for j, (m, x, den) in enumerate(zip(names, (k, g, g, f), (n, n, k, n))):
                 vals = [p[j] for p in per_seed.values() if p[j] is not None]
                 metrics[m] = dict(value=ratio(x, den), k=x, n=den, wilson95=wilson(x, den), ci95_seeds=level[v][j],
-                                  per_seed=[p[j] for p in per_seed.values()],
-                                  seed_min=min(vals, default=None), seed_max=max(vals, default=None),
-                                  seed_sd=seed_sd(vals))
+                                  per_seed=[p[j] for p in per_seed.values()], seed_min=min(vals, default=None),
+                                  seed_max=max(vals, default=None), seed_sd=seed_sd(vals))
             variants[v] = dict(trials=n, seeds=list(per_seed), **metrics)
         vs = {ref: {v: d for v, d in differences(boot_all, ref).items() if ref in study_refs(v)}
               for ref in STUDY_REFS if ref in point}
@@ -544,35 +535,33 @@ def study_markdown(study, table):
           f"{c.get('trials')} evaluation trials per variant and seed, spread evenly over the evaluation "
           f"configurations, the same trial plan (eval.py --seed {c.get('eval_seed')}) for every variant and seed. "
           "Recompute every figure from study.json alone: `python eval.py report --study study.json`.", ""]
+    iv = lambda ci: f"[{pts((ci or [None, None])[0])}, {pts((ci or [None, None])[1])}]"
+    cell = lambda e: f"{pts(e['value'])}% W{iv(e['wilson95'])} B{iv(e['ci95_seeds'])}"
+    spread = lambda e: " / ".join(map(pts, e["per_seed"])) + f"; {pts(e['seed_min'])}–{pts(e['seed_max'])}, " \
+                                                           f"sd {pts(e['seed_sd'])}"
+    dcell = lambda d: "–" if d["diff"] is None or d["ci95"] is None else \
+        f"{pts(d['diff'], True)} [{pts(d['ci95'][0], True)}, {pts(d['ci95'][1], True)}] " + \
+        ("significant" if d["excludes_0"] else "not significant")
     for task, t in table.items():
         names = t["metrics"]
         labels = [metric_label(task, m) for m in names]
         md += [f"## {task}", "", "Pooled over seeds, with Wilson 95% intervals (trials only) and the hierarchical "
                "bootstrap's 95% interval over seeds and trials (seeds, then trials within each seed; the plot's bars):",
-               ""]
-        cell = lambda e: f"{pts(e['value'])}% W[{pts((e['wilson95'] or [None])[0])}, " \
-                         f"{pts((e['wilson95'] or [None, None])[1])}] B[{pts((e['ci95_seeds'] or [None])[0])}, " \
-                         f"{pts((e['ci95_seeds'] or [None, None])[1])}]"
-        md += [_table(["Variant", "Seeds", "Trials"] + labels,
-                      [[v, str(len(e["seeds"])), str(e["trials"])] + [cell(e[m]) for m in names]
-                       for v, e in t["variants"].items()]), ""]
-        md += ["Seed to seed (each seed's value, %; then min–max and sd over seeds, percentage points):", ""]
-        spread = lambda e: " / ".join(map(pts, e["per_seed"])) + f"; {pts(e['seed_min'])}–{pts(e['seed_max'])}, " \
-                                                               f"sd {pts(e['seed_sd'])}"
-        md += [_table(["Variant", "Seeds"] + labels, [[v, " / ".join(e["seeds"])] + [spread(e[m]) for m in names]
+               "", _table(["Variant", "Seeds", "Trials"] + labels,
+                          [[v, str(len(e["seeds"])), str(e["trials"])] + [cell(e[m]) for m in names]
+                           for v, e in t["variants"].items()]), "",
+               "Seed to seed (each seed's value, %; then min–max and sd over seeds, percentage points):", "",
+               _table(["Variant", "Seeds"] + labels, [[v, " / ".join(e["seeds"])] + [spread(e[m]) for m in names]
                                                       for v, e in t["variants"].items()]), ""]
         verdicts = []
         for ref, comp in t["vs"].items():
             paired = "paired: the same seeds' lineages on the same trials" if all(
                 d.get("paired") for d in comp.values()) else "unpaired"
             md += [f"Difference vs {ref} (percentage points, hierarchical bootstrap 95% interval, {paired}; "
-                   "significant = the interval excludes 0):", ""]
-            dcell = lambda d: "–" if d["diff"] is None or d["ci95"] is None else \
-                f"{pts(d['diff'], True)} [{pts(d['ci95'][0], True)}, {pts(d['ci95'][1], True)}] " + \
-                ("significant" if d["excludes_0"] else "not significant")
-            md += [_table(["Variant", "Seeds", "Trials"] + labels,
-                          [[v, str(d["seeds"]), str(d["trials"])] + [dcell(d[m]) for m in names]
-                           for v, d in comp.items()]), ""]
+                   "significant = the interval excludes 0):", "",
+                   _table(["Variant", "Seeds", "Trials"] + labels, [[v, str(d["seeds"]), str(d["trials"])] +
+                                                                    [dcell(d[m]) for m in names]
+                                                                    for v, d in comp.items()]), ""]
             verdicts += [verdict(v, ref, d, task, names) for v, d in comp.items()]
         md += ["Verdict:", ""] + verdicts + [""]
         if "val" in t:
@@ -591,8 +580,7 @@ def study_markdown(study, table):
                     if d else ["–", "–"]))
             md += [_table(["Variant"] + [f"seed {s}" for s in seeds] + ["vs baseline: mean [min, max]", "moved"],
                           rows), ""]
-        md.append(f"![Target ID and Grasp | ID per variant]({study.get('plot', 'study.png')})")
-        md.append("")
+        md += [f"![Target ID and Grasp | ID per variant]({study.get('plot', 'study.png')})", ""]
     st = study.get("stages") or {}
     if st:
         wall, cpu = sum(s["seconds"] for s in st.values()), sum(s.get("cpu_seconds") or 0 for s in st.values())
@@ -613,7 +601,6 @@ def study_plot(table, path):
     """PNG: per task and variant, Target ID and Grasp | ID (two panels, 0-100%): each seed's value (grey dots), the
     pooled value (black) and its 95% interval over seeds and trials (the hierarchical bootstrap, a bar)."""
     from PIL import Image, ImageDraw
-    from model import write_atomic
     p = PLOT
     img = Image.new("RGB", study_plot_size(table), (255, 255, 255))
     draw = ImageDraw.Draw(img)
@@ -626,10 +613,9 @@ def study_plot(table, path):
         x0s = [p["label"] + p["margin"] + i * (pw + p["margin"]) for i in range(2)]
         for x0, m in zip(x0s, ("target_id", "grasp_given_id")):
             draw.text((x0, y + 4), metric_label(task, m) + "  (0-100%, grid every 25%)", fill=(0, 0, 0))
-            for q in range(0, 101, 25):                                       # grid every 25%
-                gx = x0 + q * pw // 100
-                draw.line([(gx, y + p["axis"]), (gx, y + p["axis"] + p["row"] * len(t["variants"]))],
-                          fill=(220, 220, 220))
+            bottom = y + p["axis"] + p["row"] * len(t["variants"])
+            for gx in (x0 + q * pw // 100 for q in range(0, 101, 25)):            # grid every 25%
+                draw.line([(gx, y + p["axis"]), (gx, bottom)], fill=(220, 220, 220))
         y += p["axis"]
         for v, e in t["variants"].items():
             cy = y + p["row"] // 2
@@ -641,16 +627,13 @@ def study_plot(table, path):
                     draw.line([(X(lo), cy), (X(hi), cy)], fill=(40, 90, 200), width=3)
                     for b in (lo, hi):
                         draw.line([(X(b), cy - 5), (X(b), cy + 5)], fill=(40, 90, 200), width=2)
-                for s in e[m]["per_seed"]:
-                    if s is not None:
-                        draw.ellipse([X(s) - 3, cy - 8, X(s) + 3, cy - 2], fill=(150, 150, 150))
+                for s in [s for s in e[m]["per_seed"] if s is not None]:
+                    draw.ellipse([X(s) - 3, cy - 8, X(s) + 3, cy - 2], fill=(150, 150, 150))
                 if e[m]["value"] is not None:
                     draw.rectangle([X(e[m]["value"]) - 3, cy - 3, X(e[m]["value"]) + 3, cy + 3], fill=(0, 0, 0))
             y += p["row"]
         y += p["margin"]
-    buf = io.BytesIO()
-    img.save(buf, format="PNG")
-    write_atomic(path, buf.getvalue())
+    write_png(img, path)
 
 
 def write_study(study, folder, reps=2000):
@@ -684,6 +667,15 @@ def write_json_atomic(obj, path):
     from model import write_atomic
     os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
     write_atomic(path, json.dumps(obj, indent=2) + "\n")
+
+
+def write_png(img, path):
+    """A PIL image as PNG through model.write_atomic (study_plot, filmstrip)."""
+    from model import write_atomic
+    buf = io.BytesIO()
+    img.save(buf, format="PNG")
+    os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
+    write_atomic(path, buf.getvalue())
 
 
 def read_json(path):
@@ -952,7 +944,6 @@ def filmstrip(frames, records, path, columns=8):
     """PNG: one row per filmed trial, `columns` frames evenly spread over its episode, captioned with the
     trial's configuration and stage scores."""
     from PIL import Image, ImageDraw
-    from model import write_atomic
     rows = sorted(frames)
     if not rows:
         return
@@ -968,10 +959,7 @@ def filmstrip(frames, records, path, columns=8):
         rec = records[i]
         stages = " ".join(f"{s}={num(rec[s])}" for s in STAGES[rec["task"]])
         draw.text((2, r * (h + cap)), f"{rec['config']} #{rec['trial']}: {stages}", fill=(0, 0, 0))
-    buf = io.BytesIO()
-    sheet.save(buf, format="PNG")
-    os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
-    write_atomic(path, buf.getvalue())
+    write_png(sheet, path)
 
 
 def sweep_points(args, base):
@@ -1139,10 +1127,9 @@ def score_prompt(task, input_fn):
 
 def cmd_robot(args, input_fn=input, print_fn=print):
     """Trials on the arm: the operator sets each scene up, the policy runs closed loop for the time limit (Ctrl-C
-    ends a trial early), the operator scores each stage on the scene as it was left (the arm holds its pose), the
-    arm drives back to its start pose, the record is appended at once; torque goes off on every exit (robot.SO101).
-    --dry-run: the bus is read-only (robot.SO101 dry_run); it reports the register writes a real run would make,
-    prints every goal and sends nothing that changes a servo (no EEPROM write, no Goal_Position, no torque change)."""
+    ends a trial early), the operator scores each stage as the arm holds the scene, the arm drives home, the record
+    is appended at once; torque goes off on every exit (robot.SO101). --dry-run: a read-only bus (robot.SO101
+    dry_run) reports the register writes a real run would make, prints every goal and changes no servo."""
     import robot
     import sim
     check_args(args)
@@ -1385,8 +1372,7 @@ def build_parser():
     r.add_argument("trials", nargs="*", help="JSONL trial logs; several files/models are shown side by side")
     r.add_argument("--study", help="reproduce.py --study's study.json: rebuild study.md and its PNG from it alone")
     r.add_argument("--json", help="also write the {model: {task: summary}} JSON (docs/conventions.md)")
-    r.add_argument("--force", action="store_true",
-                   help="replace a --json file that is not an eval.py summary (--study: a study.md, PNG)")
+    r.add_argument("--force", action="store_true", help="replace a --json (--study: study.md, PNG) of another kind")
     r.set_defaults(func=cmd_report)
 
     s = sub.add_parser("sim", help="closed-loop rollouts in the toy world under the thesis's evaluation layouts")
@@ -1435,13 +1421,11 @@ def build_parser():
     r.add_argument("--calibration", help="LeRobot calibration JSON of the arm (robot.py calibrate)")
     r.add_argument("--cameras", nargs="+", default=["primary=fake", "wrist=fake"],
                    help="primary=/dev/videoN wrist=/dev/videoM (PyAV v4l2), or =fake for a test pattern")
-    r.add_argument("--dry-run", action="store_true",
-                   help="read-only: reports the register writes a real run would make and prints every goal; sends "
-                        "nothing that changes a servo (no EEPROM write, no goal, no torque change)")
+    r.add_argument("--dry-run", action="store_true", help="read-only: reports the register writes a real run would "
+                   "make, prints every goal; no EEPROM write, no goal, no torque change")
     r.add_argument("--control-hz", type=float, default=30.0,
                    help="controller rate; actions (7.5 Hz) are interpolated to it (30 Hz = LeRobot's loop)")
-    r.add_argument("--home-seconds", type=float, default=3.0,
-                   help="after each trial the arm is driven back to its start pose for this long")
+    r.add_argument("--home-seconds", type=float, default=3.0, help="seconds to drive home after each trial")
     r.add_argument("--out", help="trial JSONL (appended; default runs/eval/NAME_TASK_robot.jsonl)")
     r.set_defaults(func=cmd_robot)
 
