@@ -1,8 +1,7 @@
 """X-VLA-0.9B in plain PyTorch: same modules, same math, same state-dict names as `lerobot/xvla-base`.
 
-Thesis §2 (Eq. 1-16) on upstream facts read from LeRobot 0.6.1 / 0.4.4 and the official 2toINF/X-VLA code; "facts
-Xn.n" (and "facts L4") is a section of docs/facts.md, which names each fact's source. The full preset is xvla-base's
-numbers; `tiny` is the same network shrunk so it trains on a laptop CPU.
+Thesis §2 (Eq. 1-16) on upstream facts from LeRobot 0.6.1 / 0.4.4 and the official 2toINF/X-VLA code; "facts Xn.n"
+("facts L4") is a section of docs/facts.md, naming its source. `full` is xvla-base; `tiny` shrinks it for a laptop CPU.
 
 Run it:
     python model.py demo                          # tiny preset: forward + 10-step sample, shapes, parameter count
@@ -16,9 +15,8 @@ tokens per view (pooled token first), L text tokens (50), N = N_img + L VLM toke
 A action dim (20, ee6d), P proprio dim (20), D_h action-transformer width, M soft prompts, T sequence length.
 
 Departures from the thesis text (the code follows X-VLA, which the thesis builds on):
-  * Flow time: X-VLA's t = 1 - lambda (t = 1 noise, t = 0 data) and the network predicts the clean chunk (x0), not
-    the velocity of Eq. 3; inference is X-VLA's re-noising loop, not Eq. 4's Euler step. Both forms are here
-    (`flow_form="x0"|"velocity"`); the flow-matching section writes out how they relate.
+  * Flow time: X-VLA's t = 1 - lambda (t = 1 noise, t = 0 data); the network predicts the clean chunk (x0), not Eq. 3's
+    velocity; inference is X-VLA's re-noising loop, not Eq. 4's Euler step. Both forms: `flow_form="x0"|"velocity"`.
   * Invalid camera slots are NOT run through DaViT (the thesis: the zero placeholder is "passed through the visual
     encoder"); as in LeRobot/X-VLA their tokens are exact zeros.
   * Image resize is torch's antialiased bicubic: close to, but not bit-equal with, PIL's BICUBIC.
@@ -32,7 +30,6 @@ import os
 import pathlib
 import re
 import shutil
-import struct
 import sys
 import time
 from collections import Counter, OrderedDict
@@ -47,9 +44,8 @@ import torch.nn.functional as F
 
 PRESETS = {
     "full": {},   # exactly lerobot/xvla-base (facts X1.1-X1.2): the XVLAConfig defaults below
-    # CPU-trainable in the toy world (2 cores, minutes). 64 px through three stages of total stride 16 leaves a 4x4
-    # grid (17 tokens/view), so the spatial tokens a decoder reads still form a map; 630,744 parameters. num_domains
-    # stays 30 so the full preset's domain ids are valid; chunk, action, proprio, views and text length are full's.
+    # CPU-trainable in the toy world (2 cores, minutes); 630,744 parameters. 64 px through three stages of total stride
+    # 16 leave a 4x4 grid (17 tokens/view), still a map for a decoder; num_domains 30 keeps full's domain ids valid.
     "tiny": dict(image_size=64, dim_embed=(16, 32, 64), depths=(1, 1, 1), num_heads=(1, 2, 4), num_groups=(1, 2, 4),
                  patch_size=(7, 3, 3), patch_stride=(4, 2, 2), patch_padding=(3, 1, 1),
                  patch_prenorm=(False, True, True), window_size=4, drop_path_rate=0.0, projection_dim=64,
@@ -252,17 +248,15 @@ class Mlp(nn.Module):
         return self.net(x)                                           # exact (erf) GELU
 
 
-class Chain(nn.Module):
+class Chain(nn.Sequential):
     """Named sub-modules applied in order, each as m(x, hw); the names are the hub keys. A DaViT block is
     Chain(spatial_block, channel_block), each half Chain(conv1, window_attn | channel_attn, conv2, ffn)."""
 
     def __init__(self, **named):
-        super().__init__()
-        for name, m in named.items():
-            self.add_module(name, m)
+        super().__init__(OrderedDict(named))
 
     def forward(self, x, hw):
-        for m in self.children():
+        for m in self:
             x = m(x, hw)
         return x
 
@@ -314,9 +308,7 @@ class LearnedPos2D(nn.Module):
         n = self.row_embeddings.num_embeddings
         if max(h, w) > n:
             raise ValueError(f"DaViT grid {h}x{w} exceeds the {n}-entry position table; use a smaller image_size")
-        dev = self.row_embeddings.weight.device
-        col = self.column_embeddings(torch.arange(w, device=dev))                    # (w, C - C//2)
-        row = self.row_embeddings(torch.arange(h, device=dev))                       # (h, C//2)
+        col, row = self.column_embeddings.weight[:w], self.row_embeddings.weight[:h]   # (w, C - C//2), (h, C//2)
         return torch.cat([col[None].expand(h, w, -1), row[:, None].expand(h, w, -1)], dim=-1)   # (h, w, C)
 
 
@@ -596,11 +588,8 @@ def flow_matching_loss(denoise, action, t=None, eps=None, form="x0"):
     tt = t.to(action.dtype).view(B, 1, 1)
     x_t = eps * tt + action * (1 - tt)                               # Eq. 2, lambda = 1 - t
     pred = denoise(x_t, t)
-    if form == "x0":
-        losses = action_loss(pred, action)
-    else:                                                            # "velocity" (the config checks the name)
-        losses = action_loss(pred, action - eps, gripper_target=action)          # Eq. 3 target A - A^0
-    return dict(losses, pred=pred, x_t=x_t, t=t, eps=eps, u=u)
+    target, grip = (action, None) if form == "x0" else (action - eps, action)   # "velocity": Eq. 3 target A - A^0
+    return dict(action_loss(pred, target, gripper_target=grip), pred=pred, x_t=x_t, t=t, eps=eps, u=u)
 
 
 def sample_x0(denoise, eps, steps=10):
@@ -730,9 +719,8 @@ class XVLA(nn.Module):
         steps, Z = steps or self.cfg.num_denoising_steps, vlm["vlm_features"]
         eps = self.sample_noise(Z.shape[0], Z.dtype, Z.device) if eps is None else eps
         denoise = self.denoiser(vlm, domain_id, proprio, transformer)
-        if self.cfg.flow_form == "x0":
-            return ee6d_postprocess(sample_x0(denoise, eps, steps))
-        return ee6d_postprocess(sample_euler(denoise, eps, steps, gripper_dims=EE6D_GRIPPER))
+        return ee6d_postprocess(sample_x0(denoise, eps, steps) if self.cfg.flow_form == "x0" else
+                                sample_euler(denoise, eps, steps, gripper_dims=EE6D_GRIPPER))
 
     def sample_noise(self, batch, dtype=torch.float32, device="cpu"):
         """eps ~ N(0, I) of shape (B, C, A): the draw generate_actions makes (LeRobot: randn(B, chunk, 20))."""
@@ -902,9 +890,7 @@ class WordTokenizer:
     """Lower-cased words -> ids (unknown words -> <unk> 3), <s> ... </s>, right-padded with <pad> 1."""
 
     def __init__(self, words=TINY_WORDS):
-        self.vocab = {"<s>": 0, "<pad>": 1, "</s>": 2, "<unk>": 3}
-        for w in words:
-            self.vocab.setdefault(w, len(self.vocab))
+        self.vocab = {w: i for i, w in enumerate(dict.fromkeys(["<s>", "<pad>", "</s>", "<unk>", *words]))}
         self.bos, self.pad, self.eos, self.unk = 0, 1, 2, 3
 
     def __len__(self):
@@ -948,8 +934,7 @@ def check_config(cfg):
              (cfg.d_model % cfg.encoder_heads == 0,
               f"d_model {cfg.d_model} must be a multiple of encoder_heads {cfg.encoder_heads}")]
     rules += [(c % h == 0 and c % g == 0, f"dim_embed[{i}] = {c} must be a multiple of num_heads[{i}] and "
-                                          f"num_groups[{i}]") for i, (c, h, g) in
-              enumerate(zip(cfg.dim_embed, cfg.num_heads, cfg.num_groups))]
+               f"num_groups[{i}]") for i, (c, h, g) in enumerate(zip(cfg.dim_embed, cfg.num_heads, cfg.num_groups))]
     for ok, msg in rules:
         if not ok:
             raise ValueError(f"XVLAConfig: {msg}")
@@ -1116,7 +1101,7 @@ def load_safetensors(path, with_metadata=False):
         if len(head) < 8:
             raise SafetensorsError(f"{path}: {size} bytes is too short for a safetensors file (needs an 8-byte header "
                                    f"length)")
-        (n,) = struct.unpack("<Q", head)
+        n = int.from_bytes(head, "little")                           # u64 little-endian
         if n > _MAX_HEADER or 8 + n > size:
             raise SafetensorsError(f"{path}: header length {n} does not fit the {size}-byte file; the file is "
                                    f"truncated or not safetensors")
@@ -1183,7 +1168,7 @@ def save_safetensors(tensors, path, metadata=None):
         pos += len(raw)
     hb = json.dumps(header, separators=(",", ":")).encode("utf-8")
     hb += b" " * (-len(hb) % 8)                                      # 8 + N is a multiple of 8
-    write_atomic(path, [struct.pack("<Q", len(hb)), hb] + blobs)
+    write_atomic(path, [len(hb).to_bytes(8, "little"), hb] + blobs)
 
 
 # ---- files and checkpoint sets (docs/conventions.md "Checkpoints") ----------------------------------------
@@ -1197,8 +1182,7 @@ def write_atomic(path, data):
     tmp = os.path.join(folder, f".{os.path.basename(path)}.tmp-{os.getpid()}")
     try:
         with open(tmp, "wb") as f:
-            for chunk in ([data] if isinstance(data, (bytes, bytearray)) else data):
-                f.write(chunk)
+            f.writelines([data] if isinstance(data, (bytes, bytearray)) else data)
             f.flush()
             os.fsync(f.fileno())
         os.replace(tmp, path)
@@ -1267,9 +1251,8 @@ def _unpack(node, tensors):
 
 
 def _settle(path):
-    """Finish a save that was cut between its two renames (`path` gone, the old set moved aside): the new set is
-    complete by then (it is renamed only after it is fsynced), so it goes into place; the old one is removed.
-    Returns the set's two staging folders, `.NAME.ckpt-new` and `.NAME.ckpt-old`."""
+    """Finish a save cut between its two renames (`path` gone, the old set moved aside): the new set, complete (it is
+    fsynced first), goes into place; the old one is removed. Returns the staging folders `.NAME.ckpt-new`, `-old`."""
     path = os.path.realpath(path)
     new, old = (os.path.join(os.path.dirname(path), f".{os.path.basename(path)}.ckpt-{s}") for s in ("new", "old"))
     if not os.path.isdir(path) and os.path.isdir(old):
@@ -1321,8 +1304,7 @@ def load_checkpoint(path, with_train_state=True):
     """-> (tensors, config, train_state or None). Never unpickles: an old train_state.pt is refused, not read.
     A model config in config.json is checked before the weights are read; the weights must be finite."""
     _settle(path)
-    st, cj = os.path.join(path, "model.safetensors"), os.path.join(path, "config.json")
-    ts, legacy = os.path.join(path, "train_state.safetensors"), os.path.join(path, LEGACY_TRAIN_STATE)
+    st, cj, ts, legacy = (os.path.join(path, f) for f in CHECKPOINT_FILES + (LEGACY_TRAIN_STATE,))
     if not os.path.isfile(st):
         raise FileNotFoundError(f"{path}: no model.safetensors here; pass a checkpoint folder written by "
                                 f"save_checkpoint or a LeRobot pretrained_model folder")
@@ -1337,16 +1319,14 @@ def load_checkpoint(path, with_train_state=True):
         if t.is_floating_point() and not bool(torch.isfinite(t).all()):
             raise CheckpointError(f"{st}: tensor {name!r} holds NaN or infinite values; the run that wrote it "
                                   f"diverged or the file is damaged -- use an earlier checkpoint")
-    if not with_train_state:
-        return tensors, config, None
-    if os.path.isfile(ts):
+    if with_train_state and os.path.isfile(ts):
         ts_tensors, meta = load_safetensors(ts, with_metadata=True)
         try:
             return tensors, config, _unpack(json.loads(meta["tree"]), ts_tensors)
         except (KeyError, TypeError, ValueError, AttributeError, RecursionError):
             raise CheckpointError(f"{ts}: not a train state written by save_checkpoint (its 'tree' metadata is "
                                   f"missing or damaged); start the run again without --resume") from None
-    if os.path.isfile(legacy):
+    if with_train_state and os.path.isfile(legacy):
         raise CheckpointError(f"{legacy}: the train-state format changed (it is no longer a pickle, which could run "
                               f"code when read); this run cannot be resumed -- start it again, or use its weights")
     return tensors, config, None
