@@ -260,10 +260,11 @@ class CeDiRNetMapFolder:
         if path is None:
             raise FileNotFoundError(f"no CeDiRNet map for episode {episode_index} frame {frame_index}: expected "
                                     f"{stem}.npy or .npz")
-        arr = np.load(path)
         if path.endswith(".npz"):
-            with arr as z:
+            with np.load(path) as z:
                 arr = np.stack([z["sin"], z["cos"]]) if "sin" in z and "cos" in z else z.get("direction", z[z.files[0]])
+        else:
+            arr = np.load(path)
         arr = np.asarray(arr, dtype=np.float32)
         if arr.ndim != 3 or arr.shape[0] < 2:
             raise ValueError(f"{path}: CeDiRNet map must be (C >= 2, H, W) with ch0 = sin, ch1 = cos; got {arr.shape}")

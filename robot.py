@@ -132,7 +132,8 @@ def decode_error(err):
 
 
 def encode_value(reg, value):
-    """Register value -> little-endian bytes, sign-magnitude if it has a sign bit (facts S1.5; ranges fit below it)."""
+    """Register value -> little-endian bytes, sign-magnitude where the register has a sign bit (facts S1.5; each
+    signed range fits its magnitude bits)."""
     addr, n, sign, _, lo, hi, _ = CONTROL_TABLE[reg]
     v = int(value)
     if not lo <= v <= hi:
@@ -214,7 +215,8 @@ def scan_status(buf):
 # === 2. FeetechBus: one request/response at a time over a pyserial(-like) port (facts S1.6, S6.2, S7.1) ===============
 
 class BusError(RuntimeError):
-    """Communication failure (timeout, corrupt/truncated reply, serial port error); .failures {id: reason}, .values."""
+    """Communication failure (timeout, corrupt or truncated reply, serial port error). .failures = {id: reason},
+    .values = what did arrive."""
 
     def __init__(self, msg, failures=None, values=None):
         super().__init__(msg)
@@ -793,7 +795,8 @@ def fk(q):
 
 
 def rot6d_to_matrix(v):
-    """(..., 6) rot6d -> (..., 3, 3) by Gram-Schmidt on its two columns (docs/conventions.md "Actions")."""
+    """(..., 6) [r00, r01, r10, r11, r20, r21] -> (..., 3, 3) by Gram-Schmidt on the two columns (docs/conventions.md
+    "Actions")."""
     v = np.asarray(v, dtype=np.float64)
     a1, a2 = v[..., 0::2], v[..., 1::2]                              # (..., 3) first and second column
     n1 = np.sqrt((a1 * a1).sum(-1, keepdims=True))
@@ -1185,7 +1188,8 @@ class EmulatedSO101:
         return self.t
 
     def _elapse(self, dt):
-        """Let dt s pass; motion is integrated lazily (next write, advance or query): a long bus wait costs one."""
+        """Let dt s pass. Motion is integrated lazily (at the next write, advance or state query): a bus wait made
+        of many short timed-out reads costs one integration."""
         self.t += dt
         self._pending += dt
 
