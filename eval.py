@@ -368,12 +368,13 @@ def summary_table(task, models, summary):
         rows.append([m, str(s["n"])] + [frac(s, st, True) + ci_text(s["ci95"][st]) for st in stages])
         vals.append([None, None] + [s["rates"][st] for st in stages])
         for e in extra:
-            if e in GIVEN:
+            if e == "uncredited_placement":
+                rows[-1].append(f"{num(s[e])}/{s['n']}")
+                vals[-1].append(s[e] / s["n"])
+            else:
                 numer, den = (s["totals"][k] for k in GIVEN[e])
                 rows[-1].append(f"{pct(s[e])} ({num(numer)}/{num(den)}){ci_text(wilson(numer, den))}")
-            else:                                                      # uncredited placement: a count
-                rows[-1].append(f"{num(s[e])}/{s['n']}")
-            vals[-1].append(s[e] if e in GIVEN else s[e] / s["n"])
+                vals[-1].append(s[e])
     _bold_best(rows, {2 + j: st for j, st in enumerate(list(stages) + extra)}, vals)
     return _table(header, rows)
 
@@ -1127,9 +1128,10 @@ def score_prompt(task, input_fn):
 
 def cmd_robot(args, input_fn=input, print_fn=print):
     """Trials on the arm: the operator sets each scene up, the policy runs closed loop for the time limit (Ctrl-C
-    ends a trial early), the operator scores each stage as the arm holds the scene, the arm drives home, the record
-    is appended at once; torque goes off on every exit (robot.SO101). --dry-run: a read-only bus (robot.SO101
-    dry_run) reports the register writes a real run would make, prints every goal and changes no servo."""
+    ends a trial early), the operator scores each stage on the scene as it was left (the arm holds its pose), the
+    arm drives back to its start pose, the record is appended at once; torque goes off on every exit (robot.SO101).
+    --dry-run: the bus is read-only (robot.SO101 dry_run); it reports the register writes a real run would make,
+    prints every goal and sends nothing that changes a servo (no EEPROM write, no Goal_Position, no torque change)."""
     import robot
     import sim
     check_args(args)

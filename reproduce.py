@@ -17,15 +17,18 @@ Stages, in the thesis's order (§7.2, §8; each one a subprocess of the stage's 
     adapt             train.py --regime baseline --stage adapt   from scratch (tiny) or lerobot/xvla-base (full)
                       on pickplace-orange (§7.2 "adaptation"), evaluated on pickplace-orange (Table 3)
     baseline/T        train.py --regime baseline --stage task   from adapt, one per task (Tables 4-8, 2)
-    check-colours     the learning target: the multicolour baseline on every training-colour pair and side
+    check-colours     the learning target: the multicolour baseline over every training-colour pair and side
+                      (--colour-check-trials, eval.py --layouts train-colours)
     check             the same baseline over --check-trials trials of the thesis layouts (familiarity view)
-    distill/T         distill.py from the frozen baseline: oracle-dino / oracle-cedirnet (§8.2, Tables 9-10, Figs. 8-9)
+    distill/T         distill.py, frozen task baseline: oracle-dino on the cube task, oracle-cedirnet on the cloth
+                      tasks (§8.2, Tables 9-10, Figs. 8-9; the toy oracles stand in for DINOv2 / CeDiRNet)
     control/T         train.py --regime control from the baseline: the compute-matched "+3K" (§8.3.1)
     implicit/T        train.py --regime implicit --stage 2 from distill/T (Eq. 39, Table 11)
     explicit-F/T      train.py --regime explicit --fusion F from implicit/T, cloth tasks only (§8.3.2, Table 12):
                       F = concat, concat-gated, selected, selected-gated, and hidden (the hidden-guidance control)
     control4k/T       train.py --regime control --stage explicit from implicit/T: Table 12's "+4K" (VLM frozen)
-    eval/M/T          eval.py sim on every model M of task T (Tables 3-8, 13-20), JSONL trial records; then the report
+    eval/M/T          eval.py sim on every model M of task T (Tables 3-8, 13-20), JSONL trial records
+    report            OUT/results.md and OUT/results.json
 The seed-and-trial study (--study, issue 16): the cloth-corner-box lineage from data generation on, once per
 training seed S (--study-seeds, default 0 1 2) in OUT/seed-S (stages seed-S/<stage>); every variant (baseline,
 control "+3K", implicit, the four fusions, hidden, control4k "+4K"; --study-variants cuts it) evaluated on the same
@@ -81,7 +84,7 @@ class ReproConfig:
         if name == "tiny":
             # Our numbers for a 2-core CPU (the issue's budget: the whole lineage in <= 45 min of CPU). data.py's
             # tiny scale (4% of Table 1: 8/7/3/2 episodes) is too few demonstrations: more, and 1500 baseline steps
-            # (batch 16; the continuations keep train.py's tiny counts). Measured: with the expert's direct approach
+            # (batch 16; the continuations' step counts are set below). Measured: with the expert's direct approach
             # the multicolour baseline went to one side whatever colour was named (approach 50%); with its ready
             # pose above both cubes (sim.py), 120 episodes, 4000 steps (lr 1e-3 cosine to 1e-4 over 5000) and the
             # tiny VLM at the full lr: 89/102 approach, 94/102 grasp on known colours (learning-check layouts, one run).
