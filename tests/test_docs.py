@@ -1,9 +1,15 @@
 """The README's map of the code against the code itself: the file table names every top-level file, the import
 order it states holds (each file imports only files before it, so eval.py / bench.py never reach the trainer), and
 every definition in "Reading the code with the thesis open" exists, with the line count the README gives."""
+import argparse
 import ast
+import contextlib
+import io
 import os
 import re
+import runpy
+import shlex
+import sys
 
 from conftest import ROOT
 
@@ -70,3 +76,80 @@ def test_reading_guide_names_existing_definitions_and_counts_their_lines():
         total += sum(definition(module, n) for n in re.findall(r"`([A-Za-z_.]+)`", names))
     claimed = int(re.search(r"come to about ([\d,]+) lines", text).group(1).replace(",", ""))
     assert abs(total - claimed) <= 0.1 * claimed, (total, claimed)        # "about": within 10%
+
+
+# ---- every documented command line is one its file's parser accepts -------------------------------------------
+# Commands are taken from the README (code blocks, and `python ...` spans in its prose) and from each file's
+# docstring (lines that start with `python` / `torchrun`). A template line with `...` is left out; an optional
+# part in usage brackets (`[--json]`) is checked as given. An all-caps word (DIR, S, INDEX) is a placeholder for a
+# value the reader fills in: where a line does not parse as written, it must parse with each one read as 0.
+
+class _Parsed(BaseException):          # not an Exception: train.py's __main__ turns those into exit code 2
+    pass
+
+
+def _commands(lines):
+    """[[script.py, arg, ...]] of the `python` / `torchrun` commands in logical lines (shell syntax)."""
+    out = []
+    for line in lines:
+        for part in re.split(r"&&|\|\||;", line):
+            try:
+                words = shlex.split(part, comments=True)
+            except ValueError:                                     # an apostrophe in prose, not a command
+                continue
+            words = words[:next((i for i, w in enumerate(words) if w.startswith((">", "2>", "|"))), len(words))]
+            if not words or words[0] not in ("python", "torchrun"):
+                continue
+            script = next((i for i, w in enumerate(words) if w.endswith(".py")), None)
+            if script is not None and (words[0] == "torchrun" or script == 1):
+                out.append(words[script:])
+    return out
+
+
+def documented_commands():
+    joined = lambda text: re.sub(r"\\\n", " ", text).splitlines()           # shell line continuations
+    blocks = re.findall(r"```bash\n(.*?)```", README, flags=re.S)
+    spans = [s.replace("\n", " ") for s in re.findall(r"`([^`]+)`", re.sub(r"```.*?```", "", README, flags=re.S))]
+    found = [("README", c) for c in _commands(joined("\n".join(blocks)) + [s for s in spans if s.startswith("python ")])]
+    for f in FILES:
+        doc = ast.get_docstring(tree(f)) or ""
+        found += [(f, c) for c in _commands(ln.strip() for ln in joined(doc) if ln.strip().startswith(("python ",
+                                                                                                       "torchrun ")))]
+    unbracket = lambda w: w[w.startswith("["):len(w) - w.endswith("]")]
+    return [(src, [unbracket(w) for w in c]) for src, c in found if "..." not in c]
+
+
+def parse_only(script, args):
+    """None if `script`'s own argument parser accepts `args` (nothing after parsing runs), else its error."""
+    original = argparse.ArgumentParser.parse_args
+
+    def parse_then_stop(self, argv=None, namespace=None):
+        raise _Parsed(original(self, argv, namespace))
+    err, old_argv = io.StringIO(), sys.argv
+    argparse.ArgumentParser.parse_args, sys.argv = parse_then_stop, [script] + list(args)
+    try:
+        with contextlib.redirect_stderr(err), contextlib.redirect_stdout(io.StringIO()):
+            runpy.run_path(os.path.join(ROOT, script), run_name="__main__")
+        return "the file ran without parsing its arguments"
+    except _Parsed:
+        return None
+    except SystemExit:
+        return err.getvalue().strip().splitlines()[-1]
+    finally:
+        argparse.ArgumentParser.parse_args, sys.argv = original, old_argv
+
+
+def test_every_documented_command_parses(tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)                        # nothing a parser might touch lands in the repository
+    commands = documented_commands()
+    runnable = {f for f in FILES if 'if __name__ == "__main__":' in open(os.path.join(ROOT, f)).read()}
+    assert len(commands) >= 100 and {c[0] for _, c in commands} == runnable   # every runnable file's are found
+    bad = []
+    for src, (script, *args) in commands:
+        why = parse_only(script, args)
+        if why is not None:
+            why = why if parse_only(script, ["0" if re.fullmatch(r"[A-Z][A-Z0-9_]*", a) else a for a in args]) \
+                else None
+        if why is not None:
+            bad.append(f"{src}: {script} {' '.join(args)} -> {why}")
+    assert not bad, "\n".join(bad)
