@@ -1,6 +1,7 @@
 """The README's map of the code against the code itself: the file table names every top-level file, the import
-order it states holds (each file imports only files before it, so eval.py / bench.py never reach the trainer), and
-every definition in "Reading the code with the thesis open" exists, with the line count the README gives."""
+order it states holds (each file imports only files before it, so eval.py / bench.py never reach the trainer),
+every definition in "Reading the code with the thesis open" exists, with the line count the README gives, the
+course exercises run and their asserts hold, and every documented command line parses."""
 import argparse
 import ast
 import contextlib
@@ -76,6 +77,15 @@ def test_reading_guide_names_existing_definitions_and_counts_their_lines():
         total += sum(definition(module, n) for n in re.findall(r"`([A-Za-z_.]+)`", names))
     claimed = int(re.search(r"come to about ([\d,]+) lines", text).group(1).replace(",", ""))
     assert abs(total - claimed) <= 0.1 * claimed, (total, claimed)        # "about": within 10%
+
+
+
+def test_course_exercises_run_as_written(tmp_path, monkeypatch):
+    blocks = re.findall(r"```python\n(.*?)```", section("Exercises for a course"), flags=re.S)
+    assert len(blocks) == 7
+    monkeypatch.chdir(tmp_path)
+    for i, code in enumerate(blocks, 1):
+        exec(compile(code, f"README exercise {i}", "exec"), {"__name__": f"exercise{i}"})
 
 
 # ---- every documented command line is one its file's parser accepts -------------------------------------------
