@@ -149,11 +149,10 @@ def train_preset(preset, key, guide="cedirnet"):
 
 def regime_table(current=None):
     hp = lambda c: f"{c.steps} x {c.batch_size}, lr {c.lr:g}" + (f"->{c.lr_min:g}" if c.lr_min != c.lr else "")
-    trains = {k: r["trains"] + (" (+vlm: --train-vlm)" if r.get("vlm_flag") else "") for k, r in REGIMES.items()}
-    w = max(map(len, trains.values()))
-    lines = [f"  {'regime/stage':17s} {'trains':{w}s} {'decoders':8s} {'loss':48s} {'thesis (§7.2)':28s} tiny"]
+    lines = [f"  {'regime/stage':17s} {'trains':39s} {'decoders':8s} {'loss':48s} {'thesis (§7.2)':28s} tiny"]
     for k, r in REGIMES.items():
-        lines.append(f"{'>' if k == current else ' '} {k:17s} {trains[k]:{w}s} {r['decoders']:8s} {r['loss']:48s} "
+        trains = r["trains"] + (" (+vlm: --train-vlm)" if r.get("vlm_flag") else "")     # 39 characters at most
+        lines.append(f"{'>' if k == current else ' '} {k:17s} {trains:39s} {r['decoders']:8s} {r['loss']:48s} "
                      f"{hp(train_preset('thesis', k)):28s} {hp(train_preset('tiny', k))}")
     return "\n".join(lines)
 
