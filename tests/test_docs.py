@@ -82,7 +82,7 @@ def test_reading_guide_names_existing_definitions_and_counts_their_lines():
 
 def test_course_exercises_run_as_written(tmp_path, monkeypatch):
     blocks = re.findall(r"```python\n(.*?)```", section("Exercises for a course"), flags=re.S)
-    assert len(blocks) == 7
+    assert len(blocks) == 8
     monkeypatch.chdir(tmp_path)
     for i, code in enumerate(blocks, 1):
         exec(compile(code, f"README exercise {i}", "exec"), {"__name__": f"exercise{i}"})
