@@ -79,7 +79,6 @@ def test_reading_guide_names_existing_definitions_and_counts_their_lines():
     assert abs(total - claimed) <= 0.1 * claimed, (total, claimed)        # "about": within 10%
 
 
-
 def test_course_exercises_run_as_written(tmp_path, monkeypatch):
     blocks = re.findall(r"```python\n(.*?)```", section("Exercises for a course"), flags=re.S)
     assert len(blocks) == 8
@@ -120,11 +119,11 @@ def documented_commands():
     joined = lambda text: re.sub(r"\\\n", " ", text).splitlines()           # shell line continuations
     blocks = re.findall(r"```bash\n(.*?)```", README, flags=re.S)
     spans = [s.replace("\n", " ") for s in re.findall(r"`([^`]+)`", re.sub(r"```.*?```", "", README, flags=re.S))]
-    found = [("README", c) for c in _commands(joined("\n".join(blocks)) + [s for s in spans if s.startswith("python ")])]
+    readme = joined("\n".join(blocks)) + [s for s in spans if s.startswith("python ")]
+    found = [("README", c) for c in _commands(readme)]
     for f in FILES:
-        doc = ast.get_docstring(tree(f)) or ""
-        found += [(f, c) for c in _commands(ln.strip() for ln in joined(doc) if ln.strip().startswith(("python ",
-                                                                                                       "torchrun ")))]
+        lines = [ln.strip() for ln in joined(ast.get_docstring(tree(f)) or "")]
+        found += [(f, c) for c in _commands(ln for ln in lines if ln.startswith(("python ", "torchrun ")))]
     unbracket = lambda w: w[w.startswith("["):len(w) - w.endswith("]")]
     return [(src, [unbracket(w) for w in c]) for src, c in found if "..." not in c]
 
@@ -152,14 +151,13 @@ def parse_only(script, args):
 def test_every_documented_command_parses(tmp_path, monkeypatch):
     monkeypatch.chdir(tmp_path)                        # nothing a parser might touch lands in the repository
     commands = documented_commands()
-    runnable = {f for f in FILES if 'if __name__ == "__main__":' in open(os.path.join(ROOT, f)).read()}
+    runnable = {f for f in FILES if any(isinstance(n, ast.If) and "__main__" in ast.unparse(n.test)
+                                        for n in tree(f).body)}
     assert len(commands) >= 100 and {c[0] for _, c in commands} == runnable   # every runnable file's are found
     bad = []
     for src, (script, *args) in commands:
         why = parse_only(script, args)
-        if why is not None:
-            why = why if parse_only(script, ["0" if re.fullmatch(r"[A-Z][A-Z0-9_]*", a) else a for a in args]) \
-                else None
-        if why is not None:
+        filled = ["0" if re.fullmatch(r"[A-Z][A-Z0-9_]*", a) else a for a in args]    # placeholders read as 0
+        if why is not None and parse_only(script, filled) is not None:
             bad.append(f"{src}: {script} {' '.join(args)} -> {why}")
     assert not bad, "\n".join(bad)
