@@ -5,13 +5,13 @@
     weights it stops and says how to get them: it never hands out random features as "DINOv2".
   * CeDiRNet (the Eq. 27 target): `cedirnet_targets`, the analytic (sin, cos) field toward the nearest corner in
     the repo's convention (facts E1.3/E1.6); `localize_corners`, its 1-D-kernel localisation (facts E1.5);
-    `CeDiRNetMapFolder`, maps a real CeDiRNet produced (one file per frame).
   * Toy-world ORACLES (not DINOv2, not CeDiRNet), computed only from what those experts would see in the primary
     image: per-patch histograms of sim.py's appearance labels (object kind and cube colour, never which cube the
     instruction names) stand in for DINOv2 features; direction maps to every corner visible in the image (in the
     frame, not under another cloth layer, not hidden by the arm; never told which one the expert demonstrates)
     stand in for CeDiRNet's predictions.
-  * `TeacherCache`: a teacher's output computed once per frame key, in memory and/or as .npy on disk.
+Reading a real CeDiRNet's map files and caching a teacher's outputs per frame are machinery, in
+machinery/teacher_files.py (`CeDiRNetMapFolder`, `TeacherCache`).
 
 Run it:
     python experts.py keys                          # DINOv2 ViT-B/14 state-dict names and shapes (official layout)
@@ -24,7 +24,6 @@ tokens; D = 768 DINOv2 width; K corners; C toy segmentation classes. A point is 
 indices, no +0.5 (CeDiRNet's convention, facts E1.3). "facts E1.3" is that section of docs/facts.md.
 """
 import argparse
-import io
 import math
 import os
 import sys
@@ -34,7 +33,7 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
-from model import IMAGENET_MEAN, IMAGENET_STD, write_atomic      # the DINOv2 eval normalisation (facts E2.3)
+from model import IMAGENET_MEAN, IMAGENET_STD                    # the DINOv2 eval normalisation (facts E2.3)
 
 # ------------------------------------------- DINOv2 ViT-B/14 (facts E2.1-E2.4; hub builder `dinov2_vitb14`)
 DINOV2_URL = "https://dl.fbaipublicfiles.com/dinov2/dinov2_vitb14/dinov2_vitb14_pretrain.pth"
@@ -241,36 +240,6 @@ def localize_corners(field, widths=(3, 9, 15, 21, 31, 51, 65), threshold=0.1, mi
     return rows[torch.argsort(rows[:, 2], descending=True)].numpy().astype(np.float32)
 
 
-class CeDiRNetMapFolder:
-    """Direction maps a real CeDiRNet produced, one file per frame: DIR/{episode:06d}_{frame:06d}.npy or .npz.
-
-    .npy: (C >= 2, H, W) in CeDiRNet's channel order, ch0 = sin, ch1 = cos (extra channels ignored); .npz: "sin" and
-    "cos" (H, W), or "direction" / the first array as in .npy. Returns float32 (2, H, W), no ignore mask (a real
-    teacher's map is dense: Eq. 27 as written)."""
-
-    def __init__(self, folder):
-        if not os.path.isdir(folder):
-            raise FileNotFoundError(f"CeDiRNet map folder {folder!r} does not exist: run CeDiRNet over the dataset "
-                                    f"frames and save one {{episode:06d}}_{{frame:06d}}.npy (2, H, W) per frame there")
-        self.folder = folder
-
-    def __call__(self, episode_index, frame_index):
-        stem = os.path.join(self.folder, f"{int(episode_index):06d}_{int(frame_index):06d}")
-        path = next((stem + ext for ext in (".npy", ".npz") if os.path.isfile(stem + ext)), None)
-        if path is None:
-            raise FileNotFoundError(f"no CeDiRNet map for episode {episode_index} frame {frame_index}: expected "
-                                    f"{stem}.npy or .npz")
-        if path.endswith(".npz"):
-            with np.load(path) as z:
-                arr = np.stack([z["sin"], z["cos"]]) if "sin" in z and "cos" in z else z.get("direction", z[z.files[0]])
-        else:
-            arr = np.load(path)
-        arr = np.asarray(arr, dtype=np.float32)
-        if arr.ndim != 3 or arr.shape[0] < 2:
-            raise ValueError(f"{path}: CeDiRNet map must be (C >= 2, H, W) with ch0 = sin, ch1 = cos; got {arr.shape}")
-        return np.ascontiguousarray(arr[:2])
-
-
 # ------------------------------------------- Toy-world ORACLES (what the primary image shows; not DINOv2 / CeDiRNet)
 
 def oracle_semantic_patch_features(segmentation, grid, num_classes, dim=None, seed=0):
@@ -302,56 +271,6 @@ def oracle_direction_targets(corners, height, width, src_hw=None, ignore_px=3):
     if src_hw is not None and tuple(src_hw) != (height, width):               # pixel-centre aligned resize
         c = (c + 0.5) * np.array([width / src_hw[1], height / src_hw[0]]) - 0.5
     return cedirnet_targets(c, height, width, ignore_px)
-
-
-# ------------------------------------------- Teacher cache: once per frame, not once per epoch
-
-class TeacherCache:
-    """Memoise a teacher by frame key (e.g. "ep000003_fr000120"): `get(key, fn, *args)` returns fn(*args) computed
-    once; with cache_dir it also lives on disk as KEY.npy (one array) or KEY.npz (a tuple), written atomically."""
-
-    def __init__(self, cache_dir=None, memory=True):
-        self.cache_dir, self.memory, self._mem = cache_dir, memory, {}
-        self.hits = self.misses = 0
-        if cache_dir:
-            os.makedirs(cache_dir, exist_ok=True)
-
-    def _path(self, key, ext):
-        if not key or any(ch in str(key) for ch in "/\\") or str(key).startswith("."):
-            raise ValueError(f"cache key {key!r} must be a plain file name (no slashes), e.g. 'ep000003_fr000120'")
-        return os.path.join(self.cache_dir, f"{key}{ext}")
-
-    def get(self, key, fn, *args, **kwargs):
-        value = self.peek(key)
-        return self.put(key, fn(*args, **kwargs)) if value is None else value
-
-    def peek(self, key):
-        """The cached value (memory, then disk) or None; counts a hit when found."""
-        key = str(key)
-        value = self._mem.get(key)
-        if value is None and self.cache_dir:
-            if os.path.isfile(self._path(key, ".npy")):
-                value = np.load(self._path(key, ".npy"))
-            elif os.path.isfile(self._path(key, ".npz")):
-                with np.load(self._path(key, ".npz")) as z:
-                    value = tuple(z[f"arr_{i}"] for i in range(len(z.files)))
-            if value is not None and self.memory:
-                self._mem[key] = value
-        self.hits += value is not None
-        return value
-
-    def put(self, key, value):
-        """Store a freshly computed value (array or tuple of arrays); returns it as numpy."""
-        key, pair = str(key), isinstance(value, tuple)
-        self.misses += 1
-        value = tuple(np.asarray(v) for v in value) if pair else np.asarray(value)
-        if self.cache_dir:
-            buf = io.BytesIO()
-            np.savez(buf, *value) if pair else np.save(buf, value)
-            write_atomic(self._path(key, ".npz" if pair else ".npy"), buf.getvalue())
-        if self.memory:
-            self._mem[key] = value
-        return value
 
 
 # ------------------------------------------- CLI

@@ -21,6 +21,7 @@ from model import (XVLA, XVLAConfig, flow_matching_loss, load_checkpoint, BartTo
 from decoder import VisualThoughtDecoder, DecoderConfig
 from fusion import GuidanceFusion, FusionConfig, guided_forward
 import experts
+from machinery.teacher_files import CeDiRNetMapFolder, TeacherCache
 
 ACT_TERMS = ("position_loss", "rotate6D_loss", "gripper_loss")            # L_act = their sum (Eq. 5, facts X4)
 
@@ -214,8 +215,8 @@ class Teachers:
             num_classes = len(sim.SEG)
         self.decoders, self.num_classes = decoders, num_classes
         self.dino = experts.DinoV2Teacher(dino_weights, device=device) if dino_weights and "dino" in decoders else None
-        self.maps = experts.CeDiRNetMapFolder(cedirnet_maps) if cedirnet_maps else None
-        self.cache = experts.TeacherCache(cache_dir, memory=memory)
+        self.maps = CeDiRNetMapFolder(cedirnet_maps) if cedirnet_maps else None
+        self.cache = TeacherCache(cache_dir, memory=memory)
 
     def __call__(self, batch, device):
         ep, fr = batch["episode_index"].tolist(), batch["frame_index"].tolist()

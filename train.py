@@ -665,7 +665,7 @@ def parse_args(argv=None):
       "auxiliary regularization' read literally; then not parameter-matched with the fusion runs)")
     A("--domain-id", type=int, default=None, help="soft-prompt row (default: the --init's, else num_domains-1)")
     A("--dino-weights", default=None, help="dinov2_vitb14_pretrain.pth for the real DINOv2 teacher")
-    A("--cedirnet-maps", default=None, help="folder of real CeDiRNet maps (experts.CeDiRNetMapFolder)")
+    A("--cedirnet-maps", default=None, help="folder of real CeDiRNet maps (machinery.teacher_files.CeDiRNetMapFolder)")
     A("--num-classes", type=int, default=None, help="toy DINO oracle: classes of its projection (default: --init's)")
     A("--teacher-cache", default=None, help="folder to keep teacher targets across runs (.npy)")
     A("--teacher-device", default=None, help="device of the DINOv2 teacher (default: --device)")

@@ -12,8 +12,9 @@ import torch.nn.functional as F
 from conftest import FIXTURES
 import experts
 from experts import (DinoV2ViTB14, cedirnet_targets, localize_corners, interpolate_pos_embed, load_dinov2,
-                     oracle_semantic_patch_features, oracle_direction_targets, TeacherCache, CeDiRNetMapFolder,
+                     oracle_semantic_patch_features, oracle_direction_targets,
                      dinov2_preprocess, state_dict_lines)
+from machinery.teacher_files import CeDiRNetMapFolder, TeacherCache
 
 KEYS_FIXTURE = os.path.join(FIXTURES, "dinov2_vitb14_keys.txt")
 
