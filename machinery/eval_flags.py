@@ -1,0 +1,99 @@
+"""Machinery, not the thesis: eval.py's flag checks. Every value-taking flag of every subcommand and every output
+path is checked before any work; a bad one is refused in one line with exit code 2, nothing written
+(docs/conventions.md "Errors"). The tasks' stages come from eval.py as a TaskSpec (machinery/trial_log.py).
+"""
+import math
+import os
+
+from machinery.cli import check_output, is_png, is_summary, is_trial_log, read_json, refuse
+from machinery.real_arm import camera_specs
+from machinery.study_stats import STUDY_MARK
+
+
+def sweep_points(args, base):
+    """[(light, jitter, model name, filmstrip path)] of `eval.py sim`: one model row per sweep point."""
+    pts = [(l, j) for l in args.light for j in args.cam_jitter]
+    root, ext = os.path.splitext(args.filmstrip or "")
+    return [(l, j, base if len(pts) == 1 else f"{base} light={l:g} jitter={j:g}",
+             args.filmstrip and (args.filmstrip if len(pts) == 1 else f"{root}_l{l:g}_j{j:g}{ext}")) for l, j in pts]
+
+
+RANGES = {  # flag -> (lowest, highest) accepted; NaN fails both comparisons
+    "trials": (1, math.inf), "replan": (1, math.inf), "batch": (1, math.inf), "workers": (1, 256),
+    "film_trials": (1, math.inf), "threads": (1, 1024), "batch_size": (1, math.inf), "max_batches": (1, math.inf),
+    "image_size": (16, 2048),                                       # sim.World renders at least 16 px
+    "seed": (0, 2 ** 32 - 1),                                       # world seeds are seed * 100003 + trial >= 0
+    "time_limit": (0.1, 3600.0), "home_seconds": (0.0, 600.0), "control_hz": (7.5, 1000.0),   # >= the data rate
+    "light": (0.01, 100.0), "cam_jitter": (0.0, 0.5), "colour_temp": (1000.0, 40000.0)}
+
+
+def check_args(args, spec):
+    """Every value-taking flag of every subcommand, before any work: one line and exit code 2 on a bad one. Also
+    fills in the default --out of sim/robot, so the output checks see the path that will be written."""
+    summary = lambda q: is_summary(q, spec)
+    trial_log = lambda q: is_trial_log(q, spec)
+    p = f"eval.py {args.cmd}"
+    for k, (lo, hi) in RANGES.items() if args.cmd != "report" else ():
+        v = getattr(args, k, None)
+        for x in (v if isinstance(v, list) else [] if v is None else [v]):
+            if not lo <= x <= hi:
+                refuse(f"{p}: --{k.replace('_', '-')} {x} is out of range; give a number "
+                       + (f"of at least {lo:g}" if hi == math.inf else f"from {lo:g} to {hi:g}"))
+    for flag, what in (("ckpt", "train.py checkpoint"), ("data", "dataset")):
+        path = getattr(args, flag, None)
+        if path is not None and not os.path.isdir(path):
+            refuse(f"{p}: --{flag} {path} is not a folder; pass a {what} folder")
+    for flag in ("calibration", "dino_weights", "cedirnet_maps"):
+        path = getattr(args, flag, None)
+        if path is not None and not os.path.exists(path):
+            refuse(f"{p}: --{flag.replace('_', '-')} {path} does not exist")
+    if getattr(args, "policy", "ckpt") == "ckpt" and args.cmd in ("sim", "robot") and not args.ckpt:
+        refuse(f"{p}: --ckpt DIR is required unless --policy {'expert or ' if args.cmd == 'sim' else ''}rest is given")
+    if getattr(args, "name", None) == "":
+        refuse(f"{p}: --name must not be empty")
+    if getattr(args, "device", "cpu") != "cpu":
+        import torch
+        try:
+            dev = torch.device(args.device)
+        except (RuntimeError, ValueError):
+            refuse(f"{p}: --device {args.device!r} is not a torch device; use cpu, cuda or cuda:N")
+        if dev.type == "cuda" and not torch.cuda.is_available():
+            refuse(f"{p}: --device {args.device} asked for, but torch sees no CUDA device; use --device cpu")
+    force = getattr(args, "force", False)
+    if args.cmd == "report":
+        if bool(args.trials) == bool(args.study):
+            refuse(f"{p}: give trial JSONL files or --study FILE (one of the two)")
+        if args.study:
+            d = read_json(args.study) if os.path.isfile(args.study) else None
+            if not (isinstance(d, dict) and isinstance(d.get("trials"), list)):
+                refuse(f"{p}: --study {args.study} is not a study.json (reproduce.py --study writes one)")
+            folder = os.path.dirname(os.path.abspath(args.study))
+            check_output(p, "--study", os.path.join(folder, "study.md"), "a study table",
+                         lambda q: open(q, encoding="utf-8", errors="replace").read(40).startswith(STUDY_MARK), force)
+            check_output(p, "--study", os.path.join(folder, d.get("plot", "study.png")), "a PNG image", is_png, force)
+        for t in args.trials:
+            if not os.path.isfile(t):
+                refuse(f"{p}: trial file {t!r} does not exist; pass the JSONL written by 'eval.py sim' or 'robot'")
+        check_output(p, "--json", args.json, "an eval.py summary", summary, force, args.trials)
+    if args.cmd in ("sim", "robot"):
+        if args.cmd == "sim" and args.layouts != "thesis" and args.task != "pickplace-multicolor":
+            refuse(f"{p}: --layouts {args.layouts} is for pickplace-multicolor, not {args.task}")
+        if args.cmd == "robot":
+            camera_specs(args.cameras)
+            if args.port != "emulated" and args.port.startswith("/dev/") and not os.path.exists(args.port):
+                refuse(f"{p}: --port {args.port} does not exist; is the arm plugged in (ls /dev/ttyACM* /dev/ttyUSB*)?")
+            if args.port != "emulated" and not args.calibration:
+                refuse(f"{p}: a real arm needs --calibration FILE (python robot.py calibrate writes one).")
+        name = args.name or (args.policy if args.policy != "ckpt" else os.path.basename(os.path.normpath(args.ckpt)))
+        suffix = "_robot" if args.cmd == "robot" else ""
+        args.out = args.out or os.path.join("runs", "eval", f"{name}_{args.task}{suffix}.jsonl")
+        check_output(p, "--out", args.out, "a trial log", trial_log, force, [args.ckpt])
+        if args.cmd == "sim" and os.path.exists(args.out) and not (args.append or force):
+            refuse(f"{p}: {args.out} exists; pass --append to add to it, --force to replace it, or --out another file")
+    if args.cmd == "sim":
+        check_output(p, "--json", args.json, "an eval.py summary", summary, force, [args.ckpt, args.out])
+        for *_, film in sweep_points(args, "x"):
+            check_output(p, "--filmstrip", film, "a PNG image", is_png, force, [args.ckpt, args.out, args.json])
+    if args.cmd == "offline":
+        check_output(p, "--json", args.json, "eval.py offline numbers",
+                     lambda q: "position_loss" in (read_json(q) or {}), force, [args.ckpt, args.data])
