@@ -40,7 +40,7 @@ from torch.utils.flop_counter import FlopCounterMode
 import data
 import robot
 import sim
-from eval import OneLineParser, check_output, read_json, refuse
+from machinery.cli import OneLineParser, check_output, read_json, refuse
 from model import XVLA, XVLAConfig, build_meta, write_atomic
 
 SECTIONS = ("matmul", "train", "infer", "ik", "control", "render", "datagen")

@@ -34,7 +34,7 @@ training seed S (--study-seeds, default 0 1 2) in OUT/seed-S (stages seed-S/<sta
 control "+3K", implicit, the four fusions, hidden, control4k "+4K"; --study-variants cuts it) evaluated on the same
 --study-trials (100) trials (one eval.py --seed, --seed); no adaptation evaluation or learning checks;
 --study-multicolour adds the multicolour baseline / control / implicit. Then OUT/study.json (every trial, command,
-commit, machine, stage times), OUT/study.md and OUT/study.png (eval.py write_study: intervals over seeds and trials).
+commit, machine, stage times), OUT/study.md and OUT/study.png (write_study: intervals over seeds and trials).
 Outputs: OUT/data/T, OUT/ckpt/<stage>, OUT/eval/<model>__<task>.jsonl, OUT/film/*.png, OUT/logs/<stage>.log,
 OUT/stages/<stage>.json (done-markers with the command and its seconds), OUT/results.md, OUT/results.json.
 
@@ -53,8 +53,9 @@ import time
 from collections import Counter
 from dataclasses import asdict, dataclass, field, replace
 
-from eval import (KNOWN_COLOURS, STAGES, TASKS, OneLineParser, check_output, read_trials, refuse, study_columns,
-                  study_refs, wilson, write_json_atomic, write_study)
+from eval import KNOWN_COLOURS, SPEC, STAGES, TASKS, read_trials, wilson
+from machinery.cli import OneLineParser, check_output, refuse, write_json_atomic
+from machinery.study_stats import study_columns, study_refs, write_study
 
 HERE = os.path.dirname(os.path.abspath(__file__))
 CLOTH = ("cloth-corner-box", "cloth-corner-fold")
@@ -533,13 +534,13 @@ def git_commit():
 
 def collect_study(plan, out, cfg, argv, seeds, eval_seed):
     """OUT/study.json (every trial of every finished evaluation, machine, commit, stage times) and, through
-    eval.write_study, OUT/study.md and OUT/study.png; works on a partial study too."""
+    machinery/study_stats.py's write_study, OUT/study.md and OUT/study.png; works on a partial study too."""
     import bench
     marks = {st.name: _load(marker_path(out, st)) for st in plan if os.path.isfile(marker_path(out, st))}
     trials, plans = [], {}
     for st in (st for st in plan if st.kind == "eval" and st.name in marks and os.path.isfile(st.out)):
         task, v, s = st.meta["task"], variant_of(st), st.meta["train_seed"]
-        ident, _, final = study_columns(task)
+        ident, _, final = study_columns(task, SPEC)
         for r in read_trials([st.out])[0]:
             e = dict(variant=v, task=task, train_seed=s, eval_config=r["config"], trial=r["trial"],
                      trial_seed=r.get("seed"))
@@ -564,7 +565,7 @@ def collect_study(plan, out, cfg, argv, seeds, eval_seed):
                                                      == 1 for t in {k[0] for k in plans}},
                  stages={n: dict(seconds=m["seconds"], cpu_seconds=m.get("cpu_seconds")) for n, m in marks.items()},
                  plot="study.png", trials=trials, val=val)
-    study["table"] = json.loads(json.dumps(write_study(study, out)))               # exactly what study.json will hold
+    study["table"] = json.loads(json.dumps(write_study(study, out, SPEC)))         # exactly what study.json will hold
     write_json_atomic(study, os.path.join(out, "study.json"))
     return study
 

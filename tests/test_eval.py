@@ -10,6 +10,7 @@ import pytest
 
 from conftest import ROOT, refused
 import eval as ev
+from machinery import real_arm, study_stats, tables
 
 
 # ---------------------------------------------------------------- hand-built trial files from the thesis's tables
@@ -100,7 +101,7 @@ def test_orange_drop_given_acquisition_table3():
     assert o["totals"] == {"acquisition": 12, "drop": 10}
     assert round(o["drop_given_acquisition"], 3) == 0.833              # 10 / 12
     assert o["rates"] == {"acquisition": 0.75, "drop": 0.625}
-    md = ev.render_markdown(ev.summarise(ORANGE))
+    md = tables.render_markdown(ev.summarise(ORANGE), ev.SPEC)
     # Table 3's per-position conditional column: 3/4 = 75.0%, 2/3 = 66.7%, 4/4, 1/1 = 100.0%
     for row in ("| Position 1 | 4/4 | 3/4 | 75.0% |", "| Position 2 | 3/4 | 2/4 | 66.7% |",
                 "| Position 4 | 1/4 | 1/4 | 100.0% |", "| Total | 12/16 (75.0%) | 10/16 (62.5%) | 83.3% |"):
@@ -124,7 +125,7 @@ def test_multicolor_groupings_tables15_16():
     assert i["by_position"]["R"]["totals"] == {"approach": 19, "grasp": 7, "wrong_cube": 5}
     assert i["rates"]["wrong_cube"] == pytest.approx(5 / 48)           # 10.4%
     assert v["by_pair"]["orange/red"]["familiarity"] == "K/U" and v["by_pair"]["red/orange"]["familiarity"] == "U/K"
-    md = ev.render_markdown(s)
+    md = tables.render_markdown(s, ev.SPEC)
     # Table 13 row for Orange / Red: vanilla 4/4 0/4 4/8, implicit 4/4 2/4 6/8
     assert "| Orange / Red | K/U | 4/4 | 0/4 | 4/8 | 4/4 | 2/4 | 6/8 |" in md
     assert "| Total |  | 24/24 (100.0%) | 16/24 (66.7%) | 40/48 (83.3%) | 24/24 (100.0%) | 19/24 (79.2%) | 43/48 (89.6%) |" in md
@@ -162,7 +163,7 @@ def test_wilson_against_hand_computation():
 # ---------------------------------------------------------------- side-by-side Markdown and bold best
 
 def test_markdown_side_by_side_marks_best_per_column():
-    md = ev.render_markdown(ev.summarise(SEL_BOX + BASE_BOX))
+    md = tables.render_markdown(ev.summarise(SEL_BOX + BASE_BOX), ev.SPEC)
     # Table 17 Total rows: selected layers best on Target ID and Grasp, baseline best on Placement
     assert "| Total | **14/16 (87.5%)** | **5.5/16 (34.4%)** | 11/16 (68.8%) |" in md
     assert "| Total | 4/16 (25.0%) | 1/16 (6.3%) | **13/16 (81.3%)** |" in md
@@ -177,9 +178,9 @@ def test_markdown_side_by_side_marks_best_per_column():
 
 
 def test_single_model_or_ties_have_no_bold():
-    assert "**" not in ev.render_markdown(ev.summarise(ORANGE))
+    assert "**" not in tables.render_markdown(ev.summarise(ORANGE), ev.SPEC)
     twin = [dict(r, model="Copy") for r in ORANGE]
-    assert "**" not in ev.render_markdown(ev.summarise(ORANGE + twin))
+    assert "**" not in tables.render_markdown(ev.summarise(ORANGE + twin), ev.SPEC)
 
 
 # ---------------------------------------------------------------- bad input and the CLI
@@ -335,7 +336,7 @@ def test_cli_refusal_is_one_line_and_exit_code_2():
         "eval.py sim: --trials -3 is out of range; give a number of at least 1"], r.stderr
 
 
-# ---------------------------------------------------------------- hierarchical bootstrap over training seeds (issue 16)
+# ---------------------------------------------------------------- hierarchical bootstrap over training seeds
 
 def seeded(model, seed, target_ids, grasps):
     return [{"model": model, "task": "cloth-corner-box", "config": i % 4, "trial": i, "train_seed": seed,
@@ -345,17 +346,18 @@ def seeded(model, seed, target_ids, grasps):
 def test_bootstrap_identical_variants_straddle_zero():
     ctrl = [r for s in range(3) for r in seeded("control", s, [1, 0, 1, 0] * 10, [1, 0, 0.5, 0] * 10)]
     same = [dict(r, model="same") for r in ctrl]
-    b = ev.bootstrap_vs_control(ctrl + same, "control")["same"]
+    b = study_stats.bootstrap_vs_control(ctrl + same, "control", ev.SPEC)["same"]
     assert (b["seeds"], b["trials"], b["paired"]) == (3, 120, True)
     for m in ("target_id", "grasp", "grasp_given_id", "final_placement"):    # paired: every replicate draws the
         assert b[m] == dict(diff=0.0, ci95=[0.0, 0.0], excludes_0=False), (m, b[m])   # same trials of both
     # the same scores under other trial numbers: no pairing, so the two are drawn apart and the interval opens
     apart = [dict(r, trial=r["trial"] + 1000) for r in same]
-    u = ev.bootstrap_vs_control(ctrl + apart, "control")["same"]
+    u = study_stats.bootstrap_vs_control(ctrl + apart, "control", ev.SPEC)["same"]
     assert u["paired"] is False
     for m in ("target_id", "grasp", "grasp_given_id", "final_placement"):
         assert u[m]["diff"] == 0.0 and u[m]["ci95"][0] < 0 < u[m]["ci95"][1] and not u[m]["excludes_0"], (m, u[m])
-    assert ev.bootstrap_vs_control(ctrl + apart, "control")["same"] == u   # fixed RNG seed: reproducible
+    again = study_stats.bootstrap_vs_control(ctrl + apart, "control", ev.SPEC)["same"]
+    assert again == u                                                   # fixed RNG seed: reproducible
 
 
 def test_paired_bootstrap_separates_a_small_shared_gain_that_seed_spread_hides():
@@ -368,17 +370,17 @@ def test_paired_bootstrap_separates_a_small_shared_gain_that_seed_spread_hides()
         ids = [1] * k + [0] * (40 - k)
         ctrl += seeded("control", s, ids, ids)
         var += seeded("v", s, [1] * (k + 3) + [0] * (37 - k), ids)
-    p = ev.bootstrap_vs_control(ctrl + var, "control")["v"]["target_id"]
+    p = study_stats.bootstrap_vs_control(ctrl + var, "control", ev.SPEC)["v"]["target_id"]
     assert p["diff"] == pytest.approx(0.075) and p["excludes_0"] and 0.0 < p["ci95"][0] < 0.075 < p["ci95"][1]
     apart = [dict(r, trial=r["trial"] + 1000) for r in var]
-    u = ev.bootstrap_vs_control(ctrl + apart, "control")["v"]["target_id"]
+    u = study_stats.bootstrap_vs_control(ctrl + apart, "control", ev.SPEC)["v"]["target_id"]
     assert u["diff"] == pytest.approx(0.075) and not u["excludes_0"] and u["ci95"][0] < -0.1
 
 
 def test_bootstrap_large_difference_excludes_zero_and_seed_spread_widens_it():
     ctrl = [r for s in range(3) for r in seeded("control", s, [1, 0, 0, 0] * 25, [0] * 100)]      # ID 25%, grasp 0
     good = [r for s in range(3) for r in seeded("good", s, [1, 1, 1, 0] * 25, [1, 1, 0, 0] * 25)]  # ID 75%, grasp 50%
-    b = ev.bootstrap_vs_control(ctrl + good, "control")["good"]
+    b = study_stats.bootstrap_vs_control(ctrl + good, "control", ev.SPEC)["good"]
     assert b["target_id"]["diff"] == pytest.approx(0.5) and b["target_id"]["excludes_0"]
     assert b["grasp"]["diff"] == pytest.approx(0.5) and b["grasp_given_id"]["diff"] == pytest.approx(2 / 3)
     lo, hi = b["target_id"]["ci95"]
@@ -386,25 +388,25 @@ def test_bootstrap_large_difference_excludes_zero_and_seed_spread_widens_it():
     assert 0.40 < lo < 0.46 and 0.54 < hi < 0.60
     # the same trials, but seed 0 of "good" never identifies: seeds now disagree and the interval must widen
     spread = [dict(r, target_id=0) if r["train_seed"] == 0 else r for r in good]
-    w = ev.bootstrap_vs_control(ctrl + spread, "control")["good"]["target_id"]
+    w = study_stats.bootstrap_vs_control(ctrl + spread, "control", ev.SPEC)["good"]["target_id"]
     assert w["ci95"][1] - w["ci95"][0] > 2 * (hi - lo)
 
 
 def test_bootstrap_single_seed_is_a_trial_bootstrap():
     one = seeded("control", 0, [1] * 10, [1] * 10) + seeded("v", 0, [1] * 10, [0] * 10)  # no spread within a seed
-    b = ev.bootstrap_vs_control(one, "control")["v"]
+    b = study_stats.bootstrap_vs_control(one, "control", ev.SPEC)["v"]
     assert b["seeds"] == 1 and b["target_id"]["ci95"] == [0.0, 0.0] and b["grasp"]["ci95"] == [-1.0, -1.0]
     with pytest.raises(ValueError, match="control 'nope' has no trials"):
-        ev.bootstrap_vs_control(one, "nope")
+        study_stats.bootstrap_vs_control(one, "nope", ev.SPEC)
 
 
 def test_bootstrap_refuses_a_task_without_grasp_and_leaves_undefined_ratios_none():
     orange = [{"model": m, "task": "pickplace-orange", "config": 0, "trial": i, "acquisition": 1, "drop": 0}
               for m in ("control", "v") for i in range(4)]
     with pytest.raises(ValueError, match="pickplace-orange has no grasp stage .*acquisition, drop"):
-        ev.bootstrap_vs_control(orange, "control")
+        study_stats.bootstrap_vs_control(orange, "control", ev.SPEC)
     never = seeded("control", 0, [0] * 10, [0] * 10) + seeded("v", 0, [1] * 10, [1] * 10)   # control: 0/0 IDs
-    b = ev.bootstrap_vs_control(never, "control")["v"]
+    b = study_stats.bootstrap_vs_control(never, "control", ev.SPEC)["v"]
     assert b["grasp_given_id"] == dict(diff=None, ci95=None, excludes_0=False)
     assert b["target_id"] == dict(diff=1.0, ci95=[1.0, 1.0], excludes_0=True)
 
@@ -594,7 +596,7 @@ def test_upsample_chunk_interpolates_poses_and_holds_the_gripper():
     c = np.zeros((2, 20))
     c[0, :3], c[1, :3] = [0.1, 0.0, 0.1], [0.2, 0.0, 0.1]
     c[:, 9] = [0.0, 1.0]
-    u = ev.upsample_chunk(c, 4)
+    u = real_arm.upsample_chunk(c, 4)
     assert u.shape == (8, 20)
     assert np.allclose(u[:4, 0], [0.1, 0.125, 0.15, 0.175]) and np.allclose(u[4:, 0], 0.2)
     assert list(u[:, 9]) == [0, 0, 0, 0, 1, 1, 1, 1]

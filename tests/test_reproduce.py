@@ -1,4 +1,4 @@
-"""reproduce.py --study (issue 16) without training: the plan of every training seed, study.json written from
+"""reproduce.py --study without training: the plan of every training seed, study.json written from
 synthetic trial logs, every figure recomputed from study.json alone (eval.py report --study), significance
 statements that agree with their intervals, the PNG, resuming from done-markers, and the flags' refusals."""
 import json
@@ -10,6 +10,7 @@ import pytest
 from PIL import Image
 
 import eval as ev
+from machinery import study_stats
 import reproduce
 from conftest import refused
 from reproduce import ReproConfig, build_study_plan
@@ -215,7 +216,8 @@ def test_report_recomputes_everything_from_study_json_alone(study, tmp_path, cap
     assert (alone / "study.md").read_text() == open(os.path.join(out, "study.md")).read() == cap.out
     img = Image.open(alone / "study.png")
     img.verify()
-    assert Image.open(alone / "study.png").size == ev.study_plot_size(res["table"]) == (860, 26 + 22 + 22 * 9 + 12)
+    size = study_stats.study_plot_size(res["table"])
+    assert Image.open(alone / "study.png").size == size == (860, 26 + 22 + 22 * 9 + 12)
     assert open(os.path.join(out, "study.png"), "rb").read() == (alone / "study.png").read_bytes()
     # a study.json whose stored table was tampered with is reported, not trusted
     js = json.load(open(alone / "study.json"))
@@ -281,4 +283,4 @@ def test_committed_study_is_powered_and_recomputes_from_its_trials():
     plans = {task: {tuple(sorted(map(str, p))) for (t2, _), s in per.items() if t2 == task for p in s.values()}
              for task, _ in per}
     assert all(len(p) == 1 for p in plans.values())                    # the same trials for every variant and seed
-    assert json.loads(json.dumps(ev.study_table(study))) == study["table"]
+    assert json.loads(json.dumps(study_stats.study_table(study, ev.SPEC))) == study["table"]
