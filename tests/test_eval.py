@@ -232,7 +232,7 @@ def test_cli_several_files_and_errors(tmp_path, capsys):
 
 
 def test_non_utf8_deeply_nested_and_unprintable_lines_are_skipped_with_file_line(tmp_path, capsys):
-    """Issue 14.7: one such line used to raise a traceback (UnicodeDecodeError / RecursionError) and lose the report."""
+    """One such line is skipped with FILE:LINE, not a traceback (UnicodeDecodeError / RecursionError) losing all."""
     p = tmp_path / "t.jsonl"
     good = [json.dumps(r).encode() for r in SEL_BOX[:2]]
     p.write_bytes(b"\n".join([good[0], b'{"model": "caf\xe9"}', b"[" * 100000 + b"]" * 100000,
@@ -246,7 +246,7 @@ def test_non_utf8_deeply_nested_and_unprintable_lines_are_skipped_with_file_line
 
 
 def test_config_1_and_string_1_are_one_configuration():
-    """Issue 14.7: per_config keys are text, so 1 and "1" used to overwrite each other (a trial vanished)."""
+    """per_config keys are text, so 1 and "1" are one configuration and never overwrite each other."""
     recs = [dict(SEL_BOX[0], config=1, trial=0), dict(SEL_BOX[1], config="1", trial=1), dict(SEL_BOX[4], config=2)]
     s = ev.summarise([ev.validate_trial(r) for r in recs])["Explicit Selected Layers"]["cloth-corner-box"]
     # SEL_BOX[0], [1]: target_id 1, 1; grasp 1, 1; placement 1, 1.  SEL_BOX[4]: 1, 1, 1 (config 2's first trial)
@@ -258,7 +258,7 @@ def test_config_1_and_string_1_are_one_configuration():
 
 
 def test_report_refuses_its_own_input_and_foreign_files(tmp_path, capsys):
-    """Issue 14.6: `report X --json X` overwrote its own input; --json over another kind of file needs --force."""
+    """`report X --json X` is refused (it would overwrite its input); --json over another kind of file needs --force."""
     x, foreign, summ = tmp_path / "x.jsonl", tmp_path / "config.json", tmp_path / "s.json"
     write_jsonl(x, ORANGE)
     foreign.write_text('{"hidden": 64}\n')
@@ -276,8 +276,8 @@ def test_report_refuses_its_own_input_and_foreign_files(tmp_path, capsys):
 
 
 def test_sim_writers_refuse_what_is_not_theirs(tmp_path, capsys):
-    """Issue 14.6: --out / --json / --filmstrip of `eval.py sim` refuse an input, a folder or a file of another kind
-    (unless --force), before any trial is run; nothing already there changes."""
+    """--out / --json / --filmstrip of `eval.py sim` refuse an input, a folder or a file of another kind (unless
+    --force), before any trial is run; nothing already there changes."""
     notes, log = tmp_path / "notes.txt", tmp_path / "t.jsonl"
     notes.write_text("my notes\n")
     base = ["sim", "--policy", "expert", "--task", "cloth-corner-box", "--trials", "1", "--time-limit", "1"]
@@ -323,7 +323,7 @@ OFFLINE = ["offline", "--ckpt", ROOT, "--data", ROOT]
     (OFFLINE + ["--dino-weights", "/nonexistent/w.pth"], "--dino-weights /nonexistent/w.pth does not exist"),
     (["report", "/nonexistent/t.jsonl"], "/nonexistent/t.jsonl' does not exist")])
 def test_every_value_flag_is_checked_before_any_work(argv, says, capsys, tmp_path, monkeypatch):
-    """Issue 14.9: each bad value is refused in one line naming it, exit code 2, before anything runs or is written."""
+    """Each bad value is refused in one line naming it, exit code 2, before anything runs or is written."""
     monkeypatch.chdir(tmp_path)                                         # a default --out would land here
     assert says in refused(capsys, ev.main, argv)
     assert os.listdir(tmp_path) == []
