@@ -1,12 +1,20 @@
 """Machinery, not the thesis: the seed-and-trial study's statistics and report. study.json (reproduce.py --study
 writes it) -> the study table, study.md and study.png; `eval.py report --study` rebuilds them from it alone.
 
-The thesis gives no intervals over training seeds (a departure, see eval.py's docstring): hierarchical_bootstrap
-resamples seeds, then trials within each seed (percentile intervals; paired across variants when they share seeds
-and trials, as the study's do), for bootstrap_vs_control and the study table (study_table). The tasks' stages come
-from eval.py as a TaskSpec (machinery/trial_log.py).
+The thesis gives no intervals over training seeds (a departure, see eval.py's docstring). Two kinds of interval sit
+beside each other, and a difference is called significant only where BOTH exclude 0:
+  * hierarchical_bootstrap resamples seeds, then trials within each seed (percentile intervals; paired across
+    variants when they share seeds and trials, as the study's do; 10,000 replicates by default);
+  * seed_t_interval: a paired Student t interval over the per-seed differences (k seeds, k - 1 degrees of freedom).
+    With 3 seeds a percentile bootstrap has few distinct seed resamples and over-calls a seed-dependent zero effect
+    (simulated: 14-19 % of the time instead of 5 %); the t interval does not, at the price of width.
+Each comparison also carries its minimum detectable effect at 80 % power (mde80, from the seed-level spread), and
+each task the design effect of its evaluation layouts (trials within one layout are correlated, so 100 trials on 4
+layouts carry far fewer independent outcomes). claims_table turns the comparisons into verdicts on the thesis's
+claims under one rule (CLAIM_RULE). The tasks' stages come from eval.py as a TaskSpec (machinery/trial_log.py).
 """
 import json
+import math
 import os
 import sys
 from typing import NamedTuple
@@ -38,7 +46,7 @@ class Bootstrap(NamedTuple):
     per_seed: dict      # variant -> {seed: point values (4,)}
 
 
-def hierarchical_bootstrap(trials, spec, seed_key="train_seed", reps=2000, rng_seed=0):
+def hierarchical_bootstrap(trials, spec, seed_key="train_seed", reps=10_000, rng_seed=0):
     """Per replicate and per variant (`model`): draw training seeds (`seed_key`) with replacement, then the trials
     of each drawn seed with replacement, pool them and recompute Target ID, grasp, Grasp | ID and the final stage
     (ratios of totals). `trials`: validated records of ONE task. Paired when every variant has the same seeds and,
@@ -86,6 +94,101 @@ def hierarchical_bootstrap(trials, spec, seed_key="train_seed", reps=2000, rng_s
                      paired=paired,
                      per_seed={v: {str(k): metrics(x) for k, x in zip(order[v], s)} for v, s in data.items()})
 
+# ---- seed-level inference: Student t from the incomplete beta function (numpy has no t quantile) ------------
+
+def _betacf(a, b, x):
+    """Continued fraction of the regularised incomplete beta function (modified Lentz; Numerical Recipes §6.4)."""
+    tiny = 1e-300
+    c = 1.0
+    d = 1.0 - (a + b) * x / (a + 1.0)
+    d = 1.0 / (d if abs(d) > tiny else tiny)
+    h = d
+    for m in range(1, 300):
+        for aa in (m * (b - m) * x / ((a + 2 * m - 1) * (a + 2 * m)),
+                   -(a + m) * (a + b + m) * x / ((a + 2 * m) * (a + 2 * m + 1))):
+            d = 1.0 + aa * d
+            d = 1.0 / (d if abs(d) > tiny else tiny)
+            c = 1.0 + aa / c
+            c = c if abs(c) > tiny else tiny
+            h *= d * c
+        if abs(d * c - 1.0) < 1e-15:
+            break
+    return h
+
+
+def t_cdf(x, df):
+    """P(T <= x) for Student's t with df degrees of freedom: P(|T| > |x|) = I_{df/(df+x^2)}(df/2, 1/2)."""
+    if x == 0:
+        return 0.5
+    a, b, z = df / 2.0, 0.5, df / (df + x * x)
+    front = math.exp(math.lgamma(a + b) - math.lgamma(a) - math.lgamma(b) + a * math.log(z) + b * math.log1p(-z))
+    if z < (a + 1.0) / (a + b + 2.0):
+        two_tail = front * _betacf(a, b, z) / a
+    else:
+        two_tail = 1.0 - front * _betacf(b, a, 1.0 - z) / b
+    return 1.0 - two_tail / 2.0 if x > 0 else two_tail / 2.0
+
+
+def t_quantile(p, df):
+    """The p quantile (0.5 < p < 1) of Student's t, by bisection on t_cdf (t_quantile(0.975, 2) = 4.303)."""
+    lo, hi = 0.0, 1e6
+    for _ in range(200):
+        mid = (lo + hi) / 2.0
+        if t_cdf(mid, df) < p:
+            lo = mid
+        else:
+            hi = mid
+    return (lo + hi) / 2.0
+
+
+def seed_t_interval(diffs):
+    """Per-seed paired differences (k,) -> (mean, 95% Student t interval, mde80), or (mean, None, None) with fewer
+    than 2 seeds. mde80: the smallest true mean difference this test detects with 80 % power at the 5 % level,
+    (t_0.975 + t_0.80; k - 1) * sd / sqrt(k) -- the usual approximation to the noncentral t, from the observed sd."""
+    d = np.asarray([x for x in diffs if x is not None and np.isfinite(x)], float)
+    if len(d) == 0:
+        return None, None, None
+    mean = float(d.mean())
+    if len(d) < 2:
+        return mean, None, None
+    se = float(d.std(ddof=1)) / math.sqrt(len(d))
+    half = t_quantile(0.975, len(d) - 1) * se
+    return mean, [mean - half, mean + half], (t_quantile(0.975, len(d) - 1) + t_quantile(0.80, len(d) - 1)) * se
+
+
+def layout_design_effect(recs, stage):
+    """Trials within one evaluation layout are correlated. One-way ANOVA intra-class correlation of `stage` over
+    the layouts (`config`) within each variant x seed cell, pooled over cells; design effect 1 + (m - 1) * ICC (m
+    trials per layout); effective trials = trials / design effect. Also counts the cells that score 0 or 100 %."""
+    cells = {}
+    for r in recs:
+        cells.setdefault((r["model"], str(r.get("train_seed"))), {}).setdefault(str(r["config"]), []).append(r[stage])
+    msb = msw = dfb = dfw = 0.0
+    sizes, extreme, total = [], 0, 0
+    for by_layout in cells.values():
+        groups = [np.asarray(g, float) for g in by_layout.values()]
+        if len(groups) < 2:
+            continue
+        grand = np.concatenate(groups).mean()
+        msb += sum(len(g) * (g.mean() - grand) ** 2 for g in groups)
+        msw += sum(((g - g.mean()) ** 2).sum() for g in groups)
+        dfb += len(groups) - 1
+        dfw += sum(len(g) - 1 for g in groups)
+        sizes += [len(g) for g in groups]
+        extreme += sum(g.mean() in (0.0, 1.0) for g in groups)
+        total += len(groups)
+    if not sizes or dfw == 0:
+        return None
+    m = float(np.mean(sizes))
+    between, within = msb / dfb, msw / dfw
+    icc = (between - within) / (between + (m - 1) * within) if between + (m - 1) * within > 0 else 0.0
+    icc = max(icc, 0.0)
+    per_cell = float(np.mean([sum(len(g) for g in c.values()) for c in cells.values()]))
+    deff = 1.0 + (m - 1.0) * icc
+    return dict(stage=stage, layouts=len({k for c in cells.values() for k in c}), trials_per_layout=m, icc=icc,
+                design_effect=deff, trials_per_cell=per_cell, effective_trials_per_cell=per_cell / deff,
+                extreme_cells=extreme, cells=total)
+
 
 def percentile_ci(x):
     """95% percentile interval of bootstrap replicates (reps, k) per column; None where no replicate is defined
@@ -96,7 +199,7 @@ def percentile_ci(x):
     return [list(next(it)) if o else None for o in ok]
 
 
-def bootstrap_vs_control(trials, control, spec, seed_key="train_seed", reps=2000, rng_seed=0):
+def bootstrap_vs_control(trials, control, spec, seed_key="train_seed", reps=10_000, rng_seed=0):
     """Each variant's difference from `control` in Target ID, grasp, Grasp | ID and the final stage, with a 95%
     interval from hierarchical_bootstrap (trial-only for one seed: `seeds` says so; None where undefined).
     Returns {variant: {"seeds": k, "trials": n, metric: {"diff", "ci95", "excludes_0"}}}."""
@@ -105,7 +208,9 @@ def bootstrap_vs_control(trials, control, spec, seed_key="train_seed", reps=2000
 
 def differences(bootstrap, control):
     """A Bootstrap -> bootstrap_vs_control's {variant: ...} against `control` (one bootstrap serves every
-    reference: the study compares with control and control4k from the same replicates)."""
+    reference: the study compares with control and control4k from the same replicates). Per metric: `diff` (pooled
+    point difference), `ci95` (bootstrap) and `excludes_0` (it excludes 0), `seed_mean` / `t95` / `mde80`
+    (seed_t_interval over the seeds both variants have), and `significant`: both intervals exclude 0."""
     point, boot, sizes = bootstrap.point, bootstrap.boot, bootstrap.sizes
     if control not in point:
         raise ValueError(f"control {control!r} has no trials; variants are {', '.join(point)}")
@@ -113,10 +218,15 @@ def differences(bootstrap, control):
     out = {}
     for v in [v for v in point if v != control]:
         cis = percentile_ci(boot[v] - boot[control])                                    # (reps, 4) differences
-        out[v] = dict(seeds=len(sizes[v]), trials=sum(sizes[v]), paired=bootstrap.paired, **{
-            m: dict(diff=fin(point[v][j] - point[control][j]), ci95=ci,
-                    excludes_0=bool(ci is not None and (ci[0] > 0 or ci[1] < 0))) for j, (m, ci) in
-            enumerate(zip(bootstrap.names, cis))})
+        seeds = [s for s in bootstrap.per_seed[v] if s in bootstrap.per_seed[control]]
+        out[v] = dict(seeds=len(sizes[v]), trials=sum(sizes[v]), paired=bootstrap.paired)
+        for j, (m, ci) in enumerate(zip(bootstrap.names, cis)):
+            per_seed = [bootstrap.per_seed[v][s][j] - bootstrap.per_seed[control][s][j] for s in seeds]
+            mean, t95, mde = seed_t_interval(per_seed)
+            boot_out = bool(ci is not None and (ci[0] > 0 or ci[1] < 0))
+            t_out = bool(t95 is not None and (t95[0] > 0 or t95[1] < 0))
+            out[v][m] = dict(diff=fin(point[v][j] - point[control][j]), ci95=ci, excludes_0=boot_out,
+                             seed_mean=mean, t95=t95, mde80=mde, significant=boot_out and t_out)
     return out
 
 
@@ -128,10 +238,14 @@ STUDY_REFS = ("control", "control4k", "baseline")   # +3K: implicit's compute-ma
 #   stage's; baseline: does a continuation move the policy at all (by more than seed noise)?
 
 
+POSITIVE, NEGATIVE = "positive-", "negative-"   # controls: privileged guidance (the answer) / shuffled guidance
+
+
 def study_refs(variant):
     """The references a study variant is compared with (study.json's `compared_with`, study.md's tables): control
     for every variant, control4k for the explicit ones, baseline for every continuation; never itself."""
-    return [r for r in STUDY_REFS if r != variant and (r != "control4k" or variant.startswith("explicit-"))]
+    fused = variant.startswith(("explicit-", POSITIVE, NEGATIVE))     # trained as the explicit stage is
+    return [r for r in STUDY_REFS if r != variant and (r != "control4k" or fused)]
 
 
 def study_records(study, spec):
@@ -150,7 +264,7 @@ def seed_sd(values):
     return float(np.std(values, ddof=1)) if len(values) > 1 else None
 
 
-def study_table(study, spec, reps=2000):
+def study_table(study, spec, reps=10_000):
     """Every figure of study.md from study.json's trials alone: per task and variant the pooled metrics (Wilson,
     trials only), per-seed values and their spread, each metric's 95% interval over seeds and trials (the
     hierarchical bootstrap), and the differences vs control (every variant) and vs control4k (explicit ones)."""
@@ -174,7 +288,10 @@ def study_table(study, spec, reps=2000):
             variants[v] = dict(trials=n, seeds=list(per_seed), **metrics)
         vs = {ref: {v: d for v, d in differences(bs, ref).items() if ref in study_refs(v)}
               for ref in STUDY_REFS if ref in bs.point}
-        table[task] = dict(stages=list(cols), metrics=list(bs.names), variants=variants, vs=vs)
+        pairs = {f"{v} - {ref}": differences(bs, ref)[v] for v, ref, t in CLAIM_PAIRS
+                 if t == task and v in bs.point and ref in bs.point}
+        table[task] = dict(stages=list(cols), metrics=list(bs.names), variants=variants, vs=vs, pairs=pairs,
+                           layouts=layout_design_effect(recs, cols[0]))
         if any(e["task"] == task for e in study.get("val", [])):
             table[task]["val"] = val_table([e for e in study["val"] if e["task"] == task])
     return table
@@ -211,20 +328,112 @@ def pts(x, sign=False):
 
 
 def verdict(v, ref, d, task, cols, names):
-    """One plain sentence per comparison: which differences are significant at the 95% level, and which way."""
-    up = [metric_label(cols, m) for m in names if d[m]["excludes_0"] and d[m]["diff"] > 0]
-    down = [metric_label(cols, m) for m in names if d[m]["excludes_0"] and d[m]["diff"] < 0]
-    same = [metric_label(cols, m) for m in names if not d[m]["excludes_0"]]
+    """One plain sentence per comparison: which differences are significant at the 95% level (both the bootstrap
+    and the seed-level t interval exclude 0), and which way."""
+    up = [metric_label(cols, m) for m in names if d[m]["significant"] and d[m]["diff"] > 0]
+    down = [metric_label(cols, m) for m in names if d[m]["significant"] and d[m]["diff"] < 0]
+    same = [metric_label(cols, m) for m in names if not d[m]["significant"]]
     parts = ([f"significantly higher {', '.join(up)}"] if up else []) + \
             ([f"significantly lower {', '.join(down)}"] if down else []) + \
             ([f"no significant difference in {', '.join(same)}"] if same else [])
     return f"- {v} vs {ref} ({task}, {d['seeds']} seeds, {d['trials']} trials): " + "; ".join(parts) + "."
 
+# ---- the thesis's claims, each a comparison of the study, judged by one rule -------------------------------
+
+CLAIM_RULE = ("Significant = both the paired bootstrap and the seed-level t interval exclude 0. A significant "
+              "difference in the thesis's direction supports that direction; one against it is the opposite "
+              "direction. A difference that is not significant is 'not reproduced here, effects above X points "
+              "excluded' (X: the farthest end of the two intervals in the thesis's direction) ONLY where the "
+              "positive control (privileged guidance that carries the answer, trained and evaluated as the fusions "
+              "are) lifts the same metric over its reference significantly by at least X; otherwise the study "
+              "cannot tell 'no effect' from 'this test cannot see one': 'cannot test'.")
+
+# (claim, thesis numbers, task, variant, reference, metric, thesis's direction: +1 / -1 / 0 = none given)
+CLAIMS = [
+    ("Implicit guidance raises Target ID over the compute-matched control (Table 17)", "75.0% vs 50.0% (+25)",
+     "cloth-corner-box", "implicit", "control", "target_id", 1),
+    ("Explicit selected-layer guidance raises Target ID most (Table 17; its control is labelled 'Control (+4K)' "
+     "while Table 11's is 15K + 3K: compared here with both)", "87.5% vs 50.0% (+37.5)",
+     "cloth-corner-box", "explicit-selected", "control4k", "target_id", 1),
+    ("(the same claim against the +3K control)", "87.5% vs 50.0% (+37.5)",
+     "cloth-corner-box", "explicit-selected", "control", "target_id", 1),
+    ("Implicit gives the best Grasp | ID (Table 18)", "66.7% vs 50.0% (+16.7)",
+     "cloth-corner-box", "implicit", "control", "grasp_given_id", 1),
+    ("Concatenation degrades the policy (Tables 17-20, 'collapsed')", "12.5% vs 50.0% Target ID (-37.5)",
+     "cloth-corner-box", "explicit-concat", "control4k", "target_id", -1),
+    ("How guidance is injected matters (§9): selected beats concat", "87.5% vs 12.5% Target ID (+75)",
+     "cloth-corner-box", "explicit-selected", "explicit-concat", "target_id", 1),
+    ("Extra training alone helps (baseline -> control, Table 17)", "25.0% -> 50.0% Target ID (+25)",
+     "cloth-corner-box", "control", "baseline", "target_id", 1),
+    ("The gate changes selected-layer fusion (Eq. 33-35)", "validation losses only (Table 12)",
+     "cloth-corner-box", "explicit-selected-gated", "explicit-selected", "target_id", 0),
+    ("Multicolour: implicit raises approach over the vanilla baseline (Tables 13-16)", "83.3% -> 89.6% (+6.3)",
+     "pickplace-multicolor", "implicit", "baseline", "target_id", 1),
+]
+CLAIM_PAIRS = [(v, ref, task) for _, _, task, v, ref, _, _ in CLAIMS]
+UNTESTABLE = [
+    ("Hidden guidance control (§8.3.2)", "Table 12 only",
+     "a structural finding, not a comparison: with the VLM frozen -- as the explicit stage (§6.3) freezes it, so "
+     "the thesis's hidden run too -- L_guide has no path to the actions, and the hidden run IS the +4K run "
+     "(identical on every trial here); only a hidden control that trains the VLM (--train-vlm) could differ"),
+    ("Multicolour: a left-side bias; familiarity matters little (Tables 15-16)", "L 100% / R 66.7%; known ~ unknown",
+     "cannot test: a side bias is a property of the real rig, and colour familiarity one of a pretrained "
+     "vocabulary, which a from-scratch toy model does not have"),
+    ("Cloth corner-folding (Tables 19-20)", "ID 93.8-100%, fold 18.8-34.4%", "cannot test: not in the study"),
+]
+
+
+def positive_lift(t, metric):
+    """The smallest lower end (over both interval kinds and every positive-control variant) of the positive
+    controls' lift over their reference (control4k, else control) on `metric`; None unless every positive control
+    in the task's table lifts it significantly. The size of effect this test has shown it can see."""
+    ref = "control4k" if "control4k" in t["vs"] else "control"
+    lifts = [d[metric] for v, d in t["vs"].get(ref, {}).items() if v.startswith(POSITIVE)]
+    if not lifts or not all(x["significant"] and x["diff"] > 0 for x in lifts):
+        return None
+    return min(min(x["ci95"][0], x["t95"][0]) for x in lifts)
+
+
+def claim_verdict(d, direction, lift):
+    """CLAIM_RULE for one comparison `d` (a differences() entry's metric), the thesis's direction and the positive
+    control's lift (positive_lift)."""
+    if d is None or d["ci95"] is None:
+        return "cannot test: not in this study"
+    if d["significant"]:
+        if direction == 0:
+            return "differs"
+        return "supports the direction" if d["diff"] * direction > 0 else "opposite direction"
+    ends = d["ci95"] + (d["t95"] or [])
+    x = max(abs(e) for e in ends) if direction == 0 else max(0.0, max(e * direction for e in ends))
+    if lift is None:
+        return "cannot test: no positive control shows this test can see an effect"
+    if lift < x:
+        return f"cannot test: the positive control's lift ({pts(lift)} points) is below the effects left open"
+    return f"not reproduced here: effects above {pts(x)} points excluded"
+
+
+def claims_table(table):
+    """[(claim, thesis numbers, this study's comparison text, verdict)] under CLAIM_RULE, then the rows that are
+    not comparisons (UNTESTABLE)."""
+    rows = []
+    for claim, thesis, task, v, ref, metric, direction in CLAIMS:
+        t = table.get(task)
+        d = None if t is None else (t["vs"].get(ref, {}).get(v) or t["pairs"].get(f"{v} - {ref}"))
+        e = None if d is None else d[metric]
+        lift = None if t is None else positive_lift(t, metric)
+        if e is None or e["ci95"] is None:
+            text = "–"
+        else:
+            text = f"{v} - {ref}: {pts(e['diff'], True)} B[{pts(e['ci95'][0], True)}, {pts(e['ci95'][1], True)}]"
+            if e["t95"]:
+                text += f" t[{pts(e['t95'][0], True)}, {pts(e['t95'][1], True)}], mde {pts(e['mde80'])}"
+        rows.append((claim, thesis, text, claim_verdict(e, direction, lift)))
+    return rows + [(claim, thesis, "–", why) for claim, thesis, why in UNTESTABLE]
+
 
 def study_markdown(study, table):
     c = study.get("config", {})
-    title = STUDY_MARK + " (issue 16)"          # study.md's first line, as the published study.md has it
-    md = [title, "", f"Command: `{study.get('command')}`  ", f"Commit: {study.get('commit')}  ",
+    md = [STUDY_MARK, "", f"Command: `{study.get('command')}`  ", f"Commit: {study.get('commit')}  ",
           f"Date: {study.get('date')}  ", f"Machine: {study.get('machine_line') or study.get('machine')}", "",
           f"Training seeds {c.get('seeds')}, each variant's whole lineage re-run per seed from data generation on; "
           f"{c.get('trials')} evaluation trials per variant and seed, spread evenly over the evaluation "
@@ -235,8 +444,9 @@ def study_markdown(study, table):
     spread = lambda e: " / ".join(map(pts, e["per_seed"])) + f"; {pts(e['seed_min'])}–{pts(e['seed_max'])}, " \
                                                            f"sd {pts(e['seed_sd'])}"
     dcell = lambda d: "–" if d["diff"] is None or d["ci95"] is None else \
-        f"{pts(d['diff'], True)} [{pts(d['ci95'][0], True)}, {pts(d['ci95'][1], True)}] " + \
-        ("significant" if d["excludes_0"] else "not significant")
+        f"{pts(d['diff'], True)} B[{pts(d['ci95'][0], True)}, {pts(d['ci95'][1], True)}] " + \
+        (f"t[{pts(d['t95'][0], True)}, {pts(d['t95'][1], True)}] mde {pts(d['mde80'])} " if d["t95"] else "") + \
+        ("significant" if d["significant"] else "not significant")
     for task, t in table.items():
         names = t["metrics"]
         labels = [metric_label(t["stages"], m) for m in names]
@@ -249,12 +459,22 @@ def study_markdown(study, table):
                markdown_table(["Variant", "Seeds"] + labels,
                               [[v, " / ".join(e["seeds"])] + [spread(e[m]) for m in names]
                                for v, e in t["variants"].items()]), ""]
+        lay = t.get("layouts")
+        if lay:
+            md += [f"Layouts: {lay['layouts']} evaluation layouts, {lay['trials_per_layout']:.0f} trials each per "
+                   f"variant and seed. Trials on one layout are correlated: the intra-layout correlation of "
+                   f"{metric_label(t['stages'], 'target_id')} is {lay['icc']:.2f}, a design effect of "
+                   f"{lay['design_effect']:.1f}, so {lay['trials_per_cell']:.0f} trials per variant and seed carry "
+                   f"about {lay['effective_trials_per_cell']:.0f} independent outcomes; {lay['extreme_cells']} of "
+                   f"{lay['cells']} variant x seed x layout cells score exactly 0 % or 100 %. Every conclusion below "
+                   "holds for these layouts only.", ""]
         verdicts = []
         for ref, comp in t["vs"].items():
             paired = "paired: the same seeds' lineages on the same trials" if all(
                 d.get("paired") for d in comp.values()) else "unpaired"
-            md += [f"Difference vs {ref} (percentage points, hierarchical bootstrap 95% interval, {paired}; "
-                   "significant = the interval excludes 0):", "",
+            md += [f"Difference vs {ref} (percentage points; B = hierarchical bootstrap 95% interval, {paired}; "
+                   "t = paired Student t 95% interval over seeds; mde = the difference detectable with 80% power; "
+                   "significant = both intervals exclude 0):", "",
                    markdown_table(["Variant", "Seeds", "Trials"] + labels,
                                   [[v, str(d["seeds"]), str(d["trials"])] + [dcell(d[m]) for m in names]
                                    for v, d in comp.items()]), ""]
@@ -277,6 +497,10 @@ def study_markdown(study, table):
             md += [markdown_table(["Variant"] + [f"seed {s}" for s in seeds] + ["vs baseline: mean [min, max]",
                                                                                "moved"], rows), ""]
         md += [f"![Target ID and Grasp | ID per variant]({study.get('plot', 'study.png')})", ""]
+    if table:
+        md += ["## The thesis's claims", "", CLAIM_RULE, "",
+               markdown_table(["Thesis claim", "Thesis", "This study (points)", "Verdict"],
+                              [list(r) for r in claims_table(table)]), ""]
     st = study.get("stages") or {}
     if st:
         wall, cpu = sum(s["seconds"] for s in st.values()), sum(s.get("cpu_seconds") or 0 for s in st.values())
@@ -332,7 +556,7 @@ def study_plot(table, path):
     write_png(img, path)
 
 
-def write_study(study, folder, spec, reps=2000):
+def write_study(study, folder, spec, reps=10_000):
     """study.md and study.png in `folder` from study["trials"]; returns the recomputed table."""
     from model import write_atomic
     table = study_table(study, spec, reps)

@@ -156,18 +156,23 @@ def test_table_matches_hand_computed_numbers(study):
     assert hid["target_id"]["seed_sd"] == pytest.approx(0.4330127)                      # sd of (.75, .75, 0)
     assert hid["grasp_given_id"]["per_seed"] == [0.5, 0.5, None]                         # 7.5 / 15
     d = t["vs"]["control"]["implicit"]                                                     # all 1 vs all 0
-    assert d["target_id"] == dict(diff=1.0, ci95=[1.0, 1.0], excludes_0=True)
+    assert {k: d["target_id"][k] for k in ("diff", "ci95", "excludes_0", "t95", "significant")} == dict(
+        diff=1.0, ci95=[1.0, 1.0], excludes_0=True, t95=[1.0, 1.0], significant=True)   # every seed +1: sd 0
     assert d["final_placement"]["diff"] == 1.0 and d["grasp_given_id"]["diff"] is None     # control's 0/0
     assert d["paired"] is True                       # same seeds, same trial numbers in every variant
     assert set(t["vs"]["control"]) == set(VARIANTS) - {"control"}
     assert set(t["vs"]["control4k"]) == {v for v in VARIANTS if v.startswith("explicit-")}
     assert set(t["vs"]["baseline"]) == set(VARIANTS) - {"baseline"}
     w = t["vs"]["control4k"]["explicit-concat"]["target_id"]       # identical trials, drawn together: exactly 0
-    assert w == dict(diff=0.0, ci95=[0.0, 0.0], excludes_0=False)
+    assert (w["diff"], w["ci95"], w["excludes_0"], w["t95"], w["significant"]) == (0.0, [0.0, 0.0], False, [0.0, 0.0],
+                                                                                    False)
     b = t["vs"]["baseline"]["control"]["target_id"]                # 0.0 vs 0.5 on every seed, paired trials:
     assert b["diff"] == -0.5 and b["excludes_0"] and b["ci95"][1] < -0.25   # sd of the paired mean ~0.065
     h = t["vs"]["control4k"]["explicit-hidden"]["target_id"]          # seed 2 never identifies: wide, not signif.
     assert h["diff"] == pytest.approx(-0.25) and h["ci95"][0] < -0.5 and h["ci95"][1] >= 0 and not h["excludes_0"]
+    # per-seed differences (0, 0, -0.75): mean -0.25, sd 0.433, t(0.975; 2) = 4.303 -> half-width 1.0757 (by hand)
+    assert h["seed_mean"] == pytest.approx(-0.25) and h["t95"] == pytest.approx([-1.3257, 0.8257], abs=1e-4)
+    assert h["mde80"] == pytest.approx((4.3027 + 1.0607) * 0.4330127 / 3 ** 0.5, abs=1e-3) and not h["significant"]
 
 
 def test_validation_losses_against_the_baseline_by_seed(study):
@@ -195,13 +200,16 @@ def test_significance_statements_agree_with_the_intervals(study):
             for m in t["metrics"]:
                 ci = d[m]["ci95"]
                 assert d[m]["excludes_0"] == (ci is not None and (ci[0] > 0 or ci[1] < 0)), (ref, v, m)
+                t95 = d[m]["t95"]
+                both = d[m]["excludes_0"] and t95 is not None and (t95[0] > 0 or t95[1] < 0)
+                assert d[m]["significant"] == both, (ref, v, m)
     lines = [l for l in md.splitlines() if l.startswith("- ")]
     assert len(lines) == 8 + 5 + 8
     assert "- implicit vs control (cloth-corner-box, 3 seeds, 60 trials): significantly higher Target ID, Grasp, " \
            "Final (Placement); no significant difference in Grasp | ID." in lines
     assert any(l.startswith("- explicit-concat vs control4k") and "no significant difference in Target ID, Grasp, "
                "Grasp | ID, Final (Placement)." in l for l in lines)
-    assert "| implicit | 3 | 60 | +100.0 [+100.0, +100.0] significant |" in md
+    assert "| implicit | 3 | 60 | +100.0 B[+100.0, +100.0] t[+100.0, +100.0] mde 0.0 significant |" in md
 
 
 def test_report_recomputes_everything_from_study_json_alone(study, tmp_path, capsys):

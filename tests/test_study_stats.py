@@ -1,0 +1,94 @@
+"""The study's inference (machinery/study_stats.py) against independent references: Student t quantiles from the
+published tables, a paired t interval and a detectable effect computed by hand, the design effect of layouts on
+hand-made data, the one verdict rule on each of its branches, and a simulation showing why a difference must clear
+both interval kinds: with 3 seeds and a seed-dependent effect of mean 0, the bootstrap alone over-calls."""
+import numpy as np
+import pytest
+
+import eval as ev
+from machinery import study_stats as ss
+
+
+@pytest.mark.parametrize("df, q975, q80", [(1, 12.706, 1.376), (2, 4.303, 1.061), (5, 2.571, 0.920),
+                                           (10, 2.228, 0.879), (30, 2.042, 0.854)])
+def test_t_quantiles_match_the_published_table(df, q975, q80):
+    # two-sided 95 % and one-sided 80 % critical values of Student's t (any statistics table, 3 decimals)
+    assert ss.t_quantile(0.975, df) == pytest.approx(q975, abs=5e-4)
+    assert ss.t_quantile(0.80, df) == pytest.approx(q80, abs=5e-4)
+    assert ss.t_cdf(-ss.t_quantile(0.975, df), df) == pytest.approx(0.025, abs=1e-9)
+
+
+def test_seed_t_interval_by_hand():
+    mean, ci, mde = ss.seed_t_interval([0.1, 0.2, 0.3])      # mean 0.2, sd 0.1, se 0.1 / sqrt(3)
+    se = 0.1 / 3 ** 0.5
+    assert mean == pytest.approx(0.2) and ci == pytest.approx([0.2 - 4.3027 * se, 0.2 + 4.3027 * se], abs=1e-4)
+    assert mde == pytest.approx((4.3027 + 1.0607) * se, abs=1e-4)
+    assert ss.seed_t_interval([0.3]) == (0.3, None, None)     # one seed: no interval over seeds
+    assert ss.seed_t_interval([None, 0.1, 0.3])[0] == pytest.approx(0.2)   # a seed with no value is left out
+
+
+def test_layout_design_effect_by_hand():
+    rec = lambda cfg, x, seed=0: dict(model="m", train_seed=seed, config=cfg, target_id=x)
+    fixed = [rec(0, 1)] * 4 + [rec(1, 0)] * 4                 # the outcome is the layout's: ICC 1
+    d = ss.layout_design_effect(fixed, "target_id")
+    assert d["icc"] == pytest.approx(1.0) and d["design_effect"] == pytest.approx(4.0)
+    assert d["effective_trials_per_cell"] == pytest.approx(2.0) and d["extreme_cells"] == 2 and d["cells"] == 2
+    mixed = [rec(0, x) for x in (1, 0, 1, 0)] + [rec(1, x) for x in (0, 1, 0, 1)]   # layouts alike: ICC 0
+    d = ss.layout_design_effect(mixed, "target_id")
+    assert d["icc"] == 0.0 and d["design_effect"] == 1.0 and d["extreme_cells"] == 0
+
+
+def comparison(diff, ci, t95):
+    sig = (ci[0] > 0 or ci[1] < 0) and (t95[0] > 0 or t95[1] < 0)
+    return dict(diff=diff, ci95=ci, excludes_0=ci[0] > 0 or ci[1] < 0, t95=t95, significant=sig)
+
+
+def test_one_verdict_rule_on_every_branch():
+    null = comparison(0.01, [-0.02, 0.03], [-0.05, 0.04])
+    assert ss.claim_verdict(null, 1, None).startswith("cannot test: no positive control")
+    assert ss.claim_verdict(null, 1, 0.03).startswith("cannot test: the positive control's lift (3.0")   # 3 < 4
+    assert ss.claim_verdict(null, 1, 0.20) == "not reproduced here: effects above 4.0 points excluded"
+    assert ss.claim_verdict(null, -1, 0.20) == "not reproduced here: effects above 5.0 points excluded"
+    assert ss.claim_verdict(null, 0, 0.20) == "not reproduced here: effects above 5.0 points excluded"
+    up = comparison(0.10, [0.05, 0.15], [0.02, 0.18])
+    assert ss.claim_verdict(up, 1, None) == "supports the direction"      # a positive finding needs no control
+    assert ss.claim_verdict(up, -1, None) == "opposite direction" and ss.claim_verdict(up, 0, None) == "differs"
+    boot_only = comparison(0.10, [0.05, 0.15], [-0.02, 0.22])             # the t interval reaches 0
+    assert not boot_only["significant"] and ss.claim_verdict(boot_only, 1, None).startswith("cannot test")
+    assert ss.claim_verdict(None, 1, 0.2) == "cannot test: not in this study"
+
+
+def test_positive_lift_needs_every_positive_control_significant():
+    lift = lambda lo, t_lo, sig=True: {"target_id": dict(diff=0.3, ci95=[lo, 0.4], t95=[t_lo, 0.5], significant=sig)}
+    t = {"vs": {"control4k": {"positive-selected": lift(0.2, 0.1), "positive-concat": lift(0.25, 0.15),
+                              "explicit-concat": lift(-0.1, -0.2, False)}}}
+    assert ss.positive_lift(t, "target_id") == pytest.approx(0.1)       # the smallest lower end of both kinds
+    t["vs"]["control4k"]["positive-concat"] = lift(0.25, -0.05, False)
+    assert ss.positive_lift(t, "target_id") is None
+    assert ss.positive_lift({"vs": {"control": {}}}, "target_id") is None
+
+
+def test_both_intervals_keep_a_seed_dependent_null_effect_near_five_percent():
+    """3 seeds x 100 trials, two variants on the same trials (one uniform draw per trial decides both, as shared
+    layouts and trial seeds do in the study); the variant's effect is N(0, 8 points) per seed, so its
+    mean effect is 0. The percentile bootstrap alone calls it significant far more often than 5 %; requiring the
+    seed-level t interval as well brings the rate back to about 5 % (the t interval is exact for normal seeds)."""
+    rng = np.random.default_rng(0)
+    sims, boot_calls, both_calls = 120, 0, 0
+    for _ in range(sims):
+        recs = []
+        for seed in range(3):
+            p = rng.uniform(0.4, 0.8)                                   # each seed's own base rate
+            effect = rng.normal(0.0, 0.08)
+            u = rng.random(100)                                         # the same trials for both (paired)
+            for v, rate in (("control4k", p), ("explicit-selected", np.clip(p + effect, 0, 1))):
+                for i in range(100):
+                    t = int(u[i] < rate)
+                    recs.append(dict(model=v, task="cloth-corner-box", config=i % 4, trial=i // 4, train_seed=seed,
+                                     target_id=t, grasp=t * 0.5, placement=t))
+        bs = ss.hierarchical_bootstrap(recs, ev.SPEC, reps=400, rng_seed=int(rng.integers(1 << 30)))
+        d = ss.differences(bs, "control4k")["explicit-selected"]["target_id"]
+        boot_calls += d["excludes_0"]
+        both_calls += d["significant"]
+    assert boot_calls / sims > 0.10, boot_calls                       # the over-call the rule guards against
+    assert both_calls / sims <= 0.10, both_calls                      # ~5 %: 6 of 120 expected
