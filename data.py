@@ -29,7 +29,9 @@ by `show`; no teacher reads it), tcp_xyz (B,3), and for cloth corners_px (B,4,2)
 Poses: `observation.ee6d` / `action.ee6d` where a folder has them (toy folders and their export); else SO-101 joints
 `observation.state` / `action` (the leader arm) through robot.fk, in LeRobot >= 0.4 units (degrees, gripper 0..100,
 facts S2.5; 0.3.x folders recorded [-100, 100] and need converting with their calibration first, not done here).
-NaN / inf there is refused, naming the field and the frame, before any statistics are computed.
+NaN / inf there is refused, naming the field and the frame, before any statistics are computed. A folder that
+disagrees with itself (fps outside 1..1000 Hz, an empty episode, a declared feature missing from an episode or stored
+with another shape or as text) is refused with one line when it is opened or an episode is first read.
 
 Departures (flagged where they happen): proprio std is floored at `std_floor` (1 cm / 0.01) instead of LeRobot's +1e-8
 so near-constant dimensions do not blow up; the gripper is binarised at the middle of its recorded range (LeRobot
@@ -79,11 +81,16 @@ def _read_json(path, what, lines=False):
         texts = [(n, t) for n, t in enumerate(f, 1) if t.strip()] if lines else [(None, f.read())]
     rows = []
     for n, t in texts:
+        where = f"{path}{'' if n is None else f' line {n}'}"
         try:
             rows.append(json.loads(t))
         except json.JSONDecodeError as e:
-            raise DatasetError(f"{path}{'' if n is None else f' line {n}'} is not valid JSON ({e}); the file is "
-                               f"corrupt, re-download or re-write it") from None
+            raise DatasetError(f"{where} is not valid JSON ({e}); the file is corrupt, re-download or re-write "
+                               f"it") from None
+        except RecursionError:  # valid JSON, but nested deeper than Python's parser recurses (e.g. 100000 '[')
+            raise DatasetError(f"{where} is nested too deeply to read (over {sys.getrecursionlimit()} levels, which "
+                               f"no dataset's metadata needs); the file is corrupt, re-download or re-write "
+                               f"it") from None
     return rows if lines else rows[0]
 
 
@@ -100,10 +107,36 @@ def _read_parquet(path, columns=None, schema=False):
                            f"it") from None
 
 
+def _object(d, where):
+    """A JSON object (dict) from metadata; a list, string or number there: one clear line."""
+    if not isinstance(d, dict):
+        raise DatasetError(f"{where} must be an object {{...}}, not {type(d).__name__} {repr(d)[:40]}; the "
+                           f"metadata is corrupt")
+    return d
+
+
 def _need(d, key, where):
-    if key not in d:
+    if key not in _object(d, where):
         raise DatasetError(f"{where} has no field '{key}'; it is required (see docs/facts.md L1.1-L1.3)")
     return d[key]
+
+
+def _whole(v, what):
+    """A whole number read from metadata (JSON or parquet) -> int; None, text or 2.5 there: one clear line."""
+    if isinstance(v, (int, np.integer, float)) and not isinstance(v, bool) and float(v).is_integer():
+        return int(v)
+    raise DatasetError(f"{what} is {v!r}, not a whole number; the metadata is corrupt")
+
+
+def _int(d, key, where):
+    return _whole(_need(d, key, where), f"{where}: {key!r}")
+
+
+def _number(d, key, where):
+    v = _need(d, key, where)
+    if isinstance(v, bool) or not isinstance(v, (int, float)) or not np.isfinite(v):
+        raise DatasetError(f"{where}: {key!r} is {v!r}, not a finite number; the metadata is corrupt")
+    return float(v)
 
 
 def json_safe(x):
@@ -131,15 +164,53 @@ def _locate(ds, index):
     return e, index - ds.episodes[e]["start"]
 
 
+# Frame rates a dataset may declare. Cameras and servo buses record at 1-1000 Hz (LeRobot's SO-101 datasets at 30,
+# toy folders at 7.5). The bound is checked when a folder is opened, before anything is read or allocated: the 7.5 Hz
+# resampling builds (frames x 7.5 / fps) x 30 chunk indices, so fps 1e-4 asked 1.5 GiB for 368 frames, and at 1e6 Hz
+# an episode gives a single sample.
+FPS_RANGE = (1.0, 1000.0)
+
+
 def _read_features(ds, where):
     """fps and features (each with a dtype and a shape) from ds.info; cameras and numeric vectors picked out."""
-    ds.fps, ds.features = float(_need(ds.info, "fps", where)), _need(ds.info, "features", where)
-    for k, f in ds.features.items():
-        _need(f, "dtype", f"{where} features['{k}']")
-        _need(f, "shape", f"{where} features['{k}']")
+    fps, feats = _need(ds.info, "fps", where), _need(ds.info, "features", where)
+    lo, hi = FPS_RANGE
+    if isinstance(fps, bool) or not isinstance(fps, (int, float)) or not lo <= fps <= hi:
+        raise DatasetError(f"{where}: fps {json.dumps(fps)} is not a frame rate in {lo:g}..{hi:g} Hz; the metadata "
+                           f"is corrupt (LeRobot records at 30 fps, toy folders at 7.5)")
+    if not isinstance(feats, dict):
+        raise DatasetError(f"{where}: 'features' must be an object {{name: {{dtype, shape}}}}, not a "
+                           f"{type(feats).__name__}; the metadata is corrupt")
+    for k, f in feats.items():
+        w = f"{where} features['{k}']"
+        if not isinstance(f, dict):
+            raise DatasetError(f"{w} must be an object with a dtype and a shape, not {repr(f)[:40]}")
+        dtype, shape = _need(f, "dtype", w), _need(f, "shape", w)
+        if not isinstance(dtype, str):
+            raise DatasetError(f"{w}: dtype must be a name such as 'float32', not {dtype!r}")
+        if not (isinstance(shape, list) and all(isinstance(n, int) and not isinstance(n, bool) and n >= 0
+                                                for n in shape)):
+            raise DatasetError(f"{w}: shape must be a list of sizes such as [6], not {shape!r}")
+    ds.fps, ds.features = float(fps), feats
     ds.cameras = [k for k, f in ds.features.items() if f["dtype"] in ("video", "image")]
     ds.vector_keys = [k for k, f in ds.features.items()
                       if f["dtype"] not in ("video", "image", "string") and k not in DEFAULT_FEATURES]
+
+
+def _check_stored(where, key, v, feature, declared_in):
+    """A stored array (frames first) against its declared feature: numbers, and the declared width (images: the
+    declared [H, W, 3] exactly), so a wrong folder is refused instead of squashed or reshaped into training."""
+    if v.dtype.kind not in "biuf":
+        what = {"U": "text", "S": "bytes", "O": "Python objects"}.get(v.dtype.kind, "values")
+        raise DatasetError(f"{where}: {key!r} holds {what} ({v.dtype}), not numbers, but {declared_in} declares "
+                           f"{feature['dtype']}; the data and the metadata disagree")
+    shape, got = list(feature["shape"]), v.shape[1:]
+    if feature["dtype"] in ("image", "video") and list(got) != shape:
+        raise DatasetError(f"{where}: {key!r} frames are {tuple(got)}, but {declared_in} declares {shape}; the data "
+                           f"and the metadata disagree")
+    if int(np.prod(got)) != int(np.prod(shape)):
+        raise DatasetError(f"{where}: {key!r} holds {int(np.prod(got))} numbers per frame, but {declared_in} "
+                           f"declares shape {shape}; the data and the metadata disagree")
 
 
 def _describe(ds):
@@ -160,6 +231,7 @@ TOY_CAMERAS = {"primary": "observation.images.front", "wrist": "observation.imag
 DEFAULT_FEATURES = ("timestamp", "frame_index", "episode_index", "index", "task_index")  # facts L1.1
 INDEX_FEATURES = {k: {"dtype": "float32" if k == "timestamp" else "int64", "shape": [1], "names": None}
                   for k in DEFAULT_FEATURES}                          # their feature dicts (read-only, shared)
+NUMERIC_DTYPES = ("float", "int", "uint", "bool")   # feature dtypes whose data must be numbers
 SO101_JOINTS = ("shoulder_pan", "shoulder_lift", "elbow_flex", "wrist_flex", "wrist_roll", "gripper")  # facts L1.7
 
 
@@ -330,13 +402,20 @@ class ToyFolder:
         self.root = os.path.abspath(root)
         where = os.path.join(root, "index.json")
         self.info = _read_json(where, "a toy dataset folder starts with index.json (python data.py generate)")
-        if self.info.get("format") != "toy":
+        if _object(self.info, where).get("format") != "toy":
             raise DatasetError(f"{where}: format is {self.info.get('format')!r}, expected 'toy'")
         _read_features(self, where)
-        self.tasks, self.episodes, self._cache, start = list(_need(self.info, "tasks", where)), [], {}, 0
-        for r in _need(self.info, "episodes", where):
-            n = int(_need(r, "length", f"{where} episode entry"))
-            self.episodes.append(dict(r, start=start, stop=start + n, tasks=[r["instruction"]]))
+        tasks, rows = _need(self.info, "tasks", where), _need(self.info, "episodes", where)
+        if not (isinstance(tasks, list) and isinstance(rows, list)):
+            raise DatasetError(f"{where}: 'tasks' and 'episodes' must be lists; the file is corrupt")
+        self.tasks, self.episodes, self._cache, start = list(tasks), [], {}, 0
+        for r in rows:
+            n = _int(r, "length", f"{where} episode entry")
+            if n < 1:
+                raise DatasetError(f"{where}: episode {r.get('episode_index')} has no frames (length {n}); delete "
+                                   f"its entry and its npz, or regenerate the folder")
+            instruction = _need(r, "instruction", f"{where} episode entry")
+            self.episodes.append(dict(r, start=start, stop=start + n, tasks=[instruction]))
             start += n
         self.num_frames, self.num_episodes = start, len(self.episodes)
 
@@ -347,14 +426,22 @@ class ToyFolder:
                 raise DatasetError(f"{p} is missing; the toy dataset is incomplete (re-run python data.py generate)")
             try:
                 with np.load(p) as z:
-                    self._cache[e] = {k: z[k] for k in z.files}
+                    arrays = {k: z[k] for k in z.files}
             except Exception as err:
                 raise DatasetError(f"cannot read {p} ({type(err).__name__}: {err}); the file is corrupt, regenerate "
                                    f"it with python data.py generate") from None
-            for k, v in self._cache[e].items():
-                if len(v) != self.episodes[e]["length"]:
-                    raise DatasetError(f"{p}: array {k!r} has {len(v)} frames, index.json says "
+            for k, v in arrays.items():
+                if v.ndim == 0 or len(v) != self.episodes[e]["length"]:
+                    raise DatasetError(f"{p}: array {k!r} has {len(v) if v.ndim else 'no'} frames, index.json says "
                                        f"{self.episodes[e]['length']}")
+            where = f"episode {self.episodes[e]['episode_index']} ({p})"
+            for k in self.vector_keys + self.cameras:   # one rule for the whole dataset: a feature is in every episode
+                if k not in arrays:
+                    raise DatasetError(f"{where} has no array {k!r} although index.json declares it; a feature is in "
+                                       f"every episode or in none (ee6d poses in all, or FK for all), regenerate it")
+                if k in self.cameras or self.features[k]["dtype"].startswith(NUMERIC_DTYPES):
+                    _check_stored(where, k, arrays[k], self.features[k], "index.json")
+            self._cache[e] = arrays
         return self._cache[e]
 
     def load_all(self):
@@ -385,6 +472,9 @@ class ToyFolder:
 # === 3. LeRobot folders, v2.1 and v3.0 (facts L1.2, L1.3); videos decoded with PyAV, LeRobot's tolerance (1e-4 s) ====
 
 _OPEN_VIDEOS = {}  # (pid, path) -> av container: reopened after a DataLoader fork
+# What a user can do about timestamps that jitter: only data.py's commands take a tolerance.
+_JITTER = ("if the timestamps are known to jitter, read with a larger tolerance (data.py info/frame/batch "
+           "--tolerance-s S, DataConfig(tolerance_s=S) from Python; train.py keeps LeRobot's 1e-4 s)")
 
 
 def _open_video(path):
@@ -413,18 +503,20 @@ def decode_video_frames(path, timestamps, tolerance_s=1e-4):
 
     Seek to the key frame at or before the first timestamp, decode forward until past the last one, keep the nearest
     decoded frame for each query (as LeRobot's pyav backend does, facts L1.4). A nearest frame further than
-    tolerance_s away raises TimestampError: the frame table and the video disagree."""
+    tolerance_s away raises TimestampError: the frame table and the video disagree (or the video is too short)."""
     ts = np.asarray(timestamps, dtype=np.float64)
     c = _open_video(path)
     s = c.streams.video[0]
     tb = float(s.time_base)
     best_dt, best = np.full(len(ts), np.inf), [None] * len(ts)
+    last = None                                                  # time of the last decoded frame
     try:
         c.seek(max(0, int((ts.min() - 1e-3) / tb)), stream=s, backward=True, any_frame=False)
         for fr in c.decode(s):
             if fr.pts is None:
                 continue
-            dt = np.abs(ts - fr.pts * tb)
+            last = fr.pts * tb
+            dt = np.abs(ts - last)
             if (dt < best_dt).any():
                 # threads=1: swscale's thread pool survives in a cached context; a DataLoader worker forked after
                 # the parent converted a frame deadlocks on it (seen with PyAV 18.1 / FFmpeg 8.1)
@@ -439,10 +531,14 @@ def decode_video_frames(path, timestamps, tolerance_s=1e-4):
                            f"the file is corrupt or truncated, re-download or re-encode it") from None
     if not np.all(best_dt < tolerance_s):
         i = int(np.argmin(best_dt < tolerance_s))                    # the first timestamp without a frame
-        near = "no frame at all" if best[i] is None else f"the nearest frame is {best_dt[i]:.4f}s away"
-        raise TimestampError(f"video {path}: no frame within {tolerance_s}s of t={ts[i]:.4f}s ({near}); the video "
-                             f"and the frame table disagree -- re-encode the video, or pass a larger tolerance "
-                             f"(--tolerance-s) if the timestamps are known to jitter")
+        if last is None or ts[i] > last + tolerance_s:              # decoded to the end: no tolerance brings it back
+            end = "no frame there" if last is None else f"its last frame at t={last:.4f}s"
+            raise TimestampError(f"video {path}: the frame table needs a frame at t={ts[i]:.4f}s but the video has "
+                                 f"{end}; the video is shorter than the frame table (truncated, or encoded from "
+                                 f"fewer frames): re-encode it from the recorded frames, or drop the episode")
+        raise TimestampError(f"video {path}: no frame within {tolerance_s}s of t={ts[i]:.4f}s (the nearest frame is "
+                             f"{best_dt[i]:.4f}s away); the video and the frame table disagree: re-encode the video, "
+                             f"or {_JITTER}")
     return np.stack(best)
 
 
@@ -466,7 +562,7 @@ class LeRobotFolder:
         self.format = "lerobot-v3.0" if version.startswith("v3") else "lerobot-v2.1"  # v2.0: v2.1 minus episode stats
         _read_features(self, where)
         sp = os.path.join(self.root, "meta", "stats.json")
-        self.stats = _read_json(sp, "") if os.path.exists(sp) else None  # missing stats are tolerated (facts L1.8)
+        self.stats = _object(_read_json(sp, ""), sp) if os.path.exists(sp) else None  # may be missing (facts L1.8)
         self._read_episodes(*(self._meta_v3() if self.format == "lerobot-v3.0" else self._meta_v2()))
         self._read_frames()
 
@@ -499,37 +595,53 @@ class LeRobotFolder:
         return ([(_need(r, "task_index", "meta/tasks.jsonl row"), _need(r, "task", "meta/tasks.jsonl row"))
                  for r in tasks], rows, "meta/episodes.jsonl")
 
+    def _path(self, key, **fields):
+        """meta/info.json's data_path / video_path template filled with this version's fields -> a path."""
+        t = self.info[key]
+        try:
+            return os.path.join(self.root, t.format(**fields))
+        except (AttributeError, KeyError, IndexError, ValueError) as e:   # not text, unknown field, bad format
+            raise DatasetError(f"meta/info.json: {key} {t!r} cannot be filled ({type(e).__name__}: {e}); a "
+                               f"{self.format} {key} uses the fields {', '.join(fields)}") from None
+
     def _read_episodes(self, tasks, rows, where):
-        tasks = {int(i): s for i, s in tasks}
+        tasks = {_whole(i, "a task_index in meta/tasks"): s for i, s in tasks}
         self.tasks = [tasks.get(i) for i in range(max(tasks, default=-1) + 1)]        # task_index order, gaps None
-        v3, chunks = self.format == "lerobot-v3.0", int(self.info.get("chunks_size", 1000))
-        dpath = _need(self.info, "data_path", "meta/info.json")
+        v3, chunks = self.format == "lerobot-v3.0", _whole(self.info.get("chunks_size", 1000), "chunks_size")
+        if chunks < 1:
+            raise DatasetError(f"meta/info.json: chunks_size {chunks} is not a positive number of episodes")
+        _need(self.info, "data_path", "meta/info.json")
         videos = [k for k in self.cameras if self.features[k]["dtype"] == "video"]
         if videos and self.info.get("video_path") is None:
             raise DatasetError(f"meta/info.json has no 'video_path' but feature {videos[0]} is a video")
-        video_file = lambda **fields: os.path.join(self.root, self.info["video_path"].format(**fields))
-        rows.sort(key=lambda r: _need(r, "episode_index", f"{where} row"))
+        rows.sort(key=lambda r: _int(r, "episode_index", f"{where} row"))
         self.episodes, start = [], 0
         for r in rows:
-            e, w = int(r["episode_index"]), f"{where} row of episode {r['episode_index']}"
-            n = int(_need(r, "length", w))
+            e = _int(r, "episode_index", f"{where} row")
+            w = f"{where} row of episode {e}"
+            n = _int(r, "length", w)
+            whole = lambda k, default=None: _whole(r.get(k, default), f"{w}: {k!r}")   # optional fields
+            if n < 1:
+                raise DatasetError(f"{where}: episode {e} has no frames (length {n}); LeRobot never writes an empty "
+                                   f"episode, drop its row and its frames")
             if v3:  # episodes share files: a chunk/file index each, and a window of the camera's mp4
                 a, b = r.get("dataset_from_index"), r.get("dataset_to_index")
-                if a is not None and b is not None and int(b) - int(a) != n:
+                if a is not None and b is not None and whole("dataset_to_index") - whole("dataset_from_index") != n:
                     raise DatasetError(f"episode {e}: length {n} but index range [{a}, {b}) in meta/episodes; the "
                                        f"metadata is inconsistent")
-                data = dpath.format(chunk_index=int(r.get("data/chunk_index", 0)),
-                                    file_index=int(r.get("data/file_index", 0)))
-                video = {k: (video_file(chunk_index=int(_need(r, f"videos/{k}/chunk_index", w)),
-                                        file_index=int(_need(r, f"videos/{k}/file_index", w)), video_key=k),
-                             float(_need(r, f"videos/{k}/from_timestamp", w))) for k in videos}
+                data = self._path("data_path", chunk_index=whole("data/chunk_index", 0),
+                                  file_index=whole("data/file_index", 0))
+                video = {k: (self._path("video_path", chunk_index=_int(r, f"videos/{k}/chunk_index", w),
+                                        file_index=_int(r, f"videos/{k}/file_index", w), video_key=k),
+                             _number(r, f"videos/{k}/from_timestamp", w)) for k in videos}
             else:   # one parquet and one mp4 per episode; each v2.1 mp4 starts at t=0 (facts L1.2)
-                data = dpath.format(episode_chunk=e // chunks, episode_index=e)
-                video = {k: (video_file(episode_chunk=e // chunks, video_key=k, episode_index=e), 0.0) for k in videos}
+                data = self._path("data_path", episode_chunk=e // chunks, episode_index=e)
+                video = {k: (self._path("video_path", episode_chunk=e // chunks, video_key=k, episode_index=e), 0.0)
+                         for k in videos}
             # start/stop = row positions in the concatenated data files (= dataset_from/to_index in a complete
             # folder; rows are checked against episode_index/frame_index in _read_frames)
             self.episodes.append(dict(episode_index=e, length=n, start=start, stop=start + n, video=video,
-                                      tasks=list(r.get("tasks") or []), data_path=os.path.join(self.root, data)))
+                                      tasks=list(r.get("tasks") or []), data_path=data))
             start += n
 
     # -- frame table -------------------------------------------------------------------------------------------
@@ -557,6 +669,12 @@ class LeRobotFolder:
                 self.columns[c] = np.asarray(col.to_pylist(), dtype=np.float32 if "float" in str(col.type) else None)
             elif pa.types.is_integer(col.type) or pa.types.is_floating(col.type) or pa.types.is_boolean(col.type):
                 self.columns[c] = col.to_numpy()
+        for k in (k for k in self.vector_keys if self.features[k]["dtype"].startswith(NUMERIC_DTYPES)):
+            if k not in self.columns:                   # a declared vector stored as text or another non-number
+                raise DatasetError(f"{self.root}: column {k!r} holds {t.schema.field(k).type} values, but "
+                                   f"meta/info.json declares {self.features[k]['dtype']} numbers; the data files and "
+                                   f"the metadata disagree")
+            _check_stored(self.root, k, self.columns[k], self.features[k], "meta/info.json")
         self.num_frames, self.num_episodes = t.num_rows, len(self.episodes)
         total = self.episodes[-1]["stop"] if self.episodes else 0
         if total != self.num_frames:
@@ -575,7 +693,7 @@ class LeRobotFolder:
             i = int(np.argmax(err - tol))
             raise TimestampError(f"{self.root}: frame {i} (episode {int(epi[i])}, frame {int(fi[i])}) has timestamp "
                                  f"{float(ts[i]):.6f}s but frame_index/fps = {fi[i] / self.fps:.6f}s, beyond the "
-                                 f"tolerance {self.tolerance_s}s; fix the timestamps or pass a larger --tolerance-s")
+                                 f"tolerance {self.tolerance_s}s; fix the timestamps, or {_JITTER}")
 
     # -- access ------------------------------------------------------------------------------------------------
     def task_of(self, index):
@@ -704,7 +822,7 @@ def episode_ee6d(ds, e, gripper_threshold):
     20-D `action` is taken as ee6d already."""
     arr = ds.episode_arrays(e)
     check_finite(ds, e, arr)
-    if "observation.ee6d" in arr and "action.ee6d" in arr:
+    if "observation.ee6d" in ds.vector_keys and "action.ee6d" in ds.vector_keys:   # declared: in every episode
         return binarise_ee6d(arr["observation.ee6d"]), binarise_ee6d(arr["action.ee6d"])
     keys = ("observation.state", "action")
     for k in keys:
@@ -1106,6 +1224,12 @@ def run_generate(a):
     cfg.scale, cfg.image_size = a.scale or cfg.scale, a.image_size or cfg.image_size   # both > 0 when given
     if a.write_lerobot and os.path.exists(a.write_lerobot):  # check before hours of generation, not after
         raise DatasetError(f"{a.write_lerobot} already exists; choose a new --write-lerobot folder")
+    parent = os.path.abspath(a.out)
+    while not os.path.exists(parent):                        # the nearest existing path: a folder, or a file
+        parent = os.path.dirname(parent)
+    if not os.path.isdir(parent):
+        raise DatasetError(f"--out {a.out}: {parent} is a file, not a folder; choose a new or empty folder (nothing "
+                           f"was changed)")
     if os.path.isdir(a.out) and os.listdir(a.out) and not os.path.exists(os.path.join(a.out, "index.json")):
         raise DatasetError(f"{a.out} is a non-empty folder that is not a toy dataset; choose a new or empty --out "
                            f"(nothing was changed)")
@@ -1184,11 +1308,34 @@ def main(argv=None):
                 print(f"{k:16s} {shape} {getattr(v, 'dtype', '')}")
             print(f"train samples {len(tl.dataset)}  val samples {len(vl.dataset) if vl else 0}  "
                   f"proprio mean[:3] {np.round(conf['proprio_mean'][:3], 4).tolist()}")
-    except (DatasetError, ImportError, IndexError, ValueError) as e:
+    except BrokenPipeError:
+        raise                                               # the reader left: cli() stops quietly
+    except (DatasetError, ImportError, IndexError, ValueError, OSError) as e:   # OSError: e.g. permission denied
         print(f"error: {e}", file=sys.stderr)
         return 2
     return 0
 
 
+def cli(argv=None):
+    """`python data.py ...`: main(), and the two ways a command is stopped from outside. Ctrl-C: one line, exit 130
+    (128 + SIGINT). A reader that went away (`python data.py info DIR | head -1`): no words, exit 141 (128 + SIGPIPE,
+    what a shell shows for git there). main() itself lets both through to a caller in the same process."""
+    argv = sys.argv[1:] if argv is None else list(argv)
+    try:
+        code = main(argv)
+        sys.stdout.flush()                  # a closed pipe shows here at the latest, while it can still be caught
+        return code
+    except KeyboardInterrupt:
+        resume = "; the finished episodes are kept, the same command resumes" if argv[:1] == ["generate"] else ""
+        print(f"interrupted{resume}", file=sys.stderr)
+        return 130
+    except BrokenPipeError:
+        try:                                # the interpreter's last flush at exit must not fail a second time
+            os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+        except (OSError, ValueError):
+            pass
+        return 141
+
+
 if __name__ == "__main__":
-    sys.exit(main())
+    sys.exit(cli())
