@@ -235,7 +235,11 @@ class CheckpointPolicy:
 
     def act(self, worlds, observations):
         eps = self.torch.randn(len(observations), self.cfg.chunk, self.cfg.action_dim, generator=self.gen)
-        a = self.policy.generate_actions(self.batch(observations), eps=eps.to(self.device))   # (B, C, 20)
+        batch = self.batch(observations)
+        from machinery.study_controls import CONTROLS, control_inputs
+        if self.policy.guide_source in CONTROLS:           # the study's controls read the world's annotations
+            batch.update(control_inputs(worlds, observations, self.device))
+        a = self.policy.generate_actions(batch, eps=eps.to(self.device))   # (B, C, 20)
         return a.float().cpu().numpy()
 
 

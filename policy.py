@@ -22,6 +22,7 @@ from decoder import VisualThoughtDecoder, DecoderConfig
 from fusion import GuidanceFusion, FusionConfig, guided_forward
 import experts
 from machinery.teacher_files import CeDiRNetMapFolder, TeacherCache
+from machinery.study_controls import CONTROLS, control_guidance
 
 ACT_TERMS = ("position_loss", "rotate6D_loss", "gripper_loss")            # L_act = their sum (Eq. 5, facts X4)
 
@@ -77,9 +78,14 @@ class Policy(nn.Module):
                     tokens[name] = dec(vlm["vlm_features"])                   # (B, M, D_T)  Eq. 17
         return vlm, tokens
 
-    def guidance(self, tokens):
-        G = tokens[self.guide_source] if self.fusion is not None else None    # (B, M_g, D_g)  Eq. 28; None: native
-        return G.detach() if self.detach_guidance and G is not None else G
+    def guidance(self, tokens, batch):
+        if self.fusion is None:
+            return None                                                       # native X-VLA
+        if self.guide_source in CONTROLS:             # the study's positive / negative controls, not the method
+            cfg = self.fusion.cfg
+            return control_guidance(self.guide_source, batch, cfg.n_guide, cfg.d_guide)
+        G = tokens[self.guide_source]                                         # (B, M_g, D_g)  Eq. 28
+        return G.detach() if self.detach_guidance else G
 
     def forward(self, batch, t, eps, targets=None):
         """guide_<name> = D_k (Eq. 24-27) per target (Y, valid); L_act's terms (Eq. 5; guided: Eq. 40) if use_act."""
@@ -89,7 +95,7 @@ class Policy(nn.Module):
                for name, (Y, V) in targets.items()}
         if self.use_act:
             denoise = self.xvla.denoiser(vlm, batch["domain_id"], batch["proprio"],
-                                         self.transformer_fn(self.guidance(tokens)))
+                                         self.transformer_fn(self.guidance(tokens, batch)))
             fm = flow_matching_loss(denoise, batch["action"], t=t, eps=eps, form=self.xvla.cfg.flow_form)
             out.update({k: fm[k] for k in ACT_TERMS})
         return out
@@ -99,7 +105,7 @@ class Policy(nn.Module):
         """(B, C, 20), sigmoid on the gripper dims: X-VLA's sampler through the (guided) transformer."""
         vlm, tokens = self.encode(batch, need_guide=False)                    # the VLM and decoder run once
         return self.xvla.sample_actions(vlm, batch["domain_id"], batch["proprio"], steps=steps, eps=eps,
-                                        transformer=self.transformer_fn(self.guidance(tokens)))
+                                        transformer=self.transformer_fn(self.guidance(tokens, batch)))
 
     def checkpoint_tensors(self):
         """X-VLA in the hub layout under `model.`, then `decoder.<name>.` and `fusion.` (docs/conventions.md)."""
@@ -152,10 +158,12 @@ def build_policy(init, device="cpu", *, preset="tiny", decoders="kept", guide=("
                                           DecoderConfig.preset(name if full else f"{name}-tiny", d_z=mcfg.d_model))
         if name in saved:
             load_prefixed(decs[name], tensors, f"decoder.{name}.", source)
-    guide_source = guide_source if guide_source in decs else next(iter(decs), None)
+    if guide_source not in CONTROLS:
+        guide_source = guide_source if guide_source in decs else next(iter(decs), None)
     fusion = None
     if fusion_mode is not None:                                               # G = the guide source's tokens, §5.3
-        d = decs[guide_source].cfg                                            # default I_sel: §8.3.2 at depth 24
+        honest = guide_source if guide_source in decs else "cedirnet" if "cedirnet" in decs else next(iter(decs))
+        d = decs[honest].cfg                     # a control takes the honest G's size; default I_sel: §8.3.2
         layers = tuple(layers or ((6, 12, 18) if mcfg.depth == 24 else sorted({mcfg.depth // 4, 3 * mcfg.depth // 4})))
         fcfg = FusionConfig(mode=fusion_mode, d_guide=d.d_t, hidden=mcfg.hidden, n_guide=d.num_queries, layers=layers)
         fusion = GuidanceFusion(fcfg)

@@ -136,9 +136,10 @@ def _py(script):
     return [sys.executable, script]
 
 
-def build_plan(cfg, out, tasks=TASKS, xvla_base=None, tokenizer=None, seed=0, eval_seed=None):
+def build_plan(cfg, out, tasks=TASKS, xvla_base=None, tokenizer=None, seed=0, eval_seed=None, controls=False):
     """The stages in the thesis's order for `tasks` (the adaptation stage always runs on pickplace-orange).
-    `seed` seeds data generation and training, `eval_seed` (default: `seed`) the evaluations' trial plan."""
+    `seed` seeds data generation and training, `eval_seed` (default: `seed`) the evaluations' trial plan.
+    controls: also the study's positive / negative controls (CONTROL_VARIANTS), trained as the fusions are."""
     for t in tasks:
         if t not in TASKS:
             raise ValueError(f"--tasks {t!r} is not a thesis task; choose from {', '.join(TASKS)}")
@@ -226,6 +227,14 @@ def build_plan(cfg, out, tasks=TASKS, xvla_base=None, tokenizer=None, seed=0, ev
             evaluate(name, t)
         train(f"control4k/{s}", "control4k", t, C(f"implicit/{s}"), "control", ["--stage", "explicit"])
         evaluate(f"control4k/{s}", t)
+    for t in [t for t in tasks if controls and t in CONTROL_TASKS]:
+        s = SHORT[t]
+        for variant, source in CONTROL_VARIANTS.items():
+            if t in CLOTH or variant.startswith("positive-"):     # the multicolour task: the positive control only
+                fusion = variant.split("-", 1)[1]
+                train(f"{variant}/{s}", "explicit", t, C(f"implicit/{s}"), "explicit",
+                      ["--fusion", fusion, "--guide-source", source])
+                evaluate(f"{variant}/{s}", t)
     return plan, models
 
 
@@ -496,8 +505,14 @@ def write_report(plan, models, out, timings, cfg, argv, env=None):
 # evaluated on the same trial plan; study.json holds every trial, eval.py turns it into study.md / study.png
 
 STUDY_SEEDS, STUDY_TRIALS = (0, 1, 2), 100
+# The controls (machinery/study_controls.py): privileged guidance toward the demonstrated corner / commanded cube
+# (positive), and a field toward a random visible corner (negative: same statistics, no information), each through
+# the fusions' parameters on the explicit stage's budget. Never an honest variant.
+CONTROL_VARIANTS = {"positive-concat": "oracle-target", "positive-selected": "oracle-target",
+                    "negative-concat": "oracle-random-corner", "negative-selected": "oracle-random-corner"}
+CONTROL_TASKS = ("cloth-corner-box", "pickplace-multicolor")
 STUDY_VARIANTS = ("baseline", "control", "implicit") + tuple(f"explicit-{f}" for f in FUSIONS + ("hidden",)) + \
-    ("control4k",)
+    ("control4k",) + tuple(CONTROL_VARIANTS)
 
 
 def build_study_plan(cfg, out, seeds=STUDY_SEEDS, multicolour=False, eval_seed=0, xvla_base=None, tokenizer=None,
@@ -510,7 +525,7 @@ def build_study_plan(cfg, out, seeds=STUDY_SEEDS, multicolour=False, eval_seed=0
     plan, models = [], []
     for s in seeds:
         sub, m = build_plan(cfg, os.path.join(out, f"seed-{s}"), tasks, xvla_base, tokenizer, seed=s,
-                            eval_seed=eval_seed)
+                            eval_seed=eval_seed, controls=True)
         plan += [replace(st, name=f"seed-{s}/{st.name}", meta=dict(st.meta, train_seed=s)) for st in sub
                  if not (st.kind == "eval" and st.meta["task"] == "pickplace-orange")]
         models += [(f"seed-{s}/{name}", *rest) for name, *rest in m]

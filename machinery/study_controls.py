@@ -1,0 +1,64 @@
+"""Machinery, not the thesis: the seed-and-trial study's positive and negative controls, guidance that the world
+supplies instead of a visual-thought decoder (reproduce.py --study trains them as `train.py --regime explicit
+--guide-source oracle-target | oracle-random-corner`; eval.py builds their inputs from the toy world).
+
+The positive control tells the fusion where the answer is: a CeDiRNet-convention field toward the DEMONSTRATED
+corner (cloth) or the commanded cube (multicolour) -- privileged, the honest teachers never know it. The negative
+control has the same statistics and no information: a field toward a visible corner picked at random per episode
+(per trial at evaluation), whatever the demonstration did. Both enter through the same fusion parameters as the
+honest G; the field is sampled at the guidance grid's cell centres, (sin, cos) in the first two of D_g channels.
+
+A study without a positive control cannot tell "guidance does nothing" from "this test cannot see guidance": the
+positive control shows the fusion path, the continuation budget and the evaluation can register informative
+guidance, and the negative control that the lift is the information, not the extra tokens.
+"""
+import numpy as np
+import torch
+
+import experts
+
+CONTROLS = ("oracle-target", "oracle-random-corner")
+
+
+def control_points(source, batch):
+    """(B, 2) pixel (x, y) each control points to, in the frame of batch["annotation_hw"] (or the segmentation's)."""
+    if source == "oracle-target":
+        return batch["target_px"].float()                                     # the demonstrated corner / cube
+    corners = batch["corners_px"].float()                                     # (B, 4, 2), NaN = not visible
+    visible = torch.isfinite(corners).all(-1)                                 # (B, 4)
+    start = batch["episode_index"].long() * 7919 % 4                          # a fixed pick per episode / trial
+    pick = []
+    for b in range(len(corners)):
+        order = [(int(start[b]) + k) % 4 for k in range(4)]                   # the first visible from the pick on
+        pick.append(next((c for c in order if visible[b, c]), order[0]))
+    return corners[torch.arange(len(corners)), torch.tensor(pick)]            # (B, 2)
+
+
+def control_guidance(source, batch, n_guide, d_guide):
+    """(B, M_g, D_g) guidance tokens for a CONTROL: the direction field toward control_points, on the grid."""
+    hw = batch["annotation_hw"] if "annotation_hw" in batch else batch["segmentation"].shape[-2:]
+    H, W = int(hw[0]), int(hw[1])
+    side = int(round(n_guide ** 0.5))
+    assert side * side == n_guide, f"the guidance grid {n_guide} is not square"
+    pts = control_points(source, batch).cpu().numpy()
+    blank = np.zeros((2, side, side), np.float32)                             # no point (none visible): no field
+    fields = [experts.oracle_direction_targets(p[None], side, side, src_hw=(H, W), ignore_px=0)[0]
+              if np.isfinite(p).all() else blank for p in pts]
+    Y = torch.as_tensor(np.stack(fields)).flatten(2).transpose(1, 2)          # (B, M_g, 2): (sin, cos) per cell
+    G = torch.zeros(len(pts), n_guide, d_guide)
+    G[..., :2] = Y
+    device = batch["proprio"].device
+    return G.to(device)                                                       # (B, M_g, D_g)
+
+
+def control_inputs(worlds, observations, device):
+    """What control_guidance reads, from toy worlds at evaluation (the same fields a toy dataset's batch holds):
+    target_px, corners_px (NaN where not visible), episode_index (the world's seed: one pick per trial) and the
+    primary view's size."""
+    ann = [w.annotations(None) for w in worlds]                               # no segmentation render needed
+    corners = [np.where(a["corners_visible"][:, None], a["corners_px_all"], np.nan) if "corners_px_all" in a
+               else np.full((4, 2), np.nan) for a in ann]
+    return dict(target_px=torch.tensor(np.stack([a["target_px"] for a in ann]), dtype=torch.float32, device=device),
+                corners_px=torch.tensor(np.stack(corners), dtype=torch.float32, device=device),
+                episode_index=torch.tensor([w.seed for w in worlds], device=device),
+                annotation_hw=observations[0]["primary"].shape[:2])
