@@ -15,6 +15,8 @@ import reproduce
 from conftest import refused
 from reproduce import ReproConfig, build_study_plan
 
+CONTROLS = {"positive-concat": "oracle-target", "positive-selected": "oracle-target",
+            "negative-concat": "oracle-random-corner", "negative-selected": "oracle-random-corner"}
 VARIANTS = ["baseline", "control", "implicit", "explicit-concat", "explicit-concat-gated", "explicit-selected",
             "explicit-selected-gated", "explicit-hidden", "control4k"]
 
@@ -27,7 +29,7 @@ def test_dry_run_plans_every_seed_from_data_generation_on(tmp_path, capsys):
     out = str(tmp_path / "study")
     plan = reproduce.main(["--study", "--dry-run", "--out", out])
     printed = capsys.readouterr().out
-    assert "66 stages" in printed and "22 per training seed x 3 seeds" in printed
+    assert "90 stages" in printed and "30 per training seed x 3 seeds" in printed     # 22 + 4 controls x 2
     assert not os.path.exists(out)                                       # a dry run writes nothing
     names, outs = [s.name for s in plan], [s.out for s in plan]
     assert len(set(names)) == len(names) and len(set(outs)) == len(outs)
@@ -40,7 +42,12 @@ def test_dry_run_plans_every_seed_from_data_generation_on(tmp_path, capsys):
             if st.kind != "eval":
                 assert _arg(st.cmd, "--seed") == str(s), st.name       # data and training seeded by S
         evals = [st for st in mine if st.kind == "eval"]
-        assert [reproduce.variant_of(st) for st in evals] == VARIANTS
+        assert [reproduce.variant_of(st) for st in evals] == VARIANTS + list(CONTROLS)
+        for st in [st for st in mine if st.kind == "train" and st.name.split("/")[1] in CONTROLS]:
+            v = st.name.split("/")[1]                                    # the fusions' stage, G from the world
+            assert (_arg(st.cmd, "--regime"), _arg(st.cmd, "--fusion"), _arg(st.cmd, "--guide-source"),
+                    _arg(st.cmd, "--steps")) == ("explicit", v.split("-", 1)[1], CONTROLS[v], "400")
+            assert _arg(st.cmd, "--init").endswith(os.path.join("ckpt", "implicit", "ccb"))
         for st in evals:                                                 # the same 100-trial plan everywhere
             assert (_arg(st.cmd, "--trials"), _arg(st.cmd, "--seed"), _arg(st.cmd, "--task")) == (
                 "100", "0", "cloth-corner-box")
@@ -49,7 +56,7 @@ def test_dry_run_plans_every_seed_from_data_generation_on(tmp_path, capsys):
                            "--study-multicolour", "--seed", "3"])
     ppm = [st for st in more if st.kind == "eval" and st.meta["task"] == "pickplace-multicolor"]
     assert [(st.meta["train_seed"], reproduce.variant_of(st)) for st in ppm] == [
-        (s, v) for s in (4, 7) for v in ("baseline", "control", "implicit")]
+        (s, v) for s in (4, 7) for v in ("baseline", "control", "implicit", "positive-concat", "positive-selected")]
     assert {(_arg(st.cmd, "--trials"), _arg(st.cmd, "--seed")) for st in more if st.kind == "eval"} == {("40", "3")}
     assert not [st for st in more if st.kind == "check"]
     cut = reproduce.main(["--study", "--dry-run", "--out", out, "--study-variants", "control", "explicit-concat"])
@@ -94,7 +101,7 @@ VAL_ACT = {"baseline": lambda s: 0.10 + 0.01 * s, "control": lambda s: 0.05 + 0.
 def fake_study(out, trials=20, seeds=(0, 1, 2), done=None):
     """A study plan whose finished stages have done-markers and, for evaluations, eval.py-like trial logs."""
     cfg = replace(ReproConfig.preset("tiny"), trials=trials)
-    plan, _ = build_study_plan(cfg, out, seeds)
+    plan, _ = build_study_plan(cfg, out, seeds, variants=tuple(VARIANTS))        # the honest variants and refs
     for st in plan:
         if done is not None and not done(st):
             continue
