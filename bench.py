@@ -41,6 +41,9 @@ import data
 import robot
 import sim
 from eval import OneLineParser, check_output, read_json, refuse
+from machinery.calibration import DEFAULT_CALIBRATION
+from machinery.so101_arm import SO101
+from machinery.so101_emulator import EmulatedSO101
 from model import XVLA, XVLAConfig, build_meta, write_atomic
 
 SECTIONS = ("matmul", "train", "infer", "ik", "control", "render", "datagen")
@@ -344,8 +347,8 @@ def bench_ikpy(targets, t_ours, table):
 
 
 def bench_control(cfg, table, log):
-    emu = robot.EmulatedSO101(seed=0)
-    arm = robot.SO101(robot.FeetechBus(emu), robot.DEFAULT_CALIBRATION)
+    emu = EmulatedSO101(seed=0)
+    arm = SO101(robot.FeetechBus(emu), DEFAULT_CALIBRATION)
     arm.connect()
     ctl = robot.Controller(arm)
     T = robot.fk(joint_path(cfg.control_ticks))

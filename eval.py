@@ -1129,17 +1129,18 @@ def score_prompt(task, input_fn):
 def cmd_robot(args, input_fn=input, print_fn=print):
     """Trials on the arm: the operator sets each scene up, the policy runs closed loop for the time limit (Ctrl-C
     ends a trial early), the operator scores each stage on the scene as it was left (the arm holds its pose), the
-    arm drives back to its start pose, the record is appended at once; torque goes off on every exit (robot.SO101).
-    --dry-run: the bus is read-only (robot.SO101 dry_run); it reports the register writes a real run would make,
+    arm drives back to its start pose, the record is appended at once; torque goes off on every exit (so101_arm.SO101).
+    --dry-run: the bus is read-only (SO101 dry_run); it reports the register writes a real run would make,
     prints every goal and sends nothing that changes a servo (no EEPROM write, no Goal_Position, no torque change)."""
     import robot
     import sim
+    from machinery import calibration, feetech, so101_arm, so101_emulator
     check_args(args)
     policy = make_policy(args)
-    emu = robot.EmulatedSO101() if args.port == "emulated" else None
+    emu = so101_emulator.EmulatedSO101() if args.port == "emulated" else None
     try:
-        cal = robot.DEFAULT_CALIBRATION if emu is not None else robot.load_calibration(args.calibration)
-    except robot.CalibrationError as e:
+        cal = calibration.DEFAULT_CALIBRATION if emu is not None else calibration.load_calibration(args.calibration)
+    except calibration.CalibrationError as e:
         refuse(f"eval.py robot: {e}")
     os.makedirs(os.path.dirname(os.path.abspath(args.out)), exist_ok=True)
     cams = open_cameras(args.cameras)
@@ -1149,7 +1150,7 @@ def cmd_robot(args, input_fn=input, print_fn=print):
     advance = emu.advance if emu is not None else None                         # emulator: simulated clock
     written = 0
     try:                                      # the arm session; SO101's exit switches torque off on any path
-        with robot.SO101(robot.FeetechBus(args.port if emu is None else emu), cal, dry_run=args.dry_run) as arm:
+        with so101_arm.SO101(robot.FeetechBus(args.port if emu is None else emu), cal, dry_run=args.dry_run) as arm:
             writes = arm.connect()
             if args.dry_run:                                                       # report; the bus is read-only
                 for sid, name, reg, now, want in writes:
@@ -1160,7 +1161,7 @@ def cmd_robot(args, input_fn=input, print_fn=print):
 
                 def dry_write(raw):
                     raw = send(raw)
-                    print_fn(f"    dry-run goal raw {raw.tolist()} (ids 1-6: {', '.join(robot.MOTOR_NAMES)})")
+                    print_fn(f"    dry-run goal raw {raw.tolist()} (ids 1-6: {', '.join(calibration.MOTOR_NAMES)})")
                     return raw
                 arm.write_goal_raw = dry_write
             ctl = robot.Controller(arm, robot.ControlConfig(fps=hz))
@@ -1203,7 +1204,7 @@ def cmd_robot(args, input_fn=input, print_fn=print):
                 except (KeyboardInterrupt, EOFError) as e:
                     print_fn(("operator input ended" if isinstance(e, EOFError) else "stopped by the operator") +
                              "; torque goes off, the trials scored so far are kept")
-    except (robot.BusError, robot.SafetyStop) as e:                           # one line, not a traceback
+    except (feetech.BusError, so101_arm.SafetyStop) as e:              # one line, not a traceback
         refuse(f"eval.py robot: the arm stopped ({e}); {written} trial(s) appended to {args.out}")
     finally:
         for c in cams.values():
@@ -1419,7 +1420,7 @@ def build_parser():
     s.set_defaults(func=cmd_sim)
 
     r.add_argument("--policy", default="ckpt", choices=("ckpt", "rest"), help="rest: hold the start pose (checks)")
-    r.add_argument("--port", required=True, help="serial device (/dev/ttyACM0...) or 'emulated' (robot.EmulatedSO101)")
+    r.add_argument("--port", required=True, help="serial device (/dev/ttyACM0...) or 'emulated' (EmulatedSO101)")
     r.add_argument("--calibration", help="LeRobot calibration JSON of the arm (robot.py calibrate)")
     r.add_argument("--cameras", nargs="+", default=["primary=fake", "wrist=fake"],
                    help="primary=/dev/videoN wrist=/dev/videoM (PyAV v4l2), or =fake for a test pattern")

@@ -1,7 +1,7 @@
 """sim.py -- a toy SO-101 tabletop world with the four thesis tasks (thesis Sec. 7.1, Table 1, Figs. 5-7): cameras,
 a numpy + pillow polygon renderer, rigid cubes, a position-based-dynamics cloth, scripted experts and automatic
 stage scoring into trial records (docs/conventions.md "Trial logs"). The arm is robot.py's: robot.Controller over
-robot.EmulatedSO101 (the real arm's packets) on a simulated clock. "facts Sn.n" is a section of docs/facts.md.
+EmulatedSO101 (the real arm's packets) on a simulated clock. "facts Sn.n" is a section of docs/facts.md.
 
 Run it:
     python sim.py demo --task pickplace-multicolor --out runs/sim_demo      # expert episode -> filmstrip PNG (~2 s)
@@ -67,6 +67,9 @@ import numpy as np
 from PIL import Image, ImageDraw
 
 import robot
+from machinery.calibration import DEFAULT_CALIBRATION
+from machinery.so101_arm import SO101
+from machinery.so101_emulator import EmulatedSO101
 
 # === 1. Tasks (thesis Table 1) and scene constants ===============================================================
 
@@ -430,8 +433,8 @@ class EmulatedArm:
     packets -> EmulatedSO101 (six STS3215 servos); advance(dt) moves the simulated servos."""
 
     def __init__(self, q0, control_hz):
-        self.emu = robot.EmulatedSO101(q=np.asarray(q0, dtype=np.float64), gripper_open=1.0)
-        self.so101 = robot.SO101(robot.FeetechBus(self.emu), robot.DEFAULT_CALIBRATION)
+        self.emu = EmulatedSO101(q=np.asarray(q0, dtype=np.float64), gripper_open=1.0)
+        self.so101 = SO101(robot.FeetechBus(self.emu), DEFAULT_CALIBRATION)
         self.so101.connect()
         self.ctl = robot.Controller(self.so101, robot.ControlConfig(fps=control_hz))
         self._cache = None
@@ -549,7 +552,7 @@ class World:
     after World(seed=s) / reset(seed=s) draws from rng([s, k]); image_size: side of both views in pixels;
     control_hz: control steps (one ee6d action, one controller tick) per simulated second; substeps: physics /
     servo substeps per control step; light: Light knobs; camera_jitter: std (m) of the primary camera's eye/target
-    jitter drawn at every reset (0 = off); driver: "emulated" (robot.Controller over robot.EmulatedSO101) or
+    jitter drawn at every reset (0 = off); driver: "emulated" (robot.Controller over EmulatedSO101) or
     "kinematic" (ideal servos, no bus; only for quick physics tests)."""
 
     def __init__(self, task, seed=0, image_size=128, control_hz=7.5, substeps=2, light=None, camera_jitter=0.0,

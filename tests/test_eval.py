@@ -545,6 +545,7 @@ def test_sim_cli_with_a_checkpoint_writes_jsonl_report_and_filmstrip(tmp_path, o
 
 def test_robot_dry_run_on_the_emulated_bus(tmp_path, one_thread):
     import robot
+    from machinery.calibration import MOTOR_IDS, MOTOR_NAMES
     ck = tiny_checkpoint(tmp_path / "ck")
     out = tmp_path / "robot.jsonl"
     answers = iter(["", "1", "0", "1",          # trial 0 of orange/blue-L: run, approach 1, grasp 0, wrong 0... (1)
@@ -563,12 +564,13 @@ def test_robot_dry_run_on_the_emulated_bus(tmp_path, one_thread):
     goals = [p for p in printed if "dry-run goal" in p]
     assert len(goals) == 2 * (15 + 15)          # 0.5 s at 30 Hz + 0.5 s back home, per trial
     assert emu.goal_log == []                   # nothing was sent: the arm never moved
-    ids = [robot.MOTOR_IDS[n] for n in robot.MOTOR_NAMES]
+    ids = [MOTOR_IDS[n] for n in MOTOR_NAMES]
     assert all(emu._get(i, "Torque_Enable") == 0 for i in ids)
 
 
 def test_robot_emulated_arm_moves_and_torque_is_off_after(tmp_path, one_thread):
     import robot
+    from machinery.calibration import MOTOR_IDS, MOTOR_NAMES
     answers = iter(["", "1", "1"])
     args = ev.build_parser().parse_args(["robot", "--policy", "rest", "--task", "pickplace-orange", "--port",
                                          "emulated", "--trials", "1", "--time-limit", "1", "--home-seconds", "1.5", "--out",
@@ -578,7 +580,7 @@ def test_robot_emulated_arm_moves_and_torque_is_off_after(tmp_path, one_thread):
     assert len(raws) > 0 and np.ptp(raws) > 50   # goals went over the bus and changed (the arm moved)
     q, _ = emu.true_joints()                     # the emulator powers on at robot.REST_Q; after the trial the
     assert np.allclose(robot.fk(q)[:3, 3], robot.fk(robot.REST_Q)[:3, 3], atol=0.01)   # arm is driven back there
-    assert all(emu._get(robot.MOTOR_IDS[n], "Torque_Enable") == 0 for n in robot.MOTOR_NAMES)
+    assert all(emu._get(MOTOR_IDS[n], "Torque_Enable") == 0 for n in MOTOR_NAMES)
     rec = json.loads((tmp_path / "r.jsonl").read_text())
     assert (rec["acquisition"], rec["drop"], rec["robot"]) == (1, 1, True)
     # quitting in the middle of scoring: nothing half-scored is written, the arm still drives home before torque off
@@ -587,7 +589,7 @@ def test_robot_emulated_arm_moves_and_torque_is_off_after(tmp_path, one_thread):
     assert len((tmp_path / "r.jsonl").read_text().splitlines()) == 1
     q, _ = emu.true_joints()
     assert np.allclose(robot.fk(q)[:3, 3], robot.fk(robot.REST_Q)[:3, 3], atol=0.01)
-    assert all(emu._get(robot.MOTOR_IDS[n], "Torque_Enable") == 0 for n in robot.MOTOR_NAMES)
+    assert all(emu._get(MOTOR_IDS[n], "Torque_Enable") == 0 for n in MOTOR_NAMES)
 
 
 def test_upsample_chunk_interpolates_poses_and_holds_the_gripper():

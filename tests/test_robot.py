@@ -1,5 +1,6 @@
-"""Tests for robot.py against independent references: the protocol test vectors of facts S1.4 (several are
-Feetech's own examples), the URDF assets/so101/so101_new_calib_nomesh.urdf, Feetech's STS3215 memory table V3.6
+"""Tests for robot.py and its machinery (machinery/feetech.py, calibration.py, so101_arm.py, so101_emulator.py,
+so101_cli.py) against independent references: the protocol test vectors of facts S1.4 (several are Feetech's own
+examples), the URDF assets/so101/so101_new_calib_nomesh.urdf, Feetech's STS3215 memory table V3.6
 (tests/fixtures/so101/sts3215_memory_table_feetech_v3.6.csv), the FK fixture tests/fixtures/so101_fk_public.json
 (numpy URDF FK cross-checked with ikpy/placo, facts S4.1), the LeRobot calibration file format of facts S2.4, and
 hand computations (sign-magnitude, LeRobot normalisation, speed limits). "facts Sn.n" means a section of
@@ -15,9 +16,12 @@ import numpy as np
 import pytest
 
 import robot
-from robot import (BusError, CalibrationError, Controller, ControlConfig, DEFAULT_CALIBRATION, EmulatedSO101,
-                   FeetechBus, JOINT_LIMITS_RAD, JOINT_NAMES, MOTOR_IDS, MOTOR_NAMES, MotorCalibration, REST_Q,
-                   SO101, SafetyStop, fk, ik, pose_to_ee6d)
+from machinery import calibration, feetech, so101_emulator
+from machinery.calibration import CalibrationError, DEFAULT_CALIBRATION, MOTOR_IDS, MOTOR_NAMES, MotorCalibration
+from machinery.feetech import BusError
+from machinery.so101_arm import SO101, SafetyStop
+from machinery.so101_emulator import EmulatedSO101
+from robot import Controller, ControlConfig, FeetechBus, JOINT_LIMITS_RAD, JOINT_NAMES, REST_Q, fk, ik, pose_to_ee6d
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 from conftest import ASSETS, FIXTURES  # noqa: E402
@@ -29,58 +33,58 @@ H = bytes.fromhex
 # ---------------------------------------------------------------------------------------------------
 
 def test_packet_vectors_of_the_protocol_manual():
-    enc = robot.encode_value
-    assert robot.ping_packet(1) == H("FFFF010201FB")
-    assert robot.read_packet(1, 56, 2) == H("FFFF0104023802BE")
-    assert robot.read_packet(1, 56, 15) == H("FFFF0104023 80FB1".replace(" ", ""))
-    assert robot.write_packet(1, 40, enc("Torque_Enable", 1)) == H("FFFF0104032801CE")
-    assert robot.write_packet(1, 55, enc("Lock", 0)) == H("FFFF0104033700C0")
-    assert robot.write_packet(0xFE, 55, enc("Lock", 0)) == H("FFFFFE04033700C3")
-    assert robot.write_packet(1, 42, enc("Goal_Position", 2048)) == H("FFFF010503 2A0008C4".replace(" ", ""))
-    assert robot.write_packet(1, 31, enc("Homing_Offset", -100)) == H("FFFF0105031F64086B")
+    enc = feetech.encode_value
+    assert feetech.ping_packet(1) == H("FFFF010201FB")
+    assert feetech.read_packet(1, 56, 2) == H("FFFF0104023802BE")
+    assert feetech.read_packet(1, 56, 15) == H("FFFF0104023 80FB1".replace(" ", ""))
+    assert feetech.write_packet(1, 40, enc("Torque_Enable", 1)) == H("FFFF0104032801CE")
+    assert feetech.write_packet(1, 55, enc("Lock", 0)) == H("FFFF0104033700C0")
+    assert feetech.write_packet(0xFE, 55, enc("Lock", 0)) == H("FFFFFE04033700C3")
+    assert feetech.write_packet(1, 42, enc("Goal_Position", 2048)) == H("FFFF010503 2A0008C4".replace(" ", ""))
+    assert feetech.write_packet(1, 31, enc("Homing_Offset", -100)) == H("FFFF0105031F64086B")
     blk = enc("Goal_Position", 2048) + enc("Goal_Time", 0) + enc("Goal_Velocity", 1000)
-    assert robot.write_packet(1, 0x2A, blk) == H("FFFF0109032A00080000E803D5")           # manual ex. 4
+    assert feetech.write_packet(1, 0x2A, blk) == H("FFFF0109032A00080000E803D5")           # manual ex. 4
     blk = enc("Acceleration", 50) + enc("Goal_Position", 1000) + enc("Goal_Time", 0) + enc("Goal_Velocity", 1000)
-    assert robot.write_packet(1, 0x29, blk) == H("FFFF010A032932E8030000E803C0")         # memory table sheet 2
-    assert robot.sync_read_packet(56, 2, [1, 2, 3, 4, 5, 6]) == H("FFFFFE0A823802010203040506 26".replace(" ", ""))
+    assert feetech.write_packet(1, 0x29, blk) == H("FFFF010A032932E8030000E803C0")         # memory table sheet 2
+    assert feetech.sync_read_packet(56, 2, [1, 2, 3, 4, 5, 6]) == H("FFFFFE0A823802010203040506 26".replace(" ", ""))
     goals = dict(zip(range(1, 7), (2048, 2100, 1900, 2048, 3000, 1500)))
-    pkt = robot.sync_write_packet(42, 2, {i: enc("Goal_Position", v) for i, v in goals.items()})
+    pkt = feetech.sync_write_packet(42, 2, {i: enc("Goal_Position", v) for i, v in goals.items()})
     assert pkt == H("FFFFFE16832A02010008023408036C07040008" "05B80B06DC05C4")
     blk = H("00080000E803")
-    pkt = robot.sync_write_packet(0x2A, 6, {i: blk for i in (1, 2, 3, 4)})            # manual ex. 7 (ends given)
+    pkt = feetech.sync_write_packet(0x2A, 6, {i: blk for i in (1, 2, 3, 4)})            # manual ex. 7 (ends given)
     assert pkt[:14] == H("FFFFFE20832A06010008 0000E803".replace(" ", "")) and pkt[-8:] == H("04000800 00E80358".replace(" ", ""))
     assert len(pkt) == 0x20 + 4
-    assert robot.action_packet() == H("FFFFFE0205FA")                                   # manual ex. 6
+    assert feetech.action_packet() == H("FFFFFE0205FA")                                   # manual ex. 6
 
 
 def test_status_replies_and_sign_magnitude():
-    (kind, sid, err, params), = robot.scan_status(H("FFFF01040018 05DD".replace(" ", "")))
-    assert (kind, sid, err) == ("ok", 1, 0) and robot.decode_value("Present_Position", params) == 1304
-    assert robot.scan_status(H("FFFF01020 0FC".replace(" ", ""))) == [("ok", 1, 0, b"")]
+    (kind, sid, err, params), = feetech.scan_status(H("FFFF01040018 05DD".replace(" ", "")))
+    assert (kind, sid, err) == ("ok", 1, 0) and feetech.decode_value("Present_Position", params) == 1304
+    assert feetech.scan_status(H("FFFF01020 0FC".replace(" ", ""))) == [("ok", 1, 0, b"")]
     # sign-magnitude registers (facts S1.5 examples)
-    assert robot.decode_value("Present_Position", (0x8064).to_bytes(2, "little")) == -100
-    assert robot.decode_value("Present_Load", (0x0432).to_bytes(2, "little")) == -50
-    assert robot.encode_value("Homing_Offset", -2047) == (0x0FFF).to_bytes(2, "little")
-    assert robot.encode_value("Goal_Position", -5) == (0x8005).to_bytes(2, "little")
+    assert feetech.decode_value("Present_Position", (0x8064).to_bytes(2, "little")) == -100
+    assert feetech.decode_value("Present_Load", (0x0432).to_bytes(2, "little")) == -50
+    assert feetech.encode_value("Homing_Offset", -2047) == (0x0FFF).to_bytes(2, "little")
+    assert feetech.encode_value("Goal_Position", -5) == (0x8005).to_bytes(2, "little")
     for reg, bad in (("Homing_Offset", 2048), ("Homing_Offset", -2048), ("Goal_Position", 40000), ("Lock", 2)):
         with pytest.raises(ValueError, match=reg):
-            robot.encode_value(reg, bad)
-    assert robot.decode_error(0x21) == ["input voltage error", "overload"]
+            feetech.encode_value(reg, bad)
+    assert feetech.decode_error(0x21) == ["input voltage error", "overload"]
 
 
 def test_scan_status_resync_garbage_checksum_truncated():
-    good1, good2 = H("FFFF0104001805DD"), robot.instruction_packet(2, 0, b"\x10\x00")  # status of id 2
-    bad = bytearray(robot.instruction_packet(3, 0, b"\x20\x00"))
+    good1, good2 = H("FFFF0104001805DD"), feetech.instruction_packet(2, 0, b"\x10\x00")  # status of id 2
+    bad = bytearray(feetech.instruction_packet(3, 0, b"\x20\x00"))
     bad[-1] ^= 0x55
     stream = H("00FF13FFFFFF") + good1 + bytes(bad) + H("FFFFFF") + good2 + good1[:5]
-    out = robot.scan_status(stream)
+    out = feetech.scan_status(stream)
     kinds = [(k, i) for k, i, _, _ in out]
     assert ("ok", 1) in kinds and ("checksum", 3) in kinds and ("ok", 2) in kinds
     assert kinds[-1] == ("truncated", 1)
     assert [p for k, i, _, p in out if k == "ok" and i == 2] == [b"\x10\x00"]
     # ERR > 0x7F and LEN > 250 are not status packets: skipped, then resync finds the real one
-    assert robot.scan_status(H("FFFF0104FF") + good1)[0][:2] == ("ok", 1)
-    assert robot.scan_status(H("FFFF01FB00") + good1)[0][:2] == ("ok", 1)
+    assert feetech.scan_status(H("FFFF0104FF") + good1)[0][:2] == ("ok", 1)
+    assert feetech.scan_status(H("FFFF01FB00") + good1)[0][:2] == ("ok", 1)
 
 
 def test_control_table_matches_feetech_csv():
@@ -90,7 +94,7 @@ def test_control_table_matches_feetech_csv():
         for r in csv.DictReader(f):
             rows[int(r["addr_dec"])] = r
     checked = 0
-    for name, (addr, n, sign, access, lo, hi, default) in robot.CONTROL_TABLE.items():
+    for name, (addr, n, sign, access, lo, hi, default) in feetech.CONTROL_TABLE.items():
         if name == "Model_Number":                                     # two 1-byte rows in Feetech's table
             assert int(rows[3]["initial"]) + 256 * int(rows[4]["initial"]) == default == 777
             continue
@@ -134,7 +138,7 @@ class ScriptedPort:
 
 def _status(sid, data=b"", err=0):
     body = bytes([sid, len(data) + 2, err]) + data
-    return b"\xff\xff" + body + bytes([robot.checksum(body)])
+    return b"\xff\xff" + body + bytes([feetech.checksum(body)])
 
 
 def test_bus_read_with_garbage_retry_and_error_names():
@@ -158,7 +162,7 @@ def test_bus_read_with_garbage_retry_and_error_names():
         bus.read(5, "Present_Position")
     # overload bit reported separately from communication
     bus = FeetechBus(ScriptedPort([_status(6, b"\x00\x08", err=0x20)]))
-    assert bus.read(6, "Present_Position") == 2048 and robot.decode_error(bus.errors[6]) == ["overload"]
+    assert bus.read(6, "Present_Position") == 2048 and feetech.decode_error(bus.errors[6]) == ["overload"]
 
 
 def test_sync_read_parses_each_id_and_retries_only_failed():
@@ -171,7 +175,7 @@ def test_sync_read_parses_each_id_and_retries_only_failed():
     bus = FeetechBus(port)
     vals = bus.sync_read("Present_Position", [1, 2, 3, 4, 5, 6])
     assert vals == {1: 100, 2: 200, 3: 300, 4: 400, 5: 500, 6: 600}
-    assert port.sent[1] == robot.sync_read_packet(56, 2, [3, 5])                  # only the failed ids again
+    assert port.sent[1] == feetech.sync_read_packet(56, 2, [3, 5])                  # only the failed ids again
     port = ScriptedPort([first] + [b""] * 5)
     with pytest.raises(BusError) as ei:
         FeetechBus(port).sync_read("Present_Position", [1, 2, 3, 4, 5, 6])
@@ -319,51 +323,51 @@ def test_calibration_json_lerobot_file_and_round_trip(tmp_path):
     path.parent.mkdir()
     text = json.dumps(LEROBOT_FILE, indent=4)                           # draccus dump(..., indent=4)
     path.write_text(text)
-    cal = robot.load_calibration(str(path))
+    cal = calibration.load_calibration(str(path))
     assert list(cal) == list(LEROBOT_FILE)
     for name, v in LEROBOT_FILE.items():
         assert cal[name] == MotorCalibration(**v)
     out = tmp_path / "copy.json"
-    robot.save_calibration(cal, str(out))
+    calibration.save_calibration(cal, str(out))
     assert json.loads(out.read_text()) == LEROBOT_FILE and out.read_text() == text
-    assert robot.load_calibration(str(out)) == cal
+    assert calibration.load_calibration(str(out)) == cal
     bad = dict(LEROBOT_FILE, elbow_flex=dict(LEROBOT_FILE["elbow_flex"], range_min=3500))
     path.write_text(json.dumps(bad))
     with pytest.raises(CalibrationError, match="elbow_flex range 3500..3122"):
-        robot.load_calibration(str(path))
+        calibration.load_calibration(str(path))
     path.write_text(json.dumps({"gripper": {"id": 6}}))
     with pytest.raises(CalibrationError, match="gripper"):
-        robot.load_calibration(str(path))
+        calibration.load_calibration(str(path))
 
 
 def test_lerobot_normalisation_hand_values():
     c = MotorCalibration(1, 0, 0, 1000, 3000)                            # mid 2000
-    assert robot.raw_to_deg(2000 + 4095 / 4, c) == pytest.approx(90.0)  # divisor 4095 (LeRobot quirk)
-    assert robot.raw_to_deg(3000, c) == pytest.approx(1000 * 360 / 4095)
-    assert int(robot.deg_to_raw(90.0, c)) == 3023                        # 1023.75 + 2000 truncated
-    assert int(robot.deg_to_raw(-90.0, c)) == 976                        # -1023.75 + 2000 = 976.25 -> 976
+    assert calibration.raw_to_deg(2000 + 4095 / 4, c) == pytest.approx(90.0)  # divisor 4095 (LeRobot quirk)
+    assert calibration.raw_to_deg(3000, c) == pytest.approx(1000 * 360 / 4095)
+    assert int(calibration.deg_to_raw(90.0, c)) == 3023                        # 1023.75 + 2000 truncated
+    assert int(calibration.deg_to_raw(-90.0, c)) == 976                        # -1023.75 + 2000 = 976.25 -> 976
     g = MotorCalibration(6, 0, 0, 1868, 2625)
-    assert robot.raw_to_range100(1868, g) == 0 and robot.raw_to_range100(2625, g) == 100
-    assert robot.raw_to_range100(5000, g) == 100                         # clamped
-    assert int(robot.range100_to_raw(50, g)) == 2246                     # 1868 + 378.5 truncated
+    assert calibration.raw_to_range100(1868, g) == 0 and calibration.raw_to_range100(2625, g) == 100
+    assert calibration.raw_to_range100(5000, g) == 100                         # clamped
+    assert int(calibration.range100_to_raw(50, g)) == 2246                     # 1868 + 378.5 truncated
     # URDF radians = deg2rad(LeRobot degrees)
     cal = {n: MotorCalibration(**v) for n, v in LEROBOT_FILE.items()}
     raw = np.array([2078, 2113, 2004, 1858, 2039, 2625])                 # mids (elbow mid is 2004.5), jaw open
-    q, g_open = robot.raw_to_joints(raw, cal)
+    q, g_open = calibration.raw_to_joints(raw, cal)
     np.testing.assert_allclose(q, [0, 0, math.radians(-0.5 * 360 / 4095), 0, 0], atol=1e-12)
     assert g_open == 1.0
-    assert robot.half_turn_homing(4090) == 2043 and robot.half_turn_homing(10) == -2037
-    assert robot.half_turn_homing(2047) == 0 and -2047 <= robot.half_turn_homing(4095) <= 2047
+    assert calibration.half_turn_homing(4090) == 2043 and calibration.half_turn_homing(10) == -2037
+    assert calibration.half_turn_homing(2047) == 0 and -2047 <= calibration.half_turn_homing(4095) <= 2047
 
 
 def test_sweep_range_across_the_seam():
     # readings cross 4095 -> 0 during the sweep: unwrapped 4000..4196 (196 steps), not LeRobot's (10, 4090)
-    h, lo, hi = robot.sweep_range([4000, 4090, 10, 100, 4050], homing_offset=100)
+    h, lo, hi = calibration.sweep_range([4000, 4090, 10, 100, 4050], homing_offset=100)
     assert hi - lo == 196 and 0 <= lo and hi <= 4095 and (lo + hi) // 2 == 2047
-    assert h == robot.half_turn_homing(100 + (4000 + 4196) // 2 - 2047 + 2047)
-    assert robot.sweep_range([1500, 2047, 2600], 5) == (5, 1500, 2600)
+    assert h == calibration.half_turn_homing(100 + (4000 + 4196) // 2 - 2047 + 2047)
+    assert calibration.sweep_range([1500, 2047, 2600], 5) == (5, 1500, 2600)
     with pytest.raises(CalibrationError, match="full turn"):
-        robot.sweep_range(list(range(0, 4096 * 2, 1000)), 0)
+        calibration.sweep_range(list(range(0, 4096 * 2, 1000)), 0)
 
 
 def test_interactive_calibration_on_emulator():
@@ -431,7 +435,7 @@ def test_connect_configures_like_lerobot_and_checks_voltage():
     # an overloaded gripper at connect: ServoError naming the servo and the fault, torque stays off
     emu = EmulatedSO101(error_bits={6: 0x20})
     arm = SO101(FeetechBus(emu), DEFAULT_CALIBRATION)
-    with pytest.raises(robot.ServoError, match=r"servo 6 \(gripper\) reports overload"):
+    with pytest.raises(feetech.ServoError, match=r"servo 6 \(gripper\) reports overload"):
         arm.connect()
     assert all(arm.bus.read(i, "Torque_Enable") == 0 for i in arm.ids)
 
@@ -471,8 +475,8 @@ def _trajectory(n):
 
 
 def test_controller_1000_ticks_with_faulty_bus():
-    """Issue 14's bar: 5 % dropped + 5 % corrupted replies (seeded) for 1,000 ticks, and every goal the servos ever
-    received -- from connect on -- lies inside the calibrated range."""
+    """README "Safety and failure behaviour": 5 % dropped + 5 % corrupted replies (seeded) for 1,000 ticks, and
+    every goal the servos ever received -- from connect on -- lies inside the calibrated range."""
     emu, arm = _connected(seed=3, drop=0.05, corrupt=0.05)
     ctl = Controller(arm, ControlConfig())
     Q = _trajectory(1000)
@@ -588,8 +592,8 @@ def test_bus_survives_garbage_and_delayed_replies():
 
 
 # ---------------------------------------------------------------------------------------------------
-# faults and bad input (issue 14): dry run, outlier targets, interrupted disconnect, torque-on clamp, bad
-# calibration files, echoing adapters, non-finite actions
+# faults and bad input (README "Safety and failure behaviour"): dry run, outlier targets, interrupted disconnect,
+# torque-on clamp, bad calibration files, echoing adapters, non-finite actions
 # ---------------------------------------------------------------------------------------------------
 
 CHANGING = {0x03: "WRITE", 0x04: "REG_WRITE", 0x05: "ACTION", 0x06: "RESET", 0x83: "SYNC_WRITE"}  # facts S1.3
@@ -657,7 +661,7 @@ def test_eval_robot_dry_run_reports_and_never_writes(tmp_path, monkeypatch, caps
     def emulated_arm_with_other_registers():
         ports.append(RecordingPort(EmulatedSO101(calibration=_other_calibration())))
         return ports[-1]
-    monkeypatch.setattr(robot, "EmulatedSO101", emulated_arm_with_other_registers)
+    monkeypatch.setattr(so101_emulator, "EmulatedSO101", emulated_arm_with_other_registers)
     answers = iter(["", "1", "1"])
     printed = []
     args = ev.build_parser().parse_args(["robot", "--policy", "rest", "--task", "pickplace-orange", "--port",
@@ -760,7 +764,7 @@ def test_calibration_file_with_a_bad_value_is_one_clear_error(tmp_path, value):
     path = tmp_path / "cal.json"
     path.write_text(json.dumps(bad))                                     # NaN is written as the token NaN
     with pytest.raises(CalibrationError) as ei:
-        robot.load_calibration(str(path))
+        calibration.load_calibration(str(path))
     msg = str(ei.value)
     assert "wrist_flex.homing_offset" in msg and "integer" in msg and str(path) in msg and "\n" not in msg
 
@@ -863,7 +867,8 @@ def test_eval_robot_refusals_are_one_line(tmp_path, monkeypatch, capsys):
     assert not (tmp_path / "r.jsonl").exists() or (tmp_path / "r.jsonl").read_text() == ""
     # a policy that emits NaN: the controller refuses the chunk, the session ends with one line, torque is off
     ports = []
-    monkeypatch.setattr(robot, "EmulatedSO101", lambda: ports.append(RecordingPort(EmulatedSO101())) or ports[-1])
+    monkeypatch.setattr(so101_emulator, "EmulatedSO101",
+                        lambda: ports.append(RecordingPort(EmulatedSO101())) or ports[-1])
     monkeypatch.setattr(ev.RestPolicy, "act", lambda self, worlds, obs: np.full((1, 30, 20), np.nan))
     with pytest.raises(SystemExit) as ei:
         ev.cmd_robot(ev.build_parser().parse_args(base + ["--port", "emulated"]), input_fn=lambda p: "",
