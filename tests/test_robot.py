@@ -218,6 +218,33 @@ def test_fk_matches_every_fixture_sample():
         fk([0, 0, 0])
 
 
+def test_fast_form_equals_the_plain_chain_and_jacobian():
+    """fk_chain and _fast_jacobian (the IK solver's fast form) against joint_frames and jacobian (the plain chain
+    T_i = T_{i-1} origin_i R_z(q_i) and the cross-product columns) on 200 random joint vectors within the limits."""
+    Q = np.random.default_rng(7).uniform(JOINT_LIMITS_RAD[:, 0], JOINT_LIMITS_RAD[:, 1], (200, 5))
+    T_fast, z_fast, o_fast = robot.fk_chain(Q)
+    frames, T_plain = robot.joint_frames(Q)
+    np.testing.assert_allclose(T_fast, T_plain, atol=1e-12, rtol=0)
+    np.testing.assert_allclose(z_fast, np.stack([F[:, :3, 2] for F in frames], 1), atol=1e-12, rtol=0)
+    np.testing.assert_allclose(o_fast, np.stack([F[:, :3, 3] for F in frames], 1), atol=1e-12, rtol=0)
+    for q in Q:
+        T, z, o = robot.fk_chain(q)
+        np.testing.assert_allclose(robot._fast_jacobian(z, T[:3, 3] - o, 0.1), robot.jacobian(q, 0.1),
+                                   atol=1e-12, rtol=0)
+
+
+def test_jacobian_is_the_derivative_of_fk():
+    """Column i of J: J_v = d p_ee / d q_i and J_w = the angular velocity of R_ee, from central differences of fk."""
+    q = REST_Q + np.array([0.3, -0.2, 0.1, 0.2, -0.4])
+    J, R, h = robot.jacobian(q), fk(q)[:3, :3], 1e-6
+    for i in range(5):
+        step = h * np.eye(5)[i]
+        T_plus, T_minus = fk(q + step), fk(q - step)
+        np.testing.assert_allclose((T_plus[:3, 3] - T_minus[:3, 3]) / (2 * h), J[:3, i], atol=1e-8)
+        W = (T_plus[:3, :3] - T_minus[:3, :3]) / (2 * h) @ R.T             # dR/dq_i R^T = skew(J_w)
+        np.testing.assert_allclose([W[2, 1], W[0, 2], W[1, 0]], J[3:, i], atol=1e-8)
+
+
 def test_rot6d_convention_and_gram_schmidt():
     R = np.array([[0.0, -1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, 1.0]])          # Rz(90 deg)
     np.testing.assert_array_equal(robot.matrix_to_rot6d(R), [0, -1, 1, 0, 0, 0])  # [r00 r01 r10 r11 r20 r21]
@@ -316,6 +343,17 @@ LEROBOT_FILE = {  # facts S2.4, a real LeRobot so_follower calibration
     "wrist_roll": {"id": 5, "drive_mode": 0, "homing_offset": -221, "range_min": 1028, "range_max": 3050},
     "gripper": {"id": 6, "drive_mode": 0, "homing_offset": 1324, "range_min": 1868, "range_max": 2625},
 }
+
+
+def test_machinery_arm_facts_agree_with_the_urdf():
+    """The motors are the URDF's five joints then the gripper; the default calibration's first four ranges are the
+    widest symmetric ones around 2047 inside the URDF limits (LeRobot degrees: 360 / 4095 per step); the emulator
+    powers on at REST_Q."""
+    assert MOTOR_NAMES == JOINT_NAMES + ["gripper"] and list(DEFAULT_CALIBRATION) == MOTOR_NAMES
+    for name, (lo, hi) in zip(JOINT_NAMES[:4], np.degrees(JOINT_LIMITS_RAD[:4])):
+        k = math.floor(min(-lo, hi) * 4095 / 360.0)
+        assert (DEFAULT_CALIBRATION[name].range_min, DEFAULT_CALIBRATION[name].range_max) == (2047 - k, 2047 + k)
+    np.testing.assert_array_equal(so101_emulator.POWER_ON_Q, REST_Q)
 
 
 def test_calibration_json_lerobot_file_and_round_trip(tmp_path):
