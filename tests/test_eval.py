@@ -343,13 +343,19 @@ def seeded(model, seed, target_ids, grasps):
              "target_id": t, "grasp": g, "placement": t} for i, (t, g) in enumerate(zip(target_ids, grasps))]
 
 
+def boot_part(d):
+    """The bootstrap's part of a comparison (the seed-level t interval beside it: tests/test_study_stats.py)."""
+    return {k: d[k] for k in ("diff", "ci95", "excludes_0")}
+
+
 def test_bootstrap_identical_variants_straddle_zero():
     ctrl = [r for s in range(3) for r in seeded("control", s, [1, 0, 1, 0] * 10, [1, 0, 0.5, 0] * 10)]
     same = [dict(r, model="same") for r in ctrl]
     b = study_stats.bootstrap_vs_control(ctrl + same, "control", ev.SPEC)["same"]
     assert (b["seeds"], b["trials"], b["paired"]) == (3, 120, True)
     for m in ("target_id", "grasp", "grasp_given_id", "final_placement"):    # paired: every replicate draws the
-        assert b[m] == dict(diff=0.0, ci95=[0.0, 0.0], excludes_0=False), (m, b[m])   # same trials of both
+        assert boot_part(b[m]) == dict(diff=0.0, ci95=[0.0, 0.0], excludes_0=False), (m, b[m])   # same trials
+        assert b[m]["t95"] == [0.0, 0.0] and not b[m]["significant"]
     # the same scores under other trial numbers: no pairing, so the two are drawn apart and the interval opens
     apart = [dict(r, trial=r["trial"] + 1000) for r in same]
     u = study_stats.bootstrap_vs_control(ctrl + apart, "control", ev.SPEC)["same"]
@@ -407,8 +413,9 @@ def test_bootstrap_refuses_a_task_without_grasp_and_leaves_undefined_ratios_none
         study_stats.bootstrap_vs_control(orange, "control", ev.SPEC)
     never = seeded("control", 0, [0] * 10, [0] * 10) + seeded("v", 0, [1] * 10, [1] * 10)   # control: 0/0 IDs
     b = study_stats.bootstrap_vs_control(never, "control", ev.SPEC)["v"]
-    assert b["grasp_given_id"] == dict(diff=None, ci95=None, excludes_0=False)
-    assert b["target_id"] == dict(diff=1.0, ci95=[1.0, 1.0], excludes_0=True)
+    assert boot_part(b["grasp_given_id"]) == dict(diff=None, ci95=None, excludes_0=False)
+    assert boot_part(b["target_id"]) == dict(diff=1.0, ci95=[1.0, 1.0], excludes_0=True)
+    assert b["target_id"]["t95"] is None and not b["target_id"]["significant"]    # one seed: no interval over seeds
 
 
 # ---------------------------------------------------------------- closed loop in the toy world (sim.py)
