@@ -7,9 +7,9 @@ facts L1.1-L1.8; pyarrow and av are optional extras) -> `open_dataset(dir)` -> e
 `make_loaders`. Side branches: LeRobot v3.0 export, a PNG contact sheet.
 
 Run it:
-  python data.py generate --task cloth-corner-box --preset tiny --out data_cache/ccb   # toy world, tiny CPU run
+  python data.py generate --task cloth-corner-box --preset tiny --out data_cache/ccb   # toy world: recipe.py's size
   python data.py generate --task pickplace-orange --preset full --out data_cache/ppo   # Table 1 episode counts
-  python data.py generate --task pickplace-multicolor --preset tiny --out data_cache/ppm --counterparts
+  python data.py generate --task pickplace-multicolor --preset tiny --out data_cache/ppm
                                                       # each scene twice, naming each cube once (as reproduce.py)
   python data.py generate ... --write-lerobot DIR2    # also save it as a LeRobot v3.0 folder
   python data.py info DIR [--json]                    # format, episodes, frames, fps, tasks, features
@@ -49,6 +49,8 @@ import sys
 from dataclasses import dataclass, asdict, replace
 
 import numpy as np
+
+import recipe
 
 # === 1. Errors, optional extras, small readers =======================================================================
 
@@ -173,7 +175,9 @@ class ToyConfig:
 
     @staticmethod
     def preset(name):
-        presets = {"tiny": ToyConfig(scale=0.04, image_size=64),   # 8/7/3/2 episodes, 64 px: CPU minutes
+        # tiny: 64 px; `generate --preset tiny` records recipe.py's episodes per task (the data behind the README's
+        # Results), and its 4% of Table 1 only counts for a caller of generate() that gives no episode count
+        presets = {"tiny": ToyConfig(scale=0.04, image_size=64),
                    "small": ToyConfig(scale=0.25, image_size=128), "full": ToyConfig(scale=1.0, image_size=224)}
         if name not in presets:
             raise ValueError(f"unknown toy preset {name!r}; use one of {list(presets)}")
@@ -380,6 +384,11 @@ class ToyFolder:
 
     def describe(self):
         return dict(_describe(self), annotations=self.info.get("annotations", []))
+
+
+def toy_task(path):
+    """The toy-world task a dataset folder holds (its index.json, written by generate); None for any other folder."""
+    return ToyFolder(path).info.get("task") if path and os.path.isfile(os.path.join(path, "index.json")) else None
 
 
 # === 3. LeRobot folders, v2.1 and v3.0 (facts L1.2, L1.3); videos decoded with PyAV, LeRobot's tolerance (1e-4 s) ====
@@ -1101,15 +1110,24 @@ def _positive(kind, lo):
     return parse
 
 
-def run_generate(a):
-    cfg = replace(ToyConfig.preset(a.preset), seed=a.seed, keep_failures=a.keep_failures, counterparts=a.counterparts)
+def generate_settings(a):
+    """`generate`'s flags -> (episodes, ToyConfig): the preset's, at tiny recipe.py's episodes and counterparts for
+    the task (the data behind the README's Results), each flag given overriding them."""
+    tiny = recipe.DATA.get(a.task, {}) if a.preset == "tiny" else {}
+    counterparts = tiny.get("counterparts", False) if a.counterparts is None else a.counterparts
+    cfg = replace(ToyConfig.preset(a.preset), seed=a.seed, keep_failures=a.keep_failures, counterparts=counterparts)
     cfg.scale, cfg.image_size = a.scale or cfg.scale, a.image_size or cfg.image_size   # both > 0 when given
+    return a.episodes or (None if a.scale else tiny.get("episodes")), cfg
+
+
+def run_generate(a):
+    episodes, cfg = generate_settings(a)
     if a.write_lerobot and os.path.exists(a.write_lerobot):  # check before hours of generation, not after
         raise DatasetError(f"{a.write_lerobot} already exists; choose a new --write-lerobot folder")
     if os.path.isdir(a.out) and os.listdir(a.out) and not os.path.exists(os.path.join(a.out, "index.json")):
         raise DatasetError(f"{a.out} is a non-empty folder that is not a toy dataset; choose a new or empty --out "
                            f"(nothing was changed)")
-    out = generate(a.task, a.out, a.episodes, cfg, progress=not a.no_progress)
+    out = generate(a.task, a.out, episodes, cfg, progress=not a.no_progress)
     d = open_dataset(out).describe()
     print(f"{out}: {d['episodes']} episodes, {d['frames']} frames at {d['fps']:g} Hz")
     if a.write_lerobot:
@@ -1124,14 +1142,16 @@ def main(argv=None):
     p.add_argument("--task", required=True, help="one of the four thesis tasks (sim.TASKS)")
     p.add_argument("--out", required=True, help="output folder (a partial folder of the same task is resumed)")
     p.add_argument("--preset", default="tiny", choices=["tiny", "small", "full"],
-                   help="tiny: 4%% of Table 1's episodes at 64 px, small: 25%% at 128 px, full: 100%% at 224 px")
+                   help="tiny: recipe.py's episodes per task (the README's Results) at 64 px, small: 25%% of Table "
+                   "1's at 128 px, full: 100%% at 224 px")
     p.add_argument("--episodes", type=_positive(int, 1), default=None, help="exact episode count (overrides --scale)")
     p.add_argument("--scale", type=_positive(float, 1e-6), default=None, help="fraction of Table 1's episode count")
     p.add_argument("--image-size", type=_positive(int, 16), default=None, help="render size in pixels (square)")
     p.add_argument("--seed", type=_positive(int, 0), default=0, help="base seed; episode i uses seed*100000+i")
     p.add_argument("--keep-failures", action="store_true", help="keep demonstrations the expert failed")
-    p.add_argument("--counterparts", action="store_true",
-                   help="multicolour: each scene twice, naming each cube once; the colour word is the only side cue")
+    p.add_argument("--counterparts", action=argparse.BooleanOptionalAction, default=None,
+                   help="multicolour: each scene twice, naming each cube once; the colour word is the only side cue "
+                   "(default: recipe.py's at --preset tiny, on for the multicolour task; else off)")
     p.add_argument("--write-lerobot", default=None, metavar="DIR", help="also save as a LeRobot v3.0 folder")
     p.add_argument("--no-progress", action="store_true", help="no tqdm bar")
     for name, what in (("info", "describe a dataset folder"), ("frame", "show one raw frame by its global index")):

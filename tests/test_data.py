@@ -152,7 +152,7 @@ def _poison(dst, key, row, value):
 
 
 def test_non_finite_state_or_action_is_refused_before_statistics(tmp_path, capsys):
-    # issue 14 item 2: one NaN in observation.state gave NaN statistics and NaN training, exit code 0
+    # one NaN in observation.state gave NaN statistics and NaN training, exit code 0
     dst = _copy_fixture(tmp_path)
     _poison(dst, "observation.state", 24 + 7, np.nan)                          # episode 1 (24 frames before), frame 7
     with pytest.raises(data.DatasetError, match=r"'observation.state' .*nan.* episode 1, frame 7"):
@@ -160,7 +160,7 @@ def test_non_finite_state_or_action_is_refused_before_statistics(tmp_path, capsy
     assert data.main(["batch", str(dst)]) == 2
     err = capsys.readouterr().err
     assert "episode 1, frame 7" in err and err.count("\n") == 1
-    # frame --json still shows the stored frame, as valid JSON: NaN becomes null (issue 14 item 9)
+    # frame --json still shows the stored frame, as valid JSON: NaN becomes null
     assert data.main(["frame", str(dst), "31", "--json"]) == 0
     d = json.loads(capsys.readouterr().out, parse_constant=lambda c: pytest.fail(f"bare {c} in frame --json"))
     assert d["observation.state"][1] is None and d["observation.state"][0] == fixture_state(1, 7, 30)[0]
@@ -593,7 +593,7 @@ def test_counterpart_demonstrations_share_the_scene_and_name_the_other_cube(tmp_
         assert close > 0 and np.sign(arr["observation.ee6d"][close, 1]) == (-1 if ep["layout"]["side"] == "L" else 1)
     # another setting cannot resume this folder; another task cannot have counterparts; nothing is written
     assert data.main(["generate", "--task", "pickplace-multicolor", "--out", out, "--no-progress",
-                      "--episodes", "4"]) == 2
+                      "--episodes", "4", "--no-counterparts"]) == 2
     assert "counterparts" in capsys.readouterr().err and len(data.open_dataset(out).episodes) == 3
     assert data.main(["generate", "--task", "pickplace-orange", "--out", str(tmp_path / "ppo"), "--no-progress",
                       "--counterparts"]) == 2

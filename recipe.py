@@ -1,0 +1,70 @@
+"""The tiny recipe: the numbers behind the README's Results (the toy world on a 2-core CPU), in one place.
+
+Pure data; it imports nothing. `data.py generate --preset tiny` records DATA's episodes for its task, `train.py
+--preset tiny` trains TRAIN's row for its regime with the changes TASKS gives for the toy task its --data holds, and
+reproduce.py passes these same numbers in its stage commands: so the README's by-hand commands ("Training regimes
+on the toy world") train the models reproduce.py trains. The thesis's own numbers are not here (Table 1's episodes:
+data.py TABLE1_EPISODES; §7.2's steps and rates: train.py REGIMES); every number below is ours, with the reason
+for it, measured on the toy world. A flag given on the command line still overrides the recipe.
+"""
+
+SEED = 0                      # data generation and training (reproduce.py's default --seed)
+
+# ---- Datasets: data.py generate --preset tiny (64 px) ----
+# The old tiny scale (4% of Table 1: 8/7/3/2 episodes) is too few demonstrations. Cloth: Table 1's own counts.
+# Multicolour: with independent scenes the baseline met the learning check on 1 of 5 seeds (the others ignored the
+# instruction, e.g. "the cube that is not orange"); each scene recorded twice, naming each cube once (counterparts;
+# same steps / schedule): met on 4 of 5 seeds 0-4, 6 of 7 with 5-6, approach 95-100% on all (README).
+DATA = {
+    "pickplace-orange": dict(episodes=24),
+    "pickplace-multicolor": dict(episodes=120, counterparts=True),
+    "cloth-corner-box": dict(episodes=70),
+    "cloth-corner-fold": dict(episodes=50),
+}
+
+# ---- Training: train.py --preset tiny, per regime row (TrainConfig fields; the others keep TrainConfig's) ----
+# vlm_lr_mult 1: the tiny VLM starts from scratch, no pretrained representation for X-VLA's 0.1x to protect
+# (measured: the multicolour baseline only grounded the colour word with the full lr).
+COMMON = dict(batch_size=8, log_every=10, val_every=50, save_every=50, val_batches=8, vlm_lr_mult=1.0, warmup=20,
+              seed=SEED)
+# Continuations: a fresh AdamW on a trained policy at the thesis's 5e-5 with a warmup (cloth-corner-box, 16 trials:
+# from a baseline grasping 15/16, 100 control steps at 5e-4 without warmup gave 3.5/16; at 5e-5 + 20 warmup, 16/16).
+# Their lengths keep §7.2's 3K / 4K per 15K baseline steps: 300 / 400 after 1500. Measured (control continuation,
+# cloth-corner-box, seeds 0-2, 100 trials each): with 12 demonstrations every continuation (100 or 300 steps at
+# 5e-5, 100 at 5e-4) ended *above* its baseline's validation L_act (nothing to learn at a low lr); with 70, 300
+# steps at 5e-5 lowered it on every seed (-0.015 / -0.048 / -0.072, seed sd 0.035) and changed 24-93% of the
+# trials' outcomes (README).
+CONTINUE = dict(COMMON, lr=5e-5, lr_min=5e-5)
+TRAIN = {
+    "baseline/adapt": dict(COMMON, steps=300, lr=1e-3, lr_min=1e-3, decay_steps=300),    # constant after warmup
+    # 1500 steps at batch 16, cosine to 1e-4 over twice that (§7.2: to 1e-5 over 30K, stopped at 15K)
+    "baseline/task": dict(COMMON, steps=1500, batch_size=16, lr=1e-3, lr_min=1e-4, decay_steps=3000),
+    "implicit/1": dict(COMMON, steps=150, lr=3e-3, lr_min=3e-3, warmup=0),
+    "implicit/2": dict(CONTINUE, steps=300),
+    "control/implicit": dict(CONTINUE, steps=300),
+    "explicit/fusion": dict(CONTINUE, steps=400),
+    "explicit/hidden": dict(CONTINUE, steps=400),
+    "control/explicit": dict(CONTINUE, steps=400),
+}
+
+# ---- Per toy task: changes to TRAIN's rows on that task's data ----
+# Multicolour, the first 20 frames (7.5 Hz; the chunks before the arm leaves the ready pose, the only ones that
+# depend on the colour word) drawn 4x as often in every row that trains on actions (implicit/1 fits maps, not
+# actions; reproduce.py runs it through distill.py). Measured (120 trials, 12 training-colour layouts): with the
+# plain frame mix the baseline went to the same side for orange vs black (approach 83% / 80%, 2 seeds); oversampled:
+# 94/97/84/79% (seeds 0-3; orange/black still fails). The baseline: with the expert's ready pose above both cubes
+# (sim.py), 4000 steps (lr 1e-3 cosine to 1e-4 over 5000): 89/102 approach, 94/102 grasp on known colours
+# (learning-check layouts, one run); with the direct approach it went to one side whatever colour was named
+# (approach 50%). Its continuations keep 100 steps (the main job's 45-min budget).
+EARLY = dict(early_frames=20, early_repeat=4)
+TASKS = {
+    "pickplace-multicolor": {
+        "baseline/adapt": EARLY,
+        "baseline/task": dict(EARLY, steps=4000, decay_steps=5000),
+        "control/implicit": dict(EARLY, steps=100),
+        "implicit/2": dict(EARLY, steps=100),
+        "explicit/fusion": EARLY,
+        "explicit/hidden": EARLY,
+        "control/explicit": EARLY,
+    },
+}
