@@ -1,11 +1,12 @@
 """train.py -- every policy-training regime of the thesis in one script (§4, §6, §7.2, §8.3; Eq. 36-40).
 
 A regime is a row of REGIMES below, printed at start-up: which parts train (the rest is frozen), which loss, the
-thesis's (§7.2) and the tiny hyperparameters. --regime R --stage S picks row R/S (explicit: --fusion hidden picks
-explicit/hidden, any other --fusion explicit/fusion). The model is policy.py's Policy; this file adds the loop.
+thesis's (§7.2) and the tiny hyperparameters (recipe.py's, for the data's toy task: the numbers behind the README's
+Results). --regime R --stage S picks row R/S (explicit: --fusion hidden picks explicit/hidden, any other --fusion
+explicit/fusion). The model is policy.py's Policy; this file adds the loop.
 
-The toy-world lineage in the thesis's order (tiny preset, CPU, each run a few minutes at most; --threads 1 is
-fastest on a shared box; README.md lists the data commands and the multicolour baseline):
+The toy-world lineage in the thesis's order, as reproduce.py trains it (tiny preset, CPU, minutes per run;
+--threads 1 is fastest on a shared box; README.md lists the data commands and the multicolour baseline):
     python train.py --regime baseline --stage adapt --init scratch    --data data_cache/ppo --out runs/adapt
     python train.py --regime baseline --stage task  --init runs/adapt --data data_cache/ccf --out runs/base
     python train.py --regime implicit --stage 1 --guide cedirnet --init runs/base --data data_cache/ccf --out runs/dist
@@ -41,30 +42,29 @@ process, --resume exact). "§x.y", "Eq. n", "Table n": the thesis; "facts Xn.n":
 """
 import argparse
 import contextlib
-import csv
-import io
-import json
 import math
 import os
 import random
-import re
 import sys
 import time
-import types
 from dataclasses import dataclass, asdict, replace
-from pathlib import Path
 
 import numpy as np
 import torch
 import torch.distributed as dist
+from torch.nn.parallel import DistributedDataParallel as DDP
 from torch.utils.data import DataLoader
 
-from model import save_checkpoint, load_checkpoint, write_atomic
+import recipe
+from model import save_checkpoint, load_checkpoint
 from decoder import guide_loss
-from fusion import MODES as _FUSION_MODES
+from fusion import MODES
 from policy import ACT_TERMS, build_policy, make_tokenizer, Teachers, oracle_classes, to_device, flow_noise, evaluate
+from data import toy_task
+from machinery.runs import (BatchStream, RunLog, check_flags, check_out, copy_tokenizer, gather_rng, need,
+                            parameter_table, restore_train_state, resume_config, run_flags, stop_if_non_finite)
 
-FUSIONS = tuple(m for m in _FUSION_MODES if m != "hidden")                  # how G enters (fusion.py)
+FUSIONS = MODES + ("hidden",)           # --fusion: how G enters (fusion.py), or hidden: nothing injected (a control)
 
 
 # ---- The regime table: the one place a regime is defined (§4, §6.3, §7.2, §8.3) ----
@@ -93,58 +93,47 @@ class TrainConfig:
         return dict(asdict(self), betas=list(self.betas))
 
 
-# Tiny rows: TINY + the row. vlm_lr_mult 1: the tiny VLM starts from scratch, no pretrained representation for
-# X-VLA's 0.1x to protect (measured: the multicolour baseline only grounded the colour word with the full lr).
-# Continuations: a fresh AdamW on a trained policy at the thesis's 5e-5 with a warmup (cloth-corner-box, 16 trials:
-# from a baseline grasping 15/16, 100 control steps at 5e-4 without warmup gave 3.5/16; at 5e-5 + 20 warmup, 16/16).
-TINY = dict(batch_size=8, log_every=10, val_every=50, save_every=50, val_batches=8, vlm_lr_mult=1.0, warmup=20)
 SHORT = dict(batch_size=16, lr=5e-5, lr_min=5e-5, warmup=0, val_every=500, save_every=500)   # §7.2 continuations
-TINY_SHORT = dict(lr=5e-5, lr_min=5e-5)
 
 # Columns. trains: the parts that get gradients (the rest is frozen). act / guide: L_act (Eq. 5) / L_guide (Eq. 25)
 # in the loss. inject: G enters the action transformer (fusion.py). decoders: none | new (one per --guide) | need
 # (the --init's) | kept (if any: then only measured). vlm_flag: --train-vlm may add the VLM (the other reading of
-# the explicit-stage controls). thesis: §7.2 (fields not given keep TrainConfig's). tiny: the toy world.
+# the explicit-stage controls). thesis: §7.2 (fields not given keep TrainConfig's); tiny: recipe.py's TRAIN[key].
 REGIMES = {
     "baseline/adapt": dict(trains="vlm transformer", act=1, guide=0, inject=0, decoders="none",
                            loss="L_act (Eq. 37): adaptation on pickplace-orange",
-                           thesis=dict(steps=45000, lr=1e-4, lr_min=1e-4, val_every=2500, save_every=2500),
-                           tiny=dict(steps=300, lr=1e-3, lr_min=1e-3)),
+                           thesis=dict(steps=45000, lr=1e-4, lr_min=1e-4, val_every=2500, save_every=2500)),
     "baseline/task": dict(trains="vlm transformer", act=1, guide=0, inject=0, decoders="none", default=1,
                           loss="L_act (Eq. 37): the task baseline",       # §7.2: cosine to 1e-5 over 30K, stop at 15K
-                          thesis=dict(steps=15000, lr=1e-4, lr_min=1e-5, decay_steps=30000),
-                          tiny=dict(steps=200, lr=1e-3, lr_min=1e-4, decay_steps=400)),
+                          thesis=dict(steps=15000, lr=1e-4, lr_min=1e-5, decay_steps=30000)),
     "implicit/1": dict(trains="decoder", act=0, guide=1, inject=0, decoders="new",  # §7.2: CeDiRNet 2.5K, DINOv2 3K
                        loss="L_guide (Eq. 38): decoder on the frozen model",
                        thesis=dict(steps=2500, steps_dino=3000, lr=1e-3, lr_min=1e-3, warmup=0, val_every=500,
-                                   save_every=500),
-                       tiny=dict(steps=150, lr=3e-3, lr_min=3e-3, warmup=0)),
+                                   save_every=500)),
     "implicit/2": dict(trains="vlm transformer decoder", act=1, guide=1, inject=0, decoders="need", default=1,
-                       loss="L_act + λ L_guide (Eq. 39), native actions",
-                       thesis=dict(SHORT, steps=3000), tiny=dict(TINY_SHORT, steps=100)),
+                       loss="L_act + λ L_guide (Eq. 39), native actions", thesis=dict(SHORT, steps=3000)),
     "control/implicit": dict(trains="vlm transformer", act=1, guide=0, inject=0, decoders="kept", default=1,
-                             loss="L_act (Eq. 37): the +3K control (§8.3.1)",
-                             thesis=dict(SHORT, steps=3000), tiny=dict(TINY_SHORT, steps=100)),
+                             loss="L_act (Eq. 37): the +3K control (§8.3.1)", thesis=dict(SHORT, steps=3000)),
     "explicit/fusion": dict(trains="transformer decoder fusion", act=1, guide=1, inject=1, decoders="need",
-                            loss="L_act(G) + λ L_guide (Eq. 40), VLM frozen",
-                            thesis=dict(SHORT, steps=4000), tiny=dict(TINY_SHORT, steps=120)),
+                            loss="L_act(G) + λ L_guide (Eq. 40), VLM frozen", thesis=dict(SHORT, steps=4000)),
     "explicit/hidden": dict(trains="transformer decoder", act=1, guide=1, inject=0, decoders="need", vlm_flag=1,
-                            loss="L_act + λ L_guide, nothing injected (§8.3.2)",
-                            thesis=dict(SHORT, steps=4000), tiny=dict(TINY_SHORT, steps=120)),
+                            loss="L_act + λ L_guide, nothing injected (§8.3.2)", thesis=dict(SHORT, steps=4000)),
     "control/explicit": dict(trains="transformer", act=1, guide=0, inject=0, decoders="kept", vlm_flag=1,
-                             loss="L_act (Eq. 37): Table 12's +4K control",
-                             thesis=dict(SHORT, steps=4000), tiny=dict(TINY_SHORT, steps=120)),
+                             loss="L_act (Eq. 37): Table 12's +4K control", thesis=dict(SHORT, steps=4000)),
 }
 STAGES = {r: [k.split("/")[1] for k in REGIMES if k.startswith(r + "/")] for r in ("baseline", "implicit", "control")}
 
 
-def train_preset(preset, key, guide="cedirnet"):
-    """The row's hyperparameters at `preset` (thesis | tiny) as a TrainConfig (decay_steps 0 -> steps)."""
-    hp = dict(REGIMES[key]["thesis"] if preset == "thesis" else dict(TINY, **REGIMES[key]["tiny"]))
-    steps_dino = hp.pop("steps_dino", None)
-    if steps_dino and guide != "cedirnet":                                   # a DINOv2 decoder is distilled longer
-        hp["steps"] = steps_dino
-    return TrainConfig(**hp)
+def train_preset(preset, key, guide="cedirnet", task=None):
+    """The row's hyperparameters as a TrainConfig (decay_steps 0 -> steps): at --preset thesis its §7.2 ones, at tiny
+    recipe.py's (TRAIN[key]) with the recipe's changes for the toy `task` the data holds (TASKS[task][key])."""
+    if preset == "thesis":
+        hp = dict(REGIMES[key]["thesis"])
+        if hp.get("steps_dino") and guide != "cedirnet":                     # a DINOv2 decoder is distilled longer
+            hp["steps"] = hp["steps_dino"]
+    else:
+        hp = dict(recipe.TRAIN[key], **recipe.TASKS.get(task, {}).get(key, {}))
+    return TrainConfig(**{k: v for k, v in hp.items() if k in asdict(TrainConfig())})   # not steps_dino, early_*
 
 
 def regime_table(current=None):
@@ -187,48 +176,51 @@ def make_optimizer(policy, tcfg):
         return torch.optim.AdamW(groups, foreach=True, **kw)
 
 
-# ---- Data order and DDP ----
+# ---- The run: setup (DDP, the starting point, the data) -> loop -> save ----
 
-class BatchStream:
-    """Endless micro-batches in DistributedSampler's order (seeded shuffle per epoch, the tail the ranks do not divide
-    dropped, rank r takes every world-th); keyed by the global micro-step, so --resume continues mid-epoch exactly."""
-
-    def __init__(self, dataset, micro_batch, rank, world, seed, num_workers, start_micro=0):
-        self.per_epoch = len(dataset) // world // micro_batch
-        if self.per_epoch == 0:
-            raise ValueError(f"the training set has {len(dataset)} samples, fewer than one micro-batch of "
-                             f"{micro_batch} per rank x {world} ranks; lower --batch-size or use more episodes")
-        self.dataset, self.micro, self.rank, self.world, self.seed, self.workers = (dataset, micro_batch, rank, world,
-                                                                                   seed, num_workers)
-        self.epoch, offset = divmod(start_micro, self.per_epoch)
-        self._start(offset)
-
-    def _start(self, offset):
-        g = torch.Generator().manual_seed(self.seed + self.epoch)
-        order = torch.randperm(len(self.dataset), generator=g).tolist()
-        mine = order[:len(order) // self.world * self.world][self.rank::self.world][offset * self.micro:]
-        g = torch.Generator().manual_seed(self.seed + self.epoch)   # DataLoader draws its base seed from here,
-        self.it = iter(DataLoader(self.dataset, batch_size=self.micro, sampler=mine, drop_last=True,  # not from
-                                  num_workers=self.workers, generator=g))                          # torch's global RNG
-        self.left = self.per_epoch - offset
-
-    def __next__(self):
-        if self.left == 0:
-            self.epoch += 1
-            self._start(0)
-        self.left -= 1
-        return next(self.it)
-
-
-def setup_ddp():
+@contextlib.contextmanager
+def ddp_processes():
     """The one DDP setup (nanoGPT pattern): torchrun sets RANK/LOCAL_RANK/WORLD_SIZE; one process per device."""
     if int(os.environ.get("RANK", -1)) == -1:
-        return False, 0, 0, 1
+        yield False, 0, 0, 1
+        return
     dist.init_process_group(backend="nccl" if torch.cuda.is_available() else "gloo")
     rank, local, world = dist.get_rank(), int(os.environ.get("LOCAL_RANK", 0)), dist.get_world_size()
     if torch.cuda.is_available():
         torch.cuda.set_device(local)
-    return True, rank, local, world
+    try:
+        yield True, rank, local, world
+    finally:
+        dist.destroy_process_group()
+
+
+def start_point(args, key, world):
+    """(train state, init (tensors, config), TrainConfig): --resume reads --out, else --init and hyperparameters."""
+    if args.resume:
+        tensors, saved, state = load_checkpoint(args.out)
+        if state is None:
+            raise FileNotFoundError(f"--resume: {args.out} holds no train state; start the run without --resume")
+        tcfg, init = TrainConfig(**resume_config(args, saved, state)), (tensors, saved)
+    else:
+        if args.init != "scratch" and not os.path.isdir(args.init):
+            raise FileNotFoundError(f"--init {args.init!r} is neither 'scratch' nor a checkpoint folder; train the "
+                                    f"stage before it first (see the commands at the top of train.py)")
+        state, init = None, load_checkpoint(args.init, with_train_state=False)[:2] if args.init != "scratch" else None
+        tcfg = hyperparameters(args, key, toy_task(args.data) if args.preset == "tiny" else None)
+    if tcfg.batch_size % (world * tcfg.grad_accum):
+        raise ValueError(f"--batch-size {tcfg.batch_size} must be divisible by ranks ({world}) x --grad-accum "
+                         f"({tcfg.grad_accum})")
+    return state, init, tcfg
+
+
+def hyperparameters(args, key, task=None):
+    """A new run's TrainConfig: the row's at --preset (tiny: recipe.py's, with its changes for the toy `task` the data
+    holds), then every flag given. --early-frames / --early-repeat not given: the recipe's too, else off."""
+    tiny = recipe.TASKS.get(task, {}).get(key, {}) if args.preset == "tiny" else {}
+    args.early_frames = tiny.get("early_frames", 0) if args.early_frames is None else args.early_frames
+    args.early_repeat = tiny.get("early_repeat", 1) if args.early_repeat is None else args.early_repeat
+    return replace(train_preset(args.preset, key, args.guide, task),
+                   **{k: getattr(args, k) for k in asdict(TrainConfig()) if getattr(args, k, None) is not None})
 
 
 def build_data(args, mcfg, tokenizer):
@@ -244,7 +236,7 @@ def build_data(args, mcfg, tokenizer):
     tr_eps, va_eps = split_episodes(ds.num_episodes, dcfg.val_fraction, dcfg.seed)
     train = TrainView(ds, dcfg, tr_eps, tokenizer=tokenizer)
     val = TrainView(ds, dcfg, va_eps, stats=train.stats, tokenizer=tokenizer) if va_eps else None
-    train.oversample_start(args.early_frames, args.early_repeat)   # training split only (default 0, 1: no change)
+    train.oversample_start(args.early_frames or 0, args.early_repeat or 1)   # training split only (None: off)
     ids = lambda eps: [int(ds.episodes[e]["episode_index"]) for e in eps]
     return train, val, dict(train.config_dict(), data=os.path.abspath(args.data), train_episodes=ids(tr_eps),
                             val_episodes=ids(va_eps))
@@ -257,374 +249,142 @@ def make_teachers(args, policy, config, device):
         device=args.teacher_device or device, cache_dir=args.teacher_cache, memory=args.preset == "tiny")
 
 
-# ---- The run folder: what may be written where, metrics, checkpoints, RNG ----
-
-TOKENIZER_FILES = ("tokenizer.json", "vocab.json", "merges.txt", "tokenizer_config.json")
-METRIC_COLUMNS = ["step", "split", "lr", "total", "act", "position_loss", "rotate6D_loss", "gripper_loss",
-                  "guide_cedirnet", "guide_dino", "samples", "seconds"]
-# flags that define a run: --resume refuses a different value (None = not given: the saved value is used)
-RUN_FLAGS = ("regime", "stage", "fusion", "init", "data", "preset", "guide", "guide_source", "layers",
-             "detach_guidance", "freeze_vlm", "train_vlm", "domain_id", "val_fraction", "early_frames", "early_repeat",
-             "lambdas", "num_classes", "dino_weights", "cedirnet_maps")
-MAY_CHANGE = ("steps", "log_every", "val_every", "save_every", "val_batches")   # applied on --resume
-
-
-def run_flags(args):
-    path = lambda v: os.path.abspath(v) if v not in (None, "scratch") else v
-    return {k: path(getattr(args, k)) if k in ("init", "data", "dino_weights", "cedirnet_maps") else getattr(args, k)
-            for k in RUN_FLAGS}
-
-
-def check_out(args):
-    """--out is new or empty, or (--resume) a train.py run folder; anything else only with --force. Reads only."""
-    out, conf = args.out, {}
-    if os.path.exists(out) and not os.path.isdir(out):
-        raise FileExistsError(f"--out {out} is a file; choose a folder")
-    entries = sorted(os.listdir(out)) if os.path.isdir(out) else []
-    if {"model.safetensors", "config.json"} <= set(entries):
-        try:
-            conf = json.loads(Path(out, "config.json").read_text(encoding="utf-8"))
-        except ValueError:
-            pass                                                              # unreadable: not ours
-    ours = isinstance(conf, dict) and {"regime", "train", "args"} <= set(conf)
-    if args.resume and not ours:
-        raise FileNotFoundError(f"--resume: {out} holds no train.py checkpoint; start the run without --resume")
-    logs = {"metrics.csv", "val.json", *TOKENIZER_FILES}                   # a run stopped before its first checkpoint:
-    ours_early = "metrics.csv" in entries and set(entries) <= logs | {e for e in entries if e.startswith(".")} and \
-        Path(out, "metrics.csv").read_text().splitlines()[:1] == [",".join(METRIC_COLUMNS)]      # it starts afresh
-    if args.resume or not entries or args.force or ours_early:
-        return
-    raise FileExistsError(f"--out {out} already holds a train.py run (step {conf.get('step')}); pass --resume to "
-                          f"continue it, --force to start over in it, or choose another --out (nothing was changed)"
-                          if ours else
-                          f"--out {out} is not empty and not a train.py run folder ({', '.join(entries[:4])}"
-                          f"{', ...' if len(entries) > 4 else ''}); choose a new or empty folder, or pass --force to "
-                          f"write into it (nothing was changed)")
-
-
-def resume_config(args, saved, state):
-    """The saved run's TrainConfig with the MAY_CHANGE flags applied; any other differing flag is refused."""
-    prev = saved.get("args", {})
-    for k, mine in run_flags(args).items():
-        if mine is None and prev.get(k) is not None:
-            setattr(args, k, prev[k])                                         # not given: the saved value
-        elif mine != prev.get(k):
-            raise ValueError(f"--resume: {args.out} was trained with --{k.replace('_', '-')} {prev.get(k)!r}, this "
-                             f"command gives {mine!r}; rerun with the saved value or start a new --out")
-    tsaved = dict(saved["train"], betas=tuple(saved["train"]["betas"]))
-    for k, given in ((k, getattr(args, k, None)) for k in tsaved):
-        if given is not None and k not in MAY_CHANGE and given != tsaved[k]:
-            raise ValueError(f"--resume: {args.out} was trained with --{k.replace('_', '-')} {tsaved[k]}, this "
-                             f"command gives {given}; only --steps and the --*-every / --val-batches intervals may "
-                             f"change on --resume")
-    tcfg = replace(TrainConfig(**tsaved), **{k: getattr(args, k) for k in MAY_CHANGE if getattr(args, k) is not None})
-    if tcfg.steps < int(state["step"]):
-        raise ValueError(f"--resume: {args.out} is already at step {state['step']}; pass --steps above that")
-    return tcfg
-
-
-def write_rows(out_dir, rows, vals):
-    """metrics.csv and val.json, rewritten whole through model.write_atomic (a crash leaves the old or the new)."""
-    buf = io.StringIO()
-    w = csv.DictWriter(buf, fieldnames=METRIC_COLUMNS, extrasaction="ignore")
-    w.writeheader()
-    w.writerows([{k: (f"{v:.6g}" if isinstance(v, float) else v) for k, v in r.items()} for r in rows])
-    write_atomic(os.path.join(out_dir, "metrics.csv"), buf.getvalue())
-    write_atomic(os.path.join(out_dir, "val.json"), json.dumps(vals, indent=2))
-
-
-def read_metrics(out_dir, split="train"):
-    """metrics.csv -> list of dict rows of one split (floats), for tests, plots and resuming."""
-    path = os.path.join(out_dir, "metrics.csv")
-    if not os.path.isfile(path):
-        return []
-    with open(path, newline="") as f:
-        return [{k: (float(v) if v not in ("", None) and k != "split" else v) for k, v in r.items()}
-                for r in csv.DictReader(f) if split is None or r["split"] == split]
-
-
-def copy_tokenizer(args, out_dir):
-    """Carry the BART tokenizer files along, so eval.py / the next stage find them next to the weights."""
-    src = args.tokenizer or (args.init if args.init not in (None, "scratch") else None)
-    for f in TOKENIZER_FILES:
-        if src and os.path.isfile(os.path.join(src, f)) and os.path.abspath(src) != os.path.abspath(out_dir):
-            with open(os.path.join(src, f), "rb") as fh:
-                write_atomic(os.path.join(out_dir, f), fh.read())
-
-
-def capture_rng(device):
-    """Every RNG state as tensors and numbers (the train state is stored without pickle)."""
-    _, keys, pos, has_gauss, gauss = np.random.get_state()
-    version, state, py_gauss = random.getstate()
-    st = {"torch": torch.get_rng_state(), "numpy": [torch.from_numpy(keys.astype(np.int64)), int(pos), int(has_gauss),
-                                                    float(gauss)], "python": [version, torch.tensor(state), py_gauss]}
-    if device.type == "cuda":
-        st["cuda"] = torch.cuda.get_rng_state(device)
-    return st
-
-
-def restore_rng(st, device):
-    (keys, pos, has_gauss, gauss), (version, state, py_gauss) = st["numpy"], st["python"]
-    torch.set_rng_state(st["torch"])
-    np.random.set_state(("MT19937", keys.numpy().astype(np.uint32), pos, has_gauss, gauss))
-    random.setstate((version, tuple(state.tolist()), py_gauss))
-    if device.type == "cuda" and "cuda" in st:
-        torch.cuda.set_rng_state(st["cuda"], device)
-
-
-# ---- The run: setup -> loop -> save ----
-
-def start_point(args, key, world):
-    """(train state, init (tensors, config), TrainConfig): --resume reads --out, else --init and the row + flags."""
-    if args.resume:
-        tensors, saved, state = load_checkpoint(args.out)
-        if state is None:
-            raise FileNotFoundError(f"--resume: {args.out} holds no train state; start the run without --resume")
-        tcfg, init = resume_config(args, saved, state), (tensors, saved)
-    else:
-        if args.init != "scratch" and not os.path.isdir(args.init):
-            raise FileNotFoundError(f"--init {args.init!r} is neither 'scratch' nor a checkpoint folder; train the "
-                                    f"stage before it first (see the commands at the top of train.py)")
-        state, init = None, load_checkpoint(args.init, with_train_state=False)[:2] if args.init != "scratch" else None
-        tcfg = replace(train_preset(args.preset, key, args.guide),
-                       **{k: getattr(args, k) for k in asdict(TrainConfig()) if getattr(args, k, None) is not None})
-    if tcfg.batch_size % (world * tcfg.grad_accum):
-        raise ValueError(f"--batch-size {tcfg.batch_size} must be divisible by ranks ({world}) x --grad-accum "
-                         f"({tcfg.grad_accum})")
-    return state, init, tcfg
-
-
-def setup(args, key, data, config_extra, ddp, rank, local, world):
-    """Everything a run needs, in one namespace: config, policy, data stream, teachers, optimizer, output rows."""
-    r = types.SimpleNamespace(args=args, key=key, ddp=ddp, rank=rank, world=world, t0=time.time(),
-                              log=print if rank == 0 else (lambda *a, **k: None))
-    r.device = device = torch.device(args.device or (f"cuda:{local}" if torch.cuda.is_available() else "cpu"))
-    torch.set_num_threads(args.threads or torch.get_num_threads())
-    check_out(args)
-    row = r.row = REGIMES[key]
-    state, init, tcfg = start_point(args, key, world)
-    r.tcfg, icfg = tcfg, init[1] if init is not None else {}
-    for seed_all in (torch.manual_seed, np.random.seed, random.seed):
-        seed_all(tcfg.seed + rank)                                            # per-rank seed offset (nanoGPT)
-    if device.type == "cuda":
-        torch.backends.cuda.matmul.allow_tf32 = torch.backends.cudnn.allow_tf32 = True
-    parts = set(row["trains"].split()) - ({"vlm"} if args.freeze_vlm else set())      # the row's parts, and the
-    parts |= {"vlm"} if args.train_vlm else set()                                    # flags' changes to them
-    policy, mcfg = build_policy(init, device, preset=args.preset, decoders=row["decoders"], guide=args.guide.split("+"),
-                                full_dino=bool(args.dino_weights), fusion_mode=args.fusion if row["inject"] else None,
-                                layers=args.layers, guide_source=args.guide_source, parts=parts, use_act=row["act"],
-                                detach_guidance=args.detach_guidance, cache_z=args.cache_z,
-                                source=f"--init {args.out if args.resume else args.init}")
-    r.policy = policy
-    r.lambdas = {k: float(v) for k, _, v in (kv.partition("=") for kv in args.lambdas.split(",") if kv)}
-    if set(r.lambdas) - set(policy.decoders):
-        raise ValueError(f"--lambdas names {sorted(set(r.lambdas) - set(policy.decoders))}, but this run's decoders "
-                         f"are {sorted(policy.decoders)}")
-    r.domain_id = args.domain_id if args.domain_id is not None else icfg.get("domain_id", mcfg.num_domains - 1)
-    if not 0 <= r.domain_id < mcfg.num_domains:
-        raise ValueError(f"--domain-id {r.domain_id} is outside the model's {mcfg.num_domains} soft-prompt rows")
-    train_set, val_set, data_conf = data or build_data(args, mcfg, make_tokenizer(mcfg, args.tokenizer or (
-        args.init if args.init != "scratch" else None)))
-    micro, r.start = tcfg.batch_size // world // tcfg.grad_accum, int(state["step"]) if state else 0
-    r.stream = BatchStream(train_set, micro, rank, world, tcfg.seed, args.num_workers, r.start * tcfg.grad_accum)
-    r.val_loader = (DataLoader(val_set, batch_size=micro, shuffle=False, num_workers=args.num_workers)
-                    if val_set is not None and rank == 0 else None)
-    r.config = {"model": mcfg.to_dict(), "regime": args.regime, "stage": args.stage, "fusion_mode": args.fusion,
-                "freeze_vlm": args.freeze_vlm, "trainable": sorted(policy.parts), "args": run_flags(args),
-                "regime_row": {k: row[k] for k in ("trains", "loss", "decoders")}, "train": tcfg.to_dict(),
-                "fusion": policy.fusion.cfg.to_dict() if policy.fusion is not None else None,
-                "decoders": {n: d.cfg.to_dict() for n, d in policy.decoders.items()}, "domain_id": r.domain_id,
-                "guide_source": policy.guide_source, "guide": args.guide if len(policy.decoders) else None,
-                "norm_stats": {k: data_conf[k] for k in ("proprio_mean", "proprio_std") if k in data_conf},
-                "data": data_conf, "oracle_num_classes": args.num_classes or oracle_classes(icfg),
-                "init": args.init if state is None else icfg.get("init"),
-                "run": f"explicit/{args.fusion}" if args.regime == "explicit" else key,
-                # lineage: the runs this checkpoint descends from (adaptation -> baseline -> ... -> this one)
-                "lineage": icfg.get("lineage", []) + ([icfg["run"]] if "run" in icfg and state is None else []),
-                **(config_extra or {})}
-    r.teachers = make_teachers(args, policy, r.config, device)
-    r.opt = make_optimizer(policy, tcfg)
-    if state is not None:
-        sd = state["optimizer"]                       # parameter ids as ints (a JSON-backed store gives strings)
-        r.opt.load_state_dict(dict(sd, state={int(k): v for k, v in sd["state"].items()}))
-    vjson = Path(args.out, "val.json")                                        # rows up to the checkpoint's step
-    r.rows = [x for x in read_metrics(args.out, None) if x["step"] <= r.start] if state else []
-    r.vals = [v for v in json.loads(vjson.read_text()) if v["step"] <= r.start] if state and vjson.is_file() else []
-    r.log(f"{regime_table(key)}\nregime {key} fusion {args.fusion} | model {mcfg.hidden}x{mcfg.depth} | {world} "
-          f"rank(s) x {tcfg.grad_accum} micro-steps x {micro} = batch {tcfg.batch_size} | device {device} | domain id "
-          f"{r.domain_id} | steps {r.start} -> {tcfg.steps}\n{parameter_table(policy)}")
-    if rank == 0:
-        os.makedirs(args.out, exist_ok=True)
-        copy_tokenizer(args, args.out)                                       # so eval.py / the next stage find it
-    r.model = torch.compile(policy) if args.compile else policy
-    if ddp:
-        r.model = torch.nn.parallel.DistributedDataParallel(r.model,
-                                                            device_ids=[local] if device.type == "cuda" else None)
-    if state is not None:
-        if len(state["rng"]) != world:
-            r.log(f"note: {args.out} was saved by {len(state['rng'])} rank(s), resuming on {world}: RNG streams "
-                  f"restart from rank 0's (the data order and flow-matching noise stay exact)")
-        restore_rng(state["rng"][rank] if len(state["rng"]) == world else state["rng"][0], device)
-    r.wb = None
-    if rank == 0 and args.wandb:
-        try:
-            import wandb
-            r.wb = wandb.init(project=args.wandb, config=r.config, resume="allow")
-        except ImportError:
-            r.log("--wandb given but wandb is not installed: logging to metrics.csv only")
-    r.autocast = (lambda: torch.autocast("cuda", dtype=torch.bfloat16)) if device.type == "cuda" else \
-        contextlib.nullcontext                                                # bf16 on GPU only, fp32 on CPU
-    r.trainable, r.saved_step = [p for p in policy.parameters() if p.requires_grad], r.start
-    r.first_bad = torch.full((), 2 ** 62, dtype=torch.int64, device=device)  # first non-finite step, on the device
-    policy.train()
-    return r
-
-
-def parameter_table(policy):
-    mods = [(n, m) for n, m in policy.part_modules().items() if n != "decoder"]
-    mods[2:2] = [(f"decoder.{n}", d) for n, d in policy.decoders.items()]
-    count = lambda m, trainable: sum(p.numel() for p in m.parameters() if p.requires_grad or not trainable)
-    return "\n".join([f"{'module':22s} {'trainable':>14s} {'total':>14s}"] +
-                     [f"{n:22s} {count(m, True):14,d} {count(m, False):14,d}" for n, m in mods])
-
-
-def train_step(r, step, keep):
-    """One optimizer step over grad_accum micro-batches. The losses stay on the device (no host sync) unless
-    `keep` (a logging step): then their means over the micro-steps come back as floats."""
-    tcfg, sums, finite = r.tcfg, {}, torch.ones((), dtype=torch.bool, device=r.device)
-    for g in r.opt.param_groups:                                              # warmup + cosine (lr_factor)
-        g["lr"] = g["base_lr"] * lr_factor(step, tcfg)
-    for m in range(tcfg.grad_accum):
-        cpu = next(r.stream)
-        targets = r.teachers(cpu, r.device) if r.teachers is not None else {}
-        batch = to_device(cpu, r.device, r.domain_id)
-        B, cfg = batch["action"].shape[0], r.policy.xvla.cfg
-        positions = torch.arange(B) * r.world + r.rank                       # this rank's slots in the global batch
-        t, eps = flow_noise(tcfg.seed, step, m, positions, B * r.world, cfg.chunk, cfg.action_dim, r.device)
-        if r.ddp:
-            r.model.require_backward_grad_sync = m == tcfg.grad_accum - 1
-        with r.autocast():
-            out = r.model(batch, t, eps, targets)
-        total = total_loss(out, r.row, tcfg.lambda_guide, r.lambdas)
-        (total / tcfg.grad_accum).backward()
-        finite = finite & torch.isfinite(total.detach())
-        if keep:
-            terms = dict(out, act=sum(out[k] for k in ACT_TERMS if k in out), total=total)
-            for k, v in terms.items():
-                sums[k] = sums.get(k, 0.0) + float(v.detach() if torch.is_tensor(v) else v) / tcfg.grad_accum
-    gnorm = torch.nn.utils.clip_grad_norm_(r.trainable, tcfg.grad_clip)
-    r.first_bad = torch.where(finite & torch.isfinite(gnorm), r.first_bad, torch.clamp(r.first_bad, max=step + 1))
-    r.opt.step()
-    r.opt.zero_grad(set_to_none=True)
-    return sums, gnorm, r.opt.param_groups[0]["lr"]
-
-
-def check_finite(r, step):
-    """Stop before anything is written once a loss or gradient went NaN/inf (one host sync, at log/val/save)."""
-    bad = r.first_bad.clone()
-    if r.ddp:
-        dist.all_reduce(bad, op=dist.ReduceOp.MIN)
-    if int(bad) <= step:
-        raise ValueError(f"the loss or gradient became NaN/inf at step {int(bad)}; stopped before saving, "
-                         f"{r.args.out} keeps step {r.saved_step}; lower --lr or check --data")
-
-
-def log_train(r, step, sums, gnorm, lr):
-    keys = sorted(sums)
-    vals = torch.tensor([sums[k] for k in keys], dtype=torch.float64)
-    if r.ddp:                                                                 # mean over ranks for the log
-        dist.all_reduce(vals)
-    vals /= r.world
-    row, dt = dict(zip(keys, vals.tolist())), time.time() - r.t0
-    if r.rank == 0:
-        r.rows.append(dict(row, step=step, split="train", lr=lr, seconds=dt))
-        write_rows(r.args.out, r.rows, r.vals)
-    if r.wb is not None:
-        r.wb.log({f"train/{k}": v for k, v in row.items()} | {"lr": lr}, step=step)
-    r.log(f"step {step:6d} | loss {row['total']:.4f} | " + " ".join(f"{k} {row[k]:.4g}" for k in keys if k != "total")
-          + f" | gnorm {float(gnorm):.3g} | lr {lr:.3g} | {dt:.1f}s")
-
-
-def validate(r, step, lr):
-    res = evaluate(r.policy, r.val_loader, r.teachers, r.device, r.domain_id, r.tcfg.val_batches, r.tcfg.seed,
-                   r.autocast)
-    res["total"] = total_loss(res, r.row, r.tcfg.lambda_guide, r.lambdas)
-    r.rows.append(dict(res, step=step, split="val", lr=lr))
-    r.vals.append(dict(res, step=step))
-    write_rows(r.args.out, r.rows, r.vals)
-    r.log(f"val  step {step:6d} | " + " ".join(f"{k} {v:.4g}" for k, v in res.items() if k != "samples"))
-
-
-def save(r, step):
-    rng = [capture_rng(r.device)] * (1 if not r.ddp else r.world)
-    if r.ddp:                                                                 # every rank's RNG, for an exact resume
-        dist.all_gather_object(rng, rng[0])
-    if r.rank == 0:
-        ts = {"step": step, "optimizer": r.opt.state_dict(), "rng": rng, "train": r.tcfg.to_dict()}
-        save_checkpoint(r.args.out, r.policy.checkpoint_tensors(), dict(r.config, step=step), ts)
-    r.saved_step = step
-
-
 def run(args, data=None, config_extra=None):
     """One training run: setup -> loop (log / validate / save on schedule) -> done. `data` = (train_set, val_set or
     None, data_config) replaces --data (tests); `config_extra` is merged into config.json (distill.py)."""
     key = check_args(args)
-    ddp, rank, local, world = setup_ddp()
-    try:
-        r = setup(args, key, data, config_extra, ddp, rank, local, world)
-        tc = r.tcfg
-        for step in range(r.start, tc.steps):
+    row = REGIMES[key]
+    with ddp_processes() as (ddp, rank, local, world):
+        t0 = time.time()
+        log = print if rank == 0 else (lambda *a, **k: None)
+        device = torch.device(args.device or (f"cuda:{local}" if torch.cuda.is_available() else "cpu"))
+        torch.set_num_threads(args.threads or torch.get_num_threads())
+        check_out(args)
+        state, init, tcfg = start_point(args, key, world)
+        start = int(state["step"]) if state else 0
+        icfg = init[1] if init is not None else {}
+        for seed_all in (torch.manual_seed, np.random.seed, random.seed):
+            seed_all(tcfg.seed + rank)                                        # per-rank seed offset (nanoGPT)
+        if device.type == "cuda":
+            torch.backends.cuda.matmul.allow_tf32 = torch.backends.cudnn.allow_tf32 = True
+
+        # the policy: the row's parts train (--freeze-vlm / --train-vlm change them), the rest is frozen
+        parts = set(row["trains"].split()) - ({"vlm"} if args.freeze_vlm else set())
+        parts |= {"vlm"} if args.train_vlm else set()
+        policy, mcfg = build_policy(init, device, preset=args.preset, decoders=row["decoders"],
+                                    guide=args.guide.split("+"), full_dino=bool(args.dino_weights),
+                                    fusion_mode=args.fusion if row["inject"] else None, layers=args.layers,
+                                    guide_source=args.guide_source, parts=parts, use_act=row["act"],
+                                    detach_guidance=args.detach_guidance, cache_z=args.cache_z,
+                                    source=f"--init {args.out if args.resume else args.init}")
+        lambdas = {k: float(v) for k, _, v in (kv.partition("=") for kv in args.lambdas.split(",") if kv)}
+        if set(lambdas) - set(policy.decoders):
+            raise ValueError(f"--lambdas names {sorted(set(lambdas) - set(policy.decoders))}, but this run's "
+                             f"decoders are {sorted(policy.decoders)}")
+        domain_id = args.domain_id if args.domain_id is not None else icfg.get("domain_id", mcfg.num_domains - 1)
+        if not 0 <= domain_id < mcfg.num_domains:
+            raise ValueError(f"--domain-id {domain_id} is outside the model's {mcfg.num_domains} soft-prompt rows")
+
+        # the data: micro-batches in DistributedSampler's order (B per rank), the held-out split on rank 0
+        train_set, val_set, data_conf = data or build_data(args, mcfg, make_tokenizer(mcfg, args.tokenizer or (
+            args.init if args.init != "scratch" else None)))
+        micro = tcfg.batch_size // world // tcfg.grad_accum
+        stream = BatchStream(train_set, micro, rank, world, tcfg.seed, args.num_workers, start * tcfg.grad_accum)
+        val_loader = (DataLoader(val_set, batch_size=micro, shuffle=False, num_workers=args.num_workers)
+                      if val_set is not None and rank == 0 else None)
+
+        # config.json: what inference and the next stage need, and the lineage of runs this one descends from
+        config = {"model": mcfg.to_dict(), "regime": args.regime, "stage": args.stage, "fusion_mode": args.fusion,
+                  "freeze_vlm": args.freeze_vlm, "trainable": sorted(policy.parts), "args": run_flags(args),
+                  "regime_row": {k: row[k] for k in ("trains", "loss", "decoders")}, "train": tcfg.to_dict(),
+                  "fusion": policy.fusion.cfg.to_dict() if policy.fusion is not None else None,
+                  "decoders": {n: d.cfg.to_dict() for n, d in policy.decoders.items()}, "domain_id": domain_id,
+                  "guide_source": policy.guide_source, "guide": args.guide if len(policy.decoders) else None,
+                  "norm_stats": {k: data_conf[k] for k in ("proprio_mean", "proprio_std") if k in data_conf},
+                  "data": data_conf, "oracle_num_classes": args.num_classes or oracle_classes(icfg),
+                  "init": args.init if state is None else icfg.get("init"),
+                  "run": f"explicit/{args.fusion}" if args.regime == "explicit" else key,
+                  "lineage": icfg.get("lineage", []) + ([icfg["run"]] if "run" in icfg and state is None else []),
+                  **(config_extra or {})}
+        teachers = make_teachers(args, policy, config, device)
+        optimizer = make_optimizer(policy, tcfg)
+        log(f"{regime_table(key)}\nregime {key} fusion {args.fusion} | model {mcfg.hidden}x{mcfg.depth} | {world} "
+            f"rank(s) x {tcfg.grad_accum} micro-steps x {micro} = batch {tcfg.batch_size} | device {device} | domain "
+            f"id {domain_id} | steps {start} -> {tcfg.steps}\n{parameter_table(policy)}")
+        if rank == 0:
+            os.makedirs(args.out, exist_ok=True)
+            copy_tokenizer(args, args.out)                                    # so eval.py / the next stage find it
+        model = torch.compile(policy) if args.compile else policy
+        if ddp:
+            model = DDP(model, device_ids=[local] if device.type == "cuda" else None)
+        if state is not None:
+            restore_train_state(state, optimizer, args.out, rank, world, device, log)
+        runlog = RunLog(args, config, rank, world, ddp, start, state is not None, t0)   # metrics.csv, val.json
+        autocast = (lambda: torch.autocast("cuda", dtype=torch.bfloat16)) if device.type == "cuda" else \
+            contextlib.nullcontext                                            # bf16 on GPU only, fp32 on CPU
+        first_bad = torch.full((), 2 ** 62, dtype=torch.int64, device=device)  # first non-finite step, on the device
+        saved_step = start
+        policy.train()
+
+        # the loop: one optimizer step per grad_accum micro-batches; losses stay on the device except to be logged
+        for step in range(start, tcfg.steps):
             n = step + 1
-            is_log, is_val, is_save = (n % tc.log_every == 0 or n == tc.steps or n == r.start + 1,
-                                       n % tc.val_every == 0 or n == tc.steps, n % tc.save_every == 0 or n == tc.steps)
-            sums, gnorm, lr = train_step(r, step, keep=is_log)
+            is_log = n % tcfg.log_every == 0 or n == tcfg.steps or n == start + 1
+            is_val = n % tcfg.val_every == 0 or n == tcfg.steps
+            is_save = n % tcfg.save_every == 0 or n == tcfg.steps
+            for g in optimizer.param_groups:                                  # warmup + cosine (lr_factor)
+                g["lr"] = g["base_lr"] * lr_factor(step, tcfg)
+            sums, finite = {}, torch.ones((), dtype=torch.bool, device=device)
+            for m in range(tcfg.grad_accum):
+                cpu = next(stream)
+                targets = teachers(cpu, device) if teachers is not None else {}
+                batch = to_device(cpu, device, domain_id)
+                B = batch["action"].shape[0]
+                positions = torch.arange(B) * world + rank                    # this rank's slots in the global batch
+                t, eps = flow_noise(tcfg.seed, step, m, positions, B * world, mcfg.chunk, mcfg.action_dim, device)
+                if ddp:
+                    model.require_backward_grad_sync = m == tcfg.grad_accum - 1
+                with autocast():
+                    out = model(batch, t, eps, targets)
+                total = total_loss(out, row, tcfg.lambda_guide, lambdas)
+                (total / tcfg.grad_accum).backward()
+                finite = finite & torch.isfinite(total.detach())
+                if is_log:                                                    # means over the micro-steps
+                    for k, v in dict(out, act=sum(out[k] for k in ACT_TERMS if k in out), total=total).items():
+                        sums[k] = sums.get(k, 0.0) + float(v.detach() if torch.is_tensor(v) else v) / tcfg.grad_accum
+            gnorm = torch.nn.utils.clip_grad_norm_([p for p in policy.parameters() if p.requires_grad], tcfg.grad_clip)
+            first_bad = torch.where(finite & torch.isfinite(gnorm), first_bad, torch.clamp(first_bad, max=step + 1))
+            optimizer.step()
+            optimizer.zero_grad(set_to_none=True)
+            lr = optimizer.param_groups[0]["lr"]
             if is_log or is_val or is_save:
-                check_finite(r, n)
+                stop_if_non_finite(first_bad, n, ddp, args.out, saved_step)
             if is_log:
-                log_train(r, n, sums, gnorm, lr)
-            if is_val and r.val_loader is not None:                          # rank 0, when there is a val split
-                validate(r, n, lr)
+                runlog.train(n, sums, gnorm, lr)
+            if is_val and val_loader is not None:                             # rank 0, when there is a val split
+                res = evaluate(policy, val_loader, teachers, device, domain_id, tcfg.val_batches, tcfg.seed, autocast)
+                res["total"] = total_loss(res, row, tcfg.lambda_guide, lambdas)
+                runlog.val(n, res, lr)
             if is_save:
-                save(r, n)
-        r.log(f"done: {args.out} (step {tc.steps})")
-        return r.policy
-    finally:
-        if ddp and dist.is_initialized():
-            dist.destroy_process_group()
+                rng = gather_rng(device, ddp, world)                          # every rank's, for an exact resume
+                if rank == 0:
+                    ts = {"step": n, "optimizer": optimizer.state_dict(), "rng": rng, "train": tcfg.to_dict()}
+                    save_checkpoint(args.out, policy.checkpoint_tensors(), dict(config, step=n), ts)
+                saved_step = n
+        log(f"done: {args.out} (step {tcfg.steps})")
+        return policy
 
 
 # ---- CLI: every value-taking flag is checked before any work ----
 
 def check_args(args):
     """One line naming the bad value, before anything is read or written (ValueError -> exit 2); -> the row key."""
-    def need(ok, flag, v, what):
-        if not ok:
-            raise ValueError(f"--{flag.replace('_', '-')} {v}: {what}")
-    for k, lo in (("steps", 1), ("batch_size", 1), ("grad_accum", 1), ("log_every", 1), ("val_every", 1),
-                  ("save_every", 1), ("val_batches", 1), ("warmup", 0), ("decay_steps", 0), ("early_frames", 0),
-                  ("early_repeat", 1), ("num_workers", 0), ("threads", 0), ("domain_id", 0), ("num_classes", 1)):
-        need(getattr(args, k) is None or getattr(args, k) >= lo, k, getattr(args, k), f"must be an integer >= {lo}")
-    for k, lo in (("lr", None), ("grad_clip", None), ("lr_min", 0), ("vlm_lr_mult", 0), ("weight_decay", 0),
-                  ("lambda_guide", 0), ("val_fraction", 0)):
-        v = getattr(args, k)
-        need(v is None or math.isfinite(v) and (v >= 0 if lo == 0 else v > 0), k, v,
-             f"must be a finite number {'>= 0' if lo == 0 else '> 0'}")
-    need(args.val_fraction < 1, "val_fraction", args.val_fraction, "must be below 1 (the share of episodes held out)")
-    need(args.seed is None or 0 <= args.seed < 2 ** 32 - 4096, "seed", args.seed, "must be in [0, 2^32 - 4096)")
-    need(not args.layers or min(args.layers) >= 0, "layers", " ".join(map(str, args.layers or [])), "0-based, >= 0")
-    for name, _, v in (kv.partition("=") for kv in args.lambdas.split(",") if kv):
-        need(name and re.fullmatch(r"\d+(\.\d*)?(e-?\d+)?", v), "lambdas", f"{name}={v}", "expected name=number >= 0")
-    for flag, isdir in (("dino_weights", False), ("cedirnet_maps", True), ("tokenizer", True)):
-        path = getattr(args, flag)
-        need(path is None or (os.path.isdir(path) if isdir else os.path.isfile(path)), flag, path, "does not exist" +
-             (" (dinov2_vitb14_pretrain.pth, the official DINOv2 ViT-B/14 weights)" if flag == "dino_weights" else ""))
-    need(set(args.guide.split("+")) <= {"cedirnet", "dino"}, "guide", args.guide, "use cedirnet, dino or cedirnet+dino")
+    check_flags(args)                                                         # the values' ranges, paths, names
     if args.stage is None:
         args.stage = next((k.split("/")[1] for k, r in REGIMES.items() if k.startswith(args.regime + "/")
                            and r.get("default")), "-")
     if args.regime == "explicit":
-        need(args.fusion in FUSIONS + ("hidden",), "fusion", args.fusion, f"--regime explicit needs one of "
-             f"{', '.join(FUSIONS + ('hidden',))}")
+        need(args.fusion in FUSIONS, "fusion", args.fusion, f"--regime explicit needs one of {', '.join(FUSIONS)}")
         need(args.stage == "-", "stage", args.stage, "does not exist for --regime explicit; --fusion picks the row")
     else:
         need(args.stage in STAGES[args.regime], "stage", repr(args.stage), f"does not exist for --regime "
@@ -647,7 +407,7 @@ def parse_args(argv=None):
       help="which experiment of §7.2 / §8.3 (a row of the table printed at start-up)")
     A("--stage", default=None, help="baseline: adapt | task (default); implicit: 1 (decoder on the frozen model, "
       "Eq. 38) | 2 (joint, Eq. 39, default); control: implicit (+3K, default) | explicit (Table 12's +4K)")
-    A("--fusion", default=None, choices=FUSIONS + ("hidden",), help="explicit only: how G enters the action "
+    A("--fusion", default=None, choices=FUSIONS, help="explicit only: how G enters the action "
       "transformer (fusion.py); hidden: the control, nothing injected")
     A("--init", default="scratch", help="checkpoint folder to start from (ours, or lerobot/xvla-base) or 'scratch'")
     A("--data", default=None, help="dataset folder (toy world from data.py generate, or LeRobot)")
@@ -672,9 +432,9 @@ def parse_args(argv=None):
     A("--cache-z", action="store_true", help="frozen VLM: keep each frame's VLM tokens in memory (exact, faster)")
     A("--tokenizer", default=None, help="folder with the BART tokenizer files (full preset)")
     A("--val-fraction", type=float, default=0.1, help="held-out episodes (thesis §8.1)")
-    A("--early-frames", type=int, default=0, help="oversample the first N frames (7.5 Hz) of each training episode: "
-      "on the multicolour task only those chunks depend on the colour word (our addition; 0 = off)")
-    A("--early-repeat", type=int, default=1, help="how many times as often those frames are drawn")
+    A("--early-frames", type=int, default=None, help="oversample the first N frames (7.5 Hz) of each training episode: "
+      "on the multicolour task only those chunks depend on the colour word (ours; default recipe.py's, else 0 = off)")
+    A("--early-repeat", type=int, default=None, help="how often those frames are drawn (default recipe.py's, else 1)")
     A("--num-workers", type=int, default=0, help="DataLoader workers per rank")
     A("--device", default=None, help="default: cuda:LOCAL_RANK when available, else cpu")
     A("--compile", action="store_true", help="torch.compile the policy (GPU runs)")

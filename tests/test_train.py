@@ -21,6 +21,7 @@ import torch
 import data
 import policy as pol
 import train
+from machinery.runs import read_metrics
 from model import XVLA, CheckpointError, XVLAConfig, load_checkpoint, load_safetensors, save_safetensors
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
@@ -138,7 +139,7 @@ def test_control_trains_the_policy_and_only_measures_a_decoder(chain):
     dist, cdec = weights(chain["dist"]), weights(chain["control_dec"])
     assert identical(dist, cdec, "decoder.")                                 # no guidance loss in the control
     assert changed(dist, cdec, "model.transformer.")
-    val = train.read_metrics(chain["control_dec"], "val")[-1]
+    val = read_metrics(chain["control_dec"], "val")[-1]
     assert val["guide_cedirnet"] > 0 and val["total"] == pytest.approx(val["act"], rel=1e-5)
 
 
@@ -182,8 +183,8 @@ def test_explicit_freezes_the_vlm_and_trains_action_module_fusion_decoder(chain,
 
 
 def test_explicit_stage_controls_train_what_the_fusion_runs_train(chain, toy, tmp_path):
-    """Issue 15 item 3: the hidden-guidance control and the +N control keep the VLM frozen, as every fusion run
-    does (Eq. 40), so a fusion-vs-control comparison compares guidance, not a frozen backbone with a trained one."""
+    """The hidden-guidance control and the +N control keep the VLM frozen, as every fusion run does (Eq. 40), so
+    a fusion-vs-control comparison compares guidance, not a frozen backbone with a trained one."""
     imp = weights(chain["implicit"])
     fusion_parts = set(config(chain["concat"])["trainable"])
     for name, parts in (("hidden", ["decoder", "transformer"]), ("c4k", ["transformer"])):
@@ -281,7 +282,7 @@ def test_resume_is_exact_and_reads_the_train_state_only_through_load_checkpoint(
     monkeypatch.setattr(torch, "load", no_pickle)
     monkeypatch.setattr(train, "load_checkpoint", through_model)
     run(RESUME + ["--data", toy, "--out", str(tmp_path / "cut"), "--steps", "8", "--resume"])
-    a, b = (train.read_metrics(str(tmp_path / k)) for k in ("full", "cut"))
+    a, b = (read_metrics(str(tmp_path / k)) for k in ("full", "cut"))
     assert [r["step"] for r in b] == list(range(1, 9))
     assert [r["total"] for r in a] == [r["total"] for r in b]                # the same loss curve, every step
     wa, wb = weights(str(tmp_path / "full")), weights(str(tmp_path / "cut"))
@@ -302,8 +303,8 @@ def test_train_state_is_plain_data(chain):
 
 
 def test_resume_refuses_a_changed_run_and_applies_more_steps(toy, tmp_path):
-    """Issue 14 item 9: a flag that differs from the saved run is named and refused, nothing is written; more
-    --steps (and the intervals) are applied."""
+    """README "Safety and failure behaviour": a flag that differs from the saved run is named and refused, nothing
+    is written; more --steps (and the intervals) are applied."""
     out = str(tmp_path / "r")
     base = ["--regime", "baseline", "--init", "scratch", "--data", toy, "--out", out, "--batch-size", "4"]
     run(base + ["--steps", "2"])
@@ -335,7 +336,7 @@ def test_ddp_two_gloo_processes_match_one_process(toy, tmp_path):
                        text=True, timeout=240)
     assert r.returncode == 0, r.stderr[-3000:]
     run(common[1:] + ["--out", str(tmp_path / "one")])
-    ddp, one = train.read_metrics(str(tmp_path / "ddp")), train.read_metrics(str(tmp_path / "one"))
+    ddp, one = read_metrics(str(tmp_path / "ddp")), read_metrics(str(tmp_path / "one"))
     assert [r["step"] for r in ddp] == [1, 2]
     assert ddp[0]["total"] == pytest.approx(one[0]["total"], rel=1e-5)       # same global batch, same noise
     assert ddp[1]["total"] == pytest.approx(one[1]["total"], rel=1e-4)       # after one all-reduced update
@@ -368,7 +369,7 @@ def test_bad_input_is_refused_without_touching_outputs(chain, toy, tmp_path):
                                         ("--seed", "-1"), ("--early-repeat", "0"), ("--grad-clip", "inf"),
                                         ("--lambdas", "dino=x"), ("--layers", "-1"), ("--num-workers", "-2")])
 def test_every_value_flag_is_checked_before_work(toy, tmp_path, flag, value):
-    """Issue 14 item 9: a bad value is named in one line before anything is read or written (no ZeroDivision)."""
+    """A bad value is named in one line before anything is read or written (no ZeroDivision)."""
     out = tmp_path / "o"
     with pytest.raises(ValueError, match=f"^{flag} {value}"):
         run(["--regime", "baseline", "--init", "scratch", "--data", toy, "--out", str(out), flag, value])
@@ -383,8 +384,8 @@ def test_cli_refusal_is_one_line_with_exit_code_2(toy, tmp_path):
 
 
 def test_out_must_be_new_empty_or_this_run(toy, tmp_path):
-    """Issue 14 item 6: an unrelated non-empty --out (a user's config.json and metrics.csv) is refused and left
-    byte for byte as it was; --force writes into it."""
+    """An unrelated non-empty --out (a user's config.json and metrics.csv) is refused and left byte for byte as it
+    was; --force writes into it."""
     out = tmp_path / "mine"
     out.mkdir()
     (out / "config.json").write_text('{"my": "settings"}')
@@ -400,7 +401,7 @@ def test_out_must_be_new_empty_or_this_run(toy, tmp_path):
     assert snapshot(str(out)) == before
     run(argv + ["--force"])
     assert config(str(out))["regime"] == "baseline"
-    assert [r["step"] for r in train.read_metrics(str(out), None)] == [1, 1]  # the user's row is not appended to
+    assert [r["step"] for r in read_metrics(str(out), None)] == [1, 1]  # the user's row is not appended to
     # a train.py run that stopped before its first checkpoint left only its own logs: it starts afresh
     early = tmp_path / "early"
     early.mkdir()
@@ -459,7 +460,7 @@ def test_a_non_finite_loss_stops_the_run_before_saving(toy, tmp_path):
     out, msg = _corrupt_run(toy, tmp_path, "action", lambda a: a * 1e25)     # finite data, inf loss (500 * 1e50)
     assert "became NaN/inf at step 2" in msg and "keeps step 1" in msg
     assert config(out)["step"] == 1 and all(torch.isfinite(v).all() for v in weights(out).values())
-    assert [r["step"] for r in train.read_metrics(out)] == [1]              # no row of the bad step either
+    assert [r["step"] for r in read_metrics(out)] == [1]              # no row of the bad step either
 
 
 def test_init_from_non_finite_weights_is_refused(chain, toy, tmp_path):
