@@ -37,7 +37,6 @@ training split; the hand-crafted localiser's threshold for predicted maps is 1.0
 2.0). Citations: bare "§7.2", "Eq. 25", "Table 9" are the thesis's; "facts E1.5" is a section of docs/facts.md.
 """
 import argparse
-import io
 import json
 import os
 import sys
@@ -51,75 +50,22 @@ import train
 from decoder import prediction_loss
 from model import write_atomic
 from policy import to_device, to_uint8, make_tokenizer
+from machinery.figures import diverging, grid_png, mark, panel, pca_rgb
+from machinery.runs import read_metrics
 
 TEACHERS = ("oracle-dino", "oracle-cedirnet", "dino", "cedirnet")
 
 
-# ----------------------------------------------------------------------------------------------------------
-# Figures 8 and 9 (PNG with pillow only)
-# ----------------------------------------------------------------------------------------------------------
-
-def pca_rgb(groups):
-    """One shared 3-component PCA over all token sets (list of (M, D)), each mapped to RGB in [0, 1] with the same
-    per-component 1st/99th-percentile range, so equal colours mean equal features across teacher and student."""
-    X = torch.cat([torch.as_tensor(g).float() for g in groups])                       # (sum M, D)
-    mu = X.mean(0, keepdim=True)
-    _, _, Vh = torch.linalg.svd(X - mu, full_matrices=False)
-    proj = (X - mu) @ Vh[:3].T                                                         # (sum M, <= 3)
-    if proj.shape[1] < 3:
-        proj = torch.cat([proj, torch.zeros(len(proj), 3 - proj.shape[1])], 1)
-    lo, hi = torch.quantile(proj, 0.01, dim=0), torch.quantile(proj, 0.99, dim=0)
-    rgb = ((proj - lo) / (hi - lo).clamp_min(1e-8)).clamp(0, 1).numpy()
-    ends = np.cumsum([len(g) for g in groups])
-    return [rgb[e - len(g):e] for g, e in zip(groups, ends)]
-
-
-def diverging(v):
-    """[-1, 1] -> RGB uint8: blue (-1), white (0), red (+1)."""
-    v = np.clip(np.asarray(v, np.float32), -1, 1)[..., None]
-    blue, white, red = np.array([40, 80, 220]), np.array([255, 255, 255]), np.array([220, 40, 40])
-    return np.where(v >= 0, white + v * (red - white), white + (-v) * (blue - white)).astype(np.uint8)
-
-
-def _panel(arr, size):
-    from PIL import Image
-    return Image.fromarray(np.asarray(arr, np.uint8)).resize((size, size), Image.NEAREST)
-
-
-def _grid_png(rows, titles, path, size=128):
-    from PIL import Image, ImageDraw
-    pad, head = 4, 16
-    sheet = Image.new("RGB", (len(titles) * (size + pad) + pad, head + len(rows) * (size + pad) + pad), (255,) * 3)
-    d = ImageDraw.Draw(sheet)
-    for j, t in enumerate(titles):
-        d.text((pad + j * (size + pad), 2), t, fill=(0, 0, 0))
-    for i, row in enumerate(rows):
-        for j, im in enumerate(row):
-            sheet.paste(im, (pad + j * (size + pad), head + pad + i * (size + pad)))
-    buf = io.BytesIO()
-    sheet.save(buf, format="PNG")
-    write_atomic(path, buf.getvalue())
-
+# ---- Figures 8 and 9 (PNG with pillow only; the drawing helpers: machinery/figures.py) ----
 
 def figure8(images_u8, E, E_hat, grid, path, size=128):
     """Figure 8 style: input | teacher tokens | decoded tokens, all tokens in one shared PCA -> RGB."""
     gh, gw = grid
     colours = pca_rgb(list(E) + list(E_hat))
     tiles = [(c.reshape(gh, gw, 3) * 255).astype(np.uint8) for c in colours]
-    rows = [[_panel(images_u8[i], size), _panel(tiles[i], size), _panel(tiles[len(E) + i], size)]
+    rows = [[panel(images_u8[i], size), panel(tiles[i], size), panel(tiles[len(E) + i], size)]
             for i in range(len(E))]
-    _grid_png(rows, ["input", "teacher tokens (PCA)", "decoded tokens (PCA)"], path, size)
-
-
-def _mark(im, pts, src_hw, colour):
-    from PIL import ImageDraw
-    d = ImageDraw.Draw(im)
-    sy, sx = im.size[1] / src_hw[0], im.size[0] / src_hw[1]
-    for x, y, _ in pts:
-        cx, cy = (x + 0.5) * sx, (y + 0.5) * sy
-        d.line([(cx - 4, cy), (cx + 4, cy)], fill=colour, width=2)
-        d.line([(cx, cy - 4), (cx, cy + 4)], fill=colour, width=2)
-    return im
+    grid_png(rows, ["input", "teacher tokens (PCA)", "decoded tokens (PCA)"], path, size)
 
 
 def figure9(images_u8, Y, Y_hat, path, size=128, threshold=1.0):
@@ -131,15 +77,13 @@ def figure9(images_u8, Y, Y_hat, path, size=128, threshold=1.0):
         widths = tuple(w for w in (3, 9, 15, 21, 31, 51, 65) if w <= max(hw))  # facts E1.6: kernels <= map size
         c_t = experts.localize_corners(Y[i], widths=widths, threshold=threshold)
         c_p = experts.localize_corners(Y_hat[i], widths=widths, threshold=threshold)
-        inp = _mark(_mark(_panel(images_u8[i], size), c_t, hw, (0, 200, 0)), c_p, hw, (255, 210, 0))
-        rows.append([inp] + [_mark(_panel(diverging(arr), size), pts, hw, (0, 0, 0))
+        inp = mark(mark(panel(images_u8[i], size), c_t, hw, (0, 200, 0)), c_p, hw, (255, 210, 0))
+        rows.append([inp] + [mark(panel(diverging(arr), size), pts, hw, (0, 0, 0))
                              for arr, pts in ((Y[i][0], c_t), (Y[i][1], c_t), (Y_hat[i][0], c_p), (Y_hat[i][1], c_p))])
-    _grid_png(rows, ["input + corners", "target sin", "target cos", "pred sin", "pred cos"], path, size)
+    grid_png(rows, ["input + corners", "target sin", "target cos", "pred sin", "pred cos"], path, size)
 
 
-# ----------------------------------------------------------------------------------------------------------
-# Tables 9-10 and the figures from a finished stage-1 run
-# ----------------------------------------------------------------------------------------------------------
+# ---- Tables 9-10 and the figures from a finished stage-1 run ----
 
 def spread(ds, n, B):
     """Up to n frames spread evenly over the dataset, collated in batches of about B."""
@@ -167,7 +111,7 @@ def report(targs, policy, teachers_by_name, fig_rows):
         for name, (Y, V) in teachers(b, device).items():
             prior[name] += float(prediction_loss((sums[name] / n_train).float().expand_as(Y), Y, V)) * len(Y)
         count += len(b["action"])
-    tr, va = train.read_metrics(out, "train"), train.read_metrics(out, "val")
+    tr, va = read_metrics(out, "train"), read_metrics(out, "val")
     label = {"dino": "DINO Distillation", "cedirnet": "CeDiRNet Distillation"}
     rows = [{"regime": label[name], "teacher": t, "dataset": os.path.basename(os.path.normpath(targs.data)), "bs": B,
              "step": config["step"], "train_loss": tr[-1][f"guide_{name}"] if tr else float("nan"),
@@ -210,9 +154,7 @@ def ensure_toy_dataset(args, out):
             raise ValueError(f"generating the toy dataset in {out} failed (see data.py's message above)")
 
 
-# ----------------------------------------------------------------------------------------------------------
-# Main: train.py's implicit stage 1, then the report
-# ----------------------------------------------------------------------------------------------------------
+# ---- Main: train.py's implicit stage 1, then the report ----
 
 def build_argparser():
     ap = argparse.ArgumentParser(description="Distil visual-thought decoders from a frozen X-VLA (§7.2, §8.2).")
@@ -239,16 +181,14 @@ def build_argparser():
         ap.add_argument(f"--{flag}", type=typ, default=None, help=f"override train.py's implicit/1 {why}")
     ap.add_argument("--num-workers", type=int, default=0, help="DataLoader workers (0: in the main process)")
     ap.add_argument("--device", default=None, help="default: cuda when available, else cpu")
-    ap.add_argument("--amp", action="store_true", help="bf16 autocast on CUDA (train.py's loop always uses it there)")
     ap.add_argument("--cache-z", type=int, default=None,
                     help="1: keep each frame's Z in memory (frozen backbone, so exact); default on for tiny only")
     ap.add_argument("--fig-rows", type=int, default=4, help="frames in the Figure 8/9 PNGs")
-    ap.add_argument("--no-tqdm", action="store_true", help="plain log lines (train.py's loop prints only those)")
     return ap
 
 
-def main(argv=None):
-    args = build_argparser().parse_args(argv)
+def stage1_args(args):
+    """distill.py's flags, checked, as train.py's implicit stage 1 -> (train.py's parsed and checked args, teachers)."""
     teachers = [t.strip() for t in args.teacher.split(",") if t.strip()]
     if not teachers or set(teachers) - set(TEACHERS):
         raise ValueError(f"--teacher {args.teacher!r}: unknown {sorted(set(teachers) - set(TEACHERS))}; choose from "
@@ -285,11 +225,17 @@ def main(argv=None):
     targv += ["--resume"] * args.resume + ["--force"] * args.force
     targs = train.parse_args(targv)
     train.check_args(targs)                                                   # every flag, before any work
-    ensure_toy_dataset(args, root)
+    return targs, teachers
+
+
+def main(argv=None):
+    args = build_argparser().parse_args(argv)
+    targs, teachers = stage1_args(args)
+    ensure_toy_dataset(args, targs.data)
     policy = train.run(targs, config_extra={"distill": {"teachers": teachers, "lambdas": args.lambdas}})
     if int(os.environ.get("RANK", 0)) != 0:
         return None
-    return report(targs, policy, {names[t]: t for t in teachers}, args.fig_rows)
+    return report(targs, policy, {"dino" if t.endswith("dino") else "cedirnet": t for t in teachers}, args.fig_rows)
 
 
 if __name__ == "__main__":

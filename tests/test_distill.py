@@ -17,6 +17,7 @@ import torch
 import data
 import distill
 import train
+from machinery.figures import pca_rgb
 from model import load_checkpoint, load_safetensors, XVLA, XVLAConfig
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
@@ -31,7 +32,7 @@ def toy(tmp_path_factory):
 
 
 ARGS = ["--teacher", "oracle-dino,oracle-cedirnet", "--steps", "8", "--batch-size", "4", "--val-every", "4",
-        "--val-batches", "1", "--log-every", "2", "--no-tqdm", "--fig-rows", "3", "--seed", "5"]
+        "--val-batches", "1", "--log-every", "2", "--fig-rows", "3", "--seed", "5"]
 
 
 def test_distill_end_to_end_both_teachers(toy, tmp_path):
@@ -84,7 +85,7 @@ def test_distill_is_train_py_stage_1(toy, tmp_path):
 
 
 def test_bad_teacher_and_refused_out_folders(toy, tmp_path):
-    # issue 14 item 6: a hub-style folder (weights + LeRobot config) is not a run folder: refused, bytes unchanged
+    # a hub-style folder (weights + LeRobot config) is not a run folder: refused, bytes unchanged
     hub = tmp_path / "hub"
     shutil.copytree(os.path.join(ROOT, "tests", "fixtures", "xvla_tiny"), hub)
     before = {f: (hub / f).read_bytes() for f in os.listdir(hub)}
@@ -106,7 +107,7 @@ def test_bad_teacher_and_refused_out_folders(toy, tmp_path):
 def test_shared_pca_gives_equal_tokens_equal_colours():
     rng = np.random.default_rng(0)
     E = rng.standard_normal((2, 9, 16)).astype(np.float32)
-    rgb = distill.pca_rgb([E[0], E[1], E[0].copy()])                          # student == teacher for set 0
+    rgb = pca_rgb([E[0], E[1], E[0].copy()])                          # student == teacher for set 0
     assert all(c.shape == (9, 3) for c in rgb)
     assert np.allclose(rgb[0], rgb[2])
     assert rgb[0].min() >= 0 and rgb[0].max() <= 1
