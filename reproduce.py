@@ -5,7 +5,7 @@ Run it:
     python reproduce.py --out runs/repro --dry-run                    # print the stage plan and the commands only
     python reproduce.py --out runs/repro --tasks pickplace-multicolor --trials 24
     python reproduce.py --preset full --xvla-base DIR_OF_lerobot_xvla-base --tokenizer DIR --out runs/full
-    python reproduce.py --study --out runs/study --jobs 2         # issue 16: 3 training seeds x 9 variants x 100
+    python reproduce.py --study --out runs/study --jobs 2         # 3 training seeds x 9 variants x 100 trials
     python eval.py report --study runs/study/study.json          # study.md + study.png again from study.json alone
 Run it again with the same --out to resume: finished stages (a done-marker in OUT/stages/) are reused, an
 interrupted training run continues from its train state, a partial dataset folder is completed. --out must be
@@ -29,7 +29,7 @@ Stages, in the thesis's order (§7.2, §8; each one a subprocess of the stage's 
     control4k/T       train.py --regime control --stage explicit from implicit/T: Table 12's "+4K" (VLM frozen)
     eval/M/T          eval.py sim on every model M of task T (Tables 3-8, 13-20), JSONL trial records
     report            OUT/results.md and OUT/results.json
-The seed-and-trial study (--study, issue 16): the cloth-corner-box lineage from data generation on, once per
+The seed-and-trial study (--study): the cloth-corner-box lineage from data generation on, once per
 training seed S (--study-seeds, default 0 1 2) in OUT/seed-S (stages seed-S/<stage>); every variant (baseline,
 control "+3K", implicit, the four fusions, hidden, control4k "+4K"; --study-variants cuts it) evaluated on the same
 --study-trials (100) trials (one eval.py --seed, --seed); no adaptation evaluation or learning checks;
@@ -41,7 +41,7 @@ OUT/stages/<stage>.json (done-markers with the command and its seconds), OUT/res
 Dimension legend: T task, M model (a checkpoint folder), N trials per evaluation.
 Choices (flagged): toy oracles replace DINOv2/CeDiRNet (no downloads); the CeDiRNet decoder is distilled per
 cloth task from that task's baseline (the thesis distils one from the cloth-folding policy, §7.2); the tiny
-preset's dataset sizes and step counts are ours (ReproConfig below, with the reason for each); every child gets
+preset's dataset sizes and step counts are ours (recipe.py, with the reason for each); every child gets
 OMP_NUM_THREADS=1 (bench.py: two OpenMP threads on a shared 2-core box ran tiny steps 30-60x slower).
 """
 import json
@@ -53,6 +53,7 @@ import time
 from collections import Counter
 from dataclasses import asdict, dataclass, field, replace
 
+import recipe
 from eval import (KNOWN_COLOURS, STAGES, TASKS, OneLineParser, check_output, read_trials, refuse, study_columns,
                   study_refs, wilson, write_json_atomic, write_study)
 
@@ -66,9 +67,9 @@ SHORT = dict(zip(TASKS, ("ppo", "ppm", "ccb", "ccf")))             # folder / st
 class ReproConfig:
     data_preset: str = "tiny"         # data.py generate --preset (render size; tiny = 64 px = the tiny model's input)
     train_preset: str = "tiny"        # train.py / distill.py --preset
-    episodes: dict = field(default_factory=dict)   # task -> episodes (empty: data.py's preset scale of Table 1)
+    episodes: dict = field(default_factory=dict)   # task -> episodes (empty: data.py's preset)
     steps: dict = field(default_factory=dict)      # stage kind (or "kind/task") -> optimizer steps (empty: preset)
-    decay: dict = field(default_factory=dict)      # "kind/task" -> cosine horizon (default: 2x steps for baselines)
+    decay: dict = field(default_factory=dict)      # kind (or "kind/task") -> cosine horizon (default: steps)
     batch: dict = field(default_factory=dict)      # stage kind -> batch size (empty: the preset's)
     task_args: dict = field(default_factory=dict)  # task -> extra train.py argv for every training run on it
     data_args: dict = field(default_factory=dict)  # task -> extra data.py generate argv
@@ -82,34 +83,31 @@ class ReproConfig:
         if name == "full":            # the thesis's scale: Table 1 episode counts, §7.2 steps (train.py thesis)
             return ReproConfig(data_preset="full", train_preset="thesis", check_trials=200, colour_check_trials=120)
         if name == "tiny":
-            # Our numbers for a 2-core CPU (the issue's budget: the whole lineage in <= 45 min of CPU). data.py's
-            # tiny scale (4% of Table 1: 8/7/3/2 episodes) is too few demonstrations: more, and 1500 baseline steps
-            # (batch 16; the continuations' step counts are set below). Measured: with the expert's direct approach
-            # the multicolour baseline went to one side whatever colour was named (approach 50%); with its ready
-            # pose above both cubes (sim.py), 120 episodes, 4000 steps (lr 1e-3 cosine to 1e-4 over 5000) and the
-            # tiny VLM at the full lr: 89/102 approach, 94/102 grasp on known colours (learning-check layouts, one run).
-            # Cloth: Table 1's own counts (70 / 50 demonstrations); continuations of 3K / 4K per 15K baseline steps
-            # (§7.2): 300 / 400 after 1500, at the thesis's 5e-5. Measured (control continuation, cloth-corner-box,
-            # seeds 0-2, 100 trials each): with 12 demonstrations every continuation (100 or 300 steps at 5e-5, 100 at
-            # 5e-4) ended *above* its baseline's validation L_act (nothing to learn at a low lr); with 70, 300 steps at
-            # 5e-5 lowered it on every seed (-0.015 / -0.048 / -0.072, seed sd 0.035) and changed 24-93% of the trials'
-            # outcomes (README). Multicolour continuations keep 100 steps (the main job's 45-min budget).
+            # recipe.py's numbers (the reasons are there), as the flags this script has always passed: data.py's and
+            # train.py's tiny presets read the same numbers, so a stage's flags restate what its preset resolves
+            per_task = lambda field, kinds: {f"{k}/{t}": tiny_row(k, t)[field] for t in recipe.TASKS for k in kinds
+                                             if tiny_row(k, t).get(field) != tiny_row(k).get(field)}
+            early = {t: tiny_row("baseline", t) for t in recipe.TASKS}
             return ReproConfig(
-                episodes={"pickplace-orange": 24, "pickplace-multicolor": 120, "cloth-corner-box": 70,
-                          "cloth-corner-fold": 50},
-                steps={"adapt": 300, "baseline": 1500, "baseline/pickplace-multicolor": 4000, "distill": 150,
-                       "control": 300, "implicit": 300, "explicit": 400, "control4k": 400,
-                       "control/pickplace-multicolor": 100, "implicit/pickplace-multicolor": 100},
-                decay={"baseline/pickplace-multicolor": 5000}, batch={"baseline": 16},
-                # Measured (120 trials, 12 training-colour layouts): with the plain frame mix the baseline went to the
-                # same side for orange vs black (approach 83% / 80%, 2 seeds); the first 20 frames (chunks before the
-                # arm leaves the ready pose) drawn 4x as often: 94/97/84/79% (seeds 0-3; orange/black still fails).
-                task_args={"pickplace-multicolor": ["--early-frames", "20", "--early-repeat", "4"]},
-                # Measured: with independent scenes the baseline met the learning check on 1 of 5 seeds (the others
-                # ignored the instruction, e.g. "the cube that is not orange"); each scene twice, naming each cube once
-                # (same steps/schedule): met on 4 of 5 seeds 0-4, 6 of 7 with 5-6, approach 95-100% on all (README).
-                data_args={"pickplace-multicolor": ["--counterparts"]})
+                episodes={t: d["episodes"] for t, d in recipe.DATA.items()},
+                steps=dict({k: tiny_row(k)["steps"] for k in ROWS}, **per_task("steps", ROWS)),
+                decay=dict({k: tiny_row(k)["decay_steps"] for k in ("adapt", "baseline")},
+                           **per_task("decay_steps", ("adapt", "baseline"))),
+                batch={"baseline": tiny_row("baseline")["batch_size"]},
+                task_args={t: ["--early-frames", str(e["early_frames"]), "--early-repeat", str(e["early_repeat"])]
+                           for t, e in early.items() if e.get("early_frames")},
+                data_args={t: ["--counterparts"] for t, d in recipe.DATA.items() if d.get("counterparts")})
         raise ValueError(f"unknown preset {name!r}; use 'tiny' or 'full'")
+
+
+# the training stage kinds of the plan -> train.py's regime rows, the keys of recipe.py's TRAIN and TASKS
+ROWS = {"adapt": "baseline/adapt", "baseline": "baseline/task", "distill": "implicit/1", "control": "control/implicit",
+        "implicit": "implicit/2", "explicit": "explicit/fusion", "control4k": "control/explicit"}
+
+
+def tiny_row(kind, task=None):
+    """recipe.py's numbers for a training stage kind on `task`'s data: TRAIN's row with TASKS' changes."""
+    return dict(recipe.TRAIN[ROWS[kind]], **recipe.TASKS.get(task, {}).get(ROWS[kind], {}))
 
 
 # ----------------------------------------------------------------------------------------------------------
@@ -161,7 +159,7 @@ def build_plan(cfg, out, tasks=TASKS, xvla_base=None, tokenizer=None, seed=0, ev
         if steps:
             cmd += ["--steps", str(steps)]
             if kind in ("adapt", "baseline"):                  # keep the schedule's shape at the shorter length
-                decay = cfg.decay.get(f"{kind}/{t}", steps * (2 if kind == "baseline" else 1))
+                decay = cfg.decay.get(f"{kind}/{t}", cfg.decay.get(kind, steps))
                 cmd += ["--decay-steps", str(decay)]
         if kind in cfg.batch:
             cmd += ["--batch-size", str(cfg.batch[kind])]
@@ -491,7 +489,7 @@ def write_report(plan, models, out, timings, cfg, argv, env=None):
 
 
 # ----------------------------------------------------------------------------------------------------------
-# The seed-and-trial study (issue 16): the cloth-corner-box lineage re-run per training seed, every variant
+# The seed-and-trial study: the cloth-corner-box lineage re-run per training seed, every variant
 # evaluated on the same trial plan; study.json holds every trial, eval.py turns it into study.md / study.png
 
 STUDY_SEEDS, STUDY_TRIALS = (0, 1, 2), 100
@@ -587,7 +585,7 @@ def parse_args(argv=None):
     ap.add_argument("--force", action="store_true", help="use an --out that is neither empty nor an earlier run")
     ap.add_argument("--xvla-base", help="lerobot/xvla-base folder to adapt from (full preset)")
     ap.add_argument("--tokenizer", help="BART tokenizer folder (full preset)")
-    ap.add_argument("--seed", type=int, default=0,
+    ap.add_argument("--seed", type=int, default=recipe.SEED,
                     help="seed of data generation, training and evaluation (--study: of every evaluation)")
     ap.add_argument("--threads", type=int, help="OMP threads per child (default 1, see docstring)")
     ap.add_argument("--jobs", type=int, default=1,
@@ -595,7 +593,7 @@ def parse_args(argv=None):
     ap.add_argument("--until", help="stop after the stage of this name (e.g. check/baseline-ppm/ppm)")
     ap.add_argument("--dry-run", action="store_true", help="print the stages and their commands, run nothing")
     ap.add_argument("--report-only", action="store_true", help="rewrite results.md/json from finished stages")
-    ap.add_argument("--study", action="store_true", help="issue 16's seed-and-trial study on cloth-corner-box: "
+    ap.add_argument("--study", action="store_true", help="the seed-and-trial study on cloth-corner-box: "
                     "OUT/seed-S per training seed, then OUT/study.json, study.md, study.png")
     ap.add_argument("--study-seeds", type=int, nargs="+",
                     help=f"training seeds (default {' '.join(map(str, STUDY_SEEDS))})")
@@ -608,7 +606,7 @@ def parse_args(argv=None):
 
 
 def check_args(a):
-    """Every flag before any work (issue 14): a bad one is refused in one line with exit code 2."""
+    """Every flag before any work: a bad one is refused in one line with exit code 2."""
     for flag, v, lo in (("--trials", a.trials, 1), ("--check-trials", a.check_trials, 0), ("--seed", a.seed, 0),
                         ("--colour-check-trials", a.colour_check_trials, 0), ("--threads", a.threads, 1),
                         ("--jobs", a.jobs, 1)):
