@@ -1,5 +1,6 @@
-"""Machinery, not the thesis: train.py's run folder -- what may be written where, resume's flag rules, metrics.csv /
-val.json, the tokenizer copy, every RNG state as plain data, and the check of every value-taking flag.
+"""Machinery, not the thesis: train.py's run folder -- what may be written where, resume's flag rules, the data
+order that makes resume exact, metrics.csv / val.json and the printed log, the tokenizer copy, every RNG state as
+plain data, and the check of every value-taking flag.
 
 train.py calls these by name; a student reading the training loop never needs to open this file. The rules (README
 "Safety and failure behaviour"): --out is new, empty or (with --resume) this run's own, anything else only with
