@@ -261,6 +261,7 @@ if __name__ == "__main__":
               f"(C {mcfg.chunk} + N_z {Z.shape[1]} + N_u {U.shape[1]} + prompts {mcfg.len_soft_prompts}); "
               f"G {tuple(G.shape)}")
         for mode in MODES:
+            torch.manual_seed(1)                                              # the same P_g in every mode
             fus = GuidanceFusion(FusionConfig.preset(args.preset, mode=mode, hidden=mcfg.hidden))
             lens.clear()
             out = GuidedTransformer(tr, fus)(dom, Z, U, x_t, s, t, guidance=G)

@@ -525,6 +525,10 @@ def demo(ticks=120, drop=0.05, seed=0, realtime=False, print_fn=print):
             print_fn(f"tick {k:4d}  ik pos err {r['ik']['pos_err_m'] * 1e3:6.3f} mm  goal raw {r['goal_raw'].tolist()}"
                      if r["ok"] else f"tick {k:4d}  bus cycle failed, holding last goal ({r['error'][:60]}...)")
         print_fn(f"bus stats {arm.bus.stats}  controller stats {ctl.stats}")
+        ok = [k for k, r in enumerate(res) if r["ok"]]
+        lag = np.mean([np.linalg.norm(fk(res[k]["q_cmd"])[:3, 3] - chunk[k][:3]) for k in ok])   # the EMA's price
+        print_fn(f"EMA alpha {ctl.cfg.ema_alpha}: the commanded gripper trails the moving target by {lag * 1e3:.2f} mm "
+                 f"on average")
         print_fn(f"final tracking error {err * 1e3:.2f} mm (EE of the emulated servos vs the last target)")
     return err
 
