@@ -41,7 +41,8 @@ import data
 import robot
 import sim
 from eval import OneLineParser, check_output, read_json, refuse
-from model import XVLA, XVLAConfig, build_meta, write_atomic
+from machinery.files import write_atomic
+from model import XVLA, XVLAConfig, build_meta
 
 SECTIONS = ("matmul", "train", "infer", "ik", "control", "render", "datagen")
 

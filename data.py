@@ -118,7 +118,7 @@ def json_safe(x):
 
 
 def _write_json(obj, path):
-    from model import write_atomic                      # the project's one writer (lazy: no torch at import)
+    from machinery.files import write_atomic          # the project's one writer (torch-free)
     write_atomic(path, json.dumps(json_safe(obj), indent=1, allow_nan=False))
 
 
@@ -245,7 +245,7 @@ class ToyWriter:
 
     def add(self, arrays, instruction, **extra):
         """arrays: feature name -> (T, ...) array (toy_features keys) and 'annotations.<name>' -> (T, ...)."""
-        from model import write_atomic
+        from machinery.files import write_atomic
         e, n = len(self.index["episodes"]), len(arrays["observation.ee6d"])
         for k, f in self.index["features"].items():
             if k not in DEFAULT_FEATURES and k not in arrays:
@@ -888,7 +888,7 @@ class TrainView:
     def _ids(self, text):
         if text not in self._tokens:
             if self.tokenizer is None:
-                from model import WordTokenizer
+                from machinery.tokenizers import WordTokenizer
                 self.tokenizer = WordTokenizer()
             ids = self.tokenizer.encode_batch([text], max_len=self.cfg.max_len)[0]
             assert ids.shape == (self.cfg.max_len,), ids.shape
@@ -1059,7 +1059,7 @@ def show(root, out=None, n_episodes=4, n_frames=8):
     """PNG contact sheet: one row per episode (evenly picked), n_frames evenly spaced columns, each cell the primary
     view above the wrist view; the annotated target (cube / corner) as a red cross when the dataset has one."""
     from PIL import Image, ImageDraw
-    from model import write_atomic
+    from machinery.files import write_atomic
     ds = open_dataset(root)
     primary, wrist = pick_cameras(ds.cameras)
     eps = np.unique(np.linspace(0, ds.num_episodes - 1, min(n_episodes, ds.num_episodes)).round().astype(int))

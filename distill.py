@@ -49,7 +49,7 @@ import torch
 import experts
 import train
 from decoder import prediction_loss
-from model import write_atomic
+from machinery.files import write_atomic
 from policy import to_device, to_uint8, make_tokenizer
 
 TEACHERS = ("oracle-dino", "oracle-cedirnet", "dino", "cedirnet")

@@ -36,7 +36,7 @@ the thesis's 16 / 48 / 16 / 16), each with its own world seed; the whole 30-acti
 durations), scored by sim.World.score(). On the real arm the 7.5 Hz actions are interpolated to 30 Hz; the operator
 scores each stage while the arm holds the scene, then it drives home. Tables: "k/n (p%)" is a total k of n trials
 (partial credit sums scores: "5.5/16 (34.4%)" is a mean of 0.344, Table 17); bold marks the best model per column
-(lowest wrong cube / uncredited placement) when models differ. Every file goes through model.write_atomic; a bad
+(lowest wrong cube / uncredited placement) when models differ. Every file goes through write_atomic; a bad
 flag or output path is refused before any work (docs/conventions.md "Errors"): one line, exit code 2.
 """
 import argparse
@@ -639,7 +639,7 @@ def study_plot(table, path):
 
 def write_study(study, folder, reps=2000):
     """study.md and study.png in `folder` from study["trials"]; returns the recomputed table."""
-    from model import write_atomic
+    from machinery.files import write_atomic
     table = study_table(study, reps)
     md = study_markdown(study, table)
     if not table:                            # a study stopped (--until) before its first evaluation finished
@@ -664,15 +664,15 @@ class OneLineParser(argparse.ArgumentParser):
 
 
 def write_json_atomic(obj, path):
-    """JSON through model.write_atomic, the project's one file writer (imported late: `report` needs no torch)."""
-    from model import write_atomic
+    """JSON through write_atomic, the project's one file writer (imported late: `report` needs no torch)."""
+    from machinery.files import write_atomic
     os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
     write_atomic(path, json.dumps(obj, indent=2) + "\n")
 
 
 def write_png(img, path):
-    """A PIL image as PNG through model.write_atomic (study_plot, filmstrip)."""
-    from model import write_atomic
+    """A PIL image as PNG through write_atomic (study_plot, filmstrip)."""
+    from machinery.files import write_atomic
     buf = io.BytesIO()
     img.save(buf, format="PNG")
     os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
@@ -979,7 +979,7 @@ def cmd_sim(args):
     chunk = policy.cfg.chunk if hasattr(policy, "cfg") else 30                 # the stand-ins plan 30 actions
     if args.replan > chunk:
         refuse(f"eval.py sim: --replan {args.replan} exceeds the policy's chunk of {chunk} actions")
-    from model import write_atomic
+    from machinery.files import write_atomic
     old = b""
     if args.append and os.path.exists(args.out):
         with open(args.out, "rb") as f:

@@ -34,7 +34,8 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
-from model import IMAGENET_MEAN, IMAGENET_STD, write_atomic      # the DINOv2 eval normalisation (facts E2.3)
+from machinery.files import write_atomic
+from model import IMAGENET_MEAN, IMAGENET_STD      # the DINOv2 eval normalisation (facts E2.3)
 
 # ------------------------------------------- DINOv2 ViT-B/14 (facts E2.1-E2.4; hub builder `dinov2_vitb14`)
 DINOV2_URL = "https://dl.fbaipublicfiles.com/dinov2/dinov2_vitb14/dinov2_vitb14_pretrain.pth"

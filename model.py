@@ -23,21 +23,20 @@ Departures from the thesis text (the code follows X-VLA, which the thesis builds
   * The BPE pre-tokenizer uses Python `re` classes for GPT-2's \\p{L} / \\p{N} (the same on ASCII/Latin text).
 """
 import argparse
-import contextlib
-import json
 import math
-import os
-import pathlib
-import re
-import shutil
 import sys
 import time
-from collections import Counter, OrderedDict
-from dataclasses import asdict, dataclass, fields, replace
+from collections import OrderedDict
+from dataclasses import asdict, dataclass
 
 import torch
 import torch.nn as nn
 import torch.nn.functional as F
+
+from machinery.checkpoints import CheckpointError
+from machinery.hub import check_config, config_from_json, load_xvla
+from machinery.safetensors_io import load_safetensors, save_safetensors   # noqa: F401 -- model.load_safetensors etc.
+from machinery.tokenizers import WordTokenizer, pad_batch
 
 
 # ==== Config =========================================================================================================
@@ -130,11 +129,11 @@ class XVLAConfig:
 
     @staticmethod
     def from_dict(d):                          # ours: {"field": value, ...}, lists for the per-stage tuples
-        return config_from_json({"model": d})
+        return config_from_json({"model": d}, XVLAConfig)
 
     @staticmethod
-    def from_json(d):                          # a parsed config.json, any of its three layouts (config_from_json)
-        return config_from_json(d)
+    def from_json(d):                          # a parsed config.json, any of its three layouts (machinery/hub.py)
+        return config_from_json(d, XVLAConfig)
 
 
 # ==== Vision: DaViT (facts X1.3) -- E_v = E_vis(I_v), Eq. 7 ==========================================================
@@ -645,6 +644,8 @@ def action_loss(pred, action, gripper_target=None):
 # ==== The policy: XVLA (thesis Eq. 1, Fig. 1) ========================================================================
 
 class XVLA(nn.Module):
+    config_class = XVLAConfig                      # what machinery/hub.py's load_xvla reads config.json into
+
     def __init__(self, cfg):
         super().__init__()
         self.cfg = check_config(cfg)
@@ -734,50 +735,11 @@ class XVLA(nn.Module):
         """Keys exactly as lerobot/xvla-base's model.safetensors: prefix `model.`, token table once."""
         return OrderedDict(("model." + k, v) for k, v in self.state_dict().items())
 
-    def load_hub_state_dict(self, sd, strict=True, source="state dict"):
-        """Load the `model.*` keys (other prefixes, e.g. `decoder.`, are their owners'), cast to the model's dtype;
-        also LeRobot 0.6's native names (facts X6.2) and the token table as `...encoder.embed_tokens` (hub file) or
-        `...model.shared` (HF saves). The two deterministic buffers may be absent (facts X8): they are computed."""
-        own, cfg = self.state_dict(), self.cfg
-        if any(k.startswith("model.vlm.multi_modal_projector.") for k in sd):   # LeRobot >= 0.6 native names
-            sd = native_to_hub(sd)
-        sub = {k[len("model."):]: v for k, v in sd.items() if k.startswith("model.")}
-        if not sub:
-            raise CheckpointError(f"{source}: no key starts with 'model.' ({len(sd)} keys, e.g. {list(sd)[:3]}); "
-                                  f"expected the lerobot/xvla-base hub layout")
-        alias, emb = "vlm.language_model.model.shared.weight", "vlm.language_model.model.encoder.embed_tokens.weight"
-        if alias in sub:
-            sub.setdefault(emb, sub.pop(alias))
-        sub.setdefault("vlm.language_model.final_logits_bias", torch.zeros(1, cfg.vocab_size))
-        sub.setdefault("vlm.visual_temporal_embed.pos_idx_to_embed",
-                       cosine_temporal_table(cfg.max_temporal_embeddings, cfg.dim_embed[-1]))
-        missing, unexpected = [k for k in own if k not in sub], [k for k in sub if k not in own]
-        wrong = [f"{k} (file {list(sub[k].shape)} vs model {list(own[k].shape)})"
-                 for k in sub if k in own and sub[k].shape != own[k].shape]
-        if strict and (missing or unexpected or wrong):
-            parts = [f"{len(ks)} {what}: " + ", ".join("model." + k for k in ks) for what, ks in
-                     (("missing", missing), ("unexpected", unexpected), ("with wrong shape", wrong)) if ks]
-            raise CheckpointError(f"{source} does not match this XVLAConfig -- " + "; ".join(parts) +
-                                  " -- build the model with the checkpoint's config (or preset) and load again")
-        with torch.no_grad():
-            for k, v in sub.items():
-                if k in own and v.shape == own[k].shape:
-                    own[k].copy_(v.to(own[k].dtype))
-        return {"missing": missing, "unexpected": unexpected, "wrong_shape": wrong}
-
-    @staticmethod
-    def from_pretrained(path, strict=True):
-        """A checkpoint folder (ours, or a LeRobot/hub `pretrained_model` folder) -> (model, config dict)."""
-        tensors, config, _ = load_checkpoint(path, with_train_state=False)
-        try:
-            cfg = XVLAConfig.from_json(config)
-        except ValueError as e:
-            raise ValueError(f"{os.path.join(path, 'config.json')}: {e}") from None
-        with torch.device("meta" if strict else "cpu"):     # meta: no init (30 s faster at full); the load fills it
-            model = XVLA(cfg)
-        model = model.to_empty(device="cpu") if strict else model
-        model.load_hub_state_dict(tensors, strict=strict, source=os.path.join(path, "model.safetensors"))
-        return model.eval(), config
+    def computed_buffers(self):
+        """The two hub-file buffers that are functions of the config (facts X8), which a file may omit."""
+        return {"vlm.language_model.final_logits_bias": torch.zeros(1, self.cfg.vocab_size),
+                "vlm.visual_temporal_embed.pos_idx_to_embed":
+                    cosine_temporal_table(self.cfg.max_temporal_embeddings, self.cfg.dim_embed[-1])}
 
 
 # ==== Inputs: images and text ========================================================================================
@@ -800,546 +762,6 @@ def preprocess_images(images, size):
         x = F.interpolate(x, size=(size, size), mode="bicubic", align_corners=False, antialias=True).clamp(0, 1)
     mean, std = (torch.tensor(v, device=x.device).view(1, 3, 1, 1) for v in (IMAGENET_MEAN, IMAGENET_STD))
     return ((x - mean) / std).reshape(*lead, 3, size, size)
-
-
-def _pad_batch(seqs, max_len, pad_id):
-    out = torch.full((len(seqs), max_len), pad_id, dtype=torch.long)
-    for i, s in enumerate(seqs):
-        out[i, :len(s)] = torch.tensor(s, dtype=torch.long)
-    return out                                                       # (B, max_len), right padding
-
-
-def _bytes_to_unicode():
-    """GPT-2 byte-level alphabet: printable bytes map to themselves, the rest to 256 + n, in byte order."""
-    keep = set(range(ord("!"), ord("~") + 1)) | set(range(0xA1, 0xAD)) | set(range(0xAE, 0x100))
-    others = iter(range(256, 512))
-    return {b: chr(b) if b in keep else chr(next(others)) for b in range(256)}
-
-
-# GPT-2/BART pre-tokenizer; [^\W\d_] = letters, \d = digits (Python stand-ins for \p{L}, \p{N})
-_PRETOKENIZE = re.compile(r"""'s|'t|'re|'ve|'m|'ll|'d| ?[^\W\d_]+| ?\d+| ?(?:[^\s\w]|_)+|\s+(?!\S)|\s+""")
-
-
-class BartTokenizer:
-    """Byte-level BPE of BART/Florence-2 (facebook/bart-large ids): <s> text </s>, right-padded with <pad> (1)."""
-
-    def __init__(self, vocab, merges):
-        self.vocab = dict(vocab)
-        self.ranks = {tuple(m): i for i, m in enumerate(merges)}
-        self.byte_map = _bytes_to_unicode()
-        self.bos, self.pad = self.vocab.get("<s>", 0), self.vocab.get("<pad>", 1)
-        self.eos, self.unk = self.vocab.get("</s>", 2), self.vocab.get("<unk>", 3)
-        self.cache = {}
-
-    @staticmethod
-    def from_folder(path):
-        vj, mt, tj = (os.path.join(path, f) for f in ("vocab.json", "merges.txt", "tokenizer.json"))
-        if os.path.exists(vj) and os.path.exists(mt):
-            merges = pathlib.Path(mt).read_text(encoding="utf-8").split("\n")
-            return BartTokenizer(json.loads(pathlib.Path(vj).read_text(encoding="utf-8")),
-                                 [ln.split() for ln in merges if ln.strip() and not ln.startswith("#version")])
-        if not os.path.exists(tj):
-            raise FileNotFoundError(f"{path}: no vocab.json + merges.txt and no tokenizer.json; point to the "
-                                    f"checkpoint's tokenizer folder (e.g. a local copy of facebook/bart-large)")
-        tok = json.loads(pathlib.Path(tj).read_text(encoding="utf-8"))
-        model = tok.get("model", {})
-        if model.get("type") != "BPE":
-            raise ValueError(f"{tj}: model type {model.get('type')!r} is not BPE; expected a BART tokenizer")
-        vocab = dict(model["vocab"])
-        for added in tok.get("added_tokens", []):
-            vocab.setdefault(added["content"], added["id"])
-        return BartTokenizer(vocab, [m.split(" ") if isinstance(m, str) else m for m in model["merges"]])
-
-    def _bpe(self, word):
-        if word not in self.cache:
-            parts = list(word)
-            while len(parts) > 1:                # merge every occurrence of the best-ranked pair, until none ranks
-                rank, i = min((self.ranks.get(pair, math.inf), i) for i, pair in enumerate(zip(parts, parts[1:])))
-                if rank == math.inf:
-                    break
-                a, b = parts[i], parts[i + 1]
-                merged, i = [], 0
-                while i < len(parts):
-                    pair = i + 1 < len(parts) and parts[i] == a and parts[i + 1] == b
-                    merged.append(a + b if pair else parts[i])
-                    i += 2 if pair else 1
-                parts = merged
-            self.cache[word] = parts
-        return self.cache[word]
-
-    def tokenize(self, text):
-        return [t for piece in _PRETOKENIZE.findall(text)
-                for t in self._bpe("".join(self.byte_map[b] for b in piece.encode("utf-8")))]
-
-    def encode(self, text, max_len=50):
-        ids = [self.vocab.get(tok, self.unk) for tok in self.tokenize(text)]
-        return [self.bos] + ids[:max_len - 2] + [self.eos]          # truncation keeps <s> ... </s>
-
-    def encode_batch(self, texts, max_len=50):
-        return _pad_batch([self.encode(t, max_len) for t in texts], max_len, self.pad)
-
-
-# Built-in vocabulary of the tiny presets: the four instructions of thesis Table 1 plus the colour words of §7.1
-# (orange/blue/black are trained colours, red/yellow the unseen ones). Ids 0-3 are BART's specials; the list order
-# is part of every tiny checkpoint, so only append.
-TINY_WORDS = ("pick up orange cube and place inside white box the cloth by a visible corner drop into "
-              "of fold it over to opposite side blue black red yellow green left right").split()
-
-
-class WordTokenizer:
-    """Lower-cased words -> ids (unknown words -> <unk> 3), <s> ... </s>, right-padded with <pad> 1."""
-
-    def __init__(self, words=TINY_WORDS):
-        self.vocab = {w: i for i, w in enumerate(dict.fromkeys(["<s>", "<pad>", "</s>", "<unk>", *words]))}
-        self.bos, self.pad, self.eos, self.unk = 0, 1, 2, 3
-
-    def __len__(self):
-        return len(self.vocab)
-
-    def tokenize(self, text):
-        return re.findall(r"[a-z0-9]+", text.lower())
-
-    encode, encode_batch = BartTokenizer.encode, BartTokenizer.encode_batch   # the same <s> ... </s> framing, padding
-
-
-# ==== Checkpoints and hub compatibility: config readers, key renaming, safetensors, atomic checkpoint sets ===========
-
-def check_config(cfg):
-    """Every field's type and size, then the rules tying fields together: one ValueError naming the field, raised
-    before any module is built. Returns cfg."""
-    stages = len(cfg.dim_embed) if isinstance(cfg.dim_embed, tuple) else 0
-    for f in fields(cfg):
-        v, low = getattr(cfg, f.name), (0 if f.name.endswith("_token_id") or f.name == "patch_padding" else 1)
-        number = type(v) in (int, float) and math.isfinite(v)
-        if f.type is tuple:
-            kind, what = (bool, "true/false") if f.name == "patch_prenorm" else (int, f"ints >= {low}")
-            ok = isinstance(v, tuple) and len(v) == stages > 0 and all(type(e) is kind and e >= low * (kind is int)
-                                                                        for e in v)
-            want = f"a list of {stages or 'one or more'} {what}, one per DaViT stage"
-        elif f.type is int:
-            ok, want = type(v) is int and v >= low, f"an int >= {low}"
-        elif f.type is float and "drop" in f.name:
-            ok, want = number and 0 <= v < 1, "a number in [0, 1)"
-        elif f.type is float:
-            ok, want = number and v > 0, "a positive number"
-        elif f.type is bool:
-            ok, want = type(v) is bool, "true or false"
-        else:
-            ok, want = v in ("x0", "velocity"), "'x0' or 'velocity'"
-        if not ok:
-            raise ValueError(f"XVLAConfig.{f.name} = {v!r}: must be {want}")
-    rules = [(cfg.projection_dim == cfg.d_model, "projection_dim must equal d_model (facts X1.4)"),
-             (cfg.action_dim == 20, "action_dim must be 20, the ee6d action space (facts X4)"),
-             (cfg.hidden % cfg.heads == 0, f"hidden {cfg.hidden} must be a multiple of heads {cfg.heads}"),
-             (cfg.d_model % cfg.encoder_heads == 0,
-              f"d_model {cfg.d_model} must be a multiple of encoder_heads {cfg.encoder_heads}")]
-    rules += [(c % h == 0 and c % g == 0, f"dim_embed[{i}] = {c} must be a multiple of num_heads[{i}] and "
-               f"num_groups[{i}]") for i, (c, h, g) in enumerate(zip(cfg.dim_embed, cfg.num_heads, cfg.num_groups))]
-    for ok, msg in rules:
-        if not ok:
-            raise ValueError(f"XVLAConfig: {msg}")
-    return cfg
-
-
-def config_from_json(d):
-    """XVLAConfig.from_json: ours ({"model": {...}}), LeRobot's ("type": "xvla") or a reference fixture's layout."""
-    d = d if isinstance(d, dict) else {}
-    if "model" in d:
-        m, names = d["model"], {f.name for f in fields(XVLAConfig)}
-        if not isinstance(m, dict):
-            raise ValueError(f"config 'model' must be a JSON object of XVLAConfig fields, not {type(m).__name__}")
-        if set(m) - names:
-            raise ValueError(f"unknown XVLAConfig field(s) {sorted(set(m) - names)}; known fields: {sorted(names)}")
-        return check_config(XVLAConfig(**{k: (tuple(v) if isinstance(v, list) else v) for k, v in m.items()}))
-    if d.get("type") == "xvla":
-        return config_from_lerobot(d)
-    if "vision" in d and "head" in d:
-        return config_from_fixture(d)
-    raise ValueError("config.json has neither a 'model' section, a LeRobot 'type': 'xvla', nor a fixture layout; "
-                     "cannot tell the architecture")
-
-
-def _pick(src, names):
-    """{our field: src[their key]} for each key `src` gives (not null); JSON lists become the per-stage tuples."""
-    got = {ours: src[theirs] for ours, theirs in names.items() if src.get(theirs) is not None}
-    return {k: (tuple(v) if isinstance(v, list) else v) for k, v in got.items()}
-
-
-# XVLAConfig field -> its key in a foreign config.json (facts X1.1-X1.2, X7; tests/fixtures/xvla_tiny/README.md)
-_HEAD_KEYS = dict(chunk="chunk_size", hidden="hidden_size", depth="depth", heads="num_heads", mlp_ratio="mlp_ratio",
-                  num_domains="num_domains", len_soft_prompts="len_soft_prompts", dim_time="dim_time",
-                  max_len_seq="max_len_seq", num_denoising_steps="num_denoising_steps")
-_TEXT_KEYS = dict(vocab_size="vocab_size", d_model="d_model", encoder_layers="encoder_layers",
-                  encoder_heads="encoder_attention_heads", encoder_ffn_dim="encoder_ffn_dim",
-                  max_position_embeddings="max_position_embeddings")
-_DROPOUT_KEYS = dict(text_dropout="dropout", attention_dropout="attention_dropout",
-                     activation_dropout="activation_dropout")
-_VISION_KEYS = {k: k for k in ("dim_embed", "depths", "num_heads", "num_groups", "patch_size", "patch_stride",
-                               "patch_padding", "patch_prenorm", "window_size", "projection_dim", "drop_path_rate")}
-
-
-def config_from_fixture(d):
-    """A reference fixture's config.json (tests/fixtures/xvla_tiny/README.md) -> XVLAConfig; an absent field keeps
-    the full preset's value, absent dropouts are 0.0 (facts X1.2)."""
-    tc = d.get("florence_config_hub_format", {}).get("text_config", {})
-    return check_config(replace(
-        XVLAConfig(), **_pick(d["io"], dict(image_size="image_size", num_views="num_views", max_text_len="text_len")),
-        **_pick(d["head"], dict(_HEAD_KEYS, action_dim="dim_action", proprio_dim="dim_proprio")),
-        **_pick(d["vision"], dict(_VISION_KEYS, vision_mlp_ratio="mlp_ratio", qkv_bias="qkv_bias",
-                                  image_pos_embed_max="image_pos_embed_max",
-                                  max_temporal_embeddings="max_temporal_embeddings")),
-        **_pick(d["text"], dict(_TEXT_KEYS, pad_token_id="pad_token_id", bos_token_id="bos_token_id",
-                                eos_token_id="eos_token_id")),
-        **{ours: tc.get(theirs, 0.0) for ours, theirs in _DROPOUT_KEYS.items()}))
-
-
-def config_from_lerobot(d):
-    """LeRobot's config.json ("type": "xvla") -> the full preset with the fields it overrides."""
-    fc = d.get("florence_config") or {}
-    vc, tc = fc.get("vision_config") or {}, fc.get("text_config") or {}
-    over = dict(_pick(d, dict(_HEAD_KEYS, proprio_dim="max_state_dim", action_dim="max_action_dim",
-                              num_views="num_image_views")), **_pick(tc, _TEXT_KEYS))
-    if tc:                                                           # dropouts a hub config omits are 0.0 (facts X1.2)
-        over.update({ours: tc.get(theirs, 0.0) for ours, theirs in _DROPOUT_KEYS.items()})
-    # Vision keys come in two spellings (facts X1.2): the hub's vendored Florence-2 format (`dim_embed`, nested
-    # `image_pos_embed` / `visual_temporal_embedding`) and the native transformers format LeRobot 0.6.1's
-    # save_pretrained writes (`embed_dim`, flat `max_position_embeddings` / `max_temporal_embeddings`, and `mlp_ratio`
-    # / `qkv_bias`, which the vendored code hard-codes). Either loads; where both are given they must agree.
-    pos, tmp = vc.get("image_pos_embed") or {}, vc.get("visual_temporal_embedding") or {}
-    hub = dict(_pick(vc, _VISION_KEYS), **_pick(pos, {"image_pos_embed_max": "max_pos_embeddings"}),
-               **_pick(tmp, {"max_temporal_embeddings": "max_temporal_embeddings"}))
-    native = _pick(vc, dict(dim_embed="embed_dim", image_pos_embed_max="max_position_embeddings", qkv_bias="qkv_bias",
-                            max_temporal_embeddings="max_temporal_embeddings", vision_mlp_ratio="mlp_ratio"))
-    for k in native:
-        if k in hub and hub[k] != native[k]:
-            raise ValueError(f"florence_config.vision_config gives {k} twice with different values ({hub[k]!r} in the "
-                             f"hub spelling, {native[k]!r} in the native one); keep one")
-    over.update(native, **hub)
-    if d.get("resize_imgs_with_padding"):
-        over["image_size"] = d["resize_imgs_with_padding"][0]
-    return check_config(replace(XVLAConfig(), **over))
-
-
-# LeRobot >= 0.6's in-memory names (native transformers Florence2) -> hub names: facts X6.2's renames, undone in order
-_NATIVE_TO_HUB = [(r"_block\.conv([12])\.", r"_block.conv\1.fn.dw."),
-                  (r"_block\.(window|channel)_attn\.", r"_block.\1_attn.fn."),
-                  (r"spatial_block\.norm1\.", "spatial_block.window_attn.norm."),
-                  (r"channel_block\.norm1\.", "channel_block.channel_attn.norm."),
-                  (r"_block\.ffn\.", "_block.ffn.fn.net."), (r"_block\.norm2\.", "_block.ffn.norm."),
-                  (r"(vision_tower\.convs\.\d+)\.conv\.", r"\1.proj."),
-                  (r"multi_modal_projector\.(image_proj_norm|visual_temporal_embed)\.", r"\1."),
-                  (r"multi_modal_projector\.image_position_embed\.", "image_pos_embed."),
-                  (r"^model\.vlm\.language_model\.(?!model\.|final_logits_bias$)", "model.vlm.language_model.model.")]
-
-
-def native_to_hub(sd):
-    """Keys outside `model.vlm.` pass through; the projection, a bias-free Linear there, is stored transposed."""
-    out = OrderedDict()
-    for k, v in sd.items():
-        if k == "model.vlm.multi_modal_projector.image_projection.weight":
-            k, v = "model.vlm.image_projection", v.t()
-        elif k.startswith("model.vlm."):
-            for pattern, repl in _NATIVE_TO_HUB:
-                k = re.sub(pattern, repl, k)
-        out[k] = v
-    return out
-
-
-class CheckpointError(KeyError):
-    """A checkpoint that does not fit the model or cannot be trusted (wrong keys, NaNs, a pickled train state);
-    prints as plain text, not as a KeyError's repr."""
-
-    def __str__(self):
-        return str(self.args[0]) if self.args else ""
-
-
-# ---- safetensors, without the `safetensors` package ------------------------------------------------------
-# File = [u64 little-endian N][N bytes JSON header, space-padded][byte buffer]. Header: name -> {"dtype", "shape",
-# "data_offsets": [begin, end]} relative to the buffer, plus optional "__metadata__" (str -> str). The buffer must be
-# covered exactly, without holes or overlaps (facts L4; the safetensors README "Format").
-_ST_DTYPES = {"F64": torch.float64, "F32": torch.float32, "F16": torch.float16, "BF16": torch.bfloat16,
-              "I64": torch.int64, "I32": torch.int32, "I16": torch.int16, "I8": torch.int8, "U8": torch.uint8,
-              "BOOL": torch.bool}
-_ST_NAMES = {v: k for k, v in _ST_DTYPES.items()}
-_MAX_HEADER = 100_000_000                                            # the reference implementation's limit
-
-
-class SafetensorsError(ValueError):
-    pass
-
-
-def _str_map(d):
-    return isinstance(d, dict) and all(isinstance(k, str) and isinstance(v, str) for k, v in d.items())
-
-
-def _parse_json(raw, path, what, error=ValueError, hook=None):
-    """UTF-8 JSON bytes -> a dict, or one `error` line naming `path` (not JSON, nested too deeply, not an object)."""
-    try:
-        d = json.loads(raw.decode("utf-8"), object_pairs_hook=hook)
-    except (UnicodeDecodeError, json.JSONDecodeError, RecursionError) as e:   # RecursionError: nested 200k deep
-        why = "nested too deeply" if isinstance(e, RecursionError) else str(e)
-        raise error(f"{path}: {what} is not valid UTF-8 JSON ({why})") from None
-    if not isinstance(d, dict):
-        raise error(f"{path}: {what} holds a JSON {type(d).__name__}, expected an object")
-    return d
-
-
-def load_safetensors(path, with_metadata=False):
-    """Read a .safetensors file into CPU tensors, its header checked against the file first (one SafetensorsError
-    line naming the fault); tied aliases recorded in __metadata__ (safetensors' save_model) are restored."""
-    if not os.path.isfile(path):
-        raise FileNotFoundError(f"{path}: no such safetensors file")
-    size = os.path.getsize(path)
-
-    def unique(pairs):                                               # a name given twice: the file is corrupt
-        dup = sorted(k for k, n in Counter(k for k, _ in pairs).items() if n > 1)
-        if dup:
-            raise SafetensorsError(f"{path}: header names {dup} more than once; the file is corrupt")
-        return dict(pairs)
-    with open(path, "rb") as f:
-        head = f.read(8)
-        if len(head) < 8:
-            raise SafetensorsError(f"{path}: {size} bytes is too short for a safetensors file (needs an 8-byte header "
-                                   f"length)")
-        n = int.from_bytes(head, "little")                           # u64 little-endian
-        if n > _MAX_HEADER or 8 + n > size:
-            raise SafetensorsError(f"{path}: header length {n} does not fit the {size}-byte file; the file is "
-                                   f"truncated or not safetensors")
-        header = _parse_json(f.read(n), path, "the header", SafetensorsError, unique)
-        meta = header.pop("__metadata__", None) or {}
-        if not _str_map(meta):
-            raise SafetensorsError(f"{path}: __metadata__ must map strings to strings; the file is corrupt")
-        body, spans = size - 8 - n, []
-        for name, info in header.items():
-            dt, shape, span = (info.get(k) if isinstance(info, dict) else None
-                               for k in ("dtype", "shape", "data_offsets"))
-            if not (isinstance(dt, str) and dt in _ST_DTYPES and isinstance(shape, list) and isinstance(span, list)
-                    and all(type(d) is int and d >= 0 for d in shape + span) and len(span) == 2):
-                raise SafetensorsError(f"{path}: tensor {name!r} needs a 'dtype' this reader supports "
-                                       f"({', '.join(_ST_DTYPES)}), a 'shape' and 'data_offsets' (got {info!r})")
-            spans.append((*span, name, math.prod(shape) * _ST_DTYPES[dt].itemsize))
-        pos = 0                                  # the tensors, ordered by offset, must tile the data section exactly
-        for a, b, name, nbytes in sorted(spans):
-            if a != pos or b - a != nbytes or b > body:
-                raise SafetensorsError(f"{path}: tensor {name!r} spans bytes {a}..{b} of a {body}-byte data "
-                                       f"section, expected {pos}..{pos + nbytes}; the file is truncated or corrupt")
-            pos = b
-        if pos != body:
-            raise SafetensorsError(f"{path}: the tensors cover {pos} bytes of a {body}-byte data section; the file "
-                                   f"has trailing bytes")
-        buf = bytearray(body)
-        f.readinto(buf)
-    out = {}
-    for name, info in header.items():
-        dt, (a, b) = _ST_DTYPES[info["dtype"]], info["data_offsets"]
-        if b == a:
-            out[name] = torch.empty(info["shape"], dtype=dt)
-        elif a % dt.itemsize:                                        # unaligned: copy to an aligned buffer
-            out[name] = torch.frombuffer(bytearray(buf[a:b]), dtype=dt).reshape(info["shape"])
-        else:
-            out[name] = torch.frombuffer(buf, dtype=dt, count=(b - a) // dt.itemsize, offset=a).reshape(info["shape"])
-    for removed, kept in meta.items():                               # safetensors save_model alias map
-        if removed not in out and kept in out:
-            out[removed] = out[kept]
-    return (out, meta) if with_metadata else out
-
-
-def save_safetensors(tensors, path, metadata=None):
-    """Write tensors in the safetensors format the reference writer's way (alignment-then-name order, 8-byte pad),
-    through write_atomic: an existing file is never left half-written."""
-    if sys.byteorder != "little":
-        raise RuntimeError("safetensors is little-endian; this writer only runs on little-endian machines")
-    if metadata is not None and not _str_map(metadata):
-        raise SafetensorsError(f"{path}: metadata must map strings to strings, got {metadata!r}")
-    for name, t in tensors.items():
-        if not isinstance(name, str) or name == "__metadata__":
-            raise SafetensorsError(f"{path}: invalid tensor name {name!r}")
-        if not isinstance(t, torch.Tensor):
-            raise SafetensorsError(f"{path}: {name!r} is a {type(t).__name__}, not a tensor")
-        if t.dtype not in _ST_NAMES:
-            raise SafetensorsError(f"{path}: tensor {name!r} has dtype {t.dtype}; supported: {sorted(_ST_DTYPES)}")
-    items = sorted(((k, t.detach().to("cpu").contiguous()) for k, t in tensors.items()),
-                   key=lambda kv: (-kv[1].element_size(), kv[0]))
-    header, blobs, pos = ({"__metadata__": dict(metadata)} if metadata else {}), [], 0
-    for name, t in items:
-        raw = t.reshape(-1).view(torch.uint8).numpy() if t.numel() else b""            # a view: no copy
-        header[name] = {"dtype": _ST_NAMES[t.dtype], "shape": list(t.shape), "data_offsets": [pos, pos + len(raw)]}
-        blobs.append(raw)
-        pos += len(raw)
-    hb = json.dumps(header, separators=(",", ":")).encode("utf-8")
-    hb += b" " * (-len(hb) % 8)                                      # 8 + N is a multiple of 8
-    write_atomic(path, [len(hb).to_bytes(8, "little"), hb] + blobs)
-
-
-# ---- files and checkpoint sets (docs/conventions.md "Checkpoints") ----------------------------------------
-
-def write_atomic(path, data):
-    """The project's one file writer: `data` (str, bytes, or a list of bytes-like chunks written in order, so a big
-    file is never joined in memory) goes to a temporary sibling, is fsynced, then renamed over `path` (and the
-    folder fsynced), so a reader sees the old file or the new one, never a part of either."""
-    data = data.encode("utf-8") if isinstance(data, str) else data
-    folder = os.path.dirname(os.path.abspath(path))
-    tmp = os.path.join(folder, f".{os.path.basename(path)}.tmp-{os.getpid()}")
-    try:
-        with open(tmp, "wb") as f:
-            f.writelines([data] if isinstance(data, (bytes, bytearray)) else data)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    finally:
-        if os.path.exists(tmp):
-            os.remove(tmp)
-    _fsync_dir(folder)
-
-
-def _fsync_dir(folder):
-    """Make a rename inside `folder` durable (skipped where directories cannot be opened, e.g. Windows)."""
-    with contextlib.suppress(OSError):
-        fd = os.open(folder, os.O_RDONLY)
-        try:
-            os.fsync(fd)
-        finally:
-            os.close(fd)
-
-
-# The train state (optimizer moments, scheduler, step, RNG states) is stored without pickle: its tensors in
-# train_state.safetensors, its nested structure as JSON in that file's metadata, each tensor replaced by its name.
-# Containers keep their kind: a tuple is {"tuple": [...]}, a dict with non-string keys (optimizer.state_dict()'s
-# parameter ids) {"items": [[key, value], ...]}, a numpy array (numpy's RNG state) its raw bytes + dtype.
-CHECKPOINT_FILES = ("model.safetensors", "config.json", "train_state.safetensors")
-LEGACY_TRAIN_STATE = "train_state.pt"                                # pickled; never read (issue: loading runs code)
-
-
-def _pack(obj, tensors, name):
-    if obj is None or isinstance(obj, (bool, int, float, str)):
-        return obj
-    while name in tensors:                                           # (a key holding "/" could collide)
-        name += "+"
-    if isinstance(obj, torch.Tensor):
-        tensors[name] = obj.detach().cpu()
-        return {"tensor": name}
-    if type(obj).__module__ == "numpy" and hasattr(obj, "tobytes") and not obj.dtype.hasobject:
-        tensors[name] = torch.frombuffer(bytearray(obj.tobytes()), dtype=torch.uint8)
-        return {"ndarray": name, "dtype": obj.dtype.str, "shape": list(obj.shape)}
-    if isinstance(obj, (list, tuple)):
-        items = [_pack(v, tensors, f"{name}/{i}") for i, v in enumerate(obj)]
-        return {"tuple": items} if isinstance(obj, tuple) else items
-    if isinstance(obj, dict) and all(isinstance(k, str) for k in obj):
-        return {"dict": {k: _pack(v, tensors, f"{name}/{k}") for k, v in obj.items()}}
-    if isinstance(obj, dict):
-        return {"items": [[_pack(k, tensors, f"{name}/key{i}"), _pack(v, tensors, f"{name}/{i}")]
-                          for i, (k, v) in enumerate(obj.items())]}
-    raise TypeError(f"train state {name}: a {type(obj).__name__} cannot be stored without pickle; use tensors, "
-                    f"numbers, strings, lists, tuples, dicts and numpy arrays of numbers")
-
-
-def _unpack(node, tensors):
-    if isinstance(node, list):
-        return [_unpack(v, tensors) for v in node]
-    if not isinstance(node, dict):
-        return node
-    if "tensor" in node:
-        return tensors[node["tensor"]]
-    if "ndarray" in node:
-        import numpy as np
-        return np.frombuffer(tensors[node["ndarray"]].numpy().tobytes(), dtype=node["dtype"]).reshape(node["shape"])
-    if "tuple" in node:
-        return tuple(_unpack(v, tensors) for v in node["tuple"])
-    if "dict" in node:
-        return {k: _unpack(v, tensors) for k, v in node["dict"].items()}
-    return {_unpack(k, tensors): _unpack(v, tensors) for k, v in node["items"]}
-
-
-def _settle(path):
-    """Finish a save cut between its two renames (`path` gone, the old set moved aside): the new set, complete (it is
-    fsynced first), goes into place; the old one is removed. Returns the staging folders `.NAME.ckpt-new`, `-old`."""
-    path = os.path.realpath(path)
-    new, old = (os.path.join(os.path.dirname(path), f".{os.path.basename(path)}.ckpt-{s}") for s in ("new", "old"))
-    if not os.path.isdir(path) and os.path.isdir(old):
-        with contextlib.suppress(OSError):                           # another process finished it meanwhile
-            os.rename(new if os.path.isdir(new) else old, path)
-    if os.path.isdir(path) and os.path.isdir(old):
-        shutil.rmtree(old, ignore_errors=True)
-    return new, old
-
-
-def _link(src, dst):                                                 # copytree's copy_function: a hard link, if it can
-    try:
-        os.link(src, dst)
-    except OSError:
-        shutil.copy2(src, dst)
-
-
-def save_checkpoint(path, tensors, config, train_state=None):
-    """Folder `path`: model.safetensors, config.json and (if given) train_state.safetensors, written as ONE set
-    (docs/conventions.md "Checkpoints"): into the sibling `.NAME.ckpt-new` beside hard links to the folder's other
-    files (metrics.csv, PNGs, ...), fsynced, then swapped in by `path` -> `.NAME.ckpt-old`, new -> `path`."""
-    path = os.path.realpath(path)                                    # a symlinked run folder is swapped at its target
-    if os.getcwd() == path or os.getcwd().startswith(path + os.sep):
-        raise ValueError(f"{path}: the checkpoint folder is the current directory, which a save swaps away; "
-                         f"run from outside it")
-    new, old = _settle(path)
-    shutil.rmtree(new, ignore_errors=True)                           # a save cut before its first rename
-    os.makedirs(new)
-    if os.path.isdir(path):                                          # the folder's other files, links kept as links
-        shutil.copytree(path, new, symlinks=True, copy_function=_link, dirs_exist_ok=True,
-                        ignore=lambda d, names: CHECKPOINT_FILES + (LEGACY_TRAIN_STATE,) if d == path else ())
-    save_safetensors(tensors, os.path.join(new, "model.safetensors"))
-    write_atomic(os.path.join(new, "config.json"), json.dumps(config, indent=2, sort_keys=True))
-    if train_state is not None:
-        ts_tensors = {}
-        tree = _pack(train_state, ts_tensors, "state")
-        save_safetensors(ts_tensors, os.path.join(new, "train_state.safetensors"),
-                         metadata={"format": "textile-vla train state 1", "tree": json.dumps(tree)})
-    _fsync_dir(new)
-    if os.path.isdir(path):
-        os.rename(path, old)
-    with contextlib.suppress(FileNotFoundError):                     # a concurrent load finished the swap
-        os.rename(new, path)
-    _fsync_dir(os.path.dirname(path))
-    shutil.rmtree(old, ignore_errors=True)
-
-
-def load_checkpoint(path, with_train_state=True):
-    """-> (tensors, config, train_state or None). Never unpickles: an old train_state.pt is refused, not read.
-    A model config in config.json is checked before the weights are read; the weights must be finite."""
-    _settle(path)
-    st, cj, ts, legacy = (os.path.join(path, f) for f in CHECKPOINT_FILES + (LEGACY_TRAIN_STATE,))
-    if not os.path.isfile(st):
-        raise FileNotFoundError(f"{path}: no model.safetensors here; pass a checkpoint folder written by "
-                                f"save_checkpoint or a LeRobot pretrained_model folder")
-    config = _parse_json(pathlib.Path(cj).read_bytes(), cj, "the file") if os.path.isfile(cj) else {}
-    if "model" in config or config.get("type") == "xvla":           # one line naming a bad field, before the weights
-        try:
-            XVLAConfig.from_json(config)
-        except ValueError as e:
-            raise ValueError(f"{cj}: {e}") from None
-    tensors = load_safetensors(st)
-    for name, t in tensors.items():
-        if t.is_floating_point() and not bool(torch.isfinite(t).all()):
-            raise CheckpointError(f"{st}: tensor {name!r} holds NaN or infinite values; the run that wrote it "
-                                  f"diverged or the file is damaged -- use an earlier checkpoint")
-    if with_train_state and os.path.isfile(ts):
-        ts_tensors, meta = load_safetensors(ts, with_metadata=True)
-        try:
-            return tensors, config, _unpack(json.loads(meta["tree"]), ts_tensors)
-        except (KeyError, TypeError, ValueError, AttributeError, RecursionError):
-            raise CheckpointError(f"{ts}: not a train state written by save_checkpoint (its 'tree' metadata is "
-                                  f"missing or damaged); start the run again without --resume") from None
-    if with_train_state and os.path.isfile(legacy):
-        raise CheckpointError(f"{legacy}: the train-state format changed (it is no longer a pickle, which could run "
-                              f"code when read); this run cannot be resumed -- start it again, or use its weights")
-    return tensors, config, None
-
-
-def save_xvla(path, model, extra_tensors=None, config_extra=None, train_state=None):
-    """The X-VLA weights in the hub layout (+ extra prefixed modules) and {"model": cfg, ...} in config.json."""
-    extra = extra_tensors or {}
-    if any(k.startswith("model.") for k in extra):
-        raise ValueError(f"extra tensors {[k for k in extra if k.startswith('model.')]} use the reserved prefix "
-                         f"'model.'; use e.g. 'decoder.'")
-    save_checkpoint(path, {**model.hub_state_dict(), **extra}, {"model": model.cfg.to_dict(), **(config_extra or {})},
-                    train_state)
 
 
 # ==== CLI ============================================================================================================
@@ -1389,9 +811,9 @@ def _run(args):
     elif args.cmd == "demo":
         _demo()
     else:
-        model, _ = XVLA.from_pretrained(args.path)
+        model, _ = load_xvla(args.path, XVLA)
         cfg, B = model.cfg, 1
-        ids = _pad_batch([[cfg.bos_token_id, cfg.eos_token_id]], cfg.max_text_len, cfg.pad_token_id)   # empty text
+        ids = pad_batch([[cfg.bos_token_id, cfg.eos_token_id]], cfg.max_text_len, cfg.pad_token_id)   # empty text
         a = model.generate_actions(ids, torch.randn(B, cfg.num_views, 3, cfg.image_size, cfg.image_size),
                                    torch.ones(B, cfg.num_views, dtype=torch.bool), torch.zeros(B, dtype=torch.long),
                                    torch.zeros(B, cfg.proprio_dim))

@@ -16,8 +16,10 @@ import numpy as np
 import torch
 import torch.nn as nn
 
-from model import (XVLA, XVLAConfig, flow_matching_loss, load_checkpoint, BartTokenizer, WordTokenizer,
-                   IMAGENET_MEAN, IMAGENET_STD)
+from machinery.checkpoints import load_checkpoint
+from machinery.hub import load_hub_state_dict
+from machinery.tokenizers import BartTokenizer, WordTokenizer
+from model import XVLA, XVLAConfig, flow_matching_loss, IMAGENET_MEAN, IMAGENET_STD
 from decoder import VisualThoughtDecoder, DecoderConfig
 from fusion import GuidanceFusion, FusionConfig, guided_forward
 import experts
@@ -139,7 +141,7 @@ def build_policy(init, device="cpu", *, preset="tiny", decoders="kept", guide=("
     mcfg = model_config(icfg, preset)
     xvla = XVLA(mcfg)
     if init is not None:
-        xvla.load_hub_state_dict(tensors, strict=True, source=source)
+        load_hub_state_dict(xvla, tensors, strict=True, source=source)
     icfg = icfg or {}
     saved, decs = icfg.get("decoders") or {}, nn.ModuleDict()
     if decoders == "need" and not saved:
@@ -170,7 +172,7 @@ def build_policy(init, device="cpu", *, preset="tiny", decoders="kept", guide=("
 
 def load_policy(path, device="cpu"):
     """A checkpoint folder written by train.py -> (Policy in eval mode, config dict). For eval.py / bench.py."""
-    tensors, config, _ = load_checkpoint(path, with_train_state=False)
+    tensors, config, _ = load_checkpoint(path, with_train_state=False, config_check=XVLAConfig.from_json)
     fus = config.get("fusion") or {}
     policy, _ = build_policy((tensors, config), torch.device(device), fusion_mode=fus.get("mode"),
                              layers=fus.get("layers"), guide_source=config.get("guide_source"), source=path)

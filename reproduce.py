@@ -388,7 +388,7 @@ def learning_check(records, colour_records=()):
 def write_report(plan, models, out, timings, cfg, argv, env=None):
     """OUT/results.md and OUT/results.json from what the stages left behind (works on a partial run too)."""
     import bench                                                # the machine line of every measurement here
-    from model import write_atomic
+    from machinery.files import write_atomic
     res = dict(command="python reproduce.py " + " ".join(argv), date_utc=time.strftime("%Y-%m-%d %H:%M UTC",
                time.gmtime()), machine=dict(bench.machine_info(), torch_threads=cfg.threads),  # as each child runs
                config=asdict(cfg), stages={}, eval={}, val={}, check=None, distill={})

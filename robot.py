@@ -447,7 +447,7 @@ def load_calibration(path):
 
 def save_calibration(cal, path):
     """Write LeRobot's format (draccus dump, indent 4, motor order as given) atomically."""
-    from model import write_atomic  # the project's one file writer (imported here: robot.py runs without torch)
+    from machinery.files import write_atomic  # the project's one file writer (torch-free)
     check_calibration(cal)
     os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
     write_atomic(path, json.dumps({name: asdict(c) for name, c in cal.items()}, indent=4))

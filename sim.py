@@ -985,7 +985,7 @@ def run_expert_episode(world, config=None, record=False):
 def filmstrip(frames, path, n=8):
     """Write a PNG: n evenly spaced frames, primary view on top, wrist view below."""
     import io
-    from model import write_atomic                      # the project's one file writer (lazy: no torch at import)
+    from machinery.files import write_atomic          # the project's one file writer (torch-free)
     idx = np.linspace(0, len(frames) - 1, min(n, len(frames))).round().astype(int)
     buf = io.BytesIO()
     Image.fromarray(np.concatenate([np.concatenate([frames[i][v] for i in idx], 1) for v in ("primary", "wrist")],
@@ -1042,7 +1042,7 @@ def main(argv=None):
             print(f"{args.task}: {args.episodes} expert episodes: " +
                   ", ".join(f"{k} {np.mean([r[k] for r in recs]):.3f}" for k in keys))
             if args.jsonl:                               # appended: the old lines and the new ones, written atomically
-                from model import write_atomic
+                from machinery.files import write_atomic
                 old = open(args.jsonl).read() if os.path.exists(args.jsonl) else ""
                 write_atomic(args.jsonl, old + "".join(json.dumps(r) + "\n" for r in recs))
         elif args.cmd == "bench":

@@ -59,7 +59,9 @@ import torch
 import torch.distributed as dist
 from torch.utils.data import DataLoader
 
-from model import save_checkpoint, load_checkpoint, write_atomic
+from machinery.checkpoints import save_checkpoint, load_checkpoint
+from machinery.files import write_atomic
+from model import XVLAConfig
 from decoder import guide_loss
 from fusion import MODES as _FUSION_MODES
 from policy import ACT_TERMS, build_policy, make_tokenizer, Teachers, oracle_classes, to_device, flow_noise, evaluate
@@ -324,7 +326,7 @@ def resume_config(args, saved, state):
 
 
 def write_rows(out_dir, rows, vals):
-    """metrics.csv and val.json, rewritten whole through model.write_atomic (a crash leaves the old or the new)."""
+    """metrics.csv and val.json, rewritten whole through write_atomic (a crash leaves the old or the new)."""
     buf = io.StringIO()
     w = csv.DictWriter(buf, fieldnames=METRIC_COLUMNS, extrasaction="ignore")
     w.writeheader()
@@ -377,7 +379,7 @@ def restore_rng(st, device):
 def start_point(args, key, world):
     """(train state, init (tensors, config), TrainConfig): --resume reads --out, else --init and the row + flags."""
     if args.resume:
-        tensors, saved, state = load_checkpoint(args.out)
+        tensors, saved, state = load_checkpoint(args.out, config_check=XVLAConfig.from_json)
         if state is None:
             raise FileNotFoundError(f"--resume: {args.out} holds no train state; start the run without --resume")
         tcfg, init = resume_config(args, saved, state), (tensors, saved)
@@ -385,7 +387,8 @@ def start_point(args, key, world):
         if args.init != "scratch" and not os.path.isdir(args.init):
             raise FileNotFoundError(f"--init {args.init!r} is neither 'scratch' nor a checkpoint folder; train the "
                                     f"stage before it first (see the commands at the top of train.py)")
-        state, init = None, load_checkpoint(args.init, with_train_state=False)[:2] if args.init != "scratch" else None
+        state, init = None, (load_checkpoint(args.init, with_train_state=False, config_check=XVLAConfig.from_json)[:2]
+                             if args.init != "scratch" else None)
         tcfg = replace(train_preset(args.preset, key, args.guide),
                        **{k: getattr(args, k) for k in asdict(TrainConfig()) if getattr(args, k, None) is not None})
     if tcfg.batch_size % (world * tcfg.grad_accum):

@@ -321,7 +321,7 @@ def ee6d_by_hand(joints_deg, gripper_closed):
 
 @pytest.fixture(scope="module")
 def view(fixture_ds):
-    from model import WordTokenizer
+    from machinery.tokenizers import WordTokenizer
     return data.TrainView(fixture_ds, data.DataConfig.preset("tiny"), tokenizer=WordTokenizer())
 
 
@@ -363,7 +363,7 @@ def test_normalisation_round_trips_through_config_json(view):
     np.testing.assert_allclose(z.mean(0), 0, atol=1e-5)
     np.testing.assert_allclose(z.std(0)[spread], 1, atol=1e-4)
     assert spread[:2].all() and not spread[10:].any()                       # x, y vary; second arm is zeros
-    from model import WordTokenizer
+    from machinery.tokenizers import WordTokenizer
     again = data.TrainView(view.ds, view.cfg, stats=stats, tokenizer=WordTokenizer())
     assert np.array_equal(again[9]["proprio"].numpy(), view[9]["proprio"].numpy())
 
@@ -445,7 +445,7 @@ def test_toy_folder_export_to_lerobot_v30_round_trip(tmp_path):
     meta = json.loads(pq.read_table(os.path.join(out, "meta", "tasks.parquet")).schema.metadata[b"pandas"])
     assert meta["index_columns"] == ["task"]
     # both folders give the same training samples (annotations only from the toy one)
-    from model import WordTokenizer
+    from machinery.tokenizers import WordTokenizer
     cfg = data.DataConfig.preset("tiny")
     a, b = (data.TrainView(x, cfg, tokenizer=WordTokenizer()) for x in (toy, lr))
     ia, ib = a[len(a) - 1], b[len(b) - 1]
@@ -502,7 +502,7 @@ def test_generate_reload_show_and_lerobot_round_trip(tmp_path):
         b = back.images(cam, 0, np.arange(n)).astype(float)
         assert np.abs(a - b).mean() < 6.0, cam                              # lossy AV1, right frames
     # the live observation path (eval) gives the proprio the training view gives for the same frame
-    from model import WordTokenizer
+    from machinery.tokenizers import WordTokenizer
     v = data.TrainView(toy, data.DataConfig.preset("tiny"), tokenizer=WordTokenizer())
     np.testing.assert_allclose(data.prepare_proprio(o["state_ee6d"], v.stats), v[0]["proprio"].numpy(), atol=1e-6)
     # a second run into the same folder resumes: episode 0 is kept byte for byte, one episode is appended
@@ -534,7 +534,7 @@ def test_worker_forked_after_the_parent_decoded_a_video(fixture_ds):
     """Regression: swscale's cached thread pool made DataLoader workers forked after a decode in the parent
     hang forever. DataLoader(timeout=...) turns a hang into an error instead of a stuck suite."""
     import torch
-    from model import WordTokenizer
+    from machinery.tokenizers import WordTokenizer
     view = data.TrainView(fixture_ds, data.DataConfig.preset("tiny"), [1], tokenizer=WordTokenizer())
     first = view[0]                                                          # decode in the parent first
     loader = torch.utils.data.DataLoader(view, batch_size=8, num_workers=1, timeout=30)

@@ -17,7 +17,8 @@ import torch
 import data
 import distill
 import train
-from model import load_checkpoint, load_safetensors, XVLA, XVLAConfig
+from machinery.checkpoints import load_checkpoint
+from model import load_safetensors, XVLA, XVLAConfig
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 

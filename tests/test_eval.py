@@ -511,7 +511,8 @@ def test_worker_processes_give_the_same_records():
 def tiny_checkpoint(path, **data_extra):
     """A random tiny X-VLA saved the way train.py saves one (model config, proprio stats, domain id, data view)."""
     import torch
-    from model import XVLA, XVLAConfig, save_xvla
+    from machinery.checkpoints import save_xvla
+    from model import XVLA, XVLAConfig
     torch.manual_seed(0)
     cfg = XVLAConfig.preset("tiny")
     save_xvla(str(path), XVLA(cfg), config_extra={

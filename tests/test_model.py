@@ -14,10 +14,13 @@ import pytest
 import torch
 
 from conftest import FIXTURES, ROOT
-from model import (EE6D_GRIPPER, XVLA, BartTokenizer, CheckpointError, DomainAwareLinear, SafetensorsError, WordTokenizer,
-                   XVLAConfig, action_loss, build_meta, ee6d_preprocess, flow_matching_loss, load_checkpoint,
-                   load_safetensors, preprocess_images, sample_euler, sample_x0, save_checkpoint, save_safetensors,
-                   save_xvla, stratified_t, timestep_embedding)
+from machinery.checkpoints import CheckpointError, load_checkpoint, save_checkpoint, save_xvla
+from machinery.hub import load_hub_state_dict, load_xvla
+from machinery.safetensors_io import SafetensorsError
+from machinery.tokenizers import BartTokenizer, WordTokenizer
+from model import (EE6D_GRIPPER, XVLA, DomainAwareLinear, XVLAConfig, action_loss, build_meta, ee6d_preprocess,
+                   flow_matching_loss, load_safetensors, preprocess_images, sample_euler, sample_x0, save_safetensors,
+                   stratified_t, timestep_embedding)
 
 
 TABLE1 = ["Pick up orange cube and place inside white box",
@@ -124,7 +127,7 @@ def test_lerobot_native_florence_config_loads_strictly(tmp_path):
               resize_imgs_with_padding=[fx["io"]["image_size"], fx["io"]["image_size"]])
     (d / "config.json").write_text(json.dumps(lr))
     shutil.copy(os.path.join(FIXTURES, "xvla_tiny", "model.safetensors"), d / "model.safetensors")
-    m, _ = XVLA.from_pretrained(str(d), strict=True)
+    m, _ = load_xvla(str(d), XVLA, strict=True)
     want = XVLAConfig.from_json(fx)
     want.max_text_len = m.cfg.max_text_len                       # the text length is a tokenizer setting, not config
     assert m.cfg == want
@@ -383,22 +386,22 @@ def test_hub_load_names_wrong_keys_and_shapes(tiny, tmp_path):
     wrong["model.transformer.extra.weight"] = torch.zeros(1)
     del wrong["model.transformer.norm.bias"]
     wrong["model.transformer.norm.weight"] = torch.zeros(3)
-    msg = _one_line_error(CheckpointError, lambda: XVLA(cfg).load_hub_state_dict(wrong, source="x.safetensors"),
+    msg = _one_line_error(CheckpointError, lambda: load_hub_state_dict(XVLA(cfg), wrong, source="x.safetensors"),
                           "model.transformer.extra.weight", "model.transformer.norm.bias",
                           "model.transformer.norm.weight (file [3] vs model [64])", "x.safetensors")
     assert "1 missing" in msg and "1 unexpected" in msg and "1 with wrong shape" in msg
-    _one_line_error(CheckpointError, lambda: XVLA(cfg).load_hub_state_dict({"w": torch.zeros(1)}), "model.")
+    _one_line_error(CheckpointError, lambda: load_hub_state_dict(XVLA(cfg), {"w": torch.zeros(1)}), "model.")
     # the same through a checkpoint folder: the message names the file
     save_xvla(str(tmp_path / "bad"), model)
     path = str(tmp_path / "bad" / "model.safetensors")
     on_disk = load_safetensors(path)
     on_disk["model.transformer.pos_emb"] = torch.zeros(1, 3, 64)
     save_safetensors(on_disk, path)
-    _one_line_error(CheckpointError, lambda: XVLA.from_pretrained(str(tmp_path / "bad")), path, "model.transformer.pos_emb")
+    _one_line_error(CheckpointError, lambda: load_xvla(str(tmp_path / "bad"), XVLA), path, "model.transformer.pos_emb")
     # a checkpoint of another architecture does not load silently
     other = XVLAConfig.preset("tiny")
     other.hidden = 32
-    _one_line_error(CheckpointError, lambda: XVLA(other).load_hub_state_dict(sd), "wrong shape", "pos_emb")
+    _one_line_error(CheckpointError, lambda: load_hub_state_dict(XVLA(other), sd), "wrong shape", "pos_emb")
 
 
 def test_hub_load_accepts_shared_alias(tiny):
@@ -407,7 +410,7 @@ def test_hub_load_accepts_shared_alias(tiny):
     emb = "model.vlm.language_model.model.encoder.embed_tokens.weight"
     sd["model.vlm.language_model.model.shared.weight"] = sd.pop(emb)         # official HF save keeps `shared`
     m2 = XVLA(cfg)
-    m2.load_hub_state_dict(sd)
+    load_hub_state_dict(m2, sd)
     assert torch.equal(m2.vlm.language_model.model.shared.weight, model.vlm.language_model.model.shared.weight)
 
 
@@ -433,7 +436,7 @@ def test_hub_load_accepts_lerobot_native_names(tiny):
     native["model.vlm.language_model.shared.weight"] = native["model.vlm.language_model.encoder.embed_tokens.weight"]
     assert "model.vlm.vision_tower.blocks.0.0.spatial_block.norm1.weight" in native
     m2 = XVLA(cfg)
-    m2.load_hub_state_dict(native)
+    load_hub_state_dict(m2, native)
     for k, v in model.hub_state_dict().items():
         assert torch.equal(m2.hub_state_dict()[k], v), k
 
@@ -455,7 +458,7 @@ def test_checkpoint_roundtrip_identical_outputs(tiny, tmp_path):
     tensors, config, ts = load_checkpoint(d)
     assert torch.equal(tensors["decoder.proj.weight"], extra["decoder.proj.weight"])
     assert config["domain_id"] == 19 and ts["step"] == 7 and torch.equal(ts["rng"], state["rng"])
-    m2, _ = XVLA.from_pretrained(d)
+    m2, _ = load_xvla(d, XVLA)
     for k, v in model.hub_state_dict().items():
         assert torch.equal(m2.hub_state_dict()[k], v), k
     a1 = model.generate_actions(b["input_ids"], b["images"], b["image_mask"], b["domain_id"], b["proprio"], eps=eps)
@@ -615,7 +618,7 @@ def test_a_pickle_in_a_run_folder_is_never_executed(tiny, tmp_path):
     assert load_checkpoint(str(d), with_train_state=False)[2] is None        # the weights still load
     (d / "train_state.safetensors").write_bytes(pickle.dumps(Payload()))
     _one_line_error(SafetensorsError, lambda: load_checkpoint(str(d)), "train_state.safetensors")
-    XVLA.from_pretrained(str(d))
+    load_xvla(str(d), XVLA)
     assert not marker.exists()
 
 
@@ -625,7 +628,7 @@ def test_non_finite_weights_are_refused(tiny, tmp_path):
     sd["model.transformer.norm.weight"] = sd["model.transformer.norm.weight"].clone()
     sd["model.transformer.norm.weight"][3] = float("nan")
     save_checkpoint(str(tmp_path / "nan"), sd, {"model": cfg.to_dict()})
-    _one_line_error(CheckpointError, lambda: XVLA.from_pretrained(str(tmp_path / "nan")), "model.transformer.norm.weight",
+    _one_line_error(CheckpointError, lambda: load_xvla(str(tmp_path / "nan"), XVLA), "model.transformer.norm.weight",
                     "NaN")
 
 
@@ -652,7 +655,7 @@ def test_bad_config_values_are_refused_before_building(tmp_path, monkeypatch, ca
     save_checkpoint(str(folder), {"model.w": torch.zeros(1)}, {"model": d})
     import model as model_py
     monkeypatch.setattr(model_py.FlorenceVLM, "__init__", lambda *a: pytest.fail("a module was built"))
-    _one_line_error(ValueError, lambda: XVLA.from_pretrained(str(folder)), "config.json", *words)
+    _one_line_error(ValueError, lambda: load_xvla(str(folder), XVLA), "config.json", *words)
     with pytest.raises(SystemExit) as e:
         model_py.main(["check", str(folder)])
     assert e.value.code == 2 and field in capsys.readouterr().err

@@ -12,6 +12,7 @@ import pytest
 import torch
 
 from conftest import FIXTURES
+from machinery.hub import load_hub_state_dict
 from model import (XVLA, XVLAConfig, cosine_temporal_table, ee6d_preprocess, load_safetensors, stratified_t,
                    timestep_embedding, tokens_to_map)
 
@@ -44,7 +45,7 @@ def fx():
     cfg = XVLAConfig.from_json(config)
     model = XVLA(cfg).eval()
     weights = load_safetensors(os.path.join(FIXTURE, "model.safetensors"))
-    model.load_hub_state_dict(weights, strict=True, source=FIXTURE)
+    load_hub_state_dict(model, weights, strict=True, source=FIXTURE)
     io = load_safetensors(os.path.join(FIXTURE, "io.safetensors"))
     inp = {k[3:]: v for k, v in io.items() if k.startswith("in.")}
     ref = {k[4:]: v for k, v in io.items() if k.startswith("out.")}

@@ -15,7 +15,8 @@ import experts
 import policy as pol
 from decoder import VisualThoughtDecoder, DecoderConfig
 from fusion import GuidanceFusion, FusionConfig, guided_forward
-from model import XVLA, XVLAConfig, save_checkpoint
+from machinery.checkpoints import save_checkpoint
+from model import XVLA, XVLAConfig
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
@@ -165,7 +166,8 @@ def test_flow_noise_is_keyed_by_global_position():
 
 
 def test_make_tokenizer_and_to_uint8():
-    from model import WordTokenizer, IMAGENET_MEAN, IMAGENET_STD
+    from machinery.tokenizers import WordTokenizer
+    from model import IMAGENET_MEAN, IMAGENET_STD
     assert isinstance(pol.make_tokenizer(XVLAConfig.preset("tiny")), WordTokenizer)
     with pytest.raises(FileNotFoundError, match="BART tokenizer"):
         pol.make_tokenizer(XVLAConfig.preset("full"))

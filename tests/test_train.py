@@ -21,7 +21,9 @@ import torch
 import data
 import policy as pol
 import train
-from model import XVLA, CheckpointError, XVLAConfig, load_checkpoint, load_safetensors, save_safetensors
+from machinery.checkpoints import CheckpointError, load_checkpoint
+from machinery.hub import load_xvla
+from model import XVLA, XVLAConfig, load_safetensors, save_safetensors
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 INSTRUCTION = "Pick up a visible corner of the cloth and fold it over to the opposite side"
@@ -148,7 +150,7 @@ def test_implicit_stage2_trains_everything_and_keeps_the_action_interface(chain,
         assert changed(dist, imp, p), p                                       # Eq. 39: joint
     assert not group(imp, "fusion.")
     # the plain X-VLA loaded from the implicit checkpoint is the policy: same actions as policy.py's Policy
-    xvla, _ = XVLA.from_pretrained(chain["implicit"])
+    xvla, _ = load_xvla(chain["implicit"], XVLA)
     policy, cfg = pol.load_policy(chain["implicit"])
     assert policy.fusion is None
     view = data.TrainView(data.open_dataset(toy), data.DataConfig.preset("tiny"), [0], stats=cfg["norm_stats"],
@@ -272,7 +274,7 @@ def test_resume_is_exact_and_reads_the_train_state_only_through_load_checkpoint(
     def no_pickle(*a, **k):
         raise AssertionError("train.py called torch.load itself")
 
-    def through_model(*a, **k):                       # model.load_checkpoint owns the (pickle-free) format
+    def through_model(*a, **k):                       # machinery.checkpoints owns the (pickle-free) format
         monkeypatch.setattr(torch, "load", real_load)
         try:
             return real_ckpt(*a, **k)
@@ -289,7 +291,7 @@ def test_resume_is_exact_and_reads_the_train_state_only_through_load_checkpoint(
 
 
 def test_train_state_is_plain_data(chain):
-    """What model.save_checkpoint must store without pickle: tensors, numbers, strings, None in dicts and lists."""
+    """What save_checkpoint must store without pickle: tensors, numbers, strings, None in dicts and lists."""
     def plain(x):
         if isinstance(x, dict):
             return all(isinstance(k, (str, int)) and plain(v) for k, v in x.items())
