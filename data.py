@@ -36,7 +36,7 @@ so near-constant dimensions do not blow up; the gripper is binarised at the midd
 SO-101: 0 = closed, 100 = open; ee6d: 1 = closed); toy datasets are recorded directly at 7.5 Hz (the thesis's stored
 training rate) instead of 30 fps; `--counterparts` (multicolour, ours) records every scene under both instructions, so
 a policy cannot pass by reading the side off the scene instead of the colour word; images are squashed to S x S
-(model.preprocess_images, as X-VLA). "facts L1.3" is that section of docs/facts.md; "thesis §7" of the thesis.
+(preprocess_images, as X-VLA). "facts L1.3" is that section of docs/facts.md; "thesis §7" of the thesis.
 """
 import argparse
 import glob
@@ -897,7 +897,7 @@ class TrainView:
 
     def __getitem__(self, i):
         import torch
-        from model import preprocess_images
+        from machinery.images import preprocess_images
         e, k = self.index[i]
         f, S, ep = int(self.src[e][k]), self.cfg.image_size, self.ds.episodes[e]   # f: source frame of this sample
         images = torch.zeros(3, 3, S, S)                                   # (V, 3, S, S) slot 2 stays zeros

@@ -789,7 +789,7 @@ class CheckpointPolicy:
         self.gen.manual_seed(int(seed))
 
     def batch(self, observations):
-        from model import preprocess_images
+        from machinery.images import preprocess_images
         from data import prepare_proprio
         torch, S, B = self.torch, self.cfg.image_size, len(observations)
         images = torch.zeros(B, 3, 3, S, S)                                   # (B, V, 3, S, S)

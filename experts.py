@@ -35,7 +35,7 @@ import torch.nn as nn
 import torch.nn.functional as F
 
 from machinery.files import write_atomic
-from model import IMAGENET_MEAN, IMAGENET_STD      # the DINOv2 eval normalisation (facts E2.3)
+from machinery.images import IMAGENET_MEAN, IMAGENET_STD      # the DINOv2 eval normalisation (facts E2.3)
 
 # ------------------------------------------- DINOv2 ViT-B/14 (facts E2.1-E2.4; hub builder `dinov2_vitb14`)
 DINOV2_URL = "https://dl.fbaipublicfiles.com/dinov2/dinov2_vitb14/dinov2_vitb14_pretrain.pth"

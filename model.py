@@ -7,24 +7,16 @@ Run it:
     python model.py demo                          # tiny preset: forward + 10-step sample, shapes, parameter count
     python model.py keys --preset full            # hub-layout state dict, one `key [d0, d1, ...]` per line
     python model.py params --preset full          # parameter count (built on the meta device, no memory)
-    python model.py check PATH/TO/CHECKPOINT_DIR  # strict-load a folder (ours, LeRobot's, or the real xvla-base
-                                                  # downloaded beforehand: 879,482,456 parameters) and sample once
+    python model.py check PATH/TO/CHECKPOINT_DIR  # strict-load ours, LeRobot's or the real xvla-base; sample once
 
 Dimensions: B batch, V camera views (3; slot 0 = primary), H x W pixels, h x w DaViT output grid, N_img = 1 + h*w
 tokens per view (pooled token first), L text tokens (50), N = N_img + L VLM tokens, D_vlm BART width, C chunk (30),
 A action dim (20, ee6d), P proprio dim (20), D_h action-transformer width, M soft prompts, T sequence length.
 
-Departures from the thesis text (the code follows X-VLA, which the thesis builds on):
-  * Flow time: X-VLA's t = 1 - lambda (t = 1 noise, t = 0 data); the network predicts the clean chunk (x0), not Eq. 3's
-    velocity; inference is X-VLA's re-noising loop, not Eq. 4's Euler step. Both forms: `flow_form="x0"|"velocity"`.
-  * Invalid camera slots are NOT run through DaViT (the thesis: the zero placeholder is "passed through the visual
-    encoder"); as in LeRobot/X-VLA their tokens are exact zeros.
-  * Image resize is torch's antialiased bicubic: close to, but not bit-equal with, PIL's BICUBIC.
-  * The BPE pre-tokenizer uses Python `re` classes for GPT-2's \\p{L} / \\p{N} (the same on ASCII/Latin text).
+Departures from the thesis, as in X-VLA: flow time and prediction target ("Flow matching"; `flow_form="velocity"` is
+Eq. 3-4); invalid camera slots give exact-zero tokens, not a zero placeholder "passed through the visual encoder".
 """
-import argparse
 import math
-import sys
 import time
 from collections import OrderedDict
 from dataclasses import asdict, dataclass
@@ -33,18 +25,18 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
-from machinery.checkpoints import CheckpointError
-from machinery.hub import check_config, config_from_json, load_xvla
+from machinery.checks import check_batch, check_config, check_inputs
+from machinery.fast_ops import gelu_tanh
+from machinery.hub import config_from_json
+from machinery.init_weights import basic_init, fresh_init
 from machinery.safetensors_io import load_safetensors, save_safetensors   # noqa: F401 -- model.load_safetensors etc.
-from machinery.tokenizers import WordTokenizer, pad_batch
 
 
 # ==== Config =========================================================================================================
 
 PRESETS = {
     "full": {},   # exactly lerobot/xvla-base (facts X1.1-X1.2): the XVLAConfig defaults below
-    # CPU-trainable in the toy world (2 cores, minutes); 630,744 parameters. 64 px through three stages of total stride
-    # 16 leave a 4x4 grid (17 tokens/view), still a map for a decoder; num_domains 30 keeps full's domain ids valid.
+    # CPU-trainable in the toy world, 630,744 parameters; 64 px leave a 4x4 grid (17 tokens/view), still a map
     "tiny": dict(image_size=64, dim_embed=(16, 32, 64), depths=(1, 1, 1), num_heads=(1, 2, 4), num_groups=(1, 2, 4),
                  patch_size=(7, 3, 3), patch_stride=(4, 2, 2), patch_padding=(3, 1, 1),
                  patch_prenorm=(False, True, True), window_size=4, drop_path_rate=0.0, projection_dim=64,
@@ -128,36 +120,11 @@ class XVLAConfig:
         return {k: (list(v) if isinstance(v, tuple) else v) for k, v in asdict(self).items()}
 
     @staticmethod
-    def from_dict(d):                          # ours: {"field": value, ...}, lists for the per-stage tuples
-        return config_from_json({"model": d}, XVLAConfig)
-
-    @staticmethod
     def from_json(d):                          # a parsed config.json, any of its three layouts (machinery/hub.py)
         return config_from_json(d, XVLAConfig)
 
 
 # ==== Vision: DaViT (facts X1.3) -- E_v = E_vis(I_v), Eq. 7 ==========================================================
-
-class DropPath(nn.Module):
-    """Stochastic depth per sample (training only), rescaled by 1/keep like timm's."""
-
-    def __init__(self, p=0.0):
-        super().__init__()
-        self.p = float(p)
-
-    def forward(self, x):
-        if self.p == 0.0 or not self.training:
-            return x
-        keep = 1.0 - self.p
-        return x * x.new_empty((x.shape[0],) + (1,) * (x.dim() - 1)).bernoulli_(keep) / keep
-
-
-def tokens_to_map(x, hw):
-    """(N, H*W, C) tokens -> the same memory seen as an (N, C, H, W) map in channels-last layout: no copy, and the
-    convolutions below keep that layout, so their output reads back as tokens without a copy either (measured:
-    the depthwise convs 5-35% faster, bit-identical outputs)."""
-    return x.reshape(x.shape[0], hw[0], hw[1], x.shape[2]).permute(0, 3, 1, 2)   # (N, C, H, W), channels-last strides
-
 
 class ConvEmbed(nn.Module):
     """Patch embedding: Conv2d with a LayerNorm before it (pre-norm, stages >= 1) or after it (stage 0)."""
@@ -177,6 +144,12 @@ class ConvEmbed(nn.Module):
         return (x if self.pre_norm else self.norm(x)), hw
 
 
+def tokens_to_map(x, hw):
+    """(N, H*W, C) tokens -> the same memory seen as an (N, C, H, W) channels-last map: no copy, and the convolutions
+    keep that layout, so their output reads back as tokens without a copy either (5-35% faster, bit-identical)."""
+    return x.reshape(x.shape[0], hw[0], hw[1], x.shape[2]).permute(0, 3, 1, 2)   # (N, C, H, W), channels-last strides
+
+
 class DepthwiseConv(nn.Module):
     def __init__(self, dim):
         super().__init__()
@@ -184,6 +157,20 @@ class DepthwiseConv(nn.Module):
 
     def forward(self, x, hw):
         return self.dw(tokens_to_map(x, hw)).flatten(2).transpose(1, 2)   # (N, H*W, C)
+
+
+class DropPath(nn.Module):
+    """Stochastic depth per sample (training only), rescaled by 1/keep like timm's."""
+
+    def __init__(self, p=0.0):
+        super().__init__()
+        self.p = float(p)
+
+    def forward(self, x):
+        if self.p == 0.0 or not self.training:
+            return x
+        keep = 1.0 - self.p
+        return x * x.new_empty((x.shape[0],) + (1,) * (x.dim() - 1)).bernoulli_(keep) / keep
 
 
 class Residual(nn.Module):
@@ -204,12 +191,15 @@ class WindowAttention(nn.Module):
 
     def __init__(self, dim, heads, window, qkv_bias=True):
         super().__init__()
-        self.heads, self.window = heads, window
+        self.heads = heads
+        self.window = window
         self.qkv = nn.Linear(dim, 3 * dim, bias=qkv_bias)
         self.proj = nn.Linear(dim, dim)
 
     def forward(self, x, hw):
-        (N, _, C), (H, W), ws = x.shape, hw, self.window
+        N, _, C = x.shape
+        H, W = hw
+        ws = self.window
         ph, pw = (-H) % ws, (-W) % ws
         x = F.pad(x.view(N, H, W, C), (0, 0, 0, pw, 0, ph))          # zero-pad right and bottom, after LN1
         nh, nw = (H + ph) // ws, (W + pw) // ws
@@ -275,7 +265,8 @@ class DaViT(nn.Module):
             return Chain(conv1=conv1, **{"window_attn" if spatial else "channel_attn": attn},
                          conv2=Residual(DepthwiseConv(c)),
                          ffn=Residual(Mlp(c, int(c * cfg.vision_mlp_ratio)), nn.LayerNorm(c), dp))
-        self.convs, self.blocks, c_in = nn.ModuleList(), nn.ModuleList(), 3
+        self.convs, self.blocks = nn.ModuleList(), nn.ModuleList()
+        c_in = 3
         for i, c in enumerate(cfg.dim_embed):
             self.convs.append(ConvEmbed(c_in, c, cfg.patch_size[i], cfg.patch_stride[i], cfg.patch_padding[i],
                                         cfg.patch_prenorm[i]))
@@ -285,7 +276,8 @@ class DaViT(nn.Module):
             c_in = c
 
     def forward(self, x):                                            # x: (N, 3, H, W) ImageNet-normalised
-        x, hw = x.to(self.convs[0].proj.weight.dtype), None
+        x = x.to(self.convs[0].proj.weight.dtype)
+        hw = None
         for conv, stage in zip(self.convs, self.blocks):
             x, hw = conv(x, hw)
             for block in stage:
@@ -329,7 +321,8 @@ class CosineTemporal(nn.Module):
 class BartAttention(nn.Module):
     def __init__(self, d, heads, dropout):
         super().__init__()
-        self.heads, self.dropout = heads, dropout
+        self.heads = heads
+        self.dropout = dropout
         self.k_proj, self.v_proj, self.q_proj = nn.Linear(d, d), nn.Linear(d, d), nn.Linear(d, d)   # hub key order
         self.out_proj = nn.Linear(d, d)
 
@@ -389,8 +382,7 @@ class BartModel(nn.Module):
 
     @property
     def shared(self):
-        # The tied token table: one module, so the hub layout (which stores it once, under encoder.embed_tokens)
-        # is this module's state dict without renaming, and parameters() counts it once.
+        # The tied token table is one module: stored once (encoder.embed_tokens) in the hub file and in parameters()
         return self.encoder.embed_tokens
 
 
@@ -417,7 +409,8 @@ class FlorenceVLM(nn.Module):
         self.language_model = BartLanguageModel(cfg)
 
     def image_pre_projection(self, tokens, hw):                      # tokens (N, h*w, C_last)
-        (N, _, C), (h, w) = tokens.shape, hw
+        N, _, C = tokens.shape
+        h, w = hw
         x = tokens.view(N, h, w, C) + self.image_pos_embed(h, w)      # 2-D learned position
         x = (x + self.visual_temporal_embed.pos_idx_to_embed[0]).view(N, h * w, C)   # cosine temporal row 0 (1 frame)
         return torch.cat([x.mean(dim=1, keepdim=True), x], dim=1)    # (N, 1 + h*w, C): spatial pool first
@@ -459,7 +452,8 @@ class DomainAwareLinear(nn.Module):
 class Attention(nn.Module):
     def __init__(self, dim, heads, dropout):
         super().__init__()
-        self.heads, self.dropout = heads, dropout
+        self.heads = heads
+        self.dropout = dropout
         self.qkv = nn.Linear(dim, 3 * dim)
         self.proj = nn.Linear(dim, dim)
 
@@ -473,15 +467,6 @@ class Attention(nn.Module):
         return self.proj(out.transpose(1, 2).reshape(B, q.shape[2], D))
 
 
-def gelu_tanh(x):
-    """F.gelu(x, approximate="tanh"), X-VLA's MLP activation. Without autograd it is computed as x * sigmoid(2z),
-    z = sqrt(2/pi) (x + 0.044715 x^3), since 0.5 (1 + tanh z) = sigmoid(2z): equal to 5e-7 and 1.7-2.2x faster than
-    torch 2.13's CPU kernel; with autograd the fused kernel stays, its backward being the faster one."""
-    if x.requires_grad:
-        return F.gelu(x, approximate="tanh")
-    return x * torch.sigmoid(x * (1.5957691216057308 + 0.0713548162726009 * x * x))   # 2 sqrt(2/pi) (1, 0.044715)
-
-
 class FeedForward(nn.Module):
     def __init__(self, dim, hidden, dropout):
         super().__init__()
@@ -489,7 +474,7 @@ class FeedForward(nn.Module):
         self.dropout = dropout
 
     def forward(self, x):
-        x = F.dropout(gelu_tanh(self.fc1(x)), self.dropout, self.training)
+        x = F.dropout(gelu_tanh(self.fc1(x)), self.dropout, self.training)   # tanh-approximate GELU
         return F.dropout(self.fc2(x), self.dropout, self.training)
 
 
@@ -503,8 +488,7 @@ class TransformerBlock(nn.Module):
         self.mlp = FeedForward(dim, int(dim * mlp_ratio), dropout)
 
     def forward(self, x, n_out=None, attn_bias=None):
-        """n_out: compute only the first n_out output tokens -- for the last block, whose other outputs no one reads
-        (the head sees the action tokens only): same values, 40-60% less work in that block."""
+        """n_out: only the first n_out output tokens (the last block: the head reads the action tokens only)."""
         x = (x if n_out is None else x[:, :n_out]) + self.attn(self.norm1(x), n_q=n_out, bias=attn_bias)
         return x + self.mlp(self.norm2(x))
 
@@ -526,13 +510,7 @@ class SoftPromptedTransformer(nn.Module):
                                                 cfg.num_domains)    # P_d^ctrl
         self.action_decoder = DomainAwareLinear(Dh, cfg.action_dim, cfg.num_domains)   # P_d^out
         self.soft_prompt_hub = nn.Embedding(cfg.num_domains, cfg.len_soft_prompts * Dh)   # S_d
-        # X-VLA `basic_init`: xavier_uniform Linear weights, zero biases; pos_emb and soft prompts N(0, 0.02)
-        for m in self.modules():
-            if isinstance(m, nn.Linear):
-                nn.init.xavier_uniform_(m.weight)
-                nn.init.zeros_(m.bias)
-        nn.init.normal_(self.pos_emb, std=0.02)
-        nn.init.normal_(self.soft_prompt_hub.weight, std=0.02)
+        basic_init(self)                                             # X-VLA's initialisation
 
     def embed(self, domain_id, vlm_features, aux_visual_inputs, action_with_noise, proprio, t):
         B, C, _ = action_with_noise.shape
@@ -579,7 +557,8 @@ def stratified_t(batch, u=None, device=None):
 
 def flow_matching_loss(denoise, action, t=None, eps=None, form="x0"):
     """Loss of any denoiser `denoise(x_t, t) -> (B, C, A)`; draws u then eps (LeRobot's order) when not given."""
-    B, u = action.shape[0], None
+    B = action.shape[0]
+    u = None
     if t is None:
         u = torch.rand(1, device=action.device)
         t = stratified_t(B, u=u)
@@ -617,7 +596,9 @@ def sample_euler(denoise, eps, steps=10, gripper_dims=None):
 EE6D_XYZ = ((0, 3), (10, 13))
 EE6D_ROT = ((3, 9), (13, 19))
 EE6D_GRIPPER = (9, 19)
-XYZ_SCALE, ROT_SCALE, GRIPPER_SCALE = 500.0, 10.0, 1.0               # X-VLA loss scales (facts X4)
+XYZ_SCALE = 500.0                                                    # X-VLA loss scales (facts X4)
+ROT_SCALE = 10.0
+GRIPPER_SCALE = 1.0
 
 
 def ee6d_preprocess(proprio, x_t):
@@ -651,34 +632,12 @@ class XVLA(nn.Module):
         self.cfg = check_config(cfg)
         self.vlm = FlorenceVLM(cfg)
         self.transformer = SoftPromptedTransformer(cfg)
-        # Fresh-start init for the Florence/BART side (pretrained runs overwrite it): truncated normal 0.02 for
-        # Linear weights and tables, zero biases, LayerNorm 1/0 -- the usual BART/DaViT recipe.
-        for m in self.vlm.modules():
-            if isinstance(m, nn.Linear):
-                nn.init.trunc_normal_(m.weight, std=0.02)
-                if m.bias is not None:
-                    nn.init.zeros_(m.bias)
-            elif isinstance(m, nn.Embedding):
-                nn.init.normal_(m.weight, std=0.02)
-                if m.padding_idx is not None:
-                    nn.init.zeros_(m.weight[m.padding_idx])
-        nn.init.trunc_normal_(self.vlm.image_projection, std=0.02)
+        fresh_init(self.vlm)                                         # pretrained runs overwrite it
 
     # ---- VLM: Z = Phi_VLM(I_1, q), U = [E_2; ...; E_V] ---------------------------------------------------
-    def check_inputs(self, input_ids, domain_id):
-        """Clear errors for ids the embedding tables would reject with an opaque IndexError."""
-        if input_ids.numel() and int(input_ids.max()) >= self.cfg.vocab_size:
-            raise ValueError(f"token id {int(input_ids.max())} >= vocab_size {self.cfg.vocab_size}: the tokenizer does "
-                             f"not match the model (WordTokenizer for tiny presets, BartTokenizer for full)")
-        if domain_id.numel() and not (0 <= int(domain_id.min()) and int(domain_id.max()) < self.cfg.num_domains):
-            raise ValueError(f"domain_id {domain_id.tolist()} outside [0, {self.cfg.num_domains}): the model has "
-                             f"{self.cfg.num_domains} soft-prompt rows")
-
     def forward_vlm(self, input_ids, images, image_mask):
-        assert images.dim() == 5 and images.shape[2] == 3, f"images must be (B, V, 3, H, W), got {tuple(images.shape)}"
-        B, V = images.shape[:2]
-        assert image_mask.shape == (B, V), f"image_mask must be (B, V) = {(B, V)}, got {tuple(image_mask.shape)}"
-        assert input_ids.shape[0] == B, f"input_ids batch {input_ids.shape[0]} != images batch {B}"
+        check_batch(input_ids, images, image_mask)
+        B, V = images.shape[:2]                                      # images (B, V, 3, H, W), image_mask (B, V)
         valid = image_mask.flatten().bool()
         E_valid = self.vlm.encode_images(images.flatten(0, 1)[valid])                   # (n_valid, N_img, D)
         E = E_valid.new_zeros(B * V, *E_valid.shape[1:]).index_put((valid,), E_valid).view(B, V, *E_valid.shape[1:])
@@ -689,8 +648,7 @@ class XVLA(nn.Module):
         return {"vlm_features": Z, "aux_visual_inputs": U, "image_tokens": E}
 
     def denoiser(self, vlm, domain_id, proprio, transformer=None):
-        """denoise(x_t, t) -> (B, C, 20) for the flow-matching functions: the ee6d-preprocessed inputs through the
-        action transformer (or a guided one with its signature, fusion.py) on forward_vlm's outputs `vlm`."""
+        """denoise(x_t, t) -> (B, C, 20): ee6d inputs through the (or fusion.py's guided) transformer on `vlm`."""
         tf = transformer if transformer is not None else self.transformer
 
         def denoise(x_t, t):
@@ -701,7 +659,7 @@ class XVLA(nn.Module):
     # ---- training: loss dict (position_loss, rotate6D_loss, gripper_loss, total) + the VLM tokens --------
     def forward(self, input_ids, images, image_mask, domain_id, proprio, action, t=None, eps=None,
                 transformer=None):
-        self.check_inputs(input_ids, domain_id)
+        check_inputs(self.cfg, input_ids, domain_id)
         vlm = self.forward_vlm(input_ids, images, image_mask)
         denoise = self.denoiser(vlm, domain_id, proprio, transformer)
         return dict(flow_matching_loss(denoise, action, t=t, eps=eps, form=self.cfg.flow_form), **vlm)
@@ -710,14 +668,15 @@ class XVLA(nn.Module):
     @torch.no_grad()
     def generate_actions(self, input_ids, images, image_mask, domain_id, proprio, steps=None, eps=None,
                          transformer=None):
-        self.check_inputs(input_ids, domain_id)
+        check_inputs(self.cfg, input_ids, domain_id)
         vlm = self.forward_vlm(input_ids, images, image_mask)                          # the VLM runs once
         return self.sample_actions(vlm, domain_id, proprio, steps=steps, eps=eps, transformer=transformer)
 
     @torch.no_grad()
     def sample_actions(self, vlm, domain_id, proprio, steps=None, eps=None, transformer=None):
         """The one sampler: X-VLA's loop (x0 form) or Euler (velocity form) over denoiser(...) -> (B, C, 20)."""
-        steps, Z = steps or self.cfg.num_denoising_steps, vlm["vlm_features"]
+        steps = steps or self.cfg.num_denoising_steps
+        Z = vlm["vlm_features"]
         eps = self.sample_noise(Z.shape[0], Z.dtype, Z.device) if eps is None else eps
         denoise = self.denoiser(vlm, domain_id, proprio, transformer)
         return ee6d_postprocess(sample_x0(denoise, eps, steps) if self.cfg.flow_form == "x0" else
@@ -730,7 +689,6 @@ class XVLA(nn.Module):
     def num_parameters(self):
         return sum(p.numel() for p in self.parameters())
 
-    # ---- hub layout ----------------------------------------------------------------------------------
     def hub_state_dict(self):
         """Keys exactly as lerobot/xvla-base's model.safetensors: prefix `model.`, token table once."""
         return OrderedDict(("model." + k, v) for k, v in self.state_dict().items())
@@ -742,29 +700,7 @@ class XVLA(nn.Module):
                     cosine_temporal_table(self.cfg.max_temporal_embeddings, self.cfg.dim_embed[-1])}
 
 
-# ==== Inputs: images and text ========================================================================================
-IMAGENET_MEAN = (0.485, 0.456, 0.406)
-IMAGENET_STD = (0.229, 0.224, 0.225)
-
-
-def preprocess_images(images, size):
-    """uint8 (..., H, W, 3) (or float in [0, 1]) -> float32 (..., 3, size, size): bicubic resize, ImageNet norm."""
-    x = torch.as_tensor(images)
-    if x.shape[-1] != 3:
-        raise ValueError(f"images must be channels-last (..., H, W, 3), got shape {tuple(x.shape)}")
-    lead = x.shape[:-3]
-    x = x.reshape(-1, *x.shape[-3:]).permute(0, 3, 1, 2)             # (n, 3, H, W)
-    x = x.float() / 255.0 if x.dtype == torch.uint8 else x.float()
-    if x.numel() and (x.min() < 0 or x.max() > 1):
-        raise ValueError(f"float images must lie in [0, 1] (got {x.min().item():.3g}..{x.max().item():.3g}); "
-                         f"pass uint8 frames or divide by 255")
-    if tuple(x.shape[-2:]) != (size, size):                          # squash to size x size, no padding (official)
-        x = F.interpolate(x, size=(size, size), mode="bicubic", align_corners=False, antialias=True).clamp(0, 1)
-    mean, std = (torch.tensor(v, device=x.device).view(1, 3, 1, 1) for v in (IMAGENET_MEAN, IMAGENET_STD))
-    return ((x - mean) / std).reshape(*lead, 3, size, size)
-
-
-# ==== CLI ============================================================================================================
+# ==== Demo and command line ===========================================================================================
 
 def build_meta(cfg):
     with torch.device("meta"):
@@ -772,17 +708,21 @@ def build_meta(cfg):
 
 
 def _demo():
+    from machinery.images import preprocess_images                  # the inputs' machinery, as data.py's
+    from machinery.tokenizers import WordTokenizer
     torch.manual_seed(0)
     cfg = XVLAConfig.preset("tiny")
-    model, tok, B = XVLA(cfg).eval(), WordTokenizer(), 2
-    ids = tok.encode_batch(["Pick up orange cube and place inside white box",
-                            "Pick up a visible corner of the cloth and fold it over to the opposite side"],
-                           cfg.max_text_len)
-    images = preprocess_images(torch.randint(0, 256, (B, cfg.num_views, 96, 128, 3), dtype=torch.uint8),
-                               cfg.image_size)
+    model = XVLA(cfg).eval()
+    B = 2
+    ids = WordTokenizer().encode_batch(["Pick up orange cube and place inside white box",
+                                        "Pick up a visible corner of the cloth and fold it over to the opposite side"],
+                                       cfg.max_text_len)
+    frames = torch.randint(0, 256, (B, cfg.num_views, 96, 128, 3), dtype=torch.uint8)   # uint8 (B, V, H, W, 3)
+    images = preprocess_images(frames, cfg.image_size)                # (B, V, 3, S, S)
     images[:, 2] = 0.0                                                # slot 3: invalid placeholder
     mask = torch.tensor([[True, True, False]] * B)
-    domain, proprio = torch.zeros(B, dtype=torch.long), torch.randn(B, cfg.proprio_dim)
+    domain = torch.zeros(B, dtype=torch.long)
+    proprio = torch.randn(B, cfg.proprio_dim)
     action = torch.randn(B, cfg.chunk, cfg.action_dim)
     action[..., list(EE6D_GRIPPER)] = (action[..., list(EE6D_GRIPPER)] > 0).float()
     out = model(ids, images, mask, domain, proprio, action)
@@ -800,42 +740,10 @@ def _demo():
           f"gripper P(closed) {sample[0, 0, 9].item():.3f}")
 
 
-def _run(args):
-    if args.cmd == "keys":
-        for name, t in build_meta(XVLAConfig.preset(args.preset)).hub_state_dict().items():
-            print(f"{name} [{', '.join(str(d) for d in t.shape)}]")
-    elif args.cmd == "params":
-        m = build_meta(XVLAConfig.preset(args.preset))
-        n, nb = m.num_parameters(), sum(b.numel() for b in m.buffers())
-        print(f"{args.preset}: {n:,} parameters + {nb:,} buffer elements = {n + nb:,} file elements")
-    elif args.cmd == "demo":
-        _demo()
-    else:
-        model, _ = load_xvla(args.path, XVLA)
-        cfg, B = model.cfg, 1
-        ids = pad_batch([[cfg.bos_token_id, cfg.eos_token_id]], cfg.max_text_len, cfg.pad_token_id)   # empty text
-        a = model.generate_actions(ids, torch.randn(B, cfg.num_views, 3, cfg.image_size, cfg.image_size),
-                                   torch.ones(B, cfg.num_views, dtype=torch.bool), torch.zeros(B, dtype=torch.long),
-                                   torch.zeros(B, cfg.proprio_dim))
-        print(f"{args.path}: loaded strictly, {model.num_parameters():,} parameters; sample {tuple(a.shape)}")
-
-
 def main(argv=None):
-    ap = argparse.ArgumentParser(description="X-VLA model: inspect presets, run a demo, check a checkpoint.")
-    sub = ap.add_subparsers(dest="cmd", required=True)
-    k = sub.add_parser("keys", help="print the hub-layout state dict, one `key [d0, d1, ...]` line per tensor")
-    k.add_argument("--preset", default="full", choices=sorted(PRESETS), help="which architecture to enumerate")
-    p = sub.add_parser("params", help="print parameter and buffer counts (built on the meta device)")
-    p.add_argument("--preset", default="full", choices=sorted(PRESETS), help="which architecture to count")
-    sub.add_parser("demo", help="tiny preset: one forward pass and one 10-step sample on random inputs")
-    c = sub.add_parser("check", help="strict-load a checkpoint folder and sample once on random inputs")
-    c.add_argument("path", help="folder with model.safetensors and config.json")
-    args = ap.parse_args(argv)
-    try:
-        _run(args)
-    except (FileNotFoundError, CheckpointError, ValueError) as e:         # a user's mistake: one line, exit code 2
-        print(f"model.py {args.cmd}: {e}", file=sys.stderr)
-        sys.exit(2)
+    """The commands of the module docstring (argument parsing, one-line errors: machinery/model_cli.py)."""
+    from machinery.model_cli import model_cli
+    model_cli(argv, XVLA, PRESETS, _demo)
 
 
 if __name__ == "__main__":

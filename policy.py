@@ -18,8 +18,9 @@ import torch.nn as nn
 
 from machinery.checkpoints import load_checkpoint
 from machinery.hub import load_hub_state_dict
+from machinery.images import IMAGENET_MEAN, IMAGENET_STD
 from machinery.tokenizers import BartTokenizer, WordTokenizer
-from model import XVLA, XVLAConfig, flow_matching_loss, IMAGENET_MEAN, IMAGENET_STD
+from model import XVLA, XVLAConfig, flow_matching_loss
 from decoder import VisualThoughtDecoder, DecoderConfig
 from fusion import GuidanceFusion, FusionConfig, guided_forward
 import experts

@@ -1,8 +1,7 @@
-"""Machinery, not the thesis: the X-VLA hub formats. Config validation, the three config.json layouts (ours,
-LeRobot's `"type": "xvla"`, the reference fixture's), LeRobot 0.6's native key names renamed to the hub's, loading a
+"""Machinery, not the thesis: the X-VLA hub formats. The three config.json layouts (ours, LeRobot's
+`"type": "xvla"`, the reference fixture's), LeRobot 0.6's native key names renamed to the hub's, loading a
 hub-layout state dict strictly, and `load_xvla`, a checkpoint folder -> model. The model's classes are passed in
 (model.py imports this module, so it imports nothing of model.py)."""
-import math
 import os
 import re
 from collections import OrderedDict
@@ -11,43 +10,7 @@ from dataclasses import fields, replace
 import torch
 
 from machinery.checkpoints import CheckpointError, load_checkpoint
-
-
-def check_config(cfg):
-    """Every field's type and size, then the rules tying fields together: one ValueError naming the field, raised
-    before any module is built. Returns cfg."""
-    stages = len(cfg.dim_embed) if isinstance(cfg.dim_embed, tuple) else 0
-    for f in fields(cfg):
-        v, low = getattr(cfg, f.name), (0 if f.name.endswith("_token_id") or f.name == "patch_padding" else 1)
-        number = type(v) in (int, float) and math.isfinite(v)
-        if f.type is tuple:
-            kind, what = (bool, "true/false") if f.name == "patch_prenorm" else (int, f"ints >= {low}")
-            ok = isinstance(v, tuple) and len(v) == stages > 0 and all(type(e) is kind and e >= low * (kind is int)
-                                                                        for e in v)
-            want = f"a list of {stages or 'one or more'} {what}, one per DaViT stage"
-        elif f.type is int:
-            ok, want = type(v) is int and v >= low, f"an int >= {low}"
-        elif f.type is float and "drop" in f.name:
-            ok, want = number and 0 <= v < 1, "a number in [0, 1)"
-        elif f.type is float:
-            ok, want = number and v > 0, "a positive number"
-        elif f.type is bool:
-            ok, want = type(v) is bool, "true or false"
-        else:
-            ok, want = v in ("x0", "velocity"), "'x0' or 'velocity'"
-        if not ok:
-            raise ValueError(f"XVLAConfig.{f.name} = {v!r}: must be {want}")
-    rules = [(cfg.projection_dim == cfg.d_model, "projection_dim must equal d_model (facts X1.4)"),
-             (cfg.action_dim == 20, "action_dim must be 20, the ee6d action space (facts X4)"),
-             (cfg.hidden % cfg.heads == 0, f"hidden {cfg.hidden} must be a multiple of heads {cfg.heads}"),
-             (cfg.d_model % cfg.encoder_heads == 0,
-              f"d_model {cfg.d_model} must be a multiple of encoder_heads {cfg.encoder_heads}")]
-    rules += [(c % h == 0 and c % g == 0, f"dim_embed[{i}] = {c} must be a multiple of num_heads[{i}] and "
-               f"num_groups[{i}]") for i, (c, h, g) in enumerate(zip(cfg.dim_embed, cfg.num_heads, cfg.num_groups))]
-    for ok, msg in rules:
-        if not ok:
-            raise ValueError(f"XVLAConfig: {msg}")
-    return cfg
+from machinery.checks import check_config
 
 
 def config_from_json(d, cls):

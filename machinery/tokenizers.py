@@ -1,5 +1,6 @@
 """Machinery, not the thesis: the text tokenizers, BART's byte-level BPE (read from a tokenizer folder) and the
-tiny presets' word tokenizer; both give <s> text </s> right-padded with <pad>."""
+tiny presets' word tokenizer; both give <s> text </s> right-padded with <pad>. The BPE pre-tokenizer uses Python `re`
+classes for GPT-2's \\p{L} / \\p{N} (the same on ASCII/Latin text)."""
 import json
 import math
 import os

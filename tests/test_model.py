@@ -16,10 +16,11 @@ import torch
 from conftest import FIXTURES, ROOT
 from machinery.checkpoints import CheckpointError, load_checkpoint, save_checkpoint, save_xvla
 from machinery.hub import load_hub_state_dict, load_xvla
+from machinery.images import preprocess_images
 from machinery.safetensors_io import SafetensorsError
 from machinery.tokenizers import BartTokenizer, WordTokenizer
 from model import (EE6D_GRIPPER, XVLA, DomainAwareLinear, XVLAConfig, action_loss, build_meta, ee6d_preprocess,
-                   flow_matching_loss, load_safetensors, preprocess_images, sample_euler, sample_x0, save_safetensors,
+                   flow_matching_loss, load_safetensors, sample_euler, sample_x0, save_safetensors,
                    stratified_t, timestep_embedding)
 
 
@@ -143,9 +144,9 @@ def test_lerobot_native_florence_config_loads_strictly(tmp_path):
 
 def test_config_roundtrip_and_bad_field():
     cfg = XVLAConfig.preset("tiny")
-    assert XVLAConfig.from_dict(json.loads(json.dumps(cfg.to_dict()))) == cfg
+    assert XVLAConfig.from_json({"model": json.loads(json.dumps(cfg.to_dict()))}) == cfg
     with pytest.raises(ValueError, match="hiden"):
-        XVLAConfig.from_dict({"hiden": 3})
+        XVLAConfig.from_json({"model": {"hiden": 3}})
 
 
 # ---------------------------------------------------------------------------------------------------
@@ -650,7 +651,7 @@ def test_deeply_nested_files_give_one_line(tiny, tmp_path):
 def test_bad_config_values_are_refused_before_building(tmp_path, monkeypatch, capsys, field, value, words):
     d = XVLAConfig.preset("full").to_dict()
     d[field] = value
-    _one_line_error(ValueError, lambda: XVLAConfig.from_dict(d), *words)
+    _one_line_error(ValueError, lambda: XVLAConfig.from_json({"model": d}), *words)
     folder = tmp_path / "bad"
     save_checkpoint(str(folder), {"model.w": torch.zeros(1)}, {"model": d})
     import model as model_py

@@ -167,7 +167,7 @@ def test_flow_noise_is_keyed_by_global_position():
 
 def test_make_tokenizer_and_to_uint8():
     from machinery.tokenizers import WordTokenizer
-    from model import IMAGENET_MEAN, IMAGENET_STD
+    from machinery.images import IMAGENET_MEAN, IMAGENET_STD
     assert isinstance(pol.make_tokenizer(XVLAConfig.preset("tiny")), WordTokenizer)
     with pytest.raises(FileNotFoundError, match="BART tokenizer"):
         pol.make_tokenizer(XVLAConfig.preset("full"))
