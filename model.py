@@ -13,8 +13,8 @@ Dimensions: B batch, V camera views (3; slot 0 = primary), H x W pixels, h x w D
 tokens per view (pooled token first), L text tokens (50), N = N_img + L VLM tokens, D_vlm BART width, C chunk (30),
 A action dim (20, ee6d), P proprio dim (20), D_h action-transformer width, M soft prompts, T sequence length.
 
-Departures from the thesis, as in X-VLA: flow time and prediction target ("Flow matching"; `flow_form="velocity"` is
-Eq. 3-4); invalid camera slots give exact-zero tokens, not a zero placeholder "passed through the visual encoder".
+Departures from the thesis, as in X-VLA: t = 1 - lambda, and the net predicts the clean chunk ("Flow matching" below;
+`flow_form="velocity"` is Eq. 3-4); invalid camera slots give exact-zero tokens instead of passing through DaViT.
 """
 import math
 import time
