@@ -44,7 +44,8 @@ from machinery.calibration import DEFAULT_CALIBRATION
 from machinery.cli import OneLineParser, check_output, read_json, refuse
 from machinery.so101_arm import SO101
 from machinery.so101_emulator import EmulatedSO101
-from model import XVLA, XVLAConfig, build_meta, write_atomic
+from machinery.files import write_atomic
+from model import XVLA, XVLAConfig, build_meta
 
 SECTIONS = ("matmul", "train", "infer", "ik", "control", "render", "datagen")
 

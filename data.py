@@ -38,7 +38,7 @@ so near-constant dimensions do not blow up; the gripper is binarised at the midd
 SO-101: 0 = closed, 100 = open; ee6d: 1 = closed); toy datasets are recorded directly at 7.5 Hz (the thesis's stored
 training rate) instead of 30 fps; `--counterparts` (multicolour, ours) records every scene under both instructions, so
 a policy cannot pass by reading the side off the scene instead of the colour word; images are squashed to S x S
-(model.preprocess_images, as X-VLA). "facts L1.3" is that section of docs/facts.md; "thesis §7" of the thesis.
+(preprocess_images, as X-VLA). "facts L1.3" is that section of docs/facts.md; "thesis §7" of the thesis.
 """
 import argparse
 import glob
@@ -153,7 +153,7 @@ def json_safe(x):
 
 
 def _write_json(obj, path):
-    from model import write_atomic                      # the project's one writer (lazy: no torch at import)
+    from machinery.files import write_atomic          # the project's one writer (torch-free)
     write_atomic(path, json.dumps(json_safe(obj), indent=1, allow_nan=False))
 
 
@@ -321,7 +321,7 @@ class ToyWriter:
 
     def add(self, arrays, instruction, **extra):
         """arrays: feature name -> (T, ...) array (toy_features keys) and 'annotations.<name>' -> (T, ...)."""
-        from model import write_atomic
+        from machinery.files import write_atomic
         e, n = len(self.index["episodes"]), len(arrays["observation.ee6d"])
         for k, f in self.index["features"].items():
             if k not in DEFAULT_FEATURES and k not in arrays:
@@ -1015,7 +1015,7 @@ class TrainView:
     def _ids(self, text):
         if text not in self._tokens:
             if self.tokenizer is None:
-                from model import WordTokenizer
+                from machinery.tokenizers import WordTokenizer
                 self.tokenizer = WordTokenizer()
             ids = self.tokenizer.encode_batch([text], max_len=self.cfg.max_len)[0]
             assert ids.shape == (self.cfg.max_len,), ids.shape
@@ -1024,7 +1024,7 @@ class TrainView:
 
     def __getitem__(self, i):
         import torch
-        from model import preprocess_images
+        from machinery.images import preprocess_images
         e, k = self.index[i]
         f, S, ep = int(self.src[e][k]), self.cfg.image_size, self.ds.episodes[e]   # f: source frame of this sample
         images = torch.zeros(3, 3, S, S)                                   # (V, 3, S, S) slot 2 stays zeros
@@ -1186,7 +1186,7 @@ def show(root, out=None, n_episodes=4, n_frames=8):
     """PNG contact sheet: one row per episode (evenly picked), n_frames evenly spaced columns, each cell the primary
     view above the wrist view; the annotated target (cube / corner) as a red cross when the dataset has one."""
     from PIL import Image, ImageDraw
-    from model import write_atomic
+    from machinery.files import write_atomic
     ds = open_dataset(root)
     primary, wrist = pick_cameras(ds.cameras)
     eps = np.unique(np.linspace(0, ds.num_episodes - 1, min(n_episodes, ds.num_episodes)).round().astype(int))

@@ -48,7 +48,7 @@ import torch
 import experts
 import train
 from decoder import prediction_loss
-from model import write_atomic
+from machinery.files import write_atomic
 from policy import to_device, to_uint8, make_tokenizer
 from machinery.figures import diverging, grid_png, mark, panel, pca_rgb
 from machinery.runs import read_metrics

@@ -56,7 +56,8 @@ from torch.nn.parallel import DistributedDataParallel as DDP
 from torch.utils.data import DataLoader
 
 import recipe
-from model import save_checkpoint, load_checkpoint
+from machinery.checkpoints import save_checkpoint, load_checkpoint
+from model import XVLAConfig
 from decoder import guide_loss
 from fusion import MODES
 from policy import ACT_TERMS, build_policy, make_tokenizer, Teachers, oracle_classes, to_device, flow_noise, evaluate
@@ -197,7 +198,7 @@ def ddp_processes():
 def start_point(args, key, world):
     """(train state, init (tensors, config), TrainConfig): --resume reads --out, else --init and hyperparameters."""
     if args.resume:
-        tensors, saved, state = load_checkpoint(args.out)
+        tensors, saved, state = load_checkpoint(args.out, config_check=XVLAConfig.from_json)
         if state is None:
             raise FileNotFoundError(f"--resume: {args.out} holds no train state; start the run without --resume")
         tcfg, init = TrainConfig(**resume_config(args, saved, state)), (tensors, saved)
@@ -205,7 +206,8 @@ def start_point(args, key, world):
         if args.init != "scratch" and not os.path.isdir(args.init):
             raise FileNotFoundError(f"--init {args.init!r} is neither 'scratch' nor a checkpoint folder; train the "
                                     f"stage before it first (see the commands at the top of train.py)")
-        state, init = None, load_checkpoint(args.init, with_train_state=False)[:2] if args.init != "scratch" else None
+        state, init = None, (load_checkpoint(args.init, with_train_state=False, config_check=XVLAConfig.from_json)[:2]
+                             if args.init != "scratch" else None)
         tcfg = hyperparameters(args, key, toy_task(args.data) if args.preset == "tiny" else None)
     if tcfg.batch_size % (world * tcfg.grad_accum):
         raise ValueError(f"--batch-size {tcfg.batch_size} must be divisible by ranks ({world}) x --grad-accum "

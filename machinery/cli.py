@@ -1,6 +1,6 @@
 """Machinery, not the thesis: writing outputs and refusing bad input for eval.py, bench.py and reproduce.py. A
 refusal is one line on stderr and exit code 2, with nothing written (docs/conventions.md "Errors"); every file
-goes through model.write_atomic (imported late: `eval.py report` needs no torch).
+goes through write_atomic (imported late: `eval.py report` needs no torch).
 """
 import argparse
 import io
@@ -22,15 +22,15 @@ class OneLineParser(argparse.ArgumentParser):
 
 
 def write_json_atomic(obj, path):
-    """JSON through model.write_atomic, the project's one file writer."""
-    from model import write_atomic
+    """JSON through write_atomic, the project's one file writer."""
+    from machinery.files import write_atomic
     os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
     write_atomic(path, json.dumps(obj, indent=2) + "\n")
 
 
 def write_png(img, path):
-    """A PIL image as PNG through model.write_atomic (the study plot, the filmstrip)."""
-    from model import write_atomic
+    """A PIL image as PNG through write_atomic (the study plot, the filmstrip)."""
+    from machinery.files import write_atomic
     buf = io.BytesIO()
     img.save(buf, format="PNG")
     os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)

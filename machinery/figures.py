@@ -8,7 +8,7 @@ import io
 import numpy as np
 import torch
 
-from model import write_atomic
+from machinery.files import write_atomic
 
 
 def pca_rgb(groups):

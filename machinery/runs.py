@@ -22,7 +22,7 @@ import torch
 import torch.distributed as dist
 from torch.utils.data import DataLoader
 
-from model import write_atomic
+from machinery.files import write_atomic
 
 TOKENIZER_FILES = ("tokenizer.json", "vocab.json", "merges.txt", "tokenizer_config.json")
 METRIC_COLUMNS = ["step", "split", "lr", "total", "act", "position_loss", "rotate6D_loss", "gripper_loss",
@@ -215,7 +215,7 @@ def stop_if_non_finite(first_bad, step, ddp, out, saved_step):
 
 
 def write_rows(out_dir, rows, vals):
-    """metrics.csv and val.json, rewritten whole through model.write_atomic (a crash leaves the old or the new)."""
+    """metrics.csv and val.json, rewritten whole through write_atomic (a crash leaves the old or the new)."""
     buf = io.StringIO()
     w = csv.DictWriter(buf, fieldnames=METRIC_COLUMNS, extrasaction="ignore")
     w.writeheader()

@@ -558,7 +558,7 @@ def study_plot(table, path):
 
 def write_study(study, folder, spec, reps=10_000):
     """study.md and study.png in `folder` from study["trials"]; returns the recomputed table."""
-    from model import write_atomic
+    from machinery.files import write_atomic
     table = study_table(study, spec, reps)
     md = study_markdown(study, table)
     if not table:                            # a study stopped (--until) before its first evaluation finished

@@ -9,7 +9,7 @@ import os
 
 import numpy as np
 
-from model import write_atomic
+from machinery.files import write_atomic
 
 
 class CeDiRNetMapFolder:

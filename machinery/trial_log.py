@@ -93,7 +93,7 @@ def read_trials(paths, spec):
 
 
 class TrialLog:
-    """A trial JSONL written as trials finish: the whole file rewritten atomically each time (model.write_atomic),
+    """A trial JSONL written as trials finish: the whole file rewritten atomically each time (write_atomic),
     so an interrupted run keeps every finished group and never leaves a torn line. append=True keeps what the file
     held (a torn last line stays on its own line); `extra` fields are added to every record."""
 
@@ -106,7 +106,7 @@ class TrialLog:
         os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
 
     def write(self, recs):                                                     # one line per finished trial
-        from model import write_atomic
+        from machinery.files import write_atomic
         for rec in recs:
             rec.update(self.extra)
             self.lines.append(json.dumps(rec) + "\n")

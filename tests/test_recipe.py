@@ -19,7 +19,7 @@ import recipe
 import reproduce
 import train
 from conftest import ROOT
-from model import load_checkpoint
+from machinery.checkpoints import load_checkpoint
 
 CUT = {"data.py": ["--episodes", "1", "--no-progress"],
        "train.py": ["--steps", "2", "--batch-size", "4", "--val-batches", "1"],
