@@ -18,7 +18,7 @@ Sections (name: what is timed -- the same-run baseline its ratio is against):
     control   Controller.tick over EmulatedSO101 (SYNC_READ + IK + SYNC_WRITE) -- its parts alone; the 30 fps budget
     render    sim.World.observe() frames/s at 128x128 and 224x224 -- 128x128
     datagen   toy dataset generation (data.py generate) seconds per episode -- one expert rollout, nothing written
-A closing "figures" table repeats those the README's performance table tracks (issue 17), then the machine line
+A closing "figures" table repeats those the README's performance table tracks, then the machine line
 (the load average before and after: the development machine's 2 cores are shared). Medians over repetitions (min
 kept in --json). Legend: B batch, V views (3), S image size, C chunk (30), 20 ee6d action dims. Departure: the step
 is plain torch AdamW with train.py's betas (0.9, 0.99) and one parameter group (train.py's 0.1x VLM group changes
@@ -54,7 +54,7 @@ SECTIONS = ("matmul", "train", "infer", "ik", "control", "render", "datagen")
 class BenchConfig:
     matmul_n: int = 2048          # 2n^3 = 17 GFLOP per product: long enough to reach the BLAS plateau
     matmul_reps: int = 5
-    tiny_batches: tuple = (8, 32)  # train.py's tiny preset batch, and the larger one issue 17 tracks
+    tiny_batches: tuple = (8, 32)  # train.py's tiny preset batch, and the larger one the README tracks
     tiny_reps: int = 10
     full_batch: int = 1           # 0 = skip the full preset (train + infer)
     full_reps: int = 2            # each full step is ~10-60 s on a 2-core CPU
@@ -426,7 +426,7 @@ def bench_datagen(cfg, table, log):
 # ---------- Run
 
 def headline(res):
-    """The figures the README's performance table tracks (issue 17), picked from this run: [(figure, value, detail)]."""
+    """The figures the README's performance table tracks, picked from this run: [(figure, value, detail)]."""
     gib = lambda b: "" if b is None else f"peak RSS {b / 2**30:.1f} GiB"
     out = [(f"{v['name']} train step B={v['batch']} ({v['optim']})", f"{v['step']['median'] * 1e3:.0f} ms",
             gib(v["peak_rss_bytes"])) for k, v in res.items() if k.startswith("train_")]
@@ -489,7 +489,7 @@ def main(argv=None):
     torch.manual_seed(0)
     report, table = run(cfg, only=tuple(a.only), log=lambda s: print(s, file=sys.stderr, flush=True))
     print(table.markdown())
-    print("\nFigures the README's performance table tracks (issue 17):\n\n| figure | value | detail |\n|---|---:|---|")
+    print("\nFigures the README's performance table tracks:\n\n| figure | value | detail |\n|---|---:|---|")
     print("\n".join(f"| {f} | {v} | {d} |" for f, v, d in report["headline"]))
     print("\n" + machine_line(report["machine"]))
     if a.json:

@@ -44,7 +44,7 @@ input; `selected` indices are 0-based positions in `transformer.blocks` (thesis:
 block computes only the C action rows the head reads (model.py TransformerBlock n_out).
 
 Run it:
-    python fusion.py                  # tiny demo: output shapes and sequence lengths per block for every mode (CPU, ~1 s)
+    python fusion.py                  # tiny demo: output shapes, sequence lengths per block, every mode (~1 s)
     python fusion.py --preset full    # the full transformer (24 blocks, 1024 wide), 32x32 CeDiRNet grid (~2 min)
 Training lives in train.py (--regime explicit --fusion ...). Bare "§x.y" and "Eq. n" are the thesis's; "facts X2"
 is a section of docs/facts.md (upstream X-VLA facts, each with its source).
@@ -238,7 +238,7 @@ if __name__ == "__main__":
 
     ap = argparse.ArgumentParser(description="Guided-transformer demo: shapes and per-block sequence lengths.")
     ap.add_argument("--preset", default="tiny", choices=["tiny", "full"],
-                    help="X-VLA / fusion preset (full: the 24-block, 1024-wide transformer, ~1.2 GB, a few minutes on 2 cores)")
+                    help="X-VLA / fusion preset (full: 24 blocks, 1024 wide, ~1.2 GB, minutes on 2 cores)")
     args = ap.parse_args()
     torch.manual_seed(0)
     mcfg = XVLAConfig.preset(args.preset)

@@ -738,6 +738,9 @@ def _demo():
                                                                     "total")))
     print(f"sample {tuple(sample.shape)} in {dt * 1000:.0f} ms ({cfg.num_denoising_steps} steps); "
           f"gripper P(closed) {sample[0, 0, 9].item():.3f}")
+    how = {"x0": "target: the clean chunk a; sampler: X-VLA's re-noising loop (sample_x0)",
+           "velocity": "target: the velocity a - eps (Eq. 3); sampler: Euler steps (sample_euler, Eq. 4)"}
+    print(f"flow form {cfg.flow_form}: {how[cfg.flow_form]}; t = 1 is noise")
 
 
 def main(argv=None):

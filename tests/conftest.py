@@ -28,7 +28,8 @@ def _seed_and_threads():
 
 
 def refused(capsys, fn, *args):
-    """fn(*args) must refuse as the CLIs do (issue 14): exit code 2 and ONE line on stderr, which is returned."""
+    """fn(*args) must refuse as the CLIs do (README "Safety and failure behaviour"): exit code 2 and ONE line on
+    stderr, which is returned."""
     capsys.readouterr()
     with pytest.raises(SystemExit) as e:
         fn(*args)

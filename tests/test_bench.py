@@ -58,7 +58,8 @@ def test_ratios_are_value_over_same_run_baseline(quick):
     assert c["ok"] == c["ticks"]                                    # fault-free emulated bus: every cycle succeeds
     t = res["train_tiny_b2"]
     assert t["achieved_flops_per_s"] == pytest.approx(t["flops"] / t["step"]["median"])
-    # the two quick-preset batches (issue 17 tracks B = 8 and 32): twice the samples, about twice the FLOPs
+    # the two quick-preset batches (the README's performance table tracks B = 8 and 32): twice the samples,
+    # about twice the FLOPs
     assert res["train_tiny_b4"]["flops"] / t["flops"] == pytest.approx(2.0, rel=0.05)
     inf = res["infer_tiny"]
     assert inf["steps"] == 10 and inf["realtime_budget_s"] == pytest.approx(4.0)   # 30 actions at 7.5 Hz
@@ -128,14 +129,14 @@ def test_headline_lists_the_issue_17_figures_with_the_machine(quick, capsys):
     (["--full-batch", "-1"], "--full-batch -1"), (["--reps", "0"], "--reps 0"), (["--threads", "-1"], "--threads -1"),
     (["--only", "gpu"], "'gpu'"), (["--reps", "x"], "'x'")])
 def test_bad_flags_name_the_value(argv, says, capsys):
-    """Issue 14.9: one line, exit code 2, before anything is measured (--reps 0 used to become 1 silently)."""
+    """A bad flag: one line, exit code 2, before anything is measured (--reps 0 used to become 1 silently)."""
     assert says in refused(capsys, bench.main, argv)
     with pytest.raises(ValueError, match="unknown bench preset 'huge'"):
         bench.BenchConfig.preset("huge")
 
 
 def test_json_refuses_a_file_bench_did_not_write(tmp_path, capsys):
-    """Issue 14.6: --json over another kind of file (or a folder) is refused unless --force; nothing changes."""
+    """--json over another kind of file (or a folder) is refused unless --force; nothing changes."""
     notes = tmp_path / "notes.json"
     notes.write_text('{"mine": 1}')
     assert "other than a bench.py report" in refused(capsys, bench.main, ["--quick", "--only", "render", "--json",
@@ -287,13 +288,13 @@ def test_learning_check_counts_and_intervals():
     (["--tokenizer", "/nonexistent/tok"], "--tokenizer /nonexistent/tok"), (["--preset", "huge"], "'huge'"),
     (["--until", "nope"], "--until 'nope' is not a stage")])
 def test_cli_errors_name_the_bad_value(argv, says, tmp_path, capsys):
-    """Issue 14.9: every flag checked before any work; one line, exit code 2, nothing written."""
+    """Every flag checked before any work; one line, exit code 2, nothing written."""
     assert says in refused(capsys, reproduce.main, ["--out", str(tmp_path / "run")] + argv)
     assert not os.listdir(tmp_path)
 
 
 def test_out_refuses_a_folder_that_is_not_a_run(tmp_path, capsys):
-    """Issue 14.6: --out on an unrelated non-empty folder, a file or the checkout itself is refused (unless --force
+    """--out on an unrelated non-empty folder, a file or the checkout itself is refused (unless --force
     for the first); an empty folder and an earlier run (OUT/stages/) are accepted."""
     mine = tmp_path / "mine"
     mine.mkdir()

@@ -270,7 +270,7 @@ def test_teacher_cache_computes_once(tmp_path):
 
 
 def test_oracle_targets_do_not_depend_on_the_instruction():
-    # Issue 15 item 1: a real DINOv2 / CeDiRNet sees the image, never the instruction. Same scene (orange cube on
+    # An honest teacher (README "Deviations"): a real DINOv2 / CeDiRNet sees the image, never the instruction. Same scene (orange cube on
     # the left, blue on the right), the other colour commanded: images, segmentation and both oracle targets match.
     import sim
     obs = []

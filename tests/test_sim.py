@@ -238,7 +238,7 @@ def test_cloth_annotations_corners_and_target():
 
 
 def test_cloth_eval_layouts_make_finding_the_corner_hard():
-    # issue 15 item 4 (thesis Figs. 6-7): besides a flat cloth with a corner toward the camera, the evaluation
+    # thesis Figs. 6-7: besides a flat cloth with a corner toward the camera, the evaluation
     # cloths are folded, hide a corner, or offer a second visible corner nearly as close to the camera as the
     # demonstrated one; the demonstrations cover such cloths. Camera distances are computed here independently.
     eye = np.array(sim.PRIMARY_EYE)
