@@ -509,7 +509,7 @@ def build_parser():
     s.set_defaults(func=cmd_sim)
 
     r.add_argument("--policy", default="ckpt", choices=("ckpt", "rest"), help="rest: hold the start pose (checks)")
-    r.add_argument("--port", required=True, help="serial device (/dev/ttyACM0...) or 'emulated' (robot.EmulatedSO101)")
+    r.add_argument("--port", required=True, help="serial device (/dev/ttyACM0...) or 'emulated' (the emulated bus)")
     r.add_argument("--calibration", help="LeRobot calibration JSON of the arm (robot.py calibrate)")
     r.add_argument("--cameras", nargs="+", default=["primary=fake", "wrist=fake"],
                    help="primary=/dev/videoN wrist=/dev/videoM (PyAV v4l2), or =fake for a test pattern")

@@ -213,7 +213,7 @@ class GuidedTransformer(nn.Module):
 
     The native transformer is held as `self.transformer` (not copied: it is the XVLA's own module) and run piece by
     piece through its `embed` / `blocks` / `head` split (model.py). Inside a bigger module that already owns the
-    XVLA (train.py's Policy), call `guided_forward` instead so the transformer is not registered twice."""
+    XVLA (policy.py's Policy), call `guided_forward` instead so the transformer is not registered twice."""
 
     def __init__(self, transformer, fusion: GuidanceFusion = None):
         super().__init__()
