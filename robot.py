@@ -378,7 +378,8 @@ class ControlConfig:
     #                               a last solution this far from the measured joints is no seed
     ik_restart_above_m: float = 5e-3  # IK restarts only when the warm-started solve stalls this far away
     gripper_threshold: float = 0.5  # closed when P(closed) > threshold (ee6d gripper: 1 = closed)
-    max_failures: int = 5         # consecutive failed bus cycles before SafetyStop
+    max_failures: int = 5         # consecutive failed bus cycles (or implausible readings) before SafetyStop
+    top_speed_rad_s: float = 7.8  # a reading that moved faster than this (1.5 x the no-load 5.2 rad/s) is refused
     read_retries: int = 2         # SYNC_READ retries for the ids that failed (LeRobot num_retry=2)
 
 
@@ -422,13 +423,23 @@ class Controller:
         self.q_ema = None                                            # EMA state (thesis §9)
         self.q_present = None                                        # last reading: joints ...
         self.gripper_present = None                                  # ... and gripper opening
-        self.goal_raw = None                                         # last goal written
+        self.goal_raw = None                                         # last goal written ...
+        self.q_cmd = None                                            # ... and its joints
         self.failures = 0                                            # failed bus cycles in a row
         self.stats = dict(ticks=0, bus_failures=0, ik_failures=0, branch_flips=0, overload_relief=0, reseeds=0)
 
     def _read(self):
         raw = self.arm.read_raw(self.cfg.read_retries)
-        self.q_present, self.gripper_present = raw_to_joints(raw, self.arm.cal6)
+        q, g = raw_to_joints(raw, self.arm.cal6)
+        if self.q_present is not None:               # a well-formed reply can still be wrong: no servo moves that fast
+            reach = self.cfg.top_speed_rad_s * (1 + self.failures) / self.cfg.fps
+            near = [np.abs(q - ref) for ref in (self.q_present, self.q_cmd) if ref is not None]
+            jump = np.min(near, axis=0)                                # from the last reading or the last goal
+            if jump.max() > reach:
+                k = int(np.argmax(jump))
+                raise BusError(f"implausible reading: {JOINT_NAMES[k]} {jump[k]:.2f} rad from the last reading "
+                               f"and goal, more than the servo moves in {1 + self.failures} tick(s)")
+        self.q_present, self.gripper_present = q, g
         return raw
 
     def observe(self):
@@ -471,7 +482,10 @@ class Controller:
         self.q_ema = q_t.copy() if self.q_ema is None else a * q_t + (1.0 - a) * self.q_ema
         cap = cfg.max_step_rad if cfg.max_step_rad is not None else cfg.max_speed_rad_s / cfg.fps
         q_cmd = self.q_present + np.clip(self.q_ema - self.q_present, -cap, cap)   # step limit from the present
+        if self.q_cmd is not None:                                                   # and from the last goal
+            q_cmd = np.clip(q_cmd, self.q_cmd - cap, self.q_cmd + cap)
         q_cmd = np.clip(q_cmd, self.limits[:, 0], self.limits[:, 1])                # then the calibrated range
+        self.q_cmd = q_cmd
         grip_open = float(float(g) <= cfg.gripper_threshold)         # binary: fully open or closed
         if "overload" in faults.get("gripper", []) and grip_open < self.gripper_present:
             grip_open = self.gripper_present                         # stop squeezing: hold where the jaw is

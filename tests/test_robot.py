@@ -923,3 +923,53 @@ def test_fk_chain_one_q_matches_batched():
     for k, q in enumerate(Q):
         for one, many in zip(robot.fk_chain(q), batched):
             np.testing.assert_allclose(one, many[k], atol=1e-15)
+
+
+def test_one_wrong_well_formed_reading_cannot_move_the_arm_beyond_one_tick():
+    """A SYNC_READ reply that passes its checksum but puts the elbow 1,200 counts (105 deg) off while the arm holds
+    still used to become the start of the per-tick step limit: the next goal jumped ~1,100 counts in 33 ms. Now a
+    reading beyond the servo's top speed from both the last reading and the last goal is a bus fault (hold, count,
+    re-read), and every goal stays within one tick's step of the last goal as well as of the reading."""
+    emu = EmulatedSO101(seed=0)
+    hold = pose_to_ee6d(fk(REST_Q), 0.0)
+    with SO101(FeetechBus(emu), DEFAULT_CALIBRATION) as arm:
+        arm.connect()
+        ctl = Controller(arm)
+        for _ in range(10):                                           # settle on a held pose
+            ctl.tick(hold)
+            emu.advance(1 / 30)
+        real, calls = arm.read_raw, []
+
+        def one_bad_reading(*a, **k):
+            raw = np.array(real(*a, **k))
+            calls.append(1)
+            if len(calls) == 1:
+                raw[2] += 1200                                        # elbow_flex, well-formed but wrong
+            return raw
+        arm.read_raw = one_bad_reading
+        last = ctl.goal_raw.copy()
+        bad = ctl.tick(hold)
+        assert not bad["ok"] and "implausible reading: elbow_flex" in bad["error"]
+        assert ctl.stats["bus_failures"] == 1 and np.array_equal(ctl.goal_raw, last)   # nothing new was written
+        emu.advance(1 / 30)
+        good = ctl.tick(hold)                                         # the next reading is true again
+        cap_counts = 4.5 / 30 / (2 * math.pi / 4096) + 1             # one tick's step in counts (+1 rounding)
+        assert good["ok"] and np.abs(good["goal_raw"][:5].astype(int) - last[:5].astype(int)).max() <= cap_counts
+        assert ctl.failures == 0
+
+
+def test_every_goal_stays_within_one_step_of_the_last_goal():
+    """Bounded against the last goal too: with a reading that drifts within the speed limit, the commanded joints
+    still move at most max_speed / fps per tick from the previous command."""
+    emu = EmulatedSO101(seed=1)
+    with SO101(FeetechBus(emu), DEFAULT_CALIBRATION) as arm:
+        arm.connect()
+        ctl = Controller(arm)
+        far = pose_to_ee6d(fk(REST_Q + [0.8, 0.4, -0.4, 0.3, 0.9]), 0.0)
+        prev = None
+        for _ in range(20):
+            r = ctl.tick(far)
+            emu.advance(1 / 30)
+            if prev is not None:
+                assert np.abs(r["q_cmd"] - prev).max() <= 4.5 / 30 + 1e-9
+            prev = r["q_cmd"]
