@@ -254,10 +254,13 @@ def make_policy(args):
 # ----------------------------------------------------------------------------------------------------------
 # Closed-loop rollouts in the toy world (sim.py; its World drives robot.py's Controller over EmulatedSO101)
 
-def trial_plan(task, trials=None, family="thesis"):
+def trial_plan(task, trials=None, family="thesis", seed=0):
     """sim.eval_layouts(task, family) cycled, 4 per layout by default (§7.1): [(config, layout kwargs, trial number
-    within config)]. family="train-colours": every training-colour pair (reproduce.py's learning check)."""
+    within config)]. family="train-colours": every training-colour pair (reproduce.py's learning check);
+    "sampled": a layout of its own per trial (sim.sampled_eval_layouts, drawn from `seed`; the study's plan)."""
     import sim
+    if family == "sampled":
+        return [(name, kw, 0) for name, kw in sim.sampled_eval_layouts(task, trials or 100, seed)]
     layouts = sim.eval_layouts(task, family)
     n = 4 * len(layouts) if trials is None else int(trials)
     return [(*layouts[i % len(layouts)], i // len(layouts)) for i in range(n)]
@@ -275,7 +278,7 @@ class RolloutConfig:
     batch: int = 16              # worlds stepped in lockstep, one batched policy call per re-plan
     film: int = 0                # filmstrip frames are kept for the first `film` trials
     film_every: int = 12         # control steps between filmstrip frames (1.6 s)
-    layouts: str = "thesis"      # sim.eval_layouts family: thesis | train-colours (multicolour learning check)
+    layouts: str = "thesis"      # thesis | train-colours (multicolour learning check) | sampled (one per trial)
 
 
 def run_group(task, policy, plan, group, seed, rc, model):
@@ -318,6 +321,8 @@ def run_group(task, policy, plan, group, seed, rc, model):
         if i < rc.film:
             frames.setdefault(i, []).append((w.t, w.observe(annotations=False)["primary"]))
         rec = w.score(model=model, trial=plan[i][2])
+        if rc.layouts == "sampled":                                            # the trial's own layout, recorded
+            rec["layout"] = {k: list(v) if isinstance(v, tuple) else v for k, v in plan[i][1].items()}
         rec.update(seed=int(s), steps=int(w.t), seconds=round(w.t / w.control_hz, 3), replan=int(rc.replan),
                    light=float(rc.light), colour_temp=float(rc.colour_temp), cam_jitter=float(rc.cam_jitter))
         ctl = getattr(w.arm, "ctl", None)                                      # sim.EmulatedArm's robot.Controller
@@ -334,7 +339,7 @@ def rollout(task, policy, trials=None, seed=0, rc=None, model=None, on_group=Non
     each group ends. Returns (records in trial order, filmstrip frames)."""
     from tqdm import tqdm
     rc = replace(rc or RolloutConfig(), **overrides)
-    plan = trial_plan(task, trials, rc.layouts)
+    plan = trial_plan(task, trials, rc.layouts, seed)
     model = model or policy.name
     groups = [list(range(g, min(g + rc.batch, len(plan)))) for g in range(0, len(plan), rc.batch)]
     records, frames = [], {}
@@ -488,9 +493,10 @@ def build_parser():
         p.add_argument("--threads", type=int, default=1, help="torch CPU threads (tiny runs best on 1; raise for full)")
     s.add_argument("--policy", default="ckpt", choices=("ckpt", "expert", "rest"),
                    help="expert / rest: stand-ins without a checkpoint (upper and lower reference)")
-    s.add_argument("--layouts", default="thesis", choices=("thesis", "train-colours"),
+    s.add_argument("--layouts", default="thesis", choices=("thesis", "train-colours", "sampled"),
                    help="thesis: §7.1's layouts; train-colours: every pair of the multicolour training colours on "
-                        "both sides (the thesis's pairs never command black)")
+                        "both sides (the thesis's pairs never command black); sampled: a layout of its own per "
+                        "trial, drawn from --seed (the study's plan: more independent outcomes than 4 layouts)")
     s.add_argument("--light", type=float, nargs="+", default=[1.0],
                    help="lighting brightness level(s); several = a robustness sweep, one model row per level")
     s.add_argument("--cam-jitter", type=float, nargs="+", default=[0.0],

@@ -134,10 +134,11 @@ def _py(script):
     return [sys.executable, script]
 
 
-def build_plan(cfg, out, tasks=TASKS, xvla_base=None, tokenizer=None, seed=0, eval_seed=None, controls=False):
+def build_plan(cfg, out, tasks=TASKS, xvla_base=None, tokenizer=None, seed=0, eval_seed=None, study=False):
     """The stages in the thesis's order for `tasks` (the adaptation stage always runs on pickplace-orange).
     `seed` seeds data generation and training, `eval_seed` (default: `seed`) the evaluations' trial plan.
-    controls: also the study's positive / negative controls (CONTROL_VARIANTS), trained as the fusions are."""
+    study: the seed-and-trial study's plan (recipe.STUDY): evaluations on sampled layouts, implicit at the other
+    lambdas, the hidden control that trains the VLM, and the positive / negative controls (CONTROL_VARIANTS)."""
     for t in tasks:
         if t not in TASKS:
             raise ValueError(f"--tasks {t!r} is not a thesis task; choose from {', '.join(TASKS)}")
@@ -170,9 +171,10 @@ def build_plan(cfg, out, tasks=TASKS, xvla_base=None, tokenizer=None, seed=0, ev
                           meta=dict(task=t, regime=regime, model=model_label or name, init=init)))
         models.append((name, C(name), t, kind))
 
-    def evaluate(name, t, trials=None, check=False, layouts="thesis"):
+    def evaluate(name, t, trials=None, check=False, layouts=None):
         label = name.replace("/", "-")
-        colours = layouts != "thesis"
+        layouts = layouts or (recipe.STUDY["layouts"] if study else "thesis")
+        colours = layouts == "train-colours"
         suffix = ("__check" if check else "") + ("_colours" if colours else "")
         path = os.path.join(out, "eval", f"{label}__{SHORT[t]}{suffix}.jsonl")
         n = trials if trials is not None else cfg.trials
@@ -181,7 +183,7 @@ def build_plan(cfg, out, tasks=TASKS, xvla_base=None, tokenizer=None, seed=0, ev
                                 "--threads", str(cfg.threads)]
         if not check:                                          # a filmstrip of the first trials of each model
             cmd += ["--filmstrip", os.path.join(out, "film", f"{label}__{SHORT[t]}.png")]
-        cmd += (["--trials", str(n)] if n else []) + (["--layouts", layouts] if colours else [])
+        cmd += (["--trials", str(n)] if n else []) + (["--layouts", layouts] if layouts != "thesis" else [])
         stage = (("check-colours/" if colours else "check/") if check else "eval/") + f"{label}/{SHORT[t]}"
         plan.append(Stage(stage, "check" if check else "eval", cmd, path, meta=dict(task=t, model=label,
                                                                                  layouts=layouts)))
@@ -217,15 +219,24 @@ def build_plan(cfg, out, tasks=TASKS, xvla_base=None, tokenizer=None, seed=0, ev
         evaluate(f"control/{s}", t)
         train(f"implicit/{s}", "implicit", t, C(f"distill/{s}"), "implicit", ["--stage", "2", "--guide", guide])
         evaluate(f"implicit/{s}", t)
+        for lam in recipe.STUDY["lambdas"] if study else ():        # lambda_guide: the thesis gives none
+            name = f"implicit-l{lam:g}/{s}"
+            train(name, "implicit", t, C(f"distill/{s}"), "implicit",
+                  ["--stage", "2", "--guide", guide, "--lambda-guide", f"{lam:g}"])
+            evaluate(name, t)
     for t in [t for t in tasks if t in CLOTH]:
         s = SHORT[t]
         for f in FUSIONS + ("hidden",):
             name = f"explicit-{f}/{s}"
             train(name, "explicit", t, C(f"implicit/{s}"), "explicit", ["--fusion", f, "--guide-source", "cedirnet"])
             evaluate(name, t)
+        if study:           # the one hidden control with a path from L_guide to the actions: the VLM trains too
+            train(f"explicit-hidden-vlm/{s}", "explicit", t, C(f"implicit/{s}"), "explicit",
+                  ["--fusion", "hidden", "--guide-source", "cedirnet", "--train-vlm"])
+            evaluate(f"explicit-hidden-vlm/{s}", t)
         train(f"control4k/{s}", "control4k", t, C(f"implicit/{s}"), "control", ["--stage", "explicit"])
         evaluate(f"control4k/{s}", t)
-    for t in [t for t in tasks if controls and t in CONTROL_TASKS]:
+    for t in [t for t in tasks if study and t in CONTROL_TASKS]:
         s = SHORT[t]
         for variant, source in CONTROL_VARIANTS.items():
             if t in CLOTH or variant.startswith("positive-"):     # the multicolour task: the positive control only
@@ -502,15 +513,17 @@ def write_report(plan, models, out, timings, cfg, argv, env=None):
 # The seed-and-trial study: the cloth-corner-box lineage re-run per training seed, every variant
 # evaluated on the same trial plan; study.json holds every trial, eval.py turns it into study.md / study.png
 
-STUDY_SEEDS, STUDY_TRIALS = (0, 1, 2), 100
+STUDY_SEEDS, STUDY_TRIALS = tuple(recipe.STUDY["seeds"]), recipe.STUDY["trials"]
 # The controls (machinery/study_controls.py): privileged guidance toward the demonstrated corner / commanded cube
 # (positive), and a field toward a random visible corner (negative: same statistics, no information), each through
 # the fusions' parameters on the explicit stage's budget. Never an honest variant.
 CONTROL_VARIANTS = {"positive-concat": "oracle-target", "positive-selected": "oracle-target",
                     "negative-concat": "oracle-random-corner", "negative-selected": "oracle-random-corner"}
 CONTROL_TASKS = ("cloth-corner-box", "pickplace-multicolor")
-STUDY_VARIANTS = ("baseline", "control", "implicit") + tuple(f"explicit-{f}" for f in FUSIONS + ("hidden",)) + \
-    ("control4k",) + tuple(CONTROL_VARIANTS)
+STUDY_VARIANTS = ("baseline", "control", "implicit") + \
+    tuple(f"implicit-l{lam:g}" for lam in recipe.STUDY["lambdas"]) + tuple(f"explicit-{f}" for f in FUSIONS) + \
+    ("explicit-hidden-vlm", "control4k") + tuple(CONTROL_VARIANTS)
+# explicit-hidden (VLM frozen) is the +4K run trial for trial (README "Seed-and-trial study"): only on request
 
 
 def build_study_plan(cfg, out, seeds=STUDY_SEEDS, multicolour=False, eval_seed=0, xvla_base=None, tokenizer=None,
@@ -518,12 +531,15 @@ def build_study_plan(cfg, out, seeds=STUDY_SEEDS, multicolour=False, eval_seed=0
     """One sub-run OUT/seed-S per training seed S (build_plan, stages "seed-S/..."), every evaluation with eval.py
     --seed `eval_seed`; without the adaptation evaluation, the learning checks and every stage that the evaluations
     of `variants` do not need (a cut study: e.g. without explicit-hidden)."""
-    tasks = ("cloth-corner-box",) + (("pickplace-multicolor",) if multicolour else ())
-    cfg = replace(cfg, check_trials=0, colour_check_trials=0)
+    mc_steps = recipe.STUDY["multicolour_continuation_steps"]               # a thesis-like share of the baseline
+    cfg = replace(cfg, check_trials=0, colour_check_trials=0, steps=dict(
+        cfg.steps, **{f"{k}/pickplace-multicolor": mc_steps for k in ("control", "implicit")}))
     plan, models = [], []
     for s in seeds:
+        tasks = ("cloth-corner-box",) + (("pickplace-multicolor",) if multicolour and (
+            s in recipe.STUDY["multicolour_seeds"] or len(seeds) <= len(recipe.STUDY["multicolour_seeds"])) else ())
         sub, m = build_plan(cfg, os.path.join(out, f"seed-{s}"), tasks, xvla_base, tokenizer, seed=s,
-                            eval_seed=eval_seed, controls=True)
+                            eval_seed=eval_seed, study=True)
         plan += [replace(st, name=f"seed-{s}/{st.name}", meta=dict(st.meta, train_seed=s)) for st in sub
                  if not (st.kind == "eval" and st.meta["task"] == "pickplace-orange")]
         models += [(f"seed-{s}/{name}", *rest) for name, *rest in m]
@@ -557,16 +573,17 @@ def collect_study(plan, out, cfg, argv, seeds, eval_seed):
         for r in read_trials([st.out])[0]:
             e = dict(variant=v, task=task, train_seed=s, eval_config=r["config"], trial=r["trial"],
                      trial_seed=r.get("seed"))
-            e.update({k: r[k] for k in STAGES[task] + ("commanded", "distractor", "side") if k in r})
+            e.update({k: r[k] for k in STAGES[task] + ("commanded", "distractor", "side", "layout") if k in r})
             trials.append(dict(e, target_id=r[ident], final=r[final], final_stage=final))   # grasp: a stage field
             plans.setdefault((task, v, s), []).append((str(r["config"]), r["trial"], r.get("seed")))
     val = []                     # each evaluated checkpoint's last validation L_act (train.py's val.json)
     for st in (st for st in plan if st.kind == "eval" and st.name in marks):
         path = os.path.join(st.cmd[st.cmd.index("--ckpt") + 1], "val.json")
         last = (_load(path) or [None])[-1] if os.path.isfile(path) else None
-        if last and "act" in last:
+        if last and "act" in last:                # and the guide term's share of the loss it trained on
+            share = (last["total"] - last["act"]) / last["total"] if last.get("total") else None
             val.append(dict(variant=variant_of(st), task=st.meta["task"], train_seed=st.meta["train_seed"],
-                            step=last.get("step"), val_act=last["act"]))
+                            step=last.get("step"), val_act=last["act"], val_guide_share=share))
     variants = [dict(task=st.meta["task"], variant=variant_of(st), compared_with=study_refs(variant_of(st)))
                 for st in plan if st.kind == "eval" and st.meta["train_seed"] == seeds[0]]
     machine = dict(bench.machine_info(), torch_threads=cfg.threads)        # what each child runs with
@@ -614,7 +631,7 @@ def parse_args(argv=None):
     ap.add_argument("--study-seeds", type=int, nargs="+",
                     help=f"training seeds (default {' '.join(map(str, STUDY_SEEDS))})")
     ap.add_argument("--study-trials", type=int, help=f"trials per variant and seed (default {STUDY_TRIALS})")
-    ap.add_argument("--study-variants", nargs="+", choices=STUDY_VARIANTS,
+    ap.add_argument("--study-variants", nargs="+", choices=STUDY_VARIANTS + ("explicit-hidden",),
                     help="evaluate only these (default all; control is every comparison's reference)")
     ap.add_argument("--study-multicolour", action="store_true",
                     help="add the multicolour implicit-vs-control pair (its 4,000-step baseline: ~20 min per seed)")

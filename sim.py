@@ -508,7 +508,8 @@ def eval_layouts(task, family="thesis"):
     the thesis). family="train-colours" (multicolour, our addition): every ordered pair of TRAIN_COLOURS on both
     sides, 12 layouts; the thesis's pairs never command black, so cannot show all three colours were learned."""
     if family not in ("thesis", "train-colours"):
-        raise ValueError(f"unknown layout family {family!r}; expected 'thesis' or 'train-colours'")
+        raise ValueError(f"unknown layout family {family!r}; expected 'thesis' or 'train-colours' (per-trial layouts: "
+                         f"sampled_eval_layouts)")
     if family == "train-colours" and task != "pickplace-multicolor":
         raise ValueError(f"the train-colours layouts are multicolour layouts, not {task} ones")
     if task == "pickplace-orange":
@@ -519,6 +520,26 @@ def eval_layouts(task, family="thesis"):
     if task in EVAL_CLOTH:
         return [(i, dict(kw)) for i, kw in enumerate(EVAL_CLOTH[task])]
     raise ValueError(f"unknown task {task!r}; expected one of {TASKS}")
+
+
+def sampled_eval_layouts(task, n, seed=0):
+    """n evaluation layouts drawn one per trial (our addition, for the seed-and-trial study): the thesis's 4 cloth
+    layouts carry ~7 independent outcomes per 100 trials (an outcome is nearly fixed within a layout). Cloth: the
+    training distribution (sample_layout) from a random stream of its own, so no layout is one a demonstration
+    saw; multicolour: a thesis pair and side (Table 4, known and unknown colours) with jittered cube positions.
+    [(name, kwargs)]; the same (task, n, seed) gives the same plan."""
+    if task not in EVAL_CLOTH and task != "pickplace-multicolor":
+        raise ValueError(f"sampled evaluation layouts are for the cloth tasks and pickplace-multicolor, not {task}")
+    rng = np.random.default_rng([0x5EED_E7A1, int(seed)])                    # never a data-generation stream
+    out = []
+    for i in range(int(n)):
+        if task == "pickplace-multicolor":
+            c, d = EVAL_PAIRS[int(rng.integers(len(EVAL_PAIRS)))]
+            L = dict(commanded=c, distractor=d, side=str(rng.choice(["L", "R"])), box_side="L", jitter_xy=0.015)
+        else:
+            L = sample_layout(task, rng)
+        out.append((f"s{i:04d}", L))
+    return out
 
 
 def sample_layout(task, rng):

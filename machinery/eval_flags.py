@@ -76,8 +76,10 @@ def check_args(args, spec):
                 refuse(f"{p}: trial file {t!r} does not exist; pass the JSONL written by 'eval.py sim' or 'robot'")
         check_output(p, "--json", args.json, "an eval.py summary", summary, force, args.trials)
     if args.cmd in ("sim", "robot"):
-        if args.cmd == "sim" and args.layouts != "thesis" and args.task != "pickplace-multicolor":
+        if args.cmd == "sim" and args.layouts == "train-colours" and args.task != "pickplace-multicolor":
             refuse(f"{p}: --layouts {args.layouts} is for pickplace-multicolor, not {args.task}")
+        if args.cmd == "sim" and args.layouts == "sampled" and args.task in ("pickplace-orange",):
+            refuse(f"{p}: --layouts sampled is for the cloth tasks and pickplace-multicolor, not {args.task}")
         if args.cmd == "robot":
             camera_specs(args.cameras)
             if args.port != "emulated" and args.port.startswith("/dev/") and not os.path.exists(args.port):

@@ -6,7 +6,7 @@ The positive control tells the fusion where the answer is: a CeDiRNet-convention
 corner (cloth) or the commanded cube (multicolour) -- privileged, the honest teachers never know it. The negative
 control has the same statistics and no information: a field toward a visible corner picked at random per episode
 (per trial at evaluation), whatever the demonstration did. Both enter through the same fusion parameters as the
-honest G; the field is sampled at the guidance grid's cell centres, (sin, cos) in the first two of D_g channels.
+honest G; control_guidance says what each token holds.
 
 A study without a positive control cannot tell "guidance does nothing" from "this test cannot see guidance": the
 positive control shows the fusion path, the continuation budget and the evaluation can register informative
@@ -35,20 +35,28 @@ def control_points(source, batch):
 
 
 def control_guidance(source, batch, n_guide, d_guide):
-    """(B, M_g, D_g) guidance tokens for a CONTROL: the direction field toward control_points, on the grid."""
+    """(B, M_g, D_g) guidance tokens for a CONTROL, one per cell of the guidance grid: the (sin, cos) direction
+    from the cell toward control_points (CeDiRNet's convention), a heat value exp(-d^2 / 2) of the cell's distance d
+    to the point in cells (the point is here), and the cell's own (column, row) in [0, 1], so each token says where
+    it is; the remaining D_g - 5 channels are zero."""
     hw = batch["annotation_hw"] if "annotation_hw" in batch else batch["segmentation"].shape[-2:]
     H, W = int(hw[0]), int(hw[1])
     side = int(round(n_guide ** 0.5))
-    assert side * side == n_guide, f"the guidance grid {n_guide} is not square"
-    pts = control_points(source, batch).cpu().numpy()
-    blank = np.zeros((2, side, side), np.float32)                             # no point (none visible): no field
-    fields = [experts.oracle_direction_targets(p[None], side, side, src_hw=(H, W), ignore_px=0)[0]
-              if np.isfinite(p).all() else blank for p in pts]
-    Y = torch.as_tensor(np.stack(fields)).flatten(2).transpose(1, 2)          # (B, M_g, 2): (sin, cos) per cell
+    assert side * side == n_guide and d_guide >= 5, f"the guidance grid {n_guide} x {d_guide} cannot hold a control"
+    pts = control_points(source, batch).cpu().numpy()                        # (B, 2) pixels
+    rows, cols = np.mgrid[0:side, 0:side].astype(np.float32)                 # (side, side) cell indices
     G = torch.zeros(len(pts), n_guide, d_guide)
-    G[..., :2] = Y
-    device = batch["proprio"].device
-    return G.to(device)                                                       # (B, M_g, D_g)
+    G[..., 3] = torch.as_tensor(cols.ravel() / (side - 1))
+    G[..., 4] = torch.as_tensor(rows.ravel() / (side - 1))
+    for b, p in enumerate(pts):
+        if not np.isfinite(p).all():                                          # no point (none visible): no field
+            continue
+        Y = experts.oracle_direction_targets(p[None], side, side, src_hw=(H, W), ignore_px=0)[0]   # (2, side, side)
+        c = (p + 0.5) * np.array([side / W, side / H]) - 0.5                 # the point in cell units
+        heat = np.exp(-((cols - c[0]) ** 2 + (rows - c[1]) ** 2) / 2.0)
+        G[b, :, :2] = torch.as_tensor(Y.reshape(2, -1).T)
+        G[b, :, 2] = torch.as_tensor(heat.ravel())
+    return G.to(batch["proprio"].device)                                      # (B, M_g, D_g)
 
 
 def control_inputs(worlds, observations, device):

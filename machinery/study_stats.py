@@ -177,7 +177,12 @@ def layout_design_effect(recs, stage):
         sizes += [len(g) for g in groups]
         extreme += sum(g.mean() in (0.0, 1.0) for g in groups)
         total += len(groups)
-    if not sizes or dfw == 0:
+    if sizes and dfw == 0:                          # one trial per layout (sampled layouts): no clustering at all
+        per_cell = float(np.mean([sum(len(g) for g in c.values()) for c in cells.values()]))
+        return dict(stage=stage, layouts=len({k for c in cells.values() for k in c}), trials_per_layout=1.0,
+                    icc=None, design_effect=1.0, trials_per_cell=per_cell, effective_trials_per_cell=per_cell,
+                    extreme_cells=extreme, cells=total)
+    if not sizes:
         return None
     m = float(np.mean(sizes))
     between, within = msb / dfb, msw / dfw
@@ -306,7 +311,13 @@ def val_table(entries):
     for e in entries:
         by.setdefault(e["variant"], {})[str(e["train_seed"])] = float(e["val_act"])
     base = by.get("baseline", {})
+    shares = {}
+    for e in entries:
+        if e.get("val_guide_share"):
+            shares.setdefault(e["variant"], []).append(float(e["val_guide_share"]))
     out = dict(per_seed=by, baseline_seed_sd=seed_sd(list(base.values())), vs_baseline={})
+    if shares:
+        out["guide_share"] = {v: float(np.mean(x)) for v, x in shares.items()}
     for v, seeds in by.items():
         d = [seeds[s] - base[s] for s in seeds if v != "baseline" and s in base]
         if d:
@@ -357,6 +368,10 @@ CLAIMS = [
      "cloth-corner-box", "explicit-selected", "control4k", "target_id", 1),
     ("(the same claim against the +3K control)", "87.5% vs 50.0% (+37.5)",
      "cloth-corner-box", "explicit-selected", "control", "target_id", 1),
+    ("(the same claim at lambda_guide = 10)", "75.0% vs 50.0% (+25)",
+     "cloth-corner-box", "implicit-l10", "control", "target_id", 1),
+    ("(the same claim at lambda_guide = 100)", "75.0% vs 50.0% (+25)",
+     "cloth-corner-box", "implicit-l100", "control", "target_id", 1),
     ("Implicit gives the best Grasp | ID (Table 18)", "66.7% vs 50.0% (+16.7)",
      "cloth-corner-box", "implicit", "control", "grasp_given_id", 1),
     ("Concatenation degrades the policy (Tables 17-20, 'collapsed')", "12.5% vs 50.0% Target ID (-37.5)",
@@ -367,6 +382,8 @@ CLAIMS = [
      "cloth-corner-box", "control", "baseline", "target_id", 1),
     ("The gate changes selected-layer fusion (Eq. 33-35)", "validation losses only (Table 12)",
      "cloth-corner-box", "explicit-selected-gated", "explicit-selected", "target_id", 0),
+    ("A hidden guidance control that trains the VLM differs from +4K (§8.3.2, --train-vlm)", "Table 12 only",
+     "cloth-corner-box", "explicit-hidden-vlm", "control4k", "target_id", 0),
     ("Multicolour: implicit raises approach over the vanilla baseline (Tables 13-16)", "83.3% -> 89.6% (+6.3)",
      "pickplace-multicolor", "implicit", "baseline", "target_id", 1),
 ]
@@ -460,7 +477,11 @@ def study_markdown(study, table):
                               [[v, " / ".join(e["seeds"])] + [spread(e[m]) for m in names]
                                for v, e in t["variants"].items()]), ""]
         lay = t.get("layouts")
-        if lay:
+        if lay and lay["icc"] is None:
+            md += [f"Layouts: every trial has a layout of its own ({lay['layouts']} distinct layouts over the "
+                   f"variants and seeds, the same plan for all), so the {lay['trials_per_cell']:.0f} trials per "
+                   "variant and seed are independent outcomes (design effect 1).", ""]
+        elif lay:
             md += [f"Layouts: {lay['layouts']} evaluation layouts, {lay['trials_per_layout']:.0f} trials each per "
                    f"variant and seed. Trials on one layout are correlated: the intra-layout correlation of "
                    f"{metric_label(t['stages'], 'target_id')} is {lay['icc']:.2f}, a design effect of "
@@ -480,6 +501,13 @@ def study_markdown(study, table):
                                    for v, d in comp.items()]), ""]
             verdicts += [verdict(v, ref, d, task, t["stages"], names) for v, d in comp.items()]
         md += ["Verdict:", ""] + verdicts + [""]
+        ref = "control4k" if "control4k" in t["vs"] else "control"
+        ctl = {v: d for v, d in t["vs"].get(ref, {}).items() if v.startswith((POSITIVE, NEGATIVE))}
+        if ctl:
+            md += [f"Controls against {ref} (the positive control carries the answer, the negative one the same "
+                   "statistics without it; the positive must be significant for the claims table to read a null "
+                   "result as one):", "", markdown_table(["Control", "Seeds"] + labels, [
+                       [v, str(d["seeds"])] + [dcell(d[m]) for m in names] for v, d in ctl.items()]), ""]
         if "val" in t:
             vt = t["val"]
             seeds = sorted({s for x in vt["per_seed"].values() for s in x}, key=int)
@@ -496,6 +524,10 @@ def study_markdown(study, table):
                     if d else ["–", "–"]))
             md += [markdown_table(["Variant"] + [f"seed {s}" for s in seeds] + ["vs baseline: mean [min, max]",
                                                                                "moved"], rows), ""]
+            if vt.get("guide_share"):
+                md += ["The guide term's share of the loss at each run's last validation (lambda_guide x L_guide / "
+                       "total; mean over seeds): " + ", ".join(f"{v} {100 * x:.2f} %" for v, x in
+                                                                vt["guide_share"].items()) + ".", ""]
         md += [f"![Target ID and Grasp | ID per variant]({study.get('plot', 'study.png')})", ""]
     if table:
         md += ["## The thesis's claims", "", CLAIM_RULE, "",

@@ -15,6 +15,9 @@ import reproduce
 from conftest import refused
 from reproduce import ReproConfig, build_study_plan
 
+STUDY = ["baseline", "control", "implicit", "implicit-l10", "implicit-l100", "explicit-concat", "explicit-concat-gated",
+         "explicit-selected", "explicit-selected-gated", "explicit-hidden-vlm", "control4k", "positive-concat",
+         "positive-selected", "negative-concat", "negative-selected"]
 CONTROLS = {"positive-concat": "oracle-target", "positive-selected": "oracle-target",
             "negative-concat": "oracle-random-corner", "negative-selected": "oracle-random-corner"}
 VARIANTS = ["baseline", "control", "implicit", "explicit-concat", "explicit-concat-gated", "explicit-selected",
@@ -29,11 +32,13 @@ def test_dry_run_plans_every_seed_from_data_generation_on(tmp_path, capsys):
     out = str(tmp_path / "study")
     plan = reproduce.main(["--study", "--dry-run", "--out", out])
     printed = capsys.readouterr().out
-    assert "90 stages" in printed and "30 per training seed x 3 seeds" in printed     # 22 + 4 controls x 2
+    # per seed: the 22 of the honest lineage, minus explicit-hidden's 2, plus implicit at 2 more lambdas, the hidden
+    # control that trains the VLM and 4 controls (2 stages each)
+    assert "204 stages" in printed and "34 per training seed x 6 seeds" in printed
     assert not os.path.exists(out)                                       # a dry run writes nothing
     names, outs = [s.name for s in plan], [s.out for s in plan]
     assert len(set(names)) == len(names) and len(set(outs)) == len(outs)
-    for s in (0, 1, 2):
+    for s in range(6):
         mine = [st for st in plan if st.name.startswith(f"seed-{s}/")]
         root = os.path.join(out, f"seed-{s}") + os.sep
         assert [st.name for st in mine[:3]] == [f"seed-{s}/data/ppo", f"seed-{s}/data/ccb", f"seed-{s}/adapt"]
@@ -42,21 +47,31 @@ def test_dry_run_plans_every_seed_from_data_generation_on(tmp_path, capsys):
             if st.kind != "eval":
                 assert _arg(st.cmd, "--seed") == str(s), st.name       # data and training seeded by S
         evals = [st for st in mine if st.kind == "eval"]
-        assert [reproduce.variant_of(st) for st in evals] == VARIANTS + list(CONTROLS)
+        assert [reproduce.variant_of(st) for st in evals] == STUDY
         for st in [st for st in mine if st.kind == "train" and st.name.split("/")[1] in CONTROLS]:
             v = st.name.split("/")[1]                                    # the fusions' stage, G from the world
             assert (_arg(st.cmd, "--regime"), _arg(st.cmd, "--fusion"), _arg(st.cmd, "--guide-source"),
                     _arg(st.cmd, "--steps")) == ("explicit", v.split("-", 1)[1], CONTROLS[v], "400")
             assert _arg(st.cmd, "--init").endswith(os.path.join("ckpt", "implicit", "ccb"))
-        for st in evals:                                                 # the same 100-trial plan everywhere
-            assert (_arg(st.cmd, "--trials"), _arg(st.cmd, "--seed"), _arg(st.cmd, "--task")) == (
-                "100", "0", "cloth-corner-box")
+        for st in evals:                                   # the same 100 sampled layouts everywhere
+            assert (_arg(st.cmd, "--trials"), _arg(st.cmd, "--seed"), _arg(st.cmd, "--task"),
+                    _arg(st.cmd, "--layouts")) == ("100", "0", "cloth-corner-box", "sampled")
+        for st in [st for st in mine if st.kind == "train" and st.name.split("/")[1].startswith("implicit-l")]:
+            assert _arg(st.cmd, "--lambda-guide") == st.name.split("/")[1][len("implicit-l"):]   # 10, 100
+        hv = next(st for st in mine if st.name == f"seed-{s}/explicit-hidden-vlm/ccb")
+        assert "--train-vlm" in hv.cmd and _arg(hv.cmd, "--fusion") == "hidden"
     assert not [st for st in plan if st.kind == "check"]                 # no multicolour learning checks
     more = reproduce.main(["--study", "--dry-run", "--out", out, "--study-seeds", "4", "7", "--study-trials", "40",
                            "--study-multicolour", "--seed", "3"])
     ppm = [st for st in more if st.kind == "eval" and st.meta["task"] == "pickplace-multicolor"]
     assert [(st.meta["train_seed"], reproduce.variant_of(st)) for st in ppm] == [
-        (s, v) for s in (4, 7) for v in ("baseline", "control", "implicit", "positive-concat", "positive-selected")]
+        (s, v) for s in (4, 7) for v in ("baseline", "control", "implicit", "implicit-l10", "implicit-l100",
+                                          "positive-concat", "positive-selected")]
+    steps = {st.name.split("/")[1]: _arg(st.cmd, "--steps") for st in more
+             if st.kind == "train" and st.name.endswith("/ppm")}
+    assert steps["control"] == steps["implicit"] == "800" and steps["baseline"] == "4000"   # 20 %, as §7.2
+    six = reproduce.main(["--study", "--dry-run", "--out", out, "--study-multicolour"])
+    assert {st.meta["train_seed"] for st in six if st.meta.get("task") == "pickplace-multicolor"} == {0, 1, 2}
     assert {(_arg(st.cmd, "--trials"), _arg(st.cmd, "--seed")) for st in more if st.kind == "eval"} == {("40", "3")}
     assert not [st for st in more if st.kind == "check"]
     cut = reproduce.main(["--study", "--dry-run", "--out", out, "--study-variants", "control", "explicit-concat"])
@@ -270,7 +285,8 @@ def test_resume_reuses_finished_seed_stages(tmp_path, capsys):
     done = lambda st: st.name.startswith("seed-0/") or st.name in ("seed-1/data/ppo", "seed-1/data/ccb", "seed-1/adapt")
     cfg, plan = fake_study(out, trials=100, done=done)
     capsys.readouterr()
-    reproduce.main(["--study", "--dry-run", "--out", out])
+    reproduce.main(["--study", "--dry-run", "--out", out, "--study-seeds", "0", "1", "2",
+                    "--study-variants", *VARIANTS])
     rows = [l.split()[:2] for l in capsys.readouterr().out.splitlines() if l.startswith("[")]
     assert [n for m, n in rows if m == "[done]"] == [st.name for st in plan if done(st)]
     logs = []
