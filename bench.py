@@ -41,7 +41,7 @@ import data
 import robot
 import sim
 from machinery.calibration import DEFAULT_CALIBRATION
-from machinery.cli import OneLineParser, check_output, read_json, refuse
+from machinery.cli import OneLineParser, check_output, own_json, refuse
 from machinery.so101_arm import SO101
 from machinery.so101_emulator import EmulatedSO101
 from machinery.files import write_atomic
@@ -480,7 +480,7 @@ def main(argv=None):
         if v is not None and v < lo:
             refuse(f"bench.py: {flag} {v} must be at least {lo}{why}")
     check_output("bench.py", "--json", a.json, "a bench.py report",
-                 lambda p: isinstance(read_json(p), dict) and {"machine", "rows"} <= set(read_json(p)), a.force)
+                 lambda p: isinstance(own_json(p), dict) and {"machine", "rows"} <= set(own_json(p)), a.force)
     if a.threads > 0:
         torch.set_num_threads(a.threads)
     cfg = BenchConfig.preset("quick" if a.quick else "default")

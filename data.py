@@ -1182,11 +1182,19 @@ def write_lerobot(src, out, codec=None):
     return out
 
 
-def show(root, out=None, n_episodes=4, n_frames=8):
+DATASET_PARTS = ("index.json", "episodes", "meta", "data", "videos")   # a toy / LeRobot folder's own files
+
+
+def show(root, out=None, n_episodes=4, n_frames=8, force=False):
     """PNG contact sheet: one row per episode (evenly picked), n_frames evenly spaced columns, each cell the primary
-    view above the wrist view; the annotated target (cube / corner) as a red cross when the dataset has one."""
+    view above the wrist view; the annotated target (cube / corner) as a red cross when the dataset has one. `out`
+    (default DIR/contact_sheet.png) keeps the one output rule: never a file of the dataset, a non-PNG only with
+    `force`."""
     from PIL import Image, ImageDraw
-    from machinery.files import write_atomic
+    from machinery.cli import is_png
+    from machinery.files import check_output_path, write_atomic
+    out = out or os.path.join(root, "contact_sheet.png")
+    check_output_path("--out", out, "a PNG image", is_png, force, [os.path.join(root, f) for f in DATASET_PARTS])
     ds = open_dataset(root)
     primary, wrist = pick_cameras(ds.cameras)
     eps = np.unique(np.linspace(0, ds.num_episodes - 1, min(n_episodes, ds.num_episodes)).round().astype(int))
@@ -1208,7 +1216,7 @@ def show(root, out=None, n_episodes=4, n_frames=8):
             if wrist:
                 sheet.paste(Image.fromarray(ds.images(wrist, e, [f])[0]).resize((cell, cell), Image.NEAREST),
                             (c * cell, r * row_h + 14 + cell))
-    out, buf = out or os.path.join(root, "contact_sheet.png"), io.BytesIO()
+    buf = io.BytesIO()
     sheet.save(buf, format="PNG")
     write_atomic(out, buf.getvalue())
     return out
@@ -1287,7 +1295,8 @@ def main(argv=None):
         p.add_argument("--tolerance-s", **tol)
     p = sub.add_parser("show", help="write a PNG contact sheet of a dataset")
     p.add_argument("dir")
-    p.add_argument("--out", default=None, help="PNG path (default DIR/contact_sheet.png)")
+    p.add_argument("--out", default=None, help="PNG path (default DIR/contact_sheet.png; never a dataset file)")
+    p.add_argument("--force", action="store_true", help="replace an --out that is not a PNG")
     p.add_argument("--episodes", type=_positive(int, 1), default=4, help="how many episodes (rows)")
     p.add_argument("--frames", type=_positive(int, 1), default=8, help="frames per episode (columns)")
     p = sub.add_parser("batch", help="build one training batch and print its shapes")
@@ -1317,7 +1326,7 @@ def main(argv=None):
             print(json.dumps(json_safe(d), indent=1, allow_nan=False) if a.json else
                   "\n".join(f"{k}: {v}" for k, v in d.items()))
         elif a.cmd == "show":
-            print(show(a.dir, a.out, a.episodes, a.frames))
+            print(show(a.dir, a.out, a.episodes, a.frames, a.force))
         elif a.cmd == "batch":
             cfg = DataConfig.preset(a.preset)
             cfg.num_workers, cfg.batch_size = a.num_workers, a.batch_size or cfg.batch_size

@@ -649,7 +649,7 @@ def check_args(a):
         refuse("reproduce.py: --preset full adapts lerobot/xvla-base: pass --xvla-base DIR (and --tokenizer DIR)")
     check_output("reproduce.py", "--out", a.out, "an earlier reproduce.py run (OUT/stages/)",
                  lambda p: not os.listdir(p) or os.path.isdir(os.path.join(p, "stages")), a.force,
-                 [HERE, a.xvla_base, a.tokenizer], folder=True)
+                 [a.xvla_base, a.tokenizer], folder=True, protected=[HERE])
 
 
 def main(argv=None):

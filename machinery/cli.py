@@ -1,6 +1,7 @@
 """Machinery, not the thesis: writing outputs and refusing bad input for eval.py, bench.py and reproduce.py. A
 refusal is one line on stderr and exit code 2, with nothing written (docs/conventions.md "Errors"); every file
-goes through write_atomic (imported late: `eval.py report` needs no torch).
+goes through write_atomic, every output path through the one output rule (check_output; both in machinery/files.py,
+which needs no torch: neither does `eval.py report`).
 """
 import argparse
 import io
@@ -8,7 +9,8 @@ import json
 import os
 import sys
 
-from machinery.trial_log import read_trials
+from machinery.files import OWN_PREFIX, OutputError, check_output_path, read_prefix, write_atomic
+from machinery.trial_log import validate_trial
 
 
 def refuse(msg):
@@ -23,57 +25,73 @@ class OneLineParser(argparse.ArgumentParser):
 
 def write_json_atomic(obj, path):
     """JSON through write_atomic, the project's one file writer."""
-    from machinery.files import write_atomic
     os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
     write_atomic(path, json.dumps(obj, indent=2) + "\n")
 
 
 def write_png(img, path):
     """A PIL image as PNG through write_atomic (the study plot, the filmstrip)."""
-    from machinery.files import write_atomic
     buf = io.BytesIO()
     img.save(buf, format="PNG")
     os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
     write_atomic(path, buf.getvalue())
 
 
-def read_json(path):
-    """The decoded JSON file, or None when it is not UTF-8 JSON."""
+def read_json(path, limit=None):
+    """The decoded JSON file, or None when it is not UTF-8 JSON (or, with `limit`, longer than `limit` bytes: an
+    output check judges a file from a bounded prefix, files.read_prefix)."""
+    if limit is not None:
+        raw = read_prefix(path, limit + 1)
+        if raw is None or len(raw) > limit:
+            return None
     try:
-        with open(path, "rb") as f:
-            return json.loads(f.read().decode("utf-8"))
+        if limit is None:
+            with open(path, "rb") as f:
+                raw = f.read()
+        return json.loads(raw.decode("utf-8"))
     except (OSError, ValueError, RecursionError):
         return None
 
 
+def own_json(path):
+    """An existing output's JSON, read for judging its kind (at most OWN_PREFIX bytes; else None: not ours)."""
+    return read_json(path, OWN_PREFIX)
+
+
 def is_summary(path, spec):          # `eval.py report --json`: {model: {task: {n, totals, ...}}}
-    d = read_json(path)
+    d = own_json(path)
     return isinstance(d, dict) and bool(d) and all(
         isinstance(v, dict) and v and all(k in spec.stages and isinstance(s, dict) and "totals" in s
                                           for k, s in v.items())
         for v in d.values())
 
 
-def is_trial_log(path, spec):        # a trial JSONL: empty, or more valid trial lines than bad ones
-    trials, problems = read_trials([path], spec)
-    return os.path.getsize(path) == 0 or len(trials) > sum(p.endswith("skipped") for p in problems)
+def is_trial_log(path, spec):
+    """A trial JSONL: empty, or more valid trial lines than bad ones among the complete lines of its first
+    OWN_PREFIX bytes (a longer log is judged by its start, never read whole)."""
+    raw = read_prefix(path)
+    if raw is None:
+        return False
+    lines = raw.split(b"\n")[:-1] if len(raw) == OWN_PREFIX else raw.split(b"\n")   # the cut last line left out
+    good = bad = 0
+    for line in (line for line in lines if line.strip()):
+        try:
+            validate_trial(json.loads(line.decode("utf-8")), spec)
+            good += 1
+        except (ValueError, RecursionError):
+            bad += 1
+    return raw == b"" or good > bad
 
 
 def is_png(path):
-    with open(path, "rb") as f:
-        return f.read(8) == b"\x89PNG\r\n\x1a\n"
+    return read_prefix(path, 8) == b"\x89PNG\r\n\x1a\n"
 
 
-def check_output(prog, flag, path, what, own, force=False, inputs=(), folder=False):
-    """Refuse to write `path` when it is one of `inputs` (even with --force), a folder where a file is wanted (or the
-    reverse), or holds something `own(path)` does not recognise as `what` (unless --force)."""
-    if path is None:
-        return
-    if any(os.path.realpath(path) == os.path.realpath(i) for i in inputs if i):
-        refuse(f"{prog}: {flag} {path} is also an input of this command; write the output to another path")
-    if os.path.exists(path) and os.path.isdir(path) != folder:
-        kinds = ("file", "folder") if folder else ("folder", "file")
-        refuse(f"{prog}: {flag} {path} is a {kinds[0]}; give a {kinds[1]} path")
-    if os.path.exists(path) and not force and not own(path):
-        refuse(f"{prog}: {flag} {path} already holds something other than {what}; pass --force to replace it, "
-               f"or choose another path (nothing was written)")
+def check_output(prog, flag, path, what, own, force=False, inputs=(), folder=False, protected=()):
+    """The one output rule (machinery/files.py check_output_path) as a CLI refusal: one line, exit code 2. `path`
+    None (the flag not given) passes."""
+    if path is not None:
+        try:
+            check_output_path(flag, path, what, own, force, inputs, protected, folder)
+        except OutputError as e:
+            refuse(f"{prog}: {e}")

@@ -5,9 +5,10 @@ path is checked before any work; a bad one is refused in one line with exit code
 import math
 import os
 
-from machinery.cli import check_output, is_png, is_summary, is_trial_log, read_json, refuse
+from machinery.cli import check_output, is_png, is_summary, is_trial_log, own_json, read_json, refuse
+from machinery.files import read_prefix
 from machinery.real_arm import camera_specs
-from machinery.study_stats import STUDY_MARK
+from machinery.study_stats import STUDY_MARK, plot_name
 
 
 def sweep_points(args, base):
@@ -68,9 +69,13 @@ def check_args(args, spec):
             if not (isinstance(d, dict) and isinstance(d.get("trials"), list)):
                 refuse(f"{p}: --study {args.study} is not a study.json (reproduce.py --study writes one)")
             folder = os.path.dirname(os.path.abspath(args.study))
+            try:
+                plot = plot_name(d, args.study)
+            except ValueError as e:
+                refuse(f"{p}: {e}")
             check_output(p, "--study", os.path.join(folder, "study.md"), "a study table",
-                         lambda q: open(q, encoding="utf-8", errors="replace").read(40).startswith(STUDY_MARK), force)
-            check_output(p, "--study", os.path.join(folder, d.get("plot", "study.png")), "a PNG image", is_png, force)
+                         lambda q: (read_prefix(q, 64) or b"").startswith(STUDY_MARK.encode()), force, [args.study])
+            check_output(p, "--study", os.path.join(folder, plot), "a PNG image", is_png, force, [args.study])
         for t in args.trials:
             if not os.path.isfile(t):
                 refuse(f"{p}: trial file {t!r} does not exist; pass the JSONL written by 'eval.py sim' or 'robot'")
@@ -87,7 +92,8 @@ def check_args(args, spec):
         name = args.name or (args.policy if args.policy != "ckpt" else os.path.basename(os.path.normpath(args.ckpt)))
         suffix = "_robot" if args.cmd == "robot" else ""
         args.out = args.out or os.path.join("runs", "eval", f"{name}_{args.task}{suffix}.jsonl")
-        check_output(p, "--out", args.out, "a trial log", trial_log, force, [args.ckpt])
+        check_output(p, "--out", args.out, "a trial log", trial_log, force,
+                     [args.ckpt, getattr(args, "calibration", None)])
         if args.cmd == "sim" and os.path.exists(args.out) and not (args.append or force):
             refuse(f"{p}: {args.out} exists; pass --append to add to it, --force to replace it, or --out another file")
     if args.cmd == "sim":
@@ -96,4 +102,4 @@ def check_args(args, spec):
             check_output(p, "--filmstrip", film, "a PNG image", is_png, force, [args.ckpt, args.out, args.json])
     if args.cmd == "offline":
         check_output(p, "--json", args.json, "eval.py offline numbers",
-                     lambda q: "position_loss" in (read_json(q) or {}), force, [args.ckpt, args.data])
+                     lambda q: "position_loss" in (own_json(q) or {}), force, [args.ckpt, args.data])

@@ -22,7 +22,7 @@ import torch
 import torch.distributed as dist
 from torch.utils.data import DataLoader
 
-from machinery.files import write_atomic
+from machinery.files import check_output_path, write_atomic
 
 TOKENIZER_FILES = ("tokenizer.json", "vocab.json", "merges.txt", "tokenizer_config.json")
 METRIC_COLUMNS = ["step", "split", "lr", "total", "act", "position_loss", "rotate6D_loss", "gripper_loss",
@@ -72,10 +72,12 @@ def run_flags(args):
 
 
 def check_out(args):
-    """--out is new or empty, or (--resume) a train.py run folder; anything else only with --force. Reads only."""
+    """--out is new or empty, or (--resume) a train.py run folder; anything else only with --force. Never an input
+    (--init, --data, ...) nor inside an input folder, never a file, FIFO or device: the one output rule
+    (machinery/files.py check_output_path), refused even with --force. Reads only."""
     out, conf = args.out, {}
-    if os.path.exists(out) and not os.path.isdir(out):
-        raise FileExistsError(f"--out {out} is a file; choose a folder")
+    check_output_path("--out", out, folder=True, inputs=[args.init if args.init != "scratch" else None, args.data,
+                                                         args.tokenizer, args.dino_weights, args.cedirnet_maps])
     entries = sorted(os.listdir(out)) if os.path.isdir(out) else []
     if {"model.safetensors", "config.json"} <= set(entries):
         try:

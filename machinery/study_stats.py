@@ -16,6 +16,7 @@ claims under one rule (CLAIM_RULE). The tasks' stages come from eval.py as a Tas
 import json
 import math
 import os
+import re
 import sys
 from typing import NamedTuple
 
@@ -556,16 +557,28 @@ def study_plot(table, path):
     write_png(img, path)
 
 
+def plot_name(study, where):
+    """study.json's "plot" (default study.png): a bare PNG file name, written beside study.json. A path taken from a
+    file never chooses a folder: a separator, an absolute path, a name not ending .png or not a string is one
+    ValueError naming `where`."""
+    name = study.get("plot", "study.png")
+    if not (isinstance(name, str) and re.fullmatch(r"[^/\\\x00.][^/\\\x00]*\.png", name)):
+        raise ValueError(f'{where}: "plot" {json.dumps(name)} must be a bare PNG file name, like "study.png" '
+                         f"(written beside study.json, never a path)")
+    return name
+
+
 def write_study(study, folder, spec, reps=10_000):
-    """study.md and study.png in `folder` from study["trials"]; returns the recomputed table."""
+    """study.md and the plot (plot_name) in `folder` from study["trials"]; returns the recomputed table."""
     from machinery.files import write_atomic
+    plot = plot_name(study, os.path.join(folder, "study.json"))
     table = study_table(study, spec, reps)
     md = study_markdown(study, table)
     if not table:                            # a study stopped (--until) before its first evaluation finished
         md += "\nNo evaluation has finished yet: run the same command again to go on.\n"
     write_atomic(os.path.join(folder, "study.md"), md + "\n")
     if table:
-        study_plot(table, os.path.join(folder, study.get("plot", "study.png")))
+        study_plot(table, os.path.join(folder, plot))
     return table
 
 
@@ -577,6 +590,6 @@ def rebuild_study(path, spec):
     with open(os.path.join(os.path.dirname(os.path.abspath(path)), "study.md"), encoding="utf-8") as f:
         print(f.read(), end="")
     same = json.loads(json.dumps(table)) == study.get("table")
-    print(f"eval.py: study.md and {study.get('plot', 'study.png')} rebuilt beside {path}; the recomputed "
+    print(f"eval.py: study.md and {plot_name(study, path)} rebuilt beside {path}; the recomputed "
           f"table {'equals' if same else 'DIFFERS FROM'} the one stored in it", file=sys.stderr)
     return table

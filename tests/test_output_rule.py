@@ -136,7 +136,7 @@ def test_show_never_writes_over_its_own_dataset(tmp_path, capsys):
     for target in ("index.json", "episodes/episode_000000.npz", "episodes/new.png"):
         for force in ((), ("--force",)):
             code, err = show(capsys, root, "--out", os.path.join(root, target), *force)
-            assert code == 2 and len(err) == 1 and "dataset" in err[0] and target in err[0], (target, force, err)
+            assert code == 2 and len(err) == 1 and "input" in err[0] and target in err[0], (target, force, err)
     assert snapshot(root) == before
     data.open_dataset(root)                                     # still a dataset
     lr = shutil.copytree(os.path.join(FIXTURES, "lerobot_so101_v30"), tmp_path / "lr")
@@ -144,7 +144,7 @@ def test_show_never_writes_over_its_own_dataset(tmp_path, capsys):
     for target in ("meta/info.json", "data/chunk-000/file-000.parquet",
                    "videos/observation.images.front/chunk-000/file-000.mp4", "meta/sheet.png"):
         code, err = show(capsys, lr, "--out", os.path.join(lr, target), "--force")
-        assert code == 2 and len(err) == 1 and "dataset" in err[0], (target, err)
+        assert code == 2 and len(err) == 1 and "input" in err[0], (target, err)
     assert snapshot(lr) == lr_before
     for _ in range(2):                                          # the default: a PNG of its own kind, replaced
         assert show(capsys, root) == (0, [])
