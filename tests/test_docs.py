@@ -306,3 +306,18 @@ def test_every_documented_command_parses(tmp_path, monkeypatch):
         if why is not None and parse_only(script, filled) is not None:
             bad.append(f"{src}: {script} {' '.join(args)} -> {why}")
     assert not bad, "\n".join(bad)
+
+
+def test_safety_section_names_tests_that_exist():
+    """Every promise of "Safety and failure behaviour" names the test that shows it, and each named test exists."""
+    text = section("Safety and failure behaviour")
+    named = set(re.findall(r"`(test_[a-z0-9_]+)`", text))
+    defined = set()
+    for f in os.listdir(os.path.join(ROOT, "tests")):
+        if f.startswith("test_") and f.endswith(".py"):
+            defined |= {n.name for n in ast.walk(tree(os.path.join("tests", f)))
+                        if isinstance(n, ast.FunctionDef) and n.name.startswith("test_")}
+    assert len(named) >= 20 and not named - defined, sorted(named - defined)
+    for para in re.split(r"\n(?=- |\*\*)", text)[1:]:                        # each bullet / paragraph names one
+        if para.strip() and not para.startswith("**") or para.startswith("**Writers"):
+            assert "`test_" in para, para[:80]
