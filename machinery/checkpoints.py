@@ -1,11 +1,13 @@
 """Machinery, not the thesis: checkpoint sets (docs/conventions.md "Checkpoints"). A folder's model.safetensors,
-config.json and train_state.safetensors are written as ONE set and swapped in whole; the train state is stored
-without pickle; a load refuses non-finite weights and old pickled train states, each with one line."""
+config.json and train_state.safetensors are written as ONE set and swapped in whole, each file stamped with the set's
+step and id; the train state is stored without pickle; a load refuses non-finite weights, old pickled train states and
+files from different saves, each with one line."""
 import contextlib
 import json
 import os
 import pathlib
 import shutil
+import uuid
 
 import torch
 
@@ -82,6 +84,34 @@ def _settle(path):
     return new, old
 
 
+def settle(path):
+    """Finish a save cut between its two renames, before anything asks whether `path` holds a checkpoint (train.py's
+    --out and --init, eval.py's --ckpt: README "Safety and failure behaviour"); a load does it too. None, '' and
+    'scratch' are no folder."""
+    if isinstance(path, str) and path not in ("", "scratch"):
+        _settle(path)
+
+
+def _stamp(ident, step):
+    return {"checkpoint_id": ident, **({"step": str(step)} if step is not None else {})}
+
+
+def _step(v):
+    try:
+        return str(int(v))
+    except (TypeError, ValueError, RuntimeError):
+        return str(v)
+
+
+def _one_set(path, files):
+    """files: (name, id or None, step or None) of each file read; all ids given and all steps given must agree."""
+    ids, steps = {str(i) for _, i, _ in files if i is not None}, {_step(s) for _, _, s in files if s is not None}
+    if len(ids) > 1 or len(steps) > 1:
+        said = ", ".join(f"{n} step {'?' if s is None else _step(s)} (save {str(i or '?')[:8]})" for n, i, s in files)
+        raise CheckpointError(f"{path}: the files are not one checkpoint set -- {said}; a file was copied in from "
+                              f"another save: put back the files of one save, or use another checkpoint")
+
+
 def _link(src, dst):                                                 # copytree's copy_function: a hard link, if it can
     try:
         os.link(src, dst)
@@ -92,7 +122,8 @@ def _link(src, dst):                                                 # copytree'
 def save_checkpoint(path, tensors, config, train_state=None):
     """Folder `path`: model.safetensors, config.json and (if given) train_state.safetensors, written as ONE set
     (docs/conventions.md "Checkpoints"): into the sibling `.NAME.ckpt-new` beside hard links to the folder's other
-    files (metrics.csv, PNGs, ...), fsynced, then swapped in by `path` -> `.NAME.ckpt-old`, new -> `path`."""
+    files (metrics.csv, PNGs, ...), fsynced, then swapped in by `path` -> `.NAME.ckpt-old`, new -> `path`. Each file
+    carries the set's id (config.json's "checkpoint_id", the safetensors metadata) and step, which a load compares."""
     path = os.path.realpath(path)                                    # a symlinked run folder is swapped at its target
     if os.getcwd() == path or os.getcwd().startswith(path + os.sep):
         raise ValueError(f"{path}: the checkpoint folder is the current directory, which a save swaps away; "
@@ -103,13 +134,17 @@ def save_checkpoint(path, tensors, config, train_state=None):
     if os.path.isdir(path):                                          # the folder's other files, links kept as links
         shutil.copytree(path, new, symlinks=True, copy_function=_link, dirs_exist_ok=True,
                         ignore=lambda d, names: CHECKPOINT_FILES + (LEGACY_TRAIN_STATE,) if d == path else ())
-    save_safetensors(tensors, os.path.join(new, "model.safetensors"))
-    write_atomic(os.path.join(new, "config.json"), json.dumps(config, indent=2, sort_keys=True))
+    ident, ts_step = uuid.uuid4().hex, train_state.get("step") if isinstance(train_state, dict) else None
+    save_safetensors(tensors, os.path.join(new, "model.safetensors"),
+                     metadata=_stamp(ident, config.get("step", ts_step)))
+    write_atomic(os.path.join(new, "config.json"), json.dumps(dict(config, checkpoint_id=ident), indent=2,
+                                                              sort_keys=True))
     if train_state is not None:
         ts_tensors = {}
         tree = _pack(train_state, ts_tensors, "state")
         save_safetensors(ts_tensors, os.path.join(new, "train_state.safetensors"),
-                         metadata={"format": "textile-vla train state 1", "tree": json.dumps(tree)})
+                         metadata={"format": "textile-vla train state 1", "tree": json.dumps(tree),
+                                   **_stamp(ident, ts_step)})
     fsync_dir(new)
     if os.path.isdir(path):
         os.rename(path, old)
@@ -122,7 +157,8 @@ def save_checkpoint(path, tensors, config, train_state=None):
 def load_checkpoint(path, with_train_state=True, config_check=None):
     """-> (tensors, config, train_state or None). Never unpickles: an old train_state.pt is refused, not read.
     A model config in config.json is checked by `config_check` (model.XVLAConfig.from_json) before the weights are
-    read, its ValueError named by the file; the weights must be finite."""
+    read, its ValueError named by the file; the weights must be finite; the files read must be one set (the same
+    id and step where a file names them)."""
     _settle(path)
     st, cj, ts, legacy = (os.path.join(path, f) for f in CHECKPOINT_FILES + (LEGACY_TRAIN_STATE,))
     if not os.path.isfile(st):
@@ -134,22 +170,28 @@ def load_checkpoint(path, with_train_state=True, config_check=None):
             config_check(config)
         except ValueError as e:
             raise ValueError(f"{cj}: {e}") from None
-    tensors = load_safetensors(st)
+    tensors, meta = load_safetensors(st, with_metadata=True)
+    files = [("model.safetensors", meta.get("checkpoint_id"), meta.get("step")),
+             ("config.json", config.get("checkpoint_id"), config.get("step"))]
     for name, t in tensors.items():
         if t.is_floating_point() and not bool(torch.isfinite(t).all()):
             raise CheckpointError(f"{st}: tensor {name!r} holds NaN or infinite values; the run that wrote it "
                                   f"diverged or the file is damaged -- use an earlier checkpoint")
+    state = None
     if with_train_state and os.path.isfile(ts):
-        ts_tensors, meta = load_safetensors(ts, with_metadata=True)
+        ts_tensors, ts_meta = load_safetensors(ts, with_metadata=True)
         try:
-            return tensors, config, _unpack(json.loads(meta["tree"]), ts_tensors)
+            state = _unpack(json.loads(ts_meta["tree"]), ts_tensors)
         except (KeyError, TypeError, ValueError, AttributeError, RecursionError):
             raise CheckpointError(f"{ts}: not a train state written by save_checkpoint (its 'tree' metadata is "
                                   f"missing or damaged); start the run again without --resume") from None
-    if with_train_state and os.path.isfile(legacy):
+        files.append(("train_state.safetensors", ts_meta.get("checkpoint_id"),
+                      state.get("step", ts_meta.get("step")) if isinstance(state, dict) else ts_meta.get("step")))
+    elif with_train_state and os.path.isfile(legacy):
         raise CheckpointError(f"{legacy}: the train-state format changed (it is no longer a pickle, which could run "
                               f"code when read); this run cannot be resumed -- start it again, or use its weights")
-    return tensors, config, None
+    _one_set(path, files)
+    return tensors, config, state
 
 
 def save_xvla(path, model, extra_tensors=None, config_extra=None, train_state=None):
