@@ -17,7 +17,7 @@ import torch
 import torch.nn as nn
 
 from machinery.checkpoints import load_checkpoint
-from machinery.hub import load_hub_state_dict
+from machinery.hub import load_hub_state_dict, load_module
 from machinery.images import IMAGENET_MEAN, IMAGENET_STD
 from machinery.tokenizers import BartTokenizer, WordTokenizer
 from model import XVLA, XVLAConfig, flow_matching_loss
@@ -137,7 +137,7 @@ def load_prefixed(module, tensors, prefix, source):
     sd = {k[len(prefix):]: v for k, v in tensors.items() if k.startswith(prefix)}
     if not sd:
         raise KeyError(f"{source} has no tensors under {prefix!r}")
-    module.load_state_dict(sd, strict=True)
+    load_module(module, sd, source, prefix)                   # strict, each tensor of the parameter's dtype kind
 
 
 def build_policy(init, device="cpu", *, preset="tiny", decoders="kept", guide=("cedirnet",), full_dino=False,

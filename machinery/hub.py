@@ -118,9 +118,44 @@ def native_to_hub(sd):
     return out
 
 
+def _kind(dtype):
+    return "float" if dtype.is_floating_point else "bool" if dtype == torch.bool else "integer"
+
+
+def cast_checked(name, v, like, source):
+    """File tensor `v` cast to the dtype of the module's `like`: refused with one line naming it when its dtype kind
+    differs (integers or booleans for a float parameter: a relabelled header, not weights) or when it is not finite
+    after the cast (an F64 1e300 is finite in the file and inf in float32)."""
+    if _kind(v.dtype) != _kind(like.dtype):
+        raise CheckpointError(f"{source}: tensor {name!r} is {str(v.dtype)[6:]} in the file, the model's is "
+                              f"{str(like.dtype)[6:]}; its dtype label is wrong or it is not this model's tensor -- "
+                              f"use the checkpoint as it was saved")
+    c = v.to(like.dtype)
+    if c.is_floating_point() and not bool(torch.isfinite(c).all()):
+        raise CheckpointError(f"{source}: tensor {name!r} is not finite as {str(like.dtype)[6:]} (NaN, inf, or "
+                              f"{str(v.dtype)[6:]} values beyond its range); the file is damaged or was converted "
+                              f"wrongly -- use an earlier checkpoint")
+    return c
+
+
+def load_module(module, sd, source, prefix=""):
+    """A state dict into `module` strictly (policy.py's decoders and fusion), through cast_checked; missing,
+    unexpected or wrongly shaped keys are one CheckpointError line."""
+    own = module.state_dict()
+    missing, unexpected = [k for k in own if k not in sd], [k for k in sd if k not in own]
+    wrong = [f"{prefix}{k} (file {list(sd[k].shape)} vs model {list(own[k].shape)})"
+             for k in sd if k in own and sd[k].shape != own[k].shape]
+    if missing or unexpected or wrong:
+        parts = [f"{len(ks)} {what}: " + ", ".join(ks) for what, ks in
+                 (("missing", [prefix + k for k in missing]), ("unexpected", [prefix + k for k in unexpected]),
+                  ("with wrong shape", wrong)) if ks]
+        raise CheckpointError(f"{source} does not match the module under {prefix!r} -- " + "; ".join(parts))
+    module.load_state_dict({k: cast_checked(prefix + k, v, own[k], source) for k, v in sd.items()}, strict=True)
+
+
 def load_hub_state_dict(model, sd, strict=True, source="state dict"):
     """Load the `model.*` keys into `model` (an XVLA; other prefixes, e.g. `decoder.`, are their owners'), cast to
-    the model's dtype; also LeRobot 0.6's native names (facts X6.2) and the token table as
+    the model's dtype (cast_checked: the same dtype kind, finite after the cast); also LeRobot 0.6's native names (facts X6.2) and the token table as
     `...encoder.embed_tokens` (hub file) or `...model.shared` (HF saves). The two deterministic buffers may be absent
     (facts X8): the model computes them."""
     own = model.state_dict()
@@ -146,7 +181,7 @@ def load_hub_state_dict(model, sd, strict=True, source="state dict"):
     with torch.no_grad():
         for k, v in sub.items():
             if k in own and v.shape == own[k].shape:
-                own[k].copy_(v.to(own[k].dtype))
+                own[k].copy_(cast_checked("model." + k, v, own[k], source))
     return {"missing": missing, "unexpected": unexpected, "wrong_shape": wrong}
 
 
