@@ -50,7 +50,7 @@ import numpy as np
 from machinery import real_arm
 from machinery import rollout_io
 from machinery import trial_log
-from machinery.cli import OneLineParser, read_json, refuse, write_json_atomic
+from machinery.cli import OneLineParser, read_json, refuse, refusing, write_json_atomic
 from machinery.eval_flags import check_args, sweep_points
 from machinery.study_stats import rebuild_study
 from machinery.tables import ci_text, markdown_table, render_markdown   # ci_text: README exercise 7 imports it
@@ -248,7 +248,7 @@ def make_policy(args):
         import torch
         torch.set_num_threads(args.threads)        # tiny models: 1 thread is ~20x faster than 2 on a busy 2-core box
     stand_in = {"expert": ExpertPolicy, "rest": RestPolicy}.get(args.policy)
-    return stand_in() if stand_in else CheckpointPolicy(args.ckpt, args.device, args.seed)
+    return stand_in() if stand_in else refusing("eval.py", CheckpointPolicy, args.ckpt, args.device, args.seed)
 
 
 # ----------------------------------------------------------------------------------------------------------
@@ -402,7 +402,7 @@ def cmd_offline(args):
     from torch.utils.data import DataLoader
     check_args(args, SPEC)
     torch.set_num_threads(args.threads)
-    policy, config = load_policy(args.ckpt, args.device)
+    policy, config = refusing("eval.py offline", load_policy, args.ckpt, args.device)
     conf = config.get("data") or {}
     ds = open_dataset(args.data)
     if hasattr(ds, "load_all"):

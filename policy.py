@@ -17,6 +17,7 @@ import torch
 import torch.nn as nn
 
 from machinery.checkpoints import load_checkpoint
+from machinery.checks import check_run_config
 from machinery.hub import load_hub_state_dict, load_module
 from machinery.images import IMAGENET_MEAN, IMAGENET_STD
 from machinery.tokenizers import BartTokenizer, WordTokenizer
@@ -147,6 +148,7 @@ def build_policy(init, device="cpu", *, preset="tiny", decoders="kept", guide=("
     that name) | "need" (the checkpoint's, required) | "kept" (the checkpoint's, if any). fusion_mode: P_g, gates."""
     tensors, icfg = init if init is not None else ({}, None)   # non-finite weights: refused by load_checkpoint
     mcfg = model_config(icfg, preset)
+    check_run_config(icfg, mcfg, source, DecoderConfig, FusionConfig)   # domain id, proprio stats, decoders, fusion
     xvla = XVLA(mcfg)
     if init is not None:
         load_hub_state_dict(xvla, tensors, strict=True, source=source)
@@ -183,7 +185,7 @@ def build_policy(init, device="cpu", *, preset="tiny", decoders="kept", guide=("
 def load_policy(path, device="cpu"):
     """A checkpoint folder written by train.py -> (Policy in eval mode, config dict). For eval.py / bench.py."""
     tensors, config, _ = load_checkpoint(path, with_train_state=False, config_check=XVLAConfig.from_json)
-    fus = config.get("fusion") or {}
+    fus = config["fusion"] if isinstance(config.get("fusion"), dict) else {}   # else build_policy names it
     policy, _ = build_policy((tensors, config), torch.device(device), fusion_mode=fus.get("mode"),
                              layers=fus.get("layers"), guide_source=config.get("guide_source"), source=path)
     return policy.eval(), config

@@ -16,6 +16,15 @@ def refuse(msg):
     raise SystemExit(2)
 
 
+def refusing(prog, fn, *args):
+    """fn(*args) -- loading a checkpoint -- with a checkpoint that cannot be used (ValueError, KeyError,
+    FileNotFoundError: each one line naming the file and field) as a refusal."""
+    try:
+        return fn(*args)
+    except (ValueError, KeyError, FileNotFoundError) as e:
+        refuse(f"{prog}: {e}")
+
+
 class OneLineParser(argparse.ArgumentParser):
     def error(self, message):      # argparse prints its usage too; a refusal is one line (exit code 2 either way)
         refuse(f"{self.prog}: {message} (--help lists the flags)")

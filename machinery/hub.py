@@ -155,9 +155,9 @@ def load_module(module, sd, source, prefix=""):
 
 def load_hub_state_dict(model, sd, strict=True, source="state dict"):
     """Load the `model.*` keys into `model` (an XVLA; other prefixes, e.g. `decoder.`, are their owners'), cast to
-    the model's dtype (cast_checked: the same dtype kind, finite after the cast); also LeRobot 0.6's native names (facts X6.2) and the token table as
-    `...encoder.embed_tokens` (hub file) or `...model.shared` (HF saves). The two deterministic buffers may be absent
-    (facts X8): the model computes them."""
+    the model's dtype (cast_checked: the same dtype kind, finite after the cast); also LeRobot 0.6's native names
+    (facts X6.2) and the token table as `...encoder.embed_tokens` (hub file) or `...model.shared` (HF saves). The
+    two deterministic buffers may be absent (facts X8): the model computes them."""
     own = model.state_dict()
     if any(k.startswith("model.vlm.multi_modal_projector.") for k in sd):   # LeRobot >= 0.6 native names
         sd = native_to_hub(sd)
