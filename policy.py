@@ -17,7 +17,6 @@ import torch
 import torch.nn as nn
 
 from machinery.checkpoints import load_checkpoint
-from machinery.checks import check_run_config
 from machinery.hub import load_hub_state_dict, load_module
 from machinery.images import IMAGENET_MEAN, IMAGENET_STD
 from machinery.tokenizers import BartTokenizer, WordTokenizer
@@ -147,8 +146,8 @@ def build_policy(init, device="cpu", *, preset="tiny", decoders="kept", guide=("
     """init: None (scratch) or (tensors, config). decoders: "none" | "new" (one per `guide` name, or the saved one of
     that name) | "need" (the checkpoint's, required) | "kept" (the checkpoint's, if any). fusion_mode: P_g, gates."""
     tensors, icfg = init if init is not None else ({}, None)   # non-finite weights: refused by load_checkpoint
-    mcfg = model_config(icfg, preset)
-    check_run_config(icfg, mcfg, source, DecoderConfig, FusionConfig)   # domain id, proprio stats, decoders, fusion
+    from machinery.checks import check_run_config              # the rest of config.json: domain id, stats, sections
+    mcfg = check_run_config(icfg, model_config(icfg, preset), source, DecoderConfig, FusionConfig)
     xvla = XVLA(mcfg)
     if init is not None:
         load_hub_state_dict(xvla, tensors, strict=True, source=source)

@@ -62,7 +62,7 @@ from decoder import guide_loss
 from fusion import MODES
 from policy import ACT_TERMS, build_policy, make_tokenizer, Teachers, oracle_classes, to_device, flow_noise, evaluate
 from data import toy_task
-from machinery.runs import (BatchStream, RunLog, check_flags, check_out, copy_tokenizer, gather_rng, need,
+from machinery.runs import (BatchStream, RunLog, check_flags, claim_out, copy_tokenizer, gather_rng, need,
                             parameter_table, restore_train_state, resume_config, run_flags, stop_if_non_finite)
 
 FUSIONS = MODES + ("hidden",)           # --fusion: how G enters (fusion.py), or hidden: nothing injected (a control)
@@ -256,12 +256,11 @@ def run(args, data=None, config_extra=None):
     None, data_config) replaces --data (tests); `config_extra` is merged into config.json (distill.py)."""
     key = check_args(args)
     row = REGIMES[key]
-    with ddp_processes() as (ddp, rank, local, world):
+    with ddp_processes() as (ddp, rank, local, world), claim_out(args, rank, ddp):   # check_out + --out's lock
         t0 = time.time()
         log = print if rank == 0 else (lambda *a, **k: None)
         device = torch.device(args.device or (f"cuda:{local}" if torch.cuda.is_available() else "cpu"))
         torch.set_num_threads(args.threads or torch.get_num_threads())
-        check_out(args)
         state, init, tcfg = start_point(args, key, world)
         start = int(state["step"]) if state else 0
         icfg = init[1] if init is not None else {}

@@ -72,9 +72,10 @@ def check_run_config(config, mcfg, source, decoder_cls, fusion_cls):
     """A checkpoint's config.json beyond its model section, checked at load before any module is built (README
     "Safety and failure behaviour"): domain_id an int row of the model's soft prompts; the proprio statistics
     (norm_stats, data) proprio_dim finite numbers, std > 0; each decoder section a whole `decoder_cls` of the
-    model's width; the fusion section a whole `fusion_cls` (gate_form may be absent: older runs). None: scratch."""
+    model's width; the fusion section a whole `fusion_cls` (gate_form may be absent: older runs). None: scratch.
+    Returns mcfg."""
     if not config:
-        return
+        return mcfg
     where = f"{source}: config.json"
     dom = config.get("domain_id")
     if "domain_id" in config and not (type(dom) is int and 0 <= dom < mcfg.num_domains):
@@ -111,6 +112,7 @@ def check_run_config(config, mcfg, source, decoder_cls, fusion_cls):
             raise ValueError(f"{where} fusion.hidden = {fus['hidden']}: must be the model's hidden {mcfg.hidden}")
     if not isinstance(config.get("guide_source"), (str, type(None))):
         raise ValueError(f"{where} guide_source {config['guide_source']!r}: must be a decoder name or null")
+    return mcfg
 
 
 def check_inputs(cfg, input_ids, domain_id):

@@ -39,6 +39,9 @@ def check_args(args, spec):
             if not lo <= x <= hi:
                 refuse(f"{p}: --{k.replace('_', '-')} {x} is out of range; give a number "
                        + (f"of at least {lo:g}" if hi == math.inf else f"from {lo:g} to {hi:g}"))
+    if getattr(args, "ckpt", None):                  # a save cut between its two renames: finished before the look
+        from machinery.checkpoints import settle     # (imports torch: only when a checkpoint is named)
+        settle(args.ckpt)
     for flag, what in (("ckpt", "train.py checkpoint"), ("data", "dataset")):
         path = getattr(args, flag, None)
         if path is not None and not os.path.isdir(path):

@@ -5,8 +5,10 @@ plain data, and the check of every value-taking flag.
 train.py calls these by name; a student reading the training loop never needs to open this file. The rules (README
 "Safety and failure behaviour"): --out is new, empty or (with --resume) this run's own, anything else only with
 --force; --resume refuses a flag that differs from the saved run except --steps and the log / val / save intervals;
-a bad flag value is one line naming it before anything is read or written.
+a bad flag value is one line naming it before anything is read or written; --out has one writer at a time (its
+lock file, RunLock).
 """
+import contextlib
 import csv
 import io
 import json
@@ -14,6 +16,8 @@ import math
 import os
 import random
 import re
+import socket
+import sys
 import time
 from pathlib import Path
 
@@ -22,6 +26,7 @@ import torch
 import torch.distributed as dist
 from torch.utils.data import DataLoader
 
+from machinery.checkpoints import settle
 from machinery.files import write_atomic
 
 TOKENIZER_FILES = ("tokenizer.json", "vocab.json", "merges.txt", "tokenizer_config.json")
@@ -96,6 +101,121 @@ def check_out(args):
                           f"--out {out} is not empty and not a train.py run folder ({', '.join(entries[:4])}"
                           f"{', ...' if len(entries) > 4 else ''}); choose a new or empty folder, or pass --force to "
                           f"write into it (nothing was changed)")
+
+
+def _alive(pid):
+    try:
+        os.kill(pid, 0)                                                       # signal 0: asks, sends nothing
+    except ProcessLookupError:
+        return False
+    except PermissionError:                                                   # another user's process
+        return True
+    return True
+
+
+@contextlib.contextmanager
+def _guard(folder):
+    """One stale-lock takeover at a time: flock on the folder that holds the run folder (the kernel drops it when
+    its process dies; a no-op where there is no fcntl)."""
+    fd = os.open(folder, os.O_RDONLY)
+    try:
+        with contextlib.suppress(ImportError, OSError):
+            import fcntl
+            fcntl.flock(fd, fcntl.LOCK_EX)
+        yield
+    finally:
+        os.close(fd)                                                          # releases the flock
+
+
+class RunLock:
+    """--out's lock file `.lock`, as git's index.lock: created with O_CREAT|O_EXCL, holding "PID HOST"; a second
+    writer is refused naming the holder; a lock whose pid is no longer alive on this host (a killed run) is taken
+    over with one line on stderr. The checkpoint swap carries it along (a hard link in the new set)."""
+    NAME = ".lock"
+
+    def __init__(self, out):
+        self.out, self.path = out, os.path.join(out, self.NAME)
+        self.host, self.mine, self.made = socket.gethostname(), f"{os.getpid()} {socket.gethostname()}\n", False
+
+    def holder(self):
+        """(pid or None, host or None, text) of the lock file, or None when there is none."""
+        try:
+            with open(self.path, encoding="utf-8", errors="replace") as f:
+                text = f.read()
+        except (FileNotFoundError, NotADirectoryError):                      # (--out a file: check_out says so)
+            return None
+        parts = text.split()
+        pid = int(parts[0]) if len(parts) == 2 and parts[0].isdigit() and int(parts[0]) > 0 else None
+        return pid, parts[1] if pid else None, text
+
+    def refuse(self, held):
+        pid, host, _ = held or (None, None, "")
+        raise FileExistsError(f"--out {self.out} is in use by pid {pid} on {host} (its lock {self.path}); wait for "
+                              f"that run to end or choose another --out; if no such process is running, delete the "
+                              f"lock" if pid else f"--out {self.out} is locked ({self.path} names no pid: a run is "
+                              f"starting, or the file is damaged); if no run is using --out, delete the lock")
+
+    def check(self):
+        """Before check_out (which must not see a stale lock): refuse a live holder, take over a dead one."""
+        for _ in range(3):
+            held = self.holder()
+            if held is None:
+                return
+            pid, host, _ = held
+            if pid is None or host != self.host or _alive(pid):
+                self.refuse(held)
+            with _guard(os.path.dirname(os.path.abspath(self.out))):
+                if self.holder() == held:                                     # nobody took it over meanwhile
+                    os.remove(self.path)
+                    print(f"note: {self.path} was left by pid {pid} on {host}, which is no longer running; taking "
+                          f"it over", file=sys.stderr)
+                    return
+
+    def acquire(self):
+        self.made = not os.path.isdir(self.out)
+        os.makedirs(self.out, exist_ok=True)
+        try:
+            fd = os.open(self.path, os.O_CREAT | os.O_EXCL | os.O_WRONLY, 0o644)
+        except FileExistsError:                                               # another run got here first
+            self.refuse(self.holder())
+        try:
+            os.write(fd, self.mine.encode())
+        finally:
+            os.close(fd)
+
+    def release(self):
+        """Remove the lock if it is still ours; a run folder this run made and left empty goes too."""
+        held = self.holder()
+        if held is not None and held[2] == self.mine:
+            with contextlib.suppress(FileNotFoundError):
+                os.remove(self.path)
+        if self.made:
+            with contextlib.suppress(OSError):
+                os.rmdir(self.out)                                            # only if empty
+
+
+@contextlib.contextmanager
+def claim_out(args, rank=0, ddp=False):
+    """check_out(args), then --out is this run's alone until the run ends (README "Safety and failure behaviour"):
+    a save cut between its two renames in --out or --init is finished first (checkpoints.settle), so resume and
+    --init see the last complete set; rank 0 holds --out's RunLock. DDP: every rank checks --out before the lock."""
+    lock = RunLock(args.out) if rank == 0 else None
+    if lock is not None:
+        settle(args.out)
+        settle(args.init)
+        lock.check()
+    if ddp:
+        dist.barrier()
+    check_out(args)
+    if ddp:
+        dist.barrier()
+    if lock is not None:
+        lock.acquire()
+    try:
+        yield
+    finally:
+        if lock is not None:
+            lock.release()
 
 
 def resume_config(args, saved, state):
