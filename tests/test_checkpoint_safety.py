@@ -232,9 +232,10 @@ def test_float64_beyond_float32_is_refused_after_the_cast(toy, tmp_path):
     key = "model.transformer.norm.weight"
     w[key] = torch.full(w[key].shape, 1e300, dtype=torch.float64)
     save_safetensors(w, st)
-    with pytest.raises(CheckpointError, match=f"tensor '{key}' is not finite as float32 .*float64 values beyond its range"):
+    says = f"tensor '{key}' is not finite as float32 .*float64 values beyond its range"
+    with pytest.raises(CheckpointError, match=says):
         load_xvla(path, XVLA)
-    with pytest.raises(CheckpointError, match=f"tensor '{key}' is not finite as float32 .*float64 values beyond its range"):
+    with pytest.raises(CheckpointError, match=says):
         run(["--regime", "baseline", "--init", path, "--data", toy, "--out", str(tmp_path / "o"), "--steps", "1",
              "--batch-size", "4"])
     assert not (tmp_path / "o").exists()
