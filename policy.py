@@ -17,7 +17,7 @@ import torch
 import torch.nn as nn
 
 from machinery.checkpoints import load_checkpoint
-from machinery.hub import load_hub_state_dict
+from machinery.hub import load_hub_state_dict, load_module
 from machinery.images import IMAGENET_MEAN, IMAGENET_STD
 from machinery.tokenizers import BartTokenizer, WordTokenizer
 from model import XVLA, XVLAConfig, flow_matching_loss
@@ -137,7 +137,7 @@ def load_prefixed(module, tensors, prefix, source):
     sd = {k[len(prefix):]: v for k, v in tensors.items() if k.startswith(prefix)}
     if not sd:
         raise KeyError(f"{source} has no tensors under {prefix!r}")
-    module.load_state_dict(sd, strict=True)
+    load_module(module, sd, source, prefix)                   # strict, each tensor of the parameter's dtype kind
 
 
 def build_policy(init, device="cpu", *, preset="tiny", decoders="kept", guide=("cedirnet",), full_dino=False,
@@ -146,7 +146,8 @@ def build_policy(init, device="cpu", *, preset="tiny", decoders="kept", guide=("
     """init: None (scratch) or (tensors, config). decoders: "none" | "new" (one per `guide` name, or the saved one of
     that name) | "need" (the checkpoint's, required) | "kept" (the checkpoint's, if any). fusion_mode: P_g, gates."""
     tensors, icfg = init if init is not None else ({}, None)   # non-finite weights: refused by load_checkpoint
-    mcfg = model_config(icfg, preset)
+    from machinery.checks import check_run_config              # the rest of config.json: domain id, stats, sections
+    mcfg = check_run_config(icfg, model_config(icfg, preset), source, DecoderConfig, FusionConfig)
     xvla = XVLA(mcfg)
     if init is not None:
         load_hub_state_dict(xvla, tensors, strict=True, source=source)
@@ -183,7 +184,7 @@ def build_policy(init, device="cpu", *, preset="tiny", decoders="kept", guide=("
 def load_policy(path, device="cpu"):
     """A checkpoint folder written by train.py -> (Policy in eval mode, config dict). For eval.py / bench.py."""
     tensors, config, _ = load_checkpoint(path, with_train_state=False, config_check=XVLAConfig.from_json)
-    fus = config.get("fusion") or {}
+    fus = config["fusion"] if isinstance(config.get("fusion"), dict) else {}   # else build_policy names it
     policy, _ = build_policy((tensors, config), torch.device(device), fusion_mode=fus.get("mode"),
                              layers=fus.get("layers"), guide_source=config.get("guide_source"), source=path)
     return policy.eval(), config
