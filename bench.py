@@ -500,4 +500,5 @@ def main(argv=None):
 
 
 if __name__ == "__main__":
-    main()
+    from machinery.cli_guard import cli
+    sys.exit(cli(main, "bench.py"))

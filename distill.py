@@ -239,8 +239,5 @@ def main(argv=None):
 
 
 if __name__ == "__main__":
-    try:
-        main()
-    except (ValueError, KeyError, FileNotFoundError, FileExistsError) as e:
-        print(f"error: {e}", file=sys.stderr)
-        sys.exit(2)
+    from machinery.cli_guard import cli
+    sys.exit(cli(main, "distill.py"))                      # one line for an error, 130 on Ctrl-C

@@ -315,4 +315,5 @@ def _main(argv=None):
 
 
 if __name__ == "__main__":
-    sys.exit(_main())
+    from machinery.cli_guard import cli
+    sys.exit(cli(_main, "experts.py"))

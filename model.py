@@ -750,4 +750,5 @@ def main(argv=None):
 
 
 if __name__ == "__main__":
-    main()
+    from machinery.cli_guard import cli
+    raise SystemExit(cli(main, "model.py"))                   # `keys | head -1`: quiet, exit code 141

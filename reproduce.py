@@ -706,4 +706,5 @@ def main(argv=None):
 
 
 if __name__ == "__main__":
-    main()
+    from machinery.cli_guard import cli
+    sys.exit(cli(main, "reproduce.py"))

@@ -1071,4 +1071,5 @@ def main(argv=None):
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    from machinery.cli_guard import cli
+    sys.exit(cli(main, "sim.py"))

@@ -455,8 +455,5 @@ def parse_args(argv=None):
 
 
 if __name__ == "__main__":
-    try:
-        run(parse_args())
-    except (ValueError, KeyError, FileNotFoundError, FileExistsError) as e:
-        print(f"error: {e}", file=sys.stderr)
-        sys.exit(2)
+    from machinery.cli_guard import cli
+    sys.exit(cli(lambda argv: run(parse_args(argv)), "train.py"))    # one line for an error, 130 on Ctrl-C
