@@ -36,7 +36,6 @@ Sources: "facts Sn.n" is a section of docs/facts.md (part S). The URDF is assets
 Departures from the thesis (LeRobot + placo): our own Levenberg-Marquardt IK iterated to convergence instead of
 placo's single QP step per call (facts S5.1); the EMA constant is not given in the thesis (ours: alpha = 0.5).
 """
-import argparse
 import math
 import sys
 import time
@@ -46,9 +45,10 @@ import numpy as np
 
 from machinery.calibration import (DEFAULT_CALIBRATION, MOTOR_IDS, CalibrationError, joints_to_raw, raw_to_deg,
                                    raw_to_joints, stack_calibration)
+from machinery.cli import OneLineParser
 from machinery.feetech import BusError, FeetechBus          # FeetechBus: also robot.FeetechBus, the documented name
 from machinery.so101_arm import SO101, SafetyStop
-from machinery.so101_cli import arm_command
+from machinery.so101_cli import MAX_DEMO_TICKS, arm_command, check_command
 from machinery.so101_emulator import EmulatedSO101
 
 # === 0. The arm at a glance: URDF joints (facts S3.1) ================================================================
@@ -327,7 +327,8 @@ def ik(T_target, q_seed=None, rot_weight=0.1, pos_tol=5e-4, rot_tol=1e-3, max_it
     best least-squares fit, never an exception."""
     T_target = np.asarray(T_target, dtype=np.float64)
     if T_target.shape != (4, 4) or not np.isfinite(T_target).all():
-        raise ValueError(f"ik expects a finite (4, 4) pose, got shape {T_target.shape}")
+        got = f"shape {T_target.shape}" if T_target.shape != (4, 4) else "one that is not finite (NaN or inf)"
+        raise ValueError(f"ik expects a finite (4, 4) pose, got {got}")
     if rot_weight < 0:
         raise ValueError(f"rot_weight must be >= 0 (0 = position only), got {rot_weight}")
     q_seed = REST_Q if q_seed is None else np.asarray(q_seed, dtype=np.float64).reshape(5)
@@ -548,7 +549,7 @@ def demo(ticks=120, drop=0.05, seed=0, realtime=False, print_fn=print):
 
 
 def main(argv=None):
-    ap = argparse.ArgumentParser(description="SO-101 driver, kinematics and emulated bus")
+    ap = OneLineParser(prog="robot.py", description="SO-101 driver, kinematics and emulated bus")
     sub = ap.add_subparsers(dest="cmd", required=True)
     for name in ("ping", "read", "calibrate", "torque-off"):
         p = sub.add_parser(name)
@@ -564,10 +565,11 @@ def main(argv=None):
     p.add_argument("--rot-weight", type=float, default=0.1, help="m per rad; lower = position dominates")
     p = sub.add_parser("demo")
     p.add_argument("--emulated", action="store_true", help="required: run on the emulated bus (no hardware)")
-    p.add_argument("--ticks", type=int, default=120, help="length of the demo chunk (>= 1)")
+    p.add_argument("--ticks", type=int, default=120, help=f"length of the demo chunk (1 to {MAX_DEMO_TICKS:,})")
     p.add_argument("--drop", type=float, default=0.05, help="fraction of replies dropped or corrupted (0..1)")
     p.add_argument("--realtime", action="store_true", help="pace on the wall clock instead of the simulated one")
     args = ap.parse_args((sys.argv[1:] if argv is None else argv) or ["demo", "--emulated"])  # bare: the demo
+    check_command(args, ap.error)                                 # demo's and ik's bounds, before any work
     np.set_printoptions(precision=6, suppress=True)
     if args.cmd == "fk":
         T = fk(args.q)
@@ -580,9 +582,6 @@ def main(argv=None):
         print("q", q)
         print({k: (round(v, 9) if isinstance(v, float) else v) for k, v in info.items()})
     elif args.cmd == "demo":
-        if not args.emulated or args.ticks < 1 or not 0.0 <= args.drop <= 1.0:
-            ap.error(f"demo needs --emulated (it never drives a real arm), --ticks >= 1 and --drop in 0..1 "
-                     f"(got --ticks {args.ticks} --drop {args.drop})")
         demo(args.ticks, args.drop, realtime=args.realtime)
     else:                                  # ping, read, calibrate, torque-off on the servos (machinery/so101_cli.py)
         joints = arm_command(args.cmd, args.port, args.calibration, ap.error)
@@ -592,8 +591,5 @@ def main(argv=None):
 
 
 if __name__ == "__main__":
-    try:
-        main()
-    except (BusError, CalibrationError, SafetyStop, ValueError) as e:   # one line, exit code 2, like every refusal
-        print(f"error: {e}", file=sys.stderr)
-        sys.exit(2)
+    from machinery.cli_guard import cli
+    sys.exit(cli(main, "robot.py"))      # a bus fault, safety stop, bad value: one line, exit code 2 (Ctrl-C 130)

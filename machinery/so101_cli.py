@@ -1,12 +1,36 @@
 """Machinery, not the thesis: robot.py's real-arm subcommands (ping, read, calibrate, torque-off) on a serial port
-or on the emulated servos (`--port emulated`). robot.py parses the command line and calls arm_command.
+or on the emulated servos (`--port emulated`), and the bounds of its other flags. robot.py parses the command line
+(machinery/cli.py's OneLineParser: a usage error is one line, exit code 2), then calls check_command, arm_command.
 """
+import math
+
 import numpy as np
 
 from machinery.calibration import DEFAULT_CALIBRATION, load_calibration, raw_to_joints, save_calibration
 from machinery.feetech import FeetechBus
 from machinery.so101_arm import SO101
 from machinery.so101_emulator import EmulatedSO101
+
+# The demo keeps every tick's result (about 2 KB: measured 44 MB for 20,000 ticks) and steps one emulated bus cycle
+# per tick (about 1 ms), so 100,000 ticks (55 minutes of motion at 30 Hz) take ~220 MB and ~90 s; more is refused
+# before its chunk is allocated (10**8 ticks asked for 3.7 GiB).
+MAX_DEMO_TICKS = 100_000
+
+
+def check_command(args, usage_error):
+    """robot.py's flags before any work or allocation; usage_error(message) ends the command line (one line, exit
+    code 2). demo: --emulated (it never drives a real arm), 1 <= --ticks <= MAX_DEMO_TICKS, --drop in 0..1; ik: a
+    finite --rot-weight >= 0 (m per rad; 0 = position only), also when it would be unused (no --rot6d)."""
+    if args.cmd == "demo":
+        if not args.emulated:
+            usage_error("demo needs --emulated: it runs on the emulated bus and never drives a real arm")
+        if not 1 <= args.ticks <= MAX_DEMO_TICKS:
+            usage_error(f"demo --ticks {args.ticks} is out of range; give 1 to {MAX_DEMO_TICKS:,} (each tick's result "
+                        f"is kept: ~2 KB, ~1 ms)")
+        if not 0.0 <= args.drop <= 1.0:
+            usage_error(f"demo --drop {args.drop} is out of range; give a fraction from 0 to 1")
+    if args.cmd == "ik" and not (0.0 <= args.rot_weight < math.inf):
+        usage_error(f"ik --rot-weight {args.rot_weight} must be a finite number >= 0 (m per rad; 0 = position only)")
 
 
 def arm_command(cmd, port, calibration, usage_error):
