@@ -51,7 +51,7 @@ from machinery import real_arm
 from machinery import rollout_io
 from machinery import trial_log
 from machinery.cli import OneLineParser, read_json, refuse, write_json_atomic
-from machinery.eval_flags import check_args, sweep_points
+from machinery.eval_flags import check_args, resume, sweep_points
 from machinery.study_stats import rebuild_study
 from machinery.tables import ci_text, markdown_table, render_markdown   # ci_text: README exercise 7 imports it
 from machinery.trial_log import TaskSpec, config_id
@@ -328,15 +328,16 @@ def run_group(task, policy, plan, group, seed, rc, model):
 
 
 def rollout(task, policy, trials=None, seed=0, rc=None, model=None, on_group=None, progress=True, workers=1,
-            make_policy_fn=None, **overrides):
+            make_policy_fn=None, recorded=(), **overrides):
     """`trials` episodes (trial_plan) in lockstep groups of rc.batch worlds, here or over `workers` processes (each
-    builds its policy with make_policy_fn). Keyword overrides set RolloutConfig fields; on_group(records) runs as
-    each group ends. Returns (records in trial order, filmstrip frames)."""
+    builds its policy with make_policy_fn), skipping a group whose trial keys are all `recorded` (a resumed run).
+    Keyword overrides set RolloutConfig fields; on_group(records) runs as each group ends. -> (records, frames)."""
     from tqdm import tqdm
     rc = replace(rc or RolloutConfig(), **overrides)
     plan = trial_plan(task, trials, rc.layouts)
     model = model or policy.name
     groups = [list(range(g, min(g + rc.batch, len(plan)))) for g in range(0, len(plan), rc.batch)]
+    groups = [g for g in groups if not all((model, task, str(plan[i][0]), plan[i][2]) in recorded for i in g)]
     records, frames = [], {}
     jobs = [(task, plan, g, seed, rc, model) for g in groups]
     with rollout_io.group_results(run_group, policy, jobs, workers, make_policy_fn) as results, \
@@ -355,28 +356,29 @@ def rollout(task, policy, trials=None, seed=0, rc=None, model=None, on_group=Non
 
 def cmd_sim(args):
     """Closed-loop trials, written as each lockstep group ends (the whole --out file rewritten atomically, so an
-    interrupted run keeps every finished group and never leaves a torn line)."""
+    interrupted run keeps every finished group, never a torn line; the same command with --append runs the rest)."""
     check_args(args, SPEC)                                          # every flag and output path, before any work
     policy = make_policy(args)
     chunk = policy.cfg.chunk if hasattr(policy, "cfg") else 30                 # the stand-ins plan 30 actions
     if args.replan > chunk:
         refuse(f"eval.py sim: --replan {args.replan} exceeds the policy's chunk of {chunk} actions")
     extra = {"ckpt": os.path.abspath(args.ckpt)} if args.policy == "ckpt" else {}   # check_args: --ckpt is given
-    log = trial_log.TrialLog(args.out, args.append, extra)                     # one line per finished trial
+    log = trial_log.TrialLog(args.out, args.append, extra, SPEC)               # one line per finished trial
+    recorded = resume(args, log, trial_plan(args.task, args.trials, args.layouts))   # --append: what is there
     all_records = []
     for light, jit, name, film in sweep_points(args, args.name or policy.name):
         rc = RolloutConfig(replan=args.replan, image_size=args.image_size or getattr(policy, "render_size", 64),
                            light=light, colour_temp=args.colour_temp, cam_jitter=jit, time_limit=args.time_limit,
                            batch=args.batch, film=args.film_trials if film else 0, layouts=args.layouts)
         recs, frames = rollout(args.task, policy, args.trials, args.seed, rc, name, log.write, workers=args.workers,
-                               make_policy_fn=functools.partial(make_policy, args))
+                               make_policy_fn=functools.partial(make_policy, args), recorded=recorded)
         all_records += recs
         if film:
             rollout_io.filmstrip(frames, recs, film, SPEC)
             print(f"eval.py: filmstrip written to {film}", file=sys.stderr)
     done = "appended to" if log.old else "written to"
-    print(f"eval.py: {len(all_records)} trial(s) {done} {args.out}", file=sys.stderr)
-    names = {r["model"] for r in all_records}
+    print(f"eval.py: {log.added} trial(s) {done} {args.out}", file=sys.stderr)
+    names = {name for *_, name, _ in sweep_points(args, args.name or policy.name)}
     summary = summarise([t for t in read_trials([args.out])[0] if t["model"] in names and t["task"] == args.task])
     print(render_markdown(summary, SPEC))
     if args.json:
@@ -541,4 +543,5 @@ def main(argv=None):
 
 
 if __name__ == "__main__":
-    main()
+    from machinery.cli_guard import cli
+    sys.exit(cli(main, "eval.py"))             # one line for an error, 130 on Ctrl-C, 141 on a closed pipe

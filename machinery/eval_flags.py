@@ -18,13 +18,46 @@ def sweep_points(args, base):
              args.filmstrip and (args.filmstrip if len(pts) == 1 else f"{root}_l{l:g}_j{j:g}{ext}")) for l, j in pts]
 
 
+MAX_TRIALS = 100_000  # the thesis runs 16-120 trials per task; the plan is a list made before the first trial, so
+# --trials 10**12 ran into MemoryError instead of a refusal (100,000 rollouts take days even with the expert)
 RANGES = {  # flag -> (lowest, highest) accepted; NaN fails both comparisons
-    "trials": (1, math.inf), "replan": (1, math.inf), "batch": (1, math.inf), "workers": (1, 256),
+    "trials": (1, MAX_TRIALS), "replan": (1, math.inf), "batch": (1, math.inf), "workers": (1, 256),
     "film_trials": (1, math.inf), "threads": (1, 1024), "batch_size": (1, math.inf), "max_batches": (1, math.inf),
     "image_size": (16, 2048),                                       # sim.World renders at least 16 px
     "seed": (0, 2 ** 32 - 1),                                       # world seeds are seed * 100003 + trial >= 0
     "time_limit": (0.1, 3600.0), "home_seconds": (0.0, 600.0), "control_hz": (7.5, 1000.0),   # >= the data rate
     "light": (0.01, 100.0), "cam_jitter": (0.0, 0.5), "colour_temp": (1000.0, 40000.0)}
+
+
+def model_name(args):
+    """The model name of `eval.py sim`/`robot`'s records: --name, else the stand-in's or the checkpoint folder's."""
+    return args.name or (args.policy if args.policy != "ckpt" else os.path.basename(os.path.normpath(args.ckpt)))
+
+
+def resume(args, log, plan):
+    """`eval.py sim --append` on an existing log: the trial_keys of this run's `plan` (eval.trial_plan) already in
+    `log` (a TrialLog), which the rollout skips, so an interrupted run continued with the same command records each
+    trial once. A recorded trial of this plan's model, task, config and trial number with another world seed
+    (--seed; trial i's world is seed * 100003 + i, as eval.run_group seeds it) or another rollout setting
+    (--replan, --light, --colour-temp, --cam-jitter, --ckpt) belongs to another plan: refused in one line, before
+    any trial (a field the old record lacks is not compared)."""
+    done = set()
+    for light, jitter, name, _ in sweep_points(args, model_name(args)):
+        for i, (config, _, trial) in enumerate(plan):
+            key = (name, args.task, str(config), trial)
+            old = log.recorded.get(key)
+            if old is None:
+                continue
+            want = dict(seed=args.seed * 100003 + i, replan=args.replan, light=float(light),
+                        colour_temp=float(args.colour_temp), cam_jitter=float(jitter), **log.extra)
+            for f in (f for f in want if f in old and old[f] != want[f]):
+                why = (f"its world seed is {old[f]!r}, --seed {args.seed} gives {want[f]}" if f == "seed" else
+                       f"its {f} is {old[f]!r}, this run's {want[f]!r}")
+                refuse(f"eval.py sim: --append: {args.out} holds {name} {args.task} config {config} trial {trial} "
+                       f"from another plan ({why}); resume with that plan's flags, or give --name or --out for a new "
+                       f"run, --force to replace the log")
+            done.add(key)
+    return done
 
 
 def check_args(args, spec):
@@ -84,7 +117,7 @@ def check_args(args, spec):
                 refuse(f"{p}: --port {args.port} does not exist; is the arm plugged in (ls /dev/ttyACM* /dev/ttyUSB*)?")
             if args.port != "emulated" and not args.calibration:
                 refuse(f"{p}: a real arm needs --calibration FILE (python robot.py calibrate writes one).")
-        name = args.name or (args.policy if args.policy != "ckpt" else os.path.basename(os.path.normpath(args.ckpt)))
+        name = model_name(args)
         suffix = "_robot" if args.cmd == "robot" else ""
         args.out = args.out or os.path.join("runs", "eval", f"{name}_{args.task}{suffix}.jsonl")
         check_output(p, "--out", args.out, "a trial log", trial_log, force, [args.ckpt])

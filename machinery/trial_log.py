@@ -22,6 +22,11 @@ def config_id(trial):
     return str(trial["config"])
 
 
+def trial_key(trial):
+    """A trial's identity: (model, task, config, trial). A report counts each once; --append never records it twice."""
+    return trial["model"], trial["task"], config_id(trial), trial["trial"]
+
+
 def validate_trial(rec, spec):
     """Check one decoded JSON line against the trial format. Returns the cleaned record; raises ValueError."""
     if not isinstance(rec, dict):
@@ -70,8 +75,10 @@ def skip_reason(e):
 
 def read_trials(paths, spec):
     """Read JSONL trial files. A bad line (not UTF-8, not JSON, nested too deeply, not a trial) is skipped with a
-    problem 'FILE:LINE: reason', so one broken line never loses the rest. Returns (trials in file order, problems)."""
-    trials, problems, seen = [], [], set()
+    problem 'FILE:LINE: reason', so one broken line never loses the rest; a trial already read (the same trial_key:
+    a file given twice, a run appended twice) is not counted again, also a problem. Returns (trials in file order,
+    problems)."""
+    trials, problems, seen = [], [], {}
     for path in paths:
         with open(path, "rb") as f:
             for lineno, raw in enumerate(f, 1):
@@ -83,11 +90,12 @@ def read_trials(paths, spec):
                 except (ValueError, RecursionError) as e:    # UnicodeDecodeError, JSONDecodeError are ValueErrors
                     problems.append(f"{path}:{lineno}: {skip_reason(e)}; line skipped")
                     continue
-                key = (rec["model"], rec["task"], config_id(rec), rec["trial"])
-                if key in seen:  # counted, but a file given twice is a common slip worth a word
-                    problems.append(f"{path}:{lineno}: duplicate trial (model, task, config, trial) = {key}; "
-                                    "counted again")
-                seen.add(key)
+                key = trial_key(rec)
+                if key in seen:
+                    problems.append(f"{path}:{lineno}: duplicate trial (model, task, config, trial) = {key}; not "
+                                    f"counted (the first, {seen[key]}, is)")
+                    continue
+                seen[key] = f"{path}:{lineno}"
                 trials.append(rec)
     return trials, problems
 
@@ -95,19 +103,27 @@ def read_trials(paths, spec):
 class TrialLog:
     """A trial JSONL written as trials finish: the whole file rewritten atomically each time (write_atomic),
     so an interrupted run keeps every finished group and never leaves a torn line. append=True keeps what the file
-    held (a torn last line stays on its own line); `extra` fields are added to every record."""
+    held (a torn last line stays on its own line) and `recorded` maps the trial_key of each trial there (read with
+    `spec`) to its record: a trial already there is not written again. `extra` fields are added to every record."""
 
-    def __init__(self, path, append=False, extra=None):
-        self.path, self.extra, self.lines, self.old = path, dict(extra or {}), [], b""
+    def __init__(self, path, append=False, extra=None, spec=None):
+        self.path, self.extra, self.lines, self.old, self.recorded = path, dict(extra or {}), [], b"", {}
         if append and os.path.exists(path):
             with open(path, "rb") as f:
                 self.old = f.read()
             self.old += b"\n" if self.old and not self.old.endswith(b"\n") else b""
+            self.recorded = {trial_key(t): t for t in read_trials([path], spec)[0]} if spec else {}
         os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
+
+    @property
+    def added(self):                                                          # trials this run wrote
+        return len(self.lines)
 
     def write(self, recs):                                                     # one line per finished trial
         from machinery.files import write_atomic
         for rec in recs:
+            if trial_key(rec) in self.recorded:                                # resumed: already in the log
+                continue
             rec.update(self.extra)
             self.lines.append(json.dumps(rec) + "\n")
         write_atomic(self.path, self.old + "".join(self.lines).encode("utf-8"))

@@ -290,7 +290,7 @@ def test_sim_writers_refuse_what_is_not_theirs(tmp_path, capsys):
     assert notes.read_text() == "my notes\n" and not log.exists()
     run("--out", str(log))
     assert "exists; pass --append" in refused(capsys, run, "--out", str(log))
-    run("--out", str(log), "--append")                                  # its own kind: added to
+    run("--out", str(log), "--append", "--trials", "2")     # its own kind: added to (trial 0, there, is not rerun)
     assert len(log.read_text().splitlines()) == 2
     run("--out", str(notes), "--force")                                 # replaced on request
     assert [ev.validate_trial(json.loads(l))["model"] for l in notes.read_text().splitlines()] == ["expert"]
@@ -333,7 +333,7 @@ def test_cli_refusal_is_one_line_and_exit_code_2():
     r = subprocess.run([sys.executable, os.path.join(ROOT, "eval.py")] + SIM + ["--trials", "-3"],
                        capture_output=True, text=True, timeout=60)
     assert r.returncode == 2 and r.stderr.strip().splitlines() == [
-        "eval.py sim: --trials -3 is out of range; give a number of at least 1"], r.stderr
+        "eval.py sim: --trials -3 is out of range; give a number from 1 to 100000"], r.stderr
 
 
 # ---------------------------------------------------------------- hierarchical bootstrap over training seeds
