@@ -213,7 +213,7 @@ def interrupt_when(argv, ready, tmp_path):
     return p.returncode, err
 
 
-def test_ctrl_c_in_eval_sim_is_one_line_and_the_run_resumes(tmp_path):
+def test_ctrl_c_in_eval_sim_is_one_line_and_keeps_whole_groups(tmp_path):
     out = tmp_path / "t.jsonl"
     argv = [os.path.join(ROOT, "eval.py")] + SIM6[:6] + ["400"] + SIM6[7:] + ["--out", str(out)]
     code, err = interrupt_when(argv, out.exists, tmp_path)
