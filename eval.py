@@ -342,8 +342,8 @@ def rollout(task, policy, trials=None, seed=0, rc=None, model=None, on_group=Non
     jobs = [(task, plan, g, seed, rc, model) for g in groups]
     with rollout_io.group_results(run_group, policy, jobs, workers, make_policy_fn) as results, \
             tqdm(total=len(plan), desc=f"{model} {task}", unit="trial", file=sys.stderr, disable=not progress) as bar:
-        for recs, fr in results:                                               # groups finish in trial order
-            frames.update(fr)
+        for g, (recs, fr) in zip(groups, results):                             # groups finish in trial order
+            frames.update({len(records) + k: fr[i] for k, i in enumerate(g) if i in fr})   # keyed as `records`
             records += recs
             if on_group is not None:
                 on_group(recs)                                                 # written as soon as its group ends
@@ -373,7 +373,7 @@ def cmd_sim(args):
         recs, frames = rollout(args.task, policy, args.trials, args.seed, rc, name, log.write, workers=args.workers,
                                make_policy_fn=functools.partial(make_policy, args), recorded=recorded)
         all_records += recs
-        if film:
+        if film and frames:                          # none when --append finds the filmed trials already there
             rollout_io.filmstrip(frames, recs, film, SPEC)
             print(f"eval.py: filmstrip written to {film}", file=sys.stderr)
     done = "appended to" if log.old else "written to"

@@ -70,6 +70,19 @@ def test_append_after_an_interruption_records_each_trial_once(tmp_path, monkeypa
     assert lines(cut) == lines(ref)
 
 
+def test_append_with_a_filmstrip_films_the_trials_it_runs(tmp_path):
+    """Resumed with --filmstrip: a row for each filmed trial run now (the two of the last group), not an IndexError;
+    with every trial already there, no filmstrip and no word of one."""
+    from PIL import Image
+    log, film = str(tmp_path / "t.jsonl"), tmp_path / "f.png"
+    ev.main(SIM6[:6] + ["4"] + SIM6[7:] + ["--out", log])
+    ev.main(SIM6 + ["--out", log, "--append", "--filmstrip", str(film), "--film-trials", "6"])
+    assert Image.open(film).size[1] == 2 * (64 + 12)                 # two rows of 64 px frames under 12 px captions
+    film.unlink()
+    ev.main(SIM6 + ["--out", log, "--append", "--filmstrip", str(film), "--film-trials", "6"])
+    assert not film.exists() and len(lines(log)) == 6
+
+
 def test_append_refuses_another_plans_log_in_one_line(tmp_path, capsys):
     """A log whose trials of this model and task were run with another --seed (world seeds) or other rollout
     settings is refused before any trial, the file unchanged; another model's trials are added beside."""
