@@ -12,7 +12,9 @@ _WORKER = {}
 
 
 def _worker_init(run, make, threads):
+    import signal
     import torch
+    signal.signal(signal.SIGINT, signal.SIG_IGN)      # Ctrl-C reaches the whole process group: the parent handles it
     torch.set_num_threads(threads)
     _WORKER["run"] = run
     _WORKER["policy"] = make()
@@ -25,7 +27,8 @@ def _worker_group(job):
 @contextlib.contextmanager
 def group_results(run, policy, jobs, workers=1, make_policy_fn=None):
     """Yields run(task, policy, *rest) for each job (task, *rest), in job order: here with `policy`, or over
-    `workers` processes (each builds its own policy with make_policy_fn); the processes end on leaving."""
+    `workers` processes (each builds its own policy with make_policy_fn); the processes end on leaving, at once on an
+    exception (Ctrl-C: the workers ignore SIGINT, the parent stops them instead of waiting for the queued groups)."""
     if workers <= 1:
         yield (run(job[0], policy, *job[1:]) for job in jobs)
         return
@@ -35,8 +38,12 @@ def group_results(run, policy, jobs, workers=1, make_policy_fn=None):
     pool = ctx.Pool(workers, _worker_init, (run, make_policy_fn, torch.get_num_threads()))
     try:
         yield pool.imap(_worker_group, jobs)
-    finally:
+    except BaseException:
+        pool.terminate()
+        raise
+    else:
         pool.close()
+    finally:
         pool.join()
 
 

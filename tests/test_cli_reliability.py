@@ -213,23 +213,32 @@ def test_closed_pipe_exits_quietly(argv, tmp_path):
     assert (p.returncode, p.stderr) == (141, ""), p.stderr[-2000:]
 
 
-def interrupt_when(argv, ready, tmp_path):
-    """Start SCRIPT, wait until ready() (it is past its imports and working), send SIGINT: (exit code, stderr)."""
+def interrupt_when(argv, ready, tmp_path, wait=120):
+    """Start SCRIPT in its own process group, wait until ready() (it is past its imports and working), send SIGINT
+    to the group as a terminal's Ctrl-C does (worker processes too): (exit code, stderr)."""
     p = subprocess.Popen([sys.executable] + argv, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True,
-                         cwd=str(tmp_path), env=dict(os.environ, PYTHONUNBUFFERED="1"))
+                         cwd=str(tmp_path), env=dict(os.environ, PYTHONUNBUFFERED="1"), start_new_session=True)
     t0 = time.time()
     while not ready() and p.poll() is None and time.time() - t0 < 120:
         time.sleep(0.05)
     assert p.poll() is None, p.communicate()[1][-2000:]
-    p.send_signal(signal.SIGINT)
-    _, err = p.communicate(timeout=120)
+    os.killpg(p.pid, signal.SIGINT)
+    try:
+        _, err = p.communicate(timeout=wait)
+    except subprocess.TimeoutExpired:
+        os.killpg(p.pid, signal.SIGKILL)
+        p.communicate()
+        raise AssertionError(f"still running {wait} s after Ctrl-C")
     return p.returncode, err
 
 
-def test_ctrl_c_in_eval_sim_is_one_line_and_keeps_whole_groups(tmp_path):
+@pytest.mark.parametrize("workers", ["1", "2"])
+def test_ctrl_c_in_eval_sim_is_one_line_and_keeps_whole_groups(workers, tmp_path):
+    """Ctrl-C: one line, exit code 130, whole groups kept; with --workers 2 the worker processes stop too (they
+    hung the pool's join, which waited for tasks the interrupted workers had dropped)."""
     out = tmp_path / "t.jsonl"
-    argv = [os.path.join(ROOT, "eval.py")] + SIM6[:6] + ["400"] + SIM6[7:] + ["--out", str(out)]
-    code, err = interrupt_when(argv, out.exists, tmp_path)
+    argv = [os.path.join(ROOT, "eval.py")] + SIM6[:6] + ["400"] + SIM6[7:] + ["--out", str(out), "--workers", workers]
+    code, err = interrupt_when(argv, out.exists, tmp_path, wait=30)
     last = err.strip().splitlines()[-1]
     assert code == 130 and "Traceback" not in err and last.startswith("interrupted; ") and "--append" in last, err
     kept = len(lines(out))
