@@ -1092,4 +1092,5 @@ def main(argv=None):
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    from machinery.cli_guard import cli
+    sys.exit(cli(main, "sim.py"))
