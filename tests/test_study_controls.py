@@ -20,8 +20,8 @@ from test_train import FAST, INSTRUCTION, _episode
 
 
 def batch(target, corners, episode=0, hw=(64, 64)):
-    return dict(target_px=torch.tensor([target], dtype=torch.float32),
-                corners_px=torch.tensor([corners], dtype=torch.float32), episode_index=torch.tensor([episode]),
+    return dict(target_px=torch.tensor(np.asarray([target], np.float32)),
+                corners_px=torch.tensor(np.asarray([corners], np.float32)), episode_index=torch.tensor([episode]),
                 annotation_hw=hw, proprio=torch.zeros(1, 20))
 
 
