@@ -46,6 +46,7 @@ import numpy as np
 
 from machinery.calibration import (DEFAULT_CALIBRATION, MOTOR_IDS, CalibrationError, joints_to_raw, raw_to_deg,
                                    raw_to_joints, stack_calibration)
+from machinery.fast_kinematics import FastChain
 from machinery.feetech import BusError, FeetechBus          # FeetechBus: also robot.FeetechBus, the documented name
 from machinery.so101_arm import SO101, SafetyStop
 from machinery.so101_cli import arm_command
@@ -147,35 +148,11 @@ def jacobian(q, rot_weight=1.0):
     return np.concatenate([J_v.T, rot_weight * z.T])                 # (6, 5), column i = [J_v ; w J_w]
 
 
-# ---- the fast form, equal to the plain one (tests/test_robot.py holds them equal on 200 random poses) -------------
-# The IK solver below runs FK and the Jacobian a few times per control tick on one q, where numpy's per-call cost
-# dominates: with the plain form a warm-started IK tick takes ~1.6x as long. The same chain, R_z folded into the
-# origins, and the cross products as one einsum:
-# origin_i R_z(q) = cos(q) A_i + sin(q) B_i + C_i: R_z mixes only the first two columns of origin_i (column 0 ->
-# c col0 + s col1, column 1 -> c col1 - s col0), so the joint's z axis and origin stay where origin_i puts them.
-_A, _B, _C = np.zeros((3, 5, 4, 4))
-_A[..., :2] = _ORIGINS[..., :2]
-_B[..., 0] = _ORIGINS[..., 1]
-_B[..., 1] = -_ORIGINS[..., 0]
-_C[..., 2:] = _ORIGINS[..., 2:]
-_LEVI_CIVITA = np.zeros((3, 3, 3))                                   # (a x b)_i = eps_ijk a_j b_k
-_LEVI_CIVITA[[0, 1, 2], [1, 2, 0], [2, 0, 1]] = 1.0                  # even permutations of (0, 1, 2)
-_LEVI_CIVITA[[0, 2, 1], [2, 1, 0], [1, 0, 2]] = -1.0                 # odd ones
-
-
-def fk_chain(q):
-    """The fast form of joint_frames: q (N, 5) or (5,) -> T_ee (N, 4, 4), joint axes z (N, 5, 3), joint origins
-    o (N, 5, 3) in base_link (no N for one q)."""
-    F = np.cos(q)[..., None, None] * _A + np.sin(q)[..., None, None] * _B + _C  # (..., 5, 4, 4) origin_i R_z(q_i)
-    Fj = F if q.ndim == 1 else F.swapaxes(0, 1)                      # (5, N, 4, 4) view: joint axis first
-    for i in range(1, 5):                                             # in place, joint frames T_i
-        Fj[i] = Fj[i - 1] @ Fj[i]
-    return Fj[4] @ _ORIGIN_EE, F[..., :3, 2], F[..., :3, 3]
-
-
-def _fast_jacobian(z, d, w):
-    """The fast form of jacobian(q, w) from fk_chain's axes z (5, 3) and d = p_ee - o (5, 3) -> (6, 5)."""
-    return np.concatenate([np.einsum("ijk,nj,nk->in", _LEVI_CIVITA, z, d), w * z.T])
+# ---- the fast form, equal to the plain one (tests/test_robot.py and tests/test_ik_speed.py, 200 random poses) ------
+# IK evaluates one q a few times per control tick, where numpy's per-call cost (~1 us a call) dwarfs a 5-joint
+# chain: machinery/fast_kinematics.py writes the same products on plain floats (and a batched numpy form fk_chain).
+_FAST = FastChain(_ORIGINS, _ORIGIN_EE)
+fk_chain, _fast_jacobian = _FAST.fk_chain, _FAST.jacobian                # (N, 5) -> T_ee, axes z, origins o; J
 
 
 # === 2. Poses: rot6d and ee6d (docs/conventions.md "Actions") ========================================================
@@ -233,8 +210,8 @@ def make_pose(xyz, R=None):
 # === 3. Numeric IK: Levenberg-Marquardt (damped least squares) on the geometric Jacobian ===========================
 
 def _log_so3(R):
-    """Rotation matrix (3, 3) -> (rotation vector (3,), angle in rad): the log map, robust near 0 and near pi."""
-    (a, b, c), (d, e, f), (g, h, i) = R.tolist()
+    """Rotation matrix (3 rows of 3) -> (rotation vector (3,), angle in rad): the log map, robust near 0 and near pi."""
+    (a, b, c), (d, e, f), (g, h, i) = R
     ang = math.acos(max(-1.0, min(1.0, (a + e + i - 1.0) / 2.0)))
     s = math.sin(ang)
     if s > 1e-7:
@@ -242,7 +219,7 @@ def _log_so3(R):
     elif ang < 1.0:
         k = 0.5 + ang * ang / 12.0                                   # ang / (2 sin ang) for small angles
     else:                                                            # near pi: (R + I) / 2 = axis axis^T
-        B = (R + np.eye(3)) / 2.0
+        B = (np.asarray(R) + np.eye(3)) / 2.0
         j = int(np.argmax(np.diag(B)))
         return (ang * B[:, j] / math.sqrt(max(B[j, j], 1e-300))).tolist(), ang
     return [(h - f) * k, (c - g) * k, (d - b) * k], ang
@@ -250,46 +227,42 @@ def _log_so3(R):
 
 def _lm(q, p_t, R_t, w, pos_tol, rot_tol, max_iters, lo, hi):
     """Levenberg-Marquardt from one seed q (5,) toward the pose (p_t, R_t) -> (q, pos_err_m, rot_err_rad, iters).
-    Residual e = [p* - p ; w log(R* R^T)] (6,); the geometric Jacobian (jacobian(), in its fast form) from the joint
-    axes z_n and origins o_n: column n = [z_n x (p - o_n) ; w z_n]; step (J^T J + lam I) dq = J^T e, clipped to
-    the joint limits; a step that does not lower |e|^2 is rejected and lam grows (classic LM; the damping makes it
-    DLS). Stops well inside the tolerance (a tenth: the answer does not sit at its edge; quadratic convergence makes
-    that about one step more), or when no decrease is possible (a limit, an infeasible orientation, an unreachable
-    target)."""
-    box = list(zip(lo.tolist(), hi.tolist()))                        # the limits as floats, for the check below
+    Residual e = [p* - p ; w log(R* R^T)] (6,); the geometric Jacobian (jacobian()) from the joint axes z_n and
+    origins o_n: column n = [z_n x (p - o_n) ; w z_n]; step (J^T J + lam I) dq = J^T e, clipped to the joint limits
+    (both in their fast form on plain floats, machinery/fast_kinematics.py); a step that does not lower |e|^2 is
+    rejected and lam grows (classic LM; the damping makes it DLS). Stops well inside the tolerance (a tenth: the
+    answer does not sit at its edge; quadratic convergence makes that about one step more), or when no decrease is
+    possible (a limit, an infeasible orientation, an unreachable target)."""
+    p_t, goal, lo, hi = p_t.tolist(), _FAST.goal(R_t.tolist()), lo.tolist(), hi.tolist()
 
-    def residual(q):                                                 # -> e, |e|^2, |p* - p|, angle, axes, p - o_n
-        T, z, o = fk_chain(q)                                        # (4, 4), axes (5, 3), origins (5, 3)
-        r, ang = _log_so3(R_t.dot(T[:3, :3].T))                     # rotation still to go
-        ex, ey, ez = (p_t - T[:3, 3]).tolist()
-        e = np.array([ex, ey, ez, w * r[0], w * r[1], w * r[2]])    # (6,) [p* - p ; w log(R* R^T)], |w r| = w ang
-        return e, ex * ex + ey * ey + ez * ez + (w * ang) ** 2, math.hypot(ex, ey, ez), ang, z, T[:3, 3] - o
+    def residual(q):                                                 # -> e, |e|^2, |p* - p|, angle, (z, o, p)
+        p, X, z, o = _FAST.frames(q, goal)                           # p_ee, X = R* R_ee^T, axes z_n, origins o_n
+        r, ang = _log_so3(X)                                         # rotation still to go
+        ex, ey, ez = p_t[0] - p[0], p_t[1] - p[1], p_t[2] - p[2]
+        e = (ex, ey, ez, w * r[0], w * r[1], w * r[2])               # [p* - p ; w log(R* R^T)], |w r| = w ang
+        return e, ex * ex + ey * ey + ez * ez + (w * ang) ** 2, math.hypot(ex, ey, ez), ang, (z, o, p)
 
-    q = np.minimum(np.maximum(q, lo), hi)
-    e, E, pe, ang, z, d = residual(q)
+    def frozen(g):      # a joint resting on a limit whose descent direction (g = J^T e) points outward is frozen
+        return [(v <= a and gv < 0) or (v >= b and gv > 0) for v, a, b, gv in zip(q, lo, hi, g)]
+
+    q = [a if v < a else b if v > b else v for v, a, b in zip(q.tolist(), lo, hi)]   # clipped to the limits
+    e, E, pe, ang, zop = residual(q)
     lam = 1e-4                                                       # LM damping
     it = 0
     while (pe >= 0.1 * pos_tol or ang >= 0.1 * rot_tol) and it < max_iters:
         it += 1
-        J = _fast_jacobian(z, d, w)                                  # (6, 5), columns as above
-        g = e.dot(J)                                                 # J^T e (5,)
-        # a joint resting on a limit whose descent direction points outward is frozen (its column zeroed), so the
-        # others still move instead of the whole step being distorted by clipping
-        if any(v <= a or v >= b for v, (a, b) in zip(q.tolist(), box)):     # (plain floats: cheaper here)
-            free = ~(((q <= lo) & (g < 0)) | ((q >= hi) & (g > 0)))
-            J *= free
-            g *= free
-        H = J.T.dot(J)
-        H.flat[::6] += lam                                           # J^T J + lam I
-        dq = np.linalg.solve(H, g)                                   # (5,)
-        q_new = np.minimum(np.maximum(q + dq, lo), hi)
-        at_new = residual(q_new)                                     # e, |e|^2, |p* - p|, angle, axes, p - o_n
+        # (J^T J + lam I) dq = J^T e; a frozen joint's column is dropped, so the others still move instead of the
+        # whole step being distorted by clipping
+        at_limit = any(v <= a or v >= b for v, a, b in zip(q, lo, hi))
+        dq = _FAST.lm_step(*zop, e, w, lam, frozen if at_limit else None)
+        q_new = [a if v + d < a else b if v + d > b else v + d for v, d, a, b in zip(q, dq, lo, hi)]  # clipped
+        at_new = residual(q_new)                                     # e, |e|^2, |p* - p|, angle, (z, o, p)
         E_new = at_new[1]
         if E_new < E:
             # no real decrease left: 1e-7 rad is far below one servo step (1.5e-3 rad), 1e-10 relative is noise
-            stalled = E_new > (1.0 - 1e-10) * E or max(map(abs, dq.tolist())) < 1e-7
+            stalled = E_new > (1.0 - 1e-10) * E or max(map(abs, dq)) < 1e-7
             q = q_new                                                # accept the step, relax the damping
-            e, E, pe, ang, z, d = at_new
+            e, E, pe, ang, zop = at_new
             lam = max(lam * 0.3, 1e-9)
             if stalled:
                 break
@@ -297,7 +270,7 @@ def _lm(q, p_t, R_t, w, pos_tol, rot_tol, max_iters, lo, hi):
             lam *= 5.0
             if lam > 1e6:
                 break
-    return q, pe, ang, it
+    return np.array(q), pe, ang, it
 
 
 # No pose lies farther from the shoulder_pan origin than the links' lengths added up (URDF origins, EE offset).
