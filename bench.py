@@ -14,7 +14,8 @@ Sections (name: what is timed -- the same-run baseline its ratio is against):
               memory (VmHWM, reset through /proc/self/clear_refs) -- the weights' own bytes
     infer     one action chunk, B = 1 (VLM once + 10 transformer passes) -- a VLM pass and a transformer pass timed
               alone; the 4 s a 30-action chunk lasts at 7.5 Hz (thesis §7.2); peak resident memory as above
-    ik        robot.ik per control tick warm-started along a smooth path -- the same targets from a cold seed
+    ik        robot.ik per control tick warm-started along a smooth path -- the same targets from a cold seed;
+              placo (if installed) to robot.ik's own stopping rule, and ikpy (if installed), on the same path
     control   Controller.tick over EmulatedSO101 (SYNC_READ + IK + SYNC_WRITE) -- its parts alone; the 30 fps budget
     render    sim.World.observe() frames/s at 128x128 and 224x224 -- 128x128
     datagen   toy dataset generation (data.py generate) seconds per episode -- one expert rollout, nothing written
@@ -31,6 +32,7 @@ import statistics
 import sys
 import tempfile
 import time
+import warnings
 from dataclasses import asdict, dataclass, field
 
 import numpy as np
@@ -320,7 +322,59 @@ def bench_ik(cfg, table, log):
     log(f"ik: warm {tw * 1e3:.2f} ms ({conv_w:.3f}), cold {tc * 1e3:.2f} ms ({conv_c:.3f}), random {tr * 1e3:.2f} ms "
         f"({conv_r:.3f})")
     return dict(warm_s=tw, cold_s=tc, warm_converged=conv_w, cold_converged=conv_c, warm_iters=it_w, cold_iters=it_c,
-                random_s=tr, random_converged=conv_r, ikpy=bench_ikpy(targets, tw, table))
+                random_s=tr, random_converged=conv_r, placo=bench_placo(targets, table),
+                ikpy=bench_ikpy(targets, tw, table))
+
+
+def bench_placo(targets, table, rounds=3):
+    """placo (optional, pip install placo; LeRobot's IK backend) on the same warm-started path behind robot.ik's
+    interface: the seed written and the joints read back every target, solve(True) + update_kinematics repeated
+    until robot.ik's own stop (a tenth of its tolerances: 0.05 mm and 1e-3 rad). Blocks of both alternate (rounds
+    pairs); the ratio is the median over pairs of robot.ik's block median / placo's. Not installed -> one row."""
+    urdf = os.path.join(os.path.dirname(os.path.abspath(__file__)), "assets", "so101", "so101_new_calib_nomesh.urdf")
+    try:
+        with warnings.catch_warnings():                              # its hppfcl -> coal rename notice
+            warnings.simplefilter("ignore", DeprecationWarning)
+            import placo
+    except ImportError:
+        table.add("ik", "placo on the same path", None, "", note="placo not installed")
+        return None
+    arm = placo.RobotWrapper(urdf, placo.Flags.ignore_collisions)
+    solver = placo.KinematicsSolver(arm)
+    solver.mask_fbase(True)
+    task = solver.add_frame_task("gripper_frame_link", np.eye(4))
+    task.configure("gripper_frame_link", "soft", 1.0, 0.1)                # robot.ik's rot_weight 0.1 m/rad
+    pos, ori = task.position(), task.orientation()
+
+    def placo_block():
+        q, ts, ok, steps = robot.REST_Q.copy(), [], 0, 0
+        for T in targets:
+            t0 = time.perf_counter()
+            for name, v in zip(robot.JOINT_NAMES, q.tolist()):
+                arm.set_joint(name, v)
+            arm.update_kinematics()
+            task.T_world_frame = T
+            for it in range(100):
+                pos.update(), ori.update()
+                if pos.error_norm() < 5e-5 and ori.error_norm() < 1e-3:
+                    break
+                solver.solve(True)
+                arm.update_kinematics()
+            q = np.array([arm.get_joint(name) for name in robot.JOINT_NAMES])
+            ts.append(time.perf_counter() - t0)
+            Tq = robot.fk(q)
+            ok += np.linalg.norm(Tq[:3, 3] - T[:3, 3]) < 5e-4
+            steps += it
+        return statistics.median(ts), ok / len(targets), steps / len(targets)
+
+    pairs = [(solve_ik(targets, True), placo_block()) for _ in range(rounds)]
+    ratio = statistics.median(a[0] / b[0] for a, b in pairs)
+    ours, t = (statistics.median(p[k][0] for p in pairs) for k in (0, 1))
+    conv, steps = pairs[-1][1][1:]
+    table.add("ik", "warm-started tick beside placo", ours * 1e3, "ms", ratio,
+              "placo, same path, robot.ik's interface and stop", note=f"median of {rounds} alternating pairs; placo "
+              f"{t * 1e3:.3f} ms, converged {conv:.2f}, {steps:.2f} steps")
+    return dict(tick_s=t, ours_tick_s=ours, ratio_ours_over_placo=ratio, converged=conv, steps=steps)
 
 
 def bench_ikpy(targets, t_ours, table):
@@ -434,7 +488,7 @@ def headline(res):
              gib(v["peak_rss_bytes"])) for k, v in res.items() if k.startswith("infer_")]
     ik, ctl = res.get("ik") or {}, res.get("control") or {}
     if "warm_s" in ik:
-        out.append(("IK per target (warm-started 30 fps path)", f"{ik['warm_s'] * 1e3:.2f} ms",
+        out.append(("IK per target (warm-started 30 fps path)", f"{ik['warm_s'] * 1e3:.3f} ms",
                     f"converged {ik['warm_converged']:.0%}, {ik['warm_iters']:.1f} iterations"))
     if "tick_s" in ctl:
         out.append(("control tick over the emulated bus", f"{1 / ctl['tick_s']:.0f} ticks/s",

@@ -225,15 +225,16 @@ def _log_so3(R):
     return [(h - f) * k, (c - g) * k, (d - b) * k], ang
 
 
-def _lm(q, p_t, R_t, w, pos_tol, rot_tol, max_iters, lo, hi):
-    """Levenberg-Marquardt from one seed q (5,) toward the pose (p_t, R_t) -> (q, pos_err_m, rot_err_rad, iters).
+def _lm(q, T, w, pos_tol, rot_tol, max_iters, lo, hi):
+    """Levenberg-Marquardt from one seed q (5,) toward the pose T (4 rows; p* its translation, R* its rotation), in
+    the limits lo, hi (5 floats each) -> (q, pos_err_m, rot_err_rad, iters).
     Residual e = [p* - p ; w log(R* R^T)] (6,); the geometric Jacobian (jacobian()) from the joint axes z_n and
     origins o_n: column n = [z_n x (p - o_n) ; w z_n]; step (J^T J + lam I) dq = J^T e, clipped to the joint limits
     (both in their fast form on plain floats, machinery/fast_kinematics.py); a step that does not lower |e|^2 is
     rejected and lam grows (classic LM; the damping makes it DLS). Stops well inside the tolerance (a tenth: the
     answer does not sit at its edge; quadratic convergence makes that about one step more), or when no decrease is
     possible (a limit, an infeasible orientation, an unreachable target)."""
-    p_t, goal, lo, hi = p_t.tolist(), _FAST.goal(R_t.tolist()), lo.tolist(), hi.tolist()
+    p_t, goal = [row[3] for row in T[:3]], _FAST.goal([row[:3] for row in T[:3]])
 
     def residual(q):                                                 # -> e, |e|^2, |p* - p|, angle, (z, o, p)
         p, X, z, o = _FAST.frames(q, goal)                           # p_ee, X = R* R_ee^T, axes z_n, origins o_n
@@ -304,11 +305,12 @@ def ik(T_target, q_seed=None, rot_weight=0.1, pos_tol=5e-4, rot_tol=1e-3, max_it
     if rot_weight < 0:
         raise ValueError(f"rot_weight must be >= 0 (0 = position only), got {rot_weight}")
     q_seed = REST_Q if q_seed is None else np.asarray(q_seed, dtype=np.float64).reshape(5)
-    lo, hi = (JOINT_LIMITS_RAD if limits is None else np.asarray(limits, dtype=np.float64)).T
+    lo, hi = (JOINT_LIMITS_RAD if limits is None else np.asarray(limits, dtype=np.float64)).T.tolist()
     rtol = rot_tol / rot_weight if rot_weight > 0 else math.inf     # rotation tolerance in radians
+    T_rows = T_target.tolist()
 
     def solve(q0, iters=max_iters):
-        return _lm(q0, T_target[:3, 3], T_target[:3, :3], rot_weight, pos_tol, rtol, iters, lo, hi)
+        return _lm(q0, T_rows, rot_weight, pos_tol, rtol, iters, lo, hi)
 
     def cost(r):                                                     # weighted least-squares residual
         return r[1] ** 2 + (rot_weight * r[2]) ** 2

@@ -61,8 +61,8 @@ class FastChain:
         """The target rotation R* (3 rows of 3 floats) as frames() wants it: G = R* origin_ee^T (rotation parts),
         so that R* R_ee^T = G R_5^T (R_ee = R_5 origin_ee): computed once per target, not once per evaluation."""
         a00, a01, a02, a10, a11, a12, a20, a21, a22 = self._ee[:9]
-        return tuple((t0 * a00 + t1 * a01 + t2 * a02, t0 * a10 + t1 * a11 + t2 * a12, t0 * a20 + t1 * a21 + t2 * a22)
-                     for t0, t1, t2 in R_t)
+        return tuple([(t0 * a00 + t1 * a01 + t2 * a02, t0 * a10 + t1 * a11 + t2 * a12, t0 * a20 + t1 * a21 + t2 * a22)
+                      for t0, t1, t2 in R_t])
 
     def frames(self, q, goal):
         """q: 5 floats (rad), goal = goal(R*) -> (p, X, z, o): p the end effector's position (3 floats), X = R* R_ee^T
@@ -86,12 +86,12 @@ class FastChain:
     def _chain(self, q):
         """q: 5 floats -> (R_5 row by row (9 floats), p_ee (3), z (5 x 3), o (5 x 3))."""
         cos, sin = math.cos, math.sin
-        (r00, r01, r02, r10, r11, r12, r20, r21, r22, px, py, pz), *rest = self._joints   # T_0 = I: M = origin_1
+        r00, r01, r02, r10, r11, r12, r20, r21, r22, px, py, pz = self._joints[0]   # T_0 = I: M = origin_1
         c, s = cos(q[0]), sin(q[0])
         r00, r01, r10, r11, r20, r21 = c * r00 + s * r01, c * r01 - s * r00, c * r10 + s * r11, c * r11 - s * r10, \
             c * r20 + s * r21, c * r21 - s * r20
         z, o = [(r02, r12, r22)], [(px, py, pz)]
-        for qi, (a00, a01, a02, a10, a11, a12, a20, a21, a22, tx, ty, tz) in zip(q[1:], rest):
+        for qi, (a00, a01, a02, a10, a11, a12, a20, a21, a22, tx, ty, tz) in zip(q[1:], self._joints[1:]):
             px, py, pz = (px + r00 * tx + r01 * ty + r02 * tz, py + r10 * tx + r11 * ty + r12 * tz,
                           pz + r20 * tx + r21 * ty + r22 * tz)       # o_i = p + R t_i
             m00, m01 = r00 * a00 + r01 * a10 + r02 * a20, r00 * a01 + r01 * a11 + r02 * a21   # M = R origin_i
@@ -116,9 +116,10 @@ class FastChain:
         e (6 floats), lam > 0 -> dq (5 floats). frozen(g) -> 5 bools, if given, is asked with g = J^T e (5 floats),
         and the joints it flags have their columns dropped (dq_i = 0)."""
         ex, ey, ez, erx, ery, erz = e
+        px, py, pz = p
         cols = []
         for (zx, zy, zz), (ox, oy, oz) in zip(z, o):
-            dx, dy, dz = p[0] - ox, p[1] - oy, p[2] - oz
+            dx, dy, dz = px - ox, py - oy, pz - oz
             cols.append((zy * dz - zz * dy, zz * dx - zx * dz, zx * dy - zy * dx, w * zx, w * zy, w * zz))
         g = [a0 * ex + a1 * ey + a2 * ez + a3 * erx + a4 * ery + a5 * erz for a0, a1, a2, a3, a4, a5 in cols]
         if frozen is not None:

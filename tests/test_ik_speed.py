@@ -140,7 +140,7 @@ def test_ik_at_a_limit_and_from_cold_seeds_matches_the_textbook_solver():
     cases = [(fk(q), REST_Q) for q in Q] + [(fk(q), np.clip(q + 0.2, LO, HI)) for q in Q]
     cases.append((robot.make_pose([0.6, 0.0, 0.3]), REST_Q))        # out of reach: a least-squares fit
     for T, seed in cases:
-        q, pe, ang, it = robot._lm(seed, T[:3, 3], T[:3, :3], 0.1, 5e-4, 1e-2, 100, LO, HI)
+        q, pe, ang, it = robot._lm(seed, T.tolist(), 0.1, 5e-4, 1e-2, 100, LO.tolist(), HI.tolist())
         q_ref, pe_ref, ang_ref, it_ref = plain_lm(seed, T)
         assert it == it_ref
         np.testing.assert_allclose(q, q_ref, atol=1e-8, rtol=0)
