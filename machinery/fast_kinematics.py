@@ -34,8 +34,8 @@ class FastChain:
         # plain-float form: per joint its origin's rotation row by row (9) and translation (3)
         self._joints = tuple(tuple(O[:3, :3].ravel().tolist() + O[:3, 3].tolist()) for O in origins)
         self._ee = tuple(origin_ee[:3, :3].ravel().tolist() + origin_ee[:3, 3].tolist())
-        self._memo = None                          # (q, result) of the last frames() call: a warm-started solve
-        #                                            starts where the previous one ended
+        # (q, chain) of the last frames() call: a warm-started solve starts where the previous one ended
+        self._memo = None
 
     # ---- batched numpy form ------------------------------------------------------------------------------------
     def fk_chain(self, q):
