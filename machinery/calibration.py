@@ -74,6 +74,9 @@ def load_calibration(path):
             d = json.load(f)
     except (OSError, ValueError) as e:                              # also bad UTF-8 / JSON
         raise CalibrationError(f"cannot read calibration file {path!r}: {e}") from e
+    except RecursionError:                                          # nested deeper than any calibration file is
+        raise CalibrationError(f"cannot read calibration file {path!r}: JSON nested too deeply (a LeRobot "
+                               f"calibration is one object of six motors); the file is damaged") from None
     need = sorted(f.name for f in fields(MotorCalibration))
     for name, v in (d.items() if isinstance(d, dict) else [("the top level", d)]):
         if not isinstance(v, dict) or sorted(v) != need:

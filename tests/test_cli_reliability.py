@@ -265,3 +265,15 @@ def test_ik_says_a_non_finite_pose_is_not_finite():
 
 def test_ik_command_refuses_a_negative_rot_weight(capsys):
     assert "--rot-weight -1" in refused(capsys, robot.main, ["ik", "0.2", "0", "0.1", "--rot-weight", "-1"])
+
+
+def test_a_deeply_nested_calibration_file_is_one_line(tmp_path, capsys):
+    """A calibration JSON nested 100,000 deep used to end `robot.py read` in a RecursionError traceback."""
+    import robot
+    from conftest import refused
+    bad = tmp_path / "cal.json"
+    bad.write_text('{"a":' * 100_000 + "1" + "}" * 100_000)
+    from machinery.cli_guard import cli
+    err = refused(capsys, lambda: sys.exit(cli(robot.main, "robot.py",
+                                               ["read", "--port", "emulated", "--calibration", str(bad)])))
+    assert "nested too deeply" in err
