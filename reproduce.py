@@ -264,7 +264,11 @@ def _load(path):
 
 
 def _prepare_retry(stage):
-    """argv for a stage whose previous attempt was interrupted (no done-marker, output present)."""
+    """argv for a stage whose previous attempt was interrupted (no done-marker, output present). A checkpoint save
+    cut between its two renames is finished first, so the stage resumes instead of starting over."""
+    if stage.kind in ("train", "distill"):
+        from machinery.checkpoints import settle
+        settle(stage.out)
     files = os.listdir(stage.out) if os.path.isdir(stage.out) else []
     if stage.kind in ("train", "distill") and (any(f.startswith("train_state") for f in files)
                                                or "model.safetensors" in files):

@@ -383,3 +383,17 @@ def test_eval_and_init_finish_a_cut_save_first(toy, tmp_path):
     run(["--regime", "baseline", "--init", ck, "--data", toy, "--out", str(tmp_path / "next"), "--steps", "1",
          "--batch-size", "4"])
     assert load_checkpoint(ck)[1]["step"] == 3 and load_checkpoint(str(tmp_path / "next"))[1]["init"] == ck
+
+
+def test_reproduce_resumes_a_stage_whose_save_was_cut_between_its_renames(toy, tmp_path):
+    """reproduce.py's retry looked at the stage folder before anything settled it: killed between the two renames,
+    the folder was gone and the stage restarted without --resume (then train.py refused the settled run)."""
+    import reproduce
+    ck, one = str(tmp_path / "ck"), str(tmp_path / "one")
+    run(RUN + ["--data", toy, "--out", ck, "--steps", "1"])
+    shutil.copytree(ck, one)
+    run(RUN + ["--data", toy, "--out", ck, "--steps", "2", "--resume"])
+    _cut_between_renames(ck, one)
+    stage = reproduce.Stage("train/x", "train", ["python", "train.py", "--out", ck], ck, resume=["--resume"])
+    assert reproduce._prepare_retry(stage) == stage.cmd + ["--resume"]
+    assert load_checkpoint(ck)[1]["step"] == 2
