@@ -1057,6 +1057,9 @@ def main(argv=None):
                   f"simulated) -> {path}")
             print(json.dumps(rec))
         elif args.cmd == "score":
+            if args.jsonl:                               # the one output rule, before any episode runs
+                from machinery.files import check_output_path
+                check_output_path("--jsonl", args.jsonl)
             w, layouts, recs = World(args.task, seed=0), eval_layouts(args.task), []
             for ep in range(args.episodes):
                 w.reset(seed=ep)

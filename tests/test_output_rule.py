@@ -19,6 +19,7 @@ import shutil
 import signal
 import socket
 import stat
+import sys
 import tracemalloc
 
 import numpy as np
@@ -279,3 +280,15 @@ def test_output_check_reads_a_bounded_prefix_and_never_blocks_on_a_fifo(tmp_path
     line = json.dumps(TRIAL) + "\n"
     long_log.write_text(line * ((files.OWN_PREFIX // len(line)) + 1000))
     assert os.path.getsize(long_log) > files.OWN_PREFIX and cli.is_trial_log(str(long_log), ev.SPEC)
+
+
+def test_sim_score_jsonl_takes_no_special_file(tmp_path, capsys):
+    """`sim.py score --jsonl` appended through the atomic writer only; a FIFO there now gets one line before any
+    episode runs (no hang, nothing replaced)."""
+    import sim
+    from machinery.cli_guard import cli
+    fifo = tmp_path / "f"
+    os.mkfifo(fifo)
+    err = refused(capsys, lambda: sys.exit(cli(sim.main, "sim.py", ["score", "--task", "cloth-corner-box",
+                                                                      "--episodes", "1", "--jsonl", str(fifo)])))
+    assert "FIFO" in err and stat.S_ISFIFO(os.lstat(fifo).st_mode)
