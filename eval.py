@@ -324,7 +324,8 @@ def run_group(task, policy, plan, group, seed, rc, model):
         if rc.layouts == "sampled":                                            # the trial's own layout, recorded
             rec["layout"] = {k: list(v) if isinstance(v, tuple) else v for k, v in plan[i][1].items()}
         rec.update(seed=int(s), steps=int(w.t), seconds=round(w.t / w.control_hz, 3), replan=int(rc.replan),
-                   light=float(rc.light), colour_temp=float(rc.colour_temp), cam_jitter=float(rc.cam_jitter))
+                   light=float(rc.light), colour_temp=float(rc.colour_temp), cam_jitter=float(rc.cam_jitter),
+                   image_size=int(rc.image_size), time_limit=rc.time_limit, layouts=rc.layouts)
         ctl = getattr(w.arm, "ctl", None)                                      # sim.EmulatedArm's robot.Controller
         if ctl is not None:
             rec["ik_failures"] = int(ctl.stats["ik_failures"])

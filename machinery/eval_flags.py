@@ -40,8 +40,8 @@ def resume(args, log, plan):
     `log` (a TrialLog), which the rollout skips, so an interrupted run continued with the same command records each
     trial once. A recorded trial of this plan's model, task, config and trial number with another world seed
     (--seed; trial i's world is seed * 100003 + i, as eval.run_group seeds it) or another rollout setting
-    (--replan, --light, --colour-temp, --cam-jitter, --ckpt) belongs to another plan: refused in one line, before
-    any trial (a field the old record lacks is not compared)."""
+    (--replan, --light, --colour-temp, --cam-jitter, --time-limit, --layouts, --image-size, --ckpt) belongs to
+    another plan: refused in one line, before any trial (a field the old record lacks is not compared)."""
     done = set()
     for light, jitter, name, _ in sweep_points(args, model_name(args)):
         for i, (config, _, trial) in enumerate(plan):
@@ -50,7 +50,10 @@ def resume(args, log, plan):
             if old is None:
                 continue
             want = dict(seed=args.seed * 100003 + i, replan=args.replan, light=float(light),
-                        colour_temp=float(args.colour_temp), cam_jitter=float(jitter), **log.extra)
+                        colour_temp=float(args.colour_temp), cam_jitter=float(jitter), time_limit=args.time_limit,
+                        layouts=args.layouts, **log.extra)
+            if args.image_size is not None:                 # else the checkpoint's render size, known later
+                want["image_size"] = int(args.image_size)
             for f in (f for f in want if f in old and old[f] != want[f]):
                 why = (f"its world seed is {old[f]!r}, --seed {args.seed} gives {want[f]}" if f == "seed" else
                        f"its {f} is {old[f]!r}, this run's {want[f]!r}")

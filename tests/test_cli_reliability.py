@@ -92,6 +92,8 @@ def test_append_refuses_another_plans_log_in_one_line(tmp_path, capsys):
     assert "another plan" in (err := refused(capsys, ev.main, SIM6 + ["--out", log, "--append", "--seed", "1"]))
     assert "seed" in err
     assert "replan" in refused(capsys, ev.main, SIM6 + ["--out", log, "--append", "--replan", "10"])
+    assert "time_limit" in refused(capsys, ev.main, SIM6 + ["--out", log, "--append", "--time-limit", "5"])
+    assert "image_size" in refused(capsys, ev.main, SIM6 + ["--out", log, "--append", "--image-size", "96"])
     assert open(log, "rb").read() == before
     ev.main(SIM6 + ["--out", log, "--append", "--name", "other"])
     assert [json.loads(x)["model"] for x in lines(log)] == ["expert"] * 2 + ["other"] * 6
