@@ -61,6 +61,8 @@ def arm_command(cmd, port, calibration, usage_error):
     elif cmd == "calibrate":
         if not calibration:
             usage_error("calibrate needs --calibration FILE to write the result to")
+        from machinery.files import check_output_path
+        check_output_path("--calibration", calibration)             # before the arm is moved by hand, not after
         with arm:
             arm.handshake()
             save_calibration(arm.calibrate(), calibration)

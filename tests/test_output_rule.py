@@ -292,3 +292,15 @@ def test_sim_score_jsonl_takes_no_special_file(tmp_path, capsys):
     err = refused(capsys, lambda: sys.exit(cli(sim.main, "sim.py", ["score", "--task", "cloth-corner-box",
                                                                       "--episodes", "1", "--jsonl", str(fifo)])))
     assert "FIFO" in err and stat.S_ISFIFO(os.lstat(fifo).st_mode)
+
+
+def test_robot_calibrate_refuses_a_special_file_before_the_arm_moves(tmp_path, capsys):
+    """`robot.py calibrate --calibration PATH` checked PATH only when writing, after the operator had moved every
+    joint through its range; a FIFO or symlink there is now refused in one line before the bus is touched."""
+    import robot
+    from machinery.cli_guard import cli
+    link = tmp_path / "cal.json"
+    os.symlink(tmp_path / "elsewhere.json", link)
+    err = refused(capsys, lambda: sys.exit(cli(robot.main, "robot.py",
+                                               ["calibrate", "--port", "emulated", "--calibration", str(link)])))
+    assert "symbolic link" in err and os.path.islink(link)
