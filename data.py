@@ -1346,24 +1346,11 @@ def main(argv=None):
 
 
 def cli(argv=None):
-    """`python data.py ...`: main(), and the two ways a command is stopped from outside. Ctrl-C: one line, exit 130
-    (128 + SIGINT). A reader that went away (`python data.py info DIR | head -1`): no words, exit 141 (128 + SIGPIPE,
-    what a shell shows for git there). main() itself lets both through to a caller in the same process."""
-    argv = sys.argv[1:] if argv is None else list(argv)
-    try:
-        code = main(argv)
-        sys.stdout.flush()                  # a closed pipe shows here at the latest, while it can still be caught
-        return code
-    except KeyboardInterrupt:
-        resume = "; the finished episodes are kept, the same command resumes" if argv[:1] == ["generate"] else ""
-        print(f"interrupted{resume}", file=sys.stderr)
-        return 130
-    except BrokenPipeError:
-        try:                                # the interpreter's last flush at exit must not fail a second time
-            os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
-        except (OSError, ValueError):
-            pass
-        return 141
+    """`python data.py ...`: main() through the project's one command-line handler (machinery/cli_guard.py): Ctrl-C
+    one line, exit 130; a reader that went away (`python data.py info DIR | head -1`) no words, exit 141. main()
+    itself lets both through to a caller in the same process."""
+    from machinery.cli_guard import cli as guarded
+    return guarded(main, "data.py", argv)
 
 
 if __name__ == "__main__":

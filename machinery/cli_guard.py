@@ -25,7 +25,8 @@ KEPT = {  # (script, first argument or None) -> what a Ctrl-C leaves and how to 
                         "the rest",
     ("train.py", None): "the checkpoints already saved in --out are kept, --resume continues from the last",
     ("distill.py", None): "the checkpoints already saved in --out are kept, --resume continues from the last",
-    ("reproduce.py", None): "the finished stages are kept, the same command resumes"}
+    ("reproduce.py", None): "the finished stages are kept, the same command resumes",
+    ("data.py", "generate"): "the finished episodes are kept, the same command resumes"}
 
 
 def message(e):
