@@ -1224,7 +1224,7 @@ def show(root, out=None, n_episodes=4, n_frames=8, force=False):
 
 # === Command line ====================================================================================================
 
-def _positive(kind, lo):
+def _positive(kind, lo, hi=None):
     def parse(text):
         try:
             v = kind(text)
@@ -1232,8 +1232,13 @@ def _positive(kind, lo):
             raise argparse.ArgumentTypeError(f"{text!r} is not a number")
         if not v >= lo:
             raise argparse.ArgumentTypeError(f"{text} is below the minimum {lo}")
+        if hi is not None and v > hi:
+            raise argparse.ArgumentTypeError(f"{text} is above the maximum {hi:,}")
         return v
     return parse
+
+
+MAX_EPISODES = 100_000   # Table 1's largest task has 196 demonstrations; a typo's 1e12 would run for ever
 
 
 def generate_settings(a):
@@ -1267,7 +1272,8 @@ def run_generate(a):
 
 
 def main(argv=None):
-    ap = argparse.ArgumentParser(description="datasets: toy world, LeRobot v2.1/v3.0 folders, training batches")
+    from machinery.cli import OneLineParser                 # a bad flag: one line, exit code 2
+    ap = OneLineParser(prog="data.py", description="datasets: toy world, LeRobot v2.1/v3.0 folders, training batches")
     sub = ap.add_subparsers(dest="cmd", required=True)
     tol = dict(type=_positive(float, 1e-9), default=1e-4, help="timestamp tolerance (LeRobot default 1e-4 s)")
     p = sub.add_parser("generate", help="record toy-world expert demonstrations")
@@ -1276,7 +1282,8 @@ def main(argv=None):
     p.add_argument("--preset", default="tiny", choices=["tiny", "small", "full"],
                    help="tiny: recipe.py's episodes per task (the README's Results) at 64 px, small: 25%% of Table "
                    "1's at 128 px, full: 100%% at 224 px")
-    p.add_argument("--episodes", type=_positive(int, 1), default=None, help="exact episode count (overrides --scale)")
+    p.add_argument("--episodes", type=_positive(int, 1, MAX_EPISODES), default=None,
+                   help="exact episode count (overrides --scale; at most 100,000)")
     p.add_argument("--scale", type=_positive(float, 1e-6), default=None, help="fraction of Table 1's episode count")
     p.add_argument("--image-size", type=_positive(int, 16), default=None, help="render size in pixels (square)")
     p.add_argument("--seed", type=_positive(int, 0), default=0, help="base seed; episode i uses seed*100000+i")
@@ -1297,7 +1304,7 @@ def main(argv=None):
     p.add_argument("dir")
     p.add_argument("--out", default=None, help="PNG path (default DIR/contact_sheet.png; never a dataset file)")
     p.add_argument("--force", action="store_true", help="replace an --out that is not a PNG")
-    p.add_argument("--episodes", type=_positive(int, 1), default=4, help="how many episodes (rows)")
+    p.add_argument("--episodes", type=_positive(int, 1, MAX_EPISODES), default=4, help="how many episodes (rows)")
     p.add_argument("--frames", type=_positive(int, 1), default=8, help="frames per episode (columns)")
     p = sub.add_parser("batch", help="build one training batch and print its shapes")
     p.add_argument("dir")

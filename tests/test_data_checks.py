@@ -270,3 +270,11 @@ def test_closed_pipe_exits_quietly(argv):
     finally:
         os.close(w)
     assert (p.returncode, p.stderr) == (141, ""), p.stderr
+
+
+def test_generate_refuses_an_episode_count_beyond_its_bound(tmp_path, capsys):
+    """`data.py generate --episodes 1000000000000` ran (for ever) instead of being refused before any work."""
+    out = tmp_path / "d"
+    err = refused(capsys, cli, "generate", "--task", "cloth-corner-box", "--episodes", "1000000000000",
+                  "--out", str(out))
+    assert "above the maximum 100,000" in err and not out.exists()
