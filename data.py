@@ -760,7 +760,8 @@ def open_dataset(root, tolerance_s=1e-4):
     if os.path.exists(os.path.join(root, "meta", "info.json")):
         return LeRobotFolder(root, tolerance_s=tolerance_s)
     if not os.path.isdir(root):
-        raise DatasetError(f"{root} does not exist; pass a dataset folder (toy world or LeRobot)")
+        what = "is not a folder" if os.path.exists(root) else "does not exist"
+        raise DatasetError(f"{root} {what}; pass a dataset folder (toy world or LeRobot)")
     raise DatasetError(f"{root} is neither a toy dataset (index.json) nor a LeRobot dataset (meta/info.json)")
 
 

@@ -1027,7 +1027,8 @@ def _at_least(lo):
 
 
 def main(argv=None):
-    ap = argparse.ArgumentParser(description="Toy SO-101 world (thesis Sec. 7.1 tasks)")
+    from machinery.cli import OneLineParser                 # a bad flag: one line, exit code 2
+    ap = OneLineParser(prog="sim.py", description="Toy SO-101 world (thesis Sec. 7.1 tasks)")
     sub = ap.add_subparsers(dest="cmd", required=True)
     d = sub.add_parser("demo", help="run the scripted expert once and write a filmstrip PNG")
     d.add_argument("--task", default="pickplace-multicolor", choices=TASKS)

@@ -279,3 +279,17 @@ def test_a_deeply_nested_calibration_file_is_one_line(tmp_path, capsys):
     err = refused(capsys, lambda: sys.exit(cli(robot.main, "robot.py",
                                                ["read", "--port", "emulated", "--calibration", str(bad)])))
     assert "nested too deeply" in err
+
+
+def test_sim_and_data_refuse_bad_input_in_one_line(tmp_path, capsys):
+    """sim.py's parser printed its usage block on a bad choice (five lines); data.py called an existing non-folder
+    'does not exist'."""
+    import data
+    import sim
+    from conftest import refused
+    from machinery.cli_guard import cli
+    assert "invalid choice: 'nope'" in refused(capsys, lambda: sys.exit(cli(sim.main, "sim.py",
+                                                                          ["demo", "--task", "nope"])))
+    f = tmp_path / "file"
+    f.write_text("x")
+    assert f"{f} is not a folder" in refused(capsys, lambda: sys.exit(data.cli(["info", str(f)])))
