@@ -33,24 +33,9 @@ from machinery.hub import load_xvla
 from machinery.runs import read_metrics
 from machinery.safetensors_io import load_safetensors, save_safetensors
 from model import XVLA, XVLAConfig
+from test_train import INSTRUCTION, _episode          # the same toy episodes as tests/test_train.py
 
-INSTRUCTION = "Pick up a visible corner of the cloth and fold it over to the opposite side"
 HOST = socket.gethostname()
-
-
-def _episode(n, seed, H=64, W=64):
-    rng = np.random.default_rng(seed)
-    ee = np.zeros((n, 20), np.float32)
-    ee[:, :3] = np.linspace([0.2, -0.1, 0.05], [0.25, 0.1, 0.15], n) + rng.normal(0, 0.005, (n, 3))
-    ee[:, 3:9] = [1, 0, 0, 1, 0, 0]
-    ee[:, 9] = np.arange(n) >= n // 2
-    joints = np.cumsum(rng.normal(0, 2, (n, 6)), 0).astype(np.float32)
-    img = rng.integers(0, 256, (n, H, W, 3), dtype=np.uint8)
-    return {"observation.state": joints, "action": np.roll(joints, -1, 0), "observation.ee6d": ee,
-            "action.ee6d": np.roll(ee, -1, 0), "observation.images.front": img,
-            "observation.images.wrist": np.ascontiguousarray(img[:, ::-1]),
-            "annotations.corners_px": rng.uniform(2, 60, (n, 4, 2)).astype(np.float32),
-            "annotations.segmentation": rng.integers(0, 7, (n, H, W)).astype(np.uint8)}
 
 
 @pytest.fixture(scope="module")
