@@ -178,23 +178,19 @@ def layout_design_effect(recs, stage):
         sizes += [len(g) for g in groups]
         extreme += sum(g.mean() in (0.0, 1.0) for g in groups)
         total += len(groups)
-    if sizes and dfw == 0:                          # one trial per layout (sampled layouts): no clustering at all
-        per_cell = float(np.mean([sum(len(g) for g in c.values()) for c in cells.values()]))
-        return dict(stage=stage, layouts=len({k for c in cells.values() for k in c}), trials_per_layout=1.0,
-                    icc=None, design_effect=1.0, trials_per_cell=per_cell, effective_trials_per_cell=per_cell,
-                    extreme_cells=extreme, cells=total)
     if not sizes:
         return None
-    m = float(np.mean(sizes))
-    between, within = msb / dfb, msw / dfw
-    icc = (between - within) / (between + (m - 1) * within) if between + (m - 1) * within > 0 else 0.0
-    icc = max(icc, 0.0)
+    m, icc, deff = 1.0, None, 1.0                   # one trial per layout (sampled layouts): no clustering at all
+    if dfw > 0:
+        m = float(np.mean(sizes))
+        between, within = msb / dfb, msw / dfw
+        icc = (between - within) / (between + (m - 1) * within) if between + (m - 1) * within > 0 else 0.0
+        icc = max(icc, 0.0)
+        deff = 1.0 + (m - 1.0) * icc
     per_cell = float(np.mean([sum(len(g) for g in c.values()) for c in cells.values()]))
-    deff = 1.0 + (m - 1.0) * icc
     return dict(stage=stage, layouts=len({k for c in cells.values() for k in c}), trials_per_layout=m, icc=icc,
                 design_effect=deff, trials_per_cell=per_cell, effective_trials_per_cell=per_cell / deff,
                 extreme_cells=extreme, cells=total)
-
 
 def percentile_ci(x):
     """95% percentile interval of bootstrap replicates (reps, k) per column; None where no replicate is defined
