@@ -76,5 +76,5 @@ TASKS = {
 # 0.55: ~7 independent outcomes). lambda_guide: the thesis gives none; at 1 the guide term is ~0.1 % of the
 # stage-2 loss, so implicit is also run at 10 and 100. Multicolour continuations: 800 steps = 20 % of its 4000-step
 # baseline, the thesis's 3K on 15K share (the main job keeps 100 for its time budget).
-STUDY = dict(seeds=(0, 1, 2, 3, 4, 5), multicolour_seeds=(0, 1, 2), trials=100, layouts="sampled",
+STUDY = dict(seeds=(0, 1, 2, 3, 4, 5), multicolour_seeds=3, trials=100, layouts="sampled",
              lambdas=(10.0, 100.0), multicolour_continuation_steps=800)

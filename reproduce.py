@@ -540,8 +540,8 @@ def build_study_plan(cfg, out, seeds=STUDY_SEEDS, multicolour=False, eval_seed=0
         cfg.steps, **{f"{k}/pickplace-multicolor": mc_steps for k in ("control", "implicit")}))
     plan, models = [], []
     for s in seeds:
-        tasks = ("cloth-corner-box",) + (("pickplace-multicolor",) if multicolour and (
-            s in recipe.STUDY["multicolour_seeds"] or len(seeds) <= len(recipe.STUDY["multicolour_seeds"])) else ())
+        first = seeds[:recipe.STUDY["multicolour_seeds"]]                   # the multicolour lineage on these
+        tasks = ("cloth-corner-box",) + (("pickplace-multicolor",) if multicolour and s in first else ())
         sub, m = build_plan(cfg, os.path.join(out, f"seed-{s}"), tasks, xvla_base, tokenizer, seed=s,
                             eval_seed=eval_seed, study=True)
         plan += [replace(st, name=f"seed-{s}/{st.name}", meta=dict(st.meta, train_seed=s)) for st in sub
