@@ -207,6 +207,8 @@ class CheckpointPolicy:
         self.max_len = int(data.get("max_len", 50))
         self.use_wrist = data.get("wrist_camera", "wrist") is not None
         self.tokenizer = make_tokenizer(self.cfg, ckpt)
+        from machinery.study_controls import CONTROLS, control_inputs
+        self.control_inputs = control_inputs if self.policy.guide_source in CONTROLS else None
         self.name = os.path.basename(os.path.normpath(ckpt))
         self.gen = torch.Generator().manual_seed(seed)                        # flow-matching noise, reproducible
         # render the toy world at the training data's size (then resized to S exactly as in training)
@@ -236,9 +238,8 @@ class CheckpointPolicy:
     def act(self, worlds, observations):
         eps = self.torch.randn(len(observations), self.cfg.chunk, self.cfg.action_dim, generator=self.gen)
         batch = self.batch(observations)
-        from machinery.study_controls import CONTROLS, control_inputs
-        if self.policy.guide_source in CONTROLS:           # the study's controls read the world's annotations
-            batch.update(control_inputs(worlds, observations, self.device))
+        if self.control_inputs is not None:                # the study's controls read the world's annotations
+            batch.update(self.control_inputs(worlds, observations, self.device))
         a = self.policy.generate_actions(batch, eps=eps.to(self.device))   # (B, C, 20)
         return a.float().cpu().numpy()
 
