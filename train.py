@@ -80,6 +80,7 @@ class TrainConfig:
     warmup: int = 1000            # linear warmup steps (LeRobot X-VLA default, facts X7.6)
     decay_steps: int = 0          # cosine horizon; 0 = steps (the task baseline decays over 30K, stops at 15K, §7.2)
     vlm_lr_mult: float = 0.1      # X-VLA / LeRobot: VLM at 0.1x lr (facts X7.6)
+    fusion_lr_mult: float = 1.0   # the NEW fusion parameters (P_g, E_pos^g, gates) at this x lr (ours; thesis silent)
     betas: tuple = (0.9, 0.99)    # LeRobot XVLAAdamW (facts X7.6); official X-VLA uses (0.9, 0.95)
     weight_decay: float = 0.0     # LeRobot XVLAAdamW
     grad_clip: float = 10.0       # LeRobot XVLAAdamW (official X-VLA: 1.0)
@@ -166,10 +167,13 @@ def total_loss(out, row, lambda_guide, lambdas=None):
 
 
 def make_optimizer(policy, tcfg):
-    """AdamW, two groups: the VLM at vlm_lr_mult x lr, everything else at lr (facts X7.6)."""
-    named = [(n.startswith("xvla.vlm."), p) for n, p in policy.named_parameters() if p.requires_grad]
+    """AdamW, up to three groups: the VLM at vlm_lr_mult x lr (facts X7.6), the fusion module at fusion_lr_mult x lr
+    (it starts from scratch inside a trained model, so a continuation's small lr barely moves it), the rest at lr."""
+    part = lambda n: 2 if n.startswith("xvla.vlm.") else 1 if n.startswith("fusion.") else 0
+    named = [(part(n), p) for n, p in policy.named_parameters() if p.requires_grad]
     groups = [dict(params=ps, base_lr=tcfg.lr * m, lr=tcfg.lr * m) for ps, m in
-              (([p for vlm, p in named if not vlm], 1.0), ([p for vlm, p in named if vlm], tcfg.vlm_lr_mult)) if ps]
+              (([p for k, p in named if k == i], m) for i, m in enumerate((1.0, tcfg.fusion_lr_mult, tcfg.vlm_lr_mult)))
+              if ps]
     kw = dict(lr=tcfg.lr, betas=tuple(tcfg.betas), weight_decay=tcfg.weight_decay)
     try:                            # one fused kernel per group; torch < 2.4 has it on CUDA only: then the foreach form
         return torch.optim.AdamW(groups, fused=True, **kw)
@@ -445,6 +449,7 @@ def parse_args(argv=None):
                            ("grad-accum", int, "micro-steps per step"), ("lr", float, "peak lr"), ("lr-min", float,
                            "cosine end lr"), ("warmup", int, "linear warmup steps"), ("decay-steps", int, "cosine "
                            "horizon (0 = steps)"), ("vlm-lr-mult", float, "VLM lr multiplier (X-VLA: 0.1)"),
+                           ("fusion-lr-mult", float, "lr multiplier of the new fusion module"),
                            ("grad-clip", float, "grad-norm clip (10)"), ("weight-decay", float, "AdamW weight decay"),
                            ("lambda-guide", float, "L_guide weight (Eq. 39-40)"), ("log-every", int, "log interval"),
                            ("val-every", int, "validation interval"), ("save-every", int, "checkpoint interval"),

@@ -8,6 +8,7 @@ differ), an uninterrupted run (for resume), a single-process run on the same glo
 model.py XVLA loaded from an implicit checkpoint (the action interface), the files' bytes before a refused command,
 and the §7.2 numbers. Bare "§x.y" are thesis sections; "facts X3" is a section of docs/facts.md.
 """
+import dataclasses
 import math
 import os
 import shutil
@@ -503,6 +504,22 @@ def test_optimizer_puts_the_vlm_at_a_tenth_of_the_lr():
     rest, vlm = opt.param_groups
     assert (rest["lr"], vlm["lr"]) == (1e-4, 1e-4 * 0.1)                      # facts X7.6
     assert sum(p.numel() for p in vlm["params"]) == sum(p.numel() for p in policy.xvla.vlm.parameters())
+
+
+def test_optimizer_gives_the_new_fusion_module_its_own_lr():
+    """--fusion-lr-mult: P_g, E_pos^g and the gates (the parameters the explicit stage adds) at mult x lr, the rest
+    of what trains at lr (the VLM is frozen in this stage, so it has no group)."""
+    policy, _ = pol.build_policy(None, decoders="new", fusion_mode="concat-gated",
+                              parts=("transformer", "decoder", "fusion"))
+    fusion = sum(p.numel() for p in policy.fusion.parameters())
+    tc = dataclasses.replace(train.train_preset("thesis", "explicit/fusion"), fusion_lr_mult=20.0)
+    rest, fus = train.make_optimizer(policy, tc).param_groups
+    assert (rest["lr"], fus["lr"]) == (5e-5, 5e-5 * 20)
+    assert sum(p.numel() for p in fus["params"]) == fusion > 0
+    assert sum(p.numel() for p in rest["params"]) == sum(p.numel() for n, p in policy.named_parameters()
+                                                         if p.requires_grad and not n.startswith("fusion."))
+    same = train.make_optimizer(policy, train.train_preset("thesis", "explicit/fusion")).param_groups
+    assert [g["lr"] for g in same] == [5e-5, 5e-5]                            # default: the thesis's one lr
 
 
 def test_early_frame_oversampling_reaches_only_the_training_split(toy, tmp_path):
