@@ -192,7 +192,7 @@ class CheckpointPolicy:
     actions by policy.Policy.generate_actions (X-VLA's 10 steps, guided if the checkpoint has a fusion module)."""
     needs_obs = True
 
-    def __init__(self, ckpt, device="cpu", seed=0):
+    def __init__(self, ckpt, device="cpu", seed=0, steer=False):
         import torch
         from policy import load_policy, make_tokenizer
         self.torch, self.device = torch, torch.device(device)
@@ -209,6 +209,13 @@ class CheckpointPolicy:
         self.tokenizer = make_tokenizer(self.cfg, ckpt)
         from machinery.study_controls import CONTROLS, control_inputs
         self.control_inputs = control_inputs if self.policy.guide_source in CONTROLS else None
+        if steer:                                          # the manipulation check: G toward another corner
+            if self.policy.guide_source != "oracle-target":
+                has = repr(self.policy.guide_source) if self.policy.fusion is not None else "no guidance"
+                raise ValueError(f"--steer needs a positive-control checkpoint (guide source oracle-target); "
+                                 f"{ckpt} injects {has}")
+            self.policy.guide_source = "oracle-other-corner"
+        self.steered = bool(steer)
         self.name = os.path.basename(os.path.normpath(ckpt))
         self.gen = torch.Generator().manual_seed(seed)                        # flow-matching noise, reproducible
         # render the toy world at the training data's size (then resized to S exactly as in training)
@@ -249,7 +256,8 @@ def make_policy(args):
         import torch
         torch.set_num_threads(args.threads)        # tiny models: 1 thread is ~20x faster than 2 on a busy 2-core box
     stand_in = {"expert": ExpertPolicy, "rest": RestPolicy}.get(args.policy)
-    return stand_in() if stand_in else refusing("eval.py", CheckpointPolicy, args.ckpt, args.device, args.seed)
+    return stand_in() if stand_in else refusing("eval.py", CheckpointPolicy, args.ckpt, args.device, args.seed,
+                                                getattr(args, "steer", False))
 
 
 # ----------------------------------------------------------------------------------------------------------
@@ -327,6 +335,8 @@ def run_group(task, policy, plan, group, seed, rc, model):
         rec.update(seed=int(s), steps=int(w.t), seconds=round(w.t / w.control_hz, 3), replan=int(rc.replan),
                    light=float(rc.light), colour_temp=float(rc.colour_temp), cam_jitter=float(rc.cam_jitter),
                    image_size=int(rc.image_size), time_limit=rc.time_limit, layouts=rc.layouts)
+        if getattr(policy, "steered", False):
+            rec["steer"] = "oracle-other-corner"                               # G was pointed away from the target
         ctl = getattr(w.arm, "ctl", None)                                      # sim.EmulatedArm's robot.Controller
         if ctl is not None:
             rec["ik_failures"] = int(ctl.stats["ik_failures"])
@@ -501,6 +511,8 @@ def build_parser():
                    help="thesis: §7.1's layouts; train-colours: every pair of the multicolour training colours on "
                         "both sides (the thesis's pairs never command black); sampled: a layout of its own per "
                         "trial, drawn from --seed (the study's plan: more independent outcomes than 4 layouts)")
+    s.add_argument("--steer", action="store_true", help="positive-control checkpoints: G points at the visible "
+                   "corner farthest from the target (a policy that reads G follows it: see nearest_corner)")
     s.add_argument("--light", type=float, nargs="+", default=[1.0],
                    help="lighting brightness level(s); several = a robustness sweep, one model row per level")
     s.add_argument("--cam-jitter", type=float, nargs="+", default=[0.0],

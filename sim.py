@@ -862,6 +862,10 @@ class World:
             low = tr["attempt"] if tr["attempt"] is not None else tr["low_xy"]
             d = np.full(4, np.inf) if low is None else np.linalg.norm(corners0[:, :2] - low, axis=1)
             committed = int(np.argmin(d)) if d.min() <= 0.05 else None
+            # which corner the attempt came nearest and how far it was from the target: tells a wrong corner (an
+            # identification error) from a reach that stopped short of the right one (the 5 cm rule, both 0)
+            rec["nearest_corner"] = int(np.argmin(d)) if low is not None else None
+            rec["attempt_to_target_cm"] = round(float(d[self.target_corner]) * 100, 2) if low is not None else None
             if self.task == "cloth-corner-box":                        # "the correct visible cloth corner"
                 target, rec["target_id"] = self.target_corner, int(committed == self.target_corner)
             else:                                                    # "a visible cloth corner" (Sec. 7.1.4)

@@ -89,6 +89,9 @@ def check_args(args, spec):
             refuse(f"{p}: --{flag.replace('_', '-')} {path} does not exist")
     if getattr(args, "policy", "ckpt") == "ckpt" and args.cmd in ("sim", "robot") and not args.ckpt:
         refuse(f"{p}: --ckpt DIR is required unless --policy {'expert or ' if args.cmd == 'sim' else ''}rest is given")
+    if getattr(args, "steer", False) and args.policy != "ckpt":
+        refuse(f"{p}: --steer points a positive-control checkpoint's guidance elsewhere; "
+               f"--policy {args.policy} has none")
     if getattr(args, "name", None) == "":
         refuse(f"{p}: --name must not be empty")
     if getattr(args, "device", "cpu") != "cpu":

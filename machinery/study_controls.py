@@ -17,7 +17,9 @@ import torch
 
 import experts
 
-CONTROLS = ("oracle-target", "oracle-random-corner")
+CONTROLS = ("oracle-target", "oracle-random-corner", "oracle-other-corner")
+# oracle-other-corner: G toward the visible corner farthest from the target. Not a training source: eval.py sim
+# --steer feeds it to a positive-control checkpoint, a manipulation check (a policy that reads G follows it there).
 
 
 def control_points(source, batch):
@@ -26,6 +28,9 @@ def control_points(source, batch):
         return batch["target_px"].float()                                     # the demonstrated corner / cube
     corners = batch["corners_px"].float()                                     # (B, 4, 2), NaN = not visible
     visible = torch.isfinite(corners).all(-1)                                 # (B, 4)
+    if source == "oracle-other-corner":                                       # farthest visible from the target
+        far = torch.where(visible, (corners - batch["target_px"].float()[:, None]).norm(dim=-1), -1.0)
+        return corners[torch.arange(len(corners)), far.argmax(-1)]            # (B, 2)
     start = batch["episode_index"].long() * 7919 % 4                          # a fixed pick per episode / trial
     pick = []
     for b in range(len(corners)):

@@ -84,6 +84,24 @@ def test_cloth_box_scoring_hand_built():
                                                                corners=corners))
     rec = w.score()
     assert rec["target_id"] == 0 and rec["grasp"] == 0.0
+    assert rec["nearest_corner"] == (k + 1) % 4                               # a wrong corner, not a short reach
+    assert rec["attempt_to_target_cm"] == pytest.approx(np.linalg.norm(other[:2] - C[:2]) * 100, abs=0.006)
+
+
+def test_a_reach_that_stops_short_is_told_from_a_wrong_corner():
+    """6 cm from the target corner toward the cloth centre (over the cloth, past the 5 cm rule): Target ID 0, as for
+    a wrong corner, but the record says the nearest corner was the target and how far the attempt stopped."""
+    w = _cloth_world("cloth-corner-box")
+    cl, k = w.cloth, w.target_corner
+    corners = cl.x[cl.corners].copy()
+    inward = (cl.x.mean(0) - corners[k])[:2]
+    inward /= np.linalg.norm(inward)
+    w._track.update(attempt=corners[k, :2] + 0.06 * inward, cloth_grasp=None, cloth_lifted=False)
+    rec = w.score()
+    assert rec["target_id"] == 0 and rec["nearest_corner"] == k and rec["attempt_to_target_cm"] == 6.0
+    w._track.update(attempt=None, low_xy=None)                                # never came down
+    rec = w.score()
+    assert rec["target_id"] == 0 and rec["nearest_corner"] is None and rec["attempt_to_target_cm"] is None
 
 
 def test_cloth_fold_scoring_hand_built():

@@ -118,3 +118,40 @@ def test_a_positive_control_trains_and_evaluates_with_the_worlds_answer(positive
     plan = ev.trial_plan("cloth-corner-box", 1, "sampled", seed=0)
     world.reset(config=plan[0][0], seed=0, **plan[0][1])
     assert np.allclose(seen[0]["target_px"][0].numpy(), world.annotations(None)["target_px"])
+
+
+def test_the_steering_source_points_at_the_visible_corner_farthest_from_the_target():
+    corners = [[10.0, 50.0], [60.0, 60.0], [np.nan, np.nan], [5.0, 5.0]]
+    p = control_points("oracle-other-corner", batch((10.0, 50.0), corners))[0]
+    assert torch.allclose(p, torch.tensor([60.0, 60.0]))                        # |(50, 10)| > |(5, 45)|; 2 hidden
+    corners[1] = [np.nan, np.nan]
+    assert torch.allclose(control_points("oracle-other-corner", batch((10.0, 50.0), corners))[0],
+                          torch.tensor([5.0, 5.0]))
+
+
+def test_steer_feeds_a_positive_control_another_corner_and_says_so(positive_run, tmp_path):
+    """eval.py sim --steer: the positive control's G built toward the farthest visible corner instead of the target
+    (the manipulation check), the records marked; a checkpoint without the positive control is refused."""
+    policy = ev.CheckpointPolicy(positive_run["pos"], steer=True)
+    seen = []
+    real = policy.policy.generate_actions
+
+    def spy(b, **k):
+        seen.append(policy.policy.guidance({}, b))
+        return real(b, **k)
+    policy.policy.generate_actions = spy
+    records, _ = ev.rollout("cloth-corner-box", policy, trials=1, seed=0, progress=False, layouts="sampled",
+                            time_limit=2.0)
+    assert records[0]["steer"] == "oracle-other-corner" and "nearest_corner" in records[0]
+    world = sim.World("cloth-corner-box", seed=0, image_size=64)
+    plan = ev.trial_plan("cloth-corner-box", 1, "sampled", seed=0)
+    world.reset(config=plan[0][0], seed=0, **plan[0][1])
+    ann = world.annotations(None)
+    vis = np.flatnonzero(ann["corners_visible"])
+    far = vis[np.argmax(np.linalg.norm(ann["corners_px_all"][vis] - ann["target_px"], axis=1))]
+    heat = seen[0][0, :, 2].view(8, 8)
+    r, c = divmod(int(heat.argmax()), 8)
+    x, y = np.clip(np.round((ann["corners_px_all"][far] + 0.5) * 8 / 64 - 0.5), 0, 7)   # nearest cell centre
+    assert (r, c) == (int(y), int(x))                                          # the heat peaks at that corner
+    with pytest.raises(ValueError, match="needs a positive-control checkpoint"):
+        ev.CheckpointPolicy(positive_run["dist"], steer=True)
