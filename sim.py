@@ -864,6 +864,7 @@ class World:
             committed = int(np.argmin(d)) if d.min() <= 0.05 else None
             # which corner the attempt came nearest and how far it was from the target: tells a wrong corner (an
             # identification error) from a reach that stopped short of the right one (the 5 cm rule, both 0)
+            rec["target_corner"] = self.target_corner
             rec["nearest_corner"] = int(np.argmin(d)) if low is not None else None
             rec["attempt_to_target_cm"] = round(float(d[self.target_corner]) * 100, 2) if low is not None else None
             if self.task == "cloth-corner-box":                        # "the correct visible cloth corner"

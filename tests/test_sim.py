@@ -98,7 +98,8 @@ def test_a_reach_that_stops_short_is_told_from_a_wrong_corner():
     inward /= np.linalg.norm(inward)
     w._track.update(attempt=corners[k, :2] + 0.06 * inward, cloth_grasp=None, cloth_lifted=False)
     rec = w.score()
-    assert rec["target_id"] == 0 and rec["nearest_corner"] == k and rec["attempt_to_target_cm"] == 6.0
+    assert rec["target_id"] == 0 and rec["nearest_corner"] == rec["target_corner"] == k
+    assert rec["attempt_to_target_cm"] == 6.0
     w._track.update(attempt=None, low_xy=None)                                # never came down
     rec = w.score()
     assert rec["target_id"] == 0 and rec["nearest_corner"] is None and rec["attempt_to_target_cm"] is None
