@@ -8,7 +8,7 @@ gripper opening 0 = closed .. 1 = open.
 """
 import json
 import os
-from dataclasses import asdict, astuple, dataclass, fields
+from dataclasses import asdict, dataclass, fields
 
 import numpy as np
 
@@ -27,6 +27,9 @@ class MotorCalibration:
     homing_offset: int
     range_min: int
     range_max: int
+
+
+_FIELDS = [f.name for f in fields(MotorCalibration)]              # id, drive_mode, homing_offset, range_min, range_max
 
 
 class CalibrationError(ValueError):
@@ -126,7 +129,10 @@ def stack_calibration(cal):
     """{name: MotorCalibration} -> one MotorCalibration of (6,) arrays in MOTOR_NAMES order (or cal, if stacked)."""
     if isinstance(cal, MotorCalibration):
         return cal
-    return MotorCalibration(*np.array([astuple(cal[n]) for n in MOTOR_NAMES]).T)   # (6, 5) -> five (6,) columns
+    # the fields read one by one: dataclasses.astuple deep-copies each value, ~50 us a motor (the emulator
+    # converts on every simulated servo reading)
+    rows = [[getattr(cal[n], f) for f in _FIELDS] for n in MOTOR_NAMES]
+    return MotorCalibration(*np.array(rows).T)                     # (6, 5) -> five (6,) columns
 
 
 def raw_to_joints(raw, cal):

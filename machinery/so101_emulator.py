@@ -4,6 +4,7 @@ so that robot.py's FeetechBus, SO101 and Controller run unchanged without hardwa
 
 "facts Sn.n" is a section of docs/facts.md (part S); "memory table" is Feetech's STS3215 memory table V3.6.
 """
+import functools
 import math
 import time
 
@@ -23,6 +24,13 @@ _LIVE = ("Present_Position", "Present_Velocity", "Present_Load", "Present_Voltag
 _READ_ONLY = bytearray(256)                                            # 1 where the control table is read-only
 for _addr, _n, _, _access, *_ in CONTROL_TABLE.values():
     _READ_ONLY[_addr:_addr + _n] = bytes([_access == "R"]) * _n
+_REGS_AT = [tuple(r for r, (a, n, *_) in CONTROL_TABLE.items() if a <= k < a + n) for k in range(256)]  # per byte
+
+
+@functools.lru_cache(maxsize=None)
+def _live_in(addr, n):
+    """The measured registers (_LIVE) that a READ of [addr, addr + n) covers, in _LIVE order."""
+    return [r for r in _LIVE if addr < CONTROL_TABLE[r][0] + CONTROL_TABLE[r][1] and CONTROL_TABLE[r][0] < addr + n]
 
 
 class EmulatedSO101:
@@ -46,6 +54,9 @@ class EmulatedSO101:
         self.cal = DEFAULT_CALIBRATION if calibration == "default" else calibration
         self.ids = [MOTOR_IDS[n] for n in MOTOR_NAMES]
         self.mem = {i: bytearray(256) for i in self.ids}
+        # decoded registers {(id, reg): value}: the servo loop reads the same registers thousands of times a second
+        # of simulated time; every write to self.mem goes through _set / _write_mem, which forget what it touches
+        self._decoded = {}
         for i in self.ids:
             for reg, (addr, n, sign, _, _, _, default) in CONTROL_TABLE.items():
                 self.mem[i][addr:addr + n] = encode_value(reg, i if reg == "ID" else default)
@@ -70,12 +81,22 @@ class EmulatedSO101:
 
     # ---- memory --------------------------------------------------------------------------------------
     def _get(self, i, reg):
-        addr, n = CONTROL_TABLE[reg][:2]
-        return decode_value(reg, self.mem[i][addr:addr + n])
+        v = self._decoded.get((i, reg))
+        if v is None:
+            addr, n = CONTROL_TABLE[reg][:2]
+            v = self._decoded[i, reg] = decode_value(reg, self.mem[i][addr:addr + n])
+        return v
 
     def _set(self, i, reg, v):
         addr, n = CONTROL_TABLE[reg][:2]
         self.mem[i][addr:addr + n] = encode_value(reg, v)
+        self._forget(i, addr, n)
+
+    def _forget(self, i, addr, n):
+        """Drop the decoded registers of servo i that overlap the bytes [addr, addr + n) just written."""
+        for k in range(addr, min(addr + n, 256)):
+            for reg in _REGS_AT[k]:
+                self._decoded.pop((i, reg), None)
 
     def _all(self, reg):
         """One register of the six servos -> (6,) int."""
@@ -92,15 +113,16 @@ class EmulatedSO101:
 
     def _refresh(self, addr, n):
         """Bring the read-only registers that a READ / SYNC_READ of [addr, addr + n) covers up to date (all six)."""
-        live = [r for r in _LIVE if addr < CONTROL_TABLE[r][0] + CONTROL_TABLE[r][1] and CONTROL_TABLE[r][0] < addr + n]
+        live = _live_in(addr, n)
         pres = np.rint(self._present()).astype(int)
+        now = dict(Present_Position=lambda k, i: pres[k],       # measured only when read (one a tick, mostly)
+                   Present_Velocity=lambda k, i: int(np.clip(np.rint(self.vel[k]), -32767, 32767)),
+                   Present_Load=lambda k, i: 1000 if self.error_bits.get(i, 0) & 0x20 else 0,
+                   Present_Temperature=lambda k, i: 30, Present_Voltage=lambda k, i: int(round(self.voltage * 10)),
+                   Status=lambda k, i: self._status_byte(i), Moving=lambda k, i: int(abs(self.vel[k]) > 0.5))
         for k, i in enumerate(self.ids):
-            now = dict(Present_Position=pres[k], Present_Velocity=int(np.clip(np.rint(self.vel[k]), -32767, 32767)),
-                       Present_Load=1000 if self.error_bits.get(i, 0) & 0x20 else 0, Present_Temperature=30,
-                       Present_Voltage=int(round(self.voltage * 10)), Status=self._status_byte(i),
-                       Moving=int(abs(self.vel[k]) > 0.5))
             for reg in live:
-                self._set(i, reg, now[reg])
+                self._set(i, reg, now[reg](k, i))
 
     # ---- simulated clock -------------------------------------------------------------------------------
     def now(self):
@@ -146,16 +168,27 @@ class EmulatedSO101:
         vmax[vmax == 0] = self.MAX_SPEED
         acc = self._all("Acceleration") * 100.0
         acc[acc == 0] = 1e18                                           # 0 = no ramp
-        pos = pres.copy()
-        for _ in range(steps):
-            err = target - pos
-            # speed toward the goal, capped by vmax and by the braking distance sqrt(2 a |err|)
-            v_want = np.sign(err) * np.minimum(vmax, np.sqrt(2 * acc * np.abs(err)))
-            v = np.where(enabled, self.vel + np.clip(v_want - self.vel, -acc * h, acc * h), 0.0)
-            over = np.abs(v * h) >= np.abs(err)                        # would pass the goal: land on it
-            pos = np.where(enabled & over, target, pos + np.where(enabled, v * h, 0.0))
-            self.vel = np.where(enabled & over, 0.0, v)
-        self.actual += pos - pres                                      # move the mechanics by the same amount
+        # servo by servo on plain floats (numpy's per-call cost dwarfs six numbers), operation for operation
+        pos, vel = pres.tolist(), self.vel.tolist()
+        for k, (on, tk, vm, ak) in enumerate(zip(enabled.tolist(), target.tolist(), vmax.tolist(), acc.tolist())):
+            p, v = pos[k], vel[k]
+            if not on:                                                 # torque off: nothing drives it
+                p, v = p + 0.0, 0.0
+            elif p == tk and v == 0.0:                                 # holding its goal: every sub-step lands on it
+                p, v = tk, 0.0
+            else:
+                for _ in range(steps):
+                    err = tk - p
+                    # speed toward the goal, capped by vmax and by the braking distance sqrt(2 a |err|)
+                    v_want = ((err > 0) - (err < 0)) * min(vm, math.sqrt(2 * ak * abs(err)))
+                    v = v + min(max(v_want - v, -ak * h), ak * h)
+                    if abs(v * h) >= abs(err):                         # would pass the goal: land on it
+                        p, v = tk, 0.0
+                    else:
+                        p = p + v * h
+            pos[k], vel[k] = p, v
+        self.vel = np.array(vel)
+        self.actual += np.array(pos) - pres                            # move the mechanics by the same amount
 
     # ---- pyserial-like interface -------------------------------------------------------------------------
     @property
@@ -206,9 +239,10 @@ class EmulatedSO101:
         if any(_READ_ONLY[addr:addr + len(data)]):                     # a write touching read-only bytes is ignored
             return
         self.mem[i][addr:addr + len(data)] = data
+        self._forget(i, addr, len(data))
         if addr <= 40 < addr + len(data) and self.mem[i][40] == 128:  # Torque_Enable 128: present := 2048
             self._set(i, "Homing_Offset", half_turn_homing(self.actual[self.ids.index(i)] % STEPS - 1))
-            self.mem[i][40] = 0
+            self._set(i, "Torque_Enable", 0)
         if addr <= 42 < addr + len(data):                              # (Max_Torque_Limit only loads at power-on)
             self.goal_log.append((self.t, i, self._get(i, "Goal_Position")))
             if len(self.goal_log) > 200_000:                           # long simulations: keep the latest half
