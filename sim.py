@@ -303,7 +303,8 @@ class Box:
 
     def support(self, xy):
         """Height of the support surface under xy (..., 2): box floor inside, wall top on the walls, else 0."""
-        d = np.abs(np.asarray(xy, dtype=np.float64) - self.centre).max(-1)
+        d = np.abs(np.asarray(xy, dtype=np.float64) - self.centre)
+        d = np.maximum(d[..., 0], d[..., 1])                            # the larger of |dx|, |dy|
         return np.where(d <= self.inner / 2 - 0.004, 0.002, np.where(d <= self.inner / 2 + 0.004, BOX_WALL_H, 0.0))
 
 
@@ -388,8 +389,10 @@ class Cloth:
             w[self.pinned[0]], x[self.pinned[0]] = 0.0, self.pinned[1]
         a, b = self.pairs[:, 0], self.pairs[:, 1]
         wa, wb = (self.k * w[a] / (w[a] + w[b] + 1e-12)), (self.k * w[b] / (w[a] + w[b] + 1e-12))
+        if self.pinned is not None:
+            r = self.rest_all[self.pinned[0]] * 1.02                    # (N,) longest allowed reach from the pin
         for it in range(iters):
-            d = x[b] - x[a]                                             # (E, 3)
+            d = x.take(b, 0) - x.take(a, 0)                             # (E, 3) = x[b] - x[a], take is ~3x faster
             L = np.sqrt(np.einsum("ec,ec->e", d, d)) + 1e-12
             C = L - self.rest
             C = np.where(self.stretch_only, np.maximum(C, 0.0) + np.minimum(L - self.min_len, 0.0), C)
@@ -402,14 +405,14 @@ class Cloth:
                 # distance, so a lifted cloth drags along instead of stretching (Jacobi alone is slow)
                 i = self.pinned[0]
                 d = x - x[i]
-                L, r = np.linalg.norm(d, axis=1) + 1e-12, self.rest_all[i] * 1.02
+                L = np.linalg.norm(d, axis=1) + 1e-12
                 over = L > r
                 x[over] = x[i] + d[over] * (r[over] / L[over])[:, None]
             if it == iters // 2:                                        # layering, once per substep
                 # a particle over another layer (within the grid spacing horizontally, not a grid neighbour) is
                 # kept 2 thicknesses above it: the upper one is the one that was higher last step
-                dxy = x[:, None, :2] - x[None, :, :2]                    # (N, N, 2)
-                near = (np.einsum("ijc,ijc->ij", dxy, dxy) < (0.75 * self.spacing) ** 2) & self.far_pair
+                dx, dy = x[:, None, 0] - x[None, :, 0], x[:, None, 1] - x[None, :, 1]   # (N, N) x_i - x_j, y_i - y_j
+                near = (dx * dx + dy * dy < (0.75 * self.spacing) ** 2) & self.far_pair   # (10x faster than (N, N, 2))
                 dz = x[:, None, 2] - x[None, :, 2]                       # z_i - z_j
                 need = near & (self.x_prev[:, None, 2] >= self.x_prev[None, :, 2]) & (dz < 2 * CLOTH_T)
                 self._self_contact = need.any(1)

@@ -97,10 +97,15 @@ class EmulatedSO101:
         for k in range(addr, min(addr + n, 256)):
             for reg in _REGS_AT[k]:
                 self._decoded.pop((i, reg), None)
+                self._decoded.pop((None, reg), None)                   # _all's six values
 
     def _all(self, reg):
-        """One register of the six servos -> (6,) int."""
-        return np.array([self._get(i, reg) for i in self.ids])
+        """One register of the six servos -> (6,) int (read-only: it is cached, as _get's values are)."""
+        v = self._decoded.get((None, reg))
+        if v is None:
+            v = self._decoded[None, reg] = np.array([self._get(i, reg) for i in self.ids])
+            v.flags.writeable = False
+        return v
 
     def _present(self):
         """Present_Position (6,) float steps: actual - offset, wrapped to 0..4095 unless Phase bit 4 (multi-turn)."""
