@@ -505,6 +505,71 @@ def test_emulator_speed_limit_acceleration_and_clamping():
     assert bus.read(3, "Present_Position") == p3
 
 
+def _integrate_numpy(emu, dt, h=0.005):
+    """EmulatedSO101._integrate as it was written on numpy arrays (the reference for its plain-float form)."""
+    enabled = emu._all("Torque_Enable") == 1
+    g, lo, hi = emu._all("Goal_Position"), emu._all("Min_Position_Limit"), emu._all("Max_Position_Limit")
+    target = np.where((lo == 0) & (hi == 0), g, np.clip(g, lo, hi)).astype(float)
+    pres = emu._present()
+    if not np.any(enabled & ((np.abs(target - pres) > 1e-9) | (emu.vel != 0))):
+        emu.vel[:] = 0.0
+        return
+    steps = max(1, int(math.ceil(dt / h)))
+    h = dt / steps
+    vmax = np.abs(emu._all("Goal_Velocity")).astype(float)
+    vmax[vmax == 0] = emu.MAX_SPEED
+    acc = emu._all("Acceleration") * 100.0
+    acc[acc == 0] = 1e18
+    pos = pres.copy()
+    for _ in range(steps):
+        err = target - pos
+        v_want = np.sign(err) * np.minimum(vmax, np.sqrt(2 * acc * np.abs(err)))
+        v = np.where(enabled, emu.vel + np.clip(v_want - emu.vel, -acc * h, acc * h), 0.0)
+        over = np.abs(v * h) >= np.abs(err)
+        pos = np.where(enabled & over, target, pos + np.where(enabled, v * h, 0.0))
+        emu.vel = np.where(enabled & over, 0.0, v)
+    emu.actual += pos - pres
+
+
+def test_emulator_servo_loop_equals_its_numpy_form():
+    """The emulator's servo motion on plain floats is the numpy form operation for operation: bitwise equal over
+    random goals, speeds, ramps, torque on/off and step lengths (sim.py's rollouts must not change with it)."""
+    rng = np.random.default_rng(0)
+    a, b = EmulatedSO101(seed=1), EmulatedSO101(seed=1)
+    for k in range(300):
+        if k % 5 == 0:                                                   # new registers, the same on both
+            for i in a.ids:
+                regs = dict(Goal_Position=int(rng.integers(0, 4096)), Torque_Enable=int(rng.random() < 0.85),
+                            Goal_Velocity=int(rng.choice([0, 0, 500, 3000])),
+                            Acceleration=int(rng.choice([0, 20, 254])))
+                for reg, v in regs.items():
+                    a._set(i, reg, v)
+                    b._set(i, reg, v)
+        dt = float(rng.choice([0.001, 1 / 15, 0.2]))
+        a._integrate(dt)
+        _integrate_numpy(b, dt)
+        assert a.actual.tobytes() == b.actual.tobytes() and a.vel.tobytes() == b.vel.tobytes(), k
+
+
+def test_emulator_register_cache_follows_every_write():
+    """_get / _all serve decoded registers from a cache: after packets of every kind (writes, sync writes, reads,
+    the Torque_Enable 128 trick) each cached value is what the memory bytes decode to."""
+    emu, arm = _connected()
+    bus = arm.bus
+    bus.write(2, "Goal_Position", 1500)
+    bus.sync_write("Goal_Position", {i: 2000 + 10 * i for i in range(1, 7)})
+    bus.write(4, "Torque_Enable", 128)
+    emu.advance(0.3)
+    bus.sync_read("Present_Position", list(range(1, 7)))
+    bus.read(3, "Status")
+    for i in emu.ids:
+        for reg, (addr, n, *_) in feetech.CONTROL_TABLE.items():
+            assert emu._get(i, reg) == feetech.decode_value(reg, emu.mem[i][addr:addr + n]), (i, reg)
+    for reg in ("Goal_Position", "Homing_Offset", "Present_Position", "Torque_Enable"):
+        addr, n = feetech.CONTROL_TABLE[reg][:2]
+        assert emu._all(reg).tolist() == [feetech.decode_value(reg, emu.mem[i][addr:addr + n]) for i in emu.ids]
+
+
 def _trajectory(n):
     s = np.arange(n)[:, None] / n
     return REST_Q + np.concatenate([0.6 * np.sin(6 * np.pi * s), 0.3 * np.sin(4 * np.pi * s),
