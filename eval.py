@@ -292,9 +292,9 @@ def run_group(task, policy, plan, group, seed, rc, model):
         policy.reseed(seeds[0])
     worlds = []
     for i, s in zip(group, seeds):
-        w = sim.World(task, seed=s, image_size=rc.image_size, camera_jitter=rc.cam_jitter,
-                      light=sim.Light(brightness=rc.light, colour_temp_k=rc.colour_temp))
-        w.reset(config=plan[i][0], seed=s, **plan[i][1])
+        w = sim.World(task, seed=s, image_size=rc.image_size, camera_jitter=rc.cam_jitter,   # reset to the trial's
+                      light=sim.Light(brightness=rc.light, colour_temp_k=rc.colour_temp),   # layout: one build
+                      config=plan[i][0], layout=plan[i][1])
         if rc.time_limit is not None:
             w.max_steps = int(round(rc.time_limit * w.control_hz))
         worlds.append(w)

@@ -577,10 +577,11 @@ class World:
     control_hz: control steps (one ee6d action, one controller tick) per simulated second; substeps: physics /
     servo substeps per control step; light: Light knobs; camera_jitter: std (m) of the primary camera's eye/target
     jitter drawn at every reset (0 = off); driver: "emulated" (robot.Controller over EmulatedSO101) or
-    "kinematic" (ideal servos, no bus; only for quick physics tests)."""
+    "kinematic" (ideal servos, no bus; only for quick physics tests); config, layout: the first episode's, as
+    reset(config, **layout) (World(..., config=c) = World(...) then reset(config=c, seed=seed), one build less)."""
 
     def __init__(self, task, seed=0, image_size=128, control_hz=7.5, substeps=2, light=None, camera_jitter=0.0,
-                 driver="emulated"):
+                 driver="emulated", config=None, layout=None):
         if task not in TASKS:
             raise ValueError(f"unknown task {task!r}; expected one of {TASKS}")
         if int(image_size) < 16:
@@ -592,7 +593,7 @@ class World:
         self.seed, self.episode = int(seed), 0
         self.max_steps = int(EPISODE_SECONDS[task] * control_hz)
         self._wrist_T_ee = look_at(WRIST_EYE_EE, WRIST_TARGET_EE, up=(1.0, 0.0, 0.0))
-        self.reset()
+        self.reset(config, **(layout or {}))
 
     # ---------------------------------------------------------------- setup
     def reset(self, config=None, seed=None, counterpart=False, **layout):

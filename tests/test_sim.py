@@ -335,3 +335,20 @@ def test_bad_input_errors():
     with pytest.raises(ValueError, match="unknown cube colour"):
         sim.World("pickplace-multicolor", seed=0, driver="kinematic").reset(commanded="green", distractor="blue",
                                                                            side="L")
+
+
+def test_world_built_on_its_first_layout_equals_a_reset_one():
+    """World(..., config=c, layout=L) (eval.py's one build per trial) is World(...) then reset(config=c, seed=s,
+    **L): the same layout, cloth, images and expert plan."""
+    for task, (config, L) in (("cloth-corner-box", sim.sampled_eval_layouts("cloth-corner-box", 3, seed=1)[2]),
+                              ("pickplace-multicolor", sim.eval_layouts("pickplace-multicolor")[3])):
+        a = sim.World(task, seed=7, image_size=32, config=config, layout=L)
+        b = sim.World(task, seed=7, image_size=32)
+        b.reset(config=config, seed=7, **L)
+        assert (a.config, a.layout, a.instruction, a.episode) == (b.config, b.layout, b.instruction, b.episode)
+        oa, ob = a.observe(), b.observe()
+        for k in ("primary", "wrist", "state_ee6d", "joints"):
+            assert np.array_equal(oa[k], ob[k]), (task, k)
+        assert np.array_equal(sim.Expert(a).plan, sim.Expert(b).plan)
+        if a.cloth is not None:
+            assert np.array_equal(a.cloth.x, b.cloth.x) and a.target_corner == b.target_corner
