@@ -577,7 +577,8 @@ def collect_study(plan, out, cfg, argv, seeds, eval_seed):
         for r in read_trials([st.out])[0]:
             e = dict(variant=v, task=task, train_seed=s, eval_config=r["config"], trial=r["trial"],
                      trial_seed=r.get("seed"))
-            e.update({k: r[k] for k in STAGES[task] + ("commanded", "distractor", "side", "layout") if k in r})
+            e.update({k: r[k] for k in STAGES[task] + ("commanded", "distractor", "side", "layout", "target_corner",
+                                                    "nearest_corner", "attempt_to_target_cm") if k in r})
             trials.append(dict(e, target_id=r[ident], final=r[final], final_stage=final))   # grasp: a stage field
             plans.setdefault((task, v, s), []).append((str(r["config"]), r["trial"], r.get("seed")))
     val = []                     # each evaluated checkpoint's last validation L_act (train.py's val.json)

@@ -261,6 +261,29 @@ def study_records(study, spec):
     return out
 
 
+def miss_kinds(trials):
+    """{variant: counts} of a cloth task's Target ID misses from study.json's trials (those that record where the
+    attempt went, sim.World.score): a wrong corner (the attempt nearest another corner), a short reach (nearest the
+    target, but more than the 5 cm rule away) or no attempt; and the median attempt-to-target distance (cm)."""
+    out = {}
+    for e in trials:
+        if "target_corner" not in e:
+            continue
+        o = out.setdefault(e["variant"], dict(trials=0, misses=0, wrong_corner=0, short_reach=0, no_attempt=0, cm=[]))
+        o["trials"] += 1
+        if e.get("attempt_to_target_cm") is not None:
+            o["cm"].append(e["attempt_to_target_cm"])
+        if e["target_id"]:
+            continue
+        o["misses"] += 1
+        kind = "no_attempt" if e.get("nearest_corner") is None else \
+            "short_reach" if e["nearest_corner"] == e["target_corner"] else "wrong_corner"
+        o[kind] += 1
+    for o in out.values():
+        o["median_cm"] = float(np.median(o.pop("cm"))) if o.get("cm") else None
+    return out
+
+
 def seed_sd(values):
     """Sample sd (ddof 1) of per-seed values; None with fewer than two seeds."""
     return float(np.std(values, ddof=1)) if len(values) > 1 else None
@@ -294,6 +317,9 @@ def study_table(study, spec, reps=10_000):
                  if t == task and v in bs.point and ref in bs.point}
         table[task] = dict(stages=list(cols), metrics=list(bs.names), variants=variants, vs=vs, pairs=pairs,
                            layouts=layout_design_effect(recs, cols[0]))
+        kinds = miss_kinds([e for e in study["trials"] if e["task"] == task])
+        if kinds:
+            table[task]["misses"] = kinds
         if any(e["task"] == task for e in study.get("val", [])):
             table[task]["val"] = val_table([e for e in study["val"] if e["task"] == task])
     return table
@@ -505,6 +531,16 @@ def study_markdown(study, table):
                    "statistics without it; the positive must be significant for the claims table to read a null "
                    "result as one):", "", markdown_table(["Control", "Seeds"] + labels, [
                        [v, str(d["seeds"])] + [dcell(d[m]) for m in names] for v, d in ctl.items()]), ""]
+        if t.get("misses"):
+            md += ["Target ID misses by kind (trials that record where the attempt went): a wrong corner is an "
+                   "identification error, a short reach came down nearest the target corner but more than 5 cm from "
+                   "it; guidance that only says which corner cannot lift the second kind:", "",
+                   markdown_table(["Variant", "Trials", "Misses", "Wrong corner", "Short reach", "No attempt",
+                                   "Median attempt to target (cm)"],
+                                  [[v, str(o["trials"]), str(o["misses"]), str(o["wrong_corner"]),
+                                    str(o["short_reach"]), str(o["no_attempt"]),
+                                    "–" if o["median_cm"] is None else f"{o['median_cm']:.1f}"]
+                                   for v, o in t["misses"].items()]), ""]
         if "val" in t:
             vt = t["val"]
             seeds = sorted({s for x in vt["per_seed"].values() for s in x}, key=int)

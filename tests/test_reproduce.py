@@ -132,8 +132,10 @@ def fake_study(out, trials=20, seeds=(0, 1, 2), done=None):
             with open(st.out, "w") as f:
                 for i, (config, _, k) in enumerate(ev.trial_plan("cloth-corner-box", trials)):
                     t, g, p = scores(v, s, i)
+                    near = 3 if t else (1 if i % 3 == 0 else 3)       # every third miss a wrong corner
                     f.write(json.dumps(dict(model=st.meta["model"], task="cloth-corner-box", config=config, trial=k,
-                                            target_id=t, grasp=g, placement=p, seed=i, steps=10)) + "\n")
+                                            target_id=t, grasp=g, placement=p, seed=i, steps=10, target_corner=3,
+                                            nearest_corner=near, attempt_to_target_cm=2.0 if t else 9.0)) + "\n")
         reproduce.write_json_atomic(dict(name=st.name, cmd=st.cmd, seconds=60.0, cpu_seconds=30.0, finished="now"),
                                     reproduce.marker_path(out, st))
     return cfg, plan
@@ -164,6 +166,21 @@ def test_study_json_holds_every_trial_and_the_machine(study):
         assert {"variant", "train_seed", "eval_config", "trial", "trial_seed", "target_id", "grasp", "final",
                 "final_stage"} <= set(t) and t["final_stage"] == "placement" and t["final"] == t["placement"]
     assert len(js["stages"]) == 66 and js["stages"]["seed-1/adapt"] == dict(seconds=60.0, cpu_seconds=30.0)
+
+
+def test_misses_are_told_apart_from_the_trials_alone(study):
+    """study.json keeps where each cloth attempt went; the misses table counts wrong corners and short reaches from
+    it (the fake trials: a miss on trial i is a wrong corner when i is a multiple of 3)."""
+    out, res = study
+    js = json.load(open(os.path.join(out, "study.json")))
+    assert all({"target_corner", "nearest_corner", "attempt_to_target_cm"} <= set(t) for t in js["trials"])
+    for v, o in res["table"]["cloth-corner-box"]["misses"].items():
+        mine = [t for t in js["trials"] if t["variant"] == v]
+        misses = [t for t in mine if not t["target_id"]]
+        wrong = sum(1 for t in misses if t["nearest_corner"] == 1)
+        assert (o["trials"], o["misses"], o["wrong_corner"], o["short_reach"]) == (
+            len(mine), len(misses), wrong, len(misses) - wrong), v
+    assert "Target ID misses by kind" in open(os.path.join(out, "study.md")).read()
 
 
 def test_table_matches_hand_computed_numbers(study):

@@ -92,3 +92,14 @@ def test_both_intervals_keep_a_seed_dependent_null_effect_near_five_percent():
         both_calls += d["significant"]
     assert boot_calls / sims > 0.10, boot_calls                       # the over-call the rule guards against
     assert both_calls / sims <= 0.10, both_calls                      # ~5 %: 6 of 120 expected
+
+
+def test_miss_kinds_by_hand():
+    """Five cloth trials: a hit, a wrong corner, two short reaches (nearest the target, past 5 cm) and one that never
+    came down; a record without the attempt fields (an older study.json) is left out."""
+    from machinery.study_stats import miss_kinds
+    T = lambda tid, near, cm, v="a": dict(variant=v, target_id=tid, target_corner=2, nearest_corner=near,
+                                         attempt_to_target_cm=cm)
+    k = miss_kinds([T(1, 2, 1.0), T(0, 0, 20.0), T(0, 2, 6.0), T(0, 2, 7.5), T(0, None, None),
+                    dict(variant="a", target_id=0)])
+    assert k == {"a": dict(trials=5, misses=4, wrong_corner=1, short_reach=2, no_attempt=1, median_cm=6.75)}
