@@ -7,6 +7,7 @@ Commands (tiny CPU runs; at full scale the same with a full-preset checkpoint an
     python eval.py sim --ckpt runs/base --task cloth-corner-fold --trials 100 --filmstrip runs/base_film.png
     python eval.py sim --ckpt runs/base --task cloth-corner-box --light 0.6 1.0 1.4 --cam-jitter 0 0.01  # sweeps
     python eval.py sim --ckpt runs/base-ppm --task pickplace-multicolor --layouts train-colours --trials 120
+    python eval.py sim --ckpt runs/positive --task cloth-corner-box --layouts sampled --steer  # reads its G?
     python eval.py robot --ckpt runs/base --task pickplace-orange --port /dev/ttyACM0 --calibration cal.json \
         --cameras primary=/dev/video0 wrist=/dev/video2         # real SO-101; the operator scores each stage
     python eval.py robot --ckpt runs/base --task pickplace-orange --port emulated --dry-run   # no hardware at all
