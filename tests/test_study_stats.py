@@ -103,3 +103,25 @@ def test_miss_kinds_by_hand():
     k = miss_kinds([T(1, 2, 1.0), T(0, 0, 20.0), T(0, 2, 6.0), T(0, 2, 7.5), T(0, None, None),
                     dict(variant="a", target_id=0)])
     assert k == {"a": dict(trials=5, misses=4, wrong_corner=1, short_reach=2, no_attempt=1, median_cm=6.75)}
+
+
+def test_the_committed_control_pilot_recomputes_from_its_trial_logs():
+    """results/pilot-controls/sampled (the README's "Seed-and-trial study" lead): every file holds the same 64
+    sampled layouts, and the six-seed paired difference positive - no guidance the README quotes (+7.0 points,
+    seed-level t interval [+1.1, +13.0]) and the steering drop (-20.3) follow from the trial logs alone."""
+    import json
+    import os
+    folder = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "results", "pilot-controls",
+                          "sampled")
+    logs = {f[:-6]: [json.loads(x) for x in open(os.path.join(folder, f))] for f in os.listdir(folder)}
+    plan = [r["layout"] for r in logs["no-guidance-s0"]]
+    assert len(plan) == 64 and len({json.dumps(p, sort_keys=True) for p in plan}) == 64
+    assert all([r["layout"] for r in recs] == plan for recs in logs.values())
+    tid = lambda name: 100 * np.mean([r["target_id"] for r in logs[name]])
+    lift = [tid(f"positive-selected-s{s}") - tid(f"no-guidance-s{s}") for s in range(6)]
+    mean, (lo, hi), _ = ss.seed_t_interval(np.array(lift))
+    assert (round(mean, 1), round(lo, 1), round(hi, 1)) == (7.0, 1.1, 13.0)
+    steer = [tid(f"positive-selected-s{s}-steered") - tid(f"positive-selected-s{s}") for s in range(6)]
+    assert round(float(np.mean(steer)), 1) == -20.3 and steer[2] == 0.0
+    assert all(r.get("steer") == "oracle-other-corner" for n, recs in logs.items() if n.endswith("-steered")
+               for r in recs)
