@@ -216,7 +216,7 @@ class CheckpointPolicy:
                 raise ValueError(f"--steer needs a positive-control checkpoint (guide source oracle-target); "
                                  f"{ckpt} injects {has}")
             self.policy.guide_source = "oracle-other-corner"
-        self.steered = bool(steer)
+        self.steer = self.policy.guide_source if steer else None             # what G pointed at, in the records
         self.name = os.path.basename(os.path.normpath(ckpt))
         self.gen = torch.Generator().manual_seed(seed)                        # flow-matching noise, reproducible
         # render the toy world at the training data's size (then resized to S exactly as in training)
@@ -336,8 +336,8 @@ def run_group(task, policy, plan, group, seed, rc, model):
         rec.update(seed=int(s), steps=int(w.t), seconds=round(w.t / w.control_hz, 3), replan=int(rc.replan),
                    light=float(rc.light), colour_temp=float(rc.colour_temp), cam_jitter=float(rc.cam_jitter),
                    image_size=int(rc.image_size), time_limit=rc.time_limit, layouts=rc.layouts)
-        if getattr(policy, "steered", False):
-            rec["steer"] = "oracle-other-corner"                               # G was pointed away from the target
+        if getattr(policy, "steer", None):
+            rec["steer"] = policy.steer                                        # G was pointed away from the target
         ctl = getattr(w.arm, "ctl", None)                                      # sim.EmulatedArm's robot.Controller
         if ctl is not None:
             rec["ik_failures"] = int(ctl.stats["ik_failures"])

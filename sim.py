@@ -864,13 +864,13 @@ class World:
             corners0 = g["corners"] if g is not None else cl.x[cl.corners]
             # the corner committed to: nearest (<= 5 cm) to where the jaws first closed low, else first came down
             low = tr["attempt"] if tr["attempt"] is not None else tr["low_xy"]
-            d = np.full(4, np.inf) if low is None else np.linalg.norm(corners0[:, :2] - low, axis=1)
-            committed = int(np.argmin(d)) if d.min() <= 0.05 else None
+            d = None if low is None else np.linalg.norm(corners0[:, :2] - low, axis=1)   # (4,) m to each corner
+            nearest = None if d is None else int(np.argmin(d))
+            committed = nearest if nearest is not None and d[nearest] <= 0.05 else None
             # which corner the attempt came nearest and how far it was from the target: tells a wrong corner (an
             # identification error) from a reach that stopped short of the right one (the 5 cm rule, both 0)
-            rec["target_corner"] = self.target_corner
-            rec["nearest_corner"] = int(np.argmin(d)) if low is not None else None
-            rec["attempt_to_target_cm"] = round(float(d[self.target_corner]) * 100, 2) if low is not None else None
+            rec.update(target_corner=self.target_corner, nearest_corner=nearest,
+                       attempt_to_target_cm=None if d is None else round(float(d[self.target_corner]) * 100, 2))
             if self.task == "cloth-corner-box":                        # "the correct visible cloth corner"
                 target, rec["target_id"] = self.target_corner, int(committed == self.target_corner)
             else:                                                    # "a visible cloth corner" (Sec. 7.1.4)

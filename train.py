@@ -169,11 +169,12 @@ def total_loss(out, row, lambda_guide, lambdas=None):
 def make_optimizer(policy, tcfg):
     """AdamW, up to three groups: the VLM at vlm_lr_mult x lr (facts X7.6), the fusion module at fusion_lr_mult x lr
     (it starts from scratch inside a trained model, so a continuation's small lr barely moves it), the rest at lr."""
-    part = lambda n: 2 if n.startswith("xvla.vlm.") else 1 if n.startswith("fusion.") else 0
-    named = [(part(n), p) for n, p in policy.named_parameters() if p.requires_grad]
-    groups = [dict(params=ps, base_lr=tcfg.lr * m, lr=tcfg.lr * m) for ps, m in
-              (([p for k, p in named if k == i], m) for i, m in enumerate((1.0, tcfg.fusion_lr_mult, tcfg.vlm_lr_mult)))
-              if ps]
+    part = lambda n: "vlm" if n.startswith("xvla.vlm.") else "fusion" if n.startswith("fusion.") else "rest"
+    groups = []
+    for name, m in (("rest", 1.0), ("fusion", tcfg.fusion_lr_mult), ("vlm", tcfg.vlm_lr_mult)):
+        ps = [p for n, p in policy.named_parameters() if p.requires_grad and part(n) == name]
+        if ps:
+            groups.append(dict(params=ps, base_lr=tcfg.lr * m, lr=tcfg.lr * m))
     kw = dict(lr=tcfg.lr, betas=tuple(tcfg.betas), weight_decay=tcfg.weight_decay)
     try:                            # one fused kernel per group; torch < 2.4 has it on CUDA only: then the foreach form
         return torch.optim.AdamW(groups, fused=True, **kw)

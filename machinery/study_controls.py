@@ -18,8 +18,9 @@ import torch
 import experts
 
 CONTROLS = ("oracle-target", "oracle-random-corner", "oracle-other-corner")
-# oracle-other-corner: G toward the visible corner farthest from the target. Not a training source: eval.py sim
-# --steer feeds it to a positive-control checkpoint, a manipulation check (a policy that reads G follows it there).
+# oracle-other-corner: G toward the visible corner farthest from the target. Meant for evaluation (no study stage
+# trains on it): eval.py sim --steer feeds it to a positive-control checkpoint, a manipulation check (a policy that
+# reads G follows it there).
 
 
 def control_points(source, batch):

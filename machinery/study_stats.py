@@ -280,7 +280,8 @@ def miss_kinds(trials):
             "short_reach" if e["nearest_corner"] == e["target_corner"] else "wrong_corner"
         o[kind] += 1
     for o in out.values():
-        o["median_cm"] = float(np.median(o.pop("cm"))) if o.get("cm") else None
+        cm = o.pop("cm")
+        o["median_cm"] = float(np.median(cm)) if cm else None
     return out
 
 

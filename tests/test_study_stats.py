@@ -103,6 +103,9 @@ def test_miss_kinds_by_hand():
     k = miss_kinds([T(1, 2, 1.0), T(0, 0, 20.0), T(0, 2, 6.0), T(0, 2, 7.5), T(0, None, None),
                     dict(variant="a", target_id=0)])
     assert k == {"a": dict(trials=5, misses=4, wrong_corner=1, short_reach=2, no_attempt=1, median_cm=6.75)}
+    # a variant that never came down: no distance to take the median of, and no working list left behind
+    assert miss_kinds([T(0, None, None, "b")]) == {"b": dict(trials=1, misses=1, wrong_corner=0, short_reach=0,
+                                                             no_attempt=1, median_cm=None)}
 
 
 def test_the_committed_control_pilot_recomputes_from_its_trial_logs():
