@@ -42,6 +42,7 @@ class Policy(nn.Module):
         self.fusion, self.guide_source = fusion, guide_source
         self.parts, self.use_act, self.detach_guidance = set(parts), use_act, detach_guidance
         self.z_cache = {} if cache_z else None              # frozen VLM only: Z and U per (episode, frame)
+        self.vision_dropout = 0.0                           # train.py sets TrainConfig.vision_dropout
         for name, mod in self.part_modules().items():
             mod.requires_grad_(name in self.parts)
 
@@ -97,6 +98,9 @@ class Policy(nn.Module):
         out = {f"guide_{name}": self.decoders[name].target_loss(tokens[name], Y, V)[0]
                for name, (Y, V) in targets.items()}
         if self.use_act:
+            if self.training and self.vision_dropout > 0:   # ours, not the thesis: these samples see the scene via G
+                keep = (torch.rand(len(batch["proprio"])) >= self.vision_dropout).to(batch["proprio"])   # (B,)
+                vlm = {k: v * keep.view(-1, *[1] * (v.dim() - 1)) for k, v in vlm.items()}    # decoders saw all Z
             denoise = self.xvla.denoiser(vlm, batch["domain_id"], batch["proprio"],
                                          self.transformer_fn(self.guidance(tokens, batch)))
             fm = flow_matching_loss(denoise, batch["action"], t=t, eps=eps, form=self.xvla.cfg.flow_form)

@@ -5,7 +5,7 @@ Run it:
     python reproduce.py --out runs/repro --dry-run                    # print the stage plan and the commands only
     python reproduce.py --out runs/repro --tasks pickplace-multicolor --trials 24
     python reproduce.py --preset full --xvla-base DIR_OF_lerobot_xvla-base --tokenizer DIR --out runs/full
-    python reproduce.py --study --out runs/study --jobs 2         # 3 training seeds x 9 variants x 100 trials
+    python reproduce.py --study --out runs/study --jobs 2         # 6 training seeds x 14 variants x 64 trials
     python eval.py report --study runs/study/study.json          # study.md + study.png again from study.json alone
 Run it again with the same --out to resume: finished stages (a done-marker in OUT/stages/) are reused, an
 interrupted training run continues from its train state, a partial dataset folder is completed. --out must be
@@ -29,11 +29,13 @@ Stages, in the thesis's order (§7.2, §8; each one a subprocess of the stage's 
     control4k/T       train.py --regime control --stage explicit from implicit/T: Table 12's "+4K" (VLM frozen)
     eval/M/T          eval.py sim on every model M of task T (Tables 3-8, 13-20), JSONL trial records
     report            OUT/results.md and OUT/results.json
-The seed-and-trial study (--study): the cloth-corner-box lineage from data generation on, once per
-training seed S (--study-seeds, default 0 1 2) in OUT/seed-S (stages seed-S/<stage>); every variant (baseline,
-control "+3K", implicit, the four fusions, hidden, control4k "+4K"; --study-variants cuts it) evaluated on the same
---study-trials (100) trials (one eval.py --seed, --seed); no adaptation evaluation or learning checks;
---study-multicolour adds the multicolour baseline / control / implicit. Then OUT/study.json (every trial, command,
+The seed-and-trial study (--study, recipe.STUDY): the cloth-corner-box lineage from data generation on, once per
+training seed S (--study-seeds, default 0-5) in OUT/seed-S (stages seed-S/<stage>); every variant (STUDY_VARIANTS:
+baseline, control "+3K", implicit at three lambdas, concat, selected, the hidden control that trains the VLM,
+control4k "+4K", the positive / negative controls and the positive controls' steering checks; --study-variants
+cuts or extends it) evaluated on the same --study-trials (64) sampled layouts (one eval.py --seed, --seed); its
+explicit stage on recipe.STUDY_EXPLICIT's budget; no adaptation evaluation or learning checks;
+--study-multicolour adds the multicolour lineage on the first 3 seeds. Then OUT/study.json (every trial, command,
 commit, machine, stage times), OUT/study.md and OUT/study.png (write_study: intervals over seeds and trials).
 Outputs: OUT/data/T, OUT/ckpt/<stage>, OUT/eval/<model>__<task>.jsonl, OUT/film/*.png, OUT/logs/<stage>.log,
 OUT/stages/<stage>.json (done-markers with the command and its seconds), OUT/results.md, OUT/results.json.
@@ -155,10 +157,10 @@ def build_plan(cfg, out, tasks=TASKS, xvla_base=None, tokenizer=None, seed=0, ev
         cmd += list(cfg.data_args.get(t, ()))
         plan.append(Stage(f"data/{SHORT[t]}", "data", cmd, D(t), meta=dict(task=t)))
 
-    def train(name, kind, t, init, regime, extra=(), model_label=None):
+    def train(name, kind, t, init, regime, extra=(), model_label=None, steps=None):
         cmd = _py("train.py") + ["--regime", regime, "--init", init, "--data", D(t), "--out", C(name),
                                  "--preset", cfg.train_preset, "--seed", str(seed)] + list(extra) + extra_tok
-        steps = cfg.steps.get(f"{kind}/{t}", cfg.steps.get(kind))  # a per-task count overrides the kind's
+        steps = steps or cfg.steps.get(f"{kind}/{t}", cfg.steps.get(kind))  # a per-task count overrides the kind's
         if steps:
             cmd += ["--steps", str(steps)]
             if kind in ("adapt", "baseline"):                  # keep the schedule's shape at the shorter length
@@ -171,8 +173,22 @@ def build_plan(cfg, out, tasks=TASKS, xvla_base=None, tokenizer=None, seed=0, ev
                           meta=dict(task=t, regime=regime, model=model_label or name, init=init)))
         models.append((name, C(name), t, kind))
 
-    def evaluate(name, t, trials=None, check=False, layouts=None):
+    def explicit(name, kind, t, regime, extra):
+        """An explicit-stage run (a fusion, a hidden control, control4k, a study control): from the implicit
+        checkpoint as §8.3.2, or in the study on cloth its own recipe (recipe.STUDY_EXPLICIT: the reasons)."""
+        x = recipe.STUDY_EXPLICIT
+        if not (study and t in CLOTH):
+            return train(name, kind, t, C(f"implicit/{SHORT[t]}"), regime, extra)
+        fuses = "--fusion" in extra and extra[extra.index("--fusion") + 1] != "hidden"    # G enters the policy
+        flags = [f for k, v in x.items() if k not in ("init", "steps") and (k != "vision_dropout" or fuses)
+                 for f in (f"--{k.replace('_', '-')}", f"{v:g}")]
+        frozen = ["--cache-z"] if "--train-vlm" not in extra else []     # exact for a frozen VLM (policy.py)
+        train(name, kind, t, C(f"{x['init']}/{SHORT[t]}"), regime, list(extra) + flags + frozen, steps=x["steps"])
+
+    def evaluate(name, t, trials=None, check=False, layouts=None, steer=False):
         label = name.replace("/", "-")
+        if steer:                                              # the positive control's steering check
+            label = f"{name.split('/')[0]}-steered-{SHORT[t]}"
         layouts = layouts or (recipe.STUDY["layouts"] if study else "thesis")
         colours = layouts == "train-colours"
         suffix = ("__check" if check else "") + ("_colours" if colours else "")
@@ -184,6 +200,7 @@ def build_plan(cfg, out, tasks=TASKS, xvla_base=None, tokenizer=None, seed=0, ev
         if not check:                                          # a filmstrip of the first trials of each model
             cmd += ["--filmstrip", os.path.join(out, "film", f"{label}__{SHORT[t]}.png")]
         cmd += (["--trials", str(n)] if n else []) + (["--layouts", layouts] if layouts != "thesis" else [])
+        cmd += ["--steer"] if steer else []
         stage = (("check-colours/" if colours else "check/") if check else "eval/") + f"{label}/{SHORT[t]}"
         plan.append(Stage(stage, "check" if check else "eval", cmd, path, meta=dict(task=t, model=label,
                                                                                  layouts=layouts)))
@@ -228,22 +245,23 @@ def build_plan(cfg, out, tasks=TASKS, xvla_base=None, tokenizer=None, seed=0, ev
         s = SHORT[t]
         for f in FUSIONS + ("hidden",):
             name = f"explicit-{f}/{s}"
-            train(name, "explicit", t, C(f"implicit/{s}"), "explicit", ["--fusion", f, "--guide-source", "cedirnet"])
+            explicit(name, "explicit", t, "explicit", ["--fusion", f, "--guide-source", "cedirnet"])
             evaluate(name, t)
         if study:           # the one hidden control with a path from L_guide to the actions: the VLM trains too
-            train(f"explicit-hidden-vlm/{s}", "explicit", t, C(f"implicit/{s}"), "explicit",
-                  ["--fusion", "hidden", "--guide-source", "cedirnet", "--train-vlm"])
+            explicit(f"explicit-hidden-vlm/{s}", "explicit", t, "explicit",
+                     ["--fusion", "hidden", "--guide-source", "cedirnet", "--train-vlm"])
             evaluate(f"explicit-hidden-vlm/{s}", t)
-        train(f"control4k/{s}", "control4k", t, C(f"implicit/{s}"), "control", ["--stage", "explicit"])
+        explicit(f"control4k/{s}", "control4k", t, "control", ["--stage", "explicit"])
         evaluate(f"control4k/{s}", t)
     for t in [t for t in tasks if study and t in CONTROL_TASKS]:
         s = SHORT[t]
         for variant, source in CONTROL_VARIANTS.items():
             if t in CLOTH or variant.startswith("positive-"):     # the multicolour task: the positive control only
                 fusion = variant.split("-", 1)[1]
-                train(f"{variant}/{s}", "explicit", t, C(f"implicit/{s}"), "explicit",
-                      ["--fusion", fusion, "--guide-source", source])
+                explicit(f"{variant}/{s}", "explicit", t, "explicit", ["--fusion", fusion, "--guide-source", source])
                 evaluate(f"{variant}/{s}", t)
+                if t in CLOTH and variant.startswith("positive-"):   # does this run read its G at all?
+                    evaluate(f"{variant}/{s}", t, steer=True)
     return plan, models
 
 
@@ -524,10 +542,15 @@ STUDY_SEEDS, STUDY_TRIALS = tuple(recipe.STUDY["seeds"]), recipe.STUDY["trials"]
 CONTROL_VARIANTS = {"positive-concat": "oracle-target", "positive-selected": "oracle-target",
                     "negative-concat": "oracle-random-corner", "negative-selected": "oracle-random-corner"}
 CONTROL_TASKS = ("cloth-corner-box", "pickplace-multicolor")
+STEERED = tuple(f"{v}-steered" for v in CONTROL_VARIANTS if v.startswith("positive-"))   # the steering checks
 STUDY_VARIANTS = ("baseline", "control", "implicit") + \
-    tuple(f"implicit-l{lam:g}" for lam in recipe.STUDY["lambdas"]) + tuple(f"explicit-{f}" for f in FUSIONS) + \
-    ("explicit-hidden-vlm", "control4k") + tuple(CONTROL_VARIANTS)
-# explicit-hidden (VLM frozen) is the +4K run trial for trial (README "Seed-and-trial study"): only on request
+    tuple(f"implicit-l{lam:g}" for lam in recipe.STUDY["lambdas"]) + ("explicit-concat", "explicit-selected") + \
+    ("explicit-hidden-vlm", "control4k") + tuple(v for v in CONTROL_VARIANTS if v != "negative-concat") + STEERED
+# On request only (--study-variants): explicit-hidden (VLM frozen: the +4K run trial for trial, README "Seed-and-
+# trial study"), the gated fusions and the concat negative control (each a 1500-step run per seed, no claim rests
+# on them alone: the gate row reads "cannot test")
+STUDY_CHOICES = STUDY_VARIANTS + ("explicit-hidden", "explicit-concat-gated", "explicit-selected-gated",
+                                  "negative-concat")
 
 
 def build_study_plan(cfg, out, seeds=STUDY_SEEDS, multicolour=False, eval_seed=0, xvla_base=None, tokenizer=None,
@@ -636,7 +659,7 @@ def parse_args(argv=None):
     ap.add_argument("--study-seeds", type=int, nargs="+",
                     help=f"training seeds (default {' '.join(map(str, STUDY_SEEDS))})")
     ap.add_argument("--study-trials", type=int, help=f"trials per variant and seed (default {STUDY_TRIALS})")
-    ap.add_argument("--study-variants", nargs="+", choices=STUDY_VARIANTS + ("explicit-hidden",),
+    ap.add_argument("--study-variants", nargs="+", choices=STUDY_CHOICES,
                     help="evaluate only these (default all; control is every comparison's reference)")
     ap.add_argument("--study-multicolour", action="store_true",
                     help="add the multicolour implicit-vs-control pair (its 4,000-step baseline: ~20 min per seed)")

@@ -85,6 +85,7 @@ class TrainConfig:
     weight_decay: float = 0.0     # LeRobot XVLAAdamW
     grad_clip: float = 10.0       # LeRobot XVLAAdamW (official X-VLA: 1.0)
     lambda_guide: float = 1.0     # Eq. 39-40; the thesis gives no value (our choice)
+    vision_dropout: float = 0.0   # share of samples acting on G alone, no Z (ours, not the thesis: recipe.STUDY)
     log_every: int = 50
     val_every: int = 1000
     save_every: int = 1000
@@ -283,6 +284,7 @@ def run(args, data=None, config_extra=None):
                                     guide_source=args.guide_source, parts=parts, use_act=row["act"],
                                     detach_guidance=args.detach_guidance, cache_z=args.cache_z,
                                     source=f"--init {args.out if args.resume else args.init}")
+        policy.vision_dropout = tcfg.vision_dropout
         lambdas = {k: float(v) for k, _, v in (kv.partition("=") for kv in args.lambdas.split(",") if kv)}
         if set(lambdas) - set(policy.decoders):
             raise ValueError(f"--lambdas names {sorted(set(lambdas) - set(policy.decoders))}, but this run's "
@@ -452,7 +454,9 @@ def parse_args(argv=None):
                            "horizon (0 = steps)"), ("vlm-lr-mult", float, "VLM lr multiplier (X-VLA: 0.1)"),
                            ("fusion-lr-mult", float, "lr multiplier of the new fusion module"),
                            ("grad-clip", float, "grad-norm clip (10)"), ("weight-decay", float, "AdamW weight decay"),
-                           ("lambda-guide", float, "L_guide weight (Eq. 39-40)"), ("log-every", int, "log interval"),
+                           ("lambda-guide", float, "L_guide weight (Eq. 39-40)"), ("vision-dropout", float, "share "
+                           "of samples whose VLM tokens the action transformer does not see (a fusion's G must carry "
+                           "the scene; the study's explicit recipe, README)"), ("log-every", int, "log interval"),
                            ("val-every", int, "validation interval"), ("save-every", int, "checkpoint interval"),
                            ("val-batches", int, "max val batches"), ("seed", int, "seed (rank r: seed + r)")):
         A(f"--{name}", type=typ, default=None, help=f"override the regime's {why}")

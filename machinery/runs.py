@@ -42,7 +42,8 @@ INT_RANGES = (("steps", 1), ("batch_size", 1), ("grad_accum", 1), ("log_every", 
               ("save_every", 1), ("val_batches", 1), ("warmup", 0), ("decay_steps", 0), ("early_frames", 0),
               ("early_repeat", 1), ("num_workers", 0), ("threads", 0), ("domain_id", 0), ("num_classes", 1))
 FLOAT_RANGES = (("lr", None), ("grad_clip", None), ("lr_min", 0), ("vlm_lr_mult", 0), ("fusion_lr_mult", 0),
-                ("weight_decay", 0), ("lambda_guide", 0), ("val_fraction", 0))
+                ("weight_decay", 0), ("lambda_guide", 0), ("val_fraction", 0),
+                ("vision_dropout", 0))
 
 
 def need(ok, flag, v, what):
@@ -59,6 +60,8 @@ def check_flags(args):
         need(v is None or math.isfinite(v) and (v >= 0 if lo == 0 else v > 0), k, v,
              f"must be a finite number {'>= 0' if lo == 0 else '> 0'}")
     need(args.val_fraction < 1, "val_fraction", args.val_fraction, "must be below 1 (the share of episodes held out)")
+    need(args.vision_dropout is None or args.vision_dropout < 1, "vision_dropout", args.vision_dropout,
+         "must be below 1 (the share of samples that do not see the VLM tokens)")
     need(args.seed is None or 0 <= args.seed < 2 ** 32 - 4096, "seed", args.seed, "must be in [0, 2^32 - 4096)")
     need(not args.layers or min(args.layers) >= 0, "layers", " ".join(map(str, args.layers or [])), "0-based, >= 0")
     for name, _, v in (kv.partition("=") for kv in args.lambdas.split(",") if kv):

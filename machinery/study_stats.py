@@ -241,11 +241,15 @@ STUDY_REFS = ("control", "control4k", "baseline")   # +3K: implicit's compute-ma
 
 
 POSITIVE, NEGATIVE = "positive-", "negative-"   # controls: privileged guidance (the answer) / shuffled guidance
+STEERED = "-steered"      # a positive control evaluated with G toward another corner (eval.py sim --steer)
 
 
 def study_refs(variant):
     """The references a study variant is compared with (study.json's `compared_with`, study.md's tables): control
-    for every variant, control4k for the explicit ones, baseline for every continuation; never itself."""
+    for every variant, control4k for the explicit ones, baseline for every continuation; never itself. A steered
+    evaluation only with its own unsteered checkpoint (the steering check)."""
+    if variant.endswith(STEERED):
+        return [variant[:-len(STEERED)]]
     fused = variant.startswith(("explicit-", POSITIVE, NEGATIVE))     # trained as the explicit stage is
     return [r for r in STUDY_REFS if r != variant and (r != "control4k" or fused)]
 
@@ -316,8 +320,12 @@ def study_table(study, spec, reps=10_000):
               for ref in STUDY_REFS if ref in bs.point}
         pairs = {f"{v} - {ref}": differences(bs, ref)[v] for v, ref, t in CLAIM_PAIRS
                  if t == task and v in bs.point and ref in bs.point}
+        steer = {v: differences(bs, study_refs(v)[0])[v] for v in bs.point
+                 if v.endswith(STEERED) and study_refs(v)[0] in bs.point}
         table[task] = dict(stages=list(cols), metrics=list(bs.names), variants=variants, vs=vs, pairs=pairs,
                            layouts=layout_design_effect(recs, cols[0]))
+        if steer:
+            table[task]["steering"] = steer
         kinds = miss_kinds([e for e in study["trials"] if e["task"] == task])
         if kinds:
             table[task]["misses"] = kinds
@@ -349,6 +357,13 @@ def val_table(entries):
             out["vs_baseline"][v] = dict(per_seed=d, mean=mean, min=min(d), max=max(d), moved=bool(
                 noise is not None and (all(x > 0 for x in d) or all(x < 0 for x in d)) and abs(mean) > noise))
     return out
+
+
+def per_seed_diffs(t, v, ref, metric="target_id"):
+    """A variant's per-seed difference from `ref` on `metric`, over the seeds both have (a study_table task entry)."""
+    a, b = t["variants"][v], t["variants"][ref]
+    mine = dict(zip(a["seeds"], a[metric]["per_seed"]))
+    return [mine[s] - x for s, x in zip(b["seeds"], b[metric]["per_seed"]) if s in mine]
 
 
 def metric_label(cols, m):
@@ -532,6 +547,13 @@ def study_markdown(study, table):
                    "statistics without it; the positive must be significant for the claims table to read a null "
                    "result as one):", "", markdown_table(["Control", "Seeds"] + labels, [
                        [v, str(d["seeds"])] + [dcell(d[m]) for m in names] for v, d in ctl.items()]), ""]
+        if t.get("steering"):
+            md += ["Steering check (each positive control evaluated again with G toward the visible corner farthest "
+                   "from the target, eval.py sim --steer; steered - unsteered, the same checkpoints and trials): a run "
+                   "that reads its G loses Target ID, one that ignores it does not. Per seed, then pooled:", "",
+                   markdown_table(["Steered", "Per seed (points)", labels[0] + " (pooled)"], [
+                       [v, " / ".join(pts(x, True) for x in per_seed_diffs(t, v, study_refs(v)[0])),
+                        dcell(d["target_id"])] for v, d in t["steering"].items()]), ""]
         if t.get("misses"):
             md += ["Target ID misses by kind (trials that record where the attempt went): a wrong corner is an "
                    "identification error, a short reach came down nearest the target corner but more than 5 cm from "

@@ -76,6 +76,35 @@ def test_training_loss_is_flow_matching_through_models_denoiser():
     assert set(out) == set(pol.ACT_TERMS) and all(torch.allclose(out[k], ref[k]) for k in pol.ACT_TERMS)
 
 
+def test_vision_dropout_hides_z_and_u_from_the_action_transformer_in_training_only():
+    """vision_dropout (the study's explicit recipe): a dropped sample's action transformer gets zeros for Z and U,
+    while the decoder's G still comes from the real Z; p close to 1 drops every sample, eval mode none."""
+    from model import flow_matching_loss
+    p = tiny_policy()
+    x, batch = p.xvla, tiny_batch(p.xvla.cfg, B=3)
+    t, eps = torch.full((3,), 0.6), torch.randn(3, x.cfg.chunk, 20, generator=torch.Generator().manual_seed(2))
+    with torch.no_grad():
+        p.eval()
+        vlm = x.forward_vlm(batch["input_ids"], batch["images"], batch["image_mask"])
+        G = p.decoders["cedirnet"](vlm["vlm_features"])                       # from the real Z
+        fwd = functools.partial(guided_forward, x.transformer, p.fusion, guidance=G)
+        blind = {k: torch.zeros_like(v) for k, v in vlm.items()}
+        ref_blind = flow_matching_loss(x.denoiser(blind, batch["domain_id"], batch["proprio"], fwd), batch["action"],
+                                       t=t, eps=eps)
+        ref_seen = flow_matching_loss(x.denoiser(vlm, batch["domain_id"], batch["proprio"], fwd), batch["action"],
+                                      t=t, eps=eps)
+        p.vision_dropout = 1 - 1e-9
+        p.train()
+        for m in (p.xvla.transformer, p.decoders, p.fusion):                   # no dropout noise in the comparison
+            m.eval()
+        dropped = p(batch, t, eps)
+        p.eval()
+        kept = p(batch, t, eps)                                                # evaluation never drops
+    for k in pol.ACT_TERMS:
+        assert torch.allclose(dropped[k], ref_blind[k]) and torch.allclose(kept[k], ref_seen[k])
+    assert not torch.allclose(ref_blind["position_loss"], ref_seen["position_loss"])   # the test can tell them apart
+
+
 def test_frozen_parts_run_in_eval_mode_and_get_no_gradient():
     p = pol.Policy(XVLA(XVLAConfig.preset("tiny")), parts={"transformer"}).train()
     assert p.training and p.xvla.transformer.training and not p.xvla.vlm.training

@@ -15,11 +15,11 @@ import reproduce
 from conftest import refused
 from reproduce import ReproConfig, build_study_plan
 
-STUDY = ["baseline", "control", "implicit", "implicit-l10", "implicit-l100", "explicit-concat", "explicit-concat-gated",
-         "explicit-selected", "explicit-selected-gated", "explicit-hidden-vlm", "control4k", "positive-concat",
-         "positive-selected", "negative-concat", "negative-selected"]
+STUDY = ["baseline", "control", "implicit", "implicit-l10", "implicit-l100", "explicit-concat", "explicit-selected",
+         "explicit-hidden-vlm", "control4k", "positive-concat", "positive-concat-steered", "positive-selected",
+         "positive-selected-steered", "negative-selected"]
 CONTROLS = {"positive-concat": "oracle-target", "positive-selected": "oracle-target",
-            "negative-concat": "oracle-random-corner", "negative-selected": "oracle-random-corner"}
+            "negative-selected": "oracle-random-corner"}
 VARIANTS = ["baseline", "control", "implicit", "explicit-concat", "explicit-concat-gated", "explicit-selected",
             "explicit-selected-gated", "explicit-hidden", "control4k"]
 
@@ -32,9 +32,9 @@ def test_dry_run_plans_every_seed_from_data_generation_on(tmp_path, capsys):
     out = str(tmp_path / "study")
     plan = reproduce.main(["--study", "--dry-run", "--out", out])
     printed = capsys.readouterr().out
-    # per seed: the 22 of the honest lineage, minus explicit-hidden's 2, plus implicit at 2 more lambdas, the hidden
-    # control that trains the VLM and 4 controls (2 stages each)
-    assert "204 stages" in printed and "34 per training seed x 6 seeds" in printed
+    # per seed: the 22 of the honest lineage, minus explicit-hidden's and the two gated fusions' 6, plus implicit at 2
+    # more lambdas, the hidden control that trains the VLM, 3 controls (2 stages each) and 2 steering checks
+    assert "180 stages" in printed and "30 per training seed x 6 seeds" in printed
     assert not os.path.exists(out)                                       # a dry run writes nothing
     names, outs = [s.name for s in plan], [s.out for s in plan]
     assert len(set(names)) == len(names) and len(set(outs)) == len(outs)
@@ -48,14 +48,27 @@ def test_dry_run_plans_every_seed_from_data_generation_on(tmp_path, capsys):
                 assert _arg(st.cmd, "--seed") == str(s), st.name       # data and training seeded by S
         evals = [st for st in mine if st.kind == "eval"]
         assert [reproduce.variant_of(st) for st in evals] == STUDY
-        for st in [st for st in mine if st.kind == "train" and st.name.split("/")[1] in CONTROLS]:
-            v = st.name.split("/")[1]                                    # the fusions' stage, G from the world
-            assert (_arg(st.cmd, "--regime"), _arg(st.cmd, "--fusion"), _arg(st.cmd, "--guide-source"),
-                    _arg(st.cmd, "--steps")) == ("explicit", v.split("-", 1)[1], CONTROLS[v], "400")
-            assert _arg(st.cmd, "--init").endswith(os.path.join("ckpt", "implicit", "ccb"))
-        for st in evals:                                   # the same 100 sampled layouts everywhere
+        explicit_stage = [st for st in mine if st.kind == "train" and st.name.split("/")[1] in
+                          ("explicit-concat", "explicit-selected", "explicit-hidden-vlm", "control4k", *CONTROLS)]
+        assert len(explicit_stage) == 7
+        for st in explicit_stage:                  # one recipe (recipe.STUDY_EXPLICIT): the stage-1 checkpoint on
+            v = st.name.split("/")[1]              # the baseline's budget; only runs that fuse a G hide Z sometimes
+            assert _arg(st.cmd, "--init").endswith(os.path.join("ckpt", "distill", "ccb"))
+            assert [_arg(st.cmd, f) for f in ("--steps", "--lr", "--lr-min", "--decay-steps", "--batch-size")] == \
+                ["1500", "0.001", "0.0001", "3000", "16"]
+            fuses = v in CONTROLS or v in ("explicit-concat", "explicit-selected")
+            assert (_arg(st.cmd, "--vision-dropout") == "0.25") if fuses else "--vision-dropout" not in st.cmd
+            assert ("--cache-z" in st.cmd) == (v != "explicit-hidden-vlm")      # exact only for a frozen VLM
+            if v in CONTROLS:                                            # the fusions' stage, G from the world
+                assert (_arg(st.cmd, "--regime"), _arg(st.cmd, "--fusion"), _arg(st.cmd, "--guide-source")) == \
+                    ("explicit", v.split("-", 1)[1], CONTROLS[v])
+        for st in evals:                                   # the same 64 sampled layouts everywhere
             assert (_arg(st.cmd, "--trials"), _arg(st.cmd, "--seed"), _arg(st.cmd, "--task"),
-                    _arg(st.cmd, "--layouts")) == ("100", "0", "cloth-corner-box", "sampled")
+                    _arg(st.cmd, "--layouts")) == ("64", "0", "cloth-corner-box", "sampled")
+            steered = reproduce.variant_of(st).endswith("-steered")
+            assert ("--steer" in st.cmd) == steered       # the steering check: the positive control's checkpoint
+            assert _arg(st.cmd, "--ckpt").endswith(os.path.join("ckpt", reproduce.variant_of(st).replace(
+                "-steered", ""), "ccb"))
         for st in [st for st in mine if st.kind == "train" and st.name.split("/")[1].startswith("implicit-l")]:
             assert _arg(st.cmd, "--lambda-guide") == st.name.split("/")[1][len("implicit-l"):]   # 10, 100
         hv = next(st for st in mine if st.name == f"seed-{s}/explicit-hidden-vlm/ccb")
@@ -77,7 +90,7 @@ def test_dry_run_plans_every_seed_from_data_generation_on(tmp_path, capsys):
     cut = reproduce.main(["--study", "--dry-run", "--out", out, "--study-variants", "control", "explicit-concat"])
     assert [st.name for st in cut if st.name.startswith("seed-2/")] == [f"seed-2/{n}" for n in (
         "data/ppo", "data/ccb", "adapt", "baseline/ccb", "distill/ccb", "control/ccb", "eval/control-ccb/ccb",
-        "implicit/ccb", "explicit-concat/ccb", "eval/explicit-concat-ccb/ccb")]     # only what the two need
+        "explicit-concat/ccb", "eval/explicit-concat-ccb/ccb")]     # only what the two need (explicit: from distill)
 
 
 @pytest.mark.parametrize("argv, says", [

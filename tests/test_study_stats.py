@@ -128,3 +128,24 @@ def test_the_committed_control_pilot_recomputes_from_its_trial_logs():
     assert round(float(np.mean(steer)), 1) == -20.3 and steer[2] == 0.0
     assert all(r.get("steer") == "oracle-other-corner" for n, recs in logs.items() if n.endswith("-steered")
                for r in recs)
+
+
+def test_steering_check_is_its_own_table_and_never_a_lift():
+    """A positive control and its steered evaluation on 3 seeds x 8 trials (hand-made outcomes): the steering table
+    holds steered - unsteered per seed (seed 0 reads G: 8/8 -> 0/8; seed 1 half: 8/8 -> 4/8; seed 2 ignores it:
+    4/8 both), and the steered variant never enters the comparisons with control4k that positive_lift reads."""
+    hits = {("positive-selected", 0): 8, ("positive-selected", 1): 8, ("positive-selected", 2): 4,
+            ("positive-selected-steered", 0): 0, ("positive-selected-steered", 1): 4,
+            ("positive-selected-steered", 2): 4, ("control4k", 0): 4, ("control4k", 1): 4, ("control4k", 2): 4}
+    trials = [dict(variant=v, task="cloth-corner-box", train_seed=s, eval_config=i, trial=0, target_id=int(i < k),
+                   grasp=0.5 * (i < k), placement=0) for (v, s), k in hits.items() for i in range(8)]
+    table = ss.study_table(dict(trials=trials), ev.SPEC, reps=200)["cloth-corner-box"]
+    assert ss.study_refs("positive-selected-steered") == ["positive-selected"]
+    assert [round(100 * x) for x in ss.per_seed_diffs(table, "positive-selected-steered", "positive-selected")] == \
+        [-100, -50, 0]
+    d = table["steering"]["positive-selected-steered"]["target_id"]
+    assert d["diff"] == pytest.approx((8 - 20) / 24) and d["seed_mean"] == pytest.approx((-1 - 0.5 + 0) / 3)
+    assert "positive-selected-steered" not in table["vs"]["control4k"]
+    assert set(table["vs"]["control4k"]) == {"positive-selected"}
+    md = ss.study_markdown(dict(trials=trials, config={}), {"cloth-corner-box": table})
+    assert "Steering check" in md and "-100.0 / -50.0 / +0.0" in md

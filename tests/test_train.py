@@ -370,7 +370,8 @@ def test_bad_input_is_refused_without_touching_outputs(chain, toy, tmp_path):
                                         ("--steps", "-1"), ("--val-fraction", "-0.5"), ("--val-fraction", "1"),
                                         ("--lr", "nan"), ("--lr", "0"), ("--warmup", "-1"), ("--val-batches", "0"),
                                         ("--seed", "-1"), ("--early-repeat", "0"), ("--grad-clip", "inf"),
-                                        ("--lambdas", "dino=x"), ("--layers", "-1"), ("--num-workers", "-2")])
+                                        ("--lambdas", "dino=x"), ("--layers", "-1"), ("--num-workers", "-2"),
+                                        ("--vision-dropout", "1"), ("--vision-dropout", "-0.1")])
 def test_every_value_flag_is_checked_before_work(toy, tmp_path, flag, value):
     """A bad value is named in one line before anything is read or written (no ZeroDivision)."""
     out = tmp_path / "o"
