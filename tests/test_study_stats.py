@@ -149,3 +149,25 @@ def test_steering_check_is_its_own_table_and_never_a_lift():
     assert set(table["vs"]["control4k"]) == {"positive-selected"}
     md = ss.study_markdown(dict(trials=trials, config={}), {"cloth-corner-box": table})
     assert "Steering check" in md and "-100.0 / -50.0 / +0.0" in md
+
+
+def test_the_vision_dropout_pilot_recomputes_from_its_trial_logs():
+    """results/pilot-controls/vision-dropout (README "Seed-and-trial study", recipe.STUDY_EXPLICIT): the same 64
+    layouts as the second pilot; over six seeds the positive control with vision dropout lifts Target ID over the
+    no-guidance runs by +21.9 points (t [+17.0, +26.7]) and steering its G costs -90.9 (t [-99.3, -82.5]), every
+    seed's steered run below 15%."""
+    import json
+    import os
+    root = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "results", "pilot-controls")
+    read = lambda sub, name: [json.loads(x) for x in open(os.path.join(root, sub, name + ".jsonl"))]
+    plan = [r["layout"] for r in read("sampled", "no-guidance-s0")]
+    for f in os.listdir(os.path.join(root, "vision-dropout")):
+        assert [r["layout"] for r in read("vision-dropout", f[:-6])] == plan, f
+    tid = lambda sub, name: 100 * np.mean([r["target_id"] for r in read(sub, name)])
+    lift = [tid("vision-dropout", f"vd25-pos-s{s}") - tid("sampled", f"no-guidance-s{s}") for s in range(6)]
+    steer = [tid("vision-dropout", f"vd25-pos-s{s}-steered") - tid("vision-dropout", f"vd25-pos-s{s}")
+             for s in range(6)]
+    for d, want in ((lift, (21.9, 17.0, 26.7)), (steer, (-90.9, -99.3, -82.5))):
+        mean, (lo, hi), _ = ss.seed_t_interval(np.array(d))
+        assert (round(mean, 1), round(lo, 1), round(hi, 1)) == want
+    assert min(lift) > 10 and max(tid("vision-dropout", f"vd25-pos-s{s}-steered") for s in range(6)) < 15
