@@ -78,14 +78,15 @@ TASKS = {
 # baseline, the thesis's 3K on 15K share (the main job keeps 100 for its time budget).
 STUDY = dict(seeds=(0, 1, 2, 3, 4, 5), multicolour_seeds=3, trials=64, layouts="sampled",
              lambdas=(10.0, 100.0), multicolour_continuation_steps=800)
-# Its explicit stage on cloth-corner-box (every fused run, the hidden control, control4k and the controls alike; a
-# departure from §8.3.2's 4K steps at 5e-5 from the implicit checkpoint): from the stage-1 checkpoint on the task
+# Its explicit stage (every fused run, the hidden control, control4k and the controls alike, on cloth-corner-box and
+# for the multicolour positive controls and their control4k; a departure from §8.3.2's 4K steps at 5e-5 from the
+# implicit checkpoint; measured on cloth only): from the stage-1 checkpoint on the cloth task
 # baseline's budget; in the runs that fuse a G, a quarter of the samples hide Z and U from the action transformer
 # (vision_dropout), so the fusion must learn to read G (runs without G keep every sample: dropping would only
 # starve them). Measured (results/pilot-controls, 64 sampled layouts, Target ID): as a 400-step 5e-5 continuation
 # the positive control sat where control4k did (72% vs 72%); on this budget without vision_dropout it lifted six
 # seeds' mean +7.0 points, but seeds 2 and 4 ignored their G (steered toward another corner: 0 and -6 points);
-# with vision_dropout 0.25 seeds 0-4 all read it (steered: 0-12.5%; unsteered 84-100% vs 70-78% without G); 0.5
+# with vision_dropout 0.25 seeds 0-5 all read it (steered: 0-12.5%; unsteered 84-100% vs 70-78% without G); 0.5
 # read it too but halved grasp; 750 steps left seed 2 half-reading (steered 55%). 64 trials: the pilot's layouts.
 STUDY_EXPLICIT = dict(init="distill", steps=1500, lr=1e-3, lr_min=1e-4, decay_steps=3000, warmup=20, batch_size=16,
                       vision_dropout=0.25)

@@ -175,9 +175,9 @@ def build_plan(cfg, out, tasks=TASKS, xvla_base=None, tokenizer=None, seed=0, ev
 
     def explicit(name, kind, t, regime, extra):
         """An explicit-stage run (a fusion, a hidden control, control4k, a study control): from the implicit
-        checkpoint as §8.3.2, or in the study on cloth its own recipe (recipe.STUDY_EXPLICIT: the reasons)."""
+        checkpoint as §8.3.2, or in the study its own recipe (recipe.STUDY_EXPLICIT: the reasons)."""
         x = recipe.STUDY_EXPLICIT
-        if not (study and t in CLOTH):
+        if not study:
             return train(name, kind, t, C(f"implicit/{SHORT[t]}"), regime, extra)
         fuses = "--fusion" in extra and extra[extra.index("--fusion") + 1] != "hidden"    # G enters the policy
         flags = [f for k, v in x.items() if k not in ("init", "steps") and (k != "vision_dropout" or fuses)
@@ -255,6 +255,9 @@ def build_plan(cfg, out, tasks=TASKS, xvla_base=None, tokenizer=None, seed=0, ev
         evaluate(f"control4k/{s}", t)
     for t in [t for t in tasks if study and t in CONTROL_TASKS]:
         s = SHORT[t]
+        if t not in CLOTH:                  # the positive controls' reference on the explicit stage's budget
+            explicit(f"control4k/{s}", "control4k", t, "control", ["--stage", "explicit"])
+            evaluate(f"control4k/{s}", t)
         for variant, source in CONTROL_VARIANTS.items():
             if t in CLOTH or variant.startswith("positive-"):     # the multicolour task: the positive control only
                 fusion = variant.split("-", 1)[1]

@@ -79,7 +79,13 @@ def test_dry_run_plans_every_seed_from_data_generation_on(tmp_path, capsys):
     ppm = [st for st in more if st.kind == "eval" and st.meta["task"] == "pickplace-multicolor"]
     assert [(st.meta["train_seed"], reproduce.variant_of(st)) for st in ppm] == [
         (s, v) for s in (4, 7) for v in ("baseline", "control", "implicit", "implicit-l10", "implicit-l100",
-                                          "positive-concat", "positive-selected")]
+                                          "control4k", "positive-concat", "positive-selected")]
+    mc_explicit = [st for st in more if st.kind == "train" and st.name.endswith(("control4k/ppm", "positive-concat/ppm",
+                                                                                  "positive-selected/ppm"))]
+    assert len(mc_explicit) == 6 and all(          # the cloth recipe, on the multicolour data with its early frames
+        _arg(st.cmd, "--steps") == "1500" and _arg(st.cmd, "--init").endswith(os.path.join("distill", "ppm")) and
+        _arg(st.cmd, "--early-frames") == "20" and ("--vision-dropout" in st.cmd) == ("positive" in st.name)
+        for st in mc_explicit)
     steps = {st.name.split("/")[1]: _arg(st.cmd, "--steps") for st in more
              if st.kind == "train" and st.name.endswith("/ppm")}
     assert steps["control"] == steps["implicit"] == "800" and steps["baseline"] == "4000"   # 20 %, as §7.2
