@@ -396,7 +396,11 @@ CLAIM_RULE = ("Significant = both the paired bootstrap and the seed-level t inte
               "excluded' (X: the farthest end of the two intervals in the thesis's direction) ONLY where the "
               "positive control (privileged guidance that carries the answer, trained and evaluated as the fusions "
               "are) lifts the same metric over its reference significantly by at least X; otherwise the study "
-              "cannot tell 'no effect' from 'this test cannot see one': 'cannot test'.")
+              "cannot tell 'no effect' from 'this test cannot see one': 'cannot test'. A comparison that involves "
+              "a fusion of the decoder's G is read at all only where the negative control (G without the answer, "
+              "trained as the fusions are) does not itself differ significantly from control4k on that metric; "
+              "where it does, the explicit stage's recipe and not the guidance's content can move a fused "
+              "variant: 'cannot test'.")
 
 # (claim, thesis numbers, task, variant, reference, metric, thesis's direction: +1 / -1 / 0 = none given)
 CLAIMS = [
@@ -450,11 +454,26 @@ def positive_lift(t, metric):
     return min(min(x["ci95"][0], x["t95"][0]) for x in lifts)
 
 
-def claim_verdict(d, direction, lift):
-    """CLAIM_RULE for one comparison `d` (a differences() entry's metric), the thesis's direction and the positive
-    control's lift (positive_lift)."""
+FUSED = ("explicit-concat", "explicit-selected")     # variants that fuse the decoder's G (gated ones included)
+
+
+def negative_shift(t, metric):
+    """The negative controls' difference from control4k on `metric` where one is significant (the largest in size),
+    else None: then G without the answer moves the metric by itself under the explicit stage's recipe."""
+    sig = [d[metric] for v, d in t["vs"].get("control4k", {}).items()
+           if v.startswith(NEGATIVE) and d[metric]["significant"]]
+    return max(sig, key=lambda x: abs(x["diff"]))["diff"] if sig else None
+
+
+def claim_verdict(d, direction, lift, shift=None):
+    """CLAIM_RULE for one comparison `d` (a differences() entry's metric), the thesis's direction, the positive
+    control's lift (positive_lift) and, for a comparison with a fused variant, the negative control's shift
+    (negative_shift)."""
     if d is None or d["ci95"] is None:
         return "cannot test: not in this study"
+    if shift is not None:
+        return (f"cannot test: G without the answer moves this metric by {pts(shift, True)} points by itself on this "
+                "recipe (negative control - control4k)")
     if d["significant"]:
         if direction == 0:
             return "differs"
@@ -477,13 +496,14 @@ def claims_table(table):
         d = None if t is None else (t["vs"].get(ref, {}).get(v) or t["pairs"].get(f"{v} - {ref}"))
         e = None if d is None else d[metric]
         lift = None if t is None else positive_lift(t, metric)
+        shift = negative_shift(t, metric) if t is not None and (v.startswith(FUSED) or ref.startswith(FUSED)) else None
         if e is None or e["ci95"] is None:
             text = "–"
         else:
             text = f"{v} - {ref}: {pts(e['diff'], True)} B[{pts(e['ci95'][0], True)}, {pts(e['ci95'][1], True)}]"
             if e["t95"]:
                 text += f" t[{pts(e['t95'][0], True)}, {pts(e['t95'][1], True)}], mde {pts(e['mde80'])}"
-        rows.append((claim, thesis, text, claim_verdict(e, direction, lift)))
+        rows.append((claim, thesis, text, claim_verdict(e, direction, lift, shift)))
     return rows + [(claim, thesis, "–", why) for claim, thesis, why in UNTESTABLE]
 
 

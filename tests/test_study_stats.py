@@ -40,7 +40,7 @@ def test_layout_design_effect_by_hand():
 
 def comparison(diff, ci, t95):
     sig = (ci[0] > 0 or ci[1] < 0) and (t95[0] > 0 or t95[1] < 0)
-    return dict(diff=diff, ci95=ci, excludes_0=ci[0] > 0 or ci[1] < 0, t95=t95, significant=sig)
+    return dict(diff=diff, ci95=ci, excludes_0=ci[0] > 0 or ci[1] < 0, t95=t95, significant=sig, mde80=0.05)
 
 
 def test_one_verdict_rule_on_every_branch():
@@ -56,6 +56,36 @@ def test_one_verdict_rule_on_every_branch():
     boot_only = comparison(0.10, [0.05, 0.15], [-0.02, 0.22])             # the t interval reaches 0
     assert not boot_only["significant"] and ss.claim_verdict(boot_only, 1, None).startswith("cannot test")
     assert ss.claim_verdict(None, 1, 0.2) == "cannot test: not in this study"
+    # a fused variant's comparison while G without the answer moves the metric by itself: never read
+    assert ss.claim_verdict(up, 1, 0.2, shift=-0.39).startswith("cannot test: G without the answer moves this "
+                                                                "metric by -39.0 points")
+
+
+def test_negative_shift_guards_only_the_comparisons_with_a_fusion():
+    """The negative control significantly below control4k (-39 points, both intervals) blocks the fused rows of the
+    claims table and leaves implicit - control to the usual rule; a non-significant negative blocks nothing."""
+    entry = lambda diff, ci, t95: {m: comparison(diff, ci, t95) for m in ("target_id", "grasp", "grasp_given_id",
+                                                                          "final")}
+    neg, null, lift = entry(-0.39, [-0.5, -0.3], [-0.55, -0.2]), entry(0.0, [-0.02, 0.02], [-0.03, 0.03]), \
+        entry(0.3, [0.2, 0.4], [0.15, 0.45])
+    t = {"vs": {"control4k": {"negative-selected": neg, "positive-selected": lift, "explicit-selected": null,
+                              "explicit-concat": null},
+                "control": {"implicit": null, "explicit-selected": null}},
+         "pairs": {"explicit-selected - explicit-concat": null}}
+    assert ss.negative_shift(t, "target_id") == pytest.approx(-0.39)
+    rows = {r[0]: r[3] for r in ss.claims_table({"cloth-corner-box": t})}
+    fused = [c for c, _, task, v, ref, _, _ in ss.CLAIMS if task == "cloth-corner-box" and
+             (v.startswith(ss.FUSED) or ref.startswith(ss.FUSED))]
+    gated = [c for c in fused if "gate" in c.lower()]                   # not in this table: said so instead
+    assert gated and all(rows[c] == "cannot test: not in this study" for c in gated)
+    assert len(fused) > 3 and all(rows[c].startswith("cannot test: G without the answer") for c in fused
+                                  if c not in gated)
+    implicit = next(c for c, _, _, v, ref, _, _ in ss.CLAIMS if (v, ref) == ("implicit", "control"))
+    assert rows[implicit] == "not reproduced here: effects above 3.0 points excluded"   # lift 15 >= 3
+    t["vs"]["control4k"]["negative-selected"] = null
+    assert ss.negative_shift(t, "target_id") is None
+    rows = {r[0]: r[3] for r in ss.claims_table({"cloth-corner-box": t})}
+    assert not any(r.startswith("cannot test: G without") for r in rows.values())
 
 
 def test_positive_lift_needs_every_positive_control_significant():
