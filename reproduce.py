@@ -258,9 +258,8 @@ def build_plan(cfg, out, tasks=TASKS, xvla_base=None, tokenizer=None, seed=0, ev
         if t not in CLOTH:                  # the positive controls' reference on the explicit stage's budget
             explicit(f"control4k/{s}", "control4k", t, "control", ["--stage", "explicit"])
             evaluate(f"control4k/{s}", t)
-        for variant, source in CONTROL_VARIANTS.items():
+        for variant, (fusion, source) in CONTROL_VARIANTS.items():
             if t in CLOTH or variant.startswith("positive-"):     # the multicolour task: the positive control only
-                fusion = variant.split("-", 1)[1]
                 explicit(f"{variant}/{s}", "explicit", t, "explicit", ["--fusion", fusion, "--guide-source", source])
                 evaluate(f"{variant}/{s}", t)
                 if t in CLOTH and variant.startswith("positive-"):   # does this run read its G at all?
@@ -542,8 +541,11 @@ STUDY_SEEDS, STUDY_TRIALS = tuple(recipe.STUDY["seeds"]), recipe.STUDY["trials"]
 # The controls (machinery/study_controls.py): privileged guidance toward the demonstrated corner / commanded cube
 # (positive), and a field toward a random visible corner (negative: same statistics, no information), each through
 # the fusions' parameters on the explicit stage's budget. Never an honest variant.
-CONTROL_VARIANTS = {"positive-concat": "oracle-target", "positive-selected": "oracle-target",
-                    "negative-concat": "oracle-random-corner", "negative-selected": "oracle-random-corner"}
+CONTROL_VARIANTS = {"positive-concat": ("concat", "oracle-target"),
+                    "positive-selected": ("selected", "oracle-target"),
+                    "negative-concat": ("concat", "oracle-random-corner"),
+                    "negative-selected": ("selected", "oracle-random-corner"),
+                    "negative-point-selected": ("selected", "oracle-random-point")}    # (fusion, guide source)
 CONTROL_TASKS = ("cloth-corner-box", "pickplace-multicolor")
 STEERED = tuple(f"{v}-steered" for v in CONTROL_VARIANTS if v.startswith("positive-"))   # the steering checks
 STUDY_VARIANTS = ("baseline", "control", "implicit") + \

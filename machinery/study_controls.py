@@ -1,12 +1,13 @@
 """Machinery, not the thesis: the seed-and-trial study's positive and negative controls, guidance that the world
 supplies instead of a visual-thought decoder (reproduce.py --study trains them as `train.py --regime explicit
---guide-source oracle-target | oracle-random-corner`; eval.py builds their inputs from the toy world).
+--guide-source oracle-target | oracle-random-corner | oracle-random-point`; eval.py builds their inputs from the toy world).
 
 The positive control tells the fusion where the answer is: a CeDiRNet-convention field toward the DEMONSTRATED
 corner (cloth) or the commanded cube (multicolour) -- privileged, the honest teachers never know it. The negative
-control has the same statistics and no information: a field toward a visible corner picked at random per episode
-(per trial at evaluation), whatever the demonstration did. Both enter through the same fusion parameters as the
-honest G; control_guidance says what each token holds.
+controls carry no answer: a field toward a visible corner picked at random per episode (per trial at evaluation),
+whatever the demonstration did (scene information without the answer, as the honest G), and a field toward a
+point drawn in the frame without looking at the scene (no information at all, with or without the VLM tokens).
+All enter through the same fusion parameters as the honest G; control_guidance says what each token holds.
 
 A study without a positive control cannot tell "guidance does nothing" from "this test cannot see guidance": the
 positive control shows the fusion path, the continuation budget and the evaluation can register informative
@@ -17,16 +18,28 @@ import torch
 
 import experts
 
-CONTROLS = ("oracle-target", "oracle-random-corner", "oracle-other-corner")
+CONTROLS = ("oracle-target", "oracle-random-corner", "oracle-random-point", "oracle-other-corner")
+# oracle-random-point: a point drawn uniformly in the frame, fixed per episode (trial), never looking at the scene:
+# no information with the VLM tokens or without them (vision dropout). oracle-random-corner names a visible corner,
+# so with Z hidden it says where a corner is: the honest CeDiRNet G's analogue, information without the answer.
 # oracle-other-corner: G toward the visible corner farthest from the target. Meant for evaluation (no study stage
 # trains on it): eval.py sim --steer feeds it to a positive-control checkpoint, a manipulation check (a policy that
 # reads G follows it there).
+
+
+def frame_hw(batch):
+    hw = batch["annotation_hw"] if "annotation_hw" in batch else batch["segmentation"].shape[-2:]
+    return int(hw[0]), int(hw[1])
 
 
 def control_points(source, batch):
     """(B, 2) pixel (x, y) each control points to, in the frame of batch["annotation_hw"] (or the segmentation's)."""
     if source == "oracle-target":
         return batch["target_px"].float()                                     # the demonstrated corner / cube
+    if source == "oracle-random-point":                                       # one draw per episode, scene unseen
+        H, W = frame_hw(batch)
+        u = np.stack([np.random.default_rng([7919, int(e)]).random(2) for e in batch["episode_index"].tolist()])
+        return torch.tensor(u * np.array([W, H]) - 0.5, dtype=torch.float32)  # (B, 2) pixel centres' frame
     corners = batch["corners_px"].float()                                     # (B, 4, 2), NaN = not visible
     visible = torch.isfinite(corners).all(-1)                                 # (B, 4)
     if source == "oracle-other-corner":                                       # farthest visible from the target
@@ -45,8 +58,7 @@ def control_guidance(source, batch, n_guide, d_guide):
     from the cell toward control_points (CeDiRNet's convention), a heat value exp(-d^2 / 2) of the cell's distance d
     to the point in cells (the point is here), and the cell's own (column, row) in [0, 1], so each token says where
     it is; the remaining D_g - 5 channels are zero."""
-    hw = batch["annotation_hw"] if "annotation_hw" in batch else batch["segmentation"].shape[-2:]
-    H, W = int(hw[0]), int(hw[1])
+    H, W = frame_hw(batch)
     side = int(round(n_guide ** 0.5))
     assert side * side == n_guide and d_guide >= 5, f"the guidance grid {n_guide} x {d_guide} cannot hold a control"
     pts = control_points(source, batch).cpu().numpy()                        # (B, 2) pixels

@@ -17,9 +17,10 @@ from reproduce import ReproConfig, build_study_plan
 
 STUDY = ["baseline", "control", "implicit", "implicit-l10", "implicit-l100", "explicit-concat", "explicit-selected",
          "explicit-hidden-vlm", "control4k", "positive-concat", "positive-concat-steered", "positive-selected",
-         "positive-selected-steered", "negative-selected"]
-CONTROLS = {"positive-concat": "oracle-target", "positive-selected": "oracle-target",
-            "negative-selected": "oracle-random-corner"}
+         "positive-selected-steered", "negative-selected", "negative-point-selected"]
+CONTROLS = {"positive-concat": ("concat", "oracle-target"), "positive-selected": ("selected", "oracle-target"),
+            "negative-selected": ("selected", "oracle-random-corner"),
+            "negative-point-selected": ("selected", "oracle-random-point")}
 VARIANTS = ["baseline", "control", "implicit", "explicit-concat", "explicit-concat-gated", "explicit-selected",
             "explicit-selected-gated", "explicit-hidden", "control4k"]
 
@@ -33,8 +34,8 @@ def test_dry_run_plans_every_seed_from_data_generation_on(tmp_path, capsys):
     plan = reproduce.main(["--study", "--dry-run", "--out", out])
     printed = capsys.readouterr().out
     # per seed: the 22 of the honest lineage, minus explicit-hidden's and the two gated fusions' 6, plus implicit at 2
-    # more lambdas, the hidden control that trains the VLM, 3 controls (2 stages each) and 2 steering checks
-    assert "180 stages" in printed and "30 per training seed x 6 seeds" in printed
+    # more lambdas, the hidden control that trains the VLM, 4 controls (2 stages each) and 2 steering checks
+    assert "192 stages" in printed and "32 per training seed x 6 seeds" in printed
     assert not os.path.exists(out)                                       # a dry run writes nothing
     names, outs = [s.name for s in plan], [s.out for s in plan]
     assert len(set(names)) == len(names) and len(set(outs)) == len(outs)
@@ -50,7 +51,7 @@ def test_dry_run_plans_every_seed_from_data_generation_on(tmp_path, capsys):
         assert [reproduce.variant_of(st) for st in evals] == STUDY
         explicit_stage = [st for st in mine if st.kind == "train" and st.name.split("/")[1] in
                           ("explicit-concat", "explicit-selected", "explicit-hidden-vlm", "control4k", *CONTROLS)]
-        assert len(explicit_stage) == 7
+        assert len(explicit_stage) == 8
         for st in explicit_stage:                  # one recipe (recipe.STUDY_EXPLICIT): the stage-1 checkpoint on
             v = st.name.split("/")[1]              # the baseline's budget; only runs that fuse a G hide Z sometimes
             assert _arg(st.cmd, "--init").endswith(os.path.join("ckpt", "distill", "ccb"))
@@ -61,7 +62,7 @@ def test_dry_run_plans_every_seed_from_data_generation_on(tmp_path, capsys):
             assert ("--cache-z" in st.cmd) == (v != "explicit-hidden-vlm")      # exact only for a frozen VLM
             if v in CONTROLS:                                            # the fusions' stage, G from the world
                 assert (_arg(st.cmd, "--regime"), _arg(st.cmd, "--fusion"), _arg(st.cmd, "--guide-source")) == \
-                    ("explicit", v.split("-", 1)[1], CONTROLS[v])
+                    ("explicit", *CONTROLS[v])
         for st in evals:                                   # the same 64 sampled layouts everywhere
             assert (_arg(st.cmd, "--trials"), _arg(st.cmd, "--seed"), _arg(st.cmd, "--task"),
                     _arg(st.cmd, "--layouts")) == ("64", "0", "cloth-corner-box", "sampled")

@@ -60,6 +60,23 @@ def test_negative_pick_is_a_visible_corner_and_says_nothing_about_the_target():
     assert 0.2 < hits / 400 < 0.45                  # chance level for 2-4 visible corners, not the target every time
 
 
+def test_random_point_negative_never_looks_at_the_scene():
+    """oracle-random-point: the same point for every frame of an episode whatever the target and corners (so no
+    information, with or without the VLM tokens), a different one per episode, inside the frame; its G is the
+    positive control's kind of field, toward that point."""
+    a = batch((10.0, 50.0), [[10.0, 50.0], [60.0, 60.0], [np.nan, np.nan], [5.0, 5.0]], episode=3)
+    b = batch((60.0, 5.0), [[1.0, 1.0], [np.nan, np.nan], [30.0, 40.0], [60.0, 5.0]], episode=3)
+    pa, pb = control_points("oracle-random-point", a), control_points("oracle-random-point", b)
+    assert torch.equal(pa, pb)
+    others = torch.cat([control_points("oracle-random-point", batch((0.0, 0.0), [[0.0, 0.0]] * 4, episode=e))
+                        for e in range(40)])
+    assert len({tuple(p.tolist()) for p in others}) == 40
+    assert (others >= -0.5).all() and (others < 63.5).all() and others.std(0).min() > 10   # spread over the frame
+    G = control_guidance("oracle-random-point", a, n_guide=64, d_guide=32)[0]
+    P = control_guidance("oracle-target", dict(a, target_px=pa), n_guide=64, d_guide=32)[0]
+    assert torch.allclose(G, P)                                        # the target's field, toward the point
+
+
 def test_sampled_layouts_are_many_reproducible_and_never_a_training_layout():
     plan = ev.trial_plan("cloth-corner-box", 100, "sampled", seed=0)
     layouts = [json.dumps(kw, sort_keys=True) for _, kw, _ in plan]
