@@ -58,7 +58,7 @@ from dataclasses import asdict, dataclass, field, replace
 import recipe
 from eval import KNOWN_COLOURS, SPEC, STAGES, TASKS, read_trials, wilson
 from machinery.cli import OneLineParser, check_output, refuse, write_json_atomic
-from machinery.study_stats import study_columns, study_refs, write_study
+from machinery.study_stats import STEERED, study_columns, study_refs, write_study
 
 HERE = os.path.dirname(os.path.abspath(__file__))
 CLOTH = ("cloth-corner-box", "cloth-corner-fold")
@@ -188,7 +188,7 @@ def build_plan(cfg, out, tasks=TASKS, xvla_base=None, tokenizer=None, seed=0, ev
     def evaluate(name, t, trials=None, check=False, layouts=None, steer=False):
         label = name.replace("/", "-")
         if steer:                                              # the positive control's steering check
-            label = f"{name.split('/')[0]}-steered-{SHORT[t]}"
+            label = f"{name.split('/')[0]}{STEERED}-{SHORT[t]}"
         layouts = layouts or (recipe.STUDY["layouts"] if study else "thesis")
         colours = layouts == "train-colours"
         suffix = ("__check" if check else "") + ("_colours" if colours else "")
@@ -547,15 +547,15 @@ CONTROL_VARIANTS = {"positive-concat": ("concat", "oracle-target"),
                     "negative-selected": ("selected", "oracle-random-corner"),
                     "negative-point-selected": ("selected", "oracle-random-point")}    # (fusion, guide source)
 CONTROL_TASKS = ("cloth-corner-box", "pickplace-multicolor")
-STEERED = tuple(f"{v}-steered" for v in CONTROL_VARIANTS if v.startswith("positive-"))   # the steering checks
-STUDY_VARIANTS = ("baseline", "control", "implicit") + \
-    tuple(f"implicit-l{lam:g}" for lam in recipe.STUDY["lambdas"]) + ("explicit-concat", "explicit-selected") + \
-    ("explicit-hidden-vlm", "control4k") + tuple(v for v in CONTROL_VARIANTS if v != "negative-concat") + STEERED
+STUDY_CHOICES = ("baseline", "control", "implicit") + \
+    tuple(f"implicit-l{lam:g}" for lam in recipe.STUDY["lambdas"]) + tuple(f"explicit-{f}" for f in FUSIONS) + \
+    ("explicit-hidden", "explicit-hidden-vlm", "control4k") + tuple(CONTROL_VARIANTS) + \
+    tuple(v + STEERED for v in CONTROL_VARIANTS if v.startswith("positive-"))        # the steering checks
 # On request only (--study-variants): explicit-hidden (VLM frozen: the +4K run trial for trial, README "Seed-and-
 # trial study"), the gated fusions and the concat negative control (each a 1500-step run per seed, no claim rests
 # on them alone: the gate row reads "cannot test")
-STUDY_CHOICES = STUDY_VARIANTS + ("explicit-hidden", "explicit-concat-gated", "explicit-selected-gated",
-                                  "negative-concat")
+ON_REQUEST = ("explicit-hidden", "explicit-concat-gated", "explicit-selected-gated", "negative-concat")
+STUDY_VARIANTS = tuple(v for v in STUDY_CHOICES if v not in ON_REQUEST)
 
 
 def build_study_plan(cfg, out, seeds=STUDY_SEEDS, multicolour=False, eval_seed=0, xvla_base=None, tokenizer=None,

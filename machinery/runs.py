@@ -42,8 +42,7 @@ INT_RANGES = (("steps", 1), ("batch_size", 1), ("grad_accum", 1), ("log_every", 
               ("save_every", 1), ("val_batches", 1), ("warmup", 0), ("decay_steps", 0), ("early_frames", 0),
               ("early_repeat", 1), ("num_workers", 0), ("threads", 0), ("domain_id", 0), ("num_classes", 1))
 FLOAT_RANGES = (("lr", None), ("grad_clip", None), ("lr_min", 0), ("vlm_lr_mult", 0), ("fusion_lr_mult", 0),
-                ("weight_decay", 0), ("lambda_guide", 0), ("val_fraction", 0),
-                ("vision_dropout", 0))
+                ("weight_decay", 0), ("lambda_guide", 0), ("val_fraction", 0), ("vision_dropout", 0))
 
 
 def need(ok, flag, v, what):

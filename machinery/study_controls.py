@@ -1,6 +1,7 @@
 """Machinery, not the thesis: the seed-and-trial study's positive and negative controls, guidance that the world
 supplies instead of a visual-thought decoder (reproduce.py --study trains them as `train.py --regime explicit
---guide-source oracle-target | oracle-random-corner | oracle-random-point`; eval.py builds their inputs from the toy world).
+--guide-source oracle-target | oracle-random-corner | oracle-random-point`; eval.py builds their inputs from the
+toy world).
 
 The positive control tells the fusion where the answer is: a CeDiRNet-convention field toward the DEMONSTRATED
 corner (cloth) or the commanded cube (multicolour) -- privileged, the honest teachers never know it. The negative
