@@ -159,11 +159,13 @@ def seed_t_interval(diffs):
 
 def layout_design_effect(recs, stage):
     """Trials within one evaluation layout are correlated. One-way ANOVA intra-class correlation of `stage` over
-    the layouts (`config`) within each variant x seed cell, pooled over cells; design effect 1 + (m - 1) * ICC (m
-    trials per layout); effective trials = trials / design effect. Also counts the cells that score 0 or 100 %."""
+    the layouts within each variant x seed cell, pooled over cells; design effect 1 + (m - 1) * ICC (m trials per
+    layout); effective trials = trials / design effect. Also counts the cells that score 0 or 100 %. A layout is
+    the record's `cluster` (the layout it recorded) where it has one, else its `config`."""
     cells = {}
     for r in recs:
-        cells.setdefault((r["model"], str(r.get("train_seed"))), {}).setdefault(str(r["config"]), []).append(r[stage])
+        key = str(r.get("cluster", r["config"]))
+        cells.setdefault((r["model"], str(r.get("train_seed"))), {}).setdefault(key, []).append(r[stage])
     msb = msw = dfb = dfw = 0.0
     sizes, extreme, total = [], 0, 0
     for by_layout in cells.values():
@@ -261,6 +263,8 @@ def study_records(study, spec):
         rec = dict(model=e["variant"], task=e["task"], config=e["eval_config"], trial=e["trial"],
                    train_seed=e["train_seed"], **{k: e[k] for k in spec.stages[e["task"]] + ("commanded", "distractor",
                                                                                                "side") if k in e})
+        if "layout" in e:    # sampled multicolour layouts repeat (12 pair x side draws, jitter from the trial seed)
+            rec["cluster"] = json.dumps(e["layout"], sort_keys=True)
         out.setdefault(e["task"], []).append(validate_trial(rec, spec))
     return out
 
@@ -411,6 +415,9 @@ CLAIMS = [
      "cloth-corner-box", "explicit-selected", "control4k", "target_id", 1),
     ("(the same claim against the +3K control)", "87.5% vs 50.0% (+37.5)",
      "cloth-corner-box", "explicit-selected", "control", "target_id", 1),
+    ("(the same claim with the explicit recipe held fixed: against the same fusion of a G drawn without looking at "
+     "the scene, so vision dropout and the fused tokens cancel)", "87.5% vs 50.0% (+37.5)",
+     "cloth-corner-box", "explicit-selected", "negative-point-selected", "target_id", 1),
     ("(the same claim at lambda_guide = 10)", "75.0% vs 50.0% (+25)",
      "cloth-corner-box", "implicit-l10", "control", "target_id", 1),
     ("(the same claim at lambda_guide = 100)", "75.0% vs 50.0% (+25)",
@@ -435,7 +442,9 @@ UNTESTABLE = [
     ("Hidden guidance control (§8.3.2)", "Table 12 only",
      "a structural finding, not a comparison: with the VLM frozen -- as the explicit stage (§6.3) freezes it, so "
      "the thesis's hidden run too -- L_guide has no path to the actions, and the hidden run IS the +4K run "
-     "(identical on every trial here); only a hidden control that trains the VLM (--train-vlm) could differ"),
+     "(identical on every trial in the 3-seed study at commit e995003; --study-variants explicit-hidden runs it "
+     "again); only a hidden control that trains the VLM (--train-vlm) could differ, and the study compares that "
+     "one"),
     ("Multicolour: a left-side bias; familiarity matters little (Tables 15-16)", "L 100% / R 66.7%; known ~ unknown",
      "cannot test: a side bias is a property of the real rig, and colour familiarity one of a pretrained "
      "vocabulary, which a from-scratch toy model does not have"),

@@ -36,6 +36,16 @@ def test_layout_design_effect_by_hand():
     mixed = [rec(0, x) for x in (1, 0, 1, 0)] + [rec(1, x) for x in (0, 1, 0, 1)]   # layouts alike: ICC 0
     d = ss.layout_design_effect(mixed, "target_id")
     assert d["icc"] == 0.0 and d["design_effect"] == 1.0 and d["extreme_cells"] == 0
+    # sampled layouts that repeat (multicolour: a pair and side per trial): trials cluster by the recorded layout,
+    # not by their one-trial-each config names
+    same = [dict(rec(f"s{i}", int(i < 4)), cluster="L" if i < 4 else "R") for i in range(8)]
+    d = ss.layout_design_effect(same, "target_id")
+    assert d["layouts"] == 2 and d["icc"] == pytest.approx(1.0) and d["design_effect"] == pytest.approx(4.0)
+    trials = [dict(variant="m", task="pickplace-multicolor", train_seed=0, eval_config=f"s{i}", trial=0,
+                   layout=dict(side="L" if i < 4 else "R"), approach=int(i < 4), grasp=0, wrong_cube=0,
+                   commanded="red", distractor="blue", side="L" if i < 4 else "R") for i in range(8)]
+    assert {r["cluster"] for r in ss.study_records(dict(trials=trials), ev.SPEC)["pickplace-multicolor"]} == \
+        {'{"side": "L"}', '{"side": "R"}'}
 
 
 def comparison(diff, ci, t95):
@@ -71,7 +81,7 @@ def test_negative_shift_guards_only_the_comparisons_with_a_fusion():
     t = {"vs": {"control4k": {"negative-selected": neg, "positive-selected": lift, "explicit-selected": null,
                               "explicit-concat": null},
                 "control": {"implicit": null, "explicit-selected": null}},
-         "pairs": {"explicit-selected - explicit-concat": null}}
+         "pairs": {"explicit-selected - explicit-concat": null, "explicit-selected - negative-point-selected": null}}
     assert ss.negative_shift(t, "target_id") == pytest.approx(-0.39)
     rows = {r[0]: r[3] for r in ss.claims_table({"cloth-corner-box": t})}
     fused = [c for c, _, task, v, ref, _, _ in ss.CLAIMS if task == "cloth-corner-box" and
