@@ -337,18 +337,24 @@ def test_resume_reuses_finished_seed_stages(tmp_path, capsys):
 
 
 def test_committed_study_is_powered_and_recomputes_from_its_trials():
-    """results/study/study.json (the README's study tables): every cloth-corner-box variant and the multicolour
-    baseline / control / implicit, >= 3 training seeds x >= 100 trials for each, one trial plan per task, and its
-    stored table equals the one recomputed from its trials alone."""
+    """results/study/study.json (the README's study tables): every default study variant on cloth-corner-box over
+    >= 6 training seeds and the multicolour lineage over >= 3, 64 trials per variant and seed, each cloth trial on a
+    layout of its own (>= 50 distinct per variant and seed), one trial plan per task, and its stored table equals
+    the one recomputed from its trials alone."""
     path = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "results", "study", "study.json")
     study = json.load(open(path))
     per = {}
     for t in study["trials"]:
-        per.setdefault((t["task"], t["variant"]), {}).setdefault(t["train_seed"], []).append((t["eval_config"], t["trial"]))
-    assert set(per) == {("cloth-corner-box", v) for v in VARIANTS} | {
-        ("pickplace-multicolor", v) for v in ("baseline", "control", "implicit")}
-    assert all(len(s) >= 3 and min(map(len, s.values())) >= 100 for s in per.values())
-    plans = {task: {tuple(sorted(map(str, p))) for (t2, _), s in per.items() if t2 == task for p in s.values()}
+        per.setdefault((t["task"], t["variant"]), {}).setdefault(t["train_seed"], []).append(
+            (t["eval_config"], t["trial"], json.dumps(t["layout"], sort_keys=True)))
+    assert set(per) == {("cloth-corner-box", v) for v in reproduce.STUDY_VARIANTS} | {
+        ("pickplace-multicolor", v) for v in ("baseline", "control", "implicit", "implicit-l10", "implicit-l100",
+                                              "control4k", "positive-concat", "positive-selected")}
+    assert all(len(s) >= (6 if task == "cloth-corner-box" else 3) for (task, _), s in per.items())
+    assert all(len(p) == 64 for s in per.values() for p in s.values())
+    assert all(len({lay for _, _, lay in p}) >= 50 for (task, _), s in per.items() for p in s.values()
+               if task == "cloth-corner-box")      # multicolour draws one of 12 thesis pair x side layouts per trial
+    plans = {task: {tuple(sorted(p)) for (t2, _), s in per.items() if t2 == task for p in s.values()}
              for task, _ in per}
     assert all(len(p) == 1 for p in plans.values())                    # the same trials for every variant and seed
     assert json.loads(json.dumps(study_stats.study_table(study, ev.SPEC))) == study["table"]

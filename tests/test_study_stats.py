@@ -211,3 +211,68 @@ def test_the_vision_dropout_pilot_recomputes_from_its_trial_logs():
         mean, (lo, hi), _ = ss.seed_t_interval(np.array(d))
         assert (round(mean, 1), round(lo, 1), round(hi, 1)) == want
     assert min(lift) > 10 and max(tid("vision-dropout", f"vd25-pos-s{s}-steered") for s in range(6)) < 15
+
+
+def test_the_committed_study_holds_the_readme_figures():
+    """results/study/study.json (README "Seed-and-trial study"): six training seeds, each variant and seed on the
+    same 64 layouts of their own (>= 50 distinct); every per-seed Target ID in the README's cloth table and every
+    stored seed-level t interval of Target ID and grasp follow from the trials alone (numpy means of the trial
+    outcomes, not the stored table), the positive controls' lift over control4k is significant by both interval
+    kinds and is the one the prose quotes, the README's claims table is claims_table of the stored table, row for
+    row, and the lift holds again on training seeds 6 and 7 (results/study/seeds-6-7)."""
+    import json
+    import os
+    from machinery.tables import markdown_table
+    root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+    study = json.load(open(os.path.join(root, "results", "study", "study.json")))
+    readme = open(os.path.join(root, "README.md"), encoding="utf-8").read()
+    cells = {}
+    for r in study["trials"]:
+        cells.setdefault((r["task"], r["variant"], r["train_seed"]), []).append(r)
+    cloth = {k[1:]: v for k, v in cells.items() if k[0] == "cloth-corner-box"}
+    seeds = sorted({s for _, s in cloth})
+    assert seeds == [0, 1, 2, 3, 4, 5]
+    plan = lambda recs: [json.dumps(r["layout"], sort_keys=True) for r in sorted(recs, key=lambda r: r["eval_config"])]
+    one = plan(cloth[("control4k", 0)])
+    assert len(one) == 64 and len(set(one)) >= 50
+    assert all(plan(recs) == one for recs in cloth.values())
+    assert all(len(cloth[(v, s)]) == 64 for v, _ in cloth for s in seeds)
+    rate = lambda task, v, s, m: float(np.mean([r[m] for r in cells[(task, v, s)]]))
+    for v in {v for v, _ in cloth}:                       # the README's cloth table: "| v | x% B[..] | per seed |"
+        per_seed = " / ".join(f"{100 * rate('cloth-corner-box', v, s, 'target_id'):.1f}" for s in seeds)
+        assert f"| {v} | {100 * np.mean([rate('cloth-corner-box', v, s, 'target_id') for s in seeds]):.1f}% B[" \
+            in readme and f"| {per_seed} |" in readme, v
+    table = study["table"]
+    for task, t in table.items():                          # every stored t interval, recomputed from the trials
+        for ref, comp in t["vs"].items():
+            for v, d in comp.items():
+                for m in ("target_id", "grasp"):
+                    s_ = [s for s in sorted({k[2] for k in cells if k[:2] == (task, v)}) if (task, ref, s) in cells]
+                    mean, ci, _ = ss.seed_t_interval(np.array([rate(task, v, s, m) - rate(task, ref, s, m)
+                                                               for s in s_]))
+                    assert d[m]["seed_mean"] == pytest.approx(mean, abs=1e-9), (task, v, ref, m)
+                    assert d[m]["t95"] == pytest.approx(ci, abs=1e-9), (task, v, ref, m)
+    lift = {v: d["target_id"] for v, d in table["cloth-corner-box"]["vs"]["control4k"].items()
+            if v.startswith(ss.POSITIVE)}
+    assert set(lift) == {"positive-concat", "positive-selected"}
+    assert all(d["ci95"][0] > 0 and d["t95"][0] > 0 and d["significant"] for d in lift.values())
+    flat = " ".join(readme.split())                       # the prose's headline figures, as the README gives them
+    for v, d in lift.items():
+        said = f"{ss.pts(d['diff'], True)}{' points' if v == 'positive-selected' else ''} " \
+               f"(t [{ss.pts(d['t95'][0], True)}, {ss.pts(d['t95'][1], True)}])"
+        assert said in flat, said
+    assert f"The smallest lower end of those lifts, {ss.pts(ss.positive_lift(table['cloth-corner-box'], 'target_id'))}" \
+        f" points" in flat
+    assert markdown_table(["thesis claim (table)", "thesis numbers", "this study (points)", "verdict"],
+                          [list(r) for r in ss.claims_table(table)]) in readme
+    # the lift checked again on training seeds 6 and 7 (results/study/seeds-6-7), on the same 64 layouts
+    more = json.load(open(os.path.join(root, "results", "study", "seeds-6-7", "study.json")))
+    extra = {}
+    for r in more["trials"]:
+        extra.setdefault((r["variant"], r["train_seed"]), []).append(r)
+    assert sorted({s for _, s in extra}) == [6, 7] and all(plan(recs) == one for recs in extra.values())
+    tid = {k: 100 * float(np.mean([r["target_id"] for r in recs])) for k, recs in extra.items()}
+    for v, said in (("positive-selected", "positive-selected identified"), ("positive-concat", "positive-concat")):
+        assert all(tid[(v, s)] - tid[("control4k", s)] > 25 for s in (6, 7))
+        assert f"{said} {tid[(v, 6)]:.1f}% and {tid[(v, 7)]:.1f}%" in " ".join(readme.split()), v
+    assert f"control4k's {tid[('control4k', 6)]:.1f}% and {tid[('control4k', 7)]:.1f}%" in " ".join(readme.split())
