@@ -48,8 +48,8 @@ class Bootstrap(NamedTuple):
 
 
 def hierarchical_bootstrap(trials, spec, seed_key="train_seed", reps=10_000, rng_seed=0):
-    """Per replicate and per variant (`model`): draw training seeds (`seed_key`) with replacement, then the trials
-    of each drawn seed with replacement, pool them and recompute Target ID, grasp, Grasp | ID and the final stage
+    """Per replicate and per variant (`model`): draw training seeds (`seed_key`) with replacement, then the layouts
+    of each drawn seed with replacement (a record's `cluster`, else every trial its own layout), pool their trials and recompute Target ID, grasp, Grasp | ID and the final stage
     (ratios of totals). `trials`: validated records of ONE task. Paired when every variant has the same seeds and,
     per seed, the same trials (config and number, as in the study): one draw serves every variant, so the spread
     they share cancels in a difference, as in a paired test; otherwise each variant is drawn on its own.
@@ -57,13 +57,14 @@ def hierarchical_bootstrap(trials, spec, seed_key="train_seed", reps=10_000, rng
     if len({t["task"] for t in trials}) > 1:
         raise ValueError("bootstrap_vs_control compares one task at a time")
     cols = study_columns(trials[0]["task"], spec)
-    rows = {}                                                   # variant -> seed -> {trial: scores (3,)}
+    rows, clusters = {}, {}                                     # variant -> seed -> {trial: scores (3,) / layout}
     for t in trials:
         key = (str(t.get("config")), str(t.get("trial")))      # a trial: its configuration and number within it
         if key in rows.setdefault(t["model"], {}).setdefault(t.get(seed_key), {}):
             raise ValueError(f"{t['model']}: trial {key[1]} of config {key[0]} appears twice for {seed_key} "
                              f"{t.get(seed_key)}")
         rows[t["model"]][t.get(seed_key)][key] = [t[c] for c in cols]
+        clusters.setdefault(t["model"], {}).setdefault(t.get(seed_key), {})[key] = str(t.get("cluster", key))
     layout = lambda seeds: sorted((str(s), sorted(tr)) for s, tr in seeds.items())
     paired = all(len(set(map(str, seeds))) == len(seeds) for seeds in rows.values()) and \
         len({str(layout(seeds)) for seeds in rows.values()}) == 1   # same seeds, same trials in every variant
@@ -77,17 +78,28 @@ def hierarchical_bootstrap(trials, spec, seed_key="train_seed", reps=10_000, rng
 
     rng = np.random.default_rng(rng_seed)
 
-    def draw(seeds):                                            # [(n_s, 3)] -> [(seed index, trial indices)]
-        return [(i, rng.integers(0, len(seeds[i]), len(seeds[i]))) for i in rng.integers(0, len(seeds), len(seeds))]
+    def layouts(v):             # per seed (in `order`), the trial indices of each layout, layouts in trial order
+        out = []
+        for k in order[v]:
+            by = {}
+            for j, tr in enumerate(sorted(rows[v][k])):
+                by.setdefault(clusters[v][k][tr], []).append(j)
+            out.append([np.asarray(g) for g in by.values()])
+        return out
+    groups = {v: layouts(v) for v in rows}
+
+    def draw(g):                # per seed's layouts -> [(seed index, trial indices)]; one trial per layout: as trials
+        return [(i, np.concatenate([g[i][c] for c in rng.integers(0, len(g[i]), len(g[i]))]))
+                for i in rng.integers(0, len(g), len(g))]
 
     def replicate(seeds, d):
         return metrics(np.concatenate([seeds[i][j] for i, j in d]))
 
     if paired:                                                  # one draw of seeds, then trials, for all variants
-        draws = [draw(next(iter(data.values()))) for _ in range(reps)]
+        draws = [draw(next(iter(groups.values()))) for _ in range(reps)]
         boot = {v: np.array([replicate(s, d) for d in draws]) for v, s in data.items()}
     else:
-        boot = {v: np.array([replicate(s, draw(s)) for _ in range(reps)]) for v, s in data.items()}  # (reps, 4)
+        boot = {v: np.array([replicate(s, draw(groups[v])) for _ in range(reps)]) for v, s in data.items()}
     return Bootstrap(names=("target_id", "grasp", "grasp_given_id", "final_" + cols[2]),
                      point={v: metrics(np.concatenate(s)) for v, s in data.items()},
                      boot=boot,

@@ -46,6 +46,14 @@ def test_layout_design_effect_by_hand():
                    commanded="red", distractor="blue", side="L" if i < 4 else "R") for i in range(8)]
     assert {r["cluster"] for r in ss.study_records(dict(trials=trials), ev.SPEC)["pickplace-multicolor"]} == \
         {'{"side": "L"}', '{"side": "R"}'}
+    # and the bootstrap draws layouts, not trials: one seed, layout L always identified, R never (4 trials each),
+    # so a replicate holds 0, 4 or 8 identified trials of 8; drawn as trials it would take every count 0..8
+    recs = ss.study_records(dict(trials=trials), ev.SPEC)["pickplace-multicolor"]
+    boot = ss.hierarchical_bootstrap(recs, ev.SPEC, reps=400).boot["m"][:, 0]
+    assert set(np.round(boot, 6)) <= {0.0, 0.5, 1.0} and 0.5 in set(np.round(boot, 6))
+    loose = ss.hierarchical_bootstrap([{k: v for k, v in r.items() if k != "cluster"} for r in recs], ev.SPEC,
+                                      reps=400).boot["m"][:, 0]
+    assert len(set(np.round(loose, 6))) > 3
 
 
 def comparison(diff, ci, t95):
