@@ -73,9 +73,10 @@ TASKS = {
 # Seeds: 6 for the claims-table comparisons (3 seeds gave the seed-level t interval 2 degrees of freedom, and the
 # bootstrap alone over-called a seed-dependent null effect 15 % of the time); the multicolour lineage on the first 3.
 # Trials: one sampled layout each (sim.sampled_eval_layouts), not 100 trials on 4 layouts (intra-layout correlation
-# 0.55: ~7 independent outcomes). lambda_guide: the thesis gives none; at 1 the guide term is ~0.1 % of the
-# stage-2 loss, so implicit is also run at 10 and 100. Multicolour continuations: 800 steps = 20 % of its 4000-step
-# baseline, the thesis's 3K on 15K share (the main job keeps 100 for its time budget).
+# 0.55: ~7 independent outcomes). lambda_guide: the thesis gives none, so implicit runs at 1, 10 and 100 (the guide
+# term's share of the cloth stage-2 validation loss in the committed study: 48 / 88 / 99 %). Multicolour
+# continuations: 800 steps = 20 % of its 4000-step baseline, the thesis's 3K on 15K share (the main job keeps 100 for
+# its time budget).
 STUDY = dict(seeds=(0, 1, 2, 3, 4, 5), multicolour_seeds=3, trials=64, layouts="sampled",
              lambdas=(10.0, 100.0), multicolour_continuation_steps=800)
 # Its explicit stage (every fused run, the hidden control, control4k and the controls alike, on cloth-corner-box and

@@ -5,7 +5,7 @@ Run it:
     python reproduce.py --out runs/repro --dry-run                    # print the stage plan and the commands only
     python reproduce.py --out runs/repro --tasks pickplace-multicolor --trials 24
     python reproduce.py --preset full --xvla-base DIR_OF_lerobot_xvla-base --tokenizer DIR --out runs/full
-    python reproduce.py --study --out runs/study --jobs 2         # 6 training seeds x 14 variants x 64 trials
+    python reproduce.py --study --out runs/study --jobs 2         # 6 training seeds x 15 variants x 64 trials
     python eval.py report --study runs/study/study.json          # study.md + study.png again from study.json alone
 Run it again with the same --out to resume: finished stages (a done-marker in OUT/stages/) are reused, an
 interrupted training run continues from its train state, a partial dataset folder is completed. --out must be
@@ -667,7 +667,8 @@ def parse_args(argv=None):
     ap.add_argument("--study-variants", nargs="+", choices=STUDY_CHOICES,
                     help="evaluate only these (default all; control is every comparison's reference)")
     ap.add_argument("--study-multicolour", action="store_true",
-                    help="add the multicolour implicit-vs-control pair (its 4,000-step baseline: ~20 min per seed)")
+                    help="add the multicolour lineage on the first 3 seeds (baseline, control, implicit, control4k, "
+                    "positive controls; its 4,000-step baseline is ~11 min per seed)")
     return ap.parse_args(argv)
 
 

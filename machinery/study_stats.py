@@ -49,10 +49,11 @@ class Bootstrap(NamedTuple):
 
 def hierarchical_bootstrap(trials, spec, seed_key="train_seed", reps=10_000, rng_seed=0):
     """Per replicate and per variant (`model`): draw training seeds (`seed_key`) with replacement, then the layouts
-    of each drawn seed with replacement (a record's `cluster`, else every trial its own layout), pool their trials and recompute Target ID, grasp, Grasp | ID and the final stage
-    (ratios of totals). `trials`: validated records of ONE task. Paired when every variant has the same seeds and,
-    per seed, the same trials (config and number, as in the study): one draw serves every variant, so the spread
-    they share cancels in a difference, as in a paired test; otherwise each variant is drawn on its own.
+    of each drawn seed with replacement (a record's `cluster`, else every trial its own layout), pool their trials
+    and recompute Target ID, grasp, Grasp | ID and the final stage (ratios of totals). `trials`: validated records
+    of ONE task. Paired when every variant has the same seeds and, per seed, the same trials (config and number, as
+    in the study): one draw serves every variant, so the spread they share cancels in a difference, as in a paired
+    test; otherwise each variant is drawn on its own.
     Returns a Bootstrap."""
     if len({t["task"] for t in trials}) > 1:
         raise ValueError("bootstrap_vs_control compares one task at a time")
@@ -95,7 +96,7 @@ def hierarchical_bootstrap(trials, spec, seed_key="train_seed", reps=10_000, rng
     def replicate(seeds, d):
         return metrics(np.concatenate([seeds[i][j] for i, j in d]))
 
-    if paired:                                                  # one draw of seeds, then trials, for all variants
+    if paired:                                                  # one draw of seeds, then layouts, for all variants
         draws = [draw(next(iter(groups.values()))) for _ in range(reps)]
         boot = {v: np.array([replicate(s, d) for d in draws]) for v, s in data.items()}
     else:
