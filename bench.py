@@ -168,9 +168,9 @@ def synthetic_batch(mcfg, B, seed=0):
     g = torch.Generator().manual_seed(seed)
     S, V = mcfg.image_size, mcfg.num_views
     images = torch.randn(B, V, 3, S, S, generator=g)                # (B, V, 3, S, S) ImageNet-normalised scale
-    images[:, 2] = 0.0                                              # invalid slot 3 (docs/conventions.md "Views")
-    mask = torch.tensor([[True, True, False]]).expand(B, V).clone()  # (B, V)
-    ids = torch.randint(3, mcfg.vocab_size, (B, mcfg.max_text_len), generator=g)  # (B, 50)
+    images[:, 2:] = 0.0                                             # empty slots past primary + wrist ("Views")
+    mask = torch.tensor([[True, True] + [False] * (V - 2)]).expand(B, V).clone()  # (B, V)
+    ids = torch.randint(3, mcfg.vocab_size, (B, mcfg.max_text_len), generator=g)  # (B, L): 50 full, 20 tiny
     ids[:, 12:] = mcfg.pad_token_id                                 # a Table 1 instruction is ~12 tokens
     action = torch.randn(B, mcfg.chunk, mcfg.action_dim, generator=g)  # (B, C, 20)
     action[..., [9, 19]] = (action[..., [9, 19]] > 0).float()

@@ -17,12 +17,12 @@ Run it:
   python data.py show DIR                             # PNG contact sheet of a few episodes
   python data.py batch DIR                            # one training batch, shapes printed
 
-Batch dict (B batch, S model image size, H W render size): images (B,3,3,S,S) float ImageNet-normalised (slot 0
-primary, 1 wrist, 2 zeros), image_mask (B,3) bool, input_ids (B,50) int64, domain_id (B,) int64, proprio (B,20) the
-normalised current ee6d pose (xyz 0:3, rot6d 3:9, gripper 9, second arm 10:20 zeros), action (B,30,20) absolute ee6d
-poses (the next 4 s at 7.5 Hz), action_is_pad (B,30) bool (past the episode end, the last pose repeats),
-episode_index / frame_index (B,) int64 (at the source fps), task (B strings). Toy folders add annotations at the render
-size: segmentation (B,H,W) int64 (sim.SEG appearance labels), target_px (B,2) (the demonstrated cube / corner, drawn
+Batch dict (B batch, S model image size, H W render size): images (B,V,3,S,S) float ImageNet-normalised (V the
+model's view slots, 3 full / 2 tiny: slot 0 primary, 1 wrist, the rest zeros), image_mask (B,V) bool, input_ids
+(B,L) int64 (L 50 full / 20 tiny), domain_id (B,) int64, proprio (B,20) the normalised current ee6d pose (xyz 0:3,
+rot6d 3:9, gripper 9, second arm 10:20 zeros), action (B,30,20) absolute ee6d poses (the next 4 s at 7.5 Hz),
+action_is_pad (B,30) bool (past the episode end, the last pose repeats), episode_index / frame_index (B,) int64 (at
+the source fps), task (B strings). Toy folders add annotations at the render size: segmentation (B,H,W) int64 (sim.SEG appearance labels), target_px (B,2) (the demonstrated cube / corner, drawn
 by `show`; no teacher reads it), tcp_xyz (B,3), and for cloth corners_px (B,4,2) (NaN = not visible), corners_visible
 (B,4), corners_xyz (B,4,3); for cubes cubes_xyz (B,n,3). Pixels are x = column, y = row.
 
@@ -870,6 +870,7 @@ class DataConfig:
     chunk: int = 30                  # 30 actions = 4 s at 7.5 Hz (X-VLA action horizon, thesis §7)
     image_size: int = 224            # model input S (224 at the full preset, docs/conventions.md "Views")
     max_len: int = 50                # instruction tokens (input_ids (B, 50), batch dict above)
+    num_views: int = 3               # image slots (the model's num_views): primary, wrist, then zeros
     domain_id: int = 0               # X-VLA soft-prompt slot for this robot (facts L2.5)
     val_fraction: float = 0.1        # held-out episodes (thesis §8.1 validates on held-out episodes)
     seed: int = 0
@@ -884,7 +885,7 @@ class DataConfig:
     @staticmethod
     def preset(name):
         presets = {"full": DataConfig(),      # tiny: CPU teaching scale, image size of the tiny model preset
-                   "tiny": DataConfig(image_size=64, batch_size=8, num_workers=0)}
+                   "tiny": DataConfig(image_size=64, max_len=20, num_views=2, batch_size=8, num_workers=0)}
         if name not in presets:
             raise ValueError(f"unknown data preset {name!r}; use 'full' or 'tiny'")
         return presets[name]
@@ -1009,7 +1010,7 @@ class TrainView:
     def config_dict(self):
         """Everything inference needs to reproduce this view; goes into the checkpoint's config.json."""
         return dict(self.stats, fps=self.cfg.fps, chunk=self.cfg.chunk, image_size=self.cfg.image_size,
-                    max_len=self.cfg.max_len, domain_id=self.cfg.domain_id, gripper_threshold=self.gripper_threshold,
+                    max_len=self.cfg.max_len, num_views=self.cfg.num_views, domain_id=self.cfg.domain_id, gripper_threshold=self.gripper_threshold,
                     primary_camera=self.primary, wrist_camera=self.wrist, source_fps=self.ds.fps,
                     source_format=self.ds.format)
 
@@ -1028,13 +1029,15 @@ class TrainView:
         from machinery.images import preprocess_images
         e, k = self.index[i]
         f, S, ep = int(self.src[e][k]), self.cfg.image_size, self.ds.episodes[e]   # f: source frame of this sample
-        images = torch.zeros(3, 3, S, S)                                   # (V, 3, S, S) slot 2 stays zeros
+        V = self.cfg.num_views
+        assert V >= 2, f"the views are primary and wrist: num_views {V} < 2"
+        images = torch.zeros(V, 3, S, S)                                   # (V, 3, S, S) slots 2.. stay zeros
         for v, cam in enumerate((self.primary, self.wrist)):
             if cam is not None:
                 images[v] = preprocess_images(torch.as_tensor(np.ascontiguousarray(self.ds.images(cam, e, [f]))), S)[0]
         task = self.ds.task_of(ep["start"] + f)
         item = {
-            "images": images, "image_mask": torch.tensor([True, self.wrist is not None, False]),
+            "images": images, "image_mask": torch.tensor([True, self.wrist is not None] + [False] * (V - 2)),
             "input_ids": self._ids(task),                                  # (L,)
             "domain_id": torch.tensor(self.cfg.domain_id, dtype=torch.long),
             "proprio": torch.from_numpy(normalize_proprio(self.proprio[e][k], self.stats)).float(),  # (20,)

@@ -231,14 +231,16 @@ class CheckpointPolicy:
         from machinery.images import preprocess_images
         from data import prepare_proprio
         torch, S, B = self.torch, self.cfg.image_size, len(observations)
-        images = torch.zeros(B, 3, 3, S, S)                                   # (B, V, 3, S, S)
+        V = self.cfg.num_views                                                # primary, wrist, then zero slots
+        images = torch.zeros(B, V, 3, S, S)                                   # (B, V, 3, S, S)
         images[:, 0] = preprocess_images(np.stack([o["primary"] for o in observations]), S)
         if self.use_wrist:
             images[:, 1] = preprocess_images(np.stack([o["wrist"] for o in observations]), S)
         proprio = np.stack([prepare_proprio(np.asarray(o["state_ee6d"], np.float32), self.stats)
                             for o in observations])
         ids = self.tokenizer.encode_batch([o["instruction"] for o in observations], max_len=self.max_len)
-        batch = {"images": images, "image_mask": torch.tensor([[True, self.use_wrist, False]] * B),  # (B, V)
+        mask = torch.tensor([[True, self.use_wrist] + [False] * (V - 2)] * B)   # (B, V)
+        batch = {"images": images, "image_mask": mask,
                  "input_ids": ids, "domain_id": torch.full((B,), self.domain_id, dtype=torch.long),
                  "proprio": torch.from_numpy(proprio).float()}
         return {k: v.to(self.device) for k, v in batch.items()}
@@ -435,7 +437,8 @@ def cmd_offline(args):
         episodes = list(range(ds.num_episodes))                               # another dataset: all of it is held out
     mcfg, dev = policy.xvla.cfg, torch.device(args.device)
     own = {k: conf.get(k) if same else None for k in ("gripper_threshold", "primary_camera", "wrist_camera")}
-    dcfg = DataConfig(image_size=mcfg.image_size, chunk=mcfg.chunk, max_len=int(conf.get("max_len", 50)), **own)
+    dcfg = DataConfig(image_size=mcfg.image_size, chunk=mcfg.chunk, max_len=int(conf.get("max_len", 50)),
+                      num_views=mcfg.num_views, **own)
     stats = config.get("norm_stats") or {k: conf[k] for k in ("proprio_mean", "proprio_std")}
     loader = DataLoader(TrainView(ds, dcfg, episodes, stats=stats), batch_size=args.batch_size, shuffle=False)
     teachers = (Teachers(policy.decoders, args.dino_weights, args.cedirnet_maps, num_classes=oracle_classes(config),

@@ -9,9 +9,9 @@ Run it:
     python model.py params --preset full          # parameter count (built on the meta device, no memory)
     python model.py check PATH/TO/CHECKPOINT_DIR  # strict-load ours, LeRobot's or the real xvla-base; sample once
 
-Dimensions: B batch, V camera views (3; slot 0 = primary), H x W pixels, h x w DaViT output grid, N_img = 1 + h*w
-tokens per view (pooled token first), L text tokens (50), N = N_img + L VLM tokens, D_vlm BART width, C chunk (30),
-A action dim (20, ee6d), P proprio dim (20), D_h action-transformer width, M soft prompts, T sequence length.
+Dimensions: B batch, V camera views (3, tiny 2; slot 0 = primary), H x W pixels, h x w DaViT output grid, N_img = 1 +
+h*w tokens per view (pooled token first), L text tokens (50, tiny 20), N = N_img + L VLM tokens, D_vlm BART width, C
+chunk (30), A action dim (20, ee6d), P proprio dim (20), D_h action-transformer width, M soft prompts, T seq. length.
 
 Departures from the thesis, as in X-VLA: t = 1 - lambda, and the net predicts the clean chunk ("Flow matching" below;
 `flow_form="velocity"` is Eq. 3-4); invalid camera slots give exact-zero tokens instead of passing through DaViT.
@@ -36,12 +36,13 @@ from machinery.safetensors_io import load_safetensors, save_safetensors   # noqa
 
 PRESETS = {
     "full": {},   # exactly lerobot/xvla-base (facts X1.1-X1.2): the XVLAConfig defaults below
-    # CPU-trainable in the toy world, 630,744 parameters; 64 px leave a 4x4 grid (17 tokens/view), still a map
-    "tiny": dict(image_size=64, dim_embed=(16, 32, 64), depths=(1, 1, 1), num_heads=(1, 2, 4), num_groups=(1, 2, 4),
-                 patch_size=(7, 3, 3), patch_stride=(4, 2, 2), patch_padding=(3, 1, 1),
-                 patch_prenorm=(False, True, True), window_size=4, drop_path_rate=0.0, projection_dim=64,
-                 image_pos_embed_max=8, max_temporal_embeddings=4, vocab_size=64, d_model=64, encoder_layers=2,
-                 encoder_heads=4, encoder_ffn_dim=128, max_position_embeddings=128, text_dropout=0.0,
+    # CPU-trainable in the toy world, 630,744 parameters; 64 px: a 4x4 grid (17 tokens/view), still a map. 2 views,
+    # 20 text tokens: the toy world's cameras (the 3rd slot was empty) and Table 1's longest instruction (18)
+    "tiny": dict(image_size=64, num_views=2, max_text_len=20, dim_embed=(16, 32, 64), depths=(1, 1, 1),
+                 num_heads=(1, 2, 4), num_groups=(1, 2, 4), patch_size=(7, 3, 3), patch_stride=(4, 2, 2),
+                 patch_padding=(3, 1, 1), patch_prenorm=(False, True, True), window_size=4, drop_path_rate=0.0,
+                 projection_dim=64, image_pos_embed_max=8, max_temporal_embeddings=4, vocab_size=64, d_model=64,
+                 encoder_layers=2, encoder_heads=4, encoder_ffn_dim=128, max_position_embeddings=128, text_dropout=0.0,
                  attention_dropout=0.0, activation_dropout=0.0, hidden=64, depth=4, heads=4, len_soft_prompts=8,
                  dim_time=16, max_len_seq=192, head_dropout=0.0),
 }
@@ -100,8 +101,7 @@ class XVLAConfig:
     head_dropout: float = 0.1      # attention and MLP dropout in the action transformer (training only)
 
     @staticmethod
-    def preset(name):
-        return XVLAConfig(**PRESETS[name])
+    def preset(name): return XVLAConfig(**PRESETS[name])              # PRESETS above
 
     def grid(self):
         """DaViT output grid side for a square image: conv arithmetic floor((g + 2p - k)/s) + 1 per stage."""
@@ -110,8 +110,8 @@ class XVLAConfig:
             g = (g + 2 * p - k) // s + 1
         return g
 
-    def tokens_per_view(self):
-        return 1 + self.grid() ** 2            # pooled token + h*w grid (facts X1.4)
+    def tokens_per_view(self):                 # pooled token + h*w grid (facts X1.4)
+        return 1 + self.grid() ** 2
 
     def seq_len(self):                         # before soft prompts: [actions; VLM (view 1 + text); views 2..V], Eq. 14
         return self.chunk + self.max_text_len + self.num_views * self.tokens_per_view()
@@ -719,8 +719,8 @@ def _demo():
                                        cfg.max_text_len)
     frames = torch.randint(0, 256, (B, cfg.num_views, 96, 128, 3), dtype=torch.uint8)   # uint8 (B, V, H, W, 3)
     images = preprocess_images(frames, cfg.image_size)                # (B, V, 3, S, S)
-    images[:, 2] = 0.0                                                # slot 3: invalid placeholder
-    mask = torch.tensor([[True, True, False]] * B)
+    images[:, 2:] = 0.0                                               # slots past primary + wrist: placeholders
+    mask = torch.tensor([[True, True] + [False] * (cfg.num_views - 2)] * B)
     domain = torch.zeros(B, dtype=torch.long)
     proprio = torch.randn(B, cfg.proprio_dim)
     action = torch.randn(B, cfg.chunk, cfg.action_dim)

@@ -234,8 +234,8 @@ def hyperparameters(args, key, task=None):
 def build_data(args, mcfg, tokenizer):
     """Training and held-out views of --data (split by episode, data.py), proprio stats from the training split."""
     from data import DataConfig, TrainView, open_dataset, split_episodes
-    dcfg = replace(DataConfig.preset("full" if args.preset == "thesis" else "tiny"), image_size=mcfg.image_size,
-                   chunk=mcfg.chunk, max_len=mcfg.max_text_len, val_fraction=args.val_fraction)
+    dcfg = replace(DataConfig.preset("full" if args.preset == "thesis" else "tiny"), image_size=mcfg.image_size, chunk=
+                   mcfg.chunk, max_len=mcfg.max_text_len, num_views=mcfg.num_views, val_fraction=args.val_fraction)
     if args.data is None or not os.path.isdir(args.data):
         raise FileNotFoundError(f"--data {args.data!r} is not a dataset folder; make one with e.g. "
                                 f"`python data.py generate --task cloth-corner-fold --preset tiny --out {args.data}`")

@@ -9,6 +9,7 @@ import os
 import shutil
 import subprocess
 import sys
+from dataclasses import replace
 from fractions import Fraction
 
 import numpy as np
@@ -375,10 +376,14 @@ def test_loaders_split_by_episode_and_batch_format():
     assert sorted(conf["train_episodes"] + conf["val_episodes"]) == [0, 1, 2] and len(conf["val_episodes"]) == 1
     b = next(iter(tl))
     S = cfg.image_size
-    assert b["images"].shape == (4, 3, 3, S, S) and b["images"].dtype == torch_dtype("float32")
-    assert b["image_mask"].tolist() == [[True, True, False]] * 4
-    assert b["images"][:, 2].abs().sum() == 0
-    assert b["input_ids"].shape == (4, 50) and b["input_ids"].dtype == torch_dtype("int64")
+    assert cfg.num_views == 2 and cfg.max_len == 20                         # the tiny model's slots and text length
+    assert b["images"].shape == (4, 2, 3, S, S) and b["images"].dtype == torch_dtype("float32")
+    assert b["image_mask"].tolist() == [[True, True]] * 4
+    assert b["input_ids"].shape == (4, 20) and b["input_ids"].dtype == torch_dtype("int64")
+    # the full model's three slots: the third one is empty (zeros, masked)
+    full = data.TrainView(tl.dataset.ds, replace(cfg, num_views=3, max_len=50), tl.dataset.episodes)[0]
+    assert full["images"].shape == (3, 3, S, S) and full["image_mask"].tolist() == [True, True, False]
+    assert full["images"][2].abs().sum() == 0 and full["input_ids"].shape == (50,)
     assert b["proprio"].shape == (4, 20) and b["action"].shape == (4, 30, 20)
     assert b["domain_id"].dtype == torch_dtype("int64") and b["episode_index"].shape == (4,)
     assert set(b["episode_index"].tolist()) <= set(conf["train_episodes"])

@@ -9,6 +9,7 @@ import struct
 import subprocess
 import sys
 import time
+from dataclasses import replace
 
 import pytest
 import torch
@@ -33,8 +34,8 @@ TABLE1 = ["Pick up orange cube and place inside white box",
 def tiny_batch(cfg, B=2, seed=0):
     g = torch.Generator().manual_seed(seed)
     images = torch.randn(B, cfg.num_views, 3, cfg.image_size, cfg.image_size, generator=g)
-    images[:, 2] = 0.0
-    mask = torch.tensor([[True, True, False]] * B)
+    images[:, 2:] = 0.0                                                  # slots past primary + wrist: empty
+    mask = torch.tensor([[True, True] + [False] * (cfg.num_views - 2)] * B)
     ids = WordTokenizer().encode_batch(TABLE1[:B], cfg.max_text_len)
     action = torch.randn(B, cfg.chunk, cfg.action_dim, generator=g) * 0.1
     action[..., list(EE6D_GRIPPER)] = (torch.rand(B, cfg.chunk, 2, generator=g) > 0.5).float()
@@ -209,13 +210,27 @@ def test_tiny_shapes_and_sampling(tiny):
     cfg, model = tiny
     n = model.num_parameters()
     assert 300_000 <= n <= 2_000_000, n
-    assert cfg.grid() == 4 and cfg.tokens_per_view() == 17 and cfg.chunk == 30 and cfg.num_views == 3
+    assert cfg.grid() == 4 and cfg.tokens_per_view() == 17 and cfg.chunk == 30
+    assert cfg.num_views == 2 and cfg.max_text_len == 20                     # primary + wrist; 18 tokens fit in 20
+    assert cfg.seq_len() + cfg.len_soft_prompts == 30 + (17 + 20) + 17 + 8   # C + N_z + N_u + prompts = 92
+    assert max(len(WordTokenizer().encode(s, 99)) for s in TABLE1) == 18     # Table 1's longest instruction
     b = tiny_batch(cfg)
     with torch.no_grad():
         vlm = model.forward_vlm(b["input_ids"], b["images"], b["image_mask"])
-    assert vlm["vlm_features"].shape == (2, 17 + 50, cfg.d_model)
-    assert vlm["aux_visual_inputs"].shape == (2, 2 * 17, cfg.d_model)
-    assert (vlm["aux_visual_inputs"][:, 17:] == 0).all()                    # slot 3 invalid -> zeros
+    assert vlm["vlm_features"].shape == (2, 17 + 20, cfg.d_model)
+    assert vlm["aux_visual_inputs"].shape == (2, 17, cfg.d_model)
+    # xvla-base's three slots with the third one invalid: its aux tokens are zeros (same weights: views and text
+    # length add no parameters)
+    cfg3 = replace(cfg, num_views=3, max_text_len=50)
+    torch.manual_seed(0)
+    model3 = XVLA(cfg3).eval()
+    assert model3.num_parameters() == n
+    b3 = tiny_batch(cfg3)
+    with torch.no_grad():
+        vlm3 = model3.forward_vlm(b3["input_ids"], b3["images"], b3["image_mask"])
+    assert vlm3["vlm_features"].shape == (2, 17 + 50, cfg.d_model)
+    assert vlm3["aux_visual_inputs"].shape == (2, 2 * 17, cfg.d_model)
+    assert (vlm3["aux_visual_inputs"][:, 17:] == 0).all()                  # slot 3 invalid -> zeros
     # transformer pieces compose to the forward
     tf = model.transformer
     x_t = torch.randn(2, cfg.chunk, 20)
