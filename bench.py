@@ -19,12 +19,16 @@ Sections (name: what is timed -- the same-run baseline its ratio is against):
     control   Controller.tick over EmulatedSO101 (SYNC_READ + IK + SYNC_WRITE) -- its parts alone; the 30 fps budget
     render    sim.World.observe() frames/s at 128x128 and 224x224 -- 128x128
     datagen   toy dataset generation (data.py generate) seconds per episode -- one expert rollout, nothing written
+Not timed here, read from finished runs (`--stages BEFORE AFTER`): two reproduce.py outputs' stage seconds (a
+results.json, or a study.json's one seed with --stages-seed S), CPU by stage kind and the elapsed wall -- BEFORE's.
+    python bench.py --stages results/main-job/results.json runs/repro/results.json
 A closing "figures" table repeats those the README's performance table tracks, then the machine line
 (the load average before and after: the development machine's 2 cores are shared). Medians over repetitions (min
 kept in --json). Legend: B batch, V views (3), S image size, C chunk (30), 20 ee6d action dims. Departure: the step
 is plain torch AdamW with train.py's betas (0.9, 0.99) and one parameter group (train.py's 0.1x VLM group changes
 nothing about cost); data loading is not part of it.
 """
+import calendar
 import json
 import os
 import platform
@@ -43,7 +47,7 @@ import data
 import robot
 import sim
 from machinery.calibration import DEFAULT_CALIBRATION
-from machinery.cli import OneLineParser, check_output, own_json, refuse
+from machinery.cli import OneLineParser, check_output, own_json, read_json, refuse
 from machinery.so101_arm import SO101
 from machinery.so101_emulator import EmulatedSO101
 from machinery.files import write_atomic
@@ -479,6 +483,53 @@ def bench_datagen(cfg, table, log):
 
 # ---------- Run
 
+# ---------- stages: where a reproduce.py run's time went, one run against another (read, not timed)
+
+def stage_kind(name):
+    """reproduce.py's stage names -> its kinds: data/ eval/ check/ check-colours/ distill/, every other one trains."""
+    head = name.split("/")[0]
+    return {"check-colours": "check"}.get(head, head if head in ("data", "eval", "check", "distill") else "train")
+
+
+def stage_times(path, seed=None):
+    """A reproduce.py output's stage seconds: results.json (the main job) or study.json (seed: that seed's stages)
+    -> dict(stages, cpu / wall seconds by kind and in all, elapsed wall from the stages' finish times or None)."""
+    d = read_json(path)                                               # a study.json is megabytes: read it whole
+    if not isinstance(d, dict) or not isinstance(d.get("stages"), dict):
+        raise ValueError(f"{path}: not a reproduce.py results.json / study.json (no 'stages')")
+    st = d["stages"]
+    if seed is not None:
+        pre = f"seed-{seed}/"
+        st = {k[len(pre):]: v for k, v in st.items() if k.startswith(pre)}
+        if not st:
+            raise ValueError(f"{path}: no stages of seed {seed}")
+    kinds = {}
+    for name, v in st.items():
+        k = kinds.setdefault(stage_kind(name), dict(cpu=0.0, wall=0.0, n=0))
+        k["cpu"], k["wall"], k["n"] = k["cpu"] + v["cpu_seconds"], k["wall"] + v["seconds"], k["n"] + 1
+    ends = [(calendar.timegm(time.strptime(v["finished"], "%Y-%m-%d %H:%M:%S UTC")), v["seconds"]) for v in st.values()
+            if "finished" in v]
+    elapsed = max(e for e, _ in ends) - min(e - s for e, s in ends) if len(ends) == len(st) else None
+    return dict(stages=len(st), kinds=kinds, cpu=sum(k["cpu"] for k in kinds.values()),
+                wall=sum(k["wall"] for k in kinds.values()), elapsed=elapsed, commit=d.get("commit"))
+
+
+def bench_stages(before, after, table, log, seed=None):
+    """Stage CPU minutes by kind, AFTER / BEFORE (same machine type for the ratio to mean anything)."""
+    b, a = stage_times(before, seed), stage_times(after, seed)
+    what = "one study seed" if seed is not None else "run"
+    for k in sorted(set(b["kinds"]) | set(a["kinds"])):
+        vb, va = b["kinds"].get(k, {}).get("cpu", 0.0), a["kinds"].get(k, {}).get("cpu", 0.0)
+        table.add("stages", f"{what}: {k} CPU", va / 60, "min", va / vb if vb else None, f"{vb / 60:.1f} min before")
+    table.add("stages", f"{what}: all stages CPU ({a['stages']} vs {b['stages']} stages)", a["cpu"] / 60, "min",
+              a["cpu"] / b["cpu"], f"{b['cpu'] / 60:.1f} min before")
+    if a["elapsed"] and b["elapsed"]:
+        table.add("stages", f"{what}: elapsed wall, first start to last finish", a["elapsed"] / 60, "min",
+                  a["elapsed"] / b["elapsed"], f"{b['elapsed'] / 60:.1f} min before")
+    log(f"stages: {a['cpu'] / 60:.1f} vs {b['cpu'] / 60:.1f} CPU min ({a['cpu'] / b['cpu']:.2f}x)")
+    return dict(before=b, after=a, seed=seed)
+
+
 def headline(res):
     """The figures the README's performance table tracks, picked from this run: [(figure, value, detail)]."""
     gib = lambda b: "" if b is None else f"peak RSS {b / 2**30:.1f} GiB"
@@ -496,9 +547,11 @@ def headline(res):
     return out
 
 
-def run(cfg, only=SECTIONS, log=print):
+def run(cfg, only=SECTIONS, log=print, stages=None, stages_seed=None):
     table, res, info = Table(), {}, machine_info()
     log(machine_line(info))
+    if stages:
+        res["stages"] = bench_stages(*stages, table, log, seed=stages_seed)
     if "matmul" in only or "train" in only:
         res["matmul"] = bench_matmul(cfg, table, log)
     rate = res.get("matmul", {}).get("flops_per_s")
@@ -521,11 +574,15 @@ def main(argv=None):
     ap.add_argument("--quick", action="store_true", help="smallest settings (seconds; the smoke test), no full preset")
     ap.add_argument("--json", default=None, help="also write machine, config, table rows and raw numbers here")
     ap.add_argument("--force", action="store_true", help="replace a --json file that bench.py did not write")
-    ap.add_argument("--only", nargs="+", default=list(SECTIONS), choices=SECTIONS, help="run only these sections")
+    ap.add_argument("--only", nargs="+", default=list(SECTIONS), choices=SECTIONS + ("stages",),
+                    help="run only these sections (stages: nothing timed, only the --stages comparison)")
     ap.add_argument("--full-batch", type=int, help="batch of the full-preset step (default 1; 0 skips it: ~20 GB RAM)")
     ap.add_argument("--full-optim", choices=["adamw", "sgd"],
                     help="optimizer of the full step; sgd saves the 7 GB of AdamW moments (auto when RAM is short)")
     ap.add_argument("--reps", type=int, help="override the repetitions of the tiny train step")
+    ap.add_argument("--stages", nargs=2, metavar=("BEFORE", "AFTER"), help="also compare two finished reproduce.py "
+                    "runs' stage CPU by kind (results.json or study.json; --only stages: this alone)")
+    ap.add_argument("--stages-seed", type=int, help="with study.json files: compare this training seed's stages")
     ap.add_argument("--threads", type=int, default=1, help="torch threads (0 = torch's default). Default 1: on a "
                     "shared 2-core machine two OpenMP threads spin while other jobs hold the cores (30-60x slower)")
     a = ap.parse_args(argv)
@@ -541,7 +598,13 @@ def main(argv=None):
     for k, v in (("full_batch", a.full_batch), ("full_optim", a.full_optim), ("tiny_reps", a.reps)):
         setattr(cfg, k, getattr(cfg, k) if v is None else v)
     torch.manual_seed(0)
-    report, table = run(cfg, only=tuple(a.only), log=lambda s: print(s, file=sys.stderr, flush=True))
+    if "stages" in a.only and not a.stages:
+        refuse("bench.py: --only stages compares two finished runs: give them as --stages BEFORE AFTER")
+    for p in a.stages or ():
+        if not os.path.isfile(p):
+            refuse(f"bench.py: --stages {p}: no such file (a reproduce.py results.json or study.json)")
+    report, table = run(cfg, only=tuple(a.only), log=lambda s: print(s, file=sys.stderr, flush=True),
+                        stages=a.stages, stages_seed=a.stages_seed)
     print(table.markdown())
     print("\nFigures the README's performance table tracks:\n\n| figure | value | detail |\n|---|---:|---|")
     print("\n".join(f"| {f} | {v} | {d} |" for f, v, d in report["headline"]))

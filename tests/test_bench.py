@@ -384,3 +384,39 @@ def test_report_renders_the_learning_check_from_both_check_stages(tmp_path):
     assert "**MET.**" in md
     assert "| training colours, every pair and side | 100 | 95.0% [89, 98] | 95.0% [89, 98] | 5.0% [2, 11] |" in md
     assert "| thesis layouts, known commanded colour | 4 | 0.0% [0, 49] | 100.0% [51, 100] | 100.0% [51, 100] |" in md
+
+
+def test_stage_comparison_sums_cpu_by_kind_and_reads_one_study_seed(tmp_path, capsys):
+    """bench.py --stages: hand-made stage records, every figure a hand sum."""
+    def stage(s, cpu, finished=None):
+        return dict(seconds=s, cpu_seconds=cpu, **({"finished": finished} if finished else {}))
+    before = {"stages": {"data/ppo": stage(60, 50, "2026-12-25 10:01:00 UTC"),
+                         "baseline/ppm": stage(600, 590, "2026-12-25 10:11:00 UTC"),
+                         "eval/baseline-ppm/ppm": stage(30, 30, "2026-12-25 10:11:30 UTC"),
+                         "check-colours/baseline-ppm/ppm": stage(60, 60, "2026-12-25 10:12:30 UTC")}}
+    after = {"stages": {"data/ppo": stage(60, 40, "2026-12-25 11:01:00 UTC"),
+                        "baseline/ppm": stage(300, 295, "2026-12-25 11:06:00 UTC"),
+                        "eval/baseline-ppm/ppm": stage(15, 15, "2026-12-25 11:06:15 UTC"),
+                        "check-colours/baseline-ppm/ppm": stage(30, 30, "2026-12-25 11:06:45 UTC")}}
+    study = {"stages": {f"seed-{s}/{k}": v for s in (0, 1) for k, v in after["stages"].items()}}
+    paths = []
+    for name, d in (("before", before), ("after", after), ("study", study)):
+        paths.append(str(tmp_path / f"{name}.json"))
+        with open(paths[-1], "w") as f:
+            json.dump(d, f)
+    assert [bench.stage_kind(k) for k in before["stages"]] == ["data", "train", "eval", "check"]
+    t = bench.stage_times(paths[0])
+    assert t["kinds"]["train"] == dict(cpu=590, wall=600, n=1) and t["cpu"] == 730 and t["wall"] == 750
+    assert t["elapsed"] == 750                                    # 10:00:00 (first start) to 10:12:30
+    table = bench.Table()
+    res = bench.bench_stages(paths[0], paths[1], table, lambda s: None)
+    rows = {r["what"]: r for r in table.rows}
+    assert rows["run: train CPU"]["ratio"] == pytest.approx(295 / 590)
+    assert rows["run: all stages CPU (4 vs 4 stages)"]["ratio"] == pytest.approx(380 / 730)
+    assert rows["run: elapsed wall, first start to last finish"]["ratio"] == pytest.approx(405 / 750)
+    seed1 = bench.stage_times(paths[2], seed=1)
+    assert seed1["stages"] == 4 and seed1["cpu"] == 380 and res["after"]["cpu"] == 380
+    with pytest.raises(ValueError, match="no stages of seed 2"):
+        bench.stage_times(paths[2], seed=2)
+    assert "--stages BEFORE AFTER" in refused(capsys, bench.main, ["--only", "stages"])
+    assert "no such file" in refused(capsys, bench.main, ["--only", "stages", "--stages", paths[0], "nope.json"])
