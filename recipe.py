@@ -55,7 +55,7 @@ TRAIN = {
 # 94/97/84/79% (seeds 0-3; orange/black still fails). The baseline: with the expert's ready pose above both cubes
 # (sim.py), 4000 steps (lr 1e-3 cosine to 1e-4 over 5000): 89/102 approach, 94/102 grasp on known colours
 # (learning-check layouts, one run); with the direct approach it went to one side whatever colour was named
-# (approach 50%). Its continuations keep 100 steps (the main job's 45-min budget).
+# (approach 50%). Its continuations keep 100 steps (the main job's time budget).
 EARLY = dict(early_frames=20, early_repeat=4)
 TASKS = {
     "pickplace-multicolor": {
