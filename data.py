@@ -22,9 +22,10 @@ model's view slots, 3 full / 2 tiny: slot 0 primary, 1 wrist, the rest zeros), i
 (B,L) int64 (L 50 full / 20 tiny), domain_id (B,) int64, proprio (B,20) the normalised current ee6d pose (xyz 0:3,
 rot6d 3:9, gripper 9, second arm 10:20 zeros), action (B,30,20) absolute ee6d poses (the next 4 s at 7.5 Hz),
 action_is_pad (B,30) bool (past the episode end, the last pose repeats), episode_index / frame_index (B,) int64 (at
-the source fps), task (B strings). Toy folders add annotations at the render size: segmentation (B,H,W) int64 (sim.SEG appearance labels), target_px (B,2) (the demonstrated cube / corner, drawn
-by `show`; no teacher reads it), tcp_xyz (B,3), and for cloth corners_px (B,4,2) (NaN = not visible), corners_visible
-(B,4), corners_xyz (B,4,3); for cubes cubes_xyz (B,n,3). Pixels are x = column, y = row.
+the source fps), task (B strings). Toy folders add annotations at the render size: segmentation (B,H,W) int64
+(sim.SEG appearance labels), target_px (B,2) (the demonstrated cube / corner, drawn by `show`; no teacher reads it),
+tcp_xyz (B,3), and for cloth corners_px (B,4,2) (NaN = not visible), corners_visible (B,4), corners_xyz (B,4,3); for
+cubes cubes_xyz (B,n,3). Pixels are x = column, y = row.
 
 Poses: `observation.ee6d` / `action.ee6d` where a folder has them (toy folders and their export); else SO-101 joints
 `observation.state` / `action` (the leader arm) through robot.fk, in LeRobot >= 0.4 units (degrees, gripper 0..100,
@@ -974,6 +975,7 @@ class TrainView:
 
     def __init__(self, ds, cfg=None, episodes=None, stats=None, tokenizer=None):
         self.cfg = cfg = cfg or DataConfig()
+        assert cfg.num_views >= 2, f"the views are primary and wrist: num_views {cfg.num_views} < 2"
         self.ds = open_dataset(ds, tolerance_s=cfg.tolerance_s) if isinstance(ds, str) else ds
         self.episodes = list(range(self.ds.num_episodes)) if episodes is None else list(episodes)
         if not self.episodes:
@@ -1010,7 +1012,7 @@ class TrainView:
     def config_dict(self):
         """Everything inference needs to reproduce this view; goes into the checkpoint's config.json."""
         return dict(self.stats, fps=self.cfg.fps, chunk=self.cfg.chunk, image_size=self.cfg.image_size,
-                    max_len=self.cfg.max_len, num_views=self.cfg.num_views, domain_id=self.cfg.domain_id, gripper_threshold=self.gripper_threshold,
+                    max_len=self.cfg.max_len, domain_id=self.cfg.domain_id, gripper_threshold=self.gripper_threshold,
                     primary_camera=self.primary, wrist_camera=self.wrist, source_fps=self.ds.fps,
                     source_format=self.ds.format)
 
@@ -1030,7 +1032,6 @@ class TrainView:
         e, k = self.index[i]
         f, S, ep = int(self.src[e][k]), self.cfg.image_size, self.ds.episodes[e]   # f: source frame of this sample
         V = self.cfg.num_views
-        assert V >= 2, f"the views are primary and wrist: num_views {V} < 2"
         images = torch.zeros(V, 3, S, S)                                   # (V, 3, S, S) slots 2.. stay zeros
         for v, cam in enumerate((self.primary, self.wrist)):
             if cam is not None:
