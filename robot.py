@@ -289,8 +289,11 @@ def ik(T_target, q_seed=None, rot_weight=0.1, pos_tol=5e-4, rot_tol=1e-3, max_it
               weighted by rot_weight (m per rad; LeRobot uses 0.01, facts S5.1; 0.1 as in facts S4.1; 0 = position
               only, rot_err_rad still reported).
     q_seed    (5,) current joints (warm start); default REST_Q.
-    max_jump  if set (rad), a restart solution farther than this from q_seed (largest joint change) is refused as a
-              branch flip (elbow-up/down or wrist-roll pi flips, facts S6.3): the seed-side result is returned.
+    max_jump  if set (rad), restarts start only from the seeds within this of q_seed (largest joint change), and a
+              restart solution farther than this is still refused as a branch flip (elbow-up/down or wrist-roll pi
+              flips, facts S6.3): the seed-side result is returned. A far seed's solution is nearly always far
+              itself, so trying it is wasted work: in the main job's cloth evaluations the restarts were 75% of
+              rollout time, and skipping the far seeds changed none of 312 trial outcomes (README "Benchmarks").
     limits    (5, 2) joint limits in rad (default JOINT_LIMITS_RAD; pass the calibrated range to be stricter).
     restart_above_m  restart only when the local solve stalls farther than this from the target position (or runs
               out of iterations); default 0 = whenever the pose is not reached. Per-tick callers with policy poses
@@ -323,6 +326,10 @@ def ik(T_target, q_seed=None, rot_weight=0.1, pos_tol=5e-4, rot_tol=1e-3, max_it
             or np.linalg.norm(T_target[:3, 3] - _ORIGINS[0, :3, 3]) > _REACH_M):
         return best, info                       # reached, a least-squares projection nearby, or out of reach anyway
     seeds = np.concatenate([_RESTART_SEEDS, (q_seed + 0.3 * np.sign(REST_Q - q_seed))[None]])
+    if max_jump is not None:                                         # a far seed would only find a refused flip
+        seeds = seeds[np.abs(seeds - q_seed).max(axis=1) <= max_jump]
+        if len(seeds) == 0:
+            return best, info
     runs = [solve(s, min(max_iters, 30)) for s in seeds]            # converging restarts take ~5-20 iterations
     info.update(restarted=True, iters=it + sum(r[3] for r in runs))
     ok = [r for r in runs if r[1] < pos_tol and r[2] < rtol]

@@ -305,7 +305,7 @@ def test_ik_unreachable_and_orientation_conflict():
         ik(np.eye(3), REST_Q)
 
 
-def test_ik_branch_flip_rejected_and_warm_start_consistency():
+def test_ik_max_jump_refuses_far_solutions_and_warm_start_consistency():
     rng = np.random.default_rng(7)
     found = 0
     for _ in range(300):
@@ -316,8 +316,15 @@ def test_ik_branch_flip_rejected_and_warm_start_consistency():
             continue
         jump = np.abs(q_free - REST_Q).max()
         q_lim, info2 = ik(T, REST_Q, max_jump=0.5 * jump)
-        assert info2["branch_flip"] and not info2["success"]
-        assert not np.allclose(q_lim, q_free)                            # the far solution was not returned
+        assert not info2["success"] and not np.allclose(q_lim, q_free)   # the far solution was not returned ...
+        q_local, _ = ik(T, REST_Q, restarts=False)
+        assert np.array_equal(q_lim, q_local)                            # ... the seed-side local fit was
+        # restarts ran only from the seeds within max_jump (at most 30 iterations each), not from all of them
+        seeds = np.concatenate([robot._RESTART_SEEDS, REST_Q[None]])     # the last: q_seed nudged toward REST_Q
+        near = int((np.abs(seeds - REST_Q).max(axis=1) <= 0.5 * jump).sum())
+        assert near < len(seeds) and info2["iters"] <= ik(T, REST_Q, restarts=False)[1]["iters"] + 30 * near
+        q_all, info3 = ik(T, REST_Q, max_jump=100.0)                     # every seed within reach: no change
+        assert np.array_equal(q_all, q_free) and info3["iters"] == info["iters"]
         found += 1
         if found == 3:
             break
