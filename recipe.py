@@ -37,8 +37,10 @@ COMMON = dict(batch_size=8, log_every=10, val_every=50, save_every=50, val_batch
 CONTINUE = dict(COMMON, lr=5e-5, lr_min=5e-5)
 TRAIN = {
     "baseline/adapt": dict(COMMON, steps=300, lr=1e-3, lr_min=1e-3, decay_steps=300),    # constant after warmup
-    # 1500 steps at batch 16, cosine to 1e-4 over twice that (§7.2: to 1e-5 over 30K, stopped at 15K)
-    "baseline/task": dict(COMMON, steps=1500, batch_size=16, lr=1e-3, lr_min=1e-4, decay_steps=3000),
+    # 1500 steps at batch 16, cosine to 1e-4 over twice that (§7.2: to 1e-5 over 30K, stopped at 15K). Validation
+    # every 250 steps, not 50: at 50 it was 5% of the run's CPU, only the last one is reported (val.json's last
+    # row), and the weights come out bitwise the same (validation draws from its own loader and noise).
+    "baseline/task": dict(COMMON, steps=1500, batch_size=16, lr=1e-3, lr_min=1e-4, decay_steps=3000, val_every=250),
     "implicit/1": dict(COMMON, steps=150, lr=3e-3, lr_min=3e-3, warmup=0),
     "implicit/2": dict(CONTINUE, steps=300),
     "control/implicit": dict(CONTINUE, steps=300),

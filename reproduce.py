@@ -44,7 +44,9 @@ Dimension legend: T task, M model (a checkpoint folder), N trials per evaluation
 Choices (flagged): toy oracles replace DINOv2/CeDiRNet (no downloads); the CeDiRNet decoder is distilled per
 cloth task from that task's baseline (the thesis distils one from the cloth-folding policy, §7.2); the tiny
 preset's dataset sizes and step counts are ours (recipe.py, with the reason for each); every child gets
-OMP_NUM_THREADS=1 (bench.py: two OpenMP threads on a shared 2-core box ran tiny steps 30-60x slower).
+OMP_NUM_THREADS=1 (bench.py: two OpenMP threads on a shared 2-core box ran tiny steps 30-60x slower); on POSIX
+the stage scripts are forked from this process with torch already imported (~2 s of CPU saved per stage; the same
+outputs byte for byte; REPRODUCE_FORK=0 starts a fresh interpreter per stage instead).
 """
 import json
 import os
@@ -313,6 +315,76 @@ def _reused(stage, out, log):
     return None
 
 
+# A stage script run as `python X.py ...` spends ~2 s of CPU importing torch before its first line of work (53
+# stages: ~2 CPU-minutes of the main job). On POSIX the runner imports torch and the stage scripts' modules once and
+# forks each such stage from itself: the child sets the stage's environment, argv, cwd and log, and runs the script
+# as __main__ exactly as `python X.py` would, with nothing done in the parent but imports (no torch op, so no
+# OpenMP pool to inherit). Other commands (and REPRODUCE_FORK=0) start a fresh interpreter.
+FORKABLE = ("data.py", "train.py", "distill.py", "eval.py")
+
+
+def _forkable(cmd):
+    return (hasattr(os, "fork") and os.environ.get("REPRODUCE_FORK", "1") != "0" and len(cmd) >= 2
+            and cmd[0] == sys.executable and cmd[1] in FORKABLE)
+
+
+def _preload(env):
+    """The parent's one-time imports, under the children's thread settings (OpenMP reads them when loaded)."""
+    if "torch" not in sys.modules:
+        os.environ.update({k: env[k] for k in ("OMP_NUM_THREADS", "MKL_NUM_THREADS") if k in env})
+    import torch  # noqa: F401                   # what the stage scripts import (not the scripts: they are run)
+    import torch.distributed, torch.utils.data  # noqa: F401,E401
+    import data, decoder, experts, fusion, model, policy, robot, sim  # noqa: F401,E401
+    import machinery.checkpoints, machinery.figures, machinery.runs  # noqa: F401,E401
+
+
+class _Forked:                          # what run_pipeline / _finish use of a Popen: the pid and the exit code
+    def __init__(self, pid):
+        self.pid, self.returncode = pid, None
+
+
+def _fork_stage(cmd, lf, env):
+    _preload(env)
+    sys.stdout.flush()
+    sys.stderr.flush()
+    pid = os.fork()
+    if pid:
+        return _Forked(pid)
+    code = 1
+    try:                                                       # the child: become `python X.py args` in HERE
+        import io
+        import runpy
+        import signal
+        import torch
+        signal.signal(signal.SIGINT, signal.default_int_handler)
+        os.dup2(lf.fileno(), 1)
+        os.dup2(lf.fileno(), 2)
+        sys.stdout, sys.stderr = (io.TextIOWrapper(io.FileIO(fd, "w", closefd=False), line_buffering=True,
+                                                   encoding="utf-8", errors="backslashreplace") for fd in (1, 2))
+        os.chdir(HERE)
+        os.environ.clear()
+        os.environ.update(env)
+        torch.set_num_threads(int(env.get("OMP_NUM_THREADS", torch.get_num_threads())))
+        sys.argv = list(cmd[1:])
+        sys.path[0] = HERE
+        runpy.run_path(cmd[1], run_name="__main__")
+        code = 0
+    except SystemExit as e:                                    # sys.exit(n) / sys.exit("message"), as python does
+        if isinstance(e.code, int) or e.code is None:
+            code = e.code or 0
+        else:
+            print(e.code, file=sys.stderr)
+    except BaseException:
+        import traceback
+        traceback.print_exc()
+    finally:
+        try:
+            sys.stdout.flush()
+            sys.stderr.flush()
+        finally:
+            os._exit(code)                                     # no parent atexit handlers, no parent buffers
+
+
 def _start(stage, out, env, log):
     cmd = _prepare_retry(stage)
     os.makedirs(os.path.join(out, "logs"), exist_ok=True)
@@ -320,7 +392,10 @@ def _start(stage, out, env, log):
     log(f"[run ] {stage.name}  (log {os.path.relpath(lpath, out)})")
     lf = open(lpath, "a")
     print(f"\n$ {shlex.join(cmd)}", file=lf, flush=True)
-    p = subprocess.Popen(cmd, stdout=lf, stderr=subprocess.STDOUT, cwd=HERE, env=env)
+    if _forkable(cmd):
+        p = _fork_stage(cmd, lf, dict(os.environ) if env is None else env)
+    else:
+        p = subprocess.Popen(cmd, stdout=lf, stderr=subprocess.STDOUT, cwd=HERE, env=env)
     return dict(stage=stage, proc=p, log=lf, lpath=lpath, t0=time.time())
 
 

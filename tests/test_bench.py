@@ -7,6 +7,7 @@ resumes with --resume, and the learning check counts as a hand computation does.
 `python -c` children, so nothing is trained here."""
 import json
 import os
+import re
 import subprocess
 import sys
 
@@ -338,6 +339,39 @@ def test_report_from_finished_stages(tmp_path):
     md = open(os.path.join(out, "results.md")).read()
     assert "3 of 3 stages done" in md and "| adapt | pickplace-orange | 20 | 2.5 | 1.25 |" in md
     assert json.load(open(os.path.join(out, "results.json")))["stages"]["adapt"]["cpu_seconds"] == 60.0
+
+
+def test_forked_stages_match_fresh_interpreters(tmp_path, monkeypatch):
+    """A stage script forked from the runner (torch imported once) writes what `python data.py ...` writes, with the
+    same exit code and error line on bad input, run from the repository whatever the caller's cwd, and its own CPU
+    time in the marker."""
+    def plan(tag):
+        o = str(tmp_path / tag)
+        gen = Stage("data/ppo", "data", [sys.executable, "data.py", "generate", "--task", "pickplace-orange",
+                                         "--preset", "tiny", "--out", o + "/ppo", "--seed", "3", "--no-progress",
+                                         "--episodes", "2"], o + "/ppo")
+        bad = Stage("data/bad", "data", [sys.executable, "data.py", "generate", "--task", "cloth-folding",
+                                         "--out", o + "/bad"], o + "/bad")
+        return o, gen, bad
+    env = dict(os.environ, OMP_NUM_THREADS="1", MKL_NUM_THREADS="1", PYTHONUNBUFFERED="1")
+    res = {}
+    monkeypatch.chdir(tmp_path)                                              # the stage must still find data.py
+    for fork in ("1", "0"):
+        monkeypatch.setenv("REPRODUCE_FORK", fork)
+        o, gen, bad = plan("fork" if fork == "1" else "fresh")
+        assert reproduce._forkable(gen.cmd) == (fork == "1" and hasattr(os, "fork"))
+        done = reproduce.run_pipeline([gen], o, env=env, log=lambda s: None)
+        assert done["data/ppo"]["cpu_seconds"] > 0
+        with pytest.raises(reproduce.StageFailed) as e:
+            reproduce.run_pipeline([bad], o, env=env, log=lambda s: None)
+        files = {}
+        for root, _, names in os.walk(gen.out):
+            for n in names:
+                with open(os.path.join(root, n), "rb") as f:
+                    files[os.path.relpath(os.path.join(root, n), gen.out)] = f.read()
+        res[fork] = files, re.sub(r"after \d+ s", "after N s", str(e.value).replace(o, "O"))
+    assert res["1"][0] and res["1"][0] == res["0"][0]                        # byte for byte, every file
+    assert res["1"][1] == res["0"][1] and "(exit code 2)" in res["1"][1] and "cloth-folding" in res["1"][1]
 
 
 def test_parallel_jobs_respect_dependencies(tmp_path):
