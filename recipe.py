@@ -29,7 +29,8 @@ COMMON = dict(batch_size=8, log_every=10, val_every=50, save_every=50, val_batch
               seed=SEED)
 # Continuations: a fresh AdamW on a trained policy at the thesis's 5e-5 with a warmup (cloth-corner-box, 16 trials:
 # from a baseline grasping 15/16, 100 control steps at 5e-4 without warmup gave 3.5/16; at 5e-5 + 20 warmup, 16/16).
-# Their lengths keep §7.2's 3K / 4K per 15K baseline steps: 300 / 400 after 1500. Measured (control continuation,
+# Their lengths keep §7.2's 3K / 4K per 15K baseline steps: 240 / 320 after 1200 (300 / 400 after 1500 before the
+# main job's time budget cut the cloth baselines, README "Benchmarks"). Measured (control continuation,
 # cloth-corner-box, seeds 0-2, 100 trials each): with 12 demonstrations every continuation (100 or 300 steps at
 # 5e-5, 100 at 5e-4) ended *above* its baseline's validation L_act (nothing to learn at a low lr); with 70, 300
 # steps at 5e-5 lowered it on every seed (-0.015 / -0.048 / -0.072, seed sd 0.035) and changed 24-93% of the
@@ -37,16 +38,16 @@ COMMON = dict(batch_size=8, log_every=10, val_every=50, save_every=50, val_batch
 CONTINUE = dict(COMMON, lr=5e-5, lr_min=5e-5)
 TRAIN = {
     "baseline/adapt": dict(COMMON, steps=300, lr=1e-3, lr_min=1e-3, decay_steps=300),    # constant after warmup
-    # 1500 steps at batch 16, cosine to 1e-4 over twice that (§7.2: to 1e-5 over 30K, stopped at 15K). Validation
+    # 1200 steps at batch 16, cosine to 1e-4 over twice that (§7.2: to 1e-5 over 30K, stopped at 15K). Validation
     # every 250 steps, not 50: at 50 it was 5% of the run's CPU, only the last one is reported (val.json's last
     # row), and the weights come out bitwise the same (validation draws from its own loader and noise).
-    "baseline/task": dict(COMMON, steps=1500, batch_size=16, lr=1e-3, lr_min=1e-4, decay_steps=3000, val_every=250),
+    "baseline/task": dict(COMMON, steps=1200, batch_size=16, lr=1e-3, lr_min=1e-4, decay_steps=2400, val_every=250),
     "implicit/1": dict(COMMON, steps=150, lr=3e-3, lr_min=3e-3, warmup=0),
-    "implicit/2": dict(CONTINUE, steps=300),
-    "control/implicit": dict(CONTINUE, steps=300),
-    "explicit/fusion": dict(CONTINUE, steps=400),
-    "explicit/hidden": dict(CONTINUE, steps=400),
-    "control/explicit": dict(CONTINUE, steps=400),
+    "implicit/2": dict(CONTINUE, steps=240),
+    "control/implicit": dict(CONTINUE, steps=240),
+    "explicit/fusion": dict(CONTINUE, steps=320),
+    "explicit/hidden": dict(CONTINUE, steps=320),
+    "control/explicit": dict(CONTINUE, steps=320),
 }
 
 # ---- Per toy task: changes to TRAIN's rows on that task's data ----
@@ -57,12 +58,15 @@ TRAIN = {
 # 94/97/84/79% (seeds 0-3; orange/black still fails). The baseline: with the expert's ready pose above both cubes
 # (sim.py), 4000 steps (lr 1e-3 cosine to 1e-4 over 5000): 89/102 approach, 94/102 grasp on known colours
 # (learning-check layouts, one run); with the direct approach it went to one side whatever colour was named
-# (approach 50%). Its continuations keep 100 steps (the main job's time budget).
+# (approach 50%). Now 2500 steps over 3125 (the same 1.25 ratio; the main job's time budget): with counterpart
+# scenes on the leaner preset the learning check held on 7 of 7 seeds at 4000 steps and on 7 of 7 at 2500 (grasp
+# 75-100% at 2500, 90.8-100% at 4000; README "Learning check over seven training seeds"). Its continuations keep
+# 100 steps (the main job's time budget).
 EARLY = dict(early_frames=20, early_repeat=4)
 TASKS = {
     "pickplace-multicolor": {
         "baseline/adapt": EARLY,
-        "baseline/task": dict(EARLY, steps=4000, decay_steps=5000),
+        "baseline/task": dict(EARLY, steps=2500, decay_steps=3125),
         "control/implicit": dict(EARLY, steps=100),
         "implicit/2": dict(EARLY, steps=100),
         "explicit/fusion": EARLY,
@@ -77,19 +81,21 @@ TASKS = {
 # Trials: one sampled layout each (sim.sampled_eval_layouts), not 100 trials on 4 layouts (intra-layout correlation
 # 0.55: ~7 independent outcomes). lambda_guide: the thesis gives none, so implicit runs at 1, 10 and 100 (the guide
 # term's share of the cloth stage-2 validation loss in the committed study: 48 / 88 / 99 %). Multicolour
-# continuations: 800 steps = 20 % of its 4000-step baseline, the thesis's 3K on 15K share (the main job keeps 100 for
-# its time budget).
+# continuations: 500 steps = 20 % of its 2500-step baseline, the thesis's 3K on 15K share (800 of 4000 before the
+# main job's time budget shortened that baseline; the main job keeps 100).
 STUDY = dict(seeds=(0, 1, 2, 3, 4, 5), multicolour_seeds=3, trials=64, layouts="sampled",
-             lambdas=(10.0, 100.0), multicolour_continuation_steps=800)
+             lambdas=(10.0, 100.0), multicolour_continuation_steps=500)
 # Its explicit stage (every fused run, the hidden control, control4k and the controls alike, on cloth-corner-box and
 # for the multicolour positive controls and their control4k; a departure from §8.3.2's 4K steps at 5e-5 from the
-# implicit checkpoint; measured on cloth only): from the stage-1 checkpoint on the cloth task
-# baseline's budget; in the runs that fuse a G, a quarter of the samples hide Z and U from the action transformer
-# (vision_dropout), so the fusion must learn to read G (runs without G keep every sample: dropping would only
-# starve them). Measured (results/pilot-controls, 64 sampled layouts, Target ID): as a 400-step 5e-5 continuation
-# the positive control sat where control4k did (72% vs 72%); on this budget without vision_dropout it lifted six
-# seeds' mean +7.0 points, but seeds 2 and 4 ignored their G (steered toward another corner: 0 and -6 points);
-# with vision_dropout 0.25 seeds 0-5 all read it (steered: 0-12.5%; unsteered 84-100% vs 70-78% without G); 0.5
-# read it too but halved grasp; 750 steps left seed 2 half-reading (steered 55%). 64 trials: the pilot's layouts.
+# implicit checkpoint; measured on cloth only): from the stage-1 checkpoint on the 1500 steps the cloth task
+# baseline had when this was measured (kept when the baseline went to 1200: the pilot below is what the positive
+# controls' reading of G rests on, and 750 steps were too few); in the runs that fuse a G, a quarter of the
+# samples hide Z and U from the action transformer (vision_dropout), so the fusion must learn to read G (runs
+# without G keep every sample: dropping would only starve them). Measured (results/pilot-controls, 64 sampled
+# layouts, Target ID): as a 400-step 5e-5 continuation the positive control sat where control4k did (72% vs 72%);
+# on this budget without vision_dropout it lifted six seeds' mean +7.0 points, but seeds 2 and 4 ignored their G
+# (steered toward another corner: 0 and -6 points); with vision_dropout 0.25 seeds 0-5 all read it (steered:
+# 0-12.5%; unsteered 84-100% vs 70-78% without G); 0.5 read it too but halved grasp; 750 steps left seed 2
+# half-reading (steered 55%). 64 trials: the pilot's layouts.
 STUDY_EXPLICIT = dict(init="distill", steps=1500, lr=1e-3, lr_min=1e-4, decay_steps=3000, warmup=20, batch_size=16,
                       vision_dropout=0.25)

@@ -11,6 +11,7 @@ from PIL import Image
 
 import eval as ev
 from machinery import study_stats
+import recipe
 import reproduce
 from conftest import refused
 from reproduce import ReproConfig, build_study_plan
@@ -89,7 +90,8 @@ def test_dry_run_plans_every_seed_from_data_generation_on(tmp_path, capsys):
         for st in mc_explicit)
     steps = {st.name.split("/")[1]: _arg(st.cmd, "--steps") for st in more
              if st.kind == "train" and st.name.endswith("/ppm")}
-    assert steps["control"] == steps["implicit"] == "800" and steps["baseline"] == "4000"   # 20 %, as §7.2
+    assert steps["baseline"] == str(recipe.TASKS["pickplace-multicolor"]["baseline/task"]["steps"])
+    assert int(steps["control"]) * 5 == int(steps["implicit"]) * 5 == int(steps["baseline"])   # 20 %, as §7.2
     six = reproduce.main(["--study", "--dry-run", "--out", out, "--study-multicolour"])
     assert {st.meta["train_seed"] for st in six if st.meta.get("task") == "pickplace-multicolor"} == {0, 1, 2}
     assert {(_arg(st.cmd, "--trials"), _arg(st.cmd, "--seed")) for st in more if st.kind == "eval"} == {("40", "3")}
