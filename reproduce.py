@@ -44,7 +44,7 @@ Dimension legend: T task, M model (a checkpoint folder), N trials per evaluation
 Choices (flagged): toy oracles replace DINOv2/CeDiRNet (no downloads); the CeDiRNet decoder is distilled per
 cloth task from that task's baseline (the thesis distils one from the cloth-folding policy, §7.2); the tiny
 preset's dataset sizes and step counts are ours (recipe.py, with the reason for each); every child gets
-OMP_NUM_THREADS=1 (bench.py: two OpenMP threads on a shared 2-core box ran tiny steps 30-60x slower); on POSIX
+OMP_NUM_THREADS=1 (bench.py: two OpenMP threads on a shared 2-core box ran tiny steps 30-60x slower); on Linux
 the stage scripts are forked from this process with torch already imported (~2 s of CPU saved per stage; the same
 outputs byte for byte; REPRODUCE_FORK=0 starts a fresh interpreter per stage instead).
 """
@@ -316,15 +316,16 @@ def _reused(stage, out, log):
 
 
 # A stage script run as `python X.py ...` spends ~2 s of CPU importing torch before its first line of work (53
-# stages: ~2 CPU-minutes of the main job). On POSIX the runner imports torch and the stage scripts' modules once and
+# stages: ~2 CPU-minutes of the main job). On Linux the runner imports torch and the stage scripts' modules once and
 # forks each such stage from itself: the child sets the stage's environment, argv, cwd and log, and runs the script
 # as __main__ exactly as `python X.py` would, with nothing done in the parent but imports (no torch op, so no
-# OpenMP pool to inherit). Other commands (and REPRODUCE_FORK=0) start a fresh interpreter.
+# OpenMP pool to inherit). Other commands, other systems (macOS frameworks are not fork-safe once loaded, Windows has
+# no fork) and REPRODUCE_FORK=0 start a fresh interpreter.
 FORKABLE = ("data.py", "train.py", "distill.py", "eval.py")
 
 
 def _forkable(cmd):
-    return (hasattr(os, "fork") and os.environ.get("REPRODUCE_FORK", "1") != "0" and len(cmd) >= 2
+    return (sys.platform.startswith("linux") and os.environ.get("REPRODUCE_FORK", "1") != "0" and len(cmd) >= 2
             and cmd[0] == sys.executable and cmd[1] in FORKABLE)
 
 

@@ -359,7 +359,7 @@ def test_forked_stages_match_fresh_interpreters(tmp_path, monkeypatch):
     for fork in ("1", "0"):
         monkeypatch.setenv("REPRODUCE_FORK", fork)
         o, gen, bad = plan("fork" if fork == "1" else "fresh")
-        assert reproduce._forkable(gen.cmd) == (fork == "1" and hasattr(os, "fork"))
+        assert reproduce._forkable(gen.cmd) == (fork == "1" and sys.platform.startswith("linux"))
         done = reproduce.run_pipeline([gen], o, env=env, log=lambda s: None)
         assert done["data/ppo"]["cpu_seconds"] > 0
         with pytest.raises(reproduce.StageFailed) as e:
