@@ -744,7 +744,7 @@ def parse_args(argv=None):
                     help="evaluate only these (default all; control is every comparison's reference)")
     ap.add_argument("--study-multicolour", action="store_true",
                     help="add the multicolour lineage on the first 3 seeds (baseline, control, implicit, control4k, "
-                    "positive controls; its 4,000-step baseline is ~8 min per seed)")
+                    "positive controls; its 2,500-step baseline is ~5 min per seed)")
     return ap.parse_args(argv)
 
 

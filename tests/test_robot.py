@@ -317,12 +317,12 @@ def test_ik_max_jump_refuses_far_solutions_and_warm_start_consistency():
         jump = np.abs(q_free - REST_Q).max()
         q_lim, info2 = ik(T, REST_Q, max_jump=0.5 * jump)
         assert not info2["success"] and not np.allclose(q_lim, q_free)   # the far solution was not returned ...
-        q_local, _ = ik(T, REST_Q, restarts=False)
+        q_local, info_local = ik(T, REST_Q, restarts=False)
         assert np.array_equal(q_lim, q_local)                            # ... the seed-side local fit was
         # restarts ran only from the seeds within max_jump (at most 30 iterations each), not from all of them
         seeds = np.concatenate([robot._RESTART_SEEDS, REST_Q[None]])     # the last: q_seed nudged toward REST_Q
         near = int((np.abs(seeds - REST_Q).max(axis=1) <= 0.5 * jump).sum())
-        assert near < len(seeds) and info2["iters"] <= ik(T, REST_Q, restarts=False)[1]["iters"] + 30 * near
+        assert near < len(seeds) and info2["iters"] <= info_local["iters"] + 30 * near
         q_all, info3 = ik(T, REST_Q, max_jump=100.0)                     # every seed within reach: no change
         assert np.array_equal(q_all, q_free) and info3["iters"] == info["iters"]
         found += 1
