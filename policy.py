@@ -99,7 +99,7 @@ class Policy(nn.Module):
                for name, (Y, V) in targets.items()}
         if self.use_act:
             if self.training and self.vision_dropout > 0:   # ours, not the thesis: these samples see the scene via G
-                keep = (torch.rand(len(batch["proprio"])) >= self.vision_dropout).to(batch["proprio"])   # (B,)
+                keep = (batch["vision_u"] >= self.vision_dropout).to(batch["proprio"])   # (B,) train.py: dropout_noise
                 vlm = {k: v * keep.view(-1, *[1] * (v.dim() - 1)) for k, v in vlm.items()}    # decoders saw all Z
             denoise = self.xvla.denoiser(vlm, batch["domain_id"], batch["proprio"],
                                          self.transformer_fn(self.guidance(tokens, batch)))

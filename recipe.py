@@ -87,15 +87,16 @@ STUDY = dict(seeds=(0, 1, 2, 3, 4, 5), multicolour_seeds=3, trials=64, layouts="
              lambdas=(10.0, 100.0), multicolour_continuation_steps=500)
 # Its explicit stage (every fused run, the hidden control, control4k and the controls alike, on cloth-corner-box and
 # for the multicolour positive controls and their control4k; a departure from §8.3.2's 4K steps at 5e-5 from the
-# implicit checkpoint; measured on cloth only): from the stage-1 checkpoint on the 1500 steps the cloth task
-# baseline had when this was measured (kept when the baseline went to 1200: the pilot below is what the positive
-# controls' reading of G rests on, and 750 steps were too few); in the runs that fuse a G, a quarter of the
-# samples hide Z and U from the action transformer (vision_dropout), so the fusion must learn to read G (runs
-# without G keep every sample: dropping would only starve them). Measured (results/pilot-controls, 64 sampled
-# layouts, Target ID): as a 400-step 5e-5 continuation the positive control sat where control4k did (72% vs 72%);
-# on this budget without vision_dropout it lifted six seeds' mean +7.0 points, but seeds 2 and 4 ignored their G
-# (steered toward another corner: 0 and -6 points); with vision_dropout 0.25 seeds 0-5 all read it (steered:
-# 0-12.5%; unsteered 84-100% vs 70-78% without G); 0.5 read it too but halved grasp; 750 steps left seed 2
-# half-reading (steered 55%). 64 trials: the pilot's layouts.
-STUDY_EXPLICIT = dict(init="distill", steps=1500, lr=1e-3, lr_min=1e-4, decay_steps=3000, warmup=20, batch_size=16,
-                      vision_dropout=0.25)
+# implicit checkpoint; measured on cloth only): from the stage-1 checkpoint, 1000 steps at batch 16, lr 1e-3 cosine
+# to 1e-4 over 2000; in the runs that fuse a G, a quarter of the samples hide Z and U from the action transformer
+# (vision_dropout), so the fusion must learn to read G (runs without G keep every sample: dropping would only starve
+# them). Measured (results/pilot-controls, 64 sampled layouts, Target ID): as a 400-step 5e-5 continuation the
+# positive control sat where control4k did (72% vs 72%); at 1500 steps without vision_dropout it lifted six seeds'
+# mean +7.0 points, but seeds 2 and 4 ignored their G (steered toward another corner: 0 and -6 points); with
+# vision_dropout 0.25 seeds 0-5 all read it (steered: 0-12.5%; unsteered 84-100% vs 70-78% without G); 0.5 read it
+# too but halved grasp; 750 steps left seed 2 half-reading (steered 55%). 1000 steps, not 1500, for the study's time
+# budget: on the current preset and recipe both positive controls still read G on seeds 0-5 (selected 87.5-100%,
+# steered 0-9.4%; concat 78-100%, steered 3-23%; results/pilot-explicit-1000). Validation and checkpoints every 250
+# steps, not 50 (the last validation is the one reported; the weights are the same, machinery.runs.dropout_noise).
+STUDY_EXPLICIT = dict(init="distill", steps=1000, lr=1e-3, lr_min=1e-4, decay_steps=2000, warmup=20, batch_size=16,
+                      val_every=250, save_every=250, vision_dropout=0.25)

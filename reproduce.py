@@ -335,6 +335,7 @@ def _preload(env):
         os.environ.update({k: env[k] for k in ("OMP_NUM_THREADS", "MKL_NUM_THREADS") if k in env})
     import torch  # noqa: F401                   # what the stage scripts import (not the scripts: they are run)
     import torch.distributed, torch.utils.data  # noqa: F401,E401
+    import torch._dynamo, torch.nn.parallel  # noqa: F401,E401  # AdamW's first construction imports these: ~2 s CPU
     import data, decoder, experts, fusion, model, policy, robot, sim  # noqa: F401,E401
     import machinery.checkpoints, machinery.figures, machinery.runs  # noqa: F401,E401
 
@@ -628,7 +629,7 @@ STUDY_CHOICES = ("baseline", "control", "implicit") + \
     ("explicit-hidden", "explicit-hidden-vlm", "control4k") + tuple(CONTROL_VARIANTS) + \
     tuple(v + STEERED for v in CONTROL_VARIANTS if v.startswith("positive-"))        # the steering checks
 # On request only (--study-variants): explicit-hidden (VLM frozen: the +4K run trial for trial, README "Seed-and-
-# trial study"), the gated fusions and the concat negative control (each a 1500-step run per seed, no claim rests
+# trial study"), the gated fusions and the concat negative control (each an explicit-stage run per seed, no claim rests
 # on them alone: the gate row reads "cannot test")
 ON_REQUEST = ("explicit-hidden", "explicit-concat-gated", "explicit-selected-gated", "negative-concat")
 STUDY_VARIANTS = tuple(v for v in STUDY_CHOICES if v not in ON_REQUEST)
@@ -642,15 +643,19 @@ def build_study_plan(cfg, out, seeds=STUDY_SEEDS, multicolour=False, eval_seed=0
     mc_steps = recipe.STUDY["multicolour_continuation_steps"]               # a thesis-like share of the baseline
     cfg = replace(cfg, check_trials=0, colour_check_trials=0, steps=dict(
         cfg.steps, **{f"{k}/pickplace-multicolor": mc_steps for k in ("control", "implicit")}))
-    plan, models = [], []
+    subs, models = [], []
     for s in seeds:
         first = seeds[:recipe.STUDY["multicolour_seeds"]]                   # the multicolour lineage on these
         tasks = ("cloth-corner-box",) + (("pickplace-multicolor",) if multicolour and s in first else ())
         sub, m = build_plan(cfg, os.path.join(out, f"seed-{s}"), tasks, xvla_base, tokenizer, seed=s,
                             eval_seed=eval_seed, study=True)
-        plan += [replace(st, name=f"seed-{s}/{st.name}", meta=dict(st.meta, train_seed=s)) for st in sub
-                 if not (st.kind == "eval" and st.meta["task"] == "pickplace-orange")]
+        subs.append([replace(st, name=f"seed-{s}/{st.name}", meta=dict(st.meta, train_seed=s)) for st in sub
+                     if not (st.kind == "eval" and st.meta["task"] == "pickplace-orange")])
         models += [(f"seed-{s}/{name}", *rest) for name, *rest in m]
+    # the seeds interleaved, stage by stage (each seed's own order kept): run_pipeline starts ready stages in plan
+    # order, so every seed's lineage advances together and the run ends on short evaluations, not on the last seed's
+    # whole lineage with one core idle
+    plan = [st for i in range(max(map(len, subs))) for sub in subs if i < len(sub) for st in sub[i:i + 1]]
     deps, need = dependencies(plan), set()
     for st in reversed(plan):                                 # keep the chosen evaluations and what they read
         if st.name in need or st.kind == "eval" and variant_of(st) in variants:

@@ -62,8 +62,8 @@ from decoder import guide_loss
 from fusion import MODES
 from policy import ACT_TERMS, build_policy, make_tokenizer, Teachers, oracle_classes, to_device, flow_noise, evaluate
 from data import toy_task
-from machinery.runs import (BatchStream, RunLog, check_flags, claim_out, copy_tokenizer, gather_rng, need,
-                            parameter_table, restore_train_state, resume_config, run_flags, stop_if_non_finite)
+from machinery.runs import (BatchStream, RunLog, check_flags, claim_out, copy_tokenizer, dropout_noise, gather_rng,
+                            need, parameter_table, restore_train_state, resume_config, run_flags, stop_if_non_finite)
 
 FUSIONS = MODES + ("hidden",)           # --fusion: how G enters (fusion.py), or hidden: nothing injected (a control)
 
@@ -350,6 +350,7 @@ def run(args, data=None, config_extra=None):
                 B = batch["action"].shape[0]
                 positions = torch.arange(B) * world + rank                    # this rank's slots in the global batch
                 t, eps = flow_noise(tcfg.seed, step, m, positions, B * world, mcfg.chunk, mcfg.action_dim, device)
+                batch["vision_u"] = dropout_noise(tcfg.seed, step, m, positions, B * world).to(device)   # (B,)
                 if ddp:
                     model.require_backward_grad_sync = m == tcfg.grad_accum - 1
                 with autocast():

@@ -244,6 +244,15 @@ def resume_config(args, saved, state):
     return hp
 
 
+def dropout_noise(seed, step, micro, positions, global_batch):
+    """(B,) uniforms choosing the samples TrainConfig.vision_dropout hides (policy.Policy.forward), keyed like
+    policy.flow_noise by (seed, step, micro) and the global position on a generator of their own: a resumed run,
+    another rank count or another validation interval draws the same masks (drawn from the global RNG, they moved
+    with every validation batch)."""
+    g = torch.Generator().manual_seed(int(seed) * 1_000_003 + int(step) * 1009 + int(micro) + 2 ** 40)
+    return torch.rand(global_batch, generator=g)[positions]
+
+
 class BatchStream:
     """Endless micro-batches in DistributedSampler's order (seeded shuffle per epoch, the tail the ranks do not divide
     dropped, rank r takes every world-th); keyed by the global micro-step, so --resume continues mid-epoch exactly."""

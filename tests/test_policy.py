@@ -93,7 +93,8 @@ def test_vision_dropout_hides_z_and_u_from_the_action_transformer_in_training_on
                                        t=t, eps=eps)
         ref_seen = flow_matching_loss(x.denoiser(vlm, batch["domain_id"], batch["proprio"], fwd), batch["action"],
                                       t=t, eps=eps)
-        p.vision_dropout = 1 - 1e-9
+        p.vision_dropout = 1 - 1e-9                                            # every u in [0, 1) below it
+        batch["vision_u"] = torch.tensor([0.0, 0.5, 0.99])                     # train.py: machinery.runs.dropout_noise
         p.train()
         for m in (p.xvla.transformer, p.decoders, p.fusion):                   # no dropout noise in the comparison
             m.eval()

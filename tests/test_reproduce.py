@@ -56,8 +56,9 @@ def test_dry_run_plans_every_seed_from_data_generation_on(tmp_path, capsys):
         for st in explicit_stage:                  # one recipe (recipe.STUDY_EXPLICIT): the stage-1 checkpoint on
             v = st.name.split("/")[1]              # the baseline's budget; only runs that fuse a G hide Z sometimes
             assert _arg(st.cmd, "--init").endswith(os.path.join("ckpt", "distill", "ccb"))
-            assert [_arg(st.cmd, f) for f in ("--steps", "--lr", "--lr-min", "--decay-steps", "--batch-size")] == \
-                ["1500", "0.001", "0.0001", "3000", "16"]
+            assert [_arg(st.cmd, f) for f in ("--steps", "--lr", "--lr-min", "--decay-steps", "--batch-size",
+                                              "--val-every", "--save-every")] == \
+                ["1000", "0.001", "0.0001", "2000", "16", "250", "250"]
             fuses = v in CONTROLS or v in ("explicit-concat", "explicit-selected")
             assert (_arg(st.cmd, "--vision-dropout") == "0.25") if fuses else "--vision-dropout" not in st.cmd
             assert ("--cache-z" in st.cmd) == (v != "explicit-hidden-vlm")      # exact only for a frozen VLM
@@ -76,16 +77,20 @@ def test_dry_run_plans_every_seed_from_data_generation_on(tmp_path, capsys):
         hv = next(st for st in mine if st.name == f"seed-{s}/explicit-hidden-vlm/ccb")
         assert "--train-vlm" in hv.cmd and _arg(hv.cmd, "--fusion") == "hidden"
     assert not [st for st in plan if st.kind == "check"]                 # no multicolour learning checks
+    # the seeds interleaved stage by stage: every seed's data first, the last seed's lineage not left to the end
+    assert [st.name for st in plan[:12]] == [f"seed-{s}/data/{t}" for t in ("ppo", "ccb") for s in range(6)]
+    assert {st.meta["train_seed"] for st in plan[-6:]} == set(range(6))
     more = reproduce.main(["--study", "--dry-run", "--out", out, "--study-seeds", "4", "7", "--study-trials", "40",
                            "--study-multicolour", "--seed", "3"])
     ppm = [st for st in more if st.kind == "eval" and st.meta["task"] == "pickplace-multicolor"]
-    assert [(st.meta["train_seed"], reproduce.variant_of(st)) for st in ppm] == [
+    assert [(st.meta["train_seed"], reproduce.variant_of(st)) for st in sorted(ppm, key=lambda st: st.meta[
+        "train_seed"])] == [
         (s, v) for s in (4, 7) for v in ("baseline", "control", "implicit", "implicit-l10", "implicit-l100",
                                           "control4k", "positive-concat", "positive-selected")]
     mc_explicit = [st for st in more if st.kind == "train" and st.name.endswith(("control4k/ppm", "positive-concat/ppm",
                                                                                   "positive-selected/ppm"))]
     assert len(mc_explicit) == 6 and all(          # the cloth recipe, on the multicolour data with its early frames
-        _arg(st.cmd, "--steps") == "1500" and _arg(st.cmd, "--init").endswith(os.path.join("distill", "ppm")) and
+        _arg(st.cmd, "--steps") == "1000" and _arg(st.cmd, "--init").endswith(os.path.join("distill", "ppm")) and
         _arg(st.cmd, "--early-frames") == "20" and ("--vision-dropout" in st.cmd) == ("positive" in st.name)
         for st in mc_explicit)
     steps = {st.name.split("/")[1]: _arg(st.cmd, "--steps") for st in more

@@ -292,6 +292,22 @@ def test_resume_is_exact_and_reads_the_train_state_only_through_load_checkpoint(
     assert all(torch.equal(wa[k], wb[k]) for k in wa)
 
 
+def test_vision_dropout_masks_do_not_move_with_the_validation_interval(toy, tmp_path):
+    """The study's explicit recipe validates less often than the main job's rows: the samples vision_dropout hides are
+    keyed by (seed, step, micro-step, position), so validating every step or never trains the same weights (drawn
+    from the global RNG they moved with every validation batch), and rank 1 of 2 draws its slots of the same batch."""
+    from machinery.runs import dropout_noise
+    for every in ("1", "100"):
+        run(RESUME + ["--data", toy, "--out", str(tmp_path / every), "--steps", "4", "--vision-dropout", "0.5",
+                      "--val-every", every])
+    wa, wb = weights(str(tmp_path / "1")), weights(str(tmp_path / "100"))
+    assert all(torch.equal(wa[k], wb[k]) for k in wa)
+    whole = dropout_noise(0, 3, 1, torch.arange(8), 8)
+    assert torch.equal(dropout_noise(0, 3, 1, torch.tensor([1, 3, 5, 7]), 8), whole[1::2])
+    assert not torch.equal(dropout_noise(0, 4, 1, torch.arange(8), 8), whole)          # a new draw every step
+    assert ((whole >= 0) & (whole < 1)).all()
+
+
 def test_train_state_is_plain_data(chain):
     """What save_checkpoint must store without pickle: tensors, numbers, strings, None in dicts and lists."""
     def plain(x):
