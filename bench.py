@@ -486,8 +486,9 @@ def bench_datagen(cfg, table, log):
 # ---------- stages: where a reproduce.py run's time went, one run against another (read, not timed)
 
 def stage_kind(name):
-    """reproduce.py's stage names -> its kinds: data/ eval/ check/ check-colours/ distill/, every other one trains."""
-    head = name.split("/")[0]
+    """reproduce.py's stage names -> its kinds: data/ eval/ check/ check-colours/ distill/, every other one trains
+    (a study's "seed-S/" prefix is skipped)."""
+    head = name.split("/")[1 if name.startswith("seed-") and "/" in name else 0]
     return {"check-colours": "check"}.get(head, head if head in ("data", "eval", "check", "distill") else "train")
 
 

@@ -439,6 +439,8 @@ def test_stage_comparison_sums_cpu_by_kind_and_reads_one_study_seed(tmp_path, ca
         with open(paths[-1], "w") as f:
             json.dump(d, f)
     assert [bench.stage_kind(k) for k in before["stages"]] == ["data", "train", "eval", "check"]
+    assert [bench.stage_kind(k) for k in ("seed-3/eval/control-ccb/ccb", "seed-3/data/ccb", "seed-3/baseline/ccb")] == \
+        ["eval", "data", "train"]                                   # a study's whole run, not one seed
     t = bench.stage_times(paths[0])
     assert t["kinds"]["train"] == dict(cpu=590, wall=600, n=1) and t["cpu"] == 730 and t["wall"] == 750
     assert t["elapsed"] == 750                                    # 10:00:00 (first start) to 10:12:30
