@@ -263,14 +263,18 @@ def test_the_committed_study_holds_the_readme_figures():
     lift = {v: d["target_id"] for v, d in table["cloth-corner-box"]["vs"]["control4k"].items()
             if v.startswith(ss.POSITIVE)}
     assert set(lift) == {"positive-concat", "positive-selected"}
-    assert all(d["ci95"][0] > 0 and d["t95"][0] > 0 and d["significant"] for d in lift.values())
     flat = " ".join(readme.split())                       # the prose's headline figures, as the README gives them
-    for v, d in lift.items():
+    for v, d in lift.items():                             # each lift and whether both intervals exclude 0
         said = f"{ss.pts(d['diff'], True)}{' points' if v == 'positive-selected' else ''} " \
-               f"(t [{ss.pts(d['t95'][0], True)}, {ss.pts(d['t95'][1], True)}])"
+               f"(t [{ss.pts(d['t95'][0], True)}, {ss.pts(d['t95'][1], True)}]" + \
+               ("" if d["significant"] else ", not significant") + ")"
         assert said in flat, said
-    assert f"The smallest lower end of those lifts, {ss.pts(ss.positive_lift(table['cloth-corner-box'], 'target_id'))}" \
-        f" points" in flat
+    floor = ss.positive_lift(table["cloth-corner-box"], "target_id")
+    if floor is not None:                                 # every positive control lifted: the size it can see
+        assert f"The smallest lower end of those lifts, {ss.pts(floor)} points" in flat
+    else:                                                 # one did not: the rule reads no null result
+        assert "not reproduced" not in " ".join(r[3] for r in ss.claims_table(table))
+        assert "so no comparison of this study reads \"not reproduced\"" in flat
     assert markdown_table(["thesis claim (table)", "thesis numbers", "this study (points)", "verdict"],
                           [list(r) for r in ss.claims_table(table)]) in readme
     # the lift checked again on training seeds 6 and 7 (results/study/seeds-6-7), on the same 64 layouts
