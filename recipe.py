@@ -98,7 +98,7 @@ STUDY = dict(seeds=(0, 1, 2, 3, 4, 5), multicolour_seeds=3, trials=64, layouts="
 # budget: on the current preset and recipe both positive controls still read G on seeds 0-5 (selected 87.5-100%,
 # steered 0-9.4%; concat 78-100%, steered 3-23%; results/pilot-explicit-1000), but in the whole study at 92dff98
 # concat's seed 5 did not (46.9%, steered 23.4%), so its claims lost their positive control (README "Seed-and-trial
-# study": the time cut's cost). Validation and checkpoints every 250
-# steps, not 50 (the last validation is the one reported; the weights are the same, machinery.runs.dropout_noise).
+# study": the time cut's cost). Validation and checkpoints every 250 steps, not 50 (the last validation is the one
+# reported; the weights are the same, machinery.runs.dropout_noise).
 STUDY_EXPLICIT = dict(init="distill", steps=1000, lr=1e-3, lr_min=1e-4, decay_steps=2000, warmup=20, batch_size=16,
                       val_every=250, save_every=250, vision_dropout=0.25)

@@ -335,7 +335,7 @@ def _preload(env):
         os.environ.update({k: env[k] for k in ("OMP_NUM_THREADS", "MKL_NUM_THREADS") if k in env})
     import torch  # noqa: F401                   # what the stage scripts import (not the scripts: they are run)
     import torch.distributed, torch.utils.data  # noqa: F401,E401
-    import torch._dynamo, torch.nn.parallel  # noqa: F401,E401  # AdamW's first construction imports these: ~2 s CPU
+    import torch._dynamo, torch.nn.parallel  # noqa: F401,E401  # AdamW's first construction imports these: ~1.6 s CPU
     import data, decoder, experts, fusion, model, policy, robot, sim  # noqa: F401,E401
     import machinery.checkpoints, machinery.figures, machinery.runs  # noqa: F401,E401
 
@@ -655,7 +655,7 @@ def build_study_plan(cfg, out, seeds=STUDY_SEEDS, multicolour=False, eval_seed=0
     # the seeds interleaved, stage by stage (each seed's own order kept): run_pipeline starts ready stages in plan
     # order, so every seed's lineage advances together and the run ends on short evaluations, not on the last seed's
     # whole lineage with one core idle
-    plan = [st for i in range(max(map(len, subs))) for sub in subs if i < len(sub) for st in sub[i:i + 1]]
+    plan = [sub[i] for i in range(max(map(len, subs))) for sub in subs if i < len(sub)]
     deps, need = dependencies(plan), set()
     for st in reversed(plan):                                 # keep the chosen evaluations and what they read
         if st.name in need or st.kind == "eval" and variant_of(st) in variants:
