@@ -984,6 +984,7 @@ class TrainView:
         self.primary, self.wrist = pick_cameras(self.ds.cameras, cfg.primary_camera, cfg.wrist_camera)
         self.gripper_threshold = cfg.gripper_threshold if cfg.gripper_threshold is not None else gripper_middle(self.ds)
         self.tokenizer, self._tokens = tokenizer, {}
+        self.with_images = True          # False: items without "images" (train.py --z-store holds every frame's Z)
         self.proprio, self.action, self.src, self.chunk_src, self.is_pad, self.index = {}, {}, {}, {}, {}, []
         for e in self.episodes:
             s, a = episode_ee6d(self.ds, e, self.gripper_threshold)               # (T, 20) each
@@ -1032,8 +1033,8 @@ class TrainView:
         e, k = self.index[i]
         f, S, ep = int(self.src[e][k]), self.cfg.image_size, self.ds.episodes[e]   # f: source frame of this sample
         V = self.cfg.num_views
-        images = torch.zeros(V, 3, S, S)                                   # (V, 3, S, S) slots 2.. stay zeros
-        for v, cam in enumerate((self.primary, self.wrist)):
+        images = torch.zeros(V, 3, S, S) if self.with_images else None     # (V, 3, S, S) slots 2.. stay zeros
+        for v, cam in enumerate((self.primary, self.wrist) if self.with_images else ()):
             if cam is not None:
                 images[v] = preprocess_images(torch.as_tensor(np.ascontiguousarray(self.ds.images(cam, e, [f]))), S)[0]
         task = self.ds.task_of(ep["start"] + f)
@@ -1048,7 +1049,7 @@ class TrainView:
             "frame_index": torch.tensor(f, dtype=torch.long), "task": task}
         for name, v in (self.ds.annotations(e, [f]) if hasattr(self.ds, "annotations") else {}).items():
             item[name] = torch.from_numpy(np.asarray(v[0], np.int64 if name == "segmentation" else None))
-        return item
+        return item if images is not None else {k: v for k, v in item.items() if k != "images"}
 
 
 def _worker_init(_):

@@ -181,10 +181,13 @@ def build_plan(cfg, out, tasks=TASKS, xvla_base=None, tokenizer=None, seed=0, ev
         x = recipe.STUDY_EXPLICIT
         if not study:
             return train(name, kind, t, C(f"implicit/{SHORT[t]}"), regime, extra)
-        fuses = "--fusion" in extra and extra[extra.index("--fusion") + 1] != "hidden"    # G enters the policy
-        flags = [f for k, v in x.items() if k not in ("init", "steps") and (k != "vision_dropout" or fuses)
-                 for f in (f"--{k.replace('_', '-')}", f"{v:g}")]
-        frozen = ["--cache-z"] if "--train-vlm" not in extra else []     # exact for a frozen VLM (policy.py)
+        fusion = extra[extra.index("--fusion") + 1] if "--fusion" in extra else "hidden"
+        drop = x["vision_dropout_concat" if fusion.startswith("concat") else "vision_dropout"]   # G enters: hide Z
+        flags = [f for k, v in x.items() if k not in ("init", "steps", "vision_dropout", "vision_dropout_concat")
+                 for f in (f"--{k.replace('_', '-')}", f"{v:g}")] + \
+            (["--vision-dropout", f"{drop:g}"] if fusion != "hidden" else [])
+        zs = os.path.join(out, "zstore", f"{SHORT[t]}.safetensors")   # one per seed and task: the first run builds
+        frozen = ["--cache-z", "--z-store", zs] if "--train-vlm" not in extra else []   # exact for a frozen VLM
         train(name, kind, t, C(f"{x['init']}/{SHORT[t]}"), regime, list(extra) + flags + frozen, steps=x["steps"])
 
     def evaluate(name, t, trials=None, check=False, layouts=None, steer=False):

@@ -64,6 +64,7 @@ from policy import ACT_TERMS, build_policy, make_tokenizer, Teachers, oracle_cla
 from data import toy_task
 from machinery.runs import (BatchStream, RunLog, check_flags, claim_out, copy_tokenizer, dropout_noise, gather_rng,
                             need, parameter_table, restore_train_state, resume_config, run_flags, stop_if_non_finite)
+from machinery.zstore import fill_z_cache
 
 FUSIONS = MODES + ("hidden",)           # --fusion: how G enters (fusion.py), or hidden: nothing injected (a control)
 
@@ -296,6 +297,7 @@ def run(args, data=None, config_extra=None):
         # the data: micro-batches in DistributedSampler's order (B per rank), the held-out split on rank 0
         train_set, val_set, data_conf = data or build_data(args, mcfg, make_tokenizer(mcfg, args.tokenizer or (
             args.init if args.init != "scratch" else None)))
+        fill_z_cache(policy, (train_set, val_set), args.z_store, device, log, keep_images=bool(args.dino_weights))
         micro = tcfg.batch_size // world // tcfg.grad_accum
         stream = BatchStream(train_set, micro, rank, world, tcfg.seed, args.num_workers, start * tcfg.grad_accum)
         val_loader = (DataLoader(val_set, batch_size=micro, shuffle=False, num_workers=args.num_workers)
@@ -338,8 +340,7 @@ def run(args, data=None, config_extra=None):
         for step in range(start, tcfg.steps):
             n = step + 1
             is_log = n % tcfg.log_every == 0 or n == tcfg.steps or n == start + 1
-            is_val = n % tcfg.val_every == 0 or n == tcfg.steps
-            is_save = n % tcfg.save_every == 0 or n == tcfg.steps
+            is_val, is_save = (n % tcfg.val_every == 0 or n == tcfg.steps), n % tcfg.save_every == 0 or n == tcfg.steps
             for g in optimizer.param_groups:                                  # warmup + cosine (lr_factor)
                 g["lr"] = g["base_lr"] * lr_factor(step, tcfg)
             sums, finite = {}, torch.ones((), dtype=torch.bool, device=device)
@@ -404,8 +405,6 @@ def check_args(args):
     if args.train_vlm and (args.freeze_vlm or not REGIMES[key].get("vlm_flag")):
         raise ValueError(f"--train-vlm applies to the explicit-stage controls (explicit/hidden, control/explicit) "
                          f"without --freeze-vlm, not to {key}")
-    if args.resume and args.force:
-        raise ValueError("--resume continues the run in --out, --force starts over in it: give one of them")
     return key
 
 
@@ -439,6 +438,7 @@ def parse_args(argv=None):
     A("--teacher-cache", default=None, help="folder to keep teacher targets across runs (.npy)")
     A("--teacher-device", default=None, help="device of the DINOv2 teacher (default: --device)")
     A("--cache-z", action="store_true", help="frozen VLM: keep each frame's VLM tokens in memory (exact, faster)")
+    A("--z-store", default=None, help="with --cache-z: a file of every frame's Z for later runs (machinery/zstore.py)")
     A("--tokenizer", default=None, help="folder with the BART tokenizer files (full preset)")
     A("--val-fraction", type=float, default=0.1, help="held-out episodes (thesis §8.1)")
     A("--early-frames", type=int, default=None, help="oversample the first N frames (7.5 Hz) of each training episode: "

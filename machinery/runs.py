@@ -28,6 +28,7 @@ from torch.utils.data import DataLoader
 
 from machinery.checkpoints import settle
 from machinery.files import check_output_path, write_atomic
+from machinery.zstore import check_z_store
 
 TOKENIZER_FILES = ("tokenizer.json", "vocab.json", "merges.txt", "tokenizer_config.json")
 METRIC_COLUMNS = ["step", "split", "lr", "total", "act", "position_loss", "rotate6D_loss", "gripper_loss",
@@ -70,6 +71,9 @@ def check_flags(args):
         need(path is None or (os.path.isdir(path) if isdir else os.path.isfile(path)), flag, path, "does not exist" +
              (" (dinov2_vitb14_pretrain.pth, the official DINOv2 ViT-B/14 weights)" if flag == "dino_weights" else ""))
     need(set(args.guide.split("+")) <= {"cedirnet", "dino"}, "guide", args.guide, "use cedirnet, dino or cedirnet+dino")
+    if args.resume and args.force:
+        raise ValueError("--resume continues the run in --out, --force starts over in it: give one of them")
+    check_z_store(args)
 
 
 def run_flags(args):

@@ -60,8 +60,13 @@ def test_dry_run_plans_every_seed_from_data_generation_on(tmp_path, capsys):
                                               "--val-every", "--save-every")] == \
                 ["1000", "0.001", "0.0001", "2000", "16", "250", "250"]
             fuses = v in CONTROLS or v in ("explicit-concat", "explicit-selected")
-            assert (_arg(st.cmd, "--vision-dropout") == "0.25") if fuses else "--vision-dropout" not in st.cmd
+            drop = "0.5" if "concat" in v else "0.25"           # concat reads G less readily (recipe.py)
+            assert (_arg(st.cmd, "--vision-dropout") == drop) if fuses else "--vision-dropout" not in st.cmd
             assert ("--cache-z" in st.cmd) == (v != "explicit-hidden-vlm")      # exact only for a frozen VLM
+            if "--cache-z" in st.cmd:        # one Z store per seed and task: same VLM (stage 1's), same data
+                assert _arg(st.cmd, "--z-store") == os.path.join(root, "zstore", "ccb.safetensors")
+            else:
+                assert "--z-store" not in st.cmd
             if v in CONTROLS:                                            # the fusions' stage, G from the world
                 assert (_arg(st.cmd, "--regime"), _arg(st.cmd, "--fusion"), _arg(st.cmd, "--guide-source")) == \
                     ("explicit", *CONTROLS[v])

@@ -308,6 +308,43 @@ def test_vision_dropout_masks_do_not_move_with_the_validation_interval(toy, tmp_
     assert ((whole >= 0) & (whole < 1)).all()
 
 
+def test_z_store_is_the_frozen_vlms_tokens_of_every_frame_and_changes_no_weight(chain, toy, tmp_path, capsys):
+    """--z-store (machinery/zstore.py): the first run writes every frame's Z, U (checked against the VLM run on that
+    one frame alone), a second run only reads it, both train the weights a run without it trains; a store of other
+    VLM weights is rebuilt; refusals are one line and leave a foreign file as it was."""
+    from machinery.zstore import _read
+    base = ["--regime", "explicit", "--fusion", "concat", "--init", chain["implicit"], "--data", toy, "--cache-z"] + FAST
+    store = str(tmp_path / "z" / "ccf.safetensors")
+    run(base + ["--out", str(tmp_path / "plain")])
+    run(base + ["--out", str(tmp_path / "built"), "--z-store", store])
+    assert "60 frames through the frozen VLM" in capsys.readouterr().out           # 5 episodes x 12 frames
+    first = open(store, "rb").read()
+    run(base + ["--out", str(tmp_path / "read"), "--z-store", store])
+    assert "60 frames read from" in capsys.readouterr().out and open(store, "rb").read() == first
+    w = [weights(str(tmp_path / k)) for k in ("plain", "built", "read")]
+    assert all(torch.equal(w[0][k], v[k]) for v in w[1:] for k in w[0])
+    d, xvla = _read(store), pol.load_policy(chain["implicit"])[0].xvla            # the run's frozen VLM, eval mode
+    m = xvla.cfg
+    view = data.TrainView(toy, data.DataConfig(image_size=m.image_size, max_len=m.max_text_len, num_views=m.num_views))
+    i = view.index.index((2, 7))                                   # episode position 2, frame 7
+    item = view[i]
+    with torch.no_grad():
+        ref = xvla.eval().forward_vlm(item["input_ids"][None], item["images"][None], item["image_mask"][None])
+    row = [j for j, (e, f) in enumerate(d["keys"].tolist()) if (e, f) == (int(item["episode_index"]), 7)]
+    assert len(row) == 1 and torch.allclose(d["Z"][row[0]], ref["vlm_features"][0], atol=1e-6)
+    assert torch.allclose(d["U"][row[0]], ref["aux_visual_inputs"][0], atol=1e-6)
+    run(["--regime", "control", "--stage", "explicit", "--init", chain["dist"], "--data", toy, "--cache-z",
+         "--out", str(tmp_path / "other"), "--z-store", store] + FAST)         # stage-1 VLM != stage-2 VLM
+    assert "60 frames through the frozen VLM" in capsys.readouterr().out and _read(store)["key"] != d["key"]
+    with pytest.raises(ValueError, match="^--z-store .*needs --cache-z"):
+        run([a for a in base if a != "--cache-z"] + ["--out", str(tmp_path / "x"), "--z-store", store])
+    foreign = tmp_path / "notes.txt"
+    foreign.write_text("mine")
+    with pytest.raises(ValueError, match="^--z-store .*other than a Z store"):
+        run(base + ["--out", str(tmp_path / "y"), "--z-store", str(foreign)])
+    assert foreign.read_text() == "mine" and not (tmp_path / "x").exists()
+
+
 def test_train_state_is_plain_data(chain):
     """What save_checkpoint must store without pickle: tensors, numbers, strings, None in dicts and lists."""
     def plain(x):
