@@ -100,7 +100,8 @@ STUDY = dict(seeds=(0, 1, 2, 3, 4, 5), multicolour_seeds=3, trials=64, layouts="
 # concat's seed 5 did not (46.9%, steered 23.4%; seeds 1 and 2 steered 23-25%), so its claims lost their positive
 # control. So the concat runs (positive-concat and explicit-concat alike) hide Z and U from half their samples:
 # seeds 1, 2, 5 then read G at 96.9 / 89.1 / 93.8% (steered 21.9 / 7.8 / 3.1%; at 0.35: 85.9 / 84.4 / 92.2%,
-# steered 20.3 / 28.1 / 3.1%; results/pilot-concat-dropout). Validation and checkpoints every 250 steps, not 50 (the last validation is the one
-# reported; the weights are the same, machinery.runs.dropout_noise).
+# steered 20.3 / 28.1 / 3.1%; results/pilot-concat-dropout); in the study at 44ba446 every seed then read it
+# (89.1-96.9%, steered 3.1-21.9%). Validation and checkpoints every 250 steps, not 50 (the last validation is the
+# one reported; the weights are the same, machinery.runs.dropout_noise).
 STUDY_EXPLICIT = dict(init="distill", steps=1000, lr=1e-3, lr_min=1e-4, decay_steps=2000, warmup=20, batch_size=16,
                       val_every=250, save_every=250, vision_dropout=0.25, vision_dropout_concat=0.5)

@@ -3,17 +3,17 @@ once and kept in one file that every later run with the same VLM weights and the
 
 Why: --cache-z keeps each frame's Z, U in memory after its first batch, but a 1000-step run at batch 16 draws
 16,000 samples from ~7,100 frames, so ~90 % of its batches still hold a frame not yet seen and run the VLM; the
-study's eight cached runs of one seed (recipe.STUDY_EXPLICIT: every fused run, the controls and control4k, all from
-the same stage-1 checkpoint on the same data) each paid that again. With the store, the first of them computes
-every frame once (in batches of 64) and the others only read it.
+study's seven frozen-VLM runs of one seed and task (recipe.STUDY_EXPLICIT: every fused run, the four controls and
+control4k, all from the same stage-1 checkpoint on the same data) each paid that again. With the store, the first
+of them computes every frame once (in batches of 64) and the others only read it; their items then skip the frames.
 
 Exact: the VLM is frozen and in eval mode, a sample's inputs are a function of its (episode, frame) (no
 augmentation), and on the CPU build measured a sample's tokens were bitwise the same in any batch size
-(tests/test_train.py compares a run's weights with and without the store). The file holds a key: a hash of the VLM's
+(tests/test_train.py compares a run's weights with and without the store; in the study at 44ba446 every
+checkpoint of an unchanged recipe equalled the run before it bit for bit). The file holds a key: a hash of the VLM's
 weights, the data folder's files (name, size, modification time), the view settings and the instruction tokens. A
-store with another key is rebuilt; concurrent runs take turns through a lock file beside it.
+store with another key is rebuilt; concurrent runs take turns through a lock file beside it (POSIX flock).
 """
-import fcntl
 import hashlib
 import json
 import os
@@ -96,6 +96,7 @@ def fill_z_cache(policy, views, path, device, log=print, keep_images=False):
     policy.xvla.vlm.eval()                                   # frozen parts are in eval mode (Policy.train)
     key = store_key(policy.xvla.vlm, views)
     os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
+    import fcntl                                             # POSIX only: imported where used (train.py stays portable)
     with open(path + ".lock", "a") as lock:
         fcntl.flock(lock, fcntl.LOCK_EX)                     # one builder; the others wait, then read
         d = _read(path) if os.path.isfile(path) else None

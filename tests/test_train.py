@@ -313,7 +313,8 @@ def test_z_store_is_the_frozen_vlms_tokens_of_every_frame_and_changes_no_weight(
     one frame alone), a second run only reads it, both train the weights a run without it trains; a store of other
     VLM weights is rebuilt; refusals are one line and leave a foreign file as it was."""
     from machinery.zstore import _read
-    base = ["--regime", "explicit", "--fusion", "concat", "--init", chain["implicit"], "--data", toy, "--cache-z"] + FAST
+    base = ["--regime", "explicit", "--fusion", "concat", "--init", chain["implicit"], "--data", toy,
+            "--cache-z"] + FAST
     store = str(tmp_path / "z" / "ccf.safetensors")
     run(base + ["--out", str(tmp_path / "plain")])
     run(base + ["--out", str(tmp_path / "built"), "--z-store", store])
