@@ -106,6 +106,21 @@ def write_atomic(path, data):
     fsync_dir(folder)
 
 
+@contextlib.contextmanager
+def folder_lock(folder):
+    """One holder at a time across processes: flock on `folder` (the kernel drops it when its process dies; a no-op
+    where there is no fcntl). A stale --out lock's takeover (machinery/runs.py) and the Z store's build
+    (machinery/zstore.py) go through it."""
+    fd = os.open(folder, os.O_RDONLY)
+    try:
+        with contextlib.suppress(ImportError, OSError):
+            import fcntl
+            fcntl.flock(fd, fcntl.LOCK_EX)
+        yield
+    finally:
+        os.close(fd)                                                          # releases the flock
+
+
 def fsync_dir(folder):
     """Make a rename inside `folder` durable (skipped where directories cannot be opened, e.g. Windows)."""
     with contextlib.suppress(OSError):

@@ -27,7 +27,7 @@ import torch.distributed as dist
 from torch.utils.data import DataLoader
 
 from machinery.checkpoints import settle
-from machinery.files import check_output_path, write_atomic
+from machinery.files import check_output_path, folder_lock, write_atomic
 from machinery.zstore import check_z_store
 
 TOKENIZER_FILES = ("tokenizer.json", "vocab.json", "merges.txt", "tokenizer_config.json")
@@ -121,20 +121,6 @@ def _alive(pid):
     return True
 
 
-@contextlib.contextmanager
-def _guard(folder):
-    """One stale-lock takeover at a time: flock on the folder that holds the run folder (the kernel drops it when
-    its process dies; a no-op where there is no fcntl)."""
-    fd = os.open(folder, os.O_RDONLY)
-    try:
-        with contextlib.suppress(ImportError, OSError):
-            import fcntl
-            fcntl.flock(fd, fcntl.LOCK_EX)
-        yield
-    finally:
-        os.close(fd)                                                          # releases the flock
-
-
 class RunLock:
     """--out's lock file `.lock`, as git's index.lock: created with O_CREAT|O_EXCL, holding "PID HOST"; a second
     writer is refused naming the holder; a lock whose pid is no longer alive on this host (a killed run) is taken
@@ -172,7 +158,7 @@ class RunLock:
             pid, host, _ = held
             if pid is None or host != self.host or _alive(pid):
                 self.refuse(held)
-            with _guard(os.path.dirname(os.path.abspath(self.out))):
+            with folder_lock(os.path.dirname(os.path.abspath(self.out))):   # one takeover at a time
                 if self.holder() == held:                                     # nobody took it over meanwhile
                     os.remove(self.path)
                     print(f"note: {self.path} was left by pid {pid} on {host}, which is no longer running; taking "

@@ -12,7 +12,8 @@ augmentation), and on the CPU build measured a sample's tokens were bitwise the 
 (tests/test_train.py compares a run's weights with and without the store; in the study at 44ba446 every
 checkpoint of an unchanged recipe equalled the run before it bit for bit). The file holds a key: a hash of the VLM's
 weights, the data folder's files (name, size, modification time), the view settings and the instruction tokens. A
-store with another key is rebuilt; concurrent runs take turns through a lock file beside it (POSIX flock).
+store with another key is rebuilt; concurrent runs take turns through machinery.files.folder_lock (a flock on the
+store's folder; a no-op without fcntl).
 """
 import hashlib
 import json
@@ -20,7 +21,7 @@ import os
 
 import torch
 
-from machinery.files import check_output_path
+from machinery.files import check_output_path, folder_lock
 from machinery.safetensors_io import SafetensorsError, load_safetensors, save_safetensors
 
 FORMAT = "xvla-z-store"
@@ -46,8 +47,9 @@ def store_key(vlm, views):
         h.update(t.detach().to("cpu").contiguous().view(-1).view(torch.uint8).numpy().tobytes())
     for v in views:
         root = os.path.realpath(v.ds.root)
-        files = sorted((os.path.relpath(os.path.join(d, f), root), os.stat(os.path.join(d, f)).st_size,
-                        os.stat(os.path.join(d, f)).st_mtime_ns) for d, _, fs in os.walk(root) for f in fs)
+        stats = {os.path.relpath(os.path.join(d, f), root): os.stat(os.path.join(d, f)) for d, _, fs in os.walk(root)
+                 for f in fs}
+        files = sorted((name, st.st_size, st.st_mtime_ns) for name, st in stats.items())
         tasks = sorted({v.ds.task_of(v.ds.episodes[e]["start"] + int(v.src[e][k])) for e, k in v.index})
         h.update(json.dumps(dict(root=root, files=files, size=v.cfg.image_size, views=v.cfg.num_views,
                                  cams=[v.primary, v.wrist], tokens={t: v._ids(t).tolist() for t in tasks})).encode())
@@ -95,10 +97,9 @@ def fill_z_cache(policy, views, path, device, log=print, keep_images=False):
     was = policy.xvla.vlm.training
     policy.xvla.vlm.eval()                                   # frozen parts are in eval mode (Policy.train)
     key = store_key(policy.xvla.vlm, views)
-    os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
-    import fcntl                                             # POSIX only: imported where used (train.py stays portable)
-    with open(path + ".lock", "a") as lock:
-        fcntl.flock(lock, fcntl.LOCK_EX)                     # one builder; the others wait, then read
+    folder = os.path.dirname(os.path.abspath(path))
+    os.makedirs(folder, exist_ok=True)
+    with folder_lock(folder):                                # one builder per folder; the others wait, then read
         d = _read(path) if os.path.isfile(path) else None
         if os.path.exists(path) and d is None:
             raise ValueError(f"--z-store {path}: holds something other than a Z store; give another path "
